@@ -1,0 +1,349 @@
+//! GEMM `Y = epilogue(X·Wᵀ + bias)` (shaders `gemm.wgsl`, `gemm_sg.wgsl`).
+//!
+//! X is f32 `[M, K]`; W is `[N, K]`, f32 or bf16 packed two per word, rows
+//! padded to 16 bytes ([`Tensor::weight`]); accumulation is f32. Three
+//! versions, chosen per adapter by [`GemmVariant::for_gpu`]:
+//! - `Subgroup`: CPU adapters with 8-lane subgroups (lavapipe);
+//! - `RegisterBlocked`: CPU adapters without subgroups (llvmpipe on GL);
+//! - `Tiled`: hardware GPUs (workgroup-memory tiles).
+//!
+//! A weight split into parts (larger than one storage binding) is handled by
+//! one dispatch per part, each writing its own columns of Y.
+
+use crate::dispatch::{dispatch, Dispatch};
+use crate::error::{Error, Result};
+use crate::shaders;
+use crate::tensor::{DType, Tensor};
+use crate::Kernels;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum GemmVariant {
+    Subgroup,
+    RegisterBlocked,
+    Tiled,
+}
+
+impl GemmVariant {
+    /// What won where we measured (`ADAPTERS.md`): on CPU adapters, register
+    /// blocking without workgroup memory, with subgroup sharing of X where
+    /// subgroups are 8 wide; on hardware, workgroup-memory tiles.
+    pub fn for_gpu(gpu: &crate::Gpu) -> Self {
+        if gpu.is_software() {
+            if gpu.subgroup_size() == Some(8) {
+                GemmVariant::Subgroup
+            } else {
+                GemmVariant::RegisterBlocked
+            }
+        } else {
+            GemmVariant::Tiled
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "sg" | "subgroup" => Some(GemmVariant::Subgroup),
+            "rb" | "register-blocked" => Some(GemmVariant::RegisterBlocked),
+            "tiled" => Some(GemmVariant::Tiled),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            GemmVariant::Subgroup => "sg",
+            GemmVariant::RegisterBlocked => "rb",
+            GemmVariant::Tiled => "tiled",
+        }
+    }
+
+    /// Output rows × W rows one workgroup covers.
+    fn tile(self) -> (usize, usize) {
+        match self {
+            GemmVariant::Subgroup => (8, 128),
+            GemmVariant::RegisterBlocked => (32, 32),
+            GemmVariant::Tiled => (64, 64),
+        }
+    }
+}
+
+/// What happens to `a = X·Wᵀ + bias` before it is stored.
+#[derive(Clone, Copy, Debug)]
+pub enum Epilogue<'a> {
+    /// `y = a`
+    None,
+    /// `y = gelu_tanh(a)`
+    GeluTanh,
+    /// `y = silu(a)`
+    Silu,
+    /// `y += a` (Y holds the residual stream)
+    Residual,
+    /// `y += g·a`, with `g[m][n] = gate[offset + m·row_stride + n]`
+    /// (`row_stride` 0 broadcasts one gate row over all M).
+    GatedResidual {
+        gate: &'a Tensor,
+        offset: usize,
+        row_stride: usize,
+    },
+    /// `y[m][j] = gelu_tanh(a[m][2j])·a[m][2j+1]`: W is [`geglu_interleave`]d
+    /// gate and up projections, Y is `[M, N/2]`.
+    GeGlu,
+}
+
+impl Epilogue<'_> {
+    fn code(&self) -> u32 {
+        match self {
+            Epilogue::None => 0,
+            Epilogue::GeluTanh => 1,
+            Epilogue::Silu => 2,
+            Epilogue::Residual => 3,
+            Epilogue::GatedResidual { .. } => 4,
+            Epilogue::GeGlu => 5,
+        }
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    x_stride: u32,
+    w_stride4: u32,
+    n0: u32,
+    n_part: u32,
+    y_stride: u32,
+    g_stride: u32,
+    g_offset: u32,
+    _pad: [u32; 2],
+}
+
+fn dims2(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
+    match t.shape() {
+        [a, b] => Ok((*a, *b)),
+        s => Err(Error::shape(op, format!("{what} must be 2-D, got {s:?}"))),
+    }
+}
+
+fn u32_of(op: &'static str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
+}
+
+/// Builds the dispatches of one GEMM (one per part of W).
+pub fn gemm(
+    k: &Kernels,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epilogue: Epilogue<'_>,
+    y: &Tensor,
+) -> Result<Vec<Dispatch>> {
+    const OP: &str = "gemm";
+    let (m, kd) = dims2(OP, "X", x)?;
+    let (n, wk) = dims2(OP, "W", w)?;
+    if x.dtype() != DType::F32 || y.dtype() != DType::F32 {
+        return Err(Error::DType {
+            op: OP,
+            expected: "f32 X and Y".into(),
+            found: format!("X {}, Y {}", x.dtype(), y.dtype()),
+        });
+    }
+    if w.dtype() == DType::U32 {
+        return Err(Error::DType {
+            op: OP,
+            expected: "f32 or bf16 W".into(),
+            found: "u32".into(),
+        });
+    }
+    if wk != kd {
+        return Err(Error::shape(OP, format!("X is [{m}, {kd}] but W is [{n}, {wk}]")));
+    }
+    if w.row_words() % 4 != 0 {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: "W rows must be padded to 16 bytes (build it with Tensor::weight)".into(),
+        });
+    }
+    let geglu = matches!(epilogue, Epilogue::GeGlu);
+    let n_out = if geglu {
+        if n % 2 != 0 {
+            return Err(Error::shape(OP, format!("GeGLU needs an even number of W rows, got {n}")));
+        }
+        n / 2
+    } else {
+        n
+    };
+    let (ym, yn) = dims2(OP, "Y", y)?;
+    if (ym, yn) != (m, n_out) {
+        return Err(Error::shape(OP, format!("Y must be [{m}, {n_out}], got [{ym}, {yn}]")));
+    }
+    if let Some(b) = bias {
+        if b.dtype() != DType::F32 || b.shape() != [n] {
+            return Err(Error::shape(OP, format!("bias must be f32 [{n}], got {} {:?}", b.dtype(), b.shape())));
+        }
+    }
+    let (gate_buf, g_offset, g_stride) = match epilogue {
+        Epilogue::GatedResidual { gate, offset, row_stride } => {
+            let last = offset + m.saturating_sub(1) * row_stride + n;
+            if gate.dtype() != DType::F32 || last > gate.len() {
+                return Err(Error::shape(
+                    OP,
+                    format!("gate of {} values cannot serve offset {offset}, stride {row_stride} over [{m}, {n}]", gate.len()),
+                ));
+            }
+            (gate.buffer("gemm gate")?, offset, row_stride)
+        }
+        _ => (k.dummy.buffer("dummy")?, 0, 0),
+    };
+    let x_buf = x.buffer("gemm X")?;
+    let y_buf = y.buffer("gemm Y")?;
+    let bias_buf = match bias {
+        Some(b) => b.buffer("gemm bias")?,
+        None => k.dummy.buffer("dummy")?,
+    };
+    if m == 0 || n == 0 {
+        return Ok(Vec::new());
+    }
+    let variant = k.gemm_variant();
+    let constants = [
+        ("W_BF16", (w.dtype() == DType::BF16) as u32 as f64),
+        ("HAS_BIAS", bias.is_some() as u32 as f64),
+        ("EPILOGUE", epilogue.code() as f64),
+    ];
+    let (shader, entry) = match variant {
+        GemmVariant::Subgroup => (&shaders::GEMM_SG, "gemm_sg"),
+        GemmVariant::RegisterBlocked => (&shaders::GEMM, "gemm_rb"),
+        GemmVariant::Tiled => (&shaders::GEMM, "gemm_tiled"),
+    };
+    let pipeline = k.pipeline(shader, entry, &constants)?;
+    let (tile_m, tile_n) = variant.tile();
+    let mut out = Vec::with_capacity(w.parts().len());
+    for part in w.parts() {
+        if geglu && part.rows.start % 2 != 0 {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: "GeGLU weight part starts on an odd row".into(),
+            });
+        }
+        let params = Params {
+            m: u32_of(OP, m)?,
+            n: u32_of(OP, n)?,
+            k: u32_of(OP, kd)?,
+            x_stride: u32_of(OP, x.row_words())?,
+            w_stride4: u32_of(OP, w.row_words() / 4)?,
+            n0: u32_of(OP, part.rows.start)?,
+            n_part: u32_of(OP, part.rows.len())?,
+            y_stride: u32_of(OP, y.row_words())?,
+            g_stride: u32_of(OP, g_stride)?,
+            g_offset: u32_of(OP, g_offset)?,
+            _pad: [0; 2],
+        };
+        let groups = [
+            u32_of(OP, part.rows.len().div_ceil(tile_n))?,
+            u32_of(OP, m.div_ceil(tile_m))?,
+            1,
+        ];
+        out.push(dispatch(
+            k.gpu(),
+            "gemm",
+            pipeline.clone(),
+            Some(&params),
+            &[x_buf, &part.buffer, bias_buf, gate_buf, y_buf],
+            groups,
+        )?);
+    }
+    Ok(out)
+}
+
+/// FLOPs of one GEMM (multiply and add counted apart).
+pub fn flops(m: usize, n: usize, k: usize) -> f64 {
+    2.0 * m as f64 * n as f64 * k as f64
+}
+
+/// Interleaves the rows of GeGLU's gate and up projections (`[F, K]` each)
+/// into one `[2F, K]` weight: row `2j` is gate row `j`, row `2j+1` up row `j`.
+pub fn geglu_interleave(gate: &[f32], up: &[f32], k: usize) -> Vec<f32> {
+    let mut out = Vec::with_capacity(gate.len() * 2);
+    for (g, u) in gate.chunks(k).zip(up.chunks(k)) {
+        out.extend_from_slice(g);
+        out.extend_from_slice(u);
+    }
+    out
+}
+
+// ------------------------------------------------------------- CPU reference
+
+pub fn gelu_tanh(v: f64) -> f64 {
+    let c = (2.0 / std::f64::consts::PI).sqrt();
+    0.5 * v * (1.0 + (c * (v + 0.044715 * v * v * v)).tanh())
+}
+
+pub fn silu(v: f64) -> f64 {
+    v / (1.0 + (-v).exp())
+}
+
+/// The epilogue as the reference applies it; the gate is a plain slice.
+#[derive(Clone, Copy, Debug)]
+pub enum RefEpilogue<'a> {
+    None,
+    GeluTanh,
+    Silu,
+    Residual,
+    GatedResidual { gate: &'a [f32], offset: usize, row_stride: usize },
+    GeGlu,
+}
+
+/// `a[m][n] = Σ_k X[m][k]·W[n][k] + bias[n]` in f64.
+fn pre_activation(x: &[f32], w: &[f32], bias: Option<&[f32]>, k: usize, m: usize, n: usize) -> f64 {
+    let xr = &x[m * k..(m + 1) * k];
+    let wr = &w[n * k..(n + 1) * k];
+    let s: f64 = xr.iter().zip(wr).map(|(&a, &b)| a as f64 * b as f64).sum();
+    s + bias.map_or(0.0, |b| b[n] as f64)
+}
+
+/// CPU reference for the output entry (row `m`, output column `j`), given
+/// the value `y_old` Y held before (for the residual epilogues).
+#[allow(clippy::too_many_arguments)]
+pub fn reference_entry(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    k: usize,
+    epilogue: RefEpilogue<'_>,
+    m: usize,
+    j: usize,
+    y_old: f32,
+) -> f64 {
+    let a = |n| pre_activation(x, w, bias, k, m, n);
+    match epilogue {
+        RefEpilogue::None => a(j),
+        RefEpilogue::GeluTanh => gelu_tanh(a(j)),
+        RefEpilogue::Silu => silu(a(j)),
+        RefEpilogue::Residual => y_old as f64 + a(j),
+        RefEpilogue::GatedResidual { gate, offset, row_stride } => {
+            y_old as f64 + gate[offset + m * row_stride + j] as f64 * a(j)
+        }
+        RefEpilogue::GeGlu => gelu_tanh(a(2 * j)) * a(2 * j + 1),
+    }
+}
+
+/// CPU reference for the whole GEMM: `y` holds the old Y on entry
+/// (`[M, N]`, or `[M, N/2]` for GeGLU) and the result on return.
+pub fn reference(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    m: usize,
+    n: usize,
+    k: usize,
+    epilogue: RefEpilogue<'_>,
+    y: &mut [f32],
+) {
+    let n_out = if matches!(epilogue, RefEpilogue::GeGlu) { n / 2 } else { n };
+    for mi in 0..m {
+        for j in 0..n_out {
+            let i = mi * n_out + j;
+            y[i] = reference_entry(x, w, bias, k, epilogue, mi, j, y[i]) as f32;
+        }
+    }
+}

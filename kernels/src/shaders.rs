@@ -1,0 +1,37 @@
+//! Every WGSL module the kernels build, as embedded source. A module may be
+//! several hand-written files joined (the subgroup GEMM extends `gemm.wgsl`).
+
+/// One shader module.
+#[derive(Debug)]
+pub struct Shader {
+    pub name: &'static str,
+    pub files: &'static [&'static str],
+    /// Uses subgroup builtins: built only where the device has `SUBGROUP`.
+    pub needs_subgroups: bool,
+}
+
+impl Shader {
+    pub fn source(&self) -> String {
+        self.files.concat()
+    }
+}
+
+macro_rules! wgsl {
+    ($f:literal) => {
+        include_str!(concat!("../../shaders/", $f))
+    };
+}
+
+pub const GEMM: Shader = Shader {
+    name: "gemm",
+    files: &[wgsl!("gemm.wgsl")],
+    needs_subgroups: false,
+};
+pub const GEMM_SG: Shader = Shader {
+    name: "gemm_sg",
+    files: &[wgsl!("gemm.wgsl"), wgsl!("gemm_sg.wgsl")],
+    needs_subgroups: true,
+};
+
+/// Every module, for the portability test.
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG];

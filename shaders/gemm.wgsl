@@ -1,0 +1,244 @@
+// GEMM with fused epilogues:  Y = epilogue(X · Wᵀ + bias)
+//
+//   X  [M, K]  f32, rows of `x_stride` words                (binding 1)
+//   W  [N, K]  f32 or bf16 (two per u32), one part of the
+//              weight's rows [n0, n0 + n_part), rows padded
+//              to 16 bytes and read as vec4<u32>             (binding 2)
+//   bias [N]   f32 (read when HAS_BIAS)                      (binding 3)
+//   gate       f32, gate[g_offset + m·g_stride + n] (EPILOGUE 4) (binding 4)
+//   Y  [M, N]  f32, rows of `y_stride` words, read-write     (binding 5)
+// Accumulation is f32 in every version.
+//
+// Epilogues (override EPILOGUE), with a = X·Wᵀ + bias:
+//   0  y = a
+//   1  y = gelu_tanh(a)
+//   2  y = silu(a)
+//   3  y = y + a                 (residual add, in place)
+//   4  y = y + g·a               (gated residual, in place; g from `gate`)
+//   5  y[m, j] = gelu_tanh(a[m, 2j]) · a[m, 2j+1]   (GeGLU; W rows interleave
+//      gate and up projections, so one lane holds both halves of an output)
+//
+// Versions (the host picks one per adapter when it builds the pipelines):
+//   gemm_sg     (gemm_sg.wgsl, appended to this file) CPU adapters with subgroups of 8 (lavapipe). A subgroup owns
+//               8 rows × 8·NC columns; each lane loads one X row as vec4 and
+//               the subgroup shares it by shuffle, so every lane gets 8 rows'
+//               values for one load, and holds 8×NC accumulators.
+//   gemm_rb     CPU adapters without subgroups (llvmpipe on GL). Each lane owns
+//               RM rows × RN columns, every operand loaded as vec4, no
+//               workgroup memory (which is plain memory there and only costs).
+//   gemm_tiled  hardware GPUs: 64×64 output tiles staged through workgroup
+//               memory in K slices of 16, 4×4 outputs per invocation.
+
+struct Params {
+    m: u32,
+    n: u32,          // all rows of W (2N' for GeGLU)
+    k: u32,
+    x_stride: u32,   // words per X row
+    w_stride4: u32,  // vec4<u32> per W row
+    n0: u32,         // first W row of this part
+    n_part: u32,     // W rows in this part
+    y_stride: u32,   // words per Y row
+    g_stride: u32,
+    g_offset: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+override W_BF16: bool = false;
+override HAS_BIAS: bool = false;
+override EPILOGUE: u32 = 0u;
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read> w: array<vec4<u32>>;
+@group(0) @binding(3) var<storage, read> bias: array<f32>;
+@group(0) @binding(4) var<storage, read> gate: array<f32>;
+@group(0) @binding(5) var<storage, read_write> y: array<f32>;
+
+fn gelu_tanh(v: f32) -> f32 {
+    let c = 0.7978845608028654; // sqrt(2/pi)
+    let u = c * (v + 0.044715 * v * v * v);
+    // tanh through exp, clamped so large |u| cannot overflow.
+    let e = exp(-2.0 * abs(clamp(u, -15.0, 15.0)));
+    let t = sign(u) * (1.0 - e) / (1.0 + e);
+    return 0.5 * v * (1.0 + t);
+}
+
+fn silu(v: f32) -> f32 {
+    return v / (1.0 + exp(-v));
+}
+
+// K values one vec4<u32> of W holds.
+fn k_per_load() -> u32 {
+    return select(4u, 8u, W_BF16);
+}
+
+fn bf16_lo(u: u32) -> f32 { return bitcast<f32>(u << 16u); }
+fn bf16_hi(u: u32) -> f32 { return bitcast<f32>(u & 0xffff0000u); }
+
+// Four X values of row `row` from column `k`; zero past K (W rows are zero-padded).
+fn load_x4(row: u32, k: u32) -> vec4<f32> {
+    let base = row * p.x_stride + k;
+    if (k + 4u <= p.k) {
+        return vec4<f32>(x[base], x[base + 1u], x[base + 2u], x[base + 3u]);
+    }
+    var v = vec4<f32>(0.0);
+    for (var i = 0u; i < 4u; i++) {
+        if (k + i < p.k) { v[i] = x[base + i]; }
+    }
+    return v;
+}
+
+// Partial dot product of one W load (4 or 8 K values) with the matching X values.
+fn dot_w(wv: vec4<u32>, xa: vec4<f32>, xb: vec4<f32>) -> f32 {
+    if (W_BF16) {
+        let lo = vec4<f32>(bf16_lo(wv.x), bf16_hi(wv.x), bf16_lo(wv.y), bf16_hi(wv.y));
+        let hi = vec4<f32>(bf16_lo(wv.z), bf16_hi(wv.z), bf16_lo(wv.w), bf16_hi(wv.w));
+        return dot(lo, xa) + dot(hi, xb);
+    }
+    return dot(bitcast<vec4<f32>>(wv), xa);
+}
+
+// Writes one output (or, for GeGLU, one pair) of row m, global W row n (even for GeGLU).
+fn store(m: u32, n: u32, a0: f32, a1: f32) {
+    if (m >= p.m) { return; }
+    var v0 = a0;
+    var v1 = a1;
+    if (HAS_BIAS) {
+        v0 += bias[n];
+        if (EPILOGUE == 5u) { v1 += bias[n + 1u]; }
+    }
+    switch EPILOGUE {
+        case 1u: { y[m * p.y_stride + n] = gelu_tanh(v0); }
+        case 2u: { y[m * p.y_stride + n] = silu(v0); }
+        case 3u: { let i = m * p.y_stride + n; y[i] = y[i] + v0; }
+        case 4u: {
+            let i = m * p.y_stride + n;
+            y[i] = y[i] + gate[p.g_offset + m * p.g_stride + n] * v0;
+        }
+        case 5u: { y[m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
+        default: { y[m * p.y_stride + n] = v0; }
+    }
+}
+
+// ---------------------------------------------------------------- gemm_rb
+override RB_WG_X: u32 = 8u;   // lanes along N
+override RB_WG_Y: u32 = 8u;   // lanes along M
+const RM: u32 = 4u;           // rows per lane
+const RN: u32 = 4u;           // columns per lane
+
+@compute @workgroup_size(RB_WG_X, RB_WG_Y)
+fn gemm_rb(
+    @builtin(local_invocation_id) li: vec3<u32>,
+    @builtin(workgroup_id) wg: vec3<u32>,
+) {
+    let m0 = (wg.y * RB_WG_Y + li.y) * RM;
+    let col0 = (wg.x * RB_WG_X + li.x) * RN;
+    if (m0 >= p.m || col0 >= p.n_part) { return; }
+    var xrow: array<u32, RM>;
+    for (var i = 0u; i < RM; i++) { xrow[i] = min(m0 + i, p.m - 1u); }
+    var wrow: array<u32, RN>;
+    for (var j = 0u; j < RN; j++) { wrow[j] = min(col0 + j, p.n_part - 1u) * p.w_stride4; }
+    var acc: array<array<f32, RN>, RM>;
+    let kl = k_per_load();
+    let steps = (p.k + kl - 1u) / kl;
+    for (var s = 0u; s < steps; s++) {
+        let k = s * kl;
+        var xa: array<vec4<f32>, RM>;
+        var xb: array<vec4<f32>, RM>;
+        for (var i = 0u; i < RM; i++) {
+            xa[i] = load_x4(xrow[i], k);
+            if (W_BF16) { xb[i] = load_x4(xrow[i], k + 4u); }
+        }
+        for (var j = 0u; j < RN; j++) {
+            let wv = w[wrow[j] + s];
+            for (var i = 0u; i < RM; i++) {
+                acc[i][j] += dot_w(wv, xa[i], xb[i]);
+            }
+        }
+    }
+    for (var i = 0u; i < RM; i++) {
+        if (EPILOGUE == 5u) {
+            for (var j = 0u; j < RN; j += 2u) {
+                if (col0 + j < p.n_part) { store(m0 + i, p.n0 + col0 + j, acc[i][j], acc[i][j + 1u]); }
+            }
+        } else {
+            for (var j = 0u; j < RN; j++) {
+                if (col0 + j < p.n_part) { store(m0 + i, p.n0 + col0 + j, acc[i][j], 0.0); }
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------- gemm_tiled
+const TM: u32 = 64u;
+const TN: u32 = 64u;
+const TK: u32 = 16u;
+var<workgroup> xs: array<array<f32, TK>, TM>;
+var<workgroup> ws: array<array<f32, TK>, TN>;
+
+fn w_value(row: u32, kk: u32) -> f32 {
+    // One element of W row `row` (within the part), column kk < padded K.
+    let kl = k_per_load();
+    let v = w[row * p.w_stride4 + kk / kl];
+    let e = kk % kl;
+    if (W_BF16) {
+        let word = v[e / 2u];
+        return select(bf16_lo(word), bf16_hi(word), (e % 2u) == 1u);
+    }
+    return bitcast<f32>(v[e]);
+}
+
+@compute @workgroup_size(16, 16)
+fn gemm_tiled(
+    @builtin(local_invocation_id) li: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+) {
+    let m_base = wg.y * TM;
+    let n_base = wg.x * TN;
+    let k_padded = p.w_stride4 * k_per_load();
+    var acc: array<array<f32, 4>, 4>;
+    for (var k0 = 0u; k0 < p.k; k0 += TK) {
+        // 256 invocations load 64×16 values of each operand, 4 each.
+        for (var t = 0u; t < 4u; t++) {
+            let e = lid + t * 256u;
+            let r = e / TK;
+            let c = e % TK;
+            let kk = k0 + c;
+            let xm = m_base + r;
+            var xv = 0.0;
+            if (xm < p.m && kk < p.k) { xv = x[xm * p.x_stride + kk]; }
+            xs[r][c] = xv;
+            let wn = n_base + r;
+            var wvv = 0.0;
+            if (wn < p.n_part && kk < k_padded) { wvv = w_value(wn, kk); }
+            ws[r][c] = wvv;
+        }
+        workgroupBarrier();
+        for (var c = 0u; c < TK; c++) {
+            var xr: array<f32, 4>;
+            var wr: array<f32, 4>;
+            for (var i = 0u; i < 4u; i++) { xr[i] = xs[li.y * 4u + i][c]; }
+            for (var j = 0u; j < 4u; j++) { wr[j] = ws[li.x * 4u + j][c]; }
+            for (var i = 0u; i < 4u; i++) {
+                for (var j = 0u; j < 4u; j++) { acc[i][j] += xr[i] * wr[j]; }
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var i = 0u; i < 4u; i++) {
+        let m = m_base + li.y * 4u + i;
+        if (EPILOGUE == 5u) {
+            for (var j = 0u; j < 4u; j += 2u) {
+                let n = n_base + li.x * 4u + j;
+                if (n < p.n_part) { store(m, p.n0 + n, acc[i][j], acc[i][j + 1u]); }
+            }
+        } else {
+            for (var j = 0u; j < 4u; j++) {
+                let n = n_base + li.x * 4u + j;
+                if (n < p.n_part) { store(m, p.n0 + n, acc[i][j], 0.0); }
+            }
+        }
+    }
+}

@@ -1,0 +1,116 @@
+//! Shared by the GPU tests: the adapters to test on, a seeded generator and
+//! comparisons with stated tolerances.
+//!
+//! `D2VLA_TEST_BACKENDS` (default `vulkan,gl`) names the backends every GPU
+//! test runs on; a named backend without an adapter fails the test, saying
+//! so: a suite where nothing ran must not pass.
+#![allow(dead_code)]
+
+use std::sync::OnceLock;
+
+use d2vla::kernels::{Gpu, GpuOptions, Kernels};
+
+pub struct Backend {
+    pub name: String,
+    pub kernels: Kernels,
+}
+
+impl Backend {
+    pub fn gpu(&self) -> &Gpu {
+        self.kernels.gpu()
+    }
+}
+
+fn open(name: &str) -> Backend {
+    let backends = wgpu::Backends::from_comma_list(name);
+    if backends.is_empty() {
+        panic!("D2VLA_TEST_BACKENDS names an unknown backend '{name}'");
+    }
+    let gpu = Gpu::with_options(&GpuOptions {
+        backends: Some(backends),
+        ..GpuOptions::from_env()
+    })
+    .unwrap_or_else(|e| {
+        panic!(
+            "GPU tests need an adapter on backend '{name}' and found none ({e}). \
+             Install Mesa's software drivers (apt-get install mesa-vulkan-drivers; \
+             llvmpipe for GL comes with libegl-mesa0), or set D2VLA_TEST_BACKENDS \
+             to the backends this machine has."
+        )
+    });
+    let kernels = Kernels::new(&gpu).unwrap_or_else(|e| panic!("kernels on {name}: {e}"));
+    Backend {
+        name: format!("{name} ({})", gpu.info().name),
+        kernels,
+    }
+}
+
+/// The backends every GPU test runs on, opened once per test binary.
+pub fn backends() -> &'static [Backend] {
+    static ALL: OnceLock<Vec<Backend>> = OnceLock::new();
+    ALL.get_or_init(|| {
+        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            // Mesa's EGL complains without one; a private directory keeps it quiet.
+            let dir = std::env::temp_dir().join("d2vla-xdg");
+            let _ = std::fs::create_dir_all(&dir);
+            std::env::set_var("XDG_RUNTIME_DIR", dir);
+        }
+        let list = std::env::var("D2VLA_TEST_BACKENDS").unwrap_or_else(|_| "vulkan,gl".into());
+        let out: Vec<Backend> = list
+            .split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(open)
+            .collect();
+        assert!(!out.is_empty(), "D2VLA_TEST_BACKENDS names no backend");
+        out
+    })
+}
+
+/// xorshift64*: deterministic, dependency-free test data.
+pub struct Rng(u64);
+
+impl Rng {
+    pub fn new(seed: u64) -> Self {
+        Rng(seed.wrapping_mul(0x9E3779B97F4A7C15) | 1)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545F4914F6CDD1D)
+    }
+    /// Uniform in [-1, 1).
+    pub fn uniform(&mut self) -> f32 {
+        ((self.next_u64() >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+    pub fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| self.uniform() * scale).collect()
+    }
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+}
+
+/// Asserts |got − want| ≤ atol + rtol·|want| everywhere, naming the worst entry.
+#[track_caller]
+pub fn assert_close(what: &str, got: &[f32], want: &[f64], atol: f64, rtol: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = (0usize, 0.0f64);
+    for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
+        let err = (g as f64 - w).abs();
+        let excess = err - (atol + rtol * w.abs());
+        if !(excess <= worst.1) || !g.is_finite() {
+            worst = (i, if g.is_finite() { excess } else { f64::INFINITY });
+        }
+    }
+    if worst.1 > 0.0 {
+        let i = worst.0;
+        panic!(
+            "{what}: entry {i} is {} but the reference is {} (|err| {:.3e} > {atol:.1e} + {rtol:.1e}·|ref|)",
+            got[i],
+            want[i],
+            (got[i] as f64 - want[i]).abs()
+        );
+    }
+}

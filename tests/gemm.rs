@@ -1,0 +1,107 @@
+//! GEMM against its CPU reference on every backend and every variant the
+//! adapter can run.
+
+mod common;
+
+use common::{assert_close, backends, Rng};
+use d2vla::kernels::gemm::{self, RefEpilogue};
+use d2vla::kernels::{run, DType, Epilogue, GemmVariant, Kernels, Tensor};
+
+/// The variants this backend can run: always the register-blocked and tiled
+/// ones, the subgroup one where subgroups are 8 wide.
+fn variants(k: &Kernels) -> Vec<Kernels> {
+    let gpu = k.gpu();
+    [GemmVariant::Subgroup, GemmVariant::RegisterBlocked, GemmVariant::Tiled]
+        .into_iter()
+        .filter_map(|v| Kernels::new(gpu).ok()?.with_gemm_variant(v).ok())
+        .collect()
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Epi {
+    None,
+    Gelu,
+    Silu,
+    Residual,
+    Gated,
+    GeGlu,
+}
+
+struct Case {
+    m: usize,
+    n: usize,
+    k: usize,
+    bias: bool,
+    dtype: DType,
+    epi: Epi,
+}
+
+fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) {
+    let gpu = kernels.gpu();
+    let mut rng = Rng::new(seed);
+    let x = rng.vec(c.m * c.k, 1.0);
+    let mut w = rng.vec(c.n * c.k, 1.0 / (c.k as f32).sqrt());
+    if c.dtype == DType::BF16 {
+        // The reference computes with the values the GPU holds.
+        w.iter_mut().for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+    }
+    let bias = c.bias.then(|| rng.vec(c.n, 0.5));
+    let n_out = if matches!(c.epi, Epi::GeGlu) { c.n / 2 } else { c.n };
+    let y0 = rng.vec(c.m * n_out, 1.0);
+    let gate = rng.vec(3 + c.n, 1.0); // one broadcast row at offset 3
+
+    let xt = Tensor::from_f32(gpu, &[c.m, c.k], &x).unwrap();
+    let wt = Tensor::weight(gpu, [c.n, c.k], c.dtype, &w).unwrap();
+    let bt = bias.as_ref().map(|b| Tensor::from_f32(gpu, &[c.n], b).unwrap());
+    let gt = Tensor::from_f32(gpu, &[gate.len()], &gate).unwrap();
+    let yt = Tensor::from_f32(gpu, &[c.m, n_out], &y0).unwrap();
+    let (epi, repi) = match c.epi {
+        Epi::None => (Epilogue::None, RefEpilogue::None),
+        Epi::Gelu => (Epilogue::GeluTanh, RefEpilogue::GeluTanh),
+        Epi::Silu => (Epilogue::Silu, RefEpilogue::Silu),
+        Epi::Residual => (Epilogue::Residual, RefEpilogue::Residual),
+        Epi::Gated => (
+            Epilogue::GatedResidual { gate: &gt, offset: 3, row_stride: 0 },
+            RefEpilogue::GatedResidual { gate: &gate, offset: 3, row_stride: 0 },
+        ),
+        Epi::GeGlu => (Epilogue::GeGlu, RefEpilogue::GeGlu),
+    };
+    let d = gemm::gemm(kernels, &xt, &wt, bt.as_ref(), epi, &yt).unwrap();
+    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+    let got = yt.to_vec(gpu).unwrap();
+    let mut want = y0.clone();
+    gemm::reference(&x, &w, bias.as_deref(), c.m, c.n, c.k, repi, &mut want);
+    let want: Vec<f64> = want.iter().map(|&v| v as f64).collect();
+    // f32 accumulation over K terms of size ~1/sqrt(K): error grows like sqrt(K)·eps.
+    let atol = 1e-5 * (c.k as f64).sqrt() + 1e-6;
+    assert_close(
+        &format!("{backend} {:?} {}x{}x{} {} {:?} bias={}", kernels.gemm_variant(), c.m, c.n, c.k, c.dtype, c.epi, c.bias),
+        &got,
+        &want,
+        atol,
+        1e-5,
+    );
+}
+
+#[test]
+fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
+    let cases = [
+        Case { m: 1, n: 1, k: 1, bias: false, dtype: DType::F32, epi: Epi::None },
+        Case { m: 13, n: 37, k: 29, bias: true, dtype: DType::F32, epi: Epi::None },
+        Case { m: 9, n: 130, k: 67, bias: true, dtype: DType::BF16, epi: Epi::Gelu },
+        Case { m: 33, n: 65, k: 16, bias: false, dtype: DType::F32, epi: Epi::Silu },
+        Case { m: 17, n: 129, k: 40, bias: true, dtype: DType::BF16, epi: Epi::Residual },
+        Case { m: 7, n: 70, k: 33, bias: true, dtype: DType::F32, epi: Epi::Gated },
+        Case { m: 26, n: 70, k: 48, bias: false, dtype: DType::BF16, epi: Epi::GeGlu },
+        Case { m: 65, n: 258, k: 5, bias: true, dtype: DType::F32, epi: Epi::GeGlu },
+    ];
+    for b in backends() {
+        let vs = variants(&b.kernels);
+        eprintln!("{}: variants {:?}", b.name, vs.iter().map(|k| k.gemm_variant()).collect::<Vec<_>>());
+        for k in vs {
+            for (i, c) in cases.iter().enumerate() {
+                check(&k, &b.name, c, 100 + i as u64);
+            }
+        }
+    }
+}
