@@ -1,6 +1,7 @@
 // GEMM with fused epilogues:  Y = epilogue(X · Wᵀ + bias)
 //
-//   X  [M, K]  f32, rows of `x_stride` words                (binding 1)
+//   X  [M, K]  f32, rows of `x_stride` words                (binding 1,
+//              and binding 6 as vec4s when X_VEC4)
 //   W  [N, K]  f32 or bf16 (two per u32), one part of the
 //              weight's rows [n0, n0 + n_part), rows padded
 //              to 16 bytes and read as vec4<u32>             (binding 2)
@@ -54,6 +55,10 @@ override EPILOGUE: u32 = 0u;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read> gate: array<f32>;
 @group(0) @binding(5) var<storage, read_write> y: array<f32>;
+// The same buffer as `x`, read four at a time when X_VEC4 (rows of a multiple
+// of 4 words): one vector load instead of four scalar ones.
+@group(0) @binding(6) var<storage, read> x4: array<vec4<f32>>;
+override X_VEC4: bool = false;
 
 fn gelu_tanh(v: f32) -> f32 {
     let c = 0.7978845608028654; // sqrt(2/pi)
@@ -79,6 +84,13 @@ fn bf16_hi(u: u32) -> f32 { return bitcast<f32>(u & 0xffff0000u); }
 // Four X values of row `row` from column `k`; zero past K (W rows are zero-padded).
 fn load_x4(row: u32, k: u32) -> vec4<f32> {
     let base = row * p.x_stride + k;
+    if (X_VEC4) {
+        // Rows are whole vec4s and W is zero past K, so the tail needs no mask
+        // when X's own padding is zero; mask anyway: X may be a view of a wider row.
+        let v = x4[base / 4u];
+        if (k + 4u <= p.k) { return v; }
+        return select(vec4<f32>(0.0), v, vec4<u32>(k) + vec4<u32>(0u, 1u, 2u, 3u) < vec4<u32>(p.k));
+    }
     if (k + 4u <= p.k) {
         return vec4<f32>(x[base], x[base + 1u], x[base + 2u], x[base + 3u]);
     }

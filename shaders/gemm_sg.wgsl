@@ -3,52 +3,83 @@
 // adapters with the SUBGROUP feature: naga rejects subgroup builtins elsewhere.
 //
 // ---------------------------------------------------------------- gemm_sg
-override SG: u32 = 8u;        // subgroup size the version is written for
-override SG_WG: u32 = 64u;    // invocations per workgroup
-const NC: u32 = 2u;           // columns per lane
+override SG_WG: u32 = 64u;    // invocations per workgroup: SG_WG / 8 subgroups
 
+// Eight rows' X values for this step, shared across the subgroup: lane r
+// loaded row m0 + r, and every lane receives all eight.
+struct Rows8 { r0: vec4<f32>, r1: vec4<f32>, r2: vec4<f32>, r3: vec4<f32>,
+               r4: vec4<f32>, r5: vec4<f32>, r6: vec4<f32>, r7: vec4<f32> }
+
+fn share8(v: vec4<f32>) -> Rows8 {
+    return Rows8(subgroupBroadcast(v, 0u), subgroupBroadcast(v, 1u),
+                 subgroupBroadcast(v, 2u), subgroupBroadcast(v, 3u),
+                 subgroupBroadcast(v, 4u), subgroupBroadcast(v, 5u),
+                 subgroupBroadcast(v, 6u), subgroupBroadcast(v, 7u));
+}
+
+// Eight rows × two columns of accumulators, one pair per row.
+struct Acc { a0: vec2<f32>, a1: vec2<f32>, a2: vec2<f32>, a3: vec2<f32>,
+             a4: vec2<f32>, a5: vec2<f32>, a6: vec2<f32>, a7: vec2<f32> }
+
+fn fma8(acc: Acc, x: Rows8, w0: vec4<f32>, w1: vec4<f32>) -> Acc {
+    return Acc(acc.a0 + vec2(dot(x.r0, w0), dot(x.r0, w1)),
+               acc.a1 + vec2(dot(x.r1, w0), dot(x.r1, w1)),
+               acc.a2 + vec2(dot(x.r2, w0), dot(x.r2, w1)),
+               acc.a3 + vec2(dot(x.r3, w0), dot(x.r3, w1)),
+               acc.a4 + vec2(dot(x.r4, w0), dot(x.r4, w1)),
+               acc.a5 + vec2(dot(x.r5, w0), dot(x.r5, w1)),
+               acc.a6 + vec2(dot(x.r6, w0), dot(x.r6, w1)),
+               acc.a7 + vec2(dot(x.r7, w0), dot(x.r7, w1)));
+}
+
+fn store_pair(m: u32, col: u32, a: vec2<f32>) {
+    if (EPILOGUE == 5u) {
+        if (col < p.n_part) { store(m, p.n0 + col, a.x, a.y); }
+    } else {
+        if (col < p.n_part) { store(m, p.n0 + col, a.x, 0.0); }
+        if (col + 1u < p.n_part) { store(m, p.n0 + col + 1u, a.y, 0.0); }
+    }
+}
+
+// The subgroup must be exactly 8 lanes (the host checks) and fully active:
+// no lane leaves early; out-of-range rows and columns are clamped on load and
+// dropped on store.
 @compute @workgroup_size(SG_WG)
 fn gemm_sg(
     @builtin(local_invocation_index) lid: u32,
     @builtin(subgroup_invocation_id) lane: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
-    let sg_index = lid / SG;
-    let m0 = wg.y * SG;
-    let col0 = (wg.x * (SG_WG / SG) + sg_index) * SG * NC + lane * NC; // within the part
-    // This lane's X row, and its W rows (clamped: out-of-range results are dropped).
+    let m0 = wg.y * 8u;
+    let col = (wg.x * SG_WG + lid) * 2u; // this lane's two W rows, within the part
     let xrow = min(m0 + lane, p.m - 1u);
-    var wrow: array<u32, NC>;
-    for (var j = 0u; j < NC; j++) {
-        wrow[j] = min(col0 + j, p.n_part - 1u) * p.w_stride4;
-    }
-    var acc: array<array<f32, NC>, 8>;
+    let w0 = min(col, p.n_part - 1u) * p.w_stride4;
+    let w1 = min(col + 1u, p.n_part - 1u) * p.w_stride4;
+    var acc = Acc(vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0),
+                  vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0));
     let kl = k_per_load();
     let steps = (p.k + kl - 1u) / kl;
     for (var s = 0u; s < steps; s++) {
         let k = s * kl;
-        let xa = load_x4(xrow, k);
-        var xb = vec4<f32>(0.0);
-        if (W_BF16) { xb = load_x4(xrow, k + 4u); }
-        var wv: array<vec4<u32>, NC>;
-        for (var j = 0u; j < NC; j++) { wv[j] = w[wrow[j] + s]; }
-        for (var r = 0u; r < 8u; r++) {
-            let ra = subgroupShuffle(xa, r);
-            var rb = vec4<f32>(0.0);
-            if (W_BF16) { rb = subgroupShuffle(xb, r); }
-            for (var j = 0u; j < NC; j++) {
-                acc[r][j] += dot_w(wv[j], ra, rb);
-            }
-        }
-    }
-    for (var r = 0u; r < 8u; r++) {
-        if (EPILOGUE == 5u) {
-            if (col0 < p.n_part) { store(m0 + r, p.n0 + col0, acc[r][0], acc[r][1]); }
+        let wa = w[w0 + s];
+        let wb = w[w1 + s];
+        if (W_BF16) {
+            acc = fma8(acc, share8(load_x4(xrow, k)),
+                       vec4(bf16_lo(wa.x), bf16_hi(wa.x), bf16_lo(wa.y), bf16_hi(wa.y)),
+                       vec4(bf16_lo(wb.x), bf16_hi(wb.x), bf16_lo(wb.y), bf16_hi(wb.y)));
+            acc = fma8(acc, share8(load_x4(xrow, k + 4u)),
+                       vec4(bf16_lo(wa.z), bf16_hi(wa.z), bf16_lo(wa.w), bf16_hi(wa.w)),
+                       vec4(bf16_lo(wb.z), bf16_hi(wb.z), bf16_lo(wb.w), bf16_hi(wb.w)));
         } else {
-            for (var j = 0u; j < NC; j++) {
-                if (col0 + j < p.n_part) { store(m0 + r, p.n0 + col0 + j, acc[r][j], 0.0); }
-            }
+            acc = fma8(acc, share8(load_x4(xrow, k)), bitcast<vec4<f32>>(wa), bitcast<vec4<f32>>(wb));
         }
     }
+    store_pair(m0, col, acc.a0);
+    store_pair(m0 + 1u, col, acc.a1);
+    store_pair(m0 + 2u, col, acc.a2);
+    store_pair(m0 + 3u, col, acc.a3);
+    store_pair(m0 + 4u, col, acc.a4);
+    store_pair(m0 + 5u, col, acc.a5);
+    store_pair(m0 + 6u, col, acc.a6);
+    store_pair(m0 + 7u, col, acc.a7);
 }
-

@@ -67,6 +67,14 @@ pub fn grid_1d(gpu: &Gpu, groups: u32) -> [u32; 3] {
     }
 }
 
+/// What a binding of an explicit layout holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Binding {
+    Uniform,
+    Read,
+    ReadWrite,
+}
+
 /// Compiled pipelines, built once per (module, entry, constants).
 #[derive(Default)]
 pub struct PipelineCache {
@@ -74,6 +82,8 @@ pub struct PipelineCache {
 }
 
 impl PipelineCache {
+    /// A pipeline whose bind group layout wgpu derives from what the entry
+    /// point uses once overrides are applied.
     pub fn get(
         &self,
         gpu: &Gpu,
@@ -81,13 +91,26 @@ impl PipelineCache {
         entry: &str,
         constants: &[(&str, f64)],
     ) -> Result<wgpu::ComputePipeline> {
+        self.get_with_layout(gpu, shader, entry, constants, None)
+    }
+
+    /// A pipeline with an explicit layout (bindings 0.. in order), for
+    /// entry points where overrides decide which bindings are read.
+    pub fn get_with_layout(
+        &self,
+        gpu: &Gpu,
+        shader: &Shader,
+        entry: &str,
+        constants: &[(&str, f64)],
+        layout: Option<&[Binding]>,
+    ) -> Result<wgpu::ComputePipeline> {
         if shader.needs_subgroups && !gpu.features().contains(wgpu::Features::SUBGROUP) {
             return Err(Error::Invalid {
                 op: "building a pipeline",
                 detail: format!("{}::{entry} needs subgroups, which this device lacks", shader.name),
             });
         }
-        let key = format!("{}::{entry}::{constants:?}", shader.name);
+        let key = format!("{}::{entry}::{constants:?}::{layout:?}", shader.name);
         let mut map = self.map.lock().unwrap_or_else(|p| p.into_inner());
         if let Some(p) = map.get(&key) {
             return Ok(p.clone());
@@ -97,9 +120,40 @@ impl PipelineCache {
                 label: Some(shader.name),
                 source: wgpu::ShaderSource::Wgsl(shader.source().into()),
             });
+            let pipeline_layout = layout.map(|bindings| {
+                let entries: Vec<_> = bindings
+                    .iter()
+                    .enumerate()
+                    .map(|(i, b)| wgpu::BindGroupLayoutEntry {
+                        binding: i as u32,
+                        visibility: wgpu::ShaderStages::COMPUTE,
+                        ty: wgpu::BindingType::Buffer {
+                            ty: match b {
+                                Binding::Uniform => wgpu::BufferBindingType::Uniform,
+                                Binding::Read => wgpu::BufferBindingType::Storage { read_only: true },
+                                Binding::ReadWrite => {
+                                    wgpu::BufferBindingType::Storage { read_only: false }
+                                }
+                            },
+                            has_dynamic_offset: false,
+                            min_binding_size: None,
+                        },
+                        count: None,
+                    })
+                    .collect();
+                let bgl = gpu.device().create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                    label: Some(entry),
+                    entries: &entries,
+                });
+                gpu.device().create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                    label: Some(entry),
+                    bind_group_layouts: &[Some(&bgl)],
+                    immediate_size: 0,
+                })
+            });
             gpu.device().create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
                 label: Some(entry),
-                layout: None,
+                layout: pipeline_layout.as_ref(),
                 module: &module,
                 entry_point: Some(entry),
                 compilation_options: wgpu::PipelineCompilationOptions {

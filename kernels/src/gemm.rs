@@ -209,13 +209,16 @@ pub fn gemm(
         ("W_BF16", (w.dtype() == DType::BF16) as u32 as f64),
         ("HAS_BIAS", bias.is_some() as u32 as f64),
         ("EPILOGUE", epilogue.code() as f64),
+        ("X_VEC4", (x.row_words() % 4 == 0) as u32 as f64),
     ];
     let (shader, entry) = match variant {
         GemmVariant::Subgroup => (&shaders::GEMM_SG, "gemm_sg"),
         GemmVariant::RegisterBlocked => (&shaders::GEMM, "gemm_rb"),
         GemmVariant::Tiled => (&shaders::GEMM, "gemm_tiled"),
     };
-    let pipeline = k.pipeline(shader, entry, &constants)?;
+    use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
+    let layout = [Uniform, Read, Read, Read, Read, ReadWrite, Read];
+    let pipeline = k.pipeline_with_layout(shader, entry, &constants, &layout)?;
     let (tile_m, tile_n) = variant.tile();
     let mut out = Vec::with_capacity(w.parts().len());
     for part in w.parts() {
@@ -248,7 +251,7 @@ pub fn gemm(
             "gemm",
             pipeline.clone(),
             Some(&params),
-            &[x_buf, &part.buffer, bias_buf, gate_buf, y_buf],
+            &[x_buf, &part.buffer, bias_buf, gate_buf, y_buf, x_buf],
             groups,
         )?);
     }

@@ -75,4 +75,15 @@ impl Kernels {
     ) -> Result<wgpu::ComputePipeline> {
         self.cache.get(&self.gpu, shader, entry, constants)
     }
+
+    pub(crate) fn pipeline_with_layout(
+        &self,
+        shader: &shaders::Shader,
+        entry: &str,
+        constants: &[(&str, f64)],
+        layout: &[dispatch::Binding],
+    ) -> Result<wgpu::ComputePipeline> {
+        self.cache
+            .get_with_layout(&self.gpu, shader, entry, constants, Some(layout))
+    }
 }

@@ -219,8 +219,9 @@ impl Tensor {
         loop {
             let end = (start + rows_per_part).min(rows);
             let n_words = (end - start) * row_words;
-            // Never a zero-sized buffer: bindings need at least one element.
-            let size = ((n_words as u64) * 4).max(16).next_multiple_of(4);
+            // Never a zero-sized buffer, and whole 16-byte units, so any
+            // tensor can be bound as an array of vec4.
+            let size = ((n_words as u64) * 4).max(16).next_multiple_of(16);
             let buffer = gpu.scoped("allocating a tensor", || {
                 let b = gpu.device().create_buffer(&wgpu::BufferDescriptor {
                     label: Some("d2vla tensor"),

@@ -1,0 +1,77 @@
+//! Shared by the benches: the adapters to run on (`D2VLA_BENCH_BACKENDS`,
+//! default `vulkan,gl`), and a timing helper that prints achieved GFLOP/s and
+//! GB/s beside the analytical cost, so a reader sees how far from the
+//! adapter's limit a kernel is.
+#![allow(dead_code)]
+
+use std::cell::Cell;
+use std::time::{Duration, Instant};
+
+use criterion::Criterion;
+use d2vla::kernels::{Gpu, GpuOptions, Kernels};
+
+pub fn backends() -> Vec<(String, Kernels)> {
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let dir = std::env::temp_dir().join("d2vla-xdg");
+        let _ = std::fs::create_dir_all(&dir);
+        std::env::set_var("XDG_RUNTIME_DIR", dir);
+    }
+    let list = std::env::var("D2VLA_BENCH_BACKENDS").unwrap_or_else(|_| "vulkan,gl".into());
+    list.split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|name| {
+            let gpu = Gpu::with_options(&GpuOptions {
+                backends: Some(wgpu::Backends::from_comma_list(name)),
+                ..GpuOptions::from_env()
+            })
+            .unwrap_or_else(|e| panic!("bench backend '{name}': {e}"));
+            let k = Kernels::new(&gpu).unwrap_or_else(|e| panic!("kernels on {name}: {e}"));
+            (name.to_string(), k)
+        })
+        .collect()
+}
+
+/// The analytical cost of one iteration.
+#[derive(Clone, Copy)]
+pub struct Cost {
+    pub flops: f64,
+    pub bytes: f64,
+}
+
+/// Benchmarks `f` (one whole iteration, GPU work waited for) under criterion
+/// and prints mean time, GFLOP/s and GB/s from the same measurements.
+pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
+    let total = Cell::new(Duration::ZERO);
+    let iters = Cell::new(0u64);
+    c.bench_function(id, |b| {
+        b.iter_custom(|n| {
+            let start = Instant::now();
+            for _ in 0..n {
+                f();
+            }
+            let e = start.elapsed();
+            total.set(total.get() + e);
+            iters.set(iters.get() + n);
+            e
+        })
+    });
+    let secs = total.get().as_secs_f64() / iters.get().max(1) as f64;
+    println!(
+        "{id}: {:.3} ms/iter, {:.1} GFLOP/s, {:.1} GB/s (cost {:.3} GFLOP, {:.1} MB)",
+        secs * 1e3,
+        cost.flops / secs / 1e9,
+        cost.bytes / secs / 1e9,
+        cost.flops / 1e9,
+        cost.bytes / 1e6
+    );
+}
+
+pub fn criterion() -> Criterion {
+    Criterion::default()
+        .sample_size(10)
+        .warm_up_time(Duration::from_millis(500))
+        .measurement_time(Duration::from_secs(3))
+        .without_plots()
+        .configure_from_args()
+}
