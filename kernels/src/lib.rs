@@ -6,6 +6,7 @@ pub mod dispatch;
 pub mod error;
 pub mod gemm;
 pub mod gpu;
+pub mod norm;
 pub mod shaders;
 pub mod tensor;
 

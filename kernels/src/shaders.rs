@@ -32,6 +32,11 @@ pub const GEMM_SG: Shader = Shader {
     files: &[wgsl!("gemm.wgsl"), wgsl!("gemm_sg.wgsl")],
     needs_subgroups: true,
 };
+pub const NORM: Shader = Shader {
+    name: "norm",
+    files: &[wgsl!("norm.wgsl")],
+    needs_subgroups: false,
+};
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM];

@@ -1,0 +1,299 @@
+//! Row normalizations (shader `norm.wgsl`), each over the last dimension of
+//! an f32 tensor `x` `[R, W]` into `y` of the same shape:
+//! - [`rms_norm`]: Gemma's `y = x·rsqrt(mean(x²)+ε)·(1+w)`;
+//! - [`ada_rms_norm`]: the action expert's adaptive RMSNorm (SPEC §1),
+//!   `y = x·rsqrt(mean(x²)+ε)·(1+scale)+shift`, with `scale, shift, gate`
+//!   the three `W`-wide thirds of a condition row `m [B, 3W]`. The gate is
+//!   not touched here: the gated residual GEMM epilogue reads it in place;
+//! - [`layer_norm`]: `y = (x−mean)·rsqrt(var+ε)·w + b` (SigLIP, the adapter).
+//!
+//! One workgroup per row; its lanes stride over the row and reduce in
+//! workgroup memory, so a wide row is spread over many lanes.
+
+use crate::dispatch::{dispatch, grid_1d, Dispatch};
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::shaders;
+use crate::tensor::{DType, Tensor};
+use crate::Kernels;
+
+/// The ε of every norm in the `pi05` preset.
+pub const DEFAULT_EPS: f32 = 1e-6;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    rows: u32,
+    width: u32,
+    eps: f32,
+    rows_per_cond: u32,
+    cond_stride: u32,
+    cond_offset: u32,
+    _pad: [u32; 2],
+}
+
+/// Lanes per row. CPU adapters run a workgroup as a loop over 8-lane
+/// batches, so fewer lanes mean fewer reduction steps and barriers there;
+/// hardware wants enough lanes to keep a row's loads in flight.
+fn workgroup_size(gpu: &Gpu) -> u32 {
+    if gpu.is_software() {
+        64
+    } else {
+        256
+    }
+}
+
+fn u32_of(op: &'static str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
+}
+
+/// Rows and width (last dimension) of a dense single-buffer f32 tensor.
+pub(crate) fn rows_width(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
+    if t.dtype() != DType::F32 {
+        return Err(Error::DType {
+            op,
+            expected: format!("f32 {what}"),
+            found: t.dtype().to_string(),
+        });
+    }
+    let Some(&width) = t.shape().last() else {
+        return Err(Error::shape(op, format!("{what} must have at least one dimension")));
+    };
+    let leading = if t.shape().len() == 1 { 1 } else { t.shape()[0] };
+    if t.row_words() * leading != t.len() {
+        return Err(Error::Invalid {
+            op,
+            detail: format!("{what} has padded rows; the norms read dense rows"),
+        });
+    }
+    let rows = if width == 0 { 0 } else { t.len() / width };
+    Ok((rows, width))
+}
+
+fn check_eps(op: &'static str, eps: f32) -> Result<()> {
+    if !(eps.is_finite() && eps >= 0.0) {
+        return Err(Error::Invalid {
+            op,
+            detail: format!("eps must be finite and non-negative, got {eps}"),
+        });
+    }
+    Ok(())
+}
+
+/// Checks x and y and returns (rows, width).
+fn check_xy(op: &'static str, x: &Tensor, y: &Tensor) -> Result<(usize, usize)> {
+    let (rows, width) = rows_width(op, "x", x)?;
+    rows_width(op, "y", y)?;
+    if y.shape() != x.shape() {
+        return Err(Error::shape(op, format!("y must have x's shape {:?}, got {:?}", x.shape(), y.shape())));
+    }
+    if width == 0 {
+        return Err(Error::shape(op, "rows of width 0 have no norm"));
+    }
+    if x.buffer("x")? == y.buffer("y")? {
+        return Err(Error::Invalid {
+            op,
+            detail: "x and y must be different tensors".into(),
+        });
+    }
+    Ok((rows, width))
+}
+
+fn check_vector(op: &'static str, what: &str, t: &Tensor, width: usize) -> Result<()> {
+    if t.dtype() != DType::F32 {
+        return Err(Error::DType {
+            op,
+            expected: format!("f32 {what}"),
+            found: t.dtype().to_string(),
+        });
+    }
+    if t.shape() != [width] {
+        return Err(Error::shape(op, format!("{what} must be [{width}], got {:?}", t.shape())));
+    }
+    Ok(())
+}
+
+fn build(
+    k: &Kernels,
+    op: &'static str,
+    entry: &str,
+    params: Params,
+    buffers: &[&wgpu::Buffer],
+) -> Result<Dispatch> {
+    let gpu = k.gpu();
+    let pipeline = k.pipeline(&shaders::NORM, entry, &[("WG", workgroup_size(gpu) as f64)])?;
+    dispatch(gpu, op, pipeline, Some(&params), buffers, grid_1d(gpu, params.rows))
+}
+
+/// `y = x·rsqrt(mean(x²)+eps)·(1+w)` over each row; `w` is f32 `[W]`.
+pub fn rms_norm(k: &Kernels, x: &Tensor, w: &Tensor, eps: f32, y: &Tensor) -> Result<Dispatch> {
+    const OP: &str = "rms_norm";
+    let (rows, width) = check_xy(OP, x, y)?;
+    check_vector(OP, "w", w, width)?;
+    check_eps(OP, eps)?;
+    let params = Params {
+        rows: u32_of(OP, rows)?,
+        width: u32_of(OP, width)?,
+        eps,
+        rows_per_cond: 1,
+        cond_stride: 0,
+        cond_offset: 0,
+        _pad: [0; 2],
+    };
+    build(k, OP, "rms_norm", params, &[x.buffer("x")?, y.buffer("y")?, w.buffer("w")?])
+}
+
+/// Where [`ada_rms_norm`] finds each row's `scale` and `shift`: x row `r`
+/// reads `scale[j] = m[offset + (r / rows_per_cond)·row_stride + j]` and
+/// `shift[j]` the `W` values after it (the gate follows, for the gated
+/// residual). `row_stride` 0 broadcasts one condition row to all rows.
+#[derive(Clone, Copy, Debug)]
+pub struct Condition<'a> {
+    pub m: &'a Tensor,
+    pub offset: usize,
+    pub row_stride: usize,
+    pub rows_per_cond: usize,
+}
+
+impl<'a> Condition<'a> {
+    /// `m` `[B, 3W]` as `dense(c)` gives it, each row `[scale | shift | gate]`;
+    /// rows `c·rows_per_cond .. (c+1)·rows_per_cond` of x (the expert's tokens
+    /// of batch element `c`) use row `c`. A single row (`B = 1`) is broadcast.
+    pub fn rows(m: &'a Tensor, rows_per_cond: usize) -> Self {
+        let broadcast = m.shape().first() == Some(&1);
+        Condition {
+            m,
+            offset: 0,
+            row_stride: if broadcast { 0 } else { m.shape().get(1).copied().unwrap_or(0) },
+            rows_per_cond,
+        }
+    }
+}
+
+/// Adaptive RMSNorm: `y = x·rsqrt(mean(x²)+eps)·(1+scale)+shift`, with
+/// `scale` and `shift` from `cond` (f32).
+pub fn ada_rms_norm(k: &Kernels, x: &Tensor, cond: Condition<'_>, eps: f32, y: &Tensor) -> Result<Dispatch> {
+    const OP: &str = "ada_rms_norm";
+    let (rows, width) = check_xy(OP, x, y)?;
+    check_eps(OP, eps)?;
+    let m = cond.m;
+    if m.dtype() != DType::F32 {
+        return Err(Error::DType {
+            op: OP,
+            expected: "f32 condition".into(),
+            found: m.dtype().to_string(),
+        });
+    }
+    if cond.rows_per_cond == 0 {
+        return Err(Error::shape(OP, "rows_per_cond must be at least 1"));
+    }
+    let last_cond = rows.saturating_sub(1) / cond.rows_per_cond;
+    let end = cond.offset + last_cond * cond.row_stride + 2 * width;
+    if end > m.len() {
+        return Err(Error::shape(
+            OP,
+            format!(
+                "condition of {} values cannot give scale and shift of width {width} to {rows} rows \
+                 (offset {}, row stride {}, {} rows per condition row)",
+                m.len(),
+                cond.offset,
+                cond.row_stride,
+                cond.rows_per_cond
+            ),
+        ));
+    }
+    let params = Params {
+        rows: u32_of(OP, rows)?,
+        width: u32_of(OP, width)?,
+        eps,
+        rows_per_cond: u32_of(OP, cond.rows_per_cond)?,
+        cond_stride: u32_of(OP, cond.row_stride)?,
+        cond_offset: u32_of(OP, cond.offset)?,
+        _pad: [0; 2],
+    };
+    build(k, OP, "ada_rms_norm", params, &[x.buffer("x")?, y.buffer("y")?, m.buffer("condition")?])
+}
+
+/// `y = (x−mean)·rsqrt(var+eps)·w + b` over each row (biased variance, as
+/// PyTorch's LayerNorm); `w`, `b` f32 `[W]`.
+pub fn layer_norm(
+    k: &Kernels,
+    x: &Tensor,
+    w: &Tensor,
+    b: &Tensor,
+    eps: f32,
+    y: &Tensor,
+) -> Result<Dispatch> {
+    const OP: &str = "layer_norm";
+    let (rows, width) = check_xy(OP, x, y)?;
+    check_vector(OP, "weight", w, width)?;
+    check_vector(OP, "bias", b, width)?;
+    check_eps(OP, eps)?;
+    let params = Params {
+        rows: u32_of(OP, rows)?,
+        width: u32_of(OP, width)?,
+        eps,
+        rows_per_cond: 1,
+        cond_stride: 0,
+        cond_offset: 0,
+        _pad: [0; 2],
+    };
+    build(
+        k,
+        OP,
+        "layer_norm",
+        params,
+        &[x.buffer("x")?, y.buffer("y")?, w.buffer("weight")?, b.buffer("bias")?],
+    )
+}
+
+// ------------------------------------------------------------- CPU reference
+
+fn inv_rms(row: &[f32], eps: f32) -> f64 {
+    let ms = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>() / row.len() as f64;
+    1.0 / (ms + eps as f64).sqrt()
+}
+
+/// [`rms_norm`] in f64.
+pub fn rms_norm_reference(x: &[f32], w: &[f32], width: usize, eps: f32) -> Vec<f64> {
+    x.chunks(width)
+        .flat_map(|row| {
+            let r = inv_rms(row, eps);
+            row.iter().zip(w).map(move |(&v, &wi)| v as f64 * r * (1.0 + wi as f64))
+        })
+        .collect()
+}
+
+/// [`ada_rms_norm`] in f64, with the condition laid out as [`Condition`] says.
+pub fn ada_rms_norm_reference(
+    x: &[f32],
+    m: &[f32],
+    offset: usize,
+    row_stride: usize,
+    rows_per_cond: usize,
+    width: usize,
+    eps: f32,
+) -> Vec<f64> {
+    x.chunks(width)
+        .enumerate()
+        .flat_map(|(i, row)| {
+            let scale = offset + (i / rows_per_cond) * row_stride;
+            let shift = scale + width;
+            let r = inv_rms(row, eps);
+            (0..width).map(move |j| row[j] as f64 * r * (1.0 + m[scale + j] as f64) + m[shift + j] as f64)
+        })
+        .collect()
+}
+
+/// [`layer_norm`] in f64.
+pub fn layer_norm_reference(x: &[f32], w: &[f32], b: &[f32], width: usize, eps: f32) -> Vec<f64> {
+    x.chunks(width)
+        .flat_map(|row| {
+            let n = row.len() as f64;
+            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / n;
+            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
+            let r = 1.0 / (var + eps as f64).sqrt();
+            (0..row.len()).map(move |j| (row[j] as f64 - mean) * r * w[j] as f64 + b[j] as f64)
+        })
+        .collect()
+}

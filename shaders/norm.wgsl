@@ -1,0 +1,129 @@
+// Row normalizations over x [R, W] f32, one workgroup per row.
+//
+//   rms_norm      y = x · rsqrt(mean(x²) + eps) · (1 + w)           w [W]   (Gemma)
+//   ada_rms_norm  y = x · rsqrt(mean(x²) + eps) · (1 + scale) + shift
+//                 with the condition m [B, 3W] = [scale | shift | gate] per row:
+//                 x row r reads m row c = r / rows_per_cond, scale at word
+//                 cond_offset + c·cond_stride + j and shift W words later
+//                 (cond_stride 0 broadcasts one condition row)
+//   layer_norm    y = (x − mean(x)) · rsqrt(var(x) + eps) · w + b     w, b [W]
+//
+// Bindings (each entry uses a prefix of them):
+//   0 params   1 x [R, W] f32   2 y [R, W] f32 (written)
+//   3 w [W] (rms_norm, layer_norm) or m (ada_rms_norm)   4 b [W] (layer_norm)
+//
+// The WG lanes of a workgroup stride over the row (lane i takes columns
+// i, i + WG, …), then combine their partial sums with a tree in workgroup
+// memory. LayerNorm takes two passes over the row (mean, then the centred
+// sum of squares), so a row far from zero loses nothing to cancellation.
+// Rows past 65535 fold onto a second grid dimension.
+//
+// Versions: one; WG (a power of two, at most MAX_WG) is set per adapter.
+
+struct Params {
+    rows: u32,
+    width: u32,
+    eps: f32,
+    rows_per_cond: u32,
+    cond_stride: u32,
+    cond_offset: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+override WG: u32 = 256u;
+const MAX_WG: u32 = 1024u;
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> y: array<f32>;
+@group(0) @binding(3) var<storage, read> w: array<f32>;
+@group(0) @binding(4) var<storage, read> b: array<f32>;
+
+var<workgroup> red: array<f32, MAX_WG>;
+
+// Sum of `v` over the workgroup; every lane gets the total.
+fn workgroup_sum(lid: u32, v: f32) -> f32 {
+    red[lid] = v;
+    workgroupBarrier();
+    for (var s = WG / 2u; s > 0u; s >>= 1u) {
+        if (lid < s) { red[lid] += red[lid + s]; }
+        workgroupBarrier();
+    }
+    let total = red[0];
+    // `red` is reused by the next reduction.
+    workgroupBarrier();
+    return total;
+}
+
+fn row_index(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return wg.y * nwg.x + wg.x;
+}
+
+// 1 / rms of row `base`, as every lane of the workgroup sees it.
+fn inv_rms(lid: u32, base: u32) -> f32 {
+    var ss = 0.0;
+    for (var j = lid; j < p.width; j += WG) {
+        let v = x[base + j];
+        ss += v * v;
+    }
+    let total = workgroup_sum(lid, ss);
+    return inverseSqrt(total / f32(p.width) + p.eps);
+}
+
+@compute @workgroup_size(WG)
+fn rms_norm(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let row = row_index(wg, nwg);
+    if (row >= p.rows) { return; }
+    let base = row * p.width;
+    let r = inv_rms(lid, base);
+    for (var j = lid; j < p.width; j += WG) {
+        y[base + j] = x[base + j] * r * (1.0 + w[j]);
+    }
+}
+
+@compute @workgroup_size(WG)
+fn ada_rms_norm(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let row = row_index(wg, nwg);
+    if (row >= p.rows) { return; }
+    let base = row * p.width;
+    let r = inv_rms(lid, base);
+    let scale0 = p.cond_offset + (row / p.rows_per_cond) * p.cond_stride;
+    let shift0 = scale0 + p.width;
+    for (var j = lid; j < p.width; j += WG) {
+        y[base + j] = x[base + j] * r * (1.0 + w[scale0 + j]) + w[shift0 + j];
+    }
+}
+
+@compute @workgroup_size(WG)
+fn layer_norm(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let row = row_index(wg, nwg);
+    if (row >= p.rows) { return; }
+    let base = row * p.width;
+    var s = 0.0;
+    for (var j = lid; j < p.width; j += WG) {
+        s += x[base + j];
+    }
+    let mean = workgroup_sum(lid, s) / f32(p.width);
+    var ss = 0.0;
+    for (var j = lid; j < p.width; j += WG) {
+        let d = x[base + j] - mean;
+        ss += d * d;
+    }
+    let r = inverseSqrt(workgroup_sum(lid, ss) / f32(p.width) + p.eps);
+    for (var j = lid; j < p.width; j += WG) {
+        y[base + j] = (x[base + j] - mean) * r * w[j] + b[j];
+    }
+}
