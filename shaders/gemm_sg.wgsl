@@ -46,26 +46,39 @@ fn x_vec(row: u32, k: u32, masked: bool) -> vec4<f32> {
     return x4[(row * p.x_stride + k) / 4u];
 }
 
-struct Acc16 { lo: Acc, hi: Acc }
+// Four groups of eight rows: 32 rows × 2 columns per lane.
+struct AccR { g0: Acc, g1: Acc, g2: Acc, g3: Acc }
 
-fn step_sg(acc: Acc16, xrow: u32, xrow2: u32, w0: u32, w1: u32, s: u32, k: u32, masked: bool) -> Acc16 {
+fn step_group(acc: Acc, xrow: u32, k: u32, masked: bool, wa: vec4<u32>, wb: vec4<u32>) -> Acc {
+    if (W_BF16) {
+        let lo = fma8(acc, share8(x_vec(xrow, k, masked)),
+                      vec4(bf16_lo(wa.x), bf16_hi(wa.x), bf16_lo(wa.y), bf16_hi(wa.y)),
+                      vec4(bf16_lo(wb.x), bf16_hi(wb.x), bf16_lo(wb.y), bf16_hi(wb.y)));
+        return fma8(lo, share8(x_vec(xrow, k + 4u, masked)),
+                    vec4(bf16_lo(wa.z), bf16_hi(wa.z), bf16_lo(wa.w), bf16_hi(wa.w)),
+                    vec4(bf16_lo(wb.z), bf16_hi(wb.z), bf16_lo(wb.w), bf16_hi(wb.w)));
+    }
+    return fma8(acc, share8(x_vec(xrow, k, masked)), bitcast<vec4<f32>>(wa), bitcast<vec4<f32>>(wb));
+}
+
+fn step_sg(acc: AccR, xr: vec4<u32>, w0: u32, w1: u32, s: u32, k: u32, masked: bool) -> AccR {
     let wa = w[w0 + s];
     let wb = w[w1 + s];
-    if (W_BF16) {
-        let a0 = vec4(bf16_lo(wa.x), bf16_hi(wa.x), bf16_lo(wa.y), bf16_hi(wa.y));
-        let b0 = vec4(bf16_lo(wb.x), bf16_hi(wb.x), bf16_lo(wb.y), bf16_hi(wb.y));
-        let a1 = vec4(bf16_lo(wa.z), bf16_hi(wa.z), bf16_lo(wa.w), bf16_hi(wa.w));
-        let b1 = vec4(bf16_lo(wb.z), bf16_hi(wb.z), bf16_lo(wb.w), bf16_hi(wb.w));
-        var lo = fma8(acc.lo, share8(x_vec(xrow, k, masked)), a0, b0);
-        lo = fma8(lo, share8(x_vec(xrow, k + 4u, masked)), a1, b1);
-        var hi = fma8(acc.hi, share8(x_vec(xrow2, k, masked)), a0, b0);
-        hi = fma8(hi, share8(x_vec(xrow2, k + 4u, masked)), a1, b1);
-        return Acc16(lo, hi);
-    }
-    let a = bitcast<vec4<f32>>(wa);
-    let b = bitcast<vec4<f32>>(wb);
-    return Acc16(fma8(acc.lo, share8(x_vec(xrow, k, masked)), a, b),
-                 fma8(acc.hi, share8(x_vec(xrow2, k, masked)), a, b));
+    return AccR(step_group(acc.g0, xr.x, k, masked, wa, wb),
+                step_group(acc.g1, xr.y, k, masked, wa, wb),
+                step_group(acc.g2, xr.z, k, masked, wa, wb),
+                step_group(acc.g3, xr.w, k, masked, wa, wb));
+}
+
+fn store_group(m0: u32, col: u32, a: Acc) {
+    store_pair(m0, col, a.a0);
+    store_pair(m0 + 1u, col, a.a1);
+    store_pair(m0 + 2u, col, a.a2);
+    store_pair(m0 + 3u, col, a.a3);
+    store_pair(m0 + 4u, col, a.a4);
+    store_pair(m0 + 5u, col, a.a5);
+    store_pair(m0 + 6u, col, a.a6);
+    store_pair(m0 + 7u, col, a.a7);
 }
 
 // The subgroup must be exactly 8 lanes (the host checks) and fully active:
@@ -77,39 +90,26 @@ fn gemm_sg(
     @builtin(subgroup_invocation_id) lane: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
-    let m0 = wg.y * 16u;
+    let m0 = wg.y * 32u;
     let col = (wg.x * SG_WG + lid) * 2u; // this lane's two W rows, within the part
-    let xrow = min(m0 + lane, p.m - 1u);
-    let xrow2 = min(m0 + 8u + lane, p.m - 1u);
+    let xr = min(vec4<u32>(m0 + lane) + vec4<u32>(0u, 8u, 16u, 24u), vec4<u32>(p.m - 1u));
     let w0 = min(col, p.n_part - 1u) * p.w_stride4;
     let w1 = min(col + 1u, p.n_part - 1u) * p.w_stride4;
     let zero = Acc(vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0),
                    vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0));
-    var acc = Acc16(zero, zero);
+    var acc = AccR(zero, zero, zero, zero);
     let kl = k_per_load();
     // Whole steps need no mask on X; the last, partial one does (W is zero-padded).
     let full = p.k / kl;
     let steps = (p.k + kl - 1u) / kl;
     for (var s = 0u; s < full; s++) {
-        acc = step_sg(acc, xrow, xrow2, w0, w1, s, s * kl, false);
+        acc = step_sg(acc, xr, w0, w1, s, s * kl, false);
     }
     if (full < steps) {
-        acc = step_sg(acc, xrow, xrow2, w0, w1, full, full * kl, true);
+        acc = step_sg(acc, xr, w0, w1, full, full * kl, true);
     }
-    store_pair(m0 + 0u, col, acc.lo.a0);
-    store_pair(m0 + 1u, col, acc.lo.a1);
-    store_pair(m0 + 2u, col, acc.lo.a2);
-    store_pair(m0 + 3u, col, acc.lo.a3);
-    store_pair(m0 + 4u, col, acc.lo.a4);
-    store_pair(m0 + 5u, col, acc.lo.a5);
-    store_pair(m0 + 6u, col, acc.lo.a6);
-    store_pair(m0 + 7u, col, acc.lo.a7);
-    store_pair(m0 + 8u, col, acc.hi.a0);
-    store_pair(m0 + 9u, col, acc.hi.a1);
-    store_pair(m0 + 10u, col, acc.hi.a2);
-    store_pair(m0 + 11u, col, acc.hi.a3);
-    store_pair(m0 + 12u, col, acc.hi.a4);
-    store_pair(m0 + 13u, col, acc.hi.a5);
-    store_pair(m0 + 14u, col, acc.hi.a6);
-    store_pair(m0 + 15u, col, acc.hi.a7);
+    store_group(m0, col, acc.g0);
+    store_group(m0 + 8u, col, acc.g1);
+    store_group(m0 + 16u, col, acc.g2);
+    store_group(m0 + 24u, col, acc.g3);
 }

@@ -59,7 +59,7 @@ impl GemmVariant {
     /// Output rows × W rows one workgroup covers.
     fn tile(self) -> (usize, usize) {
         match self {
-            GemmVariant::Subgroup => (16, 128),
+            GemmVariant::Subgroup => (32, 128),
             GemmVariant::RegisterBlocked => (32, 32),
             GemmVariant::Tiled => (64, 64),
         }
