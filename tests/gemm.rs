@@ -105,3 +105,92 @@ fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
         }
     }
 }
+
+/// A weight larger than the storage-binding limit is split into parts and the
+/// GEMM dispatches once per part; forced here with a 4 KiB limit (X and Y
+/// are kept small enough to stay whole).
+#[test]
+fn gemm_with_weight_split_across_binding_limit() {
+    for b in backends() {
+        let gpu = b.gpu().clone().with_max_binding_size(4096);
+        for variant in variants(&b.kernels).iter().map(|k| k.gemm_variant()) {
+            let k = Kernels::new(&gpu).unwrap().with_gemm_variant(variant).unwrap();
+            for (i, c) in [
+                Case { m: 3, n: 301, k: 40, bias: true, dtype: DType::F32, epi: Epi::None },
+                Case { m: 4, n: 402, k: 72, bias: true, dtype: DType::BF16, epi: Epi::GeGlu },
+                Case { m: 3, n: 333, k: 33, bias: false, dtype: DType::BF16, epi: Epi::Gated },
+            ]
+            .iter()
+            .enumerate()
+            {
+                let wt = Tensor::weight(&gpu, [c.n, c.k], c.dtype, &vec![0.0; c.n * c.k]).unwrap();
+                assert!(wt.parts().len() >= 3, "{}: W was not split ({} parts)", b.name, wt.parts().len());
+                check(&k, &format!("{} (4 KiB bindings)", b.name), c, 200 + i as u64);
+            }
+        }
+    }
+}
+
+/// Tensors round-trip through split storage in f32 and bf16, odd row lengths included.
+#[test]
+fn tensors_round_trip_through_split_storage() {
+    for b in backends() {
+        let gpu = b.gpu().clone().with_max_binding_size(256);
+        let mut rng = Rng::new(7);
+        for (shape, dtype) in [(vec![37usize, 13usize], DType::F32), (vec![41, 7], DType::BF16), (vec![5], DType::F32)] {
+            let n: usize = shape.iter().product();
+            let data = rng.vec(n, 3.0);
+            let t = Tensor::upload(&gpu, &shape, dtype, d2vla::kernels::RowPadding::Dense, &data).unwrap();
+            if shape.len() > 1 {
+                assert!(t.parts().len() > 1, "{}: {shape:?} not split", b.name);
+            }
+            let back = t.to_vec(&gpu).unwrap();
+            let want: Vec<f32> = match dtype {
+                DType::BF16 => data.iter().map(|&v| d2vla::kernels::tensor::round_bf16(v)).collect(),
+                _ => data.clone(),
+            };
+            assert_eq!(back, want, "{}: {shape:?} {dtype}", b.name);
+        }
+        // A row larger than the limit cannot be split: a clear error, not a panic.
+        let err = Tensor::from_f32(&gpu, &[2, 100], &vec![0.0; 200]).unwrap_err();
+        assert!(matches!(err, d2vla::kernels::Error::TooLarge { .. }), "{err}");
+    }
+}
+
+/// The `pi05` shapes: the expert's small-M projection (26×1024 → 4096, f32
+/// weights, checked everywhere) and the VLM's large-M MLP (968×2048 → 16384,
+/// bf16 weights, checked on 3000 sampled entries: the f64 reference of the
+/// whole product would take minutes).
+#[test]
+fn gemm_at_pi05_shapes() {
+    for b in backends() {
+        let k = &b.kernels;
+        check(k, &b.name, &Case { m: 26, n: 4096, k: 1024, bias: true, dtype: DType::F32, epi: Epi::None }, 300);
+
+        let gpu = b.gpu();
+        let (m, n, kd) = (968, 16384, 2048);
+        let mut rng = Rng::new(301);
+        let x = rng.vec(m * kd, 1.0);
+        let w: Vec<f32> = rng
+            .vec(n * kd, 1.0 / (kd as f32).sqrt())
+            .into_iter()
+            .map(d2vla::kernels::tensor::round_bf16)
+            .collect();
+        let xt = Tensor::from_f32(gpu, &[m, kd], &x).unwrap();
+        let wt = Tensor::weight(gpu, [n, kd], DType::BF16, &w).unwrap();
+        let yt = Tensor::zeros(gpu, &[m, n], DType::F32).unwrap();
+        let d = gemm::gemm(k, &xt, &wt, None, Epilogue::GeluTanh, &yt).unwrap();
+        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        let got = yt.to_vec(gpu).unwrap();
+        let mut g = Vec::new();
+        let mut want = Vec::new();
+        // Every corner and edge of the tiling, then random entries.
+        let mut picks = vec![(0, 0), (m - 1, n - 1), (0, n - 1), (m - 1, 0), (m / 2, 127), (31, 128)];
+        picks.extend((0..3000).map(|_| (rng.below(m), rng.below(n))));
+        for (mi, ni) in picks {
+            g.push(got[mi * n + ni]);
+            want.push(gemm::reference_entry(&x, &w, None, kd, RefEpilogue::GeluTanh, mi, ni, 0.0));
+        }
+        assert_close(&format!("{} {:?} pi05 968x2048x16384 bf16", b.name, k.gemm_variant()), &g, &want, 1e-5 * (kd as f64).sqrt(), 1e-5);
+    }
+}

@@ -211,7 +211,7 @@ impl Tensor {
         // Parts hold an even number of rows (when they hold more than one), so
         // row pairs (the GeGLU weight's gate/up interleave) never straddle two.
         let mut rows_per_part = ((limit / row_bytes) as usize).max(1);
-        if rows_per_part > 1 {
+        if rows_per_part > 1 && rows_per_part < rows {
             rows_per_part &= !1;
         }
         let mut parts = Vec::new();
