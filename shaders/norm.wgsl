@@ -3,8 +3,8 @@
 //   rms_norm      y = x · rsqrt(mean(x²) + eps) · (1 + w)           w [W]   (Gemma)
 //   ada_rms_norm  y = x · rsqrt(mean(x²) + eps) · (1 + scale) + shift
 //                 with the condition m [B, 3W] = [scale | shift | gate] per row:
-//                 x row r reads m row c = r / rows_per_cond, scale at word
-//                 cond_offset + c·cond_stride + j and shift W words later
+//                 x row r reads m row c = r / rows_per_cond, scale at
+//                 cond_offset + c·cond_stride + j and shift W values later
 //                 (cond_stride 0 broadcasts one condition row)
 //   layer_norm    y = (x − mean(x)) · rsqrt(var(x) + eps) · w + b     w, b [W]
 //
@@ -12,33 +12,39 @@
 //   0 params   1 x [R, W] f32   2 y [R, W] f32 (written)
 //   3 w [W] (rms_norm, layer_norm) or m (ada_rms_norm)   4 b [W] (layer_norm)
 //
-// The WG lanes of a workgroup stride over the row (lane i takes columns
-// i, i + WG, …), then combine their partial sums with a tree in workgroup
+// The WG lanes of a workgroup stride over the row (lane i takes units
+// i, i + WG, … of V), then combine their partial sums with a tree in workgroup
 // memory. LayerNorm takes two passes over the row (mean, then the centred
 // sum of squares), so a row far from zero loses nothing to cancellation.
 // Rows past 65535 fold onto a second grid dimension.
 //
-// Versions: one; WG (a power of two, at most MAX_WG) is set per adapter.
+// Versions (the host picks one per call), a file prepended to this one that
+// defines the load unit V and its horizontal sum `hsum`:
+//   norm_f32.wgsl   V = f32, any width;
+//   norm_vec4.wgsl  V = vec4<f32>, W, cond_offset and cond_stride multiples of 4.
+// Offsets, strides and the loop bounds below count V units, except `width`
+// (elements, the divisor of the mean). WG (a power of two, at most MAX_WG) is
+// set per adapter.
 
 struct Params {
     rows: u32,
-    width: u32,
+    width: u32,      // elements per row
+    width_v: u32,    // V units per row
     eps: f32,
     rows_per_cond: u32,
     cond_stride: u32,
     cond_offset: u32,
     _pad0: u32,
-    _pad1: u32,
 }
 
 override WG: u32 = 256u;
 const MAX_WG: u32 = 1024u;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read_write> y: array<f32>;
-@group(0) @binding(3) var<storage, read> w: array<f32>;
-@group(0) @binding(4) var<storage, read> b: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<V>;
+@group(0) @binding(2) var<storage, read_write> y: array<V>;
+@group(0) @binding(3) var<storage, read> w: array<V>;
+@group(0) @binding(4) var<storage, read> b: array<V>;
 
 var<workgroup> red: array<f32, MAX_WG>;
 
@@ -63,9 +69,9 @@ fn row_index(wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
 // 1 / rms of row `base`, as every lane of the workgroup sees it.
 fn inv_rms(lid: u32, base: u32) -> f32 {
     var ss = 0.0;
-    for (var j = lid; j < p.width; j += WG) {
+    for (var j = lid; j < p.width_v; j += WG) {
         let v = x[base + j];
-        ss += v * v;
+        ss += hsum(v * v);
     }
     let total = workgroup_sum(lid, ss);
     return inverseSqrt(total / f32(p.width) + p.eps);
@@ -79,9 +85,9 @@ fn rms_norm(
 ) {
     let row = row_index(wg, nwg);
     if (row >= p.rows) { return; }
-    let base = row * p.width;
+    let base = row * p.width_v;
     let r = inv_rms(lid, base);
-    for (var j = lid; j < p.width; j += WG) {
+    for (var j = lid; j < p.width_v; j += WG) {
         y[base + j] = x[base + j] * r * (1.0 + w[j]);
     }
 }
@@ -94,11 +100,11 @@ fn ada_rms_norm(
 ) {
     let row = row_index(wg, nwg);
     if (row >= p.rows) { return; }
-    let base = row * p.width;
+    let base = row * p.width_v;
     let r = inv_rms(lid, base);
     let scale0 = p.cond_offset + (row / p.rows_per_cond) * p.cond_stride;
-    let shift0 = scale0 + p.width;
-    for (var j = lid; j < p.width; j += WG) {
+    let shift0 = scale0 + p.width_v;
+    for (var j = lid; j < p.width_v; j += WG) {
         y[base + j] = x[base + j] * r * (1.0 + w[scale0 + j]) + w[shift0 + j];
     }
 }
@@ -111,19 +117,19 @@ fn layer_norm(
 ) {
     let row = row_index(wg, nwg);
     if (row >= p.rows) { return; }
-    let base = row * p.width;
+    let base = row * p.width_v;
     var s = 0.0;
-    for (var j = lid; j < p.width; j += WG) {
-        s += x[base + j];
+    for (var j = lid; j < p.width_v; j += WG) {
+        s += hsum(x[base + j]);
     }
     let mean = workgroup_sum(lid, s) / f32(p.width);
     var ss = 0.0;
-    for (var j = lid; j < p.width; j += WG) {
+    for (var j = lid; j < p.width_v; j += WG) {
         let d = x[base + j] - mean;
-        ss += d * d;
+        ss += hsum(d * d);
     }
     let r = inverseSqrt(workgroup_sum(lid, ss) / f32(p.width) + p.eps);
-    for (var j = lid; j < p.width; j += WG) {
+    for (var j = lid; j < p.width_v; j += WG) {
         y[base + j] = (x[base + j] - mean) * r * w[j] + b[j];
     }
 }

@@ -8,7 +8,9 @@
 //! - [`layer_norm`]: `y = (x−mean)·rsqrt(var+ε)·w + b` (SigLIP, the adapter).
 //!
 //! One workgroup per row; its lanes stride over the row and reduce in
-//! workgroup memory, so a wide row is spread over many lanes.
+//! workgroup memory, so a wide row is spread over many lanes. Two versions
+//! of the shader: vec4 loads where the width (and the condition's offset and
+//! stride) are multiples of 4 — twice as fast on lavapipe — else scalar loads.
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
@@ -25,19 +27,22 @@ pub const DEFAULT_EPS: f32 = 1e-6;
 struct Params {
     rows: u32,
     width: u32,
+    /// Load units per row: `width`, or `width / 4` in the vec4 version.
+    width_v: u32,
     eps: f32,
     rows_per_cond: u32,
     cond_stride: u32,
     cond_offset: u32,
-    _pad: [u32; 2],
+    _pad: u32,
 }
 
 /// Lanes per row. CPU adapters run a workgroup as a loop over 8-lane
-/// batches, so fewer lanes mean fewer reduction steps and barriers there;
-/// hardware wants enough lanes to keep a row's loads in flight.
+/// batches, so fewer lanes mean fewer reduction steps and barriers there
+/// (lavapipe, RMSNorm [968, 2048]: 4.6 ms at 32 lanes, 6.0 at 64, 10.6 at
+/// 256); hardware wants enough lanes to keep a row's loads in flight.
 fn workgroup_size(gpu: &Gpu) -> u32 {
     if gpu.is_software() {
-        64
+        32
     } else {
         256
     }
@@ -66,7 +71,7 @@ pub(crate) fn rows_width(op: &'static str, what: &str, t: &Tensor) -> Result<(us
             detail: format!("{what} has padded rows; the norms read dense rows"),
         });
     }
-    let rows = if width == 0 { 0 } else { t.len() / width };
+    let rows = t.len().checked_div(width).unwrap_or(0);
     Ok((rows, width))
 }
 
@@ -113,15 +118,24 @@ fn check_vector(op: &'static str, what: &str, t: &Tensor, width: usize) -> Resul
     Ok(())
 }
 
+/// Picks the version (vec4 loads where every offset allows them), converts
+/// the offsets to its load units and builds the dispatch.
 fn build(
     k: &Kernels,
     op: &'static str,
     entry: &str,
-    params: Params,
+    mut params: Params,
     buffers: &[&wgpu::Buffer],
 ) -> Result<Dispatch> {
     let gpu = k.gpu();
-    let pipeline = k.pipeline(&shaders::NORM, entry, &[("WG", workgroup_size(gpu) as f64)])?;
+    let vec4 = [params.width, params.cond_stride, params.cond_offset]
+        .iter()
+        .all(|v| v % 4 == 0);
+    let (shader, per) = if vec4 { (&shaders::NORM_V4, 4) } else { (&shaders::NORM, 1) };
+    params.width_v = params.width / per;
+    params.cond_stride /= per;
+    params.cond_offset /= per;
+    let pipeline = k.pipeline(shader, entry, &[("WG", workgroup_size(gpu) as f64)])?;
     dispatch(gpu, op, pipeline, Some(&params), buffers, grid_1d(gpu, params.rows))
 }
 
@@ -134,11 +148,12 @@ pub fn rms_norm(k: &Kernels, x: &Tensor, w: &Tensor, eps: f32, y: &Tensor) -> Re
     let params = Params {
         rows: u32_of(OP, rows)?,
         width: u32_of(OP, width)?,
+        width_v: 0,
         eps,
         rows_per_cond: 1,
         cond_stride: 0,
         cond_offset: 0,
-        _pad: [0; 2],
+        _pad: 0,
     };
     build(k, OP, "rms_norm", params, &[x.buffer("x")?, y.buffer("y")?, w.buffer("w")?])
 }
@@ -205,11 +220,12 @@ pub fn ada_rms_norm(k: &Kernels, x: &Tensor, cond: Condition<'_>, eps: f32, y: &
     let params = Params {
         rows: u32_of(OP, rows)?,
         width: u32_of(OP, width)?,
+        width_v: 0,
         eps,
         rows_per_cond: u32_of(OP, cond.rows_per_cond)?,
         cond_stride: u32_of(OP, cond.row_stride)?,
         cond_offset: u32_of(OP, cond.offset)?,
-        _pad: [0; 2],
+        _pad: 0,
     };
     build(k, OP, "ada_rms_norm", params, &[x.buffer("x")?, y.buffer("y")?, m.buffer("condition")?])
 }
@@ -232,11 +248,12 @@ pub fn layer_norm(
     let params = Params {
         rows: u32_of(OP, rows)?,
         width: u32_of(OP, width)?,
+        width_v: 0,
         eps,
         rows_per_cond: 1,
         cond_stride: 0,
         cond_offset: 0,
-        _pad: [0; 2],
+        _pad: 0,
     };
     build(
         k,

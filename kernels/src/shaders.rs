@@ -34,9 +34,14 @@ pub const GEMM_SG: Shader = Shader {
 };
 pub const NORM: Shader = Shader {
     name: "norm",
-    files: &[wgsl!("norm.wgsl")],
+    files: &[wgsl!("norm_f32.wgsl"), wgsl!("norm.wgsl")],
+    needs_subgroups: false,
+};
+pub const NORM_V4: Shader = Shader {
+    name: "norm_v4",
+    files: &[wgsl!("norm_vec4.wgsl"), wgsl!("norm.wgsl")],
     needs_subgroups: false,
 };
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4];
