@@ -25,8 +25,8 @@
 //               the subgroup shares it by shuffle, so every lane gets 8 rows'
 //               values for one load, and holds 8×NC accumulators.
 //   gemm_rb     CPU adapters without subgroups (llvmpipe on GL). Each lane owns
-//               RM rows × RN columns, every operand loaded as vec4, no
-//               workgroup memory (which is plain memory there and only costs).
+//               8 rows × 8 columns, every operand loaded as vec4, no workgroup
+//               memory (which is plain memory there and only costs).
 //   gemm_tiled  hardware GPUs: 64×64 output tiles staged through workgroup
 //               memory in K slices of 16, 4×4 outputs per invocation.
 
@@ -133,53 +133,112 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
     }
 }
 
+// X values for columns k..k+3 of a row; `masked` for the last, partial step.
+fn x_vec(row: u32, k: u32, masked: bool) -> vec4<f32> {
+    if (masked || !X_VEC4) { return load_x4(row, k); }
+    return x4[(row * p.x_stride + k) / 4u];
+}
+
+fn bf16x4_lo(v: vec4<u32>) -> vec4<f32> {
+    return vec4(bf16_lo(v.x), bf16_hi(v.x), bf16_lo(v.y), bf16_hi(v.y));
+}
+fn bf16x4_hi(v: vec4<u32>) -> vec4<f32> {
+    return vec4(bf16_lo(v.z), bf16_hi(v.z), bf16_lo(v.w), bf16_hi(v.w));
+}
+
 // ---------------------------------------------------------------- gemm_rb
+// Each lane: 8 rows × 8 columns, written out by hand so every accumulator is
+// a register (a loop over an array would leave them in memory on llvmpipe).
 override RB_WG_X: u32 = 8u;   // lanes along N
 override RB_WG_Y: u32 = 8u;   // lanes along M
-const RM: u32 = 4u;           // rows per lane
-const RN: u32 = 4u;           // columns per lane
+
+struct W8 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32>,
+            c4: vec4<f32>, c5: vec4<f32>, c6: vec4<f32>, c7: vec4<f32> }
+struct Row8 { lo: vec4<f32>, hi: vec4<f32> }
+struct Acc88 { r0: Row8, r1: Row8, r2: Row8, r3: Row8, r4: Row8, r5: Row8, r6: Row8, r7: Row8 }
+
+fn fma_row(a: Row8, x: vec4<f32>, w: W8) -> Row8 {
+    return Row8(a.lo + vec4(dot(x, w.c0), dot(x, w.c1), dot(x, w.c2), dot(x, w.c3)),
+                a.hi + vec4(dot(x, w.c4), dot(x, w.c5), dot(x, w.c6), dot(x, w.c7)));
+}
+
+fn fma_rows(a: Acc88, m0: u32, k: u32, masked: bool, w: W8) -> Acc88 {
+    let last = p.m - 1u;
+    return Acc88(fma_row(a.r0, x_vec(min(m0, last), k, masked), w),
+                 fma_row(a.r1, x_vec(min(m0 + 1u, last), k, masked), w),
+                 fma_row(a.r2, x_vec(min(m0 + 2u, last), k, masked), w),
+                 fma_row(a.r3, x_vec(min(m0 + 3u, last), k, masked), w),
+                 fma_row(a.r4, x_vec(min(m0 + 4u, last), k, masked), w),
+                 fma_row(a.r5, x_vec(min(m0 + 5u, last), k, masked), w),
+                 fma_row(a.r6, x_vec(min(m0 + 6u, last), k, masked), w),
+                 fma_row(a.r7, x_vec(min(m0 + 7u, last), k, masked), w));
+}
+
+fn step_rb(a: Acc88, m0: u32, wrow0: u32, s: u32, k: u32, masked: bool) -> Acc88 {
+    let last = p.n_part - 1u;
+    let st = p.w_stride4;
+    let v0 = w[min(wrow0, last) * st + s];
+    let v1 = w[min(wrow0 + 1u, last) * st + s];
+    let v2 = w[min(wrow0 + 2u, last) * st + s];
+    let v3 = w[min(wrow0 + 3u, last) * st + s];
+    let v4 = w[min(wrow0 + 4u, last) * st + s];
+    let v5 = w[min(wrow0 + 5u, last) * st + s];
+    let v6 = w[min(wrow0 + 6u, last) * st + s];
+    let v7 = w[min(wrow0 + 7u, last) * st + s];
+    if (W_BF16) {
+        let lo = W8(bf16x4_lo(v0), bf16x4_lo(v1), bf16x4_lo(v2), bf16x4_lo(v3),
+                    bf16x4_lo(v4), bf16x4_lo(v5), bf16x4_lo(v6), bf16x4_lo(v7));
+        let hi = W8(bf16x4_hi(v0), bf16x4_hi(v1), bf16x4_hi(v2), bf16x4_hi(v3),
+                    bf16x4_hi(v4), bf16x4_hi(v5), bf16x4_hi(v6), bf16x4_hi(v7));
+        return fma_rows(fma_rows(a, m0, k, masked, lo), m0, k + 4u, masked, hi);
+    }
+    let wf = W8(bitcast<vec4<f32>>(v0), bitcast<vec4<f32>>(v1), bitcast<vec4<f32>>(v2),
+                bitcast<vec4<f32>>(v3), bitcast<vec4<f32>>(v4), bitcast<vec4<f32>>(v5),
+                bitcast<vec4<f32>>(v6), bitcast<vec4<f32>>(v7));
+    return fma_rows(a, m0, k, masked, wf);
+}
+
+fn store_row8(m: u32, col0: u32, r: Row8) {
+    if (EPILOGUE == 5u) {
+        if (col0 < p.n_part) { store(m, p.n0 + col0, r.lo.x, r.lo.y); }
+        if (col0 + 2u < p.n_part) { store(m, p.n0 + col0 + 2u, r.lo.z, r.lo.w); }
+        if (col0 + 4u < p.n_part) { store(m, p.n0 + col0 + 4u, r.hi.x, r.hi.y); }
+        if (col0 + 6u < p.n_part) { store(m, p.n0 + col0 + 6u, r.hi.z, r.hi.w); }
+        return;
+    }
+    for (var j = 0u; j < 4u; j++) {
+        if (col0 + j < p.n_part) { store(m, p.n0 + col0 + j, r.lo[j], 0.0); }
+        if (col0 + 4u + j < p.n_part) { store(m, p.n0 + col0 + 4u + j, r.hi[j], 0.0); }
+    }
+}
 
 @compute @workgroup_size(RB_WG_X, RB_WG_Y)
 fn gemm_rb(
     @builtin(local_invocation_id) li: vec3<u32>,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
-    let m0 = (wg.y * RB_WG_Y + li.y) * RM;
-    let col0 = (wg.x * RB_WG_X + li.x) * RN;
+    let m0 = (wg.y * RB_WG_Y + li.y) * 8u;
+    let col0 = (wg.x * RB_WG_X + li.x) * 8u;
     if (m0 >= p.m || col0 >= p.n_part) { return; }
-    var xrow: array<u32, RM>;
-    for (var i = 0u; i < RM; i++) { xrow[i] = min(m0 + i, p.m - 1u); }
-    var wrow: array<u32, RN>;
-    for (var j = 0u; j < RN; j++) { wrow[j] = min(col0 + j, p.n_part - 1u) * p.w_stride4; }
-    var acc: array<array<f32, RN>, RM>;
+    let z = Row8(vec4(0.0), vec4(0.0));
+    var acc = Acc88(z, z, z, z, z, z, z, z);
     let kl = k_per_load();
+    let full = p.k / kl;
     let steps = (p.k + kl - 1u) / kl;
-    for (var s = 0u; s < steps; s++) {
-        let k = s * kl;
-        var xa: array<vec4<f32>, RM>;
-        var xb: array<vec4<f32>, RM>;
-        for (var i = 0u; i < RM; i++) {
-            xa[i] = load_x4(xrow[i], k);
-            if (W_BF16) { xb[i] = load_x4(xrow[i], k + 4u); }
-        }
-        for (var j = 0u; j < RN; j++) {
-            let wv = w[wrow[j] + s];
-            for (var i = 0u; i < RM; i++) {
-                acc[i][j] += dot_w(wv, xa[i], xb[i]);
-            }
-        }
+    for (var s = 0u; s < full; s++) {
+        acc = step_rb(acc, m0, col0, s, s * kl, false);
     }
-    for (var i = 0u; i < RM; i++) {
-        if (EPILOGUE == 5u) {
-            for (var j = 0u; j < RN; j += 2u) {
-                if (col0 + j < p.n_part) { store(m0 + i, p.n0 + col0 + j, acc[i][j], acc[i][j + 1u]); }
-            }
-        } else {
-            for (var j = 0u; j < RN; j++) {
-                if (col0 + j < p.n_part) { store(m0 + i, p.n0 + col0 + j, acc[i][j], 0.0); }
-            }
-        }
+    if (full < steps) {
+        acc = step_rb(acc, m0, col0, full, full * kl, true);
     }
+    store_row8(m0, col0, acc.r0);
+    store_row8(m0 + 1u, col0, acc.r1);
+    store_row8(m0 + 2u, col0, acc.r2);
+    store_row8(m0 + 3u, col0, acc.r3);
+    store_row8(m0 + 4u, col0, acc.r4);
+    store_row8(m0 + 5u, col0, acc.r5);
+    store_row8(m0 + 6u, col0, acc.r6);
+    store_row8(m0 + 7u, col0, acc.r7);
 }
 
 // ---------------------------------------------------------------- gemm_tiled

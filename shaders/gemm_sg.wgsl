@@ -41,11 +41,6 @@ fn store_pair(m: u32, col: u32, a: vec2<f32>) {
     }
 }
 
-fn x_vec(row: u32, k: u32, masked: bool) -> vec4<f32> {
-    if (masked || !X_VEC4) { return load_x4(row, k); }
-    return x4[(row * p.x_stride + k) / 4u];
-}
-
 // Four groups of eight rows: 32 rows × 2 columns per lane.
 struct AccR { g0: Acc, g1: Acc, g2: Acc, g3: Acc }
 

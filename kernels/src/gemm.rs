@@ -60,7 +60,7 @@ impl GemmVariant {
     fn tile(self) -> (usize, usize) {
         match self {
             GemmVariant::Subgroup => (32, 128),
-            GemmVariant::RegisterBlocked => (32, 32),
+            GemmVariant::RegisterBlocked => (64, 64),
             GemmVariant::Tiled => (64, 64),
         }
     }
