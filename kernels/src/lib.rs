@@ -3,6 +3,7 @@
 //! its typed dispatch and its CPU reference.
 
 pub mod dispatch;
+pub mod elementwise;
 pub mod error;
 pub mod gemm;
 pub mod gpu;

@@ -42,6 +42,16 @@ pub const NORM_V4: Shader = Shader {
     files: &[wgsl!("norm_vec4.wgsl"), wgsl!("norm.wgsl")],
     needs_subgroups: false,
 };
+pub const ELEMENTWISE: Shader = Shader {
+    name: "elementwise",
+    files: &[wgsl!("elementwise_f32.wgsl"), wgsl!("elementwise.wgsl")],
+    needs_subgroups: false,
+};
+pub const ELEMENTWISE_V4: Shader = Shader {
+    name: "elementwise_v4",
+    files: &[wgsl!("elementwise_vec4.wgsl"), wgsl!("elementwise.wgsl")],
+    needs_subgroups: false,
+};
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4];

@@ -1,0 +1,178 @@
+//! Elementwise f32 kernels (shader `elementwise.wgsl`): [`add`]
+//! `out = a + b`, [`add_inplace`] `a += b`, and [`copy`] / [`scaled_copy`]
+//! `dst[dst_offset + i] = scale·src[src_offset + i]` for `n` values (moving
+//! rows between buffers: observation blocks into memories, slots into views).
+//!
+//! Offsets and counts are in elements of the flat, dense storage. Where the
+//! count and the offsets are multiples of 4 the vec4 version runs (a quarter
+//! of the loads); otherwise the scalar one. More than 65535 workgroups fold
+//! onto a second grid dimension.
+
+use crate::dispatch::{dispatch, grid_1d, Dispatch};
+use crate::error::{Error, Result};
+use crate::shaders;
+use crate::tensor::{DType, Tensor};
+use crate::Kernels;
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    n: u32,
+    src_off: u32,
+    dst_off: u32,
+    scale: f32,
+}
+
+/// Invocations per workgroup (each handles one value or one vec4). On
+/// lavapipe 32 to 1024 measured the same within noise (a workgroup there is
+/// a loop over 8-lane batches: the size only sets the scheduling grain); 256
+/// suits hardware.
+pub const WORKGROUP_SIZE: u32 = 256;
+
+fn u32_of(op: &'static str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
+}
+
+/// The buffer of a dense, single-part f32 tensor.
+fn dense<'t>(op: &'static str, what: &str, t: &'t Tensor) -> Result<&'t wgpu::Buffer> {
+    if t.dtype() != DType::F32 {
+        return Err(Error::DType {
+            op,
+            expected: format!("f32 {what}"),
+            found: t.dtype().to_string(),
+        });
+    }
+    let leading = if t.shape().len() <= 1 { 1 } else { t.shape()[0] };
+    if t.row_words() * leading != t.len() {
+        return Err(Error::Invalid {
+            op,
+            detail: format!("{what} has padded rows; elementwise kernels read dense storage"),
+        });
+    }
+    t.buffer(what)
+}
+
+/// `n` values from `src_off` to `dst_off`.
+struct Span {
+    n: usize,
+    src_off: usize,
+    dst_off: usize,
+}
+
+impl Span {
+    fn whole(n: usize) -> Self {
+        Span { n, src_off: 0, dst_off: 0 }
+    }
+}
+
+fn build(
+    k: &Kernels,
+    op: &'static str,
+    entry: &str,
+    Span { n, src_off, dst_off }: Span,
+    scale: f32,
+    buffers: &[&wgpu::Buffer],
+) -> Result<Dispatch> {
+    let gpu = k.gpu();
+    let vec4 = [n, src_off, dst_off].iter().all(|v| v % 4 == 0);
+    let (shader, per) = if vec4 { (&shaders::ELEMENTWISE_V4, 4) } else { (&shaders::ELEMENTWISE, 1) };
+    let params = Params {
+        n: u32_of(op, n / per)?,
+        src_off: u32_of(op, src_off / per)?,
+        dst_off: u32_of(op, dst_off / per)?,
+        scale,
+    };
+    let wg = WORKGROUP_SIZE;
+    let pipeline = k.pipeline(shader, entry, &[("WG", wg as f64)])?;
+    let groups = u32_of(op, (n / per).div_ceil(wg as usize))?;
+    dispatch(gpu, op, pipeline, Some(&params), buffers, grid_1d(gpu, groups))
+}
+
+fn distinct(op: &'static str, a: &wgpu::Buffer, b: &wgpu::Buffer, what: &str) -> Result<()> {
+    if a == b {
+        return Err(Error::Invalid {
+            op,
+            detail: format!("{what} must be different tensors"),
+        });
+    }
+    Ok(())
+}
+
+/// `out = a + b`, all three f32 of one shape.
+pub fn add(k: &Kernels, a: &Tensor, b: &Tensor, out: &Tensor) -> Result<Dispatch> {
+    const OP: &str = "add";
+    let (ab, bb, ob) = (dense(OP, "a", a)?, dense(OP, "b", b)?, dense(OP, "out", out)?);
+    if a.shape() != b.shape() || a.shape() != out.shape() {
+        return Err(Error::shape(
+            OP,
+            format!("a {:?}, b {:?} and out {:?} must have one shape", a.shape(), b.shape(), out.shape()),
+        ));
+    }
+    distinct(OP, ab, ob, "a and out (use add_inplace)")?;
+    distinct(OP, bb, ob, "b and out (use add_inplace)")?;
+    build(k, OP, "add", Span::whole(a.len()), 1.0, &[ab, ob, bb])
+}
+
+/// `a += b`, both f32 of one shape.
+pub fn add_inplace(k: &Kernels, a: &Tensor, b: &Tensor) -> Result<Dispatch> {
+    const OP: &str = "add_inplace";
+    let (ab, bb) = (dense(OP, "a", a)?, dense(OP, "b", b)?);
+    if a.shape() != b.shape() {
+        return Err(Error::shape(OP, format!("a {:?} and b {:?} must have one shape", a.shape(), b.shape())));
+    }
+    distinct(OP, ab, bb, "a and b")?;
+    build(k, OP, "add_inplace", Span::whole(a.len()), 1.0, &[bb, ab])
+}
+
+/// `dst[dst_offset + i] = src[src_offset + i]` for `i < n`.
+pub fn copy(k: &Kernels, src: &Tensor, src_offset: usize, dst: &Tensor, dst_offset: usize, n: usize) -> Result<Dispatch> {
+    scaled_copy(k, src, src_offset, dst, dst_offset, n, 1.0)
+}
+
+/// `dst[dst_offset + i] = scale·src[src_offset + i]` for `i < n`; both f32,
+/// offsets and `n` in elements of their flat storage.
+pub fn scaled_copy(
+    k: &Kernels,
+    src: &Tensor,
+    src_offset: usize,
+    dst: &Tensor,
+    dst_offset: usize,
+    n: usize,
+    scale: f32,
+) -> Result<Dispatch> {
+    const OP: &str = "copy";
+    let (sb, db) = (dense(OP, "src", src)?, dense(OP, "dst", dst)?);
+    for (what, off, t) in [("src", src_offset, src), ("dst", dst_offset, dst)] {
+        if off.checked_add(n).is_none_or(|end| end > t.len()) {
+            return Err(Error::shape(
+                OP,
+                format!("{n} values from offset {off} run past the end of {what} ({} values)", t.len()),
+            ));
+        }
+    }
+    distinct(OP, sb, db, "src and dst")?;
+    build(
+        k,
+        OP,
+        "copy",
+        Span { n, src_off: src_offset, dst_off: dst_offset },
+        scale,
+        &[sb, db],
+    )
+}
+
+// ------------------------------------------------------------- CPU reference
+
+/// [`add`] in f64.
+pub fn add_reference(a: &[f32], b: &[f32]) -> Vec<f64> {
+    a.iter().zip(b).map(|(&x, &y)| x as f64 + y as f64).collect()
+}
+
+/// [`scaled_copy`] in f64: `dst` as it is after the copy.
+pub fn copy_reference(src: &[f32], src_offset: usize, dst: &[f32], dst_offset: usize, n: usize, scale: f32) -> Vec<f64> {
+    let mut out: Vec<f64> = dst.iter().map(|&v| v as f64).collect();
+    for i in 0..n {
+        out[dst_offset + i] = scale as f64 * src[src_offset + i] as f64;
+    }
+    out
+}
