@@ -20,10 +20,11 @@
 //      gate and up projections, so one lane holds both halves of an output)
 //
 // Versions (the host picks one per adapter when it builds the pipelines):
-//   gemm_sg     (gemm_sg.wgsl, appended to this file) CPU adapters with subgroups of 8 (lavapipe). A subgroup owns
-//               8 rows × 8·NC columns; each lane loads one X row as vec4 and
-//               the subgroup shares it by shuffle, so every lane gets 8 rows'
-//               values for one load, and holds 8×NC accumulators.
+//   gemm_sg     (gemm_sg.wgsl, appended to this file) CPU adapters with
+//               8-lane subgroups (lavapipe). A subgroup owns 32 rows × 16
+//               columns; for each group of 8 rows every lane loads one X row
+//               as vec4 and the subgroup shares the 8 by broadcast, so a lane
+//               gets 8 rows' values for one load; 32×2 accumulators per lane.
 //   gemm_rb     CPU adapters without subgroups (llvmpipe on GL). Each lane owns
 //               8 rows × 8 columns, every operand loaded as vec4, no workgroup
 //               memory (which is plain memory there and only costs).

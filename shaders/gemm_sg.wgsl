@@ -46,12 +46,8 @@ struct AccR { g0: Acc, g1: Acc, g2: Acc, g3: Acc }
 
 fn step_group(acc: Acc, xrow: u32, k: u32, masked: bool, wa: vec4<u32>, wb: vec4<u32>) -> Acc {
     if (W_BF16) {
-        let lo = fma8(acc, share8(x_vec(xrow, k, masked)),
-                      vec4(bf16_lo(wa.x), bf16_hi(wa.x), bf16_lo(wa.y), bf16_hi(wa.y)),
-                      vec4(bf16_lo(wb.x), bf16_hi(wb.x), bf16_lo(wb.y), bf16_hi(wb.y)));
-        return fma8(lo, share8(x_vec(xrow, k + 4u, masked)),
-                    vec4(bf16_lo(wa.z), bf16_hi(wa.z), bf16_lo(wa.w), bf16_hi(wa.w)),
-                    vec4(bf16_lo(wb.z), bf16_hi(wb.z), bf16_lo(wb.w), bf16_hi(wb.w)));
+        let lo = fma8(acc, share8(x_vec(xrow, k, masked)), bf16x4_lo(wa), bf16x4_lo(wb));
+        return fma8(lo, share8(x_vec(xrow, k + 4u, masked)), bf16x4_hi(wa), bf16x4_hi(wb));
     }
     return fma8(acc, share8(x_vec(xrow, k, masked)), bitcast<vec4<f32>>(wa), bitcast<vec4<f32>>(wb));
 }

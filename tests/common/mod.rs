@@ -6,7 +6,7 @@
 //! so: a suite where nothing ran must not pass.
 #![allow(dead_code)]
 
-use std::sync::OnceLock;
+use std::sync::{Mutex, MutexGuard, OnceLock};
 
 use d2vla::kernels::{Gpu, GpuOptions, Kernels};
 
@@ -45,8 +45,51 @@ fn open(name: &str) -> Backend {
     }
 }
 
-/// The backends every GPU test runs on, opened once per test binary.
-pub fn backends() -> &'static [Backend] {
+/// The backends every GPU test runs on, opened once per test binary, held
+/// by one test at a time: wgpu's GL backend shares one context between
+/// threads and panics when a thread waits for it more than 6 s, which a
+/// long GEMM on llvmpipe can take. (A software adapter uses every core
+/// anyway, so tests lose nothing by taking turns.)
+pub fn backends() -> Locked {
+    static TURN: Mutex<()> = Mutex::new(());
+    let guard = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    Locked { guard, all: opened() }
+}
+
+/// The backends, with this test's turn on them; iterate or index it.
+pub struct Locked {
+    guard: MutexGuard<'static, ()>,
+    all: &'static [Backend],
+}
+
+impl std::ops::Deref for Locked {
+    type Target = [Backend];
+    fn deref(&self) -> &[Backend] {
+        self.all
+    }
+}
+
+pub struct LockedIter {
+    _guard: MutexGuard<'static, ()>,
+    iter: std::slice::Iter<'static, Backend>,
+}
+
+impl Iterator for LockedIter {
+    type Item = &'static Backend;
+    fn next(&mut self) -> Option<&'static Backend> {
+        self.iter.next()
+    }
+}
+
+impl IntoIterator for Locked {
+    type Item = &'static Backend;
+    type IntoIter = LockedIter;
+    fn into_iter(self) -> LockedIter {
+        LockedIter { _guard: self.guard, iter: self.all.iter() }
+    }
+}
+
+fn opened() -> &'static [Backend] {
     static ALL: OnceLock<Vec<Backend>> = OnceLock::new();
     ALL.get_or_init(|| {
         if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
