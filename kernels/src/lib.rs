@@ -9,6 +9,7 @@ pub mod gemm;
 pub mod gpu;
 pub mod norm;
 pub mod shaders;
+pub mod softmax;
 pub mod tensor;
 
 pub use dispatch::{run, Dispatch};

@@ -68,7 +68,7 @@ pub(crate) fn rows_width(op: &'static str, what: &str, t: &Tensor) -> Result<(us
     if t.row_words() * leading != t.len() {
         return Err(Error::Invalid {
             op,
-            detail: format!("{what} has padded rows; the norms read dense rows"),
+            detail: format!("{what} has padded rows; this kernel reads dense rows"),
         });
     }
     let rows = t.len().checked_div(width).unwrap_or(0);

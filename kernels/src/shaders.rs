@@ -52,6 +52,16 @@ pub const ELEMENTWISE_V4: Shader = Shader {
     files: &[wgsl!("elementwise_vec4.wgsl"), wgsl!("elementwise.wgsl")],
     needs_subgroups: false,
 };
+pub const SOFTMAX: Shader = Shader {
+    name: "softmax",
+    files: &[wgsl!("softmax_f32.wgsl"), wgsl!("softmax.wgsl")],
+    needs_subgroups: false,
+};
+pub const SOFTMAX_V4: Shader = Shader {
+    name: "softmax_v4",
+    files: &[wgsl!("softmax_vec4.wgsl"), wgsl!("softmax.wgsl")],
+    needs_subgroups: false,
+};
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4];
