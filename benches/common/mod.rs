@@ -56,7 +56,10 @@ pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
             e
         })
     });
-    let secs = total.get().as_secs_f64() / iters.get().max(1) as f64;
+    if iters.get() == 0 {
+        return; // filtered out on the command line
+    }
+    let secs = total.get().as_secs_f64() / iters.get() as f64;
     println!(
         "{id}: {:.3} ms/iter, {:.1} GFLOP/s, {:.1} GB/s (cost {:.3} GFLOP, {:.1} MB)",
         secs * 1e3,
