@@ -4,6 +4,7 @@
 
 pub mod dispatch;
 pub mod elementwise;
+pub mod embed;
 pub mod error;
 pub mod gemm;
 pub mod gpu;

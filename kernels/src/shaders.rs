@@ -62,6 +62,11 @@ pub const SOFTMAX_V4: Shader = Shader {
     files: &[wgsl!("softmax_vec4.wgsl"), wgsl!("softmax.wgsl")],
     needs_subgroups: false,
 };
+pub const EMBED: Shader = Shader {
+    name: "embed",
+    files: &[wgsl!("embed.wgsl")],
+    needs_subgroups: false,
+};
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED];
