@@ -12,6 +12,7 @@ pub mod norm;
 pub mod shaders;
 pub mod softmax;
 pub mod tensor;
+pub mod time;
 
 pub use dispatch::{run, Dispatch};
 pub use error::{Error, Result};

@@ -67,6 +67,11 @@ pub const EMBED: Shader = Shader {
     files: &[wgsl!("embed.wgsl")],
     needs_subgroups: false,
 };
+pub const TIME: Shader = Shader {
+    name: "time",
+    files: &[wgsl!("time.wgsl")],
+    needs_subgroups: false,
+};
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME];
