@@ -9,6 +9,7 @@ pub mod error;
 pub mod gemm;
 pub mod gpu;
 pub mod norm;
+pub mod patch;
 pub mod shaders;
 pub mod softmax;
 pub mod tensor;

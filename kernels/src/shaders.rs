@@ -72,6 +72,11 @@ pub const TIME: Shader = Shader {
     files: &[wgsl!("time.wgsl")],
     needs_subgroups: false,
 };
+pub const PATCH: Shader = Shader {
+    name: "patch",
+    files: &[wgsl!("patch.wgsl")],
+    needs_subgroups: false,
+};
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH];
