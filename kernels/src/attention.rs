@@ -1,0 +1,390 @@
+//! Attention over a read view with compact-position RoPE (shaders
+//! `attention_common.wgsl` + `attention.wgsl` / `attention_stats.wgsl`).
+//!
+//! The keys of a call are the read view's entries — `(ring slot, token)`
+//! pairs into a ring buffer of raw, pre-RoPE keys and values, gathered by
+//! index, never copied — followed by the call's own tokens, which are also
+//! its queries. Entry `i` of the view has position `i`; own token `j` has
+//! position `n_view + rank_j`, its rank among the valid own tokens. RoPE is
+//! applied to keys and queries as they are read, from a cos/sin table
+//! ([`rope_table`]) computed in f64. Visibility (SPEC §2): every query sees
+//! every view entry; own tokens see each other, except that in the expert's
+//! D²-VLA mode (`state_first`) own token 0, the state token, sees only itself.
+//!
+//! [`attention_stats`] adds, per key, the softmax probability it received
+//! summed over heads and valid queries — the `ā` of SPEC §3 before the
+//! division by heads × queries (× flow steps, when several calls accumulate).
+
+use crate::dispatch::{dispatch, Dispatch};
+use crate::error::{Error, Result};
+use crate::shaders;
+use crate::tensor::{DType, Tensor};
+use crate::Kernels;
+
+/// Marks an invalid own token in `own_rank`.
+pub const INVALID: u32 = u32::MAX;
+
+/// The RoPE table: for each position, `dh/2` cosines then `dh/2` sines of
+/// `pos · θ^(−2i/dh)`, computed in f64 and rounded once.
+pub fn rope_table(theta: f64, dh: usize, rows: usize) -> Vec<f32> {
+    let half = dh / 2;
+    let mut out = Vec::with_capacity(rows * dh);
+    for pos in 0..rows {
+        let angles: Vec<f64> = (0..half)
+            .map(|i| pos as f64 * theta.powf(-2.0 * i as f64 / dh as f64))
+            .collect();
+        out.extend(angles.iter().map(|a| a.cos() as f32));
+        out.extend(angles.iter().map(|a| a.sin() as f32));
+    }
+    out
+}
+
+/// Ranks of the valid own tokens (`INVALID` where invalid), as `own_rank` wants them.
+pub fn own_ranks(valid: &[bool]) -> Vec<u32> {
+    let mut next = 0;
+    valid
+        .iter()
+        .map(|&v| {
+            if v {
+                next += 1;
+                next - 1
+            } else {
+                INVALID
+            }
+        })
+        .collect()
+}
+
+/// Where the ring buffer's keys and values are, in elements.
+#[derive(Clone, Copy, Debug)]
+pub struct RingLayout {
+    /// Stored blocks (ring slots).
+    pub slots: usize,
+    /// Positions per block (`P`).
+    pub positions: usize,
+    /// First element of K `[slots, P, nkv, dh]` in the ring tensor.
+    pub k_offset: usize,
+    /// First element of V, same layout.
+    pub v_offset: usize,
+}
+
+/// Everything one attention call reads and writes.
+pub struct AttentionArgs<'a> {
+    /// Queries `[nq, nh, dh]`, pre-RoPE.
+    pub q: &'a Tensor,
+    /// The ring buffer holding this layer's raw K and V (f32).
+    pub ring: &'a Tensor,
+    pub ring_layout: RingLayout,
+    /// The call's own K and V, `[nq, nkv, dh]` each, at these element offsets.
+    pub own: &'a Tensor,
+    pub own_k_offset: usize,
+    pub own_v_offset: usize,
+    /// The read view: u32 pairs `(slot, token)`, and its length at `view_len[0]`.
+    pub view: &'a Tensor,
+    pub view_len: &'a Tensor,
+    /// The most entries the view can hold (positions are sized for it).
+    pub view_capacity: usize,
+    /// `own_rank[j]`: rank of own token j among the valid ones, or [`INVALID`].
+    pub own_rank: &'a Tensor,
+    /// [`rope_table`] rows `[rows, dh]`.
+    pub rope: &'a Tensor,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    /// Expert in D²-VLA mode: own token 0 is the state token.
+    pub state_first: bool,
+    /// Output `[nq, nh, dh]`.
+    pub out: &'a Tensor,
+    /// Log-sum-exp per (query, head) `[nq, nh]`: written here, read by the stats pass.
+    pub lse: &'a Tensor,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    nq: u32,
+    nh: u32,
+    nkv: u32,
+    dh: u32,
+    ring_p: u32,
+    k_off: u32,
+    v_off: u32,
+    own_k_off: u32,
+    own_v_off: u32,
+    rope_rows: u32,
+    state_first: u32,
+    a_off: u32,
+}
+
+fn u32_of(v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape("attention", format!("size {v} does not fit in u32")))
+}
+
+fn check_f32(what: &str, t: &Tensor, min_len: usize) -> Result<()> {
+    if t.dtype() != DType::F32 {
+        return Err(Error::DType {
+            op: "attention",
+            expected: format!("f32 {what}"),
+            found: t.dtype().to_string(),
+        });
+    }
+    if t.len() < min_len {
+        return Err(Error::shape(
+            "attention",
+            format!("{what} holds {} values, needs at least {min_len}", t.len()),
+        ));
+    }
+    Ok(())
+}
+
+impl AttentionArgs<'_> {
+    fn nq(&self) -> usize {
+        self.q.shape().first().copied().unwrap_or(0)
+    }
+
+    fn validate(&self) -> Result<Params> {
+        const OP: &str = "attention";
+        let (nh, nkv, dh) = (self.heads, self.kv_heads, self.head_dim);
+        if nkv == 0 || nh % nkv != 0 {
+            return Err(Error::shape(OP, format!("{nh} query heads cannot be grouped over {nkv} KV heads")));
+        }
+        if dh == 0 || dh % 8 != 0 || dh > 256 {
+            return Err(Error::shape(OP, format!("head dim {dh} must be a multiple of 8, at most 256")));
+        }
+        let nq = self.nq();
+        if self.q.shape() != [nq, nh, dh] {
+            return Err(Error::shape(OP, format!("q must be [nq, {nh}, {dh}], got {:?}", self.q.shape())));
+        }
+        check_f32("q", self.q, nq * nh * dh)?;
+        check_f32("out", self.out, nq * nh * dh)?;
+        check_f32("lse", self.lse, nq * nh)?;
+        let r = self.ring_layout;
+        let block = r.slots * r.positions * nkv * dh;
+        check_f32("ring", self.ring, r.k_offset.max(r.v_offset) + block)?;
+        check_f32("own K/V", self.own, self.own_k_offset.max(self.own_v_offset) + nq * nkv * dh)?;
+        for (what, off) in [
+            ("ring K offset", r.k_offset),
+            ("ring V offset", r.v_offset),
+            ("own K offset", self.own_k_offset),
+            ("own V offset", self.own_v_offset),
+        ] {
+            if off % 4 != 0 {
+                return Err(Error::shape(OP, format!("{what} {off} is not a multiple of 4")));
+            }
+        }
+        for (what, t, n) in [
+            ("view", self.view, 2 * self.view_capacity),
+            ("view_len", self.view_len, 1),
+            ("own_rank", self.own_rank, nq),
+        ] {
+            if t.dtype() != DType::U32 || t.len() < n {
+                return Err(Error::shape(OP, format!("{what} must be u32 with at least {n} values, got {} {:?}", t.dtype(), t.shape())));
+            }
+        }
+        let rows = self.rope.shape().first().copied().unwrap_or(0);
+        if self.rope.shape() != [rows, dh] || self.rope.dtype() != DType::F32 {
+            return Err(Error::shape(OP, format!("rope table must be f32 [rows, {dh}], got {:?}", self.rope.shape())));
+        }
+        if rows < self.view_capacity + nq {
+            return Err(Error::shape(
+                OP,
+                format!("rope table has {rows} positions; the view and own tokens need {}", self.view_capacity + nq),
+            ));
+        }
+        Ok(Params {
+            nq: u32_of(nq)?,
+            nh: u32_of(nh)?,
+            nkv: u32_of(nkv)?,
+            dh: u32_of(dh)?,
+            ring_p: u32_of(r.positions)?,
+            k_off: u32_of(r.k_offset / 4)?,
+            v_off: u32_of(r.v_offset / 4)?,
+            own_k_off: u32_of(self.own_k_offset / 4)?,
+            own_v_off: u32_of(self.own_v_offset / 4)?,
+            rope_rows: u32_of(rows)?,
+            state_first: self.state_first as u32,
+            a_off: 0,
+        })
+    }
+
+    fn inputs(&self) -> Result<[&wgpu::Buffer; 7]> {
+        Ok([
+            self.q.buffer("attention q")?,
+            self.ring.buffer("attention ring")?,
+            self.own.buffer("attention own K/V")?,
+            self.view.buffer("attention view")?,
+            self.view_len.buffer("attention view length")?,
+            self.own_rank.buffer("attention own ranks")?,
+            self.rope.buffer("attention rope table")?,
+        ])
+    }
+}
+
+/// The attention dispatch: `out` and `lse` from the view and own tokens.
+pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
+    let params = a.validate()?;
+    check_storage(k)?;
+    let pipeline = k.pipeline(&shaders::ATTENTION, "attention", &[])?;
+    let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
+    let rows = a.nq() * (a.heads / a.kv_heads);
+    dispatch(
+        k.gpu(),
+        "attention",
+        pipeline,
+        Some(&params),
+        &[q, ring, own, view, view_len, own_rank, rope, a.out.buffer("attention out")?, a.lse.buffer("attention lse")?],
+        [u32_of(rows.div_ceil(8))?, u32_of(a.kv_heads)?, 1],
+    )
+}
+
+/// The statistics dispatch (run after [`attention`], which writes `lse`):
+/// `a_sum[a_offset + key] += Σ_{valid q, heads} p(q, key)` for every key,
+/// view entries first, then own tokens.
+pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_offset: usize) -> Result<Dispatch> {
+    let mut params = a.validate()?;
+    check_storage(k)?;
+    let keys = a.view_capacity + a.nq();
+    check_f32("a_sum", a_sum, a_offset + keys)?;
+    params.a_off = u32_of(a_offset)?;
+    let pipeline = k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &[])?;
+    let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
+    dispatch(
+        k.gpu(),
+        "attention_stats",
+        pipeline,
+        Some(&params),
+        &[q, ring, own, view, view_len, own_rank, rope, a_sum.buffer("attention a_sum")?, a.lse.buffer("attention lse")?],
+        [u32_of(keys.div_ceil(64))?, 1, 1],
+    )
+}
+
+fn check_storage(k: &Kernels) -> Result<()> {
+    let n = k.gpu().limits().max_storage_buffers_per_shader_stage;
+    if n < 9 {
+        return Err(Error::Invalid {
+            op: "attention",
+            detail: format!("needs 9 storage buffers per shader stage, the device allows {n}"),
+        });
+    }
+    Ok(())
+}
+
+/// FLOPs of one attention call (QKᵀ and PV, multiply and add counted apart),
+/// over `keys` keys.
+pub fn flops(nq: usize, nh: usize, dh: usize, keys: usize) -> f64 {
+    4.0 * nq as f64 * nh as f64 * dh as f64 * keys as f64
+}
+
+// ------------------------------------------------------------- CPU reference
+
+/// Host copies of an attention call's inputs, for the reference.
+pub struct RefInputs<'a> {
+    /// `[nq, nh, dh]`
+    pub q: &'a [f32],
+    /// Ring K and V, `[slots, P, nkv, dh]` each.
+    pub ring_k: &'a [f32],
+    pub ring_v: &'a [f32],
+    pub positions: usize,
+    /// Own K and V, `[nq, nkv, dh]` each.
+    pub own_k: &'a [f32],
+    pub own_v: &'a [f32],
+    pub own_valid: &'a [bool],
+    /// `(slot, token)` entries in view order.
+    pub view: &'a [(usize, usize)],
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+    pub theta: f64,
+    pub state_first: bool,
+    /// Evaluate only these queries (the others' outputs stay 0 and their
+    /// probabilities are left out of `a_sum`); all queries when `None`.
+    pub only_queries: Option<&'a [usize]>,
+}
+
+/// What the reference computes: output `[nq, nh, dh]`, lse `[nq, nh]` and
+/// the per-key probability sums (view entries, then own tokens).
+pub struct RefOutput {
+    pub out: Vec<f64>,
+    pub lse: Vec<f64>,
+    pub a_sum: Vec<f64>,
+}
+
+fn rope_f64(x: &[f32], pos: usize, theta: f64) -> Vec<f64> {
+    let dh = x.len();
+    let half = dh / 2;
+    let mut out = vec![0.0; dh];
+    for i in 0..half {
+        let a = pos as f64 * theta.powf(-2.0 * i as f64 / dh as f64);
+        let (s, c) = a.sin_cos();
+        let (x1, x2) = (x[i] as f64, x[i + half] as f64);
+        out[i] = x1 * c - x2 * s;
+        out[i + half] = x2 * c + x1 * s;
+    }
+    out
+}
+
+/// Dense masked attention, built explicitly: every (query, key) score, the
+/// visibility mask of SPEC §2, softmax over the visible keys.
+pub fn reference(r: &RefInputs<'_>) -> RefOutput {
+    let (nh, nkv, dh) = (r.heads, r.kv_heads, r.head_dim);
+    let nq = r.own_valid.len();
+    let g = nh / nkv;
+    let n_view = r.view.len();
+    let ranks = own_ranks(r.own_valid);
+    // Keys: (is_own, index, position), valid only.
+    let mut keys: Vec<(bool, usize, usize)> = r.view.iter().enumerate().map(|(i, _)| (false, i, i)).collect();
+    for j in 0..nq {
+        if ranks[j] != INVALID {
+            keys.push((true, j, n_view + ranks[j] as usize));
+        }
+    }
+    let kvec = |own: bool, idx: usize, kvh: usize, v: bool| -> &[f32] {
+        let (base, src) = if own {
+            ((idx * nkv + kvh) * dh, if v { r.own_v } else { r.own_k })
+        } else {
+            let (slot, tok) = r.view[idx];
+            (((slot * r.positions + tok) * nkv + kvh) * dh, if v { r.ring_v } else { r.ring_k })
+        };
+        &src[base..base + dh]
+    };
+    let mut out = vec![0.0; nq * nh * dh];
+    let mut lse = vec![f64::NEG_INFINITY; nq * nh];
+    let mut a_sum = vec![0.0; n_view + nq];
+    let scale = 1.0 / (dh as f64).sqrt();
+    for qi in 0..nq {
+        if ranks[qi] == INVALID || r.only_queries.is_some_and(|o| !o.contains(&qi)) {
+            continue;
+        }
+        let qpos = n_view + ranks[qi] as usize;
+        for h in 0..nh {
+            let kvh = h / g;
+            let qv = rope_f64(&r.q[(qi * nh + h) * dh..(qi * nh + h + 1) * dh], qpos, r.theta);
+            let mut scores = Vec::with_capacity(keys.len());
+            for &(own, idx, pos) in &keys {
+                // The state token (own 0 in D²-VLA mode) sees only itself among own tokens.
+                let visible = !(own && r.state_first && qi == 0 && idx != 0);
+                if !visible {
+                    scores.push(None);
+                    continue;
+                }
+                let kv = rope_f64(kvec(own, idx, kvh, false), pos, r.theta);
+                let s: f64 = qv.iter().zip(&kv).map(|(a, b)| a * b).sum::<f64>() * scale;
+                scores.push(Some(s));
+            }
+            let m = scores.iter().flatten().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let l: f64 = scores.iter().flatten().map(|s| (s - m).exp()).sum();
+            lse[qi * nh + h] = m + l.ln();
+            for (&(own, idx, _), s) in keys.iter().zip(&scores) {
+                if let Some(s) = s {
+                    let p = (s - m).exp() / l;
+                    a_sum[if own { n_view + idx } else { idx }] += p;
+                    let v = kvec(own, idx, kvh, true);
+                    for d in 0..dh {
+                        out[(qi * nh + h) * dh + d] += p * v[d] as f64;
+                    }
+                }
+            }
+        }
+    }
+    RefOutput { out, lse, a_sum }
+}

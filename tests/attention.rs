@@ -1,0 +1,316 @@
+//! Attention over a read view against the dense masked reference, on every
+//! backend: empty history, views with holes, masked cameras, padded
+//! instruction slots, the expert's state-token mask, nkv 1 and 2, the
+//! prefill and expert sizes, and compact positions.
+
+mod common;
+
+use common::{assert_close, backends, Rng};
+use d2vla::kernels::attention::{self, AttentionArgs, RefInputs, RingLayout};
+use d2vla::kernels::{run, DType, Kernels, Tensor};
+
+const THETA: f64 = 10000.0;
+
+struct Scene {
+    nh: usize,
+    nkv: usize,
+    dh: usize,
+    slots: usize,
+    positions: usize,
+    ring_k: Vec<f32>,
+    ring_v: Vec<f32>,
+    q: Vec<f32>,
+    own_k: Vec<f32>,
+    own_v: Vec<f32>,
+    own_valid: Vec<bool>,
+    view: Vec<(usize, usize)>,
+    state_first: bool,
+}
+
+struct GpuResult {
+    out: Vec<f32>,
+    lse: Vec<f32>,
+    a_sum: Vec<f32>,
+}
+
+impl Scene {
+    #[allow(clippy::too_many_arguments)]
+    fn random(seed: u64, nh: usize, nkv: usize, dh: usize, slots: usize, positions: usize, nq: usize) -> Self {
+        let mut rng = Rng::new(seed);
+        let ring = slots * positions * nkv * dh;
+        Scene {
+            nh,
+            nkv,
+            dh,
+            slots,
+            positions,
+            ring_k: rng.vec(ring, 1.0),
+            ring_v: rng.vec(ring, 1.0),
+            q: rng.vec(nq * nh * dh, 1.0),
+            own_k: rng.vec(nq * nkv * dh, 1.0),
+            own_v: rng.vec(nq * nkv * dh, 1.0),
+            own_valid: vec![true; nq],
+            view: Vec::new(),
+            state_first: false,
+        }
+    }
+
+    fn nq(&self) -> usize {
+        self.own_valid.len()
+    }
+
+    fn gpu(&self, k: &Kernels, stats: bool) -> GpuResult {
+        let gpu = k.gpu();
+        let nq = self.nq();
+        let ring: Vec<f32> = self.ring_k.iter().chain(&self.ring_v).copied().collect();
+        let own: Vec<f32> = self.own_k.iter().chain(&self.own_v).copied().collect();
+        let ring_t = Tensor::from_f32(gpu, &[ring.len()], &ring).unwrap();
+        let own_t = Tensor::from_f32(gpu, &[own.len()], &own).unwrap();
+        let q_t = Tensor::from_f32(gpu, &[nq, self.nh, self.dh], &self.q).unwrap();
+        let cap = self.view.len() + 3; // a little slack beyond the view
+        let mut pairs: Vec<u32> = self.view.iter().flat_map(|&(s, t)| [s as u32, t as u32]).collect();
+        pairs.resize(2 * cap, 0);
+        let view_t = Tensor::from_u32(gpu, &[cap, 2], &pairs).unwrap();
+        let len_t = Tensor::from_u32(gpu, &[1], &[self.view.len() as u32]).unwrap();
+        let rank_t = Tensor::from_u32(gpu, &[nq], &attention::own_ranks(&self.own_valid)).unwrap();
+        let rows = cap + nq;
+        let rope_t = Tensor::from_f32(gpu, &[rows, self.dh], &attention::rope_table(THETA, self.dh, rows)).unwrap();
+        let out_t = Tensor::from_f32(gpu, &[nq, self.nh, self.dh], &vec![f32::NAN; nq * self.nh * self.dh]).unwrap();
+        let lse_t = Tensor::zeros(gpu, &[nq, self.nh], DType::F32).unwrap();
+        let a_t = Tensor::zeros(gpu, &[5 + cap + nq], DType::F32).unwrap();
+        let args = AttentionArgs {
+            q: &q_t,
+            ring: &ring_t,
+            ring_layout: RingLayout {
+                slots: self.slots,
+                positions: self.positions,
+                k_offset: 0,
+                v_offset: self.ring_k.len(),
+            },
+            own: &own_t,
+            own_k_offset: 0,
+            own_v_offset: self.own_k.len(),
+            view: &view_t,
+            view_len: &len_t,
+            view_capacity: cap,
+            own_rank: &rank_t,
+            rope: &rope_t,
+            heads: self.nh,
+            kv_heads: self.nkv,
+            head_dim: self.dh,
+            state_first: self.state_first,
+            out: &out_t,
+            lse: &lse_t,
+        };
+        let mut d = vec![attention::attention(k, &args).unwrap()];
+        if stats {
+            // At offset 5, as one layer of a multi-layer buffer would be.
+            d.push(attention::attention_stats(k, &args, &a_t, 5).unwrap());
+        }
+        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        let a = a_t.to_vec(gpu).unwrap();
+        GpuResult {
+            out: out_t.to_vec(gpu).unwrap(),
+            lse: lse_t.to_vec(gpu).unwrap(),
+            a_sum: a[5..5 + self.view.len() + nq].to_vec(),
+        }
+    }
+
+    fn reference(&self) -> attention::RefOutput {
+        attention::reference(&self.ref_inputs())
+    }
+
+    fn ref_inputs(&self) -> RefInputs<'_> {
+        RefInputs {
+            q: &self.q,
+            ring_k: &self.ring_k,
+            ring_v: &self.ring_v,
+            positions: self.positions,
+            own_k: &self.own_k,
+            own_v: &self.own_v,
+            own_valid: &self.own_valid,
+            view: &self.view,
+            heads: self.nh,
+            kv_heads: self.nkv,
+            head_dim: self.dh,
+            theta: THETA,
+            state_first: self.state_first,
+            only_queries: None,
+        }
+    }
+
+    /// GPU against the reference: output and lse everywhere (invalid queries
+    /// output exactly zero), and the per-key probability sums.
+    fn check(&self, k: &Kernels, what: &str) {
+        let g = self.gpu(k, true);
+        let r = self.reference();
+        // f32 dot products of dh terms and a softmax over a few thousand keys:
+        // errors of order 1e-6 relative; 2e-5 absolute leaves a margin.
+        assert_close(&format!("{what}: out"), &g.out, &r.out, 2e-5, 1e-4);
+        let lse_want: Vec<f64> = r.lse.iter().map(|&v| if v.is_finite() { v } else { -3.0e38 }).collect();
+        assert_close(&format!("{what}: lse"), &g.lse, &lse_want, 1e-4, 1e-5);
+        assert_close(&format!("{what}: a_sum"), &g.a_sum, &r.a_sum, 1e-4, 1e-4);
+    }
+}
+
+fn view_of(blocks: &[(usize, Vec<usize>)]) -> Vec<(usize, usize)> {
+    blocks.iter().flat_map(|(slot, toks)| toks.iter().map(move |&t| (*slot, t))).collect()
+}
+
+#[test]
+fn empty_history_prefill() {
+    for b in backends() {
+        let s = Scene::random(1, 4, 1, 16, 2, 24, 24);
+        s.check(&b.kernels, &format!("{} empty history", b.name));
+    }
+}
+
+#[test]
+fn view_with_holes_masked_camera_and_padding() {
+    for b in backends() {
+        // Two cameras of 8 tokens and 6 instruction slots per block (P = 22).
+        let mut s = Scene::random(2, 4, 2, 32, 3, 22, 22);
+        // Oldest block in slot 2 with holes; slot 0 with camera 1 masked.
+        s.view = view_of(&[(2, vec![0, 3, 4, 7, 9, 15, 16, 17]), (0, vec![1, 2, 5, 16, 18])]);
+        // Current block: camera 1 (tokens 8..16) unavailable, 3 padded instruction slots.
+        for t in (8..16).chain(19..22) {
+            s.own_valid[t] = false;
+        }
+        s.check(&b.kernels, &format!("{} holes, masked camera, padding", b.name));
+    }
+}
+
+#[test]
+fn expert_state_token_and_pi05_mode() {
+    for b in backends() {
+        for (state_first, nkv) in [(true, 1), (false, 1), (true, 2)] {
+            // State token + 25 action tokens over a view of a full and a partial block.
+            let mut s = Scene::random(3 + nkv as u64, 8, nkv, 24, 2, 40, 26);
+            s.view = view_of(&[(1, (0..40).collect()), (0, (0..40).step_by(3).collect())]);
+            s.state_first = state_first;
+            s.check(&b.kernels, &format!("{} expert state_first={state_first} nkv={nkv}", b.name));
+        }
+    }
+}
+
+#[test]
+fn expert_size_at_pi05() {
+    for b in backends() {
+        // pi05 expert: nh 8, nkv 1, dh 256; view = three blocks at ratio 0.7
+        // (538 of 768 visual + 200 instruction slots each) and the current block.
+        let mut s = Scene::random(4, 8, 1, 256, 4, 968, 26);
+        let mut rng = Rng::new(44);
+        let mut blocks = Vec::new();
+        for slot in [1, 2, 3] {
+            let mut visual: Vec<usize> = (0..768).collect();
+            for i in (1..visual.len()).rev() {
+                visual.swap(i, rng.below(i + 1));
+            }
+            let mut toks: Vec<usize> = visual[..538].to_vec();
+            toks.extend(768..968);
+            toks.sort();
+            blocks.push((slot, toks));
+        }
+        blocks.push((0, (0..968).collect()));
+        s.view = view_of(&blocks);
+        s.state_first = true;
+        s.check(&b.kernels, &format!("{} pi05 expert", b.name));
+    }
+}
+
+#[test]
+fn prefill_size_at_pi05() {
+    for b in backends() {
+        // pi05 prefill: 968 current tokens (camera 2 masked, 150 padded
+        // instruction slots) over three historical blocks at ratio 0.7. The
+        // reference runs on 12 sampled queries; the rest only have to be finite.
+        let mut s = Scene::random(5, 8, 1, 256, 4, 968, 968);
+        for t in (512..768).chain(818..968) {
+            s.own_valid[t] = false;
+        }
+        let mut blocks = Vec::new();
+        for slot in [3, 0, 1] {
+            let toks: Vec<usize> = (0..768).filter(|t| (t * 7 + slot) % 10 < 7).chain(768..968).collect();
+            blocks.push((slot, toks));
+        }
+        s.view = view_of(&blocks);
+        let g = s.gpu(&b.kernels, false);
+        assert!(g.out.iter().all(|v| v.is_finite()), "{}: non-finite output", b.name);
+        let picks = [0usize, 1, 255, 256, 511, 512, 700, 767, 768, 800, 817, 967];
+        let r = attention::reference(&RefInputs { only_queries: Some(&picks), ..s.ref_inputs() });
+        let w = s.nh * s.dh;
+        for &qi in &picks {
+            assert_close(
+                &format!("{} prefill query {qi}", b.name),
+                &g.out[qi * w..(qi + 1) * w],
+                &r.out[qi * w..(qi + 1) * w],
+                2e-5,
+                1e-4,
+            );
+        }
+    }
+}
+
+#[test]
+fn positions_are_compact() {
+    for b in backends() {
+        // The same valid tokens, with an invalid one inserted at two places,
+        // and the same history stored in other ring slots and tokens: every
+        // valid query's output is the same.
+        let base = Scene::random(6, 4, 1, 16, 2, 12, 10);
+        let mut a = Scene { ..Scene::random(6, 4, 1, 16, 2, 12, 10) };
+        a.view = vec![(0, 1), (0, 4), (1, 2)];
+        let run_with_gap = |gap: usize| {
+            // Own tokens 0..10 with an invalid copy of token 0 inserted at `gap`.
+            let mut s = Scene::random(7, 4, 1, 16, 2, 12, 11);
+            let (w_q, w_kv) = (4 * 16, 16);
+            let mut q = Vec::new();
+            let mut k = Vec::new();
+            let mut v = Vec::new();
+            let mut valid = Vec::new();
+            for j in 0..11 {
+                let src = if j < gap { j } else if j == gap { 0 } else { j - 1 };
+                q.extend_from_slice(&base.q[src * w_q..(src + 1) * w_q]);
+                k.extend_from_slice(&base.own_k[src * w_kv..(src + 1) * w_kv]);
+                v.extend_from_slice(&base.own_v[src * w_kv..(src + 1) * w_kv]);
+                valid.push(j != gap);
+            }
+            s.q = q;
+            s.own_k = k;
+            s.own_v = v;
+            s.own_valid = valid;
+            s.ring_k = base.ring_k.clone();
+            s.ring_v = base.ring_v.clone();
+            s.view = a.view.clone();
+            let out = s.gpu(&b.kernels, false).out;
+            // The valid queries' outputs, in token order.
+            (0..11).filter(|&j| j != gap).flat_map(|j| out[j * w_q..(j + 1) * w_q].to_vec()).collect::<Vec<f32>>()
+        };
+        let first = run_with_gap(3);
+        let second = run_with_gap(9);
+        let diff = first.iter().zip(&second).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(diff <= 1e-6, "{}: output moved by {diff} with the invalid slot's place", b.name);
+
+        // History stored elsewhere in the ring: same output.
+        let mut moved = base.ring_k.clone();
+        let mut moved_v = base.ring_v.clone();
+        let kv = 16;
+        let relocate = |src: &[f32], dst: &mut Vec<f32>, from: (usize, usize), to: (usize, usize)| {
+            let (f, t) = ((from.0 * 12 + from.1) * kv, (to.0 * 12 + to.1) * kv);
+            dst[t..t + kv].copy_from_slice(&src[f..f + kv]);
+        };
+        let targets = [(1, 11), (0, 7), (0, 0)];
+        for (&from, &to) in a.view.iter().zip(&targets) {
+            relocate(&base.ring_k, &mut moved, from, to);
+            relocate(&base.ring_v, &mut moved_v, from, to);
+        }
+        let mut original = Scene::random(6, 4, 1, 16, 2, 12, 10);
+        original.view = a.view.clone();
+        let mut relocated = Scene::random(6, 4, 1, 16, 2, 12, 10);
+        relocated.ring_k = moved;
+        relocated.ring_v = moved_v;
+        relocated.view = targets.to_vec();
+        let (x, y) = (original.gpu(&b.kernels, false).out, relocated.gpu(&b.kernels, false).out);
+        assert_eq!(x, y, "{}: where history sits in the ring changed the result", b.name);
+    }
+}
