@@ -78,5 +78,11 @@ pub const PATCH: Shader = Shader {
     needs_subgroups: false,
 };
 
+pub const SELECT: Shader = Shader {
+    name: "select",
+    files: &[wgsl!("select.wgsl")],
+    needs_subgroups: false,
+};
+
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT];
