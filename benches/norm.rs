@@ -24,6 +24,7 @@ fn main() {
         let y = Tensor::zeros(gpu, &[rows, width], DType::F32).unwrap();
         let w = Tensor::from_f32(gpu, &[width], &data(width)).unwrap();
         let d = norm::rms_norm(&k, &x, &w, norm::DEFAULT_EPS, &y).unwrap();
+        run(gpu, &[&d]).unwrap(); // uploads are copied at the next submission: not in the timing
         bench(&mut c, &format!("norm/{name}/rms_norm/{rows}x{width}"), cost(rows, width, width), || {
             run(gpu, &[&d]).unwrap()
         });
@@ -34,6 +35,7 @@ fn main() {
         let w = Tensor::from_f32(gpu, &[width], &data(width)).unwrap();
         let b = Tensor::from_f32(gpu, &[width], &data(width)).unwrap();
         let d = norm::layer_norm(&k, &x, &w, &b, norm::DEFAULT_EPS, &y).unwrap();
+        run(gpu, &[&d]).unwrap(); // uploads are copied at the next submission: not in the timing
         bench(&mut c, &format!("norm/{name}/layer_norm/{rows}x{width}"), cost(rows, width, 2 * width), || {
             run(gpu, &[&d]).unwrap()
         });
@@ -43,6 +45,7 @@ fn main() {
         let y = Tensor::zeros(gpu, &[rows, width], DType::F32).unwrap();
         let m = Tensor::from_f32(gpu, &[1, 3 * width], &data(3 * width)).unwrap();
         let d = norm::ada_rms_norm(&k, &x, Condition::rows(&m, rows), norm::DEFAULT_EPS, &y).unwrap();
+        run(gpu, &[&d]).unwrap(); // uploads are copied at the next submission: not in the timing
         bench(&mut c, &format!("norm/{name}/ada_rms_norm/{rows}x{width}"), cost(rows, width, 2 * width), || {
             run(gpu, &[&d]).unwrap()
         });

@@ -6,7 +6,7 @@ mod common;
 
 use common::{bench, Cost};
 use d2vla::kernels::softmax::softmax;
-use d2vla::kernels::{run, Tensor};
+use d2vla::kernels::{run, DType, Tensor};
 
 fn main() {
     let mut c = common::criterion();
@@ -22,10 +22,12 @@ fn main() {
             bytes: 12.0 * (rows * cols) as f64,
         };
         let d = softmax(&k, &x, 1.0 / 16.0, Some(&m), None, &x).unwrap();
+        run(gpu, &[&d]).unwrap(); // uploads are copied at the next submission: not in the timing
         bench(&mut c, &format!("softmax/{name}/masked_in_place/{rows}x{cols}"), cost, || run(gpu, &[&d]).unwrap());
-        let y = Tensor::zeros(gpu, &[rows, 3870], d2vla::kernels::DType::F32).unwrap();
+        let y = Tensor::zeros(gpu, &[rows, 3870], DType::F32).unwrap();
         let x2 = Tensor::from_f32(gpu, &[rows, 3870], &data[..rows * 3870]).unwrap();
         let d = softmax(&k, &x2, 1.0 / 16.0, None, None, &y).unwrap();
+        run(gpu, &[&d]).unwrap();
         let cost = Cost { flops: 4.0 * (rows * 3870) as f64, bytes: 12.0 * (rows * 3870) as f64 };
         bench(&mut c, &format!("softmax/{name}/scalar/{rows}x3870"), cost, || run(gpu, &[&d]).unwrap());
     }

@@ -202,3 +202,30 @@ fn norms_reject_bad_arguments() {
     let off = Condition { m: &m, offset: 40, row_stride: 0, rows_per_cond: 4 };
     assert!(shape(norm::ada_rms_norm(k, &x, off, 1e-6, &y)));
 }
+
+/// The row kernels take 32 lanes per row on CPU adapters and 256 on
+/// hardware: run every other test of this file again with 256 lanes, and
+/// with a single lane (no reduction tree at all) — all but the test of
+/// 65535+ rows, which is about the grid and slow with 256 mostly idle lanes.
+/// In a child process, because the choice is read from the environment
+/// (`D2VLA_ROW_LANES`).
+#[test]
+fn other_lane_counts() {
+    for lanes in ["256", "1"] {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--skip", "other_lane_counts", "--skip", "rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension"])
+            .env("D2VLA_ROW_LANES", lanes)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "with {lanes} lanes per row:\n{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let passed = stdout
+            .lines()
+            .find_map(|l| l.strip_prefix("test result: ok. ")?.split(' ').next()?.parse::<usize>().ok());
+        assert!(passed.is_some_and(|n| n >= 3), "with {lanes} lanes: too few tests ran:\n{stdout}");
+    }
+}

@@ -36,16 +36,25 @@ struct Params {
     _pad: u32,
 }
 
-/// Lanes per row. CPU adapters run a workgroup as a loop over 8-lane
-/// batches, so fewer lanes mean fewer reduction steps and barriers there
-/// (lavapipe, RMSNorm [968, 2048]: 4.6 ms at 32 lanes, 6.0 at 64, 10.6 at
-/// 256); hardware wants enough lanes to keep a row's loads in flight.
-fn workgroup_size(gpu: &Gpu) -> u32 {
-    if gpu.is_software() {
-        32
-    } else {
-        256
+/// Lanes per row, for the row kernels (norms, softmax). CPU adapters run a
+/// workgroup as a loop over 8-lane batches, so fewer lanes mean fewer
+/// reduction steps and barriers there (lavapipe, RMSNorm [968, 2048]:
+/// 4.6 ms at 32 lanes, 6.0 at 64, 10.6 at 256); hardware wants enough lanes
+/// to keep a row's loads in flight. `D2VLA_ROW_LANES` (a power of two up to
+/// 1024) overrides the choice, so the hardware configuration can be tested
+/// on a CPU adapter.
+pub(crate) fn row_lanes(gpu: &Gpu) -> Result<u32> {
+    if let Ok(v) = std::env::var("D2VLA_ROW_LANES") {
+        let max = gpu.limits().max_compute_invocations_per_workgroup.min(1024);
+        return match v.parse::<u32>() {
+            Ok(n) if n.is_power_of_two() && n <= max => Ok(n),
+            _ => Err(Error::Invalid {
+                op: "D2VLA_ROW_LANES",
+                detail: format!("'{v}' is not a power of two up to {max}"),
+            }),
+        };
     }
+    Ok(if gpu.is_software() { 32 } else { 256 })
 }
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {
@@ -135,7 +144,7 @@ fn build(
     params.width_v = params.width / per;
     params.cond_stride /= per;
     params.cond_offset /= per;
-    let pipeline = k.pipeline(shader, entry, &[("WG", workgroup_size(gpu) as f64)])?;
+    let pipeline = k.pipeline(shader, entry, &[("WG", row_lanes(gpu)? as f64)])?;
     dispatch(gpu, op, pipeline, Some(&params), buffers, grid_1d(gpu, params.rows))
 }
 

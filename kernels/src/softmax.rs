@@ -10,7 +10,6 @@
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
-use crate::gpu::Gpu;
 use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
@@ -22,16 +21,6 @@ struct Params {
     cols: u32,
     scale: f32,
     _pad: u32,
-}
-
-/// Lanes per row: as for the norms, few on CPU adapters (fewer reduction
-/// steps and barriers), many on hardware.
-fn workgroup_size(gpu: &Gpu) -> u32 {
-    if gpu.is_software() {
-        32
-    } else {
-        256
-    }
 }
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {
@@ -88,7 +77,7 @@ pub fn softmax(
     let in_place = xb == yb;
     let vec4 = cols % 4 == 0;
     let (shader, per) = if vec4 { (&shaders::SOFTMAX_V4, 4) } else { (&shaders::SOFTMAX, 1) };
-    let wg = workgroup_size(gpu);
+    let wg = crate::norm::row_lanes(gpu)?;
     let constants = [
         ("WG", wg as f64),
         ("HAS_MASK", column_mask.is_some() as u32 as f64),

@@ -39,7 +39,7 @@ fn u32_of(op: &'static str, v: usize) -> Result<u32> {
 /// as `torch.linspace` gives them (a single exponent 0 when dim = 2).
 pub fn periods(dim: usize, min_period: f64, max_period: f64) -> Result<Vec<f64>> {
     const OP: &str = "time embedding";
-    if dim == 0 || dim % 2 != 0 {
+    if dim == 0 || !dim.is_multiple_of(2) {
         return Err(Error::shape(OP, format!("the dimension must be even and positive, got {dim}")));
     }
     if !(min_period > 0.0 && max_period > 0.0 && min_period.is_finite() && max_period.is_finite()) {
