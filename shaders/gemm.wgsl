@@ -18,6 +18,11 @@
 //   4  y = y + g·a               (gated residual, in place; g from `gate`)
 //   5  y[m, j] = gelu_tanh(a[m, 2j]) · a[m, 2j+1]   (GeGLU; W rows interleave
 //      gate and up projections, so one lane holds both halves of an output)
+//   6  gated KV residual (SPEC §6 step 4), a = [ΔK | ΔV] with N = 2·kv:
+//        y[kd_off + m·kv + n] = K[m][n] + tanh(gk)·a[m][n]       (n < kv)
+//        y[vd_off + m·kv + n] = V[m][n] + tanh(gv)·a[m][kv + n]
+//      with the anchor K, V read from `gate` at ak_off, av_off, and the
+//      residual zero where valid[m] == 0 (binding 8).
 //
 // Versions (the host picks one per adapter when it builds the pipelines):
 //   gemm_sg     (gemm_sg.wgsl, appended to this file) CPU adapters with
@@ -42,8 +47,15 @@ struct Params {
     y_stride: u32,   // words per Y row
     g_stride: u32,
     g_offset: u32,
-    _pad0: u32,
-    _pad1: u32,
+    // EPILOGUE 6 (gated KV residual): the split of N, offsets, raw gates.
+    kv: u32,
+    ak_off: u32,
+    av_off: u32,
+    kd_off: u32,
+    vd_off: u32,
+    gk: f32,
+    gv: f32,
+    _pad: u32,
 }
 
 override W_BF16: bool = false;
@@ -60,6 +72,7 @@ override EPILOGUE: u32 = 0u;
 // of 4 words): one vector load instead of four scalar ones.
 @group(0) @binding(6) var<storage, read> x4: array<vec4<f32>>;
 override X_VEC4: bool = false;
+@group(0) @binding(7) var<storage, read> valid: array<u32>;
 
 fn gelu_tanh(v: f32) -> f32 {
     let c = 0.7978845608028654; // sqrt(2/pi)
@@ -130,6 +143,16 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
             y[i] = y[i] + gate[p.g_offset + m * p.g_stride + n] * v0;
         }
         case 5u: { y[m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
+        case 6u: {
+            let keep = valid[m] != 0u;
+            if (n < p.kv) {
+                let i = m * p.kv + n;
+                y[p.kd_off + i] = gate[p.ak_off + i] + select(0.0, tanh(p.gk) * v0, keep);
+            } else {
+                let i = m * p.kv + (n - p.kv);
+                y[p.vd_off + i] = gate[p.av_off + i] + select(0.0, tanh(p.gv) * v0, keep);
+            }
+        }
         default: { y[m * p.y_stride + n] = v0; }
     }
 }

@@ -87,6 +87,26 @@ pub enum Epilogue<'a> {
     /// `y[m][j] = gelu_tanh(a[m][2j])·a[m][2j+1]`: W is [`geglu_interleave`]d
     /// gate and up projections, Y is `[M, N/2]`.
     GeGlu,
+    /// The adapter's gated KV residual (SPEC §6 step 4), see
+    /// [`crate::kv_residual`]: `a = [ΔK | ΔV]` (N = 2·kv) refines the anchor
+    /// block into Y.
+    KvResidual(KvResidual<'a>),
+}
+
+/// Where the gated KV residual reads its anchor and writes the refined block,
+/// in elements; K and V blocks are `[M, kv]` (M = P slots).
+#[derive(Clone, Copy, Debug)]
+pub struct KvResidual<'a> {
+    pub anchor: &'a Tensor,
+    pub anchor_k_offset: usize,
+    pub anchor_v_offset: usize,
+    /// Slot validity `[M]` u32: the residual is zero where 0.
+    pub valid: &'a Tensor,
+    /// Raw gates: `tanh` is applied in the kernel.
+    pub gate_k: f32,
+    pub gate_v: f32,
+    pub out_k_offset: usize,
+    pub out_v_offset: usize,
 }
 
 impl Epilogue<'_> {
@@ -98,6 +118,7 @@ impl Epilogue<'_> {
             Epilogue::Residual => 3,
             Epilogue::GatedResidual { .. } => 4,
             Epilogue::GeGlu => 5,
+            Epilogue::KvResidual(_) => 6,
         }
     }
 }
@@ -115,7 +136,14 @@ struct Params {
     y_stride: u32,
     g_stride: u32,
     g_offset: u32,
-    _pad: [u32; 2],
+    kv: u32,
+    ak_off: u32,
+    av_off: u32,
+    kd_off: u32,
+    vd_off: u32,
+    gk: f32,
+    gv: f32,
+    _pad: u32,
 }
 
 fn dims2(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
@@ -173,9 +201,38 @@ pub fn gemm(
     } else {
         n
     };
-    let (ym, yn) = dims2(OP, "Y", y)?;
-    if (ym, yn) != (m, n_out) {
-        return Err(Error::shape(OP, format!("Y must be [{m}, {n_out}], got [{ym}, {yn}]")));
+    let mut kv_params = [0u32; 5];
+    let (mut gk, mut gv) = (0.0, 0.0);
+    let mut valid_buf = k.dummy.buffer("dummy")?;
+    if let Epilogue::KvResidual(r) = &epilogue {
+        if n % 2 != 0 {
+            return Err(Error::shape(OP, format!("the KV residual needs N = 2·kv, got N = {n}")));
+        }
+        let kv = n / 2;
+        let block = m * kv;
+        if r.anchor.dtype() != DType::F32 || r.anchor.len() < r.anchor_k_offset.max(r.anchor_v_offset) + block {
+            return Err(Error::shape(OP, format!("anchor of {} values cannot hold [{m}, {kv}] K and V at offsets {}, {}", r.anchor.len(), r.anchor_k_offset, r.anchor_v_offset)));
+        }
+        if y.len() < r.out_k_offset.max(r.out_v_offset) + block {
+            return Err(Error::shape(OP, format!("Y of {} values cannot hold [{m}, {kv}] K and V at offsets {}, {}", y.len(), r.out_k_offset, r.out_v_offset)));
+        }
+        if r.valid.dtype() != DType::U32 || r.valid.len() < m {
+            return Err(Error::shape(OP, format!("validity must be u32 with {m} values, got {} {:?}", r.valid.dtype(), r.valid.shape())));
+        }
+        kv_params = [
+            u32_of(OP, kv)?,
+            u32_of(OP, r.anchor_k_offset)?,
+            u32_of(OP, r.anchor_v_offset)?,
+            u32_of(OP, r.out_k_offset)?,
+            u32_of(OP, r.out_v_offset)?,
+        ];
+        (gk, gv) = (r.gate_k, r.gate_v);
+        valid_buf = r.valid.buffer("KV residual validity")?;
+    } else {
+        let (ym, yn) = dims2(OP, "Y", y)?;
+        if (ym, yn) != (m, n_out) {
+            return Err(Error::shape(OP, format!("Y must be [{m}, {n_out}], got [{ym}, {yn}]")));
+        }
     }
     if let Some(b) = bias {
         if b.dtype() != DType::F32 || b.shape() != [n] {
@@ -183,6 +240,7 @@ pub fn gemm(
         }
     }
     let (gate_buf, g_offset, g_stride) = match epilogue {
+        Epilogue::KvResidual(r) => (r.anchor.buffer("KV residual anchor")?, 0, 0),
         Epilogue::GatedResidual { gate, offset, row_stride } => {
             let last = offset + m.saturating_sub(1) * row_stride + n;
             if gate.dtype() != DType::F32 || last > gate.len() {
@@ -217,7 +275,7 @@ pub fn gemm(
         GemmVariant::Tiled => (&shaders::GEMM, "gemm_tiled"),
     };
     use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
-    let layout = [Uniform, Read, Read, Read, Read, ReadWrite, Read];
+    let layout = [Uniform, Read, Read, Read, Read, ReadWrite, Read, Read];
     let pipeline = k.pipeline_with_layout(shader, entry, &constants, &layout)?;
     let (tile_m, tile_n) = variant.tile();
     let mut out = Vec::with_capacity(w.parts().len());
@@ -239,7 +297,14 @@ pub fn gemm(
             y_stride: u32_of(OP, y.row_words())?,
             g_stride: u32_of(OP, g_stride)?,
             g_offset: u32_of(OP, g_offset)?,
-            _pad: [0; 2],
+            kv: kv_params[0],
+            ak_off: kv_params[1],
+            av_off: kv_params[2],
+            kd_off: kv_params[3],
+            vd_off: kv_params[4],
+            gk,
+            gv,
+            _pad: 0,
         };
         let groups = [
             u32_of(OP, part.rows.len().div_ceil(tile_n))?,
@@ -251,7 +316,7 @@ pub fn gemm(
             "gemm",
             pipeline.clone(),
             Some(&params),
-            &[x_buf, &part.buffer, bias_buf, gate_buf, y_buf, x_buf],
+            &[x_buf, &part.buffer, bias_buf, gate_buf, y_buf, x_buf, valid_buf],
             groups,
         )?);
     }
