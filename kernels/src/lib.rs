@@ -10,6 +10,7 @@ pub mod gemm;
 pub mod gpu;
 pub mod norm;
 pub mod patch;
+pub mod score;
 pub mod select;
 pub mod shaders;
 pub mod softmax;

@@ -61,7 +61,7 @@ fn u32_of(op: &'static str, v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
 }
 
-/// Rows and width (last dimension) of a dense single-buffer f32 tensor.
+/// Rows and width (last dimension) of a dense f32 tensor.
 pub(crate) fn rows_width(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
     if t.dtype() != DType::F32 {
         return Err(Error::DType {

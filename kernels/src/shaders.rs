@@ -84,5 +84,11 @@ pub const SELECT: Shader = Shader {
     needs_subgroups: false,
 };
 
+pub const SCORE: Shader = Shader {
+    name: "score",
+    files: &[wgsl!("score.wgsl")],
+    needs_subgroups: false,
+};
+
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT, &SCORE];
