@@ -178,7 +178,9 @@ fn layer_norm_of_rows_far_from_zero() {
 
 #[test]
 fn norms_reject_bad_arguments() {
-    let b = &backends()[0];
+    // Hold this test's turn on the GPU (see common::backends) throughout.
+    let all = backends();
+    let b = &all[0];
     let (k, gpu) = (&b.kernels, b.gpu());
     let x = Tensor::zeros(gpu, &[4, 8], DType::F32).unwrap();
     let y = Tensor::zeros(gpu, &[4, 8], DType::F32).unwrap();

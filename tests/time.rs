@@ -77,7 +77,9 @@ fn periods_span_the_range() {
 
 #[test]
 fn time_embedding_rejects_bad_arguments() {
-    let b = &backends()[0];
+    // Hold this test's turn on the GPU (see common::backends) throughout.
+    let all = backends();
+    let b = &all[0];
     let (k, gpu) = (&b.kernels, b.gpu());
     assert!(matches!(periods(7, MIN_PERIOD, MAX_PERIOD), Err(Error::Shape { .. })));
     assert!(matches!(periods(0, MIN_PERIOD, MAX_PERIOD), Err(Error::Shape { .. })));
