@@ -460,3 +460,28 @@ fn select_rejects_mismatched_buffers() {
         assert!(sel(&scores, &validity, &bufs.blocks, &bufs.entries).is_ok());
     }
 }
+
+/// The view is built by 64 lanes on CPU adapters and 256 on hardware: run
+/// every other test of this file again with 256 and with 32 lanes (32: each
+/// lane holds the most slots of a chunk). In a child process, because the
+/// choice is read from the environment (`D2VLA_SELECT_LANES`).
+#[test]
+fn other_lane_counts() {
+    for lanes in ["256", "32"] {
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(["--skip", "other_lane_counts"])
+            .env("D2VLA_SELECT_LANES", lanes)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "with {lanes} lanes:\n{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let passed = stdout
+            .lines()
+            .find_map(|l| l.strip_prefix("test result: ok. ")?.split(' ').next()?.parse::<usize>().ok());
+        assert!(passed.is_some_and(|n| n >= 10), "with {lanes} lanes: too few tests ran:\n{stdout}");
+    }
+}

@@ -328,13 +328,22 @@ struct Params {
 }
 
 /// Lanes of the one workgroup: few on CPU adapters (fewer scan steps and
-/// barriers), more on hardware.
-fn workgroup_size(gpu: &Gpu) -> u32 {
-    if gpu.is_software() {
-        64
-    } else {
-        256
+/// barriers), more on hardware. `D2VLA_SELECT_LANES` (32, 64, 128 or 256)
+/// overrides the choice, so the hardware configuration can be tested on a
+/// CPU adapter. (At least 32: a lane holds at most 32 of a camera's 1024
+/// slots; at most 256: the scan array.)
+fn workgroup_size(gpu: &Gpu) -> Result<u32> {
+    if let Ok(v) = std::env::var("D2VLA_SELECT_LANES") {
+        let max = gpu.limits().max_compute_invocations_per_workgroup.min(256);
+        return match v.parse::<u32>() {
+            Ok(n) if n.is_power_of_two() && (32..=max).contains(&n) => Ok(n),
+            _ => Err(Error::Invalid {
+                op: "D2VLA_SELECT_LANES",
+                detail: format!("'{v}' is not a power of two in 32..={max}"),
+            }),
+        };
     }
+    Ok(if gpu.is_software() { 64 } else { 256 })
 }
 
 fn check_u32(op: &'static str, what: &str, t: &Tensor) -> Result<()> {
@@ -397,7 +406,7 @@ pub fn select(
         quota,
     };
     let gpu = k.gpu();
-    let pipeline = k.pipeline(&shaders::SELECT, "select_view", &[("WG", workgroup_size(gpu) as f64)])?;
+    let pipeline = k.pipeline(&shaders::SELECT, "select_view", &[("WG", workgroup_size(gpu)? as f64)])?;
     let buffers = [
         scores.buffer("scores")?,
         validity.buffer("validity")?,
