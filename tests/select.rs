@@ -81,7 +81,8 @@ fn quotas_reject_bad_settings() {
     assert!(spec.blocks_words(&[0, 1, 2, 3], None).is_err(), "too many blocks");
     assert!(spec.blocks_words(&[0, 4], None).is_err(), "slot out of range");
     assert!(spec.blocks_words(&[1, 1], None).is_err(), "slot twice");
-    assert!(matches!(spec.blocks_words(&[0], Some(1)), Err(Error::Invalid { .. })), "current not allowed");
+    // A consumer that does not view its current block still records it (word 1).
+    assert_eq!(spec.blocks_words(&[0], Some(1)).unwrap(), [1, 1, 0, NONE, NONE]);
     let spec = ViewSpec::new(TINY, 2, 4, 3, true, Budget::full()).unwrap();
     assert!(spec.blocks_words(&[0, 1], Some(1)).is_err(), "current among the history");
     assert_eq!(spec.blocks_words(&[2, 0], Some(3)).unwrap(), [2, 3, 2, 0, NONE]);
@@ -192,6 +193,7 @@ fn better(ua: f32, a: usize, ub: f32, b: usize) -> bool {
 /// are kept and each ranks before every valid slot left out; every valid
 /// instruction slot is kept; the current block is complete.
 fn check_conditions(what: &str, ring: &Ring, history: &[usize], current: Option<usize>, view: &[ViewEntry]) {
+    let current = current.filter(|_| ring.spec.current()); // recorded, not viewed, otherwise
     let BlockShape { cameras, tokens, .. } = ring.spec.block();
     let p = ring.p();
     let valid = |s: usize, i: usize| ring.validity[s * p + i] != 0;
@@ -274,9 +276,9 @@ fn tiny_views_match_reference_over_budgets_and_histories() {
                 ring.scatter_invalid(&mut rng, 2, 0.3); // partly valid cameras
                 ring.scatter_invalid(&mut rng, 0, 0.5);
                 for (history, cur) in HISTORIES {
-                    let current = with_current.then_some(cur);
-                    let view = check(&b.name, &b.kernels, &ring, history, current);
-                    if history.is_empty() && current.is_none() {
+                    // The current slot is always recorded; the spec decides whether it is viewed.
+                    let view = check(&b.name, &b.kernels, &ring, history, Some(cur));
+                    if history.is_empty() && !with_current {
                         assert!(view.is_empty());
                     }
                 }

@@ -15,9 +15,13 @@
 //! - `scores` f32 `[R, L, P]`: the consumer's `h`, by ring slot, layer, position.
 //! - `validity` u32 `[R, P]`: 1 valid, 0 invalid, by ring slot and position.
 //! - `blocks` u32 `[2 + max_history]` ([`ViewSpec::blocks_words`]): word 0 the
-//!   number of historical blocks `n`, word 1 the current block's ring slot
-//!   (or [`NONE`]), words `2 .. 2 + n` the historical ring slots, oldest
-//!   first. The host rewrites it each call; the dispatch stays the same.
+//!   number of historical blocks `n`, word 1 the call's current block's
+//!   ring slot (or [`NONE`]; appended to the view only when the spec says
+//!   [`ViewSpec::current`], but recorded for every consumer so the score
+//!   kernels can read it — consumer `p` updates and zeroes the current
+//!   block's scores without viewing it), words `2 .. 2 + n` the historical
+//!   ring slots, oldest first. The host rewrites it each call; the dispatch
+//!   stays the same.
 //! - `entries` u32 `[capacity, 2]`, capacity ≥ [`ViewSpec::max_len`]: the
 //!   view, **entry `i` = words `2i, 2i+1` = (ring slot, position in the
 //!   block `0..P`)**, in view order, so entry `i` has compact position `i`
@@ -232,14 +236,12 @@ impl ViewSpec {
     }
 
     /// The `blocks` buffer for one call: `history` ring slots oldest first,
-    /// and the current block's slot. Slots must be distinct and `< R`.
+    /// and the current block's slot (viewed only when [`Self::current`]).
+    /// Slots must be distinct and `< R`.
     pub fn blocks_words(&self, history: &[usize], current: Option<usize>) -> Result<Vec<u32>> {
         const OP: &str = "view blocks";
         if history.len() > self.max_history {
             return Err(Error::shape(OP, format!("{} historical blocks, the spec allows {}", history.len(), self.max_history)));
-        }
-        if current.is_some() && !self.current {
-            return Err(Error::Invalid { op: OP, detail: "this consumer's views have no current block".into() });
         }
         let all: Vec<usize> = history.iter().copied().chain(current).collect();
         for (i, &s) in all.iter().enumerate() {
@@ -440,7 +442,7 @@ fn max_over_layers(scores: &[f32], spec: &ViewSpec, slot: usize, pos: usize) -> 
 /// valid slots ordered by `u` descending (NaN last; equal `u`, including
 /// NaN with NaN, earlier slot first), the first `min(κ_c, valid)` kept,
 /// then the block's kept visual and valid instruction slots in slot order;
-/// the current block's valid slots last.
+/// the current block's valid slots last (when the spec views it).
 pub fn select_reference(
     spec: &ViewSpec,
     scores: &[f32],
@@ -483,7 +485,7 @@ pub fn select_reference(
         }
         view.extend((0..p).filter(|&pos| kept[pos]).map(|pos| entry(slot, pos)));
     }
-    if let Some(slot) = current {
+    if let Some(slot) = current.filter(|_| spec.current) {
         view.extend((0..p).filter(|&pos| ok(slot, pos)).map(|pos| entry(slot, pos)));
     }
     Ok(view)
