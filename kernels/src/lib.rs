@@ -2,12 +2,14 @@
 //! ([`Tensor`]), and one module per kernel family, each with its pipelines,
 //! its typed dispatch and its CPU reference.
 
+pub mod attention;
 pub mod dispatch;
 pub mod elementwise;
 pub mod embed;
 pub mod error;
 pub mod gemm;
 pub mod gpu;
+pub mod kv_residual;
 pub mod norm;
 pub mod patch;
 pub mod score;

@@ -90,5 +90,16 @@ pub const SCORE: Shader = Shader {
     needs_subgroups: false,
 };
 
+pub const ATTENTION: Shader = Shader {
+    name: "attention",
+    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention.wgsl")],
+    needs_subgroups: false,
+};
+pub const ATTENTION_STATS: Shader = Shader {
+    name: "attention_stats",
+    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_stats.wgsl")],
+    needs_subgroups: false,
+};
+
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT, &SCORE];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT, &SCORE, &ATTENTION, &ATTENTION_STATS];
