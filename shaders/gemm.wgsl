@@ -24,6 +24,9 @@
 //      with the anchor K, V read from `gate` at ak_off, av_off, and the
 //      residual zero where valid[m] == 0 (binding 8).
 //
+// kv_residual.wgsl (joined after this file in every GEMM module) holds the
+// epilogue 6 store.
+//
 // Versions (the host picks one per adapter when it builds the pipelines):
 //   gemm_sg     (gemm_sg.wgsl, appended to this file) CPU adapters with
 //               8-lane subgroups (lavapipe). A subgroup owns 32 rows × 16
@@ -143,16 +146,7 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
             y[i] = y[i] + gate[p.g_offset + m * p.g_stride + n] * v0;
         }
         case 5u: { y[m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
-        case 6u: {
-            let keep = valid[m] != 0u;
-            if (n < p.kv) {
-                let i = m * p.kv + n;
-                y[p.kd_off + i] = gate[p.ak_off + i] + select(0.0, tanh(p.gk) * v0, keep);
-            } else {
-                let i = m * p.kv + (n - p.kv);
-                y[p.vd_off + i] = gate[p.av_off + i] + select(0.0, tanh(p.gv) * v0, keep);
-            }
-        }
+        case 6u: { store_kv_residual(m, n, v0); }   // kv_residual.wgsl
         default: { y[m * p.y_stride + n] = v0; }
     }
 }

@@ -1,6 +1,11 @@
 //! The d2vla engine: config, checkpoint loading, model blocks, ring-buffer
 //! memories, read views, slow and fast passes and the episode API, built on
-//! [`d2vla_kernels`]. The kernel layer is what exists today; the model and
-//! engine come with the issues that follow it.
+//! [`d2vla_kernels`].
 
+pub mod config;
+pub mod error;
+pub mod layout;
+
+pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
+pub use error::{EngineError, Result};

@@ -6,7 +6,8 @@
 //! at invalid slots, written straight into a fast-memory slot. The anchor
 //! `K, V` is the complete slow block; the refined block keeps its layout.
 //!
-//! The kernel is the GEMM of `gemm.wgsl` with its epilogue 6 (so every GEMM
+//! The kernel is the GEMM of `gemm.wgsl` with its epilogue 6, whose store is
+//! `shaders/kv_residual.wgsl`, joined into every GEMM module (so every GEMM
 //! version — subgroup, register-blocked, tiled — serves it): ΔK and ΔV never
 //! exist in memory.
 

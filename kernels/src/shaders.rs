@@ -24,12 +24,12 @@ macro_rules! wgsl {
 
 pub const GEMM: Shader = Shader {
     name: "gemm",
-    files: &[wgsl!("gemm.wgsl")],
+    files: &[wgsl!("gemm.wgsl"), wgsl!("kv_residual.wgsl")],
     needs_subgroups: false,
 };
 pub const GEMM_SG: Shader = Shader {
     name: "gemm_sg",
-    files: &[wgsl!("gemm.wgsl"), wgsl!("gemm_sg.wgsl")],
+    files: &[wgsl!("gemm.wgsl"), wgsl!("gemm_sg.wgsl"), wgsl!("kv_residual.wgsl")],
     needs_subgroups: true,
 };
 pub const NORM: Shader = Shader {
