@@ -48,6 +48,28 @@ impl TensorSpec {
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }
+
+    /// Fills `out` with the next `out.len()` values of this tensor's init,
+    /// drawing from `rng` (one normal per element for [`Init::Normal`],
+    /// nothing for the constant inits). Calling it chunk by chunk gives the
+    /// same values as one call over the whole tensor, which is what lets
+    /// `init_checkpoint` stream a model too large to hold and still write
+    /// exactly [`HostWeights::random`]'s values.
+    pub fn fill_init(&self, rng: &mut SplitMix64, out: &mut [f32]) {
+        match self.init {
+            Init::Normal(std) => out.iter_mut().for_each(|x| *x = rng.normal() * std),
+            Init::Zeros => out.fill(0.0),
+            Init::Ones => out.fill(1.0),
+            Init::Const(c) => out.fill(c),
+        }
+    }
+
+    /// The whole tensor's init values (see [`TensorSpec::fill_init`]).
+    pub fn init_values(&self, rng: &mut SplitMix64) -> Vec<f32> {
+        let mut data = vec![0.0; self.numel()];
+        self.fill_init(rng, &mut data);
+        data
+    }
 }
 
 /// Which group of tensors a spec belongs to: checkpoints may lack the
@@ -236,14 +258,9 @@ impl HostWeights {
         cfg.validate()?;
         let mut rng = SplitMix64::new(seed);
         let mut tensors = BTreeMap::new();
+        // One stream over the tensors in spec order: init_checkpoint draws the same.
         for spec in tensor_specs(cfg) {
-            let n = spec.numel();
-            let data = match spec.init {
-                Init::Normal(std) => (0..n).map(|_| rng.normal() * std).collect(),
-                Init::Zeros => vec![0.0; n],
-                Init::Ones => vec![1.0; n],
-                Init::Const(c) => vec![c; n],
-            };
+            let data = spec.init_values(&mut rng);
             tensors.insert(spec.name, HostTensor { shape: spec.shape, data });
         }
         Ok(HostWeights { config: cfg.clone(), tensors })

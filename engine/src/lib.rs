@@ -2,10 +2,14 @@
 //! memories, read views, slow and fast passes and the episode API, built on
 //! [`d2vla_kernels`].
 
+pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod layout;
+pub mod progress;
 
+pub use checkpoint::{checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType};
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
 pub use error::{EngineError, Result};
+pub use progress::Progress;
