@@ -7,6 +7,7 @@ pub mod config;
 pub mod error;
 pub mod layout;
 pub mod progress;
+pub mod reference;
 
 pub use checkpoint::{checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType};
 pub use config::ModelConfig;
