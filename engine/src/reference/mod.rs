@@ -32,8 +32,9 @@
 //!   its attention output, MLP and the final norm feed nothing.
 //! - Expert: the time condition `c` is computed once per velocity from τ
 //!   (f32) and broadcast to all suffix tokens; the suffix is all valid; its
-//!   tokens' positions are `len(view) + j`. In π0.5 mode (`state_token`
-//!   false) the `state` argument is ignored and may have any length.
+//!   tokens' positions are `len(view) + j`, RoPE with the VLM's `rope_theta`
+//!   (the config has no expert θ). In π0.5 mode (`state_token` false) the
+//!   `state` argument is ignored and may have any length.
 //! - Euler update in f32: `X ← X − (1/N)·v`, with `1/N` rounded to f32.
 //! - Adapter: the visual tokens of cameras unavailable in the current call are
 //!   masked as keys in the context layers and in the pool; as queries they are
@@ -170,6 +171,7 @@ impl<'a> RefModel<'a> {
     }
 
     /// `act(x · Wᵀ + b)` for `x` `[rows, inp]` and the Linear `prefix` `[out, inp]`.
+    #[allow(clippy::too_many_arguments)]
     fn linear(&self, prefix: &str, x: &[f32], rows: usize, inp: usize, out: usize, bias: bool, act: Act) -> Result<Vec<f32>> {
         let (w, b) = self.linear_weights(prefix, inp, out, bias)?;
         let epilogue = match act {

@@ -469,6 +469,7 @@ struct Key {
 /// Dense attention for one query token `q` (all heads) at `pos` over `keys`:
 /// returns the output (all heads) and adds the per-key probabilities summed
 /// over heads into `acc`.
+#[allow(clippy::too_many_arguments)]
 fn dense_attend(q: &[f64], pos: usize, keys: &[&Key], nh: usize, nkv: usize, dh: usize, theta: f64, acc: &mut [f64]) -> Vec<f64> {
     let mut out = vec![0.0; nh * dh];
     for h in 0..nh {
@@ -592,7 +593,7 @@ fn expert_attention_matches_a_dense_computation() {
         (e.width, cfg.kv_width(), e.heads, e.kv_heads, e.head_dim, cfg.action_dim, cfg.action_horizon);
     let b0 = slow_block(&m, &[1, 2, 3], &[true, false, true], 4, &[], &[]).block;
     let v0 = b0.complete_view(0);
-    let b1 = slow_block(&m, &[4, 5, 6], &[true, true, true], 7, &[b0.clone()], &v0).block;
+    let b1 = slow_block(&m, &[4, 5, 6], &[true, true, true], 7, std::slice::from_ref(&b0), &v0).block;
     let blocks = [b0, b1];
     let mut view: Vec<_> = blocks[0].complete_view(0).into_iter().step_by(2).collect();
     view.extend(blocks[1].complete_view(1));
