@@ -10,6 +10,7 @@ pub mod error;
 pub mod gemm;
 pub mod gpu;
 pub mod kv_residual;
+pub mod mha;
 pub mod norm;
 pub mod patch;
 pub mod score;

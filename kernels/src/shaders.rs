@@ -101,5 +101,16 @@ pub const ATTENTION_STATS: Shader = Shader {
     needs_subgroups: false,
 };
 
+pub const MHA: Shader = Shader {
+    name: "mha",
+    files: &[wgsl!("mha_f32.wgsl"), wgsl!("mha.wgsl")],
+    needs_subgroups: false,
+};
+pub const MHA_V4: Shader = Shader {
+    name: "mha_v4",
+    files: &[wgsl!("mha_vec4.wgsl"), wgsl!("mha.wgsl")],
+    needs_subgroups: false,
+};
+
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT, &SCORE, &ATTENTION, &ATTENTION_STATS];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT, &SCORE, &ATTENTION, &ATTENTION_STATS, &MHA, &MHA_V4];

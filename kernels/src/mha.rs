@@ -1,0 +1,361 @@
+//! Dense multi-head attention without RoPE (shader `mha.wgsl`): SigLIP's
+//! per-image self-attention and the adapter's attentions (SPEC §6) — context
+//! self-attention with a key mask, the pooler's cross-attention, and the
+//! editor's single-head attentions with head dim 1024.
+//!
+//! Rows are grouped in `segments` (images, or one batch) that never see each
+//! other: query row `i` of segment `s` is row `s·nq + i` of `q`, key row `j`
+//! is row `s·nk + j` of `k` and `v`, and head `h` is columns
+//! `[h·dh, (h+1)·dh)` of a row. Each of q, k, v and out is a column slice of
+//! a row tensor (an element offset and a row stride), so a fused `[q|k|v]`
+//! projection is read in place. For every row and head,
+//!
+//! `out[row, h·dh + d] = Σ_j softmax_j(scale · q·k_j) v_j[d]`
+//!
+//! over the segment's valid keys (`key_valid`, 0 = masked). A query whose
+//! keys are all masked gets a zero row. The K and V rows of masked keys are
+//! never read. f32 throughout, accumulated in f32 with an online
+//! (max-subtracted) softmax over key tiles, so any nk works.
+//!
+//! One workgroup per (block of queries, head, segment); see the shader for
+//! what each lane does. Where the head dim, offsets and strides are all
+//! multiples of 4 the vec4 version runs (a quarter of the loads).
+//! `D2VLA_MHA_ROWS` (1–8 queries per workgroup) and `D2VLA_MHA_KEYS` (1–256
+//! keys per tile) override the tile sizes, for tests and tuning.
+
+use crate::dispatch::{dispatch, Dispatch};
+use crate::error::{Error, Result};
+use crate::shaders;
+use crate::tensor::{rows_and_len, DType, Tensor};
+use crate::Kernels;
+
+/// One attention call. Offsets and strides count elements.
+pub struct MhaArgs<'a> {
+    /// Query row i of segment s is row s*nq + i; its head h is columns [h*dh, (h+1)*dh).
+    pub q: &'a Tensor,
+    pub q_offset: usize,
+    pub q_stride: usize,
+    /// Key row j of segment s is row s*nk + j.
+    pub k: &'a Tensor,
+    pub k_offset: usize,
+    pub k_stride: usize,
+    pub v: &'a Tensor,
+    pub v_offset: usize,
+    pub v_stride: usize,
+    /// Optional key validity, u32 [segments*nk] (0 = masked: gets no probability).
+    pub key_valid: Option<&'a Tensor>,
+    pub segments: usize,
+    pub nq: usize,
+    pub nk: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub scale: f32,
+    /// Written at the queries' rows and heads only; a buffer of its own
+    /// (not q's, k's, v's or the mask's).
+    pub out: &'a Tensor,
+    pub out_offset: usize,
+    pub out_stride: usize,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct Params {
+    nq: u32,
+    nk: u32,
+    dh: u32,
+    scale: f32,
+    q_off: u32,
+    q_stride: u32,
+    k_off: u32,
+    k_stride: u32,
+    v_off: u32,
+    v_stride: u32,
+    o_off: u32,
+    o_stride: u32,
+}
+
+const OP: &str = "mha";
+
+// The shader's array bounds (mha.wgsl).
+const MAX_ROWS: usize = 8;
+const MAX_KEYS: usize = 256;
+const MAX_TILE: usize = 2048;
+const MAX_ACC: usize = 32;
+const MAX_LANES: usize = 256;
+/// Accumulator floats per lane: more spill on CPU adapters.
+const ACC_FLOATS: usize = 32;
+const DEFAULT_KEYS: usize = 128;
+
+/// The largest head dim [`mha`] takes (`MAX_LANES` lanes × the accumulator budget).
+pub const MAX_HEAD_DIM: usize = MAX_LANES * ACC_FLOATS;
+
+/// Tile sizes of one call (the shader's overrides).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Tiles {
+    vec4: bool,
+    lanes: usize,
+    rows: usize,
+    keys: usize,
+    per_lane: usize,
+}
+
+fn u32_of(v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(OP, format!("size {v} does not fit in u32")))
+}
+
+fn env_size(name: &'static str, max: usize) -> Result<Option<usize>> {
+    match std::env::var(name) {
+        Err(_) => Ok(None),
+        Ok(s) => match s.parse::<usize>() {
+            Ok(n) if (1..=max).contains(&n) => Ok(Some(n)),
+            _ => Err(Error::Invalid {
+                op: name,
+                detail: format!("'{s}' is not a number from 1 to {max}"),
+            }),
+        },
+    }
+}
+
+/// Checks that rows `0..rows` of a column slice lie inside an f32 tensor:
+/// element `offset + r·stride + c` for `c < width`.
+fn check_slice(what: &str, t: &Tensor, offset: usize, stride: usize, rows: usize, width: usize) -> Result<()> {
+    if t.dtype() != DType::F32 {
+        return Err(Error::DType {
+            op: OP,
+            expected: format!("f32 {what}"),
+            found: t.dtype().to_string(),
+        });
+    }
+    let (_, row_len) = rows_and_len(t.shape());
+    if t.row_words() != row_len {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: format!("{what} {:?} has padded rows; mha reads dense storage", t.shape()),
+        });
+    }
+    if stride < width {
+        return Err(Error::shape(
+            OP,
+            format!("{what} row stride {stride} is below heads × head_dim = {width}: rows would overlap"),
+        ));
+    }
+    let end = (rows - 1)
+        .checked_mul(stride)
+        .and_then(|e| e.checked_add(offset))
+        .and_then(|e| e.checked_add(width));
+    match end {
+        Some(end) if end <= t.len() => Ok(()),
+        _ => Err(Error::shape(
+            OP,
+            format!(
+                "{what}: {rows} rows of {width} at offset {offset}, stride {stride} run past the end of {:?} ({} elements)",
+                t.shape(),
+                t.len()
+            ),
+        )),
+    }
+}
+
+impl MhaArgs<'_> {
+    fn validate(&self) -> Result<()> {
+        for (what, n) in [
+            ("segments", self.segments),
+            ("nq", self.nq),
+            ("nk", self.nk),
+            ("heads", self.heads),
+            ("head_dim", self.head_dim),
+        ] {
+            if n == 0 {
+                return Err(Error::shape(OP, format!("{what} must be at least 1")));
+            }
+        }
+        if self.head_dim > MAX_HEAD_DIM {
+            return Err(Error::shape(
+                OP,
+                format!("head_dim {} is above the largest supported, {MAX_HEAD_DIM}", self.head_dim),
+            ));
+        }
+        if !self.scale.is_finite() {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: format!("scale must be finite, got {}", self.scale),
+            });
+        }
+        let width = self
+            .heads
+            .checked_mul(self.head_dim)
+            .ok_or_else(|| Error::shape(OP, "heads × head_dim overflows"))?;
+        let q_rows = self.segments.checked_mul(self.nq).ok_or_else(|| Error::shape(OP, "segments × nq overflows"))?;
+        let k_rows = self.segments.checked_mul(self.nk).ok_or_else(|| Error::shape(OP, "segments × nk overflows"))?;
+        check_slice("q", self.q, self.q_offset, self.q_stride, q_rows, width)?;
+        check_slice("k", self.k, self.k_offset, self.k_stride, k_rows, width)?;
+        check_slice("v", self.v, self.v_offset, self.v_stride, k_rows, width)?;
+        check_slice("out", self.out, self.out_offset, self.out_stride, q_rows, width)?;
+        if let Some(m) = self.key_valid {
+            if m.dtype() != DType::U32 {
+                return Err(Error::DType {
+                    op: OP,
+                    expected: "u32 key_valid".into(),
+                    found: m.dtype().to_string(),
+                });
+            }
+            if m.len() != k_rows {
+                return Err(Error::shape(
+                    OP,
+                    format!("key_valid must hold segments × nk = {k_rows} values, got {:?}", m.shape()),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn tiles(&self) -> Result<Tiles> {
+        let vec4 = self.head_dim % 4 == 0
+            && [
+                self.q_offset,
+                self.q_stride,
+                self.k_offset,
+                self.k_stride,
+                self.v_offset,
+                self.v_stride,
+                self.out_offset,
+                self.out_stride,
+            ]
+            .iter()
+            .all(|x| x % 4 == 0);
+        let unit = if vec4 { 4 } else { 1 };
+        let units = self.head_dim / unit;
+        // Enough lanes for every head-dim unit (lanes in whole groups of 8,
+        // the SIMD width of llvmpipe), up to MAX_LANES; the rest go to more
+        // units per lane.
+        let lanes = units.next_multiple_of(8).clamp(8, MAX_LANES);
+        let per_lane = units.div_ceil(lanes);
+        let budget = (ACC_FLOATS / unit).min(MAX_ACC);
+        if per_lane > budget {
+            return Err(Error::shape(OP, format!("head_dim {} needs more accumulators than a lane holds", self.head_dim)));
+        }
+        let mut rows = MAX_ROWS.min(budget / per_lane);
+        if let Some(r) = env_size("D2VLA_MHA_ROWS", MAX_ROWS)? {
+            rows = rows.min(r);
+        }
+        rows = rows.min(self.nq);
+        let mut keys = env_size("D2VLA_MHA_KEYS", MAX_KEYS)?.unwrap_or(DEFAULT_KEYS);
+        keys = keys.min(MAX_TILE / rows).min(self.nk);
+        Ok(Tiles { vec4, lanes, rows, keys, per_lane })
+    }
+}
+
+/// The attention dispatch (see the module docs).
+pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
+    a.validate()?;
+    let gpu = k.gpu();
+    let n = gpu.limits().max_storage_buffers_per_shader_stage;
+    if n < 5 {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: format!("needs 5 storage buffers per shader stage, the device allows {n}"),
+        });
+    }
+    let t = a.tiles()?;
+    let (qb, kb, vb, ob) = (a.q.buffer("mha q")?, a.k.buffer("mha k")?, a.v.buffer("mha v")?, a.out.buffer("mha out")?);
+    let mb = match a.key_valid {
+        Some(m) => Some(m.buffer("mha key_valid")?),
+        None => None,
+    };
+    if [Some(qb), Some(kb), Some(vb), mb].contains(&Some(ob)) {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: "out shares a buffer with an input; it must be a tensor of its own".into(),
+        });
+    }
+    let unit = if t.vec4 { 4 } else { 1 };
+    let params = Params {
+        nq: u32_of(a.nq)?,
+        nk: u32_of(a.nk)?,
+        dh: u32_of(a.head_dim / unit)?,
+        scale: a.scale,
+        q_off: u32_of(a.q_offset / unit)?,
+        q_stride: u32_of(a.q_stride / unit)?,
+        k_off: u32_of(a.k_offset / unit)?,
+        k_stride: u32_of(a.k_stride / unit)?,
+        v_off: u32_of(a.v_offset / unit)?,
+        v_stride: u32_of(a.v_stride / unit)?,
+        o_off: u32_of(a.out_offset / unit)?,
+        o_stride: u32_of(a.out_stride / unit)?,
+    };
+    let shader = if t.vec4 { &shaders::MHA_V4 } else { &shaders::MHA };
+    let constants = [
+        ("WG", t.lanes as f64),
+        ("BR", t.rows as f64),
+        ("BK", t.keys as f64),
+        ("CPL", t.per_lane as f64),
+        ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
+    ];
+    let pipeline = k.pipeline(shader, "mha", &constants)?;
+    let dummy = k.dummy.buffer("dummy")?;
+    let grid = [u32_of(a.nq.div_ceil(t.rows))?, u32_of(a.heads)?, u32_of(a.segments)?];
+    dispatch(gpu, OP, pipeline, Some(&params), &[qb, kb, vb, mb.unwrap_or(dummy), ob], grid)
+}
+
+/// FLOPs of one call: QKᵀ and PV, multiply and add counted apart.
+pub fn flops(segments: usize, nq: usize, nk: usize, heads: usize, head_dim: usize) -> f64 {
+    4.0 * segments as f64 * nq as f64 * nk as f64 * heads as f64 * head_dim as f64
+}
+
+// ------------------------------------------------------------- CPU reference
+
+/// Host copies of a call's inputs, laid out as [`MhaArgs`] says.
+pub struct RefArgs<'a> {
+    pub q: &'a [f32],
+    pub q_offset: usize,
+    pub q_stride: usize,
+    pub k: &'a [f32],
+    pub k_offset: usize,
+    pub k_stride: usize,
+    pub v: &'a [f32],
+    pub v_offset: usize,
+    pub v_stride: usize,
+    pub key_valid: Option<&'a [u32]>,
+    pub segments: usize,
+    pub nq: usize,
+    pub nk: usize,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub scale: f32,
+}
+
+/// [`mha`] in f64, every score explicit: a dense `[segments·nq, heads·head_dim]`
+/// output (zero rows for queries without a valid key).
+pub fn reference<'a>(a: &RefArgs<'a>) -> Vec<f64> {
+    let (dh, width) = (a.head_dim, a.heads * a.head_dim);
+    let mut out = vec![0.0; a.segments * a.nq * width];
+    for s in 0..a.segments {
+        let valid: Vec<usize> = (0..a.nk)
+            .filter(|&j| a.key_valid.is_none_or(|m| m[s * a.nk + j] != 0))
+            .collect();
+        for i in 0..a.nq {
+            let row = s * a.nq + i;
+            for h in 0..a.heads {
+                let q = &a.q[a.q_offset + row * a.q_stride + h * dh..][..dh];
+                let key = |t: &'a [f32], off: usize, stride: usize, j: usize| &t[off + (s * a.nk + j) * stride + h * dh..][..dh];
+                let z: Vec<f64> = valid
+                    .iter()
+                    .map(|&j| {
+                        let kj = key(a.k, a.k_offset, a.k_stride, j);
+                        a.scale as f64 * q.iter().zip(kj).map(|(&x, &y)| x as f64 * y as f64).sum::<f64>()
+                    })
+                    .collect();
+                let max = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let sum: f64 = z.iter().map(|&x| (x - max).exp()).sum();
+                let o = &mut out[row * width + h * dh..][..dh];
+                for (&j, &zj) in valid.iter().zip(&z) {
+                    let p = (zj - max).exp() / sum;
+                    for (od, &vd) in o.iter_mut().zip(key(a.v, a.v_offset, a.v_stride, j)) {
+                        *od += p * vd as f64;
+                    }
+                }
+            }
+        }
+    }
+    out
+}
