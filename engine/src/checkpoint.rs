@@ -149,8 +149,8 @@ impl<'de> Deserialize<'de> for RawHeader {
                             return Err(de::Error::custom(format!("tensor {key} appears twice")));
                         }
                         let value: serde_json::Value = map.next_value()?;
-                        let info = RawInfo::deserialize(value)
-                            .map_err(|e| de::Error::custom(format!("tensor {key}: {e}")))?;
+                        let info =
+                            RawInfo::deserialize(value).map_err(|e| de::Error::custom(format!("tensor {key}: {e}")))?;
                         entries.push(RawEntry { name: key, info });
                     }
                 }
@@ -183,11 +183,8 @@ fn check_entries(
     file_len: usize,
 ) -> Result<BTreeMap<String, Entry>> {
     let data_len = file_len - data_start;
-    let tensor_err = |name: &str, detail: String| EngineError::Tensor {
-        path: path.to_string(),
-        tensor: name.to_string(),
-        detail,
-    };
+    let tensor_err =
+        |name: &str, detail: String| EngineError::Tensor { path: path.to_string(), tensor: name.to_string(), detail };
     let mut out = BTreeMap::new();
     for RawEntry { name, info } in raw {
         let (begin, end) = info.data_offsets;
@@ -226,25 +223,40 @@ fn check_entries(
         let range = data_start + begin..data_start + end;
         out.insert(name, Entry { dtype: info.dtype, shape: info.shape, range });
     }
-    // Two tensors sharing bytes is a corrupt header (an aliasing writer
-    // would be a bug we want to hear about, not silently shared weights).
+    // The format asks the tensors to cover the data exactly: no byte shared
+    // (an aliasing writer is a bug we want to hear about), no byte unowned
+    // (no polyglot files). Checking it also catches a header length that is
+    // off by a few bytes of padding, which would otherwise shift every
+    // tensor's data silently.
     let mut by_start: Vec<(&String, &Range<usize>)> =
         out.iter().filter(|(_, e)| !e.range.is_empty()).map(|(n, e)| (n, &e.range)).collect();
     by_start.sort_by_key(|(n, r)| (r.start, r.end, *n));
-    for pair in by_start.windows(2) {
-        let ((a, ra), (b, rb)) = (pair[0], pair[1]);
-        if rb.start < ra.end {
-            return Err(EngineError::Checkpoint {
-                path: path.to_string(),
-                detail: format!(
-                    "corrupt header: tensors {a} (data offsets [{}, {})) and {b} ([{}, {})) overlap",
-                    ra.start - data_start,
-                    ra.end - data_start,
-                    rb.start - data_start,
-                    rb.end - data_start
-                ),
-            });
+    let corrupt = |detail: String| EngineError::Checkpoint {
+        path: path.to_string(),
+        detail: format!("corrupt header: {detail}"),
+    };
+    let rel = |r: &Range<usize>| format!("[{}, {})", r.start - data_start, r.end - data_start);
+    let mut covered = data_start;
+    let mut previous: Option<(&String, &Range<usize>)> = None;
+    for &(name, range) in &by_start {
+        // `covered` passes data_start only after a tensor, so `previous` is set then.
+        if let Some((p, pr)) = previous.filter(|_| range.start < covered) {
+            return Err(corrupt(format!("tensors {p} (data offsets {}) and {name} ({}) overlap", rel(pr), rel(range))));
         }
+        if range.start > covered {
+            return Err(corrupt(format!(
+                "data bytes {} belong to no tensor (the next is {name})",
+                rel(&(covered..range.start))
+            )));
+        }
+        covered = range.end;
+        previous = Some((name, range));
+    }
+    if covered != file_len {
+        return Err(corrupt(format!(
+            "the tensors end at data offset {}, but the file has {data_len} bytes of data after the header",
+            covered - data_start
+        )));
     }
     Ok(out)
 }
@@ -357,11 +369,13 @@ impl Checkpoint {
             )));
         }
         if header_len > MAX_HEADER_BYTES {
-            return Err(bad(format!("header length {header_len} exceeds the safetensors limit of {MAX_HEADER_BYTES} bytes")));
+            return Err(bad(format!(
+                "header length {header_len} exceeds the safetensors limit of {MAX_HEADER_BYTES} bytes"
+            )));
         }
         let data_start = 8 + header_len as usize;
-        let header = std::str::from_utf8(&map[8..data_start])
-            .map_err(|e| bad(format!("corrupt header: not UTF-8 ({e})")))?;
+        let header =
+            std::str::from_utf8(&map[8..data_start]).map_err(|e| bad(format!("corrupt header: not UTF-8 ({e})")))?;
         let raw: RawHeader = serde_json::from_str(header).map_err(|e| bad(format!("corrupt header: {e}")))?;
         let metadata = raw.metadata.unwrap_or_default();
         let entries = check_entries(&shown, raw.entries, data_start, file_len)?;
@@ -379,9 +393,9 @@ impl Checkpoint {
             c
         };
         let from_meta = match metadata.get(CONFIG_KEY) {
-            Some(json) => Some(
-                ModelConfig::from_json(json).map_err(|e| bad(format!("invalid {CONFIG_KEY} metadata: {e}")))?,
-            ),
+            Some(json) => {
+                Some(ModelConfig::from_json(json).map_err(|e| bad(format!("invalid {CONFIG_KEY} metadata: {e}")))?)
+            }
             None => None,
         };
         let from_preset = match preset {
@@ -414,11 +428,8 @@ impl Checkpoint {
         let mut order = Vec::new();
         let mut used = HashSet::new();
         for spec in tensor_specs(&config) {
-            let tensor_err = |detail: String| EngineError::Tensor {
-                path: shown.clone(),
-                tensor: spec.name.clone(),
-                detail,
-            };
+            let tensor_err =
+                |detail: String| EngineError::Tensor { path: shown.clone(), tensor: spec.name.clone(), detail };
             let stored_as = if entries.contains_key(&spec.name) {
                 spec.name.clone()
             } else if spec.name == table && entries.contains_key(&table_alias) {
@@ -448,10 +459,8 @@ impl Checkpoint {
             }
             used.insert(stored_as.clone());
             order.push(spec.name.clone());
-            tensors.insert(
-                spec.name,
-                Found { stored_as, dtype, shape: entry.shape.clone(), range: entry.range.clone() },
-            );
+            tensors
+                .insert(spec.name, Found { stored_as, dtype, shape: entry.shape.clone(), range: entry.range.clone() });
         }
         let unused = entries.keys().filter(|n| !used.contains(*n)).cloned().collect();
         Ok(Checkpoint { path, map, config, tensors, order, unused })
@@ -536,7 +545,9 @@ impl Checkpoint {
                 .chunks_exact(4)
                 .map(|c| half::bf16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_bits())
                 .collect(),
-            StoreDType::F16 => u16s(bytes).map(|b| half::bf16::from_f32(half::f16::from_bits(b).to_f32()).to_bits()).collect(),
+            StoreDType::F16 => {
+                u16s(bytes).map(|b| half::bf16::from_f32(half::f16::from_bits(b).to_f32()).to_bits()).collect()
+            }
         })
     }
 
@@ -636,10 +647,9 @@ fn encode_values(values: &[f32], dtype: StoreDType, buf: &mut Vec<u8>) {
 fn write_atomically(path: &Path, write: impl FnOnce(&mut BufWriter<File>) -> Result<()>) -> Result<()> {
     let shown = path.display().to_string();
     let io = |source| EngineError::Io { path: shown.clone(), source };
-    let file_name = path.file_name().ok_or_else(|| EngineError::Checkpoint {
-        path: shown.clone(),
-        detail: "not a file name".into(),
-    })?;
+    let file_name = path
+        .file_name()
+        .ok_or_else(|| EngineError::Checkpoint { path: shown.clone(), detail: "not a file name".into() })?;
     let mut tmp_name = std::ffi::OsString::from(".");
     tmp_name.push(file_name);
     tmp_name.push(format!(".tmp-{}", std::process::id()));
@@ -667,17 +677,17 @@ pub fn write_checkpoint(path: impl AsRef<Path>, weights: &HostWeights, dtype: St
     let shown = path.display().to_string();
     weights.config.validate()?;
     let [table, alias] = layout::token_table_names();
-    let tensor_err = |name: &str, detail: String| EngineError::Tensor {
-        path: shown.clone(),
-        tensor: name.to_string(),
-        detail,
-    };
+    let tensor_err =
+        |name: &str, detail: String| EngineError::Tensor { path: shown.clone(), tensor: name.to_string(), detail };
     let mut list: Vec<(&str, &HostTensor)> = Vec::new();
     for spec in tensor_specs(&weights.config) {
-        let found = weights
-            .tensors
-            .get_key_value(&spec.name)
-            .or_else(|| if spec.name == table { weights.tensors.get_key_value(&alias) } else { None });
+        let found = weights.tensors.get_key_value(&spec.name).or_else(|| {
+            if spec.name == table {
+                weights.tensors.get_key_value(&alias)
+            } else {
+                None
+            }
+        });
         let Some((name, t)) = found else {
             let also = if spec.name == table { format!(" (nor found as {alias})") } else { String::new() };
             return Err(tensor_err(&spec.name, format!("missing from the weights{also}")));
