@@ -14,9 +14,11 @@
 // applied when they are read, from a table of cos/sin per position.
 //
 // attention_stats (the ā of SPEC §3): for every key k,
-//   a_sum[a_off + k] += Σ_{valid q, all heads h} exp(s(q,k) − lse[q][h])
+//   a_sum[at(k)] += Σ_{valid q, all heads h} exp(s(q,k) − lse[q][h])
 // i.e. the softmax probability each key received, own keys in the
-// denominator, summed over heads and queries (the caller divides).
+// denominator, summed over heads and queries (the caller divides); view entry
+// i at a_off + i, own token j at own_a_off + j (own_a_off = a_off + the view's
+// capacity), so the own tokens' columns do not move with the view's length.
 //
 // Modules: attention_common.wgsl (this file: bindings 0–7, the row and key
 // helpers) + attention.wgsl (the attention entry) or + attention_stats.wgsl
@@ -54,7 +56,11 @@ struct Params {
     own_v_off: u32,
     rope_rows: u32,
     state_first: u32,
-    a_off: u32,      // stats: first element of this layer's a_sum
+    a_off: u32,      // stats: a_sum element of view entry 0
+    own_a_off: u32,  // stats: a_sum element of own token 0
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

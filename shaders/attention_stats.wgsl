@@ -39,7 +39,9 @@ fn attention_stats(
             workgroupBarrier();   // before the next rows overwrite qs
         }
     }
-    if (j < n_keys) {
+    if (j < n_view) {
         a_sum[p.a_off + j] += total;
+    } else if (j < n_keys) {
+        a_sum[p.own_a_off + (j - n_view)] += total;
     }
 }

@@ -7,7 +7,7 @@
 //              to 16 bytes and read as vec4<u32>             (binding 2)
 //   bias [N]   f32 (read when HAS_BIAS)                      (binding 3)
 //   gate       f32, gate[g_offset + m·g_stride + n] (EPILOGUE 4) (binding 4)
-//   Y  [M, N]  f32, rows of `y_stride` words, read-write     (binding 5)
+//   Y  [M, N]  f32, row m at y_off + m·y_stride, read-write  (binding 5)
 // Accumulation is f32 in every version.
 //
 // Epilogues (override EPILOGUE), with a = X·Wᵀ + bias:
@@ -58,7 +58,7 @@ struct Params {
     vd_off: u32,
     gk: f32,
     gv: f32,
-    _pad: u32,
+    y_off: u32,      // first Y word of row 0 (write into a slice of a larger tensor)
 }
 
 override W_BF16: bool = false;
@@ -138,16 +138,16 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
         if (EPILOGUE == 5u) { v1 += bias[n + 1u]; }
     }
     switch EPILOGUE {
-        case 1u: { y[m * p.y_stride + n] = gelu_tanh(v0); }
-        case 2u: { y[m * p.y_stride + n] = silu(v0); }
-        case 3u: { let i = m * p.y_stride + n; y[i] = y[i] + v0; }
+        case 1u: { y[p.y_off + m * p.y_stride + n] = gelu_tanh(v0); }
+        case 2u: { y[p.y_off + m * p.y_stride + n] = silu(v0); }
+        case 3u: { let i = p.y_off + m * p.y_stride + n; y[i] = y[i] + v0; }
         case 4u: {
-            let i = m * p.y_stride + n;
+            let i = p.y_off + m * p.y_stride + n;
             y[i] = y[i] + gate[p.g_offset + m * p.g_stride + n] * v0;
         }
-        case 5u: { y[m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
+        case 5u: { y[p.y_off + m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
         case 6u: { store_kv_residual(m, n, v0); }   // kv_residual.wgsl
-        default: { y[m * p.y_stride + n] = v0; }
+        default: { y[p.y_off + m * p.y_stride + n] = v0; }
     }
 }
 

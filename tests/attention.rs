@@ -112,7 +112,8 @@ impl Scene {
         GpuResult {
             out: out_t.to_vec(gpu).unwrap(),
             lse: lse_t.to_vec(gpu).unwrap(),
-            a_sum: a[5..5 + self.view.len() + nq].to_vec(),
+            // View entries from offset 5, own tokens after the view's capacity.
+            a_sum: a[5..5 + self.view.len()].iter().chain(&a[5 + cap..5 + cap + nq]).copied().collect(),
         }
     }
 

@@ -106,6 +106,55 @@ fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
     }
 }
 
+/// A GEMM writing into a slice of a larger tensor (row offset and stride, as
+/// the prefill writes K into a ring slot): the slice gets the reference, every
+/// other element keeps its value.
+#[test]
+fn gemm_into_a_slice_leaves_the_rest_untouched() {
+    for b in backends() {
+        for k in variants(&b.kernels) {
+            let gpu = k.gpu();
+            for (i, (epi, m, n, kd, offset, stride)) in
+                [(Epi::None, 13, 37, 29, 5, 41), (Epi::Residual, 9, 20, 17, 64, 20), (Epi::GeGlu, 6, 34, 24, 3, 30)]
+                    .into_iter()
+                    .enumerate()
+            {
+                let mut rng = Rng::new(300 + i as u64);
+                let x = rng.vec(m * kd, 1.0);
+                let w = rng.vec(n * kd, 0.3);
+                let bias = rng.vec(n, 0.5);
+                let n_out = if matches!(epi, Epi::GeGlu) { n / 2 } else { n };
+                let total = offset + (m - 1) * stride + n_out + 7;
+                let y0 = rng.vec(total, 1.0);
+                let xt = Tensor::from_f32(gpu, &[m, kd], &x).unwrap();
+                let wt = Tensor::weight(gpu, [n, kd], DType::F32, &w).unwrap();
+                let bt = Tensor::from_f32(gpu, &[n], &bias).unwrap();
+                let yt = Tensor::from_f32(gpu, &[total], &y0).unwrap();
+                let (e, re) = match epi {
+                    Epi::None => (Epilogue::None, RefEpilogue::None),
+                    Epi::Residual => (Epilogue::Residual, RefEpilogue::Residual),
+                    _ => (Epilogue::GeGlu, RefEpilogue::GeGlu),
+                };
+                let out = gemm::OutSlice { tensor: &yt, offset, stride };
+                let d = gemm::gemm_into(&k, &xt, &wt, Some(&bt), e, out).unwrap();
+                run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                let got = yt.to_vec(gpu).unwrap();
+                let mut want: Vec<f64> = y0.iter().map(|&v| v as f64).collect();
+                for r in 0..m {
+                    for j in 0..n_out {
+                        let at = offset + r * stride + j;
+                        want[at] = gemm::reference_entry(&x, &w, Some(&bias), kd, re, r, j, y0[at]);
+                    }
+                }
+                assert_close(&format!("{} {:?} slice {epi:?}", b.name, k.gemm_variant()), &got, &want, 1e-4, 1e-5);
+                // A slice that does not fit is an error, not a write out of bounds.
+                let bad = gemm::OutSlice { tensor: &yt, offset: total - n_out + 1, stride };
+                assert!(gemm::gemm_into(&k, &xt, &wt, Some(&bt), Epilogue::None, bad).is_err());
+            }
+        }
+    }
+}
+
 /// A weight larger than the storage-binding limit is split into parts and the
 /// GEMM dispatches once per part; forced here with a 4 KiB limit (X and Y
 /// are kept small enough to stay whole).

@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod layout;
+pub mod model;
 pub mod progress;
 pub mod reference;
 

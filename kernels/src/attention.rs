@@ -114,6 +114,8 @@ struct Params {
     rope_rows: u32,
     state_first: u32,
     a_off: u32,
+    own_a_off: u32,
+    _pad: [u32; 3],
 }
 
 fn u32_of(v: usize) -> Result<u32> {
@@ -204,6 +206,8 @@ impl AttentionArgs<'_> {
             rope_rows: u32_of(rows)?,
             state_first: self.state_first as u32,
             a_off: 0,
+            own_a_off: 0,
+            _pad: [0; 3],
         })
     }
 
@@ -238,14 +242,17 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
 }
 
 /// The statistics dispatch (run after [`attention`], which writes `lse`):
-/// `a_sum[a_offset + key] += Σ_{valid q, heads} p(q, key)` for every key,
-/// view entries first, then own tokens.
+/// `a_sum[a_offset + i] += Σ_{valid q, heads} p(q, view entry i)` and
+/// `a_sum[a_offset + view_capacity + j] += Σ p(q, own token j)`: the own
+/// tokens' columns sit after the view's capacity, where they stay whatever
+/// the view's length (the score EMA of the prefill's block reads them there).
 pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_offset: usize) -> Result<Dispatch> {
     let mut params = a.validate()?;
     check_storage(k)?;
     let keys = a.view_capacity + a.nq();
     check_f32("a_sum", a_sum, a_offset + keys)?;
     params.a_off = u32_of(a_offset)?;
+    params.own_a_off = u32_of(a_offset + a.view_capacity)?;
     let pipeline = k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &[])?;
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     dispatch(

@@ -143,7 +143,7 @@ struct Params {
     vd_off: u32,
     gk: f32,
     gv: f32,
-    _pad: u32,
+    y_off: u32,
 }
 
 fn dims2(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
@@ -157,7 +157,19 @@ fn u32_of(op: &'static str, v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
 }
 
-/// Builds the dispatches of one GEMM (one per part of W).
+/// Where a GEMM writes its `[M, N]` result: row `m` at element
+/// `offset + m·stride` of `tensor` — a whole `[M, N]` tensor, or a slice of a
+/// larger one (rows of a ring slot, the tail rows of a token sequence, the
+/// K half of a fused K/V buffer).
+#[derive(Clone, Copy, Debug)]
+pub struct OutSlice<'a> {
+    pub tensor: &'a Tensor,
+    pub offset: usize,
+    pub stride: usize,
+}
+
+/// Builds the dispatches of one GEMM (one per part of W), writing all of `y`
+/// (`[M, N]`, or `[M, N/2]` for GeGLU).
 pub fn gemm(
     k: &Kernels,
     x: &Tensor,
@@ -165,6 +177,31 @@ pub fn gemm(
     bias: Option<&Tensor>,
     epilogue: Epilogue<'_>,
     y: &Tensor,
+) -> Result<Vec<Dispatch>> {
+    gemm_impl(k, x, w, bias, epilogue, y, None)
+}
+
+/// [`gemm`] writing into a slice of a larger tensor (see [`OutSlice`]);
+/// every epilogue but the KV residual (which has its own offsets).
+pub fn gemm_into(
+    k: &Kernels,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epilogue: Epilogue<'_>,
+    out: OutSlice<'_>,
+) -> Result<Vec<Dispatch>> {
+    gemm_impl(k, x, w, bias, epilogue, out.tensor, Some((out.offset, out.stride)))
+}
+
+fn gemm_impl(
+    k: &Kernels,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    epilogue: Epilogue<'_>,
+    y: &Tensor,
+    slice: Option<(usize, usize)>,
 ) -> Result<Vec<Dispatch>> {
     const OP: &str = "gemm";
     let (m, kd) = dims2(OP, "X", x)?;
@@ -228,12 +265,30 @@ pub fn gemm(
         ];
         (gk, gv) = (r.gate_k, r.gate_v);
         valid_buf = r.valid.buffer("KV residual validity")?;
+    } else if let Some((offset, stride)) = slice {
+        if y.dtype() != DType::F32 {
+            return Err(Error::DType { op: OP, expected: "f32 Y".into(), found: y.dtype().to_string() });
+        }
+        if stride < n_out {
+            return Err(Error::shape(OP, format!("Y row stride {stride} is below the row length {n_out}")));
+        }
+        let end = offset + m.saturating_sub(1) * stride + n_out;
+        if m > 0 && end > y.len() {
+            return Err(Error::shape(
+                OP,
+                format!("Y of {} values cannot hold [{m}, {n_out}] at offset {offset}, stride {stride}", y.len()),
+            ));
+        }
     } else {
         let (ym, yn) = dims2(OP, "Y", y)?;
         if (ym, yn) != (m, n_out) {
             return Err(Error::shape(OP, format!("Y must be [{m}, {n_out}], got [{ym}, {yn}]")));
         }
     }
+    if slice.is_some() && matches!(epilogue, Epilogue::KvResidual(_)) {
+        return Err(Error::Invalid { op: OP, detail: "the KV residual places its output by its own offsets".into() });
+    }
+    let (y_off, y_stride) = slice.unwrap_or((0, y.row_words()));
     if let Some(b) = bias {
         if b.dtype() != DType::F32 || b.shape() != [n] {
             return Err(Error::shape(OP, format!("bias must be f32 [{n}], got {} {:?}", b.dtype(), b.shape())));
@@ -294,7 +349,7 @@ pub fn gemm(
             w_stride4: u32_of(OP, w.row_words() / 4)?,
             n0: u32_of(OP, part.rows.start)?,
             n_part: u32_of(OP, part.rows.len())?,
-            y_stride: u32_of(OP, y.row_words())?,
+            y_stride: u32_of(OP, y_stride)?,
             g_stride: u32_of(OP, g_stride)?,
             g_offset: u32_of(OP, g_offset)?,
             kv: kv_params[0],
@@ -304,7 +359,7 @@ pub fn gemm(
             vd_off: kv_params[4],
             gk,
             gv,
-            _pad: 0,
+            y_off: u32_of(OP, y_off)?,
         };
         let groups = [
             u32_of(OP, part.rows.len().div_ceil(tile_n))?,

@@ -279,6 +279,47 @@ impl Tensor {
         self.write_words(gpu, data, self.len())
     }
 
+    /// Overwrites `data.len()` values from element `offset` on (f32 tensors
+    /// without row padding): one stored block of a ring, one row of inputs.
+    pub fn write_f32_at(&self, gpu: &Gpu, offset: usize, data: &[f32]) -> Result<()> {
+        if self.dtype != DType::F32 {
+            return Err(Error::DType { op: "Tensor::write_f32_at", expected: "f32".into(), found: self.dtype.to_string() });
+        }
+        self.write_words_at(gpu, offset, bytemuck::cast_slice(data))
+    }
+
+    /// [`Tensor::write_f32_at`] for u32 tensors.
+    pub fn write_u32_at(&self, gpu: &Gpu, offset: usize, data: &[u32]) -> Result<()> {
+        if self.dtype != DType::U32 {
+            return Err(Error::DType { op: "Tensor::write_u32_at", expected: "u32".into(), found: self.dtype.to_string() });
+        }
+        self.write_words_at(gpu, offset, data)
+    }
+
+    fn write_words_at(&self, gpu: &Gpu, offset: usize, data: &[u32]) -> Result<()> {
+        let end = offset.checked_add(data.len()).filter(|&e| e <= self.len());
+        let Some(end) = end else {
+            return Err(Error::shape(
+                "Tensor::write_at",
+                format!("{} values at offset {offset} run past the end of tensor {:?}", data.len(), self.shape),
+            ));
+        };
+        let (_, row_len) = rows_and_len(&self.shape);
+        if self.row_words != row_len {
+            return Err(Error::Invalid { op: "Tensor::write_at", detail: "writing into a row-padded tensor".into() });
+        }
+        gpu.scoped("writing part of a tensor", || {
+            for p in &self.parts {
+                let (lo, hi) = (p.rows.start * row_len, p.rows.end * row_len);
+                let (a, b) = (offset.max(lo), end.min(hi));
+                if a < b {
+                    let bytes: &[u8] = bytemuck::cast_slice(&data[a - offset..b - offset]);
+                    gpu.queue().write_buffer(&p.buffer, ((a - lo) * 4) as u64, bytes);
+                }
+            }
+        })
+    }
+
     fn write_words(&self, gpu: &Gpu, data: &[u32], expected: usize) -> Result<()> {
         if data.len() != expected {
             return Err(Error::shape(
