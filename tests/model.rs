@@ -337,3 +337,59 @@ fn adapter_refines_the_anchor_like_the_reference() {
         }
     }
 }
+
+/// The `pi05` plan, sized without running it: every whole-bound buffer fits
+/// each software adapter's binding limit (128 MiB on lavapipe), and a limit
+/// too small is an error naming the buffer.
+#[test]
+fn pi05_plan_fits_the_adapters_limits() {
+    use d2vla::engine::model::plan::{flops, Plan, PlanOptions};
+    let cfg = ModelConfig::pi05();
+    let opts = PlanOptions::default();
+    let plan = Plan::new(&cfg, &opts).unwrap();
+    for b in backends() {
+        plan.check(&cfg, &opts, b.gpu().limits()).unwrap_or_else(|e| panic!("{}: {e}", b.name));
+    }
+    let largest = plan.largest_binding().unwrap();
+    assert_eq!((largest.block, largest.name.as_str()), ("prefill", "mlp"), "{largest:?}");
+    assert_eq!(largest.bytes, 968 * 16384 * 4);
+    let mut small = wgpu::Limits::default();
+    small.max_storage_buffer_binding_size = 32 << 20;
+    let err = plan.check(&cfg, &opts, &small).unwrap_err().to_string();
+    assert!(err.contains("prefill buffer mlp"), "{err}");
+    // The weights: ~3.3 B parameters, bf16 matmul weights and token table.
+    let weights: u64 = plan.buffers.iter().filter(|b| b.block == "weights").map(|b| b.bytes).sum();
+    assert!((6.0e9..8.0e9).contains(&(weights as f64)), "{weights}");
+    // The fast call's adapter costs a fraction of the slow call's prefill.
+    assert!(flops::adapter(&cfg) < 0.5 * flops::prefill(&cfg, 3 * 968));
+}
+
+/// A checkpoint written by `d2vla init`'s library function loads onto the GPU
+/// and runs a block like the same weights from the host.
+#[test]
+fn init_checkpoint_loads_on_the_gpu() {
+    use d2vla::engine::{init_checkpoint, Checkpoint, StoreDType};
+    let cfg = ModelConfig::tiny();
+    let path = std::env::temp_dir().join(format!("d2vla-model-test-{}.safetensors", std::process::id()));
+    init_checkpoint(&cfg, 3, &path, StoreDType::F32).unwrap();
+    let ckpt = Checkpoint::open(&path, None).unwrap();
+    let host = HostWeights::random(&cfg, 3).unwrap();
+    for b in backends() {
+        let opts = ModelOptions { matmul_dtype: DType::F32 };
+        let from_file = Model::load(b.gpu(), &ckpt, opts).unwrap();
+        let from_host = Model::load(b.gpu(), &host, opts).unwrap();
+        let v = &cfg.vision;
+        let images = Rng::new(4).vec(cfg.cameras * 3 * v.image_size * v.image_size, 1.0);
+        let out: Vec<Vec<f32>> = [&from_file, &from_host]
+            .iter()
+            .map(|m| {
+                let s = Siglip::new(m).unwrap();
+                s.set_images(m, &images).unwrap();
+                s.run(m).unwrap();
+                s.tokens.to_vec(m.gpu()).unwrap()
+            })
+            .collect();
+        assert_eq!(out[0], out[1], "{}", b.name);
+    }
+    std::fs::remove_file(&path).ok();
+}

@@ -4,7 +4,7 @@
 //! adapter's limit a kernel is.
 #![allow(dead_code)]
 
-use std::cell::Cell;
+use std::cell::RefCell;
 use std::time::{Duration, Instant};
 
 use criterion::Criterion;
@@ -40,10 +40,11 @@ pub struct Cost {
 }
 
 /// Benchmarks `f` (one whole iteration, GPU work waited for) under criterion
-/// and prints mean time, GFLOP/s and GB/s from the same measurements.
+/// and prints the median time per iteration, with GFLOP/s and GB/s from it.
+/// The median over criterion's batches (warm-up batches included) keeps a
+/// slow first call or a throttled stretch from moving the figure much.
 pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
-    let total = Cell::new(Duration::ZERO);
-    let iters = Cell::new(0u64);
+    let per_iter = RefCell::new(Vec::new());
     c.bench_function(id, |b| {
         b.iter_custom(|n| {
             let start = Instant::now();
@@ -51,15 +52,16 @@ pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
                 f();
             }
             let e = start.elapsed();
-            total.set(total.get() + e);
-            iters.set(iters.get() + n);
+            per_iter.borrow_mut().push(e.as_secs_f64() / n.max(1) as f64);
             e
         })
     });
-    if iters.get() == 0 {
+    let mut times = per_iter.into_inner();
+    if times.is_empty() {
         return; // filtered out on the command line
     }
-    let secs = total.get().as_secs_f64() / iters.get() as f64;
+    times.sort_by(f64::total_cmp);
+    let secs = times[times.len() / 2];
     println!(
         "{id}: {:.3} ms/iter, {:.1} GFLOP/s, {:.1} GB/s (cost {:.3} GFLOP, {:.1} MB)",
         secs * 1e3,

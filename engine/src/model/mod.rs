@@ -17,6 +17,7 @@
 pub mod adapter;
 pub mod expert;
 pub mod kv;
+pub mod plan;
 pub mod prefill;
 pub mod siglip;
 pub mod weights;

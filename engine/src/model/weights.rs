@@ -160,3 +160,18 @@ pub fn planned_bytes(cfg: &ModelConfig, matmul_dtype: DType) -> u64 {
         })
         .sum()
 }
+
+impl WeightSource for crate::checkpoint::Checkpoint {
+    fn config(&self) -> &ModelConfig {
+        crate::checkpoint::Checkpoint::config(self)
+    }
+    fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
+        crate::checkpoint::Checkpoint::read_f32(self, name)
+    }
+    fn contains(&self, name: &str) -> bool {
+        self.shape_of(name).is_ok()
+    }
+    fn describe(&self) -> String {
+        self.path().display().to_string()
+    }
+}
