@@ -393,3 +393,33 @@ fn init_checkpoint_loads_on_the_gpu() {
     }
     std::fs::remove_file(&path).ok();
 }
+
+/// Without `adapter.*` the model loads with the fast path off: the adapter
+/// block is a clear error, the other blocks build. Without `state_proj.*`
+/// (π0.5 mode) the expert runs without a state token.
+#[test]
+fn models_without_adapter_or_state_token_load() {
+    let mut cfg = ModelConfig::tiny();
+    cfg.adapter = None;
+    cfg.state_token = false;
+    let w = HostWeights::random(&cfg, 61).unwrap();
+    assert!(!w.tensors.keys().any(|n| n.starts_with("adapter.") || n.starts_with("state_proj.")));
+    for b in backends() {
+        let model = Model::load(b.gpu(), &w, ModelOptions::default()).unwrap();
+        let slow = KvRing::new(model.gpu(), &cfg, 2).unwrap();
+        let fast = KvRing::new(model.gpu(), &cfg, 2).unwrap();
+        let tokens = Tensor::zeros(model.gpu(), &[cfg.cameras * cfg.tokens_per_camera(), cfg.vlm.width], DType::F32).unwrap();
+        let err = Adapter::new(&model, &tokens, &slow, 0, &fast, 0).err().expect("no adapter to build");
+        assert!(err.to_string().contains("no adapter"), "{err}");
+        let (vt, vl) = view_tensors(&model, &[], &[], 4);
+        let solve = ExpertSolve::new(&model, &slow, &vt, &vl, 4, 2).unwrap();
+        assert_eq!(solve.junk, 0);
+        solve.set_inputs(&model, &vec![0.3; cfg.action_horizon * cfg.action_dim], &vec![0.0; cfg.action_dim]).unwrap();
+        solve.run(&model).unwrap();
+        assert!(solve.actions(&model).unwrap().iter().all(|v| v.is_finite()));
+        // Bad inputs are errors, and the block stays usable.
+        assert!(solve.set_inputs(&model, &[0.0; 3], &vec![0.0; cfg.action_dim]).is_err());
+        assert!(ExpertSolve::new(&model, &slow, &vt, &vl, 4, 0).is_err());
+        solve.run(&model).unwrap();
+    }
+}

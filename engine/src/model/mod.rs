@@ -70,6 +70,15 @@ impl Model {
         Ok(Model { config, kernels, weights })
     }
 
+    /// Opens nothing itself: uploads an open checkpoint, with a progress bar
+    /// on stderr while a large one uploads (only when stderr is a terminal).
+    pub fn load_checkpoint(gpu: &Gpu, ckpt: &crate::checkpoint::Checkpoint, opts: ModelOptions) -> Result<Self> {
+        let bar = crate::progress::Progress::new("uploading weights", ckpt.total_bytes());
+        let model = Self::load_with_progress(gpu, ckpt, opts, |b| bar.advance(b))?;
+        bar.finish();
+        Ok(model)
+    }
+
     pub fn gpu(&self) -> &Gpu {
         self.kernels.gpu()
     }
