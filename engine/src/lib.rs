@@ -7,6 +7,7 @@ pub mod config;
 pub mod error;
 pub mod layout;
 pub mod model;
+pub mod options;
 pub mod progress;
 pub mod reference;
 
@@ -14,4 +15,5 @@ pub use checkpoint::{checkpoint_header, init_checkpoint, write_checkpoint, Check
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
 pub use error::{EngineError, Result};
+pub use options::{EngineOptions, Mode, PerConsumer};
 pub use progress::Progress;
