@@ -4,6 +4,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod episode;
 pub mod error;
 pub mod layout;
 pub mod model;
@@ -14,6 +15,7 @@ pub mod reference;
 pub use checkpoint::{checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType};
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
+pub use episode::{ActionChunk, CallKind, Engine, Episode, Observation};
 pub use error::{EngineError, Result};
 pub use options::{EngineOptions, Mode, PerConsumer};
 pub use progress::Progress;

@@ -252,4 +252,9 @@ impl Adapter {
     pub fn run(&self, model: &Model) -> Result<()> {
         self.pass.run(model.gpu())
     }
+
+    /// The recorded dispatches, for a larger pass.
+    pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
+        self.pass.dispatches.iter()
+    }
 }

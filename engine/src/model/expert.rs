@@ -205,6 +205,16 @@ impl ExpertSolve {
         Ok(())
     }
 
+    /// Zeroes the statistics (before a pass that contains the solve).
+    pub fn clear_stats(&self, model: &Model) -> Result<()> {
+        Ok(self.a_sum.write_f32(model.gpu(), &self.zeros)?)
+    }
+
+    /// The recorded dispatches, for a larger pass.
+    pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
+        self.pass.dispatches.iter()
+    }
+
     /// Zeroes the statistics and runs the whole solve.
     pub fn run(&self, model: &Model) -> Result<()> {
         self.a_sum.write_f32(model.gpu(), &self.zeros)?;

@@ -159,6 +159,16 @@ impl Prefill {
         Ok(())
     }
 
+    /// Zeroes the statistics (before a pass that contains the prefill).
+    pub fn clear_stats(&self, model: &Model) -> Result<()> {
+        Ok(self.a_sum.write_f32(model.gpu(), &self.zeros)?)
+    }
+
+    /// The recorded dispatches, embedding first, for a larger pass.
+    pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
+        self.embed.dispatches.iter().chain(self.layers.dispatches.iter())
+    }
+
     /// Zeroes the statistics and runs the prefill.
     pub fn run(&self, model: &Model) -> Result<()> {
         self.a_sum.write_f32(model.gpu(), &self.zeros)?;

@@ -1,0 +1,454 @@
+//! The engine and its episodes (SPEC §3–§5): GPU-resident memories, the slow
+//! and fast passes recorded once, and the per-call step.
+//!
+//! An [`Episode`] owns its memories — the slow memory (a ring of `N_slow`
+//! complete blocks), the fast FIFO (`N_fast` refined blocks), each with slot
+//! validity and the scores of its consumers (`p`, `s` on the slow memory, `f`
+//! on the fast one) — and the passes recorded over them when it starts: one
+//! slow pass per slow slot a new block can go into, one fast pass per
+//! (anchor slot, FIFO slot). Eviction, insertion, zero-init and clearing move
+//! ring indices on the host and rewrite the small `blocks` word lists the
+//! selection and score kernels read; stored blocks are never copied or
+//! recomputed. A call writes its inputs, submits one pass and reads back the
+//! `[H, D]` actions.
+//!
+//! Slow pass: SigLIP → zero the new slot's p/s scores → Read(p) → VLM prefill
+//! into the new slot → p-score EMA (view entries and the new block) →
+//! Read(s) ⊕ new block → Euler solve → s-score EMA. The host clears the fast
+//! FIFO. Fast pass: SigLIP → zero the new FIFO slot's f scores → adapter
+//! (complete newest slow block → FIFO slot) → Read(f) ⊕ refined block →
+//! Euler solve → f-score EMA.
+
+use std::collections::VecDeque;
+
+use d2vla_kernels::score::{self, Scale};
+use d2vla_kernels::select::{self, BlockShape, Budget, ViewBuffers, ViewSpec};
+use d2vla_kernels::{run, DType, Dispatch, Gpu, Tensor};
+
+use crate::config::ModelConfig;
+use crate::error::{EngineError, Result};
+use crate::layout::SplitMix64;
+use crate::model::adapter::Adapter;
+use crate::model::expert::ExpertSolve;
+use crate::model::prefill::Prefill;
+use crate::model::siglip::Siglip;
+use crate::model::{KvRing, Model, ModelOptions, WeightSource};
+use crate::options::{EngineOptions, Resolved};
+
+/// Which branch served a call.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum CallKind {
+    Slow,
+    Fast,
+}
+
+/// One call's inputs, in model space: images `[C, 3, side, side]` in
+/// [-1, 1], a flag per camera, and the normalized state padded to `D`.
+#[derive(Clone, Copy, Debug)]
+pub struct Observation<'a> {
+    pub images: &'a [f32],
+    pub camera_available: &'a [bool],
+    pub state: &'a [f32],
+}
+
+/// One call's output.
+#[derive(Clone, Debug)]
+pub struct ActionChunk {
+    /// `[H, D]`, model space (normalized, padded).
+    pub actions: Vec<f32>,
+    pub kind: CallKind,
+    /// Environment step of the call.
+    pub t: usize,
+}
+
+/// The model on the device and the resolved options; episodes start from it.
+pub struct Engine {
+    pub model: Model,
+    pub options: Resolved,
+}
+
+impl Engine {
+    /// Uploads the weights and checks the options against the model.
+    pub fn load(gpu: &Gpu, src: &dyn WeightSource, options: &EngineOptions, model_options: ModelOptions) -> Result<Self> {
+        let resolved = options.resolve(src.config())?;
+        let model = Model::load(gpu, src, model_options)?;
+        Ok(Engine { model, options: resolved })
+    }
+
+    /// Builds an episode's memories and records its passes.
+    pub fn start_episode(&self, prompt: &[u32]) -> Result<Episode<'_>> {
+        Episode::new(self, prompt)
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.model.config
+    }
+}
+
+/// A memory (slow ring or fast FIFO): ring, slot validity, its consumers'
+/// scores, and which slots hold blocks, oldest first.
+struct Memory {
+    ring: KvRing,
+    validity: Tensor,
+    order: VecDeque<usize>,
+    valid_host: Vec<Vec<bool>>,
+}
+
+impl Memory {
+    fn new(gpu: &Gpu, cfg: &ModelConfig, slots: usize) -> Result<Self> {
+        Ok(Memory {
+            ring: KvRing::new(gpu, cfg, slots)?,
+            validity: Tensor::zeros(gpu, &[slots, cfg.block_len()], DType::U32)?,
+            order: VecDeque::new(),
+            valid_host: vec![vec![false; cfg.block_len()]; slots],
+        })
+    }
+    /// Keeps at most `keep` newest blocks and returns a free slot.
+    fn make_room(&mut self, keep: usize) -> usize {
+        while self.order.len() > keep {
+            self.order.pop_front();
+        }
+        (0..self.ring.slots).find(|s| !self.order.contains(s)).expect("a ring keeps a free slot")
+    }
+    fn history(&self) -> Vec<usize> {
+        self.order.iter().copied().collect()
+    }
+}
+
+struct Consumer {
+    spec: ViewSpec,
+    bufs: ViewBuffers,
+}
+
+impl Consumer {
+    fn new(gpu: &Gpu, cfg: &ModelConfig, ring: usize, current: bool, ratio: f64, tokens: Option<usize>) -> Result<Self> {
+        let block = BlockShape { cameras: cfg.cameras, tokens: cfg.tokens_per_camera(), instruction_slots: cfg.instruction_slots };
+        let spec = ViewSpec::new(block, cfg.vlm.depth, ring, ring - 1, current, Budget { ratio, tokens })?;
+        let bufs = ViewBuffers::new(gpu, &spec)?;
+        Ok(Consumer { spec, bufs })
+    }
+    fn capacity(&self) -> usize {
+        self.spec.max_len()
+    }
+}
+
+/// One robot's (or one simulated environment's) episode.
+pub struct Episode<'e> {
+    engine: &'e Engine,
+    prompt: Vec<u32>,
+    calls: usize,
+    rng: SplitMix64,
+    slow: Memory,
+    fast: Memory,
+    scores_p: Tensor,
+    scores_s: Tensor,
+    scores_f: Tensor,
+    p: Consumer,
+    s: Consumer,
+    f: Consumer,
+    prefill_scale: Tensor,
+    siglip: Siglip,
+    prefills: Vec<Prefill>,
+    solve_s: ExpertSolve,
+    solve_f: Option<ExpertSolve>,
+    /// `adapters[anchor][out]`.
+    adapters: Vec<Vec<Adapter>>,
+    /// Recorded tails of the passes (after SigLIP and the block itself).
+    slow_tail: Vec<Dispatch>,
+    fast_tail: Vec<Dispatch>,
+    slow_head: Vec<Vec<Dispatch>>,
+    fast_head: Vec<Dispatch>,
+    last_kind: Option<CallKind>,
+}
+
+impl<'e> Episode<'e> {
+    fn new(engine: &'e Engine, prompt: &[u32]) -> Result<Self> {
+        let model = &engine.model;
+        let cfg = &model.config;
+        let o = &engine.options;
+        let gpu = model.gpu();
+        let k = &model.kernels;
+        if prompt.is_empty() {
+            return Err(EngineError::Input("the prompt is empty".into()));
+        }
+        if prompt.len() > cfg.instruction_slots {
+            return Err(EngineError::Input(format!("{} prompt tokens do not fit {} instruction slots", prompt.len(), cfg.instruction_slots)));
+        }
+        d2vla_kernels::embed::check_ids(prompt, cfg.vlm.vocab)?;
+        let (l, p) = (cfg.vlm.depth, cfg.block_len());
+        let slow = Memory::new(gpu, cfg, o.n_slow)?;
+        let fast = Memory::new(gpu, cfg, o.n_fast)?;
+        let scores_p = Tensor::zeros(gpu, &[o.n_slow, l, p], DType::F32)?;
+        let scores_s = Tensor::zeros(gpu, &[o.n_slow, l, p], DType::F32)?;
+        let scores_f = Tensor::zeros(gpu, &[o.n_fast, l, p], DType::F32)?;
+        let ratio = |r: f64| if o.select { r } else { 1.0 };
+        let cp = Consumer::new(gpu, cfg, o.n_slow, false, ratio(o.ratio.p), o.budget.p)?;
+        let cs = Consumer::new(gpu, cfg, o.n_slow, true, ratio(o.ratio.s), o.budget.s)?;
+        let cf = Consumer::new(gpu, cfg, o.n_fast, true, ratio(o.ratio.f), o.budget.f)?;
+        let prefill_scale = Tensor::zeros(gpu, &[1], DType::F32)?;
+
+        let siglip = Siglip::new(model)?;
+        let prefills = (0..o.n_slow)
+            .map(|slot| Prefill::new(model, &slow.ring, slot, &cp.bufs.entries, &cp.bufs.count, cp.capacity(), Some(&siglip.tokens)))
+            .collect::<Result<Vec<_>>>()?;
+        let solve_s = ExpertSolve::new(model, &slow.ring, &cs.bufs.entries, &cs.bufs.count, cs.capacity(), o.steps)?;
+        let expert_scale = score::mean_scale(cfg.expert.heads, cfg.suffix_len(), o.steps)?;
+        let rho = o.rho;
+
+        let mut slow_head = Vec::new();
+        for _ in 0..o.n_slow {
+            slow_head.push(vec![
+                score::zero_block(k, &scores_p, &cp.bufs.blocks, 1)?,
+                score::zero_block(k, &scores_s, &cs.bufs.blocks, 1)?,
+                select::select(k, &cp.spec, &scores_p, &slow.validity, &cp.bufs.blocks, &cp.bufs.entries, &cp.bufs.count)?,
+            ]);
+        }
+        // The tail reads the prefill's a_sum, which differs per slot: record per slot.
+        let mut slow_tail = Vec::new();
+        let mut slow_tails: Vec<Vec<Dispatch>> = Vec::new();
+        for pre in &prefills {
+            let sc = Scale::Tensor { values: &prefill_scale, index: 0 };
+            slow_tails.push(vec![
+                score::ema(k, &scores_p, &pre.a_sum, &cp.bufs.entries, &cp.bufs.count, rho, sc)?,
+                score::ema_block(k, &scores_p, &pre.a_sum, pre.view_capacity, &slow.validity, &cp.bufs.blocks, 1, rho, sc)?,
+            ]);
+        }
+        slow_tail.push(select::select(k, &cs.spec, &scores_s, &slow.validity, &cs.bufs.blocks, &cs.bufs.entries, &cs.bufs.count)?);
+        let s_ema = score::ema(k, &scores_s, &solve_s.a_sum, &cs.bufs.entries, &cs.bufs.count, rho, Scale::Fixed(expert_scale))?;
+        // Per-slot p updates go in slow_head (after the prefill runs, see step()).
+        for (head, tail) in slow_head.iter_mut().zip(slow_tails) {
+            head.extend(tail);
+        }
+
+        let (mut solve_f, mut adapters, mut fast_head, mut fast_tail) = (None, Vec::new(), Vec::new(), Vec::new());
+        if o.fast_path {
+            let sf = ExpertSolve::new(model, &fast.ring, &cf.bufs.entries, &cf.bufs.count, cf.capacity(), o.steps)?;
+            for a in 0..o.n_slow {
+                let row = (0..o.n_fast)
+                    .map(|out| Adapter::new(model, &siglip.tokens, &slow.ring, a, &fast.ring, out))
+                    .collect::<Result<Vec<_>>>()?;
+                adapters.push(row);
+            }
+            fast_head.push(score::zero_block(k, &scores_f, &cf.bufs.blocks, 1)?);
+            fast_tail.push(select::select(k, &cf.spec, &scores_f, &fast.validity, &cf.bufs.blocks, &cf.bufs.entries, &cf.bufs.count)?);
+            fast_tail.push(score::ema(k, &scores_f, &sf.a_sum, &cf.bufs.entries, &cf.bufs.count, rho, Scale::Fixed(expert_scale))?);
+            solve_f = Some(sf);
+        }
+        let mut ep = Episode {
+            engine,
+            prompt: prompt.to_vec(),
+            calls: 0,
+            rng: SplitMix64::new(o.seed),
+            slow,
+            fast,
+            scores_p,
+            scores_s,
+            scores_f,
+            p: cp,
+            s: cs,
+            f: cf,
+            prefill_scale,
+            siglip,
+            prefills,
+            solve_s,
+            solve_f,
+            adapters,
+            slow_tail,
+            fast_tail,
+            slow_head,
+            fast_head,
+            last_kind: None,
+        };
+        ep.slow_tail.push(s_ema);
+        Ok(ep)
+    }
+
+    fn check(&self, obs: &Observation<'_>) -> Result<()> {
+        let cfg = &self.engine.model.config;
+        if obs.camera_available.len() != cfg.cameras {
+            return Err(EngineError::Input(format!("{} camera flags, the model has {} cameras", obs.camera_available.len(), cfg.cameras)));
+        }
+        let side = cfg.vision.image_size;
+        let n = cfg.cameras * 3 * side * side;
+        if obs.images.len() != n {
+            return Err(EngineError::Input(format!(
+                "images must be [{}, 3, {side}, {side}] ({n} values), got {}",
+                cfg.cameras,
+                obs.images.len()
+            )));
+        }
+        if let Some(i) = obs.images.iter().position(|v| !v.is_finite()) {
+            return Err(EngineError::Input(format!("image value {i} is not finite ({})", obs.images[i])));
+        }
+        if obs.state.len() != cfg.action_dim {
+            return Err(EngineError::Input(format!("state must have {} values, got {}", cfg.action_dim, obs.state.len())));
+        }
+        if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
+            return Err(EngineError::Input(format!("state value {i} is not finite ({})", obs.state[i])));
+        }
+        if !obs.camera_available.iter().any(|&c| c) {
+            return Err(EngineError::Input("all cameras are unavailable".into()));
+        }
+        Ok(())
+    }
+
+    /// The next call, with noise from the episode's seeded generator.
+    pub fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk> {
+        let cfg = &self.engine.model.config;
+        let noise: Vec<f32> = (0..cfg.action_horizon * cfg.action_dim).map(|_| self.rng.normal()).collect();
+        self.step_with_noise(obs, &noise)
+    }
+
+    /// The next call with explicit noise `X₀` `[H, D]` (reproducible runs).
+    pub fn step_with_noise(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<ActionChunk> {
+        let engine = self.engine;
+        let model = &engine.model;
+        let cfg = &model.config;
+        let o = &engine.options;
+        self.check(obs)?;
+        if noise.len() != cfg.action_horizon * cfg.action_dim || noise.iter().any(|v| !v.is_finite()) {
+            return Err(EngineError::Input(format!(
+                "noise must be [{}, {}] finite values",
+                cfg.action_horizon, cfg.action_dim
+            )));
+        }
+        let t = self.calls * o.e;
+        self.siglip.set_images(model, obs.images)?;
+        let kind = if o.is_slow(t) { CallKind::Slow } else { CallKind::Fast };
+        let actions = match kind {
+            CallKind::Slow => self.slow_call(obs, noise)?,
+            CallKind::Fast => self.fast_call(obs, noise, t)?,
+        };
+        self.calls += 1;
+        self.last_kind = Some(kind);
+        Ok(ActionChunk { actions, kind, t })
+    }
+
+    fn slow_call(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<Vec<f32>> {
+        let model = &self.engine.model;
+        let cfg = &model.config;
+        let o = &self.engine.options;
+        let gpu = model.gpu();
+        let target = self.slow.make_room(o.n_slow - 1);
+        let history = self.slow.history();
+        let t = cfg.tokens_per_camera();
+        let mut valid: Vec<bool> = obs.camera_available.iter().flat_map(|&c| std::iter::repeat_n(c, t)).collect();
+        valid.extend((0..cfg.instruction_slots).map(|i| i < self.prompt.len()));
+        let n_valid = valid.iter().filter(|&&v| v).count();
+        let pre = &self.prefills[target];
+        pre.set_block(model, &valid, &self.prompt)?;
+        self.slow.validity.write_u32_at(gpu, target * cfg.block_len(), &valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
+        self.p.bufs.set_blocks(gpu, &self.p.spec, &history, Some(target))?;
+        self.s.bufs.set_blocks(gpu, &self.s.spec, &history, Some(target))?;
+        self.prefill_scale.write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
+        self.solve_s.set_inputs(model, noise, obs.state)?;
+        pre.clear_stats(model)?;
+        self.solve_s.clear_stats(model)?;
+        let head = &self.slow_head[target];
+        // zero p, zero s, select p | siglip | prefill | ema p, ema_block p | select s, solve, ema s
+        let refs: Vec<&Dispatch> = head[..3]
+            .iter()
+            .chain(self.siglip.pass().dispatches.iter())
+            .chain(pre.dispatch_list())
+            .chain(head[3..].iter())
+            .chain(self.slow_tail[..1].iter())
+            .chain(self.solve_s.dispatch_list())
+            .chain(self.slow_tail[1..].iter())
+            .collect();
+        run(gpu, &refs)?;
+        self.slow.order.push_back(target);
+        self.slow.valid_host[target] = valid;
+        // The fast FIFO and its scores are cleared: its blocks refined the previous anchor.
+        self.fast.order.clear();
+        self.solve_s.actions(model)
+    }
+
+    fn fast_call(&mut self, obs: &Observation<'_>, noise: &[f32], t: usize) -> Result<Vec<f32>> {
+        let model = &self.engine.model;
+        let cfg = &model.config;
+        let o = &self.engine.options;
+        let gpu = model.gpu();
+        let anchor = *self.slow.order.back().ok_or_else(|| EngineError::Input("a fast call needs a slow anchor".into()))?;
+        let out = self.fast.make_room(o.n_fast - 1);
+        let history = self.fast.history();
+        let (_, delta) = o.anchor(t);
+        let anchor_valid = self.slow.valid_host[anchor].clone();
+        let ad = &self.adapters[anchor][out];
+        ad.set_inputs(model, delta, obs.camera_available, &anchor_valid)?;
+        self.fast.validity.write_u32_at(gpu, out * cfg.block_len(), &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
+        self.f.bufs.set_blocks(gpu, &self.f.spec, &history, Some(out))?;
+        let solve = self.solve_f.as_ref().ok_or_else(|| EngineError::Input("the fast path is off".into()))?;
+        solve.set_inputs(model, noise, obs.state)?;
+        solve.clear_stats(model)?;
+        let refs: Vec<&Dispatch> = self
+            .fast_head
+            .iter()
+            .chain(self.siglip.pass().dispatches.iter())
+            .chain(ad.dispatch_list())
+            .chain(self.fast_tail[..1].iter())
+            .chain(solve.dispatch_list())
+            .chain(self.fast_tail[1..].iter())
+            .collect();
+        run(gpu, &refs)?;
+        self.fast.order.push_back(out);
+        self.fast.valid_host[out] = anchor_valid;
+        solve.actions(model)
+    }
+
+    /// Environment step of the next call.
+    pub fn t(&self) -> usize {
+        self.calls * self.engine.options.e
+    }
+
+    /// The last call's read views as (block age, slot), ages counted after
+    /// the call's own block is stored (current block age 0; SPEC §9): views
+    /// of the consumers that ran in the last call (`p`, `s` for a slow call,
+    /// `f` for a fast one), empty for the others.
+    pub fn last_views(&self) -> Result<[Vec<(usize, usize)>; 3]> {
+        let gpu = self.engine.model.gpu();
+        let age = |order: &VecDeque<usize>, slot: u32| order.iter().rev().position(|&s| s as u32 == slot).unwrap_or(usize::MAX);
+        let read = |c: &Consumer, order: &VecDeque<usize>| -> Result<Vec<(usize, usize)>> {
+            Ok(c.bufs.read(gpu)?.iter().map(|e| (age(order, e.slot), e.position as usize)).collect())
+        };
+        Ok(match self.last_kind {
+            Some(CallKind::Slow) => [read(&self.p, &self.slow.order)?, read(&self.s, &self.slow.order)?, Vec::new()],
+            Some(CallKind::Fast) => [Vec::new(), Vec::new(), read(&self.f, &self.fast.order)?],
+            None => [Vec::new(), Vec::new(), Vec::new()],
+        })
+    }
+
+    /// Scores after the last call by block age (newest first): `p`, `s` over
+    /// the slow memory and `f` over the fast FIFO, each `[L][P]` per block.
+    pub fn scores_by_age(&self) -> Result<[Vec<Vec<Vec<f32>>>; 3]> {
+        let gpu = self.engine.model.gpu();
+        let cfg = &self.engine.model.config;
+        let (l, p) = (cfg.vlm.depth, cfg.block_len());
+        let by_age = |t: &Tensor, order: &VecDeque<usize>| -> Result<Vec<Vec<Vec<f32>>>> {
+            let all = t.to_vec(gpu)?;
+            Ok(order
+                .iter()
+                .rev()
+                .map(|&slot| (0..l).map(|li| all[(slot * l + li) * p..(slot * l + li + 1) * p].to_vec()).collect())
+                .collect())
+        };
+        Ok([by_age(&self.scores_p, &self.slow.order)?, by_age(&self.scores_s, &self.slow.order)?, by_age(&self.scores_f, &self.fast.order)?])
+    }
+
+    /// GPU bytes of this episode by component: slow memory (K/V, validity,
+    /// p and s scores), fast memory (K/V, validity, f scores), scratch
+    /// (recorded blocks' buffers and views).
+    pub fn memory(&self) -> EpisodeMemory {
+        let ring = |m: &Memory| m.ring.layers.iter().map(|t| t.bytes()).sum::<u64>() + m.validity.bytes();
+        EpisodeMemory {
+            slow: ring(&self.slow) + self.scores_p.bytes() + self.scores_s.bytes(),
+            fast: ring(&self.fast) + self.scores_f.bytes(),
+        }
+    }
+}
+
+/// An episode's memories in bytes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EpisodeMemory {
+    pub slow: u64,
+    pub fast: u64,
+}
