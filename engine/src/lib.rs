@@ -8,6 +8,7 @@ pub mod episode;
 pub mod error;
 pub mod layout;
 pub mod model;
+pub mod norm_stats;
 pub mod options;
 pub mod progress;
 pub mod reference;
