@@ -46,6 +46,7 @@
 //!   its valid slots. Duplicate entries are not rejected (each is a key).
 
 mod adapter;
+pub mod episode;
 mod expert;
 mod siglip;
 mod vlm;
