@@ -81,3 +81,95 @@ fn episode_follows_the_dual_rate_schedule() {
         }
     }
 }
+
+fn run_episode(engine: &Engine, obs: &[Obs]) -> Vec<Vec<f32>> {
+    let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
+    obs.iter()
+        .map(|o| {
+            ep.step_with_noise(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }, &o.noise)
+                .unwrap()
+                .actions
+        })
+        .collect()
+}
+
+/// The same inputs give the same actions; a reset episode equals a new one;
+/// `single-frame` equals a fresh episode at every call; a batched step
+/// equals the episodes stepped one by one.
+#[test]
+fn modes_determinism_reset_and_batch() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 5);
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let first = run_episode(&engine, &obs);
+        assert_eq!(first, run_episode(&engine, &obs), "{}: not deterministic", b.name);
+
+        // Seeded noise: reset gives the same actions as a new episode.
+        let o0 = Observation { images: &obs[0].images, camera_available: &obs[0].cams, state: &obs[0].state };
+        let o1 = Observation { images: &obs[1].images, camera_available: &obs[1].cams, state: &obs[1].state };
+        let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
+        let a = [ep.step(&o0).unwrap().actions, ep.step(&o1).unwrap().actions];
+        ep.reset();
+        let r = [ep.step(&o0).unwrap().actions, ep.step(&o1).unwrap().actions];
+        assert_eq!(a, r, "{}: reset differs from new", b.name);
+
+        // Batched: two episodes, one submission per call.
+        let mut e1 = engine.start_episode(&[5, 6, 7]).unwrap();
+        let mut e2 = engine.start_episode(&[5, 6, 7]).unwrap();
+        e2.step(&o1).unwrap(); // e2 is one call ahead (a fast call next)
+        let batch = engine.step_batch(&mut [&mut e1, &mut e2], &[o0, o1]).unwrap();
+        let mut s1 = engine.start_episode(&[5, 6, 7]).unwrap();
+        let mut s2 = engine.start_episode(&[5, 6, 7]).unwrap();
+        s2.step(&o1).unwrap();
+        assert_eq!(batch[0].actions, s1.step(&o0).unwrap().actions, "{}: batch 0", b.name);
+        let single = s2.step(&o1).unwrap();
+        assert_eq!((batch[1].kind, &batch[1].actions), (single.kind, &single.actions), "{}: batch 1", b.name);
+
+        let sf = Engine::load(b.gpu(), &w, &EngineOptions { mode: Mode::SingleFrame, ..Default::default() }, F32).unwrap();
+        let all = run_episode(&sf, &obs);
+        for (i, o) in obs.iter().enumerate() {
+            assert_eq!(all[i], run_episode(&sf, std::slice::from_ref(o))[0], "{}: single-frame call {i}", b.name);
+        }
+    }
+}
+
+/// Bad input is a clear error and leaves the episode usable: the next good
+/// call gives what it would have given.
+#[test]
+fn bad_input_is_an_error_and_the_episode_goes_on() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 2);
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let want = run_episode(&engine, &obs);
+        let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
+        let good = |o: &Obs| Observation { images: &o.images, camera_available: &o.cams, state: &o.state };
+        ep.step_with_noise(&good(&obs[0]), &obs[0].noise).unwrap();
+        let mut nan = obs[1].images.clone();
+        nan[17] = f32::NAN;
+        let two_cams = [true, true];
+        let none = [false, false, false];
+        let cases: Vec<(Observation, &str)> = vec![
+            (Observation { camera_available: &two_cams, ..good(&obs[1]) }, "camera"),
+            (Observation { images: &obs[1].images[1..], ..good(&obs[1]) }, "images must be"),
+            (Observation { images: &nan, ..good(&obs[1]) }, "not finite"),
+            (Observation { state: &obs[1].state[1..], ..good(&obs[1]) }, "state must have"),
+            (Observation { camera_available: &none, ..good(&obs[1]) }, "all cameras"),
+        ];
+        for (o, what) in cases {
+            let e = ep.step_with_noise(&o, &obs[1].noise).unwrap_err().to_string();
+            assert!(e.contains(what), "{}: {e} lacks {what}", b.name);
+        }
+        assert!(ep.step_with_noise(&good(&obs[1]), &[0.0; 3]).is_err());
+        assert_eq!(ep.step_with_noise(&good(&obs[1]), &obs[1].noise).unwrap().actions, want[1], "{}", b.name);
+        // Bad prompts and options.
+        assert!(engine.start_episode(&[]).unwrap_err().to_string().contains("empty"));
+        assert!(engine.start_episode(&vec![1; cfg.instruction_slots + 1]).is_err());
+        assert!(engine.start_episode(&[cfg.vlm.vocab as u32]).is_err());
+        let bad = EngineOptions { n_fast: 0, ..Default::default() };
+        assert!(Engine::load(b.gpu(), &w, &bad, F32).is_err());
+    }
+}

@@ -294,105 +294,128 @@ impl<'e> Episode<'e> {
 
     /// The next call, with noise from the episode's seeded generator.
     pub fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk> {
-        let cfg = &self.engine.model.config;
-        let noise: Vec<f32> = (0..cfg.action_horizon * cfg.action_dim).map(|_| self.rng.normal()).collect();
+        let noise = self.draw_noise();
         self.step_with_noise(obs, &noise)
+    }
+
+    fn draw_noise(&mut self) -> Vec<f32> {
+        let cfg = &self.engine.model.config;
+        (0..cfg.action_horizon * cfg.action_dim).map(|_| self.rng.normal()).collect()
     }
 
     /// The next call with explicit noise `X₀` `[H, D]` (reproducible runs).
     pub fn step_with_noise(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<ActionChunk> {
+        let call = self.prepare(obs, noise)?;
+        run(self.engine.model.gpu(), &self.dispatches(&call))?;
+        self.finish(call)
+    }
+
+    /// Checks the inputs, moves the ring indices and writes the call's
+    /// inputs; nothing changes when the inputs are bad.
+    fn prepare(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<Call> {
         let engine = self.engine;
         let model = &engine.model;
         let cfg = &model.config;
         let o = &engine.options;
+        let gpu = model.gpu();
         self.check(obs)?;
         if noise.len() != cfg.action_horizon * cfg.action_dim || noise.iter().any(|v| !v.is_finite()) {
-            return Err(EngineError::Input(format!(
-                "noise must be [{}, {}] finite values",
-                cfg.action_horizon, cfg.action_dim
-            )));
+            return Err(EngineError::Input(format!("noise must be [{}, {}] finite values", cfg.action_horizon, cfg.action_dim)));
         }
         let t = self.calls * o.e;
         self.siglip.set_images(model, obs.images)?;
-        let kind = if o.is_slow(t) { CallKind::Slow } else { CallKind::Fast };
-        let actions = match kind {
-            CallKind::Slow => self.slow_call(obs, noise)?,
-            CallKind::Fast => self.fast_call(obs, noise, t)?,
+        let tokens = cfg.tokens_per_camera();
+        if o.is_slow(t) {
+            let target = self.slow.make_room(o.n_slow - 1);
+            let history = self.slow.history();
+            let mut valid: Vec<bool> = obs.camera_available.iter().flat_map(|&c| std::iter::repeat_n(c, tokens)).collect();
+            valid.extend((0..cfg.instruction_slots).map(|i| i < self.prompt.len()));
+            let n_valid = valid.iter().filter(|&&v| v).count();
+            let pre = &self.prefills[target];
+            pre.set_block(model, &valid, &self.prompt)?;
+            self.slow.validity.write_u32_at(gpu, target * cfg.block_len(), &valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
+            self.p.bufs.set_blocks(gpu, &self.p.spec, &history, Some(target))?;
+            self.s.bufs.set_blocks(gpu, &self.s.spec, &history, Some(target))?;
+            self.prefill_scale.write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
+            self.solve_s.set_inputs(model, noise, obs.state)?;
+            pre.clear_stats(model)?;
+            self.solve_s.clear_stats(model)?;
+            Ok(Call { t, slot: target, anchor: 0, valid })
+        } else {
+            let anchor = *self.slow.order.back().ok_or_else(|| EngineError::Input("a fast call needs a slow anchor".into()))?;
+            let solve = self.solve_f.as_ref().ok_or_else(|| EngineError::Input("the fast path is off".into()))?;
+            let out = self.fast.make_room(o.n_fast - 1);
+            let history = self.fast.history();
+            let (_, delta) = o.anchor(t);
+            let anchor_valid = self.slow.valid_host[anchor].clone();
+            self.adapters[anchor][out].set_inputs(model, delta, obs.camera_available, &anchor_valid)?;
+            self.fast.validity.write_u32_at(gpu, out * cfg.block_len(), &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
+            self.f.bufs.set_blocks(gpu, &self.f.spec, &history, Some(out))?;
+            solve.set_inputs(model, noise, obs.state)?;
+            solve.clear_stats(model)?;
+            Ok(Call { t, slot: out, anchor, valid: anchor_valid })
+        }
+    }
+
+    /// The call's recorded dispatches, in order.
+    fn dispatches(&self, call: &Call) -> Vec<&Dispatch> {
+        let o = &self.engine.options;
+        let sig = self.siglip.pass().dispatches.iter();
+        if o.is_slow(call.t) {
+            // zero p, zero s, select p | SigLIP | prefill | ema p, ema_block p | select s | solve | ema s
+            let head = &self.slow_head[call.slot];
+            head[..3]
+                .iter()
+                .chain(sig)
+                .chain(self.prefills[call.slot].dispatch_list())
+                .chain(head[3..].iter())
+                .chain(self.slow_tail[..1].iter())
+                .chain(self.solve_s.dispatch_list())
+                .chain(self.slow_tail[1..].iter())
+                .collect()
+        } else {
+            // zero f | SigLIP | adapter | select f | solve | ema f
+            let solve = self.solve_f.as_ref().expect("prepared a fast call");
+            self.fast_head
+                .iter()
+                .chain(sig)
+                .chain(self.adapters[call.anchor][call.slot].dispatch_list())
+                .chain(self.fast_tail[..1].iter())
+                .chain(solve.dispatch_list())
+                .chain(self.fast_tail[1..].iter())
+                .collect()
+        }
+    }
+
+    /// After the submission: the new block joins its memory, the actions come back.
+    fn finish(&mut self, call: Call) -> Result<ActionChunk> {
+        let model = &self.engine.model;
+        let slow = self.engine.options.is_slow(call.t);
+        let actions = if slow {
+            self.slow.order.push_back(call.slot);
+            self.slow.valid_host[call.slot] = call.valid;
+            // The fast FIFO's blocks refined the previous anchor: cleared.
+            self.fast.order.clear();
+            self.solve_s.actions(model)?
+        } else {
+            self.fast.order.push_back(call.slot);
+            self.fast.valid_host[call.slot] = call.valid;
+            self.solve_f.as_ref().expect("prepared a fast call").actions(model)?
         };
         self.calls += 1;
+        let kind = if slow { CallKind::Slow } else { CallKind::Fast };
         self.last_kind = Some(kind);
-        Ok(ActionChunk { actions, kind, t })
+        Ok(ActionChunk { actions, kind, t: call.t })
     }
 
-    fn slow_call(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<Vec<f32>> {
-        let model = &self.engine.model;
-        let cfg = &model.config;
-        let o = &self.engine.options;
-        let gpu = model.gpu();
-        let target = self.slow.make_room(o.n_slow - 1);
-        let history = self.slow.history();
-        let t = cfg.tokens_per_camera();
-        let mut valid: Vec<bool> = obs.camera_available.iter().flat_map(|&c| std::iter::repeat_n(c, t)).collect();
-        valid.extend((0..cfg.instruction_slots).map(|i| i < self.prompt.len()));
-        let n_valid = valid.iter().filter(|&&v| v).count();
-        let pre = &self.prefills[target];
-        pre.set_block(model, &valid, &self.prompt)?;
-        self.slow.validity.write_u32_at(gpu, target * cfg.block_len(), &valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
-        self.p.bufs.set_blocks(gpu, &self.p.spec, &history, Some(target))?;
-        self.s.bufs.set_blocks(gpu, &self.s.spec, &history, Some(target))?;
-        self.prefill_scale.write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
-        self.solve_s.set_inputs(model, noise, obs.state)?;
-        pre.clear_stats(model)?;
-        self.solve_s.clear_stats(model)?;
-        let head = &self.slow_head[target];
-        // zero p, zero s, select p | siglip | prefill | ema p, ema_block p | select s, solve, ema s
-        let refs: Vec<&Dispatch> = head[..3]
-            .iter()
-            .chain(self.siglip.pass().dispatches.iter())
-            .chain(pre.dispatch_list())
-            .chain(head[3..].iter())
-            .chain(self.slow_tail[..1].iter())
-            .chain(self.solve_s.dispatch_list())
-            .chain(self.slow_tail[1..].iter())
-            .collect();
-        run(gpu, &refs)?;
-        self.slow.order.push_back(target);
-        self.slow.valid_host[target] = valid;
-        // The fast FIFO and its scores are cleared: its blocks refined the previous anchor.
+    /// Starts the episode over: empty memories, t = 0, the noise generator
+    /// reseeded. The recorded passes stay.
+    pub fn reset(&mut self) {
+        self.slow.order.clear();
         self.fast.order.clear();
-        self.solve_s.actions(model)
-    }
-
-    fn fast_call(&mut self, obs: &Observation<'_>, noise: &[f32], t: usize) -> Result<Vec<f32>> {
-        let model = &self.engine.model;
-        let cfg = &model.config;
-        let o = &self.engine.options;
-        let gpu = model.gpu();
-        let anchor = *self.slow.order.back().ok_or_else(|| EngineError::Input("a fast call needs a slow anchor".into()))?;
-        let out = self.fast.make_room(o.n_fast - 1);
-        let history = self.fast.history();
-        let (_, delta) = o.anchor(t);
-        let anchor_valid = self.slow.valid_host[anchor].clone();
-        let ad = &self.adapters[anchor][out];
-        ad.set_inputs(model, delta, obs.camera_available, &anchor_valid)?;
-        self.fast.validity.write_u32_at(gpu, out * cfg.block_len(), &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
-        self.f.bufs.set_blocks(gpu, &self.f.spec, &history, Some(out))?;
-        let solve = self.solve_f.as_ref().ok_or_else(|| EngineError::Input("the fast path is off".into()))?;
-        solve.set_inputs(model, noise, obs.state)?;
-        solve.clear_stats(model)?;
-        let refs: Vec<&Dispatch> = self
-            .fast_head
-            .iter()
-            .chain(self.siglip.pass().dispatches.iter())
-            .chain(ad.dispatch_list())
-            .chain(self.fast_tail[..1].iter())
-            .chain(solve.dispatch_list())
-            .chain(self.fast_tail[1..].iter())
-            .collect();
-        run(gpu, &refs)?;
-        self.fast.order.push_back(out);
-        self.fast.valid_host[out] = anchor_valid;
-        solve.actions(model)
+        self.calls = 0;
+        self.last_kind = None;
+        self.rng = SplitMix64::new(self.engine.options.seed);
     }
 
     /// Environment step of the next call.
@@ -443,6 +466,41 @@ impl<'e> Episode<'e> {
             slow: ring(&self.slow) + self.scores_p.bytes() + self.scores_s.bytes(),
             fast: ring(&self.fast) + self.scores_f.bytes(),
         }
+    }
+}
+
+/// One prepared call: its step, the slot its block goes into, the anchor
+/// (fast calls) and the new block's validity.
+struct Call {
+    t: usize,
+    slot: usize,
+    anchor: usize,
+    valid: Vec<bool>,
+}
+
+impl Engine {
+    /// Advances several episodes by one call each in one submission (a batch
+    /// of robots or simulated environments); equal to stepping them one by
+    /// one. Each episode draws its noise from its own generator. Bad input
+    /// in any episode is an error before anything is submitted or changed.
+    pub fn step_batch(&self, episodes: &mut [&mut Episode<'_>], obs: &[Observation<'_>]) -> Result<Vec<ActionChunk>> {
+        if episodes.len() != obs.len() {
+            return Err(EngineError::Input(format!("{} episodes but {} observations", episodes.len(), obs.len())));
+        }
+        for (i, (ep, o)) in episodes.iter().zip(obs).enumerate() {
+            if !std::ptr::eq(ep.engine, self) {
+                return Err(EngineError::Input(format!("episode {i} belongs to another engine")));
+            }
+            ep.check(o).map_err(|e| EngineError::Input(format!("episode {i}: {e}")))?;
+        }
+        let mut calls = Vec::with_capacity(episodes.len());
+        for (ep, o) in episodes.iter_mut().zip(obs) {
+            let noise = ep.draw_noise();
+            calls.push(ep.prepare(o, &noise)?);
+        }
+        let refs: Vec<&Dispatch> = episodes.iter().zip(&calls).flat_map(|(ep, c)| ep.dispatches(c)).collect();
+        run(self.model.gpu(), &refs)?;
+        episodes.iter_mut().zip(calls).map(|(ep, c)| ep.finish(c)).collect()
     }
 }
 
