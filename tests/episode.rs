@@ -146,7 +146,9 @@ fn bad_input_is_an_error_and_the_episode_goes_on() {
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let want = run_episode(&engine, &obs);
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
-        let good = |o: &Obs| Observation { images: &o.images, camera_available: &o.cams, state: &o.state };
+        fn good(o: &Obs) -> Observation<'_> {
+            Observation { images: &o.images, camera_available: &o.cams, state: &o.state }
+        }
         ep.step_with_noise(&good(&obs[0]), &obs[0].noise).unwrap();
         let mut nan = obs[1].images.clone();
         nan[17] = f32::NAN;

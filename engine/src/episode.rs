@@ -510,3 +510,14 @@ pub struct EpisodeMemory {
     pub slow: u64,
     pub fast: u64,
 }
+
+impl std::fmt::Debug for Episode<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Episode")
+            .field("t", &self.t())
+            .field("prompt_len", &self.prompt.len())
+            .field("slow_slots", &self.slow.order)
+            .field("fast_slots", &self.fast.order)
+            .finish()
+    }
+}
