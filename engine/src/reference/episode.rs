@@ -171,7 +171,8 @@ impl<'a> RefEpisode<'a> {
         if let Some((i, &id)) = prompt.iter().enumerate().find(|(_, &id)| id as usize >= cfg.vlm.vocab) {
             return Err(input_err(format!("prompt token {i} is id {id}, outside the vocabulary of {}", cfg.vlm.vocab)));
         }
-        let shape = BlockShape { cameras: cfg.cameras, tokens: cfg.tokens_per_camera(), instruction_slots: cfg.instruction_slots };
+        let (cameras, tokens, instruction_slots) = (cfg.cameras, cfg.tokens_per_camera(), cfg.instruction_slots);
+        let shape = BlockShape { cameras, tokens, instruction_slots };
         let budget = |ratio: f64, tokens: Option<usize>| if opts.select { Budget { ratio, tokens } } else { Budget::full() };
         let spec = |ring: usize, current: bool, b: Budget| {
             ViewSpec::new(shape, cfg.vlm.depth, ring, ring - 1, current, b)
@@ -457,6 +458,29 @@ mod tests {
         EngineOptions { ratio: PerConsumer::all(r), ..Default::default() }
     }
 
+    type ByAge = [Option<Vec<Vec<f32>>>];
+
+    /// Call `k` stored one block (age 0) in the memory whose scores went from
+    /// `before` to `after`: outside `view` (and the block's own slots `own`)
+    /// every score is bit for bit the one a call earlier at one age younger,
+    /// or 0 in the new block; inside, it moved (ā > 0 for every key).
+    fn check_scores(k: usize, before: &ByAge, after: &ByAge, view: &[(usize, usize)], own: Option<&[bool]>) {
+        for (age, a) in after.iter().enumerate() {
+            let Some(a) = a else { continue };
+            for s in 0..a[0].len() {
+                let viewed = view.contains(&(age, s)) || (age == 0 && own.is_some_and(|v| v[s]));
+                for (l, row) in a.iter().enumerate() {
+                    let old = if age == 0 { 0.0 } else { before[age - 1].as_ref().expect("the block existed before")[l][s] };
+                    if viewed {
+                        assert_ne!(row[s], old, "call {k} age {age} layer {l} slot {s}");
+                    } else {
+                        assert_eq!(row[s].to_bits(), old.to_bits(), "call {k} age {age} layer {l} slot {s} outside the view");
+                    }
+                }
+            }
+        }
+    }
+
     const CALLS: u64 = 13;
 
     /// Validity of each stored slow block, by the call that stored it.
@@ -470,6 +494,26 @@ mod tests {
 
     fn complete(valid: &[bool], age: usize) -> Vec<(usize, usize)> {
         (0..valid.len()).filter(|&s| valid[s]).map(|s| (age, s)).collect()
+    }
+
+    /// SPEC §4 for one historical block, written out independently of the
+    /// select module: per camera the `min(κ_c, valid)` valid slots of highest
+    /// `u = max_l h[l]` (ties to the earlier slot), then the instruction, in
+    /// slot order.
+    fn selected(cfg: &ModelConfig, h: &[Vec<f32>], valid: &[bool], quotas: &[usize], age: usize) -> Vec<(usize, usize)> {
+        let t = cfg.tokens_per_camera();
+        let u = |s: usize| h.iter().map(|row| row[s]).fold(f32::NEG_INFINITY, f32::max);
+        let mut keep = vec![false; valid.len()];
+        for (c, &q) in quotas.iter().enumerate() {
+            let mut cand: Vec<usize> = (c * t..(c + 1) * t).filter(|&s| valid[s]).collect();
+            cand.sort_by(|&a, &b| u(b).partial_cmp(&u(a)).unwrap().then(a.cmp(&b)));
+            for &s in cand.iter().take(q) {
+                keep[s] = true;
+            }
+        }
+        let n_vis = cfg.cameras * t;
+        keep[n_vis..].copy_from_slice(&valid[n_vis..]);
+        (0..valid.len()).filter(|&s| keep[s]).map(|s| (age, s)).collect()
     }
 
     /// Schedule, view shapes, quotas, eviction, score bounds and the rule that
@@ -528,6 +572,19 @@ mod tests {
                     }
                     expect_s.extend(st.view_s.iter().filter(|e| e.0 == age));
                 }
+                // Selection by the scores as they were before the call (the
+                // previous call's, one age younger), each consumer its own.
+                if let Some(pr) = prev {
+                    let (mut want_p, mut want_s) = (Vec::new(), Vec::new());
+                    for age in (1..n).rev() {
+                        let valid = slow_validity(cfg, slow_calls[n - 1 - age]);
+                        want_p.extend(selected(cfg, pr.scores_p[age - 1].as_ref().unwrap(), &valid, &quotas, age));
+                        want_s.extend(selected(cfg, pr.scores_s[age - 1].as_ref().unwrap(), &valid, &quotas, age));
+                    }
+                    assert_eq!(st.view_p, want_p, "call {k}");
+                    assert_eq!(st.view_s[..want_s.len()], want_s[..], "call {k}");
+                    assert_ne!(want_p, want_s[..want_p.len().min(want_s.len())], "p and s select differently");
+                }
                 assert!(st.view_p.iter().all(|e| e.0 >= 1 && e.0 < n));
                 assert!(st.view_p.windows(2).all(|x| x[0].0 >= x[1].0), "oldest first");
                 expect_s.extend(complete(&slow_validity(cfg, k as u64), 0));
@@ -542,7 +599,10 @@ mod tests {
                 if fast_len == 1 {
                     assert!(hist.is_empty());
                 } else {
-                    assert_eq!(hist.len(), quotas.iter().zip(0..).map(|(&q, c)| q.min(if anchor[c * t_cam] { t_cam } else { 0 })).sum::<usize>() + 5);
+                    let before = prev.unwrap().scores_f[0].as_ref().unwrap();
+                    assert_eq!(hist, selected(cfg, before, &anchor, &quotas, 1), "call {k}");
+                    let n_visual: usize = (0..cfg.cameras).filter(|&c| anchor[c * t_cam]).map(|c| quotas[c]).sum();
+                    assert_eq!(hist.len(), n_visual + prompt(cfg).len());
                 }
                 assert_eq!(st.view_f[hist.len()..], complete(&anchor, 0)[..], "Z̃_t complete, with the anchor's validity");
             }
@@ -564,41 +624,15 @@ mod tests {
             // (shifted by one age where the memory stored a block); inside,
             // they moved (ā > 0 for every key under a softmax).
             if let Some(pr) = prev {
-                let check = |before: &[Option<Vec<Vec<f32>>>], after: &[Option<Vec<Vec<f32>>>], shift: usize, view: &[(usize, usize)], own: Option<&[bool]>| {
-                    for (age, a) in after.iter().enumerate() {
-                        let Some(a) = a else { continue };
-                        if age < shift {
-                            // A new block: 0 where not updated.
-                            for s in 0..p {
-                                let updated = view.contains(&(age, s)) || own.is_some_and(|v| v[s]);
-                                for l in 0..layers {
-                                    assert_eq!(a[l][s] != 0.0, updated, "call {k} new block slot {s}");
-                                }
-                            }
-                            continue;
-                        }
-                        let b = before[age - shift].as_ref().expect("the block existed before");
-                        for s in 0..p {
-                            let viewed = view.contains(&(age, s));
-                            for l in 0..layers {
-                                if viewed {
-                                    assert_ne!(a[l][s], b[l][s], "call {k} age {age} slot {s}");
-                                } else {
-                                    assert_eq!(a[l][s].to_bits(), b[l][s].to_bits(), "call {k} age {age} slot {s} outside the view");
-                                }
-                            }
-                        }
-                    }
-                };
                 if slow {
                     let own = slow_validity(cfg, k as u64);
-                    check(&pr.scores_p, &st.scores_p, 1, &st.view_p, Some(&own));
-                    check(&pr.scores_s, &st.scores_s, 1, &st.view_s, None);
+                    check_scores(k, &pr.scores_p, &st.scores_p, &st.view_p, Some(&own));
+                    check_scores(k, &pr.scores_s, &st.scores_s, &st.view_s, None);
                 } else {
                     assert_eq!(st.scores_p, pr.scores_p, "a fast call leaves h[p] alone");
                     assert_eq!(st.scores_s, pr.scores_s, "a fast call leaves h[s] alone");
                     let before = if pr.kind == CallKind::Slow { vec![None, None] } else { pr.scores_f.clone() };
-                    check(&before, &st.scores_f, 1, &st.view_f, None);
+                    check_scores(k, &before, &st.scores_f, &st.view_f, None);
                 }
             }
             prev = Some(st);
