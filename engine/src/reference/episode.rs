@@ -372,7 +372,10 @@ fn read(
     }
     let history: Vec<usize> = (0..n_hist).collect();
     let current = spec.current().then_some(n_hist);
-    let view = select::select_reference(spec, &flat_scores, &flat_valid, &history, current)?;
+    // Cannot fail for the specs `new` built and the memories' sizes; a
+    // failure here is a bug in this module, reported as such.
+    let view = select::select_reference(spec, &flat_scores, &flat_valid, &history, current)
+        .map_err(|e| EngineError::Config(format!("reference episode: read view: {e}")))?;
     Ok(view.into_iter().map(|e| (e.slot as usize, e.position as usize)).collect())
 }
 
