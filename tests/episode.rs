@@ -175,3 +175,81 @@ fn bad_input_is_an_error_and_the_episode_goes_on() {
         assert!(Engine::load(b.gpu(), &w, &bad, F32).is_err());
     }
 }
+
+/// The GPU engine against the CPU reference episode, call by call, over
+/// more slow calls than N_slow (so eviction happens) with a camera dropping
+/// out: the same kinds, the same read views (ring slots by age), actions
+/// and scores within f32 accumulation differences.
+#[test]
+fn engine_matches_the_reference_episode() {
+    use d2vla::engine::reference::episode::{CallKind as RefKind, RefEpisode, RefObservation};
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 14);
+    let prompt = [9u32, 8, 7, 6, 5];
+    for b in backends() {
+        for opts in [EngineOptions::default(), EngineOptions { mode: Mode::FullKv, ..Default::default() }] {
+            let engine = Engine::load(b.gpu(), &w, &opts, F32).unwrap();
+            let mut ep = engine.start_episode(&prompt).unwrap();
+            let mut reference = RefEpisode::new(&w, &opts, &prompt).unwrap();
+            for (i, o) in obs.iter().enumerate() {
+                let label = format!("{} {} call {i}", b.name, opts.mode.name());
+                let got = ep
+                    .step_with_noise(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }, &o.noise)
+                    .unwrap();
+                let want = reference
+                    .step(&RefObservation { images: &o.images, camera_available: &o.cams, state: &o.state, noise: &o.noise })
+                    .unwrap();
+                let want_kind = match want.kind {
+                    RefKind::Slow => CallKind::Slow,
+                    RefKind::Fast => CallKind::Fast,
+                };
+                assert_eq!((got.kind, got.t), (want_kind, want.t), "{label}");
+                let [vp, vs, vf] = ep.last_views().unwrap();
+                assert_eq!(vp, want.view_p, "{label}: view p");
+                assert_eq!(vs, want.view_s, "{label}: view s");
+                assert_eq!(vf, want.view_f, "{label}: view f");
+                let scale = want.actions.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+                for (j, (g, r)) in got.actions.iter().zip(&want.actions).enumerate() {
+                    assert!((g - r).abs() <= 1e-3 * scale, "{label}: action {j}: {g} vs {r}");
+                }
+                let [sp, ss, sf] = ep.scores_by_age().unwrap();
+                for (name, g, r) in [("p", &sp, &want.scores_p), ("s", &ss, &want.scores_s), ("f", &sf, &want.scores_f)] {
+                    let r: Vec<&Vec<Vec<f32>>> = r.iter().flatten().collect();
+                    assert_eq!(g.len(), r.len(), "{label}: {name} blocks");
+                    for (gb, rb) in g.iter().zip(r) {
+                        for (gl, rl) in gb.iter().zip(rb) {
+                            for (x, y) in gl.iter().zip(rl) {
+                                assert!((x - y).abs() <= 1e-5 + 1e-3 * y.abs(), "{label}: {name} score {x} vs {y}");
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// No buffer is created per call once an episode runs: the recorded passes
+/// and the kept staging buffer serve every call (GPU memory stays flat).
+#[test]
+fn calls_create_no_buffers() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 9);
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let mut ep = engine.start_episode(&[1, 2]).unwrap();
+        let step = |ep: &mut d2vla::engine::Episode<'_>, o: &Obs| {
+            ep.step(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }).unwrap()
+        };
+        for o in &obs[..3] {
+            step(&mut ep, o);
+        }
+        let before = b.gpu().buffers_created();
+        for o in &obs[3..] {
+            step(&mut ep, o);
+        }
+        assert_eq!(b.gpu().buffers_created(), before, "{}: buffers created during calls", b.name);
+    }
+}

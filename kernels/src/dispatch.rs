@@ -188,6 +188,7 @@ pub fn dispatch<U: bytemuck::Pod>(
     gpu.scoped(label, || {
         let ubuf = uniform.map(|u| {
             use wgpu::util::DeviceExt;
+            gpu.count_buffer();
             gpu.device().create_buffer_init(&wgpu::util::BufferInitDescriptor {
                 label: Some(label),
                 contents: bytemuck::bytes_of(u),

@@ -119,6 +119,9 @@ fn adapter_rank(info: &wgpu::AdapterInfo, power: Option<wgpu::PowerPreference>) 
 struct Health {
     lost: Mutex<Option<String>>,
     uncaptured: Mutex<Option<String>>,
+    /// Buffers the kernels have created on this device (tensors, uniforms,
+    /// staging): a recorded pass must not add to it per call.
+    buffers_created: std::sync::atomic::AtomicU64,
 }
 
 /// The device the kernels run on.
@@ -255,6 +258,15 @@ impl Gpu {
     pub fn with_max_binding_size(mut self, bytes: u64) -> Self {
         self.max_binding = self.max_binding.min(bytes.max(16));
         self
+    }
+
+    /// Buffers created through this crate on this device so far.
+    pub fn buffers_created(&self) -> u64 {
+        self.health.buffers_created.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    pub(crate) fn count_buffer(&self) {
+        self.health.buffers_created.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn device(&self) -> &wgpu::Device {

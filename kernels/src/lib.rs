@@ -24,7 +24,7 @@ pub use dispatch::{run, Dispatch};
 pub use error::{Error, Result};
 pub use gemm::{Epilogue, GemmVariant};
 pub use gpu::{enumerate_adapters, AdapterSummary, Gpu, GpuOptions};
-pub use tensor::{DType, RowPadding, Tensor};
+pub use tensor::{DType, Readback, RowPadding, Tensor};
 
 use dispatch::PipelineCache;
 

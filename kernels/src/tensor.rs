@@ -223,6 +223,7 @@ impl Tensor {
             // tensor can be bound as an array of vec4.
             let size = ((n_words as u64) * 4).max(16).next_multiple_of(16);
             let buffer = gpu.scoped("allocating a tensor", || {
+                gpu.count_buffer();
                 let b = gpu.device().create_buffer(&wgpu::BufferDescriptor {
                     label: Some("d2vla tensor"),
                     size,
@@ -344,27 +345,32 @@ impl Tensor {
         })
     }
 
-    /// Reads the raw storage words of every part, in row order, padding included.
+    /// Reads the raw storage words of every part, in row order, padding
+    /// included, through a staging buffer made for the read.
     pub fn read_words(&self, gpu: &Gpu) -> Result<Vec<u32>> {
+        let staging = Readback::new(gpu, self)?;
+        self.read_words_with(gpu, &staging)
+    }
+
+    /// [`Tensor::read_words`] through a staging buffer kept by the caller,
+    /// so a per-call readback allocates nothing on the device.
+    pub fn read_words_with(&self, gpu: &Gpu, staging: &Readback) -> Result<Vec<u32>> {
         let total: u64 = self.parts.iter().map(|p| p.buffer.size()).sum();
-        let staging = gpu.scoped("reading a tensor back", || {
-            let staging = gpu.device().create_buffer(&wgpu::BufferDescriptor {
-                label: Some("d2vla readback"),
-                size: total,
-                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            });
+        if staging.buffer.size() < total {
+            return Err(Error::shape("Tensor::read", format!("staging of {} bytes for a tensor of {total}", staging.buffer.size())));
+        }
+        let staging = &staging.buffer;
+        gpu.scoped("reading a tensor back", || {
             let mut enc = gpu.device().create_command_encoder(&Default::default());
             let mut off = 0;
             for p in &self.parts {
-                enc.copy_buffer_to_buffer(&p.buffer, 0, &staging, off, p.buffer.size());
+                enc.copy_buffer_to_buffer(&p.buffer, 0, staging, off, p.buffer.size());
                 off += p.buffer.size();
             }
             gpu.queue().submit([enc.finish()]);
-            staging
         })?;
         let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+        staging.map_async(wgpu::MapMode::Read, ..total, move |r| {
             let _ = tx.send(r);
         });
         gpu.wait("reading a tensor back")?;
@@ -372,7 +378,7 @@ impl Tensor {
             .map_err(|e| Error::Readback(e.to_string()))?
             .map_err(|e| Error::Readback(e.to_string()))?;
         let bytes = staging
-            .get_mapped_range(..)
+            .get_mapped_range(..total)
             .map_err(|e| Error::Readback(e.to_string()))?;
         let all: &[u32] = bytemuck::cast_slice(&bytes);
         // Keep only each part's rows (parts may carry a padded tail).
@@ -388,9 +394,19 @@ impl Tensor {
         Ok(out)
     }
 
+    /// Downloads as f32 through a kept staging buffer (see [`Readback`]).
+    pub fn to_vec_with(&self, gpu: &Gpu, staging: &Readback) -> Result<Vec<f32>> {
+        let words = self.read_words_with(gpu, staging)?;
+        self.words_to_f32(words)
+    }
+
     /// Downloads as f32 (bf16 widened), row padding removed.
     pub fn to_vec(&self, gpu: &Gpu) -> Result<Vec<f32>> {
         let words = self.read_words(gpu)?;
+        self.words_to_f32(words)
+    }
+
+    fn words_to_f32(&self, words: Vec<u32>) -> Result<Vec<f32>> {
         let (rows, row_len) = rows_and_len(&self.shape);
         let mut out = Vec::with_capacity(rows * row_len);
         for r in 0..rows {
@@ -439,4 +455,26 @@ fn check_len(op: &'static str, shape: &[usize], len: usize) -> Result<()> {
         ));
     }
     Ok(())
+}
+
+/// A staging buffer for reading one tensor back, made once and kept (the
+/// actions of every call come back through one).
+pub struct Readback {
+    buffer: wgpu::Buffer,
+}
+
+impl Readback {
+    pub fn new(gpu: &Gpu, tensor: &Tensor) -> Result<Self> {
+        let total: u64 = tensor.parts.iter().map(|p| p.buffer.size()).sum();
+        let buffer = gpu.scoped("allocating a staging buffer", || {
+            gpu.count_buffer();
+            gpu.device().create_buffer(&wgpu::BufferDescriptor {
+                label: Some("d2vla readback"),
+                size: total.max(4),
+                usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            })
+        })?;
+        Ok(Readback { buffer })
+    }
 }

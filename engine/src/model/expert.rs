@@ -17,7 +17,7 @@
 use d2vla_kernels::attention::{self, rope_table, AttentionArgs};
 use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
 use d2vla_kernels::norm::{self, Condition};
-use d2vla_kernels::{elementwise, run, time, Tensor};
+use d2vla_kernels::{elementwise, run, time, Readback, Tensor};
 
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
@@ -39,6 +39,7 @@ pub struct ExpertSolve {
     pub junk: usize,
     pass: Pass,
     zeros: Vec<f32>,
+    readback: Readback,
     _scratch: Vec<Tensor>,
 }
 
@@ -177,7 +178,9 @@ impl ExpertSolve {
         }
         let mut scratch = vec![tau, freqs, sin, t1, c, state_tok, suffix, hn, q, own, attn, lse, mlp, own_rank, rope, neg_inv_n];
         scratch.extend(conds);
+        let readback = Readback::new(gpu, &x)?;
         Ok(ExpertSolve {
+            readback,
             x,
             state,
             zeros: vec![0.0; a_sum.len()],
@@ -223,7 +226,7 @@ impl ExpertSolve {
 
     /// The actions `A = X_N` `[H, D]` (normalized, padded).
     pub fn actions(&self, model: &Model) -> Result<Vec<f32>> {
-        let all = self.x.to_vec(model.gpu())?;
+        let all = self.x.to_vec_with(model.gpu(), &self.readback)?;
         Ok(all[self.junk * model.config.action_dim..].to_vec())
     }
 
