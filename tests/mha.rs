@@ -384,7 +384,6 @@ fn mha_rejects_bad_arguments() {
     assert!(shape(MhaArgs { q_stride: usize::MAX, ..good() }));
     // Both heads fit when they are half as wide.
     assert!(mha::mha(k, &MhaArgs { heads: 4, head_dim: 4, ..good() }).is_ok());
-    assert!(shape(MhaArgs { head_dim: mha::MAX_HEAD_DIM + 1, ..good() }));
     // The mask: length and dtype.
     let mask_short = Tensor::from_u32(gpu, &[9], &[1; 9]).unwrap();
     let mask_f32 = Tensor::zeros(gpu, &[s * nk], DType::F32).unwrap();
@@ -408,27 +407,30 @@ fn mha_rejects_bad_arguments() {
 }
 
 /// The tile sizes adapt to the shape; run every other test of this file
-/// again with other query blocks and key tiles (1 × 1: every key its own
-/// tile; 3 × 7; 8 × 256), in a child process because the choice is read
-/// from the environment (`D2VLA_MHA_ROWS`, `D2VLA_MHA_KEYS`).
+/// again with other query blocks, key tiles and lane counts (in a child
+/// process, because the choice is read from the environment): 32 queries ×
+/// 16 keys with at most 8 lanes (so every head dim above 32 is split into
+/// d-slices), 16 × 256, and 32 × 64 with at most 24 lanes.
 #[test]
 fn other_tile_sizes() {
-    for (rows, keys) in [("1", "1"), ("3", "7"), ("8", "256")] {
+    for (rows, keys, lanes) in [("32", "16", "8"), ("16", "256", "256"), ("32", "64", "24")] {
         let out = std::process::Command::new(std::env::current_exe().unwrap())
             .args(["--skip", "other_tile_sizes"])
             .env("D2VLA_MHA_ROWS", rows)
             .env("D2VLA_MHA_KEYS", keys)
+            .env("D2VLA_MHA_LANES", lanes)
             .output()
             .unwrap();
         let stdout = String::from_utf8_lossy(&out.stdout);
+        let what = format!("{rows} queries × {keys} keys per tile, ≤ {lanes} lanes");
         assert!(
             out.status.success(),
-            "with {rows} rows × {keys} keys per tile:\n{stdout}\n{}",
+            "with {what}:\n{stdout}\n{}",
             String::from_utf8_lossy(&out.stderr)
         );
         let passed = stdout
             .lines()
             .find_map(|l| l.strip_prefix("test result: ok. ")?.split(' ').next()?.parse::<usize>().ok());
-        assert!(passed.is_some_and(|n| n >= 6), "with {rows} × {keys}: too few tests ran:\n{stdout}");
+        assert!(passed.is_some_and(|n| n >= 6), "with {what}: too few tests ran:\n{stdout}");
     }
 }

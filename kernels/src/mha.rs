@@ -17,11 +17,15 @@
 //! never read. f32 throughout, accumulated in f32 with an online
 //! (max-subtracted) softmax over key tiles, so any nk works.
 //!
-//! One workgroup per (block of queries, head, segment); see the shader for
-//! what each lane does. Where the head dim, offsets and strides are all
-//! multiples of 4 the vec4 version runs (a quarter of the loads).
-//! `D2VLA_MHA_ROWS` (1–8 queries per workgroup) and `D2VLA_MHA_KEYS` (1–256
-//! keys per tile) override the tile sizes, for tests and tuning.
+//! One workgroup per (block of 16 queries, head, segment); within it, 16 × 16
+//! register blocks of scores and 16 queries × 4 head-dim units of output per
+//! lane (see the shader). A head dim wider than 4 units × 256 lanes is split
+//! over several workgroups (d-slices), each recomputing the scores. Where the
+//! head dim, offsets and strides are all multiples of 4 the vec4 version
+//! runs (a quarter of the loads). `D2VLA_MHA_ROWS` (16 or 32 queries per
+//! workgroup), `D2VLA_MHA_KEYS` (keys per tile, a multiple of 16 up to 256)
+//! and `D2VLA_MHA_LANES` (lanes per workgroup at most) override the tile
+//! sizes, for tests and tuning.
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
@@ -72,45 +76,47 @@ struct Params {
     v_stride: u32,
     o_off: u32,
     o_stride: u32,
+    slices: u32,
+    slice: u32,
+    _pad: [u32; 2],
 }
 
 const OP: &str = "mha";
 
-// The shader's array bounds (mha.wgsl).
-const MAX_ROWS: usize = 8;
+// The shader's bounds (mha.wgsl): queries per workgroup 16 or 32, keys per
+// tile a multiple of 16 up to 256, BR·BK ≤ 2048.
+const BLOCK: usize = 16;
 const MAX_KEYS: usize = 256;
 const MAX_TILE: usize = 2048;
-const MAX_ACC: usize = 32;
-const MAX_LANES: usize = 256;
-/// Accumulator floats per lane: more spill on CPU adapters.
-const ACC_FLOATS: usize = 32;
-const DEFAULT_KEYS: usize = 128;
+const DEFAULT_ROWS: usize = 16;
+const DEFAULT_KEYS: usize = 64;
+/// Lanes per workgroup at most (more head dim goes to d-slices).
+const DEFAULT_LANES: usize = 256;
 
-/// The largest head dim [`mha`] takes (`MAX_LANES` lanes × the accumulator budget).
-pub const MAX_HEAD_DIM: usize = MAX_LANES * ACC_FLOATS;
-
-/// Tile sizes of one call (the shader's overrides).
+/// Tile sizes of one call (the shader's overrides) and its d-slices.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Tiles {
     vec4: bool,
     lanes: usize,
     rows: usize,
     keys: usize,
-    per_lane: usize,
+    slice: usize,
+    slices: usize,
 }
 
 fn u32_of(v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(OP, format!("size {v} does not fit in u32")))
 }
 
-fn env_size(name: &'static str, max: usize) -> Result<Option<usize>> {
+/// A tile-size override from the environment (tests and tuning), checked.
+fn env_size(name: &'static str, ok: impl Fn(usize) -> bool, what: &str) -> Result<Option<usize>> {
     match std::env::var(name) {
         Err(_) => Ok(None),
         Ok(s) => match s.parse::<usize>() {
-            Ok(n) if (1..=max).contains(&n) => Ok(Some(n)),
+            Ok(n) if ok(n) => Ok(Some(n)),
             _ => Err(Error::Invalid {
                 op: name,
-                detail: format!("'{s}' is not a number from 1 to {max}"),
+                detail: format!("'{s}' is not {what}"),
             }),
         },
     }
@@ -169,12 +175,6 @@ impl MhaArgs<'_> {
                 return Err(Error::shape(OP, format!("{what} must be at least 1")));
             }
         }
-        if self.head_dim > MAX_HEAD_DIM {
-            return Err(Error::shape(
-                OP,
-                format!("head_dim {} is above the largest supported, {MAX_HEAD_DIM}", self.head_dim),
-            ));
-        }
         if !self.scale.is_finite() {
             return Err(Error::Invalid {
                 op: OP,
@@ -209,7 +209,7 @@ impl MhaArgs<'_> {
         Ok(())
     }
 
-    fn tiles(&self) -> Result<Tiles> {
+    fn tiles(&self, max_lanes: usize) -> Result<Tiles> {
         let vec4 = self.head_dim % 4 == 0
             && [
                 self.q_offset,
@@ -223,25 +223,25 @@ impl MhaArgs<'_> {
             ]
             .iter()
             .all(|x| x % 4 == 0);
-        let unit = if vec4 { 4 } else { 1 };
-        let units = self.head_dim / unit;
-        // Enough lanes for every head-dim unit (lanes in whole groups of 8,
-        // the SIMD width of llvmpipe), up to MAX_LANES; the rest go to more
-        // units per lane.
-        let lanes = units.next_multiple_of(8).clamp(8, MAX_LANES);
-        let per_lane = units.div_ceil(lanes);
-        let budget = (ACC_FLOATS / unit).min(MAX_ACC);
-        if per_lane > budget {
-            return Err(Error::shape(OP, format!("head_dim {} needs more accumulators than a lane holds", self.head_dim)));
-        }
-        let mut rows = MAX_ROWS.min(budget / per_lane);
-        if let Some(r) = env_size("D2VLA_MHA_ROWS", MAX_ROWS)? {
-            rows = rows.min(r);
-        }
-        rows = rows.min(self.nq);
-        let mut keys = env_size("D2VLA_MHA_KEYS", MAX_KEYS)?.unwrap_or(DEFAULT_KEYS);
-        keys = keys.min(MAX_TILE / rows).min(self.nk);
-        Ok(Tiles { vec4, lanes, rows, keys, per_lane })
+        let units = if vec4 { self.head_dim / 4 } else { self.head_dim };
+        let rows = env_size("D2VLA_MHA_ROWS", |n| n == 16 || n == 32, "16 or 32")?.unwrap_or(DEFAULT_ROWS);
+        let keys = env_size("D2VLA_MHA_KEYS", |n| n % BLOCK == 0 && (BLOCK..=MAX_KEYS).contains(&n), "a multiple of 16 up to 256")?
+            .unwrap_or(DEFAULT_KEYS)
+            .min(MAX_TILE / rows);
+        let max_lanes = env_size("D2VLA_MHA_LANES", |n| n % 8 == 0 && (8..=1024).contains(&n), "a multiple of 8 up to 1024")?
+            .unwrap_or(DEFAULT_LANES)
+            .min(max_lanes / 8 * 8)
+            .max(8);
+        // A lane owns 16 queries × 4 head-dim units; the units of a head
+        // beyond what the lanes hold go to further d-slices.
+        let groups = rows / BLOCK;
+        let quads = units.div_ceil(4);
+        let (slice, lanes) = if groups * quads <= max_lanes {
+            (units, (groups * quads).next_multiple_of(8))
+        } else {
+            (4 * (max_lanes / groups), max_lanes / groups * groups)
+        };
+        Ok(Tiles { vec4, lanes, rows, keys, slice, slices: units.div_ceil(slice) })
     }
 }
 
@@ -256,7 +256,8 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             detail: format!("needs 5 storage buffers per shader stage, the device allows {n}"),
         });
     }
-    let t = a.tiles()?;
+    let max_lanes = gpu.limits().max_compute_invocations_per_workgroup as usize;
+    let t = a.tiles(max_lanes)?;
     let (qb, kb, vb, ob) = (a.q.buffer("mha q")?, a.k.buffer("mha k")?, a.v.buffer("mha v")?, a.out.buffer("mha out")?);
     let mb = match a.key_valid {
         Some(m) => Some(m.buffer("mha key_valid")?),
@@ -282,18 +283,24 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         v_stride: u32_of(a.v_stride / unit)?,
         o_off: u32_of(a.out_offset / unit)?,
         o_stride: u32_of(a.out_stride / unit)?,
+        slices: u32_of(t.slices)?,
+        slice: u32_of(t.slice)?,
+        _pad: [0; 2],
     };
     let shader = if t.vec4 { &shaders::MHA_V4 } else { &shaders::MHA };
     let constants = [
         ("WG", t.lanes as f64),
         ("BR", t.rows as f64),
         ("BK", t.keys as f64),
-        ("CPL", t.per_lane as f64),
         ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
     ];
     let pipeline = k.pipeline(shader, "mha", &constants)?;
     let dummy = k.dummy.buffer("dummy")?;
-    let grid = [u32_of(a.nq.div_ceil(t.rows))?, u32_of(a.heads)?, u32_of(a.segments)?];
+    let grid = [
+        u32_of(a.nq.div_ceil(t.rows))?,
+        u32_of(a.heads.checked_mul(t.slices).ok_or_else(|| Error::shape(OP, "heads × slices overflows"))?)?,
+        u32_of(a.segments)?,
+    ];
     dispatch(gpu, OP, pipeline, Some(&params), &[qb, kb, vb, mb.unwrap_or(dummy), ob], grid)
 }
 
