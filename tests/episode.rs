@@ -253,3 +253,48 @@ fn calls_create_no_buffers() {
         assert_eq!(b.gpu().buffers_created(), before, "{}: buffers created during calls", b.name);
     }
 }
+
+fn resident_bytes() -> Option<u64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    Some(pages * 4096)
+}
+
+/// A long episode keeps GPU memory flat (no buffer is created after the
+/// first calls) and host memory flat (resident size grows by less than
+/// 8 MiB after warm-up). `D2VLA_SOAK_CALLS` sets the length (default 120 in
+/// the suite; the 1,000-call run is `D2VLA_SOAK_CALLS=1000`).
+#[test]
+fn long_episode_keeps_memory_flat() {
+    let calls: usize = std::env::var("D2VLA_SOAK_CALLS").ok().and_then(|v| v.parse().ok()).unwrap_or(120);
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 6);
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), ModelOptions::default()).unwrap();
+        let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
+        let (mut buffers, mut rss) = (0, 0);
+        for i in 0..calls {
+            let o = &obs[i % obs.len()];
+            let chunk = ep.step(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }).unwrap();
+            assert!(chunk.actions.iter().all(|a| a.is_finite()), "{} call {i}", b.name);
+            if i == 12 {
+                buffers = b.gpu().buffers_created();
+                rss = resident_bytes().unwrap_or(0);
+            }
+            if i % 20 == 0 {
+                eprintln!("{} call {i}: resident {:?}", b.name, resident_bytes());
+            }
+        }
+        assert_eq!(b.gpu().buffers_created(), buffers, "{}: GPU buffers created during the episode", b.name);
+        if let Some(end) = resident_bytes() {
+            let grown = end.saturating_sub(rss);
+            assert!(grown < 8 << 20, "{}: host memory grew by {grown} bytes over {calls} calls", b.name);
+            eprintln!("{}: {calls} calls, host resident growth after warm-up {grown} bytes", b.name);
+        }
+        let [sp, ss, sf] = ep.scores_by_age().unwrap();
+        for s in sp.iter().chain(&ss).chain(&sf).flatten().flatten() {
+            assert!(s.is_finite() && (0.0..=1.0).contains(s));
+        }
+    }
+}

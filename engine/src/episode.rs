@@ -59,6 +59,9 @@ pub struct ActionChunk {
     pub kind: CallKind,
     /// Environment step of the call.
     pub t: usize,
+    /// Host wall time of the call: input writes, the submission, the GPU
+    /// work and the actions' readback.
+    pub latency: std::time::Duration,
 }
 
 /// The model on the device and the resolved options; episodes start from it.
@@ -69,10 +72,18 @@ pub struct Engine {
 
 impl Engine {
     /// Uploads the weights and checks the options against the model.
-    pub fn load(gpu: &Gpu, src: &dyn WeightSource, options: &EngineOptions, model_options: ModelOptions) -> Result<Self> {
+    pub fn load(
+        gpu: &Gpu,
+        src: &dyn WeightSource,
+        options: &EngineOptions,
+        model_options: ModelOptions,
+    ) -> Result<Self> {
         let resolved = options.resolve(src.config())?;
         let model = Model::load(gpu, src, model_options)?;
-        Ok(Engine { model, options: resolved })
+        Ok(Engine {
+            model,
+            options: resolved,
+        })
     }
 
     /// Builds an episode's memories and records its passes.
@@ -108,7 +119,9 @@ impl Memory {
         while self.order.len() > keep {
             self.order.pop_front();
         }
-        (0..self.ring.slots).find(|s| !self.order.contains(s)).expect("a ring keeps a free slot")
+        (0..self.ring.slots)
+            .find(|s| !self.order.contains(s))
+            .expect("a ring keeps a free slot")
     }
     fn history(&self) -> Vec<usize> {
         self.order.iter().copied().collect()
@@ -121,9 +134,27 @@ struct Consumer {
 }
 
 impl Consumer {
-    fn new(gpu: &Gpu, cfg: &ModelConfig, ring: usize, current: bool, ratio: f64, tokens: Option<usize>) -> Result<Self> {
-        let block = BlockShape { cameras: cfg.cameras, tokens: cfg.tokens_per_camera(), instruction_slots: cfg.instruction_slots };
-        let spec = ViewSpec::new(block, cfg.vlm.depth, ring, ring - 1, current, Budget { ratio, tokens })?;
+    fn new(
+        gpu: &Gpu,
+        cfg: &ModelConfig,
+        ring: usize,
+        current: bool,
+        ratio: f64,
+        tokens: Option<usize>,
+    ) -> Result<Self> {
+        let block = BlockShape {
+            cameras: cfg.cameras,
+            tokens: cfg.tokens_per_camera(),
+            instruction_slots: cfg.instruction_slots,
+        };
+        let spec = ViewSpec::new(
+            block,
+            cfg.vlm.depth,
+            ring,
+            ring - 1,
+            current,
+            Budget { ratio, tokens },
+        )?;
         let bufs = ViewBuffers::new(gpu, &spec)?;
         Ok(Consumer { spec, bufs })
     }
@@ -172,7 +203,11 @@ impl<'e> Episode<'e> {
             return Err(EngineError::Input("the prompt is empty".into()));
         }
         if prompt.len() > cfg.instruction_slots {
-            return Err(EngineError::Input(format!("{} prompt tokens do not fit {} instruction slots", prompt.len(), cfg.instruction_slots)));
+            return Err(EngineError::Input(format!(
+                "{} prompt tokens do not fit {} instruction slots",
+                prompt.len(),
+                cfg.instruction_slots
+            )));
         }
         d2vla_kernels::embed::check_ids(prompt, cfg.vlm.vocab)?;
         let (l, p) = (cfg.vlm.depth, cfg.block_len());
@@ -189,9 +224,26 @@ impl<'e> Episode<'e> {
 
         let siglip = Siglip::new(model)?;
         let prefills = (0..o.n_slow)
-            .map(|slot| Prefill::new(model, &slow.ring, slot, &cp.bufs.entries, &cp.bufs.count, cp.capacity(), Some(&siglip.tokens)))
+            .map(|slot| {
+                Prefill::new(
+                    model,
+                    &slow.ring,
+                    slot,
+                    &cp.bufs.entries,
+                    &cp.bufs.count,
+                    cp.capacity(),
+                    Some(&siglip.tokens),
+                )
+            })
             .collect::<Result<Vec<_>>>()?;
-        let solve_s = ExpertSolve::new(model, &slow.ring, &cs.bufs.entries, &cs.bufs.count, cs.capacity(), o.steps)?;
+        let solve_s = ExpertSolve::new(
+            model,
+            &slow.ring,
+            &cs.bufs.entries,
+            &cs.bufs.count,
+            cs.capacity(),
+            o.steps,
+        )?;
         let expert_scale = score::mean_scale(cfg.expert.heads, cfg.suffix_len(), o.steps)?;
         let rho = o.rho;
 
@@ -200,29 +252,82 @@ impl<'e> Episode<'e> {
             slow_head.push(vec![
                 score::zero_block(k, &scores_p, &cp.bufs.blocks, 1)?,
                 score::zero_block(k, &scores_s, &cs.bufs.blocks, 1)?,
-                select::select(k, &cp.spec, &scores_p, &slow.validity, &cp.bufs.blocks, &cp.bufs.entries, &cp.bufs.count)?,
+                select::select(
+                    k,
+                    &cp.spec,
+                    &scores_p,
+                    &slow.validity,
+                    &cp.bufs.blocks,
+                    &cp.bufs.entries,
+                    &cp.bufs.count,
+                )?,
             ]);
         }
         // The tail reads the prefill's a_sum, which differs per slot: record per slot.
         let mut slow_tail = Vec::new();
         let mut slow_tails: Vec<Vec<Dispatch>> = Vec::new();
         for pre in &prefills {
-            let sc = Scale::Tensor { values: &prefill_scale, index: 0 };
+            let sc = Scale::Tensor {
+                values: &prefill_scale,
+                index: 0,
+            };
             slow_tails.push(vec![
-                score::ema(k, &scores_p, &pre.a_sum, &cp.bufs.entries, &cp.bufs.count, rho, sc)?,
-                score::ema_block(k, &scores_p, &pre.a_sum, pre.view_capacity, &slow.validity, &cp.bufs.blocks, 1, rho, sc)?,
+                score::ema(
+                    k,
+                    &scores_p,
+                    &pre.a_sum,
+                    &cp.bufs.entries,
+                    &cp.bufs.count,
+                    rho,
+                    sc,
+                )?,
+                score::ema_block(
+                    k,
+                    &scores_p,
+                    &pre.a_sum,
+                    pre.view_capacity,
+                    &slow.validity,
+                    &cp.bufs.blocks,
+                    1,
+                    rho,
+                    sc,
+                )?,
             ]);
         }
-        slow_tail.push(select::select(k, &cs.spec, &scores_s, &slow.validity, &cs.bufs.blocks, &cs.bufs.entries, &cs.bufs.count)?);
-        let s_ema = score::ema(k, &scores_s, &solve_s.a_sum, &cs.bufs.entries, &cs.bufs.count, rho, Scale::Fixed(expert_scale))?;
+        slow_tail.push(select::select(
+            k,
+            &cs.spec,
+            &scores_s,
+            &slow.validity,
+            &cs.bufs.blocks,
+            &cs.bufs.entries,
+            &cs.bufs.count,
+        )?);
+        let s_ema = score::ema(
+            k,
+            &scores_s,
+            &solve_s.a_sum,
+            &cs.bufs.entries,
+            &cs.bufs.count,
+            rho,
+            Scale::Fixed(expert_scale),
+        )?;
         // Per-slot p updates go in slow_head (after the prefill runs, see step()).
         for (head, tail) in slow_head.iter_mut().zip(slow_tails) {
             head.extend(tail);
         }
 
-        let (mut solve_f, mut adapters, mut fast_head, mut fast_tail) = (None, Vec::new(), Vec::new(), Vec::new());
+        let (mut solve_f, mut adapters, mut fast_head, mut fast_tail) =
+            (None, Vec::new(), Vec::new(), Vec::new());
         if o.fast_path {
-            let sf = ExpertSolve::new(model, &fast.ring, &cf.bufs.entries, &cf.bufs.count, cf.capacity(), o.steps)?;
+            let sf = ExpertSolve::new(
+                model,
+                &fast.ring,
+                &cf.bufs.entries,
+                &cf.bufs.count,
+                cf.capacity(),
+                o.steps,
+            )?;
             for a in 0..o.n_slow {
                 let row = (0..o.n_fast)
                     .map(|out| Adapter::new(model, &siglip.tokens, &slow.ring, a, &fast.ring, out))
@@ -230,8 +335,24 @@ impl<'e> Episode<'e> {
                 adapters.push(row);
             }
             fast_head.push(score::zero_block(k, &scores_f, &cf.bufs.blocks, 1)?);
-            fast_tail.push(select::select(k, &cf.spec, &scores_f, &fast.validity, &cf.bufs.blocks, &cf.bufs.entries, &cf.bufs.count)?);
-            fast_tail.push(score::ema(k, &scores_f, &sf.a_sum, &cf.bufs.entries, &cf.bufs.count, rho, Scale::Fixed(expert_scale))?);
+            fast_tail.push(select::select(
+                k,
+                &cf.spec,
+                &scores_f,
+                &fast.validity,
+                &cf.bufs.blocks,
+                &cf.bufs.entries,
+                &cf.bufs.count,
+            )?);
+            fast_tail.push(score::ema(
+                k,
+                &scores_f,
+                &sf.a_sum,
+                &cf.bufs.entries,
+                &cf.bufs.count,
+                rho,
+                Scale::Fixed(expert_scale),
+            )?);
             solve_f = Some(sf);
         }
         let mut ep = Episode {
@@ -266,7 +387,11 @@ impl<'e> Episode<'e> {
     fn check(&self, obs: &Observation<'_>) -> Result<()> {
         let cfg = &self.engine.model.config;
         if obs.camera_available.len() != cfg.cameras {
-            return Err(EngineError::Input(format!("{} camera flags, the model has {} cameras", obs.camera_available.len(), cfg.cameras)));
+            return Err(EngineError::Input(format!(
+                "{} camera flags, the model has {} cameras",
+                obs.camera_available.len(),
+                cfg.cameras
+            )));
         }
         let side = cfg.vision.image_size;
         let n = cfg.cameras * 3 * side * side;
@@ -278,13 +403,23 @@ impl<'e> Episode<'e> {
             )));
         }
         if let Some(i) = obs.images.iter().position(|v| !v.is_finite()) {
-            return Err(EngineError::Input(format!("image value {i} is not finite ({})", obs.images[i])));
+            return Err(EngineError::Input(format!(
+                "image value {i} is not finite ({})",
+                obs.images[i]
+            )));
         }
         if obs.state.len() != cfg.action_dim {
-            return Err(EngineError::Input(format!("state must have {} values, got {}", cfg.action_dim, obs.state.len())));
+            return Err(EngineError::Input(format!(
+                "state must have {} values, got {}",
+                cfg.action_dim,
+                obs.state.len()
+            )));
         }
         if let Some(i) = obs.state.iter().position(|v| !v.is_finite()) {
-            return Err(EngineError::Input(format!("state value {i} is not finite ({})", obs.state[i])));
+            return Err(EngineError::Input(format!(
+                "state value {i} is not finite ({})",
+                obs.state[i]
+            )));
         }
         if !obs.camera_available.iter().any(|&c| c) {
             return Err(EngineError::Input("all cameras are unavailable".into()));
@@ -300,14 +435,19 @@ impl<'e> Episode<'e> {
 
     fn draw_noise(&mut self) -> Vec<f32> {
         let cfg = &self.engine.model.config;
-        (0..cfg.action_horizon * cfg.action_dim).map(|_| self.rng.normal()).collect()
+        (0..cfg.action_horizon * cfg.action_dim)
+            .map(|_| self.rng.normal())
+            .collect()
     }
 
     /// The next call with explicit noise `X₀` `[H, D]` (reproducible runs).
     pub fn step_with_noise(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<ActionChunk> {
+        let start = std::time::Instant::now();
         let call = self.prepare(obs, noise)?;
         run(self.engine.model.gpu(), &self.dispatches(&call))?;
-        self.finish(call)
+        let mut chunk = self.finish(call)?;
+        chunk.latency = start.elapsed();
+        Ok(chunk)
     }
 
     /// Checks the inputs, moves the ring indices and writes the call's
@@ -319,8 +459,13 @@ impl<'e> Episode<'e> {
         let o = &engine.options;
         let gpu = model.gpu();
         self.check(obs)?;
-        if noise.len() != cfg.action_horizon * cfg.action_dim || noise.iter().any(|v| !v.is_finite()) {
-            return Err(EngineError::Input(format!("noise must be [{}, {}] finite values", cfg.action_horizon, cfg.action_dim)));
+        if noise.len() != cfg.action_horizon * cfg.action_dim
+            || noise.iter().any(|v| !v.is_finite())
+        {
+            return Err(EngineError::Input(format!(
+                "noise must be [{}, {}] finite values",
+                cfg.action_horizon, cfg.action_dim
+            )));
         }
         let t = self.calls * o.e;
         self.siglip.set_images(model, obs.images)?;
@@ -328,32 +473,73 @@ impl<'e> Episode<'e> {
         if o.is_slow(t) {
             let target = self.slow.make_room(o.n_slow - 1);
             let history = self.slow.history();
-            let mut valid: Vec<bool> = obs.camera_available.iter().flat_map(|&c| std::iter::repeat_n(c, tokens)).collect();
+            let mut valid: Vec<bool> = obs
+                .camera_available
+                .iter()
+                .flat_map(|&c| std::iter::repeat_n(c, tokens))
+                .collect();
             valid.extend((0..cfg.instruction_slots).map(|i| i < self.prompt.len()));
             let n_valid = valid.iter().filter(|&&v| v).count();
             let pre = &self.prefills[target];
             pre.set_block(model, &valid, &self.prompt)?;
-            self.slow.validity.write_u32_at(gpu, target * cfg.block_len(), &valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
-            self.p.bufs.set_blocks(gpu, &self.p.spec, &history, Some(target))?;
-            self.s.bufs.set_blocks(gpu, &self.s.spec, &history, Some(target))?;
-            self.prefill_scale.write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
+            self.slow.validity.write_u32_at(
+                gpu,
+                target * cfg.block_len(),
+                &valid.iter().map(|&v| v as u32).collect::<Vec<_>>(),
+            )?;
+            self.p
+                .bufs
+                .set_blocks(gpu, &self.p.spec, &history, Some(target))?;
+            self.s
+                .bufs
+                .set_blocks(gpu, &self.s.spec, &history, Some(target))?;
+            self.prefill_scale
+                .write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
             self.solve_s.set_inputs(model, noise, obs.state)?;
             pre.clear_stats(model)?;
             self.solve_s.clear_stats(model)?;
-            Ok(Call { t, slot: target, anchor: 0, valid })
+            Ok(Call {
+                t,
+                slot: target,
+                anchor: 0,
+                valid,
+            })
         } else {
-            let anchor = *self.slow.order.back().ok_or_else(|| EngineError::Input("a fast call needs a slow anchor".into()))?;
-            let solve = self.solve_f.as_ref().ok_or_else(|| EngineError::Input("the fast path is off".into()))?;
+            let anchor = *self
+                .slow
+                .order
+                .back()
+                .ok_or_else(|| EngineError::Input("a fast call needs a slow anchor".into()))?;
+            let solve = self
+                .solve_f
+                .as_ref()
+                .ok_or_else(|| EngineError::Input("the fast path is off".into()))?;
             let out = self.fast.make_room(o.n_fast - 1);
             let history = self.fast.history();
             let (_, delta) = o.anchor(t);
             let anchor_valid = self.slow.valid_host[anchor].clone();
-            self.adapters[anchor][out].set_inputs(model, delta, obs.camera_available, &anchor_valid)?;
-            self.fast.validity.write_u32_at(gpu, out * cfg.block_len(), &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
-            self.f.bufs.set_blocks(gpu, &self.f.spec, &history, Some(out))?;
+            self.adapters[anchor][out].set_inputs(
+                model,
+                delta,
+                obs.camera_available,
+                &anchor_valid,
+            )?;
+            self.fast.validity.write_u32_at(
+                gpu,
+                out * cfg.block_len(),
+                &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>(),
+            )?;
+            self.f
+                .bufs
+                .set_blocks(gpu, &self.f.spec, &history, Some(out))?;
             solve.set_inputs(model, noise, obs.state)?;
             solve.clear_stats(model)?;
-            Ok(Call { t, slot: out, anchor, valid: anchor_valid })
+            Ok(Call {
+                t,
+                slot: out,
+                anchor,
+                valid: anchor_valid,
+            })
         }
     }
 
@@ -400,12 +586,20 @@ impl<'e> Episode<'e> {
         } else {
             self.fast.order.push_back(call.slot);
             self.fast.valid_host[call.slot] = call.valid;
-            self.solve_f.as_ref().expect("prepared a fast call").actions(model)?
+            self.solve_f
+                .as_ref()
+                .expect("prepared a fast call")
+                .actions(model)?
         };
         self.calls += 1;
         let kind = if slow { CallKind::Slow } else { CallKind::Fast };
         self.last_kind = Some(kind);
-        Ok(ActionChunk { actions, kind, t: call.t })
+        Ok(ActionChunk {
+            actions,
+            kind,
+            t: call.t,
+            latency: std::time::Duration::ZERO,
+        })
     }
 
     /// Starts the episode over: empty memories, t = 0, the noise generator
@@ -429,12 +623,26 @@ impl<'e> Episode<'e> {
     /// `f` for a fast one), empty for the others.
     pub fn last_views(&self) -> Result<[Vec<(usize, usize)>; 3]> {
         let gpu = self.engine.model.gpu();
-        let age = |order: &VecDeque<usize>, slot: u32| order.iter().rev().position(|&s| s as u32 == slot).unwrap_or(usize::MAX);
+        let age = |order: &VecDeque<usize>, slot: u32| {
+            order
+                .iter()
+                .rev()
+                .position(|&s| s as u32 == slot)
+                .unwrap_or(usize::MAX)
+        };
         let read = |c: &Consumer, order: &VecDeque<usize>| -> Result<Vec<(usize, usize)>> {
-            Ok(c.bufs.read(gpu)?.iter().map(|e| (age(order, e.slot), e.position as usize)).collect())
+            Ok(c.bufs
+                .read(gpu)?
+                .iter()
+                .map(|e| (age(order, e.slot), e.position as usize))
+                .collect())
         };
         Ok(match self.last_kind {
-            Some(CallKind::Slow) => [read(&self.p, &self.slow.order)?, read(&self.s, &self.slow.order)?, Vec::new()],
+            Some(CallKind::Slow) => [
+                read(&self.p, &self.slow.order)?,
+                read(&self.s, &self.slow.order)?,
+                Vec::new(),
+            ],
             Some(CallKind::Fast) => [Vec::new(), Vec::new(), read(&self.f, &self.fast.order)?],
             None => [Vec::new(), Vec::new(), Vec::new()],
         })
@@ -451,20 +659,49 @@ impl<'e> Episode<'e> {
             Ok(order
                 .iter()
                 .rev()
-                .map(|&slot| (0..l).map(|li| all[(slot * l + li) * p..(slot * l + li + 1) * p].to_vec()).collect())
+                .map(|&slot| {
+                    (0..l)
+                        .map(|li| all[(slot * l + li) * p..(slot * l + li + 1) * p].to_vec())
+                        .collect()
+                })
                 .collect())
         };
-        Ok([by_age(&self.scores_p, &self.slow.order)?, by_age(&self.scores_s, &self.slow.order)?, by_age(&self.scores_f, &self.fast.order)?])
+        Ok([
+            by_age(&self.scores_p, &self.slow.order)?,
+            by_age(&self.scores_s, &self.slow.order)?,
+            by_age(&self.scores_f, &self.fast.order)?,
+        ])
     }
 
-    /// GPU bytes of this episode by component: slow memory (K/V, validity,
-    /// p and s scores), fast memory (K/V, validity, f scores), scratch
-    /// (recorded blocks' buffers and views).
-    pub fn memory(&self) -> EpisodeMemory {
-        let ring = |m: &Memory| m.ring.layers.iter().map(|t| t.bytes()).sum::<u64>() + m.validity.bytes();
-        EpisodeMemory {
-            slow: ring(&self.slow) + self.scores_p.bytes() + self.scores_s.bytes(),
-            fast: ring(&self.fast) + self.scores_f.bytes(),
+    /// GPU bytes by component: the engine's weights, this episode's slow
+    /// memory (K/V and slot validity), fast memory, scores (p, s, f), and
+    /// scratch (the recorded blocks' buffers and the read views). Uniform
+    /// blocks of the recorded dispatches (tens of bytes each) are not counted.
+    pub fn memory(&self) -> MemoryReport {
+        let ring =
+            |m: &Memory| m.ring.layers.iter().map(|t| t.bytes()).sum::<u64>() + m.validity.bytes();
+        let views =
+            |c: &Consumer| c.bufs.blocks.bytes() + c.bufs.entries.bytes() + c.bufs.count.bytes();
+        let scratch = self.siglip.bytes()
+            + self.prefills.iter().map(|p| p.bytes()).sum::<u64>()
+            + self.solve_s.bytes()
+            + self.solve_f.as_ref().map_or(0, |s| s.bytes())
+            + self
+                .adapters
+                .iter()
+                .flatten()
+                .map(|a| a.bytes())
+                .sum::<u64>()
+            + views(&self.p)
+            + views(&self.s)
+            + views(&self.f)
+            + self.prefill_scale.bytes();
+        MemoryReport {
+            weights: self.engine.model.weights.bytes(),
+            slow_memory: ring(&self.slow),
+            fast_memory: ring(&self.fast),
+            scores: self.scores_p.bytes() + self.scores_s.bytes() + self.scores_f.bytes(),
+            scratch,
         }
     }
 }
@@ -483,32 +720,65 @@ impl Engine {
     /// of robots or simulated environments); equal to stepping them one by
     /// one. Each episode draws its noise from its own generator. Bad input
     /// in any episode is an error before anything is submitted or changed.
-    pub fn step_batch(&self, episodes: &mut [&mut Episode<'_>], obs: &[Observation<'_>]) -> Result<Vec<ActionChunk>> {
+    pub fn step_batch(
+        &self,
+        episodes: &mut [&mut Episode<'_>],
+        obs: &[Observation<'_>],
+    ) -> Result<Vec<ActionChunk>> {
         if episodes.len() != obs.len() {
-            return Err(EngineError::Input(format!("{} episodes but {} observations", episodes.len(), obs.len())));
+            return Err(EngineError::Input(format!(
+                "{} episodes but {} observations",
+                episodes.len(),
+                obs.len()
+            )));
         }
         for (i, (ep, o)) in episodes.iter().zip(obs).enumerate() {
             if !std::ptr::eq(ep.engine, self) {
-                return Err(EngineError::Input(format!("episode {i} belongs to another engine")));
+                return Err(EngineError::Input(format!(
+                    "episode {i} belongs to another engine"
+                )));
             }
-            ep.check(o).map_err(|e| EngineError::Input(format!("episode {i}: {e}")))?;
+            ep.check(o)
+                .map_err(|e| EngineError::Input(format!("episode {i}: {e}")))?;
         }
+        let start = std::time::Instant::now();
         let mut calls = Vec::with_capacity(episodes.len());
         for (ep, o) in episodes.iter_mut().zip(obs) {
             let noise = ep.draw_noise();
             calls.push(ep.prepare(o, &noise)?);
         }
-        let refs: Vec<&Dispatch> = episodes.iter().zip(&calls).flat_map(|(ep, c)| ep.dispatches(c)).collect();
+        let refs: Vec<&Dispatch> = episodes
+            .iter()
+            .zip(&calls)
+            .flat_map(|(ep, c)| ep.dispatches(c))
+            .collect();
         run(self.model.gpu(), &refs)?;
-        episodes.iter_mut().zip(calls).map(|(ep, c)| ep.finish(c)).collect()
+        let mut out: Vec<ActionChunk> = episodes
+            .iter_mut()
+            .zip(calls)
+            .map(|(ep, c)| ep.finish(c))
+            .collect::<Result<_>>()?;
+        for c in &mut out {
+            c.latency = start.elapsed();
+        }
+        Ok(out)
     }
 }
 
-/// An episode's memories in bytes.
+/// GPU memory by component, in bytes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct EpisodeMemory {
-    pub slow: u64,
-    pub fast: u64,
+pub struct MemoryReport {
+    pub weights: u64,
+    pub slow_memory: u64,
+    pub fast_memory: u64,
+    pub scores: u64,
+    pub scratch: u64,
+}
+
+impl MemoryReport {
+    pub fn total(&self) -> u64 {
+        self.weights + self.slow_memory + self.fast_memory + self.scores + self.scratch
+    }
 }
 
 impl std::fmt::Debug for Episode<'_> {

@@ -13,10 +13,12 @@ pub mod options;
 pub mod progress;
 pub mod reference;
 
-pub use checkpoint::{checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType};
+pub use checkpoint::{
+    checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType,
+};
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
-pub use episode::{ActionChunk, CallKind, Engine, Episode, Observation};
+pub use episode::{ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation};
 pub use error::{EngineError, Result};
 pub use options::{EngineOptions, Mode, PerConsumer};
 pub use progress::Progress;

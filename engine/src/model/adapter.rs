@@ -20,7 +20,7 @@ use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 
 pub struct Adapter {
-    /// `δ = (t − t_s)/V` `[1, 1]`.
+    /// `δ = (t − t_s)/V`, as `[1, 4]` = (δ, 0, 0, 0).
     pub delta: Tensor,
     /// Context validity u32 `[C·T + 1]`: visual tokens of cameras available
     /// in the current call, and the δ token (always valid).
@@ -83,13 +83,19 @@ impl Adapter {
         let cfg = &model.config;
         let k = &model.kernels;
         let gpu = model.gpu();
-        let a = cfg.adapter.as_ref().ok_or_else(|| EngineError::Config("the checkpoint has no adapter".into()))?;
+        let a = cfg
+            .adapter
+            .as_ref()
+            .ok_or_else(|| EngineError::Config("the checkpoint has no adapter".into()))?;
         let (c, t, wv) = (cfg.cameras, cfg.tokens_per_camera(), cfg.vlm.width);
         let (da, p, kv) = (a.width, cfg.block_len(), cfg.kv_width());
         let n_img = c * t;
         let n_ctx = n_img + 1;
         if image_tokens.shape() != [n_img, wv] {
-            return Err(EngineError::Input(format!("image tokens must be [{n_img}, {wv}], got {:?}", image_tokens.shape())));
+            return Err(EngineError::Input(format!(
+                "image tokens must be [{n_img}, {wv}], got {:?}",
+                image_tokens.shape()
+            )));
         }
         if anchor_slot >= anchor_ring.slots || out_slot >= out_ring.slots {
             return Err(EngineError::Input(format!(
@@ -98,7 +104,9 @@ impl Adapter {
             )));
         }
         let w = |n: &str| model.w(n);
-        let lin = |n: &str| -> Result<(&Tensor, &Tensor)> { Ok((w(&format!("{n}.weight"))?, w(&format!("{n}.bias"))?)) };
+        let lin = |n: &str| -> Result<(&Tensor, &Tensor)> {
+            Ok((w(&format!("{n}.weight"))?, w(&format!("{n}.bias"))?))
+        };
 
         // Folded constants.
         let cam = w("adapter.camera_embed")?.to_vec(gpu)?;
@@ -113,14 +121,31 @@ impl Adapter {
         let cam_tiled = Tensor::from_f32(gpu, &[n_img, da], &tiled)?;
         let fc2_b = w("adapter.delta_mlp.fc2.bias")?.to_vec(gpu)?;
         let d_emb = w("adapter.delta_embed")?.to_vec(gpu)?;
-        let delta_bias = Tensor::from_f32(gpu, &[da], &fc2_b.iter().zip(&d_emb).map(|(a, b)| a + b).collect::<Vec<_>>())?;
+        let delta_bias = Tensor::from_f32(
+            gpu,
+            &[da],
+            &fc2_b
+                .iter()
+                .zip(&d_emb)
+                .map(|(a, b)| a + b)
+                .collect::<Vec<_>>(),
+        )?;
 
-        let delta = model.f32(&[1, 1])?;
+        // δ enters a Linear(1 → d_a): padded to K = 4 (δ, 0, 0, 0) with the
+        // weight padded alike, so the GEMM reads X as vec4 rows. (lavapipe
+        // grows host memory by ~2 MB per dispatch of the scalar-X GEMM path
+        // that K = 1 would take.)
+        let delta = model.f32(&[1, 4])?;
+        let fc1_w = w("adapter.delta_mlp.fc1.weight")?.to_vec(gpu)?;
+        let fc1_w4: Vec<f32> = fc1_w.iter().flat_map(|&v| [v, 0.0, 0.0, 0.0]).collect();
+        let fc1_w4 = Tensor::weight(gpu, [da, 4], model.weights.matmul_dtype, &fc1_w4)?;
         let context_valid = model.u32(&[n_ctx])?;
         let anchor_valid = model.u32(&[p])?;
         let ctx = model.f32(&[n_ctx, da])?;
         let h = model.f32(&[n_ctx, da])?;
-        let qkv: Vec<Tensor> = (0..3).map(|_| model.f32(&[n_ctx, da])).collect::<Result<_>>()?;
+        let qkv: Vec<Tensor> = (0..3)
+            .map(|_| model.f32(&[n_ctx, da]))
+            .collect::<Result<_>>()?;
         let attn = model.f32(&[n_ctx, da])?;
         let mlp = model.f32(&[n_ctx, a.mlp])?;
         let d1 = model.f32(&[1, da])?;
@@ -142,12 +167,41 @@ impl Adapter {
         let mut pass = Pass::default();
         // Enc: visual rows, then the δ token.
         pass.push(elementwise::copy(k, &cam_tiled, 0, &ctx, 0, n_img * da)?);
-        let obs = OutSlice { tensor: &ctx, offset: 0, stride: da };
-        pass.extend(gemm::gemm_into(k, image_tokens, w("adapter.obs_proj.weight")?, None, Epilogue::Residual, obs)?);
-        let (f1, b1) = lin("adapter.delta_mlp.fc1")?;
-        pass.extend(gemm::gemm(k, &delta, f1, Some(b1), Epilogue::GeluTanh, &d1)?);
-        let dtok = OutSlice { tensor: &ctx, offset: n_img * da, stride: da };
-        pass.extend(gemm::gemm_into(k, &d1, w("adapter.delta_mlp.fc2.weight")?, Some(&delta_bias), Epilogue::None, dtok)?);
+        let obs = OutSlice {
+            tensor: &ctx,
+            offset: 0,
+            stride: da,
+        };
+        pass.extend(gemm::gemm_into(
+            k,
+            image_tokens,
+            w("adapter.obs_proj.weight")?,
+            None,
+            Epilogue::Residual,
+            obs,
+        )?);
+        let b1 = w("adapter.delta_mlp.fc1.bias")?;
+        pass.extend(gemm::gemm(
+            k,
+            &delta,
+            &fc1_w4,
+            Some(b1),
+            Epilogue::GeluTanh,
+            &d1,
+        )?);
+        let dtok = OutSlice {
+            tensor: &ctx,
+            offset: n_img * da,
+            stride: da,
+        };
+        pass.extend(gemm::gemm_into(
+            k,
+            &d1,
+            w("adapter.delta_mlp.fc2.weight")?,
+            Some(&delta_bias),
+            Epilogue::None,
+            dtok,
+        )?);
         // Context layers.
         for i in 0..a.context_layers {
             let pre = format!("adapter.context.layers.{i}");
@@ -157,10 +211,27 @@ impl Adapter {
                 let (pw, pb) = lin(&format!("{pre}.attn.{proj}"))?;
                 pass.extend(gemm::gemm(k, &h, pw, Some(pb), Epilogue::None, out)?);
             }
-            let args = attend(&qkv[0], &qkv[1], &qkv[2], Some(&context_valid), n_ctx, n_ctx, a.heads, da, &attn);
+            let args = attend(
+                &qkv[0],
+                &qkv[1],
+                &qkv[2],
+                Some(&context_valid),
+                n_ctx,
+                n_ctx,
+                a.heads,
+                da,
+                &attn,
+            );
             pass.push(mha::mha(k, &args)?);
             let (ow, ob) = lin(&format!("{pre}.attn.o_proj"))?;
-            pass.extend(gemm::gemm(k, &attn, ow, Some(ob), Epilogue::Residual, &ctx)?);
+            pass.extend(gemm::gemm(
+                k,
+                &attn,
+                ow,
+                Some(ob),
+                Epilogue::Residual,
+                &ctx,
+            )?);
             let (lw, lb) = lin(&format!("{pre}.ln2"))?;
             pass.push(norm::layer_norm(k, &ctx, lw, lb, model.eps(), &h)?);
             let (f1, b1) = lin(&format!("{pre}.mlp.fc1"))?;
@@ -175,7 +246,20 @@ impl Adapter {
             let (pw, pb) = lin(&format!("adapter.pool.attn.{proj}"))?;
             pass.extend(gemm::gemm(k, &ctx, pw, Some(pb), Epilogue::None, out)?);
         }
-        pass.push(mha::mha(k, &attend(&qp, &qkv[1], &qkv[2], Some(&context_valid), nq, n_ctx, a.heads, da, &pa))?);
+        pass.push(mha::mha(
+            k,
+            &attend(
+                &qp,
+                &qkv[1],
+                &qkv[2],
+                Some(&context_valid),
+                nq,
+                n_ctx,
+                a.heads,
+                da,
+                &pa,
+            ),
+        )?);
         pass.push(elementwise::copy(k, queries, 0, &z, 0, nq * da)?);
         let (ow, ob) = lin("adapter.pool.attn.o_proj")?;
         pass.extend(gemm::gemm(k, &pa, ow, Some(ob), Epilogue::Residual, &z)?);
@@ -204,7 +288,10 @@ impl Adapter {
                 pass.extend(gemm::gemm(k, &kn, pw, Some(pb), Epilogue::None, out)?);
             }
             // R = softmax over valid slots (Q̃K̃ᵀ/√d)·Ṽ; Dl = softmax over queries (K̃Rᵀ/√d)·R.
-            pass.push(mha::mha(k, &attend(&qp, &kt, &vt, Some(&anchor_valid), nq, p, 1, da, &r))?);
+            pass.push(mha::mha(
+                k,
+                &attend(&qp, &kt, &vt, Some(&anchor_valid), nq, p, 1, da, &r),
+            )?);
             pass.push(mha::mha(k, &attend(&kt, &r, &r, None, p, nq, 1, da, &dl))?);
             let (lw, lb) = lin(&format!("{pre}.head.norm"))?;
             pass.push(norm::layer_norm(k, &dl, lw, lb, model.eps(), &hn)?);
@@ -221,31 +308,76 @@ impl Adapter {
                 out_k_offset: out_ring.k_offset(out_slot),
                 out_v_offset: out_ring.v_offset(out_slot),
             };
-            pass.extend(kv_residual::kv_residual(k, &hm, f2, Some(b2), residual, &out_ring.layers[l])?);
+            pass.extend(kv_residual::kv_residual(
+                k,
+                &hm,
+                f2,
+                Some(b2),
+                residual,
+                &out_ring.layers[l],
+            )?);
         }
-        let mut scratch = vec![cam_tiled, delta_bias, ctx, h, attn, mlp, d1, qp, pa, z, zh, zm, ka, kn, kt, vt, r, dl, hn, hm];
+        let mut scratch = vec![
+            cam_tiled, delta_bias, fc1_w4, ctx, h, attn, mlp, d1, qp, pa, z, zh, zm, ka, kn, kt,
+            vt, r, dl, hn, hm,
+        ];
         scratch.extend(qkv);
-        Ok(Adapter { delta, context_valid, anchor_valid, anchor_slot, out_slot, pass, _scratch: scratch })
+        Ok(Adapter {
+            delta,
+            context_valid,
+            anchor_valid,
+            anchor_slot,
+            out_slot,
+            pass,
+            _scratch: scratch,
+        })
     }
 
+    /// Device bytes of the block's own buffers (inputs, outputs, scratch).
+    pub fn bytes(&self) -> u64 {
+        self.delta.bytes()
+            + self.context_valid.bytes()
+            + self.anchor_valid.bytes()
+            + self._scratch.iter().map(|t| t.bytes()).sum::<u64>()
+    }
     /// Writes the call's inputs: δ, the current cameras' availability and the anchor's validity.
-    pub fn set_inputs(&self, model: &Model, delta: f32, camera_available: &[bool], anchor_valid: &[bool]) -> Result<()> {
+    pub fn set_inputs(
+        &self,
+        model: &Model,
+        delta: f32,
+        camera_available: &[bool],
+        anchor_valid: &[bool],
+    ) -> Result<()> {
         let cfg = &model.config;
         if camera_available.len() != cfg.cameras {
-            return Err(EngineError::Input(format!("{} camera flags for {} cameras", camera_available.len(), cfg.cameras)));
+            return Err(EngineError::Input(format!(
+                "{} camera flags for {} cameras",
+                camera_available.len(),
+                cfg.cameras
+            )));
         }
         if anchor_valid.len() != cfg.block_len() {
-            return Err(EngineError::Input(format!("anchor validity has {} slots, the block has {}", anchor_valid.len(), cfg.block_len())));
+            return Err(EngineError::Input(format!(
+                "anchor validity has {} slots, the block has {}",
+                anchor_valid.len(),
+                cfg.block_len()
+            )));
         }
         if !delta.is_finite() {
             return Err(EngineError::Input(format!("δ = {delta} is not finite")));
         }
         let t = cfg.tokens_per_camera();
-        let mut ctx: Vec<u32> = camera_available.iter().flat_map(|&on| std::iter::repeat_n(on as u32, t)).collect();
+        let mut ctx: Vec<u32> = camera_available
+            .iter()
+            .flat_map(|&on| std::iter::repeat_n(on as u32, t))
+            .collect();
         ctx.push(1);
-        self.delta.write_f32(model.gpu(), &[delta])?;
+        self.delta.write_f32(model.gpu(), &[delta, 0.0, 0.0, 0.0])?;
         self.context_valid.write_u32(model.gpu(), &ctx)?;
-        self.anchor_valid.write_u32(model.gpu(), &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>())?;
+        self.anchor_valid.write_u32(
+            model.gpu(),
+            &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>(),
+        )?;
         Ok(())
     }
 

@@ -45,7 +45,9 @@ pub struct ExpertSolve {
 
 /// `τ_k = 1 − k/N`, in f64 then rounded once.
 pub fn taus(steps: usize) -> Vec<f32> {
-    (0..steps).map(|k| (1.0 - k as f64 / steps as f64) as f32).collect()
+    (0..steps)
+        .map(|k| (1.0 - k as f64 / steps as f64) as f32)
+        .collect()
 }
 
 impl ExpertSolve {
@@ -64,10 +66,14 @@ impl ExpertSolve {
         let gpu = model.gpu();
         let e = &cfg.expert;
         if steps == 0 {
-            return Err(EngineError::Input("the flow solve needs at least one Euler step".into()));
+            return Err(EngineError::Input(
+                "the flow solve needs at least one Euler step".into(),
+            ));
         }
         if ring.layers.len() != e.depth || ring.kv != cfg.kv_width() {
-            return Err(EngineError::Input("the condition ring was built for another model".into()));
+            return Err(EngineError::Input(
+                "the condition ring was built for another model".into(),
+            ));
         }
         let (we, d, h_len) = (e.width, cfg.action_dim, cfg.action_horizon);
         let junk = usize::from(cfg.state_token);
@@ -91,12 +97,29 @@ impl ExpertSolve {
         let c = model.f32(&[steps, we])?;
         let mut setup = Pass::default();
         setup.push(time::sinusoid(k, &tau, &freqs, &sin)?);
-        setup.extend(gemm::gemm(k, &sin, model.w("time_mlp_in.weight")?, Some(model.w("time_mlp_in.bias")?), Epilogue::Silu, &t1)?);
-        setup.extend(gemm::gemm(k, &t1, model.w("time_mlp_out.weight")?, Some(model.w("time_mlp_out.bias")?), Epilogue::Silu, &c)?);
+        setup.extend(gemm::gemm(
+            k,
+            &sin,
+            model.w("time_mlp_in.weight")?,
+            Some(model.w("time_mlp_in.bias")?),
+            Epilogue::Silu,
+            &t1,
+        )?);
+        setup.extend(gemm::gemm(
+            k,
+            &t1,
+            model.w("time_mlp_out.weight")?,
+            Some(model.w("time_mlp_out.bias")?),
+            Epilogue::Silu,
+            &c,
+        )?);
         let mut conds = Vec::with_capacity(cond_names.len());
         for name in &cond_names {
             let m = model.f32(&[steps, 3 * we])?;
-            let (wt, b) = (model.w(&format!("{name}.weight"))?, model.w(&format!("{name}.bias"))?);
+            let (wt, b) = (
+                model.w(&format!("{name}.weight"))?,
+                model.w(&format!("{name}.bias"))?,
+            );
             setup.extend(gemm::gemm(k, &c, wt, Some(b), Epilogue::None, &m)?);
             conds.push(m);
         }
@@ -116,33 +139,88 @@ impl ExpertSolve {
         let own_rank = Tensor::from_u32(gpu, &[s_len], &(0..s_len as u32).collect::<Vec<_>>())?;
         let keys = view_capacity + s_len;
         let a_sum = model.f32(&[e.depth, keys])?;
-        let rope = Tensor::from_f32(gpu, &[keys, e.head_dim], &rope_table(cfg.vlm.rope_theta, e.head_dim, keys))?;
+        let rope = Tensor::from_f32(
+            gpu,
+            &[keys, e.head_dim],
+            &rope_table(cfg.vlm.rope_theta, e.head_dim, keys),
+        )?;
         let neg_inv_n = Tensor::from_f32(gpu, &[d], &vec![-1.0 / steps as f32; d])?;
 
         let mut pass = Pass::default();
         if cfg.state_token {
-            pass.extend(gemm::gemm(k, &state, model.w("state_proj.weight")?, Some(model.w("state_proj.bias")?), Epilogue::None, &state_tok)?);
+            pass.extend(gemm::gemm(
+                k,
+                &state,
+                model.w("state_proj.weight")?,
+                Some(model.w("state_proj.bias")?),
+                Epilogue::None,
+                &state_tok,
+            )?);
         }
         fn ada(m: &Tensor, step: usize, we: usize) -> Condition<'_> {
-            Condition { m, offset: step * 3 * we, row_stride: 0, rows_per_cond: 1 }
+            Condition {
+                m,
+                offset: step * 3 * we,
+                row_stride: 0,
+                rows_per_cond: 1,
+            }
         }
         fn gate(m: &Tensor, step: usize, we: usize) -> Epilogue<'_> {
-            Epilogue::GatedResidual { gate: m, offset: step * 3 * we + 2 * we, row_stride: 0 }
+            Epilogue::GatedResidual {
+                gate: m,
+                offset: step * 3 * we + 2 * we,
+                row_stride: 0,
+            }
         }
         for step in 0..steps {
-            pass.extend(gemm::gemm(k, &x, model.w("action_in_proj.weight")?, Some(model.w("action_in_proj.bias")?), Epilogue::None, &suffix)?);
+            pass.extend(gemm::gemm(
+                k,
+                &x,
+                model.w("action_in_proj.weight")?,
+                Some(model.w("action_in_proj.bias")?),
+                Epilogue::None,
+                &suffix,
+            )?);
             if cfg.state_token {
                 pass.push(elementwise::copy(k, &state_tok, 0, &suffix, 0, we)?);
             }
             for l in 0..e.depth {
                 let pre = format!("{EXPERT}.layers.{l}");
                 let (c_in, c_post) = (&conds[2 * l], &conds[2 * l + 1]);
-                pass.push(norm::ada_rms_norm(k, &suffix, ada(c_in, step, we), model.eps(), &hn)?);
+                pass.push(norm::ada_rms_norm(
+                    k,
+                    &suffix,
+                    ada(c_in, step, we),
+                    model.eps(),
+                    &hn,
+                )?);
                 let qw = model.w(&format!("{pre}.self_attn.q_proj.weight"))?;
-                pass.extend(gemm::gemm_into(k, &hn, qw, None, Epilogue::None, OutSlice { tensor: &q, offset: 0, stride: e.heads * e.head_dim })?);
+                pass.extend(gemm::gemm_into(
+                    k,
+                    &hn,
+                    qw,
+                    None,
+                    Epilogue::None,
+                    OutSlice {
+                        tensor: &q,
+                        offset: 0,
+                        stride: e.heads * e.head_dim,
+                    },
+                )?);
                 for (proj, offset) in [("k_proj", 0), ("v_proj", s_len * kv)] {
                     let wt = model.w(&format!("{pre}.self_attn.{proj}.weight"))?;
-                    pass.extend(gemm::gemm_into(k, &hn, wt, None, Epilogue::None, OutSlice { tensor: &own, offset, stride: kv })?);
+                    pass.extend(gemm::gemm_into(
+                        k,
+                        &hn,
+                        wt,
+                        None,
+                        Epilogue::None,
+                        OutSlice {
+                            tensor: &own,
+                            offset,
+                            stride: kv,
+                        },
+                    )?);
                 }
                 let args = AttentionArgs {
                     q: &q,
@@ -166,17 +244,64 @@ impl ExpertSolve {
                 pass.push(attention::attention(k, &args)?);
                 pass.push(attention::attention_stats(k, &args, &a_sum, l * keys)?);
                 let ow = model.w(&format!("{pre}.self_attn.o_proj.weight"))?;
-                pass.extend(gemm::gemm(k, &attn, ow, None, gate(c_in, step, we), &suffix)?);
-                pass.push(norm::ada_rms_norm(k, &suffix, ada(c_post, step, we), model.eps(), &hn)?);
-                pass.extend(gemm::gemm(k, &hn, model.w(&format!("{pre}.mlp.gate_up"))?, None, Epilogue::GeGlu, &mlp)?);
-                pass.extend(gemm::gemm(k, &mlp, model.w(&format!("{pre}.mlp.down_proj.weight"))?, None, gate(c_post, step, we), &suffix)?);
+                pass.extend(gemm::gemm(
+                    k,
+                    &attn,
+                    ow,
+                    None,
+                    gate(c_in, step, we),
+                    &suffix,
+                )?);
+                pass.push(norm::ada_rms_norm(
+                    k,
+                    &suffix,
+                    ada(c_post, step, we),
+                    model.eps(),
+                    &hn,
+                )?);
+                pass.extend(gemm::gemm(
+                    k,
+                    &hn,
+                    model.w(&format!("{pre}.mlp.gate_up"))?,
+                    None,
+                    Epilogue::GeGlu,
+                    &mlp,
+                )?);
+                pass.extend(gemm::gemm(
+                    k,
+                    &mlp,
+                    model.w(&format!("{pre}.mlp.down_proj.weight"))?,
+                    None,
+                    gate(c_post, step, we),
+                    &suffix,
+                )?);
             }
             let c_final = &conds[2 * e.depth];
-            pass.push(norm::ada_rms_norm(k, &suffix, ada(c_final, step, we), model.eps(), &hn)?);
-            let euler = Epilogue::GatedResidual { gate: &neg_inv_n, offset: 0, row_stride: 0 };
-            pass.extend(gemm::gemm(k, &hn, model.w("action_out_proj.weight")?, Some(model.w("action_out_proj.bias")?), euler, &x)?);
+            pass.push(norm::ada_rms_norm(
+                k,
+                &suffix,
+                ada(c_final, step, we),
+                model.eps(),
+                &hn,
+            )?);
+            let euler = Epilogue::GatedResidual {
+                gate: &neg_inv_n,
+                offset: 0,
+                row_stride: 0,
+            };
+            pass.extend(gemm::gemm(
+                k,
+                &hn,
+                model.w("action_out_proj.weight")?,
+                Some(model.w("action_out_proj.bias")?),
+                euler,
+                &x,
+            )?);
         }
-        let mut scratch = vec![tau, freqs, sin, t1, c, state_tok, suffix, hn, q, own, attn, lse, mlp, own_rank, rope, neg_inv_n];
+        let mut scratch = vec![
+            tau, freqs, sin, t1, c, state_tok, suffix, hn, q, own, attn, lse, mlp, own_rank, rope,
+            neg_inv_n,
+        ];
         scratch.extend(conds);
         let readback = Readback::new(gpu, &x)?;
         Ok(ExpertSolve {
@@ -193,15 +318,28 @@ impl ExpertSolve {
         })
     }
 
+    /// Device bytes of the block's own buffers (inputs, outputs, scratch).
+    pub fn bytes(&self) -> u64 {
+        self.x.bytes()
+            + self.state.bytes()
+            + self.a_sum.bytes()
+            + self._scratch.iter().map(|t| t.bytes()).sum::<u64>()
+    }
     /// Writes the noise `X₀` `[H, D]` and the state `[D]` (ignored in π0.5 mode).
     pub fn set_inputs(&self, model: &Model, noise: &[f32], state: &[f32]) -> Result<()> {
         let cfg = &model.config;
         let (h, d) = (cfg.action_horizon, cfg.action_dim);
         if noise.len() != h * d {
-            return Err(EngineError::Input(format!("noise must be [{h}, {d}], got {} values", noise.len())));
+            return Err(EngineError::Input(format!(
+                "noise must be [{h}, {d}], got {} values",
+                noise.len()
+            )));
         }
         if state.len() != d {
-            return Err(EngineError::Input(format!("state must have {d} values, got {}", state.len())));
+            return Err(EngineError::Input(format!(
+                "state must have {d} values, got {}",
+                state.len()
+            )));
         }
         self.x.write_f32_at(model.gpu(), self.junk * d, noise)?;
         self.state.write_f32(model.gpu(), state)?;

@@ -25,7 +25,12 @@ pub struct PlanOptions {
 
 impl Default for PlanOptions {
     fn default() -> Self {
-        PlanOptions { matmul_dtype: DType::BF16, slow_slots: 4, fast_slots: 2, steps: 10 }
+        PlanOptions {
+            matmul_dtype: DType::BF16,
+            slow_slots: 4,
+            fast_slots: 2,
+            steps: 10,
+        }
     }
 }
 
@@ -47,27 +52,52 @@ pub struct Plan {
 
 fn f32_bytes(shape: &[usize]) -> u64 {
     // Tensors round their buffers up to 16 bytes.
-    ((shape.iter().product::<usize>() * 4) as u64).max(16).next_multiple_of(16)
+    ((shape.iter().product::<usize>() * 4) as u64)
+        .max(16)
+        .next_multiple_of(16)
 }
 
 impl Plan {
     pub fn new(cfg: &ModelConfig, opts: &PlanOptions) -> Result<Plan> {
         cfg.validate()?;
         if opts.slow_slots == 0 || opts.fast_slots == 0 || opts.steps == 0 {
-            return Err(EngineError::Config("a plan needs at least one slow slot, one fast slot and one step".into()));
+            return Err(EngineError::Config(
+                "a plan needs at least one slow slot, one fast slot and one step".into(),
+            ));
         }
         let mut b = Vec::new();
         let mut add = |block: &'static str, name: &str, shape: &[usize]| {
-            b.push(PlannedBuffer { block, name: name.into(), bytes: f32_bytes(shape), splittable: false });
+            b.push(PlannedBuffer {
+                block,
+                name: name.into(),
+                bytes: f32_bytes(shape),
+                splittable: false,
+            });
         };
-        let (c, t, p, kv) = (cfg.cameras, cfg.tokens_per_camera(), cfg.block_len(), cfg.kv_width());
+        let (c, t, p, kv) = (
+            cfg.cameras,
+            cfg.tokens_per_camera(),
+            cfg.block_len(),
+            cfg.kv_width(),
+        );
         let v = &cfg.vision;
         let g = &cfg.vlm;
         let e = &cfg.expert;
 
-        for (name, slots) in [("slow memory", opts.slow_slots), ("fast memory", opts.fast_slots)] {
+        for (name, slots) in [
+            ("slow memory", opts.slow_slots),
+            ("fast memory", opts.fast_slots),
+        ] {
             for l in 0..g.depth {
-                add(if name == "slow memory" { "slow memory" } else { "fast memory" }, &format!("layer {l} K/V"), &[2 * slots * p * kv]);
+                add(
+                    if name == "slow memory" {
+                        "slow memory"
+                    } else {
+                        "fast memory"
+                    },
+                    &format!("layer {l} K/V"),
+                    &[2 * slots * p * kv],
+                );
             }
         }
 
@@ -134,7 +164,11 @@ impl Plan {
             add("expert", name, &shape);
         }
         for i in 0..(2 * e.depth + 1) {
-            add("expert", &format!("adaptive norm {i} conditions"), &[steps, 3 * we]);
+            add(
+                "expert",
+                &format!("adaptive norm {i} conditions"),
+                &[steps, 3 * we],
+            );
         }
 
         if let Some(a) = &cfg.adapter {
@@ -142,7 +176,8 @@ impl Plan {
             for (name, shape) in [
                 ("camera rows", vec![m, da]),
                 ("delta bias", vec![da]),
-                ("delta", vec![1, 1]),
+                ("delta", vec![1, 4]),
+                ("delta fc1 (padded)", vec![da, 4]),
                 ("context validity", vec![n_ctx]),
                 ("anchor validity", vec![p]),
                 ("context", vec![n_ctx, da]),
@@ -181,7 +216,12 @@ impl Plan {
 
     /// Every whole-bound buffer within the binding limit, and the total
     /// within the device's buffer limit. The error names the buffer.
-    pub fn check(&self, cfg: &ModelConfig, opts: &PlanOptions, limits: &wgpu::Limits) -> Result<()> {
+    pub fn check(
+        &self,
+        cfg: &ModelConfig,
+        opts: &PlanOptions,
+        limits: &wgpu::Limits,
+    ) -> Result<()> {
         let bind = u64::from(limits.max_storage_buffer_binding_size);
         for buf in self.buffers.iter().filter(|b| !b.splittable) {
             if buf.bytes > bind {
@@ -207,7 +247,9 @@ impl Plan {
             .max()
             .unwrap_or(0);
         if widest > bind {
-            return Err(EngineError::Config(format!("a weight row of {widest} bytes exceeds the binding limit {bind}")));
+            return Err(EngineError::Config(format!(
+                "a weight row of {widest} bytes exceeds the binding limit {bind}"
+            )));
         }
         Ok(())
     }
@@ -230,7 +272,10 @@ impl Plan {
 
     /// The largest whole-bound buffer.
     pub fn largest_binding(&self) -> Option<&PlannedBuffer> {
-        self.buffers.iter().filter(|b| !b.splittable).max_by_key(|b| b.bytes)
+        self.buffers
+            .iter()
+            .filter(|b| !b.splittable)
+            .max_by_key(|b| b.bytes)
     }
 }
 
@@ -248,7 +293,11 @@ pub mod flops {
     /// SigLIP + projector over all cameras.
     pub fn siglip(cfg: &ModelConfig) -> f64 {
         let v = &cfg.vision;
-        let (m, t, w) = (cfg.cameras * cfg.tokens_per_camera(), cfg.tokens_per_camera(), v.width);
+        let (m, t, w) = (
+            cfg.cameras * cfg.tokens_per_camera(),
+            cfg.tokens_per_camera(),
+            v.width,
+        );
         let patch = mm(m, w, 3 * v.patch_size * v.patch_size);
         let layer = 4.0 * mm(m, w, w) + att(m, v.heads, w / v.heads, t) + 2.0 * mm(m, v.mlp, w);
         patch + v.depth as f64 * layer + mm(m, cfg.vlm.width, w)
@@ -258,7 +307,12 @@ pub mod flops {
     /// layer's output projection and MLP are skipped).
     pub fn prefill(cfg: &ModelConfig, view: usize) -> f64 {
         let g = &cfg.vlm;
-        let (p, w, qd, kv) = (cfg.block_len(), g.width, g.heads * g.head_dim, cfg.kv_width());
+        let (p, w, qd, kv) = (
+            cfg.block_len(),
+            g.width,
+            g.heads * g.head_dim,
+            cfg.kv_width(),
+        );
         let proj = mm(p, qd, w) + 2.0 * mm(p, kv, w);
         let attn = att(p, g.heads, g.head_dim, view + p);
         let rest = mm(p, w, qd) + mm(p, 2 * g.mlp, w) + mm(p, w, g.mlp);
@@ -268,8 +322,16 @@ pub mod flops {
     /// One expert velocity over `view` condition entries.
     pub fn velocity(cfg: &ModelConfig, view: usize) -> f64 {
         let e = &cfg.expert;
-        let (s, w, qd, kv) = (cfg.suffix_len(), e.width, e.heads * e.head_dim, cfg.kv_width());
-        let layer = mm(s, qd, w) + 2.0 * mm(s, kv, w) + att(s, e.heads, e.head_dim, view + s) + mm(s, w, qd)
+        let (s, w, qd, kv) = (
+            cfg.suffix_len(),
+            e.width,
+            e.heads * e.head_dim,
+            cfg.kv_width(),
+        );
+        let layer = mm(s, qd, w)
+            + 2.0 * mm(s, kv, w)
+            + att(s, e.heads, e.head_dim, view + s)
+            + mm(s, w, qd)
             + mm(s, 2 * e.mlp, w)
             + mm(s, w, e.mlp);
         e.depth as f64 * layer + mm(s, w, cfg.action_dim) * 2.0
@@ -281,9 +343,16 @@ pub mod flops {
         let (p, kv, da) = (cfg.block_len(), cfg.kv_width(), a.width);
         let n = cfg.cameras * cfg.tokens_per_camera() + 1;
         let enc = mm(n - 1, da, cfg.vlm.width) + mm(1, da, da);
-        let ctx = a.context_layers as f64 * (4.0 * mm(n, da, da) + att(n, a.heads, da / a.heads, n) + 2.0 * mm(n, a.mlp, da));
-        let pool = 4.0 * mm(a.queries, da, da) + 2.0 * mm(n, da, da) + att(a.queries, a.heads, da / a.heads, n) + 2.0 * mm(a.queries, a.mlp, da);
-        let editor = mm(a.queries, da, da) + 2.0 * mm(p, da, kv) + att(a.queries, 1, da, p) + att(p, 1, da, a.queries)
+        let ctx = a.context_layers as f64
+            * (4.0 * mm(n, da, da) + att(n, a.heads, da / a.heads, n) + 2.0 * mm(n, a.mlp, da));
+        let pool = 4.0 * mm(a.queries, da, da)
+            + 2.0 * mm(n, da, da)
+            + att(a.queries, a.heads, da / a.heads, n)
+            + 2.0 * mm(a.queries, a.mlp, da);
+        let editor = mm(a.queries, da, da)
+            + 2.0 * mm(p, da, kv)
+            + att(a.queries, 1, da, p)
+            + att(p, 1, da, a.queries)
             + mm(p, a.mlp, da)
             + mm(p, 2 * kv, a.mlp);
         enc + ctx + pool + cfg.vlm.depth as f64 * editor

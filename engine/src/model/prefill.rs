@@ -55,10 +55,15 @@ impl Prefill {
         let g = &cfg.vlm;
         let (p, w, kv) = (cfg.block_len(), g.width, cfg.kv_width());
         if slot >= ring.slots {
-            return Err(EngineError::Input(format!("prefill slot {slot} out of range (ring of {})", ring.slots)));
+            return Err(EngineError::Input(format!(
+                "prefill slot {slot} out of range (ring of {})",
+                ring.slots
+            )));
         }
         if ring.positions != p || ring.kv != kv || ring.layers.len() != g.depth {
-            return Err(EngineError::Input("the ring was built for another model".into()));
+            return Err(EngineError::Input(
+                "the ring was built for another model".into(),
+            ));
         }
         let x = model.f32(&[p, w])?;
         let h = model.f32(&[p, w])?;
@@ -70,17 +75,31 @@ impl Prefill {
         let own_rank = model.u32(&[p])?;
         let keys = view_capacity + p;
         let a_sum = model.f32(&[g.depth, keys])?;
-        let rope = Tensor::from_f32(model.gpu(), &[keys, g.head_dim], &rope_table(g.rope_theta, g.head_dim, keys))?;
+        let rope = Tensor::from_f32(
+            model.gpu(),
+            &[keys, g.head_dim],
+            &rope_table(g.rope_theta, g.head_dim, keys),
+        )?;
 
         let mut embed_pass = Pass::default();
         if let Some(tokens) = image_tokens {
             let n_img = cfg.cameras * cfg.tokens_per_camera();
             if tokens.shape() != [n_img, w] {
-                return Err(EngineError::Input(format!("image tokens must be [{n_img}, {w}], got {:?}", tokens.shape())));
+                return Err(EngineError::Input(format!(
+                    "image tokens must be [{n_img}, {w}], got {:?}",
+                    tokens.shape()
+                )));
             }
             embed_pass.push(elementwise::copy(k, tokens, 0, &x, 0, n_img * w)?);
             let scale = (w as f32).sqrt();
-            embed_pass.extend(embed::embed(k, &ids, model.w(super::weights::TOKEN_TABLE)?, scale, &x, n_img)?);
+            embed_pass.extend(embed::embed(
+                k,
+                &ids,
+                model.w(super::weights::TOKEN_TABLE)?,
+                scale,
+                &x,
+                n_img,
+            )?);
         }
 
         let mut layers = Pass::default();
@@ -88,12 +107,43 @@ impl Prefill {
         for l in 0..g.depth {
             let pre = format!("{VLM}.layers.{l}");
             let ring_l = &ring.layers[l];
-            layers.push(norm::rms_norm(k, &x, model.w(&format!("{pre}.input_layernorm.weight"))?, model.eps(), &h)?);
+            layers.push(norm::rms_norm(
+                k,
+                &x,
+                model.w(&format!("{pre}.input_layernorm.weight"))?,
+                model.eps(),
+                &h,
+            )?);
             let qw = model.w(&format!("{pre}.self_attn.q_proj.weight"))?;
-            layers.extend(gemm::gemm_into(k, &h, qw, None, Epilogue::None, OutSlice { tensor: &q, offset: 0, stride: g.heads * g.head_dim })?);
-            for (proj, offset) in [("k_proj", ring.k_offset(slot)), ("v_proj", ring.v_offset(slot))] {
+            layers.extend(gemm::gemm_into(
+                k,
+                &h,
+                qw,
+                None,
+                Epilogue::None,
+                OutSlice {
+                    tensor: &q,
+                    offset: 0,
+                    stride: g.heads * g.head_dim,
+                },
+            )?);
+            for (proj, offset) in [
+                ("k_proj", ring.k_offset(slot)),
+                ("v_proj", ring.v_offset(slot)),
+            ] {
                 let wt = model.w(&format!("{pre}.self_attn.{proj}.weight"))?;
-                layers.extend(gemm::gemm_into(k, &h, wt, None, Epilogue::None, OutSlice { tensor: ring_l, offset, stride: kv })?);
+                layers.extend(gemm::gemm_into(
+                    k,
+                    &h,
+                    wt,
+                    None,
+                    Epilogue::None,
+                    OutSlice {
+                        tensor: ring_l,
+                        offset,
+                        stride: kv,
+                    },
+                )?);
             }
             let args = AttentionArgs {
                 q: &q,
@@ -121,9 +171,29 @@ impl Prefill {
             }
             let ow = model.w(&format!("{pre}.self_attn.o_proj.weight"))?;
             layers.extend(gemm::gemm(k, &attn, ow, None, Epilogue::Residual, &x)?);
-            layers.push(norm::rms_norm(k, &x, model.w(&format!("{pre}.post_attention_layernorm.weight"))?, model.eps(), &h)?);
-            layers.extend(gemm::gemm(k, &h, model.w(&format!("{pre}.mlp.gate_up"))?, None, Epilogue::GeGlu, &mlp)?);
-            layers.extend(gemm::gemm(k, &mlp, model.w(&format!("{pre}.mlp.down_proj.weight"))?, None, Epilogue::Residual, &x)?);
+            layers.push(norm::rms_norm(
+                k,
+                &x,
+                model.w(&format!("{pre}.post_attention_layernorm.weight"))?,
+                model.eps(),
+                &h,
+            )?);
+            layers.extend(gemm::gemm(
+                k,
+                &h,
+                model.w(&format!("{pre}.mlp.gate_up"))?,
+                None,
+                Epilogue::GeGlu,
+                &mlp,
+            )?);
+            layers.extend(gemm::gemm(
+                k,
+                &mlp,
+                model.w(&format!("{pre}.mlp.down_proj.weight"))?,
+                None,
+                Epilogue::Residual,
+                &x,
+            )?);
         }
         Ok(Prefill {
             x,
@@ -139,11 +209,23 @@ impl Prefill {
         })
     }
 
+    /// Device bytes of the block's own buffers (inputs, outputs, scratch).
+    pub fn bytes(&self) -> u64 {
+        self.x.bytes()
+            + self.ids.bytes()
+            + self.own_rank.bytes()
+            + self.a_sum.bytes()
+            + self._scratch.iter().map(|t| t.bytes()).sum::<u64>()
+    }
     /// Sets which of the block's slots are valid (SPEC §1) and the prompt.
     pub fn set_block(&self, model: &Model, valid: &[bool], prompt: &[u32]) -> Result<()> {
         let cfg = &model.config;
         if valid.len() != cfg.block_len() {
-            return Err(EngineError::Input(format!("validity has {} slots, the block has {}", valid.len(), cfg.block_len())));
+            return Err(EngineError::Input(format!(
+                "validity has {} slots, the block has {}",
+                valid.len(),
+                cfg.block_len()
+            )));
         }
         if prompt.len() > cfg.instruction_slots {
             return Err(EngineError::Input(format!(
@@ -166,13 +248,21 @@ impl Prefill {
 
     /// The recorded dispatches, embedding first, for a larger pass.
     pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
-        self.embed.dispatches.iter().chain(self.layers.dispatches.iter())
+        self.embed
+            .dispatches
+            .iter()
+            .chain(self.layers.dispatches.iter())
     }
 
     /// Zeroes the statistics and runs the prefill.
     pub fn run(&self, model: &Model) -> Result<()> {
         self.a_sum.write_f32(model.gpu(), &self.zeros)?;
-        let refs: Vec<_> = self.embed.refs().into_iter().chain(self.layers.refs()).collect();
+        let refs: Vec<_> = self
+            .embed
+            .refs()
+            .into_iter()
+            .chain(self.layers.refs())
+            .collect();
         Ok(d2vla_kernels::run(model.gpu(), &refs)?)
     }
 

@@ -48,9 +48,19 @@ impl Siglip {
         pass.push(patch::im2col(k, &images, v.patch_size, &patches)?);
         let pw = model.w(&format!("{VISION}.embeddings.patch_embedding.weight"))?;
         let pb = model.w(&format!("{VISION}.embeddings.patch_embedding.bias"))?;
-        pass.extend(gemm::gemm(k, &patches, pw, Some(pb), Epilogue::Residual, &x)?);
+        pass.extend(gemm::gemm(
+            k,
+            &patches,
+            pw,
+            Some(pb),
+            Epilogue::Residual,
+            &x,
+        )?);
         let lin = |name: &str| -> Result<(&Tensor, &Tensor)> {
-            Ok((model.w(&format!("{name}.weight"))?, model.w(&format!("{name}.bias"))?))
+            Ok((
+                model.w(&format!("{name}.weight"))?,
+                model.w(&format!("{name}.bias"))?,
+            ))
         };
         for i in 0..v.depth {
             let pre = format!("{VISION}.encoder.layers.{i}");
@@ -99,9 +109,20 @@ impl Siglip {
         pass.extend(gemm::gemm(k, &h, jw, Some(jb), Epilogue::None, &tokens)?);
         let mut scratch = vec![patches, x, h, attn, mlp];
         scratch.extend(qkv);
-        Ok(Siglip { images, tokens, pass, _scratch: scratch })
+        Ok(Siglip {
+            images,
+            tokens,
+            pass,
+            _scratch: scratch,
+        })
     }
 
+    /// Device bytes of the block's own buffers (inputs, outputs, scratch).
+    pub fn bytes(&self) -> u64 {
+        self.images.bytes()
+            + self.tokens.bytes()
+            + self._scratch.iter().map(|t| t.bytes()).sum::<u64>()
+    }
     /// Writes the images (`[C, 3, side, side]`, finite, in [-1, 1]).
     pub fn set_images(&self, model: &Model, images: &[f32]) -> Result<()> {
         let v = &model.config.vision;
@@ -115,7 +136,10 @@ impl Siglip {
             )));
         }
         if let Some(i) = images.iter().position(|x| !x.is_finite()) {
-            return Err(EngineError::Input(format!("image value {i} is not finite ({})", images[i])));
+            return Err(EngineError::Input(format!(
+                "image value {i} is not finite ({})",
+                images[i]
+            )));
         }
         Ok(self.images.write_f32(model.gpu(), images)?)
     }
