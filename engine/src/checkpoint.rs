@@ -33,7 +33,9 @@ use serde::Deserialize;
 
 use crate::config::{ModelConfig, CONFIG_KEY};
 use crate::error::{EngineError, Result};
-use crate::layout::{self, group_of, tensor_specs, Group, HostTensor, HostWeights, SplitMix64, TensorSpec};
+use crate::layout::{
+    self, group_of, tensor_specs, Group, HostTensor, HostWeights, SplitMix64, TensorSpec,
+};
 use crate::progress::Progress;
 
 /// The element types a checkpoint tensor may be stored in (and that
@@ -130,7 +132,10 @@ impl<'de> Deserialize<'de> for RawHeader {
             fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
                 f.write_str("a safetensors header (a JSON object of tensor entries)")
             }
-            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> std::result::Result<RawHeader, A::Error> {
+            fn visit_map<A: MapAccess<'de>>(
+                self,
+                mut map: A,
+            ) -> std::result::Result<RawHeader, A::Error> {
                 let mut metadata = None;
                 let mut seen_metadata = false;
                 let mut entries = Vec::new();
@@ -142,15 +147,20 @@ impl<'de> Deserialize<'de> for RawHeader {
                         }
                         seen_metadata = true;
                         let value: serde_json::Value = map.next_value()?;
-                        metadata = Option::<BTreeMap<String, String>>::deserialize(value)
-                            .map_err(|e| de::Error::custom(format!("__metadata__ must map names to strings: {e}")))?;
+                        metadata = Option::<BTreeMap<String, String>>::deserialize(value).map_err(
+                            |e| {
+                                de::Error::custom(format!(
+                                    "__metadata__ must map names to strings: {e}"
+                                ))
+                            },
+                        )?;
                     } else {
                         if !names.insert(key.clone()) {
                             return Err(de::Error::custom(format!("tensor {key} appears twice")));
                         }
                         let value: serde_json::Value = map.next_value()?;
-                        let info =
-                            RawInfo::deserialize(value).map_err(|e| de::Error::custom(format!("tensor {key}: {e}")))?;
+                        let info = RawInfo::deserialize(value)
+                            .map_err(|e| de::Error::custom(format!("tensor {key}: {e}")))?;
                         entries.push(RawEntry { name: key, info });
                     }
                 }
@@ -183,13 +193,19 @@ fn check_entries(
     file_len: usize,
 ) -> Result<BTreeMap<String, Entry>> {
     let data_len = file_len - data_start;
-    let tensor_err =
-        |name: &str, detail: String| EngineError::Tensor { path: path.to_string(), tensor: name.to_string(), detail };
+    let tensor_err = |name: &str, detail: String| EngineError::Tensor {
+        path: path.to_string(),
+        tensor: name.to_string(),
+        detail,
+    };
     let mut out = BTreeMap::new();
     for RawEntry { name, info } in raw {
         let (begin, end) = info.data_offsets;
         if begin > end {
-            return Err(tensor_err(&name, format!("data offsets [{begin}, {end}) run backwards")));
+            return Err(tensor_err(
+                &name,
+                format!("data offsets [{begin}, {end}) run backwards"),
+            ));
         }
         if end > data_len {
             return Err(tensor_err(
@@ -201,35 +217,49 @@ fn check_entries(
             ));
         }
         if let Some(size) = safetensors_dtype_size(&info.dtype) {
-            let needed = info.shape.iter().try_fold(size, |acc, &d| acc.checked_mul(d));
+            let needed = info
+                .shape
+                .iter()
+                .try_fold(size, |acc, &d| acc.checked_mul(d));
             match needed {
                 Some(n) if n == end - begin => {}
-                Some(n) => {
+                Some(n) => return Err(tensor_err(
+                    &name,
+                    format!(
+                        "data offsets [{begin}, {end}) hold {} bytes, but shape {} of {} needs {n}",
+                        end - begin,
+                        shape_str(&info.shape),
+                        info.dtype
+                    ),
+                )),
+                None => {
                     return Err(tensor_err(
                         &name,
-                        format!(
-                            "data offsets [{begin}, {end}) hold {} bytes, but shape {} of {} needs {n}",
-                            end - begin,
-                            shape_str(&info.shape),
-                            info.dtype
-                        ),
-                    ))
-                }
-                None => {
-                    return Err(tensor_err(&name, format!("shape {} is too large", shape_str(&info.shape))));
+                        format!("shape {} is too large", shape_str(&info.shape)),
+                    ));
                 }
             }
         }
         let range = data_start + begin..data_start + end;
-        out.insert(name, Entry { dtype: info.dtype, shape: info.shape, range });
+        out.insert(
+            name,
+            Entry {
+                dtype: info.dtype,
+                shape: info.shape,
+                range,
+            },
+        );
     }
     // The format asks the tensors to cover the data exactly: no byte shared
     // (an aliasing writer is a bug we want to hear about), no byte unowned
     // (no polyglot files). Checking it also catches a header length that is
     // off by a few bytes of padding, which would otherwise shift every
     // tensor's data silently.
-    let mut by_start: Vec<(&String, &Range<usize>)> =
-        out.iter().filter(|(_, e)| !e.range.is_empty()).map(|(n, e)| (n, &e.range)).collect();
+    let mut by_start: Vec<(&String, &Range<usize>)> = out
+        .iter()
+        .filter(|(_, e)| !e.range.is_empty())
+        .map(|(n, e)| (n, &e.range))
+        .collect();
     by_start.sort_by_key(|(n, r)| (r.start, r.end, *n));
     let corrupt = |detail: String| EngineError::Checkpoint {
         path: path.to_string(),
@@ -241,7 +271,11 @@ fn check_entries(
     for &(name, range) in &by_start {
         // `covered` passes data_start only after a tensor, so `previous` is set then.
         if let Some((p, pr)) = previous.filter(|_| range.start < covered) {
-            return Err(corrupt(format!("tensors {p} (data offsets {}) and {name} ({}) overlap", rel(pr), rel(range))));
+            return Err(corrupt(format!(
+                "tensors {p} (data offsets {}) and {name} ({}) overlap",
+                rel(pr),
+                rel(range)
+            )));
         }
         if range.start > covered {
             return Err(corrupt(format!(
@@ -264,13 +298,24 @@ fn check_entries(
 /// The first field (in sorted key order, nested as `vlm.depth`) where two
 /// configs differ, with both values.
 fn config_difference(a: &ModelConfig, b: &ModelConfig) -> Option<(String, String, String)> {
-    fn walk(a: &serde_json::Value, b: &serde_json::Value, path: &str) -> Option<(String, String, String)> {
+    fn walk(
+        a: &serde_json::Value,
+        b: &serde_json::Value,
+        path: &str,
+    ) -> Option<(String, String, String)> {
         use serde_json::Value;
         if let (Value::Object(ma), Value::Object(mb)) = (a, b) {
             let keys: BTreeSet<&String> = ma.keys().chain(mb.keys()).collect();
             for k in keys {
-                let sub = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
-                let (va, vb) = (ma.get(k).unwrap_or(&Value::Null), mb.get(k).unwrap_or(&Value::Null));
+                let sub = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                let (va, vb) = (
+                    ma.get(k).unwrap_or(&Value::Null),
+                    mb.get(k).unwrap_or(&Value::Null),
+                );
                 if let Some(d) = walk(va, vb, &sub) {
                     return Some(d);
                 }
@@ -339,8 +384,14 @@ impl Checkpoint {
     pub fn open(path: impl AsRef<Path>, preset: Option<&str>) -> Result<Checkpoint> {
         let path = path.as_ref().to_path_buf();
         let shown = path.display().to_string();
-        let io = |source| EngineError::Io { path: shown.clone(), source };
-        let bad = |detail: String| EngineError::Checkpoint { path: shown.clone(), detail };
+        let io = |source| EngineError::Io {
+            path: shown.clone(),
+            source,
+        };
+        let bad = |detail: String| EngineError::Checkpoint {
+            path: shown.clone(),
+            detail,
+        };
 
         let file = File::open(&path).map_err(io)?;
         let file_len = file.metadata().map_err(io)?.len();
@@ -349,14 +400,18 @@ impl Checkpoint {
                 "truncated: {file_len} bytes, but a safetensors file starts with an 8-byte header length"
             )));
         }
-        let file_len = usize::try_from(file_len).map_err(|_| bad(format!("{file_len} bytes is too large to map")))?;
+        let file_len = usize::try_from(file_len)
+            .map_err(|_| bad(format!("{file_len} bytes is too large to map")))?;
         // SAFETY: the map is only read through slices. Another process
         // truncating or rewriting the file while it is open would be
         // undefined behaviour — the accepted cost of every memory-mapped
         // weight loader; `write_checkpoint` itself never rewrites in place.
         let map = unsafe { Mmap::map(&file) }.map_err(io)?;
         if map.len() != file_len {
-            return Err(bad(format!("changed size while opening ({file_len} → {} bytes)", map.len())));
+            return Err(bad(format!(
+                "changed size while opening ({file_len} → {} bytes)",
+                map.len()
+            )));
         }
 
         let mut len_bytes = [0u8; 8];
@@ -374,9 +429,10 @@ impl Checkpoint {
             )));
         }
         let data_start = 8 + header_len as usize;
-        let header =
-            std::str::from_utf8(&map[8..data_start]).map_err(|e| bad(format!("corrupt header: not UTF-8 ({e})")))?;
-        let raw: RawHeader = serde_json::from_str(header).map_err(|e| bad(format!("corrupt header: {e}")))?;
+        let header = std::str::from_utf8(&map[8..data_start])
+            .map_err(|e| bad(format!("corrupt header: not UTF-8 ({e})")))?;
+        let raw: RawHeader =
+            serde_json::from_str(header).map_err(|e| bad(format!("corrupt header: {e}")))?;
         let metadata = raw.metadata.unwrap_or_default();
         let entries = check_entries(&shown, raw.entries, data_start, file_len)?;
 
@@ -393,9 +449,10 @@ impl Checkpoint {
             c
         };
         let from_meta = match metadata.get(CONFIG_KEY) {
-            Some(json) => {
-                Some(ModelConfig::from_json(json).map_err(|e| bad(format!("invalid {CONFIG_KEY} metadata: {e}")))?)
-            }
+            Some(json) => Some(
+                ModelConfig::from_json(json)
+                    .map_err(|e| bad(format!("invalid {CONFIG_KEY} metadata: {e}")))?,
+            ),
             None => None,
         };
         let from_preset = match preset {
@@ -428,20 +485,34 @@ impl Checkpoint {
         let mut order = Vec::new();
         let mut used = HashSet::new();
         for spec in tensor_specs(&config) {
-            let tensor_err =
-                |detail: String| EngineError::Tensor { path: shown.clone(), tensor: spec.name.clone(), detail };
+            let tensor_err = |detail: String| EngineError::Tensor {
+                path: shown.clone(),
+                tensor: spec.name.clone(),
+                detail,
+            };
             let stored_as = if entries.contains_key(&spec.name) {
                 spec.name.clone()
             } else if spec.name == table && entries.contains_key(&table_alias) {
                 table_alias.clone()
             } else {
-                let also = if spec.name == table { format!(", nor found as {table_alias}") } else { String::new() };
+                let also = if spec.name == table {
+                    format!(", nor found as {table_alias}")
+                } else {
+                    String::new()
+                };
                 let why = match group_of(&spec.name) {
-                    Group::Adapter => " (the checkpoint has other adapter.* tensors: the adapter is incomplete)",
-                    Group::StateProj => " (the checkpoint has other state_proj.* tensors: incomplete)",
+                    Group::Adapter => {
+                        " (the checkpoint has other adapter.* tensors: the adapter is incomplete)"
+                    }
+                    Group::StateProj => {
+                        " (the checkpoint has other state_proj.* tensors: incomplete)"
+                    }
                     Group::Base => "",
                 };
-                return Err(tensor_err(format!("missing (expected shape {}{also}){why}", shape_str(&spec.shape))));
+                return Err(tensor_err(format!(
+                    "missing (expected shape {}{also}){why}",
+                    shape_str(&spec.shape)
+                )));
             };
             let entry = &entries[&stored_as];
             let Some(dtype) = StoreDType::from_safetensors(&entry.dtype) else {
@@ -459,11 +530,29 @@ impl Checkpoint {
             }
             used.insert(stored_as.clone());
             order.push(spec.name.clone());
-            tensors
-                .insert(spec.name, Found { stored_as, dtype, shape: entry.shape.clone(), range: entry.range.clone() });
+            tensors.insert(
+                spec.name,
+                Found {
+                    stored_as,
+                    dtype,
+                    shape: entry.shape.clone(),
+                    range: entry.range.clone(),
+                },
+            );
         }
-        let unused = entries.keys().filter(|n| !used.contains(*n)).cloned().collect();
-        Ok(Checkpoint { path, map, config, tensors, order, unused })
+        let unused = entries
+            .keys()
+            .filter(|n| !used.contains(*n))
+            .cloned()
+            .collect();
+        Ok(Checkpoint {
+            path,
+            map,
+            config,
+            tensors,
+            order,
+            unused,
+        })
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -528,9 +617,16 @@ impl Checkpoint {
         let t = self.found(name)?;
         let bytes = &self.map[t.range.clone()];
         Ok(match t.dtype {
-            StoreDType::F32 => bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
-            StoreDType::BF16 => u16s(bytes).map(|b| half::bf16::from_bits(b).to_f32()).collect(),
-            StoreDType::F16 => u16s(bytes).map(|b| half::f16::from_bits(b).to_f32()).collect(),
+            StoreDType::F32 => bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            StoreDType::BF16 => u16s(bytes)
+                .map(|b| half::bf16::from_bits(b).to_f32())
+                .collect(),
+            StoreDType::F16 => u16s(bytes)
+                .map(|b| half::f16::from_bits(b).to_f32())
+                .collect(),
         })
     }
 
@@ -543,11 +639,13 @@ impl Checkpoint {
             StoreDType::BF16 => u16s(bytes).collect(),
             StoreDType::F32 => bytes
                 .chunks_exact(4)
-                .map(|c| half::bf16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_bits())
+                .map(|c| {
+                    half::bf16::from_f32(f32::from_le_bytes([c[0], c[1], c[2], c[3]])).to_bits()
+                })
                 .collect(),
-            StoreDType::F16 => {
-                u16s(bytes).map(|b| half::bf16::from_f32(half::f16::from_bits(b).to_f32()).to_bits()).collect()
-            }
+            StoreDType::F16 => u16s(bytes)
+                .map(|b| half::bf16::from_f32(half::f16::from_bits(b).to_f32()).to_bits())
+                .collect(),
         })
     }
 
@@ -557,14 +655,25 @@ impl Checkpoint {
         let mut tensors = BTreeMap::new();
         for name in &self.order {
             let data = self.read_f32(name)?;
-            tensors.insert(name.clone(), HostTensor { shape: self.tensors[name].shape.clone(), data });
+            tensors.insert(
+                name.clone(),
+                HostTensor {
+                    shape: self.tensors[name].shape.clone(),
+                    data,
+                },
+            );
         }
-        Ok(HostWeights { config: self.config.clone(), tensors })
+        Ok(HostWeights {
+            config: self.config.clone(),
+            tensors,
+        })
     }
 }
 
 fn u16s(bytes: &[u8]) -> impl Iterator<Item = u16> + '_ {
-    bytes.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]))
+    bytes
+        .chunks_exact(2)
+        .map(|c| u16::from_le_bytes([c[0], c[1]]))
 }
 
 // ---------------------------------------------------------------------------
@@ -575,7 +684,11 @@ fn u16s(bytes: &[u8]) -> impl Iterator<Item = u16> + '_ {
 /// order in `dtype`, with `metadata`: the 8-byte length, then the JSON padded
 /// with spaces so the data starts 8-byte aligned (as the safetensors library
 /// writes it). Returns the header bytes and the data length.
-fn encode_header(metadata: &[(&str, &str)], tensors: &[(&str, &[usize])], dtype: StoreDType) -> (Vec<u8>, u64) {
+fn encode_header(
+    metadata: &[(&str, &str)],
+    tensors: &[(&str, &[usize])],
+    dtype: StoreDType,
+) -> (Vec<u8>, u64) {
     // Written by hand to keep the spec order (serde_json's map would sort).
     let quote = |s: &str| serde_json::Value::from(s).to_string();
     let mut json = String::from("{");
@@ -621,7 +734,10 @@ fn encode_header(metadata: &[(&str, &str)], tensors: &[(&str, &[usize])], dtype:
 /// check the `pi05` layout without writing 6.6 GB.
 pub fn checkpoint_header(cfg: &ModelConfig, dtype: StoreDType) -> (Vec<u8>, u64) {
     let specs = tensor_specs(cfg);
-    let list: Vec<(&str, &[usize])> = specs.iter().map(|s| (s.name.as_str(), s.shape.as_slice())).collect();
+    let list: Vec<(&str, &[usize])> = specs
+        .iter()
+        .map(|s| (s.name.as_str(), s.shape.as_slice()))
+        .collect();
     let json = cfg.to_json();
     encode_header(&[(CONFIG_KEY, json.as_str())], &list, dtype)
 }
@@ -631,25 +747,34 @@ pub fn checkpoint_header(cfg: &ModelConfig, dtype: StoreDType) -> (Vec<u8>, u64)
 fn encode_values(values: &[f32], dtype: StoreDType, buf: &mut Vec<u8>) {
     buf.clear();
     match dtype {
-        StoreDType::F32 => values.iter().for_each(|x| buf.extend_from_slice(&x.to_le_bytes())),
-        StoreDType::BF16 => {
-            values.iter().for_each(|&x| buf.extend_from_slice(&half::bf16::from_f32(x).to_bits().to_le_bytes()))
-        }
-        StoreDType::F16 => {
-            values.iter().for_each(|&x| buf.extend_from_slice(&half::f16::from_f32(x).to_bits().to_le_bytes()))
-        }
+        StoreDType::F32 => values
+            .iter()
+            .for_each(|x| buf.extend_from_slice(&x.to_le_bytes())),
+        StoreDType::BF16 => values
+            .iter()
+            .for_each(|&x| buf.extend_from_slice(&half::bf16::from_f32(x).to_bits().to_le_bytes())),
+        StoreDType::F16 => values
+            .iter()
+            .for_each(|&x| buf.extend_from_slice(&half::f16::from_f32(x).to_bits().to_le_bytes())),
     }
 }
 
 /// Runs `write` on a temporary file beside `path`, then renames it to
 /// `path`; on any failure the temporary file is removed and `path` is left
 /// as it was.
-fn write_atomically(path: &Path, write: impl FnOnce(&mut BufWriter<File>) -> Result<()>) -> Result<()> {
+fn write_atomically(
+    path: &Path,
+    write: impl FnOnce(&mut BufWriter<File>) -> Result<()>,
+) -> Result<()> {
     let shown = path.display().to_string();
-    let io = |source| EngineError::Io { path: shown.clone(), source };
-    let file_name = path
-        .file_name()
-        .ok_or_else(|| EngineError::Checkpoint { path: shown.clone(), detail: "not a file name".into() })?;
+    let io = |source| EngineError::Io {
+        path: shown.clone(),
+        source,
+    };
+    let file_name = path.file_name().ok_or_else(|| EngineError::Checkpoint {
+        path: shown.clone(),
+        detail: "not a file name".into(),
+    })?;
     let mut tmp_name = std::ffi::OsString::from(".");
     tmp_name.push(file_name);
     tmp_name.push(format!(".tmp-{}", std::process::id()));
@@ -672,13 +797,20 @@ fn write_atomically(path: &Path, write: impl FnOnce(&mut BufWriter<File>) -> Res
 /// order (the token table under whichever of its names the weights hold),
 /// then any other tensors the weights hold, by name. Every spec tensor must
 /// be present with its spec shape.
-pub fn write_checkpoint(path: impl AsRef<Path>, weights: &HostWeights, dtype: StoreDType) -> Result<()> {
+pub fn write_checkpoint(
+    path: impl AsRef<Path>,
+    weights: &HostWeights,
+    dtype: StoreDType,
+) -> Result<()> {
     let path = path.as_ref();
     let shown = path.display().to_string();
     weights.config.validate()?;
     let [table, alias] = layout::token_table_names();
-    let tensor_err =
-        |name: &str, detail: String| EngineError::Tensor { path: shown.clone(), tensor: name.to_string(), detail };
+    let tensor_err = |name: &str, detail: String| EngineError::Tensor {
+        path: shown.clone(),
+        tensor: name.to_string(),
+        detail,
+    };
     let mut list: Vec<(&str, &HostTensor)> = Vec::new();
     for spec in tensor_specs(&weights.config) {
         let found = weights.tensors.get_key_value(&spec.name).or_else(|| {
@@ -689,33 +821,56 @@ pub fn write_checkpoint(path: impl AsRef<Path>, weights: &HostWeights, dtype: St
             }
         });
         let Some((name, t)) = found else {
-            let also = if spec.name == table { format!(" (nor found as {alias})") } else { String::new() };
-            return Err(tensor_err(&spec.name, format!("missing from the weights{also}")));
+            let also = if spec.name == table {
+                format!(" (nor found as {alias})")
+            } else {
+                String::new()
+            };
+            return Err(tensor_err(
+                &spec.name,
+                format!("missing from the weights{also}"),
+            ));
         };
         if t.shape != spec.shape {
             return Err(tensor_err(
                 name,
-                format!("expected shape {}, found {}", shape_str(&spec.shape), shape_str(&t.shape)),
+                format!(
+                    "expected shape {}, found {}",
+                    shape_str(&spec.shape),
+                    shape_str(&t.shape)
+                ),
             ));
         }
         list.push((name.as_str(), t));
     }
     let listed: HashSet<&str> = list.iter().map(|(n, _)| *n).collect();
-    let extra: Vec<(&str, &HostTensor)> =
-        weights.tensors.iter().filter(|(n, _)| !listed.contains(n.as_str())).map(|(n, t)| (n.as_str(), t)).collect();
+    let extra: Vec<(&str, &HostTensor)> = weights
+        .tensors
+        .iter()
+        .filter(|(n, _)| !listed.contains(n.as_str()))
+        .map(|(n, t)| (n.as_str(), t))
+        .collect();
     list.extend(extra);
     for (name, t) in &list {
         if t.shape.iter().product::<usize>() != t.data.len() {
             return Err(tensor_err(
                 name,
-                format!("shape {} does not hold its {} values", shape_str(&t.shape), t.data.len()),
+                format!(
+                    "shape {} does not hold its {} values",
+                    shape_str(&t.shape),
+                    t.data.len()
+                ),
             ));
         }
     }
-    let header_list: Vec<(&str, &[usize])> = list.iter().map(|(n, t)| (*n, t.shape.as_slice())).collect();
+    let header_list: Vec<(&str, &[usize])> =
+        list.iter().map(|(n, t)| (*n, t.shape.as_slice())).collect();
     let json = weights.config.to_json();
     let (header, data_len) = encode_header(&[(CONFIG_KEY, json.as_str())], &header_list, dtype);
-    let io = |source| EngineError::Io { path: shown.clone(), source };
+    let io = |source| EngineError::Io {
+        path: shown.clone(),
+        source,
+    };
     let progress = Progress::new(&format!("writing {shown}"), data_len);
     write_atomically(path, |w| {
         w.write_all(&header).map_err(io)?;
@@ -740,13 +895,21 @@ const CHUNK: usize = 1 << 20;
 /// bit for bit before the `dtype` rounding — generating one chunk of one
 /// tensor at a time, so that `pi05` (3.3 B parameters) is written in a few
 /// MiB of memory. Draws a progress bar on a terminal.
-pub fn init_checkpoint(cfg: &ModelConfig, seed: u64, path: impl AsRef<Path>, dtype: StoreDType) -> Result<()> {
+pub fn init_checkpoint(
+    cfg: &ModelConfig,
+    seed: u64,
+    path: impl AsRef<Path>,
+    dtype: StoreDType,
+) -> Result<()> {
     let path = path.as_ref();
     let shown = path.display().to_string();
     cfg.validate()?;
     let specs: Vec<TensorSpec> = tensor_specs(cfg);
     let (header, data_len) = checkpoint_header(cfg, dtype);
-    let io = |source| EngineError::Io { path: shown.clone(), source };
+    let io = |source| EngineError::Io {
+        path: shown.clone(),
+        source,
+    };
     let progress = Progress::new(&format!("writing {shown}"), data_len);
     write_atomically(path, |w| {
         w.write_all(&header).map_err(io)?;
@@ -777,7 +940,11 @@ mod tests {
 
     #[test]
     fn header_is_padded_and_offsets_are_contiguous() {
-        let (h, data) = encode_header(&[("k", "v\"")], &[("a", &[2, 3]), ("b", &[0]), ("c", &[1])], StoreDType::BF16);
+        let (h, data) = encode_header(
+            &[("k", "v\"")],
+            &[("a", &[2, 3]), ("b", &[0]), ("c", &[1])],
+            StoreDType::BF16,
+        );
         assert_eq!(h.len() % 8, 0);
         assert_eq!(data, 14);
         let n = u64::from_le_bytes(h[..8].try_into().unwrap()) as usize;

@@ -79,7 +79,14 @@ impl ModelConfig {
     /// The full π0.5 + D²-VLA model (SPEC §1).
     pub fn pi05() -> Self {
         ModelConfig {
-            vision: VisionConfig { image_size: 224, patch_size: 14, width: 1152, depth: 27, heads: 16, mlp: 4304 },
+            vision: VisionConfig {
+                image_size: 224,
+                patch_size: 14,
+                width: 1152,
+                depth: 27,
+                heads: 16,
+                mlp: 4304,
+            },
             vlm: VlmConfig {
                 width: 2048,
                 depth: 18,
@@ -90,8 +97,21 @@ impl ModelConfig {
                 vocab: 257152,
                 rope_theta: 10000.0,
             },
-            expert: ExpertConfig { width: 1024, depth: 18, heads: 8, kv_heads: 1, head_dim: 256, mlp: 4096 },
-            adapter: Some(AdapterConfig { width: 1024, context_layers: 2, heads: 8, mlp: 4096, queries: 32 }),
+            expert: ExpertConfig {
+                width: 1024,
+                depth: 18,
+                heads: 8,
+                kv_heads: 1,
+                head_dim: 256,
+                mlp: 4096,
+            },
+            adapter: Some(AdapterConfig {
+                width: 1024,
+                context_layers: 2,
+                heads: 8,
+                mlp: 4096,
+                queries: 32,
+            }),
             cameras: 3,
             instruction_slots: 200,
             action_dim: 32,
@@ -106,7 +126,14 @@ impl ModelConfig {
     /// adapter: 56×56 images in 14×14 patches (T = 16), P = 3·16 + 8 = 56.
     pub fn tiny() -> Self {
         ModelConfig {
-            vision: VisionConfig { image_size: 56, patch_size: 14, width: 32, depth: 2, heads: 2, mlp: 64 },
+            vision: VisionConfig {
+                image_size: 56,
+                patch_size: 14,
+                width: 32,
+                depth: 2,
+                heads: 2,
+                mlp: 64,
+            },
             vlm: VlmConfig {
                 width: 64,
                 depth: 2,
@@ -117,8 +144,21 @@ impl ModelConfig {
                 vocab: 300,
                 rope_theta: 10000.0,
             },
-            expert: ExpertConfig { width: 32, depth: 2, heads: 4, kv_heads: 2, head_dim: 16, mlp: 64 },
-            adapter: Some(AdapterConfig { width: 32, context_layers: 2, heads: 4, mlp: 64, queries: 8 }),
+            expert: ExpertConfig {
+                width: 32,
+                depth: 2,
+                heads: 4,
+                kv_heads: 2,
+                head_dim: 16,
+                mlp: 64,
+            },
+            adapter: Some(AdapterConfig {
+                width: 32,
+                context_layers: 2,
+                heads: 4,
+                mlp: 64,
+                queries: 8,
+            }),
             cameras: 3,
             instruction_slots: 8,
             action_dim: 32,
@@ -133,7 +173,9 @@ impl ModelConfig {
         match name {
             "pi05" => Ok(Self::pi05()),
             "tiny" => Ok(Self::tiny()),
-            other => Err(EngineError::Config(format!("unknown preset {other:?} (known: pi05, tiny)"))),
+            other => Err(EngineError::Config(format!(
+                "unknown preset {other:?} (known: pi05, tiny)"
+            ))),
         }
     }
 
@@ -165,7 +207,8 @@ impl ModelConfig {
     }
 
     pub fn from_json(s: &str) -> Result<Self> {
-        let cfg: Self = serde_json::from_str(s).map_err(|e| EngineError::Config(format!("{CONFIG_KEY}: {e}")))?;
+        let cfg: Self = serde_json::from_str(s)
+            .map_err(|e| EngineError::Config(format!("{CONFIG_KEY}: {e}")))?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -202,36 +245,61 @@ impl ModelConfig {
             }
         }
         if v.image_size % v.patch_size != 0 {
-            return bad(format!("vision.image_size {} is not a multiple of patch_size {}", v.image_size, v.patch_size));
+            return bad(format!(
+                "vision.image_size {} is not a multiple of patch_size {}",
+                v.image_size, v.patch_size
+            ));
         }
         if v.width % v.heads != 0 {
-            return bad(format!("vision.width {} is not a multiple of heads {}", v.width, v.heads));
+            return bad(format!(
+                "vision.width {} is not a multiple of heads {}",
+                v.width, v.heads
+            ));
         }
         let e = &self.expert;
-        if e.depth != self.vlm.depth || e.kv_heads != self.vlm.kv_heads || e.head_dim != self.vlm.head_dim {
+        if e.depth != self.vlm.depth
+            || e.kv_heads != self.vlm.kv_heads
+            || e.head_dim != self.vlm.head_dim
+        {
             return bad(format!(
                 "the expert reads the VLM's KV layer by layer: depth, kv_heads, head_dim must match \
                  (expert {}/{}/{}, vlm {}/{}/{})",
                 e.depth, e.kv_heads, e.head_dim, self.vlm.depth, self.vlm.kv_heads, self.vlm.head_dim
             ));
         }
-        for (name, heads, kv) in [("vlm", self.vlm.heads, self.vlm.kv_heads), ("expert", e.heads, e.kv_heads)] {
+        for (name, heads, kv) in [
+            ("vlm", self.vlm.heads, self.vlm.kv_heads),
+            ("expert", e.heads, e.kv_heads),
+        ] {
             if heads % kv != 0 {
-                return bad(format!("{name}.heads {heads} is not a multiple of kv_heads {kv}"));
+                return bad(format!(
+                    "{name}.heads {heads} is not a multiple of kv_heads {kv}"
+                ));
             }
         }
         let dh = self.vlm.head_dim;
         if dh % 8 != 0 || dh > 256 {
-            return bad(format!("head_dim {dh} must be a multiple of 8 and at most 256 (the attention kernel)"));
+            return bad(format!(
+                "head_dim {dh} must be a multiple of 8 and at most 256 (the attention kernel)"
+            ));
         }
         if !(self.vlm.rope_theta.is_finite() && self.vlm.rope_theta > 1.0) {
-            return bad(format!("vlm.rope_theta {} must be finite and above 1", self.vlm.rope_theta));
+            return bad(format!(
+                "vlm.rope_theta {} must be finite and above 1",
+                self.vlm.rope_theta
+            ));
         }
         if !(self.norm_eps.is_finite() && self.norm_eps > 0.0) {
-            return bad(format!("norm_eps {} must be finite and positive", self.norm_eps));
+            return bad(format!(
+                "norm_eps {} must be finite and positive",
+                self.norm_eps
+            ));
         }
         if e.width % 2 != 0 {
-            return bad(format!("expert.width {} must be even (the [sin, cos] time embedding)", e.width));
+            return bad(format!(
+                "expert.width {} must be even (the [sin, cos] time embedding)",
+                e.width
+            ));
         }
         if let Some(a) = &self.adapter {
             for (name, x) in [
@@ -245,7 +313,10 @@ impl ModelConfig {
                 }
             }
             if a.width % a.heads != 0 {
-                return bad(format!("adapter.width {} is not a multiple of heads {}", a.width, a.heads));
+                return bad(format!(
+                    "adapter.width {} is not a multiple of heads {}",
+                    a.width, a.heads
+                ));
             }
         }
         Ok(())
@@ -264,7 +335,10 @@ mod tests {
             assert_eq!(ModelConfig::from_json(&cfg.to_json()).unwrap(), cfg);
         }
         let pi = ModelConfig::pi05();
-        assert_eq!((pi.tokens_per_camera(), pi.block_len(), pi.kv_width()), (256, 968, 256));
+        assert_eq!(
+            (pi.tokens_per_camera(), pi.block_len(), pi.kv_width()),
+            (256, 968, 256)
+        );
         assert_eq!(ModelConfig::tiny().block_len(), 56);
     }
 
@@ -284,7 +358,10 @@ mod tests {
         );
         assert_eq!(ModelConfig::from_json(&no_adapter).unwrap().adapter, None);
         let extra = spec.replace(r#""cameras": 3"#, r#""cameras": 3, "colour": 1"#);
-        assert!(ModelConfig::from_json(&extra).unwrap_err().to_string().contains("colour"));
+        assert!(ModelConfig::from_json(&extra)
+            .unwrap_err()
+            .to_string()
+            .contains("colour"));
     }
 
     #[test]

@@ -9,7 +9,11 @@ pub enum EngineError {
     Config(String),
     /// A checkpoint problem tied to one tensor (missing, shape, dtype, data).
     #[error("checkpoint {path}: tensor {tensor}: {detail}")]
-    Tensor { path: String, tensor: String, detail: String },
+    Tensor {
+        path: String,
+        tensor: String,
+        detail: String,
+    },
     /// A checkpoint problem of the file as a whole (unreadable, corrupt header, metadata).
     #[error("checkpoint {path}: {detail}")]
     Checkpoint { path: String, detail: String },

@@ -95,20 +95,40 @@ struct Specs(Vec<TensorSpec>);
 
 impl Specs {
     fn push(&mut self, name: String, shape: &[usize], role: Role, init: Init) {
-        self.0.push(TensorSpec { name, shape: shape.to_vec(), role, init });
+        self.0.push(TensorSpec {
+            name,
+            shape: shape.to_vec(),
+            role,
+            init,
+        });
     }
     /// A Linear `in → out` with bias (weights ~ N(0, 1/in)).
     fn linear(&mut self, prefix: &str, inp: usize, out: usize) {
         self.linear_no_bias(prefix, inp, out);
-        self.push(format!("{prefix}.bias"), &[out], Role::Vector, Init::Normal(0.02));
+        self.push(
+            format!("{prefix}.bias"),
+            &[out],
+            Role::Vector,
+            Init::Normal(0.02),
+        );
     }
     fn linear_no_bias(&mut self, prefix: &str, inp: usize, out: usize) {
         let std = 1.0 / (inp as f32).sqrt();
-        self.push(format!("{prefix}.weight"), &[out, inp], Role::Matmul, Init::Normal(std));
+        self.push(
+            format!("{prefix}.weight"),
+            &[out, inp],
+            Role::Matmul,
+            Init::Normal(std),
+        );
     }
     /// A zero-initialised Linear (the adapter head's fc2: identity refinement).
     fn linear_zero(&mut self, prefix: &str, inp: usize, out: usize) {
-        self.push(format!("{prefix}.weight"), &[out, inp], Role::Matmul, Init::Zeros);
+        self.push(
+            format!("{prefix}.weight"),
+            &[out, inp],
+            Role::Matmul,
+            Init::Zeros,
+        );
         self.push(format!("{prefix}.bias"), &[out], Role::Vector, Init::Zeros);
     }
     fn layer_norm(&mut self, prefix: &str, dim: usize) {
@@ -135,8 +155,18 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
         Role::Matmul,
         Init::Normal(1.0 / ((3 * v.patch_size * v.patch_size) as f32).sqrt()),
     );
-    s.push(format!("{VISION}.embeddings.patch_embedding.bias"), &[v.width], Role::Vector, Init::Normal(0.02));
-    s.push(format!("{VISION}.embeddings.position_embedding.weight"), &[t, v.width], Role::Vector, Init::Normal(0.1));
+    s.push(
+        format!("{VISION}.embeddings.patch_embedding.bias"),
+        &[v.width],
+        Role::Vector,
+        Init::Normal(0.02),
+    );
+    s.push(
+        format!("{VISION}.embeddings.position_embedding.weight"),
+        &[t, v.width],
+        Role::Vector,
+        Init::Normal(0.1),
+    );
     for i in 0..v.depth {
         let p = format!("{VISION}.encoder.layers.{i}");
         s.layer_norm(&format!("{p}.layer_norm1"), v.width);
@@ -152,14 +182,27 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
 
     let g = &cfg.vlm;
     let kv = g.kv_heads * g.head_dim;
-    s.push(format!("{VLM}.embed_tokens.weight"), &[g.vocab, g.width], Role::Vector, Init::Normal(1.0 / (g.width as f32).sqrt()));
+    s.push(
+        format!("{VLM}.embed_tokens.weight"),
+        &[g.vocab, g.width],
+        Role::Vector,
+        Init::Normal(1.0 / (g.width as f32).sqrt()),
+    );
     for l in 0..g.depth {
         let p = format!("{VLM}.layers.{l}");
         s.rms_norm(format!("{p}.input_layernorm.weight"), g.width);
-        s.linear_no_bias(&format!("{p}.self_attn.q_proj"), g.width, g.heads * g.head_dim);
+        s.linear_no_bias(
+            &format!("{p}.self_attn.q_proj"),
+            g.width,
+            g.heads * g.head_dim,
+        );
         s.linear_no_bias(&format!("{p}.self_attn.k_proj"), g.width, kv);
         s.linear_no_bias(&format!("{p}.self_attn.v_proj"), g.width, kv);
-        s.linear_no_bias(&format!("{p}.self_attn.o_proj"), g.heads * g.head_dim, g.width);
+        s.linear_no_bias(
+            &format!("{p}.self_attn.o_proj"),
+            g.heads * g.head_dim,
+            g.width,
+        );
         s.rms_norm(format!("{p}.post_attention_layernorm.weight"), g.width);
         s.linear_no_bias(&format!("{p}.mlp.gate_proj"), g.width, g.mlp);
         s.linear_no_bias(&format!("{p}.mlp.up_proj"), g.width, g.mlp);
@@ -170,11 +213,23 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     for l in 0..e.depth {
         let p = format!("{EXPERT}.layers.{l}");
         s.linear(&format!("{p}.input_layernorm.dense"), e.width, 3 * e.width);
-        s.linear_no_bias(&format!("{p}.self_attn.q_proj"), e.width, e.heads * e.head_dim);
+        s.linear_no_bias(
+            &format!("{p}.self_attn.q_proj"),
+            e.width,
+            e.heads * e.head_dim,
+        );
         s.linear_no_bias(&format!("{p}.self_attn.k_proj"), e.width, kv);
         s.linear_no_bias(&format!("{p}.self_attn.v_proj"), e.width, kv);
-        s.linear_no_bias(&format!("{p}.self_attn.o_proj"), e.heads * e.head_dim, e.width);
-        s.linear(&format!("{p}.post_attention_layernorm.dense"), e.width, 3 * e.width);
+        s.linear_no_bias(
+            &format!("{p}.self_attn.o_proj"),
+            e.heads * e.head_dim,
+            e.width,
+        );
+        s.linear(
+            &format!("{p}.post_attention_layernorm.dense"),
+            e.width,
+            3 * e.width,
+        );
         s.linear_no_bias(&format!("{p}.mlp.gate_proj"), e.width, e.mlp);
         s.linear_no_bias(&format!("{p}.mlp.up_proj"), e.width, e.mlp);
         s.linear_no_bias(&format!("{p}.mlp.down_proj"), e.mlp, e.width);
@@ -190,10 +245,20 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
 
     if let Some(a) = &cfg.adapter {
         s.linear("adapter.obs_proj", g.width, a.width);
-        s.push("adapter.camera_embed".into(), &[cfg.cameras, a.width], Role::Vector, Init::Normal(0.1));
+        s.push(
+            "adapter.camera_embed".into(),
+            &[cfg.cameras, a.width],
+            Role::Vector,
+            Init::Normal(0.1),
+        );
         s.linear("adapter.delta_mlp.fc1", 1, a.width);
         s.linear("adapter.delta_mlp.fc2", a.width, a.width);
-        s.push("adapter.delta_embed".into(), &[a.width], Role::Vector, Init::Normal(0.1));
+        s.push(
+            "adapter.delta_embed".into(),
+            &[a.width],
+            Role::Vector,
+            Init::Normal(0.1),
+        );
         for i in 0..a.context_layers {
             let p = format!("adapter.context.layers.{i}");
             s.layer_norm(&format!("{p}.ln1"), a.width);
@@ -204,7 +269,12 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
             s.linear(&format!("{p}.mlp.fc1"), a.width, a.mlp);
             s.linear(&format!("{p}.mlp.fc2"), a.mlp, a.width);
         }
-        s.push("adapter.pool.queries".into(), &[a.queries, a.width], Role::Vector, Init::Normal(0.1));
+        s.push(
+            "adapter.pool.queries".into(),
+            &[a.queries, a.width],
+            Role::Vector,
+            Init::Normal(0.1),
+        );
         for proj in ["q_proj", "k_proj", "v_proj", "o_proj"] {
             s.linear(&format!("adapter.pool.attn.{proj}"), a.width, a.width);
         }
@@ -261,9 +331,18 @@ impl HostWeights {
         // One stream over the tensors in spec order: init_checkpoint draws the same.
         for spec in tensor_specs(cfg) {
             let data = spec.init_values(&mut rng);
-            tensors.insert(spec.name, HostTensor { shape: spec.shape, data });
+            tensors.insert(
+                spec.name,
+                HostTensor {
+                    shape: spec.shape,
+                    data,
+                },
+            );
         }
-        Ok(HostWeights { config: cfg.clone(), tensors })
+        Ok(HostWeights {
+            config: cfg.clone(),
+            tensors,
+        })
     }
 
     /// Fills every adapter `head.fc2` with random values (std `scale/sqrt(in)`),
@@ -293,11 +372,14 @@ impl HostWeights {
     /// The token table, under either of its names.
     pub fn token_table(&self) -> Result<&HostTensor> {
         let [a, b] = token_table_names();
-        self.tensors.get(&a).or_else(|| self.tensors.get(&b)).ok_or(EngineError::Tensor {
-            path: "<host weights>".into(),
-            tensor: a,
-            detail: format!("missing (nor found as {b})"),
-        })
+        self.tensors
+            .get(&a)
+            .or_else(|| self.tensors.get(&b))
+            .ok_or(EngineError::Tensor {
+                path: "<host weights>".into(),
+                tensor: a,
+                detail: format!("missing (nor found as {b})"),
+            })
     }
 
     /// Rounds every matmul weight to bf16 in place: what the GPU computes
@@ -362,12 +444,17 @@ mod tests {
         let mut pi05 = cfg.clone();
         pi05.adapter = None;
         pi05.state_token = false;
-        assert!(tensor_specs(&pi05).iter().all(|s| group_of(&s.name) == Group::Base));
+        assert!(tensor_specs(&pi05)
+            .iter()
+            .all(|s| group_of(&s.name) == Group::Base));
     }
 
     #[test]
     fn pi05_has_about_three_billion_parameters() {
-        let total: usize = tensor_specs(&ModelConfig::pi05()).iter().map(|s| s.numel()).sum();
+        let total: usize = tensor_specs(&ModelConfig::pi05())
+            .iter()
+            .map(|s| s.numel())
+            .sum();
         assert!((3.0e9..4.0e9).contains(&(total as f64)), "{total}");
     }
 
@@ -383,6 +470,10 @@ mod tests {
         assert!(fc2.data.iter().all(|&x| x == 0.0));
         let g = a.get("adapter.editor.layers.1.gate_k").unwrap().data[0];
         assert!((g.tanh() - 0.1).abs() < 1e-6);
-        assert!(a.get("no.such.tensor").unwrap_err().to_string().contains("no.such.tensor"));
+        assert!(a
+            .get("no.such.tensor")
+            .unwrap_err()
+            .to_string()
+            .contains("no.such.tensor"));
     }
 }

@@ -51,14 +51,19 @@ impl NormStats {
     /// Parses openpi's `norm_stats.json`; `relative` marks the action dims
     /// that are deltas on the state (its length must equal the action dims).
     pub fn from_json(json: &str, relative: Vec<bool>) -> Result<Self> {
-        let f: File = serde_json::from_str(json).map_err(|e| EngineError::Config(format!("norm_stats.json: {e}")))?;
+        let f: File = serde_json::from_str(json)
+            .map_err(|e| EngineError::Config(format!("norm_stats.json: {e}")))?;
         let (s, a) = (f.norm_stats.state, f.norm_stats.actions);
         for (what, st) in [("state", &s), ("actions", &a)] {
             if st.q01.len() != st.q99.len() || st.q01.is_empty() {
-                return Err(EngineError::Config(format!("norm_stats.json: {what} q01 and q99 must be non-empty and of one length")));
+                return Err(EngineError::Config(format!(
+                    "norm_stats.json: {what} q01 and q99 must be non-empty and of one length"
+                )));
             }
             if st.q01.iter().chain(&st.q99).any(|v| !v.is_finite()) {
-                return Err(EngineError::Config(format!("norm_stats.json: {what} quantiles must be finite")));
+                return Err(EngineError::Config(format!(
+                    "norm_stats.json: {what} quantiles must be finite"
+                )));
             }
         }
         if relative.len() != a.q01.len() {
@@ -68,10 +73,22 @@ impl NormStats {
                 a.q01.len()
             )));
         }
-        if relative.iter().enumerate().any(|(i, &r)| r && i >= s.q01.len()) {
-            return Err(EngineError::Config("a relative action dim has no state dim to add".into()));
+        if relative
+            .iter()
+            .enumerate()
+            .any(|(i, &r)| r && i >= s.q01.len())
+        {
+            return Err(EngineError::Config(
+                "a relative action dim has no state dim to add".into(),
+            ));
         }
-        Ok(NormStats { state_q01: s.q01, state_q99: s.q99, action_q01: a.q01, action_q99: a.q99, relative })
+        Ok(NormStats {
+            state_q01: s.q01,
+            state_q99: s.q99,
+            action_q01: a.q01,
+            action_q99: a.q99,
+            relative,
+        })
     }
 
     pub fn state_dims(&self) -> usize {
@@ -91,12 +108,19 @@ impl NormStats {
             )));
         }
         if let Some(i) = raw.iter().position(|v| !v.is_finite()) {
-            return Err(EngineError::Input(format!("state value {i} is not finite ({})", raw[i])));
+            return Err(EngineError::Input(format!(
+                "state value {i} is not finite ({})",
+                raw[i]
+            )));
         }
         let mut out: Vec<f32> = raw
             .iter()
             .enumerate()
-            .map(|(i, &x)| (((x as f64 - self.state_q01[i]) / (self.state_q99[i] - self.state_q01[i] + EPS)) * 2.0 - 1.0) as f32)
+            .map(|(i, &x)| {
+                (((x as f64 - self.state_q01[i]) / (self.state_q99[i] - self.state_q01[i] + EPS))
+                    * 2.0
+                    - 1.0) as f32
+            })
             .collect();
         out.resize(d, 0.0);
         Ok(out)
@@ -104,20 +128,38 @@ impl NormStats {
 
     /// Model-space actions `[H, d]` → robot actions `[H, action_dims]`,
     /// relative dims added to the raw state of the call.
-    pub fn unnormalize_actions(&self, actions: &[f32], d: usize, raw_state: &[f32]) -> Result<Vec<f32>> {
+    pub fn unnormalize_actions(
+        &self,
+        actions: &[f32],
+        d: usize,
+        raw_state: &[f32],
+    ) -> Result<Vec<f32>> {
         if d == 0 || actions.len() % d != 0 || self.action_dims() > d {
-            return Err(EngineError::Input(format!("actions of {} values are not [H, {d}]", actions.len())));
+            return Err(EngineError::Input(format!(
+                "actions of {} values are not [H, {d}]",
+                actions.len()
+            )));
         }
         if raw_state.len() != self.state_dims() {
-            return Err(EngineError::Input(format!("state has {} values, the norm stats have {}", raw_state.len(), self.state_dims())));
+            return Err(EngineError::Input(format!(
+                "state has {} values, the norm stats have {}",
+                raw_state.len(),
+                self.state_dims()
+            )));
         }
         let n = self.action_dims();
         Ok(actions
             .chunks(d)
             .flat_map(|row| {
                 (0..n).map(move |i| {
-                    let a = (row[i] as f64 + 1.0) / 2.0 * (self.action_q99[i] - self.action_q01[i] + EPS) + self.action_q01[i];
-                    (if self.relative[i] { a + raw_state[i] as f64 } else { a }) as f32
+                    let a = (row[i] as f64 + 1.0) / 2.0
+                        * (self.action_q99[i] - self.action_q01[i] + EPS)
+                        + self.action_q01[i];
+                    (if self.relative[i] {
+                        a + raw_state[i] as f64
+                    } else {
+                        a
+                    }) as f32
                 })
             })
             .collect())
@@ -137,10 +179,18 @@ mod tests {
         let ns = NormStats::from_json(JSON, vec![true, true, false]).unwrap();
         let x = ns.normalize_state(&[0.0, 2.0, 10.0], 8).unwrap();
         assert_eq!(x.len(), 8);
-        assert!((x[0] - 0.0).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5 && (x[2] + 1.0).abs() < 1e-5);
+        assert!(
+            (x[0] - 0.0).abs() < 1e-5 && (x[1] - 1.0).abs() < 1e-5 && (x[2] + 1.0).abs() < 1e-5
+        );
         assert!(x[3..].iter().all(|&v| v == 0.0));
         // Action 0 and 1 are relative: the state is added; 2 (gripper) is absolute.
-        let a = ns.unnormalize_actions(&[0.0, 1.0, -1.0, 9.0, 0.0, 0.0, 1.0, 0.0], 4, &[0.25, 1.0, 15.0]).unwrap();
+        let a = ns
+            .unnormalize_actions(
+                &[0.0, 1.0, -1.0, 9.0, 0.0, 0.0, 1.0, 0.0],
+                4,
+                &[0.25, 1.0, 15.0],
+            )
+            .unwrap();
         assert_eq!(a.len(), 6);
         assert!((a[0] - 0.25).abs() < 1e-5, "{a:?}");
         assert!((a[1] - 1.5).abs() < 1e-5);

@@ -38,7 +38,9 @@ impl Mode {
             "d2vla" => Ok(Mode::D2vla),
             "full-kv" => Ok(Mode::FullKv),
             "single-frame" => Ok(Mode::SingleFrame),
-            other => Err(EngineError::Config(format!("unknown mode {other:?} (d2vla, full-kv, single-frame)"))),
+            other => Err(EngineError::Config(format!(
+                "unknown mode {other:?} (d2vla, full-kv, single-frame)"
+            ))),
         }
     }
 }
@@ -164,10 +166,16 @@ impl EngineOptions {
             return bad(format!("V = {v} is not a multiple of E = {e}"));
         }
         if e > cfg.action_horizon {
-            return bad(format!("E = {e} executes more actions than the horizon H = {}", cfg.action_horizon));
+            return bad(format!(
+                "E = {e} executes more actions than the horizon H = {}",
+                cfg.action_horizon
+            ));
         }
         if self.n_slow == 0 || self.n_fast == 0 {
-            return bad(format!("capacities must be at least 1 (n_slow {}, n_fast {})", self.n_slow, self.n_fast));
+            return bad(format!(
+                "capacities must be at least 1 (n_slow {}, n_fast {})",
+                self.n_slow, self.n_fast
+            ));
         }
         if self.steps == 0 {
             return bad("the flow solve needs at least one Euler step".into());
@@ -259,12 +267,61 @@ mod tests {
     fn contradictory_options_are_errors() {
         let cfg = ModelConfig::tiny();
         let cases: Vec<(EngineOptions, &str)> = vec![
-            (EngineOptions { v: Some(10), e: Some(4), ..Default::default() }, "multiple"),
-            (EngineOptions { n_slow: 0, ..Default::default() }, "capacities"),
-            (EngineOptions { ratio: PerConsumer { p: 0.0, s: 0.7, f: 0.7 }, ..Default::default() }, "ratio of consumer p"),
-            (EngineOptions { ratio: PerConsumer { p: 0.7, s: 1.5, f: 0.7 }, ..Default::default() }, "ratio of consumer s"),
-            (EngineOptions { budget: PerConsumer { p: None, s: None, f: Some(1000) }, ..Default::default() }, "budget of consumer f"),
-            (EngineOptions { steps: 0, ..Default::default() }, "Euler"),
+            (
+                EngineOptions {
+                    v: Some(10),
+                    e: Some(4),
+                    ..Default::default()
+                },
+                "multiple",
+            ),
+            (
+                EngineOptions {
+                    n_slow: 0,
+                    ..Default::default()
+                },
+                "capacities",
+            ),
+            (
+                EngineOptions {
+                    ratio: PerConsumer {
+                        p: 0.0,
+                        s: 0.7,
+                        f: 0.7,
+                    },
+                    ..Default::default()
+                },
+                "ratio of consumer p",
+            ),
+            (
+                EngineOptions {
+                    ratio: PerConsumer {
+                        p: 0.7,
+                        s: 1.5,
+                        f: 0.7,
+                    },
+                    ..Default::default()
+                },
+                "ratio of consumer s",
+            ),
+            (
+                EngineOptions {
+                    budget: PerConsumer {
+                        p: None,
+                        s: None,
+                        f: Some(1000),
+                    },
+                    ..Default::default()
+                },
+                "budget of consumer f",
+            ),
+            (
+                EngineOptions {
+                    steps: 0,
+                    ..Default::default()
+                },
+                "Euler",
+            ),
         ];
         for (o, what) in cases {
             let e = o.resolve(&cfg).unwrap_err().to_string();
@@ -275,7 +332,12 @@ mod tests {
     #[test]
     fn modes_apply_their_overrides() {
         let cfg = ModelConfig::tiny();
-        let sf = EngineOptions { mode: Mode::SingleFrame, ..Default::default() }.resolve(&cfg).unwrap();
+        let sf = EngineOptions {
+            mode: Mode::SingleFrame,
+            ..Default::default()
+        }
+        .resolve(&cfg)
+        .unwrap();
         assert_eq!((sf.n_slow, sf.fast_path, sf.select), (1, false, false));
         assert!((0..100).all(|t| sf.is_slow(t)));
         let d = EngineOptions::default().resolve(&cfg).unwrap();
@@ -284,6 +346,11 @@ mod tests {
         assert_eq!(d.anchor(16), (0, 16.0 / 24.0));
         let mut no_adapter = cfg.clone();
         no_adapter.adapter = None;
-        assert!(!EngineOptions::default().resolve(&no_adapter).unwrap().fast_path);
+        assert!(
+            !EngineOptions::default()
+                .resolve(&no_adapter)
+                .unwrap()
+                .fast_path
+        );
     }
 }

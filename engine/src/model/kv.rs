@@ -26,13 +26,20 @@ pub struct KvRing {
 impl KvRing {
     pub fn new(gpu: &Gpu, cfg: &ModelConfig, slots: usize) -> Result<Self> {
         if slots == 0 {
-            return Err(EngineError::Config("a KV ring needs at least one slot".into()));
+            return Err(EngineError::Config(
+                "a KV ring needs at least one slot".into(),
+            ));
         }
         let (positions, kv) = (cfg.block_len(), cfg.kv_width());
         let layers = (0..cfg.vlm.depth)
             .map(|_| Tensor::zeros(gpu, &[2 * slots * positions * kv], DType::F32))
             .collect::<Result<Vec<_>, _>>()?;
-        Ok(KvRing { layers, slots, positions, kv })
+        Ok(KvRing {
+            layers,
+            slots,
+            positions,
+            kv,
+        })
     }
 
     /// Bytes one ring of `slots` takes for `cfg`.
@@ -41,7 +48,12 @@ impl KvRing {
     }
 
     pub fn layout(&self) -> RingLayout {
-        RingLayout { slots: self.slots, positions: self.positions, k_offset: 0, v_offset: self.v_base() }
+        RingLayout {
+            slots: self.slots,
+            positions: self.positions,
+            k_offset: 0,
+            v_offset: self.v_base(),
+        }
     }
 
     fn v_base(&self) -> usize {
@@ -54,7 +66,10 @@ impl KvRing {
 
     fn check_slot(&self, slot: usize) -> Result<()> {
         if slot >= self.slots {
-            return Err(EngineError::Input(format!("ring slot {slot} out of range (the ring has {})", self.slots)));
+            return Err(EngineError::Input(format!(
+                "ring slot {slot} out of range (the ring has {})",
+                self.slots
+            )));
         }
         Ok(())
     }
@@ -73,11 +88,19 @@ impl KvRing {
     pub fn write_slot(&self, gpu: &Gpu, slot: usize, k: &[Vec<f32>], v: &[Vec<f32>]) -> Result<()> {
         self.check_slot(slot)?;
         if k.len() != self.layers.len() || v.len() != self.layers.len() {
-            return Err(EngineError::Input(format!("a block has {} layers of K/V, got {} and {}", self.layers.len(), k.len(), v.len())));
+            return Err(EngineError::Input(format!(
+                "a block has {} layers of K/V, got {} and {}",
+                self.layers.len(),
+                k.len(),
+                v.len()
+            )));
         }
         for (l, t) in self.layers.iter().enumerate() {
             if k[l].len() != self.block() || v[l].len() != self.block() {
-                return Err(EngineError::Input(format!("layer {l}: K/V must hold P·kv = {} values", self.block())));
+                return Err(EngineError::Input(format!(
+                    "layer {l}: K/V must hold P·kv = {} values",
+                    self.block()
+                )));
             }
             t.write_f32_at(gpu, self.k_offset(slot), &k[l])?;
             t.write_f32_at(gpu, self.v_offset(slot), &v[l])?;

@@ -39,7 +39,9 @@ pub struct ModelOptions {
 
 impl Default for ModelOptions {
     fn default() -> Self {
-        ModelOptions { matmul_dtype: DType::BF16 }
+        ModelOptions {
+            matmul_dtype: DType::BF16,
+        }
     }
 }
 
@@ -67,12 +69,20 @@ impl Model {
         config.validate()?;
         let kernels = Kernels::new(gpu)?;
         let weights = GpuWeights::upload(gpu, src, opts.matmul_dtype, progress)?;
-        Ok(Model { config, kernels, weights })
+        Ok(Model {
+            config,
+            kernels,
+            weights,
+        })
     }
 
     /// Opens nothing itself: uploads an open checkpoint, with a progress bar
     /// on stderr while a large one uploads (only when stderr is a terminal).
-    pub fn load_checkpoint(gpu: &Gpu, ckpt: &crate::checkpoint::Checkpoint, opts: ModelOptions) -> Result<Self> {
+    pub fn load_checkpoint(
+        gpu: &Gpu,
+        ckpt: &crate::checkpoint::Checkpoint,
+        opts: ModelOptions,
+    ) -> Result<Self> {
         let bar = crate::progress::Progress::new("uploading weights", ckpt.total_bytes());
         let model = Self::load_with_progress(gpu, ckpt, opts, |b| bar.advance(b))?;
         bar.finish();

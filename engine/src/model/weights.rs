@@ -70,7 +70,11 @@ impl GpuWeights {
         let mut pending_gate: HashMap<String, Vec<f32>> = HashMap::new();
         for spec in &specs {
             let name = spec.name.as_str();
-            let read_name = if name == table_a && !src.contains(&table_a) { table_b.as_str() } else { name };
+            let read_name = if name == table_a && !src.contains(&table_a) {
+                table_b.as_str()
+            } else {
+                name
+            };
             let data = src.read_f32(read_name)?;
             if data.len() != spec.numel() {
                 return Err(EngineError::Tensor {
@@ -98,24 +102,34 @@ impl GpuWeights {
                         continue;
                     }
                     if let Some(prefix) = name.strip_suffix(".mlp.up_proj.weight") {
-                        let gate = pending_gate.remove(prefix).ok_or_else(|| EngineError::Tensor {
-                            path: src.describe(),
-                            tensor: format!("{prefix}.mlp.gate_proj.weight"),
-                            detail: "must come before its up_proj".into(),
-                        })?;
+                        let gate =
+                            pending_gate
+                                .remove(prefix)
+                                .ok_or_else(|| EngineError::Tensor {
+                                    path: src.describe(),
+                                    tensor: format!("{prefix}.mlp.gate_proj.weight"),
+                                    detail: "must come before its up_proj".into(),
+                                })?;
                         let joined = geglu_interleave(&gate, &data, inp);
                         let t = Tensor::weight(gpu, [2 * out, inp], matmul_dtype, &joined)?;
                         tensors.insert(format!("{prefix}.mlp.gate_up"), t);
                         continue;
                     }
-                    tensors.insert(name.to_string(), Tensor::weight(gpu, [out, inp], matmul_dtype, &data)?);
+                    tensors.insert(
+                        name.to_string(),
+                        Tensor::weight(gpu, [out, inp], matmul_dtype, &data)?,
+                    );
                 }
                 Role::Vector => {
                     tensors.insert(name.to_string(), Tensor::from_f32(gpu, &spec.shape, &data)?);
                 }
             }
         }
-        Ok(GpuWeights { tensors, scalars, matmul_dtype })
+        Ok(GpuWeights {
+            tensors,
+            scalars,
+            matmul_dtype,
+        })
     }
 
     /// A weight by checkpoint name (`…mlp.gate_up` for the joined GeGLU
@@ -129,11 +143,14 @@ impl GpuWeights {
     }
 
     pub fn scalar(&self, name: &str) -> Result<f32> {
-        self.scalars.get(name).copied().ok_or_else(|| EngineError::Tensor {
-            path: "<gpu weights>".into(),
-            tensor: name.into(),
-            detail: "not uploaded".into(),
-        })
+        self.scalars
+            .get(name)
+            .copied()
+            .ok_or_else(|| EngineError::Tensor {
+                path: "<gpu weights>".into(),
+                tensor: name.into(),
+                detail: "not uploaded".into(),
+            })
     }
 
     /// Bytes the weights take on the device.

@@ -111,7 +111,11 @@ struct Memory {
 
 impl Memory {
     fn new(capacity: usize) -> Self {
-        Memory { blocks: Vec::with_capacity(capacity), scores: Vec::with_capacity(capacity), capacity }
+        Memory {
+            blocks: Vec::with_capacity(capacity),
+            scores: Vec::with_capacity(capacity),
+            capacity,
+        }
     }
 
     /// How many of the oldest blocks leave before a new one is stored
@@ -126,11 +130,22 @@ impl Memory {
     }
 
     /// Consumer `g`'s scores by age, `[capacity]`.
-    fn scores_by_age(&self, g: usize, layers: usize, positions: usize) -> Vec<Option<Vec<Vec<f32>>>> {
+    fn scores_by_age(
+        &self,
+        g: usize,
+        layers: usize,
+        positions: usize,
+    ) -> Vec<Option<Vec<Vec<f32>>>> {
         let n = self.blocks.len();
         (0..self.capacity)
             .map(|age| {
-                (age < n).then(|| self.scores[n - 1 - age][g].chunks(positions).take(layers).map(<[f32]>::to_vec).collect())
+                (age < n).then(|| {
+                    self.scores[n - 1 - age][g]
+                        .chunks(positions)
+                        .take(layers)
+                        .map(<[f32]>::to_vec)
+                        .collect()
+                })
             })
             .collect()
     }
@@ -168,12 +183,30 @@ impl<'a> RefEpisode<'a> {
                 cfg.instruction_slots
             )));
         }
-        if let Some((i, &id)) = prompt.iter().enumerate().find(|(_, &id)| id as usize >= cfg.vlm.vocab) {
-            return Err(input_err(format!("prompt token {i} is id {id}, outside the vocabulary of {}", cfg.vlm.vocab)));
+        if let Some((i, &id)) = prompt
+            .iter()
+            .enumerate()
+            .find(|(_, &id)| id as usize >= cfg.vlm.vocab)
+        {
+            return Err(input_err(format!(
+                "prompt token {i} is id {id}, outside the vocabulary of {}",
+                cfg.vlm.vocab
+            )));
         }
-        let (cameras, tokens, instruction_slots) = (cfg.cameras, cfg.tokens_per_camera(), cfg.instruction_slots);
-        let shape = BlockShape { cameras, tokens, instruction_slots };
-        let budget = |ratio: f64, tokens: Option<usize>| if opts.select { Budget { ratio, tokens } } else { Budget::full() };
+        let (cameras, tokens, instruction_slots) =
+            (cfg.cameras, cfg.tokens_per_camera(), cfg.instruction_slots);
+        let shape = BlockShape {
+            cameras,
+            tokens,
+            instruction_slots,
+        };
+        let budget = |ratio: f64, tokens: Option<usize>| {
+            if opts.select {
+                Budget { ratio, tokens }
+            } else {
+                Budget::full()
+            }
+        };
         let spec = |ring: usize, current: bool, b: Budget| {
             ViewSpec::new(shape, cfg.vlm.depth, ring, ring - 1, current, b)
                 .map_err(|e| EngineError::Config(format!("read view: {e}")))
@@ -210,7 +243,11 @@ impl<'a> RefEpisode<'a> {
     pub fn step(&mut self, obs: &RefObservation<'_>) -> Result<RefStep> {
         self.check(obs)?;
         let t = self.t();
-        let step = if self.opts.is_slow(t) { self.slow_call(t, obs)? } else { self.fast_call(t, obs)? };
+        let step = if self.opts.is_slow(t) {
+            self.slow_call(t, obs)?
+        } else {
+            self.fast_call(t, obs)?
+        };
         self.calls += 1;
         Ok(step)
     }
@@ -220,15 +257,25 @@ impl<'a> RefEpisode<'a> {
         let side = cfg.vision.image_size;
         let (c, h, d) = (cfg.cameras, cfg.action_horizon, cfg.action_dim);
         if obs.camera_available.len() != c {
-            return Err(input_err(format!("{} camera flags for {c} cameras", obs.camera_available.len())));
+            return Err(input_err(format!(
+                "{} camera flags for {c} cameras",
+                obs.camera_available.len()
+            )));
         }
         for (what, x, n) in [
-            (format!("images ([C = {c}, 3, {side}, {side}])"), obs.images, c * 3 * side * side),
+            (
+                format!("images ([C = {c}, 3, {side}, {side}])"),
+                obs.images,
+                c * 3 * side * side,
+            ),
             (format!("state ([D = {d}])"), obs.state, d),
             (format!("noise ([H = {h}, D = {d}])"), obs.noise, h * d),
         ] {
             if x.len() != n {
-                return Err(input_err(format!("{what} has {} values, expected {n}", x.len())));
+                return Err(input_err(format!(
+                    "{what} has {} values, expected {n}",
+                    x.len()
+                )));
             }
             if let Some(i) = x.iter().position(|v| !v.is_finite()) {
                 return Err(input_err(format!("{what}: value {i} is {}", x[i])));
@@ -260,8 +307,15 @@ impl<'a> RefEpisode<'a> {
         let mut scores_p: Vec<Vec<f32>> = kept_scores.iter().map(|s| s[P].clone()).collect();
         scores_p.push(vec![0.0; layers * positions]);
         ema(&mut scores_p, &view_p, &pre.abar_view, rho, positions);
-        let own: Vec<(usize, usize)> = (0..positions).filter(|&j| valid[j]).map(|j| (n_hist, j)).collect();
-        let abar_own: Vec<Vec<f64>> = pre.abar_block.iter().map(|a| own.iter().map(|&(_, j)| a[j]).collect()).collect();
+        let own: Vec<(usize, usize)> = (0..positions)
+            .filter(|&j| valid[j])
+            .map(|j| (n_hist, j))
+            .collect();
+        let abar_own: Vec<Vec<f64>> = pre
+            .abar_block
+            .iter()
+            .map(|a| own.iter().map(|&(_, j)| a[j]).collect())
+            .collect();
         ema(&mut scores_p, &own, &abar_own, rho, positions);
 
         // Read(s) over the kept history ⊕ the current block (its s scores start at 0).
@@ -274,8 +328,14 @@ impl<'a> RefEpisode<'a> {
         // The solve reads the stored blocks in place: store the current block
         // first and take it back if the solve fails.
         self.slow.blocks.push(pre.block);
-        let cond = Condition { blocks: &self.slow.blocks[evict..], view: &view_s };
-        let solved = match self.model.solve(obs.noise, obs.state, &cond, self.opts.steps) {
+        let cond = Condition {
+            blocks: &self.slow.blocks[evict..],
+            view: &view_s,
+        };
+        let solved = match self
+            .model
+            .solve(obs.noise, obs.state, &cond, self.opts.steps)
+        {
             Ok(s) => s,
             Err(e) => {
                 self.slow.blocks.pop();
@@ -286,7 +346,11 @@ impl<'a> RefEpisode<'a> {
 
         // Commit: evict (blocks and their scores), store the scores, clear the fast FIFO.
         self.slow.blocks.drain(..evict);
-        self.slow.scores = scores_p.into_iter().zip(scores_s).map(|(p, s)| vec![p, s]).collect();
+        self.slow.scores = scores_p
+            .into_iter()
+            .zip(scores_s)
+            .map(|(p, s)| vec![p, s])
+            .collect();
         self.fast.clear();
         let n = n_hist + 1;
         Ok(RefStep {
@@ -309,22 +373,38 @@ impl<'a> RefEpisode<'a> {
         let rho = self.opts.rho;
         let (_, delta) = self.opts.anchor(t);
         // The anchor K_c(t_s): the newest slow block, stored complete at t_s.
-        let anchor = self.slow.blocks.last().expect("t = 0 is a slow call, so a slow block exists");
+        let anchor = self
+            .slow
+            .blocks
+            .last()
+            .expect("t = 0 is a slow call, so a slow block exists");
         let tokens = m.siglip(obs.images)?;
         let refined = m.refine(anchor, &tokens, obs.camera_available, delta)?;
 
         let evict = self.fast.to_evict();
         let n_hist = self.fast.blocks.len() - evict;
-        let mut scores_f: Vec<Vec<f32>> = self.fast.scores[evict..].iter().map(|s| s[F].clone()).collect();
+        let mut scores_f: Vec<Vec<f32>> = self.fast.scores[evict..]
+            .iter()
+            .map(|s| s[F].clone())
+            .collect();
         scores_f.push(vec![0.0; layers * positions]);
-        let mut valid_all: Vec<&[bool]> = self.fast.blocks[evict..].iter().map(|b| b.valid.as_slice()).collect();
+        let mut valid_all: Vec<&[bool]> = self.fast.blocks[evict..]
+            .iter()
+            .map(|b| b.valid.as_slice())
+            .collect();
         valid_all.push(&refined.valid);
         let f_refs: Vec<&[f32]> = scores_f.iter().map(Vec::as_slice).collect();
         let view_f = read(&self.view_f, &valid_all, &f_refs, n_hist, layers, positions)?;
 
         self.fast.blocks.push(refined);
-        let cond = Condition { blocks: &self.fast.blocks[evict..], view: &view_f };
-        let solved = match self.model.solve(obs.noise, obs.state, &cond, self.opts.steps) {
+        let cond = Condition {
+            blocks: &self.fast.blocks[evict..],
+            view: &view_f,
+        };
+        let solved = match self
+            .model
+            .solve(obs.noise, obs.state, &cond, self.opts.steps)
+        {
             Ok(s) => s,
             Err(e) => {
                 self.fast.blocks.pop();
@@ -366,7 +446,10 @@ fn read(
     let mut flat_valid = vec![0u32; ring * positions];
     for (i, (v, s)) in validity.iter().zip(scores).enumerate() {
         flat_scores[i * layers * positions..(i + 1) * layers * positions].copy_from_slice(s);
-        for (w, &ok) in flat_valid[i * positions..(i + 1) * positions].iter_mut().zip(v.iter()) {
+        for (w, &ok) in flat_valid[i * positions..(i + 1) * positions]
+            .iter_mut()
+            .zip(v.iter())
+        {
             *w = u32::from(ok);
         }
     }
@@ -376,12 +459,21 @@ fn read(
     // failure here is a bug in this module, reported as such.
     let view = select::select_reference(spec, &flat_scores, &flat_valid, &history, current)
         .map_err(|e| EngineError::Config(format!("reference episode: read view: {e}")))?;
-    Ok(view.into_iter().map(|e| (e.slot as usize, e.position as usize)).collect())
+    Ok(view
+        .into_iter()
+        .map(|e| (e.slot as usize, e.position as usize))
+        .collect())
 }
 
 /// `h ← ρ·h + (1 − ρ)·ā` in f32 (as `score.wgsl` computes it, scale 1) for
 /// every `(block, slot)` entry `i` and layer `l`, `ā = abar[l][i]`.
-fn ema(scores: &mut [Vec<f32>], entries: &[(usize, usize)], abar: &[Vec<f64>], rho: f32, positions: usize) {
+fn ema(
+    scores: &mut [Vec<f32>],
+    entries: &[(usize, usize)],
+    abar: &[Vec<f64>],
+    rho: f32,
+    positions: usize,
+) {
     for (l, a) in abar.iter().enumerate() {
         debug_assert_eq!(a.len(), entries.len());
         for (&(b, slot), &a) in entries.iter().zip(a) {
@@ -420,7 +512,9 @@ mod tests {
     }
 
     fn prompt(cfg: &ModelConfig) -> Vec<u32> {
-        (0..5).map(|i| ((i * 37 + 5) % cfg.vlm.vocab) as u32).collect()
+        (0..5)
+            .map(|i| ((i * 37 + 5) % cfg.vlm.vocab) as u32)
+            .collect()
     }
 
     /// Call `k`'s inputs: distinct images, state and noise per call;
@@ -448,17 +542,27 @@ mod tests {
             }
         }
         fn get(&self) -> RefObservation<'_> {
-            RefObservation { images: &self.images, camera_available: &self.cams, state: &self.state, noise: &self.noise }
+            RefObservation {
+                images: &self.images,
+                camera_available: &self.cams,
+                state: &self.state,
+                noise: &self.noise,
+            }
         }
     }
 
     fn run(w: &HostWeights, opts: &EngineOptions, calls: u64) -> Vec<RefStep> {
         let mut ep = RefEpisode::new(w, opts, &prompt(&w.config)).unwrap();
-        (0..calls).map(|k| ep.step(&Obs::new(&w.config, k).get()).unwrap()).collect()
+        (0..calls)
+            .map(|k| ep.step(&Obs::new(&w.config, k).get()).unwrap())
+            .collect()
     }
 
     fn ratio(r: f64) -> EngineOptions {
-        EngineOptions { ratio: PerConsumer::all(r), ..Default::default() }
+        EngineOptions {
+            ratio: PerConsumer::all(r),
+            ..Default::default()
+        }
     }
 
     type ByAge = [Option<Vec<Vec<f32>>>];
@@ -467,17 +571,31 @@ mod tests {
     /// `before` to `after`: outside `view` (and the block's own slots `own`)
     /// every score is bit for bit the one a call earlier at one age younger,
     /// or 0 in the new block; inside, it moved (ā > 0 for every key).
-    fn check_scores(k: usize, before: &ByAge, after: &ByAge, view: &[(usize, usize)], own: Option<&[bool]>) {
+    fn check_scores(
+        k: usize,
+        before: &ByAge,
+        after: &ByAge,
+        view: &[(usize, usize)],
+        own: Option<&[bool]>,
+    ) {
         for (age, a) in after.iter().enumerate() {
             let Some(a) = a else { continue };
             for s in 0..a[0].len() {
                 let viewed = view.contains(&(age, s)) || (age == 0 && own.is_some_and(|v| v[s]));
                 for (l, row) in a.iter().enumerate() {
-                    let old = if age == 0 { 0.0 } else { before[age - 1].as_ref().expect("the block existed before")[l][s] };
+                    let old = if age == 0 {
+                        0.0
+                    } else {
+                        before[age - 1].as_ref().expect("the block existed before")[l][s]
+                    };
                     if viewed {
                         assert_ne!(row[s], old, "call {k} age {age} layer {l} slot {s}");
                     } else {
-                        assert_eq!(row[s].to_bits(), old.to_bits(), "call {k} age {age} layer {l} slot {s} outside the view");
+                        assert_eq!(
+                            row[s].to_bits(),
+                            old.to_bits(),
+                            "call {k} age {age} layer {l} slot {s} outside the view"
+                        );
                     }
                 }
             }
@@ -490,20 +608,33 @@ mod tests {
     fn slow_validity(cfg: &ModelConfig, k: u64) -> Vec<bool> {
         let o = Obs::new(cfg, k);
         let t = cfg.tokens_per_camera();
-        let mut v: Vec<bool> = o.cams.iter().flat_map(|&c| std::iter::repeat_n(c, t)).collect();
+        let mut v: Vec<bool> = o
+            .cams
+            .iter()
+            .flat_map(|&c| std::iter::repeat_n(c, t))
+            .collect();
         v.extend((0..cfg.instruction_slots).map(|i| i < prompt(cfg).len()));
         v
     }
 
     fn complete(valid: &[bool], age: usize) -> Vec<(usize, usize)> {
-        (0..valid.len()).filter(|&s| valid[s]).map(|s| (age, s)).collect()
+        (0..valid.len())
+            .filter(|&s| valid[s])
+            .map(|s| (age, s))
+            .collect()
     }
 
     /// SPEC §4 for one historical block, written out independently of the
     /// select module: per camera the `min(κ_c, valid)` valid slots of highest
     /// `u = max_l h[l]` (ties to the earlier slot), then the instruction, in
     /// slot order.
-    fn selected(cfg: &ModelConfig, h: &[Vec<f32>], valid: &[bool], quotas: &[usize], age: usize) -> Vec<(usize, usize)> {
+    fn selected(
+        cfg: &ModelConfig,
+        h: &[Vec<f32>],
+        valid: &[bool],
+        quotas: &[usize],
+        age: usize,
+    ) -> Vec<(usize, usize)> {
         let t = cfg.tokens_per_camera();
         let u = |s: usize| h.iter().map(|row| row[s]).fold(f32::NEG_INFINITY, f32::max);
         let mut keep = vec![false; valid.len()];
@@ -516,7 +647,10 @@ mod tests {
         }
         let n_vis = cfg.cameras * t;
         keep[n_vis..].copy_from_slice(&valid[n_vis..]);
-        (0..valid.len()).filter(|&s| keep[s]).map(|s| (age, s)).collect()
+        (0..valid.len())
+            .filter(|&s| keep[s])
+            .map(|s| (age, s))
+            .collect()
     }
 
     /// Schedule, view shapes, quotas, eviction, score bounds and the rule that
@@ -531,7 +665,11 @@ mod tests {
         let r = opts.resolve(cfg).unwrap();
         assert_eq!((r.e, r.v, r.n_slow, r.n_fast), (8, 24, 4, 2));
         let steps = run(&w, &opts, CALLS);
-        let shape = BlockShape { cameras: cfg.cameras, tokens: t_cam, instruction_slots: cfg.instruction_slots };
+        let shape = BlockShape {
+            cameras: cfg.cameras,
+            tokens: t_cam,
+            instruction_slots: cfg.instruction_slots,
+        };
         let quotas = select::camera_quotas(&shape, Budget::ratio(0.7)).unwrap();
         assert_eq!(quotas, vec![12, 11, 11]);
 
@@ -542,10 +680,17 @@ mod tests {
         for (k, st) in steps.iter().enumerate() {
             assert_eq!(st.t, 8 * k);
             let slow = k % 3 == 0;
-            assert_eq!(st.kind, if slow { CallKind::Slow } else { CallKind::Fast }, "call {k}");
+            assert_eq!(
+                st.kind,
+                if slow { CallKind::Slow } else { CallKind::Fast },
+                "call {k}"
+            );
             assert_eq!(st.actions.len(), cfg.action_horizon * cfg.action_dim);
             assert!(st.actions.iter().all(|a| a.is_finite()));
-            assert_eq!((st.scores_p.len(), st.scores_s.len(), st.scores_f.len()), (4, 4, 2));
+            assert_eq!(
+                (st.scores_p.len(), st.scores_s.len(), st.scores_f.len()),
+                (4, 4, 2)
+            );
             if slow {
                 slow_calls.push(k as u64);
                 if slow_calls.len() > 4 {
@@ -562,13 +707,24 @@ mod tests {
                 for age in (1..n).rev() {
                     let valid = slow_validity(cfg, slow_calls[n - 1 - age]);
                     for view in [&st.view_p, &st.view_s] {
-                        let mine: Vec<usize> = view.iter().filter(|e| e.0 == age).map(|e| e.1).collect();
+                        let mine: Vec<usize> =
+                            view.iter().filter(|e| e.0 == age).map(|e| e.1).collect();
                         assert!(mine.windows(2).all(|x| x[0] < x[1]));
                         assert!(mine.iter().all(|&s| valid[s]));
                         for c in 0..cfg.cameras {
-                            let n_valid = valid[c * t_cam..(c + 1) * t_cam].iter().filter(|&&v| v).count();
-                            let got = mine.iter().filter(|&&s| s / t_cam == c && s < cfg.cameras * t_cam).count();
-                            assert_eq!(got, quotas[c].min(n_valid), "call {k} age {age} camera {c}");
+                            let n_valid = valid[c * t_cam..(c + 1) * t_cam]
+                                .iter()
+                                .filter(|&&v| v)
+                                .count();
+                            let got = mine
+                                .iter()
+                                .filter(|&&s| s / t_cam == c && s < cfg.cameras * t_cam)
+                                .count();
+                            assert_eq!(
+                                got,
+                                quotas[c].min(n_valid),
+                                "call {k} age {age} camera {c}"
+                            );
                         }
                         let instr = mine.iter().filter(|&&s| s >= cfg.cameras * t_cam).count();
                         assert_eq!(instr, prompt(cfg).len());
@@ -581,33 +737,66 @@ mod tests {
                     let (mut want_p, mut want_s) = (Vec::new(), Vec::new());
                     for age in (1..n).rev() {
                         let valid = slow_validity(cfg, slow_calls[n - 1 - age]);
-                        want_p.extend(selected(cfg, pr.scores_p[age - 1].as_ref().unwrap(), &valid, &quotas, age));
-                        want_s.extend(selected(cfg, pr.scores_s[age - 1].as_ref().unwrap(), &valid, &quotas, age));
+                        want_p.extend(selected(
+                            cfg,
+                            pr.scores_p[age - 1].as_ref().unwrap(),
+                            &valid,
+                            &quotas,
+                            age,
+                        ));
+                        want_s.extend(selected(
+                            cfg,
+                            pr.scores_s[age - 1].as_ref().unwrap(),
+                            &valid,
+                            &quotas,
+                            age,
+                        ));
                     }
                     assert_eq!(st.view_p, want_p, "call {k}");
                     assert_eq!(st.view_s[..want_s.len()], want_s[..], "call {k}");
-                    assert_ne!(want_p, want_s[..want_p.len().min(want_s.len())], "p and s select differently");
+                    assert_ne!(
+                        want_p,
+                        want_s[..want_p.len().min(want_s.len())],
+                        "p and s select differently"
+                    );
                 }
                 assert!(st.view_p.iter().all(|e| e.0 >= 1 && e.0 < n));
-                assert!(st.view_p.windows(2).all(|x| x[0].0 >= x[1].0), "oldest first");
+                assert!(
+                    st.view_p.windows(2).all(|x| x[0].0 >= x[1].0),
+                    "oldest first"
+                );
                 expect_s.extend(complete(&slow_validity(cfg, k as u64), 0));
-                assert_eq!(st.view_s, expect_s, "view_s = history then the current block complete");
-                assert!(st.scores_f.iter().all(Option::is_none), "the fast FIFO is cleared at a slow call");
+                assert_eq!(
+                    st.view_s, expect_s,
+                    "view_s = history then the current block complete"
+                );
+                assert!(
+                    st.scores_f.iter().all(Option::is_none),
+                    "the fast FIFO is cleared at a slow call"
+                );
             } else {
                 fast_len = (fast_len + 1).min(2);
                 assert!(st.view_p.is_empty() && st.view_s.is_empty());
                 let anchor = slow_validity(cfg, *slow_calls.last().unwrap());
                 // The first fast call after a slow call has no fast history.
-                let hist: Vec<(usize, usize)> = st.view_f.iter().copied().filter(|e| e.0 == 1).collect();
+                let hist: Vec<(usize, usize)> =
+                    st.view_f.iter().copied().filter(|e| e.0 == 1).collect();
                 if fast_len == 1 {
                     assert!(hist.is_empty());
                 } else {
                     let before = prev.unwrap().scores_f[0].as_ref().unwrap();
                     assert_eq!(hist, selected(cfg, before, &anchor, &quotas, 1), "call {k}");
-                    let n_visual: usize = (0..cfg.cameras).filter(|&c| anchor[c * t_cam]).map(|c| quotas[c]).sum();
+                    let n_visual: usize = (0..cfg.cameras)
+                        .filter(|&c| anchor[c * t_cam])
+                        .map(|c| quotas[c])
+                        .sum();
                     assert_eq!(hist.len(), n_visual + prompt(cfg).len());
                 }
-                assert_eq!(st.view_f[hist.len()..], complete(&anchor, 0)[..], "Z̃_t complete, with the anchor's validity");
+                assert_eq!(
+                    st.view_f[hist.len()..],
+                    complete(&anchor, 0)[..],
+                    "Z̃_t complete, with the anchor's validity"
+                );
             }
             let n_slow = slow_calls.len();
             for (age, sp) in st.scores_p.iter().enumerate() {
@@ -617,9 +806,18 @@ mod tests {
             for (age, sf) in st.scores_f.iter().enumerate() {
                 assert_eq!(sf.is_some(), age < fast_len, "call {k}");
             }
-            for s in st.scores_p.iter().chain(&st.scores_s).chain(&st.scores_f).flatten() {
+            for s in st
+                .scores_p
+                .iter()
+                .chain(&st.scores_s)
+                .chain(&st.scores_f)
+                .flatten()
+            {
                 assert_eq!(s.len(), layers);
-                assert!(s.iter().flatten().all(|&h| h.is_finite() && (0.0..=1.0).contains(&h)));
+                assert!(s
+                    .iter()
+                    .flatten()
+                    .all(|&h| h.is_finite() && (0.0..=1.0).contains(&h)));
                 assert_eq!(s[0].len(), p);
             }
 
@@ -634,7 +832,11 @@ mod tests {
                 } else {
                     assert_eq!(st.scores_p, pr.scores_p, "a fast call leaves h[p] alone");
                     assert_eq!(st.scores_s, pr.scores_s, "a fast call leaves h[s] alone");
-                    let before = if pr.kind == CallKind::Slow { vec![None, None] } else { pr.scores_f.clone() };
+                    let before = if pr.kind == CallKind::Slow {
+                        vec![None, None]
+                    } else {
+                        pr.scores_f.clone()
+                    };
                     check_scores(k, &before, &st.scores_f, &st.view_f, None);
                 }
             }
@@ -644,10 +846,18 @@ mod tests {
         assert_eq!(slow_calls, vec![3, 6, 9, 12]);
         // Camera 1 was masked in call 3's block: never viewed, its scores stay 0.
         let last = steps.last().unwrap();
-        assert!(!last.view_p.iter().chain(&last.view_s).any(|&(age, s)| age == 3 && (t_cam..2 * t_cam).contains(&s)));
+        assert!(!last
+            .view_p
+            .iter()
+            .chain(&last.view_s)
+            .any(|&(age, s)| age == 3 && (t_cam..2 * t_cam).contains(&s)));
         let oldest = last.scores_p[3].as_ref().unwrap();
-        assert!(oldest.iter().all(|row| row[t_cam..2 * t_cam].iter().all(|&h| h == 0.0)));
-        assert!(oldest.iter().all(|row| row[..t_cam].iter().any(|&h| h > 0.0)));
+        assert!(oldest
+            .iter()
+            .all(|row| row[t_cam..2 * t_cam].iter().all(|&h| h == 0.0)));
+        assert!(oldest
+            .iter()
+            .all(|row| row[..t_cam].iter().any(|&h| h > 0.0)));
     }
 
     /// The first two calls equal the reference model's blocks put together
@@ -664,19 +874,35 @@ mod tests {
         let rho = 0.2f32;
 
         let o = Obs::new(cfg, 0);
-        let x = m.block_embeddings(&m.siglip(&o.images).unwrap(), &prompt(cfg)).unwrap();
+        let x = m
+            .block_embeddings(&m.siglip(&o.images).unwrap(), &prompt(cfg))
+            .unwrap();
         let valid = m.block_validity(&o.cams, 5);
         let pre = m.prefill(&x, &valid, &[], &[]).unwrap();
         let blocks = [pre.block];
         let view = blocks[0].complete_view(0);
-        let solved = m.solve(&o.noise, &o.state, &Condition { blocks: &blocks, view: &view }, 10).unwrap();
+        let solved = m
+            .solve(
+                &o.noise,
+                &o.state,
+                &Condition {
+                    blocks: &blocks,
+                    view: &view,
+                },
+                10,
+            )
+            .unwrap();
         assert_eq!(steps[0].actions, solved.actions);
         assert_eq!(steps[0].view_s, view);
         let sp = steps[0].scores_p[0].as_ref().unwrap();
         let ss = steps[0].scores_s[0].as_ref().unwrap();
         for l in 0..layers {
             for s in 0..p {
-                let want_p = if valid[s] { (1.0 - rho) * pre.abar_block[l][s] as f32 } else { 0.0 };
+                let want_p = if valid[s] {
+                    (1.0 - rho) * pre.abar_block[l][s] as f32
+                } else {
+                    0.0
+                };
                 assert_eq!(sp[l][s], want_p);
             }
             for (i, &(_, s)) in view.iter().enumerate() {
@@ -685,10 +911,27 @@ mod tests {
         }
 
         let o = Obs::new(cfg, 1);
-        let z = m.refine(&blocks[0], &m.siglip(&o.images).unwrap(), &o.cams, 8.0 / 24.0).unwrap();
+        let z = m
+            .refine(
+                &blocks[0],
+                &m.siglip(&o.images).unwrap(),
+                &o.cams,
+                8.0 / 24.0,
+            )
+            .unwrap();
         assert_ne!(z, blocks[0], "the perturbed adapter refines");
         let fast = [z];
-        let solved = m.solve(&o.noise, &o.state, &Condition { blocks: &fast, view: &view }, 10).unwrap();
+        let solved = m
+            .solve(
+                &o.noise,
+                &o.state,
+                &Condition {
+                    blocks: &fast,
+                    view: &view,
+                },
+                10,
+            )
+            .unwrap();
         assert_eq!(steps[1].actions, solved.actions);
         assert_eq!(steps[1].view_f, view);
         assert_eq!(steps[1].scores_p, steps[0].scores_p);
@@ -719,7 +962,15 @@ mod tests {
         let w = weights();
         let cfg = &w.config;
         let budgets = PerConsumer::all(Some(3));
-        let full = run(&w, &EngineOptions { mode: Mode::FullKv, budget: budgets, ..ratio(0.3) }, CALLS);
+        let full = run(
+            &w,
+            &EngineOptions {
+                mode: Mode::FullKv,
+                budget: budgets,
+                ..ratio(0.3)
+            },
+            CALLS,
+        );
         assert_eq!(full, run(&w, &ratio(1.0), CALLS));
         let small = run(&w, &ratio(0.3), CALLS);
 
@@ -734,20 +985,32 @@ mod tests {
                 }
                 fast_len = 0;
                 let n = slow_calls.len();
-                let mut uncompressed: Vec<(usize, usize)> =
-                    (1..n).rev().flat_map(|age| complete(&slow_validity(cfg, slow_calls[n - 1 - age]), age)).collect();
+                let mut uncompressed: Vec<(usize, usize)> = (1..n)
+                    .rev()
+                    .flat_map(|age| complete(&slow_validity(cfg, slow_calls[n - 1 - age]), age))
+                    .collect();
                 assert_eq!(f.view_p, uncompressed, "call {k}");
                 uncompressed.extend(complete(&slow_validity(cfg, k as u64), 0));
                 assert_eq!(f.view_s, uncompressed, "call {k}");
                 if n > 1 {
-                    assert!(s.view_p.len() < f.view_p.len() && s.view_s.len() < f.view_s.len(), "call {k}");
+                    assert!(
+                        s.view_p.len() < f.view_p.len() && s.view_s.len() < f.view_s.len(),
+                        "call {k}"
+                    );
                 } else {
-                    assert_eq!((s.view_p.len(), s.view_s.len()), (f.view_p.len(), f.view_s.len()));
+                    assert_eq!(
+                        (s.view_p.len(), s.view_s.len()),
+                        (f.view_p.len(), f.view_s.len())
+                    );
                 }
             } else {
                 fast_len += 1;
                 let anchor = slow_validity(cfg, *slow_calls.last().unwrap());
-                let hist = if fast_len > 1 { complete(&anchor, 1) } else { Vec::new() };
+                let hist = if fast_len > 1 {
+                    complete(&anchor, 1)
+                } else {
+                    Vec::new()
+                };
                 assert_eq!(f.view_f, [hist, complete(&anchor, 0)].concat(), "call {k}");
                 if fast_len > 1 {
                     assert!(s.view_f.len() < f.view_f.len());
@@ -764,10 +1027,18 @@ mod tests {
     #[test]
     fn explicit_budgets() {
         let w = weights();
-        let opts = EngineOptions { budget: PerConsumer { p: Some(3), s: Some(0), f: Some(7) }, ..Default::default() };
+        let opts = EngineOptions {
+            budget: PerConsumer {
+                p: Some(3),
+                s: Some(0),
+                f: Some(7),
+            },
+            ..Default::default()
+        };
         let steps = run(&w, &opts, 5);
         let t_cam = w.config.tokens_per_camera();
-        let visual = |v: &[(usize, usize)]| v.iter().filter(|e| e.0 >= 1 && e.1 < 3 * t_cam).count();
+        let visual =
+            |v: &[(usize, usize)]| v.iter().filter(|e| e.0 >= 1 && e.1 < 3 * t_cam).count();
         let s3 = &steps[3];
         assert_eq!((visual(&s3.view_p), visual(&s3.view_s)), (3, 0));
         assert_eq!(s3.view_p.len(), 3 + 5);
@@ -780,7 +1051,10 @@ mod tests {
     fn single_frame_forgets() {
         let w = weights();
         let cfg = &w.config;
-        let opts = EngineOptions { mode: Mode::SingleFrame, ..ratio(0.3) };
+        let opts = EngineOptions {
+            mode: Mode::SingleFrame,
+            ..ratio(0.3)
+        };
         let steps = run(&w, &opts, 5);
         for (k, st) in steps.iter().enumerate() {
             assert_eq!((st.kind, st.t), (CallKind::Slow, 8 * k));
@@ -837,7 +1111,11 @@ mod tests {
                 assert!(matches!(e, EngineError::Input(_)), "{e}");
                 assert_eq!(ep.t(), 8 * k);
             }
-            assert_eq!(ep.step(&Obs::new(cfg, k as u64).get()).unwrap(), *want, "call {k}");
+            assert_eq!(
+                ep.step(&Obs::new(cfg, k as u64).get()).unwrap(),
+                *want,
+                "call {k}"
+            );
         }
     }
 
@@ -845,12 +1123,24 @@ mod tests {
     fn bad_episodes_are_errors() {
         let w = weights();
         let cfg = &w.config;
-        let bad_opts = EngineOptions { v: Some(12), ..Default::default() };
-        assert!(matches!(RefEpisode::new(&w, &bad_opts, &[]), Err(EngineError::Config(_))));
+        let bad_opts = EngineOptions {
+            v: Some(12),
+            ..Default::default()
+        };
+        assert!(matches!(
+            RefEpisode::new(&w, &bad_opts, &[]),
+            Err(EngineError::Config(_))
+        ));
         let long = vec![1u32; cfg.instruction_slots + 1];
-        assert!(matches!(RefEpisode::new(&w, &EngineOptions::default(), &long), Err(EngineError::Input(_))));
+        assert!(matches!(
+            RefEpisode::new(&w, &EngineOptions::default(), &long),
+            Err(EngineError::Input(_))
+        ));
         let oov = [1, cfg.vlm.vocab as u32];
-        assert!(matches!(RefEpisode::new(&w, &EngineOptions::default(), &oov), Err(EngineError::Input(_))));
+        assert!(matches!(
+            RefEpisode::new(&w, &EngineOptions::default(), &oov),
+            Err(EngineError::Input(_))
+        ));
         // An empty prompt is fine: blocks hold only visual slots.
         let mut ep = RefEpisode::new(&w, &EngineOptions::default(), &[]).unwrap();
         assert!(ep.step(&Obs::new(cfg, 0).get()).is_ok());

@@ -16,7 +16,10 @@
 
 use d2vla_kernels::{attention, time};
 
-use super::{ada_rms_norm, check_len, check_view, input_err, ring, Act, Condition, RefModel, SolveOut, VelocityOut};
+use super::{
+    ada_rms_norm, check_len, check_view, input_err, ring, Act, Condition, RefModel, SolveOut,
+    VelocityOut,
+};
 use crate::error::Result;
 use crate::layout::EXPERT;
 
@@ -33,7 +36,13 @@ impl RefModel<'_> {
 
     /// One expert velocity `v(X, τ)` for `x` `[H, D]` and `state` `[D]`
     /// (ignored in π0.5 mode) against the condition.
-    pub fn velocity(&self, x: &[f32], tau: f32, state: &[f32], cond: &Condition<'_>) -> Result<VelocityOut> {
+    pub fn velocity(
+        &self,
+        x: &[f32],
+        tau: f32,
+        state: &[f32],
+        cond: &Condition<'_>,
+    ) -> Result<VelocityOut> {
         let cfg = self.cfg;
         let e = &cfg.expert;
         let (hz, d, we, kv) = (cfg.action_horizon, cfg.action_dim, e.width, cfg.kv_width());
@@ -60,11 +69,43 @@ impl RefModel<'_> {
         let mut abar = Vec::with_capacity(e.depth);
         for l in 0..e.depth {
             let pre = format!("{EXPERT}.layers.{l}");
-            let m = self.linear(&format!("{pre}.input_layernorm.dense"), &c, 1, we, 3 * we, true, Act::None)?;
+            let m = self.linear(
+                &format!("{pre}.input_layernorm.dense"),
+                &c,
+                1,
+                we,
+                3 * we,
+                true,
+                Act::None,
+            )?;
             let y = ada_rms_norm(&h, &m, we, cfg.norm_eps);
-            let q = self.linear(&format!("{pre}.self_attn.q_proj"), &y, n, we, qw, false, Act::None)?;
-            let k = self.linear(&format!("{pre}.self_attn.k_proj"), &y, n, we, kv, false, Act::None)?;
-            let v = self.linear(&format!("{pre}.self_attn.v_proj"), &y, n, we, kv, false, Act::None)?;
+            let q = self.linear(
+                &format!("{pre}.self_attn.q_proj"),
+                &y,
+                n,
+                we,
+                qw,
+                false,
+                Act::None,
+            )?;
+            let k = self.linear(
+                &format!("{pre}.self_attn.k_proj"),
+                &y,
+                n,
+                we,
+                kv,
+                false,
+                Act::None,
+            )?;
+            let v = self.linear(
+                &format!("{pre}.self_attn.v_proj"),
+                &y,
+                n,
+                we,
+                kv,
+                false,
+                Act::None,
+            )?;
             let (ring_k, ring_v) = ring(cond.blocks, l);
             let att = attention::reference(&attention::RefInputs {
                 q: &q,
@@ -85,15 +126,49 @@ impl RefModel<'_> {
             abar.push(att.a_sum[..n_view].iter().map(|a| a * norm).collect());
             let att: Vec<f32> = att.out.iter().map(|&a| a as f32).collect();
             let gate = &m[2 * we..];
-            self.linear_residual(&format!("{pre}.self_attn.o_proj"), &att, n, qw, we, false, Some(gate), &mut h)?;
+            self.linear_residual(
+                &format!("{pre}.self_attn.o_proj"),
+                &att,
+                n,
+                qw,
+                we,
+                false,
+                Some(gate),
+                &mut h,
+            )?;
 
-            let m = self.linear(&format!("{pre}.post_attention_layernorm.dense"), &c, 1, we, 3 * we, true, Act::None)?;
+            let m = self.linear(
+                &format!("{pre}.post_attention_layernorm.dense"),
+                &c,
+                1,
+                we,
+                3 * we,
+                true,
+                Act::None,
+            )?;
             let y = ada_rms_norm(&h, &m, we, cfg.norm_eps);
             let g = self.geglu(&format!("{pre}.mlp"), &y, n, we, e.mlp)?;
             let gate = &m[2 * we..];
-            self.linear_residual(&format!("{pre}.mlp.down_proj"), &g, n, e.mlp, we, false, Some(gate), &mut h)?;
+            self.linear_residual(
+                &format!("{pre}.mlp.down_proj"),
+                &g,
+                n,
+                e.mlp,
+                we,
+                false,
+                Some(gate),
+                &mut h,
+            )?;
         }
-        let m = self.linear(&format!("{EXPERT}.norm.dense"), &c, 1, we, 3 * we, true, Act::None)?;
+        let m = self.linear(
+            &format!("{EXPERT}.norm.dense"),
+            &c,
+            1,
+            we,
+            3 * we,
+            true,
+            Act::None,
+        )?;
         let y = ada_rms_norm(&h, &m, we, cfg.norm_eps);
         let actions = &y[usize::from(cfg.state_token) * we..];
         let v = self.linear("action_out_proj", actions, hz, we, d, true, Act::None)?;
@@ -103,12 +178,25 @@ impl RefModel<'_> {
     /// The Euler solve of SPEC §5 from noise `X₀` `[H, D]`: for `k = 0…N−1`,
     /// `X ← X − (1/N)·v(X, τ = 1 − k/N)` (f32; τ computed in f64 and rounded);
     /// `ā` is the unweighted mean over the steps.
-    pub fn solve(&self, noise: &[f32], state: &[f32], cond: &Condition<'_>, steps: usize) -> Result<SolveOut> {
+    pub fn solve(
+        &self,
+        noise: &[f32],
+        state: &[f32],
+        cond: &Condition<'_>,
+        steps: usize,
+    ) -> Result<SolveOut> {
         if steps == 0 {
             return Err(input_err("the solve needs at least one Euler step"));
         }
         let cfg = self.cfg;
-        check_len(&format!("noise ([H = {}, D = {}])", cfg.action_horizon, cfg.action_dim), noise.len(), cfg.action_horizon * cfg.action_dim)?;
+        check_len(
+            &format!(
+                "noise ([H = {}, D = {}])",
+                cfg.action_horizon, cfg.action_dim
+            ),
+            noise.len(),
+            cfg.action_horizon * cfg.action_dim,
+        )?;
         let dt = 1.0 / steps as f32;
         let mut x = noise.to_vec();
         let mut abar: Vec<Vec<f64>> = vec![vec![0.0; cond.view.len()]; cfg.expert.depth];

@@ -83,7 +83,12 @@ impl RefBlock {
     /// The block's complete read-view entries `(block, slot)` for its valid
     /// slots, in physical order.
     pub fn complete_view(&self, block: usize) -> Vec<(usize, usize)> {
-        self.valid.iter().enumerate().filter(|(_, &v)| v).map(|(s, _)| (block, s)).collect()
+        self.valid
+            .iter()
+            .enumerate()
+            .filter(|(_, &v)| v)
+            .map(|(s, _)| (block, s))
+            .collect()
     }
 }
 
@@ -165,7 +170,11 @@ impl<'a> RefModel<'a> {
             return Err(EngineError::Tensor {
                 path: "<host weights>".into(),
                 tensor: name.into(),
-                detail: format!("expected shape {shape:?}, found {:?} ({} values)", t.shape, t.data.len()),
+                detail: format!(
+                    "expected shape {shape:?}, found {:?} ({} values)",
+                    t.shape,
+                    t.data.len()
+                ),
             });
         }
         Ok(&t.data)
@@ -173,7 +182,16 @@ impl<'a> RefModel<'a> {
 
     /// `act(x · Wᵀ + b)` for `x` `[rows, inp]` and the Linear `prefix` `[out, inp]`.
     #[allow(clippy::too_many_arguments)]
-    fn linear(&self, prefix: &str, x: &[f32], rows: usize, inp: usize, out: usize, bias: bool, act: Act) -> Result<Vec<f32>> {
+    fn linear(
+        &self,
+        prefix: &str,
+        x: &[f32],
+        rows: usize,
+        inp: usize,
+        out: usize,
+        bias: bool,
+        act: Act,
+    ) -> Result<Vec<f32>> {
         let (w, b) = self.linear_weights(prefix, inp, out, bias)?;
         let epilogue = match act {
             Act::None => RefEpilogue::None,
@@ -202,26 +220,56 @@ impl<'a> RefModel<'a> {
         let (w, b) = self.linear_weights(prefix, inp, out, bias)?;
         let epilogue = match gate {
             None => RefEpilogue::Residual,
-            Some(g) => RefEpilogue::GatedResidual { gate: g, offset: 0, row_stride: 0 },
+            Some(g) => RefEpilogue::GatedResidual {
+                gate: g,
+                offset: 0,
+                row_stride: 0,
+            },
         };
         gemm::reference(x, w, b, rows, out, inp, epilogue, y);
         Ok(())
     }
 
-    fn linear_weights(&self, prefix: &str, inp: usize, out: usize, bias: bool) -> Result<(&'a [f32], Option<&'a [f32]>)> {
+    fn linear_weights(
+        &self,
+        prefix: &str,
+        inp: usize,
+        out: usize,
+        bias: bool,
+    ) -> Result<(&'a [f32], Option<&'a [f32]>)> {
         let w = self.tensor(&format!("{prefix}.weight"), &[out, inp])?;
-        let b = if bias { Some(self.tensor(&format!("{prefix}.bias"), &[out])?) } else { None };
+        let b = if bias {
+            Some(self.tensor(&format!("{prefix}.bias"), &[out])?)
+        } else {
+            None
+        };
         Ok((w, b))
     }
 
     /// Gemma's GeGLU MLP without the down projection:
     /// `gelu_tanh(gate_proj x) · up_proj x`, `[rows, mlp]`.
-    fn geglu(&self, prefix: &str, x: &[f32], rows: usize, width: usize, mlp: usize) -> Result<Vec<f32>> {
+    fn geglu(
+        &self,
+        prefix: &str,
+        x: &[f32],
+        rows: usize,
+        width: usize,
+        mlp: usize,
+    ) -> Result<Vec<f32>> {
         let gate = self.tensor(&format!("{prefix}.gate_proj.weight"), &[mlp, width])?;
         let up = self.tensor(&format!("{prefix}.up_proj.weight"), &[mlp, width])?;
         let w = gemm::geglu_interleave(gate, up, width);
         let mut y = vec![0.0; rows * mlp];
-        gemm::reference(x, &w, None, rows, 2 * mlp, width, RefEpilogue::GeGlu, &mut y);
+        gemm::reference(
+            x,
+            &w,
+            None,
+            rows,
+            2 * mlp,
+            width,
+            RefEpilogue::GeGlu,
+            &mut y,
+        );
         Ok(y)
     }
 
@@ -229,13 +277,24 @@ impl<'a> RefModel<'a> {
     fn layer_norm(&self, prefix: &str, x: &[f32], width: usize) -> Result<Vec<f32>> {
         let w = self.tensor(&format!("{prefix}.weight"), &[width])?;
         let b = self.tensor(&format!("{prefix}.bias"), &[width])?;
-        Ok(round(norm::layer_norm_reference(x, w, b, width, LAYER_NORM_EPS as f32)))
+        Ok(round(norm::layer_norm_reference(
+            x,
+            w,
+            b,
+            width,
+            LAYER_NORM_EPS as f32,
+        )))
     }
 
     /// Gemma's RMSNorm `x·rsqrt(mean(x²)+eps)·(1+w)`.
     fn rms_norm(&self, name: &str, x: &[f32], width: usize) -> Result<Vec<f32>> {
         let w = self.tensor(name, &[width])?;
-        Ok(round(norm::rms_norm_reference(x, w, width, self.cfg.norm_eps as f32)))
+        Ok(round(norm::rms_norm_reference(
+            x,
+            w,
+            width,
+            self.cfg.norm_eps as f32,
+        )))
     }
 }
 
@@ -243,7 +302,15 @@ impl<'a> RefModel<'a> {
 /// condition row for all rows of `x`); returns `rmsnorm(x)·(1+scale)+shift`.
 fn ada_rms_norm(x: &[f32], m: &[f32], width: usize, eps: f64) -> Vec<f32> {
     let rows = x.len() / width;
-    round(norm::ada_rms_norm_reference(x, m, 0, 0, rows.max(1), width, eps as f32))
+    round(norm::ada_rms_norm_reference(
+        x,
+        m,
+        0,
+        0,
+        rows.max(1),
+        width,
+        eps as f32,
+    ))
 }
 
 /// Multi-head attention without positions (SigLIP, adapter): `q` `[nq, width]`,
@@ -251,10 +318,21 @@ fn ada_rms_norm(x: &[f32], m: &[f32], width: usize, eps: f64) -> Vec<f32> {
 /// `1/sqrt(width/heads)`, keys with `key_valid[j] == false` left out. A query
 /// with no visible key outputs zeros.
 #[allow(clippy::too_many_arguments)]
-fn mha(q: &[f32], k: &[f32], v: &[f32], nq: usize, nk: usize, heads: usize, width: usize, key_valid: Option<&[bool]>) -> Vec<f32> {
+fn mha(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    width: usize,
+    key_valid: Option<&[bool]>,
+) -> Vec<f32> {
     let hd = width / heads;
     let scale = 1.0 / (hd as f64).sqrt();
-    let keys: Vec<usize> = (0..nk).filter(|&j| key_valid.is_none_or(|m| m[j])).collect();
+    let keys: Vec<usize> = (0..nk)
+        .filter(|&j| key_valid.is_none_or(|m| m[j]))
+        .collect();
     let mut out = vec![0.0f32; nq * width];
     let mut scores = vec![0.0f64; keys.len()];
     for i in 0..nq {
@@ -262,11 +340,20 @@ fn mha(q: &[f32], k: &[f32], v: &[f32], nq: usize, nk: usize, heads: usize, widt
             let qr = &q[i * width + h * hd..i * width + (h + 1) * hd];
             for (s, &j) in scores.iter_mut().zip(&keys) {
                 let kr = &k[j * width + h * hd..j * width + (h + 1) * hd];
-                *s = qr.iter().zip(kr).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>() * scale;
+                *s = qr
+                    .iter()
+                    .zip(kr)
+                    .map(|(&a, &b)| a as f64 * b as f64)
+                    .sum::<f64>()
+                    * scale;
             }
             let p = softmax(&scores);
             for d in 0..hd {
-                let acc: f64 = keys.iter().zip(&p).map(|(&j, &pj)| pj * v[j * width + h * hd + d] as f64).sum();
+                let acc: f64 = keys
+                    .iter()
+                    .zip(&p)
+                    .map(|(&j, &pj)| pj * v[j * width + h * hd + d] as f64)
+                    .sum();
                 out[i * width + h * hd + d] = acc as f32;
             }
         }
@@ -284,18 +371,33 @@ fn softmax(s: &[f64]) -> Vec<f64> {
 
 /// Checks stored blocks (`L` layers of `[P, kv]` K and V, `P` validity flags)
 /// and a read view over them (existing blocks, valid slots).
-fn check_view(cfg: &ModelConfig, what: &str, blocks: &[RefBlock], view: &[(usize, usize)]) -> Result<()> {
+fn check_view(
+    cfg: &ModelConfig,
+    what: &str,
+    blocks: &[RefBlock],
+    view: &[(usize, usize)],
+) -> Result<()> {
     for (b, block) in blocks.iter().enumerate() {
         check_block(cfg, &format!("{what} block {b}"), block)?;
     }
     for (i, &(b, s)) in view.iter().enumerate() {
-        let block = blocks
-            .get(b)
-            .ok_or_else(|| input_err(format!("{what} view entry {i} names block {b}, but there are {}", blocks.len())))?;
+        let block = blocks.get(b).ok_or_else(|| {
+            input_err(format!(
+                "{what} view entry {i} names block {b}, but there are {}",
+                blocks.len()
+            ))
+        })?;
         match block.valid.get(s) {
-            None => return Err(input_err(format!("{what} view entry {i} names slot {s}, past P = {}", block.valid.len()))),
+            None => {
+                return Err(input_err(format!(
+                    "{what} view entry {i} names slot {s}, past P = {}",
+                    block.valid.len()
+                )))
+            }
             Some(false) => {
-                return Err(input_err(format!("{what} view entry {i} names slot {s} of block {b}, which is invalid")))
+                return Err(input_err(format!(
+                    "{what} view entry {i} names slot {s} of block {b}, which is invalid"
+                )))
             }
             Some(true) => {}
         }
@@ -306,14 +408,24 @@ fn check_view(cfg: &ModelConfig, what: &str, blocks: &[RefBlock], view: &[(usize
 fn check_block(cfg: &ModelConfig, what: &str, block: &RefBlock) -> Result<()> {
     let (layers, p, kv) = (cfg.vlm.depth, cfg.block_len(), cfg.kv_width());
     if block.valid.len() != p {
-        return Err(input_err(format!("{what}: {} validity flags, expected P = {p}", block.valid.len())));
+        return Err(input_err(format!(
+            "{what}: {} validity flags, expected P = {p}",
+            block.valid.len()
+        )));
     }
     for (name, t) in [("K", &block.k), ("V", &block.v)] {
         if t.len() != layers {
-            return Err(input_err(format!("{what}: {name} has {} layers, expected {layers}", t.len())));
+            return Err(input_err(format!(
+                "{what}: {name} has {} layers, expected {layers}",
+                t.len()
+            )));
         }
         if let Some((l, x)) = t.iter().enumerate().find(|(_, x)| x.len() != p * kv) {
-            return Err(input_err(format!("{what}: layer {l} {name} has {} values, expected P·kv = {}", x.len(), p * kv)));
+            return Err(input_err(format!(
+                "{what}: layer {l} {name} has {} values, expected P·kv = {}",
+                x.len(),
+                p * kv
+            )));
         }
     }
     Ok(())
@@ -329,7 +441,9 @@ fn ring(blocks: &[RefBlock], l: usize) -> (Vec<f32>, Vec<f32>) {
 
 fn check_len(what: &str, got: usize, want: usize) -> Result<()> {
     if got != want {
-        return Err(input_err(format!("{what} has {got} values, expected {want}")));
+        return Err(input_err(format!(
+            "{what} has {got} values, expected {want}"
+        )));
     }
     Ok(())
 }

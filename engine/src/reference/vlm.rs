@@ -12,7 +12,9 @@
 
 use d2vla_kernels::{attention, embed};
 
-use super::{check_block, check_len, check_view, input_err, ring, Act, PrefillOut, RefBlock, RefModel};
+use super::{
+    check_block, check_len, check_view, input_err, ring, Act, PrefillOut, RefBlock, RefModel,
+};
 use crate::error::Result;
 use crate::layout::VLM;
 
@@ -43,24 +45,45 @@ impl RefModel<'_> {
         let cfg = self.cfg;
         let (w, s) = (cfg.vlm.width, cfg.instruction_slots);
         let n_img = cfg.cameras * cfg.tokens_per_camera();
-        check_len(&format!("image tokens ([C·T = {n_img}, W = {w}])"), image_tokens.len(), n_img * w)?;
+        check_len(
+            &format!("image tokens ([C·T = {n_img}, W = {w}])"),
+            image_tokens.len(),
+            n_img * w,
+        )?;
         if prompt.len() > s {
-            return Err(input_err(format!("prompt has {} tokens, more than the {s} instruction slots", prompt.len())));
+            return Err(input_err(format!(
+                "prompt has {} tokens, more than the {s} instruction slots",
+                prompt.len()
+            )));
         }
-        if let Some((i, &id)) = prompt.iter().enumerate().find(|(_, &id)| id as usize >= cfg.vlm.vocab) {
-            return Err(input_err(format!("prompt token {i} is id {id}, outside the vocabulary of {}", cfg.vlm.vocab)));
+        if let Some((i, &id)) = prompt
+            .iter()
+            .enumerate()
+            .find(|(_, &id)| id as usize >= cfg.vlm.vocab)
+        {
+            return Err(input_err(format!(
+                "prompt token {i} is id {id}, outside the vocabulary of {}",
+                cfg.vlm.vocab
+            )));
         }
         let table = self.w.token_table()?;
         if table.shape != [cfg.vlm.vocab, w] || table.data.len() != cfg.vlm.vocab * w {
             return Err(crate::error::EngineError::Tensor {
                 path: "<host weights>".into(),
                 tensor: "token table".into(),
-                detail: format!("expected shape [{}, {w}], found {:?}", cfg.vlm.vocab, table.shape),
+                detail: format!(
+                    "expected shape [{}, {w}], found {:?}",
+                    cfg.vlm.vocab, table.shape
+                ),
             });
         }
         let mut x = Vec::with_capacity(cfg.block_len() * w);
         x.extend_from_slice(image_tokens);
-        x.extend(embed::embed_reference(prompt, &table.data, w, (w as f32).sqrt()).into_iter().map(|v| v as f32));
+        x.extend(
+            embed::embed_reference(prompt, &table.data, w, (w as f32).sqrt())
+                .into_iter()
+                .map(|v| v as f32),
+        );
         x.resize(cfg.block_len() * w, 0.0);
         Ok(x)
     }
@@ -68,29 +91,71 @@ impl RefModel<'_> {
     /// VLM prefill of the current block `x` `[P, W_vlm]` with validity `valid`
     /// against a read view of earlier blocks: `view` holds `(index into
     /// history, slot)` entries in view order, valid slots only.
-    pub fn prefill(&self, x: &[f32], valid: &[bool], history: &[RefBlock], view: &[(usize, usize)]) -> Result<PrefillOut> {
+    pub fn prefill(
+        &self,
+        x: &[f32],
+        valid: &[bool],
+        history: &[RefBlock],
+        view: &[(usize, usize)],
+    ) -> Result<PrefillOut> {
         let cfg = self.cfg;
         let g = &cfg.vlm;
         let (p, w, kv) = (cfg.block_len(), g.width, cfg.kv_width());
         let qw = g.heads * g.head_dim;
-        check_len(&format!("prefill input ([P = {p}, W = {w}])"), x.len(), p * w)?;
+        check_len(
+            &format!("prefill input ([P = {p}, W = {w}])"),
+            x.len(),
+            p * w,
+        )?;
         check_len("prefill validity", valid.len(), p)?;
         check_view(cfg, "prefill history", history, view)?;
 
         let n_view = view.len();
         let n_valid = valid.iter().filter(|&&v| v).count();
         // ā divides the summed probabilities by heads × valid queries.
-        let norm = if n_valid == 0 { 0.0 } else { 1.0 / (g.heads * n_valid) as f64 };
-        let mut block = RefBlock { k: Vec::new(), v: Vec::new(), valid: valid.to_vec() };
+        let norm = if n_valid == 0 {
+            0.0
+        } else {
+            1.0 / (g.heads * n_valid) as f64
+        };
+        let mut block = RefBlock {
+            k: Vec::new(),
+            v: Vec::new(),
+            valid: valid.to_vec(),
+        };
         let mut abar_view = Vec::with_capacity(g.depth);
         let mut abar_block = Vec::with_capacity(g.depth);
         let mut h = x.to_vec();
         for l in 0..g.depth {
             let pre = format!("{VLM}.layers.{l}");
             let y = self.rms_norm(&format!("{pre}.input_layernorm.weight"), &h, w)?;
-            let q = self.linear(&format!("{pre}.self_attn.q_proj"), &y, p, w, qw, false, Act::None)?;
-            let k = self.linear(&format!("{pre}.self_attn.k_proj"), &y, p, w, kv, false, Act::None)?;
-            let v = self.linear(&format!("{pre}.self_attn.v_proj"), &y, p, w, kv, false, Act::None)?;
+            let q = self.linear(
+                &format!("{pre}.self_attn.q_proj"),
+                &y,
+                p,
+                w,
+                qw,
+                false,
+                Act::None,
+            )?;
+            let k = self.linear(
+                &format!("{pre}.self_attn.k_proj"),
+                &y,
+                p,
+                w,
+                kv,
+                false,
+                Act::None,
+            )?;
+            let v = self.linear(
+                &format!("{pre}.self_attn.v_proj"),
+                &y,
+                p,
+                w,
+                kv,
+                false,
+                Act::None,
+            )?;
             let (ring_k, ring_v) = ring(history, l);
             let att = attention::reference(&attention::RefInputs {
                 q: &q,
@@ -116,12 +181,34 @@ impl RefModel<'_> {
                 break;
             }
             let att: Vec<f32> = att.out.iter().map(|&a| a as f32).collect();
-            self.linear_residual(&format!("{pre}.self_attn.o_proj"), &att, p, qw, w, false, None, &mut h)?;
+            self.linear_residual(
+                &format!("{pre}.self_attn.o_proj"),
+                &att,
+                p,
+                qw,
+                w,
+                false,
+                None,
+                &mut h,
+            )?;
             let y = self.rms_norm(&format!("{pre}.post_attention_layernorm.weight"), &h, w)?;
             let m = self.geglu(&format!("{pre}.mlp"), &y, p, w, g.mlp)?;
-            self.linear_residual(&format!("{pre}.mlp.down_proj"), &m, p, g.mlp, w, false, None, &mut h)?;
+            self.linear_residual(
+                &format!("{pre}.mlp.down_proj"),
+                &m,
+                p,
+                g.mlp,
+                w,
+                false,
+                None,
+                &mut h,
+            )?;
         }
         debug_assert!(check_block(cfg, "prefill output", &block).is_ok());
-        Ok(PrefillOut { block, abar_view, abar_block })
+        Ok(PrefillOut {
+            block,
+            abar_view,
+            abar_block,
+        })
     }
 }
