@@ -65,6 +65,25 @@ pub struct ActionChunk {
 }
 
 /// The model on the device and the resolved options; episodes start from it.
+///
+/// ```no_run
+/// use d2vla_engine::{Checkpoint, Engine, EngineOptions, Observation};
+/// use d2vla_engine::kernels::Gpu;
+/// use d2vla_engine::model::ModelOptions;
+///
+/// # fn main() -> d2vla_engine::Result<()> {
+/// let gpu = Gpu::new()?;                                   // or Gpu::from_device(device, queue)
+/// let ckpt = Checkpoint::open("tiny.safetensors", None)?;  // Some("pi05") for an openpi checkpoint
+/// let engine = Engine::load(&gpu, &ckpt, &EngineOptions::default(), ModelOptions::default())?;
+/// let mut episode = engine.start_episode(&[2, 17, 301])?;  // the instruction's token ids
+/// let cfg = engine.config();
+/// let side = cfg.vision.image_size;
+/// let images = vec![0.0f32; cfg.cameras * 3 * side * side]; // [C, 3, side, side] in [-1, 1]
+/// let state = vec![0.0f32; cfg.action_dim];                 // normalized, padded to D
+/// let chunk = episode.step(&Observation { images: &images, camera_available: &[true, true, true], state: &state })?;
+/// println!("t = {} ({:?}): {} actions in {:?}", chunk.t, chunk.kind, chunk.actions.len() / cfg.action_dim, chunk.latency);
+/// # Ok(()) }
+/// ```
 pub struct Engine {
     pub model: Model,
     pub options: Resolved,
