@@ -51,6 +51,14 @@ fn main() {
                 v.sort_by(f64::total_cmp);
                 v.get(v.len() / 2).copied().map_or("-".to_string(), |s| format!("{:.2} ms", s * 1e3))
             };
+            // One profiled slow and fast call: where the time goes.
+            ep.reset();
+            let noise = vec![0.0; cfg.action_horizon * cfg.action_dim];
+            for _ in 0..2 {
+                let (chunk, stages) = ep.step_profiled(&obs, &noise).unwrap();
+                let parts: Vec<String> = stages.iter().map(|(n, t)| format!("{n} {:.2} ms", t.as_secs_f64() * 1e3)).collect();
+                println!("episode/tiny/{name}/{}: {:?} call stages: {}", mode.name(), chunk.kind, parts.join(", "));
+            }
             let m = ep.memory();
             println!(
                 "episode/tiny/{name}/{}: median slow call {} ({:.4} GFLOP), fast call {} ({:.4} GFLOP); GPU memory: weights {:.2} MB, slow memory {:.2} MB, fast memory {:.2} MB, scores {:.3} MB, scratch {:.2} MB",

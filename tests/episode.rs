@@ -298,3 +298,27 @@ fn long_episode_keeps_memory_flat() {
         }
     }
 }
+
+/// A profiled call reports every stage's time and computes what an
+/// unprofiled call computes.
+#[test]
+fn profiled_calls_time_each_stage() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 2);
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let want = run_episode(&engine, &obs);
+        let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
+        for (i, o) in obs.iter().enumerate() {
+            let (chunk, stages) = ep
+                .step_profiled(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }, &o.noise)
+                .unwrap();
+            assert_eq!(chunk.actions, want[i], "{} call {i}", b.name);
+            let names: Vec<&str> = stages.iter().map(|(n, _)| *n).collect();
+            let block = if i == 0 { "vlm prefill" } else { "adapter" };
+            assert!(names.contains(&"siglip") && names.contains(&"expert solve") && names.contains(&block), "{names:?}");
+            assert!(stages.iter().map(|(_, t)| *t).sum::<std::time::Duration>() <= chunk.latency);
+        }
+    }
+}

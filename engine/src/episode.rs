@@ -564,32 +564,52 @@ impl<'e> Episode<'e> {
 
     /// The call's recorded dispatches, in order.
     fn dispatches(&self, call: &Call) -> Vec<&Dispatch> {
-        let o = &self.engine.options;
-        let sig = self.siglip.pass().dispatches.iter();
-        if o.is_slow(call.t) {
-            // zero p, zero s, select p | SigLIP | prefill | ema p, ema_block p | select s | solve | ema s
+        self.stages(call).into_iter().flat_map(|(_, d)| d).collect()
+    }
+
+    /// The call's dispatches by stage, in order.
+    fn stages(&self, call: &Call) -> Vec<(&'static str, Vec<&Dispatch>)> {
+        let sig: Vec<&Dispatch> = self.siglip.pass().dispatches.iter().collect();
+        if self.engine.options.is_slow(call.t) {
             let head = &self.slow_head[call.slot];
-            head[..3]
-                .iter()
-                .chain(sig)
-                .chain(self.prefills[call.slot].dispatch_list())
-                .chain(head[3..].iter())
-                .chain(self.slow_tail[..1].iter())
-                .chain(self.solve_s.dispatch_list())
-                .chain(self.slow_tail[1..].iter())
-                .collect()
+            vec![
+                ("scores and read view p", head[..3].iter().collect()),
+                ("siglip", sig),
+                ("vlm prefill", self.prefills[call.slot].dispatch_list().collect()),
+                ("scores p, read view s", head[3..].iter().chain(&self.slow_tail[..1]).collect()),
+                ("expert solve", self.solve_s.dispatch_list().collect()),
+                ("scores s", self.slow_tail[1..].iter().collect()),
+            ]
         } else {
-            // zero f | SigLIP | adapter | select f | solve | ema f
             let solve = self.solve_f.as_ref().expect("prepared a fast call");
-            self.fast_head
-                .iter()
-                .chain(sig)
-                .chain(self.adapters[call.anchor][call.slot].dispatch_list())
-                .chain(self.fast_tail[..1].iter())
-                .chain(solve.dispatch_list())
-                .chain(self.fast_tail[1..].iter())
-                .collect()
+            vec![
+                ("scores f", self.fast_head.iter().collect()),
+                ("siglip", sig),
+                ("adapter", self.adapters[call.anchor][call.slot].dispatch_list().collect()),
+                ("read view f", self.fast_tail[..1].iter().collect()),
+                ("expert solve", solve.dispatch_list().collect()),
+                ("scores f", self.fast_tail[1..].iter().collect()),
+            ]
         }
+    }
+
+    /// [`Episode::step_with_noise`] with each stage submitted and waited for
+    /// on its own, returning the stages' host-measured times beside the
+    /// chunk (the GPU work of a stage, submission and wait included). The
+    /// results equal an unprofiled call's; only the timing differs.
+    pub fn step_profiled(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<(ActionChunk, Vec<(&'static str, std::time::Duration)>)> {
+        let start = std::time::Instant::now();
+        let call = self.prepare(obs, noise)?;
+        let gpu = self.engine.model.gpu();
+        let mut times = Vec::new();
+        for (name, ds) in self.stages(&call) {
+            let t0 = std::time::Instant::now();
+            run(gpu, &ds)?;
+            times.push((name, t0.elapsed()));
+        }
+        let mut chunk = self.finish(call)?;
+        chunk.latency = start.elapsed();
+        Ok((chunk, times))
     }
 
     /// After the submission: the new block joins its memory, the actions come back.
