@@ -322,3 +322,40 @@ fn profiled_calls_time_each_stage() {
         }
     }
 }
+
+/// `full-kv` equals `d2vla` at ratio 1.0 without budgets; robot units go
+/// through the norm stats (relative joints get the state added).
+#[test]
+fn full_kv_equals_ratio_one_and_robot_units() {
+    use d2vla::engine::{NormStats, PerConsumer};
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 4);
+    for b in backends() {
+        let full = Engine::load(b.gpu(), &w, &EngineOptions { mode: Mode::FullKv, ..Default::default() }, F32).unwrap();
+        let one = EngineOptions { ratio: PerConsumer::all(1.0), ..Default::default() };
+        let ratio1 = Engine::load(b.gpu(), &w, &one, F32).unwrap();
+        assert_eq!(run_episode(&full, &obs), run_episode(&ratio1, &obs), "{}", b.name);
+        let stats = NormStats::from_json(
+            r#"{"norm_stats": {"state": {"q01": [-1, -1, 0], "q99": [1, 1, 1]}, "actions": {"q01": [-2, -2, 0], "q99": [2, 2, 1]}}}"#,
+            vec![true, true, false],
+        )
+        .unwrap();
+        let mut ep = ratio1.start_episode(&[5, 6, 7]).unwrap();
+        let mut model_ep = ratio1.start_episode(&[5, 6, 7]).unwrap();
+        let raw = [0.5f32, -0.25, 0.75];
+        let robot = ep.step_robot(&obs[0].images, &obs[0].cams, &raw, &stats).unwrap();
+        let state = stats.normalize_state(&raw, cfg.action_dim).unwrap();
+        let model = model_ep.step(&Observation { images: &obs[0].images, camera_available: &obs[0].cams, state: &state }).unwrap();
+        assert_eq!(robot.actions.len(), cfg.action_horizon * 3);
+        assert_eq!(robot.execute().len(), ratio1.options.e * 3);
+        for h in 0..cfg.action_horizon {
+            let a = &model.actions[h * cfg.action_dim..];
+            let want = [(a[0] + 1.0) / 2.0 * 4.000001 - 2.0 + 0.5, (a[1] + 1.0) / 2.0 * 4.000001 - 2.0 - 0.25, (a[2] + 1.0) / 2.0 * 1.000001];
+            for j in 0..3 {
+                assert!((robot.actions[h * 3 + j] - want[j]).abs() < 1e-4, "{} h {h} dim {j}", b.name);
+            }
+        }
+        assert!(ep.step_robot(&obs[1].images, &obs[1].cams, &[0.0, f32::NAN, 0.0], &stats).is_err());
+    }
+}

@@ -641,6 +641,24 @@ impl<'e> Episode<'e> {
         })
     }
 
+    /// A call in robot units (SPEC §7): the raw state is normalized with
+    /// `stats`, the actions come back unnormalized (relative dims plus the
+    /// raw state, absolute dims as they are, padding dropped), all `H` of
+    /// them; the first `E` are the ones to execute (`RobotChunk::execute`).
+    pub fn step_robot(
+        &mut self,
+        images: &[f32],
+        camera_available: &[bool],
+        raw_state: &[f32],
+        stats: &crate::norm_stats::NormStats,
+    ) -> Result<RobotChunk> {
+        let d = self.engine.model.config.action_dim;
+        let state = stats.normalize_state(raw_state, d)?;
+        let chunk = self.step(&Observation { images, camera_available, state: &state })?;
+        let actions = stats.unnormalize_actions(&chunk.actions, d, raw_state)?;
+        Ok(RobotChunk { actions, dims: stats.action_dims(), execute: self.engine.options.e, chunk })
+    }
+
     /// Starts the episode over: empty memories, t = 0, the noise generator
     /// reseeded. The recorded passes stay.
     pub fn reset(&mut self) {
@@ -801,6 +819,25 @@ impl Engine {
             c.latency = start.elapsed();
         }
         Ok(out)
+    }
+}
+
+/// A call's actions in robot units.
+#[derive(Clone, Debug)]
+pub struct RobotChunk {
+    /// `[H, dims]`, unnormalized.
+    pub actions: Vec<f32>,
+    pub dims: usize,
+    /// `E`: how many of the `H` actions to execute before the next call.
+    pub execute: usize,
+    /// The model-space chunk (kind, t, latency).
+    pub chunk: ActionChunk,
+}
+
+impl RobotChunk {
+    /// The first `E` actions, `[E, dims]`.
+    pub fn execute(&self) -> &[f32] {
+        &self.actions[..(self.execute * self.dims).min(self.actions.len())]
     }
 }
 
