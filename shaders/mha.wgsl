@@ -74,8 +74,8 @@ override BK: u32 = 64u;     // keys per tile: a multiple of 16, ≤ MAX_BK, BR·
 override HAS_MASK: bool = false;
 
 const MAX_BR: u32 = 32u;
-const MAX_BK: u32 = 256u;
-const MAX_TILE: u32 = 2048u;
+const MAX_BK: u32 = 64u;
+const MAX_TILE: u32 = 1024u;   // 4 KiB per parity: the whole shader stays under 16 KiB
 // Below every finite score: masked or padding keys, and the running max of a
 // query that has seen nothing.
 const NEG: f32 = -3.0e38;
@@ -87,8 +87,8 @@ const NEG: f32 = -3.0e38;
 @group(0) @binding(4) var<storage, read> key_valid: array<u32>;
 @group(0) @binding(5) var<storage, read_write> out: array<V>;
 
-var<workgroup> probs: array<vec4<f32>, 1024>;     // [parity][query][key/4]: MAX_TILE/4 each
-var<workgroup> tile_key: array<vec4<u32>, 128>;   // [parity][key/4]: MAX_BK/4 each (HAS_MASK)
+var<workgroup> probs: array<vec4<f32>, 512>;      // [parity][query][key/4]: MAX_TILE/4 each
+var<workgroup> tile_key: array<vec4<u32>, 32>;    // [parity][key/4]: MAX_BK/4 each (HAS_MASK)
 var<workgroup> tile_cnt: array<u32, 2>;           // [parity] (HAS_MASK)
 var<workgroup> n_valid_shared: u32;
 var<workgroup> row_m: array<f32, MAX_BR>;

@@ -409,11 +409,11 @@ fn mha_rejects_bad_arguments() {
 /// The tile sizes adapt to the shape; run every other test of this file
 /// again with other query blocks, key tiles and lane counts (in a child
 /// process, because the choice is read from the environment): 32 queries ×
-/// 16 keys with at most 8 lanes (so every head dim above 32 is split into
-/// d-slices), 16 × 256, and 32 × 64 with at most 24 lanes.
+/// 16 keys with at most 8 lanes (so every head wider than 16 units is split into
+/// d-slices), 16 × 32, and 32 × 32 with at most 24 lanes.
 #[test]
 fn other_tile_sizes() {
-    for (rows, keys, lanes) in [("32", "16", "8"), ("16", "256", "256"), ("32", "64", "24")] {
+    for (rows, keys, lanes) in [("32", "16", "8"), ("16", "32", "256"), ("32", "32", "24")] {
         let out = std::process::Command::new(std::env::current_exe().unwrap())
             .args(["--skip", "other_tile_sizes"])
             .env("D2VLA_MHA_ROWS", rows)

@@ -23,7 +23,7 @@
 //! over several workgroups (d-slices), each recomputing the scores. Where the
 //! head dim, offsets and strides are all multiples of 4 the vec4 version
 //! runs (a quarter of the loads). `D2VLA_MHA_ROWS` (16 or 32 queries per
-//! workgroup), `D2VLA_MHA_KEYS` (keys per tile, a multiple of 16 up to 256)
+//! workgroup), `D2VLA_MHA_KEYS` (keys per tile, a multiple of 16 up to 64)
 //! and `D2VLA_MHA_LANES` (lanes per workgroup at most) override the tile
 //! sizes, for tests and tuning.
 
@@ -84,10 +84,10 @@ struct Params {
 const OP: &str = "mha";
 
 // The shader's bounds (mha.wgsl): queries per workgroup 16 or 32, keys per
-// tile a multiple of 16 up to 256, BR·BK ≤ 2048.
+// tile a multiple of 16 up to 64, BR·BK ≤ 1024.
 const BLOCK: usize = 16;
-const MAX_KEYS: usize = 256;
-const MAX_TILE: usize = 2048;
+const MAX_KEYS: usize = 64;
+const MAX_TILE: usize = 1024;
 const DEFAULT_ROWS: usize = 16;
 const DEFAULT_KEYS: usize = 64;
 /// Lanes per workgroup at most (more head dim goes to d-slices).
@@ -225,7 +225,7 @@ impl MhaArgs<'_> {
             .all(|x| x % 4 == 0);
         let units = if vec4 { self.head_dim / 4 } else { self.head_dim };
         let rows = env_size("D2VLA_MHA_ROWS", |n| n == 16 || n == 32, "16 or 32")?.unwrap_or(DEFAULT_ROWS);
-        let keys = env_size("D2VLA_MHA_KEYS", |n| n % BLOCK == 0 && (BLOCK..=MAX_KEYS).contains(&n), "a multiple of 16 up to 256")?
+        let keys = env_size("D2VLA_MHA_KEYS", |n| n % BLOCK == 0 && (BLOCK..=MAX_KEYS).contains(&n), "a multiple of 16 up to 64")?
             .unwrap_or(DEFAULT_KEYS)
             .min(MAX_TILE / rows);
         let max_lanes = env_size("D2VLA_MHA_LANES", |n| n % 8 == 0 && (8..=1024).contains(&n), "a multiple of 8 up to 1024")?
