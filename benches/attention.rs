@@ -32,7 +32,29 @@ fn view(ratio: f64, with_current: bool) -> Vec<u32> {
     v
 }
 
+/// `D2VLA_BENCH_QUICK=n`: instead of criterion, time `n` calls of each case
+/// whose id contains every non-flag argument (criterion's sampling would take
+/// minutes per case at the prefill size), and print each time.
+fn quick(id: &str, cost: Cost, f: &mut dyn FnMut()) {
+    let n: usize = std::env::var("D2VLA_BENCH_QUICK").unwrap().parse().expect("D2VLA_BENCH_QUICK: a count");
+    let filters: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    if !filters.iter().all(|w| id.contains(w.as_str())) {
+        return;
+    }
+    f(); // pipeline build, first-touch
+    let mut times = Vec::new();
+    for _ in 0..n {
+        let t = std::time::Instant::now();
+        f();
+        times.push(t.elapsed().as_secs_f64());
+    }
+    let best = times.iter().cloned().fold(f64::INFINITY, f64::min);
+    let list: Vec<String> = times.iter().map(|t| format!("{:.1}", t * 1e3)).collect();
+    println!("{id}: best {:.1} ms, {:.1} GFLOP/s (ms: {})", best * 1e3, cost.flops / best / 1e9, list.join(" "));
+}
+
 fn main() {
+    let quick_mode = std::env::var_os("D2VLA_BENCH_QUICK").is_some();
     let mut c = common::criterion();
     for (name, k) in common::backends() {
         let gpu = k.gpu();
@@ -78,15 +100,20 @@ fn main() {
                 // Bytes: each K/V row is read once per tile of 8 query rows.
                 let reads = (keys * 2 * DH * 4) as f64 * (nq * NH).div_ceil(8) as f64;
                 let cost = Cost { flops: attention::flops(nq, NH, DH, keys), bytes: reads };
-                bench(&mut c, &format!("attention/{name}/{call}/ratio{ratio}/keys{keys}"), cost, || {
-                    run(gpu, &[&main]).unwrap()
-                });
                 let cost2 = Cost { flops: cost.flops * 1.5, bytes: cost.bytes * 1.5 };
-                bench(&mut c, &format!("attention/{name}/{call}/ratio{ratio}/keys{keys}+stats"), cost2, || {
-                    run(gpu, &[&main, &stats]).unwrap()
-                });
+                let id = format!("attention/{name}/{call}/ratio{ratio}/keys{keys}");
+                let id2 = format!("{id}+stats");
+                if quick_mode {
+                    quick(&id, cost, &mut || run(gpu, &[&main]).unwrap());
+                    quick(&id2, cost2, &mut || run(gpu, &[&main, &stats]).unwrap());
+                    continue;
+                }
+                bench(&mut c, &id, cost, || run(gpu, &[&main]).unwrap());
+                bench(&mut c, &id2, cost2, || run(gpu, &[&main, &stats]).unwrap());
             }
         }
     }
-    c.final_summary();
+    if !quick_mode {
+        c.final_summary();
+    }
 }

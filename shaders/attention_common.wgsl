@@ -22,7 +22,10 @@
 //
 // Modules: attention_common.wgsl (this file: bindings 0–7, the row and key
 // helpers) + attention.wgsl (the attention entry) or + attention_stats.wgsl
-// (the ā entry), each a module of its own.
+// (the ā entry), each a module of its own: the portable version (GL,
+// hardware). The subgroup version for lavapipe (8-lane subgroups) is this
+// file + attention_sg.wgsl + attention_sg_main.wgsl or attention_sg_stats.wgsl
+// (16 rows per workgroup, no per-lane redundant loads; see attention_sg.wgsl).
 //
 // Bindings:
 //   0 uniform Params
@@ -36,7 +39,7 @@
 //   8 out      vec4 [nq, nh, dh/4]  (attention)   |  a_sum f32 (stats)
 //   9 lse      f32 [nq, nh]          (written by attention, read by stats)
 //
-// Version: one workgroup of 64 invocations per (tile of 8 query rows, KV head)
+// Portable version: one workgroup of 64 invocations per (tile of 8 query rows, KV head)
 // — a row is a (query, head of the group) pair, so a group's heads share each
 // K/V load. Keys go in tiles of 64, one per invocation for the scores; then an
 // online-softmax update per row; then each invocation accumulates one vec4 of
@@ -58,7 +61,7 @@ struct Params {
     state_first: u32,
     a_off: u32,      // stats: a_sum element of view entry 0
     own_a_off: u32,  // stats: a_sum element of own token 0
-    _pad0: u32,
+    view_tiles: u32, // stats, subgroup version: workgroups of view entries
     _pad1: u32,
     _pad2: u32,
 }

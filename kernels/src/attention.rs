@@ -11,6 +11,15 @@
 //! every view entry; own tokens see each other, except that in the expert's
 //! D²-VLA mode (`state_first`) own token 0, the state token, sees only itself.
 //!
+//! Two versions, chosen per adapter by [`AttentionVariant::for_gpu`] (and
+//! `D2VLA_ATTENTION=sg|portable` to force one):
+//! - `Subgroup` (`attention_sg.wgsl` + `attention_sg_main.wgsl` /
+//!   `attention_sg_stats.wgsl`): adapters with 8-lane subgroups (lavapipe).
+//!   16 query rows per workgroup, lane = key for the scores and invocation =
+//!   output vec4 for P·V, shared operands by `subgroupBroadcast`;
+//! - `Portable` (`attention.wgsl` / `attention_stats.wgsl`): everything else
+//!   (GL, hardware). 8 query rows per workgroup, scores in workgroup memory.
+//!
 //! [`attention_stats`] adds, per key, the softmax probability it received
 //! summed over heads and valid queries — the `ā` of SPEC §3 before the
 //! division by heads × queries (× flow steps, when several calls accumulate).
@@ -20,6 +29,36 @@ use crate::error::{Error, Result};
 use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+
+/// Which shader version runs the attention and its statistics.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionVariant {
+    Subgroup,
+    Portable,
+}
+
+impl AttentionVariant {
+    /// The subgroup version where subgroups are exactly 8 lanes on a CPU
+    /// adapter (lavapipe: ~100× faster there, see `attention_sg.wgsl`), the
+    /// portable one elsewhere. `D2VLA_ATTENTION` (`sg`, `portable`) overrides.
+    pub fn for_gpu(gpu: &crate::Gpu) -> Result<Self> {
+        let sg_ok = gpu.subgroup_size() == Some(8);
+        match std::env::var("D2VLA_ATTENTION").ok().as_deref() {
+            Some("portable") => Ok(AttentionVariant::Portable),
+            Some("sg") if sg_ok => Ok(AttentionVariant::Subgroup),
+            Some("sg") => Err(Error::Invalid {
+                op: "D2VLA_ATTENTION",
+                detail: "the subgroup attention needs subgroups of exactly 8 lanes".into(),
+            }),
+            Some(other) => Err(Error::Invalid {
+                op: "D2VLA_ATTENTION",
+                detail: format!("unknown attention variant '{other}' (sg or portable)"),
+            }),
+            None if sg_ok && gpu.is_software() => Ok(AttentionVariant::Subgroup),
+            None => Ok(AttentionVariant::Portable),
+        }
+    }
+}
 
 /// Marks an invalid own token in `own_rank`.
 pub const INVALID: u32 = u32::MAX;
@@ -115,7 +154,8 @@ struct Params {
     state_first: u32,
     a_off: u32,
     own_a_off: u32,
-    _pad: [u32; 3],
+    view_tiles: u32,
+    _pad: [u32; 2],
 }
 
 fn u32_of(v: usize) -> Result<u32> {
@@ -207,7 +247,8 @@ impl AttentionArgs<'_> {
             state_first: self.state_first as u32,
             a_off: 0,
             own_a_off: 0,
-            _pad: [0; 3],
+            view_tiles: 0,
+            _pad: [0; 2],
         })
     }
 
@@ -228,7 +269,11 @@ impl AttentionArgs<'_> {
 pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let params = a.validate()?;
     check_storage(k)?;
-    let pipeline = k.pipeline(&shaders::ATTENTION, "attention", &[])?;
+    let variant = AttentionVariant::for_gpu(k.gpu())?;
+    let (pipeline, rows_per_wg) = match variant {
+        AttentionVariant::Subgroup => (k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &[])?, 16),
+        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION, "attention", &[])?, 8),
+    };
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     let rows = a.nq() * (a.heads / a.kv_heads);
     dispatch(
@@ -237,7 +282,7 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         pipeline,
         Some(&params),
         &[q, ring, own, view, view_len, own_rank, rope, a.out.buffer("attention out")?, a.lse.buffer("attention lse")?],
-        [u32_of(rows.div_ceil(8))?, u32_of(a.kv_heads)?, 1],
+        [u32_of(rows.div_ceil(rows_per_wg))?, u32_of(a.kv_heads)?, 1],
     )
 }
 
@@ -253,7 +298,19 @@ pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_off
     check_f32("a_sum", a_sum, a_offset + keys)?;
     params.a_off = u32_of(a_offset)?;
     params.own_a_off = u32_of(a_offset + a.view_capacity)?;
-    let pipeline = k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &[])?;
+    let (pipeline, workgroups) = match AttentionVariant::for_gpu(k.gpu())? {
+        AttentionVariant::Subgroup => {
+            // View tiles (enough for the capacity; those past the view's
+            // length return at once), then own-token tiles.
+            let view_tiles = a.view_capacity.div_ceil(64);
+            params.view_tiles = u32_of(view_tiles)?;
+            (
+                k.pipeline(&shaders::ATTENTION_STATS_SG, "attention_stats_sg", &[])?,
+                view_tiles + a.nq().div_ceil(64),
+            )
+        }
+        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &[])?, keys.div_ceil(64)),
+    };
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     dispatch(
         k.gpu(),
@@ -261,7 +318,7 @@ pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_off
         pipeline,
         Some(&params),
         &[q, ring, own, view, view_len, own_rank, rope, a_sum.buffer("attention a_sum")?, a.lse.buffer("attention lse")?],
-        [u32_of(keys.div_ceil(64))?, 1, 1],
+        [u32_of(workgroups)?, 1, 1],
     )
 }
 

@@ -100,6 +100,16 @@ pub const ATTENTION_STATS: Shader = Shader {
     files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_stats.wgsl")],
     needs_subgroups: false,
 };
+pub const ATTENTION_SG: Shader = Shader {
+    name: "attention_sg",
+    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_sg.wgsl"), wgsl!("attention_sg_main.wgsl")],
+    needs_subgroups: true,
+};
+pub const ATTENTION_STATS_SG: Shader = Shader {
+    name: "attention_stats_sg",
+    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_sg.wgsl"), wgsl!("attention_sg_stats.wgsl")],
+    needs_subgroups: true,
+};
 
 pub const MHA: Shader = Shader {
     name: "mha",
@@ -113,4 +123,4 @@ pub const MHA_V4: Shader = Shader {
 };
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT, &SCORE, &ATTENTION, &ATTENTION_STATS, &MHA, &MHA_V4];
+pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT, &SCORE, &ATTENTION, &ATTENTION_STATS, &ATTENTION_SG, &ATTENTION_STATS_SG, &MHA, &MHA_V4];
