@@ -12,14 +12,16 @@ pub mod norm_stats;
 pub mod options;
 pub mod progress;
 pub mod reference;
+pub mod replay;
 
 pub use checkpoint::{
     checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType,
 };
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
-pub use episode::{ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation, RobotChunk};
+pub use episode::{ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation, Profile, RobotChunk};
 pub use norm_stats::NormStats;
 pub use error::{EngineError, Result};
 pub use options::{EngineOptions, Mode, PerConsumer};
 pub use progress::Progress;
+pub use replay::{replay, EpisodeFile, ReplayOutput, Trace};
