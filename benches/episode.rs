@@ -55,9 +55,15 @@ fn main() {
             ep.reset();
             let noise = vec![0.0; cfg.action_horizon * cfg.action_dim];
             for _ in 0..2 {
-                let (chunk, stages) = ep.step_profiled(&obs, &noise).unwrap();
-                let parts: Vec<String> = stages.iter().map(|(n, t)| format!("{n} {:.2} ms", t.as_secs_f64() * 1e3)).collect();
-                println!("episode/tiny/{name}/{}: {:?} call stages: {}", mode.name(), chunk.kind, parts.join(", "));
+                let (chunk, profile) = ep.step_profiled(&obs, &noise).unwrap();
+                let parts: Vec<String> = profile.stages.iter().map(|(n, t)| format!("{n} {:.2} ms", t.as_secs_f64() * 1e3)).collect();
+                println!(
+                    "episode/tiny/{name}/{}: {:?} call stages ({} clock): {}",
+                    mode.name(),
+                    chunk.kind,
+                    if profile.gpu_clock { "GPU" } else { "host" },
+                    parts.join(", ")
+                );
             }
             let m = ep.memory();
             println!(

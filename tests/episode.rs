@@ -311,10 +311,12 @@ fn profiled_calls_time_each_stage() {
         let want = run_episode(&engine, &obs);
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
         for (i, o) in obs.iter().enumerate() {
-            let (chunk, stages) = ep
+            let (chunk, profile) = ep
                 .step_profiled(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }, &o.noise)
                 .unwrap();
             assert_eq!(chunk.actions, want[i], "{} call {i}", b.name);
+            let stages = &profile.stages;
+            assert_eq!(profile.gpu_clock, b.gpu().has_timestamps());
             let names: Vec<&str> = stages.iter().map(|(n, _)| *n).collect();
             let block = if i == 0 { "vlm prefill" } else { "adapter" };
             assert!(names.contains(&"siglip") && names.contains(&"expert solve") && names.contains(&block), "{names:?}");

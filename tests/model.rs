@@ -360,6 +360,16 @@ fn pi05_plan_fits_the_adapters_limits() {
     // The weights: ~3.3 B parameters, bf16 matmul weights and token table.
     let weights: u64 = plan.buffers.iter().filter(|b| b.block == "weights").map(|b| b.bytes).sum();
     assert!((6.0e9..8.0e9).contains(&(weights as f64)), "{weights}");
+    for (block, bytes) in plan.bytes_by_block() {
+        eprintln!("pi05 plan: {block}: {:.1} MB", bytes as f64 / 1e6);
+    }
+    eprintln!(
+        "pi05 flops: siglip {:.1} G, prefill(3 blocks) {:.1} G, velocity(4 blocks) {:.2} G, adapter {:.1} G",
+        flops::siglip(&cfg) / 1e9,
+        flops::prefill(&cfg, 3 * 968) / 1e9,
+        flops::velocity(&cfg, 4 * 968) / 1e9,
+        flops::adapter(&cfg) / 1e9
+    );
     // The fast call's adapter costs a fraction of the slow call's prefill.
     assert!(flops::adapter(&cfg) < 0.5 * flops::prefill(&cfg, 3 * 968));
 }

@@ -23,7 +23,7 @@ use std::collections::VecDeque;
 
 use d2vla_kernels::score::{self, Scale};
 use d2vla_kernels::select::{self, BlockShape, Budget, ViewBuffers, ViewSpec};
-use d2vla_kernels::{run, DType, Dispatch, Gpu, Tensor};
+use d2vla_kernels::{run, DType, Dispatch, Gpu, StageTimer, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
@@ -209,6 +209,8 @@ pub struct Episode<'e> {
     slow_head: Vec<Vec<Dispatch>>,
     fast_head: Vec<Dispatch>,
     last_kind: Option<CallKind>,
+    /// GPU timestamps for profiled calls, where the device has them.
+    timer: Option<StageTimer>,
 }
 
 impl<'e> Episode<'e> {
@@ -398,6 +400,7 @@ impl<'e> Episode<'e> {
             slow_head,
             fast_head,
             last_kind: None,
+            timer: StageTimer::new(gpu, 8)?,
         };
         ep.slow_tail.push(s_ema);
         Ok(ep)
@@ -593,23 +596,33 @@ impl<'e> Episode<'e> {
         }
     }
 
-    /// [`Episode::step_with_noise`] with each stage submitted and waited for
-    /// on its own, returning the stages' host-measured times beside the
-    /// chunk (the GPU work of a stage, submission and wait included). The
-    /// results equal an unprofiled call's; only the timing differs.
-    pub fn step_profiled(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<(ActionChunk, Vec<(&'static str, std::time::Duration)>)> {
+    /// [`Episode::step_with_noise`] with each stage's time: from GPU
+    /// timestamp queries around each stage's compute pass where the device
+    /// has them (one submission), else host-measured with each stage
+    /// submitted and waited for on its own. The results equal an unprofiled
+    /// call's; only the timing differs.
+    pub fn step_profiled(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<(ActionChunk, Profile)> {
         let start = std::time::Instant::now();
         let call = self.prepare(obs, noise)?;
         let gpu = self.engine.model.gpu();
-        let mut times = Vec::new();
-        for (name, ds) in self.stages(&call) {
-            let t0 = std::time::Instant::now();
-            run(gpu, &ds)?;
-            times.push((name, t0.elapsed()));
-        }
+        let stages = self.stages(&call);
+        let names: Vec<&'static str> = stages.iter().map(|(n, _)| *n).collect();
+        let lists: Vec<Vec<&Dispatch>> = stages.into_iter().map(|(_, d)| d).collect();
+        let (times, gpu_clock) = match &self.timer {
+            Some(timer) => (timer.run(gpu, &lists)?, true),
+            None => {
+                let mut times = Vec::new();
+                for ds in &lists {
+                    let t0 = std::time::Instant::now();
+                    run(gpu, ds)?;
+                    times.push(t0.elapsed());
+                }
+                (times, false)
+            }
+        };
         let mut chunk = self.finish(call)?;
         chunk.latency = start.elapsed();
-        Ok((chunk, times))
+        Ok((chunk, Profile { stages: names.into_iter().zip(times).collect(), gpu_clock }))
     }
 
     /// After the submission: the new block joins its memory, the actions come back.
@@ -820,6 +833,15 @@ impl Engine {
         }
         Ok(out)
     }
+}
+
+/// A profiled call's time per stage.
+#[derive(Clone, Debug)]
+pub struct Profile {
+    pub stages: Vec<(&'static str, std::time::Duration)>,
+    /// Times from GPU timestamp queries (true) or host clocks around
+    /// separate submissions (false: the device has no timestamp queries).
+    pub gpu_clock: bool,
 }
 
 /// A call's actions in robot units.

@@ -19,7 +19,7 @@ pub use checkpoint::{
 };
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
-pub use episode::{ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation, RobotChunk};
+pub use episode::{ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation, Profile, RobotChunk};
 pub use norm_stats::NormStats;
 pub use error::{EngineError, Result};
 pub use options::{EngineOptions, Mode, PerConsumer};

@@ -193,7 +193,9 @@ impl Gpu {
     fn open(adapter: &wgpu::Adapter) -> Result<Self> {
         let info = adapter.get_info();
         // Request only what the kernels use: subgroups for the CPU-adapter GEMM.
-        let wanted = wgpu::Features::SUBGROUP;
+        // Subgroups for the CPU-adapter kernels; timestamp queries for the
+        // profiled calls' per-stage GPU times.
+        let wanted = wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY;
         let features = adapter.features() & wanted;
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
@@ -281,6 +283,11 @@ impl Gpu {
     pub fn limits(&self) -> &wgpu::Limits {
         &self.limits
     }
+    /// Whether the device takes timestamp queries (per-stage GPU times).
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
     pub fn features(&self) -> wgpu::Features {
         self.features
     }
@@ -305,7 +312,7 @@ impl Gpu {
             "adapter: {}\nbackend: {:?}\ndevice type: {:?}{}\ndriver: {} {}\n\
              max storage binding: {} MiB (kernels use {} MiB)\nmax buffer: {} MiB\n\
              storage buffers per stage: {}\nworkgroup storage: {} KiB\ninvocations per workgroup: {}\n\
-             subgroups: {}\nshader-f16: {}",
+             subgroups: {}\nshader-f16: {}\ntimestamp queries: {}",
             self.info.name,
             self.info.backend,
             self.info.device_type,
@@ -327,6 +334,7 @@ impl Gpu {
                 None => "no".into(),
             },
             if self.features.contains(wgpu::Features::SHADER_F16) { "enabled" } else { "not requested" },
+            if self.has_timestamps() { "yes (profiled calls time each stage on the GPU)" } else { "no (profiled calls use host clocks)" },
         )
     }
 

@@ -20,7 +20,7 @@ pub mod softmax;
 pub mod tensor;
 pub mod time;
 
-pub use dispatch::{run, Dispatch};
+pub use dispatch::{run, Dispatch, StageTimer};
 pub use error::{Error, Result};
 pub use gemm::{Epilogue, GemmVariant};
 pub use gpu::{enumerate_adapters, AdapterSummary, Gpu, GpuOptions};
