@@ -1,12 +1,18 @@
-//! The `d2vla` command-line tool.
+//! The `d2vla` command-line tool: `demo` (the main job: a synthetic episode
+//! on the cached `tiny` checkpoint), `bench` (the paper's comparison on this
+//! adapter), `replay` (SPEC §9 episode files), `init` and `info`.
+
+mod bench;
+mod demo;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use d2vla::engine::layout::tensor_specs;
-use d2vla::engine::{init_checkpoint, ModelConfig, StoreDType};
-use d2vla::kernels::{enumerate_adapters, Gpu, GpuOptions, Kernels};
+use d2vla::engine::model::{Model, ModelOptions};
+use d2vla::engine::{init_checkpoint, Checkpoint, Engine, EngineOptions, EpisodeFile, ModelConfig, Mode, StoreDType};
+use d2vla::kernels::{enumerate_adapters, DType as GpuDType, Gpu, GpuOptions, Kernels};
 
 #[derive(Parser)]
 #[command(name = "d2vla", version, about = "D²-VLA inference engine on wgpu")]
@@ -15,8 +21,90 @@ struct Cli {
     command: Command,
 }
 
+const MODES: [&str; 3] = ["d2vla", "full-kv", "single-frame"];
+
 #[derive(Subcommand)]
 enum Command {
+    /// The main job: a synthetic episode — three cameras watching coloured
+    /// discs move, one camera dropping out for two calls — on the `tiny`
+    /// checkpoint (written once with seed 0 and cached), printing each call's
+    /// kind, latency and the history tokens each consumer read, then slow vs
+    /// fast vs single-frame latency, GPU memory by component and a checksum
+    /// of the actions.
+    Demo {
+        /// Checkpoint to run [default: the cached tiny checkpoint, written on first use].
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Engine mode.
+        #[arg(long, default_value = "d2vla", value_parser = clap::builder::PossibleValuesParser::new(MODES))]
+        mode: String,
+        /// Calls in the episode.
+        #[arg(long, default_value_t = 12)]
+        calls: usize,
+        /// Retention ratio of every consumer (p, s, f) [default: 0.7].
+        #[arg(long)]
+        ratio: Option<f64>,
+        /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
+        #[arg(long)]
+        backend: Option<String>,
+        /// Also write the episode's inputs as an episode file (SPEC §9) for `d2vla replay`.
+        #[arg(long)]
+        record: Option<PathBuf>,
+    },
+    /// The paper's comparison on this adapter: single-frame vs full-kv vs
+    /// d2vla at the same sizes (median latency of slow and fast calls, GPU
+    /// memory), then a sweep of the retention ratio 1.0 … 0.3 (d2vla, every
+    /// consumer) with latency and the history tokens read.
+    Bench {
+        /// Model preset (pi05 needs a hardware GPU).
+        #[arg(long, default_value = "tiny", value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
+        preset: String,
+        /// Checkpoint to run instead of the preset's cached random one (its config decides the sizes).
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Measured calls per run, after the memories have filled.
+        #[arg(long, default_value_t = 12)]
+        calls: usize,
+        /// Calls before measuring [default: enough to fill the slow memory, (N_slow − 1)·V/E].
+        #[arg(long)]
+        warmup: Option<usize>,
+        /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
+        #[arg(long)]
+        backend: Option<String>,
+        /// Print one JSON document instead of the tables.
+        #[arg(long)]
+        json: bool,
+        /// Also write an SVG: latency against ratio, slow/fast bars per mode.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
+    /// Replays a recorded episode file (SPEC §9): the engine options from its
+    /// `d2vla.options` metadata, every call with the file's noise; writes
+    /// `actions`, `kind`, `t` and, with --trace, each call's read views and
+    /// the scores after it.
+    Replay {
+        /// The checkpoint (safetensors).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Preset of a checkpoint without `d2vla.config` metadata (an openpi one).
+        #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
+        preset: Option<String>,
+        /// The episode file to replay.
+        #[arg(long)]
+        episode: PathBuf,
+        /// The output file (replaced if it exists).
+        #[arg(long)]
+        out: PathBuf,
+        /// Also write the read views (view_p, view_s, view_f) and scores (scores_p, scores_s, scores_f).
+        #[arg(long)]
+        trace: bool,
+        /// How the GPU holds matmul weights: bf16 (the engine's default) or f32.
+        #[arg(long, value_enum, default_value = "bf16")]
+        weights: Weights,
+        /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
+        #[arg(long)]
+        backend: Option<String>,
+    },
     /// The adapters found, the one chosen, and the limits and features the kernels use.
     Info {
         /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
@@ -60,12 +148,43 @@ impl From<DType> for StoreDType {
     }
 }
 
-fn init(preset: &str, seed: u64, out: &Path, dtype: Option<DType>) -> Result<(), String> {
-    let cfg = ModelConfig::preset(preset).map_err(|e| e.to_string())?;
+#[derive(Clone, Copy, ValueEnum)]
+enum Weights {
+    Bf16,
+    F32,
+}
+
+/// A failure to report as `d2vla: <message>`: any error's message.
+pub struct Failure(pub String);
+
+impl<E: std::fmt::Display> From<E> for Failure {
+    fn from(e: E) -> Self {
+        Failure(e.to_string())
+    }
+}
+
+pub type Res<T> = Result<T, Failure>;
+
+pub fn fail<T>(msg: impl Into<String>) -> Res<T> {
+    Err(Failure(msg.into()))
+}
+
+/// The seed of the checkpoints `demo` and `bench` write and cache.
+pub const CACHED_SEED: u64 = 0;
+
+fn default_dtype(preset: &str) -> StoreDType {
     // pi05 in f32 would be 13 GB; bf16 is what the GPU keeps matmul weights in.
-    let dtype =
-        dtype.map(StoreDType::from).unwrap_or(if preset == "pi05" { StoreDType::BF16 } else { StoreDType::F32 });
-    init_checkpoint(&cfg, seed, out, dtype).map_err(|e| e.to_string())?;
+    if preset == "pi05" {
+        StoreDType::BF16
+    } else {
+        StoreDType::F32
+    }
+}
+
+fn init(preset: &str, seed: u64, out: &Path, dtype: Option<DType>) -> Res<()> {
+    let cfg = ModelConfig::preset(preset)?;
+    let dtype = dtype.map(StoreDType::from).unwrap_or(default_dtype(preset));
+    init_checkpoint(&cfg, seed, out, dtype)?;
     let specs = tensor_specs(&cfg);
     let params: usize = specs.iter().map(|s| s.numel()).sum();
     println!(
@@ -86,22 +205,39 @@ fn ensure_runtime_dir() {
     }
 }
 
-fn info(backend: Option<String>) -> Result<(), String> {
+/// wgpu's options from the environment, with `--backend` over WGPU_BACKEND.
+fn gpu_options(backend: Option<&str>) -> Res<GpuOptions> {
     let mut opts = GpuOptions::from_env();
-    if let Some(b) = &backend {
+    if let Some(b) = backend {
         let parsed = wgpu::Backends::from_comma_list(b);
         if parsed.is_empty() {
-            return Err(format!("unknown backend '{b}' (vulkan, gl, metal, dx12)"));
+            return fail(format!("unknown backend '{b}' (vulkan, gl, metal, dx12)"));
         }
         opts.backends = Some(parsed);
     }
+    Ok(opts)
+}
+
+pub fn open_gpu(backend: Option<&str>) -> Res<Gpu> {
+    Ok(Gpu::with_options(&gpu_options(backend)?)?)
+}
+
+/// The adapter in one line: name, backend, and whether it is a software one.
+pub fn adapter_line(gpu: &Gpu) -> String {
+    let info = gpu.info();
+    let kind = if gpu.is_software() { ", software" } else { "" };
+    format!("{} ({:?}{kind})", info.name, info.backend)
+}
+
+fn info(backend: Option<String>) -> Res<()> {
+    let opts = gpu_options(backend.as_deref())?;
     let found = enumerate_adapters(opts.backends);
     println!("adapters found: {}", found.len());
     for a in &found {
         println!("  - {a}");
     }
-    let gpu = Gpu::with_options(&opts).map_err(|e| e.to_string())?;
-    let kernels = Kernels::new(&gpu).map_err(|e| e.to_string())?;
+    let gpu = Gpu::with_options(&opts)?;
+    let kernels = Kernels::new(&gpu)?;
     println!("\nchosen:");
     for line in gpu.describe().lines() {
         println!("  {line}");
@@ -110,16 +246,170 @@ fn info(backend: Option<String>) -> Result<(), String> {
     Ok(())
 }
 
+/// Where `demo` and `bench` cache their checkpoints, in order of preference:
+/// `$XDG_CACHE_HOME/d2vla`, `~/.cache/d2vla`, then the temp directory.
+fn cache_dirs() -> Vec<PathBuf> {
+    let mut dirs = Vec::new();
+    let absolute = |v: std::ffi::OsString| Some(PathBuf::from(v)).filter(|p| p.is_absolute());
+    if let Some(x) = std::env::var_os("XDG_CACHE_HOME").and_then(absolute) {
+        dirs.push(x.join("d2vla"));
+    }
+    if let Some(h) = std::env::var_os("HOME").and_then(absolute) {
+        dirs.push(h.join(".cache").join("d2vla"));
+    }
+    dirs.push(std::env::temp_dir().join("d2vla"));
+    dirs
+}
+
+/// The preset's checkpoint of seed [`CACHED_SEED`]: reused from the cache
+/// when it opens and holds the preset's config, else written there (the
+/// first cache directory that takes it). Says on stderr when it writes.
+pub fn cached_checkpoint(preset: &str) -> Res<Checkpoint> {
+    let cfg = ModelConfig::preset(preset)?;
+    let name = format!("{preset}-seed{CACHED_SEED}.safetensors");
+    let mut tried = Vec::new();
+    for dir in cache_dirs() {
+        let path = dir.join(&name);
+        if path.is_file() {
+            if let Ok(ckpt) = Checkpoint::open(&path, None) {
+                if ckpt.config() == &cfg {
+                    return Ok(ckpt);
+                }
+            }
+        }
+        if let Err(e) = std::fs::create_dir_all(&dir) {
+            tried.push(format!("{}: {e}", dir.display()));
+            continue;
+        }
+        eprintln!("writing the {preset} checkpoint (seed {CACHED_SEED}) to {}", path.display());
+        match init_checkpoint(&cfg, CACHED_SEED, &path, default_dtype(preset)) {
+            Ok(()) => return Ok(Checkpoint::open(&path, None)?),
+            Err(e) => tried.push(e.to_string()),
+        }
+    }
+    fail(format!("no cache directory takes the {preset} checkpoint ({}); pass --checkpoint", tried.join("; ")))
+}
+
+/// Opens `--checkpoint` if given, else the preset's cached one.
+pub fn checkpoint_or_cached(path: Option<&Path>, preset: &str) -> Res<Checkpoint> {
+    match path {
+        Some(p) => Ok(Checkpoint::open(p, None)?),
+        None => cached_checkpoint(preset),
+    }
+}
+
+/// The engine over an open checkpoint, with a progress bar while a large
+/// one uploads (on a terminal).
+pub fn load_engine(gpu: &Gpu, ckpt: &Checkpoint, options: &EngineOptions, model: ModelOptions) -> Res<Engine> {
+    let resolved = options.resolve(ckpt.config())?;
+    let model = Model::load_checkpoint(gpu, ckpt, model)?;
+    Ok(Engine { model, options: resolved })
+}
+
+pub fn parse_mode(name: &str) -> Res<Mode> {
+    Ok(Mode::from_name(name)?)
+}
+
+/// The median (the mean of the middle two of an even count).
+pub fn median(values: &[f64]) -> Option<f64> {
+    let mut v: Vec<f64> = values.to_vec();
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) })
+}
+
+pub fn fmt_ms(seconds: Option<f64>) -> String {
+    seconds.map_or("-".to_string(), |s| format!("{:.2} ms", s * 1e3))
+}
+
+pub fn fmt_bytes(b: u64) -> String {
+    if b >= 1 << 30 {
+        format!("{:.2} GiB", b as f64 / (1u64 << 30) as f64)
+    } else if b >= 1 << 20 {
+        format!("{:.2} MiB", b as f64 / (1u64 << 20) as f64)
+    } else {
+        format!("{:.1} KiB", b as f64 / 1024.0)
+    }
+}
+
+/// History tokens each consumer read in the last call (view entries minus
+/// the current block's, age 0); `None` for a consumer that did not run.
+pub fn history_read(kind: d2vla::engine::CallKind, views: &[Vec<(usize, usize)>; 3]) -> [Option<usize>; 3] {
+    let hist = |v: &Vec<(usize, usize)>| v.iter().filter(|&&(age, _)| age != 0).count();
+    match kind {
+        d2vla::engine::CallKind::Slow => [Some(hist(&views[0])), Some(hist(&views[1])), None],
+        d2vla::engine::CallKind::Fast => [None, None, Some(hist(&views[2]))],
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn replay_cmd(
+    checkpoint: &Path,
+    preset: Option<&str>,
+    episode: &Path,
+    out: &Path,
+    trace: bool,
+    weights: Weights,
+    backend: Option<&str>,
+) -> Res<()> {
+    let file = EpisodeFile::read(episode)?;
+    let ckpt = Checkpoint::open(checkpoint, preset)?;
+    file.check_model(ckpt.config(), &episode.display().to_string())?;
+    let gpu = open_gpu(backend)?;
+    let matmul_dtype = match weights {
+        Weights::Bf16 => GpuDType::BF16,
+        Weights::F32 => GpuDType::F32,
+    };
+    let engine = load_engine(&gpu, &ckpt, &file.options, ModelOptions { matmul_dtype })?;
+    let output = d2vla::engine::replay(&engine, &file, trace)?;
+    output.write(out, &file.options)?;
+    let slow = output.kind.iter().filter(|k| matches!(k, d2vla::engine::CallKind::Slow)).count();
+    println!(
+        "replayed {} calls ({slow} slow, {} fast, mode {}) on {}: wrote {}{}",
+        output.calls,
+        output.calls - slow,
+        file.options.mode.name(),
+        adapter_line(&gpu),
+        out.display(),
+        if trace { " with the trace" } else { "" }
+    );
+    println!("actions checksum (FNV-1a of the f32 bits): {:#018x}", output.checksum());
+    Ok(())
+}
+
 fn main() -> ExitCode {
     ensure_runtime_dir();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo { checkpoint, mode, calls, ratio, backend, record } => demo::run(&demo::Args {
+            checkpoint,
+            mode,
+            calls,
+            ratio,
+            backend,
+            record,
+        }),
+        Command::Bench { preset, checkpoint, calls, warmup, backend, json, plot } => bench::run(&bench::Args {
+            preset,
+            checkpoint,
+            calls,
+            warmup,
+            backend,
+            json,
+            plot,
+        }),
+        Command::Replay { checkpoint, preset, episode, out, trace, weights, backend } => {
+            replay_cmd(&checkpoint, preset.as_deref(), &episode, &out, trace, weights, backend.as_deref())
+        }
         Command::Info { backend } => info(backend),
         Command::Init { preset, seed, out, dtype } => init(&preset, seed, &out, dtype),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
+        Err(Failure(e)) => {
             eprintln!("d2vla: {e}");
             ExitCode::FAILURE
         }

@@ -1,0 +1,427 @@
+//! `d2vla bench`: the paper's comparison on this adapter. One model on the
+//! device, one episode per run (the engine's options set per run): the three
+//! modes at the same sizes, then the retention ratio swept 1.0 … 0.3 in
+//! d2vla mode (all consumers). Each run first fills the slow memory
+//! (`--warmup` calls), then measures `--calls` calls: median latency by kind,
+//! the history tokens each consumer read (mean per call), the analytical GFLOP of the mean
+//! call (SPEC §8) and GPU memory by component.
+
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use d2vla::engine::model::plan::{flops, Plan, PlanOptions};
+use d2vla::engine::model::ModelOptions;
+use d2vla::engine::{CallKind, Engine, EngineOptions, MemoryReport, Mode, ModelConfig, Observation, PerConsumer};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use serde_json::json;
+
+use crate::demo::{state, Scene};
+use crate::{adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, load_engine, median, open_gpu, Res};
+
+pub struct Args {
+    pub preset: String,
+    pub checkpoint: Option<PathBuf>,
+    pub calls: usize,
+    pub warmup: Option<usize>,
+    pub backend: Option<String>,
+    pub json: bool,
+    pub plot: Option<PathBuf>,
+}
+
+/// The ratios of the sweep.
+const RATIOS: [f64; 8] = [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3];
+
+/// One run's measurements.
+struct Measured {
+    slow: Vec<f64>,
+    fast: Vec<f64>,
+    /// History tokens read per call by consumer (p, s on slow calls, f on fast ones).
+    read: [Vec<f64>; 3],
+    /// View lengths (current block included) per consumer, for the FLOPs.
+    view: [Vec<f64>; 3],
+    memory: MemoryReport,
+}
+
+impl Measured {
+    /// Mean history tokens consumer `g` read per call it ran in (a mean,
+    /// not a median: half the fast calls read no fast history at all).
+    fn read_mean(&self, g: usize) -> Option<f64> {
+        mean(&self.read[g])
+    }
+    /// Analytical GFLOP of a slow and a fast call at the mean views.
+    fn gflop(&self, cfg: &ModelConfig, steps: usize) -> (Option<f64>, Option<f64>) {
+        let v = |g: usize| mean(&self.view[g]).map(|x| x.round() as usize);
+        let slow = (!self.slow.is_empty()).then(|| {
+            flops::siglip(cfg) + flops::prefill(cfg, v(0).unwrap_or(0)) + steps as f64 * flops::velocity(cfg, v(1).unwrap_or(0))
+        });
+        let fast = (!self.fast.is_empty()).then(|| {
+            flops::siglip(cfg) + flops::adapter(cfg) + steps as f64 * flops::velocity(cfg, v(2).unwrap_or(0))
+        });
+        (slow.map(|f| f / 1e9), fast.map(|f| f / 1e9))
+    }
+}
+
+/// A bar over every call of every run, on stderr, only on a terminal.
+fn progress(total: u64) -> Option<ProgressBar> {
+    if !std::io::stderr().is_terminal() {
+        return None;
+    }
+    let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
+    if let Ok(style) = ProgressStyle::with_template("{msg:<24} [{bar:40}] {pos}/{len} calls, eta {eta}") {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    Some(bar)
+}
+
+fn measure(
+    engine: &Engine,
+    scene: &Scene,
+    warmup: usize,
+    calls: usize,
+    bar: Option<&ProgressBar>,
+) -> Res<Measured> {
+    let cfg = engine.config();
+    let mut ep = engine.start_episode(&[2, 17, 101, 45, 9])?;
+    let mut m = Measured { slow: Vec::new(), fast: Vec::new(), read: Default::default(), view: Default::default(), memory: ep.memory() };
+    for i in 0..warmup + calls {
+        let (images, cams) = scene.frame(i);
+        let st = state(cfg, i);
+        let chunk = ep.step(&Observation { images: &images, camera_available: &cams, state: &st })?;
+        if let Some(b) = bar {
+            b.inc(1);
+        }
+        if i < warmup {
+            continue;
+        }
+        let views = ep.last_views()?;
+        let read = history_read(chunk.kind, &views);
+        for g in 0..3 {
+            if let Some(n) = read[g] {
+                m.read[g].push(n as f64);
+                m.view[g].push(views[g].len() as f64);
+            }
+        }
+        match chunk.kind {
+            CallKind::Slow => m.slow.push(chunk.latency.as_secs_f64()),
+            CallKind::Fast => m.fast.push(chunk.latency.as_secs_f64()),
+        }
+    }
+    m.memory = ep.memory();
+    Ok(m)
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
+
+fn opt_json(v: Option<f64>) -> serde_json::Value {
+    v.map_or(serde_json::Value::Null, |x| json!(x))
+}
+
+fn memory_json(m: &MemoryReport) -> serde_json::Value {
+    json!({"weights": m.weights, "slow_memory": m.slow_memory, "fast_memory": m.fast_memory,
+           "scores": m.scores, "scratch": m.scratch, "total": m.total()})
+}
+
+fn fmt_read(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |x| format!("{x:.1}"))
+}
+
+fn fmt_gflop(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |x| format!("{x:.4}"))
+}
+
+pub fn run(args: &Args) -> Res<()> {
+    if args.calls == 0 {
+        return fail("--calls must be at least 1");
+    }
+    let gpu = open_gpu(args.backend.as_deref())?;
+    // Decide before writing 7 GB: pi05 is for hardware GPUs.
+    let wanted = match &args.checkpoint {
+        Some(p) => d2vla::engine::Checkpoint::open(p, None)?.config().clone(),
+        None => ModelConfig::preset(&args.preset)?,
+    };
+    if wanted == ModelConfig::pi05() && gpu.is_software() {
+        return fail(format!(
+            "bench at pi05 needs a hardware GPU: {} is a software adapter, where one pi05 call takes minutes \
+             and the model needs ~7 GB; run `d2vla bench --preset tiny` here, or pick a hardware adapter \
+             (--backend, WGPU_ADAPTER_NAME)",
+            adapter_line(&gpu)
+        ));
+    }
+    let plan_opts = PlanOptions::default();
+    Plan::new(&wanted, &plan_opts)?.check(&wanted, &plan_opts, gpu.limits())?;
+    let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?;
+    let cfg = ckpt.config().clone();
+    let mut engine = load_engine(&gpu, &ckpt, &EngineOptions::default(), ModelOptions::default())?;
+    let defaults = engine.options.clone();
+    let warmup = args.warmup.unwrap_or((defaults.n_slow - 1) * defaults.v / defaults.e);
+    let scene = Scene::new(&cfg);
+    let per_run = (warmup + args.calls) as u64;
+    let bar = progress(per_run * (3 + RATIOS.len()) as u64);
+
+    let mut modes = Vec::new();
+    for mode in [Mode::SingleFrame, Mode::FullKv, Mode::D2vla] {
+        if let Some(b) = &bar {
+            b.set_message(format!("mode {}", mode.name()));
+        }
+        engine.options = EngineOptions { mode, ..Default::default() }.resolve(&cfg)?;
+        modes.push((mode, measure(&engine, &scene, warmup, args.calls, bar.as_ref())?));
+    }
+    let mut sweep = Vec::new();
+    for r in RATIOS {
+        if let Some(b) = &bar {
+            b.set_message(format!("d2vla at ratio {r:.1}"));
+        }
+        engine.options = EngineOptions { ratio: PerConsumer::all(r), ..Default::default() }.resolve(&cfg)?;
+        sweep.push((r, measure(&engine, &scene, warmup, args.calls, bar.as_ref())?));
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let steps = defaults.steps;
+    let adapter = adapter_line(&gpu);
+    let preset = if cfg == ModelConfig::pi05() {
+        "pi05".to_string()
+    } else if cfg == ModelConfig::tiny() {
+        "tiny".to_string()
+    } else {
+        "custom".to_string()
+    };
+
+    if args.json {
+        let doc = json!({
+            "adapter": {"name": gpu.info().name, "backend": format!("{:?}", gpu.info().backend), "software": gpu.is_software()},
+            "preset": preset,
+            "checkpoint": ckpt.path().display().to_string(),
+            "schedule": {"E": defaults.e, "V": defaults.v, "n_slow": defaults.n_slow, "n_fast": defaults.n_fast, "steps": steps},
+            "warmup_calls": warmup,
+            "measured_calls": args.calls,
+            "modes": modes.iter().map(|(mode, m)| {
+                let (gs, gf) = m.gflop(&cfg, steps);
+                json!({
+                    "mode": mode.name(),
+                    "slow": {"calls": m.slow.len(), "median_s": opt_json(median(&m.slow)), "latencies_s": m.slow, "gflop": opt_json(gs)},
+                    "fast": {"calls": m.fast.len(), "median_s": opt_json(median(&m.fast)), "latencies_s": m.fast, "gflop": opt_json(gf)},
+                    "history_read_mean": {"p": opt_json(m.read_mean(0)), "s": opt_json(m.read_mean(1)), "f": opt_json(m.read_mean(2))},
+                    "memory_bytes": memory_json(&m.memory),
+                })
+            }).collect::<Vec<_>>(),
+            "sweep": sweep.iter().map(|(r, m)| json!({
+                "ratio": r,
+                "slow_median_s": opt_json(median(&m.slow)),
+                "fast_median_s": opt_json(median(&m.fast)),
+                "history_read_mean": {"p": opt_json(m.read_mean(0)), "s": opt_json(m.read_mean(1)), "f": opt_json(m.read_mean(2))},
+            })).collect::<Vec<_>>(),
+        });
+        println!("{}", serde_json::to_string_pretty(&doc)?);
+    } else {
+        println!("d2vla bench on {adapter}: preset {preset}, E = {}, V = {}, N_slow = {}, N_fast = {}, {steps} Euler steps", defaults.e, defaults.v, defaults.n_slow, defaults.n_fast);
+        println!("each run: {warmup} calls to fill the memories, then {} measured calls; latency: median per kind; history p/s/f: tokens read from earlier blocks, mean per call\n", args.calls);
+        println!(
+            "{:<13} {:>10} {:>10} {:>10} {:>10}  {:>14}  {:>10}",
+            "mode", "slow", "fast", "GFLOP slow", "GFLOP fast", "history p/s/f", "GPU memory"
+        );
+        for (mode, m) in &modes {
+            let (gs, gf) = m.gflop(&cfg, steps);
+            let hist = format!("{}/{}/{}", fmt_read(m.read_mean(0)), fmt_read(m.read_mean(1)), fmt_read(m.read_mean(2)));
+            println!(
+                "{:<13} {:>10} {:>10} {:>10} {:>10}  {:>14}  {:>10}",
+                mode.name(),
+                fmt_ms(median(&m.slow)),
+                fmt_ms(median(&m.fast)),
+                fmt_gflop(gs),
+                fmt_gflop(gf),
+                hist,
+                fmt_bytes(m.memory.total())
+            );
+        }
+        println!("\nGPU memory by component");
+        println!("{:<13} {:>11} {:>11} {:>11} {:>11} {:>11}", "mode", "weights", "slow mem", "fast mem", "scores", "scratch");
+        for (mode, m) in &modes {
+            let r = &m.memory;
+            println!(
+                "{:<13} {:>11} {:>11} {:>11} {:>11} {:>11}",
+                mode.name(),
+                fmt_bytes(r.weights),
+                fmt_bytes(r.slow_memory),
+                fmt_bytes(r.fast_memory),
+                fmt_bytes(r.scores),
+                fmt_bytes(r.scratch)
+            );
+        }
+        let total_read = |m: &Measured| (0..3).map(|g| m.read_mean(g).unwrap_or(0.0)).sum::<f64>();
+        let full = sweep.first().map(|(_, m)| total_read(m)).unwrap_or(0.0);
+        println!("\nretention ratio sweep (d2vla, every consumer)");
+        println!("{:>5} {:>10} {:>10}  {:>14} {:>9}", "ratio", "slow", "fast", "history p/s/f", "vs 1.0");
+        for (r, m) in &sweep {
+            let hist = format!("{}/{}/{}", fmt_read(m.read_mean(0)), fmt_read(m.read_mean(1)), fmt_read(m.read_mean(2)));
+            let rel = if full > 0.0 { format!("{:.2}", total_read(m) / full) } else { "-".into() };
+            println!("{r:>5.1} {:>10} {:>10}  {:>14} {:>9}", fmt_ms(median(&m.slow)), fmt_ms(median(&m.fast)), hist, rel);
+        }
+    }
+    if let Some(path) = &args.plot {
+        let svg = plot(&adapter, &preset, &modes, &sweep);
+        std::fs::write(path, svg).map_err(|e| crate::Failure(format!("writing {}: {e}", path.display())))?;
+        if !args.json {
+            println!("\nwrote {}", path.display());
+        }
+    }
+    Ok(())
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+}
+
+/// A hand-written SVG: on the left slow and fast latency against the ratio,
+/// on the right slow and fast bars per mode.
+fn plot(adapter: &str, preset: &str, modes: &[(Mode, Measured)], sweep: &[(f64, Measured)]) -> String {
+    const W: f64 = 900.0;
+    const H: f64 = 400.0;
+    const SLOW: &str = "#1f77b4";
+    const FAST: &str = "#ff7f0e";
+    let ms = |v: &[f64]| median(v).map(|s| s * 1e3);
+    let all: Vec<f64> = sweep
+        .iter()
+        .map(|(_, m)| m)
+        .chain(modes.iter().map(|(_, m)| m))
+        .flat_map(|m| [ms(&m.slow), ms(&m.fast)])
+        .flatten()
+        .collect();
+    let ymax = nice_ceiling(all.iter().copied().fold(0.0, f64::max).max(1e-3));
+    let mut s = String::new();
+    s.push_str(&format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{W}\" height=\"{H}\" viewBox=\"0 0 {W} {H}\" font-family=\"sans-serif\" font-size=\"12\">\n"
+    ));
+    s.push_str("<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n");
+    s.push_str(&format!(
+        "<text x=\"{}\" y=\"22\" text-anchor=\"middle\" font-size=\"15\">d2vla bench, {} on {}</text>\n",
+        W / 2.0,
+        xml_escape(preset),
+        xml_escape(adapter)
+    ));
+    // Panel geometry: left (sweep) and right (modes).
+    let (top, bottom) = (50.0, H - 60.0);
+    let y_of = |v: f64| bottom - (v / ymax) * (bottom - top);
+    let axes = |s: &mut String, x0: f64, x1: f64, title: &str, xlabel: &str| {
+        s.push_str(&format!("<line x1=\"{x0}\" y1=\"{bottom}\" x2=\"{x1}\" y2=\"{bottom}\" stroke=\"black\"/>\n"));
+        s.push_str(&format!("<line x1=\"{x0}\" y1=\"{top}\" x2=\"{x0}\" y2=\"{bottom}\" stroke=\"black\"/>\n"));
+        for k in 0..=4 {
+            let v = ymax * k as f64 / 4.0;
+            let y = y_of(v);
+            s.push_str(&format!(
+                "<line x1=\"{x0}\" y1=\"{y:.1}\" x2=\"{x1}\" y2=\"{y:.1}\" stroke=\"#ddd\"/>\n<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"end\">{}</text>\n",
+                x0 - 6.0,
+                y + 4.0,
+                trim(v)
+            ));
+        }
+        s.push_str(&format!(
+            "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" font-size=\"13\">{}</text>\n",
+            (x0 + x1) / 2.0,
+            top - 12.0,
+            xml_escape(title)
+        ));
+        s.push_str(&format!(
+            "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{}</text>\n",
+            (x0 + x1) / 2.0,
+            bottom + 36.0,
+            xml_escape(xlabel)
+        ));
+        s.push_str(&format!(
+            "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" transform=\"rotate(-90 {:.1} {:.1})\">median latency (ms)</text>\n",
+            x0 - 45.0,
+            (top + bottom) / 2.0,
+            x0 - 45.0,
+            (top + bottom) / 2.0
+        ));
+    };
+
+    // Left: latency against ratio (1.0 on the right, as the sweep reads).
+    let (lx0, lx1) = (80.0, 440.0);
+    axes(&mut s, lx0, lx1, "latency against retention ratio (d2vla)", "retention ratio (every consumer)");
+    let x_of = |r: f64| lx0 + 20.0 + (r - 0.3) / 0.7 * (lx1 - lx0 - 40.0);
+    for r in RATIOS {
+        s.push_str(&format!(
+            "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{r:.1}</text>\n",
+            x_of(r),
+            bottom + 16.0
+        ));
+    }
+    for (pick, colour, label) in [(0usize, SLOW, "slow"), (1, FAST, "fast")] {
+        let pts: Vec<(f64, f64)> = sweep
+            .iter()
+            .filter_map(|(r, m)| ms(if pick == 0 { &m.slow } else { &m.fast }).map(|v| (x_of(*r), y_of(v))))
+            .collect();
+        if pts.is_empty() {
+            continue;
+        }
+        let line: Vec<String> = pts.iter().map(|(x, y)| format!("{x:.1},{y:.1}")).collect();
+        s.push_str(&format!("<polyline points=\"{}\" fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\"/>\n", line.join(" ")));
+        for (x, y) in &pts {
+            s.push_str(&format!("<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"3.5\" fill=\"{colour}\"/>\n"));
+        }
+        let ly = top + 8.0 + 16.0 * pick as f64;
+        s.push_str(&format!(
+            "<rect x=\"{:.1}\" y=\"{:.1}\" width=\"12\" height=\"10\" fill=\"{colour}\"/><text x=\"{:.1}\" y=\"{:.1}\">{label} calls</text>\n",
+            lx0 + 12.0,
+            ly - 9.0,
+            lx0 + 30.0,
+            ly
+        ));
+    }
+
+    // Right: slow/fast bars per mode.
+    let (rx0, rx1) = (540.0, 870.0);
+    axes(&mut s, rx0, rx1, "slow and fast calls per mode", "mode");
+    let group = (rx1 - rx0) / modes.len().max(1) as f64;
+    for (i, (mode, m)) in modes.iter().enumerate() {
+        let gx = rx0 + group * i as f64;
+        for (j, (v, colour)) in [(ms(&m.slow), SLOW), (ms(&m.fast), FAST)].into_iter().enumerate() {
+            let x = gx + group * 0.15 + j as f64 * group * 0.35;
+            match v {
+                Some(v) => {
+                    let y = y_of(v);
+                    s.push_str(&format!(
+                        "<rect x=\"{x:.1}\" y=\"{y:.1}\" width=\"{:.1}\" height=\"{:.1}\" fill=\"{colour}\"/>\n<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" font-size=\"10\">{}</text>\n",
+                        group * 0.33,
+                        bottom - y,
+                        x + group * 0.165,
+                        y - 3.0,
+                        trim(v)
+                    ));
+                }
+                None => s.push_str(&format!(
+                    "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\" font-size=\"10\">no fast calls</text>\n",
+                    x + group * 0.165,
+                    bottom - 4.0
+                )),
+            }
+        }
+        s.push_str(&format!(
+            "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{}</text>\n",
+            gx + group / 2.0,
+            bottom + 16.0,
+            mode.name()
+        ));
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
+/// A round axis top above `v`: 1, 2 or 5 times a power of ten.
+fn nice_ceiling(v: f64) -> f64 {
+    let p = 10f64.powf(v.log10().floor());
+    [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * p).find(|&c| c >= v).unwrap_or(10.0 * p)
+}
+
+fn trim(v: f64) -> String {
+    if v >= 10.0 {
+        format!("{v:.0}")
+    } else if v >= 1.0 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.2}")
+    }
+}

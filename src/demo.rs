@@ -1,0 +1,276 @@
+//! `d2vla demo`: a synthetic episode on the cached `tiny` checkpoint.
+//!
+//! The scene: three cameras, each watching its own coloured discs drift and
+//! bounce across its image (a different background per camera); camera 2
+//! drops out for two calls (one fast call and the slow call after it). The
+//! state is a slow sinusoid per joint; the noise comes from the engine's
+//! own SplitMix64 stream, drawn here so that `--record` can store it.
+
+use std::path::PathBuf;
+
+use d2vla::engine::layout::SplitMix64;
+use d2vla::engine::model::ModelOptions;
+use d2vla::engine::replay::fnv1a;
+use d2vla::engine::{CallKind, Engine, EngineOptions, EpisodeFile, MemoryReport, Mode, ModelConfig, Observation, PerConsumer};
+
+use crate::{adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, load_engine, median, open_gpu, parse_mode, Res};
+
+pub struct Args {
+    pub checkpoint: Option<PathBuf>,
+    pub mode: String,
+    pub calls: usize,
+    pub ratio: Option<f64>,
+    pub backend: Option<String>,
+    pub record: Option<PathBuf>,
+}
+
+/// The instruction's token ids ("pick up the red disc", in a made-up vocabulary).
+const PROMPT: [u32; 5] = [2, 17, 101, 45, 9];
+
+/// The calls at which camera 2 is unavailable.
+const DROPOUT: [usize; 2] = [5, 6];
+
+/// A disc: start (fractions of the image), velocity per call, radius, RGB in [-1, 1].
+struct Disc {
+    x: f32,
+    y: f32,
+    vx: f32,
+    vy: f32,
+    r: f32,
+    rgb: [f32; 3],
+}
+
+const RED: [f32; 3] = [0.9, -0.8, -0.8];
+const GREEN: [f32; 3] = [-0.7, 0.8, -0.6];
+const BLUE: [f32; 3] = [-0.8, -0.5, 0.9];
+const YELLOW: [f32; 3] = [0.9, 0.8, -0.9];
+
+/// Procedurally drawn frames: per camera a background tint and its discs.
+pub struct Scene {
+    side: usize,
+    cameras: Vec<(f32, [f32; 3], Vec<Disc>)>,
+}
+
+/// Folds `p` into `[lo, hi]` as a ball bouncing between two walls.
+fn bounce(p: f32, lo: f32, hi: f32) -> f32 {
+    let span = (hi - lo).max(1e-6);
+    let m = (p - lo).rem_euclid(2.0 * span);
+    lo + if m < span { m } else { 2.0 * span - m }
+}
+
+impl Scene {
+    pub fn new(cfg: &ModelConfig) -> Self {
+        let disc = |x, y, vx, vy, r, rgb| Disc { x, y, vx, vy, r, rgb };
+        let mut cameras = vec![
+            (-0.6, [0.1, 0.1, 0.3], vec![disc(0.2, 0.3, 0.07, 0.03, 0.14, RED), disc(0.7, 0.6, -0.04, 0.05, 0.10, GREEN)]),
+            (-0.5, [0.2, 0.15, 0.0], vec![disc(0.5, 0.5, 0.05, -0.06, 0.16, BLUE), disc(0.3, 0.8, 0.03, 0.02, 0.08, RED)]),
+            (-0.7, [0.0, 0.2, 0.1], vec![disc(0.4, 0.2, -0.06, 0.07, 0.18, YELLOW), disc(0.8, 0.4, 0.02, -0.03, 0.11, BLUE)]),
+        ];
+        // Models with more cameras: repeat the views, shifted.
+        while cameras.len() < cfg.cameras {
+            let i = cameras.len();
+            let (lum, tint, discs) = &cameras[i % 3];
+            let moved = discs.iter().map(|d| disc(d.y, d.x, d.vy, d.vx, d.r, d.rgb)).collect();
+            cameras.push((*lum, *tint, moved));
+        }
+        cameras.truncate(cfg.cameras);
+        Scene { side: cfg.vision.image_size, cameras }
+    }
+
+    /// Call `call`'s images `[C, 3, side, side]` in [-1, 1] and camera flags.
+    pub fn frame(&self, call: usize) -> (Vec<f32>, Vec<bool>) {
+        let s = self.side;
+        let mut images = vec![-1.0f32; self.cameras.len() * 3 * s * s];
+        let mut available = vec![true; self.cameras.len()];
+        for (c, (lum, tint, discs)) in self.cameras.iter().enumerate() {
+            if c == 2 && DROPOUT.contains(&call) {
+                available[c] = false; // the frame stays black
+                continue;
+            }
+            let img = &mut images[c * 3 * s * s..(c + 1) * 3 * s * s];
+            let centres: Vec<(f32, f32)> = discs
+                .iter()
+                .map(|d| {
+                    let t = call as f32;
+                    (bounce(d.x + d.vx * t, d.r, 1.0 - d.r), bounce(d.y + d.vy * t, d.r, 1.0 - d.r))
+                })
+                .collect();
+            for y in 0..s {
+                for x in 0..s {
+                    let (u, v) = ((x as f32 + 0.5) / s as f32, (y as f32 + 0.5) / s as f32);
+                    // A vertical gradient under a per-camera tint.
+                    let mut px = [0usize, 1, 2].map(|ch| lum + 0.3 * v + tint[ch]);
+                    for (d, &(cx, cy)) in discs.iter().zip(&centres) {
+                        let dist = ((u - cx).powi(2) + (v - cy).powi(2)).sqrt();
+                        // One pixel of soft edge.
+                        let cover = ((d.r - dist) * s as f32 + 0.5).clamp(0.0, 1.0);
+                        for ch in 0..3 {
+                            px[ch] = px[ch] * (1.0 - cover) + d.rgb[ch] * cover;
+                        }
+                    }
+                    for ch in 0..3 {
+                        img[(ch * s + y) * s + x] = px[ch].clamp(-1.0, 1.0);
+                    }
+                }
+            }
+        }
+        (images, available)
+    }
+}
+
+/// Call `call`'s normalized state: a slow sinusoid per joint, zero-padded to `D`.
+pub fn state(cfg: &ModelConfig, call: usize) -> Vec<f32> {
+    let joints = cfg.action_dim.min(8);
+    (0..cfg.action_dim)
+        .map(|j| if j < joints { 0.6 * (0.35 * call as f32 + j as f32 * 0.8).sin() } else { 0.0 })
+        .collect()
+}
+
+/// One episode's record: per call the chunk's kind, t, latency and history read.
+pub struct Run {
+    pub calls: Vec<(CallKind, usize, f64, [Option<usize>; 3])>,
+    pub memory: MemoryReport,
+    pub actions: Vec<f32>,
+}
+
+impl Run {
+    pub fn median_latency(&self, kind: CallKind) -> (Option<f64>, usize) {
+        let v: Vec<f64> = self.calls.iter().filter(|c| c.0 == kind).map(|c| c.2).collect();
+        (median(&v), v.len())
+    }
+}
+
+/// Runs `calls` calls of the scene; `print` shows each as it comes, `record` collects the inputs.
+fn episode(engine: &Engine, scene: &Scene, calls: usize, print: bool, mut record: Option<&mut EpisodeFile>) -> Res<Run> {
+    let cfg = engine.config();
+    let mut ep = engine.start_episode(&PROMPT)?;
+    // The episode's own noise stream (Episode::step draws the same).
+    let mut rng = SplitMix64::new(engine.options.seed);
+    let mut out = Run { calls: Vec::new(), memory: ep.memory(), actions: Vec::new() };
+    if print {
+        println!("{:>4} {:>4}  {:<4}  {:<7}  {:>9}  history tokens read", "call", "t", "kind", "cameras", "latency");
+    }
+    for i in 0..calls {
+        let (images, cams) = scene.frame(i);
+        let state = state(cfg, i);
+        let noise: Vec<f32> = (0..cfg.action_horizon * cfg.action_dim).map(|_| rng.normal()).collect();
+        let obs = Observation { images: &images, camera_available: &cams, state: &state };
+        if let Some(file) = record.as_deref_mut() {
+            file.push(&obs, &noise)?;
+        }
+        let chunk = ep.step_with_noise(&obs, &noise)?;
+        let read = history_read(chunk.kind, &ep.last_views()?);
+        let latency = chunk.latency.as_secs_f64();
+        if print {
+            let cams: Vec<String> = cams.iter().enumerate().map(|(c, &a)| if a { c.to_string() } else { "-".into() }).collect();
+            let reads: Vec<String> = ["p", "s", "f"]
+                .iter()
+                .zip(read)
+                .filter_map(|(g, n)| n.map(|n| format!("{g} {n:>3}")))
+                .collect();
+            let kind = match chunk.kind {
+                CallKind::Slow => "slow",
+                CallKind::Fast => "fast",
+            };
+            println!(
+                "{i:>4} {:>4}  {kind:<4}  {:<7}  {:>9}  {}",
+                chunk.t,
+                cams.join(" "),
+                fmt_ms(Some(latency)),
+                reads.join("  ")
+            );
+        }
+        out.calls.push((chunk.kind, chunk.t, latency, read));
+        out.actions.extend_from_slice(&chunk.actions);
+    }
+    out.memory = ep.memory();
+    Ok(out)
+}
+
+pub fn run(args: &Args) -> Res<()> {
+    if args.calls == 0 {
+        return fail("--calls must be at least 1");
+    }
+    let mode = parse_mode(&args.mode)?;
+    let mut options = EngineOptions { mode, ..Default::default() };
+    if let Some(r) = args.ratio {
+        options.ratio = PerConsumer::all(r);
+    }
+    let gpu = open_gpu(args.backend.as_deref())?;
+    let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), "tiny")?;
+    let cfg = ckpt.config().clone();
+    if cfg.cameras < 3 {
+        return fail(format!("the demo's scene has three cameras; the checkpoint's model has {}", cfg.cameras));
+    }
+    let engine = load_engine(&gpu, &ckpt, &options, ModelOptions::default())?;
+    let o = &engine.options;
+    println!("d2vla demo on {}", adapter_line(&gpu));
+    println!(
+        "checkpoint {} ({} cameras of {}×{}, P = {}, H = {}); mode {}, E = {}, V = {}, N_slow = {}, N_fast = {}, ratio p/s/f {}/{}/{}",
+        ckpt.path().display(),
+        cfg.cameras,
+        cfg.vision.image_size,
+        cfg.vision.image_size,
+        cfg.block_len(),
+        cfg.action_horizon,
+        o.mode.name(),
+        o.e,
+        o.v,
+        o.n_slow,
+        o.n_fast,
+        o.ratio.p,
+        o.ratio.s,
+        o.ratio.f
+    );
+    println!("camera 2 drops out at calls {DROPOUT:?}\n");
+    let scene = Scene::new(&cfg);
+    let mut record = args.record.as_ref().map(|_| EpisodeFile::new(options.clone(), &PROMPT, &cfg));
+    let main = episode(&engine, &scene, args.calls, true, record.as_mut())?;
+
+    // The π0.5 baseline on the same scene: a short single-frame episode.
+    let single = if mode == Mode::SingleFrame {
+        None
+    } else {
+        let sf_options = EngineOptions { mode: Mode::SingleFrame, ..options.clone() };
+        let sf = Engine { model: engine.model, options: sf_options.resolve(&cfg)? };
+        let run = episode(&sf, &scene, args.calls.min(4), false, None)?;
+        Some(run)
+    };
+
+    println!("\nlatency (median)     calls   latency");
+    let name = mode.name();
+    for (kind, label) in [(CallKind::Slow, "slow"), (CallKind::Fast, "fast")] {
+        let (m, n) = main.median_latency(kind);
+        if n > 0 {
+            println!("  {:<18} {n:>5}   {:>9}", format!("{label} ({name})"), fmt_ms(m));
+        }
+    }
+    let sf_run = single.as_ref().unwrap_or(&main);
+    let (m, n) = sf_run.median_latency(CallKind::Slow);
+    println!("  {:<18} {n:>5}   {:>9}", "single-frame", fmt_ms(m));
+
+    println!("\nGPU memory       {:>12}{}", name, if single.is_some() { format!("  {:>12}", "single-frame") } else { String::new() });
+    let rows = |m: &MemoryReport| [m.weights, m.slow_memory, m.fast_memory, m.scores, m.scratch, m.total()];
+    let labels = ["weights", "slow memory", "fast memory", "scores", "scratch", "total"];
+    let a = rows(&main.memory);
+    let b = single.as_ref().map(|s| rows(&s.memory));
+    for (i, label) in labels.iter().enumerate() {
+        let other = b.map_or(String::new(), |b| format!("  {:>12}", fmt_bytes(b[i])));
+        println!("  {label:<14} {:>12}{other}", fmt_bytes(a[i]));
+    }
+    println!(
+        "\nactions checksum (FNV-1a of the f32 bits of all {} calls' [H, D] actions): {:#018x}",
+        args.calls,
+        fnv1a(&main.actions)
+    );
+    if let (Some(path), Some(file)) = (&args.record, record) {
+        file.write(path)?;
+        println!(
+            "recorded the episode to {}; replay it with\n  d2vla replay --checkpoint {} --episode {} --out replayed.safetensors",
+            path.display(),
+            ckpt.path().display(),
+            path.display()
+        );
+    }
+    Ok(())
+}
