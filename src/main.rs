@@ -25,8 +25,10 @@ const MODES: [&str; 3] = ["d2vla", "full-kv", "single-frame"];
 
 #[derive(Subcommand)]
 enum Command {
-    /// The main job: a synthetic episode — three cameras watching coloured
-    /// discs move, one camera dropping out for two calls — on the `tiny`
+    /// The main job: a synthetic episode on the tiny model, per call and summed up.
+    ///
+    /// Three cameras watch coloured discs move, one camera drops out for two
+    /// calls; the model is the `tiny`
     /// checkpoint (written once with seed 0 and cached), printing each call's
     /// kind, latency and the history tokens each consumer read, then slow vs
     /// fast vs single-frame latency, GPU memory by component and a checksum
@@ -51,8 +53,9 @@ enum Command {
         #[arg(long)]
         record: Option<PathBuf>,
     },
-    /// The paper's comparison on this adapter: single-frame vs full-kv vs
-    /// d2vla at the same sizes (median latency of slow and fast calls, GPU
+    /// The paper's comparison on this adapter: modes and a ratio sweep.
+    ///
+    /// single-frame vs full-kv vs d2vla at the same sizes (median latency of slow and fast calls, GPU
     /// memory), then a sweep of the retention ratio 1.0 … 0.3 (d2vla, every
     /// consumer) with latency and the history tokens read.
     Bench {
@@ -78,7 +81,9 @@ enum Command {
         #[arg(long)]
         plot: Option<PathBuf>,
     },
-    /// Replays a recorded episode file (SPEC §9): the engine options from its
+    /// Replays a recorded episode file (SPEC §9).
+    ///
+    /// The engine options come from its
     /// `d2vla.options` metadata, every call with the file's noise; writes
     /// `actions`, `kind`, `t` and, with --trace, each call's read views and
     /// the scores after it.
@@ -111,7 +116,9 @@ enum Command {
         #[arg(long)]
         backend: Option<String>,
     },
-    /// Writes a checkpoint of deterministic random weights for a preset: every
+    /// Writes a checkpoint of deterministic random weights for a preset.
+    ///
+    /// Every
     /// tensor the model reads (openpi names, SPEC §1), the config in the header
     /// metadata, fresh adapters that refine nothing. One tensor is generated at
     /// a time, so `pi05` needs about 7 GB of disk but little memory.
@@ -382,7 +389,16 @@ fn replay_cmd(
 
 fn main() -> ExitCode {
     ensure_runtime_dir();
-    let cli = Cli::parse();
+    let cli = match Cli::try_parse() {
+        Ok(cli) => cli,
+        // --help, --version, and a bare `d2vla` (help on stderr): as clap does them.
+        Err(e) if !e.use_stderr() || e.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => e.exit(),
+        Err(e) => {
+            let msg = e.render().to_string();
+            eprint!("d2vla: {}", msg.strip_prefix("error: ").unwrap_or(&msg));
+            return ExitCode::from(2);
+        }
+    };
     let result = match cli.command {
         Command::Demo { checkpoint, mode, calls, ratio, backend, record } => demo::run(&demo::Args {
             checkpoint,
