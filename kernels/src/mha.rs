@@ -88,7 +88,6 @@ const OP: &str = "mha";
 const BLOCK: usize = 16;
 const MAX_KEYS: usize = 64;
 const MAX_TILE: usize = 1024;
-const DEFAULT_ROWS: usize = 16;
 const DEFAULT_KEYS: usize = 64;
 /// Lanes per workgroup at most (more head dim goes to d-slices).
 const DEFAULT_LANES: usize = 256;
@@ -124,7 +123,14 @@ fn env_size(name: &'static str, ok: impl Fn(usize) -> bool, what: &str) -> Resul
 
 /// Checks that rows `0..rows` of a column slice lie inside an f32 tensor:
 /// element `offset + r·stride + c` for `c < width`.
-fn check_slice(what: &str, t: &Tensor, offset: usize, stride: usize, rows: usize, width: usize) -> Result<()> {
+fn check_slice(
+    what: &str,
+    t: &Tensor,
+    offset: usize,
+    stride: usize,
+    rows: usize,
+    width: usize,
+) -> Result<()> {
     if t.dtype() != DType::F32 {
         return Err(Error::DType {
             op: OP,
@@ -185,8 +191,14 @@ impl MhaArgs<'_> {
             .heads
             .checked_mul(self.head_dim)
             .ok_or_else(|| Error::shape(OP, "heads × head_dim overflows"))?;
-        let q_rows = self.segments.checked_mul(self.nq).ok_or_else(|| Error::shape(OP, "segments × nq overflows"))?;
-        let k_rows = self.segments.checked_mul(self.nk).ok_or_else(|| Error::shape(OP, "segments × nk overflows"))?;
+        let q_rows = self
+            .segments
+            .checked_mul(self.nq)
+            .ok_or_else(|| Error::shape(OP, "segments × nq overflows"))?;
+        let k_rows = self
+            .segments
+            .checked_mul(self.nk)
+            .ok_or_else(|| Error::shape(OP, "segments × nk overflows"))?;
         check_slice("q", self.q, self.q_offset, self.q_stride, q_rows, width)?;
         check_slice("k", self.k, self.k_offset, self.k_stride, k_rows, width)?;
         check_slice("v", self.v, self.v_offset, self.v_stride, k_rows, width)?;
@@ -202,7 +214,10 @@ impl MhaArgs<'_> {
             if m.len() != k_rows {
                 return Err(Error::shape(
                     OP,
-                    format!("key_valid must hold segments × nk = {k_rows} values, got {:?}", m.shape()),
+                    format!(
+                        "key_valid must hold segments × nk = {k_rows} values, got {:?}",
+                        m.shape()
+                    ),
                 ));
             }
         }
@@ -210,7 +225,7 @@ impl MhaArgs<'_> {
     }
 
     fn tiles(&self, max_lanes: usize) -> Result<Tiles> {
-        let vec4 = self.head_dim % 4 == 0
+        let vec4 = self.head_dim.is_multiple_of(4)
             && [
                 self.q_offset,
                 self.q_stride,
@@ -222,16 +237,31 @@ impl MhaArgs<'_> {
                 self.out_stride,
             ]
             .iter()
-            .all(|x| x % 4 == 0);
+            .all(|x| x.is_multiple_of(4));
         let units = if vec4 { self.head_dim / 4 } else { self.head_dim };
-        let rows = env_size("D2VLA_MHA_ROWS", |n| n == 16 || n == 32, "16 or 32")?.unwrap_or(DEFAULT_ROWS);
-        let keys = env_size("D2VLA_MHA_KEYS", |n| n % BLOCK == 0 && (BLOCK..=MAX_KEYS).contains(&n), "a multiple of 16 up to 64")?
-            .unwrap_or(DEFAULT_KEYS)
-            .min(MAX_TILE / rows);
-        let max_lanes = env_size("D2VLA_MHA_LANES", |n| n % 8 == 0 && (8..=1024).contains(&n), "a multiple of 8 up to 1024")?
-            .unwrap_or(DEFAULT_LANES)
-            .min(max_lanes / 8 * 8)
-            .max(8);
+        // Few keys (the editor's Dl: 32) leave a 16-query block with only
+        // two score tasks; 32 queries give the lanes twice the work per load
+        // of values (measured 10 % faster there).
+        let rows = match env_size("D2VLA_MHA_ROWS", |n| n == 16 || n == 32, "16 or 32")? {
+            Some(r) => r,
+            None if self.nk <= 32 && self.nq >= 64 => 2 * BLOCK,
+            None => BLOCK,
+        };
+        let keys = env_size(
+            "D2VLA_MHA_KEYS",
+            |n| n.is_multiple_of(BLOCK) && (BLOCK..=MAX_KEYS).contains(&n),
+            "a multiple of 16 up to 64",
+        )?
+        .unwrap_or(DEFAULT_KEYS)
+        .min(MAX_TILE / rows);
+        let max_lanes = env_size(
+            "D2VLA_MHA_LANES",
+            |n| n.is_multiple_of(8) && (8..=1024).contains(&n),
+            "a multiple of 8 up to 1024",
+        )?
+        .unwrap_or(DEFAULT_LANES)
+        .min(max_lanes / 8 * 8)
+        .max(8);
         // A lane owns 16 queries × 4 head-dim units; the units of a head
         // beyond what the lanes hold go to further d-slices.
         let groups = rows / BLOCK;
@@ -241,7 +271,14 @@ impl MhaArgs<'_> {
         } else {
             (4 * (max_lanes / groups), max_lanes / groups * groups)
         };
-        Ok(Tiles { vec4, lanes, rows, keys, slice, slices: units.div_ceil(slice) })
+        Ok(Tiles {
+            vec4,
+            lanes,
+            rows,
+            keys,
+            slice,
+            slices: units.div_ceil(slice),
+        })
     }
 }
 
@@ -258,7 +295,12 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
     }
     let max_lanes = gpu.limits().max_compute_invocations_per_workgroup as usize;
     let t = a.tiles(max_lanes)?;
-    let (qb, kb, vb, ob) = (a.q.buffer("mha q")?, a.k.buffer("mha k")?, a.v.buffer("mha v")?, a.out.buffer("mha out")?);
+    let (qb, kb, vb, ob) = (
+        a.q.buffer("mha q")?,
+        a.k.buffer("mha k")?,
+        a.v.buffer("mha v")?,
+        a.out.buffer("mha out")?,
+    );
     let mb = match a.key_valid {
         Some(m) => Some(m.buffer("mha key_valid")?),
         None => None,
@@ -298,10 +340,21 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
     let dummy = k.dummy.buffer("dummy")?;
     let grid = [
         u32_of(a.nq.div_ceil(t.rows))?,
-        u32_of(a.heads.checked_mul(t.slices).ok_or_else(|| Error::shape(OP, "heads × slices overflows"))?)?,
+        u32_of(
+            a.heads
+                .checked_mul(t.slices)
+                .ok_or_else(|| Error::shape(OP, "heads × slices overflows"))?,
+        )?,
         u32_of(a.segments)?,
     ];
-    dispatch(gpu, OP, pipeline, Some(&params), &[qb, kb, vb, mb.unwrap_or(dummy), ob], grid)
+    dispatch(
+        gpu,
+        OP,
+        pipeline,
+        Some(&params),
+        &[qb, kb, vb, mb.unwrap_or(dummy), ob],
+        grid,
+    )
 }
 
 /// FLOPs of one call: QKᵀ and PV, multiply and add counted apart.
@@ -344,7 +397,9 @@ pub fn reference<'a>(a: &RefArgs<'a>) -> Vec<f64> {
             let row = s * a.nq + i;
             for h in 0..a.heads {
                 let q = &a.q[a.q_offset + row * a.q_stride + h * dh..][..dh];
-                let key = |t: &'a [f32], off: usize, stride: usize, j: usize| &t[off + (s * a.nk + j) * stride + h * dh..][..dh];
+                let key = |t: &'a [f32], off: usize, stride: usize, j: usize| {
+                    &t[off + (s * a.nk + j) * stride + h * dh..][..dh]
+                };
                 let z: Vec<f64> = valid
                     .iter()
                     .map(|&j| {
