@@ -17,6 +17,12 @@ struct Obs {
     noise: Vec<f32>,
 }
 
+impl Obs {
+    fn get(&self) -> Observation<'_> {
+        Observation { images: &self.images, camera_available: &self.cams, state: &self.state }
+    }
+}
+
 /// Deterministic observations: call `i` sees images drawn from seed `i`;
 /// camera 1 drops out on every fourth call.
 fn observations(cfg: &ModelConfig, n: usize) -> Vec<Obs> {
@@ -53,7 +59,7 @@ fn episode_follows_the_dual_rate_schedule() {
         let mut ep = engine.start_episode(&[1, 2, 3, 4]).unwrap();
         for (i, o) in obs.iter().enumerate() {
             let chunk = ep
-                .step_with_noise(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }, &o.noise)
+                .step_with_noise(&o.get(), &o.noise)
                 .unwrap();
             let t = i * e;
             assert_eq!(chunk.t, t);
@@ -86,7 +92,7 @@ fn run_episode(engine: &Engine, obs: &[Obs]) -> Vec<Vec<f32>> {
     let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
     obs.iter()
         .map(|o| {
-            ep.step_with_noise(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }, &o.noise)
+            ep.step_with_noise(&o.get(), &o.noise)
                 .unwrap()
                 .actions
         })
@@ -146,9 +152,7 @@ fn bad_input_is_an_error_and_the_episode_goes_on() {
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let want = run_episode(&engine, &obs);
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
-        fn good(o: &Obs) -> Observation<'_> {
-            Observation { images: &o.images, camera_available: &o.cams, state: &o.state }
-        }
+        let good = Obs::get;
         ep.step_with_noise(&good(&obs[0]), &obs[0].noise).unwrap();
         let mut nan = obs[1].images.clone();
         nan[17] = f32::NAN;
@@ -195,7 +199,7 @@ fn engine_matches_the_reference_episode() {
             for (i, o) in obs.iter().enumerate() {
                 let label = format!("{} {} call {i}", b.name, opts.mode.name());
                 let got = ep
-                    .step_with_noise(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }, &o.noise)
+                    .step_with_noise(&o.get(), &o.noise)
                     .unwrap();
                 let want = reference
                     .step(&RefObservation { images: &o.images, camera_available: &o.cams, state: &o.state, noise: &o.noise })
@@ -241,7 +245,7 @@ fn calls_create_no_buffers() {
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let mut ep = engine.start_episode(&[1, 2]).unwrap();
         let step = |ep: &mut d2vla::engine::Episode<'_>, o: &Obs| {
-            ep.step(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }).unwrap()
+            ep.step(&o.get()).unwrap()
         };
         for o in &obs[..3] {
             step(&mut ep, o);
@@ -276,7 +280,7 @@ fn long_episode_keeps_memory_flat() {
         let (mut buffers, mut rss) = (0, 0);
         for i in 0..calls {
             let o = &obs[i % obs.len()];
-            let chunk = ep.step(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }).unwrap();
+            let chunk = ep.step(&o.get()).unwrap();
             assert!(chunk.actions.iter().all(|a| a.is_finite()), "{} call {i}", b.name);
             if i == 12 {
                 buffers = b.gpu().buffers_created();
@@ -312,7 +316,7 @@ fn profiled_calls_time_each_stage() {
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
         for (i, o) in obs.iter().enumerate() {
             let (chunk, profile) = ep
-                .step_profiled(&Observation { images: &o.images, camera_available: &o.cams, state: &o.state }, &o.noise)
+                .step_profiled(&o.get(), &o.noise)
                 .unwrap();
             assert_eq!(chunk.actions, want[i], "{} call {i}", b.name);
             let stages = &profile.stages;
