@@ -1,0 +1,149 @@
+//! The `d2vla` tool's demo and bench, run as a user runs them, on every
+//! backend named in `D2VLA_TEST_BACKENDS` (default `vulkan,gl`).
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_d2vla"));
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        let dir = std::env::temp_dir().join("d2vla-xdg");
+        let _ = std::fs::create_dir_all(&dir);
+        c.env("XDG_RUNTIME_DIR", dir);
+    }
+    c
+}
+
+fn backends() -> Vec<String> {
+    let list = std::env::var("D2VLA_TEST_BACKENDS").unwrap_or_else(|_| "vulkan,gl".into());
+    list.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
+}
+
+/// A temporary directory removed on drop.
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(name: &str) -> Self {
+        let d = std::env::temp_dir().join(format!("d2vla-cli-test-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(&d).unwrap();
+        TempDir(d)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+#[track_caller]
+fn ok(out: &Output) -> (String, String) {
+    let (o, e) = (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned());
+    assert!(out.status.success(), "failed:\n{o}\n{e}");
+    (o, e)
+}
+
+fn checksum(stdout: &str) -> String {
+    let line = stdout.lines().find(|l| l.contains("checksum")).unwrap_or_else(|| panic!("no checksum in\n{stdout}"));
+    line.rsplit(' ').next().unwrap().to_string()
+}
+
+/// The demo writes the tiny checkpoint into `$XDG_CACHE_HOME/d2vla` once and
+/// reuses it; prints a line per call with its kind and cameras, the final
+/// latency table, memory and checksum; and the episode it records replays,
+/// in another process, to the same checksum (the demo is deterministic).
+#[test]
+fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
+    let cache = TempDir::new("cache");
+    let work = TempDir::new("work");
+    let mut first = true;
+    for backend in backends() {
+        let ep = work.0.join(format!("ep-{backend}.safetensors"));
+        let out = bin()
+            .env("XDG_CACHE_HOME", &cache.0)
+            .args(["demo", "--calls", "7", "--backend", &backend, "--record"])
+            .arg(&ep)
+            .output()
+            .unwrap();
+        let (stdout, stderr) = ok(&out);
+        // Written by the first run, reused by the next.
+        assert_eq!(stderr.contains("writing the tiny checkpoint"), first, "{stderr}");
+        first = false;
+        let calls: Vec<&str> = stdout.lines().filter(|l| l.trim_start().starts_with(|c: char| c.is_ascii_digit())).collect();
+        assert_eq!(calls.len(), 7, "{stdout}");
+        // E = 8, V = 24: slow, fast, fast, slow, …; camera 2 out at call 5 and 6.
+        for (i, l) in calls.iter().enumerate() {
+            let kind = if i % 3 == 0 { " slow " } else { " fast " };
+            assert!(l.contains(kind), "call {i}: {l}");
+            assert_eq!(l.contains("0 1 -"), i == 5 || i == 6, "call {i}: {l}");
+        }
+        for needle in ["slow (d2vla)", "fast (d2vla)", "single-frame", "GPU memory", "weights", "slow memory", "fast memory", "scores", "scratch", "total"] {
+            assert!(stdout.contains(needle), "no '{needle}' in\n{stdout}");
+        }
+        let sum = checksum(&stdout);
+        assert!(sum.starts_with("0x") && sum.len() == 18, "{sum}");
+        let ckpt = cache.0.join("d2vla").join("tiny-seed0.safetensors");
+        assert!(ckpt.is_file());
+
+        let replayed = work.0.join(format!("out-{backend}.safetensors"));
+        let out = bin()
+            .args(["replay", "--backend", &backend, "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--episode")
+            .arg(&ep)
+            .arg("--out")
+            .arg(&replayed)
+            .output()
+            .unwrap();
+        let (stdout, _) = ok(&out);
+        assert_eq!(checksum(&stdout), sum, "{backend}: the replay of the demo's recording differs");
+    }
+    // Bad flags and options: one clean line, a failing exit.
+    for args in [&["demo", "--calls", "0"][..], &["demo", "--ratio", "1.5"], &["demo", "--mode", "fast"], &["demo", "--backend", "nope"]] {
+        let out = bin().env("XDG_CACHE_HOME", &cache.0).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.starts_with("d2vla: ") && !err.contains("panicked"), "{args:?}: {err}");
+    }
+}
+
+/// `bench --json` is one JSON document with the three modes and the eight
+/// ratios; selection shrinks the history read; `--plot` writes an SVG;
+/// `--preset pi05` is refused on a software adapter.
+#[test]
+fn bench_json_plot_and_the_pi05_refusal() {
+    let cache = TempDir::new("bench-cache");
+    let backend = backends().into_iter().next().expect("D2VLA_TEST_BACKENDS names no backend");
+    let svg = cache.0.join("bench.svg");
+    let out = bin()
+        .env("XDG_CACHE_HOME", &cache.0)
+        .args(["bench", "--json", "--calls", "3", "--warmup", "3", "--backend", &backend, "--plot"])
+        .arg(&svg)
+        .output()
+        .unwrap();
+    let (stdout, _) = ok(&out);
+    let doc: serde_json::Value = serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}:\n{stdout}"));
+    let modes: Vec<&str> = doc["modes"].as_array().unwrap().iter().map(|m| m["mode"].as_str().unwrap()).collect();
+    assert_eq!(modes, ["single-frame", "full-kv", "d2vla"]);
+    assert_eq!(doc["modes"][0]["fast"]["calls"], 0);
+    for m in doc["modes"].as_array().unwrap() {
+        assert!(m["slow"]["median_s"].as_f64().unwrap() > 0.0);
+        assert!(m["memory_bytes"]["total"].as_u64().unwrap() > m["memory_bytes"]["weights"].as_u64().unwrap());
+    }
+    let (full, sel) = (&doc["modes"][1]["history_read_mean"], &doc["modes"][2]["history_read_mean"]);
+    for g in ["p", "s", "f"] {
+        assert!(sel[g].as_f64().unwrap() < full[g].as_f64().unwrap(), "{g}: {sel} vs {full}");
+    }
+    let ratios: Vec<f64> = doc["sweep"].as_array().unwrap().iter().map(|r| r["ratio"].as_f64().unwrap()).collect();
+    assert_eq!(ratios, [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3]);
+    let reads: Vec<f64> = doc["sweep"].as_array().unwrap().iter().map(|r| r["history_read_mean"]["p"].as_f64().unwrap()).collect();
+    assert!(reads.windows(2).all(|w| w[1] <= w[0]), "history read must not grow as the ratio falls: {reads:?}");
+    let svg = std::fs::read_to_string(&svg).unwrap();
+    assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>") && svg.contains("<polyline"), "{svg}");
+
+    if doc["adapter"]["software"] == true {
+        let out = bin().args(["bench", "--preset", "pi05", "--backend", &backend]).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.starts_with("d2vla: ") && err.contains("hardware GPU"), "{err}");
+    }
+}
