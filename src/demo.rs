@@ -104,8 +104,8 @@ impl Scene {
                         let dist = ((u - cx).powi(2) + (v - cy).powi(2)).sqrt();
                         // One pixel of soft edge.
                         let cover = ((d.r - dist) * s as f32 + 0.5).clamp(0.0, 1.0);
-                        for ch in 0..3 {
-                            px[ch] = px[ch] * (1.0 - cover) + d.rgb[ch] * cover;
+                        for (p, c) in px.iter_mut().zip(d.rgb) {
+                            *p = *p * (1.0 - cover) + c * cover;
                         }
                     }
                     for ch in 0..3 {

@@ -241,8 +241,10 @@ fn bad_episode_files_are_errors_naming_the_tensor() {
     let good = episode_file(&cfg, EngineOptions::default(), 3).to_bytes().unwrap();
     let st = SafeTensors::deserialize(&good).unwrap();
     let meta = HashMap::from([(OPTIONS_KEY.to_string(), EngineOptions::default().to_json())]);
+    /// A tensor as written: dtype, shape, bytes.
+    type Raw = (Dtype, Vec<usize>, Vec<u8>);
     /// `None`: keep the tensor; `Some(None)`: drop it; `Some(Some(t))`: replace it.
-    type Edit = Box<dyn Fn(&str, &TensorView) -> Option<Option<(Dtype, Vec<usize>, Vec<u8>)>>>;
+    type Edit = Box<dyn Fn(&str, &TensorView) -> Option<Option<Raw>>>;
     let rebuild = |edit: &Edit, meta: &HashMap<String, String>| -> Vec<u8> {
         let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
         for (name, t) in st.tensors() {
@@ -256,7 +258,7 @@ fn bad_episode_files_are_errors_naming_the_tensor() {
             owned.iter().map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap())).collect();
         safetensors::serialize(views, &Some(meta.clone())).unwrap()
     };
-    let only = |target: &'static str, f: fn(&TensorView) -> (Dtype, Vec<usize>, Vec<u8>)| -> Edit {
+    let only = |target: &'static str, f: fn(&TensorView) -> Raw| -> Edit {
         Box::new(move |name, t| (name == target).then(|| Some(f(t))))
     };
     let remove = |target: &'static str| -> Edit { Box::new(move |name, _| (name == target).then_some(None)) };
