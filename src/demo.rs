@@ -195,6 +195,9 @@ pub fn run(args: &Args) -> Res<()> {
     let mut options = EngineOptions { mode, ..Default::default() };
     if let Some(r) = args.ratio {
         options.ratio = PerConsumer::all(r);
+        if mode != Mode::D2vla {
+            eprintln!("note: {} reads every history slot; --ratio applies to d2vla", mode.name());
+        }
     }
     let gpu = open_gpu(args.backend.as_deref())?;
     let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), "tiny")?;
@@ -222,7 +225,11 @@ pub fn run(args: &Args) -> Res<()> {
         o.ratio.s,
         o.ratio.f
     );
-    println!("camera 2 drops out at calls {DROPOUT:?}\n");
+    let drops: Vec<usize> = DROPOUT.iter().copied().filter(|&c| c < args.calls).collect();
+    if !drops.is_empty() {
+        println!("camera 2 drops out at calls {drops:?}");
+    }
+    println!();
     let scene = Scene::new(&cfg);
     let mut record = args.record.as_ref().map(|_| EpisodeFile::new(options.clone(), &PROMPT, &cfg));
     let main = episode(&engine, &scene, args.calls, true, record.as_mut())?;
@@ -237,17 +244,19 @@ pub fn run(args: &Args) -> Res<()> {
         Some(run)
     };
 
-    println!("\nlatency (median)     calls   latency");
+    println!("\nlatency (median)       calls    latency");
     let name = mode.name();
-    for (kind, label) in [(CallKind::Slow, "slow"), (CallKind::Fast, "fast")] {
-        let (m, n) = main.median_latency(kind);
-        if n > 0 {
-            println!("  {:<18} {n:>5}   {:>9}", format!("{label} ({name})"), fmt_ms(m));
+    if single.is_some() {
+        for (kind, label) in [(CallKind::Slow, "slow"), (CallKind::Fast, "fast")] {
+            let (m, n) = main.median_latency(kind);
+            if n > 0 {
+                println!("  {:<20} {n:>5}  {:>9}", format!("{label} ({name})"), fmt_ms(m));
+            }
         }
     }
     let sf_run = single.as_ref().unwrap_or(&main);
     let (m, n) = sf_run.median_latency(CallKind::Slow);
-    println!("  {:<18} {n:>5}   {:>9}", "single-frame", fmt_ms(m));
+    println!("  {:<20} {n:>5}  {:>9}", "single-frame", fmt_ms(m));
 
     println!("\nGPU memory       {:>12}{}", name, if single.is_some() { format!("  {:>12}", "single-frame") } else { String::new() });
     let rows = |m: &MemoryReport| [m.weights, m.slow_memory, m.fast_memory, m.scores, m.scratch, m.total()];
