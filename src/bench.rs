@@ -219,14 +219,14 @@ pub fn run(args: &Args) -> Res<()> {
         println!("d2vla bench on {adapter}: preset {preset}, E = {}, V = {}, N_slow = {}, N_fast = {}, {steps} Euler steps", defaults.e, defaults.v, defaults.n_slow, defaults.n_fast);
         println!("each run: {warmup} calls to fill the memories, then {} measured calls; latency: median per kind; history p/s/f: tokens read from earlier blocks, mean per call\n", args.calls);
         println!(
-            "{:<13} {:>10} {:>10} {:>10} {:>10}  {:>14}  {:>10}",
+            "{:<13} {:>10} {:>10} {:>10} {:>10}  {:>17}  {:>10}",
             "mode", "slow", "fast", "GFLOP slow", "GFLOP fast", "history p/s/f", "GPU memory"
         );
         for (mode, m) in &modes {
             let (gs, gf) = m.gflop(&cfg, steps);
             let hist = format!("{}/{}/{}", fmt_read(m.read_mean(0)), fmt_read(m.read_mean(1)), fmt_read(m.read_mean(2)));
             println!(
-                "{:<13} {:>10} {:>10} {:>10} {:>10}  {:>14}  {:>10}",
+                "{:<13} {:>10} {:>10} {:>10} {:>10}  {:>17}  {:>10}",
                 mode.name(),
                 fmt_ms(median(&m.slow)),
                 fmt_ms(median(&m.fast)),
@@ -253,11 +253,11 @@ pub fn run(args: &Args) -> Res<()> {
         let total_read = |m: &Measured| (0..3).map(|g| m.read_mean(g).unwrap_or(0.0)).sum::<f64>();
         let full = sweep.first().map(|(_, m)| total_read(m)).unwrap_or(0.0);
         println!("\nretention ratio sweep (d2vla, every consumer)");
-        println!("{:>5} {:>10} {:>10}  {:>14} {:>9}", "ratio", "slow", "fast", "history p/s/f", "vs 1.0");
+        println!("{:>5} {:>10} {:>10}  {:>17} {:>9}", "ratio", "slow", "fast", "history p/s/f", "vs 1.0");
         for (r, m) in &sweep {
             let hist = format!("{}/{}/{}", fmt_read(m.read_mean(0)), fmt_read(m.read_mean(1)), fmt_read(m.read_mean(2)));
             let rel = if full > 0.0 { format!("{:.2}", total_read(m) / full) } else { "-".into() };
-            println!("{r:>5.1} {:>10} {:>10}  {:>14} {:>9}", fmt_ms(median(&m.slow)), fmt_ms(median(&m.fast)), hist, rel);
+            println!("{r:>5.1} {:>10} {:>10}  {:>17} {:>9}", fmt_ms(median(&m.slow)), fmt_ms(median(&m.fast)), hist, rel);
         }
     }
     if let Some(path) = &args.plot {
