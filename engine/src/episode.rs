@@ -244,19 +244,29 @@ impl<'e> Episode<'e> {
         let prefill_scale = Tensor::zeros(gpu, &[1], DType::F32)?;
 
         let siglip = Siglip::new(model)?;
-        let prefills = (0..o.n_slow)
-            .map(|slot| {
-                Prefill::new(
-                    model,
-                    &slow.ring,
-                    slot,
-                    &cp.bufs.entries,
-                    &cp.bufs.count,
-                    cp.capacity(),
-                    Some(&siglip.tokens),
-                )
-            })
-            .collect::<Result<Vec<_>>>()?;
+        // One prefill recorded per slow slot, all sharing the first one's buffers.
+        let first = Prefill::new(
+            model,
+            &slow.ring,
+            0,
+            &cp.bufs.entries,
+            &cp.bufs.count,
+            cp.capacity(),
+            Some(&siglip.tokens),
+        )?;
+        let mut prefills = Vec::with_capacity(o.n_slow);
+        for slot in 1..o.n_slow {
+            prefills.push(Prefill::sharing(
+                &first,
+                model,
+                &slow.ring,
+                slot,
+                &cp.bufs.entries,
+                &cp.bufs.count,
+                Some(&siglip.tokens),
+            )?);
+        }
+        prefills.insert(0, first);
         let solve_s = ExpertSolve::new(
             model,
             &slow.ring,
@@ -349,12 +359,26 @@ impl<'e> Episode<'e> {
                 cf.capacity(),
                 o.steps,
             )?;
+            // One adapter recorded per (anchor, FIFO slot), all sharing the first one's buffers.
+            let first = Adapter::new(model, &siglip.tokens, &slow.ring, 0, &fast.ring, 0)?;
             for a in 0..o.n_slow {
-                let row = (0..o.n_fast)
-                    .map(|out| Adapter::new(model, &siglip.tokens, &slow.ring, a, &fast.ring, out))
-                    .collect::<Result<Vec<_>>>()?;
+                let mut row = Vec::with_capacity(o.n_fast);
+                for out in 0..o.n_fast {
+                    if (a, out) != (0, 0) {
+                        row.push(Adapter::sharing(
+                            &first,
+                            model,
+                            &siglip.tokens,
+                            &slow.ring,
+                            a,
+                            &fast.ring,
+                            out,
+                        )?);
+                    }
+                }
                 adapters.push(row);
             }
+            adapters[0].insert(0, first);
             fast_head.push(score::zero_block(k, &scores_f, &cf.bufs.blocks, 1)?);
             fast_tail.push(select::select(
                 k,
@@ -578,8 +602,14 @@ impl<'e> Episode<'e> {
             vec![
                 ("scores and read view p", head[..3].iter().collect()),
                 ("siglip", sig),
-                ("vlm prefill", self.prefills[call.slot].dispatch_list().collect()),
-                ("scores p, read view s", head[3..].iter().chain(&self.slow_tail[..1]).collect()),
+                (
+                    "vlm prefill",
+                    self.prefills[call.slot].dispatch_list().collect(),
+                ),
+                (
+                    "scores p, read view s",
+                    head[3..].iter().chain(&self.slow_tail[..1]).collect(),
+                ),
                 ("expert solve", self.solve_s.dispatch_list().collect()),
                 ("scores s", self.slow_tail[1..].iter().collect()),
             ]
@@ -588,7 +618,12 @@ impl<'e> Episode<'e> {
             vec![
                 ("scores f", self.fast_head.iter().collect()),
                 ("siglip", sig),
-                ("adapter", self.adapters[call.anchor][call.slot].dispatch_list().collect()),
+                (
+                    "adapter",
+                    self.adapters[call.anchor][call.slot]
+                        .dispatch_list()
+                        .collect(),
+                ),
                 ("read view f", self.fast_tail[..1].iter().collect()),
                 ("expert solve", solve.dispatch_list().collect()),
                 ("scores f", self.fast_tail[1..].iter().collect()),
@@ -601,7 +636,11 @@ impl<'e> Episode<'e> {
     /// has them (one submission), else host-measured with each stage
     /// submitted and waited for on its own. The results equal an unprofiled
     /// call's; only the timing differs.
-    pub fn step_profiled(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<(ActionChunk, Profile)> {
+    pub fn step_profiled(
+        &mut self,
+        obs: &Observation<'_>,
+        noise: &[f32],
+    ) -> Result<(ActionChunk, Profile)> {
         let start = std::time::Instant::now();
         let call = self.prepare(obs, noise)?;
         let gpu = self.engine.model.gpu();
@@ -622,7 +661,13 @@ impl<'e> Episode<'e> {
         };
         let mut chunk = self.finish(call)?;
         chunk.latency = start.elapsed();
-        Ok((chunk, Profile { stages: names.into_iter().zip(times).collect(), gpu_clock }))
+        Ok((
+            chunk,
+            Profile {
+                stages: names.into_iter().zip(times).collect(),
+                gpu_clock,
+            },
+        ))
     }
 
     /// After the submission: the new block joins its memory, the actions come back.
@@ -667,9 +712,18 @@ impl<'e> Episode<'e> {
     ) -> Result<RobotChunk> {
         let d = self.engine.model.config.action_dim;
         let state = stats.normalize_state(raw_state, d)?;
-        let chunk = self.step(&Observation { images, camera_available, state: &state })?;
+        let chunk = self.step(&Observation {
+            images,
+            camera_available,
+            state: &state,
+        })?;
         let actions = stats.unnormalize_actions(&chunk.actions, d, raw_state)?;
-        Ok(RobotChunk { actions, dims: stats.action_dims(), execute: self.engine.options.e, chunk })
+        Ok(RobotChunk {
+            actions,
+            dims: stats.action_dims(),
+            execute: self.engine.options.e,
+            chunk,
+        })
     }
 
     /// Starts the episode over: empty memories, t = 0, the noise generator
@@ -753,15 +807,11 @@ impl<'e> Episode<'e> {
         let views =
             |c: &Consumer| c.bufs.blocks.bytes() + c.bufs.entries.bytes() + c.bufs.count.bytes();
         let scratch = self.siglip.bytes()
-            + self.prefills.iter().map(|p| p.bytes()).sum::<u64>()
+            // The recorded variants share the first prefill's and adapter's buffers.
+            + self.prefills[0].bytes()
             + self.solve_s.bytes()
             + self.solve_f.as_ref().map_or(0, |s| s.bytes())
-            + self
-                .adapters
-                .iter()
-                .flatten()
-                .map(|a| a.bytes())
-                .sum::<u64>()
+            + self.adapters.first().and_then(|r| r.first()).map_or(0, |a| a.bytes())
             + views(&self.p)
             + views(&self.s)
             + views(&self.f)

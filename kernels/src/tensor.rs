@@ -57,13 +57,15 @@ pub enum RowPadding {
 }
 
 /// One buffer of a tensor, holding the leading-dimension rows `rows`.
-#[derive(Debug)]
+#[derive(Clone, Debug)]
 pub struct Part {
     pub buffer: wgpu::Buffer,
     pub rows: Range<usize>,
 }
 
-#[derive(Debug)]
+/// A device tensor. `clone` is a second handle to the same device buffers
+/// (blocks recorded for different ring slots share their scratch that way).
+#[derive(Clone, Debug)]
 pub struct Tensor {
     shape: Vec<usize>,
     dtype: DType,

@@ -80,6 +80,49 @@ impl Adapter {
         out_ring: &KvRing,
         out_slot: usize,
     ) -> Result<Self> {
+        Self::build(
+            model,
+            image_tokens,
+            anchor_ring,
+            anchor_slot,
+            out_ring,
+            out_slot,
+            None,
+        )
+    }
+
+    /// The same adapter for another (anchor slot, FIFO slot) pair, sharing
+    /// `other`'s buffers (inputs, constants, scratch): only one runs at a
+    /// time, so an episode keeps one set for all its pairs.
+    pub fn sharing(
+        other: &Adapter,
+        model: &Model,
+        image_tokens: &Tensor,
+        anchor_ring: &KvRing,
+        anchor_slot: usize,
+        out_ring: &KvRing,
+        out_slot: usize,
+    ) -> Result<Self> {
+        Self::build(
+            model,
+            image_tokens,
+            anchor_ring,
+            anchor_slot,
+            out_ring,
+            out_slot,
+            Some(other),
+        )
+    }
+
+    fn build(
+        model: &Model,
+        image_tokens: &Tensor,
+        anchor_ring: &KvRing,
+        anchor_slot: usize,
+        out_ring: &KvRing,
+        out_slot: usize,
+        share: Option<&Adapter>,
+    ) -> Result<Self> {
         let cfg = &model.config;
         let k = &model.kernels;
         let gpu = model.gpu();
@@ -108,61 +151,81 @@ impl Adapter {
             Ok((w(&format!("{n}.weight"))?, w(&format!("{n}.bias"))?))
         };
 
-        // Folded constants.
-        let cam = w("adapter.camera_embed")?.to_vec(gpu)?;
-        let obs_b = w("adapter.obs_proj.bias")?.to_vec(gpu)?;
-        let mut tiled = Vec::with_capacity(n_img * da);
-        for ci in 0..c {
-            let row: Vec<f32> = (0..da).map(|j| cam[ci * da + j] + obs_b[j]).collect();
-            for _ in 0..t {
-                tiled.extend_from_slice(&row);
-            }
-        }
-        let cam_tiled = Tensor::from_f32(gpu, &[n_img, da], &tiled)?;
-        let fc2_b = w("adapter.delta_mlp.fc2.bias")?.to_vec(gpu)?;
-        let d_emb = w("adapter.delta_embed")?.to_vec(gpu)?;
-        let delta_bias = Tensor::from_f32(
-            gpu,
-            &[da],
-            &fc2_b
-                .iter()
-                .zip(&d_emb)
-                .map(|(a, b)| a + b)
-                .collect::<Vec<_>>(),
-        )?;
-
-        // δ enters a Linear(1 → d_a): padded to K = 4 (δ, 0, 0, 0) with the
-        // weight padded alike, so the GEMM reads X as vec4 rows. (lavapipe
-        // grows host memory by ~2 MB per dispatch of the scalar-X GEMM path
-        // that K = 1 would take.)
-        let delta = model.f32(&[1, 4])?;
-        let fc1_w = w("adapter.delta_mlp.fc1.weight")?.to_vec(gpu)?;
-        let fc1_w4: Vec<f32> = fc1_w.iter().flat_map(|&v| [v, 0.0, 0.0, 0.0]).collect();
-        let fc1_w4 = Tensor::weight(gpu, [da, 4], model.weights.matmul_dtype, &fc1_w4)?;
-        let context_valid = model.u32(&[n_ctx])?;
-        let anchor_valid = model.u32(&[p])?;
-        let ctx = model.f32(&[n_ctx, da])?;
-        let h = model.f32(&[n_ctx, da])?;
-        let qkv: Vec<Tensor> = (0..3)
-            .map(|_| model.f32(&[n_ctx, da]))
-            .collect::<Result<_>>()?;
-        let attn = model.f32(&[n_ctx, da])?;
-        let mlp = model.f32(&[n_ctx, a.mlp])?;
-        let d1 = model.f32(&[1, da])?;
         let (nq, queries) = (a.queries, w("adapter.pool.queries")?);
-        let qp = model.f32(&[nq, da])?;
-        let pa = model.f32(&[nq, da])?;
-        let z = model.f32(&[nq, da])?;
-        let zh = model.f32(&[nq, da])?;
-        let zm = model.f32(&[nq, a.mlp])?;
-        let ka = model.f32(&[p, kv])?;
-        let kn = model.f32(&[p, kv])?;
-        let kt = model.f32(&[p, da])?;
-        let vt = model.f32(&[p, da])?;
-        let r = model.f32(&[nq, da])?;
-        let dl = model.f32(&[p, da])?;
-        let hn = model.f32(&[p, da])?;
-        let hm = model.f32(&[p, a.mlp])?;
+        let (delta, context_valid, anchor_valid, all) = match share {
+            Some(o) => (
+                o.delta.clone(),
+                o.context_valid.clone(),
+                o.anchor_valid.clone(),
+                o._scratch.clone(),
+            ),
+            None => {
+                // Folded constants.
+                let cam = w("adapter.camera_embed")?.to_vec(gpu)?;
+                let obs_b = w("adapter.obs_proj.bias")?.to_vec(gpu)?;
+                let mut tiled = Vec::with_capacity(n_img * da);
+                for ci in 0..c {
+                    let row: Vec<f32> = (0..da).map(|j| cam[ci * da + j] + obs_b[j]).collect();
+                    for _ in 0..t {
+                        tiled.extend_from_slice(&row);
+                    }
+                }
+                let cam_tiled = Tensor::from_f32(gpu, &[n_img, da], &tiled)?;
+                let fc2_b = w("adapter.delta_mlp.fc2.bias")?.to_vec(gpu)?;
+                let d_emb = w("adapter.delta_embed")?.to_vec(gpu)?;
+                let delta_bias = Tensor::from_f32(
+                    gpu,
+                    &[da],
+                    &fc2_b
+                        .iter()
+                        .zip(&d_emb)
+                        .map(|(a, b)| a + b)
+                        .collect::<Vec<_>>(),
+                )?;
+
+                // δ enters a Linear(1 → d_a): padded to K = 4 (δ, 0, 0, 0) with the
+                // weight padded alike, so the GEMM reads X as vec4 rows. (lavapipe
+                // grows host memory by ~2 MB per dispatch of the scalar-X GEMM path
+                // that K = 1 would take.)
+                let delta = model.f32(&[1, 4])?;
+                let fc1_w = w("adapter.delta_mlp.fc1.weight")?.to_vec(gpu)?;
+                let fc1_w4: Vec<f32> = fc1_w.iter().flat_map(|&v| [v, 0.0, 0.0, 0.0]).collect();
+                let fc1_w4 = Tensor::weight(gpu, [da, 4], model.weights.matmul_dtype, &fc1_w4)?;
+                let context_valid = model.u32(&[n_ctx])?;
+                let anchor_valid = model.u32(&[p])?;
+                let ctx = model.f32(&[n_ctx, da])?;
+                let h = model.f32(&[n_ctx, da])?;
+                let qkv: Vec<Tensor> = (0..3)
+                    .map(|_| model.f32(&[n_ctx, da]))
+                    .collect::<Result<_>>()?;
+                let attn = model.f32(&[n_ctx, da])?;
+                let mlp = model.f32(&[n_ctx, a.mlp])?;
+                let d1 = model.f32(&[1, da])?;
+                let qp = model.f32(&[nq, da])?;
+                let pa = model.f32(&[nq, da])?;
+                let z = model.f32(&[nq, da])?;
+                let zh = model.f32(&[nq, da])?;
+                let zm = model.f32(&[nq, a.mlp])?;
+                let ka = model.f32(&[p, kv])?;
+                let kn = model.f32(&[p, kv])?;
+                let kt = model.f32(&[p, da])?;
+                let vt = model.f32(&[p, da])?;
+                let r = model.f32(&[nq, da])?;
+                let dl = model.f32(&[p, da])?;
+                let hn = model.f32(&[p, da])?;
+                let hm = model.f32(&[p, a.mlp])?;
+
+                let mut all = vec![
+                    cam_tiled, delta_bias, fc1_w4, ctx, h, attn, mlp, d1, qp, pa, z, zh, zm, ka,
+                    kn, kt, vt, r, dl, hn, hm,
+                ];
+                all.extend(qkv);
+                (delta, context_valid, anchor_valid, all)
+            }
+        };
+        let [cam_tiled, delta_bias, fc1_w4, ctx, h, attn, mlp, d1, qp, pa, z, zh, zm, ka, kn, kt, vt, r, dl, hn, hm, q0, q1, q2]: [Tensor; 24] =
+            all.try_into().map_err(|_| EngineError::Input("adapter buffers of another shape".into()))?;
+        let qkv = vec![q0, q1, q2];
 
         let mut pass = Pass::default();
         // Enc: visual rows, then the δ token.

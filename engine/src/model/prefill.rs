@@ -50,6 +50,53 @@ impl Prefill {
         view_capacity: usize,
         image_tokens: Option<&Tensor>,
     ) -> Result<Self> {
+        Self::build(
+            model,
+            ring,
+            slot,
+            view,
+            view_len,
+            view_capacity,
+            image_tokens,
+            None,
+        )
+    }
+
+    /// The same prefill into another ring slot, sharing `other`'s buffers
+    /// (inputs, scratch, statistics): only one of the two runs at a time, so
+    /// an episode keeps one set of prefill buffers for all its slow slots.
+    pub fn sharing(
+        other: &Prefill,
+        model: &Model,
+        ring: &KvRing,
+        slot: usize,
+        view: &Tensor,
+        view_len: &Tensor,
+        image_tokens: Option<&Tensor>,
+    ) -> Result<Self> {
+        Self::build(
+            model,
+            ring,
+            slot,
+            view,
+            view_len,
+            other.view_capacity,
+            image_tokens,
+            Some(other),
+        )
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn build(
+        model: &Model,
+        ring: &KvRing,
+        slot: usize,
+        view: &Tensor,
+        view_len: &Tensor,
+        view_capacity: usize,
+        image_tokens: Option<&Tensor>,
+        share: Option<&Prefill>,
+    ) -> Result<Self> {
         let cfg = &model.config;
         let k = &model.kernels;
         let g = &cfg.vlm;
@@ -65,21 +112,34 @@ impl Prefill {
                 "the ring was built for another model".into(),
             ));
         }
-        let x = model.f32(&[p, w])?;
-        let h = model.f32(&[p, w])?;
-        let q = model.f32(&[p, g.heads, g.head_dim])?;
-        let attn = model.f32(&[p, g.heads * g.head_dim])?;
-        let lse = model.f32(&[p, g.heads])?;
-        let mlp = model.f32(&[p, g.mlp])?;
-        let ids = model.u32(&[cfg.instruction_slots])?;
-        let own_rank = model.u32(&[p])?;
         let keys = view_capacity + p;
-        let a_sum = model.f32(&[g.depth, keys])?;
-        let rope = Tensor::from_f32(
-            model.gpu(),
-            &[keys, g.head_dim],
-            &rope_table(g.rope_theta, g.head_dim, keys),
-        )?;
+        let (x, ids, own_rank, a_sum, [h, q, attn, lse, mlp, rope]) = match share {
+            Some(o) => (
+                o.x.clone(),
+                o.ids.clone(),
+                o.own_rank.clone(),
+                o.a_sum.clone(),
+                std::array::from_fn(|i| o._scratch[i].clone()),
+            ),
+            None => (
+                model.f32(&[p, w])?,
+                model.u32(&[cfg.instruction_slots])?,
+                model.u32(&[p])?,
+                model.f32(&[g.depth, keys])?,
+                [
+                    model.f32(&[p, w])?,
+                    model.f32(&[p, g.heads, g.head_dim])?,
+                    model.f32(&[p, g.heads * g.head_dim])?,
+                    model.f32(&[p, g.heads])?,
+                    model.f32(&[p, g.mlp])?,
+                    Tensor::from_f32(
+                        model.gpu(),
+                        &[keys, g.head_dim],
+                        &rope_table(g.rope_theta, g.head_dim, keys),
+                    )?,
+                ],
+            ),
+        };
 
         let mut embed_pass = Pass::default();
         if let Some(tokens) = image_tokens {
