@@ -223,15 +223,17 @@ fn check_entries(
                 .try_fold(size, |acc, &d| acc.checked_mul(d));
             match needed {
                 Some(n) if n == end - begin => {}
-                Some(n) => return Err(tensor_err(
-                    &name,
-                    format!(
+                Some(n) => {
+                    return Err(tensor_err(
+                        &name,
+                        format!(
                         "data offsets [{begin}, {end}) hold {} bytes, but shape {} of {} needs {n}",
                         end - begin,
                         shape_str(&info.shape),
                         info.dtype
                     ),
-                )),
+                    ))
+                }
                 None => {
                     return Err(tensor_err(
                         &name,

@@ -19,9 +19,11 @@ pub use checkpoint::{
 };
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
-pub use episode::{ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation, Profile, RobotChunk};
-pub use norm_stats::NormStats;
+pub use episode::{
+    ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation, Profile, RobotChunk,
+};
 pub use error::{EngineError, Result};
+pub use norm_stats::NormStats;
 pub use options::{EngineOptions, Mode, PerConsumer};
 pub use progress::Progress;
 pub use replay::{replay, EpisodeFile, ReplayOutput, Trace};
