@@ -365,3 +365,54 @@ fn full_kv_equals_ratio_one_and_robot_units() {
         assert!(ep.step_robot(&obs[1].images, &obs[1].cams, &[0.0, f32::NAN, 0.0], &stats).is_err());
     }
 }
+
+/// The engine is `Send + Sync` and episodes are `Send`: two episodes
+/// stepped from two threads give what they give stepped in turn.
+#[test]
+fn episodes_on_two_threads_equal_episodes_in_turn() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    fn assert_send<T: Send>() {}
+    assert_send_sync::<Engine>();
+    assert_send::<d2vla::engine::Episode<'static>>();
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 4);
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let want = run_episode(&engine, &obs);
+        let (a, c) = std::thread::scope(|s| {
+            let t1 = s.spawn(|| run_episode(&engine, &obs));
+            let t2 = s.spawn(|| run_episode(&engine, &obs));
+            (t1.join().unwrap(), t2.join().unwrap())
+        });
+        assert_eq!(a, want, "{}", b.name);
+        assert_eq!(c, want, "{}", b.name);
+    }
+}
+
+/// A lost device surfaces as an error on the next call, not a panic, and a
+/// new engine on a new device works in the same process.
+#[test]
+fn device_loss_is_an_error_and_the_engine_can_be_rebuilt() {
+    use d2vla::kernels::{Gpu, GpuOptions};
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 2);
+    for b in backends() {
+        let backend = b.gpu().info().backend;
+        let opts = GpuOptions { backends: Some(backend.into()), ..GpuOptions::from_env() };
+        let gpu = Gpu::with_options(&opts).unwrap();
+        let engine = Engine::load(&gpu, &w, &EngineOptions::default(), F32).unwrap();
+        let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
+        ep.step_with_noise(&obs[0].get(), &obs[0].noise).unwrap();
+        gpu.destroy_device();
+        let err = ep.step_with_noise(&obs[1].get(), &obs[1].noise).unwrap_err().to_string();
+        assert!(err.to_lowercase().contains("lost") || err.to_lowercase().contains("destroy"), "{}: {err}", b.name);
+        drop(ep);
+        drop(engine);
+        let fresh = Gpu::with_options(&opts).unwrap();
+        let engine = Engine::load(&fresh, &w, &EngineOptions::default(), F32).unwrap();
+        let want = run_episode(&engine, &obs);
+        assert!(want.iter().flatten().all(|a| a.is_finite()), "{}", b.name);
+    }
+}

@@ -77,7 +77,10 @@ fn i32_bytes(v: &[i32]) -> Vec<u8> {
 /// place: a failed write never leaves a half file under the name.
 fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
     let shown = path.display().to_string();
-    let io = |source| EngineError::Io { path: shown.clone(), source };
+    let io = |source| EngineError::Io {
+        path: shown.clone(),
+        source,
+    };
     let name = path
         .file_name()
         .ok_or_else(|| EngineError::Input(format!("{shown} is not a file name")))?;
@@ -93,7 +96,10 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
 }
 
 /// Serializes named tensors `(name, dtype, shape, little-endian bytes)` with metadata.
-fn serialize(tensors: &[(&str, Dtype, Vec<usize>, Vec<u8>)], metadata: HashMap<String, String>) -> Result<Vec<u8>> {
+fn serialize(
+    tensors: &[(&str, Dtype, Vec<usize>, Vec<u8>)],
+    metadata: HashMap<String, String>,
+) -> Result<Vec<u8>> {
     let views = tensors
         .iter()
         .map(|(name, dtype, shape, data)| {
@@ -116,21 +122,33 @@ impl<'a> Read<'a> {
     fn get(&self, name: &str, dtypes: &[Dtype], dims: &str) -> Result<TensorView<'a>> {
         let rank = dims.split(',').count();
         let t = self.st.tensor(name).map_err(|_| {
-            tensor_err(self.path, name, format!("missing (expected {} [{dims}])", dtype_name(dtypes[0])))
+            tensor_err(
+                self.path,
+                name,
+                format!("missing (expected {} [{dims}])", dtype_name(dtypes[0])),
+            )
         })?;
         if !dtypes.contains(&t.dtype()) {
             let want: Vec<&str> = dtypes.iter().map(|&d| dtype_name(d)).collect();
             return Err(tensor_err(
                 self.path,
                 name,
-                format!("dtype {}, expected {}", dtype_name(t.dtype()), want.join(" or ")),
+                format!(
+                    "dtype {}, expected {}",
+                    dtype_name(t.dtype()),
+                    want.join(" or ")
+                ),
             ));
         }
         if t.shape().len() != rank {
             return Err(tensor_err(
                 self.path,
                 name,
-                format!("shape {} has {} dimensions, expected [{dims}]", shape_str(t.shape()), t.shape().len()),
+                format!(
+                    "shape {} has {} dimensions, expected [{dims}]",
+                    shape_str(t.shape()),
+                    t.shape().len()
+                ),
             ));
         }
         Ok(t)
@@ -159,8 +177,11 @@ fn dtype_name(d: Dtype) -> &'static str {
 /// f32 values of a checked F32 tensor, each finite (the error names the
 /// first that is not, by its index in `dims`).
 fn finite_f32(path: &str, name: &str, t: &TensorView<'_>, dims: &str) -> Result<Vec<f32>> {
-    let values: Vec<f32> =
-        t.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let values: Vec<f32> = t
+        .data()
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
     if let Some(i) = values.iter().position(|v| !v.is_finite()) {
         let mut index = Vec::new();
         let mut rest = i;
@@ -172,7 +193,11 @@ fn finite_f32(path: &str, name: &str, t: &TensorView<'_>, dims: &str) -> Result<
         return Err(tensor_err(
             path,
             name,
-            format!("value at {} ([{dims}]) is {}: every value must be finite", shape_str(&index), values[i]),
+            format!(
+                "value at {} ([{dims}]) is {}: every value must be finite",
+                shape_str(&index),
+                values[i]
+            ),
         ));
     }
     Ok(values)
@@ -199,18 +224,26 @@ impl EpisodeFile {
     /// Appends one call's observation and noise `[H, D]`.
     pub fn push(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<()> {
         let want = [
-            ("images", obs.images.len(), self.cameras * 3 * self.side * self.side),
+            (
+                "images",
+                obs.images.len(),
+                self.cameras * 3 * self.side * self.side,
+            ),
             ("camera_available", obs.camera_available.len(), self.cameras),
             ("state", obs.state.len(), self.dim),
             ("noise", noise.len(), self.horizon * self.dim),
         ];
         for (name, got, n) in want {
             if got != n {
-                return Err(EngineError::Input(format!("call {}: {name} has {got} values, expected {n}", self.calls)));
+                return Err(EngineError::Input(format!(
+                    "call {}: {name} has {got} values, expected {n}",
+                    self.calls
+                )));
             }
         }
         self.images.extend_from_slice(obs.images);
-        self.camera_available.extend_from_slice(obs.camera_available);
+        self.camera_available
+            .extend_from_slice(obs.camera_available);
         self.state.extend_from_slice(obs.state);
         self.noise.extend_from_slice(noise);
         self.calls += 1;
@@ -238,7 +271,10 @@ impl EpisodeFile {
     pub fn read(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
         let shown = path.display().to_string();
-        let bytes = std::fs::read(path).map_err(|source| EngineError::Io { path: shown.clone(), source })?;
+        let bytes = std::fs::read(path).map_err(|source| EngineError::Io {
+            path: shown.clone(),
+            source,
+        })?;
         Self::from_bytes(&bytes, &shown)
     }
 
@@ -262,32 +298,55 @@ impl EpisodeFile {
 
         let calls = state_t.shape()[0];
         if calls == 0 {
-            return Err(tensor_err(path, "state", "the episode has no calls (shape [0, D])".into()));
+            return Err(tensor_err(
+                path,
+                "state",
+                "the episode has no calls (shape [0, D])".into(),
+            ));
         }
-        for (name, t) in [("images", &images_t), ("camera_available", &cams_t), ("noise", &noise_t)] {
+        for (name, t) in [
+            ("images", &images_t),
+            ("camera_available", &cams_t),
+            ("noise", &noise_t),
+        ] {
             if t.shape()[0] != calls {
                 return Err(tensor_err(
                     path,
                     name,
-                    format!("{} calls (shape {}), but state has {calls}", t.shape()[0], shape_str(t.shape())),
+                    format!(
+                        "{} calls (shape {}), but state has {calls}",
+                        t.shape()[0],
+                        shape_str(t.shape())
+                    ),
                 ));
             }
         }
         let dim = state_t.shape()[1];
-        let (cameras, channels, side, side_x) =
-            (images_t.shape()[1], images_t.shape()[2], images_t.shape()[3], images_t.shape()[4]);
+        let (cameras, channels, side, side_x) = (
+            images_t.shape()[1],
+            images_t.shape()[2],
+            images_t.shape()[3],
+            images_t.shape()[4],
+        );
         if channels != 3 || side != side_x || side == 0 || cameras == 0 {
             return Err(tensor_err(
                 path,
                 "images",
-                format!("shape {}, expected [calls, C, 3, side, side] with square images", shape_str(images_t.shape())),
+                format!(
+                    "shape {}, expected [calls, C, 3, side, side] with square images",
+                    shape_str(images_t.shape())
+                ),
             ));
         }
         if cams_t.shape()[1] != cameras {
             return Err(tensor_err(
                 path,
                 "camera_available",
-                format!("{} cameras (shape {}), but images has {cameras}", cams_t.shape()[1], shape_str(cams_t.shape())),
+                format!(
+                    "{} cameras (shape {}), but images has {cameras}",
+                    cams_t.shape()[1],
+                    shape_str(cams_t.shape())
+                ),
             ));
         }
         let horizon = noise_t.shape()[1];
@@ -295,17 +354,31 @@ impl EpisodeFile {
             return Err(tensor_err(
                 path,
                 "noise",
-                format!("shape {}, expected [calls, H, {dim}] (D as in state)", shape_str(noise_t.shape())),
+                format!(
+                    "shape {}, expected [calls, H, {dim}] (D as in state)",
+                    shape_str(noise_t.shape())
+                ),
             ));
         }
 
-        let prompt: Vec<i32> =
-            prompt_t.data().chunks_exact(4).map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let prompt: Vec<i32> = prompt_t
+            .data()
+            .chunks_exact(4)
+            .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect();
         if prompt.is_empty() {
-            return Err(tensor_err(path, "prompt_tokens", "the prompt is empty".into()));
+            return Err(tensor_err(
+                path,
+                "prompt_tokens",
+                "the prompt is empty".into(),
+            ));
         }
         if let Some(i) = prompt.iter().position(|&v| v < 0) {
-            return Err(tensor_err(path, "prompt_tokens", format!("token {i} is {}, a negative id", prompt[i])));
+            return Err(tensor_err(
+                path,
+                "prompt_tokens",
+                format!("token {i} is {}, a negative id", prompt[i]),
+            ));
         }
         let camera_available = cams_t
             .data()
@@ -317,12 +390,24 @@ impl EpisodeFile {
                 other => Err(tensor_err(
                     path,
                     "camera_available",
-                    format!("value {other} at [call {}, camera {}] is neither 0 nor 1", i / cameras, i % cameras),
+                    format!(
+                        "value {other} at [call {}, camera {}] is neither 0 nor 1",
+                        i / cameras,
+                        i % cameras
+                    ),
                 )),
             })
             .collect::<Result<Vec<bool>>>()?;
-        if let Some(call) = (0..calls).find(|&c| !camera_available[c * cameras..(c + 1) * cameras].iter().any(|&a| a)) {
-            return Err(tensor_err(path, "camera_available", format!("call {call} has no camera available")));
+        if let Some(call) = (0..calls).find(|&c| {
+            !camera_available[c * cameras..(c + 1) * cameras]
+                .iter()
+                .any(|&a| a)
+        }) {
+            return Err(tensor_err(
+                path,
+                "camera_available",
+                format!("call {call} has no camera available"),
+            ));
         }
         Ok(EpisodeFile {
             options,
@@ -347,45 +432,70 @@ impl EpisodeFile {
             return Err(tensor_err(
                 path,
                 "images",
-                format!("{} cameras, but the model has {}", self.cameras, cfg.cameras),
+                format!(
+                    "{} cameras, but the model has {}",
+                    self.cameras, cfg.cameras
+                ),
             ));
         }
         if self.side != cfg.vision.image_size {
             return Err(tensor_err(
                 path,
                 "images",
-                format!("{0}×{0} images, but the model takes {1}×{1}", self.side, cfg.vision.image_size),
+                format!(
+                    "{0}×{0} images, but the model takes {1}×{1}",
+                    self.side, cfg.vision.image_size
+                ),
             ));
         }
         if self.dim != cfg.action_dim {
             return Err(tensor_err(
                 path,
                 "state",
-                format!("{} values per call, but the model's state and actions have D = {}", self.dim, cfg.action_dim),
+                format!(
+                    "{} values per call, but the model's state and actions have D = {}",
+                    self.dim, cfg.action_dim
+                ),
             ));
         }
         if self.horizon != cfg.action_horizon {
             return Err(tensor_err(
                 path,
                 "noise",
-                format!("horizon {}, but the model's action horizon is H = {}", self.horizon, cfg.action_horizon),
+                format!(
+                    "horizon {}, but the model's action horizon is H = {}",
+                    self.horizon, cfg.action_horizon
+                ),
             ));
         }
         if self.prompt.len() > cfg.instruction_slots {
             return Err(tensor_err(
                 path,
                 "prompt_tokens",
-                format!("{} tokens do not fit the model's {} instruction slots", self.prompt.len(), cfg.instruction_slots),
+                format!(
+                    "{} tokens do not fit the model's {} instruction slots",
+                    self.prompt.len(),
+                    cfg.instruction_slots
+                ),
             ));
         }
-        if let Some(i) = self.prompt.iter().position(|&v| v as usize >= cfg.vlm.vocab) {
+        if let Some(i) = self
+            .prompt
+            .iter()
+            .position(|&v| v as usize >= cfg.vlm.vocab)
+        {
             return Err(tensor_err(
                 path,
                 "prompt_tokens",
-                format!("token {i} is {}, outside the vocabulary of {}", self.prompt[i], cfg.vlm.vocab),
+                format!(
+                    "token {i} is {}, outside the vocabulary of {}",
+                    self.prompt[i], cfg.vlm.vocab
+                ),
             ));
         }
-        self.options.resolve(cfg).map_err(|e| input(path, format!("{OPTIONS_KEY}: {e}")))?;
+        self.options
+            .resolve(cfg)
+            .map_err(|e| input(path, format!("{OPTIONS_KEY}: {e}")))?;
         Ok(())
     }
 
@@ -393,29 +503,60 @@ impl EpisodeFile {
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let (c, n) = (self.calls, self.cameras);
         let lens = [
-            ("images", self.images.len(), c * n * 3 * self.side * self.side),
+            (
+                "images",
+                self.images.len(),
+                c * n * 3 * self.side * self.side,
+            ),
             ("camera_available", self.camera_available.len(), c * n),
             ("state", self.state.len(), c * self.dim),
             ("noise", self.noise.len(), c * self.horizon * self.dim),
         ];
         for (name, got, want) in lens {
             if got != want {
-                return Err(EngineError::Input(format!("episode tensor {name} holds {got} values, its shape needs {want}")));
+                return Err(EngineError::Input(format!(
+                    "episode tensor {name} holds {got} values, its shape needs {want}"
+                )));
             }
         }
         if let Some(&id) = self.prompt.iter().find(|&&v| v > i32::MAX as u32) {
-            return Err(EngineError::Input(format!("prompt token {id} does not fit an i32")));
+            return Err(EngineError::Input(format!(
+                "prompt token {id} does not fit an i32"
+            )));
         }
         let prompt: Vec<i32> = self.prompt.iter().map(|&v| v as i32).collect();
         let cams: Vec<u8> = self.camera_available.iter().map(|&a| a as u8).collect();
         let tensors = vec![
-            ("prompt_tokens", Dtype::I32, vec![prompt.len()], i32_bytes(&prompt)),
-            ("state", Dtype::F32, vec![c, self.dim], f32_bytes(&self.state)),
-            ("images", Dtype::F32, vec![c, n, 3, self.side, self.side], f32_bytes(&self.images)),
+            (
+                "prompt_tokens",
+                Dtype::I32,
+                vec![prompt.len()],
+                i32_bytes(&prompt),
+            ),
+            (
+                "state",
+                Dtype::F32,
+                vec![c, self.dim],
+                f32_bytes(&self.state),
+            ),
+            (
+                "images",
+                Dtype::F32,
+                vec![c, n, 3, self.side, self.side],
+                f32_bytes(&self.images),
+            ),
             ("camera_available", Dtype::U8, vec![c, n], cams),
-            ("noise", Dtype::F32, vec![c, self.horizon, self.dim], f32_bytes(&self.noise)),
+            (
+                "noise",
+                Dtype::F32,
+                vec![c, self.horizon, self.dim],
+                f32_bytes(&self.noise),
+            ),
         ];
-        serialize(&tensors, HashMap::from([(OPTIONS_KEY.to_string(), self.options.to_json())]))
+        serialize(
+            &tensors,
+            HashMap::from([(OPTIONS_KEY.to_string(), self.options.to_json())]),
+        )
     }
 
     /// Writes the file (through a temporary file renamed into place).
@@ -474,7 +615,11 @@ pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<Replay
     let (mut actions, mut kind, mut t) = (Vec::new(), Vec::new(), Vec::new());
     let mut views: Vec<[Vec<(usize, usize)>; 3]> = Vec::new();
     let (l, p) = (cfg.vlm.depth, cfg.block_len());
-    let caps = [engine.options.n_slow, engine.options.n_slow, engine.options.n_fast];
+    let caps = [
+        engine.options.n_slow,
+        engine.options.n_slow,
+        engine.options.n_fast,
+    ];
     let mut scores: [Vec<f32>; 3] = Default::default();
     for i in 0..file.calls {
         let chunk = episode
@@ -521,30 +666,64 @@ pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<Replay
             block_len: p,
         }
     });
-    Ok(ReplayOutput { calls: file.calls, horizon: file.horizon, dim: file.dim, actions, kind, t, trace })
+    Ok(ReplayOutput {
+        calls: file.calls,
+        horizon: file.horizon,
+        dim: file.dim,
+        actions,
+        kind,
+        t,
+        trace,
+    })
 }
 
 impl ReplayOutput {
     /// The output file's bytes; `options` goes into the metadata as the input had it.
     pub fn to_bytes(&self, options: &EngineOptions) -> Result<Vec<u8>> {
         let c = self.calls;
-        let kind: Vec<u8> = self.kind.iter().map(|k| matches!(k, CallKind::Fast) as u8).collect();
-        let t: Vec<i32> = self.t.iter().map(|&t| i32::try_from(t).unwrap_or(i32::MAX)).collect();
+        let kind: Vec<u8> = self
+            .kind
+            .iter()
+            .map(|k| matches!(k, CallKind::Fast) as u8)
+            .collect();
+        let t: Vec<i32> = self
+            .t
+            .iter()
+            .map(|&t| i32::try_from(t).unwrap_or(i32::MAX))
+            .collect();
         let mut tensors = vec![
-            ("actions", Dtype::F32, vec![c, self.horizon, self.dim], f32_bytes(&self.actions)),
+            (
+                "actions",
+                Dtype::F32,
+                vec![c, self.horizon, self.dim],
+                f32_bytes(&self.actions),
+            ),
             ("kind", Dtype::U8, vec![c], kind),
             ("t", Dtype::I32, vec![c], i32_bytes(&t)),
         ];
         if let Some(tr) = &self.trace {
             for (g, name) in ["view_p", "view_s", "view_f"].into_iter().enumerate() {
-                tensors.push((name, Dtype::I32, vec![c, tr.max_len[g], 2], i32_bytes(&tr.views[g])));
+                tensors.push((
+                    name,
+                    Dtype::I32,
+                    vec![c, tr.max_len[g], 2],
+                    i32_bytes(&tr.views[g]),
+                ));
             }
             let caps = [tr.n_slow, tr.n_slow, tr.n_fast];
             for (g, name) in ["scores_p", "scores_s", "scores_f"].into_iter().enumerate() {
-                tensors.push((name, Dtype::F32, vec![c, caps[g], tr.layers, tr.block_len], f32_bytes(&tr.scores[g])));
+                tensors.push((
+                    name,
+                    Dtype::F32,
+                    vec![c, caps[g], tr.layers, tr.block_len],
+                    f32_bytes(&tr.scores[g]),
+                ));
             }
         }
-        serialize(&tensors, HashMap::from([(OPTIONS_KEY.to_string(), options.to_json())]))
+        serialize(
+            &tensors,
+            HashMap::from([(OPTIONS_KEY.to_string(), options.to_json())]),
+        )
     }
 
     /// Writes the output file (through a temporary file renamed into place).
@@ -577,12 +756,27 @@ mod tests {
 
     fn small() -> EpisodeFile {
         let cfg = ModelConfig::tiny();
-        let mut f = EpisodeFile::new(EngineOptions { mode: crate::options::Mode::FullKv, ..Default::default() }, &[1, 2, 3], &cfg);
+        let mut f = EpisodeFile::new(
+            EngineOptions {
+                mode: crate::options::Mode::FullKv,
+                ..Default::default()
+            },
+            &[1, 2, 3],
+            &cfg,
+        );
         let img = vec![0.25f32; cfg.cameras * 3 * 56 * 56];
         let noise = vec![0.5f32; cfg.action_horizon * cfg.action_dim];
         for i in 0..3 {
             let state = vec![i as f32 * 0.1; cfg.action_dim];
-            f.push(&Observation { images: &img, camera_available: &[true, i != 1, true], state: &state }, &noise).unwrap();
+            f.push(
+                &Observation {
+                    images: &img,
+                    camera_available: &[true, i != 1, true],
+                    state: &state,
+                },
+                &noise,
+            )
+            .unwrap();
         }
         f
     }
@@ -593,7 +787,10 @@ mod tests {
         let back = EpisodeFile::from_bytes(&f.to_bytes().unwrap(), "x").unwrap();
         assert_eq!(back, f);
         back.check_model(&ModelConfig::tiny(), "x").unwrap();
-        let e = back.check_model(&ModelConfig::pi05(), "x").unwrap_err().to_string();
+        let e = back
+            .check_model(&ModelConfig::pi05(), "x")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("images") && e.contains("224"), "{e}");
         assert_eq!(back.observation(1).camera_available, &[true, false, true]);
     }
@@ -605,14 +802,23 @@ mod tests {
         let st = SafeTensors::deserialize(&bytes).unwrap();
         let tensors: Vec<(String, TensorView)> = st.tensors();
         let none = safetensors::serialize(tensors.clone(), &None).unwrap();
-        assert_eq!(EpisodeFile::from_bytes(&none, "x").unwrap().options, EngineOptions::default());
+        assert_eq!(
+            EpisodeFile::from_bytes(&none, "x").unwrap().options,
+            EngineOptions::default()
+        );
         let partial = safetensors::serialize(
             tensors,
-            &Some(HashMap::from([(OPTIONS_KEY.to_string(), r#"{"mode": "single-frame", "steps": 3}"#.to_string())])),
+            &Some(HashMap::from([(
+                OPTIONS_KEY.to_string(),
+                r#"{"mode": "single-frame", "steps": 3}"#.to_string(),
+            )])),
         )
         .unwrap();
         let o = EpisodeFile::from_bytes(&partial, "x").unwrap().options;
-        assert_eq!((o.mode, o.steps, o.n_slow, o.rho), (crate::options::Mode::SingleFrame, 3, 4, 0.2));
+        assert_eq!(
+            (o.mode, o.steps, o.n_slow, o.rho),
+            (crate::options::Mode::SingleFrame, 3, 4, 0.2)
+        );
     }
 
     #[test]
