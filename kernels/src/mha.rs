@@ -17,15 +17,18 @@
 //! never read. f32 throughout, accumulated in f32 with an online
 //! (max-subtracted) softmax over key tiles, so any nk works.
 //!
-//! One workgroup per (block of 16 queries, head, segment); within it, 16 × 16
-//! register blocks of scores and 16 queries × 4 head-dim units of output per
-//! lane (see the shader). A head dim wider than 4 units × 256 lanes is split
+//! One workgroup per (block of 16 queries, or 32 when keys are few; head;
+//! segment); within it, 16 × 16 register blocks of scores and 16 queries × 4
+//! head-dim units of output per lane (see the shader). A head dim wider than 4 units × 256 lanes is split
 //! over several workgroups (d-slices), each recomputing the scores. Where the
 //! head dim, offsets and strides are all multiples of 4 the vec4 version
 //! runs (a quarter of the loads). `D2VLA_MHA_ROWS` (16 or 32 queries per
 //! workgroup), `D2VLA_MHA_KEYS` (keys per tile, a multiple of 16 up to 64)
 //! and `D2VLA_MHA_LANES` (lanes per workgroup at most) override the tile
-//! sizes, for tests and tuning.
+//! sizes, for tests and tuning. The large blocks make big shaders: on
+//! llvmpipe each pipeline (version × mask × lanes × tiles) takes a few
+//! seconds to compile the first time it is built (Mesa keeps it in its disk
+//! cache), so build them when the model loads.
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
