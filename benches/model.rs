@@ -1,5 +1,5 @@
-//! The model's GPU blocks at `tiny` (and at a middle size, `D2VLA_BENCH_MODEL=mid`:
-//! width 256, 4 layers, 224×224 images): SigLIP over three cameras, a VLM
+//! The model's GPU blocks at `tiny` (or the preset `D2VLA_BENCH_MODEL` names,
+//! e.g. `mid`: width 256, 4 layers, 224×224 images): SigLIP over three cameras, a VLM
 //! prefill against three stored blocks, the 10-step expert solve, and the
 //! adapter's refinement, with the analytical FLOPs of `model::plan::flops`
 //! and the weight bytes each block reads.
@@ -18,28 +18,9 @@ use d2vla::engine::model::{KvRing, Model, ModelOptions};
 use d2vla::kernels::Tensor;
 
 fn config() -> (String, ModelConfig) {
-    let mut cfg = ModelConfig::tiny();
-    if std::env::var("D2VLA_BENCH_MODEL").as_deref() == Ok("mid") {
-        cfg.vision.image_size = 224;
-        cfg.vision.width = 256;
-        cfg.vision.depth = 4;
-        cfg.vision.heads = 4;
-        cfg.vision.mlp = 1024;
-        cfg.vlm.width = 256;
-        cfg.vlm.depth = 4;
-        cfg.vlm.mlp = 1024;
-        cfg.vlm.head_dim = 64;
-        cfg.expert.width = 128;
-        cfg.expert.depth = 4;
-        cfg.expert.head_dim = 64;
-        cfg.expert.mlp = 512;
-        if let Some(a) = cfg.adapter.as_mut() {
-            a.width = 128;
-            a.mlp = 512;
-        }
-        return ("mid".into(), cfg);
-    }
-    ("tiny".into(), cfg)
+    let name = std::env::var("D2VLA_BENCH_MODEL").unwrap_or_else(|_| "tiny".into());
+    let cfg = ModelConfig::preset(&name).unwrap_or_else(|e| panic!("D2VLA_BENCH_MODEL: {e}"));
+    (name, cfg)
 }
 
 fn main() {

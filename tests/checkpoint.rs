@@ -267,7 +267,7 @@ fn openpi_like_file_loads_only_with_a_preset() {
     tensors.push(("extra.inv_freq".into(), safetensors::Dtype::F64, vec![2], vec![0; 16]));
     let file = library_file(&tensors);
 
-    assert_mentions(&open_err(&file, None), &["no d2vla.config metadata", "name a preset", "pi05, tiny"]);
+    assert_mentions(&open_err(&file, None), &["no d2vla.config metadata", "name a preset", &ModelConfig::PRESETS.join(", ")]);
     assert_mentions(&open_err(&file, Some("pi05")), &["tensor", "expected shape", "found"]);
 
     let ck = open_bytes(&file, Some("tiny")).unwrap();

@@ -168,18 +168,46 @@ impl ModelConfig {
         }
     }
 
-    /// A preset by name: `pi05` or `tiny`.
+    /// A middle size a CI machine can afford for pass benchmarks: `pi05`'s
+    /// 224×224 images in 14×14 patches (T = 256) and its token layout with
+    /// 32 instruction slots (P = 800), widths 128–256, 4 layers.
+    pub fn mid() -> Self {
+        ModelConfig {
+            vision: VisionConfig { image_size: 224, patch_size: 14, width: 256, depth: 4, heads: 4, mlp: 1024 },
+            vlm: VlmConfig {
+                width: 256,
+                depth: 4,
+                heads: 4,
+                kv_heads: 1,
+                head_dim: 64,
+                mlp: 1024,
+                vocab: 1024,
+                rope_theta: 10000.0,
+            },
+            expert: ExpertConfig { width: 128, depth: 4, heads: 4, kv_heads: 1, head_dim: 64, mlp: 512 },
+            adapter: Some(AdapterConfig { width: 128, context_layers: 2, heads: 4, mlp: 512, queries: 16 }),
+            cameras: 3,
+            instruction_slots: 32,
+            action_dim: 32,
+            action_horizon: 10,
+            state_token: true,
+            norm_eps: 1e-6,
+        }
+    }
+
+    /// A preset by name: `pi05`, `mid` or `tiny`.
     pub fn preset(name: &str) -> Result<Self> {
         match name {
             "pi05" => Ok(Self::pi05()),
             "tiny" => Ok(Self::tiny()),
+            "mid" => Ok(Self::mid()),
             other => Err(EngineError::Config(format!(
-                "unknown preset {other:?} (known: pi05, tiny)"
+                "unknown preset {other:?} (known: pi05, mid, tiny)"
             ))),
         }
     }
 
-    pub const PRESETS: &'static [&'static str] = &["pi05", "tiny"];
+    pub const PRESETS: &'static [&'static str] = &["pi05", "mid", "tiny"];
 
     /// Visual tokens per camera, `T = (image_size / patch_size)²`.
     pub fn tokens_per_camera(&self) -> usize {
