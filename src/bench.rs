@@ -181,13 +181,10 @@ pub fn run(args: &Args) -> Res<()> {
     }
     let steps = defaults.steps;
     let adapter = adapter_line(&gpu);
-    let preset = if cfg == ModelConfig::pi05() {
-        "pi05".to_string()
-    } else if cfg == ModelConfig::tiny() {
-        "tiny".to_string()
-    } else {
-        "custom".to_string()
-    };
+    let preset = ModelConfig::PRESETS
+        .iter()
+        .find(|name| ModelConfig::preset(name).is_ok_and(|p| p == cfg))
+        .map_or_else(|| "custom".to_string(), |name| name.to_string());
 
     if args.json {
         let doc = json!({
