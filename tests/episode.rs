@@ -278,9 +278,11 @@ fn long_episode_keeps_memory_flat() {
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), ModelOptions::default()).unwrap();
         let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
         let (mut buffers, mut rss) = (0, 0);
+        let mut latency = Vec::with_capacity(calls);
         for i in 0..calls {
             let o = &obs[i % obs.len()];
             let chunk = ep.step(&o.get()).unwrap();
+            latency.push(chunk.latency.as_secs_f64());
             assert!(chunk.actions.iter().all(|a| a.is_finite()), "{} call {i}", b.name);
             if i == 12 {
                 buffers = b.gpu().buffers_created();
@@ -299,6 +301,19 @@ fn long_episode_keeps_memory_flat() {
         let [sp, ss, sf] = ep.scores_by_age().unwrap();
         for s in sp.iter().chain(&ss).chain(&sf).flatten().flatten() {
             assert!(s.is_finite() && (0.0..=1.0).contains(s));
+        }
+        // Latency stays stable: the median of the last third is within 3×
+        // that of the second third (3× leaves room for a shared machine's
+        // throttling; a leak or a growing pass would show as a steady climb).
+        let third = calls / 3;
+        if third >= 10 {
+            let median = |v: &[f64]| {
+                let mut v = v.to_vec();
+                v.sort_by(f64::total_cmp);
+                v[v.len() / 2]
+            };
+            let (mid, last) = (median(&latency[third..2 * third]), median(&latency[2 * third..]));
+            assert!(last < 3.0 * mid, "{}: median latency rose from {mid:.4} s to {last:.4} s", b.name);
         }
     }
 }
@@ -414,5 +429,21 @@ fn device_loss_is_an_error_and_the_engine_can_be_rebuilt() {
         let engine = Engine::load(&fresh, &w, &EngineOptions::default(), F32).unwrap();
         let want = run_episode(&engine, &obs);
         assert!(want.iter().flatten().all(|a| a.is_finite()), "{}", b.name);
+    }
+}
+
+/// Non-finite actions are refused with a numerics error, never returned:
+/// here from a checkpoint whose action head holds a NaN.
+#[test]
+fn non_finite_actions_are_an_error() {
+    let cfg = ModelConfig::tiny();
+    let mut w = weights(&cfg);
+    w.tensors.get_mut("action_out_proj.bias").unwrap().data[3] = f32::NAN;
+    let obs = observations(&cfg, 2);
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
+        let err = ep.step_with_noise(&obs[0].get(), &obs[0].noise).unwrap_err().to_string();
+        assert!(err.contains("numerics") && err.contains("non-finite"), "{}: {err}", b.name);
     }
 }

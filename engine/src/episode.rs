@@ -691,6 +691,14 @@ impl<'e> Episode<'e> {
         self.calls += 1;
         let kind = if slow { CallKind::Slow } else { CallKind::Fast };
         self.last_kind = Some(kind);
+        // Never hand a robot NaN: the call has happened (its block is
+        // stored), but its actions are refused.
+        if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
+            return Err(EngineError::Numerics(format!(
+                "the {kind:?} call at t = {} produced a non-finite action ({} at index {i})",
+                call.t, actions[i]
+            )));
+        }
         Ok(ActionChunk {
             actions,
             kind,

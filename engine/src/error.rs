@@ -25,6 +25,10 @@ pub enum EngineError {
     },
     #[error("input: {0}")]
     Input(String),
+    /// A pass produced non-finite values (diverging weights, a corrupt
+    /// checkpoint): reported instead of returning them.
+    #[error("numerics: {0}")]
+    Numerics(String),
     #[error(transparent)]
     Gpu(#[from] d2vla_kernels::Error),
 }
