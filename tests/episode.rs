@@ -156,6 +156,8 @@ fn bad_input_is_an_error_and_the_episode_goes_on() {
         ep.step_with_noise(&good(&obs[0]), &obs[0].noise).unwrap();
         let mut nan = obs[1].images.clone();
         nan[17] = f32::NAN;
+        let mut inf_state = obs[1].state.clone();
+        inf_state[2] = f32::INFINITY;
         let two_cams = [true, true];
         let none = [false, false, false];
         let cases: Vec<(Observation, &str)> = vec![
@@ -163,6 +165,7 @@ fn bad_input_is_an_error_and_the_episode_goes_on() {
             (Observation { images: &obs[1].images[1..], ..good(&obs[1]) }, "images must be"),
             (Observation { images: &nan, ..good(&obs[1]) }, "not finite"),
             (Observation { state: &obs[1].state[1..], ..good(&obs[1]) }, "state must have"),
+            (Observation { state: &inf_state, ..good(&obs[1]) }, "state value 2 is not finite"),
             (Observation { camera_available: &none, ..good(&obs[1]) }, "all cameras"),
         ];
         for (o, what) in cases {
