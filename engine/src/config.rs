@@ -173,7 +173,14 @@ impl ModelConfig {
     /// 32 instruction slots (P = 800), widths 128–256, 4 layers.
     pub fn mid() -> Self {
         ModelConfig {
-            vision: VisionConfig { image_size: 224, patch_size: 14, width: 256, depth: 4, heads: 4, mlp: 1024 },
+            vision: VisionConfig {
+                image_size: 224,
+                patch_size: 14,
+                width: 256,
+                depth: 4,
+                heads: 4,
+                mlp: 1024,
+            },
             vlm: VlmConfig {
                 width: 256,
                 depth: 4,
@@ -184,8 +191,21 @@ impl ModelConfig {
                 vocab: 1024,
                 rope_theta: 10000.0,
             },
-            expert: ExpertConfig { width: 128, depth: 4, heads: 4, kv_heads: 1, head_dim: 64, mlp: 512 },
-            adapter: Some(AdapterConfig { width: 128, context_layers: 2, heads: 4, mlp: 512, queries: 16 }),
+            expert: ExpertConfig {
+                width: 128,
+                depth: 4,
+                heads: 4,
+                kv_heads: 1,
+                head_dim: 64,
+                mlp: 512,
+            },
+            adapter: Some(AdapterConfig {
+                width: 128,
+                context_layers: 2,
+                heads: 4,
+                mlp: 512,
+                queries: 16,
+            }),
             cameras: 3,
             instruction_slots: 32,
             action_dim: 32,

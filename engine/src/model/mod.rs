@@ -53,9 +53,19 @@ pub struct Model {
 }
 
 impl Model {
-    /// Uploads the weights of `src` (a checkpoint or host weights).
+    /// Uploads the weights of `src` (a checkpoint or host weights), with a
+    /// progress bar on stderr while a large one uploads (only when stderr is
+    /// a terminal).
     pub fn load(gpu: &Gpu, src: &dyn WeightSource, opts: ModelOptions) -> Result<Self> {
-        Self::load_with_progress(gpu, src, opts, |_| {})
+        // Counted as the f32 values the upload reads, whatever the file's dtype.
+        let total = crate::layout::tensor_specs(src.config())
+            .iter()
+            .map(|t| t.numel() as u64 * 4)
+            .sum();
+        let bar = crate::progress::Progress::new("uploading weights", total);
+        let model = Self::load_with_progress(gpu, src, opts, |b| bar.advance(b))?;
+        bar.finish();
+        Ok(model)
     }
 
     /// [`Model::load`], telling `progress` the bytes read after each tensor.
@@ -76,17 +86,13 @@ impl Model {
         })
     }
 
-    /// Opens nothing itself: uploads an open checkpoint, with a progress bar
-    /// on stderr while a large one uploads (only when stderr is a terminal).
+    /// [`Model::load`] for an open checkpoint.
     pub fn load_checkpoint(
         gpu: &Gpu,
         ckpt: &crate::checkpoint::Checkpoint,
         opts: ModelOptions,
     ) -> Result<Self> {
-        let bar = crate::progress::Progress::new("uploading weights", ckpt.total_bytes());
-        let model = Self::load_with_progress(gpu, ckpt, opts, |b| bar.advance(b))?;
-        bar.finish();
-        Ok(model)
+        Self::load(gpu, ckpt, opts)
     }
 
     pub fn gpu(&self) -> &Gpu {
