@@ -233,14 +233,17 @@ impl<'e> Episode<'e> {
         d2vla_kernels::embed::check_ids(prompt, cfg.vlm.vocab)?;
         let (l, p) = (cfg.vlm.depth, cfg.block_len());
         let slow = Memory::new(gpu, cfg, o.n_slow)?;
-        let fast = Memory::new(gpu, cfg, o.n_fast)?;
+        // Without a fast path (single-frame, or no adapter) the fast memory is
+        // never written: one slot keeps the layout without the memory.
+        let n_fast = if o.fast_path { o.n_fast } else { 1 };
+        let fast = Memory::new(gpu, cfg, n_fast)?;
         let scores_p = Tensor::zeros(gpu, &[o.n_slow, l, p], DType::F32)?;
         let scores_s = Tensor::zeros(gpu, &[o.n_slow, l, p], DType::F32)?;
-        let scores_f = Tensor::zeros(gpu, &[o.n_fast, l, p], DType::F32)?;
+        let scores_f = Tensor::zeros(gpu, &[n_fast, l, p], DType::F32)?;
         let ratio = |r: f64| if o.select { r } else { 1.0 };
         let cp = Consumer::new(gpu, cfg, o.n_slow, false, ratio(o.ratio.p), o.budget.p)?;
         let cs = Consumer::new(gpu, cfg, o.n_slow, true, ratio(o.ratio.s), o.budget.s)?;
-        let cf = Consumer::new(gpu, cfg, o.n_fast, true, ratio(o.ratio.f), o.budget.f)?;
+        let cf = Consumer::new(gpu, cfg, n_fast, true, ratio(o.ratio.f), o.budget.f)?;
         let prefill_scale = Tensor::zeros(gpu, &[1], DType::F32)?;
 
         let siglip = Siglip::new(model)?;
