@@ -450,3 +450,25 @@ fn non_finite_actions_are_an_error() {
         assert!(err.contains("numerics") && err.contains("non-finite"), "{}: {err}", b.name);
     }
 }
+
+/// Reading the views and scores back after every call (what the demo, the
+/// bench and traced replays do) creates no buffer either.
+#[test]
+fn trace_reads_create_no_buffers() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 6);
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let mut ep = engine.start_episode(&[1, 2]).unwrap();
+        ep.step(&obs[0].get()).unwrap();
+        let before = b.gpu().buffers_created();
+        for o in &obs[1..] {
+            ep.step(&o.get()).unwrap();
+            let [vp, vs, vf] = ep.last_views().unwrap();
+            assert!(!(vp.is_empty() && vs.is_empty() && vf.is_empty()));
+            ep.scores_by_age().unwrap();
+        }
+        assert_eq!(b.gpu().buffers_created(), before, "{}: buffers created by trace reads", b.name);
+    }
+}

@@ -23,7 +23,7 @@ use std::collections::VecDeque;
 
 use d2vla_kernels::score::{self, Scale};
 use d2vla_kernels::select::{self, BlockShape, Budget, ViewBuffers, ViewSpec};
-use d2vla_kernels::{run, DType, Dispatch, Gpu, StageTimer, Tensor};
+use d2vla_kernels::{run, DType, Dispatch, Gpu, Readback, StageTimer, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
@@ -150,6 +150,10 @@ impl Memory {
 struct Consumer {
     spec: ViewSpec,
     bufs: ViewBuffers,
+    /// Kept staging buffers, so reading a view back (traces, the demo, the
+    /// bench) creates nothing per call.
+    entries_rb: Readback,
+    count_rb: Readback,
 }
 
 impl Consumer {
@@ -175,7 +179,16 @@ impl Consumer {
             Budget { ratio, tokens },
         )?;
         let bufs = ViewBuffers::new(gpu, &spec)?;
-        Ok(Consumer { spec, bufs })
+        let (entries_rb, count_rb) = (
+            Readback::new(gpu, &bufs.entries)?,
+            Readback::new(gpu, &bufs.count)?,
+        );
+        Ok(Consumer {
+            spec,
+            bufs,
+            entries_rb,
+            count_rb,
+        })
     }
     fn capacity(&self) -> usize {
         self.spec.max_len()
@@ -193,6 +206,8 @@ pub struct Episode<'e> {
     scores_p: Tensor,
     scores_s: Tensor,
     scores_f: Tensor,
+    /// Kept staging buffers for reading the scores back (traces).
+    scores_rb: [Readback; 3],
     p: Consumer,
     s: Consumer,
     f: Consumer,
@@ -245,6 +260,11 @@ impl<'e> Episode<'e> {
         let cs = Consumer::new(gpu, cfg, o.n_slow, true, ratio(o.ratio.s), o.budget.s)?;
         let cf = Consumer::new(gpu, cfg, n_fast, true, ratio(o.ratio.f), o.budget.f)?;
         let prefill_scale = Tensor::zeros(gpu, &[1], DType::F32)?;
+        let scores_rb = [
+            Readback::new(gpu, &scores_p)?,
+            Readback::new(gpu, &scores_s)?,
+            Readback::new(gpu, &scores_f)?,
+        ];
 
         let siglip = Siglip::new(model)?;
         // One prefill recorded per slow slot, all sharing the first one's buffers.
@@ -413,6 +433,7 @@ impl<'e> Episode<'e> {
             scores_p,
             scores_s,
             scores_f,
+            scores_rb,
             p: cp,
             s: cs,
             f: cf,
@@ -766,10 +787,23 @@ impl<'e> Episode<'e> {
                 .unwrap_or(usize::MAX)
         };
         let read = |c: &Consumer, order: &VecDeque<usize>| -> Result<Vec<(usize, usize)>> {
-            Ok(c.bufs
-                .read(gpu)?
-                .iter()
-                .map(|e| (age(order, e.slot), e.position as usize))
+            let n = c
+                .bufs
+                .count
+                .read_words_with(gpu, &c.count_rb)?
+                .first()
+                .copied()
+                .unwrap_or(0) as usize;
+            let words = c.bufs.entries.read_words_with(gpu, &c.entries_rb)?;
+            if 2 * n > words.len() {
+                return Err(EngineError::Gpu(d2vla_kernels::Error::Readback(format!(
+                    "view count {n} exceeds the {} entries held",
+                    words.len() / 2
+                ))));
+            }
+            Ok(words[..2 * n]
+                .chunks(2)
+                .map(|e| (age(order, e[0]), e[1] as usize))
                 .collect())
         };
         Ok(match self.last_kind {
@@ -789,22 +823,23 @@ impl<'e> Episode<'e> {
         let gpu = self.engine.model.gpu();
         let cfg = &self.engine.model.config;
         let (l, p) = (cfg.vlm.depth, cfg.block_len());
-        let by_age = |t: &Tensor, order: &VecDeque<usize>| -> Result<Vec<Vec<Vec<f32>>>> {
-            let all = t.to_vec(gpu)?;
-            Ok(order
-                .iter()
-                .rev()
-                .map(|&slot| {
-                    (0..l)
-                        .map(|li| all[(slot * l + li) * p..(slot * l + li + 1) * p].to_vec())
-                        .collect()
-                })
-                .collect())
-        };
+        let by_age =
+            |t: &Tensor, rb: &Readback, order: &VecDeque<usize>| -> Result<Vec<Vec<Vec<f32>>>> {
+                let all = t.to_vec_with(gpu, rb)?;
+                Ok(order
+                    .iter()
+                    .rev()
+                    .map(|&slot| {
+                        (0..l)
+                            .map(|li| all[(slot * l + li) * p..(slot * l + li + 1) * p].to_vec())
+                            .collect()
+                    })
+                    .collect())
+            };
         Ok([
-            by_age(&self.scores_p, &self.slow.order)?,
-            by_age(&self.scores_s, &self.slow.order)?,
-            by_age(&self.scores_f, &self.fast.order)?,
+            by_age(&self.scores_p, &self.scores_rb[0], &self.slow.order)?,
+            by_age(&self.scores_s, &self.scores_rb[1], &self.slow.order)?,
+            by_age(&self.scores_f, &self.scores_rb[2], &self.fast.order)?,
         ])
     }
 
