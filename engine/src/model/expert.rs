@@ -259,19 +259,11 @@ impl ExpertSolve {
                     model.eps(),
                     &hn,
                 )?);
-                pass.extend(gemm::gemm(
-                    k,
+                pass.extend(super::gemma_mlp(
+                    model,
+                    &pre,
                     &hn,
-                    model.w(&format!("{pre}.mlp.gate_up"))?,
-                    None,
-                    Epilogue::GeGlu,
                     &mlp,
-                )?);
-                pass.extend(gemm::gemm(
-                    k,
-                    &mlp,
-                    model.w(&format!("{pre}.mlp.down_proj.weight"))?,
-                    None,
                     gate(c_post, step, we),
                     &suffix,
                 )?);

@@ -116,6 +116,39 @@ impl Model {
     }
 }
 
+/// Gemma's GeGLU MLP of layer prefix `pre` (VLM and expert alike):
+/// `mlp = gelu(h·Wgᵀ)·(h·Wuᵀ)` by one GEMM over the joined `gate_up`
+/// weight, then `down_proj` into `out` through `residual` (a residual add
+/// for the VLM, the adaptive norm's gated residual for the expert).
+pub(crate) fn gemma_mlp(
+    model: &Model,
+    pre: &str,
+    h: &Tensor,
+    mlp: &Tensor,
+    residual: d2vla_kernels::Epilogue<'_>,
+    out: &Tensor,
+) -> Result<Vec<Dispatch>> {
+    use d2vla_kernels::gemm::gemm;
+    let k = &model.kernels;
+    let mut ds = gemm(
+        k,
+        h,
+        model.w(&format!("{pre}.mlp.gate_up"))?,
+        None,
+        d2vla_kernels::Epilogue::GeGlu,
+        mlp,
+    )?;
+    ds.extend(gemm(
+        k,
+        mlp,
+        model.w(&format!("{pre}.mlp.down_proj.weight"))?,
+        None,
+        residual,
+        out,
+    )?);
+    Ok(ds)
+}
+
 /// A recorded list of dispatches, replayed as one submission.
 #[derive(Default)]
 pub struct Pass {

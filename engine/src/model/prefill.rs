@@ -238,19 +238,11 @@ impl Prefill {
                 model.eps(),
                 &h,
             )?);
-            layers.extend(gemm::gemm(
-                k,
+            layers.extend(super::gemma_mlp(
+                model,
+                &pre,
                 &h,
-                model.w(&format!("{pre}.mlp.gate_up"))?,
-                None,
-                Epilogue::GeGlu,
                 &mlp,
-            )?);
-            layers.extend(gemm::gemm(
-                k,
-                &mlp,
-                model.w(&format!("{pre}.mlp.down_proj.weight"))?,
-                None,
                 Epilogue::Residual,
                 &x,
             )?);
