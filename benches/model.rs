@@ -49,12 +49,12 @@ fn main() {
         let s = Siglip::new(&model).unwrap();
         let v = &cfg.vision;
         s.set_images(&model, &vec![0.1; cfg.cameras * 3 * v.image_size * v.image_size]).unwrap();
-        let pre = Prefill::new(&model, &slow, 3, &view, &view_len, cap, Some(&s.tokens)).unwrap();
-        pre.set_block(&model, &vec![true; p], &[1, 2, 3]).unwrap();
+        let pre = Prefill::new(&model, &slow, &view, &view_len, cap, Some(&s.tokens)).unwrap();
+        pre.set_block(&model, 3, &vec![true; p], &[1, 2, 3]).unwrap();
         let solve = ExpertSolve::new(&model, &slow, &cond_view, &cond_len, cap, 10).unwrap();
         solve.set_inputs(&model, &vec![0.5; cfg.action_horizon * cfg.action_dim], &vec![0.1; cfg.action_dim]).unwrap();
-        let ad = Adapter::new(&model, &s.tokens, &slow, 3, &fast, 0).unwrap();
-        ad.set_inputs(&model, 1.0 / 3.0, &[true; 3], &vec![true; p]).unwrap();
+        let ad = Adapter::new(&model, &s.tokens, &slow, &fast).unwrap();
+        ad.set_inputs(&model, (3, 0), 1.0 / 3.0, &[true; 3], &vec![true; p]).unwrap();
         // First runs compile nothing new but touch every buffer once.
         s.run(&model).unwrap();
         pre.run(&model).unwrap();

@@ -72,7 +72,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let ckpt = Checkpoint::open(&path, None)?;
     let engine = Engine::load(&gpu, &ckpt, &EngineOptions::default(), ModelOptions::default())?;
     let cfg = engine.config();
-    let (side, e) = (cfg.vision.image_size, engine.options.e);
+    let (side, e) = (cfg.vision.image_size, engine.options().e);
     println!("policy {} loaded: {} cameras of {side}×{side}, horizon H = {}, executing E = {e} per call", path.display(), cfg.cameras, cfg.action_horizon);
 
     let mut episode = engine.start_episode(&[2, 17, 101])?;

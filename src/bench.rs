@@ -154,7 +154,7 @@ pub fn run(args: &Args) -> Res<()> {
     let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?;
     let cfg = ckpt.config().clone();
     let mut engine = load_engine(&gpu, &ckpt, &EngineOptions::default(), ModelOptions::default())?;
-    let defaults = engine.options.clone();
+    let defaults = engine.options().clone();
     let warmup = args.warmup.unwrap_or((defaults.n_slow - 1) * defaults.v / defaults.e);
     let scene = Scene::new(&cfg);
     let per_run = (warmup + args.calls) as u64;
@@ -165,7 +165,7 @@ pub fn run(args: &Args) -> Res<()> {
         if let Some(b) = &bar {
             b.set_message(format!("mode {}", mode.name()));
         }
-        engine.options = EngineOptions { mode, ..Default::default() }.resolve(&cfg)?;
+        engine.set_options(&EngineOptions { mode, ..Default::default() })?;
         modes.push((mode, measure(&engine, &scene, warmup, args.calls, bar.as_ref())?));
     }
     let mut sweep = Vec::new();
@@ -173,7 +173,7 @@ pub fn run(args: &Args) -> Res<()> {
         if let Some(b) = &bar {
             b.set_message(format!("d2vla at ratio {r:.1}"));
         }
-        engine.options = EngineOptions { ratio: PerConsumer::all(r), ..Default::default() }.resolve(&cfg)?;
+        engine.set_options(&EngineOptions { ratio: PerConsumer::all(r), ..Default::default() })?;
         sweep.push((r, measure(&engine, &scene, warmup, args.calls, bar.as_ref())?));
     }
     if let Some(b) = bar {

@@ -145,7 +145,7 @@ fn episode(engine: &Engine, scene: &Scene, calls: usize, print: bool, mut record
     let cfg = engine.config();
     let mut ep = engine.start_episode(&PROMPT)?;
     // The episode's own noise stream (Episode::step draws the same).
-    let mut rng = SplitMix64::new(engine.options.seed);
+    let mut rng = SplitMix64::new(engine.options().seed);
     let mut out = Run { calls: Vec::new(), memory: ep.memory(), actions: Vec::new() };
     if print {
         println!("{:>4} {:>4}  {:<4}  {:<7}  {:>9}  history tokens read", "call", "t", "kind", "cameras", "latency");
@@ -205,8 +205,8 @@ pub fn run(args: &Args) -> Res<()> {
     if cfg.cameras < 3 {
         return fail(format!("the demo's scene has three cameras; the checkpoint's model has {}", cfg.cameras));
     }
-    let engine = load_engine(&gpu, &ckpt, &options, ModelOptions::default())?;
-    let o = &engine.options;
+    let mut engine = load_engine(&gpu, &ckpt, &options, ModelOptions::default())?;
+    let o = engine.options().clone();
     println!("d2vla demo on {}", adapter_line(&gpu));
     println!(
         "checkpoint {} ({} cameras of {}×{}, P = {}, H = {}); mode {}, E = {}, V = {}, N_slow = {}, N_fast = {}, ratio p/s/f {}/{}/{}",
@@ -239,8 +239,8 @@ pub fn run(args: &Args) -> Res<()> {
         None
     } else {
         let sf_options = EngineOptions { mode: Mode::SingleFrame, ..options.clone() };
-        let sf = Engine { model: engine.model, options: sf_options.resolve(&cfg)? };
-        let run = episode(&sf, &scene, args.calls.min(4), false, None)?;
+        engine.set_options(&sf_options)?;
+        let run = episode(&engine, &scene, args.calls.min(4), false, None)?;
         Some(run)
     };
 

@@ -10,7 +10,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use d2vla::engine::layout::tensor_specs;
-use d2vla::engine::model::{Model, ModelOptions};
+use d2vla::engine::model::ModelOptions;
 use d2vla::engine::{init_checkpoint, Checkpoint, Engine, EngineOptions, EpisodeFile, ModelConfig, Mode, StoreDType};
 use d2vla::kernels::{enumerate_adapters, DType as GpuDType, Gpu, GpuOptions, Kernels};
 
@@ -308,9 +308,7 @@ pub fn checkpoint_or_cached(path: Option<&Path>, preset: &str) -> Res<Checkpoint
 /// The engine over an open checkpoint, with a progress bar while a large
 /// one uploads (on a terminal).
 pub fn load_engine(gpu: &Gpu, ckpt: &Checkpoint, options: &EngineOptions, model: ModelOptions) -> Res<Engine> {
-    let resolved = options.resolve(ckpt.config())?;
-    let model = Model::load_checkpoint(gpu, ckpt, model)?;
-    Ok(Engine { model, options: resolved })
+    Ok(Engine::load(gpu, ckpt, options, model)?)
 }
 
 pub fn parse_mode(name: &str) -> Res<Mode> {

@@ -55,7 +55,7 @@ fn episode_follows_the_dual_rate_schedule() {
     let obs = observations(&cfg, 13);
     for b in backends() {
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
-        let (e, v) = (engine.options.e, engine.options.v);
+        let (e, v) = (engine.options().e, engine.options().v);
         let mut ep = engine.start_episode(&[1, 2, 3, 4]).unwrap();
         for (i, o) in obs.iter().enumerate() {
             let chunk = ep
@@ -70,7 +70,7 @@ fn episode_follows_the_dual_rate_schedule() {
             match chunk.kind {
                 CallKind::Slow => {
                     assert!(vf.is_empty());
-                    assert!(vp.iter().all(|&(age, _)| age >= 1 && age < engine.options.n_slow), "{vp:?}");
+                    assert!(vp.iter().all(|&(age, _)| age >= 1 && age < engine.options().n_slow), "{vp:?}");
                     assert_eq!(vp.is_empty(), slow_calls == 1, "call {i}: {}", vp.len());
                     assert!(vs.iter().any(|&(age, _)| age == 0));
                 }
@@ -80,7 +80,7 @@ fn episode_follows_the_dual_rate_schedule() {
                 }
             }
             let [sp, ss, sf] = ep.scores_by_age().unwrap();
-            assert!(sp.len() <= engine.options.n_slow && ss.len() == sp.len() && sf.len() <= engine.options.n_fast);
+            assert!(sp.len() <= engine.options().n_slow && ss.len() == sp.len() && sf.len() <= engine.options().n_fast);
             for s in sp.iter().chain(&ss).chain(&sf).flatten().flatten() {
                 assert!(s.is_finite() && (0.0..=1.0).contains(s), "score {s}");
             }
@@ -372,7 +372,7 @@ fn full_kv_equals_ratio_one_and_robot_units() {
         let state = stats.normalize_state(&raw, cfg.action_dim).unwrap();
         let model = model_ep.step(&Observation { images: &obs[0].images, camera_available: &obs[0].cams, state: &state }).unwrap();
         assert_eq!(robot.actions.len(), cfg.action_horizon * 3);
-        assert_eq!(robot.execute().len(), ratio1.options.e * 3);
+        assert_eq!(robot.execute().len(), ratio1.options().e * 3);
         for h in 0..cfg.action_horizon {
             let a = &model.actions[h * cfg.action_dim..];
             let want = [(a[0] + 1.0) / 2.0 * 4.000001 - 2.0 + 0.5, (a[1] + 1.0) / 2.0 * 4.000001 - 2.0 - 0.25, (a[2] + 1.0) / 2.0 * 1.000001];

@@ -165,8 +165,8 @@ fn prefill_matches_reference_kv_and_abar() {
             let prompt: Vec<u32> = (0..6).map(|i| (i * 37 + 5) % g.vocab as u32).collect();
             let x = rm.block_embeddings(&image_tokens, &prompt).unwrap();
 
-            let pre = Prefill::new(&model, &ring, 1, &vt, &vl, cap, None).unwrap();
-            pre.set_block(&model, &valid, &prompt).unwrap();
+            let pre = Prefill::new(&model, &ring, &vt, &vl, cap, None).unwrap();
+            pre.set_block(&model, 1, &valid, &prompt).unwrap();
             pre.x.write_f32(model.gpu(), &x).unwrap();
             pre.run(&model).unwrap();
             let want = rm.prefill(&x, &valid, &history, &view).unwrap();
@@ -210,11 +210,11 @@ fn embedding_chain_matches_reference() {
         let s = Siglip::new(&model).unwrap();
         let ring = KvRing::new(model.gpu(), &cfg, 1).unwrap();
         let (vt, vl) = view_tensors(&model, &[], &[], 4);
-        let pre = Prefill::new(&model, &ring, 0, &vt, &vl, 4, Some(&s.tokens)).unwrap();
+        let pre = Prefill::new(&model, &ring, &vt, &vl, 4, Some(&s.tokens)).unwrap();
         let valid = validity(&cfg, &[true, true, true], 4);
         let prompt = [1u32, 2, 3, (cfg.vlm.vocab - 1) as u32];
         s.set_images(&model, &images).unwrap();
-        pre.set_block(&model, &valid, &prompt).unwrap();
+        pre.set_block(&model, 0, &valid, &prompt).unwrap();
         s.run(&model).unwrap();
         pre.run(&model).unwrap();
         let x = rm.block_embeddings(&rm.siglip(&images).unwrap(), &prompt).unwrap();
@@ -225,8 +225,8 @@ fn embedding_chain_matches_reference() {
             check(&format!("{} chain layer {l} K", b.name), &valid_rows(&gk[l], &valid, kv), &valid_rows(&want.block.k[l], &valid, kv), TOL);
         }
         // A prompt longer than the slots, or an id outside the vocabulary, is an error.
-        assert!(pre.set_block(&model, &valid, &vec![1; cfg.instruction_slots + 1]).is_err());
-        assert!(pre.set_block(&model, &valid, &[cfg.vlm.vocab as u32]).is_err());
+        assert!(pre.set_block(&model, 0, &valid, &vec![1; cfg.instruction_slots + 1]).is_err());
+        assert!(pre.set_block(&model, 0, &valid, &[cfg.vlm.vocab as u32]).is_err());
     }
 }
 
@@ -309,8 +309,8 @@ fn adapter_refines_the_anchor_like_the_reference() {
             let image_tokens = rng.vec(cfg.cameras * cfg.tokens_per_camera() * cfg.vlm.width, 1.0);
             let tokens = Tensor::from_f32(model.gpu(), &[cfg.cameras * cfg.tokens_per_camera(), cfg.vlm.width], &image_tokens).unwrap();
             let cams = [true, true, false];
-            let ad = Adapter::new(&model, &tokens, &slow, 2, &fast, 1).unwrap();
-            ad.set_inputs(&model, 1.0 / 3.0, &cams, &anchor.valid).unwrap();
+            let ad = Adapter::new(&model, &tokens, &slow, &fast).unwrap();
+            ad.set_inputs(&model, (2, 1), 1.0 / 3.0, &cams, &anchor.valid).unwrap();
             ad.run(&model).unwrap();
             let (gk, gv) = fast.read_slot(model.gpu(), 1).unwrap();
             let want = rm.refine(&anchor, &image_tokens, &cams, 1.0 / 3.0).unwrap();
@@ -419,7 +419,7 @@ fn models_without_adapter_or_state_token_load() {
         let slow = KvRing::new(model.gpu(), &cfg, 2).unwrap();
         let fast = KvRing::new(model.gpu(), &cfg, 2).unwrap();
         let tokens = Tensor::zeros(model.gpu(), &[cfg.cameras * cfg.tokens_per_camera(), cfg.vlm.width], DType::F32).unwrap();
-        let err = Adapter::new(&model, &tokens, &slow, 0, &fast, 0).err().expect("no adapter to build");
+        let err = Adapter::new(&model, &tokens, &slow, &fast).err().expect("no adapter to build");
         assert!(err.to_string().contains("no adapter"), "{err}");
         let (vt, vl) = view_tensors(&model, &[], &[], 4);
         let solve = ExpertSolve::new(&model, &slow, &vt, &vl, 4, 2).unwrap();

@@ -96,7 +96,7 @@ fn replay_equals_stepping_the_episode_and_traces_by_age() {
     for b in backends() {
         let engine = Engine::load(b.gpu(), &w, &back.options, F32).unwrap();
         let out = replay(&engine, &back, true).unwrap();
-        let (n_slow, n_fast) = (engine.options.n_slow, engine.options.n_fast);
+        let (n_slow, n_fast) = (engine.options().n_slow, engine.options().n_fast);
 
         // The same episode through the API.
         let mut ep = engine.start_episode(&file.prompt).unwrap();

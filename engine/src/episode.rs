@@ -1,39 +1,23 @@
-//! The engine and its episodes (SPEC §3–§5): GPU-resident memories, the slow
-//! and fast passes recorded once, and the per-call step.
-//!
-//! An [`Episode`] owns its memories — the slow memory (a ring of `N_slow`
-//! complete blocks), the fast FIFO (`N_fast` refined blocks), each with slot
-//! validity and the scores of its consumers (`p`, `s` on the slow memory, `f`
-//! on the fast one) — and the passes recorded over them when it starts: one
-//! slow pass per slow slot a new block can go into, one fast pass per
-//! (anchor slot, FIFO slot). Eviction, insertion, zero-init and clearing move
-//! ring indices on the host and rewrite the small `blocks` word lists the
-//! selection and score kernels read; stored blocks are never copied or
-//! recomputed. A call writes its inputs, submits one pass and reads back the
-//! `[H, D]` actions.
-//!
-//! Slow pass: SigLIP → zero the new slot's p/s scores → Read(p) → VLM prefill
-//! into the new slot → p-score EMA (view entries and the new block) →
-//! Read(s) ⊕ new block → Euler solve → s-score EMA. The host clears the fast
-//! FIFO. Fast pass: SigLIP → zero the new FIFO slot's f scores → adapter
-//! (complete newest slow block → FIFO slot) → Read(f) ⊕ refined block →
-//! Euler solve → f-score EMA.
+//! The engine and its episodes (SPEC §3–§5), read beside
+//! `reference/episode.rs`: an [`Episode`] owns its memories
+//! ([`crate::memory`]: the slow memory and the fast FIFO, each with its
+//! consumers' scores and read views), SigLIP, and the two passes recorded
+//! over them when it starts ([`crate::slow_pass`], [`crate::fast_pass`]).
+//! [`Episode::step`] matches the call kind and runs `slow_call` or
+//! `fast_call`: prepare (write the call's inputs) → submit (one submission)
+//! → commit (the new block joins its memory, the actions come back).
 
-use std::collections::VecDeque;
-
-use d2vla_kernels::score::{self, Scale};
-use d2vla_kernels::select::{self, BlockShape, Budget, ViewBuffers, ViewSpec};
-use d2vla_kernels::{run, DType, Dispatch, Gpu, Readback, StageTimer, Tensor};
+use d2vla_kernels::{run, Dispatch, Gpu, StageTimer};
 
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
+use crate::fast_pass::{FastCall, FastPass};
 use crate::layout::SplitMix64;
-use crate::model::adapter::Adapter;
-use crate::model::expert::ExpertSolve;
-use crate::model::prefill::Prefill;
+use crate::memory::{budget, FastMemory, SlowMemory};
 use crate::model::siglip::Siglip;
-use crate::model::{KvRing, Model, ModelOptions, WeightSource};
+use crate::model::{Model, ModelOptions, WeightSource};
 use crate::options::{EngineOptions, Resolved};
+use crate::slow_pass::{SlowCall, SlowPass};
 
 /// Which branch served a call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -66,27 +50,30 @@ pub struct ActionChunk {
 
 /// The model on the device and the resolved options; episodes start from it.
 ///
-/// ```no_run
-/// use d2vla_engine::{Checkpoint, Engine, EngineOptions, Observation};
+/// ```
+/// use d2vla_engine::{init_checkpoint, Checkpoint, Engine, EngineOptions, ModelConfig, Observation, StoreDType};
 /// use d2vla_engine::kernels::Gpu;
 /// use d2vla_engine::model::ModelOptions;
 ///
 /// # fn main() -> d2vla_engine::Result<()> {
-/// let gpu = Gpu::new()?;                                   // or Gpu::from_device(device, queue)
-/// let ckpt = Checkpoint::open("tiny.safetensors", None)?;  // Some("pi05") for an openpi checkpoint
+/// # let path = std::env::temp_dir().join("d2vla-doc-engine-tiny.safetensors");
+/// # init_checkpoint(&ModelConfig::tiny(), 0, &path, StoreDType::F32)?;
+/// let gpu = Gpu::new()?;                                    // or Gpu::from_device(device, queue)
+/// let ckpt = Checkpoint::open(&path, None)?;                // Some("pi05") for an openpi checkpoint
 /// let engine = Engine::load(&gpu, &ckpt, &EngineOptions::default(), ModelOptions::default())?;
-/// let mut episode = engine.start_episode(&[2, 17, 301])?;  // the instruction's token ids
+/// let mut episode = engine.start_episode(&[2, 17, 101])?;   // the instruction's token ids
 /// let cfg = engine.config();
 /// let side = cfg.vision.image_size;
 /// let images = vec![0.0f32; cfg.cameras * 3 * side * side]; // [C, 3, side, side] in [-1, 1]
 /// let state = vec![0.0f32; cfg.action_dim];                 // normalized, padded to D
 /// let chunk = episode.step(&Observation { images: &images, camera_available: &[true, true, true], state: &state })?;
+/// assert_eq!(chunk.actions.len(), cfg.action_horizon * cfg.action_dim);
 /// println!("t = {} ({:?}): {} actions in {:?}", chunk.t, chunk.kind, chunk.actions.len() / cfg.action_dim, chunk.latency);
 /// # Ok(()) }
 /// ```
 pub struct Engine {
-    pub model: Model,
-    pub options: Resolved,
+    model: Model,
+    options: Resolved,
 }
 
 impl Engine {
@@ -105,6 +92,13 @@ impl Engine {
         })
     }
 
+    /// Changes the options (checked against the model) for episodes started
+    /// from now on; the weights stay on the device.
+    pub fn set_options(&mut self, options: &EngineOptions) -> Result<()> {
+        self.options = options.resolve(&self.model.config)?;
+        Ok(())
+    }
+
     /// Builds an episode's memories and records its passes.
     pub fn start_episode(&self, prompt: &[u32]) -> Result<Episode<'_>> {
         Episode::new(self, prompt)
@@ -113,128 +107,55 @@ impl Engine {
     pub fn config(&self) -> &ModelConfig {
         &self.model.config
     }
-}
 
-/// A memory (slow ring or fast FIFO): ring, slot validity, its consumers'
-/// scores, and which slots hold blocks, oldest first.
-struct Memory {
-    ring: KvRing,
-    validity: Tensor,
-    order: VecDeque<usize>,
-    valid_host: Vec<Vec<bool>>,
-}
+    /// The options as episodes run them.
+    pub fn options(&self) -> &Resolved {
+        &self.options
+    }
 
-impl Memory {
-    fn new(gpu: &Gpu, cfg: &ModelConfig, slots: usize) -> Result<Self> {
-        Ok(Memory {
-            ring: KvRing::new(gpu, cfg, slots)?,
-            validity: Tensor::zeros(gpu, &[slots, cfg.block_len()], DType::U32)?,
-            order: VecDeque::new(),
-            valid_host: vec![vec![false; cfg.block_len()]; slots],
-        })
-    }
-    /// Keeps at most `keep` newest blocks and returns a free slot.
-    fn make_room(&mut self, keep: usize) -> usize {
-        while self.order.len() > keep {
-            self.order.pop_front();
-        }
-        (0..self.ring.slots)
-            .find(|s| !self.order.contains(s))
-            .expect("a ring keeps a free slot")
-    }
-    fn history(&self) -> Vec<usize> {
-        self.order.iter().copied().collect()
-    }
-}
-
-struct Consumer {
-    spec: ViewSpec,
-    bufs: ViewBuffers,
-    /// Kept staging buffers, so reading a view back (traces, the demo, the
-    /// bench) creates nothing per call.
-    entries_rb: Readback,
-    count_rb: Readback,
-}
-
-impl Consumer {
-    fn new(
-        gpu: &Gpu,
-        cfg: &ModelConfig,
-        ring: usize,
-        current: bool,
-        ratio: f64,
-        tokens: Option<usize>,
-    ) -> Result<Self> {
-        let block = BlockShape {
-            cameras: cfg.cameras,
-            tokens: cfg.tokens_per_camera(),
-            instruction_slots: cfg.instruction_slots,
-        };
-        let spec = ViewSpec::new(
-            block,
-            cfg.vlm.depth,
-            ring,
-            ring - 1,
-            current,
-            Budget { ratio, tokens },
-        )?;
-        let bufs = ViewBuffers::new(gpu, &spec)?;
-        let (entries_rb, count_rb) = (
-            Readback::new(gpu, &bufs.entries)?,
-            Readback::new(gpu, &bufs.count)?,
-        );
-        Ok(Consumer {
-            spec,
-            bufs,
-            entries_rb,
-            count_rb,
-        })
-    }
-    fn capacity(&self) -> usize {
-        self.spec.max_len()
+    /// The model on the device (its kernels and weights).
+    pub fn model(&self) -> &Model {
+        &self.model
     }
 }
 
 /// One robot's (or one simulated environment's) episode.
 pub struct Episode<'e> {
     engine: &'e Engine,
+    /// The instruction's token ids, in every slow block.
     prompt: Vec<u32>,
     calls: usize,
     rng: SplitMix64,
-    slow: Memory,
-    fast: Memory,
-    scores_p: Tensor,
-    scores_s: Tensor,
-    scores_f: Tensor,
-    /// Kept staging buffers for reading the scores back (traces).
-    scores_rb: [Readback; 3],
-    p: Consumer,
-    s: Consumer,
-    f: Consumer,
-    prefill_scale: Tensor,
     siglip: Siglip,
-    prefills: Vec<Prefill>,
-    solve_s: ExpertSolve,
-    solve_f: Option<ExpertSolve>,
-    /// `adapters[anchor][out]`.
-    adapters: Vec<Vec<Adapter>>,
-    /// Recorded tails of the passes (after SigLIP and the block itself).
-    slow_tail: Vec<Dispatch>,
-    fast_tail: Vec<Dispatch>,
-    slow_head: Vec<Vec<Dispatch>>,
-    fast_head: Vec<Dispatch>,
+    slow: SlowMemory,
+    fast: FastMemory,
+    slow_pass: SlowPass,
+    /// `None` without a fast path (single-frame, or no adapter).
+    fast_pass: Option<FastPass>,
     last_kind: Option<CallKind>,
     /// GPU timestamps for profiled calls, where the device has them.
     timer: Option<StageTimer>,
 }
 
+/// A prepared call of either kind.
+enum Prepared {
+    Slow(SlowCall),
+    Fast(FastCall),
+}
+
+impl Prepared {
+    fn t(&self) -> usize {
+        match self {
+            Prepared::Slow(c) => c.t,
+            Prepared::Fast(c) => c.t,
+        }
+    }
+}
+
 impl<'e> Episode<'e> {
     fn new(engine: &'e Engine, prompt: &[u32]) -> Result<Self> {
-        let model = &engine.model;
-        let cfg = &model.config;
-        let o = &engine.options;
-        let gpu = model.gpu();
-        let k = &model.kernels;
+        let (model, o) = (&engine.model, &engine.options);
+        let (cfg, gpu) = (&model.config, model.gpu());
         if prompt.is_empty() {
             return Err(EngineError::Input("the prompt is empty".into()));
         }
@@ -246,215 +167,117 @@ impl<'e> Episode<'e> {
             )));
         }
         d2vla_kernels::embed::check_ids(prompt, cfg.vlm.vocab)?;
-        let (l, p) = (cfg.vlm.depth, cfg.block_len());
-        let slow = Memory::new(gpu, cfg, o.n_slow)?;
+        let slow = SlowMemory::new(
+            gpu,
+            cfg,
+            o.n_slow,
+            budget(o.select, o.ratio.p, o.budget.p),
+            budget(o.select, o.ratio.s, o.budget.s),
+        )?;
         // Without a fast path (single-frame, or no adapter) the fast memory is
         // never written: one slot keeps the layout without the memory.
         let n_fast = if o.fast_path { o.n_fast } else { 1 };
-        let fast = Memory::new(gpu, cfg, n_fast)?;
-        let scores_p = Tensor::zeros(gpu, &[o.n_slow, l, p], DType::F32)?;
-        let scores_s = Tensor::zeros(gpu, &[o.n_slow, l, p], DType::F32)?;
-        let scores_f = Tensor::zeros(gpu, &[n_fast, l, p], DType::F32)?;
-        let ratio = |r: f64| if o.select { r } else { 1.0 };
-        let cp = Consumer::new(gpu, cfg, o.n_slow, false, ratio(o.ratio.p), o.budget.p)?;
-        let cs = Consumer::new(gpu, cfg, o.n_slow, true, ratio(o.ratio.s), o.budget.s)?;
-        let cf = Consumer::new(gpu, cfg, n_fast, true, ratio(o.ratio.f), o.budget.f)?;
-        let prefill_scale = Tensor::zeros(gpu, &[1], DType::F32)?;
-        let scores_rb = [
-            Readback::new(gpu, &scores_p)?,
-            Readback::new(gpu, &scores_s)?,
-            Readback::new(gpu, &scores_f)?,
-        ];
-
+        let fast = FastMemory::new(gpu, cfg, n_fast, budget(o.select, o.ratio.f, o.budget.f))?;
         let siglip = Siglip::new(model)?;
-        // One prefill recorded per slow slot, all sharing the first one's buffers.
-        let first = Prefill::new(
-            model,
-            &slow.ring,
-            0,
-            &cp.bufs.entries,
-            &cp.bufs.count,
-            cp.capacity(),
-            Some(&siglip.tokens),
-        )?;
-        let mut prefills = Vec::with_capacity(o.n_slow);
-        for slot in 1..o.n_slow {
-            prefills.push(Prefill::sharing(
-                &first,
-                model,
-                &slow.ring,
-                slot,
-                &cp.bufs.entries,
-                &cp.bufs.count,
-                Some(&siglip.tokens),
-            )?);
-        }
-        prefills.insert(0, first);
-        let solve_s = ExpertSolve::new(
-            model,
-            &slow.ring,
-            &cs.bufs.entries,
-            &cs.bufs.count,
-            cs.capacity(),
-            o.steps,
-        )?;
-        let expert_scale = score::mean_scale(cfg.expert.heads, cfg.suffix_len(), o.steps)?;
-        let rho = o.rho;
-
-        let mut slow_head = Vec::new();
-        for _ in 0..o.n_slow {
-            slow_head.push(vec![
-                score::zero_block(k, &scores_p, &cp.bufs.blocks, 1)?,
-                score::zero_block(k, &scores_s, &cs.bufs.blocks, 1)?,
-                select::select(
-                    k,
-                    &cp.spec,
-                    &scores_p,
-                    &slow.validity,
-                    &cp.bufs.blocks,
-                    &cp.bufs.entries,
-                    &cp.bufs.count,
-                )?,
-            ]);
-        }
-        // The tail reads the prefill's a_sum, which differs per slot: record per slot.
-        let mut slow_tail = Vec::new();
-        let mut slow_tails: Vec<Vec<Dispatch>> = Vec::new();
-        for pre in &prefills {
-            let sc = Scale::Tensor {
-                values: &prefill_scale,
-                index: 0,
-            };
-            slow_tails.push(vec![
-                score::ema(
-                    k,
-                    &scores_p,
-                    &pre.a_sum,
-                    &cp.bufs.entries,
-                    &cp.bufs.count,
-                    rho,
-                    sc,
-                )?,
-                score::ema_block(
-                    k,
-                    &scores_p,
-                    &pre.a_sum,
-                    pre.view_capacity,
-                    &slow.validity,
-                    &cp.bufs.blocks,
-                    1,
-                    rho,
-                    sc,
-                )?,
-            ]);
-        }
-        slow_tail.push(select::select(
-            k,
-            &cs.spec,
-            &scores_s,
-            &slow.validity,
-            &cs.bufs.blocks,
-            &cs.bufs.entries,
-            &cs.bufs.count,
-        )?);
-        let s_ema = score::ema(
-            k,
-            &scores_s,
-            &solve_s.a_sum,
-            &cs.bufs.entries,
-            &cs.bufs.count,
-            rho,
-            Scale::Fixed(expert_scale),
-        )?;
-        // Per-slot p updates go in slow_head (after the prefill runs, see step()).
-        for (head, tail) in slow_head.iter_mut().zip(slow_tails) {
-            head.extend(tail);
-        }
-
-        let (mut solve_f, mut adapters, mut fast_head, mut fast_tail) =
-            (None, Vec::new(), Vec::new(), Vec::new());
-        if o.fast_path {
-            let sf = ExpertSolve::new(
-                model,
-                &fast.ring,
-                &cf.bufs.entries,
-                &cf.bufs.count,
-                cf.capacity(),
-                o.steps,
-            )?;
-            // One adapter recorded per (anchor, FIFO slot), all sharing the first one's buffers.
-            let first = Adapter::new(model, &siglip.tokens, &slow.ring, 0, &fast.ring, 0)?;
-            for a in 0..o.n_slow {
-                let mut row = Vec::with_capacity(o.n_fast);
-                for out in 0..o.n_fast {
-                    if (a, out) != (0, 0) {
-                        row.push(Adapter::sharing(
-                            &first,
-                            model,
-                            &siglip.tokens,
-                            &slow.ring,
-                            a,
-                            &fast.ring,
-                            out,
-                        )?);
-                    }
-                }
-                adapters.push(row);
-            }
-            adapters[0].insert(0, first);
-            fast_head.push(score::zero_block(k, &scores_f, &cf.bufs.blocks, 1)?);
-            fast_tail.push(select::select(
-                k,
-                &cf.spec,
-                &scores_f,
-                &fast.validity,
-                &cf.bufs.blocks,
-                &cf.bufs.entries,
-                &cf.bufs.count,
-            )?);
-            fast_tail.push(score::ema(
-                k,
-                &scores_f,
-                &sf.a_sum,
-                &cf.bufs.entries,
-                &cf.bufs.count,
-                rho,
-                Scale::Fixed(expert_scale),
-            )?);
-            solve_f = Some(sf);
-        }
-        let mut ep = Episode {
+        let slow_pass = SlowPass::new(model, o, &siglip, &slow)?;
+        let fast_pass = match o.fast_path {
+            true => Some(FastPass::new(model, o, &siglip, &slow, &fast)?),
+            false => None,
+        };
+        Ok(Episode {
             engine,
             prompt: prompt.to_vec(),
             calls: 0,
             rng: SplitMix64::new(o.seed),
+            siglip,
             slow,
             fast,
-            scores_p,
-            scores_s,
-            scores_f,
-            scores_rb,
-            p: cp,
-            s: cs,
-            f: cf,
-            prefill_scale,
-            siglip,
-            prefills,
-            solve_s,
-            solve_f,
-            adapters,
-            slow_tail,
-            fast_tail,
-            slow_head,
-            fast_head,
+            slow_pass,
+            fast_pass,
             last_kind: None,
             timer: StageTimer::new(gpu, 8)?,
-        };
-        ep.slow_tail.push(s_ema);
-        Ok(ep)
+        })
     }
 
-    fn check(&self, obs: &Observation<'_>) -> Result<()> {
+    /// The kind of the next call: slow where `t` is a multiple of `V` (or
+    /// the fast path is off), fast otherwise.
+    fn next_kind(&self) -> CallKind {
+        match self.engine.options.is_slow(self.t()) {
+            true => CallKind::Slow,
+            false => CallKind::Fast,
+        }
+    }
+
+    /// The next call, with noise from the episode's seeded generator.
+    pub fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk> {
+        let noise = self.draw_noise();
+        self.step_with_noise(obs, &noise)
+    }
+
+    /// The next call with explicit noise `X₀` `[H, D]` (reproducible runs).
+    /// A call with bad inputs is an error and changes nothing.
+    pub fn step_with_noise(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<ActionChunk> {
+        let start = std::time::Instant::now();
+        self.check(obs, noise)?;
+        self.siglip.set_images(&self.engine.model, obs.images)?;
+        let t = self.t();
+        let actions = match self.next_kind() {
+            CallKind::Slow => self.slow_call(t, obs, noise)?,
+            CallKind::Fast => self.fast_call(t, obs, noise)?,
+        };
+        let mut chunk = self.finish(t, actions)?;
+        chunk.latency = start.elapsed();
+        Ok(chunk)
+    }
+
+    fn slow_call(&mut self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<Vec<f32>> {
+        let model = &self.engine.model;
+        let call = self.slow_pass.prepare(model, &self.slow, t, obs.camera_available, &self.prompt, noise, obs.state)?;
+        submit(model, self.slow_pass.stages(&self.siglip))?;
+        self.slow_pass.commit(model, &mut self.slow, &mut self.fast, call)
+    }
+
+    fn fast_call(&mut self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<Vec<f32>> {
+        let (model, o) = (&self.engine.model, &self.engine.options);
+        let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
+        let call = pass.prepare(model, o, &self.slow, &self.fast, t, obs.camera_available, noise, obs.state)?;
+        submit(model, pass.stages(&self.siglip))?;
+        pass.commit(model, &mut self.fast, call)
+    }
+
+    /// The call is done (its block is stored): count it, and refuse
+    /// non-finite actions rather than hand a robot NaN.
+    fn finish(&mut self, t: usize, actions: Vec<f32>) -> Result<ActionChunk> {
+        let kind = self.next_kind();
+        self.calls += 1;
+        self.last_kind = Some(kind);
+        if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
+            return Err(EngineError::Numerics(format!(
+                "the {kind:?} call at t = {t} produced a non-finite action ({} at index {i})",
+                actions[i]
+            )));
+        }
+        Ok(ActionChunk {
+            actions,
+            kind,
+            t,
+            latency: std::time::Duration::ZERO,
+        })
+    }
+
+    fn check(&self, obs: &Observation<'_>, noise: &[f32]) -> Result<()> {
+        self.check_observation(obs)?;
+        let cfg = &self.engine.model.config;
+        if noise.len() != cfg.action_horizon * cfg.action_dim || noise.iter().any(|v| !v.is_finite()) {
+            return Err(EngineError::Input(format!(
+                "noise must be [{}, {}] finite values",
+                cfg.action_horizon, cfg.action_dim
+            )));
+        }
+        Ok(())
+    }
+
+    fn check_observation(&self, obs: &Observation<'_>) -> Result<()> {
         let cfg = &self.engine.model.config;
         if obs.camera_available.len() != cfg.cameras {
             return Err(EngineError::Input(format!(
@@ -497,12 +320,6 @@ impl<'e> Episode<'e> {
         Ok(())
     }
 
-    /// The next call, with noise from the episode's seeded generator.
-    pub fn step(&mut self, obs: &Observation<'_>) -> Result<ActionChunk> {
-        let noise = self.draw_noise();
-        self.step_with_noise(obs, &noise)
-    }
-
     fn draw_noise(&mut self) -> Vec<f32> {
         let cfg = &self.engine.model.config;
         (0..cfg.action_horizon * cfg.action_dim)
@@ -510,149 +327,50 @@ impl<'e> Episode<'e> {
             .collect()
     }
 
-    /// The next call with explicit noise `X₀` `[H, D]` (reproducible runs).
-    pub fn step_with_noise(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<ActionChunk> {
-        let start = std::time::Instant::now();
-        let call = self.prepare(obs, noise)?;
-        run(self.engine.model.gpu(), &self.dispatches(&call))?;
-        let mut chunk = self.finish(call)?;
-        chunk.latency = start.elapsed();
-        Ok(chunk)
-    }
-
-    /// Checks the inputs, moves the ring indices and writes the call's
-    /// inputs; nothing changes when the inputs are bad.
-    fn prepare(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<Call> {
-        let engine = self.engine;
-        let model = &engine.model;
-        let cfg = &model.config;
-        let o = &engine.options;
-        let gpu = model.gpu();
-        self.check(obs)?;
-        if noise.len() != cfg.action_horizon * cfg.action_dim
-            || noise.iter().any(|v| !v.is_finite())
-        {
-            return Err(EngineError::Input(format!(
-                "noise must be [{}, {}] finite values",
-                cfg.action_horizon, cfg.action_dim
-            )));
-        }
-        let t = self.calls * o.e;
+    /// Checks the inputs and writes the next call's, whichever its kind
+    /// (batches and profiled calls); nothing changes when the inputs are bad.
+    fn prepare(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<Prepared> {
+        let (model, o) = (&self.engine.model, &self.engine.options);
+        self.check(obs, noise)?;
         self.siglip.set_images(model, obs.images)?;
-        let tokens = cfg.tokens_per_camera();
-        if o.is_slow(t) {
-            let target = self.slow.make_room(o.n_slow - 1);
-            let history = self.slow.history();
-            let mut valid: Vec<bool> = obs
-                .camera_available
-                .iter()
-                .flat_map(|&c| std::iter::repeat_n(c, tokens))
-                .collect();
-            valid.extend((0..cfg.instruction_slots).map(|i| i < self.prompt.len()));
-            let n_valid = valid.iter().filter(|&&v| v).count();
-            let pre = &self.prefills[target];
-            pre.set_block(model, &valid, &self.prompt)?;
-            self.slow.validity.write_u32_at(
-                gpu,
-                target * cfg.block_len(),
-                &valid.iter().map(|&v| v as u32).collect::<Vec<_>>(),
-            )?;
-            self.p
-                .bufs
-                .set_blocks(gpu, &self.p.spec, &history, Some(target))?;
-            self.s
-                .bufs
-                .set_blocks(gpu, &self.s.spec, &history, Some(target))?;
-            self.prefill_scale
-                .write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
-            self.solve_s.set_inputs(model, noise, obs.state)?;
-            pre.clear_stats(model)?;
-            self.solve_s.clear_stats(model)?;
-            Ok(Call {
-                t,
-                slot: target,
-                anchor: 0,
-                valid,
-            })
-        } else {
-            let anchor = *self
-                .slow
-                .order
-                .back()
-                .ok_or_else(|| EngineError::Input("a fast call needs a slow anchor".into()))?;
-            let solve = self
-                .solve_f
-                .as_ref()
-                .ok_or_else(|| EngineError::Input("the fast path is off".into()))?;
-            let out = self.fast.make_room(o.n_fast - 1);
-            let history = self.fast.history();
-            let (_, delta) = o.anchor(t);
-            let anchor_valid = self.slow.valid_host[anchor].clone();
-            self.adapters[anchor][out].set_inputs(
+        let t = self.t();
+        Ok(match self.next_kind() {
+            CallKind::Slow => Prepared::Slow(self.slow_pass.prepare(
                 model,
-                delta,
-                obs.camera_available,
-                &anchor_valid,
-            )?;
-            self.fast.validity.write_u32_at(
-                gpu,
-                out * cfg.block_len(),
-                &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>(),
-            )?;
-            self.f
-                .bufs
-                .set_blocks(gpu, &self.f.spec, &history, Some(out))?;
-            solve.set_inputs(model, noise, obs.state)?;
-            solve.clear_stats(model)?;
-            Ok(Call {
+                &self.slow,
                 t,
-                slot: out,
-                anchor,
-                valid: anchor_valid,
-            })
-        }
+                obs.camera_available,
+                &self.prompt,
+                noise,
+                obs.state,
+            )?),
+            CallKind::Fast => {
+                let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
+                Prepared::Fast(pass.prepare(model, o, &self.slow, &self.fast, t, obs.camera_available, noise, obs.state)?)
+            }
+        })
     }
 
-    /// The call's recorded dispatches, in order.
-    fn dispatches(&self, call: &Call) -> Vec<&Dispatch> {
-        self.stages(call).into_iter().flat_map(|(_, d)| d).collect()
+    /// A prepared call's dispatches by stage, in order.
+    fn stages(&self, call: &Prepared) -> Result<Vec<(&'static str, Vec<&Dispatch>)>> {
+        Ok(match call {
+            Prepared::Slow(_) => self.slow_pass.stages(&self.siglip),
+            Prepared::Fast(_) => self.fast_pass.as_ref().ok_or_else(fast_path_off)?.stages(&self.siglip),
+        })
     }
 
-    /// The call's dispatches by stage, in order.
-    fn stages(&self, call: &Call) -> Vec<(&'static str, Vec<&Dispatch>)> {
-        let sig: Vec<&Dispatch> = self.siglip.pass().dispatches.iter().collect();
-        if self.engine.options.is_slow(call.t) {
-            let head = &self.slow_head[call.slot];
-            vec![
-                ("scores and read view p", head[..3].iter().collect()),
-                ("siglip", sig),
-                (
-                    "vlm prefill",
-                    self.prefills[call.slot].dispatch_list().collect(),
-                ),
-                (
-                    "scores p, read view s",
-                    head[3..].iter().chain(&self.slow_tail[..1]).collect(),
-                ),
-                ("expert solve", self.solve_s.dispatch_list().collect()),
-                ("scores s", self.slow_tail[1..].iter().collect()),
-            ]
-        } else {
-            let solve = self.solve_f.as_ref().expect("prepared a fast call");
-            vec![
-                ("scores f", self.fast_head.iter().collect()),
-                ("siglip", sig),
-                (
-                    "adapter",
-                    self.adapters[call.anchor][call.slot]
-                        .dispatch_list()
-                        .collect(),
-                ),
-                ("read view f", self.fast_tail[..1].iter().collect()),
-                ("expert solve", solve.dispatch_list().collect()),
-                ("scores f", self.fast_tail[1..].iter().collect()),
-            ]
-        }
+    /// After the submission of a prepared call.
+    fn commit(&mut self, call: Prepared) -> Result<ActionChunk> {
+        let model = &self.engine.model;
+        let t = call.t();
+        let actions = match call {
+            Prepared::Slow(c) => self.slow_pass.commit(model, &mut self.slow, &mut self.fast, c)?,
+            Prepared::Fast(c) => {
+                let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
+                pass.commit(model, &mut self.fast, c)?
+            }
+        };
+        self.finish(t, actions)
     }
 
     /// [`Episode::step_with_noise`] with each stage's time: from GPU
@@ -660,15 +378,11 @@ impl<'e> Episode<'e> {
     /// has them (one submission), else host-measured with each stage
     /// submitted and waited for on its own. The results equal an unprofiled
     /// call's; only the timing differs.
-    pub fn step_profiled(
-        &mut self,
-        obs: &Observation<'_>,
-        noise: &[f32],
-    ) -> Result<(ActionChunk, Profile)> {
+    pub fn step_profiled(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<(ActionChunk, Profile)> {
         let start = std::time::Instant::now();
         let call = self.prepare(obs, noise)?;
         let gpu = self.engine.model.gpu();
-        let stages = self.stages(&call);
+        let stages = self.stages(&call)?;
         let names: Vec<&'static str> = stages.iter().map(|(n, _)| *n).collect();
         let lists: Vec<Vec<&Dispatch>> = stages.into_iter().map(|(_, d)| d).collect();
         let (times, gpu_clock) = match &self.timer {
@@ -683,7 +397,7 @@ impl<'e> Episode<'e> {
                 (times, false)
             }
         };
-        let mut chunk = self.finish(call)?;
+        let mut chunk = self.commit(call)?;
         chunk.latency = start.elapsed();
         Ok((
             chunk,
@@ -692,43 +406,6 @@ impl<'e> Episode<'e> {
                 gpu_clock,
             },
         ))
-    }
-
-    /// After the submission: the new block joins its memory, the actions come back.
-    fn finish(&mut self, call: Call) -> Result<ActionChunk> {
-        let model = &self.engine.model;
-        let slow = self.engine.options.is_slow(call.t);
-        let actions = if slow {
-            self.slow.order.push_back(call.slot);
-            self.slow.valid_host[call.slot] = call.valid;
-            // The fast FIFO's blocks refined the previous anchor: cleared.
-            self.fast.order.clear();
-            self.solve_s.actions(model)?
-        } else {
-            self.fast.order.push_back(call.slot);
-            self.fast.valid_host[call.slot] = call.valid;
-            self.solve_f
-                .as_ref()
-                .expect("prepared a fast call")
-                .actions(model)?
-        };
-        self.calls += 1;
-        let kind = if slow { CallKind::Slow } else { CallKind::Fast };
-        self.last_kind = Some(kind);
-        // Never hand a robot NaN: the call has happened (its block is
-        // stored), but its actions are refused.
-        if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
-            return Err(EngineError::Numerics(format!(
-                "the {kind:?} call at t = {} produced a non-finite action ({} at index {i})",
-                call.t, actions[i]
-            )));
-        }
-        Ok(ActionChunk {
-            actions,
-            kind,
-            t: call.t,
-            latency: std::time::Duration::ZERO,
-        })
     }
 
     /// A call in robot units (SPEC §7): the raw state is normalized with
@@ -761,8 +438,8 @@ impl<'e> Episode<'e> {
     /// Starts the episode over: empty memories, t = 0, the noise generator
     /// reseeded. The recorded passes stay.
     pub fn reset(&mut self) {
-        self.slow.order.clear();
-        self.fast.order.clear();
+        self.slow.blocks.clear();
+        self.fast.blocks.clear();
         self.calls = 0;
         self.last_kind = None;
         self.rng = SplitMix64::new(self.engine.options.seed);
@@ -779,40 +456,12 @@ impl<'e> Episode<'e> {
     /// `f` for a fast one), empty for the others.
     pub fn last_views(&self) -> Result<[Vec<(usize, usize)>; 3]> {
         let gpu = self.engine.model.gpu();
-        let age = |order: &VecDeque<usize>, slot: u32| {
-            order
-                .iter()
-                .rev()
-                .position(|&s| s as u32 == slot)
-                .unwrap_or(usize::MAX)
-        };
-        let read = |c: &Consumer, order: &VecDeque<usize>| -> Result<Vec<(usize, usize)>> {
-            let n = c
-                .bufs
-                .count
-                .read_words_with(gpu, &c.count_rb)?
-                .first()
-                .copied()
-                .unwrap_or(0) as usize;
-            let words = c.bufs.entries.read_words_with(gpu, &c.entries_rb)?;
-            if 2 * n > words.len() {
-                return Err(EngineError::Gpu(d2vla_kernels::Error::Readback(format!(
-                    "view count {n} exceeds the {} entries held",
-                    words.len() / 2
-                ))));
-            }
-            Ok(words[..2 * n]
-                .chunks(2)
-                .map(|e| (age(order, e[0]), e[1] as usize))
-                .collect())
-        };
         Ok(match self.last_kind {
-            Some(CallKind::Slow) => [
-                read(&self.p, &self.slow.order)?,
-                read(&self.s, &self.slow.order)?,
-                Vec::new(),
-            ],
-            Some(CallKind::Fast) => [Vec::new(), Vec::new(), read(&self.f, &self.fast.order)?],
+            Some(CallKind::Slow) => {
+                let [p, s] = self.slow.read_views(gpu)?;
+                [p, s, Vec::new()]
+            }
+            Some(CallKind::Fast) => [Vec::new(), Vec::new(), self.fast.read_view(gpu)?],
             None => [Vec::new(), Vec::new(), Vec::new()],
         })
     }
@@ -821,64 +470,51 @@ impl<'e> Episode<'e> {
     /// the slow memory and `f` over the fast FIFO, each `[L][P]` per block.
     pub fn scores_by_age(&self) -> Result<[Vec<Vec<Vec<f32>>>; 3]> {
         let gpu = self.engine.model.gpu();
-        let cfg = &self.engine.model.config;
-        let (l, p) = (cfg.vlm.depth, cfg.block_len());
-        let by_age =
-            |t: &Tensor, rb: &Readback, order: &VecDeque<usize>| -> Result<Vec<Vec<Vec<f32>>>> {
-                let all = t.to_vec_with(gpu, rb)?;
-                Ok(order
-                    .iter()
-                    .rev()
-                    .map(|&slot| {
-                        (0..l)
-                            .map(|li| all[(slot * l + li) * p..(slot * l + li + 1) * p].to_vec())
-                            .collect()
-                    })
-                    .collect())
-            };
-        Ok([
-            by_age(&self.scores_p, &self.scores_rb[0], &self.slow.order)?,
-            by_age(&self.scores_s, &self.scores_rb[1], &self.slow.order)?,
-            by_age(&self.scores_f, &self.scores_rb[2], &self.fast.order)?,
-        ])
+        let [p, s] = self.slow.read_scores(gpu)?;
+        Ok([p, s, self.fast.read_scores(gpu)?])
     }
 
     /// GPU bytes by component: the engine's weights, this episode's slow
     /// memory (K/V and slot validity), fast memory, scores (p, s, f), and
-    /// scratch (the recorded blocks' buffers and the read views). Uniform
-    /// blocks of the recorded dispatches (tens of bytes each) are not counted.
+    /// scratch (SigLIP's, the passes' blocks' buffers and the read views).
+    /// Uniform blocks of the recorded dispatches (tens of bytes each) are
+    /// not counted.
     pub fn memory(&self) -> MemoryReport {
-        let ring =
-            |m: &Memory| m.ring.layers.iter().map(|t| t.bytes()).sum::<u64>() + m.validity.bytes();
-        let views =
-            |c: &Consumer| c.bufs.blocks.bytes() + c.bufs.entries.bytes() + c.bufs.count.bytes();
-        let scratch = self.siglip.bytes()
-            // The recorded variants share the first prefill's and adapter's buffers.
-            + self.prefills[0].bytes()
-            + self.solve_s.bytes()
-            + self.solve_f.as_ref().map_or(0, |s| s.bytes())
-            + self.adapters.first().and_then(|r| r.first()).map_or(0, |a| a.bytes())
-            + views(&self.p)
-            + views(&self.s)
-            + views(&self.f)
-            + self.prefill_scale.bytes();
+        let (slow_kv, slow_views, slow_scores) = self.slow.bytes();
+        let (fast_kv, fast_views, fast_scores) = self.fast.bytes();
+        let passes = self.slow_pass.bytes() + self.fast_pass.as_ref().map_or(0, FastPass::bytes);
         MemoryReport {
             weights: self.engine.model.weights.bytes(),
-            slow_memory: ring(&self.slow),
-            fast_memory: ring(&self.fast),
-            scores: self.scores_p.bytes() + self.scores_s.bytes() + self.scores_f.bytes(),
-            scratch,
+            slow_memory: slow_kv,
+            fast_memory: fast_kv,
+            scores: slow_scores + fast_scores,
+            scratch: self.siglip.bytes() + passes + slow_views + fast_views,
         }
+    }
+
+    /// Dispatches recorded for this episode (SigLIP and both passes).
+    pub fn recorded_dispatches(&self) -> usize {
+        self.siglip.pass().len() + self.slow_pass.recorded() + self.fast_pass.as_ref().map_or(0, FastPass::recorded)
+    }
+
+    /// Dispatches one slow and one fast call submit (0 without a fast path).
+    pub fn dispatches_per_call(&self) -> (usize, usize) {
+        let count = |stages: Vec<(&str, Vec<&Dispatch>)>| stages.iter().map(|(_, d)| d.len()).sum::<usize>();
+        let slow = count(self.slow_pass.stages(&self.siglip));
+        let fast = self.fast_pass.as_ref().map_or(0, |f| count(f.stages(&self.siglip)));
+        (slow, fast)
     }
 }
 
-/// One prepared call: its step, the slot its block goes into, the anchor
-/// (fast calls) and the new block's validity.
-struct Call {
-    t: usize,
-    slot: usize,
-    anchor: usize,
-    valid: Vec<bool>,
+/// Submits a call's stages as one submission and waits.
+fn submit(model: &Model, stages: Vec<(&'static str, Vec<&Dispatch>)>) -> Result<()> {
+    let all: Vec<&Dispatch> = stages.into_iter().flat_map(|(_, d)| d).collect();
+    Ok(run(model.gpu(), &all)?)
+}
+
+/// An invariant, not an input: a fast call is scheduled only with a fast path.
+fn fast_path_off() -> EngineError {
+    EngineError::Internal("a fast call was scheduled without a fast path".into())
 }
 
 impl Engine {
@@ -886,11 +522,7 @@ impl Engine {
     /// of robots or simulated environments); equal to stepping them one by
     /// one. Each episode draws its noise from its own generator. Bad input
     /// in any episode is an error before anything is submitted or changed.
-    pub fn step_batch(
-        &self,
-        episodes: &mut [&mut Episode<'_>],
-        obs: &[Observation<'_>],
-    ) -> Result<Vec<ActionChunk>> {
+    pub fn step_batch(&self, episodes: &mut [&mut Episode<'_>], obs: &[Observation<'_>]) -> Result<Vec<ActionChunk>> {
         if episodes.len() != obs.len() {
             return Err(EngineError::Input(format!(
                 "{} episodes but {} observations",
@@ -900,11 +532,9 @@ impl Engine {
         }
         for (i, (ep, o)) in episodes.iter().zip(obs).enumerate() {
             if !std::ptr::eq(ep.engine, self) {
-                return Err(EngineError::Input(format!(
-                    "episode {i} belongs to another engine"
-                )));
+                return Err(EngineError::Input(format!("episode {i} belongs to another engine")));
             }
-            ep.check(o)
+            ep.check_observation(o)
                 .map_err(|e| EngineError::Input(format!("episode {i}: {e}")))?;
         }
         let start = std::time::Instant::now();
@@ -913,16 +543,15 @@ impl Engine {
             let noise = ep.draw_noise();
             calls.push(ep.prepare(o, &noise)?);
         }
-        let refs: Vec<&Dispatch> = episodes
-            .iter()
-            .zip(&calls)
-            .flat_map(|(ep, c)| ep.dispatches(c))
-            .collect();
-        run(self.model.gpu(), &refs)?;
+        let mut all: Vec<&Dispatch> = Vec::new();
+        for (ep, c) in episodes.iter().zip(&calls) {
+            all.extend(ep.stages(c)?.into_iter().flat_map(|(_, d)| d));
+        }
+        run(self.model.gpu(), &all)?;
         let mut out: Vec<ActionChunk> = episodes
             .iter_mut()
             .zip(calls)
-            .map(|(ep, c)| ep.finish(c))
+            .map(|(ep, c)| ep.commit(c))
             .collect::<Result<_>>()?;
         for c in &mut out {
             c.latency = start.elapsed();
@@ -980,8 +609,8 @@ impl std::fmt::Debug for Episode<'_> {
         f.debug_struct("Episode")
             .field("t", &self.t())
             .field("prompt_len", &self.prompt.len())
-            .field("slow_slots", &self.slow.order)
-            .field("fast_slots", &self.fast.order)
+            .field("slow_slots", self.slow.blocks.order())
+            .field("fast_slots", self.fast.blocks.order())
             .finish()
     }
 }

@@ -29,6 +29,9 @@ pub enum EngineError {
     /// checkpoint): reported instead of returning them.
     #[error("numerics: {0}")]
     Numerics(String),
+    /// A broken invariant of d2vla itself (a bug, not the caller's input).
+    #[error("internal: {0}")]
+    Internal(String),
     #[error(transparent)]
     Gpu(#[from] d2vla_kernels::Error),
 }

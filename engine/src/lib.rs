@@ -6,13 +6,16 @@ pub mod checkpoint;
 pub mod config;
 pub mod episode;
 pub mod error;
+mod fast_pass;
 pub mod layout;
+mod memory;
 pub mod model;
 pub mod norm_stats;
 pub mod options;
 pub mod progress;
 pub mod reference;
 pub mod replay;
+mod slow_pass;
 
 pub use checkpoint::{
     checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType,

@@ -605,10 +605,10 @@ pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<Replay
     let cfg = engine.config();
     file.check_model(cfg, "(in memory)")?;
     let resolved = file.options.resolve(cfg)?;
-    if resolved != engine.options {
+    if &resolved != engine.options() {
         return Err(EngineError::Input(format!(
             "the engine runs other options than the episode's {OPTIONS_KEY} ({:?} vs {:?}): load it with the file's options",
-            engine.options, resolved
+            engine.options(), resolved
         )));
     }
     let mut episode = engine.start_episode(&file.prompt)?;
@@ -616,9 +616,9 @@ pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<Replay
     let mut views: Vec<[Vec<(usize, usize)>; 3]> = Vec::new();
     let (l, p) = (cfg.vlm.depth, cfg.block_len());
     let caps = [
-        engine.options.n_slow,
-        engine.options.n_slow,
-        engine.options.n_fast,
+        engine.options().n_slow,
+        engine.options().n_slow,
+        engine.options().n_fast,
     ];
     let mut scores: [Vec<f32>; 3] = Default::default();
     for i in 0..file.calls {

@@ -12,10 +12,10 @@
 //! Constant terms are folded when the adapter is built: `camera_embed[c] +
 //! obs_proj.bias` per visual row, and `delta_mlp.fc2.bias + delta_embed`.
 
-use d2vla_kernels::gemm::{self, Epilogue, KvResidual, OutSlice};
-use d2vla_kernels::mha::{self, MhaArgs};
-use d2vla_kernels::{elementwise, kv_residual, norm, Tensor};
+use d2vla_kernels::gemm::{Epilogue, KvResidual, OutSlice};
+use d2vla_kernels::{elementwise, kv_residual, mha, Tensor};
 
+use super::parts::{mha_args, EncoderLayer, EncoderScratch, GeluMlp, LayerNorm, Linear, Segments, ADAPTER_NAMES};
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 
@@ -27,373 +27,349 @@ pub struct Adapter {
     pub context_valid: Tensor,
     /// The anchor's slot validity u32 `[P]` (`Λ`).
     pub anchor_valid: Tensor,
-    pub anchor_slot: usize,
-    pub out_slot: usize,
+    /// The (anchor slot, FIFO slot) of the next run, set with the inputs.
+    slots: std::cell::Cell<(usize, usize)>,
+    /// `Enc` and `Pool`.
     pass: Pass,
-    _scratch: Vec<Tensor>,
+    /// The editors, recorded per (anchor slot, FIFO slot).
+    editors: Vec<Vec<Pass>>,
+    folded: Folded,
+    scratch: AdapterScratch,
 }
 
-#[allow(clippy::too_many_arguments)]
-fn attend<'a>(
-    q: &'a Tensor,
-    k: &'a Tensor,
-    v: &'a Tensor,
-    key_valid: Option<&'a Tensor>,
-    nq: usize,
-    nk: usize,
-    heads: usize,
-    width: usize,
-    out: &'a Tensor,
-) -> MhaArgs<'a> {
-    let dh = width / heads;
-    MhaArgs {
-        q,
-        q_offset: 0,
-        q_stride: width,
-        k,
-        k_offset: 0,
-        k_stride: width,
-        v,
-        v_offset: 0,
-        v_stride: width,
-        key_valid,
-        segments: 1,
-        nq,
-        nk,
-        heads,
-        head_dim: dh,
-        scale: 1.0 / (dh as f32).sqrt(),
-        out,
-        out_offset: 0,
-        out_stride: width,
+/// Constant terms folded when the adapter is built.
+struct Folded {
+    /// `camera_embed[c] + obs_proj.bias` per visual row, `[C·T, d_a]`.
+    camera_rows: Tensor,
+    /// `delta_mlp.fc2.bias + delta_embed`, `[d_a]`.
+    delta_bias: Tensor,
+    /// `delta_mlp.fc1.weight` padded from K = 1 to K = 4 (δ, 0, 0, 0), so
+    /// the GEMM reads X as vec4 rows (lavapipe grows host memory by ~2 MB
+    /// per dispatch of the scalar-X GEMM path that K = 1 would take).
+    delta_fc1: Linear,
+}
+
+impl Folded {
+    fn new(model: &Model) -> Result<Self> {
+        let (cfg, gpu) = (&model.config, model.gpu());
+        let da = adapter_config(model)?.width;
+        let host = |n: &str| -> Result<Vec<f32>> { Ok(model.w(n)?.to_vec(gpu)?) };
+        let (cam, obs_b) = (host("adapter.camera_embed")?, host("adapter.obs_proj.bias")?);
+        let t = cfg.tokens_per_camera();
+        let mut rows = Vec::with_capacity(cfg.cameras * t * da);
+        for ci in 0..cfg.cameras {
+            let row: Vec<f32> = (0..da).map(|j| cam[ci * da + j] + obs_b[j]).collect();
+            for _ in 0..t {
+                rows.extend_from_slice(&row);
+            }
+        }
+        let (fc2_b, d_emb) = (host("adapter.delta_mlp.fc2.bias")?, host("adapter.delta_embed")?);
+        let delta_bias: Vec<f32> = fc2_b.iter().zip(&d_emb).map(|(a, b)| a + b).collect();
+        let fc1_w4: Vec<f32> = host("adapter.delta_mlp.fc1.weight")?
+            .iter()
+            .flat_map(|&v| [v, 0.0, 0.0, 0.0])
+            .collect();
+        Ok(Folded {
+            camera_rows: Tensor::from_f32(gpu, &[cfg.cameras * t, da], &rows)?,
+            delta_bias: Tensor::from_f32(gpu, &[da], &delta_bias)?,
+            delta_fc1: Linear {
+                weight: Tensor::weight(gpu, [da, 4], model.weights.matmul_dtype, &fc1_w4)?,
+                bias: Some(model.w("adapter.delta_mlp.fc1.bias")?.clone()),
+            },
+        })
+    }
+
+    fn bytes(&self) -> u64 {
+        self.camera_rows.bytes() + self.delta_bias.bytes() + self.delta_fc1.weight.bytes()
+    }
+}
+
+/// The adapter's buffers besides its inputs: the context stream and its
+/// layer scratch, the pooled queries, and the editor's per-layer rows.
+struct AdapterScratch {
+    /// The context `[C·T + 1, d_a]`: visual rows, then the δ token.
+    ctx: Tensor,
+    context: EncoderScratch,
+    /// δ's hidden row `[1, d_a]`.
+    d1: Tensor,
+    /// Query rows `[nq, d_a]`: projections, pooled attention, `Z`, its norm, its MLP.
+    qp: Tensor,
+    pa: Tensor,
+    z: Tensor,
+    zh: Tensor,
+    zm: Tensor,
+    /// The anchor's raw K (then V) `[P, kv]`, normed, projected to `K̃`, `Ṽ`.
+    ka: Tensor,
+    kn: Tensor,
+    kt: Tensor,
+    vt: Tensor,
+    /// `R` `[nq, d_a]`, `Dl` `[P, d_a]`, the head's norm and MLP rows.
+    r: Tensor,
+    dl: Tensor,
+    hn: Tensor,
+    hm: Tensor,
+}
+
+impl AdapterScratch {
+    fn new(model: &Model) -> Result<Self> {
+        let cfg = &model.config;
+        let a = adapter_config(model)?;
+        let (da, p, kv, nq) = (a.width, cfg.block_len(), cfg.kv_width(), a.queries);
+        let n_ctx = cfg.cameras * cfg.tokens_per_camera() + 1;
+        Ok(AdapterScratch {
+            ctx: model.f32(&[n_ctx, da])?,
+            context: EncoderScratch::new(model, n_ctx, da, a.mlp)?,
+            d1: model.f32(&[1, da])?,
+            qp: model.f32(&[nq, da])?,
+            pa: model.f32(&[nq, da])?,
+            z: model.f32(&[nq, da])?,
+            zh: model.f32(&[nq, da])?,
+            zm: model.f32(&[nq, a.mlp])?,
+            ka: model.f32(&[p, kv])?,
+            kn: model.f32(&[p, kv])?,
+            kt: model.f32(&[p, da])?,
+            vt: model.f32(&[p, da])?,
+            r: model.f32(&[nq, da])?,
+            dl: model.f32(&[p, da])?,
+            hn: model.f32(&[p, da])?,
+            hm: model.f32(&[p, a.mlp])?,
+        })
+    }
+
+    fn bytes(&self) -> u64 {
+        let rows = [
+            &self.ctx, &self.d1, &self.qp, &self.pa, &self.z, &self.zh, &self.zm, &self.ka, &self.kn, &self.kt,
+            &self.vt, &self.r, &self.dl, &self.hn, &self.hm,
+        ];
+        rows.iter().map(|t| t.bytes()).sum::<u64>() + self.context.bytes()
+    }
+}
+
+fn adapter_config(model: &Model) -> Result<&crate::config::AdapterConfig> {
+    model
+        .config
+        .adapter
+        .as_ref()
+        .ok_or_else(|| EngineError::Config("the checkpoint has no adapter".into()))
+}
+
+/// `Pool`: learned queries attend to the context, `Z = Hq + mlp(norm(Hq))`.
+struct Pool {
+    queries: Tensor,
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    norm: LayerNorm,
+    mlp: GeluMlp,
+}
+
+impl Pool {
+    fn load(model: &Model) -> Result<Self> {
+        let proj = |p: &str| Linear::load(model, &format!("adapter.pool.attn.{p}"));
+        Ok(Pool {
+            queries: model.w("adapter.pool.queries")?.clone(),
+            q_proj: proj("q_proj")?,
+            k_proj: proj("k_proj")?,
+            v_proj: proj("v_proj")?,
+            o_proj: proj("o_proj")?,
+            norm: LayerNorm::load(model, "adapter.pool.norm")?,
+            mlp: GeluMlp::load(model, "adapter.pool.mlp")?,
+        })
+    }
+}
+
+/// The editor of one VLM layer: `R` over the anchor's valid slots, `Dl`
+/// back over the queries, and the head whose `fc2` is fused with the gated
+/// KV residual.
+struct Editor {
+    q_norm: LayerNorm,
+    q_proj: Linear,
+    k_norm: LayerNorm,
+    k_proj: Linear,
+    v_norm: LayerNorm,
+    v_proj: Linear,
+    head_norm: LayerNorm,
+    head_fc1: Linear,
+    head_fc2: Linear,
+    gate_k: f32,
+    gate_v: f32,
+}
+
+impl Editor {
+    fn load(model: &Model, l: usize) -> Result<Self> {
+        let pre = format!("adapter.editor.layers.{l}");
+        let ln = |n: &str| LayerNorm::load(model, &format!("{pre}.{n}"));
+        let lin = |n: &str| Linear::load(model, &format!("{pre}.{n}"));
+        Ok(Editor {
+            q_norm: ln("q_norm")?,
+            q_proj: lin("q_proj")?,
+            k_norm: ln("k_norm")?,
+            k_proj: lin("k_proj")?,
+            v_norm: ln("v_norm")?,
+            v_proj: lin("v_proj")?,
+            head_norm: ln("head.norm")?,
+            head_fc1: lin("head.fc1")?,
+            head_fc2: lin("head.fc2")?,
+            gate_k: model.weights.scalar(&format!("{pre}.gate_k"))?,
+            gate_v: model.weights.scalar(&format!("{pre}.gate_v"))?,
+        })
     }
 }
 
 impl Adapter {
-    /// Records the refinement of `anchor_ring` slot `anchor_slot` into
-    /// `out_ring` slot `out_slot`, from `image_tokens` (`[C·T, W_vlm]`).
-    pub fn new(
-        model: &Model,
-        image_tokens: &Tensor,
-        anchor_ring: &KvRing,
-        anchor_slot: usize,
-        out_ring: &KvRing,
-        out_slot: usize,
-    ) -> Result<Self> {
-        Self::build(
-            model,
-            image_tokens,
-            anchor_ring,
-            anchor_slot,
-            out_ring,
-            out_slot,
-            None,
-        )
-    }
-
-    /// The same adapter for another (anchor slot, FIFO slot) pair, sharing
-    /// `other`'s buffers (inputs, constants, scratch): only one runs at a
-    /// time, so an episode keeps one set for all its pairs.
-    pub fn sharing(
-        other: &Adapter,
-        model: &Model,
-        image_tokens: &Tensor,
-        anchor_ring: &KvRing,
-        anchor_slot: usize,
-        out_ring: &KvRing,
-        out_slot: usize,
-    ) -> Result<Self> {
-        Self::build(
-            model,
-            image_tokens,
-            anchor_ring,
-            anchor_slot,
-            out_ring,
-            out_slot,
-            Some(other),
-        )
-    }
-
-    fn build(
-        model: &Model,
-        image_tokens: &Tensor,
-        anchor_ring: &KvRing,
-        anchor_slot: usize,
-        out_ring: &KvRing,
-        out_slot: usize,
-        share: Option<&Adapter>,
-    ) -> Result<Self> {
+    /// Records the refinement of an `anchor_ring` slot into an `out_ring`
+    /// slot (both chosen per call by [`Adapter::set_inputs`]), from
+    /// `image_tokens` (`[C·T, W_vlm]`).
+    pub fn new(model: &Model, image_tokens: &Tensor, anchor_ring: &KvRing, out_ring: &KvRing) -> Result<Self> {
         let cfg = &model.config;
-        let k = &model.kernels;
-        let gpu = model.gpu();
-        let a = cfg
-            .adapter
-            .as_ref()
-            .ok_or_else(|| EngineError::Config("the checkpoint has no adapter".into()))?;
-        let (c, t, wv) = (cfg.cameras, cfg.tokens_per_camera(), cfg.vlm.width);
-        let (da, p, kv) = (a.width, cfg.block_len(), cfg.kv_width());
-        let n_img = c * t;
-        let n_ctx = n_img + 1;
-        if image_tokens.shape() != [n_img, wv] {
+        let n_img = cfg.cameras * cfg.tokens_per_camera();
+        adapter_config(model)?;
+        if image_tokens.shape() != [n_img, cfg.vlm.width] {
             return Err(EngineError::Input(format!(
-                "image tokens must be [{n_img}, {wv}], got {:?}",
+                "image tokens must be [{n_img}, {}], got {:?}",
+                cfg.vlm.width,
                 image_tokens.shape()
             )));
         }
-        if anchor_slot >= anchor_ring.slots || out_slot >= out_ring.slots {
-            return Err(EngineError::Input(format!(
-                "slots {anchor_slot} → {out_slot} out of range (rings of {} and {})",
-                anchor_ring.slots, out_ring.slots
-            )));
-        }
-        let w = |n: &str| model.w(n);
-        let lin = |n: &str| -> Result<(&Tensor, &Tensor)> {
-            Ok((w(&format!("{n}.weight"))?, w(&format!("{n}.bias"))?))
+        let mut ad = Adapter {
+            delta: model.f32(&[1, 4])?,
+            context_valid: model.u32(&[n_img + 1])?,
+            anchor_valid: model.u32(&[cfg.block_len()])?,
+            slots: std::cell::Cell::new((0, 0)),
+            pass: Pass::default(),
+            editors: Vec::new(),
+            folded: Folded::new(model)?,
+            scratch: AdapterScratch::new(model)?,
         };
-
-        let (nq, queries) = (a.queries, w("adapter.pool.queries")?);
-        let (delta, context_valid, anchor_valid, all) = match share {
-            Some(o) => (
-                o.delta.clone(),
-                o.context_valid.clone(),
-                o.anchor_valid.clone(),
-                o._scratch.clone(),
-            ),
-            None => {
-                // Folded constants.
-                let cam = w("adapter.camera_embed")?.to_vec(gpu)?;
-                let obs_b = w("adapter.obs_proj.bias")?.to_vec(gpu)?;
-                let mut tiled = Vec::with_capacity(n_img * da);
-                for ci in 0..c {
-                    let row: Vec<f32> = (0..da).map(|j| cam[ci * da + j] + obs_b[j]).collect();
-                    for _ in 0..t {
-                        tiled.extend_from_slice(&row);
-                    }
+        let mut pass = ad.record_enc(model, image_tokens)?;
+        pass.append(ad.record_pool(model)?);
+        let editors = (0..cfg.vlm.depth)
+            .map(|l| Editor::load(model, l))
+            .collect::<Result<Vec<_>>>()?;
+        let mut by_pair = Vec::with_capacity(anchor_ring.slots);
+        for anchor in 0..anchor_ring.slots {
+            let mut row = Vec::with_capacity(out_ring.slots);
+            for out in 0..out_ring.slots {
+                let mut pass = Pass::default();
+                for (l, ed) in editors.iter().enumerate() {
+                    pass.append(ad.record_editor(model, l, ed, (anchor_ring, anchor), (out_ring, out))?);
                 }
-                let cam_tiled = Tensor::from_f32(gpu, &[n_img, da], &tiled)?;
-                let fc2_b = w("adapter.delta_mlp.fc2.bias")?.to_vec(gpu)?;
-                let d_emb = w("adapter.delta_embed")?.to_vec(gpu)?;
-                let delta_bias = Tensor::from_f32(
-                    gpu,
-                    &[da],
-                    &fc2_b
-                        .iter()
-                        .zip(&d_emb)
-                        .map(|(a, b)| a + b)
-                        .collect::<Vec<_>>(),
-                )?;
-
-                // δ enters a Linear(1 → d_a): padded to K = 4 (δ, 0, 0, 0) with the
-                // weight padded alike, so the GEMM reads X as vec4 rows. (lavapipe
-                // grows host memory by ~2 MB per dispatch of the scalar-X GEMM path
-                // that K = 1 would take.)
-                let delta = model.f32(&[1, 4])?;
-                let fc1_w = w("adapter.delta_mlp.fc1.weight")?.to_vec(gpu)?;
-                let fc1_w4: Vec<f32> = fc1_w.iter().flat_map(|&v| [v, 0.0, 0.0, 0.0]).collect();
-                let fc1_w4 = Tensor::weight(gpu, [da, 4], model.weights.matmul_dtype, &fc1_w4)?;
-                let context_valid = model.u32(&[n_ctx])?;
-                let anchor_valid = model.u32(&[p])?;
-                let ctx = model.f32(&[n_ctx, da])?;
-                let h = model.f32(&[n_ctx, da])?;
-                let qkv: Vec<Tensor> = (0..3)
-                    .map(|_| model.f32(&[n_ctx, da]))
-                    .collect::<Result<_>>()?;
-                let attn = model.f32(&[n_ctx, da])?;
-                let mlp = model.f32(&[n_ctx, a.mlp])?;
-                let d1 = model.f32(&[1, da])?;
-                let qp = model.f32(&[nq, da])?;
-                let pa = model.f32(&[nq, da])?;
-                let z = model.f32(&[nq, da])?;
-                let zh = model.f32(&[nq, da])?;
-                let zm = model.f32(&[nq, a.mlp])?;
-                let ka = model.f32(&[p, kv])?;
-                let kn = model.f32(&[p, kv])?;
-                let kt = model.f32(&[p, da])?;
-                let vt = model.f32(&[p, da])?;
-                let r = model.f32(&[nq, da])?;
-                let dl = model.f32(&[p, da])?;
-                let hn = model.f32(&[p, da])?;
-                let hm = model.f32(&[p, a.mlp])?;
-
-                let mut all = vec![
-                    cam_tiled, delta_bias, fc1_w4, ctx, h, attn, mlp, d1, qp, pa, z, zh, zm, ka,
-                    kn, kt, vt, r, dl, hn, hm,
-                ];
-                all.extend(qkv);
-                (delta, context_valid, anchor_valid, all)
+                row.push(pass);
             }
-        };
-        let [cam_tiled, delta_bias, fc1_w4, ctx, h, attn, mlp, d1, qp, pa, z, zh, zm, ka, kn, kt, vt, r, dl, hn, hm, q0, q1, q2]: [Tensor; 24] =
-            all.try_into().map_err(|_| EngineError::Input("adapter buffers of another shape".into()))?;
-        let qkv = vec![q0, q1, q2];
+            by_pair.push(row);
+        }
+        ad.pass = pass;
+        ad.editors = by_pair;
+        Ok(ad)
+    }
 
+    /// `Enc`: the visual rows (obs_proj onto the folded camera rows) and the
+    /// δ token, then the pre-LN context layers, unavailable cameras masked.
+    fn record_enc(&self, model: &Model, image_tokens: &Tensor) -> Result<Pass> {
+        let (cfg, k) = (&model.config, &model.kernels);
+        let a = adapter_config(model)?;
+        let (s, f, da) = (&self.scratch, &self.folded, a.width);
+        let n_img = cfg.cameras * cfg.tokens_per_camera();
         let mut pass = Pass::default();
-        // Enc: visual rows, then the δ token.
-        pass.push(elementwise::copy(k, &cam_tiled, 0, &ctx, 0, n_img * da)?);
-        let obs = OutSlice {
-            tensor: &ctx,
+        pass.push(elementwise::copy(k, &f.camera_rows, 0, &s.ctx, 0, n_img * da)?);
+        let visual = OutSlice {
+            tensor: &s.ctx,
             offset: 0,
             stride: da,
         };
-        pass.extend(gemm::gemm_into(
-            k,
-            image_tokens,
-            w("adapter.obs_proj.weight")?,
-            None,
-            Epilogue::Residual,
-            obs,
-        )?);
-        let b1 = w("adapter.delta_mlp.fc1.bias")?;
-        pass.extend(gemm::gemm(
-            k,
-            &delta,
-            &fc1_w4,
-            Some(b1),
-            Epilogue::GeluTanh,
-            &d1,
-        )?);
-        let dtok = OutSlice {
-            tensor: &ctx,
+        let obs_proj = Linear::load_no_bias(model, "adapter.obs_proj")?;
+        pass.extend(obs_proj.record_into(k, image_tokens, Epilogue::Residual, visual)?);
+        pass.extend(f.delta_fc1.record(k, &self.delta, Epilogue::GeluTanh, &s.d1)?);
+        let delta_token = OutSlice {
+            tensor: &s.ctx,
             offset: n_img * da,
             stride: da,
         };
-        pass.extend(gemm::gemm_into(
-            k,
-            &d1,
-            w("adapter.delta_mlp.fc2.weight")?,
-            Some(&delta_bias),
-            Epilogue::None,
-            dtok,
-        )?);
-        // Context layers.
+        let delta_fc2 = Linear {
+            weight: model.w("adapter.delta_mlp.fc2.weight")?.clone(),
+            bias: Some(f.delta_bias.clone()),
+        };
+        pass.extend(delta_fc2.record_into(k, &s.d1, Epilogue::None, delta_token)?);
+        let shape = Segments {
+            segments: 1,
+            rows: n_img + 1,
+            heads: a.heads,
+        };
         for i in 0..a.context_layers {
-            let pre = format!("adapter.context.layers.{i}");
-            let (lw, lb) = lin(&format!("{pre}.ln1"))?;
-            pass.push(norm::layer_norm(k, &ctx, lw, lb, model.eps(), &h)?);
-            for (proj, out) in ["q_proj", "k_proj", "v_proj"].iter().zip(&qkv) {
-                let (pw, pb) = lin(&format!("{pre}.attn.{proj}"))?;
-                pass.extend(gemm::gemm(k, &h, pw, Some(pb), Epilogue::None, out)?);
-            }
-            let args = attend(
-                &qkv[0],
-                &qkv[1],
-                &qkv[2],
-                Some(&context_valid),
-                n_ctx,
-                n_ctx,
-                a.heads,
-                da,
-                &attn,
-            );
-            pass.push(mha::mha(k, &args)?);
-            let (ow, ob) = lin(&format!("{pre}.attn.o_proj"))?;
-            pass.extend(gemm::gemm(
-                k,
-                &attn,
-                ow,
-                Some(ob),
-                Epilogue::Residual,
-                &ctx,
-            )?);
-            let (lw, lb) = lin(&format!("{pre}.ln2"))?;
-            pass.push(norm::layer_norm(k, &ctx, lw, lb, model.eps(), &h)?);
-            let (f1, b1) = lin(&format!("{pre}.mlp.fc1"))?;
-            pass.extend(gemm::gemm(k, &h, f1, Some(b1), Epilogue::GeluTanh, &mlp)?);
-            let (f2, b2) = lin(&format!("{pre}.mlp.fc2"))?;
-            pass.extend(gemm::gemm(k, &mlp, f2, Some(b2), Epilogue::Residual, &ctx)?);
+            let layer = EncoderLayer::load(model, &format!("adapter.context.layers.{i}"), &ADAPTER_NAMES)?;
+            pass.extend(layer.record(model, &s.ctx, shape, Some(&self.context_valid), &s.context)?);
         }
-        // Pool: Hq = queries + Attn(queries, context); Z = Hq + mlp(norm(Hq)).
-        let (qw, qb) = lin("adapter.pool.attn.q_proj")?;
-        pass.extend(gemm::gemm(k, queries, qw, Some(qb), Epilogue::None, &qp)?);
-        for (proj, out) in ["k_proj", "v_proj"].iter().zip(&qkv[1..]) {
-            let (pw, pb) = lin(&format!("adapter.pool.attn.{proj}"))?;
-            pass.extend(gemm::gemm(k, &ctx, pw, Some(pb), Epilogue::None, out)?);
+        Ok(pass)
+    }
+
+    /// `Pool`: `Hq = queries + Attn(queries, context)`, `Z = Hq + mlp(norm(Hq))`.
+    fn record_pool(&self, model: &Model) -> Result<Pass> {
+        let k = &model.kernels;
+        let a = adapter_config(model)?;
+        let (s, pool) = (&self.scratch, Pool::load(model)?);
+        let c = &s.context;
+        let (nq, n_ctx) = (a.queries, s.ctx.shape()[0]);
+        let mut pass = Pass::default();
+        pass.extend(pool.q_proj.record(k, &pool.queries, Epilogue::None, &s.qp)?);
+        pass.extend(pool.k_proj.record(k, &s.ctx, Epilogue::None, &c.k)?);
+        pass.extend(pool.v_proj.record(k, &s.ctx, Epilogue::None, &c.v)?);
+        let args = mha_args(&s.qp, &c.k, &c.v, Some(&self.context_valid), 1, nq, n_ctx, a.heads, a.width, &s.pa);
+        pass.push(mha::mha(k, &args)?);
+        pass.push(elementwise::copy(k, &pool.queries, 0, &s.z, 0, nq * a.width)?);
+        pass.extend(pool.o_proj.record(k, &s.pa, Epilogue::Residual, &s.z)?);
+        pass.push(pool.norm.record(k, &s.z, model.eps(), &s.zh)?);
+        pass.extend(pool.mlp.record(k, &s.zh, &s.zm, Epilogue::Residual, &s.z)?);
+        Ok(pass)
+    }
+
+    /// The editor of VLM layer `l` on the anchor's raw K/V: `R = softmax over
+    /// valid slots (Q̃K̃ᵀ/√d)·Ṽ`, `Dl = softmax over queries (K̃Rᵀ/√d)·R`, the
+    /// head, and its `fc2` fused with `K + tanh(g_K)·ΔK`, `V + tanh(g_V)·ΔV`
+    /// into the FIFO slot.
+    fn record_editor(
+        &self,
+        model: &Model,
+        l: usize,
+        ed: &Editor,
+        (anchor_ring, anchor_slot): (&KvRing, usize),
+        (out_ring, out_slot): (&KvRing, usize),
+    ) -> Result<Pass> {
+        let (cfg, k, eps) = (&model.config, &model.kernels, model.eps());
+        let a = adapter_config(model)?;
+        let s = &self.scratch;
+        let (p, kv, nq, da) = (cfg.block_len(), cfg.kv_width(), a.queries, a.width);
+        let anchor = &anchor_ring.layers[l];
+        let (anchor_k, anchor_v) = (anchor_ring.k_offset(anchor_slot), anchor_ring.v_offset(anchor_slot));
+        let mut pass = Pass::default();
+        pass.push(ed.q_norm.record(k, &s.z, eps, &s.zh)?);
+        pass.extend(ed.q_proj.record(k, &s.zh, Epilogue::None, &s.qp)?);
+        for (offset, norm, proj, out) in [
+            (anchor_k, &ed.k_norm, &ed.k_proj, &s.kt),
+            (anchor_v, &ed.v_norm, &ed.v_proj, &s.vt),
+        ] {
+            pass.push(elementwise::copy(k, anchor, offset, &s.ka, 0, p * kv)?);
+            pass.push(norm.record(k, &s.ka, eps, &s.kn)?);
+            pass.extend(proj.record(k, &s.kn, Epilogue::None, out)?);
         }
-        pass.push(mha::mha(
-            k,
-            &attend(
-                &qp,
-                &qkv[1],
-                &qkv[2],
-                Some(&context_valid),
-                nq,
-                n_ctx,
-                a.heads,
-                da,
-                &pa,
-            ),
-        )?);
-        pass.push(elementwise::copy(k, queries, 0, &z, 0, nq * da)?);
-        let (ow, ob) = lin("adapter.pool.attn.o_proj")?;
-        pass.extend(gemm::gemm(k, &pa, ow, Some(ob), Epilogue::Residual, &z)?);
-        let (nw, nb) = lin("adapter.pool.norm")?;
-        pass.push(norm::layer_norm(k, &z, nw, nb, model.eps(), &zh)?);
-        let (f1, b1) = lin("adapter.pool.mlp.fc1")?;
-        pass.extend(gemm::gemm(k, &zh, f1, Some(b1), Epilogue::GeluTanh, &zm)?);
-        let (f2, b2) = lin("adapter.pool.mlp.fc2")?;
-        pass.extend(gemm::gemm(k, &zm, f2, Some(b2), Epilogue::Residual, &z)?);
-        // Editor, per VLM layer.
-        for l in 0..cfg.vlm.depth {
-            let pre = format!("adapter.editor.layers.{l}");
-            let ring_a = &anchor_ring.layers[l];
-            let (lw, lb) = lin(&format!("{pre}.q_norm"))?;
-            pass.push(norm::layer_norm(k, &z, lw, lb, model.eps(), &zh)?);
-            let (pw, pb) = lin(&format!("{pre}.q_proj"))?;
-            pass.extend(gemm::gemm(k, &zh, pw, Some(pb), Epilogue::None, &qp)?);
-            for (src_off, norm_name, proj, out) in [
-                (anchor_ring.k_offset(anchor_slot), "k_norm", "k_proj", &kt),
-                (anchor_ring.v_offset(anchor_slot), "v_norm", "v_proj", &vt),
-            ] {
-                pass.push(elementwise::copy(k, ring_a, src_off, &ka, 0, p * kv)?);
-                let (lw, lb) = lin(&format!("{pre}.{norm_name}"))?;
-                pass.push(norm::layer_norm(k, &ka, lw, lb, model.eps(), &kn)?);
-                let (pw, pb) = lin(&format!("{pre}.{proj}"))?;
-                pass.extend(gemm::gemm(k, &kn, pw, Some(pb), Epilogue::None, out)?);
-            }
-            // R = softmax over valid slots (Q̃K̃ᵀ/√d)·Ṽ; Dl = softmax over queries (K̃Rᵀ/√d)·R.
-            pass.push(mha::mha(
-                k,
-                &attend(&qp, &kt, &vt, Some(&anchor_valid), nq, p, 1, da, &r),
-            )?);
-            pass.push(mha::mha(k, &attend(&kt, &r, &r, None, p, nq, 1, da, &dl))?);
-            let (lw, lb) = lin(&format!("{pre}.head.norm"))?;
-            pass.push(norm::layer_norm(k, &dl, lw, lb, model.eps(), &hn)?);
-            let (f1, b1) = lin(&format!("{pre}.head.fc1"))?;
-            pass.extend(gemm::gemm(k, &hn, f1, Some(b1), Epilogue::GeluTanh, &hm)?);
-            let (f2, b2) = lin(&format!("{pre}.head.fc2"))?;
-            let residual = KvResidual {
-                anchor: ring_a,
-                anchor_k_offset: anchor_ring.k_offset(anchor_slot),
-                anchor_v_offset: anchor_ring.v_offset(anchor_slot),
-                valid: &anchor_valid,
-                gate_k: model.weights.scalar(&format!("{pre}.gate_k"))?,
-                gate_v: model.weights.scalar(&format!("{pre}.gate_v"))?,
-                out_k_offset: out_ring.k_offset(out_slot),
-                out_v_offset: out_ring.v_offset(out_slot),
-            };
-            pass.extend(kv_residual::kv_residual(
-                k,
-                &hm,
-                f2,
-                Some(b2),
-                residual,
-                &out_ring.layers[l],
-            )?);
-        }
-        let mut scratch = vec![
-            cam_tiled, delta_bias, fc1_w4, ctx, h, attn, mlp, d1, qp, pa, z, zh, zm, ka, kn, kt,
-            vt, r, dl, hn, hm,
-        ];
-        scratch.extend(qkv);
-        Ok(Adapter {
-            delta,
-            context_valid,
-            anchor_valid,
-            anchor_slot,
-            out_slot,
-            pass,
-            _scratch: scratch,
-        })
+        let r = mha_args(&s.qp, &s.kt, &s.vt, Some(&self.anchor_valid), 1, nq, p, 1, da, &s.r);
+        pass.push(mha::mha(k, &r)?);
+        pass.push(mha::mha(k, &mha_args(&s.kt, &s.r, &s.r, None, 1, p, nq, 1, da, &s.dl))?);
+        pass.push(ed.head_norm.record(k, &s.dl, eps, &s.hn)?);
+        pass.extend(ed.head_fc1.record(k, &s.hn, Epilogue::GeluTanh, &s.hm)?);
+        let residual = KvResidual {
+            anchor,
+            anchor_k_offset: anchor_k,
+            anchor_v_offset: anchor_v,
+            valid: &self.anchor_valid,
+            gate_k: ed.gate_k,
+            gate_v: ed.gate_v,
+            out_k_offset: out_ring.k_offset(out_slot),
+            out_v_offset: out_ring.v_offset(out_slot),
+        };
+        let fc2 = &ed.head_fc2;
+        pass.extend(kv_residual::kv_residual(k, &s.hm, &fc2.weight, fc2.bias.as_ref(), residual, &out_ring.layers[l])?);
+        Ok(pass)
     }
 
     /// Device bytes of the block's own buffers (inputs, outputs, scratch).
@@ -401,12 +377,15 @@ impl Adapter {
         self.delta.bytes()
             + self.context_valid.bytes()
             + self.anchor_valid.bytes()
-            + self._scratch.iter().map(|t| t.bytes()).sum::<u64>()
+            + self.folded.bytes()
+            + self.scratch.bytes()
     }
-    /// Writes the call's inputs: δ, the current cameras' availability and the anchor's validity.
+    /// Writes the call's inputs: the (anchor slot, FIFO slot) pair, δ, the
+    /// current cameras' availability and the anchor's validity.
     pub fn set_inputs(
         &self,
         model: &Model,
+        (anchor_slot, out_slot): (usize, usize),
         delta: f32,
         camera_available: &[bool],
         anchor_valid: &[bool],
@@ -429,6 +408,12 @@ impl Adapter {
         if !delta.is_finite() {
             return Err(EngineError::Input(format!("δ = {delta} is not finite")));
         }
+        let (anchors, outs) = (self.editors.len(), self.editors.first().map_or(0, Vec::len));
+        if anchor_slot >= anchors || out_slot >= outs {
+            return Err(EngineError::Internal(format!(
+                "slots {anchor_slot} → {out_slot} out of range (rings of {anchors} and {outs})"
+            )));
+        }
         let t = cfg.tokens_per_camera();
         let mut ctx: Vec<u32> = camera_available
             .iter()
@@ -441,15 +426,23 @@ impl Adapter {
             model.gpu(),
             &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>(),
         )?;
+        self.slots.set((anchor_slot, out_slot));
         Ok(())
     }
 
     pub fn run(&self, model: &Model) -> Result<()> {
-        self.pass.run(model.gpu())
+        let refs: Vec<_> = self.dispatch_list().collect();
+        Ok(d2vla_kernels::run(model.gpu(), &refs)?)
     }
 
-    /// The recorded dispatches, for a larger pass.
+    /// The recorded dispatches of the next run, for a larger pass.
     pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
-        self.pass.dispatches.iter()
+        let (anchor, out) = self.slots.get();
+        self.pass.dispatches.iter().chain(&self.editors[anchor][out].dispatches)
+    }
+
+    /// Dispatches recorded (all slot pairs).
+    pub fn recorded(&self) -> usize {
+        self.pass.len() + self.editors.iter().flatten().map(Pass::len).sum::<usize>()
     }
 }

@@ -14,11 +14,11 @@
 //! `1 + H` rows onto the suffix in one GEMM, and the state token is copied
 //! over row 0 before the layers.
 
-use d2vla_kernels::attention::{self, rope_table, AttentionArgs};
-use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
-use d2vla_kernels::norm::{self, Condition};
+use d2vla_kernels::attention::rope_table;
+use d2vla_kernels::gemm::Epilogue;
 use d2vla_kernels::{elementwise, run, time, Readback, Tensor};
 
+use super::parts::{GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, ViewKeys};
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 use crate::layout::EXPERT;
@@ -40,7 +40,8 @@ pub struct ExpertSolve {
     pass: Pass,
     zeros: Vec<f32>,
     readback: Readback,
-    _scratch: Vec<Tensor>,
+    time: TimeConditioning,
+    scratch: SolveScratch,
 }
 
 /// `τ_k = 1 − k/N`, in f64 then rounded once.
@@ -48,6 +49,81 @@ pub fn taus(steps: usize) -> Vec<f32> {
     (0..steps)
         .map(|k| (1.0 - k as f64 / steps as f64) as f32)
         .collect()
+}
+
+/// The adaptive norms' `[steps, 3W]` (scale | shift | gate) tables, computed
+/// once on the GPU from `c = silu(time_mlp_out(silu(time_mlp_in(sin(τ)))))`:
+/// per layer the input and post-attention norms, then the final norm.
+struct TimeConditioning {
+    /// `[2·L + 1]` tables, in the order above.
+    tables: Vec<Tensor>,
+    /// τ, the frequency table and the MLP's activations (kept: the tables
+    /// were computed from them, and the memory report counts them).
+    inputs: Vec<Tensor>,
+}
+
+impl TimeConditioning {
+    fn new(model: &Model, steps: usize) -> Result<Self> {
+        let (k, gpu, we) = (&model.kernels, model.gpu(), model.config.expert.width);
+        let tau = Tensor::from_f32(gpu, &[steps], &taus(steps))?;
+        let freqs = time::frequency_table(gpu, we, time::MIN_PERIOD, time::MAX_PERIOD)?;
+        let sin = model.f32(&[steps, we])?;
+        let t1 = model.f32(&[steps, we])?;
+        let c = model.f32(&[steps, we])?;
+        let mut setup = Pass::default();
+        setup.push(time::sinusoid(k, &tau, &freqs, &sin)?);
+        setup.extend(Linear::load(model, "time_mlp_in")?.record(k, &sin, Epilogue::Silu, &t1)?);
+        setup.extend(Linear::load(model, "time_mlp_out")?.record(k, &t1, Epilogue::Silu, &c)?);
+        let names = (0..model.config.expert.depth)
+            .flat_map(|l| {
+                [
+                    format!("{EXPERT}.layers.{l}.input_layernorm.dense"),
+                    format!("{EXPERT}.layers.{l}.post_attention_layernorm.dense"),
+                ]
+            })
+            .chain([format!("{EXPERT}.norm.dense")]);
+        let mut tables = Vec::new();
+        for name in names {
+            let table = model.f32(&[steps, 3 * we])?;
+            setup.extend(Linear::load(model, &name)?.record(k, &c, Epilogue::None, &table)?);
+            tables.push(table);
+        }
+        setup.run(gpu)?;
+        Ok(TimeConditioning {
+            tables,
+            inputs: vec![tau, freqs, sin, t1, c],
+        })
+    }
+
+    fn norm(&self, i: usize, width: usize) -> GemmaNorm {
+        GemmaNorm::Ada {
+            table: self.tables[i].clone(),
+            width,
+        }
+    }
+
+    fn bytes(&self) -> u64 {
+        self.tables.iter().chain(&self.inputs).map(|t| t.bytes()).sum()
+    }
+}
+
+/// The solve's buffers besides its inputs and outputs.
+struct SolveScratch {
+    /// The state token `[1, W]` (D²-VLA mode).
+    state_tok: Tensor,
+    /// The suffix's residual stream `[1 + H or H, W]`.
+    suffix: Tensor,
+    /// The suffix's own K then V, `[2·suffix·kv]`.
+    own: Tensor,
+    layer: GemmaScratch,
+    /// `−1/N` per action dim: the Euler update's gate.
+    neg_inv_n: Tensor,
+}
+
+impl SolveScratch {
+    fn bytes(&self) -> u64 {
+        self.state_tok.bytes() + self.suffix.bytes() + self.own.bytes() + self.layer.bytes() + self.neg_inv_n.bytes()
+    }
 }
 
 impl ExpertSolve {
@@ -62,11 +138,9 @@ impl ExpertSolve {
         steps: usize,
     ) -> Result<Self> {
         let cfg = &model.config;
-        let k = &model.kernels;
-        let gpu = model.gpu();
-        let e = &cfg.expert;
+        let (gpu, e) = (model.gpu(), &cfg.expert);
         if steps == 0 {
-            return Err(EngineError::Input(
+            return Err(EngineError::Config(
                 "the flow solve needs at least one Euler step".into(),
             ));
         }
@@ -78,223 +152,34 @@ impl ExpertSolve {
         let (we, d, h_len) = (e.width, cfg.action_dim, cfg.action_horizon);
         let junk = usize::from(cfg.state_token);
         let s_len = cfg.suffix_len();
-        let kv = cfg.kv_width();
-
-        // Time conditioning for every step, once.
-        let cond_names: Vec<String> = (0..e.depth)
-            .flat_map(|l| {
-                [
-                    format!("{EXPERT}.layers.{l}.input_layernorm.dense"),
-                    format!("{EXPERT}.layers.{l}.post_attention_layernorm.dense"),
-                ]
-            })
-            .chain([format!("{EXPERT}.norm.dense")])
-            .collect();
-        let tau = Tensor::from_f32(gpu, &[steps], &taus(steps))?;
-        let freqs = time::frequency_table(gpu, we, time::MIN_PERIOD, time::MAX_PERIOD)?;
-        let sin = model.f32(&[steps, we])?;
-        let t1 = model.f32(&[steps, we])?;
-        let c = model.f32(&[steps, we])?;
-        let mut setup = Pass::default();
-        setup.push(time::sinusoid(k, &tau, &freqs, &sin)?);
-        setup.extend(gemm::gemm(
-            k,
-            &sin,
-            model.w("time_mlp_in.weight")?,
-            Some(model.w("time_mlp_in.bias")?),
-            Epilogue::Silu,
-            &t1,
-        )?);
-        setup.extend(gemm::gemm(
-            k,
-            &t1,
-            model.w("time_mlp_out.weight")?,
-            Some(model.w("time_mlp_out.bias")?),
-            Epilogue::Silu,
-            &c,
-        )?);
-        let mut conds = Vec::with_capacity(cond_names.len());
-        for name in &cond_names {
-            let m = model.f32(&[steps, 3 * we])?;
-            let (wt, b) = (
-                model.w(&format!("{name}.weight"))?,
-                model.w(&format!("{name}.bias"))?,
-            );
-            setup.extend(gemm::gemm(k, &c, wt, Some(b), Epilogue::None, &m)?);
-            conds.push(m);
-        }
-        setup.run(gpu)?;
-        drop(setup);
-
+        let keys = view_capacity + s_len;
+        let time = TimeConditioning::new(model, steps)?;
         let x = model.f32(&[junk + h_len, d])?;
         let state = model.f32(&[1, d])?;
-        let state_tok = model.f32(&[1, we])?;
-        let suffix = model.f32(&[s_len, we])?;
-        let hn = model.f32(&[s_len, we])?;
-        let q = model.f32(&[s_len, e.heads, e.head_dim])?;
-        let own = model.f32(&[2 * s_len * kv])?;
-        let attn = model.f32(&[s_len, e.heads * e.head_dim])?;
-        let lse = model.f32(&[s_len, e.heads])?;
-        let mlp = model.f32(&[s_len, e.mlp])?;
-        let own_rank = Tensor::from_u32(gpu, &[s_len], &(0..s_len as u32).collect::<Vec<_>>())?;
-        let keys = view_capacity + s_len;
         let a_sum = model.f32(&[e.depth, keys])?;
-        let rope = Tensor::from_f32(
-            gpu,
-            &[keys, e.head_dim],
-            &rope_table(cfg.vlm.rope_theta, e.head_dim, keys),
-        )?;
-        let neg_inv_n = Tensor::from_f32(gpu, &[d], &vec![-1.0 / steps as f32; d])?;
-
-        let mut pass = Pass::default();
-        if cfg.state_token {
-            pass.extend(gemm::gemm(
-                k,
-                &state,
-                model.w("state_proj.weight")?,
-                Some(model.w("state_proj.bias")?),
-                Epilogue::None,
-                &state_tok,
-            )?);
-        }
-        fn ada(m: &Tensor, step: usize, we: usize) -> Condition<'_> {
-            Condition {
-                m,
-                offset: step * 3 * we,
-                row_stride: 0,
-                rows_per_cond: 1,
-            }
-        }
-        fn gate(m: &Tensor, step: usize, we: usize) -> Epilogue<'_> {
-            Epilogue::GatedResidual {
-                gate: m,
-                offset: step * 3 * we + 2 * we,
-                row_stride: 0,
-            }
-        }
-        for step in 0..steps {
-            pass.extend(gemm::gemm(
-                k,
-                &x,
-                model.w("action_in_proj.weight")?,
-                Some(model.w("action_in_proj.bias")?),
-                Epilogue::None,
-                &suffix,
-            )?);
-            if cfg.state_token {
-                pass.push(elementwise::copy(k, &state_tok, 0, &suffix, 0, we)?);
-            }
-            for l in 0..e.depth {
-                let pre = format!("{EXPERT}.layers.{l}");
-                let (c_in, c_post) = (&conds[2 * l], &conds[2 * l + 1]);
-                pass.push(norm::ada_rms_norm(
-                    k,
-                    &suffix,
-                    ada(c_in, step, we),
-                    model.eps(),
-                    &hn,
-                )?);
-                let qw = model.w(&format!("{pre}.self_attn.q_proj.weight"))?;
-                pass.extend(gemm::gemm_into(
-                    k,
-                    &hn,
-                    qw,
-                    None,
-                    Epilogue::None,
-                    OutSlice {
-                        tensor: &q,
-                        offset: 0,
-                        stride: e.heads * e.head_dim,
-                    },
-                )?);
-                for (proj, offset) in [("k_proj", 0), ("v_proj", s_len * kv)] {
-                    let wt = model.w(&format!("{pre}.self_attn.{proj}.weight"))?;
-                    pass.extend(gemm::gemm_into(
-                        k,
-                        &hn,
-                        wt,
-                        None,
-                        Epilogue::None,
-                        OutSlice {
-                            tensor: &own,
-                            offset,
-                            stride: kv,
-                        },
-                    )?);
-                }
-                let args = AttentionArgs {
-                    q: &q,
-                    ring: &ring.layers[l],
-                    ring_layout: ring.layout(),
-                    own: &own,
-                    own_k_offset: 0,
-                    own_v_offset: s_len * kv,
-                    view,
-                    view_len,
-                    view_capacity,
-                    own_rank: &own_rank,
-                    rope: &rope,
-                    heads: e.heads,
-                    kv_heads: e.kv_heads,
-                    head_dim: e.head_dim,
-                    state_first: cfg.state_token,
-                    out: &attn,
-                    lse: &lse,
-                };
-                pass.push(attention::attention(k, &args)?);
-                pass.push(attention::attention_stats(k, &args, &a_sum, l * keys)?);
-                let ow = model.w(&format!("{pre}.self_attn.o_proj.weight"))?;
-                pass.extend(gemm::gemm(
-                    k,
-                    &attn,
-                    ow,
-                    None,
-                    gate(c_in, step, we),
-                    &suffix,
-                )?);
-                pass.push(norm::ada_rms_norm(
-                    k,
-                    &suffix,
-                    ada(c_post, step, we),
-                    model.eps(),
-                    &hn,
-                )?);
-                pass.extend(super::gemma_mlp(
-                    model,
-                    &pre,
-                    &hn,
-                    &mlp,
-                    gate(c_post, step, we),
-                    &suffix,
-                )?);
-            }
-            let c_final = &conds[2 * e.depth];
-            pass.push(norm::ada_rms_norm(
-                k,
-                &suffix,
-                ada(c_final, step, we),
-                model.eps(),
-                &hn,
-            )?);
-            let euler = Epilogue::GatedResidual {
-                gate: &neg_inv_n,
-                offset: 0,
-                row_stride: 0,
-            };
-            pass.extend(gemm::gemm(
-                k,
-                &hn,
-                model.w("action_out_proj.weight")?,
-                Some(model.w("action_out_proj.bias")?),
-                euler,
-                &x,
-            )?);
-        }
-        let mut scratch = vec![
-            tau, freqs, sin, t1, c, state_tok, suffix, hn, q, own, attn, lse, mlp, own_rank, rope,
-            neg_inv_n,
-        ];
-        scratch.extend(conds);
+        let scratch = SolveScratch {
+            state_tok: model.f32(&[1, we])?,
+            suffix: model.f32(&[s_len, we])?,
+            own: model.f32(&[2 * s_len * cfg.kv_width()])?,
+            layer: GemmaScratch {
+                h: model.f32(&[s_len, we])?,
+                q: model.f32(&[s_len, e.heads, e.head_dim])?,
+                attn: model.f32(&[s_len, e.heads * e.head_dim])?,
+                lse: model.f32(&[s_len, e.heads])?,
+                mlp: model.f32(&[s_len, e.mlp])?,
+                rope: Tensor::from_f32(gpu, &[keys, e.head_dim], &rope_table(cfg.vlm.rope_theta, e.head_dim, keys))?,
+                own_rank: Tensor::from_u32(gpu, &[s_len], &(0..s_len as u32).collect::<Vec<_>>())?,
+            },
+            neg_inv_n: Tensor::from_f32(gpu, &[d], &vec![-1.0 / steps as f32; d])?,
+        };
+        let view = ViewKeys {
+            ring: &ring.layers[0],
+            layout: ring.layout(),
+            entries: view,
+            len: view_len,
+            capacity: view_capacity,
+        };
+        let pass = Self::record(model, ring, view, &time, &scratch, &x, &state, &a_sum, steps)?;
         let readback = Readback::new(gpu, &x)?;
         Ok(ExpertSolve {
             readback,
@@ -306,8 +191,76 @@ impl ExpertSolve {
             steps,
             junk,
             pass,
-            _scratch: scratch,
+            time,
+            scratch,
         })
+    }
+
+    /// The whole solve: the state token once, then per Euler step
+    /// `action_in_proj`, the layers, the final norm and `action_out_proj`
+    /// fused with the update `X ← X − (1/N)·v`.
+    #[allow(clippy::too_many_arguments)]
+    fn record(
+        model: &Model,
+        ring: &KvRing,
+        view: ViewKeys<'_>,
+        time: &TimeConditioning,
+        s: &SolveScratch,
+        x: &Tensor,
+        state: &Tensor,
+        a_sum: &Tensor,
+        steps: usize,
+    ) -> Result<Pass> {
+        let (cfg, k) = (&model.config, &model.kernels);
+        let e = &cfg.expert;
+        let (we, s_len, kv) = (e.width, cfg.suffix_len(), cfg.kv_width());
+        let keys = view.capacity + s_len;
+        let layers = (0..e.depth)
+            .map(|l| {
+                let pre = format!("{EXPERT}.layers.{l}");
+                Ok(GemmaLayer {
+                    input_layernorm: time.norm(2 * l, we),
+                    self_attn: GemmaAttention::load(model, &pre, e.heads, e.kv_heads, e.head_dim)?,
+                    post_attention_layernorm: time.norm(2 * l + 1, we),
+                    mlp: GemmaMlp::load(model, &pre)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let final_norm = time.norm(2 * e.depth, we);
+        let action_in_proj = Linear::load(model, "action_in_proj")?;
+        let action_out_proj = Linear::load(model, "action_out_proj")?;
+        let own = OwnKv {
+            tensor: &s.own,
+            k_offset: 0,
+            v_offset: s_len * kv,
+        };
+
+        let mut pass = Pass::default();
+        if cfg.state_token {
+            pass.extend(Linear::load(model, "state_proj")?.record(k, state, Epilogue::None, &s.state_tok)?);
+        }
+        for step in 0..steps {
+            pass.extend(action_in_proj.record(k, x, Epilogue::None, &s.suffix)?);
+            if cfg.state_token {
+                pass.push(elementwise::copy(k, &s.state_tok, 0, &s.suffix, 0, we)?);
+            }
+            for (l, layer) in layers.iter().enumerate() {
+                let view = ViewKeys {
+                    ring: &ring.layers[l],
+                    ..view
+                };
+                let stats = (a_sum, l * keys);
+                pass.extend(layer.record(model, &s.suffix, step, &s.layer, own, view, cfg.state_token, stats, false)?);
+            }
+            pass.push(final_norm.record(k, &s.suffix, step, model.eps(), &s.layer.h)?);
+            let euler = Epilogue::GatedResidual {
+                gate: &s.neg_inv_n,
+                offset: 0,
+                row_stride: 0,
+            };
+            pass.extend(action_out_proj.record(k, &s.layer.h, euler, x)?);
+        }
+        Ok(pass)
     }
 
     /// Device bytes of the block's own buffers (inputs, outputs, scratch).
@@ -315,7 +268,8 @@ impl ExpertSolve {
         self.x.bytes()
             + self.state.bytes()
             + self.a_sum.bytes()
-            + self._scratch.iter().map(|t| t.bytes()).sum::<u64>()
+            + self.time.bytes()
+            + self.scratch.bytes()
     }
     /// Writes the noise `X₀` `[H, D]` and the state `[D]` (ignored in π0.5 mode).
     pub fn set_inputs(&self, model: &Model, noise: &[f32], state: &[f32]) -> Result<()> {

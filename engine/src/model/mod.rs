@@ -10,13 +10,16 @@
 //! - [`adapter::Adapter`]: the dynamic feature adapter refining the complete
 //!   slow anchor into a fast-memory slot.
 //!
-//! Each block owns its scratch tensors and exposes its inputs and outputs as
-//! tensors; a call writes inputs, replays the recorded dispatches and reads
-//! back only what it needs.
+//! The blocks are made of named parts ([`parts`]: a Gemma layer, a Gemma
+//! attention, a pre-LN encoder layer, a GeGLU MLP, …) built by checkpoint
+//! names. Each block owns its named scratch tensors and exposes its inputs
+//! and outputs as tensors; a call writes inputs, replays the recorded
+//! dispatches and reads back only what it needs.
 
 pub mod adapter;
 pub mod expert;
 pub mod kv;
+pub mod parts;
 pub mod plan;
 pub mod prefill;
 pub mod siglip;
@@ -114,39 +117,6 @@ impl Model {
     pub(crate) fn u32(&self, shape: &[usize]) -> Result<Tensor> {
         Ok(Tensor::zeros(self.gpu(), shape, DType::U32)?)
     }
-}
-
-/// Gemma's GeGLU MLP of layer prefix `pre` (VLM and expert alike):
-/// `mlp = gelu(h·Wgᵀ)·(h·Wuᵀ)` by one GEMM over the joined `gate_up`
-/// weight, then `down_proj` into `out` through `residual` (a residual add
-/// for the VLM, the adaptive norm's gated residual for the expert).
-pub(crate) fn gemma_mlp(
-    model: &Model,
-    pre: &str,
-    h: &Tensor,
-    mlp: &Tensor,
-    residual: d2vla_kernels::Epilogue<'_>,
-    out: &Tensor,
-) -> Result<Vec<Dispatch>> {
-    use d2vla_kernels::gemm::gemm;
-    let k = &model.kernels;
-    let mut ds = gemm(
-        k,
-        h,
-        model.w(&format!("{pre}.mlp.gate_up"))?,
-        None,
-        d2vla_kernels::Epilogue::GeGlu,
-        mlp,
-    )?;
-    ds.extend(gemm(
-        k,
-        mlp,
-        model.w(&format!("{pre}.mlp.down_proj.weight"))?,
-        None,
-        residual,
-        out,
-    )?);
-    Ok(ds)
 }
 
 /// A recorded list of dispatches, replayed as one submission.

@@ -8,270 +8,168 @@
 //! K/V and its attention probabilities (for `ā`), not its attention output,
 //! MLP or the final norm.
 
-use d2vla_kernels::attention::{self, own_ranks, rope_table, AttentionArgs};
-use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
-use d2vla_kernels::{elementwise, embed, norm, Tensor};
+use d2vla_kernels::attention::{own_ranks, rope_table};
+use d2vla_kernels::{elementwise, embed, Tensor};
 
+use super::parts::{GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, OwnKv, ViewKeys};
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 use crate::layout::VLM;
 
-/// A recorded prefill into one ring slot.
+/// A recorded prefill into a ring slot chosen per call.
 pub struct Prefill {
     /// The block's input embeddings `[P, W]`: written by the embedding
     /// dispatches (when built with image tokens) or directly.
     pub x: Tensor,
     /// Instruction ids `[S]` (padding slots hold 0; they are invalid).
     pub ids: Tensor,
-    /// `own_rank[p]`: rank of slot p among the valid ones, or INVALID.
-    pub own_rank: Tensor,
     /// `Σ p` per key, per layer: `[L, view_capacity + P]`, view entries then the block's slots.
     pub a_sum: Tensor,
     pub view_capacity: usize,
-    pub slot: usize,
+    /// The ring slot the next run writes (set with the block).
+    slot: std::cell::Cell<usize>,
     embed: Pass,
-    layers: Pass,
+    /// The layers, recorded per ring slot.
+    layers: Vec<Pass>,
     zeros: Vec<f32>,
-    _scratch: Vec<Tensor>,
+    scratch: GemmaScratch,
+}
+
+/// The VLM's layers, by checkpoint name.
+fn vlm_layers(model: &Model) -> Result<Vec<GemmaLayer>> {
+    let g = &model.config.vlm;
+    (0..g.depth)
+        .map(|l| {
+            let pre = format!("{VLM}.layers.{l}");
+            let norm = |n: &str| -> Result<GemmaNorm> {
+                Ok(GemmaNorm::Rms(model.w(&format!("{pre}.{n}.weight"))?.clone()))
+            };
+            Ok(GemmaLayer {
+                input_layernorm: norm("input_layernorm")?,
+                self_attn: GemmaAttention::load(model, &pre, g.heads, g.kv_heads, g.head_dim)?,
+                post_attention_layernorm: norm("post_attention_layernorm")?,
+                mlp: GemmaMlp::load(model, &pre)?,
+            })
+        })
+        .collect()
 }
 
 impl Prefill {
-    /// Records the prefill of the block into `ring` slot `slot`, attending to
-    /// the view (`view` u32 `[capacity, 2]` of (slot, token), `view_len` u32
-    /// `[1]`). With `image_tokens` (`[C·T, W]`, a SigLIP output), the run
-    /// starts by building `x` from them and the instruction ids.
-    #[allow(clippy::too_many_arguments)]
+    /// Records the prefill of a block into a slot of `ring` (chosen per call
+    /// by [`Prefill::set_block`]), attending to the view (`view` u32
+    /// `[capacity, 2]` of (slot, token), `view_len` u32 `[1]`). With
+    /// `image_tokens` (`[C·T, W]`, a SigLIP output), the run starts by
+    /// building `x` from them and the instruction ids.
     pub fn new(
         model: &Model,
         ring: &KvRing,
-        slot: usize,
         view: &Tensor,
         view_len: &Tensor,
         view_capacity: usize,
         image_tokens: Option<&Tensor>,
-    ) -> Result<Self> {
-        Self::build(
-            model,
-            ring,
-            slot,
-            view,
-            view_len,
-            view_capacity,
-            image_tokens,
-            None,
-        )
-    }
-
-    /// The same prefill into another ring slot, sharing `other`'s buffers
-    /// (inputs, scratch, statistics): only one of the two runs at a time, so
-    /// an episode keeps one set of prefill buffers for all its slow slots.
-    pub fn sharing(
-        other: &Prefill,
-        model: &Model,
-        ring: &KvRing,
-        slot: usize,
-        view: &Tensor,
-        view_len: &Tensor,
-        image_tokens: Option<&Tensor>,
-    ) -> Result<Self> {
-        Self::build(
-            model,
-            ring,
-            slot,
-            view,
-            view_len,
-            other.view_capacity,
-            image_tokens,
-            Some(other),
-        )
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn build(
-        model: &Model,
-        ring: &KvRing,
-        slot: usize,
-        view: &Tensor,
-        view_len: &Tensor,
-        view_capacity: usize,
-        image_tokens: Option<&Tensor>,
-        share: Option<&Prefill>,
     ) -> Result<Self> {
         let cfg = &model.config;
-        let k = &model.kernels;
         let g = &cfg.vlm;
-        let (p, w, kv) = (cfg.block_len(), g.width, cfg.kv_width());
-        if slot >= ring.slots {
-            return Err(EngineError::Input(format!(
-                "prefill slot {slot} out of range (ring of {})",
-                ring.slots
-            )));
-        }
-        if ring.positions != p || ring.kv != kv || ring.layers.len() != g.depth {
+        let (p, w) = (cfg.block_len(), g.width);
+        if ring.positions != p || ring.kv != cfg.kv_width() || ring.layers.len() != g.depth {
             return Err(EngineError::Input(
                 "the ring was built for another model".into(),
             ));
         }
         let keys = view_capacity + p;
-        let (x, ids, own_rank, a_sum, [h, q, attn, lse, mlp, rope]) = match share {
-            Some(o) => (
-                o.x.clone(),
-                o.ids.clone(),
-                o.own_rank.clone(),
-                o.a_sum.clone(),
-                std::array::from_fn(|i| o._scratch[i].clone()),
-            ),
-            None => (
-                model.f32(&[p, w])?,
-                model.u32(&[cfg.instruction_slots])?,
-                model.u32(&[p])?,
-                model.f32(&[g.depth, keys])?,
-                [
-                    model.f32(&[p, w])?,
-                    model.f32(&[p, g.heads, g.head_dim])?,
-                    model.f32(&[p, g.heads * g.head_dim])?,
-                    model.f32(&[p, g.heads])?,
-                    model.f32(&[p, g.mlp])?,
-                    Tensor::from_f32(
-                        model.gpu(),
-                        &[keys, g.head_dim],
-                        &rope_table(g.rope_theta, g.head_dim, keys),
-                    )?,
-                ],
-            ),
+        let x = model.f32(&[p, w])?;
+        let ids = model.u32(&[cfg.instruction_slots])?;
+        let a_sum = model.f32(&[g.depth, keys])?;
+        let scratch = GemmaScratch {
+            h: model.f32(&[p, w])?,
+            q: model.f32(&[p, g.heads, g.head_dim])?,
+            attn: model.f32(&[p, g.heads * g.head_dim])?,
+            lse: model.f32(&[p, g.heads])?,
+            mlp: model.f32(&[p, g.mlp])?,
+            rope: Tensor::from_f32(
+                model.gpu(),
+                &[keys, g.head_dim],
+                &rope_table(g.rope_theta, g.head_dim, keys),
+            )?,
+            own_rank: model.u32(&[p])?,
+        };
+        let embed = match image_tokens {
+            Some(tokens) => Self::record_embed(model, tokens, &ids, &x)?,
+            None => Pass::default(),
         };
 
-        let mut embed_pass = Pass::default();
-        if let Some(tokens) = image_tokens {
-            let n_img = cfg.cameras * cfg.tokens_per_camera();
-            if tokens.shape() != [n_img, w] {
-                return Err(EngineError::Input(format!(
-                    "image tokens must be [{n_img}, {w}], got {:?}",
-                    tokens.shape()
-                )));
+        let vlm = vlm_layers(model)?;
+        let mut layers = Vec::with_capacity(ring.slots);
+        for slot in 0..ring.slots {
+            let mut pass = Pass::default();
+            let last = g.depth - 1;
+            for (l, layer) in vlm.iter().enumerate() {
+                let ring_l = &ring.layers[l];
+                let own = OwnKv {
+                    tensor: ring_l,
+                    k_offset: ring.k_offset(slot),
+                    v_offset: ring.v_offset(slot),
+                };
+                let view = ViewKeys {
+                    ring: ring_l,
+                    layout: ring.layout(),
+                    entries: view,
+                    len: view_len,
+                    capacity: view_capacity,
+                };
+                pass.extend(layer.record(model, &x, 0, &scratch, own, view, false, (&a_sum, l * keys), l == last)?);
             }
-            embed_pass.push(elementwise::copy(k, tokens, 0, &x, 0, n_img * w)?);
-            let scale = (w as f32).sqrt();
-            embed_pass.extend(embed::embed(
-                k,
-                &ids,
-                model.w(super::weights::TOKEN_TABLE)?,
-                scale,
-                &x,
-                n_img,
-            )?);
-        }
-
-        let mut layers = Pass::default();
-        let last = g.depth - 1;
-        for l in 0..g.depth {
-            let pre = format!("{VLM}.layers.{l}");
-            let ring_l = &ring.layers[l];
-            layers.push(norm::rms_norm(
-                k,
-                &x,
-                model.w(&format!("{pre}.input_layernorm.weight"))?,
-                model.eps(),
-                &h,
-            )?);
-            let qw = model.w(&format!("{pre}.self_attn.q_proj.weight"))?;
-            layers.extend(gemm::gemm_into(
-                k,
-                &h,
-                qw,
-                None,
-                Epilogue::None,
-                OutSlice {
-                    tensor: &q,
-                    offset: 0,
-                    stride: g.heads * g.head_dim,
-                },
-            )?);
-            for (proj, offset) in [
-                ("k_proj", ring.k_offset(slot)),
-                ("v_proj", ring.v_offset(slot)),
-            ] {
-                let wt = model.w(&format!("{pre}.self_attn.{proj}.weight"))?;
-                layers.extend(gemm::gemm_into(
-                    k,
-                    &h,
-                    wt,
-                    None,
-                    Epilogue::None,
-                    OutSlice {
-                        tensor: ring_l,
-                        offset,
-                        stride: kv,
-                    },
-                )?);
-            }
-            let args = AttentionArgs {
-                q: &q,
-                ring: ring_l,
-                ring_layout: ring.layout(),
-                own: ring_l,
-                own_k_offset: ring.k_offset(slot),
-                own_v_offset: ring.v_offset(slot),
-                view,
-                view_len,
-                view_capacity,
-                own_rank: &own_rank,
-                rope: &rope,
-                heads: g.heads,
-                kv_heads: g.kv_heads,
-                head_dim: g.head_dim,
-                state_first: false,
-                out: &attn,
-                lse: &lse,
-            };
-            layers.push(attention::attention(k, &args)?);
-            layers.push(attention::attention_stats(k, &args, &a_sum, l * keys)?);
-            if l == last {
-                break;
-            }
-            let ow = model.w(&format!("{pre}.self_attn.o_proj.weight"))?;
-            layers.extend(gemm::gemm(k, &attn, ow, None, Epilogue::Residual, &x)?);
-            layers.push(norm::rms_norm(
-                k,
-                &x,
-                model.w(&format!("{pre}.post_attention_layernorm.weight"))?,
-                model.eps(),
-                &h,
-            )?);
-            layers.extend(super::gemma_mlp(
-                model,
-                &pre,
-                &h,
-                &mlp,
-                Epilogue::Residual,
-                &x,
-            )?);
+            layers.push(pass);
         }
         Ok(Prefill {
             x,
             ids,
-            own_rank,
             zeros: vec![0.0; a_sum.len()],
             a_sum,
             view_capacity,
-            slot,
-            embed: embed_pass,
+            slot: std::cell::Cell::new(0),
+            embed,
             layers,
-            _scratch: vec![h, q, attn, lse, mlp, rope],
+            scratch,
         })
+    }
+
+    /// The block's embeddings: the image tokens, then the instruction ids'
+    /// rows of the token table scaled by `√W`.
+    fn record_embed(model: &Model, tokens: &Tensor, ids: &Tensor, x: &Tensor) -> Result<Pass> {
+        let (cfg, k) = (&model.config, &model.kernels);
+        let w = cfg.vlm.width;
+        let n_img = cfg.cameras * cfg.tokens_per_camera();
+        if tokens.shape() != [n_img, w] {
+            return Err(EngineError::Input(format!(
+                "image tokens must be [{n_img}, {w}], got {:?}",
+                tokens.shape()
+            )));
+        }
+        let mut pass = Pass::default();
+        pass.push(elementwise::copy(k, tokens, 0, x, 0, n_img * w)?);
+        let scale = (w as f32).sqrt();
+        pass.extend(embed::embed(k, ids, model.w(super::weights::TOKEN_TABLE)?, scale, x, n_img)?);
+        Ok(pass)
     }
 
     /// Device bytes of the block's own buffers (inputs, outputs, scratch).
     pub fn bytes(&self) -> u64 {
         self.x.bytes()
             + self.ids.bytes()
-            + self.own_rank.bytes()
             + self.a_sum.bytes()
-            + self._scratch.iter().map(|t| t.bytes()).sum::<u64>()
+            + self.scratch.bytes()
     }
-    /// Sets which of the block's slots are valid (SPEC §1) and the prompt.
-    pub fn set_block(&self, model: &Model, valid: &[bool], prompt: &[u32]) -> Result<()> {
+    /// Sets the ring slot the block goes into, which of the block's
+    /// positions are valid (SPEC §1) and the prompt.
+    pub fn set_block(&self, model: &Model, slot: usize, valid: &[bool], prompt: &[u32]) -> Result<()> {
         let cfg = &model.config;
+        if slot >= self.layers.len() {
+            return Err(EngineError::Internal(format!(
+                "prefill slot {slot} out of range (ring of {})",
+                self.layers.len()
+            )));
+        }
         if valid.len() != cfg.block_len() {
             return Err(EngineError::Input(format!(
                 "validity has {} slots, the block has {}",
@@ -289,7 +187,8 @@ impl Prefill {
         let mut ids = prompt.to_vec();
         ids.resize(cfg.instruction_slots, 0);
         embed::write_ids(model.gpu(), &self.ids, &ids, cfg.vlm.vocab)?;
-        self.own_rank.write_u32(model.gpu(), &own_ranks(valid))?;
+        self.scratch.own_rank.write_u32(model.gpu(), &own_ranks(valid))?;
+        self.slot.set(slot);
         Ok(())
     }
 
@@ -303,7 +202,7 @@ impl Prefill {
         self.embed
             .dispatches
             .iter()
-            .chain(self.layers.dispatches.iter())
+            .chain(self.layers[self.slot.get()].dispatches.iter())
     }
 
     /// Zeroes the statistics and runs the prefill.
@@ -313,13 +212,18 @@ impl Prefill {
             .embed
             .refs()
             .into_iter()
-            .chain(self.layers.refs())
+            .chain(self.layers[self.slot.get()].refs())
             .collect();
         Ok(d2vla_kernels::run(model.gpu(), &refs)?)
     }
 
+    /// Dispatches recorded (all slots).
+    pub fn recorded(&self) -> usize {
+        self.embed.len() + self.layers.iter().map(Pass::len).sum::<usize>()
+    }
+
     /// Dispatches per run.
     pub fn dispatches(&self) -> usize {
-        self.embed.len() + self.layers.len()
+        self.embed.len() + self.layers[self.slot.get()].len()
     }
 }

@@ -6,10 +6,10 @@
 //! GEMM adds onto it (residual epilogue). Each camera's tokens attend only to
 //! their own image (one attention segment per camera).
 
-use d2vla_kernels::gemm::{self, Epilogue};
-use d2vla_kernels::mha::{self, MhaArgs};
-use d2vla_kernels::{elementwise, norm, patch, Tensor};
+use d2vla_kernels::gemm::Epilogue;
+use d2vla_kernels::{elementwise, patch, Tensor};
 
+use super::parts::{EncoderLayer, EncoderScratch, LayerNorm, Linear, Segments, SIGLIP_NAMES};
 use super::{Model, Pass};
 use crate::error::{EngineError, Result};
 use crate::layout::{PROJECTOR, VISION};
@@ -20,7 +20,15 @@ pub struct Siglip {
     /// Output tokens `[C·T, W_vlm]`.
     pub tokens: Tensor,
     pass: Pass,
-    _scratch: Vec<Tensor>,
+    scratch: SiglipScratch,
+}
+
+/// SigLIP's buffers besides its input and output.
+struct SiglipScratch {
+    patches: Tensor,
+    /// The residual stream `[C·T, W]`.
+    x: Tensor,
+    layer: EncoderScratch,
 }
 
 impl Siglip {
@@ -29,91 +37,43 @@ impl Siglip {
         let k = &model.kernels;
         let v = &cfg.vision;
         let (c, t, w) = (cfg.cameras, cfg.tokens_per_camera(), v.width);
-        let m = c * t;
-        let dh = w / v.heads;
         let images = model.f32(&[c, 3, v.image_size, v.image_size])?;
-        let patches = model.f32(&[m, 3 * v.patch_size * v.patch_size])?;
-        let x = model.f32(&[m, w])?;
-        let h = model.f32(&[m, w])?;
-        let qkv: Vec<Tensor> = (0..3).map(|_| model.f32(&[m, w])).collect::<Result<_>>()?;
-        let attn = model.f32(&[m, w])?;
-        let mlp = model.f32(&[m, v.mlp])?;
-        let tokens = model.f32(&[m, cfg.vlm.width])?;
+        let tokens = model.f32(&[c * t, cfg.vlm.width])?;
+        let s = SiglipScratch {
+            patches: model.f32(&[c * t, 3 * v.patch_size * v.patch_size])?,
+            x: model.f32(&[c * t, w])?,
+            layer: EncoderScratch::new(model, c * t, w, v.mlp)?,
+        };
 
         let mut pass = Pass::default();
+        // Embeddings: the position embedding per camera, then the patch
+        // GEMM adds onto it.
         let pos = model.w(&format!("{VISION}.embeddings.position_embedding.weight"))?;
         for cam in 0..c {
-            pass.push(elementwise::copy(k, pos, 0, &x, cam * t * w, t * w)?);
+            pass.push(elementwise::copy(k, pos, 0, &s.x, cam * t * w, t * w)?);
         }
-        pass.push(patch::im2col(k, &images, v.patch_size, &patches)?);
-        let pw = model.w(&format!("{VISION}.embeddings.patch_embedding.weight"))?;
-        let pb = model.w(&format!("{VISION}.embeddings.patch_embedding.bias"))?;
-        pass.extend(gemm::gemm(
-            k,
-            &patches,
-            pw,
-            Some(pb),
-            Epilogue::Residual,
-            &x,
-        )?);
-        let lin = |name: &str| -> Result<(&Tensor, &Tensor)> {
-            Ok((
-                model.w(&format!("{name}.weight"))?,
-                model.w(&format!("{name}.bias"))?,
-            ))
+        pass.push(patch::im2col(k, &images, v.patch_size, &s.patches)?);
+        let patch_embedding = Linear::load(model, &format!("{VISION}.embeddings.patch_embedding"))?;
+        pass.extend(patch_embedding.record(k, &s.patches, Epilogue::Residual, &s.x)?);
+        // Each camera's tokens attend to their own image only.
+        let shape = Segments {
+            segments: c,
+            rows: t,
+            heads: v.heads,
         };
         for i in 0..v.depth {
-            let pre = format!("{VISION}.encoder.layers.{i}");
-            let (lw, lb) = lin(&format!("{pre}.layer_norm1"))?;
-            pass.push(norm::layer_norm(k, &x, lw, lb, model.eps(), &h)?);
-            for (proj, out) in ["q_proj", "k_proj", "v_proj"].iter().zip(&qkv) {
-                let (pw, pb) = lin(&format!("{pre}.self_attn.{proj}"))?;
-                pass.extend(gemm::gemm(k, &h, pw, Some(pb), Epilogue::None, out)?);
-            }
-            pass.push(mha::mha(
-                k,
-                &MhaArgs {
-                    q: &qkv[0],
-                    q_offset: 0,
-                    q_stride: w,
-                    k: &qkv[1],
-                    k_offset: 0,
-                    k_stride: w,
-                    v: &qkv[2],
-                    v_offset: 0,
-                    v_stride: w,
-                    key_valid: None,
-                    segments: c,
-                    nq: t,
-                    nk: t,
-                    heads: v.heads,
-                    head_dim: dh,
-                    scale: 1.0 / (dh as f32).sqrt(),
-                    out: &attn,
-                    out_offset: 0,
-                    out_stride: w,
-                },
-            )?);
-            let (ow, ob) = lin(&format!("{pre}.self_attn.out_proj"))?;
-            pass.extend(gemm::gemm(k, &attn, ow, Some(ob), Epilogue::Residual, &x)?);
-            let (lw, lb) = lin(&format!("{pre}.layer_norm2"))?;
-            pass.push(norm::layer_norm(k, &x, lw, lb, model.eps(), &h)?);
-            let (f1, b1) = lin(&format!("{pre}.mlp.fc1"))?;
-            pass.extend(gemm::gemm(k, &h, f1, Some(b1), Epilogue::GeluTanh, &mlp)?);
-            let (f2, b2) = lin(&format!("{pre}.mlp.fc2"))?;
-            pass.extend(gemm::gemm(k, &mlp, f2, Some(b2), Epilogue::Residual, &x)?);
+            let layer = EncoderLayer::load(model, &format!("{VISION}.encoder.layers.{i}"), &SIGLIP_NAMES)?;
+            pass.extend(layer.record(model, &s.x, shape, None, &s.layer)?);
         }
-        let (lw, lb) = lin(&format!("{VISION}.post_layernorm"))?;
-        pass.push(norm::layer_norm(k, &x, lw, lb, model.eps(), &h)?);
-        let (jw, jb) = lin(PROJECTOR)?;
-        pass.extend(gemm::gemm(k, &h, jw, Some(jb), Epilogue::None, &tokens)?);
-        let mut scratch = vec![patches, x, h, attn, mlp];
-        scratch.extend(qkv);
+        let post_layernorm = LayerNorm::load(model, &format!("{VISION}.post_layernorm"))?;
+        pass.push(post_layernorm.record(k, &s.x, model.eps(), &s.layer.h)?);
+        let projector = Linear::load(model, PROJECTOR)?;
+        pass.extend(projector.record(k, &s.layer.h, Epilogue::None, &tokens)?);
         Ok(Siglip {
             images,
             tokens,
             pass,
-            _scratch: scratch,
+            scratch: s,
         })
     }
 
@@ -121,7 +81,9 @@ impl Siglip {
     pub fn bytes(&self) -> u64 {
         self.images.bytes()
             + self.tokens.bytes()
-            + self._scratch.iter().map(|t| t.bytes()).sum::<u64>()
+            + self.scratch.patches.bytes()
+            + self.scratch.x.bytes()
+            + self.scratch.layer.bytes()
     }
     /// Writes the images (`[C, 3, side, side]`, finite, in [-1, 1]).
     pub fn set_images(&self, model: &Model, images: &[f32]) -> Result<()> {

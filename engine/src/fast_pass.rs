@@ -1,0 +1,125 @@
+//! The fast pass (SPEC §5 fast step; `reference::episode` `fast_call`): no
+//! VLM pass; the adapter refines the newest slow block (the anchor, stored
+//! complete at `t_s`) with the current images into the fast FIFO.
+//!
+//! SigLIP → zero the new FIFO slot's `f` scores → adapter (anchor → FIFO
+//! slot) → Read(f) over the FIFO's history ⊕ the refined block → Euler
+//! solve → `f`-score EMA. After the submission the refined block joins the
+//! FIFO (evicting the oldest).
+//!
+//! Recorded once when the episode starts; a call writes its inputs (images,
+//! δ, camera availability, the anchor's validity, the slots, the view's
+//! block list, the noise and state) and replays it.
+
+use d2vla_kernels::score::{self, Scale};
+use d2vla_kernels::{select, Dispatch};
+
+use crate::error::{EngineError, Result};
+use crate::memory::{FastMemory, SlowMemory};
+use crate::model::adapter::Adapter;
+use crate::model::expert::ExpertSolve;
+use crate::model::siglip::Siglip;
+use crate::model::Model;
+use crate::options::Resolved;
+
+/// The fast pass's stages, each a recorded block or kernel.
+pub(crate) struct FastPass {
+    /// Zero the new FIFO slot's `f` scores.
+    zero_scores: Dispatch,
+    adapter: Adapter,
+    /// Read(f): the solve's view of the FIFO's history ⊕ the refined block.
+    read_f: Dispatch,
+    solve: ExpertSolve,
+    update_f: Dispatch,
+}
+
+/// A prepared fast call: its step, the refined block's FIFO slot and
+/// validity (the anchor's).
+pub(crate) struct FastCall {
+    pub t: usize,
+    slot: usize,
+    valid: Vec<bool>,
+}
+
+impl FastPass {
+    pub fn new(model: &Model, o: &Resolved, siglip: &Siglip, slow: &SlowMemory, fast: &FastMemory) -> Result<Self> {
+        let (cfg, k) = (&model.config, &model.kernels);
+        let (f, blocks) = (&fast.f, &fast.blocks);
+        let adapter = Adapter::new(model, &siglip.tokens, &slow.blocks.ring, &blocks.ring)?;
+        let solve = ExpertSolve::new(model, &blocks.ring, &f.view.entries, &f.view.count, f.capacity(), o.steps)?;
+        let by_solve = Scale::Fixed(score::mean_scale(cfg.expert.heads, cfg.suffix_len(), o.steps)?);
+        Ok(FastPass {
+            zero_scores: score::zero_block(k, &f.scores, &f.view.blocks, 1)?,
+            read_f: select::select(k, &f.spec, &f.scores, &blocks.validity, &f.view.blocks, &f.view.entries, &f.view.count)?,
+            update_f: score::ema(k, &f.scores, &solve.a_sum, &f.view.entries, &f.view.count, o.rho, by_solve)?,
+            adapter,
+            solve,
+        })
+    }
+
+    /// Writes the call's inputs (the images are SigLIP's, written by the
+    /// episode): the anchor and FIFO slots, δ, the cameras available now,
+    /// the anchor's validity (the refined block keeps it), the view's block
+    /// list, the noise and the state. Changes no memory:
+    /// [`FastPass::commit`] does, after the submission.
+    #[allow(clippy::too_many_arguments)]
+    pub fn prepare(
+        &self,
+        model: &Model,
+        o: &Resolved,
+        slow: &SlowMemory,
+        fast: &FastMemory,
+        t: usize,
+        camera_available: &[bool],
+        noise: &[f32],
+        state: &[f32],
+    ) -> Result<FastCall> {
+        let gpu = model.gpu();
+        // The anchor K_c(t_s): the newest slow block, stored complete at t_s.
+        let anchor = slow.blocks.newest().ok_or_else(no_anchor)?;
+        let (history, slot) = fast.blocks.next_slot();
+        let (_, delta) = o.anchor(t);
+        let valid = slow.blocks.valid(anchor).to_vec();
+        self.adapter.set_inputs(model, (anchor, slot), delta, camera_available, &valid)?;
+        fast.blocks.write_validity(gpu, slot, &valid)?;
+        fast.f.set_blocks(gpu, &history, Some(slot))?;
+        self.solve.set_inputs(model, noise, state)?;
+        self.solve.clear_stats(model)?;
+        Ok(FastCall { t, slot, valid })
+    }
+
+    /// The call's dispatches by stage, in order.
+    pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
+        vec![
+            ("scores f", vec![&self.zero_scores]),
+            ("siglip", siglip.pass().dispatches.iter().collect()),
+            ("adapter", self.adapter.dispatch_list().collect()),
+            ("read view f", vec![&self.read_f]),
+            ("expert solve", self.solve.dispatch_list().collect()),
+            ("scores f", vec![&self.update_f]),
+        ]
+    }
+
+    /// After the submission: the refined block joins the FIFO, the actions
+    /// come back.
+    pub fn commit(&self, model: &Model, fast: &mut FastMemory, call: FastCall) -> Result<Vec<f32>> {
+        fast.blocks.store(call.slot, call.valid);
+        self.solve.actions(model)
+    }
+
+    /// Dispatches recorded for the pass (SigLIP not included).
+    pub fn recorded(&self) -> usize {
+        1 + self.adapter.recorded() + 1 + self.solve.dispatches() + 1
+    }
+
+    /// Device bytes of the pass's own buffers.
+    pub fn bytes(&self) -> u64 {
+        self.adapter.bytes() + self.solve.bytes()
+    }
+}
+
+/// An invariant of the schedule, not an input: the first call of an
+/// episode is slow, so a fast call always has an anchor.
+fn no_anchor() -> EngineError {
+    EngineError::Internal("a fast call needs a slow anchor".into())
+}

@@ -1,0 +1,471 @@
+//! The parts the model's blocks are made of, each built from the checkpoint
+//! by the names the checkpoint uses (candle's way) and *recording*
+//! dispatches instead of running them: a [`Linear`], a [`LayerNorm`], the
+//! pre-LN [`EncoderLayer`] (SigLIP and the adapter's context) with its
+//! [`GeluMlp`], Gemma's [`GemmaAttention`] and [`GemmaMlp`] (GeGLU), and the
+//! [`GemmaLayer`] that joins them (the VLM with RMSNorm, the action expert
+//! with adaptive RMSNorm).
+//!
+//! Weights are [`Tensor`] clones of the engine's uploaded weights (clones
+//! share the device buffers); scratch is named per block (`*Scratch`).
+
+use d2vla_kernels::attention::{self, AttentionArgs, RingLayout};
+use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
+use d2vla_kernels::mha::{self, MhaArgs};
+use d2vla_kernels::norm::{self, Condition};
+use d2vla_kernels::{Dispatch, Kernels, Tensor};
+
+use super::Model;
+use crate::error::Result;
+
+/// `y = x·Wᵀ (+ b)`, stored through an epilogue.
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// `{name}.weight` and `{name}.bias`.
+    pub fn load(model: &Model, name: &str) -> Result<Self> {
+        Ok(Linear {
+            weight: model.w(&format!("{name}.weight"))?.clone(),
+            bias: Some(model.w(&format!("{name}.bias"))?.clone()),
+        })
+    }
+
+    /// `{name}.weight` alone (Gemma's projections have no bias).
+    pub fn load_no_bias(model: &Model, name: &str) -> Result<Self> {
+        Ok(Linear {
+            weight: model.w(&format!("{name}.weight"))?.clone(),
+            bias: None,
+        })
+    }
+
+    pub fn record(&self, k: &Kernels, x: &Tensor, epilogue: Epilogue<'_>, y: &Tensor) -> Result<Vec<Dispatch>> {
+        Ok(gemm::gemm(k, x, &self.weight, self.bias.as_ref(), epilogue, y)?)
+    }
+
+    pub fn record_into(&self, k: &Kernels, x: &Tensor, epilogue: Epilogue<'_>, y: OutSlice<'_>) -> Result<Vec<Dispatch>> {
+        Ok(gemm::gemm_into(k, x, &self.weight, self.bias.as_ref(), epilogue, y)?)
+    }
+}
+
+/// LayerNorm with weight and bias.
+pub struct LayerNorm {
+    pub weight: Tensor,
+    pub bias: Tensor,
+}
+
+impl LayerNorm {
+    pub fn load(model: &Model, name: &str) -> Result<Self> {
+        let Linear { weight, bias } = Linear::load(model, name)?;
+        Ok(LayerNorm {
+            weight,
+            bias: bias.expect("Linear::load loads a bias"),
+        })
+    }
+
+    pub fn record(&self, k: &Kernels, x: &Tensor, eps: f32, y: &Tensor) -> Result<Dispatch> {
+        Ok(norm::layer_norm(k, x, &self.weight, &self.bias, eps, y)?)
+    }
+}
+
+/// `x += fc2(gelu_tanh(fc1(h)))`: the MLP of a pre-LN encoder layer.
+pub struct GeluMlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
+impl GeluMlp {
+    pub fn load(model: &Model, pre: &str) -> Result<Self> {
+        Ok(GeluMlp {
+            fc1: Linear::load(model, &format!("{pre}.fc1"))?,
+            fc2: Linear::load(model, &format!("{pre}.fc2"))?,
+        })
+    }
+
+    /// `hidden ← gelu(fc1(h))`, then `fc2(hidden)` into `x` through `residual`.
+    pub fn record(&self, k: &Kernels, h: &Tensor, hidden: &Tensor, residual: Epilogue<'_>, x: &Tensor) -> Result<Vec<Dispatch>> {
+        let mut ds = self.fc1.record(k, h, Epilogue::GeluTanh, hidden)?;
+        ds.extend(self.fc2.record(k, hidden, residual, x)?);
+        Ok(ds)
+    }
+}
+
+/// The checkpoint's names inside one pre-LN encoder layer (SigLIP's are
+/// Hugging Face's, the adapter's are shorter).
+pub struct EncoderNames {
+    pub ln1: &'static str,
+    pub attn: &'static str,
+    pub out_proj: &'static str,
+    pub ln2: &'static str,
+}
+
+pub const SIGLIP_NAMES: EncoderNames = EncoderNames {
+    ln1: "layer_norm1",
+    attn: "self_attn",
+    out_proj: "out_proj",
+    ln2: "layer_norm2",
+};
+
+pub const ADAPTER_NAMES: EncoderNames = EncoderNames {
+    ln1: "ln1",
+    attn: "attn",
+    out_proj: "o_proj",
+    ln2: "ln2",
+};
+
+/// How a self-attention's rows split: `segments` independent sequences of
+/// `rows` rows each (SigLIP: one per camera), `heads` heads over the width.
+#[derive(Clone, Copy)]
+pub struct Segments {
+    pub segments: usize,
+    pub rows: usize,
+    pub heads: usize,
+}
+
+/// Multi-head attention arguments over row-major `[rows, width]` Q, K, V and
+/// output (one `head_dim = width/heads` slice per head), scale `1/√head_dim`.
+#[allow(clippy::too_many_arguments)]
+pub fn mha_args<'a>(
+    q: &'a Tensor,
+    k: &'a Tensor,
+    v: &'a Tensor,
+    key_valid: Option<&'a Tensor>,
+    segments: usize,
+    nq: usize,
+    nk: usize,
+    heads: usize,
+    width: usize,
+    out: &'a Tensor,
+) -> MhaArgs<'a> {
+    let dh = width / heads;
+    MhaArgs {
+        q,
+        q_offset: 0,
+        q_stride: width,
+        k,
+        k_offset: 0,
+        k_stride: width,
+        v,
+        v_offset: 0,
+        v_stride: width,
+        key_valid,
+        segments,
+        nq,
+        nk,
+        heads,
+        head_dim: dh,
+        scale: 1.0 / (dh as f32).sqrt(),
+        out,
+        out_offset: 0,
+        out_stride: width,
+    }
+}
+
+/// Scratch of a pre-LN encoder layer over `[rows, width]`.
+pub struct EncoderScratch {
+    pub h: Tensor,
+    pub q: Tensor,
+    pub k: Tensor,
+    pub v: Tensor,
+    pub attn: Tensor,
+    pub mlp: Tensor,
+}
+
+impl EncoderScratch {
+    pub fn new(model: &Model, rows: usize, width: usize, mlp: usize) -> Result<Self> {
+        Ok(EncoderScratch {
+            h: model.f32(&[rows, width])?,
+            q: model.f32(&[rows, width])?,
+            k: model.f32(&[rows, width])?,
+            v: model.f32(&[rows, width])?,
+            attn: model.f32(&[rows, width])?,
+            mlp: model.f32(&[rows, mlp])?,
+        })
+    }
+
+    pub fn bytes(&self) -> u64 {
+        [&self.h, &self.q, &self.k, &self.v, &self.attn, &self.mlp]
+            .iter()
+            .map(|t| t.bytes())
+            .sum()
+    }
+}
+
+/// A pre-LN transformer encoder layer:
+/// `x += o(Attn(ln1(x)))`, `x += mlp(ln2(x))`.
+pub struct EncoderLayer {
+    pub ln1: LayerNorm,
+    pub q_proj: Linear,
+    pub k_proj: Linear,
+    pub v_proj: Linear,
+    pub out_proj: Linear,
+    pub ln2: LayerNorm,
+    pub mlp: GeluMlp,
+}
+
+impl EncoderLayer {
+    pub fn load(model: &Model, pre: &str, names: &EncoderNames) -> Result<Self> {
+        let attn = format!("{pre}.{}", names.attn);
+        Ok(EncoderLayer {
+            ln1: LayerNorm::load(model, &format!("{pre}.{}", names.ln1))?,
+            q_proj: Linear::load(model, &format!("{attn}.q_proj"))?,
+            k_proj: Linear::load(model, &format!("{attn}.k_proj"))?,
+            v_proj: Linear::load(model, &format!("{attn}.v_proj"))?,
+            out_proj: Linear::load(model, &format!("{attn}.{}", names.out_proj))?,
+            ln2: LayerNorm::load(model, &format!("{pre}.{}", names.ln2))?,
+            mlp: GeluMlp::load(model, &format!("{pre}.mlp"))?,
+        })
+    }
+
+    /// Records the layer over `x` (`[segments·rows, width]`), keys masked by
+    /// `key_valid` where given.
+    pub fn record(
+        &self,
+        model: &Model,
+        x: &Tensor,
+        shape: Segments,
+        key_valid: Option<&Tensor>,
+        s: &EncoderScratch,
+    ) -> Result<Vec<Dispatch>> {
+        let (k, eps) = (&model.kernels, model.eps());
+        let width = x.shape()[1];
+        let mut ds = vec![self.ln1.record(k, x, eps, &s.h)?];
+        for (proj, out) in [(&self.q_proj, &s.q), (&self.k_proj, &s.k), (&self.v_proj, &s.v)] {
+            ds.extend(proj.record(k, &s.h, Epilogue::None, out)?);
+        }
+        let Segments { segments, rows, heads } = shape;
+        let args = mha_args(&s.q, &s.k, &s.v, key_valid, segments, rows, rows, heads, width, &s.attn);
+        ds.push(mha::mha(k, &args)?);
+        ds.extend(self.out_proj.record(k, &s.attn, Epilogue::Residual, x)?);
+        ds.push(self.ln2.record(k, x, eps, &s.h)?);
+        ds.extend(self.mlp.record(k, &s.h, &s.mlp, Epilogue::Residual, x)?);
+        Ok(ds)
+    }
+}
+
+/// Gemma's GeGLU MLP: `mlp = gelu(h·Wgᵀ)·(h·Wuᵀ)` by one GEMM over the joined
+/// `gate_up` weight, then `down_proj` into the residual stream.
+pub struct GemmaMlp {
+    pub gate_up: Tensor,
+    pub down_proj: Linear,
+}
+
+impl GemmaMlp {
+    pub fn load(model: &Model, pre: &str) -> Result<Self> {
+        Ok(GemmaMlp {
+            gate_up: model.w(&format!("{pre}.mlp.gate_up"))?.clone(),
+            down_proj: Linear::load_no_bias(model, &format!("{pre}.mlp.down_proj"))?,
+        })
+    }
+
+    /// `hidden ← geglu(h)`, then `down_proj(hidden)` into `x` through `residual`.
+    pub fn record(&self, k: &Kernels, h: &Tensor, hidden: &Tensor, residual: Epilogue<'_>, x: &Tensor) -> Result<Vec<Dispatch>> {
+        let mut ds = gemm::gemm(k, h, &self.gate_up, None, Epilogue::GeGlu, hidden)?;
+        ds.extend(self.down_proj.record(k, hidden, residual, x)?);
+        Ok(ds)
+    }
+}
+
+/// Where a Gemma attention writes its own keys and values: `K [n, kv]` at
+/// `k_offset` and `V` at `v_offset` of `tensor` (a ring slot for the VLM,
+/// a scratch buffer for the expert).
+#[derive(Clone, Copy)]
+pub struct OwnKv<'a> {
+    pub tensor: &'a Tensor,
+    pub k_offset: usize,
+    pub v_offset: usize,
+}
+
+/// What a Gemma attention attends to besides its own tokens: the read view
+/// (u32 `[capacity, 2]` of (slot, token) into `ring`, length `len[0]`).
+#[derive(Clone, Copy)]
+pub struct ViewKeys<'a> {
+    pub ring: &'a Tensor,
+    pub layout: RingLayout,
+    pub entries: &'a Tensor,
+    pub len: &'a Tensor,
+    pub capacity: usize,
+}
+
+/// Scratch of a Gemma layer over `n` query rows.
+pub struct GemmaScratch {
+    pub h: Tensor,
+    pub q: Tensor,
+    pub attn: Tensor,
+    pub lse: Tensor,
+    pub mlp: Tensor,
+    /// RoPE table over `view capacity + n` compact positions.
+    pub rope: Tensor,
+    /// `own_rank[i]`: rank of own row i among the valid ones (or INVALID).
+    pub own_rank: Tensor,
+}
+
+impl GemmaScratch {
+    pub fn bytes(&self) -> u64 {
+        [&self.h, &self.q, &self.attn, &self.lse, &self.mlp, &self.rope, &self.own_rank]
+            .iter()
+            .map(|t| t.bytes())
+            .sum()
+    }
+}
+
+/// Gemma's attention: `q, k, v` projections (K/V raw, into [`OwnKv`]),
+/// attention over the view and the own tokens with RoPE at compact
+/// positions, its statistics `ā` into `a_sum`, and `o_proj`.
+pub struct GemmaAttention {
+    pub q_proj: Linear,
+    pub k_proj: Linear,
+    pub v_proj: Linear,
+    pub o_proj: Linear,
+    pub heads: usize,
+    pub kv_heads: usize,
+    pub head_dim: usize,
+}
+
+impl GemmaAttention {
+    pub fn load(model: &Model, pre: &str, heads: usize, kv_heads: usize, head_dim: usize) -> Result<Self> {
+        let proj = |p: &str| Linear::load_no_bias(model, &format!("{pre}.self_attn.{p}"));
+        Ok(GemmaAttention {
+            q_proj: proj("q_proj")?,
+            k_proj: proj("k_proj")?,
+            v_proj: proj("v_proj")?,
+            o_proj: proj("o_proj")?,
+            heads,
+            kv_heads,
+            head_dim,
+        })
+    }
+
+    /// Projections, attention and its statistics (`a_sum` from element
+    /// `a_offset`), leaving the attention output in `s.attn`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn record_attend(
+        &self,
+        k: &Kernels,
+        s: &GemmaScratch,
+        own: OwnKv<'_>,
+        view: ViewKeys<'_>,
+        state_first: bool,
+        a_sum: &Tensor,
+        a_offset: usize,
+    ) -> Result<Vec<Dispatch>> {
+        let kv = self.kv_heads * self.head_dim;
+        let q_out = OutSlice {
+            tensor: &s.q,
+            offset: 0,
+            stride: self.heads * self.head_dim,
+        };
+        let mut ds = self.q_proj.record_into(k, &s.h, Epilogue::None, q_out)?;
+        for (proj, offset) in [(&self.k_proj, own.k_offset), (&self.v_proj, own.v_offset)] {
+            let out = OutSlice {
+                tensor: own.tensor,
+                offset,
+                stride: kv,
+            };
+            ds.extend(proj.record_into(k, &s.h, Epilogue::None, out)?);
+        }
+        let args = AttentionArgs {
+            q: &s.q,
+            ring: view.ring,
+            ring_layout: view.layout,
+            own: own.tensor,
+            own_k_offset: own.k_offset,
+            own_v_offset: own.v_offset,
+            view: view.entries,
+            view_len: view.len,
+            view_capacity: view.capacity,
+            own_rank: &s.own_rank,
+            rope: &s.rope,
+            heads: self.heads,
+            kv_heads: self.kv_heads,
+            head_dim: self.head_dim,
+            state_first,
+            out: &s.attn,
+            lse: &s.lse,
+        };
+        ds.push(attention::attention(k, &args)?);
+        ds.push(attention::attention_stats(k, &args, a_sum, a_offset)?);
+        Ok(ds)
+    }
+}
+
+/// A Gemma layer's normalization: the VLM's RMSNorm (residual adds), or
+/// the expert's adaptive RMSNorm with the `[steps, 3W]` (scale | shift |
+/// gate) table computed once from τ (gated residuals).
+pub enum GemmaNorm {
+    Rms(Tensor),
+    Ada { table: Tensor, width: usize },
+}
+
+impl GemmaNorm {
+    /// `y ← norm(x)` at Euler step `step` (ignored by RMSNorm).
+    pub fn record(&self, k: &Kernels, x: &Tensor, step: usize, eps: f32, y: &Tensor) -> Result<Dispatch> {
+        Ok(match self {
+            GemmaNorm::Rms(w) => norm::rms_norm(k, x, w, eps, y)?,
+            GemmaNorm::Ada { table, width } => {
+                let cond = Condition {
+                    m: table,
+                    offset: step * 3 * width,
+                    row_stride: 0,
+                    rows_per_cond: 1,
+                };
+                norm::ada_rms_norm(k, x, cond, eps, y)?
+            }
+        })
+    }
+
+    /// How the sub-block after this norm joins the residual stream.
+    pub fn residual(&self, step: usize) -> Epilogue<'_> {
+        match self {
+            GemmaNorm::Rms(_) => Epilogue::Residual,
+            GemmaNorm::Ada { table, width } => Epilogue::GatedResidual {
+                gate: table,
+                offset: step * 3 * width + 2 * width,
+                row_stride: 0,
+            },
+        }
+    }
+}
+
+/// A Gemma decoder layer: `x += attn(norm₁(x))`, `x += mlp(norm₂(x))` (the
+/// expert's residuals gated by its adaptive norms).
+pub struct GemmaLayer {
+    pub input_layernorm: GemmaNorm,
+    pub self_attn: GemmaAttention,
+    pub post_attention_layernorm: GemmaNorm,
+    pub mlp: GemmaMlp,
+}
+
+impl GemmaLayer {
+    /// Records the layer over `x` at Euler step `step`; with `attend_only`
+    /// it stops after the attention and its statistics (the VLM's last
+    /// layer: its K/V and `ā` are read, its output is not).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &self,
+        model: &Model,
+        x: &Tensor,
+        step: usize,
+        s: &GemmaScratch,
+        own: OwnKv<'_>,
+        view: ViewKeys<'_>,
+        state_first: bool,
+        a_sum: (&Tensor, usize),
+        attend_only: bool,
+    ) -> Result<Vec<Dispatch>> {
+        let (k, eps) = (&model.kernels, model.eps());
+        let mut ds = vec![self.input_layernorm.record(k, x, step, eps, &s.h)?];
+        ds.extend(self.self_attn.record_attend(k, s, own, view, state_first, a_sum.0, a_sum.1)?);
+        if attend_only {
+            return Ok(ds);
+        }
+        let residual = self.input_layernorm.residual(step);
+        ds.extend(self.self_attn.o_proj.record(k, &s.attn, residual, x)?);
+        ds.push(self.post_attention_layernorm.record(k, x, step, eps, &s.h)?);
+        let residual = self.post_attention_layernorm.residual(step);
+        ds.extend(self.mlp.record(k, &s.h, &s.mlp, residual, x)?);
+        Ok(ds)
+    }
+}

@@ -1,0 +1,166 @@
+//! The slow pass (SPEC §5 slow step; `reference::episode` `slow_call`): a
+//! full VLM pass that stores a complete block in the slow memory.
+//!
+//! SigLIP → zero the new slot's `p`/`s` scores → Read(p) over the kept
+//! history → VLM prefill of the current block into the new slot (attending
+//! to the view) → `p`-score EMA (the view's entries, then the new block from
+//! its own `ā`) → Read(s) over the history ⊕ the new block → Euler solve →
+//! `s`-score EMA. After the submission the block joins the slow memory
+//! (evicting the oldest) and the fast FIFO is cleared.
+//!
+//! Recorded once when the episode starts; a call writes its inputs (images,
+//! the block's validity and prompt, the slot, the views' block lists, the
+//! noise and state) and replays it.
+
+use d2vla_kernels::score::{self, Scale};
+use d2vla_kernels::{select, Dispatch, Tensor};
+
+use crate::error::Result;
+use crate::memory::{FastMemory, SlowMemory};
+use crate::model::expert::ExpertSolve;
+use crate::model::prefill::Prefill;
+use crate::model::siglip::Siglip;
+use crate::model::Model;
+use crate::options::Resolved;
+
+/// The slow pass's stages, each a recorded block or kernel.
+pub(crate) struct SlowPass {
+    /// Zero the new slot's `p` and `s` scores (a new block's start at 0).
+    zero_scores: [Dispatch; 2],
+    /// Read(p): the prefill's view of the kept history.
+    read_p: Dispatch,
+    prefill: Prefill,
+    /// `1 / (heads × valid tokens)`: the prefill's `ā` mean, per call.
+    prefill_scale: Tensor,
+    /// The `p` EMA of the view's entries, then of the new block.
+    update_p: [Dispatch; 2],
+    /// Read(s): the solve's view of the history ⊕ the new block.
+    read_s: Dispatch,
+    solve: ExpertSolve,
+    update_s: Dispatch,
+}
+
+/// A prepared slow call: its step, the new block's slot and validity.
+pub(crate) struct SlowCall {
+    pub t: usize,
+    slot: usize,
+    valid: Vec<bool>,
+}
+
+impl SlowPass {
+    pub fn new(model: &Model, o: &Resolved, siglip: &Siglip, slow: &SlowMemory) -> Result<Self> {
+        let (cfg, k) = (&model.config, &model.kernels);
+        let (p, s, blocks) = (&slow.p, &slow.s, &slow.blocks);
+        let prefill = Prefill::new(
+            model,
+            &blocks.ring,
+            &p.view.entries,
+            &p.view.count,
+            p.capacity(),
+            Some(&siglip.tokens),
+        )?;
+        let solve = ExpertSolve::new(model, &blocks.ring, &s.view.entries, &s.view.count, s.capacity(), o.steps)?;
+        let prefill_scale = model.f32(&[1])?;
+        let by_prefill = Scale::Tensor {
+            values: &prefill_scale,
+            index: 0,
+        };
+        let by_solve = Scale::Fixed(score::mean_scale(cfg.expert.heads, cfg.suffix_len(), o.steps)?);
+        let read = |c: &crate::memory::Consumer| {
+            select::select(k, &c.spec, &c.scores, &blocks.validity, &c.view.blocks, &c.view.entries, &c.view.count)
+        };
+        let update_p = [
+            score::ema(k, &p.scores, &prefill.a_sum, &p.view.entries, &p.view.count, o.rho, by_prefill)?,
+            score::ema_block(
+                k,
+                &p.scores,
+                &prefill.a_sum,
+                prefill.view_capacity,
+                &blocks.validity,
+                &p.view.blocks,
+                1,
+                o.rho,
+                by_prefill,
+            )?,
+        ];
+        Ok(SlowPass {
+            zero_scores: [
+                score::zero_block(k, &p.scores, &p.view.blocks, 1)?,
+                score::zero_block(k, &s.scores, &s.view.blocks, 1)?,
+            ],
+            read_p: read(p)?,
+            update_p,
+            read_s: read(s)?,
+            update_s: score::ema(k, &s.scores, &solve.a_sum, &s.view.entries, &s.view.count, o.rho, by_solve)?,
+            prefill,
+            prefill_scale,
+            solve,
+        })
+    }
+
+    /// Writes the call's inputs (the images are SigLIP's, written by the
+    /// episode): the new block's slot, validity and prompt, the views'
+    /// block lists, the prefill's `ā` scale, the noise and the state.
+    /// Changes no memory: [`SlowPass::commit`] does, after the submission.
+    #[allow(clippy::too_many_arguments)]
+    pub fn prepare(
+        &self,
+        model: &Model,
+        slow: &SlowMemory,
+        t: usize,
+        camera_available: &[bool],
+        prompt: &[u32],
+        noise: &[f32],
+        state: &[f32],
+    ) -> Result<SlowCall> {
+        let (cfg, gpu) = (&model.config, model.gpu());
+        let (history, slot) = slow.blocks.next_slot();
+        let tokens = cfg.tokens_per_camera();
+        let mut valid: Vec<bool> = camera_available
+            .iter()
+            .flat_map(|&c| std::iter::repeat_n(c, tokens))
+            .collect();
+        valid.extend((0..cfg.instruction_slots).map(|i| i < prompt.len()));
+        let n_valid = valid.iter().filter(|&&v| v).count();
+        self.prefill.set_block(model, slot, &valid, prompt)?;
+        slow.blocks.write_validity(gpu, slot, &valid)?;
+        slow.p.set_blocks(gpu, &history, Some(slot))?;
+        slow.s.set_blocks(gpu, &history, Some(slot))?;
+        self.prefill_scale
+            .write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
+        self.solve.set_inputs(model, noise, state)?;
+        self.prefill.clear_stats(model)?;
+        self.solve.clear_stats(model)?;
+        Ok(SlowCall { t, slot, valid })
+    }
+
+    /// The call's dispatches by stage, in order.
+    pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
+        vec![
+            ("scores and read view p", self.zero_scores.iter().chain([&self.read_p]).collect()),
+            ("siglip", siglip.pass().dispatches.iter().collect()),
+            ("vlm prefill", self.prefill.dispatch_list().collect()),
+            ("scores p, read view s", self.update_p.iter().chain([&self.read_s]).collect()),
+            ("expert solve", self.solve.dispatch_list().collect()),
+            ("scores s", vec![&self.update_s]),
+        ]
+    }
+
+    /// After the submission: the block joins the slow memory, the fast FIFO
+    /// (refinements of the previous anchor) is cleared, the actions come back.
+    pub fn commit(&self, model: &Model, slow: &mut SlowMemory, fast: &mut FastMemory, call: SlowCall) -> Result<Vec<f32>> {
+        slow.blocks.store(call.slot, call.valid);
+        fast.blocks.clear();
+        self.solve.actions(model)
+    }
+
+    /// Dispatches recorded for the pass (SigLIP not included).
+    pub fn recorded(&self) -> usize {
+        2 + 1 + self.prefill.recorded() + 2 + 1 + self.solve.dispatches() + 1
+    }
+
+    /// Device bytes of the pass's own buffers.
+    pub fn bytes(&self) -> u64 {
+        self.prefill.bytes() + self.solve.bytes() + self.prefill_scale.bytes()
+    }
+}
