@@ -220,12 +220,12 @@ impl<'e> Episode<'e> {
         let start = std::time::Instant::now();
         self.check(obs, noise)?;
         self.siglip.set_images(&self.engine.model, obs.images)?;
-        let t = self.t();
-        let actions = match self.next_kind() {
+        let (t, kind) = (self.t(), self.next_kind());
+        let actions = match kind {
             CallKind::Slow => self.slow_call(t, obs, noise)?,
             CallKind::Fast => self.fast_call(t, obs, noise)?,
         };
-        let mut chunk = self.finish(t, actions)?;
+        let mut chunk = self.finish(t, kind, actions)?;
         chunk.latency = start.elapsed();
         Ok(chunk)
     }
@@ -247,8 +247,7 @@ impl<'e> Episode<'e> {
 
     /// The call is done (its block is stored): count it, and refuse
     /// non-finite actions rather than hand a robot NaN.
-    fn finish(&mut self, t: usize, actions: Vec<f32>) -> Result<ActionChunk> {
-        let kind = self.next_kind();
+    fn finish(&mut self, t: usize, kind: CallKind, actions: Vec<f32>) -> Result<ActionChunk> {
         self.calls += 1;
         self.last_kind = Some(kind);
         if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
@@ -363,14 +362,14 @@ impl<'e> Episode<'e> {
     fn commit(&mut self, call: Prepared) -> Result<ActionChunk> {
         let model = &self.engine.model;
         let t = call.t();
-        let actions = match call {
-            Prepared::Slow(c) => self.slow_pass.commit(model, &mut self.slow, &mut self.fast, c)?,
+        let (kind, actions) = match call {
+            Prepared::Slow(c) => (CallKind::Slow, self.slow_pass.commit(model, &mut self.slow, &mut self.fast, c)?),
             Prepared::Fast(c) => {
                 let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
-                pass.commit(model, &mut self.fast, c)?
+                (CallKind::Fast, pass.commit(model, &mut self.fast, c)?)
             }
         };
-        self.finish(t, actions)
+        self.finish(t, kind, actions)
     }
 
     /// [`Episode::step_with_noise`] with each stage's time: from GPU

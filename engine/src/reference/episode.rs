@@ -58,12 +58,8 @@ use crate::error::{EngineError, Result};
 use crate::layout::HostWeights;
 use crate::options::{EngineOptions, Resolved};
 
-/// Which branch a call ran (SPEC §5).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum CallKind {
-    Slow,
-    Fast,
-}
+/// Which branch a call ran (SPEC §5): the engine's own type.
+pub use crate::episode::CallKind;
 
 /// One call's inputs.
 #[derive(Clone, Copy, Debug)]
