@@ -57,6 +57,129 @@ fn f32_bytes(shape: &[usize]) -> u64 {
         .next_multiple_of(16)
 }
 
+/// A block's buffers as (name, shape).
+type Buffers = Vec<(String, Vec<usize>)>;
+
+fn named(list: Vec<(&str, Vec<usize>)>) -> Buffers {
+    list.into_iter().map(|(n, s)| (n.to_string(), s)).collect()
+}
+
+fn siglip_buffers(cfg: &ModelConfig) -> Buffers {
+    let (v, m) = (&cfg.vision, cfg.cameras * cfg.tokens_per_camera());
+    named(vec![
+        ("images", vec![cfg.cameras, 3, v.image_size, v.image_size]),
+        ("patches", vec![m, 3 * v.patch_size * v.patch_size]),
+        ("x", vec![m, v.width]),
+        ("h", vec![m, v.width]),
+        ("q", vec![m, v.width]),
+        ("k", vec![m, v.width]),
+        ("v", vec![m, v.width]),
+        ("attn", vec![m, v.width]),
+        ("mlp", vec![m, v.mlp]),
+        ("tokens", vec![m, cfg.vlm.width]),
+    ])
+}
+
+fn prefill_buffers(cfg: &ModelConfig, opts: &PlanOptions) -> Buffers {
+    let (g, p) = (&cfg.vlm, cfg.block_len());
+    let cap_p = (opts.slow_slots - 1) * p;
+    let keys = cap_p + p;
+    named(vec![
+        ("x", vec![p, g.width]),
+        ("h", vec![p, g.width]),
+        ("q", vec![p, g.heads * g.head_dim]),
+        ("attn", vec![p, g.heads * g.head_dim]),
+        ("lse", vec![p, g.heads]),
+        ("mlp", vec![p, g.mlp]),
+        ("ids", vec![cfg.instruction_slots]),
+        ("own_rank", vec![p]),
+        ("a_sum", vec![g.depth, keys]),
+        ("rope", vec![keys, g.head_dim]),
+        ("view", vec![cap_p.max(1), 2]),
+    ])
+}
+
+fn expert_buffers(cfg: &ModelConfig, opts: &PlanOptions) -> Buffers {
+    let (e, s_len, kv) = (&cfg.expert, cfg.suffix_len(), cfg.kv_width());
+    let (we, steps) = (e.width, opts.steps);
+    let cap_e = opts.slow_slots.max(opts.fast_slots) * cfg.block_len();
+    let keys_e = cap_e + s_len;
+    let mut list = named(vec![
+        ("tau", vec![steps]),
+        ("freqs", vec![we / 2]),
+        ("sinusoid", vec![steps, we]),
+        ("time hidden", vec![steps, we]),
+        ("time condition", vec![steps, we]),
+        ("x", vec![s_len, cfg.action_dim]),
+        ("state", vec![1, cfg.action_dim]),
+        ("state token", vec![1, we]),
+        ("suffix", vec![s_len, we]),
+        ("h", vec![s_len, we]),
+        ("q", vec![s_len, e.heads * e.head_dim]),
+        ("own K/V", vec![2 * s_len * kv]),
+        ("attn", vec![s_len, e.heads * e.head_dim]),
+        ("lse", vec![s_len, e.heads]),
+        ("mlp", vec![s_len, e.mlp]),
+        ("own_rank", vec![s_len]),
+        ("a_sum", vec![e.depth, keys_e]),
+        ("rope", vec![keys_e, e.head_dim]),
+        ("-1/N", vec![cfg.action_dim]),
+        ("view", vec![cap_e, 2]),
+    ]);
+    for i in 0..(2 * e.depth + 1) {
+        list.push((format!("adaptive norm {i} conditions"), vec![steps, 3 * we]));
+    }
+    list
+}
+
+fn adapter_buffers(cfg: &ModelConfig) -> Buffers {
+    let Some(a) = &cfg.adapter else {
+        return Vec::new();
+    };
+    let (p, kv, m) = (cfg.block_len(), cfg.kv_width(), cfg.cameras * cfg.tokens_per_camera());
+    let (da, nq, n_ctx) = (a.width, a.queries, m + 1);
+    named(vec![
+        ("camera rows", vec![m, da]),
+        ("delta bias", vec![da]),
+        ("delta", vec![1, 4]),
+        ("delta fc1 (padded)", vec![da, 4]),
+        ("context validity", vec![n_ctx]),
+        ("anchor validity", vec![p]),
+        ("context", vec![n_ctx, da]),
+        ("h", vec![n_ctx, da]),
+        ("q", vec![n_ctx, da]),
+        ("k", vec![n_ctx, da]),
+        ("v", vec![n_ctx, da]),
+        ("attn", vec![n_ctx, da]),
+        ("mlp", vec![n_ctx, a.mlp]),
+        ("delta hidden", vec![1, da]),
+        ("pool q", vec![nq, da]),
+        ("pool attn", vec![nq, da]),
+        ("Z", vec![nq, da]),
+        ("Z norm", vec![nq, da]),
+        ("Z mlp", vec![nq, a.mlp]),
+        ("anchor K", vec![p, kv]),
+        ("anchor K norm", vec![p, kv]),
+        ("K~", vec![p, da]),
+        ("V~", vec![p, da]),
+        ("R", vec![nq, da]),
+        ("Dl", vec![p, da]),
+        ("head norm", vec![p, da]),
+        ("head hidden", vec![p, a.mlp]),
+    ])
+}
+
+impl PlannedBuffer {
+    fn f32(block: &'static str, name: String, shape: &[usize]) -> Self {
+        PlannedBuffer {
+            block,
+            name,
+            bytes: f32_bytes(shape),
+            splittable: false,
+        }
+    }
+}
+
 impl Plan {
     pub fn new(cfg: &ModelConfig, opts: &PlanOptions) -> Result<Plan> {
         cfg.validate()?;
@@ -66,143 +189,22 @@ impl Plan {
             ));
         }
         let mut b = Vec::new();
-        let mut add = |block: &'static str, name: &str, shape: &[usize]| {
-            b.push(PlannedBuffer {
-                block,
-                name: name.into(),
-                bytes: f32_bytes(shape),
-                splittable: false,
-            });
-        };
-        let (c, t, p, kv) = (
-            cfg.cameras,
-            cfg.tokens_per_camera(),
-            cfg.block_len(),
-            cfg.kv_width(),
-        );
-        let v = &cfg.vision;
-        let g = &cfg.vlm;
-        let e = &cfg.expert;
-
-        for (name, slots) in [
-            ("slow memory", opts.slow_slots),
-            ("fast memory", opts.fast_slots),
-        ] {
-            for l in 0..g.depth {
-                add(
-                    if name == "slow memory" {
-                        "slow memory"
-                    } else {
-                        "fast memory"
-                    },
-                    &format!("layer {l} K/V"),
-                    &[2 * slots * p * kv],
-                );
+        let blocks = [
+            ("siglip", siglip_buffers(cfg)),
+            ("prefill", prefill_buffers(cfg, opts)),
+            ("expert", expert_buffers(cfg, opts)),
+            ("adapter", adapter_buffers(cfg)),
+        ];
+        let (p, kv) = (cfg.block_len(), cfg.kv_width());
+        let memories = [("slow memory", opts.slow_slots), ("fast memory", opts.fast_slots)];
+        for (block, slots) in memories {
+            for l in 0..cfg.vlm.depth {
+                b.push(PlannedBuffer::f32(block, format!("layer {l} K/V"), &[2 * slots * p * kv]));
             }
         }
-
-        let m = c * t;
-        for (name, shape) in [
-            ("images", vec![c, 3, v.image_size, v.image_size]),
-            ("patches", vec![m, 3 * v.patch_size * v.patch_size]),
-            ("x", vec![m, v.width]),
-            ("h", vec![m, v.width]),
-            ("q", vec![m, v.width]),
-            ("k", vec![m, v.width]),
-            ("v", vec![m, v.width]),
-            ("attn", vec![m, v.width]),
-            ("mlp", vec![m, v.mlp]),
-            ("tokens", vec![m, g.width]),
-        ] {
-            add("siglip", name, &shape);
-        }
-
-        let cap_p = (opts.slow_slots - 1) * p;
-        let keys = cap_p + p;
-        for (name, shape) in [
-            ("x", vec![p, g.width]),
-            ("h", vec![p, g.width]),
-            ("q", vec![p, g.heads * g.head_dim]),
-            ("attn", vec![p, g.heads * g.head_dim]),
-            ("lse", vec![p, g.heads]),
-            ("mlp", vec![p, g.mlp]),
-            ("ids", vec![cfg.instruction_slots]),
-            ("own_rank", vec![p]),
-            ("a_sum", vec![g.depth, keys]),
-            ("rope", vec![keys, g.head_dim]),
-            ("view", vec![cap_p.max(1), 2]),
-        ] {
-            add("prefill", name, &shape);
-        }
-
-        let s_len = cfg.suffix_len();
-        let (we, steps) = (e.width, opts.steps);
-        let cap_e = opts.slow_slots.max(opts.fast_slots) * p;
-        let keys_e = cap_e + s_len;
-        for (name, shape) in [
-            ("tau", vec![steps]),
-            ("freqs", vec![we / 2]),
-            ("sinusoid", vec![steps, we]),
-            ("time hidden", vec![steps, we]),
-            ("time condition", vec![steps, we]),
-            ("x", vec![s_len, cfg.action_dim]),
-            ("state", vec![1, cfg.action_dim]),
-            ("state token", vec![1, we]),
-            ("suffix", vec![s_len, we]),
-            ("h", vec![s_len, we]),
-            ("q", vec![s_len, e.heads * e.head_dim]),
-            ("own K/V", vec![2 * s_len * kv]),
-            ("attn", vec![s_len, e.heads * e.head_dim]),
-            ("lse", vec![s_len, e.heads]),
-            ("mlp", vec![s_len, e.mlp]),
-            ("own_rank", vec![s_len]),
-            ("a_sum", vec![e.depth, keys_e]),
-            ("rope", vec![keys_e, e.head_dim]),
-            ("-1/N", vec![cfg.action_dim]),
-            ("view", vec![cap_e, 2]),
-        ] {
-            add("expert", name, &shape);
-        }
-        for i in 0..(2 * e.depth + 1) {
-            add(
-                "expert",
-                &format!("adaptive norm {i} conditions"),
-                &[steps, 3 * we],
-            );
-        }
-
-        if let Some(a) = &cfg.adapter {
-            let (da, nq, n_ctx) = (a.width, a.queries, m + 1);
-            for (name, shape) in [
-                ("camera rows", vec![m, da]),
-                ("delta bias", vec![da]),
-                ("delta", vec![1, 4]),
-                ("delta fc1 (padded)", vec![da, 4]),
-                ("context validity", vec![n_ctx]),
-                ("anchor validity", vec![p]),
-                ("context", vec![n_ctx, da]),
-                ("h", vec![n_ctx, da]),
-                ("q", vec![n_ctx, da]),
-                ("k", vec![n_ctx, da]),
-                ("v", vec![n_ctx, da]),
-                ("attn", vec![n_ctx, da]),
-                ("mlp", vec![n_ctx, a.mlp]),
-                ("delta hidden", vec![1, da]),
-                ("pool q", vec![nq, da]),
-                ("pool attn", vec![nq, da]),
-                ("Z", vec![nq, da]),
-                ("Z norm", vec![nq, da]),
-                ("Z mlp", vec![nq, a.mlp]),
-                ("anchor K", vec![p, kv]),
-                ("anchor K norm", vec![p, kv]),
-                ("K~", vec![p, da]),
-                ("V~", vec![p, da]),
-                ("R", vec![nq, da]),
-                ("Dl", vec![p, da]),
-                ("head norm", vec![p, da]),
-                ("head hidden", vec![p, a.mlp]),
-            ] {
-                add("adapter", name, &shape);
+        for (block, buffers) in blocks {
+            for (name, shape) in buffers {
+                b.push(PlannedBuffer::f32(block, name, &shape));
             }
         }
         b.push(PlannedBuffer {
