@@ -21,13 +21,13 @@ fn main() {
             let w = Tensor::weight(gpu, [2 * kv, m_a], dtype, &vec![0.001; 2 * kv * m_a]).unwrap();
             let r = KvResidual {
                 anchor: &anchor,
-                anchor_k_offset: 0,
-                anchor_v_offset: p * kv,
+                anchor_k_offset: 0.into(),
+                anchor_v_offset: (p * kv).into(),
                 valid: &valid,
                 gate_k: 0.1f32.atanh(),
                 gate_v: 0.1f32.atanh(),
-                out_k_offset: 0,
-                out_v_offset: p * kv,
+                out_k_offset: 0.into(),
+                out_v_offset: (p * kv).into(),
             };
             let d = kv_residual::kv_residual(&k, &hidden, &w, Some(&bias), r, &out).unwrap();
             let refs: Vec<_> = d.iter().collect();

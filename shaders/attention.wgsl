@@ -10,6 +10,7 @@ fn attention(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
+    resolve_offsets();
     let kvh = wg.y;
     let row0 = wg.x * BR;
     if (lid == 0u) { n_view_shared = view_len[0]; }
@@ -55,7 +56,7 @@ fn attention(
             for (var k = 0u; k < BK; k++) {
                 var v = vec4<f32>(0.0);
                 if (key_own[k] != 0u) {
-                    v = kv_own[p.own_v_off + key_base[k] + lid];
+                    v = kv_own[own_v_off() + key_base[k] + lid];
                 } else {
                     v = kv_ring[p.v_off + key_base[k] + lid];
                 }

@@ -20,7 +20,7 @@
 // i at a_off + i, own token j at own_a_off + j (own_a_off = a_off + the view's
 // capacity), so the own tokens' columns do not move with the view's length.
 //
-// Modules: attention_common.wgsl (this file: bindings 0–7, the row and key
+// Modules: attention_common.wgsl (this file: bindings 0–7 and 10, the row and key
 // helpers) + attention.wgsl (the attention entry) or + attention_stats.wgsl
 // (the ā entry), each a module of its own: the portable version (GL,
 // hardware). The subgroup version for lavapipe (8-lane subgroups) is this
@@ -38,6 +38,7 @@
 //   7 rope     vec4 [rope_rows, dh/4]: per position dh/2 cos then dh/2 sin
 //   8 out      vec4 [nq, nh, dh/4]  (attention)   |  a_sum f32 (stats)
 //   9 lse      f32 [nq, nh]          (written by attention, read by stats)
+//  10 slot_table u32 (read when SLOTTED: the own offsets' ring slot, slot.wgsl)
 //
 // Portable version: one workgroup of 64 invocations per (tile of 8 query rows, KV head)
 // — a row is a (query, head of the group) pair, so a group's heads share each
@@ -55,15 +56,13 @@ struct Params {
     ring_p: u32,     // positions per stored block (P)
     k_off: u32,      // vec4 offsets into kv_ring
     v_off: u32,
-    own_k_off: u32,  // vec4 offsets into kv_own
-    own_v_off: u32,
     rope_rows: u32,
     state_first: u32,
     a_off: u32,      // stats: a_sum element of view entry 0
     own_a_off: u32,  // stats: a_sum element of own token 0
     view_tiles: u32, // stats, subgroup version: workgroups of view entries
-    _pad1: u32,
-    _pad2: u32,
+    own_k_off: SlotRef,  // vec4 offsets into kv_own: fixed, or the ring slot
+    own_v_off: SlotRef,  // the call writes, read per call (slot.wgsl)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -74,6 +73,30 @@ struct Params {
 @group(0) @binding(5) var<storage, read> view_len: array<u32>;
 @group(0) @binding(6) var<storage, read> own_rank: array<u32>;
 @group(0) @binding(7) var<storage, read> rope: array<vec4<f32>>;
+// Bindings 8 and 9 are the entry's (attention.wgsl, attention_stats.wgsl, …).
+@group(0) @binding(10) var<storage, read> slot_table: array<u32>;
+
+// The own K/V offsets, resolved once per invocation when SLOTTED (every key
+// load would otherwise read the table).
+var<private> own_k_base: u32;
+var<private> own_v_base: u32;
+
+fn resolve_offsets() {
+    if (SLOTTED) {
+        own_k_base = slot_at(p.own_k_off);
+        own_v_base = slot_at(p.own_v_off);
+    }
+}
+
+fn own_k_off() -> u32 {
+    if (SLOTTED) { return own_k_base; }
+    return p.own_k_off.base;
+}
+
+fn own_v_off() -> u32 {
+    if (SLOTTED) { return own_v_base; }
+    return p.own_v_off.base;
+}
 
 const INVALID: u32 = 0xffffffffu;
 const BR: u32 = 8u;    // query rows per workgroup
@@ -164,7 +187,7 @@ fn resolve_key(j: u32, kvh: u32, n_view: u32) -> vec3<u32> {
 }
 
 fn load_k(base: u32, own: bool, c: u32) -> vec4<f32> {
-    if (own) { return kv_own[p.own_k_off + base + c]; }
+    if (own) { return kv_own[own_k_off() + base + c]; }
     return kv_ring[p.k_off + base + c];
 }
 

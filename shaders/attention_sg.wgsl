@@ -120,12 +120,12 @@ fn sg_key(own: bool, j: u32, kvh: u32, n_view: u32, rows: vec2<u32>) -> vec3<u32
 }
 
 fn sg_load_k(own: bool, i: u32) -> vec4<f32> {
-    if (own) { return kv_own[p.own_k_off + i]; }
+    if (own) { return kv_own[own_k_off() + i]; }
     return kv_ring[p.k_off + i];
 }
 
 fn sg_load_v(own: bool, i: u32) -> vec4<f32> {
-    if (own) { return kv_own[p.own_v_off + i]; }
+    if (own) { return kv_own[own_v_off() + i]; }
     return kv_ring[p.v_off + i];
 }
 

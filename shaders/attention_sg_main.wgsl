@@ -118,6 +118,7 @@ fn attention_sg(
     @builtin(subgroup_invocation_id) lane: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
+    resolve_offsets();
     let kvh = wg.y;
     let row0 = wg.x * SR;
     if (lid == 0u) { sg_n_view = view_len[0]; }

@@ -45,6 +45,7 @@ fn attention_stats_sg(
     @builtin(subgroup_invocation_id) lane: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
+    resolve_offsets();
     if (lid == 0u) { sg_n_view = view_len[0]; }
     let n_view = workgroupUniformLoad(&sg_n_view);
     if (wg.x < p.view_tiles) {

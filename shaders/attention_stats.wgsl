@@ -15,6 +15,7 @@ fn attention_stats(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
+    resolve_offsets();
     if (lid == 0u) { n_view_shared = view_len[0]; }
     let n_view = workgroupUniformLoad(&n_view_shared);
     let n_keys = n_view + p.nq;

@@ -3,9 +3,12 @@
 //   add          dst[i] = src[i] + src2[i]
 //   add_inplace  dst[i] = dst[i] + src[i]
 //   copy         dst[dst_off + i] = scale · src[src_off + i]
+//                (src_off, dst_off: SlotRefs, fixed or a ring slot read per
+//                call from slot_table, slot.wgsl)
 //
-// Bindings (each entry uses a prefix of them):
-//   0 params   1 src (read)   2 dst (read-write)   3 src2 (read, add only)
+// Bindings:
+//   0 params   1 src (read)   2 dst (read-write)
+//   3 src2 (read, add only)   4 slot_table u32 (read, copy only, when SLOTTED)
 //
 // Versions (the host picks one per call), a file prepended to this one that
 // defines the unit V every index, offset and count below is measured in:
@@ -18,9 +21,11 @@
 
 struct Params {
     n: u32,
-    src_off: u32,
-    dst_off: u32,
     scale: f32,
+    _pad0: u32,
+    _pad1: u32,
+    src_off: SlotRef,
+    dst_off: SlotRef,
 }
 
 override WG: u32 = 256u;
@@ -29,6 +34,7 @@ override WG: u32 = 256u;
 @group(0) @binding(1) var<storage, read> src: array<V>;
 @group(0) @binding(2) var<storage, read_write> dst: array<V>;
 @group(0) @binding(3) var<storage, read> src2: array<V>;
+@group(0) @binding(4) var<storage, read> slot_table: array<u32>;
 
 fn flat_index(lid: u32, wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return (wg.y * nwg.x + wg.x) * WG + lid;
@@ -64,5 +70,5 @@ fn copy(
 ) {
     let i = flat_index(lid, wg, nwg);
     if (i >= p.n) { return; }
-    dst[p.dst_off + i] = p.scale * src[p.src_off + i];
+    dst[slot_at(p.dst_off) + i] = p.scale * src[slot_at(p.src_off) + i];
 }

@@ -8,7 +8,11 @@
 //   bias [N]   f32 (read when HAS_BIAS)                      (binding 3)
 //   gate       f32, gate[g_offset + m·g_stride + n] (EPILOGUE 4) (binding 4)
 //   Y  [M, N]  f32, row m at y_off + m·y_stride, read-write  (binding 5)
-// Accumulation is f32 in every version.
+//   X again, as vec4<f32> (read when X_VEC4)                 (binding 6)
+//   valid [M]  u32 slot validity (EPILOGUE 6)                (binding 7)
+//   slot_table u32 (read when SLOTTED, see slot.wgsl)       (binding 8)
+// y_off and the KV residual's offsets are SlotRefs (slot.wgsl): fixed, or a
+// ring slot read from slot_table per call. Accumulation is f32 in every version.
 //
 // Epilogues (override EPILOGUE), with a = X·Wᵀ + bias:
 //   0  y = a
@@ -22,10 +26,10 @@
 //        y[kd_off + m·kv + n] = K[m][n] + tanh(gk)·a[m][n]       (n < kv)
 //        y[vd_off + m·kv + n] = V[m][n] + tanh(gv)·a[m][kv + n]
 //      with the anchor K, V read from `gate` at ak_off, av_off, and the
-//      residual zero where valid[m] == 0 (binding 8).
+//      residual zero where valid[m] == 0 (binding 7).
 //
 // kv_residual.wgsl (joined after this file in every GEMM module) holds the
-// epilogue 6 store.
+// epilogue 6 store; slot.wgsl (joined last) resolves SlotRef offsets.
 //
 // Versions (the host picks one per adapter when it builds the pipelines):
 //   gemm_sg     (gemm_sg.wgsl, appended to this file) CPU adapters with
@@ -50,15 +54,19 @@ struct Params {
     y_stride: u32,   // words per Y row
     g_stride: u32,
     g_offset: u32,
-    // EPILOGUE 6 (gated KV residual): the split of N, offsets, raw gates.
+    // EPILOGUE 6 (gated KV residual): the split of N, raw gates.
     kv: u32,
-    ak_off: u32,
-    av_off: u32,
-    kd_off: u32,
-    vd_off: u32,
     gk: f32,
     gv: f32,
-    y_off: u32,      // first Y word of row 0 (write into a slice of a larger tensor)
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+    y_off: SlotRef,  // first Y word of row 0 (write into a slice of a larger tensor)
+    // EPILOGUE 6: the anchor's K and V in `gate`, the refined K and V in Y.
+    ak_off: SlotRef,
+    av_off: SlotRef,
+    kd_off: SlotRef,
+    vd_off: SlotRef,
 }
 
 override W_BF16: bool = false;
@@ -76,6 +84,25 @@ override EPILOGUE: u32 = 0u;
 @group(0) @binding(6) var<storage, read> x4: array<vec4<f32>>;
 override X_VEC4: bool = false;
 @group(0) @binding(7) var<storage, read> valid: array<u32>;
+@group(0) @binding(8) var<storage, read> slot_table: array<u32>;
+
+// The SlotRef offsets, resolved once per invocation when SLOTTED (so the
+// stores do not read the table each): Y's, then the KV residual's ak, av, kd, vd.
+var<private> y_base: u32;
+var<private> kv_base: vec4<u32>;
+
+fn resolve_offsets() {
+    if (SLOTTED) {
+        y_base = slot_at(p.y_off);
+        kv_base = vec4<u32>(slot_at(p.ak_off), slot_at(p.av_off), slot_at(p.kd_off), slot_at(p.vd_off));
+    }
+}
+
+// First Y word of row 0.
+fn y0() -> u32 {
+    if (SLOTTED) { return y_base; }
+    return p.y_off.base;
+}
 
 fn gelu_tanh(v: f32) -> f32 {
     let c = 0.7978845608028654; // sqrt(2/pi)
@@ -138,16 +165,16 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
         if (EPILOGUE == 5u) { v1 += bias[n + 1u]; }
     }
     switch EPILOGUE {
-        case 1u: { y[p.y_off + m * p.y_stride + n] = gelu_tanh(v0); }
-        case 2u: { y[p.y_off + m * p.y_stride + n] = silu(v0); }
-        case 3u: { let i = p.y_off + m * p.y_stride + n; y[i] = y[i] + v0; }
+        case 1u: { y[y0() + m * p.y_stride + n] = gelu_tanh(v0); }
+        case 2u: { y[y0() + m * p.y_stride + n] = silu(v0); }
+        case 3u: { let i = y0() + m * p.y_stride + n; y[i] = y[i] + v0; }
         case 4u: {
-            let i = p.y_off + m * p.y_stride + n;
+            let i = y0() + m * p.y_stride + n;
             y[i] = y[i] + gate[p.g_offset + m * p.g_stride + n] * v0;
         }
-        case 5u: { y[p.y_off + m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
+        case 5u: { y[y0() + m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
         case 6u: { store_kv_residual(m, n, v0); }   // kv_residual.wgsl
-        default: { y[p.y_off + m * p.y_stride + n] = v0; }
+        default: { y[y0() + m * p.y_stride + n] = v0; }
     }
 }
 
@@ -238,6 +265,7 @@ fn gemm_rb(
     let m0 = (wg.y * RB_WG_Y + li.y) * 8u;
     let col0 = (wg.x * RB_WG_X + li.x) * 8u;
     if (m0 >= p.m || col0 >= p.n_part) { return; }
+    resolve_offsets();
     let z = Row8(vec4(0.0), vec4(0.0));
     var acc = Acc88(z, z, z, z, z, z, z, z);
     let kl = k_per_load();
@@ -284,6 +312,7 @@ fn gemm_tiled(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
+    resolve_offsets();
     let m_base = wg.y * TM;
     let n_base = wg.x * TN;
     let k_padded = p.w_stride4 * k_per_load();

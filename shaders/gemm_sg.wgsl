@@ -81,6 +81,7 @@ fn gemm_sg(
     @builtin(subgroup_invocation_id) lane: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
+    resolve_offsets();
     let m0 = wg.y * 32u;
     let col = (wg.x * SG_WG + lid) * 2u; // this lane's two W rows, within the part
     let xr = min(vec4<u32>(m0 + lane) + vec4<u32>(0u, 8u, 16u, 24u), vec4<u32>(p.m - 1u));

@@ -17,6 +17,7 @@
 //   1 q, 2 k, 3 v  (read; may all be one buffer, e.g. a fused [q|k|v] tensor)
 //   4 key_valid [segments·nk] u32 (read when HAS_MASK; a placeholder otherwise)
 //   5 out (written: only the (row, head) ranges above; never an input's buffer)
+//   6 slot_table u32 (read when SLOTTED: offsets that are ring slots, slot.wgsl)
 //
 // Shape. One workgroup of WG lanes per (block of BR queries, head × d-slice,
 // segment). Keys go through in tiles of BK with an online softmax (running
@@ -54,18 +55,18 @@ struct Params {
     nk: u32,
     dh: u32,        // head dim, in V units
     scale: f32,
-    q_off: u32,     // offsets and row strides, in V units
-    q_stride: u32,
-    k_off: u32,
+    q_stride: u32,  // row strides, in V units
     k_stride: u32,
-    v_off: u32,
     v_stride: u32,
-    o_off: u32,
     o_stride: u32,
     slices: u32,    // d-slices per head
     slice: u32,     // head-dim units per d-slice (a multiple of 4 unless the only one)
     _pad0: u32,
     _pad1: u32,
+    q_off: SlotRef, // offsets, in V units: fixed, or a ring slot read per call (slot.wgsl)
+    k_off: SlotRef,
+    v_off: SlotRef,
+    o_off: SlotRef,
 }
 
 override WG: u32 = 64u;     // lanes: ≥ (BR/16)·ceil(slice/4)
@@ -86,6 +87,15 @@ const NEG: f32 = -3.0e38;
 @group(0) @binding(3) var<storage, read> v: array<V>;
 @group(0) @binding(4) var<storage, read> key_valid: array<u32>;
 @group(0) @binding(5) var<storage, read_write> out: array<V>;
+@group(0) @binding(6) var<storage, read> slot_table: array<u32>;
+
+// q, k, v and out offsets, resolved once per invocation (from the slot table
+// when SLOTTED).
+var<private> offs: vec4<u32>;
+
+fn resolve_offsets() {
+    offs = vec4<u32>(slot_at(p.q_off), slot_at(p.k_off), slot_at(p.v_off), slot_at(p.o_off));
+}
 
 var<workgroup> probs: array<vec4<f32>, 512>;      // [parity][query][key/4]: MAX_TILE/4 each
 var<workgroup> tile_key: array<vec4<u32>, 32>;    // [parity][key/4]: MAX_BK/4 each (HAS_MASK)
@@ -255,7 +265,7 @@ fn step_v(o: Out16, t: u32, j4: u32, at: u32, key0: u32, col: u32, u: vec4<u32>)
     let p13 = probs[at + 13u * bk4];
     let p14 = probs[at + 14u * bk4];
     let p15 = probs[at + 15u * bk4];
-    let vr = p.v_off + (key0 + key_rows(t, j4)) * p.v_stride + col;
+    let vr = offs.z + (key0 + key_rows(t, j4)) * p.v_stride + col;
     var r = add_key(o, P16(vec4(p0.x, p1.x, p2.x, p3.x), vec4(p4.x, p5.x, p6.x, p7.x), vec4(p8.x, p9.x, p10.x, p11.x), vec4(p12.x, p13.x, p14.x, p15.x)),
                     O4(v[vr.x + u.x], v[vr.x + u.y], v[vr.x + u.z], v[vr.x + u.w]));
     r = add_key(r, P16(vec4(p0.y, p1.y, p2.y, p3.y), vec4(p4.y, p5.y, p6.y, p7.y), vec4(p8.y, p9.y, p10.y, p11.y), vec4(p12.y, p13.y, p14.y, p15.y)),
@@ -270,7 +280,7 @@ fn step_v(o: Out16, t: u32, j4: u32, at: u32, key0: u32, col: u32, u: vec4<u32>)
 // `col`: its units u.x .. (the first n of them).
 fn write_row(seg: u32, row: u32, col: u32, u: vec4<u32>, n: u32, o: O4, l: f32) {
     if (row >= p.nq) { return; }
-    let at = p.o_off + (seg * p.nq + row) * p.o_stride + col;
+    let at = offs.w + (seg * p.nq + row) * p.o_stride + col;
     let inv = select(0.0, 1.0 / l, l > 0.0);
     out[at + u.x] = o.a * inv;
     if (n > 1u) { out[at + u.y] = o.b * inv; }
@@ -292,6 +302,7 @@ fn mha(
     @builtin(local_invocation_index) lid: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
+    resolve_offsets();
     let seg = wg.z;
     let head = wg.y / p.slices;
     let part = wg.y % p.slices;   // which d-slice
@@ -341,8 +352,8 @@ fn mha(
         for (var task = lid; task < (BR / 16u) * cnt16; task += WG) {
             let r0 = 16u * (task / cnt16);
             let j16 = task % cnt16;
-            let qr = element_rows(rows16(row0 + r0, p.nq - 1u), p.q_off + col + seg * p.nq * p.q_stride, p.q_stride);
-            let kb = p.k_off + col + key0 * p.k_stride;
+            let qr = element_rows(rows16(row0 + r0, p.nq - 1u), offs.x + col + seg * p.nq * p.q_stride, p.q_stride);
+            let kb = offs.y + col + key0 * p.k_stride;
             let kr = Rows16(kb + key_rows(t, 4u * j16) * p.k_stride, kb + key_rows(t, 4u * j16 + 1u) * p.k_stride,
                             kb + key_rows(t, 4u * j16 + 2u) * p.k_stride, kb + key_rows(t, 4u * j16 + 3u) * p.k_stride);
             let z = S16(vec4(0.0), vec4(0.0), vec4(0.0), vec4(0.0));

@@ -135,7 +135,7 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
                     Epi::Residual => (Epilogue::Residual, RefEpilogue::Residual),
                     _ => (Epilogue::GeGlu, RefEpilogue::GeGlu),
                 };
-                let out = gemm::OutSlice { tensor: &yt, offset, stride };
+                let out = gemm::OutSlice { tensor: &yt, offset: offset.into(), stride };
                 let d = gemm::gemm_into(&k, &xt, &wt, Some(&bt), e, out).unwrap();
                 run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
                 let got = yt.to_vec(gpu).unwrap();
@@ -148,7 +148,7 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
                 }
                 assert_close(&format!("{} {:?} slice {epi:?}", b.name, k.gemm_variant()), &got, &want, 1e-4, 1e-5);
                 // A slice that does not fit is an error, not a write out of bounds.
-                let bad = gemm::OutSlice { tensor: &yt, offset: total - n_out + 1, stride };
+                let bad = gemm::OutSlice { tensor: &yt, offset: (total - n_out + 1).into(), stride };
                 assert!(gemm::gemm_into(&k, &xt, &wt, Some(&bt), Epilogue::None, bad).is_err());
             }
         }

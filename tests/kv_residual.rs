@@ -55,13 +55,13 @@ fn check(k: &Kernels, what: &str, c: &Case, seed: u64, sample_rows: Option<&[usi
         Some(&b_t),
         KvResidual {
             anchor: &slow_t,
-            anchor_k_offset: 8,
-            anchor_v_offset: 8 + block,
+            anchor_k_offset: 8.into(),
+            anchor_v_offset: (8 + block).into(),
             valid: &valid_t,
             gate_k: c.gate_k,
             gate_v: c.gate_v,
-            out_k_offset: ko,
-            out_v_offset: vo,
+            out_k_offset: ko.into(),
+            out_v_offset: vo.into(),
         },
         &fast_t,
     )

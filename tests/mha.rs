@@ -122,13 +122,13 @@ impl Case {
             k,
             &MhaArgs {
                 q: &qt,
-                q_offset: self.q_offset,
+                q_offset: self.q_offset.into(),
                 q_stride: self.q_stride,
                 k: kt.as_ref().unwrap_or(&qt),
-                k_offset: self.k_offset,
+                k_offset: self.k_offset.into(),
                 k_stride: self.k_stride,
                 v: vt.as_ref().unwrap_or(&qt),
-                v_offset: self.v_offset,
+                v_offset: self.v_offset.into(),
                 v_stride: self.v_stride,
                 key_valid: mt.as_ref(),
                 segments: self.segments,
@@ -138,7 +138,7 @@ impl Case {
                 head_dim: self.dh,
                 scale: self.scale,
                 out: &out,
-                out_offset: self.out_offset,
+                out_offset: self.out_offset.into(),
                 out_stride: self.out_stride,
             },
         )
@@ -341,13 +341,13 @@ fn mha_rejects_bad_arguments() {
     let mask = Tensor::from_u32(gpu, &[s * nk], &[1; 10]).unwrap();
     let good = || MhaArgs {
         q: &q,
-        q_offset: 0,
+        q_offset: 0.into(),
         q_stride: h * dh,
         k: &kv,
-        k_offset: 0,
+        k_offset: 0.into(),
         k_stride: h * dh,
         v: &kv,
-        v_offset: 0,
+        v_offset: 0.into(),
         v_stride: h * dh,
         key_valid: Some(&mask),
         segments: s,
@@ -357,7 +357,7 @@ fn mha_rejects_bad_arguments() {
         head_dim: dh,
         scale: 0.3,
         out: &out,
-        out_offset: 0,
+        out_offset: 0.into(),
         out_stride: h * dh,
     };
     assert!(mha::mha(k, &good()).is_ok());
@@ -371,16 +371,16 @@ fn mha_rejects_bad_arguments() {
     assert!(shape(MhaArgs { heads: 0, ..good() }));
     assert!(shape(MhaArgs { head_dim: 0, ..good() }));
     // Slices past the end, strides that overlap heads of the next row.
-    assert!(shape(MhaArgs { q_offset: 1, ..good() }));
-    assert!(shape(MhaArgs { k_offset: 4, ..good() }));
+    assert!(shape(MhaArgs { q_offset: 1.into(), ..good() }));
+    assert!(shape(MhaArgs { k_offset: 4.into(), ..good() }));
     assert!(shape(MhaArgs { v_stride: h * dh + 1, ..good() }));
-    assert!(shape(MhaArgs { out_offset: 8, ..good() }));
+    assert!(shape(MhaArgs { out_offset: 8.into(), ..good() }));
     assert!(shape(MhaArgs { q_stride: h * dh - 1, ..good() }));
     assert!(shape(MhaArgs { out_stride: dh, ..good() }));
     assert!(shape(MhaArgs { heads: 3, ..good() }));
     assert!(shape(MhaArgs { nk: 6, key_valid: None, ..good() }));
     assert!(shape(MhaArgs { nq: 4, ..good() }));
-    assert!(shape(MhaArgs { q_offset: usize::MAX, ..good() }));
+    assert!(shape(MhaArgs { q_offset: usize::MAX.into(), ..good() }));
     assert!(shape(MhaArgs { q_stride: usize::MAX, ..good() }));
     // Both heads fit when they are half as wide.
     assert!(mha::mha(k, &MhaArgs { heads: 4, head_dim: 4, ..good() }).is_ok());

@@ -27,6 +27,7 @@
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
 use crate::shaders;
+use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
 
@@ -114,10 +115,12 @@ pub struct AttentionArgs<'a> {
     /// The ring buffer holding this layer's raw K and V (f32).
     pub ring: &'a Tensor,
     pub ring_layout: RingLayout,
-    /// The call's own K and V, `[nq, nkv, dh]` each, at these element offsets.
+    /// The call's own K and V, `[nq, nkv, dh]` each, at these element
+    /// offsets (multiples of 4), fixed or a ring slot read per call
+    /// ([`Offset::Slot`]: the prefill's own block is the slot it writes).
     pub own: &'a Tensor,
-    pub own_k_offset: usize,
-    pub own_v_offset: usize,
+    pub own_k_offset: Offset<'a>,
+    pub own_v_offset: Offset<'a>,
     /// The read view: u32 pairs `(slot, token)`, and its length at `view_len[0]`.
     pub view: &'a Tensor,
     pub view_len: &'a Tensor,
@@ -148,14 +151,13 @@ struct Params {
     ring_p: u32,
     k_off: u32,
     v_off: u32,
-    own_k_off: u32,
-    own_v_off: u32,
     rope_rows: u32,
     state_first: u32,
     a_off: u32,
     own_a_off: u32,
     view_tiles: u32,
-    _pad: [u32; 2],
+    own_k_off: SlotRef,
+    own_v_off: SlotRef,
 }
 
 fn u32_of(v: usize) -> Result<u32> {
@@ -179,12 +181,13 @@ fn check_f32(what: &str, t: &Tensor, min_len: usize) -> Result<()> {
     Ok(())
 }
 
-impl AttentionArgs<'_> {
+impl<'a> AttentionArgs<'a> {
     fn nq(&self) -> usize {
         self.q.shape().first().copied().unwrap_or(0)
     }
 
-    fn validate(&self) -> Result<Params> {
+    /// The uniform, and the slot table the own offsets read (if any).
+    fn validate(&self) -> Result<(Params, SlotTable<'a>)> {
         const OP: &str = "attention";
         let (nh, nkv, dh) = (self.heads, self.kv_heads, self.head_dim);
         if nkv == 0 || nh % nkv != 0 {
@@ -203,13 +206,14 @@ impl AttentionArgs<'_> {
         let r = self.ring_layout;
         let block = r.slots * r.positions * nkv * dh;
         check_f32("ring", self.ring, r.k_offset.max(r.v_offset) + block)?;
-        check_f32("own K/V", self.own, self.own_k_offset.max(self.own_v_offset) + nq * nkv * dh)?;
-        for (what, off) in [
-            ("ring K offset", r.k_offset),
-            ("ring V offset", r.v_offset),
-            ("own K offset", self.own_k_offset),
-            ("own V offset", self.own_v_offset),
-        ] {
+        check_f32("own K/V", self.own, 0)?;
+        self.own_k_offset.check_fits(OP, "own K", nq * nkv * dh, self.own.len())?;
+        self.own_v_offset.check_fits(OP, "own V", nq * nkv * dh, self.own.len())?;
+        check_whole(OP, "own K/V", self.own, &[self.own_k_offset, self.own_v_offset])?;
+        let mut slots = SlotTable::default();
+        let own_k_off = slots.encode(OP, "own K offset", self.own_k_offset, 4)?;
+        let own_v_off = slots.encode(OP, "own V offset", self.own_v_offset, 4)?;
+        for (what, off) in [("ring K offset", r.k_offset), ("ring V offset", r.v_offset)] {
             if off % 4 != 0 {
                 return Err(Error::shape(OP, format!("{what} {off} is not a multiple of 4")));
             }
@@ -233,7 +237,7 @@ impl AttentionArgs<'_> {
                 format!("rope table has {rows} positions; the view and own tokens need {}", self.view_capacity + nq),
             ));
         }
-        Ok(Params {
+        let params = Params {
             nq: u32_of(nq)?,
             nh: u32_of(nh)?,
             nkv: u32_of(nkv)?,
@@ -241,15 +245,15 @@ impl AttentionArgs<'_> {
             ring_p: u32_of(r.positions)?,
             k_off: u32_of(r.k_offset / 4)?,
             v_off: u32_of(r.v_offset / 4)?,
-            own_k_off: u32_of(self.own_k_offset / 4)?,
-            own_v_off: u32_of(self.own_v_offset / 4)?,
             rope_rows: u32_of(rows)?,
             state_first: self.state_first as u32,
             a_off: 0,
             own_a_off: 0,
             view_tiles: 0,
-            _pad: [0; 2],
-        })
+            own_k_off,
+            own_v_off,
+        };
+        Ok((params, slots))
     }
 
     fn inputs(&self) -> Result<[&wgpu::Buffer; 7]> {
@@ -267,13 +271,15 @@ impl AttentionArgs<'_> {
 
 /// The attention dispatch: `out` and `lse` from the view and own tokens.
 pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
-    let params = a.validate()?;
+    let (params, slots) = a.validate()?;
     check_storage(k)?;
     let variant = AttentionVariant::for_gpu(k.gpu())?;
+    let constants = [slots.constant()];
     let (pipeline, rows_per_wg) = match variant {
-        AttentionVariant::Subgroup => (k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &[])?, 16),
-        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION, "attention", &[])?, 8),
+        AttentionVariant::Subgroup => (k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &constants)?, 16),
+        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION, "attention", &constants)?, 8),
     };
+    let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     let rows = a.nq() * (a.heads / a.kv_heads);
     dispatch(
@@ -281,7 +287,7 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         "attention",
         pipeline,
         Some(&params),
-        &[q, ring, own, view, view_len, own_rank, rope, a.out.buffer("attention out")?, a.lse.buffer("attention lse")?],
+        &[q, ring, own, view, view_len, own_rank, rope, a.out.buffer("attention out")?, a.lse.buffer("attention lse")?, slot_buf],
         [u32_of(rows.div_ceil(rows_per_wg))?, u32_of(a.kv_heads)?, 1],
     )
 }
@@ -292,8 +298,10 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
 /// tokens' columns sit after the view's capacity, where they stay whatever
 /// the view's length (the score EMA of the prefill's block reads them there).
 pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_offset: usize) -> Result<Dispatch> {
-    let mut params = a.validate()?;
+    let (mut params, slots) = a.validate()?;
     check_storage(k)?;
+    let constants = [slots.constant()];
+    let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let keys = a.view_capacity + a.nq();
     check_f32("a_sum", a_sum, a_offset + keys)?;
     params.a_off = u32_of(a_offset)?;
@@ -305,11 +313,11 @@ pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_off
             let view_tiles = a.view_capacity.div_ceil(64);
             params.view_tiles = u32_of(view_tiles)?;
             (
-                k.pipeline(&shaders::ATTENTION_STATS_SG, "attention_stats_sg", &[])?,
+                k.pipeline(&shaders::ATTENTION_STATS_SG, "attention_stats_sg", &constants)?,
                 view_tiles + a.nq().div_ceil(64),
             )
         }
-        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &[])?, keys.div_ceil(64)),
+        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &constants)?, keys.div_ceil(64)),
     };
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     dispatch(
@@ -317,17 +325,17 @@ pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_off
         "attention_stats",
         pipeline,
         Some(&params),
-        &[q, ring, own, view, view_len, own_rank, rope, a_sum.buffer("attention a_sum")?, a.lse.buffer("attention lse")?],
+        &[q, ring, own, view, view_len, own_rank, rope, a_sum.buffer("attention a_sum")?, a.lse.buffer("attention lse")?, slot_buf],
         [u32_of(workgroups)?, 1, 1],
     )
 }
 
 fn check_storage(k: &Kernels) -> Result<()> {
     let n = k.gpu().limits().max_storage_buffers_per_shader_stage;
-    if n < 9 {
+    if n < 10 {
         return Err(Error::Invalid {
             op: "attention",
-            detail: format!("needs 9 storage buffers per shader stage, the device allows {n}"),
+            detail: format!("needs 10 storage buffers per shader stage, the device allows {n}"),
         });
     }
     Ok(())

@@ -2,6 +2,7 @@
 //! `out = a + b`, [`add_inplace`] `a += b`, and [`copy`] / [`scaled_copy`]
 //! `dst[dst_offset + i] = scale·src[src_offset + i]` for `n` values (moving
 //! rows between buffers: observation blocks into memories, slots into views).
+//! [`copy_at`] takes its offsets as [`Offset`]s: a ring slot read per call.
 //!
 //! Offsets and counts are in elements of the flat, dense storage. Where the
 //! count and the offsets are multiples of 4 the vec4 version runs (a quarter
@@ -11,6 +12,7 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::shaders;
+use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
 
@@ -18,9 +20,10 @@ use crate::Kernels;
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Params {
     n: u32,
-    src_off: u32,
-    dst_off: u32,
     scale: f32,
+    _pad: [u32; 2],
+    src_off: SlotRef,
+    dst_off: SlotRef,
 }
 
 /// Invocations per workgroup (each handles one value or one vec4). On
@@ -53,15 +56,15 @@ fn dense<'t>(op: &'static str, what: &str, t: &'t Tensor) -> Result<&'t wgpu::Bu
 }
 
 /// `n` values from `src_off` to `dst_off`.
-struct Span {
+struct Span<'a> {
     n: usize,
-    src_off: usize,
-    dst_off: usize,
+    src_off: Offset<'a>,
+    dst_off: Offset<'a>,
 }
 
-impl Span {
+impl Span<'_> {
     fn whole(n: usize) -> Self {
-        Span { n, src_off: 0, dst_off: 0 }
+        Span { n, src_off: Offset::Fixed(0), dst_off: Offset::Fixed(0) }
     }
 }
 
@@ -74,18 +77,31 @@ fn build(
     buffers: &[&wgpu::Buffer],
 ) -> Result<Dispatch> {
     let gpu = k.gpu();
-    let vec4 = [n, src_off, dst_off].iter().all(|v| v % 4 == 0);
+    let vec4 = n % 4 == 0 && src_off.is_multiple_of(4) && dst_off.is_multiple_of(4);
     let (shader, per) = if vec4 { (&shaders::ELEMENTWISE_V4, 4) } else { (&shaders::ELEMENTWISE, 1) };
+    let mut slots = SlotTable::default();
     let params = Params {
         n: u32_of(op, n / per)?,
-        src_off: u32_of(op, src_off / per)?,
-        dst_off: u32_of(op, dst_off / per)?,
         scale,
+        _pad: [0; 2],
+        src_off: slots.encode(op, "src offset", src_off, per)?,
+        dst_off: slots.encode(op, "dst offset", dst_off, per)?,
     };
     let wg = WORKGROUP_SIZE;
-    let pipeline = k.pipeline(shader, entry, &[("WG", wg as f64)])?;
+    let constants = [("WG", wg as f64), slots.constant()];
     let groups = u32_of(op, (n / per).div_ceil(wg as usize))?;
-    dispatch(gpu, op, pipeline, Some(&params), buffers, grid_1d(gpu, groups))
+    let mut bufs = buffers.to_vec();
+    let pipeline = if entry == "copy" {
+        // copy skips binding 3 (src2) and reads the slot table at 4: an
+        // explicit layout with a placeholder at 3.
+        use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
+        let dummy = k.dummy.buffer("dummy")?;
+        bufs.extend([dummy, slots.buffer(dummy)?]);
+        k.pipeline_with_layout(shader, entry, &constants, &[Uniform, Read, ReadWrite, Read, Read])?
+    } else {
+        k.pipeline(shader, entry, &constants)?
+    };
+    dispatch(gpu, op, pipeline, Some(&params), &bufs, grid_1d(gpu, groups))
 }
 
 fn distinct(op: &'static str, a: &wgpu::Buffer, b: &wgpu::Buffer, what: &str) -> Result<()> {
@@ -129,6 +145,12 @@ pub fn copy(k: &Kernels, src: &Tensor, src_offset: usize, dst: &Tensor, dst_offs
     scaled_copy(k, src, src_offset, dst, dst_offset, n, 1.0)
 }
 
+/// [`copy`] with offsets that may be ring slots read per call (e.g. the
+/// anchor slot's keys out of the slow ring).
+pub fn copy_at(k: &Kernels, src: &Tensor, src_offset: Offset<'_>, dst: &Tensor, dst_offset: Offset<'_>, n: usize) -> Result<Dispatch> {
+    copy_impl(k, src, src_offset, dst, dst_offset, n, 1.0)
+}
+
 /// `dst[dst_offset + i] = scale·src[src_offset + i]` for `i < n`; both f32,
 /// offsets and `n` in elements of their flat storage.
 pub fn scaled_copy(
@@ -140,15 +162,23 @@ pub fn scaled_copy(
     n: usize,
     scale: f32,
 ) -> Result<Dispatch> {
+    copy_impl(k, src, Offset::Fixed(src_offset), dst, Offset::Fixed(dst_offset), n, scale)
+}
+
+fn copy_impl(
+    k: &Kernels,
+    src: &Tensor,
+    src_offset: Offset<'_>,
+    dst: &Tensor,
+    dst_offset: Offset<'_>,
+    n: usize,
+    scale: f32,
+) -> Result<Dispatch> {
     const OP: &str = "copy";
     let (sb, db) = (dense(OP, "src", src)?, dense(OP, "dst", dst)?);
     for (what, off, t) in [("src", src_offset, src), ("dst", dst_offset, dst)] {
-        if off.checked_add(n).is_none_or(|end| end > t.len()) {
-            return Err(Error::shape(
-                OP,
-                format!("{n} values from offset {off} run past the end of {what} ({} values)", t.len()),
-            ));
-        }
+        off.check_fits(OP, what, n, t.len())?;
+        check_whole(OP, what, t, &[off])?;
     }
     distinct(OP, sb, db, "src and dst")?;
     build(

@@ -13,6 +13,7 @@
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
 use crate::shaders;
+use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
 
@@ -94,19 +95,21 @@ pub enum Epilogue<'a> {
 }
 
 /// Where the gated KV residual reads its anchor and writes the refined block,
-/// in elements; K and V blocks are `[M, kv]` (M = P slots).
+/// in elements; K and V blocks are `[M, kv]` (M = P slots). Each offset may
+/// be a ring slot read per call ([`Offset::Slot`]): the anchor's slot and
+/// the refined block's slot.
 #[derive(Clone, Copy, Debug)]
 pub struct KvResidual<'a> {
     pub anchor: &'a Tensor,
-    pub anchor_k_offset: usize,
-    pub anchor_v_offset: usize,
+    pub anchor_k_offset: Offset<'a>,
+    pub anchor_v_offset: Offset<'a>,
     /// Slot validity `[M]` u32: the residual is zero where 0.
     pub valid: &'a Tensor,
     /// Raw gates: `tanh` is applied in the kernel.
     pub gate_k: f32,
     pub gate_v: f32,
-    pub out_k_offset: usize,
-    pub out_v_offset: usize,
+    pub out_k_offset: Offset<'a>,
+    pub out_v_offset: Offset<'a>,
 }
 
 impl Epilogue<'_> {
@@ -137,13 +140,14 @@ struct Params {
     g_stride: u32,
     g_offset: u32,
     kv: u32,
-    ak_off: u32,
-    av_off: u32,
-    kd_off: u32,
-    vd_off: u32,
     gk: f32,
     gv: f32,
-    y_off: u32,
+    _pad: [u32; 3],
+    y_off: SlotRef,
+    ak_off: SlotRef,
+    av_off: SlotRef,
+    kd_off: SlotRef,
+    vd_off: SlotRef,
 }
 
 fn dims2(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
@@ -160,11 +164,12 @@ fn u32_of(op: &'static str, v: usize) -> Result<u32> {
 /// Where a GEMM writes its `[M, N]` result: row `m` at element
 /// `offset + m·stride` of `tensor` — a whole `[M, N]` tensor, or a slice of a
 /// larger one (rows of a ring slot, the tail rows of a token sequence, the
-/// K half of a fused K/V buffer).
+/// K half of a fused K/V buffer). The offset may be a ring slot read per
+/// call ([`Offset::Slot`]).
 #[derive(Clone, Copy, Debug)]
 pub struct OutSlice<'a> {
     pub tensor: &'a Tensor,
-    pub offset: usize,
+    pub offset: Offset<'a>,
     pub stride: usize,
 }
 
@@ -201,7 +206,7 @@ fn gemm_impl(
     bias: Option<&Tensor>,
     epilogue: Epilogue<'_>,
     y: &Tensor,
-    slice: Option<(usize, usize)>,
+    slice: Option<(Offset<'_>, usize)>,
 ) -> Result<Vec<Dispatch>> {
     const OP: &str = "gemm";
     let (m, kd) = dims2(OP, "X", x)?;
@@ -238,7 +243,8 @@ fn gemm_impl(
     } else {
         n
     };
-    let mut kv_params = [0u32; 5];
+    let mut slots = SlotTable::default();
+    let mut kv_params = (0u32, [SlotRef::default(); 4]);
     let (mut gk, mut gv) = (0.0, 0.0);
     let mut valid_buf = k.dummy.buffer("dummy")?;
     if let Epilogue::KvResidual(r) = &epilogue {
@@ -247,22 +253,27 @@ fn gemm_impl(
         }
         let kv = n / 2;
         let block = m * kv;
-        if r.anchor.dtype() != DType::F32 || r.anchor.len() < r.anchor_k_offset.max(r.anchor_v_offset) + block {
-            return Err(Error::shape(OP, format!("anchor of {} values cannot hold [{m}, {kv}] K and V at offsets {}, {}", r.anchor.len(), r.anchor_k_offset, r.anchor_v_offset)));
+        if r.anchor.dtype() != DType::F32 {
+            return Err(Error::DType { op: OP, expected: "f32 anchor".into(), found: r.anchor.dtype().to_string() });
         }
-        if y.len() < r.out_k_offset.max(r.out_v_offset) + block {
-            return Err(Error::shape(OP, format!("Y of {} values cannot hold [{m}, {kv}] K and V at offsets {}, {}", y.len(), r.out_k_offset, r.out_v_offset)));
-        }
+        r.anchor_k_offset.check_fits(OP, "anchor K", block, r.anchor.len())?;
+        r.anchor_v_offset.check_fits(OP, "anchor V", block, r.anchor.len())?;
+        r.out_k_offset.check_fits(OP, "refined K in Y", block, y.len())?;
+        r.out_v_offset.check_fits(OP, "refined V in Y", block, y.len())?;
+        check_whole(OP, "the anchor", r.anchor, &[r.anchor_k_offset, r.anchor_v_offset])?;
+        check_whole(OP, "Y", y, &[r.out_k_offset, r.out_v_offset])?;
         if r.valid.dtype() != DType::U32 || r.valid.len() < m {
             return Err(Error::shape(OP, format!("validity must be u32 with {m} values, got {} {:?}", r.valid.dtype(), r.valid.shape())));
         }
-        kv_params = [
+        kv_params = (
             u32_of(OP, kv)?,
-            u32_of(OP, r.anchor_k_offset)?,
-            u32_of(OP, r.anchor_v_offset)?,
-            u32_of(OP, r.out_k_offset)?,
-            u32_of(OP, r.out_v_offset)?,
-        ];
+            [
+                slots.encode(OP, "anchor K offset", r.anchor_k_offset, 1)?,
+                slots.encode(OP, "anchor V offset", r.anchor_v_offset, 1)?,
+                slots.encode(OP, "refined K offset", r.out_k_offset, 1)?,
+                slots.encode(OP, "refined V offset", r.out_v_offset, 1)?,
+            ],
+        );
         (gk, gv) = (r.gate_k, r.gate_v);
         valid_buf = r.valid.buffer("KV residual validity")?;
     } else if let Some((offset, stride)) = slice {
@@ -272,13 +283,11 @@ fn gemm_impl(
         if stride < n_out {
             return Err(Error::shape(OP, format!("Y row stride {stride} is below the row length {n_out}")));
         }
-        let end = offset + m.saturating_sub(1) * stride + n_out;
-        if m > 0 && end > y.len() {
-            return Err(Error::shape(
-                OP,
-                format!("Y of {} values cannot hold [{m}, {n_out}] at offset {offset}, stride {stride}", y.len()),
-            ));
+        if m > 0 {
+            let extent = (m - 1) * stride + n_out;
+            offset.check_fits(OP, &format!("Y rows [{m}, {n_out}] at stride {stride}"), extent, y.len())?;
         }
+        check_whole(OP, "Y", y, &[offset])?;
     } else {
         let (ym, yn) = dims2(OP, "Y", y)?;
         if (ym, yn) != (m, n_out) {
@@ -288,7 +297,8 @@ fn gemm_impl(
     if slice.is_some() && matches!(epilogue, Epilogue::KvResidual(_)) {
         return Err(Error::Invalid { op: OP, detail: "the KV residual places its output by its own offsets".into() });
     }
-    let (y_off, y_stride) = slice.unwrap_or((0, y.row_words()));
+    let (y_off, y_stride) = slice.unwrap_or((Offset::Fixed(0), y.row_words()));
+    let y_off = slots.encode(OP, "Y offset", y_off, 1)?;
     if let Some(b) = bias {
         if b.dtype() != DType::F32 || b.shape() != [n] {
             return Err(Error::shape(OP, format!("bias must be f32 [{n}], got {} {:?}", b.dtype(), b.shape())));
@@ -323,6 +333,7 @@ fn gemm_impl(
         ("HAS_BIAS", bias.is_some() as u32 as f64),
         ("EPILOGUE", epilogue.code() as f64),
         ("X_VEC4", (x.row_words() % 4 == 0) as u32 as f64),
+        slots.constant(),
     ];
     let (shader, entry) = match variant {
         GemmVariant::Subgroup => (&shaders::GEMM_SG, "gemm_sg"),
@@ -330,7 +341,8 @@ fn gemm_impl(
         GemmVariant::Tiled => (&shaders::GEMM, "gemm_tiled"),
     };
     use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
-    let layout = [Uniform, Read, Read, Read, Read, ReadWrite, Read, Read];
+    let layout = [Uniform, Read, Read, Read, Read, ReadWrite, Read, Read, Read];
+    let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let pipeline = k.pipeline_with_layout(shader, entry, &constants, &layout)?;
     let (tile_m, tile_n) = variant.tile();
     let mut out = Vec::with_capacity(w.parts().len());
@@ -352,14 +364,15 @@ fn gemm_impl(
             y_stride: u32_of(OP, y_stride)?,
             g_stride: u32_of(OP, g_stride)?,
             g_offset: u32_of(OP, g_offset)?,
-            kv: kv_params[0],
-            ak_off: kv_params[1],
-            av_off: kv_params[2],
-            kd_off: kv_params[3],
-            vd_off: kv_params[4],
+            kv: kv_params.0,
             gk,
             gv,
-            y_off: u32_of(OP, y_off)?,
+            _pad: [0; 3],
+            y_off,
+            ak_off: kv_params.1[0],
+            av_off: kv_params.1[1],
+            kd_off: kv_params.1[2],
+            vd_off: kv_params.1[3],
         };
         let groups = [
             u32_of(OP, part.rows.len().div_ceil(tile_n))?,
@@ -371,7 +384,7 @@ fn gemm_impl(
             "gemm",
             pipeline.clone(),
             Some(&params),
-            &[x_buf, &part.buffer, bias_buf, gate_buf, y_buf, x_buf, valid_buf],
+            &[x_buf, &part.buffer, bias_buf, gate_buf, y_buf, x_buf, valid_buf, slot_buf],
             groups,
         )?);
     }

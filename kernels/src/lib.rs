@@ -16,6 +16,7 @@ pub mod patch;
 pub mod score;
 pub mod select;
 pub mod shaders;
+pub mod slot;
 pub mod softmax;
 pub mod tensor;
 pub mod time;
@@ -24,6 +25,7 @@ pub use dispatch::{run, Dispatch, StageTimer};
 pub use error::{Error, Result};
 pub use gemm::{Epilogue, GemmVariant};
 pub use gpu::{enumerate_adapters, AdapterSummary, Gpu, GpuOptions};
+pub use slot::{Offset, SlotOffset};
 pub use tensor::{DType, Readback, RowPadding, Tensor};
 
 use dispatch::PipelineCache;

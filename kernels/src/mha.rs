@@ -33,21 +33,23 @@
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
 use crate::shaders;
+use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{rows_and_len, DType, Tensor};
 use crate::Kernels;
 
-/// One attention call. Offsets and strides count elements.
+/// One attention call. Offsets and strides count elements; each offset may
+/// be a ring slot read per call ([`Offset::Slot`]).
 pub struct MhaArgs<'a> {
     /// Query row i of segment s is row s*nq + i; its head h is columns [h*dh, (h+1)*dh).
     pub q: &'a Tensor,
-    pub q_offset: usize,
+    pub q_offset: Offset<'a>,
     pub q_stride: usize,
     /// Key row j of segment s is row s*nk + j.
     pub k: &'a Tensor,
-    pub k_offset: usize,
+    pub k_offset: Offset<'a>,
     pub k_stride: usize,
     pub v: &'a Tensor,
-    pub v_offset: usize,
+    pub v_offset: Offset<'a>,
     pub v_stride: usize,
     /// Optional key validity, u32 [segments*nk] (0 = masked: gets no probability).
     pub key_valid: Option<&'a Tensor>,
@@ -60,7 +62,7 @@ pub struct MhaArgs<'a> {
     /// Written at the queries' rows and heads only; a buffer of its own
     /// (not q's, k's, v's or the mask's).
     pub out: &'a Tensor,
-    pub out_offset: usize,
+    pub out_offset: Offset<'a>,
     pub out_stride: usize,
 }
 
@@ -71,17 +73,17 @@ struct Params {
     nk: u32,
     dh: u32,
     scale: f32,
-    q_off: u32,
     q_stride: u32,
-    k_off: u32,
     k_stride: u32,
-    v_off: u32,
     v_stride: u32,
-    o_off: u32,
     o_stride: u32,
     slices: u32,
     slice: u32,
     _pad: [u32; 2],
+    q_off: SlotRef,
+    k_off: SlotRef,
+    v_off: SlotRef,
+    o_off: SlotRef,
 }
 
 const OP: &str = "mha";
@@ -125,11 +127,12 @@ fn env_size(name: &'static str, ok: impl Fn(usize) -> bool, what: &str) -> Resul
 }
 
 /// Checks that rows `0..rows` of a column slice lie inside an f32 tensor:
-/// element `offset + r·stride + c` for `c < width`.
+/// element `offset + r·stride + c` for `c < width`, at every offset a slot
+/// offset can take.
 fn check_slice(
     what: &str,
     t: &Tensor,
-    offset: usize,
+    offset: Offset<'_>,
     stride: usize,
     rows: usize,
     width: usize,
@@ -154,21 +157,12 @@ fn check_slice(
             format!("{what} row stride {stride} is below heads × head_dim = {width}: rows would overlap"),
         ));
     }
-    let end = (rows - 1)
+    check_whole(OP, what, t, &[offset])?;
+    let extent = (rows - 1)
         .checked_mul(stride)
-        .and_then(|e| e.checked_add(offset))
-        .and_then(|e| e.checked_add(width));
-    match end {
-        Some(end) if end <= t.len() => Ok(()),
-        _ => Err(Error::shape(
-            OP,
-            format!(
-                "{what}: {rows} rows of {width} at offset {offset}, stride {stride} run past the end of {:?} ({} elements)",
-                t.shape(),
-                t.len()
-            ),
-        )),
-    }
+        .and_then(|e| e.checked_add(width))
+        .ok_or_else(|| Error::shape(OP, format!("{what}: {rows} rows at stride {stride} overflow")))?;
+    offset.check_fits(OP, &format!("{what} ({rows} rows of {width}, stride {stride}, in {:?})", t.shape()), extent, t.len())
 }
 
 impl MhaArgs<'_> {
@@ -229,18 +223,12 @@ impl MhaArgs<'_> {
 
     fn tiles(&self, max_lanes: usize) -> Result<Tiles> {
         let vec4 = self.head_dim.is_multiple_of(4)
-            && [
-                self.q_offset,
-                self.q_stride,
-                self.k_offset,
-                self.k_stride,
-                self.v_offset,
-                self.v_stride,
-                self.out_offset,
-                self.out_stride,
-            ]
-            .iter()
-            .all(|x| x.is_multiple_of(4));
+            && [self.q_stride, self.k_stride, self.v_stride, self.out_stride]
+                .iter()
+                .all(|x| x.is_multiple_of(4))
+            && [self.q_offset, self.k_offset, self.v_offset, self.out_offset]
+                .iter()
+                .all(|o| o.is_multiple_of(4));
         let units = if vec4 { self.head_dim / 4 } else { self.head_dim };
         // Few keys (the editor's Dl: 32) leave a 16-query block with only
         // two score tasks; 32 queries give the lanes twice the work per load
@@ -290,10 +278,10 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
     a.validate()?;
     let gpu = k.gpu();
     let n = gpu.limits().max_storage_buffers_per_shader_stage;
-    if n < 5 {
+    if n < 6 {
         return Err(Error::Invalid {
             op: OP,
-            detail: format!("needs 5 storage buffers per shader stage, the device allows {n}"),
+            detail: format!("needs 6 storage buffers per shader stage, the device allows {n}"),
         });
     }
     let max_lanes = gpu.limits().max_compute_invocations_per_workgroup as usize;
@@ -315,22 +303,27 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         });
     }
     let unit = if t.vec4 { 4 } else { 1 };
+    let mut slots = SlotTable::default();
+    let q_off = slots.encode(OP, "q offset", a.q_offset, unit)?;
+    let k_off = slots.encode(OP, "k offset", a.k_offset, unit)?;
+    let v_off = slots.encode(OP, "v offset", a.v_offset, unit)?;
+    let o_off = slots.encode(OP, "out offset", a.out_offset, unit)?;
     let params = Params {
         nq: u32_of(a.nq)?,
         nk: u32_of(a.nk)?,
         dh: u32_of(a.head_dim / unit)?,
         scale: a.scale,
-        q_off: u32_of(a.q_offset / unit)?,
         q_stride: u32_of(a.q_stride / unit)?,
-        k_off: u32_of(a.k_offset / unit)?,
         k_stride: u32_of(a.k_stride / unit)?,
-        v_off: u32_of(a.v_offset / unit)?,
         v_stride: u32_of(a.v_stride / unit)?,
-        o_off: u32_of(a.out_offset / unit)?,
         o_stride: u32_of(a.out_stride / unit)?,
         slices: u32_of(t.slices)?,
         slice: u32_of(t.slice)?,
         _pad: [0; 2],
+        q_off,
+        k_off,
+        v_off,
+        o_off,
     };
     let shader = if t.vec4 { &shaders::MHA_V4 } else { &shaders::MHA };
     let constants = [
@@ -338,6 +331,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         ("BR", t.rows as f64),
         ("BK", t.keys as f64),
         ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
+        slots.constant(),
     ];
     let pipeline = k.pipeline(shader, "mha", &constants)?;
     let dummy = k.dummy.buffer("dummy")?;
@@ -355,7 +349,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         OP,
         pipeline,
         Some(&params),
-        &[qb, kb, vb, mb.unwrap_or(dummy), ob],
+        &[qb, kb, vb, mb.unwrap_or(dummy), ob, slots.buffer(dummy)?],
         grid,
     )
 }

@@ -24,12 +24,12 @@ macro_rules! wgsl {
 
 pub const GEMM: Shader = Shader {
     name: "gemm",
-    files: &[wgsl!("gemm.wgsl"), wgsl!("kv_residual.wgsl")],
+    files: &[wgsl!("gemm.wgsl"), wgsl!("kv_residual.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: false,
 };
 pub const GEMM_SG: Shader = Shader {
     name: "gemm_sg",
-    files: &[wgsl!("gemm.wgsl"), wgsl!("gemm_sg.wgsl"), wgsl!("kv_residual.wgsl")],
+    files: &[wgsl!("gemm.wgsl"), wgsl!("gemm_sg.wgsl"), wgsl!("kv_residual.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: true,
 };
 pub const NORM: Shader = Shader {
@@ -44,12 +44,12 @@ pub const NORM_V4: Shader = Shader {
 };
 pub const ELEMENTWISE: Shader = Shader {
     name: "elementwise",
-    files: &[wgsl!("elementwise_f32.wgsl"), wgsl!("elementwise.wgsl")],
+    files: &[wgsl!("elementwise_f32.wgsl"), wgsl!("elementwise.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: false,
 };
 pub const ELEMENTWISE_V4: Shader = Shader {
     name: "elementwise_v4",
-    files: &[wgsl!("elementwise_vec4.wgsl"), wgsl!("elementwise.wgsl")],
+    files: &[wgsl!("elementwise_vec4.wgsl"), wgsl!("elementwise.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: false,
 };
 pub const SOFTMAX: Shader = Shader {
@@ -92,33 +92,33 @@ pub const SCORE: Shader = Shader {
 
 pub const ATTENTION: Shader = Shader {
     name: "attention",
-    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention.wgsl")],
+    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: false,
 };
 pub const ATTENTION_STATS: Shader = Shader {
     name: "attention_stats",
-    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_stats.wgsl")],
+    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_stats.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: false,
 };
 pub const ATTENTION_SG: Shader = Shader {
     name: "attention_sg",
-    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_sg.wgsl"), wgsl!("attention_sg_main.wgsl")],
+    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_sg.wgsl"), wgsl!("attention_sg_main.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: true,
 };
 pub const ATTENTION_STATS_SG: Shader = Shader {
     name: "attention_stats_sg",
-    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_sg.wgsl"), wgsl!("attention_sg_stats.wgsl")],
+    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_sg.wgsl"), wgsl!("attention_sg_stats.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: true,
 };
 
 pub const MHA: Shader = Shader {
     name: "mha",
-    files: &[wgsl!("mha_f32.wgsl"), wgsl!("mha.wgsl")],
+    files: &[wgsl!("mha_f32.wgsl"), wgsl!("mha.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: false,
 };
 pub const MHA_V4: Shader = Shader {
     name: "mha_v4",
-    files: &[wgsl!("mha_vec4.wgsl"), wgsl!("mha.wgsl")],
+    files: &[wgsl!("mha_vec4.wgsl"), wgsl!("mha.wgsl"), wgsl!("slot.wgsl")],
     needs_subgroups: false,
 };
 

@@ -53,7 +53,10 @@ fn open(name: &str) -> Backend {
 pub fn backends() -> Locked {
     static TURN: Mutex<()> = Mutex::new(());
     let guard = TURN.lock().unwrap_or_else(|p| p.into_inner());
-    Locked { guard, all: opened() }
+    Locked {
+        guard,
+        all: opened(),
+    }
 }
 
 /// The backends, with this test's turn on them; iterate or index it.
@@ -85,7 +88,10 @@ impl IntoIterator for Locked {
     type Item = &'static Backend;
     type IntoIter = LockedIter;
     fn into_iter(self) -> LockedIter {
-        LockedIter { _guard: self.guard, iter: self.all.iter() }
+        LockedIter {
+            _guard: self.guard,
+            iter: self.all.iter(),
+        }
     }
 }
 

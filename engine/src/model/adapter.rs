@@ -48,13 +48,13 @@ fn attend<'a>(
     let dh = width / heads;
     MhaArgs {
         q,
-        q_offset: 0,
+        q_offset: 0.into(),
         q_stride: width,
         k,
-        k_offset: 0,
+        k_offset: 0.into(),
         k_stride: width,
         v,
-        v_offset: 0,
+        v_offset: 0.into(),
         v_stride: width,
         key_valid,
         segments: 1,
@@ -64,7 +64,7 @@ fn attend<'a>(
         head_dim: dh,
         scale: 1.0 / (dh as f32).sqrt(),
         out,
-        out_offset: 0,
+        out_offset: 0.into(),
         out_stride: width,
     }
 }
@@ -232,7 +232,7 @@ impl Adapter {
         pass.push(elementwise::copy(k, &cam_tiled, 0, &ctx, 0, n_img * da)?);
         let obs = OutSlice {
             tensor: &ctx,
-            offset: 0,
+            offset: 0.into(),
             stride: da,
         };
         pass.extend(gemm::gemm_into(
@@ -254,7 +254,7 @@ impl Adapter {
         )?);
         let dtok = OutSlice {
             tensor: &ctx,
-            offset: n_img * da,
+            offset: (n_img * da).into(),
             stride: da,
         };
         pass.extend(gemm::gemm_into(
@@ -363,13 +363,13 @@ impl Adapter {
             let (f2, b2) = lin(&format!("{pre}.head.fc2"))?;
             let residual = KvResidual {
                 anchor: ring_a,
-                anchor_k_offset: anchor_ring.k_offset(anchor_slot),
-                anchor_v_offset: anchor_ring.v_offset(anchor_slot),
+                anchor_k_offset: anchor_ring.k_offset(anchor_slot).into(),
+                anchor_v_offset: anchor_ring.v_offset(anchor_slot).into(),
                 valid: &anchor_valid,
                 gate_k: model.weights.scalar(&format!("{pre}.gate_k"))?,
                 gate_v: model.weights.scalar(&format!("{pre}.gate_v"))?,
-                out_k_offset: out_ring.k_offset(out_slot),
-                out_v_offset: out_ring.v_offset(out_slot),
+                out_k_offset: out_ring.k_offset(out_slot).into(),
+                out_v_offset: out_ring.v_offset(out_slot).into(),
             };
             pass.extend(kv_residual::kv_residual(
                 k,

@@ -203,7 +203,7 @@ impl ExpertSolve {
                     Epilogue::None,
                     OutSlice {
                         tensor: &q,
-                        offset: 0,
+                        offset: 0.into(),
                         stride: e.heads * e.head_dim,
                     },
                 )?);
@@ -217,7 +217,7 @@ impl ExpertSolve {
                         Epilogue::None,
                         OutSlice {
                             tensor: &own,
-                            offset,
+                            offset: offset.into(),
                             stride: kv,
                         },
                     )?);
@@ -227,8 +227,8 @@ impl ExpertSolve {
                     ring: &ring.layers[l],
                     ring_layout: ring.layout(),
                     own: &own,
-                    own_k_offset: 0,
-                    own_v_offset: s_len * kv,
+                    own_k_offset: 0.into(),
+                    own_v_offset: (s_len * kv).into(),
                     view,
                     view_len,
                     view_capacity,

@@ -183,7 +183,7 @@ impl Prefill {
                 Epilogue::None,
                 OutSlice {
                     tensor: &q,
-                    offset: 0,
+                    offset: 0.into(),
                     stride: g.heads * g.head_dim,
                 },
             )?);
@@ -200,7 +200,7 @@ impl Prefill {
                     Epilogue::None,
                     OutSlice {
                         tensor: ring_l,
-                        offset,
+                        offset: offset.into(),
                         stride: kv,
                     },
                 )?);
@@ -210,8 +210,8 @@ impl Prefill {
                 ring: ring_l,
                 ring_layout: ring.layout(),
                 own: ring_l,
-                own_k_offset: ring.k_offset(slot),
-                own_v_offset: ring.v_offset(slot),
+                own_k_offset: ring.k_offset(slot).into(),
+                own_v_offset: ring.v_offset(slot).into(),
                 view,
                 view_len,
                 view_capacity,
