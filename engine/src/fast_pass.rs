@@ -109,7 +109,7 @@ impl FastPass {
 
     /// Dispatches recorded for the pass (SigLIP not included).
     pub fn recorded(&self) -> usize {
-        1 + self.adapter.recorded() + 1 + self.solve.dispatches() + 1
+        1 + self.adapter.dispatches() + 1 + self.solve.dispatches() + 1
     }
 
     /// Device bytes of the pass's own buffers.

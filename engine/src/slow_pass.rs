@@ -156,7 +156,7 @@ impl SlowPass {
 
     /// Dispatches recorded for the pass (SigLIP not included).
     pub fn recorded(&self) -> usize {
-        2 + 1 + self.prefill.recorded() + 2 + 1 + self.solve.dispatches() + 1
+        2 + 1 + self.prefill.dispatches() + 2 + 1 + self.solve.dispatches() + 1
     }
 
     /// Device bytes of the pass's own buffers.

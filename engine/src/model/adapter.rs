@@ -19,6 +19,10 @@ use super::parts::{mha_args, EncoderLayer, EncoderScratch, GeluMlp, LayerNorm, L
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 
+/// Words of the adapter's slot table.
+const OUT: u32 = 0;
+const ANCHOR: u32 = 1;
+
 pub struct Adapter {
     /// `δ = (t − t_s)/V`, as `[1, 4]` = (δ, 0, 0, 0).
     pub delta: Tensor,
@@ -27,12 +31,13 @@ pub struct Adapter {
     pub context_valid: Tensor,
     /// The anchor's slot validity u32 `[P]` (`Λ`).
     pub anchor_valid: Tensor,
-    /// The (anchor slot, FIFO slot) of the next run, set with the inputs.
-    slots: std::cell::Cell<(usize, usize)>,
-    /// `Enc` and `Pool`.
+    /// u32 `[2]`: the FIFO slot the refined block goes into ([`OUT`]) and
+    /// the anchor's slot ([`ANCHOR`]), set with the inputs: one recording
+    /// serves every pair.
+    slot_table: Tensor,
+    /// Slots of the anchor's ring and of the FIFO.
+    rings: (usize, usize),
     pass: Pass,
-    /// The editors, recorded per (anchor slot, FIFO slot).
-    editors: Vec<Vec<Pass>>,
     folded: Folded,
     scratch: AdapterScratch,
 }
@@ -218,9 +223,9 @@ impl Editor {
 }
 
 impl Adapter {
-    /// Records the refinement of an `anchor_ring` slot into an `out_ring`
-    /// slot (both chosen per call by [`Adapter::set_inputs`]), from
-    /// `image_tokens` (`[C·T, W_vlm]`).
+    /// Records, once, the refinement of an `anchor_ring` slot into an
+    /// `out_ring` slot (both chosen per call by [`Adapter::set_inputs`]),
+    /// from `image_tokens` (`[C·T, W_vlm]`).
     pub fn new(model: &Model, image_tokens: &Tensor, anchor_ring: &KvRing, out_ring: &KvRing) -> Result<Self> {
         let cfg = &model.config;
         let n_img = cfg.cameras * cfg.tokens_per_camera();
@@ -236,31 +241,18 @@ impl Adapter {
             delta: model.f32(&[1, 4])?,
             context_valid: model.u32(&[n_img + 1])?,
             anchor_valid: model.u32(&[cfg.block_len()])?,
-            slots: std::cell::Cell::new((0, 0)),
+            slot_table: model.u32(&[2])?,
+            rings: (anchor_ring.slots, out_ring.slots),
             pass: Pass::default(),
-            editors: Vec::new(),
             folded: Folded::new(model)?,
             scratch: AdapterScratch::new(model)?,
         };
         let mut pass = ad.record_enc(model, image_tokens)?;
         pass.append(ad.record_pool(model)?);
-        let editors = (0..cfg.vlm.depth)
-            .map(|l| Editor::load(model, l))
-            .collect::<Result<Vec<_>>>()?;
-        let mut by_pair = Vec::with_capacity(anchor_ring.slots);
-        for anchor in 0..anchor_ring.slots {
-            let mut row = Vec::with_capacity(out_ring.slots);
-            for out in 0..out_ring.slots {
-                let mut pass = Pass::default();
-                for (l, ed) in editors.iter().enumerate() {
-                    pass.append(ad.record_editor(model, l, ed, (anchor_ring, anchor), (out_ring, out))?);
-                }
-                row.push(pass);
-            }
-            by_pair.push(row);
+        for l in 0..cfg.vlm.depth {
+            pass.append(ad.record_editor(model, l, anchor_ring, out_ring)?);
         }
         ad.pass = pass;
-        ad.editors = by_pair;
         Ok(ad)
     }
 
@@ -275,7 +267,7 @@ impl Adapter {
         pass.push(elementwise::copy(k, &f.camera_rows, 0, &s.ctx, 0, n_img * da)?);
         let visual = OutSlice {
             tensor: &s.ctx,
-            offset: 0,
+            offset: 0.into(),
             stride: da,
         };
         let obs_proj = Linear::load_no_bias(model, "adapter.obs_proj")?;
@@ -283,7 +275,7 @@ impl Adapter {
         pass.extend(f.delta_fc1.record(k, &self.delta, Epilogue::GeluTanh, &s.d1)?);
         let delta_token = OutSlice {
             tensor: &s.ctx,
-            offset: n_img * da,
+            offset: (n_img * da).into(),
             stride: da,
         };
         let delta_fc2 = Linear {
@@ -327,20 +319,13 @@ impl Adapter {
     /// valid slots (Q̃K̃ᵀ/√d)·Ṽ`, `Dl = softmax over queries (K̃Rᵀ/√d)·R`, the
     /// head, and its `fc2` fused with `K + tanh(g_K)·ΔK`, `V + tanh(g_V)·ΔV`
     /// into the FIFO slot.
-    fn record_editor(
-        &self,
-        model: &Model,
-        l: usize,
-        ed: &Editor,
-        (anchor_ring, anchor_slot): (&KvRing, usize),
-        (out_ring, out_slot): (&KvRing, usize),
-    ) -> Result<Pass> {
+    fn record_editor(&self, model: &Model, l: usize, anchor_ring: &KvRing, out_ring: &KvRing) -> Result<Pass> {
         let (cfg, k, eps) = (&model.config, &model.kernels, model.eps());
         let a = adapter_config(model)?;
-        let s = &self.scratch;
+        let (s, ed, table) = (&self.scratch, Editor::load(model, l)?, &self.slot_table);
         let (p, kv, nq, da) = (cfg.block_len(), cfg.kv_width(), a.queries, a.width);
         let anchor = &anchor_ring.layers[l];
-        let (anchor_k, anchor_v) = (anchor_ring.k_offset(anchor_slot), anchor_ring.v_offset(anchor_slot));
+        let (anchor_k, anchor_v) = (anchor_ring.k_at(table, ANCHOR), anchor_ring.v_at(table, ANCHOR));
         let mut pass = Pass::default();
         pass.push(ed.q_norm.record(k, &s.z, eps, &s.zh)?);
         pass.extend(ed.q_proj.record(k, &s.zh, Epilogue::None, &s.qp)?);
@@ -348,7 +333,7 @@ impl Adapter {
             (anchor_k, &ed.k_norm, &ed.k_proj, &s.kt),
             (anchor_v, &ed.v_norm, &ed.v_proj, &s.vt),
         ] {
-            pass.push(elementwise::copy(k, anchor, offset, &s.ka, 0, p * kv)?);
+            pass.push(elementwise::copy_at(k, anchor, offset, &s.ka, 0.into(), p * kv)?);
             pass.push(norm.record(k, &s.ka, eps, &s.kn)?);
             pass.extend(proj.record(k, &s.kn, Epilogue::None, out)?);
         }
@@ -364,8 +349,8 @@ impl Adapter {
             valid: &self.anchor_valid,
             gate_k: ed.gate_k,
             gate_v: ed.gate_v,
-            out_k_offset: out_ring.k_offset(out_slot),
-            out_v_offset: out_ring.v_offset(out_slot),
+            out_k_offset: out_ring.k_at(table, OUT),
+            out_v_offset: out_ring.v_at(table, OUT),
         };
         let fc2 = &ed.head_fc2;
         pass.extend(kv_residual::kv_residual(k, &s.hm, &fc2.weight, fc2.bias.as_ref(), residual, &out_ring.layers[l])?);
@@ -377,6 +362,7 @@ impl Adapter {
         self.delta.bytes()
             + self.context_valid.bytes()
             + self.anchor_valid.bytes()
+            + self.slot_table.bytes()
             + self.folded.bytes()
             + self.scratch.bytes()
     }
@@ -408,7 +394,7 @@ impl Adapter {
         if !delta.is_finite() {
             return Err(EngineError::Input(format!("δ = {delta} is not finite")));
         }
-        let (anchors, outs) = (self.editors.len(), self.editors.first().map_or(0, Vec::len));
+        let (anchors, outs) = self.rings;
         if anchor_slot >= anchors || out_slot >= outs {
             return Err(EngineError::Internal(format!(
                 "slots {anchor_slot} → {out_slot} out of range (rings of {anchors} and {outs})"
@@ -426,23 +412,24 @@ impl Adapter {
             model.gpu(),
             &anchor_valid.iter().map(|&v| v as u32).collect::<Vec<_>>(),
         )?;
-        self.slots.set((anchor_slot, out_slot));
+        let mut words = [0; 2];
+        words[OUT as usize] = out_slot as u32;
+        words[ANCHOR as usize] = anchor_slot as u32;
+        self.slot_table.write_u32(model.gpu(), &words)?;
         Ok(())
     }
 
     pub fn run(&self, model: &Model) -> Result<()> {
-        let refs: Vec<_> = self.dispatch_list().collect();
-        Ok(d2vla_kernels::run(model.gpu(), &refs)?)
+        self.pass.run(model.gpu())
     }
 
-    /// The recorded dispatches of the next run, for a larger pass.
+    /// The recorded dispatches, for a larger pass.
     pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
-        let (anchor, out) = self.slots.get();
-        self.pass.dispatches.iter().chain(&self.editors[anchor][out].dispatches)
+        self.pass.dispatches.iter()
     }
 
-    /// Dispatches recorded (all slot pairs).
-    pub fn recorded(&self) -> usize {
-        self.pass.len() + self.editors.iter().flatten().map(Pass::len).sum::<usize>()
+    /// Dispatches per run.
+    pub fn dispatches(&self) -> usize {
+        self.pass.len()
     }
 }

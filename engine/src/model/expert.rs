@@ -231,8 +231,8 @@ impl ExpertSolve {
         let action_out_proj = Linear::load(model, "action_out_proj")?;
         let own = OwnKv {
             tensor: &s.own,
-            k_offset: 0,
-            v_offset: s_len * kv,
+            k_offset: 0.into(),
+            v_offset: (s_len * kv).into(),
         };
 
         let mut pass = Pass::default();

@@ -9,7 +9,7 @@
 //! fused residual reads an anchor and writes a refined block there.
 
 use d2vla_kernels::attention::RingLayout;
-use d2vla_kernels::{DType, Gpu, Tensor};
+use d2vla_kernels::{DType, Gpu, Offset, SlotOffset, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
@@ -60,7 +60,8 @@ impl KvRing {
         self.slots * self.positions * self.kv
     }
 
-    fn block(&self) -> usize {
+    /// Elements of one block's K (or V) in one layer: `P·kv`.
+    pub fn block(&self) -> usize {
         self.positions * self.kv
     }
 
@@ -82,6 +83,27 @@ impl KvRing {
     /// Element offset of slot `slot`'s values.
     pub fn v_offset(&self, slot: usize) -> usize {
         self.v_base() + slot * self.block()
+    }
+
+    /// The keys of the slot named by `table[word]`, read when the dispatch
+    /// runs: one recording serves every slot.
+    pub fn k_at<'a>(&self, table: &'a Tensor, word: u32) -> Offset<'a> {
+        self.slot_at(table, word, self.k_offset(0))
+    }
+
+    /// The values of the slot named by `table[word]`.
+    pub fn v_at<'a>(&self, table: &'a Tensor, word: u32) -> Offset<'a> {
+        self.slot_at(table, word, self.v_offset(0))
+    }
+
+    fn slot_at<'a>(&self, table: &'a Tensor, word: u32, base: usize) -> Offset<'a> {
+        Offset::Slot(SlotOffset {
+            table,
+            word,
+            stride: self.block(),
+            base,
+            slots: self.slots,
+        })
     }
 
     /// Writes a block's per-layer K and V (`[L][P·kv]` each) into `slot`.

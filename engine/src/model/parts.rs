@@ -13,7 +13,7 @@ use d2vla_kernels::attention::{self, AttentionArgs, RingLayout};
 use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
 use d2vla_kernels::mha::{self, MhaArgs};
 use d2vla_kernels::norm::{self, Condition};
-use d2vla_kernels::{Dispatch, Kernels, Tensor};
+use d2vla_kernels::{Dispatch, Kernels, Offset, Tensor};
 
 use super::Model;
 use crate::error::Result;
@@ -142,13 +142,13 @@ pub fn mha_args<'a>(
     let dh = width / heads;
     MhaArgs {
         q,
-        q_offset: 0,
+        q_offset: 0.into(),
         q_stride: width,
         k,
-        k_offset: 0,
+        k_offset: 0.into(),
         k_stride: width,
         v,
-        v_offset: 0,
+        v_offset: 0.into(),
         v_stride: width,
         key_valid,
         segments,
@@ -158,7 +158,7 @@ pub fn mha_args<'a>(
         head_dim: dh,
         scale: 1.0 / (dh as f32).sqrt(),
         out,
-        out_offset: 0,
+        out_offset: 0.into(),
         out_stride: width,
     }
 }
@@ -269,13 +269,13 @@ impl GemmaMlp {
 }
 
 /// Where a Gemma attention writes its own keys and values: `K [n, kv]` at
-/// `k_offset` and `V` at `v_offset` of `tensor` (a ring slot for the VLM,
-/// a scratch buffer for the expert).
+/// `k_offset` and `V` at `v_offset` of `tensor` (the VLM: the ring slot of
+/// the call, read from its slot table; the expert: a scratch buffer).
 #[derive(Clone, Copy)]
 pub struct OwnKv<'a> {
     pub tensor: &'a Tensor,
-    pub k_offset: usize,
-    pub v_offset: usize,
+    pub k_offset: Offset<'a>,
+    pub v_offset: Offset<'a>,
 }
 
 /// What a Gemma attention attends to besides its own tokens: the read view
@@ -354,7 +354,7 @@ impl GemmaAttention {
         let kv = self.kv_heads * self.head_dim;
         let q_out = OutSlice {
             tensor: &s.q,
-            offset: 0,
+            offset: 0.into(),
             stride: self.heads * self.head_dim,
         };
         let mut ds = self.q_proj.record_into(k, &s.h, Epilogue::None, q_out)?;

@@ -16,7 +16,7 @@ use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 use crate::layout::VLM;
 
-/// A recorded prefill into a ring slot chosen per call.
+/// A prefill recorded once, into the ring slot its slot table names per call.
 pub struct Prefill {
     /// The block's input embeddings `[P, W]`: written by the embedding
     /// dispatches (when built with image tokens) or directly.
@@ -26,11 +26,11 @@ pub struct Prefill {
     /// `Σ p` per key, per layer: `[L, view_capacity + P]`, view entries then the block's slots.
     pub a_sum: Tensor,
     pub view_capacity: usize,
-    /// The ring slot the next run writes (set with the block).
-    slot: std::cell::Cell<usize>,
+    /// u32 `[1]`: the ring slot the next run writes, set with the block.
+    slot_table: Tensor,
+    slots: usize,
     embed: Pass,
-    /// The layers, recorded per ring slot.
-    layers: Vec<Pass>,
+    layers: Pass,
     zeros: Vec<f32>,
     scratch: GemmaScratch,
 }
@@ -98,28 +98,26 @@ impl Prefill {
             None => Pass::default(),
         };
 
-        let vlm = vlm_layers(model)?;
-        let mut layers = Vec::with_capacity(ring.slots);
-        for slot in 0..ring.slots {
-            let mut pass = Pass::default();
-            let last = g.depth - 1;
-            for (l, layer) in vlm.iter().enumerate() {
-                let ring_l = &ring.layers[l];
-                let own = OwnKv {
-                    tensor: ring_l,
-                    k_offset: ring.k_offset(slot),
-                    v_offset: ring.v_offset(slot),
-                };
-                let view = ViewKeys {
-                    ring: ring_l,
-                    layout: ring.layout(),
-                    entries: view,
-                    len: view_len,
-                    capacity: view_capacity,
-                };
-                pass.extend(layer.record(model, &x, 0, &scratch, own, view, false, (&a_sum, l * keys), l == last)?);
-            }
-            layers.push(pass);
+        // Each layer's K/V go straight into the call's ring slot, where the
+        // attention reads them back as the block's own keys.
+        let slot_table = model.u32(&[1])?;
+        let mut layers = Pass::default();
+        let last = g.depth - 1;
+        for (l, layer) in vlm_layers(model)?.iter().enumerate() {
+            let ring_l = &ring.layers[l];
+            let own = OwnKv {
+                tensor: ring_l,
+                k_offset: ring.k_at(&slot_table, 0),
+                v_offset: ring.v_at(&slot_table, 0),
+            };
+            let view = ViewKeys {
+                ring: ring_l,
+                layout: ring.layout(),
+                entries: view,
+                len: view_len,
+                capacity: view_capacity,
+            };
+            layers.extend(layer.record(model, &x, 0, &scratch, own, view, false, (&a_sum, l * keys), l == last)?);
         }
         Ok(Prefill {
             x,
@@ -127,7 +125,8 @@ impl Prefill {
             zeros: vec![0.0; a_sum.len()],
             a_sum,
             view_capacity,
-            slot: std::cell::Cell::new(0),
+            slot_table,
+            slots: ring.slots,
             embed,
             layers,
             scratch,
@@ -158,16 +157,17 @@ impl Prefill {
         self.x.bytes()
             + self.ids.bytes()
             + self.a_sum.bytes()
+            + self.slot_table.bytes()
             + self.scratch.bytes()
     }
     /// Sets the ring slot the block goes into, which of the block's
     /// positions are valid (SPEC §1) and the prompt.
     pub fn set_block(&self, model: &Model, slot: usize, valid: &[bool], prompt: &[u32]) -> Result<()> {
         let cfg = &model.config;
-        if slot >= self.layers.len() {
+        if slot >= self.slots {
             return Err(EngineError::Internal(format!(
                 "prefill slot {slot} out of range (ring of {})",
-                self.layers.len()
+                self.slots
             )));
         }
         if valid.len() != cfg.block_len() {
@@ -188,7 +188,7 @@ impl Prefill {
         ids.resize(cfg.instruction_slots, 0);
         embed::write_ids(model.gpu(), &self.ids, &ids, cfg.vlm.vocab)?;
         self.scratch.own_rank.write_u32(model.gpu(), &own_ranks(valid))?;
-        self.slot.set(slot);
+        self.slot_table.write_u32(model.gpu(), &[slot as u32])?;
         Ok(())
     }
 
@@ -202,7 +202,7 @@ impl Prefill {
         self.embed
             .dispatches
             .iter()
-            .chain(self.layers[self.slot.get()].dispatches.iter())
+            .chain(self.layers.dispatches.iter())
     }
 
     /// Zeroes the statistics and runs the prefill.
@@ -212,18 +212,13 @@ impl Prefill {
             .embed
             .refs()
             .into_iter()
-            .chain(self.layers[self.slot.get()].refs())
+            .chain(self.layers.refs())
             .collect();
         Ok(d2vla_kernels::run(model.gpu(), &refs)?)
     }
 
-    /// Dispatches recorded (all slots).
-    pub fn recorded(&self) -> usize {
-        self.embed.len() + self.layers.iter().map(Pass::len).sum::<usize>()
-    }
-
     /// Dispatches per run.
     pub fn dispatches(&self) -> usize {
-        self.embed.len() + self.layers[self.slot.get()].len()
+        self.embed.len() + self.layers.len()
     }
 }
