@@ -34,12 +34,8 @@ fn main() -> ExitCode {
 }
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        // Mesa's EGL (the GL backend) wants one.
-        let dir = std::env::temp_dir().join("d2vla-xdg");
-        std::fs::create_dir_all(&dir)?;
-        std::env::set_var("XDG_RUNTIME_DIR", dir);
-    }
+    // Mesa's EGL (the GL backend) wants one.
+    d2vla::ensure_xdg_runtime_dir();
 
     // The application's own device.
     let instance = wgpu::Instance::default();
@@ -70,9 +66,11 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         }
     };
     let ckpt = Checkpoint::open(&path, None)?;
-    let engine = Engine::load(&gpu, &ckpt, &EngineOptions::default(), ModelOptions::default())?;
+    let options = EngineOptions::default();
+    let engine = Engine::load(&gpu, &ckpt, &options, ModelOptions::default())?;
     let cfg = engine.config();
-    let (side, e) = (cfg.vision.image_size, engine.options.e);
+    // E, the actions to execute per call: the options as the engine runs them.
+    let (side, e) = (cfg.vision.image_size, options.resolve(cfg)?.e);
     println!("policy {} loaded: {} cameras of {side}×{side}, horizon H = {}, executing E = {e} per call", path.display(), cfg.cameras, cfg.action_horizon);
 
     let mut episode = engine.start_episode(&[2, 17, 101])?;

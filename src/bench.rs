@@ -11,12 +11,13 @@ use std::path::PathBuf;
 
 use d2vla::engine::model::plan::{flops, Plan, PlanOptions};
 use d2vla::engine::model::ModelOptions;
-use d2vla::engine::{CallKind, Engine, EngineOptions, MemoryReport, Mode, ModelConfig, Observation, PerConsumer};
+use d2vla::engine::{CallKind, Checkpoint, Engine, EngineOptions, MemoryReport, Mode, ModelConfig, Observation, PerConsumer};
+use d2vla::kernels::Gpu;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::json;
 
 use crate::demo::{state, Scene};
-use crate::{adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, load_engine, median, open_gpu, Res};
+use crate::{adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, median, open_gpu, Res};
 
 pub struct Args {
     pub preset: String,
@@ -73,13 +74,20 @@ fn progress(total: u64) -> Option<ProgressBar> {
     Some(bar)
 }
 
+/// One run: an engine running `options` on the checkpoint's model (loaded
+/// and checked by `Engine::load`; the previous run's engine is gone by
+/// then, so one copy of the weights is on the device), `warmup` calls, then
+/// `calls` measured ones.
 fn measure(
-    engine: &Engine,
+    gpu: &Gpu,
+    ckpt: &Checkpoint,
+    options: &EngineOptions,
     scene: &Scene,
     warmup: usize,
     calls: usize,
     bar: Option<&ProgressBar>,
 ) -> Res<Measured> {
+    let engine = Engine::load(gpu, ckpt, options, ModelOptions::default())?;
     let cfg = engine.config();
     let mut ep = engine.start_episode(&[2, 17, 101, 45, 9])?;
     let mut m = Measured { slow: Vec::new(), fast: Vec::new(), read: Default::default(), view: Default::default(), memory: ep.memory() };
@@ -153,8 +161,7 @@ pub fn run(args: &Args) -> Res<()> {
     Plan::new(&wanted, &plan_opts)?.check(&wanted, &plan_opts, gpu.limits())?;
     let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?;
     let cfg = ckpt.config().clone();
-    let mut engine = load_engine(&gpu, &ckpt, &EngineOptions::default(), ModelOptions::default())?;
-    let defaults = engine.options.clone();
+    let defaults = EngineOptions::default().resolve(&cfg)?;
     let warmup = args.warmup.unwrap_or((defaults.n_slow - 1) * defaults.v / defaults.e);
     let scene = Scene::new(&cfg);
     let per_run = (warmup + args.calls) as u64;
@@ -165,16 +172,16 @@ pub fn run(args: &Args) -> Res<()> {
         if let Some(b) = &bar {
             b.set_message(format!("mode {}", mode.name()));
         }
-        engine.options = EngineOptions { mode, ..Default::default() }.resolve(&cfg)?;
-        modes.push((mode, measure(&engine, &scene, warmup, args.calls, bar.as_ref())?));
+        let options = EngineOptions { mode, ..Default::default() };
+        modes.push((mode, measure(&gpu, &ckpt, &options, &scene, warmup, args.calls, bar.as_ref())?));
     }
     let mut sweep = Vec::new();
     for r in RATIOS {
         if let Some(b) = &bar {
             b.set_message(format!("d2vla at ratio {r:.1}"));
         }
-        engine.options = EngineOptions { ratio: PerConsumer::all(r), ..Default::default() }.resolve(&cfg)?;
-        sweep.push((r, measure(&engine, &scene, warmup, args.calls, bar.as_ref())?));
+        let options = EngineOptions { ratio: PerConsumer::all(r), ..Default::default() };
+        sweep.push((r, measure(&gpu, &ckpt, &options, &scene, warmup, args.calls, bar.as_ref())?));
     }
     if let Some(b) = bar {
         b.finish_and_clear();

@@ -13,7 +13,7 @@ use d2vla::engine::model::ModelOptions;
 use d2vla::engine::replay::fnv1a;
 use d2vla::engine::{CallKind, Engine, EngineOptions, EpisodeFile, MemoryReport, Mode, ModelConfig, Observation, PerConsumer};
 
-use crate::{adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, load_engine, median, open_gpu, parse_mode, Res};
+use crate::{adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, median, open_gpu, parse_mode, Res};
 
 pub struct Args {
     pub checkpoint: Option<PathBuf>,
@@ -140,12 +140,20 @@ impl Run {
     }
 }
 
-/// Runs `calls` calls of the scene; `print` shows each as it comes, `record` collects the inputs.
-fn episode(engine: &Engine, scene: &Scene, calls: usize, print: bool, mut record: Option<&mut EpisodeFile>) -> Res<Run> {
+/// Runs `calls` calls of the scene on `engine`, loaded with `options`;
+/// `print` shows each call as it comes, `record` collects the inputs.
+fn episode(
+    engine: &Engine,
+    options: &EngineOptions,
+    scene: &Scene,
+    calls: usize,
+    print: bool,
+    mut record: Option<&mut EpisodeFile>,
+) -> Res<Run> {
     let cfg = engine.config();
     let mut ep = engine.start_episode(&PROMPT)?;
     // The episode's own noise stream (Episode::step draws the same).
-    let mut rng = SplitMix64::new(engine.options.seed);
+    let mut rng = SplitMix64::new(options.seed);
     let mut out = Run { calls: Vec::new(), memory: ep.memory(), actions: Vec::new() };
     if print {
         println!("{:>4} {:>4}  {:<4}  {:<7}  {:>9}  history tokens read", "call", "t", "kind", "cameras", "latency");
@@ -205,8 +213,8 @@ pub fn run(args: &Args) -> Res<()> {
     if cfg.cameras < 3 {
         return fail(format!("the demo's scene has three cameras; the checkpoint's model has {}", cfg.cameras));
     }
-    let engine = load_engine(&gpu, &ckpt, &options, ModelOptions::default())?;
-    let o = &engine.options;
+    let engine = Engine::load(&gpu, &ckpt, &options, ModelOptions::default())?;
+    let o = options.resolve(&cfg)?;
     println!("d2vla demo on {}", adapter_line(&gpu));
     println!(
         "checkpoint {} ({} cameras of {}×{}, P = {}, H = {}); mode {}, E = {}, V = {}, N_slow = {}, N_fast = {}, ratio p/s/f {}/{}/{}",
@@ -232,16 +240,18 @@ pub fn run(args: &Args) -> Res<()> {
     println!();
     let scene = Scene::new(&cfg);
     let mut record = args.record.as_ref().map(|_| EpisodeFile::new(options.clone(), &PROMPT, &cfg));
-    let main = episode(&engine, &scene, args.calls, true, record.as_mut())?;
+    let main = episode(&engine, &options, &scene, args.calls, true, record.as_mut())?;
 
-    // The π0.5 baseline on the same scene: a short single-frame episode.
+    // The π0.5 baseline on the same scene: a short single-frame episode, on
+    // an engine of its own (loaded and checked like the first, which goes
+    // first: one copy of the weights on the device at a time).
+    drop(engine);
     let single = if mode == Mode::SingleFrame {
         None
     } else {
         let sf_options = EngineOptions { mode: Mode::SingleFrame, ..options.clone() };
-        let sf = Engine { model: engine.model, options: sf_options.resolve(&cfg)? };
-        let run = episode(&sf, &scene, args.calls.min(4), false, None)?;
-        Some(run)
+        let sf = Engine::load(&gpu, &ckpt, &sf_options, ModelOptions::default())?;
+        Some(episode(&sf, &sf_options, &scene, args.calls.min(4), false, None)?)
     };
 
     println!("\nlatency (median)       calls    latency");

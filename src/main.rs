@@ -10,8 +10,8 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand, ValueEnum};
 use d2vla::engine::layout::tensor_specs;
-use d2vla::engine::model::{Model, ModelOptions};
-use d2vla::engine::{init_checkpoint, Checkpoint, Engine, EngineOptions, EpisodeFile, ModelConfig, Mode, StoreDType};
+use d2vla::engine::model::ModelOptions;
+use d2vla::engine::{init_checkpoint, CallKind, Checkpoint, Engine, EpisodeFile, ModelConfig, Mode, StoreDType};
 use d2vla::kernels::{enumerate_adapters, DType as GpuDType, Gpu, GpuOptions, Kernels};
 
 #[derive(Parser)]
@@ -202,16 +202,6 @@ fn init(preset: &str, seed: u64, out: &Path, dtype: Option<DType>) -> Res<()> {
     Ok(())
 }
 
-fn ensure_runtime_dir() {
-    // Mesa's EGL (the GL backend) complains without XDG_RUNTIME_DIR.
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let dir = std::env::temp_dir().join("d2vla-xdg");
-        if std::fs::create_dir_all(&dir).is_ok() {
-            std::env::set_var("XDG_RUNTIME_DIR", dir);
-        }
-    }
-}
-
 /// wgpu's options from the environment, with `--backend` over WGPU_BACKEND.
 fn gpu_options(backend: Option<&str>) -> Res<GpuOptions> {
     let mut opts = GpuOptions::from_env();
@@ -305,14 +295,6 @@ pub fn checkpoint_or_cached(path: Option<&Path>, preset: &str) -> Res<Checkpoint
     }
 }
 
-/// The engine over an open checkpoint, with a progress bar while a large
-/// one uploads (on a terminal).
-pub fn load_engine(gpu: &Gpu, ckpt: &Checkpoint, options: &EngineOptions, model: ModelOptions) -> Res<Engine> {
-    let resolved = options.resolve(ckpt.config())?;
-    let model = Model::load_checkpoint(gpu, ckpt, model)?;
-    Ok(Engine { model, options: resolved })
-}
-
 pub fn parse_mode(name: &str) -> Res<Mode> {
     Ok(Mode::from_name(name)?)
 }
@@ -344,11 +326,11 @@ pub fn fmt_bytes(b: u64) -> String {
 
 /// History tokens each consumer read in the last call (view entries minus
 /// the current block's, age 0); `None` for a consumer that did not run.
-pub fn history_read(kind: d2vla::engine::CallKind, views: &[Vec<(usize, usize)>; 3]) -> [Option<usize>; 3] {
+pub fn history_read(kind: CallKind, views: &[Vec<(usize, usize)>; 3]) -> [Option<usize>; 3] {
     let hist = |v: &Vec<(usize, usize)>| v.iter().filter(|&&(age, _)| age != 0).count();
     match kind {
-        d2vla::engine::CallKind::Slow => [Some(hist(&views[0])), Some(hist(&views[1])), None],
-        d2vla::engine::CallKind::Fast => [None, None, Some(hist(&views[2]))],
+        CallKind::Slow => [Some(hist(&views[0])), Some(hist(&views[1])), None],
+        CallKind::Fast => [None, None, Some(hist(&views[2]))],
     }
 }
 
@@ -370,10 +352,11 @@ fn replay_cmd(
         Weights::Bf16 => GpuDType::BF16,
         Weights::F32 => GpuDType::F32,
     };
-    let engine = load_engine(&gpu, &ckpt, &file.options, ModelOptions { matmul_dtype })?;
+    // Engine::load shows the upload's progress bar (large uploads, on a terminal).
+    let engine = Engine::load(&gpu, &ckpt, &file.options, ModelOptions { matmul_dtype })?;
     let output = d2vla::engine::replay(&engine, &file, trace)?;
     output.write(out, &file.options)?;
-    let slow = output.kind.iter().filter(|k| matches!(k, d2vla::engine::CallKind::Slow)).count();
+    let slow = output.kind.iter().filter(|k| matches!(k, CallKind::Slow)).count();
     println!(
         "replayed {} calls ({slow} slow, {} fast, mode {}) on {}: wrote {}{}",
         output.calls,
@@ -388,7 +371,7 @@ fn replay_cmd(
 }
 
 fn main() -> ExitCode {
-    ensure_runtime_dir();
+    d2vla::ensure_xdg_runtime_dir();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         // --help, --version, and a bare `d2vla` (help on stderr): as clap does them.

@@ -5,13 +5,8 @@ use std::path::PathBuf;
 use std::process::{Command, Output};
 
 fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_d2vla"));
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let dir = std::env::temp_dir().join("d2vla-xdg");
-        let _ = std::fs::create_dir_all(&dir);
-        c.env("XDG_RUNTIME_DIR", dir);
-    }
-    c
+    // The tool sets up XDG_RUNTIME_DIR for GL itself, as a user runs it.
+    Command::new(env!("CARGO_BIN_EXE_d2vla"))
 }
 
 fn backends() -> Vec<String> {

@@ -11,11 +11,7 @@ use criterion::Criterion;
 use d2vla::kernels::{Gpu, GpuOptions, Kernels};
 
 pub fn backends() -> Vec<(String, Kernels)> {
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let dir = std::env::temp_dir().join("d2vla-xdg");
-        let _ = std::fs::create_dir_all(&dir);
-        std::env::set_var("XDG_RUNTIME_DIR", dir);
-    }
+    d2vla::ensure_xdg_runtime_dir();
     let list = std::env::var("D2VLA_BENCH_BACKENDS").unwrap_or_else(|_| "vulkan,gl".into());
     list.split(',')
         .map(str::trim)

@@ -92,12 +92,7 @@ impl IntoIterator for Locked {
 fn opened() -> &'static [Backend] {
     static ALL: OnceLock<Vec<Backend>> = OnceLock::new();
     ALL.get_or_init(|| {
-        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-            // Mesa's EGL complains without one; a private directory keeps it quiet.
-            let dir = std::env::temp_dir().join("d2vla-xdg");
-            let _ = std::fs::create_dir_all(&dir);
-            std::env::set_var("XDG_RUNTIME_DIR", dir);
-        }
+        d2vla::ensure_xdg_runtime_dir();
         let list = std::env::var("D2VLA_TEST_BACKENDS").unwrap_or_else(|_| "vulkan,gl".into());
         let out: Vec<Backend> = list
             .split(',')
