@@ -400,3 +400,31 @@ fn cli_replay_writes_the_library_replay() {
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success() && err.starts_with("d2vla: ") && err.contains("/nonexistent/c.safetensors"), "{err}");
 }
+
+/// A device lost during a replay is reported as the GPU error it is (with
+/// the call it happened in), not as a problem of the episode file; bad
+/// input in a call stays an input error naming the call.
+#[test]
+fn replay_keeps_the_error_kind() {
+    use d2vla::engine::EngineError;
+    use d2vla::kernels::{Gpu, GpuOptions};
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let file = episode_file(&cfg, EngineOptions::default(), 2);
+    for b in backends() {
+        let opts = GpuOptions { backends: Some(b.gpu().info().backend.into()), ..GpuOptions::from_env() };
+        let gpu = Gpu::with_options(&opts).unwrap();
+        let engine = Engine::load(&gpu, &w, &file.options, F32).unwrap();
+        gpu.destroy_device();
+        let err = replay(&engine, &file, false).unwrap_err();
+        assert!(matches!(err, EngineError::Gpu(_)), "{}: {err:?}", b.name);
+    }
+    // A state that is not finite, written past the file reader's checks.
+    let mut bad = file.clone();
+    bad.state[cfg.action_dim + 1] = f32::NAN;
+    let locked = backends();
+    let b = &locked[0];
+    let engine = Engine::load(b.gpu(), &w, &bad.options, F32).unwrap();
+    let err = replay(&engine, &bad, false).unwrap_err();
+    assert!(matches!(&err, EngineError::Input(m) if m.starts_with("call 1: ")), "{}: {err:?}", b.name);
+}

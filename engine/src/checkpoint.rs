@@ -180,7 +180,8 @@ struct Entry {
     range: Range<usize>,
 }
 
-fn shape_str(shape: &[usize]) -> String {
+/// `[a, b, c]` for shapes in messages (checkpoints and episode files).
+pub(crate) fn shape_str(shape: &[usize]) -> String {
     format!("{shape:?}")
 }
 
@@ -761,10 +762,11 @@ fn encode_values(values: &[f32], dtype: StoreDType, buf: &mut Vec<u8>) {
     }
 }
 
-/// Runs `write` on a temporary file beside `path`, then renames it to
-/// `path`; on any failure the temporary file is removed and `path` is left
-/// as it was.
-fn write_atomically(
+/// Runs `write` on a temporary file beside `path`, syncs it, then renames it
+/// to `path`; on any failure the temporary file is removed and `path` is
+/// left as it was. Every file d2vla writes (checkpoints, episode and replay
+/// files) goes through here, so none is ever left half written.
+pub(crate) fn write_atomically(
     path: &Path,
     write: impl FnOnce(&mut BufWriter<File>) -> Result<()>,
 ) -> Result<()> {
@@ -773,9 +775,11 @@ fn write_atomically(
         path: shown.clone(),
         source,
     };
-    let file_name = path.file_name().ok_or_else(|| EngineError::Checkpoint {
-        path: shown.clone(),
-        detail: "not a file name".into(),
+    let file_name = path.file_name().ok_or_else(|| {
+        io(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a file name",
+        ))
     })?;
     let mut tmp_name = std::ffi::OsString::from(".");
     tmp_name.push(file_name);

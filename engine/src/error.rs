@@ -1,5 +1,8 @@
 //! Errors of the engine: every bad config, checkpoint or input is one of
 //! these, naming what is wrong; GPU failures come through from the kernels.
+//! The kind says whose the problem is: the caller's (`Config`, `Tensor`,
+//! `Checkpoint`, `Io`, `Input`), the numbers' (`Numerics`), the device's
+//! (`Gpu`) or d2vla's own (`Internal`).
 
 use thiserror::Error;
 
@@ -23,6 +26,7 @@ pub enum EngineError {
         #[source]
         source: std::io::Error,
     },
+    /// The caller's input is wrong (a shape, a value, a call out of turn).
     #[error("input: {0}")]
     Input(String),
     /// A pass produced non-finite values (diverging weights, a corrupt
@@ -31,6 +35,56 @@ pub enum EngineError {
     Numerics(String),
     #[error(transparent)]
     Gpu(#[from] d2vla_kernels::Error),
+    /// An invariant of d2vla's own broke: a bug in d2vla, not in the
+    /// caller's input or files (report it; retrying the same input gives the
+    /// same error).
+    #[error("internal error (a bug in d2vla): {0}")]
+    Internal(String),
+}
+
+impl EngineError {
+    /// The same error with `what` (say `"call 3"`) before its message, of
+    /// the same kind: a lost device stays a GPU error, bad input stays
+    /// input. GPU and I/O errors carry their source's own message and are
+    /// returned as they are.
+    pub fn context(self, what: impl std::fmt::Display) -> Self {
+        use EngineError::*;
+        match self {
+            Config(m) => Config(format!("{what}: {m}")),
+            Tensor {
+                path,
+                tensor,
+                detail,
+            } => Tensor {
+                path,
+                tensor,
+                detail: format!("{what}: {detail}"),
+            },
+            Checkpoint { path, detail } => Checkpoint {
+                path,
+                detail: format!("{what}: {detail}"),
+            },
+            Input(m) => Input(format!("{what}: {m}")),
+            Numerics(m) => Numerics(format!("{what}: {m}")),
+            Internal(m) => Internal(format!("{what}: {m}")),
+            e @ (Io { .. } | Gpu(_)) => e,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn context_keeps_the_kind() {
+        let lost = EngineError::Gpu(d2vla_kernels::Error::DeviceLost("destroyed".into()));
+        assert!(matches!(lost.context("call 1"), EngineError::Gpu(_)));
+        let e = EngineError::Input("state must have 32 values".into()).context("call 2");
+        assert!(matches!(&e, EngineError::Input(m) if m == "call 2: state must have 32 values"), "{e}");
+        let e = EngineError::Numerics("NaN".into()).context("call 3");
+        assert!(matches!(&e, EngineError::Numerics(m) if m.starts_with("call 3")), "{e}");
+    }
 }
 
 pub type Result<T, E = EngineError> = std::result::Result<T, E>;

@@ -21,11 +21,13 @@
 //! the file and the tensor, never a panic.
 
 use std::collections::HashMap;
+use std::io::Write;
 use std::path::Path;
 
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 
+use crate::checkpoint::{shape_str, write_atomically};
 use crate::config::ModelConfig;
 use crate::episode::{CallKind, Engine, Observation};
 use crate::error::{EngineError, Result};
@@ -60,11 +62,6 @@ fn tensor_err(path: &str, tensor: &str, detail: String) -> EngineError {
     EngineError::Input(format!("episode file {path}: tensor {tensor}: {detail}"))
 }
 
-/// `[a, b, c]` for shapes in messages.
-fn shape_str(shape: &[usize]) -> String {
-    format!("{shape:?}")
-}
-
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
@@ -73,29 +70,19 @@ fn i32_bytes(v: &[i32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-/// Writes `bytes` to a temporary file beside `path`, then renames it into
-/// place: a failed write never leaves a half file under the name.
-fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let shown = path.display().to_string();
-    let io = |source| EngineError::Io {
-        path: shown.clone(),
-        source,
-    };
-    let name = path
-        .file_name()
-        .ok_or_else(|| EngineError::Input(format!("{shown} is not a file name")))?;
-    let mut tmp_name = std::ffi::OsString::from(".");
-    tmp_name.push(name);
-    tmp_name.push(format!(".tmp-{}", std::process::id()));
-    let tmp = path.with_file_name(tmp_name);
-    let result = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path));
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(io)
+/// Writes `bytes` to `path` through a temporary file renamed into place.
+fn write_bytes(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomically(path, |w| {
+        w.write_all(bytes).map_err(|source| EngineError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    })
 }
 
-/// Serializes named tensors `(name, dtype, shape, little-endian bytes)` with metadata.
+/// Serializes named tensors `(name, dtype, shape, little-endian bytes)` with
+/// metadata. The callers check every tensor's length against its shape
+/// first, so a failure here is d2vla's bug.
 fn serialize(
     tensors: &[(&str, Dtype, Vec<usize>, Vec<u8>)],
     metadata: HashMap<String, String>,
@@ -105,11 +92,11 @@ fn serialize(
         .map(|(name, dtype, shape, data)| {
             TensorView::new(*dtype, shape.clone(), data)
                 .map(|v| (name.to_string(), v))
-                .map_err(|e| EngineError::Input(format!("tensor {name}: {e}")))
+                .map_err(|e| EngineError::Internal(format!("tensor {name}: {e}")))
         })
         .collect::<Result<Vec<_>>>()?;
     safetensors::serialize(views, &Some(metadata))
-        .map_err(|e| EngineError::Input(format!("serializing an episode file: {e}")))
+        .map_err(|e| EngineError::Internal(format!("serializing tensors: {e}")))
 }
 
 /// A tensor of the file, its dtype and rank checked.
@@ -561,7 +548,7 @@ impl EpisodeFile {
 
     /// Writes the file (through a temporary file renamed into place).
     pub fn write(&self, path: impl AsRef<Path>) -> Result<()> {
-        write_atomically(path.as_ref(), &self.to_bytes()?)
+        write_bytes(path.as_ref(), &self.to_bytes()?)
     }
 }
 
@@ -622,9 +609,11 @@ pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<Replay
     ];
     let mut scores: [Vec<f32>; 3] = Default::default();
     for i in 0..file.calls {
+        // The call's index, the error's kind unchanged: a lost device is
+        // still a GPU error, not the file's fault.
         let chunk = episode
             .step_with_noise(&file.observation(i), file.noise(i))
-            .map_err(|e| EngineError::Input(format!("call {i}: {e}")))?;
+            .map_err(|e| e.context(format_args!("call {i}")))?;
         actions.extend_from_slice(&chunk.actions);
         kind.push(chunk.kind);
         t.push(chunk.t);
@@ -728,7 +717,7 @@ impl ReplayOutput {
 
     /// Writes the output file (through a temporary file renamed into place).
     pub fn write(&self, path: impl AsRef<Path>, options: &EngineOptions) -> Result<()> {
-        write_atomically(path.as_ref(), &self.to_bytes(options)?)
+        write_bytes(path.as_ref(), &self.to_bytes(options)?)
     }
 
     /// FNV-1a (64-bit) over the actions' f32 bit patterns, little-endian: a
