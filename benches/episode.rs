@@ -1,8 +1,11 @@
-//! Whole calls of an episode at `tiny` (or `D2VLA_BENCH_MODEL`, e.g. `mid`) on each backend: a slow call (SigLIP,
-//! VLM prefill against the slow memory, 10-step solve, score updates) and a
-//! fast call (SigLIP, adapter, solve), each one submission, with the
-//! analytical FLOPs of SPEC §8; then the per-call latencies of a 24-call
-//! episode by kind, and GPU memory by component.
+//! Whole calls of an episode at `tiny` (or `D2VLA_BENCH_MODEL`, e.g. `mid`)
+//! on each backend and mode: the first call of an episode (slow, empty
+//! memory) under criterion; then the median latency of slow and fast calls
+//! once the slow memory is full, a profiled slow and fast call, and GPU
+//! memory by component. Every FLOP figure is SPEC §8's analytical cost of
+//! the views the calls actually read (`Episode::last_views`), so the
+//! empty-memory call is not credited with a full memory's work, nor a
+//! selecting mode with the entries it skipped.
 
 mod common;
 
@@ -11,7 +14,24 @@ use d2vla::engine::config::ModelConfig;
 use d2vla::engine::layout::HostWeights;
 use d2vla::engine::model::plan::flops;
 use d2vla::engine::model::ModelOptions;
-use d2vla::engine::{CallKind, Engine, EngineOptions, Mode, Observation};
+use d2vla::engine::{CallKind, Engine, EngineOptions, Episode, Mode, Observation};
+
+/// SPEC §8's FLOPs of the last call of `ep` (of `kind`, with `steps` Euler
+/// steps), from the read views it used: `p` (history only) feeds the
+/// prefill, `s` (slow calls) or `f` (fast calls) the velocity, each with the
+/// current block.
+fn call_flops(cfg: &ModelConfig, steps: usize, kind: CallKind, ep: &Episode<'_>) -> f64 {
+    let [p, s, f] = ep.last_views().unwrap().map(|v| v.len());
+    let per_step = |view| steps as f64 * flops::velocity(cfg, view);
+    match kind {
+        CallKind::Slow => flops::siglip(cfg) + flops::prefill(cfg, p) + per_step(s),
+        CallKind::Fast => flops::siglip(cfg) + flops::adapter(cfg) + per_step(f),
+    }
+}
+
+fn mean(v: &[f64]) -> Option<f64> {
+    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+}
 
 fn main() {
     let mut c = common::criterion();
@@ -24,31 +44,40 @@ fn main() {
     let state = vec![0.0; cfg.action_dim];
     let cams = vec![true; cfg.cameras];
     let obs = Observation { images: &images, camera_available: &cams, state: &state };
-    let p = cfg.block_len();
-    let slow_flops = flops::siglip(&cfg) + flops::prefill(&cfg, 3 * p) + 10.0 * flops::velocity(&cfg, 4 * p);
-    let fast_flops = flops::siglip(&cfg) + flops::adapter(&cfg) + 10.0 * flops::velocity(&cfg, 2 * p);
     for (name, k) in common::backends() {
         for mode in [Mode::D2vla, Mode::FullKv, Mode::SingleFrame] {
             let opts = EngineOptions { mode, ..Default::default() };
+            let o = opts.resolve(&cfg).unwrap();
             let engine = Engine::load(k.gpu(), &w, &opts, ModelOptions::default()).unwrap();
             let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
             let id = |b: &str| format!("episode/{preset}/{name}/{}/{b}", mode.name());
-            bench(&mut c, &id("first call (slow, empty memory)"), Cost { flops: slow_flops, bytes: 0.0 }, || {
+            // The first call reads an empty memory: its cost from its own views.
+            ep.reset();
+            ep.step(&obs).unwrap();
+            let first_flops = call_flops(&cfg, o.steps, CallKind::Slow, &ep);
+            bench(&mut c, &id("first call (slow, empty memory)"), Cost { flops: first_flops, bytes: 0.0 }, || {
                 ep.reset();
                 ep.step(&obs).unwrap();
             });
-            // A 24-call episode: medians by kind once the memories are full.
+            // Medians by kind once the slow memory is full: after
+            // (N_slow − 1)·V/E warm-up calls, 15 measured ones (5 cycles at
+            // the default V = 3E), each with the FLOPs of what it read.
+            let warmup = (o.n_slow - 1) * o.v / o.e;
             ep.reset();
-            let mut lat = (Vec::new(), Vec::new());
-            for i in 0..24 {
+            let (mut lat, mut work) = ((Vec::new(), Vec::new()), (Vec::new(), Vec::new()));
+            for i in 0..warmup + 15 {
                 let chunk = ep.step(&obs).unwrap();
-                if i >= 6 {
-                    match chunk.kind {
-                        CallKind::Slow => lat.0.push(chunk.latency.as_secs_f64()),
-                        CallKind::Fast => lat.1.push(chunk.latency.as_secs_f64()),
-                    }
+                if i < warmup {
+                    continue;
                 }
+                let (l, f) = match chunk.kind {
+                    CallKind::Slow => (&mut lat.0, &mut work.0),
+                    CallKind::Fast => (&mut lat.1, &mut work.1),
+                };
+                l.push(chunk.latency.as_secs_f64());
+                f.push(call_flops(&cfg, o.steps, chunk.kind, &ep));
             }
+            let (slow_flops, fast_flops) = (mean(&work.0), mean(&work.1));
             let median = |v: &mut Vec<f64>| {
                 v.sort_by(f64::total_cmp);
                 v.get(v.len() / 2).copied()
@@ -70,18 +99,20 @@ fn main() {
             }
             let (slow, fast) = (median(&mut lat.0), median(&mut lat.1));
             let m = ep.memory();
+            let gflop = |f: Option<f64>| f.map_or("-".to_string(), |f| format!("{:.4} GFLOP", f / 1e9));
+            let ratio = |a: Option<f64>, b: Option<f64>| match (a, b) {
+                (Some(a), Some(b)) => format!("{:.2}", a / b),
+                _ => "-".into(),
+            };
             println!(
-                "episode/{preset}/{name}/{}: median slow call {} ({:.4} GFLOP), fast call {} ({:.4} GFLOP), fast/slow {} (analytical {:.2}); GPU memory: weights {:.2} MB, slow memory {:.2} MB, fast memory {:.2} MB, scores {:.3} MB, scratch {:.2} MB",
+                "episode/{preset}/{name}/{}: memory full after {warmup} calls: median slow call {} ({}), fast call {} ({}), fast/slow {} (analytical {}); GPU memory: weights {:.2} MB, slow memory {:.2} MB, fast memory {:.2} MB, scores {:.3} MB, scratch {:.2} MB",
                 mode.name(),
                 ms(slow),
-                slow_flops / 1e9,
+                gflop(slow_flops),
                 ms(fast),
-                fast_flops / 1e9,
-                match (slow, fast) {
-                    (Some(s), Some(f)) => format!("{:.2}", f / s),
-                    _ => "-".into(),
-                },
-                fast_flops / slow_flops,
+                gflop(fast_flops),
+                ratio(fast, slow),
+                ratio(fast_flops, slow_flops),
                 m.weights as f64 / 1e6,
                 m.slow_memory as f64 / 1e6,
                 m.fast_memory as f64 / 1e6,

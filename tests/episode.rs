@@ -48,14 +48,30 @@ fn weights(cfg: &ModelConfig) -> HostWeights {
 
 const F32: ModelOptions = ModelOptions { matmul_dtype: DType::F32 };
 
+/// Asserts `got` has `want`'s length and |g − w| ≤ `tol(w)` everywhere (a
+/// NaN fails), naming the first entry that is not: a truncated or padded
+/// result fails here rather than passing a `zip`.
+#[track_caller]
+fn assert_close(what: &str, got: &[f32], want: &[f32], tol: impl Fn(f32) -> f32) {
+    assert_eq!(got.len(), want.len(), "{what}: {} values, the reference has {}", got.len(), want.len());
+    for (j, (&g, &w)) in got.iter().zip(want).enumerate() {
+        assert!((g - w).abs() <= tol(w), "{what} {j}: {g} vs {w}");
+    }
+}
+
 #[test]
 fn episode_follows_the_dual_rate_schedule() {
     let cfg = ModelConfig::tiny();
     let w = weights(&cfg);
     let obs = observations(&cfg, 13);
-    for b in backends() {
-        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
-        let (e, v) = (engine.options.e, engine.options.v);
+    // The default V = 3E, and V = 2E: the schedule comes from the options.
+    let schedules = [EngineOptions::default(), EngineOptions { v: Some(2 * cfg.action_horizon), ..Default::default() }];
+    for (b, options) in backends().iter().flat_map(|b| schedules.iter().map(move |o| (b, o))) {
+        let resolved = options.resolve(&cfg).unwrap();
+        let engine = Engine::load(b.gpu(), &w, options, F32).unwrap();
+        let (e, v) = (resolved.e, resolved.v);
+        // The schedule must put fast calls between slow ones for this test to see both.
+        assert!(v > e && v % e == 0, "V = {v}, E = {e}");
         let mut ep = engine.start_episode(&[1, 2, 3, 4]).unwrap();
         for (i, o) in obs.iter().enumerate() {
             let chunk = ep
@@ -63,15 +79,15 @@ fn episode_follows_the_dual_rate_schedule() {
                 .unwrap();
             let t = i * e;
             assert_eq!(chunk.t, t);
-            assert_eq!(chunk.kind, if t % v == 0 { CallKind::Slow } else { CallKind::Fast }, "{} call {i}", b.name);
+            assert_eq!(chunk.kind, if t % v == 0 { CallKind::Slow } else { CallKind::Fast }, "{} V = {v} call {i}", b.name);
             assert!(chunk.actions.iter().all(|a| a.is_finite()), "{} call {i}", b.name);
             let [vp, vs, vf] = ep.last_views().unwrap();
-            let slow_calls = i / 3 + 1;
+            let slow_calls = i / (v / e) + 1;
             match chunk.kind {
                 CallKind::Slow => {
                     assert!(vf.is_empty());
-                    assert!(vp.iter().all(|&(age, _)| age >= 1 && age < engine.options.n_slow), "{vp:?}");
-                    assert_eq!(vp.is_empty(), slow_calls == 1, "call {i}: {}", vp.len());
+                    assert!(vp.iter().all(|&(age, _)| age >= 1 && age < resolved.n_slow), "{vp:?}");
+                    assert_eq!(vp.is_empty(), slow_calls == 1, "{} V = {v} call {i}: {} entries of p", b.name, vp.len());
                     assert!(vs.iter().any(|&(age, _)| age == 0));
                 }
                 CallKind::Fast => {
@@ -80,7 +96,7 @@ fn episode_follows_the_dual_rate_schedule() {
                 }
             }
             let [sp, ss, sf] = ep.scores_by_age().unwrap();
-            assert!(sp.len() <= engine.options.n_slow && ss.len() == sp.len() && sf.len() <= engine.options.n_fast);
+            assert!(sp.len() <= resolved.n_slow && ss.len() == sp.len() && sf.len() <= resolved.n_fast);
             for s in sp.iter().chain(&ss).chain(&sf).flatten().flatten() {
                 assert!(s.is_finite() && (0.0..=1.0).contains(s), "score {s}");
             }
@@ -217,18 +233,16 @@ fn engine_matches_the_reference_episode() {
                 assert_eq!(vs, want.view_s, "{label}: view s");
                 assert_eq!(vf, want.view_f, "{label}: view f");
                 let scale = want.actions.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-                for (j, (g, r)) in got.actions.iter().zip(&want.actions).enumerate() {
-                    assert!((g - r).abs() <= 1e-3 * scale, "{label}: action {j}: {g} vs {r}");
-                }
+                assert_close(&format!("{label}: action"), &got.actions, &want.actions, |_| 1e-3 * scale);
                 let [sp, ss, sf] = ep.scores_by_age().unwrap();
                 for (name, g, r) in [("p", &sp, &want.scores_p), ("s", &ss, &want.scores_s), ("f", &sf, &want.scores_f)] {
                     let r: Vec<&Vec<Vec<f32>>> = r.iter().flatten().collect();
                     assert_eq!(g.len(), r.len(), "{label}: {name} blocks");
-                    for (gb, rb) in g.iter().zip(r) {
-                        for (gl, rl) in gb.iter().zip(rb) {
-                            for (x, y) in gl.iter().zip(rl) {
-                                assert!((x - y).abs() <= 1e-5 + 1e-3 * y.abs(), "{label}: {name} score {x} vs {y}");
-                            }
+                    for (age, (gb, rb)) in g.iter().zip(r).enumerate() {
+                        assert_eq!(gb.len(), rb.len(), "{label}: {name} block {age}: layers");
+                        for (l, (gl, rl)) in gb.iter().zip(rb).enumerate() {
+                            let what = format!("{label}: {name} block {age} layer {l}: score");
+                            assert_close(&what, gl, rl, |y| 1e-5 + 1e-3 * y.abs());
                         }
                     }
                 }
@@ -342,7 +356,12 @@ fn profiled_calls_time_each_stage() {
             let names: Vec<&str> = stages.iter().map(|(n, _)| *n).collect();
             let block = if i == 0 { "vlm prefill" } else { "adapter" };
             assert!(names.contains(&"siglip") && names.contains(&"expert solve") && names.contains(&block), "{names:?}");
-            assert!(stages.iter().map(|(_, t)| *t).sum::<std::time::Duration>() <= chunk.latency);
+            // Every stage did measurable work, and the stages fit in the call.
+            for (name, t) in stages {
+                assert!(*t > std::time::Duration::ZERO, "{} call {i}: stage {name} took {t:?}", b.name);
+            }
+            let sum: std::time::Duration = stages.iter().map(|(_, t)| *t).sum();
+            assert!(sum <= chunk.latency, "{} call {i}: stages {sum:?} > the call's {:?}", b.name, chunk.latency);
         }
     }
 }
@@ -372,7 +391,7 @@ fn full_kv_equals_ratio_one_and_robot_units() {
         let state = stats.normalize_state(&raw, cfg.action_dim).unwrap();
         let model = model_ep.step(&Observation { images: &obs[0].images, camera_available: &obs[0].cams, state: &state }).unwrap();
         assert_eq!(robot.actions.len(), cfg.action_horizon * 3);
-        assert_eq!(robot.execute().len(), ratio1.options.e * 3);
+        assert_eq!(robot.execute().len(), one.resolve(&cfg).unwrap().e * 3);
         for h in 0..cfg.action_horizon {
             let a = &model.actions[h * cfg.action_dim..];
             let want = [(a[0] + 1.0) / 2.0 * 4.000001 - 2.0 + 0.5, (a[1] + 1.0) / 2.0 * 4.000001 - 2.0 - 0.25, (a[2] + 1.0) / 2.0 * 1.000001];

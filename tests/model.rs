@@ -57,13 +57,28 @@ fn weights(cfg: &ModelConfig, seed: u64, dtype: DType) -> HostWeights {
     if dtype == DType::BF16 {
         // The GPU holds matmul weights and the token table in bf16: the
         // reference reads the same values.
+        let before = w.clone();
         w.round_matmul_to_bf16();
+        // Rounded: every matmul weight (else the reference would read
+        // values the GPU does not hold), and only those (vectors stay f32).
+        let mut changed = 0;
+        for spec in tensor_specs(cfg) {
+            let (old, new) = (&before.tensors[&spec.name].data, &w.tensors[&spec.name].data);
+            match spec.role {
+                Role::Matmul => {
+                    let exact = new.iter().all(|&v| half::bf16::from_f32(v).to_f32() == v);
+                    assert!(exact, "{}: a matmul weight not rounded to bf16", spec.name);
+                    changed += usize::from(old != new);
+                }
+                Role::Vector => assert_eq!(old, new, "{}: a vector rounded", spec.name),
+            }
+        }
+        assert!(changed > 0, "no matmul weight changed by rounding to bf16");
         let [table, _] = token_table_names();
         for v in &mut w.tensors.get_mut(&table).unwrap().data {
             *v = half::bf16::from_f32(*v).to_f32();
         }
     }
-    assert!(tensor_specs(cfg).iter().any(|s| s.role == Role::Matmul));
     w
 }
 
