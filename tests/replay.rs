@@ -401,9 +401,10 @@ fn cli_replay_writes_the_library_replay() {
     assert!(!run.status.success() && err.starts_with("d2vla: ") && err.contains("/nonexistent/c.safetensors"), "{err}");
 }
 
-/// A device lost during a replay is reported as the GPU error it is (with
-/// the call it happened in), not as a problem of the episode file; bad
-/// input in a call stays an input error naming the call.
+/// A replay's errors keep their kind (and name the call): a lost device is
+/// the GPU error it is, not a problem of the episode file; non-finite
+/// actions from a broken checkpoint are a numerics error; bad input in a
+/// call stays an input error.
 #[test]
 fn replay_keeps_the_error_kind() {
     use d2vla::engine::EngineError;
@@ -419,11 +420,16 @@ fn replay_keeps_the_error_kind() {
         let err = replay(&engine, &file, false).unwrap_err();
         assert!(matches!(err, EngineError::Gpu(_)), "{}: {err:?}", b.name);
     }
+    let locked = backends();
+    let b = &locked[0];
+    let mut nan = w.clone();
+    nan.tensors.get_mut("action_out_proj.bias").unwrap().data[3] = f32::NAN;
+    let engine = Engine::load(b.gpu(), &nan, &file.options, F32).unwrap();
+    let err = replay(&engine, &file, false).unwrap_err();
+    assert!(matches!(&err, EngineError::Numerics(m) if m.starts_with("call 0: ")), "{}: {err:?}", b.name);
     // A state that is not finite, written past the file reader's checks.
     let mut bad = file.clone();
     bad.state[cfg.action_dim + 1] = f32::NAN;
-    let locked = backends();
-    let b = &locked[0];
     let engine = Engine::load(b.gpu(), &w, &bad.options, F32).unwrap();
     let err = replay(&engine, &bad, false).unwrap_err();
     assert!(matches!(&err, EngineError::Input(m) if m.starts_with("call 1: ")), "{}: {err:?}", b.name);
