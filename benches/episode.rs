@@ -43,10 +43,17 @@ fn main() {
     let images = vec![0.1; cfg.cameras * 3 * side * side];
     let state = vec![0.0; cfg.action_dim];
     let cams = vec![true; cfg.cameras];
-    let obs = Observation { images: &images, camera_available: &cams, state: &state };
+    let obs = Observation {
+        images: &images,
+        camera_available: &cams,
+        state: &state,
+    };
     for (name, k) in common::backends() {
         for mode in [Mode::D2vla, Mode::FullKv, Mode::SingleFrame] {
-            let opts = EngineOptions { mode, ..Default::default() };
+            let opts = EngineOptions {
+                mode,
+                ..Default::default()
+            };
             let o = opts.resolve(&cfg).unwrap();
             let engine = Engine::load(k.gpu(), &w, &opts, ModelOptions::default()).unwrap();
             let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
@@ -55,10 +62,18 @@ fn main() {
             ep.reset();
             ep.step(&obs).unwrap();
             let first_flops = call_flops(&cfg, o.steps, CallKind::Slow, &ep);
-            bench(&mut c, &id("first call (slow, empty memory)"), Cost { flops: first_flops, bytes: 0.0 }, || {
-                ep.reset();
-                ep.step(&obs).unwrap();
-            });
+            bench(
+                &mut c,
+                &id("first call (slow, empty memory)"),
+                Cost {
+                    flops: first_flops,
+                    bytes: 0.0,
+                },
+                || {
+                    ep.reset();
+                    ep.step(&obs).unwrap();
+                },
+            );
             // Medians by kind once the slow memory is full: after
             // (N_slow − 1)·V/E warm-up calls, 15 measured ones (5 cycles at
             // the default V = 3E), each with the FLOPs of what it read.
@@ -88,7 +103,11 @@ fn main() {
             let noise = vec![0.0; cfg.action_horizon * cfg.action_dim];
             for _ in 0..2 {
                 let (chunk, profile) = ep.step_profiled(&obs, &noise).unwrap();
-                let parts: Vec<String> = profile.stages.iter().map(|(n, t)| format!("{n} {:.2} ms", t.as_secs_f64() * 1e3)).collect();
+                let parts: Vec<String> = profile
+                    .stages
+                    .iter()
+                    .map(|(n, t)| format!("{n} {:.2} ms", t.as_secs_f64() * 1e3))
+                    .collect();
                 println!(
                     "episode/{preset}/{name}/{}: {:?} call stages ({} clock): {}",
                     mode.name(),
@@ -99,7 +118,8 @@ fn main() {
             }
             let (slow, fast) = (median(&mut lat.0), median(&mut lat.1));
             let m = ep.memory();
-            let gflop = |f: Option<f64>| f.map_or("-".to_string(), |f| format!("{:.4} GFLOP", f / 1e9));
+            let gflop =
+                |f: Option<f64>| f.map_or("-".to_string(), |f| format!("{:.4} GFLOP", f / 1e9));
             let ratio = |a: Option<f64>, b: Option<f64>| match (a, b) {
                 (Some(a), Some(b)) => format!("{:.2}", a / b),
                 _ => "-".into(),

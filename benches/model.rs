@@ -35,7 +35,9 @@ fn main() {
         let fast = KvRing::new(gpu, &cfg, 2).unwrap();
         // Three full historical blocks in slots 0..3, all slots valid.
         let cap = 4 * p;
-        let hist: Vec<u32> = (0..3u32).flat_map(|s| (0..p as u32).flat_map(move |t| [s, t])).collect();
+        let hist: Vec<u32> = (0..3u32)
+            .flat_map(|s| (0..p as u32).flat_map(move |t| [s, t]))
+            .collect();
         let mut pairs = hist.clone();
         pairs.resize(2 * cap, u32::MAX);
         let view = Tensor::from_u32(gpu, &[cap, 2], &pairs).unwrap();
@@ -48,13 +50,24 @@ fn main() {
 
         let s = Siglip::new(&model).unwrap();
         let v = &cfg.vision;
-        s.set_images(&model, &vec![0.1; cfg.cameras * 3 * v.image_size * v.image_size]).unwrap();
+        s.set_images(
+            &model,
+            &vec![0.1; cfg.cameras * 3 * v.image_size * v.image_size],
+        )
+        .unwrap();
         let pre = Prefill::new(&model, &slow, 3, &view, &view_len, cap, Some(&s.tokens)).unwrap();
         pre.set_block(&model, &vec![true; p], &[1, 2, 3]).unwrap();
         let solve = ExpertSolve::new(&model, &slow, &cond_view, &cond_len, cap, 10).unwrap();
-        solve.set_inputs(&model, &vec![0.5; cfg.action_horizon * cfg.action_dim], &vec![0.1; cfg.action_dim]).unwrap();
+        solve
+            .set_inputs(
+                &model,
+                &vec![0.5; cfg.action_horizon * cfg.action_dim],
+                &vec![0.1; cfg.action_dim],
+            )
+            .unwrap();
         let ad = Adapter::new(&model, &s.tokens, &slow, 3, &fast, 0).unwrap();
-        ad.set_inputs(&model, 1.0 / 3.0, &[true; 3], &vec![true; p]).unwrap();
+        ad.set_inputs(&model, 1.0 / 3.0, &[true; 3], &vec![true; p])
+            .unwrap();
         // First runs compile nothing new but touch every buffer once.
         s.run(&model).unwrap();
         pre.run(&model).unwrap();
@@ -63,12 +76,42 @@ fn main() {
 
         let wbytes = model.weights.bytes() as f64;
         let id = |b: &str| format!("model/{preset}/{name}/{b}");
-        bench(&mut c, &id("siglip"), Cost { flops: flops::siglip(&cfg), bytes: wbytes * 0.0 }, || s.run(&model).unwrap());
-        bench(&mut c, &id("prefill(3 blocks)"), Cost { flops: flops::prefill(&cfg, 3 * p), bytes: 0.0 }, || pre.run(&model).unwrap());
-        bench(&mut c, &id("expert solve(10 steps, 4 blocks)"), Cost { flops: 10.0 * flops::velocity(&cfg, 4 * p), bytes: 0.0 }, || {
-            solve.run(&model).unwrap()
-        });
-        bench(&mut c, &id("adapter"), Cost { flops: flops::adapter(&cfg), bytes: 0.0 }, || ad.run(&model).unwrap());
+        bench(
+            &mut c,
+            &id("siglip"),
+            Cost {
+                flops: flops::siglip(&cfg),
+                bytes: wbytes * 0.0,
+            },
+            || s.run(&model).unwrap(),
+        );
+        bench(
+            &mut c,
+            &id("prefill(3 blocks)"),
+            Cost {
+                flops: flops::prefill(&cfg, 3 * p),
+                bytes: 0.0,
+            },
+            || pre.run(&model).unwrap(),
+        );
+        bench(
+            &mut c,
+            &id("expert solve(10 steps, 4 blocks)"),
+            Cost {
+                flops: 10.0 * flops::velocity(&cfg, 4 * p),
+                bytes: 0.0,
+            },
+            || solve.run(&model).unwrap(),
+        );
+        bench(
+            &mut c,
+            &id("adapter"),
+            Cost {
+                flops: flops::adapter(&cfg),
+                bytes: 0.0,
+            },
+            || ad.run(&model).unwrap(),
+        );
         println!(
             "model/{preset}/{name}: dispatches per run: prefill {}, expert solve {}; weights {:.1} MB",
             pre.dispatches(),

@@ -17,7 +17,9 @@
 use std::process::ExitCode;
 
 use d2vla::engine::model::ModelOptions;
-use d2vla::engine::{init_checkpoint, Checkpoint, Engine, EngineOptions, ModelConfig, Observation, StoreDType};
+use d2vla::engine::{
+    init_checkpoint, Checkpoint, Engine, EngineOptions, ModelConfig, Observation, StoreDType,
+};
 use d2vla::kernels::Gpu;
 
 /// Control calls in the loop.
@@ -39,18 +41,24 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
 
     // The application's own device.
     let instance = wgpu::Instance::default();
-    let adapter = pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions::default()))?;
+    let adapter =
+        pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions::default()))?;
     // Ask for what the engine's kernels can use where the adapter has it:
     // subgroups (the CPU adapters' GEMM) and timestamps (profiled calls),
     // and the adapter's own limits (large models bind large buffers).
-    let features = adapter.features() & (wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY);
+    let features =
+        adapter.features() & (wgpu::Features::SUBGROUP | wgpu::Features::TIMESTAMP_QUERY);
     let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
         label: Some("my application"),
         required_features: features,
         required_limits: adapter.limits(),
         ..Default::default()
     }))?;
-    println!("application device on {} ({:?})", adapter.get_info().name, adapter.get_info().backend);
+    println!(
+        "application device on {} ({:?})",
+        adapter.get_info().name,
+        adapter.get_info().backend
+    );
 
     // Hand it to the engine: the application keeps its handles.
     let gpu = Gpu::from_device(device.clone(), queue.clone());
@@ -71,7 +79,12 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let cfg = engine.config();
     // E, the actions to execute per call: the options as the engine runs them.
     let (side, e) = (cfg.vision.image_size, options.resolve(cfg)?.e);
-    println!("policy {} loaded: {} cameras of {side}×{side}, horizon H = {}, executing E = {e} per call", path.display(), cfg.cameras, cfg.action_horizon);
+    println!(
+        "policy {} loaded: {} cameras of {side}×{side}, horizon H = {}, executing E = {e} per call",
+        path.display(),
+        cfg.cameras,
+        cfg.action_horizon
+    );
 
     let mut episode = engine.start_episode(&[2, 17, 101])?;
     let mut state = vec![0.0f32; cfg.action_dim];
@@ -81,7 +94,11 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
             .map(|i| (((i % side) + call * 3) % side) as f32 / side as f32 * 2.0 - 1.0)
             .collect();
         let cameras = vec![true; cfg.cameras];
-        let chunk = episode.step(&Observation { images: &images, camera_available: &cameras, state: &state })?;
+        let chunk = episode.step(&Observation {
+            images: &images,
+            camera_available: &cameras,
+            state: &state,
+        })?;
         println!("call {call}: t = {}, {:?} call, {:.1} ms; executing {e} actions (first 7 dims, model space):", chunk.t, chunk.kind, chunk.latency.as_secs_f64() * 1e3);
         for (k, action) in chunk.actions.chunks(cfg.action_dim).take(e).enumerate() {
             let dims: Vec<String> = action.iter().take(7).map(|a| format!("{a:+.3}")).collect();

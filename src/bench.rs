@@ -11,13 +11,19 @@ use std::path::PathBuf;
 
 use d2vla::engine::model::plan::{flops, Plan, PlanOptions};
 use d2vla::engine::model::ModelOptions;
-use d2vla::engine::{CallKind, Checkpoint, Engine, EngineOptions, MemoryReport, Mode, ModelConfig, Observation, PerConsumer};
+use d2vla::engine::{
+    CallKind, Checkpoint, Engine, EngineOptions, MemoryReport, Mode, ModelConfig, Observation,
+    PerConsumer,
+};
 use d2vla::kernels::Gpu;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::json;
 
 use crate::demo::{state, Scene};
-use crate::{adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, median, open_gpu, Res};
+use crate::{
+    adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, median, open_gpu,
+    Res,
+};
 
 pub struct Args {
     pub preset: String,
@@ -53,10 +59,14 @@ impl Measured {
     fn gflop(&self, cfg: &ModelConfig, steps: usize) -> (Option<f64>, Option<f64>) {
         let v = |g: usize| mean(&self.view[g]).map(|x| x.round() as usize);
         let slow = (!self.slow.is_empty()).then(|| {
-            flops::siglip(cfg) + flops::prefill(cfg, v(0).unwrap_or(0)) + steps as f64 * flops::velocity(cfg, v(1).unwrap_or(0))
+            flops::siglip(cfg)
+                + flops::prefill(cfg, v(0).unwrap_or(0))
+                + steps as f64 * flops::velocity(cfg, v(1).unwrap_or(0))
         });
         let fast = (!self.fast.is_empty()).then(|| {
-            flops::siglip(cfg) + flops::adapter(cfg) + steps as f64 * flops::velocity(cfg, v(2).unwrap_or(0))
+            flops::siglip(cfg)
+                + flops::adapter(cfg)
+                + steps as f64 * flops::velocity(cfg, v(2).unwrap_or(0))
         });
         (slow.map(|f| f / 1e9), fast.map(|f| f / 1e9))
     }
@@ -68,7 +78,9 @@ fn progress(total: u64) -> Option<ProgressBar> {
         return None;
     }
     let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
-    if let Ok(style) = ProgressStyle::with_template("{msg:<24} [{bar:40}] {pos}/{len} calls, eta {eta}") {
+    if let Ok(style) =
+        ProgressStyle::with_template("{msg:<24} [{bar:40}] {pos}/{len} calls, eta {eta}")
+    {
         bar.set_style(style.progress_chars("=> "));
     }
     Some(bar)
@@ -90,11 +102,21 @@ fn measure(
     let engine = Engine::load(gpu, ckpt, options, ModelOptions::default())?;
     let cfg = engine.config();
     let mut ep = engine.start_episode(&[2, 17, 101, 45, 9])?;
-    let mut m = Measured { slow: Vec::new(), fast: Vec::new(), read: Default::default(), view: Default::default(), memory: ep.memory() };
+    let mut m = Measured {
+        slow: Vec::new(),
+        fast: Vec::new(),
+        read: Default::default(),
+        view: Default::default(),
+        memory: ep.memory(),
+    };
     for i in 0..warmup + calls {
         let (images, cams) = scene.frame(i);
         let st = state(cfg, i);
-        let chunk = ep.step(&Observation { images: &images, camera_available: &cams, state: &st })?;
+        let chunk = ep.step(&Observation {
+            images: &images,
+            camera_available: &cams,
+            state: &st,
+        })?;
         if let Some(b) = bar {
             b.inc(1);
         }
@@ -162,7 +184,9 @@ pub fn run(args: &Args) -> Res<()> {
     let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?;
     let cfg = ckpt.config().clone();
     let defaults = EngineOptions::default().resolve(&cfg)?;
-    let warmup = args.warmup.unwrap_or((defaults.n_slow - 1) * defaults.v / defaults.e);
+    let warmup = args
+        .warmup
+        .unwrap_or((defaults.n_slow - 1) * defaults.v / defaults.e);
     let scene = Scene::new(&cfg);
     let per_run = (warmup + args.calls) as u64;
     let bar = progress(per_run * (3 + RATIOS.len()) as u64);
@@ -172,16 +196,44 @@ pub fn run(args: &Args) -> Res<()> {
         if let Some(b) = &bar {
             b.set_message(format!("mode {}", mode.name()));
         }
-        let options = EngineOptions { mode, ..Default::default() };
-        modes.push((mode, measure(&gpu, &ckpt, &options, &scene, warmup, args.calls, bar.as_ref())?));
+        let options = EngineOptions {
+            mode,
+            ..Default::default()
+        };
+        modes.push((
+            mode,
+            measure(
+                &gpu,
+                &ckpt,
+                &options,
+                &scene,
+                warmup,
+                args.calls,
+                bar.as_ref(),
+            )?,
+        ));
     }
     let mut sweep = Vec::new();
     for r in RATIOS {
         if let Some(b) = &bar {
             b.set_message(format!("d2vla at ratio {r:.1}"));
         }
-        let options = EngineOptions { ratio: PerConsumer::all(r), ..Default::default() };
-        sweep.push((r, measure(&gpu, &ckpt, &options, &scene, warmup, args.calls, bar.as_ref())?));
+        let options = EngineOptions {
+            ratio: PerConsumer::all(r),
+            ..Default::default()
+        };
+        sweep.push((
+            r,
+            measure(
+                &gpu,
+                &ckpt,
+                &options,
+                &scene,
+                warmup,
+                args.calls,
+                bar.as_ref(),
+            )?,
+        ));
     }
     if let Some(b) = bar {
         b.finish_and_clear();
@@ -228,7 +280,12 @@ pub fn run(args: &Args) -> Res<()> {
         );
         for (mode, m) in &modes {
             let (gs, gf) = m.gflop(&cfg, steps);
-            let hist = format!("{}/{}/{}", fmt_read(m.read_mean(0)), fmt_read(m.read_mean(1)), fmt_read(m.read_mean(2)));
+            let hist = format!(
+                "{}/{}/{}",
+                fmt_read(m.read_mean(0)),
+                fmt_read(m.read_mean(1)),
+                fmt_read(m.read_mean(2))
+            );
             println!(
                 "{:<13} {:>10} {:>10} {:>10} {:>10}  {:>17}  {:>10}",
                 mode.name(),
@@ -241,7 +298,10 @@ pub fn run(args: &Args) -> Res<()> {
             );
         }
         println!("\nGPU memory by component");
-        println!("{:<13} {:>11} {:>11} {:>11} {:>11} {:>11}", "mode", "weights", "slow mem", "fast mem", "scores", "scratch");
+        println!(
+            "{:<13} {:>11} {:>11} {:>11} {:>11} {:>11}",
+            "mode", "weights", "slow mem", "fast mem", "scores", "scratch"
+        );
         for (mode, m) in &modes {
             let r = &m.memory;
             println!(
@@ -257,16 +317,35 @@ pub fn run(args: &Args) -> Res<()> {
         let total_read = |m: &Measured| (0..3).map(|g| m.read_mean(g).unwrap_or(0.0)).sum::<f64>();
         let full = sweep.first().map(|(_, m)| total_read(m)).unwrap_or(0.0);
         println!("\nretention ratio sweep (d2vla, every consumer)");
-        println!("{:>5} {:>10} {:>10}  {:>17} {:>9}", "ratio", "slow", "fast", "history p/s/f", "vs 1.0");
+        println!(
+            "{:>5} {:>10} {:>10}  {:>17} {:>9}",
+            "ratio", "slow", "fast", "history p/s/f", "vs 1.0"
+        );
         for (r, m) in &sweep {
-            let hist = format!("{}/{}/{}", fmt_read(m.read_mean(0)), fmt_read(m.read_mean(1)), fmt_read(m.read_mean(2)));
-            let rel = if full > 0.0 { format!("{:.2}", total_read(m) / full) } else { "-".into() };
-            println!("{r:>5.1} {:>10} {:>10}  {:>17} {:>9}", fmt_ms(median(&m.slow)), fmt_ms(median(&m.fast)), hist, rel);
+            let hist = format!(
+                "{}/{}/{}",
+                fmt_read(m.read_mean(0)),
+                fmt_read(m.read_mean(1)),
+                fmt_read(m.read_mean(2))
+            );
+            let rel = if full > 0.0 {
+                format!("{:.2}", total_read(m) / full)
+            } else {
+                "-".into()
+            };
+            println!(
+                "{r:>5.1} {:>10} {:>10}  {:>17} {:>9}",
+                fmt_ms(median(&m.slow)),
+                fmt_ms(median(&m.fast)),
+                hist,
+                rel
+            );
         }
     }
     if let Some(path) = &args.plot {
         let svg = plot(&adapter, &preset, &modes, &sweep);
-        std::fs::write(path, svg).map_err(|e| crate::Failure(format!("writing {}: {e}", path.display())))?;
+        std::fs::write(path, svg)
+            .map_err(|e| crate::Failure(format!("writing {}: {e}", path.display())))?;
         if !args.json {
             println!("\nwrote {}", path.display());
         }
@@ -275,12 +354,20 @@ pub fn run(args: &Args) -> Res<()> {
 }
 
 fn xml_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
 }
 
 /// A hand-written SVG: on the left slow and fast latency against the ratio,
 /// on the right slow and fast bars per mode.
-fn plot(adapter: &str, preset: &str, modes: &[(Mode, Measured)], sweep: &[(f64, Measured)]) -> String {
+fn plot(
+    adapter: &str,
+    preset: &str,
+    modes: &[(Mode, Measured)],
+    sweep: &[(f64, Measured)],
+) -> String {
     const W: f64 = 900.0;
     const H: f64 = 400.0;
     const SLOW: &str = "#1f77b4";
@@ -309,8 +396,12 @@ fn plot(adapter: &str, preset: &str, modes: &[(Mode, Measured)], sweep: &[(f64, 
     let (top, bottom) = (50.0, H - 60.0);
     let y_of = |v: f64| bottom - (v / ymax) * (bottom - top);
     let axes = |s: &mut String, x0: f64, x1: f64, title: &str, xlabel: &str| {
-        s.push_str(&format!("<line x1=\"{x0}\" y1=\"{bottom}\" x2=\"{x1}\" y2=\"{bottom}\" stroke=\"black\"/>\n"));
-        s.push_str(&format!("<line x1=\"{x0}\" y1=\"{top}\" x2=\"{x0}\" y2=\"{bottom}\" stroke=\"black\"/>\n"));
+        s.push_str(&format!(
+            "<line x1=\"{x0}\" y1=\"{bottom}\" x2=\"{x1}\" y2=\"{bottom}\" stroke=\"black\"/>\n"
+        ));
+        s.push_str(&format!(
+            "<line x1=\"{x0}\" y1=\"{top}\" x2=\"{x0}\" y2=\"{bottom}\" stroke=\"black\"/>\n"
+        ));
         for k in 0..=4 {
             let v = ymax * k as f64 / 4.0;
             let y = y_of(v);
@@ -344,7 +435,13 @@ fn plot(adapter: &str, preset: &str, modes: &[(Mode, Measured)], sweep: &[(f64, 
 
     // Left: latency against ratio (1.0 on the right, as the sweep reads).
     let (lx0, lx1) = (80.0, 440.0);
-    axes(&mut s, lx0, lx1, "latency against retention ratio (d2vla)", "retention ratio (every consumer)");
+    axes(
+        &mut s,
+        lx0,
+        lx1,
+        "latency against retention ratio (d2vla)",
+        "retention ratio (every consumer)",
+    );
     let x_of = |r: f64| lx0 + 20.0 + (r - 0.3) / 0.7 * (lx1 - lx0 - 40.0);
     for r in RATIOS {
         s.push_str(&format!(
@@ -356,15 +453,22 @@ fn plot(adapter: &str, preset: &str, modes: &[(Mode, Measured)], sweep: &[(f64, 
     for (pick, colour, label) in [(0usize, SLOW, "slow"), (1, FAST, "fast")] {
         let pts: Vec<(f64, f64)> = sweep
             .iter()
-            .filter_map(|(r, m)| ms(if pick == 0 { &m.slow } else { &m.fast }).map(|v| (x_of(*r), y_of(v))))
+            .filter_map(|(r, m)| {
+                ms(if pick == 0 { &m.slow } else { &m.fast }).map(|v| (x_of(*r), y_of(v)))
+            })
             .collect();
         if pts.is_empty() {
             continue;
         }
         let line: Vec<String> = pts.iter().map(|(x, y)| format!("{x:.1},{y:.1}")).collect();
-        s.push_str(&format!("<polyline points=\"{}\" fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\"/>\n", line.join(" ")));
+        s.push_str(&format!(
+            "<polyline points=\"{}\" fill=\"none\" stroke=\"{colour}\" stroke-width=\"2\"/>\n",
+            line.join(" ")
+        ));
         for (x, y) in &pts {
-            s.push_str(&format!("<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"3.5\" fill=\"{colour}\"/>\n"));
+            s.push_str(&format!(
+                "<circle cx=\"{x:.1}\" cy=\"{y:.1}\" r=\"3.5\" fill=\"{colour}\"/>\n"
+            ));
         }
         let ly = top + 8.0 + 16.0 * pick as f64;
         s.push_str(&format!(
@@ -382,7 +486,10 @@ fn plot(adapter: &str, preset: &str, modes: &[(Mode, Measured)], sweep: &[(f64, 
     let group = (rx1 - rx0) / modes.len().max(1) as f64;
     for (i, (mode, m)) in modes.iter().enumerate() {
         let gx = rx0 + group * i as f64;
-        for (j, (v, colour)) in [(ms(&m.slow), SLOW), (ms(&m.fast), FAST)].into_iter().enumerate() {
+        for (j, (v, colour)) in [(ms(&m.slow), SLOW), (ms(&m.fast), FAST)]
+            .into_iter()
+            .enumerate()
+        {
             let x = gx + group * 0.15 + j as f64 * group * 0.35;
             match v {
                 Some(v) => {
@@ -417,7 +524,11 @@ fn plot(adapter: &str, preset: &str, modes: &[(Mode, Measured)], sweep: &[(f64, 
 /// A round axis top above `v`: 1, 2 or 5 times a power of ten.
 fn nice_ceiling(v: f64) -> f64 {
     let p = 10f64.powf(v.log10().floor());
-    [1.0, 2.0, 5.0, 10.0].iter().map(|m| m * p).find(|&c| c >= v).unwrap_or(10.0 * p)
+    [1.0, 2.0, 5.0, 10.0]
+        .iter()
+        .map(|m| m * p)
+        .find(|&c| c >= v)
+        .unwrap_or(10.0 * p)
 }
 
 fn trim(v: f64) -> String {

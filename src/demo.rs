@@ -11,9 +11,15 @@ use std::path::PathBuf;
 use d2vla::engine::layout::SplitMix64;
 use d2vla::engine::model::ModelOptions;
 use d2vla::engine::replay::fnv1a;
-use d2vla::engine::{CallKind, Engine, EngineOptions, EpisodeFile, MemoryReport, Mode, ModelConfig, Observation, PerConsumer};
+use d2vla::engine::{
+    CallKind, Engine, EngineOptions, EpisodeFile, MemoryReport, Mode, ModelConfig, Observation,
+    PerConsumer,
+};
 
-use crate::{adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, median, open_gpu, parse_mode, Res};
+use crate::{
+    adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, median, open_gpu,
+    parse_mode, Res,
+};
 
 pub struct Args {
     pub checkpoint: Option<PathBuf>,
@@ -60,21 +66,55 @@ fn bounce(p: f32, lo: f32, hi: f32) -> f32 {
 
 impl Scene {
     pub fn new(cfg: &ModelConfig) -> Self {
-        let disc = |x, y, vx, vy, r, rgb| Disc { x, y, vx, vy, r, rgb };
+        let disc = |x, y, vx, vy, r, rgb| Disc {
+            x,
+            y,
+            vx,
+            vy,
+            r,
+            rgb,
+        };
         let mut cameras = vec![
-            (-0.6, [0.1, 0.1, 0.3], vec![disc(0.2, 0.3, 0.07, 0.03, 0.14, RED), disc(0.7, 0.6, -0.04, 0.05, 0.10, GREEN)]),
-            (-0.5, [0.2, 0.15, 0.0], vec![disc(0.5, 0.5, 0.05, -0.06, 0.16, BLUE), disc(0.3, 0.8, 0.03, 0.02, 0.08, RED)]),
-            (-0.7, [0.0, 0.2, 0.1], vec![disc(0.4, 0.2, -0.06, 0.07, 0.18, YELLOW), disc(0.8, 0.4, 0.02, -0.03, 0.11, BLUE)]),
+            (
+                -0.6,
+                [0.1, 0.1, 0.3],
+                vec![
+                    disc(0.2, 0.3, 0.07, 0.03, 0.14, RED),
+                    disc(0.7, 0.6, -0.04, 0.05, 0.10, GREEN),
+                ],
+            ),
+            (
+                -0.5,
+                [0.2, 0.15, 0.0],
+                vec![
+                    disc(0.5, 0.5, 0.05, -0.06, 0.16, BLUE),
+                    disc(0.3, 0.8, 0.03, 0.02, 0.08, RED),
+                ],
+            ),
+            (
+                -0.7,
+                [0.0, 0.2, 0.1],
+                vec![
+                    disc(0.4, 0.2, -0.06, 0.07, 0.18, YELLOW),
+                    disc(0.8, 0.4, 0.02, -0.03, 0.11, BLUE),
+                ],
+            ),
         ];
         // Models with more cameras: repeat the views, shifted.
         while cameras.len() < cfg.cameras {
             let i = cameras.len();
             let (lum, tint, discs) = &cameras[i % 3];
-            let moved = discs.iter().map(|d| disc(d.y, d.x, d.vy, d.vx, d.r, d.rgb)).collect();
+            let moved = discs
+                .iter()
+                .map(|d| disc(d.y, d.x, d.vy, d.vx, d.r, d.rgb))
+                .collect();
             cameras.push((*lum, *tint, moved));
         }
         cameras.truncate(cfg.cameras);
-        Scene { side: cfg.vision.image_size, cameras }
+        Scene {
+            side: cfg.vision.image_size,
+            cameras,
+        }
     }
 
     /// Call `call`'s images `[C, 3, side, side]` in [-1, 1] and camera flags.
@@ -92,7 +132,10 @@ impl Scene {
                 .iter()
                 .map(|d| {
                     let t = call as f32;
-                    (bounce(d.x + d.vx * t, d.r, 1.0 - d.r), bounce(d.y + d.vy * t, d.r, 1.0 - d.r))
+                    (
+                        bounce(d.x + d.vx * t, d.r, 1.0 - d.r),
+                        bounce(d.y + d.vy * t, d.r, 1.0 - d.r),
+                    )
                 })
                 .collect();
             for y in 0..s {
@@ -122,7 +165,13 @@ impl Scene {
 pub fn state(cfg: &ModelConfig, call: usize) -> Vec<f32> {
     let joints = cfg.action_dim.min(8);
     (0..cfg.action_dim)
-        .map(|j| if j < joints { 0.6 * (0.35 * call as f32 + j as f32 * 0.8).sin() } else { 0.0 })
+        .map(|j| {
+            if j < joints {
+                0.6 * (0.35 * call as f32 + j as f32 * 0.8).sin()
+            } else {
+                0.0
+            }
+        })
         .collect()
 }
 
@@ -135,7 +184,12 @@ pub struct Run {
 
 impl Run {
     pub fn median_latency(&self, kind: CallKind) -> (Option<f64>, usize) {
-        let v: Vec<f64> = self.calls.iter().filter(|c| c.0 == kind).map(|c| c.2).collect();
+        let v: Vec<f64> = self
+            .calls
+            .iter()
+            .filter(|c| c.0 == kind)
+            .map(|c| c.2)
+            .collect();
         (median(&v), v.len())
     }
 }
@@ -154,15 +208,28 @@ fn episode(
     let mut ep = engine.start_episode(&PROMPT)?;
     // The episode's own noise stream (Episode::step draws the same).
     let mut rng = SplitMix64::new(options.seed);
-    let mut out = Run { calls: Vec::new(), memory: ep.memory(), actions: Vec::new() };
+    let mut out = Run {
+        calls: Vec::new(),
+        memory: ep.memory(),
+        actions: Vec::new(),
+    };
     if print {
-        println!("{:>4} {:>4}  {:<4}  {:<7}  {:>9}  history tokens read", "call", "t", "kind", "cameras", "latency");
+        println!(
+            "{:>4} {:>4}  {:<4}  {:<7}  {:>9}  history tokens read",
+            "call", "t", "kind", "cameras", "latency"
+        );
     }
     for i in 0..calls {
         let (images, cams) = scene.frame(i);
         let state = state(cfg, i);
-        let noise: Vec<f32> = (0..cfg.action_horizon * cfg.action_dim).map(|_| rng.normal()).collect();
-        let obs = Observation { images: &images, camera_available: &cams, state: &state };
+        let noise: Vec<f32> = (0..cfg.action_horizon * cfg.action_dim)
+            .map(|_| rng.normal())
+            .collect();
+        let obs = Observation {
+            images: &images,
+            camera_available: &cams,
+            state: &state,
+        };
         if let Some(file) = record.as_deref_mut() {
             file.push(&obs, &noise)?;
         }
@@ -170,7 +237,11 @@ fn episode(
         let read = history_read(chunk.kind, &ep.last_views()?);
         let latency = chunk.latency.as_secs_f64();
         if print {
-            let cams: Vec<String> = cams.iter().enumerate().map(|(c, &a)| if a { c.to_string() } else { "-".into() }).collect();
+            let cams: Vec<String> = cams
+                .iter()
+                .enumerate()
+                .map(|(c, &a)| if a { c.to_string() } else { "-".into() })
+                .collect();
             let reads: Vec<String> = ["p", "s", "f"]
                 .iter()
                 .zip(read)
@@ -200,18 +271,27 @@ pub fn run(args: &Args) -> Res<()> {
         return fail("--calls must be at least 1");
     }
     let mode = parse_mode(&args.mode)?;
-    let mut options = EngineOptions { mode, ..Default::default() };
+    let mut options = EngineOptions {
+        mode,
+        ..Default::default()
+    };
     if let Some(r) = args.ratio {
         options.ratio = PerConsumer::all(r);
         if mode != Mode::D2vla {
-            eprintln!("note: {} reads every history slot; --ratio applies to d2vla", mode.name());
+            eprintln!(
+                "note: {} reads every history slot; --ratio applies to d2vla",
+                mode.name()
+            );
         }
     }
     let gpu = open_gpu(args.backend.as_deref())?;
     let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), "tiny")?;
     let cfg = ckpt.config().clone();
     if cfg.cameras < 3 {
-        return fail(format!("the demo's scene has three cameras; the checkpoint's model has {}", cfg.cameras));
+        return fail(format!(
+            "the demo's scene has three cameras; the checkpoint's model has {}",
+            cfg.cameras
+        ));
     }
     let engine = Engine::load(&gpu, &ckpt, &options, ModelOptions::default())?;
     let o = options.resolve(&cfg)?;
@@ -233,13 +313,20 @@ pub fn run(args: &Args) -> Res<()> {
         o.ratio.s,
         o.ratio.f
     );
-    let drops: Vec<usize> = DROPOUT.iter().copied().filter(|&c| c < args.calls).collect();
+    let drops: Vec<usize> = DROPOUT
+        .iter()
+        .copied()
+        .filter(|&c| c < args.calls)
+        .collect();
     if !drops.is_empty() {
         println!("camera 2 drops out at calls {drops:?}");
     }
     println!();
     let scene = Scene::new(&cfg);
-    let mut record = args.record.as_ref().map(|_| EpisodeFile::new(options.clone(), &PROMPT, &cfg));
+    let mut record = args
+        .record
+        .as_ref()
+        .map(|_| EpisodeFile::new(options.clone(), &PROMPT, &cfg));
     let main = episode(&engine, &options, &scene, args.calls, true, record.as_mut())?;
 
     // The π0.5 baseline on the same scene: a short single-frame episode, on
@@ -249,9 +336,19 @@ pub fn run(args: &Args) -> Res<()> {
     let single = if mode == Mode::SingleFrame {
         None
     } else {
-        let sf_options = EngineOptions { mode: Mode::SingleFrame, ..options.clone() };
+        let sf_options = EngineOptions {
+            mode: Mode::SingleFrame,
+            ..options.clone()
+        };
         let sf = Engine::load(&gpu, &ckpt, &sf_options, ModelOptions::default())?;
-        Some(episode(&sf, &sf_options, &scene, args.calls.min(4), false, None)?)
+        Some(episode(
+            &sf,
+            &sf_options,
+            &scene,
+            args.calls.min(4),
+            false,
+            None,
+        )?)
     };
 
     println!("\nlatency (median)       calls    latency");
@@ -260,7 +357,11 @@ pub fn run(args: &Args) -> Res<()> {
         for (kind, label) in [(CallKind::Slow, "slow"), (CallKind::Fast, "fast")] {
             let (m, n) = main.median_latency(kind);
             if n > 0 {
-                println!("  {:<20} {n:>5}  {:>9}", format!("{label} ({name})"), fmt_ms(m));
+                println!(
+                    "  {:<20} {n:>5}  {:>9}",
+                    format!("{label} ({name})"),
+                    fmt_ms(m)
+                );
             }
         }
     }
@@ -268,9 +369,33 @@ pub fn run(args: &Args) -> Res<()> {
     let (m, n) = sf_run.median_latency(CallKind::Slow);
     println!("  {:<20} {n:>5}  {:>9}", "single-frame", fmt_ms(m));
 
-    println!("\nGPU memory       {:>12}{}", name, if single.is_some() { format!("  {:>12}", "single-frame") } else { String::new() });
-    let rows = |m: &MemoryReport| [m.weights, m.slow_memory, m.fast_memory, m.scores, m.scratch, m.total()];
-    let labels = ["weights", "slow memory", "fast memory", "scores", "scratch", "total"];
+    println!(
+        "\nGPU memory       {:>12}{}",
+        name,
+        if single.is_some() {
+            format!("  {:>12}", "single-frame")
+        } else {
+            String::new()
+        }
+    );
+    let rows = |m: &MemoryReport| {
+        [
+            m.weights,
+            m.slow_memory,
+            m.fast_memory,
+            m.scores,
+            m.scratch,
+            m.total(),
+        ]
+    };
+    let labels = [
+        "weights",
+        "slow memory",
+        "fast memory",
+        "scores",
+        "scratch",
+        "total",
+    ];
     let a = rows(&main.memory);
     let b = single.as_ref().map(|s| rows(&s.memory));
     for (i, label) in labels.iter().enumerate() {

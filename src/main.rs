@@ -11,7 +11,9 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand, ValueEnum};
 use d2vla::engine::layout::tensor_specs;
 use d2vla::engine::model::ModelOptions;
-use d2vla::engine::{init_checkpoint, CallKind, Checkpoint, Engine, EpisodeFile, ModelConfig, Mode, StoreDType};
+use d2vla::engine::{
+    init_checkpoint, CallKind, Checkpoint, Engine, EpisodeFile, Mode, ModelConfig, StoreDType,
+};
 use d2vla::kernels::{enumerate_adapters, DType as GpuDType, Gpu, GpuOptions, Kernels};
 
 #[derive(Parser)]
@@ -278,13 +280,19 @@ pub fn cached_checkpoint(preset: &str) -> Res<Checkpoint> {
             tried.push(format!("{}: {e}", dir.display()));
             continue;
         }
-        eprintln!("writing the {preset} checkpoint (seed {CACHED_SEED}) to {}", path.display());
+        eprintln!(
+            "writing the {preset} checkpoint (seed {CACHED_SEED}) to {}",
+            path.display()
+        );
         match init_checkpoint(&cfg, CACHED_SEED, &path, default_dtype(preset)) {
             Ok(()) => return Ok(Checkpoint::open(&path, None)?),
             Err(e) => tried.push(e.to_string()),
         }
     }
-    fail(format!("no cache directory takes the {preset} checkpoint ({}); pass --checkpoint", tried.join("; ")))
+    fail(format!(
+        "no cache directory takes the {preset} checkpoint ({}); pass --checkpoint",
+        tried.join("; ")
+    ))
 }
 
 /// Opens `--checkpoint` if given, else the preset's cached one.
@@ -307,7 +315,11 @@ pub fn median(values: &[f64]) -> Option<f64> {
     }
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    Some(if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) })
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
 }
 
 pub fn fmt_ms(seconds: Option<f64>) -> String {
@@ -356,7 +368,11 @@ fn replay_cmd(
     let engine = Engine::load(&gpu, &ckpt, &file.options, ModelOptions { matmul_dtype })?;
     let output = d2vla::engine::replay(&engine, &file, trace)?;
     output.write(out, &file.options)?;
-    let slow = output.kind.iter().filter(|k| matches!(k, CallKind::Slow)).count();
+    let slow = output
+        .kind
+        .iter()
+        .filter(|k| matches!(k, CallKind::Slow))
+        .count();
     println!(
         "replayed {} calls ({slow} slow, {} fast, mode {}) on {}: wrote {}{}",
         output.calls,
@@ -366,7 +382,10 @@ fn replay_cmd(
         out.display(),
         if trace { " with the trace" } else { "" }
     );
-    println!("actions checksum (FNV-1a of the f32 bits): {:#018x}", output.checksum());
+    println!(
+        "actions checksum (FNV-1a of the f32 bits): {:#018x}",
+        output.checksum()
+    );
     Ok(())
 }
 
@@ -375,7 +394,12 @@ fn main() -> ExitCode {
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         // --help, --version, and a bare `d2vla` (help on stderr): as clap does them.
-        Err(e) if !e.use_stderr() || e.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => e.exit(),
+        Err(e)
+            if !e.use_stderr()
+                || e.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand =>
+        {
+            e.exit()
+        }
         Err(e) => {
             let msg = e.render().to_string();
             eprint!("d2vla: {}", msg.strip_prefix("error: ").unwrap_or(&msg));
@@ -383,7 +407,14 @@ fn main() -> ExitCode {
         }
     };
     let result = match cli.command {
-        Command::Demo { checkpoint, mode, calls, ratio, backend, record } => demo::run(&demo::Args {
+        Command::Demo {
+            checkpoint,
+            mode,
+            calls,
+            ratio,
+            backend,
+            record,
+        } => demo::run(&demo::Args {
             checkpoint,
             mode,
             calls,
@@ -391,7 +422,15 @@ fn main() -> ExitCode {
             backend,
             record,
         }),
-        Command::Bench { preset, checkpoint, calls, warmup, backend, json, plot } => bench::run(&bench::Args {
+        Command::Bench {
+            preset,
+            checkpoint,
+            calls,
+            warmup,
+            backend,
+            json,
+            plot,
+        } => bench::run(&bench::Args {
             preset,
             checkpoint,
             calls,
@@ -400,11 +439,30 @@ fn main() -> ExitCode {
             json,
             plot,
         }),
-        Command::Replay { checkpoint, preset, episode, out, trace, weights, backend } => {
-            replay_cmd(&checkpoint, preset.as_deref(), &episode, &out, trace, weights, backend.as_deref())
-        }
+        Command::Replay {
+            checkpoint,
+            preset,
+            episode,
+            out,
+            trace,
+            weights,
+            backend,
+        } => replay_cmd(
+            &checkpoint,
+            preset.as_deref(),
+            &episode,
+            &out,
+            trace,
+            weights,
+            backend.as_deref(),
+        ),
         Command::Info { backend } => info(backend),
-        Command::Init { preset, seed, out, dtype } => init(&preset, seed, &out, dtype),
+        Command::Init {
+            preset,
+            seed,
+            out,
+            dtype,
+        } => init(&preset, seed, &out, dtype),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

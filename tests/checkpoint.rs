@@ -10,7 +10,9 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use d2vla::engine::config::CONFIG_KEY;
 use d2vla::engine::layout::{self, tensor_specs, HostWeights, SplitMix64, LM_HEAD};
-use d2vla::engine::{checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, ModelConfig, StoreDType};
+use d2vla::engine::{
+    checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, ModelConfig, StoreDType,
+};
 
 // ---------------------------------------------------------------------------
 // Helpers
@@ -23,7 +25,10 @@ impl TempPath {
     fn new(tag: &str) -> Self {
         static N: AtomicUsize = AtomicUsize::new(0);
         let n = N.fetch_add(1, Ordering::Relaxed);
-        TempPath(std::env::temp_dir().join(format!("d2vla-ckpt-{}-{n}-{tag}.safetensors", std::process::id())))
+        TempPath(std::env::temp_dir().join(format!(
+            "d2vla-ckpt-{}-{n}-{tag}.safetensors",
+            std::process::id()
+        )))
     }
 }
 
@@ -47,7 +52,10 @@ fn tiny_file() -> Vec<u8> {
 /// Splits a safetensors file into its header JSON and its data.
 fn split(file: &[u8]) -> (String, Vec<u8>) {
     let n = u64::from_le_bytes(file[..8].try_into().unwrap()) as usize;
-    (String::from_utf8(file[8..8 + n].to_vec()).unwrap(), file[8 + n..].to_vec())
+    (
+        String::from_utf8(file[8..8 + n].to_vec()).unwrap(),
+        file[8 + n..].to_vec(),
+    )
 }
 
 fn join(header: &str, data: &[u8]) -> Vec<u8> {
@@ -98,7 +106,12 @@ fn write_bytes(w: &HostWeights, dtype: StoreDType) -> Vec<u8> {
 fn library_file(tensors: &[(String, safetensors::Dtype, Vec<usize>, Vec<u8>)]) -> Vec<u8> {
     let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
-        .map(|(n, d, s, b)| (n.clone(), safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap()))
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+            )
+        })
         .collect();
     safetensors::serialize(views, &None).unwrap()
 }
@@ -108,10 +121,13 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
 }
 
 fn bf16_bytes(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|&x| half::bf16::from_f32(x).to_bits().to_le_bytes()).collect()
+    v.iter()
+        .flat_map(|&x| half::bf16::from_f32(x).to_bits().to_le_bytes())
+        .collect()
 }
 
-const VLM_O1: &str = "paligemma_with_expert.paligemma.model.language_model.layers.1.self_attn.o_proj.weight";
+const VLM_O1: &str =
+    "paligemma_with_expert.paligemma.model.language_model.layers.1.self_attn.o_proj.weight";
 
 // ---------------------------------------------------------------------------
 // Round trips
@@ -131,17 +147,30 @@ fn init_f32_round_trips_exactly() {
     assert_eq!(host.config, cfg);
     assert_eq!(host.tensors, want.tensors);
     let specs = tensor_specs(&cfg);
-    assert_eq!(ck.tensor_names().collect::<Vec<_>>(), specs.iter().map(|s| s.name.as_str()).collect::<Vec<_>>());
+    assert_eq!(
+        ck.tensor_names().collect::<Vec<_>>(),
+        specs.iter().map(|s| s.name.as_str()).collect::<Vec<_>>()
+    );
     let params: usize = specs.iter().map(|s| s.numel()).sum();
     assert_eq!(ck.total_bytes(), 4 * params as u64);
     let name = &specs[0].name;
     assert_eq!(ck.dtype_of(name).unwrap(), StoreDType::F32);
     assert_eq!(ck.shape_of(name).unwrap(), specs[0].shape.as_slice());
-    assert_eq!(ck.bytes_of(name).unwrap(), f32_bytes(&want.tensors[name].data).as_slice());
+    assert_eq!(
+        ck.bytes_of(name).unwrap(),
+        f32_bytes(&want.tensors[name].data).as_slice()
+    );
     // read_bf16 from f32 rounds to nearest even, as half does.
-    let bits: Vec<u16> = want.tensors[name].data.iter().map(|&x| half::bf16::from_f32(x).to_bits()).collect();
+    let bits: Vec<u16> = want.tensors[name]
+        .data
+        .iter()
+        .map(|&x| half::bf16::from_f32(x).to_bits())
+        .collect();
     assert_eq!(ck.read_bf16(name).unwrap(), bits);
-    assert_mentions(&ck.read_f32("no.such").unwrap_err().to_string(), &["no.such"]);
+    assert_mentions(
+        &ck.read_f32("no.such").unwrap_err().to_string(),
+        &["no.such"],
+    );
 }
 
 #[test]
@@ -167,7 +196,11 @@ fn init_bf16_and_f16_round_within_their_precision() {
                 };
                 assert_eq!(g.to_bits(), rounded.to_bits(), "{name}[{i}] in {dtype}");
                 // bf16 keeps 8 significant bits; f16 keeps 11 (f16 subnormals below 6e-5 lose more).
-                let tol = if dtype == StoreDType::BF16 { x.abs() / 256.0 } else { x.abs() / 2048.0 + 6e-8 };
+                let tol = if dtype == StoreDType::BF16 {
+                    x.abs() / 256.0
+                } else {
+                    x.abs() / 2048.0 + 6e-8
+                };
                 assert!((g - x).abs() <= tol, "{name}[{i}]: {g} vs {x}");
             }
             let bits = ck.read_bf16(name).unwrap();
@@ -192,7 +225,10 @@ fn writer_and_streaming_init_write_the_same_file() {
         init_checkpoint(&cfg, 3, &p.0, dtype).unwrap();
         let streamed = std::fs::read(&p.0).unwrap();
         let written = write_bytes(&HostWeights::random(&cfg, 3).unwrap(), dtype);
-        assert!(streamed == written, "{dtype}: init_checkpoint and write_checkpoint differ");
+        assert!(
+            streamed == written,
+            "{dtype}: init_checkpoint and write_checkpoint differ"
+        );
         let (header, data_len) = checkpoint_header(&cfg, dtype);
         assert_eq!(streamed.len() as u64, header.len() as u64 + data_len);
         assert_eq!(&streamed[..header.len()], header.as_slice());
@@ -217,7 +253,10 @@ fn metadata_round_trips_a_non_preset_config() {
     let meta = v["__metadata__"][CONFIG_KEY].as_str().unwrap();
     assert_eq!(ModelConfig::from_json(meta).unwrap(), cfg);
     // The same config with its own preset name disagrees at the first differing field.
-    assert_mentions(&open_err(&file, Some("tiny")), &["preset tiny", "action_horizon", "metadata 5", "preset 8"]);
+    assert_mentions(
+        &open_err(&file, Some("tiny")),
+        &["preset tiny", "action_horizon", "metadata 5", "preset 8"],
+    );
 }
 
 #[test]
@@ -255,7 +294,11 @@ fn openpi_like_file_loads_only_with_a_preset() {
     let mut tensors = Vec::new();
     for spec in tensor_specs(&cfg) {
         let data = &w.tensors[&spec.name].data;
-        let name = if spec.name == table { LM_HEAD.to_string() } else { spec.name.clone() };
+        let name = if spec.name == table {
+            LM_HEAD.to_string()
+        } else {
+            spec.name.clone()
+        };
         let (dtype, bytes) = if spec.role == layout::Role::Matmul {
             (safetensors::Dtype::BF16, bf16_bytes(data))
         } else {
@@ -263,28 +306,56 @@ fn openpi_like_file_loads_only_with_a_preset() {
         };
         tensors.push((name, dtype, spec.shape.clone(), bytes));
     }
-    tensors.push(("extra.step".into(), safetensors::Dtype::I64, vec![1], 7i64.to_le_bytes().to_vec()));
-    tensors.push(("extra.inv_freq".into(), safetensors::Dtype::F64, vec![2], vec![0; 16]));
+    tensors.push((
+        "extra.step".into(),
+        safetensors::Dtype::I64,
+        vec![1],
+        7i64.to_le_bytes().to_vec(),
+    ));
+    tensors.push((
+        "extra.inv_freq".into(),
+        safetensors::Dtype::F64,
+        vec![2],
+        vec![0; 16],
+    ));
     let file = library_file(&tensors);
 
-    assert_mentions(&open_err(&file, None), &["no d2vla.config metadata", "name a preset", &ModelConfig::PRESETS.join(", ")]);
-    assert_mentions(&open_err(&file, Some("pi05")), &["tensor", "expected shape", "found"]);
+    assert_mentions(
+        &open_err(&file, None),
+        &[
+            "no d2vla.config metadata",
+            "name a preset",
+            &ModelConfig::PRESETS.join(", "),
+        ],
+    );
+    assert_mentions(
+        &open_err(&file, Some("pi05")),
+        &["tensor", "expected shape", "found"],
+    );
 
     let ck = open_bytes(&file, Some("tiny")).unwrap();
     assert_eq!(ck.config(), &cfg, "no adapter, no state token");
-    assert_eq!(ck.unused_tensors(), ["extra.inv_freq".to_string(), "extra.step".to_string()]);
+    assert_eq!(
+        ck.unused_tensors(),
+        ["extra.inv_freq".to_string(), "extra.step".to_string()]
+    );
     assert_eq!(ck.stored_name_of(&table).unwrap(), LM_HEAD);
     let host = ck.to_host().unwrap();
     for spec in tensor_specs(&cfg) {
         let x = &w.tensors[&spec.name].data;
         let expect: Vec<f32> = if spec.role == layout::Role::Matmul {
-            x.iter().map(|&v| half::bf16::from_f32(v).to_f32()).collect()
+            x.iter()
+                .map(|&v| half::bf16::from_f32(v).to_f32())
+                .collect()
         } else {
             x.clone()
         };
         assert_eq!(host.tensors[&spec.name].data, expect, "{}", spec.name);
     }
-    assert_mentions(&ck.read_f32("extra.step").unwrap_err().to_string(), &["extra.step", "unused_tensors"]);
+    assert_mentions(
+        &ck.read_f32("extra.step").unwrap_err().to_string(),
+        &["extra.step", "unused_tensors"],
+    );
 }
 
 #[test]
@@ -317,7 +388,9 @@ fn token_table_may_be_stored_as_lm_head() {
     let mut none = HostWeights::random(&cfg, 8).unwrap();
     none.tensors.remove(&table);
     let p = TempPath::new("none");
-    let e = write_checkpoint(&p.0, &none, StoreDType::F32).unwrap_err().to_string();
+    let e = write_checkpoint(&p.0, &none, StoreDType::F32)
+        .unwrap_err()
+        .to_string();
     assert_mentions(&e, &[&table, LM_HEAD, "missing"]);
     assert!(!p.0.exists(), "a failed write leaves no file");
     // Through the reader too: a header without any token table.
@@ -326,7 +399,10 @@ fn token_table_may_be_stored_as_lm_head() {
         let entry = o.remove(&table).unwrap();
         o.insert("renamed.table".into(), entry);
     });
-    assert_mentions(&open_err(&file, None), &[&table, LM_HEAD, "missing", "[300, 64]"]);
+    assert_mentions(
+        &open_err(&file, None),
+        &[&table, LM_HEAD, "missing", "[300, 64]"],
+    );
 }
 
 fn without_group(cfg: &ModelConfig, seed: u64, prefix: &str) -> HostWeights {
@@ -347,10 +423,15 @@ fn stripped_file(w: &HostWeights, cfg_in_meta: &ModelConfig) -> Vec<u8> {
     if !w.tensors.keys().any(|n| n.starts_with("state_proj.")) {
         header_cfg.state_token = false;
     }
-    let written = HostWeights { config: header_cfg, tensors: w.tensors.clone() };
+    let written = HostWeights {
+        config: header_cfg,
+        tensors: w.tensors.clone(),
+    };
     let file = write_bytes(&written, StoreDType::F32);
     let json = cfg_in_meta.to_json();
-    edit_header(&file, |v| v["__metadata__"][CONFIG_KEY] = serde_json::Value::from(json))
+    edit_header(&file, |v| {
+        v["__metadata__"][CONFIG_KEY] = serde_json::Value::from(json)
+    })
 }
 
 #[test]
@@ -368,7 +449,14 @@ fn no_adapter_tensors_turn_the_fast_path_off() {
     }
     let mut no_adapter = cfg.clone();
     no_adapter.adapter = None;
-    let ck = open_bytes(&write_bytes(&HostWeights::random(&no_adapter, 10).unwrap(), StoreDType::F32), None).unwrap();
+    let ck = open_bytes(
+        &write_bytes(
+            &HostWeights::random(&no_adapter, 10).unwrap(),
+            StoreDType::F32,
+        ),
+        None,
+    )
+    .unwrap();
     assert_eq!(ck.config(), &no_adapter);
 }
 
@@ -394,7 +482,10 @@ fn an_incomplete_adapter_is_a_missing_tensor() {
         let e = o.remove(gone).unwrap();
         o.insert("leftover.gate_v".into(), e);
     });
-    assert_mentions(&open_err(&file, None), &[gone, "missing", "[1]", "adapter is incomplete"]);
+    assert_mentions(
+        &open_err(&file, None),
+        &[gone, "missing", "[1]", "adapter is incomplete"],
+    );
 }
 
 // ---------------------------------------------------------------------------
@@ -408,13 +499,21 @@ fn missing_tensor_is_named_with_its_shape() {
         let e = o.remove(VLM_O1).unwrap();
         o.insert("something.else".into(), e);
     });
-    assert_mentions(&open_err(&file, None), &[VLM_O1, "missing", "expected shape [64, 64]"]);
+    assert_mentions(
+        &open_err(&file, None),
+        &[VLM_O1, "missing", "expected shape [64, 64]"],
+    );
 }
 
 #[test]
 fn wrong_shape_names_expected_and_found() {
-    let file = edit_header(&tiny_file(), |v| v[VLM_O1]["shape"] = serde_json::json!([32, 128]));
-    assert_mentions(&open_err(&file, None), &[VLM_O1, "expected shape [64, 64], found [32, 128]"]);
+    let file = edit_header(&tiny_file(), |v| {
+        v[VLM_O1]["shape"] = serde_json::json!([32, 128])
+    });
+    assert_mentions(
+        &open_err(&file, None),
+        &[VLM_O1, "expected shape [64, 64], found [32, 128]"],
+    );
 }
 
 #[test]
@@ -422,12 +521,18 @@ fn unsupported_dtypes_are_named() {
     let good = tiny_file();
     // I32 keeps the byte size of F32; F64 with half the elements does too.
     let i32_file = edit_header(&good, |v| v[VLM_O1]["dtype"] = "I32".into());
-    assert_mentions(&open_err(&i32_file, None), &[VLM_O1, "unsupported dtype I32", "F32, BF16 and F16"]);
+    assert_mentions(
+        &open_err(&i32_file, None),
+        &[VLM_O1, "unsupported dtype I32", "F32, BF16 and F16"],
+    );
     let f64_file = edit_header(&good, |v| {
         v[VLM_O1]["dtype"] = "F64".into();
         v[VLM_O1]["shape"] = serde_json::json!([32, 64]);
     });
-    assert_mentions(&open_err(&f64_file, None), &[VLM_O1, "unsupported dtype F64"]);
+    assert_mentions(
+        &open_err(&f64_file, None),
+        &[VLM_O1, "unsupported dtype F64"],
+    );
     let odd = edit_header(&good, |v| v[VLM_O1]["dtype"] = "Q4_K".into());
     assert_mentions(&open_err(&odd, None), &[VLM_O1, "unsupported dtype Q4_K"]);
 }
@@ -436,7 +541,10 @@ fn unsupported_dtypes_are_named() {
 fn truncated_files_are_errors() {
     let good = tiny_file();
     for len in [0, 3, 7] {
-        assert_mentions(&open_err(&good[..len], None), &["truncated", &format!("{len} bytes")]);
+        assert_mentions(
+            &open_err(&good[..len], None),
+            &["truncated", &format!("{len} bytes")],
+        );
     }
     let (h, _) = split(&good);
     let e = open_err(&good[..8 + h.len() / 2], None);
@@ -452,7 +560,10 @@ fn truncated_files_are_errors() {
 fn header_length_larger_than_the_file() {
     let mut file = tiny_file();
     file[..8].copy_from_slice(&u64::MAX.to_le_bytes());
-    assert_mentions(&open_err(&file, None), &["header length 18446744073709551615", "larger than the file"]);
+    assert_mentions(
+        &open_err(&file, None),
+        &["header length 18446744073709551615", "larger than the file"],
+    );
     let len = file.len() as u64;
     file[..8].copy_from_slice(&(len - 7).to_le_bytes());
     assert_mentions(&open_err(&file, None), &["larger than the file"]);
@@ -463,7 +574,10 @@ fn bad_json_headers() {
     let (h, data) = split(&tiny_file());
     let cut = join(&h[..h.len() / 2], &data);
     assert_mentions(&open_err(&cut, None), &["corrupt header"]);
-    assert_mentions(&open_err(&join("[1, 2, 3]", &[]), None), &["corrupt header", "safetensors header"]);
+    assert_mentions(
+        &open_err(&join("[1, 2, 3]", &[]), None),
+        &["corrupt header", "safetensors header"],
+    );
     assert_mentions(&open_err(&join("not json", &[]), None), &["corrupt header"]);
     let mut bytes = join("{}", &[]);
     bytes[8] = 0xFF;
@@ -474,7 +588,10 @@ fn bad_json_headers() {
         &["corrupt header", "tensor a", "data_offsets"],
     );
     let bad_meta = r#"{"__metadata__": {"d2vla.config": 5}}"#;
-    assert_mentions(&open_err(&join(bad_meta, &[]), None), &["__metadata__", "strings"]);
+    assert_mentions(
+        &open_err(&join(bad_meta, &[]), None),
+        &["__metadata__", "strings"],
+    );
 }
 
 #[test]
@@ -484,12 +601,16 @@ fn overlapping_offsets() {
     let v: serde_json::Value = serde_json::from_str(&h).unwrap();
     let b = v[VLM_O1]["data_offsets"][0].as_u64().unwrap();
     // Move o_proj 4 bytes back into the tensor before it; keep its size.
-    let file = edit_header(&good, |v| v[VLM_O1]["data_offsets"] = serde_json::json!([b - 4, b - 4 + 64 * 64 * 4]));
+    let file = edit_header(&good, |v| {
+        v[VLM_O1]["data_offsets"] = serde_json::json!([b - 4, b - 4 + 64 * 64 * 4])
+    });
     let e = open_err(&file, None);
     assert_mentions(&e, &["corrupt header", "overlap", VLM_O1]);
     // Two tensors on the very same bytes.
     let q = "paligemma_with_expert.paligemma.model.language_model.layers.1.self_attn.q_proj.weight";
-    let file = edit_header(&good, |v| v[VLM_O1]["data_offsets"] = v[q]["data_offsets"].clone());
+    let file = edit_header(&good, |v| {
+        v[VLM_O1]["data_offsets"] = v[q]["data_offsets"].clone()
+    });
     assert_mentions(&open_err(&file, None), &["overlap", VLM_O1, q]);
 }
 
@@ -498,11 +619,20 @@ fn out_of_range_offsets() {
     let good = tiny_file();
     let (_, data) = split(&good);
     let n = data.len() as u64;
-    let file = edit_header(&good, |v| v[VLM_O1]["data_offsets"] = serde_json::json!([n, n + 64 * 64 * 4]));
-    assert_mentions(&open_err(&file, None), &[VLM_O1, "outside the file", &format!("{n} bytes")]);
-    let backwards = edit_header(&good, |v| v[VLM_O1]["data_offsets"] = serde_json::json!([100, 50]));
+    let file = edit_header(&good, |v| {
+        v[VLM_O1]["data_offsets"] = serde_json::json!([n, n + 64 * 64 * 4])
+    });
+    assert_mentions(
+        &open_err(&file, None),
+        &[VLM_O1, "outside the file", &format!("{n} bytes")],
+    );
+    let backwards = edit_header(&good, |v| {
+        v[VLM_O1]["data_offsets"] = serde_json::json!([100, 50])
+    });
     assert_mentions(&open_err(&backwards, None), &[VLM_O1, "backwards"]);
-    let huge = edit_header(&good, |v| v[VLM_O1]["data_offsets"] = serde_json::json!([0, u64::MAX]));
+    let huge = edit_header(&good, |v| {
+        v[VLM_O1]["data_offsets"] = serde_json::json!([0, u64::MAX])
+    });
     assert_mentions(&open_err(&huge, None), &[VLM_O1, "outside the file"]);
     let size = edit_header(&good, |v| {
         v[VLM_O1]["data_offsets"][1] = (v[VLM_O1]["data_offsets"][1].as_u64().unwrap() - 4).into()
@@ -511,11 +641,17 @@ fn out_of_range_offsets() {
     // A hole, and bytes after the last tensor: the format forbids both.
     let mut trailing = good.clone();
     trailing.extend_from_slice(&[0; 8]);
-    assert_mentions(&open_err(&trailing, None), &["corrupt header", "tensors end at"]);
+    assert_mentions(
+        &open_err(&trailing, None),
+        &["corrupt header", "tensors end at"],
+    );
     let hole = edit_header(&good, |v| {
         v.as_object_mut().unwrap().remove(VLM_O1);
     });
-    assert_mentions(&open_err(&hole, None), &["corrupt header", "belong to no tensor"]);
+    assert_mentions(
+        &open_err(&hole, None),
+        &["corrupt header", "belong to no tensor"],
+    );
 }
 
 #[test]
@@ -525,25 +661,44 @@ fn repeated_names() {
     let entry = v[VLM_O1].to_string();
     let body = h.trim_end();
     let dup = format!("{},\"{VLM_O1}\":{entry}}}", &body[..body.len() - 1]);
-    assert_mentions(&open_err(&join(&dup, &data), None), &["corrupt header", VLM_O1, "appears twice"]);
+    assert_mentions(
+        &open_err(&join(&dup, &data), None),
+        &["corrupt header", VLM_O1, "appears twice"],
+    );
     let meta2 = format!("{},\"__metadata__\":{{}}}}", &body[..body.len() - 1]);
-    assert_mentions(&open_err(&join(&meta2, &data), None), &["__metadata__ appears twice"]);
+    assert_mentions(
+        &open_err(&join(&meta2, &data), None),
+        &["__metadata__ appears twice"],
+    );
 }
 
 #[test]
 fn invalid_config_metadata() {
     let good = tiny_file();
     let not_json = edit_header(&good, |v| v["__metadata__"][CONFIG_KEY] = "{vision".into());
-    assert_mentions(&open_err(&not_json, None), &["invalid d2vla.config metadata"]);
+    assert_mentions(
+        &open_err(&not_json, None),
+        &["invalid d2vla.config metadata"],
+    );
     let mut bad = tiny();
     bad.expert.depth = 3;
-    let bad_cfg = edit_header(&good, |v| v["__metadata__"][CONFIG_KEY] = bad.to_json().into());
-    assert_mentions(&open_err(&bad_cfg, None), &["invalid d2vla.config metadata", "depth"]);
+    let bad_cfg = edit_header(&good, |v| {
+        v["__metadata__"][CONFIG_KEY] = bad.to_json().into()
+    });
+    assert_mentions(
+        &open_err(&bad_cfg, None),
+        &["invalid d2vla.config metadata", "depth"],
+    );
     let extra_key = tiny().to_json().replacen('{', r#"{"colour": 1, "#, 1);
     let extra = edit_header(&good, |v| v["__metadata__"][CONFIG_KEY] = extra_key.into());
-    assert_mentions(&open_err(&extra, None), &["invalid d2vla.config metadata", "colour"]);
+    assert_mentions(
+        &open_err(&extra, None),
+        &["invalid d2vla.config metadata", "colour"],
+    );
     // Other metadata keys alone (openpi writes {"format": "pt"}) are not a config.
-    let other = edit_header(&good, |v| v["__metadata__"] = serde_json::json!({"format": "pt"}));
+    let other = edit_header(&good, |v| {
+        v["__metadata__"] = serde_json::json!({"format": "pt"})
+    });
     assert_mentions(&open_err(&other, None), &["name a preset"]);
     assert!(open_bytes(&other, Some("tiny")).is_ok());
     assert_mentions(&open_err(&other, Some("pi0")), &["unknown preset", "pi0"]);
@@ -553,7 +708,15 @@ fn invalid_config_metadata() {
 fn preset_mismatch_names_the_first_differing_field() {
     let good = tiny_file();
     let e = open_err(&good, Some("pi05"));
-    assert_mentions(&e, &["disagrees with preset pi05", "action_horizon", "metadata 8", "preset 25"]);
+    assert_mentions(
+        &e,
+        &[
+            "disagrees with preset pi05",
+            "action_horizon",
+            "metadata 8",
+            "preset 25",
+        ],
+    );
     assert!(open_bytes(&good, Some("tiny")).is_ok());
 }
 
@@ -608,10 +771,16 @@ fn corrupted_and_truncated_files_never_panic() {
         let result = std::panic::catch_unwind(|| {
             Checkpoint::open(&p.0, None).map(|ck| (ck.config().clone(), ck.to_host().is_ok()))
         });
-        let Ok(result) = result else { panic!("open panicked on {what}") };
+        let Ok(result) = result else {
+            panic!("open panicked on {what}")
+        };
         match (case % 4, result) {
             (0, r) => assert!(r.is_err(), "{what} opened"),
-            (3, r) => assert!(matches!(r, Ok((_, true))), "{what}: {:?}", r.err().map(|e| e.to_string())),
+            (3, r) => assert!(
+                matches!(r, Ok((_, true))),
+                "{what}: {:?}",
+                r.err().map(|e| e.to_string())
+            ),
             (_, Ok((cfg, read))) => {
                 // A header flip that still opens must have changed a config
                 // value no tensor shape depends on (a digit of action_horizon,
@@ -622,7 +791,10 @@ fn corrupted_and_truncated_files_never_panic() {
             }
             (_, Err(e)) => {
                 let msg = e.to_string();
-                assert!(!msg.is_empty() && msg.contains("checkpoint"), "{what}: {msg}");
+                assert!(
+                    !msg.is_empty() && msg.contains("checkpoint"),
+                    "{what}: {msg}"
+                );
             }
         }
     }
@@ -660,7 +832,10 @@ fn pi05_layout_opens_from_a_sparse_file() {
     assert_eq!(ck.dtype_of(&table).unwrap(), StoreDType::BF16);
     // Agreeing with its preset, and the small tensors read (as zeros, from the hole).
     assert!(Checkpoint::open(&p.0, Some("pi05")).is_ok());
-    assert_eq!(ck.read_f32("adapter.editor.layers.17.gate_k").unwrap(), [0.0]);
+    assert_eq!(
+        ck.read_f32("adapter.editor.layers.17.gate_k").unwrap(),
+        [0.0]
+    );
 }
 
 // ---------------------------------------------------------------------------
@@ -671,35 +846,61 @@ fn pi05_layout_opens_from_a_sparse_file() {
 fn cli_init_writes_a_loadable_checkpoint() {
     let bin = env!("CARGO_BIN_EXE_d2vla");
     let p = TempPath::new("cli");
-    let out = Command::new(bin).args(["init", "--preset", "tiny", "--seed", "7", "--out"]).arg(&p.0).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = Command::new(bin)
+        .args(["init", "--preset", "tiny", "--seed", "7", "--out"])
+        .arg(&p.0)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_mentions(&stdout, &["wrote", "tiny", "seed 7", "F32"]);
     let ck = Checkpoint::open(&p.0, None).unwrap();
-    assert_eq!(ck.to_host().unwrap().tensors, HostWeights::random(&tiny(), 7).unwrap().tensors);
+    assert_eq!(
+        ck.to_host().unwrap().tensors,
+        HostWeights::random(&tiny(), 7).unwrap().tensors
+    );
 
-    let out =
-        Command::new(bin).args(["init", "--preset", "tiny", "--dtype", "bf16", "--out"]).arg(&p.0).output().unwrap();
+    let out = Command::new(bin)
+        .args(["init", "--preset", "tiny", "--dtype", "bf16", "--out"])
+        .arg(&p.0)
+        .output()
+        .unwrap();
     assert!(out.status.success());
     let ck = Checkpoint::open(&p.0, None).unwrap();
     assert_eq!(ck.dtype_of(VLM_O1).unwrap(), StoreDType::BF16);
 
     // Errors: clean message, non-zero exit, no panic, no file left behind.
-    let missing_dir =
-        std::env::temp_dir().join(format!("d2vla-no-such-dir-{}", std::process::id())).join("m.safetensors");
-    let out = Command::new(bin).args(["init", "--preset", "tiny", "--out"]).arg(&missing_dir).output().unwrap();
+    let missing_dir = std::env::temp_dir()
+        .join(format!("d2vla-no-such-dir-{}", std::process::id()))
+        .join("m.safetensors");
+    let out = Command::new(bin)
+        .args(["init", "--preset", "tiny", "--out"])
+        .arg(&missing_dir)
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.starts_with("d2vla: "), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
-    for args in
-        [&["init", "--preset", "pi06", "--out", "x"][..], &["init", "--preset", "tiny", "--out", "x", "--dtype", "f8"]]
-    {
+    for args in [
+        &["init", "--preset", "pi06", "--out", "x"][..],
+        &["init", "--preset", "tiny", "--out", "x", "--dtype", "f8"],
+    ] {
         let out = Command::new(bin).args(args).output().unwrap();
         let stderr = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success() && stderr.contains("invalid value"), "{stderr}");
+        assert!(
+            !out.status.success() && stderr.contains("invalid value"),
+            "{stderr}"
+        );
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
     let help = Command::new(bin).args(["init", "--help"]).output().unwrap();
-    assert_mentions(&String::from_utf8_lossy(&help.stdout), &["bf16 for pi05", "f32 for the others"]);
+    assert_mentions(
+        &String::from_utf8_lossy(&help.stdout),
+        &["bf16 for pi05", "f32 for the others"],
+    );
 }

@@ -11,7 +11,10 @@ fn bin() -> Command {
 
 fn backends() -> Vec<String> {
     let list = std::env::var("D2VLA_TEST_BACKENDS").unwrap_or_else(|_| "vulkan,gl".into());
-    list.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect()
+    list.split(',')
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .collect()
 }
 
 /// A temporary directory removed on drop.
@@ -34,13 +37,19 @@ impl Drop for TempDir {
 
 #[track_caller]
 fn ok(out: &Output) -> (String, String) {
-    let (o, e) = (String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned());
+    let (o, e) = (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    );
     assert!(out.status.success(), "failed:\n{o}\n{e}");
     (o, e)
 }
 
 fn checksum(stdout: &str) -> String {
-    let line = stdout.lines().find(|l| l.contains("checksum")).unwrap_or_else(|| panic!("no checksum in\n{stdout}"));
+    let line = stdout
+        .lines()
+        .find(|l| l.contains("checksum"))
+        .unwrap_or_else(|| panic!("no checksum in\n{stdout}"));
     line.rsplit(' ').next().unwrap().to_string()
 }
 
@@ -63,9 +72,16 @@ fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
             .unwrap();
         let (stdout, stderr) = ok(&out);
         // Written by the first run, reused by the next.
-        assert_eq!(stderr.contains("writing the tiny checkpoint"), first, "{stderr}");
+        assert_eq!(
+            stderr.contains("writing the tiny checkpoint"),
+            first,
+            "{stderr}"
+        );
         first = false;
-        let calls: Vec<&str> = stdout.lines().filter(|l| l.trim_start().starts_with(|c: char| c.is_ascii_digit())).collect();
+        let calls: Vec<&str> = stdout
+            .lines()
+            .filter(|l| l.trim_start().starts_with(|c: char| c.is_ascii_digit()))
+            .collect();
         assert_eq!(calls.len(), 7, "{stdout}");
         // E = 8, V = 24: slow, fast, fast, slow, …; camera 2 out at call 5 and 6.
         for (i, l) in calls.iter().enumerate() {
@@ -73,7 +89,18 @@ fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
             assert!(l.contains(kind), "call {i}: {l}");
             assert_eq!(l.contains("0 1 -"), i == 5 || i == 6, "call {i}: {l}");
         }
-        for needle in ["slow (d2vla)", "fast (d2vla)", "single-frame", "GPU memory", "weights", "slow memory", "fast memory", "scores", "scratch", "total"] {
+        for needle in [
+            "slow (d2vla)",
+            "fast (d2vla)",
+            "single-frame",
+            "GPU memory",
+            "weights",
+            "slow memory",
+            "fast memory",
+            "scores",
+            "scratch",
+            "total",
+        ] {
             assert!(stdout.contains(needle), "no '{needle}' in\n{stdout}");
         }
         let sum = checksum(&stdout);
@@ -92,13 +119,29 @@ fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
             .output()
             .unwrap();
         let (stdout, _) = ok(&out);
-        assert_eq!(checksum(&stdout), sum, "{backend}: the replay of the demo's recording differs");
+        assert_eq!(
+            checksum(&stdout),
+            sum,
+            "{backend}: the replay of the demo's recording differs"
+        );
     }
     // Bad flags and options: one clean line, a failing exit.
-    for args in [&["demo", "--calls", "0"][..], &["demo", "--ratio", "1.5"], &["demo", "--mode", "fast"], &["demo", "--backend", "nope"]] {
-        let out = bin().env("XDG_CACHE_HOME", &cache.0).args(args).output().unwrap();
+    for args in [
+        &["demo", "--calls", "0"][..],
+        &["demo", "--ratio", "1.5"],
+        &["demo", "--mode", "fast"],
+        &["demo", "--backend", "nope"],
+    ] {
+        let out = bin()
+            .env("XDG_CACHE_HOME", &cache.0)
+            .args(args)
+            .output()
+            .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success() && err.starts_with("d2vla: ") && !err.contains("panicked"), "{args:?}: {err}");
+        assert!(
+            !out.status.success() && err.starts_with("d2vla: ") && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
     }
 }
 
@@ -108,37 +151,87 @@ fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
 #[test]
 fn bench_json_plot_and_the_pi05_refusal() {
     let cache = TempDir::new("bench-cache");
-    let backend = backends().into_iter().next().expect("D2VLA_TEST_BACKENDS names no backend");
+    let backend = backends()
+        .into_iter()
+        .next()
+        .expect("D2VLA_TEST_BACKENDS names no backend");
     let svg = cache.0.join("bench.svg");
     let out = bin()
         .env("XDG_CACHE_HOME", &cache.0)
-        .args(["bench", "--json", "--calls", "3", "--warmup", "3", "--backend", &backend, "--plot"])
+        .args([
+            "bench",
+            "--json",
+            "--calls",
+            "3",
+            "--warmup",
+            "3",
+            "--backend",
+            &backend,
+            "--plot",
+        ])
         .arg(&svg)
         .output()
         .unwrap();
     let (stdout, _) = ok(&out);
-    let doc: serde_json::Value = serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}:\n{stdout}"));
-    let modes: Vec<&str> = doc["modes"].as_array().unwrap().iter().map(|m| m["mode"].as_str().unwrap()).collect();
+    let doc: serde_json::Value =
+        serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}:\n{stdout}"));
+    let modes: Vec<&str> = doc["modes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["mode"].as_str().unwrap())
+        .collect();
     assert_eq!(modes, ["single-frame", "full-kv", "d2vla"]);
     assert_eq!(doc["modes"][0]["fast"]["calls"], 0);
     for m in doc["modes"].as_array().unwrap() {
         assert!(m["slow"]["median_s"].as_f64().unwrap() > 0.0);
-        assert!(m["memory_bytes"]["total"].as_u64().unwrap() > m["memory_bytes"]["weights"].as_u64().unwrap());
+        assert!(
+            m["memory_bytes"]["total"].as_u64().unwrap()
+                > m["memory_bytes"]["weights"].as_u64().unwrap()
+        );
     }
-    let (full, sel) = (&doc["modes"][1]["history_read_mean"], &doc["modes"][2]["history_read_mean"]);
+    let (full, sel) = (
+        &doc["modes"][1]["history_read_mean"],
+        &doc["modes"][2]["history_read_mean"],
+    );
     for g in ["p", "s", "f"] {
-        assert!(sel[g].as_f64().unwrap() < full[g].as_f64().unwrap(), "{g}: {sel} vs {full}");
+        assert!(
+            sel[g].as_f64().unwrap() < full[g].as_f64().unwrap(),
+            "{g}: {sel} vs {full}"
+        );
     }
-    let ratios: Vec<f64> = doc["sweep"].as_array().unwrap().iter().map(|r| r["ratio"].as_f64().unwrap()).collect();
+    let ratios: Vec<f64> = doc["sweep"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["ratio"].as_f64().unwrap())
+        .collect();
     assert_eq!(ratios, [1.0, 0.9, 0.8, 0.7, 0.6, 0.5, 0.4, 0.3]);
-    let reads: Vec<f64> = doc["sweep"].as_array().unwrap().iter().map(|r| r["history_read_mean"]["p"].as_f64().unwrap()).collect();
-    assert!(reads.windows(2).all(|w| w[1] <= w[0]), "history read must not grow as the ratio falls: {reads:?}");
+    let reads: Vec<f64> = doc["sweep"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["history_read_mean"]["p"].as_f64().unwrap())
+        .collect();
+    assert!(
+        reads.windows(2).all(|w| w[1] <= w[0]),
+        "history read must not grow as the ratio falls: {reads:?}"
+    );
     let svg = std::fs::read_to_string(&svg).unwrap();
-    assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>") && svg.contains("<polyline"), "{svg}");
+    assert!(
+        svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>") && svg.contains("<polyline"),
+        "{svg}"
+    );
 
     if doc["adapter"]["software"] == true {
-        let out = bin().args(["bench", "--preset", "pi05", "--backend", &backend]).output().unwrap();
+        let out = bin()
+            .args(["bench", "--preset", "pi05", "--backend", &backend])
+            .output()
+            .unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(!out.status.success() && err.starts_with("d2vla: ") && err.contains("hardware GPU"), "{err}");
+        assert!(
+            !out.status.success() && err.starts_with("d2vla: ") && err.contains("hardware GPU"),
+            "{err}"
+        );
     }
 }

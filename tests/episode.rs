@@ -19,7 +19,11 @@ struct Obs {
 
 impl Obs {
     fn get(&self) -> Observation<'_> {
-        Observation { images: &self.images, camera_available: &self.cams, state: &self.state }
+        Observation {
+            images: &self.images,
+            camera_available: &self.cams,
+            state: &self.state,
+        }
     }
 }
 
@@ -46,14 +50,22 @@ fn weights(cfg: &ModelConfig) -> HostWeights {
     w
 }
 
-const F32: ModelOptions = ModelOptions { matmul_dtype: DType::F32 };
+const F32: ModelOptions = ModelOptions {
+    matmul_dtype: DType::F32,
+};
 
 /// Asserts `got` has `want`'s length and |g − w| ≤ `tol(w)` everywhere (a
 /// NaN fails), naming the first entry that is not: a truncated or padded
 /// result fails here rather than passing a `zip`.
 #[track_caller]
 fn assert_close(what: &str, got: &[f32], want: &[f32], tol: impl Fn(f32) -> f32) {
-    assert_eq!(got.len(), want.len(), "{what}: {} values, the reference has {}", got.len(), want.len());
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "{what}: {} values, the reference has {}",
+        got.len(),
+        want.len()
+    );
     for (j, (&g, &w)) in got.iter().zip(want).enumerate() {
         assert!((g - w).abs() <= tol(w), "{what} {j}: {g} vs {w}");
     }
@@ -65,8 +77,17 @@ fn episode_follows_the_dual_rate_schedule() {
     let w = weights(&cfg);
     let obs = observations(&cfg, 13);
     // The default V = 3E, and V = 2E: the schedule comes from the options.
-    let schedules = [EngineOptions::default(), EngineOptions { v: Some(2 * cfg.action_horizon), ..Default::default() }];
-    for (b, options) in backends().iter().flat_map(|b| schedules.iter().map(move |o| (b, o))) {
+    let schedules = [
+        EngineOptions::default(),
+        EngineOptions {
+            v: Some(2 * cfg.action_horizon),
+            ..Default::default()
+        },
+    ];
+    for (b, options) in backends()
+        .iter()
+        .flat_map(|b| schedules.iter().map(move |o| (b, o)))
+    {
         let resolved = options.resolve(&cfg).unwrap();
         let engine = Engine::load(b.gpu(), &w, options, F32).unwrap();
         let (e, v) = (resolved.e, resolved.v);
@@ -74,20 +95,40 @@ fn episode_follows_the_dual_rate_schedule() {
         assert!(v > e && v % e == 0, "V = {v}, E = {e}");
         let mut ep = engine.start_episode(&[1, 2, 3, 4]).unwrap();
         for (i, o) in obs.iter().enumerate() {
-            let chunk = ep
-                .step_with_noise(&o.get(), &o.noise)
-                .unwrap();
+            let chunk = ep.step_with_noise(&o.get(), &o.noise).unwrap();
             let t = i * e;
             assert_eq!(chunk.t, t);
-            assert_eq!(chunk.kind, if t % v == 0 { CallKind::Slow } else { CallKind::Fast }, "{} V = {v} call {i}", b.name);
-            assert!(chunk.actions.iter().all(|a| a.is_finite()), "{} call {i}", b.name);
+            assert_eq!(
+                chunk.kind,
+                if t % v == 0 {
+                    CallKind::Slow
+                } else {
+                    CallKind::Fast
+                },
+                "{} V = {v} call {i}",
+                b.name
+            );
+            assert!(
+                chunk.actions.iter().all(|a| a.is_finite()),
+                "{} call {i}",
+                b.name
+            );
             let [vp, vs, vf] = ep.last_views().unwrap();
             let slow_calls = i / (v / e) + 1;
             match chunk.kind {
                 CallKind::Slow => {
                     assert!(vf.is_empty());
-                    assert!(vp.iter().all(|&(age, _)| age >= 1 && age < resolved.n_slow), "{vp:?}");
-                    assert_eq!(vp.is_empty(), slow_calls == 1, "{} V = {v} call {i}: {} entries of p", b.name, vp.len());
+                    assert!(
+                        vp.iter().all(|&(age, _)| age >= 1 && age < resolved.n_slow),
+                        "{vp:?}"
+                    );
+                    assert_eq!(
+                        vp.is_empty(),
+                        slow_calls == 1,
+                        "{} V = {v} call {i}: {} entries of p",
+                        b.name,
+                        vp.len()
+                    );
                     assert!(vs.iter().any(|&(age, _)| age == 0));
                 }
                 CallKind::Fast => {
@@ -96,7 +137,9 @@ fn episode_follows_the_dual_rate_schedule() {
                 }
             }
             let [sp, ss, sf] = ep.scores_by_age().unwrap();
-            assert!(sp.len() <= resolved.n_slow && ss.len() == sp.len() && sf.len() <= resolved.n_fast);
+            assert!(
+                sp.len() <= resolved.n_slow && ss.len() == sp.len() && sf.len() <= resolved.n_fast
+            );
             for s in sp.iter().chain(&ss).chain(&sf).flatten().flatten() {
                 assert!(s.is_finite() && (0.0..=1.0).contains(s), "score {s}");
             }
@@ -107,11 +150,7 @@ fn episode_follows_the_dual_rate_schedule() {
 fn run_episode(engine: &Engine, obs: &[Obs]) -> Vec<Vec<f32>> {
     let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
     obs.iter()
-        .map(|o| {
-            ep.step_with_noise(&o.get(), &o.noise)
-                .unwrap()
-                .actions
-        })
+        .map(|o| ep.step_with_noise(&o.get(), &o.noise).unwrap().actions)
         .collect()
 }
 
@@ -126,11 +165,24 @@ fn modes_determinism_reset_and_batch() {
     for b in backends() {
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let first = run_episode(&engine, &obs);
-        assert_eq!(first, run_episode(&engine, &obs), "{}: not deterministic", b.name);
+        assert_eq!(
+            first,
+            run_episode(&engine, &obs),
+            "{}: not deterministic",
+            b.name
+        );
 
         // Seeded noise: reset gives the same actions as a new episode.
-        let o0 = Observation { images: &obs[0].images, camera_available: &obs[0].cams, state: &obs[0].state };
-        let o1 = Observation { images: &obs[1].images, camera_available: &obs[1].cams, state: &obs[1].state };
+        let o0 = Observation {
+            images: &obs[0].images,
+            camera_available: &obs[0].cams,
+            state: &obs[0].state,
+        };
+        let o1 = Observation {
+            images: &obs[1].images,
+            camera_available: &obs[1].cams,
+            state: &obs[1].state,
+        };
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
         let a = [ep.step(&o0).unwrap().actions, ep.step(&o1).unwrap().actions];
         ep.reset();
@@ -141,18 +193,44 @@ fn modes_determinism_reset_and_batch() {
         let mut e1 = engine.start_episode(&[5, 6, 7]).unwrap();
         let mut e2 = engine.start_episode(&[5, 6, 7]).unwrap();
         e2.step(&o1).unwrap(); // e2 is one call ahead (a fast call next)
-        let batch = engine.step_batch(&mut [&mut e1, &mut e2], &[o0, o1]).unwrap();
+        let batch = engine
+            .step_batch(&mut [&mut e1, &mut e2], &[o0, o1])
+            .unwrap();
         let mut s1 = engine.start_episode(&[5, 6, 7]).unwrap();
         let mut s2 = engine.start_episode(&[5, 6, 7]).unwrap();
         s2.step(&o1).unwrap();
-        assert_eq!(batch[0].actions, s1.step(&o0).unwrap().actions, "{}: batch 0", b.name);
+        assert_eq!(
+            batch[0].actions,
+            s1.step(&o0).unwrap().actions,
+            "{}: batch 0",
+            b.name
+        );
         let single = s2.step(&o1).unwrap();
-        assert_eq!((batch[1].kind, &batch[1].actions), (single.kind, &single.actions), "{}: batch 1", b.name);
+        assert_eq!(
+            (batch[1].kind, &batch[1].actions),
+            (single.kind, &single.actions),
+            "{}: batch 1",
+            b.name
+        );
 
-        let sf = Engine::load(b.gpu(), &w, &EngineOptions { mode: Mode::SingleFrame, ..Default::default() }, F32).unwrap();
+        let sf = Engine::load(
+            b.gpu(),
+            &w,
+            &EngineOptions {
+                mode: Mode::SingleFrame,
+                ..Default::default()
+            },
+            F32,
+        )
+        .unwrap();
         let all = run_episode(&sf, &obs);
         for (i, o) in obs.iter().enumerate() {
-            assert_eq!(all[i], run_episode(&sf, std::slice::from_ref(o))[0], "{}: single-frame call {i}", b.name);
+            assert_eq!(
+                all[i],
+                run_episode(&sf, std::slice::from_ref(o))[0],
+                "{}: single-frame call {i}",
+                b.name
+            );
         }
     }
 }
@@ -177,24 +255,79 @@ fn bad_input_is_an_error_and_the_episode_goes_on() {
         let two_cams = [true, true];
         let none = [false, false, false];
         let cases: Vec<(Observation, &str)> = vec![
-            (Observation { camera_available: &two_cams, ..good(&obs[1]) }, "camera"),
-            (Observation { images: &obs[1].images[1..], ..good(&obs[1]) }, "images must be"),
-            (Observation { images: &nan, ..good(&obs[1]) }, "not finite"),
-            (Observation { state: &obs[1].state[1..], ..good(&obs[1]) }, "state must have"),
-            (Observation { state: &inf_state, ..good(&obs[1]) }, "state value 2 is not finite"),
-            (Observation { camera_available: &none, ..good(&obs[1]) }, "all cameras"),
+            (
+                Observation {
+                    camera_available: &two_cams,
+                    ..good(&obs[1])
+                },
+                "camera",
+            ),
+            (
+                Observation {
+                    images: &obs[1].images[1..],
+                    ..good(&obs[1])
+                },
+                "images must be",
+            ),
+            (
+                Observation {
+                    images: &nan,
+                    ..good(&obs[1])
+                },
+                "not finite",
+            ),
+            (
+                Observation {
+                    state: &obs[1].state[1..],
+                    ..good(&obs[1])
+                },
+                "state must have",
+            ),
+            (
+                Observation {
+                    state: &inf_state,
+                    ..good(&obs[1])
+                },
+                "state value 2 is not finite",
+            ),
+            (
+                Observation {
+                    camera_available: &none,
+                    ..good(&obs[1])
+                },
+                "all cameras",
+            ),
         ];
         for (o, what) in cases {
-            let e = ep.step_with_noise(&o, &obs[1].noise).unwrap_err().to_string();
+            let e = ep
+                .step_with_noise(&o, &obs[1].noise)
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(what), "{}: {e} lacks {what}", b.name);
         }
         assert!(ep.step_with_noise(&good(&obs[1]), &[0.0; 3]).is_err());
-        assert_eq!(ep.step_with_noise(&good(&obs[1]), &obs[1].noise).unwrap().actions, want[1], "{}", b.name);
+        assert_eq!(
+            ep.step_with_noise(&good(&obs[1]), &obs[1].noise)
+                .unwrap()
+                .actions,
+            want[1],
+            "{}",
+            b.name
+        );
         // Bad prompts and options.
-        assert!(engine.start_episode(&[]).unwrap_err().to_string().contains("empty"));
-        assert!(engine.start_episode(&vec![1; cfg.instruction_slots + 1]).is_err());
+        assert!(engine
+            .start_episode(&[])
+            .unwrap_err()
+            .to_string()
+            .contains("empty"));
+        assert!(engine
+            .start_episode(&vec![1; cfg.instruction_slots + 1])
+            .is_err());
         assert!(engine.start_episode(&[cfg.vlm.vocab as u32]).is_err());
-        let bad = EngineOptions { n_fast: 0, ..Default::default() };
+        let bad = EngineOptions {
+            n_fast: 0,
+            ..Default::default()
+        };
         assert!(Engine::load(b.gpu(), &w, &bad, F32).is_err());
     }
 }
@@ -211,17 +344,26 @@ fn engine_matches_the_reference_episode() {
     let obs = observations(&cfg, 14);
     let prompt = [9u32, 8, 7, 6, 5];
     for b in backends() {
-        for opts in [EngineOptions::default(), EngineOptions { mode: Mode::FullKv, ..Default::default() }] {
+        for opts in [
+            EngineOptions::default(),
+            EngineOptions {
+                mode: Mode::FullKv,
+                ..Default::default()
+            },
+        ] {
             let engine = Engine::load(b.gpu(), &w, &opts, F32).unwrap();
             let mut ep = engine.start_episode(&prompt).unwrap();
             let mut reference = RefEpisode::new(&w, &opts, &prompt).unwrap();
             for (i, o) in obs.iter().enumerate() {
                 let label = format!("{} {} call {i}", b.name, opts.mode.name());
-                let got = ep
-                    .step_with_noise(&o.get(), &o.noise)
-                    .unwrap();
+                let got = ep.step_with_noise(&o.get(), &o.noise).unwrap();
                 let want = reference
-                    .step(&RefObservation { images: &o.images, camera_available: &o.cams, state: &o.state, noise: &o.noise })
+                    .step(&RefObservation {
+                        images: &o.images,
+                        camera_available: &o.cams,
+                        state: &o.state,
+                        noise: &o.noise,
+                    })
                     .unwrap();
                 let want_kind = match want.kind {
                     RefKind::Slow => CallKind::Slow,
@@ -233,9 +375,18 @@ fn engine_matches_the_reference_episode() {
                 assert_eq!(vs, want.view_s, "{label}: view s");
                 assert_eq!(vf, want.view_f, "{label}: view f");
                 let scale = want.actions.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-                assert_close(&format!("{label}: action"), &got.actions, &want.actions, |_| 1e-3 * scale);
+                assert_close(
+                    &format!("{label}: action"),
+                    &got.actions,
+                    &want.actions,
+                    |_| 1e-3 * scale,
+                );
                 let [sp, ss, sf] = ep.scores_by_age().unwrap();
-                for (name, g, r) in [("p", &sp, &want.scores_p), ("s", &ss, &want.scores_s), ("f", &sf, &want.scores_f)] {
+                for (name, g, r) in [
+                    ("p", &sp, &want.scores_p),
+                    ("s", &ss, &want.scores_s),
+                    ("f", &sf, &want.scores_f),
+                ] {
                     let r: Vec<&Vec<Vec<f32>>> = r.iter().flatten().collect();
                     assert_eq!(g.len(), r.len(), "{label}: {name} blocks");
                     for (age, (gb, rb)) in g.iter().zip(r).enumerate() {
@@ -261,9 +412,7 @@ fn calls_create_no_buffers() {
     for b in backends() {
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let mut ep = engine.start_episode(&[1, 2]).unwrap();
-        let step = |ep: &mut d2vla::engine::Episode<'_>, o: &Obs| {
-            ep.step(&o.get()).unwrap()
-        };
+        let step = |ep: &mut d2vla::engine::Episode<'_>, o: &Obs| ep.step(&o.get()).unwrap();
         for o in &obs[..3] {
             step(&mut ep, o);
         }
@@ -271,7 +420,12 @@ fn calls_create_no_buffers() {
         for o in &obs[3..] {
             step(&mut ep, o);
         }
-        assert_eq!(b.gpu().buffers_created(), before, "{}: buffers created during calls", b.name);
+        assert_eq!(
+            b.gpu().buffers_created(),
+            before,
+            "{}: buffers created during calls",
+            b.name
+        );
     }
 }
 
@@ -287,12 +441,21 @@ fn resident_bytes() -> Option<u64> {
 /// the suite; the issue's 1,000-call run is `D2VLA_SOAK_CALLS=1000`).
 #[test]
 fn long_episode_keeps_memory_flat() {
-    let calls: usize = std::env::var("D2VLA_SOAK_CALLS").ok().and_then(|v| v.parse().ok()).unwrap_or(120);
+    let calls: usize = std::env::var("D2VLA_SOAK_CALLS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(120);
     let cfg = ModelConfig::tiny();
     let w = weights(&cfg);
     let obs = observations(&cfg, 6);
     for b in backends() {
-        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), ModelOptions::default()).unwrap();
+        let engine = Engine::load(
+            b.gpu(),
+            &w,
+            &EngineOptions::default(),
+            ModelOptions::default(),
+        )
+        .unwrap();
         let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
         let (mut buffers, mut rss) = (0, 0);
         let mut latency = Vec::with_capacity(calls);
@@ -300,7 +463,11 @@ fn long_episode_keeps_memory_flat() {
             let o = &obs[i % obs.len()];
             let chunk = ep.step(&o.get()).unwrap();
             latency.push(chunk.latency.as_secs_f64());
-            assert!(chunk.actions.iter().all(|a| a.is_finite()), "{} call {i}", b.name);
+            assert!(
+                chunk.actions.iter().all(|a| a.is_finite()),
+                "{} call {i}",
+                b.name
+            );
             if i == 12 {
                 buffers = b.gpu().buffers_created();
                 rss = resident_bytes().unwrap_or(0);
@@ -309,11 +476,23 @@ fn long_episode_keeps_memory_flat() {
                 eprintln!("{} call {i}: resident {:?}", b.name, resident_bytes());
             }
         }
-        assert_eq!(b.gpu().buffers_created(), buffers, "{}: GPU buffers created during the episode", b.name);
+        assert_eq!(
+            b.gpu().buffers_created(),
+            buffers,
+            "{}: GPU buffers created during the episode",
+            b.name
+        );
         if let Some(end) = resident_bytes() {
             let grown = end.saturating_sub(rss);
-            assert!(grown < 8 << 20, "{}: host memory grew by {grown} bytes over {calls} calls", b.name);
-            eprintln!("{}: {calls} calls, host resident growth after warm-up {grown} bytes", b.name);
+            assert!(
+                grown < 8 << 20,
+                "{}: host memory grew by {grown} bytes over {calls} calls",
+                b.name
+            );
+            eprintln!(
+                "{}: {calls} calls, host resident growth after warm-up {grown} bytes",
+                b.name
+            );
         }
         let [sp, ss, sf] = ep.scores_by_age().unwrap();
         for s in sp.iter().chain(&ss).chain(&sf).flatten().flatten() {
@@ -329,8 +508,15 @@ fn long_episode_keeps_memory_flat() {
                 v.sort_by(f64::total_cmp);
                 v[v.len() / 2]
             };
-            let (mid, last) = (median(&latency[third..2 * third]), median(&latency[2 * third..]));
-            assert!(last < 3.0 * mid, "{}: median latency rose from {mid:.4} s to {last:.4} s", b.name);
+            let (mid, last) = (
+                median(&latency[third..2 * third]),
+                median(&latency[2 * third..]),
+            );
+            assert!(
+                last < 3.0 * mid,
+                "{}: median latency rose from {mid:.4} s to {last:.4} s",
+                b.name
+            );
         }
     }
 }
@@ -347,21 +533,33 @@ fn profiled_calls_time_each_stage() {
         let want = run_episode(&engine, &obs);
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
         for (i, o) in obs.iter().enumerate() {
-            let (chunk, profile) = ep
-                .step_profiled(&o.get(), &o.noise)
-                .unwrap();
+            let (chunk, profile) = ep.step_profiled(&o.get(), &o.noise).unwrap();
             assert_eq!(chunk.actions, want[i], "{} call {i}", b.name);
             let stages = &profile.stages;
             assert_eq!(profile.gpu_clock, b.gpu().has_timestamps());
             let names: Vec<&str> = stages.iter().map(|(n, _)| *n).collect();
             let block = if i == 0 { "vlm prefill" } else { "adapter" };
-            assert!(names.contains(&"siglip") && names.contains(&"expert solve") && names.contains(&block), "{names:?}");
+            assert!(
+                names.contains(&"siglip")
+                    && names.contains(&"expert solve")
+                    && names.contains(&block),
+                "{names:?}"
+            );
             // Every stage did measurable work, and the stages fit in the call.
             for (name, t) in stages {
-                assert!(*t > std::time::Duration::ZERO, "{} call {i}: stage {name} took {t:?}", b.name);
+                assert!(
+                    *t > std::time::Duration::ZERO,
+                    "{} call {i}: stage {name} took {t:?}",
+                    b.name
+                );
             }
             let sum: std::time::Duration = stages.iter().map(|(_, t)| *t).sum();
-            assert!(sum <= chunk.latency, "{} call {i}: stages {sum:?} > the call's {:?}", b.name, chunk.latency);
+            assert!(
+                sum <= chunk.latency,
+                "{} call {i}: stages {sum:?} > the call's {:?}",
+                b.name,
+                chunk.latency
+            );
         }
     }
 }
@@ -375,10 +573,27 @@ fn full_kv_equals_ratio_one_and_robot_units() {
     let w = weights(&cfg);
     let obs = observations(&cfg, 4);
     for b in backends() {
-        let full = Engine::load(b.gpu(), &w, &EngineOptions { mode: Mode::FullKv, ..Default::default() }, F32).unwrap();
-        let one = EngineOptions { ratio: PerConsumer::all(1.0), ..Default::default() };
+        let full = Engine::load(
+            b.gpu(),
+            &w,
+            &EngineOptions {
+                mode: Mode::FullKv,
+                ..Default::default()
+            },
+            F32,
+        )
+        .unwrap();
+        let one = EngineOptions {
+            ratio: PerConsumer::all(1.0),
+            ..Default::default()
+        };
         let ratio1 = Engine::load(b.gpu(), &w, &one, F32).unwrap();
-        assert_eq!(run_episode(&full, &obs), run_episode(&ratio1, &obs), "{}", b.name);
+        assert_eq!(
+            run_episode(&full, &obs),
+            run_episode(&ratio1, &obs),
+            "{}",
+            b.name
+        );
         let stats = NormStats::from_json(
             r#"{"norm_stats": {"state": {"q01": [-1, -1, 0], "q99": [1, 1, 1]}, "actions": {"q01": [-2, -2, 0], "q99": [2, 2, 1]}}}"#,
             vec![true, true, false],
@@ -387,19 +602,37 @@ fn full_kv_equals_ratio_one_and_robot_units() {
         let mut ep = ratio1.start_episode(&[5, 6, 7]).unwrap();
         let mut model_ep = ratio1.start_episode(&[5, 6, 7]).unwrap();
         let raw = [0.5f32, -0.25, 0.75];
-        let robot = ep.step_robot(&obs[0].images, &obs[0].cams, &raw, &stats).unwrap();
+        let robot = ep
+            .step_robot(&obs[0].images, &obs[0].cams, &raw, &stats)
+            .unwrap();
         let state = stats.normalize_state(&raw, cfg.action_dim).unwrap();
-        let model = model_ep.step(&Observation { images: &obs[0].images, camera_available: &obs[0].cams, state: &state }).unwrap();
+        let model = model_ep
+            .step(&Observation {
+                images: &obs[0].images,
+                camera_available: &obs[0].cams,
+                state: &state,
+            })
+            .unwrap();
         assert_eq!(robot.actions.len(), cfg.action_horizon * 3);
         assert_eq!(robot.execute().len(), one.resolve(&cfg).unwrap().e * 3);
         for h in 0..cfg.action_horizon {
             let a = &model.actions[h * cfg.action_dim..];
-            let want = [(a[0] + 1.0) / 2.0 * 4.000001 - 2.0 + 0.5, (a[1] + 1.0) / 2.0 * 4.000001 - 2.0 - 0.25, (a[2] + 1.0) / 2.0 * 1.000001];
+            let want = [
+                (a[0] + 1.0) / 2.0 * 4.000001 - 2.0 + 0.5,
+                (a[1] + 1.0) / 2.0 * 4.000001 - 2.0 - 0.25,
+                (a[2] + 1.0) / 2.0 * 1.000001,
+            ];
             for j in 0..3 {
-                assert!((robot.actions[h * 3 + j] - want[j]).abs() < 1e-4, "{} h {h} dim {j}", b.name);
+                assert!(
+                    (robot.actions[h * 3 + j] - want[j]).abs() < 1e-4,
+                    "{} h {h} dim {j}",
+                    b.name
+                );
             }
         }
-        assert!(ep.step_robot(&obs[1].images, &obs[1].cams, &[0.0, f32::NAN, 0.0], &stats).is_err());
+        assert!(ep
+            .step_robot(&obs[1].images, &obs[1].cams, &[0.0, f32::NAN, 0.0], &stats)
+            .is_err());
     }
 }
 
@@ -437,14 +670,24 @@ fn device_loss_is_an_error_and_the_engine_can_be_rebuilt() {
     let obs = observations(&cfg, 2);
     for b in backends() {
         let backend = b.gpu().info().backend;
-        let opts = GpuOptions { backends: Some(backend.into()), ..GpuOptions::from_env() };
+        let opts = GpuOptions {
+            backends: Some(backend.into()),
+            ..GpuOptions::from_env()
+        };
         let gpu = Gpu::with_options(&opts).unwrap();
         let engine = Engine::load(&gpu, &w, &EngineOptions::default(), F32).unwrap();
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
         ep.step_with_noise(&obs[0].get(), &obs[0].noise).unwrap();
         gpu.destroy_device();
-        let err = ep.step_with_noise(&obs[1].get(), &obs[1].noise).unwrap_err().to_string();
-        assert!(err.to_lowercase().contains("lost") || err.to_lowercase().contains("destroy"), "{}: {err}", b.name);
+        let err = ep
+            .step_with_noise(&obs[1].get(), &obs[1].noise)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.to_lowercase().contains("lost") || err.to_lowercase().contains("destroy"),
+            "{}: {err}",
+            b.name
+        );
         drop(ep);
         drop(engine);
         let fresh = Gpu::with_options(&opts).unwrap();
@@ -465,8 +708,15 @@ fn non_finite_actions_are_an_error() {
     for b in backends() {
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
-        let err = ep.step_with_noise(&obs[0].get(), &obs[0].noise).unwrap_err().to_string();
-        assert!(err.contains("numerics") && err.contains("non-finite"), "{}: {err}", b.name);
+        let err = ep
+            .step_with_noise(&obs[0].get(), &obs[0].noise)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("numerics") && err.contains("non-finite"),
+            "{}: {err}",
+            b.name
+        );
     }
 }
 
@@ -488,6 +738,11 @@ fn trace_reads_create_no_buffers() {
             assert!(!(vp.is_empty() && vs.is_empty() && vf.is_empty()));
             ep.scores_by_age().unwrap();
         }
-        assert_eq!(b.gpu().buffers_created(), before, "{}: buffers created by trace reads", b.name);
+        assert_eq!(
+            b.gpu().buffers_created(),
+            before,
+            "{}: buffers created by trace reads",
+            b.name
+        );
     }
 }

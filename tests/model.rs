@@ -14,7 +14,7 @@ mod common;
 
 use common::{backends, Rng};
 use d2vla::engine::config::ModelConfig;
-use d2vla::engine::layout::{HostWeights, Role, tensor_specs, token_table_names};
+use d2vla::engine::layout::{tensor_specs, token_table_names, HostWeights, Role};
 use d2vla::engine::model::adapter::Adapter;
 use d2vla::engine::model::expert::ExpertSolve;
 use d2vla::engine::model::prefill::Prefill;
@@ -26,7 +26,10 @@ use d2vla::kernels::{DType, Tensor};
 /// Max |got − want| over max |want|, and where.
 fn check(what: &str, got: &[f32], want: &[f32], tol: f64) {
     assert_eq!(got.len(), want.len(), "{what}: lengths");
-    let scale = want.iter().fold(0.0f64, |m, &v| m.max(v.abs() as f64)).max(1e-6);
+    let scale = want
+        .iter()
+        .fold(0.0f64, |m, &v| m.max(v.abs() as f64))
+        .max(1e-6);
     let (mut worst, mut at) = (0.0f64, 0);
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         let e = (g as f64 - w as f64).abs();
@@ -63,7 +66,10 @@ fn weights(cfg: &ModelConfig, seed: u64, dtype: DType) -> HostWeights {
         // values the GPU does not hold), and only those (vectors stay f32).
         let mut changed = 0;
         for spec in tensor_specs(cfg) {
-            let (old, new) = (&before.tensors[&spec.name].data, &w.tensors[&spec.name].data);
+            let (old, new) = (
+                &before.tensors[&spec.name].data,
+                &w.tensors[&spec.name].data,
+            );
             match spec.role {
                 Role::Matmul => {
                     let exact = new.iter().all(|&v| half::bf16::from_f32(v).to_f32() == v);
@@ -94,7 +100,10 @@ fn random_block(cfg: &ModelConfig, rng: &mut Rng, valid: Vec<bool>) -> RefBlock 
 /// Valid slots of a block with camera flags and a prompt length.
 fn validity(cfg: &ModelConfig, cams: &[bool], prompt: usize) -> Vec<bool> {
     let t = cfg.tokens_per_camera();
-    let mut v: Vec<bool> = cams.iter().flat_map(|&c| std::iter::repeat_n(c, t)).collect();
+    let mut v: Vec<bool> = cams
+        .iter()
+        .flat_map(|&c| std::iter::repeat_n(c, t))
+        .collect();
     v.extend((0..cfg.instruction_slots).map(|i| i < prompt));
     v
 }
@@ -103,7 +112,14 @@ fn validity(cfg: &ModelConfig, cams: &[bool], prompt: usize) -> Vec<bool> {
 fn view_of(blocks: &[RefBlock], holes: &[usize], full: &[usize]) -> Vec<(usize, usize)> {
     let mut view = Vec::new();
     for &b in holes {
-        view.extend(blocks[b].complete_view(b).into_iter().enumerate().filter(|(i, _)| i % 2 == 0).map(|(_, e)| e));
+        view.extend(
+            blocks[b]
+                .complete_view(b)
+                .into_iter()
+                .enumerate()
+                .filter(|(i, _)| i % 2 == 0)
+                .map(|(_, e)| e),
+        );
     }
     for &b in full {
         view.extend(blocks[b].complete_view(b));
@@ -112,8 +128,16 @@ fn view_of(blocks: &[RefBlock], holes: &[usize], full: &[usize]) -> Vec<(usize, 
 }
 
 /// View tensors: u32 (slot, token) pairs padded to `cap`, and the length.
-fn view_tensors(model: &Model, view: &[(usize, usize)], slot_of: &[usize], cap: usize) -> (Tensor, Tensor) {
-    let mut pairs: Vec<u32> = view.iter().flat_map(|&(b, s)| [slot_of[b] as u32, s as u32]).collect();
+fn view_tensors(
+    model: &Model,
+    view: &[(usize, usize)],
+    slot_of: &[usize],
+    cap: usize,
+) -> (Tensor, Tensor) {
+    let mut pairs: Vec<u32> = view
+        .iter()
+        .flat_map(|&(b, s)| [slot_of[b] as u32, s as u32])
+        .collect();
     pairs.resize(2 * cap, u32::MAX);
     let gpu = model.gpu();
     (
@@ -123,7 +147,11 @@ fn view_tensors(model: &Model, view: &[(usize, usize)], slot_of: &[usize], cap: 
 }
 
 fn valid_rows(x: &[f32], valid: &[bool], width: usize) -> Vec<f32> {
-    x.chunks(width).zip(valid).filter(|(_, &v)| v).flat_map(|(r, _)| r.to_vec()).collect()
+    x.chunks(width)
+        .zip(valid)
+        .filter(|(_, &v)| v)
+        .flat_map(|(r, _)| r.to_vec())
+        .collect()
 }
 
 #[test]
@@ -132,7 +160,14 @@ fn siglip_matches_reference() {
     for b in backends() {
         for dtype in [DType::F32, DType::BF16] {
             let w = weights(&cfg, 11, dtype);
-            let model = Model::load(b.gpu(), &w, ModelOptions { matmul_dtype: dtype }).unwrap();
+            let model = Model::load(
+                b.gpu(),
+                &w,
+                ModelOptions {
+                    matmul_dtype: dtype,
+                },
+            )
+            .unwrap();
             let v = &cfg.vision;
             let mut rng = Rng::new(5);
             let images = rng.vec(cfg.cameras * 3 * v.image_size * v.image_size, 1.0);
@@ -153,9 +188,17 @@ fn prefill_matches_reference_kv_and_abar() {
     let cfg = ModelConfig::tiny();
     let (g, p, kv) = (&cfg.vlm, cfg.block_len(), cfg.kv_width());
     for b in backends() {
-        for (dtype, with_history) in [(DType::F32, true), (DType::BF16, true), (DType::F32, false)] {
+        for (dtype, with_history) in [(DType::F32, true), (DType::BF16, true), (DType::F32, false)]
+        {
             let w = weights(&cfg, 21, dtype);
-            let model = Model::load(b.gpu(), &w, ModelOptions { matmul_dtype: dtype }).unwrap();
+            let model = Model::load(
+                b.gpu(),
+                &w,
+                ModelOptions {
+                    matmul_dtype: dtype,
+                },
+            )
+            .unwrap();
             let rm = RefModel::new(&w);
             let mut rng = Rng::new(7);
             let history = if with_history {
@@ -166,12 +209,17 @@ fn prefill_matches_reference_kv_and_abar() {
             } else {
                 Vec::new()
             };
-            let view = if with_history { view_of(&history, &[0], &[1]) } else { Vec::new() };
+            let view = if with_history {
+                view_of(&history, &[0], &[1])
+            } else {
+                Vec::new()
+            };
             // Ring slots 3 and 0 hold the history; the block goes into slot 1.
             let ring = KvRing::new(model.gpu(), &cfg, 4).unwrap();
             let slot_of = [3, 0];
             for (i, h) in history.iter().enumerate() {
-                ring.write_slot(model.gpu(), slot_of[i], &h.k, &h.v).unwrap();
+                ring.write_slot(model.gpu(), slot_of[i], &h.k, &h.v)
+                    .unwrap();
             }
             let cap = 2 * p;
             let (vt, vl) = view_tensors(&model, &view, &slot_of, cap);
@@ -188,8 +236,18 @@ fn prefill_matches_reference_kv_and_abar() {
             let (gk, gv) = ring.read_slot(model.gpu(), 1).unwrap();
             let label = format!("{} {dtype} history={with_history}", b.name);
             for l in 0..g.depth {
-                check(&format!("{label} layer {l} K"), &valid_rows(&gk[l], &valid, kv), &valid_rows(&want.block.k[l], &valid, kv), TOL);
-                check(&format!("{label} layer {l} V"), &valid_rows(&gv[l], &valid, kv), &valid_rows(&want.block.v[l], &valid, kv), TOL);
+                check(
+                    &format!("{label} layer {l} K"),
+                    &valid_rows(&gk[l], &valid, kv),
+                    &valid_rows(&want.block.k[l], &valid, kv),
+                    TOL,
+                );
+                check(
+                    &format!("{label} layer {l} V"),
+                    &valid_rows(&gv[l], &valid, kv),
+                    &valid_rows(&want.block.v[l], &valid, kv),
+                    TOL,
+                );
             }
             // History slots are never rewritten by a read.
             for (i, h) in history.iter().enumerate() {
@@ -201,10 +259,23 @@ fn prefill_matches_reference_kv_and_abar() {
             let norm = (g.heads * n_valid) as f32;
             let keys = cap + p;
             for l in 0..g.depth {
-                let row: Vec<f32> = a_sum[l * keys..(l + 1) * keys].iter().map(|v| v / norm).collect();
-                check64(&format!("{label} layer {l} ā view"), &row[..view.len()], &want.abar_view[l], 1e-3);
+                let row: Vec<f32> = a_sum[l * keys..(l + 1) * keys]
+                    .iter()
+                    .map(|v| v / norm)
+                    .collect();
+                check64(
+                    &format!("{label} layer {l} ā view"),
+                    &row[..view.len()],
+                    &want.abar_view[l],
+                    1e-3,
+                );
                 let own: Vec<f32> = row[cap..].to_vec();
-                check64(&format!("{label} layer {l} ā block"), &own, &want.abar_block[l], 1e-3);
+                check64(
+                    &format!("{label} layer {l} ā block"),
+                    &own,
+                    &want.abar_block[l],
+                    1e-3,
+                );
             }
         }
     }
@@ -217,7 +288,14 @@ fn embedding_chain_matches_reference() {
     let cfg = ModelConfig::tiny();
     for b in backends() {
         let w = weights(&cfg, 31, DType::F32);
-        let model = Model::load(b.gpu(), &w, ModelOptions { matmul_dtype: DType::F32 }).unwrap();
+        let model = Model::load(
+            b.gpu(),
+            &w,
+            ModelOptions {
+                matmul_dtype: DType::F32,
+            },
+        )
+        .unwrap();
         let rm = RefModel::new(&w);
         let mut rng = Rng::new(8);
         let v = &cfg.vision;
@@ -232,16 +310,27 @@ fn embedding_chain_matches_reference() {
         pre.set_block(&model, &valid, &prompt).unwrap();
         s.run(&model).unwrap();
         pre.run(&model).unwrap();
-        let x = rm.block_embeddings(&rm.siglip(&images).unwrap(), &prompt).unwrap();
+        let x = rm
+            .block_embeddings(&rm.siglip(&images).unwrap(), &prompt)
+            .unwrap();
         let want = rm.prefill(&x, &valid, &[], &[]).unwrap();
         let (gk, _) = ring.read_slot(model.gpu(), 0).unwrap();
         let kv = cfg.kv_width();
         for l in 0..cfg.vlm.depth {
-            check(&format!("{} chain layer {l} K", b.name), &valid_rows(&gk[l], &valid, kv), &valid_rows(&want.block.k[l], &valid, kv), TOL);
+            check(
+                &format!("{} chain layer {l} K", b.name),
+                &valid_rows(&gk[l], &valid, kv),
+                &valid_rows(&want.block.k[l], &valid, kv),
+                TOL,
+            );
         }
         // A prompt longer than the slots, or an id outside the vocabulary, is an error.
-        assert!(pre.set_block(&model, &valid, &vec![1; cfg.instruction_slots + 1]).is_err());
-        assert!(pre.set_block(&model, &valid, &[cfg.vlm.vocab as u32]).is_err());
+        assert!(pre
+            .set_block(&model, &valid, &vec![1; cfg.instruction_slots + 1])
+            .is_err());
+        assert!(pre
+            .set_block(&model, &valid, &[cfg.vlm.vocab as u32])
+            .is_err());
     }
 }
 
@@ -264,20 +353,31 @@ fn expert_velocity_and_solve_match_reference() {
         let (h, d) = (cfg.action_horizon, cfg.action_dim);
         for b in backends() {
             let w = weights(&cfg, 41, DType::F32);
-            let model = Model::load(b.gpu(), &w, ModelOptions { matmul_dtype: DType::F32 }).unwrap();
+            let model = Model::load(
+                b.gpu(),
+                &w,
+                ModelOptions {
+                    matmul_dtype: DType::F32,
+                },
+            )
+            .unwrap();
             let rm = RefModel::new(&w);
             let mut rng = Rng::new(9);
             let (blocks, view) = expert_case(&cfg, &mut rng);
             let ring = KvRing::new(model.gpu(), &cfg, 2).unwrap();
             let slot_of = [1, 0];
             for (i, blk) in blocks.iter().enumerate() {
-                ring.write_slot(model.gpu(), slot_of[i], &blk.k, &blk.v).unwrap();
+                ring.write_slot(model.gpu(), slot_of[i], &blk.k, &blk.v)
+                    .unwrap();
             }
             let cap = 2 * cfg.block_len();
             let (vt, vl) = view_tensors(&model, &view, &slot_of, cap);
             let noise = rng.vec(h * d, 1.0);
             let state = rng.vec(d, 1.0);
-            let cond = Condition { blocks: &blocks, view: &view };
+            let cond = Condition {
+                blocks: &blocks,
+                view: &view,
+            };
             let label = format!("{} state_token={state_token}", b.name);
             for steps in [1, 10] {
                 let solve = ExpertSolve::new(&model, &ring, &vt, &vl, cap, steps).unwrap();
@@ -291,13 +391,26 @@ fn expert_velocity_and_solve_match_reference() {
                     let v_want = rm.velocity(&noise, 1.0, &state, &cond).unwrap();
                     check(&format!("{label} velocity"), &v_got, &v_want.v, TOL);
                 }
-                check(&format!("{label} {steps}-step actions"), &got, &want.actions, TOL);
+                check(
+                    &format!("{label} {steps}-step actions"),
+                    &got,
+                    &want.actions,
+                    TOL,
+                );
                 let a_sum = solve.a_sum.to_vec(model.gpu()).unwrap();
                 let keys = cap + cfg.suffix_len();
                 let norm = (cfg.expert.heads * cfg.suffix_len() * steps) as f32;
                 for l in 0..cfg.expert.depth {
-                    let row: Vec<f32> = a_sum[l * keys..l * keys + view.len()].iter().map(|v| v / norm).collect();
-                    check64(&format!("{label} {steps}-step layer {l} ā"), &row, &want.abar[l], 1e-3);
+                    let row: Vec<f32> = a_sum[l * keys..l * keys + view.len()]
+                        .iter()
+                        .map(|v| v / norm)
+                        .collect();
+                    check64(
+                        &format!("{label} {steps}-step layer {l} ā"),
+                        &row,
+                        &want.abar[l],
+                        1e-3,
+                    );
                 }
             }
         }
@@ -314,18 +427,32 @@ fn adapter_refines_the_anchor_like_the_reference() {
             if !identity {
                 w.perturb_adapter_heads(52, 1.0);
             }
-            let model = Model::load(b.gpu(), &w, ModelOptions { matmul_dtype: DType::F32 }).unwrap();
+            let model = Model::load(
+                b.gpu(),
+                &w,
+                ModelOptions {
+                    matmul_dtype: DType::F32,
+                },
+            )
+            .unwrap();
             let rm = RefModel::new(&w);
             let mut rng = Rng::new(10);
             let anchor = random_block(&cfg, &mut rng, validity(&cfg, &[true, false, true], 3));
             let slow = KvRing::new(model.gpu(), &cfg, 3).unwrap();
             let fast = KvRing::new(model.gpu(), &cfg, 2).unwrap();
-            slow.write_slot(model.gpu(), 2, &anchor.k, &anchor.v).unwrap();
+            slow.write_slot(model.gpu(), 2, &anchor.k, &anchor.v)
+                .unwrap();
             let image_tokens = rng.vec(cfg.cameras * cfg.tokens_per_camera() * cfg.vlm.width, 1.0);
-            let tokens = Tensor::from_f32(model.gpu(), &[cfg.cameras * cfg.tokens_per_camera(), cfg.vlm.width], &image_tokens).unwrap();
+            let tokens = Tensor::from_f32(
+                model.gpu(),
+                &[cfg.cameras * cfg.tokens_per_camera(), cfg.vlm.width],
+                &image_tokens,
+            )
+            .unwrap();
             let cams = [true, true, false];
             let ad = Adapter::new(&model, &tokens, &slow, 2, &fast, 1).unwrap();
-            ad.set_inputs(&model, 1.0 / 3.0, &cams, &anchor.valid).unwrap();
+            ad.set_inputs(&model, 1.0 / 3.0, &cams, &anchor.valid)
+                .unwrap();
             ad.run(&model).unwrap();
             let (gk, gv) = fast.read_slot(model.gpu(), 1).unwrap();
             let want = rm.refine(&anchor, &image_tokens, &cams, 1.0 / 3.0).unwrap();
@@ -338,11 +465,18 @@ fn adapter_refines_the_anchor_like_the_reference() {
                 } else {
                     check(&format!("{label} layer {l} K"), &gk[l], &want.k[l], TOL);
                     check(&format!("{label} layer {l} V"), &gv[l], &want.v[l], TOL);
-                    assert_ne!(gk[l], anchor.k[l], "{label}: the refinement changed nothing");
+                    assert_ne!(
+                        gk[l], anchor.k[l],
+                        "{label}: the refinement changed nothing"
+                    );
                     // Invalid slots keep the anchor exactly.
                     for (s, &ok) in anchor.valid.iter().enumerate() {
                         if !ok {
-                            assert_eq!(gk[l][s * kv..(s + 1) * kv], anchor.k[l][s * kv..(s + 1) * kv], "{label} slot {s}");
+                            assert_eq!(
+                                gk[l][s * kv..(s + 1) * kv],
+                                anchor.k[l][s * kv..(s + 1) * kv],
+                                "{label} slot {s}"
+                            );
                         }
                     }
                 }
@@ -363,17 +497,27 @@ fn pi05_plan_fits_the_adapters_limits() {
     let opts = PlanOptions::default();
     let plan = Plan::new(&cfg, &opts).unwrap();
     for b in backends() {
-        plan.check(&cfg, &opts, b.gpu().limits()).unwrap_or_else(|e| panic!("{}: {e}", b.name));
+        plan.check(&cfg, &opts, b.gpu().limits())
+            .unwrap_or_else(|e| panic!("{}: {e}", b.name));
     }
     let largest = plan.largest_binding().unwrap();
-    assert_eq!((largest.block, largest.name.as_str()), ("prefill", "mlp"), "{largest:?}");
+    assert_eq!(
+        (largest.block, largest.name.as_str()),
+        ("prefill", "mlp"),
+        "{largest:?}"
+    );
     assert_eq!(largest.bytes, 968 * 16384 * 4);
     let mut small = wgpu::Limits::default();
     small.max_storage_buffer_binding_size = 32 << 20;
     let err = plan.check(&cfg, &opts, &small).unwrap_err().to_string();
     assert!(err.contains("prefill buffer mlp"), "{err}");
     // The weights: ~3.3 B parameters, bf16 matmul weights and token table.
-    let weights: u64 = plan.buffers.iter().filter(|b| b.block == "weights").map(|b| b.bytes).sum();
+    let weights: u64 = plan
+        .buffers
+        .iter()
+        .filter(|b| b.block == "weights")
+        .map(|b| b.bytes)
+        .sum();
     assert!((6.0e9..8.0e9).contains(&(weights as f64)), "{weights}");
     for (block, bytes) in plan.bytes_by_block() {
         eprintln!("pi05 plan: {block}: {:.1} MB", bytes as f64 / 1e6);
@@ -395,12 +539,17 @@ fn pi05_plan_fits_the_adapters_limits() {
 fn init_checkpoint_loads_on_the_gpu() {
     use d2vla::engine::{init_checkpoint, Checkpoint, StoreDType};
     let cfg = ModelConfig::tiny();
-    let path = std::env::temp_dir().join(format!("d2vla-model-test-{}.safetensors", std::process::id()));
+    let path = std::env::temp_dir().join(format!(
+        "d2vla-model-test-{}.safetensors",
+        std::process::id()
+    ));
     init_checkpoint(&cfg, 3, &path, StoreDType::F32).unwrap();
     let ckpt = Checkpoint::open(&path, None).unwrap();
     let host = HostWeights::random(&cfg, 3).unwrap();
     for b in backends() {
-        let opts = ModelOptions { matmul_dtype: DType::F32 };
+        let opts = ModelOptions {
+            matmul_dtype: DType::F32,
+        };
         let from_file = Model::load(b.gpu(), &ckpt, opts).unwrap();
         let from_host = Model::load(b.gpu(), &host, opts).unwrap();
         let v = &cfg.vision;
@@ -428,22 +577,40 @@ fn models_without_adapter_or_state_token_load() {
     cfg.adapter = None;
     cfg.state_token = false;
     let w = HostWeights::random(&cfg, 61).unwrap();
-    assert!(!w.tensors.keys().any(|n| n.starts_with("adapter.") || n.starts_with("state_proj.")));
+    assert!(!w
+        .tensors
+        .keys()
+        .any(|n| n.starts_with("adapter.") || n.starts_with("state_proj.")));
     for b in backends() {
         let model = Model::load(b.gpu(), &w, ModelOptions::default()).unwrap();
         let slow = KvRing::new(model.gpu(), &cfg, 2).unwrap();
         let fast = KvRing::new(model.gpu(), &cfg, 2).unwrap();
-        let tokens = Tensor::zeros(model.gpu(), &[cfg.cameras * cfg.tokens_per_camera(), cfg.vlm.width], DType::F32).unwrap();
-        let err = Adapter::new(&model, &tokens, &slow, 0, &fast, 0).err().expect("no adapter to build");
+        let tokens = Tensor::zeros(
+            model.gpu(),
+            &[cfg.cameras * cfg.tokens_per_camera(), cfg.vlm.width],
+            DType::F32,
+        )
+        .unwrap();
+        let err = Adapter::new(&model, &tokens, &slow, 0, &fast, 0)
+            .err()
+            .expect("no adapter to build");
         assert!(err.to_string().contains("no adapter"), "{err}");
         let (vt, vl) = view_tensors(&model, &[], &[], 4);
         let solve = ExpertSolve::new(&model, &slow, &vt, &vl, 4, 2).unwrap();
         assert_eq!(solve.junk, 0);
-        solve.set_inputs(&model, &vec![0.3; cfg.action_horizon * cfg.action_dim], &vec![0.0; cfg.action_dim]).unwrap();
+        solve
+            .set_inputs(
+                &model,
+                &vec![0.3; cfg.action_horizon * cfg.action_dim],
+                &vec![0.0; cfg.action_dim],
+            )
+            .unwrap();
         solve.run(&model).unwrap();
         assert!(solve.actions(&model).unwrap().iter().all(|v| v.is_finite()));
         // Bad inputs are errors, and the block stays usable.
-        assert!(solve.set_inputs(&model, &[0.0; 3], &vec![0.0; cfg.action_dim]).is_err());
+        assert!(solve
+            .set_inputs(&model, &[0.0; 3], &vec![0.0; cfg.action_dim])
+            .is_err());
         assert!(ExpertSolve::new(&model, &slow, &vt, &vl, 4, 0).is_err());
         solve.run(&model).unwrap();
     }

@@ -15,12 +15,16 @@ use d2vla::engine::config::ModelConfig;
 use d2vla::engine::layout::HostWeights;
 use d2vla::engine::model::ModelOptions;
 use d2vla::engine::replay::OPTIONS_KEY;
-use d2vla::engine::{replay, write_checkpoint, CallKind, Engine, EngineOptions, EpisodeFile, Mode, StoreDType};
+use d2vla::engine::{
+    replay, write_checkpoint, CallKind, Engine, EngineOptions, EpisodeFile, Mode, StoreDType,
+};
 use d2vla::kernels::DType;
 use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 
-const F32: ModelOptions = ModelOptions { matmul_dtype: DType::F32 };
+const F32: ModelOptions = ModelOptions {
+    matmul_dtype: DType::F32,
+};
 
 fn weights(cfg: &ModelConfig) -> HostWeights {
     let mut w = HostWeights::random(cfg, 77).unwrap();
@@ -53,26 +57,42 @@ fn episode_file(cfg: &ModelConfig, options: EngineOptions, calls: usize) -> Epis
     for i in 0..calls {
         let mut rng = Rng::new(500 + i as u64);
         let images = rng.vec(cfg.cameras * 3 * side * side, 1.0);
-        let cams: Vec<bool> = (0..cfg.cameras).map(|c| !(c == 1 && (i == 2 || i == 3))).collect();
+        let cams: Vec<bool> = (0..cfg.cameras)
+            .map(|c| !(c == 1 && (i == 2 || i == 3)))
+            .collect();
         let state = rng.vec(cfg.action_dim, 1.0);
         let noise = rng.vec(cfg.action_horizon * cfg.action_dim, 1.0);
-        file.push(&d2vla::engine::Observation { images: &images, camera_available: &cams, state: &state }, &noise).unwrap();
+        file.push(
+            &d2vla::engine::Observation {
+                images: &images,
+                camera_available: &cams,
+                state: &state,
+            },
+            &noise,
+        )
+        .unwrap();
     }
     file
 }
 
 /// Reads a tensor of an output file: dtype, shape, raw bytes.
 fn tensor<'a>(st: &'a SafeTensors<'a>, name: &str) -> (Dtype, Vec<usize>, &'a [u8]) {
-    let t = st.tensor(name).unwrap_or_else(|_| panic!("output has no {name}"));
+    let t = st
+        .tensor(name)
+        .unwrap_or_else(|_| panic!("output has no {name}"));
     (t.dtype(), t.shape().to_vec(), t.data())
 }
 
 fn as_f32(b: &[u8]) -> Vec<f32> {
-    b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
+    b.chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
 }
 
 fn as_i32(b: &[u8]) -> Vec<i32> {
-    b.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap())).collect()
+    b.chunks_exact(4)
+        .map(|c| i32::from_le_bytes(c.try_into().unwrap()))
+        .collect()
 }
 
 /// The replay of a file written and read back by the library equals the
@@ -103,15 +123,29 @@ fn replay_equals_stepping_the_episode_and_traces_by_age() {
         let mut views = Vec::new();
         let mut scores = Vec::new();
         for i in 0..calls {
-            let chunk = ep.step_with_noise(&file.observation(i), file.noise(i)).unwrap();
+            let chunk = ep
+                .step_with_noise(&file.observation(i), file.noise(i))
+                .unwrap();
             let h = cfg.action_horizon * cfg.action_dim;
             assert_eq!(
-                out.actions[i * h..(i + 1) * h].iter().map(|a| a.to_bits()).collect::<Vec<_>>(),
-                chunk.actions.iter().map(|a| a.to_bits()).collect::<Vec<_>>(),
+                out.actions[i * h..(i + 1) * h]
+                    .iter()
+                    .map(|a| a.to_bits())
+                    .collect::<Vec<_>>(),
+                chunk
+                    .actions
+                    .iter()
+                    .map(|a| a.to_bits())
+                    .collect::<Vec<_>>(),
                 "{}: call {i}: replayed actions differ from the API's",
                 b.name
             );
-            assert_eq!((out.kind[i], out.t[i]), (chunk.kind, chunk.t), "{}: call {i}", b.name);
+            assert_eq!(
+                (out.kind[i], out.t[i]),
+                (chunk.kind, chunk.t),
+                "{}: call {i}",
+                b.name
+            );
             views.push(ep.last_views().unwrap());
             scores.push(ep.scores_by_age().unwrap());
         }
@@ -132,14 +166,20 @@ fn replay_equals_stepping_the_episode_and_traces_by_age() {
             back.options
         );
         let (dt, shape, data) = tensor(&st, "actions");
-        assert_eq!((dt, shape), (Dtype::F32, vec![calls, cfg.action_horizon, cfg.action_dim]));
+        assert_eq!(
+            (dt, shape),
+            (Dtype::F32, vec![calls, cfg.action_horizon, cfg.action_dim])
+        );
         assert_eq!(as_f32(data), out.actions);
         let (dt, shape, data) = tensor(&st, "kind");
         assert_eq!((dt, shape), (Dtype::U8, vec![calls]));
         assert_eq!(data, &[0, 1, 1, 0, 1, 1, 0, 1]);
         let (dt, shape, data) = tensor(&st, "t");
         assert_eq!((dt, shape), (Dtype::I32, vec![calls]));
-        assert_eq!(as_i32(data), (0..calls as i32).map(|i| i * 8).collect::<Vec<_>>());
+        assert_eq!(
+            as_i32(data),
+            (0..calls as i32).map(|i| i * 8).collect::<Vec<_>>()
+        );
 
         for (g, name) in ["view_p", "view_s", "view_f"].into_iter().enumerate() {
             let (dt, shape, data) = tensor(&st, name);
@@ -148,15 +188,26 @@ fn replay_equals_stepping_the_episode_and_traces_by_age() {
             let v = as_i32(data);
             for (i, call_views) in views.iter().enumerate() {
                 let row = &v[i * max * 2..(i + 1) * max * 2];
-                let want: Vec<i32> = call_views[g].iter().flat_map(|&(a, s)| [a as i32, s as i32]).collect();
+                let want: Vec<i32> = call_views[g]
+                    .iter()
+                    .flat_map(|&(a, s)| [a as i32, s as i32])
+                    .collect();
                 assert_eq!(&row[..want.len()], &want[..], "{}: {name} call {i}", b.name);
-                assert!(row[want.len()..].iter().all(|&x| x == -1), "{}: {name} call {i}: padding", b.name);
+                assert!(
+                    row[want.len()..].iter().all(|&x| x == -1),
+                    "{}: {name} call {i}: padding",
+                    b.name
+                );
                 let ran = match out.kind[i] {
                     CallKind::Slow => g < 2,
                     CallKind::Fast => g == 2,
                 };
                 if !ran {
-                    assert!(row.iter().all(|&x| x == -1), "{}: {name} call {i} did not run", b.name);
+                    assert!(
+                        row.iter().all(|&x| x == -1),
+                        "{}: {name} call {i} did not run",
+                        b.name
+                    );
                 }
                 if g == 0 {
                     assert!(want.chunks(2).all(|e| e[0] >= 1), "view_p starts at age 1");
@@ -178,7 +229,11 @@ fn replay_equals_stepping_the_episode_and_traces_by_age() {
                             let want: Vec<f32> = block.iter().flatten().copied().collect();
                             assert_eq!(got, &want[..], "{}: {name} call {i} age {age}", b.name);
                         }
-                        None => assert!(got.iter().all(|&x| x == -1.0), "{}: {name} call {i} age {age}: no block", b.name),
+                        None => assert!(
+                            got.iter().all(|&x| x == -1.0),
+                            "{}: {name} call {i} age {age}: no block",
+                            b.name
+                        ),
                     }
                 }
             }
@@ -197,7 +252,14 @@ fn replay_takes_the_mode_from_the_file() {
     let cfg = ModelConfig::tiny();
     let w = weights(&cfg);
     for b in backends() {
-        let sf = episode_file(&cfg, EngineOptions { mode: Mode::SingleFrame, ..Default::default() }, 3);
+        let sf = episode_file(
+            &cfg,
+            EngineOptions {
+                mode: Mode::SingleFrame,
+                ..Default::default()
+            },
+            3,
+        );
         let engine = Engine::load(b.gpu(), &w, &sf.options, F32).unwrap();
         let out = replay(&engine, &sf, true).unwrap();
         assert!(out.kind.iter().all(|k| *k == CallKind::Slow));
@@ -207,17 +269,35 @@ fn replay_takes_the_mode_from_the_file() {
         let bytes = out.to_bytes(&sf.options).unwrap();
         let st = SafeTensors::deserialize(&bytes).unwrap();
         assert_eq!(tensor(&st, "view_f").1, vec![3, 0, 2]);
-        assert_eq!(tensor(&st, "scores_p").1, vec![3, 1, cfg.vlm.depth, cfg.block_len()]);
+        assert_eq!(
+            tensor(&st, "scores_p").1,
+            vec![3, 1, cfg.vlm.depth, cfg.block_len()]
+        );
         // Every call of single-frame is a fresh episode's first call.
         let h = cfg.action_horizon * cfg.action_dim;
         for i in 0..3 {
             let mut ep = engine.start_episode(&sf.prompt).unwrap();
-            let a = ep.step_with_noise(&sf.observation(i), sf.noise(i)).unwrap().actions;
-            assert_eq!(&out.actions[i * h..(i + 1) * h], &a[..], "{}: single-frame call {i}", b.name);
+            let a = ep
+                .step_with_noise(&sf.observation(i), sf.noise(i))
+                .unwrap()
+                .actions;
+            assert_eq!(
+                &out.actions[i * h..(i + 1) * h],
+                &a[..],
+                "{}: single-frame call {i}",
+                b.name
+            );
         }
 
         // full-kv: the s view of the second slow call is the whole first block plus the current one.
-        let fk = episode_file(&cfg, EngineOptions { mode: Mode::FullKv, ..Default::default() }, 4);
+        let fk = episode_file(
+            &cfg,
+            EngineOptions {
+                mode: Mode::FullKv,
+                ..Default::default()
+            },
+            4,
+        );
         let engine = Engine::load(b.gpu(), &w, &fk.options, F32).unwrap();
         let out = replay(&engine, &fk, true).unwrap();
         let tr = out.trace.unwrap();
@@ -238,7 +318,9 @@ fn replay_takes_the_mode_from_the_file() {
 #[test]
 fn bad_episode_files_are_errors_naming_the_tensor() {
     let cfg = ModelConfig::tiny();
-    let good = episode_file(&cfg, EngineOptions::default(), 3).to_bytes().unwrap();
+    let good = episode_file(&cfg, EngineOptions::default(), 3)
+        .to_bytes()
+        .unwrap();
     let st = SafeTensors::deserialize(&good).unwrap();
     let meta = HashMap::from([(OPTIONS_KEY.to_string(), EngineOptions::default().to_json())]);
     /// A tensor as written: dtype, shape, bytes.
@@ -254,58 +336,142 @@ fn bad_episode_files_are_errors_naming_the_tensor() {
                 Some(Some((dt, shape, data))) => owned.push((name, dt, shape, data)),
             }
         }
-        let views: Vec<(String, TensorView)> =
-            owned.iter().map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap())).collect();
+        let views: Vec<(String, TensorView)> = owned
+            .iter()
+            .map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+            .collect();
         safetensors::serialize(views, &Some(meta.clone())).unwrap()
     };
     let only = |target: &'static str, f: fn(&TensorView) -> Raw| -> Edit {
         Box::new(move |name, t| (name == target).then(|| Some(f(t))))
     };
-    let remove = |target: &'static str| -> Edit { Box::new(move |name, _| (name == target).then_some(None)) };
+    let remove = |target: &'static str| -> Edit {
+        Box::new(move |name, _| (name == target).then_some(None))
+    };
     let cases: Vec<(&str, Edit, &[&str])> = vec![
         ("missing tensor", remove("noise"), &["noise", "missing"]),
-        ("wrong dtype", only("state", |t| (Dtype::F16, t.shape().to_vec(), t.data()[..t.data().len() / 2].to_vec())), &["state", "F16", "F32"]),
-        ("wrong rank", only("images", |t| (Dtype::F32, vec![t.shape()[0], t.data().len() / 4 / t.shape()[0]], t.data().to_vec())), &["images", "dimensions"]),
-        ("call counts disagree", only("noise", |t| {
-            let per = t.data().len() / t.shape()[0];
-            (Dtype::F32, vec![2, t.shape()[1], t.shape()[2]], t.data()[..2 * per].to_vec())
-        }), &["noise", "2 calls", "state has 3"]),
-        ("camera counts disagree", only("camera_available", |_| (Dtype::U8, vec![3, 2], vec![1; 6])), &["camera_available", "2 cameras", "images has 3"]),
-        ("NaN image", only("images", |t| {
-            let mut d = t.data().to_vec();
-            d[4 * 100..4 * 101].copy_from_slice(&f32::NAN.to_le_bytes());
-            (Dtype::F32, t.shape().to_vec(), d)
-        }), &["images", "NaN", "finite"]),
-        ("infinite noise", only("noise", |t| {
-            let mut d = t.data().to_vec();
-            let n = d.len();
-            d[n - 4..].copy_from_slice(&f32::INFINITY.to_le_bytes());
-            (Dtype::F32, t.shape().to_vec(), d)
-        }), &["noise", "inf"]),
-        ("flag not 0 or 1", only("camera_available", |t| {
-            let mut d = t.data().to_vec();
-            d[4] = 7;
-            (Dtype::U8, t.shape().to_vec(), d)
-        }), &["camera_available", "7", "call 1, camera 1"]),
-        ("no camera", only("camera_available", |t| {
-            let mut d = t.data().to_vec();
-            d[3..6].fill(0);
-            (Dtype::U8, t.shape().to_vec(), d)
-        }), &["camera_available", "call 1"]),
-        ("negative token", only("prompt_tokens", |_| (Dtype::I32, vec![2], [1i32, -4].iter().flat_map(|x| x.to_le_bytes()).collect())), &["prompt_tokens", "-4"]),
-        ("empty prompt", only("prompt_tokens", |_| (Dtype::I32, vec![0], vec![])), &["prompt_tokens", "empty"]),
-        ("non-square images", only("images", |t| {
-            let s = t.shape();
-            (Dtype::F32, vec![s[0], s[1], 3, s[3] * 2, s[4] / 2], t.data().to_vec())
-        }), &["images", "square"]),
-        ("noise width differs from state", only("noise", |t| {
-            let s = t.shape();
-            (Dtype::F32, vec![s[0], s[1] * 2, s[2] / 2], t.data().to_vec())
-        }), &["noise", "D as in state"]),
+        (
+            "wrong dtype",
+            only("state", |t| {
+                (
+                    Dtype::F16,
+                    t.shape().to_vec(),
+                    t.data()[..t.data().len() / 2].to_vec(),
+                )
+            }),
+            &["state", "F16", "F32"],
+        ),
+        (
+            "wrong rank",
+            only("images", |t| {
+                (
+                    Dtype::F32,
+                    vec![t.shape()[0], t.data().len() / 4 / t.shape()[0]],
+                    t.data().to_vec(),
+                )
+            }),
+            &["images", "dimensions"],
+        ),
+        (
+            "call counts disagree",
+            only("noise", |t| {
+                let per = t.data().len() / t.shape()[0];
+                (
+                    Dtype::F32,
+                    vec![2, t.shape()[1], t.shape()[2]],
+                    t.data()[..2 * per].to_vec(),
+                )
+            }),
+            &["noise", "2 calls", "state has 3"],
+        ),
+        (
+            "camera counts disagree",
+            only("camera_available", |_| (Dtype::U8, vec![3, 2], vec![1; 6])),
+            &["camera_available", "2 cameras", "images has 3"],
+        ),
+        (
+            "NaN image",
+            only("images", |t| {
+                let mut d = t.data().to_vec();
+                d[4 * 100..4 * 101].copy_from_slice(&f32::NAN.to_le_bytes());
+                (Dtype::F32, t.shape().to_vec(), d)
+            }),
+            &["images", "NaN", "finite"],
+        ),
+        (
+            "infinite noise",
+            only("noise", |t| {
+                let mut d = t.data().to_vec();
+                let n = d.len();
+                d[n - 4..].copy_from_slice(&f32::INFINITY.to_le_bytes());
+                (Dtype::F32, t.shape().to_vec(), d)
+            }),
+            &["noise", "inf"],
+        ),
+        (
+            "flag not 0 or 1",
+            only("camera_available", |t| {
+                let mut d = t.data().to_vec();
+                d[4] = 7;
+                (Dtype::U8, t.shape().to_vec(), d)
+            }),
+            &["camera_available", "7", "call 1, camera 1"],
+        ),
+        (
+            "no camera",
+            only("camera_available", |t| {
+                let mut d = t.data().to_vec();
+                d[3..6].fill(0);
+                (Dtype::U8, t.shape().to_vec(), d)
+            }),
+            &["camera_available", "call 1"],
+        ),
+        (
+            "negative token",
+            only("prompt_tokens", |_| {
+                (
+                    Dtype::I32,
+                    vec![2],
+                    [1i32, -4].iter().flat_map(|x| x.to_le_bytes()).collect(),
+                )
+            }),
+            &["prompt_tokens", "-4"],
+        ),
+        (
+            "empty prompt",
+            only("prompt_tokens", |_| (Dtype::I32, vec![0], vec![])),
+            &["prompt_tokens", "empty"],
+        ),
+        (
+            "non-square images",
+            only("images", |t| {
+                let s = t.shape();
+                (
+                    Dtype::F32,
+                    vec![s[0], s[1], 3, s[3] * 2, s[4] / 2],
+                    t.data().to_vec(),
+                )
+            }),
+            &["images", "square"],
+        ),
+        (
+            "noise width differs from state",
+            only("noise", |t| {
+                let s = t.shape();
+                (
+                    Dtype::F32,
+                    vec![s[0], s[1] * 2, s[2] / 2],
+                    t.data().to_vec(),
+                )
+            }),
+            &["noise", "D as in state"],
+        ),
     ];
     for (what, edit, needles) in &cases {
         let bytes = rebuild(edit, &meta);
-        let e = EpisodeFile::from_bytes(&bytes, "ep.safetensors").expect_err(what).to_string();
+        let e = EpisodeFile::from_bytes(&bytes, "ep.safetensors")
+            .expect_err(what)
+            .to_string();
         assert!(e.contains("ep.safetensors"), "{what}: {e}");
         for n in *needles {
             assert!(e.contains(n), "{what}: '{e}' lacks '{n}'");
@@ -314,29 +480,56 @@ fn bad_episode_files_are_errors_naming_the_tensor() {
     let none: Edit = Box::new(|_, _| None);
     // Options that do not parse, or contradict each other.
     let bad_meta = HashMap::from([(OPTIONS_KEY.to_string(), r#"{"mode": "fast"}"#.to_string())]);
-    let e = EpisodeFile::from_bytes(&rebuild(&none, &bad_meta), "ep").unwrap_err().to_string();
+    let e = EpisodeFile::from_bytes(&rebuild(&none, &bad_meta), "ep")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("d2vla.options") && e.contains("fast"), "{e}");
     let contradict = HashMap::from([(OPTIONS_KEY.to_string(), r#"{"V": 20, "E": 8}"#.to_string())]);
     let file = EpisodeFile::from_bytes(&rebuild(&none, &contradict), "ep").unwrap();
     let e = file.check_model(&cfg, "ep").unwrap_err().to_string();
     assert!(e.contains("d2vla.options") && e.contains("multiple"), "{e}");
     // Not a model's shapes.
-    let e = EpisodeFile::from_bytes(&good, "ep").unwrap().check_model(&ModelConfig::pi05(), "ep").unwrap_err().to_string();
+    let e = EpisodeFile::from_bytes(&good, "ep")
+        .unwrap()
+        .check_model(&ModelConfig::pi05(), "ep")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("images") && e.contains("224"), "{e}");
     let mut many = cfg.clone();
     many.cameras = 4;
-    let e = EpisodeFile::from_bytes(&good, "ep").unwrap().check_model(&many, "ep").unwrap_err().to_string();
+    let e = EpisodeFile::from_bytes(&good, "ep")
+        .unwrap()
+        .check_model(&many, "ep")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("3 cameras") && e.contains("has 4"), "{e}");
-    let big_token = only("prompt_tokens", |_| (Dtype::I32, vec![1], 300i32.to_le_bytes().to_vec()));
-    let e = EpisodeFile::from_bytes(&rebuild(&big_token, &meta), "ep").unwrap().check_model(&cfg, "ep").unwrap_err().to_string();
-    assert!(e.contains("prompt_tokens") && e.contains("vocabulary"), "{e}");
+    let big_token = only("prompt_tokens", |_| {
+        (Dtype::I32, vec![1], 300i32.to_le_bytes().to_vec())
+    });
+    let e = EpisodeFile::from_bytes(&rebuild(&big_token, &meta), "ep")
+        .unwrap()
+        .check_model(&cfg, "ep")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("prompt_tokens") && e.contains("vocabulary"),
+        "{e}"
+    );
     // Not safetensors at all, and truncated.
-    for bytes in [b"definitely not safetensors".to_vec(), good[..good.len() - 10].to_vec(), Vec::new()] {
-        let e = EpisodeFile::from_bytes(&bytes, "ep").unwrap_err().to_string();
+    for bytes in [
+        b"definitely not safetensors".to_vec(),
+        good[..good.len() - 10].to_vec(),
+        Vec::new(),
+    ] {
+        let e = EpisodeFile::from_bytes(&bytes, "ep")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("ep") && e.contains("safetensors"), "{e}");
     }
     // A missing file.
-    let e = EpisodeFile::read("/nonexistent/ep.safetensors").unwrap_err().to_string();
+    let e = EpisodeFile::read("/nonexistent/ep.safetensors")
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("/nonexistent/ep.safetensors"), "{e}");
 }
 
@@ -357,7 +550,15 @@ fn cli_replay_writes_the_library_replay() {
         let backend = b.name.split(' ').next().unwrap();
         let out = TempPath::new(&format!("cli-out-{backend}.safetensors"));
         let run = Command::new(bin)
-            .args(["replay", "--trace", "--weights", "f32", "--backend", backend, "--checkpoint"])
+            .args([
+                "replay",
+                "--trace",
+                "--weights",
+                "f32",
+                "--backend",
+                backend,
+                "--checkpoint",
+            ])
             .arg(&ckpt.0)
             .arg("--episode")
             .arg(&ep.0)
@@ -366,21 +567,43 @@ fn cli_replay_writes_the_library_replay() {
             .output()
             .unwrap();
         let stdout = String::from_utf8_lossy(&run.stdout);
-        assert!(run.status.success(), "{}: {}\n{stdout}", b.name, String::from_utf8_lossy(&run.stderr));
-        assert!(stdout.contains("replayed 4 calls (2 slow, 2 fast"), "{stdout}");
+        assert!(
+            run.status.success(),
+            "{}: {}\n{stdout}",
+            b.name,
+            String::from_utf8_lossy(&run.stderr)
+        );
+        assert!(
+            stdout.contains("replayed 4 calls (2 slow, 2 fast"),
+            "{stdout}"
+        );
         let engine = Engine::load(b.gpu(), &w, &file.options, F32).unwrap();
         let want = replay(&engine, &file, true).unwrap();
-        assert!(stdout.contains(&format!("{:#018x}", want.checksum())), "{stdout}");
+        assert!(
+            stdout.contains(&format!("{:#018x}", want.checksum())),
+            "{stdout}"
+        );
         let bytes = std::fs::read(&out.0).unwrap();
-        assert_eq!(bytes, want.to_bytes(&file.options).unwrap(), "{}: the CLI's file differs from the library's", b.name);
+        assert_eq!(
+            bytes,
+            want.to_bytes(&file.options).unwrap(),
+            "{}: the CLI's file differs from the library's",
+            b.name
+        );
     }
     // Bad input: a clear message and a failing exit.
     let garbage = TempPath::new("garbage.safetensors");
     std::fs::write(&garbage.0, b"\x10\0\0\0\0\0\0\0{not json}      ").unwrap();
     let out = TempPath::new("never.safetensors");
     let cases: Vec<(Vec<std::ffi::OsString>, &str)> = vec![
-        (vec!["--episode".into(), garbage.0.clone().into()], "safetensors"),
-        (vec!["--episode".into(), "/nonexistent/e.safetensors".into()], "/nonexistent/e.safetensors"),
+        (
+            vec!["--episode".into(), garbage.0.clone().into()],
+            "safetensors",
+        ),
+        (
+            vec!["--episode".into(), "/nonexistent/e.safetensors".into()],
+            "/nonexistent/e.safetensors",
+        ),
     ];
     for (args, needle) in cases {
         let run = Command::new(bin)
@@ -393,12 +616,31 @@ fn cli_replay_writes_the_library_replay() {
             .unwrap();
         let err = String::from_utf8_lossy(&run.stderr);
         assert!(!run.status.success());
-        assert!(err.starts_with("d2vla: ") && err.contains(needle) && !err.contains("panicked"), "{err}");
+        assert!(
+            err.starts_with("d2vla: ") && err.contains(needle) && !err.contains("panicked"),
+            "{err}"
+        );
         assert!(!out.0.exists());
     }
-    let run = Command::new(bin).args(["replay", "--checkpoint", "/nonexistent/c.safetensors", "--episode"]).arg(&ep.0).arg("--out").arg(&out.0).output().unwrap();
+    let run = Command::new(bin)
+        .args([
+            "replay",
+            "--checkpoint",
+            "/nonexistent/c.safetensors",
+            "--episode",
+        ])
+        .arg(&ep.0)
+        .arg("--out")
+        .arg(&out.0)
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&run.stderr);
-    assert!(!run.status.success() && err.starts_with("d2vla: ") && err.contains("/nonexistent/c.safetensors"), "{err}");
+    assert!(
+        !run.status.success()
+            && err.starts_with("d2vla: ")
+            && err.contains("/nonexistent/c.safetensors"),
+        "{err}"
+    );
 }
 
 /// A replay's errors keep their kind (and name the call): a lost device is
@@ -413,7 +655,10 @@ fn replay_keeps_the_error_kind() {
     let w = weights(&cfg);
     let file = episode_file(&cfg, EngineOptions::default(), 2);
     for b in backends() {
-        let opts = GpuOptions { backends: Some(b.gpu().info().backend.into()), ..GpuOptions::from_env() };
+        let opts = GpuOptions {
+            backends: Some(b.gpu().info().backend.into()),
+            ..GpuOptions::from_env()
+        };
         let gpu = Gpu::with_options(&opts).unwrap();
         let engine = Engine::load(&gpu, &w, &file.options, F32).unwrap();
         gpu.destroy_device();
@@ -426,11 +671,19 @@ fn replay_keeps_the_error_kind() {
     nan.tensors.get_mut("action_out_proj.bias").unwrap().data[3] = f32::NAN;
     let engine = Engine::load(b.gpu(), &nan, &file.options, F32).unwrap();
     let err = replay(&engine, &file, false).unwrap_err();
-    assert!(matches!(&err, EngineError::Numerics(m) if m.starts_with("call 0: ")), "{}: {err:?}", b.name);
+    assert!(
+        matches!(&err, EngineError::Numerics(m) if m.starts_with("call 0: ")),
+        "{}: {err:?}",
+        b.name
+    );
     // A state that is not finite, written past the file reader's checks.
     let mut bad = file.clone();
     bad.state[cfg.action_dim + 1] = f32::NAN;
     let engine = Engine::load(b.gpu(), &w, &bad.options, F32).unwrap();
     let err = replay(&engine, &bad, false).unwrap_err();
-    assert!(matches!(&err, EngineError::Input(m) if m.starts_with("call 1: ")), "{}: {err:?}", b.name);
+    assert!(
+        matches!(&err, EngineError::Input(m) if m.starts_with("call 1: ")),
+        "{}: {err:?}",
+        b.name
+    );
 }

@@ -48,7 +48,9 @@ pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
                 f();
             }
             let e = start.elapsed();
-            per_iter.borrow_mut().push(e.as_secs_f64() / n.max(1) as f64);
+            per_iter
+                .borrow_mut()
+                .push(e.as_secs_f64() / n.max(1) as f64);
             e
         })
     });

@@ -81,9 +81,15 @@ mod tests {
         let lost = EngineError::Gpu(d2vla_kernels::Error::DeviceLost("destroyed".into()));
         assert!(matches!(lost.context("call 1"), EngineError::Gpu(_)));
         let e = EngineError::Input("state must have 32 values".into()).context("call 2");
-        assert!(matches!(&e, EngineError::Input(m) if m == "call 2: state must have 32 values"), "{e}");
+        assert!(
+            matches!(&e, EngineError::Input(m) if m == "call 2: state must have 32 values"),
+            "{e}"
+        );
         let e = EngineError::Numerics("NaN".into()).context("call 3");
-        assert!(matches!(&e, EngineError::Numerics(m) if m.starts_with("call 3")), "{e}");
+        assert!(
+            matches!(&e, EngineError::Numerics(m) if m.starts_with("call 3")),
+            "{e}"
+        );
     }
 }
 
