@@ -622,9 +622,9 @@ fn full_kv_equals_ratio_one_and_robot_units() {
                 (a[1] + 1.0) / 2.0 * 4.000001 - 2.0 - 0.25,
                 (a[2] + 1.0) / 2.0 * 1.000001,
             ];
-            for j in 0..3 {
+            for (j, want) in want.iter().enumerate() {
                 assert!(
-                    (robot.actions[h * 3 + j] - want[j]).abs() < 1e-4,
+                    (robot.actions[h * 3 + j] - want).abs() < 1e-4,
                     "{} h {h} dim {j}",
                     b.name
                 );

@@ -316,11 +316,12 @@ fn embedding_chain_matches_reference() {
         let want = rm.prefill(&x, &valid, &[], &[]).unwrap();
         let (gk, _) = ring.read_slot(model.gpu(), 0).unwrap();
         let kv = cfg.kv_width();
-        for l in 0..cfg.vlm.depth {
+        assert_eq!(gk.len(), cfg.vlm.depth, "{}: layers", b.name);
+        for (l, (got_k, want_k)) in gk.iter().zip(&want.block.k).enumerate() {
             check(
                 &format!("{} chain layer {l} K", b.name),
-                &valid_rows(&gk[l], &valid, kv),
-                &valid_rows(&want.block.k[l], &valid, kv),
+                &valid_rows(got_k, &valid, kv),
+                &valid_rows(want_k, &valid, kv),
                 TOL,
             );
         }
@@ -507,8 +508,10 @@ fn pi05_plan_fits_the_adapters_limits() {
         "{largest:?}"
     );
     assert_eq!(largest.bytes, 968 * 16384 * 4);
-    let mut small = wgpu::Limits::default();
-    small.max_storage_buffer_binding_size = 32 << 20;
+    let small = wgpu::Limits {
+        max_storage_buffer_binding_size: 32 << 20,
+        ..Default::default()
+    };
     let err = plan.check(&cfg, &opts, &small).unwrap_err().to_string();
     assert!(err.contains("prefill buffer mlp"), "{err}");
     // The weights: ~3.3 B parameters, bf16 matmul weights and token table.

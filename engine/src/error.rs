@@ -72,6 +72,8 @@ impl EngineError {
     }
 }
 
+pub type Result<T, E = EngineError> = std::result::Result<T, E>;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -92,5 +94,3 @@ mod tests {
         );
     }
 }
-
-pub type Result<T, E = EngineError> = std::result::Result<T, E>;

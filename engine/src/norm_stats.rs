@@ -134,7 +134,7 @@ impl NormStats {
         d: usize,
         raw_state: &[f32],
     ) -> Result<Vec<f32>> {
-        if d == 0 || actions.len() % d != 0 || self.action_dims() > d {
+        if d == 0 || !actions.len().is_multiple_of(d) || self.action_dims() > d {
             return Err(EngineError::Input(format!(
                 "actions of {} values are not [H, {d}]",
                 actions.len()
