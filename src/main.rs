@@ -11,7 +11,9 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand, ValueEnum};
 use d2vla::engine::layout::tensor_specs;
 use d2vla::engine::model::ModelOptions;
-use d2vla::engine::{init_checkpoint, Checkpoint, Engine, EngineOptions, EpisodeFile, ModelConfig, Mode, StoreDType};
+use d2vla::engine::{
+    init_checkpoint, CallKind, Checkpoint, Engine, EpisodeFile, Mode, ModelConfig, StoreDType,
+};
 use d2vla::kernels::{enumerate_adapters, DType as GpuDType, Gpu, GpuOptions, Kernels};
 
 #[derive(Parser)]
@@ -202,16 +204,6 @@ fn init(preset: &str, seed: u64, out: &Path, dtype: Option<DType>) -> Res<()> {
     Ok(())
 }
 
-fn ensure_runtime_dir() {
-    // Mesa's EGL (the GL backend) complains without XDG_RUNTIME_DIR.
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let dir = std::env::temp_dir().join("d2vla-xdg");
-        if std::fs::create_dir_all(&dir).is_ok() {
-            std::env::set_var("XDG_RUNTIME_DIR", dir);
-        }
-    }
-}
-
 /// wgpu's options from the environment, with `--backend` over WGPU_BACKEND.
 fn gpu_options(backend: Option<&str>) -> Res<GpuOptions> {
     let mut opts = GpuOptions::from_env();
@@ -288,13 +280,19 @@ pub fn cached_checkpoint(preset: &str) -> Res<Checkpoint> {
             tried.push(format!("{}: {e}", dir.display()));
             continue;
         }
-        eprintln!("writing the {preset} checkpoint (seed {CACHED_SEED}) to {}", path.display());
+        eprintln!(
+            "writing the {preset} checkpoint (seed {CACHED_SEED}) to {}",
+            path.display()
+        );
         match init_checkpoint(&cfg, CACHED_SEED, &path, default_dtype(preset)) {
             Ok(()) => return Ok(Checkpoint::open(&path, None)?),
             Err(e) => tried.push(e.to_string()),
         }
     }
-    fail(format!("no cache directory takes the {preset} checkpoint ({}); pass --checkpoint", tried.join("; ")))
+    fail(format!(
+        "no cache directory takes the {preset} checkpoint ({}); pass --checkpoint",
+        tried.join("; ")
+    ))
 }
 
 /// Opens `--checkpoint` if given, else the preset's cached one.
@@ -303,12 +301,6 @@ pub fn checkpoint_or_cached(path: Option<&Path>, preset: &str) -> Res<Checkpoint
         Some(p) => Ok(Checkpoint::open(p, None)?),
         None => cached_checkpoint(preset),
     }
-}
-
-/// The engine over an open checkpoint, with a progress bar while a large
-/// one uploads (on a terminal).
-pub fn load_engine(gpu: &Gpu, ckpt: &Checkpoint, options: &EngineOptions, model: ModelOptions) -> Res<Engine> {
-    Ok(Engine::load(gpu, ckpt, options, model)?)
 }
 
 pub fn parse_mode(name: &str) -> Res<Mode> {
@@ -323,7 +315,11 @@ pub fn median(values: &[f64]) -> Option<f64> {
     }
     v.sort_by(f64::total_cmp);
     let n = v.len();
-    Some(if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) })
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
 }
 
 pub fn fmt_ms(seconds: Option<f64>) -> String {
@@ -342,11 +338,11 @@ pub fn fmt_bytes(b: u64) -> String {
 
 /// History tokens each consumer read in the last call (view entries minus
 /// the current block's, age 0); `None` for a consumer that did not run.
-pub fn history_read(kind: d2vla::engine::CallKind, views: &[Vec<(usize, usize)>; 3]) -> [Option<usize>; 3] {
+pub fn history_read(kind: CallKind, views: &[Vec<(usize, usize)>; 3]) -> [Option<usize>; 3] {
     let hist = |v: &Vec<(usize, usize)>| v.iter().filter(|&&(age, _)| age != 0).count();
     match kind {
-        d2vla::engine::CallKind::Slow => [Some(hist(&views[0])), Some(hist(&views[1])), None],
-        d2vla::engine::CallKind::Fast => [None, None, Some(hist(&views[2]))],
+        CallKind::Slow => [Some(hist(&views[0])), Some(hist(&views[1])), None],
+        CallKind::Fast => [None, None, Some(hist(&views[2]))],
     }
 }
 
@@ -368,10 +364,15 @@ fn replay_cmd(
         Weights::Bf16 => GpuDType::BF16,
         Weights::F32 => GpuDType::F32,
     };
-    let engine = load_engine(&gpu, &ckpt, &file.options, ModelOptions { matmul_dtype })?;
+    // Engine::load shows the upload's progress bar (large uploads, on a terminal).
+    let engine = Engine::load(&gpu, &ckpt, &file.options, ModelOptions { matmul_dtype })?;
     let output = d2vla::engine::replay(&engine, &file, trace)?;
     output.write(out, &file.options)?;
-    let slow = output.kind.iter().filter(|k| matches!(k, d2vla::engine::CallKind::Slow)).count();
+    let slow = output
+        .kind
+        .iter()
+        .filter(|k| matches!(k, CallKind::Slow))
+        .count();
     println!(
         "replayed {} calls ({slow} slow, {} fast, mode {}) on {}: wrote {}{}",
         output.calls,
@@ -381,16 +382,24 @@ fn replay_cmd(
         out.display(),
         if trace { " with the trace" } else { "" }
     );
-    println!("actions checksum (FNV-1a of the f32 bits): {:#018x}", output.checksum());
+    println!(
+        "actions checksum (FNV-1a of the f32 bits): {:#018x}",
+        output.checksum()
+    );
     Ok(())
 }
 
 fn main() -> ExitCode {
-    ensure_runtime_dir();
+    d2vla::ensure_xdg_runtime_dir();
     let cli = match Cli::try_parse() {
         Ok(cli) => cli,
         // --help, --version, and a bare `d2vla` (help on stderr): as clap does them.
-        Err(e) if !e.use_stderr() || e.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand => e.exit(),
+        Err(e)
+            if !e.use_stderr()
+                || e.kind() == clap::error::ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand =>
+        {
+            e.exit()
+        }
         Err(e) => {
             let msg = e.render().to_string();
             eprint!("d2vla: {}", msg.strip_prefix("error: ").unwrap_or(&msg));
@@ -398,7 +407,14 @@ fn main() -> ExitCode {
         }
     };
     let result = match cli.command {
-        Command::Demo { checkpoint, mode, calls, ratio, backend, record } => demo::run(&demo::Args {
+        Command::Demo {
+            checkpoint,
+            mode,
+            calls,
+            ratio,
+            backend,
+            record,
+        } => demo::run(&demo::Args {
             checkpoint,
             mode,
             calls,
@@ -406,7 +422,15 @@ fn main() -> ExitCode {
             backend,
             record,
         }),
-        Command::Bench { preset, checkpoint, calls, warmup, backend, json, plot } => bench::run(&bench::Args {
+        Command::Bench {
+            preset,
+            checkpoint,
+            calls,
+            warmup,
+            backend,
+            json,
+            plot,
+        } => bench::run(&bench::Args {
             preset,
             checkpoint,
             calls,
@@ -415,11 +439,30 @@ fn main() -> ExitCode {
             json,
             plot,
         }),
-        Command::Replay { checkpoint, preset, episode, out, trace, weights, backend } => {
-            replay_cmd(&checkpoint, preset.as_deref(), &episode, &out, trace, weights, backend.as_deref())
-        }
+        Command::Replay {
+            checkpoint,
+            preset,
+            episode,
+            out,
+            trace,
+            weights,
+            backend,
+        } => replay_cmd(
+            &checkpoint,
+            preset.as_deref(),
+            &episode,
+            &out,
+            trace,
+            weights,
+            backend.as_deref(),
+        ),
         Command::Info { backend } => info(backend),
-        Command::Init { preset, seed, out, dtype } => init(&preset, seed, &out, dtype),
+        Command::Init {
+            preset,
+            seed,
+            out,
+            dtype,
+        } => init(&preset, seed, &out, dtype),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -11,11 +11,7 @@ use criterion::Criterion;
 use d2vla::kernels::{Gpu, GpuOptions, Kernels};
 
 pub fn backends() -> Vec<(String, Kernels)> {
-    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-        let dir = std::env::temp_dir().join("d2vla-xdg");
-        let _ = std::fs::create_dir_all(&dir);
-        std::env::set_var("XDG_RUNTIME_DIR", dir);
-    }
+    d2vla::ensure_xdg_runtime_dir();
     let list = std::env::var("D2VLA_BENCH_BACKENDS").unwrap_or_else(|_| "vulkan,gl".into());
     list.split(',')
         .map(str::trim)
@@ -52,7 +48,9 @@ pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
                 f();
             }
             let e = start.elapsed();
-            per_iter.borrow_mut().push(e.as_secs_f64() / n.max(1) as f64);
+            per_iter
+                .borrow_mut()
+                .push(e.as_secs_f64() / n.max(1) as f64);
             e
         })
     });
