@@ -429,6 +429,33 @@ fn calls_create_no_buffers() {
     }
 }
 
+/// One recording serves every ring slot: the prefill and the adapter read
+/// their slots from a table written per call, so the dispatches an episode
+/// records do not grow with the memories' capacities, and a call submits
+/// exactly its pass (SigLIP and the pass's stages).
+#[test]
+fn one_recording_serves_every_slot() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    for b in backends() {
+        let recorded = |n_slow: usize, n_fast: usize| {
+            let opts = EngineOptions { n_slow, n_fast, ..Default::default() };
+            let engine = Engine::load(b.gpu(), &w, &opts, F32).unwrap();
+            let ep = engine.start_episode(&[1, 2]).unwrap();
+            let (slow, fast) = ep.dispatches_per_call();
+            (ep.recorded_dispatches(), slow, fast)
+        };
+        let (small, slow, fast) = recorded(2, 1);
+        let (large, slow_l, fast_l) = recorded(6, 4);
+        assert_eq!(small, large, "{}: dispatches recorded for 2/1 vs 6/4 slots", b.name);
+        assert_eq!((slow, fast), (slow_l, fast_l), "{}: dispatches per call", b.name);
+        // SigLIP is shared by the passes: recorded once, submitted by both.
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let siglip = d2vla::engine::model::siglip::Siglip::new(engine.model()).unwrap().pass().len();
+        assert_eq!(small, slow + fast - siglip, "{}: recorded = SigLIP + slow pass + fast pass", b.name);
+    }
+}
+
 fn resident_bytes() -> Option<u64> {
     let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
     let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
