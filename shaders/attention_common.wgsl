@@ -98,9 +98,9 @@ fn own_v_off() -> u32 {
     return p.own_v_off.base;
 }
 
-const INVALID: u32 = 0xffffffffu;
-const BR: u32 = 8u;    // query rows per workgroup
-const BK: u32 = 64u;   // keys per tile = invocations
+// Generated from the host's constants: INVALID (own_rank of an invalid
+// token), BR (query rows per workgroup: 8, the register blocks below are
+// written for it), BK (keys per tile = invocations).
 const NEG_INF: f32 = -3.0e38;
 
 var<workgroup> qs: array<vec4<f32>, 512>;      // [BR][dh/4], roped and scaled

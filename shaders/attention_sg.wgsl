@@ -18,8 +18,9 @@
 // both). No private array is indexed at run time (structs of vectors
 // instead): those become scratch memory.
 
-const SR: u32 = 16u;   // query rows per workgroup: two groups of 8
-const SK: u32 = 64u;   // keys per tile: one per invocation
+// Generated from the host's constants: SR (query rows per workgroup: two
+// groups of 8, which the structs below are written for) and SK (keys per
+// tile: one per invocation).
 
 var<workgroup> sq: array<vec4<f32>, 1024>;   // [SR][dh/4]: rows' queries, roped and scaled
 var<workgroup> sp: array<vec4<f32>, 256>;    // [SK][SR/4]: the tile's probabilities, by key

@@ -8,13 +8,13 @@
 //   bias [N]   f32 (read when HAS_BIAS)                      (binding 3)
 //   gate       f32, gate[g_offset + m·g_stride + n] (EPILOGUE 4) (binding 4)
 //   Y  [M, N]  f32, row m at y_off + m·y_stride, read-write  (binding 5)
-//   X again, as vec4<f32> (read when X_VEC4)                 (binding 6)
 //   valid [M]  u32 slot validity (EPILOGUE 6)                (binding 7)
 //   slot_table u32 (read when SLOTTED, see slot.wgsl)       (binding 8)
 // y_off and the KV residual's offsets are SlotRefs (slot.wgsl): fixed, or a
 // ring slot read from slot_table per call. Accumulation is f32 in every version.
 //
-// Epilogues (override EPILOGUE), with a = X·Wᵀ + bias:
+// Epilogues (override EPILOGUE; the codes are the host's, generated as
+// EPI_* constants ahead of this file), with a = X·Wᵀ + bias:
 //   0  y = a
 //   1  y = gelu_tanh(a)
 //   2  y = silu(a)
@@ -162,18 +162,18 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
     var v1 = a1;
     if (HAS_BIAS) {
         v0 += bias[n];
-        if (EPILOGUE == 5u) { v1 += bias[n + 1u]; }
+        if (EPILOGUE == EPI_GEGLU) { v1 += bias[n + 1u]; }
     }
     switch EPILOGUE {
-        case 1u: { y[y0() + m * p.y_stride + n] = gelu_tanh(v0); }
-        case 2u: { y[y0() + m * p.y_stride + n] = silu(v0); }
-        case 3u: { let i = y0() + m * p.y_stride + n; y[i] = y[i] + v0; }
-        case 4u: {
+        case EPI_GELU_TANH: { y[y0() + m * p.y_stride + n] = gelu_tanh(v0); }
+        case EPI_SILU: { y[y0() + m * p.y_stride + n] = silu(v0); }
+        case EPI_RESIDUAL: { let i = y0() + m * p.y_stride + n; y[i] = y[i] + v0; }
+        case EPI_GATED_RESIDUAL: {
             let i = y0() + m * p.y_stride + n;
             y[i] = y[i] + gate[p.g_offset + m * p.g_stride + n] * v0;
         }
-        case 5u: { y[y0() + m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
-        case 6u: { store_kv_residual(m, n, v0); }   // kv_residual.wgsl
+        case EPI_GEGLU: { y[y0() + m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
+        case EPI_KV_RESIDUAL: { store_kv_residual(m, n, v0); }   // kv_residual.wgsl
         default: { y[y0() + m * p.y_stride + n] = v0; }
     }
 }
@@ -194,8 +194,9 @@ fn bf16x4_hi(v: vec4<u32>) -> vec4<f32> {
 // ---------------------------------------------------------------- gemm_rb
 // Each lane: 8 rows × 8 columns, written out by hand so every accumulator is
 // a register (a loop over an array would leave them in memory on llvmpipe).
-override RB_WG_X: u32 = 8u;   // lanes along N
-override RB_WG_Y: u32 = 8u;   // lanes along M
+// Lanes along N and M (set by the host from its RegisterBlocked tile).
+override RB_WG_X: u32 = 8u;
+override RB_WG_Y: u32 = 8u;
 
 struct W8 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32>,
             c4: vec4<f32>, c5: vec4<f32>, c6: vec4<f32>, c7: vec4<f32> }
@@ -244,7 +245,7 @@ fn step_rb(a: Acc88, m0: u32, wrow0: u32, s: u32, k: u32, masked: bool) -> Acc88
 }
 
 fn store_row8(m: u32, col0: u32, r: Row8) {
-    if (EPILOGUE == 5u) {
+    if (EPILOGUE == EPI_GEGLU) {
         if (col0 < p.n_part) { store(m, p.n0 + col0, r.lo.x, r.lo.y); }
         if (col0 + 2u < p.n_part) { store(m, p.n0 + col0 + 2u, r.lo.z, r.lo.w); }
         if (col0 + 4u < p.n_part) { store(m, p.n0 + col0 + 4u, r.hi.x, r.hi.y); }
@@ -288,9 +289,8 @@ fn gemm_rb(
 }
 
 // ---------------------------------------------------------------- gemm_tiled
-const TM: u32 = 64u;
-const TN: u32 = 64u;
-const TK: u32 = 16u;
+// TM × TN output tiles (the host's GemmVariant::Tiled tile), K slices of TK:
+// generated constants. The 16 × 16 invocations own 4 × 4 outputs each.
 var<workgroup> xs: array<array<f32, TK>, TM>;
 var<workgroup> ws: array<array<f32, TK>, TN>;
 
@@ -347,7 +347,7 @@ fn gemm_tiled(
     }
     for (var i = 0u; i < 4u; i++) {
         let m = m_base + li.y * 4u + i;
-        if (EPILOGUE == 5u) {
+        if (EPILOGUE == EPI_GEGLU) {
             for (var j = 0u; j < 4u; j += 2u) {
                 let n = n_base + li.x * 4u + j;
                 if (n < p.n_part) { store(m, p.n0 + n, acc[i][j], acc[i][j + 1u]); }

@@ -3,7 +3,9 @@
 // adapters with the SUBGROUP feature: naga rejects subgroup builtins elsewhere.
 //
 // ---------------------------------------------------------------- gemm_sg
-override SG_WG: u32 = 64u;    // invocations per workgroup: SG_WG / 8 subgroups
+// Invocations per workgroup, SG_WG / 8 subgroups (set by the host from its
+// Subgroup tile: SG_ROWS rows × 2·SG_WG columns).
+override SG_WG: u32 = 64u;
 
 // Eight rows' X values for this step, shared across the subgroup: lane r
 // loaded row m0 + r, and every lane receives all eight.
@@ -33,7 +35,7 @@ fn fma8(acc: Acc, x: Rows8, w0: vec4<f32>, w1: vec4<f32>) -> Acc {
 }
 
 fn store_pair(m: u32, col: u32, a: vec2<f32>) {
-    if (EPILOGUE == 5u) {
+    if (EPILOGUE == EPI_GEGLU) {
         if (col < p.n_part) { store(m, p.n0 + col, a.x, a.y); }
     } else {
         if (col < p.n_part) { store(m, p.n0 + col, a.x, 0.0); }
@@ -82,7 +84,7 @@ fn gemm_sg(
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
     resolve_offsets();
-    let m0 = wg.y * 32u;
+    let m0 = wg.y * SG_ROWS;
     let col = (wg.x * SG_WG + lid) * 2u; // this lane's two W rows, within the part
     let xr = min(vec4<u32>(m0 + lane) + vec4<u32>(0u, 8u, 16u, 24u), vec4<u32>(p.m - 1u));
     let w0 = min(col, p.n_part - 1u) * p.w_stride4;

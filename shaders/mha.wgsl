@@ -74,9 +74,8 @@ override BR: u32 = 16u;     // queries per workgroup: 16 or 32 (≤ MAX_BR)
 override BK: u32 = 64u;     // keys per tile: a multiple of 16, ≤ MAX_BK, BR·BK ≤ MAX_TILE
 override HAS_MASK: bool = false;
 
-const MAX_BR: u32 = 32u;
-const MAX_BK: u32 = 64u;
-const MAX_TILE: u32 = 1024u;   // 4 KiB per parity: the whole shader stays under 16 KiB
+// MAX_BR, MAX_BK and MAX_TILE (BR·BK at most: 4 KiB per parity, the whole
+// shader stays under 16 KiB) are generated from the host's constants.
 // Below every finite score: masked or padding keys, and the running max of a
 // query that has seen nothing.
 const NEG: f32 = -3.0e38;

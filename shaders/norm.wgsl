@@ -38,7 +38,7 @@ struct Params {
 }
 
 override WG: u32 = 256u;
-const MAX_WG: u32 = 1024u;
+// MAX_WG (the most lanes WG may be) is generated from the host's constant.
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<V>;

@@ -57,11 +57,9 @@ struct Params {
 }
 
 override WG: u32 = 64u;   // 64 or 256
-const MAX_WG: u32 = 256u;
-const MAX_T: u32 = 1024u;
-// Positions one lane holds per chunk (bits of a u32); MAX_T / WG must not exceed it.
-const LANE_MAX: u32 = 32u;
-const NONE: u32 = 0xffffffffu;
+// Generated from the host's constants: MAX_WG (the most lanes), MAX_T (the
+// most tokens per camera), LANE_MAX (positions one lane holds per chunk, bits
+// of a u32; MAX_T / WG must not exceed it) and NONE (no slot).
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> h: array<f32>;

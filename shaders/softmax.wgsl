@@ -37,7 +37,7 @@ override WG: u32 = 256u;
 override HAS_MASK: bool = false;
 override HAS_LEN: bool = false;
 override IN_PLACE: bool = false;
-const MAX_WG: u32 = 1024u;
+// MAX_WG (the most lanes WG may be) is generated from the host's constant.
 // Below every finite input: the max of a lane that has seen nothing.
 const NEG: f32 = -3.0e38;
 

@@ -12,7 +12,8 @@
 //! D²-VLA mode (`state_first`) own token 0, the state token, sees only itself.
 //!
 //! Two versions, chosen per adapter by [`AttentionVariant::for_gpu`] (and
-//! `D2VLA_ATTENTION=sg|portable` to force one):
+//! `D2VLA_ATTENTION=sg|portable` to force one, read once by
+//! [`crate::Variants`]):
 //! - `Subgroup` (`attention_sg.wgsl` + `attention_sg_main.wgsl` /
 //!   `attention_sg_stats.wgsl`): adapters with 8-lane subgroups (lavapipe).
 //!   16 query rows per workgroup, lane = key for the scores and invocation =
@@ -38,13 +39,32 @@ pub enum AttentionVariant {
     Portable,
 }
 
+/// Query rows per workgroup of the portable version (`BR` in the shader,
+/// whose register blocks are written for 8).
+pub(crate) const PORTABLE_ROWS: u32 = 8;
+/// Query rows per workgroup of the subgroup version (`SR`: two groups of 8).
+pub(crate) const SUBGROUP_ROWS: u32 = 16;
+/// Keys per tile, one per invocation (`BK`, `SK`); the statistics dispatch
+/// has a workgroup per tile.
+pub(crate) const KEY_TILE: u32 = 64;
+
 impl AttentionVariant {
     /// The subgroup version where subgroups are exactly 8 lanes on a CPU
     /// adapter (lavapipe: ~100× faster there, see `attention_sg.wgsl`), the
-    /// portable one elsewhere. `D2VLA_ATTENTION` (`sg`, `portable`) overrides.
-    pub fn for_gpu(gpu: &crate::Gpu) -> Result<Self> {
+    /// portable one elsewhere.
+    pub fn for_gpu(gpu: &crate::Gpu) -> Self {
+        if gpu.subgroup_size() == Some(8) && gpu.is_software() {
+            AttentionVariant::Subgroup
+        } else {
+            AttentionVariant::Portable
+        }
+    }
+
+    /// [`AttentionVariant::for_gpu`], unless `D2VLA_ATTENTION` (`sg`,
+    /// `portable`) names one.
+    pub(crate) fn choose(gpu: &crate::Gpu, env: Option<&str>) -> Result<Self> {
         let sg_ok = gpu.subgroup_size() == Some(8);
-        match std::env::var("D2VLA_ATTENTION").ok().as_deref() {
+        match env {
             Some("portable") => Ok(AttentionVariant::Portable),
             Some("sg") if sg_ok => Ok(AttentionVariant::Subgroup),
             Some("sg") => Err(Error::Invalid {
@@ -55,8 +75,7 @@ impl AttentionVariant {
                 op: "D2VLA_ATTENTION",
                 detail: format!("unknown attention variant '{other}' (sg or portable)"),
             }),
-            None if sg_ok && gpu.is_software() => Ok(AttentionVariant::Subgroup),
-            None => Ok(AttentionVariant::Portable),
+            None => Ok(Self::for_gpu(gpu)),
         }
     }
 }
@@ -141,23 +160,23 @@ pub struct AttentionArgs<'a> {
     pub lse: &'a Tensor,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    nq: u32,
-    nh: u32,
-    nkv: u32,
-    dh: u32,
-    ring_p: u32,
-    k_off: u32,
-    v_off: u32,
-    rope_rows: u32,
-    state_first: u32,
-    a_off: u32,
-    own_a_off: u32,
-    view_tiles: u32,
-    own_k_off: SlotRef,
-    own_v_off: SlotRef,
+uniform! {
+    pub(crate) struct Params {
+        nq: u32,
+        nh: u32,
+        nkv: u32,
+        dh: u32,
+        ring_p: u32,
+        k_off: u32,
+        v_off: u32,
+        rope_rows: u32,
+        state_first: u32,
+        a_off: u32,
+        own_a_off: u32,
+        view_tiles: u32,
+        own_k_off: SlotRef,
+        own_v_off: SlotRef,
+    }
 }
 
 fn u32_of(v: usize) -> Result<u32> {
@@ -273,11 +292,11 @@ impl<'a> AttentionArgs<'a> {
 pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let (params, slots) = a.validate()?;
     check_storage(k)?;
-    let variant = AttentionVariant::for_gpu(k.gpu())?;
+    let variant = k.variants().attention;
     let constants = [slots.constant()];
     let (pipeline, rows_per_wg) = match variant {
-        AttentionVariant::Subgroup => (k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &constants)?, 16),
-        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION, "attention", &constants)?, 8),
+        AttentionVariant::Subgroup => (k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &constants)?, SUBGROUP_ROWS),
+        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION, "attention", &constants)?, PORTABLE_ROWS),
     };
     let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
@@ -288,7 +307,7 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         pipeline,
         Some(&params),
         &[q, ring, own, view, view_len, own_rank, rope, a.out.buffer("attention out")?, a.lse.buffer("attention lse")?, slot_buf],
-        [u32_of(rows.div_ceil(rows_per_wg))?, u32_of(a.kv_heads)?, 1],
+        [u32_of(rows.div_ceil(rows_per_wg as usize))?, u32_of(a.kv_heads)?, 1],
     )
 }
 
@@ -306,18 +325,19 @@ pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_off
     check_f32("a_sum", a_sum, a_offset + keys)?;
     params.a_off = u32_of(a_offset)?;
     params.own_a_off = u32_of(a_offset + a.view_capacity)?;
-    let (pipeline, workgroups) = match AttentionVariant::for_gpu(k.gpu())? {
+    let tile = KEY_TILE as usize;
+    let (pipeline, workgroups) = match k.variants().attention {
         AttentionVariant::Subgroup => {
             // View tiles (enough for the capacity; those past the view's
             // length return at once), then own-token tiles.
-            let view_tiles = a.view_capacity.div_ceil(64);
+            let view_tiles = a.view_capacity.div_ceil(tile);
             params.view_tiles = u32_of(view_tiles)?;
             (
                 k.pipeline(&shaders::ATTENTION_STATS_SG, "attention_stats_sg", &constants)?,
-                view_tiles + a.nq().div_ceil(64),
+                view_tiles + a.nq().div_ceil(tile),
             )
         }
-        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &constants)?, keys.div_ceil(64)),
+        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &constants)?, keys.div_ceil(tile)),
     };
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     dispatch(

@@ -16,14 +16,14 @@ use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    scale: f32,
-    _pad: [u32; 2],
-    src_off: SlotRef,
-    dst_off: SlotRef,
+uniform! {
+    pub(crate) struct Params {
+        n: u32,
+        scale: f32,
+        _pad: [u32; 2],
+        src_off: SlotRef,
+        dst_off: SlotRef,
+    }
 }
 
 /// Invocations per workgroup (each handles one value or one vec4). On

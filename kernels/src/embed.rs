@@ -20,20 +20,20 @@ use crate::Kernels;
 /// Lanes per token, striding over its row.
 const WG: u32 = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    width: u32,
-    row_words: u32,
-    words: u32,
-    row0: u32,
-    part_rows: u32,
-    vocab: u32,
-    out_row0: u32,
-    scale: f32,
-    first_part: u32,
-    _pad: [u32; 2],
+uniform! {
+    pub(crate) struct Params {
+        n: u32,
+        width: u32,
+        row_words: u32,
+        words: u32,
+        row0: u32,
+        part_rows: u32,
+        vocab: u32,
+        out_row0: u32,
+        scale: f32,
+        first_part: u32,
+        _pad: [u32; 2],
+    }
 }
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {

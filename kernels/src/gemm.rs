@@ -59,12 +59,52 @@ impl GemmVariant {
 
     /// Output rows × W rows one workgroup covers.
     fn tile(self) -> (usize, usize) {
+        let t = match self {
+            GemmVariant::Subgroup => Tile { m: SG_ROWS, n: 2 * SG_LANES },
+            GemmVariant::RegisterBlocked => Tile { m: 8 * RB_LANES.m, n: 8 * RB_LANES.n },
+            GemmVariant::Tiled => TILED,
+        };
+        (t.m as usize, t.n as usize)
+    }
+
+    /// The shader's lane counts for this version (its `override`s).
+    fn lanes(self) -> Vec<(&'static str, f64)> {
         match self {
-            GemmVariant::Subgroup => (32, 128),
-            GemmVariant::RegisterBlocked => (64, 64),
-            GemmVariant::Tiled => (64, 64),
+            GemmVariant::Subgroup => vec![("SG_WG", SG_LANES as f64)],
+            GemmVariant::RegisterBlocked => vec![("RB_WG_X", RB_LANES.n as f64), ("RB_WG_Y", RB_LANES.m as f64)],
+            GemmVariant::Tiled => Vec::new(),
         }
     }
+}
+
+/// Rows (M) × columns (N) of something: a workgroup's output tile, or its lanes.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Tile {
+    pub m: u32,
+    pub n: u32,
+}
+
+/// Subgroup version: rows per workgroup (four groups of eight, one X row
+/// per lane of an 8-lane subgroup) and invocations per workgroup, each
+/// owning two W rows.
+pub(crate) const SG_ROWS: u32 = 32;
+const SG_LANES: u32 = 64;
+/// Register-blocked version: lanes along M and N, each owning 8 × 8 outputs.
+const RB_LANES: Tile = Tile { m: 8, n: 8 };
+/// Tiled version: the output tile staged in workgroup memory (16 × 16
+/// invocations of 4 × 4 outputs) and its K slice.
+pub(crate) const TILED: Tile = Tile { m: 64, n: 64 };
+pub(crate) const TILED_K: u32 = 16;
+
+/// The shader's `EPILOGUE` codes (generated into it as `EPI_*` constants).
+pub(crate) mod epilogue_code {
+    pub const NONE: u32 = 0;
+    pub const GELU_TANH: u32 = 1;
+    pub const SILU: u32 = 2;
+    pub const RESIDUAL: u32 = 3;
+    pub const GATED_RESIDUAL: u32 = 4;
+    pub const GEGLU: u32 = 5;
+    pub const KV_RESIDUAL: u32 = 6;
 }
 
 /// What happens to `a = X·Wᵀ + bias` before it is stored.
@@ -114,40 +154,41 @@ pub struct KvResidual<'a> {
 
 impl Epilogue<'_> {
     fn code(&self) -> u32 {
+        use epilogue_code as c;
         match self {
-            Epilogue::None => 0,
-            Epilogue::GeluTanh => 1,
-            Epilogue::Silu => 2,
-            Epilogue::Residual => 3,
-            Epilogue::GatedResidual { .. } => 4,
-            Epilogue::GeGlu => 5,
-            Epilogue::KvResidual(_) => 6,
+            Epilogue::None => c::NONE,
+            Epilogue::GeluTanh => c::GELU_TANH,
+            Epilogue::Silu => c::SILU,
+            Epilogue::Residual => c::RESIDUAL,
+            Epilogue::GatedResidual { .. } => c::GATED_RESIDUAL,
+            Epilogue::GeGlu => c::GEGLU,
+            Epilogue::KvResidual(_) => c::KV_RESIDUAL,
         }
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    x_stride: u32,
-    w_stride4: u32,
-    n0: u32,
-    n_part: u32,
-    y_stride: u32,
-    g_stride: u32,
-    g_offset: u32,
-    kv: u32,
-    gk: f32,
-    gv: f32,
-    _pad: [u32; 3],
-    y_off: SlotRef,
-    ak_off: SlotRef,
-    av_off: SlotRef,
-    kd_off: SlotRef,
-    vd_off: SlotRef,
+uniform! {
+    pub(crate) struct Params {
+        m: u32,
+        n: u32,
+        k: u32,
+        x_stride: u32,
+        w_stride4: u32,
+        n0: u32,
+        n_part: u32,
+        y_stride: u32,
+        g_stride: u32,
+        g_offset: u32,
+        kv: u32,
+        gk: f32,
+        gv: f32,
+        _pad: [u32; 3],
+        y_off: SlotRef,
+        ak_off: SlotRef,
+        av_off: SlotRef,
+        kd_off: SlotRef,
+        vd_off: SlotRef,
+    }
 }
 
 fn dims2(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
@@ -328,13 +369,14 @@ fn gemm_impl(
         return Ok(Vec::new());
     }
     let variant = k.gemm_variant();
-    let constants = [
+    let mut constants = vec![
         ("W_BF16", (w.dtype() == DType::BF16) as u32 as f64),
         ("HAS_BIAS", bias.is_some() as u32 as f64),
         ("EPILOGUE", epilogue.code() as f64),
         ("X_VEC4", (x.row_words() % 4 == 0) as u32 as f64),
         slots.constant(),
     ];
+    constants.extend(variant.lanes());
     let (shader, entry) = match variant {
         GemmVariant::Subgroup => (&shaders::GEMM_SG, "gemm_sg"),
         GemmVariant::RegisterBlocked => (&shaders::GEMM, "gemm_rb"),

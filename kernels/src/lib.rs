@@ -1,6 +1,21 @@
 //! d2vla's GPU kernels: the context ([`Gpu`]), typed device tensors
 //! ([`Tensor`]), and one module per kernel family, each with its pipelines,
 //! its typed dispatch and its CPU reference.
+//!
+//! One source for every GPU constant:
+//! - uniform structs are defined once, in Rust ([`uniforms`]'s `uniform!`),
+//!   and a unit test checks every shader module's WGSL struct against them
+//!   through naga (names, offsets, sizes, types);
+//! - numbers host and shader share (tile sizes, rows per workgroup,
+//!   epilogue codes, sentinels, array bounds) are Rust constants whose WGSL
+//!   `const`s are generated into the module source ([`shaders`]);
+//! - per-adapter choices (versions, lanes) are made once per device, in
+//!   [`Variants`] (environment overrides listed there), and reach the
+//!   shaders as `override` constants set when pipelines are built;
+//! - ring slots can be data instead of constants ([`slot`]).
+
+#[macro_use]
+pub mod uniforms;
 
 pub mod attention;
 pub mod dispatch;
@@ -30,35 +45,81 @@ pub use tensor::{DType, Readback, RowPadding, Tensor};
 
 use dispatch::PipelineCache;
 
+/// Every variant choice of one adapter, made once in [`Kernels::new`] from
+/// the adapter and the environment; every dispatch reads it from there.
+///
+/// Environment overrides (read once, when [`Kernels::new`] runs; for tests
+/// and tuning — a bad value is an [`Error::Invalid`] naming the variable):
+/// - `D2VLA_GEMM` = `sg` | `rb` | `tiled`: the GEMM version ([`GemmVariant`]);
+/// - `D2VLA_ATTENTION` = `sg` | `portable`: the attention version
+///   ([`attention::AttentionVariant`]);
+/// - `D2VLA_ROW_LANES` = a power of two up to 1024: lanes per row of the
+///   norms and softmax;
+/// - `D2VLA_SELECT_LANES` = 32, 64, 128 or 256: lanes of the select kernel;
+/// - `D2VLA_MHA_ROWS` (16 or 32), `D2VLA_MHA_KEYS` (a multiple of 16 up to
+///   64), `D2VLA_MHA_LANES` (a multiple of 8 up to 1024): the mha tiles
+///   ([`mha::MhaTiling`]).
+///
+/// The adapter itself is chosen by wgpu's variables (`WGPU_BACKEND`,
+/// `WGPU_ADAPTER_NAME`, `WGPU_POWER_PREF`, see [`gpu`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Variants {
+    pub gemm: GemmVariant,
+    pub attention: attention::AttentionVariant,
+    /// Lanes per row of the row kernels (norms, softmax).
+    pub row_lanes: u32,
+    /// Lanes of the select kernel's one workgroup.
+    pub select_lanes: u32,
+    pub mha: mha::MhaTiling,
+}
+
+fn env(name: &str) -> Option<String> {
+    std::env::var(name).ok()
+}
+
+impl Variants {
+    /// What suits the adapter, with the environment's overrides.
+    pub fn for_gpu(gpu: &Gpu) -> Result<Self> {
+        let gemm = match env("D2VLA_GEMM") {
+            Some(name) => GemmVariant::from_name(&name).ok_or_else(|| Error::Invalid {
+                op: "D2VLA_GEMM",
+                detail: format!("unknown GEMM variant '{name}' (sg, rb or tiled)"),
+            })?,
+            None => GemmVariant::for_gpu(gpu),
+        };
+        Ok(Variants {
+            gemm,
+            attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
+            row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
+            select_lanes: select::workgroup_size(gpu, env("D2VLA_SELECT_LANES").as_deref())?,
+            mha: mha::MhaTiling::from_env()?,
+        })
+    }
+}
+
 /// The kernels of one device: the variants chosen for its adapter and the
 /// pipelines built so far. Build it once; pipelines are compiled on first use
 /// and kept.
 pub struct Kernels {
     gpu: Gpu,
     cache: PipelineCache,
-    gemm_variant: GemmVariant,
+    variants: Variants,
     /// Bound where a kernel's optional input is absent.
     dummy: Tensor,
 }
 
 impl Kernels {
-    /// Chooses each family's variant from the adapter. `D2VLA_GEMM`
-    /// (`sg`, `rb`, `tiled`) overrides the GEMM choice.
+    /// Chooses every family's variant from the adapter and the environment
+    /// ([`Variants`]).
     pub fn new(gpu: &Gpu) -> Result<Self> {
-        let mut variant = GemmVariant::for_gpu(gpu);
-        if let Ok(name) = std::env::var("D2VLA_GEMM") {
-            variant = GemmVariant::from_name(&name).ok_or_else(|| Error::Invalid {
-                op: "D2VLA_GEMM",
-                detail: format!("unknown GEMM variant '{name}' (sg, rb or tiled)"),
-            })?;
-        }
+        let variants = Variants::for_gpu(gpu)?;
         Kernels {
             gpu: gpu.clone(),
             cache: PipelineCache::default(),
-            gemm_variant: GemmVariant::RegisterBlocked,
+            variants: Variants { gemm: GemmVariant::RegisterBlocked, ..variants },
             dummy: Tensor::zeros(gpu, &[4], DType::F32)?,
         }
-        .with_gemm_variant(variant)
+        .with_gemm_variant(variants.gemm)
     }
 
     /// Forces a GEMM variant (benches and tests compare them).
@@ -69,17 +130,19 @@ impl Kernels {
                 detail: "the subgroup GEMM needs subgroups of exactly 8 lanes".into(),
             });
         }
-        self.gemm_variant = variant;
+        self.variants.gemm = variant;
         Ok(self)
     }
 
     pub fn gpu(&self) -> &Gpu {
         &self.gpu
     }
-    pub fn gemm_variant(&self) -> GemmVariant {
-        self.gemm_variant
+    pub fn variants(&self) -> &Variants {
+        &self.variants
     }
-
+    pub fn gemm_variant(&self) -> GemmVariant {
+        self.variants.gemm
+    }
     pub(crate) fn pipeline(
         &self,
         shader: &shaders::Shader,

@@ -25,7 +25,8 @@
 //! runs (a quarter of the loads). `D2VLA_MHA_ROWS` (16 or 32 queries per
 //! workgroup), `D2VLA_MHA_KEYS` (keys per tile, a multiple of 16 up to 64)
 //! and `D2VLA_MHA_LANES` (lanes per workgroup at most) override the tile
-//! sizes, for tests and tuning. The large blocks make big shaders: on
+//! sizes, for tests and tuning ([`MhaTiling`], read once by
+//! [`crate::Variants`]). The large blocks make big shaders: on
 //! llvmpipe each pipeline (version × mask × lanes × tiles) takes a few
 //! seconds to compile the first time it is built (Mesa keeps it in its disk
 //! cache), so build them when the model loads.
@@ -66,24 +67,24 @@ pub struct MhaArgs<'a> {
     pub out_stride: usize,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    nq: u32,
-    nk: u32,
-    dh: u32,
-    scale: f32,
-    q_stride: u32,
-    k_stride: u32,
-    v_stride: u32,
-    o_stride: u32,
-    slices: u32,
-    slice: u32,
-    _pad: [u32; 2],
-    q_off: SlotRef,
-    k_off: SlotRef,
-    v_off: SlotRef,
-    o_off: SlotRef,
+uniform! {
+    pub(crate) struct Params {
+        nq: u32,
+        nk: u32,
+        dh: u32,
+        scale: f32,
+        q_stride: u32,
+        k_stride: u32,
+        v_stride: u32,
+        o_stride: u32,
+        slices: u32,
+        slice: u32,
+        _pad: [u32; 2],
+        q_off: SlotRef,
+        k_off: SlotRef,
+        v_off: SlotRef,
+        o_off: SlotRef,
+    }
 }
 
 const OP: &str = "mha";
@@ -91,11 +92,44 @@ const OP: &str = "mha";
 // The shader's bounds (mha.wgsl): queries per workgroup 16 or 32, keys per
 // tile a multiple of 16 up to 64, BR·BK ≤ 1024.
 const BLOCK: usize = 16;
-const MAX_KEYS: usize = 64;
-const MAX_TILE: usize = 1024;
+pub(crate) const MAX_ROWS: usize = 2 * BLOCK;
+pub(crate) const MAX_KEYS: usize = 64;
+pub(crate) const MAX_TILE: usize = 1024;
 const DEFAULT_KEYS: usize = 64;
 /// Lanes per workgroup at most (more head dim goes to d-slices).
 const DEFAULT_LANES: usize = 256;
+
+/// The tile sizes every call starts from: the defaults, or what the
+/// environment overrides say (read once, by [`crate::Variants`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MhaTiling {
+    /// Queries per workgroup (16 or 32); `None`: 32 where keys are few, else 16.
+    pub rows: Option<usize>,
+    /// Keys per tile (a multiple of 16 up to 64).
+    pub keys: usize,
+    /// Lanes per workgroup at most.
+    pub max_lanes: usize,
+}
+
+impl MhaTiling {
+    pub(crate) fn from_env() -> Result<Self> {
+        Ok(MhaTiling {
+            rows: env_size("D2VLA_MHA_ROWS", |n| n == BLOCK || n == MAX_ROWS, "16 or 32")?,
+            keys: env_size(
+                "D2VLA_MHA_KEYS",
+                |n| n.is_multiple_of(BLOCK) && (BLOCK..=MAX_KEYS).contains(&n),
+                "a multiple of 16 up to 64",
+            )?
+            .unwrap_or(DEFAULT_KEYS),
+            max_lanes: env_size(
+                "D2VLA_MHA_LANES",
+                |n| n.is_multiple_of(8) && (8..=1024).contains(&n),
+                "a multiple of 8 up to 1024",
+            )?
+            .unwrap_or(DEFAULT_LANES),
+        })
+    }
+}
 
 /// Tile sizes of one call (the shader's overrides) and its d-slices.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -221,7 +255,7 @@ impl MhaArgs<'_> {
         Ok(())
     }
 
-    fn tiles(&self, max_lanes: usize) -> Result<Tiles> {
+    fn tiles(&self, tiling: &MhaTiling, max_lanes: usize) -> Result<Tiles> {
         let vec4 = self.head_dim.is_multiple_of(4)
             && [self.q_stride, self.k_stride, self.v_stride, self.out_stride]
                 .iter()
@@ -233,26 +267,13 @@ impl MhaArgs<'_> {
         // Few keys (the editor's Dl: 32) leave a 16-query block with only
         // two score tasks; 32 queries give the lanes twice the work per load
         // of values (measured 10 % faster there).
-        let rows = match env_size("D2VLA_MHA_ROWS", |n| n == 16 || n == 32, "16 or 32")? {
+        let rows = match tiling.rows {
             Some(r) => r,
-            None if self.nk <= 32 && self.nq >= 64 => 2 * BLOCK,
+            None if self.nk <= 32 && self.nq >= 64 => MAX_ROWS,
             None => BLOCK,
         };
-        let keys = env_size(
-            "D2VLA_MHA_KEYS",
-            |n| n.is_multiple_of(BLOCK) && (BLOCK..=MAX_KEYS).contains(&n),
-            "a multiple of 16 up to 64",
-        )?
-        .unwrap_or(DEFAULT_KEYS)
-        .min(MAX_TILE / rows);
-        let max_lanes = env_size(
-            "D2VLA_MHA_LANES",
-            |n| n.is_multiple_of(8) && (8..=1024).contains(&n),
-            "a multiple of 8 up to 1024",
-        )?
-        .unwrap_or(DEFAULT_LANES)
-        .min(max_lanes / 8 * 8)
-        .max(8);
+        let keys = tiling.keys.min(MAX_TILE / rows);
+        let max_lanes = tiling.max_lanes.min(max_lanes / 8 * 8).max(8);
         // A lane owns 16 queries × 4 head-dim units; the units of a head
         // beyond what the lanes hold go to further d-slices.
         let groups = rows / BLOCK;
@@ -285,7 +306,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         });
     }
     let max_lanes = gpu.limits().max_compute_invocations_per_workgroup as usize;
-    let t = a.tiles(max_lanes)?;
+    let t = a.tiles(&k.variants().mha, max_lanes)?;
     let (qb, kb, vb, ob) = (
         a.q.buffer("mha q")?,
         a.k.buffer("mha k")?,

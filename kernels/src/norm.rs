@@ -22,18 +22,18 @@ use crate::Kernels;
 /// The ε of every norm in the `pi05` preset.
 pub const DEFAULT_EPS: f32 = 1e-6;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    rows: u32,
-    width: u32,
-    /// Load units per row: `width`, or `width / 4` in the vec4 version.
-    width_v: u32,
-    eps: f32,
-    rows_per_cond: u32,
-    cond_stride: u32,
-    cond_offset: u32,
-    _pad: u32,
+uniform! {
+    pub(crate) struct Params {
+        rows: u32,
+        width: u32,
+        /// Load units per row: `width`, or `width / 4` in the vec4 version.
+        width_v: u32,
+        eps: f32,
+        rows_per_cond: u32,
+        cond_stride: u32,
+        cond_offset: u32,
+        _pad: u32,
+    }
 }
 
 /// Lanes per row, for the row kernels (norms, softmax). CPU adapters run a
@@ -41,11 +41,11 @@ struct Params {
 /// reduction steps and barriers there (lavapipe, RMSNorm [968, 2048]:
 /// 4.6 ms at 32 lanes, 6.0 at 64, 10.6 at 256); hardware wants enough lanes
 /// to keep a row's loads in flight. `D2VLA_ROW_LANES` (a power of two up to
-/// 1024) overrides the choice, so the hardware configuration can be tested
-/// on a CPU adapter.
-pub(crate) fn row_lanes(gpu: &Gpu) -> Result<u32> {
-    if let Ok(v) = std::env::var("D2VLA_ROW_LANES") {
-        let max = gpu.limits().max_compute_invocations_per_workgroup.min(1024);
+/// [`MAX_ROW_LANES`]) overrides the choice, so the hardware configuration
+/// can be tested on a CPU adapter (read once, by [`crate::Variants`]).
+pub(crate) fn row_lanes(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
+    if let Some(v) = env {
+        let max = gpu.limits().max_compute_invocations_per_workgroup.min(MAX_ROW_LANES);
         return match v.parse::<u32>() {
             Ok(n) if n.is_power_of_two() && n <= max => Ok(n),
             _ => Err(Error::Invalid {
@@ -56,6 +56,10 @@ pub(crate) fn row_lanes(gpu: &Gpu) -> Result<u32> {
     }
     Ok(if gpu.is_software() { 32 } else { 256 })
 }
+
+/// The most lanes per row the row kernels are written for (`MAX_WG` in
+/// `norm.wgsl` and `softmax.wgsl`: their reduction arrays).
+pub(crate) const MAX_ROW_LANES: u32 = 1024;
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
@@ -144,7 +148,7 @@ fn build(
     params.width_v = params.width / per;
     params.cond_stride /= per;
     params.cond_offset /= per;
-    let pipeline = k.pipeline(shader, entry, &[("WG", row_lanes(gpu)? as f64)])?;
+    let pipeline = k.pipeline(shader, entry, &[("WG", k.variants().row_lanes as f64)])?;
     dispatch(gpu, op, pipeline, Some(&params), buffers, grid_1d(gpu, params.rows))
 }
 

@@ -18,17 +18,17 @@ use crate::Kernels;
 
 const WG: u32 = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    channels: u32,
-    height: u32,
-    width: u32,
-    patch: u32,
-    grid_w: u32,
-    tokens: u32,
-    _pad: u32,
+uniform! {
+    pub(crate) struct Params {
+        n: u32,
+        channels: u32,
+        height: u32,
+        width: u32,
+        psize: u32,
+        grid_w: u32,
+        tokens: u32,
+        _pad: u32,
+    }
 }
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {
@@ -98,7 +98,7 @@ pub fn im2col(k: &Kernels, images: &Tensor, patch: usize, patches: &Tensor) -> R
         channels: u32_of(OP, g.channels)?,
         height: u32_of(OP, g.height)?,
         width: u32_of(OP, g.width)?,
-        patch: u32_of(OP, g.patch)?,
+        psize: u32_of(OP, g.patch)?,
         grid_w: u32_of(OP, g.width / g.patch)?,
         tokens: u32_of(OP, g.tokens())?,
         _pad: 0,

@@ -62,21 +62,21 @@ pub fn mean_scale(heads: usize, queries: usize, steps: usize) -> Result<f32> {
     Ok((1.0 / n) as f32)
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    ring: u32,
-    layers: u32,
-    positions: u32,
-    capacity: u32,
-    a_stride: u32,
-    index: u32,
-    scale_from_buf: u32,
-    scale_index: u32,
-    rho: f32,
-    scale: f32,
-    a_offset: u32,
-    _pad: u32,
+uniform! {
+    pub(crate) struct Params {
+        ring: u32,
+        layers: u32,
+        positions: u32,
+        capacity: u32,
+        a_stride: u32,
+        index: u32,
+        scale_from_buf: u32,
+        scale_index: u32,
+        rho: f32,
+        scale: f32,
+        a_offset: u32,
+        _pad: u32,
+    }
 }
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {

@@ -315,30 +315,31 @@ pub fn read_view(gpu: &Gpu, entries: &Tensor, count: &Tensor) -> Result<Vec<View
         .collect())
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    cameras: u32,
-    tokens: u32,
-    positions: u32,
-    layers: u32,
-    ring: u32,
-    max_hist: u32,
-    current: u32,
-    capacity: u32,
-    quota: [u32; MAX_CAMERAS],
+uniform! {
+    pub(crate) struct Params {
+        cameras: u32,
+        tokens: u32,
+        positions: u32,
+        layers: u32,
+        ring: u32,
+        max_hist: u32,
+        current: u32,
+        capacity: u32,
+        quota: [u32; MAX_CAMERAS],
+    }
 }
 
 /// Lanes of the one workgroup: few on CPU adapters (fewer scan steps and
 /// barriers), more on hardware. `D2VLA_SELECT_LANES` (32, 64, 128 or 256)
 /// overrides the choice, so the hardware configuration can be tested on a
-/// CPU adapter. (At least 32: a lane holds at most 32 of a camera's 1024
-/// slots; at most 256: the scan array.)
-fn workgroup_size(gpu: &Gpu) -> Result<u32> {
-    if let Ok(v) = std::env::var("D2VLA_SELECT_LANES") {
-        let max = gpu.limits().max_compute_invocations_per_workgroup.min(256);
+/// CPU adapter (read once, by [`crate::Variants`]). (At least 32: a lane
+/// holds at most [`LANE_POSITIONS`] of a camera's [`MAX_TOKENS`] slots; at
+/// most [`MAX_LANES`]: the scan array.)
+pub(crate) fn workgroup_size(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
+    if let Some(v) = env {
+        let max = gpu.limits().max_compute_invocations_per_workgroup.min(MAX_LANES);
         return match v.parse::<u32>() {
-            Ok(n) if n.is_power_of_two() && (32..=max).contains(&n) => Ok(n),
+            Ok(n) if n.is_power_of_two() && (MAX_TOKENS as u32 / LANE_POSITIONS..=max).contains(&n) => Ok(n),
             _ => Err(Error::Invalid {
                 op: "D2VLA_SELECT_LANES",
                 detail: format!("'{v}' is not a power of two in 32..={max}"),
@@ -347,6 +348,11 @@ fn workgroup_size(gpu: &Gpu) -> Result<u32> {
     }
     Ok(if gpu.is_software() { 64 } else { 256 })
 }
+
+/// The most lanes of the select workgroup (`MAX_WG` in the shader: its scan array).
+pub(crate) const MAX_LANES: u32 = 256;
+/// Positions one lane holds per chunk (`LANE_MAX`: bits of a u32).
+pub(crate) const LANE_POSITIONS: u32 = 32;
 
 fn check_u32(op: &'static str, what: &str, t: &Tensor) -> Result<()> {
     if t.dtype() != DType::U32 {
@@ -408,7 +414,7 @@ pub fn select(
         quota,
     };
     let gpu = k.gpu();
-    let pipeline = k.pipeline(&shaders::SELECT, "select_view", &[("WG", workgroup_size(gpu)? as f64)])?;
+    let pipeline = k.pipeline(&shaders::SELECT, "select_view", &[("WG", k.variants().select_lanes as f64)])?;
     let buffers = [
         scores.buffer("scores")?,
         validity.buffer("validity")?,

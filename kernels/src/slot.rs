@@ -125,16 +125,17 @@ impl Offset<'_> {
     }
 }
 
-/// What the shader's `struct SlotRef` holds (units of the binding's
-/// elements): `base + min(table[word], last)·stride`; a fixed offset is
-/// `stride` 0.
-#[repr(C)]
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, bytemuck::Pod, bytemuck::Zeroable)]
-pub(crate) struct SlotRef {
-    pub base: u32,
-    pub word: u32,
-    pub stride: u32,
-    pub last: u32,
+uniform! {
+    /// What the shader's `struct SlotRef` holds (units of the binding's
+    /// elements): `base + min(table[word], last)·stride`; a fixed offset is
+    /// `stride` 0.
+    #[derive(Debug, Default, PartialEq, Eq)]
+    pub(crate) struct SlotRef {
+        pub base: u32,
+        pub word: u32,
+        pub stride: u32,
+        pub last: u32,
+    }
 }
 
 /// The offsets of one dispatch as they are encoded: the table they share.

@@ -14,13 +14,13 @@ use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    rows: u32,
-    cols: u32,
-    scale: f32,
-    _pad: u32,
+uniform! {
+    pub(crate) struct Params {
+        rows: u32,
+        cols: u32,
+        scale: f32,
+        _pad: u32,
+    }
 }
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {
@@ -77,7 +77,7 @@ pub fn softmax(
     let in_place = xb == yb;
     let vec4 = cols % 4 == 0;
     let (shader, per) = if vec4 { (&shaders::SOFTMAX_V4, 4) } else { (&shaders::SOFTMAX, 1) };
-    let wg = crate::norm::row_lanes(gpu)?;
+    let wg = k.variants().row_lanes;
     let constants = [
         ("WG", wg as f64),
         ("HAS_MASK", column_mask.is_some() as u32 as f64),

@@ -23,12 +23,12 @@ pub const MAX_PERIOD: f64 = 4.0;
 
 const WG: u32 = 64;
 
-#[repr(C)]
-#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct Params {
-    n: u32,
-    half: u32,
-    _pad: [u32; 2],
+uniform! {
+    pub(crate) struct Params {
+        n: u32,
+        half: u32,
+        _pad: [u32; 2],
+    }
 }
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {
