@@ -21,7 +21,9 @@ fn view(ratio: f64, with_current: bool) -> Vec<u32> {
     let keep = (ratio * VISUAL as f64 - 1e-9).ceil() as usize;
     let mut v = Vec::new();
     for slot in [1u32, 2, 3] {
-        let mut toks: Vec<u32> = (0..VISUAL as u32).filter(|t| (*t as usize * keep) % VISUAL < keep).collect();
+        let mut toks: Vec<u32> = (0..VISUAL as u32)
+            .filter(|t| (*t as usize * keep) % VISUAL < keep)
+            .collect();
         toks.truncate(keep);
         toks.extend(VISUAL as u32..P as u32);
         v.extend(toks.iter().flat_map(|&t| [slot, t]));
@@ -36,8 +38,14 @@ fn view(ratio: f64, with_current: bool) -> Vec<u32> {
 /// whose id contains every non-flag argument (criterion's sampling would take
 /// minutes per case at the prefill size), and print each time.
 fn quick(id: &str, cost: Cost, f: &mut dyn FnMut()) {
-    let n: usize = std::env::var("D2VLA_BENCH_QUICK").unwrap().parse().expect("D2VLA_BENCH_QUICK: a count");
-    let filters: Vec<String> = std::env::args().skip(1).filter(|a| !a.starts_with('-')).collect();
+    let n: usize = std::env::var("D2VLA_BENCH_QUICK")
+        .unwrap()
+        .parse()
+        .expect("D2VLA_BENCH_QUICK: a count");
+    let filters: Vec<String> = std::env::args()
+        .skip(1)
+        .filter(|a| !a.starts_with('-'))
+        .collect();
     if !filters.iter().all(|w| id.contains(w.as_str())) {
         return;
     }
@@ -50,7 +58,12 @@ fn quick(id: &str, cost: Cost, f: &mut dyn FnMut()) {
     }
     let best = times.iter().cloned().fold(f64::INFINITY, f64::min);
     let list: Vec<String> = times.iter().map(|t| format!("{:.1}", t * 1e3)).collect();
-    println!("{id}: best {:.1} ms, {:.1} GFLOP/s (ms: {})", best * 1e3, cost.flops / best / 1e9, list.join(" "));
+    println!(
+        "{id}: best {:.1} ms, {:.1} GFLOP/s (ms: {})",
+        best * 1e3,
+        cost.flops / best / 1e9,
+        list.join(" ")
+    );
 }
 
 fn main() {
@@ -63,11 +76,17 @@ fn main() {
         for (call, nq, state_first) in [("prefill", P, false), ("expert", 26, true)] {
             let q = Tensor::from_f32(gpu, &[nq, NH, DH], &vec![0.02; nq * NH * DH]).unwrap();
             let own = Tensor::from_f32(gpu, &[2 * nq * DH], &vec![0.03; 2 * nq * DH]).unwrap();
-            let rank = Tensor::from_u32(gpu, &[nq], &attention::own_ranks(&vec![true; nq])).unwrap();
+            let rank =
+                Tensor::from_u32(gpu, &[nq], &attention::own_ranks(&vec![true; nq])).unwrap();
             let out = Tensor::zeros(gpu, &[nq, NH, DH], DType::F32).unwrap();
             let lse = Tensor::zeros(gpu, &[nq, NH], DType::F32).unwrap();
             let cap = 4 * P;
-            let rope = Tensor::from_f32(gpu, &[cap + nq, DH], &attention::rope_table(10000.0, DH, cap + nq)).unwrap();
+            let rope = Tensor::from_f32(
+                gpu,
+                &[cap + nq, DH],
+                &attention::rope_table(10000.0, DH, cap + nq),
+            )
+            .unwrap();
             let a_sum = Tensor::zeros(gpu, &[cap + nq], DType::F32).unwrap();
             for ratio in [1.0, 0.7] {
                 let mut pairs = view(ratio, call == "expert");
@@ -78,7 +97,12 @@ fn main() {
                 let args = AttentionArgs {
                     q: &q,
                     ring: &ring,
-                    ring_layout: RingLayout { slots: 4, positions: P, k_offset: 0, v_offset: ring_len },
+                    ring_layout: RingLayout {
+                        slots: 4,
+                        positions: P,
+                        k_offset: 0,
+                        v_offset: ring_len,
+                    },
                     own: &own,
                     own_k_offset: 0.into(),
                     own_v_offset: (nq * DH).into(),
@@ -99,8 +123,14 @@ fn main() {
                 let stats = attention::attention_stats(&k, &args, &a_sum, 0).unwrap();
                 // Bytes: each K/V row is read once per tile of 8 query rows.
                 let reads = (keys * 2 * DH * 4) as f64 * (nq * NH).div_ceil(8) as f64;
-                let cost = Cost { flops: attention::flops(nq, NH, DH, keys), bytes: reads };
-                let cost2 = Cost { flops: cost.flops * 1.5, bytes: cost.bytes * 1.5 };
+                let cost = Cost {
+                    flops: attention::flops(nq, NH, DH, keys),
+                    bytes: reads,
+                };
+                let cost2 = Cost {
+                    flops: cost.flops * 1.5,
+                    bytes: cost.bytes * 1.5,
+                };
                 let id = format!("attention/{name}/{call}/ratio{ratio}/keys{keys}");
                 let id2 = format!("{id}+stats");
                 if quick_mode {

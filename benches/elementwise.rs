@@ -20,19 +20,45 @@ fn main() {
         let out = Tensor::zeros(gpu, &[968, 2048], DType::F32).unwrap();
         let d = ew::add(&k, &a, &b, &out).unwrap();
         run(gpu, &[&d]).unwrap(); // uploads are copied at the next submission: not in the timing
-        let cost = Cost { flops: n as f64, bytes: 12.0 * n as f64 };
-        bench(&mut c, &format!("elementwise/{name}/add/968x2048"), cost, || run(gpu, &[&d]).unwrap());
+        let cost = Cost {
+            flops: n as f64,
+            bytes: 12.0 * n as f64,
+        };
+        bench(
+            &mut c,
+            &format!("elementwise/{name}/add/968x2048"),
+            cost,
+            || run(gpu, &[&d]).unwrap(),
+        );
         let d = ew::add_inplace(&k, &a, &b).unwrap();
-        bench(&mut c, &format!("elementwise/{name}/add_inplace/968x2048"), cost, || run(gpu, &[&d]).unwrap());
+        bench(
+            &mut c,
+            &format!("elementwise/{name}/add_inplace/968x2048"),
+            cost,
+            || run(gpu, &[&d]).unwrap(),
+        );
 
         let m = 968 * 256;
         let dst = Tensor::zeros(gpu, &[4 * m], DType::F32).unwrap();
-        let cost = Cost { flops: 0.0, bytes: 8.0 * m as f64 };
+        let cost = Cost {
+            flops: 0.0,
+            bytes: 8.0 * m as f64,
+        };
         let d = ew::copy(&k, &a, 0, &dst, 2 * m, m).unwrap();
         run(gpu, &[&d]).unwrap();
-        bench(&mut c, &format!("elementwise/{name}/copy_vec4/{m}"), cost, || run(gpu, &[&d]).unwrap());
+        bench(
+            &mut c,
+            &format!("elementwise/{name}/copy_vec4/{m}"),
+            cost,
+            || run(gpu, &[&d]).unwrap(),
+        );
         let d = ew::copy(&k, &a, 1, &dst, 2 * m + 3, m).unwrap();
-        bench(&mut c, &format!("elementwise/{name}/copy_scalar/{m}"), cost, || run(gpu, &[&d]).unwrap());
+        bench(
+            &mut c,
+            &format!("elementwise/{name}/copy_scalar/{m}"),
+            cost,
+            || run(gpu, &[&d]).unwrap(),
+        );
     }
     c.final_summary();
 }

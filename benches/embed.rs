@@ -19,8 +19,17 @@ fn main() {
     let (width, n) = (2048, 200);
     for (name, k) in common::backends() {
         let gpu = k.gpu();
-        let values: Vec<f32> = (0..vocab * width).map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0).collect();
-        let table = Tensor::upload(gpu, &[vocab, width], DType::BF16, RowPadding::Dense, &values).unwrap();
+        let values: Vec<f32> = (0..vocab * width)
+            .map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0)
+            .collect();
+        let table = Tensor::upload(
+            gpu,
+            &[vocab, width],
+            DType::BF16,
+            RowPadding::Dense,
+            &values,
+        )
+        .unwrap();
         drop(values);
         let ids: Vec<u32> = (0..n).map(|i| ((i * 7919 + 13) % vocab) as u32).collect();
         let ids = upload_ids(gpu, &ids, vocab).unwrap();
@@ -34,7 +43,10 @@ fn main() {
         // The table's upload is copied at the first submission: keep it out
         // of the timing.
         run(gpu, &refs).unwrap();
-        let id = format!("embed/{name}/bf16/{n}_of_{vocab}x{width}/{}_parts", table.parts().len());
+        let id = format!(
+            "embed/{name}/bf16/{n}_of_{vocab}x{width}/{}_parts",
+            table.parts().len()
+        );
         bench(&mut c, &id, cost, || run(gpu, &refs).unwrap());
     }
     c.final_summary();

@@ -7,7 +7,8 @@ mod common;
 use common::{bench, Cost};
 use d2vla::kernels::{gemm, run, DType, Epilogue, GemmVariant, Kernels, Tensor};
 
-const SHAPES: [(usize, usize, usize); 3] = [(968, 2048, 16384), (26, 1024, 4096), (256, 1152, 4304)];
+const SHAPES: [(usize, usize, usize); 3] =
+    [(968, 2048, 16384), (26, 1024, 4096), (256, 1152, 4304)];
 
 fn main() {
     let mut c = common::criterion();
@@ -17,38 +18,72 @@ fn main() {
     let shapes: Vec<_> = SHAPES
         .iter()
         .copied()
-        .filter(|(m, k, n)| only.as_ref().is_none_or(|o| o.contains(&format!("{m}x{k}x{n}"))))
+        .filter(|(m, k, n)| {
+            only.as_ref()
+                .is_none_or(|o| o.contains(&format!("{m}x{k}x{n}")))
+        })
         .collect();
     for &(m, k, n) in &shapes {
-        let a: Vec<f32> = (0..m * k).map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0).collect();
-        let b: Vec<f32> = (0..n * k).map(|i| ((i * 5 % 11) as f32 - 5.0) / 11.0).collect();
+        let a: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0)
+            .collect();
+        let b: Vec<f32> = (0..n * k)
+            .map(|i| ((i * 5 % 11) as f32 - 5.0) / 11.0)
+            .collect();
         let mut y = vec![0f32; m * n];
         let cost = Cost {
             flops: gemm::flops(m, n, k),
             bytes: 4.0 * (m * k + n * k + m * n) as f64,
         };
-        bench(&mut c, &format!("gemm/matrixmultiply/{m}x{k}x{n}"), cost, || unsafe {
-            // Y[m,n] = A[m,k] · B[n,k]ᵀ: B read with strides (1, k).
-            matrixmultiply::sgemm(
-                m, k, n, 1.0, a.as_ptr(), k as isize, 1, b.as_ptr(), 1, k as isize, 0.0,
-                y.as_mut_ptr(), n as isize, 1,
-            );
-        });
+        bench(
+            &mut c,
+            &format!("gemm/matrixmultiply/{m}x{k}x{n}"),
+            cost,
+            || unsafe {
+                // Y[m,n] = A[m,k] · B[n,k]ᵀ: B read with strides (1, k).
+                matrixmultiply::sgemm(
+                    m,
+                    k,
+                    n,
+                    1.0,
+                    a.as_ptr(),
+                    k as isize,
+                    1,
+                    b.as_ptr(),
+                    1,
+                    k as isize,
+                    0.0,
+                    y.as_mut_ptr(),
+                    n as isize,
+                    1,
+                );
+            },
+        );
     }
     let extra: Vec<GemmVariant> = std::env::var("D2VLA_GEMM_VARIANTS")
         .map(|s| s.split(',').filter_map(GemmVariant::from_name).collect())
         .unwrap_or_default();
     for (name, chosen) in common::backends() {
         let mut variants = vec![chosen.gemm_variant()];
-        variants.extend(extra.iter().copied().filter(|v| *v != chosen.gemm_variant()));
+        variants.extend(
+            extra
+                .iter()
+                .copied()
+                .filter(|v| *v != chosen.gemm_variant()),
+        );
         for variant in variants {
-            let Ok(k) = Kernels::new(chosen.gpu()).and_then(|k| k.with_gemm_variant(variant)) else {
+            let Ok(k) = Kernels::new(chosen.gpu()).and_then(|k| k.with_gemm_variant(variant))
+            else {
                 continue;
             };
             let gpu = k.gpu();
             for &(m, kd, n) in &shapes {
-                let x: Vec<f32> = (0..m * kd).map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0).collect();
-                let w: Vec<f32> = (0..n * kd).map(|i| ((i * 5 % 11) as f32 - 5.0) / 11.0).collect();
+                let x: Vec<f32> = (0..m * kd)
+                    .map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0)
+                    .collect();
+                let w: Vec<f32> = (0..n * kd)
+                    .map(|i| ((i * 5 % 11) as f32 - 5.0) / 11.0)
+                    .collect();
                 let xt = Tensor::from_f32(gpu, &[m, kd], &x).unwrap();
                 let yt = Tensor::zeros(gpu, &[m, n], DType::F32).unwrap();
                 for dtype in [DType::F32, DType::BF16] {

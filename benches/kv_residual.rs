@@ -36,9 +36,16 @@ fn main() {
                 flops: gemm::flops(p, 2 * kv, m_a),
                 bytes: (4 * p * m_a + wbytes * 2 * kv * m_a + 4 * 4 * p * kv) as f64,
             };
-            bench(&mut c, &format!("kv_residual/{name}/{}/{dtype}/{p}x{m_a}x{}", k.gemm_variant().name(), 2 * kv), cost, || {
-                run(gpu, &refs).unwrap()
-            });
+            bench(
+                &mut c,
+                &format!(
+                    "kv_residual/{name}/{}/{dtype}/{p}x{m_a}x{}",
+                    k.gemm_variant().name(),
+                    2 * kv
+                ),
+                cost,
+                || run(gpu, &refs).unwrap(),
+            );
         }
     }
     c.final_summary();

@@ -27,11 +27,56 @@ struct Shape {
 
 fn main() {
     let shapes = [
-        Shape { name: "siglip", segments: 3, nq: 256, nk: 256, heads: 16, dh: 72, fused: true, masked: false },
-        Shape { name: "context", segments: 1, nq: 769, nk: 769, heads: 8, dh: 128, fused: true, masked: true },
-        Shape { name: "pooler", segments: 1, nq: 32, nk: 769, heads: 8, dh: 128, fused: false, masked: true },
-        Shape { name: "editor_r", segments: 1, nq: 32, nk: 968, heads: 1, dh: 1024, fused: false, masked: true },
-        Shape { name: "editor_dl", segments: 1, nq: 968, nk: 32, heads: 1, dh: 1024, fused: false, masked: false },
+        Shape {
+            name: "siglip",
+            segments: 3,
+            nq: 256,
+            nk: 256,
+            heads: 16,
+            dh: 72,
+            fused: true,
+            masked: false,
+        },
+        Shape {
+            name: "context",
+            segments: 1,
+            nq: 769,
+            nk: 769,
+            heads: 8,
+            dh: 128,
+            fused: true,
+            masked: true,
+        },
+        Shape {
+            name: "pooler",
+            segments: 1,
+            nq: 32,
+            nk: 769,
+            heads: 8,
+            dh: 128,
+            fused: false,
+            masked: true,
+        },
+        Shape {
+            name: "editor_r",
+            segments: 1,
+            nq: 32,
+            nk: 968,
+            heads: 1,
+            dh: 1024,
+            fused: false,
+            masked: true,
+        },
+        Shape {
+            name: "editor_dl",
+            segments: 1,
+            nq: 968,
+            nk: 32,
+            heads: 1,
+            dh: 1024,
+            fused: false,
+            masked: false,
+        },
     ];
     let mut c = common::criterion();
     for (name, k) in common::backends() {
@@ -40,7 +85,9 @@ fn main() {
             let w = s.heads * s.dh;
             let (qrows, krows) = (s.segments * s.nq, s.segments * s.nk);
             let fill = |n: usize, seed: usize| -> Vec<f32> {
-                (0..n).map(|i| (((i * 7 + seed) % 13) as f32 - 6.0) / 6.0).collect()
+                (0..n)
+                    .map(|i| (((i * 7 + seed) % 13) as f32 - 6.0) / 6.0)
+                    .collect()
             };
             let (q, kt, vt, strides) = if s.fused {
                 let qkv = Tensor::from_f32(gpu, &[qrows, 3 * w], &fill(qrows * 3 * w, 1)).unwrap();
@@ -54,7 +101,9 @@ fn main() {
                 )
             };
             let (k_off, v_off) = if s.fused { (w, 2 * w) } else { (0, 0) };
-            let mask = s.masked.then(|| Tensor::from_u32(gpu, &[krows], &vec![1; krows]).unwrap());
+            let mask = s
+                .masked
+                .then(|| Tensor::from_u32(gpu, &[krows], &vec![1; krows]).unwrap());
             let out = Tensor::zeros(gpu, &[qrows, w], DType::F32).unwrap();
             let d = mha::mha(
                 &k,

@@ -56,7 +56,8 @@ fn main() {
         )
         .unwrap();
         let pre = Prefill::new(&model, &slow, &view, &view_len, cap, Some(&s.tokens)).unwrap();
-        pre.set_block(&model, 3, &vec![true; p], &[1, 2, 3]).unwrap();
+        pre.set_block(&model, 3, &vec![true; p], &[1, 2, 3])
+            .unwrap();
         let solve = ExpertSolve::new(&model, &slow, &cond_view, &cond_len, cap, 10).unwrap();
         solve
             .set_inputs(

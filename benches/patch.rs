@@ -13,20 +13,39 @@ use d2vla::kernels::{run, DType, Tensor};
 
 fn main() {
     let mut c = common::criterion();
-    let g = PatchGeometry { images: 3, channels: 3, height: 224, width: 224, patch: 14 };
+    let g = PatchGeometry {
+        images: 3,
+        channels: 3,
+        height: 224,
+        width: 224,
+        patch: 14,
+    };
     let width = 1152;
     let pixels = g.images * g.channels * g.height * g.width;
     for (name, k) in common::backends() {
         let gpu = k.gpu();
-        let data: Vec<f32> = (0..pixels).map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0).collect();
-        let images = Tensor::from_f32(gpu, &[g.images, g.channels, g.height, g.width], &data).unwrap();
+        let data: Vec<f32> = (0..pixels)
+            .map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0)
+            .collect();
+        let images =
+            Tensor::from_f32(gpu, &[g.images, g.channels, g.height, g.width], &data).unwrap();
         let patches = Tensor::zeros(gpu, &[g.rows(), g.patch_len()], DType::F32).unwrap();
         let out = Tensor::zeros(gpu, &[g.rows(), width], DType::F32).unwrap();
         let d = im2col(&k, &images, g.patch, &patches).unwrap();
         run(gpu, &[&d]).unwrap();
-        let cost = Cost { flops: 0.0, bytes: 8.0 * pixels as f64 };
-        bench(&mut c, &format!("patch/{name}/im2col/3x3x224x224"), cost, || run(gpu, &[&d]).unwrap());
-        let w: Vec<f32> = (0..width * g.patch_len()).map(|i| ((i * 5 % 11) as f32 - 5.0) / 110.0).collect();
+        let cost = Cost {
+            flops: 0.0,
+            bytes: 8.0 * pixels as f64,
+        };
+        bench(
+            &mut c,
+            &format!("patch/{name}/im2col/3x3x224x224"),
+            cost,
+            || run(gpu, &[&d]).unwrap(),
+        );
+        let w: Vec<f32> = (0..width * g.patch_len())
+            .map(|i| ((i * 5 % 11) as f32 - 5.0) / 110.0)
+            .collect();
         let bias = Tensor::from_f32(gpu, &[width], &vec![0.1; width]).unwrap();
         for dtype in [DType::F32, DType::BF16] {
             let wt = Tensor::weight(gpu, [width, g.patch_len()], dtype, &w).unwrap();
@@ -36,9 +55,14 @@ fn main() {
             let wbytes = if dtype == DType::BF16 { 2.0 } else { 4.0 };
             let cost = Cost {
                 flops: gemm::flops(g.rows(), width, g.patch_len()),
-                bytes: 4.0 * (pixels + g.rows() * width) as f64 + wbytes * (width * g.patch_len()) as f64,
+                bytes: 4.0 * (pixels + g.rows() * width) as f64
+                    + wbytes * (width * g.patch_len()) as f64,
             };
-            let id = format!("patch/{name}/embed/{dtype}/{}x{}x{width}", g.rows(), g.patch_len());
+            let id = format!(
+                "patch/{name}/embed/{dtype}/{}x{}x{width}",
+                g.rows(),
+                g.patch_len()
+            );
             bench(&mut c, &id, cost, || run(gpu, &refs).unwrap());
         }
     }

@@ -23,7 +23,12 @@ fn main() {
             flops: 4.0 * (b * dim) as f64,
             bytes: 4.0 * (b + dim / 2 + b * dim) as f64,
         };
-        bench(&mut c, &format!("time/{name}/sinusoid/{b}x{dim}"), cost, || run(gpu, &[&d]).unwrap());
+        bench(
+            &mut c,
+            &format!("time/{name}/sinusoid/{b}x{dim}"),
+            cost,
+            || run(gpu, &[&d]).unwrap(),
+        );
     }
     c.final_summary();
 }

@@ -35,7 +35,15 @@ struct GpuResult {
 
 impl Scene {
     #[allow(clippy::too_many_arguments)]
-    fn random(seed: u64, nh: usize, nkv: usize, dh: usize, slots: usize, positions: usize, nq: usize) -> Self {
+    fn random(
+        seed: u64,
+        nh: usize,
+        nkv: usize,
+        dh: usize,
+        slots: usize,
+        positions: usize,
+        nq: usize,
+    ) -> Self {
         let mut rng = Rng::new(seed);
         let ring = slots * positions * nkv * dh;
         Scene {
@@ -68,14 +76,28 @@ impl Scene {
         let own_t = Tensor::from_f32(gpu, &[own.len()], &own).unwrap();
         let q_t = Tensor::from_f32(gpu, &[nq, self.nh, self.dh], &self.q).unwrap();
         let cap = self.view.len() + 3; // a little slack beyond the view
-        let mut pairs: Vec<u32> = self.view.iter().flat_map(|&(s, t)| [s as u32, t as u32]).collect();
+        let mut pairs: Vec<u32> = self
+            .view
+            .iter()
+            .flat_map(|&(s, t)| [s as u32, t as u32])
+            .collect();
         pairs.resize(2 * cap, 0);
         let view_t = Tensor::from_u32(gpu, &[cap, 2], &pairs).unwrap();
         let len_t = Tensor::from_u32(gpu, &[1], &[self.view.len() as u32]).unwrap();
         let rank_t = Tensor::from_u32(gpu, &[nq], &attention::own_ranks(&self.own_valid)).unwrap();
         let rows = cap + nq;
-        let rope_t = Tensor::from_f32(gpu, &[rows, self.dh], &attention::rope_table(THETA, self.dh, rows)).unwrap();
-        let out_t = Tensor::from_f32(gpu, &[nq, self.nh, self.dh], &vec![f32::NAN; nq * self.nh * self.dh]).unwrap();
+        let rope_t = Tensor::from_f32(
+            gpu,
+            &[rows, self.dh],
+            &attention::rope_table(THETA, self.dh, rows),
+        )
+        .unwrap();
+        let out_t = Tensor::from_f32(
+            gpu,
+            &[nq, self.nh, self.dh],
+            &vec![f32::NAN; nq * self.nh * self.dh],
+        )
+        .unwrap();
         let lse_t = Tensor::zeros(gpu, &[nq, self.nh], DType::F32).unwrap();
         let a_t = Tensor::zeros(gpu, &[5 + cap + nq], DType::F32).unwrap();
         let args = AttentionArgs {
@@ -113,7 +135,11 @@ impl Scene {
             out: out_t.to_vec(gpu).unwrap(),
             lse: lse_t.to_vec(gpu).unwrap(),
             // View entries from offset 5, own tokens after the view's capacity.
-            a_sum: a[5..5 + self.view.len()].iter().chain(&a[5 + cap..5 + cap + nq]).copied().collect(),
+            a_sum: a[5..5 + self.view.len()]
+                .iter()
+                .chain(&a[5 + cap..5 + cap + nq])
+                .copied()
+                .collect(),
         }
     }
 
@@ -148,14 +174,21 @@ impl Scene {
         // f32 dot products of dh terms and a softmax over a few thousand keys:
         // errors of order 1e-6 relative; 2e-5 absolute leaves a margin.
         assert_close(&format!("{what}: out"), &g.out, &r.out, 2e-5, 1e-4);
-        let lse_want: Vec<f64> = r.lse.iter().map(|&v| if v.is_finite() { v } else { -3.0e38 }).collect();
+        let lse_want: Vec<f64> = r
+            .lse
+            .iter()
+            .map(|&v| if v.is_finite() { v } else { -3.0e38 })
+            .collect();
         assert_close(&format!("{what}: lse"), &g.lse, &lse_want, 1e-4, 1e-5);
         assert_close(&format!("{what}: a_sum"), &g.a_sum, &r.a_sum, 1e-4, 1e-4);
     }
 }
 
 fn view_of(blocks: &[(usize, Vec<usize>)]) -> Vec<(usize, usize)> {
-    blocks.iter().flat_map(|(slot, toks)| toks.iter().map(move |&t| (*slot, t))).collect()
+    blocks
+        .iter()
+        .flat_map(|(slot, toks)| toks.iter().map(move |&t| (*slot, t)))
+        .collect()
 }
 
 #[test]
@@ -172,12 +205,18 @@ fn view_with_holes_masked_camera_and_padding() {
         // Two cameras of 8 tokens and 6 instruction slots per block (P = 22).
         let mut s = Scene::random(2, 4, 2, 32, 3, 22, 22);
         // Oldest block in slot 2 with holes; slot 0 with camera 1 masked.
-        s.view = view_of(&[(2, vec![0, 3, 4, 7, 9, 15, 16, 17]), (0, vec![1, 2, 5, 16, 18])]);
+        s.view = view_of(&[
+            (2, vec![0, 3, 4, 7, 9, 15, 16, 17]),
+            (0, vec![1, 2, 5, 16, 18]),
+        ]);
         // Current block: camera 1 (tokens 8..16) unavailable, 3 padded instruction slots.
         for t in (8..16).chain(19..22) {
             s.own_valid[t] = false;
         }
-        s.check(&b.kernels, &format!("{} holes, masked camera, padding", b.name));
+        s.check(
+            &b.kernels,
+            &format!("{} holes, masked camera, padding", b.name),
+        );
     }
 }
 
@@ -189,7 +228,10 @@ fn expert_state_token_and_pi05_mode() {
             let mut s = Scene::random(3 + nkv as u64, 8, nkv, 24, 2, 40, 26);
             s.view = view_of(&[(1, (0..40).collect()), (0, (0..40).step_by(3).collect())]);
             s.state_first = state_first;
-            s.check(&b.kernels, &format!("{} expert state_first={state_first} nkv={nkv}", b.name));
+            s.check(
+                &b.kernels,
+                &format!("{} expert state_first={state_first} nkv={nkv}", b.name),
+            );
         }
     }
 }
@@ -231,14 +273,24 @@ fn prefill_size_at_pi05() {
         }
         let mut blocks = Vec::new();
         for slot in [3, 0, 1] {
-            let toks: Vec<usize> = (0..768).filter(|t| (t * 7 + slot) % 10 < 7).chain(768..968).collect();
+            let toks: Vec<usize> = (0..768)
+                .filter(|t| (t * 7 + slot) % 10 < 7)
+                .chain(768..968)
+                .collect();
             blocks.push((slot, toks));
         }
         s.view = view_of(&blocks);
         let g = s.gpu(&b.kernels, false);
-        assert!(g.out.iter().all(|v| v.is_finite()), "{}: non-finite output", b.name);
+        assert!(
+            g.out.iter().all(|v| v.is_finite()),
+            "{}: non-finite output",
+            b.name
+        );
         let picks = [0usize, 1, 255, 256, 511, 512, 700, 767, 768, 800, 817, 967];
-        let r = attention::reference(&RefInputs { only_queries: Some(&picks), ..s.ref_inputs() });
+        let r = attention::reference(&RefInputs {
+            only_queries: Some(&picks),
+            ..s.ref_inputs()
+        });
         let w = s.nh * s.dh;
         for &qi in &picks {
             assert_close(
@@ -259,7 +311,9 @@ fn positions_are_compact() {
         // and the same history stored in other ring slots and tokens: every
         // valid query's output is the same.
         let base = Scene::random(6, 4, 1, 16, 2, 12, 10);
-        let mut a = Scene { ..Scene::random(6, 4, 1, 16, 2, 12, 10) };
+        let mut a = Scene {
+            ..Scene::random(6, 4, 1, 16, 2, 12, 10)
+        };
         a.view = vec![(0, 1), (0, 4), (1, 2)];
         let run_with_gap = |gap: usize| {
             // Own tokens 0..10 with an invalid copy of token 0 inserted at `gap`.
@@ -270,7 +324,13 @@ fn positions_are_compact() {
             let mut v = Vec::new();
             let mut valid = Vec::new();
             for j in 0..11 {
-                let src = if j < gap { j } else if j == gap { 0 } else { j - 1 };
+                let src = if j < gap {
+                    j
+                } else if j == gap {
+                    0
+                } else {
+                    j - 1
+                };
                 q.extend_from_slice(&base.q[src * w_q..(src + 1) * w_q]);
                 k.extend_from_slice(&base.own_k[src * w_kv..(src + 1) * w_kv]);
                 v.extend_from_slice(&base.own_v[src * w_kv..(src + 1) * w_kv]);
@@ -285,21 +345,33 @@ fn positions_are_compact() {
             s.view = a.view.clone();
             let out = s.gpu(&b.kernels, false).out;
             // The valid queries' outputs, in token order.
-            (0..11).filter(|&j| j != gap).flat_map(|j| out[j * w_q..(j + 1) * w_q].to_vec()).collect::<Vec<f32>>()
+            (0..11)
+                .filter(|&j| j != gap)
+                .flat_map(|j| out[j * w_q..(j + 1) * w_q].to_vec())
+                .collect::<Vec<f32>>()
         };
         let first = run_with_gap(3);
         let second = run_with_gap(9);
-        let diff = first.iter().zip(&second).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-        assert!(diff <= 1e-6, "{}: output moved by {diff} with the invalid slot's place", b.name);
+        let diff = first
+            .iter()
+            .zip(&second)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            diff <= 1e-6,
+            "{}: output moved by {diff} with the invalid slot's place",
+            b.name
+        );
 
         // History stored elsewhere in the ring: same output.
         let mut moved = base.ring_k.clone();
         let mut moved_v = base.ring_v.clone();
         let kv = 16;
-        let relocate = |src: &[f32], dst: &mut Vec<f32>, from: (usize, usize), to: (usize, usize)| {
-            let (f, t) = ((from.0 * 12 + from.1) * kv, (to.0 * 12 + to.1) * kv);
-            dst[t..t + kv].copy_from_slice(&src[f..f + kv]);
-        };
+        let relocate =
+            |src: &[f32], dst: &mut Vec<f32>, from: (usize, usize), to: (usize, usize)| {
+                let (f, t) = ((from.0 * 12 + from.1) * kv, (to.0 * 12 + to.1) * kv);
+                dst[t..t + kv].copy_from_slice(&src[f..f + kv]);
+            };
         let targets = [(1, 11), (0, 7), (0, 0)];
         for (&from, &to) in a.view.iter().zip(&targets) {
             relocate(&base.ring_k, &mut moved, from, to);
@@ -311,7 +383,14 @@ fn positions_are_compact() {
         relocated.ring_k = moved;
         relocated.ring_v = moved_v;
         relocated.view = targets.to_vec();
-        let (x, y) = (original.gpu(&b.kernels, false).out, relocated.gpu(&b.kernels, false).out);
-        assert_eq!(x, y, "{}: where history sits in the ring changed the result", b.name);
+        let (x, y) = (
+            original.gpu(&b.kernels, false).out,
+            relocated.gpu(&b.kernels, false).out,
+        );
+        assert_eq!(
+            x, y,
+            "{}: where history sits in the ring changed the result",
+            b.name
+        );
     }
 }

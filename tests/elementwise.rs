@@ -31,7 +31,13 @@ fn add_and_add_inplace_match_reference() {
             let out = Tensor::from_f32(gpu, &shape, &vec![f32::NAN; n]).unwrap();
             run(gpu, &[&ew::add(k, &at, &ct, &out).unwrap()]).unwrap();
             let want = ew::add_reference(&a, &c);
-            assert_close(&format!("{} add n={n}", b.name), &out.to_vec(gpu).unwrap(), &want, 0.0, RTOL);
+            assert_close(
+                &format!("{} add n={n}", b.name),
+                &out.to_vec(gpu).unwrap(),
+                &want,
+                0.0,
+                RTOL,
+            );
             // Twice in place: a + 2c, checked against the GPU's own first sum
             // so that each step is one rounding.
             let once = at.to_vec(gpu).unwrap();
@@ -39,10 +45,22 @@ fn add_and_add_inplace_match_reference() {
             let add = ew::add_inplace(k, &at, &ct).unwrap();
             run(gpu, &[&add]).unwrap();
             let step1 = at.to_vec(gpu).unwrap();
-            assert_close(&format!("{} add_inplace n={n}", b.name), &step1, &want, 0.0, RTOL);
+            assert_close(
+                &format!("{} add_inplace n={n}", b.name),
+                &step1,
+                &want,
+                0.0,
+                RTOL,
+            );
             run(gpu, &[&add]).unwrap();
             let want2 = ew::add_reference(&step1, &c);
-            assert_close(&format!("{} add_inplace twice n={n}", b.name), &at.to_vec(gpu).unwrap(), &want2, 0.0, RTOL);
+            assert_close(
+                &format!("{} add_inplace twice n={n}", b.name),
+                &at.to_vec(gpu).unwrap(),
+                &want2,
+                0.0,
+                RTOL,
+            );
         }
     }
 }
@@ -67,7 +85,11 @@ fn copies_with_offsets_match_reference() {
             let dst = rng.vec(nd, 1.0);
             let st = Tensor::from_f32(gpu, &[ns], &src).unwrap();
             let dt = Tensor::from_f32(gpu, &[nd], &dst).unwrap();
-            run(gpu, &[&ew::scaled_copy(k, &st, so, &dt, dof, n, scale).unwrap()]).unwrap();
+            run(
+                gpu,
+                &[&ew::scaled_copy(k, &st, so, &dt, dof, n, scale).unwrap()],
+            )
+            .unwrap();
             let want = ew::copy_reference(&src, so, &dst, dof, n, scale);
             let what = format!("{} copy {n} from {so} to {dof} scale {scale}", b.name);
             let got = dt.to_vec(gpu).unwrap();
@@ -84,7 +106,11 @@ fn copies_with_offsets_match_reference() {
         run(gpu, &[&ew::copy(k, &st, 18, &dt, 0, 9).unwrap()]).unwrap();
         let got = dt.to_vec(gpu).unwrap();
         assert_eq!(&got[..9], &src[18..27], "{}: row copy", b.name);
-        assert!(got[9..].iter().all(|&v| v == 0.0), "{}: copy wrote past its range", b.name);
+        assert!(
+            got[9..].iter().all(|&v| v == 0.0),
+            "{}: copy wrote past its range",
+            b.name
+        );
     }
 }
 
@@ -103,9 +129,20 @@ fn add_folds_onto_a_second_grid_dimension() {
         let ct = Tensor::from_f32(gpu, &[n], &c).unwrap();
         let out = Tensor::zeros(gpu, &[n], DType::F32).unwrap();
         let d = ew::add(k, &at, &ct, &out).unwrap();
-        assert!(d.workgroups()[1] > 1, "{}: expected a 2-D grid, got {:?}", b.name, d.workgroups());
+        assert!(
+            d.workgroups()[1] > 1,
+            "{}: expected a 2-D grid, got {:?}",
+            b.name,
+            d.workgroups()
+        );
         run(gpu, &[&d]).unwrap();
-        assert_close(&format!("{} add n={n}", b.name), &out.to_vec(gpu).unwrap(), &ew::add_reference(&a, &c), 0.0, RTOL);
+        assert_close(
+            &format!("{} add n={n}", b.name),
+            &out.to_vec(gpu).unwrap(),
+            &ew::add_reference(&a, &c),
+            0.0,
+            RTOL,
+        );
     }
 }
 
@@ -120,14 +157,38 @@ fn elementwise_rejects_bad_arguments() {
     let flat = Tensor::zeros(gpu, &[32], DType::F32).unwrap();
     let ids = Tensor::from_u32(gpu, &[32], &[0; 32]).unwrap();
     let weight = Tensor::weight(gpu, [4, 7], DType::F32, &[0.0; 28]).unwrap();
-    assert!(matches!(ew::add(k, &a, &c, &flat), Err(Error::Shape { .. })));
+    assert!(matches!(
+        ew::add(k, &a, &c, &flat),
+        Err(Error::Shape { .. })
+    ));
     assert!(matches!(ew::add(k, &a, &c, &a), Err(Error::Invalid { .. })));
-    assert!(matches!(ew::add_inplace(k, &a, &a), Err(Error::Invalid { .. })));
-    assert!(matches!(ew::add_inplace(k, &flat, &ids), Err(Error::DType { .. })));
-    assert!(matches!(ew::copy(k, &weight, 0, &flat, 0, 4), Err(Error::Invalid { .. })));
-    assert!(matches!(ew::copy(k, &a, 30, &flat, 0, 3), Err(Error::Shape { .. })));
-    assert!(matches!(ew::copy(k, &a, 0, &flat, 30, 3), Err(Error::Shape { .. })));
-    assert!(matches!(ew::copy(k, &a, usize::MAX, &flat, 0, 3), Err(Error::Shape { .. })));
-    assert!(matches!(ew::copy(k, &a, 0, &a, 16, 8), Err(Error::Invalid { .. })));
+    assert!(matches!(
+        ew::add_inplace(k, &a, &a),
+        Err(Error::Invalid { .. })
+    ));
+    assert!(matches!(
+        ew::add_inplace(k, &flat, &ids),
+        Err(Error::DType { .. })
+    ));
+    assert!(matches!(
+        ew::copy(k, &weight, 0, &flat, 0, 4),
+        Err(Error::Invalid { .. })
+    ));
+    assert!(matches!(
+        ew::copy(k, &a, 30, &flat, 0, 3),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        ew::copy(k, &a, 0, &flat, 30, 3),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        ew::copy(k, &a, usize::MAX, &flat, 0, 3),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        ew::copy(k, &a, 0, &a, 16, 8),
+        Err(Error::Invalid { .. })
+    ));
     assert!(ew::copy(k, &a, 29, &flat, 0, 3).is_ok());
 }

@@ -44,9 +44,18 @@ fn check(
     let width = table.shape()[1];
     let scale = (width as f32).sqrt();
     let sentinel = -7.25f32;
-    let out = Tensor::from_f32(out_gpu, &[out_rows, width], &vec![sentinel; out_rows * width]).unwrap();
+    let out = Tensor::from_f32(
+        out_gpu,
+        &[out_rows, width],
+        &vec![sentinel; out_rows * width],
+    )
+    .unwrap();
     let d = embed::embed(k, ids, table, scale, &out, out_row).unwrap();
-    assert_eq!(d.len(), table.parts().len(), "{what}: one dispatch per part");
+    assert_eq!(
+        d.len(),
+        table.parts().len(),
+        "{what}: one dispatch per part"
+    );
     // Each part's dispatch must write only its own tokens: run them last
     // part first, so a part writing rows it does not own is not hidden by
     // the owner overwriting them afterwards.
@@ -86,7 +95,17 @@ fn embed_matches_reference_single_part() {
             let what = format!("{} embed [{vocab}, {width}] {dtype} {padding:?}", b.name);
             check(k, gpu, &what, &table, &values, &idt, &ids, 0, ids.len());
             // Into rows 5.. of a larger out; the rest must keep the sentinel.
-            check(k, gpu, &format!("{what} at row 5"), &table, &values, &idt, &ids, 5, ids.len() + 9);
+            check(
+                k,
+                gpu,
+                &format!("{what} at row 5"),
+                &table,
+                &values,
+                &idt,
+                &ids,
+                5,
+                ids.len() + 9,
+            );
         }
     }
 }
@@ -97,12 +116,21 @@ fn embed_over_a_table_split_into_parts() {
         // A 4 KiB binding limit splits these tables into ≥ 3 parts.
         let small = b.gpu().clone().with_max_binding_size(4096);
         let k = Kernels::new(&small).unwrap();
-        for (vocab, width, dtype) in [(100, 29, DType::F32), (200, 29, DType::BF16), (150, 40, DType::BF16)] {
+        for (vocab, width, dtype) in [
+            (100, 29, DType::F32),
+            (200, 29, DType::BF16),
+            (150, 40, DType::BF16),
+        ] {
             let mut rng = Rng::new(vocab as u64 + width as u64);
             let values = table_values(&mut rng, vocab * width, dtype);
-            let table = Tensor::upload(&small, &[vocab, width], dtype, RowPadding::Dense, &values).unwrap();
+            let table =
+                Tensor::upload(&small, &[vocab, width], dtype, RowPadding::Dense, &values).unwrap();
             let parts = table.parts();
-            assert!(parts.len() >= 3, "{vocab}x{width} {dtype}: only {} parts", parts.len());
+            assert!(
+                parts.len() >= 3,
+                "{vocab}x{width} {dtype}: only {} parts",
+                parts.len()
+            );
             // Every part's first and last row, then random ids.
             let mut ids: Vec<u32> = parts
                 .iter()
@@ -110,8 +138,22 @@ fn embed_over_a_table_split_into_parts() {
                 .collect();
             ids.extend((0..41).map(|_| rng.below(vocab) as u32));
             let idt = upload_ids(&small, &ids, vocab).unwrap();
-            let what = format!("{} embed [{vocab}, {width}] {dtype} in {} parts", b.name, parts.len());
-            check(&k, b.gpu(), &what, &table, &values, &idt, &ids, 3, ids.len() + 4);
+            let what = format!(
+                "{} embed [{vocab}, {width}] {dtype} in {} parts",
+                b.name,
+                parts.len()
+            );
+            check(
+                &k,
+                b.gpu(),
+                &what,
+                &table,
+                &values,
+                &idt,
+                &ids,
+                3,
+                ids.len() + 4,
+            );
         }
     }
 }
@@ -121,14 +163,24 @@ fn ids_outside_the_vocabulary() {
     let vocab = 100;
     // The host check names the offending id.
     let err = check_ids(&[3, 99, 100, 7], vocab).unwrap_err();
-    assert!(matches!(&err, Error::Invalid { detail, .. } if detail.contains("100") && detail.contains("position 2")), "{err}");
+    assert!(
+        matches!(&err, Error::Invalid { detail, .. } if detail.contains("100") && detail.contains("position 2")),
+        "{err}"
+    );
     assert!(check_ids(&[0, 99], vocab).is_ok());
     for b in backends() {
         let gpu = b.gpu();
-        assert!(matches!(upload_ids(gpu, &[5, u32::MAX], vocab), Err(Error::Invalid { .. })));
+        assert!(matches!(
+            upload_ids(gpu, &[5, u32::MAX], vocab),
+            Err(Error::Invalid { .. })
+        ));
         let idt = upload_ids(gpu, &[1, 2], vocab).unwrap();
         assert!(embed::write_ids(gpu, &idt, &[1, 100], vocab).is_err());
-        assert_eq!(idt.to_vec_u32(gpu).unwrap(), vec![1, 2], "a rejected write must leave the ids");
+        assert_eq!(
+            idt.to_vec_u32(gpu).unwrap(),
+            vec![1, 2],
+            "a rejected write must leave the ids"
+        );
 
         // Ids that bypass the check (raw upload): their rows come out zero,
         // the others are right, and nothing outside any part is read.
@@ -138,11 +190,22 @@ fn ids_outside_the_vocabulary() {
             let width = 29;
             let mut rng = Rng::new(5);
             let values = table_values(&mut rng, vocab * width, dtype);
-            let table = Tensor::upload(&small, &[vocab, width], dtype, RowPadding::Dense, &values).unwrap();
+            let table =
+                Tensor::upload(&small, &[vocab, width], dtype, RowPadding::Dense, &values).unwrap();
             assert!(table.parts().len() >= 2);
             let ids = [7u32, 100, 99, 250, u32::MAX, 0, 64];
             let idt = Tensor::from_u32(&small, &[ids.len()], &ids).unwrap();
-            check(&k, gpu, &format!("{} embed with bad ids {dtype}", b.name), &table, &values, &idt, &ids, 0, ids.len());
+            check(
+                &k,
+                gpu,
+                &format!("{} embed with bad ids {dtype}", b.name),
+                &table,
+                &values,
+                &idt,
+                &ids,
+                0,
+                ids.len(),
+            );
         }
     }
 }
@@ -159,10 +222,25 @@ fn embed_rejects_bad_arguments() {
     let ids_f32 = Tensor::from_f32(gpu, &[3], &[1.0; 3]).unwrap();
     let out = Tensor::zeros(gpu, &[4, 8], DType::F32).unwrap();
     let out_narrow = Tensor::zeros(gpu, &[4, 7], DType::F32).unwrap();
-    assert!(matches!(embed::embed(k, &ids, &table_u32, 1.0, &out, 0), Err(Error::DType { .. })));
-    assert!(matches!(embed::embed(k, &ids_f32, &table, 1.0, &out, 0), Err(Error::DType { .. })));
-    assert!(matches!(embed::embed(k, &ids, &table, 1.0, &out_narrow, 0), Err(Error::Shape { .. })));
-    assert!(matches!(embed::embed(k, &ids, &table, 1.0, &out, 2), Err(Error::Shape { .. })));
-    assert!(matches!(embed::embed(k, &ids, &table, f32::NAN, &out, 0), Err(Error::Invalid { .. })));
+    assert!(matches!(
+        embed::embed(k, &ids, &table_u32, 1.0, &out, 0),
+        Err(Error::DType { .. })
+    ));
+    assert!(matches!(
+        embed::embed(k, &ids_f32, &table, 1.0, &out, 0),
+        Err(Error::DType { .. })
+    ));
+    assert!(matches!(
+        embed::embed(k, &ids, &table, 1.0, &out_narrow, 0),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        embed::embed(k, &ids, &table, 1.0, &out, 2),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        embed::embed(k, &ids, &table, f32::NAN, &out, 0),
+        Err(Error::Invalid { .. })
+    ));
     assert!(embed::embed(k, &ids, &table, 1.0, &out, 1).is_ok());
 }

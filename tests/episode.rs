@@ -439,7 +439,11 @@ fn one_recording_serves_every_slot() {
     let w = weights(&cfg);
     for b in backends() {
         let recorded = |n_slow: usize, n_fast: usize| {
-            let opts = EngineOptions { n_slow, n_fast, ..Default::default() };
+            let opts = EngineOptions {
+                n_slow,
+                n_fast,
+                ..Default::default()
+            };
             let engine = Engine::load(b.gpu(), &w, &opts, F32).unwrap();
             let ep = engine.start_episode(&[1, 2]).unwrap();
             let (slow, fast) = ep.dispatches_per_call();
@@ -447,12 +451,29 @@ fn one_recording_serves_every_slot() {
         };
         let (small, slow, fast) = recorded(2, 1);
         let (large, slow_l, fast_l) = recorded(6, 4);
-        assert_eq!(small, large, "{}: dispatches recorded for 2/1 vs 6/4 slots", b.name);
-        assert_eq!((slow, fast), (slow_l, fast_l), "{}: dispatches per call", b.name);
+        assert_eq!(
+            small, large,
+            "{}: dispatches recorded for 2/1 vs 6/4 slots",
+            b.name
+        );
+        assert_eq!(
+            (slow, fast),
+            (slow_l, fast_l),
+            "{}: dispatches per call",
+            b.name
+        );
         // SigLIP is shared by the passes: recorded once, submitted by both.
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
-        let siglip = d2vla::engine::model::siglip::Siglip::new(engine.model()).unwrap().pass().len();
-        assert_eq!(small, slow + fast - siglip, "{}: recorded = SigLIP + slow pass + fast pass", b.name);
+        let siglip = d2vla::engine::model::siglip::Siglip::new(engine.model())
+            .unwrap()
+            .pass()
+            .len();
+        assert_eq!(
+            small,
+            slow + fast - siglip,
+            "{}: recorded = SigLIP + slow pass + fast pass",
+            b.name
+        );
     }
 }
 

@@ -11,10 +11,14 @@ use d2vla::kernels::{run, DType, Epilogue, GemmVariant, Kernels, Tensor};
 /// ones, the subgroup one where subgroups are 8 wide.
 fn variants(k: &Kernels) -> Vec<Kernels> {
     let gpu = k.gpu();
-    [GemmVariant::Subgroup, GemmVariant::RegisterBlocked, GemmVariant::Tiled]
-        .into_iter()
-        .filter_map(|v| Kernels::new(gpu).ok()?.with_gemm_variant(v).ok())
-        .collect()
+    [
+        GemmVariant::Subgroup,
+        GemmVariant::RegisterBlocked,
+        GemmVariant::Tiled,
+    ]
+    .into_iter()
+    .filter_map(|v| Kernels::new(gpu).ok()?.with_gemm_variant(v).ok())
+    .collect()
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -43,16 +47,23 @@ fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) {
     let mut w = rng.vec(c.n * c.k, 1.0 / (c.k as f32).sqrt());
     if c.dtype == DType::BF16 {
         // The reference computes with the values the GPU holds.
-        w.iter_mut().for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+        w.iter_mut()
+            .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
     }
     let bias = c.bias.then(|| rng.vec(c.n, 0.5));
-    let n_out = if matches!(c.epi, Epi::GeGlu) { c.n / 2 } else { c.n };
+    let n_out = if matches!(c.epi, Epi::GeGlu) {
+        c.n / 2
+    } else {
+        c.n
+    };
     let y0 = rng.vec(c.m * n_out, 1.0);
     let gate = rng.vec(3 + c.n, 1.0); // one broadcast row at offset 3
 
     let xt = Tensor::from_f32(gpu, &[c.m, c.k], &x).unwrap();
     let wt = Tensor::weight(gpu, [c.n, c.k], c.dtype, &w).unwrap();
-    let bt = bias.as_ref().map(|b| Tensor::from_f32(gpu, &[c.n], b).unwrap());
+    let bt = bias
+        .as_ref()
+        .map(|b| Tensor::from_f32(gpu, &[c.n], b).unwrap());
     let gt = Tensor::from_f32(gpu, &[gate.len()], &gate).unwrap();
     let yt = Tensor::from_f32(gpu, &[c.m, n_out], &y0).unwrap();
     let (epi, repi) = match c.epi {
@@ -61,8 +72,16 @@ fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) {
         Epi::Silu => (Epilogue::Silu, RefEpilogue::Silu),
         Epi::Residual => (Epilogue::Residual, RefEpilogue::Residual),
         Epi::Gated => (
-            Epilogue::GatedResidual { gate: &gt, offset: 3, row_stride: 0 },
-            RefEpilogue::GatedResidual { gate: &gate, offset: 3, row_stride: 0 },
+            Epilogue::GatedResidual {
+                gate: &gt,
+                offset: 3,
+                row_stride: 0,
+            },
+            RefEpilogue::GatedResidual {
+                gate: &gate,
+                offset: 3,
+                row_stride: 0,
+            },
         ),
         Epi::GeGlu => (Epilogue::GeGlu, RefEpilogue::GeGlu),
     };
@@ -75,7 +94,16 @@ fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) {
     // f32 accumulation over K terms of size ~1/sqrt(K): error grows like sqrt(K)·eps.
     let atol = 1e-5 * (c.k as f64).sqrt() + 1e-6;
     assert_close(
-        &format!("{backend} {:?} {}x{}x{} {} {:?} bias={}", kernels.gemm_variant(), c.m, c.n, c.k, c.dtype, c.epi, c.bias),
+        &format!(
+            "{backend} {:?} {}x{}x{} {} {:?} bias={}",
+            kernels.gemm_variant(),
+            c.m,
+            c.n,
+            c.k,
+            c.dtype,
+            c.epi,
+            c.bias
+        ),
         &got,
         &want,
         atol,
@@ -86,18 +114,78 @@ fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) {
 #[test]
 fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
     let cases = [
-        Case { m: 1, n: 1, k: 1, bias: false, dtype: DType::F32, epi: Epi::None },
-        Case { m: 13, n: 37, k: 29, bias: true, dtype: DType::F32, epi: Epi::None },
-        Case { m: 9, n: 130, k: 67, bias: true, dtype: DType::BF16, epi: Epi::Gelu },
-        Case { m: 33, n: 65, k: 16, bias: false, dtype: DType::F32, epi: Epi::Silu },
-        Case { m: 17, n: 129, k: 40, bias: true, dtype: DType::BF16, epi: Epi::Residual },
-        Case { m: 7, n: 70, k: 33, bias: true, dtype: DType::F32, epi: Epi::Gated },
-        Case { m: 26, n: 70, k: 48, bias: false, dtype: DType::BF16, epi: Epi::GeGlu },
-        Case { m: 65, n: 258, k: 5, bias: true, dtype: DType::F32, epi: Epi::GeGlu },
+        Case {
+            m: 1,
+            n: 1,
+            k: 1,
+            bias: false,
+            dtype: DType::F32,
+            epi: Epi::None,
+        },
+        Case {
+            m: 13,
+            n: 37,
+            k: 29,
+            bias: true,
+            dtype: DType::F32,
+            epi: Epi::None,
+        },
+        Case {
+            m: 9,
+            n: 130,
+            k: 67,
+            bias: true,
+            dtype: DType::BF16,
+            epi: Epi::Gelu,
+        },
+        Case {
+            m: 33,
+            n: 65,
+            k: 16,
+            bias: false,
+            dtype: DType::F32,
+            epi: Epi::Silu,
+        },
+        Case {
+            m: 17,
+            n: 129,
+            k: 40,
+            bias: true,
+            dtype: DType::BF16,
+            epi: Epi::Residual,
+        },
+        Case {
+            m: 7,
+            n: 70,
+            k: 33,
+            bias: true,
+            dtype: DType::F32,
+            epi: Epi::Gated,
+        },
+        Case {
+            m: 26,
+            n: 70,
+            k: 48,
+            bias: false,
+            dtype: DType::BF16,
+            epi: Epi::GeGlu,
+        },
+        Case {
+            m: 65,
+            n: 258,
+            k: 5,
+            bias: true,
+            dtype: DType::F32,
+            epi: Epi::GeGlu,
+        },
     ];
     for b in backends() {
         let vs = variants(&b.kernels);
-        eprintln!("{}: variants {:?}", b.name, vs.iter().map(|k| k.gemm_variant()).collect::<Vec<_>>());
+        eprintln!(
+            "{}: variants {:?}",
+            b.name,
+            vs.iter().map(|k| k.gemm_variant()).collect::<Vec<_>>()
+        );
         for k in vs {
             for (i, c) in cases.iter().enumerate() {
                 check(&k, &b.name, c, 100 + i as u64);
@@ -114,10 +202,13 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
     for b in backends() {
         for k in variants(&b.kernels) {
             let gpu = k.gpu();
-            for (i, (epi, m, n, kd, offset, stride)) in
-                [(Epi::None, 13, 37, 29, 5, 41), (Epi::Residual, 9, 20, 17, 64, 20), (Epi::GeGlu, 6, 34, 24, 3, 30)]
-                    .into_iter()
-                    .enumerate()
+            for (i, (epi, m, n, kd, offset, stride)) in [
+                (Epi::None, 13, 37, 29, 5, 41),
+                (Epi::Residual, 9, 20, 17, 64, 20),
+                (Epi::GeGlu, 6, 34, 24, 3, 30),
+            ]
+            .into_iter()
+            .enumerate()
             {
                 let mut rng = Rng::new(300 + i as u64);
                 let x = rng.vec(m * kd, 1.0);
@@ -135,7 +226,11 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
                     Epi::Residual => (Epilogue::Residual, RefEpilogue::Residual),
                     _ => (Epilogue::GeGlu, RefEpilogue::GeGlu),
                 };
-                let out = gemm::OutSlice { tensor: &yt, offset: offset.into(), stride };
+                let out = gemm::OutSlice {
+                    tensor: &yt,
+                    offset: offset.into(),
+                    stride,
+                };
                 let d = gemm::gemm_into(&k, &xt, &wt, Some(&bt), e, out).unwrap();
                 run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
                 let got = yt.to_vec(gpu).unwrap();
@@ -146,9 +241,19 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
                         want[at] = gemm::reference_entry(&x, &w, Some(&bias), kd, re, r, j, y0[at]);
                     }
                 }
-                assert_close(&format!("{} {:?} slice {epi:?}", b.name, k.gemm_variant()), &got, &want, 1e-4, 1e-5);
+                assert_close(
+                    &format!("{} {:?} slice {epi:?}", b.name, k.gemm_variant()),
+                    &got,
+                    &want,
+                    1e-4,
+                    1e-5,
+                );
                 // A slice that does not fit is an error, not a write out of bounds.
-                let bad = gemm::OutSlice { tensor: &yt, offset: (total - n_out + 1).into(), stride };
+                let bad = gemm::OutSlice {
+                    tensor: &yt,
+                    offset: (total - n_out + 1).into(),
+                    stride,
+                };
                 assert!(gemm::gemm_into(&k, &xt, &wt, Some(&bt), Epilogue::None, bad).is_err());
             }
         }
@@ -163,18 +268,52 @@ fn gemm_with_weight_split_across_binding_limit() {
     for b in backends() {
         let gpu = b.gpu().clone().with_max_binding_size(4096);
         for variant in variants(&b.kernels).iter().map(|k| k.gemm_variant()) {
-            let k = Kernels::new(&gpu).unwrap().with_gemm_variant(variant).unwrap();
+            let k = Kernels::new(&gpu)
+                .unwrap()
+                .with_gemm_variant(variant)
+                .unwrap();
             for (i, c) in [
-                Case { m: 3, n: 301, k: 40, bias: true, dtype: DType::F32, epi: Epi::None },
-                Case { m: 4, n: 402, k: 72, bias: true, dtype: DType::BF16, epi: Epi::GeGlu },
-                Case { m: 3, n: 333, k: 33, bias: false, dtype: DType::BF16, epi: Epi::Gated },
+                Case {
+                    m: 3,
+                    n: 301,
+                    k: 40,
+                    bias: true,
+                    dtype: DType::F32,
+                    epi: Epi::None,
+                },
+                Case {
+                    m: 4,
+                    n: 402,
+                    k: 72,
+                    bias: true,
+                    dtype: DType::BF16,
+                    epi: Epi::GeGlu,
+                },
+                Case {
+                    m: 3,
+                    n: 333,
+                    k: 33,
+                    bias: false,
+                    dtype: DType::BF16,
+                    epi: Epi::Gated,
+                },
             ]
             .iter()
             .enumerate()
             {
                 let wt = Tensor::weight(&gpu, [c.n, c.k], c.dtype, &vec![0.0; c.n * c.k]).unwrap();
-                assert!(wt.parts().len() >= 3, "{}: W was not split ({} parts)", b.name, wt.parts().len());
-                check(&k, &format!("{} (4 KiB bindings)", b.name), c, 200 + i as u64);
+                assert!(
+                    wt.parts().len() >= 3,
+                    "{}: W was not split ({} parts)",
+                    b.name,
+                    wt.parts().len()
+                );
+                check(
+                    &k,
+                    &format!("{} (4 KiB bindings)", b.name),
+                    c,
+                    200 + i as u64,
+                );
             }
         }
     }
@@ -186,23 +325,40 @@ fn tensors_round_trip_through_split_storage() {
     for b in backends() {
         let gpu = b.gpu().clone().with_max_binding_size(256);
         let mut rng = Rng::new(7);
-        for (shape, dtype) in [(vec![37usize, 13usize], DType::F32), (vec![41, 7], DType::BF16), (vec![5], DType::F32)] {
+        for (shape, dtype) in [
+            (vec![37usize, 13usize], DType::F32),
+            (vec![41, 7], DType::BF16),
+            (vec![5], DType::F32),
+        ] {
             let n: usize = shape.iter().product();
             let data = rng.vec(n, 3.0);
-            let t = Tensor::upload(&gpu, &shape, dtype, d2vla::kernels::RowPadding::Dense, &data).unwrap();
+            let t = Tensor::upload(
+                &gpu,
+                &shape,
+                dtype,
+                d2vla::kernels::RowPadding::Dense,
+                &data,
+            )
+            .unwrap();
             if shape.len() > 1 {
                 assert!(t.parts().len() > 1, "{}: {shape:?} not split", b.name);
             }
             let back = t.to_vec(&gpu).unwrap();
             let want: Vec<f32> = match dtype {
-                DType::BF16 => data.iter().map(|&v| d2vla::kernels::tensor::round_bf16(v)).collect(),
+                DType::BF16 => data
+                    .iter()
+                    .map(|&v| d2vla::kernels::tensor::round_bf16(v))
+                    .collect(),
                 _ => data.clone(),
             };
             assert_eq!(back, want, "{}: {shape:?} {dtype}", b.name);
         }
         // A row larger than the limit cannot be split: a clear error, not a panic.
         let err = Tensor::from_f32(&gpu, &[2, 100], &vec![0.0; 200]).unwrap_err();
-        assert!(matches!(err, d2vla::kernels::Error::TooLarge { .. }), "{err}");
+        assert!(
+            matches!(err, d2vla::kernels::Error::TooLarge { .. }),
+            "{err}"
+        );
     }
 }
 
@@ -214,7 +370,19 @@ fn tensors_round_trip_through_split_storage() {
 fn gemm_at_pi05_shapes() {
     for b in backends() {
         let k = &b.kernels;
-        check(k, &b.name, &Case { m: 26, n: 4096, k: 1024, bias: true, dtype: DType::F32, epi: Epi::None }, 300);
+        check(
+            k,
+            &b.name,
+            &Case {
+                m: 26,
+                n: 4096,
+                k: 1024,
+                bias: true,
+                dtype: DType::F32,
+                epi: Epi::None,
+            },
+            300,
+        );
 
         let gpu = b.gpu();
         let (m, n, kd) = (968, 16384, 2048);
@@ -234,12 +402,34 @@ fn gemm_at_pi05_shapes() {
         let mut g = Vec::new();
         let mut want = Vec::new();
         // Every corner and edge of the tiling, then random entries.
-        let mut picks = vec![(0, 0), (m - 1, n - 1), (0, n - 1), (m - 1, 0), (m / 2, 127), (31, 128)];
+        let mut picks = vec![
+            (0, 0),
+            (m - 1, n - 1),
+            (0, n - 1),
+            (m - 1, 0),
+            (m / 2, 127),
+            (31, 128),
+        ];
         picks.extend((0..3000).map(|_| (rng.below(m), rng.below(n))));
         for (mi, ni) in picks {
             g.push(got[mi * n + ni]);
-            want.push(gemm::reference_entry(&x, &w, None, kd, RefEpilogue::GeluTanh, mi, ni, 0.0));
+            want.push(gemm::reference_entry(
+                &x,
+                &w,
+                None,
+                kd,
+                RefEpilogue::GeluTanh,
+                mi,
+                ni,
+                0.0,
+            ));
         }
-        assert_close(&format!("{} {:?} pi05 968x2048x16384 bf16", b.name, k.gemm_variant()), &g, &want, 1e-5 * (kd as f64).sqrt(), 1e-5);
+        assert_close(
+            &format!("{} {:?} pi05 968x2048x16384 bf16", b.name, k.gemm_variant()),
+            &g,
+            &want,
+            1e-5 * (kd as f64).sqrt(),
+            1e-5,
+        );
     }
 }

@@ -64,7 +64,10 @@ fn bad_shapes_are_errors_naming_the_problem() {
         let w = Tensor::weight(gpu, [4, 5], DType::F32, &[0.0; 20]).unwrap();
         let y = Tensor::zeros(gpu, &[2, 4], DType::F32).unwrap();
         let err = gemm::gemm(&b.kernels, &x, &w, None, Epilogue::None, &y).unwrap_err();
-        assert!(matches!(err, Error::Shape { .. }) && err.to_string().contains("[4, 5]"), "{err}");
+        assert!(
+            matches!(err, Error::Shape { .. }) && err.to_string().contains("[4, 5]"),
+            "{err}"
+        );
         let w = Tensor::weight(gpu, [4, 3], DType::F32, &[0.0; 12]).unwrap();
         let y_bad = Tensor::zeros(gpu, &[2, 5], DType::F32).unwrap();
         let err = gemm::gemm(&b.kernels, &x, &w, None, Epilogue::None, &y_bad).unwrap_err();
@@ -89,7 +92,11 @@ fn a_destroyed_device_gives_errors_not_panics() {
             Err(_) => true,
             Ok(x) => x.to_vec(&gpu).is_err(),
         };
-        assert!(failed, "{}: work on a destroyed device reported success", b.name);
+        assert!(
+            failed,
+            "{}: work on a destroyed device reported success",
+            b.name
+        );
     }
 }
 
@@ -101,5 +108,8 @@ fn wgpu_adapter_name_that_matches_nothing_is_a_clear_error() {
     })
     .unwrap_err();
     let msg = err.to_string();
-    assert!(msg.contains("no-such-adapter-xyz") && msg.contains("found:"), "{msg}");
+    assert!(
+        msg.contains("no-such-adapter-xyz") && msg.contains("found:"),
+        "{msg}"
+    );
 }

@@ -25,7 +25,8 @@ fn check(k: &Kernels, what: &str, c: &Case, seed: u64, sample_rows: Option<&[usi
     let hidden = rng.vec(c.p * c.m_a, 1.0);
     let mut w = rng.vec(2 * c.kv * c.m_a, 1.0 / (c.m_a as f32).sqrt());
     if c.dtype == DType::BF16 {
-        w.iter_mut().for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+        w.iter_mut()
+            .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
     }
     let bias = rng.vec(2 * c.kv, 0.5);
     let anchor_k = rng.vec(c.p * c.kv, 2.0);
@@ -76,22 +77,37 @@ fn check(k: &Kernels, what: &str, c: &Case, seed: u64, sample_rows: Option<&[usi
         }
     }
     // Invalid slots and zero gates give the anchor back bit for bit.
-    for s in 0..c.p {
+    for (s, &slot_valid) in valid.iter().enumerate().take(c.p) {
         for n in 0..c.kv {
             let i = s * c.kv + n;
-            if !valid[s] || c.gate_k == 0.0 {
-                assert_eq!(got_k[i].to_bits(), anchor_k[i].to_bits(), "{what}: K slot {s} not the anchor");
+            if !slot_valid || c.gate_k == 0.0 {
+                assert_eq!(
+                    got_k[i].to_bits(),
+                    anchor_k[i].to_bits(),
+                    "{what}: K slot {s} not the anchor"
+                );
             }
-            if !valid[s] || c.gate_v == 0.0 {
-                assert_eq!(got_v[i].to_bits(), anchor_v[i].to_bits(), "{what}: V slot {s} not the anchor");
+            if !slot_valid || c.gate_v == 0.0 {
+                assert_eq!(
+                    got_v[i].to_bits(),
+                    anchor_v[i].to_bits(),
+                    "{what}: V slot {s} not the anchor"
+                );
             }
         }
     }
     let rows: Vec<usize> = sample_rows.map_or((0..c.p).collect(), |r| r.to_vec());
-    let pick = |x: &[f32]| -> Vec<f32> { rows.iter().flat_map(|&s| x[s * c.kv..(s + 1) * c.kv].to_vec()).collect() };
+    let pick = |x: &[f32]| -> Vec<f32> {
+        rows.iter()
+            .flat_map(|&s| x[s * c.kv..(s + 1) * c.kv].to_vec())
+            .collect()
+    };
     let pick_ref = |x: &[f32]| -> Vec<f32> { pick(x) };
     let sub_valid: Vec<bool> = rows.iter().map(|&s| valid[s]).collect();
-    let sub_hidden: Vec<f32> = rows.iter().flat_map(|&s| hidden[s * c.m_a..(s + 1) * c.m_a].to_vec()).collect();
+    let sub_hidden: Vec<f32> = rows
+        .iter()
+        .flat_map(|&s| hidden[s * c.m_a..(s + 1) * c.m_a].to_vec())
+        .collect();
     let (want_k, want_v) = kv_residual::reference(
         &sub_hidden,
         &w,
@@ -109,10 +125,14 @@ fn check(k: &Kernels, what: &str, c: &Case, seed: u64, sample_rows: Option<&[usi
 }
 
 fn all_versions(k: &Kernels) -> Vec<Kernels> {
-    [GemmVariant::Subgroup, GemmVariant::RegisterBlocked, GemmVariant::Tiled]
-        .into_iter()
-        .filter_map(|v| Kernels::new(k.gpu()).ok()?.with_gemm_variant(v).ok())
-        .collect()
+    [
+        GemmVariant::Subgroup,
+        GemmVariant::RegisterBlocked,
+        GemmVariant::Tiled,
+    ]
+    .into_iter()
+    .filter_map(|v| Kernels::new(k.gpu()).ok()?.with_gemm_variant(v).ok())
+    .collect()
 }
 
 #[test]
@@ -121,9 +141,48 @@ fn fused_residual_matches_the_unfused_reference() {
     for b in backends() {
         for k in all_versions(&b.kernels) {
             let what = format!("{} {:?}", b.name, k.gemm_variant());
-            check(&k, &format!("{what} small f32"), &Case { p: 37, m_a: 48, kv: 24, dtype: DType::F32, gate_k: atanh_01, gate_v: -0.7 }, 1, None);
-            check(&k, &format!("{what} odd bf16"), &Case { p: 22, m_a: 33, kv: 8, dtype: DType::BF16, gate_k: 1.3, gate_v: 0.2 }, 2, None);
-            check(&k, &format!("{what} gates 0"), &Case { p: 19, m_a: 40, kv: 16, dtype: DType::F32, gate_k: 0.0, gate_v: 0.0 }, 3, None);
+            check(
+                &k,
+                &format!("{what} small f32"),
+                &Case {
+                    p: 37,
+                    m_a: 48,
+                    kv: 24,
+                    dtype: DType::F32,
+                    gate_k: atanh_01,
+                    gate_v: -0.7,
+                },
+                1,
+                None,
+            );
+            check(
+                &k,
+                &format!("{what} odd bf16"),
+                &Case {
+                    p: 22,
+                    m_a: 33,
+                    kv: 8,
+                    dtype: DType::BF16,
+                    gate_k: 1.3,
+                    gate_v: 0.2,
+                },
+                2,
+                None,
+            );
+            check(
+                &k,
+                &format!("{what} gates 0"),
+                &Case {
+                    p: 19,
+                    m_a: 40,
+                    kv: 16,
+                    dtype: DType::F32,
+                    gate_k: 0.0,
+                    gate_v: 0.0,
+                },
+                3,
+                None,
+            );
         }
     }
 }
@@ -136,7 +195,14 @@ fn fused_residual_at_pi05_size() {
         check(
             &b.kernels,
             &format!("{} pi05", b.name),
-            &Case { p: 968, m_a: 4096, kv: 256, dtype: DType::BF16, gate_k: 0.1f32.atanh(), gate_v: 0.1f32.atanh() },
+            &Case {
+                p: 968,
+                m_a: 4096,
+                kv: 256,
+                dtype: DType::BF16,
+                gate_k: 0.1f32.atanh(),
+                gate_v: 0.1f32.atanh(),
+            },
             4,
             Some(&rows),
         );

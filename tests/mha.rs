@@ -54,10 +54,22 @@ impl Case {
     /// scale 1/√dh, and a random mask (a key masked with probability 1/4) if
     /// `masked`.
     #[allow(clippy::too_many_arguments)]
-    fn dense(seed: u64, segments: usize, nq: usize, nk: usize, heads: usize, dh: usize, masked: bool) -> Case {
+    fn dense(
+        seed: u64,
+        segments: usize,
+        nq: usize,
+        nk: usize,
+        heads: usize,
+        dh: usize,
+        masked: bool,
+    ) -> Case {
         let mut rng = Rng::new(seed);
         let w = heads * dh;
-        let mask = masked.then(|| (0..segments * nk).map(|_| (rng.below(4) != 0) as u32).collect());
+        let mask = masked.then(|| {
+            (0..segments * nk)
+                .map(|_| (rng.below(4) != 0) as u32)
+                .collect()
+        });
         Case {
             name: format!("dense s{segments} nq{nq} nk{nk} h{heads} dh{dh} mask {masked}"),
             segments,
@@ -87,7 +99,11 @@ impl Case {
     }
 
     fn reference(&self) -> Vec<f64> {
-        let (k, v) = if self.fused { (&self.q_data, &self.q_data) } else { (&self.k_data, &self.v_data) };
+        let (k, v) = if self.fused {
+            (&self.q_data, &self.q_data)
+        } else {
+            (&self.k_data, &self.v_data)
+        };
         mha::reference(&RefArgs {
             q: &self.q_data,
             q_offset: self.q_offset,
@@ -114,8 +130,15 @@ impl Case {
         let gpu = k.gpu();
         let up = |d: &[f32]| Tensor::from_f32(gpu, &[d.len()], d).unwrap();
         let qt = up(&self.q_data);
-        let (kt, vt) = if self.fused { (None, None) } else { (Some(up(&self.k_data)), Some(up(&self.v_data))) };
-        let mt = self.mask.as_ref().map(|m| Tensor::from_u32(gpu, &[m.len()], m).unwrap());
+        let (kt, vt) = if self.fused {
+            (None, None)
+        } else {
+            (Some(up(&self.k_data)), Some(up(&self.v_data)))
+        };
+        let mt = self
+            .mask
+            .as_ref()
+            .map(|m| Tensor::from_u32(gpu, &[m.len()], m).unwrap());
         let n_out = self.out_len();
         let out = Tensor::from_f32(gpu, &[n_out], &vec![SENTINEL; n_out]).unwrap();
         let d = mha::mha(
@@ -144,7 +167,12 @@ impl Case {
         )
         .unwrap_or_else(|e| panic!("{}: {e}", self.name));
         run(gpu, &[&d]).unwrap();
-        assert_eq!(qt.to_vec(gpu).unwrap(), self.q_data, "{}: mha wrote q", self.name);
+        assert_eq!(
+            qt.to_vec(gpu).unwrap(),
+            self.q_data,
+            "{}: mha wrote q",
+            self.name
+        );
         let all = out.to_vec(gpu).unwrap();
         let w = self.heads * self.dh;
         let mut rows = Vec::with_capacity(self.segments * self.nq * w);
@@ -155,7 +183,11 @@ impl Case {
             written[at..at + w].iter_mut().for_each(|x| *x = true);
         }
         for (i, (&x, &wr)) in all.iter().zip(&written).enumerate() {
-            assert!(wr || x == SENTINEL, "{}: out[{i}] is outside the output rows but holds {x}", self.name);
+            assert!(
+                wr || x == SENTINEL,
+                "{}: out[{i}] is outside the output rows but holds {x}",
+                self.name
+            );
         }
         rows
     }
@@ -163,7 +195,13 @@ impl Case {
     fn check(&self, b: &common::Backend, atol: f64, rtol: f64) -> Vec<f32> {
         let got = self.gpu(&b.kernels);
         let want = self.reference();
-        assert_close(&format!("{}: {}", b.name, self.name), &got, &want, atol, rtol);
+        assert_close(
+            &format!("{}: {}", b.name, self.name),
+            &got,
+            &want,
+            atol,
+            rtol,
+        );
         got
     }
 }
@@ -181,8 +219,8 @@ fn mha_matches_reference_at_odd_sizes() {
         (1, 70, 11, 1, 1024, false), // its Dl: many queries, few keys
         (2, 5, 9, 3, 13, true),     // scalar version
         (1, 6, 17, 2, 1, false),
-        (1, 4, 6, 1, 1023, true),   // scalar, 4 units per lane
-        (1, 3, 5, 1, 2052, false),  // vec4, 3 units per lane
+        (1, 4, 6, 1, 1023, true),  // scalar, 4 units per lane
+        (1, 3, 5, 1, 2052, false), // vec4, 3 units per lane
     ];
     for b in backends() {
         for (i, &(s, nq, nk, h, dh, m)) in shapes.iter().enumerate() {
@@ -201,7 +239,11 @@ fn segments_never_see_each_other() {
             mask[c.nk..2 * c.nk].iter_mut().for_each(|m| *m = 0);
             let first = c.check(b, ATOL, RTOL);
             let per_seg = c.nq * c.heads * dh;
-            assert!(first[per_seg..2 * per_seg].iter().all(|&x| x == 0.0), "{}: a fully masked segment must be zeros", b.name);
+            assert!(
+                first[per_seg..2 * per_seg].iter().all(|&x| x == 0.0),
+                "{}: a fully masked segment must be zeros",
+                b.name
+            );
             // New keys and values for segment 2 change segment 2 only, bit for bit.
             let mut rng = Rng::new(99);
             let seg_kv = c.nk * c.heads * dh;
@@ -209,8 +251,18 @@ fn segments_never_see_each_other() {
             c.k_data[2 * seg_kv..].copy_from_slice(&k2);
             c.v_data[2 * seg_kv..].copy_from_slice(&v2);
             let second = c.check(b, ATOL, RTOL);
-            assert_eq!(first[..2 * per_seg], second[..2 * per_seg], "{}: segment 2's keys leaked into another segment", b.name);
-            assert_ne!(first[2 * per_seg..], second[2 * per_seg..], "{}: segment 2 ignored its own keys", b.name);
+            assert_eq!(
+                first[..2 * per_seg],
+                second[..2 * per_seg],
+                "{}: segment 2's keys leaked into another segment",
+                b.name
+            );
+            assert_ne!(
+                first[2 * per_seg..],
+                second[2 * per_seg..],
+                "{}: segment 2 ignored its own keys",
+                b.name
+            );
         }
     }
 }
@@ -224,7 +276,10 @@ fn masked_keys_get_nothing() {
             let mask = c.mask.as_mut().unwrap();
             // Segment 0 keeps only key 137 (in the second tile): every output
             // row is that key's v exactly (probability exp(0)/1 = 1).
-            mask[..nk].iter_mut().enumerate().for_each(|(j, m)| *m = (j == 137) as u32);
+            mask[..nk]
+                .iter_mut()
+                .enumerate()
+                .for_each(|(j, m)| *m = (j == 137) as u32);
             // Segment 1 keeps nothing; segment 2 everything.
             mask[nk..2 * nk].iter_mut().for_each(|m| *m = 0);
             mask[2 * nk..3 * nk].iter_mut().for_each(|m| *m = 1);
@@ -232,23 +287,43 @@ fn masked_keys_get_nothing() {
             for key in 0..c.segments * nk {
                 if c.mask.as_ref().unwrap()[key] == 0 {
                     let bad = if key % 2 == 0 { f32::NAN } else { 1.0e30 };
-                    c.k_data[key * w..(key + 1) * w].iter_mut().for_each(|x| *x = bad);
-                    c.v_data[key * w..(key + 1) * w].iter_mut().for_each(|x| *x = bad);
+                    c.k_data[key * w..(key + 1) * w]
+                        .iter_mut()
+                        .for_each(|x| *x = bad);
+                    c.v_data[key * w..(key + 1) * w]
+                        .iter_mut()
+                        .for_each(|x| *x = bad);
                 }
             }
             let got = c.check(b, ATOL, RTOL);
-            assert!(got.iter().all(|x| x.is_finite()), "{}: a masked key leaked", b.name);
+            assert!(
+                got.iter().all(|x| x.is_finite()),
+                "{}: a masked key leaked",
+                b.name
+            );
             for i in 0..c.nq {
-                assert_eq!(got[i * w..(i + 1) * w], c.v_data[137 * w..138 * w], "{}: a single valid key gets probability 1", b.name);
+                assert_eq!(
+                    got[i * w..(i + 1) * w],
+                    c.v_data[137 * w..138 * w],
+                    "{}: a single valid key gets probability 1",
+                    b.name
+                );
             }
-            assert!(got[c.nq * w..2 * c.nq * w].iter().all(|&x| x == 0.0), "{}: all keys masked gives zeros", b.name);
+            assert!(
+                got[c.nq * w..2 * c.nq * w].iter().all(|&x| x == 0.0),
+                "{}: all keys masked gives zeros",
+                b.name
+            );
             // Without a mask, every key counts (the NaNs reach the output).
             c.mask = None;
-            c.k_data.iter_mut().chain(c.v_data.iter_mut()).for_each(|x| {
-                if !x.is_finite() || x.abs() > 10.0 {
-                    *x = 0.5
-                }
-            });
+            c.k_data
+                .iter_mut()
+                .chain(c.v_data.iter_mut())
+                .for_each(|x| {
+                    if !x.is_finite() || x.abs() > 10.0 {
+                        *x = 0.5
+                    }
+                });
             c.check(b, ATOL, RTOL);
         }
     }
@@ -256,7 +331,15 @@ fn masked_keys_get_nothing() {
 
 /// A `[rows, 3·width + pad]` tensor holding q, k and v side by side after
 /// `lead` leading columns.
-fn fused_case(seed: u64, segments: usize, n: usize, heads: usize, dh: usize, lead: usize, pad: usize) -> Case {
+fn fused_case(
+    seed: u64,
+    segments: usize,
+    n: usize,
+    heads: usize,
+    dh: usize,
+    lead: usize,
+    pad: usize,
+) -> Case {
     let mut c = Case::dense(seed, segments, n, n, heads, dh, true);
     let w = heads * dh;
     let stride = lead + 3 * w + pad;
@@ -319,9 +402,16 @@ fn more_keys_than_a_tile_and_any_scale() {
                 if scale == 0.0 {
                     // Every valid key gets the same weight: the mean of their v.
                     let w = c.heads * dh;
-                    let valid: Vec<usize> = (0..c.nk).filter(|&j| c.mask.as_ref().is_none_or(|m| m[j] != 0)).collect();
-                    let mean = valid.iter().map(|&j| c.v_data[j * w] as f64).sum::<f64>() / valid.len() as f64;
-                    assert!((got[0] as f64 - mean).abs() < 1e-5, "{}: scale 0 must average the values", b.name);
+                    let valid: Vec<usize> = (0..c.nk)
+                        .filter(|&j| c.mask.as_ref().is_none_or(|m| m[j] != 0))
+                        .collect();
+                    let mean = valid.iter().map(|&j| c.v_data[j * w] as f64).sum::<f64>()
+                        / valid.len() as f64;
+                    assert!(
+                        (got[0] as f64 - mean).abs() < 1e-5,
+                        "{}: scale 0 must average the values",
+                        b.name
+                    );
                 }
             }
         }
@@ -365,45 +455,115 @@ fn mha_rejects_bad_arguments() {
     let invalid = |a: MhaArgs| matches!(mha::mha(k, &a), Err(Error::Invalid { .. }));
     let dtype = |a: MhaArgs| matches!(mha::mha(k, &a), Err(Error::DType { .. }));
     // Zero sizes.
-    assert!(shape(MhaArgs { segments: 0, ..good() }));
+    assert!(shape(MhaArgs {
+        segments: 0,
+        ..good()
+    }));
     assert!(shape(MhaArgs { nq: 0, ..good() }));
     assert!(shape(MhaArgs { nk: 0, ..good() }));
     assert!(shape(MhaArgs { heads: 0, ..good() }));
-    assert!(shape(MhaArgs { head_dim: 0, ..good() }));
+    assert!(shape(MhaArgs {
+        head_dim: 0,
+        ..good()
+    }));
     // Slices past the end, strides that overlap heads of the next row.
-    assert!(shape(MhaArgs { q_offset: 1.into(), ..good() }));
-    assert!(shape(MhaArgs { k_offset: 4.into(), ..good() }));
-    assert!(shape(MhaArgs { v_stride: h * dh + 1, ..good() }));
-    assert!(shape(MhaArgs { out_offset: 8.into(), ..good() }));
-    assert!(shape(MhaArgs { q_stride: h * dh - 1, ..good() }));
-    assert!(shape(MhaArgs { out_stride: dh, ..good() }));
+    assert!(shape(MhaArgs {
+        q_offset: 1.into(),
+        ..good()
+    }));
+    assert!(shape(MhaArgs {
+        k_offset: 4.into(),
+        ..good()
+    }));
+    assert!(shape(MhaArgs {
+        v_stride: h * dh + 1,
+        ..good()
+    }));
+    assert!(shape(MhaArgs {
+        out_offset: 8.into(),
+        ..good()
+    }));
+    assert!(shape(MhaArgs {
+        q_stride: h * dh - 1,
+        ..good()
+    }));
+    assert!(shape(MhaArgs {
+        out_stride: dh,
+        ..good()
+    }));
     assert!(shape(MhaArgs { heads: 3, ..good() }));
-    assert!(shape(MhaArgs { nk: 6, key_valid: None, ..good() }));
+    assert!(shape(MhaArgs {
+        nk: 6,
+        key_valid: None,
+        ..good()
+    }));
     assert!(shape(MhaArgs { nq: 4, ..good() }));
-    assert!(shape(MhaArgs { q_offset: usize::MAX.into(), ..good() }));
-    assert!(shape(MhaArgs { q_stride: usize::MAX, ..good() }));
+    assert!(shape(MhaArgs {
+        q_offset: usize::MAX.into(),
+        ..good()
+    }));
+    assert!(shape(MhaArgs {
+        q_stride: usize::MAX,
+        ..good()
+    }));
     // Both heads fit when they are half as wide.
-    assert!(mha::mha(k, &MhaArgs { heads: 4, head_dim: 4, ..good() }).is_ok());
+    assert!(mha::mha(
+        k,
+        &MhaArgs {
+            heads: 4,
+            head_dim: 4,
+            ..good()
+        }
+    )
+    .is_ok());
     // The mask: length and dtype.
     let mask_short = Tensor::from_u32(gpu, &[9], &[1; 9]).unwrap();
     let mask_f32 = Tensor::zeros(gpu, &[s * nk], DType::F32).unwrap();
-    assert!(shape(MhaArgs { key_valid: Some(&mask_short), ..good() }));
-    assert!(dtype(MhaArgs { key_valid: Some(&mask_f32), ..good() }));
+    assert!(shape(MhaArgs {
+        key_valid: Some(&mask_short),
+        ..good()
+    }));
+    assert!(dtype(MhaArgs {
+        key_valid: Some(&mask_f32),
+        ..good()
+    }));
     // Dtypes of q, k, v, out; padded rows.
     let ids = Tensor::from_u32(gpu, &[s * nq, h * dh], &[0; 96]).unwrap();
-    let bf = Tensor::upload(gpu, &[s * nk, h * dh], DType::BF16, d2vla::kernels::RowPadding::Dense, &[0.0; 160]).unwrap();
+    let bf = Tensor::upload(
+        gpu,
+        &[s * nk, h * dh],
+        DType::BF16,
+        d2vla::kernels::RowPadding::Dense,
+        &[0.0; 160],
+    )
+    .unwrap();
     assert!(dtype(MhaArgs { q: &ids, ..good() }));
     assert!(dtype(MhaArgs { k: &bf, ..good() }));
     assert!(dtype(MhaArgs { v: &bf, ..good() }));
-    assert!(dtype(MhaArgs { out: &ids, ..good() }));
+    assert!(dtype(MhaArgs {
+        out: &ids,
+        ..good()
+    }));
     let padded = Tensor::weight(gpu, [s * nk, 6], DType::F32, &[0.0; 60]).unwrap();
-    assert!(invalid(MhaArgs { k: &padded, heads: 1, head_dim: 6, k_stride: 6, ..good() }));
+    assert!(invalid(MhaArgs {
+        k: &padded,
+        heads: 1,
+        head_dim: 6,
+        k_stride: 6,
+        ..good()
+    }));
     // out must not share a buffer with an input.
     assert!(invalid(MhaArgs { out: &q, ..good() }));
     assert!(invalid(MhaArgs { out: &kv, ..good() }));
     // Scale.
-    assert!(invalid(MhaArgs { scale: f32::NAN, ..good() }));
-    assert!(invalid(MhaArgs { scale: f32::INFINITY, ..good() }));
+    assert!(invalid(MhaArgs {
+        scale: f32::NAN,
+        ..good()
+    }));
+    assert!(invalid(MhaArgs {
+        scale: f32::INFINITY,
+        ..good()
+    }));
 }
 
 /// The tile sizes adapt to the shape; run every other test of this file
@@ -428,9 +588,16 @@ fn other_tile_sizes() {
             "with {what}:\n{stdout}\n{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let passed = stdout
-            .lines()
-            .find_map(|l| l.strip_prefix("test result: ok. ")?.split(' ').next()?.parse::<usize>().ok());
-        assert!(passed.is_some_and(|n| n >= 6), "with {what}: too few tests ran:\n{stdout}");
+        let passed = stdout.lines().find_map(|l| {
+            l.strip_prefix("test result: ok. ")?
+                .split(' ')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        });
+        assert!(
+            passed.is_some_and(|n| n >= 6),
+            "with {what}: too few tests ran:\n{stdout}"
+        );
     }
 }

@@ -18,7 +18,16 @@ const ATOL: f64 = 1e-5;
 const RTOL: f64 = 2e-5;
 
 // Widths that are multiples of 4 run the vec4 version, the others the scalar one.
-const WIDTHS: [(usize, usize); 8] = [(1, 1), (3, 7), (5, 63), (17, 65), (4, 1000), (3, 2048), (2, 2051), (1, 5003)];
+const WIDTHS: [(usize, usize); 8] = [
+    (1, 1),
+    (3, 7),
+    (5, 63),
+    (17, 65),
+    (4, 1000),
+    (3, 2048),
+    (2, 2051),
+    (1, 5003),
+];
 
 fn run_one(k: &Kernels, d: d2vla::kernels::Dispatch) {
     run(k.gpu(), &[&d]).unwrap();
@@ -40,9 +49,18 @@ fn rms_norm_matches_reference() {
             let xt = Tensor::from_f32(gpu, &[rows, width], &x).unwrap();
             let wt = Tensor::from_f32(gpu, &[width], &w).unwrap();
             let yt = Tensor::zeros(gpu, &[rows, width], DType::F32).unwrap();
-            run_one(k, norm::rms_norm(k, &xt, &wt, norm::DEFAULT_EPS, &yt).unwrap());
+            run_one(
+                k,
+                norm::rms_norm(k, &xt, &wt, norm::DEFAULT_EPS, &yt).unwrap(),
+            );
             let want = norm::rms_norm_reference(&x, &w, width, norm::DEFAULT_EPS);
-            assert_close(&format!("{} rms_norm [{rows}, {width}]", b.name), &yt.to_vec(gpu).unwrap(), &want, ATOL, RTOL);
+            assert_close(
+                &format!("{} rms_norm [{rows}, {width}]", b.name),
+                &yt.to_vec(gpu).unwrap(),
+                &want,
+                ATOL,
+                RTOL,
+            );
         }
     }
 }
@@ -65,7 +83,13 @@ fn rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension() {
             let yt = Tensor::zeros(gpu, &[rows, width], DType::F32).unwrap();
             run_one(k, norm::rms_norm(k, &xt, &wt, eps, &yt).unwrap());
             let want = norm::rms_norm_reference(&x, &w, width, eps);
-            assert_close(&format!("{} rms_norm [{rows}, {width}] eps {eps}", b.name), &yt.to_vec(gpu).unwrap(), &want, ATOL, RTOL);
+            assert_close(
+                &format!("{} rms_norm [{rows}, {width}] eps {eps}", b.name),
+                &yt.to_vec(gpu).unwrap(),
+                &want,
+                ATOL,
+                RTOL,
+            );
         }
     }
 }
@@ -73,7 +97,13 @@ fn rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension() {
 #[test]
 fn ada_rms_norm_matches_reference() {
     // (rows, width, condition rows, rows per condition row)
-    let cases = [(1, 1, 1, 1), (26, 65, 2, 13), (52, 33, 2, 26), (7, 1000, 3, 3), (9, 129, 1, 4)];
+    let cases = [
+        (1, 1, 1, 1),
+        (26, 65, 2, 13),
+        (52, 33, 2, 26),
+        (7, 1000, 3, 3),
+        (9, 129, 1, 4),
+    ];
     for b in backends() {
         let (k, gpu) = (&b.kernels, b.gpu());
         for (i, &(rows, width, conds, per)) in cases.iter().enumerate() {
@@ -84,10 +114,24 @@ fn ada_rms_norm_matches_reference() {
             let mt = Tensor::from_f32(gpu, &[conds, 3 * width], &m).unwrap();
             let yt = Tensor::zeros(gpu, &[rows, width], DType::F32).unwrap();
             let cond = Condition::rows(&mt, per);
-            run_one(k, norm::ada_rms_norm(k, &xt, cond, norm::DEFAULT_EPS, &yt).unwrap());
-            let want = norm::ada_rms_norm_reference(&x, &m, cond.offset, cond.row_stride, per, width, norm::DEFAULT_EPS);
+            run_one(
+                k,
+                norm::ada_rms_norm(k, &xt, cond, norm::DEFAULT_EPS, &yt).unwrap(),
+            );
+            let want = norm::ada_rms_norm_reference(
+                &x,
+                &m,
+                cond.offset,
+                cond.row_stride,
+                per,
+                width,
+                norm::DEFAULT_EPS,
+            );
             assert_close(
-                &format!("{} ada_rms_norm [{rows}, {width}] B={conds} per={per}", b.name),
+                &format!(
+                    "{} ada_rms_norm [{rows}, {width}] B={conds} per={per}",
+                    b.name
+                ),
                 &yt.to_vec(gpu).unwrap(),
                 &want,
                 ATOL,
@@ -113,12 +157,25 @@ fn ada_rms_norm_reads_one_layer_of_a_stacked_condition_and_broadcasts() {
             let xt = Tensor::from_f32(gpu, &[rows, width], &x).unwrap();
             let mt = Tensor::from_f32(gpu, &[conds, layers * 3 * width], &m).unwrap();
             let yt = Tensor::zeros(gpu, &[rows, width], DType::F32).unwrap();
-            for (offset, row_stride) in [(3 * width, layers * 3 * width), (2 * 3 * width, 0), (2, layers * 3 * width)] {
-                let cond = Condition { m: &mt, offset, row_stride, rows_per_cond: per };
+            for (offset, row_stride) in [
+                (3 * width, layers * 3 * width),
+                (2 * 3 * width, 0),
+                (2, layers * 3 * width),
+            ] {
+                let cond = Condition {
+                    m: &mt,
+                    offset,
+                    row_stride,
+                    rows_per_cond: per,
+                };
                 run_one(k, norm::ada_rms_norm(k, &xt, cond, 1e-6, &yt).unwrap());
-                let want = norm::ada_rms_norm_reference(&x, &m, offset, row_stride, per, width, 1e-6);
+                let want =
+                    norm::ada_rms_norm_reference(&x, &m, offset, row_stride, per, width, 1e-6);
                 assert_close(
-                    &format!("{} ada_rms_norm width {width} offset {offset} stride {row_stride}", b.name),
+                    &format!(
+                        "{} ada_rms_norm width {width} offset {offset} stride {row_stride}",
+                        b.name
+                    ),
                     &yt.to_vec(gpu).unwrap(),
                     &want,
                     ATOL,
@@ -146,9 +203,18 @@ fn layer_norm_matches_reference() {
             let wt = Tensor::from_f32(gpu, &[width], &w).unwrap();
             let bt = Tensor::from_f32(gpu, &[width], &bias).unwrap();
             let yt = Tensor::zeros(gpu, &[rows, width], DType::F32).unwrap();
-            run_one(k, norm::layer_norm(k, &xt, &wt, &bt, norm::DEFAULT_EPS, &yt).unwrap());
+            run_one(
+                k,
+                norm::layer_norm(k, &xt, &wt, &bt, norm::DEFAULT_EPS, &yt).unwrap(),
+            );
             let want = norm::layer_norm_reference(&x, &w, &bias, width, norm::DEFAULT_EPS);
-            assert_close(&format!("{} layer_norm [{rows}, {width}]", b.name), &yt.to_vec(gpu).unwrap(), &want, ATOL, RTOL);
+            assert_close(
+                &format!("{} layer_norm [{rows}, {width}]", b.name),
+                &yt.to_vec(gpu).unwrap(),
+                &want,
+                ATOL,
+                RTOL,
+            );
         }
     }
 }
@@ -163,7 +229,11 @@ fn layer_norm_of_rows_far_from_zero() {
     for b in backends() {
         let (k, gpu) = (&b.kernels, b.gpu());
         let mut rng = Rng::new(60);
-        let x: Vec<f32> = rng.vec(rows * width, 1.0).iter().map(|v| v + 1000.0).collect();
+        let x: Vec<f32> = rng
+            .vec(rows * width, 1.0)
+            .iter()
+            .map(|v| v + 1000.0)
+            .collect();
         let w = rng.vec(width, 1.0);
         let bias = rng.vec(width, 1.0);
         let xt = Tensor::from_f32(gpu, &[rows, width], &x).unwrap();
@@ -172,7 +242,13 @@ fn layer_norm_of_rows_far_from_zero() {
         let yt = Tensor::zeros(gpu, &[rows, width], DType::F32).unwrap();
         run_one(k, norm::layer_norm(k, &xt, &wt, &bt, 1e-6, &yt).unwrap());
         let want = norm::layer_norm_reference(&x, &w, &bias, width, 1e-6);
-        assert_close(&format!("{} layer_norm offset rows", b.name), &yt.to_vec(gpu).unwrap(), &want, 2e-3, 1e-4);
+        assert_close(
+            &format!("{} layer_norm offset rows", b.name),
+            &yt.to_vec(gpu).unwrap(),
+            &want,
+            2e-3,
+            1e-4,
+        );
     }
 }
 
@@ -192,16 +268,42 @@ fn norms_reject_bad_arguments() {
     let shape = |r: Result<_, Error>| matches!(r, Err(Error::Shape { .. }));
     assert!(shape(norm::rms_norm(k, &x, &w, 1e-6, &y_short)));
     assert!(shape(norm::rms_norm(k, &x, &w_short, 1e-6, &y)));
-    assert!(matches!(norm::rms_norm(k, &x, &w_u32, 1e-6, &y), Err(Error::DType { .. })));
-    assert!(matches!(norm::rms_norm(k, &x, &w, 1e-6, &x), Err(Error::Invalid { .. })));
-    assert!(matches!(norm::rms_norm(k, &x, &w, f32::NAN, &y), Err(Error::Invalid { .. })));
+    assert!(matches!(
+        norm::rms_norm(k, &x, &w_u32, 1e-6, &y),
+        Err(Error::DType { .. })
+    ));
+    assert!(matches!(
+        norm::rms_norm(k, &x, &w, 1e-6, &x),
+        Err(Error::Invalid { .. })
+    ));
+    assert!(matches!(
+        norm::rms_norm(k, &x, &w, f32::NAN, &y),
+        Err(Error::Invalid { .. })
+    ));
     assert!(shape(norm::layer_norm(k, &x, &w, &w_short, 1e-6, &y)));
     // 4 rows at 1 per condition row need 4 condition rows; m has 2.
-    assert!(shape(norm::ada_rms_norm(k, &x, Condition::rows(&m, 1), 1e-6, &y)));
-    assert!(shape(norm::ada_rms_norm(k, &x, Condition::rows(&m, 0), 1e-6, &y)));
+    assert!(shape(norm::ada_rms_norm(
+        k,
+        &x,
+        Condition::rows(&m, 1),
+        1e-6,
+        &y
+    )));
+    assert!(shape(norm::ada_rms_norm(
+        k,
+        &x,
+        Condition::rows(&m, 0),
+        1e-6,
+        &y
+    )));
     assert!(norm::ada_rms_norm(k, &x, Condition::rows(&m, 2), 1e-6, &y).is_ok());
     // Offset past the end of m.
-    let off = Condition { m: &m, offset: 40, row_stride: 0, rows_per_cond: 4 };
+    let off = Condition {
+        m: &m,
+        offset: 40,
+        row_stride: 0,
+        rows_per_cond: 4,
+    };
     assert!(shape(norm::ada_rms_norm(k, &x, off, 1e-6, &y)));
 }
 
@@ -215,7 +317,12 @@ fn norms_reject_bad_arguments() {
 fn other_lane_counts() {
     for lanes in ["256", "1"] {
         let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--skip", "other_lane_counts", "--skip", "rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension"])
+            .args([
+                "--skip",
+                "other_lane_counts",
+                "--skip",
+                "rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension",
+            ])
             .env("D2VLA_ROW_LANES", lanes)
             .output()
             .unwrap();
@@ -225,9 +332,16 @@ fn other_lane_counts() {
             "with {lanes} lanes per row:\n{stdout}\n{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let passed = stdout
-            .lines()
-            .find_map(|l| l.strip_prefix("test result: ok. ")?.split(' ').next()?.parse::<usize>().ok());
-        assert!(passed.is_some_and(|n| n >= 3), "with {lanes} lanes: too few tests ran:\n{stdout}");
+        let passed = stdout.lines().find_map(|l| {
+            l.strip_prefix("test result: ok. ")?
+                .split(' ')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        });
+        assert!(
+            passed.is_some_and(|n| n >= 3),
+            "with {lanes} lanes: too few tests ran:\n{stdout}"
+        );
     }
 }

@@ -12,11 +12,24 @@ use d2vla::kernels::tensor::round_bf16;
 use d2vla::kernels::{run, DType, Error, Tensor};
 
 /// (cameras, channels, height, width, patch)
-const GEOMETRIES: [(usize, usize, usize, usize, usize); 5] =
-    [(1, 3, 56, 56, 14), (3, 3, 56, 56, 14), (1, 3, 28, 28, 7), (3, 3, 28, 28, 7), (2, 3, 30, 23, 7)];
+const GEOMETRIES: [(usize, usize, usize, usize, usize); 5] = [
+    (1, 3, 56, 56, 14),
+    (3, 3, 56, 56, 14),
+    (1, 3, 28, 28, 7),
+    (3, 3, 28, 28, 7),
+    (2, 3, 30, 23, 7),
+];
 
-fn geometry(&(images, channels, height, width, patch): &(usize, usize, usize, usize, usize)) -> PatchGeometry {
-    PatchGeometry { images, channels, height, width, patch }
+fn geometry(
+    &(images, channels, height, width, patch): &(usize, usize, usize, usize, usize),
+) -> PatchGeometry {
+    PatchGeometry {
+        images,
+        channels,
+        height,
+        width,
+        patch,
+    }
 }
 
 #[test]
@@ -27,7 +40,8 @@ fn im2col_matches_reference_exactly() {
             let g = geometry(geo);
             let mut rng = Rng::new(1 + i as u64);
             let images = rng.vec(g.images * g.channels * g.height * g.width, 1.0);
-            let it = Tensor::from_f32(gpu, &[g.images, g.channels, g.height, g.width], &images).unwrap();
+            let it =
+                Tensor::from_f32(gpu, &[g.images, g.channels, g.height, g.width], &images).unwrap();
             // NaN everywhere first: every entry must be written.
             let n = g.rows() * g.patch_len();
             let pt = Tensor::from_f32(gpu, &[g.rows(), g.patch_len()], &vec![f32::NAN; n]).unwrap();
@@ -37,7 +51,10 @@ fn im2col_matches_reference_exactly() {
             let want = im2col_reference(&images, g);
             assert_eq!(got.len(), want.len());
             if let Some(j) = (0..n).find(|&j| got[j].to_bits() != want[j].to_bits()) {
-                panic!("{} im2col {g:?}: entry {j} is {} but should be {}", b.name, got[j], want[j]);
+                panic!(
+                    "{} im2col {g:?}: entry {j} is {} but should be {}",
+                    b.name, got[j], want[j]
+                );
             }
         }
     }
@@ -49,7 +66,11 @@ fn patch_embedding_matches_direct_convolution() {
         let (k, gpu) = (&b.kernels, b.gpu());
         for (i, geo) in GEOMETRIES.iter().enumerate() {
             let g = geometry(geo);
-            for (dtype, with_bias, width) in [(DType::F32, true, 37), (DType::BF16, true, 64), (DType::F32, false, 16)] {
+            for (dtype, with_bias, width) in [
+                (DType::F32, true, 37),
+                (DType::BF16, true, 64),
+                (DType::F32, false, 16),
+            ] {
                 let mut rng = Rng::new(10 * i as u64 + width as u64);
                 let kk = g.patch_len();
                 let images = rng.vec(g.images * g.channels * g.height * g.width, 1.0);
@@ -58,21 +79,29 @@ fn patch_embedding_matches_direct_convolution() {
                     weight.iter_mut().for_each(|v| *v = round_bf16(*v));
                 }
                 let bias = rng.vec(width, 0.5);
-                let it = Tensor::from_f32(gpu, &[g.images, g.channels, g.height, g.width], &images).unwrap();
+                let it = Tensor::from_f32(gpu, &[g.images, g.channels, g.height, g.width], &images)
+                    .unwrap();
                 // The conv weight [width, ch, p, p] flattened is the GEMM weight [width, ch·p²].
                 let wt = Tensor::weight(gpu, [width, kk], dtype, &weight).unwrap();
                 let bt = Tensor::from_f32(gpu, &[width], &bias).unwrap();
                 let pt = Tensor::zeros(gpu, &[g.rows(), kk], DType::F32).unwrap();
-                let out = Tensor::from_f32(gpu, &[g.rows(), width], &vec![f32::NAN; g.rows() * width]).unwrap();
-                let d = patch_embed(k, &it, g.patch, &wt, with_bias.then_some(&bt), &pt, &out).unwrap();
+                let out =
+                    Tensor::from_f32(gpu, &[g.rows(), width], &vec![f32::NAN; g.rows() * width])
+                        .unwrap();
+                let d =
+                    patch_embed(k, &it, g.patch, &wt, with_bias.then_some(&bt), &pt, &out).unwrap();
                 run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-                let want = conv_reference(&images, g, &weight, with_bias.then_some(&bias[..]), width);
+                let want =
+                    conv_reference(&images, g, &weight, with_bias.then_some(&bias[..]), width);
                 // The GEMM accumulates K = ch·p² products of size ~1/sqrt(K)
                 // in f32: the error grows like sqrt(K)·2⁻²⁴; 1e-5·sqrt(K) is
                 // the GEMM tests' bound (~150 ulp of the typical |out| ~ 1).
                 let atol = 1e-5 * (kk as f64).sqrt() + 1e-6;
                 assert_close(
-                    &format!("{} patch_embed {g:?} width {width} {dtype} bias {with_bias}", b.name),
+                    &format!(
+                        "{} patch_embed {g:?} width {width} {dtype} bias {with_bias}",
+                        b.name
+                    ),
                     &out.to_vec(gpu).unwrap(),
                     &want,
                     atol,
@@ -96,10 +125,25 @@ fn patch_rejects_bad_arguments() {
     let weight = Tensor::weight(gpu, [8, 147], DType::F32, &[0.0; 8 * 147]).unwrap();
     let weight_bad = Tensor::weight(gpu, [8, 146], DType::F32, &[0.0; 8 * 146]).unwrap();
     let out = Tensor::zeros(gpu, &[16, 8], DType::F32).unwrap();
-    assert!(matches!(im2col(k, &flat, 7, &patches), Err(Error::Shape { .. })));
-    assert!(matches!(im2col(k, &images, 7, &patches_bad), Err(Error::Shape { .. })));
-    assert!(matches!(im2col(k, &images, 0, &patches), Err(Error::Shape { .. })));
-    assert!(matches!(im2col(k, &images, 29, &patches), Err(Error::Shape { .. })));
-    assert!(matches!(patch_embed(k, &images, 7, &weight_bad, None, &patches, &out), Err(Error::Shape { .. })));
+    assert!(matches!(
+        im2col(k, &flat, 7, &patches),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        im2col(k, &images, 7, &patches_bad),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        im2col(k, &images, 0, &patches),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        im2col(k, &images, 29, &patches),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        patch_embed(k, &images, 7, &weight_bad, None, &patches, &out),
+        Err(Error::Shape { .. })
+    ));
     assert!(patch_embed(k, &images, 7, &weight, None, &patches, &out).is_ok());
 }

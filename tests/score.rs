@@ -9,13 +9,22 @@ mod common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::score::{
-    clear, ema, ema_block, ema_block_reference, ema_reference, mean_scale, zero_block, Scale, DEFAULT_RHO,
+    clear, ema, ema_block, ema_block_reference, ema_reference, mean_scale, zero_block, Scale,
+    DEFAULT_RHO,
 };
 use d2vla::kernels::select::{select, select_reference, BlockShape, Budget, ViewBuffers, ViewSpec};
 use d2vla::kernels::{run, DType, Error, Kernels, Tensor};
 
-const TINY: BlockShape = BlockShape { cameras: 3, tokens: 16, instruction_slots: 8 };
-const PI05: BlockShape = BlockShape { cameras: 3, tokens: 256, instruction_slots: 200 };
+const TINY: BlockShape = BlockShape {
+    cameras: 3,
+    tokens: 16,
+    instruction_slots: 8,
+};
+const PI05: BlockShape = BlockShape {
+    cameras: 3,
+    tokens: 256,
+    instruction_slots: 200,
+};
 
 // The GPU computes ρ·h + (1−ρ)·(a·scale) in f32: three roundings and an
 // add, a few ulp of values ≤ ~1.
@@ -32,7 +41,11 @@ fn check_scores(what: &str, got: &[f32], want: &[f32], old: &[f32], touched: &[b
     assert_close(what, got, &f64s(want), ATOL, RTOL);
     for (i, t) in touched.iter().enumerate() {
         if !t {
-            assert_eq!(got[i].to_bits(), old[i].to_bits(), "{what}: score {i} outside the view changed");
+            assert_eq!(
+                got[i].to_bits(),
+                old[i].to_bits(),
+                "{what}: score {i} outside the view changed"
+            );
         }
     }
 }
@@ -51,14 +64,25 @@ fn touched(view: &[(u32, u32)], r: usize, l: usize, p: usize) -> Vec<bool> {
 /// Select builds the view on the GPU, then the EMA runs `calls` times with
 /// fresh a_sum each time (scores changing between calls, as in an episode);
 /// the view is rebuilt from the updated scores before each call.
-fn ema_over_selected_views(k: &Kernels, backend: &str, shape: BlockShape, layers: usize, budget: Budget, calls: usize) {
+fn ema_over_selected_views(
+    k: &Kernels,
+    backend: &str,
+    shape: BlockShape,
+    layers: usize,
+    budget: Budget,
+    calls: usize,
+) {
     let gpu = k.gpu();
     let (r, l, p) = (4, layers, shape.positions());
     let spec = ViewSpec::new(shape, l, r, 3, true, budget).unwrap();
     let mut rng = Rng::new(p as u64 + calls as u64);
     let mut want: Vec<f32> = rng.vec(r * l * p, 1.0).iter().map(|v| v.abs()).collect();
     let mut validity = vec![1u32; r * p];
-    for v in validity.iter_mut().skip(shape.visual() + 3).take(shape.instruction_slots - 3) {
+    for v in validity
+        .iter_mut()
+        .skip(shape.visual() + 3)
+        .take(shape.instruction_slots - 3)
+    {
         *v = 0; // slot 0's instruction padding
     }
     validity[p + 5] = 0;
@@ -69,12 +93,34 @@ fn ema_over_selected_views(k: &Kernels, backend: &str, shape: BlockShape, layers
     let a_sum = Tensor::zeros(gpu, &[l, cap + 3], DType::F32).unwrap(); // rows wider than the view
     let scale = mean_scale(8, 26, 10).unwrap();
     let history: [&[usize]; 3] = [&[1, 2, 3], &[2, 3], &[3]];
-    let sel = select(k, &spec, &scores, &vt, &bufs.blocks, &bufs.entries, &bufs.count).unwrap();
-    let upd = ema(k, &scores, &a_sum, &bufs.entries, &bufs.count, DEFAULT_RHO, Scale::Fixed(scale)).unwrap();
+    let sel = select(
+        k,
+        &spec,
+        &scores,
+        &vt,
+        &bufs.blocks,
+        &bufs.entries,
+        &bufs.count,
+    )
+    .unwrap();
+    let upd = ema(
+        k,
+        &scores,
+        &a_sum,
+        &bufs.entries,
+        &bufs.count,
+        DEFAULT_RHO,
+        Scale::Fixed(scale),
+    )
+    .unwrap();
     for call in 0..calls {
         let hist = history[call % 3];
         bufs.set_blocks(gpu, &spec, hist, Some(0)).unwrap();
-        let sums: Vec<f32> = rng.vec(l * (cap + 3), 1.0).iter().map(|v| v.abs() * 100.0).collect();
+        let sums: Vec<f32> = rng
+            .vec(l * (cap + 3), 1.0)
+            .iter()
+            .map(|v| v.abs() * 100.0)
+            .collect();
         a_sum.write_f32(gpu, &sums).unwrap();
         let old = scores.to_vec(gpu).unwrap();
         run(gpu, &[&sel, &upd]).unwrap();
@@ -83,7 +129,12 @@ fn ema_over_selected_views(k: &Kernels, backend: &str, shape: BlockShape, layers
             .iter()
             .map(|e| (e.slot, e.position))
             .collect();
-        let gpu_view: Vec<(u32, u32)> = bufs.read(gpu).unwrap().iter().map(|e| (e.slot, e.position)).collect();
+        let gpu_view: Vec<(u32, u32)> = bufs
+            .read(gpu)
+            .unwrap()
+            .iter()
+            .map(|e| (e.slot, e.position))
+            .collect();
         assert_eq!(gpu_view, view, "{backend}: call {call}: views differ");
         assert!(!view.is_empty());
         ema_reference(&mut want, l, p, &sums, cap + 3, &view, DEFAULT_RHO, scale);
@@ -116,10 +167,24 @@ fn ema_on_a_hand_written_view() {
         let entries = Tensor::from_u32(gpu, &[3, 2], &[1, 4, 0, 0, 0, 1]).unwrap();
         let count = Tensor::from_u32(gpu, &[1], &[2]).unwrap();
         // a_sum[l][i]: entry 0 gets 10·(l+1), entry 1 gets 20·(l+1).
-        let sums: Vec<f32> = (0..l).flat_map(|li| [10.0 * (li + 1) as f32, 20.0 * (li + 1) as f32, 999.0]).collect();
+        let sums: Vec<f32> = (0..l)
+            .flat_map(|li| [10.0 * (li + 1) as f32, 20.0 * (li + 1) as f32, 999.0])
+            .collect();
         let a_sum = Tensor::from_f32(gpu, &[l, 3], &sums).unwrap();
         let scale_t = Tensor::from_f32(gpu, &[2], &[7.0, 0.5]).unwrap();
-        let d = ema(k, &scores, &a_sum, &entries, &count, 0.25, Scale::Tensor { values: &scale_t, index: 1 }).unwrap();
+        let d = ema(
+            k,
+            &scores,
+            &a_sum,
+            &entries,
+            &count,
+            0.25,
+            Scale::Tensor {
+                values: &scale_t,
+                index: 1,
+            },
+        )
+        .unwrap();
         run(gpu, &[&d]).unwrap();
         let got = scores.to_vec(gpu).unwrap();
         let mut want = old.clone();
@@ -137,17 +202,31 @@ fn ema_on_a_hand_written_view() {
         let got = scores.to_vec(gpu).unwrap();
         for li in 0..l {
             let a = 0.5 * 10.0 * (li + 1) as f64;
-            assert!((got[(l + li) * p + 4] as f64 - a).abs() < 1e-4, "{}: no convergence to ā", b.name);
+            assert!(
+                (got[(l + li) * p + 4] as f64 - a).abs() < 1e-4,
+                "{}: no convergence to ā",
+                b.name
+            );
         }
         // Count 0: nothing changes.
         count.write_u32(gpu, &[0]).unwrap();
         run(gpu, &[&d]).unwrap();
-        assert_eq!(scores.to_vec(gpu).unwrap(), got, "{}: count 0 changed scores", b.name);
+        assert_eq!(
+            scores.to_vec(gpu).unwrap(),
+            got,
+            "{}: count 0 changed scores",
+            b.name
+        );
         // An empty view capacity builds and does nothing.
         let none = Tensor::zeros(gpu, &[0, 2], DType::U32).unwrap();
         let d = ema(k, &scores, &a_sum, &none, &count, 0.25, Scale::Fixed(1.0)).unwrap();
         run(gpu, &[&d]).unwrap();
-        assert_eq!(scores.to_vec(gpu).unwrap(), got, "{}: empty view changed scores", b.name);
+        assert_eq!(
+            scores.to_vec(gpu).unwrap(),
+            got,
+            "{}: empty view changed scores",
+            b.name
+        );
     }
 }
 
@@ -176,30 +255,94 @@ fn ema_block_updates_valid_positions_of_one_slot() {
         let sums: Vec<f32> = rng.vec(l * stride, 50.0).iter().map(|v| v.abs()).collect();
         let a_sum = Tensor::from_f32(gpu, &[l, stride], &sums).unwrap();
         let scale_t = Tensor::from_f32(gpu, &[1], &[1.0 / 7744.0]).unwrap();
-        let fixed = ema_block(k, &scores, &a_sum, cap, &vt, &bufs.blocks, 1, DEFAULT_RHO, Scale::Fixed(0.01)).unwrap();
-        let from_buf = Scale::Tensor { values: &scale_t, index: 0 };
-        let buffered = ema_block(k, &scores, &a_sum, cap, &vt, &bufs.blocks, 1, DEFAULT_RHO, from_buf).unwrap();
+        let fixed = ema_block(
+            k,
+            &scores,
+            &a_sum,
+            cap,
+            &vt,
+            &bufs.blocks,
+            1,
+            DEFAULT_RHO,
+            Scale::Fixed(0.01),
+        )
+        .unwrap();
+        let from_buf = Scale::Tensor {
+            values: &scale_t,
+            index: 0,
+        };
+        let buffered = ema_block(
+            k,
+            &scores,
+            &a_sum,
+            cap,
+            &vt,
+            &bufs.blocks,
+            1,
+            DEFAULT_RHO,
+            from_buf,
+        )
+        .unwrap();
         let mut touched = vec![false; r * l * p];
         for j in (0..p).filter(|&j| validity[2 * p + j] != 0) {
             for li in 0..l {
                 touched[(2 * l + li) * p + j] = true;
             }
         }
-        for (call, (d, scale)) in [(&fixed, 0.01), (&buffered, 1.0 / 7744.0), (&buffered, 1.0 / 7744.0)].into_iter().enumerate() {
+        for (call, (d, scale)) in [
+            (&fixed, 0.01),
+            (&buffered, 1.0 / 7744.0),
+            (&buffered, 1.0 / 7744.0),
+        ]
+        .into_iter()
+        .enumerate()
+        {
             let old = scores.to_vec(gpu).unwrap();
             run(gpu, &[d]).unwrap();
-            ema_block_reference(&mut want, l, p, &sums, stride, cap, &validity, 2, DEFAULT_RHO, scale);
+            ema_block_reference(
+                &mut want,
+                l,
+                p,
+                &sums,
+                stride,
+                cap,
+                &validity,
+                2,
+                DEFAULT_RHO,
+                scale,
+            );
             let got = scores.to_vec(gpu).unwrap();
-            check_scores(&format!("{} ema_block call {call}", b.name), &got, &want, &old, &touched);
+            check_scores(
+                &format!("{} ema_block call {call}", b.name),
+                &got,
+                &want,
+                &old,
+                &touched,
+            );
             want = got;
         }
         // No current block: nothing changes.
         bufs.set_blocks(gpu, &spec, &[0, 1], None).unwrap();
         let before = scores.to_vec(gpu).unwrap();
         run(gpu, &[&fixed]).unwrap();
-        assert_eq!(scores.to_vec(gpu).unwrap(), before, "{}: ema_block with no slot", b.name);
+        assert_eq!(
+            scores.to_vec(gpu).unwrap(),
+            before,
+            "{}: ema_block with no slot",
+            b.name
+        );
         // a_sum rows too short for the offset.
-        let short = ema_block(k, &scores, &a_sum, cap + 1, &vt, &bufs.blocks, 1, DEFAULT_RHO, Scale::Fixed(0.1));
+        let short = ema_block(
+            k,
+            &scores,
+            &a_sum,
+            cap + 1,
+            &vt,
+            &bufs.blocks,
+            1,
+            DEFAULT_RHO,
+            Scale::Fixed(0.1),
+        );
         assert!(matches!(short, Err(Error::Shape { .. })), "{}", b.name);
     }
 }
@@ -230,10 +373,19 @@ fn zero_block_and_clear() {
         // No current block (NONE): nothing is zeroed.
         bufs.set_blocks(gpu, &spec, &[1], None).unwrap();
         run(gpu, &[&d]).unwrap();
-        assert_eq!(scores.to_vec(gpu).unwrap(), got, "{}: zero_block with no slot", b.name);
+        assert_eq!(
+            scores.to_vec(gpu).unwrap(),
+            got,
+            "{}: zero_block with no slot",
+            b.name
+        );
         let d = clear(k, &scores).unwrap();
         run(gpu, &[&d]).unwrap();
-        assert!(scores.to_vec(gpu).unwrap().iter().all(|&v| v == 0.0), "{}: clear left scores", b.name);
+        assert!(
+            scores.to_vec(gpu).unwrap().iter().all(|&v| v == 0.0),
+            "{}: clear left scores",
+            b.name
+        );
     }
 }
 
@@ -252,15 +404,50 @@ fn score_kernels_reject_bad_arguments() {
         let flat = Tensor::zeros(gpu, &[30], DType::F32).unwrap();
         let fixed = Scale::Fixed(0.1);
         assert!(ema(k, &scores, &a_sum, &entries, &count, 0.2, fixed).is_ok());
-        assert!(matches!(ema(k, &scores, &short, &entries, &count, 0.2, fixed), Err(Error::Shape { .. })));
-        assert!(matches!(ema(k, &flat, &a_sum, &entries, &count, 0.2, fixed), Err(Error::Shape { .. })));
-        assert!(matches!(ema(k, &scores, &a_sum, &a_sum, &count, 0.2, fixed), Err(Error::DType { .. })));
-        assert!(matches!(ema(k, &scores, &a_sum, &entries, &count, 1.5, fixed), Err(Error::Invalid { .. })));
-        assert!(matches!(ema(k, &scores, &a_sum, &entries, &count, 0.2, Scale::Fixed(f32::NAN)), Err(Error::Invalid { .. })));
-        let bad = Scale::Tensor { values: &a_sum, index: 12 };
-        assert!(matches!(ema(k, &scores, &a_sum, &entries, &count, 0.2, bad), Err(Error::Shape { .. })));
-        assert!(matches!(zero_block(k, &scores, &count, 1), Err(Error::Shape { .. })));
-        assert!(matches!(zero_block(k, &scores, &a_sum, 0), Err(Error::DType { .. })));
+        assert!(matches!(
+            ema(k, &scores, &short, &entries, &count, 0.2, fixed),
+            Err(Error::Shape { .. })
+        ));
+        assert!(matches!(
+            ema(k, &flat, &a_sum, &entries, &count, 0.2, fixed),
+            Err(Error::Shape { .. })
+        ));
+        assert!(matches!(
+            ema(k, &scores, &a_sum, &a_sum, &count, 0.2, fixed),
+            Err(Error::DType { .. })
+        ));
+        assert!(matches!(
+            ema(k, &scores, &a_sum, &entries, &count, 1.5, fixed),
+            Err(Error::Invalid { .. })
+        ));
+        assert!(matches!(
+            ema(
+                k,
+                &scores,
+                &a_sum,
+                &entries,
+                &count,
+                0.2,
+                Scale::Fixed(f32::NAN)
+            ),
+            Err(Error::Invalid { .. })
+        ));
+        let bad = Scale::Tensor {
+            values: &a_sum,
+            index: 12,
+        };
+        assert!(matches!(
+            ema(k, &scores, &a_sum, &entries, &count, 0.2, bad),
+            Err(Error::Shape { .. })
+        ));
+        assert!(matches!(
+            zero_block(k, &scores, &count, 1),
+            Err(Error::Shape { .. })
+        ));
+        assert!(matches!(
+            zero_block(k, &scores, &a_sum, 0),
+            Err(Error::DType { .. })
+        ));
         assert!(matches!(clear(k, &entries), Err(Error::Shape { .. })));
     }
 }

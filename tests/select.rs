@@ -11,13 +11,21 @@ mod common;
 
 use common::{backends, Rng};
 use d2vla::kernels::select::{
-    block_budget, camera_quotas, full_view_reference, read_view, select, select_reference, BlockShape, Budget,
-    ViewBuffers, ViewEntry, ViewSpec, NONE,
+    block_budget, camera_quotas, full_view_reference, read_view, select, select_reference,
+    BlockShape, Budget, ViewBuffers, ViewEntry, ViewSpec, NONE,
 };
 use d2vla::kernels::{run, DType, Error, Kernels, Tensor};
 
-const TINY: BlockShape = BlockShape { cameras: 3, tokens: 16, instruction_slots: 8 };
-const PI05: BlockShape = BlockShape { cameras: 3, tokens: 256, instruction_slots: 200 };
+const TINY: BlockShape = BlockShape {
+    cameras: 3,
+    tokens: 16,
+    instruction_slots: 8,
+};
+const PI05: BlockShape = BlockShape {
+    cameras: 3,
+    tokens: 256,
+    instruction_slots: 200,
+};
 
 fn quotas(shape: BlockShape, budget: Budget) -> Vec<usize> {
     camera_quotas(&shape, budget).unwrap()
@@ -27,7 +35,11 @@ fn quotas(shape: BlockShape, budget: Budget) -> Vec<usize> {
 
 #[test]
 fn quotas_match_hand_computed_cases() {
-    let s = |c, t| BlockShape { cameras: c, tokens: t, instruction_slots: 0 };
+    let s = |c, t| BlockShape {
+        cameras: c,
+        tokens: t,
+        instruction_slots: 0,
+    };
     // SPEC's example: 0.2 × 75 = 15 (not 16): 4 each, R = 3 split 1/1/1.
     assert_eq!(block_budget(&s(3, 25), Budget::ratio(0.2)).unwrap(), 15);
     assert_eq!(quotas(s(3, 25), Budget::ratio(0.2)), [5, 5, 5]);
@@ -40,7 +52,16 @@ fn quotas_match_hand_computed_cases() {
     assert_eq!(quotas(PI05, Budget::full()), [256, 256, 256]);
     assert_eq!(quotas(PI05, Budget::ratio(0.0)), [0, 0, 0]);
     // Explicit budgets override the ratio.
-    assert_eq!(quotas(PI05, Budget { ratio: 0.7, tokens: Some(0) }), [0, 0, 0]);
+    assert_eq!(
+        quotas(
+            PI05,
+            Budget {
+                ratio: 0.7,
+                tokens: Some(0)
+            }
+        ),
+        [0, 0, 0]
+    );
     assert_eq!(quotas(PI05, Budget::tokens(1)), [1, 0, 0]);
     assert_eq!(quotas(PI05, Budget::tokens(2)), [1, 1, 0]);
     assert_eq!(quotas(PI05, Budget::tokens(11)), [4, 4, 3]); // below 4C: round-robin
@@ -49,7 +70,7 @@ fn quotas_match_hand_computed_cases() {
     assert_eq!(quotas(PI05, Budget::tokens(14)), [5, 5, 4]);
     assert_eq!(quotas(PI05, Budget::tokens(768)), [256, 256, 256]);
     assert_eq!(quotas(PI05, Budget::tokens(10_000)), [256, 256, 256]); // capped
-    // R = 5 over 3 cameras: 1 each, leftover 2 to cameras 0 and 1.
+                                                                       // R = 5 over 3 cameras: 1 each, leftover 2 to cameras 0 and 1.
     assert_eq!(quotas(s(3, 10), Budget::tokens(17)), [6, 6, 5]);
     // The leftover is handed out before the cap; the cap drops what it removes.
     assert_eq!(quotas(s(2, 3), Budget::tokens(9)), [3, 3]); // 5, 4 → capped 3, 3
@@ -69,24 +90,64 @@ fn quotas_match_hand_computed_cases() {
 #[test]
 fn quotas_reject_bad_settings() {
     for r in [1.5, -0.1, f64::NAN, f64::INFINITY] {
-        assert!(matches!(camera_quotas(&TINY, Budget::ratio(r)), Err(Error::Invalid { .. })), "ratio {r}");
+        assert!(
+            matches!(
+                camera_quotas(&TINY, Budget::ratio(r)),
+                Err(Error::Invalid { .. })
+            ),
+            "ratio {r}"
+        );
     }
     for (c, t) in [(0, 16), (3, 0), (3, 1025), (17, 4)] {
-        let shape = BlockShape { cameras: c, tokens: t, instruction_slots: 8 };
-        assert!(matches!(camera_quotas(&shape, Budget::full()), Err(Error::Shape { .. })), "C={c} T={t}");
+        let shape = BlockShape {
+            cameras: c,
+            tokens: t,
+            instruction_slots: 8,
+        };
+        assert!(
+            matches!(
+                camera_quotas(&shape, Budget::full()),
+                Err(Error::Shape { .. })
+            ),
+            "C={c} T={t}"
+        );
     }
-    assert!(ViewSpec::new(TINY, 2, 4, 5, true, Budget::full()).is_err(), "history beyond the ring");
-    assert!(ViewSpec::new(TINY, 0, 4, 3, true, Budget::full()).is_err(), "no layers");
+    assert!(
+        ViewSpec::new(TINY, 2, 4, 5, true, Budget::full()).is_err(),
+        "history beyond the ring"
+    );
+    assert!(
+        ViewSpec::new(TINY, 0, 4, 3, true, Budget::full()).is_err(),
+        "no layers"
+    );
     let spec = ViewSpec::new(TINY, 2, 4, 3, false, Budget::full()).unwrap();
-    assert!(spec.blocks_words(&[0, 1, 2, 3], None).is_err(), "too many blocks");
-    assert!(spec.blocks_words(&[0, 4], None).is_err(), "slot out of range");
+    assert!(
+        spec.blocks_words(&[0, 1, 2, 3], None).is_err(),
+        "too many blocks"
+    );
+    assert!(
+        spec.blocks_words(&[0, 4], None).is_err(),
+        "slot out of range"
+    );
     assert!(spec.blocks_words(&[1, 1], None).is_err(), "slot twice");
     // A consumer that does not view its current block still records it (word 1).
-    assert_eq!(spec.blocks_words(&[0], Some(1)).unwrap(), [1, 1, 0, NONE, NONE]);
+    assert_eq!(
+        spec.blocks_words(&[0], Some(1)).unwrap(),
+        [1, 1, 0, NONE, NONE]
+    );
     let spec = ViewSpec::new(TINY, 2, 4, 3, true, Budget::full()).unwrap();
-    assert!(spec.blocks_words(&[0, 1], Some(1)).is_err(), "current among the history");
-    assert_eq!(spec.blocks_words(&[2, 0], Some(3)).unwrap(), [2, 3, 2, 0, NONE]);
-    assert_eq!(spec.blocks_words(&[], None).unwrap(), [0, NONE, NONE, NONE, NONE]);
+    assert!(
+        spec.blocks_words(&[0, 1], Some(1)).is_err(),
+        "current among the history"
+    );
+    assert_eq!(
+        spec.blocks_words(&[2, 0], Some(3)).unwrap(),
+        [2, 3, 2, 0, NONE]
+    );
+    assert_eq!(
+        spec.blocks_words(&[], None).unwrap(),
+        [0, NONE, NONE, NONE, NONE]
+    );
 }
 
 #[test]
@@ -112,7 +173,11 @@ impl Ring {
     fn new(spec: ViewSpec, seed: u64) -> Self {
         let mut rng = Rng::new(seed);
         let (r, l, p) = (spec.ring(), spec.layers(), spec.block().positions());
-        Ring { scores: rng.vec(r * l * p, 1.0), validity: vec![1; r * p], spec }
+        Ring {
+            scores: rng.vec(r * l * p, 1.0),
+            validity: vec![1; r * p],
+            spec,
+        }
     }
     fn p(&self) -> usize {
         self.spec.block().positions()
@@ -135,7 +200,10 @@ impl Ring {
     fn prompt(&mut self, slot: usize, n: usize) {
         let p = self.p();
         let first = self.spec.block().visual();
-        for (i, v) in self.validity[slot * p + first..(slot + 1) * p].iter_mut().enumerate() {
+        for (i, v) in self.validity[slot * p + first..(slot + 1) * p]
+            .iter_mut()
+            .enumerate()
+        {
             *v = (i < n) as u32;
         }
     }
@@ -159,15 +227,34 @@ fn gpu_view(k: &Kernels, ring: &Ring, history: &[usize], current: Option<usize>)
     let scores = Tensor::from_f32(gpu, &[r, l, p], &ring.scores).unwrap();
     let validity = Tensor::from_u32(gpu, &[r, p], &ring.validity).unwrap();
     let bufs = ViewBuffers::new(gpu, spec).unwrap();
-    bufs.entries.write_u32(gpu, &vec![0x1234_5678; bufs.entries.len()]).unwrap();
+    bufs.entries
+        .write_u32(gpu, &vec![0x1234_5678; bufs.entries.len()])
+        .unwrap();
     bufs.count.write_u32(gpu, &[0xdead]).unwrap();
     bufs.set_blocks(gpu, spec, history, current).unwrap();
-    let d = select(k, spec, &scores, &validity, &bufs.blocks, &bufs.entries, &bufs.count).unwrap();
+    let d = select(
+        k,
+        spec,
+        &scores,
+        &validity,
+        &bufs.blocks,
+        &bufs.entries,
+        &bufs.count,
+    )
+    .unwrap();
     run(gpu, &[&d]).unwrap();
     let view = bufs.read(gpu).unwrap();
     let words = bufs.entries.to_vec_u32(gpu).unwrap();
-    assert!(view.len() <= spec.max_len(), "view of {} exceeds max_len {}", view.len(), spec.max_len());
-    assert!(words[2 * view.len()..].iter().all(|&w| w == NONE), "entries past the count are not NONE");
+    assert!(
+        view.len() <= spec.max_len(),
+        "view of {} exceeds max_len {}",
+        view.len(),
+        spec.max_len()
+    );
+    assert!(
+        words[2 * view.len()..].iter().all(|&w| w == NONE),
+        "entries past the count are not NONE"
+    );
     view
 }
 
@@ -175,7 +262,10 @@ fn gpu_view(k: &Kernels, ring: &Ring, history: &[usize], current: Option<usize>)
 /// NaN lowest. `better(a, b)`: a is ranked before b.
 fn u_of(ring: &Ring, slot: usize, pos: usize) -> f32 {
     let (l, p) = (ring.spec.layers(), ring.p());
-    let vals: Vec<f32> = (0..l).map(|li| ring.scores[(slot * l + li) * p + pos]).filter(|v| !v.is_nan()).collect();
+    let vals: Vec<f32> = (0..l)
+        .map(|li| ring.scores[(slot * l + li) * p + pos])
+        .filter(|v| !v.is_nan())
+        .collect();
     vals.into_iter().reduce(f32::max).unwrap_or(f32::NAN)
 }
 fn better(ua: f32, a: usize, ub: f32, b: usize) -> bool {
@@ -192,9 +282,17 @@ fn better(ua: f32, a: usize, ub: f32, b: usize) -> bool {
 /// positions ascend; per (block, camera) exactly min(κ_c, valid) valid slots
 /// are kept and each ranks before every valid slot left out; every valid
 /// instruction slot is kept; the current block is complete.
-fn check_conditions(what: &str, ring: &Ring, history: &[usize], current: Option<usize>, view: &[ViewEntry]) {
+fn check_conditions(
+    what: &str,
+    ring: &Ring,
+    history: &[usize],
+    current: Option<usize>,
+    view: &[ViewEntry],
+) {
     let current = current.filter(|_| ring.spec.current()); // recorded, not viewed, otherwise
-    let BlockShape { cameras, tokens, .. } = ring.spec.block();
+    let BlockShape {
+        cameras, tokens, ..
+    } = ring.spec.block();
     let p = ring.p();
     let valid = |s: usize, i: usize| ring.validity[s * p + i] != 0;
     let mut rest = view;
@@ -203,36 +301,77 @@ fn check_conditions(what: &str, ring: &Ring, history: &[usize], current: Option<
         let (block, tail) = rest.split_at(n);
         rest = tail;
         let pos: Vec<usize> = block.iter().map(|e| e.position as usize).collect();
-        assert!(pos.windows(2).all(|w| w[0] < w[1]), "{what}: block {bi} not in slot order: {pos:?}");
-        assert!(pos.iter().all(|&i| i < p && valid(slot, i)), "{what}: block {bi} holds an invalid slot");
+        assert!(
+            pos.windows(2).all(|w| w[0] < w[1]),
+            "{what}: block {bi} not in slot order: {pos:?}"
+        );
+        assert!(
+            pos.iter().all(|&i| i < p && valid(slot, i)),
+            "{what}: block {bi} holds an invalid slot"
+        );
         let is_current = bi == history.len();
         for c in 0..cameras {
             let range = c * tokens..(c + 1) * tokens;
             let cand: Vec<usize> = range.clone().filter(|&i| valid(slot, i)).collect();
             let kept: Vec<usize> = pos.iter().copied().filter(|i| range.contains(i)).collect();
-            let want = if is_current { cand.len() } else { ring.spec.quotas()[c].min(cand.len()) };
-            assert_eq!(kept.len(), want, "{what}: block {bi} camera {c} keeps {} of {} valid", kept.len(), cand.len());
+            let want = if is_current {
+                cand.len()
+            } else {
+                ring.spec.quotas()[c].min(cand.len())
+            };
+            assert_eq!(
+                kept.len(),
+                want,
+                "{what}: block {bi} camera {c} keeps {} of {} valid",
+                kept.len(),
+                cand.len()
+            );
             for &i in &kept {
                 for &j in cand.iter().filter(|j| !kept.contains(j)) {
                     let (ui, uj) = (u_of(ring, slot, i), u_of(ring, slot, j));
-                    assert!(better(ui, i, uj, j), "{what}: block {bi} keeps slot {i} (u {ui}) over slot {j} (u {uj})");
+                    assert!(
+                        better(ui, i, uj, j),
+                        "{what}: block {bi} keeps slot {i} (u {ui}) over slot {j} (u {uj})"
+                    );
                 }
             }
         }
         let instr: Vec<usize> = (cameras * tokens..p).filter(|&i| valid(slot, i)).collect();
-        let got: Vec<usize> = pos.iter().copied().filter(|&i| i >= cameras * tokens).collect();
+        let got: Vec<usize> = pos
+            .iter()
+            .copied()
+            .filter(|&i| i >= cameras * tokens)
+            .collect();
         assert_eq!(got, instr, "{what}: block {bi} instruction slots");
     }
-    assert!(rest.is_empty(), "{what}: {} entries after the last block", rest.len());
+    assert!(
+        rest.is_empty(),
+        "{what}: {} entries after the last block",
+        rest.len()
+    );
 }
 
 /// GPU against the reference and the pairwise conditions; returns the view.
-fn check(backend: &str, k: &Kernels, ring: &Ring, history: &[usize], current: Option<usize>) -> Vec<ViewEntry> {
-    let what = format!("{backend} quotas {:?} history {history:?} current {current:?}", ring.spec.quotas());
+fn check(
+    backend: &str,
+    k: &Kernels,
+    ring: &Ring,
+    history: &[usize],
+    current: Option<usize>,
+) -> Vec<ViewEntry> {
+    let what = format!(
+        "{backend} quotas {:?} history {history:?} current {current:?}",
+        ring.spec.quotas()
+    );
     let got = gpu_view(k, ring, history, current);
-    let want = select_reference(&ring.spec, &ring.scores, &ring.validity, history, current).unwrap();
+    let want =
+        select_reference(&ring.spec, &ring.scores, &ring.validity, history, current).unwrap();
     if got != want {
-        let first = got.iter().zip(&want).position(|(a, b)| a != b).unwrap_or(got.len().min(want.len()));
+        let first = got
+            .iter()
+            .zip(&want)
+            .position(|(a, b)| a != b)
+            .unwrap_or(got.len().min(want.len()));
         panic!(
             "{what}: GPU view differs from the reference at entry {first} (lengths {} vs {}): {:?} vs {:?}",
             got.len(),
@@ -290,7 +429,18 @@ fn tiny_views_match_reference_over_budgets_and_histories() {
 #[test]
 fn ratio_one_gives_the_uncompressed_view() {
     for b in backends() {
-        for (shape, layers) in [(TINY, 2), (PI05, 18), (BlockShape { cameras: 2, tokens: 3, instruction_slots: 1 }, 1)] {
+        for (shape, layers) in [
+            (TINY, 2),
+            (PI05, 18),
+            (
+                BlockShape {
+                    cameras: 2,
+                    tokens: 3,
+                    instruction_slots: 1,
+                },
+                1,
+            ),
+        ] {
             let mut ring = Ring::new(spec(shape, layers, true, Budget::full()), 5);
             let mut rng = Rng::new(6);
             ring.mask_camera(1, 0);
@@ -315,7 +465,10 @@ fn ties_prefer_earlier_slots() {
         ring.validity[2 * p] = 0; // slot 2, camera 0, token 0 invalid
         let view = check(&b.name, &b.kernels, &ring, &[2], None);
         let cam = |c: usize| -> Vec<u32> {
-            view.iter().map(|e| e.position).filter(|&i| (i as usize) / 16 == c && (i as usize) < 48).collect()
+            view.iter()
+                .map(|e| e.position)
+                .filter(|&i| (i as usize) / 16 == c && (i as usize) < 48)
+                .collect()
         };
         assert_eq!(ring.spec.quotas(), [5, 4, 4]);
         assert_eq!(cam(0), [1, 2, 3, 4, 5]);
@@ -335,12 +488,18 @@ fn ties_prefer_earlier_slots() {
         ring.set_all_layers(0, 32 + 7, 5.0);
         ring.set_all_layers(0, 32 + 3, 5.0);
         let view = check(&b.name, &b.kernels, &ring, &[0], None);
-        let visual: Vec<u32> = view.iter().map(|e| e.position).filter(|&i| i < 48).collect();
+        let visual: Vec<u32> = view
+            .iter()
+            .map(|e| e.position)
+            .filter(|&i| i < 48)
+            .collect();
         assert_eq!(visual, [1, 2, 16 + 4, 16 + 9, 32 + 3, 32 + 7]);
 
         // Coarse scores: many ties everywhere, at the pi05 size.
         let mut ring = Ring::new(spec(PI05, 18, true, Budget::ratio(0.7)), 3);
-        ring.scores.iter_mut().for_each(|v| *v = (*v * 4.0).round() / 4.0);
+        ring.scores
+            .iter_mut()
+            .for_each(|v| *v = (*v * 4.0).round() / 4.0);
         check(&b.name, &b.kernels, &ring, &[0, 1, 2], Some(3));
     }
 }
@@ -349,7 +508,7 @@ fn ties_prefer_earlier_slots() {
 fn nan_scores_rank_lowest() {
     for b in backends() {
         let mut ring = Ring::new(spec(TINY, 2, false, Budget::tokens(12)), 4); // 4 each
-        // Camera 0: all NaN → its first 4 valid slots.
+                                                                               // Camera 0: all NaN → its first 4 valid slots.
         for i in 0..16 {
             ring.set_all_layers(1, i, f32::NAN);
         }
@@ -371,10 +530,19 @@ fn nan_scores_rank_lowest() {
         ring.set_all_layers(1, 34, f32::from_bits(0x7f80_0001));
         ring.set_all_layers(1, 36, f32::from_bits(0xff80_0001));
         let view = check(&b.name, &b.kernels, &ring, &[1], None);
-        let cam = |c: u32| -> Vec<u32> { view.iter().map(|e| e.position).filter(|&i| i / 16 == c && i < 48).collect() };
+        let cam = |c: u32| -> Vec<u32> {
+            view.iter()
+                .map(|e| e.position)
+                .filter(|&i| i / 16 == c && i < 48)
+                .collect()
+        };
         assert_eq!(cam(0), [0, 2, 3, 4]);
         assert_eq!(cam(1), [16, 20, 25, 30]); // three numbers, then the earliest NaN
-        assert!(cam(2).iter().all(|&i| i % 2 == 1), "camera 2 kept a NaN: {:?}", cam(2));
+        assert!(
+            cam(2).iter().all(|&i| i % 2 == 1),
+            "camera 2 kept a NaN: {:?}",
+            cam(2)
+        );
     }
 }
 
@@ -391,12 +559,37 @@ fn masked_and_partly_valid_cameras_keep_their_quota() {
         }
         ring.prompt(0, 3);
         let view = check(&b.name, &b.kernels, &ring, &[0], Some(1));
-        let block0: Vec<u32> = view.iter().filter(|e| e.slot == 0).map(|e| e.position).collect();
+        let block0: Vec<u32> = view
+            .iter()
+            .filter(|e| e.slot == 0)
+            .map(|e| e.position)
+            .collect();
         assert_eq!(block0.iter().filter(|&&i| i < 16).count(), 8);
-        assert!(!block0.iter().any(|&i| (16..32).contains(&i)), "masked camera selected");
-        assert_eq!(block0.iter().copied().filter(|&i| (32..48).contains(&i)).collect::<Vec<_>>(), [33, 40, 47]);
-        assert_eq!(block0.iter().copied().filter(|&i| i >= 48).collect::<Vec<_>>(), [48, 49, 50]);
-        assert_eq!(view.len(), 8 + 3 + 3 + p, "masked camera's quota went elsewhere");
+        assert!(
+            !block0.iter().any(|&i| (16..32).contains(&i)),
+            "masked camera selected"
+        );
+        assert_eq!(
+            block0
+                .iter()
+                .copied()
+                .filter(|&i| (32..48).contains(&i))
+                .collect::<Vec<_>>(),
+            [33, 40, 47]
+        );
+        assert_eq!(
+            block0
+                .iter()
+                .copied()
+                .filter(|&i| i >= 48)
+                .collect::<Vec<_>>(),
+            [48, 49, 50]
+        );
+        assert_eq!(
+            view.len(),
+            8 + 3 + 3 + p,
+            "masked camera's quota went elsewhere"
+        );
     }
 }
 
@@ -432,7 +625,16 @@ fn blocks_out_of_range_are_clamped_on_the_gpu() {
         let bufs = ViewBuffers::new(gpu, spec).unwrap();
         // 9 blocks claimed (3 read), slot 7 out of range, current slot 5 out of range.
         bufs.blocks.write_u32(gpu, &[9, 5, 0, 7, 2]).unwrap();
-        let d = select(k, spec, &scores, &validity, &bufs.blocks, &bufs.entries, &bufs.count).unwrap();
+        let d = select(
+            k,
+            spec,
+            &scores,
+            &validity,
+            &bufs.blocks,
+            &bufs.entries,
+            &bufs.count,
+        )
+        .unwrap();
         run(gpu, &[&d]).unwrap();
         let got = read_view(gpu, &bufs.entries, &bufs.count).unwrap();
         let want = select_reference(spec, &ring.scores, &ring.validity, &[0, 2], None).unwrap();
@@ -454,11 +656,25 @@ fn select_rejects_mismatched_buffers() {
         let small = Tensor::zeros(gpu, &[spec.max_len() - 1, 2], DType::U32).unwrap();
         let f32_validity = Tensor::zeros(gpu, &[4, p], DType::F32).unwrap();
         let short_blocks = Tensor::zeros(gpu, &[3], DType::U32).unwrap();
-        let sel = |s: &Tensor, v: &Tensor, bl: &Tensor, e: &Tensor| select(k, &spec, s, v, bl, e, &bufs.count);
-        assert!(matches!(sel(&bad_scores, &validity, &bufs.blocks, &bufs.entries), Err(Error::Shape { .. })));
-        assert!(matches!(sel(&scores, &validity, &bufs.blocks, &small), Err(Error::Shape { .. })));
-        assert!(matches!(sel(&scores, &f32_validity, &bufs.blocks, &bufs.entries), Err(Error::DType { .. })));
-        assert!(matches!(sel(&scores, &validity, &short_blocks, &bufs.entries), Err(Error::Shape { .. })));
+        let sel = |s: &Tensor, v: &Tensor, bl: &Tensor, e: &Tensor| {
+            select(k, &spec, s, v, bl, e, &bufs.count)
+        };
+        assert!(matches!(
+            sel(&bad_scores, &validity, &bufs.blocks, &bufs.entries),
+            Err(Error::Shape { .. })
+        ));
+        assert!(matches!(
+            sel(&scores, &validity, &bufs.blocks, &small),
+            Err(Error::Shape { .. })
+        ));
+        assert!(matches!(
+            sel(&scores, &f32_validity, &bufs.blocks, &bufs.entries),
+            Err(Error::DType { .. })
+        ));
+        assert!(matches!(
+            sel(&scores, &validity, &short_blocks, &bufs.entries),
+            Err(Error::Shape { .. })
+        ));
         assert!(sel(&scores, &validity, &bufs.blocks, &bufs.entries).is_ok());
     }
 }
@@ -481,9 +697,16 @@ fn other_lane_counts() {
             "with {lanes} lanes:\n{stdout}\n{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let passed = stdout
-            .lines()
-            .find_map(|l| l.strip_prefix("test result: ok. ")?.split(' ').next()?.parse::<usize>().ok());
-        assert!(passed.is_some_and(|n| n >= 10), "with {lanes} lanes: too few tests ran:\n{stdout}");
+        let passed = stdout.lines().find_map(|l| {
+            l.strip_prefix("test result: ok. ")?
+                .split(' ')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        });
+        assert!(
+            passed.is_some_and(|n| n >= 10),
+            "with {lanes} lanes: too few tests ran:\n{stdout}"
+        );
     }
 }

@@ -85,7 +85,10 @@ fn translate(shader: &Shader) -> Vec<String> {
             if !shader.needs_subgroups {
                 let mut out = String::new();
                 let opts = glsl::Options {
-                    version: glsl::Version::Embedded { version: 310, is_webgl: false },
+                    version: glsl::Version::Embedded {
+                        version: 310,
+                        is_webgl: false,
+                    },
                     ..Default::default()
                 };
                 let popts = glsl::PipelineOptions {

@@ -35,11 +35,20 @@ fn gpu_softmax(k: &Kernels, c: &Case, in_place: bool) -> Vec<f32> {
     let mt = c.mask.map(|m| Tensor::from_u32(gpu, &[c.cols], m).unwrap());
     let lt = c.lens.map(|l| Tensor::from_u32(gpu, &[c.rows], l).unwrap());
     let out = if in_place {
-        run(gpu, &[&softmax(k, &xt, c.scale, mt.as_ref(), lt.as_ref(), &xt).unwrap()]).unwrap();
+        run(
+            gpu,
+            &[&softmax(k, &xt, c.scale, mt.as_ref(), lt.as_ref(), &xt).unwrap()],
+        )
+        .unwrap();
         xt.to_vec(gpu).unwrap()
     } else {
-        let yt = Tensor::from_f32(gpu, &[c.rows, c.cols], &vec![f32::NAN; c.rows * c.cols]).unwrap();
-        run(gpu, &[&softmax(k, &xt, c.scale, mt.as_ref(), lt.as_ref(), &yt).unwrap()]).unwrap();
+        let yt =
+            Tensor::from_f32(gpu, &[c.rows, c.cols], &vec![f32::NAN; c.rows * c.cols]).unwrap();
+        run(
+            gpu,
+            &[&softmax(k, &xt, c.scale, mt.as_ref(), lt.as_ref(), &yt).unwrap()],
+        )
+        .unwrap();
         assert_eq!(xt.to_vec(gpu).unwrap(), c.x, "softmax wrote its input");
         yt.to_vec(gpu).unwrap()
     };
@@ -70,7 +79,15 @@ fn check(name: &str, k: &Kernels, c: &Case, in_place: bool) -> Vec<f32> {
 
 #[test]
 fn softmax_matches_reference_with_and_without_masks() {
-    let shapes = [(1, 1), (3, 7), (5, 64), (9, 257), (4, 3872), (2, 1001), (3, 4)];
+    let shapes = [
+        (1, 1),
+        (3, 7),
+        (5, 64),
+        (9, 257),
+        (4, 3872),
+        (2, 1001),
+        (3, 4),
+    ];
     for b in backends() {
         let k = &b.kernels;
         for (i, &(rows, cols)) in shapes.iter().enumerate() {
@@ -120,24 +137,61 @@ fn softmax_edge_cases() {
             // Row 0 keeps nothing (len 0); row 4 one column (len 2, and
             // column 0 is masked); row 5 all (a length past C is C).
             let lens: Vec<u32> = vec![0, cols as u32, cols as u32, cols as u32, 2, 1000];
-            let c = Case { x: &x, rows, cols, scale: 1.0, mask: Some(&mask), lens: Some(&lens) };
+            let c = Case {
+                x: &x,
+                rows,
+                cols,
+                scale: 1.0,
+                mask: Some(&mask),
+                lens: Some(&lens),
+            };
             let got = check(&b.name, k, &c, false);
-            assert!(got[..cols].iter().all(|&v| v == 0.0), "{}: a fully masked row must be zeros", b.name);
-            assert_eq!(got[4 * cols + 1], 1.0, "{}: the single valid column gets exactly 1", b.name);
+            assert!(
+                got[..cols].iter().all(|&v| v == 0.0),
+                "{}: a fully masked row must be zeros",
+                b.name
+            );
+            assert_eq!(
+                got[4 * cols + 1],
+                1.0,
+                "{}: the single valid column gets exactly 1",
+                b.name
+            );
             let n_valid = mask.iter().filter(|&&m| m != 0).count() as f32;
             for j in 0..cols {
                 if mask[j] != 0 {
                     let want = 1.0 / n_valid;
-                    assert!((got[cols + j] - want).abs() <= 1e-6 * want, "{}: ties must share equally", b.name);
+                    assert!(
+                        (got[cols + j] - want).abs() <= 1e-6 * want,
+                        "{}: ties must share equally",
+                        b.name
+                    );
                 }
             }
             // In place gives the same.
             let again = gpu_softmax(k, &c, true);
-            assert_close(&format!("{} in place", b.name), &again, &got.iter().map(|&v| v as f64).collect::<Vec<_>>(), 0.0, 0.0);
+            assert_close(
+                &format!("{} in place", b.name),
+                &again,
+                &got.iter().map(|&v| v as f64).collect::<Vec<_>>(),
+                0.0,
+                0.0,
+            );
             // A mask of all zeros: every row zeros.
             let none = vec![0u32; cols];
-            let c = Case { x: &x, rows, cols, scale: 1.0, mask: Some(&none), lens: None };
-            assert!(gpu_softmax(k, &c, false).iter().all(|&v| v == 0.0), "{}: all masked", b.name);
+            let c = Case {
+                x: &x,
+                rows,
+                cols,
+                scale: 1.0,
+                mask: Some(&none),
+                lens: None,
+            };
+            assert!(
+                gpu_softmax(k, &c, false).iter().all(|&v| v == 0.0),
+                "{}: all masked",
+                b.name
+            );
         }
     }
 }
@@ -151,7 +205,14 @@ fn softmax_in_place_and_many_rows() {
             let mut rng = Rng::new(70 + cols as u64);
             let x = rng.vec(rows * cols, 3.0);
             let lens: Vec<u32> = (0..rows).map(|r| (r % (cols + 1)) as u32).collect();
-            let c = Case { x: &x, rows, cols, scale: 0.5, mask: None, lens: Some(&lens) };
+            let c = Case {
+                x: &x,
+                rows,
+                cols,
+                scale: 0.5,
+                mask: None,
+                lens: Some(&lens),
+            };
             check(&b.name, k, &c, true);
         }
     }
@@ -170,12 +231,30 @@ fn softmax_rejects_bad_arguments() {
     let lens = Tensor::from_u32(gpu, &[4], &[8; 4]).unwrap();
     let lens_bad = Tensor::from_u32(gpu, &[8], &[8; 8]).unwrap();
     let ids = Tensor::from_u32(gpu, &[4, 8], &[0; 32]).unwrap();
-    assert!(matches!(softmax(k, &x, 1.0, None, None, &y_bad), Err(Error::Shape { .. })));
-    assert!(matches!(softmax(k, &x, 1.0, Some(&mask_short), None, &x), Err(Error::Shape { .. })));
-    assert!(matches!(softmax(k, &x, 1.0, Some(&mask_f32), None, &x), Err(Error::DType { .. })));
-    assert!(matches!(softmax(k, &x, 1.0, None, Some(&lens_bad), &x), Err(Error::Shape { .. })));
-    assert!(matches!(softmax(k, &ids, 1.0, None, None, &x), Err(Error::DType { .. })));
-    assert!(matches!(softmax(k, &x, f32::INFINITY, None, None, &x), Err(Error::Invalid { .. })));
+    assert!(matches!(
+        softmax(k, &x, 1.0, None, None, &y_bad),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        softmax(k, &x, 1.0, Some(&mask_short), None, &x),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        softmax(k, &x, 1.0, Some(&mask_f32), None, &x),
+        Err(Error::DType { .. })
+    ));
+    assert!(matches!(
+        softmax(k, &x, 1.0, None, Some(&lens_bad), &x),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        softmax(k, &ids, 1.0, None, None, &x),
+        Err(Error::DType { .. })
+    ));
+    assert!(matches!(
+        softmax(k, &x, f32::INFINITY, None, None, &x),
+        Err(Error::Invalid { .. })
+    ));
     assert!(softmax(k, &x, 1.0, None, Some(&lens), &x).is_ok());
 }
 
@@ -189,7 +268,12 @@ fn softmax_rejects_bad_arguments() {
 fn other_lane_counts() {
     for lanes in ["256", "1"] {
         let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--skip", "other_lane_counts", "--skip", "softmax_in_place_and_many_rows"])
+            .args([
+                "--skip",
+                "other_lane_counts",
+                "--skip",
+                "softmax_in_place_and_many_rows",
+            ])
             .env("D2VLA_ROW_LANES", lanes)
             .output()
             .unwrap();
@@ -199,9 +283,16 @@ fn other_lane_counts() {
             "with {lanes} lanes per row:\n{stdout}\n{}",
             String::from_utf8_lossy(&out.stderr)
         );
-        let passed = stdout
-            .lines()
-            .find_map(|l| l.strip_prefix("test result: ok. ")?.split(' ').next()?.parse::<usize>().ok());
-        assert!(passed.is_some_and(|n| n >= 3), "with {lanes} lanes: too few tests ran:\n{stdout}");
+        let passed = stdout.lines().find_map(|l| {
+            l.strip_prefix("test result: ok. ")?
+                .split(' ')
+                .next()?
+                .parse::<usize>()
+                .ok()
+        });
+        assert!(
+            passed.is_some_and(|n| n >= 3),
+            "with {lanes} lanes: too few tests ran:\n{stdout}"
+        );
     }
 }

@@ -6,7 +6,9 @@
 mod common;
 
 use common::{backends, Rng};
-use d2vla::kernels::time::{self, frequency_table, periods, sinusoid, sinusoid_reference, MAX_PERIOD, MIN_PERIOD};
+use d2vla::kernels::time::{
+    self, frequency_table, periods, sinusoid, sinusoid_reference, MAX_PERIOD, MIN_PERIOD,
+};
 use d2vla::kernels::{run, DType, Error, Kernels, Tensor};
 
 /// Runs the kernel and compares entry by entry. Tolerance: the GPU forms
@@ -49,7 +51,11 @@ fn time_embedding_matches_reference() {
             // τ = 0 (row 10): every sine is 0 and every cosine 1, exactly.
             let half = dim / 2;
             let row = &got[10 * dim..11 * dim];
-            assert!(row[..half].iter().all(|&v| v == 0.0) && row[half..].iter().all(|&v| v == 1.0), "{}: τ = 0", b.name);
+            assert!(
+                row[..half].iter().all(|&v| v == 0.0) && row[half..].iter().all(|&v| v == 1.0),
+                "{}: τ = 0",
+                b.name
+            );
         }
     }
 }
@@ -68,11 +74,19 @@ fn time_embedding_over_a_folded_grid() {
 fn periods_span_the_range() {
     let ps = periods(1024, MIN_PERIOD, MAX_PERIOD).unwrap();
     assert_eq!(ps.len(), 512);
-    assert!((ps[0] - 4e-3).abs() < 1e-15 && (ps[511] - 4.0).abs() < 1e-12, "{} … {}", ps[0], ps[511]);
+    assert!(
+        (ps[0] - 4e-3).abs() < 1e-15 && (ps[511] - 4.0).abs() < 1e-12,
+        "{} … {}",
+        ps[0],
+        ps[511]
+    );
     // Geometric spacing: constant ratio (max/min)^(1/511).
     let r = (1000f64).powf(1.0 / 511.0);
     assert!(ps.windows(2).all(|w| (w[1] / w[0] - r).abs() < 1e-12));
-    assert_eq!(periods(2, MIN_PERIOD, MAX_PERIOD).unwrap(), vec![MIN_PERIOD]);
+    assert_eq!(
+        periods(2, MIN_PERIOD, MAX_PERIOD).unwrap(),
+        vec![MIN_PERIOD]
+    );
 }
 
 #[test]
@@ -81,17 +95,38 @@ fn time_embedding_rejects_bad_arguments() {
     let all = backends();
     let b = &all[0];
     let (k, gpu) = (&b.kernels, b.gpu());
-    assert!(matches!(periods(7, MIN_PERIOD, MAX_PERIOD), Err(Error::Shape { .. })));
-    assert!(matches!(periods(0, MIN_PERIOD, MAX_PERIOD), Err(Error::Shape { .. })));
-    assert!(matches!(periods(8, 0.0, MAX_PERIOD), Err(Error::Invalid { .. })));
-    assert!(matches!(time::frequency_table(gpu, 8, MIN_PERIOD, f64::NAN), Err(Error::Invalid { .. })));
+    assert!(matches!(
+        periods(7, MIN_PERIOD, MAX_PERIOD),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        periods(0, MIN_PERIOD, MAX_PERIOD),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        periods(8, 0.0, MAX_PERIOD),
+        Err(Error::Invalid { .. })
+    ));
+    assert!(matches!(
+        time::frequency_table(gpu, 8, MIN_PERIOD, f64::NAN),
+        Err(Error::Invalid { .. })
+    ));
     let freqs = frequency_table(gpu, 8, MIN_PERIOD, MAX_PERIOD).unwrap();
     let tau = Tensor::from_f32(gpu, &[3], &[0.5; 3]).unwrap();
     let tau_u32 = Tensor::from_u32(gpu, &[3], &[0; 3]).unwrap();
     let out = Tensor::zeros(gpu, &[3, 8], DType::F32).unwrap();
     let out_bad = Tensor::zeros(gpu, &[3, 6], DType::F32).unwrap();
-    assert!(matches!(sinusoid(k, &tau, &freqs, &out_bad), Err(Error::Shape { .. })));
-    assert!(matches!(sinusoid(k, &tau_u32, &freqs, &out), Err(Error::DType { .. })));
-    assert!(matches!(sinusoid(k, &out, &freqs, &out), Err(Error::Shape { .. })));
+    assert!(matches!(
+        sinusoid(k, &tau, &freqs, &out_bad),
+        Err(Error::Shape { .. })
+    ));
+    assert!(matches!(
+        sinusoid(k, &tau_u32, &freqs, &out),
+        Err(Error::DType { .. })
+    ));
+    assert!(matches!(
+        sinusoid(k, &out, &freqs, &out),
+        Err(Error::Shape { .. })
+    ));
     assert!(sinusoid(k, &tau, &freqs, &out).is_ok());
 }

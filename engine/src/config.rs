@@ -292,13 +292,13 @@ impl ModelConfig {
                 return bad(format!("{name} must be positive"));
             }
         }
-        if v.image_size % v.patch_size != 0 {
+        if !v.image_size.is_multiple_of(v.patch_size) {
             return bad(format!(
                 "vision.image_size {} is not a multiple of patch_size {}",
                 v.image_size, v.patch_size
             ));
         }
-        if v.width % v.heads != 0 {
+        if !v.width.is_multiple_of(v.heads) {
             return bad(format!(
                 "vision.width {} is not a multiple of heads {}",
                 v.width, v.heads
@@ -326,7 +326,7 @@ impl ModelConfig {
             }
         }
         let dh = self.vlm.head_dim;
-        if dh % 8 != 0 || dh > 256 {
+        if !dh.is_multiple_of(8) || dh > 256 {
             return bad(format!(
                 "head_dim {dh} must be a multiple of 8 and at most 256 (the attention kernel)"
             ));
@@ -343,7 +343,7 @@ impl ModelConfig {
                 self.norm_eps
             ));
         }
-        if e.width % 2 != 0 {
+        if !e.width.is_multiple_of(2) {
             return bad(format!(
                 "expert.width {} must be even (the [sin, cos] time embedding)",
                 e.width

@@ -232,15 +232,33 @@ impl<'e> Episode<'e> {
 
     fn slow_call(&mut self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<Vec<f32>> {
         let model = &self.engine.model;
-        let call = self.slow_pass.prepare(model, &self.slow, t, obs.camera_available, &self.prompt, noise, obs.state)?;
+        let call = self.slow_pass.prepare(
+            model,
+            &self.slow,
+            t,
+            obs.camera_available,
+            &self.prompt,
+            noise,
+            obs.state,
+        )?;
         submit(model, self.slow_pass.stages(&self.siglip))?;
-        self.slow_pass.commit(model, &mut self.slow, &mut self.fast, call)
+        self.slow_pass
+            .commit(model, &mut self.slow, &mut self.fast, call)
     }
 
     fn fast_call(&mut self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<Vec<f32>> {
         let (model, o) = (&self.engine.model, &self.engine.options);
         let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
-        let call = pass.prepare(model, o, &self.slow, &self.fast, t, obs.camera_available, noise, obs.state)?;
+        let call = pass.prepare(
+            model,
+            o,
+            &self.slow,
+            &self.fast,
+            t,
+            obs.camera_available,
+            noise,
+            obs.state,
+        )?;
         submit(model, pass.stages(&self.siglip))?;
         pass.commit(model, &mut self.fast, call)
     }
@@ -267,7 +285,9 @@ impl<'e> Episode<'e> {
     fn check(&self, obs: &Observation<'_>, noise: &[f32]) -> Result<()> {
         self.check_observation(obs)?;
         let cfg = &self.engine.model.config;
-        if noise.len() != cfg.action_horizon * cfg.action_dim || noise.iter().any(|v| !v.is_finite()) {
+        if noise.len() != cfg.action_horizon * cfg.action_dim
+            || noise.iter().any(|v| !v.is_finite())
+        {
             return Err(EngineError::Input(format!(
                 "noise must be [{}, {}] finite values",
                 cfg.action_horizon, cfg.action_dim
@@ -345,7 +365,16 @@ impl<'e> Episode<'e> {
             )?),
             CallKind::Fast => {
                 let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
-                Prepared::Fast(pass.prepare(model, o, &self.slow, &self.fast, t, obs.camera_available, noise, obs.state)?)
+                Prepared::Fast(pass.prepare(
+                    model,
+                    o,
+                    &self.slow,
+                    &self.fast,
+                    t,
+                    obs.camera_available,
+                    noise,
+                    obs.state,
+                )?)
             }
         })
     }
@@ -354,7 +383,11 @@ impl<'e> Episode<'e> {
     fn stages(&self, call: &Prepared) -> Result<Vec<(&'static str, Vec<&Dispatch>)>> {
         Ok(match call {
             Prepared::Slow(_) => self.slow_pass.stages(&self.siglip),
-            Prepared::Fast(_) => self.fast_pass.as_ref().ok_or_else(fast_path_off)?.stages(&self.siglip),
+            Prepared::Fast(_) => self
+                .fast_pass
+                .as_ref()
+                .ok_or_else(fast_path_off)?
+                .stages(&self.siglip),
         })
     }
 
@@ -363,7 +396,11 @@ impl<'e> Episode<'e> {
         let model = &self.engine.model;
         let t = call.t();
         let (kind, actions) = match call {
-            Prepared::Slow(c) => (CallKind::Slow, self.slow_pass.commit(model, &mut self.slow, &mut self.fast, c)?),
+            Prepared::Slow(c) => (
+                CallKind::Slow,
+                self.slow_pass
+                    .commit(model, &mut self.slow, &mut self.fast, c)?,
+            ),
             Prepared::Fast(c) => {
                 let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
                 (CallKind::Fast, pass.commit(model, &mut self.fast, c)?)
@@ -377,7 +414,11 @@ impl<'e> Episode<'e> {
     /// has them (one submission), else host-measured with each stage
     /// submitted and waited for on its own. The results equal an unprofiled
     /// call's; only the timing differs.
-    pub fn step_profiled(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<(ActionChunk, Profile)> {
+    pub fn step_profiled(
+        &mut self,
+        obs: &Observation<'_>,
+        noise: &[f32],
+    ) -> Result<(ActionChunk, Profile)> {
         let start = std::time::Instant::now();
         let call = self.prepare(obs, noise)?;
         let gpu = self.engine.model.gpu();
@@ -493,14 +534,21 @@ impl<'e> Episode<'e> {
 
     /// Dispatches recorded for this episode (SigLIP and both passes).
     pub fn recorded_dispatches(&self) -> usize {
-        self.siglip.pass().len() + self.slow_pass.recorded() + self.fast_pass.as_ref().map_or(0, FastPass::recorded)
+        self.siglip.pass().len()
+            + self.slow_pass.recorded()
+            + self.fast_pass.as_ref().map_or(0, FastPass::recorded)
     }
 
     /// Dispatches one slow and one fast call submit (0 without a fast path).
     pub fn dispatches_per_call(&self) -> (usize, usize) {
-        let count = |stages: Vec<(&str, Vec<&Dispatch>)>| stages.iter().map(|(_, d)| d.len()).sum::<usize>();
+        let count = |stages: Vec<(&str, Vec<&Dispatch>)>| {
+            stages.iter().map(|(_, d)| d.len()).sum::<usize>()
+        };
         let slow = count(self.slow_pass.stages(&self.siglip));
-        let fast = self.fast_pass.as_ref().map_or(0, |f| count(f.stages(&self.siglip)));
+        let fast = self
+            .fast_pass
+            .as_ref()
+            .map_or(0, |f| count(f.stages(&self.siglip)));
         (slow, fast)
     }
 }
@@ -521,7 +569,11 @@ impl Engine {
     /// of robots or simulated environments); equal to stepping them one by
     /// one. Each episode draws its noise from its own generator. Bad input
     /// in any episode is an error before anything is submitted or changed.
-    pub fn step_batch(&self, episodes: &mut [&mut Episode<'_>], obs: &[Observation<'_>]) -> Result<Vec<ActionChunk>> {
+    pub fn step_batch(
+        &self,
+        episodes: &mut [&mut Episode<'_>],
+        obs: &[Observation<'_>],
+    ) -> Result<Vec<ActionChunk>> {
         if episodes.len() != obs.len() {
             return Err(EngineError::Input(format!(
                 "{} episodes but {} observations",
@@ -531,7 +583,9 @@ impl Engine {
         }
         for (i, (ep, o)) in episodes.iter().zip(obs).enumerate() {
             if !std::ptr::eq(ep.engine, self) {
-                return Err(EngineError::Input(format!("episode {i} belongs to another engine")));
+                return Err(EngineError::Input(format!(
+                    "episode {i} belongs to another engine"
+                )));
             }
             ep.check_observation(o)
                 .map_err(|e| EngineError::Input(format!("episode {i}: {e}")))?;

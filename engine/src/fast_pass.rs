@@ -42,16 +42,49 @@ pub(crate) struct FastCall {
 }
 
 impl FastPass {
-    pub fn new(model: &Model, o: &Resolved, siglip: &Siglip, slow: &SlowMemory, fast: &FastMemory) -> Result<Self> {
+    pub fn new(
+        model: &Model,
+        o: &Resolved,
+        siglip: &Siglip,
+        slow: &SlowMemory,
+        fast: &FastMemory,
+    ) -> Result<Self> {
         let (cfg, k) = (&model.config, &model.kernels);
         let (f, blocks) = (&fast.f, &fast.blocks);
         let adapter = Adapter::new(model, &siglip.tokens, &slow.blocks.ring, &blocks.ring)?;
-        let solve = ExpertSolve::new(model, &blocks.ring, &f.view.entries, &f.view.count, f.capacity(), o.steps)?;
-        let by_solve = Scale::Fixed(score::mean_scale(cfg.expert.heads, cfg.suffix_len(), o.steps)?);
+        let solve = ExpertSolve::new(
+            model,
+            &blocks.ring,
+            &f.view.entries,
+            &f.view.count,
+            f.capacity(),
+            o.steps,
+        )?;
+        let by_solve = Scale::Fixed(score::mean_scale(
+            cfg.expert.heads,
+            cfg.suffix_len(),
+            o.steps,
+        )?);
         Ok(FastPass {
             zero_scores: score::zero_block(k, &f.scores, &f.view.blocks, 1)?,
-            read_f: select::select(k, &f.spec, &f.scores, &blocks.validity, &f.view.blocks, &f.view.entries, &f.view.count)?,
-            update_f: score::ema(k, &f.scores, &solve.a_sum, &f.view.entries, &f.view.count, o.rho, by_solve)?,
+            read_f: select::select(
+                k,
+                &f.spec,
+                &f.scores,
+                &blocks.validity,
+                &f.view.blocks,
+                &f.view.entries,
+                &f.view.count,
+            )?,
+            update_f: score::ema(
+                k,
+                &f.scores,
+                &solve.a_sum,
+                &f.view.entries,
+                &f.view.count,
+                o.rho,
+                by_solve,
+            )?,
             adapter,
             solve,
         })
@@ -80,7 +113,8 @@ impl FastPass {
         let (history, slot) = fast.blocks.next_slot();
         let (_, delta) = o.anchor(t);
         let valid = slow.blocks.valid(anchor).to_vec();
-        self.adapter.set_inputs(model, (anchor, slot), delta, camera_available, &valid)?;
+        self.adapter
+            .set_inputs(model, (anchor, slot), delta, camera_available, &valid)?;
         fast.blocks.write_validity(gpu, slot, &valid)?;
         fast.f.set_blocks(gpu, &history, Some(slot))?;
         self.solve.set_inputs(model, noise, state)?;

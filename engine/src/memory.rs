@@ -56,7 +56,9 @@ impl Blocks {
     /// that reads it).
     pub fn write_validity(&self, gpu: &Gpu, slot: usize, valid: &[bool]) -> Result<()> {
         let words: Vec<u32> = valid.iter().map(|&v| v as u32).collect();
-        Ok(self.validity.write_u32_at(gpu, slot * valid.len(), &words)?)
+        Ok(self
+            .validity
+            .write_u32_at(gpu, slot * valid.len(), &words)?)
     }
 
     /// After the pass: evicts down to `capacity − 1` blocks and stores the
@@ -116,7 +118,13 @@ pub(crate) struct Consumer {
 
 impl Consumer {
     /// `current`: whether the view ends with the call's own block (`s`, `f`).
-    fn new(gpu: &Gpu, cfg: &ModelConfig, slots: usize, current: bool, budget: Budget) -> Result<Self> {
+    fn new(
+        gpu: &Gpu,
+        cfg: &ModelConfig,
+        slots: usize,
+        current: bool,
+        budget: Budget,
+    ) -> Result<Self> {
         let block = BlockShape {
             cameras: cfg.cameras,
             tokens: cfg.tokens_per_camera(),
@@ -219,12 +227,18 @@ impl SlowMemory {
 
     /// The views `p` and `s` read in the last slow call.
     pub fn read_views(&self, gpu: &Gpu) -> Result<[Vec<(usize, usize)>; 2]> {
-        Ok([self.p.read_view(gpu, &self.blocks)?, self.s.read_view(gpu, &self.blocks)?])
+        Ok([
+            self.p.read_view(gpu, &self.blocks)?,
+            self.s.read_view(gpu, &self.blocks)?,
+        ])
     }
 
     /// `p` and `s` scores by age.
     pub fn read_scores(&self, gpu: &Gpu) -> Result<[Vec<Vec<Vec<f32>>>; 2]> {
-        Ok([self.p.read_scores(gpu, &self.blocks)?, self.s.read_scores(gpu, &self.blocks)?])
+        Ok([
+            self.p.read_scores(gpu, &self.blocks)?,
+            self.s.read_scores(gpu, &self.blocks)?,
+        ])
     }
 
     /// K/V and validity; the views' buffers; the scores.

@@ -162,7 +162,7 @@ impl EngineOptions {
         if e == 0 || v == 0 {
             return bad(format!("V = {v} and E = {e} must be positive"));
         }
-        if v % e != 0 {
+        if !v.is_multiple_of(e) {
             return bad(format!("V = {v} is not a multiple of E = {e}"));
         }
         if e > cfg.action_horizon {
@@ -233,7 +233,7 @@ impl EngineOptions {
 impl Resolved {
     /// Whether the call at environment step `t` is a slow call.
     pub fn is_slow(&self, t: usize) -> bool {
-        !self.fast_path || t % self.v == 0
+        !self.fast_path || t.is_multiple_of(self.v)
     }
 
     /// `t_s = V·floor(t/V)` and `δ = (t − t_s)/V`.

@@ -59,18 +59,45 @@ impl SlowPass {
             p.capacity(),
             Some(&siglip.tokens),
         )?;
-        let solve = ExpertSolve::new(model, &blocks.ring, &s.view.entries, &s.view.count, s.capacity(), o.steps)?;
+        let solve = ExpertSolve::new(
+            model,
+            &blocks.ring,
+            &s.view.entries,
+            &s.view.count,
+            s.capacity(),
+            o.steps,
+        )?;
         let prefill_scale = model.f32(&[1])?;
         let by_prefill = Scale::Tensor {
             values: &prefill_scale,
             index: 0,
         };
-        let by_solve = Scale::Fixed(score::mean_scale(cfg.expert.heads, cfg.suffix_len(), o.steps)?);
+        let by_solve = Scale::Fixed(score::mean_scale(
+            cfg.expert.heads,
+            cfg.suffix_len(),
+            o.steps,
+        )?);
         let read = |c: &crate::memory::Consumer| {
-            select::select(k, &c.spec, &c.scores, &blocks.validity, &c.view.blocks, &c.view.entries, &c.view.count)
+            select::select(
+                k,
+                &c.spec,
+                &c.scores,
+                &blocks.validity,
+                &c.view.blocks,
+                &c.view.entries,
+                &c.view.count,
+            )
         };
         let update_p = [
-            score::ema(k, &p.scores, &prefill.a_sum, &p.view.entries, &p.view.count, o.rho, by_prefill)?,
+            score::ema(
+                k,
+                &p.scores,
+                &prefill.a_sum,
+                &p.view.entries,
+                &p.view.count,
+                o.rho,
+                by_prefill,
+            )?,
             score::ema_block(
                 k,
                 &p.scores,
@@ -91,7 +118,15 @@ impl SlowPass {
             read_p: read(p)?,
             update_p,
             read_s: read(s)?,
-            update_s: score::ema(k, &s.scores, &solve.a_sum, &s.view.entries, &s.view.count, o.rho, by_solve)?,
+            update_s: score::ema(
+                k,
+                &s.scores,
+                &solve.a_sum,
+                &s.view.entries,
+                &s.view.count,
+                o.rho,
+                by_solve,
+            )?,
             prefill,
             prefill_scale,
             solve,
@@ -137,10 +172,16 @@ impl SlowPass {
     /// The call's dispatches by stage, in order.
     pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
         vec![
-            ("scores and read view p", self.zero_scores.iter().chain([&self.read_p]).collect()),
+            (
+                "scores and read view p",
+                self.zero_scores.iter().chain([&self.read_p]).collect(),
+            ),
             ("siglip", siglip.pass().dispatches.iter().collect()),
             ("vlm prefill", self.prefill.dispatch_list().collect()),
-            ("scores p, read view s", self.update_p.iter().chain([&self.read_s]).collect()),
+            (
+                "scores p, read view s",
+                self.update_p.iter().chain([&self.read_s]).collect(),
+            ),
             ("expert solve", self.solve.dispatch_list().collect()),
             ("scores s", vec![&self.update_s]),
         ]
@@ -148,7 +189,13 @@ impl SlowPass {
 
     /// After the submission: the block joins the slow memory, the fast FIFO
     /// (refinements of the previous anchor) is cleared, the actions come back.
-    pub fn commit(&self, model: &Model, slow: &mut SlowMemory, fast: &mut FastMemory, call: SlowCall) -> Result<Vec<f32>> {
+    pub fn commit(
+        &self,
+        model: &Model,
+        slow: &mut SlowMemory,
+        fast: &mut FastMemory,
+        call: SlowCall,
+    ) -> Result<Vec<f32>> {
         slow.blocks.store(call.slot, call.valid);
         fast.blocks.clear();
         self.solve.actions(model)

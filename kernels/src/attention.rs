@@ -210,14 +210,23 @@ impl<'a> AttentionArgs<'a> {
         const OP: &str = "attention";
         let (nh, nkv, dh) = (self.heads, self.kv_heads, self.head_dim);
         if nkv == 0 || nh % nkv != 0 {
-            return Err(Error::shape(OP, format!("{nh} query heads cannot be grouped over {nkv} KV heads")));
+            return Err(Error::shape(
+                OP,
+                format!("{nh} query heads cannot be grouped over {nkv} KV heads"),
+            ));
         }
         if dh == 0 || dh % 8 != 0 || dh > 256 {
-            return Err(Error::shape(OP, format!("head dim {dh} must be a multiple of 8, at most 256")));
+            return Err(Error::shape(
+                OP,
+                format!("head dim {dh} must be a multiple of 8, at most 256"),
+            ));
         }
         let nq = self.nq();
         if self.q.shape() != [nq, nh, dh] {
-            return Err(Error::shape(OP, format!("q must be [nq, {nh}, {dh}], got {:?}", self.q.shape())));
+            return Err(Error::shape(
+                OP,
+                format!("q must be [nq, {nh}, {dh}], got {:?}", self.q.shape()),
+            ));
         }
         check_f32("q", self.q, nq * nh * dh)?;
         check_f32("out", self.out, nq * nh * dh)?;
@@ -226,15 +235,25 @@ impl<'a> AttentionArgs<'a> {
         let block = r.slots * r.positions * nkv * dh;
         check_f32("ring", self.ring, r.k_offset.max(r.v_offset) + block)?;
         check_f32("own K/V", self.own, 0)?;
-        self.own_k_offset.check_fits(OP, "own K", nq * nkv * dh, self.own.len())?;
-        self.own_v_offset.check_fits(OP, "own V", nq * nkv * dh, self.own.len())?;
-        check_whole(OP, "own K/V", self.own, &[self.own_k_offset, self.own_v_offset])?;
+        self.own_k_offset
+            .check_fits(OP, "own K", nq * nkv * dh, self.own.len())?;
+        self.own_v_offset
+            .check_fits(OP, "own V", nq * nkv * dh, self.own.len())?;
+        check_whole(
+            OP,
+            "own K/V",
+            self.own,
+            &[self.own_k_offset, self.own_v_offset],
+        )?;
         let mut slots = SlotTable::default();
         let own_k_off = slots.encode(OP, "own K offset", self.own_k_offset, 4)?;
         let own_v_off = slots.encode(OP, "own V offset", self.own_v_offset, 4)?;
         for (what, off) in [("ring K offset", r.k_offset), ("ring V offset", r.v_offset)] {
             if off % 4 != 0 {
-                return Err(Error::shape(OP, format!("{what} {off} is not a multiple of 4")));
+                return Err(Error::shape(
+                    OP,
+                    format!("{what} {off} is not a multiple of 4"),
+                ));
             }
         }
         for (what, t, n) in [
@@ -243,17 +262,33 @@ impl<'a> AttentionArgs<'a> {
             ("own_rank", self.own_rank, nq),
         ] {
             if t.dtype() != DType::U32 || t.len() < n {
-                return Err(Error::shape(OP, format!("{what} must be u32 with at least {n} values, got {} {:?}", t.dtype(), t.shape())));
+                return Err(Error::shape(
+                    OP,
+                    format!(
+                        "{what} must be u32 with at least {n} values, got {} {:?}",
+                        t.dtype(),
+                        t.shape()
+                    ),
+                ));
             }
         }
         let rows = self.rope.shape().first().copied().unwrap_or(0);
         if self.rope.shape() != [rows, dh] || self.rope.dtype() != DType::F32 {
-            return Err(Error::shape(OP, format!("rope table must be f32 [rows, {dh}], got {:?}", self.rope.shape())));
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "rope table must be f32 [rows, {dh}], got {:?}",
+                    self.rope.shape()
+                ),
+            ));
         }
         if rows < self.view_capacity + nq {
             return Err(Error::shape(
                 OP,
-                format!("rope table has {rows} positions; the view and own tokens need {}", self.view_capacity + nq),
+                format!(
+                    "rope table has {rows} positions; the view and own tokens need {}",
+                    self.view_capacity + nq
+                ),
             ));
         }
         let params = Params {
@@ -295,8 +330,14 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let variant = k.variants().attention;
     let constants = [slots.constant()];
     let (pipeline, rows_per_wg) = match variant {
-        AttentionVariant::Subgroup => (k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &constants)?, SUBGROUP_ROWS),
-        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION, "attention", &constants)?, PORTABLE_ROWS),
+        AttentionVariant::Subgroup => (
+            k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &constants)?,
+            SUBGROUP_ROWS,
+        ),
+        AttentionVariant::Portable => (
+            k.pipeline(&shaders::ATTENTION, "attention", &constants)?,
+            PORTABLE_ROWS,
+        ),
     };
     let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
@@ -306,8 +347,23 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         "attention",
         pipeline,
         Some(&params),
-        &[q, ring, own, view, view_len, own_rank, rope, a.out.buffer("attention out")?, a.lse.buffer("attention lse")?, slot_buf],
-        [u32_of(rows.div_ceil(rows_per_wg as usize))?, u32_of(a.kv_heads)?, 1],
+        &[
+            q,
+            ring,
+            own,
+            view,
+            view_len,
+            own_rank,
+            rope,
+            a.out.buffer("attention out")?,
+            a.lse.buffer("attention lse")?,
+            slot_buf,
+        ],
+        [
+            u32_of(rows.div_ceil(rows_per_wg as usize))?,
+            u32_of(a.kv_heads)?,
+            1,
+        ],
     )
 }
 
@@ -316,7 +372,12 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
 /// `a_sum[a_offset + view_capacity + j] += Σ p(q, own token j)`: the own
 /// tokens' columns sit after the view's capacity, where they stay whatever
 /// the view's length (the score EMA of the prefill's block reads them there).
-pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_offset: usize) -> Result<Dispatch> {
+pub fn attention_stats(
+    k: &Kernels,
+    a: &AttentionArgs<'_>,
+    a_sum: &Tensor,
+    a_offset: usize,
+) -> Result<Dispatch> {
     let (mut params, slots) = a.validate()?;
     check_storage(k)?;
     let constants = [slots.constant()];
@@ -333,11 +394,18 @@ pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_off
             let view_tiles = a.view_capacity.div_ceil(tile);
             params.view_tiles = u32_of(view_tiles)?;
             (
-                k.pipeline(&shaders::ATTENTION_STATS_SG, "attention_stats_sg", &constants)?,
+                k.pipeline(
+                    &shaders::ATTENTION_STATS_SG,
+                    "attention_stats_sg",
+                    &constants,
+                )?,
                 view_tiles + a.nq().div_ceil(tile),
             )
         }
-        AttentionVariant::Portable => (k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &constants)?, keys.div_ceil(tile)),
+        AttentionVariant::Portable => (
+            k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &constants)?,
+            keys.div_ceil(tile),
+        ),
     };
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     dispatch(
@@ -345,7 +413,18 @@ pub fn attention_stats(k: &Kernels, a: &AttentionArgs<'_>, a_sum: &Tensor, a_off
         "attention_stats",
         pipeline,
         Some(&params),
-        &[q, ring, own, view, view_len, own_rank, rope, a_sum.buffer("attention a_sum")?, a.lse.buffer("attention lse")?, slot_buf],
+        &[
+            q,
+            ring,
+            own,
+            view,
+            view_len,
+            own_rank,
+            rope,
+            a_sum.buffer("attention a_sum")?,
+            a.lse.buffer("attention lse")?,
+            slot_buf,
+        ],
         [u32_of(workgroups)?, 1, 1],
     )
 }
@@ -424,10 +503,15 @@ pub fn reference(r: &RefInputs<'_>) -> RefOutput {
     let n_view = r.view.len();
     let ranks = own_ranks(r.own_valid);
     // Keys: (is_own, index, position), valid only.
-    let mut keys: Vec<(bool, usize, usize)> = r.view.iter().enumerate().map(|(i, _)| (false, i, i)).collect();
-    for j in 0..nq {
-        if ranks[j] != INVALID {
-            keys.push((true, j, n_view + ranks[j] as usize));
+    let mut keys: Vec<(bool, usize, usize)> = r
+        .view
+        .iter()
+        .enumerate()
+        .map(|(i, _)| (false, i, i))
+        .collect();
+    for (j, &rank) in ranks.iter().enumerate().take(nq) {
+        if rank != INVALID {
+            keys.push((true, j, n_view + rank as usize));
         }
     }
     let kvec = |own: bool, idx: usize, kvh: usize, v: bool| -> &[f32] {
@@ -435,7 +519,10 @@ pub fn reference(r: &RefInputs<'_>) -> RefOutput {
             ((idx * nkv + kvh) * dh, if v { r.own_v } else { r.own_k })
         } else {
             let (slot, tok) = r.view[idx];
-            (((slot * r.positions + tok) * nkv + kvh) * dh, if v { r.ring_v } else { r.ring_k })
+            (
+                ((slot * r.positions + tok) * nkv + kvh) * dh,
+                if v { r.ring_v } else { r.ring_k },
+            )
         };
         &src[base..base + dh]
     };
@@ -450,7 +537,11 @@ pub fn reference(r: &RefInputs<'_>) -> RefOutput {
         let qpos = n_view + ranks[qi] as usize;
         for h in 0..nh {
             let kvh = h / g;
-            let qv = rope_f64(&r.q[(qi * nh + h) * dh..(qi * nh + h + 1) * dh], qpos, r.theta);
+            let qv = rope_f64(
+                &r.q[(qi * nh + h) * dh..(qi * nh + h + 1) * dh],
+                qpos,
+                r.theta,
+            );
             let mut scores = Vec::with_capacity(keys.len());
             for &(own, idx, pos) in &keys {
                 // The state token (own 0 in D²-VLA mode) sees only itself among own tokens.
@@ -463,7 +554,11 @@ pub fn reference(r: &RefInputs<'_>) -> RefOutput {
                 let s: f64 = qv.iter().zip(&kv).map(|(a, b)| a * b).sum::<f64>() * scale;
                 scores.push(Some(s));
             }
-            let m = scores.iter().flatten().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let m = scores
+                .iter()
+                .flatten()
+                .cloned()
+                .fold(f64::NEG_INFINITY, f64::max);
             let l: f64 = scores.iter().flatten().map(|s| (s - m).exp()).sum();
             lse[qi * nh + h] = m + l.ln();
             for (&(own, idx, _), s) in keys.iter().zip(&scores) {

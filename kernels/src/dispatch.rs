@@ -23,7 +23,7 @@ pub struct Dispatch {
 
 impl Dispatch {
     pub fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
-        if self.workgroups.iter().any(|&n| n == 0) {
+        if self.workgroups.contains(&0) {
             return;
         }
         pass.set_pipeline(&self.pipeline);
@@ -107,7 +107,10 @@ impl StageTimer {
     pub fn run(&self, gpu: &Gpu, stages: &[Vec<&Dispatch>]) -> Result<Vec<std::time::Duration>> {
         let n = stages.len() as u32;
         if n > self.stages {
-            return Err(Error::Invalid { op: "stage timer", detail: format!("{n} stages, the timer holds {}", self.stages) });
+            return Err(Error::Invalid {
+                op: "stage timer",
+                detail: format!("{n} stages, the timer holds {}", self.stages),
+            });
         }
         let commands = gpu.scoped("recording timed stages", || {
             let mut enc = gpu.device().create_command_encoder(&Default::default());
@@ -132,20 +135,28 @@ impl StageTimer {
         gpu.submit_and_wait("running timed stages", commands)?;
         let (tx, rx) = std::sync::mpsc::channel();
         let bytes = u64::from(2 * n) * wgpu::QUERY_SIZE as u64;
-        self.readback.map_async(wgpu::MapMode::Read, ..bytes, move |r| {
-            let _ = tx.send(r);
-        });
+        self.readback
+            .map_async(wgpu::MapMode::Read, ..bytes, move |r| {
+                let _ = tx.send(r);
+            });
         gpu.wait("reading timestamps")?;
-        rx.recv().map_err(|e| Error::Readback(e.to_string()))?.map_err(|e| Error::Readback(e.to_string()))?;
+        rx.recv()
+            .map_err(|e| Error::Readback(e.to_string()))?
+            .map_err(|e| Error::Readback(e.to_string()))?;
         let ticks: Vec<u64> = {
-            let view = self.readback.get_mapped_range(..bytes).map_err(|e| Error::Readback(e.to_string()))?;
+            let view = self
+                .readback
+                .get_mapped_range(..bytes)
+                .map_err(|e| Error::Readback(e.to_string()))?;
             bytemuck::cast_slice(&view).to_vec()
         };
         self.readback.unmap();
         let period = f64::from(gpu.queue().get_timestamp_period());
         Ok(ticks
             .chunks(2)
-            .map(|t| std::time::Duration::from_nanos((t[1].saturating_sub(t[0]) as f64 * period) as u64))
+            .map(|t| {
+                std::time::Duration::from_nanos((t[1].saturating_sub(t[0]) as f64 * period) as u64)
+            })
             .collect())
     }
 }
@@ -200,7 +211,10 @@ impl PipelineCache {
         if shader.needs_subgroups && !gpu.features().contains(wgpu::Features::SUBGROUP) {
             return Err(Error::Invalid {
                 op: "building a pipeline",
-                detail: format!("{}::{entry} needs subgroups, which this device lacks", shader.name),
+                detail: format!(
+                    "{}::{entry} needs subgroups, which this device lacks",
+                    shader.name
+                ),
             });
         }
         let key = format!("{}::{entry}::{constants:?}::{layout:?}", shader.name);
@@ -209,10 +223,12 @@ impl PipelineCache {
             return Ok(p.clone());
         }
         let pipeline = gpu.scoped(&format!("building pipeline {key}"), || {
-            let module = gpu.device().create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some(shader.name),
-                source: wgpu::ShaderSource::Wgsl(shader.source().into()),
-            });
+            let module = gpu
+                .device()
+                .create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(shader.name),
+                    source: wgpu::ShaderSource::Wgsl(shader.source().into()),
+                });
             let pipeline_layout = layout.map(|bindings| {
                 let entries: Vec<_> = bindings
                     .iter()
@@ -223,7 +239,9 @@ impl PipelineCache {
                         ty: wgpu::BindingType::Buffer {
                             ty: match b {
                                 Binding::Uniform => wgpu::BufferBindingType::Uniform,
-                                Binding::Read => wgpu::BufferBindingType::Storage { read_only: true },
+                                Binding::Read => {
+                                    wgpu::BufferBindingType::Storage { read_only: true }
+                                }
                                 Binding::ReadWrite => {
                                     wgpu::BufferBindingType::Storage { read_only: false }
                                 }
@@ -234,27 +252,31 @@ impl PipelineCache {
                         count: None,
                     })
                     .collect();
-                let bgl = gpu.device().create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                    label: Some(entry),
-                    entries: &entries,
-                });
-                gpu.device().create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                    label: Some(entry),
-                    bind_group_layouts: &[Some(&bgl)],
-                    immediate_size: 0,
-                })
+                let bgl = gpu
+                    .device()
+                    .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                        label: Some(entry),
+                        entries: &entries,
+                    });
+                gpu.device()
+                    .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                        label: Some(entry),
+                        bind_group_layouts: &[Some(&bgl)],
+                        immediate_size: 0,
+                    })
             });
-            gpu.device().create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(entry),
-                layout: pipeline_layout.as_ref(),
-                module: &module,
-                entry_point: Some(entry),
-                compilation_options: wgpu::PipelineCompilationOptions {
-                    constants,
-                    zero_initialize_workgroup_memory: false,
-                },
-                cache: None,
-            })
+            gpu.device()
+                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                    label: Some(entry),
+                    layout: pipeline_layout.as_ref(),
+                    module: &module,
+                    entry_point: Some(entry),
+                    compilation_options: wgpu::PipelineCompilationOptions {
+                        constants,
+                        zero_initialize_workgroup_memory: false,
+                    },
+                    cache: None,
+                })
         })?;
         map.insert(key, pipeline.clone());
         Ok(pipeline)
@@ -282,11 +304,12 @@ pub fn dispatch<U: bytemuck::Pod>(
         let ubuf = uniform.map(|u| {
             use wgpu::util::DeviceExt;
             gpu.count_buffer();
-            gpu.device().create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: bytemuck::bytes_of(u),
-                usage: wgpu::BufferUsages::UNIFORM,
-            })
+            gpu.device()
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some(label),
+                    contents: bytemuck::bytes_of(u),
+                    usage: wgpu::BufferUsages::UNIFORM,
+                })
         });
         let mut entries = Vec::new();
         let first = if let Some(b) = &ubuf {

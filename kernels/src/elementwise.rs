@@ -45,7 +45,11 @@ fn dense<'t>(op: &'static str, what: &str, t: &'t Tensor) -> Result<&'t wgpu::Bu
             found: t.dtype().to_string(),
         });
     }
-    let leading = if t.shape().len() <= 1 { 1 } else { t.shape()[0] };
+    let leading = if t.shape().len() <= 1 {
+        1
+    } else {
+        t.shape()[0]
+    };
     if t.row_words() * leading != t.len() {
         return Err(Error::Invalid {
             op,
@@ -64,7 +68,11 @@ struct Span<'a> {
 
 impl Span<'_> {
     fn whole(n: usize) -> Self {
-        Span { n, src_off: Offset::Fixed(0), dst_off: Offset::Fixed(0) }
+        Span {
+            n,
+            src_off: Offset::Fixed(0),
+            dst_off: Offset::Fixed(0),
+        }
     }
 }
 
@@ -72,13 +80,21 @@ fn build(
     k: &Kernels,
     op: &'static str,
     entry: &str,
-    Span { n, src_off, dst_off }: Span,
+    Span {
+        n,
+        src_off,
+        dst_off,
+    }: Span,
     scale: f32,
     buffers: &[&wgpu::Buffer],
 ) -> Result<Dispatch> {
     let gpu = k.gpu();
     let vec4 = n % 4 == 0 && src_off.is_multiple_of(4) && dst_off.is_multiple_of(4);
-    let (shader, per) = if vec4 { (&shaders::ELEMENTWISE_V4, 4) } else { (&shaders::ELEMENTWISE, 1) };
+    let (shader, per) = if vec4 {
+        (&shaders::ELEMENTWISE_V4, 4)
+    } else {
+        (&shaders::ELEMENTWISE, 1)
+    };
     let mut slots = SlotTable::default();
     let params = Params {
         n: u32_of(op, n / per)?,
@@ -97,11 +113,23 @@ fn build(
         use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
         let dummy = k.dummy.buffer("dummy")?;
         bufs.extend([dummy, slots.buffer(dummy)?]);
-        k.pipeline_with_layout(shader, entry, &constants, &[Uniform, Read, ReadWrite, Read, Read])?
+        k.pipeline_with_layout(
+            shader,
+            entry,
+            &constants,
+            &[Uniform, Read, ReadWrite, Read, Read],
+        )?
     } else {
         k.pipeline(shader, entry, &constants)?
     };
-    dispatch(gpu, op, pipeline, Some(&params), &bufs, grid_1d(gpu, groups))
+    dispatch(
+        gpu,
+        op,
+        pipeline,
+        Some(&params),
+        &bufs,
+        grid_1d(gpu, groups),
+    )
 }
 
 fn distinct(op: &'static str, a: &wgpu::Buffer, b: &wgpu::Buffer, what: &str) -> Result<()> {
@@ -117,11 +145,20 @@ fn distinct(op: &'static str, a: &wgpu::Buffer, b: &wgpu::Buffer, what: &str) ->
 /// `out = a + b`, all three f32 of one shape.
 pub fn add(k: &Kernels, a: &Tensor, b: &Tensor, out: &Tensor) -> Result<Dispatch> {
     const OP: &str = "add";
-    let (ab, bb, ob) = (dense(OP, "a", a)?, dense(OP, "b", b)?, dense(OP, "out", out)?);
+    let (ab, bb, ob) = (
+        dense(OP, "a", a)?,
+        dense(OP, "b", b)?,
+        dense(OP, "out", out)?,
+    );
     if a.shape() != b.shape() || a.shape() != out.shape() {
         return Err(Error::shape(
             OP,
-            format!("a {:?}, b {:?} and out {:?} must have one shape", a.shape(), b.shape(), out.shape()),
+            format!(
+                "a {:?}, b {:?} and out {:?} must have one shape",
+                a.shape(),
+                b.shape(),
+                out.shape()
+            ),
         ));
     }
     distinct(OP, ab, ob, "a and out (use add_inplace)")?;
@@ -134,20 +171,41 @@ pub fn add_inplace(k: &Kernels, a: &Tensor, b: &Tensor) -> Result<Dispatch> {
     const OP: &str = "add_inplace";
     let (ab, bb) = (dense(OP, "a", a)?, dense(OP, "b", b)?);
     if a.shape() != b.shape() {
-        return Err(Error::shape(OP, format!("a {:?} and b {:?} must have one shape", a.shape(), b.shape())));
+        return Err(Error::shape(
+            OP,
+            format!(
+                "a {:?} and b {:?} must have one shape",
+                a.shape(),
+                b.shape()
+            ),
+        ));
     }
     distinct(OP, ab, bb, "a and b")?;
     build(k, OP, "add_inplace", Span::whole(a.len()), 1.0, &[bb, ab])
 }
 
 /// `dst[dst_offset + i] = src[src_offset + i]` for `i < n`.
-pub fn copy(k: &Kernels, src: &Tensor, src_offset: usize, dst: &Tensor, dst_offset: usize, n: usize) -> Result<Dispatch> {
+pub fn copy(
+    k: &Kernels,
+    src: &Tensor,
+    src_offset: usize,
+    dst: &Tensor,
+    dst_offset: usize,
+    n: usize,
+) -> Result<Dispatch> {
     scaled_copy(k, src, src_offset, dst, dst_offset, n, 1.0)
 }
 
 /// [`copy`] with offsets that may be ring slots read per call (e.g. the
 /// anchor slot's keys out of the slow ring).
-pub fn copy_at(k: &Kernels, src: &Tensor, src_offset: Offset<'_>, dst: &Tensor, dst_offset: Offset<'_>, n: usize) -> Result<Dispatch> {
+pub fn copy_at(
+    k: &Kernels,
+    src: &Tensor,
+    src_offset: Offset<'_>,
+    dst: &Tensor,
+    dst_offset: Offset<'_>,
+    n: usize,
+) -> Result<Dispatch> {
     copy_impl(k, src, src_offset, dst, dst_offset, n, 1.0)
 }
 
@@ -162,7 +220,15 @@ pub fn scaled_copy(
     n: usize,
     scale: f32,
 ) -> Result<Dispatch> {
-    copy_impl(k, src, Offset::Fixed(src_offset), dst, Offset::Fixed(dst_offset), n, scale)
+    copy_impl(
+        k,
+        src,
+        Offset::Fixed(src_offset),
+        dst,
+        Offset::Fixed(dst_offset),
+        n,
+        scale,
+    )
 }
 
 fn copy_impl(
@@ -185,7 +251,11 @@ fn copy_impl(
         k,
         OP,
         "copy",
-        Span { n, src_off: src_offset, dst_off: dst_offset },
+        Span {
+            n,
+            src_off: src_offset,
+            dst_off: dst_offset,
+        },
         scale,
         &[sb, db],
     )
@@ -195,11 +265,21 @@ fn copy_impl(
 
 /// [`add`] in f64.
 pub fn add_reference(a: &[f32], b: &[f32]) -> Vec<f64> {
-    a.iter().zip(b).map(|(&x, &y)| x as f64 + y as f64).collect()
+    a.iter()
+        .zip(b)
+        .map(|(&x, &y)| x as f64 + y as f64)
+        .collect()
 }
 
 /// [`scaled_copy`] in f64: `dst` as it is after the copy.
-pub fn copy_reference(src: &[f32], src_offset: usize, dst: &[f32], dst_offset: usize, n: usize, scale: f32) -> Vec<f64> {
+pub fn copy_reference(
+    src: &[f32],
+    src_offset: usize,
+    dst: &[f32],
+    dst_offset: usize,
+    n: usize,
+    scale: f32,
+) -> Vec<f64> {
     let mut out: Vec<f64> = dst.iter().map(|&v| v as f64).collect();
     for i in 0..n {
         out[dst_offset + i] = scale as f64 * src[src_offset + i] as f64;

@@ -45,7 +45,10 @@ pub fn check_ids(ids: &[u32], vocab: usize) -> Result<()> {
     match ids.iter().position(|&id| id as usize >= vocab) {
         Some(i) => Err(Error::Invalid {
             op: "embedding ids",
-            detail: format!("id {} at position {i} is outside the vocabulary of {vocab}", ids[i]),
+            detail: format!(
+                "id {} at position {i} is outside the vocabulary of {vocab}",
+                ids[i]
+            ),
         }),
         None => Ok(()),
     }
@@ -84,10 +87,16 @@ pub fn embed(
         });
     }
     let &[n] = ids.shape() else {
-        return Err(Error::shape(OP, format!("ids must be 1-D, got {:?}", ids.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("ids must be 1-D, got {:?}", ids.shape()),
+        ));
     };
     let &[vocab, width] = table.shape() else {
-        return Err(Error::shape(OP, format!("the table must be [V, W], got {:?}", table.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("the table must be [V, W], got {:?}", table.shape()),
+        ));
     };
     if table.dtype() == DType::U32 {
         return Err(Error::DType {
@@ -104,13 +113,22 @@ pub fn embed(
         });
     }
     let &[out_rows, out_width] = out.shape() else {
-        return Err(Error::shape(OP, format!("out must be [rows, {width}], got {:?}", out.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("out must be [rows, {width}], got {:?}", out.shape()),
+        ));
     };
     if out_width != width || out.row_words() != width {
-        return Err(Error::shape(OP, format!("out must be dense [rows, {width}], got {:?}", out.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("out must be dense [rows, {width}], got {:?}", out.shape()),
+        ));
     }
     if out_row.checked_add(n).is_none_or(|end| end > out_rows) {
-        return Err(Error::shape(OP, format!("{n} rows from row {out_row} do not fit in out's {out_rows} rows")));
+        return Err(Error::shape(
+            OP,
+            format!("{n} rows from row {out_row} do not fit in out's {out_rows} rows"),
+        ));
     }
     if !scale.is_finite() {
         return Err(Error::Invalid {
@@ -122,7 +140,11 @@ pub fn embed(
     let (ids_buf, out_buf) = (ids.buffer("embedding ids")?, out.buffer("embedding out")?);
     let words = table.dtype().words(width);
     let bf16 = table.dtype() == DType::BF16;
-    let pipeline = k.pipeline(&shaders::EMBED, "embed", &[("WG", WG as f64), ("TABLE_BF16", bf16 as u32 as f64)])?;
+    let pipeline = k.pipeline(
+        &shaders::EMBED,
+        "embed",
+        &[("WG", WG as f64), ("TABLE_BF16", bf16 as u32 as f64)],
+    )?;
     let groups = u32_of(OP, n)?;
     table
         .parts()
@@ -142,7 +164,14 @@ pub fn embed(
                 first_part: (i == 0) as u32,
                 _pad: [0; 2],
             };
-            dispatch(gpu, OP, pipeline.clone(), Some(&params), &[ids_buf, &part.buffer, out_buf], grid_1d(gpu, groups))
+            dispatch(
+                gpu,
+                OP,
+                pipeline.clone(),
+                Some(&params),
+                &[ids_buf, &part.buffer, out_buf],
+                grid_1d(gpu, groups),
+            )
         })
         .collect()
 }
@@ -156,7 +185,13 @@ pub fn embed_reference(ids: &[u32], table: &[f32], width: usize, scale: f32) -> 
     ids.iter()
         .flat_map(|&id| {
             let id = id as usize;
-            (0..width).map(move |e| if id < vocab { scale as f64 * table[id * width + e] as f64 } else { 0.0 })
+            (0..width).map(move |e| {
+                if id < vocab {
+                    scale as f64 * table[id * width + e] as f64
+                } else {
+                    0.0
+                }
+            })
         })
         .collect()
 }

@@ -29,7 +29,9 @@ pub enum Error {
         expected: String,
         found: String,
     },
-    #[error("{what} needs {needed} bytes in one binding, above the adapter's limit of {limit} bytes")]
+    #[error(
+        "{what} needs {needed} bytes in one binding, above the adapter's limit of {limit} bytes"
+    )]
     TooLarge {
         what: String,
         needed: u64,

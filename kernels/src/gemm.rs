@@ -60,8 +60,14 @@ impl GemmVariant {
     /// Output rows × W rows one workgroup covers.
     fn tile(self) -> (usize, usize) {
         let t = match self {
-            GemmVariant::Subgroup => Tile { m: SG_ROWS, n: 2 * SG_LANES },
-            GemmVariant::RegisterBlocked => Tile { m: 8 * RB_LANES.m, n: 8 * RB_LANES.n },
+            GemmVariant::Subgroup => Tile {
+                m: SG_ROWS,
+                n: 2 * SG_LANES,
+            },
+            GemmVariant::RegisterBlocked => Tile {
+                m: 8 * RB_LANES.m,
+                n: 8 * RB_LANES.n,
+            },
             GemmVariant::Tiled => TILED,
         };
         (t.m as usize, t.n as usize)
@@ -71,7 +77,10 @@ impl GemmVariant {
     fn lanes(self) -> Vec<(&'static str, f64)> {
         match self {
             GemmVariant::Subgroup => vec![("SG_WG", SG_LANES as f64)],
-            GemmVariant::RegisterBlocked => vec![("RB_WG_X", RB_LANES.n as f64), ("RB_WG_Y", RB_LANES.m as f64)],
+            GemmVariant::RegisterBlocked => vec![
+                ("RB_WG_X", RB_LANES.n as f64),
+                ("RB_WG_Y", RB_LANES.m as f64),
+            ],
             GemmVariant::Tiled => Vec::new(),
         }
     }
@@ -237,7 +246,15 @@ pub fn gemm_into(
     epilogue: Epilogue<'_>,
     out: OutSlice<'_>,
 ) -> Result<Vec<Dispatch>> {
-    gemm_impl(k, x, w, bias, epilogue, out.tensor, Some((out.offset, out.stride)))
+    gemm_impl(
+        k,
+        x,
+        w,
+        bias,
+        epilogue,
+        out.tensor,
+        Some((out.offset, out.stride)),
+    )
 }
 
 fn gemm_impl(
@@ -267,9 +284,12 @@ fn gemm_impl(
         });
     }
     if wk != kd {
-        return Err(Error::shape(OP, format!("X is [{m}, {kd}] but W is [{n}, {wk}]")));
+        return Err(Error::shape(
+            OP,
+            format!("X is [{m}, {kd}] but W is [{n}, {wk}]"),
+        ));
     }
-    if w.row_words() % 4 != 0 {
+    if !w.row_words().is_multiple_of(4) {
         return Err(Error::Invalid {
             op: OP,
             detail: "W rows must be padded to 16 bytes (build it with Tensor::weight)".into(),
@@ -278,7 +298,10 @@ fn gemm_impl(
     let geglu = matches!(epilogue, Epilogue::GeGlu);
     let n_out = if geglu {
         if n % 2 != 0 {
-            return Err(Error::shape(OP, format!("GeGLU needs an even number of W rows, got {n}")));
+            return Err(Error::shape(
+                OP,
+                format!("GeGLU needs an even number of W rows, got {n}"),
+            ));
         }
         n / 2
     } else {
@@ -290,21 +313,44 @@ fn gemm_impl(
     let mut valid_buf = k.dummy.buffer("dummy")?;
     if let Epilogue::KvResidual(r) = &epilogue {
         if n % 2 != 0 {
-            return Err(Error::shape(OP, format!("the KV residual needs N = 2·kv, got N = {n}")));
+            return Err(Error::shape(
+                OP,
+                format!("the KV residual needs N = 2·kv, got N = {n}"),
+            ));
         }
         let kv = n / 2;
         let block = m * kv;
         if r.anchor.dtype() != DType::F32 {
-            return Err(Error::DType { op: OP, expected: "f32 anchor".into(), found: r.anchor.dtype().to_string() });
+            return Err(Error::DType {
+                op: OP,
+                expected: "f32 anchor".into(),
+                found: r.anchor.dtype().to_string(),
+            });
         }
-        r.anchor_k_offset.check_fits(OP, "anchor K", block, r.anchor.len())?;
-        r.anchor_v_offset.check_fits(OP, "anchor V", block, r.anchor.len())?;
-        r.out_k_offset.check_fits(OP, "refined K in Y", block, y.len())?;
-        r.out_v_offset.check_fits(OP, "refined V in Y", block, y.len())?;
-        check_whole(OP, "the anchor", r.anchor, &[r.anchor_k_offset, r.anchor_v_offset])?;
+        r.anchor_k_offset
+            .check_fits(OP, "anchor K", block, r.anchor.len())?;
+        r.anchor_v_offset
+            .check_fits(OP, "anchor V", block, r.anchor.len())?;
+        r.out_k_offset
+            .check_fits(OP, "refined K in Y", block, y.len())?;
+        r.out_v_offset
+            .check_fits(OP, "refined V in Y", block, y.len())?;
+        check_whole(
+            OP,
+            "the anchor",
+            r.anchor,
+            &[r.anchor_k_offset, r.anchor_v_offset],
+        )?;
         check_whole(OP, "Y", y, &[r.out_k_offset, r.out_v_offset])?;
         if r.valid.dtype() != DType::U32 || r.valid.len() < m {
-            return Err(Error::shape(OP, format!("validity must be u32 with {m} values, got {} {:?}", r.valid.dtype(), r.valid.shape())));
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "validity must be u32 with {m} values, got {} {:?}",
+                    r.valid.dtype(),
+                    r.valid.shape()
+                ),
+            ));
         }
         kv_params = (
             u32_of(OP, kv)?,
@@ -319,35 +365,60 @@ fn gemm_impl(
         valid_buf = r.valid.buffer("KV residual validity")?;
     } else if let Some((offset, stride)) = slice {
         if y.dtype() != DType::F32 {
-            return Err(Error::DType { op: OP, expected: "f32 Y".into(), found: y.dtype().to_string() });
+            return Err(Error::DType {
+                op: OP,
+                expected: "f32 Y".into(),
+                found: y.dtype().to_string(),
+            });
         }
         if stride < n_out {
-            return Err(Error::shape(OP, format!("Y row stride {stride} is below the row length {n_out}")));
+            return Err(Error::shape(
+                OP,
+                format!("Y row stride {stride} is below the row length {n_out}"),
+            ));
         }
         if m > 0 {
             let extent = (m - 1) * stride + n_out;
-            offset.check_fits(OP, &format!("Y rows [{m}, {n_out}] at stride {stride}"), extent, y.len())?;
+            offset.check_fits(
+                OP,
+                &format!("Y rows [{m}, {n_out}] at stride {stride}"),
+                extent,
+                y.len(),
+            )?;
         }
         check_whole(OP, "Y", y, &[offset])?;
     } else {
         let (ym, yn) = dims2(OP, "Y", y)?;
         if (ym, yn) != (m, n_out) {
-            return Err(Error::shape(OP, format!("Y must be [{m}, {n_out}], got [{ym}, {yn}]")));
+            return Err(Error::shape(
+                OP,
+                format!("Y must be [{m}, {n_out}], got [{ym}, {yn}]"),
+            ));
         }
     }
     if slice.is_some() && matches!(epilogue, Epilogue::KvResidual(_)) {
-        return Err(Error::Invalid { op: OP, detail: "the KV residual places its output by its own offsets".into() });
+        return Err(Error::Invalid {
+            op: OP,
+            detail: "the KV residual places its output by its own offsets".into(),
+        });
     }
     let (y_off, y_stride) = slice.unwrap_or((Offset::Fixed(0), y.row_words()));
     let y_off = slots.encode(OP, "Y offset", y_off, 1)?;
     if let Some(b) = bias {
         if b.dtype() != DType::F32 || b.shape() != [n] {
-            return Err(Error::shape(OP, format!("bias must be f32 [{n}], got {} {:?}", b.dtype(), b.shape())));
+            return Err(Error::shape(
+                OP,
+                format!("bias must be f32 [{n}], got {} {:?}", b.dtype(), b.shape()),
+            ));
         }
     }
     let (gate_buf, g_offset, g_stride) = match epilogue {
         Epilogue::KvResidual(r) => (r.anchor.buffer("KV residual anchor")?, 0, 0),
-        Epilogue::GatedResidual { gate, offset, row_stride } => {
+        Epilogue::GatedResidual {
+            gate,
+            offset,
+            row_stride,
+        } => {
             let last = offset + m.saturating_sub(1) * row_stride + n;
             if gate.dtype() != DType::F32 || last > gate.len() {
                 return Err(Error::shape(
@@ -373,7 +444,7 @@ fn gemm_impl(
         ("W_BF16", (w.dtype() == DType::BF16) as u32 as f64),
         ("HAS_BIAS", bias.is_some() as u32 as f64),
         ("EPILOGUE", epilogue.code() as f64),
-        ("X_VEC4", (x.row_words() % 4 == 0) as u32 as f64),
+        ("X_VEC4", x.row_words().is_multiple_of(4) as u32 as f64),
         slots.constant(),
     ];
     constants.extend(variant.lanes());
@@ -426,7 +497,16 @@ fn gemm_impl(
             "gemm",
             pipeline.clone(),
             Some(&params),
-            &[x_buf, &part.buffer, bias_buf, gate_buf, y_buf, x_buf, valid_buf, slot_buf],
+            &[
+                x_buf,
+                &part.buffer,
+                bias_buf,
+                gate_buf,
+                y_buf,
+                x_buf,
+                valid_buf,
+                slot_buf,
+            ],
             groups,
         )?);
     }
@@ -467,7 +547,11 @@ pub enum RefEpilogue<'a> {
     GeluTanh,
     Silu,
     Residual,
-    GatedResidual { gate: &'a [f32], offset: usize, row_stride: usize },
+    GatedResidual {
+        gate: &'a [f32],
+        offset: usize,
+        row_stride: usize,
+    },
     GeGlu,
 }
 
@@ -498,15 +582,18 @@ pub fn reference_entry(
         RefEpilogue::GeluTanh => gelu_tanh(a(j)),
         RefEpilogue::Silu => silu(a(j)),
         RefEpilogue::Residual => y_old as f64 + a(j),
-        RefEpilogue::GatedResidual { gate, offset, row_stride } => {
-            y_old as f64 + gate[offset + m * row_stride + j] as f64 * a(j)
-        }
+        RefEpilogue::GatedResidual {
+            gate,
+            offset,
+            row_stride,
+        } => y_old as f64 + gate[offset + m * row_stride + j] as f64 * a(j),
         RefEpilogue::GeGlu => gelu_tanh(a(2 * j)) * a(2 * j + 1),
     }
 }
 
 /// CPU reference for the whole GEMM: `y` holds the old Y on entry
 /// (`[M, N]`, or `[M, N/2]` for GeGLU) and the result on return.
+#[allow(clippy::too_many_arguments)]
 pub fn reference(
     x: &[f32],
     w: &[f32],
@@ -517,7 +604,11 @@ pub fn reference(
     epilogue: RefEpilogue<'_>,
     y: &mut [f32],
 ) {
-    let n_out = if matches!(epilogue, RefEpilogue::GeGlu) { n / 2 } else { n };
+    let n_out = if matches!(epilogue, RefEpilogue::GeGlu) {
+        n / 2
+    } else {
+        n
+    };
     for mi in 0..m {
         for j in 0..n_out {
             let i = mi * n_out + j;

@@ -264,11 +264,15 @@ impl Gpu {
 
     /// Buffers created through this crate on this device so far.
     pub fn buffers_created(&self) -> u64 {
-        self.health.buffers_created.load(std::sync::atomic::Ordering::Relaxed)
+        self.health
+            .buffers_created
+            .load(std::sync::atomic::Ordering::Relaxed)
     }
 
     pub(crate) fn count_buffer(&self) {
-        self.health.buffers_created.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.health
+            .buffers_created
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     }
 
     pub fn device(&self) -> &wgpu::Device {
@@ -340,7 +344,13 @@ impl Gpu {
 
     /// An error if the device was lost or a call outside a scope failed.
     pub fn check(&self) -> Result<()> {
-        if let Some(msg) = self.health.lost.lock().unwrap_or_else(|p| p.into_inner()).clone() {
+        if let Some(msg) = self
+            .health
+            .lost
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+        {
             return Err(Error::DeviceLost(msg));
         }
         if let Some(msg) = self

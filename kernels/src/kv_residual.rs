@@ -28,7 +28,14 @@ pub fn kv_residual(
     residual: KvResidual<'_>,
     out: &Tensor,
 ) -> Result<Vec<Dispatch>> {
-    gemm::gemm(k, hidden, fc2, fc2_bias, Epilogue::KvResidual(residual), out)
+    gemm::gemm(
+        k,
+        hidden,
+        fc2,
+        fc2_bias,
+        Epilogue::KvResidual(residual),
+        out,
+    )
 }
 
 /// The unfused reference: the linear layer in f64, then the residual.
@@ -54,12 +61,19 @@ pub fn reference(
         let h = &hidden[s * m_a..(s + 1) * m_a];
         let delta = |n: usize| -> f64 {
             let w = &fc2[n * m_a..(n + 1) * m_a];
-            h.iter().zip(w).map(|(&a, &b)| a as f64 * b as f64).sum::<f64>()
+            h.iter()
+                .zip(w)
+                .map(|(&a, &b)| a as f64 * b as f64)
+                .sum::<f64>()
                 + fc2_bias.map_or(0.0, |b| b[n] as f64)
         };
         for n in 0..kv {
             let i = s * kv + n;
-            let (dk, dv) = if valid[s] { (tk * delta(n), tv * delta(kv + n)) } else { (0.0, 0.0) };
+            let (dk, dv) = if valid[s] {
+                (tk * delta(n), tv * delta(kv + n))
+            } else {
+                (0.0, 0.0)
+            };
             k_ref[i] = anchor_k[i] as f64 + dk;
             v_ref[i] = anchor_v[i] as f64 + dv;
         }

@@ -116,7 +116,10 @@ impl Kernels {
         Kernels {
             gpu: gpu.clone(),
             cache: PipelineCache::default(),
-            variants: Variants { gemm: GemmVariant::RegisterBlocked, ..variants },
+            variants: Variants {
+                gemm: GemmVariant::RegisterBlocked,
+                ..variants
+            },
             dummy: Tensor::zeros(gpu, &[4], DType::F32)?,
         }
         .with_gemm_variant(variants.gemm)

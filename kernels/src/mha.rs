@@ -114,7 +114,11 @@ pub struct MhaTiling {
 impl MhaTiling {
     pub(crate) fn from_env() -> Result<Self> {
         Ok(MhaTiling {
-            rows: env_size("D2VLA_MHA_ROWS", |n| n == BLOCK || n == MAX_ROWS, "16 or 32")?,
+            rows: env_size(
+                "D2VLA_MHA_ROWS",
+                |n| n == BLOCK || n == MAX_ROWS,
+                "16 or 32",
+            )?,
             keys: env_size(
                 "D2VLA_MHA_KEYS",
                 |n| n.is_multiple_of(BLOCK) && (BLOCK..=MAX_KEYS).contains(&n),
@@ -182,7 +186,10 @@ fn check_slice(
     if t.row_words() != row_len {
         return Err(Error::Invalid {
             op: OP,
-            detail: format!("{what} {:?} has padded rows; mha reads dense storage", t.shape()),
+            detail: format!(
+                "{what} {:?} has padded rows; mha reads dense storage",
+                t.shape()
+            ),
         });
     }
     if stride < width {
@@ -195,8 +202,21 @@ fn check_slice(
     let extent = (rows - 1)
         .checked_mul(stride)
         .and_then(|e| e.checked_add(width))
-        .ok_or_else(|| Error::shape(OP, format!("{what}: {rows} rows at stride {stride} overflow")))?;
-    offset.check_fits(OP, &format!("{what} ({rows} rows of {width}, stride {stride}, in {:?})", t.shape()), extent, t.len())
+        .ok_or_else(|| {
+            Error::shape(
+                OP,
+                format!("{what}: {rows} rows at stride {stride} overflow"),
+            )
+        })?;
+    offset.check_fits(
+        OP,
+        &format!(
+            "{what} ({rows} rows of {width}, stride {stride}, in {:?})",
+            t.shape()
+        ),
+        extent,
+        t.len(),
+    )
 }
 
 impl MhaArgs<'_> {
@@ -233,7 +253,14 @@ impl MhaArgs<'_> {
         check_slice("q", self.q, self.q_offset, self.q_stride, q_rows, width)?;
         check_slice("k", self.k, self.k_offset, self.k_stride, k_rows, width)?;
         check_slice("v", self.v, self.v_offset, self.v_stride, k_rows, width)?;
-        check_slice("out", self.out, self.out_offset, self.out_stride, q_rows, width)?;
+        check_slice(
+            "out",
+            self.out,
+            self.out_offset,
+            self.out_stride,
+            q_rows,
+            width,
+        )?;
         if let Some(m) = self.key_valid {
             if m.dtype() != DType::U32 {
                 return Err(Error::DType {
@@ -263,7 +290,11 @@ impl MhaArgs<'_> {
             && [self.q_offset, self.k_offset, self.v_offset, self.out_offset]
                 .iter()
                 .all(|o| o.is_multiple_of(4));
-        let units = if vec4 { self.head_dim / 4 } else { self.head_dim };
+        let units = if vec4 {
+            self.head_dim / 4
+        } else {
+            self.head_dim
+        };
         // Few keys (the editor's Dl: 32) leave a 16-query block with only
         // two score tasks; 32 queries give the lanes twice the work per load
         // of values (measured 10 % faster there).
@@ -346,7 +377,11 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         v_off,
         o_off,
     };
-    let shader = if t.vec4 { &shaders::MHA_V4 } else { &shaders::MHA };
+    let shader = if t.vec4 {
+        &shaders::MHA_V4
+    } else {
+        &shaders::MHA
+    };
     let constants = [
         ("WG", t.lanes as f64),
         ("BR", t.rows as f64),
@@ -422,7 +457,11 @@ pub fn reference<'a>(a: &RefArgs<'a>) -> Vec<f64> {
                     .iter()
                     .map(|&j| {
                         let kj = key(a.k, a.k_offset, a.k_stride, j);
-                        a.scale as f64 * q.iter().zip(kj).map(|(&x, &y)| x as f64 * y as f64).sum::<f64>()
+                        a.scale as f64
+                            * q.iter()
+                                .zip(kj)
+                                .map(|(&x, &y)| x as f64 * y as f64)
+                                .sum::<f64>()
                     })
                     .collect();
                 let max = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);

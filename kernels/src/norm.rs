@@ -45,7 +45,10 @@ uniform! {
 /// can be tested on a CPU adapter (read once, by [`crate::Variants`]).
 pub(crate) fn row_lanes(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
     if let Some(v) = env {
-        let max = gpu.limits().max_compute_invocations_per_workgroup.min(MAX_ROW_LANES);
+        let max = gpu
+            .limits()
+            .max_compute_invocations_per_workgroup
+            .min(MAX_ROW_LANES);
         return match v.parse::<u32>() {
             Ok(n) if n.is_power_of_two() && n <= max => Ok(n),
             _ => Err(Error::Invalid {
@@ -75,9 +78,16 @@ pub(crate) fn rows_width(op: &'static str, what: &str, t: &Tensor) -> Result<(us
         });
     }
     let Some(&width) = t.shape().last() else {
-        return Err(Error::shape(op, format!("{what} must have at least one dimension")));
+        return Err(Error::shape(
+            op,
+            format!("{what} must have at least one dimension"),
+        ));
     };
-    let leading = if t.shape().len() == 1 { 1 } else { t.shape()[0] };
+    let leading = if t.shape().len() == 1 {
+        1
+    } else {
+        t.shape()[0]
+    };
     if t.row_words() * leading != t.len() {
         return Err(Error::Invalid {
             op,
@@ -103,7 +113,10 @@ fn check_xy(op: &'static str, x: &Tensor, y: &Tensor) -> Result<(usize, usize)> 
     let (rows, width) = rows_width(op, "x", x)?;
     rows_width(op, "y", y)?;
     if y.shape() != x.shape() {
-        return Err(Error::shape(op, format!("y must have x's shape {:?}, got {:?}", x.shape(), y.shape())));
+        return Err(Error::shape(
+            op,
+            format!("y must have x's shape {:?}, got {:?}", x.shape(), y.shape()),
+        ));
     }
     if width == 0 {
         return Err(Error::shape(op, "rows of width 0 have no norm"));
@@ -126,7 +139,10 @@ fn check_vector(op: &'static str, what: &str, t: &Tensor, width: usize) -> Resul
         });
     }
     if t.shape() != [width] {
-        return Err(Error::shape(op, format!("{what} must be [{width}], got {:?}", t.shape())));
+        return Err(Error::shape(
+            op,
+            format!("{what} must be [{width}], got {:?}", t.shape()),
+        ));
     }
     Ok(())
 }
@@ -144,12 +160,23 @@ fn build(
     let vec4 = [params.width, params.cond_stride, params.cond_offset]
         .iter()
         .all(|v| v % 4 == 0);
-    let (shader, per) = if vec4 { (&shaders::NORM_V4, 4) } else { (&shaders::NORM, 1) };
+    let (shader, per) = if vec4 {
+        (&shaders::NORM_V4, 4)
+    } else {
+        (&shaders::NORM, 1)
+    };
     params.width_v = params.width / per;
     params.cond_stride /= per;
     params.cond_offset /= per;
     let pipeline = k.pipeline(shader, entry, &[("WG", k.variants().row_lanes as f64)])?;
-    dispatch(gpu, op, pipeline, Some(&params), buffers, grid_1d(gpu, params.rows))
+    dispatch(
+        gpu,
+        op,
+        pipeline,
+        Some(&params),
+        buffers,
+        grid_1d(gpu, params.rows),
+    )
 }
 
 /// `y = x·rsqrt(mean(x²)+eps)·(1+w)` over each row; `w` is f32 `[W]`.
@@ -168,7 +195,13 @@ pub fn rms_norm(k: &Kernels, x: &Tensor, w: &Tensor, eps: f32, y: &Tensor) -> Re
         cond_offset: 0,
         _pad: 0,
     };
-    build(k, OP, "rms_norm", params, &[x.buffer("x")?, y.buffer("y")?, w.buffer("w")?])
+    build(
+        k,
+        OP,
+        "rms_norm",
+        params,
+        &[x.buffer("x")?, y.buffer("y")?, w.buffer("w")?],
+    )
 }
 
 /// Where [`ada_rms_norm`] finds each row's `scale` and `shift`: x row `r`
@@ -192,7 +225,11 @@ impl<'a> Condition<'a> {
         Condition {
             m,
             offset: 0,
-            row_stride: if broadcast { 0 } else { m.shape().get(1).copied().unwrap_or(0) },
+            row_stride: if broadcast {
+                0
+            } else {
+                m.shape().get(1).copied().unwrap_or(0)
+            },
             rows_per_cond,
         }
     }
@@ -200,7 +237,13 @@ impl<'a> Condition<'a> {
 
 /// Adaptive RMSNorm: `y = x·rsqrt(mean(x²)+eps)·(1+scale)+shift`, with
 /// `scale` and `shift` from `cond` (f32).
-pub fn ada_rms_norm(k: &Kernels, x: &Tensor, cond: Condition<'_>, eps: f32, y: &Tensor) -> Result<Dispatch> {
+pub fn ada_rms_norm(
+    k: &Kernels,
+    x: &Tensor,
+    cond: Condition<'_>,
+    eps: f32,
+    y: &Tensor,
+) -> Result<Dispatch> {
     const OP: &str = "ada_rms_norm";
     let (rows, width) = check_xy(OP, x, y)?;
     check_eps(OP, eps)?;
@@ -240,7 +283,13 @@ pub fn ada_rms_norm(k: &Kernels, x: &Tensor, cond: Condition<'_>, eps: f32, y: &
         cond_offset: u32_of(OP, cond.offset)?,
         _pad: 0,
     };
-    build(k, OP, "ada_rms_norm", params, &[x.buffer("x")?, y.buffer("y")?, m.buffer("condition")?])
+    build(
+        k,
+        OP,
+        "ada_rms_norm",
+        params,
+        &[x.buffer("x")?, y.buffer("y")?, m.buffer("condition")?],
+    )
 }
 
 /// `y = (x−mean)·rsqrt(var+eps)·w + b` over each row (biased variance, as
@@ -273,7 +322,12 @@ pub fn layer_norm(
         OP,
         "layer_norm",
         params,
-        &[x.buffer("x")?, y.buffer("y")?, w.buffer("weight")?, b.buffer("bias")?],
+        &[
+            x.buffer("x")?,
+            y.buffer("y")?,
+            w.buffer("weight")?,
+            b.buffer("bias")?,
+        ],
     )
 }
 
@@ -289,7 +343,9 @@ pub fn rms_norm_reference(x: &[f32], w: &[f32], width: usize, eps: f32) -> Vec<f
     x.chunks(width)
         .flat_map(|row| {
             let r = inv_rms(row, eps);
-            row.iter().zip(w).map(move |(&v, &wi)| v as f64 * r * (1.0 + wi as f64))
+            row.iter()
+                .zip(w)
+                .map(move |(&v, &wi)| v as f64 * r * (1.0 + wi as f64))
         })
         .collect()
 }
@@ -310,7 +366,8 @@ pub fn ada_rms_norm_reference(
             let scale = offset + (i / rows_per_cond) * row_stride;
             let shift = scale + width;
             let r = inv_rms(row, eps);
-            (0..width).map(move |j| row[j] as f64 * r * (1.0 + m[scale + j] as f64) + m[shift + j] as f64)
+            (0..width)
+                .map(move |j| row[j] as f64 * r * (1.0 + m[scale + j] as f64) + m[shift + j] as f64)
         })
         .collect()
 }

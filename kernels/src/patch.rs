@@ -50,12 +50,24 @@ impl PatchGeometry {
     pub fn of(images: &Tensor, patch: usize) -> Result<Self> {
         const OP: &str = "im2col";
         let &[c, ch, h, w] = images.shape() else {
-            return Err(Error::shape(OP, format!("images must be [C, ch, H, W], got {:?}", images.shape())));
+            return Err(Error::shape(
+                OP,
+                format!("images must be [C, ch, H, W], got {:?}", images.shape()),
+            ));
         };
         if patch == 0 || patch > h || patch > w {
-            return Err(Error::shape(OP, format!("patch {patch} does not fit images of {h}×{w}")));
+            return Err(Error::shape(
+                OP,
+                format!("patch {patch} does not fit images of {h}×{w}"),
+            ));
         }
-        Ok(PatchGeometry { images: c, channels: ch, height: h, width: w, patch })
+        Ok(PatchGeometry {
+            images: c,
+            channels: ch,
+            height: h,
+            width: w,
+            patch,
+        })
     }
     /// Patches per image, `T`.
     pub fn tokens(&self) -> usize {
@@ -88,7 +100,12 @@ pub fn im2col(k: &Kernels, images: &Tensor, patch: usize, patches: &Tensor) -> R
     if patches.shape() != [g.rows(), g.patch_len()] || patches.row_words() != g.patch_len() {
         return Err(Error::shape(
             OP,
-            format!("patches must be dense [{}, {}], got {:?}", g.rows(), g.patch_len(), patches.shape()),
+            format!(
+                "patches must be dense [{}, {}], got {:?}",
+                g.rows(),
+                g.patch_len(),
+                patches.shape()
+            ),
         ));
     }
     let gpu = k.gpu();
@@ -135,7 +152,11 @@ pub fn patch_embed(
     if weight.shape().get(1) != Some(&g.patch_len()) {
         return Err(Error::shape(
             "patch_embed",
-            format!("the weight must be [width, {}] (ch·p²), got {:?}", g.patch_len(), weight.shape()),
+            format!(
+                "the weight must be [width, {}] (ch·p²), got {:?}",
+                g.patch_len(),
+                weight.shape()
+            ),
         ));
     }
     let mut out_list = vec![im2col(k, images, patch, patches)?];
@@ -169,7 +190,13 @@ pub fn im2col_reference(images: &[f32], g: PatchGeometry) -> Vec<f32> {
 /// The convolution itself, computed directly in f64 (not through patches):
 /// `out[c·T + py·gw + px, o] = bias[o] + Σ_{k,ky,kx} weight[o, k, ky, kx]·
 /// images[c, k, py·p + ky, px·p + kx]`, with `weight` `[width, ch, p, p]`.
-pub fn conv_reference(images: &[f32], g: PatchGeometry, weight: &[f32], bias: Option<&[f32]>, width: usize) -> Vec<f64> {
+pub fn conv_reference(
+    images: &[f32],
+    g: PatchGeometry,
+    weight: &[f32],
+    bias: Option<&[f32]>,
+    width: usize,
+) -> Vec<f64> {
     let (gh, gw, p, ch) = (g.height / g.patch, g.width / g.patch, g.patch, g.channels);
     let mut out = Vec::with_capacity(g.rows() * width);
     for c in 0..g.images {
@@ -181,7 +208,9 @@ pub fn conv_reference(images: &[f32], g: PatchGeometry, weight: &[f32], bias: Op
                         for ky in 0..p {
                             for kx in 0..p {
                                 let wv = weight[((o * ch + k) * p + ky) * p + kx] as f64;
-                                let iv = images[((c * ch + k) * g.height + py * p + ky) * g.width + px * p + kx] as f64;
+                                let iv = images[((c * ch + k) * g.height + py * p + ky) * g.width
+                                    + px * p
+                                    + kx] as f64;
                                 s += wv * iv;
                             }
                         }

@@ -56,7 +56,9 @@ pub fn mean_scale(heads: usize, queries: usize, steps: usize) -> Result<f32> {
     if n == 0.0 {
         return Err(Error::Invalid {
             op: "score scale",
-            detail: format!("no queries to average over ({heads} heads × {queries} queries × {steps} steps)"),
+            detail: format!(
+                "no queries to average over ({heads} heads × {queries} queries × {steps} steps)"
+            ),
         });
     }
     Ok((1.0 / n) as f32)
@@ -87,13 +89,20 @@ fn u32_of(op: &'static str, v: usize) -> Result<u32> {
 fn score_dims(op: &'static str, scores: &Tensor) -> Result<(usize, usize, usize)> {
     match (scores.dtype(), scores.shape()) {
         (DType::F32, &[r, l, p]) if u32::try_from(scores.len()).is_ok() => Ok((r, l, p)),
-        (d, s) => Err(Error::shape(op, format!("scores must be f32 [R, L, P], got {d} {s:?}"))),
+        (d, s) => Err(Error::shape(
+            op,
+            format!("scores must be f32 [R, L, P], got {d} {s:?}"),
+        )),
     }
 }
 
 fn check_u32(op: &'static str, what: &str, t: &Tensor) -> Result<()> {
     if t.dtype() != DType::U32 {
-        return Err(Error::DType { op, expected: format!("u32 {what}"), found: t.dtype().to_string() });
+        return Err(Error::DType {
+            op,
+            expected: format!("u32 {what}"),
+            found: t.dtype().to_string(),
+        });
     }
     Ok(())
 }
@@ -120,26 +129,48 @@ fn params(r: usize, l: usize, p: usize, capacity: usize) -> Result<Params> {
 const PER: usize = 8;
 
 fn groups(k: &Kernels, items: usize, per: usize) -> Result<[u32; 3]> {
-    Ok(grid_1d(k.gpu(), u32_of("score", items.div_ceil(WG as usize * per))?))
+    Ok(grid_1d(
+        k.gpu(),
+        u32_of("score", items.div_ceil(WG as usize * per))?,
+    ))
 }
 
 /// Sets ρ and the scale in `prm`; returns the buffer the scale is read from.
-fn set_rho_scale<'a>(op: &'static str, k: &'a Kernels, prm: &mut Params, rho: f32, scale: Scale<'a>) -> Result<&'a wgpu::Buffer> {
+fn set_rho_scale<'a>(
+    op: &'static str,
+    k: &'a Kernels,
+    prm: &mut Params,
+    rho: f32,
+    scale: Scale<'a>,
+) -> Result<&'a wgpu::Buffer> {
     if !(rho.is_finite() && (0.0..=1.0).contains(&rho)) {
-        return Err(Error::Invalid { op, detail: format!("rho must be in [0, 1], got {rho}") });
+        return Err(Error::Invalid {
+            op,
+            detail: format!("rho must be in [0, 1], got {rho}"),
+        });
     }
     prm.rho = rho;
     match scale {
         Scale::Fixed(s) => {
             if !s.is_finite() {
-                return Err(Error::Invalid { op, detail: format!("scale must be finite, got {s}") });
+                return Err(Error::Invalid {
+                    op,
+                    detail: format!("scale must be finite, got {s}"),
+                });
             }
             prm.scale = s;
             k.dummy.buffer("dummy")
         }
         Scale::Tensor { values, index } => {
             if values.dtype() != DType::F32 || index >= values.len() {
-                return Err(Error::shape(op, format!("scale index {index} into {} {:?}", values.dtype(), values.shape())));
+                return Err(Error::shape(
+                    op,
+                    format!(
+                        "scale index {index} into {} {:?}",
+                        values.dtype(),
+                        values.shape()
+                    ),
+                ));
             }
             prm.scale_from_buf = 1;
             prm.scale_index = u32_of(op, index)?;
@@ -151,17 +182,38 @@ fn set_rho_scale<'a>(op: &'static str, k: &'a Kernels, prm: &mut Params, rho: f3
 /// The row length of `a_sum`, f32 `[L, A]` with `A ≥ min_cols`.
 fn a_stride(op: &'static str, a_sum: &Tensor, layers: usize, min_cols: usize) -> Result<usize> {
     match (a_sum.dtype(), a_sum.shape()) {
-        (DType::F32, &[al, a]) if al == layers && a >= min_cols && u32::try_from(a_sum.len()).is_ok() => Ok(a),
-        (d, s) => Err(Error::shape(op, format!("a_sum must be f32 [{layers}, ≥{min_cols}], got {d} {s:?}"))),
+        (DType::F32, &[al, a])
+            if al == layers && a >= min_cols && u32::try_from(a_sum.len()).is_ok() =>
+        {
+            Ok(a)
+        }
+        (d, s) => Err(Error::shape(
+            op,
+            format!("a_sum must be f32 [{layers}, ≥{min_cols}], got {d} {s:?}"),
+        )),
     }
 }
 
 /// Builds `entry` (`ema` or `ema_block`) over the explicit seven-binding layout.
-fn ema_dispatch(k: &Kernels, op: &'static str, entry: &str, prm: &Params, buffers: &[&wgpu::Buffer; 6], lanes: usize) -> Result<Dispatch> {
+fn ema_dispatch(
+    k: &Kernels,
+    op: &'static str,
+    entry: &str,
+    prm: &Params,
+    buffers: &[&wgpu::Buffer; 6],
+    lanes: usize,
+) -> Result<Dispatch> {
     use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
     let layout = [Uniform, ReadWrite, Read, Read, Read, Read, Read];
     let pipeline = k.pipeline_with_layout(&shaders::SCORE, entry, &[("WG", WG as f64)], &layout)?;
-    dispatch(k.gpu(), op, pipeline, Some(prm), buffers, groups(k, lanes, 1)?)
+    dispatch(
+        k.gpu(),
+        op,
+        pipeline,
+        Some(prm),
+        buffers,
+        groups(k, lanes, 1)?,
+    )
 }
 
 /// `h ← ρ·h + (1−ρ)·a_sum·scale` over the view `entries` (u32
@@ -181,7 +233,12 @@ pub fn ema(
     check_u32(OP, "entries", entries)?;
     let capacity = match entries.shape() {
         [n, 2] => *n,
-        s => return Err(Error::shape(OP, format!("entries must be [n, 2], got {s:?}"))),
+        s => {
+            return Err(Error::shape(
+                OP,
+                format!("entries must be [n, 2], got {s:?}"),
+            ))
+        }
     };
     check_u32(OP, "count", count)?;
     if count.is_empty() {
@@ -224,11 +281,17 @@ pub fn ema_block(
     let (r, l, p) = score_dims(OP, scores)?;
     check_u32(OP, "validity", validity)?;
     if validity.shape() != [r, p] {
-        return Err(Error::shape(OP, format!("validity must be [{r}, {p}], got {:?}", validity.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("validity must be [{r}, {p}], got {:?}", validity.shape()),
+        ));
     }
     check_u32(OP, "slots", slots)?;
     if index >= slots.len() {
-        return Err(Error::shape(OP, format!("slot index {index} into {:?}", slots.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("slot index {index} into {:?}", slots.shape()),
+        ));
     }
     let stride = a_stride(OP, a_sum, l, a_offset.saturating_add(p))?;
     let mut prm = params(r, l, p, 0)?;
@@ -255,13 +318,23 @@ pub fn zero_block(k: &Kernels, scores: &Tensor, slots: &Tensor, index: usize) ->
     let (r, l, p) = score_dims(OP, scores)?;
     check_u32(OP, "slots", slots)?;
     if index >= slots.len() {
-        return Err(Error::shape(OP, format!("slot index {index} into {:?}", slots.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("slot index {index} into {:?}", slots.shape()),
+        ));
     }
     let mut prm = params(r, l, p, l * p)?;
     prm.index = u32_of(OP, index)?;
     let pipeline = k.pipeline(&shaders::SCORE, "zero_block", &[("WG", WG as f64)])?;
     let buffers = [scores.buffer("scores")?, slots.buffer("slots")?];
-    dispatch(k.gpu(), OP, pipeline, Some(&prm), &buffers, groups(k, l * p, PER)?)
+    dispatch(
+        k.gpu(),
+        OP,
+        pipeline,
+        Some(&prm),
+        &buffers,
+        groups(k, l * p, PER)?,
+    )
 }
 
 /// Zeroes every score.
@@ -270,7 +343,14 @@ pub fn clear(k: &Kernels, scores: &Tensor) -> Result<Dispatch> {
     let (r, l, p) = score_dims(OP, scores)?;
     let prm = params(r, l, p, r * l * p)?;
     let pipeline = k.pipeline(&shaders::SCORE, "clear", &[("WG", WG as f64)])?;
-    dispatch(k.gpu(), OP, pipeline, Some(&prm), &[scores.buffer("scores")?], groups(k, r * l * p, PER)?)
+    dispatch(
+        k.gpu(),
+        OP,
+        pipeline,
+        Some(&prm),
+        &[scores.buffer("scores")?],
+        groups(k, r * l * p, PER)?,
+    )
 }
 
 // ------------------------------------------------------------- CPU reference

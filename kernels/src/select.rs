@@ -85,7 +85,10 @@ pub struct Budget {
 impl Budget {
     /// `ratio` of the visual slots, no explicit budget.
     pub fn ratio(ratio: f64) -> Self {
-        Budget { ratio, tokens: None }
+        Budget {
+            ratio,
+            tokens: None,
+        }
     }
     /// The uncompressed read (ratio 1.0).
     pub fn full() -> Self {
@@ -93,16 +96,28 @@ impl Budget {
     }
     /// An explicit budget of `tokens` visual slots per block.
     pub fn tokens(tokens: usize) -> Self {
-        Budget { ratio: 1.0, tokens: Some(tokens) }
+        Budget {
+            ratio: 1.0,
+            tokens: Some(tokens),
+        }
     }
 }
 
 fn check_shape(op: &'static str, shape: &BlockShape) -> Result<()> {
     if shape.cameras == 0 || shape.cameras > MAX_CAMERAS {
-        return Err(Error::shape(op, format!("cameras must be 1..={MAX_CAMERAS}, got {}", shape.cameras)));
+        return Err(Error::shape(
+            op,
+            format!("cameras must be 1..={MAX_CAMERAS}, got {}", shape.cameras),
+        ));
     }
     if shape.tokens == 0 || shape.tokens > MAX_TOKENS {
-        return Err(Error::shape(op, format!("tokens per camera must be 1..={MAX_TOKENS}, got {}", shape.tokens)));
+        return Err(Error::shape(
+            op,
+            format!(
+                "tokens per camera must be 1..={MAX_TOKENS}, got {}",
+                shape.tokens
+            ),
+        ));
     }
     Ok(())
 }
@@ -121,7 +136,9 @@ pub fn block_budget(shape: &BlockShape, budget: Budget) -> Result<usize> {
             detail: format!("ratio must be in [0, 1], got {}", budget.ratio),
         });
     }
-    Ok((budget.ratio * shape.visual() as f64 - 1e-9).ceil().max(0.0) as usize)
+    Ok((budget.ratio * shape.visual() as f64 - 1e-9)
+        .ceil()
+        .max(0.0) as usize)
 }
 
 /// The camera quotas `κ_c` (SPEC §4 steps 1–2). With `κ ≥ 4C` each camera
@@ -149,7 +166,9 @@ pub fn camera_quotas(shape: &BlockShape, budget: Budget) -> Result<Vec<usize>> {
         }
         q
     } else {
-        (0..c).map(|i| kappa / c + u128::from(i < kappa % c)).collect()
+        (0..c)
+            .map(|i| kappa / c + u128::from(i < kappa % c))
+            .collect()
     };
     for (q, &n) in quotas.iter_mut().zip(&allocated) {
         *q = (*q).min(n);
@@ -161,7 +180,8 @@ pub fn camera_quotas(shape: &BlockShape, budget: Budget) -> Result<Vec<usize>> {
 /// `current`) can make: each historical block at most `Σ κ_c + S` entries,
 /// the current block at most `P`.
 pub fn max_len(shape: &BlockShape, quotas: &[usize], history: usize, current: bool) -> usize {
-    let per_block = quotas.iter().map(|&q| q.min(shape.tokens)).sum::<usize>() + shape.instruction_slots;
+    let per_block =
+        quotas.iter().map(|&q| q.min(shape.tokens)).sum::<usize>() + shape.instruction_slots;
     history * per_block + if current { shape.positions() } else { 0 }
 }
 
@@ -191,18 +211,37 @@ impl ViewSpec {
         const OP: &str = "view spec";
         let quotas = camera_quotas(&block, budget)?;
         if layers == 0 || ring == 0 {
-            return Err(Error::shape(OP, format!("layers ({layers}) and ring slots ({ring}) must be at least 1")));
+            return Err(Error::shape(
+                OP,
+                format!("layers ({layers}) and ring slots ({ring}) must be at least 1"),
+            ));
         }
         if max_history > ring {
-            return Err(Error::shape(OP, format!("max_history {max_history} exceeds the {ring} ring slots")));
+            return Err(Error::shape(
+                OP,
+                format!("max_history {max_history} exceeds the {ring} ring slots"),
+            ));
         }
-        let spec = ViewSpec { block, layers, ring, max_history, current, quotas };
+        let spec = ViewSpec {
+            block,
+            layers,
+            ring,
+            max_history,
+            current,
+            quotas,
+        };
         let words = ring
             .checked_mul(layers)
             .and_then(|n| n.checked_mul(block.positions()))
             .filter(|&n| u32::try_from(n).is_ok() && u32::try_from(spec.max_len()).is_ok());
         if words.is_none() {
-            return Err(Error::shape(OP, format!("[{ring}, {layers}, {}] scores do not fit u32 indexing", block.positions())));
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "[{ring}, {layers}, {}] scores do not fit u32 indexing",
+                    block.positions()
+                ),
+            ));
         }
         Ok(spec)
     }
@@ -241,15 +280,28 @@ impl ViewSpec {
     pub fn blocks_words(&self, history: &[usize], current: Option<usize>) -> Result<Vec<u32>> {
         const OP: &str = "view blocks";
         if history.len() > self.max_history {
-            return Err(Error::shape(OP, format!("{} historical blocks, the spec allows {}", history.len(), self.max_history)));
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "{} historical blocks, the spec allows {}",
+                    history.len(),
+                    self.max_history
+                ),
+            ));
         }
         let all: Vec<usize> = history.iter().copied().chain(current).collect();
         for (i, &s) in all.iter().enumerate() {
             if s >= self.ring {
-                return Err(Error::shape(OP, format!("ring slot {s} out of 0..{}", self.ring)));
+                return Err(Error::shape(
+                    OP,
+                    format!("ring slot {s} out of 0..{}", self.ring),
+                ));
             }
             if all[..i].contains(&s) {
-                return Err(Error::Invalid { op: OP, detail: format!("ring slot {s} appears twice") });
+                return Err(Error::Invalid {
+                    op: OP,
+                    detail: format!("ring slot {s} appears twice"),
+                });
             }
         }
         let mut words = vec![NONE; self.blocks_len()];
@@ -289,8 +341,15 @@ impl ViewBuffers {
     }
 
     /// Writes which blocks the next [`select`] reads.
-    pub fn set_blocks(&self, gpu: &Gpu, spec: &ViewSpec, history: &[usize], current: Option<usize>) -> Result<()> {
-        self.blocks.write_u32(gpu, &spec.blocks_words(history, current)?)
+    pub fn set_blocks(
+        &self,
+        gpu: &Gpu,
+        spec: &ViewSpec,
+        history: &[usize],
+        current: Option<usize>,
+    ) -> Result<()> {
+        self.blocks
+            .write_u32(gpu, &spec.blocks_words(history, current)?)
     }
 
     /// Downloads the view.
@@ -307,11 +366,17 @@ pub fn read_view(gpu: &Gpu, entries: &Tensor, count: &Tensor) -> Result<Vec<View
         .ok_or_else(|| Error::shape("read_view", "count is empty"))? as usize;
     let words = entries.to_vec_u32(gpu)?;
     if 2 * n > words.len() {
-        return Err(Error::shape("read_view", format!("count {n} exceeds the {} entries held", words.len() / 2)));
+        return Err(Error::shape(
+            "read_view",
+            format!("count {n} exceeds the {} entries held", words.len() / 2),
+        ));
     }
     Ok(words[..2 * n]
         .chunks(2)
-        .map(|e| ViewEntry { slot: e[0], position: e[1] })
+        .map(|e| ViewEntry {
+            slot: e[0],
+            position: e[1],
+        })
         .collect())
 }
 
@@ -337,9 +402,17 @@ uniform! {
 /// most [`MAX_LANES`]: the scan array.)
 pub(crate) fn workgroup_size(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
     if let Some(v) = env {
-        let max = gpu.limits().max_compute_invocations_per_workgroup.min(MAX_LANES);
+        let max = gpu
+            .limits()
+            .max_compute_invocations_per_workgroup
+            .min(MAX_LANES);
         return match v.parse::<u32>() {
-            Ok(n) if n.is_power_of_two() && (MAX_TOKENS as u32 / LANE_POSITIONS..=max).contains(&n) => Ok(n),
+            Ok(n)
+                if n.is_power_of_two()
+                    && (MAX_TOKENS as u32 / LANE_POSITIONS..=max).contains(&n) =>
+            {
+                Ok(n)
+            }
             _ => Err(Error::Invalid {
                 op: "D2VLA_SELECT_LANES",
                 detail: format!("'{v}' is not a power of two in 32..={max}"),
@@ -356,7 +429,11 @@ pub(crate) const LANE_POSITIONS: u32 = 32;
 
 fn check_u32(op: &'static str, what: &str, t: &Tensor) -> Result<()> {
     if t.dtype() != DType::U32 {
-        return Err(Error::DType { op, expected: format!("u32 {what}"), found: t.dtype().to_string() });
+        return Err(Error::DType {
+            op,
+            expected: format!("u32 {what}"),
+            found: t.dtype().to_string(),
+        });
     }
     Ok(())
 }
@@ -375,29 +452,58 @@ pub fn select(
     const OP: &str = "select";
     let (r, l, p) = (spec.ring, spec.layers, spec.block.positions());
     if scores.dtype() != DType::F32 || scores.shape() != [r, l, p] {
-        return Err(Error::shape(OP, format!("scores must be f32 [{r}, {l}, {p}], got {} {:?}", scores.dtype(), scores.shape())));
+        return Err(Error::shape(
+            OP,
+            format!(
+                "scores must be f32 [{r}, {l}, {p}], got {} {:?}",
+                scores.dtype(),
+                scores.shape()
+            ),
+        ));
     }
     check_u32(OP, "validity", validity)?;
     if validity.shape() != [r, p] {
-        return Err(Error::shape(OP, format!("validity must be [{r}, {p}], got {:?}", validity.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("validity must be [{r}, {p}], got {:?}", validity.shape()),
+        ));
     }
     check_u32(OP, "blocks", blocks)?;
     if blocks.len() < spec.blocks_len() {
-        return Err(Error::shape(OP, format!("blocks must hold {} words, got {:?}", spec.blocks_len(), blocks.shape())));
+        return Err(Error::shape(
+            OP,
+            format!(
+                "blocks must hold {} words, got {:?}",
+                spec.blocks_len(),
+                blocks.shape()
+            ),
+        ));
     }
     check_u32(OP, "entries", entries)?;
     let capacity = match entries.shape() {
         [n, 2] => *n,
-        s => return Err(Error::shape(OP, format!("entries must be [n, 2], got {s:?}"))),
+        s => {
+            return Err(Error::shape(
+                OP,
+                format!("entries must be [n, 2], got {s:?}"),
+            ))
+        }
     };
     if capacity < spec.max_len() {
-        return Err(Error::shape(OP, format!("entries hold {capacity}, the view may be {} long", spec.max_len())));
+        return Err(Error::shape(
+            OP,
+            format!(
+                "entries hold {capacity}, the view may be {} long",
+                spec.max_len()
+            ),
+        ));
     }
     check_u32(OP, "count", count)?;
     if count.is_empty() {
         return Err(Error::shape(OP, "count must hold one word"));
     }
-    let capacity = u32::try_from(capacity).map_err(|_| Error::shape(OP, "entries do not fit u32 indexing"))?;
+    let capacity =
+        u32::try_from(capacity).map_err(|_| Error::shape(OP, "entries do not fit u32 indexing"))?;
     let mut quota = [0u32; MAX_CAMERAS];
     for (q, &v) in quota.iter_mut().zip(&spec.quotas) {
         *q = v.min(spec.block.tokens) as u32;
@@ -414,7 +520,11 @@ pub fn select(
         quota,
     };
     let gpu = k.gpu();
-    let pipeline = k.pipeline(&shaders::SELECT, "select_view", &[("WG", k.variants().select_lanes as f64)])?;
+    let pipeline = k.pipeline(
+        &shaders::SELECT,
+        "select_view",
+        &[("WG", k.variants().select_lanes as f64)],
+    )?;
     let buffers = [
         scores.buffer("scores")?,
         validity.buffer("validity")?,
@@ -457,14 +567,19 @@ pub fn select_reference(
     current: Option<usize>,
 ) -> Result<Vec<ViewEntry>> {
     const OP: &str = "select reference";
-    let BlockShape { cameras, tokens, .. } = spec.block;
+    let BlockShape {
+        cameras, tokens, ..
+    } = spec.block;
     let p = spec.block.positions();
     if scores.len() != spec.ring * spec.layers * p || validity.len() != spec.ring * p {
         return Err(Error::shape(OP, "scores or validity do not match the spec"));
     }
     spec.blocks_words(history, current)?;
     let ok = |slot: usize, pos: usize| validity[slot * p + pos] != 0;
-    let entry = |slot: usize, pos: usize| ViewEntry { slot: slot as u32, position: pos as u32 };
+    let entry = |slot: usize, pos: usize| ViewEntry {
+        slot: slot as u32,
+        position: pos as u32,
+    };
     let mut view = Vec::new();
     for &slot in history {
         let mut kept = vec![false; p];
@@ -492,13 +607,22 @@ pub fn select_reference(
         view.extend((0..p).filter(|&pos| kept[pos]).map(|pos| entry(slot, pos)));
     }
     if let Some(slot) = current.filter(|_| spec.current) {
-        view.extend((0..p).filter(|&pos| ok(slot, pos)).map(|pos| entry(slot, pos)));
+        view.extend(
+            (0..p)
+                .filter(|&pos| ok(slot, pos))
+                .map(|pos| entry(slot, pos)),
+        );
     }
     Ok(view)
 }
 
 /// The uncompressed read: every valid slot of every block, in order.
-pub fn full_view_reference(spec: &ViewSpec, validity: &[u32], history: &[usize], current: Option<usize>) -> Vec<ViewEntry> {
+pub fn full_view_reference(
+    spec: &ViewSpec,
+    validity: &[u32],
+    history: &[usize],
+    current: Option<usize>,
+) -> Vec<ViewEntry> {
     let p = spec.block.positions();
     history
         .iter()
@@ -506,7 +630,10 @@ pub fn full_view_reference(spec: &ViewSpec, validity: &[u32], history: &[usize],
         .flat_map(|&slot| {
             (0..p)
                 .filter(move |&pos| validity[slot * p + pos] != 0)
-                .map(move |pos| ViewEntry { slot: slot as u32, position: pos as u32 })
+                .map(move |pos| ViewEntry {
+                    slot: slot as u32,
+                    position: pos as u32,
+                })
         })
         .collect()
 }

@@ -78,13 +78,22 @@ macro_rules! wgsl {
 
 pub const GEMM: Shader = Shader {
     name: "gemm",
-    files: &[wgsl!("gemm.wgsl"), wgsl!("kv_residual.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("gemm.wgsl"),
+        wgsl!("kv_residual.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: false,
     consts: GEMM_CONSTS,
 };
 pub const GEMM_SG: Shader = Shader {
     name: "gemm_sg",
-    files: &[wgsl!("gemm.wgsl"), wgsl!("gemm_sg.wgsl"), wgsl!("kv_residual.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("gemm.wgsl"),
+        wgsl!("gemm_sg.wgsl"),
+        wgsl!("kv_residual.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: true,
     consts: GEMM_CONSTS,
 };
@@ -102,13 +111,21 @@ pub const NORM_V4: Shader = Shader {
 };
 pub const ELEMENTWISE: Shader = Shader {
     name: "elementwise",
-    files: &[wgsl!("elementwise_f32.wgsl"), wgsl!("elementwise.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("elementwise_f32.wgsl"),
+        wgsl!("elementwise.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: false,
     consts: &[],
 };
 pub const ELEMENTWISE_V4: Shader = Shader {
     name: "elementwise_v4",
-    files: &[wgsl!("elementwise_vec4.wgsl"), wgsl!("elementwise.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("elementwise_vec4.wgsl"),
+        wgsl!("elementwise.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: false,
     consts: &[],
 };
@@ -159,25 +176,43 @@ pub const SCORE: Shader = Shader {
 
 pub const ATTENTION: Shader = Shader {
     name: "attention",
-    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("attention.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: false,
     consts: ATTENTION_CONSTS,
 };
 pub const ATTENTION_STATS: Shader = Shader {
     name: "attention_stats",
-    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_stats.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("attention_stats.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: false,
     consts: ATTENTION_CONSTS,
 };
 pub const ATTENTION_SG: Shader = Shader {
     name: "attention_sg",
-    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_sg.wgsl"), wgsl!("attention_sg_main.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("attention_sg.wgsl"),
+        wgsl!("attention_sg_main.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
 pub const ATTENTION_STATS_SG: Shader = Shader {
     name: "attention_stats_sg",
-    files: &[wgsl!("attention_common.wgsl"), wgsl!("attention_sg.wgsl"), wgsl!("attention_sg_stats.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("attention_sg.wgsl"),
+        wgsl!("attention_sg_stats.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
@@ -190,10 +225,34 @@ pub const MHA: Shader = Shader {
 };
 pub const MHA_V4: Shader = Shader {
     name: "mha_v4",
-    files: &[wgsl!("mha_vec4.wgsl"), wgsl!("mha.wgsl"), wgsl!("slot.wgsl")],
+    files: &[
+        wgsl!("mha_vec4.wgsl"),
+        wgsl!("mha.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
     needs_subgroups: false,
     consts: MHA_CONSTS,
 };
 
 /// Every module, for the portability test.
-pub const ALL: &[&Shader] = &[&GEMM, &GEMM_SG, &NORM, &NORM_V4, &ELEMENTWISE, &ELEMENTWISE_V4, &SOFTMAX, &SOFTMAX_V4, &EMBED, &TIME, &PATCH, &SELECT, &SCORE, &ATTENTION, &ATTENTION_STATS, &ATTENTION_SG, &ATTENTION_STATS_SG, &MHA, &MHA_V4];
+pub const ALL: &[&Shader] = &[
+    &GEMM,
+    &GEMM_SG,
+    &NORM,
+    &NORM_V4,
+    &ELEMENTWISE,
+    &ELEMENTWISE_V4,
+    &SOFTMAX,
+    &SOFTMAX_V4,
+    &EMBED,
+    &TIME,
+    &PATCH,
+    &SELECT,
+    &SCORE,
+    &ATTENTION,
+    &ATTENTION_STATS,
+    &ATTENTION_SG,
+    &ATTENTION_STATS_SG,
+    &MHA,
+    &MHA_V4,
+];

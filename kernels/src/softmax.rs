@@ -36,7 +36,10 @@ fn check_u32(op: &'static str, what: &str, t: &Tensor, len: usize) -> Result<()>
         });
     }
     if t.shape() != [len] {
-        return Err(Error::shape(op, format!("{what} must be [{len}], got {:?}", t.shape())));
+        return Err(Error::shape(
+            op,
+            format!("{what} must be [{len}], got {:?}", t.shape()),
+        ));
     }
     Ok(())
 }
@@ -57,7 +60,10 @@ pub fn softmax(
     let (rows, cols) = crate::norm::rows_width(OP, "x", x)?;
     crate::norm::rows_width(OP, "y", y)?;
     if y.shape() != x.shape() {
-        return Err(Error::shape(OP, format!("y must have x's shape {:?}, got {:?}", x.shape(), y.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("y must have x's shape {:?}, got {:?}", x.shape(), y.shape()),
+        ));
     }
     if !scale.is_finite() {
         return Err(Error::Invalid {
@@ -76,7 +82,11 @@ pub fn softmax(
     let (xb, yb) = (x.buffer("x")?, y.buffer("y")?);
     let in_place = xb == yb;
     let vec4 = cols % 4 == 0;
-    let (shader, per) = if vec4 { (&shaders::SOFTMAX_V4, 4) } else { (&shaders::SOFTMAX, 1) };
+    let (shader, per) = if vec4 {
+        (&shaders::SOFTMAX_V4, 4)
+    } else {
+        (&shaders::SOFTMAX, 1)
+    };
     let wg = k.variants().row_lanes;
     let constants = [
         ("WG", wg as f64),
@@ -103,7 +113,14 @@ pub fn softmax(
             None => dummy,
         },
     ];
-    dispatch(gpu, OP, pipeline, Some(&params), &buffers, grid_1d(gpu, params.rows))
+    dispatch(
+        gpu,
+        OP,
+        pipeline,
+        Some(&params),
+        &buffers,
+        grid_1d(gpu, params.rows),
+    )
 }
 
 // ------------------------------------------------------------- CPU reference
@@ -122,9 +139,21 @@ pub fn softmax_reference(
             column_mask.is_none_or(|m| m[j] != 0) && row_lens.is_none_or(|l| j < l[r] as usize)
         };
         let v: Vec<f64> = row.iter().map(|&e| scale as f64 * e as f64).collect();
-        let max = (0..cols).filter(|&j| valid(j)).map(|j| v[j]).fold(f64::NEG_INFINITY, f64::max);
-        let sum: f64 = (0..cols).filter(|&j| valid(j)).map(|j| (v[j] - max).exp()).sum();
-        out.extend((0..cols).map(|j| if valid(j) { (v[j] - max).exp() / sum } else { 0.0 }));
+        let max = (0..cols)
+            .filter(|&j| valid(j))
+            .map(|j| v[j])
+            .fold(f64::NEG_INFINITY, f64::max);
+        let sum: f64 = (0..cols)
+            .filter(|&j| valid(j))
+            .map(|j| (v[j] - max).exp())
+            .sum();
+        out.extend((0..cols).map(|j| {
+            if valid(j) {
+                (v[j] - max).exp() / sum
+            } else {
+                0.0
+            }
+        }));
     }
     out
 }

@@ -84,7 +84,7 @@ pub(crate) fn rows_and_len(shape: &[usize]) -> (usize, usize) {
 /// Packs f32 values as bf16 (round to nearest even), two per word, padding
 /// each row of `row_len` elements to `row_words` words.
 pub fn pack_bf16_rows(data: &[f32], row_len: usize, row_words: usize) -> Vec<u32> {
-    let rows = if row_len == 0 { 0 } else { data.len() / row_len };
+    let rows = data.len().checked_div(row_len).unwrap_or(0);
     let mut out = vec![0u32; rows * row_words];
     for r in 0..rows {
         let row = &data[r * row_len..(r + 1) * row_len];
@@ -286,7 +286,11 @@ impl Tensor {
     /// without row padding): one stored block of a ring, one row of inputs.
     pub fn write_f32_at(&self, gpu: &Gpu, offset: usize, data: &[f32]) -> Result<()> {
         if self.dtype != DType::F32 {
-            return Err(Error::DType { op: "Tensor::write_f32_at", expected: "f32".into(), found: self.dtype.to_string() });
+            return Err(Error::DType {
+                op: "Tensor::write_f32_at",
+                expected: "f32".into(),
+                found: self.dtype.to_string(),
+            });
         }
         self.write_words_at(gpu, offset, bytemuck::cast_slice(data))
     }
@@ -294,7 +298,11 @@ impl Tensor {
     /// [`Tensor::write_f32_at`] for u32 tensors.
     pub fn write_u32_at(&self, gpu: &Gpu, offset: usize, data: &[u32]) -> Result<()> {
         if self.dtype != DType::U32 {
-            return Err(Error::DType { op: "Tensor::write_u32_at", expected: "u32".into(), found: self.dtype.to_string() });
+            return Err(Error::DType {
+                op: "Tensor::write_u32_at",
+                expected: "u32".into(),
+                found: self.dtype.to_string(),
+            });
         }
         self.write_words_at(gpu, offset, data)
     }
@@ -304,12 +312,19 @@ impl Tensor {
         let Some(end) = end else {
             return Err(Error::shape(
                 "Tensor::write_at",
-                format!("{} values at offset {offset} run past the end of tensor {:?}", data.len(), self.shape),
+                format!(
+                    "{} values at offset {offset} run past the end of tensor {:?}",
+                    data.len(),
+                    self.shape
+                ),
             ));
         };
         let (_, row_len) = rows_and_len(&self.shape);
         if self.row_words != row_len {
-            return Err(Error::Invalid { op: "Tensor::write_at", detail: "writing into a row-padded tensor".into() });
+            return Err(Error::Invalid {
+                op: "Tensor::write_at",
+                detail: "writing into a row-padded tensor".into(),
+            });
         }
         gpu.scoped("writing part of a tensor", || {
             for p in &self.parts {
@@ -317,7 +332,8 @@ impl Tensor {
                 let (a, b) = (offset.max(lo), end.min(hi));
                 if a < b {
                     let bytes: &[u8] = bytemuck::cast_slice(&data[a - offset..b - offset]);
-                    gpu.queue().write_buffer(&p.buffer, ((a - lo) * 4) as u64, bytes);
+                    gpu.queue()
+                        .write_buffer(&p.buffer, ((a - lo) * 4) as u64, bytes);
                 }
             }
         })
@@ -327,7 +343,11 @@ impl Tensor {
         if data.len() != expected {
             return Err(Error::shape(
                 "Tensor::write",
-                format!("tensor {:?} holds {expected} values, got {}", self.shape, data.len()),
+                format!(
+                    "tensor {:?} holds {expected} values, got {}",
+                    self.shape,
+                    data.len()
+                ),
             ));
         }
         let (_, row_len) = rows_and_len(&self.shape);
@@ -341,7 +361,8 @@ impl Tensor {
             for p in &self.parts {
                 let s = &data[p.rows.start * row_len..p.rows.end * row_len];
                 if !s.is_empty() {
-                    gpu.queue().write_buffer(&p.buffer, 0, bytemuck::cast_slice(s));
+                    gpu.queue()
+                        .write_buffer(&p.buffer, 0, bytemuck::cast_slice(s));
                 }
             }
         })
@@ -359,7 +380,13 @@ impl Tensor {
     pub fn read_words_with(&self, gpu: &Gpu, staging: &Readback) -> Result<Vec<u32>> {
         let total: u64 = self.parts.iter().map(|p| p.buffer.size()).sum();
         if staging.buffer.size() < total {
-            return Err(Error::shape("Tensor::read", format!("staging of {} bytes for a tensor of {total}", staging.buffer.size())));
+            return Err(Error::shape(
+                "Tensor::read",
+                format!(
+                    "staging of {} bytes for a tensor of {total}",
+                    staging.buffer.size()
+                ),
+            ));
         }
         let staging = &staging.buffer;
         gpu.scoped("reading a tensor back", || {
@@ -384,7 +411,9 @@ impl Tensor {
             .map_err(|e| Error::Readback(e.to_string()))?;
         let all: &[u32] = bytemuck::cast_slice(&bytes);
         // Keep only each part's rows (parts may carry a padded tail).
-        let mut out = Vec::with_capacity(self.parts.iter().map(|p| p.rows.len()).sum::<usize>() * self.row_words);
+        let mut out = Vec::with_capacity(
+            self.parts.iter().map(|p| p.rows.len()).sum::<usize>() * self.row_words,
+        );
         let mut off = 0usize;
         for p in &self.parts {
             let n = p.rows.len() * self.row_words;
@@ -415,9 +444,10 @@ impl Tensor {
             let row = &words[r * self.row_words..(r + 1) * self.row_words];
             match self.dtype {
                 DType::F32 => out.extend(row[..row_len].iter().map(|&w| f32::from_bits(w))),
-                DType::BF16 => out.extend((0..row_len).map(|j| {
-                    bf16::from_bits((row[j / 2] >> (16 * (j % 2))) as u16).to_f32()
-                })),
+                DType::BF16 => out.extend(
+                    (0..row_len)
+                        .map(|j| bf16::from_bits((row[j / 2] >> (16 * (j % 2))) as u16).to_f32()),
+                ),
                 DType::U32 => out.extend(row[..row_len].iter().map(|&w| w as f32)),
             }
         }

@@ -40,18 +40,27 @@ fn u32_of(op: &'static str, v: usize) -> Result<u32> {
 pub fn periods(dim: usize, min_period: f64, max_period: f64) -> Result<Vec<f64>> {
     const OP: &str = "time embedding";
     if dim == 0 || !dim.is_multiple_of(2) {
-        return Err(Error::shape(OP, format!("the dimension must be even and positive, got {dim}")));
+        return Err(Error::shape(
+            OP,
+            format!("the dimension must be even and positive, got {dim}"),
+        ));
     }
     if !(min_period > 0.0 && max_period > 0.0 && min_period.is_finite() && max_period.is_finite()) {
         return Err(Error::Invalid {
             op: OP,
-            detail: format!("periods must be positive and finite, got {min_period} and {max_period}"),
+            detail: format!(
+                "periods must be positive and finite, got {min_period} and {max_period}"
+            ),
         });
     }
     let half = dim / 2;
     Ok((0..half)
         .map(|i| {
-            let fraction = if half == 1 { 0.0 } else { i as f64 / (half - 1) as f64 };
+            let fraction = if half == 1 {
+                0.0
+            } else {
+                i as f64 / (half - 1) as f64
+            };
             min_period * (max_period / min_period).powf(fraction)
         })
         .collect())
@@ -80,13 +89,22 @@ pub fn sinusoid(k: &Kernels, tau: &Tensor, freqs: &Tensor, out: &Tensor) -> Resu
         }
     }
     let &[b] = tau.shape() else {
-        return Err(Error::shape(OP, format!("tau must be [B], got {:?}", tau.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("tau must be [B], got {:?}", tau.shape()),
+        ));
     };
     let &[half] = freqs.shape() else {
-        return Err(Error::shape(OP, format!("the frequency table must be 1-D, got {:?}", freqs.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("the frequency table must be 1-D, got {:?}", freqs.shape()),
+        ));
     };
     if out.shape() != [b, 2 * half] {
-        return Err(Error::shape(OP, format!("out must be [{b}, {}], got {:?}", 2 * half, out.shape())));
+        return Err(Error::shape(
+            OP,
+            format!("out must be [{b}, {}], got {:?}", 2 * half, out.shape()),
+        ));
     }
     let gpu = k.gpu();
     let pipeline = k.pipeline(&shaders::TIME, "sinusoid", &[("WG", WG as f64)])?;
@@ -102,7 +120,11 @@ pub fn sinusoid(k: &Kernels, tau: &Tensor, freqs: &Tensor, out: &Tensor) -> Resu
         OP,
         pipeline,
         Some(&params),
-        &[tau.buffer("tau")?, freqs.buffer("frequency table")?, out.buffer("out")?],
+        &[
+            tau.buffer("tau")?,
+            freqs.buffer("frequency table")?,
+            out.buffer("out")?,
+        ],
         grid_1d(gpu, groups),
     )
 }
@@ -110,11 +132,19 @@ pub fn sinusoid(k: &Kernels, tau: &Tensor, freqs: &Tensor, out: &Tensor) -> Resu
 // ------------------------------------------------------------- CPU reference
 
 /// The embedding in f64, as openpi computes it (float64 throughout).
-pub fn sinusoid_reference(tau: &[f32], dim: usize, min_period: f64, max_period: f64) -> Result<Vec<f64>> {
+pub fn sinusoid_reference(
+    tau: &[f32],
+    dim: usize,
+    min_period: f64,
+    max_period: f64,
+) -> Result<Vec<f64>> {
     let periods = periods(dim, min_period, max_period)?;
     let mut out = Vec::with_capacity(tau.len() * dim);
     for &t in tau {
-        let angles: Vec<f64> = periods.iter().map(|p| 2.0 * std::f64::consts::PI / p * t as f64).collect();
+        let angles: Vec<f64> = periods
+            .iter()
+            .map(|p| 2.0 * std::f64::consts::PI / p * t as f64)
+            .collect();
         out.extend(angles.iter().map(|a| a.sin()));
         out.extend(angles.iter().map(|a| a.cos()));
     }

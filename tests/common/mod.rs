@@ -144,7 +144,7 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f64], atol: f64, rtol: f64)
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         let err = (g as f64 - w).abs();
         let excess = err - (atol + rtol * w.abs());
-        if !(excess <= worst.1) || !g.is_finite() {
+        if excess > worst.1 || excess.is_nan() || !g.is_finite() {
             worst = (i, if g.is_finite() { excess } else { f64::INFINITY });
         }
     }

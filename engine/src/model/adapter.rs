@@ -15,7 +15,9 @@
 use d2vla_kernels::gemm::{Epilogue, KvResidual, OutSlice};
 use d2vla_kernels::{elementwise, kv_residual, mha, Tensor};
 
-use super::parts::{mha_args, EncoderLayer, EncoderScratch, GeluMlp, LayerNorm, Linear, Segments, ADAPTER_NAMES};
+use super::parts::{
+    mha_args, EncoderLayer, EncoderScratch, GeluMlp, LayerNorm, Linear, Segments, ADAPTER_NAMES,
+};
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 
@@ -59,7 +61,10 @@ impl Folded {
         let (cfg, gpu) = (&model.config, model.gpu());
         let da = adapter_config(model)?.width;
         let host = |n: &str| -> Result<Vec<f32>> { Ok(model.w(n)?.to_vec(gpu)?) };
-        let (cam, obs_b) = (host("adapter.camera_embed")?, host("adapter.obs_proj.bias")?);
+        let (cam, obs_b) = (
+            host("adapter.camera_embed")?,
+            host("adapter.obs_proj.bias")?,
+        );
         let t = cfg.tokens_per_camera();
         let mut rows = Vec::with_capacity(cfg.cameras * t * da);
         for ci in 0..cfg.cameras {
@@ -68,7 +73,10 @@ impl Folded {
                 rows.extend_from_slice(&row);
             }
         }
-        let (fc2_b, d_emb) = (host("adapter.delta_mlp.fc2.bias")?, host("adapter.delta_embed")?);
+        let (fc2_b, d_emb) = (
+            host("adapter.delta_mlp.fc2.bias")?,
+            host("adapter.delta_embed")?,
+        );
         let delta_bias: Vec<f32> = fc2_b.iter().zip(&d_emb).map(|(a, b)| a + b).collect();
         let fc1_w4: Vec<f32> = host("adapter.delta_mlp.fc1.weight")?
             .iter()
@@ -143,8 +151,8 @@ impl AdapterScratch {
 
     fn bytes(&self) -> u64 {
         let rows = [
-            &self.ctx, &self.d1, &self.qp, &self.pa, &self.z, &self.zh, &self.zm, &self.ka, &self.kn, &self.kt,
-            &self.vt, &self.r, &self.dl, &self.hn, &self.hm,
+            &self.ctx, &self.d1, &self.qp, &self.pa, &self.z, &self.zh, &self.zm, &self.ka,
+            &self.kn, &self.kt, &self.vt, &self.r, &self.dl, &self.hn, &self.hm,
         ];
         rows.iter().map(|t| t.bytes()).sum::<u64>() + self.context.bytes()
     }
@@ -226,7 +234,12 @@ impl Adapter {
     /// Records, once, the refinement of an `anchor_ring` slot into an
     /// `out_ring` slot (both chosen per call by [`Adapter::set_inputs`]),
     /// from `image_tokens` (`[C·T, W_vlm]`).
-    pub fn new(model: &Model, image_tokens: &Tensor, anchor_ring: &KvRing, out_ring: &KvRing) -> Result<Self> {
+    pub fn new(
+        model: &Model,
+        image_tokens: &Tensor,
+        anchor_ring: &KvRing,
+        out_ring: &KvRing,
+    ) -> Result<Self> {
         let cfg = &model.config;
         let n_img = cfg.cameras * cfg.tokens_per_camera();
         adapter_config(model)?;
@@ -264,7 +277,14 @@ impl Adapter {
         let (s, f, da) = (&self.scratch, &self.folded, a.width);
         let n_img = cfg.cameras * cfg.tokens_per_camera();
         let mut pass = Pass::default();
-        pass.push(elementwise::copy(k, &f.camera_rows, 0, &s.ctx, 0, n_img * da)?);
+        pass.push(elementwise::copy(
+            k,
+            &f.camera_rows,
+            0,
+            &s.ctx,
+            0,
+            n_img * da,
+        )?);
         let visual = OutSlice {
             tensor: &s.ctx,
             offset: 0.into(),
@@ -272,7 +292,10 @@ impl Adapter {
         };
         let obs_proj = Linear::load_no_bias(model, "adapter.obs_proj")?;
         pass.extend(obs_proj.record_into(k, image_tokens, Epilogue::Residual, visual)?);
-        pass.extend(f.delta_fc1.record(k, &self.delta, Epilogue::GeluTanh, &s.d1)?);
+        pass.extend(
+            f.delta_fc1
+                .record(k, &self.delta, Epilogue::GeluTanh, &s.d1)?,
+        );
         let delta_token = OutSlice {
             tensor: &s.ctx,
             offset: (n_img * da).into(),
@@ -289,8 +312,18 @@ impl Adapter {
             heads: a.heads,
         };
         for i in 0..a.context_layers {
-            let layer = EncoderLayer::load(model, &format!("adapter.context.layers.{i}"), &ADAPTER_NAMES)?;
-            pass.extend(layer.record(model, &s.ctx, shape, Some(&self.context_valid), &s.context)?);
+            let layer = EncoderLayer::load(
+                model,
+                &format!("adapter.context.layers.{i}"),
+                &ADAPTER_NAMES,
+            )?;
+            pass.extend(layer.record(
+                model,
+                &s.ctx,
+                shape,
+                Some(&self.context_valid),
+                &s.context,
+            )?);
         }
         Ok(pass)
     }
@@ -303,12 +336,33 @@ impl Adapter {
         let c = &s.context;
         let (nq, n_ctx) = (a.queries, s.ctx.shape()[0]);
         let mut pass = Pass::default();
-        pass.extend(pool.q_proj.record(k, &pool.queries, Epilogue::None, &s.qp)?);
+        pass.extend(
+            pool.q_proj
+                .record(k, &pool.queries, Epilogue::None, &s.qp)?,
+        );
         pass.extend(pool.k_proj.record(k, &s.ctx, Epilogue::None, &c.k)?);
         pass.extend(pool.v_proj.record(k, &s.ctx, Epilogue::None, &c.v)?);
-        let args = mha_args(&s.qp, &c.k, &c.v, Some(&self.context_valid), 1, nq, n_ctx, a.heads, a.width, &s.pa);
+        let args = mha_args(
+            &s.qp,
+            &c.k,
+            &c.v,
+            Some(&self.context_valid),
+            1,
+            nq,
+            n_ctx,
+            a.heads,
+            a.width,
+            &s.pa,
+        );
         pass.push(mha::mha(k, &args)?);
-        pass.push(elementwise::copy(k, &pool.queries, 0, &s.z, 0, nq * a.width)?);
+        pass.push(elementwise::copy(
+            k,
+            &pool.queries,
+            0,
+            &s.z,
+            0,
+            nq * a.width,
+        )?);
         pass.extend(pool.o_proj.record(k, &s.pa, Epilogue::Residual, &s.z)?);
         pass.push(pool.norm.record(k, &s.z, model.eps(), &s.zh)?);
         pass.extend(pool.mlp.record(k, &s.zh, &s.zm, Epilogue::Residual, &s.z)?);
@@ -319,13 +373,22 @@ impl Adapter {
     /// valid slots (Q̃K̃ᵀ/√d)·Ṽ`, `Dl = softmax over queries (K̃Rᵀ/√d)·R`, the
     /// head, and its `fc2` fused with `K + tanh(g_K)·ΔK`, `V + tanh(g_V)·ΔV`
     /// into the FIFO slot.
-    fn record_editor(&self, model: &Model, l: usize, anchor_ring: &KvRing, out_ring: &KvRing) -> Result<Pass> {
+    fn record_editor(
+        &self,
+        model: &Model,
+        l: usize,
+        anchor_ring: &KvRing,
+        out_ring: &KvRing,
+    ) -> Result<Pass> {
         let (cfg, k, eps) = (&model.config, &model.kernels, model.eps());
         let a = adapter_config(model)?;
         let (s, ed, table) = (&self.scratch, Editor::load(model, l)?, &self.slot_table);
         let (p, kv, nq, da) = (cfg.block_len(), cfg.kv_width(), a.queries, a.width);
         let anchor = &anchor_ring.layers[l];
-        let (anchor_k, anchor_v) = (anchor_ring.k_at(table, ANCHOR), anchor_ring.v_at(table, ANCHOR));
+        let (anchor_k, anchor_v) = (
+            anchor_ring.k_at(table, ANCHOR),
+            anchor_ring.v_at(table, ANCHOR),
+        );
         let mut pass = Pass::default();
         pass.push(ed.q_norm.record(k, &s.z, eps, &s.zh)?);
         pass.extend(ed.q_proj.record(k, &s.zh, Epilogue::None, &s.qp)?);
@@ -333,13 +396,34 @@ impl Adapter {
             (anchor_k, &ed.k_norm, &ed.k_proj, &s.kt),
             (anchor_v, &ed.v_norm, &ed.v_proj, &s.vt),
         ] {
-            pass.push(elementwise::copy_at(k, anchor, offset, &s.ka, 0.into(), p * kv)?);
+            pass.push(elementwise::copy_at(
+                k,
+                anchor,
+                offset,
+                &s.ka,
+                0.into(),
+                p * kv,
+            )?);
             pass.push(norm.record(k, &s.ka, eps, &s.kn)?);
             pass.extend(proj.record(k, &s.kn, Epilogue::None, out)?);
         }
-        let r = mha_args(&s.qp, &s.kt, &s.vt, Some(&self.anchor_valid), 1, nq, p, 1, da, &s.r);
+        let r = mha_args(
+            &s.qp,
+            &s.kt,
+            &s.vt,
+            Some(&self.anchor_valid),
+            1,
+            nq,
+            p,
+            1,
+            da,
+            &s.r,
+        );
         pass.push(mha::mha(k, &r)?);
-        pass.push(mha::mha(k, &mha_args(&s.kt, &s.r, &s.r, None, 1, p, nq, 1, da, &s.dl))?);
+        pass.push(mha::mha(
+            k,
+            &mha_args(&s.kt, &s.r, &s.r, None, 1, p, nq, 1, da, &s.dl),
+        )?);
         pass.push(ed.head_norm.record(k, &s.dl, eps, &s.hn)?);
         pass.extend(ed.head_fc1.record(k, &s.hn, Epilogue::GeluTanh, &s.hm)?);
         let residual = KvResidual {
@@ -353,7 +437,14 @@ impl Adapter {
             out_v_offset: out_ring.v_at(table, OUT),
         };
         let fc2 = &ed.head_fc2;
-        pass.extend(kv_residual::kv_residual(k, &s.hm, &fc2.weight, fc2.bias.as_ref(), residual, &out_ring.layers[l])?);
+        pass.extend(kv_residual::kv_residual(
+            k,
+            &s.hm,
+            &fc2.weight,
+            fc2.bias.as_ref(),
+            residual,
+            &out_ring.layers[l],
+        )?);
         Ok(pass)
     }
 

@@ -18,7 +18,9 @@ use d2vla_kernels::attention::rope_table;
 use d2vla_kernels::gemm::Epilogue;
 use d2vla_kernels::{elementwise, run, time, Readback, Tensor};
 
-use super::parts::{GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, ViewKeys};
+use super::parts::{
+    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, ViewKeys,
+};
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 use crate::layout::EXPERT;
@@ -103,7 +105,11 @@ impl TimeConditioning {
     }
 
     fn bytes(&self) -> u64 {
-        self.tables.iter().chain(&self.inputs).map(|t| t.bytes()).sum()
+        self.tables
+            .iter()
+            .chain(&self.inputs)
+            .map(|t| t.bytes())
+            .sum()
     }
 }
 
@@ -122,7 +128,11 @@ struct SolveScratch {
 
 impl SolveScratch {
     fn bytes(&self) -> u64 {
-        self.state_tok.bytes() + self.suffix.bytes() + self.own.bytes() + self.layer.bytes() + self.neg_inv_n.bytes()
+        self.state_tok.bytes()
+            + self.suffix.bytes()
+            + self.own.bytes()
+            + self.layer.bytes()
+            + self.neg_inv_n.bytes()
     }
 }
 
@@ -167,7 +177,11 @@ impl ExpertSolve {
                 attn: model.f32(&[s_len, e.heads * e.head_dim])?,
                 lse: model.f32(&[s_len, e.heads])?,
                 mlp: model.f32(&[s_len, e.mlp])?,
-                rope: Tensor::from_f32(gpu, &[keys, e.head_dim], &rope_table(cfg.vlm.rope_theta, e.head_dim, keys))?,
+                rope: Tensor::from_f32(
+                    gpu,
+                    &[keys, e.head_dim],
+                    &rope_table(cfg.vlm.rope_theta, e.head_dim, keys),
+                )?,
                 own_rank: Tensor::from_u32(gpu, &[s_len], &(0..s_len as u32).collect::<Vec<_>>())?,
             },
             neg_inv_n: Tensor::from_f32(gpu, &[d], &vec![-1.0 / steps as f32; d])?,
@@ -179,7 +193,9 @@ impl ExpertSolve {
             len: view_len,
             capacity: view_capacity,
         };
-        let pass = Self::record(model, ring, view, &time, &scratch, &x, &state, &a_sum, steps)?;
+        let pass = Self::record(
+            model, ring, view, &time, &scratch, &x, &state, &a_sum, steps,
+        )?;
         let readback = Readback::new(gpu, &x)?;
         Ok(ExpertSolve {
             readback,
@@ -237,7 +253,12 @@ impl ExpertSolve {
 
         let mut pass = Pass::default();
         if cfg.state_token {
-            pass.extend(Linear::load(model, "state_proj")?.record(k, state, Epilogue::None, &s.state_tok)?);
+            pass.extend(Linear::load(model, "state_proj")?.record(
+                k,
+                state,
+                Epilogue::None,
+                &s.state_tok,
+            )?);
         }
         for step in 0..steps {
             pass.extend(action_in_proj.record(k, x, Epilogue::None, &s.suffix)?);
@@ -250,7 +271,17 @@ impl ExpertSolve {
                     ..view
                 };
                 let stats = (a_sum, l * keys);
-                pass.extend(layer.record(model, &s.suffix, step, &s.layer, own, view, cfg.state_token, stats, false)?);
+                pass.extend(layer.record(
+                    model,
+                    &s.suffix,
+                    step,
+                    &s.layer,
+                    own,
+                    view,
+                    cfg.state_token,
+                    stats,
+                    false,
+                )?);
             }
             pass.push(final_norm.record(k, &s.suffix, step, model.eps(), &s.layer.h)?);
             let euler = Epilogue::GatedResidual {

@@ -14,6 +14,9 @@ use d2vla_kernels::{DType, Gpu, Offset, SlotOffset, Tensor};
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
 
+/// One `Vec` per layer (a block's K or V).
+pub type LayerRows = Vec<Vec<f32>>;
+
 pub struct KvRing {
     pub layers: Vec<Tensor>,
     pub slots: usize,
@@ -131,7 +134,7 @@ impl KvRing {
     }
 
     /// Reads slot `slot`'s per-layer K and V back (tests, traces).
-    pub fn read_slot(&self, gpu: &Gpu, slot: usize) -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>)> {
+    pub fn read_slot(&self, gpu: &Gpu, slot: usize) -> Result<(LayerRows, LayerRows)> {
         self.check_slot(slot)?;
         let (mut ks, mut vs) = (Vec::new(), Vec::new());
         for t in &self.layers {

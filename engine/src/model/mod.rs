@@ -89,15 +89,6 @@ impl Model {
         })
     }
 
-    /// [`Model::load`] for an open checkpoint.
-    pub fn load_checkpoint(
-        gpu: &Gpu,
-        ckpt: &crate::checkpoint::Checkpoint,
-        opts: ModelOptions,
-    ) -> Result<Self> {
-        Self::load(gpu, ckpt, opts)
-    }
-
     pub fn gpu(&self) -> &Gpu {
         self.kernels.gpu()
     }

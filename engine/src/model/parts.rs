@@ -41,12 +41,38 @@ impl Linear {
         })
     }
 
-    pub fn record(&self, k: &Kernels, x: &Tensor, epilogue: Epilogue<'_>, y: &Tensor) -> Result<Vec<Dispatch>> {
-        Ok(gemm::gemm(k, x, &self.weight, self.bias.as_ref(), epilogue, y)?)
+    pub fn record(
+        &self,
+        k: &Kernels,
+        x: &Tensor,
+        epilogue: Epilogue<'_>,
+        y: &Tensor,
+    ) -> Result<Vec<Dispatch>> {
+        Ok(gemm::gemm(
+            k,
+            x,
+            &self.weight,
+            self.bias.as_ref(),
+            epilogue,
+            y,
+        )?)
     }
 
-    pub fn record_into(&self, k: &Kernels, x: &Tensor, epilogue: Epilogue<'_>, y: OutSlice<'_>) -> Result<Vec<Dispatch>> {
-        Ok(gemm::gemm_into(k, x, &self.weight, self.bias.as_ref(), epilogue, y)?)
+    pub fn record_into(
+        &self,
+        k: &Kernels,
+        x: &Tensor,
+        epilogue: Epilogue<'_>,
+        y: OutSlice<'_>,
+    ) -> Result<Vec<Dispatch>> {
+        Ok(gemm::gemm_into(
+            k,
+            x,
+            &self.weight,
+            self.bias.as_ref(),
+            epilogue,
+            y,
+        )?)
     }
 }
 
@@ -85,7 +111,14 @@ impl GeluMlp {
     }
 
     /// `hidden ← gelu(fc1(h))`, then `fc2(hidden)` into `x` through `residual`.
-    pub fn record(&self, k: &Kernels, h: &Tensor, hidden: &Tensor, residual: Epilogue<'_>, x: &Tensor) -> Result<Vec<Dispatch>> {
+    pub fn record(
+        &self,
+        k: &Kernels,
+        h: &Tensor,
+        hidden: &Tensor,
+        residual: Epilogue<'_>,
+        x: &Tensor,
+    ) -> Result<Vec<Dispatch>> {
         let mut ds = self.fc1.record(k, h, Epilogue::GeluTanh, hidden)?;
         ds.extend(self.fc2.record(k, hidden, residual, x)?);
         Ok(ds)
@@ -232,11 +265,21 @@ impl EncoderLayer {
         let (k, eps) = (&model.kernels, model.eps());
         let width = x.shape()[1];
         let mut ds = vec![self.ln1.record(k, x, eps, &s.h)?];
-        for (proj, out) in [(&self.q_proj, &s.q), (&self.k_proj, &s.k), (&self.v_proj, &s.v)] {
+        for (proj, out) in [
+            (&self.q_proj, &s.q),
+            (&self.k_proj, &s.k),
+            (&self.v_proj, &s.v),
+        ] {
             ds.extend(proj.record(k, &s.h, Epilogue::None, out)?);
         }
-        let Segments { segments, rows, heads } = shape;
-        let args = mha_args(&s.q, &s.k, &s.v, key_valid, segments, rows, rows, heads, width, &s.attn);
+        let Segments {
+            segments,
+            rows,
+            heads,
+        } = shape;
+        let args = mha_args(
+            &s.q, &s.k, &s.v, key_valid, segments, rows, rows, heads, width, &s.attn,
+        );
         ds.push(mha::mha(k, &args)?);
         ds.extend(self.out_proj.record(k, &s.attn, Epilogue::Residual, x)?);
         ds.push(self.ln2.record(k, x, eps, &s.h)?);
@@ -261,7 +304,14 @@ impl GemmaMlp {
     }
 
     /// `hidden ← geglu(h)`, then `down_proj(hidden)` into `x` through `residual`.
-    pub fn record(&self, k: &Kernels, h: &Tensor, hidden: &Tensor, residual: Epilogue<'_>, x: &Tensor) -> Result<Vec<Dispatch>> {
+    pub fn record(
+        &self,
+        k: &Kernels,
+        h: &Tensor,
+        hidden: &Tensor,
+        residual: Epilogue<'_>,
+        x: &Tensor,
+    ) -> Result<Vec<Dispatch>> {
         let mut ds = gemm::gemm(k, h, &self.gate_up, None, Epilogue::GeGlu, hidden)?;
         ds.extend(self.down_proj.record(k, hidden, residual, x)?);
         Ok(ds)
@@ -304,10 +354,18 @@ pub struct GemmaScratch {
 
 impl GemmaScratch {
     pub fn bytes(&self) -> u64 {
-        [&self.h, &self.q, &self.attn, &self.lse, &self.mlp, &self.rope, &self.own_rank]
-            .iter()
-            .map(|t| t.bytes())
-            .sum()
+        [
+            &self.h,
+            &self.q,
+            &self.attn,
+            &self.lse,
+            &self.mlp,
+            &self.rope,
+            &self.own_rank,
+        ]
+        .iter()
+        .map(|t| t.bytes())
+        .sum()
     }
 }
 
@@ -325,7 +383,13 @@ pub struct GemmaAttention {
 }
 
 impl GemmaAttention {
-    pub fn load(model: &Model, pre: &str, heads: usize, kv_heads: usize, head_dim: usize) -> Result<Self> {
+    pub fn load(
+        model: &Model,
+        pre: &str,
+        heads: usize,
+        kv_heads: usize,
+        head_dim: usize,
+    ) -> Result<Self> {
         let proj = |p: &str| Linear::load_no_bias(model, &format!("{pre}.self_attn.{p}"));
         Ok(GemmaAttention {
             q_proj: proj("q_proj")?,
@@ -401,7 +465,14 @@ pub enum GemmaNorm {
 
 impl GemmaNorm {
     /// `y ← norm(x)` at Euler step `step` (ignored by RMSNorm).
-    pub fn record(&self, k: &Kernels, x: &Tensor, step: usize, eps: f32, y: &Tensor) -> Result<Dispatch> {
+    pub fn record(
+        &self,
+        k: &Kernels,
+        x: &Tensor,
+        step: usize,
+        eps: f32,
+        y: &Tensor,
+    ) -> Result<Dispatch> {
         Ok(match self {
             GemmaNorm::Rms(w) => norm::rms_norm(k, x, w, eps, y)?,
             GemmaNorm::Ada { table, width } => {
@@ -457,13 +528,19 @@ impl GemmaLayer {
     ) -> Result<Vec<Dispatch>> {
         let (k, eps) = (&model.kernels, model.eps());
         let mut ds = vec![self.input_layernorm.record(k, x, step, eps, &s.h)?];
-        ds.extend(self.self_attn.record_attend(k, s, own, view, state_first, a_sum.0, a_sum.1)?);
+        ds.extend(
+            self.self_attn
+                .record_attend(k, s, own, view, state_first, a_sum.0, a_sum.1)?,
+        );
         if attend_only {
             return Ok(ds);
         }
         let residual = self.input_layernorm.residual(step);
         ds.extend(self.self_attn.o_proj.record(k, &s.attn, residual, x)?);
-        ds.push(self.post_attention_layernorm.record(k, x, step, eps, &s.h)?);
+        ds.push(
+            self.post_attention_layernorm
+                .record(k, x, step, eps, &s.h)?,
+        );
         let residual = self.post_attention_layernorm.residual(step);
         ds.extend(self.mlp.record(k, &s.h, &s.mlp, residual, x)?);
         Ok(ds)

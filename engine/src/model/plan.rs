@@ -136,7 +136,11 @@ fn adapter_buffers(cfg: &ModelConfig) -> Buffers {
     let Some(a) = &cfg.adapter else {
         return Vec::new();
     };
-    let (p, kv, m) = (cfg.block_len(), cfg.kv_width(), cfg.cameras * cfg.tokens_per_camera());
+    let (p, kv, m) = (
+        cfg.block_len(),
+        cfg.kv_width(),
+        cfg.cameras * cfg.tokens_per_camera(),
+    );
     let (da, nq, n_ctx) = (a.width, a.queries, m + 1);
     named(vec![
         ("camera rows", vec![m, da]),
@@ -196,10 +200,17 @@ impl Plan {
             ("adapter", adapter_buffers(cfg)),
         ];
         let (p, kv) = (cfg.block_len(), cfg.kv_width());
-        let memories = [("slow memory", opts.slow_slots), ("fast memory", opts.fast_slots)];
+        let memories = [
+            ("slow memory", opts.slow_slots),
+            ("fast memory", opts.fast_slots),
+        ];
         for (block, slots) in memories {
             for l in 0..cfg.vlm.depth {
-                b.push(PlannedBuffer::f32(block, format!("layer {l} K/V"), &[2 * slots * p * kv]));
+                b.push(PlannedBuffer::f32(
+                    block,
+                    format!("layer {l} K/V"),
+                    &[2 * slots * p * kv],
+                ));
             }
         }
         for (block, buffers) in blocks {
@@ -224,7 +235,7 @@ impl Plan {
         opts: &PlanOptions,
         limits: &wgpu::Limits,
     ) -> Result<()> {
-        let bind = u64::from(limits.max_storage_buffer_binding_size);
+        let bind = limits.max_storage_buffer_binding_size;
         for buf in self.buffers.iter().filter(|b| !b.splittable) {
             if buf.bytes > bind {
                 return Err(EngineError::Config(format!(

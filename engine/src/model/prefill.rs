@@ -11,7 +11,9 @@
 use d2vla_kernels::attention::{own_ranks, rope_table};
 use d2vla_kernels::{elementwise, embed, Tensor};
 
-use super::parts::{GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, OwnKv, ViewKeys};
+use super::parts::{
+    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, OwnKv, ViewKeys,
+};
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 use crate::layout::VLM;
@@ -42,7 +44,9 @@ fn vlm_layers(model: &Model) -> Result<Vec<GemmaLayer>> {
         .map(|l| {
             let pre = format!("{VLM}.layers.{l}");
             let norm = |n: &str| -> Result<GemmaNorm> {
-                Ok(GemmaNorm::Rms(model.w(&format!("{pre}.{n}.weight"))?.clone()))
+                Ok(GemmaNorm::Rms(
+                    model.w(&format!("{pre}.{n}.weight"))?.clone(),
+                ))
             };
             Ok(GemmaLayer {
                 input_layernorm: norm("input_layernorm")?,
@@ -117,7 +121,17 @@ impl Prefill {
                 len: view_len,
                 capacity: view_capacity,
             };
-            layers.extend(layer.record(model, &x, 0, &scratch, own, view, false, (&a_sum, l * keys), l == last)?);
+            layers.extend(layer.record(
+                model,
+                &x,
+                0,
+                &scratch,
+                own,
+                view,
+                false,
+                (&a_sum, l * keys),
+                l == last,
+            )?);
         }
         Ok(Prefill {
             x,
@@ -148,7 +162,14 @@ impl Prefill {
         let mut pass = Pass::default();
         pass.push(elementwise::copy(k, tokens, 0, x, 0, n_img * w)?);
         let scale = (w as f32).sqrt();
-        pass.extend(embed::embed(k, ids, model.w(super::weights::TOKEN_TABLE)?, scale, x, n_img)?);
+        pass.extend(embed::embed(
+            k,
+            ids,
+            model.w(super::weights::TOKEN_TABLE)?,
+            scale,
+            x,
+            n_img,
+        )?);
         Ok(pass)
     }
 
@@ -162,7 +183,13 @@ impl Prefill {
     }
     /// Sets the ring slot the block goes into, which of the block's
     /// positions are valid (SPEC §1) and the prompt.
-    pub fn set_block(&self, model: &Model, slot: usize, valid: &[bool], prompt: &[u32]) -> Result<()> {
+    pub fn set_block(
+        &self,
+        model: &Model,
+        slot: usize,
+        valid: &[bool],
+        prompt: &[u32],
+    ) -> Result<()> {
         let cfg = &model.config;
         if slot >= self.slots {
             return Err(EngineError::Internal(format!(
@@ -187,7 +214,9 @@ impl Prefill {
         let mut ids = prompt.to_vec();
         ids.resize(cfg.instruction_slots, 0);
         embed::write_ids(model.gpu(), &self.ids, &ids, cfg.vlm.vocab)?;
-        self.scratch.own_rank.write_u32(model.gpu(), &own_ranks(valid))?;
+        self.scratch
+            .own_rank
+            .write_u32(model.gpu(), &own_ranks(valid))?;
         self.slot_table.write_u32(model.gpu(), &[slot as u32])?;
         Ok(())
     }

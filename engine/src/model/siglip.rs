@@ -62,7 +62,11 @@ impl Siglip {
             heads: v.heads,
         };
         for i in 0..v.depth {
-            let layer = EncoderLayer::load(model, &format!("{VISION}.encoder.layers.{i}"), &SIGLIP_NAMES)?;
+            let layer = EncoderLayer::load(
+                model,
+                &format!("{VISION}.encoder.layers.{i}"),
+                &SIGLIP_NAMES,
+            )?;
             pass.extend(layer.record(model, &s.x, shape, None, &s.layer)?);
         }
         let post_layernorm = LayerNorm::load(model, &format!("{VISION}.post_layernorm"))?;
