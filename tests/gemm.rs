@@ -40,7 +40,9 @@ struct Case {
     epi: Epi,
 }
 
-fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) {
+/// Checks one GEMM against the reference; returns the parts of the W under
+/// test and the dispatches the GEMM took.
+fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) -> (usize, usize) {
     let gpu = kernels.gpu();
     let mut rng = Rng::new(seed);
     let x = rng.vec(c.m * c.k, 1.0);
@@ -109,6 +111,7 @@ fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) {
         atol,
         1e-5,
     );
+    (wt.parts().len(), d.len())
 }
 
 #[test]
@@ -301,19 +304,15 @@ fn gemm_with_weight_split_across_binding_limit() {
             .iter()
             .enumerate()
             {
-                let wt = Tensor::weight(&gpu, [c.n, c.k], c.dtype, &vec![0.0; c.n * c.k]).unwrap();
-                assert!(
-                    wt.parts().len() >= 3,
-                    "{}: W was not split ({} parts)",
-                    b.name,
-                    wt.parts().len()
-                );
-                check(
+                let (parts, dispatches) = check(
                     &k,
                     &format!("{} (4 KiB bindings)", b.name),
                     c,
                     200 + i as u64,
                 );
+                // The weight under test itself was split, one dispatch a part.
+                assert!(parts >= 3, "{}: W was not split ({parts} parts)", b.name);
+                assert_eq!(dispatches, parts, "{}: dispatches per part of W", b.name);
             }
         }
     }
