@@ -232,35 +232,43 @@ impl<'e> Episode<'e> {
 
     fn slow_call(&mut self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<Vec<f32>> {
         let model = &self.engine.model;
-        let call = self.slow_pass.prepare(
-            model,
-            &self.slow,
-            t,
-            obs.camera_available,
-            &self.prompt,
-            noise,
-            obs.state,
-        )?;
+        let call = self.prepare_slow(t, obs, noise)?;
         submit(model, self.slow_pass.stages(&self.siglip))?;
         self.slow_pass
             .commit(model, &mut self.slow, &mut self.fast, call)
     }
 
     fn fast_call(&mut self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<Vec<f32>> {
+        let model = &self.engine.model;
+        let call = self.prepare_fast(t, obs, noise)?;
+        let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
+        submit(model, pass.stages(&self.siglip))?;
+        pass.commit(model, &mut self.fast, call)
+    }
+
+    /// Writes a slow call's inputs (SigLIP's images are written already).
+    fn prepare_slow(&self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<SlowCall> {
+        let model = &self.engine.model;
+        let (cams, prompt) = (obs.camera_available, &self.prompt);
+        self.slow_pass
+            .prepare(model, &self.slow, t, cams, prompt, noise, obs.state)
+    }
+
+    /// Writes a fast call's inputs (SigLIP's images are written already).
+    fn prepare_fast(&self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<FastCall> {
         let (model, o) = (&self.engine.model, &self.engine.options);
         let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
-        let call = pass.prepare(
+        let (slow, fast) = (&self.slow, &self.fast);
+        pass.prepare(
             model,
             o,
-            &self.slow,
-            &self.fast,
+            slow,
+            fast,
             t,
             obs.camera_available,
             noise,
             obs.state,
-        )?;
-        submit(model, pass.stages(&self.siglip))?;
-        pass.commit(model, &mut self.fast, call)
+        )
     }
 
     /// The call is done (its block is stored): count it, and refuse
@@ -349,33 +357,12 @@ impl<'e> Episode<'e> {
     /// Checks the inputs and writes the next call's, whichever its kind
     /// (batches and profiled calls); nothing changes when the inputs are bad.
     fn prepare(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<Prepared> {
-        let (model, o) = (&self.engine.model, &self.engine.options);
         self.check(obs, noise)?;
-        self.siglip.set_images(model, obs.images)?;
+        self.siglip.set_images(&self.engine.model, obs.images)?;
         let t = self.t();
         Ok(match self.next_kind() {
-            CallKind::Slow => Prepared::Slow(self.slow_pass.prepare(
-                model,
-                &self.slow,
-                t,
-                obs.camera_available,
-                &self.prompt,
-                noise,
-                obs.state,
-            )?),
-            CallKind::Fast => {
-                let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
-                Prepared::Fast(pass.prepare(
-                    model,
-                    o,
-                    &self.slow,
-                    &self.fast,
-                    t,
-                    obs.camera_available,
-                    noise,
-                    obs.state,
-                )?)
-            }
+            CallKind::Slow => Prepared::Slow(self.prepare_slow(t, obs, noise)?),
+            CallKind::Fast => Prepared::Fast(self.prepare_fast(t, obs, noise)?),
         })
     }
 
