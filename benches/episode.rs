@@ -43,11 +43,7 @@ fn main() {
     let images = vec![0.1; cfg.cameras * 3 * side * side];
     let state = vec![0.0; cfg.action_dim];
     let cams = vec![true; cfg.cameras];
-    let obs = Observation {
-        images: &images,
-        camera_available: &cams,
-        state: &state,
-    };
+    let obs = Observation::new(&images, &cams, &state);
     for (name, k) in common::backends() {
         for mode in [Mode::D2vla, Mode::FullKv, Mode::SingleFrame] {
             let opts = EngineOptions {

@@ -94,11 +94,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
             .map(|i| (((i % side) + call * 3) % side) as f32 / side as f32 * 2.0 - 1.0)
             .collect();
         let cameras = vec![true; cfg.cameras];
-        let chunk = episode.step(&Observation {
-            images: &images,
-            camera_available: &cameras,
-            state: &state,
-        })?;
+        let chunk = episode.step(&Observation::new(&images, &cameras, &state))?;
         println!("call {call}: t = {}, {:?} call, {:.1} ms; executing {e} actions (first 7 dims, model space):", chunk.t, chunk.kind, chunk.latency.as_secs_f64() * 1e3);
         for (k, action) in chunk.actions.chunks(cfg.action_dim).take(e).enumerate() {
             let dims: Vec<String> = action.iter().take(7).map(|a| format!("{a:+.3}")).collect();

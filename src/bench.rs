@@ -112,11 +112,7 @@ fn measure(
     for i in 0..warmup + calls {
         let (images, cams) = scene.frame(i);
         let st = state(cfg, i);
-        let chunk = ep.step(&Observation {
-            images: &images,
-            camera_available: &cams,
-            state: &st,
-        })?;
+        let chunk = ep.step(&Observation::new(&images, &cams, &st))?;
         if let Some(b) = bar {
             b.inc(1);
         }

@@ -225,11 +225,7 @@ fn episode(
         let noise: Vec<f32> = (0..cfg.action_horizon * cfg.action_dim)
             .map(|_| rng.normal())
             .collect();
-        let obs = Observation {
-            images: &images,
-            camera_available: &cams,
-            state: &state,
-        };
+        let obs = Observation::new(&images, &cams, &state);
         if let Some(file) = record.as_deref_mut() {
             file.push(&obs, &noise)?;
         }

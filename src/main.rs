@@ -118,16 +118,20 @@ enum Command {
         #[arg(long)]
         backend: Option<String>,
     },
-    /// Writes a checkpoint of deterministic random weights for a preset.
+    /// Writes a checkpoint of deterministic random weights for a preset or any config record.
     ///
     /// Every
     /// tensor the model reads (openpi names, SPEC §1), the config in the header
     /// metadata, fresh adapters that refine nothing. One tensor is generated at
     /// a time, so `pi05` needs about 7 GB of disk but little memory.
+    #[command(group(clap::ArgGroup::new("sizes").required(true).args(["preset", "config"])))]
     Init {
         /// Model preset.
         #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
-        preset: String,
+        preset: Option<String>,
+        /// A config record (SPEC §1b, JSON) instead of a preset: any size.
+        #[arg(long)]
+        config: Option<PathBuf>,
         /// Seed of the SplitMix64 stream: one seed, one checkpoint.
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -190,14 +194,32 @@ fn default_dtype(preset: &str) -> StoreDType {
     }
 }
 
-fn init(preset: &str, seed: u64, out: &Path, dtype: Option<DType>) -> Res<()> {
-    let cfg = ModelConfig::preset(preset)?;
-    let dtype = dtype.map(StoreDType::from).unwrap_or(default_dtype(preset));
+fn init(
+    preset: Option<&str>,
+    config: Option<&Path>,
+    seed: u64,
+    out: &Path,
+    dtype: Option<DType>,
+) -> Res<()> {
+    let (cfg, shown) = match (preset, config) {
+        (Some(p), _) => (ModelConfig::preset(p)?, format!("preset {p}")),
+        (None, Some(path)) => {
+            let json = std::fs::read_to_string(path)
+                .map_err(|e| Failure(format!("{}: {e}", path.display())))?;
+            let cfg = ModelConfig::from_json(&json)
+                .map_err(|e| Failure(format!("{}: {e}", path.display())))?;
+            (cfg, format!("config {}", path.display()))
+        }
+        (None, None) => return fail("name a --preset or a --config file"),
+    };
+    let dtype = dtype
+        .map(StoreDType::from)
+        .unwrap_or(default_dtype(preset.unwrap_or("")));
     init_checkpoint(&cfg, seed, out, dtype)?;
     let specs = tensor_specs(&cfg);
     let params: usize = specs.iter().map(|s| s.numel()).sum();
     println!(
-        "wrote {}: preset {preset}, seed {seed}, {} tensors, {params} parameters in {dtype}",
+        "wrote {}: {shown}, seed {seed}, {} tensors, {params} parameters in {dtype}",
         out.display(),
         specs.len()
     );
@@ -459,10 +481,11 @@ fn main() -> ExitCode {
         Command::Info { backend } => info(backend),
         Command::Init {
             preset,
+            config,
             seed,
             out,
             dtype,
-        } => init(&preset, seed, &out, dtype),
+        } => init(preset.as_deref(), config.as_deref(), seed, &out, dtype),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -359,6 +359,64 @@ fn openpi_like_file_loads_only_with_a_preset() {
 }
 
 #[test]
+fn lerobot_names_load_by_preset() {
+    // lerobot's PI05Policy saves the model under `model.`, the token table
+    // tied as lm_head, and (π0's naming) `action_time_mlp_*`.
+    let mut cfg = tiny();
+    cfg.adapter = None;
+    cfg.state_token = false;
+    let w = HostWeights::random(&cfg, 9).unwrap();
+    let [table, _] = layout::token_table_names();
+    let mut tensors = Vec::new();
+    for spec in tensor_specs(&cfg) {
+        let name = if spec.name == table {
+            LM_HEAD.to_string()
+        } else {
+            spec.name.replace("time_mlp_", "action_time_mlp_")
+        };
+        let data = f32_bytes(&w.tensors[&spec.name].data);
+        tensors.push((
+            format!("model.{name}"),
+            safetensors::Dtype::F32,
+            spec.shape.clone(),
+            data,
+        ));
+    }
+    let file = library_file(&tensors);
+    let ck = open_bytes(&file, Some("tiny")).unwrap();
+    assert_eq!(ck.config(), &cfg);
+    assert!(ck.unused_tensors().is_empty(), "{:?}", ck.unused_tensors());
+    assert_eq!(
+        ck.stored_name_of(&table).unwrap(),
+        format!("model.{LM_HEAD}")
+    );
+    assert_eq!(
+        ck.stored_name_of("time_mlp_in.weight").unwrap(),
+        "model.action_time_mlp_in.weight"
+    );
+    let host = ck.to_host().unwrap();
+    for spec in tensor_specs(&cfg) {
+        assert_eq!(
+            host.tensors[&spec.name].data, w.tensors[&spec.name].data,
+            "{}",
+            spec.name
+        );
+    }
+
+    // A missing tensor names every name it was looked for under.
+    tensors.retain(|t| t.0 != "model.action_in_proj.weight");
+    let file = library_file(&tensors);
+    assert_mentions(
+        &open_err(&file, Some("tiny")),
+        &[
+            "action_in_proj.weight",
+            "model.action_in_proj.weight",
+            "missing",
+        ],
+    );
+}
+
+#[test]
 fn token_table_may_be_stored_as_lm_head() {
     let cfg = tiny();
     let mut w = HostWeights::random(&cfg, 8).unwrap();

@@ -235,3 +235,50 @@ fn bench_json_plot_and_the_pi05_refusal() {
         );
     }
 }
+
+/// `init --config` writes a checkpoint for any config record (here openpi's
+/// own tiny π0.5 sizes: no adapter, no state token) whose metadata is that
+/// record; a bad record, or naming neither a preset nor a config, is a clear
+/// error.
+#[test]
+fn init_writes_any_config_record() {
+    let work = TempDir::new("init-config");
+    let mut cfg = d2vla::engine::ModelConfig::tiny();
+    cfg.adapter = None;
+    cfg.state_token = false;
+    cfg.instruction_slots = 24;
+    cfg.vlm.vocab = 1000;
+    let record = work.0.join("config.json");
+    std::fs::write(&record, cfg.to_json()).unwrap();
+    let out_path = work.0.join("m.safetensors");
+    let out = bin()
+        .args(["init", "--config"])
+        .arg(&record)
+        .arg("--out")
+        .arg(&out_path)
+        .output()
+        .unwrap();
+    let (stdout, _) = ok(&out);
+    assert!(stdout.contains("config"), "{stdout}");
+    let ck = d2vla::engine::Checkpoint::open(&out_path, None).unwrap();
+    assert_eq!(ck.config(), &cfg);
+
+    std::fs::write(&record, r#"{"vision": 3}"#).unwrap();
+    let out = bin()
+        .args(["init", "--config"])
+        .arg(&record)
+        .arg("--out")
+        .arg(&out_path)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("config.json"), "{err}");
+    let out = bin()
+        .args(["init", "--out"])
+        .arg(&out_path)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--preset"));
+}

@@ -7,7 +7,7 @@ use common::{backends, Rng};
 use d2vla::engine::config::ModelConfig;
 use d2vla::engine::layout::HostWeights;
 use d2vla::engine::model::ModelOptions;
-use d2vla::engine::{CallKind, Engine, EngineOptions, Mode, Observation};
+use d2vla::engine::{CallKind, Engine, EngineOptions, Images, Mode, Observation};
 use d2vla::kernels::DType;
 
 struct Obs {
@@ -19,11 +19,7 @@ struct Obs {
 
 impl Obs {
     fn get(&self) -> Observation<'_> {
-        Observation {
-            images: &self.images,
-            camera_available: &self.cams,
-            state: &self.state,
-        }
+        Observation::new(&self.images, &self.cams, &self.state)
     }
 }
 
@@ -173,16 +169,8 @@ fn modes_determinism_reset_and_batch() {
         );
 
         // Seeded noise: reset gives the same actions as a new episode.
-        let o0 = Observation {
-            images: &obs[0].images,
-            camera_available: &obs[0].cams,
-            state: &obs[0].state,
-        };
-        let o1 = Observation {
-            images: &obs[1].images,
-            camera_available: &obs[1].cams,
-            state: &obs[1].state,
-        };
+        let o0 = Observation::new(&obs[0].images, &obs[0].cams, &obs[0].state);
+        let o1 = Observation::new(&obs[1].images, &obs[1].cams, &obs[1].state);
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
         let a = [ep.step(&o0).unwrap().actions, ep.step(&o1).unwrap().actions];
         ep.reset();
@@ -194,7 +182,7 @@ fn modes_determinism_reset_and_batch() {
         let mut e2 = engine.start_episode(&[5, 6, 7]).unwrap();
         e2.step(&o1).unwrap(); // e2 is one call ahead (a fast call next)
         let batch = engine
-            .step_batch(&mut [&mut e1, &mut e2], &[o0, o1])
+            .step_batch(&mut [&mut e1, &mut e2], &[o0.clone(), o1.clone()])
             .unwrap();
         let mut s1 = engine.start_episode(&[5, 6, 7]).unwrap();
         let mut s2 = engine.start_episode(&[5, 6, 7]).unwrap();
@@ -264,14 +252,14 @@ fn bad_input_is_an_error_and_the_episode_goes_on() {
             ),
             (
                 Observation {
-                    images: &obs[1].images[1..],
+                    images: Images::Model(&obs[1].images[1..]),
                     ..good(&obs[1])
                 },
                 "images must be",
             ),
             (
                 Observation {
-                    images: &nan,
+                    images: Images::Model(&nan),
                     ..good(&obs[1])
                 },
                 "not finite",
@@ -363,6 +351,7 @@ fn engine_matches_the_reference_episode() {
                         camera_available: &o.cams,
                         state: &o.state,
                         noise: &o.noise,
+                        prompt: None,
                     })
                     .unwrap();
                 let want_kind = match want.kind {
@@ -655,11 +644,7 @@ fn full_kv_equals_ratio_one_and_robot_units() {
             .unwrap();
         let state = stats.normalize_state(&raw, cfg.action_dim).unwrap();
         let model = model_ep
-            .step(&Observation {
-                images: &obs[0].images,
-                camera_available: &obs[0].cams,
-                state: &state,
-            })
+            .step(&Observation::new(&obs[0].images, &obs[0].cams, &state))
             .unwrap();
         assert_eq!(robot.actions.len(), cfg.action_horizon * 3);
         assert_eq!(robot.execute().len(), one.resolve(&cfg).unwrap().e * 3);

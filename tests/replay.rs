@@ -63,11 +63,7 @@ fn episode_file(cfg: &ModelConfig, options: EngineOptions, calls: usize) -> Epis
         let state = rng.vec(cfg.action_dim, 1.0);
         let noise = rng.vec(cfg.action_horizon * cfg.action_dim, 1.0);
         file.push(
-            &d2vla::engine::Observation {
-                images: &images,
-                camera_available: &cams,
-                state: &state,
-            },
+            &d2vla::engine::Observation::new(&images, &cams, &state),
             &noise,
         )
         .unwrap();
@@ -119,7 +115,7 @@ fn replay_equals_stepping_the_episode_and_traces_by_age() {
         let (n_slow, n_fast) = (engine.options().n_slow, engine.options().n_fast);
 
         // The same episode through the API.
-        let mut ep = engine.start_episode(&file.prompt).unwrap();
+        let mut ep = engine.start_episode(file.prompt()).unwrap();
         let mut views = Vec::new();
         let mut scores = Vec::new();
         for i in 0..calls {
@@ -276,7 +272,7 @@ fn replay_takes_the_mode_from_the_file() {
         // Every call of single-frame is a fresh episode's first call.
         let h = cfg.action_horizon * cfg.action_dim;
         for i in 0..3 {
-            let mut ep = engine.start_episode(&sf.prompt).unwrap();
+            let mut ep = engine.start_episode(sf.prompt()).unwrap();
             let a = ep
                 .step_with_noise(&sf.observation(i), sf.noise(i))
                 .unwrap()
@@ -301,7 +297,7 @@ fn replay_takes_the_mode_from_the_file() {
         let engine = Engine::load(b.gpu(), &w, &fk.options, F32).unwrap();
         let out = replay(&engine, &fk, true).unwrap();
         let tr = out.trace.unwrap();
-        let valid = |cams: usize| cams * cfg.tokens_per_camera() + fk.prompt.len();
+        let valid = |cams: usize| cams * cfg.tokens_per_camera() + fk.prompt().len();
         let row = &tr.views[1][3 * tr.max_len[1] * 2..4 * tr.max_len[1] * 2];
         let entries = row.chunks(2).filter(|e| e[0] >= 0).count();
         // Call 0 saw every camera, call 3 lost camera 1.

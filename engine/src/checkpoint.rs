@@ -483,7 +483,6 @@ impl Checkpoint {
         };
 
         // Every tensor the config needs, with its shape and a readable dtype.
-        let [table, table_alias] = layout::token_table_names();
         let mut tensors = BTreeMap::new();
         let mut order = Vec::new();
         let mut used = HashSet::new();
@@ -493,15 +492,11 @@ impl Checkpoint {
                 tensor: spec.name.clone(),
                 detail,
             };
-            let stored_as = if entries.contains_key(&spec.name) {
-                spec.name.clone()
-            } else if spec.name == table && entries.contains_key(&table_alias) {
-                table_alias.clone()
-            } else {
-                let also = if spec.name == table {
-                    format!(", nor found as {table_alias}")
-                } else {
-                    String::new()
+            let names = layout::stored_names(&spec.name);
+            let Some(stored_as) = names.iter().find(|n| entries.contains_key(*n)).cloned() else {
+                let also = match names.len() {
+                    1 => String::new(),
+                    _ => format!(", nor found as {}", names[1..].join(" or ")),
                 };
                 let why = match group_of(&spec.name) {
                     Group::Adapter => {

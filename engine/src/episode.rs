@@ -26,13 +26,90 @@ pub enum CallKind {
     Fast,
 }
 
-/// One call's inputs, in model space: images `[C, 3, side, side]` in
-/// [-1, 1], a flag per camera, and the normalized state padded to `D`.
+/// A camera frame as cameras and openpi clients give it: uint8 RGB, HWC,
+/// any size (1 ..= [`MAX_FRAME_SIDE`] per side). The engine resizes it on
+/// the GPU exactly as openpi's server does (SPEC §7).
 #[derive(Clone, Copy, Debug)]
+pub struct Frame<'a> {
+    /// `[height, width, 3]` bytes.
+    pub data: &'a [u8],
+    pub height: usize,
+    pub width: usize,
+}
+
+/// The largest frame side the engine takes.
+pub const MAX_FRAME_SIDE: usize = 8192;
+
+impl<'a> Frame<'a> {
+    pub fn new(data: &'a [u8], height: usize, width: usize) -> Self {
+        Frame {
+            data,
+            height,
+            width,
+        }
+    }
+
+    /// No frame: allowed for an unavailable camera, which then sees black
+    /// (openpi's zero image, −1 in model space).
+    pub fn absent() -> Self {
+        Frame::new(&[], 0, 0)
+    }
+
+    pub fn is_absent(&self) -> bool {
+        self.data.is_empty() && self.height == 0 && self.width == 0
+    }
+}
+
+/// One call's images.
+#[derive(Clone, Debug)]
+pub enum Images<'a> {
+    /// `[C, 3, side, side]` f32 in [-1, 1], resized already.
+    Model(&'a [f32]),
+    /// One frame per camera, in model order, resized on the GPU.
+    Frames(Vec<Frame<'a>>),
+}
+
+/// One call's inputs: the images, a flag per camera, the normalized state
+/// padded to `D`, and optionally this call's instruction ids.
+#[derive(Clone, Debug)]
 pub struct Observation<'a> {
-    pub images: &'a [f32],
+    pub images: Images<'a>,
     pub camera_available: &'a [bool],
     pub state: &'a [f32],
+    /// This call's instruction ids (≤ S, with BOS where the checkpoint
+    /// wants one); `None` keeps the episode's current ids. A fast call
+    /// encodes no instruction (its block keeps the anchor's): ids it brings
+    /// take effect at the next slow call. π0.5 checkpoints trained with
+    /// the discrete state input need new ids every call (SPEC §7).
+    pub prompt: Option<&'a [u32]>,
+}
+
+impl<'a> Observation<'a> {
+    /// Model-space images `[C, 3, side, side]`, the episode's prompt.
+    pub fn new(images: &'a [f32], camera_available: &'a [bool], state: &'a [f32]) -> Self {
+        Observation {
+            images: Images::Model(images),
+            camera_available,
+            state,
+            prompt: None,
+        }
+    }
+
+    /// Camera frames as they come, the episode's prompt.
+    pub fn frames(frames: Vec<Frame<'a>>, camera_available: &'a [bool], state: &'a [f32]) -> Self {
+        Observation {
+            images: Images::Frames(frames),
+            camera_available,
+            state,
+            prompt: None,
+        }
+    }
+
+    /// This call's instruction ids.
+    pub fn with_prompt(mut self, ids: &'a [u32]) -> Self {
+        self.prompt = Some(ids);
+        self
+    }
 }
 
 /// One call's output.
@@ -156,17 +233,7 @@ impl<'e> Episode<'e> {
     fn new(engine: &'e Engine, prompt: &[u32]) -> Result<Self> {
         let (model, o) = (&engine.model, &engine.options);
         let (cfg, gpu) = (&model.config, model.gpu());
-        if prompt.is_empty() {
-            return Err(EngineError::Input("the prompt is empty".into()));
-        }
-        if prompt.len() > cfg.instruction_slots {
-            return Err(EngineError::Input(format!(
-                "{} prompt tokens do not fit {} instruction slots",
-                prompt.len(),
-                cfg.instruction_slots
-            )));
-        }
-        d2vla_kernels::embed::check_ids(prompt, cfg.vlm.vocab)?;
+        check_prompt(cfg, prompt)?;
         let slow = SlowMemory::new(
             gpu,
             cfg,
@@ -219,12 +286,13 @@ impl<'e> Episode<'e> {
     pub fn step_with_noise(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<ActionChunk> {
         let start = std::time::Instant::now();
         self.check(obs, noise)?;
-        self.siglip.set_images(&self.engine.model, obs.images)?;
+        self.write_images(obs)?;
         let (t, kind) = (self.t(), self.next_kind());
         let actions = match kind {
             CallKind::Slow => self.slow_call(t, obs, noise)?,
             CallKind::Fast => self.fast_call(t, obs, noise)?,
         };
+        self.keep_prompt(obs);
         let mut chunk = self.finish(t, kind, actions)?;
         chunk.latency = start.elapsed();
         Ok(chunk)
@@ -249,7 +317,8 @@ impl<'e> Episode<'e> {
     /// Writes a slow call's inputs (SigLIP's images are written already).
     fn prepare_slow(&self, t: usize, obs: &Observation<'_>, noise: &[f32]) -> Result<SlowCall> {
         let model = &self.engine.model;
-        let (cams, prompt) = (obs.camera_available, &self.prompt);
+        let cams = obs.camera_available;
+        let prompt = obs.prompt.unwrap_or(&self.prompt);
         self.slow_pass
             .prepare(model, &self.slow, t, cams, prompt, noise, obs.state)
     }
@@ -313,20 +382,28 @@ impl<'e> Episode<'e> {
                 cfg.cameras
             )));
         }
-        let side = cfg.vision.image_size;
-        let n = cfg.cameras * 3 * side * side;
-        if obs.images.len() != n {
-            return Err(EngineError::Input(format!(
-                "images must be [{}, 3, {side}, {side}] ({n} values), got {}",
-                cfg.cameras,
-                obs.images.len()
-            )));
+        match &obs.images {
+            Images::Model(images) => {
+                let side = cfg.vision.image_size;
+                let n = cfg.cameras * 3 * side * side;
+                if images.len() != n {
+                    return Err(EngineError::Input(format!(
+                        "images must be [{}, 3, {side}, {side}] ({n} values), got {}",
+                        cfg.cameras,
+                        images.len()
+                    )));
+                }
+                if let Some(i) = images.iter().position(|v| !v.is_finite()) {
+                    return Err(EngineError::Input(format!(
+                        "image value {i} is not finite ({})",
+                        images[i]
+                    )));
+                }
+            }
+            Images::Frames(frames) => check_frames(frames, obs.camera_available)?,
         }
-        if let Some(i) = obs.images.iter().position(|v| !v.is_finite()) {
-            return Err(EngineError::Input(format!(
-                "image value {i} is not finite ({})",
-                obs.images[i]
-            )));
+        if let Some(ids) = obs.prompt {
+            check_prompt(cfg, ids)?;
         }
         if obs.state.len() != cfg.action_dim {
             return Err(EngineError::Input(format!(
@@ -347,6 +424,24 @@ impl<'e> Episode<'e> {
         Ok(())
     }
 
+    /// SigLIP's input for the call: model-space images as they are, camera
+    /// frames through the GPU resize.
+    fn write_images(&mut self, obs: &Observation<'_>) -> Result<()> {
+        let model = &self.engine.model;
+        match &obs.images {
+            Images::Model(images) => self.siglip.set_images(model, images),
+            Images::Frames(frames) => self.siglip.set_frames(model, frames),
+        }
+    }
+
+    /// After a call that succeeded: ids it brought are the episode's from
+    /// now on (a fast call's take effect at the next slow call).
+    fn keep_prompt(&mut self, obs: &Observation<'_>) {
+        if let Some(ids) = obs.prompt {
+            ids.clone_into(&mut self.prompt);
+        }
+    }
+
     fn draw_noise(&mut self) -> Vec<f32> {
         let cfg = &self.engine.model.config;
         (0..cfg.action_horizon * cfg.action_dim)
@@ -358,7 +453,7 @@ impl<'e> Episode<'e> {
     /// (batches and profiled calls); nothing changes when the inputs are bad.
     fn prepare(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<Prepared> {
         self.check(obs, noise)?;
-        self.siglip.set_images(&self.engine.model, obs.images)?;
+        self.write_images(obs)?;
         let t = self.t();
         Ok(match self.next_kind() {
             CallKind::Slow => Prepared::Slow(self.prepare_slow(t, obs, noise)?),
@@ -425,6 +520,7 @@ impl<'e> Episode<'e> {
             }
         };
         let mut chunk = self.commit(call)?;
+        self.keep_prompt(obs);
         chunk.latency = start.elapsed();
         Ok((
             chunk,
@@ -448,11 +544,7 @@ impl<'e> Episode<'e> {
     ) -> Result<RobotChunk> {
         let d = self.engine.model.config.action_dim;
         let state = stats.normalize_state(raw_state, d)?;
-        let chunk = self.step(&Observation {
-            images,
-            camera_available,
-            state: &state,
-        })?;
+        let chunk = self.step(&Observation::new(images, camera_available, &state))?;
         let actions = stats.unnormalize_actions(&chunk.actions, d, raw_state)?;
         Ok(RobotChunk {
             actions,
@@ -540,6 +632,59 @@ impl<'e> Episode<'e> {
     }
 }
 
+/// Instruction ids fit the slots and the vocabulary.
+fn check_prompt(cfg: &ModelConfig, ids: &[u32]) -> Result<()> {
+    if ids.is_empty() {
+        return Err(EngineError::Input("the prompt is empty".into()));
+    }
+    if ids.len() > cfg.instruction_slots {
+        return Err(EngineError::Input(format!(
+            "{} prompt tokens do not fit {} instruction slots",
+            ids.len(),
+            cfg.instruction_slots
+        )));
+    }
+    Ok(d2vla_kernels::embed::check_ids(ids, cfg.vlm.vocab)?)
+}
+
+/// One frame per camera; an absent frame only for an unavailable camera;
+/// every other frame uint8 HWC RGB of 1 ..= [`MAX_FRAME_SIDE`] per side.
+fn check_frames(frames: &[Frame<'_>], camera_available: &[bool]) -> Result<()> {
+    if frames.len() != camera_available.len() {
+        return Err(EngineError::Input(format!(
+            "{} frames for {} cameras",
+            frames.len(),
+            camera_available.len()
+        )));
+    }
+    for (c, (f, &available)) in frames.iter().zip(camera_available).enumerate() {
+        if f.is_absent() {
+            if available {
+                return Err(EngineError::Input(format!(
+                    "camera {c} is available but has no frame"
+                )));
+            }
+            continue;
+        }
+        if f.height == 0 || f.width == 0 || f.height > MAX_FRAME_SIDE || f.width > MAX_FRAME_SIDE {
+            return Err(EngineError::Input(format!(
+                "camera {c}: a {}×{} frame (each side must be 1 ..= {MAX_FRAME_SIDE})",
+                f.height, f.width
+            )));
+        }
+        let want = f.height * f.width * 3;
+        if f.data.len() != want {
+            return Err(EngineError::Input(format!(
+                "camera {c}: {} bytes for a {}×{} RGB frame (HWC uint8: {want} bytes)",
+                f.data.len(),
+                f.height,
+                f.width
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Submits a call's stages as one submission and waits.
 fn submit(model: &Model, stages: Vec<(&'static str, Vec<&Dispatch>)>) -> Result<()> {
     let all: Vec<&Dispatch> = stages.into_iter().flat_map(|(_, d)| d).collect();
@@ -591,7 +736,12 @@ impl Engine {
         let mut out: Vec<ActionChunk> = episodes
             .iter_mut()
             .zip(calls)
-            .map(|(ep, c)| ep.commit(c))
+            .zip(obs)
+            .map(|((ep, c), o)| {
+                let chunk = ep.commit(c)?;
+                ep.keep_prompt(o);
+                Ok(chunk)
+            })
             .collect::<Result<_>>()?;
         for c in &mut out {
             c.latency = start.elapsed();

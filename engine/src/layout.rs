@@ -82,6 +82,7 @@ pub enum Group {
 }
 
 pub fn group_of(name: &str) -> Group {
+    let name = name.strip_prefix(LEROBOT_PREFIX).unwrap_or(name);
     if name.starts_with("state_proj.") {
         Group::StateProj
     } else if name.starts_with("adapter.") {
@@ -303,6 +304,32 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
 /// The names under which a checkpoint may hold the token table, in order of preference.
 pub fn token_table_names() -> [String; 2] {
     [format!("{VLM}.embed_tokens.weight"), LM_HEAD.to_string()]
+}
+
+/// lerobot's π0.5 (`PI05Policy`) holds the model as `self.model`: every
+/// name carries this prefix.
+pub const LEROBOT_PREFIX: &str = "model.";
+
+/// The names a spec tensor may be stored under, in the order they are
+/// tried: openpi's PyTorch name (ours), the token table's tied alias
+/// ([`token_table_names`]), then lerobot's names for each — the
+/// [`LEROBOT_PREFIX`], and `action_time_mlp_*` for `time_mlp_*` (the name
+/// π0's time MLP has there; its shape is checked like any other).
+pub fn stored_names(name: &str) -> Vec<String> {
+    let [table, alias] = token_table_names();
+    let mut base = vec![name.to_string()];
+    if name == table {
+        base.push(alias);
+    }
+    if let Some(rest) = name.strip_prefix("time_mlp_") {
+        base.push(format!("action_time_mlp_{rest}"));
+    }
+    let lerobot: Vec<String> = base
+        .iter()
+        .map(|n| format!("{LEROBOT_PREFIX}{n}"))
+        .collect();
+    base.extend(lerobot);
+    base
 }
 
 /// A host tensor in f32 (the CPU reference model's weights, and what

@@ -23,10 +23,11 @@ pub use checkpoint::{
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
 pub use episode::{
-    ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation, Profile, RobotChunk,
+    ActionChunk, CallKind, Engine, Episode, Frame, Images, MemoryReport, Observation, Profile,
+    RobotChunk, MAX_FRAME_SIDE,
 };
 pub use error::{EngineError, Result};
 pub use norm_stats::NormStats;
 pub use options::{EngineOptions, Mode, PerConsumer};
 pub use progress::Progress;
-pub use replay::{replay, EpisodeFile, ReplayOutput, Trace};
+pub use replay::{replay, EpisodeFile, EpisodeImages, Prompts, ReplayOutput, Trace};

@@ -4,9 +4,11 @@
 //!
 //! Input ([`EpisodeFile`]): the engine options as JSON under the header
 //! metadata key [`OPTIONS_KEY`] (missing keys, or a missing key altogether,
-//! take the defaults), and the tensors `prompt_tokens` i32 `[n]`, `state` f32
-//! `[calls, D]`, `images` f32 `[calls, C, 3, side, side]`, `camera_available`
-//! u8 `[calls, C]`, `noise` f32 `[calls, H, D]`.
+//! take the defaults), and the tensors `prompt_tokens` i32 `[n]` (the same
+//! ids at every call) or `[calls, S]` (each call's, −1 after the last),
+//! `state` f32 `[calls, D]`, `images` f32 `[calls, C, 3, side, side]` — or
+//! `images_u8` u8 `[calls, C, h, w, 3]`, camera frames the engine resizes —,
+//! `camera_available` u8 `[calls, C]`, `noise` f32 `[calls, H, D]`.
 //!
 //! Output ([`ReplayOutput`]): `actions` f32 `[calls, H, D]` (model space),
 //! `kind` u8 `[calls]` (0 slow, 1 fast), `t` i32 `[calls]`; with a trace, each
@@ -29,29 +31,96 @@ use safetensors::SafeTensors;
 
 use crate::checkpoint::{shape_str, write_atomically};
 use crate::config::ModelConfig;
-use crate::episode::{CallKind, Engine, Observation};
+use crate::episode::{CallKind, Engine, Frame, Images, Observation, MAX_FRAME_SIDE};
 use crate::error::{EngineError, Result};
 use crate::options::EngineOptions;
 
 /// The header metadata key of the engine options.
 pub const OPTIONS_KEY: &str = "d2vla.options";
 
-/// A recorded episode's inputs. Shapes: `state` `[calls, dim]`, `images`
-/// `[calls, cameras, 3, side, side]`, `camera_available` `[calls, cameras]`,
-/// `noise` `[calls, horizon, dim]`.
+/// A recorded episode's inputs. Shapes: `state` `[calls, dim]`,
+/// `camera_available` `[calls, cameras]`, `noise` `[calls, horizon, dim]`;
+/// the images and prompts as their types say.
 #[derive(Clone, Debug, PartialEq)]
 pub struct EpisodeFile {
     pub options: EngineOptions,
-    pub prompt: Vec<u32>,
+    pub prompts: Prompts,
     pub state: Vec<f32>,
-    pub images: Vec<f32>,
+    pub images: EpisodeImages,
     pub camera_available: Vec<bool>,
     pub noise: Vec<f32>,
     pub calls: usize,
     pub cameras: usize,
-    pub side: usize,
     pub horizon: usize,
     pub dim: usize,
+    /// The width of a per-call `prompt_tokens` (the model's S).
+    pub slots: usize,
+}
+
+/// The instruction ids of an episode's calls.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Prompts {
+    /// `prompt_tokens` i32 `[n]`: the same ids at every call.
+    Same(Vec<u32>),
+    /// `prompt_tokens` i32 `[calls, width]`: each call's ids, −1 after the
+    /// last (`width` is the model's S when d2vla writes the file).
+    PerCall { ids: Vec<Vec<u32>>, width: usize },
+}
+
+impl Prompts {
+    /// The ids the episode starts with.
+    pub fn first(&self) -> &[u32] {
+        match self {
+            Prompts::Same(ids) => ids,
+            Prompts::PerCall { ids, .. } => ids.first().map_or(&[], |v| v.as_slice()),
+        }
+    }
+
+    /// Call `i`'s own ids (`None`: the same ids at every call).
+    pub fn of_call(&self, i: usize) -> Option<&[u32]> {
+        match self {
+            Prompts::Same(_) => None,
+            Prompts::PerCall { ids, .. } => ids.get(i).map(Vec::as_slice),
+        }
+    }
+
+    fn all(&self) -> Vec<&[u32]> {
+        match self {
+            Prompts::Same(ids) => vec![ids],
+            Prompts::PerCall { ids, .. } => ids.iter().map(Vec::as_slice).collect(),
+        }
+    }
+}
+
+/// An episode's images.
+#[derive(Clone, Debug, PartialEq)]
+pub enum EpisodeImages {
+    /// `images` f32 `[calls, C, 3, side, side]` in [-1, 1], resized already.
+    Model { side: usize, data: Vec<f32> },
+    /// `images_u8` u8 `[calls, C, height, width, 3]`: camera frames, resized
+    /// by the engine as openpi's server does (SPEC §7).
+    Frames {
+        height: usize,
+        width: usize,
+        data: Vec<u8>,
+    },
+}
+
+impl EpisodeImages {
+    /// Values per call.
+    fn per_call(&self, cameras: usize) -> usize {
+        match self {
+            EpisodeImages::Model { side, .. } => cameras * 3 * side * side,
+            EpisodeImages::Frames { height, width, .. } => cameras * height * width * 3,
+        }
+    }
+
+    fn len(&self) -> usize {
+        match self {
+            EpisodeImages::Model { data, .. } => data.len(),
+            EpisodeImages::Frames { data, .. } => data.len(),
+        }
+    }
 }
 
 fn input(path: &str, detail: String) -> EngineError {
@@ -106,6 +175,24 @@ struct Read<'a> {
 }
 
 impl<'a> Read<'a> {
+    /// [`Read::get`] for a tensor that may have either of several ranks.
+    fn get_ranks(&self, name: &str, dtypes: &[Dtype], dims: &[&str]) -> Result<TensorView<'a>> {
+        let rank = self.st.tensor(name).map(|t| t.shape().len()).unwrap_or(0);
+        let pick = dims
+            .iter()
+            .find(|d| d.split(',').count() == rank)
+            .unwrap_or(&dims[0]);
+        self.get(name, dtypes, pick).map_err(|e| match rank {
+            0 => e,
+            _ if dims.iter().any(|d| d.split(',').count() == rank) => e,
+            _ => tensor_err(
+                self.path,
+                name,
+                format!("{rank} dimensions, expected [{}]", dims.join("] or [")),
+            ),
+        })
+    }
+
     fn get(&self, name: &str, dtypes: &[Dtype], dims: &str) -> Result<TensorView<'a>> {
         let rank = dims.split(',').count();
         let t = self.st.tensor(name).map_err(|_| {
@@ -140,6 +227,61 @@ impl<'a> Read<'a> {
         }
         Ok(t)
     }
+}
+
+/// `prompt_tokens`: `[n]` (the same ids at every call) or `[calls, S]`
+/// (each call's ids, −1 after the last); ids are never negative otherwise,
+/// and no call's prompt is empty. Also the width of a per-call tensor.
+fn read_prompts(path: &str, t: &TensorView<'_>, calls: usize) -> Result<(Prompts, usize)> {
+    let bad = |m: String| Err(tensor_err(path, "prompt_tokens", m));
+    let values: Vec<i32> = t
+        .data()
+        .chunks_exact(4)
+        .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    if t.shape().len() == 1 {
+        if values.is_empty() {
+            return bad("the prompt is empty".into());
+        }
+        if let Some(i) = values.iter().position(|&v| v < 0) {
+            return bad(format!("token {i} is {}, a negative id", values[i]));
+        }
+        let ids: Vec<u32> = values.iter().map(|&v| v as u32).collect();
+        let n = ids.len();
+        return Ok((Prompts::Same(ids), n));
+    }
+    let (rows, width) = (t.shape()[0], t.shape()[1]);
+    if rows != calls {
+        return bad(format!(
+            "{rows} calls (shape {}), but state has {calls}",
+            shape_str(t.shape())
+        ));
+    }
+    let mut ids = Vec::with_capacity(calls);
+    for (call, row) in values.chunks(width.max(1)).take(calls).enumerate() {
+        let n = row.iter().position(|&v| v == -1).unwrap_or(row.len());
+        if n == 0 {
+            return bad(format!("call {call} has an empty prompt"));
+        }
+        if let Some(i) = row[..n].iter().position(|&v| v < 0) {
+            return bad(format!(
+                "call {call}: token {i} is {}, a negative id",
+                row[i]
+            ));
+        }
+        if let Some(i) = row[n..].iter().position(|&v| v != -1) {
+            return bad(format!(
+                "call {call}: token {} is {} after the −1 that ends the prompt",
+                n + i,
+                row[n + i]
+            ));
+        }
+        ids.push(row[..n].iter().map(|&v| v as u32).collect());
+    }
+    if width == 0 {
+        return bad("the prompts are empty (shape [calls, 0])".into());
+    }
+    Ok((Prompts::PerCall { ids, width }, width))
 }
 
 fn dtype_name(d: Dtype) -> &'static str {
@@ -191,44 +333,124 @@ fn finite_f32(path: &str, name: &str, t: &TensorView<'_>, dims: &str) -> Result<
 }
 
 impl EpisodeFile {
-    /// An episode with no calls yet, shaped for `cfg`; add calls with [`EpisodeFile::push`].
+    /// An episode with no calls yet, shaped for `cfg`, starting with the
+    /// instruction `prompt`; add calls with [`EpisodeFile::push`].
     pub fn new(options: EngineOptions, prompt: &[u32], cfg: &ModelConfig) -> Self {
         EpisodeFile {
             options,
-            prompt: prompt.to_vec(),
+            prompts: Prompts::Same(prompt.to_vec()),
             state: Vec::new(),
-            images: Vec::new(),
+            images: EpisodeImages::Model {
+                side: cfg.vision.image_size,
+                data: Vec::new(),
+            },
             camera_available: Vec::new(),
             noise: Vec::new(),
             calls: 0,
             cameras: cfg.cameras,
-            side: cfg.vision.image_size,
             horizon: cfg.action_horizon,
             dim: cfg.action_dim,
+            slots: cfg.instruction_slots,
         }
     }
 
-    /// Appends one call's observation and noise `[H, D]`.
+    /// The ids the episode starts with.
+    pub fn prompt(&self) -> &[u32] {
+        self.prompts.first()
+    }
+
+    /// Appends one call's observation and noise `[H, D]`. The first call
+    /// decides the images' form: model-space images, or frames — then every
+    /// frame of the file has one size (an absent frame is stored as zeros,
+    /// what openpi gives a missing camera). A call that brings its own
+    /// prompt makes the prompts per call.
     pub fn push(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<()> {
+        let call = self.calls;
+        let bad = |m: String| Err(EngineError::Input(format!("call {call}: {m}")));
         let want = [
-            (
-                "images",
-                obs.images.len(),
-                self.cameras * 3 * self.side * self.side,
-            ),
             ("camera_available", obs.camera_available.len(), self.cameras),
             ("state", obs.state.len(), self.dim),
             ("noise", noise.len(), self.horizon * self.dim),
         ];
         for (name, got, n) in want {
             if got != n {
-                return Err(EngineError::Input(format!(
-                    "call {}: {name} has {got} values, expected {n}",
-                    self.calls
-                )));
+                return bad(format!("{name} has {got} values, expected {n}"));
             }
         }
-        self.images.extend_from_slice(obs.images);
+        if let (Images::Frames(frames), 0) = (&obs.images, call) {
+            if let Some(f) = frames.iter().find(|f| !f.is_absent()) {
+                self.images = EpisodeImages::Frames {
+                    height: f.height,
+                    width: f.width,
+                    data: Vec::new(),
+                };
+            }
+        }
+        let per_call = self.images.per_call(self.cameras);
+        match (&mut self.images, &obs.images) {
+            (EpisodeImages::Model { data, .. }, Images::Model(images)) => {
+                if images.len() != per_call {
+                    return bad(format!(
+                        "images has {} values, expected {per_call}",
+                        images.len()
+                    ));
+                }
+                data.extend_from_slice(images);
+            }
+            (
+                EpisodeImages::Frames {
+                    height,
+                    width,
+                    data,
+                },
+                Images::Frames(frames),
+            ) => {
+                if frames.len() != self.cameras {
+                    return bad(format!(
+                        "{} frames for {} cameras",
+                        frames.len(),
+                        self.cameras
+                    ));
+                }
+                let n = *height * *width * 3;
+                for (c, f) in frames.iter().enumerate() {
+                    if f.is_absent() {
+                        continue;
+                    }
+                    if (f.height, f.width) != (*height, *width) || f.data.len() != n {
+                        return bad(format!(
+                            "camera {c}: a {}×{} frame of {} bytes; an episode file holds frames of one size ({}×{}, {n} bytes)",
+                            f.height, f.width, f.data.len(), height, width
+                        ));
+                    }
+                }
+                for f in frames {
+                    match f.is_absent() {
+                        true => data.resize(data.len() + n, 0),
+                        false => data.extend_from_slice(f.data),
+                    }
+                }
+            }
+            _ => return bad(
+                "an episode file holds one form of images: model-space images or frames, not both"
+                    .into(),
+            ),
+        }
+        if let Some(ids) = obs.prompt {
+            if let Prompts::Same(same) = &self.prompts {
+                self.prompts = Prompts::PerCall {
+                    ids: vec![same.clone(); call],
+                    width: self.slots.max(ids.len()),
+                };
+            }
+            if let Prompts::PerCall { ids: all, .. } = &mut self.prompts {
+                all.push(ids.to_vec());
+            }
+        } else if let Prompts::PerCall { ids, .. } = &mut self.prompts {
+            // The episode keeps the last ids it was given.
+            let last = ids.last().cloned().unwrap_or_default();
+            ids.push(last);
+        }
         self.camera_available
             .extend_from_slice(obs.camera_available);
         self.state.extend_from_slice(obs.state);
@@ -239,11 +461,28 @@ impl EpisodeFile {
 
     /// Call `i`'s observation.
     pub fn observation(&self, i: usize) -> Observation<'_> {
-        let img = self.cameras * 3 * self.side * self.side;
+        let n = self.images.per_call(self.cameras);
+        let images = match &self.images {
+            EpisodeImages::Model { data, .. } => Images::Model(&data[i * n..(i + 1) * n]),
+            EpisodeImages::Frames {
+                height,
+                width,
+                data,
+            } => {
+                let f = height * width * 3;
+                Images::Frames(
+                    data[i * n..(i + 1) * n]
+                        .chunks_exact(f)
+                        .map(|bytes| Frame::new(bytes, *height, *width))
+                        .collect(),
+                )
+            }
+        };
         Observation {
-            images: &self.images[i * img..(i + 1) * img],
+            images,
             camera_available: &self.camera_available[i * self.cameras..(i + 1) * self.cameras],
             state: &self.state[i * self.dim..(i + 1) * self.dim],
+            prompt: self.prompts.of_call(i),
         }
     }
 
@@ -277,9 +516,23 @@ impl EpisodeFile {
             None => EngineOptions::default(),
         };
         let r = Read { path, st: &st };
-        let prompt_t = r.get("prompt_tokens", &[Dtype::I32], "n")?;
+        let prompt_t = r.get_ranks("prompt_tokens", &[Dtype::I32], &["n", "calls, S"])?;
         let state_t = r.get("state", &[Dtype::F32], "calls, D")?;
-        let images_t = r.get("images", &[Dtype::F32], "calls, C, 3, side, side")?;
+        let (images_t, u8_images) =
+            match (st.tensor("images").is_ok(), st.tensor("images_u8").is_ok()) {
+                (true, true) => {
+                    return Err(input(
+                        path,
+                        "both images and images_u8: a file holds one form of images".into(),
+                    ))
+                }
+                (false, true) => (r.get("images_u8", &[Dtype::U8], "calls, C, h, w, 3")?, true),
+                _ => (
+                    r.get("images", &[Dtype::F32], "calls, C, 3, side, side")?,
+                    false,
+                ),
+            };
+        let images_name = if u8_images { "images_u8" } else { "images" };
         let cams_t = r.get("camera_available", &[Dtype::U8, Dtype::BOOL], "calls, C")?;
         let noise_t = r.get("noise", &[Dtype::F32], "calls, H, D")?;
 
@@ -292,7 +545,7 @@ impl EpisodeFile {
             ));
         }
         for (name, t) in [
-            ("images", &images_t),
+            (images_name, &images_t),
             ("camera_available", &cams_t),
             ("noise", &noise_t),
         ] {
@@ -309,28 +562,49 @@ impl EpisodeFile {
             }
         }
         let dim = state_t.shape()[1];
-        let (cameras, channels, side, side_x) = (
-            images_t.shape()[1],
-            images_t.shape()[2],
-            images_t.shape()[3],
-            images_t.shape()[4],
-        );
-        if channels != 3 || side != side_x || side == 0 || cameras == 0 {
-            return Err(tensor_err(
-                path,
-                "images",
-                format!(
-                    "shape {}, expected [calls, C, 3, side, side] with square images",
-                    shape_str(images_t.shape())
-                ),
-            ));
-        }
+        let sh = images_t.shape();
+        let cameras = sh[1];
+        let images = if u8_images {
+            let (height, width) = (sh[2], sh[3]);
+            let sides = 1..=MAX_FRAME_SIDE;
+            if sh[4] != 3 || cameras == 0 || !sides.contains(&height) || !sides.contains(&width) {
+                return Err(tensor_err(
+                    path,
+                    "images_u8",
+                    format!(
+                        "shape {}, expected [calls, C, h, w, 3] with 1 ≤ h, w ≤ {MAX_FRAME_SIDE}",
+                        shape_str(sh)
+                    ),
+                ));
+            }
+            EpisodeImages::Frames {
+                height,
+                width,
+                data: images_t.data().to_vec(),
+            }
+        } else {
+            let (channels, side, side_x) = (sh[2], sh[3], sh[4]);
+            if channels != 3 || side != side_x || side == 0 || cameras == 0 {
+                return Err(tensor_err(
+                    path,
+                    "images",
+                    format!(
+                        "shape {}, expected [calls, C, 3, side, side] with square images",
+                        shape_str(sh)
+                    ),
+                ));
+            }
+            EpisodeImages::Model {
+                side,
+                data: finite_f32(path, "images", &images_t, "call, camera, channel, y, x")?,
+            }
+        };
         if cams_t.shape()[1] != cameras {
             return Err(tensor_err(
                 path,
                 "camera_available",
                 format!(
-                    "{} cameras (shape {}), but images has {cameras}",
+                    "{} cameras (shape {}), but {images_name} has {cameras}",
                     cams_t.shape()[1],
                     shape_str(cams_t.shape())
                 ),
@@ -348,25 +622,7 @@ impl EpisodeFile {
             ));
         }
 
-        let prompt: Vec<i32> = prompt_t
-            .data()
-            .chunks_exact(4)
-            .map(|b| i32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .collect();
-        if prompt.is_empty() {
-            return Err(tensor_err(
-                path,
-                "prompt_tokens",
-                "the prompt is empty".into(),
-            ));
-        }
-        if let Some(i) = prompt.iter().position(|&v| v < 0) {
-            return Err(tensor_err(
-                path,
-                "prompt_tokens",
-                format!("token {i} is {}, a negative id", prompt[i]),
-            ));
-        }
+        let (prompts, slots) = read_prompts(path, &prompt_t, calls)?;
         let camera_available = cams_t
             .data()
             .iter()
@@ -398,16 +654,16 @@ impl EpisodeFile {
         }
         Ok(EpisodeFile {
             options,
-            prompt: prompt.iter().map(|&v| v as u32).collect(),
+            prompts,
             state: finite_f32(path, "state", &state_t, "call, d")?,
-            images: finite_f32(path, "images", &images_t, "call, camera, channel, y, x")?,
+            images,
             camera_available,
             noise: finite_f32(path, "noise", &noise_t, "call, h, d")?,
             calls,
             cameras,
-            side,
             horizon,
             dim,
+            slots,
         })
     }
 
@@ -425,15 +681,17 @@ impl EpisodeFile {
                 ),
             ));
         }
-        if self.side != cfg.vision.image_size {
-            return Err(tensor_err(
-                path,
-                "images",
-                format!(
-                    "{0}×{0} images, but the model takes {1}×{1}",
-                    self.side, cfg.vision.image_size
-                ),
-            ));
+        if let EpisodeImages::Model { side, .. } = self.images {
+            if side != cfg.vision.image_size {
+                return Err(tensor_err(
+                    path,
+                    "images",
+                    format!(
+                        "{side}×{side} images, but the model takes {0}×{0} (images_u8 frames of any size are resized)",
+                        cfg.vision.image_size
+                    ),
+                ));
+            }
         }
         if self.dim != cfg.action_dim {
             return Err(tensor_err(
@@ -455,30 +713,33 @@ impl EpisodeFile {
                 ),
             ));
         }
-        if self.prompt.len() > cfg.instruction_slots {
-            return Err(tensor_err(
-                path,
-                "prompt_tokens",
-                format!(
-                    "{} tokens do not fit the model's {} instruction slots",
-                    self.prompt.len(),
-                    cfg.instruction_slots
-                ),
-            ));
-        }
-        if let Some(i) = self
-            .prompt
-            .iter()
-            .position(|&v| v as usize >= cfg.vlm.vocab)
-        {
-            return Err(tensor_err(
-                path,
-                "prompt_tokens",
-                format!(
-                    "token {i} is {}, outside the vocabulary of {}",
-                    self.prompt[i], cfg.vlm.vocab
-                ),
-            ));
+        let per_call = matches!(self.prompts, Prompts::PerCall { .. });
+        for (call, ids) in self.prompts.all().into_iter().enumerate() {
+            let at = match per_call {
+                true => format!("call {call}: "),
+                false => String::new(),
+            };
+            if ids.len() > cfg.instruction_slots {
+                return Err(tensor_err(
+                    path,
+                    "prompt_tokens",
+                    format!(
+                        "{at}{} tokens do not fit the model's {} instruction slots",
+                        ids.len(),
+                        cfg.instruction_slots
+                    ),
+                ));
+            }
+            if let Some(i) = ids.iter().position(|&v| v as usize >= cfg.vlm.vocab) {
+                return Err(tensor_err(
+                    path,
+                    "prompt_tokens",
+                    format!(
+                        "{at}token {i} is {}, outside the vocabulary of {}",
+                        ids[i], cfg.vlm.vocab
+                    ),
+                ));
+            }
         }
         self.options
             .resolve(cfg)
@@ -490,11 +751,7 @@ impl EpisodeFile {
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let (c, n) = (self.calls, self.cameras);
         let lens = [
-            (
-                "images",
-                self.images.len(),
-                c * n * 3 * self.side * self.side,
-            ),
+            ("images", self.images.len(), c * self.images.per_call(n)),
             ("camera_available", self.camera_available.len(), c * n),
             ("state", self.state.len(), c * self.dim),
             ("noise", self.noise.len(), c * self.horizon * self.dim),
@@ -506,18 +763,59 @@ impl EpisodeFile {
                 )));
             }
         }
-        if let Some(&id) = self.prompt.iter().find(|&&v| v > i32::MAX as u32) {
+        let all = self.prompts.all();
+        if let Some(&id) = all
+            .iter()
+            .flat_map(|ids| ids.iter())
+            .find(|&&v| v > i32::MAX as u32)
+        {
             return Err(EngineError::Input(format!(
                 "prompt token {id} does not fit an i32"
             )));
         }
-        let prompt: Vec<i32> = self.prompt.iter().map(|&v| v as i32).collect();
+        let (prompt_shape, prompt) = match &self.prompts {
+            Prompts::Same(ids) => (vec![ids.len()], ids.iter().map(|&v| v as i32).collect()),
+            Prompts::PerCall { ids, width } => {
+                if ids.len() != c {
+                    return Err(EngineError::Input(format!(
+                        "{} per-call prompts for {c} calls",
+                        ids.len()
+                    )));
+                }
+                let width = ids.iter().map(Vec::len).max().unwrap_or(0).max(*width);
+                let mut out = vec![-1i32; c * width];
+                for (row, call) in out.chunks_exact_mut(width.max(1)).zip(ids) {
+                    for (o, &v) in row.iter_mut().zip(call) {
+                        *o = v as i32;
+                    }
+                }
+                (vec![c, width], out)
+            }
+        };
         let cams: Vec<u8> = self.camera_available.iter().map(|&a| a as u8).collect();
+        let images = match &self.images {
+            EpisodeImages::Model { side, data } => (
+                "images",
+                Dtype::F32,
+                vec![c, n, 3, *side, *side],
+                f32_bytes(data),
+            ),
+            EpisodeImages::Frames {
+                height,
+                width,
+                data,
+            } => (
+                "images_u8",
+                Dtype::U8,
+                vec![c, n, *height, *width, 3],
+                data.clone(),
+            ),
+        };
         let tensors = vec![
             (
                 "prompt_tokens",
                 Dtype::I32,
-                vec![prompt.len()],
+                prompt_shape,
                 i32_bytes(&prompt),
             ),
             (
@@ -526,12 +824,7 @@ impl EpisodeFile {
                 vec![c, self.dim],
                 f32_bytes(&self.state),
             ),
-            (
-                "images",
-                Dtype::F32,
-                vec![c, n, 3, self.side, self.side],
-                f32_bytes(&self.images),
-            ),
+            images,
             ("camera_available", Dtype::U8, vec![c, n], cams),
             (
                 "noise",
@@ -598,7 +891,7 @@ pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<Replay
             engine.options(), resolved
         )));
     }
-    let mut episode = engine.start_episode(&file.prompt)?;
+    let mut episode = engine.start_episode(file.prompt())?;
     let (mut actions, mut kind, mut t) = (Vec::new(), Vec::new(), Vec::new());
     let mut views: Vec<[Vec<(usize, usize)>; 3]> = Vec::new();
     let (l, p) = (cfg.vlm.depth, cfg.block_len());
@@ -758,11 +1051,7 @@ mod tests {
         for i in 0..3 {
             let state = vec![i as f32 * 0.1; cfg.action_dim];
             f.push(
-                &Observation {
-                    images: &img,
-                    camera_available: &[true, i != 1, true],
-                    state: &state,
-                },
+                &Observation::new(&img, &[true, i != 1, true], &state),
                 &noise,
             )
             .unwrap();

@@ -110,6 +110,15 @@ impl Siglip {
         Ok(self.images.write_f32(model.gpu(), images)?)
     }
 
+    /// Camera frames, resized on the GPU into the images (TEMPORARY stub).
+    pub fn set_frames(
+        &mut self,
+        _model: &Model,
+        _frames: &[crate::episode::Frame<'_>],
+    ) -> Result<()> {
+        Err(EngineError::Internal("frames are not wired yet".into()))
+    }
+
     pub fn run(&self, model: &Model) -> Result<()> {
         self.pass.run(model.gpu())
     }

@@ -54,6 +54,7 @@
 use d2vla_kernels::select::{self, BlockShape, Budget, ViewSpec};
 
 use super::{input_err, Condition, RefBlock, RefModel};
+use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
 use crate::layout::HostWeights;
 use crate::options::{EngineOptions, Resolved};
@@ -72,6 +73,9 @@ pub struct RefObservation<'a> {
     pub state: &'a [f32],
     /// `[H, D]`: `X₀` of the flow solve.
     pub noise: &'a [f32],
+    /// This call's instruction ids; `None` keeps the current ones. A fast
+    /// call encodes no instruction: its ids take effect at the next slow call.
+    pub prompt: Option<&'a [u32]>,
 }
 
 /// What one call did.
@@ -165,6 +169,28 @@ pub struct RefEpisode<'a> {
     calls: usize,
 }
 
+/// A prompt fits the instruction slots and the vocabulary.
+fn check_prompt(cfg: &ModelConfig, prompt: &[u32]) -> Result<()> {
+    if prompt.len() > cfg.instruction_slots {
+        return Err(input_err(format!(
+            "prompt has {} tokens, more than the {} instruction slots",
+            prompt.len(),
+            cfg.instruction_slots
+        )));
+    }
+    if let Some((i, &id)) = prompt
+        .iter()
+        .enumerate()
+        .find(|(_, &id)| id as usize >= cfg.vlm.vocab)
+    {
+        return Err(input_err(format!(
+            "prompt token {i} is id {id}, outside the vocabulary of {}",
+            cfg.vlm.vocab
+        )));
+    }
+    Ok(())
+}
+
 impl<'a> RefEpisode<'a> {
     /// A new episode (empty memories, `t = 0`) with the instruction `prompt`
     /// repeated in every slow block. Errors: options the model cannot run,
@@ -172,23 +198,7 @@ impl<'a> RefEpisode<'a> {
     pub fn new(w: &'a HostWeights, opts: &EngineOptions, prompt: &[u32]) -> Result<Self> {
         let cfg = &w.config;
         let opts = opts.resolve(cfg)?;
-        if prompt.len() > cfg.instruction_slots {
-            return Err(input_err(format!(
-                "prompt has {} tokens, more than the {} instruction slots",
-                prompt.len(),
-                cfg.instruction_slots
-            )));
-        }
-        if let Some((i, &id)) = prompt
-            .iter()
-            .enumerate()
-            .find(|(_, &id)| id as usize >= cfg.vlm.vocab)
-        {
-            return Err(input_err(format!(
-                "prompt token {i} is id {id}, outside the vocabulary of {}",
-                cfg.vlm.vocab
-            )));
-        }
+        check_prompt(cfg, prompt)?;
         let (cameras, tokens, instruction_slots) =
             (cfg.cameras, cfg.tokens_per_camera(), cfg.instruction_slots);
         let shape = BlockShape {
@@ -245,11 +255,17 @@ impl<'a> RefEpisode<'a> {
             self.fast_call(t, obs)?
         };
         self.calls += 1;
+        if let Some(ids) = obs.prompt {
+            self.prompt = ids.to_vec();
+        }
         Ok(step)
     }
 
     fn check(&self, obs: &RefObservation<'_>) -> Result<()> {
         let cfg = self.model.config();
+        if let Some(ids) = obs.prompt {
+            check_prompt(cfg, ids)?;
+        }
         let side = cfg.vision.image_size;
         let (c, h, d) = (cfg.cameras, cfg.action_horizon, cfg.action_dim);
         if obs.camera_available.len() != c {
@@ -295,8 +311,9 @@ impl<'a> RefEpisode<'a> {
         let hist_p: Vec<&[f32]> = kept_scores.iter().map(|s| s[P].as_slice()).collect();
         let view_p = read(&self.view_p, &valid_all, &hist_p, n_hist, layers, positions)?;
         let tokens = m.siglip(obs.images)?;
-        let x = m.block_embeddings(&tokens, &self.prompt)?;
-        let valid = m.block_validity(obs.camera_available, self.prompt.len());
+        let prompt = obs.prompt.unwrap_or(&self.prompt);
+        let x = m.block_embeddings(&tokens, prompt)?;
+        let valid = m.block_validity(obs.camera_available, prompt.len());
         let pre = m.prefill(&x, &valid, history, &view_p)?;
 
         // h[p]: the viewed history entries, and the current block from its own ā.
@@ -543,6 +560,7 @@ mod tests {
                 camera_available: &self.cams,
                 state: &self.state,
                 noise: &self.noise,
+                prompt: None,
             }
         }
     }
