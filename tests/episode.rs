@@ -344,14 +344,22 @@ fn engine_matches_the_reference_episode() {
             let mut reference = RefEpisode::new(&w, &opts, &prompt).unwrap();
             for (i, o) in obs.iter().enumerate() {
                 let label = format!("{} {} call {i}", b.name, opts.mode.name());
-                let got = ep.step_with_noise(&o.get(), &o.noise).unwrap();
+                // Each call's own ids (π0.5's state prompt), of changing
+                // length; every third call keeps the episode's.
+                let ids: Vec<u32> = (0..1 + (i * 3) % cfg.instruction_slots)
+                    .map(|k| ((i * 37 + k * 11) % cfg.vlm.vocab) as u32)
+                    .collect();
+                let ids = (i % 3 != 2).then_some(ids.as_slice());
+                let mut this = o.get();
+                this.prompt = ids;
+                let got = ep.step_with_noise(&this, &o.noise).unwrap();
                 let want = reference
                     .step(&RefObservation {
                         images: &o.images,
                         camera_available: &o.cams,
                         state: &o.state,
                         noise: &o.noise,
-                        prompt: None,
+                        prompt: ids,
                     })
                     .unwrap();
                 let want_kind = match want.kind {
@@ -388,6 +396,79 @@ fn engine_matches_the_reference_episode() {
                 }
             }
         }
+    }
+}
+
+/// A call's own ids encode its slow block: a slow call with other ids acts
+/// otherwise from then on; ids brought by a fast call change nothing in it
+/// (its block keeps the anchor's) and take effect at the next slow call;
+/// bad ids are refused and change nothing.
+#[test]
+fn per_call_prompts_take_effect_at_slow_calls() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 7);
+    let opts = EngineOptions::default();
+    let other = [4u32, 44, 144];
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &opts, F32).unwrap();
+        let (e, v) = (engine.options().e, engine.options().v);
+        let slow: Vec<bool> = (0..obs.len()).map(|i| (i * e) % v == 0).collect();
+        let (first_fast, next_slow) = (1, slow.iter().skip(1).position(|&s| s).unwrap() + 1);
+        assert!(!slow[first_fast] && next_slow < obs.len());
+        let run = |at: Option<usize>| {
+            let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
+            let mut out = Vec::new();
+            for (i, o) in obs.iter().enumerate() {
+                let mut this = o.get();
+                if Some(i) == at {
+                    this.prompt = Some(&other);
+                }
+                out.push(ep.step_with_noise(&this, &o.noise).unwrap().actions);
+            }
+            out
+        };
+        let base = run(None);
+        let at_slow = run(Some(0));
+        assert_ne!(
+            at_slow[0], base[0],
+            "{}: a slow call encodes its own ids",
+            b.name
+        );
+        let at_fast = run(Some(first_fast));
+        assert_eq!(
+            at_fast[..next_slow],
+            base[..next_slow],
+            "{}: until the next slow call",
+            b.name
+        );
+        assert_ne!(
+            at_fast[next_slow], base[next_slow],
+            "{}: ids of a fast call take effect at the next slow call",
+            b.name
+        );
+        // Bad ids: refused, nothing changed.
+        let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
+        for (ids, what) in [
+            (vec![], "empty"),
+            (vec![1; cfg.instruction_slots + 1], "instruction slots"),
+            (vec![cfg.vlm.vocab as u32], "vocab"),
+        ] {
+            let mut this = obs[0].get();
+            this.prompt = Some(&ids);
+            let e = ep
+                .step_with_noise(&this, &obs[0].noise)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(what), "{}: {e} lacks {what}", b.name);
+        }
+        assert_eq!(ep.t(), 0);
+        assert_eq!(
+            ep.step_with_noise(&obs[0].get(), &obs[0].noise)
+                .unwrap()
+                .actions,
+            base[0]
+        );
     }
 }
 
