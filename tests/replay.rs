@@ -16,7 +16,8 @@ use d2vla::engine::layout::HostWeights;
 use d2vla::engine::model::ModelOptions;
 use d2vla::engine::replay::OPTIONS_KEY;
 use d2vla::engine::{
-    replay, write_checkpoint, CallKind, Engine, EngineOptions, EpisodeFile, Mode, StoreDType,
+    replay, write_checkpoint, CallKind, Engine, EngineOptions, EpisodeFile, EpisodeImages, Frame,
+    Mode, Observation, Prompts, StoreDType,
 };
 use d2vla::kernels::DType;
 use safetensors::tensor::{Dtype, TensorView};
@@ -107,6 +108,12 @@ fn replay_equals_stepping_the_episode_and_traces_by_age() {
     let path = TempPath::new("episode.safetensors");
     file.write(&path.0).unwrap();
     let back = EpisodeFile::read(&path.0).unwrap();
+    // One prompt for every call is stored as [n]: the writer's S is not kept.
+    assert_eq!(back.slots, 4);
+    let back = EpisodeFile {
+        slots: file.slots,
+        ..back
+    };
     assert_eq!(back, file, "the episode file does not round-trip");
     let (l, p) = (cfg.vlm.depth, cfg.block_len());
     for b in backends() {
@@ -243,6 +250,107 @@ fn replay_equals_stepping_the_episode_and_traces_by_age() {
 /// Modes from the file's options: single-frame never runs `f` (view_f has
 /// max_len 0, scores_f all −1, N_slow 1); full-kv reads every history slot;
 /// a file without options replays at the defaults.
+/// An episode of camera frames (uint8 HWC, resized by the engine) and
+/// per-call prompts (π0.5's state prompt changes every call; some calls
+/// keep the last ids): written by the library as `images_u8` and
+/// `prompt_tokens [calls, S]`, it reads back equal and replays bit for bit
+/// to stepping the original inputs through the API — an absent frame of an
+/// unavailable camera is stored as openpi's zeros and gives the same.
+#[test]
+fn replay_of_frames_and_per_call_prompts_equals_stepping_them() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let (calls, h, wd) = (7, 37, 61);
+    let mut inputs: Vec<Inputs> = Vec::new();
+    for i in 0..calls {
+        let mut rng = Rng::new(900 + i as u64);
+        let frames: Vec<Vec<u8>> = (0..cfg.cameras)
+            .map(|_| {
+                (0..h * wd * 3)
+                    .map(|_| (rng.next_u64() >> 56) as u8)
+                    .collect()
+            })
+            .collect();
+        let cams: Vec<bool> = (0..cfg.cameras).map(|c| !(c == 2 && i == 4)).collect();
+        let state = rng.vec(cfg.action_dim, 1.0);
+        let noise = rng.vec(cfg.action_horizon * cfg.action_dim, 1.0);
+        let ids: Option<Vec<u32>> =
+            (i % 3 != 1).then(|| (0..2 + i % 5).map(|k| (3 + 13 * i + k) as u32).collect());
+        inputs.push((frames, cams, state, noise, ids));
+    }
+    type Inputs = (
+        Vec<Vec<u8>>,
+        Vec<bool>,
+        Vec<f32>,
+        Vec<f32>,
+        Option<Vec<u32>>,
+    );
+    fn obs(x: &Inputs, h: usize, wd: usize) -> Observation<'_> {
+        let (frames, cams, state, _, ids) = x;
+        let frames = frames
+            .iter()
+            .zip(cams)
+            .map(|(f, &c)| match c {
+                true => Frame::new(f, h, wd),
+                false => Frame::absent(),
+            })
+            .collect();
+        let mut o = Observation::frames(frames, cams, state);
+        o.prompt = ids.as_deref();
+        o
+    }
+    let mut file = EpisodeFile::new(EngineOptions::default(), &[1, 2], &cfg);
+    for x in &inputs {
+        file.push(&obs(x, h, wd), &x.3).unwrap();
+    }
+    let bytes = file.to_bytes().unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let (dt, shape, data) = tensor(&st, "images_u8");
+    assert_eq!((dt, shape), (Dtype::U8, vec![calls, cfg.cameras, h, wd, 3]));
+    let at = ((4 * cfg.cameras + 2) * h * wd * 3)..((4 * cfg.cameras + 3) * h * wd * 3);
+    assert!(
+        data[at].iter().all(|&b| b == 0),
+        "an absent frame is stored as zeros"
+    );
+    assert!(st.tensor("images").is_err());
+    let (dt, shape, data) = tensor(&st, "prompt_tokens");
+    assert_eq!(
+        (dt, shape),
+        (Dtype::I32, vec![calls, cfg.instruction_slots])
+    );
+    let rows = as_i32(data);
+    let s = cfg.instruction_slots;
+    assert_eq!(
+        &rows[..s],
+        &[3, 4, -1, -1, -1, -1, -1, -1],
+        "call 0's ids, −1 after"
+    );
+    assert_eq!(
+        &rows[s..2 * s],
+        &rows[..s],
+        "call 1 keeps the ids of call 0"
+    );
+    let back = EpisodeFile::from_bytes(&bytes, "ep").unwrap();
+    assert_eq!(back, file);
+    assert!(matches!(back.prompts, Prompts::PerCall { .. }));
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &back.options, F32).unwrap();
+        let out = replay(&engine, &back, false).unwrap();
+        let mut ep = engine.start_episode(&[1, 2]).unwrap();
+        let n = cfg.action_horizon * cfg.action_dim;
+        for (i, x) in inputs.iter().enumerate() {
+            let chunk = ep.step_with_noise(&obs(x, h, wd), &x.3).unwrap();
+            let bits = |v: &[f32]| v.iter().map(|a| a.to_bits()).collect::<Vec<_>>();
+            assert_eq!(
+                bits(&out.actions[i * n..(i + 1) * n]),
+                bits(&chunk.actions),
+                "{} call {i}",
+                b.name
+            );
+        }
+    }
+}
+
 #[test]
 fn replay_takes_the_mode_from_the_file() {
     let cfg = ModelConfig::tiny();
@@ -451,6 +559,54 @@ fn bad_episode_files_are_errors_naming_the_tensor() {
             &["images", "square"],
         ),
         (
+            "prompt_tokens of rank 3",
+            only("prompt_tokens", |_| {
+                (Dtype::I32, vec![3, 1, 1], vec![1; 12])
+            }),
+            &["prompt_tokens", "3 dimensions", "[n] or [calls, S]"],
+        ),
+        (
+            "per-call prompts for other calls",
+            only("prompt_tokens", |_| (Dtype::I32, vec![2, 2], vec![1; 16])),
+            &["prompt_tokens", "2 calls", "state has 3"],
+        ),
+        (
+            "a per-call prompt empty",
+            only("prompt_tokens", |_| {
+                let v = [1i32, 2, -1, -1, -1, -1, 3, -1, -1];
+                (
+                    Dtype::I32,
+                    vec![3, 3],
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                )
+            }),
+            &["prompt_tokens", "call 1", "empty"],
+        ),
+        (
+            "an id after the −1",
+            only("prompt_tokens", |_| {
+                let v = [1i32, 2, -1, 4, -1, 5, 3, -1, -1];
+                (
+                    Dtype::I32,
+                    vec![3, 3],
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                )
+            }),
+            &["prompt_tokens", "call 1", "after the −1"],
+        ),
+        (
+            "a negative per-call id",
+            only("prompt_tokens", |_| {
+                let v = [1i32, 2, -1, 4, -7, -1, 3, -1, -1];
+                (
+                    Dtype::I32,
+                    vec![3, 3],
+                    v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+                )
+            }),
+            &["prompt_tokens", "call 1", "-7"],
+        ),
+        (
             "noise width differs from state",
             only("noise", |t| {
                 let s = t.shape();
@@ -471,6 +627,54 @@ fn bad_episode_files_are_errors_naming_the_tensor() {
         assert!(e.contains("ep.safetensors"), "{what}: {e}");
         for n in *needles {
             assert!(e.contains(n), "{what}: '{e}' lacks '{n}'");
+        }
+    }
+    // Frames: both forms at once, a wrong layout, a zero or huge side.
+    let frames = |shape: Vec<usize>, with_images: bool| -> Vec<u8> {
+        let n: usize = shape.iter().product();
+        let mut owned: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = st
+            .tensors()
+            .into_iter()
+            .filter(|(name, _)| with_images || name != "images")
+            .map(|(name, t)| (name, t.dtype(), t.shape().to_vec(), t.data().to_vec()))
+            .collect();
+        owned.push(("images_u8".into(), Dtype::U8, shape, vec![7; n]));
+        let views: Vec<(String, TensorView)> = owned
+            .iter()
+            .map(|(n, d, s, b)| (n.clone(), TensorView::new(*d, s.clone(), b).unwrap()))
+            .collect();
+        safetensors::serialize(views, &Some(meta.clone())).unwrap()
+    };
+    let ok = EpisodeFile::from_bytes(&frames(vec![3, 3, 5, 9, 3], false), "ep").unwrap();
+    assert!(matches!(
+        ok.images,
+        EpisodeImages::Frames {
+            height: 5,
+            width: 9,
+            ..
+        }
+    ));
+    ok.check_model(&cfg, "ep").unwrap();
+    for (shape, with_images, needles) in [
+        (vec![3, 3, 5, 9, 3], true, &["images_u8", "both"][..]),
+        (
+            vec![3, 3, 3, 5, 9],
+            false,
+            &["images_u8", "[calls, C, h, w, 3]"],
+        ),
+        (vec![3, 3, 0, 9, 3], false, &["images_u8", "8192"]),
+        (vec![3, 3, 8193, 1, 3], false, &["images_u8", "8192"]),
+        (
+            vec![3, 2, 5, 9, 3],
+            false,
+            &["camera_available", "images_u8 has 2"],
+        ),
+    ] {
+        let e = EpisodeFile::from_bytes(&frames(shape.clone(), with_images), "ep")
+            .unwrap_err()
+            .to_string();
+        for n in needles {
+            assert!(e.contains(n), "{shape:?}: '{e}' lacks '{n}'");
         }
     }
     let none: Edit = Box::new(|_, _| None);

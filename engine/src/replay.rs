@@ -53,7 +53,9 @@ pub struct EpisodeFile {
     pub cameras: usize,
     pub horizon: usize,
     pub dim: usize,
-    /// The width of a per-call `prompt_tokens` (the model's S).
+    /// The width of a per-call `prompt_tokens` when written: the model's S
+    /// from [`EpisodeFile::new`]; as read, the file's width (a file with one
+    /// prompt for every call: that prompt's length).
     pub slots: usize,
 }
 
