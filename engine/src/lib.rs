@@ -12,10 +12,12 @@ mod memory;
 pub mod model;
 pub mod norm_stats;
 pub mod options;
+pub mod policy;
 pub mod progress;
 pub mod reference;
 pub mod replay;
 mod slow_pass;
+pub mod value;
 
 pub use checkpoint::{
     checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType,
@@ -26,7 +28,9 @@ pub use episode::{
     ActionChunk, CallKind, Engine, Episode, MemoryReport, Observation, Profile, RobotChunk,
 };
 pub use error::{EngineError, Result};
-pub use norm_stats::NormStats;
+pub use norm_stats::{NormStats, StatsKey};
 pub use options::{EngineOptions, Mode, PerConsumer};
+pub use policy::{OwnedFrame, Policy, PolicyInput, PolicyPreset};
 pub use progress::Progress;
 pub use replay::{replay, EpisodeFile, ReplayOutput, Trace};
+pub use value::{Array, Value};

@@ -45,12 +45,54 @@ pub struct NormStats {
     pub relative: Vec<bool>,
 }
 
+/// Which of the stats' two vectors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum StatsKey {
+    State,
+    Actions,
+}
+
 const EPS: f64 = 1e-6;
+
+/// `(x − q01)/(q99 − q01 + 1e-6)·2 − 1`, in openpi's order of operations.
+fn normalize(x: f64, q01: f64, q99: f64) -> f64 {
+    (x - q01) / (q99 - q01 + EPS) * 2.0 - 1.0
+}
+
+/// `(a + 1)/2·(q99 − q01 + 1e-6) + q01`, in openpi's order of operations.
+fn unnormalize(a: f64, q01: f64, q99: f64) -> f64 {
+    (a + 1.0) / 2.0 * (q99 - q01 + EPS) + q01
+}
 
 impl NormStats {
     /// Parses openpi's `norm_stats.json`; `relative` marks the action dims
     /// that are deltas on the state (its length must equal the action dims).
     pub fn from_json(json: &str, relative: Vec<bool>) -> Result<Self> {
+        let mut stats = NormStats::parse(json)?;
+        if relative.len() != stats.action_dims() {
+            return Err(EngineError::Config(format!(
+                "{} relative-dim flags for {} action dims",
+                relative.len(),
+                stats.action_dims()
+            )));
+        }
+        if relative
+            .iter()
+            .enumerate()
+            .any(|(i, &r)| r && i >= stats.state_dims())
+        {
+            return Err(EngineError::Config(
+                "a relative action dim has no state dim to add".into(),
+            ));
+        }
+        stats.relative = relative;
+        Ok(stats)
+    }
+
+    /// Parses openpi's `norm_stats.json` with no relative dims: for callers
+    /// that apply them themselves (the policy presets, as openpi's
+    /// `AbsoluteActions` does).
+    pub fn parse(json: &str) -> Result<Self> {
         let f: File = serde_json::from_str(json)
             .map_err(|e| EngineError::Config(format!("norm_stats.json: {e}")))?;
         let (s, a) = (f.norm_stats.state, f.norm_stats.actions);
@@ -66,22 +108,7 @@ impl NormStats {
                 )));
             }
         }
-        if relative.len() != a.q01.len() {
-            return Err(EngineError::Config(format!(
-                "{} relative-dim flags for {} action dims",
-                relative.len(),
-                a.q01.len()
-            )));
-        }
-        if relative
-            .iter()
-            .enumerate()
-            .any(|(i, &r)| r && i >= s.q01.len())
-        {
-            return Err(EngineError::Config(
-                "a relative action dim has no state dim to add".into(),
-            ));
-        }
+        let relative = vec![false; a.q01.len()];
         Ok(NormStats {
             state_q01: s.q01,
             state_q99: s.q99,
@@ -89,6 +116,53 @@ impl NormStats {
             action_q99: a.q99,
             relative,
         })
+    }
+
+    /// Reads and parses a `norm_stats.json` file.
+    pub fn load(path: &std::path::Path) -> Result<Self> {
+        let json = std::fs::read_to_string(path).map_err(|source| EngineError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        NormStats::parse(&json).map_err(|e| e.context(path.display()))
+    }
+
+    fn quantiles(&self, key: StatsKey) -> (&[f64], &[f64]) {
+        match key {
+            StatsKey::State => (&self.state_q01, &self.state_q99),
+            StatsKey::Actions => (&self.action_q01, &self.action_q99),
+        }
+    }
+
+    /// Dims the stats have for `key`.
+    pub fn dims(&self, key: StatsKey) -> usize {
+        self.quantiles(key).0.len()
+    }
+
+    /// openpi's `Normalize(use_quantiles=True)` of one vector: the stats are
+    /// cut to `x`'s length, which may not exceed theirs.
+    pub fn normalize_quantile(&self, key: StatsKey, x: &[f64]) -> Result<Vec<f64>> {
+        let (q01, q99) = self.quantiles(key);
+        if x.len() > q01.len() {
+            return Err(EngineError::Input(format!(
+                "{key:?} has {} values, the norm stats only {}",
+                x.len(),
+                q01.len()
+            )));
+        }
+        Ok(x.iter()
+            .zip(q01.iter().zip(q99))
+            .map(|(&x, (&lo, &hi))| normalize(x, lo, hi))
+            .collect())
+    }
+
+    /// openpi's `Unnormalize(use_quantiles=True)` of one vector in place:
+    /// the dims the stats have; the rest pass through.
+    pub fn unnormalize_quantile(&self, key: StatsKey, x: &mut [f64]) {
+        let (q01, q99) = self.quantiles(key);
+        for (x, (&lo, &hi)) in x.iter_mut().zip(q01.iter().zip(q99)) {
+            *x = unnormalize(*x, lo, hi);
+        }
     }
 
     pub fn state_dims(&self) -> usize {
@@ -116,11 +190,7 @@ impl NormStats {
         let mut out: Vec<f32> = raw
             .iter()
             .enumerate()
-            .map(|(i, &x)| {
-                (((x as f64 - self.state_q01[i]) / (self.state_q99[i] - self.state_q01[i] + EPS))
-                    * 2.0
-                    - 1.0) as f32
-            })
+            .map(|(i, &x)| normalize(x as f64, self.state_q01[i], self.state_q99[i]) as f32)
             .collect();
         out.resize(d, 0.0);
         Ok(out)
@@ -152,9 +222,7 @@ impl NormStats {
             .chunks(d)
             .flat_map(|row| {
                 (0..n).map(move |i| {
-                    let a = (row[i] as f64 + 1.0) / 2.0
-                        * (self.action_q99[i] - self.action_q01[i] + EPS)
-                        + self.action_q01[i];
+                    let a = unnormalize(row[i] as f64, self.action_q01[i], self.action_q99[i]);
                     (if self.relative[i] {
                         a + raw_state[i] as f64
                     } else {
