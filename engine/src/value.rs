@@ -79,6 +79,14 @@ impl DType {
         };
         let mut rc = rest.chars();
         let kind = rc.next().ok_or_else(|| format!("empty dtype `{s}`"))?;
+        // Refused kinds first: numpy writes some without a size (`|O`).
+        match kind {
+            'c' => return Err(format!("dtype `{s}` is complex")),
+            'O' => return Err(format!("dtype `{s}` is an object array")),
+            'V' => return Err(format!("dtype `{s}` is a void (structured) array")),
+            'M' | 'm' => return Err(format!("dtype `{s}` is a datetime")),
+            _ => {}
+        }
         let size: usize = rc
             .as_str()
             .parse()
@@ -99,10 +107,6 @@ impl DType {
             ('f', 8) => F64,
             ('U', n) => Unicode(n),
             ('S', n) => ByteStr(n),
-            ('c', _) => return Err(format!("dtype `{s}` is complex")),
-            ('O', _) => return Err(format!("dtype `{s}` is an object array")),
-            ('V', _) => return Err(format!("dtype `{s}` is a void (structured) array")),
-            ('M', _) | ('m', _) => return Err(format!("dtype `{s}` is a datetime")),
             _ => return Err(format!("dtype `{s}` is not supported")),
         };
         Ok(DType { elem, big_endian })
@@ -378,8 +382,18 @@ mod tests {
         assert!(DType::parse(">i8").unwrap().big_endian);
         assert_eq!(DType::parse("|b1").unwrap().elem, Elem::Bool);
         assert_eq!(DType::parse("<U15").unwrap().item_size(), 60);
-        for bad in ["|O", "<c8", "|V8", "<M8[ns]", "<f16", "", "<"] {
-            assert!(DType::parse(bad).is_err(), "{bad}");
+        for (bad, why) in [
+            ("|O", "object"),
+            ("<c8", "complex"),
+            ("|V8", "void"),
+            ("<M8[ns]", "datetime"),
+            ("<f16", "not supported"),
+            ("", "empty"),
+            ("<", "empty"),
+            ("<fx", "not a numpy dtype"),
+        ] {
+            let e = DType::parse(bad).unwrap_err();
+            assert!(e.contains(why), "{bad}: {e}");
         }
     }
 
