@@ -19,6 +19,10 @@
 //!   state, grippers absolute) → `{Droid,Libero,Aloha}Outputs` (the robot's
 //!   dims; ALOHA's `_encode_actions`).
 //!
+//! Where openpi would fail with a traceback, this refuses with an
+//! [`EngineError::Input`] naming the key. One leniency: a prompt may come as
+//! UTF-8 bytes for every preset (openpi decodes bytes for DROID only).
+//!
 //! Arithmetic is f64 where numpy's is (the norm stats are f64 arrays), and
 //! the padded state is f32 as the model (and openpi's jax arrays) hold it.
 //! Tests: `tests/policy.rs` against the outputs of openpi's transform code
@@ -559,25 +563,22 @@ fn to_hwc_u8(a: &Array, dtype: DType, chw: bool) -> OwnedFrame {
     } else {
         (a.shape[0], a.shape[1])
     };
-    let byte = |i: usize| -> u8 {
-        match dtype.elem {
-            Elem::U8 => a.data[i],
-            _ => float_to_u8(a, dtype, i),
-        }
+    // Values first, in the array's order (a tight loop per dtype), then the layout.
+    let bytes = match dtype.elem {
+        Elem::U8 => std::borrow::Cow::Borrowed(a.data.as_slice()),
+        _ => std::borrow::Cow::Owned(float_image_to_u8(a, dtype)),
     };
     let data = if chw {
         let plane = h * w;
+        let (r, rest) = bytes.split_at(plane);
+        let (g, b) = rest.split_at(plane);
         let mut out = vec![0u8; 3 * plane];
-        for p in 0..plane {
-            for c in 0..3 {
-                out[3 * p + c] = byte(c * plane + p);
-            }
+        for (((px, &r), &g), &b) in out.chunks_exact_mut(3).zip(r).zip(g).zip(b) {
+            px.copy_from_slice(&[r, g, b]);
         }
         out
-    } else if dtype.elem == Elem::U8 {
-        a.data.clone()
     } else {
-        (0..3 * h * w).map(byte).collect()
+        bytes.into_owned()
     };
     OwnedFrame {
         data,
@@ -590,17 +591,47 @@ fn to_hwc_u8(a: &Array, dtype: DType, chw: bool) -> OwnedFrame {
 /// product in the array's own precision, truncated to int32 (NaN and values
 /// outside int32 give int32's "indefinite" 0x80000000) and cut to its low
 /// byte — so 1.004 wraps to 0 and −0.5 to 129, as openpi's server feeds them.
-fn float_to_u8(a: &Array, dtype: DType, i: usize) -> u8 {
-    let x = a.elem_f64(dtype, i);
-    let product = match dtype.elem {
-        Elem::F16 => half::f16::from_f64(x * 255.0).to_f64(),
-        Elem::F32 => (x as f32 * 255.0f32) as f64,
-        _ => x * 255.0,
-    };
-    if product >= -2147483648.0 && product < 2147483648.0 {
-        product as i32 as u8
-    } else {
-        0
+fn float_image_to_u8(a: &Array, dtype: DType) -> Vec<u8> {
+    fn cast(product: f64) -> u8 {
+        if (-2147483648.0..2147483648.0).contains(&product) {
+            product as i32 as u8
+        } else {
+            0
+        }
+    }
+    let be = dtype.big_endian;
+    match dtype.elem {
+        Elem::F16 => a
+            .data
+            .chunks_exact(2)
+            .map(|b| {
+                let b = [b[0], b[1]];
+                let x = half::f16::from_bits(if be {
+                    u16::from_be_bytes(b)
+                } else {
+                    u16::from_le_bytes(b)
+                });
+                // numpy multiplies halves in f32 (exact here) and rounds to half.
+                cast(half::f16::from_f32(x.to_f32() * 255.0).to_f64())
+            })
+            .collect(),
+        Elem::F32 => a
+            .data
+            .chunks_exact(4)
+            .map(|b| {
+                let b = [b[0], b[1], b[2], b[3]];
+                let x = if be {
+                    f32::from_be_bytes(b)
+                } else {
+                    f32::from_le_bytes(b)
+                };
+                cast((x * 255.0) as f64)
+            })
+            .collect(),
+        _ => {
+            let n = a.data.len() / dtype.item_size();
+            (0..n).map(|i| cast(a.elem_f64(dtype, i) * 255.0)).collect()
+        }
     }
 }
 
