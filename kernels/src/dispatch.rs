@@ -341,3 +341,61 @@ pub fn dispatch<U: bytemuck::Pod>(
         }
     })
 }
+
+/// [`dispatch`] with bindings that may be ranges of buffers (a kernel that
+/// reads a buffer larger than one storage binding binds a window of it per
+/// dispatch): `uniform` (if any) at binding 0, `resources` after it, in order.
+pub(crate) fn dispatch_ranges<U: bytemuck::Pod>(
+    gpu: &Gpu,
+    label: &'static str,
+    pipeline: wgpu::ComputePipeline,
+    uniform: Option<&U>,
+    resources: &[wgpu::BindingResource<'_>],
+    workgroups: [u32; 3],
+) -> Result<Dispatch> {
+    let max = gpu.limits().max_compute_workgroups_per_dimension;
+    if workgroups.iter().any(|&n| n > max) {
+        return Err(Error::Invalid {
+            op: label,
+            detail: format!("grid {workgroups:?} exceeds {max} workgroups per dimension"),
+        });
+    }
+    gpu.scoped(label, || {
+        let ubuf = uniform.map(|u| {
+            use wgpu::util::DeviceExt;
+            gpu.count_buffer();
+            gpu.device()
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some(label),
+                    contents: bytemuck::bytes_of(u),
+                    usage: wgpu::BufferUsages::UNIFORM,
+                })
+        });
+        let mut entries = Vec::new();
+        if let Some(b) = &ubuf {
+            entries.push(wgpu::BindGroupEntry {
+                binding: 0,
+                resource: b.as_entire_binding(),
+            });
+        }
+        let first = entries.len() as u32;
+        for (i, r) in resources.iter().enumerate() {
+            entries.push(wgpu::BindGroupEntry {
+                binding: first + i as u32,
+                resource: r.clone(),
+            });
+        }
+        let bind_group = gpu.device().create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(label),
+            layout: &pipeline.get_bind_group_layout(0),
+            entries: &entries,
+        });
+        Dispatch {
+            label,
+            pipeline,
+            bind_group,
+            workgroups,
+            _uniform: ubuf,
+        }
+    })
+}

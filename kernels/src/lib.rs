@@ -28,6 +28,7 @@ pub mod kv_residual;
 pub mod mha;
 pub mod norm;
 pub mod patch;
+pub mod resize;
 pub mod score;
 pub mod select;
 pub mod shaders;

@@ -160,6 +160,13 @@ pub const PATCH: Shader = Shader {
     consts: &[],
 };
 
+pub const RESIZE: Shader = Shader {
+    name: "resize",
+    files: &[wgsl!("resize.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
 pub const SELECT: Shader = Shader {
     name: "select",
     files: &[wgsl!("select.wgsl")],
@@ -247,6 +254,7 @@ pub const ALL: &[&Shader] = &[
     &EMBED,
     &TIME,
     &PATCH,
+    &RESIZE,
     &SELECT,
     &SCORE,
     &ATTENTION,

@@ -112,6 +112,7 @@ mod tests {
             (&shaders::EMBED, layout::<embed::Params>()),
             (&shaders::TIME, layout::<time::Params>()),
             (&shaders::PATCH, layout::<patch::Params>()),
+            (&shaders::RESIZE, layout::<resize::Params>()),
             (&shaders::SELECT, layout::<select::Params>()),
             (&shaders::SCORE, layout::<score::Params>()),
             (&shaders::ATTENTION, attention.clone()),

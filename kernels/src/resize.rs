@@ -1,0 +1,679 @@
+//! Camera frames as cameras give them (shader `resize.wgsl`): openpi's
+//! `image_tools.resize_with_pad` of a uint8 HWC RGB frame `[h, w, 3]` (any
+//! size up to [`MAX_SIDE`] per side) to `side×side`, then the model's
+//! `/255·2−1`, as f32 CHW `[3, side, side]` written into an output tensor at
+//! an element offset (camera `c` of an images buffer `[C, 3, side, side]` at
+//! `c·3·side²`). The frame is uploaded as its bytes, four to a `u32` word.
+//!
+//! What openpi does, step by step, and how it is followed here:
+//! - the size: `ratio = max(w/side, h/side)`, resized `int(h/ratio)` ×
+//!   `int(w/ratio)`, in f64 as Python computes it ([`ResizePlan::new`]);
+//! - `jax.image.resize(method="linear")`: per axis whose size changes, a
+//!   weight matrix ([`ResizePlan`]'s [`AxisWeights`], computed on the host
+//!   in f32 as jax's `compute_weight_mat`: a triangle kernel, widened by
+//!   `1/scale` when shrinking (antialiasing), each output's weights divided
+//!   by their sum, zero where the sum is below `1000·ε`); an axis whose size
+//!   does not change is skipped, as jax skips it (a frame already
+//!   side×side passes untouched). The two contractions are nested in the
+//!   order jax's `einsum` path takes them (opt_einsum's cheapest order:
+//!   rows first when `W·rh·(H + rw) ≤ H·rw·(W + rh)`); the GPU does the sums;
+//! - `round` (half to even) and clip to 0..=255, on the GPU;
+//! - zero padding, centred: `pad0 = (side − size) // 2` before, the rest after;
+//! - `/255·2−1` (openpi's `Observation.from_dict`), through a 256-entry table
+//!   computed on the host, so the GPU's f32 division cannot differ from it.
+//!
+//! Exactness: the weights follow XLA:CPU's compiled graph (the division by
+//! the kernel scale is a multiplication by its reciprocal; the column sums
+//! add windows of 32 inputs, then the window sums, as XLA's tree reduction
+//! does; the summed weights are computed with a fused multiply-add, as
+//! XLA's code for that loop is), which leaves a few weights an ulp off
+//! jax's for some shapes (XLA contracts other loops into FMAs or not by
+//! shape). The sums themselves are in XLA's matrix-multiply order on its
+//! side and in tap order here: the f32 totals can differ by a few ulp, so a
+//! total within an ulp or so of `k + 0.5` may round the other way. The
+//! result: every pixel within 1 level of openpi's, all but a fraction of a
+//! percent equal (tests/resize.rs prints the figures per size).
+//!
+//! Large frames: one storage binding holds at most
+//! [`Gpu::max_binding_size`] bytes (128 MiB on lavapipe; an 8192×8192 frame
+//! is 192 MiB). The output rows are cut into bands, each one dispatch that
+//! binds only the input rows its rows read (from an offset aligned to the
+//! adapter's `min_storage_buffer_offset_alignment`). A frame where a single
+//! output row reads more than one binding holds (a tiny side with a huge
+//! frame) is refused with [`Error::TooLarge`].
+
+use crate::dispatch::{dispatch_ranges, grid_1d, Dispatch};
+use crate::error::{Error, Result};
+use crate::gpu::Gpu;
+use crate::shaders;
+use crate::tensor::{DType, Tensor};
+use crate::Kernels;
+
+/// The largest frame side (height or width) and output side accepted.
+pub const MAX_SIDE: usize = 8192;
+
+const WG: u32 = 64;
+const OP: &str = "resize";
+
+uniform! {
+    pub(crate) struct Params {
+        side: u32,
+        height: u32,
+        width: u32,
+        rh: u32,
+        rw: u32,
+        pad_top: u32,
+        pad_left: u32,
+        rows_first: u32,
+        taps_r: u32,
+        taps_c: u32,
+        out_offset: u32,
+        in_base: u32,
+        y0: u32,
+        y1: u32,
+        col_start_at: u32,
+        row_w_at: u32,
+        col_w_at: u32,
+        lut_at: u32,
+        _pad0: u32,
+        _pad1: u32,
+    }
+}
+
+/// The weights of one axis: output `j` reads inputs `start[j] ..
+/// start[j] + taps` with weights `weights[j·taps ..][..taps]` (zeros past
+/// the input's end; zero weights are skipped, which adds nothing).
+#[derive(Clone, Debug, PartialEq)]
+pub struct AxisWeights {
+    pub start: Vec<u32>,
+    pub taps: usize,
+    pub weights: Vec<f32>,
+}
+
+impl AxisWeights {
+    /// An axis jax skips (its size does not change): each output is its input.
+    fn identity(n: usize) -> Self {
+        AxisWeights {
+            start: (0..n as u32).collect(),
+            taps: 1,
+            weights: vec![1.0; n],
+        }
+    }
+
+    /// jax's `compute_weight_mat(input, output, scale = output/input,
+    /// translation 0, triangle kernel, antialias)`, as XLA:CPU computes it.
+    fn linear(input: usize, output: usize) -> Self {
+        if input == output {
+            return Self::identity(output);
+        }
+        // jax: the scale is a Python float made f32; everything after is f32.
+        let scale = (output as f64 / input as f64) as f32;
+        let inv_scale = 1.0f32 / scale;
+        let kernel_scale = inv_scale.max(1.0);
+        // XLA rewrites `x / kernel_scale` (a constant) as `x · (1/kernel_scale)`.
+        let recip = 1.0f32 / kernel_scale;
+        let threshold = 1000.0 * f32::EPSILON;
+        let mut cols: Vec<(usize, Vec<f32>)> = Vec::with_capacity(output);
+        for j in 0..output {
+            let sample = (j as f32 + 0.5) * inv_scale + -0.5;
+            // The kernel reaches inputs within kernel_scale of the sample
+            // (one more each side for the rounding).
+            let lo = ((sample - kernel_scale).floor() as i64 - 1).max(0) as usize;
+            let hi =
+                ((sample + kernel_scale).ceil() as i64 + 1).clamp(0, input as i64 - 1) as usize;
+            let dist = |i: usize| (sample - i as f32).abs();
+            // The column sum (XLA contracts this loop into an FMA) and the
+            // weights divided by it (this one it does not).
+            let summed: Vec<f32> = (lo..=hi)
+                .map(|i| (-dist(i)).mul_add(recip, 1.0).max(0.0))
+                .collect();
+            let total = xla_tree_sum(input, lo, &summed);
+            let inside = sample >= -0.5 && sample <= input as f32 - 0.5;
+            let mut w: Vec<f32> = (lo..=hi)
+                .map(|i| {
+                    let x = (dist(i) * recip).abs();
+                    let v = (1.0 - x).max(0.0);
+                    if inside && total.abs() > threshold {
+                        v / total
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            // Keep the nonzero span.
+            let first = w.iter().position(|&v| v != 0.0).unwrap_or(0);
+            let last = w.iter().rposition(|&v| v != 0.0).map_or(first, |p| p + 1);
+            w = w[first..last.max(first)].to_vec();
+            cols.push((lo + first, w));
+        }
+        let taps = cols.iter().map(|(_, w)| w.len()).max().unwrap_or(0).max(1);
+        let mut start = Vec::with_capacity(output);
+        let mut weights = vec![0.0f32; output * taps];
+        for (j, (s, w)) in cols.into_iter().enumerate() {
+            start.push(s as u32);
+            weights[j * taps..j * taps + w.len()].copy_from_slice(&w);
+        }
+        AxisWeights {
+            start,
+            taps,
+            weights,
+        }
+    }
+}
+
+/// XLA:CPU's sum of a column of `len` weights, of which `values` are the
+/// ones from index `first` on (the rest are 0): above 64 values it adds
+/// windows of 32 (the column padded with zeros, centred, to whole windows),
+/// then sums the window totals the same way while more than 32 remain, then
+/// in order. Zeros add nothing, so only the given values are visited.
+fn xla_tree_sum(len: usize, first: usize, values: &[f32]) -> f32 {
+    let mut level: Vec<(usize, f32)> = values
+        .iter()
+        .enumerate()
+        .map(|(k, &v)| (first + k, v))
+        .collect();
+    let mut n = len;
+    let mut limit = 64;
+    while n > limit {
+        let padded = n.div_ceil(32) * 32;
+        let lo = (padded - n) / 2;
+        let mut next: Vec<(usize, f32)> = Vec::new();
+        for (i, v) in level {
+            let window = (i + lo) / 32;
+            match next.last_mut() {
+                Some((w, s)) if *w == window => *s += v,
+                _ => next.push((window, v)),
+            }
+        }
+        level = next;
+        n = padded / 32;
+        limit = 32;
+    }
+    level.iter().fold(0.0f32, |s, &(_, v)| s + v)
+}
+
+/// openpi's geometry and jax's weights for frames of `height × width` to
+/// `side × side`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ResizePlan {
+    pub height: usize,
+    pub width: usize,
+    pub side: usize,
+    /// The resized image inside the padding (either may be 0: all padding).
+    pub resized_height: usize,
+    pub resized_width: usize,
+    pub pad_top: usize,
+    pub pad_left: usize,
+    /// jax contracts the rows (H) first, then the columns.
+    pub rows_first: bool,
+    pub rows: AxisWeights,
+    pub cols: AxisWeights,
+}
+
+fn check_sizes(height: usize, width: usize, side: usize) -> Result<()> {
+    for (what, v) in [
+        ("frame height", height),
+        ("frame width", width),
+        ("side", side),
+    ] {
+        if v == 0 || v > MAX_SIDE {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: format!("{what} {v} is outside 1..={MAX_SIDE}"),
+            });
+        }
+    }
+    Ok(())
+}
+
+fn check_data(data: &[u8], height: usize, width: usize) -> Result<()> {
+    let want = height * width * 3;
+    if data.len() != want {
+        return Err(Error::shape(
+            OP,
+            format!(
+                "a {height}×{width} RGB uint8 frame is {want} bytes, got {}",
+                data.len()
+            ),
+        ));
+    }
+    Ok(())
+}
+
+impl ResizePlan {
+    /// Refuses sizes of 0 or above [`MAX_SIDE`].
+    pub fn new(height: usize, width: usize, side: usize) -> Result<Self> {
+        check_sizes(height, width, side)?;
+        // Python: ratio = max(w / side, h / side); int(h / ratio), int(w / ratio).
+        let (h, w, s) = (height as f64, width as f64, side as f64);
+        let ratio = (w / s).max(h / s);
+        let rh = ((h / ratio) as usize).min(side);
+        let rw = ((w / ratio) as usize).min(side);
+        let rows = if rh == 0 {
+            AxisWeights {
+                start: vec![],
+                taps: 1,
+                weights: vec![],
+            }
+        } else {
+            AxisWeights::linear(height, rh)
+        };
+        let cols = if rw == 0 {
+            AxisWeights {
+                start: vec![],
+                taps: 1,
+                weights: vec![],
+            }
+        } else {
+            AxisWeights::linear(width, rw)
+        };
+        // jnp.einsum's path (opt_einsum, cheapest first, rows on a tie); it
+        // matters only when both axes change.
+        let cost_rows = width * rh * (height + rw);
+        let cost_cols = height * rw * (width + rh);
+        Ok(ResizePlan {
+            height,
+            width,
+            side,
+            resized_height: rh,
+            resized_width: rw,
+            pad_top: (side - rh) / 2,
+            pad_left: (side - rw) / 2,
+            rows_first: cost_rows <= cost_cols,
+            rows,
+            cols,
+        })
+    }
+
+    /// The input rows output row `y` (of the side×side image) reads, or
+    /// `None` for a padding row.
+    fn rows_read(&self, y: usize) -> Option<std::ops::Range<usize>> {
+        let ry = y.checked_sub(self.pad_top)?;
+        if ry >= self.resized_height {
+            return None;
+        }
+        let a = &self.rows;
+        let w = &a.weights[ry * a.taps..(ry + 1) * a.taps];
+        let used = w.iter().rposition(|&v| v != 0.0).map_or(1, |p| p + 1);
+        let s = a.start[ry] as usize;
+        Some(s..(s + used).min(self.height))
+    }
+
+    /// The resized uint8 image `[side, side, 3]` on the host.
+    fn apply(&self, data: &[u8]) -> Vec<u8> {
+        let (side, w) = (self.side, self.width);
+        let mut out = vec![0u8; side * side * 3];
+        let (r, c) = (&self.rows, &self.cols);
+        for ry in 0..self.resized_height {
+            let rw_ = &r.weights[ry * r.taps..(ry + 1) * r.taps];
+            let r0 = r.start[ry] as usize;
+            for rx in 0..self.resized_width {
+                let cw = &c.weights[rx * c.taps..(rx + 1) * c.taps];
+                let c0 = c.start[rx] as usize;
+                let px = |row: usize, col: usize, ch: usize| data[(row * w + col) * 3 + ch] as f32;
+                let mut acc = [0.0f32; 3];
+                for (ch, acc) in acc.iter_mut().enumerate() {
+                    if self.rows_first {
+                        for (tc, &a) in cw.iter().enumerate().filter(|(_, &a)| a != 0.0) {
+                            let mut s = 0.0f32;
+                            for (tr, &b) in rw_.iter().enumerate().filter(|(_, &b)| b != 0.0) {
+                                s += b * px(r0 + tr, c0 + tc, ch);
+                            }
+                            *acc += a * s;
+                        }
+                    } else {
+                        for (tr, &b) in rw_.iter().enumerate().filter(|(_, &b)| b != 0.0) {
+                            let mut s = 0.0f32;
+                            for (tc, &a) in cw.iter().enumerate().filter(|(_, &a)| a != 0.0) {
+                                s += a * px(r0 + tr, c0 + tc, ch);
+                            }
+                            *acc += b * s;
+                        }
+                    }
+                }
+                let o = ((self.pad_top + ry) * side + self.pad_left + rx) * 3;
+                for ch in 0..3 {
+                    out[o + ch] = acc[ch].round_ties_even().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// `v/255·2−1` in f32, as openpi's `Observation.from_dict` scales uint8 images.
+fn scaled(v: u8) -> f32 {
+    v as f32 / 255.0 * 2.0 - 1.0
+}
+
+/// The uint8 image openpi's `resize_with_pad` makes of the frame, `[side,
+/// side, 3]`, on the host.
+pub fn reference_u8(data: &[u8], height: usize, width: usize, side: usize) -> Result<Vec<u8>> {
+    let plan = ResizePlan::new(height, width, side)?;
+    check_data(data, height, width)?;
+    Ok(plan.apply(data))
+}
+
+/// What the kernel writes: [`reference_u8`] as f32 CHW `[3, side, side]`
+/// in [-1, 1].
+pub fn reference(data: &[u8], height: usize, width: usize, side: usize) -> Result<Vec<f32>> {
+    let u8s = reference_u8(data, height, width, side)?;
+    Ok(to_chw(&u8s, side))
+}
+
+/// A `[side, side, 3]` uint8 image as the model's f32 CHW `[3, side, side]`.
+pub fn to_chw(image: &[u8], side: usize) -> Vec<f32> {
+    let plane = side * side;
+    let mut out = vec![0.0f32; 3 * plane];
+    for (p, px) in image.chunks_exact(3).enumerate() {
+        for ch in 0..3 {
+            out[ch * plane + p] = scaled(px[ch]);
+        }
+    }
+    out
+}
+
+fn u32_of(v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(OP, format!("size {v} does not fit in u32")))
+}
+
+/// The resize of frames of one size to one side, into one place of one
+/// output tensor: its pipeline, the frame and weight buffers and the
+/// dispatches, recorded once. Per call, [`Resize::write`] uploads the
+/// frame's bytes; the [`Resize::dispatches`] then go into the submission
+/// (after the write, before whatever reads the output).
+pub struct Resize {
+    plan: ResizePlan,
+    frame: wgpu::Buffer,
+    _tables: wgpu::Buffer,
+    dispatches: Vec<Dispatch>,
+}
+
+impl std::fmt::Debug for Resize {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Resize")
+            .field("height", &self.plan.height)
+            .field("width", &self.plan.width)
+            .field("side", &self.plan.side)
+            .field("dispatches", &self.dispatches.len())
+            .finish()
+    }
+}
+
+impl Resize {
+    /// Frames of `height × width` (RGB uint8 HWC) resized to `side × side`
+    /// into `out` (f32, one buffer) at elements `offset .. offset + 3·side²`.
+    pub fn new(
+        k: &Kernels,
+        height: usize,
+        width: usize,
+        side: usize,
+        out: &Tensor,
+        offset: usize,
+    ) -> Result<Self> {
+        let plan = ResizePlan::new(height, width, side)?;
+        if out.dtype() != DType::F32 {
+            return Err(Error::DType {
+                op: OP,
+                expected: "an f32 output".into(),
+                found: out.dtype().to_string(),
+            });
+        }
+        let n_out = 3 * side * side;
+        if offset.checked_add(n_out).is_none_or(|e| e > out.len()) {
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "{n_out} values at offset {offset} run past the end of the output {:?}",
+                    out.shape()
+                ),
+            ));
+        }
+        let out_buf = out.buffer("resize output")?;
+        let gpu = k.gpu();
+
+        // Tables: row starts, column starts, row weights, column weights, lut.
+        let (r, c) = (&plan.rows, &plan.cols);
+        let col_start_at = r.start.len();
+        let row_w_at = col_start_at + c.start.len();
+        let col_w_at = row_w_at + r.weights.len();
+        let lut_at = col_w_at + c.weights.len();
+        let mut tables: Vec<u32> = Vec::with_capacity(lut_at + 256);
+        tables.extend(&r.start);
+        tables.extend(&c.start);
+        tables.extend(r.weights.iter().map(|v| v.to_bits()));
+        tables.extend(c.weights.iter().map(|v| v.to_bits()));
+        tables.extend((0..=255u8).map(|v| scaled(v).to_bits()));
+
+        let frame_bytes = (height * width * 3) as u64;
+        let frame_size = frame_bytes.next_multiple_of(16);
+        let (frame, tables_buf) = gpu.scoped("allocating resize buffers", || {
+            use wgpu::util::DeviceExt;
+            gpu.count_buffer();
+            gpu.count_buffer();
+            let frame = gpu.device().create_buffer(&wgpu::BufferDescriptor {
+                label: Some("d2vla resize frame"),
+                size: frame_size,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            let t = gpu
+                .device()
+                .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                    label: Some("d2vla resize tables"),
+                    contents: bytemuck::cast_slice(&tables),
+                    usage: wgpu::BufferUsages::STORAGE,
+                });
+            (frame, t)
+        })?;
+
+        let pipeline = k.pipeline(&shaders::RESIZE, "resize", &[("WG", WG as f64)])?;
+        let base = Params {
+            side: u32_of(side)?,
+            height: u32_of(height)?,
+            width: u32_of(width)?,
+            rh: u32_of(plan.resized_height)?,
+            rw: u32_of(plan.resized_width)?,
+            pad_top: u32_of(plan.pad_top)?,
+            pad_left: u32_of(plan.pad_left)?,
+            rows_first: plan.rows_first as u32,
+            taps_r: u32_of(r.taps)?,
+            taps_c: u32_of(c.taps)?,
+            out_offset: u32_of(offset)?,
+            in_base: 0,
+            y0: 0,
+            y1: 0,
+            col_start_at: u32_of(col_start_at)?,
+            row_w_at: u32_of(row_w_at)?,
+            col_w_at: u32_of(col_w_at)?,
+            lut_at: u32_of(lut_at)?,
+            _pad0: 0,
+            _pad1: 0,
+        };
+        let mut dispatches = Vec::new();
+        for band in bands(gpu, &plan, frame_size)? {
+            let params = Params {
+                in_base: u32_of(band.offset as usize)?,
+                y0: u32_of(band.rows.start)?,
+                y1: u32_of(band.rows.end)?,
+                ..base
+            };
+            let groups = u32_of((band.rows.len() * side).div_ceil(WG as usize))?;
+            dispatches.push(dispatch_ranges(
+                gpu,
+                OP,
+                pipeline.clone(),
+                Some(&params),
+                &[
+                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &frame,
+                        offset: band.offset,
+                        size: wgpu::BufferSize::new(band.size),
+                    }),
+                    tables_buf.as_entire_binding(),
+                    out_buf.as_entire_binding(),
+                ],
+                grid_1d(gpu, groups),
+            )?);
+        }
+        Ok(Resize {
+            plan,
+            frame,
+            _tables: tables_buf,
+            dispatches,
+        })
+    }
+
+    /// Uploads one frame (`height·width·3` bytes, RGB uint8 HWC) for the
+    /// next submission of [`Resize::dispatches`]. Queued with the queue's
+    /// `write_buffer`: no copy of the frame but its last partial word.
+    pub fn write(&self, gpu: &Gpu, data: &[u8]) -> Result<()> {
+        check_data(data, self.plan.height, self.plan.width)?;
+        let whole = data.len() / 4 * 4;
+        gpu.scoped("uploading a camera frame", || {
+            if whole > 0 {
+                gpu.queue().write_buffer(&self.frame, 0, &data[..whole]);
+            }
+            if whole < data.len() {
+                // write_buffer takes whole words: the tail, padded with zeros.
+                let mut tail = [0u8; 4];
+                tail[..data.len() - whole].copy_from_slice(&data[whole..]);
+                gpu.queue().write_buffer(&self.frame, whole as u64, &tail);
+            }
+        })
+    }
+
+    /// The dispatches that resize the last written frame into the output:
+    /// one per band of output rows (one for any frame within one binding).
+    pub fn dispatches(&self) -> &[Dispatch] {
+        &self.dispatches
+    }
+
+    pub fn plan(&self) -> &ResizePlan {
+        &self.plan
+    }
+}
+
+/// A band of output rows and the window of the frame buffer it binds.
+struct Band {
+    rows: std::ops::Range<usize>,
+    offset: u64,
+    size: u64,
+}
+
+/// Cuts the output rows into bands whose input rows fit one binding: a
+/// single band (the whole frame) when it fits.
+fn bands(gpu: &Gpu, plan: &ResizePlan, frame_size: u64) -> Result<Vec<Band>> {
+    let limit = gpu.max_binding_size();
+    let side = plan.side;
+    if frame_size <= limit {
+        return Ok(vec![Band {
+            rows: 0..side,
+            offset: 0,
+            size: frame_size,
+        }]);
+    }
+    let align = u64::from(gpu.limits().min_storage_buffer_offset_alignment).max(4);
+    let row_bytes = (plan.width * 3) as u64;
+    // The window for input rows a..b: from a's first byte rounded down to
+    // the alignment, to b's end rounded up to a word.
+    let window = |rows: &std::ops::Range<usize>| {
+        let start = rows.start as u64 * row_bytes / align * align;
+        let end = (rows.end as u64 * row_bytes)
+            .next_multiple_of(4)
+            .min(frame_size);
+        (start, end - start)
+    };
+    let mut out = Vec::new();
+    let mut y = 0;
+    while y < side {
+        let Some(first) = plan.rows_read(y) else {
+            // Padding rows read nothing: bind the first word-aligned window.
+            let mut end = y + 1;
+            while end < side && plan.rows_read(end).is_none() {
+                end += 1;
+            }
+            out.push(Band {
+                rows: y..end,
+                offset: 0,
+                size: align.min(frame_size),
+            });
+            y = end;
+            continue;
+        };
+        let mut reads = first.clone();
+        let (_, size) = window(&reads);
+        if size > limit {
+            return Err(Error::TooLarge {
+                what: format!(
+                    "resizing a {}×{} frame to {side}: output row {y} reads input rows {first:?}",
+                    plan.height, plan.width
+                ),
+                needed: size,
+                limit,
+            });
+        }
+        let mut end = y + 1;
+        while end < side {
+            let Some(next) = plan.rows_read(end) else {
+                break;
+            };
+            let joined = reads.start.min(next.start)..reads.end.max(next.end);
+            if window(&joined).1 > limit {
+                break;
+            }
+            reads = joined;
+            end += 1;
+        }
+        let (offset, size) = window(&reads);
+        out.push(Band {
+            rows: y..end,
+            offset,
+            size,
+        });
+        y = end;
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn geometry_follows_openpi() {
+        let p = ResizePlan::new(480, 640, 224).unwrap();
+        assert_eq!((p.resized_height, p.resized_width), (168, 224));
+        assert_eq!((p.pad_top, p.pad_left), (28, 0));
+        assert!(p.rows_first);
+        let p = ResizePlan::new(640, 480, 224).unwrap();
+        assert_eq!((p.resized_height, p.resized_width), (224, 168));
+        assert!(!p.rows_first);
+        let p = ResizePlan::new(223, 225, 224).unwrap();
+        assert_eq!((p.resized_height, p.resized_width), (222, 223));
+        assert_eq!((p.pad_top, p.pad_left), (1, 0));
+        assert!(!p.rows_first);
+        let p = ResizePlan::new(1, 300, 224).unwrap();
+        assert_eq!((p.resized_height, p.resized_width), (0, 224));
+        let p = ResizePlan::new(224, 224, 224).unwrap();
+        assert_eq!(p.rows, AxisWeights::identity(224));
+        assert_eq!(p.cols, AxisWeights::identity(224));
+    }
+
+    #[test]
+    fn weights_are_normalised_and_antialiased() {
+        // Shrinking by 2: the triangle is widened to ±2 inputs, so an output
+        // reads 4 inputs (weights 1/8, 3/8, 3/8, 1/8 away from the edges).
+        let a = AxisWeights::linear(8, 4);
+        assert_eq!(a.taps, 4);
+        assert_eq!(&a.weights[4..8], &[0.125, 0.375, 0.375, 0.125]);
+        assert_eq!(a.start[1], 1);
+        for j in 0..4 {
+            let s: f32 = a.weights[j * 4..(j + 1) * 4].iter().sum();
+            assert!((s - 1.0).abs() < 1e-6, "output {j} sums to {s}");
+        }
+        // Growing: plain interpolation, two taps.
+        let a = AxisWeights::linear(4, 8);
+        assert_eq!(a.taps, 2);
+    }
+}
