@@ -48,7 +48,7 @@ fn main() {
         let cond_view = Tensor::from_u32(gpu, &[cap, 2], &cond).unwrap();
         let cond_len = Tensor::from_u32(gpu, &[1], &[4 * p as u32]).unwrap();
 
-        let s = Siglip::new(&model).unwrap();
+        let mut s = Siglip::new(&model).unwrap();
         let v = &cfg.vision;
         s.set_images(
             &model,

@@ -171,7 +171,7 @@ fn siglip_matches_reference() {
             let v = &cfg.vision;
             let mut rng = Rng::new(5);
             let images = rng.vec(cfg.cameras * 3 * v.image_size * v.image_size, 1.0);
-            let s = Siglip::new(&model).unwrap();
+            let mut s = Siglip::new(&model).unwrap();
             s.set_images(&model, &images).unwrap();
             s.run(&model).unwrap();
             let got = s.tokens.to_vec(model.gpu()).unwrap();
@@ -300,7 +300,7 @@ fn embedding_chain_matches_reference() {
         let mut rng = Rng::new(8);
         let v = &cfg.vision;
         let images = rng.vec(cfg.cameras * 3 * v.image_size * v.image_size, 1.0);
-        let s = Siglip::new(&model).unwrap();
+        let mut s = Siglip::new(&model).unwrap();
         let ring = KvRing::new(model.gpu(), &cfg, 1).unwrap();
         let (vt, vl) = view_tensors(&model, &[], &[], 4);
         let pre = Prefill::new(&model, &ring, &vt, &vl, 4, Some(&s.tokens)).unwrap();
@@ -560,7 +560,7 @@ fn init_checkpoint_loads_on_the_gpu() {
         let out: Vec<Vec<f32>> = [&from_file, &from_host]
             .iter()
             .map(|m| {
-                let s = Siglip::new(m).unwrap();
+                let mut s = Siglip::new(m).unwrap();
                 s.set_images(m, &images).unwrap();
                 s.run(m).unwrap();
                 s.tokens.to_vec(m.gpu()).unwrap()

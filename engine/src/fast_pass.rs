@@ -126,7 +126,7 @@ impl FastPass {
     pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
         vec![
             ("scores f", vec![&self.zero_scores]),
-            ("siglip", siglip.pass().dispatches.iter().collect()),
+            ("siglip", siglip.dispatches().collect()),
             ("adapter", self.adapter.dispatch_list().collect()),
             ("read view f", vec![&self.read_f]),
             ("expert solve", self.solve.dispatch_list().collect()),

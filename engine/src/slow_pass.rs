@@ -176,7 +176,7 @@ impl SlowPass {
                 "scores and read view p",
                 self.zero_scores.iter().chain([&self.read_p]).collect(),
             ),
-            ("siglip", siglip.pass().dispatches.iter().collect()),
+            ("siglip", siglip.dispatches().collect()),
             ("vlm prefill", self.prefill.dispatch_list().collect()),
             (
                 "scores p, read view s",

@@ -7,10 +7,12 @@
 //! their own image (one attention segment per camera).
 
 use d2vla_kernels::gemm::Epilogue;
-use d2vla_kernels::{elementwise, patch, Tensor};
+use d2vla_kernels::resize::Resize;
+use d2vla_kernels::{elementwise, patch, Dispatch, Tensor};
 
 use super::parts::{EncoderLayer, EncoderScratch, LayerNorm, Linear, Segments, SIGLIP_NAMES};
 use super::{Model, Pass};
+use crate::episode::Frame;
 use crate::error::{EngineError, Result};
 use crate::layout::{PROJECTOR, VISION};
 
@@ -21,6 +23,12 @@ pub struct Siglip {
     pub tokens: Tensor,
     pass: Pass,
     scratch: SiglipScratch,
+    /// Per camera, the GPU resize of its frames (openpi's
+    /// `resize_with_pad` into its place in `images`), kept while the
+    /// camera's frame size stays the same.
+    resizes: Vec<Option<Resize>>,
+    /// The cameras whose frame the next submission resizes.
+    resizing: Vec<bool>,
 }
 
 /// SigLIP's buffers besides its input and output.
@@ -78,6 +86,8 @@ impl Siglip {
             tokens,
             pass,
             scratch: s,
+            resizes: (0..c).map(|_| None).collect(),
+            resizing: vec![false; c],
         })
     }
 
@@ -90,7 +100,7 @@ impl Siglip {
             + self.scratch.layer.bytes()
     }
     /// Writes the images (`[C, 3, side, side]`, finite, in [-1, 1]).
-    pub fn set_images(&self, model: &Model, images: &[f32]) -> Result<()> {
+    pub fn set_images(&mut self, model: &Model, images: &[f32]) -> Result<()> {
         let v = &model.config.vision;
         let n = model.config.cameras * 3 * v.image_size * v.image_size;
         if images.len() != n {
@@ -107,16 +117,50 @@ impl Siglip {
                 images[i]
             )));
         }
+        self.resizing.fill(false);
         Ok(self.images.write_f32(model.gpu(), images)?)
     }
 
-    /// Camera frames, resized on the GPU into the images (TEMPORARY stub).
-    pub fn set_frames(
-        &mut self,
-        _model: &Model,
-        _frames: &[crate::episode::Frame<'_>],
-    ) -> Result<()> {
-        Err(EngineError::Internal("frames are not wired yet".into()))
+    /// Camera frames (checked by the episode: one per camera, uint8 HWC),
+    /// uploaded as bytes; the submission resizes each into its place in
+    /// the images as openpi's server does (SPEC §7). An absent frame (an
+    /// unavailable camera) is black: −1, as openpi's zero image.
+    pub fn set_frames(&mut self, model: &Model, frames: &[Frame<'_>]) -> Result<()> {
+        let side = model.config.vision.image_size;
+        let n = 3 * side * side;
+        for (c, f) in frames.iter().enumerate() {
+            self.resizing[c] = false;
+            if f.is_absent() {
+                self.images
+                    .write_f32_at(model.gpu(), c * n, &vec![-1.0; n])?;
+                continue;
+            }
+            let fits = self.resizes[c]
+                .as_ref()
+                .is_some_and(|r| (r.plan().height, r.plan().width) == (f.height, f.width));
+            if !fits {
+                let r = Resize::new(&model.kernels, f.height, f.width, side, &self.images, c * n)
+                    .map_err(|e| EngineError::Input(format!("camera {c}: {e}")))?;
+                self.resizes[c] = Some(r);
+            }
+            if let Some(r) = &self.resizes[c] {
+                r.write(model.gpu(), f.data)?;
+            }
+            self.resizing[c] = true;
+        }
+        Ok(())
+    }
+
+    /// A call's dispatches: the resize of each camera frame given, then
+    /// the encoder.
+    pub fn dispatches(&self) -> impl Iterator<Item = &Dispatch> {
+        self.resizes
+            .iter()
+            .zip(&self.resizing)
+            .filter(|(_, &on)| on)
+            .filter_map(|(r, _)| r.as_ref())
+            .flat_map(|r| r.dispatches())
+            .chain(self.pass.dispatches.iter())
     }
 
     pub fn run(&self, model: &Model) -> Result<()> {
