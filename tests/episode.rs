@@ -472,6 +472,111 @@ fn per_call_prompts_take_effect_at_slow_calls() {
     }
 }
 
+/// Camera frames as cameras give them (uint8 HWC of any size, a different
+/// one per camera, growing and shrinking) equal their openpi-resized images
+/// given in model space — the GPU resize writes each camera in its place,
+/// an absent frame is black (−1) — and a frame size that stays the same
+/// creates no buffers; bad frames are refused and change nothing.
+#[test]
+fn frames_equal_their_resized_images() {
+    use d2vla::engine::Frame;
+    use d2vla::kernels::resize;
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let side = cfg.vision.image_size;
+    let obs = observations(&cfg, 5);
+    let sizes = [(37, 61), (56, 56), (120, 30)];
+    let frames: Vec<Vec<Vec<u8>>> = (0..obs.len())
+        .map(|i| {
+            let mut rng = Rng::new(70 + i as u64);
+            sizes
+                .iter()
+                .map(|&(h, wd)| {
+                    (0..h * wd * 3)
+                        .map(|_| (rng.next_u64() >> 56) as u8)
+                        .collect()
+                })
+                .collect()
+        })
+        .collect();
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
+        let mut by_frames = engine.start_episode(&[1, 2, 3]).unwrap();
+        let mut by_images = engine.start_episode(&[1, 2, 3]).unwrap();
+        for (i, o) in obs.iter().enumerate() {
+            let mut images = Vec::new();
+            let mut given = Vec::new();
+            for (c, &(h, wd)) in sizes.iter().enumerate() {
+                if o.cams[c] {
+                    images.extend(resize::reference(&frames[i][c], h, wd, side).unwrap());
+                    given.push(Frame::new(&frames[i][c], h, wd));
+                } else {
+                    images.extend(std::iter::repeat_n(-1.0f32, 3 * side * side));
+                    given.push(Frame::absent());
+                }
+            }
+            let before = b.gpu().buffers_created();
+            let got = by_frames
+                .step_with_noise(&Observation::frames(given, &o.cams, &o.state), &o.noise)
+                .unwrap();
+            if i > 0 {
+                assert_eq!(
+                    b.gpu().buffers_created(),
+                    before,
+                    "{}: call {i} made buffers",
+                    b.name
+                );
+            }
+            let want = by_images
+                .step_with_noise(&Observation::new(&images, &o.cams, &o.state), &o.noise)
+                .unwrap();
+            let scale = want.actions.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert_close(
+                &format!("{} call {i}", b.name),
+                &got.actions,
+                &want.actions,
+                |_| 1e-4 * scale,
+            );
+        }
+        // Bad frames: refused, the episode unchanged.
+        let o = &obs[0];
+        let f = &frames[0];
+        let t = by_frames.t();
+        let good = |c: usize| Frame::new(&f[c], sizes[c].0, sizes[c].1);
+        let big = vec![0u8; 3];
+        for (given, cams, what) in [
+            (vec![good(0), good(1)], [true; 3], "2 frames for 3 cameras"),
+            (
+                vec![good(0), Frame::new(&f[1][1..], 56, 56), good(2)],
+                [true; 3],
+                "bytes",
+            ),
+            (
+                vec![good(0), Frame::new(&[], 0, 5), good(2)],
+                [true; 3],
+                "each side must be",
+            ),
+            (
+                vec![good(0), Frame::new(&big, 1, 8193), good(2)],
+                [true; 3],
+                "8192",
+            ),
+            (
+                vec![good(0), Frame::absent(), good(2)],
+                [true; 3],
+                "no frame",
+            ),
+        ] {
+            let e = by_frames
+                .step_with_noise(&Observation::frames(given, &cams, &o.state), &o.noise)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(what), "{}: '{e}' lacks '{what}'", b.name);
+        }
+        assert_eq!(by_frames.t(), t);
+    }
+}
+
 /// No buffer is created per call once an episode runs: the recorded passes
 /// and the kept staging buffer serve every call (GPU memory stays flat).
 #[test]
