@@ -1,10 +1,13 @@
 //! The `d2vla` command-line tool: `demo` (the main job: a synthetic episode
 //! on the cached `tiny` checkpoint), `bench` (the paper's comparison on this
-//! adapter), `replay` (SPEC §9 episode files), `init` and `info`.
+//! adapter), `replay` (SPEC §9 episode files), `init`, `info` and
+//! `tokenize` (a prompt through the checkpoint's tokenizer).
 
 mod bench;
 mod demo;
+mod tokenize;
 
+use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -137,6 +140,29 @@ enum Command {
         /// Storage dtype of every tensor [default: bf16 for pi05, f32 for the others].
         #[arg(long, value_enum)]
         dtype: Option<DType>,
+    },
+    /// A prompt through a SentencePiece tokenizer, as openpi builds it: the ids as a JSON array.
+    ///
+    /// The text is cleaned as openpi does (stripped, `_` and newlines to
+    /// spaces) and starts with BOS; `text` appends the "\n" token (π0,
+    /// pi05_libero), `pi05-state` writes "Task: …, State: <256 bins>;\nAction: "
+    /// (pi05_droid, pi05_aloha, pi05_base). A prompt longer than --max-len is
+    /// cut, with a warning on stderr.
+    Tokenize {
+        /// The SentencePiece model file (PaliGemma's paligemma_tokenizer.model).
+        #[arg(long)]
+        tokenizer: PathBuf,
+        /// Prompt format.
+        #[arg(long, default_value = "text", value_parser = clap::builder::PossibleValuesParser::new(["text", "pi05-state"]))]
+        format: String,
+        /// The normalized state, comma-separated (negatives allowed: --state=-0.5,0.2); pi05-state needs it.
+        #[arg(long, allow_hyphen_values = true)]
+        state: Option<String>,
+        /// The checkpoint's instruction slots (π0.5: 200, π0: 48).
+        #[arg(long, default_value_t = 200)]
+        max_len: usize,
+        /// The prompt text.
+        text: OsString,
     },
 }
 
@@ -463,6 +489,19 @@ fn main() -> ExitCode {
             out,
             dtype,
         } => init(&preset, seed, &out, dtype),
+        Command::Tokenize {
+            tokenizer,
+            format,
+            state,
+            max_len,
+            text,
+        } => tokenize::run(&tokenize::Args {
+            tokenizer,
+            format,
+            state,
+            max_len,
+            text,
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

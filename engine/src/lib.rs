@@ -13,9 +13,11 @@ pub mod model;
 pub mod norm_stats;
 pub mod options;
 pub mod progress;
+pub mod prompt;
 pub mod reference;
 pub mod replay;
 mod slow_pass;
+pub mod tokenizer;
 
 pub use checkpoint::{
     checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType,
@@ -29,4 +31,6 @@ pub use error::{EngineError, Result};
 pub use norm_stats::NormStats;
 pub use options::{EngineOptions, Mode, PerConsumer};
 pub use progress::Progress;
+pub use prompt::{encode_prompt, Prompt, PromptFormat};
 pub use replay::{replay, EpisodeFile, ReplayOutput, Trace};
+pub use tokenizer::Tokenizer;

@@ -1,0 +1,52 @@
+//! `d2vla tokenize`: a prompt through the checkpoint's tokenizer, as openpi
+//! builds it (engine::prompt), printed as a JSON array of ids; a warning on
+//! stderr when it was cut to the instruction slots.
+
+use std::ffi::OsString;
+use std::path::PathBuf;
+
+use d2vla::engine::prompt::{encode_prompt, PromptFormat};
+use d2vla::engine::Tokenizer;
+
+use crate::{fail, Res};
+
+pub struct Args {
+    pub tokenizer: PathBuf,
+    pub format: String,
+    /// Comma-separated f32 values, already normalized.
+    pub state: Option<String>,
+    pub max_len: usize,
+    pub text: OsString,
+}
+
+/// `"-0.5,0.2"` → `[-0.5, 0.2]`, naming a value that is not a number.
+pub fn parse_state(s: &str) -> Res<Vec<f32>> {
+    s.split(',')
+        .map(|v| {
+            let v = v.trim();
+            match v.parse::<f32>() {
+                Ok(x) if x.is_finite() => Ok(x),
+                _ => fail(format!("--state: '{v}' is not a finite number")),
+            }
+        })
+        .collect()
+}
+
+pub fn run(args: &Args) -> Res<()> {
+    let Some(text) = args.text.to_str() else {
+        return fail(format!(
+            "the prompt is not valid UTF-8 text: {}",
+            args.text.to_string_lossy()
+        ));
+    };
+    let format: PromptFormat = args.format.parse()?;
+    let state = args.state.as_deref().map(parse_state).transpose()?;
+    let tok = Tokenizer::load(&args.tokenizer)?;
+    let prompt = encode_prompt(&tok, format, text, state.as_deref(), args.max_len)?;
+    if let Some(w) = prompt.warning() {
+        eprintln!("warning: {w}");
+    }
+    let ids: Vec<String> = prompt.ids.iter().map(u32::to_string).collect();
+    println!("[{}]", ids.join(", "));
+    Ok(())
+}
