@@ -12,14 +12,14 @@ use std::path::PathBuf;
 use d2vla::engine::model::plan::{flops, Plan, PlanOptions};
 use d2vla::engine::model::ModelOptions;
 use d2vla::engine::{
-    CallKind, Checkpoint, Engine, EngineOptions, MemoryReport, Mode, ModelConfig, Observation,
-    PerConsumer,
+    CallKind, Checkpoint, Engine, EngineOptions, MemoryReport, Mode, ModelConfig, PerConsumer,
 };
 use d2vla::kernels::Gpu;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::json;
 
-use crate::demo::{state, Scene};
+use crate::demo::Scene;
+use crate::inputs::{InputArgs, Source};
 use crate::{
     adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, median, open_gpu,
     Res,
@@ -33,6 +33,7 @@ pub struct Args {
     pub backend: Option<String>,
     pub json: bool,
     pub plot: Option<PathBuf>,
+    pub inputs: InputArgs,
 }
 
 /// The ratios of the sweep.
@@ -95,13 +96,14 @@ fn measure(
     ckpt: &Checkpoint,
     options: &EngineOptions,
     scene: &Scene,
+    source: &Source,
     warmup: usize,
     calls: usize,
     bar: Option<&ProgressBar>,
 ) -> Res<Measured> {
     let engine = Engine::load(gpu, ckpt, options, ModelOptions::default())?;
     let cfg = engine.config();
-    let mut ep = engine.start_episode(&[2, 17, 101, 45, 9])?;
+    let mut ep = engine.start_episode(&source.first_ids(cfg)?)?;
     let mut m = Measured {
         slow: Vec::new(),
         fast: Vec::new(),
@@ -110,9 +112,8 @@ fn measure(
         memory: ep.memory(),
     };
     for i in 0..warmup + calls {
-        let (images, cams) = scene.frame(i);
-        let st = state(cfg, i);
-        let chunk = ep.step(&Observation::new(&images, &cams, &st))?;
+        let inputs = source.call(cfg, scene, i)?;
+        let chunk = ep.step(&inputs.observation())?;
         if let Some(b) = bar {
             b.inc(1);
         }
@@ -184,6 +185,10 @@ pub fn run(args: &Args) -> Res<()> {
         .warmup
         .unwrap_or((defaults.n_slow - 1) * defaults.v / defaults.e);
     let scene = Scene::new(&cfg);
+    let source = args.inputs.source(&cfg)?;
+    if !args.json {
+        println!("{}", source.describe());
+    }
     let per_run = (warmup + args.calls) as u64;
     let bar = progress(per_run * (3 + RATIOS.len()) as u64);
 
@@ -203,6 +208,7 @@ pub fn run(args: &Args) -> Res<()> {
                 &ckpt,
                 &options,
                 &scene,
+                &source,
                 warmup,
                 args.calls,
                 bar.as_ref(),
@@ -225,6 +231,7 @@ pub fn run(args: &Args) -> Res<()> {
                 &ckpt,
                 &options,
                 &scene,
+                &source,
                 warmup,
                 args.calls,
                 bar.as_ref(),

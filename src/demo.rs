@@ -12,10 +12,10 @@ use d2vla::engine::layout::SplitMix64;
 use d2vla::engine::model::ModelOptions;
 use d2vla::engine::replay::fnv1a;
 use d2vla::engine::{
-    CallKind, Engine, EngineOptions, EpisodeFile, MemoryReport, Mode, ModelConfig, Observation,
-    PerConsumer,
+    CallKind, Engine, EngineOptions, EpisodeFile, MemoryReport, Mode, ModelConfig, PerConsumer,
 };
 
+use crate::inputs::{InputArgs, Source};
 use crate::{
     adapter_line, checkpoint_or_cached, fail, fmt_bytes, fmt_ms, history_read, median, open_gpu,
     parse_mode, Res,
@@ -23,15 +23,14 @@ use crate::{
 
 pub struct Args {
     pub checkpoint: Option<PathBuf>,
+    pub preset: Option<String>,
     pub mode: String,
     pub calls: usize,
     pub ratio: Option<f64>,
     pub backend: Option<String>,
     pub record: Option<PathBuf>,
+    pub inputs: InputArgs,
 }
-
-/// The instruction's token ids ("pick up the red disc", in a made-up vocabulary).
-const PROMPT: [u32; 5] = [2, 17, 101, 45, 9];
 
 /// The calls at which camera 2 is unavailable.
 const DROPOUT: [usize; 2] = [5, 6];
@@ -117,47 +116,85 @@ impl Scene {
         }
     }
 
+    /// Camera `c`'s disc centres at call `call`.
+    fn centres(&self, c: usize, call: usize) -> Vec<(f32, f32)> {
+        let t = call as f32;
+        self.cameras[c]
+            .2
+            .iter()
+            .map(|d| {
+                (
+                    bounce(d.x + d.vx * t, d.r, 1.0 - d.r),
+                    bounce(d.y + d.vy * t, d.r, 1.0 - d.r),
+                )
+            })
+            .collect()
+    }
+
+    /// Camera `c`'s pixel at `(u, v)` (fractions of the image) in [-1, 1],
+    /// with one pixel of soft edge at `scale` pixels per image.
+    fn pixel(&self, c: usize, centres: &[(f32, f32)], u: f32, v: f32, scale: f32) -> [f32; 3] {
+        let (lum, tint, discs) = &self.cameras[c];
+        // A vertical gradient under a per-camera tint.
+        let mut px = [0usize, 1, 2].map(|ch| lum + 0.3 * v + tint[ch]);
+        for (d, &(cx, cy)) in discs.iter().zip(centres) {
+            let dist = ((u - cx).powi(2) + (v - cy).powi(2)).sqrt();
+            let cover = ((d.r - dist) * scale + 0.5).clamp(0.0, 1.0);
+            for (p, c) in px.iter_mut().zip(d.rgb) {
+                *p = *p * (1.0 - cover) + c * cover;
+            }
+        }
+        px.map(|p| p.clamp(-1.0, 1.0))
+    }
+
+    /// Whether camera `c` sees anything at call `call` (camera 2 drops out).
+    pub fn available(&self, call: usize) -> Vec<bool> {
+        (0..self.cameras.len())
+            .map(|c| !(c == 2 && DROPOUT.contains(&call)))
+            .collect()
+    }
+
     /// Call `call`'s images `[C, 3, side, side]` in [-1, 1] and camera flags.
     pub fn frame(&self, call: usize) -> (Vec<f32>, Vec<bool>) {
         let s = self.side;
         let mut images = vec![-1.0f32; self.cameras.len() * 3 * s * s];
-        let mut available = vec![true; self.cameras.len()];
-        for (c, (lum, tint, discs)) in self.cameras.iter().enumerate() {
-            if c == 2 && DROPOUT.contains(&call) {
-                available[c] = false; // the frame stays black
-                continue;
+        let available = self.available(call);
+        for c in 0..self.cameras.len() {
+            if !available[c] {
+                continue; // the frame stays black
             }
             let img = &mut images[c * 3 * s * s..(c + 1) * 3 * s * s];
-            let centres: Vec<(f32, f32)> = discs
-                .iter()
-                .map(|d| {
-                    let t = call as f32;
-                    (
-                        bounce(d.x + d.vx * t, d.r, 1.0 - d.r),
-                        bounce(d.y + d.vy * t, d.r, 1.0 - d.r),
-                    )
-                })
-                .collect();
+            let centres = self.centres(c, call);
             for y in 0..s {
                 for x in 0..s {
                     let (u, v) = ((x as f32 + 0.5) / s as f32, (y as f32 + 0.5) / s as f32);
-                    // A vertical gradient under a per-camera tint.
-                    let mut px = [0usize, 1, 2].map(|ch| lum + 0.3 * v + tint[ch]);
-                    for (d, &(cx, cy)) in discs.iter().zip(&centres) {
-                        let dist = ((u - cx).powi(2) + (v - cy).powi(2)).sqrt();
-                        // One pixel of soft edge.
-                        let cover = ((d.r - dist) * s as f32 + 0.5).clamp(0.0, 1.0);
-                        for (p, c) in px.iter_mut().zip(d.rgb) {
-                            *p = *p * (1.0 - cover) + c * cover;
-                        }
-                    }
+                    let px = self.pixel(c, &centres, u, v, s as f32);
                     for ch in 0..3 {
-                        img[(ch * s + y) * s + x] = px[ch].clamp(-1.0, 1.0);
+                        img[(ch * s + y) * s + x] = px[ch];
                     }
                 }
             }
         }
         (images, available)
+    }
+
+    /// Camera `c`'s frame at call `call` as a camera gives it: uint8 RGB,
+    /// HWC, `height × width`.
+    pub fn frame_u8(&self, c: usize, call: usize, height: usize, width: usize) -> Vec<u8> {
+        let centres = self.centres(c % self.cameras.len(), call);
+        let scale = height.max(width) as f32;
+        let mut out = Vec::with_capacity(height * width * 3);
+        for y in 0..height {
+            for x in 0..width {
+                let (u, v) = (
+                    (x as f32 + 0.5) / width as f32,
+                    (y as f32 + 0.5) / height as f32,
+                );
+                let px = self.pixel(c % self.cameras.len(), &centres, u, v, scale);
+                out.extend(px.map(|p| ((p + 1.0) * 127.5).round() as u8));
+            }
+        }
+        out
     }
 }
 
@@ -180,6 +217,8 @@ pub struct Run {
     pub calls: Vec<(CallKind, usize, f64, [Option<usize>; 3])>,
     pub memory: MemoryReport,
     pub actions: Vec<f32>,
+    /// With a robot source: every call's `[H, D_robot]` actions in robot units.
+    pub robot_actions: Vec<f32>,
 }
 
 impl Run {
@@ -200,18 +239,20 @@ fn episode(
     engine: &Engine,
     options: &EngineOptions,
     scene: &Scene,
+    source: &Source,
     calls: usize,
     print: bool,
     mut record: Option<&mut EpisodeFile>,
 ) -> Res<Run> {
     let cfg = engine.config();
-    let mut ep = engine.start_episode(&PROMPT)?;
+    let mut ep = engine.start_episode(&source.first_ids(cfg)?)?;
     // The episode's own noise stream (Episode::step draws the same).
     let mut rng = SplitMix64::new(options.seed);
     let mut out = Run {
         calls: Vec::new(),
         memory: ep.memory(),
         actions: Vec::new(),
+        robot_actions: Vec::new(),
     };
     if print {
         println!(
@@ -219,17 +260,26 @@ fn episode(
             "call", "t", "kind", "cameras", "latency"
         );
     }
+    let mut last_warning = None;
     for i in 0..calls {
-        let (images, cams) = scene.frame(i);
-        let state = state(cfg, i);
+        let inputs = source.call(cfg, scene, i)?;
+        // openpi warns every call; once per new warning is enough here.
+        if print && inputs.warning.is_some() && inputs.warning != last_warning {
+            eprintln!("warning: call {i}: {}", inputs.warning.as_deref().unwrap_or(""));
+        }
+        last_warning = inputs.warning.clone();
+        let cams = inputs.cameras().to_vec();
         let noise: Vec<f32> = (0..cfg.action_horizon * cfg.action_dim)
             .map(|_| rng.normal())
             .collect();
-        let obs = Observation::new(&images, &cams, &state);
+        let obs = inputs.observation();
         if let Some(file) = record.as_deref_mut() {
             file.push(&obs, &noise)?;
         }
         let chunk = ep.step_with_noise(&obs, &noise)?;
+        if let Some(robot) = source.robot_actions(&inputs, &chunk)? {
+            out.robot_actions.extend_from_slice(&robot);
+        }
         let read = history_read(chunk.kind, &ep.last_views()?);
         let latency = chunk.latency.as_secs_f64();
         if print {
@@ -281,7 +331,13 @@ pub fn run(args: &Args) -> Res<()> {
         }
     }
     let gpu = open_gpu(args.backend.as_deref())?;
-    let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), "tiny")?;
+    let ckpt = match (&args.checkpoint, &args.preset) {
+        (Some(path), preset) => d2vla::engine::Checkpoint::open(path, preset.as_deref())?,
+        (None, None) => checkpoint_or_cached(None, "tiny")?,
+        (None, Some(_)) => {
+            return fail("--preset names the config of a --checkpoint without metadata")
+        }
+    };
     let cfg = ckpt.config().clone();
     if cfg.cameras < 3 {
         return fail(format!(
@@ -319,11 +375,25 @@ pub fn run(args: &Args) -> Res<()> {
     }
     println!();
     let scene = Scene::new(&cfg);
-    let mut record = args
-        .record
-        .as_ref()
-        .map(|_| EpisodeFile::new(options.clone(), &PROMPT, &cfg));
-    let main = episode(&engine, &options, &scene, args.calls, true, record.as_mut())?;
+    let source = args.inputs.source(&cfg)?;
+    println!("{}\n", source.describe());
+    let mut record = match &args.record {
+        Some(_) => Some(EpisodeFile::new(
+            options.clone(),
+            &source.first_ids(&cfg)?,
+            &cfg,
+        )),
+        None => None,
+    };
+    let main = episode(
+        &engine,
+        &options,
+        &scene,
+        &source,
+        args.calls,
+        true,
+        record.as_mut(),
+    )?;
 
     // The π0.5 baseline on the same scene: a short single-frame episode, on
     // an engine of its own (loaded and checked like the first, which goes
@@ -341,6 +411,7 @@ pub fn run(args: &Args) -> Res<()> {
             &sf,
             &sf_options,
             &scene,
+            &source,
             args.calls.min(4),
             false,
             None,
@@ -403,6 +474,14 @@ pub fn run(args: &Args) -> Res<()> {
         args.calls,
         fnv1a(&main.actions)
     );
+    if !main.robot_actions.is_empty() {
+        let dims = main.robot_actions.len() / (args.calls * cfg.action_horizon);
+        let first = &main.robot_actions[..dims];
+        println!(
+            "robot actions [H, {dims}] per call, in robot units; call 0's first: {first:.4?}; checksum {:#018x}",
+            fnv1a(&main.robot_actions)
+        );
+    }
     if let (Some(path), Some(file)) = (&args.record, record) {
         file.write(path)?;
         println!(

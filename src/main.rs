@@ -5,6 +5,7 @@
 
 mod bench;
 mod demo;
+mod inputs;
 mod tokenize;
 
 use std::ffi::OsString;
@@ -42,6 +43,9 @@ enum Command {
         /// Checkpoint to run [default: the cached tiny checkpoint, written on first use].
         #[arg(long)]
         checkpoint: Option<PathBuf>,
+        /// Preset of a checkpoint without `d2vla.config` metadata (an openpi one).
+        #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
+        preset: Option<String>,
         /// Engine mode.
         #[arg(long, default_value = "d2vla", value_parser = clap::builder::PossibleValuesParser::new(MODES))]
         mode: String,
@@ -57,6 +61,8 @@ enum Command {
         /// Also write the episode's inputs as an episode file (SPEC §9) for `d2vla replay`.
         #[arg(long)]
         record: Option<PathBuf>,
+        #[command(flatten)]
+        inputs: inputs::InputArgs,
     },
     /// The paper's comparison on this adapter: modes and a ratio sweep.
     ///
@@ -85,6 +91,8 @@ enum Command {
         /// Also write an SVG: latency against ratio, slow/fast bars per mode.
         #[arg(long)]
         plot: Option<PathBuf>,
+        #[command(flatten)]
+        inputs: inputs::InputArgs,
     },
     /// Replays a recorded episode file (SPEC §9).
     ///
@@ -114,6 +122,11 @@ enum Command {
         /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
         #[arg(long)]
         backend: Option<String>,
+        /// With --tokenizer and --prompt: every call's prompt_tokens replaced by the text, tokenized
+        /// (pi05-state: with that call's state, which needs --policy for the robot's state length);
+        /// with --policy and --norm-stats: also `actions_robot` [calls, H, D_robot] in robot units.
+        #[command(flatten)]
+        inputs: inputs::InputArgs,
     },
     /// The adapters found, the one chosen, and the limits and features the kernels use.
     Info {
@@ -403,9 +416,11 @@ fn replay_cmd(
     trace: bool,
     weights: Weights,
     backend: Option<&str>,
+    inputs: &inputs::InputArgs,
 ) -> Res<()> {
-    let file = EpisodeFile::read(episode)?;
+    let mut file = EpisodeFile::read(episode)?;
     let ckpt = Checkpoint::open(checkpoint, preset)?;
+    let policy = inputs::replay_inputs(inputs, &mut file, ckpt.config())?;
     file.check_model(ckpt.config(), &episode.display().to_string())?;
     let gpu = open_gpu(backend)?;
     let matmul_dtype = match weights {
@@ -414,7 +429,10 @@ fn replay_cmd(
     };
     // Engine::load shows the upload's progress bar (large uploads, on a terminal).
     let engine = Engine::load(&gpu, &ckpt, &file.options, ModelOptions { matmul_dtype })?;
-    let output = d2vla::engine::replay(&engine, &file, trace)?;
+    let mut output = d2vla::engine::replay(&engine, &file, trace)?;
+    if let Some(policy) = &policy {
+        output.robot_actions = Some(inputs::robot_actions(policy, &file, &output)?);
+    }
     output.write(out, &file.options)?;
     let slow = output
         .kind
@@ -457,18 +475,22 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Demo {
             checkpoint,
+            preset,
             mode,
             calls,
             ratio,
             backend,
             record,
+            inputs,
         } => demo::run(&demo::Args {
             checkpoint,
+            preset,
             mode,
             calls,
             ratio,
             backend,
             record,
+            inputs,
         }),
         Command::Bench {
             preset,
@@ -478,6 +500,7 @@ fn main() -> ExitCode {
             backend,
             json,
             plot,
+            inputs,
         } => bench::run(&bench::Args {
             preset,
             checkpoint,
@@ -486,6 +509,7 @@ fn main() -> ExitCode {
             backend,
             json,
             plot,
+            inputs,
         }),
         Command::Replay {
             checkpoint,
@@ -495,6 +519,7 @@ fn main() -> ExitCode {
             trace,
             weights,
             backend,
+            inputs,
         } => replay_cmd(
             &checkpoint,
             preset.as_deref(),
@@ -503,6 +528,7 @@ fn main() -> ExitCode {
             trace,
             weights,
             backend.as_deref(),
+            &inputs,
         ),
         Command::Info { backend } => info(backend),
         Command::Init {

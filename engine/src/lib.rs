@@ -17,9 +17,10 @@ pub mod progress;
 pub mod prompt;
 pub mod reference;
 pub mod replay;
+pub mod robot;
 mod slow_pass;
-pub mod value;
 pub mod tokenizer;
+pub mod value;
 
 pub use checkpoint::{
     checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType,
@@ -37,5 +38,6 @@ pub use policy::{OwnedFrame, Policy, PolicyInput, PolicyPreset};
 pub use progress::Progress;
 pub use prompt::{encode_prompt, Prompt, PromptFormat};
 pub use replay::{replay, EpisodeFile, EpisodeImages, Prompts, ReplayOutput, Trace};
+pub use robot::{Robot, RobotCall};
 pub use tokenizer::Tokenizer;
 pub use value::{Array, Value};

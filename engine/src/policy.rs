@@ -262,6 +262,11 @@ impl Policy {
         self
     }
 
+    /// The prompt used when an observation has none.
+    pub fn default_prompt(&self) -> Option<&str> {
+        self.default_prompt.as_deref()
+    }
+
     pub fn preset(&self) -> PolicyPreset {
         self.preset
     }

@@ -859,6 +859,9 @@ pub struct ReplayOutput {
     pub kind: Vec<CallKind>,
     pub t: Vec<usize>,
     pub trace: Option<Trace>,
+    /// `actions_robot` `[calls, H, dims]`: the actions in a robot's units,
+    /// when the caller adds them (`d2vla replay --policy`).
+    pub robot_actions: Option<(usize, Vec<f32>)>,
 }
 
 /// Each call's read views and the scores after it.
@@ -958,6 +961,7 @@ pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<Replay
         kind,
         t,
         trace,
+        robot_actions: None,
     })
 }
 
@@ -985,6 +989,22 @@ impl ReplayOutput {
             ("kind", Dtype::U8, vec![c], kind),
             ("t", Dtype::I32, vec![c], i32_bytes(&t)),
         ];
+        if let Some((dims, values)) = &self.robot_actions {
+            if values.len() != c * self.horizon * dims {
+                return Err(EngineError::Input(format!(
+                    "actions_robot holds {} values, [{c}, {}, {dims}] needs {}",
+                    values.len(),
+                    self.horizon,
+                    c * self.horizon * dims
+                )));
+            }
+            tensors.push((
+                "actions_robot",
+                Dtype::F32,
+                vec![c, self.horizon, *dims],
+                f32_bytes(values),
+            ));
+        }
         if let Some(tr) = &self.trace {
             for (g, name) in ["view_p", "view_s", "view_f"].into_iter().enumerate() {
                 tensors.push((
