@@ -11,7 +11,9 @@ mod common;
 use std::collections::HashMap;
 
 use common::{backends, Backend, Rng};
-use d2vla::kernels::resize::{reference, reference_u8, to_chw, Resize, ResizePlan, MAX_SIDE};
+use d2vla::kernels::resize::{
+    reference, reference_u8, to_chw, Resize, ResizePlan, ResizeVariant, MAX_SIDE,
+};
 use d2vla::kernels::{run, DType, Error, Gpu, Kernels, Tensor};
 
 // ------------------------------------------------------------ input frames
@@ -128,13 +130,28 @@ fn agreement(got: &[u8], want: &[u8]) -> (u8, f64) {
     (max, 100.0 * equal as f64 / got.len() as f64)
 }
 
-/// Runs the kernel on one frame into a fresh output (NaN first: every value
-/// must be written) and returns the HWC levels.
+/// Runs the adapter's kernel on one frame into a fresh output (NaN first:
+/// every value must be written) and returns the HWC levels.
 fn gpu_levels(k: &Kernels, data: &[u8], h: usize, w: usize, side: usize) -> Vec<u8> {
+    variant_levels(k, k.variants().resize, data, h, w, side)
+}
+
+/// [`gpu_levels`] by the given kernel (which must be the one recorded).
+fn variant_levels(
+    k: &Kernels,
+    variant: ResizeVariant,
+    data: &[u8],
+    h: usize,
+    w: usize,
+    side: usize,
+) -> Vec<u8> {
     let gpu = k.gpu();
     let n = 3 * side * side;
     let out = Tensor::from_f32(gpu, &[3, side, side], &vec![f32::NAN; n]).unwrap();
-    let r = Resize::new(k, h, w, side, &out, 0).unwrap();
+    let r = Resize::with_variant(k, variant, h, w, side, &out, 0).unwrap();
+    if variant == ResizeVariant::Separable && data.len() as u64 + 16 <= gpu.max_binding_size() {
+        assert_eq!(r.variant(), variant, "{h}×{w}→{side}");
+    }
     r.write(gpu, data).unwrap();
     run(gpu, &r.dispatches().iter().collect::<Vec<_>>()).unwrap();
     levels_hwc(&format!("{h}×{w}→{side}"), &out.to_vec(gpu).unwrap(), side)
@@ -243,10 +260,9 @@ const SIZES: &[(usize, usize, usize)] = &[
     (97, 89, 13),
 ];
 
-/// GPU against the CPU reference: the same weights and the same sum order,
-/// so the f32 totals differ only where the GPU fuses a multiply-add (or
-/// reassociates) — a level off where a total lies within an ulp or so of
-/// k + 0.5: within 1 level everywhere, ≥ 99.9 % equal.
+/// GPU against the CPU reference, both kernels: the same weights and the
+/// same sums in the same order (one multiply, one add per tap), so every
+/// level is the reference's, exactly.
 #[test]
 fn gpu_matches_cpu_reference() {
     let mut rng = Rng::new(11);
@@ -255,26 +271,36 @@ fn gpu_matches_cpu_reference() {
         let side = [56, 224][rng.below(2)];
         sizes.push((1 + rng.below(700), 1 + rng.below(700), side));
     }
+    // Both contraction orders must be covered.
+    let orders: Vec<bool> = sizes
+        .iter()
+        .map(|&(h, w, side)| ResizePlan::new(h, w, side).unwrap().rows_first)
+        .collect();
+    assert!(orders.contains(&true) && orders.contains(&false));
     for b in backends() {
         let mut bad = Vec::new();
         for &(h, w, side) in &sizes {
             let data = frame(h, w);
             let want = reference_u8(&data, h, w, side).unwrap();
-            let got = gpu_levels(&b.kernels, &data, h, w, side);
-            let (max, equal) = agreement(&got, &want);
-            println!(
-                "{} GPU vs CPU {h}×{w} → {side}: max diff {max}, {equal:.3} % equal",
-                b.name
-            );
-            if max > 1 || equal < 99.9 {
-                bad.push(format!(
-                    "{h}×{w}→{side}: max diff {max}, {equal:.3} % equal"
-                ));
+            for variant in [ResizeVariant::Fused, ResizeVariant::Separable] {
+                let got = variant_levels(&b.kernels, variant, &data, h, w, side);
+                let (max, equal) = agreement(&got, &want);
+                println!(
+                    "{} {:>9} GPU vs CPU {h}×{w} → {side}: max diff {max}, {equal:.3} % equal",
+                    b.name,
+                    variant.name()
+                );
+                if got != want {
+                    bad.push(format!(
+                        "{} {h}×{w}→{side}: max diff {max}, {equal:.3} % equal",
+                        variant.name()
+                    ));
+                }
             }
         }
         assert!(
             bad.is_empty(),
-            "{}: GPU vs CPU outside the bound:\n{}",
+            "{}: GPU differs from the CPU reference:\n{}",
             b.name,
             bad.join("\n")
         );
@@ -291,27 +317,31 @@ fn writes_at_the_offset_and_takes_new_frames() {
         let (h, w, side) = (37, 51, 56); // 5661 bytes: not a multiple of 4
         assert_ne!(h * w * 3 % 4, 0);
         let n = 3 * side * side;
-        let images = Tensor::from_f32(gpu, &[3, 3, side, side], &vec![f32::NAN; 3 * n]).unwrap();
-        let r = Resize::new(k, h, w, side, &images, n).unwrap();
-        let mut rng = Rng::new(3);
-        for round in 0..2 {
-            let data: Vec<u8> = (0..h * w * 3).map(|_| rng.next_u64() as u8).collect();
-            r.write(gpu, &data).unwrap();
-            run(gpu, &r.dispatches().iter().collect::<Vec<_>>()).unwrap();
-            let all = images.to_vec(gpu).unwrap();
-            assert!(
-                all[..n].iter().chain(&all[2 * n..]).all(|v| v.is_nan()),
-                "{}: other cameras written",
-                b.name
-            );
-            let got = levels_hwc("camera 1", &all[n..2 * n], side);
-            let want = reference_u8(&data, h, w, side).unwrap();
-            let (max, equal) = agreement(&got, &want);
-            assert!(
-                max <= 1 && equal >= 99.9,
-                "{} round {round}: max diff {max}, {equal:.3} % equal",
-                b.name
-            );
+        for variant in [ResizeVariant::Fused, ResizeVariant::Separable] {
+            let images =
+                Tensor::from_f32(gpu, &[3, 3, side, side], &vec![f32::NAN; 3 * n]).unwrap();
+            let r = Resize::with_variant(k, variant, h, w, side, &images, n).unwrap();
+            assert_eq!(r.variant(), variant);
+            let mut rng = Rng::new(3);
+            for round in 0..2 {
+                let data: Vec<u8> = (0..h * w * 3).map(|_| rng.next_u64() as u8).collect();
+                r.write(gpu, &data).unwrap();
+                run(gpu, &r.dispatches().iter().collect::<Vec<_>>()).unwrap();
+                let all = images.to_vec(gpu).unwrap();
+                assert!(
+                    all[..n].iter().chain(&all[2 * n..]).all(|v| v.is_nan()),
+                    "{}: other cameras written",
+                    b.name
+                );
+                let got = levels_hwc("camera 1", &all[n..2 * n], side);
+                let want = reference_u8(&data, h, w, side).unwrap();
+                let (max, equal) = agreement(&got, &want);
+                assert!(
+                    got == want,
+                    "{} {variant:?} round {round}: max diff {max}, {equal:.3} % equal",
+                    b.name
+                );
+            }
         }
     }
 }
@@ -383,8 +413,9 @@ fn largest_frame_works() {
         let out = Tensor::zeros(b.gpu(), &[3, side, side], DType::F32).unwrap();
         let r = Resize::new(&b.kernels, h, w, side, &out, 0).unwrap();
         println!(
-            "{}: 8192×8192 in {} dispatch(es), binding limit {} MiB",
+            "{}: 8192×8192 by the {} kernel in {} dispatch(es), binding limit {} MiB",
             b.name,
+            r.variant().name(),
             r.dispatches().len(),
             b.gpu().max_binding_size() >> 20
         );
@@ -397,7 +428,7 @@ fn largest_frame_works() {
             b.name
         );
         assert!(
-            max <= 1 && equal >= 99.9,
+            got == want,
             "{}: max diff {max}, {equal:.3} % equal",
             b.name
         );

@@ -59,7 +59,9 @@ use dispatch::PipelineCache;
 /// - `D2VLA_SELECT_LANES` = 32, 64, 128 or 256: lanes of the select kernel;
 /// - `D2VLA_MHA_ROWS` (16 or 32), `D2VLA_MHA_KEYS` (a multiple of 16 up to
 ///   64), `D2VLA_MHA_LANES` (a multiple of 8 up to 1024): the mha tiles
-///   ([`mha::MhaTiling`]).
+///   ([`mha::MhaTiling`]);
+/// - `D2VLA_RESIZE` = `fused` | `separable`: the camera-frame resize kernel
+///   ([`resize::ResizeVariant`]).
 ///
 /// The adapter itself is chosen by wgpu's variables (`WGPU_BACKEND`,
 /// `WGPU_ADAPTER_NAME`, `WGPU_POWER_PREF`, see [`gpu`]).
@@ -72,6 +74,7 @@ pub struct Variants {
     /// Lanes of the select kernel's one workgroup.
     pub select_lanes: u32,
     pub mha: mha::MhaTiling,
+    pub resize: resize::ResizeVariant,
 }
 
 fn env(name: &str) -> Option<String> {
@@ -94,6 +97,7 @@ impl Variants {
             row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
             select_lanes: select::workgroup_size(gpu, env("D2VLA_SELECT_LANES").as_deref())?,
             mha: mha::MhaTiling::from_env()?,
+            resize: resize::ResizeVariant::choose(env("D2VLA_RESIZE").as_deref())?,
         })
     }
 }

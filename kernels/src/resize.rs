@@ -80,6 +80,71 @@ uniform! {
     }
 }
 
+uniform! {
+    pub(crate) struct SeparableParams {
+        side: u32,
+        rh: u32,
+        rw: u32,
+        pad_top: u32,
+        pad_left: u32,
+        taps_r: u32,
+        taps_c: u32,
+        out_offset: u32,
+        row_bytes: u32,
+        quads: u32,
+        last_row: u32,
+        last_col: u32,
+        col_start_at: u32,
+        row_w_at: u32,
+        col_w_at: u32,
+        lut_at: u32,
+    }
+}
+
+/// Which kernel a [`Resize`] records. Both give the same values, bit for
+/// bit (the reference's sums in the reference's order).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ResizeVariant {
+    /// `resize.wgsl`: one invocation per output pixel sums every tap of
+    /// both axes (taps_r · taps_c byte loads per pixel).
+    Fused,
+    /// `resize_separable.wgsl`: the inner sum per input line into an f32
+    /// intermediate, then the outer sum: two dispatches, taps_r + taps_c
+    /// loads per value. Needs the frame and the intermediate each within one
+    /// binding; a frame that is not falls back to [`ResizeVariant::Fused`]
+    /// (read in bands).
+    Separable,
+}
+
+impl ResizeVariant {
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "fused" => Some(Self::Fused),
+            "separable" => Some(Self::Separable),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Fused => "fused",
+            Self::Separable => "separable",
+        }
+    }
+
+    /// `D2VLA_RESIZE` (`fused` | `separable`) if set, else the separable
+    /// kernel: faster on every adapter measured (benches/resize.rs).
+    pub(crate) fn choose(env: Option<&str>) -> Result<Self> {
+        match env {
+            None => Ok(Self::Separable),
+            Some(v) => Self::from_name(v).ok_or_else(|| Error::Invalid {
+                op: "D2VLA_RESIZE",
+                detail: format!("unknown resize variant '{v}' (fused or separable)"),
+            }),
+        }
+    }
+}
+
 /// The weights of one axis: output `j` reads inputs `start[j] ..
 /// start[j] + taps` with weights `weights[j·taps ..][..taps]` (zeros past
 /// the input's end; zero weights are skipped, which adds nothing).
@@ -378,14 +443,16 @@ fn u32_of(v: usize) -> Result<u32> {
 }
 
 /// The resize of frames of one size to one side, into one place of one
-/// output tensor: its pipeline, the frame and weight buffers and the
-/// dispatches, recorded once. Per call, [`Resize::write`] uploads the
-/// frame's bytes; the [`Resize::dispatches`] then go into the submission
-/// (after the write, before whatever reads the output).
+/// output tensor: its pipelines, the frame, weight and intermediate buffers
+/// and the dispatches, recorded once. Per call, [`Resize::write`] uploads
+/// the frame's bytes; the [`Resize::dispatches`] then go into the
+/// submission (after the write, before whatever reads the output).
 pub struct Resize {
     plan: ResizePlan,
+    variant: ResizeVariant,
     frame: wgpu::Buffer,
     _tables: wgpu::Buffer,
+    _mid: Option<wgpu::Buffer>,
     dispatches: Vec<Dispatch>,
 }
 
@@ -395,16 +462,88 @@ impl std::fmt::Debug for Resize {
             .field("height", &self.plan.height)
             .field("width", &self.plan.width)
             .field("side", &self.plan.side)
+            .field("variant", &self.variant)
             .field("dispatches", &self.dispatches.len())
             .finish()
     }
 }
 
+/// Where each table starts in the tables buffer (u32 words): row starts at
+/// 0, then column starts, row weights, column weights, the lut.
+struct Tables {
+    words: Vec<u32>,
+    col_start_at: u32,
+    row_w_at: u32,
+    col_w_at: u32,
+    lut_at: u32,
+}
+
+impl Tables {
+    fn new(plan: &ResizePlan) -> Result<Self> {
+        let (r, c) = (&plan.rows, &plan.cols);
+        let col_start_at = r.start.len();
+        let row_w_at = col_start_at + c.start.len();
+        let col_w_at = row_w_at + r.weights.len();
+        let lut_at = col_w_at + c.weights.len();
+        let mut words: Vec<u32> = Vec::with_capacity(lut_at + 256);
+        words.extend(&r.start);
+        words.extend(&c.start);
+        words.extend(r.weights.iter().map(|v| v.to_bits()));
+        words.extend(c.weights.iter().map(|v| v.to_bits()));
+        words.extend((0..=255u8).map(|v| scaled(v).to_bits()));
+        Ok(Tables {
+            words,
+            col_start_at: u32_of(col_start_at)?,
+            row_w_at: u32_of(row_w_at)?,
+            col_w_at: u32_of(col_w_at)?,
+            lut_at: u32_of(lut_at)?,
+        })
+    }
+}
+
+/// The separable kernel's intermediate: f32 vec4s, one per 4 bytes of each
+/// resized row (rows first) or one per resized column of each input row.
+fn mid_bytes(plan: &ResizePlan) -> u64 {
+    let vec4s = if plan.rows_first {
+        plan.resized_height * (plan.width * 3).div_ceil(4)
+    } else {
+        plan.height * plan.resized_width
+    };
+    (vec4s as u64 * 16).max(16)
+}
+
+/// The frame buffer's size: the frame rounded up to 16 bytes, with at least
+/// 8 bytes past it for the separable kernel's second word of a load.
+fn frame_size(plan: &ResizePlan, variant: ResizeVariant) -> u64 {
+    let bytes = (plan.height * plan.width * 3) as u64;
+    match variant {
+        ResizeVariant::Fused => bytes.next_multiple_of(16),
+        ResizeVariant::Separable => (bytes + 8).next_multiple_of(16),
+    }
+}
+
 impl Resize {
     /// Frames of `height × width` (RGB uint8 HWC) resized to `side × side`
-    /// into `out` (f32, one buffer) at elements `offset .. offset + 3·side²`.
+    /// into `out` (f32, one buffer) at elements `offset .. offset + 3·side²`,
+    /// by the adapter's kernel (`Kernels::variants().resize`).
     pub fn new(
         k: &Kernels,
+        height: usize,
+        width: usize,
+        side: usize,
+        out: &Tensor,
+        offset: usize,
+    ) -> Result<Self> {
+        Self::with_variant(k, k.variants().resize, height, width, side, out, offset)
+    }
+
+    /// [`Resize::new`] by the given kernel (benches and tests compare them).
+    /// [`ResizeVariant::Separable`] falls back to the fused kernel where the
+    /// frame or the intermediate does not fit one binding ([`Resize::variant`]
+    /// says which was recorded).
+    pub fn with_variant(
+        k: &Kernels,
+        variant: ResizeVariant,
         height: usize,
         width: usize,
         side: usize,
@@ -429,25 +568,20 @@ impl Resize {
                 ),
             ));
         }
-        let out_buf = out.buffer("resize output")?;
         let gpu = k.gpu();
-
-        // Tables: row starts, column starts, row weights, column weights, lut.
-        let (r, c) = (&plan.rows, &plan.cols);
-        let col_start_at = r.start.len();
-        let row_w_at = col_start_at + c.start.len();
-        let col_w_at = row_w_at + r.weights.len();
-        let lut_at = col_w_at + c.weights.len();
-        let mut tables: Vec<u32> = Vec::with_capacity(lut_at + 256);
-        tables.extend(&r.start);
-        tables.extend(&c.start);
-        tables.extend(r.weights.iter().map(|v| v.to_bits()));
-        tables.extend(c.weights.iter().map(|v| v.to_bits()));
-        tables.extend((0..=255u8).map(|v| scaled(v).to_bits()));
-
-        let frame_bytes = (height * width * 3) as u64;
-        let frame_size = frame_bytes.next_multiple_of(16);
-        let (frame, tables_buf) = gpu.scoped("allocating resize buffers", || {
+        let limit = gpu.max_binding_size();
+        let variant = match variant {
+            ResizeVariant::Separable
+                if frame_size(&plan, variant) > limit || mid_bytes(&plan) > limit =>
+            {
+                ResizeVariant::Fused
+            }
+            v => v,
+        };
+        let tables = Tables::new(&plan)?;
+        let frame_size = frame_size(&plan, variant);
+        let mid_size = (variant == ResizeVariant::Separable).then(|| mid_bytes(&plan));
+        let (frame, tables_buf, mid) = gpu.scoped("allocating resize buffers", || {
             use wgpu::util::DeviceExt;
             gpu.count_buffer();
             gpu.count_buffer();
@@ -461,65 +595,40 @@ impl Resize {
                 .device()
                 .create_buffer_init(&wgpu::util::BufferInitDescriptor {
                     label: Some("d2vla resize tables"),
-                    contents: bytemuck::cast_slice(&tables),
+                    contents: bytemuck::cast_slice(&tables.words),
                     usage: wgpu::BufferUsages::STORAGE,
                 });
-            (frame, t)
+            let mid = mid_size.map(|size| {
+                gpu.count_buffer();
+                gpu.device().create_buffer(&wgpu::BufferDescriptor {
+                    label: Some("d2vla resize intermediate"),
+                    size,
+                    usage: wgpu::BufferUsages::STORAGE,
+                    mapped_at_creation: false,
+                })
+            });
+            (frame, t, mid)
         })?;
-
-        let pipeline = k.pipeline(&shaders::RESIZE, "resize", &[("WG", WG as f64)])?;
-        let base = Params {
-            side: u32_of(side)?,
-            height: u32_of(height)?,
-            width: u32_of(width)?,
-            rh: u32_of(plan.resized_height)?,
-            rw: u32_of(plan.resized_width)?,
-            pad_top: u32_of(plan.pad_top)?,
-            pad_left: u32_of(plan.pad_left)?,
-            rows_first: plan.rows_first as u32,
-            taps_r: u32_of(r.taps)?,
-            taps_c: u32_of(c.taps)?,
-            out_offset: u32_of(offset)?,
-            in_base: 0,
-            y0: 0,
-            y1: 0,
-            col_start_at: u32_of(col_start_at)?,
-            row_w_at: u32_of(row_w_at)?,
-            col_w_at: u32_of(col_w_at)?,
-            lut_at: u32_of(lut_at)?,
-            _pad0: 0,
-            _pad1: 0,
+        let out_buf = out.buffer("resize output")?;
+        let dispatches = match &mid {
+            None => fused(
+                k,
+                &plan,
+                &tables,
+                &frame,
+                frame_size,
+                &tables_buf,
+                out_buf,
+                offset,
+            )?,
+            Some(mid) => separable(k, &plan, &tables, &frame, &tables_buf, mid, out_buf, offset)?,
         };
-        let mut dispatches = Vec::new();
-        for band in bands(gpu, &plan, frame_size)? {
-            let params = Params {
-                in_base: u32_of(band.offset as usize)?,
-                y0: u32_of(band.rows.start)?,
-                y1: u32_of(band.rows.end)?,
-                ..base
-            };
-            let groups = u32_of((band.rows.len() * side).div_ceil(WG as usize))?;
-            dispatches.push(dispatch_ranges(
-                gpu,
-                OP,
-                pipeline.clone(),
-                Some(&params),
-                &[
-                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: &frame,
-                        offset: band.offset,
-                        size: wgpu::BufferSize::new(band.size),
-                    }),
-                    tables_buf.as_entire_binding(),
-                    out_buf.as_entire_binding(),
-                ],
-                grid_1d(gpu, groups),
-            )?);
-        }
         Ok(Resize {
             plan,
+            variant,
             frame,
             _tables: tables_buf,
+            _mid: mid,
             dispatches,
         })
     }
@@ -544,7 +653,8 @@ impl Resize {
     }
 
     /// The dispatches that resize the last written frame into the output:
-    /// one per band of output rows (one for any frame within one binding).
+    /// separable, two (one where the frame is all padding); fused, one per
+    /// band of output rows (one for any frame within one binding).
     pub fn dispatches(&self) -> &[Dispatch] {
         &self.dispatches
     }
@@ -552,6 +662,159 @@ impl Resize {
     pub fn plan(&self) -> &ResizePlan {
         &self.plan
     }
+
+    /// The kernel recorded.
+    pub fn variant(&self) -> ResizeVariant {
+        self.variant
+    }
+}
+
+/// The fused kernel's dispatches: one per band of output rows.
+#[allow(clippy::too_many_arguments)]
+fn fused(
+    k: &Kernels,
+    plan: &ResizePlan,
+    tables: &Tables,
+    frame: &wgpu::Buffer,
+    frame_size: u64,
+    tables_buf: &wgpu::Buffer,
+    out_buf: &wgpu::Buffer,
+    offset: usize,
+) -> Result<Vec<Dispatch>> {
+    let gpu = k.gpu();
+    let (r, c, side) = (&plan.rows, &plan.cols, plan.side);
+    let pipeline = k.pipeline(&shaders::RESIZE, "resize", &[("WG", WG as f64)])?;
+    let base = Params {
+        side: u32_of(side)?,
+        height: u32_of(plan.height)?,
+        width: u32_of(plan.width)?,
+        rh: u32_of(plan.resized_height)?,
+        rw: u32_of(plan.resized_width)?,
+        pad_top: u32_of(plan.pad_top)?,
+        pad_left: u32_of(plan.pad_left)?,
+        rows_first: plan.rows_first as u32,
+        taps_r: u32_of(r.taps)?,
+        taps_c: u32_of(c.taps)?,
+        out_offset: u32_of(offset)?,
+        in_base: 0,
+        y0: 0,
+        y1: 0,
+        col_start_at: tables.col_start_at,
+        row_w_at: tables.row_w_at,
+        col_w_at: tables.col_w_at,
+        lut_at: tables.lut_at,
+        _pad0: 0,
+        _pad1: 0,
+    };
+    let mut dispatches = Vec::new();
+    for band in bands(gpu, plan, frame_size)? {
+        let params = Params {
+            in_base: u32_of(band.offset as usize)?,
+            y0: u32_of(band.rows.start)?,
+            y1: u32_of(band.rows.end)?,
+            ..base
+        };
+        let groups = u32_of((band.rows.len() * side).div_ceil(WG as usize))?;
+        dispatches.push(dispatch_ranges(
+            gpu,
+            OP,
+            pipeline.clone(),
+            Some(&params),
+            &[
+                wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                    buffer: frame,
+                    offset: band.offset,
+                    size: wgpu::BufferSize::new(band.size),
+                }),
+                tables_buf.as_entire_binding(),
+                out_buf.as_entire_binding(),
+            ],
+            grid_1d(gpu, groups),
+        )?);
+    }
+    Ok(dispatches)
+}
+
+/// The separable kernel's dispatches: the inner sums into `mid` (none where
+/// the frame is all padding), then the outer sums and the padding.
+#[allow(clippy::too_many_arguments)]
+fn separable(
+    k: &Kernels,
+    plan: &ResizePlan,
+    tables: &Tables,
+    frame: &wgpu::Buffer,
+    tables_buf: &wgpu::Buffer,
+    mid: &wgpu::Buffer,
+    out_buf: &wgpu::Buffer,
+    offset: usize,
+) -> Result<Vec<Dispatch>> {
+    let gpu = k.gpu();
+    let (rh, rw, side) = (plan.resized_height, plan.resized_width, plan.side);
+    let quads = (plan.width * 3).div_ceil(4);
+    let params = SeparableParams {
+        side: u32_of(side)?,
+        rh: u32_of(rh)?,
+        rw: u32_of(rw)?,
+        pad_top: u32_of(plan.pad_top)?,
+        pad_left: u32_of(plan.pad_left)?,
+        taps_r: u32_of(plan.rows.taps)?,
+        taps_c: u32_of(plan.cols.taps)?,
+        out_offset: u32_of(offset)?,
+        row_bytes: u32_of(plan.width * 3)?,
+        quads: u32_of(quads)?,
+        last_row: u32_of(plan.height - 1)?,
+        last_col: u32_of(plan.width - 1)?,
+        col_start_at: tables.col_start_at,
+        row_w_at: tables.row_w_at,
+        col_w_at: tables.col_w_at,
+        lut_at: tables.lut_at,
+    };
+    let wg = WG as usize;
+    let (inner, outer, inner_grid) = if plan.rows_first {
+        ("rows_inner", "rows_outer", [quads.div_ceil(wg), rh])
+    } else {
+        ("cols_inner", "cols_outer", [rw.div_ceil(wg), plan.height])
+    };
+    let max = gpu.limits().max_compute_workgroups_per_dimension as usize;
+    let grid = |g: [usize; 2]| -> Result<[u32; 3]> {
+        if g[0] > max || g[1] > max {
+            // Not reached within MAX_SIDE (8192 lines, 8192·3/4/64 groups).
+            return Err(Error::Invalid {
+                op: OP,
+                detail: format!("grid {g:?} exceeds {max} workgroups per dimension"),
+            });
+        }
+        Ok([u32_of(g[0])?, u32_of(g[1])?, 1])
+    };
+    let consts = [("WG", WG as f64)];
+    let mut dispatches = Vec::with_capacity(2);
+    if rh > 0 && rw > 0 {
+        dispatches.push(dispatch_ranges(
+            gpu,
+            OP,
+            k.pipeline(&shaders::RESIZE_SEPARABLE, inner, &consts)?,
+            Some(&params),
+            &[
+                frame.as_entire_binding(),
+                tables_buf.as_entire_binding(),
+                mid.as_entire_binding(),
+            ],
+            grid(inner_grid)?,
+        )?);
+    }
+    dispatches.push(dispatch_ranges(
+        gpu,
+        OP,
+        k.pipeline(&shaders::RESIZE_SEPARABLE, outer, &consts)?,
+        Some(&params),
+        &[
+            tables_buf.as_entire_binding(),
+            mid.as_entire_binding(),
+            out_buf.as_entire_binding(),
+        ],
+        grid([side.div_ceil(wg), side])?,
+    )?);
+    Ok(dispatches)
 }
 
 /// A band of output rows and the window of the frame buffer it binds.

@@ -167,6 +167,13 @@ pub const RESIZE: Shader = Shader {
     consts: &[],
 };
 
+pub const RESIZE_SEPARABLE: Shader = Shader {
+    name: "resize_separable",
+    files: &[wgsl!("resize_separable.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
 pub const SELECT: Shader = Shader {
     name: "select",
     files: &[wgsl!("select.wgsl")],
@@ -255,6 +262,7 @@ pub const ALL: &[&Shader] = &[
     &TIME,
     &PATCH,
     &RESIZE,
+    &RESIZE_SEPARABLE,
     &SELECT,
     &SCORE,
     &ATTENTION,

@@ -113,6 +113,10 @@ mod tests {
             (&shaders::TIME, layout::<time::Params>()),
             (&shaders::PATCH, layout::<patch::Params>()),
             (&shaders::RESIZE, layout::<resize::Params>()),
+            (
+                &shaders::RESIZE_SEPARABLE,
+                layout::<resize::SeparableParams>(),
+            ),
             (&shaders::SELECT, layout::<select::Params>()),
             (&shaders::SCORE, layout::<score::Params>()),
             (&shaders::ATTENTION, attention.clone()),
