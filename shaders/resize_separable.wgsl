@@ -15,19 +15,20 @@
 // clamped (valid) line: they add +0, which changes no total (all sums are ≥ 0
 // from +0), so every lane runs the same `taps` iterations with no branch.
 //
-//   rows_inner  (rows_first, pass 1): mid[ry, k] = Σ_tr b · byte k of input row
-//               r0(ry) + tr, for the row's bytes k (channels interleaved), 4 per
-//               invocation from one u32 load (two where the row starts inside
+//   rows_inner  (rows_first, pass 1): mid[ry, c] = Σ_tr b · frame[r0(ry) + tr, c]
+//               for every input column c, 4 pixels (12 bytes) per invocation
+//               from three u32 loads per tap (four where the row starts inside
 //               a word); one workgroup row per resized row ry.
-//   rows_outer  (rows_first, pass 2): out[y, x] = Σ_tc a · mid[ry, (c0 + tc)·3 + ch].
+//   rows_outer  (rows_first, pass 2): out[y, x] = Σ_tc a · mid[ry, c0 + tc].
 //   cols_inner  (pass 1, columns first): mid[r, rx] = Σ_tc a · frame[r, c0 + tc, ..]
 //               for every input row r (three bytes from two u32 loads).
 //   cols_outer  (pass 2): out[y, x] = Σ_tr b · mid[r0 + tr, rx].
+// `mid` holds (r, g, b, 0) f32 vec4s, one load per tap in pass 2.
 // Pass 2 also writes the padding (lut[0] = −1); both passes index their
 // invocations by (workgroup x · WG + lane, workgroup y): no division.
 //
 // Bindings: 0 params   1 frame bytes (pass 1; 4 per u32 word, little-endian,
-//           at least 8 bytes of slack past the frame for the second word)
+//           at least 16 bytes of slack past the frame for the last loads)
 //           or tables (pass 2)   2 tables (pass 1) or mid (pass 2)
 //           3 mid (pass 1) or out (pass 2). Tables as in resize.wgsl.
 //
@@ -43,7 +44,7 @@ struct SeparableParams {
     taps_c: u32,
     out_offset: u32,  // elements
     row_bytes: u32,   // width · 3
-    quads: u32,       // rows_inner: ceil(row_bytes / 4), the vec4s per mid row
+    quads: u32,       // ceil(width / 4): rows_inner's groups of 4 pixels per row
     last_row: u32,    // height − 1
     last_col: u32,    // width − 1
     col_start_at: u32,
@@ -79,6 +80,39 @@ fn bytes4(v: u32) -> vec4<f32> {
     return vec4<f32>(vec4<u32>(v & 0xffu, (v >> 8u) & 0xffu, (v >> 16u) & 0xffu, v >> 24u));
 }
 
+// The 4 pixels from byte `b` on (12 bytes, from three u32 loads where `b`
+// is word-aligned, four where not), as f32 r, g, b, 0.
+struct Quad {
+    p0: vec4<f32>,
+    p1: vec4<f32>,
+    p2: vec4<f32>,
+    p3: vec4<f32>,
+}
+
+fn quad_at(b: u32) -> Quad {
+    let w = b >> 2u;
+    let o = (b & 3u) * 8u;
+    var v0 = frame[w];
+    var v1 = frame[w + 1u];
+    var v2 = frame[w + 2u];
+    if (o != 0u) {
+        // WGSL shifts by the amount mod 32: o = 0 is kept out of here.
+        let v3 = frame[w + 3u];
+        v0 = (v0 >> o) | (v1 << (32u - o));
+        v1 = (v1 >> o) | (v2 << (32u - o));
+        v2 = (v2 >> o) | (v3 << (32u - o));
+    }
+    let a = bytes4(v0);
+    let c = bytes4(v1);
+    let d = bytes4(v2);
+    return Quad(
+        vec4<f32>(a.xyz, 0.0),
+        vec4<f32>(a.w, c.xy, 0.0),
+        vec4<f32>(c.zw, d.x, 0.0),
+        vec4<f32>(d.yzw, 0.0),
+    );
+}
+
 @compute @workgroup_size(WG)
 fn rows_inner(
     @builtin(local_invocation_index) lid: u32,
@@ -89,13 +123,24 @@ fn rows_inner(
     if (q >= p.quads) { return; }
     let r0 = tables1[ry];
     let wr = p.row_w_at + ry * p.taps_r;
-    var s = vec4<f32>(0.0);
+    var s0 = vec4<f32>(0.0);
+    var s1 = vec4<f32>(0.0);
+    var s2 = vec4<f32>(0.0);
+    var s3 = vec4<f32>(0.0);
     for (var tr = 0u; tr < p.taps_r; tr++) {
         let b = weight1(wr + tr);
         let r = min(r0 + tr, p.last_row);
-        s += b * bytes4(word_at(r * p.row_bytes + 4u * q));
+        let px = quad_at(r * p.row_bytes + 12u * q);
+        s0 += b * px.p0;
+        s1 += b * px.p1;
+        s2 += b * px.p2;
+        s3 += b * px.p3;
     }
-    mid4[ry * p.quads + q] = s;
+    let o = (ry * p.quads + q) * 4u;
+    mid4[o] = s0;
+    mid4[o + 1u] = s1;
+    mid4[o + 2u] = s2;
+    mid4[o + 3u] = s3;
 }
 
 @compute @workgroup_size(WG)
@@ -121,7 +166,7 @@ fn cols_inner(
 // ---------------------------------------------------------------- pass 2
 
 @group(0) @binding(1) var<storage, read> tables2: array<u32>;
-@group(0) @binding(2) var<storage, read> mid: array<f32>;
+@group(0) @binding(2) var<storage, read> mid: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
 fn weight2(at: u32) -> f32 {
@@ -161,8 +206,7 @@ fn rows_outer(
     var acc = vec3<f32>(0.0);
     for (var tc = 0u; tc < p.taps_c; tc++) {
         let a = weight2(wc + tc);
-        let m = base + min(c0 + tc, p.last_col) * 3u;
-        acc += a * vec3<f32>(mid[m], mid[m + 1u], mid[m + 2u]);
+        acc += a * mid[base + min(c0 + tc, p.last_col)].xyz;
     }
     store(y, x, level(acc));
 }
@@ -186,8 +230,7 @@ fn cols_outer(
     var acc = vec3<f32>(0.0);
     for (var tr = 0u; tr < p.taps_r; tr++) {
         let b = weight2(wr + tr);
-        let m = (min(r0 + tr, p.last_row) * p.rw + rx) * 4u;
-        acc += b * vec3<f32>(mid[m], mid[m + 1u], mid[m + 2u]);
+        acc += b * mid[min(r0 + tr, p.last_row) * p.rw + rx].xyz;
     }
     store(y, x, level(acc));
 }

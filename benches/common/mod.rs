@@ -39,7 +39,8 @@ pub struct Cost {
 /// and prints the median time per iteration, with GFLOP/s and GB/s from it.
 /// The median over criterion's batches (warm-up batches included) keeps a
 /// slow first call or a throttled stretch from moving the figure much.
-pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
+/// Returns that median (seconds), or `None` when filtered out.
+pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) -> Option<f64> {
     let per_iter = RefCell::new(Vec::new());
     c.bench_function(id, |b| {
         b.iter_custom(|n| {
@@ -56,7 +57,7 @@ pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
     });
     let mut times = per_iter.into_inner();
     if times.is_empty() {
-        return; // filtered out on the command line
+        return None; // filtered out on the command line
     }
     times.sort_by(f64::total_cmp);
     let secs = times[times.len() / 2];
@@ -68,6 +69,7 @@ pub fn bench(c: &mut Criterion, id: &str, cost: Cost, mut f: impl FnMut()) {
         cost.flops / 1e9,
         cost.bytes / 1e6
     );
+    Some(secs)
 }
 
 pub fn criterion() -> Criterion {

@@ -501,11 +501,12 @@ impl Tables {
     }
 }
 
-/// The separable kernel's intermediate: f32 vec4s, one per 4 bytes of each
-/// resized row (rows first) or one per resized column of each input row.
+/// The separable kernel's intermediate: f32 vec4s (r, g, b, 0), one per
+/// input column (rounded up to 4) of each resized row (rows first) or one
+/// per resized column of each input row.
 fn mid_bytes(plan: &ResizePlan) -> u64 {
     let vec4s = if plan.rows_first {
-        plan.resized_height * (plan.width * 3).div_ceil(4)
+        plan.resized_height * plan.width.next_multiple_of(4)
     } else {
         plan.height * plan.resized_width
     };
@@ -513,12 +514,14 @@ fn mid_bytes(plan: &ResizePlan) -> u64 {
 }
 
 /// The frame buffer's size: the frame rounded up to 16 bytes, with at least
-/// 8 bytes past it for the separable kernel's second word of a load.
+/// 16 bytes past it for the separable kernel's loads of 4 pixels (from the
+/// last pixels of a row, up to 9 bytes of the next row, or past the frame,
+/// plus the word a load from inside a word takes).
 fn frame_size(plan: &ResizePlan, variant: ResizeVariant) -> u64 {
     let bytes = (plan.height * plan.width * 3) as u64;
     match variant {
         ResizeVariant::Fused => bytes.next_multiple_of(16),
-        ResizeVariant::Separable => (bytes + 8).next_multiple_of(16),
+        ResizeVariant::Separable => (bytes + 16).next_multiple_of(16),
     }
 }
 
@@ -750,7 +753,7 @@ fn separable(
 ) -> Result<Vec<Dispatch>> {
     let gpu = k.gpu();
     let (rh, rw, side) = (plan.resized_height, plan.resized_width, plan.side);
-    let quads = (plan.width * 3).div_ceil(4);
+    let quads = plan.width.div_ceil(4);
     let params = SeparableParams {
         side: u32_of(side)?,
         rh: u32_of(rh)?,
