@@ -23,7 +23,8 @@
 //   cols_inner  (pass 1, columns first): mid[r, rx] = Σ_tc a · frame[r, c0 + tc, ..]
 //               for every input row r (three bytes from two u32 loads).
 //   cols_outer  (pass 2): out[y, x] = Σ_tr b · mid[r0 + tr, rx].
-// `mid` holds (r, g, b, 0) f32 vec4s, one load per tap in pass 2.
+// `mid` holds r, g, b f32s per pixel: on lavapipe every load and store of
+// a lane costs per component, so no fourth component is stored or loaded.
 // Pass 2 also writes the padding (lut[0] = −1); both passes index their
 // invocations by (workgroup x · WG + lane, workgroup y): no division.
 //
@@ -61,10 +62,16 @@ override WG: u32 = 64u;
 
 @group(0) @binding(1) var<storage, read> frame: array<u32>;
 @group(0) @binding(2) var<storage, read> tables1: array<u32>;
-@group(0) @binding(3) var<storage, read_write> mid4: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read_write> mid3: array<f32>;
 
 fn weight1(at: u32) -> f32 {
     return bitcast<f32>(tables1[at]);
+}
+
+fn put3(at: u32, v: vec3<f32>) {
+    mid3[at] = v.x;
+    mid3[at + 1u] = v.y;
+    mid3[at + 2u] = v.z;
 }
 
 // The four bytes of the frame from byte `b` on, as one word.
@@ -136,11 +143,11 @@ fn rows_inner(
         s2 += b * px.p2;
         s3 += b * px.p3;
     }
-    let o = (ry * p.quads + q) * 4u;
-    mid4[o] = s0;
-    mid4[o + 1u] = s1;
-    mid4[o + 2u] = s2;
-    mid4[o + 3u] = s3;
+    let o = (ry * p.quads + q) * 12u;
+    put3(o, s0.xyz);
+    put3(o + 3u, s1.xyz);
+    put3(o + 6u, s2.xyz);
+    put3(o + 9u, s3.xyz);
 }
 
 @compute @workgroup_size(WG)
@@ -160,13 +167,17 @@ fn cols_inner(
         let c = min(c0 + tc, p.last_col);
         s += a * bytes4(word_at(rb + c * 3u)).xyz;
     }
-    mid4[r * p.rw + rx] = vec4<f32>(s, 0.0);
+    put3((r * p.rw + rx) * 3u, s);
 }
 
 // ---------------------------------------------------------------- pass 2
 
 @group(0) @binding(1) var<storage, read> tables2: array<u32>;
-@group(0) @binding(2) var<storage, read> mid: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> mid: array<f32>;
+
+fn get3(at: u32) -> vec3<f32> {
+    return vec3<f32>(mid[at], mid[at + 1u], mid[at + 2u]);
+}
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
 fn weight2(at: u32) -> f32 {
@@ -202,11 +213,11 @@ fn rows_outer(
     }
     let c0 = tables2[p.col_start_at + rx];
     let wc = p.col_w_at + rx * p.taps_c;
-    let base = ry * p.quads * 4u;
+    let base = ry * p.quads * 12u;
     var acc = vec3<f32>(0.0);
     for (var tc = 0u; tc < p.taps_c; tc++) {
         let a = weight2(wc + tc);
-        acc += a * mid[base + min(c0 + tc, p.last_col)].xyz;
+        acc += a * get3(base + min(c0 + tc, p.last_col) * 3u);
     }
     store(y, x, level(acc));
 }
@@ -230,7 +241,7 @@ fn cols_outer(
     var acc = vec3<f32>(0.0);
     for (var tr = 0u; tr < p.taps_r; tr++) {
         let b = weight2(wr + tr);
-        acc += b * mid[min(r0 + tr, p.last_row) * p.rw + rx].xyz;
+        acc += b * get3((min(r0 + tr, p.last_row) * p.rw + rx) * 3u);
     }
     store(y, x, level(acc));
 }

@@ -501,16 +501,16 @@ impl Tables {
     }
 }
 
-/// The separable kernel's intermediate: f32 vec4s (r, g, b, 0), one per
-/// input column (rounded up to 4) of each resized row (rows first) or one
-/// per resized column of each input row.
+/// The separable kernel's intermediate: f32 r, g, b, one per input column
+/// (rounded up to 4) of each resized row (rows first) or one per resized
+/// column of each input row.
 fn mid_bytes(plan: &ResizePlan) -> u64 {
-    let vec4s = if plan.rows_first {
+    let pixels = if plan.rows_first {
         plan.resized_height * plan.width.next_multiple_of(4)
     } else {
         plan.height * plan.resized_width
     };
-    (vec4s as u64 * 16).max(16)
+    (pixels as u64 * 12).max(16)
 }
 
 /// The frame buffer's size: the frame rounded up to 16 bytes, with at least
