@@ -34,13 +34,22 @@
 //! result: every pixel within 1 level of openpi's, all but a fraction of a
 //! percent equal (tests/resize.rs prints the figures per size).
 //!
+//! Two kernels ([`ResizeVariant`], chosen per adapter in
+//! [`crate::Variants`]), equal bit for bit: the fused one sums both axes per
+//! output pixel; the separable one (the default, several times faster on
+//! lavapipe and llvmpipe) stores each inner sum once per input line as an
+//! f32 intermediate and adds the outer sums over it in the same order. The
+//! GPU's totals are the reference's exactly (tests/resize.rs requires
+//! equality on both backends for both kernels).
+//!
 //! Large frames: one storage binding holds at most
 //! [`Gpu::max_binding_size`] bytes (128 MiB on lavapipe; an 8192×8192 frame
 //! is 192 MiB). The output rows are cut into bands, each one dispatch that
 //! binds only the input rows its rows read (from an offset aligned to the
 //! adapter's `min_storage_buffer_offset_alignment`). A frame where a single
 //! output row reads more than one binding holds (a tiny side with a huge
-//! frame) is refused with [`Error::TooLarge`].
+//! frame) is refused with [`Error::TooLarge`]. Only the fused kernel reads
+//! in bands: a frame (or intermediate) above one binding falls back to it.
 
 use crate::dispatch::{dispatch_ranges, grid_1d, Dispatch};
 use crate::error::{Error, Result};
