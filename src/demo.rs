@@ -265,7 +265,10 @@ fn episode(
         let inputs = source.call(cfg, scene, i)?;
         // openpi warns every call; once per new warning is enough here.
         if print && inputs.warning.is_some() && inputs.warning != last_warning {
-            eprintln!("warning: call {i}: {}", inputs.warning.as_deref().unwrap_or(""));
+            eprintln!(
+                "warning: call {i}: {}",
+                inputs.warning.as_deref().unwrap_or("")
+            );
         }
         last_warning = inputs.warning.clone();
         let cams = inputs.cameras().to_vec();
@@ -345,6 +348,7 @@ pub fn run(args: &Args) -> Res<()> {
             cfg.cameras
         ));
     }
+    let source = args.inputs.source(&cfg)?;
     let engine = Engine::load(&gpu, &ckpt, &options, ModelOptions::default())?;
     let o = options.resolve(&cfg)?;
     println!("d2vla demo on {}", adapter_line(&gpu));
@@ -375,7 +379,6 @@ pub fn run(args: &Args) -> Res<()> {
     }
     println!();
     let scene = Scene::new(&cfg);
-    let source = args.inputs.source(&cfg)?;
     println!("{}\n", source.describe());
     let mut record = match &args.record {
         Some(_) => Some(EpisodeFile::new(

@@ -282,3 +282,195 @@ fn init_writes_any_config_record() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--preset"));
 }
+
+const TEST_TOKENIZER: &str = "tests/fixtures/tokenizer/test.model";
+
+fn stats(preset: &str) -> String {
+    format!("tests/fixtures/policy/{preset}_norm_stats.json")
+}
+
+/// The demo as a robot of each openpi preset: observation maps in the
+/// preset's keys (uint8 frames the GPU resizes, a robot-unit state), the
+/// prompt tokenized every call, actions back in the robot's units and
+/// dims; every backend runs LIBERO, the first also DROID and ALOHA.
+#[test]
+fn demo_runs_a_robot_of_each_preset() {
+    let cache = TempDir::new("robot-cache");
+    for (i, backend) in backends().iter().enumerate() {
+        let presets: &[(&str, usize)] = match i {
+            0 => &[("libero", 7), ("droid", 8), ("aloha", 14)],
+            _ => &[("libero", 7)],
+        };
+        for &(preset, dims) in presets {
+            let out = bin()
+                .env("XDG_CACHE_HOME", &cache.0)
+                .args(["demo", "--calls", "2", "--backend", backend])
+                .args([
+                    "--tokenizer",
+                    TEST_TOKENIZER,
+                    "--prompt",
+                    "put the bowl away",
+                ])
+                .args(["--policy", preset, "--norm-stats", &stats(preset)])
+                .output()
+                .unwrap();
+            let (stdout, stderr) = ok(&out);
+            assert!(stdout.contains(&format!("{preset} robot")), "{stdout}");
+            assert!(
+                stdout.contains(&format!("robot actions [H, {dims}]")),
+                "{stdout}"
+            );
+            // tiny has 8 instruction slots: the prompt is cut, and said so once.
+            assert_eq!(stderr.matches("truncating").count(), 1, "{stderr}");
+        }
+    }
+}
+
+/// The input flags' mistakes are clear errors, before any GPU work.
+#[test]
+fn input_flags_that_do_not_go_together_are_errors() {
+    let cases: &[(&[&str], &str)] = &[
+        (&["--prompt", "x"], "--tokenizer"),
+        (
+            &["--tokenizer", TEST_TOKENIZER, "--policy", "libero"],
+            "--norm-stats",
+        ),
+        (
+            &[
+                "--norm-stats",
+                "tests/fixtures/policy/libero_norm_stats.json",
+            ],
+            "--policy",
+        ),
+        (
+            &[
+                "--policy",
+                "droid",
+                "--norm-stats",
+                "tests/fixtures/policy/droid_norm_stats.json",
+            ],
+            "--tokenizer",
+        ),
+        (&["--tokenizer", "Cargo.toml"], "Cargo.toml"),
+        (
+            &[
+                "--tokenizer",
+                TEST_TOKENIZER,
+                "--prompt-format",
+                "pi05-state",
+            ],
+            "D²-VLA",
+        ),
+    ];
+    let cache = TempDir::new("flags-cache");
+    for (args, needle) in cases {
+        let out = bin()
+            .env("XDG_CACHE_HOME", &cache.0)
+            .args(["demo", "--calls", "1"])
+            .args(*args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{args:?} succeeded");
+        assert!(err.contains(needle), "{args:?}: '{err}' lacks '{needle}'");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}
+
+/// `replay --tokenizer --prompt --policy --norm-stats`: every call's ids
+/// are the text tokenized (so the actions differ from the file's own
+/// prompt's), and `actions_robot` holds the policy's robot-unit actions of
+/// the replayed ones, `[calls, H, D_robot]`.
+#[test]
+fn replay_takes_a_prompt_and_writes_robot_actions() {
+    use d2vla::engine::{NormStats, Policy, PolicyInput, PolicyPreset};
+    let cache = TempDir::new("replay-robot-cache");
+    let work = TempDir::new("replay-robot");
+    let backend = &backends()[0];
+    let ep = work.0.join("ep.safetensors");
+    let run = |args: &[&str]| {
+        let out = bin()
+            .env("XDG_CACHE_HOME", &cache.0)
+            .args(args)
+            .args(["--backend", backend])
+            .output()
+            .unwrap();
+        ok(&out)
+    };
+    run(&["demo", "--calls", "3", "--record", ep.to_str().unwrap()]);
+    let ckpt = cache.0.join("d2vla/tiny-seed0.safetensors");
+    let (plain, with) = (
+        work.0.join("plain.safetensors"),
+        work.0.join("with.safetensors"),
+    );
+    let replay = [
+        "replay",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episode",
+        ep.to_str().unwrap(),
+        "--out",
+    ];
+    run(&[&replay[..], &[plain.to_str().unwrap()]].concat());
+    run(&[
+        &replay[..],
+        &[
+            with.to_str().unwrap(),
+            "--tokenizer",
+            TEST_TOKENIZER,
+            "--prompt",
+            "stack the cups",
+        ],
+        &["--policy", "libero", "--norm-stats", &stats("libero")],
+    ]
+    .concat());
+    let (a, b) = (
+        std::fs::read(&plain).unwrap(),
+        std::fs::read(&with).unwrap(),
+    );
+    let (a, b) = (
+        safetensors::SafeTensors::deserialize(&a).unwrap(),
+        safetensors::SafeTensors::deserialize(&b).unwrap(),
+    );
+    let f32s = |d: &[u8]| -> Vec<f32> {
+        d.chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect()
+    };
+    let actions = f32s(b.tensor("actions").unwrap().data());
+    assert_ne!(
+        f32s(a.tensor("actions").unwrap().data()),
+        actions,
+        "the prompt was not used"
+    );
+    assert!(a.tensor("actions_robot").is_err());
+    let robot = b.tensor("actions_robot").unwrap();
+    let cfg = d2vla::engine::ModelConfig::tiny();
+    assert_eq!(robot.shape(), [3, cfg.action_horizon, 7]);
+    // The policy's output transform of each call's actions and state.
+    let file = d2vla::engine::EpisodeFile::read(&ep).unwrap();
+    let stats = NormStats::load(std::path::Path::new(&stats("libero"))).unwrap();
+    let policy = Policy::new(PolicyPreset::Libero, stats).unwrap();
+    let per = cfg.action_horizon * cfg.action_dim;
+    let mut want = Vec::new();
+    for call in 0..3 {
+        let input = PolicyInput {
+            frames: Vec::new(),
+            camera_available: Vec::new(),
+            state: file.state[call * cfg.action_dim..(call + 1) * cfg.action_dim].to_vec(),
+            state_unpadded_normalized: Vec::new(),
+            raw_state: Vec::new(),
+            prompt: String::new(),
+        };
+        want.extend(
+            policy
+                .output(
+                    &input,
+                    &actions[call * per..(call + 1) * per],
+                    cfg.action_horizon,
+                )
+                .unwrap(),
+        );
+    }
+    assert_eq!(f32s(robot.data()), want);
+}
