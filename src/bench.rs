@@ -91,6 +91,7 @@ fn progress(total: u64) -> Option<ProgressBar> {
 /// and checked by `Engine::load`; the previous run's engine is gone by
 /// then, so one copy of the weights is on the device), `warmup` calls, then
 /// `calls` measured ones.
+#[allow(clippy::too_many_arguments)]
 fn measure(
     gpu: &Gpu,
     ckpt: &Checkpoint,
