@@ -53,8 +53,7 @@
 
 use d2vla_kernels::select::{self, BlockShape, Budget, ViewSpec};
 
-use super::{input_err, Condition, RefBlock, RefModel};
-use crate::config::ModelConfig;
+use super::{check_prompt, input_err, Condition, RefBlock, RefModel};
 use crate::error::{EngineError, Result};
 use crate::layout::HostWeights;
 use crate::options::{EngineOptions, Resolved};
@@ -167,28 +166,6 @@ pub struct RefEpisode<'a> {
     slow: Memory,
     fast: Memory,
     calls: usize,
-}
-
-/// A prompt fits the instruction slots and the vocabulary.
-fn check_prompt(cfg: &ModelConfig, prompt: &[u32]) -> Result<()> {
-    if prompt.len() > cfg.instruction_slots {
-        return Err(input_err(format!(
-            "prompt has {} tokens, more than the {} instruction slots",
-            prompt.len(),
-            cfg.instruction_slots
-        )));
-    }
-    if let Some((i, &id)) = prompt
-        .iter()
-        .enumerate()
-        .find(|(_, &id)| id as usize >= cfg.vlm.vocab)
-    {
-        return Err(input_err(format!(
-            "prompt token {i} is id {id}, outside the vocabulary of {}",
-            cfg.vlm.vocab
-        )));
-    }
-    Ok(())
 }
 
 impl<'a> RefEpisode<'a> {

@@ -149,6 +149,28 @@ pub(crate) fn input_err(msg: impl Into<String>) -> EngineError {
     EngineError::Input(msg.into())
 }
 
+/// A prompt fits the instruction slots and the vocabulary.
+pub(crate) fn check_prompt(cfg: &ModelConfig, prompt: &[u32]) -> Result<()> {
+    if prompt.len() > cfg.instruction_slots {
+        return Err(input_err(format!(
+            "prompt has {} tokens, more than the {} instruction slots",
+            prompt.len(),
+            cfg.instruction_slots
+        )));
+    }
+    if let Some((i, &id)) = prompt
+        .iter()
+        .enumerate()
+        .find(|(_, &id)| id as usize >= cfg.vlm.vocab)
+    {
+        return Err(input_err(format!(
+            "prompt token {i} is id {id}, outside the vocabulary of {}",
+            cfg.vlm.vocab
+        )));
+    }
+    Ok(())
+}
+
 fn round(x: Vec<f64>) -> Vec<f32> {
     x.into_iter().map(|v| v as f32).collect()
 }

@@ -13,7 +13,7 @@
 use d2vla_kernels::{attention, embed};
 
 use super::{
-    check_block, check_len, check_view, input_err, ring, Act, PrefillOut, RefBlock, RefModel,
+    check_block, check_len, check_prompt, check_view, ring, Act, PrefillOut, RefBlock, RefModel,
 };
 use crate::error::Result;
 use crate::layout::VLM;
@@ -43,29 +43,14 @@ impl RefModel<'_> {
     /// then zero rows for the padding slots.
     pub fn block_embeddings(&self, image_tokens: &[f32], prompt: &[u32]) -> Result<Vec<f32>> {
         let cfg = self.cfg;
-        let (w, s) = (cfg.vlm.width, cfg.instruction_slots);
+        let w = cfg.vlm.width;
         let n_img = cfg.cameras * cfg.tokens_per_camera();
         check_len(
             &format!("image tokens ([C·T = {n_img}, W = {w}])"),
             image_tokens.len(),
             n_img * w,
         )?;
-        if prompt.len() > s {
-            return Err(input_err(format!(
-                "prompt has {} tokens, more than the {s} instruction slots",
-                prompt.len()
-            )));
-        }
-        if let Some((i, &id)) = prompt
-            .iter()
-            .enumerate()
-            .find(|(_, &id)| id as usize >= cfg.vlm.vocab)
-        {
-            return Err(input_err(format!(
-                "prompt token {i} is id {id}, outside the vocabulary of {}",
-                cfg.vlm.vocab
-            )));
-        }
+        check_prompt(cfg, prompt)?;
         let table = self.w.token_table()?;
         if table.shape != [cfg.vlm.vocab, w] || table.data.len() != cfg.vlm.vocab * w {
             return Err(crate::error::EngineError::Tensor {
