@@ -10,6 +10,8 @@
 pub use d2vla_engine as engine;
 pub use d2vla_kernels as kernels;
 
+pub mod serve;
+
 /// Points `XDG_RUNTIME_DIR` at `d2vla-xdg` under the temp directory
 /// (created, mode 0700 as the XDG spec asks) when the environment names
 /// none: Mesa's EGL, under wgpu's GL backend, complains without one. When

@@ -112,6 +112,68 @@ enum Command {
         #[arg(long)]
         backend: Option<String>,
     },
+    /// An openpi-compatible websocket policy server (OPENPI.md §4): an episode per connection.
+    ///
+    /// openpi's clients (`openpi_client.WebsocketClientPolicy`) connect
+    /// unchanged; the calls of robots waiting at the same moment are stepped
+    /// together on one GPU. A new episode starts on connect, when the prompt
+    /// text changes, or on `"reset": true` in an observation; `"noise"`
+    /// `[H, D]` f32 replaces the episode's generator for that call.
+    Serve {
+        #[command(flatten)]
+        serve: ServeArgs,
+        /// Bind this host (0.0.0.0 exposes the server beyond this machine).
+        #[arg(long, default_value = "127.0.0.1")]
+        host: String,
+        /// Port (0: any free one, printed).
+        #[arg(long, default_value_t = 8000)]
+        port: u16,
+        /// Require `Authorization: Api-Key <KEY>` at the handshake.
+        #[arg(long)]
+        api_key: Option<String>,
+        /// Largest message a client may send, in MiB.
+        #[arg(long, default_value_t = 32)]
+        max_message_mib: usize,
+        /// Open connections at most; one more is refused (HTTP 503).
+        #[arg(long, default_value_t = 64)]
+        max_connections: usize,
+        /// Close a connection after this many seconds without a call.
+        #[arg(long, default_value_t = 300)]
+        idle_timeout: u64,
+        /// Calls queued for the GPU at most, all connections together.
+        #[arg(long, default_value_t = 64)]
+        max_queued_calls: usize,
+        /// Calls stepped in one submission at most.
+        #[arg(long, default_value_t = 16)]
+        max_batch: usize,
+        /// No server: step these msgpack observation files (one message each,
+        /// as a client sends them) alone in one episode and print the replies'
+        /// actions, kind and t as JSON (what the server answers them).
+        #[arg(long, num_args = 1..)]
+        offline: Vec<PathBuf>,
+    },
+    /// The server under load: calls/s and p50/p99 latency at several client counts.
+    ///
+    /// The baseline is one episode stepped alone through the library (no
+    /// socket); then N websocket clients on this machine call a server in
+    /// lockstep, each its own episode (LIBERO-shaped observations: two
+    /// 224×224 uint8 frames, the state, a prompt).
+    ServeBench {
+        #[command(flatten)]
+        serve: ServeArgs,
+        /// Client counts to measure.
+        #[arg(long, value_delimiter = ',', default_value = "1,4,16")]
+        clients: Vec<usize>,
+        /// Measured calls per client.
+        #[arg(long, default_value_t = 40)]
+        calls: usize,
+        /// Calls per client before measuring.
+        #[arg(long, default_value_t = 5)]
+        warmup: usize,
+        /// Print one JSON document instead of the table.
+        #[arg(long)]
+        json: bool,
+    },
     /// The adapters found, the one chosen, and the limits and features the kernels use.
     Info {
         /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
@@ -165,6 +227,190 @@ impl From<DType> for StoreDType {
 enum Weights {
     Bf16,
     F32,
+}
+
+/// What `serve` and `serve-bench` load.
+#[derive(clap::Args)]
+struct ServeArgs {
+    /// The checkpoint (safetensors) [serve-bench: the tiny one of seed 0, written to the temp dir].
+    #[arg(long)]
+    checkpoint: Option<PathBuf>,
+    /// Model preset of a checkpoint without `d2vla.config` metadata (an openpi one).
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
+    preset: Option<String>,
+    /// The checkpoint's SentencePiece tokenizer (`paligemma_tokenizer.model`).
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    /// openpi's norm_stats.json for the robot [serve-bench: q01 = −1, q99 = 1].
+    #[arg(long)]
+    norm_stats: Option<PathBuf>,
+    /// The openpi policy preset: observation keys, transforms, action dims.
+    #[arg(long, default_value = "libero", value_parser = clap::builder::PossibleValuesParser::new(["droid", "libero", "aloha"]))]
+    policy: String,
+    /// Engine mode.
+    #[arg(long, default_value = "d2vla", value_parser = clap::builder::PossibleValuesParser::new(MODES))]
+    mode: String,
+    /// Actions the client executes per call (the engine's E) [default: the preset's: libero 5, droid 8, aloha 25].
+    #[arg(long)]
+    execute: Option<usize>,
+    /// How the GPU holds matmul weights: bf16 (the engine's default) or f32.
+    #[arg(long, value_enum, default_value = "bf16")]
+    weights: Weights,
+    /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
+    #[arg(long)]
+    backend: Option<String>,
+}
+
+impl ServeArgs {
+    fn config(&self, checkpoint: PathBuf, norm_stats: PathBuf) -> Res<d2vla::serve::ServeConfig> {
+        Ok(d2vla::serve::ServeConfig {
+            checkpoint,
+            checkpoint_preset: self.preset.clone(),
+            tokenizer: self.tokenizer.clone(),
+            norm_stats,
+            policy: self.policy.parse()?,
+            mode: parse_mode(&self.mode)?,
+            execute: self.execute,
+            model_options: ModelOptions {
+                matmul_dtype: match self.weights {
+                    Weights::Bf16 => GpuDType::BF16,
+                    Weights::F32 => GpuDType::F32,
+                },
+            },
+            gpu: gpu_options(self.backend.as_deref())?,
+            addr: ([127, 0, 0, 1], 0).into(),
+            api_key: None,
+            limits: d2vla::serve::Limits::default(),
+        })
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn serve_cmd(
+    args: &ServeArgs,
+    host: &str,
+    port: u16,
+    api_key: Option<String>,
+    limits: d2vla::serve::Limits,
+    offline: &[PathBuf],
+) -> Res<()> {
+    let Some(checkpoint) = args.checkpoint.clone() else {
+        return fail("serve needs --checkpoint");
+    };
+    let Some(norm_stats) = args.norm_stats.clone() else {
+        return fail("serve needs --norm-stats (openpi's norm_stats.json for the robot)");
+    };
+    let mut config = args.config(checkpoint, norm_stats)?;
+    if !offline.is_empty() {
+        let robot = config.robot()?;
+        let (_gpu, engine) = config.load_engine()?;
+        let mut messages = Vec::new();
+        for p in offline {
+            messages.push(std::fs::read(p).map_err(|e| Failure(format!("{}: {e}", p.display())))?);
+        }
+        let replies = d2vla::serve::offline(&engine, &robot, &messages)?;
+        let json: Vec<serde_json::Value> = replies
+            .iter()
+            .map(|r| {
+                serde_json::json!({
+                    "actions": r.actions.chunks(r.dims).collect::<Vec<_>>(),
+                    "kind": r.info.kind,
+                    "t": r.info.t,
+                    "new_episode": r.info.new_episode,
+                })
+            })
+            .collect();
+        println!("{}", serde_json::Value::Array(json));
+        return Ok(());
+    }
+    let ip: std::net::IpAddr = match host {
+        "localhost" => std::net::Ipv4Addr::LOCALHOST.into(),
+        h => h
+            .parse()
+            .map_err(|_| Failure(format!("--host {h}: not an IP address")))?,
+    };
+    config.addr = (ip, port).into();
+    config.api_key = api_key;
+    config.limits = limits;
+    let server = d2vla::serve::Server::start(config)?;
+    println!(
+        "d2vla serve: ws://{} on {}: {}",
+        server.addr(),
+        server.adapter,
+        server.summary
+    );
+    server.wait();
+    Ok(())
+}
+
+fn serve_bench_cmd(
+    args: &ServeArgs,
+    clients: &[usize],
+    calls: usize,
+    warmup: usize,
+    json: bool,
+) -> Res<()> {
+    if calls == 0 || clients.contains(&0) {
+        return fail("serve-bench needs --calls and every --clients count above 0");
+    }
+    let dir = std::env::temp_dir().join(format!("d2vla-serve-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).map_err(|e| Failure(format!("{}: {e}", dir.display())))?;
+    let checkpoint = match &args.checkpoint {
+        Some(p) => p.clone(),
+        None => {
+            let p = dir.join("tiny.safetensors");
+            init_checkpoint(&ModelConfig::tiny(), CACHED_SEED, &p, StoreDType::F32)?;
+            p
+        }
+    };
+    let norm_stats = match &args.norm_stats {
+        Some(p) => p.clone(),
+        None => {
+            let p = dir.join("norm_stats.json");
+            let preset: d2vla::engine::PolicyPreset = args.policy.parse()?;
+            let q = |n: usize, v: f64| vec![v; n];
+            let stats = serde_json::json!({"norm_stats": {
+                "state": {"q01": q(preset.state_dims(), -1.0), "q99": q(preset.state_dims(), 1.0)},
+                "actions": {"q01": q(preset.action_dims(), -1.0), "q99": q(preset.action_dims(), 1.0)},
+            }});
+            std::fs::write(&p, stats.to_string())
+                .map_err(|e| Failure(format!("{}: {e}", p.display())))?;
+            p
+        }
+    };
+    let config = args.config(checkpoint, norm_stats)?;
+    let mut levels = vec![d2vla::serve::bench::alone(&config, warmup, calls)?];
+    for &n in clients {
+        levels.push(d2vla::serve::bench::served(&config, n, warmup, calls)?);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    if json {
+        let doc = serde_json::json!({
+            "policy": args.policy,
+            "mode": args.mode,
+            "calls_per_client": calls,
+            "warmup": warmup,
+            "levels": levels.iter().map(|l| l.to_json()).collect::<Vec<_>>(),
+        });
+        println!("{doc}");
+        return Ok(());
+    }
+    println!(
+        "{:>10} {:>7} {:>9} {:>9} {:>9} {:>7}",
+        "clients", "calls", "calls/s", "p50 ms", "p99 ms", "batch"
+    );
+    for l in &levels {
+        let who = if l.clients == 0 {
+            "alone".to_string()
+        } else {
+            l.clients.to_string()
+        };
+        println!(
+            "{who:>10} {:>7} {:>9.1} {:>9.2} {:>9.2} {:>7.2}",
+            l.calls, l.calls_per_s, l.p50_ms, l.p99_ms, l.mean_batch
+        );
+    }
+    Ok(())
 }
 
 /// A failure to report as `d2vla: <message>`: any error's message.
@@ -478,6 +724,38 @@ fn main() -> ExitCode {
             weights,
             backend.as_deref(),
         ),
+        Command::Serve {
+            serve,
+            host,
+            port,
+            api_key,
+            max_message_mib,
+            max_connections,
+            idle_timeout,
+            max_queued_calls,
+            max_batch,
+            offline,
+        } => serve_cmd(
+            &serve,
+            &host,
+            port,
+            api_key,
+            d2vla::serve::Limits {
+                max_message_bytes: max_message_mib << 20,
+                max_connections,
+                idle_timeout: std::time::Duration::from_secs(idle_timeout),
+                max_queued_calls,
+                max_batch,
+            },
+            &offline,
+        ),
+        Command::ServeBench {
+            serve,
+            clients,
+            calls,
+            warmup,
+            json,
+        } => serve_bench_cmd(&serve, &clients, calls, warmup, json),
         Command::Info { backend } => info(backend),
         Command::Init {
             preset,

@@ -706,12 +706,37 @@ impl Engine {
         episodes: &mut [&mut Episode<'_>],
         obs: &[Observation<'_>],
     ) -> Result<Vec<ActionChunk>> {
-        if episodes.len() != obs.len() {
+        self.step_batch_with_noise(episodes, obs, &vec![None; obs.len()])
+    }
+
+    /// [`Engine::step_batch`] where an episode may bring its call's noise
+    /// `X₀` `[H, D]` (`Some`, as [`Episode::step_with_noise`]; its generator
+    /// is not drawn from) or draw it from its generator (`None`).
+    pub fn step_batch_with_noise(
+        &self,
+        episodes: &mut [&mut Episode<'_>],
+        obs: &[Observation<'_>],
+        noise: &[Option<&[f32]>],
+    ) -> Result<Vec<ActionChunk>> {
+        if episodes.len() != obs.len() || noise.len() != obs.len() {
             return Err(EngineError::Input(format!(
-                "{} episodes but {} observations",
+                "{} episodes, {} observations and {} noises",
                 episodes.len(),
-                obs.len()
+                obs.len(),
+                noise.len()
             )));
+        }
+        let cfg = &self.model.config;
+        let n = cfg.action_horizon * cfg.action_dim;
+        for (i, x) in noise.iter().enumerate() {
+            if let Some(x) = x {
+                if x.len() != n || x.iter().any(|v| !v.is_finite()) {
+                    return Err(EngineError::Input(format!(
+                        "episode {i}: noise must be [{}, {}] finite values",
+                        cfg.action_horizon, cfg.action_dim
+                    )));
+                }
+            }
         }
         for (i, (ep, o)) in episodes.iter().zip(obs).enumerate() {
             if !std::ptr::eq(ep.engine, self) {
@@ -724,9 +749,16 @@ impl Engine {
         }
         let start = std::time::Instant::now();
         let mut calls = Vec::with_capacity(episodes.len());
-        for (ep, o) in episodes.iter_mut().zip(obs) {
-            let noise = ep.draw_noise();
-            calls.push(ep.prepare(o, &noise)?);
+        for ((ep, o), x) in episodes.iter_mut().zip(obs).zip(noise) {
+            let drawn;
+            let x: &[f32] = match x {
+                Some(x) => x,
+                None => {
+                    drawn = ep.draw_noise();
+                    &drawn
+                }
+            };
+            calls.push(ep.prepare(o, x)?);
         }
         let mut all: Vec<&Dispatch> = Vec::new();
         for (ep, c) in episodes.iter().zip(&calls) {
