@@ -401,14 +401,22 @@ async fn refuse(socket: &mut WebSocket, problem: &str) {
         reason: reason.into(),
     }));
     let _ = tokio::time::timeout(t, socket.send(close)).await;
-    let _ = tokio::time::timeout(t, async {
+    let answered = tokio::time::timeout(t, async {
         while let Some(Ok(m)) = socket.recv().await {
             if matches!(m, Message::Close(_)) {
-                break;
+                return true;
             }
         }
+        false
     })
     .await;
+    if !matches!(answered, Ok(true)) {
+        // The stream broke (a message over the size bound is left unread
+        // mid-frame): closing now would reset the connection, and a reset
+        // makes the client's kernel drop the two frames before its reader
+        // sees them. Give it a moment to read them first.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
 }
 
 /// The connection's calls; `Ok` when the client left.

@@ -1,0 +1,691 @@
+//! `d2vla serve` over real websockets on the loopback: concurrent clients
+//! each get their own episode's results (equal to the library stepping each
+//! alone, `serve::offline`), bad input and bad clients end only their own
+//! connection with a clear message, the bounds hold, and a soak keeps the
+//! server's memory flat.
+//!
+//! Every test runs on each backend of `D2VLA_TEST_BACKENDS` (default
+//! `vulkan,gl`), one test at a time (each server has its own device).
+//! `D2VLA_SOAK_CALLS` sets the soak's calls per client (default 500; 100
+//! under CI, where lavapipe's ~100 ms per tiny call would make 4 × 500 take
+//! minutes per backend).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Mutex, OnceLock};
+use std::time::Duration;
+
+use futures_util::{SinkExt, StreamExt};
+use rmpv::Value as Mp;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
+use tokio_tungstenite::tungstenite::{Error as WsError, Message};
+
+use d2vla::engine::{init_checkpoint, Array, Mode, ModelConfig, PolicyPreset, StoreDType, Value};
+use d2vla::kernels::GpuOptions;
+use d2vla::serve::{offline, protocol, Limits, ServeConfig, Server};
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// One test at a time: each starts servers with devices of their own.
+fn turn() -> std::sync::MutexGuard<'static, ()> {
+    static TURN: Mutex<()> = Mutex::new(());
+    TURN.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+fn backends() -> Vec<(String, GpuOptions)> {
+    d2vla::ensure_xdg_runtime_dir();
+    let list = std::env::var("D2VLA_TEST_BACKENDS").unwrap_or_else(|_| "vulkan,gl".into());
+    let out: Vec<_> = list
+        .split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|name| {
+            let b = wgpu::Backends::from_comma_list(name);
+            assert!(
+                !b.is_empty(),
+                "D2VLA_TEST_BACKENDS names an unknown backend '{name}'"
+            );
+            (
+                name.to_string(),
+                GpuOptions {
+                    backends: Some(b),
+                    ..GpuOptions::from_env()
+                },
+            )
+        })
+        .collect();
+    assert!(!out.is_empty(), "D2VLA_TEST_BACKENDS names no backend");
+    out
+}
+
+fn checkpoint() -> PathBuf {
+    static PATH: OnceLock<PathBuf> = OnceLock::new();
+    PATH.get_or_init(|| {
+        let p = std::env::temp_dir().join(format!(
+            "d2vla-serve-test-{}.safetensors",
+            std::process::id()
+        ));
+        init_checkpoint(&ModelConfig::tiny(), 0, &p, StoreDType::F32).expect("tiny checkpoint");
+        p
+    })
+    .clone()
+}
+
+fn config(gpu: &GpuOptions, policy: PolicyPreset) -> ServeConfig {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    let tokenizer = root.join("tests/fixtures/tokenizer/test.model");
+    ServeConfig {
+        checkpoint: checkpoint(),
+        checkpoint_preset: None,
+        tokenizer: tokenizer.is_file().then_some(tokenizer),
+        norm_stats: root.join(format!("tests/fixtures/policy/{policy}_norm_stats.json")),
+        policy,
+        mode: Mode::D2vla,
+        execute: None,
+        model_options: Default::default(),
+        gpu: gpu.clone(),
+        addr: ([127, 0, 0, 1], 0).into(),
+        api_key: None,
+        limits: Limits::default(),
+    }
+}
+
+/// A small deterministic generator for the observations.
+struct Gen(u64);
+
+impl Gen {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e3779b97f4a7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58476d1ce4e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d049bb133111eb);
+        z ^ (z >> 31)
+    }
+    fn unit(&mut self) -> f32 {
+        (self.next() >> 40) as f32 / (1u64 << 24) as f32
+    }
+    fn bytes(&mut self, n: usize) -> Vec<u8> {
+        (0..n).map(|_| self.next() as u8).collect()
+    }
+}
+
+/// A LIBERO observation as openpi's client sends it, with d2vla's extras.
+fn libero(g: &mut Gen, prompt: &str, extra: Vec<(&str, Value)>) -> Value {
+    let frame = |g: &mut Gen, h: usize, w: usize| {
+        Value::Array(Array::from_u8(vec![h, w, 3], &g.bytes(h * w * 3)))
+    };
+    let state: Vec<f32> = (0..8).map(|_| g.unit() * 2.0 - 1.0).collect();
+    let mut m = vec![
+        ("observation/image", frame(g, 64, 48)),
+        ("observation/wrist_image", frame(g, 40, 40)),
+        (
+            "observation/state",
+            Value::Array(Array::from_f32(vec![8], &state)),
+        ),
+        ("prompt", Value::str(prompt)),
+    ];
+    m.extend(extra);
+    Value::map(m)
+}
+
+fn noise(g: &mut Gen) -> Value {
+    let cfg = ModelConfig::tiny();
+    let n = cfg.action_horizon * cfg.action_dim;
+    let v: Vec<f32> = (0..n).map(|_| g.unit() * 2.0 - 1.0).collect();
+    Value::Array(Array::from_f32(
+        vec![cfg.action_horizon, cfg.action_dim],
+        &v,
+    ))
+}
+
+fn pack(v: &Value) -> Vec<u8> {
+    protocol::encode(&protocol::to_mp(v))
+}
+
+/// Client `c`'s messages: its own frames, states and prompt; some calls
+/// bring noise, one resets, one changes the prompt.
+fn script(c: usize, calls: usize) -> Vec<Vec<u8>> {
+    let mut g = Gen(1000 + c as u64);
+    (0..calls)
+        .map(|i| {
+            let prompt = if i < 4 {
+                format!("task {c}")
+            } else {
+                format!("task {c} then more")
+            };
+            let mut extra = Vec::new();
+            if (i + c) % 3 == 1 {
+                extra.push(("noise", noise(&mut g)));
+            }
+            if i == 6 {
+                extra.push(("reset", Value::Bool(true)));
+            }
+            pack(&libero(&mut g, &prompt, extra))
+        })
+        .collect()
+}
+
+/// What a reply says, for comparisons.
+#[derive(Debug, PartialEq)]
+struct Got {
+    actions: Vec<u32>,
+    shape: Vec<u64>,
+    kind: String,
+    t: u64,
+    new_episode: bool,
+}
+
+fn field<'a>(m: &'a Mp, k: &str) -> &'a Mp {
+    m.as_map()
+        .and_then(|m| {
+            m.iter()
+                .find(|(key, _)| key.as_str() == Some(k) || key.as_slice() == Some(k.as_bytes()))
+        })
+        .map(|(_, v)| v)
+        .unwrap_or_else(|| panic!("reply has no `{k}`: {m}"))
+}
+
+fn parse_reply(bytes: &[u8]) -> (Got, u64) {
+    let mp = rmpv::decode::read_value(&mut &bytes[..]).expect("reply is msgpack");
+    let a = field(&mp, "actions");
+    assert!(field(a, "__ndarray__").as_bool() == Some(true));
+    assert_eq!(field(a, "dtype").as_str(), Some("<f4"));
+    let data = field(a, "data").as_slice().expect("array data is bin");
+    let info = field(&mp, "d2vla");
+    let batch = field(info, "batch").as_u64().unwrap();
+    field(field(&mp, "policy_timing"), "infer_ms")
+        .as_f64()
+        .expect("policy_timing.infer_ms");
+    field(field(&mp, "server_timing"), "infer_ms")
+        .as_f64()
+        .expect("server_timing.infer_ms");
+    (
+        Got {
+            actions: data
+                .chunks_exact(4)
+                .map(|b| u32::from_le_bytes(b.try_into().unwrap()))
+                .collect(),
+            shape: field(a, "shape")
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|d| d.as_u64().unwrap())
+                .collect(),
+            kind: field(info, "kind").as_str().unwrap().to_string(),
+            t: field(info, "t").as_u64().unwrap(),
+            new_episode: field(info, "new_episode").as_bool().unwrap(),
+        },
+        batch,
+    )
+}
+
+/// The library's answers to a script, stepped alone.
+fn expected(cfg: &ServeConfig, scripts: &[Vec<Vec<u8>>]) -> Vec<Vec<Got>> {
+    let robot = cfg.robot().expect("robot");
+    let (_gpu, engine) = cfg.load_engine().expect("engine");
+    scripts
+        .iter()
+        .map(|s| {
+            offline(&engine, &robot, s)
+                .expect("offline")
+                .into_iter()
+                .map(|r| Got {
+                    actions: r.actions.iter().map(|a| a.to_bits()).collect(),
+                    shape: vec![r.horizon as u64, r.dims as u64],
+                    kind: r.info.kind.to_string(),
+                    t: r.info.t as u64,
+                    new_episode: r.info.new_episode,
+                })
+                .collect()
+        })
+        .collect()
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .unwrap()
+}
+
+async fn connect(addr: SocketAddr, key: Option<&str>) -> Result<Ws, WsError> {
+    let mut req = format!("ws://{addr}").into_client_request()?;
+    if let Some(k) = key {
+        req.headers_mut()
+            .insert("authorization", format!("Api-Key {k}").parse().unwrap());
+    }
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await?;
+    match ws.next().await {
+        Some(Ok(Message::Binary(b))) => {
+            let meta = rmpv::decode::read_value(&mut &b[..]).expect("metadata is msgpack");
+            assert!(meta.is_map(), "metadata: {meta}");
+        }
+        other => panic!("expected the metadata frame, got {other:?}"),
+    }
+    Ok(ws)
+}
+
+/// One call: the reply's bytes, or the text the server sent instead.
+async fn infer(ws: &mut Ws, msg: Vec<u8>) -> Result<Vec<u8>, String> {
+    ws.send(Message::binary(msg))
+        .await
+        .map_err(|e| format!("send: {e}"))?;
+    loop {
+        match ws.next().await {
+            Some(Ok(Message::Binary(b))) => return Ok(b.to_vec()),
+            Some(Ok(Message::Text(t))) => return Err(t.to_string()),
+            Some(Ok(_)) => continue,
+            other => return Err(format!("no reply: {other:?}")),
+        }
+    }
+}
+
+/// A script's calls over one connection.
+async fn run_script(
+    addr: SocketAddr,
+    key: Option<&str>,
+    msgs: Vec<Vec<u8>>,
+) -> (Vec<Got>, Vec<u64>) {
+    let mut ws = connect(addr, key).await.expect("connect");
+    let mut got = Vec::new();
+    let mut batches = Vec::new();
+    for m in msgs {
+        let reply = infer(&mut ws, m)
+            .await
+            .unwrap_or_else(|e| panic!("a good call failed: {e}"));
+        let (g, b) = parse_reply(&reply);
+        got.push(g);
+        batches.push(b);
+    }
+    let _ = ws.close(None).await;
+    (got, batches)
+}
+
+/// After a text frame: the close frame, code 1011.
+async fn expect_close_1011(ws: &mut Ws, what: &str) {
+    loop {
+        match ws.next().await {
+            Some(Ok(Message::Close(Some(f)))) => {
+                assert_eq!(f.code, CloseCode::Error, "{what}: close code");
+                // Read on, so the client answers the close and the server
+                // sees the connection end.
+                while let Some(Ok(_)) = ws.next().await {}
+                return;
+            }
+            Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
+            other => panic!("{what}: expected close 1011, got {other:?}"),
+        }
+    }
+}
+
+#[test]
+fn eight_clients_each_get_their_own_episode() {
+    let _turn = turn();
+    for (name, gpu) in backends() {
+        let cfg = config(&gpu, PolicyPreset::Libero);
+        let scripts: Vec<_> = (0..8).map(|c| script(c, 8)).collect();
+        let want = expected(&cfg, &scripts);
+        let server = Server::start(cfg).expect("server starts");
+        let addr = server.addr();
+        let rt = runtime();
+        let results = rt.block_on(async {
+            let tasks: Vec<_> = scripts
+                .iter()
+                .cloned()
+                .map(|s| tokio::spawn(run_script(addr, None, s)))
+                .collect();
+            let mut out = Vec::new();
+            for t in tasks {
+                out.push(t.await.expect("client task"));
+            }
+            out
+        });
+        let mut max_batch = 0;
+        for (c, ((got, batches), want)) in results.into_iter().zip(&want).enumerate() {
+            assert_eq!(
+                &got, want,
+                "{name}: client {c}'s replies differ from stepping it alone"
+            );
+            assert_eq!(
+                got[0].shape,
+                vec![8, 7],
+                "{name}: LIBERO actions are [H, 7]"
+            );
+            max_batch = max_batch.max(*batches.iter().max().unwrap());
+        }
+        // The kinds and resets show the episode rules were exercised.
+        assert!(
+            want[0].iter().any(|g| g.kind == "fast")
+                && want[0][6].new_episode
+                && want[0][4].new_episode
+        );
+        assert!(
+            max_batch > 1,
+            "{name}: 8 concurrent clients never shared a submission"
+        );
+        server.stop();
+        eprintln!(
+            "{name}: 8 clients × 8 calls equal stepping each alone (largest batch {max_batch})"
+        );
+    }
+}
+
+/// A connection that sends `msg` and must get a text frame containing
+/// `want`, then close 1011.
+async fn bad_call(addr: SocketAddr, key: Option<&str>, msg: Message, want: &str) {
+    let mut ws = connect(addr, key).await.expect("connect");
+    // A message larger than the socket buffers may fail to send once the
+    // server has refused it; the error frames still arrive.
+    let _ = ws.send(msg).await;
+    let text = loop {
+        match ws.next().await {
+            Some(Ok(Message::Text(t))) => break t.to_string(),
+            Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
+            other => panic!("expected a text frame naming `{want}`, got {other:?}"),
+        }
+    };
+    assert!(
+        text.contains(want),
+        "the error `{text}` does not say `{want}`"
+    );
+    assert!(
+        !text.contains("panicked") && !text.contains("src/"),
+        "no traces: {text}"
+    );
+    expect_close_1011(&mut ws, want).await;
+    eprintln!("  client sees: {text}");
+}
+
+#[test]
+fn bad_input_ends_only_its_connection() {
+    let _turn = turn();
+    for (name, gpu) in backends() {
+        let mut cfg = config(&gpu, PolicyPreset::Libero);
+        cfg.limits.max_message_bytes = 1 << 20;
+        cfg.api_key = Some("s3cret".into());
+        let key = Some("s3cret");
+        let scripts: Vec<_> = (0..2).map(|c| script(10 + c, 10)).collect();
+        let want = expected(&cfg, &scripts);
+        let server = Server::start(cfg).expect("server starts");
+        let addr = server.addr();
+        let rt = runtime();
+        rt.block_on(async {
+            let good: Vec<_> = scripts
+                .iter()
+                .cloned()
+                .map(|s| tokio::spawn(async move { run_script(addr, key, s).await }))
+                .collect();
+            let mut g = Gen(7);
+            let ok = libero(&mut g, "pick", vec![]);
+            let with = |key: &str, v: Value| {
+                let mut o = ok.clone();
+                if let Value::Map(m) = &mut o {
+                    m.insert(key.to_string(), v);
+                }
+                Message::binary(pack(&o))
+            };
+            let without = |key: &str| {
+                let mut o = ok.clone();
+                if let Value::Map(m) = &mut o {
+                    m.remove(key);
+                }
+                Message::binary(pack(&o))
+            };
+            let cases: Vec<(&str, Message, &str)> = vec![
+                (
+                    "malformed msgpack",
+                    Message::binary(vec![0x85, 0xa3, b'a']),
+                    "not valid msgpack",
+                ),
+                (
+                    "not a map",
+                    Message::binary(pack(&Value::Int(3))),
+                    "is a msgpack map",
+                ),
+                (
+                    "complex dtype",
+                    with(
+                        "observation/state",
+                        Value::Array(Array::new("<c8", vec![8], vec![0; 64])),
+                    ),
+                    "is complex",
+                ),
+                (
+                    "int32 image",
+                    with(
+                        "observation/image",
+                        Value::Array(Array::new("<i4", vec![4, 4, 3], vec![0; 192])),
+                    ),
+                    "neither uint8 nor float",
+                ),
+                (
+                    "short state",
+                    with(
+                        "observation/state",
+                        Value::Array(Array::from_f32(vec![7], &[0.0; 7])),
+                    ),
+                    "expected 8 values, got 7",
+                ),
+                (
+                    "2-D image",
+                    with(
+                        "observation/image",
+                        Value::Array(Array::from_u8(vec![8, 8], &[0; 64])),
+                    ),
+                    "is not HWC or CHW",
+                ),
+                (
+                    "data short of its shape",
+                    with(
+                        "observation/state",
+                        Value::Array(Array::new("<f4", vec![8], vec![0; 30])),
+                    ),
+                    "30 bytes of data",
+                ),
+                (
+                    "NaN state",
+                    with(
+                        "observation/state",
+                        Value::Array(Array::from_f32(vec![8], &[f32::NAN; 8])),
+                    ),
+                    "not finite",
+                ),
+                (
+                    "NaN noise",
+                    with(
+                        "noise",
+                        Value::Array(Array::from_f32(vec![8, 32], &[f32::NAN; 256])),
+                    ),
+                    "not finite",
+                ),
+                (
+                    "noise of the wrong shape",
+                    with(
+                        "noise",
+                        Value::Array(Array::from_f32(vec![8, 7], &[0.0; 56])),
+                    ),
+                    "must be a float array [8, 32]",
+                ),
+                (
+                    "reset not a bool",
+                    with("reset", Value::str("yes")),
+                    "must be true or false",
+                ),
+                (
+                    "missing key",
+                    without("observation/wrist_image"),
+                    "no key `observation/wrist_image`",
+                ),
+                (
+                    "oversized frame",
+                    Message::binary(vec![0u8; 2 << 20]),
+                    "over the 1048576-byte limit",
+                ),
+                ("text frame", Message::text("hello"), "got a text frame"),
+            ];
+            for (what, msg, want) in cases {
+                eprintln!("{name}: {what}");
+                bad_call(addr, key, msg, want).await;
+            }
+            // A wrong or missing key is refused at the handshake.
+            for k in [Some("wrong"), None] {
+                match connect(addr, k).await {
+                    Err(WsError::Http(r)) => {
+                        assert_eq!(r.status(), 401);
+                        let body =
+                            String::from_utf8_lossy(r.body().as_deref().unwrap_or(&[])).to_string();
+                        assert!(body.contains("API key"), "{body}");
+                        eprintln!("{name}: API key {k:?}: HTTP 401 `{}`", body.trim());
+                    }
+                    other => panic!("API key {k:?} was not refused: {:?}", other.map(|_| ())),
+                }
+            }
+            // A client killed in mid-call: its call is queued or running
+            // when the socket goes.
+            for _ in 0..3 {
+                let mut ws = connect(addr, key).await.expect("connect");
+                ws.send(Message::binary(pack(&ok))).await.unwrap();
+                drop(ws);
+            }
+            // The server still serves: a fresh client's first call.
+            let mut ws = connect(addr, key).await.expect("connect after the faults");
+            infer(&mut ws, pack(&ok))
+                .await
+                .expect("a call after the faults");
+            for (c, (t, want)) in good.into_iter().zip(&want).enumerate() {
+                let (got, _) = t.await.expect("good client");
+                assert_eq!(&got, want, "{name}: good client {c}'s results changed");
+            }
+        });
+        server.stop();
+    }
+}
+
+#[test]
+fn bounds_refuse_with_a_reason() {
+    let _turn = turn();
+    for (name, gpu) in backends() {
+        let mut cfg = config(&gpu, PolicyPreset::Droid);
+        cfg.limits.max_connections = 1;
+        cfg.limits.idle_timeout = Duration::from_millis(1500);
+        let server = Server::start(cfg).expect("server starts");
+        let addr = server.addr();
+        runtime().block_on(async {
+            let mut first = connect(addr, None).await.expect("first connection");
+            match connect(addr, None).await {
+                Err(WsError::Http(r)) => {
+                    assert_eq!(r.status(), 503);
+                    let body =
+                        String::from_utf8_lossy(r.body().as_deref().unwrap_or(&[])).to_string();
+                    assert!(body.contains("--max-connections"), "{body}");
+                    eprintln!(
+                        "{name}: over the connection bound: HTTP 503 `{}`",
+                        body.trim()
+                    );
+                }
+                other => panic!(
+                    "a second connection was not refused: {:?}",
+                    other.map(|_| ())
+                ),
+            }
+            // Idle: no call for the timeout closes the connection, saying so.
+            match first.next().await {
+                Some(Ok(Message::Text(t))) => {
+                    assert!(t.contains("--idle-timeout"), "{t}");
+                    eprintln!("{name}: idle: `{t}`");
+                }
+                other => panic!("expected the idle message, got {other:?}"),
+            }
+            expect_close_1011(&mut first, "idle").await;
+            // Its slot is free again.
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            connect(addr, None)
+                .await
+                .expect("a connection after the idle one closed");
+            // /healthz, as openpi's server answers it.
+            use tokio::io::{AsyncReadExt, AsyncWriteExt};
+            let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+            s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+                .await
+                .unwrap();
+            let mut resp = String::new();
+            s.read_to_string(&mut resp).await.unwrap();
+            assert!(
+                resp.starts_with("HTTP/1.1 200") && resp.ends_with("\r\n\r\nOK\n"),
+                "{resp}"
+            );
+        });
+        server.stop();
+    }
+}
+
+fn rss_kib() -> u64 {
+    let s = std::fs::read_to_string("/proc/self/status").expect("/proc/self/status");
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmRSS")
+}
+
+#[test]
+fn soak_keeps_memory_flat() {
+    let _turn = turn();
+    let default = if std::env::var_os("CI").is_some() {
+        100
+    } else {
+        500
+    };
+    let calls: usize = std::env::var("D2VLA_SOAK_CALLS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default);
+    let (name, gpu) = backends().remove(0);
+    let server = Server::start(config(&gpu, PolicyPreset::Libero)).expect("server starts");
+    let addr = server.addr();
+    let rt = runtime();
+    let (warm, end) = rt.block_on(async {
+        let warmup = 20.min(calls / 5);
+        let barrier = std::sync::Arc::new(tokio::sync::Barrier::new(5));
+        let tasks: Vec<_> = (0..4)
+            .map(|c| {
+                let barrier = barrier.clone();
+                tokio::spawn(async move {
+                    let mut ws = connect(addr, None).await.expect("connect");
+                    let mut g = Gen(50 + c);
+                    for i in 0..calls {
+                        if i == warmup {
+                            barrier.wait().await;
+                        }
+                        // Every call a new observation; an episode per 40 calls.
+                        let extra = if i % 40 == 39 {
+                            vec![("reset", Value::Bool(true))]
+                        } else {
+                            vec![]
+                        };
+                        let msg = pack(&libero(&mut g, "soak", extra));
+                        let reply = infer(&mut ws, msg)
+                            .await
+                            .unwrap_or_else(|e| panic!("soak call {i}: {e}"));
+                        parse_reply(&reply);
+                    }
+                })
+            })
+            .collect();
+        barrier.wait().await;
+        let warm = rss_kib();
+        for t in tasks {
+            t.await.expect("soak client");
+        }
+        (warm, rss_kib())
+    });
+    server.stop();
+    let grew = end as i64 - warm as i64;
+    eprintln!("{name}: soak 4 × {calls} calls: RSS {warm} KiB after the warmup, {end} KiB at the end ({grew:+} KiB)");
+    assert!(
+        grew < 16 * 1024,
+        "the server's memory grew by {grew} KiB over the soak"
+    );
+}
