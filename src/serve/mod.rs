@@ -441,7 +441,7 @@ async fn session(app: &App, socket: &mut WebSocket, id: u64) -> Result<(), Serve
                     Err(_) => {
                         return Err(ServeError::Limit(format!(
                             "closed after {} s without a call (--idle-timeout)",
-                            idle.as_secs()
+                            idle.as_secs_f64()
                         )))
                     }
                     Ok(None) => return Ok(()),
