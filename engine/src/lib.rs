@@ -14,10 +14,12 @@ pub mod norm_stats;
 pub mod options;
 pub mod policy;
 pub mod progress;
+pub mod prompt;
 pub mod reference;
 pub mod replay;
 mod slow_pass;
 pub mod value;
+pub mod tokenizer;
 
 pub use checkpoint::{
     checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType,
@@ -33,5 +35,7 @@ pub use norm_stats::{NormStats, StatsKey};
 pub use options::{EngineOptions, Mode, PerConsumer};
 pub use policy::{OwnedFrame, Policy, PolicyInput, PolicyPreset};
 pub use progress::Progress;
+pub use prompt::{encode_prompt, Prompt, PromptFormat};
 pub use replay::{replay, EpisodeFile, EpisodeImages, Prompts, ReplayOutput, Trace};
+pub use tokenizer::Tokenizer;
 pub use value::{Array, Value};
