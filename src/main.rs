@@ -264,9 +264,12 @@ struct ServeArgs {
     /// Model preset of a checkpoint without `d2vla.config` metadata (an openpi one).
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
     preset: Option<String>,
-    /// The checkpoint's SentencePiece tokenizer (`paligemma_tokenizer.model`).
+    /// The checkpoint's SentencePiece tokenizer (`paligemma_tokenizer.model`) [serve-bench: tests/fixtures/tokenizer/test.model].
     #[arg(long)]
     tokenizer: Option<PathBuf>,
+    /// The prompt format: text or pi05-state [default: the preset's; text for a D²-VLA checkpoint].
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(["text", "pi05-state"]))]
+    prompt_format: Option<String>,
     /// openpi's norm_stats.json for the robot [serve-bench: q01 = −1, q99 = 1].
     #[arg(long)]
     norm_stats: Option<PathBuf>,
@@ -288,11 +291,17 @@ struct ServeArgs {
 }
 
 impl ServeArgs {
-    fn config(&self, checkpoint: PathBuf, norm_stats: PathBuf) -> Res<d2vla::serve::ServeConfig> {
+    fn config(
+        &self,
+        checkpoint: PathBuf,
+        tokenizer: PathBuf,
+        norm_stats: PathBuf,
+    ) -> Res<d2vla::serve::ServeConfig> {
         Ok(d2vla::serve::ServeConfig {
             checkpoint,
             checkpoint_preset: self.preset.clone(),
-            tokenizer: self.tokenizer.clone(),
+            tokenizer,
+            prompt_format: self.prompt_format.as_deref().map(str::parse).transpose()?,
             norm_stats,
             policy: self.policy.parse()?,
             mode: parse_mode(&self.mode)?,
@@ -326,7 +335,10 @@ fn serve_cmd(
     let Some(norm_stats) = args.norm_stats.clone() else {
         return fail("serve needs --norm-stats (openpi's norm_stats.json for the robot)");
     };
-    let mut config = args.config(checkpoint, norm_stats)?;
+    let Some(tokenizer) = args.tokenizer.clone() else {
+        return fail("serve needs --tokenizer (the checkpoint's SentencePiece model)");
+    };
+    let mut config = args.config(checkpoint, tokenizer, norm_stats)?;
     if !offline.is_empty() {
         let robot = config.robot()?;
         let (_gpu, engine) = config.load_engine()?;
@@ -369,6 +381,9 @@ fn serve_cmd(
     Ok(())
 }
 
+/// serve-bench's default tokenizer.
+const TEST_TOKENIZER: &[u8] = include_bytes!("../tests/fixtures/tokenizer/test.model");
+
 fn serve_bench_cmd(
     args: &ServeArgs,
     clients: &[usize],
@@ -404,7 +419,17 @@ fn serve_bench_cmd(
             p
         }
     };
-    let config = args.config(checkpoint, norm_stats)?;
+    let tokenizer = match &args.tokenizer {
+        Some(p) => p.clone(),
+        None => {
+            // The 300-piece test tokenizer fits the tiny checkpoint's vocabulary.
+            let p = dir.join("test.model");
+            std::fs::write(&p, TEST_TOKENIZER)
+                .map_err(|e| Failure(format!("{}: {e}", p.display())))?;
+            p
+        }
+    };
+    let config = args.config(checkpoint, tokenizer, norm_stats)?;
     let mut levels = vec![d2vla::serve::bench::alone(&config, warmup, calls)?];
     for &n in clients {
         levels.push(d2vla::serve::bench::served(&config, n, warmup, calls)?);

@@ -79,7 +79,8 @@ fn config(gpu: &GpuOptions, policy: PolicyPreset) -> ServeConfig {
     ServeConfig {
         checkpoint: checkpoint(),
         checkpoint_preset: None,
-        tokenizer: tokenizer.is_file().then_some(tokenizer),
+        tokenizer,
+        prompt_format: None,
         norm_stats: root.join(format!("tests/fixtures/policy/{policy}_norm_stats.json")),
         policy,
         mode: Mode::D2vla,

@@ -102,7 +102,7 @@ pub fn alone(config: &ServeConfig, warmup: usize, calls: usize) -> Result<Level,
     for i in 0..warmup + calls {
         let t0 = Instant::now();
         let req = protocol::decode_request(&msg, cfg.action_horizon, cfg.action_dim)?;
-        let call = robot.prepare(&cfg, &req.obs)?;
+        let call = robot.prepare(&req.obs)?;
         let ep = match &mut episode {
             Some(ep) => ep,
             None => episode.insert(engine.start_episode(&call.ids)?),

@@ -38,7 +38,7 @@ use crate::engine::config::ModelConfig;
 use crate::engine::model::ModelOptions;
 use crate::engine::{
     CallKind, Checkpoint, Engine, EngineError, EngineOptions, Mode, NormStats, Policy,
-    PolicyPreset, Value,
+    PolicyPreset, PromptFormat, Tokenizer, Value,
 };
 use crate::kernels::{Gpu, GpuOptions};
 
@@ -108,7 +108,10 @@ pub struct ServeConfig {
     pub checkpoint: PathBuf,
     /// The model preset of a checkpoint without `d2vla.config` (openpi's).
     pub checkpoint_preset: Option<String>,
-    pub tokenizer: Option<PathBuf>,
+    /// The checkpoint's SentencePiece model.
+    pub tokenizer: PathBuf,
+    /// `None`: the preset's (or `text` for a D²-VLA checkpoint).
+    pub prompt_format: Option<PromptFormat>,
     pub norm_stats: PathBuf,
     pub policy: PolicyPreset,
     pub mode: Mode,
@@ -132,13 +135,19 @@ impl ServeConfig {
         }
     }
 
-    /// The policy with its norm stats and the tokenizer.
+    /// The policy with its norm stats and the tokenizer, for the
+    /// checkpoint's sizes.
     pub fn robot(&self) -> Result<Robot, ServeError> {
         let start = |what: &str, e: EngineError| ServeError::Start(format!("{what}: {e}"));
         let stats = NormStats::load(&self.norm_stats)
             .map_err(|e| start(&format!("--norm-stats {}", self.norm_stats.display()), e))?;
         let policy = Policy::new(self.policy, stats).map_err(|e| start("--norm-stats", e))?;
-        Robot::new(policy, self.tokenizer.as_deref()).map_err(|e| start("--tokenizer", e))
+        let tokenizer = Tokenizer::load(&self.tokenizer)
+            .map_err(|e| start(&format!("--tokenizer {}", self.tokenizer.display()), e))?;
+        let ckpt = Checkpoint::open(&self.checkpoint, self.checkpoint_preset.as_deref())
+            .map_err(|e| ServeError::Start(e.to_string()))?;
+        Robot::new(policy, tokenizer, self.prompt_format, ckpt.config())
+            .map_err(|e| start("--tokenizer", e))
     }
 
     /// Opens the GPU and loads the engine (on the calling thread).
@@ -496,7 +505,7 @@ async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<Reply, ServeError> {
     let (robot, cfg) = (app.robot.clone(), app.cfg.clone());
     let (reset, noise, call) = tokio::task::spawn_blocking(move || {
         let req = protocol::decode_request(&bytes, cfg.action_horizon, cfg.action_dim)?;
-        let call = robot.prepare(&cfg, &req.obs)?;
+        let call = robot.prepare(&req.obs)?;
         Ok::<_, ServeError>((req.reset, req.noise, call))
     })
     .await
@@ -565,7 +574,7 @@ pub fn offline(
         let at = |e: ServeError| ServeError::Input(format!("message {i}: {e}"));
         let req =
             protocol::decode_request(bytes, cfg.action_horizon, cfg.action_dim).map_err(at)?;
-        let call = robot.prepare(cfg, &req.obs).map_err(|e| at(e.into()))?;
+        let call = robot.prepare(&req.obs).map_err(|e| at(e.into()))?;
         let new = match &mut episode {
             Some((_, p)) if !req.reset && *p == call.input.prompt => false,
             Some((ep, p)) => {

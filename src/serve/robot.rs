@@ -1,105 +1,125 @@
-//! TEMPORARY shim of the lead's `engine::robot` (common.md, "Update"), with
-//! its agreed signatures, until main has the tokenizer, the GPU resize and
-//! `Robot`: the prompt is encoded byte by byte into the vocabulary (not
-//! SentencePiece) and frames are resized on the CPU by nearest neighbour
-//! into model-space images (not openpi's resize). The server and its tests
-//! only rely on the interface; replace this file with the real `Robot`
-//! after the merge.
-
-use std::path::Path;
+//! TEMPORARY: a copy of the lead's `engine/src/robot.rs` (common.md,
+//! "Update"; not yet on main), so the server runs the real per-call path —
+//! the checkpoint's tokenizer, the prompt format, camera frames resized on
+//! the GPU — until main has `d2vla_engine::robot`. Then this file goes and
+//! `serve/mod.rs` takes `crate::engine::robot::{Robot, RobotCall}`.
+//!
+//! A robot's call end to end, as openpi's policy pipeline runs it
+//! (OPENPI.md §1): an observation map in a preset's keys → the policy's
+//! input transform → this call's instruction ids → an engine step on the
+//! camera frames as they came → the policy's output transform (robot
+//! units, `[H, D_robot]`).
 
 use crate::engine::config::ModelConfig;
-use crate::engine::{ActionChunk, EngineError, Observation, Policy, PolicyInput, Result, Value};
+use crate::engine::episode::{ActionChunk, Frame, Observation};
+use crate::engine::error::{EngineError, Result};
+use crate::engine::policy::{Policy, PolicyInput};
+use crate::engine::prompt::{encode_prompt, PromptFormat};
+use crate::engine::tokenizer::Tokenizer;
+use crate::engine::value::Value;
 
-/// A policy preset with the checkpoint's tokenizer.
-#[derive(Clone, Debug)]
+/// A policy preset, the checkpoint's tokenizer and prompt format, for one
+/// checkpoint's sizes.
 pub struct Robot {
     policy: Policy,
+    tokenizer: Tokenizer,
+    format: PromptFormat,
+    config: ModelConfig,
 }
 
-/// One call, prepared: the policy's inputs, this call's prompt ids.
+/// One call's inputs, prepared: the policy's input and the call's ids.
 #[derive(Clone, Debug)]
 pub struct RobotCall {
     pub input: PolicyInput,
+    /// The instruction ids (BOS first, at most S).
     pub ids: Vec<u32>,
-    /// Set when the prompt was cut to the instruction slots.
+    /// Set when the prompt was cut to the instruction slots (openpi's
+    /// warning), for the caller to show.
     pub warning: Option<String>,
-    images: Vec<f32>,
 }
 
 impl Robot {
-    pub fn new(policy: Policy, _tokenizer: Option<&Path>) -> Result<Robot> {
-        Ok(Robot { policy })
+    /// `format`: the prompt format (`None`: the preset's — `pi05-state` for
+    /// DROID and ALOHA, `text` for LIBERO — or `text` for a D²-VLA
+    /// checkpoint, whose state goes to its state token and whose prompt is
+    /// the task only). The tokenizer's ids must fit the checkpoint's
+    /// vocabulary.
+    pub fn new(
+        policy: Policy,
+        tokenizer: Tokenizer,
+        format: Option<PromptFormat>,
+        config: &ModelConfig,
+    ) -> Result<Robot> {
+        tokenizer.check_vocab(config.vlm.vocab)?;
+        let format = match (format, config.state_token) {
+            (Some(PromptFormat::Pi05State), true) => {
+                return Err(EngineError::Config(
+                    "a D²-VLA checkpoint (with state_proj) takes the task text only: its state goes to the state token (use the text prompt format)"
+                        .into(),
+                ))
+            }
+            (Some(f), _) => f,
+            (None, true) => PromptFormat::Text,
+            (None, false) => policy.preset().prompt_format().parse()?,
+        };
+        Ok(Robot {
+            policy,
+            tokenizer,
+            format,
+            config: config.clone(),
+        })
     }
 
     pub fn policy(&self) -> &Policy {
         &self.policy
     }
 
-    pub fn prepare(&self, cfg: &ModelConfig, obs: &Value) -> Result<RobotCall> {
-        let input = self.policy.input(obs, cfg.action_dim)?;
-        let vocab = cfg.vlm.vocab as u32;
-        let mut ids = vec![1u32];
-        ids.extend(
-            input
-                .prompt
-                .trim()
-                .bytes()
-                .map(|b| 3 + b as u32 % (vocab - 3)),
-        );
-        let warning = (ids.len() > cfg.instruction_slots).then(|| {
-            format!(
-                "the prompt's {} tokens were cut to {}",
-                ids.len(),
-                cfg.instruction_slots
-            )
-        });
-        ids.truncate(cfg.instruction_slots);
-        let side = cfg.vision.image_size;
-        let mut images = Vec::with_capacity(cfg.cameras * 3 * side * side);
-        for f in &input.frames {
-            for c in 0..3 {
-                for y in 0..side {
-                    for x in 0..side {
-                        if f.height == 0 {
-                            images.push(-1.0);
-                            continue;
-                        }
-                        let (sy, sx) = (y * f.height / side, x * f.width / side);
-                        let b = f.data[(sy * f.width + sx) * 3 + c];
-                        images.push(b as f32 / 255.0 * 2.0 - 1.0);
-                    }
-                }
-            }
-        }
-        if input.frames.len() != cfg.cameras {
-            return Err(EngineError::Input(format!(
-                "{} frames for {} cameras",
-                input.frames.len(),
-                cfg.cameras
-            )));
-        }
+    pub fn format(&self) -> PromptFormat {
+        self.format
+    }
+
+    /// The policy's input transform and the call's ids. Bad input is an
+    /// error naming the key; nothing is stepped.
+    pub fn prepare(&self, obs: &Value) -> Result<RobotCall> {
+        let input = self.policy.input(obs, self.config.action_dim)?;
+        let prompt = encode_prompt(
+            &self.tokenizer,
+            self.format,
+            &input.prompt,
+            Some(&input.state_unpadded_normalized),
+            self.config.instruction_slots,
+        )?;
         Ok(RobotCall {
+            warning: prompt.warning(),
+            ids: prompt.ids,
             input,
-            ids,
-            warning,
-            images,
         })
     }
 
+    /// The call's actions in robot units, `[H, D_robot]` (all `H`; a client
+    /// executes the first `E`).
     pub fn finish(&self, call: &RobotCall, chunk: &ActionChunk) -> Result<Vec<f32>> {
-        let horizon = chunk.actions.len() / call.input.state.len();
-        self.policy.output(&call.input, &chunk.actions, horizon)
+        self.policy
+            .output(&call.input, &chunk.actions, self.config.action_horizon)
+    }
+
+    /// Robot-unit actions per row.
+    pub fn action_dims(&self) -> usize {
+        self.policy.preset().action_dims()
     }
 }
 
 impl RobotCall {
+    /// The engine's observation: the frames as they came, the masks, the
+    /// normalized state, the call's ids.
     pub fn observation(&self) -> Observation<'_> {
-        Observation::new(
-            &self.images,
-            &self.input.camera_available,
-            &self.input.state,
-        )
-        .with_prompt(&self.ids)
+        let frames = self
+            .input
+            .frames
+            .iter()
+            .map(|f| Frame::new(&f.data, f.height, f.width))
+            .collect();
+        Observation::frames(frames, &self.input.camera_available, &self.input.state)
+            .with_prompt(&self.ids)
     }
 }

@@ -50,9 +50,8 @@ def serve_args(ckpt, policy):
         "--norm-stats", str(ROOT / "tests" / "fixtures" / "policy" / f"{policy}_norm_stats.json"),
         "--policy", policy,
         "--backend", BACKEND,
+        "--tokenizer", str(TOKENIZER),
     ]
-    if TOKENIZER.is_file():
-        args += ["--tokenizer", str(TOKENIZER)]
     return args
 
 
