@@ -17,7 +17,6 @@
 
 pub mod bench;
 pub mod protocol;
-mod robot;
 mod worker;
 
 use std::net::SocketAddr;
@@ -42,8 +41,8 @@ use crate::engine::{
 };
 use crate::kernels::{Gpu, GpuOptions};
 
+pub use crate::engine::{Robot, RobotCall};
 pub use protocol::{CallInfo, Reply};
-pub use robot::{Robot, RobotCall};
 
 /// What goes wrong serving: the text a client is sent names it.
 #[derive(Debug, thiserror::Error)]

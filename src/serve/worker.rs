@@ -9,9 +9,8 @@ use std::sync::mpsc::{Receiver, TryRecvError};
 
 use tokio::sync::{oneshot, OwnedSemaphorePermit};
 
-use crate::engine::{ActionChunk, CallKind, Engine, EngineError, Episode, Observation};
+use crate::engine::{ActionChunk, CallKind, Engine, EngineError, Episode, Observation, RobotCall};
 
-use super::robot::RobotCall;
 use super::ServeError;
 
 /// What the connections send the worker.
