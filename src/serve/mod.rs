@@ -526,7 +526,7 @@ async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<Reply, ServeError> {
     };
     let gone = || ServeError::Engine("the engine's thread stopped".into());
     app.worker
-        .send(worker::Msg::Call(job))
+        .send(worker::Msg::Call(Box::new(job)))
         .map_err(|_| gone())?;
     let done = rx.await.map_err(|_| gone())??;
     finish(&app.robot, done)

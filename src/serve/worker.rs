@@ -15,7 +15,7 @@ use super::ServeError;
 
 /// What the connections send the worker.
 pub(crate) enum Msg {
-    Call(Job),
+    Call(Box<Job>),
     /// The connection is gone: its episode goes too.
     Close(u64),
 }
@@ -54,7 +54,7 @@ pub(crate) fn work(engine: &Engine, rx: Receiver<Msg>, max_batch: usize) {
         let mut jobs = Vec::new();
         let mut closed = Vec::new();
         let mut take = |m: Msg, jobs: &mut Vec<Job>| match m {
-            Msg::Call(j) => jobs.push(j),
+            Msg::Call(j) => jobs.push(*j),
             Msg::Close(c) => closed.push(c),
         };
         take(first, &mut jobs);
