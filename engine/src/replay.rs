@@ -1085,6 +1085,12 @@ mod tests {
     fn round_trips_and_checks_against_the_model() {
         let f = small();
         let back = EpisodeFile::from_bytes(&f.to_bytes().unwrap(), "x").unwrap();
+        // One prompt for every call is stored as [n]: the writer's S is not kept.
+        assert_eq!(back.slots, f.prompt().len());
+        let back = EpisodeFile {
+            slots: f.slots,
+            ..back
+        };
         assert_eq!(back, f);
         back.check_model(&ModelConfig::tiny(), "x").unwrap();
         let e = back
