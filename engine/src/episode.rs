@@ -143,7 +143,7 @@ pub struct ActionChunk {
 /// let side = cfg.vision.image_size;
 /// let images = vec![0.0f32; cfg.cameras * 3 * side * side]; // [C, 3, side, side] in [-1, 1]
 /// let state = vec![0.0f32; cfg.action_dim];                 // normalized, padded to D
-/// let chunk = episode.step(&Observation { images: &images, camera_available: &[true, true, true], state: &state })?;
+/// let chunk = episode.step(&Observation::new(&images, &[true, true, true], &state))?;
 /// assert_eq!(chunk.actions.len(), cfg.action_horizon * cfg.action_dim);
 /// println!("t = {} ({:?}): {} actions in {:?}", chunk.t, chunk.kind, chunk.actions.len() / cfg.action_dim, chunk.latency);
 /// # Ok(()) }
