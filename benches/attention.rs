@@ -1,35 +1,86 @@
-//! Attention over a read view at the pi05 sizes (one layer: nh 8, nkv 1,
-//! dh 256, P = 968, three historical blocks), at retention ratios 1.0 and
-//! 0.7: the prefill (968 queries) and one expert velocity (26 queries), each
-//! alone and with the ā statistics pass. The history part of the keys
-//! shrinks with the ratio; so should the time.
+//! Attention over a read view, one layer, every version the adapter runs
+//! (`sg`, `sg-split`, `portable`; see kernels/src/attention.rs), at three
+//! model sizes:
+//! - `pi05`: nh 8, nkv 1, dh 256, P = 968, three historical blocks at
+//!   retention ratios 1.0 and 0.7; the prefill (968 queries) and one expert
+//!   velocity (26 queries), each alone and with the ā statistics pass. The
+//!   history part of the keys shrinks with the ratio; so should the time.
+//! - `openpi-tiny`: openpi's own tiny π0.5 (`shared/bench/openpi-tiny.config.json`):
+//!   nh 8, nkv 1, dh 16, P = 800, single-frame (no history): the prefill
+//!   and one velocity of its 10 action tokens.
+//! - `mid`: dh 64, nh 4, nkv 1, P = 400, two historical blocks.
+//!
+//! Case ids are `attention/<backend>/<version>/<size>/<call>/ratio<r>/keys<n>[+stats]`;
+//! filter with words of the id. `D2VLA_BENCH_QUICK=n` times n calls each.
 
 mod common;
 
 use common::{bench, Cost};
-use d2vla::kernels::attention::{self, AttentionArgs, RingLayout};
-use d2vla::kernels::{run, DType, Tensor};
+use d2vla::kernels::attention::{self, AttentionArgs, AttentionVariant, RingLayout};
+use d2vla::kernels::{run, DType, Kernels, Tensor};
 
-const NH: usize = 8;
-const DH: usize = 256;
-const P: usize = 968;
-const VISUAL: usize = 768;
+/// One model size: heads, head dim, block length and its visual part, and
+/// the historical blocks the view holds.
+struct Size {
+    name: &'static str,
+    nh: usize,
+    dh: usize,
+    p: usize,
+    visual: usize,
+    history: usize,
+    /// The expert's action tokens (plus the state token when `state_first`).
+    expert_q: usize,
+    state_first: bool,
+}
 
-/// Three historical blocks at `ratio` (visual tokens kept by a fixed stride
-/// pattern, all 200 instruction slots), plus for the expert the current block.
-fn view(ratio: f64, with_current: bool) -> Vec<u32> {
-    let keep = (ratio * VISUAL as f64 - 1e-9).ceil() as usize;
+const SIZES: [Size; 3] = [
+    Size {
+        name: "pi05",
+        nh: 8,
+        dh: 256,
+        p: 968,
+        visual: 768,
+        history: 3,
+        expert_q: 26,
+        state_first: true,
+    },
+    Size {
+        name: "openpi-tiny",
+        nh: 8,
+        dh: 16,
+        p: 800,
+        visual: 784,
+        history: 0,
+        expert_q: 10,
+        state_first: false,
+    },
+    Size {
+        name: "mid",
+        nh: 4,
+        dh: 64,
+        p: 400,
+        visual: 384,
+        history: 2,
+        expert_q: 26,
+        state_first: true,
+    },
+];
+
+/// `history` blocks at `ratio` (visual tokens kept by a fixed stride
+/// pattern, every instruction slot), plus for the expert the current block.
+fn view(z: &Size, ratio: f64, with_current: bool) -> Vec<u32> {
+    let keep = (ratio * z.visual as f64 - 1e-9).ceil() as usize;
     let mut v = Vec::new();
-    for slot in [1u32, 2, 3] {
-        let mut toks: Vec<u32> = (0..VISUAL as u32)
-            .filter(|t| (*t as usize * keep) % VISUAL < keep)
+    for slot in 1..=z.history as u32 {
+        let mut toks: Vec<u32> = (0..z.visual as u32)
+            .filter(|t| (*t as usize * keep) % z.visual < keep)
             .collect();
         toks.truncate(keep);
-        toks.extend(VISUAL as u32..P as u32);
+        toks.extend(z.visual as u32..z.p as u32);
         v.extend(toks.iter().flat_map(|&t| [slot, t]));
     }
     if with_current {
-        v.extend((0..P as u32).flat_map(|t| [0, t]));
+        v.extend((0..z.p as u32).flat_map(|t| [0, t]));
     }
     v
 }
@@ -69,77 +120,104 @@ fn quick(id: &str, cost: Cost, f: &mut dyn FnMut()) {
 fn main() {
     let quick_mode = std::env::var_os("D2VLA_BENCH_QUICK").is_some();
     let mut c = common::criterion();
-    for (name, k) in common::backends() {
-        let gpu = k.gpu();
-        let ring_len = 4 * P * DH;
-        let ring = Tensor::from_f32(gpu, &[2 * ring_len], &vec![0.01; 2 * ring_len]).unwrap();
-        for (call, nq, state_first) in [("prefill", P, false), ("expert", 26, true)] {
-            let q = Tensor::from_f32(gpu, &[nq, NH, DH], &vec![0.02; nq * NH * DH]).unwrap();
-            let own = Tensor::from_f32(gpu, &[2 * nq * DH], &vec![0.03; 2 * nq * DH]).unwrap();
-            let rank =
-                Tensor::from_u32(gpu, &[nq], &attention::own_ranks(&vec![true; nq])).unwrap();
-            let out = Tensor::zeros(gpu, &[nq, NH, DH], DType::F32).unwrap();
-            let lse = Tensor::zeros(gpu, &[nq, NH], DType::F32).unwrap();
-            let cap = 4 * P;
-            let rope = Tensor::from_f32(
-                gpu,
-                &[cap + nq, DH],
-                &attention::rope_table(10000.0, DH, cap + nq),
-            )
-            .unwrap();
-            let a_sum = Tensor::zeros(gpu, &[cap + nq], DType::F32).unwrap();
-            for ratio in [1.0, 0.7] {
-                let mut pairs = view(ratio, call == "expert");
-                let n_view = pairs.len() / 2;
-                pairs.resize(2 * cap, 0);
-                let view_t = Tensor::from_u32(gpu, &[cap, 2], &pairs).unwrap();
-                let len_t = Tensor::from_u32(gpu, &[1], &[n_view as u32]).unwrap();
-                let args = AttentionArgs {
-                    q: &q,
-                    ring: &ring,
-                    ring_layout: RingLayout {
-                        slots: 4,
-                        positions: P,
-                        k_offset: 0,
-                        v_offset: ring_len,
-                    },
-                    own: &own,
-                    own_k_offset: 0.into(),
-                    own_v_offset: (nq * DH).into(),
-                    view: &view_t,
-                    view_len: &len_t,
-                    view_capacity: cap,
-                    own_rank: &rank,
-                    rope: &rope,
-                    heads: NH,
-                    kv_heads: 1,
-                    head_dim: DH,
-                    state_first,
-                    out: &out,
-                    lse: &lse,
-                };
-                let keys = n_view + nq;
-                let main = attention::attention(&k, &args).unwrap();
-                let stats = attention::attention_stats(&k, &args, &a_sum, 0).unwrap();
-                // Bytes: each K/V row is read once per tile of 8 query rows.
-                let reads = (keys * 2 * DH * 4) as f64 * (nq * NH).div_ceil(8) as f64;
-                let cost = Cost {
-                    flops: attention::flops(nq, NH, DH, keys),
-                    bytes: reads,
-                };
-                let cost2 = Cost {
-                    flops: cost.flops * 1.5,
-                    bytes: cost.bytes * 1.5,
-                };
-                let id = format!("attention/{name}/{call}/ratio{ratio}/keys{keys}");
-                let id2 = format!("{id}+stats");
-                if quick_mode {
-                    quick(&id, cost, &mut || run(gpu, &[&main]).unwrap());
-                    quick(&id2, cost2, &mut || run(gpu, &[&main, &stats]).unwrap());
-                    continue;
+    for (name, base) in common::backends() {
+        let gpu = base.gpu();
+        let versions: Vec<(&str, Kernels)> = [
+            AttentionVariant::Subgroup,
+            AttentionVariant::SubgroupSplit,
+            AttentionVariant::Portable,
+        ]
+        .into_iter()
+        .filter(|v| v.check(gpu).is_ok())
+        .map(|v| {
+            let k = Kernels::new(gpu)
+                .unwrap()
+                .with_attention_variant(v)
+                .unwrap();
+            (v.name(), k)
+        })
+        .collect();
+        for z in &SIZES {
+            let (nh, dh, p) = (z.nh, z.dh, z.p);
+            let slots = z.history + 1;
+            let ring_len = slots * p * dh;
+            let ring = Tensor::from_f32(gpu, &[2 * ring_len], &vec![0.01; 2 * ring_len]).unwrap();
+            let ratios: &[f64] = if z.history == 0 { &[1.0] } else { &[1.0, 0.7] };
+            for (call, nq, state_first) in
+                [("prefill", p, false), ("expert", z.expert_q, z.state_first)]
+            {
+                let q = Tensor::from_f32(gpu, &[nq, nh, dh], &vec![0.02; nq * nh * dh]).unwrap();
+                let own = Tensor::from_f32(gpu, &[2 * nq * dh], &vec![0.03; 2 * nq * dh]).unwrap();
+                let rank =
+                    Tensor::from_u32(gpu, &[nq], &attention::own_ranks(&vec![true; nq])).unwrap();
+                let out = Tensor::zeros(gpu, &[nq, nh, dh], DType::F32).unwrap();
+                let lse = Tensor::zeros(gpu, &[nq, nh], DType::F32).unwrap();
+                let cap = slots * p;
+                let rope = Tensor::from_f32(
+                    gpu,
+                    &[cap + nq, dh],
+                    &attention::rope_table(10000.0, dh, cap + nq),
+                )
+                .unwrap();
+                let a_sum = Tensor::zeros(gpu, &[cap + nq], DType::F32).unwrap();
+                for &ratio in ratios {
+                    let mut pairs = view(z, ratio, call == "expert");
+                    let n_view = pairs.len() / 2;
+                    pairs.resize(2 * cap, 0);
+                    let view_t = Tensor::from_u32(gpu, &[cap, 2], &pairs).unwrap();
+                    let len_t = Tensor::from_u32(gpu, &[1], &[n_view as u32]).unwrap();
+                    let args = AttentionArgs {
+                        q: &q,
+                        ring: &ring,
+                        ring_layout: RingLayout {
+                            slots,
+                            positions: p,
+                            k_offset: 0,
+                            v_offset: ring_len,
+                        },
+                        own: &own,
+                        own_k_offset: 0.into(),
+                        own_v_offset: (nq * dh).into(),
+                        view: &view_t,
+                        view_len: &len_t,
+                        view_capacity: cap,
+                        own_rank: &rank,
+                        rope: &rope,
+                        heads: nh,
+                        kv_heads: 1,
+                        head_dim: dh,
+                        state_first,
+                        out: &out,
+                        lse: &lse,
+                    };
+                    let keys = n_view + nq;
+                    // Bytes: each K/V row is read once per tile of 16 query rows.
+                    let reads = (keys * 2 * dh * 4) as f64 * (nq * nh).div_ceil(16) as f64;
+                    let cost = Cost {
+                        flops: attention::flops(nq, nh, dh, keys),
+                        bytes: reads,
+                    };
+                    let cost2 = Cost {
+                        flops: cost.flops * 1.5,
+                        bytes: cost.bytes * 1.5,
+                    };
+                    for (version, k) in &versions {
+                        let main = attention::attention(k, &args).unwrap();
+                        let stats = attention::attention_stats(k, &args, &a_sum, 0).unwrap();
+                        let id = format!(
+                            "attention/{name}/{version}/{}/{call}/ratio{ratio}/keys{keys}",
+                            z.name
+                        );
+                        let id2 = format!("{id}+stats");
+                        if quick_mode {
+                            quick(&id, cost, &mut || run(gpu, &[&main]).unwrap());
+                            quick(&id2, cost2, &mut || run(gpu, &[&main, &stats]).unwrap());
+                            continue;
+                        }
+                        bench(&mut c, &id, cost, || run(gpu, &[&main]).unwrap());
+                        bench(&mut c, &id2, cost2, || run(gpu, &[&main, &stats]).unwrap());
+                    }
                 }
-                bench(&mut c, &id, cost, || run(gpu, &[&main]).unwrap());
-                bench(&mut c, &id2, cost2, || run(gpu, &[&main, &stats]).unwrap());
             }
         }
     }

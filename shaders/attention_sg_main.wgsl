@@ -8,6 +8,10 @@
 // then invocation i accumulates output vec4 i of all 16 rows over the tile's
 // 64 keys (online softmax). Three barriers per tile.
 
+// Subgroups per key group of the P·V (1, 2, 4 or 8; at least dh/32): set by
+// the host from the head dim.
+override PV_GROUP: u32 = 8u;
+
 @group(0) @binding(8) var<storage, read_write> out: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> lse: array<f32>;
 
@@ -69,10 +73,18 @@ fn sg_tile(own: bool, j0: u32, st: State, lid: u32, lane: u32, kvh: u32, n_view:
                   subgroupAdd(sred[32u + lane * 4u + 2u]), subgroupAdd(sred[32u + lane * 4u + 3u]));
     let l_new = R16(st.l.a * alpha.a + sum.a, st.l.b * alpha.b + sum.b,
                     st.l.c * alpha.c + sum.c, st.l.d * alpha.d + sum.d);
-    // P·V: invocation lid owns output vec4 lid of every row.
-    let d = min(lid, chunks() - 1u);
+    // P·V in key groups of PV_GROUP subgroups: group kg sums the tile's keys
+    // kg·8·PV_GROUP … (kg+1)·8·PV_GROUP − 1 and invocation lid owns output
+    // vec4 lid % (8·PV_GROUP) of every row (lanes past the head's vec4s
+    // repeat the last one; their sums are dropped). PV_GROUP = 8: one group,
+    // every invocation over all 64 keys (the first version); smaller heads
+    // take fewer subgroups per group, so no lane sums a vec4 nobody needs.
+    let glanes = 8u * PV_GROUP;
+    let kg0 = (lid / glanes) * glanes;
+    let d = min(lid % glanes, chunks() - 1u);
     var o = acc_scale(st.o, alpha);
-    for (var k0 = 0u; k0 < SK; k0 += 8u) {
+    for (var i = 0u; i < glanes; i += 8u) {
+        let k0 = kg0 + i;
         let kb = sv[k0 + lane];
         let pa = sp[(k0 + lane) * 4u];
         let pb = sp[(k0 + lane) * 4u + 1u];
@@ -112,6 +124,45 @@ fn sg_store(row0: u32, r: u32, kvh: u32, lid: u32, ok: u32, o: vec4<f32>, l: f32
     if (lid == 0u) { lse[qi * p.nh + h] = select(NEG_INF, m + log(l), valid); }
 }
 
+// With several key groups (PV_GROUP < 8): each group's partial sums of
+// every row go through workgroup memory (`sq`, whose queries are no longer
+// read), and invocation e sums element e of the rows' outputs over the groups.
+fn sg_store_groups(row0: u32, kvh: u32, lid: u32, ok: u32, o: Acc16, l: R16, m: R16) {
+    let glanes = 8u * PV_GROUP;
+    let groups = 8u / PV_GROUP;
+    let ch = chunks();
+    let gl = lid % glanes;
+    let at = (lid / glanes) * SR * ch + gl;
+    workgroupBarrier();   // every subgroup is done reading sq
+    if (gl < ch) {
+        sq[at] = o.o0; sq[at + ch] = o.o1; sq[at + 2u * ch] = o.o2; sq[at + 3u * ch] = o.o3;
+        sq[at + 4u * ch] = o.o4; sq[at + 5u * ch] = o.o5; sq[at + 6u * ch] = o.o6; sq[at + 7u * ch] = o.o7;
+        sq[at + 8u * ch] = o.o8; sq[at + 9u * ch] = o.o9; sq[at + 10u * ch] = o.o10; sq[at + 11u * ch] = o.o11;
+        sq[at + 12u * ch] = o.o12; sq[at + 13u * ch] = o.o13; sq[at + 14u * ch] = o.o14; sq[at + 15u * ch] = o.o15;
+    }
+    if (lid == 0u) {
+        sred[0] = l.a; sred[1] = l.b; sred[2] = l.c; sred[3] = l.d;
+        sred[4] = m.a; sred[5] = m.b; sred[6] = m.c; sred[7] = m.d;
+    }
+    workgroupBarrier();
+    let g = group_size();
+    for (var e = lid; e < SR * ch; e += SK) {
+        let r = e / ch;
+        let c = e % ch;
+        let rr = row0 + r;
+        if (rr >= p.nq * g) { continue; }
+        var sum = vec4<f32>(0.0);
+        for (var k = 0u; k < groups; k++) { sum += sq[k * SR * ch + e]; }
+        let lr = sred[r / 4u][r % 4u];
+        let mr = sred[4u + r / 4u][r % 4u];
+        let valid = ((ok >> r) & 1u) != 0u;
+        let qi = rr / g;
+        let h = kvh * g + rr % g;
+        out[(qi * p.nh + h) * ch + c] = select(vec4<f32>(0.0), sum / lr, valid && lr > 0.0);
+        if (c == 0u) { lse[qi * p.nh + h] = select(NEG_INF, mr + log(lr), valid); }
+    }
+}
+
 @compute @workgroup_size(64)
 fn attention_sg(
     @builtin(local_invocation_index) lid: u32,
@@ -136,6 +187,10 @@ fn attention_sg(
     let o = st.o;
     let l = st.l;
     let m = st.m;
+    if (PV_GROUP < 8u) {
+        sg_store_groups(row0, kvh, lid, ok, o, l, m);
+        return;
+    }
     sg_store(row0, 0u, kvh, lid, ok, o.o0, l.a.x, m.a.x);
     sg_store(row0, 1u, kvh, lid, ok, o.o1, l.a.y, m.a.y);
     sg_store(row0, 2u, kvh, lid, ok, o.o2, l.a.z, m.a.z);

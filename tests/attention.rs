@@ -5,9 +5,30 @@
 
 mod common;
 
-use common::{assert_close, backends, Rng};
-use d2vla::kernels::attention::{self, AttentionArgs, RefInputs, RingLayout};
+use common::{assert_close, backends, Backend, Rng};
+use d2vla::kernels::attention::{self, AttentionArgs, AttentionVariant, RefInputs, RingLayout};
 use d2vla::kernels::{run, DType, Kernels, Tensor};
+
+/// Every attention version the backend can run, each on kernels of its own
+/// (named backend/version): the subgroup ones where subgroups are 8 lanes,
+/// the portable one everywhere.
+fn versions(b: &Backend) -> Vec<(String, Kernels)> {
+    [
+        AttentionVariant::Subgroup,
+        AttentionVariant::SubgroupSplit,
+        AttentionVariant::Portable,
+    ]
+    .into_iter()
+    .filter(|v| v.check(b.gpu()).is_ok())
+    .map(|v| {
+        let k = Kernels::new(b.gpu())
+            .unwrap()
+            .with_attention_variant(v)
+            .unwrap();
+        (format!("{}/{}", b.name, v.name()), k)
+    })
+    .collect()
+}
 
 const THETA: f64 = 10000.0;
 
@@ -194,44 +215,76 @@ fn view_of(blocks: &[(usize, Vec<usize>)]) -> Vec<(usize, usize)> {
 #[test]
 fn empty_history_prefill() {
     for b in backends() {
-        let s = Scene::random(1, 4, 1, 16, 2, 24, 24);
-        s.check(&b.kernels, &format!("{} empty history", b.name));
+        for (name, k) in versions(b) {
+            let s = Scene::random(1, 4, 1, 16, 2, 24, 24);
+            s.check(&k, &format!("{name} empty history"));
+        }
+    }
+}
+
+#[test]
+fn every_head_dim_and_version() {
+    // Head dims whose vec4s fill one, part of one, two, three and all eight
+    // subgroups of the split P·V (dh 8 … 256), GQA groups of 8, 1 and 2
+    // heads, row counts that are not a multiple of 16, a view with holes.
+    for b in backends() {
+        for (name, k) in versions(b) {
+            for (i, &(dh, nh, nkv, nq)) in [
+                (8, 8, 1, 5),
+                (16, 8, 1, 37),
+                (24, 2, 2, 19),
+                (40, 4, 1, 9),
+                (64, 4, 2, 21),
+                (72, 3, 1, 11),
+                (136, 2, 1, 7),
+                (256, 8, 1, 3),
+            ]
+            .iter()
+            .enumerate()
+            {
+                let mut s = Scene::random(100 + i as u64, nh, nkv, dh, 2, 70, nq);
+                s.view = view_of(&[(1, (0..70).step_by(2).collect()), (0, vec![3, 5, 69])]);
+                s.own_valid[nq / 2] = false;
+                s.check(&k, &format!("{name} dh {dh} nh {nh} nkv {nkv} nq {nq}"));
+            }
+        }
     }
 }
 
 #[test]
 fn view_with_holes_masked_camera_and_padding() {
     for b in backends() {
-        // Two cameras of 8 tokens and 6 instruction slots per block (P = 22).
-        let mut s = Scene::random(2, 4, 2, 32, 3, 22, 22);
-        // Oldest block in slot 2 with holes; slot 0 with camera 1 masked.
-        s.view = view_of(&[
-            (2, vec![0, 3, 4, 7, 9, 15, 16, 17]),
-            (0, vec![1, 2, 5, 16, 18]),
-        ]);
-        // Current block: camera 1 (tokens 8..16) unavailable, 3 padded instruction slots.
-        for t in (8..16).chain(19..22) {
-            s.own_valid[t] = false;
+        for (name, k) in versions(b) {
+            // Two cameras of 8 tokens and 6 instruction slots per block (P = 22).
+            let mut s = Scene::random(2, 4, 2, 32, 3, 22, 22);
+            // Oldest block in slot 2 with holes; slot 0 with camera 1 masked.
+            s.view = view_of(&[
+                (2, vec![0, 3, 4, 7, 9, 15, 16, 17]),
+                (0, vec![1, 2, 5, 16, 18]),
+            ]);
+            // Current block: camera 1 (tokens 8..16) unavailable, 3 padded instruction slots.
+            for t in (8..16).chain(19..22) {
+                s.own_valid[t] = false;
+            }
+            s.check(&k, &format!("{name} holes, masked camera, padding"));
         }
-        s.check(
-            &b.kernels,
-            &format!("{} holes, masked camera, padding", b.name),
-        );
     }
 }
 
 #[test]
 fn expert_state_token_and_pi05_mode() {
     for b in backends() {
-        for (state_first, nkv) in [(true, 1), (false, 1), (true, 2)] {
-            // State token + 25 action tokens over a view of a full and a partial block.
-            let mut s = Scene::random(3 + nkv as u64, 8, nkv, 24, 2, 40, 26);
-            s.view = view_of(&[(1, (0..40).collect()), (0, (0..40).step_by(3).collect())]);
-            s.state_first = state_first;
-            s.check(
-                &b.kernels,
-                &format!("{} expert state_first={state_first} nkv={nkv}", b.name),
-            );
+        for (name, k) in versions(b) {
+            for (state_first, nkv) in [(true, 1), (false, 1), (true, 2)] {
+                // State token + 25 action tokens over a view of a full and a partial block.
+                let mut s = Scene::random(3 + nkv as u64, 8, nkv, 24, 2, 40, 26);
+                s.view = view_of(&[(1, (0..40).collect()), (0, (0..40).step_by(3).collect())]);
+                s.state_first = state_first;
+                s.check(
+                    &k,
+                    &format!("{name} expert state_first={state_first} nkv={nkv}"),
+                );
+            }
         }
     }
 }

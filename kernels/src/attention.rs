@@ -17,7 +17,14 @@
 //! - `Subgroup` (`attention_sg.wgsl` + `attention_sg_main.wgsl` /
 //!   `attention_sg_stats.wgsl`): adapters with 8-lane subgroups (lavapipe).
 //!   16 query rows per workgroup, lane = key for the scores and invocation =
-//!   output vec4 for P·V, shared operands by `subgroupBroadcast`;
+//!   output vec4 for P·V over all 64 keys of a tile, shared operands by
+//!   `subgroupBroadcast`;
+//! - `SubgroupSplit`: the same, except that the P·V goes in key groups of
+//!   just enough subgroups to cover the head's vec4s (`PV_GROUP`, from the
+//!   head dim: 1 subgroup at dh ≤ 32, 2 at 64, 8 at 256), summed once at the
+//!   end through workgroup memory. At dh 16 the first version has 60 of 64
+//!   invocations repeat a vec4 nobody reads; this one 4 of 8. The default
+//!   on lavapipe;
 //! - `Portable` (`attention.wgsl` / `attention_stats.wgsl`): everything else
 //!   (GL, hardware). 8 query rows per workgroup, scores in workgroup memory.
 //!
@@ -36,6 +43,7 @@ use crate::Kernels;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum AttentionVariant {
     Subgroup,
+    SubgroupSplit,
     Portable,
 }
 
@@ -54,7 +62,7 @@ impl AttentionVariant {
     /// portable one elsewhere.
     pub fn for_gpu(gpu: &crate::Gpu) -> Self {
         if gpu.subgroup_size() == Some(8) && gpu.is_software() {
-            AttentionVariant::Subgroup
+            AttentionVariant::SubgroupSplit
         } else {
             AttentionVariant::Portable
         }
@@ -63,20 +71,64 @@ impl AttentionVariant {
     /// [`AttentionVariant::for_gpu`], unless `D2VLA_ATTENTION` (`sg`,
     /// `portable`) names one.
     pub(crate) fn choose(gpu: &crate::Gpu, env: Option<&str>) -> Result<Self> {
-        let sg_ok = gpu.subgroup_size() == Some(8);
         match env {
-            Some("portable") => Ok(AttentionVariant::Portable),
-            Some("sg") if sg_ok => Ok(AttentionVariant::Subgroup),
-            Some("sg") => Err(Error::Invalid {
-                op: "D2VLA_ATTENTION",
-                detail: "the subgroup attention needs subgroups of exactly 8 lanes".into(),
-            }),
-            Some(other) => Err(Error::Invalid {
-                op: "D2VLA_ATTENTION",
-                detail: format!("unknown attention variant '{other}' (sg or portable)"),
-            }),
+            Some(name) => {
+                let v = Self::from_name(name).ok_or_else(|| Error::Invalid {
+                    op: "D2VLA_ATTENTION",
+                    detail: format!(
+                        "unknown attention variant '{name}' (sg, sg-split or portable)"
+                    ),
+                })?;
+                v.check(gpu)?;
+                Ok(v)
+            }
             None => Ok(Self::for_gpu(gpu)),
         }
+    }
+
+    /// The name `D2VLA_ATTENTION` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            AttentionVariant::Subgroup => "sg",
+            AttentionVariant::SubgroupSplit => "sg-split",
+            AttentionVariant::Portable => "portable",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        [
+            AttentionVariant::Subgroup,
+            AttentionVariant::SubgroupSplit,
+            AttentionVariant::Portable,
+        ]
+        .into_iter()
+        .find(|v| v.name() == name)
+    }
+
+    /// Whether the adapter can run this version.
+    pub fn check(self, gpu: &crate::Gpu) -> Result<()> {
+        if self != AttentionVariant::Portable && gpu.subgroup_size() != Some(8) {
+            return Err(Error::Invalid {
+                op: "D2VLA_ATTENTION",
+                detail: format!(
+                    "the subgroup attention ({}) needs subgroups of exactly 8 lanes",
+                    self.name()
+                ),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Subgroups per key group of the split P·V: the fewest (1, 2, 4 or 8)
+/// whose 8 lanes each cover the head's `dh / 4` vec4s.
+pub fn pv_group(head_dim: usize) -> u32 {
+    let chunks = head_dim.div_ceil(4);
+    match chunks.div_ceil(8) {
+        0 | 1 => 1,
+        2 => 2,
+        3 | 4 => 4,
+        _ => 8,
     }
 }
 
@@ -329,9 +381,18 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     check_storage(k)?;
     let variant = k.variants().attention;
     let constants = [slots.constant()];
+    let pv = |group: u32| [slots.constant(), ("PV_GROUP", group as f64)];
     let (pipeline, rows_per_wg) = match variant {
         AttentionVariant::Subgroup => (
-            k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &constants)?,
+            k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &pv(8))?,
+            SUBGROUP_ROWS,
+        ),
+        AttentionVariant::SubgroupSplit => (
+            k.pipeline(
+                &shaders::ATTENTION_SG,
+                "attention_sg",
+                &pv(pv_group(a.head_dim)),
+            )?,
             SUBGROUP_ROWS,
         ),
         AttentionVariant::Portable => (
@@ -388,7 +449,7 @@ pub fn attention_stats(
     params.own_a_off = u32_of(a_offset + a.view_capacity)?;
     let tile = KEY_TILE as usize;
     let (pipeline, workgroups) = match k.variants().attention {
-        AttentionVariant::Subgroup => {
+        AttentionVariant::Subgroup | AttentionVariant::SubgroupSplit => {
             // View tiles (enough for the capacity; those past the view's
             // length return at once), then own-token tiles.
             let view_tiles = a.view_capacity.div_ceil(tile);
