@@ -99,7 +99,9 @@ say "building d2vla (release) and the openpi_tiny bench"
 CKPT="$RES/openpi-tiny.safetensors"
 "$REPO/target/release/d2vla" init --config "$CONFIG" --out "$CKPT" >"$RES/init.log"
 
+load() { echo "$1 $(cut -d' ' -f1-3 /proc/loadavg 2>/dev/null)" >>"$RES/loadavg.txt"; }
 run_openpi() {  # $1: tag
+  load "openpi-$1"
   say "openpi JAX ($1), log $RES/openpi-$1.log"
   OPENPI_SRC="$OPENPI_EXPORT/src" "$VENV/bin/python" "$BENCH_PY" --config tiny --dtype float32 \
     --calls "$OPENPI_CALLS" --out "$RES/openpi.jsonl" --tag "$1" >"$RES/openpi-$1.log" 2>&1 \
@@ -113,6 +115,7 @@ spin_check() {  # the bench's 2-core spin check (~1 s when both cores are free),
 
 run_openpi run1
 say "d2vla on $BACKEND (${WGPU_ADAPTER_NAME:-default adapter}), log $RES/d2vla.log"
+load d2vla
 spin_check "d2vla before"
 (cd "$REPO" && D2VLA_BENCH_BACKENDS="$BACKEND" cargo bench -q --bench openpi_tiny -- \
   --checkpoint "$CKPT" --warmup "$WARMUP" --calls "$CALLS" --json-out "$RES/d2vla.jsonl") \
@@ -120,6 +123,7 @@ spin_check "d2vla before"
 spin_check "d2vla after"
 grep -v '^openpi_tiny_json' "$RES/d2vla.log" | grep '^openpi_tiny' >&2 || true
 [[ $REPEAT == 1 ]] && run_openpi run2
+load end
 
 # ---- the table ----
 python3 - "$RES" <<'PY' | tee "$RES/summary.txt"
@@ -157,6 +161,9 @@ for r, t in zip(op, tags):
 bad = [s for s in spins if not s["ok"]]
 if bad:
     busy.append(f"d2vla: {len(bad)}/{len(spins)} spin checks failed")
+if os.path.exists(os.path.join(res, "loadavg.txt")):
+    print("  load average (1/5/15 min) before each part: " + "; ".join(
+        l.strip() for l in open(os.path.join(res, "loadavg.txt")) if l.strip()))
 if busy:
     print("  WARNING: the two cores were not both free (" + "; ".join(busy) + "):"
           " medians are over all calls, and the ratios carry that noise")
