@@ -1,5 +1,5 @@
 //! Attention over a read view, one layer, every version the adapter runs
-//! (`sg`, `sg-split`, `portable`; see kernels/src/attention.rs), at three
+//! (`sg`, `sg-split`, `sg-free`, `portable`; see kernels/src/attention.rs), at three
 //! model sizes:
 //! - `pi05`: nh 8, nkv 1, dh 256, P = 968, three historical blocks at
 //!   retention ratios 1.0 and 0.7; the prefill (968 queries) and one expert
@@ -16,7 +16,7 @@
 mod common;
 
 use common::{bench, Cost};
-use d2vla::kernels::attention::{self, AttentionArgs, AttentionVariant, RingLayout};
+use d2vla::kernels::attention::{self, AttentionArgs, RingLayout};
 use d2vla::kernels::{run, DType, Kernels, Tensor};
 
 /// One model size: heads, head dim, block length and its visual part, and
@@ -122,21 +122,17 @@ fn main() {
     let mut c = common::criterion();
     for (name, base) in common::backends() {
         let gpu = base.gpu();
-        let versions: Vec<(&str, Kernels)> = [
-            AttentionVariant::Subgroup,
-            AttentionVariant::SubgroupSplit,
-            AttentionVariant::Portable,
-        ]
-        .into_iter()
-        .filter(|v| v.check(gpu).is_ok())
-        .map(|v| {
-            let k = Kernels::new(gpu)
-                .unwrap()
-                .with_attention_variant(v)
-                .unwrap();
-            (v.name(), k)
-        })
-        .collect();
+        let versions: Vec<(&str, Kernels)> = attention::ATTENTION_VARIANTS
+            .into_iter()
+            .filter(|v| v.check(gpu).is_ok())
+            .map(|v| {
+                let k = Kernels::new(gpu)
+                    .unwrap()
+                    .with_attention_variant(v)
+                    .unwrap();
+                (v.name(), k)
+            })
+            .collect();
         for z in &SIZES {
             let (nh, dh, p) = (z.nh, z.dh, z.p);
             let slots = z.history + 1;

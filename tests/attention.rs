@@ -6,28 +6,24 @@
 mod common;
 
 use common::{assert_close, backends, Backend, Rng};
-use d2vla::kernels::attention::{self, AttentionArgs, AttentionVariant, RefInputs, RingLayout};
+use d2vla::kernels::attention::{self, AttentionArgs, RefInputs, RingLayout};
 use d2vla::kernels::{run, DType, Kernels, Tensor};
 
 /// Every attention version the backend can run, each on kernels of its own
 /// (named backend/version): the subgroup ones where subgroups are 8 lanes,
 /// the portable one everywhere.
 fn versions(b: &Backend) -> Vec<(String, Kernels)> {
-    [
-        AttentionVariant::Subgroup,
-        AttentionVariant::SubgroupSplit,
-        AttentionVariant::Portable,
-    ]
-    .into_iter()
-    .filter(|v| v.check(b.gpu()).is_ok())
-    .map(|v| {
-        let k = Kernels::new(b.gpu())
-            .unwrap()
-            .with_attention_variant(v)
-            .unwrap();
-        (format!("{}/{}", b.name, v.name()), k)
-    })
-    .collect()
+    attention::ATTENTION_VARIANTS
+        .into_iter()
+        .filter(|v| v.check(b.gpu()).is_ok())
+        .map(|v| {
+            let k = Kernels::new(b.gpu())
+                .unwrap()
+                .with_attention_variant(v)
+                .unwrap();
+            (format!("{}/{}", b.name, v.name()), k)
+        })
+        .collect()
 }
 
 const THETA: f64 = 10000.0;
@@ -242,8 +238,10 @@ fn every_head_dim_and_version() {
             .iter()
             .enumerate()
             {
-                let mut s = Scene::random(100 + i as u64, nh, nkv, dh, 2, 70, nq);
-                s.view = view_of(&[(1, (0..70).step_by(2).collect()), (0, vec![3, 5, 69])]);
+                // 150 view entries: two full tiles of 64 keys and part of a
+                // third, so every subgroup of a tile has keys.
+                let mut s = Scene::random(100 + i as u64, nh, nkv, dh, 2, 100, nq);
+                s.view = view_of(&[(1, (0..100).collect()), (0, (0..100).step_by(2).collect())]);
                 s.own_valid[nq / 2] = false;
                 s.check(&k, &format!("{name} dh {dh} nh {nh} nkv {nkv} nq {nq}"));
             }

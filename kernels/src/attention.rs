@@ -23,8 +23,12 @@
 //!   just enough subgroups to cover the head's vec4s (`PV_GROUP`, from the
 //!   head dim: 1 subgroup at dh ≤ 32, 2 at 64, 8 at 256), summed once at the
 //!   end through workgroup memory. At dh 16 the first version has 60 of 64
-//!   invocations repeat a vec4 nobody reads; this one 4 of 8. The default
-//!   on lavapipe;
+//!   invocations repeat a vec4 nobody reads; this one 4 of 8;
+//! - `SubgroupFree` (`attention_sg_free.wgsl`, head dims ≤ 32; larger ones
+//!   run `SubgroupSplit`): no barrier inside the key loop — each subgroup
+//!   keeps an online softmax of its own over an eighth of the keys, its P·V
+//!   fed from its own lanes by `subgroupBroadcast`, and the eight are merged
+//!   once at the end. The default on lavapipe;
 //! - `Portable` (`attention.wgsl` / `attention_stats.wgsl`): everything else
 //!   (GL, hardware). 8 query rows per workgroup, scores in workgroup memory.
 //!
@@ -44,8 +48,21 @@ use crate::Kernels;
 pub enum AttentionVariant {
     Subgroup,
     SubgroupSplit,
+    SubgroupFree,
     Portable,
 }
+
+/// Every version, oldest first.
+pub const ATTENTION_VARIANTS: [AttentionVariant; 4] = [
+    AttentionVariant::Subgroup,
+    AttentionVariant::SubgroupSplit,
+    AttentionVariant::SubgroupFree,
+    AttentionVariant::Portable,
+];
+
+/// The largest head dim `SubgroupFree` runs itself (a subgroup's 8 lanes
+/// cover its vec4s).
+pub const FREE_MAX_HEAD_DIM: usize = 32;
 
 /// Query rows per workgroup of the portable version (`BR` in the shader,
 /// whose register blocks are written for 8).
@@ -62,7 +79,7 @@ impl AttentionVariant {
     /// portable one elsewhere.
     pub fn for_gpu(gpu: &crate::Gpu) -> Self {
         if gpu.subgroup_size() == Some(8) && gpu.is_software() {
-            AttentionVariant::SubgroupSplit
+            AttentionVariant::SubgroupFree
         } else {
             AttentionVariant::Portable
         }
@@ -76,7 +93,7 @@ impl AttentionVariant {
                 let v = Self::from_name(name).ok_or_else(|| Error::Invalid {
                     op: "D2VLA_ATTENTION",
                     detail: format!(
-                        "unknown attention variant '{name}' (sg, sg-split or portable)"
+                        "unknown attention variant '{name}' (sg, sg-split, sg-free or portable)"
                     ),
                 })?;
                 v.check(gpu)?;
@@ -91,18 +108,13 @@ impl AttentionVariant {
         match self {
             AttentionVariant::Subgroup => "sg",
             AttentionVariant::SubgroupSplit => "sg-split",
+            AttentionVariant::SubgroupFree => "sg-free",
             AttentionVariant::Portable => "portable",
         }
     }
 
     pub fn from_name(name: &str) -> Option<Self> {
-        [
-            AttentionVariant::Subgroup,
-            AttentionVariant::SubgroupSplit,
-            AttentionVariant::Portable,
-        ]
-        .into_iter()
-        .find(|v| v.name() == name)
+        ATTENTION_VARIANTS.into_iter().find(|v| v.name() == name)
     }
 
     /// Whether the adapter can run this version.
@@ -387,7 +399,11 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
             k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &pv(8))?,
             SUBGROUP_ROWS,
         ),
-        AttentionVariant::SubgroupSplit => (
+        AttentionVariant::SubgroupFree if a.head_dim <= FREE_MAX_HEAD_DIM => (
+            k.pipeline(&shaders::ATTENTION_SG_FREE, "attention_sg_free", &constants)?,
+            SUBGROUP_ROWS,
+        ),
+        AttentionVariant::SubgroupSplit | AttentionVariant::SubgroupFree => (
             k.pipeline(
                 &shaders::ATTENTION_SG,
                 "attention_sg",
@@ -449,7 +465,9 @@ pub fn attention_stats(
     params.own_a_off = u32_of(a_offset + a.view_capacity)?;
     let tile = KEY_TILE as usize;
     let (pipeline, workgroups) = match k.variants().attention {
-        AttentionVariant::Subgroup | AttentionVariant::SubgroupSplit => {
+        AttentionVariant::Subgroup
+        | AttentionVariant::SubgroupSplit
+        | AttentionVariant::SubgroupFree => {
             // View tiles (enough for the capacity; those past the view's
             // length return at once), then own-token tiles.
             let view_tiles = a.view_capacity.div_ceil(tile);

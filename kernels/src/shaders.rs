@@ -219,6 +219,17 @@ pub const ATTENTION_SG: Shader = Shader {
     needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
+pub const ATTENTION_SG_FREE: Shader = Shader {
+    name: "attention_sg_free",
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("attention_sg.wgsl"),
+        wgsl!("attention_sg_free.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
 pub const ATTENTION_STATS_SG: Shader = Shader {
     name: "attention_stats_sg",
     files: &[
@@ -268,6 +279,7 @@ pub const ALL: &[&Shader] = &[
     &ATTENTION,
     &ATTENTION_STATS,
     &ATTENTION_SG,
+    &ATTENTION_SG_FREE,
     &ATTENTION_STATS_SG,
     &MHA,
     &MHA_V4,
