@@ -10,6 +10,8 @@
 //   Y  [M, N]  f32, row m at y_off + m·y_stride, read-write  (binding 5)
 //   valid [M]  u32 slot validity (EPILOGUE 6)                (binding 7)
 //   slot_table u32 (read when SLOTTED, see slot.wgsl)       (binding 8)
+//   y2         f32, the K/V destination of a split output   (binding 9;
+//              Y itself when not SPLIT)
 // y_off and the KV residual's offsets are SlotRefs (slot.wgsl): fixed, or a
 // ring slot read from slot_table per call. Accumulation is f32 in every version.
 //
@@ -27,6 +29,12 @@
 //        y[vd_off + m·kv + n] = V[m][n] + tanh(gv)·a[m][kv + n]
 //      with the anchor K, V read from `gate` at ak_off, av_off, and the
 //      residual zero where valid[m] == 0 (binding 7).
+//
+// SPLIT (any version): a joined Q|K|V projection, N = split_q + 2·kv. Columns
+// n < split_q are stored through Y as above; the others go to y2:
+//   y2[kd_off + m·kv + j]      = a[m][split_q + j]        (j < kv, K)
+//   y2[vd_off + m·kv + j]      = a[m][split_q + kv + j]   (V)
+// (EPILOGUE 0 only; the host checks). Only the address changes, not the value.
 //
 // kv_residual.wgsl (joined after this file in every GEMM module) holds the
 // epilogue 6 store; slot.wgsl (joined last) resolves SlotRef offsets.
@@ -58,7 +66,7 @@ struct Params {
     kv: u32,
     gk: f32,
     gv: f32,
-    _pad0: u32,
+    split_q: u32,    // SPLIT: the Q columns (stored through Y); the rest are K then V
     _pad1: u32,
     _pad2: u32,
     y_off: SlotRef,  // first Y word of row 0 (write into a slice of a larger tensor)
@@ -85,6 +93,8 @@ override EPILOGUE: u32 = 0u;
 override X_VEC4: bool = false;
 @group(0) @binding(7) var<storage, read> valid: array<u32>;
 @group(0) @binding(8) var<storage, read> slot_table: array<u32>;
+@group(0) @binding(9) var<storage, read_write> y2: array<f32>;
+override SPLIT: bool = false;
 
 // The SlotRef offsets, resolved once per invocation when SLOTTED (so the
 // stores do not read the table each): Y's, then the KV residual's ak, av, kd, vd.
@@ -163,6 +173,16 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
     if (HAS_BIAS) {
         v0 += bias[n];
         if (EPILOGUE == EPI_GEGLU) { v1 += bias[n + 1u]; }
+    }
+    if (SPLIT && n >= p.split_q) {
+        // K and V blocks of y2 at the KV residual's kd/vd offsets (kv_residual.wgsl).
+        let j = n - p.split_q;
+        if (j < p.kv) {
+            y2[kv_at().z + m * p.kv + j] = v0;
+        } else {
+            y2[kv_at().w + m * p.kv + (j - p.kv)] = v0;
+        }
+        return;
     }
     switch EPILOGUE {
         case EPI_GELU_TANH: { y[y0() + m * p.y_stride + n] = gelu_tanh(v0); }

@@ -263,6 +263,180 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
     }
 }
 
+/// A joined Q|K|V projection with a split output (as the Gemma attentions
+/// record it): Q columns into a slice of one tensor, K and V into blocks of
+/// another at ring-slot offsets read per call, on odd sizes, with and
+/// without bias and Q columns, f32 and bf16 W, and W split into parts. Each
+/// destination gets the reference, bit for bit the plain GEMM's value, and
+/// every other element keeps its value.
+#[test]
+fn gemm_split_sends_q_k_v_to_their_places() {
+    use d2vla::kernels::{Offset, SlotOffset};
+    for b in backends() {
+        let small = b.gpu().clone().with_max_binding_size(4096);
+        for gpu in [b.gpu().clone(), small] {
+            for variant in variants(&b.kernels).iter().map(|k| k.gemm_variant()) {
+                let k = Kernels::new(&gpu)
+                    .unwrap()
+                    .with_gemm_variant(variant)
+                    .unwrap();
+                for (i, (m, q_cols, kv, kd, bias, dtype)) in [
+                    (13, 40, 9, 29, true, DType::F32),
+                    (37, 64, 16, 48, false, DType::BF16),
+                    (5, 0, 11, 21, false, DType::F32),
+                    (1, 24, 8, 7, true, DType::BF16),
+                    (33, 96, 33, 40, false, DType::F32),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    let label = format!(
+                        "{} {:?} split {m}x({q_cols}+2x{kv})x{kd} {dtype} bias={bias} bindings {}",
+                        b.name,
+                        variant,
+                        gpu.max_binding_size()
+                    );
+                    let mut rng = Rng::new(700 + i as u64);
+                    let n = q_cols + 2 * kv;
+                    let x = rng.vec(m * kd, 1.0);
+                    let mut w = rng.vec(n * kd, 0.3);
+                    if dtype == DType::BF16 {
+                        w.iter_mut()
+                            .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+                    }
+                    let bias = bias.then(|| rng.vec(n, 0.5));
+                    // Q: rows at offset 3, stride q_cols + 5; K/V: a ring of 3
+                    // slots of [m, kv] K then V, slot 2 named by the table.
+                    let (q_off, q_stride) = (3, q_cols + 5);
+                    let q_len = q_off + m * q_stride + 2;
+                    let slot_len = 2 * m * kv;
+                    let ring_len = 1 + 3 * slot_len;
+                    if (q_len.max(ring_len) * 4) as u64 > gpu.max_binding_size() {
+                        continue; // 4 KiB bindings: only W is to be split
+                    }
+                    let q0 = rng.vec(q_len, 1.0);
+                    let r0 = rng.vec(ring_len, 1.0);
+                    let xt = Tensor::from_f32(&gpu, &[m, kd], &x).unwrap();
+                    let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
+                    let bt = bias
+                        .as_ref()
+                        .map(|b| Tensor::from_f32(&gpu, &[n], b).unwrap());
+                    let qt = Tensor::from_f32(&gpu, &[q_len], &q0).unwrap();
+                    let rt = Tensor::from_f32(&gpu, &[ring_len], &r0).unwrap();
+                    let table = Tensor::from_u32(&gpu, &[1], &[2]).unwrap();
+                    let at = |base: usize| {
+                        Offset::Slot(SlotOffset {
+                            table: &table,
+                            word: 0,
+                            stride: slot_len,
+                            base,
+                            slots: 3,
+                        })
+                    };
+                    let out = gemm::SplitOut {
+                        q: (q_cols > 0).then_some(gemm::OutSlice {
+                            tensor: &qt,
+                            offset: q_off.into(),
+                            stride: q_stride,
+                        }),
+                        q_cols,
+                        kv_tensor: &rt,
+                        kv,
+                        k_offset: at(1),
+                        v_offset: at(1 + m * kv),
+                    };
+                    let d = gemm::gemm_split(&k, &xt, &wt, bt.as_ref(), out).unwrap();
+                    assert_eq!(
+                        d.len(),
+                        wt.parts().len(),
+                        "{label}: one dispatch a part of W"
+                    );
+                    if i == 0 && gpu.max_binding_size() == 4096 {
+                        assert!(wt.parts().len() > 1, "{label}: W was not split");
+                    }
+                    run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                    // The plain GEMM over the same operands, for the bits.
+                    let yt = Tensor::zeros(&gpu, &[m, n], DType::F32).unwrap();
+                    let dp = gemm::gemm(&k, &xt, &wt, bt.as_ref(), Epilogue::None, &yt).unwrap();
+                    run(&gpu, &dp.iter().collect::<Vec<_>>()).unwrap();
+                    let plain = yt.to_vec(&gpu).unwrap();
+                    let (got_q, got_r) = (qt.to_vec(&gpu).unwrap(), rt.to_vec(&gpu).unwrap());
+                    let mut want_q: Vec<f64> = q0.iter().map(|&v| v as f64).collect();
+                    let mut want_r: Vec<f64> = r0.iter().map(|&v| v as f64).collect();
+                    let (mut bits_q, mut bits_r) = (got_q.clone(), got_r.clone());
+                    let slot = 1 + 2 * slot_len;
+                    for r in 0..m {
+                        for j in 0..n {
+                            let a = gemm::reference_entry(
+                                &x,
+                                &w,
+                                bias.as_deref(),
+                                kd,
+                                RefEpilogue::None,
+                                r,
+                                j,
+                                0.0,
+                            );
+                            let (dst, at, bits) = if j < q_cols {
+                                (&mut want_q, q_off + r * q_stride + j, &mut bits_q)
+                            } else if j < q_cols + kv {
+                                (&mut want_r, slot + r * kv + (j - q_cols), &mut bits_r)
+                            } else {
+                                (
+                                    &mut want_r,
+                                    slot + m * kv + r * kv + (j - q_cols - kv),
+                                    &mut bits_r,
+                                )
+                            };
+                            dst[at] = a;
+                            bits[at] = plain[r * n + j];
+                        }
+                    }
+                    assert_close(&format!("{label}: Q"), &got_q, &want_q, 1e-4, 1e-5);
+                    assert_close(&format!("{label}: K/V"), &got_r, &want_r, 1e-4, 1e-5);
+                    assert_eq!(
+                        got_q, bits_q,
+                        "{label}: Q bits differ from the plain GEMM's"
+                    );
+                    assert_eq!(
+                        got_r, bits_r,
+                        "{label}: K/V bits differ from the plain GEMM's"
+                    );
+                }
+                // Column counts that do not add up, and a block that does not fit, are errors.
+                let (xt, wt) = (
+                    Tensor::zeros(&gpu, &[4, 8], DType::F32).unwrap(),
+                    Tensor::weight(&gpu, [10, 8], DType::F32, &[0.0; 80]).unwrap(),
+                );
+                let (qt, rt) = (
+                    Tensor::zeros(&gpu, &[4, 6], DType::F32).unwrap(),
+                    Tensor::zeros(&gpu, &[15], DType::F32).unwrap(),
+                );
+                let split = |q_cols: usize, kv: usize| gemm::SplitOut {
+                    q: Some(gemm::OutSlice {
+                        tensor: &qt,
+                        offset: 0.into(),
+                        stride: 6,
+                    }),
+                    q_cols,
+                    kv_tensor: &rt,
+                    kv,
+                    k_offset: 0.into(),
+                    v_offset: 8.into(),
+                };
+                assert!(
+                    gemm::gemm_split(&k, &xt, &wt, None, split(5, 3)).is_err(),
+                    "11 columns for 10 W rows"
+                );
+                assert!(
+                    gemm::gemm_split(&k, &xt, &wt, None, split(6, 2)).is_err(),
+                    "V block past the end"
+                );
+            }
+        }
+    }
+}
+
 /// A weight larger than the storage-binding limit is split into parts and the
 /// GEMM dispatches once per part; forced here with a 4 KiB limit (X and Y
 /// are kept small enough to stay whole).

@@ -9,7 +9,11 @@
 //!
 //! Recorded once when the episode starts; a call writes its inputs (images,
 //! δ, camera availability, the anchor's validity, the slots, the view's
-//! block list, the noise and state) and replays it.
+//! block list, the noise and state) and replays it. The `f` scores are kept
+//! only where a later read uses them ([`crate::slow_pass::scores_read`]:
+//! not in full-kv) or on request (traces).
+
+use std::cell::Cell;
 
 use d2vla_kernels::score::{self, Scale};
 use d2vla_kernels::{select, Dispatch};
@@ -31,6 +35,10 @@ pub(crate) struct FastPass {
     read_f: Dispatch,
     solve: ExpertSolve,
     update_f: Dispatch,
+    /// Whether a later read uses the `f` scores.
+    read: bool,
+    /// Scores kept on request even where no read uses them (traces).
+    forced: Cell<bool>,
 }
 
 /// A prepared fast call: its step, the refined block's FIFO slot and
@@ -87,7 +95,23 @@ impl FastPass {
             )?,
             adapter,
             solve,
+            read: crate::slow_pass::scores_read(
+                cfg,
+                o.select,
+                crate::memory::budget(o.select, o.ratio.f, o.budget.f),
+            )?,
+            forced: Cell::new(false),
         })
+    }
+
+    /// Keeps the `f` scores in every call from now on, read or not
+    /// (traces); `false` goes back to keeping them only where read.
+    pub fn keep_scores(&self, on: bool) {
+        self.forced.set(on);
+    }
+
+    fn kept(&self) -> bool {
+        self.read || self.forced.get()
     }
 
     /// Writes the call's inputs (the images are SigLIP's, written by the
@@ -118,19 +142,23 @@ impl FastPass {
         fast.blocks.write_validity(gpu, slot, &valid)?;
         fast.f.set_blocks(gpu, &history, Some(slot))?;
         self.solve.set_inputs(model, noise, state)?;
-        self.solve.clear_stats(model)?;
+        if self.kept() {
+            self.solve.clear_stats(model)?;
+        }
         Ok(FastCall { t, slot, valid })
     }
 
     /// The call's dispatches by stage, in order.
     pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
+        let f = self.kept();
+        let kept = |d: &'a Dispatch| if f { vec![d] } else { Vec::new() };
         vec![
-            ("scores f", vec![&self.zero_scores]),
+            ("scores f", kept(&self.zero_scores)),
             ("siglip", siglip.dispatches().collect()),
             ("adapter", self.adapter.dispatch_list().collect()),
             ("read view f", vec![&self.read_f]),
-            ("expert solve", self.solve.dispatch_list().collect()),
-            ("scores f", vec![&self.update_f]),
+            ("expert solve", self.solve.dispatch_list(f).collect()),
+            ("scores f", kept(&self.update_f)),
         ]
     }
 
@@ -141,9 +169,10 @@ impl FastPass {
         self.solve.actions(model)
     }
 
-    /// Dispatches recorded for the pass (SigLIP not included).
+    /// Dispatches recorded for the pass (SigLIP not included), the score
+    /// work included whether a call replays it or not.
     pub fn recorded(&self) -> usize {
-        1 + self.adapter.dispatches() + 1 + self.solve.dispatches() + 1
+        1 + self.adapter.dispatches() + 1 + self.solve.dispatches(true) + 1
     }
 
     /// Device bytes of the pass's own buffers.

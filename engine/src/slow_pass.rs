@@ -11,12 +11,21 @@
 //! Recorded once when the episode starts; a call writes its inputs (images,
 //! the block's validity and prompt, the slot, the views' block lists, the
 //! noise and state) and replays it.
+//!
+//! Scores are kept only where a later read uses them ([`scores_read`]):
+//! otherwise (full-kv, single-frame) a call replays
+//! neither the consumer's statistics `ā` nor its score EMA and zeroing,
+//! unless the episode asks for them ([`SlowPass::keep_scores`]: traces).
+
+use std::cell::Cell;
 
 use d2vla_kernels::score::{self, Scale};
-use d2vla_kernels::{select, Dispatch, Tensor};
+use d2vla_kernels::select::{self, BlockShape, Budget};
+use d2vla_kernels::{Dispatch, Tensor};
 
+use crate::config::ModelConfig;
 use crate::error::Result;
-use crate::memory::{FastMemory, SlowMemory};
+use crate::memory::{budget, FastMemory, SlowMemory};
 use crate::model::expert::ExpertSolve;
 use crate::model::prefill::Prefill;
 use crate::model::siglip::Siglip;
@@ -38,6 +47,23 @@ pub(crate) struct SlowPass {
     read_s: Dispatch,
     solve: ExpertSolve,
     update_s: Dispatch,
+    /// Whether a later read uses the `p` and the `s` scores.
+    read: [bool; 2],
+    /// Scores kept on request even where no read uses them (traces).
+    forced: Cell<bool>,
+}
+
+/// Whether a consumer's scores are ever read again. Only its own selection
+/// in a later call reads them, and it reads nothing of them where selection
+/// is off (single-frame) or the budget covers every visual slot (SPEC §4:
+/// ratio 1.0 keeps every valid slot whatever the scores — full-kv).
+pub(crate) fn scores_read(cfg: &ModelConfig, select: bool, budget: Budget) -> Result<bool> {
+    let shape = BlockShape {
+        cameras: cfg.cameras,
+        tokens: cfg.tokens_per_camera(),
+        instruction_slots: cfg.instruction_slots,
+    };
+    Ok(select && select::block_budget(&shape, budget)? < shape.visual())
 }
 
 /// A prepared slow call: its step, the new block's slot and validity.
@@ -130,7 +156,24 @@ impl SlowPass {
             prefill,
             prefill_scale,
             solve,
+            read: [
+                scores_read(cfg, o.select, budget(o.select, o.ratio.p, o.budget.p))?,
+                scores_read(cfg, o.select, budget(o.select, o.ratio.s, o.budget.s))?,
+            ],
+            forced: Cell::new(false),
         })
+    }
+
+    /// Keeps the `p` and `s` scores (their statistics, EMA and zeroing) in
+    /// every call from now on, read or not (traces report them, SPEC §9);
+    /// `false` goes back to keeping them only where read.
+    pub fn keep_scores(&self, on: bool) {
+        self.forced.set(on);
+    }
+
+    /// Whether the calls keep the `p` and the `s` scores.
+    fn kept(&self) -> [bool; 2] {
+        self.read.map(|r| r || self.forced.get())
     }
 
     /// Writes the call's inputs (the images are SigLIP's, written by the
@@ -161,29 +204,43 @@ impl SlowPass {
         slow.blocks.write_validity(gpu, slot, &valid)?;
         slow.p.set_blocks(gpu, &history, Some(slot))?;
         slow.s.set_blocks(gpu, &history, Some(slot))?;
-        self.prefill_scale
-            .write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
         self.solve.set_inputs(model, noise, state)?;
-        self.prefill.clear_stats(model)?;
-        self.solve.clear_stats(model)?;
+        let [p, s] = self.kept();
+        if p {
+            self.prefill_scale
+                .write_f32(gpu, &[score::mean_scale(cfg.vlm.heads, n_valid, 1)?])?;
+            self.prefill.clear_stats(model)?;
+        }
+        if s {
+            self.solve.clear_stats(model)?;
+        }
         Ok(SlowCall { t, slot, valid })
     }
 
     /// The call's dispatches by stage, in order.
     pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
+        let [p, s] = self.kept();
+        let zero = [p, s].into_iter().zip(&self.zero_scores);
+        let kept = |on: bool, ds: &'a [Dispatch]| ds.iter().filter(move |_| on);
         vec![
             (
                 "scores and read view p",
-                self.zero_scores.iter().chain([&self.read_p]).collect(),
+                zero.filter(|(on, _)| *on)
+                    .map(|(_, d)| d)
+                    .chain([&self.read_p])
+                    .collect(),
             ),
             ("siglip", siglip.dispatches().collect()),
-            ("vlm prefill", self.prefill.dispatch_list().collect()),
+            ("vlm prefill", self.prefill.dispatch_list(p).collect()),
             (
                 "scores p, read view s",
-                self.update_p.iter().chain([&self.read_s]).collect(),
+                kept(p, &self.update_p).chain([&self.read_s]).collect(),
             ),
-            ("expert solve", self.solve.dispatch_list().collect()),
-            ("scores s", vec![&self.update_s]),
+            ("expert solve", self.solve.dispatch_list(s).collect()),
+            (
+                "scores s",
+                kept(s, std::slice::from_ref(&self.update_s)).collect(),
+            ),
         ]
     }
 
@@ -201,9 +258,10 @@ impl SlowPass {
         self.solve.actions(model)
     }
 
-    /// Dispatches recorded for the pass (SigLIP not included).
+    /// Dispatches recorded for the pass (SigLIP not included), the score
+    /// work included whether a call replays it or not.
     pub fn recorded(&self) -> usize {
-        2 + 1 + self.prefill.dispatches() + 2 + 1 + self.solve.dispatches() + 1
+        2 + 1 + self.prefill.dispatches(true) + 2 + 1 + self.solve.dispatches(true) + 1
     }
 
     /// Device bytes of the pass's own buffers.

@@ -191,7 +191,8 @@ uniform! {
         kv: u32,
         gk: f32,
         gv: f32,
-        _pad: [u32; 3],
+        split_q: u32,
+        _pad: [u32; 2],
         y_off: SlotRef,
         ak_off: SlotRef,
         av_off: SlotRef,
@@ -223,6 +224,68 @@ pub struct OutSlice<'a> {
     pub stride: usize,
 }
 
+/// Where a joined `Q | K | V` projection (W rows `[q_cols + 2·kv, K]`, one
+/// GEMM) sends its columns: `[0, q_cols)` to `q` as an [`OutSlice`] (none
+/// when `q_cols` is 0), `[q_cols, q_cols + kv)` to the `[M, kv]` block of
+/// `kv_tensor` at `k_offset` and the last `kv` to the one at `v_offset` —
+/// the VLM's K/V straight into a ring slot ([`Offset::Slot`]), the
+/// expert's into its own K/V scratch. The values are the plain GEMM's,
+/// bit for bit: only where each column is stored differs.
+#[derive(Clone, Copy, Debug)]
+pub struct SplitOut<'a> {
+    pub q: Option<OutSlice<'a>>,
+    pub q_cols: usize,
+    pub kv_tensor: &'a Tensor,
+    pub kv: usize,
+    pub k_offset: Offset<'a>,
+    pub v_offset: Offset<'a>,
+}
+
+/// [`gemm`] of a joined projection whose columns go to different places
+/// (see [`SplitOut`]); no activation (the epilogue is [`Epilogue::None`]).
+pub fn gemm_split(
+    k: &Kernels,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    out: SplitOut<'_>,
+) -> Result<Vec<Dispatch>> {
+    const OP: &str = "gemm";
+    let n = dims2(OP, "W", w)?.0;
+    if out.kv == 0 || out.q_cols + 2 * out.kv != n {
+        return Err(Error::shape(
+            OP,
+            format!(
+                "a split output of {} Q columns and 2 × {} K/V columns needs {} W rows, W has {n}",
+                out.q_cols,
+                out.kv,
+                out.q_cols + 2 * out.kv
+            ),
+        ));
+    }
+    if out.q.is_some() != (out.q_cols > 0) {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: "a split output has a Q destination exactly when it has Q columns".into(),
+        });
+    }
+    let q = out.q.unwrap_or(OutSlice {
+        tensor: out.kv_tensor,
+        offset: 0.into(),
+        stride: 0,
+    });
+    gemm_impl(
+        k,
+        x,
+        w,
+        bias,
+        Epilogue::None,
+        q.tensor,
+        Some((q.offset, q.stride)),
+        Some(out),
+    )
+}
+
 /// Builds the dispatches of one GEMM (one per part of W), writing all of `y`
 /// (`[M, N]`, or `[M, N/2]` for GeGLU).
 pub fn gemm(
@@ -233,7 +296,7 @@ pub fn gemm(
     epilogue: Epilogue<'_>,
     y: &Tensor,
 ) -> Result<Vec<Dispatch>> {
-    gemm_impl(k, x, w, bias, epilogue, y, None)
+    gemm_impl(k, x, w, bias, epilogue, y, None, None)
 }
 
 /// [`gemm`] writing into a slice of a larger tensor (see [`OutSlice`]);
@@ -254,9 +317,11 @@ pub fn gemm_into(
         epilogue,
         out.tensor,
         Some((out.offset, out.stride)),
+        None,
     )
 }
 
+#[allow(clippy::too_many_arguments)]
 fn gemm_impl(
     k: &Kernels,
     x: &Tensor,
@@ -265,6 +330,7 @@ fn gemm_impl(
     epilogue: Epilogue<'_>,
     y: &Tensor,
     slice: Option<(Offset<'_>, usize)>,
+    split: Option<SplitOut<'_>>,
 ) -> Result<Vec<Dispatch>> {
     const OP: &str = "gemm";
     let (m, kd) = dims2(OP, "X", x)?;
@@ -307,8 +373,35 @@ fn gemm_impl(
     } else {
         n
     };
+    // Columns stored through Y's offset and stride (a split sends the rest elsewhere).
+    let y_cols = split.map_or(n_out, |s| s.q_cols);
     let mut slots = SlotTable::default();
     let mut kv_params = (0u32, [SlotRef::default(); 4]);
+    let mut y2_buf = y.buffer("gemm Y")?;
+    if let Some(sp) = &split {
+        let t = sp.kv_tensor;
+        if t.dtype() != DType::F32 {
+            return Err(Error::DType {
+                op: OP,
+                expected: "f32 K/V destination".into(),
+                found: t.dtype().to_string(),
+            });
+        }
+        let block = m * sp.kv;
+        sp.k_offset.check_fits(OP, "K block", block, t.len())?;
+        sp.v_offset.check_fits(OP, "V block", block, t.len())?;
+        check_whole(OP, "the K/V destination", t, &[sp.k_offset, sp.v_offset])?;
+        kv_params = (
+            u32_of(OP, sp.kv)?,
+            [
+                SlotRef::default(),
+                SlotRef::default(),
+                slots.encode(OP, "K offset", sp.k_offset, 1)?,
+                slots.encode(OP, "V offset", sp.v_offset, 1)?,
+            ],
+        );
+        y2_buf = t.buffer("gemm K/V")?;
+    }
     let (mut gk, mut gv) = (0.0, 0.0);
     let mut valid_buf = k.dummy.buffer("dummy")?;
     if let Epilogue::KvResidual(r) = &epilogue {
@@ -371,17 +464,17 @@ fn gemm_impl(
                 found: y.dtype().to_string(),
             });
         }
-        if stride < n_out {
+        if stride < y_cols {
             return Err(Error::shape(
                 OP,
-                format!("Y row stride {stride} is below the row length {n_out}"),
+                format!("Y row stride {stride} is below the row length {y_cols}"),
             ));
         }
-        if m > 0 {
-            let extent = (m - 1) * stride + n_out;
+        if m > 0 && y_cols > 0 {
+            let extent = (m - 1) * stride + y_cols;
             offset.check_fits(
                 OP,
-                &format!("Y rows [{m}, {n_out}] at stride {stride}"),
+                &format!("Y rows [{m}, {y_cols}] at stride {stride}"),
                 extent,
                 y.len(),
             )?;
@@ -445,6 +538,7 @@ fn gemm_impl(
         ("HAS_BIAS", bias.is_some() as u32 as f64),
         ("EPILOGUE", epilogue.code() as f64),
         ("X_VEC4", x.row_words().is_multiple_of(4) as u32 as f64),
+        ("SPLIT", split.is_some() as u32 as f64),
         slots.constant(),
     ];
     constants.extend(variant.lanes());
@@ -454,7 +548,18 @@ fn gemm_impl(
         GemmVariant::Tiled => (&shaders::GEMM, "gemm_tiled"),
     };
     use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
-    let layout = [Uniform, Read, Read, Read, Read, ReadWrite, Read, Read, Read];
+    let layout = [
+        Uniform, Read, Read, Read, Read, ReadWrite, Read, Read, Read, ReadWrite,
+    ];
+    let storage = k.gpu().limits().max_storage_buffers_per_shader_stage;
+    if storage < 9 {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: format!(
+                "needs 9 storage buffers per shader stage, the device allows {storage}"
+            ),
+        });
+    }
     let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let pipeline = k.pipeline_with_layout(shader, entry, &constants, &layout)?;
     let (tile_m, tile_n) = variant.tile();
@@ -480,7 +585,8 @@ fn gemm_impl(
             kv: kv_params.0,
             gk,
             gv,
-            _pad: [0; 3],
+            split_q: u32_of(OP, split.map_or(0, |s| s.q_cols))?,
+            _pad: [0; 2],
             y_off,
             ak_off: kv_params.1[0],
             av_off: kv_params.1[1],
@@ -506,6 +612,7 @@ fn gemm_impl(
                 x_buf,
                 valid_buf,
                 slot_buf,
+                y2_buf,
             ],
             groups,
         )?);

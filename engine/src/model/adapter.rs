@@ -10,7 +10,8 @@
 //! residual `K + tanh(g_K)·ΔK`, `V + tanh(g_V)·ΔV` (zero at invalid slots).
 //!
 //! Constant terms are folded when the adapter is built: `camera_embed[c] +
-//! obs_proj.bias` per visual row, and `delta_mlp.fc2.bias + delta_embed`.
+//! obs_proj.bias` per visual row, `delta_mlp.fc2.bias + delta_embed`, and
+//! the pooler's query projection `q_proj(queries)` (its input is a weight).
 
 use d2vla_kernels::gemm::{Epilogue, KvResidual, OutSlice};
 use d2vla_kernels::{elementwise, kv_residual, mha, Tensor};
@@ -54,6 +55,8 @@ struct Folded {
     /// the GEMM reads X as vec4 rows (lavapipe grows host memory by ~2 MB
     /// per dispatch of the scalar-X GEMM path that K = 1 would take).
     delta_fc1: Linear,
+    /// The pooler's queries projected, `q_proj(queries)` `[nq, d_a]`.
+    pool_q: Tensor,
 }
 
 impl Folded {
@@ -82,7 +85,15 @@ impl Folded {
             .iter()
             .flat_map(|&v| [v, 0.0, 0.0, 0.0])
             .collect();
+        // q_proj(queries) once, by the GEMM every call would have run.
+        let queries = model.w("adapter.pool.queries")?;
+        let pool_q = model.f32(&[queries.shape()[0], da])?;
+        let q_proj = Linear::load(model, "adapter.pool.attn.q_proj")?;
+        let mut setup = Pass::default();
+        setup.extend(q_proj.record(&model.kernels, queries, Epilogue::None, &pool_q)?);
+        setup.run(gpu)?;
         Ok(Folded {
+            pool_q,
             camera_rows: Tensor::from_f32(gpu, &[cfg.cameras * t, da], &rows)?,
             delta_bias: Tensor::from_f32(gpu, &[da], &delta_bias)?,
             delta_fc1: Linear {
@@ -93,7 +104,10 @@ impl Folded {
     }
 
     fn bytes(&self) -> u64 {
-        self.camera_rows.bytes() + self.delta_bias.bytes() + self.delta_fc1.weight.bytes()
+        self.camera_rows.bytes()
+            + self.delta_bias.bytes()
+            + self.delta_fc1.weight.bytes()
+            + self.pool_q.bytes()
     }
 }
 
@@ -169,9 +183,8 @@ fn adapter_config(model: &Model) -> Result<&crate::config::AdapterConfig> {
 /// `Pool`: learned queries attend to the context, `Z = Hq + mlp(norm(Hq))`.
 struct Pool {
     queries: Tensor,
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
+    /// `k_proj | v_proj` joined ([`super::weights::joined_name`]).
+    kv_proj: Linear,
     o_proj: Linear,
     norm: LayerNorm,
     mlp: GeluMlp,
@@ -182,9 +195,7 @@ impl Pool {
         let proj = |p: &str| Linear::load(model, &format!("adapter.pool.attn.{p}"));
         Ok(Pool {
             queries: model.w("adapter.pool.queries")?.clone(),
-            q_proj: proj("q_proj")?,
-            k_proj: proj("k_proj")?,
-            v_proj: proj("v_proj")?,
+            kv_proj: proj("kv")?,
             o_proj: proj("o_proj")?,
             norm: LayerNorm::load(model, "adapter.pool.norm")?,
             mlp: GeluMlp::load(model, "adapter.pool.mlp")?,
@@ -336,24 +347,28 @@ impl Adapter {
         let c = &s.context;
         let (nq, n_ctx) = (a.queries, s.ctx.shape()[0]);
         let mut pass = Pass::default();
-        pass.extend(
-            pool.q_proj
-                .record(k, &pool.queries, Epilogue::None, &s.qp)?,
-        );
-        pass.extend(pool.k_proj.record(k, &s.ctx, Epilogue::None, &c.k)?);
-        pass.extend(pool.v_proj.record(k, &s.ctx, Epilogue::None, &c.v)?);
-        let args = mha_args(
-            &s.qp,
-            &c.k,
-            &c.v,
+        // K | V of the context into the first 2·d_a columns of the context
+        // layers' (now free) Q|K|V scratch.
+        let da = a.width;
+        let kv = OutSlice {
+            tensor: &c.qkv,
+            offset: 0.into(),
+            stride: 3 * da,
+        };
+        pass.extend(pool.kv_proj.record_into(k, &s.ctx, Epilogue::None, kv)?);
+        let mut args = mha_args(
+            &self.folded.pool_q,
+            &c.qkv,
+            &c.qkv,
             Some(&self.context_valid),
             1,
             nq,
             n_ctx,
             a.heads,
-            a.width,
+            da,
             &s.pa,
         );
+        (args.k_stride, args.v_stride, args.v_offset) = (3 * da, 3 * da, da.into());
         pass.push(mha::mha(k, &args)?);
         pass.push(elementwise::copy(
             k,

@@ -19,7 +19,8 @@ use d2vla_kernels::gemm::Epilogue;
 use d2vla_kernels::{elementwise, run, time, Readback, Tensor};
 
 use super::parts::{
-    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, ViewKeys,
+    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, Recorded,
+    ViewKeys,
 };
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
@@ -39,7 +40,7 @@ pub struct ExpertSolve {
     pub steps: usize,
     /// Rows of `x` before the actions (1 with a state token, else 0).
     pub junk: usize,
-    pass: Pass,
+    pass: Recorded,
     zeros: Vec<f32>,
     readback: Readback,
     time: TimeConditioning,
@@ -226,7 +227,7 @@ impl ExpertSolve {
         state: &Tensor,
         a_sum: &Tensor,
         steps: usize,
-    ) -> Result<Pass> {
+    ) -> Result<Recorded> {
         let (cfg, k) = (&model.config, &model.kernels);
         let e = &cfg.expert;
         let (we, s_len, kv) = (e.width, cfg.suffix_len(), cfg.kv_width());
@@ -251,19 +252,28 @@ impl ExpertSolve {
             v_offset: (s_len * kv).into(),
         };
 
-        let mut pass = Pass::default();
+        let mut pass = Recorded::default();
         if cfg.state_token {
-            pass.extend(Linear::load(model, "state_proj")?.record(
-                k,
-                state,
-                Epilogue::None,
-                &s.state_tok,
-            )?);
+            pass.extend(
+                Linear::load(model, "state_proj")?.record(
+                    k,
+                    state,
+                    Epilogue::None,
+                    &s.state_tok,
+                )?,
+                false,
+            );
         }
         for step in 0..steps {
-            pass.extend(action_in_proj.record(k, x, Epilogue::None, &s.suffix)?);
+            pass.extend(
+                action_in_proj.record(k, x, Epilogue::None, &s.suffix)?,
+                false,
+            );
             if cfg.state_token {
-                pass.push(elementwise::copy(k, &s.state_tok, 0, &s.suffix, 0, we)?);
+                pass.push(
+                    elementwise::copy(k, &s.state_tok, 0, &s.suffix, 0, we)?,
+                    false,
+                );
             }
             for (l, layer) in layers.iter().enumerate() {
                 let view = ViewKeys {
@@ -271,7 +281,7 @@ impl ExpertSolve {
                     ..view
                 };
                 let stats = (a_sum, l * keys);
-                pass.extend(layer.record(
+                pass.append(layer.record(
                     model,
                     &s.suffix,
                     step,
@@ -283,13 +293,16 @@ impl ExpertSolve {
                     false,
                 )?);
             }
-            pass.push(final_norm.record(k, &s.suffix, step, model.eps(), &s.layer.h)?);
+            pass.push(
+                final_norm.record(k, &s.suffix, step, model.eps(), &s.layer.h)?,
+                false,
+            );
             let euler = Epilogue::GatedResidual {
                 gate: &s.neg_inv_n,
                 offset: 0,
                 row_stride: 0,
             };
-            pass.extend(action_out_proj.record(k, &s.layer.h, euler, x)?);
+            pass.extend(action_out_proj.record(k, &s.layer.h, euler, x)?, false);
         }
         Ok(pass)
     }
@@ -328,15 +341,20 @@ impl ExpertSolve {
         Ok(self.a_sum.write_f32(model.gpu(), &self.zeros)?)
     }
 
-    /// The recorded dispatches, for a larger pass.
-    pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
-        self.pass.dispatches.iter()
+    /// The recorded dispatches, for a larger pass; the statistics `ā` only
+    /// `with_stats`.
+    pub fn dispatch_list(
+        &self,
+        with_stats: bool,
+    ) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
+        self.pass.list(with_stats)
     }
 
-    /// Zeroes the statistics and runs the whole solve.
+    /// Zeroes the statistics and runs the whole solve, with them.
     pub fn run(&self, model: &Model) -> Result<()> {
         self.a_sum.write_f32(model.gpu(), &self.zeros)?;
-        Ok(run(model.gpu(), &self.pass.refs())?)
+        let refs: Vec<_> = self.dispatch_list(true).collect();
+        Ok(run(model.gpu(), &refs)?)
     }
 
     /// The actions `A = X_N` `[H, D]` (normalized, padded).
@@ -345,8 +363,8 @@ impl ExpertSolve {
         Ok(all[self.junk * model.config.action_dim..].to_vec())
     }
 
-    /// Dispatches per solve.
-    pub fn dispatches(&self) -> usize {
-        self.pass.len()
+    /// Dispatches per solve, with or without the statistics.
+    pub fn dispatches(&self, with_stats: bool) -> usize {
+        self.pass.len(with_stats)
     }
 }

@@ -18,6 +18,53 @@ use d2vla_kernels::{Dispatch, Kernels, Offset, Tensor};
 use super::Model;
 use crate::error::Result;
 
+/// Recorded dispatches, each marked with whether only the attention
+/// statistics `ā` need it (the statistics themselves, and work whose only
+/// reader is them): a pass replays them all where a consumer reads its
+/// scores again, and the rest otherwise.
+#[derive(Default)]
+pub struct Recorded {
+    dispatches: Vec<Dispatch>,
+    stats_only: Vec<bool>,
+}
+
+impl Recorded {
+    pub fn push(&mut self, d: Dispatch, stats_only: bool) {
+        self.dispatches.push(d);
+        self.stats_only.push(stats_only);
+    }
+
+    pub fn extend(&mut self, ds: Vec<Dispatch>, stats_only: bool) {
+        self.stats_only
+            .extend(std::iter::repeat_n(stats_only, ds.len()));
+        self.dispatches.extend(ds);
+    }
+
+    pub fn append(&mut self, other: Recorded) {
+        self.dispatches.extend(other.dispatches);
+        self.stats_only.extend(other.stats_only);
+    }
+
+    /// The dispatches to replay, in order: all of them `with_stats`, else
+    /// those the statistics alone need left out.
+    pub fn list(&self, with_stats: bool) -> impl Iterator<Item = &Dispatch> {
+        self.dispatches
+            .iter()
+            .zip(&self.stats_only)
+            .filter(move |(_, &only)| with_stats || !only)
+            .map(|(d, _)| d)
+    }
+
+    /// Dispatches per replay.
+    pub fn len(&self, with_stats: bool) -> usize {
+        self.list(with_stats).count()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.dispatches.is_empty()
+    }
+}
+
 /// `y = x·Wᵀ (+ b)`, stored through an epilogue.
 pub struct Linear {
     pub weight: Tensor,
@@ -196,12 +243,37 @@ pub fn mha_args<'a>(
     }
 }
 
+/// Multi-head attention arguments over a joined `[rows, 3·width]` Q|K|V
+/// tensor (one joined projection's output), output `[rows, width]`.
+pub fn qkv_args<'a>(
+    qkv: &'a Tensor,
+    key_valid: Option<&'a Tensor>,
+    shape: Segments,
+    width: usize,
+    out: &'a Tensor,
+) -> MhaArgs<'a> {
+    let mut args = mha_args(
+        qkv,
+        qkv,
+        qkv,
+        key_valid,
+        shape.segments,
+        shape.rows,
+        shape.rows,
+        shape.heads,
+        width,
+        out,
+    );
+    (args.q_stride, args.k_stride, args.v_stride) = (3 * width, 3 * width, 3 * width);
+    (args.k_offset, args.v_offset) = (width.into(), (2 * width).into());
+    args
+}
+
 /// Scratch of a pre-LN encoder layer over `[rows, width]`.
 pub struct EncoderScratch {
     pub h: Tensor,
-    pub q: Tensor,
-    pub k: Tensor,
-    pub v: Tensor,
+    /// The joined projection's output `[rows, 3·width]`: Q | K | V per row.
+    pub qkv: Tensor,
     pub attn: Tensor,
     pub mlp: Tensor,
 }
@@ -210,16 +282,14 @@ impl EncoderScratch {
     pub fn new(model: &Model, rows: usize, width: usize, mlp: usize) -> Result<Self> {
         Ok(EncoderScratch {
             h: model.f32(&[rows, width])?,
-            q: model.f32(&[rows, width])?,
-            k: model.f32(&[rows, width])?,
-            v: model.f32(&[rows, width])?,
+            qkv: model.f32(&[rows, 3 * width])?,
             attn: model.f32(&[rows, width])?,
             mlp: model.f32(&[rows, mlp])?,
         })
     }
 
     pub fn bytes(&self) -> u64 {
-        [&self.h, &self.q, &self.k, &self.v, &self.attn, &self.mlp]
+        [&self.h, &self.qkv, &self.attn, &self.mlp]
             .iter()
             .map(|t| t.bytes())
             .sum()
@@ -227,12 +297,11 @@ impl EncoderScratch {
 }
 
 /// A pre-LN transformer encoder layer:
-/// `x += o(Attn(ln1(x)))`, `x += mlp(ln2(x))`.
+/// `x += o(Attn(ln1(x)))`, `x += mlp(ln2(x))`, with `q | k | v` joined
+/// (`…attn.qkv`, see [`super::weights::joined_name`]).
 pub struct EncoderLayer {
     pub ln1: LayerNorm,
-    pub q_proj: Linear,
-    pub k_proj: Linear,
-    pub v_proj: Linear,
+    pub qkv: Linear,
     pub out_proj: Linear,
     pub ln2: LayerNorm,
     pub mlp: GeluMlp,
@@ -243,9 +312,7 @@ impl EncoderLayer {
         let attn = format!("{pre}.{}", names.attn);
         Ok(EncoderLayer {
             ln1: LayerNorm::load(model, &format!("{pre}.{}", names.ln1))?,
-            q_proj: Linear::load(model, &format!("{attn}.q_proj"))?,
-            k_proj: Linear::load(model, &format!("{attn}.k_proj"))?,
-            v_proj: Linear::load(model, &format!("{attn}.v_proj"))?,
+            qkv: Linear::load(model, &format!("{attn}.qkv"))?,
             out_proj: Linear::load(model, &format!("{attn}.{}", names.out_proj))?,
             ln2: LayerNorm::load(model, &format!("{pre}.{}", names.ln2))?,
             mlp: GeluMlp::load(model, &format!("{pre}.mlp"))?,
@@ -265,21 +332,8 @@ impl EncoderLayer {
         let (k, eps) = (&model.kernels, model.eps());
         let width = x.shape()[1];
         let mut ds = vec![self.ln1.record(k, x, eps, &s.h)?];
-        for (proj, out) in [
-            (&self.q_proj, &s.q),
-            (&self.k_proj, &s.k),
-            (&self.v_proj, &s.v),
-        ] {
-            ds.extend(proj.record(k, &s.h, Epilogue::None, out)?);
-        }
-        let Segments {
-            segments,
-            rows,
-            heads,
-        } = shape;
-        let args = mha_args(
-            &s.q, &s.k, &s.v, key_valid, segments, rows, rows, heads, width, &s.attn,
-        );
+        ds.extend(self.qkv.record(k, &s.h, Epilogue::None, &s.qkv)?);
+        let args = qkv_args(&s.qkv, key_valid, shape, width, &s.attn);
         ds.push(mha::mha(k, &args)?);
         ds.extend(self.out_proj.record(k, &s.attn, Epilogue::Residual, x)?);
         ds.push(self.ln2.record(k, x, eps, &s.h)?);
@@ -369,13 +423,21 @@ impl GemmaScratch {
     }
 }
 
+/// A Gemma attention's projections, joined along the output dim when the
+/// weights are uploaded ([`super::weights`]): `q_proj | k_proj | v_proj` as
+/// one GEMM whose columns go to Q and to the own K/V ([`gemm::SplitOut`]);
+/// the VLM's last layer keeps `q_proj` apart from `k_proj | v_proj`, since
+/// its K/V are always read and its Q only by the statistics.
+pub enum QkvWeights {
+    Joined(Tensor),
+    Apart { q: Tensor, kv: Tensor },
+}
+
 /// Gemma's attention: `q, k, v` projections (K/V raw, into [`OwnKv`]),
 /// attention over the view and the own tokens with RoPE at compact
 /// positions, its statistics `ā` into `a_sum`, and `o_proj`.
 pub struct GemmaAttention {
-    pub q_proj: Linear,
-    pub k_proj: Linear,
-    pub v_proj: Linear,
+    pub qkv: QkvWeights,
     pub o_proj: Linear,
     pub heads: usize,
     pub kv_heads: usize,
@@ -390,12 +452,17 @@ impl GemmaAttention {
         kv_heads: usize,
         head_dim: usize,
     ) -> Result<Self> {
-        let proj = |p: &str| Linear::load_no_bias(model, &format!("{pre}.self_attn.{p}"));
+        let name = |p: &str| format!("{pre}.self_attn.{p}");
+        let qkv = match model.w(&name("qkv.weight")) {
+            Ok(w) => QkvWeights::Joined(w.clone()),
+            Err(_) => QkvWeights::Apart {
+                q: model.w(&name("q_proj.weight"))?.clone(),
+                kv: model.w(&name("kv.weight"))?.clone(),
+            },
+        };
         Ok(GemmaAttention {
-            q_proj: proj("q_proj")?,
-            k_proj: proj("k_proj")?,
-            v_proj: proj("v_proj")?,
-            o_proj: proj("o_proj")?,
+            qkv,
+            o_proj: Linear::load_no_bias(model, &name("o_proj"))?,
             heads,
             kv_heads,
             head_dim,
@@ -403,32 +470,49 @@ impl GemmaAttention {
     }
 
     /// Projections, attention and its statistics (`a_sum` from element
-    /// `a_offset`), leaving the attention output in `s.attn`.
+    /// `a_offset`), leaving the attention output in `s.attn`. Without
+    /// `output` (the VLM's last layer) the K/V are what later reads use:
+    /// the Q projection and the attention are marked as needed by the
+    /// statistics only.
     #[allow(clippy::too_many_arguments)]
-    pub fn record_attend(
+    pub fn record_attend<'a>(
         &self,
         k: &Kernels,
-        s: &GemmaScratch,
-        own: OwnKv<'_>,
+        s: &'a GemmaScratch,
+        own: OwnKv<'a>,
         view: ViewKeys<'_>,
         state_first: bool,
-        a_sum: &Tensor,
-        a_offset: usize,
-    ) -> Result<Vec<Dispatch>> {
+        (a_sum, a_offset): (&Tensor, usize),
+        output: bool,
+    ) -> Result<Recorded> {
         let kv = self.kv_heads * self.head_dim;
+        let q_cols = self.heads * self.head_dim;
         let q_out = OutSlice {
             tensor: &s.q,
             offset: 0.into(),
-            stride: self.heads * self.head_dim,
+            stride: q_cols,
         };
-        let mut ds = self.q_proj.record_into(k, &s.h, Epilogue::None, q_out)?;
-        for (proj, offset) in [(&self.k_proj, own.k_offset), (&self.v_proj, own.v_offset)] {
-            let out = OutSlice {
-                tensor: own.tensor,
-                offset,
-                stride: kv,
-            };
-            ds.extend(proj.record_into(k, &s.h, Epilogue::None, out)?);
+        let split = |q: Option<OutSlice<'a>>| gemm::SplitOut {
+            q_cols: if q.is_some() { q_cols } else { 0 },
+            q,
+            kv_tensor: own.tensor,
+            kv,
+            k_offset: own.k_offset,
+            v_offset: own.v_offset,
+        };
+        let mut ds = Recorded::default();
+        match &self.qkv {
+            QkvWeights::Joined(w) => ds.extend(
+                gemm::gemm_split(k, &s.h, w, None, split(Some(q_out)))?,
+                false,
+            ),
+            QkvWeights::Apart { q, kv: w } => {
+                ds.extend(gemm::gemm_split(k, &s.h, w, None, split(None))?, false);
+                ds.extend(
+                    gemm::gemm_into(k, &s.h, q, None, Epilogue::None, q_out)?,
+                    !output,
+                );
+            }
         }
         let args = AttentionArgs {
             q: &s.q,
@@ -449,8 +533,8 @@ impl GemmaAttention {
             out: &s.attn,
             lse: &s.lse,
         };
-        ds.push(attention::attention(k, &args)?);
-        ds.push(attention::attention_stats(k, &args, a_sum, a_offset)?);
+        ds.push(attention::attention(k, &args)?, !output);
+        ds.push(attention::attention_stats(k, &args, a_sum, a_offset)?, true);
         Ok(ds)
     }
 }
@@ -512,7 +596,8 @@ pub struct GemmaLayer {
 impl GemmaLayer {
     /// Records the layer over `x` at Euler step `step`; with `attend_only`
     /// it stops after the attention and its statistics (the VLM's last
-    /// layer: its K/V and `ā` are read, its output is not).
+    /// layer: its K/V are read, and its `ā` where scores are kept; its
+    /// output is not).
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &self,
@@ -525,24 +610,34 @@ impl GemmaLayer {
         state_first: bool,
         a_sum: (&Tensor, usize),
         attend_only: bool,
-    ) -> Result<Vec<Dispatch>> {
+    ) -> Result<Recorded> {
         let (k, eps) = (&model.kernels, model.eps());
-        let mut ds = vec![self.input_layernorm.record(k, x, step, eps, &s.h)?];
-        ds.extend(
-            self.self_attn
-                .record_attend(k, s, own, view, state_first, a_sum.0, a_sum.1)?,
-        );
+        let mut ds = Recorded::default();
+        ds.push(self.input_layernorm.record(k, x, step, eps, &s.h)?, false);
+        ds.append(self.self_attn.record_attend(
+            k,
+            s,
+            own,
+            view,
+            state_first,
+            a_sum,
+            !attend_only,
+        )?);
         if attend_only {
             return Ok(ds);
         }
         let residual = self.input_layernorm.residual(step);
-        ds.extend(self.self_attn.o_proj.record(k, &s.attn, residual, x)?);
+        ds.extend(
+            self.self_attn.o_proj.record(k, &s.attn, residual, x)?,
+            false,
+        );
         ds.push(
             self.post_attention_layernorm
                 .record(k, x, step, eps, &s.h)?,
+            false,
         );
         let residual = self.post_attention_layernorm.residual(step);
-        ds.extend(self.mlp.record(k, &s.h, &s.mlp, residual, x)?);
+        ds.extend(self.mlp.record(k, &s.h, &s.mlp, residual, x)?, false);
         Ok(ds)
     }
 }

@@ -6,13 +6,16 @@
 //!
 //! Work whose result nobody reads is not recorded: the last layer needs its
 //! K/V and its attention probabilities (for `ā`), not its attention output,
-//! MLP or the final norm.
+//! MLP or the final norm. Where no consumer reads the `p` scores again
+//! ([`Prefill::dispatch_list`] without statistics) the statistics are left
+//! out, and with them the last layer's Q projection and attention: its
+//! K/V projection is all that layer runs.
 
 use d2vla_kernels::attention::{own_ranks, rope_table};
 use d2vla_kernels::{elementwise, embed, Tensor};
 
 use super::parts::{
-    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, OwnKv, ViewKeys,
+    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, OwnKv, Recorded, ViewKeys,
 };
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
@@ -32,7 +35,7 @@ pub struct Prefill {
     slot_table: Tensor,
     slots: usize,
     embed: Pass,
-    layers: Pass,
+    layers: Recorded,
     zeros: Vec<f32>,
     scratch: GemmaScratch,
 }
@@ -105,7 +108,7 @@ impl Prefill {
         // Each layer's K/V go straight into the call's ring slot, where the
         // attention reads them back as the block's own keys.
         let slot_table = model.u32(&[1])?;
-        let mut layers = Pass::default();
+        let mut layers = Recorded::default();
         let last = g.depth - 1;
         for (l, layer) in vlm_layers(model)?.iter().enumerate() {
             let ring_l = &ring.layers[l];
@@ -121,7 +124,7 @@ impl Prefill {
                 len: view_len,
                 capacity: view_capacity,
             };
-            layers.extend(layer.record(
+            layers.append(layer.record(
                 model,
                 &x,
                 0,
@@ -226,28 +229,27 @@ impl Prefill {
         Ok(self.a_sum.write_f32(model.gpu(), &self.zeros)?)
     }
 
-    /// The recorded dispatches, embedding first, for a larger pass.
-    pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
+    /// The recorded dispatches, embedding first, for a larger pass; the
+    /// statistics `ā` (and what only they need) only `with_stats`.
+    pub fn dispatch_list(
+        &self,
+        with_stats: bool,
+    ) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
         self.embed
             .dispatches
             .iter()
-            .chain(self.layers.dispatches.iter())
+            .chain(self.layers.list(with_stats))
     }
 
-    /// Zeroes the statistics and runs the prefill.
+    /// Zeroes the statistics and runs the prefill, with them.
     pub fn run(&self, model: &Model) -> Result<()> {
         self.a_sum.write_f32(model.gpu(), &self.zeros)?;
-        let refs: Vec<_> = self
-            .embed
-            .refs()
-            .into_iter()
-            .chain(self.layers.refs())
-            .collect();
+        let refs: Vec<_> = self.dispatch_list(true).collect();
         Ok(d2vla_kernels::run(model.gpu(), &refs)?)
     }
 
-    /// Dispatches per run.
-    pub fn dispatches(&self) -> usize {
-        self.embed.len() + self.layers.len()
+    /// Dispatches per run, with or without the statistics.
+    pub fn dispatches(&self, with_stats: bool) -> usize {
+        self.embed.len() + self.layers.len(with_stats)
     }
 }

@@ -2,8 +2,9 @@
 //! `[C, 3, side, side]` in [-1, 1] → visual tokens `[C·T, W_vlm]`.
 //!
 //! The 14×14 stride-14 patch convolution is im2col + GEMM; the learned
-//! position embedding is copied into the residual stream first so the patch
-//! GEMM adds onto it (residual epilogue). Each camera's tokens attend only to
+//! position embedding (repeated per camera once, when SigLIP is built) is
+//! copied into the residual stream first, one copy, so the patch GEMM adds
+//! onto it (residual epilogue). Each camera's tokens attend only to
 //! their own image (one attention segment per camera).
 
 use d2vla_kernels::gemm::Epilogue;
@@ -33,6 +34,8 @@ pub struct Siglip {
 
 /// SigLIP's buffers besides its input and output.
 struct SiglipScratch {
+    /// The position embedding repeated per camera, `[C·T, W]` (constant).
+    pos: Tensor,
     patches: Tensor,
     /// The residual stream `[C·T, W]`.
     x: Tensor,
@@ -47,19 +50,19 @@ impl Siglip {
         let (c, t, w) = (cfg.cameras, cfg.tokens_per_camera(), v.width);
         let images = model.f32(&[c, 3, v.image_size, v.image_size])?;
         let tokens = model.f32(&[c * t, cfg.vlm.width])?;
+        let pos = model.w(&format!("{VISION}.embeddings.position_embedding.weight"))?;
+        let pos = pos.to_vec(model.gpu())?.repeat(c);
         let s = SiglipScratch {
+            pos: Tensor::from_f32(model.gpu(), &[c * t, w], &pos)?,
             patches: model.f32(&[c * t, 3 * v.patch_size * v.patch_size])?,
             x: model.f32(&[c * t, w])?,
             layer: EncoderScratch::new(model, c * t, w, v.mlp)?,
         };
 
         let mut pass = Pass::default();
-        // Embeddings: the position embedding per camera, then the patch
-        // GEMM adds onto it.
-        let pos = model.w(&format!("{VISION}.embeddings.position_embedding.weight"))?;
-        for cam in 0..c {
-            pass.push(elementwise::copy(k, pos, 0, &s.x, cam * t * w, t * w)?);
-        }
+        // Embeddings: the position embedding of every camera, then the
+        // patch GEMM adds onto it.
+        pass.push(elementwise::copy(k, &s.pos, 0, &s.x, 0, c * t * w)?);
         pass.push(patch::im2col(k, &images, v.patch_size, &s.patches)?);
         let patch_embedding = Linear::load(model, &format!("{VISION}.embeddings.patch_embedding"))?;
         pass.extend(patch_embedding.record(k, &s.patches, Epilogue::Residual, &s.x)?);
@@ -95,6 +98,7 @@ impl Siglip {
     pub fn bytes(&self) -> u64 {
         self.images.bytes()
             + self.tokens.bytes()
+            + self.scratch.pos.bytes()
             + self.scratch.patches.bytes()
             + self.scratch.x.bytes()
             + self.scratch.layer.bytes()

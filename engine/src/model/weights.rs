@@ -5,6 +5,13 @@
 //! embeddings, gates, queries) stays f32. Gemma's `gate_proj` and `up_proj`
 //! are joined into one interleaved weight (`…mlp.gate_up`) so one GEMM with
 //! the GeGLU epilogue computes `gelu(x·Wgᵀ)·(x·Wuᵀ)`.
+//!
+//! Attention projections that read the same input are joined along the
+//! output dim, so one GEMM computes them ([`joined_name`]): `q | k | v`
+//! (weights, and biases where there are) as `…attn.qkv` in the VLM, the
+//! expert, SigLIP and the adapter's context layers; `k | v` as `…attn.kv`
+//! where Q is computed apart — the adapter's pooler (its queries are
+//! fixed) and the VLM's last layer (its Q only feeds the statistics).
 
 use std::collections::HashMap;
 
@@ -68,6 +75,8 @@ impl GpuWeights {
         let [table_a, table_b] = layout::token_table_names();
         // GeGLU pairs: gate_proj is held until its up_proj arrives.
         let mut pending_gate: HashMap<String, Vec<f32>> = HashMap::new();
+        // Joined projections: each member is held until all have arrived.
+        let mut pending_join: HashMap<String, Vec<Option<Vec<f32>>>> = HashMap::new();
         for spec in &specs {
             let name = spec.name.as_str();
             let read_name = if name == table_a && !src.contains(&table_a) {
@@ -91,6 +100,25 @@ impl GpuWeights {
             }
             if name.ends_with(".gate_k") || name.ends_with(".gate_v") {
                 scalars.insert(name.to_string(), data[0]);
+                continue;
+            }
+            if let Some((joined, index, members)) = joined_name(cfg, name) {
+                let parts = pending_join
+                    .entry(joined.clone())
+                    .or_insert_with(|| vec![None; members]);
+                parts[index] = Some(data);
+                if parts.iter().all(Option::is_some) {
+                    let parts = pending_join.remove(&joined).expect("just filled");
+                    let all: Vec<f32> = parts.into_iter().flatten().flatten().collect();
+                    let t = match spec.role {
+                        Role::Matmul => {
+                            let inp = spec.numel() / spec.shape[0].max(1);
+                            Tensor::weight(gpu, [all.len() / inp.max(1), inp], matmul_dtype, &all)?
+                        }
+                        Role::Vector => Tensor::from_f32(gpu, &[all.len()], &all)?,
+                    };
+                    tensors.insert(joined, t);
+                }
                 continue;
             }
             match spec.role {
@@ -133,7 +161,8 @@ impl GpuWeights {
     }
 
     /// A weight by checkpoint name (`…mlp.gate_up` for the joined GeGLU
-    /// weight, [`TOKEN_TABLE`] for the token table).
+    /// weight, `…attn.qkv` / `…attn.kv` for joined projections
+    /// ([`joined_name`]), [`TOKEN_TABLE`] for the token table).
     pub fn get(&self, name: &str) -> Result<&Tensor> {
         self.tensors.get(name).ok_or_else(|| EngineError::Tensor {
             path: "<gpu weights>".into(),
@@ -157,6 +186,31 @@ impl GpuWeights {
     pub fn bytes(&self) -> u64 {
         self.tensors.values().map(|t| t.bytes()).sum()
     }
+}
+
+/// The joined tensor a checkpoint tensor goes into, its place among the
+/// members and their number: `{pre}attn.{q,k,v}_proj.{weight,bias}` →
+/// `{pre}attn.qkv.{…}` (members q, k, v, in that order), or `{pre}attn.kv.{…}`
+/// (k, v) for the adapter's pooler and the VLM's last layer, whose
+/// `q_proj` stays apart. The adapter's editor projections (different
+/// inputs) are not joined.
+pub fn joined_name(cfg: &ModelConfig, name: &str) -> Option<(String, usize, usize)> {
+    let (rest, kind) = name
+        .strip_suffix(".weight")
+        .map(|r| (r, "weight"))
+        .or_else(|| name.strip_suffix(".bias").map(|r| (r, "bias")))?;
+    let (pre, proj) = rest.rsplit_once('.')?;
+    if !pre.ends_with("attn") {
+        return None;
+    }
+    let which = ["q_proj", "k_proj", "v_proj"]
+        .iter()
+        .position(|&p| p == proj)?;
+    let last_vlm = format!("{}.layers.{}.self_attn", layout::VLM, cfg.vlm.depth - 1);
+    if pre == "adapter.pool.attn" || pre == last_vlm {
+        return (which > 0).then(|| (format!("{pre}.kv.{kind}"), which - 1, 2));
+    }
+    Some((format!("{pre}.qkv.{kind}"), which, 3))
 }
 
 /// Bytes [`GpuWeights::upload`] will allocate for `cfg`, without a device:
