@@ -341,6 +341,8 @@ fn engine_matches_the_reference_episode() {
         ] {
             let engine = Engine::load(b.gpu(), &w, &opts, F32).unwrap();
             let mut ep = engine.start_episode(&prompt).unwrap();
+            // Full-kv reads no score again: kept here to compare them.
+            ep.keep_scores(true);
             let mut reference = RefEpisode::new(&w, &opts, &prompt).unwrap();
             for (i, o) in obs.iter().enumerate() {
                 let label = format!("{} {} call {i}", b.name, opts.mode.name());

@@ -585,8 +585,23 @@ impl<'e> Episode<'e> {
         })
     }
 
+    /// Keeps every consumer's scores (the attention statistics `ā`, the
+    /// score EMA) in every call from now on, even where no later read uses
+    /// them — full-kv and single-frame, where by default
+    /// they are not computed (only selection reads them; SPEC §3, §4).
+    /// Traces (SPEC §9) and tests that report scores turn this on before
+    /// the first call; the actions and views are the same either way.
+    pub fn keep_scores(&mut self, on: bool) {
+        self.slow_pass.keep_scores(on);
+        if let Some(f) = &self.fast_pass {
+            f.keep_scores(on);
+        }
+    }
+
     /// Scores after the last call by block age (newest first): `p`, `s` over
     /// the slow memory and `f` over the fast FIFO, each `[L][P]` per block.
+    /// Where no read uses a consumer's scores they are not kept unless
+    /// [`Episode::keep_scores`] asked for them.
     pub fn scores_by_age(&self) -> Result<[Vec<Vec<Vec<f32>>>; 3]> {
         let gpu = self.engine.model.gpu();
         let [p, s] = self.slow.read_scores(gpu)?;

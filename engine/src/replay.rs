@@ -897,6 +897,8 @@ pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<Replay
         )));
     }
     let mut episode = engine.start_episode(file.prompt())?;
+    // A trace reports every consumer's scores (SPEC §9), read again or not.
+    episode.keep_scores(trace);
     let (mut actions, mut kind, mut t) = (Vec::new(), Vec::new(), Vec::new());
     let mut views: Vec<[Vec<(usize, usize)>; 3]> = Vec::new();
     let (l, p) = (cfg.vlm.depth, cfg.block_len());
