@@ -50,10 +50,80 @@ fn pv_key(acc: Pair, own: bool, kb: u32, pa: vec4<f32>, pb: vec4<f32>, pc: vec4<
     return r;
 }
 
+// The rows' queries this lane broadcasts (roped and scaled, as in `sq`):
+// row `lane` in a (first half of the head's vec4s) and b (second half), row
+// 8 + lane in x and y; up to 4 vec4s each (dh ≤ 32), loaded once.
+struct Q4 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
+struct QRows { a: Q4, b: Q4, x: Q4, y: Q4 }
+
+fn q4(at: u32, hc: u32) -> Q4 {
+    var q = Q4();
+    q.c0 = sq[at];
+    if (hc > 1u) { q.c1 = sq[at + 1u]; }
+    if (hc > 2u) { q.c2 = sq[at + 2u]; }
+    if (hc > 3u) { q.c3 = sq[at + 3u]; }
+    return q;
+}
+
+fn q_rows(lane: u32) -> QRows {
+    let hc = half_chunks();
+    let ch = chunks();
+    let q0 = lane * ch;
+    let q1 = (8u + lane) * ch;
+    return QRows(q4(q0, hc), q4(q0 + hc, hc), q4(q1, hc), q4(q1 + hc, hc));
+}
+
+// One vec4 pair (chunk c and hc + c of the head) of every row's score
+// against this lane's key (ra, rb: that pair of the key, roped).
+fn score_pair(s: R16, ra: vec4<f32>, rb: vec4<f32>, qa: vec4<f32>, qb: vec4<f32>, qx: vec4<f32>, qy: vec4<f32>) -> R16 {
+    let a = share8(qa);
+    let b = share8(qb);
+    let x = share8(qx);
+    let y = share8(qy);
+    return R16(s.a + vec4(dot(a.r0, ra) + dot(b.r0, rb), dot(a.r1, ra) + dot(b.r1, rb),
+                          dot(a.r2, ra) + dot(b.r2, rb), dot(a.r3, ra) + dot(b.r3, rb)),
+               s.b + vec4(dot(a.r4, ra) + dot(b.r4, rb), dot(a.r5, ra) + dot(b.r5, rb),
+                          dot(a.r6, ra) + dot(b.r6, rb), dot(a.r7, ra) + dot(b.r7, rb)),
+               s.c + vec4(dot(x.r0, ra) + dot(y.r0, rb), dot(x.r1, ra) + dot(y.r1, rb),
+                          dot(x.r2, ra) + dot(y.r2, rb), dot(x.r3, ra) + dot(y.r3, rb)),
+               s.d + vec4(dot(x.r4, ra) + dot(y.r4, rb), dot(x.r5, ra) + dot(y.r5, rb),
+                          dot(x.r6, ra) + dot(y.r6, rb), dot(x.r7, ra) + dot(y.r7, rb)));
+}
+
+// Chunk pair c of this lane's key (row base, position pos), roped.
+fn key_pair(own: bool, base: u32, pr: u32, c: u32, hc: u32) -> array<vec4<f32>, 2> {
+    let ka = sg_load_k(own, base + c);
+    let kb = sg_load_k(own, base + hc + c);
+    let cs = rope[pr + c];
+    let sn = rope[pr + hc + c];
+    return array<vec4<f32>, 2>(ka * cs - kb * sn, kb * cs + ka * sn);
+}
+
+// sg_scores with the rows' queries from registers.
+fn free_scores(own: bool, base: u32, pos: u32, q: QRows) -> R16 {
+    let hc = half_chunks();
+    let pr = min(pos, p.rope_rows - 1u) * chunks();
+    var k = key_pair(own, base, pr, 0u, hc);
+    var s = score_pair(r16(0.0), k[0], k[1], q.a.c0, q.b.c0, q.x.c0, q.y.c0);
+    if (hc > 1u) {
+        k = key_pair(own, base, pr, 1u, hc);
+        s = score_pair(s, k[0], k[1], q.a.c1, q.b.c1, q.x.c1, q.y.c1);
+    }
+    if (hc > 2u) {
+        k = key_pair(own, base, pr, 2u, hc);
+        s = score_pair(s, k[0], k[1], q.a.c2, q.b.c2, q.x.c2, q.y.c2);
+    }
+    if (hc > 3u) {
+        k = key_pair(own, base, pr, 3u, hc);
+        s = score_pair(s, k[0], k[1], q.a.c3, q.b.c3, q.x.c3, q.y.c3);
+    }
+    return s;
+}
+
 // This subgroup's 8 keys of the tile (lane i scores key j0 + i), folded in.
-fn free_tile(own: bool, j0: u32, st: Run, lane: u32, kvh: u32, n_view: u32, rows: vec2<u32>) -> Run {
+fn free_tile(own: bool, j0: u32, st: Run, q: QRows, lane: u32, kvh: u32, n_view: u32, rows: vec2<u32>) -> Run {
     let key = sg_key(own, j0 + lane, kvh, n_view, rows);
-    let s = sg_mask(sg_scores(own, key.x, key.y, lane), key.z);
+    let s = sg_mask(free_scores(own, key.x, key.y, q), key.z);
     let mt = R16(subgroupMax(s.a), subgroupMax(s.b), subgroupMax(s.c), subgroupMax(s.d));
     let m_new = R16(max(st.m.a, mt.a), max(st.m.b, mt.b), max(st.m.c, mt.c), max(st.m.d, mt.d));
     let alpha = sg_exp(st.m, m_new);   // 0 while a row has seen nothing: its l and o are 0 anyway
@@ -105,13 +175,14 @@ fn attention_sg_free(
     let n_view = workgroupUniformLoad(&sg_n_view);
     let rows = sg_load_rows(lid, row0, kvh, n_view);
     workgroupBarrier();   // sq ready
+    let q = q_rows(lane);
     let sgi = lid / 8u;
     var st = Run(r16(NEG_INF), r16(0.0), Pair(Acc8(), Acc8()));
     for (var j0 = 0u; j0 < n_view; j0 += SK) {
-        st = free_tile(false, j0 + 8u * sgi, st, lane, kvh, n_view, rows);
+        st = free_tile(false, j0 + 8u * sgi, st, q, lane, kvh, n_view, rows);
     }
     for (var j0 = 0u; j0 < p.nq; j0 += SK) {
-        st = free_tile(true, j0 + 8u * sgi, st, lane, kvh, n_view, rows);
+        st = free_tile(true, j0 + 8u * sgi, st, q, lane, kvh, n_view, rows);
     }
 
     // Merge the subgroups: (max, sum) of subgroup s at sred[8s…8s+7], its
