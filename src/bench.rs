@@ -1,10 +1,16 @@
 //! `d2vla bench`: the paper's comparison on this adapter. One model on the
 //! device, one episode per run (the engine's options set per run): the three
-//! modes at the same sizes, then the retention ratio swept 1.0 … 0.3 in
-//! d2vla mode (all consumers). Each run first fills the slow memory
-//! (`--warmup` calls), then measures `--calls` calls: median latency by kind,
-//! the history tokens each consumer read (mean per call), the analytical GFLOP of the mean
-//! call (SPEC §8) and GPU memory by component.
+//! modes at the same sizes (`--mode` picks some), then the retention ratio
+//! swept 1.0 … 0.3 in d2vla mode (all consumers; `--no-sweep` skips it).
+//! Each run first fills the slow memory (`--warmup` calls), then measures
+//! `--calls` calls: median latency by kind, the history tokens each consumer
+//! read (mean per call), the analytical GFLOP of the mean call (SPEC §8) and
+//! GPU memory by component. Each run also reports its engine's load time
+//! (upload and warm-up) and its episode's first slow and fast call against
+//! the medians; and from the same run the dual rate's two ratios: the mean
+//! d2vla call over the schedule's mix (one slow and V/E − 1 fast calls) per
+//! single-frame call, and a fast call's time per its FLOP share of a slow
+//! call's.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -12,7 +18,8 @@ use std::path::PathBuf;
 use d2vla::engine::model::plan::{flops, Plan, PlanOptions};
 use d2vla::engine::model::ModelOptions;
 use d2vla::engine::{
-    CallKind, Checkpoint, Engine, EngineOptions, MemoryReport, Mode, ModelConfig, PerConsumer,
+    CallKind, Checkpoint, Engine, EngineOptions, LoadTimes, MemoryReport, Mode, ModelConfig,
+    PerConsumer,
 };
 use d2vla::kernels::Gpu;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -33,6 +40,9 @@ pub struct Args {
     pub backend: Option<String>,
     pub json: bool,
     pub plot: Option<PathBuf>,
+    /// Mode names to time (empty: all three).
+    pub modes: Vec<String>,
+    pub no_sweep: bool,
     pub inputs: InputArgs,
 }
 
@@ -48,6 +58,11 @@ struct Measured {
     /// View lengths (current block included) per consumer, for the FLOPs.
     view: [Vec<f64>; 3],
     memory: MemoryReport,
+    /// The engine's load: upload, and warm-up where it ran.
+    load: LoadTimes,
+    /// The episode's first slow and first fast call (warm-up calls included), seconds.
+    first_slow: Option<f64>,
+    first_fast: Option<f64>,
 }
 
 impl Measured {
@@ -55,6 +70,21 @@ impl Measured {
     /// not a median: half the fast calls read no fast history at all).
     fn read_mean(&self, g: usize) -> Option<f64> {
         mean(&self.read[g])
+    }
+    /// A fast call's time per its FLOP share of a slow call:
+    /// `(fast_ms / slow_ms) / (fast_GFLOP / slow_GFLOP)`, medians and the
+    /// mean views' GFLOP.
+    fn fast_per_flop_share(&self, cfg: &ModelConfig, steps: usize) -> Option<f64> {
+        let (gs, gf) = self.gflop(cfg, steps);
+        let (ts, tf) = (median(&self.slow)?, median(&self.fast)?);
+        Some((tf / ts) / (gf? / gs?))
+    }
+    /// The first call of a kind per that kind's median.
+    fn first_vs_median(&self, kind: CallKind) -> Option<f64> {
+        match kind {
+            CallKind::Slow => Some(self.first_slow? / median(&self.slow)?),
+            CallKind::Fast => Some(self.first_fast? / median(&self.fast)?),
+        }
     }
     /// Analytical GFLOP of a slow and a fast call at the mean views.
     fn gflop(&self, cfg: &ModelConfig, steps: usize) -> (Option<f64>, Option<f64>) {
@@ -111,6 +141,9 @@ fn measure(
         read: Default::default(),
         view: Default::default(),
         memory: ep.memory(),
+        load: engine.load_times(),
+        first_slow: None,
+        first_fast: None,
     };
     for i in 0..warmup + calls {
         let inputs = source.call(cfg, scene, i)?;
@@ -118,6 +151,11 @@ fn measure(
         if let Some(b) = bar {
             b.inc(1);
         }
+        let first = match chunk.kind {
+            CallKind::Slow => &mut m.first_slow,
+            CallKind::Fast => &mut m.first_fast,
+        };
+        first.get_or_insert(chunk.latency.as_secs_f64());
         if i < warmup {
             continue;
         }
@@ -159,6 +197,71 @@ fn fmt_gflop(v: Option<f64>) -> String {
     v.map_or("-".to_string(), |x| format!("{x:.4}"))
 }
 
+fn fmt_ratio(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |x| format!("{x:.2}"))
+}
+
+fn fmt_s(d: Option<std::time::Duration>) -> String {
+    d.map_or("-".to_string(), |d| format!("{:.2} s", d.as_secs_f64()))
+}
+
+/// The modes `--mode` names, in the bench's order (all three by default).
+fn chosen_modes(names: &[String]) -> Res<Vec<Mode>> {
+    let all = [Mode::SingleFrame, Mode::FullKv, Mode::D2vla];
+    if names.is_empty() {
+        return Ok(all.to_vec());
+    }
+    let picked = names
+        .iter()
+        .map(|n| Ok(Mode::from_name(n)?))
+        .collect::<Res<Vec<Mode>>>()?;
+    Ok(all.into_iter().filter(|m| picked.contains(m)).collect())
+}
+
+/// The dual rate's two ratios from one run's modes (`None` where a mode
+/// they need was not timed): the mean d2vla call over the schedule's mix
+/// (one slow call and `V/E − 1` fast ones per `V`) per single-frame call
+/// (medians), and d2vla's fast call per its FLOP share of a slow call.
+struct DualRate {
+    /// Calls per slow period, `V/E`.
+    calls_per_period: usize,
+    mean_d2vla_s: Option<f64>,
+    single_frame_s: Option<f64>,
+    mean_vs_single_frame: Option<f64>,
+    fast_per_flop_share: Option<f64>,
+}
+
+impl DualRate {
+    /// Targets (issue 13, goal 6: at `mid` on lavapipe).
+    const MEAN_TARGET: f64 = 0.6;
+    const FAST_TARGET: f64 = 1.2;
+
+    fn new(
+        modes: &[(Mode, Measured)],
+        cfg: &ModelConfig,
+        e: usize,
+        v: usize,
+        steps: usize,
+    ) -> Self {
+        let of = |mode: Mode| modes.iter().find(|(m, _)| *m == mode).map(|(_, m)| m);
+        let k = (v / e).max(1);
+        let d2vla = of(Mode::D2vla);
+        let mean_d2vla_s = d2vla.and_then(|m| {
+            let slow = median(&m.slow)?;
+            let fast = if k > 1 { median(&m.fast)? } else { 0.0 };
+            Some((slow + (k - 1) as f64 * fast) / k as f64)
+        });
+        let single_frame_s = of(Mode::SingleFrame).and_then(|m| median(&m.slow));
+        DualRate {
+            calls_per_period: k,
+            mean_d2vla_s,
+            single_frame_s,
+            mean_vs_single_frame: mean_d2vla_s.zip(single_frame_s).map(|(a, b)| a / b),
+            fast_per_flop_share: d2vla.and_then(|m| m.fast_per_flop_share(cfg, steps)),
+        }
+    }
+}
+
 pub fn run(args: &Args) -> Res<()> {
     if args.calls == 0 {
         return fail("--calls must be at least 1");
@@ -190,11 +293,13 @@ pub fn run(args: &Args) -> Res<()> {
     if !args.json {
         println!("{}", source.describe());
     }
+    let chosen = chosen_modes(&args.modes)?;
+    let ratios: &[f64] = if args.no_sweep { &[] } else { &RATIOS };
     let per_run = (warmup + args.calls) as u64;
-    let bar = progress(per_run * (3 + RATIOS.len()) as u64);
+    let bar = progress(per_run * (chosen.len() + ratios.len()) as u64);
 
     let mut modes = Vec::new();
-    for mode in [Mode::SingleFrame, Mode::FullKv, Mode::D2vla] {
+    for mode in chosen {
         if let Some(b) = &bar {
             b.set_message(format!("mode {}", mode.name()));
         }
@@ -217,7 +322,7 @@ pub fn run(args: &Args) -> Res<()> {
         ));
     }
     let mut sweep = Vec::new();
-    for r in RATIOS {
+    for &r in ratios {
         if let Some(b) = &bar {
             b.set_message(format!("d2vla at ratio {r:.1}"));
         }
@@ -243,6 +348,7 @@ pub fn run(args: &Args) -> Res<()> {
         b.finish_and_clear();
     }
     let steps = defaults.steps;
+    let dual = DualRate::new(&modes, &cfg, defaults.e, defaults.v, steps);
     let adapter = adapter_line(&gpu);
     let preset = ModelConfig::PRESETS
         .iter()
@@ -265,8 +371,23 @@ pub fn run(args: &Args) -> Res<()> {
                     "fast": {"calls": m.fast.len(), "median_s": opt_json(median(&m.fast)), "latencies_s": m.fast, "gflop": opt_json(gf)},
                     "history_read_mean": {"p": opt_json(m.read_mean(0)), "s": opt_json(m.read_mean(1)), "f": opt_json(m.read_mean(2))},
                     "memory_bytes": memory_json(&m.memory),
+                    "load_s": {"upload": m.load.upload.as_secs_f64(), "warm_up": opt_json(m.load.warm_up.map(|d| d.as_secs_f64())), "total": m.load.total().as_secs_f64()},
+                    "first_call": {
+                        "slow_s": opt_json(m.first_slow), "slow_vs_median": opt_json(m.first_vs_median(CallKind::Slow)),
+                        "fast_s": opt_json(m.first_fast), "fast_vs_median": opt_json(m.first_vs_median(CallKind::Fast)),
+                    },
+                    "fast_per_flop_share": opt_json(m.fast_per_flop_share(&cfg, steps)),
                 })
             }).collect::<Vec<_>>(),
+            "dual_rate": {
+                "calls_per_period": dual.calls_per_period,
+                "mean_d2vla_call_s": opt_json(dual.mean_d2vla_s),
+                "single_frame_call_s": opt_json(dual.single_frame_s),
+                "mean_d2vla_vs_single_frame": opt_json(dual.mean_vs_single_frame),
+                "mean_d2vla_vs_single_frame_target": DualRate::MEAN_TARGET,
+                "fast_per_flop_share": opt_json(dual.fast_per_flop_share),
+                "fast_per_flop_share_target": DualRate::FAST_TARGET,
+            },
             "sweep": sweep.iter().map(|(r, m)| json!({
                 "ratio": r,
                 "slow_median_s": opt_json(median(&m.slow)),
@@ -318,32 +439,66 @@ pub fn run(args: &Args) -> Res<()> {
                 fmt_bytes(r.scratch)
             );
         }
+        println!("\nload and first calls (the first call of each kind of the episode, warm-up calls included, per the kind's median)");
+        println!(
+            "{:<13} {:>9} {:>9} {:>11} {:>6} {:>11} {:>6}",
+            "mode", "upload", "warm-up", "first slow", "×", "first fast", "×"
+        );
+        for (mode, m) in &modes {
+            println!(
+                "{:<13} {:>9} {:>9} {:>11} {:>6} {:>11} {:>6}",
+                mode.name(),
+                fmt_s(Some(m.load.upload)),
+                fmt_s(m.load.warm_up),
+                fmt_ms(m.first_slow),
+                fmt_ratio(m.first_vs_median(CallKind::Slow)),
+                fmt_ms(m.first_fast),
+                fmt_ratio(m.first_vs_median(CallKind::Fast)),
+            );
+        }
+        let k = dual.calls_per_period;
+        println!("\ndual rate (medians of this run)");
+        println!(
+            "  mean d2vla call (1 slow + {} fast per V) / single-frame call: {} / {} = {} (target ≤ {})",
+            k - 1,
+            fmt_ms(dual.mean_d2vla_s),
+            fmt_ms(dual.single_frame_s),
+            fmt_ratio(dual.mean_vs_single_frame),
+            DualRate::MEAN_TARGET
+        );
+        println!(
+            "  d2vla fast call / its FLOP share of a slow call, (fast/slow time) / (fast/slow GFLOP): {} (target ≤ {})",
+            fmt_ratio(dual.fast_per_flop_share),
+            DualRate::FAST_TARGET
+        );
         let total_read = |m: &Measured| (0..3).map(|g| m.read_mean(g).unwrap_or(0.0)).sum::<f64>();
         let full = sweep.first().map(|(_, m)| total_read(m)).unwrap_or(0.0);
-        println!("\nretention ratio sweep (d2vla, every consumer)");
-        println!(
-            "{:>5} {:>10} {:>10}  {:>17} {:>9}",
-            "ratio", "slow", "fast", "history p/s/f", "vs 1.0"
-        );
-        for (r, m) in &sweep {
-            let hist = format!(
-                "{}/{}/{}",
-                fmt_read(m.read_mean(0)),
-                fmt_read(m.read_mean(1)),
-                fmt_read(m.read_mean(2))
-            );
-            let rel = if full > 0.0 {
-                format!("{:.2}", total_read(m) / full)
-            } else {
-                "-".into()
-            };
+        if !sweep.is_empty() {
+            println!("\nretention ratio sweep (d2vla, every consumer)");
             println!(
-                "{r:>5.1} {:>10} {:>10}  {:>17} {:>9}",
-                fmt_ms(median(&m.slow)),
-                fmt_ms(median(&m.fast)),
-                hist,
-                rel
+                "{:>5} {:>10} {:>10}  {:>17} {:>9}",
+                "ratio", "slow", "fast", "history p/s/f", "vs 1.0"
             );
+            for (r, m) in &sweep {
+                let hist = format!(
+                    "{}/{}/{}",
+                    fmt_read(m.read_mean(0)),
+                    fmt_read(m.read_mean(1)),
+                    fmt_read(m.read_mean(2))
+                );
+                let rel = if full > 0.0 {
+                    format!("{:.2}", total_read(m) / full)
+                } else {
+                    "-".into()
+                };
+                println!(
+                    "{r:>5.1} {:>10} {:>10}  {:>17} {:>9}",
+                    fmt_ms(median(&m.slow)),
+                    fmt_ms(median(&m.fast)),
+                    hist,
+                    rel
+                );
+            }
         }
     }
     if let Some(path) = &args.plot {

@@ -13,6 +13,7 @@ use d2vla::engine::model::ModelOptions;
 use d2vla::engine::replay::fnv1a;
 use d2vla::engine::{
     CallKind, Engine, EngineOptions, EpisodeFile, MemoryReport, Mode, ModelConfig, PerConsumer,
+    WARM_UP_ENV,
 };
 
 use crate::inputs::{InputArgs, Source};
@@ -369,6 +370,17 @@ pub fn run(args: &Args) -> Res<()> {
         o.ratio.s,
         o.ratio.f
     );
+    let load = engine.load_times();
+    println!(
+        "engine loaded in {:.2} s: upload {:.2} s, warm-up {}",
+        load.total().as_secs_f64(),
+        load.upload.as_secs_f64(),
+        load.warm_up
+            .map_or(format!("off ({WARM_UP_ENV})"), |d| format!(
+                "{:.2} s (every pipeline compiled and run once)",
+                d.as_secs_f64()
+            ))
+    );
     let drops: Vec<usize> = DROPOUT
         .iter()
         .copied()
@@ -438,6 +450,19 @@ pub fn run(args: &Args) -> Res<()> {
     let sf_run = single.as_ref().unwrap_or(&main);
     let (m, n) = sf_run.median_latency(CallKind::Slow);
     println!("  {:<20} {n:>5}  {:>9}", "single-frame", fmt_ms(m));
+    let firsts: Vec<String> = [(CallKind::Slow, "slow"), (CallKind::Fast, "fast")]
+        .into_iter()
+        .filter_map(|(kind, label)| {
+            let first = main.calls.iter().find(|c| c.0 == kind)?.2;
+            let (m, _) = main.median_latency(kind);
+            Some(format!(
+                "{label} {} ({:.2}× the median)",
+                fmt_ms(Some(first)),
+                first / m?
+            ))
+        })
+        .collect();
+    println!("first calls of the episode: {}", firsts.join(", "));
 
     println!(
         "\nGPU memory       {:>12}{}",

@@ -67,8 +67,8 @@ enum Command {
     /// The paper's comparison on this adapter: modes and a ratio sweep.
     ///
     /// single-frame vs full-kv vs d2vla at the same sizes (median latency of slow and fast calls, GPU
-    /// memory), then a sweep of the retention ratio 1.0 … 0.3 (d2vla, every
-    /// consumer) with latency and the history tokens read.
+    /// memory, load time and first calls), the dual rate's two ratios, then a sweep of the retention
+    /// ratio 1.0 … 0.3 (d2vla, every consumer) with latency and the history tokens read.
     Bench {
         /// Model preset (pi05 needs a hardware GPU).
         #[arg(long, default_value = "tiny", value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
@@ -91,6 +91,12 @@ enum Command {
         /// Also write an SVG: latency against ratio, slow/fast bars per mode.
         #[arg(long)]
         plot: Option<PathBuf>,
+        /// Time only these modes (repeat the flag or give a comma list) [default: all three].
+        #[arg(long = "mode", value_delimiter = ',', value_parser = clap::builder::PossibleValuesParser::new(MODES))]
+        modes: Vec<String>,
+        /// Skip the retention ratio sweep.
+        #[arg(long)]
+        no_sweep: bool,
         #[command(flatten)]
         inputs: inputs::InputArgs,
     },
@@ -771,6 +777,8 @@ fn main() -> ExitCode {
             backend,
             json,
             plot,
+            modes,
+            no_sweep,
             inputs,
         } => bench::run(&bench::Args {
             preset,
@@ -780,6 +788,8 @@ fn main() -> ExitCode {
             backend,
             json,
             plot,
+            modes,
+            no_sweep,
             inputs,
         }),
         Command::Replay {

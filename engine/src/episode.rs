@@ -7,6 +7,7 @@
 //! `fast_call`: prepare (write the call's inputs) → submit (one submission)
 //! → commit (the new block joins its memory, the actions come back).
 
+use d2vla_kernels::resize::{Resize, ResizeVariant};
 use d2vla_kernels::{run, Dispatch, Gpu, StageTimer};
 
 use crate::config::ModelConfig;
@@ -17,6 +18,7 @@ use crate::memory::{budget, FastMemory, SlowMemory};
 use crate::model::siglip::Siglip;
 use crate::model::{Model, ModelOptions, WeightSource};
 use crate::options::{EngineOptions, Resolved};
+use crate::progress::Progress;
 use crate::slow_pass::{SlowCall, SlowPass};
 
 /// Which branch served a call.
@@ -151,29 +153,146 @@ pub struct ActionChunk {
 pub struct Engine {
     model: Model,
     options: Resolved,
+    /// Whether the engine warms up at load and on [`Engine::set_options`].
+    warms: bool,
+    load_times: LoadTimes,
+}
+
+/// The environment variable that turns the warm-up of [`Engine::load`] off:
+/// `0`, `false`, `off` or `no` (any other value, or none, keeps it on).
+pub const WARM_UP_ENV: &str = "D2VLA_WARM_UP";
+
+/// How long [`Engine::load`] took, by part.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct LoadTimes {
+    /// Checking the options, building the kernels and uploading the weights.
+    pub upload: std::time::Duration,
+    /// [`Engine::warm_up`]; `None` where the engine loaded without it.
+    pub warm_up: Option<std::time::Duration>,
+}
+
+impl LoadTimes {
+    pub fn total(&self) -> std::time::Duration {
+        self.upload + self.warm_up.unwrap_or_default()
+    }
+}
+
+/// Whether [`Engine::load`] warms up: unless [`WARM_UP_ENV`] turns it off.
+fn warm_up_by_default() -> bool {
+    let off = std::env::var(WARM_UP_ENV).is_ok_and(|v| {
+        matches!(
+            v.trim().to_ascii_lowercase().as_str(),
+            "0" | "false" | "off" | "no"
+        )
+    });
+    !off
 }
 
 impl Engine {
-    /// Uploads the weights and checks the options against the model.
+    /// Uploads the weights, checks the options against the model and warms
+    /// up ([`Engine::warm_up`]: every pipeline an episode dispatches is
+    /// compiled and run once, so that no call of an episode waits for a
+    /// shader compiler), unless the environment's [`WARM_UP_ENV`] turns the
+    /// warm-up off. [`Engine::load_with_warm_up`] decides it in code.
     pub fn load(
         gpu: &Gpu,
         src: &dyn WeightSource,
         options: &EngineOptions,
         model_options: ModelOptions,
     ) -> Result<Self> {
+        Self::load_with_warm_up(gpu, src, options, model_options, warm_up_by_default())
+    }
+
+    /// [`Engine::load`] with the warm-up on or off whatever the environment
+    /// says. Off, the first slow and the first fast call of the engine's
+    /// first episode compile their pipelines (seconds on a software
+    /// adapter whose shader cache is cold); results are the same either way.
+    pub fn load_with_warm_up(
+        gpu: &Gpu,
+        src: &dyn WeightSource,
+        options: &EngineOptions,
+        model_options: ModelOptions,
+        warm_up: bool,
+    ) -> Result<Self> {
+        let start = std::time::Instant::now();
         let resolved = options.resolve(src.config())?;
         let model = Model::load(gpu, src, model_options)?;
-        Ok(Engine {
+        let mut engine = Engine {
             model,
             options: resolved,
-        })
+            warms: warm_up,
+            load_times: LoadTimes {
+                upload: start.elapsed(),
+                warm_up: None,
+            },
+        };
+        if warm_up {
+            engine.load_times.warm_up = Some(engine.warm_up()?);
+        }
+        Ok(engine)
     }
 
     /// Changes the options (checked against the model) for episodes started
-    /// from now on; the weights stay on the device.
+    /// from now on; the weights stay on the device. An engine that warmed up
+    /// at load warms up again for options that differ (the new options may
+    /// dispatch pipelines the old ones did not; those already built are kept).
     pub fn set_options(&mut self, options: &EngineOptions) -> Result<()> {
-        self.options = options.resolve(&self.model.config)?;
+        let resolved = options.resolve(&self.model.config)?;
+        let changed = resolved != self.options;
+        self.options = resolved;
+        if self.warms && changed {
+            self.warm_up()?;
+        }
         Ok(())
+    }
+
+    /// How long loading took: the upload, and the warm-up where it ran.
+    pub fn load_times(&self) -> LoadTimes {
+        self.load_times
+    }
+
+    /// Compiles and runs once every pipeline that an episode of the current
+    /// options dispatches, and returns the time it took. Software adapters
+    /// (lavapipe, llvmpipe) compile a pipeline at its first dispatch, which
+    /// would otherwise stall an episode's first slow and first fast call.
+    ///
+    /// A throwaway episode is recorded (which builds the pipelines) and runs
+    /// a slow call and, where the schedule has fast calls, a fast call,
+    /// stage by stage (a progress bar on a terminal),
+    /// and the frame resize kernels run on small frames of both orientations
+    /// (a [`Resize`]'s pipelines do not depend on the frame size, only its
+    /// buffers do, so frames of any size later find them built). Then the
+    /// episode is dropped. Nothing it wrote is read again: every buffer its
+    /// calls write — memories (ring slots, fast FIFO, validity), scores,
+    /// read views, SigLIP's and the passes' scratch, the resize frames —
+    /// is its own and goes with it; a later episode gets new buffers, which
+    /// wgpu zero-initializes; the model's weights and the kernels' dummy
+    /// binding are only read; host state (options, the noise seed) is not
+    /// touched. A later episode's calls are bit-identical to those of an
+    /// engine that did not warm up (tests/episode.rs checks it).
+    pub fn warm_up(&self) -> Result<std::time::Duration> {
+        let start = std::time::Instant::now();
+        let o = &self.options;
+        let fast = o.fast_path && !o.is_slow(o.e);
+        // Recording builds the pipelines (most of the time where the
+        // shader cache is warm), the calls' first dispatches compile them.
+        let bar = Progress::steps("warming up", 2);
+        bar.set_message("recording an episode (building pipelines)");
+        let mut ep = Episode::new(self, &[0])?;
+        bar.advance(1);
+        let slow_stages = ep.slow_pass.stages(&ep.siglip).len() as u64;
+        let fast_stages = match (&ep.fast_pass, fast) {
+            (Some(pass), true) => pass.stages(&ep.siglip).len() as u64,
+            _ => 0,
+        };
+        bar.set_total(2 + slow_stages + fast_stages);
+        ep.warm_resize(&bar)?;
+        ep.warm_call(&bar, "slow")?;
+        if fast {
+            ep.warm_call(&bar, "fast")?;
+        }
+        bar.finish();
+        Ok(start.elapsed())
     }
 
     /// Builds an episode's memories and records its passes.
@@ -489,6 +608,61 @@ impl<'e> Episode<'e> {
             }
         };
         self.finish(t, kind, actions)
+    }
+
+    /// A warm-up call ([`Engine::warm_up`]) of the kind the schedule has
+    /// next, on black images and a zero state, each stage submitted on its
+    /// own (one step of `bar` each).
+    fn warm_call(&mut self, bar: &Progress, kind: &str) -> Result<()> {
+        let cfg = &self.engine.model.config;
+        let side = cfg.vision.image_size;
+        let images = vec![-1.0; cfg.cameras * 3 * side * side];
+        let cams = vec![true; cfg.cameras];
+        let state = vec![0.0; cfg.action_dim];
+        let noise = self.draw_noise();
+        let obs = Observation::new(&images, &cams, &state);
+        let call = self.prepare(&obs, &noise)?;
+        let gpu = self.engine.model.gpu();
+        for (name, ds) in self.stages(&call)? {
+            bar.set_message(&format!("{kind} call: {name}"));
+            run(gpu, &ds)?;
+            bar.advance(1);
+        }
+        self.commit(call)?;
+        Ok(())
+    }
+
+    /// The frame resize kernels, once each ([`Engine::warm_up`]): the
+    /// adapter's variant on a landscape and a portrait frame (rows or
+    /// columns first), and the fused kernel, which the separable one falls
+    /// back to for frames over one binding. Into this episode's images.
+    fn warm_resize(&self, bar: &Progress) -> Result<()> {
+        let model = &self.engine.model;
+        let (k, gpu) = (&model.kernels, model.gpu());
+        let side = model.config.vision.image_size;
+        let images = &self.siglip.images;
+        let mut resizes = Vec::new();
+        for (h, w) in [(3, 4), (4, 3)] {
+            resizes.push(Resize::new(k, h, w, side, images, 0)?);
+        }
+        resizes.push(Resize::with_variant(
+            k,
+            ResizeVariant::Fused,
+            4,
+            3,
+            side,
+            images,
+            0,
+        )?);
+        bar.set_message("frame resize");
+        for r in &resizes {
+            let plan = r.plan();
+            r.write(gpu, &vec![128; plan.height * plan.width * 3])?;
+        }
+        let all: Vec<&Dispatch> = resizes.iter().flat_map(|r| r.dispatches()).collect();
+        run(gpu, &all)?;
+        bar.advance(1);
+        Ok(())
     }
 
     /// [`Episode::step_with_noise`] with each stage's time: from GPU

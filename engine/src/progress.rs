@@ -1,10 +1,13 @@
-//! A progress bar for the long byte-moving jobs (writing a checkpoint,
-//! uploading weights to the GPU).
+//! A progress bar for the long jobs: the byte-moving ones (writing a
+//! checkpoint, uploading weights to the GPU) and the engine's warm-up
+//! (compiling and running every pipeline once while it loads).
 //!
 //! It draws only where someone is watching: on stderr, when stderr is a
 //! terminal, and only for jobs large enough to take a noticeable time
-//! (more than [`Progress::MIN_BYTES`]). Everywhere else — tests, CI, pipes,
-//! the tiny model — it is a no-op, so stdout stays clean for tools.
+//! (byte jobs of more than [`Progress::MIN_BYTES`]; the warm-up always,
+//! since compiling pipelines takes seconds even for the tiny model when
+//! the shader cache is cold). Everywhere else — tests, CI, pipes — it is a
+//! no-op, so stdout stays clean for tools.
 
 use std::io::IsTerminal;
 
@@ -25,6 +28,40 @@ impl Progress {
     /// terminal and the total is above [`Progress::MIN_BYTES`].
     pub fn new(label: &str, total_bytes: u64) -> Self {
         Self::with_visibility(label, total_bytes, std::io::stderr().is_terminal())
+    }
+
+    /// A bar labelled `label` over `total` steps (the warm-up's stages),
+    /// drawn only when stderr is a terminal; [`Progress::set_message`]
+    /// names the step under way.
+    pub fn steps(label: &str, total: u64) -> Self {
+        Self::steps_with_visibility(label, total, std::io::stderr().is_terminal())
+    }
+
+    fn steps_with_visibility(label: &str, total: u64, terminal: bool) -> Self {
+        if !terminal || total == 0 {
+            return Self::hidden();
+        }
+        let bar = ProgressBar::with_draw_target(Some(total), ProgressDrawTarget::stderr());
+        let style = ProgressStyle::with_template("{prefix} [{bar:40}] {pos}/{len} {msg}")
+            .map(|s| s.progress_chars("=> "))
+            .unwrap_or_else(|_| ProgressStyle::default_bar());
+        bar.set_style(style);
+        bar.set_prefix(label.to_string());
+        Progress { bar: Some(bar) }
+    }
+
+    /// Changes the total (steps bars whose count is known only part way).
+    pub fn set_total(&self, total: u64) {
+        if let Some(bar) = &self.bar {
+            bar.set_length(total);
+        }
+    }
+
+    /// Names the step under way (steps bars).
+    pub fn set_message(&self, msg: &str) {
+        if let Some(bar) = &self.bar {
+            bar.set_message(msg.to_string());
+        }
     }
 
     /// A bar that never draws.
@@ -90,6 +127,14 @@ mod tests {
         assert!(p.is_visible());
         p.advance(10);
         p.finish();
+        assert!(!Progress::steps_with_visibility("x", 5, false).is_visible());
+        assert!(!Progress::steps_with_visibility("x", 0, true).is_visible());
+        let s = Progress::steps_with_visibility("x", 5, true);
+        assert!(s.is_visible());
+        s.set_message("stage");
+        s.set_total(6);
+        s.advance(1);
+        s.finish();
         let hidden = Progress::hidden();
         hidden.advance(1);
         hidden.finish();
