@@ -269,7 +269,7 @@ impl Engine {
     /// wgpu zero-initializes; the model's weights and the kernels' dummy
     /// binding are only read; host state (options, the noise seed) is not
     /// touched. A later episode's calls are bit-identical to those of an
-    /// engine that did not warm up (tests/episode.rs checks it).
+    /// engine that did not warm up (tests/warm_up.rs checks it).
     pub fn warm_up(&self) -> Result<std::time::Duration> {
         let start = std::time::Instant::now();
         let o = &self.options;
@@ -628,8 +628,13 @@ impl<'e> Episode<'e> {
             run(gpu, &ds)?;
             bar.advance(1);
         }
-        self.commit(call)?;
-        Ok(())
+        // The warm-up's actions are thrown away: non-finite ones (a
+        // checkpoint that makes them) are the first real call's error to
+        // report, not the load's.
+        match self.commit(call) {
+            Ok(_) | Err(EngineError::Numerics(_)) => Ok(()),
+            Err(e) => Err(e),
+        }
     }
 
     /// The frame resize kernels, once each ([`Engine::warm_up`]): the
