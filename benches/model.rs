@@ -115,8 +115,8 @@ fn main() {
         );
         println!(
             "model/{preset}/{name}: dispatches per run: prefill {}, expert solve {}; weights {:.1} MB",
-            pre.dispatches(),
-            solve.dispatches(),
+            pre.dispatches(true),
+            solve.dispatches(true),
             wbytes / 1e6
         );
     }
