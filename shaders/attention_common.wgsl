@@ -23,9 +23,11 @@
 // Modules: attention_common.wgsl (this file: bindings 0–7 and 10, the row and key
 // helpers) + attention.wgsl (the attention entry) or + attention_stats.wgsl
 // (the ā entry), each a module of its own: the portable version (GL,
-// hardware). The subgroup version for lavapipe (8-lane subgroups) is this
-// file + attention_sg.wgsl + attention_sg_main.wgsl or attention_sg_stats.wgsl
-// (16 rows per workgroup, no per-lane redundant loads; see attention_sg.wgsl).
+// hardware). The subgroup versions for lavapipe (8-lane subgroups) are this
+// file + attention_sg.wgsl + attention_sg_main.wgsl (`sg`, `sg-split`: the
+// PV_GROUP override), attention_sg_free.wgsl (`sg-free`, head dims ≤ 32, no
+// barrier in the key loop) or attention_sg_stats.wgsl (16 rows per
+// workgroup, no per-lane redundant loads; see attention_sg.wgsl).
 //
 // Bindings:
 //   0 uniform Params
