@@ -93,7 +93,9 @@ override EPILOGUE: u32 = 0u;
 override X_VEC4: bool = false;
 @group(0) @binding(7) var<storage, read> valid: array<u32>;
 @group(0) @binding(8) var<storage, read> slot_table: array<u32>;
-@group(0) @binding(9) var<storage, read_write> y2: array<f32>;
+// Binding 9 (y2, the K/V destination) and `store_split` are in
+// gemm_split.wgsl, built into the SPLIT modules only: without it the GEMM
+// binds 8 storage buffers, WebGPU's default limit (gemm_nosplit.wgsl stubs it).
 override SPLIT: bool = false;
 
 // The SlotRef offsets, resolved once per invocation when SLOTTED (so the
@@ -175,13 +177,7 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
         if (EPILOGUE == EPI_GEGLU) { v1 += bias[n + 1u]; }
     }
     if (SPLIT && n >= p.split_q) {
-        // K and V blocks of y2 at the KV residual's kd/vd offsets (kv_residual.wgsl).
-        let j = n - p.split_q;
-        if (j < p.kv) {
-            y2[kv_at().z + m * p.kv + j] = v0;
-        } else {
-            y2[kv_at().w + m * p.kv + (j - p.kv)] = v0;
-        }
+        store_split(m, n, v0);   // gemm_split.wgsl
         return;
     }
     switch EPILOGUE {

@@ -542,26 +542,35 @@ fn gemm_impl(
         slots.constant(),
     ];
     constants.extend(variant.lanes());
-    let (shader, entry) = match variant {
-        GemmVariant::Subgroup => (&shaders::GEMM_SG, "gemm_sg"),
-        GemmVariant::RegisterBlocked => (&shaders::GEMM, "gemm_rb"),
-        GemmVariant::Tiled => (&shaders::GEMM, "gemm_tiled"),
+    // Only the split GEMM binds y2 (binding 9): the plain one stays within
+    // WebGPU's default 8 storage buffers per stage.
+    let (plain, with_split) = match variant {
+        GemmVariant::Subgroup => (&shaders::GEMM_SG, &shaders::GEMM_SG_SPLIT),
+        _ => (&shaders::GEMM, &shaders::GEMM_SPLIT),
+    };
+    let shader = if split.is_some() { with_split } else { plain };
+    let entry = match variant {
+        GemmVariant::Subgroup => "gemm_sg",
+        GemmVariant::RegisterBlocked => "gemm_rb",
+        GemmVariant::Tiled => "gemm_tiled",
     };
     use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
-    let layout = [
+    let full_layout = [
         Uniform, Read, Read, Read, Read, ReadWrite, Read, Read, Read, ReadWrite,
     ];
+    let layout = &full_layout[..if split.is_some() { 10 } else { 9 }];
+    let needed = layout.len() as u32 - 1;
     let storage = k.gpu().limits().max_storage_buffers_per_shader_stage;
-    if storage < 9 {
+    if storage < needed {
         return Err(Error::Invalid {
             op: OP,
             detail: format!(
-                "needs 9 storage buffers per shader stage, the device allows {storage}"
+                "needs {needed} storage buffers per shader stage, the device allows {storage}"
             ),
         });
     }
     let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
-    let pipeline = k.pipeline_with_layout(shader, entry, &constants, &layout)?;
+    let pipeline = k.pipeline_with_layout(shader, entry, &constants, layout)?;
     let (tile_m, tile_n) = variant.tile();
     let mut out = Vec::with_capacity(w.parts().len());
     for part in w.parts() {
@@ -613,7 +622,7 @@ fn gemm_impl(
                 valid_buf,
                 slot_buf,
                 y2_buf,
-            ],
+            ][..needed as usize],
             groups,
         )?);
     }

@@ -80,6 +80,7 @@ pub const GEMM: Shader = Shader {
     name: "gemm",
     files: &[
         wgsl!("gemm.wgsl"),
+        wgsl!("gemm_nosplit.wgsl"),
         wgsl!("kv_residual.wgsl"),
         wgsl!("slot.wgsl"),
     ],
@@ -91,6 +92,32 @@ pub const GEMM_SG: Shader = Shader {
     files: &[
         wgsl!("gemm.wgsl"),
         wgsl!("gemm_sg.wgsl"),
+        wgsl!("gemm_nosplit.wgsl"),
+        wgsl!("kv_residual.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: true,
+    consts: GEMM_CONSTS,
+};
+/// The GEMM with a split output (a joined Q|K|V projection): one storage
+/// binding more than the plain modules.
+pub const GEMM_SPLIT: Shader = Shader {
+    name: "gemm_split",
+    files: &[
+        wgsl!("gemm.wgsl"),
+        wgsl!("gemm_split.wgsl"),
+        wgsl!("kv_residual.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: false,
+    consts: GEMM_CONSTS,
+};
+pub const GEMM_SG_SPLIT: Shader = Shader {
+    name: "gemm_sg_split",
+    files: &[
+        wgsl!("gemm.wgsl"),
+        wgsl!("gemm_sg.wgsl"),
+        wgsl!("gemm_split.wgsl"),
         wgsl!("kv_residual.wgsl"),
         wgsl!("slot.wgsl"),
     ],
@@ -263,6 +290,8 @@ pub const MHA_V4: Shader = Shader {
 pub const ALL: &[&Shader] = &[
     &GEMM,
     &GEMM_SG,
+    &GEMM_SPLIT,
+    &GEMM_SG_SPLIT,
     &NORM,
     &NORM_V4,
     &ELEMENTWISE,
