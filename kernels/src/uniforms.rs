@@ -103,6 +103,8 @@ mod tests {
         vec![
             (&shaders::GEMM, layout::<gemm::Params>()),
             (&shaders::GEMM_SG, layout::<gemm::Params>()),
+            (&shaders::GEMM_SPLIT, layout::<gemm::Params>()),
+            (&shaders::GEMM_SG_SPLIT, layout::<gemm::Params>()),
             (&shaders::NORM, layout::<norm::Params>()),
             (&shaders::NORM_V4, layout::<norm::Params>()),
             (&shaders::ELEMENTWISE, layout::<elementwise::Params>()),
@@ -122,6 +124,7 @@ mod tests {
             (&shaders::ATTENTION, attention.clone()),
             (&shaders::ATTENTION_STATS, attention.clone()),
             (&shaders::ATTENTION_SG, attention.clone()),
+            (&shaders::ATTENTION_SG_FREE, attention.clone()),
             (&shaders::ATTENTION_STATS_SG, attention),
             (&shaders::MHA, layout::<mha::Params>()),
             (&shaders::MHA_V4, layout::<mha::Params>()),
