@@ -445,3 +445,30 @@ fn positions_are_compact() {
         );
     }
 }
+
+#[test]
+fn a_version_the_adapter_cannot_run_is_a_clear_error() {
+    for v in attention::ATTENTION_VARIANTS {
+        assert_eq!(attention::AttentionVariant::from_name(v.name()), Some(v));
+    }
+    assert_eq!(attention::AttentionVariant::from_name("sg-fast"), None);
+    for b in backends() {
+        let eight = b.gpu().subgroup_size() == Some(8);
+        for v in attention::ATTENTION_VARIANTS {
+            let forced = Kernels::new(b.gpu()).unwrap().with_attention_variant(v);
+            match (v, eight) {
+                (attention::AttentionVariant::Portable, _) | (_, true) => {
+                    assert!(forced.is_ok(), "{}: {} refused", b.name, v.name())
+                }
+                _ => {
+                    let e = forced.err().expect("a subgroup version without subgroups");
+                    assert!(
+                        e.to_string().contains("subgroups of exactly 8 lanes"),
+                        "{}: {e}",
+                        b.name
+                    );
+                }
+            }
+        }
+    }
+}
