@@ -46,12 +46,13 @@ struct Args {
     calls: usize,
     json_out: Option<PathBuf>,
     weights: DType,
+    per_kernel: bool,
 }
 
 fn usage(msg: &str) -> ! {
     eprintln!(
         "openpi_tiny: {msg}\nusage: cargo bench --bench openpi_tiny -- \
-         [--checkpoint PATH | --config FILE] [--warmup N] [--calls M] [--weights f32|bf16] [--json-out FILE]"
+         [--checkpoint PATH | --config FILE] [--warmup N] [--calls M] [--weights f32|bf16] [--per-kernel] [--json-out FILE]"
     );
     std::process::exit(2)
 }
@@ -72,6 +73,7 @@ fn parse_args() -> Args {
     let mut calls = env_usize("D2VLA_BENCH_CALLS", 8);
     let mut json_out = None;
     let mut weights = DType::F32;
+    let mut per_kernel = false;
     let mut it = std::env::args().skip(1);
     while let Some(a) = it.next() {
         let mut value = |flag: &str| {
@@ -97,6 +99,7 @@ fn parse_args() -> Args {
                     w => usage(&format!("--weights '{w}': f32 or bf16")),
                 }
             }
+            "--per-kernel" => per_kernel = true,
             "-h" | "--help" => usage("help"),
             other => usage(&format!("unknown argument '{other}'")),
         }
@@ -115,6 +118,7 @@ fn parse_args() -> Args {
         calls,
         json_out,
         weights,
+        per_kernel,
     }
 }
 
@@ -261,6 +265,9 @@ fn main() {
                 if gpu_clock { "GPU" } else { "host" }
             );
         }
+        if args.per_kernel {
+            per_kernel(&id, &mut ep, &obs, &noise, args.calls);
+        }
         let line = json!({
             "bench": "openpi_tiny",
             "backend": name,
@@ -309,5 +316,54 @@ fn main() {
             .open(path)
             .and_then(|mut f| f.write_all(text.as_bytes()))
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    }
+}
+
+/// `--per-kernel`: every dispatch timed on its own (the median over `calls`
+/// calls), summed per stage and kernel label, largest first.
+fn per_kernel(
+    id: &str,
+    ep: &mut d2vla::engine::Episode,
+    obs: &Observation<'_>,
+    noise: &[f32],
+    calls: usize,
+) {
+    let mut runs: Vec<Vec<d2vla::engine::DispatchTime>> = Vec::new();
+    for _ in 0..calls {
+        match ep.step_profiled_dispatches(obs, noise) {
+            Ok((_, t)) => runs.push(t),
+            Err(e) => {
+                println!("{id}: per-kernel: {e}");
+                return;
+            }
+        }
+    }
+    let n = runs[0].len();
+    // (stage, label) -> (dispatches, summed median time).
+    let mut rows: Vec<(&str, &str, usize, f64)> = Vec::new();
+    for i in 0..n {
+        let mut t: Vec<f64> = runs.iter().map(|r| r[i].time.as_secs_f64()).collect();
+        let m = median(&mut t);
+        let d = &runs[0][i];
+        match rows.iter_mut().find(|r| r.0 == d.stage && r.1 == d.label) {
+            Some(r) => {
+                r.2 += 1;
+                r.3 += m;
+            }
+            None => rows.push((d.stage, d.label, 1, m)),
+        }
+    }
+    let total: f64 = rows.iter().map(|r| r.3).sum();
+    rows.sort_by(|a, b| b.3.total_cmp(&a.3));
+    println!(
+        "{id}: per kernel ({n} dispatches, each timed alone, sum {:.2} ms):",
+        total * 1e3
+    );
+    for (stage, label, count, t) in rows {
+        println!(
+            "{id}:   {:>8.2} ms {:>5.1}%  {count:>4}x  {stage} / {label}",
+            t * 1e3,
+            100.0 * t / total
+        );
     }
 }

@@ -710,6 +710,51 @@ impl<'e> Episode<'e> {
         ))
     }
 
+    /// [`Episode::step_with_noise`] with every dispatch's GPU time: each
+    /// dispatch runs in its own timed compute pass (one submission), so the
+    /// sum is a little above a plain call's time. For kernel engineers: where
+    /// a call's time goes, kernel by kernel. Needs timestamp queries.
+    pub fn step_profiled_dispatches(
+        &mut self,
+        obs: &Observation<'_>,
+        noise: &[f32],
+    ) -> Result<(ActionChunk, Vec<DispatchTime>)> {
+        let gpu = self.engine.model.gpu();
+        if !gpu.has_timestamps() {
+            return Err(EngineError::Config(
+                "timing each dispatch needs timestamp queries, which this device lacks".into(),
+            ));
+        }
+        let start = std::time::Instant::now();
+        let call = self.prepare(obs, noise)?;
+        let stages = self.stages(&call)?;
+        let mut names = Vec::new();
+        let mut lists: Vec<Vec<&Dispatch>> = Vec::new();
+        for (stage, ds) in stages {
+            for d in ds {
+                names.push((stage, d.label, d.workgroups()));
+                lists.push(vec![d]);
+            }
+        }
+        let timer = StageTimer::new(gpu, lists.len() as u32)?
+            .ok_or_else(|| EngineError::Config("no timestamp queries".into()))?;
+        let times = timer.run(gpu, &lists)?;
+        let mut chunk = self.commit(call)?;
+        self.keep_prompt(obs);
+        chunk.latency = start.elapsed();
+        let times = names
+            .into_iter()
+            .zip(times)
+            .map(|((stage, label, workgroups), time)| DispatchTime {
+                stage,
+                label,
+                workgroups,
+                time,
+            })
+            .collect();
+        Ok((chunk, times))
+    }
+
     /// A call in robot units (SPEC §7): the raw state is normalized with
     /// `stats`, the actions come back unnormalized (relative dims plus the
     /// raw state, absolute dims as they are, padding dropped), all `H` of
@@ -983,6 +1028,15 @@ pub struct Profile {
     /// Times from GPU timestamp queries (true) or host clocks around
     /// separate submissions (false: the device has no timestamp queries).
     pub gpu_clock: bool,
+}
+
+/// One dispatch's GPU time in [`Episode::step_profiled_dispatches`].
+#[derive(Clone, Debug)]
+pub struct DispatchTime {
+    pub stage: &'static str,
+    pub label: &'static str,
+    pub workgroups: [u32; 3],
+    pub time: std::time::Duration,
 }
 
 /// A call's actions in robot units.

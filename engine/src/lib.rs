@@ -28,8 +28,8 @@ pub use checkpoint::{
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
 pub use episode::{
-    ActionChunk, CallKind, Engine, Episode, Frame, Images, LoadTimes, MemoryReport, Observation,
-    Profile, RobotChunk, MAX_FRAME_SIDE, WARM_UP_ENV,
+    ActionChunk, CallKind, DispatchTime, Engine, Episode, Frame, Images, LoadTimes, MemoryReport,
+    Observation, Profile, RobotChunk, MAX_FRAME_SIDE, WARM_UP_ENV,
 };
 pub use error::{EngineError, Result};
 pub use norm_stats::{NormStats, StatsKey};

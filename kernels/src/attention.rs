@@ -11,8 +11,8 @@
 //! every view entry; own tokens see each other, except that in the expert's
 //! D²-VLA mode (`state_first`) own token 0, the state token, sees only itself.
 //!
-//! Two versions, chosen per adapter by [`AttentionVariant::for_gpu`] (and
-//! `D2VLA_ATTENTION=sg|portable` to force one, read once by
+//! Five versions, chosen per adapter by [`AttentionVariant::for_gpu`] (and
+//! `D2VLA_ATTENTION=sg|sg-split|sg-free|sg-lane|portable` to force one, read once by
 //! [`crate::Variants`]):
 //! - `Subgroup` (`attention_sg.wgsl` + `attention_sg_main.wgsl` /
 //!   `attention_sg_stats.wgsl`): adapters with 8-lane subgroups (lavapipe).
@@ -28,7 +28,13 @@
 //!   run `SubgroupSplit`): no barrier inside the key loop — each subgroup
 //!   keeps an online softmax of its own over an eighth of the keys, its P·V
 //!   fed from its own lanes by `subgroupBroadcast`, and the eight are merged
-//!   once at the end. The default on lavapipe;
+//!   once at the end;
+//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 32; larger ones
+//!   run `SubgroupSplit`): one subgroup per workgroup, each lane a plain
+//!   online softmax over 8 rows of its own in registers; per tile of 8 keys
+//!   each lane loads one key and the tile reaches every lane by
+//!   `subgroupBroadcast`. No barrier, no workgroup memory, no cross-lane
+//!   reduction; each loaded value feeds 64 rows. The default on lavapipe;
 //! - `Portable` (`attention.wgsl` / `attention_stats.wgsl`): everything else
 //!   (GL, hardware). 8 query rows per workgroup, scores in workgroup memory.
 //!
@@ -49,14 +55,16 @@ pub enum AttentionVariant {
     Subgroup,
     SubgroupSplit,
     SubgroupFree,
+    SubgroupLane,
     Portable,
 }
 
 /// Every version, oldest first.
-pub const ATTENTION_VARIANTS: [AttentionVariant; 4] = [
+pub const ATTENTION_VARIANTS: [AttentionVariant; 5] = [
     AttentionVariant::Subgroup,
     AttentionVariant::SubgroupSplit,
     AttentionVariant::SubgroupFree,
+    AttentionVariant::SubgroupLane,
     AttentionVariant::Portable,
 ];
 
@@ -69,6 +77,8 @@ pub const FREE_MAX_HEAD_DIM: usize = 32;
 pub(crate) const PORTABLE_ROWS: u32 = 8;
 /// Query rows per workgroup of the subgroup version (`SR`: two groups of 8).
 pub(crate) const SUBGROUP_ROWS: u32 = 16;
+/// Query rows per workgroup of `SubgroupLane` (one subgroup, 8 rows a lane).
+pub(crate) const LANE_ROWS: u32 = 64;
 /// Keys per tile, one per invocation (`BK`, `SK`); the statistics dispatch
 /// has a workgroup per tile.
 pub(crate) const KEY_TILE: u32 = 64;
@@ -79,7 +89,7 @@ impl AttentionVariant {
     /// portable one elsewhere.
     pub fn for_gpu(gpu: &crate::Gpu) -> Self {
         if gpu.subgroup_size() == Some(8) && gpu.is_software() {
-            AttentionVariant::SubgroupFree
+            AttentionVariant::SubgroupLane
         } else {
             AttentionVariant::Portable
         }
@@ -93,7 +103,7 @@ impl AttentionVariant {
                 let v = Self::from_name(name).ok_or_else(|| Error::Invalid {
                     op: "D2VLA_ATTENTION",
                     detail: format!(
-                        "unknown attention variant '{name}' (sg, sg-split, sg-free or portable)"
+                        "unknown attention variant '{name}' (sg, sg-split, sg-free, sg-lane or portable)"
                     ),
                 })?;
                 v.check(gpu)?;
@@ -109,6 +119,7 @@ impl AttentionVariant {
             AttentionVariant::Subgroup => "sg",
             AttentionVariant::SubgroupSplit => "sg-split",
             AttentionVariant::SubgroupFree => "sg-free",
+            AttentionVariant::SubgroupLane => "sg-lane",
             AttentionVariant::Portable => "portable",
         }
     }
@@ -403,7 +414,17 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
             k.pipeline(&shaders::ATTENTION_SG_FREE, "attention_sg_free", &constants)?,
             SUBGROUP_ROWS,
         ),
-        AttentionVariant::SubgroupSplit | AttentionVariant::SubgroupFree => (
+        AttentionVariant::SubgroupLane if a.head_dim <= FREE_MAX_HEAD_DIM => (
+            k.pipeline(
+                &shaders::ATTENTION_SG_LANE,
+                "attention_sg_lane",
+                &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
+            )?,
+            LANE_ROWS,
+        ),
+        AttentionVariant::SubgroupSplit
+        | AttentionVariant::SubgroupFree
+        | AttentionVariant::SubgroupLane => (
             k.pipeline(
                 &shaders::ATTENTION_SG,
                 "attention_sg",
@@ -467,7 +488,8 @@ pub fn attention_stats(
     let (pipeline, workgroups) = match k.variants().attention {
         AttentionVariant::Subgroup
         | AttentionVariant::SubgroupSplit
-        | AttentionVariant::SubgroupFree => {
+        | AttentionVariant::SubgroupFree
+        | AttentionVariant::SubgroupLane => {
             // View tiles (enough for the capacity; those past the view's
             // length return at once), then own-token tiles.
             let view_tiles = a.view_capacity.div_ceil(tile);

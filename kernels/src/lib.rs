@@ -52,7 +52,7 @@ use dispatch::PipelineCache;
 /// Environment overrides (read once, when [`Kernels::new`] runs; for tests
 /// and tuning — a bad value is an [`Error::Invalid`] naming the variable):
 /// - `D2VLA_GEMM` = `sg` | `rb` | `tiled`: the GEMM version ([`GemmVariant`]);
-/// - `D2VLA_ATTENTION` = `sg` | `sg-split` | `sg-free` | `portable`: the attention version
+/// - `D2VLA_ATTENTION` = `sg` | `sg-split` | `sg-free` | `sg-lane` | `portable`: the attention version
 ///   ([`attention::AttentionVariant`]);
 /// - `D2VLA_ROW_LANES` = a power of two up to 1024: lanes per row of the
 ///   norms and softmax;

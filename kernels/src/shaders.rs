@@ -257,6 +257,17 @@ pub const ATTENTION_SG_FREE: Shader = Shader {
     needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
+pub const ATTENTION_SG_LANE: Shader = Shader {
+    name: "attention_sg_lane",
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("attention_sg.wgsl"),
+        wgsl!("attention_sg_lane.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
 pub const ATTENTION_STATS_SG: Shader = Shader {
     name: "attention_stats_sg",
     files: &[
@@ -309,6 +320,7 @@ pub const ALL: &[&Shader] = &[
     &ATTENTION_STATS,
     &ATTENTION_SG,
     &ATTENTION_SG_FREE,
+    &ATTENTION_SG_LANE,
     &ATTENTION_STATS_SG,
     &MHA,
     &MHA_V4,

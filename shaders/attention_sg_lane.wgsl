@@ -1,0 +1,309 @@
+// Attention over a read view, subgroup version with one softmax per lane:
+// the `attention_sg_lane` entry, appended to attention_common.wgsl (what it
+// computes, the bindings) and attention_sg.wgsl (why lavapipe wants this
+// shape). For head dims up to 32 (HC = dh/8 ≤ 4, set by the host).
+//
+// One workgroup of 8 invocations — one subgroup — per (32 query rows, KV
+// head): lane i owns rows 4i…4i+3, their roped queries, their running max,
+// sum and output, all in registers. Per tile of 8 keys lane i loads key
+// j0 + i (K roped, V) — the only loads in the key loop, each value loaded by
+// one lane — and the tile's 8 keys reach every lane by subgroupBroadcast, so
+// each lane runs a plain online softmax over its rows: no barrier, no
+// workgroup memory, no cross-lane reduction (llvmpipe runs those as per-lane
+// loops). Per tile a row takes one max over the tile's 8 scores, one
+// rescale and 8 exps.
+
+// Vec4s in half a head vector (dh/8), 1…4: set by the host.
+override HC: u32 = 2u;
+
+// Query rows per workgroup: 8 lanes × 8 rows.
+const LANE_ROWS: u32 = 64u;
+
+@group(0) @binding(8) var<storage, read_write> out: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read_write> lse: array<f32>;
+
+// Half a head vector (HC vec4s; the rest stay zero) and a whole one in the
+// rotate-half layout: a = dims 0…dh/2−1, b = dims dh/2…dh−1.
+struct Half { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32> }
+struct Head { a: Half, b: Half }
+
+// A lane's four rows.
+struct Rows4 { r0: Head, r1: Head, r2: Head, r3: Head }
+
+fn half_at(buf_own: bool, ring: bool, at: u32) -> Half {
+    var h = Half();
+    h.c0 = lane_load(buf_own, ring, at);
+    if (HC > 1u) { h.c1 = lane_load(buf_own, ring, at + 1u); }
+    if (HC > 2u) { h.c2 = lane_load(buf_own, ring, at + 2u); }
+    if (HC > 3u) { h.c3 = lane_load(buf_own, ring, at + 3u); }
+    return h;
+}
+
+// A vec4 of kv_own (own), kv_ring (!own && ring) or the rope table.
+fn lane_load(own: bool, ring: bool, at: u32) -> vec4<f32> {
+    if (own) { return kv_own[at]; }
+    if (ring) { return kv_ring[at]; }
+    return rope[at];
+}
+
+// x·cos − y·sin and y·cos + x·sin, per vec4: RoPE's rotate-half.
+fn rot(x: Half, y: Half, cs: Half, sn: Half) -> Head {
+    return Head(Half(x.c0 * cs.c0 - y.c0 * sn.c0, x.c1 * cs.c1 - y.c1 * sn.c1,
+                     x.c2 * cs.c2 - y.c2 * sn.c2, x.c3 * cs.c3 - y.c3 * sn.c3),
+                Half(y.c0 * cs.c0 + x.c0 * sn.c0, y.c1 * cs.c1 + x.c1 * sn.c1,
+                     y.c2 * cs.c2 + x.c2 * sn.c2, y.c3 * cs.c3 + x.c3 * sn.c3));
+}
+
+fn hdot(x: Head, y: Head) -> f32 {
+    var s = dot(x.a.c0, y.a.c0) + dot(x.b.c0, y.b.c0);
+    if (HC > 1u) { s += dot(x.a.c1, y.a.c1) + dot(x.b.c1, y.b.c1); }
+    if (HC > 2u) { s += dot(x.a.c2, y.a.c2) + dot(x.b.c2, y.b.c2); }
+    if (HC > 3u) { s += dot(x.a.c3, y.a.c3) + dot(x.b.c3, y.b.c3); }
+    return s;
+}
+
+// o·a + p·v.
+fn half_fma(o: Half, a: f32, p: f32, v: Half) -> Half {
+    var r = Half(o.c0 * a + p * v.c0, vec4(0.0), vec4(0.0), vec4(0.0));
+    if (HC > 1u) { r.c1 = o.c1 * a + p * v.c1; }
+    if (HC > 2u) { r.c2 = o.c2 * a + p * v.c2; }
+    if (HC > 3u) { r.c3 = o.c3 * a + p * v.c3; }
+    return r;
+}
+
+fn head_fma(o: Head, a: f32, p: f32, v: Head) -> Head {
+    return Head(half_fma(o.a, a, p, v.a), half_fma(o.b, a, p, v.b));
+}
+
+// Lane `i`'s vec4 (i a literal once inlined: subgroupBroadcast wants a constant).
+fn b4(x: vec4<f32>, i: u32) -> vec4<f32> {
+    switch i {
+        case 0u: { return subgroupBroadcast(x, 0u); }
+        case 1u: { return subgroupBroadcast(x, 1u); }
+        case 2u: { return subgroupBroadcast(x, 2u); }
+        case 3u: { return subgroupBroadcast(x, 3u); }
+        case 4u: { return subgroupBroadcast(x, 4u); }
+        case 5u: { return subgroupBroadcast(x, 5u); }
+        case 6u: { return subgroupBroadcast(x, 6u); }
+        default: { return subgroupBroadcast(x, 7u); }
+    }
+}
+
+fn b1(x: u32, i: u32) -> u32 {
+    switch i {
+        case 0u: { return subgroupBroadcast(x, 0u); }
+        case 1u: { return subgroupBroadcast(x, 1u); }
+        case 2u: { return subgroupBroadcast(x, 2u); }
+        case 3u: { return subgroupBroadcast(x, 3u); }
+        case 4u: { return subgroupBroadcast(x, 4u); }
+        case 5u: { return subgroupBroadcast(x, 5u); }
+        case 6u: { return subgroupBroadcast(x, 6u); }
+        default: { return subgroupBroadcast(x, 7u); }
+    }
+}
+
+fn b_half(x: Half, i: u32) -> Half {
+    var h = Half(b4(x.c0, i), vec4(0.0), vec4(0.0), vec4(0.0));
+    if (HC > 1u) { h.c1 = b4(x.c1, i); }
+    if (HC > 2u) { h.c2 = b4(x.c2, i); }
+    if (HC > 3u) { h.c3 = b4(x.c3, i); }
+    return h;
+}
+
+fn b_head(x: Head, i: u32) -> Head { return Head(b_half(x.a, i), b_half(x.b, i)); }
+
+// A lane's eight rows, in two blocks of four (rows 0–3 in a, 4–7 in b), and
+// one value per row.
+struct Lane8 { a: Rows4, b: Rows4 }
+struct Val8 { a: vec4<f32>, b: vec4<f32> }
+
+// Which of a lane's rows are valid, which are the state token.
+struct RowFlags { ok_a: vec4<bool>, ok_b: vec4<bool>, st_a: vec4<bool>, st_b: vec4<bool> }
+
+// A lane's running softmax: its rows' max and sum, and outputs.
+struct Lane { m: Val8, l: Val8, o: Lane8 }
+
+fn scores4(q: Rows4, k: Head, vis: vec4<bool>) -> vec4<f32> {
+    let s = vec4(hdot(q.r0, k), hdot(q.r1, k), hdot(q.r2, k), hdot(q.r3, k));
+    return select(vec4<f32>(NEG_INF), s, vis);
+}
+
+// The eight rows' scores against lane i's key (flags: bit 0 the key exists,
+// bit 1 it is an own token the state token may not see), NEG_INF where a row
+// may not see it.
+fn lane_scores(q: Lane8, k: Head, i: u32, flags: u32, rf: RowFlags) -> Val8 {
+    let kk = b_head(k, i);
+    let f = b1(flags, i);
+    let exists = vec4<bool>((f & 1u) != 0u);
+    let hidden = vec4<bool>((f & 2u) != 0u);
+    return Val8(scores4(q.a, kk, rf.ok_a & exists & !(hidden & rf.st_a)),
+              scores4(q.b, kk, rf.ok_b & exists & !(hidden & rf.st_b)));
+}
+
+fn val8_max(x: Val8, y: Val8) -> Val8 { return Val8(max(x.a, y.a), max(x.b, y.b)); }
+fn val8_add(x: Val8, y: Val8) -> Val8 { return Val8(x.a + y.a, x.b + y.b); }
+
+// exp(s − m) where s is a score, 0 where it is masked.
+fn lane_exp(s: Val8, m: Val8) -> Val8 {
+    let n = vec4<f32>(NEG_INF);
+    let z = vec4<f32>(0.0);
+    return Val8(select(z, exp(s.a - m.a), s.a > n), select(z, exp(s.b - m.b), s.b > n));
+}
+
+fn pv4(o: Rows4, a: vec4<f32>, p: vec4<f32>, v: Head) -> Rows4 {
+    return Rows4(head_fma(o.r0, a.x, p.x, v), head_fma(o.r1, a.y, p.y, v),
+                 head_fma(o.r2, a.z, p.z, v), head_fma(o.r3, a.w, p.w, v));
+}
+
+// o·a + p·(lane i's V), per row.
+fn lane_pv(o: Lane8, a: Val8, p: Val8, v: Head, i: u32) -> Lane8 {
+    let vv = b_head(v, i);
+    return Lane8(pv4(o.a, a.a, p.a, vv), pv4(o.b, a.b, p.b, vv));
+}
+
+// Key j of a tile of view entries (own = false) or own tokens (own = true):
+// (vec4 index of its K row, position, flags as in lane_scores). The V row is
+// at the same index with the V offset for the K offset.
+fn lane_key(own: bool, j: u32, kvh: u32, n_view: u32) -> vec3<u32> {
+    if (!own) {
+        if (j >= n_view) { return vec3<u32>(0u); }
+        let slot = view[2u * j];
+        let tok = view[2u * j + 1u];
+        return vec3<u32>(((slot * p.ring_p + tok) * p.nkv + kvh) * chunks(), j, 1u);
+    }
+    if (j >= p.nq) { return vec3<u32>(0u); }
+    let rank = own_rank[j];
+    if (rank == INVALID) { return vec3<u32>(0u); }
+    return vec3<u32>((j * p.nkv + kvh) * chunks(), n_view + rank, select(1u, 3u, j != 0u));
+}
+
+// The tile's 8 keys from j0 (lane i loads key j0 + i) folded into the lane's rows.
+fn lane_tile(own: bool, j0: u32, st: Lane, q: Lane8, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Lane {
+    let key = lane_key(own, j0 + lane, kvh, n_view);
+    let hc = HC;
+    let koff = select(p.k_off, own_k_off(), own);
+    let voff = select(p.v_off, own_v_off(), own);
+    let pr = min(key.y, p.rope_rows - 1u) * chunks();
+    let k = rot(half_at(own, true, koff + key.x), half_at(own, true, koff + key.x + hc),
+                half_at(false, false, pr), half_at(false, false, pr + hc));
+    let v = Head(half_at(own, true, voff + key.x), half_at(own, true, voff + key.x + hc));
+    let s0 = lane_scores(q, k, 0u, key.z, rf);
+    let s1 = lane_scores(q, k, 1u, key.z, rf);
+    let s2 = lane_scores(q, k, 2u, key.z, rf);
+    let s3 = lane_scores(q, k, 3u, key.z, rf);
+    let s4 = lane_scores(q, k, 4u, key.z, rf);
+    let s5 = lane_scores(q, k, 5u, key.z, rf);
+    let s6 = lane_scores(q, k, 6u, key.z, rf);
+    let s7 = lane_scores(q, k, 7u, key.z, rf);
+    let mt = val8_max(val8_max(val8_max(s0, s1), val8_max(s2, s3)), val8_max(val8_max(s4, s5), val8_max(s6, s7)));
+    let m_new = val8_max(st.m, mt);
+    let alpha = lane_exp(st.m, m_new);   // 0 while a row has seen nothing: its l and o are 0 anyway
+    let p0 = lane_exp(s0, m_new);
+    let p1 = lane_exp(s1, m_new);
+    let p2 = lane_exp(s2, m_new);
+    let p3 = lane_exp(s3, m_new);
+    let p4 = lane_exp(s4, m_new);
+    let p5 = lane_exp(s5, m_new);
+    let p6 = lane_exp(s6, m_new);
+    let p7 = lane_exp(s7, m_new);
+    let sum = val8_add(val8_add(val8_add(p0, p1), val8_add(p2, p3)), val8_add(val8_add(p4, p5), val8_add(p6, p7)));
+    let l = Val8(st.l.a * alpha.a + sum.a, st.l.b * alpha.b + sum.b);
+    var o = lane_pv(st.o, alpha, p0, v, 0u);
+    let one = Val8(vec4<f32>(1.0), vec4<f32>(1.0));
+    o = lane_pv(o, one, p1, v, 1u);
+    o = lane_pv(o, one, p2, v, 2u);
+    o = lane_pv(o, one, p3, v, 3u);
+    o = lane_pv(o, one, p4, v, 4u);
+    o = lane_pv(o, one, p5, v, 5u);
+    o = lane_pv(o, one, p6, v, 6u);
+    o = lane_pv(o, one, p7, v, 7u);
+    return Lane(m_new, l, o);
+}
+
+// Row r's query (roped at its position, scaled by 1/sqrt(dh)), zeros if it
+// does not exist or its query is invalid; x: valid, y: the state token.
+struct QRow { h: Head, ok: bool, state: bool }
+
+fn lane_row(r: u32, kvh: u32, n_view: u32) -> QRow {
+    let g = group_size();
+    var row = QRow(Head(Half(), Half()), false, false);
+    if (r >= p.nq * g) { return row; }
+    let qi = r / g;
+    let rank = own_rank[qi];
+    if (rank == INVALID) { return row; }
+    let hc = HC;
+    let base = (qi * p.nh + kvh * g + r % g) * chunks();
+    let pr = min(n_view + rank, p.rope_rows - 1u) * chunks();
+    var a = Half();
+    var b = Half();
+    a.c0 = q[base];
+    b.c0 = q[base + hc];
+    if (HC > 1u) { a.c1 = q[base + 1u]; b.c1 = q[base + hc + 1u]; }
+    if (HC > 2u) { a.c2 = q[base + 2u]; b.c2 = q[base + hc + 2u]; }
+    if (HC > 3u) { a.c3 = q[base + 3u]; b.c3 = q[base + hc + 3u]; }
+    let h = rot(a, b, half_at(false, false, pr), half_at(false, false, pr + hc));
+    let sc = inverseSqrt(f32(p.dh));
+    row.h = Head(Half(h.a.c0 * sc, h.a.c1 * sc, h.a.c2 * sc, h.a.c3 * sc),
+                 Half(h.b.c0 * sc, h.b.c1 * sc, h.b.c2 * sc, h.b.c3 * sc));
+    row.ok = true;
+    row.state = qi == 0u && p.state_first != 0u;
+    return row;
+}
+
+fn put_row(r: u32, kvh: u32, ok: bool, m: f32, l: f32, o: Head) {
+    let g = group_size();
+    if (r >= p.nq * g) { return; }
+    let qi = r / g;
+    let h = kvh * g + r % g;
+    let base = (qi * p.nh + h) * chunks();
+    let hc = HC;
+    let good = ok && l > 0.0;
+    let inv = select(0.0, 1.0 / l, good);
+    out[base] = o.a.c0 * inv;
+    out[base + hc] = o.b.c0 * inv;
+    if (HC > 1u) { out[base + 1u] = o.a.c1 * inv; out[base + hc + 1u] = o.b.c1 * inv; }
+    if (HC > 2u) { out[base + 2u] = o.a.c2 * inv; out[base + hc + 2u] = o.b.c2 * inv; }
+    if (HC > 3u) { out[base + 3u] = o.a.c3 * inv; out[base + hc + 3u] = o.b.c3 * inv; }
+    lse[qi * p.nh + h] = select(NEG_INF, m + log(l), ok);
+}
+
+fn lane_rows(r0: u32, kvh: u32, n_view: u32) -> array<QRow, 4> {
+    return array<QRow, 4>(lane_row(r0, kvh, n_view), lane_row(r0 + 1u, kvh, n_view),
+                          lane_row(r0 + 2u, kvh, n_view), lane_row(r0 + 3u, kvh, n_view));
+}
+
+fn put_rows(r0: u32, kvh: u32, ok: vec4<bool>, m: vec4<f32>, l: vec4<f32>, o: Rows4) {
+    put_row(r0, kvh, ok.x, m.x, l.x, o.r0);
+    put_row(r0 + 1u, kvh, ok.y, m.y, l.y, o.r1);
+    put_row(r0 + 2u, kvh, ok.z, m.z, l.z, o.r2);
+    put_row(r0 + 3u, kvh, ok.w, m.w, l.w, o.r3);
+}
+
+@compute @workgroup_size(8)
+fn attention_sg_lane(
+    @builtin(subgroup_invocation_id) lane: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+) {
+    resolve_offsets();
+    let kvh = wg.y;
+    let n_view = view_len[0];
+    let r0 = wg.x * LANE_ROWS + 8u * lane;
+    let xa = lane_rows(r0, kvh, n_view);
+    let xb = lane_rows(r0 + 4u, kvh, n_view);
+    let q = Lane8(Rows4(xa[0].h, xa[1].h, xa[2].h, xa[3].h), Rows4(xb[0].h, xb[1].h, xb[2].h, xb[3].h));
+    let rf = RowFlags(vec4(xa[0].ok, xa[1].ok, xa[2].ok, xa[3].ok), vec4(xb[0].ok, xb[1].ok, xb[2].ok, xb[3].ok),
+                      vec4(xa[0].state, xa[1].state, xa[2].state, xa[3].state),
+                      vec4(xb[0].state, xb[1].state, xb[2].state, xb[3].state));
+    let z = Head(Half(), Half());
+    let z4 = Rows4(z, z, z, z);
+    let n = Val8(vec4<f32>(NEG_INF), vec4<f32>(NEG_INF));
+    var st = Lane(n, Val8(vec4<f32>(0.0), vec4<f32>(0.0)), Lane8(z4, z4));
+    for (var j0 = 0u; j0 < n_view; j0 += 8u) {
+        st = lane_tile(false, j0, st, q, rf, lane, kvh, n_view);
+    }
+    for (var j0 = 0u; j0 < p.nq; j0 += 8u) {
+        st = lane_tile(true, j0, st, q, rf, lane, kvh, n_view);
+    }
+    put_rows(r0, kvh, rf.ok_a, st.m.a, st.l.a, st.o.a);
+    put_rows(r0 + 4u, kvh, rf.ok_b, st.m.b, st.l.b, st.o.b);
+}
