@@ -11,7 +11,7 @@ mod common;
 
 use common::{bench, Cost};
 use d2vla::kernels::mha::{self, MhaArgs};
-use d2vla::kernels::{run, DType, Tensor};
+use d2vla::kernels::{run, DType, Kernels, Tensor};
 
 struct Shape {
     name: &'static str,
@@ -34,6 +34,17 @@ fn main() {
             nk: 256,
             heads: 16,
             dh: 72,
+            fused: true,
+            masked: false,
+        },
+        // openpi's tiny config: 2 heads of 16 (the lane version's size).
+        Shape {
+            name: "siglip-openpi-tiny",
+            segments: 3,
+            nq: 256,
+            nk: 256,
+            heads: 2,
+            dh: 16,
             fused: true,
             masked: false,
         },
@@ -79,67 +90,81 @@ fn main() {
         },
     ];
     let mut c = common::criterion();
-    for (name, k) in common::backends() {
-        let gpu = k.gpu();
-        for s in &shapes {
-            let w = s.heads * s.dh;
-            let (qrows, krows) = (s.segments * s.nq, s.segments * s.nk);
-            let fill = |n: usize, seed: usize| -> Vec<f32> {
-                (0..n)
-                    .map(|i| (((i * 7 + seed) % 13) as f32 - 6.0) / 6.0)
-                    .collect()
-            };
-            let (q, kt, vt, strides) = if s.fused {
-                let qkv = Tensor::from_f32(gpu, &[qrows, 3 * w], &fill(qrows * 3 * w, 1)).unwrap();
-                (qkv, None, None, 3 * w)
-            } else {
-                (
-                    Tensor::from_f32(gpu, &[qrows, w], &fill(qrows * w, 1)).unwrap(),
-                    Some(Tensor::from_f32(gpu, &[krows, w], &fill(krows * w, 2)).unwrap()),
-                    Some(Tensor::from_f32(gpu, &[krows, w], &fill(krows * w, 3)).unwrap()),
-                    w,
+    for (backend, k0) in common::backends() {
+        let gpu = k0.gpu().clone();
+        let gpu = &gpu;
+        // Both versions where the adapter runs the lane one (head dims ≤ 32).
+        let fresh = || Kernels::new(gpu).unwrap();
+        let mut versions = vec![("tiled", fresh().with_mha_lane(false).unwrap())];
+        if let Ok(k) = fresh().with_mha_lane(true) {
+            versions.push(("lane", k));
+        }
+        for (version, k) in versions {
+            let name = format!("{backend}/{version}");
+            for s in &shapes {
+                if version == "lane" && s.dh > 32 {
+                    continue;
+                }
+                let w = s.heads * s.dh;
+                let (qrows, krows) = (s.segments * s.nq, s.segments * s.nk);
+                let fill = |n: usize, seed: usize| -> Vec<f32> {
+                    (0..n)
+                        .map(|i| (((i * 7 + seed) % 13) as f32 - 6.0) / 6.0)
+                        .collect()
+                };
+                let (q, kt, vt, strides) = if s.fused {
+                    let qkv =
+                        Tensor::from_f32(gpu, &[qrows, 3 * w], &fill(qrows * 3 * w, 1)).unwrap();
+                    (qkv, None, None, 3 * w)
+                } else {
+                    (
+                        Tensor::from_f32(gpu, &[qrows, w], &fill(qrows * w, 1)).unwrap(),
+                        Some(Tensor::from_f32(gpu, &[krows, w], &fill(krows * w, 2)).unwrap()),
+                        Some(Tensor::from_f32(gpu, &[krows, w], &fill(krows * w, 3)).unwrap()),
+                        w,
+                    )
+                };
+                let (k_off, v_off) = if s.fused { (w, 2 * w) } else { (0, 0) };
+                let mask = s
+                    .masked
+                    .then(|| Tensor::from_u32(gpu, &[krows], &vec![1; krows]).unwrap());
+                let out = Tensor::zeros(gpu, &[qrows, w], DType::F32).unwrap();
+                let d = mha::mha(
+                    &k,
+                    &MhaArgs {
+                        q: &q,
+                        q_offset: 0.into(),
+                        q_stride: strides,
+                        k: kt.as_ref().unwrap_or(&q),
+                        k_offset: k_off.into(),
+                        k_stride: strides,
+                        v: vt.as_ref().unwrap_or(&q),
+                        v_offset: v_off.into(),
+                        v_stride: strides,
+                        key_valid: mask.as_ref(),
+                        segments: s.segments,
+                        nq: s.nq,
+                        nk: s.nk,
+                        heads: s.heads,
+                        head_dim: s.dh,
+                        scale: 1.0 / (s.dh as f32).sqrt(),
+                        out: &out,
+                        out_offset: 0.into(),
+                        out_stride: w,
+                    },
                 )
-            };
-            let (k_off, v_off) = if s.fused { (w, 2 * w) } else { (0, 0) };
-            let mask = s
-                .masked
-                .then(|| Tensor::from_u32(gpu, &[krows], &vec![1; krows]).unwrap());
-            let out = Tensor::zeros(gpu, &[qrows, w], DType::F32).unwrap();
-            let d = mha::mha(
-                &k,
-                &MhaArgs {
-                    q: &q,
-                    q_offset: 0.into(),
-                    q_stride: strides,
-                    k: kt.as_ref().unwrap_or(&q),
-                    k_offset: k_off.into(),
-                    k_stride: strides,
-                    v: vt.as_ref().unwrap_or(&q),
-                    v_offset: v_off.into(),
-                    v_stride: strides,
-                    key_valid: mask.as_ref(),
-                    segments: s.segments,
-                    nq: s.nq,
-                    nk: s.nk,
-                    heads: s.heads,
-                    head_dim: s.dh,
-                    scale: 1.0 / (s.dh as f32).sqrt(),
-                    out: &out,
-                    out_offset: 0.into(),
-                    out_stride: w,
-                },
-            )
-            .unwrap();
-            run(gpu, &[&d]).unwrap(); // uploads are copied at the next submission: not in the timing
-            let cost = Cost {
-                flops: mha::flops(s.segments, s.nq, s.nk, s.heads, s.dh),
-                bytes: 4.0 * (2 * qrows * w + 2 * krows * w) as f64,
-            };
-            let id = format!(
-                "mha/{name}/{}/{}x{}x{}x{}h{}",
-                s.name, s.segments, s.nq, s.nk, s.heads, s.dh
-            );
-            bench(&mut c, &id, cost, || run(gpu, &[&d]).unwrap());
+                .unwrap();
+                run(gpu, &[&d]).unwrap(); // uploads are copied at the next submission: not in the timing
+                let cost = Cost {
+                    flops: mha::flops(s.segments, s.nq, s.nk, s.heads, s.dh),
+                    bytes: 4.0 * (2 * qrows * w + 2 * krows * w) as f64,
+                };
+                let id = format!(
+                    "mha/{name}/{}/{}x{}x{}x{}h{}",
+                    s.name, s.segments, s.nq, s.nk, s.heads, s.dh
+                );
+                bench(&mut c, &id, cost, || run(gpu, &[&d]).unwrap());
+            }
         }
     }
     c.final_summary();

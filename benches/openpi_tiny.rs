@@ -339,6 +339,19 @@ fn per_kernel(
         }
     }
     let n = runs[0].len();
+    if std::env::var_os("D2VLA_PER_DISPATCH").is_some() {
+        for i in 0..n {
+            let mut t: Vec<f64> = runs.iter().map(|r| r[i].time.as_secs_f64()).collect();
+            let d = &runs[0][i];
+            println!(
+                "{id}:   #{i:<4} {:>8.3} ms  {} / {} {:?}",
+                median(&mut t) * 1e3,
+                d.stage,
+                d.label,
+                d.workgroups
+            );
+        }
+    }
     // (stage, label) -> (dispatches, summed median time).
     let mut rows: Vec<(&str, &str, usize, f64)> = Vec::new();
     for i in 0..n {

@@ -75,33 +75,6 @@ fn head_fma(o: Head, a: f32, p: f32, v: Head) -> Head {
     return Head(half_fma(o.a, a, p, v.a), half_fma(o.b, a, p, v.b));
 }
 
-// Lane `i`'s vec4 (i a literal once inlined: subgroupBroadcast wants a constant).
-fn b4(x: vec4<f32>, i: u32) -> vec4<f32> {
-    switch i {
-        case 0u: { return subgroupBroadcast(x, 0u); }
-        case 1u: { return subgroupBroadcast(x, 1u); }
-        case 2u: { return subgroupBroadcast(x, 2u); }
-        case 3u: { return subgroupBroadcast(x, 3u); }
-        case 4u: { return subgroupBroadcast(x, 4u); }
-        case 5u: { return subgroupBroadcast(x, 5u); }
-        case 6u: { return subgroupBroadcast(x, 6u); }
-        default: { return subgroupBroadcast(x, 7u); }
-    }
-}
-
-fn b1(x: u32, i: u32) -> u32 {
-    switch i {
-        case 0u: { return subgroupBroadcast(x, 0u); }
-        case 1u: { return subgroupBroadcast(x, 1u); }
-        case 2u: { return subgroupBroadcast(x, 2u); }
-        case 3u: { return subgroupBroadcast(x, 3u); }
-        case 4u: { return subgroupBroadcast(x, 4u); }
-        case 5u: { return subgroupBroadcast(x, 5u); }
-        case 6u: { return subgroupBroadcast(x, 6u); }
-        default: { return subgroupBroadcast(x, 7u); }
-    }
-}
-
 fn b_half(x: Half, i: u32) -> Half {
     var h = Half(b4(x.c0, i), vec4(0.0), vec4(0.0), vec4(0.0));
     if (HC > 1u) { h.c1 = b4(x.c1, i); }
@@ -115,7 +88,6 @@ fn b_head(x: Head, i: u32) -> Head { return Head(b_half(x.a, i), b_half(x.b, i))
 // A lane's eight rows, in two blocks of four (rows 0–3 in a, 4–7 in b), and
 // one value per row.
 struct Lane8 { a: Rows4, b: Rows4 }
-struct Val8 { a: vec4<f32>, b: vec4<f32> }
 
 // Which of a lane's rows are valid, which are the state token.
 struct RowFlags { ok_a: vec4<bool>, ok_b: vec4<bool>, st_a: vec4<bool>, st_b: vec4<bool> }
@@ -138,16 +110,6 @@ fn lane_scores(q: Lane8, k: Head, i: u32, flags: u32, rf: RowFlags) -> Val8 {
     let hidden = vec4<bool>((f & 2u) != 0u);
     return Val8(scores4(q.a, kk, rf.ok_a & exists & !(hidden & rf.st_a)),
               scores4(q.b, kk, rf.ok_b & exists & !(hidden & rf.st_b)));
-}
-
-fn val8_max(x: Val8, y: Val8) -> Val8 { return Val8(max(x.a, y.a), max(x.b, y.b)); }
-fn val8_add(x: Val8, y: Val8) -> Val8 { return Val8(x.a + y.a, x.b + y.b); }
-
-// exp(s − m) where s is a score, 0 where it is masked.
-fn lane_exp(s: Val8, m: Val8) -> Val8 {
-    let n = vec4<f32>(NEG_INF);
-    let z = vec4<f32>(0.0);
-    return Val8(select(z, exp(s.a - m.a), s.a > n), select(z, exp(s.b - m.b), s.b > n));
 }
 
 fn pv4(o: Rows4, a: vec4<f32>, p: vec4<f32>, v: Head) -> Rows4 {
@@ -195,29 +157,17 @@ fn lane_tile(own: bool, j0: u32, st: Lane, q: Lane8, rf: RowFlags, lane: u32, kv
     let s5 = lane_scores(q, k, 5u, key.z, rf);
     let s6 = lane_scores(q, k, 6u, key.z, rf);
     let s7 = lane_scores(q, k, 7u, key.z, rf);
-    let mt = val8_max(val8_max(val8_max(s0, s1), val8_max(s2, s3)), val8_max(val8_max(s4, s5), val8_max(s6, s7)));
-    let m_new = val8_max(st.m, mt);
-    let alpha = lane_exp(st.m, m_new);   // 0 while a row has seen nothing: its l and o are 0 anyway
-    let p0 = lane_exp(s0, m_new);
-    let p1 = lane_exp(s1, m_new);
-    let p2 = lane_exp(s2, m_new);
-    let p3 = lane_exp(s3, m_new);
-    let p4 = lane_exp(s4, m_new);
-    let p5 = lane_exp(s5, m_new);
-    let p6 = lane_exp(s6, m_new);
-    let p7 = lane_exp(s7, m_new);
-    let sum = val8_add(val8_add(val8_add(p0, p1), val8_add(p2, p3)), val8_add(val8_add(p4, p5), val8_add(p6, p7)));
-    let l = Val8(st.l.a * alpha.a + sum.a, st.l.b * alpha.b + sum.b);
-    var o = lane_pv(st.o, alpha, p0, v, 0u);
+    let sm = lane_softmax(st.m, st.l, Tile8(s0, s1, s2, s3, s4, s5, s6, s7));
     let one = Val8(vec4<f32>(1.0), vec4<f32>(1.0));
-    o = lane_pv(o, one, p1, v, 1u);
-    o = lane_pv(o, one, p2, v, 2u);
-    o = lane_pv(o, one, p3, v, 3u);
-    o = lane_pv(o, one, p4, v, 4u);
-    o = lane_pv(o, one, p5, v, 5u);
-    o = lane_pv(o, one, p6, v, 6u);
-    o = lane_pv(o, one, p7, v, 7u);
-    return Lane(m_new, l, o);
+    var o = lane_pv(st.o, sm.alpha, sm.p.s0, v, 0u);
+    o = lane_pv(o, one, sm.p.s1, v, 1u);
+    o = lane_pv(o, one, sm.p.s2, v, 2u);
+    o = lane_pv(o, one, sm.p.s3, v, 3u);
+    o = lane_pv(o, one, sm.p.s4, v, 4u);
+    o = lane_pv(o, one, sm.p.s5, v, 5u);
+    o = lane_pv(o, one, sm.p.s6, v, 6u);
+    o = lane_pv(o, one, sm.p.s7, v, 7u);
+    return Lane(sm.m, sm.l, o);
 }
 
 // Row r's query (roped at its position, scaled by 1/sqrt(dh)), zeros if it

@@ -221,6 +221,12 @@ fn mha_matches_reference_at_odd_sizes() {
         (1, 6, 17, 2, 1, false),
         (1, 4, 6, 1, 1023, true),  // scalar, 4 units per lane
         (1, 3, 5, 1, 2052, false), // vec4, 3 units per lane
+        // The lane version's sizes (head dims ≤ 32): more than one block
+        // of 64 queries, a partial last one, key counts off the tile of 8.
+        (3, 130, 77, 2, 32, true),
+        (1, 65, 9, 3, 4, false),
+        (2, 64, 64, 2, 24, true),
+        (1, 256, 256, 2, 16, false), // SigLIP at openpi's tiny config
     ];
     for b in backends() {
         for (i, &(s, nq, nk, h, dh, m)) in shapes.iter().enumerate() {
@@ -570,12 +576,15 @@ fn mha_rejects_bad_arguments() {
 /// again with other query blocks, key tiles and lane counts (in a child
 /// process, because the choice is read from the environment): 32 queries ×
 /// 16 keys with at most 8 lanes (so every head wider than 16 units is split into
-/// d-slices), 16 × 32, and 32 × 32 with at most 24 lanes.
+/// d-slices), 16 × 32, and 32 × 32 with at most 24 lanes; all of them with
+/// the tiled version (`D2VLA_MHA=tiled`), which lavapipe would otherwise
+/// leave for the lane version at head dims ≤ 32.
 #[test]
 fn other_tile_sizes() {
     for (rows, keys, lanes) in [("32", "16", "8"), ("16", "32", "256"), ("32", "32", "24")] {
         let out = std::process::Command::new(std::env::current_exe().unwrap())
             .args(["--skip", "other_tile_sizes"])
+            .env("D2VLA_MHA", "tiled")
             .env("D2VLA_MHA_ROWS", rows)
             .env("D2VLA_MHA_KEYS", keys)
             .env("D2VLA_MHA_LANES", lanes)

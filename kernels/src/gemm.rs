@@ -57,12 +57,13 @@ impl GemmVariant {
         }
     }
 
-    /// Output rows × W rows one workgroup covers.
-    fn tile(self) -> (usize, usize) {
+    /// Output rows × W rows one workgroup covers, for a weight part of
+    /// `n_part` rows.
+    fn tile(self, n_part: usize) -> (usize, usize) {
         let t = match self {
             GemmVariant::Subgroup => Tile {
                 m: SG_ROWS,
-                n: 2 * SG_LANES,
+                n: 2 * sg_lanes(n_part),
             },
             GemmVariant::RegisterBlocked => Tile {
                 m: 8 * RB_LANES.m,
@@ -73,10 +74,11 @@ impl GemmVariant {
         (t.m as usize, t.n as usize)
     }
 
-    /// The shader's lane counts for this version (its `override`s).
-    fn lanes(self) -> Vec<(&'static str, f64)> {
+    /// The shader's lane counts for this version (its `override`s), for a
+    /// weight part of `n_part` rows.
+    fn lanes(self, n_part: usize) -> Vec<(&'static str, f64)> {
         match self {
-            GemmVariant::Subgroup => vec![("SG_WG", SG_LANES as f64)],
+            GemmVariant::Subgroup => vec![("SG_WG", sg_lanes(n_part) as f64)],
             GemmVariant::RegisterBlocked => vec![
                 ("RB_WG_X", RB_LANES.n as f64),
                 ("RB_WG_Y", RB_LANES.m as f64),
@@ -84,6 +86,18 @@ impl GemmVariant {
             GemmVariant::Tiled => Vec::new(),
         }
     }
+}
+
+/// Invocations per workgroup of the subgroup version for a weight part of
+/// `n_part` rows (two each): of 64, 32, 16 and 8 lanes, the most that pad
+/// the part's rows least. A narrow projection (openpi's tiny config has
+/// widths 32 and 64) would otherwise leave most of a 128-row tile idle.
+pub(crate) fn sg_lanes(n_part: usize) -> u32 {
+    let padded = |lanes: u32| n_part.div_ceil(2 * lanes as usize) * 2 * lanes as usize;
+    [64, 32, 16, 8]
+        .into_iter()
+        .min_by_key(|&l| padded(l))
+        .unwrap_or(SG_LANES)
 }
 
 /// Rows (M) × columns (N) of something: a workgroup's output tile, or its lanes.
@@ -533,7 +547,7 @@ fn gemm_impl(
         return Ok(Vec::new());
     }
     let variant = k.gemm_variant();
-    let mut constants = vec![
+    let constants = vec![
         ("W_BF16", (w.dtype() == DType::BF16) as u32 as f64),
         ("HAS_BIAS", bias.is_some() as u32 as f64),
         ("EPILOGUE", epilogue.code() as f64),
@@ -541,7 +555,6 @@ fn gemm_impl(
         ("SPLIT", split.is_some() as u32 as f64),
         slots.constant(),
     ];
-    constants.extend(variant.lanes());
     // Only the split GEMM binds y2 (binding 9): the plain one stays within
     // WebGPU's default 8 storage buffers per stage.
     let (plain, with_split) = match variant {
@@ -570,10 +583,13 @@ fn gemm_impl(
         });
     }
     let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
-    let pipeline = k.pipeline_with_layout(shader, entry, &constants, layout)?;
-    let (tile_m, tile_n) = variant.tile();
     let mut out = Vec::with_capacity(w.parts().len());
     for part in w.parts() {
+        let n_part = part.rows.len();
+        let mut constants = constants.clone();
+        constants.extend(variant.lanes(n_part));
+        let pipeline = k.pipeline_with_layout(shader, entry, &constants, layout)?;
+        let (tile_m, tile_n) = variant.tile(n_part);
         if geglu && part.rows.start % 2 != 0 {
             return Err(Error::Invalid {
                 op: OP,
@@ -603,7 +619,7 @@ fn gemm_impl(
             vd_off: kv_params.1[3],
         };
         let groups = [
-            u32_of(OP, part.rows.len().div_ceil(tile_n))?,
+            u32_of(OP, n_part.div_ceil(tile_n))?,
             u32_of(OP, m.div_ceil(tile_m))?,
             1,
         ];

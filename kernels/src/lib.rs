@@ -96,7 +96,7 @@ impl Variants {
             attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
             row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
             select_lanes: select::workgroup_size(gpu, env("D2VLA_SELECT_LANES").as_deref())?,
-            mha: mha::MhaTiling::from_env()?,
+            mha: mha::MhaTiling::from_env(gpu)?,
             resize: resize::ResizeVariant::choose(env("D2VLA_RESIZE").as_deref())?,
         })
     }
@@ -146,6 +146,19 @@ impl Kernels {
     pub fn with_attention_variant(mut self, variant: attention::AttentionVariant) -> Result<Self> {
         variant.check(&self.gpu)?;
         self.variants.attention = variant;
+        Ok(self)
+    }
+
+    /// Forces the lane version of the dense attention on (where the adapter
+    /// has 8-lane subgroups) or off (benches and tests compare them).
+    pub fn with_mha_lane(mut self, on: bool) -> Result<Self> {
+        if on && self.gpu.subgroup_size() != Some(8) {
+            return Err(Error::Invalid {
+                op: "MHA version",
+                detail: "the lane version needs subgroups of exactly 8 lanes".into(),
+            });
+        }
+        self.variants.mha.lane = on;
         Ok(self)
     }
 

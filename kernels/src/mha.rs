@@ -96,6 +96,10 @@ pub(crate) const MAX_ROWS: usize = 2 * BLOCK;
 pub(crate) const MAX_KEYS: usize = 64;
 pub(crate) const MAX_TILE: usize = 1024;
 const DEFAULT_KEYS: usize = 64;
+/// The lane version (`mha_lane.wgsl`): queries per workgroup (8 lanes × 8)
+/// and the widest head it holds, in vec4s.
+const LANE_ROWS: usize = 64;
+const LANE_MAX_VEC4: usize = 8;
 /// Lanes per workgroup at most (more head dim goes to d-slices).
 const DEFAULT_LANES: usize = 256;
 
@@ -109,11 +113,34 @@ pub struct MhaTiling {
     pub keys: usize,
     /// Lanes per workgroup at most.
     pub max_lanes: usize,
+    /// Whether calls the one-softmax-per-lane version runs (vec4 layouts,
+    /// head dims ≤ 32, 8-lane subgroups) take it: the default on CPU
+    /// adapters with 8-lane subgroups; `D2VLA_MHA=lane|tiled` chooses.
+    pub lane: bool,
 }
 
 impl MhaTiling {
-    pub(crate) fn from_env() -> Result<Self> {
+    pub(crate) fn from_env(gpu: &crate::Gpu) -> Result<Self> {
+        let lane_ok = gpu.subgroup_size() == Some(8);
+        let lane = match std::env::var("D2VLA_MHA").ok().as_deref() {
+            None => lane_ok && gpu.is_software(),
+            Some("tiled") => false,
+            Some("lane") if lane_ok => true,
+            Some("lane") => {
+                return Err(Error::Invalid {
+                    op: "D2VLA_MHA",
+                    detail: "the lane version needs subgroups of exactly 8 lanes".into(),
+                })
+            }
+            Some(other) => {
+                return Err(Error::Invalid {
+                    op: "D2VLA_MHA",
+                    detail: format!("unknown MHA version '{other}' (lane or tiled)"),
+                })
+            }
+        };
         Ok(MhaTiling {
+            lane,
             rows: env_size(
                 "D2VLA_MHA_ROWS",
                 |n| n == BLOCK || n == MAX_ROWS,
@@ -355,6 +382,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         });
     }
     let unit = if t.vec4 { 4 } else { 1 };
+    let lane = k.variants().mha.lane && t.vec4 && a.head_dim <= 4 * LANE_MAX_VEC4;
     let mut slots = SlotTable::default();
     let q_off = slots.encode(OP, "q offset", a.q_offset, unit)?;
     let k_off = slots.encode(OP, "k offset", a.k_offset, unit)?;
@@ -369,37 +397,53 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         k_stride: u32_of(a.k_stride / unit)?,
         v_stride: u32_of(a.v_stride / unit)?,
         o_stride: u32_of(a.out_stride / unit)?,
-        slices: u32_of(t.slices)?,
-        slice: u32_of(t.slice)?,
+        slices: u32_of(if lane { 1 } else { t.slices })?,
+        slice: u32_of(if lane { a.head_dim / 4 } else { t.slice })?,
         _pad: [0; 2],
         q_off,
         k_off,
         v_off,
         o_off,
     };
-    let shader = if t.vec4 {
-        &shaders::MHA_V4
-    } else {
-        &shaders::MHA
-    };
-    let constants = [
-        ("WG", t.lanes as f64),
-        ("BR", t.rows as f64),
-        ("BK", t.keys as f64),
-        ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
-        slots.constant(),
-    ];
-    let pipeline = k.pipeline(shader, "mha", &constants)?;
     let dummy = k.dummy.buffer("dummy")?;
-    let grid = [
-        u32_of(a.nq.div_ceil(t.rows))?,
-        u32_of(
-            a.heads
-                .checked_mul(t.slices)
-                .ok_or_else(|| Error::shape(OP, "heads × slices overflows"))?,
-        )?,
-        u32_of(a.segments)?,
-    ];
+    let (pipeline, grid) = if lane {
+        let constants = [
+            ("DC", (a.head_dim / 4) as f64),
+            ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
+            slots.constant(),
+        ];
+        (
+            k.pipeline(&shaders::MHA_LANE, "mha_lane", &constants)?,
+            [
+                u32_of(a.nq.div_ceil(LANE_ROWS))?,
+                u32_of(a.heads)?,
+                u32_of(a.segments)?,
+            ],
+        )
+    } else {
+        let shader = if t.vec4 {
+            &shaders::MHA_V4
+        } else {
+            &shaders::MHA
+        };
+        let constants = [
+            ("WG", t.lanes as f64),
+            ("BR", t.rows as f64),
+            ("BK", t.keys as f64),
+            ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
+            slots.constant(),
+        ];
+        let grid = [
+            u32_of(a.nq.div_ceil(t.rows))?,
+            u32_of(
+                a.heads
+                    .checked_mul(t.slices)
+                    .ok_or_else(|| Error::shape(OP, "heads × slices overflows"))?,
+            )?,
+            u32_of(a.segments)?,
+        ];
+        (k.pipeline(shader, "mha", &constants)?, grid)
+    };
     dispatch(
         gpu,
         OP,

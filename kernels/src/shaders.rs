@@ -262,6 +262,7 @@ pub const ATTENTION_SG_LANE: Shader = Shader {
     files: &[
         wgsl!("attention_common.wgsl"),
         wgsl!("attention_sg.wgsl"),
+        wgsl!("lane.wgsl"),
         wgsl!("attention_sg_lane.wgsl"),
         wgsl!("slot.wgsl"),
     ],
@@ -296,6 +297,18 @@ pub const MHA_V4: Shader = Shader {
     needs_subgroups: false,
     consts: MHA_CONSTS,
 };
+pub const MHA_LANE: Shader = Shader {
+    name: "mha_lane",
+    files: &[
+        wgsl!("mha_vec4.wgsl"),
+        wgsl!("mha.wgsl"),
+        wgsl!("lane.wgsl"),
+        wgsl!("mha_lane.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: true,
+    consts: MHA_CONSTS,
+};
 
 /// Every module, for the portability test.
 pub const ALL: &[&Shader] = &[
@@ -324,4 +337,5 @@ pub const ALL: &[&Shader] = &[
     &ATTENTION_STATS_SG,
     &MHA,
     &MHA_V4,
+    &MHA_LANE,
 ];

@@ -129,6 +129,7 @@ mod tests {
             (&shaders::ATTENTION_STATS_SG, attention),
             (&shaders::MHA, layout::<mha::Params>()),
             (&shaders::MHA_V4, layout::<mha::Params>()),
+            (&shaders::MHA_LANE, layout::<mha::Params>()),
         ]
     }
 
