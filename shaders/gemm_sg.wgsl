@@ -4,8 +4,11 @@
 //
 // ---------------------------------------------------------------- gemm_sg
 // Invocations per workgroup, SG_WG / 8 subgroups (set by the host from its
-// Subgroup tile: SG_ROWS rows × 2·SG_WG columns).
+// Subgroup tile: 8·SG_GROUPS rows (at most SG_ROWS) × 2·SG_WG columns).
 override SG_WG: u32 = 64u;
+// Groups of eight rows per subgroup tile (1…4), so that a call of few rows
+// (the expert's 10 action tokens) computes no more than it stores.
+override SG_GROUPS: u32 = 4u;
 
 // Eight rows' X values for this step, shared across the subgroup: lane r
 // loaded row m0 + r, and every lane receives all eight.
@@ -57,10 +60,12 @@ fn step_group(acc: Acc, xrow: u32, k: u32, masked: bool, wa: vec4<u32>, wb: vec4
 fn step_sg(acc: AccR, xr: vec4<u32>, w0: u32, w1: u32, s: u32, k: u32, masked: bool) -> AccR {
     let wa = w[w0 + s];
     let wb = w[w1 + s];
-    return AccR(step_group(acc.g0, xr.x, k, masked, wa, wb),
-                step_group(acc.g1, xr.y, k, masked, wa, wb),
-                step_group(acc.g2, xr.z, k, masked, wa, wb),
-                step_group(acc.g3, xr.w, k, masked, wa, wb));
+    var r = acc;
+    r.g0 = step_group(acc.g0, xr.x, k, masked, wa, wb);
+    if (SG_GROUPS > 1u) { r.g1 = step_group(acc.g1, xr.y, k, masked, wa, wb); }
+    if (SG_GROUPS > 2u) { r.g2 = step_group(acc.g2, xr.z, k, masked, wa, wb); }
+    if (SG_GROUPS > 3u) { r.g3 = step_group(acc.g3, xr.w, k, masked, wa, wb); }
+    return r;
 }
 
 fn store_group(m0: u32, col: u32, a: Acc) {
@@ -84,7 +89,7 @@ fn gemm_sg(
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
     resolve_offsets();
-    let m0 = wg.y * SG_ROWS;
+    let m0 = wg.y * 8u * SG_GROUPS;
     let col = (wg.x * SG_WG + lid) * 2u; // this lane's two W rows, within the part
     let xr = min(vec4<u32>(m0 + lane) + vec4<u32>(0u, 8u, 16u, 24u), vec4<u32>(p.m - 1u));
     let w0 = min(col, p.n_part - 1u) * p.w_stride4;
@@ -103,7 +108,7 @@ fn gemm_sg(
         acc = step_sg(acc, xr, w0, w1, full, full * kl, true);
     }
     store_group(m0, col, acc.g0);
-    store_group(m0 + 8u, col, acc.g1);
-    store_group(m0 + 16u, col, acc.g2);
-    store_group(m0 + 24u, col, acc.g3);
+    if (SG_GROUPS > 1u) { store_group(m0 + 8u, col, acc.g1); }
+    if (SG_GROUPS > 2u) { store_group(m0 + 16u, col, acc.g2); }
+    if (SG_GROUPS > 3u) { store_group(m0 + 24u, col, acc.g3); }
 }

@@ -133,3 +133,82 @@ fn layer_norm(
         y[base + j] = (x[base + j] - mean) * r * w[j] + b[j];
     }
 }
+
+// ------------------------------------------------ one lane per row (`rows`)
+// The `*_rows` entries: 8 rows per workgroup, lane i of workgroup g takes
+// row 8g + i whole — no workgroup memory, no barrier, no idle lane at narrow
+// widths. On CPU adapters a barrier splits the shader into coroutines and a
+// reduction tree over 32 lanes costs more than the row (openpi's tiny config
+// has widths 32 and 64).
+
+const ROWS_WG: u32 = 8u;
+
+fn row_of(lid: u32, wg: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return row_index(wg, nwg) * ROWS_WG + lid;
+}
+
+fn row_inv_rms(base: u32) -> f32 {
+    var ss = 0.0;
+    for (var j = 0u; j < p.width_v; j++) {
+        let v = x[base + j];
+        ss += hsum(v * v);
+    }
+    return inverseSqrt(ss / f32(p.width) + p.eps);
+}
+
+@compute @workgroup_size(ROWS_WG)
+fn rms_norm_rows(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let row = row_of(lid, wg, nwg);
+    if (row >= p.rows) { return; }
+    let base = row * p.width_v;
+    let r = row_inv_rms(base);
+    for (var j = 0u; j < p.width_v; j++) {
+        y[base + j] = x[base + j] * r * (1.0 + w[j]);
+    }
+}
+
+@compute @workgroup_size(ROWS_WG)
+fn ada_rms_norm_rows(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let row = row_of(lid, wg, nwg);
+    if (row >= p.rows) { return; }
+    let base = row * p.width_v;
+    let r = row_inv_rms(base);
+    let scale0 = p.cond_offset + (row / p.rows_per_cond) * p.cond_stride;
+    let shift0 = scale0 + p.width_v;
+    for (var j = 0u; j < p.width_v; j++) {
+        y[base + j] = x[base + j] * r * (1.0 + w[scale0 + j]) + w[shift0 + j];
+    }
+}
+
+@compute @workgroup_size(ROWS_WG)
+fn layer_norm_rows(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+) {
+    let row = row_of(lid, wg, nwg);
+    if (row >= p.rows) { return; }
+    let base = row * p.width_v;
+    var s = 0.0;
+    for (var j = 0u; j < p.width_v; j++) {
+        s += hsum(x[base + j]);
+    }
+    let mean = s / f32(p.width);
+    var ss = 0.0;
+    for (var j = 0u; j < p.width_v; j++) {
+        let d = x[base + j] - mean;
+        ss += hsum(d * d);
+    }
+    let r = inverseSqrt(ss / f32(p.width) + p.eps);
+    for (var j = 0u; j < p.width_v; j++) {
+        y[base + j] = (x[base + j] - mean) * r * w[j] + b[j];
+    }
+}

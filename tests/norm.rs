@@ -307,22 +307,26 @@ fn norms_reject_bad_arguments() {
     assert!(shape(norm::ada_rms_norm(k, &x, off, 1e-6, &y)));
 }
 
-/// The row kernels take 32 lanes per row on CPU adapters and 256 on
-/// hardware: run every other test of this file again with 256 lanes, and
-/// with a single lane (no reduction tree at all) — all but the test of
-/// 65535+ rows, which is about the grid and slow with 256 mostly idle lanes.
-/// In a child process, because the choice is read from the environment
-/// (`D2VLA_ROW_LANES`).
+/// The norms run one lane per row on CPU adapters (`D2VLA_NORM=rows`, what
+/// the other tests here run there) and a workgroup of 256 lanes per row on
+/// hardware: run every other test of this file again with a workgroup per
+/// row (`D2VLA_NORM=lanes`) of 32, 256 and a single lane (no reduction tree
+/// at all) — with 256 and 1 all but the test of 65535+ rows, which is about
+/// the grid and slow with 256 mostly idle lanes. In a child process, because
+/// the choice is read from the environment.
 #[test]
 fn other_lane_counts() {
-    for lanes in ["256", "1"] {
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args([
-                "--skip",
-                "other_lane_counts",
+    for lanes in ["32", "256", "1"] {
+        let mut skip = vec!["--skip", "other_lane_counts"];
+        if lanes != "32" {
+            skip.extend([
                 "--skip",
                 "rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension",
-            ])
+            ]);
+        }
+        let out = std::process::Command::new(std::env::current_exe().unwrap())
+            .args(skip)
+            .env("D2VLA_NORM", "lanes")
             .env("D2VLA_ROW_LANES", lanes)
             .output()
             .unwrap();

@@ -57,12 +57,12 @@ impl GemmVariant {
         }
     }
 
-    /// Output rows × W rows one workgroup covers, for a weight part of
-    /// `n_part` rows.
-    fn tile(self, n_part: usize) -> (usize, usize) {
+    /// Output rows × W rows one workgroup covers, for `m` rows and a weight
+    /// part of `n_part` rows.
+    fn tile(self, m: usize, n_part: usize) -> (usize, usize) {
         let t = match self {
             GemmVariant::Subgroup => Tile {
-                m: SG_ROWS,
+                m: 8 * sg_groups(m),
                 n: 2 * sg_lanes(n_part),
             },
             GemmVariant::RegisterBlocked => Tile {
@@ -74,11 +74,14 @@ impl GemmVariant {
         (t.m as usize, t.n as usize)
     }
 
-    /// The shader's lane counts for this version (its `override`s), for a
-    /// weight part of `n_part` rows.
-    fn lanes(self, n_part: usize) -> Vec<(&'static str, f64)> {
+    /// The shader's lane counts for this version (its `override`s), for `m`
+    /// rows and a weight part of `n_part` rows.
+    fn lanes(self, m: usize, n_part: usize) -> Vec<(&'static str, f64)> {
         match self {
-            GemmVariant::Subgroup => vec![("SG_WG", sg_lanes(n_part) as f64)],
+            GemmVariant::Subgroup => vec![
+                ("SG_WG", sg_lanes(n_part) as f64),
+                ("SG_GROUPS", sg_groups(m) as f64),
+            ],
             GemmVariant::RegisterBlocked => vec![
                 ("RB_WG_X", RB_LANES.n as f64),
                 ("RB_WG_Y", RB_LANES.m as f64),
@@ -86,6 +89,12 @@ impl GemmVariant {
             GemmVariant::Tiled => Vec::new(),
         }
     }
+}
+
+/// Groups of 8 rows per tile of the subgroup version: as many as `m` rows
+/// fill, up to 4 (`SG_ROWS`).
+pub(crate) fn sg_groups(m: usize) -> u32 {
+    m.div_ceil(8).clamp(1, (SG_ROWS / 8) as usize) as u32
 }
 
 /// Invocations per workgroup of the subgroup version for a weight part of
@@ -587,9 +596,9 @@ fn gemm_impl(
     for part in w.parts() {
         let n_part = part.rows.len();
         let mut constants = constants.clone();
-        constants.extend(variant.lanes(n_part));
+        constants.extend(variant.lanes(m, n_part));
         let pipeline = k.pipeline_with_layout(shader, entry, &constants, layout)?;
-        let (tile_m, tile_n) = variant.tile(n_part);
+        let (tile_m, tile_n) = variant.tile(m, n_part);
         if geglu && part.rows.start % 2 != 0 {
             return Err(Error::Invalid {
                 op: OP,

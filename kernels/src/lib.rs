@@ -55,11 +55,13 @@ use dispatch::PipelineCache;
 /// - `D2VLA_ATTENTION` = `sg` | `sg-split` | `sg-free` | `sg-lane` | `portable`: the attention version
 ///   ([`attention::AttentionVariant`]);
 /// - `D2VLA_ROW_LANES` = a power of two up to 1024: lanes per row of the
-///   norms and softmax;
+///   norms (where they run a workgroup per row) and softmax;
+/// - `D2VLA_NORM` = `rows` | `lanes`: the norms one lane per row (the
+///   default on CPU adapters) or a workgroup of `D2VLA_ROW_LANES` per row;
 /// - `D2VLA_SELECT_LANES` = 32, 64, 128 or 256: lanes of the select kernel;
 /// - `D2VLA_MHA_ROWS` (16 or 32), `D2VLA_MHA_KEYS` (a multiple of 16 up to
 ///   64), `D2VLA_MHA_LANES` (a multiple of 8 up to 1024): the mha tiles
-///   ([`mha::MhaTiling`]);
+///   ([`mha::MhaTiling`]); `D2VLA_MHA` = `lane` | `tiled`: the version;
 /// - `D2VLA_RESIZE` = `fused` | `separable`: the camera-frame resize kernel
 ///   ([`resize::ResizeVariant`]).
 ///
@@ -71,6 +73,8 @@ pub struct Variants {
     pub attention: attention::AttentionVariant,
     /// Lanes per row of the row kernels (norms, softmax).
     pub row_lanes: u32,
+    /// Norms one lane per row (CPU adapters) instead of `row_lanes` per row.
+    pub norm_rows: bool,
     /// Lanes of the select kernel's one workgroup.
     pub select_lanes: u32,
     pub mha: mha::MhaTiling,
@@ -95,6 +99,7 @@ impl Variants {
             gemm,
             attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
             row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
+            norm_rows: norm::norm_rows(gpu, env("D2VLA_NORM").as_deref())?,
             select_lanes: select::workgroup_size(gpu, env("D2VLA_SELECT_LANES").as_deref())?,
             mha: mha::MhaTiling::from_env(gpu)?,
             resize: resize::ResizeVariant::choose(env("D2VLA_RESIZE").as_deref())?,

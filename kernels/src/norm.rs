@@ -60,6 +60,24 @@ pub(crate) fn row_lanes(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
     Ok(if gpu.is_software() { 32 } else { 256 })
 }
 
+/// Rows per workgroup of the one-lane-per-row entries (`ROWS_WG` in norm.wgsl).
+const ROWS_PER_WORKGROUP: u32 = 8;
+
+/// Whether the norms run one lane per row (the `*_rows` entries: CPU
+/// adapters, where a reduction tree's barriers cost more than a narrow row)
+/// or a workgroup per row; `D2VLA_NORM=rows|lanes` chooses.
+pub(crate) fn norm_rows(gpu: &Gpu, env: Option<&str>) -> Result<bool> {
+    match env {
+        None => Ok(gpu.is_software()),
+        Some("rows") => Ok(true),
+        Some("lanes") => Ok(false),
+        Some(other) => Err(Error::Invalid {
+            op: "D2VLA_NORM",
+            detail: format!("unknown norm version '{other}' (rows or lanes)"),
+        }),
+    }
+}
+
 /// The most lanes per row the row kernels are written for (`MAX_WG` in
 /// `norm.wgsl` and `softmax.wgsl`: their reduction arrays).
 pub(crate) const MAX_ROW_LANES: u32 = 1024;
@@ -168,14 +186,24 @@ fn build(
     params.width_v = params.width / per;
     params.cond_stride /= per;
     params.cond_offset /= per;
-    let pipeline = k.pipeline(shader, entry, &[("WG", k.variants().row_lanes as f64)])?;
+    let (pipeline, groups) = if k.variants().norm_rows {
+        (
+            k.pipeline(shader, &format!("{entry}_rows"), &[])?,
+            params.rows.div_ceil(ROWS_PER_WORKGROUP),
+        )
+    } else {
+        (
+            k.pipeline(shader, entry, &[("WG", k.variants().row_lanes as f64)])?,
+            params.rows,
+        )
+    };
     dispatch(
         gpu,
         op,
         pipeline,
         Some(&params),
         buffers,
-        grid_1d(gpu, params.rows),
+        grid_1d(gpu, groups),
     )
 }
 
