@@ -179,10 +179,12 @@ pub enum Binding {
     ReadWrite,
 }
 
-/// Compiled pipelines, built once per (module, entry, constants).
+/// Compiled pipelines, built once per (module, entry, constants), and the
+/// shader modules they come from, parsed and validated once per shader.
 #[derive(Default)]
 pub struct PipelineCache {
     map: Mutex<HashMap<String, wgpu::ComputePipeline>>,
+    modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
 }
 
 impl PipelineCache {
@@ -222,13 +224,24 @@ impl PipelineCache {
         if let Some(p) = map.get(&key) {
             return Ok(p.clone());
         }
+        let module = {
+            let mut modules = self.modules.lock().unwrap_or_else(|p| p.into_inner());
+            match modules.get(shader.name) {
+                Some(m) => m.clone(),
+                None => {
+                    let m = gpu.scoped(&format!("building shader module {}", shader.name), || {
+                        gpu.device()
+                            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                                label: Some(shader.name),
+                                source: wgpu::ShaderSource::Wgsl(shader.source().into()),
+                            })
+                    })?;
+                    modules.insert(shader.name, m.clone());
+                    m
+                }
+            }
+        };
         let pipeline = gpu.scoped(&format!("building pipeline {key}"), || {
-            let module = gpu
-                .device()
-                .create_shader_module(wgpu::ShaderModuleDescriptor {
-                    label: Some(shader.name),
-                    source: wgpu::ShaderSource::Wgsl(shader.source().into()),
-                });
             let pipeline_layout = layout.map(|bindings| {
                 let entries: Vec<_> = bindings
                     .iter()
