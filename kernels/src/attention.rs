@@ -29,7 +29,7 @@
 //!   keeps an online softmax of its own over an eighth of the keys, its P·V
 //!   fed from its own lanes by `subgroupBroadcast`, and the eight are merged
 //!   once at the end;
-//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 32; larger ones
+//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 64; larger ones
 //!   run `SubgroupSplit`): one subgroup per workgroup, each lane a plain
 //!   online softmax over 8 rows of its own in registers; per tile of 8 keys
 //!   each lane loads one key and the tile reaches every lane by
@@ -71,6 +71,9 @@ pub const ATTENTION_VARIANTS: [AttentionVariant; 5] = [
 /// The largest head dim `SubgroupFree` runs itself (a subgroup's 8 lanes
 /// cover its vec4s).
 pub const FREE_MAX_HEAD_DIM: usize = 32;
+
+/// The largest head dim `SubgroupLane` runs itself (8 vec4s a half).
+pub const LANE_MAX_HEAD_DIM: usize = 64;
 
 /// Query rows per workgroup of the portable version (`BR` in the shader,
 /// whose register blocks are written for 8).
@@ -414,7 +417,7 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
             k.pipeline(&shaders::ATTENTION_SG_FREE, "attention_sg_free", &constants)?,
             SUBGROUP_ROWS,
         ),
-        AttentionVariant::SubgroupLane if a.head_dim <= FREE_MAX_HEAD_DIM => (
+        AttentionVariant::SubgroupLane if a.head_dim <= LANE_MAX_HEAD_DIM => (
             k.pipeline(
                 &shaders::ATTENTION_SG_LANE,
                 "attention_sg_lane",
