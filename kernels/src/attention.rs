@@ -489,6 +489,19 @@ pub fn attention_stats(
     params.own_a_off = u32_of(a_offset + a.view_capacity)?;
     let tile = KEY_TILE as usize;
     let (pipeline, workgroups) = match k.variants().attention {
+        AttentionVariant::SubgroupLane if a.head_dim <= LANE_MAX_HEAD_DIM => {
+            // As below: view tiles, then own-token tiles, 64 keys each.
+            let view_tiles = a.view_capacity.div_ceil(tile);
+            params.view_tiles = u32_of(view_tiles)?;
+            (
+                k.pipeline(
+                    &shaders::ATTENTION_STATS_LANE,
+                    "attention_stats_lane",
+                    &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
+                )?,
+                view_tiles + a.nq().div_ceil(tile),
+            )
+        }
         AttentionVariant::Subgroup
         | AttentionVariant::SubgroupSplit
         | AttentionVariant::SubgroupFree

@@ -229,13 +229,14 @@ impl PipelineCache {
             match modules.get(shader.name) {
                 Some(m) => m.clone(),
                 None => {
-                    let m = gpu.scoped(&format!("building shader module {}", shader.name), || {
-                        gpu.device()
-                            .create_shader_module(wgpu::ShaderModuleDescriptor {
-                                label: Some(shader.name),
-                                source: wgpu::ShaderSource::Wgsl(shader.source().into()),
-                            })
-                    })?;
+                    let m =
+                        gpu.scoped(&format!("building shader module {}", shader.name), || {
+                            gpu.device()
+                                .create_shader_module(wgpu::ShaderModuleDescriptor {
+                                    label: Some(shader.name),
+                                    source: wgpu::ShaderSource::Wgsl(shader.source().into()),
+                                })
+                        })?;
                     modules.insert(shader.name, m.clone());
                     m
                 }
