@@ -5,7 +5,9 @@
 //! memory by component. Every FLOP figure is SPEC §8's analytical cost of
 //! the views the calls actually read (`Episode::last_views`), so the
 //! empty-memory call is not credited with a full memory's work, nor a
-//! selecting mode with the entries it skipped.
+//! selecting mode with the entries it skipped. `D2VLA_BENCH_MODE` runs one
+//! mode; `D2VLA_BENCH_PER_KERNEL` adds every dispatch of a slow and a fast
+//! call timed alone, summed per kernel.
 
 mod common;
 
@@ -46,6 +48,10 @@ fn main() {
     let obs = Observation::new(&images, &cams, &state);
     for (name, k) in common::backends() {
         for mode in [Mode::D2vla, Mode::FullKv, Mode::SingleFrame] {
+            // D2VLA_BENCH_MODE: one mode only (d2vla, full-kv or single-frame).
+            if std::env::var("D2VLA_BENCH_MODE").is_ok_and(|m| m != mode.name()) {
+                continue;
+            }
             let opts = EngineOptions {
                 mode,
                 ..Default::default()
@@ -111,6 +117,29 @@ fn main() {
                     if profile.gpu_clock { "GPU" } else { "host" },
                     parts.join(", ")
                 );
+            }
+            // D2VLA_BENCH_PER_KERNEL: each dispatch of a slow and a fast call
+            // timed alone, once the memories are full again.
+            if std::env::var_os("D2VLA_BENCH_PER_KERNEL").is_some() {
+                ep.reset();
+                for _ in 0..warmup {
+                    ep.step(&obs).unwrap();
+                }
+                let mut by_kind: Vec<(String, Vec<Vec<d2vla::engine::DispatchTime>>)> = Vec::new();
+                for _ in 0..o.v / o.e {
+                    let (chunk, t) = ep.step_profiled_dispatches(&obs, &noise).unwrap();
+                    let kind = format!("{:?}", chunk.kind);
+                    match by_kind.iter_mut().find(|(k, _)| *k == kind) {
+                        Some((_, runs)) => runs.push(t),
+                        None => by_kind.push((kind, vec![t])),
+                    }
+                }
+                for (kind, runs) in &by_kind {
+                    common::print_per_kernel(
+                        &format!("episode/{preset}/{name}/{}/{kind}", mode.name()),
+                        &runs[..1],
+                    );
+                }
             }
             let (slow, fast) = (median(&mut lat.0), median(&mut lat.1));
             let m = ep.memory();

@@ -328,7 +328,7 @@ fn per_kernel(
     noise: &[f32],
     calls: usize,
 ) {
-    let mut runs: Vec<Vec<d2vla::engine::DispatchTime>> = Vec::new();
+    let mut runs = Vec::new();
     for _ in 0..calls {
         match ep.step_profiled_dispatches(obs, noise) {
             Ok((_, t)) => runs.push(t),
@@ -338,45 +338,5 @@ fn per_kernel(
             }
         }
     }
-    let n = runs[0].len();
-    if std::env::var_os("D2VLA_PER_DISPATCH").is_some() {
-        for i in 0..n {
-            let mut t: Vec<f64> = runs.iter().map(|r| r[i].time.as_secs_f64()).collect();
-            let d = &runs[0][i];
-            println!(
-                "{id}:   #{i:<4} {:>8.3} ms  {} / {} {:?}",
-                median(&mut t) * 1e3,
-                d.stage,
-                d.label,
-                d.workgroups
-            );
-        }
-    }
-    // (stage, label) -> (dispatches, summed median time).
-    let mut rows: Vec<(&str, &str, usize, f64)> = Vec::new();
-    for i in 0..n {
-        let mut t: Vec<f64> = runs.iter().map(|r| r[i].time.as_secs_f64()).collect();
-        let m = median(&mut t);
-        let d = &runs[0][i];
-        match rows.iter_mut().find(|r| r.0 == d.stage && r.1 == d.label) {
-            Some(r) => {
-                r.2 += 1;
-                r.3 += m;
-            }
-            None => rows.push((d.stage, d.label, 1, m)),
-        }
-    }
-    let total: f64 = rows.iter().map(|r| r.3).sum();
-    rows.sort_by(|a, b| b.3.total_cmp(&a.3));
-    println!(
-        "{id}: per kernel ({n} dispatches, each timed alone, sum {:.2} ms):",
-        total * 1e3
-    );
-    for (stage, label, count, t) in rows {
-        println!(
-            "{id}:   {:>8.2} ms {:>5.1}%  {count:>4}x  {stage} / {label}",
-            t * 1e3,
-            100.0 * t / total
-        );
-    }
+    common::print_per_kernel(id, &runs);
 }

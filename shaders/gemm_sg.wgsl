@@ -4,7 +4,8 @@
 //
 // ---------------------------------------------------------------- gemm_sg
 // Invocations per workgroup, SG_WG / 8 subgroups (set by the host from its
-// Subgroup tile: 8·SG_GROUPS rows (at most SG_ROWS) × 2·SG_WG columns).
+// Subgroup tile: 8·SG_GROUPS rows (at most SG_ROWS) × 2·SG_WG columns, or
+// 4·SG_WG for gemm_sg4).
 override SG_WG: u32 = 64u;
 // Groups of eight rows per subgroup tile (1…4), so that a call of few rows
 // (the expert's 10 action tokens) computes no more than it stores.
@@ -111,4 +112,100 @@ fn gemm_sg(
     if (SG_GROUPS > 1u) { store_group(m0 + 8u, col, acc.g1); }
     if (SG_GROUPS > 2u) { store_group(m0 + 16u, col, acc.g2); }
     if (SG_GROUPS > 3u) { store_group(m0 + 24u, col, acc.g3); }
+}
+
+// ---------------------------------------------------------------- gemm_sg4
+// As gemm_sg with four W rows per lane instead of two: 32 rows × 4 columns
+// per lane, so each X vec4 a lane receives feeds 4 dot products and each
+// W vec4 it loads 32. Loads per FMA fall by a third (on llvmpipe a load in a
+// loop costs far more than the FMAs it feeds); the accumulators double.
+
+struct Acc4 { a0: vec4<f32>, a1: vec4<f32>, a2: vec4<f32>, a3: vec4<f32>,
+              a4: vec4<f32>, a5: vec4<f32>, a6: vec4<f32>, a7: vec4<f32> }
+
+struct W4 { w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>, w3: vec4<f32> }
+
+fn dot4(x: vec4<f32>, w: W4) -> vec4<f32> {
+    return vec4(dot(x, w.w0), dot(x, w.w1), dot(x, w.w2), dot(x, w.w3));
+}
+
+fn fma8x4(acc: Acc4, x: Rows8, w: W4) -> Acc4 {
+    return Acc4(acc.a0 + dot4(x.r0, w), acc.a1 + dot4(x.r1, w), acc.a2 + dot4(x.r2, w),
+                acc.a3 + dot4(x.r3, w), acc.a4 + dot4(x.r4, w), acc.a5 + dot4(x.r5, w),
+                acc.a6 + dot4(x.r6, w), acc.a7 + dot4(x.r7, w));
+}
+
+struct Acc4R { g0: Acc4, g1: Acc4, g2: Acc4, g3: Acc4 }
+
+fn w4_lo(w: array<vec4<u32>, 4>) -> W4 {
+    if (W_BF16) { return W4(bf16x4_lo(w[0]), bf16x4_lo(w[1]), bf16x4_lo(w[2]), bf16x4_lo(w[3])); }
+    return W4(bitcast<vec4<f32>>(w[0]), bitcast<vec4<f32>>(w[1]), bitcast<vec4<f32>>(w[2]), bitcast<vec4<f32>>(w[3]));
+}
+
+fn w4_hi(w: array<vec4<u32>, 4>) -> W4 {
+    return W4(bf16x4_hi(w[0]), bf16x4_hi(w[1]), bf16x4_hi(w[2]), bf16x4_hi(w[3]));
+}
+
+fn step_group4(acc: Acc4, xrow: u32, k: u32, masked: bool, w: array<vec4<u32>, 4>) -> Acc4 {
+    if (W_BF16) {
+        let lo = fma8x4(acc, share8(x_vec(xrow, k, masked)), w4_lo(w));
+        return fma8x4(lo, share8(x_vec(xrow, k + 4u, masked)), w4_hi(w));
+    }
+    return fma8x4(acc, share8(x_vec(xrow, k, masked)), w4_lo(w));
+}
+
+fn step_sg4(acc: Acc4R, xr: vec4<u32>, wr: vec4<u32>, s: u32, k: u32, masked: bool) -> Acc4R {
+    let wv = array<vec4<u32>, 4>(w[wr.x + s], w[wr.y + s], w[wr.z + s], w[wr.w + s]);
+    var r = acc;
+    r.g0 = step_group4(acc.g0, xr.x, k, masked, wv);
+    if (SG_GROUPS > 1u) { r.g1 = step_group4(acc.g1, xr.y, k, masked, wv); }
+    if (SG_GROUPS > 2u) { r.g2 = step_group4(acc.g2, xr.z, k, masked, wv); }
+    if (SG_GROUPS > 3u) { r.g3 = step_group4(acc.g3, xr.w, k, masked, wv); }
+    return r;
+}
+
+fn store_quad(m: u32, col: u32, a: vec4<f32>) {
+    store_pair(m, col, a.xy);
+    store_pair(m, col + 2u, a.zw);
+}
+
+fn store_group4(m0: u32, col: u32, a: Acc4) {
+    store_quad(m0, col, a.a0);
+    store_quad(m0 + 1u, col, a.a1);
+    store_quad(m0 + 2u, col, a.a2);
+    store_quad(m0 + 3u, col, a.a3);
+    store_quad(m0 + 4u, col, a.a4);
+    store_quad(m0 + 5u, col, a.a5);
+    store_quad(m0 + 6u, col, a.a6);
+    store_quad(m0 + 7u, col, a.a7);
+}
+
+@compute @workgroup_size(SG_WG)
+fn gemm_sg4(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+) {
+    resolve_offsets();
+    let m0 = wg.y * 8u * SG_GROUPS;
+    let col = (wg.x * SG_WG + lid) * 4u; // this lane's four W rows, within the part
+    let xr = min(vec4<u32>(m0 + lane) + vec4<u32>(0u, 8u, 16u, 24u), vec4<u32>(p.m - 1u));
+    let last = vec4<u32>(p.n_part - 1u);
+    let wr = min(vec4<u32>(col) + vec4<u32>(0u, 1u, 2u, 3u), last) * p.w_stride4;
+    let z = vec4<f32>(0.0);
+    let zero = Acc4(z, z, z, z, z, z, z, z);
+    var acc = Acc4R(zero, zero, zero, zero);
+    let kl = k_per_load();
+    let full = p.k / kl;
+    let steps = (p.k + kl - 1u) / kl;
+    for (var s = 0u; s < full; s++) {
+        acc = step_sg4(acc, xr, wr, s, s * kl, false);
+    }
+    if (full < steps) {
+        acc = step_sg4(acc, xr, wr, full, full * kl, true);
+    }
+    store_group4(m0, col, acc.g0);
+    if (SG_GROUPS > 1u) { store_group4(m0 + 8u, col, acc.g1); }
+    if (SG_GROUPS > 2u) { store_group4(m0 + 16u, col, acc.g2); }
+    if (SG_GROUPS > 3u) { store_group4(m0 + 24u, col, acc.g3); }
 }

@@ -606,3 +606,18 @@ fn gemm_at_pi05_shapes() {
         );
     }
 }
+
+/// The subgroup version takes four W rows a lane (`gemm_sg4`); run every
+/// other test of this file again with two (`gemm_sg`, the first version,
+/// `D2VLA_GEMM_COLS=2`) so it stays right while it lives beside the new one.
+/// Not the pi05 shapes: they are about the binding limits, not the lanes.
+/// In a child process, because the choice is read from the environment.
+#[test]
+fn two_columns_a_lane() {
+    common::rerun_with(
+        "two W rows a lane",
+        &[("D2VLA_GEMM_COLS", "2")],
+        &["two_columns_a_lane", "gemm_at_pi05_shapes"],
+        4,
+    );
+}

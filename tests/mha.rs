@@ -582,31 +582,16 @@ fn mha_rejects_bad_arguments() {
 #[test]
 fn other_tile_sizes() {
     for (rows, keys, lanes) in [("32", "16", "8"), ("16", "32", "256"), ("32", "32", "24")] {
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--skip", "other_tile_sizes"])
-            .env("D2VLA_MHA", "tiled")
-            .env("D2VLA_MHA_ROWS", rows)
-            .env("D2VLA_MHA_KEYS", keys)
-            .env("D2VLA_MHA_LANES", lanes)
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        let what = format!("{rows} queries × {keys} keys per tile, ≤ {lanes} lanes");
-        assert!(
-            out.status.success(),
-            "with {what}:\n{stdout}\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let passed = stdout.lines().find_map(|l| {
-            l.strip_prefix("test result: ok. ")?
-                .split(' ')
-                .next()?
-                .parse::<usize>()
-                .ok()
-        });
-        assert!(
-            passed.is_some_and(|n| n >= 6),
-            "with {what}: too few tests ran:\n{stdout}"
+        common::rerun_with(
+            &format!("{rows} queries × {keys} keys per tile, ≤ {lanes} lanes"),
+            &[
+                ("D2VLA_MHA", "tiled"),
+                ("D2VLA_MHA_ROWS", rows),
+                ("D2VLA_MHA_KEYS", keys),
+                ("D2VLA_MHA_LANES", lanes),
+            ],
+            &["other_tile_sizes"],
+            6,
         );
     }
 }

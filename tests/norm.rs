@@ -317,35 +317,15 @@ fn norms_reject_bad_arguments() {
 #[test]
 fn other_lane_counts() {
     for lanes in ["32", "256", "1"] {
-        let mut skip = vec!["--skip", "other_lane_counts"];
+        let mut skip = vec!["other_lane_counts"];
         if lanes != "32" {
-            skip.extend([
-                "--skip",
-                "rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension",
-            ]);
+            skip.push("rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension");
         }
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(skip)
-            .env("D2VLA_NORM", "lanes")
-            .env("D2VLA_ROW_LANES", lanes)
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success(),
-            "with {lanes} lanes per row:\n{stdout}\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let passed = stdout.lines().find_map(|l| {
-            l.strip_prefix("test result: ok. ")?
-                .split(' ')
-                .next()?
-                .parse::<usize>()
-                .ok()
-        });
-        assert!(
-            passed.is_some_and(|n| n >= 3),
-            "with {lanes} lanes: too few tests ran:\n{stdout}"
+        common::rerun_with(
+            &format!("{lanes} lanes per row"),
+            &[("D2VLA_NORM", "lanes"), ("D2VLA_ROW_LANES", lanes)],
+            &skip,
+            3,
         );
     }
 }

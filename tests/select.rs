@@ -686,27 +686,11 @@ fn select_rejects_mismatched_buffers() {
 #[test]
 fn other_lane_counts() {
     for lanes in ["256", "32"] {
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args(["--skip", "other_lane_counts"])
-            .env("D2VLA_SELECT_LANES", lanes)
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success(),
-            "with {lanes} lanes:\n{stdout}\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let passed = stdout.lines().find_map(|l| {
-            l.strip_prefix("test result: ok. ")?
-                .split(' ')
-                .next()?
-                .parse::<usize>()
-                .ok()
-        });
-        assert!(
-            passed.is_some_and(|n| n >= 10),
-            "with {lanes} lanes: too few tests ran:\n{stdout}"
+        common::rerun_with(
+            &format!("{lanes} lanes"),
+            &[("D2VLA_SELECT_LANES", lanes)],
+            &["other_lane_counts"],
+            10,
         );
     }
 }

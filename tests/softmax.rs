@@ -267,32 +267,11 @@ fn softmax_rejects_bad_arguments() {
 #[test]
 fn other_lane_counts() {
     for lanes in ["256", "1"] {
-        let out = std::process::Command::new(std::env::current_exe().unwrap())
-            .args([
-                "--skip",
-                "other_lane_counts",
-                "--skip",
-                "softmax_in_place_and_many_rows",
-            ])
-            .env("D2VLA_ROW_LANES", lanes)
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&out.stdout);
-        assert!(
-            out.status.success(),
-            "with {lanes} lanes per row:\n{stdout}\n{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
-        let passed = stdout.lines().find_map(|l| {
-            l.strip_prefix("test result: ok. ")?
-                .split(' ')
-                .next()?
-                .parse::<usize>()
-                .ok()
-        });
-        assert!(
-            passed.is_some_and(|n| n >= 3),
-            "with {lanes} lanes: too few tests ran:\n{stdout}"
+        common::rerun_with(
+            &format!("{lanes} lanes per row"),
+            &[("D2VLA_ROW_LANES", lanes)],
+            &["other_lane_counts", "softmax_in_place_and_many_rows"],
+            3,
         );
     }
 }

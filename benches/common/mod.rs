@@ -80,3 +80,52 @@ pub fn criterion() -> Criterion {
         .without_plots()
         .configure_from_args()
 }
+
+/// Per-dispatch GPU times of calls of one kind (`Episode::step_profiled_dispatches`,
+/// the same dispatches in every run): the median of each dispatch, summed per
+/// stage and kernel label, largest first; each dispatch too with
+/// `D2VLA_PER_DISPATCH` set.
+#[allow(dead_code)]
+pub fn print_per_kernel(id: &str, runs: &[Vec<d2vla::engine::DispatchTime>]) {
+    let Some(first) = runs.first() else { return };
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let n = first.len();
+    let each = std::env::var_os("D2VLA_PER_DISPATCH").is_some();
+    // (stage, label, dispatches, summed median time)
+    let mut rows: Vec<(&str, &str, usize, f64)> = Vec::new();
+    for (i, d) in first.iter().enumerate() {
+        let m = median(runs.iter().map(|r| r[i].time.as_secs_f64()).collect());
+        if each {
+            println!(
+                "{id}:   #{i:<4} {:>8.3} ms  {} / {} {:?}",
+                m * 1e3,
+                d.stage,
+                d.label,
+                d.workgroups
+            );
+        }
+        match rows.iter_mut().find(|r| r.0 == d.stage && r.1 == d.label) {
+            Some(r) => {
+                r.2 += 1;
+                r.3 += m;
+            }
+            None => rows.push((d.stage, d.label, 1, m)),
+        }
+    }
+    let total: f64 = rows.iter().map(|r| r.3).sum();
+    rows.sort_by(|a, b| b.3.total_cmp(&a.3));
+    println!(
+        "{id}: per kernel ({n} dispatches, each timed alone, sum {:.2} ms):",
+        total * 1e3
+    );
+    for (stage, label, count, t) in rows {
+        println!(
+            "{id}:   {:>8.2} ms {:>5.1}%  {count:>4}x  {stage} / {label}",
+            t * 1e3,
+            100.0 * t / total
+        );
+    }
+}

@@ -59,11 +59,11 @@ impl GemmVariant {
 
     /// Output rows × W rows one workgroup covers, for `m` rows and a weight
     /// part of `n_part` rows.
-    fn tile(self, m: usize, n_part: usize) -> (usize, usize) {
+    fn tile(self, m: usize, n_part: usize, cols: u32) -> (usize, usize) {
         let t = match self {
             GemmVariant::Subgroup => Tile {
                 m: 8 * sg_groups(m),
-                n: 2 * sg_lanes(n_part),
+                n: cols * sg_lanes(n_part, cols),
             },
             GemmVariant::RegisterBlocked => Tile {
                 m: 8 * RB_LANES.m,
@@ -76,10 +76,10 @@ impl GemmVariant {
 
     /// The shader's lane counts for this version (its `override`s), for `m`
     /// rows and a weight part of `n_part` rows.
-    fn lanes(self, m: usize, n_part: usize) -> Vec<(&'static str, f64)> {
+    fn lanes(self, m: usize, n_part: usize, cols: u32) -> Vec<(&'static str, f64)> {
         match self {
             GemmVariant::Subgroup => vec![
-                ("SG_WG", sg_lanes(n_part) as f64),
+                ("SG_WG", sg_lanes(n_part, cols) as f64),
                 ("SG_GROUPS", sg_groups(m) as f64),
             ],
             GemmVariant::RegisterBlocked => vec![
@@ -91,6 +91,20 @@ impl GemmVariant {
     }
 }
 
+/// W rows a lane of the subgroup version, from `D2VLA_GEMM_COLS`: 4
+/// (`gemm_sg4`, the default: each X value a lane receives feeds four dot
+/// products), or 2 (`gemm_sg`, the first version).
+pub(crate) fn sg_cols(name: Option<&str>) -> Result<u32> {
+    match name {
+        None | Some("4") => Ok(4),
+        Some("2") => Ok(2),
+        Some(other) => Err(Error::Invalid {
+            op: "D2VLA_GEMM_COLS",
+            detail: format!("unknown W rows a lane '{other}' (4 or 2)"),
+        }),
+    }
+}
+
 /// Groups of 8 rows per tile of the subgroup version: as many as `m` rows
 /// fill, up to 4 (`SG_ROWS`).
 pub(crate) fn sg_groups(m: usize) -> u32 {
@@ -98,11 +112,12 @@ pub(crate) fn sg_groups(m: usize) -> u32 {
 }
 
 /// Invocations per workgroup of the subgroup version for a weight part of
-/// `n_part` rows (two each): of 64, 32, 16 and 8 lanes, the most that pad
+/// `n_part` rows (`cols` each): of 64, 32, 16 and 8 lanes, the most that pad
 /// the part's rows least. A narrow projection (openpi's tiny config has
 /// widths 32 and 64) would otherwise leave most of a 128-row tile idle.
-pub(crate) fn sg_lanes(n_part: usize) -> u32 {
-    let padded = |lanes: u32| n_part.div_ceil(2 * lanes as usize) * 2 * lanes as usize;
+pub(crate) fn sg_lanes(n_part: usize, cols: u32) -> u32 {
+    let cols = cols as usize;
+    let padded = |lanes: u32| n_part.div_ceil(cols * lanes as usize) * cols * lanes as usize;
     [64, 32, 16, 8]
         .into_iter()
         .min_by_key(|&l| padded(l))
@@ -556,6 +571,7 @@ fn gemm_impl(
         return Ok(Vec::new());
     }
     let variant = k.gemm_variant();
+    let cols = k.variants().gemm_cols;
     let constants = vec![
         ("W_BF16", (w.dtype() == DType::BF16) as u32 as f64),
         ("HAS_BIAS", bias.is_some() as u32 as f64),
@@ -572,6 +588,7 @@ fn gemm_impl(
     };
     let shader = if split.is_some() { with_split } else { plain };
     let entry = match variant {
+        GemmVariant::Subgroup if cols == 4 => "gemm_sg4",
         GemmVariant::Subgroup => "gemm_sg",
         GemmVariant::RegisterBlocked => "gemm_rb",
         GemmVariant::Tiled => "gemm_tiled",
@@ -596,9 +613,9 @@ fn gemm_impl(
     for part in w.parts() {
         let n_part = part.rows.len();
         let mut constants = constants.clone();
-        constants.extend(variant.lanes(m, n_part));
+        constants.extend(variant.lanes(m, n_part, cols));
         let pipeline = k.pipeline_with_layout(shader, entry, &constants, layout)?;
-        let (tile_m, tile_n) = variant.tile(m, n_part);
+        let (tile_m, tile_n) = variant.tile(m, n_part, cols);
         if geglu && part.rows.start % 2 != 0 {
             return Err(Error::Invalid {
                 op: OP,

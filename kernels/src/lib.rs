@@ -52,6 +52,8 @@ use dispatch::PipelineCache;
 /// Environment overrides (read once, when [`Kernels::new`] runs; for tests
 /// and tuning — a bad value is an [`Error::Invalid`] naming the variable):
 /// - `D2VLA_GEMM` = `sg` | `rb` | `tiled`: the GEMM version ([`GemmVariant`]);
+/// - `D2VLA_GEMM_COLS` = `4` | `2`: W rows a lane of the subgroup GEMM
+///   (`gemm_sg4`, the default, or `gemm_sg`, the first version);
 /// - `D2VLA_ATTENTION` = `sg` | `sg-split` | `sg-free` | `sg-lane` | `portable`: the attention version
 ///   ([`attention::AttentionVariant`]);
 /// - `D2VLA_ROW_LANES` = a power of two up to 1024: lanes per row of the
@@ -70,6 +72,8 @@ use dispatch::PipelineCache;
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Variants {
     pub gemm: GemmVariant,
+    /// W rows a lane of the subgroup GEMM: 4 (`gemm_sg4`) or 2 (`gemm_sg`).
+    pub gemm_cols: u32,
     pub attention: attention::AttentionVariant,
     /// Lanes per row of the row kernels (norms, softmax).
     pub row_lanes: u32,
@@ -97,6 +101,7 @@ impl Variants {
         };
         Ok(Variants {
             gemm,
+            gemm_cols: gemm::sg_cols(env("D2VLA_GEMM_COLS").as_deref())?,
             attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
             row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
             norm_rows: norm::norm_rows(gpu, env("D2VLA_NORM").as_deref())?,

@@ -158,3 +158,35 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f64], atol: f64, rtol: f64)
         );
     }
 }
+
+/// Runs this test binary again in a child process with `env` set, skipping
+/// the tests named in `skip` (the caller among them): for choices a kernel
+/// reads once from the environment (lane counts, tile sizes, versions).
+/// Fails, naming `what`, when a test of the child fails or fewer than
+/// `at_least` ran, so a rerun that matched nothing cannot pass.
+#[track_caller]
+pub fn rerun_with(what: &str, env: &[(&str, &str)], skip: &[&str], at_least: usize) {
+    let mut cmd = std::process::Command::new(std::env::current_exe().unwrap());
+    for name in skip {
+        cmd.args(["--skip", name]);
+    }
+    cmd.envs(env.iter().copied());
+    let out = cmd.output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "with {what}:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let passed = stdout.lines().find_map(|l| {
+        l.strip_prefix("test result: ok. ")?
+            .split(' ')
+            .next()?
+            .parse::<usize>()
+            .ok()
+    });
+    assert!(
+        passed.is_some_and(|n| n >= at_least),
+        "with {what}: too few tests ran (want {at_least}):\n{stdout}"
+    );
+}
