@@ -1,7 +1,9 @@
-// The one-softmax-per-lane attention's head vectors, keys and query rows:
-// appended to attention_common.wgsl, attention_sg.wgsl and lane.wgsl, and
-// followed by attention_sg_lane.wgsl (the attention) or
-// attention_sg_lane_stats.wgsl (the ā statistics). Head dims up to 64.
+// The one-softmax-per-lane attention's head vectors and query rows for head
+// dims up to 64: appended to attention_common.wgsl, attention_sg.wgsl,
+// lane.wgsl and attention_lane_key.wgsl, and followed by
+// attention_sg_lane.wgsl (the attention) or attention_sg_lane_stats.wgsl
+// (the ā statistics). attention_lane_wide.wgsl defines the same names for
+// head dims up to 256.
 
 // Vec4s in half a head vector (dh/8), 1…8: set by the host.
 override HC: u32 = 2u;
@@ -23,13 +25,6 @@ fn half_at(buf_own: bool, ring: bool, at: u32) -> Half {
     if (HC > 6u) { h.c6 = lane_load(buf_own, ring, at + 6u); }
     if (HC > 7u) { h.c7 = lane_load(buf_own, ring, at + 7u); }
     return h;
-}
-
-// A vec4 of kv_own (own), kv_ring (!own && ring) or the rope table.
-fn lane_load(own: bool, ring: bool, at: u32) -> vec4<f32> {
-    if (own) { return kv_own[at]; }
-    if (ring) { return kv_ring[at]; }
-    return rope[at];
 }
 
 // x·cos − y·sin and y·cos + x·sin, per vec4: RoPE's rotate-half.
@@ -92,22 +87,6 @@ fn b_half(x: Half, i: u32) -> Half {
 }
 
 fn b_head(x: Head, i: u32) -> Head { return Head(b_half(x.a, i), b_half(x.b, i)); }
-
-// Key j of a tile of view entries (own = false) or own tokens (own = true):
-// (vec4 index of its K row, position, flags as in lane_scores). The V row is
-// at the same index with the V offset for the K offset.
-fn lane_key(own: bool, j: u32, kvh: u32, n_view: u32) -> vec3<u32> {
-    if (!own) {
-        if (j >= n_view) { return vec3<u32>(0u); }
-        let slot = view[2u * j];
-        let tok = view[2u * j + 1u];
-        return vec3<u32>(((slot * p.ring_p + tok) * p.nkv + kvh) * chunks(), j, 1u);
-    }
-    if (j >= p.nq) { return vec3<u32>(0u); }
-    let rank = own_rank[j];
-    if (rank == INVALID) { return vec3<u32>(0u); }
-    return vec3<u32>((j * p.nkv + kvh) * chunks(), n_view + rank, select(1u, 3u, j != 0u));
-}
 
 // Row r's query (roped at its position, scaled by 1/sqrt(dh)), zeros if it
 // does not exist or its query is invalid; x: valid, y: the state token.

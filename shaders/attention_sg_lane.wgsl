@@ -1,7 +1,10 @@
 // Attention over a read view, subgroup version with one softmax per lane:
 // the `attention_sg_lane` entry, appended to attention_common.wgsl (what it
 // computes, the bindings), attention_sg.wgsl (why lavapipe wants this shape),
-// lane.wgsl and attention_lane_core.wgsl. For head dims up to 64.
+// lane.wgsl, attention_lane_key.wgsl and attention_lane_core.wgsl (head
+// dims up to 64) or attention_lane_wide.wgsl (up to 256), and followed by
+// the layout's head_store (attention_lane_core_out.wgsl,
+// attention_lane_wide_out.wgsl).
 //
 // One workgroup of 8 invocations — one subgroup — per (64 query rows, KV
 // head): lane i owns rows 8i…8i+7, their roped queries, their running max,
@@ -97,18 +100,8 @@ fn put_row(r: u32, kvh: u32, ok: bool, m: f32, l: f32, o: Head) {
     let qi = r / g;
     let h = kvh * g + r % g;
     let base = (qi * p.nh + h) * chunks();
-    let hc = HC;
     let good = ok && l > 0.0;
-    let inv = select(0.0, 1.0 / l, good);
-    out[base] = o.a.c0 * inv;
-    out[base + hc] = o.b.c0 * inv;
-    if (HC > 1u) { out[base + 1u] = o.a.c1 * inv; out[base + hc + 1u] = o.b.c1 * inv; }
-    if (HC > 2u) { out[base + 2u] = o.a.c2 * inv; out[base + hc + 2u] = o.b.c2 * inv; }
-    if (HC > 3u) { out[base + 3u] = o.a.c3 * inv; out[base + hc + 3u] = o.b.c3 * inv; }
-    if (HC > 4u) { out[base + 4u] = o.a.c4 * inv; out[base + hc + 4u] = o.b.c4 * inv; }
-    if (HC > 5u) { out[base + 5u] = o.a.c5 * inv; out[base + hc + 5u] = o.b.c5 * inv; }
-    if (HC > 6u) { out[base + 6u] = o.a.c6 * inv; out[base + hc + 6u] = o.b.c6 * inv; }
-    if (HC > 7u) { out[base + 7u] = o.a.c7 * inv; out[base + hc + 7u] = o.b.c7 * inv; }
+    head_store(base, o, select(0.0, 1.0 / l, good));
     lse[qi * p.nh + h] = select(NEG_INF, m + log(l), ok);
 }
 

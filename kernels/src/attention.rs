@@ -29,12 +29,16 @@
 //!   keeps an online softmax of its own over an eighth of the keys, its P·V
 //!   fed from its own lanes by `subgroupBroadcast`, and the eight are merged
 //!   once at the end;
-//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 64; larger ones
-//!   run `SubgroupSplit`): one subgroup per workgroup, each lane a plain
-//!   online softmax over 8 rows of its own in registers; per tile of 8 keys
-//!   each lane loads one key and the tile reaches every lane by
-//!   `subgroupBroadcast`. No barrier, no workgroup memory, no cross-lane
-//!   reduction; each loaded value feeds 64 rows. The default on lavapipe;
+//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 64;
+//!   `attention_sg_lane_wide.wgsl` up to 256; larger ones run
+//!   `SubgroupSplit`): one subgroup per workgroup, each lane a plain
+//!   online softmax over 8 rows of its own; per tile of 8 keys each lane
+//!   loads one key and the tile reaches every lane by `subgroupBroadcast`.
+//!   No barrier, no workgroup memory, no cross-lane reduction; each loaded
+//!   value feeds 64 rows. Up to dh 64 the rows' queries and outputs sit in
+//!   registers; over it the head is walked a vec4 at a time, queries roped
+//!   as they are read and outputs kept in `out`. Its statistics pass runs
+//!   up to dh 64 (`SubgroupSplit`'s above). The default on lavapipe;
 //! - `Portable` (`attention.wgsl` / `attention_stats.wgsl`): everything else
 //!   (GL, hardware). 8 query rows per workgroup, scores in workgroup memory.
 //!
@@ -72,8 +76,25 @@ pub const ATTENTION_VARIANTS: [AttentionVariant; 5] = [
 /// cover its vec4s).
 pub const FREE_MAX_HEAD_DIM: usize = 32;
 
-/// The largest head dim `SubgroupLane` runs itself (8 vec4s a half).
+/// The largest head dim `SubgroupLane` runs with the head vectors of its
+/// rows in registers (8 vec4s a half, `attention_lane_core.wgsl`); also the
+/// largest its statistics pass runs.
 pub const LANE_MAX_HEAD_DIM: usize = 64;
+
+/// The largest head dim `SubgroupLane` runs itself, those over
+/// [`LANE_MAX_HEAD_DIM`] with `attention_sg_lane_wide.wgsl` (the head
+/// walked a vec4 at a time, outputs kept in `out`).
+pub const LANE_WIDE_MAX_HEAD_DIM: usize = 256;
+
+/// The lane module and entry for a head dim (at most
+/// [`LANE_WIDE_MAX_HEAD_DIM`]).
+fn lane_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str) {
+    if head_dim <= LANE_MAX_HEAD_DIM {
+        (&shaders::ATTENTION_SG_LANE, "attention_sg_lane")
+    } else {
+        (&shaders::ATTENTION_SG_LANE_WIDE, "attention_sg_lane_wide")
+    }
+}
 
 /// Query rows per workgroup of the portable version (`BR` in the shader,
 /// whose register blocks are written for 8).
@@ -417,14 +438,17 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
             k.pipeline(&shaders::ATTENTION_SG_FREE, "attention_sg_free", &constants)?,
             SUBGROUP_ROWS,
         ),
-        AttentionVariant::SubgroupLane if a.head_dim <= LANE_MAX_HEAD_DIM => (
-            k.pipeline(
-                &shaders::ATTENTION_SG_LANE,
-                "attention_sg_lane",
-                &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
-            )?,
-            LANE_ROWS,
-        ),
+        AttentionVariant::SubgroupLane if a.head_dim <= LANE_WIDE_MAX_HEAD_DIM => {
+            let (shader, entry) = lane_shader(a.head_dim);
+            (
+                k.pipeline(
+                    shader,
+                    entry,
+                    &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
+                )?,
+                LANE_ROWS,
+            )
+        }
         AttentionVariant::SubgroupSplit
         | AttentionVariant::SubgroupFree
         | AttentionVariant::SubgroupLane => (

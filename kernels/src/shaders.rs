@@ -263,8 +263,25 @@ pub const ATTENTION_SG_LANE: Shader = Shader {
         wgsl!("attention_common.wgsl"),
         wgsl!("attention_sg.wgsl"),
         wgsl!("lane.wgsl"),
+        wgsl!("attention_lane_key.wgsl"),
         wgsl!("attention_lane_core.wgsl"),
         wgsl!("attention_sg_lane.wgsl"),
+        wgsl!("attention_lane_core_out.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+/// `ATTENTION_SG_LANE` for head dims over 64 (up to 256): rows in private
+/// arrays, the head walked a vec4 at a time.
+pub const ATTENTION_SG_LANE_WIDE: Shader = Shader {
+    name: "attention_sg_lane_wide",
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("attention_sg.wgsl"),
+        wgsl!("lane.wgsl"),
+        wgsl!("attention_lane_key.wgsl"),
+        wgsl!("attention_sg_lane_wide.wgsl"),
         wgsl!("slot.wgsl"),
     ],
     needs_subgroups: true,
@@ -276,6 +293,7 @@ pub const ATTENTION_STATS_LANE: Shader = Shader {
         wgsl!("attention_common.wgsl"),
         wgsl!("attention_sg.wgsl"),
         wgsl!("lane.wgsl"),
+        wgsl!("attention_lane_key.wgsl"),
         wgsl!("attention_lane_core.wgsl"),
         wgsl!("attention_sg_lane_stats.wgsl"),
         wgsl!("slot.wgsl"),
@@ -348,6 +366,7 @@ pub const ALL: &[&Shader] = &[
     &ATTENTION_SG,
     &ATTENTION_SG_FREE,
     &ATTENTION_SG_LANE,
+    &ATTENTION_SG_LANE_WIDE,
     &ATTENTION_STATS_LANE,
     &ATTENTION_STATS_SG,
     &MHA,
