@@ -7,7 +7,7 @@
 // head), lane i owning rows 8i…8i+7 and their online softmax, the tile's 8
 // keys reaching every lane by subgroupBroadcast — except that nothing of a
 // row's head vector stays in registers: the head is walked a vec4 at a time
-// in a loop, the query read from q and roped as it is read, the running
+// in a loop, 16 keys a tile, the query read from q and roped as it is read, the running
 // output kept in the row's own place in `out`. Held whole in registers (8
 // rows × 64 vec4s of query and output at dh 256) it leaves LLVM minutes of
 // compiling for a body that spills anyway, and private arrays indexed in a
@@ -86,75 +86,112 @@ fn key_mask(s: Val8, flags: u32, i: u32, rf: RowFlags) -> Val8 {
                 select(n, s.b, rf.ok_b & exists & !(hidden & rf.st_b)));
 }
 
-// The tile's 8 V vec4s (at one index of the head), broadcast.
-struct V8 { v0: vec4<f32>, v1: vec4<f32>, v2: vec4<f32>, v3: vec4<f32>,
-            v4: vec4<f32>, v5: vec4<f32>, v6: vec4<f32>, v7: vec4<f32> }
+// Where a lane's key starts in K and V, its rope row, its flags (lane_key's).
+struct KeyRef { k: u32, v: u32, pr: u32, flags: u32 }
 
-// Four rows' probabilities for the tile's 8 keys: p0…p7 per key, a row per component.
-struct P4 { p0: vec4<f32>, p1: vec4<f32>, p2: vec4<f32>, p3: vec4<f32>,
-            p4: vec4<f32>, p5: vec4<f32>, p6: vec4<f32>, p7: vec4<f32> }
-
-fn pv_row(live: bool, at: u32, a: f32, p0: f32, p1: f32, p2: f32, p3: f32, p4: f32, p5: f32, p6: f32, p7: f32, v: V8) {
-    if (!live) { return; }
-    out[at] = out[at] * a + p0 * v.v0 + p1 * v.v1 + p2 * v.v2 + p3 * v.v3
-                          + p4 * v.v4 + p5 * v.v5 + p6 * v.v6 + p7 * v.v7;
+fn key_ref(own: bool, j: u32, kvh: u32, n_view: u32) -> KeyRef {
+    let key = lane_key(own, j, kvh, n_view);
+    return KeyRef(select(p.k_off, own_k_off(), own) + key.x, select(p.v_off, own_v_off(), own) + key.x,
+                  min(key.y, p.rope_rows - 1u) * chunks(), key.z);
 }
 
-// Four rows (their out bases, which exist) at vec4 c: o·alpha + Σ p·v.
-fn pv4(base: vec4<u32>, live: vec4<bool>, c: u32, a: vec4<f32>, p: P4, v: V8) {
-    pv_row(live.x, base.x + c, a.x, p.p0.x, p.p1.x, p.p2.x, p.p3.x, p.p4.x, p.p5.x, p.p6.x, p.p7.x, v);
-    pv_row(live.y, base.y + c, a.y, p.p0.y, p.p1.y, p.p2.y, p.p3.y, p.p4.y, p.p5.y, p.p6.y, p.p7.y, v);
-    pv_row(live.z, base.z + c, a.z, p.p0.z, p.p1.z, p.p2.z, p.p3.z, p.p4.z, p.p5.z, p.p6.z, p.p7.z, v);
-    pv_row(live.w, base.w + c, a.w, p.p0.w, p.p1.w, p.p2.w, p.p3.w, p.p4.w, p.p5.w, p.p6.w, p.p7.w, v);
+// A key's vec4s c of both halves, roped.
+fn k_at(own: bool, kr: KeyRef, c: u32) -> QPair {
+    let x = lane_load(own, true, kr.k + c);
+    let y = lane_load(own, true, kr.k + HC + c);
+    let cs = rope[kr.pr + c];
+    let sn = rope[kr.pr + HC + c];
+    return QPair(x * cs - y * sn, y * cs + x * sn);
+}
+
+// The 8 rows' scores against the 8 lanes' keys, plus their parts at one vec4.
+fn tile_add(s: Tile8, qa: Q4, qb: Q4, k: QPair) -> Tile8 {
+    return Tile8(val8_add(s.s0, key_dot(qa, qb, k.a, k.b, 0u)), val8_add(s.s1, key_dot(qa, qb, k.a, k.b, 1u)),
+                 val8_add(s.s2, key_dot(qa, qb, k.a, k.b, 2u)), val8_add(s.s3, key_dot(qa, qb, k.a, k.b, 3u)),
+                 val8_add(s.s4, key_dot(qa, qb, k.a, k.b, 4u)), val8_add(s.s5, key_dot(qa, qb, k.a, k.b, 5u)),
+                 val8_add(s.s6, key_dot(qa, qb, k.a, k.b, 6u)), val8_add(s.s7, key_dot(qa, qb, k.a, k.b, 7u)));
+}
+
+fn val8_mul(x: Val8, y: Val8) -> Val8 { return Val8(x.a * y.a, x.b * y.b); }
+
+// Scores scaled by 1/sqrt(dh), masked where a row may not see the key.
+fn tile_fix(s: Tile8, flags: u32, rf: RowFlags) -> Tile8 {
+    let c = vec4<f32>(inverseSqrt(f32(p.dh)));
+    let sc = Val8(c, c);
+    return Tile8(key_mask(val8_mul(s.s0, sc), flags, 0u, rf), key_mask(val8_mul(s.s1, sc), flags, 1u, rf),
+                 key_mask(val8_mul(s.s2, sc), flags, 2u, rf), key_mask(val8_mul(s.s3, sc), flags, 3u, rf),
+                 key_mask(val8_mul(s.s4, sc), flags, 4u, rf), key_mask(val8_mul(s.s5, sc), flags, 5u, rf),
+                 key_mask(val8_mul(s.s6, sc), flags, 6u, rf), key_mask(val8_mul(s.s7, sc), flags, 7u, rf));
+}
+
+fn tile_mul(t: Tile8, x: Val8) -> Tile8 {
+    return Tile8(val8_mul(t.s0, x), val8_mul(t.s1, x), val8_mul(t.s2, x), val8_mul(t.s3, x),
+                 val8_mul(t.s4, x), val8_mul(t.s5, x), val8_mul(t.s6, x), val8_mul(t.s7, x));
+}
+
+// The 8 lanes' V vec4s at one index, broadcast, as matrix columns (keys
+// 0–3 in lo, 4–7 in hi): V·w is the weighted sum of them.
+struct VM { lo: mat4x4<f32>, hi: mat4x4<f32> }
+
+fn v_cast(x: vec4<f32>) -> VM {
+    return VM(mat4x4<f32>(b4(x, 0u), b4(x, 1u), b4(x, 2u), b4(x, 3u)),
+              mat4x4<f32>(b4(x, 4u), b4(x, 5u), b4(x, 6u), b4(x, 7u)));
+}
+
+// A tile's probabilities by row: a_lo[t] holds row t's (0–3) for keys 0–3,
+// a_hi for keys 4–7; b_lo, b_hi rows 4–7.
+struct PM { a_lo: mat4x4<f32>, a_hi: mat4x4<f32>, b_lo: mat4x4<f32>, b_hi: mat4x4<f32> }
+
+fn p_rows(p: Tile8) -> PM {
+    return PM(transpose(mat4x4<f32>(p.s0.a, p.s1.a, p.s2.a, p.s3.a)), transpose(mat4x4<f32>(p.s4.a, p.s5.a, p.s6.a, p.s7.a)),
+              transpose(mat4x4<f32>(p.s0.b, p.s1.b, p.s2.b, p.s3.b)), transpose(mat4x4<f32>(p.s4.b, p.s5.b, p.s6.b, p.s7.b)));
+}
+
+// out·a + both tiles' P·V at one vec4 of a row (which must exist).
+fn pv_row(live: bool, at: u32, a: f32, v: VM, w_lo: vec4<f32>, w_hi: vec4<f32>, u: VM, x_lo: vec4<f32>, x_hi: vec4<f32>) {
+    if (!live) { return; }
+    out[at] = out[at] * a + v.lo * w_lo + v.hi * w_hi + u.lo * x_lo + u.hi * x_hi;
+}
+
+// Four rows (their out bases, which exist) at vec4 c.
+fn pv4(base: vec4<u32>, live: vec4<bool>, c: u32, a: vec4<f32>, v: VM, w_lo: mat4x4<f32>, w_hi: mat4x4<f32>,
+       u: VM, x_lo: mat4x4<f32>, x_hi: mat4x4<f32>) {
+    pv_row(live.x, base.x + c, a.x, v, w_lo[0], w_hi[0], u, x_lo[0], x_hi[0]);
+    pv_row(live.y, base.y + c, a.y, v, w_lo[1], w_hi[1], u, x_lo[1], x_hi[1]);
+    pv_row(live.z, base.z + c, a.z, v, w_lo[2], w_hi[2], u, x_lo[2], x_hi[2]);
+    pv_row(live.w, base.w + c, a.w, v, w_lo[3], w_hi[3], u, x_lo[3], x_hi[3]);
 }
 
 // A lane's running max and sum per row.
 struct Run { m: Val8, l: Val8 }
 
-// The tile's 8 keys from j0 (lane i loads key j0 + i) folded into the lane's rows.
+// The 16 keys from j0 (lane i loads keys j0 + i and j0 + 8 + i) folded
+// into the lane's rows: each query vec4 read serves 16 keys, each output
+// vec4 is read and written once.
 fn wide_tile(own: bool, j0: u32, st: Run, rw: Rows, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Run {
-    let key = lane_key(own, j0 + lane, kvh, n_view);
-    let koff = select(p.k_off, own_k_off(), own) + key.x;
-    let voff = select(p.v_off, own_v_off(), own) + key.x;
-    let pr = min(key.y, p.rope_rows - 1u) * chunks();
+    let k0 = key_ref(own, j0 + lane, kvh, n_view);
+    let k1 = key_ref(own, j0 + 8u + lane, kvh, n_view);
     var s = Tile8();
+    var t = Tile8();
     for (var c = 0u; c < HC; c++) {
-        let x = lane_load(own, true, koff + c);
-        let y = lane_load(own, true, koff + HC + c);
-        let cs = rope[pr + c];
-        let sn = rope[pr + HC + c];
-        let ka = x * cs - y * sn;
-        let kb = y * cs + x * sn;
         let qa = q4_at(rw.base_a, rw.rope_a, c);
         let qb = q4_at(rw.base_b, rw.rope_b, c);
-        s.s0 = val8_add(s.s0, key_dot(qa, qb, ka, kb, 0u));
-        s.s1 = val8_add(s.s1, key_dot(qa, qb, ka, kb, 1u));
-        s.s2 = val8_add(s.s2, key_dot(qa, qb, ka, kb, 2u));
-        s.s3 = val8_add(s.s3, key_dot(qa, qb, ka, kb, 3u));
-        s.s4 = val8_add(s.s4, key_dot(qa, qb, ka, kb, 4u));
-        s.s5 = val8_add(s.s5, key_dot(qa, qb, ka, kb, 5u));
-        s.s6 = val8_add(s.s6, key_dot(qa, qb, ka, kb, 6u));
-        s.s7 = val8_add(s.s7, key_dot(qa, qb, ka, kb, 7u));
+        s = tile_add(s, qa, qb, k_at(own, k0, c));
+        t = tile_add(t, qa, qb, k_at(own, k1, c));
     }
-    let sc = vec4<f32>(inverseSqrt(f32(p.dh)));
-    s = Tile8(Val8(s.s0.a * sc, s.s0.b * sc), Val8(s.s1.a * sc, s.s1.b * sc),
-              Val8(s.s2.a * sc, s.s2.b * sc), Val8(s.s3.a * sc, s.s3.b * sc),
-              Val8(s.s4.a * sc, s.s4.b * sc), Val8(s.s5.a * sc, s.s5.b * sc),
-              Val8(s.s6.a * sc, s.s6.b * sc), Val8(s.s7.a * sc, s.s7.b * sc));
-    s = Tile8(key_mask(s.s0, key.z, 0u, rf), key_mask(s.s1, key.z, 1u, rf),
-              key_mask(s.s2, key.z, 2u, rf), key_mask(s.s3, key.z, 3u, rf),
-              key_mask(s.s4, key.z, 4u, rf), key_mask(s.s5, key.z, 5u, rf),
-              key_mask(s.s6, key.z, 6u, rf), key_mask(s.s7, key.z, 7u, rf));
-    let sm = lane_softmax(st.m, st.l, s);
-    let pa = P4(sm.p.s0.a, sm.p.s1.a, sm.p.s2.a, sm.p.s3.a, sm.p.s4.a, sm.p.s5.a, sm.p.s6.a, sm.p.s7.a);
-    let pb = P4(sm.p.s0.b, sm.p.s1.b, sm.p.s2.b, sm.p.s3.b, sm.p.s4.b, sm.p.s5.b, sm.p.s6.b, sm.p.s7.b);
+    let s0 = lane_softmax(st.m, st.l, tile_fix(s, k0.flags, rf));
+    let s1 = lane_softmax(s0.m, s0.l, tile_fix(t, k1.flags, rf));
+    // The first tile's outputs and probabilities rescaled to the second's max.
+    let alpha = val8_mul(s0.alpha, s1.alpha);
+    let p0 = p_rows(tile_mul(s0.p, s1.alpha));
+    let p1 = p_rows(s1.p);
     for (var c = 0u; c < 2u * HC; c++) {
-        let x = lane_load(own, true, voff + c);
-        let v = V8(b4(x, 0u), b4(x, 1u), b4(x, 2u), b4(x, 3u), b4(x, 4u), b4(x, 5u), b4(x, 6u), b4(x, 7u));
-        pv4(rw.base_a, rw.live_a, c, sm.alpha.a, pa, v);
-        pv4(rw.base_b, rw.live_b, c, sm.alpha.b, pb, v);
+        let v = v_cast(lane_load(own, true, k0.v + c));
+        let u = v_cast(lane_load(own, true, k1.v + c));
+        pv4(rw.base_a, rw.live_a, c, alpha.a, v, p0.a_lo, p0.a_hi, u, p1.a_lo, p1.a_hi);
+        pv4(rw.base_b, rw.live_b, c, alpha.b, v, p0.b_lo, p0.b_hi, u, p1.b_lo, p1.b_hi);
     }
-    return Run(sm.m, sm.l);
+    return Run(s1.m, s1.l);
 }
 
 // Row r of the KV head: its output over its sum, its log-sum-exp (NEG_INF
@@ -199,10 +236,10 @@ fn attention_sg_lane_wide(
     wide_zero(w4); wide_zero(w5); wide_zero(w6); wide_zero(w7);
     let n = Val8(vec4<f32>(NEG_INF), vec4<f32>(NEG_INF));
     var st = Run(n, Val8(vec4<f32>(0.0), vec4<f32>(0.0)));
-    for (var j0 = 0u; j0 < n_view; j0 += 8u) {
+    for (var j0 = 0u; j0 < n_view; j0 += 16u) {
         st = wide_tile(false, j0, st, rw, rf, lane, kvh, n_view);
     }
-    for (var j0 = 0u; j0 < p.nq; j0 += 8u) {
+    for (var j0 = 0u; j0 < p.nq; j0 += 16u) {
         st = wide_tile(true, j0, st, rw, rf, lane, kvh, n_view);
     }
     wide_put(w0, r0, kvh, st.m.a.x, st.l.a.x);
