@@ -1,7 +1,7 @@
 // Attention over a read view, one softmax per lane, for head dims over 64
 // (up to 256): the `attention_sg_lane_wide` entry, appended to
-// attention_common.wgsl, attention_sg.wgsl, lane.wgsl and
-// attention_lane_key.wgsl.
+// attention_common.wgsl, attention_sg.wgsl, lane.wgsl, attention_lane_key.wgsl
+// and attention_lane_wide_core.wgsl.
 //
 // The shape of attention_sg_lane.wgsl — one subgroup per (64 query rows, KV
 // head), lane i owning rows 8i…8i+7 and their online softmax, the tile's 8
@@ -13,9 +13,6 @@
 // compiling for a body that spills anyway, and private arrays indexed in a
 // loop are worse. Per vec4 of the head a lane loads one vec4 of its key
 // (roped there), broadcasts it 8 times and feeds 64 dot products from it.
-
-// Vec4s in half a head vector (dh/8), 1…32: set by the host.
-override HC: u32 = 16u;
 
 // Query rows per workgroup: 8 lanes × 8 rows.
 const LANE_ROWS: u32 = 64u;
@@ -31,49 +28,6 @@ struct RowFlags { ok_a: vec4<bool>, ok_b: vec4<bool>, st_a: vec4<bool>, st_b: ve
 struct Rows { base_a: vec4<u32>, base_b: vec4<u32>, rope_a: vec4<u32>, rope_b: vec4<u32>,
               live_a: vec4<bool>, live_b: vec4<bool> }
 
-// Row r of the workgroup's KV head: (q/out base, rope row base, exists,
-// valid, the state token).
-struct WideRow { base: u32, pr: u32, live: bool, ok: bool, state: bool }
-
-fn wide_row(r: u32, kvh: u32, n_view: u32) -> WideRow {
-    let g = group_size();
-    if (r >= p.nq * g) { return WideRow(0u, 0u, false, false, false); }
-    let qi = r / g;
-    let rank = own_rank[qi];
-    let base = (qi * p.nh + kvh * g + r % g) * chunks();
-    if (rank == INVALID) { return WideRow(base, 0u, true, false, false); }
-    let pr = min(n_view + rank, p.rope_rows - 1u) * chunks();
-    return WideRow(base, pr, true, true, qi == 0u && p.state_first != 0u);
-}
-
-// A row's query at vec4 c of both halves, roped: (half a, half b).
-struct QPair { a: vec4<f32>, b: vec4<f32> }
-
-fn q_at(base: u32, pr: u32, c: u32) -> QPair {
-    let x = q[base + c];
-    let y = q[base + HC + c];
-    let cs = rope[pr + c];
-    let sn = rope[pr + HC + c];
-    return QPair(x * cs - y * sn, y * cs + x * sn);
-}
-
-// Four rows' queries at vec4 c.
-struct Q4 { r0: QPair, r1: QPair, r2: QPair, r3: QPair }
-
-fn q4_at(base: vec4<u32>, pr: vec4<u32>, c: u32) -> Q4 {
-    return Q4(q_at(base.x, pr.x, c), q_at(base.y, pr.y, c), q_at(base.z, pr.z, c), q_at(base.w, pr.w, c));
-}
-
-fn qdot(x: QPair, ka: vec4<f32>, kb: vec4<f32>) -> f32 { return dot(x.a, ka) + dot(x.b, kb); }
-
-// The 8 rows' partial scores against lane i's key vec4s c.
-fn key_dot(qa: Q4, qb: Q4, ka: vec4<f32>, kb: vec4<f32>, i: u32) -> Val8 {
-    let a = b4(ka, i);
-    let b = b4(kb, i);
-    return Val8(vec4(qdot(qa.r0, a, b), qdot(qa.r1, a, b), qdot(qa.r2, a, b), qdot(qa.r3, a, b)),
-                vec4(qdot(qb.r0, a, b), qdot(qb.r1, a, b), qdot(qb.r2, a, b), qdot(qb.r3, a, b)));
-}
-
 // Scores NEG_INF where a row may not see lane i's key (flags as in
 // lane_key: bit 0 the key exists, bit 1 it is an own token the state token
 // may not see).
@@ -85,34 +39,6 @@ fn key_mask(s: Val8, flags: u32, i: u32, rf: RowFlags) -> Val8 {
     return Val8(select(n, s.a, rf.ok_a & exists & !(hidden & rf.st_a)),
                 select(n, s.b, rf.ok_b & exists & !(hidden & rf.st_b)));
 }
-
-// Where a lane's key starts in K and V, its rope row, its flags (lane_key's).
-struct KeyRef { k: u32, v: u32, pr: u32, flags: u32 }
-
-fn key_ref(own: bool, j: u32, kvh: u32, n_view: u32) -> KeyRef {
-    let key = lane_key(own, j, kvh, n_view);
-    return KeyRef(select(p.k_off, own_k_off(), own) + key.x, select(p.v_off, own_v_off(), own) + key.x,
-                  min(key.y, p.rope_rows - 1u) * chunks(), key.z);
-}
-
-// A key's vec4s c of both halves, roped.
-fn k_at(own: bool, kr: KeyRef, c: u32) -> QPair {
-    let x = lane_load(own, true, kr.k + c);
-    let y = lane_load(own, true, kr.k + HC + c);
-    let cs = rope[kr.pr + c];
-    let sn = rope[kr.pr + HC + c];
-    return QPair(x * cs - y * sn, y * cs + x * sn);
-}
-
-// The 8 rows' scores against the 8 lanes' keys, plus their parts at one vec4.
-fn tile_add(s: Tile8, qa: Q4, qb: Q4, k: QPair) -> Tile8 {
-    return Tile8(val8_add(s.s0, key_dot(qa, qb, k.a, k.b, 0u)), val8_add(s.s1, key_dot(qa, qb, k.a, k.b, 1u)),
-                 val8_add(s.s2, key_dot(qa, qb, k.a, k.b, 2u)), val8_add(s.s3, key_dot(qa, qb, k.a, k.b, 3u)),
-                 val8_add(s.s4, key_dot(qa, qb, k.a, k.b, 4u)), val8_add(s.s5, key_dot(qa, qb, k.a, k.b, 5u)),
-                 val8_add(s.s6, key_dot(qa, qb, k.a, k.b, 6u)), val8_add(s.s7, key_dot(qa, qb, k.a, k.b, 7u)));
-}
-
-fn val8_mul(x: Val8, y: Val8) -> Val8 { return Val8(x.a * y.a, x.b * y.b); }
 
 // Scores scaled by 1/sqrt(dh), masked where a row may not see the key.
 fn tile_fix(s: Tile8, flags: u32, rf: RowFlags) -> Tile8 {

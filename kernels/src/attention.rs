@@ -96,6 +96,19 @@ fn lane_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str) {
     }
 }
 
+/// The lane statistics module and entry for a head dim (at most
+/// [`LANE_WIDE_MAX_HEAD_DIM`]).
+fn lane_stats_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str) {
+    if head_dim <= LANE_MAX_HEAD_DIM {
+        (&shaders::ATTENTION_STATS_LANE, "attention_stats_lane")
+    } else {
+        (
+            &shaders::ATTENTION_STATS_LANE_WIDE,
+            "attention_stats_lane_wide",
+        )
+    }
+}
+
 /// Query rows per workgroup of the portable version (`BR` in the shader,
 /// whose register blocks are written for 8).
 pub(crate) const PORTABLE_ROWS: u32 = 8;
@@ -513,14 +526,15 @@ pub fn attention_stats(
     params.own_a_off = u32_of(a_offset + a.view_capacity)?;
     let tile = KEY_TILE as usize;
     let (pipeline, workgroups) = match k.variants().attention {
-        AttentionVariant::SubgroupLane if a.head_dim <= LANE_MAX_HEAD_DIM => {
+        AttentionVariant::SubgroupLane if a.head_dim <= LANE_WIDE_MAX_HEAD_DIM => {
             // As below: view tiles, then own-token tiles, 64 keys each.
             let view_tiles = a.view_capacity.div_ceil(tile);
             params.view_tiles = u32_of(view_tiles)?;
+            let (shader, entry) = lane_stats_shader(a.head_dim);
             (
                 k.pipeline(
-                    &shaders::ATTENTION_STATS_LANE,
-                    "attention_stats_lane",
+                    shader,
+                    entry,
                     &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
                 )?,
                 view_tiles + a.nq().div_ceil(tile),

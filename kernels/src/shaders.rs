@@ -281,6 +281,7 @@ pub const ATTENTION_SG_LANE_WIDE: Shader = Shader {
         wgsl!("attention_sg.wgsl"),
         wgsl!("lane.wgsl"),
         wgsl!("attention_lane_key.wgsl"),
+        wgsl!("attention_lane_wide_core.wgsl"),
         wgsl!("attention_sg_lane_wide.wgsl"),
         wgsl!("slot.wgsl"),
     ],
@@ -296,6 +297,21 @@ pub const ATTENTION_STATS_LANE: Shader = Shader {
         wgsl!("attention_lane_key.wgsl"),
         wgsl!("attention_lane_core.wgsl"),
         wgsl!("attention_sg_lane_stats.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+/// `ATTENTION_STATS_LANE` for head dims over 64 (up to 256).
+pub const ATTENTION_STATS_LANE_WIDE: Shader = Shader {
+    name: "attention_stats_lane_wide",
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("attention_sg.wgsl"),
+        wgsl!("lane.wgsl"),
+        wgsl!("attention_lane_key.wgsl"),
+        wgsl!("attention_lane_wide_core.wgsl"),
+        wgsl!("attention_sg_lane_wide_stats.wgsl"),
         wgsl!("slot.wgsl"),
     ],
     needs_subgroups: true,
@@ -368,6 +384,7 @@ pub const ALL: &[&Shader] = &[
     &ATTENTION_SG_LANE,
     &ATTENTION_SG_LANE_WIDE,
     &ATTENTION_STATS_LANE,
+    &ATTENTION_STATS_LANE_WIDE,
     &ATTENTION_STATS_SG,
     &MHA,
     &MHA_V4,

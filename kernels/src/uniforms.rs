@@ -128,6 +128,7 @@ mod tests {
             (&shaders::ATTENTION_SG_LANE, attention.clone()),
             (&shaders::ATTENTION_SG_LANE_WIDE, attention.clone()),
             (&shaders::ATTENTION_STATS_LANE, attention.clone()),
+            (&shaders::ATTENTION_STATS_LANE_WIDE, attention.clone()),
             (&shaders::ATTENTION_STATS_SG, attention),
             (&shaders::MHA, layout::<mha::Params>()),
             (&shaders::MHA_V4, layout::<mha::Params>()),
