@@ -1,6 +1,6 @@
 // The one-softmax-per-lane attention's keys, whatever the head vector's
 // layout: appended after lane.wgsl, before attention_lane_core.wgsl or
-// attention_lane_wide.wgsl.
+// attention_lane_wide_core.wgsl.
 
 // A vec4 of kv_own (own), kv_ring (!own && ring) or the rope table.
 fn lane_load(own: bool, ring: bool, at: u32) -> vec4<f32> {

@@ -2,9 +2,9 @@
 // the `attention_sg_lane` entry, appended to attention_common.wgsl (what it
 // computes, the bindings), attention_sg.wgsl (why lavapipe wants this shape),
 // lane.wgsl, attention_lane_key.wgsl and attention_lane_core.wgsl (head
-// dims up to 64) or attention_lane_wide.wgsl (up to 256), and followed by
-// the layout's head_store (attention_lane_core_out.wgsl,
-// attention_lane_wide_out.wgsl).
+// dims up to 64; the host uses it up to 32), and followed by
+// attention_lane_core_out.wgsl (head_store). attention_sg_lane_wide.wgsl
+// runs larger head dims.
 //
 // One workgroup of 8 invocations — one subgroup — per (64 query rows, KV
 // head): lane i owns rows 8i…8i+7, their roped queries, their running max,

@@ -1,7 +1,7 @@
 // Attention statistics ā, one lane per 8 keys: the `attention_stats_lane`
 // entry, appended to attention_common.wgsl (what ā is, the bindings),
 // attention_sg.wgsl, lane.wgsl, attention_lane_key.wgsl and
-// attention_lane_core.wgsl or attention_lane_wide.wgsl. Run after the
+// attention_lane_core.wgsl. Run after the
 // attention with the same inputs: it needs that pass's lse.
 //
 // Key-major, as `attention_stats_sg`: one workgroup of 8 invocations — one

@@ -272,8 +272,8 @@ pub const ATTENTION_SG_LANE: Shader = Shader {
     needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
-/// `ATTENTION_SG_LANE` for head dims over 64 (up to 256): rows in private
-/// arrays, the head walked a vec4 at a time.
+/// `ATTENTION_SG_LANE` for head dims over 32 (up to 256): the head walked a
+/// vec4 at a time.
 pub const ATTENTION_SG_LANE_WIDE: Shader = Shader {
     name: "attention_sg_lane_wide",
     files: &[
@@ -302,7 +302,7 @@ pub const ATTENTION_STATS_LANE: Shader = Shader {
     needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
-/// `ATTENTION_STATS_LANE` for head dims over 64 (up to 256).
+/// `ATTENTION_STATS_LANE` for head dims over 32 (up to 256).
 pub const ATTENTION_STATS_LANE_WIDE: Shader = Shader {
     name: "attention_stats_lane_wide",
     files: &[
