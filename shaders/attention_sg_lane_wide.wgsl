@@ -4,15 +4,15 @@
 // and attention_lane_wide_core.wgsl.
 //
 // The shape of attention_sg_lane.wgsl — one subgroup per (64 query rows, KV
-// head), lane i owning rows 8i…8i+7 and their online softmax, the tile's 8
-// keys reaching every lane by subgroupBroadcast — except that nothing of a
-// row's head vector stays in registers: the head is walked a vec4 at a time
-// in a loop, 16 keys a tile, the query read from q and roped as it is read, the running
-// output kept in the row's own place in `out`. Held whole in registers (8
-// rows × 64 vec4s of query and output at dh 256) it leaves LLVM minutes of
-// compiling for a body that spills anyway, and private arrays indexed in a
-// loop are worse. Per vec4 of the head a lane loads one vec4 of its key
-// (roped there), broadcasts it 8 times and feeds 64 dot products from it.
+// head), lane i owning rows 8i…8i+7 and their online softmax, the keys
+// reaching every lane by subgroupBroadcast — except that nothing of a row's
+// head vector stays in registers. The head is walked a vec4 at a time in a
+// loop, the query read from q and roped as it is read, the running output
+// kept in the row's own place in `out`; tiles are 16 keys (lane i loads keys
+// j0 + i and j0 + 8 + i), so each query vec4 read and each output vec4
+// written serves 16 keys. Held whole in registers (8 rows × 64 vec4s of
+// query and output at dh 256) the head leaves LLVM minutes of compiling for
+// a body that spills anyway, and private arrays indexed in a loop are worse.
 
 // Query rows per workgroup: 8 lanes × 8 rows.
 const LANE_ROWS: u32 = 64u;

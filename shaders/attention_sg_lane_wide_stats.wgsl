@@ -1,8 +1,9 @@
 // Attention statistics ā for head dims over 32, one lane per 8 keys: the
-// `attention_stats_lane_wide` entry, appended to attention_common.wgsl (what
-// ā is, the bindings), attention_sg.wgsl, lane.wgsl, attention_lane_key.wgsl
-// and attention_lane_wide_core.wgsl. Run after the attention with the same
-// inputs: it needs that pass's lse.
+// stats_tile of the `attention_stats_lane` entry, appended to
+// attention_common.wgsl (what ā is, the bindings), attention_sg.wgsl,
+// lane.wgsl, attention_lane_key.wgsl and attention_lane_wide_core.wgsl, and
+// followed by attention_sg_lane_stats_entry.wgsl. Run after the attention
+// with the same inputs: it needs that pass's lse.
 //
 // attention_sg_lane_stats.wgsl with the roles of attention_sg_lane_wide.wgsl
 // swapped: one subgroup per tile of 64 keys (view entries, then own tokens:
@@ -11,12 +12,6 @@
 // r0 + 8 + i; the head is walked a vec4 at a time, the lane's 8 keys read
 // and roped there, the rows' vec4 broadcast, so each key vec4 read serves
 // 16 rows. Each lane adds exp(s − lse) of the 16 rows to its 8 keys' sums.
-
-@group(0) @binding(8) var<storage, read_write> a_sum: array<f32>;
-@group(0) @binding(9) var<storage, read> lse_in: array<f32>;
-
-// Keys per workgroup: 8 lanes × 8 keys (the host's KEY_TILE).
-const STATS_KEYS: u32 = 64u;
 
 // A lane's 8 keys: where each starts in K, its rope row, its flags
 // (lane_key's: bit 0 exists, bit 1 an own token the state token may not
@@ -100,39 +95,4 @@ fn stats_tile(own: bool, j0: u32, lane: u32, n_view: u32) -> Val8 {
         }
     }
     return total;
-}
-
-fn stats_put(at: u32, j: u32, n: u32, v: f32) {
-    if (j < n) { a_sum[at + j] += v; }
-}
-
-@compute @workgroup_size(8)
-fn attention_stats_lane_wide(
-    @builtin(subgroup_invocation_id) lane: u32,
-    @builtin(workgroup_id) wg: vec3<u32>,
-) {
-    resolve_offsets();
-    let n_view = view_len[0];
-    var own = false;
-    var j0 = wg.x * STATS_KEYS;
-    var at = p.a_off;
-    var n = n_view;
-    if (wg.x >= p.view_tiles) {
-        own = true;
-        j0 = (wg.x - p.view_tiles) * STATS_KEYS;
-        at = p.own_a_off;
-        n = p.nq;
-    }
-    if (j0 >= n) { return; }
-    var t: Val8;
-    if (own) { t = stats_tile(true, j0, lane, n_view); } else { t = stats_tile(false, j0, lane, n_view); }
-    let jl = j0 + 8u * lane;
-    stats_put(at, jl, n, t.a.x);
-    stats_put(at, jl + 1u, n, t.a.y);
-    stats_put(at, jl + 2u, n, t.a.z);
-    stats_put(at, jl + 3u, n, t.a.w);
-    stats_put(at, jl + 4u, n, t.b.x);
-    stats_put(at, jl + 5u, n, t.b.y);
-    stats_put(at, jl + 6u, n, t.b.z);
-    stats_put(at, jl + 7u, n, t.b.w);
 }

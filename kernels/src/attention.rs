@@ -107,10 +107,7 @@ fn lane_stats_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str
     if head_dim <= LANE_MAX_HEAD_DIM {
         (&shaders::ATTENTION_STATS_LANE, "attention_stats_lane")
     } else {
-        (
-            &shaders::ATTENTION_STATS_LANE_WIDE,
-            "attention_stats_lane_wide",
-        )
+        (&shaders::ATTENTION_STATS_LANE_WIDE, "attention_stats_lane")
     }
 }
 
