@@ -1,4 +1,4 @@
-// Attention over a read view, one softmax per lane, for head dims over 32
+// Attention over a read view, one softmax per lane, for head dims over 64
 // (up to 256): the `attention_sg_lane_wide` entry, appended to
 // attention_common.wgsl, attention_sg.wgsl, lane.wgsl, attention_lane_key.wgsl
 // and attention_lane_wide_core.wgsl.

@@ -1,4 +1,4 @@
-// Attention statistics ā for head dims over 32, one lane per 8 keys: the
+// Attention statistics ā for head dims over 64, one lane per 8 keys: the
 // stats_tile of the `attention_stats_lane` entry, appended to
 // attention_common.wgsl (what ā is, the bindings), attention_sg.wgsl,
 // lane.wgsl, attention_lane_key.wgsl and attention_lane_wide_core.wgsl, and

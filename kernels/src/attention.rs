@@ -29,13 +29,13 @@
 //!   keeps an online softmax of its own over an eighth of the keys, its P·V
 //!   fed from its own lanes by `subgroupBroadcast`, and the eight are merged
 //!   once at the end;
-//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 32;
+//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 64;
 //!   `attention_sg_lane_wide.wgsl` up to 256; larger ones run
 //!   `SubgroupSplit`): one subgroup per workgroup, each lane a plain
 //!   online softmax over 8 rows of its own; per tile of 8 keys each lane
 //!   loads one key and the tile reaches every lane by `subgroupBroadcast`.
 //!   No barrier, no workgroup memory, no cross-lane reduction; each loaded
-//!   value feeds 64 rows. Up to dh 32 the rows' queries and outputs sit in
+//!   value feeds 64 rows. Up to dh 64 the rows' queries and outputs sit in
 //!   registers; over it the head is walked a vec4 at a time, queries roped
 //!   as they are read and outputs kept in `out` (see [`LANE_MAX_HEAD_DIM`]);
 //!   its statistics pass likewise. The default on lavapipe;
@@ -78,12 +78,13 @@ pub const FREE_MAX_HEAD_DIM: usize = 32;
 
 /// The largest head dim `SubgroupLane` runs with the head vectors of its
 /// rows in registers (`attention_lane_core.wgsl`, written for up to 8 vec4s
-/// a half: dh 64). At dh 64 that layout runs twice as fast as the wide one
-/// (the `mid` prefill attention on lavapipe: 9.2 ms against 17.8) but
-/// lavapipe takes tens of seconds to compile each of its pipelines: `mid`'s
-/// warm-up with Mesa's shader cache off took 146 s with it, 50 s without.
-/// So it stops at 32.
-pub const LANE_MAX_HEAD_DIM: usize = 32;
+/// a half). At dh 64 it is the faster layout but the slower to build: the
+/// `mid` prefill attention on lavapipe takes 9.2 ms against the wide
+/// layout's 17.8, and a `mid` d2vla slow call 691 ms against 1450 (one run
+/// each, back to back), but lavapipe compiles each of its dh-64 pipelines
+/// for tens of seconds (`mid`'s warm-up with Mesa's shader cache off: 146 s
+/// against 50 s). The call wins.
+pub const LANE_MAX_HEAD_DIM: usize = 64;
 
 /// The largest head dim `SubgroupLane` runs itself, those over
 /// [`LANE_MAX_HEAD_DIM`] with `attention_sg_lane_wide.wgsl` and
