@@ -1,4 +1,4 @@
-// The one-softmax-per-lane attention's keys, whatever the head vector's
+// The one-softmax-per-lane attention's keys and row flags, whatever the head vector's
 // layout: appended after lane.wgsl, before attention_lane_core.wgsl or
 // attention_lane_wide_core.wgsl.
 
@@ -24,3 +24,11 @@ fn lane_key(own: bool, j: u32, kvh: u32, n_view: u32) -> vec3<u32> {
     if (rank == INVALID) { return vec3<u32>(0u); }
     return vec3<u32>((j * p.nkv + kvh) * chunks(), n_view + rank, select(1u, 3u, j != 0u));
 }
+
+// The attention passes' query rows per workgroup (the host's LANE_ROWS):
+// 8 lanes × 8 rows.
+const LANE_ROWS: u32 = 64u;
+
+// Which of a lane's 8 rows (0–3 in a, 4–7 in b) are valid queries, which
+// is the state token.
+struct RowFlags { ok_a: vec4<bool>, ok_b: vec4<bool>, st_a: vec4<bool>, st_b: vec4<bool> }

@@ -16,9 +16,6 @@
 // those as per-lane loops). Per tile a row takes one max over the tile's 8
 // scores, one rescale and 8 exps.
 
-// Query rows per workgroup: 8 lanes × 8 rows.
-const LANE_ROWS: u32 = 64u;
-
 @group(0) @binding(8) var<storage, read_write> out: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> lse: array<f32>;
 
@@ -28,9 +25,6 @@ struct Rows4 { r0: Head, r1: Head, r2: Head, r3: Head }
 // A lane's eight rows, in two blocks of four (rows 0–3 in a, 4–7 in b), and
 // one value per row.
 struct Lane8 { a: Rows4, b: Rows4 }
-
-// Which of a lane's rows are valid, which are the state token.
-struct RowFlags { ok_a: vec4<bool>, ok_b: vec4<bool>, st_a: vec4<bool>, st_b: vec4<bool> }
 
 // A lane's running softmax: its rows' max and sum, and outputs.
 struct Lane { m: Val8, l: Val8, o: Lane8 }

@@ -14,14 +14,8 @@
 // query and output at dh 256) the head leaves LLVM minutes of compiling for
 // a body that spills anyway, and private arrays indexed in a loop are worse.
 
-// Query rows per workgroup: 8 lanes × 8 rows.
-const LANE_ROWS: u32 = 64u;
-
 @group(0) @binding(8) var<storage, read_write> out: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> lse: array<f32>;
-
-// Which of a lane's rows are valid, which are the state token.
-struct RowFlags { ok_a: vec4<bool>, ok_b: vec4<bool>, st_a: vec4<bool>, st_b: vec4<bool> }
 
 // A lane's 8 rows: where each one's query and output start in q and out
 // (vec4s), its rope row, whether it exists (writes go only there).
