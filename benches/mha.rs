@@ -102,7 +102,7 @@ fn main() {
         for (version, k) in versions {
             let name = format!("{backend}/{version}");
             for s in &shapes {
-                if version == "lane" && s.dh > 32 {
+                if version == "lane" && s.dh > 256 {
                     continue;
                 }
                 let w = s.heads * s.dh;

@@ -80,6 +80,3 @@ fn tile_add(s: Tile8, qa: Q4, qb: Q4, k: QPair) -> Tile8 {
                  val8_add(s.s4, key_dot(qa, qb, k.a, k.b, 4u)), val8_add(s.s5, key_dot(qa, qb, k.a, k.b, 5u)),
                  val8_add(s.s6, key_dot(qa, qb, k.a, k.b, 6u)), val8_add(s.s7, key_dot(qa, qb, k.a, k.b, 7u)));
 }
-
-fn val8_mul(x: Val8, y: Val8) -> Val8 { return Val8(x.a * y.a, x.b * y.b); }
-

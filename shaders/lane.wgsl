@@ -39,6 +39,7 @@ struct Val8 { a: vec4<f32>, b: vec4<f32> }
 
 fn val8_max(x: Val8, y: Val8) -> Val8 { return Val8(max(x.a, y.a), max(x.b, y.b)); }
 fn val8_add(x: Val8, y: Val8) -> Val8 { return Val8(x.a + y.a, x.b + y.b); }
+fn val8_mul(x: Val8, y: Val8) -> Val8 { return Val8(x.a * y.a, x.b * y.b); }
 
 // exp(s − m) where s is a score, 0 where it is masked.
 fn lane_exp(s: Val8, m: Val8) -> Val8 {

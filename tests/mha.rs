@@ -227,6 +227,11 @@ fn mha_matches_reference_at_odd_sizes() {
         (1, 65, 9, 3, 4, false),
         (2, 64, 64, 2, 24, true),
         (1, 256, 256, 2, 16, false), // SigLIP at openpi's tiny config
+        // The wide lane version's (head dims 36…256, walked a vec4 at a
+        // time; 16 keys a tile): odd vec4 counts, key counts off the tile.
+        (2, 130, 41, 2, 36, true),
+        (1, 70, 16, 1, 256, false),
+        (3, 64, 17, 3, 72, false),
     ];
     for b in backends() {
         for (i, &(s, nq, nk, h, dh, m)) in shapes.iter().enumerate() {
@@ -238,7 +243,7 @@ fn mha_matches_reference_at_odd_sizes() {
 #[test]
 fn segments_never_see_each_other() {
     for b in backends() {
-        for dh in [16, 7] {
+        for dh in [16, 7, 40] {
             let mut c = Case::dense(40 + dh as u64, 3, 11, 29, 2, dh, true);
             // Segment 1 has no valid key: its rows are exactly zero.
             let mask = c.mask.as_mut().unwrap();
@@ -276,7 +281,7 @@ fn segments_never_see_each_other() {
 #[test]
 fn masked_keys_get_nothing() {
     for b in backends() {
-        for dh in [16, 9] {
+        for dh in [16, 9, 72] {
             let mut c = Case::dense(60 + dh as u64, 4, 5, 150, 2, dh, true);
             let (nk, w) = (c.nk, c.heads * dh);
             let mask = c.mask.as_mut().unwrap();

@@ -30,6 +30,11 @@
 //! llvmpipe each pipeline (version × mask × lanes × tiles) takes a few
 //! seconds to compile the first time it is built (Mesa keeps it in its disk
 //! cache), so build them when the model loads.
+//!
+//! On CPU adapters with 8-lane subgroups (lavapipe) vec4 layouts with head
+//! dims up to 256 take the one-softmax-per-lane versions instead: one
+//! subgroup per 64 queries, the keys shared by broadcast (`mha_lane.wgsl`
+//! up to dh 32, `mha_lane_wide.wgsl` above).
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
@@ -100,6 +105,9 @@ const DEFAULT_KEYS: usize = 64;
 /// and the widest head it holds, in vec4s.
 const LANE_ROWS: usize = 64;
 const LANE_MAX_VEC4: usize = 8;
+/// The widest head the lane version that walks the head a vec4 at a time
+/// (`mha_lane_wide.wgsl`) takes, in vec4s: above `LANE_MAX_VEC4`, up to 256.
+const LANE_WIDE_MAX_VEC4: usize = 64;
 /// Lanes per workgroup at most (more head dim goes to d-slices).
 const DEFAULT_LANES: usize = 256;
 
@@ -113,9 +121,11 @@ pub struct MhaTiling {
     pub keys: usize,
     /// Lanes per workgroup at most.
     pub max_lanes: usize,
-    /// Whether calls the one-softmax-per-lane version runs (vec4 layouts,
-    /// head dims ≤ 32, 8-lane subgroups) take it: the default on CPU
+    /// Whether calls the one-softmax-per-lane versions run (vec4 layouts,
+    /// head dims ≤ 256, 8-lane subgroups) take them: the default on CPU
     /// adapters with 8-lane subgroups; `D2VLA_MHA=lane|tiled` chooses.
+    /// Head dims ≤ 32 hold the head in registers (`mha_lane.wgsl`), wider
+    /// ones walk it a vec4 at a time (`mha_lane_wide.wgsl`).
     pub lane: bool,
 }
 
@@ -382,7 +392,9 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         });
     }
     let unit = if t.vec4 { 4 } else { 1 };
-    let lane = k.variants().mha.lane && t.vec4 && a.head_dim <= 4 * LANE_MAX_VEC4;
+    let lane_ok = k.variants().mha.lane && t.vec4;
+    let lane = lane_ok && a.head_dim <= 4 * LANE_MAX_VEC4;
+    let wide = lane_ok && !lane && a.head_dim <= 4 * LANE_WIDE_MAX_VEC4;
     let mut slots = SlotTable::default();
     let q_off = slots.encode(OP, "q offset", a.q_offset, unit)?;
     let k_off = slots.encode(OP, "k offset", a.k_offset, unit)?;
@@ -397,8 +409,8 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         k_stride: u32_of(a.k_stride / unit)?,
         v_stride: u32_of(a.v_stride / unit)?,
         o_stride: u32_of(a.out_stride / unit)?,
-        slices: u32_of(if lane { 1 } else { t.slices })?,
-        slice: u32_of(if lane { a.head_dim / 4 } else { t.slice })?,
+        slices: u32_of(if lane || wide { 1 } else { t.slices })?,
+        slice: u32_of(if lane || wide { a.head_dim / 4 } else { t.slice })?,
         _pad: [0; 2],
         q_off,
         k_off,
@@ -406,7 +418,23 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         o_off,
     };
     let dummy = k.dummy.buffer("dummy")?;
-    let (pipeline, grid) = if lane {
+    let lane_grid = || -> Result<[u32; 3]> {
+        Ok([
+            u32_of(a.nq.div_ceil(LANE_ROWS))?,
+            u32_of(a.heads)?,
+            u32_of(a.segments)?,
+        ])
+    };
+    let (pipeline, grid) = if wide {
+        let constants = [
+            ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
+            slots.constant(),
+        ];
+        (
+            k.pipeline(&shaders::MHA_LANE_WIDE, "mha_lane_wide", &constants)?,
+            lane_grid()?,
+        )
+    } else if lane {
         let constants = [
             ("DC", (a.head_dim / 4) as f64),
             ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
@@ -414,11 +442,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         ];
         (
             k.pipeline(&shaders::MHA_LANE, "mha_lane", &constants)?,
-            [
-                u32_of(a.nq.div_ceil(LANE_ROWS))?,
-                u32_of(a.heads)?,
-                u32_of(a.segments)?,
-            ],
+            lane_grid()?,
         )
     } else {
         let shader = if t.vec4 {

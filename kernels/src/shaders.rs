@@ -282,6 +282,7 @@ pub const ATTENTION_SG_LANE_WIDE: Shader = Shader {
         wgsl!("lane.wgsl"),
         wgsl!("attention_lane_key.wgsl"),
         wgsl!("attention_lane_wide_core.wgsl"),
+        wgsl!("lane_wide.wgsl"),
         wgsl!("attention_sg_lane_wide.wgsl"),
         wgsl!("slot.wgsl"),
     ],
@@ -359,6 +360,21 @@ pub const MHA_LANE: Shader = Shader {
     needs_subgroups: true,
     consts: MHA_CONSTS,
 };
+/// `MHA_LANE` for head dims over 32 (up to 256): the head walked a vec4 at a
+/// time, the outputs kept in `out`.
+pub const MHA_LANE_WIDE: Shader = Shader {
+    name: "mha_lane_wide",
+    files: &[
+        wgsl!("mha_vec4.wgsl"),
+        wgsl!("mha.wgsl"),
+        wgsl!("lane.wgsl"),
+        wgsl!("lane_wide.wgsl"),
+        wgsl!("mha_lane_wide.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: true,
+    consts: MHA_CONSTS,
+};
 
 /// Every module, for the portability test.
 pub const ALL: &[&Shader] = &[
@@ -391,4 +407,5 @@ pub const ALL: &[&Shader] = &[
     &MHA,
     &MHA_V4,
     &MHA_LANE,
+    &MHA_LANE_WIDE,
 ];

@@ -1,0 +1,47 @@
+// The P·V half of the one-softmax-per-lane kernels that walk the head a
+// vec4 at a time (attention_sg_lane_wide.wgsl, mha_lane_wide.wgsl): a
+// lane's 8 rows keep their running output in `out` (the including module's
+// binding, vec4s), and each tile of 16 keys (lane i holding keys i and 8 + i)
+// is folded in with one read and one write of each output vec4. Appended
+// after lane.wgsl.
+
+fn tile_mul(t: Tile8, x: Val8) -> Tile8 {
+    return Tile8(val8_mul(t.s0, x), val8_mul(t.s1, x), val8_mul(t.s2, x), val8_mul(t.s3, x),
+                 val8_mul(t.s4, x), val8_mul(t.s5, x), val8_mul(t.s6, x), val8_mul(t.s7, x));
+}
+
+// The 8 lanes' V vec4s at one index, broadcast, as matrix columns (keys
+// 0–3 in lo, 4–7 in hi): V·w is the weighted sum of them.
+struct VM { lo: mat4x4<f32>, hi: mat4x4<f32> }
+
+fn v_cast(x: vec4<f32>) -> VM {
+    return VM(mat4x4<f32>(b4(x, 0u), b4(x, 1u), b4(x, 2u), b4(x, 3u)),
+              mat4x4<f32>(b4(x, 4u), b4(x, 5u), b4(x, 6u), b4(x, 7u)));
+}
+
+// A tile's probabilities by row: a_lo[t] holds row t's (0–3) for keys 0–3,
+// a_hi for keys 4–7; b_lo, b_hi rows 4–7.
+struct PM { a_lo: mat4x4<f32>, a_hi: mat4x4<f32>, b_lo: mat4x4<f32>, b_hi: mat4x4<f32> }
+
+fn p_rows(p: Tile8) -> PM {
+    return PM(transpose(mat4x4<f32>(p.s0.a, p.s1.a, p.s2.a, p.s3.a)), transpose(mat4x4<f32>(p.s4.a, p.s5.a, p.s6.a, p.s7.a)),
+              transpose(mat4x4<f32>(p.s0.b, p.s1.b, p.s2.b, p.s3.b)), transpose(mat4x4<f32>(p.s4.b, p.s5.b, p.s6.b, p.s7.b)));
+}
+
+// out·a + both tiles' P·V at one vec4 of a row (which must exist).
+fn pv_row(live: bool, at: u32, a: f32, v: VM, w_lo: vec4<f32>, w_hi: vec4<f32>, u: VM, x_lo: vec4<f32>, x_hi: vec4<f32>) {
+    if (!live) { return; }
+    out[at] = out[at] * a + v.lo * w_lo + v.hi * w_hi + u.lo * x_lo + u.hi * x_hi;
+}
+
+// Four rows (their out bases, which exist) at vec4 c.
+fn pv4(base: vec4<u32>, live: vec4<bool>, c: u32, a: vec4<f32>, v: VM, w_lo: mat4x4<f32>, w_hi: mat4x4<f32>,
+       u: VM, x_lo: mat4x4<f32>, x_hi: mat4x4<f32>) {
+    pv_row(live.x, base.x + c, a.x, v, w_lo[0], w_hi[0], u, x_lo[0], x_hi[0]);
+    pv_row(live.y, base.y + c, a.y, v, w_lo[1], w_hi[1], u, x_lo[1], x_hi[1]);
+    pv_row(live.z, base.z + c, a.z, v, w_lo[2], w_hi[2], u, x_lo[2], x_hi[2]);
+    pv_row(live.w, base.w + c, a.w, v, w_lo[3], w_hi[3], u, x_lo[3], x_hi[3]);
+}
+
+// A lane's running max and sum per row.
+struct Run { m: Val8, l: Val8 }
