@@ -84,30 +84,63 @@ fn mha_val(key: MKey, c: u32) -> VM {
     return v_cast(select(vec4<f32>(0.0), v[key.v + c], key.ok));
 }
 
-// The 16 keys from j0 of segment s folded into the lane's queries.
+// Row t (0–3) of a half's share of one 8-key group's P·V: the 8 keys' V
+// vec4s weighted by the row's probabilities.
+fn pv_a(v: VM, pm: PM, t: u32) -> vec4<f32> { return v.lo * pm.a_lo[t] + v.hi * pm.a_hi[t]; }
+fn pv_b(v: VM, pm: PM, t: u32) -> vec4<f32> { return v.lo * pm.b_lo[t] + v.hi * pm.b_hi[t]; }
+
+fn out_fold(live: bool, at: u32, a: f32, add: vec4<f32>) {
+    if (!live) { return; }
+    out[at] = out[at] * a + add;
+}
+
+// The 32 keys from j0 of segment s (lane i loads keys j0 + i, + 8, + 16,
+// + 24) folded into the lane's queries: each query vec4 read serves 32
+// keys, each output vec4 is read and written once.
 fn mha_wide_tile(j0: u32, st: Run, r: MRows, lane: u32, s: u32, hd: u32) -> Run {
-    let ka = mha_key(s, j0 + lane, hd);
-    let kb = mha_key(s, j0 + 8u + lane, hd);
-    var sa = Tile8();
-    var sb = Tile8();
+    let k0 = mha_key(s, j0 + lane, hd);
+    let k1 = mha_key(s, j0 + 8u + lane, hd);
+    let k2 = mha_key(s, j0 + 16u + lane, hd);
+    let k3 = mha_key(s, j0 + 24u + lane, hd);
+    var s0 = Tile8();
+    var s1 = Tile8();
+    var s2 = Tile8();
+    var s3 = Tile8();
     for (var c = 0u; c < p.dh; c++) {
         let x = q8_at(r, c);
-        sa = mha_tile_add(sa, x, k[ka.k + c]);
-        sb = mha_tile_add(sb, x, k[kb.k + c]);
+        s0 = mha_tile_add(s0, x, k[k0.k + c]);
+        s1 = mha_tile_add(s1, x, k[k1.k + c]);
+        s2 = mha_tile_add(s2, x, k[k2.k + c]);
+        s3 = mha_tile_add(s3, x, k[k3.k + c]);
     }
-    let s0 = lane_softmax(st.m, st.l, mha_fix(sa, ka.ok));
-    let s1 = lane_softmax(s0.m, s0.l, mha_fix(sb, kb.ok));
-    // The first tile's outputs and probabilities rescaled to the second's max.
-    let alpha = val8_mul(s0.alpha, s1.alpha);
-    let p0 = p_rows(tile_mul(s0.p, s1.alpha));
-    let p1 = p_rows(s1.p);
+    let f0 = lane_softmax(st.m, st.l, mha_fix(s0, k0.ok));
+    let f1 = lane_softmax(f0.m, f0.l, mha_fix(s1, k1.ok));
+    let f2 = lane_softmax(f1.m, f1.l, mha_fix(s2, k2.ok));
+    let f3 = lane_softmax(f2.m, f2.l, mha_fix(s3, k3.ok));
+    // Every group's probabilities (and the outputs so far) rescaled to the last max.
+    let a3 = f3.alpha;
+    let a2 = val8_mul(f2.alpha, a3);
+    let a1 = val8_mul(f1.alpha, a2);
+    let alpha = val8_mul(f0.alpha, a1);
+    let p0 = p_rows(tile_mul(f0.p, a1));
+    let p1 = p_rows(tile_mul(f1.p, a2));
+    let p2 = p_rows(tile_mul(f2.p, a3));
+    let p3 = p_rows(f3.p);
     for (var c = 0u; c < p.dh; c++) {
-        let va = mha_val(ka, c);
-        let vb = mha_val(kb, c);
-        pv4(r.o_a, r.live_a, c, alpha.a, va, p0.a_lo, p0.a_hi, vb, p1.a_lo, p1.a_hi);
-        pv4(r.o_b, r.live_b, c, alpha.b, va, p0.b_lo, p0.b_hi, vb, p1.b_lo, p1.b_hi);
+        let v0 = mha_val(k0, c);
+        let v1 = mha_val(k1, c);
+        let v2 = mha_val(k2, c);
+        let v3 = mha_val(k3, c);
+        out_fold(r.live_a.x, r.o_a.x + c, alpha.a.x, pv_a(v0, p0, 0u) + pv_a(v1, p1, 0u) + pv_a(v2, p2, 0u) + pv_a(v3, p3, 0u));
+        out_fold(r.live_a.y, r.o_a.y + c, alpha.a.y, pv_a(v0, p0, 1u) + pv_a(v1, p1, 1u) + pv_a(v2, p2, 1u) + pv_a(v3, p3, 1u));
+        out_fold(r.live_a.z, r.o_a.z + c, alpha.a.z, pv_a(v0, p0, 2u) + pv_a(v1, p1, 2u) + pv_a(v2, p2, 2u) + pv_a(v3, p3, 2u));
+        out_fold(r.live_a.w, r.o_a.w + c, alpha.a.w, pv_a(v0, p0, 3u) + pv_a(v1, p1, 3u) + pv_a(v2, p2, 3u) + pv_a(v3, p3, 3u));
+        out_fold(r.live_b.x, r.o_b.x + c, alpha.b.x, pv_b(v0, p0, 0u) + pv_b(v1, p1, 0u) + pv_b(v2, p2, 0u) + pv_b(v3, p3, 0u));
+        out_fold(r.live_b.y, r.o_b.y + c, alpha.b.y, pv_b(v0, p0, 1u) + pv_b(v1, p1, 1u) + pv_b(v2, p2, 1u) + pv_b(v3, p3, 1u));
+        out_fold(r.live_b.z, r.o_b.z + c, alpha.b.z, pv_b(v0, p0, 2u) + pv_b(v1, p1, 2u) + pv_b(v2, p2, 2u) + pv_b(v3, p3, 2u));
+        out_fold(r.live_b.w, r.o_b.w + c, alpha.b.w, pv_b(v0, p0, 3u) + pv_b(v1, p1, 3u) + pv_b(v2, p2, 3u) + pv_b(v3, p3, 3u));
     }
-    return Run(s1.m, s1.l);
+    return Run(f3.m, f3.l);
 }
 
 fn mha_wide_zero(at: u32, live: bool) {
@@ -136,7 +169,7 @@ fn mha_lane_wide(
     mha_wide_zero(r.o_b.x, r.live_b.x); mha_wide_zero(r.o_b.y, r.live_b.y);
     mha_wide_zero(r.o_b.z, r.live_b.z); mha_wide_zero(r.o_b.w, r.live_b.w);
     var st = Run(Val8(vec4<f32>(LANE_NEG), vec4<f32>(LANE_NEG)), Val8(vec4<f32>(0.0), vec4<f32>(0.0)));
-    for (var j0 = 0u; j0 < p.nk; j0 += 16u) {
+    for (var j0 = 0u; j0 < p.nk; j0 += 32u) {
         st = mha_wide_tile(j0, st, r, lane, s, hd);
     }
     mha_wide_put(r.o_a.x, r.live_a.x, st.l.a.x); mha_wide_put(r.o_a.y, r.live_a.y, st.l.a.y);
