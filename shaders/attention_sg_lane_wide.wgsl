@@ -44,33 +44,56 @@ fn tile_fix(s: Tile8, flags: u32, rf: RowFlags) -> Tile8 {
                  key_mask(val8_mul(s.s6, sc), flags, 6u, rf), key_mask(val8_mul(s.s7, sc), flags, 7u, rf));
 }
 
-// The 16 keys from j0 (lane i loads keys j0 + i and j0 + 8 + i) folded
-// into the lane's rows: each query vec4 read serves 16 keys, each output
-// vec4 is read and written once.
+// Out · a + the four 8-key groups' P·V at vec4 c of the lane's 8 rows.
+fn pv_fold(rw: Rows, c: u32, alpha: Val8, v0: VM, v1: VM, v2: VM, v3: VM, p0: PM, p1: PM, p2: PM, p3: PM) {
+    out_fold(rw.live_a.x, rw.base_a.x + c, alpha.a.x, pv_a(v0, p0, 0u) + pv_a(v1, p1, 0u) + pv_a(v2, p2, 0u) + pv_a(v3, p3, 0u));
+    out_fold(rw.live_a.y, rw.base_a.y + c, alpha.a.y, pv_a(v0, p0, 1u) + pv_a(v1, p1, 1u) + pv_a(v2, p2, 1u) + pv_a(v3, p3, 1u));
+    out_fold(rw.live_a.z, rw.base_a.z + c, alpha.a.z, pv_a(v0, p0, 2u) + pv_a(v1, p1, 2u) + pv_a(v2, p2, 2u) + pv_a(v3, p3, 2u));
+    out_fold(rw.live_a.w, rw.base_a.w + c, alpha.a.w, pv_a(v0, p0, 3u) + pv_a(v1, p1, 3u) + pv_a(v2, p2, 3u) + pv_a(v3, p3, 3u));
+    out_fold(rw.live_b.x, rw.base_b.x + c, alpha.b.x, pv_b(v0, p0, 0u) + pv_b(v1, p1, 0u) + pv_b(v2, p2, 0u) + pv_b(v3, p3, 0u));
+    out_fold(rw.live_b.y, rw.base_b.y + c, alpha.b.y, pv_b(v0, p0, 1u) + pv_b(v1, p1, 1u) + pv_b(v2, p2, 1u) + pv_b(v3, p3, 1u));
+    out_fold(rw.live_b.z, rw.base_b.z + c, alpha.b.z, pv_b(v0, p0, 2u) + pv_b(v1, p1, 2u) + pv_b(v2, p2, 2u) + pv_b(v3, p3, 2u));
+    out_fold(rw.live_b.w, rw.base_b.w + c, alpha.b.w, pv_b(v0, p0, 3u) + pv_b(v1, p1, 3u) + pv_b(v2, p2, 3u) + pv_b(v3, p3, 3u));
+}
+
+// The 32 keys from j0 (lane i loads keys j0 + i, + 8, + 16 and + 24)
+// folded into the lane's rows: each query vec4 read serves 32 keys, each
+// output vec4 is read and written once (16-key tiles: 973 ms against ... at
+// the π0.5 prefill).
 fn wide_tile(own: bool, j0: u32, st: Run, rw: Rows, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Run {
     let k0 = key_ref(own, j0 + lane, kvh, n_view);
     let k1 = key_ref(own, j0 + 8u + lane, kvh, n_view);
-    var s = Tile8();
-    var t = Tile8();
+    let k2 = key_ref(own, j0 + 16u + lane, kvh, n_view);
+    let k3 = key_ref(own, j0 + 24u + lane, kvh, n_view);
+    var s0 = Tile8();
+    var s1 = Tile8();
+    var s2 = Tile8();
+    var s3 = Tile8();
     for (var c = 0u; c < HC; c++) {
         let qa = q4_at(rw.base_a, rw.rope_a, c);
         let qb = q4_at(rw.base_b, rw.rope_b, c);
-        s = tile_add(s, qa, qb, k_at(own, k0, c));
-        t = tile_add(t, qa, qb, k_at(own, k1, c));
+        s0 = tile_add(s0, qa, qb, k_at(own, k0, c));
+        s1 = tile_add(s1, qa, qb, k_at(own, k1, c));
+        s2 = tile_add(s2, qa, qb, k_at(own, k2, c));
+        s3 = tile_add(s3, qa, qb, k_at(own, k3, c));
     }
-    let s0 = lane_softmax(st.m, st.l, tile_fix(s, k0.flags, rf));
-    let s1 = lane_softmax(s0.m, s0.l, tile_fix(t, k1.flags, rf));
-    // The first tile's outputs and probabilities rescaled to the second's max.
-    let alpha = val8_mul(s0.alpha, s1.alpha);
-    let p0 = p_rows(tile_mul(s0.p, s1.alpha));
-    let p1 = p_rows(s1.p);
+    let f0 = lane_softmax(st.m, st.l, tile_fix(s0, k0.flags, rf));
+    let f1 = lane_softmax(f0.m, f0.l, tile_fix(s1, k1.flags, rf));
+    let f2 = lane_softmax(f1.m, f1.l, tile_fix(s2, k2.flags, rf));
+    let f3 = lane_softmax(f2.m, f2.l, tile_fix(s3, k3.flags, rf));
+    // Every group's probabilities (and the outputs so far) rescaled to the last max.
+    let a2 = val8_mul(f2.alpha, f3.alpha);
+    let a1 = val8_mul(f1.alpha, a2);
+    let alpha = val8_mul(f0.alpha, a1);
+    let p0 = p_rows(tile_mul(f0.p, a1));
+    let p1 = p_rows(tile_mul(f1.p, a2));
+    let p2 = p_rows(tile_mul(f2.p, f3.alpha));
+    let p3 = p_rows(f3.p);
     for (var c = 0u; c < 2u * HC; c++) {
-        let v = v_cast(lane_load(own, true, k0.v + c));
-        let u = v_cast(lane_load(own, true, k1.v + c));
-        pv4(rw.base_a, rw.live_a, c, alpha.a, v, p0.a_lo, p0.a_hi, u, p1.a_lo, p1.a_hi);
-        pv4(rw.base_b, rw.live_b, c, alpha.b, v, p0.b_lo, p0.b_hi, u, p1.b_lo, p1.b_hi);
+        pv_fold(rw, c, alpha, v_cast(lane_load(own, true, k0.v + c)), v_cast(lane_load(own, true, k1.v + c)),
+                v_cast(lane_load(own, true, k2.v + c)), v_cast(lane_load(own, true, k3.v + c)), p0, p1, p2, p3);
     }
-    return Run(s1.m, s1.l);
+    return Run(f3.m, f3.l);
 }
 
 // Row r of the KV head: its output over its sum, its log-sum-exp (NEG_INF
@@ -115,10 +138,10 @@ fn attention_sg_lane_wide(
     wide_zero(w4); wide_zero(w5); wide_zero(w6); wide_zero(w7);
     let n = Val8(vec4<f32>(NEG_INF), vec4<f32>(NEG_INF));
     var st = Run(n, Val8(vec4<f32>(0.0), vec4<f32>(0.0)));
-    for (var j0 = 0u; j0 < n_view; j0 += 16u) {
+    for (var j0 = 0u; j0 < n_view; j0 += 32u) {
         st = wide_tile(false, j0, st, rw, rf, lane, kvh, n_view);
     }
-    for (var j0 = 0u; j0 < p.nq; j0 += 16u) {
+    for (var j0 = 0u; j0 < p.nq; j0 += 32u) {
         st = wide_tile(true, j0, st, rw, rf, lane, kvh, n_view);
     }
     wide_put(w0, r0, kvh, st.m.a.x, st.l.a.x);

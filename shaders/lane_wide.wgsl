@@ -1,7 +1,7 @@
 // The P·V half of the one-softmax-per-lane kernels that walk the head a
 // vec4 at a time (attention_sg_lane_wide.wgsl, mha_lane_wide.wgsl): a
 // lane's 8 rows keep their running output in `out` (the including module's
-// binding, vec4s), and each tile of 16 keys (lane i holding keys i and 8 + i)
+// binding, vec4s), and each tile of 32 keys (lane i holding keys i, 8 + i, 16 + i and 24 + i)
 // is folded in with one read and one write of each output vec4. Appended
 // after lane.wgsl.
 
@@ -28,19 +28,15 @@ fn p_rows(p: Tile8) -> PM {
               transpose(mat4x4<f32>(p.s0.b, p.s1.b, p.s2.b, p.s3.b)), transpose(mat4x4<f32>(p.s4.b, p.s5.b, p.s6.b, p.s7.b)));
 }
 
-// out·a + both tiles' P·V at one vec4 of a row (which must exist).
-fn pv_row(live: bool, at: u32, a: f32, v: VM, w_lo: vec4<f32>, w_hi: vec4<f32>, u: VM, x_lo: vec4<f32>, x_hi: vec4<f32>) {
-    if (!live) { return; }
-    out[at] = out[at] * a + v.lo * w_lo + v.hi * w_hi + u.lo * x_lo + u.hi * x_hi;
-}
+// Row t (0–3) of a half's share of one 8-key group's P·V: the 8 keys' V
+// vec4s weighted by the row's probabilities.
+fn pv_a(v: VM, pm: PM, t: u32) -> vec4<f32> { return v.lo * pm.a_lo[t] + v.hi * pm.a_hi[t]; }
+fn pv_b(v: VM, pm: PM, t: u32) -> vec4<f32> { return v.lo * pm.b_lo[t] + v.hi * pm.b_hi[t]; }
 
-// Four rows (their out bases, which exist) at vec4 c.
-fn pv4(base: vec4<u32>, live: vec4<bool>, c: u32, a: vec4<f32>, v: VM, w_lo: mat4x4<f32>, w_hi: mat4x4<f32>,
-       u: VM, x_lo: mat4x4<f32>, x_hi: mat4x4<f32>) {
-    pv_row(live.x, base.x + c, a.x, v, w_lo[0], w_hi[0], u, x_lo[0], x_hi[0]);
-    pv_row(live.y, base.y + c, a.y, v, w_lo[1], w_hi[1], u, x_lo[1], x_hi[1]);
-    pv_row(live.z, base.z + c, a.z, v, w_lo[2], w_hi[2], u, x_lo[2], x_hi[2]);
-    pv_row(live.w, base.w + c, a.w, v, w_lo[3], w_hi[3], u, x_lo[3], x_hi[3]);
+// out·a + a tile's P·V at one vec4 of a row, where the row exists.
+fn out_fold(live: bool, at: u32, a: f32, add: vec4<f32>) {
+    if (!live) { return; }
+    out[at] = out[at] * a + add;
 }
 
 // A lane's running max and sum per row.

@@ -9,9 +9,10 @@
 // reaching every lane by subgroupBroadcast — except that nothing of a head
 // vector is held whole (attention_sg_lane_wide.wgsl says why): the head is
 // walked a vec4 at a time, the queries read from q, the running outputs kept
-// in their own place in `out`. Tiles are 16 keys (lane i loads keys j0 + i
-// and j0 + 8 + i), so each query vec4 read and each output vec4 written
-// serves 16 keys. One pipeline for every head dim (the loop bound is p.dh).
+// in their own place in `out`. Tiles are 32 keys (lane i loads keys j0 + i,
+// + 8, + 16 and + 24), so each query vec4 read and each output vec4 written
+// serves 32 keys (twice the 16 of a first version: 21.1 against 14.4
+// GFLOP/s at SigLIP's dh 72 on lavapipe). One pipeline for every head dim (the loop bound is p.dh).
 
 // A lane's 8 queries: where each one's q row and out row start (vec4s, at
 // the head), and whether it exists (rows past nq repeat the last query:
@@ -82,16 +83,6 @@ fn mha_fix(s: Tile8, ok: bool) -> Tile8 {
 // even at probability 0.
 fn mha_val(key: MKey, c: u32) -> VM {
     return v_cast(select(vec4<f32>(0.0), v[key.v + c], key.ok));
-}
-
-// Row t (0–3) of a half's share of one 8-key group's P·V: the 8 keys' V
-// vec4s weighted by the row's probabilities.
-fn pv_a(v: VM, pm: PM, t: u32) -> vec4<f32> { return v.lo * pm.a_lo[t] + v.hi * pm.a_hi[t]; }
-fn pv_b(v: VM, pm: PM, t: u32) -> vec4<f32> { return v.lo * pm.b_lo[t] + v.hi * pm.b_hi[t]; }
-
-fn out_fold(live: bool, at: u32, a: f32, add: vec4<f32>) {
-    if (!live) { return; }
-    out[at] = out[at] * a + add;
 }
 
 // The 32 keys from j0 of segment s (lane i loads keys j0 + i, + 8, + 16,
