@@ -78,20 +78,28 @@ fn stats_tile(own: bool, j0: u32, lane: u32, n_view: u32) -> Val8 {
     let jl = j0 + 8u * lane;
     for (var kvh = 0u; kvh < p.nkv; kvh++) {
         let kk = stats_keys(own, jl, kvh, n_view);
-        for (var r0 = 0u; r0 < n_rows; r0 += 16u) {
+        for (var r0 = 0u; r0 < n_rows; r0 += 32u) {
             let r = r0 + lane;
             let w0 = wide_row(r, kvh, n_view);
             let w1 = wide_row(r + 8u, kvh, n_view);
-            var s = Tile8();
-            var t = Tile8();
+            let w2 = wide_row(r + 16u, kvh, n_view);
+            let w3 = wide_row(r + 24u, kvh, n_view);
+            var s0 = Tile8();
+            var s1 = Tile8();
+            var s2 = Tile8();
+            var s3 = Tile8();
             for (var c = 0u; c < HC; c++) {
                 let ka = k4_at(own, kk.k_a, kk.pr_a, c);
                 let kb = k4_at(own, kk.k_b, kk.pr_b, c);
-                s = tile_add(s, ka, kb, q_at(w0.base, w0.pr, c));
-                t = tile_add(t, ka, kb, q_at(w1.base, w1.pr, c));
+                s0 = tile_add(s0, ka, kb, q_at(w0.base, w0.pr, c));
+                s1 = tile_add(s1, ka, kb, q_at(w1.base, w1.pr, c));
+                s2 = tile_add(s2, ka, kb, q_at(w2.base, w2.pr, c));
+                s3 = tile_add(s3, ka, kb, q_at(w3.base, w3.pr, c));
             }
-            total = val8_add(total, tile_p(s, row_lse(w0, r, kvh), row_flags(w0), kk));
-            total = val8_add(total, tile_p(t, row_lse(w1, r + 8u, kvh), row_flags(w1), kk));
+            total = val8_add(total, tile_p(s0, row_lse(w0, r, kvh), row_flags(w0), kk));
+            total = val8_add(total, tile_p(s1, row_lse(w1, r + 8u, kvh), row_flags(w1), kk));
+            total = val8_add(total, tile_p(s2, row_lse(w2, r + 16u, kvh), row_flags(w2), kk));
+            total = val8_add(total, tile_p(s3, row_lse(w3, r + 24u, kvh), row_flags(w3), kk));
         }
     }
     return total;
