@@ -37,6 +37,17 @@ fn main() {
             fused: true,
             masked: false,
         },
+        // The `mid` preset's SigLIP: 4 heads of 64.
+        Shape {
+            name: "siglip-mid",
+            segments: 3,
+            nq: 256,
+            nk: 256,
+            heads: 4,
+            dh: 64,
+            fused: true,
+            masked: false,
+        },
         // openpi's tiny config: 2 heads of 16 (the lane version's size).
         Shape {
             name: "siglip-openpi-tiny",
