@@ -27,7 +27,7 @@
 // file + attention_sg.wgsl + attention_sg_main.wgsl (`sg`, `sg-split`: the
 // PV_GROUP override), attention_sg_free.wgsl (`sg-free`, head dims ≤ 32, no
 // barrier in the key loop), attention_sg_lane.wgsl (`sg-lane`, head dims
-// ≤ 64, one softmax per lane) or attention_sg_stats.wgsl (16 rows per
+// ≤ 32, one softmax per lane; wider ones attention_sg_lane_wide.wgsl) or attention_sg_stats.wgsl (16 rows per
 // workgroup, no per-lane redundant loads; see attention_sg.wgsl).
 //
 // Bindings:

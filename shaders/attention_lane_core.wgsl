@@ -2,7 +2,8 @@
 // dims up to 64: appended to attention_common.wgsl, attention_sg.wgsl,
 // lane.wgsl and attention_lane_key.wgsl, and followed by
 // attention_sg_lane.wgsl (the attention) or attention_sg_lane_stats.wgsl
-// (the ā statistics). Head dims over 64 run attention_sg_lane_wide.wgsl.
+// (the ā statistics). The host sends it head dims up to its
+// LANE_MAX_HEAD_DIM (32); wider ones run attention_sg_lane_wide.wgsl.
 
 // Vec4s in half a head vector (dh/8), 1…8: set by the host.
 override HC: u32 = 2u;

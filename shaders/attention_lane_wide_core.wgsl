@@ -1,4 +1,4 @@
-// The one-softmax-per-lane attention for head dims over 64: what its
+// The one-softmax-per-lane attention for head dims over 32 (up to 256): what its
 // attention (attention_sg_lane_wide.wgsl) and statistics
 // (attention_sg_lane_wide_stats.wgsl) passes share. Appended to
 // attention_common.wgsl, attention_sg.wgsl, lane.wgsl and

@@ -2,7 +2,7 @@
 // the `attention_sg_lane` entry, appended to attention_common.wgsl (what it
 // computes, the bindings), attention_sg.wgsl (why lavapipe wants this shape),
 // lane.wgsl, attention_lane_key.wgsl and attention_lane_core.wgsl (head
-// dims up to 64), and followed by
+// dims up to 64; the host sends it those up to 32), and followed by
 // attention_lane_core_out.wgsl (head_store). attention_sg_lane_wide.wgsl
 // runs larger head dims.
 //

@@ -1,4 +1,4 @@
-// Attention statistics ā, one lane per 8 keys, for head dims up to 64: the
+// Attention statistics ā, one lane per 8 keys, for head dims up to 64 (the host's: up to 32): the
 // stats_tile of the `attention_stats_lane` entry, appended to
 // attention_common.wgsl (what ā is, the bindings), attention_sg.wgsl,
 // lane.wgsl, attention_lane_key.wgsl and attention_lane_core.wgsl, and

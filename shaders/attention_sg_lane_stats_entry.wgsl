@@ -1,6 +1,6 @@
 // The entry of both one-lane-per-8-keys statistics passes,
 // `attention_stats_lane`: appended after attention_sg_lane_stats.wgsl (head
-// dims up to 64) or attention_sg_lane_wide_stats.wgsl (over 64), whichever
+// dims up to 32) or attention_sg_lane_wide_stats.wgsl (over 32), whichever
 // defines stats_tile, the lane's 8 keys' sums over a tile's rows. One
 // workgroup per 64 keys: view tiles first (p.view_tiles of them; those past
 // the view's length return at once), then own-token tiles. WGSL lets

@@ -1,4 +1,4 @@
-// Attention over a read view, one softmax per lane, for head dims over 64
+// Attention over a read view, one softmax per lane, for head dims over 32
 // (up to 256): the `attention_sg_lane_wide` entry, appended to
 // attention_common.wgsl, attention_sg.wgsl, lane.wgsl, attention_lane_key.wgsl,
 // attention_lane_wide_core.wgsl and lane_wide.wgsl (the P·V).

@@ -1,4 +1,4 @@
-// Attention statistics ā for head dims over 64, one lane per 8 keys: the
+// Attention statistics ā for head dims over 32, one lane per 8 keys: the
 // stats_tile of the `attention_stats_lane` entry, appended to
 // attention_common.wgsl (what ā is, the bindings), attention_sg.wgsl,
 // lane.wgsl, attention_lane_key.wgsl and attention_lane_wide_core.wgsl, and
@@ -8,10 +8,11 @@
 // attention_sg_lane_stats.wgsl with the roles of attention_sg_lane_wide.wgsl
 // swapped: one subgroup per tile of 64 keys (view entries, then own tokens:
 // one workgroup owns each key, so no atomics), lane i owning keys 8i…8i+7.
-// Per tile of 16 query rows of a KV head lane i loads rows r0 + i and
-// r0 + 8 + i; the head is walked a vec4 at a time, the lane's 8 keys read
-// and roped there, the rows' vec4 broadcast, so each key vec4 read serves
-// 16 rows. Each lane adds exp(s − lse) of the 16 rows to its 8 keys' sums.
+// Per tile of 32 query rows of a KV head lane i loads rows r0 + i, + 8,
+// + 16 and + 24; the head is walked a vec4 at a time, the lane's 8 keys
+// read and roped there, the rows' vec4 broadcast, so each key vec4 read
+// serves 32 rows (16 rows a tile took ~1.7× as long at the π0.5 prefill,
+// 64 rows ~1.25×). Each lane adds exp(s − lse) of the rows to its 8 keys' sums.
 
 // A lane's 8 keys: where each starts in K, its rope row, its flags
 // (lane_key's: bit 0 exists, bit 1 an own token the state token may not

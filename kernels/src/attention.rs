@@ -29,14 +29,14 @@
 //!   keeps an online softmax of its own over an eighth of the keys, its P·V
 //!   fed from its own lanes by `subgroupBroadcast`, and the eight are merged
 //!   once at the end;
-//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 64;
+//! - `SubgroupLane` (`attention_sg_lane.wgsl`, head dims ≤ 32;
 //!   `attention_sg_lane_wide.wgsl` up to 256; larger ones run
 //!   `SubgroupSplit`): one subgroup per workgroup, each lane a plain
 //!   online softmax over 8 rows of its own; per tile of 8 keys each lane
 //!   loads one key and the tile reaches every lane by `subgroupBroadcast`.
 //!   No barrier, no workgroup memory, no cross-lane reduction; each loaded
-//!   value feeds 64 rows. Up to dh 64 the rows' queries and outputs sit in
-//!   registers; over it the head is walked a vec4 at a time, queries roped
+//!   value feeds 64 rows. Up to dh 32 the rows' queries and outputs sit in
+//!   registers; over it the head is walked a vec4 at a time over 32-key tiles, queries roped
 //!   as they are read and outputs kept in `out` (see [`LANE_MAX_HEAD_DIM`]);
 //!   its statistics pass likewise. The default on lavapipe;
 //! - `Portable` (`attention.wgsl` / `attention_stats.wgsl`): everything else
@@ -78,13 +78,15 @@ pub const FREE_MAX_HEAD_DIM: usize = 32;
 
 /// The largest head dim `SubgroupLane` runs with the head vectors of its
 /// rows in registers (`attention_lane_core.wgsl`, written for up to 8 vec4s
-/// a half). At dh 64 it is the faster layout but the slower to build: the
-/// `mid` prefill attention on lavapipe takes 9.2 ms against the wide
-/// layout's 17.8, and a `mid` d2vla slow call 691 ms against 1450 (one run
-/// each, back to back), but lavapipe compiles each of its dh-64 pipelines
-/// for tens of seconds (`mid`'s warm-up with Mesa's shader cache off: 146 s
-/// against 50 s). The call wins.
-pub const LANE_MAX_HEAD_DIM: usize = 64;
+/// a half). Above it the wide layout runs, which lavapipe compiles 4× faster.
+/// At dh 64 the wide layout with 32-key tiles is as fast as the registers
+/// one: `mid`'s prefill attention 20.5–21.3 ms against 19.2–20.0, with ā
+/// 31–37 ms against 26–28, but the bench's pipelines compile in 26–31 s
+/// against 110–114 s with Mesa's shader cache off (alternating runs of
+/// `cargo bench --bench attention -- sg-lane/mid/prefill/ratio0.7`). With
+/// 16-key tiles the wide layout was half as fast at dh 64 (17.8 ms against
+/// 9.2 in another run), and dh 64 stayed here.
+pub const LANE_MAX_HEAD_DIM: usize = 32;
 
 /// The largest head dim `SubgroupLane` runs itself, those over
 /// [`LANE_MAX_HEAD_DIM`] with `attention_sg_lane_wide.wgsl` and

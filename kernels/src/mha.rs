@@ -410,7 +410,11 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         v_stride: u32_of(a.v_stride / unit)?,
         o_stride: u32_of(a.out_stride / unit)?,
         slices: u32_of(if lane || wide { 1 } else { t.slices })?,
-        slice: u32_of(if lane || wide { a.head_dim / 4 } else { t.slice })?,
+        slice: u32_of(if lane || wide {
+            a.head_dim / 4
+        } else {
+            t.slice
+        })?,
         _pad: [0; 2],
         q_off,
         k_off,

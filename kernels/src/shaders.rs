@@ -272,7 +272,7 @@ pub const ATTENTION_SG_LANE: Shader = Shader {
     needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
-/// `ATTENTION_SG_LANE` for head dims over 64 (up to 256): the head walked a
+/// `ATTENTION_SG_LANE` for head dims over 32 (up to 256): the head walked a
 /// vec4 at a time.
 pub const ATTENTION_SG_LANE_WIDE: Shader = Shader {
     name: "attention_sg_lane_wide",
@@ -304,7 +304,7 @@ pub const ATTENTION_STATS_LANE: Shader = Shader {
     needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
-/// `ATTENTION_STATS_LANE` for head dims over 64 (up to 256).
+/// `ATTENTION_STATS_LANE` for head dims over 32 (up to 256).
 pub const ATTENTION_STATS_LANE_WIDE: Shader = Shader {
     name: "attention_stats_lane_wide",
     files: &[
