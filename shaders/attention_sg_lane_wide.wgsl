@@ -44,18 +44,6 @@ fn tile_fix(s: Tile8, flags: u32, rf: RowFlags) -> Tile8 {
                  key_mask(val8_mul(s.s6, sc), flags, 6u, rf), key_mask(val8_mul(s.s7, sc), flags, 7u, rf));
 }
 
-// Out · a + the four 8-key groups' P·V at vec4 c of the lane's 8 rows.
-fn pv_fold(rw: Rows, c: u32, alpha: Val8, v0: VM, v1: VM, v2: VM, v3: VM, p0: PM, p1: PM, p2: PM, p3: PM) {
-    out_fold(rw.live_a.x, rw.base_a.x + c, alpha.a.x, pv_a(v0, p0, 0u) + pv_a(v1, p1, 0u) + pv_a(v2, p2, 0u) + pv_a(v3, p3, 0u));
-    out_fold(rw.live_a.y, rw.base_a.y + c, alpha.a.y, pv_a(v0, p0, 1u) + pv_a(v1, p1, 1u) + pv_a(v2, p2, 1u) + pv_a(v3, p3, 1u));
-    out_fold(rw.live_a.z, rw.base_a.z + c, alpha.a.z, pv_a(v0, p0, 2u) + pv_a(v1, p1, 2u) + pv_a(v2, p2, 2u) + pv_a(v3, p3, 2u));
-    out_fold(rw.live_a.w, rw.base_a.w + c, alpha.a.w, pv_a(v0, p0, 3u) + pv_a(v1, p1, 3u) + pv_a(v2, p2, 3u) + pv_a(v3, p3, 3u));
-    out_fold(rw.live_b.x, rw.base_b.x + c, alpha.b.x, pv_b(v0, p0, 0u) + pv_b(v1, p1, 0u) + pv_b(v2, p2, 0u) + pv_b(v3, p3, 0u));
-    out_fold(rw.live_b.y, rw.base_b.y + c, alpha.b.y, pv_b(v0, p0, 1u) + pv_b(v1, p1, 1u) + pv_b(v2, p2, 1u) + pv_b(v3, p3, 1u));
-    out_fold(rw.live_b.z, rw.base_b.z + c, alpha.b.z, pv_b(v0, p0, 2u) + pv_b(v1, p1, 2u) + pv_b(v2, p2, 2u) + pv_b(v3, p3, 2u));
-    out_fold(rw.live_b.w, rw.base_b.w + c, alpha.b.w, pv_b(v0, p0, 3u) + pv_b(v1, p1, 3u) + pv_b(v2, p2, 3u) + pv_b(v3, p3, 3u));
-}
-
 // The 32 keys from j0 (lane i loads keys j0 + i, + 8, + 16 and + 24)
 // folded into the lane's rows: each query vec4 read serves 32 keys, each
 // output vec4 is read and written once (16-key tiles: 973 ms against ... at
@@ -90,7 +78,7 @@ fn wide_tile(own: bool, j0: u32, st: Run, rw: Rows, rf: RowFlags, lane: u32, kvh
     let p2 = p_rows(tile_mul(f2.p, f3.alpha));
     let p3 = p_rows(f3.p);
     for (var c = 0u; c < 2u * HC; c++) {
-        pv_fold(rw, c, alpha, v_cast(lane_load(own, true, k0.v + c)), v_cast(lane_load(own, true, k1.v + c)),
+        pv_fold(rw.base_a, rw.base_b, rw.live_a, rw.live_b, c, alpha, v_cast(lane_load(own, true, k0.v + c)), v_cast(lane_load(own, true, k1.v + c)),
                 v_cast(lane_load(own, true, k2.v + c)), v_cast(lane_load(own, true, k3.v + c)), p0, p1, p2, p3);
     }
     return Run(f3.m, f3.l);

@@ -39,5 +39,19 @@ fn out_fold(live: bool, at: u32, a: f32, add: vec4<f32>) {
     out[at] = out[at] * a + add;
 }
 
+// Out · a + a tile's four 8-key groups' P·V at vec4 c of the lane's 8 rows
+// (output bases at_a, at_b; live where the row exists).
+fn pv_fold(at_a: vec4<u32>, at_b: vec4<u32>, live_a: vec4<bool>, live_b: vec4<bool>, c: u32, alpha: Val8,
+           v0: VM, v1: VM, v2: VM, v3: VM, p0: PM, p1: PM, p2: PM, p3: PM) {
+    out_fold(live_a.x, at_a.x + c, alpha.a.x, pv_a(v0, p0, 0u) + pv_a(v1, p1, 0u) + pv_a(v2, p2, 0u) + pv_a(v3, p3, 0u));
+    out_fold(live_a.y, at_a.y + c, alpha.a.y, pv_a(v0, p0, 1u) + pv_a(v1, p1, 1u) + pv_a(v2, p2, 1u) + pv_a(v3, p3, 1u));
+    out_fold(live_a.z, at_a.z + c, alpha.a.z, pv_a(v0, p0, 2u) + pv_a(v1, p1, 2u) + pv_a(v2, p2, 2u) + pv_a(v3, p3, 2u));
+    out_fold(live_a.w, at_a.w + c, alpha.a.w, pv_a(v0, p0, 3u) + pv_a(v1, p1, 3u) + pv_a(v2, p2, 3u) + pv_a(v3, p3, 3u));
+    out_fold(live_b.x, at_b.x + c, alpha.b.x, pv_b(v0, p0, 0u) + pv_b(v1, p1, 0u) + pv_b(v2, p2, 0u) + pv_b(v3, p3, 0u));
+    out_fold(live_b.y, at_b.y + c, alpha.b.y, pv_b(v0, p0, 1u) + pv_b(v1, p1, 1u) + pv_b(v2, p2, 1u) + pv_b(v3, p3, 1u));
+    out_fold(live_b.z, at_b.z + c, alpha.b.z, pv_b(v0, p0, 2u) + pv_b(v1, p1, 2u) + pv_b(v2, p2, 2u) + pv_b(v3, p3, 2u));
+    out_fold(live_b.w, at_b.w + c, alpha.b.w, pv_b(v0, p0, 3u) + pv_b(v1, p1, 3u) + pv_b(v2, p2, 3u) + pv_b(v3, p3, 3u));
+}
+
 // A lane's running max and sum per row.
 struct Run { m: Val8, l: Val8 }

@@ -118,18 +118,8 @@ fn mha_wide_tile(j0: u32, st: Run, r: MRows, lane: u32, s: u32, hd: u32) -> Run 
     let p2 = p_rows(tile_mul(f2.p, a3));
     let p3 = p_rows(f3.p);
     for (var c = 0u; c < p.dh; c++) {
-        let v0 = mha_val(k0, c);
-        let v1 = mha_val(k1, c);
-        let v2 = mha_val(k2, c);
-        let v3 = mha_val(k3, c);
-        out_fold(r.live_a.x, r.o_a.x + c, alpha.a.x, pv_a(v0, p0, 0u) + pv_a(v1, p1, 0u) + pv_a(v2, p2, 0u) + pv_a(v3, p3, 0u));
-        out_fold(r.live_a.y, r.o_a.y + c, alpha.a.y, pv_a(v0, p0, 1u) + pv_a(v1, p1, 1u) + pv_a(v2, p2, 1u) + pv_a(v3, p3, 1u));
-        out_fold(r.live_a.z, r.o_a.z + c, alpha.a.z, pv_a(v0, p0, 2u) + pv_a(v1, p1, 2u) + pv_a(v2, p2, 2u) + pv_a(v3, p3, 2u));
-        out_fold(r.live_a.w, r.o_a.w + c, alpha.a.w, pv_a(v0, p0, 3u) + pv_a(v1, p1, 3u) + pv_a(v2, p2, 3u) + pv_a(v3, p3, 3u));
-        out_fold(r.live_b.x, r.o_b.x + c, alpha.b.x, pv_b(v0, p0, 0u) + pv_b(v1, p1, 0u) + pv_b(v2, p2, 0u) + pv_b(v3, p3, 0u));
-        out_fold(r.live_b.y, r.o_b.y + c, alpha.b.y, pv_b(v0, p0, 1u) + pv_b(v1, p1, 1u) + pv_b(v2, p2, 1u) + pv_b(v3, p3, 1u));
-        out_fold(r.live_b.z, r.o_b.z + c, alpha.b.z, pv_b(v0, p0, 2u) + pv_b(v1, p1, 2u) + pv_b(v2, p2, 2u) + pv_b(v3, p3, 2u));
-        out_fold(r.live_b.w, r.o_b.w + c, alpha.b.w, pv_b(v0, p0, 3u) + pv_b(v1, p1, 3u) + pv_b(v2, p2, 3u) + pv_b(v3, p3, 3u));
+        pv_fold(r.o_a, r.o_b, r.live_a, r.live_b, c, alpha, mha_val(k0, c), mha_val(k1, c), mha_val(k2, c), mha_val(k3, c),
+                p0, p1, p2, p3);
     }
     return Run(f3.m, f3.l);
 }
