@@ -8,9 +8,9 @@
 // reaching every lane by subgroupBroadcast — except that nothing of a row's
 // head vector stays in registers. The head is walked a vec4 at a time in a
 // loop, the query read from q and roped as it is read, the running output
-// kept in the row's own place in `out`; tiles are 16 keys (lane i loads keys
-// j0 + i and j0 + 8 + i), so each query vec4 read and each output vec4
-// written serves 16 keys. Held whole in registers (8 rows × 64 vec4s of
+// kept in the row's own place in `out`; tiles are 32 keys (lane i loads keys
+// j0 + i, + 8, + 16 and + 24), so each query vec4 read and each output vec4
+// written serves 32 keys. Held whole in registers (8 rows × 64 vec4s of
 // query and output at dh 256) the head leaves LLVM minutes of compiling for
 // a body that spills anyway, and private arrays indexed in a loop are worse.
 

@@ -1,9 +1,9 @@
 // The P·V half of the one-softmax-per-lane kernels that walk the head a
 // vec4 at a time (attention_sg_lane_wide.wgsl, mha_lane_wide.wgsl): a
 // lane's 8 rows keep their running output in `out` (the including module's
-// binding, vec4s), and each tile of 32 keys (lane i holding keys i, 8 + i, 16 + i and 24 + i)
-// is folded in with one read and one write of each output vec4. Appended
-// after lane.wgsl.
+// binding, vec4s), and each tile of 32 keys (lane i holding keys i, 8 + i,
+// 16 + i and 24 + i) is folded in with one read and one write of each
+// output vec4. Appended after lane.wgsl.
 
 fn tile_mul(t: Tile8, x: Val8) -> Tile8 {
     return Tile8(val8_mul(t.s0, x), val8_mul(t.s1, x), val8_mul(t.s2, x), val8_mul(t.s3, x),

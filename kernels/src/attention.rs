@@ -36,8 +36,9 @@
 //!   loads one key and the tile reaches every lane by `subgroupBroadcast`.
 //!   No barrier, no workgroup memory, no cross-lane reduction; each loaded
 //!   value feeds 64 rows. Up to dh 32 the rows' queries and outputs sit in
-//!   registers; over it the head is walked a vec4 at a time over 32-key tiles, queries roped
-//!   as they are read and outputs kept in `out` (see [`LANE_MAX_HEAD_DIM`]);
+//!   registers; over it the head is walked a vec4 at a time over 32-key
+//!   tiles, queries roped as they are read and outputs kept in `out` (see
+//!   [`LANE_MAX_HEAD_DIM`]);
 //!   its statistics pass likewise. The default on lavapipe;
 //! - `Portable` (`attention.wgsl` / `attention_stats.wgsl`): everything else
 //!   (GL, hardware). 8 query rows per workgroup, scores in workgroup memory.
@@ -78,14 +79,14 @@ pub const FREE_MAX_HEAD_DIM: usize = 32;
 
 /// The largest head dim `SubgroupLane` runs with the head vectors of its
 /// rows in registers (`attention_lane_core.wgsl`, written for up to 8 vec4s
-/// a half). Above it the wide layout runs, which lavapipe compiles 4× faster.
-/// At dh 64 the wide layout with 32-key tiles is as fast as the registers
-/// one: `mid`'s prefill attention 20.5–21.3 ms against 19.2–20.0, with ā
-/// 31–37 ms against 26–28, but the bench's pipelines compile in 26–31 s
-/// against 110–114 s with Mesa's shader cache off (alternating runs of
-/// `cargo bench --bench attention -- sg-lane/mid/prefill/ratio0.7`). With
-/// 16-key tiles the wide layout was half as fast at dh 64 (17.8 ms against
-/// 9.2 in another run), and dh 64 stayed here.
+/// a half); wider heads run the wide layout. At dh 64 the wide layout (32-key
+/// tiles) is about as fast and lavapipe compiles it 4× faster: `mid`'s
+/// prefill attention 20.5–21.3 ms against 19.2–20.0 (with ā 31–37 ms
+/// against 26–28), its pipelines built in 26–31 s against 110–114 s with
+/// Mesa's shader cache off (alternating runs of `cargo bench --bench
+/// attention -- sg-lane/mid/prefill/ratio0.7`). With the earlier 16-key
+/// tiles the wide layout was half as fast there, and dh 64 stayed in
+/// registers.
 pub const LANE_MAX_HEAD_DIM: usize = 32;
 
 /// The largest head dim `SubgroupLane` runs itself, those over

@@ -395,6 +395,8 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
     let lane_ok = k.variants().mha.lane && t.vec4;
     let lane = lane_ok && a.head_dim <= 4 * LANE_MAX_VEC4;
     let wide = lane_ok && !lane && a.head_dim <= 4 * LANE_WIDE_MAX_VEC4;
+    // Both lane versions cover the whole head in one workgroup: no d-slices.
+    let whole_head = lane || wide;
     let mut slots = SlotTable::default();
     let q_off = slots.encode(OP, "q offset", a.q_offset, unit)?;
     let k_off = slots.encode(OP, "k offset", a.k_offset, unit)?;
@@ -409,12 +411,8 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         k_stride: u32_of(a.k_stride / unit)?,
         v_stride: u32_of(a.v_stride / unit)?,
         o_stride: u32_of(a.out_stride / unit)?,
-        slices: u32_of(if lane || wide { 1 } else { t.slices })?,
-        slice: u32_of(if lane || wide {
-            a.head_dim / 4
-        } else {
-            t.slice
-        })?,
+        slices: u32_of(if whole_head { 1 } else { t.slices })?,
+        slice: u32_of(if whole_head { a.head_dim / 4 } else { t.slice })?,
         _pad: [0; 2],
         q_off,
         k_off,
