@@ -69,15 +69,24 @@ fn step_sg(acc: AccR, xr: vec4<u32>, w0: u32, w1: u32, s: u32, k: u32, masked: b
     return r;
 }
 
-fn store_group(m0: u32, col: u32, a: Acc) {
-    store_pair(m0, col, a.a0);
-    store_pair(m0 + 1u, col, a.a1);
-    store_pair(m0 + 2u, col, a.a2);
-    store_pair(m0 + 3u, col, a.a3);
-    store_pair(m0 + 4u, col, a.a4);
-    store_pair(m0 + 5u, col, a.a5);
-    store_pair(m0 + 6u, col, a.a6);
-    store_pair(m0 + 7u, col, a.a7);
+// The stores run in a loop over the tile's rows, accumulators indexed from
+// an array: one inlined `store` per column instead of one per output. (The
+// code lavapipe optimizes grows with every inlined store: 128 of them made a
+// pipeline take ~0.9 s to build, every time a process builds it.) Rows past
+// M are not visited.
+fn tile_rows(m0: u32) -> u32 {
+    return min(8u * SG_GROUPS, max(p.m, m0) - m0);
+}
+
+fn store_tile(m0: u32, col: u32, acc: AccR) {
+    var t = array<vec2<f32>, 32>(
+        acc.g0.a0, acc.g0.a1, acc.g0.a2, acc.g0.a3, acc.g0.a4, acc.g0.a5, acc.g0.a6, acc.g0.a7,
+        acc.g1.a0, acc.g1.a1, acc.g1.a2, acc.g1.a3, acc.g1.a4, acc.g1.a5, acc.g1.a6, acc.g1.a7,
+        acc.g2.a0, acc.g2.a1, acc.g2.a2, acc.g2.a3, acc.g2.a4, acc.g2.a5, acc.g2.a6, acc.g2.a7,
+        acc.g3.a0, acc.g3.a1, acc.g3.a2, acc.g3.a3, acc.g3.a4, acc.g3.a5, acc.g3.a6, acc.g3.a7);
+    for (var r = 0u; r < tile_rows(m0); r++) {
+        store_pair(m0 + r, col, t[r]);
+    }
 }
 
 // The subgroup must be exactly 8 lanes (the host checks) and fully active:
@@ -108,10 +117,7 @@ fn gemm_sg(
     if (full < steps) {
         acc = step_sg(acc, xr, w0, w1, full, full * kl, true);
     }
-    store_group(m0, col, acc.g0);
-    if (SG_GROUPS > 1u) { store_group(m0 + 8u, col, acc.g1); }
-    if (SG_GROUPS > 2u) { store_group(m0 + 16u, col, acc.g2); }
-    if (SG_GROUPS > 3u) { store_group(m0 + 24u, col, acc.g3); }
+    store_tile(m0, col, acc);
 }
 
 // ---------------------------------------------------------------- gemm_sg4
@@ -169,15 +175,15 @@ fn store_quad(m: u32, col: u32, a: vec4<f32>) {
     store_pair(m, col + 2u, a.zw);
 }
 
-fn store_group4(m0: u32, col: u32, a: Acc4) {
-    store_quad(m0, col, a.a0);
-    store_quad(m0 + 1u, col, a.a1);
-    store_quad(m0 + 2u, col, a.a2);
-    store_quad(m0 + 3u, col, a.a3);
-    store_quad(m0 + 4u, col, a.a4);
-    store_quad(m0 + 5u, col, a.a5);
-    store_quad(m0 + 6u, col, a.a6);
-    store_quad(m0 + 7u, col, a.a7);
+fn store_tile4(m0: u32, col: u32, acc: Acc4R) {
+    var t = array<vec4<f32>, 32>(
+        acc.g0.a0, acc.g0.a1, acc.g0.a2, acc.g0.a3, acc.g0.a4, acc.g0.a5, acc.g0.a6, acc.g0.a7,
+        acc.g1.a0, acc.g1.a1, acc.g1.a2, acc.g1.a3, acc.g1.a4, acc.g1.a5, acc.g1.a6, acc.g1.a7,
+        acc.g2.a0, acc.g2.a1, acc.g2.a2, acc.g2.a3, acc.g2.a4, acc.g2.a5, acc.g2.a6, acc.g2.a7,
+        acc.g3.a0, acc.g3.a1, acc.g3.a2, acc.g3.a3, acc.g3.a4, acc.g3.a5, acc.g3.a6, acc.g3.a7);
+    for (var r = 0u; r < tile_rows(m0); r++) {
+        store_quad(m0 + r, col, t[r]);
+    }
 }
 
 @compute @workgroup_size(SG_WG)
@@ -204,8 +210,5 @@ fn gemm_sg4(
     if (full < steps) {
         acc = step_sg4(acc, xr, wr, full, full * kl, true);
     }
-    store_group4(m0, col, acc.g0);
-    if (SG_GROUPS > 1u) { store_group4(m0 + 8u, col, acc.g1); }
-    if (SG_GROUPS > 2u) { store_group4(m0 + 16u, col, acc.g2); }
-    if (SG_GROUPS > 3u) { store_group4(m0 + 24u, col, acc.g3); }
+    store_tile4(m0, col, acc);
 }

@@ -14,6 +14,7 @@
 
 use std::sync::{Arc, Mutex};
 
+use crate::dispatch::PipelineCache;
 use crate::error::{Error, Result};
 
 /// How to pick an adapter. `Default` means: any backend, any adapter,
@@ -134,6 +135,10 @@ pub struct Gpu {
     features: wgpu::Features,
     max_binding: u64,
     health: Arc<Health>,
+    /// The compiled pipelines of every [`crate::Kernels`] on this device:
+    /// a second engine (or a second `Kernels`) on the same device builds
+    /// none of those the first one built.
+    pipelines: Arc<PipelineCache>,
 }
 
 impl std::fmt::Debug for Gpu {
@@ -252,6 +257,7 @@ impl Gpu {
             features,
             max_binding,
             health,
+            pipelines: Arc::default(),
         }
     }
 
@@ -260,6 +266,11 @@ impl Gpu {
     pub fn with_max_binding_size(mut self, bytes: u64) -> Self {
         self.max_binding = self.max_binding.min(bytes.max(16));
         self
+    }
+
+    /// The device's pipelines, shared by every clone of this `Gpu`.
+    pub(crate) fn pipelines(&self) -> &PipelineCache {
+        &self.pipelines
     }
 
     /// Buffers created through this crate on this device so far.

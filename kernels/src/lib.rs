@@ -44,8 +44,6 @@ pub use gpu::{enumerate_adapters, AdapterSummary, Gpu, GpuOptions};
 pub use slot::{Offset, SlotOffset};
 pub use tensor::{DType, Readback, RowPadding, Tensor};
 
-use dispatch::PipelineCache;
-
 /// Every variant choice of one adapter, made once in [`Kernels::new`] from
 /// the adapter and the environment; every dispatch reads it from there.
 ///
@@ -112,12 +110,11 @@ impl Variants {
     }
 }
 
-/// The kernels of one device: the variants chosen for its adapter and the
-/// pipelines built so far. Build it once; pipelines are compiled on first use
-/// and kept.
+/// The kernels of one device: the variants chosen for its adapter. Pipelines
+/// are compiled on first use and kept by the [`Gpu`], so every `Kernels` on
+/// one device (every engine an application loads on it) shares them.
 pub struct Kernels {
     gpu: Gpu,
-    cache: PipelineCache,
     variants: Variants,
     /// Bound where a kernel's optional input is absent.
     dummy: Tensor,
@@ -130,7 +127,6 @@ impl Kernels {
         let variants = Variants::for_gpu(gpu)?;
         Kernels {
             gpu: gpu.clone(),
-            cache: PipelineCache::default(),
             variants: Variants {
                 gemm: GemmVariant::RegisterBlocked,
                 ..variants
@@ -187,7 +183,9 @@ impl Kernels {
         entry: &str,
         constants: &[(&str, f64)],
     ) -> Result<wgpu::ComputePipeline> {
-        self.cache.get(&self.gpu, shader, entry, constants)
+        self.gpu
+            .pipelines()
+            .get(&self.gpu, shader, entry, constants)
     }
 
     pub(crate) fn pipeline_with_layout(
@@ -197,7 +195,8 @@ impl Kernels {
         constants: &[(&str, f64)],
         layout: &[dispatch::Binding],
     ) -> Result<wgpu::ComputePipeline> {
-        self.cache
+        self.gpu
+            .pipelines()
             .get_with_layout(&self.gpu, shader, entry, constants, Some(layout))
     }
 }
