@@ -130,3 +130,31 @@ fn set_options_warms_up_for_the_new_mode() {
         assert!(episode(&engine, 5) == want, "{}", b.name);
     }
 }
+
+/// Compiled pipelines belong to the device (`Gpu`): a second engine loaded
+/// on it builds none, in any mode, and runs the first one's episode.
+#[test]
+fn a_second_engine_builds_no_pipelines() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    for b in backends().iter() {
+        for mode in [Mode::D2vla, Mode::SingleFrame] {
+            let options = EngineOptions {
+                mode,
+                ..Default::default()
+            };
+            let first = Engine::load_with_warm_up(b.gpu(), &w, &options, F32, true).unwrap();
+            let want = episode(&first, 4);
+            let built = b.gpu().pipelines_built();
+            assert!(built > 0, "{}: no pipeline counted", b.name);
+            let second = Engine::load_with_warm_up(b.gpu(), &w, &options, F32, true).unwrap();
+            assert_eq!(
+                b.gpu().pipelines_built(),
+                built,
+                "{} {mode:?}: the second engine built pipelines",
+                b.name
+            );
+            assert!(episode(&second, 4) == want, "{} {mode:?}", b.name);
+        }
+    }
+}

@@ -188,6 +188,11 @@ pub struct PipelineCache {
 }
 
 impl PipelineCache {
+    /// Pipelines built so far.
+    pub fn built(&self) -> usize {
+        self.map.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+
     /// A pipeline whose bind group layout wgpu derives from what the entry
     /// point uses once overrides are applied.
     pub fn get(

@@ -273,6 +273,11 @@ impl Gpu {
         &self.pipelines
     }
 
+    /// Compute pipelines built on this device so far (by every `Kernels`).
+    pub fn pipelines_built(&self) -> usize {
+        self.pipelines.built()
+    }
+
     /// Buffers created through this crate on this device so far.
     pub fn buffers_created(&self) -> u64 {
         self.health
