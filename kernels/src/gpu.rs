@@ -137,7 +137,7 @@ pub struct Gpu {
     health: Arc<Health>,
     /// The compiled pipelines of every [`crate::Kernels`] on this device:
     /// a second engine (or a second `Kernels`) on the same device builds
-    /// none of those the first one built.
+    /// none of those the first one built. Kept while any clone lives.
     pipelines: Arc<PipelineCache>,
 }
 
