@@ -132,7 +132,8 @@ fn set_options_warms_up_for_the_new_mode() {
 }
 
 /// Compiled pipelines belong to the device (`Gpu`): a second engine loaded
-/// on it builds none, in any mode, and runs the first one's episode.
+/// on it builds none (d2vla and single-frame mode) and runs the first one's
+/// episode.
 #[test]
 fn a_second_engine_builds_no_pipelines() {
     let cfg = ModelConfig::tiny();
