@@ -4,8 +4,11 @@
 //! ../shared/bench/openpi-tiny.config.json --out /tmp/openpi-tiny.safetensors`).
 //!
 //! ```sh
-//! cargo run --release --example dispatches [checkpoint.safetensors …]
+//! cargo run --release --example dispatches [--by-kernel] [checkpoint.safetensors …]
 //! ```
+//!
+//! `--by-kernel` also lists, per call and stage, how many dispatches each
+//! kernel makes.
 
 use d2vla::engine::layout::HostWeights;
 use d2vla::engine::model::{ModelOptions, WeightSource};
@@ -21,7 +24,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let cfg = ModelConfig::preset(name)?;
         sources.push((name.into(), Box::new(HostWeights::random(&cfg, 0)?)));
     }
-    for path in std::env::args().skip(1) {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let by_kernel = args.iter().any(|a| a == "--by-kernel");
+    for path in args.iter().filter(|a| *a != "--by-kernel") {
         sources.push((path.clone(), Box::new(Checkpoint::open(&path, None)?)));
     }
     println!("{:<40} {:<13} {:>6} {:>6}", "model", "mode", "slow", "fast");
@@ -35,6 +40,27 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             let ep = engine.start_episode(&[1, 2, 3])?;
             let (slow, fast) = ep.dispatches_per_call();
             println!("{name:<40} {:<13} {slow:>6} {fast:>6}", mode.name());
+            if by_kernel {
+                let (slow, fast) = ep.call_kernels();
+                for (call, stages) in [("slow", Some(slow)), ("fast", fast)] {
+                    for (stage, labels) in stages.iter().flatten() {
+                        let mut counts: Vec<(&str, usize)> = Vec::new();
+                        for l in labels {
+                            match counts.iter_mut().find(|(n, _)| n == l) {
+                                Some((_, c)) => *c += 1,
+                                None => counts.push((l, 1)),
+                            }
+                        }
+                        let list: Vec<String> =
+                            counts.iter().map(|(n, c)| format!("{n} {c}")).collect();
+                        println!(
+                            "    {call} {stage:<24} {:>4}: {}",
+                            labels.len(),
+                            list.join(", ")
+                        );
+                    }
+                }
+            }
         }
     }
     Ok(())

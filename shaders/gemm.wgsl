@@ -36,6 +36,15 @@
 //   y2[vd_off + m·kv + j]      = a[m][split_q + kv + j]   (V)
 // (EPILOGUE 0 only; the host checks). Only the address changes, not the value.
 //
+// NORM (any version): an RMSNorm of X's rows fused on the way in (the norm
+// whose output only this GEMM reads), with its gain from `aux` (binding 7):
+//   a[m][n] = r_m · Σ_k X[m][k]·(1 + gain[gain_off + k])·W[n][k] + bias[b_off + n]
+//   r_m     = 1 / sqrt(Σ_k X[m][k]² / K + eps)
+// Σ X² is summed in the same loop that feeds the products, from the X values
+// each lane loads anyway. The adaptive norm's shift reaches the output
+// through W, so the host passes `shift·Wᵀ (+ bias)` as the bias, one row per
+// Euler step at b_off. (Not with EPILOGUE 6, which binds `aux` as validity.)
+//
 // kv_residual.wgsl (joined after this file in every GEMM module) holds the
 // epilogue 6 store; slot.wgsl (joined last) resolves SlotRef offsets.
 //
@@ -75,11 +84,17 @@ struct Params {
     av_off: SlotRef,
     kd_off: SlotRef,
     vd_off: SlotRef,
+    b_off: u32,      // first bias word (a row of a per-step table)
+    // NORM: the gain's first word in `aux`, and the norm's eps.
+    gain_off: u32,
+    eps: f32,
+    _pad3: u32,
 }
 
 override W_BF16: bool = false;
 override HAS_BIAS: bool = false;
 override EPILOGUE: u32 = 0u;
+override NORM: bool = false;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
@@ -91,6 +106,7 @@ override EPILOGUE: u32 = 0u;
 // of 4 words): one vector load instead of four scalar ones.
 @group(0) @binding(6) var<storage, read> x4: array<vec4<f32>>;
 override X_VEC4: bool = false;
+// Slot validity (EPILOGUE 6), or the norm's gain as f32 bits (NORM).
 @group(0) @binding(7) var<storage, read> valid: array<u32>;
 @group(0) @binding(8) var<storage, read> slot_table: array<u32>;
 // Binding 9 (y2, the K/V destination) and `store_split` are in
@@ -157,6 +173,29 @@ fn load_x4(row: u32, k: u32) -> vec4<f32> {
     return v;
 }
 
+// NORM: the gain `1 + g` for columns k..k+3 (1 without NORM, which folds
+// away); `masked` for the last, partial step, whose X is zero past K.
+fn gain4(k: u32, masked: bool) -> vec4<f32> {
+    if (!NORM) { return vec4<f32>(1.0); }
+    let i = vec4<u32>(k) + vec4<u32>(0u, 1u, 2u, 3u);
+    let j = min(i, vec4<u32>(p.k - 1u)) + vec4<u32>(p.gain_off);
+    let g = vec4<f32>(bitcast<f32>(valid[j.x]), bitcast<f32>(valid[j.y]),
+                      bitcast<f32>(valid[j.z]), bitcast<f32>(valid[j.w]));
+    if (masked) { return select(vec4<f32>(1.0), vec4<f32>(1.0) + g, i < vec4<u32>(p.k)); }
+    return vec4<f32>(1.0) + g;
+}
+
+// Σ v² of four X values (what NORM sums per row).
+fn sq(v: vec4<f32>) -> f32 {
+    return dot(v, v);
+}
+
+// NORM: r_m from a row's Σ X²; 1 without NORM.
+fn row_scale(ss: f32) -> f32 {
+    if (!NORM) { return 1.0; }
+    return inverseSqrt(ss / f32(p.k) + p.eps);
+}
+
 // Partial dot product of one W load (4 or 8 K values) with the matching X values.
 fn dot_w(wv: vec4<u32>, xa: vec4<f32>, xb: vec4<f32>) -> f32 {
     if (W_BF16) {
@@ -173,8 +212,8 @@ fn store(m: u32, n: u32, a0: f32, a1: f32) {
     var v0 = a0;
     var v1 = a1;
     if (HAS_BIAS) {
-        v0 += bias[n];
-        if (EPILOGUE == EPI_GEGLU) { v1 += bias[n + 1u]; }
+        v0 += bias[p.b_off + n];
+        if (EPILOGUE == EPI_GEGLU) { v1 += bias[p.b_off + n + 1u]; }
     }
     if (SPLIT && n >= p.split_q) {
         store_split(m, n, v0);   // gemm_split.wgsl
@@ -217,7 +256,8 @@ override RB_WG_Y: u32 = 8u;
 struct W8 { c0: vec4<f32>, c1: vec4<f32>, c2: vec4<f32>, c3: vec4<f32>,
             c4: vec4<f32>, c5: vec4<f32>, c6: vec4<f32>, c7: vec4<f32> }
 struct Row8 { lo: vec4<f32>, hi: vec4<f32> }
-struct Acc88 { r0: Row8, r1: Row8, r2: Row8, r3: Row8, r4: Row8, r5: Row8, r6: Row8, r7: Row8 }
+// `ss`: the eight rows' Σ X² (NORM).
+struct Acc88 { r0: Row8, r1: Row8, r2: Row8, r3: Row8, r4: Row8, r5: Row8, r6: Row8, r7: Row8, ss: Row8 }
 
 fn fma_row(a: Row8, x: vec4<f32>, w: W8) -> Row8 {
     return Row8(a.lo + vec4(dot(x, w.c0), dot(x, w.c1), dot(x, w.c2), dot(x, w.c3)),
@@ -226,14 +266,30 @@ fn fma_row(a: Row8, x: vec4<f32>, w: W8) -> Row8 {
 
 fn fma_rows(a: Acc88, m0: u32, k: u32, masked: bool, w: W8) -> Acc88 {
     let last = p.m - 1u;
-    return Acc88(fma_row(a.r0, x_vec(min(m0, last), k, masked), w),
-                 fma_row(a.r1, x_vec(min(m0 + 1u, last), k, masked), w),
-                 fma_row(a.r2, x_vec(min(m0 + 2u, last), k, masked), w),
-                 fma_row(a.r3, x_vec(min(m0 + 3u, last), k, masked), w),
-                 fma_row(a.r4, x_vec(min(m0 + 4u, last), k, masked), w),
-                 fma_row(a.r5, x_vec(min(m0 + 5u, last), k, masked), w),
-                 fma_row(a.r6, x_vec(min(m0 + 6u, last), k, masked), w),
-                 fma_row(a.r7, x_vec(min(m0 + 7u, last), k, masked), w));
+    let x0 = x_vec(min(m0, last), k, masked);
+    let x1 = x_vec(min(m0 + 1u, last), k, masked);
+    let x2 = x_vec(min(m0 + 2u, last), k, masked);
+    let x3 = x_vec(min(m0 + 3u, last), k, masked);
+    let x4v = x_vec(min(m0 + 4u, last), k, masked);
+    let x5 = x_vec(min(m0 + 5u, last), k, masked);
+    let x6 = x_vec(min(m0 + 6u, last), k, masked);
+    let x7 = x_vec(min(m0 + 7u, last), k, masked);
+    let g = gain4(k, masked);
+    var r = Acc88(fma_row(a.r0, x0 * g, w), fma_row(a.r1, x1 * g, w),
+                  fma_row(a.r2, x2 * g, w), fma_row(a.r3, x3 * g, w),
+                  fma_row(a.r4, x4v * g, w), fma_row(a.r5, x5 * g, w),
+                  fma_row(a.r6, x6 * g, w), fma_row(a.r7, x7 * g, w), a.ss);
+    if (NORM) {
+        r.ss = Row8(a.ss.lo + vec4(sq(x0), sq(x1), sq(x2), sq(x3)),
+                    a.ss.hi + vec4(sq(x4v), sq(x5), sq(x6), sq(x7)));
+    }
+    return r;
+}
+
+// A row's outputs times its r_m (NORM).
+fn scaled8(r: Row8, ss: f32) -> Row8 {
+    let s = row_scale(ss);
+    return Row8(r.lo * s, r.hi * s);
 }
 
 fn step_rb(a: Acc88, m0: u32, wrow0: u32, s: u32, k: u32, masked: bool) -> Acc88 {
@@ -284,7 +340,7 @@ fn gemm_rb(
     if (m0 >= p.m || col0 >= p.n_part) { return; }
     resolve_offsets();
     let z = Row8(vec4(0.0), vec4(0.0));
-    var acc = Acc88(z, z, z, z, z, z, z, z);
+    var acc = Acc88(z, z, z, z, z, z, z, z, z);
     let kl = k_per_load();
     let full = p.k / kl;
     let steps = (p.k + kl - 1u) / kl;
@@ -294,14 +350,14 @@ fn gemm_rb(
     if (full < steps) {
         acc = step_rb(acc, m0, col0, full, full * kl, true);
     }
-    store_row8(m0, col0, acc.r0);
-    store_row8(m0 + 1u, col0, acc.r1);
-    store_row8(m0 + 2u, col0, acc.r2);
-    store_row8(m0 + 3u, col0, acc.r3);
-    store_row8(m0 + 4u, col0, acc.r4);
-    store_row8(m0 + 5u, col0, acc.r5);
-    store_row8(m0 + 6u, col0, acc.r6);
-    store_row8(m0 + 7u, col0, acc.r7);
+    store_row8(m0, col0, scaled8(acc.r0, acc.ss.lo.x));
+    store_row8(m0 + 1u, col0, scaled8(acc.r1, acc.ss.lo.y));
+    store_row8(m0 + 2u, col0, scaled8(acc.r2, acc.ss.lo.z));
+    store_row8(m0 + 3u, col0, scaled8(acc.r3, acc.ss.lo.w));
+    store_row8(m0 + 4u, col0, scaled8(acc.r4, acc.ss.hi.x));
+    store_row8(m0 + 5u, col0, scaled8(acc.r5, acc.ss.hi.y));
+    store_row8(m0 + 6u, col0, scaled8(acc.r6, acc.ss.hi.z));
+    store_row8(m0 + 7u, col0, scaled8(acc.r7, acc.ss.hi.w));
 }
 
 // ---------------------------------------------------------------- gemm_tiled
@@ -309,6 +365,7 @@ fn gemm_rb(
 // generated constants. The 16 × 16 invocations own 4 × 4 outputs each.
 var<workgroup> xs: array<array<f32, TK>, TM>;
 var<workgroup> ws: array<array<f32, TK>, TN>;
+var<workgroup> gs: array<f32, TK>; // NORM: the slice's gains
 
 fn w_value(row: u32, kk: u32) -> f32 {
     // One element of W row `row` (within the part), column kk < padded K.
@@ -333,7 +390,12 @@ fn gemm_tiled(
     let n_base = wg.x * TN;
     let k_padded = p.w_stride4 * k_per_load();
     var acc: array<array<f32, 4>, 4>;
+    var ss = vec4<f32>(0.0); // NORM: this lane's four rows' Σ X²
     for (var k0 = 0u; k0 < p.k; k0 += TK) {
+        if (NORM && lid < TK) {
+            let kk = min(k0 + lid, p.k - 1u);
+            gs[lid] = 1.0 + bitcast<f32>(valid[p.gain_off + kk]);
+        }
         // 256 invocations load 64×16 values of each operand, 4 each.
         for (var t = 0u; t < 4u; t++) {
             let e = lid + t * 256u;
@@ -354,6 +416,9 @@ fn gemm_tiled(
             var xr: array<f32, 4>;
             var wr: array<f32, 4>;
             for (var i = 0u; i < 4u; i++) { xr[i] = xs[li.y * 4u + i][c]; }
+            if (NORM) {
+                for (var i = 0u; i < 4u; i++) { ss[i] += xr[i] * xr[i]; xr[i] *= gs[c]; }
+            }
             for (var j = 0u; j < 4u; j++) { wr[j] = ws[li.x * 4u + j][c]; }
             for (var i = 0u; i < 4u; i++) {
                 for (var j = 0u; j < 4u; j++) { acc[i][j] += xr[i] * wr[j]; }
@@ -363,15 +428,16 @@ fn gemm_tiled(
     }
     for (var i = 0u; i < 4u; i++) {
         let m = m_base + li.y * 4u + i;
+        let s = row_scale(ss[i]);
         if (EPILOGUE == EPI_GEGLU) {
             for (var j = 0u; j < 4u; j += 2u) {
                 let n = n_base + li.x * 4u + j;
-                if (n < p.n_part) { store(m, p.n0 + n, acc[i][j], acc[i][j + 1u]); }
+                if (n < p.n_part) { store(m, p.n0 + n, acc[i][j] * s, acc[i][j + 1u] * s); }
             }
         } else {
             for (var j = 0u; j < 4u; j++) {
                 let n = n_base + li.x * 4u + j;
-                if (n < p.n_part) { store(m, p.n0 + n, acc[i][j], 0.0); }
+                if (n < p.n_part) { store(m, p.n0 + n, acc[i][j] * s, 0.0); }
             }
         }
     }

@@ -23,9 +23,10 @@ fn share8(v: vec4<f32>) -> Rows8 {
                  subgroupBroadcast(v, 6u), subgroupBroadcast(v, 7u));
 }
 
-// Eight rows × two columns of accumulators, one pair per row.
+// Eight rows × two columns of accumulators, one pair per row; `ss` is
+// Σ X² of the row this lane loads (NORM).
 struct Acc { a0: vec2<f32>, a1: vec2<f32>, a2: vec2<f32>, a3: vec2<f32>,
-             a4: vec2<f32>, a5: vec2<f32>, a6: vec2<f32>, a7: vec2<f32> }
+             a4: vec2<f32>, a5: vec2<f32>, a6: vec2<f32>, a7: vec2<f32>, ss: f32 }
 
 fn fma8(acc: Acc, x: Rows8, w0: vec4<f32>, w1: vec4<f32>) -> Acc {
     return Acc(acc.a0 + vec2(dot(x.r0, w0), dot(x.r0, w1)),
@@ -35,7 +36,7 @@ fn fma8(acc: Acc, x: Rows8, w0: vec4<f32>, w1: vec4<f32>) -> Acc {
                acc.a4 + vec2(dot(x.r4, w0), dot(x.r4, w1)),
                acc.a5 + vec2(dot(x.r5, w0), dot(x.r5, w1)),
                acc.a6 + vec2(dot(x.r6, w0), dot(x.r6, w1)),
-               acc.a7 + vec2(dot(x.r7, w0), dot(x.r7, w1)));
+               acc.a7 + vec2(dot(x.r7, w0), dot(x.r7, w1)), acc.ss);
 }
 
 fn store_pair(m: u32, col: u32, a: vec2<f32>) {
@@ -50,22 +51,58 @@ fn store_pair(m: u32, col: u32, a: vec2<f32>) {
 // Four groups of eight rows: 32 rows × 2 columns per lane.
 struct AccR { g0: Acc, g1: Acc, g2: Acc, g3: Acc }
 
-fn step_group(acc: Acc, xrow: u32, k: u32, masked: bool, wa: vec4<u32>, wb: vec4<u32>) -> Acc {
+// The norm's gains for one step's X values (the second half for bf16 W).
+struct Gain { lo: vec4<f32>, hi: vec4<f32> }
+
+fn step_gain(k: u32, masked: bool) -> Gain {
+    if (W_BF16) { return Gain(gain4(k, masked), gain4(k + 4u, masked)); }
+    return Gain(gain4(k, masked), vec4<f32>(1.0));
+}
+
+fn step_group(acc: Acc, xrow: u32, k: u32, masked: bool, wa: vec4<u32>, wb: vec4<u32>, g: Gain) -> Acc {
+    let xa = x_vec(xrow, k, masked);
     if (W_BF16) {
-        let lo = fma8(acc, share8(x_vec(xrow, k, masked)), bf16x4_lo(wa), bf16x4_lo(wb));
-        return fma8(lo, share8(x_vec(xrow, k + 4u, masked)), bf16x4_hi(wa), bf16x4_hi(wb));
+        let xb = x_vec(xrow, k + 4u, masked);
+        let lo = fma8(acc, share8(xa * g.lo), bf16x4_lo(wa), bf16x4_lo(wb));
+        var r = fma8(lo, share8(xb * g.hi), bf16x4_hi(wa), bf16x4_hi(wb));
+        if (NORM) { r.ss = acc.ss + sq(xa) + sq(xb); }
+        return r;
     }
-    return fma8(acc, share8(x_vec(xrow, k, masked)), bitcast<vec4<f32>>(wa), bitcast<vec4<f32>>(wb));
+    var r = fma8(acc, share8(xa * g.lo), bitcast<vec4<f32>>(wa), bitcast<vec4<f32>>(wb));
+    if (NORM) { r.ss = acc.ss + sq(xa); }
+    return r;
 }
 
 fn step_sg(acc: AccR, xr: vec4<u32>, w0: u32, w1: u32, s: u32, k: u32, masked: bool) -> AccR {
     let wa = w[w0 + s];
     let wb = w[w1 + s];
+    let g = step_gain(k, masked);
     var r = acc;
-    r.g0 = step_group(acc.g0, xr.x, k, masked, wa, wb);
-    if (SG_GROUPS > 1u) { r.g1 = step_group(acc.g1, xr.y, k, masked, wa, wb); }
-    if (SG_GROUPS > 2u) { r.g2 = step_group(acc.g2, xr.z, k, masked, wa, wb); }
-    if (SG_GROUPS > 3u) { r.g3 = step_group(acc.g3, xr.w, k, masked, wa, wb); }
+    r.g0 = step_group(acc.g0, xr.x, k, masked, wa, wb, g);
+    if (SG_GROUPS > 1u) { r.g1 = step_group(acc.g1, xr.y, k, masked, wa, wb, g); }
+    if (SG_GROUPS > 2u) { r.g2 = step_group(acc.g2, xr.z, k, masked, wa, wb, g); }
+    if (SG_GROUPS > 3u) { r.g3 = step_group(acc.g3, xr.w, k, masked, wa, wb, g); }
+    return r;
+}
+
+// NORM: r_m of the tile's 32 rows, from the lanes that summed them (row
+// 8g + j of the tile was lane j's in group g); unused without NORM.
+fn tile_scales(s0: f32, s1: f32, s2: f32, s3: f32) -> array<f32, 32> {
+    var r: array<f32, 32>;
+    if (NORM) {
+        var groups = array<f32, 4>(s0, s1, s2, s3);
+        for (var g = 0u; g < 4u; g++) {
+            let v = groups[g];
+            r[8u * g] = row_scale(subgroupBroadcast(v, 0u));
+            r[8u * g + 1u] = row_scale(subgroupBroadcast(v, 1u));
+            r[8u * g + 2u] = row_scale(subgroupBroadcast(v, 2u));
+            r[8u * g + 3u] = row_scale(subgroupBroadcast(v, 3u));
+            r[8u * g + 4u] = row_scale(subgroupBroadcast(v, 4u));
+            r[8u * g + 5u] = row_scale(subgroupBroadcast(v, 5u));
+            r[8u * g + 6u] = row_scale(subgroupBroadcast(v, 6u));
+            r[8u * g + 7u] = row_scale(subgroupBroadcast(v, 7u));
+        }
+    }
     return r;
 }
 
@@ -79,13 +116,16 @@ fn tile_rows(m0: u32) -> u32 {
 }
 
 fn store_tile(m0: u32, col: u32, acc: AccR) {
+    var rs = tile_scales(acc.g0.ss, acc.g1.ss, acc.g2.ss, acc.g3.ss);
     var t = array<vec2<f32>, 32>(
         acc.g0.a0, acc.g0.a1, acc.g0.a2, acc.g0.a3, acc.g0.a4, acc.g0.a5, acc.g0.a6, acc.g0.a7,
         acc.g1.a0, acc.g1.a1, acc.g1.a2, acc.g1.a3, acc.g1.a4, acc.g1.a5, acc.g1.a6, acc.g1.a7,
         acc.g2.a0, acc.g2.a1, acc.g2.a2, acc.g2.a3, acc.g2.a4, acc.g2.a5, acc.g2.a6, acc.g2.a7,
         acc.g3.a0, acc.g3.a1, acc.g3.a2, acc.g3.a3, acc.g3.a4, acc.g3.a5, acc.g3.a6, acc.g3.a7);
     for (var r = 0u; r < tile_rows(m0); r++) {
-        store_pair(m0 + r, col, t[r]);
+        var a = t[r];
+        if (NORM) { a *= rs[r]; }
+        store_pair(m0 + r, col, a);
     }
 }
 
@@ -105,7 +145,7 @@ fn gemm_sg(
     let w0 = min(col, p.n_part - 1u) * p.w_stride4;
     let w1 = min(col + 1u, p.n_part - 1u) * p.w_stride4;
     let zero = Acc(vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0),
-                   vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0));
+                   vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0), 0.0);
     var acc = AccR(zero, zero, zero, zero);
     let kl = k_per_load();
     // Whole steps need no mask on X; the last, partial one does (W is zero-padded).
@@ -127,7 +167,7 @@ fn gemm_sg(
 // loop costs far more than the FMAs it feeds); the accumulators double.
 
 struct Acc4 { a0: vec4<f32>, a1: vec4<f32>, a2: vec4<f32>, a3: vec4<f32>,
-              a4: vec4<f32>, a5: vec4<f32>, a6: vec4<f32>, a7: vec4<f32> }
+              a4: vec4<f32>, a5: vec4<f32>, a6: vec4<f32>, a7: vec4<f32>, ss: f32 }
 
 struct W4 { w0: vec4<f32>, w1: vec4<f32>, w2: vec4<f32>, w3: vec4<f32> }
 
@@ -138,7 +178,7 @@ fn dot4(x: vec4<f32>, w: W4) -> vec4<f32> {
 fn fma8x4(acc: Acc4, x: Rows8, w: W4) -> Acc4 {
     return Acc4(acc.a0 + dot4(x.r0, w), acc.a1 + dot4(x.r1, w), acc.a2 + dot4(x.r2, w),
                 acc.a3 + dot4(x.r3, w), acc.a4 + dot4(x.r4, w), acc.a5 + dot4(x.r5, w),
-                acc.a6 + dot4(x.r6, w), acc.a7 + dot4(x.r7, w));
+                acc.a6 + dot4(x.r6, w), acc.a7 + dot4(x.r7, w), acc.ss);
 }
 
 struct Acc4R { g0: Acc4, g1: Acc4, g2: Acc4, g3: Acc4 }
@@ -152,21 +192,28 @@ fn w4_hi(w: array<vec4<u32>, 4>) -> W4 {
     return W4(bf16x4_hi(w[0]), bf16x4_hi(w[1]), bf16x4_hi(w[2]), bf16x4_hi(w[3]));
 }
 
-fn step_group4(acc: Acc4, xrow: u32, k: u32, masked: bool, w: array<vec4<u32>, 4>) -> Acc4 {
+fn step_group4(acc: Acc4, xrow: u32, k: u32, masked: bool, w: array<vec4<u32>, 4>, g: Gain) -> Acc4 {
+    let xa = x_vec(xrow, k, masked);
     if (W_BF16) {
-        let lo = fma8x4(acc, share8(x_vec(xrow, k, masked)), w4_lo(w));
-        return fma8x4(lo, share8(x_vec(xrow, k + 4u, masked)), w4_hi(w));
+        let xb = x_vec(xrow, k + 4u, masked);
+        let lo = fma8x4(acc, share8(xa * g.lo), w4_lo(w));
+        var r = fma8x4(lo, share8(xb * g.hi), w4_hi(w));
+        if (NORM) { r.ss = acc.ss + sq(xa) + sq(xb); }
+        return r;
     }
-    return fma8x4(acc, share8(x_vec(xrow, k, masked)), w4_lo(w));
+    var r = fma8x4(acc, share8(xa * g.lo), w4_lo(w));
+    if (NORM) { r.ss = acc.ss + sq(xa); }
+    return r;
 }
 
 fn step_sg4(acc: Acc4R, xr: vec4<u32>, wr: vec4<u32>, s: u32, k: u32, masked: bool) -> Acc4R {
     let wv = array<vec4<u32>, 4>(w[wr.x + s], w[wr.y + s], w[wr.z + s], w[wr.w + s]);
+    let g = step_gain(k, masked);
     var r = acc;
-    r.g0 = step_group4(acc.g0, xr.x, k, masked, wv);
-    if (SG_GROUPS > 1u) { r.g1 = step_group4(acc.g1, xr.y, k, masked, wv); }
-    if (SG_GROUPS > 2u) { r.g2 = step_group4(acc.g2, xr.z, k, masked, wv); }
-    if (SG_GROUPS > 3u) { r.g3 = step_group4(acc.g3, xr.w, k, masked, wv); }
+    r.g0 = step_group4(acc.g0, xr.x, k, masked, wv, g);
+    if (SG_GROUPS > 1u) { r.g1 = step_group4(acc.g1, xr.y, k, masked, wv, g); }
+    if (SG_GROUPS > 2u) { r.g2 = step_group4(acc.g2, xr.z, k, masked, wv, g); }
+    if (SG_GROUPS > 3u) { r.g3 = step_group4(acc.g3, xr.w, k, masked, wv, g); }
     return r;
 }
 
@@ -176,13 +223,16 @@ fn store_quad(m: u32, col: u32, a: vec4<f32>) {
 }
 
 fn store_tile4(m0: u32, col: u32, acc: Acc4R) {
+    var rs = tile_scales(acc.g0.ss, acc.g1.ss, acc.g2.ss, acc.g3.ss);
     var t = array<vec4<f32>, 32>(
         acc.g0.a0, acc.g0.a1, acc.g0.a2, acc.g0.a3, acc.g0.a4, acc.g0.a5, acc.g0.a6, acc.g0.a7,
         acc.g1.a0, acc.g1.a1, acc.g1.a2, acc.g1.a3, acc.g1.a4, acc.g1.a5, acc.g1.a6, acc.g1.a7,
         acc.g2.a0, acc.g2.a1, acc.g2.a2, acc.g2.a3, acc.g2.a4, acc.g2.a5, acc.g2.a6, acc.g2.a7,
         acc.g3.a0, acc.g3.a1, acc.g3.a2, acc.g3.a3, acc.g3.a4, acc.g3.a5, acc.g3.a6, acc.g3.a7);
     for (var r = 0u; r < tile_rows(m0); r++) {
-        store_quad(m0 + r, col, t[r]);
+        var a = t[r];
+        if (NORM) { a *= rs[r]; }
+        store_quad(m0 + r, col, a);
     }
 }
 
@@ -199,7 +249,7 @@ fn gemm_sg4(
     let last = vec4<u32>(p.n_part - 1u);
     let wr = min(vec4<u32>(col) + vec4<u32>(0u, 1u, 2u, 3u), last) * p.w_stride4;
     let z = vec4<f32>(0.0);
-    let zero = Acc4(z, z, z, z, z, z, z, z);
+    let zero = Acc4(z, z, z, z, z, z, z, z, 0.0);
     var acc = Acc4R(zero, zero, zero, zero);
     let kl = k_per_load();
     let full = p.k / kl;

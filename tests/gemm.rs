@@ -437,6 +437,180 @@ fn gemm_split_sends_q_k_v_to_their_places() {
     }
 }
 
+/// An RMSNorm fused into the GEMM (`gemm_normed`, `gemm_split_normed`)
+/// against the reference norm-then-GEMM: every version, f32 and bf16 W,
+/// odd sizes (a masked last K step, a partial tile, one row), rows whose
+/// magnitudes differ by 10⁴ (each row has its own scale), the gain and the
+/// bias table read at offsets, the epilogues the engine uses; the split
+/// output's values are the plain normed GEMM's, bit for bit. A weight
+/// split into parts (4 KiB bindings) normalizes every part by the whole row.
+#[test]
+fn a_fused_norm_matches_norm_then_gemm() {
+    for b in backends() {
+        let small = b.gpu().clone().with_max_binding_size(4096);
+        for gpu in [b.gpu().clone(), small] {
+            for variant in variants(&b.kernels).iter().map(|k| k.gemm_variant()) {
+                let k = Kernels::new(&gpu)
+                    .unwrap()
+                    .with_gemm_variant(variant)
+                    .unwrap();
+                for (i, (m, n, kd, dtype, epi, with_bias)) in [
+                    (10, 48, 64, DType::F32, Epi::None, false),
+                    (11, 40, 67, DType::BF16, Epi::GeGlu, false),
+                    (1, 7, 5, DType::F32, Epi::Gated, true),
+                    (33, 130, 29, DType::BF16, Epi::None, true),
+                    (40, 64, 256, DType::F32, Epi::GeGlu, true),
+                    (3, 34, 16, DType::BF16, Epi::Residual, false),
+                ]
+                .into_iter()
+                .enumerate()
+                {
+                    let label = format!(
+                        "{} {variant:?} normed {m}x{n}x{kd} {dtype} {epi:?} bias={with_bias} bindings {}",
+                        b.name,
+                        gpu.max_binding_size()
+                    );
+                    let mut rng = Rng::new(900 + i as u64);
+                    let mut x = rng.vec(m * kd, 1.0);
+                    for (r, row) in x.chunks_mut(kd).enumerate() {
+                        let s = 10f32.powi(r as i32 % 5 - 2);
+                        row.iter_mut().for_each(|v| *v *= s);
+                    }
+                    let mut w = rng.vec(n * kd, 1.0 / (kd as f32).sqrt());
+                    if dtype == DType::BF16 {
+                        w.iter_mut()
+                            .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+                    }
+                    let gain = rng.vec(3 + kd + 2, 0.5); // read from offset 3
+                    let table = rng.vec(5 + 2 * n, 0.5); // the bias row at offset 5 + n
+                    let n_out = if matches!(epi, Epi::GeGlu) { n / 2 } else { n };
+                    let y0 = rng.vec(m * n_out, 1.0);
+                    let gate = rng.vec(n, 1.0);
+                    let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
+                    if (m * kd.max(n) * 4) as u64 > gpu.max_binding_size() {
+                        continue; // 4 KiB bindings: only W is to be split
+                    }
+                    let xt = Tensor::from_f32(&gpu, &[m, kd], &x).unwrap();
+                    let gt = Tensor::from_f32(&gpu, &[gain.len()], &gain).unwrap();
+                    let tt = Tensor::from_f32(&gpu, &[table.len()], &table).unwrap();
+                    let gate_t = Tensor::from_f32(&gpu, &[n], &gate).unwrap();
+                    let yt = Tensor::from_f32(&gpu, &[m, n_out], &y0).unwrap();
+                    let norm = gemm::RowNorm {
+                        gain: &gt,
+                        gain_offset: 3,
+                        eps: 1e-6,
+                        bias: with_bias.then_some((&tt, 5 + n)),
+                    };
+                    let (e, re) = match epi {
+                        Epi::None => (Epilogue::None, RefEpilogue::None),
+                        Epi::GeGlu => (Epilogue::GeGlu, RefEpilogue::GeGlu),
+                        Epi::Residual => (Epilogue::Residual, RefEpilogue::Residual),
+                        _ => (
+                            Epilogue::GatedResidual {
+                                gate: &gate_t,
+                                offset: 0,
+                                row_stride: 0,
+                            },
+                            RefEpilogue::GatedResidual {
+                                gate: &gate,
+                                offset: 0,
+                                row_stride: 0,
+                            },
+                        ),
+                    };
+                    let out = gemm::OutSlice {
+                        tensor: &yt,
+                        offset: 0.into(),
+                        stride: n_out,
+                    };
+                    let d = gemm::gemm_normed(&k, &xt, norm, &wt, e, out).unwrap();
+                    assert_eq!(d.len(), wt.parts().len(), "{label}: one dispatch a part");
+                    if i == 4 && gpu.max_binding_size() == 4096 {
+                        assert!(wt.parts().len() > 1, "{label}: W was not split");
+                    }
+                    run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                    let got = yt.to_vec(&gpu).unwrap();
+                    let mut want = y0.clone();
+                    let rnorm = gemm::RefNorm {
+                        gain: &gain[3..3 + kd],
+                        eps: 1e-6,
+                        bias: with_bias.then(|| &table[5 + n..5 + 2 * n]),
+                    };
+                    gemm::reference_normed(&x, rnorm, &w, m, n, kd, re, &mut want);
+                    let want: Vec<f64> = want.iter().map(|&v| v as f64).collect();
+                    let atol = 1e-5 * (kd as f64).sqrt() + 1e-6;
+                    assert_close(&label, &got, &want, atol, 1e-5);
+
+                    // The split output: Q | K | V of the same values.
+                    if matches!(epi, Epi::None) && n % 2 == 0 {
+                        let (q_cols, kv) = (n - 2 * (n / 4), n / 4);
+                        let qt = Tensor::zeros(&gpu, &[m, q_cols], DType::F32).unwrap();
+                        let rt = Tensor::zeros(&gpu, &[2 * m * kv], DType::F32).unwrap();
+                        let split = gemm::SplitOut {
+                            q: Some(gemm::OutSlice {
+                                tensor: &qt,
+                                offset: 0.into(),
+                                stride: q_cols,
+                            }),
+                            q_cols,
+                            kv_tensor: &rt,
+                            kv,
+                            k_offset: 0.into(),
+                            v_offset: (m * kv).into(),
+                        };
+                        let d = gemm::gemm_split_normed(&k, &xt, norm, &wt, split).unwrap();
+                        run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                        let (q, r) = (qt.to_vec(&gpu).unwrap(), rt.to_vec(&gpu).unwrap());
+                        for row in 0..m {
+                            for j in 0..n {
+                                let v = if j < q_cols {
+                                    q[row * q_cols + j]
+                                } else if j < q_cols + kv {
+                                    r[row * kv + j - q_cols]
+                                } else {
+                                    r[m * kv + row * kv + j - q_cols - kv]
+                                };
+                                assert_eq!(
+                                    v.to_bits(),
+                                    got[row * n + j].to_bits(),
+                                    "{label}: split column {j} of row {row}"
+                                );
+                            }
+                        }
+                    }
+                }
+                // A gain or bias table too short, a second bias, and a norm
+                // with the KV residual are errors that name the problem.
+                let xt = Tensor::zeros(&gpu, &[2, 8], DType::F32).unwrap();
+                let wt = Tensor::weight(&gpu, [4, 8], DType::F32, &[0.0; 32]).unwrap();
+                let yt = Tensor::zeros(&gpu, &[2, 4], DType::F32).unwrap();
+                let short = Tensor::zeros(&gpu, &[7], DType::F32).unwrap();
+                let ok = Tensor::zeros(&gpu, &[8], DType::F32).unwrap();
+                let out = gemm::OutSlice {
+                    tensor: &yt,
+                    offset: 0.into(),
+                    stride: 4,
+                };
+                let norm = |gain, bias| gemm::RowNorm {
+                    gain,
+                    gain_offset: 0,
+                    eps: 1e-6,
+                    bias,
+                };
+                let err = |n| gemm::gemm_normed(&k, &xt, n, &wt, Epilogue::None, out).unwrap_err();
+                assert!(err(norm(&short, None)).to_string().contains("gain"));
+                assert!(err(norm(&ok, Some((&ok, 5)))).to_string().contains("bias"));
+                let mut bad_eps = norm(&ok, None);
+                bad_eps.eps = f32::NAN;
+                assert!(err(bad_eps).to_string().contains("eps"));
+                assert!(
+                    gemm::gemm_normed(&k, &xt, norm(&ok, None), &wt, Epilogue::None, out).is_ok()
+                );
+            }
+        }
+    }
+}
+
 /// A weight larger than the storage-binding limit is split into parts and the
 /// GEMM dispatches once per part; forced here with a 4 KiB limit (X and Y
 /// are kept small enough to stay whole).

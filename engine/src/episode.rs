@@ -857,6 +857,30 @@ impl<'e> Episode<'e> {
             + self.fast_pass.as_ref().map_or(0, FastPass::recorded)
     }
 
+    /// The kernels one slow and one fast call submit, by stage: each stage's
+    /// name with its dispatches' labels in order (the fast call's `None`
+    /// without a fast path).
+    #[allow(clippy::type_complexity)]
+    pub fn call_kernels(
+        &self,
+    ) -> (
+        Vec<(&'static str, Vec<&'static str>)>,
+        Option<Vec<(&'static str, Vec<&'static str>)>>,
+    ) {
+        let labels = |stages: Vec<(&'static str, Vec<&Dispatch>)>| {
+            stages
+                .into_iter()
+                .map(|(name, ds)| (name, ds.iter().map(|d| d.label).collect()))
+                .collect()
+        };
+        (
+            labels(self.slow_pass.stages(&self.siglip)),
+            self.fast_pass
+                .as_ref()
+                .map(|f| labels(f.stages(&self.siglip))),
+        )
+    }
+
     /// Dispatches one slow and one fast call submit (0 without a fast path).
     pub fn dispatches_per_call(&self) -> (usize, usize) {
         let count = |stages: Vec<(&str, Vec<&Dispatch>)>| {

@@ -9,6 +9,11 @@
 //!
 //! A weight split into parts (larger than one storage binding) is handled by
 //! one dispatch per part, each writing its own columns of Y.
+//!
+//! An RMSNorm whose output only the GEMM reads can be fused into it on the
+//! way in ([`RowNorm`], [`gemm_normed`], [`gemm_split_normed`]): the GEMM
+//! sums each row's `Σ X²` from the X values it loads anyway and scales the
+//! row's outputs, so the norm costs no dispatch and no pass over memory.
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
@@ -236,6 +241,10 @@ uniform! {
         av_off: SlotRef,
         kd_off: SlotRef,
         vd_off: SlotRef,
+        b_off: u32,
+        gain_off: u32,
+        eps: f32,
+        _pad3: u32,
     }
 }
 
@@ -279,6 +288,62 @@ pub struct SplitOut<'a> {
     pub v_offset: Offset<'a>,
 }
 
+/// An RMSNorm of X's rows, fused into the GEMM that reads them (Gemma's
+/// RMSNorm, the expert's adaptive RMSNorm; the norm's output has no other
+/// reader):
+///
+/// `a[m][n] = r_m · Σ_k X[m][k]·(1 + gain[gain_offset + k])·W[n][k] + bias[bias_offset + n]`,
+/// `r_m = 1 / sqrt(Σ_k X[m][k]² / K + eps)`.
+///
+/// The result is the unfused norm then GEMM up to f32 rounding: the GEMM
+/// scales the sums by `r_m` instead of X by it.
+#[derive(Clone, Copy, Debug)]
+pub struct RowNorm<'a> {
+    /// f32; `1 + gain` multiplies column `k` (Gemma's `(1 + w)`, the
+    /// adaptive norm's `(1 + scale)`).
+    pub gain: &'a Tensor,
+    pub gain_offset: usize,
+    pub eps: f32,
+    /// f32, `[bias_offset, bias_offset + N)`: the output's bias. The
+    /// adaptive norm's shift reaches the output through W, so the caller
+    /// passes `shift·Wᵀ` (plus W's own bias), one row per Euler step.
+    pub bias: Option<(&'a Tensor, usize)>,
+}
+
+/// [`gemm_into`] with the RMSNorm `norm` of X's rows fused in (see
+/// [`RowNorm`]; its bias replaces the plain GEMM's).
+pub fn gemm_normed(
+    k: &Kernels,
+    x: &Tensor,
+    norm: RowNorm<'_>,
+    w: &Tensor,
+    epilogue: Epilogue<'_>,
+    out: OutSlice<'_>,
+) -> Result<Vec<Dispatch>> {
+    gemm_impl(
+        k,
+        x,
+        w,
+        None,
+        epilogue,
+        out.tensor,
+        Some((out.offset, out.stride)),
+        None,
+        Some(norm),
+    )
+}
+
+/// [`gemm_split`] with the RMSNorm `norm` of X's rows fused in (see [`RowNorm`]).
+pub fn gemm_split_normed(
+    k: &Kernels,
+    x: &Tensor,
+    norm: RowNorm<'_>,
+    w: &Tensor,
+    out: SplitOut<'_>,
+) -> Result<Vec<Dispatch>> {
+    split_impl(k, x, w, None, out, Some(norm))
+}
+
 /// [`gemm`] of a joined projection whose columns go to different places
 /// (see [`SplitOut`]); no activation (the epilogue is [`Epilogue::None`]).
 pub fn gemm_split(
@@ -287,6 +352,17 @@ pub fn gemm_split(
     w: &Tensor,
     bias: Option<&Tensor>,
     out: SplitOut<'_>,
+) -> Result<Vec<Dispatch>> {
+    split_impl(k, x, w, bias, out, None)
+}
+
+fn split_impl(
+    k: &Kernels,
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    out: SplitOut<'_>,
+    norm: Option<RowNorm<'_>>,
 ) -> Result<Vec<Dispatch>> {
     const OP: &str = "gemm";
     let n = dims2(OP, "W", w)?.0;
@@ -321,6 +397,7 @@ pub fn gemm_split(
         q.tensor,
         Some((q.offset, q.stride)),
         Some(out),
+        norm,
     )
 }
 
@@ -334,7 +411,7 @@ pub fn gemm(
     epilogue: Epilogue<'_>,
     y: &Tensor,
 ) -> Result<Vec<Dispatch>> {
-    gemm_impl(k, x, w, bias, epilogue, y, None, None)
+    gemm_impl(k, x, w, bias, epilogue, y, None, None, None)
 }
 
 /// [`gemm`] writing into a slice of a larger tensor (see [`OutSlice`]);
@@ -356,6 +433,7 @@ pub fn gemm_into(
         out.tensor,
         Some((out.offset, out.stride)),
         None,
+        None,
     )
 }
 
@@ -369,6 +447,7 @@ fn gemm_impl(
     y: &Tensor,
     slice: Option<(Offset<'_>, usize)>,
     split: Option<SplitOut<'_>>,
+    norm: Option<RowNorm<'_>>,
 ) -> Result<Vec<Dispatch>> {
     const OP: &str = "gemm";
     let (m, kd) = dims2(OP, "X", x)?;
@@ -442,6 +521,30 @@ fn gemm_impl(
     }
     let (mut gk, mut gv) = (0.0, 0.0);
     let mut valid_buf = k.dummy.buffer("dummy")?;
+    let (mut gain_off, mut eps) = (0, 0.0);
+    if let Some(r) = &norm {
+        if matches!(epilogue, Epilogue::KvResidual(_)) {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: "a fused norm does not go with the KV residual".into(),
+            });
+        }
+        crate::norm::check_eps(OP, r.eps)?;
+        if r.gain.dtype() != DType::F32 || r.gain_offset + kd > r.gain.len() {
+            return Err(Error::shape(
+                OP,
+                format!(
+                    "the norm's gain needs f32 values [{}, {}), got {} of {}",
+                    r.gain_offset,
+                    r.gain_offset + kd,
+                    r.gain.len(),
+                    r.gain.dtype()
+                ),
+            ));
+        }
+        (gain_off, eps) = (u32_of(OP, r.gain_offset)?, r.eps);
+        valid_buf = r.gain.buffer("gemm norm gain")?;
+    }
     if let Epilogue::KvResidual(r) = &epilogue {
         if n % 2 != 0 {
             return Err(Error::shape(
@@ -543,6 +646,30 @@ fn gemm_impl(
             ));
         }
     }
+    // The bias may be a row of a table (a fused norm's); b_off is its start.
+    let (bias, b_off) = match norm.and_then(|r| r.bias) {
+        Some((table, offset)) => {
+            if bias.is_some() {
+                return Err(Error::Invalid {
+                    op: OP,
+                    detail: "a fused norm brings its own bias (fold W's bias into it)".into(),
+                });
+            }
+            if table.dtype() != DType::F32 || offset + n > table.len() {
+                return Err(Error::shape(
+                    OP,
+                    format!(
+                        "the norm's bias needs f32 values [{offset}, {}), got {} of {}",
+                        offset + n,
+                        table.len(),
+                        table.dtype()
+                    ),
+                ));
+            }
+            (Some(table), offset)
+        }
+        None => (bias, 0),
+    };
     let (gate_buf, g_offset, g_stride) = match epilogue {
         Epilogue::KvResidual(r) => (r.anchor.buffer("KV residual anchor")?, 0, 0),
         Epilogue::GatedResidual {
@@ -578,6 +705,7 @@ fn gemm_impl(
         ("EPILOGUE", epilogue.code() as f64),
         ("X_VEC4", x.row_words().is_multiple_of(4) as u32 as f64),
         ("SPLIT", split.is_some() as u32 as f64),
+        ("NORM", norm.is_some() as u32 as f64),
         slots.constant(),
     ];
     // Only the split GEMM binds y2 (binding 9): the plain one stays within
@@ -643,6 +771,10 @@ fn gemm_impl(
             av_off: kv_params.1[1],
             kd_off: kv_params.1[2],
             vd_off: kv_params.1[3],
+            b_off: u32_of(OP, b_off)?,
+            gain_off,
+            eps,
+            _pad3: 0,
         };
         let groups = [
             u32_of(OP, n_part.div_ceil(tile_n))?,
@@ -734,7 +866,23 @@ pub fn reference_entry(
     j: usize,
     y_old: f32,
 ) -> f64 {
-    let a = |n| pre_activation(x, w, bias, k, m, n);
+    apply_epilogue(
+        epilogue,
+        |n| pre_activation(x, w, bias, k, m, n),
+        m,
+        j,
+        y_old,
+    )
+}
+
+/// The epilogue applied to the pre-activations `a(n)` of row `m`, for output column `j`.
+fn apply_epilogue(
+    epilogue: RefEpilogue<'_>,
+    a: impl Fn(usize) -> f64,
+    m: usize,
+    j: usize,
+    y_old: f32,
+) -> f64 {
     match epilogue {
         RefEpilogue::None => a(j),
         RefEpilogue::GeluTanh => gelu_tanh(a(j)),
@@ -771,6 +919,54 @@ pub fn reference(
         for j in 0..n_out {
             let i = mi * n_out + j;
             y[i] = reference_entry(x, w, bias, k, epilogue, mi, j, y[i]) as f32;
+        }
+    }
+}
+
+/// [`RowNorm`] as the reference applies it: the gain from its offset
+/// (`[K]`), the bias from its offset (`[N]`).
+#[derive(Clone, Copy, Debug)]
+pub struct RefNorm<'a> {
+    pub gain: &'a [f32],
+    pub eps: f32,
+    pub bias: Option<&'a [f32]>,
+}
+
+/// CPU reference for [`gemm_normed`]: each row normalized in f64
+/// (`x·r·(1 + gain)`, as `norm::rms_norm_reference`), then the GEMM in f64.
+#[allow(clippy::too_many_arguments)]
+pub fn reference_normed(
+    x: &[f32],
+    norm: RefNorm<'_>,
+    w: &[f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    epilogue: RefEpilogue<'_>,
+    y: &mut [f32],
+) {
+    let n_out = if matches!(epilogue, RefEpilogue::GeGlu) {
+        n / 2
+    } else {
+        n
+    };
+    for mi in 0..m {
+        let row = &x[mi * k..(mi + 1) * k];
+        let ss: f64 = row.iter().map(|&v| v as f64 * v as f64).sum();
+        let r = 1.0 / (ss / k as f64 + norm.eps as f64).sqrt();
+        let xn: Vec<f64> = row
+            .iter()
+            .zip(norm.gain)
+            .map(|(&v, &g)| v as f64 * r * (1.0 + g as f64))
+            .collect();
+        let a = |ni: usize| {
+            let wr = &w[ni * k..(ni + 1) * k];
+            let s: f64 = xn.iter().zip(wr).map(|(a, &b)| a * b as f64).sum();
+            s + norm.bias.map_or(0.0, |b| b[ni] as f64)
+        };
+        for j in 0..n_out {
+            let i = mi * n_out + j;
+            y[i] = apply_epilogue(epilogue, a, mi, j, y[i]) as f32;
         }
     }
 }

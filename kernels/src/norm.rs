@@ -116,7 +116,7 @@ pub(crate) fn rows_width(op: &'static str, what: &str, t: &Tensor) -> Result<(us
     Ok((rows, width))
 }
 
-fn check_eps(op: &'static str, eps: f32) -> Result<()> {
+pub(crate) fn check_eps(op: &'static str, eps: f32) -> Result<()> {
     if !(eps.is_finite() && eps >= 0.0) {
         return Err(Error::Invalid {
             op,
