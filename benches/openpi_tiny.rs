@@ -180,6 +180,7 @@ fn main() {
         let t0 = std::time::Instant::now();
         let model_options = ModelOptions {
             matmul_dtype: args.weights,
+            fuse_norms: None,
         };
         let engine = Engine::load(gpu, &ckpt, &options, model_options)
             .unwrap_or_else(|e| panic!("loading on {name}: {e}"));

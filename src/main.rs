@@ -330,6 +330,7 @@ impl ServeArgs {
                     Weights::Bf16 => GpuDType::BF16,
                     Weights::F32 => GpuDType::F32,
                 },
+                fuse_norms: None,
             },
             gpu: gpu_options(self.backend.as_deref())?,
             addr: ([127, 0, 0, 1], 0).into(),
@@ -705,7 +706,15 @@ fn replay_cmd(
         Weights::F32 => GpuDType::F32,
     };
     // Engine::load shows the upload's progress bar (large uploads, on a terminal).
-    let engine = Engine::load(&gpu, &ckpt, &file.options, ModelOptions { matmul_dtype })?;
+    let engine = Engine::load(
+        &gpu,
+        &ckpt,
+        &file.options,
+        ModelOptions {
+            matmul_dtype,
+            fuse_norms: None,
+        },
+    )?;
     let mut output = d2vla::engine::replay(&engine, &file, trace)?;
     if let Some(policy) = &policy {
         output.robot_actions = Some(inputs::robot_actions(policy, &file, &output)?);

@@ -48,6 +48,7 @@ fn weights(cfg: &ModelConfig) -> HostWeights {
 
 const F32: ModelOptions = ModelOptions {
     matmul_dtype: DType::F32,
+    fuse_norms: None,
 };
 
 /// Asserts `got` has `want`'s length and |g − w| ≤ `tol(w)` everywhere (a
@@ -397,6 +398,57 @@ fn engine_matches_the_reference_episode() {
                     }
                 }
             }
+        }
+    }
+}
+
+/// RMSNorms fused into the GEMMs after them (the default) give the episode
+/// of norms run as kernels of their own, up to f32 rounding: the same call
+/// kinds, views and actions; and each call submits one dispatch fewer per
+/// norm (the VLM's `2L − 1`, the expert's `2L + 1` per Euler step).
+#[test]
+fn fused_norms_equal_norms_apart() {
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let obs = observations(&cfg, 7);
+    let steps = EngineOptions::default().steps;
+    let vlm_norms = 2 * cfg.vlm.depth - 1;
+    let solve_norms = steps * (2 * cfg.expert.depth + 1);
+    for b in backends() {
+        let load = |fuse| {
+            let opts = ModelOptions {
+                fuse_norms: Some(fuse),
+                ..F32
+            };
+            Engine::load(b.gpu(), &w, &EngineOptions::default(), opts).unwrap()
+        };
+        let (fused, apart) = (load(true), load(false));
+        let mut ef = fused.start_episode(&[3, 1, 4]).unwrap();
+        let mut ea = apart.start_episode(&[3, 1, 4]).unwrap();
+        let ((fs, ff), (as_, af)) = (ef.dispatches_per_call(), ea.dispatches_per_call());
+        assert_eq!(
+            (as_ - fs, af - ff),
+            (vlm_norms + solve_norms, solve_norms),
+            "{}: dispatches saved per slow and fast call",
+            b.name
+        );
+        for (i, o) in obs.iter().enumerate() {
+            let label = format!("{} call {i}", b.name);
+            let got = ef.step_with_noise(&o.get(), &o.noise).unwrap();
+            let want = ea.step_with_noise(&o.get(), &o.noise).unwrap();
+            assert_eq!((got.kind, got.t), (want.kind, want.t), "{label}");
+            assert_eq!(
+                ef.last_views().unwrap(),
+                ea.last_views().unwrap(),
+                "{label}: views"
+            );
+            let scale = want.actions.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert_close(
+                &format!("{label}: action"),
+                &got.actions,
+                &want.actions,
+                |_| 1e-4 * scale,
+            );
         }
     }
 }

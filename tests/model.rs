@@ -165,6 +165,7 @@ fn siglip_matches_reference() {
                 &w,
                 ModelOptions {
                     matmul_dtype: dtype,
+                    fuse_norms: None,
                 },
             )
             .unwrap();
@@ -196,6 +197,7 @@ fn prefill_matches_reference_kv_and_abar() {
                 &w,
                 ModelOptions {
                     matmul_dtype: dtype,
+                    fuse_norms: None,
                 },
             )
             .unwrap();
@@ -293,6 +295,7 @@ fn embedding_chain_matches_reference() {
             &w,
             ModelOptions {
                 matmul_dtype: DType::F32,
+                fuse_norms: None,
             },
         )
         .unwrap();
@@ -359,6 +362,7 @@ fn expert_velocity_and_solve_match_reference() {
                 &w,
                 ModelOptions {
                     matmul_dtype: DType::F32,
+                    fuse_norms: None,
                 },
             )
             .unwrap();
@@ -433,6 +437,7 @@ fn adapter_refines_the_anchor_like_the_reference() {
                 &w,
                 ModelOptions {
                     matmul_dtype: DType::F32,
+                    fuse_norms: None,
                 },
             )
             .unwrap();
@@ -552,6 +557,7 @@ fn init_checkpoint_loads_on_the_gpu() {
     for b in backends() {
         let opts = ModelOptions {
             matmul_dtype: DType::F32,
+            fuse_norms: None,
         };
         let from_file = Model::load(b.gpu(), &ckpt, opts).unwrap();
         let from_host = Model::load(b.gpu(), &host, opts).unwrap();

@@ -25,6 +25,7 @@ use safetensors::SafeTensors;
 
 const F32: ModelOptions = ModelOptions {
     matmul_dtype: DType::F32,
+    fuse_norms: None,
 };
 
 fn weights(cfg: &ModelConfig) -> HostWeights {

@@ -14,6 +14,7 @@ use d2vla::kernels::DType;
 
 const F32: ModelOptions = ModelOptions {
     matmul_dtype: DType::F32,
+    fuse_norms: None,
 };
 
 fn weights(cfg: &ModelConfig) -> HostWeights {

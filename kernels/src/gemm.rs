@@ -110,6 +110,20 @@ pub(crate) fn sg_cols(name: Option<&str>) -> Result<u32> {
     }
 }
 
+/// Whether RMSNorms are fused into the GEMM after them, from
+/// `D2VLA_FUSE_NORMS`: `gemm` (the default: one dispatch fewer a norm) or
+/// `apart` (a norm kernel of their own, the first version).
+pub(crate) fn fuse_norms(name: Option<&str>) -> Result<bool> {
+    match name {
+        None | Some("gemm") => Ok(true),
+        Some("apart") => Ok(false),
+        Some(other) => Err(Error::Invalid {
+            op: "D2VLA_FUSE_NORMS",
+            detail: format!("unknown norm placement '{other}' (gemm or apart)"),
+        }),
+    }
+}
+
 /// Groups of 8 rows per tile of the subgroup version: as many as `m` rows
 /// fill, up to 4 (`SG_ROWS`).
 pub(crate) fn sg_groups(m: usize) -> u32 {

@@ -77,6 +77,9 @@ pub struct Variants {
     pub row_lanes: u32,
     /// Norms one lane per row (CPU adapters) instead of `row_lanes` per row.
     pub norm_rows: bool,
+    /// RMSNorms whose output only one GEMM reads are fused into it
+    /// ([`gemm::RowNorm`]) instead of run as a kernel of their own.
+    pub fuse_norms: bool,
     /// Lanes of the select kernel's one workgroup.
     pub select_lanes: u32,
     pub mha: mha::MhaTiling,
@@ -103,6 +106,7 @@ impl Variants {
             attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
             row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
             norm_rows: norm::norm_rows(gpu, env("D2VLA_NORM").as_deref())?,
+            fuse_norms: gemm::fuse_norms(env("D2VLA_FUSE_NORMS").as_deref())?,
             select_lanes: select::workgroup_size(gpu, env("D2VLA_SELECT_LANES").as_deref())?,
             mha: mha::MhaTiling::from_env(gpu)?,
             resize: resize::ResizeVariant::choose(env("D2VLA_RESIZE").as_deref())?,
@@ -146,6 +150,13 @@ impl Kernels {
         }
         self.variants.gemm = variant;
         Ok(self)
+    }
+
+    /// Forces norms fused into the GEMM after them on or off (benches and
+    /// tests compare them).
+    pub fn with_fused_norms(mut self, on: bool) -> Self {
+        self.variants.fuse_norms = on;
+        self
     }
 
     /// Forces an attention variant (benches and tests compare them).

@@ -15,12 +15,12 @@
 //! over row 0 before the layers.
 
 use d2vla_kernels::attention::rope_table;
-use d2vla_kernels::gemm::Epilogue;
+use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
 use d2vla_kernels::{elementwise, run, time, Readback, Tensor};
 
 use super::parts::{
-    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, Recorded,
-    ViewKeys,
+    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, QkvWeights,
+    Recorded, ViewKeys,
 };
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
@@ -98,11 +98,47 @@ impl TimeConditioning {
         })
     }
 
-    fn norm(&self, i: usize, width: usize) -> GemmaNorm {
-        GemmaNorm::Ada {
-            table: self.tables[i].clone(),
-            width,
+    /// Adaptive norm `i`, before the GEMM of weight `w` (and bias `b`):
+    /// where the kernels fuse norms, with the shift through that GEMM,
+    /// `shift·Wᵀ (+ b)` for every step (`[steps, N]`, computed here once), as
+    /// the fused GEMM's bias.
+    fn norm(
+        &self,
+        model: &Model,
+        i: usize,
+        width: usize,
+        (w, b): (&Tensor, Option<&Tensor>),
+    ) -> Result<GemmaNorm> {
+        let table = self.tables[i].clone();
+        if !model.kernels.variants().fuse_norms {
+            return Ok(GemmaNorm::Ada {
+                table,
+                width,
+                through: None,
+            });
         }
+        let (k, steps) = (&model.kernels, table.shape()[0]);
+        let shift = model.f32(&[steps, width])?;
+        let through = model.f32(&[steps, w.shape()[0]])?;
+        let mut setup = Pass::default();
+        for step in 0..steps {
+            let row = step * 3 * width;
+            setup.push(elementwise::copy(
+                k,
+                &table,
+                row + width,
+                &shift,
+                step * width,
+                width,
+            )?);
+        }
+        setup.extend(gemm::gemm(k, &shift, w, b, Epilogue::None, &through)?);
+        setup.run(model.gpu())?;
+        Ok(GemmaNorm::Ada {
+            table,
+            width,
+            through: Some(through),
+        })
     }
 
     fn bytes(&self) -> u64 {
@@ -235,17 +271,34 @@ impl ExpertSolve {
         let layers = (0..e.depth)
             .map(|l| {
                 let pre = format!("{EXPERT}.layers.{l}");
+                let self_attn = GemmaAttention::load(model, &pre, e.heads, e.kv_heads, e.head_dim)?;
+                let mlp = GemmaMlp::load(model, &pre)?;
+                let QkvWeights::Joined(qkv) = &self_attn.qkv else {
+                    return Err(EngineError::Config(format!(
+                        "{pre}: the expert's Q, K and V projections are joined at load"
+                    )));
+                };
                 Ok(GemmaLayer {
-                    input_layernorm: time.norm(2 * l, we),
-                    self_attn: GemmaAttention::load(model, &pre, e.heads, e.kv_heads, e.head_dim)?,
-                    post_attention_layernorm: time.norm(2 * l + 1, we),
-                    mlp: GemmaMlp::load(model, &pre)?,
+                    input_layernorm: time.norm(model, 2 * l, we, (qkv, None))?,
+                    post_attention_layernorm: time.norm(
+                        model,
+                        2 * l + 1,
+                        we,
+                        (&mlp.gate_up, None),
+                    )?,
+                    self_attn,
+                    mlp,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        let final_norm = time.norm(2 * e.depth, we);
         let action_in_proj = Linear::load(model, "action_in_proj")?;
         let action_out_proj = Linear::load(model, "action_out_proj")?;
+        let final_norm = time.norm(
+            model,
+            2 * e.depth,
+            we,
+            (&action_out_proj.weight, action_out_proj.bias.as_ref()),
+        )?;
         let own = OwnKv {
             tensor: &s.own,
             k_offset: 0.into(),
@@ -293,16 +346,27 @@ impl ExpertSolve {
                     false,
                 )?);
             }
-            pass.push(
-                final_norm.record(k, &s.suffix, step, model.eps(), &s.layer.h)?,
-                false,
-            );
             let euler = Epilogue::GatedResidual {
                 gate: &s.neg_inv_n,
                 offset: 0,
                 row_stride: 0,
             };
-            pass.extend(action_out_proj.record(k, &s.layer.h, euler, x)?, false);
+            if k.variants().fuse_norms {
+                // The fused norm's bias holds action_out_proj's.
+                let h = final_norm.fused(&s.suffix, step, model.eps())?;
+                let out = OutSlice {
+                    tensor: x,
+                    offset: 0.into(),
+                    stride: x.row_words(),
+                };
+                pass.extend(h.gemm_into(k, &action_out_proj.weight, euler, out)?, false);
+            } else {
+                pass.push(
+                    final_norm.record(k, &s.suffix, step, model.eps(), &s.layer.h)?,
+                    false,
+                );
+                pass.extend(action_out_proj.record(k, &s.layer.h, euler, x)?, false);
+            }
         }
         Ok(pass)
     }

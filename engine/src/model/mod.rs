@@ -38,12 +38,17 @@ pub struct ModelOptions {
     /// Matmul weights and the token table: `BF16` (default, half the
     /// memory and bandwidth) or `F32`.
     pub matmul_dtype: DType,
+    /// RMSNorms fused into the GEMM after them (`Some(true)`), or run as
+    /// kernels of their own (`Some(false)`); `None`: the kernels' choice
+    /// (`D2VLA_FUSE_NORMS`, fused by default).
+    pub fuse_norms: Option<bool>,
 }
 
 impl Default for ModelOptions {
     fn default() -> Self {
         ModelOptions {
             matmul_dtype: DType::BF16,
+            fuse_norms: None,
         }
     }
 }
@@ -80,7 +85,10 @@ impl Model {
     ) -> Result<Self> {
         let config = src.config().clone();
         config.validate()?;
-        let kernels = Kernels::new(gpu)?;
+        let mut kernels = Kernels::new(gpu)?;
+        if let Some(on) = opts.fuse_norms {
+            kernels = kernels.with_fused_norms(on);
+        }
         let weights = GpuWeights::upload(gpu, src, opts.matmul_dtype, progress)?;
         Ok(Model {
             config,

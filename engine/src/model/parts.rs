@@ -10,7 +10,7 @@
 //! share the device buffers); scratch is named per block (`*Scratch`).
 
 use d2vla_kernels::attention::{self, AttentionArgs, RingLayout};
-use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
+use d2vla_kernels::gemm::{self, Epilogue, OutSlice, RowNorm, SplitOut};
 use d2vla_kernels::mha::{self, MhaArgs};
 use d2vla_kernels::norm::{self, Condition};
 use d2vla_kernels::{Dispatch, Kernels, Offset, Tensor};
@@ -357,18 +357,55 @@ impl GemmaMlp {
         })
     }
 
-    /// `hidden ← geglu(h)`, then `down_proj(hidden)` into `x` through `residual`.
+    /// `hidden ← geglu(norm(x))`, then `down_proj(hidden)` into `x` through `residual`.
     pub fn record(
         &self,
         k: &Kernels,
-        h: &Tensor,
+        h: NormedInput<'_>,
         hidden: &Tensor,
         residual: Epilogue<'_>,
         x: &Tensor,
     ) -> Result<Vec<Dispatch>> {
-        let mut ds = gemm::gemm(k, h, &self.gate_up, None, Epilogue::GeGlu, hidden)?;
+        let out = OutSlice {
+            tensor: hidden,
+            offset: 0.into(),
+            stride: hidden.row_words(),
+        };
+        let mut ds = h.gemm_into(k, &self.gate_up, Epilogue::GeGlu, out)?;
         ds.extend(self.down_proj.record(k, hidden, residual, x)?);
         Ok(ds)
+    }
+}
+
+/// What the first GEMM of a sub-block after a norm reads: the norm's
+/// output, written by a norm kernel before it, or the residual stream with
+/// the norm fused into the GEMM ([`RowNorm`]; the norm's output has no
+/// other reader, so it costs no dispatch).
+#[derive(Clone, Copy)]
+pub enum NormedInput<'a> {
+    Normed(&'a Tensor),
+    Fused { x: &'a Tensor, norm: RowNorm<'a> },
+}
+
+impl NormedInput<'_> {
+    pub fn gemm_into(
+        &self,
+        k: &Kernels,
+        w: &Tensor,
+        epilogue: Epilogue<'_>,
+        out: OutSlice<'_>,
+    ) -> Result<Vec<Dispatch>> {
+        Ok(match *self {
+            NormedInput::Normed(h) => gemm::gemm_into(k, h, w, None, epilogue, out)?,
+            NormedInput::Fused { x, norm } => gemm::gemm_normed(k, x, norm, w, epilogue, out)?,
+        })
+    }
+
+    pub fn gemm_split(&self, k: &Kernels, w: &Tensor, out: SplitOut<'_>) -> Result<Vec<Dispatch>> {
+        Ok(match *self {
+            NormedInput::Normed(h) => gemm::gemm_split(k, h, w, None, out)?,
+            NormedInput::Fused { x, norm } => gemm::gemm_split_normed(k, x, norm, w, out)?,
+        })
     }
 }
 
@@ -469,8 +506,9 @@ impl GemmaAttention {
         })
     }
 
-    /// Projections, attention and its statistics (`a_sum` from element
-    /// `a_offset`), leaving the attention output in `s.attn`. Without
+    /// Projections of `h` (the input norm's output, or the residual stream
+    /// with the norm fused in), attention and its statistics (`a_sum` from
+    /// element `a_offset`), leaving the attention output in `s.attn`. Without
     /// `output` (the VLM's last layer) the K/V are what later reads use:
     /// the Q projection and the attention are marked as needed by the
     /// statistics only.
@@ -478,6 +516,7 @@ impl GemmaAttention {
     pub fn record_attend<'a>(
         &self,
         k: &Kernels,
+        h: NormedInput<'_>,
         s: &'a GemmaScratch,
         own: OwnKv<'a>,
         view: ViewKeys<'_>,
@@ -492,7 +531,7 @@ impl GemmaAttention {
             offset: 0.into(),
             stride: q_cols,
         };
-        let split = |q: Option<OutSlice<'a>>| gemm::SplitOut {
+        let split = |q: Option<OutSlice<'a>>| SplitOut {
             q_cols: if q.is_some() { q_cols } else { 0 },
             q,
             kv_tensor: own.tensor,
@@ -502,16 +541,10 @@ impl GemmaAttention {
         };
         let mut ds = Recorded::default();
         match &self.qkv {
-            QkvWeights::Joined(w) => ds.extend(
-                gemm::gemm_split(k, &s.h, w, None, split(Some(q_out)))?,
-                false,
-            ),
+            QkvWeights::Joined(w) => ds.extend(h.gemm_split(k, w, split(Some(q_out)))?, false),
             QkvWeights::Apart { q, kv: w } => {
-                ds.extend(gemm::gemm_split(k, &s.h, w, None, split(None))?, false);
-                ds.extend(
-                    gemm::gemm_into(k, &s.h, q, None, Epilogue::None, q_out)?,
-                    !output,
-                );
+                ds.extend(h.gemm_split(k, w, split(None))?, false);
+                ds.extend(h.gemm_into(k, q, Epilogue::None, q_out)?, !output);
             }
         }
         let args = AttentionArgs {
@@ -541,10 +574,16 @@ impl GemmaAttention {
 
 /// A Gemma layer's normalization: the VLM's RMSNorm (residual adds), or
 /// the expert's adaptive RMSNorm with the `[steps, 3W]` (scale | shift |
-/// gate) table computed once from τ (gated residuals).
+/// gate) table computed once from τ (gated residuals). Fused into the GEMM
+/// after it, the adaptive norm's shift reaches the output through that
+/// GEMM's weight: `through` is `shift·Wᵀ (+ b)` per step, `[steps, N]`.
 pub enum GemmaNorm {
     Rms(Tensor),
-    Ada { table: Tensor, width: usize },
+    Ada {
+        table: Tensor,
+        width: usize,
+        through: Option<Tensor>,
+    },
 }
 
 impl GemmaNorm {
@@ -559,7 +598,7 @@ impl GemmaNorm {
     ) -> Result<Dispatch> {
         Ok(match self {
             GemmaNorm::Rms(w) => norm::rms_norm(k, x, w, eps, y)?,
-            GemmaNorm::Ada { table, width } => {
+            GemmaNorm::Ada { table, width, .. } => {
                 let cond = Condition {
                     m: table,
                     offset: step * 3 * width,
@@ -571,11 +610,62 @@ impl GemmaNorm {
         })
     }
 
+    /// The norm of `x` at Euler step `step`, fused into the GEMM after it
+    /// (the adaptive norm needs its `through` table for that GEMM).
+    pub fn fused<'a>(&'a self, x: &'a Tensor, step: usize, eps: f32) -> Result<NormedInput<'a>> {
+        let norm = match self {
+            GemmaNorm::Rms(w) => RowNorm {
+                gain: w,
+                gain_offset: 0,
+                eps,
+                bias: None,
+            },
+            GemmaNorm::Ada {
+                table,
+                width,
+                through,
+            } => {
+                let through = through.as_ref().ok_or_else(|| {
+                    crate::error::EngineError::Config(
+                        "an adaptive norm fused into a GEMM needs its shift through that GEMM"
+                            .into(),
+                    )
+                })?;
+                let n = through.shape().last().copied().unwrap_or(0);
+                RowNorm {
+                    gain: table,
+                    gain_offset: step * 3 * width,
+                    eps,
+                    bias: Some((through, step * n)),
+                }
+            }
+        };
+        Ok(NormedInput::Fused { x, norm })
+    }
+
+    /// The norm as the next GEMM reads it: fused into it where the kernels
+    /// fuse norms, else a norm kernel into `h` (pushed onto `ds`).
+    pub fn input<'a>(
+        &'a self,
+        k: &Kernels,
+        x: &'a Tensor,
+        step: usize,
+        eps: f32,
+        h: &'a Tensor,
+        ds: &mut Recorded,
+    ) -> Result<NormedInput<'a>> {
+        if k.variants().fuse_norms {
+            return self.fused(x, step, eps);
+        }
+        ds.push(self.record(k, x, step, eps, h)?, false);
+        Ok(NormedInput::Normed(h))
+    }
+
     /// How the sub-block after this norm joins the residual stream.
     pub fn residual(&self, step: usize) -> Epilogue<'_> {
         match self {
             GemmaNorm::Rms(_) => Epilogue::Residual,
-            GemmaNorm::Ada { table, width } => Epilogue::GatedResidual {
+            GemmaNorm::Ada { table, width, .. } => Epilogue::GatedResidual {
                 gate: table,
                 offset: step * 3 * width + 2 * width,
                 row_stride: 0,
@@ -613,9 +703,10 @@ impl GemmaLayer {
     ) -> Result<Recorded> {
         let (k, eps) = (&model.kernels, model.eps());
         let mut ds = Recorded::default();
-        ds.push(self.input_layernorm.record(k, x, step, eps, &s.h)?, false);
+        let h = self.input_layernorm.input(k, x, step, eps, &s.h, &mut ds)?;
         ds.append(self.self_attn.record_attend(
             k,
+            h,
             s,
             own,
             view,
@@ -631,13 +722,11 @@ impl GemmaLayer {
             self.self_attn.o_proj.record(k, &s.attn, residual, x)?,
             false,
         );
-        ds.push(
-            self.post_attention_layernorm
-                .record(k, x, step, eps, &s.h)?,
-            false,
-        );
+        let h = self
+            .post_attention_layernorm
+            .input(k, x, step, eps, &s.h, &mut ds)?;
         let residual = self.post_attention_layernorm.residual(step);
-        ds.extend(self.mlp.record(k, &s.h, &s.mlp, residual, x)?, false);
+        ds.extend(self.mlp.record(k, h, &s.mlp, residual, x)?, false);
         Ok(ds)
     }
 }
