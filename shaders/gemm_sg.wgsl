@@ -85,25 +85,14 @@ fn step_sg(acc: AccR, xr: vec4<u32>, w0: u32, w1: u32, s: u32, k: u32, masked: b
     return r;
 }
 
-// NORM: r_m of the tile's 32 rows, from the lanes that summed them (row
-// 8g + j of the tile was lane j's in group g); unused without NORM.
-fn tile_scales(s0: f32, s1: f32, s2: f32, s3: f32) -> array<f32, 32> {
-    var r: array<f32, 32>;
-    if (NORM) {
-        var groups = array<f32, 4>(s0, s1, s2, s3);
-        for (var g = 0u; g < 4u; g++) {
-            let v = groups[g];
-            r[8u * g] = row_scale(subgroupBroadcast(v, 0u));
-            r[8u * g + 1u] = row_scale(subgroupBroadcast(v, 1u));
-            r[8u * g + 2u] = row_scale(subgroupBroadcast(v, 2u));
-            r[8u * g + 3u] = row_scale(subgroupBroadcast(v, 3u));
-            r[8u * g + 4u] = row_scale(subgroupBroadcast(v, 4u));
-            r[8u * g + 5u] = row_scale(subgroupBroadcast(v, 5u));
-            r[8u * g + 6u] = row_scale(subgroupBroadcast(v, 6u));
-            r[8u * g + 7u] = row_scale(subgroupBroadcast(v, 7u));
-        }
-    }
-    return r;
+// NORM: r_m of tile row r (0…31), from the lane that summed it: row 8g + j
+// of the tile was lane j's in group g. (A shuffle, not an array of the 32:
+// an indexed array is scratch memory, which lavapipe allocates and clears
+// at every dispatch.) Called in the uniform loop over the tile's rows.
+fn tile_scale(r: u32, s0: f32, s1: f32, s2: f32, s3: f32) -> f32 {
+    let g = r / 8u;
+    let v = select(select(s0, s1, g == 1u), select(s2, s3, g == 3u), g >= 2u);
+    return row_scale(subgroupShuffle(v, r % 8u));
 }
 
 // The stores run in a loop over the tile's rows, accumulators indexed from
@@ -116,7 +105,6 @@ fn tile_rows(m0: u32) -> u32 {
 }
 
 fn store_tile(m0: u32, col: u32, acc: AccR) {
-    var rs = tile_scales(acc.g0.ss, acc.g1.ss, acc.g2.ss, acc.g3.ss);
     var t = array<vec2<f32>, 32>(
         acc.g0.a0, acc.g0.a1, acc.g0.a2, acc.g0.a3, acc.g0.a4, acc.g0.a5, acc.g0.a6, acc.g0.a7,
         acc.g1.a0, acc.g1.a1, acc.g1.a2, acc.g1.a3, acc.g1.a4, acc.g1.a5, acc.g1.a6, acc.g1.a7,
@@ -124,7 +112,7 @@ fn store_tile(m0: u32, col: u32, acc: AccR) {
         acc.g3.a0, acc.g3.a1, acc.g3.a2, acc.g3.a3, acc.g3.a4, acc.g3.a5, acc.g3.a6, acc.g3.a7);
     for (var r = 0u; r < tile_rows(m0); r++) {
         var a = t[r];
-        if (NORM) { a *= rs[r]; }
+        if (NORM) { a *= tile_scale(r, acc.g0.ss, acc.g1.ss, acc.g2.ss, acc.g3.ss); }
         store_pair(m0 + r, col, a);
     }
 }
@@ -223,7 +211,6 @@ fn store_quad(m: u32, col: u32, a: vec4<f32>) {
 }
 
 fn store_tile4(m0: u32, col: u32, acc: Acc4R) {
-    var rs = tile_scales(acc.g0.ss, acc.g1.ss, acc.g2.ss, acc.g3.ss);
     var t = array<vec4<f32>, 32>(
         acc.g0.a0, acc.g0.a1, acc.g0.a2, acc.g0.a3, acc.g0.a4, acc.g0.a5, acc.g0.a6, acc.g0.a7,
         acc.g1.a0, acc.g1.a1, acc.g1.a2, acc.g1.a3, acc.g1.a4, acc.g1.a5, acc.g1.a6, acc.g1.a7,
@@ -231,7 +218,7 @@ fn store_tile4(m0: u32, col: u32, acc: Acc4R) {
         acc.g3.a0, acc.g3.a1, acc.g3.a2, acc.g3.a3, acc.g3.a4, acc.g3.a5, acc.g3.a6, acc.g3.a7);
     for (var r = 0u; r < tile_rows(m0); r++) {
         var a = t[r];
-        if (NORM) { a *= rs[r]; }
+        if (NORM) { a *= tile_scale(r, acc.g0.ss, acc.g1.ss, acc.g2.ss, acc.g3.ss); }
         store_quad(m0 + r, col, a);
     }
 }
