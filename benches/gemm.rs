@@ -1,6 +1,7 @@
 //! GEMM at the `pi05` shapes on each backend, f32 and bf16 weights, beside
 //! the same shapes through `matrixmultiply` on the CPU cores (the native
-//! yardstick). `D2VLA_GEMM_VARIANTS=sg,rb,tiled` benches other variants too.
+//! yardstick). `D2VLA_GEMM_VARIANTS=sg,rb,tiled` benches other variants too;
+//! `…/normed/…` is the bf16 GEMM with an RMSNorm of X fused in.
 
 mod common;
 
@@ -97,6 +98,27 @@ fn main() {
                     };
                     let id = format!("gemm/{name}/{}/{dtype}/{m}x{kd}x{n}", variant.name());
                     bench(&mut c, &id, cost, || run(gpu, &refs).unwrap());
+                    if dtype == DType::BF16 {
+                        // The same GEMM with an RMSNorm of X fused in (the engine's
+                        // Q/K/V and gate_up): what the norm costs inside it.
+                        let gain = Tensor::from_f32(gpu, &[kd], &vec![0.25; kd]).unwrap();
+                        let norm = gemm::RowNorm {
+                            gain: &gain,
+                            gain_offset: 0,
+                            eps: 1e-6,
+                            bias: None,
+                        };
+                        let out = gemm::OutSlice {
+                            tensor: &yt,
+                            offset: 0.into(),
+                            stride: n,
+                        };
+                        let d = gemm::gemm_normed(&k, &xt, norm, &wt, Epilogue::None, out).unwrap();
+                        let refs: Vec<_> = d.iter().collect();
+                        let id =
+                            format!("gemm/{name}/{}/{dtype}/normed/{m}x{kd}x{n}", variant.name());
+                        bench(&mut c, &id, cost, || run(gpu, &refs).unwrap());
+                    }
                 }
             }
         }

@@ -7,7 +7,11 @@
 //! The time conditioning depends only on τ, and the schedule is fixed, so
 //! every adaptive norm's `[scale | shift | gate]` for every step is computed
 //! once on the GPU when the solve is built. The Euler update is fused into
-//! `action_out_proj` as a gated residual with gate `−1/N`.
+//! `action_out_proj` as a gated residual with gate `−1/N`. Each adaptive
+//! norm runs inside the GEMM after it (Q/K/V, gate_up, `action_out_proj`;
+//! `D2VLA_FUSE_NORMS`): that GEMM scales X by `1 + scale` and each row by
+//! its `1/rms`, and takes `shift·Wᵀ (+ b)`, computed per step at build, as
+//! its bias.
 //!
 //! With a state token the Euler state lives in rows `1..=H` of a
 //! `[1 + H, D]` tensor whose row 0 is scratch: `action_in_proj` then maps all
