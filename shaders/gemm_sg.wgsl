@@ -86,9 +86,11 @@ fn step_sg(acc: AccR, xr: vec4<u32>, w0: u32, w1: u32, s: u32, k: u32, masked: b
 }
 
 // NORM: r_m of tile row r (0…31), from the lane that summed it: row 8g + j
-// of the tile was lane j's in group g. (A shuffle, not an array of the 32:
-// an indexed array is scratch memory, which lavapipe allocates and clears
-// at every dispatch.) Called in the uniform loop over the tile's rows.
+// of the tile was lane j's in group g. (A shuffle, not an array of the 32
+// scales built before the loop: with that array each dispatch of the
+// openpi-tiny solve took ~1.7 ms instead of ~0.1 ms on lavapipe, the time
+// in malloc, memset and page faults.) Called in the uniform loop over the
+// tile's rows.
 fn tile_scale(r: u32, s0: f32, s1: f32, s2: f32, s3: f32) -> f32 {
     let g = r / 8u;
     let v = select(select(s0, s1, g == 1u), select(s2, s3, g == 3u), g >= 2u);
