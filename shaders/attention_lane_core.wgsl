@@ -1,8 +1,9 @@
 // The one-softmax-per-lane attention's head vectors and query rows for head
-// dims up to 64: appended to attention_common.wgsl, attention_sg.wgsl,
-// lane.wgsl and attention_lane_key.wgsl, and followed by
-// attention_sg_lane.wgsl (the attention) or attention_sg_lane_stats.wgsl
-// (the ā statistics). The host sends it head dims up to its
+// dims up to 64: appended to attention_common.wgsl, lane_softmax.wgsl and
+// attention_lane_key.wgsl (and, in the subgroup modules, attention_sg.wgsl,
+// lane.wgsl and attention_lane_bcast.wgsl), and followed by
+// attention_sg_lane.wgsl (the attention), attention_lane.wgsl (the same
+// without subgroups) or attention_sg_lane_stats.wgsl (the ā statistics). The host sends it head dims up to its
 // LANE_MAX_HEAD_DIM (32); wider ones run attention_sg_lane_wide.wgsl.
 
 // Vec4s in half a head vector (dh/8), 1…8: set by the host.
@@ -72,21 +73,6 @@ fn half_fma(o: Half, a: f32, p: f32, v: Half) -> Half {
 fn head_fma(o: Head, a: f32, p: f32, v: Head) -> Head {
     return Head(half_fma(o.a, a, p, v.a), half_fma(o.b, a, p, v.b));
 }
-
-fn b_half(x: Half, i: u32) -> Half {
-    var h = Half();
-    h.c0 = b4(x.c0, i);
-    if (HC > 1u) { h.c1 = b4(x.c1, i); }
-    if (HC > 2u) { h.c2 = b4(x.c2, i); }
-    if (HC > 3u) { h.c3 = b4(x.c3, i); }
-    if (HC > 4u) { h.c4 = b4(x.c4, i); }
-    if (HC > 5u) { h.c5 = b4(x.c5, i); }
-    if (HC > 6u) { h.c6 = b4(x.c6, i); }
-    if (HC > 7u) { h.c7 = b4(x.c7, i); }
-    return h;
-}
-
-fn b_head(x: Head, i: u32) -> Head { return Head(b_half(x.a, i), b_half(x.b, i)); }
 
 // Row r's query (roped at its position, scaled by 1/sqrt(dh)), zeros if it
 // does not exist or its query is invalid; x: valid, y: the state token.

@@ -457,7 +457,8 @@ fn a_version_the_adapter_cannot_run_is_a_clear_error() {
         for v in attention::ATTENTION_VARIANTS {
             let forced = Kernels::new(b.gpu()).unwrap().with_attention_variant(v);
             match (v, eight) {
-                (attention::AttentionVariant::Portable, _) | (_, true) => {
+                (attention::AttentionVariant::Portable | attention::AttentionVariant::Lane, _)
+                | (_, true) => {
                     assert!(forced.is_ok(), "{}: {} refused", b.name, v.name())
                 }
                 _ => {

@@ -61,15 +61,21 @@ pub enum AttentionVariant {
     SubgroupSplit,
     SubgroupFree,
     SubgroupLane,
+    /// `SubgroupLane` without subgroups (every lane loads every key of a
+    /// tile): CPU adapters without 8-lane subgroups (llvmpipe through GL),
+    /// head dims up to [`LANE_MAX_HEAD_DIM`] (wider ones and the statistics
+    /// run the portable version).
+    Lane,
     Portable,
 }
 
-/// Every version, oldest first.
-pub const ATTENTION_VARIANTS: [AttentionVariant; 5] = [
+/// Every version, oldest first (the portable one last).
+pub const ATTENTION_VARIANTS: [AttentionVariant; 6] = [
     AttentionVariant::Subgroup,
     AttentionVariant::SubgroupSplit,
     AttentionVariant::SubgroupFree,
     AttentionVariant::SubgroupLane,
+    AttentionVariant::Lane,
     AttentionVariant::Portable,
 ];
 
@@ -128,13 +134,14 @@ pub(crate) const KEY_TILE: u32 = 64;
 
 impl AttentionVariant {
     /// The subgroup version where subgroups are exactly 8 lanes on a CPU
-    /// adapter (lavapipe: ~100× faster there, see `attention_sg.wgsl`), the
-    /// portable one elsewhere.
+    /// adapter (lavapipe: ~100× faster there, see `attention_sg.wgsl`), its
+    /// twin without subgroups on other CPU adapters (llvmpipe through GL),
+    /// the portable one on hardware.
     pub fn for_gpu(gpu: &crate::Gpu) -> Self {
-        if gpu.subgroup_size() == Some(8) && gpu.is_software() {
-            AttentionVariant::SubgroupLane
-        } else {
-            AttentionVariant::Portable
+        match (gpu.is_software(), gpu.subgroup_size() == Some(8)) {
+            (true, true) => AttentionVariant::SubgroupLane,
+            (true, false) => AttentionVariant::Lane,
+            (false, _) => AttentionVariant::Portable,
         }
     }
 
@@ -146,7 +153,7 @@ impl AttentionVariant {
                 let v = Self::from_name(name).ok_or_else(|| Error::Invalid {
                     op: "D2VLA_ATTENTION",
                     detail: format!(
-                        "unknown attention variant '{name}' (sg, sg-split, sg-free, sg-lane or portable)"
+                        "unknown attention variant '{name}' (sg, sg-split, sg-free, sg-lane, lane or portable)"
                     ),
                 })?;
                 v.check(gpu)?;
@@ -163,6 +170,7 @@ impl AttentionVariant {
             AttentionVariant::SubgroupSplit => "sg-split",
             AttentionVariant::SubgroupFree => "sg-free",
             AttentionVariant::SubgroupLane => "sg-lane",
+            AttentionVariant::Lane => "lane",
             AttentionVariant::Portable => "portable",
         }
     }
@@ -173,7 +181,8 @@ impl AttentionVariant {
 
     /// Whether the adapter can run this version.
     pub fn check(self, gpu: &crate::Gpu) -> Result<()> {
-        if self != AttentionVariant::Portable && gpu.subgroup_size() != Some(8) {
+        let portable = matches!(self, AttentionVariant::Portable | AttentionVariant::Lane);
+        if !portable && gpu.subgroup_size() != Some(8) {
             return Err(Error::Invalid {
                 op: "D2VLA_ATTENTION",
                 detail: format!(
@@ -478,7 +487,15 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
             )?,
             SUBGROUP_ROWS,
         ),
-        AttentionVariant::Portable => (
+        AttentionVariant::Lane if a.head_dim <= LANE_MAX_HEAD_DIM => (
+            k.pipeline(
+                &shaders::ATTENTION_LANE,
+                "attention_lane",
+                &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
+            )?,
+            LANE_ROWS,
+        ),
+        AttentionVariant::Lane | AttentionVariant::Portable => (
             k.pipeline(&shaders::ATTENTION, "attention", &constants)?,
             PORTABLE_ROWS,
         ),
@@ -563,7 +580,7 @@ pub fn attention_stats(
                 view_tiles + a.nq().div_ceil(tile),
             )
         }
-        AttentionVariant::Portable => (
+        AttentionVariant::Lane | AttentionVariant::Portable => (
             k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &constants)?,
             keys.div_ceil(tile),
         ),
