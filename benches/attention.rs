@@ -1,5 +1,5 @@
 //! Attention over a read view, one layer, every version the adapter runs
-//! (`sg`, `sg-split`, `sg-free`, `sg-lane`, `portable`; see kernels/src/attention.rs), at three
+//! (`sg`, `sg-split`, `sg-free`, `sg-lane`, `lane`, `portable`; see kernels/src/attention.rs), at three
 //! model sizes:
 //! - `pi05`: nh 8, nkv 1, dh 256, P = 968, three historical blocks at
 //!   retention ratios 1.0 and 0.7; the prefill (968 queries) and one expert

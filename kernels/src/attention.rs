@@ -62,9 +62,9 @@ pub enum AttentionVariant {
     SubgroupFree,
     SubgroupLane,
     /// `SubgroupLane` without subgroups (every lane loads every key of a
-    /// tile): CPU adapters without 8-lane subgroups (llvmpipe through GL),
-    /// head dims up to [`LANE_MAX_HEAD_DIM`] (wider ones and the statistics
-    /// run the portable version).
+    /// tile, and for the statistics every row): CPU adapters without 8-lane
+    /// subgroups (llvmpipe through GL), head dims up to
+    /// [`LANE_MAX_HEAD_DIM`] (wider ones run the portable version).
     Lane,
     Portable,
 }
@@ -576,6 +576,19 @@ pub fn attention_stats(
                     &shaders::ATTENTION_STATS_SG,
                     "attention_stats_sg",
                     &constants,
+                )?,
+                view_tiles + a.nq().div_ceil(tile),
+            )
+        }
+        AttentionVariant::Lane if a.head_dim <= LANE_MAX_HEAD_DIM => {
+            // As the subgroup lane version: view tiles, then own-token tiles.
+            let view_tiles = a.view_capacity.div_ceil(tile);
+            params.view_tiles = u32_of(view_tiles)?;
+            (
+                k.pipeline(
+                    &shaders::ATTENTION_STATS_LANE_FREE,
+                    "attention_stats_lane",
+                    &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
                 )?,
                 view_tiles + a.nq().div_ceil(tile),
             )

@@ -320,11 +320,30 @@ pub const ATTENTION_STATS_LANE: Shader = Shader {
         wgsl!("attention_lane_key.wgsl"),
         wgsl!("attention_lane_core.wgsl"),
         wgsl!("attention_lane_bcast.wgsl"),
+        wgsl!("attention_lane_stats_keys.wgsl"),
         wgsl!("attention_sg_lane_stats.wgsl"),
+        wgsl!("attention_lane_stats_body.wgsl"),
         wgsl!("attention_sg_lane_stats_entry.wgsl"),
         wgsl!("slot.wgsl"),
     ],
     needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+/// `ATTENTION_STATS_LANE` without subgroups (every lane loads every row),
+/// for CPU adapters that have none: head dims up to 32.
+pub const ATTENTION_STATS_LANE_FREE: Shader = Shader {
+    name: "attention_stats_lane_free",
+    files: &[
+        wgsl!("attention_common.wgsl"),
+        wgsl!("lane_softmax.wgsl"),
+        wgsl!("attention_lane_key.wgsl"),
+        wgsl!("attention_lane_core.wgsl"),
+        wgsl!("attention_lane_stats_keys.wgsl"),
+        wgsl!("attention_lane_stats.wgsl"),
+        wgsl!("attention_lane_stats_body.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: false,
     consts: ATTENTION_CONSTS,
 };
 /// `ATTENTION_STATS_LANE` for head dims over 32 (up to 256).
@@ -338,6 +357,7 @@ pub const ATTENTION_STATS_LANE_WIDE: Shader = Shader {
         wgsl!("attention_lane_key.wgsl"),
         wgsl!("attention_lane_wide_core.wgsl"),
         wgsl!("attention_sg_lane_wide_stats.wgsl"),
+        wgsl!("attention_lane_stats_body.wgsl"),
         wgsl!("attention_sg_lane_stats_entry.wgsl"),
         wgsl!("slot.wgsl"),
     ],
@@ -429,6 +449,7 @@ pub const ALL: &[&Shader] = &[
     &ATTENTION_LANE,
     &ATTENTION_SG_LANE_WIDE,
     &ATTENTION_STATS_LANE,
+    &ATTENTION_STATS_LANE_FREE,
     &ATTENTION_STATS_LANE_WIDE,
     &ATTENTION_STATS_SG,
     &MHA,
