@@ -27,7 +27,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let by_kernel = args.iter().any(|a| a == "--by-kernel");
     for path in args.iter().filter(|a| *a != "--by-kernel") {
-        sources.push((path.clone(), Box::new(Checkpoint::open(&path, None)?)));
+        sources.push((path.clone(), Box::new(Checkpoint::open(path, None)?)));
     }
     println!("{:<40} {:<13} {:>6} {:>6}", "model", "mode", "slow", "fast");
     for (name, src) in &sources {
