@@ -30,8 +30,9 @@ fn key_row(own: bool, j: u32, kvh: u32, n_view: u32) -> KeyRow {
     return KeyRow(k, v, key.z);
 }
 
-// The tile's 8 keys from j0 folded into the lane's rows.
-fn free_tile(own: bool, j0: u32, st: Lane, q: Lane8, rf: RowFlags, kvh: u32, n_view: u32) -> Lane {
+// The tile's 8 keys from j0 folded into the lane's rows (every lane loads
+// them all: `lane` is unused, the signature is attention_sg_lane.wgsl's).
+fn key_tile(own: bool, j0: u32, st: Lane, q: Lane8, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Lane {
     let k0 = key_row(own, j0, kvh, n_view);
     let k1 = key_row(own, j0 + 1u, kvh, n_view);
     let k2 = key_row(own, j0 + 2u, kvh, n_view);
@@ -62,19 +63,5 @@ fn attention_lane(
     @builtin(local_invocation_index) lane: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
-    resolve_offsets();
-    let kvh = wg.y;
-    let n_view = view_len[0];
-    let r0 = wg.x * LANE_ROWS + 8u * lane;
-    let rows = lane_start(r0, kvh, n_view);
-    let q = rows.q;
-    let rf = rows.rf;
-    var st = lane_empty();
-    for (var j0 = 0u; j0 < n_view; j0 += 8u) {
-        st = free_tile(false, j0, st, q, rf, kvh, n_view);
-    }
-    for (var j0 = 0u; j0 < p.nq; j0 += 8u) {
-        st = free_tile(true, j0, st, q, rf, kvh, n_view);
-    }
-    lane_finish(r0, kvh, rf, st);
+    lane_attention(lane, wg);
 }

@@ -92,3 +92,24 @@ fn lane_finish(r0: u32, kvh: u32, rf: RowFlags, st: Lane) {
     put_rows(r0, kvh, rf.ok_a, st.m.a, st.l.a, st.o.a);
     put_rows(r0 + 4u, kvh, rf.ok_b, st.m.b, st.l.b, st.o.b);
 }
+
+// The whole pass of lane `lane` of workgroup `wg`: its 8 rows against the
+// view's keys, then the own tokens', 8 a tile through key_tile (the entry's
+// file defines it: by broadcast, or every lane loading every key).
+fn lane_attention(lane: u32, wg: vec3<u32>) {
+    resolve_offsets();
+    let kvh = wg.y;
+    let n_view = view_len[0];
+    let r0 = wg.x * LANE_ROWS + 8u * lane;
+    let rows = lane_start(r0, kvh, n_view);
+    let q = rows.q;
+    let rf = rows.rf;
+    var st = lane_empty();
+    for (var j0 = 0u; j0 < n_view; j0 += 8u) {
+        st = key_tile(false, j0, st, q, rf, lane, kvh, n_view);
+    }
+    for (var j0 = 0u; j0 < p.nq; j0 += 8u) {
+        st = key_tile(true, j0, st, q, rf, lane, kvh, n_view);
+    }
+    lane_finish(r0, kvh, rf, st);
+}

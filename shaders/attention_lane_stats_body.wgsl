@@ -1,8 +1,8 @@
 // The body of every one-lane-per-8-keys statistics entry
-// (`attention_stats_lane`): appended after attention_sg_lane_stats.wgsl (head
-// dims up to 32), attention_sg_lane_wide_stats.wgsl (over 32) or
-// attention_lane_stats.wgsl (no subgroups), whichever defines stats_tile,
-// the lane's 8 keys' sums over a tile's rows; the entry itself follows
+// (`attention_stats_lane`): appended after the files that define stats_tile,
+// the lane's 8 keys' sums over a tile's rows (attention_lane_stats_keys.wgsl
+// with attention_sg_lane_stats.wgsl or attention_lane_stats.wgsl for head
+// dims up to 32, attention_sg_lane_wide_stats.wgsl above); the entry itself follows
 // (attention_sg_lane_stats_entry.wgsl, or in attention_lane_stats.wgsl). One
 // workgroup per 64 keys: view tiles first (p.view_tiles of them; those past
 // the view's length return at once), then own-token tiles. WGSL lets

@@ -61,3 +61,19 @@ fn stats_row_in(r: u32, kvh: u32, n_view: u32) -> StatsRow {
     if (row.ok) { m = lse_in[(r / g) * p.nh + kvh * g + r % g]; }
     return StatsRow(row.h, m, u32(row.ok) | (u32(row.state) << 1u));
 }
+
+// The lane's 8 keys' sums over every query row of every KV head, 8 rows at a
+// time through stats_rows8 (the pass's own file defines it: by broadcast, or
+// every lane loading every row).
+fn stats_tile(own: bool, j0: u32, lane: u32, n_view: u32) -> Val8 {
+    let n_rows = p.nq * group_size();
+    var total = Val8(vec4<f32>(0.0), vec4<f32>(0.0));
+    let jl = j0 + 8u * lane;
+    for (var kvh = 0u; kvh < p.nkv; kvh++) {
+        let lk = stats_keys(own, jl, kvh, n_view);
+        for (var r0 = 0u; r0 < n_rows; r0 += 8u) {
+            total = val8_add(total, stats_rows8(lk, r0, lane, kvh, n_view));
+        }
+    }
+    return total;
+}

@@ -29,7 +29,7 @@ fn lane_pv(o: Lane8, a: Val8, p: Val8, v: Head, i: u32) -> Lane8 {
 }
 
 // The tile's 8 keys from j0 (lane i loads key j0 + i) folded into the lane's rows.
-fn lane_tile(own: bool, j0: u32, st: Lane, q: Lane8, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Lane {
+fn key_tile(own: bool, j0: u32, st: Lane, q: Lane8, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Lane {
     let key = lane_key(own, j0 + lane, kvh, n_view);
     let hc = HC;
     let koff = select(p.k_off, own_k_off(), own);
@@ -64,19 +64,5 @@ fn attention_sg_lane(
     @builtin(subgroup_invocation_id) lane: u32,
     @builtin(workgroup_id) wg: vec3<u32>,
 ) {
-    resolve_offsets();
-    let kvh = wg.y;
-    let n_view = view_len[0];
-    let r0 = wg.x * LANE_ROWS + 8u * lane;
-    let rows = lane_start(r0, kvh, n_view);
-    let q = rows.q;
-    let rf = rows.rf;
-    var st = lane_empty();
-    for (var j0 = 0u; j0 < n_view; j0 += 8u) {
-        st = lane_tile(false, j0, st, q, rf, lane, kvh, n_view);
-    }
-    for (var j0 = 0u; j0 < p.nq; j0 += 8u) {
-        st = lane_tile(true, j0, st, q, rf, lane, kvh, n_view);
-    }
-    lane_finish(r0, kvh, rf, st);
+    lane_attention(lane, wg);
 }

@@ -1,5 +1,5 @@
 // Attention statistics ā, one lane per 8 keys, for head dims up to 64 (the host's: up to 32): the
-// stats_tile of the `attention_stats_lane` entry, appended to
+// rows step (stats_rows8) of the `attention_stats_lane` entry, appended to
 // attention_common.wgsl (what ā is, the bindings), attention_sg.wgsl,
 // lane.wgsl, lane_softmax.wgsl, attention_lane_key.wgsl,
 // attention_lane_core.wgsl, attention_lane_bcast.wgsl and
@@ -22,25 +22,16 @@ fn stats_row(keys: Keys8, kf: KeyFlags, row: Head, lse_r: f32, rflags: u32, i: u
     return stats_row_at(keys, kf, b_head(row, i), b4(vec4<f32>(lse_r), i).x, b1(rflags, i));
 }
 
-fn stats_tile(own: bool, j0: u32, lane: u32, n_view: u32) -> Val8 {
-    let n_rows = p.nq * group_size();
-    var total = Val8(vec4<f32>(0.0), vec4<f32>(0.0));
-    let jl = j0 + 8u * lane;
-    for (var kvh = 0u; kvh < p.nkv; kvh++) {
-        let lk = stats_keys(own, jl, kvh, n_view);
-        let keys = lk.k;
-        let kf = lk.f;
-        for (var r0 = 0u; r0 < n_rows; r0 += 8u) {
-            let row = stats_row_in(r0 + lane, kvh, n_view);
-            total = val8_add(total, stats_row(keys, kf, row.q, row.m, row.f, 0u));
-            total = val8_add(total, stats_row(keys, kf, row.q, row.m, row.f, 1u));
-            total = val8_add(total, stats_row(keys, kf, row.q, row.m, row.f, 2u));
-            total = val8_add(total, stats_row(keys, kf, row.q, row.m, row.f, 3u));
-            total = val8_add(total, stats_row(keys, kf, row.q, row.m, row.f, 4u));
-            total = val8_add(total, stats_row(keys, kf, row.q, row.m, row.f, 5u));
-            total = val8_add(total, stats_row(keys, kf, row.q, row.m, row.f, 6u));
-            total = val8_add(total, stats_row(keys, kf, row.q, row.m, row.f, 7u));
-        }
-    }
-    return total;
+// Rows r0…r0+7 against the lane's keys: lane i loads row r0 + i, and the
+// rows reach every lane by broadcast.
+fn stats_rows8(lk: LaneKeys, r0: u32, lane: u32, kvh: u32, n_view: u32) -> Val8 {
+    let row = stats_row_in(r0 + lane, kvh, n_view);
+    var t = stats_row(lk.k, lk.f, row.q, row.m, row.f, 0u);
+    t = val8_add(t, stats_row(lk.k, lk.f, row.q, row.m, row.f, 1u));
+    t = val8_add(t, stats_row(lk.k, lk.f, row.q, row.m, row.f, 2u));
+    t = val8_add(t, stats_row(lk.k, lk.f, row.q, row.m, row.f, 3u));
+    t = val8_add(t, stats_row(lk.k, lk.f, row.q, row.m, row.f, 4u));
+    t = val8_add(t, stats_row(lk.k, lk.f, row.q, row.m, row.f, 5u));
+    t = val8_add(t, stats_row(lk.k, lk.f, row.q, row.m, row.f, 6u));
+    return val8_add(t, stats_row(lk.k, lk.f, row.q, row.m, row.f, 7u));
 }

@@ -3,9 +3,9 @@
 
 mod common;
 
-use common::{assert_close, backends, Rng};
+use common::{assert_close, backends, Backend, Rng};
 use d2vla::kernels::gemm::{self, RefEpilogue};
-use d2vla::kernels::{run, DType, Epilogue, GemmVariant, Kernels, Tensor};
+use d2vla::kernels::{run, DType, Epilogue, GemmVariant, Gpu, Kernels, Tensor};
 
 /// The variants this backend can run: always the register-blocked and tiled
 /// ones, the subgroup one where subgroups are 8 wide.
@@ -19,6 +19,22 @@ fn variants(k: &Kernels) -> Vec<Kernels> {
     .into_iter()
     .filter_map(|v| Kernels::new(gpu).ok()?.with_gemm_variant(v).ok())
     .collect()
+}
+
+/// Every variant's kernels, on the backend's device as it is and with 4 KiB
+/// storage bindings (so that a weight is split into parts).
+fn both_bindings(b: &Backend) -> Vec<(Gpu, Kernels)> {
+    let small = b.gpu().clone().with_max_binding_size(4096);
+    [b.gpu().clone(), small]
+        .into_iter()
+        .flat_map(|gpu| {
+            variants(&b.kernels).into_iter().map(move |k| {
+                let v = k.gemm_variant();
+                let k = Kernels::new(&gpu).unwrap().with_gemm_variant(v).unwrap();
+                (gpu.clone(), k)
+            })
+        })
+        .collect()
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -273,166 +289,160 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
 fn gemm_split_sends_q_k_v_to_their_places() {
     use d2vla::kernels::{Offset, SlotOffset};
     for b in backends() {
-        let small = b.gpu().clone().with_max_binding_size(4096);
-        for gpu in [b.gpu().clone(), small] {
-            for variant in variants(&b.kernels).iter().map(|k| k.gemm_variant()) {
-                let k = Kernels::new(&gpu)
-                    .unwrap()
-                    .with_gemm_variant(variant)
-                    .unwrap();
-                for (i, (m, q_cols, kv, kd, bias, dtype)) in [
-                    (13, 40, 9, 29, true, DType::F32),
-                    (37, 64, 16, 48, false, DType::BF16),
-                    (5, 0, 11, 21, false, DType::F32),
-                    (1, 24, 8, 7, true, DType::BF16),
-                    (33, 96, 33, 40, false, DType::F32),
-                ]
-                .into_iter()
-                .enumerate()
-                {
-                    let label = format!(
-                        "{} {:?} split {m}x({q_cols}+2x{kv})x{kd} {dtype} bias={bias} bindings {}",
-                        b.name,
-                        variant,
-                        gpu.max_binding_size()
-                    );
-                    let mut rng = Rng::new(700 + i as u64);
-                    let n = q_cols + 2 * kv;
-                    let x = rng.vec(m * kd, 1.0);
-                    let mut w = rng.vec(n * kd, 0.3);
-                    if dtype == DType::BF16 {
-                        w.iter_mut()
-                            .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
-                    }
-                    let bias = bias.then(|| rng.vec(n, 0.5));
-                    // Q: rows at offset 3, stride q_cols + 5; K/V: a ring of 3
-                    // slots of [m, kv] K then V, slot 2 named by the table.
-                    let (q_off, q_stride) = (3, q_cols + 5);
-                    let q_len = q_off + m * q_stride + 2;
-                    let slot_len = 2 * m * kv;
-                    let ring_len = 1 + 3 * slot_len;
-                    if (q_len.max(ring_len) * 4) as u64 > gpu.max_binding_size() {
-                        continue; // 4 KiB bindings: only W is to be split
-                    }
-                    let q0 = rng.vec(q_len, 1.0);
-                    let r0 = rng.vec(ring_len, 1.0);
-                    let xt = Tensor::from_f32(&gpu, &[m, kd], &x).unwrap();
-                    let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
-                    let bt = bias
-                        .as_ref()
-                        .map(|b| Tensor::from_f32(&gpu, &[n], b).unwrap());
-                    let qt = Tensor::from_f32(&gpu, &[q_len], &q0).unwrap();
-                    let rt = Tensor::from_f32(&gpu, &[ring_len], &r0).unwrap();
-                    let table = Tensor::from_u32(&gpu, &[1], &[2]).unwrap();
-                    let at = |base: usize| {
-                        Offset::Slot(SlotOffset {
-                            table: &table,
-                            word: 0,
-                            stride: slot_len,
-                            base,
-                            slots: 3,
-                        })
-                    };
-                    let out = gemm::SplitOut {
-                        q: (q_cols > 0).then_some(gemm::OutSlice {
-                            tensor: &qt,
-                            offset: q_off.into(),
-                            stride: q_stride,
-                        }),
-                        q_cols,
-                        kv_tensor: &rt,
-                        kv,
-                        k_offset: at(1),
-                        v_offset: at(1 + m * kv),
-                    };
-                    let d = gemm::gemm_split(&k, &xt, &wt, bt.as_ref(), out).unwrap();
-                    assert_eq!(
-                        d.len(),
-                        wt.parts().len(),
-                        "{label}: one dispatch a part of W"
-                    );
-                    if i == 0 && gpu.max_binding_size() == 4096 {
-                        assert!(wt.parts().len() > 1, "{label}: W was not split");
-                    }
-                    run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-                    // The plain GEMM over the same operands, for the bits.
-                    let yt = Tensor::zeros(&gpu, &[m, n], DType::F32).unwrap();
-                    let dp = gemm::gemm(&k, &xt, &wt, bt.as_ref(), Epilogue::None, &yt).unwrap();
-                    run(&gpu, &dp.iter().collect::<Vec<_>>()).unwrap();
-                    let plain = yt.to_vec(&gpu).unwrap();
-                    let (got_q, got_r) = (qt.to_vec(&gpu).unwrap(), rt.to_vec(&gpu).unwrap());
-                    let mut want_q: Vec<f64> = q0.iter().map(|&v| v as f64).collect();
-                    let mut want_r: Vec<f64> = r0.iter().map(|&v| v as f64).collect();
-                    let (mut bits_q, mut bits_r) = (got_q.clone(), got_r.clone());
-                    let slot = 1 + 2 * slot_len;
-                    for r in 0..m {
-                        for j in 0..n {
-                            let a = gemm::reference_entry(
-                                &x,
-                                &w,
-                                bias.as_deref(),
-                                kd,
-                                RefEpilogue::None,
-                                r,
-                                j,
-                                0.0,
-                            );
-                            let (dst, at, bits) = if j < q_cols {
-                                (&mut want_q, q_off + r * q_stride + j, &mut bits_q)
-                            } else if j < q_cols + kv {
-                                (&mut want_r, slot + r * kv + (j - q_cols), &mut bits_r)
-                            } else {
-                                (
-                                    &mut want_r,
-                                    slot + m * kv + r * kv + (j - q_cols - kv),
-                                    &mut bits_r,
-                                )
-                            };
-                            dst[at] = a;
-                            bits[at] = plain[r * n + j];
-                        }
-                    }
-                    assert_close(&format!("{label}: Q"), &got_q, &want_q, 1e-4, 1e-5);
-                    assert_close(&format!("{label}: K/V"), &got_r, &want_r, 1e-4, 1e-5);
-                    assert_eq!(
-                        got_q, bits_q,
-                        "{label}: Q bits differ from the plain GEMM's"
-                    );
-                    assert_eq!(
-                        got_r, bits_r,
-                        "{label}: K/V bits differ from the plain GEMM's"
-                    );
+        for (gpu, k) in both_bindings(&b) {
+            let variant = k.gemm_variant();
+            for (i, (m, q_cols, kv, kd, bias, dtype)) in [
+                (13, 40, 9, 29, true, DType::F32),
+                (37, 64, 16, 48, false, DType::BF16),
+                (5, 0, 11, 21, false, DType::F32),
+                (1, 24, 8, 7, true, DType::BF16),
+                (33, 96, 33, 40, false, DType::F32),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let label = format!(
+                    "{} {:?} split {m}x({q_cols}+2x{kv})x{kd} {dtype} bias={bias} bindings {}",
+                    b.name,
+                    variant,
+                    gpu.max_binding_size()
+                );
+                let mut rng = Rng::new(700 + i as u64);
+                let n = q_cols + 2 * kv;
+                let x = rng.vec(m * kd, 1.0);
+                let mut w = rng.vec(n * kd, 0.3);
+                if dtype == DType::BF16 {
+                    w.iter_mut()
+                        .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
                 }
-                // Column counts that do not add up, and a block that does not fit, are errors.
-                let (xt, wt) = (
-                    Tensor::zeros(&gpu, &[4, 8], DType::F32).unwrap(),
-                    Tensor::weight(&gpu, [10, 8], DType::F32, &[0.0; 80]).unwrap(),
-                );
-                let (qt, rt) = (
-                    Tensor::zeros(&gpu, &[4, 6], DType::F32).unwrap(),
-                    Tensor::zeros(&gpu, &[15], DType::F32).unwrap(),
-                );
-                let split = |q_cols: usize, kv: usize| gemm::SplitOut {
-                    q: Some(gemm::OutSlice {
+                let bias = bias.then(|| rng.vec(n, 0.5));
+                // Q: rows at offset 3, stride q_cols + 5; K/V: a ring of 3
+                // slots of [m, kv] K then V, slot 2 named by the table.
+                let (q_off, q_stride) = (3, q_cols + 5);
+                let q_len = q_off + m * q_stride + 2;
+                let slot_len = 2 * m * kv;
+                let ring_len = 1 + 3 * slot_len;
+                if (q_len.max(ring_len) * 4) as u64 > gpu.max_binding_size() {
+                    continue; // 4 KiB bindings: only W is to be split
+                }
+                let q0 = rng.vec(q_len, 1.0);
+                let r0 = rng.vec(ring_len, 1.0);
+                let xt = Tensor::from_f32(&gpu, &[m, kd], &x).unwrap();
+                let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
+                let bt = bias
+                    .as_ref()
+                    .map(|b| Tensor::from_f32(&gpu, &[n], b).unwrap());
+                let qt = Tensor::from_f32(&gpu, &[q_len], &q0).unwrap();
+                let rt = Tensor::from_f32(&gpu, &[ring_len], &r0).unwrap();
+                let table = Tensor::from_u32(&gpu, &[1], &[2]).unwrap();
+                let at = |base: usize| {
+                    Offset::Slot(SlotOffset {
+                        table: &table,
+                        word: 0,
+                        stride: slot_len,
+                        base,
+                        slots: 3,
+                    })
+                };
+                let out = gemm::SplitOut {
+                    q: (q_cols > 0).then_some(gemm::OutSlice {
                         tensor: &qt,
-                        offset: 0.into(),
-                        stride: 6,
+                        offset: q_off.into(),
+                        stride: q_stride,
                     }),
                     q_cols,
                     kv_tensor: &rt,
                     kv,
-                    k_offset: 0.into(),
-                    v_offset: 8.into(),
+                    k_offset: at(1),
+                    v_offset: at(1 + m * kv),
                 };
-                assert!(
-                    gemm::gemm_split(&k, &xt, &wt, None, split(5, 3)).is_err(),
-                    "11 columns for 10 W rows"
+                let d = gemm::gemm_split(&k, &xt, &wt, bt.as_ref(), out).unwrap();
+                assert_eq!(
+                    d.len(),
+                    wt.parts().len(),
+                    "{label}: one dispatch a part of W"
                 );
-                assert!(
-                    gemm::gemm_split(&k, &xt, &wt, None, split(6, 2)).is_err(),
-                    "V block past the end"
+                if i == 0 && gpu.max_binding_size() == 4096 {
+                    assert!(wt.parts().len() > 1, "{label}: W was not split");
+                }
+                run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                // The plain GEMM over the same operands, for the bits.
+                let yt = Tensor::zeros(&gpu, &[m, n], DType::F32).unwrap();
+                let dp = gemm::gemm(&k, &xt, &wt, bt.as_ref(), Epilogue::None, &yt).unwrap();
+                run(&gpu, &dp.iter().collect::<Vec<_>>()).unwrap();
+                let plain = yt.to_vec(&gpu).unwrap();
+                let (got_q, got_r) = (qt.to_vec(&gpu).unwrap(), rt.to_vec(&gpu).unwrap());
+                let mut want_q: Vec<f64> = q0.iter().map(|&v| v as f64).collect();
+                let mut want_r: Vec<f64> = r0.iter().map(|&v| v as f64).collect();
+                let (mut bits_q, mut bits_r) = (got_q.clone(), got_r.clone());
+                let slot = 1 + 2 * slot_len;
+                for r in 0..m {
+                    for j in 0..n {
+                        let a = gemm::reference_entry(
+                            &x,
+                            &w,
+                            bias.as_deref(),
+                            kd,
+                            RefEpilogue::None,
+                            r,
+                            j,
+                            0.0,
+                        );
+                        let (dst, at, bits) = if j < q_cols {
+                            (&mut want_q, q_off + r * q_stride + j, &mut bits_q)
+                        } else if j < q_cols + kv {
+                            (&mut want_r, slot + r * kv + (j - q_cols), &mut bits_r)
+                        } else {
+                            (
+                                &mut want_r,
+                                slot + m * kv + r * kv + (j - q_cols - kv),
+                                &mut bits_r,
+                            )
+                        };
+                        dst[at] = a;
+                        bits[at] = plain[r * n + j];
+                    }
+                }
+                assert_close(&format!("{label}: Q"), &got_q, &want_q, 1e-4, 1e-5);
+                assert_close(&format!("{label}: K/V"), &got_r, &want_r, 1e-4, 1e-5);
+                assert_eq!(
+                    got_q, bits_q,
+                    "{label}: Q bits differ from the plain GEMM's"
+                );
+                assert_eq!(
+                    got_r, bits_r,
+                    "{label}: K/V bits differ from the plain GEMM's"
                 );
             }
+            // Column counts that do not add up, and a block that does not fit, are errors.
+            let (xt, wt) = (
+                Tensor::zeros(&gpu, &[4, 8], DType::F32).unwrap(),
+                Tensor::weight(&gpu, [10, 8], DType::F32, &[0.0; 80]).unwrap(),
+            );
+            let (qt, rt) = (
+                Tensor::zeros(&gpu, &[4, 6], DType::F32).unwrap(),
+                Tensor::zeros(&gpu, &[15], DType::F32).unwrap(),
+            );
+            let split = |q_cols: usize, kv: usize| gemm::SplitOut {
+                q: Some(gemm::OutSlice {
+                    tensor: &qt,
+                    offset: 0.into(),
+                    stride: 6,
+                }),
+                q_cols,
+                kv_tensor: &rt,
+                kv,
+                k_offset: 0.into(),
+                v_offset: 8.into(),
+            };
+            assert!(
+                gemm::gemm_split(&k, &xt, &wt, None, split(5, 3)).is_err(),
+                "11 columns for 10 W rows"
+            );
+            assert!(
+                gemm::gemm_split(&k, &xt, &wt, None, split(6, 2)).is_err(),
+                "V block past the end"
+            );
         }
     }
 }
@@ -447,166 +457,158 @@ fn gemm_split_sends_q_k_v_to_their_places() {
 #[test]
 fn a_fused_norm_matches_norm_then_gemm() {
     for b in backends() {
-        let small = b.gpu().clone().with_max_binding_size(4096);
-        for gpu in [b.gpu().clone(), small] {
-            for variant in variants(&b.kernels).iter().map(|k| k.gemm_variant()) {
-                let k = Kernels::new(&gpu)
-                    .unwrap()
-                    .with_gemm_variant(variant)
-                    .unwrap();
-                for (i, (m, n, kd, dtype, epi, with_bias)) in [
-                    (10, 48, 64, DType::F32, Epi::None, false),
-                    (11, 40, 67, DType::BF16, Epi::GeGlu, false),
-                    (1, 7, 5, DType::F32, Epi::Gated, true),
-                    (33, 130, 29, DType::BF16, Epi::None, true),
-                    (40, 64, 256, DType::F32, Epi::GeGlu, true),
-                    (3, 34, 16, DType::BF16, Epi::Residual, false),
-                ]
-                .into_iter()
-                .enumerate()
-                {
-                    let label = format!(
+        for (gpu, k) in both_bindings(&b) {
+            let variant = k.gemm_variant();
+            for (i, (m, n, kd, dtype, epi, with_bias)) in [
+                (10, 48, 64, DType::F32, Epi::None, false),
+                (11, 40, 67, DType::BF16, Epi::GeGlu, false),
+                (1, 7, 5, DType::F32, Epi::Gated, true),
+                (33, 130, 29, DType::BF16, Epi::None, true),
+                (40, 64, 256, DType::F32, Epi::GeGlu, true),
+                (3, 34, 16, DType::BF16, Epi::Residual, false),
+            ]
+            .into_iter()
+            .enumerate()
+            {
+                let label = format!(
                         "{} {variant:?} normed {m}x{n}x{kd} {dtype} {epi:?} bias={with_bias} bindings {}",
                         b.name,
                         gpu.max_binding_size()
                     );
-                    let mut rng = Rng::new(900 + i as u64);
-                    let mut x = rng.vec(m * kd, 1.0);
-                    for (r, row) in x.chunks_mut(kd).enumerate() {
-                        let s = 10f32.powi(r as i32 % 5 - 2);
-                        row.iter_mut().for_each(|v| *v *= s);
-                    }
-                    let mut w = rng.vec(n * kd, 1.0 / (kd as f32).sqrt());
-                    if dtype == DType::BF16 {
-                        w.iter_mut()
-                            .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
-                    }
-                    let gain = rng.vec(3 + kd + 2, 0.5); // read from offset 3
-                    let table = rng.vec(5 + 2 * n, 0.5); // the bias row at offset 5 + n
-                    let n_out = if matches!(epi, Epi::GeGlu) { n / 2 } else { n };
-                    let y0 = rng.vec(m * n_out, 1.0);
-                    let gate = rng.vec(n, 1.0);
-                    let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
-                    if (m * kd.max(n) * 4) as u64 > gpu.max_binding_size() {
-                        continue; // 4 KiB bindings: only W is to be split
-                    }
-                    let xt = Tensor::from_f32(&gpu, &[m, kd], &x).unwrap();
-                    let gt = Tensor::from_f32(&gpu, &[gain.len()], &gain).unwrap();
-                    let tt = Tensor::from_f32(&gpu, &[table.len()], &table).unwrap();
-                    let gate_t = Tensor::from_f32(&gpu, &[n], &gate).unwrap();
-                    let yt = Tensor::from_f32(&gpu, &[m, n_out], &y0).unwrap();
-                    let norm = gemm::RowNorm {
-                        gain: &gt,
-                        gain_offset: 3,
-                        eps: 1e-6,
-                        bias: with_bias.then_some((&tt, 5 + n)),
-                    };
-                    let (e, re) = match epi {
-                        Epi::None => (Epilogue::None, RefEpilogue::None),
-                        Epi::GeGlu => (Epilogue::GeGlu, RefEpilogue::GeGlu),
-                        Epi::Residual => (Epilogue::Residual, RefEpilogue::Residual),
-                        _ => (
-                            Epilogue::GatedResidual {
-                                gate: &gate_t,
-                                offset: 0,
-                                row_stride: 0,
-                            },
-                            RefEpilogue::GatedResidual {
-                                gate: &gate,
-                                offset: 0,
-                                row_stride: 0,
-                            },
-                        ),
-                    };
-                    let out = gemm::OutSlice {
-                        tensor: &yt,
-                        offset: 0.into(),
-                        stride: n_out,
-                    };
-                    let d = gemm::gemm_normed(&k, &xt, norm, &wt, e, out).unwrap();
-                    assert_eq!(d.len(), wt.parts().len(), "{label}: one dispatch a part");
-                    if i == 4 && gpu.max_binding_size() == 4096 {
-                        assert!(wt.parts().len() > 1, "{label}: W was not split");
-                    }
-                    run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-                    let got = yt.to_vec(&gpu).unwrap();
-                    let mut want = y0.clone();
-                    let rnorm = gemm::RefNorm {
-                        gain: &gain[3..3 + kd],
-                        eps: 1e-6,
-                        bias: with_bias.then(|| &table[5 + n..5 + 2 * n]),
-                    };
-                    gemm::reference_normed(&x, rnorm, &w, m, n, kd, re, &mut want);
-                    let want: Vec<f64> = want.iter().map(|&v| v as f64).collect();
-                    let atol = 1e-5 * (kd as f64).sqrt() + 1e-6;
-                    assert_close(&label, &got, &want, atol, 1e-5);
-
-                    // The split output: Q | K | V of the same values.
-                    if matches!(epi, Epi::None) && n % 2 == 0 {
-                        let (q_cols, kv) = (n - 2 * (n / 4), n / 4);
-                        let qt = Tensor::zeros(&gpu, &[m, q_cols], DType::F32).unwrap();
-                        let rt = Tensor::zeros(&gpu, &[2 * m * kv], DType::F32).unwrap();
-                        let split = gemm::SplitOut {
-                            q: Some(gemm::OutSlice {
-                                tensor: &qt,
-                                offset: 0.into(),
-                                stride: q_cols,
-                            }),
-                            q_cols,
-                            kv_tensor: &rt,
-                            kv,
-                            k_offset: 0.into(),
-                            v_offset: (m * kv).into(),
-                        };
-                        let d = gemm::gemm_split_normed(&k, &xt, norm, &wt, split).unwrap();
-                        run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-                        let (q, r) = (qt.to_vec(&gpu).unwrap(), rt.to_vec(&gpu).unwrap());
-                        for row in 0..m {
-                            for j in 0..n {
-                                let v = if j < q_cols {
-                                    q[row * q_cols + j]
-                                } else if j < q_cols + kv {
-                                    r[row * kv + j - q_cols]
-                                } else {
-                                    r[m * kv + row * kv + j - q_cols - kv]
-                                };
-                                assert_eq!(
-                                    v.to_bits(),
-                                    got[row * n + j].to_bits(),
-                                    "{label}: split column {j} of row {row}"
-                                );
-                            }
-                        }
-                    }
+                let mut rng = Rng::new(900 + i as u64);
+                let mut x = rng.vec(m * kd, 1.0);
+                for (r, row) in x.chunks_mut(kd).enumerate() {
+                    let s = 10f32.powi(r as i32 % 5 - 2);
+                    row.iter_mut().for_each(|v| *v *= s);
                 }
-                // A gain or bias table too short, a second bias, and a norm
-                // with the KV residual are errors that name the problem.
-                let xt = Tensor::zeros(&gpu, &[2, 8], DType::F32).unwrap();
-                let wt = Tensor::weight(&gpu, [4, 8], DType::F32, &[0.0; 32]).unwrap();
-                let yt = Tensor::zeros(&gpu, &[2, 4], DType::F32).unwrap();
-                let short = Tensor::zeros(&gpu, &[7], DType::F32).unwrap();
-                let ok = Tensor::zeros(&gpu, &[8], DType::F32).unwrap();
+                let mut w = rng.vec(n * kd, 1.0 / (kd as f32).sqrt());
+                if dtype == DType::BF16 {
+                    w.iter_mut()
+                        .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+                }
+                let gain = rng.vec(3 + kd + 2, 0.5); // read from offset 3
+                let table = rng.vec(5 + 2 * n, 0.5); // the bias row at offset 5 + n
+                let n_out = if matches!(epi, Epi::GeGlu) { n / 2 } else { n };
+                let y0 = rng.vec(m * n_out, 1.0);
+                let gate = rng.vec(n, 1.0);
+                let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
+                if (m * kd.max(n) * 4) as u64 > gpu.max_binding_size() {
+                    continue; // 4 KiB bindings: only W is to be split
+                }
+                let xt = Tensor::from_f32(&gpu, &[m, kd], &x).unwrap();
+                let gt = Tensor::from_f32(&gpu, &[gain.len()], &gain).unwrap();
+                let tt = Tensor::from_f32(&gpu, &[table.len()], &table).unwrap();
+                let gate_t = Tensor::from_f32(&gpu, &[n], &gate).unwrap();
+                let yt = Tensor::from_f32(&gpu, &[m, n_out], &y0).unwrap();
+                let norm = gemm::RowNorm {
+                    gain: &gt,
+                    gain_offset: 3,
+                    eps: 1e-6,
+                    bias: with_bias.then_some((&tt, 5 + n)),
+                };
+                let (e, re) = match epi {
+                    Epi::None => (Epilogue::None, RefEpilogue::None),
+                    Epi::GeGlu => (Epilogue::GeGlu, RefEpilogue::GeGlu),
+                    Epi::Residual => (Epilogue::Residual, RefEpilogue::Residual),
+                    _ => (
+                        Epilogue::GatedResidual {
+                            gate: &gate_t,
+                            offset: 0,
+                            row_stride: 0,
+                        },
+                        RefEpilogue::GatedResidual {
+                            gate: &gate,
+                            offset: 0,
+                            row_stride: 0,
+                        },
+                    ),
+                };
                 let out = gemm::OutSlice {
                     tensor: &yt,
                     offset: 0.into(),
-                    stride: 4,
+                    stride: n_out,
                 };
-                let norm = |gain, bias| gemm::RowNorm {
-                    gain,
-                    gain_offset: 0,
+                let d = gemm::gemm_normed(&k, &xt, norm, &wt, e, out).unwrap();
+                assert_eq!(d.len(), wt.parts().len(), "{label}: one dispatch a part");
+                if i == 4 && gpu.max_binding_size() == 4096 {
+                    assert!(wt.parts().len() > 1, "{label}: W was not split");
+                }
+                run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                let got = yt.to_vec(&gpu).unwrap();
+                let mut want = y0.clone();
+                let rnorm = gemm::RefNorm {
+                    gain: &gain[3..3 + kd],
                     eps: 1e-6,
-                    bias,
+                    bias: with_bias.then(|| &table[5 + n..5 + 2 * n]),
                 };
-                let err = |n| gemm::gemm_normed(&k, &xt, n, &wt, Epilogue::None, out).unwrap_err();
-                assert!(err(norm(&short, None)).to_string().contains("gain"));
-                assert!(err(norm(&ok, Some((&ok, 5)))).to_string().contains("bias"));
-                let mut bad_eps = norm(&ok, None);
-                bad_eps.eps = f32::NAN;
-                assert!(err(bad_eps).to_string().contains("eps"));
-                assert!(
-                    gemm::gemm_normed(&k, &xt, norm(&ok, None), &wt, Epilogue::None, out).is_ok()
-                );
+                gemm::reference_normed(&x, rnorm, &w, m, n, kd, re, &mut want);
+                let want: Vec<f64> = want.iter().map(|&v| v as f64).collect();
+                let atol = 1e-5 * (kd as f64).sqrt() + 1e-6;
+                assert_close(&label, &got, &want, atol, 1e-5);
+
+                // The split output: Q | K | V of the same values.
+                if matches!(epi, Epi::None) && n % 2 == 0 {
+                    let (q_cols, kv) = (n - 2 * (n / 4), n / 4);
+                    let qt = Tensor::zeros(&gpu, &[m, q_cols], DType::F32).unwrap();
+                    let rt = Tensor::zeros(&gpu, &[2 * m * kv], DType::F32).unwrap();
+                    let split = gemm::SplitOut {
+                        q: Some(gemm::OutSlice {
+                            tensor: &qt,
+                            offset: 0.into(),
+                            stride: q_cols,
+                        }),
+                        q_cols,
+                        kv_tensor: &rt,
+                        kv,
+                        k_offset: 0.into(),
+                        v_offset: (m * kv).into(),
+                    };
+                    let d = gemm::gemm_split_normed(&k, &xt, norm, &wt, split).unwrap();
+                    run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                    let (q, r) = (qt.to_vec(&gpu).unwrap(), rt.to_vec(&gpu).unwrap());
+                    for row in 0..m {
+                        for j in 0..n {
+                            let v = if j < q_cols {
+                                q[row * q_cols + j]
+                            } else if j < q_cols + kv {
+                                r[row * kv + j - q_cols]
+                            } else {
+                                r[m * kv + row * kv + j - q_cols - kv]
+                            };
+                            assert_eq!(
+                                v.to_bits(),
+                                got[row * n + j].to_bits(),
+                                "{label}: split column {j} of row {row}"
+                            );
+                        }
+                    }
+                }
             }
+            // A gain or bias table too short, a second bias, and a norm
+            // with the KV residual are errors that name the problem.
+            let xt = Tensor::zeros(&gpu, &[2, 8], DType::F32).unwrap();
+            let wt = Tensor::weight(&gpu, [4, 8], DType::F32, &[0.0; 32]).unwrap();
+            let yt = Tensor::zeros(&gpu, &[2, 4], DType::F32).unwrap();
+            let short = Tensor::zeros(&gpu, &[7], DType::F32).unwrap();
+            let ok = Tensor::zeros(&gpu, &[8], DType::F32).unwrap();
+            let out = gemm::OutSlice {
+                tensor: &yt,
+                offset: 0.into(),
+                stride: 4,
+            };
+            let norm = |gain, bias| gemm::RowNorm {
+                gain,
+                gain_offset: 0,
+                eps: 1e-6,
+                bias,
+            };
+            let err = |n| gemm::gemm_normed(&k, &xt, n, &wt, Epilogue::None, out).unwrap_err();
+            assert!(err(norm(&short, None)).to_string().contains("gain"));
+            assert!(err(norm(&ok, Some((&ok, 5)))).to_string().contains("bias"));
+            let mut bad_eps = norm(&ok, None);
+            bad_eps.eps = f32::NAN;
+            assert!(err(bad_eps).to_string().contains("eps"));
+            assert!(gemm::gemm_normed(&k, &xt, norm(&ok, None), &wt, Epilogue::None, out).is_ok());
         }
     }
 }

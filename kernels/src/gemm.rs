@@ -924,6 +924,19 @@ pub fn reference(
     epilogue: RefEpilogue<'_>,
     y: &mut [f32],
 ) {
+    reference_with(m, n, epilogue, y, |mi, ni| {
+        pre_activation(x, w, bias, k, mi, ni)
+    });
+}
+
+/// Y from the pre-activations `a(m, n)` through the epilogue.
+fn reference_with(
+    m: usize,
+    n: usize,
+    epilogue: RefEpilogue<'_>,
+    y: &mut [f32],
+    a: impl Fn(usize, usize) -> f64,
+) {
     let n_out = if matches!(epilogue, RefEpilogue::GeGlu) {
         n / 2
     } else {
@@ -932,7 +945,7 @@ pub fn reference(
     for mi in 0..m {
         for j in 0..n_out {
             let i = mi * n_out + j;
-            y[i] = reference_entry(x, w, bias, k, epilogue, mi, j, y[i]) as f32;
+            y[i] = apply_epilogue(epilogue, |ni| a(mi, ni), mi, j, y[i]) as f32;
         }
     }
 }
@@ -959,28 +972,21 @@ pub fn reference_normed(
     epilogue: RefEpilogue<'_>,
     y: &mut [f32],
 ) {
-    let n_out = if matches!(epilogue, RefEpilogue::GeGlu) {
-        n / 2
-    } else {
-        n
-    };
-    for mi in 0..m {
-        let row = &x[mi * k..(mi + 1) * k];
-        let ss: f64 = row.iter().map(|&v| v as f64 * v as f64).sum();
-        let r = 1.0 / (ss / k as f64 + norm.eps as f64).sqrt();
-        let xn: Vec<f64> = row
-            .iter()
-            .zip(norm.gain)
-            .map(|(&v, &g)| v as f64 * r * (1.0 + g as f64))
-            .collect();
-        let a = |ni: usize| {
-            let wr = &w[ni * k..(ni + 1) * k];
-            let s: f64 = xn.iter().zip(wr).map(|(a, &b)| a * b as f64).sum();
-            s + norm.bias.map_or(0.0, |b| b[ni] as f64)
-        };
-        for j in 0..n_out {
-            let i = mi * n_out + j;
-            y[i] = apply_epilogue(epilogue, a, mi, j, y[i]) as f32;
-        }
-    }
+    let xn: Vec<Vec<f64>> = x
+        .chunks(k)
+        .take(m)
+        .map(|row| {
+            let ss: f64 = row.iter().map(|&v| v as f64 * v as f64).sum();
+            let r = 1.0 / (ss / k as f64 + norm.eps as f64).sqrt();
+            row.iter()
+                .zip(norm.gain)
+                .map(|(&v, &g)| v as f64 * r * (1.0 + g as f64))
+                .collect()
+        })
+        .collect();
+    reference_with(m, n, epilogue, y, |mi, ni| {
+        let wr = &w[ni * k..(ni + 1) * k];
+        let s: f64 = xn[mi].iter().zip(wr).map(|(a, &b)| a * b as f64).sum();
+        s + norm.bias.map_or(0.0, |b| b[ni] as f64)
+    });
 }

@@ -23,8 +23,8 @@ use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
 use d2vla_kernels::{elementwise, run, time, Readback, Tensor};
 
 use super::parts::{
-    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, QkvWeights,
-    Recorded, ViewKeys,
+    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, Recorded,
+    ViewKeys,
 };
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
@@ -64,6 +64,10 @@ pub fn taus(steps: usize) -> Vec<f32> {
 struct TimeConditioning {
     /// `[2·L + 1]` tables, in the order above.
     tables: Vec<Tensor>,
+    /// Where the kernels fuse the norms into the GEMMs after them: per
+    /// table, `shift·Wᵀ (+ b)` of that GEMM (Q/K/V, gate_up,
+    /// `action_out_proj`) for every step, `[steps, N]`, the fused GEMM's bias.
+    through: Option<Vec<Tensor>>,
     /// τ, the frequency table and the MLP's activations (kept: the tables
     /// were computed from them, and the memory report counts them).
     inputs: Vec<Tensor>,
@@ -96,58 +100,71 @@ impl TimeConditioning {
             tables.push(table);
         }
         setup.run(gpu)?;
+        let through = if k.variants().fuse_norms {
+            Some(Self::through(model, &tables, steps)?)
+        } else {
+            None
+        };
         Ok(TimeConditioning {
             tables,
+            through,
             inputs: vec![tau, freqs, sin, t1, c],
         })
     }
 
-    /// Adaptive norm `i`, before the GEMM of weight `w` (and bias `b`):
-    /// where the kernels fuse norms, with the shift through that GEMM,
-    /// `shift·Wᵀ (+ b)` for every step (`[steps, N]`, computed here once), as
-    /// the fused GEMM's bias.
-    fn norm(
-        &self,
-        model: &Model,
-        i: usize,
-        width: usize,
-        (w, b): (&Tensor, Option<&Tensor>),
-    ) -> Result<GemmaNorm> {
-        let table = self.tables[i].clone();
-        if !model.kernels.variants().fuse_norms {
-            return Ok(GemmaNorm::Ada {
-                table,
-                width,
-                through: None,
-            });
+    /// Each table's shift through the GEMM after its norm, for every step.
+    fn through(model: &Model, tables: &[Tensor], steps: usize) -> Result<Vec<Tensor>> {
+        let (k, we) = (&model.kernels, model.config.expert.width);
+        let next = (0..model.config.expert.depth)
+            .flat_map(|l| {
+                let pre = format!("{EXPERT}.layers.{l}");
+                [
+                    (format!("{pre}.self_attn.qkv.weight"), None),
+                    (format!("{pre}.mlp.gate_up"), None),
+                ]
+            })
+            .chain([(
+                "action_out_proj.weight".to_string(),
+                Some("action_out_proj.bias"),
+            )]);
+        let shift = model.f32(&[steps, we])?;
+        let mut out = Vec::new();
+        for (table, (w, b)) in tables.iter().zip(next) {
+            let (w, b) = (model.w(&w)?, b.map(|b| model.w(b)).transpose()?);
+            let through = model.f32(&[steps, w.shape()[0]])?;
+            let mut setup = Pass::default();
+            for step in 0..steps {
+                let row = step * 3 * we;
+                setup.push(elementwise::copy(
+                    k,
+                    table,
+                    row + we,
+                    &shift,
+                    step * we,
+                    we,
+                )?);
+            }
+            setup.extend(gemm::gemm(k, &shift, w, b, Epilogue::None, &through)?);
+            setup.run(model.gpu())?;
+            out.push(through);
         }
-        let (k, steps) = (&model.kernels, table.shape()[0]);
-        let shift = model.f32(&[steps, width])?;
-        let through = model.f32(&[steps, w.shape()[0]])?;
-        let mut setup = Pass::default();
-        for step in 0..steps {
-            let row = step * 3 * width;
-            setup.push(elementwise::copy(
-                k,
-                &table,
-                row + width,
-                &shift,
-                step * width,
-                width,
-            )?);
-        }
-        setup.extend(gemm::gemm(k, &shift, w, b, Epilogue::None, &through)?);
-        setup.run(model.gpu())?;
-        Ok(GemmaNorm::Ada {
-            table,
+        Ok(out)
+    }
+
+    /// Adaptive norm `i` (with its shift through the GEMM after it where
+    /// norms are fused).
+    fn norm(&self, i: usize, width: usize) -> GemmaNorm {
+        GemmaNorm::Ada {
+            table: self.tables[i].clone(),
             width,
-            through: Some(through),
-        })
+            through: self.through.as_ref().map(|t| t[i].clone()),
+        }
     }
 
     fn bytes(&self) -> u64 {
         self.tables
             .iter()
+            .chain(self.through.iter().flatten())
             .chain(&self.inputs)
             .map(|t| t.bytes())
             .sum()
@@ -275,34 +292,17 @@ impl ExpertSolve {
         let layers = (0..e.depth)
             .map(|l| {
                 let pre = format!("{EXPERT}.layers.{l}");
-                let self_attn = GemmaAttention::load(model, &pre, e.heads, e.kv_heads, e.head_dim)?;
-                let mlp = GemmaMlp::load(model, &pre)?;
-                let QkvWeights::Joined(qkv) = &self_attn.qkv else {
-                    return Err(EngineError::Config(format!(
-                        "{pre}: the expert's Q, K and V projections are joined at load"
-                    )));
-                };
                 Ok(GemmaLayer {
-                    input_layernorm: time.norm(model, 2 * l, we, (qkv, None))?,
-                    post_attention_layernorm: time.norm(
-                        model,
-                        2 * l + 1,
-                        we,
-                        (&mlp.gate_up, None),
-                    )?,
-                    self_attn,
-                    mlp,
+                    input_layernorm: time.norm(2 * l, we),
+                    self_attn: GemmaAttention::load(model, &pre, e.heads, e.kv_heads, e.head_dim)?,
+                    post_attention_layernorm: time.norm(2 * l + 1, we),
+                    mlp: GemmaMlp::load(model, &pre)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
         let action_in_proj = Linear::load(model, "action_in_proj")?;
         let action_out_proj = Linear::load(model, "action_out_proj")?;
-        let final_norm = time.norm(
-            model,
-            2 * e.depth,
-            we,
-            (&action_out_proj.weight, action_out_proj.bias.as_ref()),
-        )?;
+        let final_norm = time.norm(2 * e.depth, we);
         let own = OwnKv {
             tensor: &s.own,
             k_offset: 0.into(),
