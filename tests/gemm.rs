@@ -289,7 +289,7 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
 fn gemm_split_sends_q_k_v_to_their_places() {
     use d2vla::kernels::{Offset, SlotOffset};
     for b in backends() {
-        for (gpu, k) in both_bindings(&b) {
+        for (gpu, k) in both_bindings(b) {
             let variant = k.gemm_variant();
             for (i, (m, q_cols, kv, kd, bias, dtype)) in [
                 (13, 40, 9, 29, true, DType::F32),
@@ -457,7 +457,7 @@ fn gemm_split_sends_q_k_v_to_their_places() {
 #[test]
 fn a_fused_norm_matches_norm_then_gemm() {
     for b in backends() {
-        for (gpu, k) in both_bindings(&b) {
+        for (gpu, k) in both_bindings(b) {
             let variant = k.gemm_variant();
             for (i, (m, n, kd, dtype, epi, with_bias)) in [
                 (10, 48, 64, DType::F32, Epi::None, false),
