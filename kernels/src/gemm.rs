@@ -111,11 +111,16 @@ pub(crate) fn sg_cols(name: Option<&str>) -> Result<u32> {
 }
 
 /// Whether RMSNorms are fused into the GEMM after them, from
-/// `D2VLA_FUSE_NORMS`: `gemm` (the default: one dispatch fewer a norm) or
-/// `apart` (a norm kernel of their own, the first version).
-pub(crate) fn fuse_norms(name: Option<&str>) -> Result<bool> {
+/// `D2VLA_FUSE_NORMS`: `gemm` (one dispatch fewer a norm) or `apart` (a norm
+/// kernel of their own, the first version). By default they are fused
+/// except under the register-blocked GEMM (llvmpipe through GL), where the
+/// fused norm slowed the GEMM by about a third (10.4 → 6.6 GFLOP/s at
+/// 256×1152×4304, bf16) and openpi's tiny config's calls by 4–37%; on
+/// lavapipe the calls take the same time either way.
+pub(crate) fn fuse_norms(name: Option<&str>, gemm: GemmVariant) -> Result<bool> {
     match name {
-        None | Some("gemm") => Ok(true),
+        None => Ok(gemm != GemmVariant::RegisterBlocked),
+        Some("gemm") => Ok(true),
         Some("apart") => Ok(false),
         Some(other) => Err(Error::Invalid {
             op: "D2VLA_FUSE_NORMS",

@@ -78,7 +78,8 @@ pub struct Variants {
     /// Norms one lane per row (CPU adapters) instead of `row_lanes` per row.
     pub norm_rows: bool,
     /// RMSNorms whose output only one GEMM reads are fused into it
-    /// ([`gemm::RowNorm`]) instead of run as a kernel of their own.
+    /// ([`gemm::RowNorm`]) instead of run as a kernel of their own (by
+    /// default wherever the GEMM is not the register-blocked one).
     pub fuse_norms: bool,
     /// Lanes of the select kernel's one workgroup.
     pub select_lanes: u32,
@@ -106,7 +107,7 @@ impl Variants {
             attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
             row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
             norm_rows: norm::norm_rows(gpu, env("D2VLA_NORM").as_deref())?,
-            fuse_norms: gemm::fuse_norms(env("D2VLA_FUSE_NORMS").as_deref())?,
+            fuse_norms: gemm::fuse_norms(env("D2VLA_FUSE_NORMS").as_deref(), gemm)?,
             select_lanes: select::workgroup_size(gpu, env("D2VLA_SELECT_LANES").as_deref())?,
             mha: mha::MhaTiling::from_env(gpu)?,
             resize: resize::ResizeVariant::choose(env("D2VLA_RESIZE").as_deref())?,
