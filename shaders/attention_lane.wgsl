@@ -15,21 +15,6 @@
 // a tile, its idle lanes (all but dh/4 of 64 in P·V) and its scores in
 // workgroup memory made it ~0.6 GFLOP/s on llvmpipe.
 
-// Key j of a tile: its K roped at its position, its V, its flags (lane_key).
-struct KeyRow { k: Head, v: Head, f: u32 }
-
-fn key_row(own: bool, j: u32, kvh: u32, n_view: u32) -> KeyRow {
-    let key = lane_key(own, j, kvh, n_view);
-    let hc = HC;
-    let koff = select(p.k_off, own_k_off(), own);
-    let voff = select(p.v_off, own_v_off(), own);
-    let pr = min(key.y, p.rope_rows - 1u) * chunks();
-    let k = rot(half_at(own, true, koff + key.x), half_at(own, true, koff + key.x + hc),
-                half_at(false, false, pr), half_at(false, false, pr + hc));
-    let v = Head(half_at(own, true, voff + key.x), half_at(own, true, voff + key.x + hc));
-    return KeyRow(k, v, key.z);
-}
-
 // The tile's 8 keys from j0 folded into the lane's rows (every lane loads
 // them all: `lane` is unused, the signature is attention_sg_lane.wgsl's).
 fn key_tile(own: bool, j0: u32, st: Lane, q: Lane8, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Lane {

@@ -18,6 +18,21 @@ struct Lane8 { a: Rows4, b: Rows4 }
 // A lane's running softmax: its rows' max and sum, and outputs.
 struct Lane { m: Val8, l: Val8, o: Lane8 }
 
+// Key j of a tile: its K roped at its position, its V, its flags (lane_key).
+struct KeyRow { k: Head, v: Head, f: u32 }
+
+fn key_row(own: bool, j: u32, kvh: u32, n_view: u32) -> KeyRow {
+    let key = lane_key(own, j, kvh, n_view);
+    let hc = HC;
+    let koff = select(p.k_off, own_k_off(), own);
+    let voff = select(p.v_off, own_v_off(), own);
+    let pr = min(key.y, p.rope_rows - 1u) * chunks();
+    let k = rot(half_at(own, true, koff + key.x), half_at(own, true, koff + key.x + hc),
+                half_at(false, false, pr), half_at(false, false, pr + hc));
+    let v = Head(half_at(own, true, voff + key.x), half_at(own, true, voff + key.x + hc));
+    return KeyRow(k, v, key.z);
+}
+
 fn scores4(q: Rows4, k: Head, vis: vec4<bool>) -> vec4<f32> {
     let s = vec4(hdot(q.r0, k), hdot(q.r1, k), hdot(q.r2, k), hdot(q.r3, k));
     return select(vec4<f32>(NEG_INF), s, vis);

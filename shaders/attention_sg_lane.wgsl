@@ -30,22 +30,17 @@ fn lane_pv(o: Lane8, a: Val8, p: Val8, v: Head, i: u32) -> Lane8 {
 
 // The tile's 8 keys from j0 (lane i loads key j0 + i) folded into the lane's rows.
 fn key_tile(own: bool, j0: u32, st: Lane, q: Lane8, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Lane {
-    let key = lane_key(own, j0 + lane, kvh, n_view);
-    let hc = HC;
-    let koff = select(p.k_off, own_k_off(), own);
-    let voff = select(p.v_off, own_v_off(), own);
-    let pr = min(key.y, p.rope_rows - 1u) * chunks();
-    let k = rot(half_at(own, true, koff + key.x), half_at(own, true, koff + key.x + hc),
-                half_at(false, false, pr), half_at(false, false, pr + hc));
-    let v = Head(half_at(own, true, voff + key.x), half_at(own, true, voff + key.x + hc));
-    let s0 = lane_scores(q, k, 0u, key.z, rf);
-    let s1 = lane_scores(q, k, 1u, key.z, rf);
-    let s2 = lane_scores(q, k, 2u, key.z, rf);
-    let s3 = lane_scores(q, k, 3u, key.z, rf);
-    let s4 = lane_scores(q, k, 4u, key.z, rf);
-    let s5 = lane_scores(q, k, 5u, key.z, rf);
-    let s6 = lane_scores(q, k, 6u, key.z, rf);
-    let s7 = lane_scores(q, k, 7u, key.z, rf);
+    let key = key_row(own, j0 + lane, kvh, n_view);
+    let k = key.k;
+    let v = key.v;
+    let s0 = lane_scores(q, k, 0u, key.f, rf);
+    let s1 = lane_scores(q, k, 1u, key.f, rf);
+    let s2 = lane_scores(q, k, 2u, key.f, rf);
+    let s3 = lane_scores(q, k, 3u, key.f, rf);
+    let s4 = lane_scores(q, k, 4u, key.f, rf);
+    let s5 = lane_scores(q, k, 5u, key.f, rf);
+    let s6 = lane_scores(q, k, 6u, key.f, rf);
+    let s7 = lane_scores(q, k, 7u, key.f, rf);
     let sm = lane_softmax(st.m, st.l, Tile8(s0, s1, s2, s3, s4, s5, s6, s7));
     let one = Val8(vec4<f32>(1.0), vec4<f32>(1.0));
     var o = lane_pv(st.o, sm.alpha, sm.p.s0, v, 0u);

@@ -613,6 +613,43 @@ fn a_fused_norm_matches_norm_then_gemm() {
     }
 }
 
+/// A fused norm with the KV residual epilogue (which binds the norm's gain
+/// slot as validity) is refused with an error that names it.
+#[test]
+fn a_fused_norm_refuses_the_kv_residual() {
+    for b in backends() {
+        let (k, gpu) = (&b.kernels, b.gpu());
+        let xt = Tensor::zeros(gpu, &[2, 8], DType::F32).unwrap();
+        let wt = Tensor::weight(gpu, [8, 8], DType::F32, &[0.0; 64]).unwrap();
+        let yt = Tensor::zeros(gpu, &[64], DType::F32).unwrap();
+        let gain = Tensor::zeros(gpu, &[8], DType::F32).unwrap();
+        let valid = Tensor::from_u32(gpu, &[2], &[1, 1]).unwrap();
+        let r = gemm::KvResidual {
+            anchor: &yt,
+            anchor_k_offset: 0.into(),
+            anchor_v_offset: 8.into(),
+            valid: &valid,
+            gate_k: 0.5,
+            gate_v: 0.5,
+            out_k_offset: 16.into(),
+            out_v_offset: 24.into(),
+        };
+        let norm = gemm::RowNorm {
+            gain: &gain,
+            gain_offset: 0,
+            eps: 1e-6,
+            bias: None,
+        };
+        let out = gemm::OutSlice {
+            tensor: &yt,
+            offset: 0.into(),
+            stride: 8,
+        };
+        let e = gemm::gemm_normed(k, &xt, norm, &wt, Epilogue::KvResidual(r), out).unwrap_err();
+        assert!(e.to_string().contains("fused norm"), "{}: {e}", b.name);
+    }
+}
+
 /// A weight larger than the storage-binding limit is split into parts and the
 /// GEMM dispatches once per part; forced here with a 4 KiB limit (X and Y
 /// are kept small enough to stay whole).

@@ -995,3 +995,20 @@ pub fn reference_normed(
         s + norm.bias.map_or(0.0, |b| b[ni] as f64)
     });
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn norm_placement_defaults_per_gemm_and_names_a_bad_value() {
+        assert!(fuse_norms(None, GemmVariant::Subgroup).unwrap());
+        assert!(fuse_norms(None, GemmVariant::Tiled).unwrap());
+        assert!(!fuse_norms(None, GemmVariant::RegisterBlocked).unwrap());
+        assert!(fuse_norms(Some("gemm"), GemmVariant::RegisterBlocked).unwrap());
+        assert!(!fuse_norms(Some("apart"), GemmVariant::Subgroup).unwrap());
+        let e = fuse_norms(Some("fused"), GemmVariant::Subgroup).unwrap_err();
+        assert!(e.to_string().contains("D2VLA_FUSE_NORMS"), "{e}");
+        assert!(e.to_string().contains("fused"), "{e}");
+    }
+}
