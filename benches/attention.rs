@@ -176,7 +176,8 @@ fn main() {
                         own_v_offset: (nq * dh).into(),
                         view: &view_t,
                         view_len: &len_t,
-                        view_capacity: cap,
+                        // The engine sizes a view for its ratio: this one.
+                        view_capacity: n_view,
                         own_rank: &rank,
                         rope: &rope,
                         heads: nh,
@@ -185,6 +186,7 @@ fn main() {
                         state_first,
                         out: &out,
                         lse: &lse,
+                        scores: None,
                     };
                     let keys = n_view + nq;
                     // Bytes: each K/V row is read once per tile of 16 query rows.
@@ -205,13 +207,39 @@ fn main() {
                             z.name
                         );
                         let id2 = format!("{id}+stats");
+                        // Where this version stores its scores: the pair that
+                        // reads them back instead of computing them again.
+                        let scores = attention::score_layout(k, nq, nh, 1, dh, n_view)
+                            .map(|l| Tensor::zeros(gpu, &[l.len()], DType::F32).unwrap());
+                        let stored = scores.as_ref().map(|t| {
+                            let a = AttentionArgs {
+                                scores: Some(t),
+                                ..args
+                            };
+                            (
+                                attention::attention(k, &a).unwrap(),
+                                attention::attention_stats(k, &a, &a_sum, 0).unwrap(),
+                            )
+                        });
+                        // The attention alone while it stores them, then with
+                        // the statistics that read them.
+                        let id4 = format!("{id}+storing");
+                        let id3 = format!("{id}+stats-stored");
                         if quick_mode {
                             quick(&id, cost, &mut || run(gpu, &[&main]).unwrap());
                             quick(&id2, cost2, &mut || run(gpu, &[&main, &stats]).unwrap());
+                            if let Some((m, st)) = &stored {
+                                quick(&id4, cost, &mut || run(gpu, &[m]).unwrap());
+                                quick(&id3, cost2, &mut || run(gpu, &[m, st]).unwrap());
+                            }
                             continue;
                         }
                         bench(&mut c, &id, cost, || run(gpu, &[&main]).unwrap());
                         bench(&mut c, &id2, cost2, || run(gpu, &[&main, &stats]).unwrap());
+                        if let Some((m, st)) = &stored {
+                            bench(&mut c, &id4, cost, || run(gpu, &[m]).unwrap());
+                            bench(&mut c, &id3, cost2, || run(gpu, &[m, st]).unwrap());
+                        }
                     }
                 }
             }

@@ -66,6 +66,10 @@ struct Params {
     view_tiles: u32, // stats, subgroup version: workgroups of view entries
     own_k_off: SlotRef,  // vec4 offsets into kv_own: fixed, or the ring slot
     own_v_off: SlotRef,  // the call writes, read per call (slot.wgsl)
+    s_rows: u32,     // attention_sg_lane_wide: rows (nq × nh, padded) per stored score column (0: none stored)
+    s_own: u32,      // column of own token 0 (view entry i is column i)
+    _s_pad0: u32,
+    _s_pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

@@ -16,11 +16,18 @@
 
 @group(0) @binding(8) var<storage, read_write> out: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read_write> lse: array<f32>;
+// The scores s/sqrt(dh) (NEG_INF where masked) for the statistics pass
+// (attention_stats_stored.wgsl), when p.s_rows > 0: column col (view entry
+// i at col i, own token j at s_own + j) from col·s_rows on, a row (query,
+// head) at its lse's index. A tiny dummy when nothing is stored.
+@group(0) @binding(11) var<storage, read_write> s_out: array<f32>;
 
 // A lane's 8 rows: where each one's query and output start in q and out
 // (vec4s), its rope row, whether it exists (writes go only there).
+// Its lse's index (the q/out base over the vec4s of a head): where the
+// stored scores keep its row.
 struct Rows { base_a: vec4<u32>, base_b: vec4<u32>, rope_a: vec4<u32>, rope_b: vec4<u32>,
-              live_a: vec4<bool>, live_b: vec4<bool> }
+              live_a: vec4<bool>, live_b: vec4<bool>, li_a: vec4<u32>, li_b: vec4<u32> }
 
 // Scores NEG_INF where a row may not see lane i's key (flags as in
 // lane_key: bit 0 the key exists, bit 1 it is an own token the state token
@@ -44,6 +51,35 @@ fn tile_fix(s: Tile8, flags: u32, rf: RowFlags) -> Tile8 {
                  key_mask(val8_mul(s.s6, sc), flags, 6u, rf), key_mask(val8_mul(s.s7, sc), flags, 7u, rf));
 }
 
+// The lane's live rows' scores against key col, each at col·s_rows plus
+// its lse's index: column-major, so that the statistics pass streams a
+// column against lse.
+fn store_key(x: Val8, rw: Rows, col: u32) {
+    let at = col * p.s_rows;
+    if (rw.live_a.x) { s_out[at + rw.li_a.x] = x.a.x; }
+    if (rw.live_a.y) { s_out[at + rw.li_a.y] = x.a.y; }
+    if (rw.live_a.z) { s_out[at + rw.li_a.z] = x.a.z; }
+    if (rw.live_a.w) { s_out[at + rw.li_a.w] = x.a.w; }
+    if (rw.live_b.x) { s_out[at + rw.li_b.x] = x.b.x; }
+    if (rw.live_b.y) { s_out[at + rw.li_b.y] = x.b.y; }
+    if (rw.live_b.z) { s_out[at + rw.li_b.z] = x.b.z; }
+    if (rw.live_b.w) { s_out[at + rw.li_b.w] = x.b.w; }
+}
+
+// The lane's rows' scores against the tile's 8 keys (columns col…col+7),
+// when p.s_rows asks for them.
+fn store_tile(s: Tile8, rw: Rows, col: u32) {
+    if (p.s_rows == 0u) { return; }
+    store_key(s.s0, rw, col);
+    store_key(s.s1, rw, col + 1u);
+    store_key(s.s2, rw, col + 2u);
+    store_key(s.s3, rw, col + 3u);
+    store_key(s.s4, rw, col + 4u);
+    store_key(s.s5, rw, col + 5u);
+    store_key(s.s6, rw, col + 6u);
+    store_key(s.s7, rw, col + 7u);
+}
+
 // The 32 keys from j0 (lane i loads keys j0 + i, + 8, + 16 and + 24)
 // folded into the lane's rows: each query vec4 read serves 32 keys, each
 // output vec4 is read and written once (16-key tiles: 973 ms against ... at
@@ -65,10 +101,19 @@ fn wide_tile(own: bool, j0: u32, st: Run, rw: Rows, rf: RowFlags, lane: u32, kvh
         s2 = tile_add(s2, qa, qb, k_at(own, k2, c));
         s3 = tile_add(s3, qa, qb, k_at(own, k3, c));
     }
-    let f0 = lane_softmax(st.m, st.l, tile_fix(s0, k0.flags, rf));
-    let f1 = lane_softmax(f0.m, f0.l, tile_fix(s1, k1.flags, rf));
-    let f2 = lane_softmax(f1.m, f1.l, tile_fix(s2, k2.flags, rf));
-    let f3 = lane_softmax(f2.m, f2.l, tile_fix(s3, k3.flags, rf));
+    let t0 = tile_fix(s0, k0.flags, rf);
+    let t1 = tile_fix(s1, k1.flags, rf);
+    let t2 = tile_fix(s2, k2.flags, rf);
+    let t3 = tile_fix(s3, k3.flags, rf);
+    let col = select(0u, p.s_own, own) + j0;
+    store_tile(t0, rw, col);
+    store_tile(t1, rw, col + 8u);
+    store_tile(t2, rw, col + 16u);
+    store_tile(t3, rw, col + 24u);
+    let f0 = lane_softmax(st.m, st.l, t0);
+    let f1 = lane_softmax(f0.m, f0.l, t1);
+    let f2 = lane_softmax(f1.m, f1.l, t2);
+    let f3 = lane_softmax(f2.m, f2.l, t3);
     // Every group's probabilities (and the outputs so far) rescaled to the last max.
     let a2 = val8_mul(f2.alpha, f3.alpha);
     let a1 = val8_mul(f1.alpha, a2);
@@ -118,7 +163,9 @@ fn attention_sg_lane_wide(
     let w7 = wide_row(r0 + 7u, kvh, n_view);
     let rw = Rows(vec4(w0.base, w1.base, w2.base, w3.base), vec4(w4.base, w5.base, w6.base, w7.base),
                   vec4(w0.pr, w1.pr, w2.pr, w3.pr), vec4(w4.pr, w5.pr, w6.pr, w7.pr),
-                  vec4(w0.live, w1.live, w2.live, w3.live), vec4(w4.live, w5.live, w6.live, w7.live));
+                  vec4(w0.live, w1.live, w2.live, w3.live), vec4(w4.live, w5.live, w6.live, w7.live),
+                  vec4(w0.base, w1.base, w2.base, w3.base) / chunks(),
+                  vec4(w4.base, w5.base, w6.base, w7.base) / chunks());
     let rf = RowFlags(vec4(w0.ok, w1.ok, w2.ok, w3.ok), vec4(w4.ok, w5.ok, w6.ok, w7.ok),
                       vec4(w0.state, w1.state, w2.state, w3.state),
                       vec4(w4.state, w5.state, w6.state, w7.state));

@@ -84,7 +84,20 @@ impl Scene {
         self.own_valid.len()
     }
 
+    /// The view's capacity: a little slack beyond the view.
+    fn cap(&self) -> usize {
+        self.view.len() + 3
+    }
+
     fn gpu(&self, k: &Kernels, stats: bool) -> GpuResult {
+        self.gpu_with(k, stats, false)
+    }
+
+    /// With `stored`, the attention stores its scores (a scratch filled with
+    /// NaN, so a score the statistics read but nobody wrote shows) and the
+    /// statistics read them back; only where [`attention::score_layout`]
+    /// says this version and size do.
+    fn gpu_with(&self, k: &Kernels, stats: bool, stored: bool) -> GpuResult {
         let gpu = k.gpu();
         let nq = self.nq();
         let ring: Vec<f32> = self.ring_k.iter().chain(&self.ring_v).copied().collect();
@@ -92,7 +105,7 @@ impl Scene {
         let ring_t = Tensor::from_f32(gpu, &[ring.len()], &ring).unwrap();
         let own_t = Tensor::from_f32(gpu, &[own.len()], &own).unwrap();
         let q_t = Tensor::from_f32(gpu, &[nq, self.nh, self.dh], &self.q).unwrap();
-        let cap = self.view.len() + 3; // a little slack beyond the view
+        let cap = self.cap();
         let mut pairs: Vec<u32> = self
             .view
             .iter()
@@ -140,6 +153,16 @@ impl Scene {
             state_first: self.state_first,
             out: &out_t,
             lse: &lse_t,
+            scores: None,
+        };
+        let scores_t = stored.then(|| {
+            let l = attention::score_layout(k, nq, self.nh, self.nkv, self.dh, cap)
+                .expect("stored scores at a size that stores none");
+            Tensor::from_f32(gpu, &[l.len()], &vec![f32::NAN; l.len()]).unwrap()
+        });
+        let args = AttentionArgs {
+            scores: scores_t.as_ref(),
+            ..args
         };
         let mut d = vec![attention::attention(k, &args).unwrap()];
         if stats {
@@ -185,9 +208,20 @@ impl Scene {
 
     /// GPU against the reference: output and lse everywhere (invalid queries
     /// output exactly zero), and the per-key probability sums.
-    fn check(&self, k: &Kernels, what: &str) {
-        let g = self.gpu(k, true);
+    /// Also with the scores stored, where this version and size store
+    /// them: returns whether it did.
+    fn check(&self, k: &Kernels, what: &str) -> bool {
         let r = self.reference();
+        self.check_against(&self.gpu(k, true), &r, what);
+        let layout = attention::score_layout(k, self.nq(), self.nh, self.nkv, self.dh, self.cap());
+        if layout.is_some() {
+            let g = self.gpu_with(k, true, true);
+            self.check_against(&g, &r, &format!("{what} (scores stored)"));
+        }
+        layout.is_some()
+    }
+
+    fn check_against(&self, g: &GpuResult, r: &attention::RefOutput, what: &str) {
         // f32 dot products of dh terms and a softmax over a few thousand keys:
         // errors of order 1e-6 relative; 2e-5 absolute leaves a margin.
         assert_close(&format!("{what}: out"), &g.out, &r.out, 2e-5, 1e-4);
@@ -223,6 +257,7 @@ fn every_head_dim_and_version() {
     // Head dims whose vec4s fill one, part of one, two, three and all eight
     // subgroups of the split P·V (dh 8 … 256), GQA groups of 8, 1 and 2
     // heads, row counts that are not a multiple of 16, a view with holes.
+    let mut stored = Vec::new();
     for b in backends() {
         for (name, k) in versions(b) {
             for (i, &(dh, nh, nkv, nq)) in [
@@ -243,8 +278,19 @@ fn every_head_dim_and_version() {
                 let mut s = Scene::random(100 + i as u64, nh, nkv, dh, 2, 100, nq);
                 s.view = view_of(&[(1, (0..100).collect()), (0, (0..100).step_by(2).collect())]);
                 s.own_valid[nq / 2] = false;
-                s.check(&k, &format!("{name} dh {dh} nh {nh} nkv {nkv} nq {nq}"));
+                if s.check(&k, &format!("{name} dh {dh} nh {nh} nkv {nkv} nq {nq}")) {
+                    stored.push(dh);
+                }
             }
+            // The lane version over dh 32 stores its scores for the
+            // statistics (and was checked both ways); no other does.
+            let want: &[usize] = if name.ends_with("/sg-lane") {
+                &[40, 64, 72, 136, 256]
+            } else {
+                &[]
+            };
+            assert_eq!(stored, want, "{name}: head dims whose scores were stored");
+            stored.clear();
         }
     }
 }

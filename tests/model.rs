@@ -21,6 +21,7 @@ use d2vla::engine::model::prefill::Prefill;
 use d2vla::engine::model::siglip::Siglip;
 use d2vla::engine::model::{KvRing, Model, ModelOptions};
 use d2vla::engine::reference::{Condition, RefBlock, RefModel};
+use d2vla::kernels::attention::AttentionVariant;
 use d2vla::kernels::{DType, Tensor};
 
 /// Max |got − want| over max |want|, and where.
@@ -186,7 +187,17 @@ fn siglip_matches_reference() {
 /// and a current block with a masked camera and padded instruction slots.
 #[test]
 fn prefill_matches_reference_kv_and_abar() {
-    let cfg = ModelConfig::tiny();
+    // Tiny, and tiny at head dim 40, where the lane attention on lavapipe
+    // stores its scores for the statistics instead of computing them again.
+    let mut wide = ModelConfig::tiny();
+    wide.vlm.head_dim = 40;
+    wide.expert.head_dim = 40;
+    for cfg in [ModelConfig::tiny(), wide] {
+        prefill_case(&cfg);
+    }
+}
+
+fn prefill_case(cfg: &ModelConfig) {
     let (g, p, kv) = (&cfg.vlm, cfg.block_len(), cfg.kv_width());
     for b in backends() {
         for (dtype, with_history) in [(DType::F32, true), (DType::BF16, true), (DType::F32, false)]
@@ -231,6 +242,14 @@ fn prefill_matches_reference_kv_and_abar() {
             let x = rm.block_embeddings(&image_tokens, &prompt).unwrap();
 
             let pre = Prefill::new(&model, &ring, &vt, &vl, cap, None).unwrap();
+            let sg_lane = model.kernels.variants().attention == AttentionVariant::SubgroupLane;
+            assert_eq!(
+                pre.stores_scores(),
+                sg_lane && g.head_dim > 32,
+                "{}: head dim {} stores scores",
+                b.name,
+                g.head_dim
+            );
             pre.set_block(&model, 1, &valid, &prompt).unwrap();
             pre.x.write_f32(model.gpu(), &x).unwrap();
             pre.run(&model).unwrap();

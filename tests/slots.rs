@@ -347,6 +347,7 @@ fn attention_own_block_from_the_table() {
                 state_first: false,
                 out: &out,
                 lse: &lse,
+                scores: None,
             };
             vec![
                 attention::attention(k, &args).unwrap(),
@@ -590,6 +591,7 @@ fn bad_slot_offsets_are_refused() {
                 state_first: false,
                 out: &out,
                 lse: &lse,
+                scores: None,
             },
         )
     };

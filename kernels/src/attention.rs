@@ -285,6 +285,83 @@ pub struct AttentionArgs<'a> {
     pub out: &'a Tensor,
     /// Log-sum-exp per (query, head) `[nq, nh]`: written here, read by the stats pass.
     pub lse: &'a Tensor,
+    /// Where the attention stores its scores for the statistics pass to
+    /// read instead of computing them again: f32, at least
+    /// [`ScoreLayout::len`] values of [`score_layout`] (which says whether
+    /// this version and size store them at all). `None`: the statistics
+    /// compute the scores again.
+    pub scores: Option<&'a Tensor>,
+}
+
+/// How the attention stores its scores for the statistics pass
+/// ([`AttentionArgs::scores`]): `cols` columns (view entry `i` at column
+/// `i`, own token `j` at `own_col + j`) of `rows` f32s each, column-major,
+/// the row of query `q` and head `h` at its lse's index `q·nh + h`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ScoreLayout {
+    pub rows: usize,
+    pub cols: usize,
+    pub own_col: usize,
+}
+
+impl ScoreLayout {
+    /// f32 values the scores take.
+    pub fn len(&self) -> usize {
+        self.cols * self.rows
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Where the attention of `nq` queries over a view of up to
+/// `view_capacity` entries stores its scores, or `None` where this version
+/// and size compute them again in the statistics pass: only `SubgroupLane`
+/// over [`LANE_MAX_HEAD_DIM`] stores them (at dh 64 and 256 a score costs
+/// 128–512 multiply-adds to compute again and 8 bytes to store and read
+/// back), and only while they fit one storage binding.
+pub fn score_layout(
+    k: &Kernels,
+    nq: usize,
+    heads: usize,
+    kv_heads: usize,
+    head_dim: usize,
+    view_capacity: usize,
+) -> Option<ScoreLayout> {
+    let lane_wide = k.variants().attention == AttentionVariant::SubgroupLane
+        && head_dim > LANE_MAX_HEAD_DIM
+        && head_dim <= LANE_WIDE_MAX_HEAD_DIM;
+    if !lane_wide || kv_heads == 0 || heads % kv_heads != 0 || nq == 0 {
+        return None;
+    }
+    // Columns padded to the 32-key tiles the attention writes whole, rows
+    // to the vec4s the statistics read.
+    let own_col = view_capacity.checked_next_multiple_of(32)?;
+    let layout = ScoreLayout {
+        rows: nq.checked_mul(heads)?.checked_next_multiple_of(4)?,
+        cols: own_col.checked_add(nq.checked_next_multiple_of(32)?)?,
+        own_col,
+    };
+    let bytes = layout.len().checked_mul(4)? as u64;
+    let limits = k.gpu().limits();
+    let fits = bytes <= u64::from(limits.max_storage_buffer_binding_size)
+        && u32::try_from(layout.len()).is_ok()
+        && limits.max_storage_buffers_per_shader_stage >= 11;
+    fits.then_some(layout)
+}
+
+uniform! {
+    pub(crate) struct StoredParams {
+        rows: u32,
+        cols: u32,
+        own_col: u32,
+        nq: u32,
+        nh: u32,
+        a_off: u32,
+        own_a_off: u32,
+        _pad0: u32,
+    }
 }
 
 uniform! {
@@ -303,6 +380,10 @@ uniform! {
         view_tiles: u32,
         own_k_off: SlotRef,
         own_v_off: SlotRef,
+        s_rows: u32,
+        s_own: u32,
+        _s_pad0: u32,
+        _s_pad: u32,
     }
 }
 
@@ -433,8 +514,39 @@ impl<'a> AttentionArgs<'a> {
             view_tiles: 0,
             own_k_off,
             own_v_off,
+            s_rows: 0,
+            s_own: 0,
+            _s_pad0: 0,
+            _s_pad: 0,
         };
         Ok((params, slots))
+    }
+
+    /// The layout the scores are stored in, when [`AttentionArgs::scores`]
+    /// is given (an error where this version and size store none, or the
+    /// tensor is too short).
+    fn stored(&self, k: &Kernels) -> Result<Option<(ScoreLayout, &'a Tensor)>> {
+        let Some(t) = self.scores else {
+            return Ok(None);
+        };
+        let layout = score_layout(
+            k,
+            self.nq(),
+            self.heads,
+            self.kv_heads,
+            self.head_dim,
+            self.view_capacity,
+        )
+        .ok_or_else(|| Error::Invalid {
+            op: "attention",
+            detail: format!(
+                "the {} attention at head dim {} does not store its scores (see score_layout)",
+                k.variants().attention.name(),
+                self.head_dim
+            ),
+        })?;
+        check_f32("scores", t, layout.len())?;
+        Ok(Some((layout, t)))
     }
 
     fn inputs(&self) -> Result<[&wgpu::Buffer; 7]> {
@@ -452,8 +564,13 @@ impl<'a> AttentionArgs<'a> {
 
 /// The attention dispatch: `out` and `lse` from the view and own tokens.
 pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
-    let (params, slots) = a.validate()?;
+    let (mut params, slots) = a.validate()?;
     check_storage(k)?;
+    let stored = a.stored(k)?;
+    if let Some((layout, _)) = stored {
+        params.s_rows = u32_of(layout.rows)?;
+        params.s_own = u32_of(layout.own_col)?;
+    }
     let variant = k.variants().attention;
     let constants = [slots.constant()];
     let pv = |group: u32| [slots.constant(), ("PV_GROUP", group as f64)];
@@ -503,23 +620,35 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     let rows = a.nq() * (a.heads / a.kv_heads);
+    let mut buffers = vec![
+        q,
+        ring,
+        own,
+        view,
+        view_len,
+        own_rank,
+        rope,
+        a.out.buffer("attention out")?,
+        a.lse.buffer("attention lse")?,
+        slot_buf,
+    ];
+    // The wide lane version's binding 11: the scores, or the dummy when it
+    // stores none.
+    if variant == AttentionVariant::SubgroupLane
+        && a.head_dim > LANE_MAX_HEAD_DIM
+        && a.head_dim <= LANE_WIDE_MAX_HEAD_DIM
+    {
+        buffers.push(match stored {
+            Some((_, t)) => t.buffer("attention scores")?,
+            None => k.dummy_out.buffer("dummy output")?,
+        });
+    }
     dispatch(
         k.gpu(),
         "attention",
         pipeline,
         Some(&params),
-        &[
-            q,
-            ring,
-            own,
-            view,
-            view_len,
-            own_rank,
-            rope,
-            a.out.buffer("attention out")?,
-            a.lse.buffer("attention lse")?,
-            slot_buf,
-        ],
+        &buffers,
         [
             u32_of(rows.div_ceil(rows_per_wg as usize))?,
             u32_of(a.kv_heads)?,
@@ -541,10 +670,13 @@ pub fn attention_stats(
 ) -> Result<Dispatch> {
     let (mut params, slots) = a.validate()?;
     check_storage(k)?;
-    let constants = [slots.constant()];
-    let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let keys = a.view_capacity + a.nq();
     check_f32("a_sum", a_sum, a_offset + keys)?;
+    if let Some((layout, scores)) = a.stored(k)? {
+        return stats_stored(k, a, layout, scores, a_sum, a_offset);
+    }
+    let constants = [slots.constant()];
+    let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     params.a_off = u32_of(a_offset)?;
     params.own_a_off = u32_of(a_offset + a.view_capacity)?;
     let tile = KEY_TILE as usize;
@@ -619,6 +751,48 @@ pub fn attention_stats(
         [u32_of(workgroups)?, 1, 1],
     )
 }
+
+/// The statistics pass over the scores the attention stored.
+fn stats_stored(
+    k: &Kernels,
+    a: &AttentionArgs<'_>,
+    layout: ScoreLayout,
+    scores: &Tensor,
+    a_sum: &Tensor,
+    a_offset: usize,
+) -> Result<Dispatch> {
+    let params = StoredParams {
+        rows: u32_of(layout.rows)?,
+        cols: u32_of(layout.cols)?,
+        own_col: u32_of(layout.own_col)?,
+        nq: u32_of(a.nq())?,
+        nh: u32_of(a.heads)?,
+        a_off: u32_of(a_offset)?,
+        own_a_off: u32_of(a_offset + a.view_capacity)?,
+        _pad0: 0,
+    };
+    let pipeline = k.pipeline(
+        &shaders::ATTENTION_STATS_STORED,
+        "attention_stats_stored",
+        &[],
+    )?;
+    dispatch(
+        k.gpu(),
+        "attention_stats",
+        pipeline,
+        Some(&params),
+        &[
+            a.view_len.buffer("attention view length")?,
+            a.lse.buffer("attention lse")?,
+            scores.buffer("attention scores")?,
+            a_sum.buffer("attention a_sum")?,
+        ],
+        [u32_of(layout.cols.div_ceil(STORED_COLS))?, 1, 1],
+    )
+}
+
+/// Columns per workgroup of the stored statistics (its workgroup size).
+const STORED_COLS: usize = 64;
 
 fn check_storage(k: &Kernels) -> Result<()> {
     let n = k.gpu().limits().max_storage_buffers_per_shader_stage;

@@ -123,6 +123,9 @@ pub struct Kernels {
     variants: Variants,
     /// Bound where a kernel's optional input is absent.
     dummy: Tensor,
+    /// Bound where a kernel's optional output is absent (a buffer may not
+    /// be read-only and writable in one dispatch).
+    dummy_out: Tensor,
 }
 
 impl Kernels {
@@ -137,6 +140,7 @@ impl Kernels {
                 ..variants
             },
             dummy: Tensor::zeros(gpu, &[4], DType::F32)?,
+            dummy_out: Tensor::zeros(gpu, &[4], DType::F32)?,
         }
         .with_gemm_variant(variants.gemm)
     }

@@ -346,6 +346,14 @@ pub const ATTENTION_STATS_LANE_FREE: Shader = Shader {
     needs_subgroups: false,
     consts: ATTENTION_CONSTS,
 };
+/// The statistics from the scores `ATTENTION_SG_LANE_WIDE` stored (no
+/// scores computed again); its own small uniform, no subgroups.
+pub const ATTENTION_STATS_STORED: Shader = Shader {
+    name: "attention_stats_stored",
+    files: &[wgsl!("attention_stats_stored.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
 /// `ATTENTION_STATS_LANE` for head dims over 32 (up to 256).
 pub const ATTENTION_STATS_LANE_WIDE: Shader = Shader {
     name: "attention_stats_lane_wide",
@@ -451,6 +459,7 @@ pub const ALL: &[&Shader] = &[
     &ATTENTION_STATS_LANE,
     &ATTENTION_STATS_LANE_FREE,
     &ATTENTION_STATS_LANE_WIDE,
+    &ATTENTION_STATS_STORED,
     &ATTENTION_STATS_SG,
     &MHA,
     &MHA_V4,

@@ -132,6 +132,10 @@ mod tests {
             (&shaders::ATTENTION_STATS_LANE_FREE, attention.clone()),
             (&shaders::ATTENTION_STATS_LANE_WIDE, attention.clone()),
             (&shaders::ATTENTION_STATS_SG, attention),
+            (
+                &shaders::ATTENTION_STATS_STORED,
+                layout::<attention::StoredParams>(),
+            ),
             (&shaders::MHA, layout::<mha::Params>()),
             (&shaders::MHA_V4, layout::<mha::Params>()),
             (&shaders::MHA_LANE, layout::<mha::Params>()),

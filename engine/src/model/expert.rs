@@ -241,6 +241,12 @@ impl ExpertSolve {
                     &rope_table(cfg.vlm.rope_theta, e.head_dim, keys),
                 )?,
                 own_rank: Tensor::from_u32(gpu, &[s_len], &(0..s_len as u32).collect::<Vec<_>>())?,
+                scores: GemmaScratch::scores_for(
+                    model,
+                    s_len,
+                    (e.heads, e.kv_heads, e.head_dim),
+                    view_capacity,
+                )?,
             },
             neg_inv_n: Tensor::from_f32(gpu, &[d], &vec![-1.0 / steps as f32; d])?,
         };

@@ -18,40 +18,71 @@ use d2vla_kernels::{Dispatch, Kernels, Offset, Tensor};
 use super::Model;
 use crate::error::Result;
 
-/// Recorded dispatches, each marked with whether only the attention
-/// statistics `ā` need it (the statistics themselves, and work whose only
-/// reader is them): a pass replays them all where a consumer reads its
-/// scores again, and the rest otherwise.
+/// Recorded dispatches, each marked with when a replay runs it: always,
+/// only where a consumer reads the attention statistics `ā` again (the
+/// statistics themselves, and work whose only reader is them), or only where
+/// none does (an attention that, with the statistics, is replaced by one
+/// that also stores its scores for them).
 #[derive(Default)]
 pub struct Recorded {
     dispatches: Vec<Dispatch>,
-    stats_only: Vec<bool>,
+    when: Vec<When>,
+}
+
+/// When a replay runs a recorded dispatch (see [`Recorded`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum When {
+    Always,
+    WithStats,
+    WithoutStats,
+}
+
+impl When {
+    /// `WithStats` if `stats_only`, else `Always`.
+    pub fn stats_only(stats_only: bool) -> Self {
+        if stats_only {
+            When::WithStats
+        } else {
+            When::Always
+        }
+    }
+
+    fn runs(self, with_stats: bool) -> bool {
+        match self {
+            When::Always => true,
+            When::WithStats => with_stats,
+            When::WithoutStats => !with_stats,
+        }
+    }
 }
 
 impl Recorded {
     pub fn push(&mut self, d: Dispatch, stats_only: bool) {
+        self.push_when(d, When::stats_only(stats_only));
+    }
+
+    pub fn push_when(&mut self, d: Dispatch, when: When) {
         self.dispatches.push(d);
-        self.stats_only.push(stats_only);
+        self.when.push(when);
     }
 
     pub fn extend(&mut self, ds: Vec<Dispatch>, stats_only: bool) {
-        self.stats_only
-            .extend(std::iter::repeat_n(stats_only, ds.len()));
+        self.when
+            .extend(std::iter::repeat_n(When::stats_only(stats_only), ds.len()));
         self.dispatches.extend(ds);
     }
 
     pub fn append(&mut self, other: Recorded) {
         self.dispatches.extend(other.dispatches);
-        self.stats_only.extend(other.stats_only);
+        self.when.extend(other.when);
     }
 
-    /// The dispatches to replay, in order: all of them `with_stats`, else
-    /// those the statistics alone need left out.
+    /// The dispatches to replay, in order, `with_stats` or without.
     pub fn list(&self, with_stats: bool) -> impl Iterator<Item = &Dispatch> {
         self.dispatches
             .iter()
-            .zip(&self.stats_only)
-            .filter(move |(_, &only)| with_stats || !only)
+            .zip(&self.when)
+            .filter(move |(_, w)| w.runs(with_stats))
             .map(|(d, _)| d)
     }
 
@@ -441,6 +472,9 @@ pub struct GemmaScratch {
     pub rope: Tensor,
     /// `own_rank[i]`: rank of own row i among the valid ones (or INVALID).
     pub own_rank: Tensor,
+    /// Where the attention stores its scores for the statistics
+    /// ([`attention::score_layout`]), if this adapter's version does.
+    pub scores: Option<Tensor>,
 }
 
 impl GemmaScratch {
@@ -454,9 +488,24 @@ impl GemmaScratch {
             &self.rope,
             &self.own_rank,
         ]
-        .iter()
+        .into_iter()
+        .chain(&self.scores)
         .map(|t| t.bytes())
         .sum()
+    }
+
+    /// The score scratch for `nq` queries of `heads` heads over a view of up
+    /// to `view_capacity` entries, where the adapter's attention stores
+    /// scores at this size.
+    pub fn scores_for(
+        model: &Model,
+        nq: usize,
+        (heads, kv_heads, head_dim): (usize, usize, usize),
+        view_capacity: usize,
+    ) -> Result<Option<Tensor>> {
+        attention::score_layout(&model.kernels, nq, heads, kv_heads, head_dim, view_capacity)
+            .map(|l| model.f32(&[l.len()]))
+            .transpose()
     }
 }
 
@@ -565,9 +614,30 @@ impl GemmaAttention {
             state_first,
             out: &s.attn,
             lse: &s.lse,
+            scores: None,
         };
-        ds.push(attention::attention(k, &args)?, !output);
-        ds.push(attention::attention_stats(k, &args, a_sum, a_offset)?, true);
+        match &s.scores {
+            // With the statistics, an attention that stores its scores for
+            // them; without, the plain one (the VLM's last layer needs none).
+            Some(scores) => {
+                let storing = AttentionArgs {
+                    scores: Some(scores),
+                    ..args
+                };
+                if output {
+                    ds.push_when(attention::attention(k, &args)?, When::WithoutStats);
+                }
+                ds.push(attention::attention(k, &storing)?, true);
+                ds.push(
+                    attention::attention_stats(k, &storing, a_sum, a_offset)?,
+                    true,
+                );
+            }
+            None => {
+                ds.push(attention::attention(k, &args)?, !output);
+                ds.push(attention::attention_stats(k, &args, a_sum, a_offset)?, true);
+            }
+        }
         Ok(ds)
     }
 }

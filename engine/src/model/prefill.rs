@@ -99,6 +99,12 @@ impl Prefill {
                 &rope_table(g.rope_theta, g.head_dim, keys),
             )?,
             own_rank: model.u32(&[p])?,
+            scores: GemmaScratch::scores_for(
+                model,
+                p,
+                (g.heads, g.kv_heads, g.head_dim),
+                view_capacity,
+            )?,
         };
         let embed = match image_tokens {
             Some(tokens) => Self::record_embed(model, tokens, &ids, &x)?,
@@ -249,6 +255,13 @@ impl Prefill {
     }
 
     /// Dispatches per run, with or without the statistics.
+    /// Whether its attention stores the scores for the statistics
+    /// ([`d2vla_kernels::attention::score_layout`]) rather than computing
+    /// them again.
+    pub fn stores_scores(&self) -> bool {
+        self.scratch.scores.is_some()
+    }
+
     pub fn dispatches(&self, with_stats: bool) -> usize {
         self.embed.len() + self.layers.len(with_stats)
     }
