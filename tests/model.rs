@@ -202,7 +202,7 @@ fn prefill_case(cfg: &ModelConfig) {
     for b in backends() {
         for (dtype, with_history) in [(DType::F32, true), (DType::BF16, true), (DType::F32, false)]
         {
-            let w = weights(&cfg, 21, dtype);
+            let w = weights(cfg, 21, dtype);
             let model = Model::load(
                 b.gpu(),
                 &w,
@@ -216,8 +216,8 @@ fn prefill_case(cfg: &ModelConfig) {
             let mut rng = Rng::new(7);
             let history = if with_history {
                 vec![
-                    random_block(&cfg, &mut rng, validity(&cfg, &[true, false, true], 5)),
-                    random_block(&cfg, &mut rng, validity(&cfg, &[true, true, true], 3)),
+                    random_block(cfg, &mut rng, validity(cfg, &[true, false, true], 5)),
+                    random_block(cfg, &mut rng, validity(cfg, &[true, true, true], 3)),
                 ]
             } else {
                 Vec::new()
@@ -228,7 +228,7 @@ fn prefill_case(cfg: &ModelConfig) {
                 Vec::new()
             };
             // Ring slots 3 and 0 hold the history; the block goes into slot 1.
-            let ring = KvRing::new(model.gpu(), &cfg, 4).unwrap();
+            let ring = KvRing::new(model.gpu(), cfg, 4).unwrap();
             let slot_of = [3, 0];
             for (i, h) in history.iter().enumerate() {
                 ring.write_slot(model.gpu(), slot_of[i], &h.k, &h.v)
@@ -236,7 +236,7 @@ fn prefill_case(cfg: &ModelConfig) {
             }
             let cap = 2 * p;
             let (vt, vl) = view_tensors(&model, &view, &slot_of, cap);
-            let valid = validity(&cfg, &[true, true, false], 6);
+            let valid = validity(cfg, &[true, true, false], 6);
             let image_tokens = rng.vec(cfg.cameras * cfg.tokens_per_camera() * g.width, 1.0);
             let prompt: Vec<u32> = (0..6).map(|i| (i * 37 + 5) % g.vocab as u32).collect();
             let x = rm.block_embeddings(&image_tokens, &prompt).unwrap();

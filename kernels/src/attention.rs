@@ -332,7 +332,7 @@ pub fn score_layout(
     let lane_wide = k.variants().attention == AttentionVariant::SubgroupLane
         && head_dim > LANE_MAX_HEAD_DIM
         && head_dim <= LANE_WIDE_MAX_HEAD_DIM;
-    if !lane_wide || kv_heads == 0 || heads % kv_heads != 0 || nq == 0 {
+    if !lane_wide || kv_heads == 0 || !heads.is_multiple_of(kv_heads) || nq == 0 {
         return None;
     }
     // Columns padded to the 32-key tiles the attention writes whole, rows
@@ -344,10 +344,9 @@ pub fn score_layout(
         own_col,
     };
     let bytes = layout.len().checked_mul(4)? as u64;
-    let limits = k.gpu().limits();
-    let fits = bytes <= u64::from(limits.max_storage_buffer_binding_size)
+    let fits = bytes <= k.gpu().max_binding_size()
         && u32::try_from(layout.len()).is_ok()
-        && limits.max_storage_buffers_per_shader_stage >= 11;
+        && k.gpu().limits().max_storage_buffers_per_shader_stage >= 11;
     fits.then_some(layout)
 }
 
