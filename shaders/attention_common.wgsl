@@ -68,7 +68,7 @@ struct Params {
     own_v_off: SlotRef,  // the call writes, read per call (slot.wgsl)
     s_rows: u32,     // attention_sg_lane_wide: rows (nq × nh, padded) per stored score column (0: none stored)
     s_own: u32,      // column of own token 0 (view entry i is column i)
-    _s_pad0: u32,
+    s_lse: u32,      // element where the rows' lse follow the last column
     _s_pad: u32,
 }
 

@@ -19,7 +19,8 @@
 // The scores s/sqrt(dh) (NEG_INF where masked) for the statistics pass
 // (attention_stats_stored.wgsl), when p.s_rows > 0: column col (view entry
 // i at col i, own token j at s_own + j) from col·s_rows on, a row (query,
-// head) at its lse's index. A tiny dummy when nothing is stored.
+// head) at its lse's index; after the last column (at s_lse) the rows' lse.
+// A tiny dummy when nothing is stored.
 @group(0) @binding(11) var<storage, read_write> s_out: array<f32>;
 
 // A lane's 8 rows: where each one's query and output start in q and out
@@ -136,7 +137,11 @@ fn wide_put(w: WideRow, r: u32, kvh: u32, m: f32, l: f32) {
     let g = group_size();
     let inv = select(0.0, 1.0 / l, w.ok && l > 0.0);
     for (var c = 0u; c < 2u * HC; c++) { out[w.base + c] *= inv; }
-    lse[(r / g) * p.nh + kvh * g + r % g] = select(NEG_INF, m + log(l), w.ok);
+    let li = (r / g) * p.nh + kvh * g + r % g;
+    let v = select(NEG_INF, m + log(l), w.ok);
+    lse[li] = v;
+    // The stored scores' last column: the lse, beside the rows it divides.
+    if (p.s_rows > 0u) { s_out[p.s_lse + li] = v; }
 }
 
 fn wide_zero(w: WideRow) {

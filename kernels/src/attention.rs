@@ -296,7 +296,8 @@ pub struct AttentionArgs<'a> {
 /// How the attention stores its scores for the statistics pass
 /// ([`AttentionArgs::scores`]): `cols` columns (view entry `i` at column
 /// `i`, own token `j` at `own_col + j`) of `rows` f32s each, column-major,
-/// the row of query `q` and head `h` at its lse's index `q·nh + h`.
+/// the row of query `q` and head `h` at its lse's index `q·nh + h`; then
+/// one more column, the rows' lse.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct ScoreLayout {
     pub rows: usize,
@@ -307,7 +308,7 @@ pub struct ScoreLayout {
 impl ScoreLayout {
     /// f32 values the scores take.
     pub fn len(&self) -> usize {
-        self.cols * self.rows
+        (self.cols + 1) * self.rows
     }
 
     pub fn is_empty(&self) -> bool {
@@ -335,8 +336,9 @@ pub fn score_layout(
     if !lane_wide || kv_heads == 0 || !heads.is_multiple_of(kv_heads) || nq == 0 {
         return None;
     }
-    // Columns padded to the 32-key tiles the attention writes whole, rows
-    // to the vec4s the statistics read.
+    // Columns padded to the 32-key tiles the attention writes whole (and
+    // the 4 columns a statistics invocation reads), rows to the vec4s it
+    // reads.
     let own_col = view_capacity.checked_next_multiple_of(32)?;
     let layout = ScoreLayout {
         rows: nq.checked_mul(heads)?.checked_next_multiple_of(4)?,
@@ -381,7 +383,7 @@ uniform! {
         own_v_off: SlotRef,
         s_rows: u32,
         s_own: u32,
-        _s_pad0: u32,
+        s_lse: u32,
         _s_pad: u32,
     }
 }
@@ -515,7 +517,7 @@ impl<'a> AttentionArgs<'a> {
             own_v_off,
             s_rows: 0,
             s_own: 0,
-            _s_pad0: 0,
+            s_lse: 0,
             _s_pad: 0,
         };
         Ok((params, slots))
@@ -569,6 +571,7 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     if let Some((layout, _)) = stored {
         params.s_rows = u32_of(layout.rows)?;
         params.s_own = u32_of(layout.own_col)?;
+        params.s_lse = u32_of(layout.cols * layout.rows)?;
     }
     let variant = k.variants().attention;
     let constants = [slots.constant()];
@@ -782,7 +785,6 @@ fn stats_stored(
         Some(&params),
         &[
             a.view_len.buffer("attention view length")?,
-            a.lse.buffer("attention lse")?,
             scores.buffer("attention scores")?,
             a_sum.buffer("attention a_sum")?,
         ],
@@ -790,8 +792,8 @@ fn stats_stored(
     )
 }
 
-/// Columns per workgroup of the stored statistics (its workgroup size).
-const STORED_COLS: usize = 64;
+/// Columns per workgroup of the stored statistics (64 invocations of 4).
+const STORED_COLS: usize = 256;
 
 fn check_storage(k: &Kernels) -> Result<()> {
     let n = k.gpu().limits().max_storage_buffers_per_shader_stage;
