@@ -55,10 +55,11 @@ fn main() {
             &vec![0.1; cfg.cameras * 3 * v.image_size * v.image_size],
         )
         .unwrap();
-        let pre = Prefill::new(&model, &slow, &view, &view_len, cap, Some(&s.tokens)).unwrap();
+        let pre =
+            Prefill::new(&model, &slow, &view, &view_len, cap, Some(&s.tokens), true).unwrap();
         pre.set_block(&model, 3, &vec![true; p], &[1, 2, 3])
             .unwrap();
-        let solve = ExpertSolve::new(&model, &slow, &cond_view, &cond_len, cap, 10).unwrap();
+        let solve = ExpertSolve::new(&model, &slow, &cond_view, &cond_len, cap, 10, true).unwrap();
         solve
             .set_inputs(
                 &model,

@@ -20,7 +20,8 @@ fn versions(b: &Backend) -> Vec<(String, Kernels)> {
             let k = Kernels::new(b.gpu())
                 .unwrap()
                 .with_attention_variant(v)
-                .unwrap();
+                .unwrap()
+                .with_stored_scores(true);
             (format!("{}/{}", b.name, v.name()), k)
         })
         .collect()

@@ -241,8 +241,9 @@ fn prefill_case(cfg: &ModelConfig) {
             let prompt: Vec<u32> = (0..6).map(|i| (i * 37 + 5) % g.vocab as u32).collect();
             let x = rm.block_embeddings(&image_tokens, &prompt).unwrap();
 
-            let pre = Prefill::new(&model, &ring, &vt, &vl, cap, None).unwrap();
-            let sg_lane = model.kernels.variants().attention == AttentionVariant::SubgroupLane;
+            let pre = Prefill::new(&model, &ring, &vt, &vl, cap, None, true).unwrap();
+            let v = model.kernels.variants();
+            let sg_lane = v.attention == AttentionVariant::SubgroupLane && v.stored_scores;
             assert_eq!(
                 pre.stores_scores(),
                 sg_lane && g.head_dim > 32,
@@ -325,7 +326,7 @@ fn embedding_chain_matches_reference() {
         let mut s = Siglip::new(&model).unwrap();
         let ring = KvRing::new(model.gpu(), &cfg, 1).unwrap();
         let (vt, vl) = view_tensors(&model, &[], &[], 4);
-        let pre = Prefill::new(&model, &ring, &vt, &vl, 4, Some(&s.tokens)).unwrap();
+        let pre = Prefill::new(&model, &ring, &vt, &vl, 4, Some(&s.tokens), true).unwrap();
         let valid = validity(&cfg, &[true, true, true], 4);
         let prompt = [1u32, 2, 3, (cfg.vlm.vocab - 1) as u32];
         s.set_images(&model, &images).unwrap();
@@ -404,7 +405,7 @@ fn expert_velocity_and_solve_match_reference() {
             };
             let label = format!("{} state_token={state_token}", b.name);
             for steps in [1, 10] {
-                let solve = ExpertSolve::new(&model, &ring, &vt, &vl, cap, steps).unwrap();
+                let solve = ExpertSolve::new(&model, &ring, &vt, &vl, cap, steps, true).unwrap();
                 solve.set_inputs(&model, &noise, &state).unwrap();
                 solve.run(&model).unwrap();
                 let got = solve.actions(&model).unwrap();
@@ -624,7 +625,7 @@ fn models_without_adapter_or_state_token_load() {
             .expect("no adapter to build");
         assert!(err.to_string().contains("no adapter"), "{err}");
         let (vt, vl) = view_tensors(&model, &[], &[], 4);
-        let solve = ExpertSolve::new(&model, &slow, &vt, &vl, 4, 2).unwrap();
+        let solve = ExpertSolve::new(&model, &slow, &vt, &vl, 4, 2, true).unwrap();
         assert_eq!(solve.junk, 0);
         solve
             .set_inputs(
@@ -639,7 +640,7 @@ fn models_without_adapter_or_state_token_load() {
         assert!(solve
             .set_inputs(&model, &[0.0; 3], &vec![0.0; cfg.action_dim])
             .is_err());
-        assert!(ExpertSolve::new(&model, &slow, &vt, &vl, 4, 0).is_err());
+        assert!(ExpertSolve::new(&model, &slow, &vt, &vl, 4, 0, true).is_err());
         solve.run(&model).unwrap();
     }
 }

@@ -60,6 +60,11 @@ impl FastPass {
         let (cfg, k) = (&model.config, &model.kernels);
         let (f, blocks) = (&fast.f, &fast.blocks);
         let adapter = Adapter::new(model, &siglip.tokens, &slow.blocks.ring, &blocks.ring)?;
+        let read = crate::slow_pass::scores_read(
+            cfg,
+            o.select,
+            crate::memory::budget(o.select, o.ratio.f, o.budget.f),
+        )?;
         let solve = ExpertSolve::new(
             model,
             &blocks.ring,
@@ -67,6 +72,7 @@ impl FastPass {
             &f.view.count,
             f.capacity(),
             o.steps,
+            read,
         )?;
         let by_solve = Scale::Fixed(score::mean_scale(
             cfg.expert.heads,
@@ -95,11 +101,7 @@ impl FastPass {
             )?,
             adapter,
             solve,
-            read: crate::slow_pass::scores_read(
-                cfg,
-                o.select,
-                crate::memory::budget(o.select, o.ratio.f, o.budget.f),
-            )?,
+            read,
             forced: Cell::new(false),
         })
     }

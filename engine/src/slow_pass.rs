@@ -77,6 +77,10 @@ impl SlowPass {
     pub fn new(model: &Model, o: &Resolved, siglip: &Siglip, slow: &SlowMemory) -> Result<Self> {
         let (cfg, k) = (&model.config, &model.kernels);
         let (p, s, blocks) = (&slow.p, &slow.s, &slow.blocks);
+        let read = [
+            scores_read(cfg, o.select, budget(o.select, o.ratio.p, o.budget.p))?,
+            scores_read(cfg, o.select, budget(o.select, o.ratio.s, o.budget.s))?,
+        ];
         let prefill = Prefill::new(
             model,
             &blocks.ring,
@@ -84,6 +88,7 @@ impl SlowPass {
             &p.view.count,
             p.capacity(),
             Some(&siglip.tokens),
+            read[0],
         )?;
         let solve = ExpertSolve::new(
             model,
@@ -92,6 +97,7 @@ impl SlowPass {
             &s.view.count,
             s.capacity(),
             o.steps,
+            read[1],
         )?;
         let prefill_scale = model.f32(&[1])?;
         let by_prefill = Scale::Tensor {
@@ -103,7 +109,7 @@ impl SlowPass {
             cfg.suffix_len(),
             o.steps,
         )?);
-        let read = |c: &crate::memory::Consumer| {
+        let select_view = |c: &crate::memory::Consumer| {
             select::select(
                 k,
                 &c.spec,
@@ -141,9 +147,9 @@ impl SlowPass {
                 score::zero_block(k, &p.scores, &p.view.blocks, 1)?,
                 score::zero_block(k, &s.scores, &s.view.blocks, 1)?,
             ],
-            read_p: read(p)?,
+            read_p: select_view(p)?,
             update_p,
-            read_s: read(s)?,
+            read_s: select_view(s)?,
             update_s: score::ema(
                 k,
                 &s.scores,
@@ -156,10 +162,7 @@ impl SlowPass {
             prefill,
             prefill_scale,
             solve,
-            read: [
-                scores_read(cfg, o.select, budget(o.select, o.ratio.p, o.budget.p))?,
-                scores_read(cfg, o.select, budget(o.select, o.ratio.s, o.budget.s))?,
-            ],
+            read,
             forced: Cell::new(false),
         })
     }

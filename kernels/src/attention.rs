@@ -330,7 +330,8 @@ pub fn score_layout(
     head_dim: usize,
     view_capacity: usize,
 ) -> Option<ScoreLayout> {
-    let lane_wide = k.variants().attention == AttentionVariant::SubgroupLane
+    let lane_wide = k.variants().stored_scores
+        && k.variants().attention == AttentionVariant::SubgroupLane
         && head_dim > LANE_MAX_HEAD_DIM
         && head_dim <= LANE_WIDE_MAX_HEAD_DIM;
     if !lane_wide || kv_heads == 0 || !heads.is_multiple_of(kv_heads) || nq == 0 {
@@ -350,6 +351,18 @@ pub fn score_layout(
         && u32::try_from(layout.len()).is_ok()
         && k.gpu().limits().max_storage_buffers_per_shader_stage >= 11;
     fits.then_some(layout)
+}
+
+/// `D2VLA_ATTENTION_STATS`: `stored` (the default) or `recompute`.
+pub(crate) fn stored_scores(name: Option<&str>) -> Result<bool> {
+    match name {
+        None | Some("stored") => Ok(true),
+        Some("recompute") => Ok(false),
+        Some(other) => Err(Error::Invalid {
+            op: "D2VLA_ATTENTION_STATS",
+            detail: format!("unknown statistics source '{other}' (stored or recompute)"),
+        }),
+    }
 }
 
 uniform! {
@@ -940,4 +953,19 @@ pub fn reference(r: &RefInputs<'_>) -> RefOutput {
         }
     }
     RefOutput { out, lse, a_sum }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn statistics_source_defaults_to_stored_and_names_a_bad_value() {
+        assert!(stored_scores(None).unwrap());
+        assert!(stored_scores(Some("stored")).unwrap());
+        assert!(!stored_scores(Some("recompute")).unwrap());
+        let e = stored_scores(Some("cached")).unwrap_err();
+        assert!(e.to_string().contains("D2VLA_ATTENTION_STATS"), "{e}");
+        assert!(e.to_string().contains("cached"), "{e}");
+    }
 }

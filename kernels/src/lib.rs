@@ -73,6 +73,11 @@ pub struct Variants {
     /// W rows a lane of the subgroup GEMM: 4 (`gemm_sg4`) or 2 (`gemm_sg`).
     pub gemm_cols: u32,
     pub attention: attention::AttentionVariant,
+    /// The attention stores its scores for the statistics pass where its
+    /// version and size can ([`attention::score_layout`]) instead of the
+    /// statistics computing them again (`D2VLA_ATTENTION_STATS=stored|recompute`;
+    /// stored by default).
+    pub stored_scores: bool,
     /// Lanes per row of the row kernels (norms, softmax).
     pub row_lanes: u32,
     /// Norms one lane per row (CPU adapters) instead of `row_lanes` per row.
@@ -105,6 +110,7 @@ impl Variants {
             gemm,
             gemm_cols: gemm::sg_cols(env("D2VLA_GEMM_COLS").as_deref())?,
             attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
+            stored_scores: attention::stored_scores(env("D2VLA_ATTENTION_STATS").as_deref())?,
             row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
             norm_rows: norm::norm_rows(gpu, env("D2VLA_NORM").as_deref())?,
             fuse_norms: gemm::fuse_norms(env("D2VLA_FUSE_NORMS").as_deref(), gemm)?,
@@ -161,6 +167,13 @@ impl Kernels {
     /// tests compare them).
     pub fn with_fused_norms(mut self, on: bool) -> Self {
         self.variants.fuse_norms = on;
+        self
+    }
+
+    /// Whether the attention stores its scores for the statistics where it
+    /// can (tests compare both ways).
+    pub fn with_stored_scores(mut self, on: bool) -> Self {
+        self.variants.stored_scores = on;
         self
     }
 

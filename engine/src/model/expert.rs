@@ -196,7 +196,8 @@ impl SolveScratch {
 
 impl ExpertSolve {
     /// Records the solve attending to `view` (u32 `[capacity, 2]` of (slot,
-    /// token) into `ring`, length at `view_len[0]`).
+    /// token) into `ring`, length at `view_len[0]`). `store_scores`: as
+    /// for [`super::prefill::Prefill::new`].
     pub fn new(
         model: &Model,
         ring: &KvRing,
@@ -204,6 +205,7 @@ impl ExpertSolve {
         view_len: &Tensor,
         view_capacity: usize,
         steps: usize,
+        store_scores: bool,
     ) -> Result<Self> {
         let cfg = &model.config;
         let (gpu, e) = (model.gpu(), &cfg.expert);
@@ -243,6 +245,7 @@ impl ExpertSolve {
                 own_rank: Tensor::from_u32(gpu, &[s_len], &(0..s_len as u32).collect::<Vec<_>>())?,
                 scores: GemmaScratch::scores_for(
                     model,
+                    store_scores,
                     s_len,
                     (e.heads, e.kv_heads, e.head_dim),
                     view_capacity,

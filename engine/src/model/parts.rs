@@ -495,14 +495,18 @@ impl GemmaScratch {
     }
 
     /// The score scratch for `nq` queries of `heads` heads over a view of up
-    /// to `view_capacity` entries, where the adapter's attention stores
-    /// scores at this size.
+    /// to `view_capacity` entries, where `wanted` and the adapter's
+    /// attention stores scores at this size.
     pub fn scores_for(
         model: &Model,
+        wanted: bool,
         nq: usize,
         (heads, kv_heads, head_dim): (usize, usize, usize),
         view_capacity: usize,
     ) -> Result<Option<Tensor>> {
+        if !wanted {
+            return Ok(None);
+        }
         attention::score_layout(&model.kernels, nq, heads, kv_heads, head_dim, view_capacity)
             .map(|l| model.f32(&[l.len()]))
             .transpose()

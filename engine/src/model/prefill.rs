@@ -66,7 +66,10 @@ impl Prefill {
     /// by [`Prefill::set_block`]), attending to the view (`view` u32
     /// `[capacity, 2]` of (slot, token), `view_len` u32 `[1]`). With
     /// `image_tokens` (`[C·T, W]`, a SigLIP output), the run starts by
-    /// building `x` from them and the instruction ids.
+    /// building `x` from them and the instruction ids. With `store_scores`
+    /// (a later read uses the statistics), the attention stores its scores
+    /// for them where the adapter's version can; otherwise the statistics,
+    /// if a trace asks for them, compute the scores again.
     pub fn new(
         model: &Model,
         ring: &KvRing,
@@ -74,6 +77,7 @@ impl Prefill {
         view_len: &Tensor,
         view_capacity: usize,
         image_tokens: Option<&Tensor>,
+        store_scores: bool,
     ) -> Result<Self> {
         let cfg = &model.config;
         let g = &cfg.vlm;
@@ -101,6 +105,7 @@ impl Prefill {
             own_rank: model.u32(&[p])?,
             scores: GemmaScratch::scores_for(
                 model,
+                store_scores,
                 p,
                 (g.heads, g.kv_heads, g.head_dim),
                 view_capacity,
