@@ -104,12 +104,13 @@ fn main() {
     for (backend, k0) in common::backends() {
         let gpu = k0.gpu().clone();
         let gpu = &gpu;
-        // Both versions where the adapter runs the lane one (head dims ≤ 32).
+        // Both versions (the lane one without subgroups only up to dh 32,
+        // wider heads run the tiled one there too).
         let fresh = || Kernels::new(gpu).unwrap();
-        let mut versions = vec![("tiled", fresh().with_mha_lane(false).unwrap())];
-        if let Ok(k) = fresh().with_mha_lane(true) {
-            versions.push(("lane", k));
-        }
+        let versions = vec![
+            ("tiled", fresh().with_mha_lane(false).unwrap()),
+            ("lane", fresh().with_mha_lane(true).unwrap()),
+        ];
         for (version, k) in versions {
             let name = format!("{backend}/{version}");
             for s in &shapes {

@@ -1,15 +1,18 @@
-// Dense multi-head attention, one softmax per lane: the `mha_lane` entry,
-// appended to mha_vec4.wgsl + mha.wgsl (what it computes, the bindings) and
-// lane.wgsl; built only where subgroups are exactly 8 lanes (lavapipe). For
-// vec4 layouts with head dims up to 32 (DC = dh/4 ≤ 8 vec4s, set by the host).
+// Dense multi-head attention, one softmax per lane: what the `mha_lane`
+// entries share, appended to mha_vec4.wgsl + mha.wgsl (what it computes, the
+// bindings) and followed by mha_lane_sg.wgsl (after lane.wgsl: the keys by
+// subgroupBroadcast, where subgroups are exactly 8 lanes — lavapipe) or
+// mha_lane_free.wgsl (every lane loads every key: CPU adapters without them,
+// llvmpipe through GL). For vec4 layouts with head dims up to 32 (DC = dh/4
+// ≤ 8 vec4s, set by the host).
 //
-// One workgroup of 8 invocations — one subgroup — per (64 queries, head,
-// segment): lane i owns queries 8i…8i+7, their scaled queries, running max,
-// sum and outputs, all in registers. Per tile of 8 keys lane i loads key
-// j0 + i (K, V and its mask bit) — the only loads in the key loop, each value
-// loaded once per workgroup and feeding 64 queries — and every lane receives
-// the tile by subgroupBroadcast: no barrier, no workgroup memory, no
-// cross-lane reduction (mha.wgsl says why loads decide speed on llvmpipe).
+// One workgroup of 8 invocations per (64 queries, head, segment): lane i
+// owns queries 8i…8i+7, their scaled queries, running max, sum and outputs,
+// all in registers. Per tile of 8 keys each key (K, V and its mask bit) is
+// loaded once per workgroup (by broadcast) or once per lane at an address
+// every lane shares, and feeds 64 queries: no barrier, no workgroup memory,
+// no cross-lane reduction (mha.wgsl says why loads decide speed on
+// llvmpipe).
 
 // Vec4s per head (1…8): set by the host.
 override DC: u32 = 4u;
@@ -74,68 +77,41 @@ fn h8_fma(o: H8, a: f32, p: f32, w: H8) -> H8 {
     return r;
 }
 
-fn h8_bcast(x: H8, i: u32) -> H8 {
-    var h = H8();
-    h.c0 = b4(x.c0, i);
-    if (DC > 1u) { h.c1 = b4(x.c1, i); }
-    if (DC > 2u) { h.c2 = b4(x.c2, i); }
-    if (DC > 3u) { h.c3 = b4(x.c3, i); }
-    if (DC > 4u) { h.c4 = b4(x.c4, i); }
-    if (DC > 5u) { h.c5 = b4(x.c5, i); }
-    if (DC > 6u) { h.c6 = b4(x.c6, i); }
-    if (DC > 7u) { h.c7 = b4(x.c7, i); }
-    return h;
-}
-
 // A lane's eight queries (or outputs).
 struct Q8 { r0: H8, r1: H8, r2: H8, r3: H8, r4: H8, r5: H8, r6: H8, r7: H8 }
 
-// The eight queries' scores against lane i's key (LANE_NEG if it is masked
-// or past the end: `ok` nonzero where it may be seen).
-fn mha_scores(q8: Q8, key: H8, ok: u32, i: u32) -> Val8 {
-    let kk = h8_bcast(key, i);
-    let seen = vec4<bool>(b1(ok, i) != 0u);
+// The eight queries' scores against a key (LANE_NEG where it may not be
+// seen: masked or past the end).
+fn scores_of(q8: Q8, kk: H8, seen: bool) -> Val8 {
     let n = vec4<f32>(LANE_NEG);
-    return Val8(select(n, vec4(h8_dot(q8.r0, kk), h8_dot(q8.r1, kk), h8_dot(q8.r2, kk), h8_dot(q8.r3, kk)), seen),
-                select(n, vec4(h8_dot(q8.r4, kk), h8_dot(q8.r5, kk), h8_dot(q8.r6, kk), h8_dot(q8.r7, kk)), seen));
+    let sv = vec4<bool>(seen);
+    return Val8(select(n, vec4(h8_dot(q8.r0, kk), h8_dot(q8.r1, kk), h8_dot(q8.r2, kk), h8_dot(q8.r3, kk)), sv),
+                select(n, vec4(h8_dot(q8.r4, kk), h8_dot(q8.r5, kk), h8_dot(q8.r6, kk), h8_dot(q8.r7, kk)), sv));
 }
 
-fn mha_pv(o: Q8, a: Val8, pr: Val8, val: H8, i: u32) -> Q8 {
-    let w = h8_bcast(val, i);
+// The eight outputs rescaled by a and the value w added at probabilities pr.
+fn pv_of(o: Q8, a: Val8, pr: Val8, w: H8) -> Q8 {
     return Q8(h8_fma(o.r0, a.a.x, pr.a.x, w), h8_fma(o.r1, a.a.y, pr.a.y, w),
               h8_fma(o.r2, a.a.z, pr.a.z, w), h8_fma(o.r3, a.a.w, pr.a.w, w),
               h8_fma(o.r4, a.b.x, pr.b.x, w), h8_fma(o.r5, a.b.y, pr.b.y, w),
               h8_fma(o.r6, a.b.z, pr.b.z, w), h8_fma(o.r7, a.b.w, pr.b.w, w));
 }
 
-struct MhaLane { m: Val8, l: Val8, o: Q8 }
+// Key j of segment s: K, V (zeros where masked: a masked key's row may hold
+// anything, NaN included, and must not reach the P·V even at probability 0)
+// and whether it may be seen.
+struct KeyVal { key: H8, val: H8, ok: u32 }
 
-// The tile of keys j0…j0+7 of segment s (lane i loads key j0 + i).
-fn mha_tile(j0: u32, st: MhaLane, q8: Q8, lane: u32, s: u32, hd: u32) -> MhaLane {
-    let j = min(j0 + lane, p.nk - 1u);
-    var ok = u32(j0 + lane < p.nk);
-    if (HAS_MASK) { ok &= u32(key_valid[s * p.nk + j] != 0u); }
-    let row = s * p.nk + j;
-    let key = h8_load(1u, offs.y + row * p.k_stride + hd);
-    // A masked key's row may hold anything (NaN): its V must not reach the
-    // P·V even at probability 0.
-    let val = h8_keep(h8_load(2u, offs.z + row * p.v_stride + hd), ok != 0u);
-    let t = Tile8(mha_scores(q8, key, ok, 0u), mha_scores(q8, key, ok, 1u),
-                  mha_scores(q8, key, ok, 2u), mha_scores(q8, key, ok, 3u),
-                  mha_scores(q8, key, ok, 4u), mha_scores(q8, key, ok, 5u),
-                  mha_scores(q8, key, ok, 6u), mha_scores(q8, key, ok, 7u));
-    let sm = lane_softmax(st.m, st.l, t);
-    let one = Val8(vec4<f32>(1.0), vec4<f32>(1.0));
-    var o = mha_pv(st.o, sm.alpha, sm.p.s0, val, 0u);
-    o = mha_pv(o, one, sm.p.s1, val, 1u);
-    o = mha_pv(o, one, sm.p.s2, val, 2u);
-    o = mha_pv(o, one, sm.p.s3, val, 3u);
-    o = mha_pv(o, one, sm.p.s4, val, 4u);
-    o = mha_pv(o, one, sm.p.s5, val, 5u);
-    o = mha_pv(o, one, sm.p.s6, val, 6u);
-    o = mha_pv(o, one, sm.p.s7, val, 7u);
-    return MhaLane(sm.m, sm.l, o);
+fn key_val(j: u32, s: u32, hd: u32) -> KeyVal {
+    let jj = min(j, p.nk - 1u);
+    var ok = u32(j < p.nk);
+    if (HAS_MASK) { ok &= u32(key_valid[s * p.nk + jj] != 0u); }
+    let row = s * p.nk + jj;
+    return KeyVal(h8_load(1u, offs.y + row * p.k_stride + hd),
+                  h8_keep(h8_load(2u, offs.z + row * p.v_stride + hd), ok != 0u), ok);
 }
+
+struct MhaLane { m: Val8, l: Val8, o: Q8 }
 
 // Query i of segment s, scaled (the last query again past nq: computed, never stored).
 fn mha_query(s: u32, i: u32, hd: u32) -> H8 {
@@ -157,11 +133,8 @@ fn mha_put(s: u32, i: u32, hd: u32, l: f32, o: H8) {
     if (DC > 7u) { out[at + 7u] = r.c7; }
 }
 
-@compute @workgroup_size(8)
-fn mha_lane(
-    @builtin(subgroup_invocation_id) lane: u32,
-    @builtin(workgroup_id) wg: vec3<u32>,
-) {
+// The entry's body: mha_tile is the broadcast or the every-lane version's.
+fn mha_lane_body(lane: u32, wg: vec3<u32>) {
     resolve_offsets();
     let s = wg.z;
     let hd = wg.y * p.dh;

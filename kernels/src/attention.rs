@@ -101,6 +101,14 @@ pub const LANE_MAX_HEAD_DIM: usize = 32;
 /// outputs kept in `out`).
 pub const LANE_WIDE_MAX_HEAD_DIM: usize = 256;
 
+/// Whether `variant` runs a head dim with `attention_sg_lane_wide.wgsl`
+/// (the version that can store its scores).
+fn runs_lane_wide(variant: AttentionVariant, head_dim: usize) -> bool {
+    variant == AttentionVariant::SubgroupLane
+        && head_dim > LANE_MAX_HEAD_DIM
+        && head_dim <= LANE_WIDE_MAX_HEAD_DIM
+}
+
 /// The lane module and entry for a head dim (at most
 /// [`LANE_WIDE_MAX_HEAD_DIM`]).
 fn lane_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str) {
@@ -330,10 +338,7 @@ pub fn score_layout(
     head_dim: usize,
     view_capacity: usize,
 ) -> Option<ScoreLayout> {
-    let lane_wide = k.variants().stored_scores
-        && k.variants().attention == AttentionVariant::SubgroupLane
-        && head_dim > LANE_MAX_HEAD_DIM
-        && head_dim <= LANE_WIDE_MAX_HEAD_DIM;
+    let lane_wide = k.variants().stored_scores && runs_lane_wide(k.variants().attention, head_dim);
     if !lane_wide || kv_heads == 0 || !heads.is_multiple_of(kv_heads) || nq == 0 {
         return None;
     }
@@ -649,10 +654,7 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     ];
     // The wide lane version's binding 11: the scores, or the dummy when it
     // stores none.
-    if variant == AttentionVariant::SubgroupLane
-        && a.head_dim > LANE_MAX_HEAD_DIM
-        && a.head_dim <= LANE_WIDE_MAX_HEAD_DIM
-    {
+    if runs_lane_wide(variant, a.head_dim) {
         buffers.push(match stored {
             Some((_, t)) => t.buffer("attention scores")?,
             None => k.dummy_out.buffer("dummy output")?,

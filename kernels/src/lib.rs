@@ -184,15 +184,11 @@ impl Kernels {
         Ok(self)
     }
 
-    /// Forces the lane version of the dense attention on (where the adapter
-    /// has 8-lane subgroups) or off (benches and tests compare them).
+    /// Forces the lane versions of the dense attention on or off (benches
+    /// and tests compare them). Without 8-lane subgroups only head dims up
+    /// to 32 have one (`mha_lane_free.wgsl`); wider heads run the tiled
+    /// version.
     pub fn with_mha_lane(mut self, on: bool) -> Result<Self> {
-        if on && self.gpu.subgroup_size() != Some(8) {
-            return Err(Error::Invalid {
-                op: "MHA version",
-                detail: "the lane version needs subgroups of exactly 8 lanes".into(),
-            });
-        }
         self.variants.mha.lane = on;
         Ok(self)
     }

@@ -34,7 +34,9 @@
 //! On CPU adapters with 8-lane subgroups (lavapipe) vec4 layouts with head
 //! dims up to 256 take the one-softmax-per-lane versions instead: one
 //! subgroup per 64 queries, the keys shared by broadcast (`mha_lane.wgsl`
-//! up to dh 32, `mha_lane_wide.wgsl` above).
+//! with `mha_lane_sg.wgsl` up to dh 32, `mha_lane_wide.wgsl` above). On CPU
+//! adapters without them (llvmpipe through GL) head dims up to 32 take the
+//! same layout with every lane loading every key (`mha_lane_free.wgsl`).
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
@@ -121,27 +123,25 @@ pub struct MhaTiling {
     pub keys: usize,
     /// Lanes per workgroup at most.
     pub max_lanes: usize,
-    /// Whether calls the one-softmax-per-lane versions run (vec4 layouts,
-    /// head dims ≤ 256, 8-lane subgroups) take them: the default on CPU
-    /// adapters with 8-lane subgroups; `D2VLA_MHA=lane|tiled` chooses.
-    /// Head dims ≤ 32 hold the head in registers (`mha_lane.wgsl`), wider
-    /// ones walk it a vec4 at a time (`mha_lane_wide.wgsl`).
+    /// Whether calls the one-softmax-per-lane versions run (vec4 layouts;
+    /// head dims ≤ 256 with 8-lane subgroups, ≤ 32 without) take them: the
+    /// default on CPU adapters; `D2VLA_MHA=lane|tiled` chooses. Head dims
+    /// ≤ 32 hold the head in registers (`mha_lane.wgsl`, the keys by
+    /// broadcast in `mha_lane_sg.wgsl` or loaded by every lane in
+    /// `mha_lane_free.wgsl`), wider ones walk it a vec4 at a time
+    /// (`mha_lane_wide.wgsl`, subgroups only).
     pub lane: bool,
+    /// The adapter has 8-lane subgroups (the lane versions use them).
+    pub subgroups: bool,
 }
 
 impl MhaTiling {
     pub(crate) fn from_env(gpu: &crate::Gpu) -> Result<Self> {
-        let lane_ok = gpu.subgroup_size() == Some(8);
+        let subgroups = gpu.subgroup_size() == Some(8);
         let lane = match std::env::var("D2VLA_MHA").ok().as_deref() {
-            None => lane_ok && gpu.is_software(),
+            None => gpu.is_software(),
             Some("tiled") => false,
-            Some("lane") if lane_ok => true,
-            Some("lane") => {
-                return Err(Error::Invalid {
-                    op: "D2VLA_MHA",
-                    detail: "the lane version needs subgroups of exactly 8 lanes".into(),
-                })
-            }
+            Some("lane") => true,
             Some(other) => {
                 return Err(Error::Invalid {
                     op: "D2VLA_MHA",
@@ -151,6 +151,7 @@ impl MhaTiling {
         };
         Ok(MhaTiling {
             lane,
+            subgroups,
             rows: env_size(
                 "D2VLA_MHA_ROWS",
                 |n| n == BLOCK || n == MAX_ROWS,
@@ -392,9 +393,10 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         });
     }
     let unit = if t.vec4 { 4 } else { 1 };
-    let lane_ok = k.variants().mha.lane && t.vec4;
+    let tiling = &k.variants().mha;
+    let lane_ok = tiling.lane && t.vec4;
     let lane = lane_ok && a.head_dim <= 4 * LANE_MAX_VEC4;
-    let wide = lane_ok && !lane && a.head_dim <= 4 * LANE_WIDE_MAX_VEC4;
+    let wide = lane_ok && tiling.subgroups && !lane && a.head_dim <= 4 * LANE_WIDE_MAX_VEC4;
     // Both lane versions cover the whole head in one workgroup: no d-slices.
     let whole_head = lane || wide;
     let mut slots = SlotTable::default();
@@ -442,10 +444,12 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
             slots.constant(),
         ];
-        (
-            k.pipeline(&shaders::MHA_LANE, "mha_lane", &constants)?,
-            lane_grid()?,
-        )
+        let shader = if tiling.subgroups {
+            &shaders::MHA_LANE
+        } else {
+            &shaders::MHA_LANE_FREE
+        };
+        (k.pipeline(shader, "mha_lane", &constants)?, lane_grid()?)
     } else {
         let shader = if t.vec4 {
             &shaders::MHA_V4

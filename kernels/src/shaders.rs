@@ -408,9 +408,25 @@ pub const MHA_LANE: Shader = Shader {
         wgsl!("lane.wgsl"),
         wgsl!("lane_softmax.wgsl"),
         wgsl!("mha_lane.wgsl"),
+        wgsl!("mha_lane_sg.wgsl"),
         wgsl!("slot.wgsl"),
     ],
     needs_subgroups: true,
+    consts: MHA_CONSTS,
+};
+/// `MHA_LANE` without subgroups (every lane loads every key of a tile), for
+/// CPU adapters that have none: head dims up to 32.
+pub const MHA_LANE_FREE: Shader = Shader {
+    name: "mha_lane_free",
+    files: &[
+        wgsl!("mha_vec4.wgsl"),
+        wgsl!("mha.wgsl"),
+        wgsl!("lane_softmax.wgsl"),
+        wgsl!("mha_lane.wgsl"),
+        wgsl!("mha_lane_free.wgsl"),
+        wgsl!("slot.wgsl"),
+    ],
+    needs_subgroups: false,
     consts: MHA_CONSTS,
 };
 /// `MHA_LANE` for head dims over 32 (up to 256): the head walked a vec4 at a
@@ -464,5 +480,6 @@ pub const ALL: &[&Shader] = &[
     &MHA,
     &MHA_V4,
     &MHA_LANE,
+    &MHA_LANE_FREE,
     &MHA_LANE_WIDE,
 ];

@@ -139,6 +139,7 @@ mod tests {
             (&shaders::MHA, layout::<mha::Params>()),
             (&shaders::MHA_V4, layout::<mha::Params>()),
             (&shaders::MHA_LANE, layout::<mha::Params>()),
+            (&shaders::MHA_LANE_FREE, layout::<mha::Params>()),
             (&shaders::MHA_LANE_WIDE, layout::<mha::Params>()),
         ]
     }
