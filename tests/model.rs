@@ -187,21 +187,22 @@ fn siglip_matches_reference() {
 /// and a current block with a masked camera and padded instruction slots.
 #[test]
 fn prefill_matches_reference_kv_and_abar() {
-    // Tiny, and tiny at head dim 40, where the lane attention on lavapipe
-    // stores its scores for the statistics instead of computing them again.
+    let every = [(DType::F32, true), (DType::BF16, true), (DType::F32, false)];
+    prefill_case(&ModelConfig::tiny(), &every);
+    // At head dim 40 the lane attention on lavapipe stores its scores for
+    // the statistics instead of computing them again (f32 with history: the
+    // case that reads a view; each other case would only add pipelines for
+    // CI to compile).
     let mut wide = ModelConfig::tiny();
     wide.vlm.head_dim = 40;
     wide.expert.head_dim = 40;
-    for cfg in [ModelConfig::tiny(), wide] {
-        prefill_case(&cfg);
-    }
+    prefill_case(&wide, &every[..1]);
 }
 
-fn prefill_case(cfg: &ModelConfig) {
+fn prefill_case(cfg: &ModelConfig, cases: &[(DType, bool)]) {
     let (g, p, kv) = (&cfg.vlm, cfg.block_len(), cfg.kv_width());
     for b in backends() {
-        for (dtype, with_history) in [(DType::F32, true), (DType::BF16, true), (DType::F32, false)]
-        {
+        for &(dtype, with_history) in cases {
             let w = weights(cfg, 21, dtype);
             let model = Model::load(
                 b.gpu(),
