@@ -5,7 +5,7 @@
 // again (see attention_common.wgsl for what ā is). A score is
 // s/sqrt(dh), NEG_INF where the row may not see the key; a row whose lse is
 // NEG_INF is an invalid query and adds nothing, nor does a padding row
-// (never written: whatever it holds fails the test below, NaN included).
+// past nq × nh (never written).
 //
 // The scores are column-major, a row (a query and a head) at its lse's
 // index, the rows' lse after the last column: one invocation per 4
@@ -32,9 +32,10 @@ struct StoredParams {
 @group(0) @binding(2) var<storage, read> scores: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read_write> a_sum: array<f32>;
 
-// exp(s − m) of 4 rows, 0 where a row is no valid query.
-fn p4(s: vec4<f32>, m: vec4<f32>) -> vec4<f32> {
-    return select(vec4<f32>(0.0), exp(s - m), m > vec4<f32>(-1.0e38));
+// exp(s − m) of 4 rows, 0 where a row is no valid query (lse NEG_INF) or
+// padding past the last row (`live` false: what it holds was never written).
+fn p4(s: vec4<f32>, m: vec4<f32>, live: vec4<bool>) -> vec4<f32> {
+    return select(vec4<f32>(0.0), exp(s - m), live & (m > vec4<f32>(-1.0e38)));
 }
 
 fn put(at: u32, j: u32, n: u32, v: vec4<f32>) {
@@ -61,12 +62,14 @@ fn attention_stats_stored(@builtin(global_invocation_id) gid: vec3<u32>) {
     var a1 = vec4<f32>(0.0);
     var a2 = vec4<f32>(0.0);
     var a3 = vec4<f32>(0.0);
+    let n_rows = p.nq * p.nh;
     for (var i = 0u; i < r4; i++) {
         let m = scores[at_m + i];
-        a0 += p4(scores[s0 + i], m);
-        a1 += p4(scores[s0 + r4 + i], m);
-        a2 += p4(scores[s0 + 2u * r4 + i], m);
-        a3 += p4(scores[s0 + 3u * r4 + i], m);
+        let live = vec4<u32>(4u * i) + vec4<u32>(0u, 1u, 2u, 3u) < vec4<u32>(n_rows);
+        a0 += p4(scores[s0 + i], m, live);
+        a1 += p4(scores[s0 + r4 + i], m, live);
+        a2 += p4(scores[s0 + 2u * r4 + i], m, live);
+        a3 += p4(scores[s0 + 3u * r4 + i], m, live);
     }
     put(at, j, n, a0);
     put(at + 1u, j + 1u, n, a1);

@@ -94,10 +94,11 @@ impl Scene {
         self.gpu_with(k, stats, false)
     }
 
-    /// With `stored`, the attention stores its scores (a scratch filled with
-    /// NaN, so a score the statistics read but nobody wrote shows) and the
-    /// statistics read them back; only where [`attention::score_layout`]
-    /// says this version and size do.
+    /// With `stored`, the attention stores its scores (a scratch of zeros,
+    /// as the engine allocates it: a score or lse the statistics read but
+    /// nobody wrote adds exp(0 − lse) or 1) and the statistics read them
+    /// back; only where [`attention::score_layout`] says this version and
+    /// size do.
     fn gpu_with(&self, k: &Kernels, stats: bool, stored: bool) -> GpuResult {
         let gpu = k.gpu();
         let nq = self.nq();
@@ -159,7 +160,7 @@ impl Scene {
         let scores_t = stored.then(|| {
             let l = attention::score_layout(k, nq, self.nh, self.nkv, self.dh, cap)
                 .expect("stored scores at a size that stores none");
-            Tensor::from_f32(gpu, &[l.len()], &vec![f32::NAN; l.len()]).unwrap()
+            Tensor::zeros(gpu, &[l.len()], DType::F32).unwrap()
         });
         let args = AttentionArgs {
             scores: scores_t.as_ref(),
