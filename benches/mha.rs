@@ -108,8 +108,8 @@ fn main() {
         // wider heads run the tiled one there too).
         let fresh = || Kernels::new(gpu).unwrap();
         let versions = vec![
-            ("tiled", fresh().with_mha_lane(false).unwrap()),
-            ("lane", fresh().with_mha_lane(true).unwrap()),
+            ("tiled", fresh().with_mha_lane(false)),
+            ("lane", fresh().with_mha_lane(true)),
         ];
         for (version, k) in versions {
             let name = format!("{backend}/{version}");

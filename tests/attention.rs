@@ -100,6 +100,22 @@ impl Scene {
     /// back; only where [`attention::score_layout`] says this version and
     /// size do.
     fn gpu_with(&self, k: &Kernels, stats: bool, stored: bool) -> GpuResult {
+        let len = stored.then(|| {
+            attention::score_layout(k, self.nq(), self.nh, self.nkv, self.dh, self.cap())
+                .expect("stored scores at a size that stores none")
+                .len()
+        });
+        self.try_gpu(k, stats, len).unwrap()
+    }
+
+    /// [`Scene::gpu_with`] with a score scratch of `scores` values (if any),
+    /// the kernels' errors returned.
+    fn try_gpu(
+        &self,
+        k: &Kernels,
+        stats: bool,
+        scores: Option<usize>,
+    ) -> d2vla::kernels::Result<GpuResult> {
         let gpu = k.gpu();
         let nq = self.nq();
         let ring: Vec<f32> = self.ring_k.iter().chain(&self.ring_v).copied().collect();
@@ -157,23 +173,19 @@ impl Scene {
             lse: &lse_t,
             scores: None,
         };
-        let scores_t = stored.then(|| {
-            let l = attention::score_layout(k, nq, self.nh, self.nkv, self.dh, cap)
-                .expect("stored scores at a size that stores none");
-            Tensor::zeros(gpu, &[l.len()], DType::F32).unwrap()
-        });
+        let scores_t = scores.map(|n| Tensor::zeros(gpu, &[n], DType::F32).unwrap());
         let args = AttentionArgs {
             scores: scores_t.as_ref(),
             ..args
         };
-        let mut d = vec![attention::attention(k, &args).unwrap()];
+        let mut d = vec![attention::attention(k, &args)?];
         if stats {
             // At offset 5, as one layer of a multi-layer buffer would be.
-            d.push(attention::attention_stats(k, &args, &a_t, 5).unwrap());
+            d.push(attention::attention_stats(k, &args, &a_t, 5)?);
         }
-        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        run(gpu, &d.iter().collect::<Vec<_>>())?;
         let a = a_t.to_vec(gpu).unwrap();
-        GpuResult {
+        Ok(GpuResult {
             out: out_t.to_vec(gpu).unwrap(),
             lse: lse_t.to_vec(gpu).unwrap(),
             // View entries from offset 5, own tokens after the view's capacity.
@@ -182,7 +194,7 @@ impl Scene {
                 .chain(&a[5 + cap..5 + cap + nq])
                 .copied()
                 .collect(),
-        }
+        })
     }
 
     fn reference(&self) -> attention::RefOutput {
@@ -519,5 +531,51 @@ fn a_version_the_adapter_cannot_run_is_a_clear_error() {
                 }
             }
         }
+    }
+}
+
+/// A score scratch where the version and size store no scores, or one too
+/// short for them, is an error that says so (and the statistics still run
+/// without one).
+#[test]
+fn a_score_scratch_it_cannot_use_is_a_clear_error() {
+    for b in backends() {
+        let mut storing = 0;
+        for (name, k) in versions(b) {
+            for dh in [16, 64] {
+                let mut s = Scene::random(9, 4, 1, dh, 2, 40, 9);
+                s.view = view_of(&[(1, (0..40).collect())]);
+                match attention::score_layout(&k, s.nq(), s.nh, s.nkv, s.dh, s.cap()) {
+                    None => {
+                        let e = s
+                            .try_gpu(&k, true, Some(4096))
+                            .err()
+                            .expect("scores accepted");
+                        assert!(
+                            e.to_string().contains("does not store its scores"),
+                            "{name} dh {dh}: {e}"
+                        );
+                    }
+                    Some(l) => {
+                        storing += 1;
+                        let e = s
+                            .try_gpu(&k, true, Some(l.len() - 1))
+                            .err()
+                            .expect("short scores accepted");
+                        assert!(
+                            e.to_string().contains("scores holds"),
+                            "{name} dh {dh}: {e}"
+                        );
+                    }
+                }
+                assert!(
+                    s.try_gpu(&k, true, None).is_ok(),
+                    "{name} dh {dh}: without scores"
+                );
+            }
+        }
+        // sg-lane at dh 64 stores, where the adapter has 8-lane subgroups.
+        let want = usize::from(b.gpu().subgroup_size() == Some(8));
+        assert_eq!(storing, want, "{}: versions that stored scores", b.name);
     }
 }

@@ -568,8 +568,15 @@ impl<'a> AttentionArgs<'a> {
         Ok(Some((layout, t)))
     }
 
-    fn inputs(&self) -> Result<[&wgpu::Buffer; 7]> {
-        Ok([
+    /// Bindings 1–10 of both passes (attention_common.wgsl): the inputs,
+    /// then `out` (the attention's output, or the statistics' `a_sum`), lse
+    /// and the slot table.
+    fn bindings<'b>(
+        &'b self,
+        out: &'b wgpu::Buffer,
+        slot_table: &'b wgpu::Buffer,
+    ) -> Result<Vec<&'b wgpu::Buffer>> {
+        Ok(vec![
             self.q.buffer("attention q")?,
             self.ring.buffer("attention ring")?,
             self.own.buffer("attention own K/V")?,
@@ -577,6 +584,9 @@ impl<'a> AttentionArgs<'a> {
             self.view_len.buffer("attention view length")?,
             self.own_rank.buffer("attention own ranks")?,
             self.rope.buffer("attention rope table")?,
+            out,
+            self.lse.buffer("attention lse")?,
+            slot_table,
         ])
     }
 }
@@ -638,20 +648,8 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         ),
     };
     let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
-    let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     let rows = a.nq() * (a.heads / a.kv_heads);
-    let mut buffers = vec![
-        q,
-        ring,
-        own,
-        view,
-        view_len,
-        own_rank,
-        rope,
-        a.out.buffer("attention out")?,
-        a.lse.buffer("attention lse")?,
-        slot_buf,
-    ];
+    let mut buffers = a.bindings(a.out.buffer("attention out")?, slot_buf)?;
     // The wide lane version's binding 11: the scores, or the dummy when it
     // stores none.
     if runs_lane_wide(variant, a.head_dim) {
@@ -747,24 +745,12 @@ pub fn attention_stats(
             keys.div_ceil(tile),
         ),
     };
-    let [q, ring, own, view, view_len, own_rank, rope] = a.inputs()?;
     dispatch(
         k.gpu(),
         "attention_stats",
         pipeline,
         Some(&params),
-        &[
-            q,
-            ring,
-            own,
-            view,
-            view_len,
-            own_rank,
-            rope,
-            a_sum.buffer("attention a_sum")?,
-            a.lse.buffer("attention lse")?,
-            slot_buf,
-        ],
+        &a.bindings(a_sum.buffer("attention a_sum")?, slot_buf)?,
         [u32_of(workgroups)?, 1, 1],
     )
 }

@@ -188,9 +188,9 @@ impl Kernels {
     /// and tests compare them). Without 8-lane subgroups only head dims up
     /// to 32 have one (`mha_lane_free.wgsl`); wider heads run the tiled
     /// version.
-    pub fn with_mha_lane(mut self, on: bool) -> Result<Self> {
+    pub fn with_mha_lane(mut self, on: bool) -> Self {
         self.variants.mha.lane = on;
-        Ok(self)
+        self
     }
 
     pub fn gpu(&self) -> &Gpu {

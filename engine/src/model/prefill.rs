@@ -259,7 +259,6 @@ impl Prefill {
         Ok(d2vla_kernels::run(model.gpu(), &refs)?)
     }
 
-    /// Dispatches per run, with or without the statistics.
     /// Whether its attention stores the scores for the statistics
     /// ([`d2vla_kernels::attention::score_layout`]) rather than computing
     /// them again.
@@ -267,6 +266,7 @@ impl Prefill {
         self.scratch.scores.is_some()
     }
 
+    /// Dispatches per run, with or without the statistics.
     pub fn dispatches(&self, with_stats: bool) -> usize {
         self.embed.len() + self.layers.len(with_stats)
     }
