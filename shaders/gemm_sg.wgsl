@@ -1,11 +1,13 @@
 // GEMM, subgroup version (see gemm.wgsl for what it computes and its bindings).
 // This file is appended to gemm.wgsl to form a module of its own, built only on
 // adapters with the SUBGROUP feature: naga rejects subgroup builtins elsewhere.
+// Two entries: gemm_sg4 (four W rows a lane) and gemm_sg8 (eight); the host
+// picks per weight part. (The first version, two W rows a lane, lost to
+// gemm_sg4 and is gone.)
 //
-// ---------------------------------------------------------------- gemm_sg
 // Invocations per workgroup, SG_WG / 8 subgroups (set by the host from its
-// Subgroup tile: 8·SG_GROUPS rows (at most SG_ROWS) × 2·SG_WG columns, or
-// 4·SG_WG for gemm_sg4).
+// Subgroup tile: 8·SG_GROUPS rows (at most SG_ROWS) × 4·SG_WG columns, or
+// 8·SG_WG for gemm_sg8).
 override SG_WG: u32 = 64u;
 // Groups of eight rows per subgroup tile (1…4), so that a call of few rows
 // (the expert's 10 action tokens) computes no more than it stores.
@@ -23,34 +25,6 @@ fn share8(v: vec4<f32>) -> Rows8 {
                  subgroupBroadcast(v, 6u), subgroupBroadcast(v, 7u));
 }
 
-// Eight rows × two columns of accumulators, one pair per row; `ss` is
-// Σ X² of the row this lane loads (NORM).
-struct Acc { a0: vec2<f32>, a1: vec2<f32>, a2: vec2<f32>, a3: vec2<f32>,
-             a4: vec2<f32>, a5: vec2<f32>, a6: vec2<f32>, a7: vec2<f32>, ss: f32 }
-
-fn fma8(acc: Acc, x: Rows8, w0: vec4<f32>, w1: vec4<f32>) -> Acc {
-    return Acc(acc.a0 + vec2(dot(x.r0, w0), dot(x.r0, w1)),
-               acc.a1 + vec2(dot(x.r1, w0), dot(x.r1, w1)),
-               acc.a2 + vec2(dot(x.r2, w0), dot(x.r2, w1)),
-               acc.a3 + vec2(dot(x.r3, w0), dot(x.r3, w1)),
-               acc.a4 + vec2(dot(x.r4, w0), dot(x.r4, w1)),
-               acc.a5 + vec2(dot(x.r5, w0), dot(x.r5, w1)),
-               acc.a6 + vec2(dot(x.r6, w0), dot(x.r6, w1)),
-               acc.a7 + vec2(dot(x.r7, w0), dot(x.r7, w1)), acc.ss);
-}
-
-fn store_pair(m: u32, col: u32, a: vec2<f32>) {
-    if (EPILOGUE == EPI_GEGLU) {
-        if (col < p.n_part) { store(m, p.n0 + col, a.x, a.y); }
-    } else {
-        if (col < p.n_part) { store(m, p.n0 + col, a.x, 0.0); }
-        if (col + 1u < p.n_part) { store(m, p.n0 + col + 1u, a.y, 0.0); }
-    }
-}
-
-// Four groups of eight rows: 32 rows × 2 columns per lane.
-struct AccR { g0: Acc, g1: Acc, g2: Acc, g3: Acc }
-
 // The norm's gains for one step's X values (the second half for bf16 W).
 struct Gain { lo: vec4<f32>, hi: vec4<f32> }
 
@@ -59,30 +33,14 @@ fn step_gain(k: u32, masked: bool) -> Gain {
     return Gain(gain4(k, masked), vec4<f32>(1.0));
 }
 
-fn step_group(acc: Acc, xrow: u32, k: u32, masked: bool, wa: vec4<u32>, wb: vec4<u32>, g: Gain) -> Acc {
-    let xa = x_vec(xrow, k, masked);
-    if (W_BF16) {
-        let xb = x_vec(xrow, k + 4u, masked);
-        let lo = fma8(acc, share8(xa * g.lo), bf16x4_lo(wa), bf16x4_lo(wb));
-        var r = fma8(lo, share8(xb * g.hi), bf16x4_hi(wa), bf16x4_hi(wb));
-        if (NORM) { r.ss = acc.ss + sq(xa) + sq(xb); }
-        return r;
+// Two adjacent outputs of row m (a GeGLU pair: gate and up, one output).
+fn store_pair(m: u32, col: u32, a: vec2<f32>) {
+    if (EPILOGUE == EPI_GEGLU) {
+        if (col < p.n_part) { store(m, p.n0 + col, a.x, a.y); }
+    } else {
+        if (col < p.n_part) { store(m, p.n0 + col, a.x, 0.0); }
+        if (col + 1u < p.n_part) { store(m, p.n0 + col + 1u, a.y, 0.0); }
     }
-    var r = fma8(acc, share8(xa * g.lo), bitcast<vec4<f32>>(wa), bitcast<vec4<f32>>(wb));
-    if (NORM) { r.ss = acc.ss + sq(xa); }
-    return r;
-}
-
-fn step_sg(acc: AccR, xr: vec4<u32>, w0: u32, w1: u32, s: u32, k: u32, masked: bool) -> AccR {
-    let wa = w[w0 + s];
-    let wb = w[w1 + s];
-    let g = step_gain(k, masked);
-    var r = acc;
-    r.g0 = step_group(acc.g0, xr.x, k, masked, wa, wb, g);
-    if (SG_GROUPS > 1u) { r.g1 = step_group(acc.g1, xr.y, k, masked, wa, wb, g); }
-    if (SG_GROUPS > 2u) { r.g2 = step_group(acc.g2, xr.z, k, masked, wa, wb, g); }
-    if (SG_GROUPS > 3u) { r.g3 = step_group(acc.g3, xr.w, k, masked, wa, wb, g); }
-    return r;
 }
 
 // NORM: r_m of tile row r (0…31), from the lane that summed it: row 8g + j
@@ -106,55 +64,11 @@ fn tile_rows(m0: u32) -> u32 {
     return min(8u * SG_GROUPS, max(p.m, m0) - m0);
 }
 
-fn store_tile(m0: u32, col: u32, acc: AccR) {
-    var t = array<vec2<f32>, 32>(
-        acc.g0.a0, acc.g0.a1, acc.g0.a2, acc.g0.a3, acc.g0.a4, acc.g0.a5, acc.g0.a6, acc.g0.a7,
-        acc.g1.a0, acc.g1.a1, acc.g1.a2, acc.g1.a3, acc.g1.a4, acc.g1.a5, acc.g1.a6, acc.g1.a7,
-        acc.g2.a0, acc.g2.a1, acc.g2.a2, acc.g2.a3, acc.g2.a4, acc.g2.a5, acc.g2.a6, acc.g2.a7,
-        acc.g3.a0, acc.g3.a1, acc.g3.a2, acc.g3.a3, acc.g3.a4, acc.g3.a5, acc.g3.a6, acc.g3.a7);
-    for (var r = 0u; r < tile_rows(m0); r++) {
-        var a = t[r];
-        if (NORM) { a *= tile_scale(r, acc.g0.ss, acc.g1.ss, acc.g2.ss, acc.g3.ss); }
-        store_pair(m0 + r, col, a);
-    }
-}
-
-// The subgroup must be exactly 8 lanes (the host checks) and fully active:
-// no lane leaves early; out-of-range rows and columns are clamped on load and
-// dropped on store.
-@compute @workgroup_size(SG_WG)
-fn gemm_sg(
-    @builtin(local_invocation_index) lid: u32,
-    @builtin(subgroup_invocation_id) lane: u32,
-    @builtin(workgroup_id) wg: vec3<u32>,
-) {
-    resolve_offsets();
-    let m0 = wg.y * 8u * SG_GROUPS;
-    let col = (wg.x * SG_WG + lid) * 2u; // this lane's two W rows, within the part
-    let xr = min(vec4<u32>(m0 + lane) + vec4<u32>(0u, 8u, 16u, 24u), vec4<u32>(p.m - 1u));
-    let w0 = min(col, p.n_part - 1u) * p.w_stride4;
-    let w1 = min(col + 1u, p.n_part - 1u) * p.w_stride4;
-    let zero = Acc(vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0),
-                   vec2(0.0), vec2(0.0), vec2(0.0), vec2(0.0), 0.0);
-    var acc = AccR(zero, zero, zero, zero);
-    let kl = k_per_load();
-    // Whole steps need no mask on X; the last, partial one does (W is zero-padded).
-    let full = p.k / kl;
-    let steps = (p.k + kl - 1u) / kl;
-    for (var s = 0u; s < full; s++) {
-        acc = step_sg(acc, xr, w0, w1, s, s * kl, false);
-    }
-    if (full < steps) {
-        acc = step_sg(acc, xr, w0, w1, full, full * kl, true);
-    }
-    store_tile(m0, col, acc);
-}
-
 // ---------------------------------------------------------------- gemm_sg4
-// As gemm_sg with four W rows per lane instead of two: 32 rows × 4 columns
-// per lane, so each X vec4 a lane receives feeds 4 dot products and each
-// W vec4 it loads 32. Loads per FMA fall by a third (on llvmpipe a load in a
-// loop costs far more than the FMAs it feeds); the accumulators double.
+// Four W rows per lane: 32 rows × 4 columns per lane, so each X vec4 a lane
+// receives feeds 4 dot products and each W vec4 it loads 32. (Against the
+// first version's two rows a lane, loads per FMA fell by a third: on
+// llvmpipe a load in a loop costs far more than the FMAs it feeds.)
 
 struct Acc4 { a0: vec4<f32>, a1: vec4<f32>, a2: vec4<f32>, a3: vec4<f32>,
               a4: vec4<f32>, a5: vec4<f32>, a6: vec4<f32>, a7: vec4<f32>, ss: f32 }
@@ -225,6 +139,9 @@ fn store_tile4(m0: u32, col: u32, acc: Acc4R) {
     }
 }
 
+// The subgroup must be exactly 8 lanes (the host checks) and fully active:
+// no lane leaves early; out-of-range rows and columns are clamped on load and
+// dropped on store.
 @compute @workgroup_size(SG_WG)
 fn gemm_sg4(
     @builtin(local_invocation_index) lid: u32,
@@ -241,6 +158,7 @@ fn gemm_sg4(
     let zero = Acc4(z, z, z, z, z, z, z, z, 0.0);
     var acc = Acc4R(zero, zero, zero, zero);
     let kl = k_per_load();
+    // Whole steps need no mask on X; the last, partial one does (W is zero-padded).
     let full = p.k / kl;
     let steps = (p.k + kl - 1u) / kl;
     for (var s = 0u; s < full; s++) {
@@ -250,4 +168,91 @@ fn gemm_sg4(
         acc = step_sg4(acc, xr, wr, full, full * kl, true);
     }
     store_tile4(m0, col, acc);
+}
+
+// ---------------------------------------------------------------- gemm_sg8
+// As gemm_sg4 with eight W rows per lane, in two blocks of four: 32 rows ×
+// 8 columns per lane, so each X vec4 a lane receives feeds 8 dot products.
+// Loads per step: one X vec4 a group and 8 W vec4s, for twice gemm_sg4's
+// multiply-adds (12 loads against its 8); the accumulators double again.
+
+struct Acc8R { lo: Acc4R, hi: Acc4R }
+
+fn step_group8(lo: Acc4, hi: Acc4, xrow: u32, k: u32, masked: bool,
+               wl: array<vec4<u32>, 4>, wh: array<vec4<u32>, 4>, g: Gain) -> array<Acc4, 2> {
+    let xa = x_vec(xrow, k, masked);
+    let sa = share8(xa * g.lo);
+    if (W_BF16) {
+        let xb = x_vec(xrow, k + 4u, masked);
+        let sb = share8(xb * g.hi);
+        var l = fma8x4(fma8x4(lo, sa, w4_lo(wl)), sb, w4_hi(wl));
+        let h = fma8x4(fma8x4(hi, sa, w4_lo(wh)), sb, w4_hi(wh));
+        if (NORM) { l.ss = lo.ss + sq(xa) + sq(xb); }
+        return array<Acc4, 2>(l, h);
+    }
+    var l = fma8x4(lo, sa, w4_lo(wl));
+    let h = fma8x4(hi, sa, w4_lo(wh));
+    if (NORM) { l.ss = lo.ss + sq(xa); }
+    return array<Acc4, 2>(l, h);
+}
+
+fn step_sg8(acc: Acc8R, xr: vec4<u32>, wl: vec4<u32>, wh: vec4<u32>, s: u32, k: u32, masked: bool) -> Acc8R {
+    let vl = array<vec4<u32>, 4>(w[wl.x + s], w[wl.y + s], w[wl.z + s], w[wl.w + s]);
+    let vh = array<vec4<u32>, 4>(w[wh.x + s], w[wh.y + s], w[wh.z + s], w[wh.w + s]);
+    let g = step_gain(k, masked);
+    var r = acc;
+    let a0 = step_group8(acc.lo.g0, acc.hi.g0, xr.x, k, masked, vl, vh, g);
+    r.lo.g0 = a0[0];
+    r.hi.g0 = a0[1];
+    if (SG_GROUPS > 1u) {
+        let a = step_group8(acc.lo.g1, acc.hi.g1, xr.y, k, masked, vl, vh, g);
+        r.lo.g1 = a[0];
+        r.hi.g1 = a[1];
+    }
+    if (SG_GROUPS > 2u) {
+        let a = step_group8(acc.lo.g2, acc.hi.g2, xr.z, k, masked, vl, vh, g);
+        r.lo.g2 = a[0];
+        r.hi.g2 = a[1];
+    }
+    if (SG_GROUPS > 3u) {
+        let a = step_group8(acc.lo.g3, acc.hi.g3, xr.w, k, masked, vl, vh, g);
+        r.lo.g3 = a[0];
+        r.hi.g3 = a[1];
+    }
+    return r;
+}
+
+@compute @workgroup_size(SG_WG)
+fn gemm_sg8(
+    @builtin(local_invocation_index) lid: u32,
+    @builtin(subgroup_invocation_id) lane: u32,
+    @builtin(workgroup_id) wg: vec3<u32>,
+) {
+    resolve_offsets();
+    let m0 = wg.y * 8u * SG_GROUPS;
+    let col = (wg.x * SG_WG + lid) * 8u; // this lane's eight W rows, within the part
+    let xr = min(vec4<u32>(m0 + lane) + vec4<u32>(0u, 8u, 16u, 24u), vec4<u32>(p.m - 1u));
+    let last = vec4<u32>(p.n_part - 1u);
+    let wl = min(vec4<u32>(col) + vec4<u32>(0u, 1u, 2u, 3u), last) * p.w_stride4;
+    let wh = min(vec4<u32>(col) + vec4<u32>(4u, 5u, 6u, 7u), last) * p.w_stride4;
+    let z = vec4<f32>(0.0);
+    let zero = Acc4(z, z, z, z, z, z, z, z, 0.0);
+    var acc = Acc8R(Acc4R(zero, zero, zero, zero), Acc4R(zero, zero, zero, zero));
+    let kl = k_per_load();
+    let full = p.k / kl;
+    let steps = (p.k + kl - 1u) / kl;
+    for (var s = 0u; s < full; s++) {
+        acc = step_sg8(acc, xr, wl, wh, s, s * kl, false);
+    }
+    if (full < steps) {
+        acc = step_sg8(acc, xr, wl, wh, full, full * kl, true);
+    }
+    // The norm's Σ X² was summed in the low block only.
+    var hi = acc.hi;
+    hi.g0.ss = acc.lo.g0.ss;
+    hi.g1.ss = acc.lo.g1.ss;
+    hi.g2.ss = acc.lo.g2.ss;
+    hi.g3.ss = acc.lo.g3.ss;
+    store_tile4(m0, col, acc.lo);
+    store_tile4(m0, col + 4u, hi);
 }

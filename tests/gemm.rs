@@ -820,17 +820,33 @@ fn gemm_at_pi05_shapes() {
     }
 }
 
-/// The subgroup version takes four W rows a lane (`gemm_sg4`); run every
-/// other test of this file again with two (`gemm_sg`, the first version,
-/// `D2VLA_GEMM_COLS=2`) so it stays right while it lives beside the new one.
-/// Not the pi05 shapes: they are about the binding limits, not the lanes.
-/// In a child process, because the choice is read from the environment.
+/// The subgroup version takes eight W rows a lane (`gemm_sg8`) for weight
+/// parts of 512 rows or more and four (`gemm_sg4`) below, so here only the
+/// `pi05` shapes reach the eight. Run every other test of this file again
+/// with eight for every part (`D2VLA_GEMM_COLS=8`): odd sizes, every
+/// epilogue, the norms, the split. In a child process, because the choice
+/// is read from the environment; on the backends that run the subgroup
+/// GEMM (lavapipe), the others' GEMMs having no W rows a lane to choose
+/// (all of them where none does, so that something runs).
 #[test]
-fn two_columns_a_lane() {
+fn eight_columns_a_lane() {
+    let names: Vec<String> = {
+        let all = backends();
+        let sg: Vec<String> = all
+            .iter()
+            .filter(|b| b.kernels.gemm_variant() == GemmVariant::Subgroup)
+            .map(|b| b.key.clone())
+            .collect();
+        match sg.is_empty() {
+            true => all.iter().map(|b| b.key.clone()).collect(),
+            false => sg,
+        }
+    };
+    let names = names.join(",");
     common::rerun_with(
-        "two W rows a lane",
-        &[("D2VLA_GEMM_COLS", "2")],
-        &["two_columns_a_lane", "gemm_at_pi05_shapes"],
+        "eight W rows a lane",
+        &[("D2VLA_GEMM_COLS", "8"), ("D2VLA_TEST_BACKENDS", &names)],
+        &["eight_columns_a_lane", "gemm_at_pi05_shapes"],
         4,
     );
 }

@@ -96,18 +96,35 @@ impl GemmVariant {
     }
 }
 
-/// W rows a lane of the subgroup version, from `D2VLA_GEMM_COLS`: 4
-/// (`gemm_sg4`, the default: each X value a lane receives feeds four dot
-/// products), or 2 (`gemm_sg`, the first version).
-pub(crate) fn sg_cols(name: Option<&str>) -> Result<u32> {
+/// W rows a lane of the subgroup version, from `D2VLA_GEMM_COLS`: `8`
+/// (`gemm_sg8`: each X value a lane receives feeds eight dot products) or
+/// `4` (`gemm_sg4`) for every GEMM, or by default (`None`) as
+/// [`sg_cols_for`] picks per weight part. (`2`, the first version, lost to
+/// four and is gone.)
+pub(crate) fn sg_cols(name: Option<&str>) -> Result<Option<u32>> {
     match name {
-        None | Some("4") => Ok(4),
-        Some("2") => Ok(2),
+        None => Ok(None),
+        Some("8") => Ok(Some(8)),
+        Some("4") => Ok(Some(4)),
         Some(other) => Err(Error::Invalid {
             op: "D2VLA_GEMM_COLS",
-            detail: format!("unknown W rows a lane '{other}' (4 or 2)"),
+            detail: format!("unknown W rows a lane '{other}' (8 or 4)"),
         }),
     }
+}
+
+/// Weight-part rows from which the subgroup GEMM runs eight W rows a lane
+/// by default. On lavapipe every operand load is a loop over the lanes, so
+/// loads per FMA set the speed; eight rows a lane make 12 loads a step for
+/// twice the FMAs of four rows' 8 (at 256×1152×4304, f32: 28.6 → 33.6–42.1
+/// GFLOP/s, the same run). A narrower part keeps four: its tile would pad
+/// more rows or leave a core without a workgroup.
+pub(crate) const SG8_MIN_ROWS: usize = 512;
+
+/// W rows a lane of the subgroup version for a weight part of `n_part`
+/// rows: the forced count, else 8 from [`SG8_MIN_ROWS`] rows and 4 below.
+pub(crate) fn sg_cols_for(forced: Option<u32>, n_part: usize) -> u32 {
+    forced.unwrap_or(if n_part >= SG8_MIN_ROWS { 8 } else { 4 })
 }
 
 /// Whether RMSNorms are fused into the GEMM after them, from
@@ -157,7 +174,7 @@ pub(crate) struct Tile {
 
 /// Subgroup version: rows per workgroup (four groups of eight, one X row
 /// per lane of an 8-lane subgroup) and invocations per workgroup, each
-/// owning two W rows.
+/// owning four or eight W rows ([`sg_cols_for`]).
 pub(crate) const SG_ROWS: u32 = 32;
 const SG_LANES: u32 = 64;
 /// Register-blocked version: lanes along M and N, each owning 8 × 8 outputs.
@@ -717,7 +734,6 @@ fn gemm_impl(
         return Ok(Vec::new());
     }
     let variant = k.gemm_variant();
-    let cols = k.variants().gemm_cols;
     let constants = vec![
         ("W_BF16", (w.dtype() == DType::BF16) as u32 as f64),
         ("HAS_BIAS", bias.is_some() as u32 as f64),
@@ -734,12 +750,6 @@ fn gemm_impl(
         _ => (&shaders::GEMM, &shaders::GEMM_SPLIT),
     };
     let shader = if split.is_some() { with_split } else { plain };
-    let entry = match variant {
-        GemmVariant::Subgroup if cols == 4 => "gemm_sg4",
-        GemmVariant::Subgroup => "gemm_sg",
-        GemmVariant::RegisterBlocked => "gemm_rb",
-        GemmVariant::Tiled => "gemm_tiled",
-    };
     use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
     let full_layout = [
         Uniform, Read, Read, Read, Read, ReadWrite, Read, Read, Read, ReadWrite,
@@ -759,6 +769,13 @@ fn gemm_impl(
     let mut out = Vec::with_capacity(w.parts().len());
     for part in w.parts() {
         let n_part = part.rows.len();
+        let cols = sg_cols_for(k.variants().gemm_cols, n_part);
+        let entry = match variant {
+            GemmVariant::Subgroup if cols == 8 => "gemm_sg8",
+            GemmVariant::Subgroup => "gemm_sg4",
+            GemmVariant::RegisterBlocked => "gemm_rb",
+            GemmVariant::Tiled => "gemm_tiled",
+        };
         let mut constants = constants.clone();
         constants.extend(variant.lanes(m, n_part, cols));
         let pipeline = k.pipeline_with_layout(shader, entry, &constants, layout)?;
@@ -1010,5 +1027,19 @@ mod tests {
         let e = fuse_norms(Some("fused"), GemmVariant::Subgroup).unwrap_err();
         assert!(e.to_string().contains("D2VLA_FUSE_NORMS"), "{e}");
         assert!(e.to_string().contains("fused"), "{e}");
+    }
+
+    #[test]
+    fn w_rows_a_lane_follow_the_part_width_unless_forced() {
+        assert_eq!(sg_cols(None).unwrap(), None);
+        assert_eq!(sg_cols_for(None, SG8_MIN_ROWS - 1), 4);
+        assert_eq!(sg_cols_for(None, SG8_MIN_ROWS), 8);
+        assert_eq!(sg_cols_for(sg_cols(Some("4")).unwrap(), 4096), 4);
+        assert_eq!(sg_cols_for(sg_cols(Some("8")).unwrap(), 10), 8);
+        for bad in ["2", "16"] {
+            let e = sg_cols(Some(bad)).unwrap_err();
+            assert!(e.to_string().contains("D2VLA_GEMM_COLS"), "{e}");
+            assert!(e.to_string().contains(&format!("'{bad}'")), "{e}");
+        }
     }
 }

@@ -50,8 +50,9 @@ pub use tensor::{DType, Readback, RowPadding, Tensor};
 /// Environment overrides (read once, when [`Kernels::new`] runs; for tests
 /// and tuning — a bad value is an [`Error::Invalid`] naming the variable):
 /// - `D2VLA_GEMM` = `sg` | `rb` | `tiled`: the GEMM version ([`GemmVariant`]);
-/// - `D2VLA_GEMM_COLS` = `4` | `2`: W rows a lane of the subgroup GEMM
-///   (`gemm_sg4`, the default, or `gemm_sg`, the first version);
+/// - `D2VLA_GEMM_COLS` = `8` | `4`: W rows a lane of the subgroup GEMM for
+///   every weight (`gemm_sg8` or `gemm_sg4`); by default 8 for weight parts
+///   of 512 rows or more, 4 below;
 /// - `D2VLA_ATTENTION` = `sg` | `sg-split` | `sg-free` | `sg-lane` | `portable`: the attention version
 ///   ([`attention::AttentionVariant`]);
 /// - `D2VLA_ROW_LANES` = a power of two up to 1024: lanes per row of the
@@ -70,8 +71,10 @@ pub use tensor::{DType, Readback, RowPadding, Tensor};
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Variants {
     pub gemm: GemmVariant,
-    /// W rows a lane of the subgroup GEMM: 4 (`gemm_sg4`) or 2 (`gemm_sg`).
-    pub gemm_cols: u32,
+    /// W rows a lane of the subgroup GEMM for every weight: 8 (`gemm_sg8`)
+    /// or 4 (`gemm_sg4`); `None`: 8 for weight parts of 512 rows or more, 4
+    /// below.
+    pub gemm_cols: Option<u32>,
     pub attention: attention::AttentionVariant,
     /// The attention stores its scores for the statistics pass where its
     /// version and size can ([`attention::score_layout`]) instead of the

@@ -12,6 +12,8 @@ use d2vla::kernels::{Gpu, GpuOptions, Kernels};
 
 pub struct Backend {
     pub name: String,
+    /// Its name in `D2VLA_TEST_BACKENDS` (for a child process's list).
+    pub key: String,
     pub kernels: Kernels,
 }
 
@@ -41,6 +43,7 @@ fn open(name: &str) -> Backend {
     let kernels = Kernels::new(&gpu).unwrap_or_else(|e| panic!("kernels on {name}: {e}"));
     Backend {
         name: format!("{name} ({})", gpu.info().name),
+        key: name.to_string(),
         kernels,
     }
 }
