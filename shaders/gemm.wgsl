@@ -360,6 +360,128 @@ fn gemm_rb(
     store_row8(m0 + 7u, col0, scaled8(acc.r7, acc.ss.hi.w));
 }
 
+// ---------------------------------------------------------------- gemm_rb16
+// As gemm_rb with 16 rows × 16 columns a lane, in four 8 × 8 blocks: per
+// step 16 X and 16 W vec4 loads for 1024 multiply-adds, against gemm_rb's
+// 16 for 256 (on llvmpipe every load is a loop over the lanes, so loads per
+// FMA set the speed). The host runs it on wide weight parts.
+
+// Eight rows' X vec4s at k (times the norm's gain), and their Σ X².
+struct X8 { r0: vec4<f32>, r1: vec4<f32>, r2: vec4<f32>, r3: vec4<f32>,
+            r4: vec4<f32>, r5: vec4<f32>, r6: vec4<f32>, r7: vec4<f32>, ss: Row8 }
+
+fn x8_at(m0: u32, k: u32, masked: bool) -> X8 {
+    let last = p.m - 1u;
+    let g = gain4(k, masked);
+    let x0 = x_vec(min(m0, last), k, masked);
+    let x1 = x_vec(min(m0 + 1u, last), k, masked);
+    let x2 = x_vec(min(m0 + 2u, last), k, masked);
+    let x3 = x_vec(min(m0 + 3u, last), k, masked);
+    let x4v = x_vec(min(m0 + 4u, last), k, masked);
+    let x5 = x_vec(min(m0 + 5u, last), k, masked);
+    let x6 = x_vec(min(m0 + 6u, last), k, masked);
+    let x7 = x_vec(min(m0 + 7u, last), k, masked);
+    var ss = Row8(vec4(0.0), vec4(0.0));
+    if (NORM) {
+        ss = Row8(vec4(sq(x0), sq(x1), sq(x2), sq(x3)), vec4(sq(x4v), sq(x5), sq(x6), sq(x7)));
+    }
+    return X8(x0 * g, x1 * g, x2 * g, x3 * g, x4v * g, x5 * g, x6 * g, x7 * g, ss);
+}
+
+fn fma_x8(a: Acc88, x: X8, w: W8) -> Acc88 {
+    return Acc88(fma_row(a.r0, x.r0, w), fma_row(a.r1, x.r1, w), fma_row(a.r2, x.r2, w),
+                 fma_row(a.r3, x.r3, w), fma_row(a.r4, x.r4, w), fma_row(a.r5, x.r5, w),
+                 fma_row(a.r6, x.r6, w), fma_row(a.r7, x.r7, w),
+                 Row8(a.ss.lo + x.ss.lo, a.ss.hi + x.ss.hi));
+}
+
+// Rows 0–7 and 8–15 × columns 0–7 and 8–15 of the lane's block; the Σ X²
+// of each row group is summed in its first column block only.
+struct Acc16 { a00: Acc88, a01: Acc88, a10: Acc88, a11: Acc88 }
+
+fn w8_at(wrow0: u32, s: u32) -> array<vec4<u32>, 8> {
+    let last = p.n_part - 1u;
+    let st = p.w_stride4;
+    return array<vec4<u32>, 8>(
+        w[min(wrow0, last) * st + s], w[min(wrow0 + 1u, last) * st + s],
+        w[min(wrow0 + 2u, last) * st + s], w[min(wrow0 + 3u, last) * st + s],
+        w[min(wrow0 + 4u, last) * st + s], w[min(wrow0 + 5u, last) * st + s],
+        w[min(wrow0 + 6u, last) * st + s], w[min(wrow0 + 7u, last) * st + s]);
+}
+
+fn w8_lo(v: array<vec4<u32>, 8>) -> W8 {
+    if (W_BF16) {
+        return W8(bf16x4_lo(v[0]), bf16x4_lo(v[1]), bf16x4_lo(v[2]), bf16x4_lo(v[3]),
+                  bf16x4_lo(v[4]), bf16x4_lo(v[5]), bf16x4_lo(v[6]), bf16x4_lo(v[7]));
+    }
+    return W8(bitcast<vec4<f32>>(v[0]), bitcast<vec4<f32>>(v[1]), bitcast<vec4<f32>>(v[2]),
+              bitcast<vec4<f32>>(v[3]), bitcast<vec4<f32>>(v[4]), bitcast<vec4<f32>>(v[5]),
+              bitcast<vec4<f32>>(v[6]), bitcast<vec4<f32>>(v[7]));
+}
+
+fn w8_hi(v: array<vec4<u32>, 8>) -> W8 {
+    return W8(bf16x4_hi(v[0]), bf16x4_hi(v[1]), bf16x4_hi(v[2]), bf16x4_hi(v[3]),
+              bf16x4_hi(v[4]), bf16x4_hi(v[5]), bf16x4_hi(v[6]), bf16x4_hi(v[7]));
+}
+
+// One K chunk (4 values of x, bf16: 8 over two halves) into the four blocks.
+fn half16(a: Acc16, m0: u32, k: u32, masked: bool, w0: W8, w1: W8) -> Acc16 {
+    let xa = x8_at(m0, k, masked);
+    let xb = x8_at(m0 + 8u, k, masked);
+    var zb = xb;
+    zb.ss = Row8(vec4(0.0), vec4(0.0));
+    var za = xa;
+    za.ss = Row8(vec4(0.0), vec4(0.0));
+    return Acc16(fma_x8(a.a00, xa, w0), fma_x8(a.a01, za, w1),
+                 fma_x8(a.a10, xb, w0), fma_x8(a.a11, zb, w1));
+}
+
+fn step_rb16(a: Acc16, m0: u32, col0: u32, s: u32, k: u32, masked: bool) -> Acc16 {
+    let v0 = w8_at(col0, s);
+    let v1 = w8_at(col0 + 8u, s);
+    if (W_BF16) {
+        let lo = half16(a, m0, k, masked, w8_lo(v0), w8_lo(v1));
+        return half16(lo, m0, k + 4u, masked, w8_hi(v0), w8_hi(v1));
+    }
+    return half16(a, m0, k, masked, w8_lo(v0), w8_lo(v1));
+}
+
+// The 8 rows of a block from m0, columns from col0; `ss` the rows' Σ X².
+fn store_block8(m0: u32, col0: u32, a: Acc88, ss: Row8) {
+    let t = array<Row8, 8>(a.r0, a.r1, a.r2, a.r3, a.r4, a.r5, a.r6, a.r7);
+    let sv = array<f32, 8>(ss.lo.x, ss.lo.y, ss.lo.z, ss.lo.w, ss.hi.x, ss.hi.y, ss.hi.z, ss.hi.w);
+    for (var r = 0u; r < 8u; r++) {
+        if (m0 + r < p.m) { store_row8(m0 + r, col0, scaled8(t[r], sv[r])); }
+    }
+}
+
+@compute @workgroup_size(RB_WG_X, RB_WG_Y)
+fn gemm_rb16(
+    @builtin(local_invocation_id) li: vec3<u32>,
+    @builtin(workgroup_id) wg: vec3<u32>,
+) {
+    let m0 = (wg.y * RB_WG_Y + li.y) * 16u;
+    let col0 = (wg.x * RB_WG_X + li.x) * 16u;
+    if (m0 >= p.m || col0 >= p.n_part) { return; }
+    resolve_offsets();
+    let z = Row8(vec4(0.0), vec4(0.0));
+    let zero = Acc88(z, z, z, z, z, z, z, z, z);
+    var acc = Acc16(zero, zero, zero, zero);
+    let kl = k_per_load();
+    let full = p.k / kl;
+    let steps = (p.k + kl - 1u) / kl;
+    for (var s = 0u; s < full; s++) {
+        acc = step_rb16(acc, m0, col0, s, s * kl, false);
+    }
+    if (full < steps) {
+        acc = step_rb16(acc, m0, col0, full, full * kl, true);
+    }
+    store_block8(m0, col0, acc.a00, acc.a00.ss);
+    store_block8(m0, col0 + 8u, acc.a01, acc.a00.ss);
+    store_block8(m0 + 8u, col0, acc.a10, acc.a10.ss);
+    store_block8(m0 + 8u, col0 + 8u, acc.a11, acc.a10.ss);
+}
+
 // ---------------------------------------------------------------- gemm_tiled
 // TM × TN output tiles (the host's GemmVariant::Tiled tile), K slices of TK:
 // generated constants. The 16 × 16 invocations own 4 × 4 outputs each.

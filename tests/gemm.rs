@@ -820,16 +820,18 @@ fn gemm_at_pi05_shapes() {
     }
 }
 
-/// The subgroup version takes eight W rows a lane (`gemm_sg8`) for weight
-/// parts of 512 rows or more and four (`gemm_sg4`) below, so here only the
-/// `pi05` shapes reach the eight. Run every other test of this file again
-/// with eight for every part (`D2VLA_GEMM_COLS=8`): odd sizes, every
-/// epilogue, the norms, the split. In a child process, because the choice
-/// is read from the environment; on the backends that run the subgroup
-/// GEMM (lavapipe), the others' GEMMs having no W rows a lane to choose
-/// (all of them where none does, so that something runs).
+/// Weight parts of 512 rows or more take the wide lane blocks: eight W rows
+/// a lane in the subgroup version (`gemm_sg8`, four below: `gemm_sg4`) and,
+/// for f32 weights, 16 × 16 outputs a lane in the register-blocked one
+/// (`gemm_rb16`, else 8 × 8: `gemm_rb`). Here only the `pi05` shapes reach
+/// them. Run every other test of this file again with the wide blocks for
+/// every part (`D2VLA_GEMM_COLS=8`, `D2VLA_GEMM_BLOCK=16`): odd sizes, every
+/// epilogue, the norms, the split, bf16. In a child process, because the
+/// choice is read from the environment; on the backends that run the
+/// subgroup GEMM (lavapipe, where the register-blocked one runs too), all
+/// of them where none does.
 #[test]
-fn eight_columns_a_lane() {
+fn wide_lane_blocks() {
     let names: Vec<String> = {
         let all = backends();
         let sg: Vec<String> = all
@@ -844,9 +846,17 @@ fn eight_columns_a_lane() {
     };
     let names = names.join(",");
     common::rerun_with(
-        "eight W rows a lane",
-        &[("D2VLA_GEMM_COLS", "8"), ("D2VLA_TEST_BACKENDS", &names)],
-        &["eight_columns_a_lane", "gemm_at_pi05_shapes"],
+        "the wide lane blocks",
+        &[
+            ("D2VLA_GEMM_COLS", "8"),
+            ("D2VLA_GEMM_BLOCK", "16"),
+            ("D2VLA_TEST_BACKENDS", &names),
+        ],
+        &[
+            "wide_lane_blocks",
+            "gemm_at_pi05_shapes",
+            "tensors_round_trip_through_split_storage",
+        ],
         4,
     );
 }

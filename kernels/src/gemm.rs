@@ -63,7 +63,8 @@ impl GemmVariant {
     }
 
     /// Output rows × W rows one workgroup covers, for `m` rows and a weight
-    /// part of `n_part` rows.
+    /// part of `n_part` rows, `cols` W rows a lane (the register-blocked
+    /// version's lanes own `cols` × `cols` outputs).
     fn tile(self, m: usize, n_part: usize, cols: u32) -> (usize, usize) {
         let t = match self {
             GemmVariant::Subgroup => Tile {
@@ -71,8 +72,8 @@ impl GemmVariant {
                 n: cols * sg_lanes(n_part, cols),
             },
             GemmVariant::RegisterBlocked => Tile {
-                m: 8 * RB_LANES.m,
-                n: 8 * RB_LANES.n,
+                m: cols * RB_LANES.m,
+                n: cols * RB_LANES.n,
             },
             GemmVariant::Tiled => TILED,
         };
@@ -114,7 +115,7 @@ pub(crate) fn sg_cols(name: Option<&str>) -> Result<Option<u32>> {
 }
 
 /// Weight-part rows from which the subgroup GEMM runs eight W rows a lane
-/// by default. On lavapipe every operand load is a loop over the lanes, so
+/// by default, and the register-blocked one 16 × 16 outputs a lane. On lavapipe every operand load is a loop over the lanes, so
 /// loads per FMA set the speed; eight rows a lane make 12 loads a step for
 /// twice the FMAs of four rows' 8 (at 256×1152×4304, f32: 28.6 → 33.6–42.1
 /// GFLOP/s, the same run). A narrower part keeps four: its tile would pad
@@ -125,6 +126,35 @@ pub(crate) const SG8_MIN_ROWS: usize = 512;
 /// rows: the forced count, else 8 from [`SG8_MIN_ROWS`] rows and 4 below.
 pub(crate) fn sg_cols_for(forced: Option<u32>, n_part: usize) -> u32 {
     forced.unwrap_or(if n_part >= SG8_MIN_ROWS { 8 } else { 4 })
+}
+
+/// Rows and columns a lane of the register-blocked version, from
+/// `D2VLA_GEMM_BLOCK`: `16` (`gemm_rb16`: 16 X and 16 W loads a step for
+/// four times the FMAs of `gemm_rb`'s 16) or `8` (`gemm_rb`) for every GEMM,
+/// or by default (`None`) as [`rb_block_for`] picks.
+pub(crate) fn rb_block(name: Option<&str>) -> Result<Option<u32>> {
+    match name {
+        None => Ok(None),
+        Some("16") => Ok(Some(16)),
+        Some("8") => Ok(Some(8)),
+        Some(other) => Err(Error::Invalid {
+            op: "D2VLA_GEMM_BLOCK",
+            detail: format!("unknown outputs a lane '{other}' (16 or 8)"),
+        }),
+    }
+}
+
+/// The register-blocked version's block for a weight part of `n_part` rows:
+/// the forced one, else 16 for f32 weights from [`SG8_MIN_ROWS`] rows, 8
+/// otherwise. On llvmpipe through GL at 256×1152×4304, f32: 8.2–8.4 → 13.2
+/// GFLOP/s; bf16: 15.6–21.1 → 14.6–15.2, no gain (the same runs), so bf16
+/// keeps 8.
+pub(crate) fn rb_block_for(forced: Option<u32>, n_part: usize, bf16: bool) -> u32 {
+    forced.unwrap_or(if n_part >= SG8_MIN_ROWS && !bf16 {
+        16
+    } else {
+        8
+    })
 }
 
 /// Whether RMSNorms are fused into the GEMM after them, from
@@ -769,12 +799,18 @@ fn gemm_impl(
     let mut out = Vec::with_capacity(w.parts().len());
     for part in w.parts() {
         let n_part = part.rows.len();
-        let cols = sg_cols_for(k.variants().gemm_cols, n_part);
-        let entry = match variant {
-            GemmVariant::Subgroup if cols == 8 => "gemm_sg8",
-            GemmVariant::Subgroup => "gemm_sg4",
-            GemmVariant::RegisterBlocked => "gemm_rb",
-            GemmVariant::Tiled => "gemm_tiled",
+        let (cols, entry) = match variant {
+            GemmVariant::Subgroup => match sg_cols_for(k.variants().gemm_cols, n_part) {
+                8 => (8, "gemm_sg8"),
+                c => (c, "gemm_sg4"),
+            },
+            GemmVariant::RegisterBlocked => {
+                match rb_block_for(k.variants().gemm_block, n_part, w.dtype() == DType::BF16) {
+                    16 => (16, "gemm_rb16"),
+                    b => (b, "gemm_rb"),
+                }
+            }
+            GemmVariant::Tiled => (0, "gemm_tiled"),
         };
         let mut constants = constants.clone();
         constants.extend(variant.lanes(m, n_part, cols));
@@ -1041,5 +1077,13 @@ mod tests {
             assert!(e.to_string().contains("D2VLA_GEMM_COLS"), "{e}");
             assert!(e.to_string().contains(&format!("'{bad}'")), "{e}");
         }
+        assert_eq!(rb_block(None).unwrap(), None);
+        assert_eq!(rb_block_for(None, SG8_MIN_ROWS - 1, false), 8);
+        assert_eq!(rb_block_for(None, SG8_MIN_ROWS, false), 16);
+        assert_eq!(rb_block_for(None, SG8_MIN_ROWS, true), 8);
+        assert_eq!(rb_block_for(rb_block(Some("8")).unwrap(), 4096, false), 8);
+        assert_eq!(rb_block_for(rb_block(Some("16")).unwrap(), 10, true), 16);
+        let e = rb_block(Some("4")).unwrap_err();
+        assert!(e.to_string().contains("D2VLA_GEMM_BLOCK"), "{e}");
     }
 }

@@ -53,6 +53,9 @@ pub use tensor::{DType, Readback, RowPadding, Tensor};
 /// - `D2VLA_GEMM_COLS` = `8` | `4`: W rows a lane of the subgroup GEMM for
 ///   every weight (`gemm_sg8` or `gemm_sg4`); by default 8 for weight parts
 ///   of 512 rows or more, 4 below;
+/// - `D2VLA_GEMM_BLOCK` = `16` | `8`: rows and columns a lane of the
+///   register-blocked GEMM for every weight (`gemm_rb16` or `gemm_rb`); by
+///   default 16 for f32 weight parts of 512 rows or more, else 8;
 /// - `D2VLA_ATTENTION` = `sg` | `sg-split` | `sg-free` | `sg-lane` | `portable`: the attention version
 ///   ([`attention::AttentionVariant`]);
 /// - `D2VLA_ROW_LANES` = a power of two up to 1024: lanes per row of the
@@ -75,6 +78,10 @@ pub struct Variants {
     /// or 4 (`gemm_sg4`); `None`: 8 for weight parts of 512 rows or more, 4
     /// below.
     pub gemm_cols: Option<u32>,
+    /// Rows and columns a lane of the register-blocked GEMM for every
+    /// weight: 16 (`gemm_rb16`) or 8 (`gemm_rb`); `None`: 16 for f32
+    /// weight parts of 512 rows or more, else 8.
+    pub gemm_block: Option<u32>,
     pub attention: attention::AttentionVariant,
     /// The attention stores its scores for the statistics pass where its
     /// version and size can ([`attention::score_layout`]) instead of the
@@ -112,6 +119,7 @@ impl Variants {
         Ok(Variants {
             gemm,
             gemm_cols: gemm::sg_cols(env("D2VLA_GEMM_COLS").as_deref())?,
+            gemm_block: gemm::rb_block(env("D2VLA_GEMM_BLOCK").as_deref())?,
             attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
             stored_scores: attention::stored_scores(env("D2VLA_ATTENTION_STATS").as_deref())?,
             row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
