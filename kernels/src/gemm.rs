@@ -114,18 +114,20 @@ pub(crate) fn sg_cols(name: Option<&str>) -> Result<Option<u32>> {
     }
 }
 
-/// Weight-part rows from which the subgroup GEMM runs eight W rows a lane
-/// by default, and the register-blocked one 16 × 16 outputs a lane. On lavapipe every operand load is a loop over the lanes, so
-/// loads per FMA set the speed; eight rows a lane make 12 loads a step for
-/// twice the FMAs of four rows' 8 (at 256×1152×4304, f32: 28.6 → 33.6–42.1
-/// GFLOP/s, the same run). A narrower part keeps four: its tile would pad
-/// more rows or leave a core without a workgroup.
-pub(crate) const SG8_MIN_ROWS: usize = 512;
+/// Weight-part rows from which the GEMM runs its wide lane blocks by
+/// default: eight W rows a lane in the subgroup version, 16 × 16 outputs a
+/// lane in the register-blocked one (f32 weights). On llvmpipe every operand
+/// load is a loop over the lanes, so loads per FMA set the speed: eight W
+/// rows a lane make 12 loads a step for twice the FMAs of four rows' 8 (at
+/// 256×1152×4304, f32, GEMM ÷ `matrixmultiply` over 7 runs: median 0.25 →
+/// 0.33). A narrower part keeps the small block: a wide tile would pad more
+/// rows or leave a core without a workgroup.
+pub(crate) const WIDE_MIN_ROWS: usize = 512;
 
 /// W rows a lane of the subgroup version for a weight part of `n_part`
-/// rows: the forced count, else 8 from [`SG8_MIN_ROWS`] rows and 4 below.
+/// rows: the forced count, else 8 from [`WIDE_MIN_ROWS`] rows and 4 below.
 pub(crate) fn sg_cols_for(forced: Option<u32>, n_part: usize) -> u32 {
-    forced.unwrap_or(if n_part >= SG8_MIN_ROWS { 8 } else { 4 })
+    forced.unwrap_or(if n_part >= WIDE_MIN_ROWS { 8 } else { 4 })
 }
 
 /// Rows and columns a lane of the register-blocked version, from
@@ -145,12 +147,12 @@ pub(crate) fn rb_block(name: Option<&str>) -> Result<Option<u32>> {
 }
 
 /// The register-blocked version's block for a weight part of `n_part` rows:
-/// the forced one, else 16 for f32 weights from [`SG8_MIN_ROWS`] rows, 8
+/// the forced one, else 16 for f32 weights from [`WIDE_MIN_ROWS`] rows, 8
 /// otherwise. On llvmpipe through GL at 256×1152×4304, f32: 8.2–8.4 → 13.2
 /// GFLOP/s; bf16: 15.6–21.1 → 14.6–15.2, no gain (the same runs), so bf16
 /// keeps 8.
 pub(crate) fn rb_block_for(forced: Option<u32>, n_part: usize, bf16: bool) -> u32 {
-    forced.unwrap_or(if n_part >= SG8_MIN_ROWS && !bf16 {
+    forced.unwrap_or(if n_part >= WIDE_MIN_ROWS && !bf16 {
         16
     } else {
         8
@@ -207,7 +209,8 @@ pub(crate) struct Tile {
 /// owning four or eight W rows ([`sg_cols_for`]).
 pub(crate) const SG_ROWS: u32 = 32;
 const SG_LANES: u32 = 64;
-/// Register-blocked version: lanes along M and N, each owning 8 × 8 outputs.
+/// Register-blocked version: lanes along M and N, each owning 8 × 8 outputs
+/// (16 × 16 in `gemm_rb16`).
 const RB_LANES: Tile = Tile { m: 8, n: 8 };
 /// Tiled version: the output tile staged in workgroup memory (16 × 16
 /// invocations of 4 × 4 outputs) and its K slice.
@@ -1068,8 +1071,8 @@ mod tests {
     #[test]
     fn w_rows_a_lane_follow_the_part_width_unless_forced() {
         assert_eq!(sg_cols(None).unwrap(), None);
-        assert_eq!(sg_cols_for(None, SG8_MIN_ROWS - 1), 4);
-        assert_eq!(sg_cols_for(None, SG8_MIN_ROWS), 8);
+        assert_eq!(sg_cols_for(None, WIDE_MIN_ROWS - 1), 4);
+        assert_eq!(sg_cols_for(None, WIDE_MIN_ROWS), 8);
         assert_eq!(sg_cols_for(sg_cols(Some("4")).unwrap(), 4096), 4);
         assert_eq!(sg_cols_for(sg_cols(Some("8")).unwrap(), 10), 8);
         for bad in ["2", "16"] {
@@ -1078,9 +1081,9 @@ mod tests {
             assert!(e.to_string().contains(&format!("'{bad}'")), "{e}");
         }
         assert_eq!(rb_block(None).unwrap(), None);
-        assert_eq!(rb_block_for(None, SG8_MIN_ROWS - 1, false), 8);
-        assert_eq!(rb_block_for(None, SG8_MIN_ROWS, false), 16);
-        assert_eq!(rb_block_for(None, SG8_MIN_ROWS, true), 8);
+        assert_eq!(rb_block_for(None, WIDE_MIN_ROWS - 1, false), 8);
+        assert_eq!(rb_block_for(None, WIDE_MIN_ROWS, false), 16);
+        assert_eq!(rb_block_for(None, WIDE_MIN_ROWS, true), 8);
         assert_eq!(rb_block_for(rb_block(Some("8")).unwrap(), 4096, false), 8);
         assert_eq!(rb_block_for(rb_block(Some("16")).unwrap(), 10, true), 16);
         let e = rb_block(Some("4")).unwrap_err();
