@@ -49,14 +49,17 @@
 // epilogue 6 store; slot.wgsl (joined last) resolves SlotRef offsets.
 //
 // Versions (the host picks one per adapter when it builds the pipelines):
-//   gemm_sg     (gemm_sg.wgsl, appended to this file) CPU adapters with
-//               8-lane subgroups (lavapipe). A subgroup owns 32 rows × 16
-//               columns; for each group of 8 rows every lane loads one X row
-//               as vec4 and the subgroup shares the 8 by broadcast, so a lane
-//               gets 8 rows' values for one load; 32×2 accumulators per lane.
-//   gemm_rb     CPU adapters without subgroups (llvmpipe on GL). Each lane owns
-//               8 rows × 8 columns, every operand loaded as vec4, no workgroup
-//               memory (which is plain memory there and only costs).
+//   gemm_sg4,   (gemm_sg.wgsl, appended to this file) CPU adapters with
+//   gemm_sg8    8-lane subgroups (lavapipe). A subgroup owns 32 rows × 32
+//               (or 64) columns; for each group of 8 rows every lane loads
+//               one X row as vec4 and the subgroup shares the 8 by broadcast,
+//               so a lane gets 8 rows' values for one load; 32 × 4 (or 32 × 8)
+//               accumulators per lane. The host takes gemm_sg8 for wide
+//               weight parts.
+//   gemm_rb,    CPU adapters without subgroups (llvmpipe on GL). Each lane owns
+//   gemm_rb16   8 rows × 8 columns (gemm_rb16: 16 × 16, for wide f32 weight
+//               parts), every operand loaded as vec4, no workgroup memory
+//               (which is plain memory there and only costs).
 //   gemm_tiled  hardware GPUs: 64×64 output tiles staged through workgroup
 //               memory in K slices of 16, 4×4 outputs per invocation.
 
