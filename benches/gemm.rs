@@ -1,6 +1,8 @@
 //! GEMM at the `pi05` shapes on each backend, f32 and bf16 weights, beside
 //! the same shapes through `matrixmultiply` on the CPU cores (the native
-//! yardstick). `D2VLA_GEMM_VARIANTS=sg,rb,tiled` benches other variants too;
+//! yardstick). `D2VLA_GEMM_SHAPES=MxKxN,…` benches those shapes instead
+//! (the `pi05` ones, or any other: `10x128x64` is openpi tiny's solve);
+//! `D2VLA_GEMM_VARIANTS=sg,rb,tiled` benches other variants too;
 //! `…/normed/…` is the bf16 GEMM with an RMSNorm of X fused in.
 
 mod common;
@@ -11,19 +13,30 @@ use d2vla::kernels::{gemm, run, DType, Epilogue, GemmVariant, Kernels, Tensor};
 const SHAPES: [(usize, usize, usize); 3] =
     [(968, 2048, 16384), (26, 1024, 4096), (256, 1152, 4304)];
 
+/// `MxKxN` shapes, comma-separated; a malformed one stops the bench with
+/// its name.
+fn parse_shapes(list: &str) -> Vec<(usize, usize, usize)> {
+    list.split(',')
+        .map(|s| {
+            let dims: Vec<usize> = s
+                .split('x')
+                .map(|d| d.trim().parse().ok().filter(|&v| v > 0))
+                .collect::<Option<_>>()
+                .unwrap_or_default();
+            match dims[..] {
+                [m, k, n] => (m, k, n),
+                _ => panic!("D2VLA_GEMM_SHAPES: '{s}' is not MxKxN (three positive sizes)"),
+            }
+        })
+        .collect()
+}
+
 fn main() {
     let mut c = common::criterion();
-    let only: Option<Vec<String>> = std::env::var("D2VLA_GEMM_SHAPES")
-        .ok()
-        .map(|s| s.split(',').map(String::from).collect());
-    let shapes: Vec<_> = SHAPES
-        .iter()
-        .copied()
-        .filter(|(m, k, n)| {
-            only.as_ref()
-                .is_none_or(|o| o.contains(&format!("{m}x{k}x{n}")))
-        })
-        .collect();
+    let shapes = match std::env::var("D2VLA_GEMM_SHAPES") {
+        Ok(list) => parse_shapes(&list),
+        Err(_) => SHAPES.to_vec(),
+    };
     for &(m, k, n) in &shapes {
         let a: Vec<f32> = (0..m * k)
             .map(|i| ((i * 7 % 13) as f32 - 6.0) / 13.0)
