@@ -14,7 +14,7 @@ const SHAPES: [(usize, usize, usize); 3] =
     [(968, 2048, 16384), (26, 1024, 4096), (256, 1152, 4304)];
 
 /// `MxKxN` shapes, comma-separated; a malformed one stops the bench with
-/// its name.
+/// its name (exit status 2).
 fn parse_shapes(list: &str) -> Vec<(usize, usize, usize)> {
     list.split(',')
         .map(|s| {
@@ -25,7 +25,10 @@ fn parse_shapes(list: &str) -> Vec<(usize, usize, usize)> {
                 .unwrap_or_default();
             match dims[..] {
                 [m, k, n] => (m, k, n),
-                _ => panic!("D2VLA_GEMM_SHAPES: '{s}' is not MxKxN (three positive sizes)"),
+                _ => {
+                    eprintln!("D2VLA_GEMM_SHAPES: '{s}' is not MxKxN (three positive sizes)");
+                    std::process::exit(2);
+                }
             }
         })
         .collect()

@@ -267,108 +267,6 @@ fn fma_row(a: Row8, x: vec4<f32>, w: W8) -> Row8 {
                 a.hi + vec4(dot(x, w.c4), dot(x, w.c5), dot(x, w.c6), dot(x, w.c7)));
 }
 
-fn fma_rows(a: Acc88, m0: u32, k: u32, masked: bool, w: W8) -> Acc88 {
-    let last = p.m - 1u;
-    let x0 = x_vec(min(m0, last), k, masked);
-    let x1 = x_vec(min(m0 + 1u, last), k, masked);
-    let x2 = x_vec(min(m0 + 2u, last), k, masked);
-    let x3 = x_vec(min(m0 + 3u, last), k, masked);
-    let x4v = x_vec(min(m0 + 4u, last), k, masked);
-    let x5 = x_vec(min(m0 + 5u, last), k, masked);
-    let x6 = x_vec(min(m0 + 6u, last), k, masked);
-    let x7 = x_vec(min(m0 + 7u, last), k, masked);
-    let g = gain4(k, masked);
-    var r = Acc88(fma_row(a.r0, x0 * g, w), fma_row(a.r1, x1 * g, w),
-                  fma_row(a.r2, x2 * g, w), fma_row(a.r3, x3 * g, w),
-                  fma_row(a.r4, x4v * g, w), fma_row(a.r5, x5 * g, w),
-                  fma_row(a.r6, x6 * g, w), fma_row(a.r7, x7 * g, w), a.ss);
-    if (NORM) {
-        r.ss = Row8(a.ss.lo + vec4(sq(x0), sq(x1), sq(x2), sq(x3)),
-                    a.ss.hi + vec4(sq(x4v), sq(x5), sq(x6), sq(x7)));
-    }
-    return r;
-}
-
-// A row's outputs times its r_m (NORM).
-fn scaled8(r: Row8, ss: f32) -> Row8 {
-    let s = row_scale(ss);
-    return Row8(r.lo * s, r.hi * s);
-}
-
-fn step_rb(a: Acc88, m0: u32, wrow0: u32, s: u32, k: u32, masked: bool) -> Acc88 {
-    let last = p.n_part - 1u;
-    let st = p.w_stride4;
-    let v0 = w[min(wrow0, last) * st + s];
-    let v1 = w[min(wrow0 + 1u, last) * st + s];
-    let v2 = w[min(wrow0 + 2u, last) * st + s];
-    let v3 = w[min(wrow0 + 3u, last) * st + s];
-    let v4 = w[min(wrow0 + 4u, last) * st + s];
-    let v5 = w[min(wrow0 + 5u, last) * st + s];
-    let v6 = w[min(wrow0 + 6u, last) * st + s];
-    let v7 = w[min(wrow0 + 7u, last) * st + s];
-    if (W_BF16) {
-        let lo = W8(bf16x4_lo(v0), bf16x4_lo(v1), bf16x4_lo(v2), bf16x4_lo(v3),
-                    bf16x4_lo(v4), bf16x4_lo(v5), bf16x4_lo(v6), bf16x4_lo(v7));
-        let hi = W8(bf16x4_hi(v0), bf16x4_hi(v1), bf16x4_hi(v2), bf16x4_hi(v3),
-                    bf16x4_hi(v4), bf16x4_hi(v5), bf16x4_hi(v6), bf16x4_hi(v7));
-        return fma_rows(fma_rows(a, m0, k, masked, lo), m0, k + 4u, masked, hi);
-    }
-    let wf = W8(bitcast<vec4<f32>>(v0), bitcast<vec4<f32>>(v1), bitcast<vec4<f32>>(v2),
-                bitcast<vec4<f32>>(v3), bitcast<vec4<f32>>(v4), bitcast<vec4<f32>>(v5),
-                bitcast<vec4<f32>>(v6), bitcast<vec4<f32>>(v7));
-    return fma_rows(a, m0, k, masked, wf);
-}
-
-fn store_row8(m: u32, col0: u32, r: Row8) {
-    if (EPILOGUE == EPI_GEGLU) {
-        if (col0 < p.n_part) { store(m, p.n0 + col0, r.lo.x, r.lo.y); }
-        if (col0 + 2u < p.n_part) { store(m, p.n0 + col0 + 2u, r.lo.z, r.lo.w); }
-        if (col0 + 4u < p.n_part) { store(m, p.n0 + col0 + 4u, r.hi.x, r.hi.y); }
-        if (col0 + 6u < p.n_part) { store(m, p.n0 + col0 + 6u, r.hi.z, r.hi.w); }
-        return;
-    }
-    for (var j = 0u; j < 4u; j++) {
-        if (col0 + j < p.n_part) { store(m, p.n0 + col0 + j, r.lo[j], 0.0); }
-        if (col0 + 4u + j < p.n_part) { store(m, p.n0 + col0 + 4u + j, r.hi[j], 0.0); }
-    }
-}
-
-@compute @workgroup_size(RB_WG_X, RB_WG_Y)
-fn gemm_rb(
-    @builtin(local_invocation_id) li: vec3<u32>,
-    @builtin(workgroup_id) wg: vec3<u32>,
-) {
-    let m0 = (wg.y * RB_WG_Y + li.y) * 8u;
-    let col0 = (wg.x * RB_WG_X + li.x) * 8u;
-    if (m0 >= p.m || col0 >= p.n_part) { return; }
-    resolve_offsets();
-    let z = Row8(vec4(0.0), vec4(0.0));
-    var acc = Acc88(z, z, z, z, z, z, z, z, z);
-    let kl = k_per_load();
-    let full = p.k / kl;
-    let steps = (p.k + kl - 1u) / kl;
-    for (var s = 0u; s < full; s++) {
-        acc = step_rb(acc, m0, col0, s, s * kl, false);
-    }
-    if (full < steps) {
-        acc = step_rb(acc, m0, col0, full, full * kl, true);
-    }
-    store_row8(m0, col0, scaled8(acc.r0, acc.ss.lo.x));
-    store_row8(m0 + 1u, col0, scaled8(acc.r1, acc.ss.lo.y));
-    store_row8(m0 + 2u, col0, scaled8(acc.r2, acc.ss.lo.z));
-    store_row8(m0 + 3u, col0, scaled8(acc.r3, acc.ss.lo.w));
-    store_row8(m0 + 4u, col0, scaled8(acc.r4, acc.ss.hi.x));
-    store_row8(m0 + 5u, col0, scaled8(acc.r5, acc.ss.hi.y));
-    store_row8(m0 + 6u, col0, scaled8(acc.r6, acc.ss.hi.z));
-    store_row8(m0 + 7u, col0, scaled8(acc.r7, acc.ss.hi.w));
-}
-
-// ---------------------------------------------------------------- gemm_rb16
-// As gemm_rb with 16 rows × 16 columns a lane, in four 8 × 8 blocks: per
-// step 16 X and 16 W vec4 loads for 1024 multiply-adds, against gemm_rb's
-// 16 for 256 (on llvmpipe every load is a loop over the lanes, so loads per
-// FMA set the speed). The host runs it on wide weight parts.
-
 // Eight rows' X vec4s at k (times the norm's gain), and their Σ X².
 struct X8 { r0: vec4<f32>, r1: vec4<f32>, r2: vec4<f32>, r3: vec4<f32>,
             r4: vec4<f32>, r5: vec4<f32>, r6: vec4<f32>, r7: vec4<f32>, ss: Row8 }
@@ -394,14 +292,18 @@ fn x8_at(m0: u32, k: u32, masked: bool) -> X8 {
 fn fma_x8(a: Acc88, x: X8, w: W8) -> Acc88 {
     return Acc88(fma_row(a.r0, x.r0, w), fma_row(a.r1, x.r1, w), fma_row(a.r2, x.r2, w),
                  fma_row(a.r3, x.r3, w), fma_row(a.r4, x.r4, w), fma_row(a.r5, x.r5, w),
-                 fma_row(a.r6, x.r6, w), fma_row(a.r7, x.r7, w),
-                 Row8(a.ss.lo + x.ss.lo, a.ss.hi + x.ss.hi));
+                 fma_row(a.r6, x.r6, w), fma_row(a.r7, x.r7, w), a.ss);
 }
 
-// Rows 0–7 and 8–15 × columns 0–7 and 8–15 of the lane's block; the Σ X²
-// of each row group is summed in its first column block only.
-struct Acc16 { a00: Acc88, a01: Acc88, a10: Acc88, a11: Acc88 }
+// The rows' Σ X² of this step added (NORM).
+fn with_ss(a: Acc88, x: X8) -> Acc88 {
+    var r = a;
+    if (NORM) { r.ss = Row8(a.ss.lo + x.ss.lo, a.ss.hi + x.ss.hi); }
+    return r;
+}
 
+// W rows wrow0…wrow0+7's vec4 at s (clamped to the part), raw, and as
+// f32 (for bf16: the first and second four values of each).
 fn w8_at(wrow0: u32, s: u32) -> array<vec4<u32>, 8> {
     let last = p.n_part - 1u;
     let st = p.w_stride4;
@@ -427,16 +329,88 @@ fn w8_hi(v: array<vec4<u32>, 8>) -> W8 {
               bf16x4_hi(v[4]), bf16x4_hi(v[5]), bf16x4_hi(v[6]), bf16x4_hi(v[7]));
 }
 
+// Eight rows from m0 against w at k, their Σ X² added (NORM).
+fn fma_rows(a: Acc88, m0: u32, k: u32, masked: bool, w: W8) -> Acc88 {
+    let x = x8_at(m0, k, masked);
+    return with_ss(fma_x8(a, x, w), x);
+}
+
+// A row's outputs times its r_m (NORM).
+fn scaled8(r: Row8, ss: f32) -> Row8 {
+    let s = row_scale(ss);
+    return Row8(r.lo * s, r.hi * s);
+}
+
+fn step_rb(a: Acc88, m0: u32, wrow0: u32, s: u32, k: u32, masked: bool) -> Acc88 {
+    let v = w8_at(wrow0, s);
+    if (W_BF16) {
+        return fma_rows(fma_rows(a, m0, k, masked, w8_lo(v)), m0, k + 4u, masked, w8_hi(v));
+    }
+    return fma_rows(a, m0, k, masked, w8_lo(v));
+}
+
+fn store_row8(m: u32, col0: u32, r: Row8) {
+    if (EPILOGUE == EPI_GEGLU) {
+        if (col0 < p.n_part) { store(m, p.n0 + col0, r.lo.x, r.lo.y); }
+        if (col0 + 2u < p.n_part) { store(m, p.n0 + col0 + 2u, r.lo.z, r.lo.w); }
+        if (col0 + 4u < p.n_part) { store(m, p.n0 + col0 + 4u, r.hi.x, r.hi.y); }
+        if (col0 + 6u < p.n_part) { store(m, p.n0 + col0 + 6u, r.hi.z, r.hi.w); }
+        return;
+    }
+    for (var j = 0u; j < 4u; j++) {
+        if (col0 + j < p.n_part) { store(m, p.n0 + col0 + j, r.lo[j], 0.0); }
+        if (col0 + 4u + j < p.n_part) { store(m, p.n0 + col0 + 4u + j, r.hi[j], 0.0); }
+    }
+}
+
+// The 8 rows of a block from m0, columns from col0; `ss` the rows' Σ X².
+fn store_block8(m0: u32, col0: u32, a: Acc88, ss: Row8) {
+    let t = array<Row8, 8>(a.r0, a.r1, a.r2, a.r3, a.r4, a.r5, a.r6, a.r7);
+    let sv = array<f32, 8>(ss.lo.x, ss.lo.y, ss.lo.z, ss.lo.w, ss.hi.x, ss.hi.y, ss.hi.z, ss.hi.w);
+    for (var r = 0u; r < 8u; r++) {
+        if (m0 + r < p.m) { store_row8(m0 + r, col0, scaled8(t[r], sv[r])); }
+    }
+}
+
+@compute @workgroup_size(RB_WG_X, RB_WG_Y)
+fn gemm_rb(
+    @builtin(local_invocation_id) li: vec3<u32>,
+    @builtin(workgroup_id) wg: vec3<u32>,
+) {
+    let m0 = (wg.y * RB_WG_Y + li.y) * 8u;
+    let col0 = (wg.x * RB_WG_X + li.x) * 8u;
+    if (m0 >= p.m || col0 >= p.n_part) { return; }
+    resolve_offsets();
+    let z = Row8(vec4(0.0), vec4(0.0));
+    var acc = Acc88(z, z, z, z, z, z, z, z, z);
+    let kl = k_per_load();
+    let full = p.k / kl;
+    let steps = (p.k + kl - 1u) / kl;
+    for (var s = 0u; s < full; s++) {
+        acc = step_rb(acc, m0, col0, s, s * kl, false);
+    }
+    if (full < steps) {
+        acc = step_rb(acc, m0, col0, full, full * kl, true);
+    }
+    store_block8(m0, col0, acc, acc.ss);
+}
+
+// ---------------------------------------------------------------- gemm_rb16
+// As gemm_rb with 16 rows × 16 columns a lane, in four 8 × 8 blocks: per
+// step 16 X and 16 W vec4 loads for 1024 multiply-adds, against gemm_rb's
+// 16 for 256 (on llvmpipe every load is a loop over the lanes, so loads per
+// FMA set the speed). The host runs it on wide weight parts.
+
+// Rows 0–7 and 8–15 × columns 0–7 and 8–15 of the lane's block; the Σ X²
+// of each row group is summed in its first column block only.
+struct Acc16 { a00: Acc88, a01: Acc88, a10: Acc88, a11: Acc88 }
+
 // One K chunk (4 values of x, bf16: 8 over two halves) into the four blocks.
 fn half16(a: Acc16, m0: u32, k: u32, masked: bool, w0: W8, w1: W8) -> Acc16 {
     let xa = x8_at(m0, k, masked);
     let xb = x8_at(m0 + 8u, k, masked);
-    var zb = xb;
-    zb.ss = Row8(vec4(0.0), vec4(0.0));
-    var za = xa;
-    za.ss = Row8(vec4(0.0), vec4(0.0));
-    return Acc16(fma_x8(a.a00, xa, w0), fma_x8(a.a01, za, w1),
-                 fma_x8(a.a10, xb, w0), fma_x8(a.a11, zb, w1));
+    return Acc16(with_ss(fma_x8(a.a00, xa, w0), xa), fma_x8(a.a01, xa, w1),
+                 with_ss(fma_x8(a.a10, xb, w0), xb), fma_x8(a.a11, xb, w1));
 }
 
 fn step_rb16(a: Acc16, m0: u32, col0: u32, s: u32, k: u32, masked: bool) -> Acc16 {
@@ -447,15 +421,6 @@ fn step_rb16(a: Acc16, m0: u32, col0: u32, s: u32, k: u32, masked: bool) -> Acc1
         return half16(lo, m0, k + 4u, masked, w8_hi(v0), w8_hi(v1));
     }
     return half16(a, m0, k, masked, w8_lo(v0), w8_lo(v1));
-}
-
-// The 8 rows of a block from m0, columns from col0; `ss` the rows' Σ X².
-fn store_block8(m0: u32, col0: u32, a: Acc88, ss: Row8) {
-    let t = array<Row8, 8>(a.r0, a.r1, a.r2, a.r3, a.r4, a.r5, a.r6, a.r7);
-    let sv = array<f32, 8>(ss.lo.x, ss.lo.y, ss.lo.z, ss.lo.w, ss.hi.x, ss.hi.y, ss.hi.z, ss.hi.w);
-    for (var r = 0u; r < 8u; r++) {
-        if (m0 + r < p.m) { store_row8(m0 + r, col0, scaled8(t[r], sv[r])); }
-    }
 }
 
 @compute @workgroup_size(RB_WG_X, RB_WG_Y)
