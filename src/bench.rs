@@ -228,6 +228,10 @@ struct DualRate {
     mean_d2vla_s: Option<f64>,
     single_frame_s: Option<f64>,
     mean_vs_single_frame: Option<f64>,
+    /// The same ratio in analytical GFLOP (the mean views'): what the time
+    /// ratio would be if every pass ran at one FLOP rate, so the floor of
+    /// `mean_vs_single_frame` unless a pass runs faster than the others.
+    mean_vs_single_frame_flop: Option<f64>,
     fast_per_flop_share: Option<f64>,
 }
 
@@ -246,17 +250,25 @@ impl DualRate {
         let of = |mode: Mode| modes.iter().find(|(m, _)| *m == mode).map(|(_, m)| m);
         let k = (v / e).max(1);
         let d2vla = of(Mode::D2vla);
-        let mean_d2vla_s = d2vla.and_then(|m| {
-            let slow = median(&m.slow)?;
-            let fast = if k > 1 { median(&m.fast)? } else { 0.0 };
-            Some((slow + (k - 1) as f64 * fast) / k as f64)
+        // One slow and k − 1 fast calls, averaged.
+        let mean_call = |slow: Option<f64>, fast: Option<f64>| {
+            let fast = if k > 1 { fast? } else { 0.0 };
+            Some((slow? + (k - 1) as f64 * fast) / k as f64)
+        };
+        let mean_d2vla_s = d2vla.and_then(|m| mean_call(median(&m.slow), median(&m.fast)));
+        let single = of(Mode::SingleFrame);
+        let single_frame_s = single.and_then(|m| median(&m.slow));
+        let mean_d2vla_gflop = d2vla.and_then(|m| {
+            let (gs, gf) = m.gflop(cfg, steps);
+            mean_call(gs, gf)
         });
-        let single_frame_s = of(Mode::SingleFrame).and_then(|m| median(&m.slow));
+        let single_frame_gflop = single.and_then(|m| m.gflop(cfg, steps).0);
         DualRate {
             calls_per_period: k,
             mean_d2vla_s,
             single_frame_s,
             mean_vs_single_frame: mean_d2vla_s.zip(single_frame_s).map(|(a, b)| a / b),
+            mean_vs_single_frame_flop: mean_d2vla_gflop.zip(single_frame_gflop).map(|(a, b)| a / b),
             fast_per_flop_share: d2vla.and_then(|m| m.fast_per_flop_share(cfg, steps)),
         }
     }
@@ -385,6 +397,7 @@ pub fn run(args: &Args) -> Res<()> {
                 "single_frame_call_s": opt_json(dual.single_frame_s),
                 "mean_d2vla_vs_single_frame": opt_json(dual.mean_vs_single_frame),
                 "mean_d2vla_vs_single_frame_target": DualRate::MEAN_TARGET,
+                "mean_d2vla_vs_single_frame_gflop": opt_json(dual.mean_vs_single_frame_flop),
                 "fast_per_flop_share": opt_json(dual.fast_per_flop_share),
                 "fast_per_flop_share_target": DualRate::FAST_TARGET,
             },
@@ -465,6 +478,10 @@ pub fn run(args: &Args) -> Res<()> {
             fmt_ms(dual.single_frame_s),
             fmt_ratio(dual.mean_vs_single_frame),
             DualRate::MEAN_TARGET
+        );
+        println!(
+            "    in analytical GFLOP (the ratio if every pass ran at one FLOP rate): {}",
+            fmt_ratio(dual.mean_vs_single_frame_flop)
         );
         println!(
             "  d2vla fast call / its FLOP share of a slow call, (fast/slow time) / (fast/slow GFLOP): {} (target ≤ {})",

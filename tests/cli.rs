@@ -200,6 +200,16 @@ fn bench_json_plot_and_the_pi05_refusal() {
             "{g}: {sel} vs {full}"
         );
     }
+    // The mean-call ratio in GFLOP, from the modes' own analytical GFLOP.
+    let dual = &doc["dual_rate"];
+    let k = dual["calls_per_period"].as_f64().unwrap();
+    let gflop = |mode: usize, kind: &str| doc["modes"][mode][kind]["gflop"].as_f64().unwrap();
+    let want = (gflop(2, "slow") + (k - 1.0) * gflop(2, "fast")) / k / gflop(0, "slow");
+    let got = dual["mean_d2vla_vs_single_frame_gflop"].as_f64().unwrap();
+    assert!(
+        k > 1.0 && (got - want).abs() <= 1e-9 * want,
+        "{got} vs {want}: {dual}"
+    );
     let ratios: Vec<f64> = doc["sweep"]
         .as_array()
         .unwrap()
