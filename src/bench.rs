@@ -9,8 +9,8 @@
 //! (upload and warm-up) and its episode's first slow and fast call against
 //! the medians; and from the same run the dual rate's two ratios: the mean
 //! d2vla call over the schedule's mix (one slow and V/E − 1 fast calls) per
-//! single-frame call, and a fast call's time per its FLOP share of a slow
-//! call's.
+//! single-frame call (with the same ratio in analytical GFLOP beside it), and
+//! a fast call's time per its FLOP share of a slow call's.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
