@@ -83,8 +83,9 @@ fn store_tile(s: Tile8, rw: Rows, col: u32) {
 
 // The 32 keys from j0 (lane i loads keys j0 + i, + 8, + 16 and + 24)
 // folded into the lane's rows: each query vec4 read serves 32 keys, each
-// output vec4 is read and written once (16-key tiles: 973 ms against ... at
-// the π0.5 prefill).
+// output vec4 is read and written once a tile (at the π0.5 prefill on
+// lavapipe, alternating runs: 856 / 1218 ms, against 1890 / 1421 ms with
+// 16-key tiles).
 fn wide_tile(own: bool, j0: u32, st: Run, rw: Rows, rf: RowFlags, lane: u32, kvh: u32, n_view: u32) -> Run {
     let k0 = key_ref(own, j0 + lane, kvh, n_view);
     let k1 = key_ref(own, j0 + 8u + lane, kvh, n_view);
