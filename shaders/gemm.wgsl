@@ -29,6 +29,8 @@
 //        y[vd_off + m·kv + n] = V[m][n] + tanh(gv)·a[m][kv + n]
 //      with the anchor K, V read from `gate` at ak_off, av_off, and the
 //      residual zero where valid[m] == 0 (binding 7).
+//   7  y = a, except row 0:  y[0][n] = gate[g_offset + n]   (a copy, the
+//      product dropped: the expert's state token over the suffix's row 0)
 //
 // SPLIT (any version): a joined Q|K|V projection, N = split_q + 2·kv. Columns
 // n < split_q are stored through Y as above; the others go to y2:
@@ -212,6 +214,10 @@ fn dot_w(wv: vec4<u32>, xa: vec4<f32>, xb: vec4<f32>) -> f32 {
 // Writes one output (or, for GeGLU, one pair) of row m, global W row n (even for GeGLU).
 fn store(m: u32, n: u32, a0: f32, a1: f32) {
     if (m >= p.m) { return; }
+    if (EPILOGUE == EPI_FIRST_ROW && m == 0u) {
+        y[y0() + n] = gate[p.g_offset + n];
+        return;
+    }
     var v0 = a0;
     var v1 = a1;
     if (HAS_BIAS) {

@@ -45,6 +45,8 @@ enum Epi {
     Residual,
     Gated,
     GeGlu,
+    /// Row 0 copied from the gate vector (the expert's state token).
+    FirstRow,
 }
 
 struct Case {
@@ -102,6 +104,16 @@ fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) -> (usize, usize
             },
         ),
         Epi::GeGlu => (Epilogue::GeGlu, RefEpilogue::GeGlu),
+        Epi::FirstRow => (
+            Epilogue::FirstRowFrom {
+                row: &gt,
+                offset: 3,
+            },
+            RefEpilogue::FirstRowFrom {
+                row: &gate,
+                offset: 3,
+            },
+        ),
     };
     let d = gemm::gemm(kernels, &xt, &wt, bt.as_ref(), epi, &yt).unwrap();
     run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
@@ -197,6 +209,30 @@ fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
             dtype: DType::F32,
             epi: Epi::GeGlu,
         },
+        Case {
+            m: 11,
+            n: 70,
+            k: 33,
+            bias: true,
+            dtype: DType::F32,
+            epi: Epi::FirstRow,
+        },
+        Case {
+            m: 1,
+            n: 129,
+            k: 40,
+            bias: false,
+            dtype: DType::BF16,
+            epi: Epi::FirstRow,
+        },
+        Case {
+            m: 41,
+            n: 600,
+            k: 64,
+            bias: true,
+            dtype: DType::F32,
+            epi: Epi::FirstRow,
+        },
     ];
     for b in backends() {
         let vs = variants(&b.kernels);
@@ -285,6 +321,27 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
 /// without bias and Q columns, f32 and bf16 W, and W split into parts. Each
 /// destination gets the reference, bit for bit the plain GEMM's value, and
 /// every other element keeps its value.
+/// A first row that cannot cover Y's columns is a clear error, not a read
+/// past its end.
+#[test]
+fn a_first_row_too_short_is_an_error() {
+    for b in backends() {
+        let gpu = b.gpu();
+        let mut rng = Rng::new(77);
+        let xt = Tensor::from_f32(gpu, &[3, 8], &rng.vec(24, 1.0)).unwrap();
+        let wt = Tensor::weight(gpu, [5, 8], DType::F32, &rng.vec(40, 1.0)).unwrap();
+        let yt = Tensor::zeros(gpu, &[3, 5], DType::F32).unwrap();
+        let row = Tensor::from_f32(gpu, &[5], &rng.vec(5, 1.0)).unwrap();
+        let short = Tensor::from_f32(gpu, &[4], &rng.vec(4, 1.0)).unwrap();
+        let first = |row, offset| Epilogue::FirstRowFrom { row, offset };
+        for (row, offset) in [(&short, 0), (&row, 1)] {
+            let e = gemm::gemm(&b.kernels, &xt, &wt, None, first(row, offset), &yt).unwrap_err();
+            assert!(e.to_string().contains("first row of"), "{}: {e}", b.name);
+        }
+        assert!(gemm::gemm(&b.kernels, &xt, &wt, None, first(&row, 0), &yt).is_ok());
+    }
+}
+
 #[test]
 fn gemm_split_sends_q_k_v_to_their_places() {
     use d2vla::kernels::{Offset, SlotOffset};

@@ -226,6 +226,7 @@ pub(crate) mod epilogue_code {
     pub const GATED_RESIDUAL: u32 = 4;
     pub const GEGLU: u32 = 5;
     pub const KV_RESIDUAL: u32 = 6;
+    pub const FIRST_ROW: u32 = 7;
 }
 
 /// What happens to `a = X·Wᵀ + bias` before it is stored.
@@ -253,6 +254,10 @@ pub enum Epilogue<'a> {
     /// [`crate::kv_residual`]: `a = [ΔK | ΔV]` (N = 2·kv) refines the anchor
     /// block into Y.
     KvResidual(KvResidual<'a>),
+    /// `y = a`, except that Y's row 0 is `row[offset..offset + N]`, copied
+    /// (X's row 0 is not used): the expert writes its state token over the
+    /// suffix's first row in the `action_in_proj` GEMM.
+    FirstRowFrom { row: &'a Tensor, offset: usize },
 }
 
 /// Where the gated KV residual reads its anchor and writes the refined block,
@@ -284,6 +289,7 @@ impl Epilogue<'_> {
             Epilogue::GatedResidual { .. } => c::GATED_RESIDUAL,
             Epilogue::GeGlu => c::GEGLU,
             Epilogue::KvResidual(_) => c::KV_RESIDUAL,
+            Epilogue::FirstRowFrom { .. } => c::FIRST_ROW,
         }
     }
 }
@@ -755,6 +761,19 @@ fn gemm_impl(
             }
             (gate.buffer("gemm gate")?, offset, row_stride)
         }
+        Epilogue::FirstRowFrom { row, offset } => {
+            if row.dtype() != DType::F32 || offset + n > row.len() {
+                return Err(Error::shape(
+                    OP,
+                    format!(
+                        "first row of {} {} values cannot serve offset {offset} over {n} columns (needs f32)",
+                        row.len(),
+                        row.dtype()
+                    ),
+                ));
+            }
+            (row.buffer("gemm first row")?, offset, 0)
+        }
         _ => (k.dummy.buffer("dummy")?, 0, 0),
     };
     let x_buf = x.buffer("gemm X")?;
@@ -918,6 +937,11 @@ pub enum RefEpilogue<'a> {
         row_stride: usize,
     },
     GeGlu,
+    /// Row 0 is `row[offset + j]`; the others `a`.
+    FirstRowFrom {
+        row: &'a [f32],
+        offset: usize,
+    },
 }
 
 /// `a[m][n] = Σ_k X[m][k]·W[n][k] + bias[n]` in f64.
@@ -969,6 +993,8 @@ fn apply_epilogue(
             row_stride,
         } => y_old as f64 + gate[offset + m * row_stride + j] as f64 * a(j),
         RefEpilogue::GeGlu => gelu_tanh(a(2 * j)) * a(2 * j + 1),
+        RefEpilogue::FirstRowFrom { row, offset } if m == 0 => row[offset + j] as f64,
+        RefEpilogue::FirstRowFrom { .. } => a(j),
     }
 }
 

@@ -45,6 +45,7 @@ const GEMM_CONSTS: &[(&str, u32)] = &[
     ("EPI_GATED_RESIDUAL", gemm::epilogue_code::GATED_RESIDUAL),
     ("EPI_GEGLU", gemm::epilogue_code::GEGLU),
     ("EPI_KV_RESIDUAL", gemm::epilogue_code::KV_RESIDUAL),
+    ("EPI_FIRST_ROW", gemm::epilogue_code::FIRST_ROW),
     ("TM", gemm::TILED.m),
     ("TN", gemm::TILED.n),
     ("TK", gemm::TILED_K),

@@ -15,8 +15,8 @@
 //!
 //! With a state token the Euler state lives in rows `1..=H` of a
 //! `[1 + H, D]` tensor whose row 0 is scratch: `action_in_proj` then maps all
-//! `1 + H` rows onto the suffix in one GEMM, and the state token is copied
-//! over row 0 before the layers.
+//! `1 + H` rows onto the suffix in one GEMM, whose epilogue
+//! ([`Epilogue::FirstRowFrom`]) stores the state token in row 0 instead.
 
 use d2vla_kernels::attention::rope_table;
 use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
@@ -330,17 +330,17 @@ impl ExpertSolve {
                 false,
             );
         }
-        for step in 0..steps {
-            pass.extend(
-                action_in_proj.record(k, x, Epilogue::None, &s.suffix)?,
-                false,
-            );
-            if cfg.state_token {
-                pass.push(
-                    elementwise::copy(k, &s.state_tok, 0, &s.suffix, 0, we)?,
-                    false,
-                );
+        // With a state token, action_in_proj's GEMM writes it over row 0.
+        let action_in = if cfg.state_token {
+            Epilogue::FirstRowFrom {
+                row: &s.state_tok,
+                offset: 0,
             }
+        } else {
+            Epilogue::None
+        };
+        for step in 0..steps {
+            pass.extend(action_in_proj.record(k, x, action_in, &s.suffix)?, false);
             for (l, layer) in layers.iter().enumerate() {
                 let view = ViewKeys {
                     ring: &ring.layers[l],
