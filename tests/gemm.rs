@@ -315,12 +315,6 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
     }
 }
 
-/// A joined Q|K|V projection with a split output (as the Gemma attentions
-/// record it): Q columns into a slice of one tensor, K and V into blocks of
-/// another at ring-slot offsets read per call, on odd sizes, with and
-/// without bias and Q columns, f32 and bf16 W, and W split into parts. Each
-/// destination gets the reference, bit for bit the plain GEMM's value, and
-/// every other element keeps its value.
 /// A first row that cannot cover Y's columns is a clear error, not a read
 /// past its end.
 #[test]
@@ -342,6 +336,12 @@ fn a_first_row_too_short_is_an_error() {
     }
 }
 
+/// A joined Q|K|V projection with a split output (as the Gemma attentions
+/// record it): Q columns into a slice of one tensor, K and V into blocks of
+/// another at ring-slot offsets read per call, on odd sizes, with and
+/// without bias and Q columns, f32 and bf16 W, and W split into parts. Each
+/// destination gets the reference, bit for bit the plain GEMM's value, and
+/// every other element keeps its value.
 #[test]
 fn gemm_split_sends_q_k_v_to_their_places() {
     use d2vla::kernels::{Offset, SlotOffset};
