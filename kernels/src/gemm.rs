@@ -103,15 +103,26 @@ impl GemmVariant {
 /// [`sg_cols_for`] picks per weight part. (`2`, the first version, lost to
 /// four and is gone.)
 pub(crate) fn sg_cols(name: Option<&str>) -> Result<Option<u32>> {
-    match name {
-        None => Ok(None),
-        Some("8") => Ok(Some(8)),
-        Some("4") => Ok(Some(4)),
-        Some(other) => Err(Error::Invalid {
-            op: "D2VLA_GEMM_COLS",
-            detail: format!("unknown W rows a lane '{other}' (8 or 4)"),
-        }),
-    }
+    forced_lane_block("D2VLA_GEMM_COLS", "W rows a lane", [8, 4], name)
+}
+
+/// A lane block forced by the variable `op`: `None` when unset, one of the
+/// two `allowed` counts, or an error naming `op`, `what` and the value.
+fn forced_lane_block(
+    op: &'static str,
+    what: &str,
+    allowed: [u32; 2],
+    name: Option<&str>,
+) -> Result<Option<u32>> {
+    let Some(name) = name else { return Ok(None) };
+    allowed
+        .into_iter()
+        .find(|n| n.to_string() == name)
+        .map(Some)
+        .ok_or_else(|| Error::Invalid {
+            op,
+            detail: format!("unknown {what} '{name}' ({} or {})", allowed[0], allowed[1]),
+        })
 }
 
 /// Weight-part rows from which the GEMM runs its wide lane blocks by
@@ -135,15 +146,7 @@ pub(crate) fn sg_cols_for(forced: Option<u32>, n_part: usize) -> u32 {
 /// four times the FMAs of `gemm_rb`'s 16) or `8` (`gemm_rb`) for every GEMM,
 /// or by default (`None`) as [`rb_block_for`] picks.
 pub(crate) fn rb_block(name: Option<&str>) -> Result<Option<u32>> {
-    match name {
-        None => Ok(None),
-        Some("16") => Ok(Some(16)),
-        Some("8") => Ok(Some(8)),
-        Some(other) => Err(Error::Invalid {
-            op: "D2VLA_GEMM_BLOCK",
-            detail: format!("unknown outputs a lane '{other}' (16 or 8)"),
-        }),
-    }
+    forced_lane_block("D2VLA_GEMM_BLOCK", "outputs a lane", [16, 8], name)
 }
 
 /// The register-blocked version's block for a weight part of `n_part` rows:
