@@ -8,19 +8,29 @@ use std::path::PathBuf;
 use d2vla::engine::prompt::{encode_prompt, PromptFormat};
 use d2vla::engine::Tokenizer;
 
-use crate::{fail, Res};
+use crate::cli::failure::{fail, Res};
 
+// No doc comment: the subcommand's help is the `Tokenize` variant's, in main.rs.
+#[derive(clap::Args)]
 pub struct Args {
+    /// The SentencePiece model file (PaliGemma's paligemma_tokenizer.model).
+    #[arg(long)]
     pub tokenizer: PathBuf,
+    /// Prompt format.
+    #[arg(long, default_value = "text", value_parser = clap::builder::PossibleValuesParser::new(["text", "pi05-state"]))]
     pub format: String,
-    /// Comma-separated f32 values, already normalized.
+    /// The normalized state, comma-separated (negatives allowed: --state=-0.5,0.2); pi05-state needs it.
+    #[arg(long, allow_hyphen_values = true)]
     pub state: Option<String>,
+    /// The checkpoint's instruction slots (π0.5: 200, π0: 48).
+    #[arg(long, default_value_t = 200)]
     pub max_len: usize,
+    /// The prompt text.
     pub text: OsString,
 }
 
 /// `"-0.5,0.2"` → `[-0.5, 0.2]`, naming a value that is not a number.
-pub fn parse_state(s: &str) -> Res<Vec<f32>> {
+fn parse_state(s: &str) -> Res<Vec<f32>> {
     s.split(',')
         .map(|v| {
             let v = v.trim();

@@ -20,8 +20,8 @@ use d2vla::engine::{
     PolicyPreset, Prompts, ReplayOutput, StatsKey, Tokenizer, Value,
 };
 
-use crate::demo::{state, Scene};
-use crate::{fail, Res};
+use super::failure::{fail, Res};
+use super::scene::{state, Scene};
 
 /// The task text when `--tokenizer` is given without `--prompt`.
 pub const DEFAULT_PROMPT: &str = "pick up the red disc";

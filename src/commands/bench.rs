@@ -1,0 +1,177 @@
+//! `d2vla bench`: the paper's comparison on this adapter. One model on the
+//! device, one episode per run (the engine's options set per run): the three
+//! modes at the same sizes (`--mode` picks some), then the retention ratio
+//! swept 1.0 … 0.3 in d2vla mode (all consumers; `--no-sweep` skips it).
+//! Each run first fills the slow memory (`--warmup` calls), then measures
+//! `--calls` calls: median latency by kind, the history tokens each consumer
+//! read (mean per call), the analytical GFLOP of the mean call (SPEC §8) and
+//! GPU memory by component. Each run also reports its engine's load time
+//! (upload and warm-up) and its episode's first slow and fast call against
+//! the medians; and from the same run the dual rate's two ratios: the mean
+//! d2vla call over the schedule's mix (one slow and V/E − 1 fast calls) per
+//! single-frame call (with the same ratio in analytical GFLOP beside it), and
+//! a fast call's time per its FLOP share of a slow call's.
+
+mod measure;
+mod plot;
+mod report;
+
+use std::path::PathBuf;
+
+use d2vla::engine::model::plan::{Plan, PlanOptions};
+use d2vla::engine::{Checkpoint, EngineOptions, ModelConfig, PerConsumer};
+use d2vla::kernels::Gpu;
+
+use crate::cli::adapter::{adapter_line, open_gpu};
+use crate::cli::checkpoints::checkpoint_or_cached;
+use crate::cli::failure::{fail, Failure, Res};
+use crate::cli::flags::MODES;
+use crate::cli::inputs::InputArgs;
+use crate::cli::scene::Scene;
+use measure::{chosen_modes, progress, DualRate, Results, Runner, RATIOS};
+
+// No doc comment: the subcommand's help is the `Bench` variant's, in main.rs.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Model preset (pi05 needs a hardware GPU).
+    #[arg(long, default_value = "tiny", value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
+    pub preset: String,
+    /// Checkpoint to run instead of the preset's cached random one (its config decides the sizes).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Measured calls per run, after the memories have filled.
+    #[arg(long, default_value_t = 12)]
+    pub calls: usize,
+    /// Calls before measuring [default: enough to fill the slow memory, (N_slow − 1)·V/E].
+    #[arg(long)]
+    pub warmup: Option<usize>,
+    /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
+    #[arg(long)]
+    pub backend: Option<String>,
+    /// Print one JSON document instead of the tables.
+    #[arg(long)]
+    pub json: bool,
+    /// Also write an SVG: latency against ratio, slow/fast bars per mode.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Time only these modes (repeat the flag or give a comma list) [default: all three].
+    #[arg(long = "mode", value_delimiter = ',', value_parser = clap::builder::PossibleValuesParser::new(MODES))]
+    pub modes: Vec<String>,
+    /// Skip the retention ratio sweep.
+    #[arg(long)]
+    pub no_sweep: bool,
+    #[command(flatten)]
+    pub inputs: InputArgs,
+}
+
+pub fn run(args: &Args) -> Res<()> {
+    if args.calls == 0 {
+        return fail("--calls must be at least 1");
+    }
+    let gpu = open_gpu(args.backend.as_deref())?;
+    check_model_fits(args, &gpu)?;
+    let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?;
+    let results = measure_all(args, &gpu, &ckpt)?;
+    let adapter = adapter_line(&gpu);
+    let preset = preset_name(&results.cfg);
+    if args.json {
+        report::print_json(&gpu, &preset, &ckpt.path().display().to_string(), &results)?;
+    } else {
+        report::print_tables(&adapter, &preset, &results);
+    }
+    if let Some(path) = &args.plot {
+        let svg = plot::plot(&adapter, &preset, &results.modes, &results.sweep);
+        std::fs::write(path, svg)
+            .map_err(|e| Failure(format!("writing {}: {e}", path.display())))?;
+        if !args.json {
+            println!("\nwrote {}", path.display());
+        }
+    }
+    Ok(())
+}
+
+/// Refuses pi05 on a software adapter before writing 7 GB, and a model
+/// whose plan does not fit the adapter's limits.
+fn check_model_fits(args: &Args, gpu: &Gpu) -> Res<()> {
+    let wanted = match &args.checkpoint {
+        Some(p) => Checkpoint::open(p, None)?.config().clone(),
+        None => ModelConfig::preset(&args.preset)?,
+    };
+    if wanted == ModelConfig::pi05() && gpu.is_software() {
+        return fail(format!(
+            "bench at pi05 needs a hardware GPU: {} is a software adapter, where one pi05 call takes minutes \
+             and the model needs ~7 GB; run `d2vla bench --preset tiny` here, or pick a hardware adapter \
+             (--backend, WGPU_ADAPTER_NAME)",
+            adapter_line(gpu)
+        ));
+    }
+    let plan_opts = PlanOptions::default();
+    Plan::new(&wanted, &plan_opts)?.check(&wanted, &plan_opts, gpu.limits())?;
+    Ok(())
+}
+
+/// Every run: the modes `--mode` picks, then the ratio sweep (unless
+/// `--no-sweep`), each filling the memories before it measures.
+fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<Results> {
+    let cfg = ckpt.config().clone();
+    let schedule = EngineOptions::default().resolve(&cfg)?;
+    let warmup = args
+        .warmup
+        .unwrap_or((schedule.n_slow - 1) * schedule.v / schedule.e);
+    let scene = Scene::new(&cfg);
+    let source = args.inputs.source(&cfg)?;
+    if !args.json {
+        println!("{}", source.describe());
+    }
+    let chosen = chosen_modes(&args.modes)?;
+    let ratios: &[f64] = if args.no_sweep { &[] } else { &RATIOS };
+    let per_run = (warmup + args.calls) as u64;
+    let runner = Runner {
+        gpu,
+        ckpt,
+        scene: &scene,
+        source: &source,
+        warmup,
+        calls: args.calls,
+        bar: progress(per_run * (chosen.len() + ratios.len()) as u64),
+    };
+    let mut modes = Vec::new();
+    for mode in chosen {
+        let options = EngineOptions {
+            mode,
+            ..Default::default()
+        };
+        let label = format!("mode {}", mode.name());
+        modes.push((mode, runner.measure(label, &options)?));
+    }
+    let mut sweep = Vec::new();
+    for &r in ratios {
+        let options = EngineOptions {
+            ratio: PerConsumer::all(r),
+            ..Default::default()
+        };
+        let label = format!("d2vla at ratio {r:.1}");
+        sweep.push((r, runner.measure(label, &options)?));
+    }
+    if let Some(b) = runner.bar {
+        b.finish_and_clear();
+    }
+    let dual = DualRate::new(&modes, &cfg, schedule.e, schedule.v, schedule.steps);
+    Ok(Results {
+        cfg,
+        schedule,
+        warmup,
+        calls: args.calls,
+        modes,
+        sweep,
+        dual,
+    })
+}
+
+/// The preset whose config the checkpoint's is, else "custom".
+fn preset_name(cfg: &ModelConfig) -> String {
+    ModelConfig::PRESETS
+        .iter()
+        .find(|name| ModelConfig::preset(name).is_ok_and(|p| p == *cfg))
+        .map_or_else(|| "custom".to_string(), |name| name.to_string())
+}

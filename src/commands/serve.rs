@@ -1,0 +1,190 @@
+//! `d2vla serve`: the openpi-compatible websocket policy server
+//! ([`d2vla::serve`]), or with `--offline` its replies to observation files
+//! stepped alone in one episode.
+
+use std::path::PathBuf;
+
+use d2vla::engine::model::ModelOptions;
+use d2vla::engine::ModelConfig;
+use d2vla::serve::{Limits, ServeConfig, Server};
+
+use crate::cli::adapter::gpu_options;
+use crate::cli::failure::{fail, parse_mode, Failure, Res};
+use crate::cli::flags::{Weights, MODES};
+
+/// What `serve` and `serve-bench` load.
+#[derive(clap::Args)]
+pub struct ServeArgs {
+    /// The checkpoint (safetensors) [serve-bench: the tiny one of seed 0, written to the temp dir].
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Model preset of a checkpoint without `d2vla.config` metadata (an openpi one).
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
+    pub preset: Option<String>,
+    /// The checkpoint's SentencePiece tokenizer (`paligemma_tokenizer.model`) [serve-bench: tests/fixtures/tokenizer/test.model].
+    #[arg(long)]
+    pub tokenizer: Option<PathBuf>,
+    /// The prompt format: text or pi05-state [default: the preset's; text for a D²-VLA checkpoint].
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(["text", "pi05-state"]))]
+    pub prompt_format: Option<String>,
+    /// openpi's norm_stats.json for the robot [serve-bench: q01 = −1, q99 = 1].
+    #[arg(long)]
+    pub norm_stats: Option<PathBuf>,
+    /// The openpi policy preset: observation keys, transforms, action dims.
+    #[arg(long, default_value = "libero", value_parser = clap::builder::PossibleValuesParser::new(["droid", "libero", "aloha"]))]
+    pub policy: String,
+    /// Engine mode.
+    #[arg(long, default_value = "d2vla", value_parser = clap::builder::PossibleValuesParser::new(MODES))]
+    pub mode: String,
+    /// Actions the client executes per call (the engine's E) [default: the preset's: libero 5, droid 8, aloha 25].
+    #[arg(long)]
+    pub execute: Option<usize>,
+    /// How the GPU holds matmul weights: bf16 (the engine's default) or f32.
+    #[arg(long, value_enum, default_value = "bf16")]
+    pub weights: Weights,
+    /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
+    #[arg(long)]
+    pub backend: Option<String>,
+}
+
+impl ServeArgs {
+    pub fn config(
+        &self,
+        checkpoint: PathBuf,
+        tokenizer: PathBuf,
+        norm_stats: PathBuf,
+    ) -> Res<ServeConfig> {
+        Ok(ServeConfig {
+            checkpoint,
+            checkpoint_preset: self.preset.clone(),
+            tokenizer,
+            prompt_format: self.prompt_format.as_deref().map(str::parse).transpose()?,
+            norm_stats,
+            policy: self.policy.parse()?,
+            mode: parse_mode(&self.mode)?,
+            execute: self.execute,
+            model_options: ModelOptions {
+                matmul_dtype: self.weights.matmul_dtype(),
+                fuse_norms: None,
+            },
+            gpu: gpu_options(self.backend.as_deref())?,
+            addr: ([127, 0, 0, 1], 0).into(),
+            api_key: None,
+            limits: Limits::default(),
+        })
+    }
+}
+
+// No doc comment: the subcommand's help is the `Serve` variant's, in main.rs.
+#[derive(clap::Args)]
+pub struct Args {
+    #[command(flatten)]
+    pub serve: ServeArgs,
+    /// Bind this host (0.0.0.0 exposes the server beyond this machine).
+    #[arg(long, default_value = "127.0.0.1")]
+    pub host: String,
+    /// Port (0: any free one, printed).
+    #[arg(long, default_value_t = 8000)]
+    pub port: u16,
+    /// Require `Authorization: Api-Key <KEY>` at the handshake.
+    #[arg(long)]
+    pub api_key: Option<String>,
+    /// Largest message a client may send, in MiB.
+    #[arg(long, default_value_t = 32)]
+    pub max_message_mib: usize,
+    /// Open connections at most; one more is refused (HTTP 503).
+    #[arg(long, default_value_t = 64)]
+    pub max_connections: usize,
+    /// Close a connection after this many seconds without a call.
+    #[arg(long, default_value_t = 300)]
+    pub idle_timeout: u64,
+    /// Calls queued for the GPU at most, all connections together.
+    #[arg(long, default_value_t = 64)]
+    pub max_queued_calls: usize,
+    /// Calls stepped in one submission at most.
+    #[arg(long, default_value_t = 16)]
+    pub max_batch: usize,
+    /// No server: step these msgpack observation files (one message each,
+    /// as a client sends them) alone in one episode and print the replies'
+    /// actions, kind and t as JSON (what the server answers them).
+    #[arg(long, num_args = 1..)]
+    pub offline: Vec<PathBuf>,
+}
+
+impl Args {
+    /// The server's bounds, as the flags set them.
+    fn limits(&self) -> Limits {
+        Limits {
+            max_message_bytes: self.max_message_mib << 20,
+            max_connections: self.max_connections,
+            idle_timeout: std::time::Duration::from_secs(self.idle_timeout),
+            max_queued_calls: self.max_queued_calls,
+            max_batch: self.max_batch,
+        }
+    }
+}
+
+pub fn run(args: &Args) -> Res<()> {
+    let serve = &args.serve;
+    let Some(checkpoint) = serve.checkpoint.clone() else {
+        return fail("serve needs --checkpoint");
+    };
+    let Some(norm_stats) = serve.norm_stats.clone() else {
+        return fail("serve needs --norm-stats (openpi's norm_stats.json for the robot)");
+    };
+    let Some(tokenizer) = serve.tokenizer.clone() else {
+        return fail("serve needs --tokenizer (the checkpoint's SentencePiece model)");
+    };
+    let config = serve.config(checkpoint, tokenizer, norm_stats)?;
+    if !args.offline.is_empty() {
+        return offline(&config, &args.offline);
+    }
+    listen(config, args)
+}
+
+/// `--offline`: each file's message stepped alone in one episode, the
+/// replies printed as one JSON array.
+fn offline(config: &ServeConfig, files: &[PathBuf]) -> Res<()> {
+    let robot = config.robot()?;
+    let (_gpu, engine) = config.load_engine()?;
+    let mut messages = Vec::new();
+    for p in files {
+        messages.push(std::fs::read(p).map_err(|e| Failure(format!("{}: {e}", p.display())))?);
+    }
+    let replies = d2vla::serve::offline(&engine, &robot, &messages)?;
+    let json: Vec<serde_json::Value> = replies
+        .iter()
+        .map(|r| {
+            serde_json::json!({
+                "actions": r.actions.chunks(r.dims).collect::<Vec<_>>(),
+                "kind": r.info.kind,
+                "t": r.info.t,
+                "new_episode": r.info.new_episode,
+            })
+        })
+        .collect();
+    println!("{}", serde_json::Value::Array(json));
+    Ok(())
+}
+
+/// The server on `--host`:`--port` until it is stopped.
+fn listen(mut config: ServeConfig, args: &Args) -> Res<()> {
+    let ip: std::net::IpAddr = match args.host.as_str() {
+        "localhost" => std::net::Ipv4Addr::LOCALHOST.into(),
+        h => h
+            .parse()
+            .map_err(|_| Failure(format!("--host {h}: not an IP address")))?,
+    };
+    config.addr = (ip, args.port).into();
+    config.api_key = args.api_key.clone();
+    config.limits = args.limits();
+    let server = Server::start(config)?;
+    println!(
+        "d2vla serve: ws://{} on {}: {}",
+        server.addr(),
+        server.adapter,
+        server.summary
+    );
+    server.wait();
+    Ok(())
+}
