@@ -5,13 +5,19 @@
 //! server's memory flat.
 //!
 //! Every test runs on each backend of `D2VLA_TEST_BACKENDS` (default
-//! `vulkan,gl`), one test at a time (each server has its own device).
-//! `D2VLA_SOAK_CALLS` sets the soak's calls per client (default 500; 100
-//! under CI, where lavapipe's ~100 ms per tiny call would make 4 × 500 take
-//! minutes per backend).
+//! `vulkan,gl`), one test at a time (each server has its own device). A
+//! server's engine compiles its pipelines when it starts (tens of seconds
+//! on a software adapter with Mesa's shader cache off), so per backend the
+//! tests share one LIBERO server (API key, 1 MiB messages) and one engine
+//! stepping their scripts alone; only the bounds get a server of their own.
+//!
+//! The soak makes 100 calls a client; its long form, 500 (or
+//! `D2VLA_SOAK_CALLS`), is `--ignored`: `cargo test --test serve --
+//! --ignored` (CI runs it).
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::collections::BTreeMap;
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
@@ -93,6 +99,58 @@ fn config(gpu: &GpuOptions, policy: PolicyPreset) -> ServeConfig {
     }
 }
 
+/// The shared LIBERO server's API key.
+const KEY: &str = "s3cret";
+
+/// Backend `name`'s shared LIBERO server (API key [`KEY`], messages up to
+/// 1 MiB), started on first use and serving until the process ends.
+fn libero_server(name: &str, gpu: &GpuOptions) -> SocketAddr {
+    static SERVERS: Mutex<BTreeMap<String, Server>> = Mutex::new(BTreeMap::new());
+    let mut servers = SERVERS.lock().unwrap_or_else(|p| p.into_inner());
+    servers
+        .entry(name.to_string())
+        .or_insert_with(|| {
+            let mut cfg = config(gpu, PolicyPreset::Libero);
+            cfg.limits.max_message_bytes = 1 << 20;
+            cfg.api_key = Some(KEY.into());
+            Server::start(cfg).expect("server starts")
+        })
+        .addr()
+}
+
+/// The eight concurrent clients' scripts.
+fn eight_scripts() -> Vec<Vec<Vec<u8>>> {
+    (0..8).map(|c| script(c, 8)).collect()
+}
+
+/// The two good clients' scripts beside the bad input.
+fn good_scripts() -> Vec<Vec<Vec<u8>>> {
+    (0..2).map(|c| script(10 + c, 10)).collect()
+}
+
+/// What stepping each script alone answers, per test.
+struct Expected {
+    eight: Vec<Vec<Got>>,
+    good: Vec<Vec<Got>>,
+}
+
+/// Backend `name`'s [`Expected`], stepped on one engine on first use.
+fn expected_alone(name: &str, gpu: &GpuOptions) -> &'static Expected {
+    static MADE: Mutex<BTreeMap<String, &'static Expected>> = Mutex::new(BTreeMap::new());
+    let mut made = MADE.lock().unwrap_or_else(|p| p.into_inner());
+    *made.entry(name.to_string()).or_insert_with(|| {
+        let all = expected(
+            &config(gpu, PolicyPreset::Libero),
+            &[eight_scripts(), good_scripts()].concat(),
+        );
+        let (eight, good) = all.split_at(8);
+        Box::leak(Box::new(Expected {
+            eight: eight.to_vec(),
+            good: good.to_vec(),
+        }))
+    })
+}
+
 /// A small deterministic generator for the observations.
 struct Gen(u64);
 
@@ -169,7 +227,7 @@ fn script(c: usize, calls: usize) -> Vec<Vec<u8>> {
 }
 
 /// What a reply says, for comparisons.
-#[derive(Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 struct Got {
     actions: Vec<u32>,
     shape: Vec<u64>,
@@ -326,17 +384,15 @@ async fn expect_close_1011(ws: &mut Ws, what: &str) {
 fn eight_clients_each_get_their_own_episode() {
     let _turn = turn();
     for (name, gpu) in backends() {
-        let cfg = config(&gpu, PolicyPreset::Libero);
-        let scripts: Vec<_> = (0..8).map(|c| script(c, 8)).collect();
-        let want = expected(&cfg, &scripts);
-        let server = Server::start(cfg).expect("server starts");
-        let addr = server.addr();
+        let scripts = eight_scripts();
+        let want = &expected_alone(&name, &gpu).eight;
+        let addr = libero_server(&name, &gpu);
         let rt = runtime();
         let results = rt.block_on(async {
             let tasks: Vec<_> = scripts
                 .iter()
                 .cloned()
-                .map(|s| tokio::spawn(run_script(addr, None, s)))
+                .map(|s| tokio::spawn(run_script(addr, Some(KEY), s)))
                 .collect();
             let mut out = Vec::new();
             for t in tasks {
@@ -345,7 +401,7 @@ fn eight_clients_each_get_their_own_episode() {
             out
         });
         let mut max_batch = 0;
-        for (c, ((got, batches), want)) in results.into_iter().zip(&want).enumerate() {
+        for (c, ((got, batches), want)) in results.into_iter().zip(want).enumerate() {
             assert_eq!(
                 &got, want,
                 "{name}: client {c}'s replies differ from stepping it alone"
@@ -367,7 +423,6 @@ fn eight_clients_each_get_their_own_episode() {
             max_batch > 1,
             "{name}: 8 concurrent clients never shared a submission"
         );
-        server.stop();
         eprintln!(
             "{name}: 8 clients × 8 calls equal stepping each alone (largest batch {max_batch})"
         );
@@ -404,14 +459,10 @@ async fn bad_call(addr: SocketAddr, key: Option<&str>, msg: Message, want: &str)
 fn bad_input_ends_only_its_connection() {
     let _turn = turn();
     for (name, gpu) in backends() {
-        let mut cfg = config(&gpu, PolicyPreset::Libero);
-        cfg.limits.max_message_bytes = 1 << 20;
-        cfg.api_key = Some("s3cret".into());
-        let key = Some("s3cret");
-        let scripts: Vec<_> = (0..2).map(|c| script(10 + c, 10)).collect();
-        let want = expected(&cfg, &scripts);
-        let server = Server::start(cfg).expect("server starts");
-        let addr = server.addr();
+        let key = Some(KEY);
+        let scripts = good_scripts();
+        let want = &expected_alone(&name, &gpu).good;
+        let addr = libero_server(&name, &gpu);
         let rt = runtime();
         rt.block_on(async {
             let good: Vec<_> = scripts
@@ -556,12 +607,11 @@ fn bad_input_ends_only_its_connection() {
             infer(&mut ws, pack(&ok))
                 .await
                 .expect("a call after the faults");
-            for (c, (t, want)) in good.into_iter().zip(&want).enumerate() {
+            for (c, (t, want)) in good.into_iter().zip(want).enumerate() {
                 let (got, _) = t.await.expect("good client");
                 assert_eq!(&got, want, "{name}: good client {c}'s results changed");
             }
         });
-        server.stop();
     }
 }
 
@@ -631,21 +681,33 @@ fn rss_kib() -> u64 {
         .expect("VmRSS")
 }
 
+/// The shared server's memory over 4 clients × 100 calls (the long form:
+/// [`soak_keeps_memory_flat_long`]).
 #[test]
 fn soak_keeps_memory_flat() {
     let _turn = turn();
-    let default = if std::env::var_os("CI").is_some() {
-        100
-    } else {
-        500
-    };
+    soak(100);
+}
+
+/// The soak's long form, 4 clients × 500 calls (`D2VLA_SOAK_CALLS` sets
+/// the calls); `--ignored`, run by CI.
+#[test]
+#[ignore = "the soak's long form (minutes): cargo test --test serve -- --ignored"]
+fn soak_keeps_memory_flat_long() {
+    let _turn = turn();
     let calls: usize = std::env::var("D2VLA_SOAK_CALLS")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(default);
+        .unwrap_or(500);
+    soak(calls);
+}
+
+/// 4 clients of the first backend's shared server make `calls` calls each
+/// (a new observation every call, a new episode every 40); the process's
+/// RSS after the warmup and at the end differ by under 16 MiB.
+fn soak(calls: usize) {
     let (name, gpu) = backends().remove(0);
-    let server = Server::start(config(&gpu, PolicyPreset::Libero)).expect("server starts");
-    let addr = server.addr();
+    let addr = libero_server(&name, &gpu);
     let rt = runtime();
     let (warm, end) = rt.block_on(async {
         let warmup = 20.min(calls / 5);
@@ -654,7 +716,7 @@ fn soak_keeps_memory_flat() {
             .map(|c| {
                 let barrier = barrier.clone();
                 tokio::spawn(async move {
-                    let mut ws = connect(addr, None).await.expect("connect");
+                    let mut ws = connect(addr, Some(KEY)).await.expect("connect");
                     let mut g = Gen(50 + c);
                     for i in 0..calls {
                         if i == warmup {
@@ -682,7 +744,6 @@ fn soak_keeps_memory_flat() {
         }
         (warm, rss_kib())
     });
-    server.stop();
     let grew = end as i64 - warm as i64;
     eprintln!("{name}: soak 4 × {calls} calls: RSS {warm} KiB after the warmup, {end} KiB at the end ({grew:+} KiB)");
     assert!(
