@@ -1,8 +1,15 @@
 //! The `d2vla` tool's demo and bench, run as a user runs them, on every
 //! backend named in `D2VLA_TEST_BACKENDS` (default `vulkan,gl`).
+//!
+//! Each run of the tool compiles its pipelines (tens of seconds on a
+//! software adapter with Mesa's shader cache off), so the tests share what
+//! they can: one cache directory (one tiny checkpoint, written by the first
+//! demo), and per backend one recorded demo episode and its replay.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use std::sync::{Mutex, OnceLock};
 
 fn bin() -> Command {
     // The tool sets up XDG_RUNTIME_DIR for GL itself, as a user runs it.
@@ -53,36 +60,108 @@ fn checksum(stdout: &str) -> String {
     line.rsplit(' ').next().unwrap().to_string()
 }
 
+/// The calls of the recorded demo episode.
+const RECORDED_CALLS: usize = 7;
+
+/// This run's shared directory under Cargo's target tmp dir, emptied when
+/// the first test asks for it: `cache/` is every demo's `XDG_CACHE_HOME`,
+/// the episode files sit beside it.
+fn shared_dir() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join("cli-shared");
+        let _ = std::fs::remove_dir_all(&d);
+        std::fs::create_dir_all(d.join("cache")).unwrap();
+        d
+    })
+}
+
+/// The shared `XDG_CACHE_HOME`, its tiny checkpoint written by the first
+/// backend's recorded demo (so that no other run writes it first).
+fn cache() -> PathBuf {
+    recording(&backends()[0]);
+    shared_dir().join("cache")
+}
+
+/// One backend's recorded demo episode and its replay in another process.
+struct Recording {
+    demo_stdout: String,
+    demo_stderr: String,
+    episode: PathBuf,
+    replay_stdout: String,
+    replayed: PathBuf,
+}
+
+/// The tiny checkpoint the demo caches.
+fn cached_checkpoint() -> PathBuf {
+    cache().join("d2vla").join("tiny-seed0.safetensors")
+}
+
+/// `backend`'s recording, made on first use: `demo --calls 7 --record`,
+/// then `replay` of the file it wrote. The first backend's comes first.
+fn recording(backend: &str) -> &'static Recording {
+    static MADE: Mutex<BTreeMap<String, &'static Recording>> = Mutex::new(BTreeMap::new());
+    let first = backends().remove(0);
+    if backend != first {
+        recording(&first);
+    }
+    let mut made = MADE.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(r) = made.get(backend) {
+        return r;
+    }
+    let dir = shared_dir();
+    let episode = dir.join(format!("ep-{backend}.safetensors"));
+    let out = bin()
+        .env("XDG_CACHE_HOME", dir.join("cache"))
+        .args(["demo", "--calls", &RECORDED_CALLS.to_string()])
+        .args(["--backend", backend, "--record"])
+        .arg(&episode)
+        .output()
+        .unwrap();
+    let (demo_stdout, demo_stderr) = ok(&out);
+    let ckpt = dir.join("cache/d2vla/tiny-seed0.safetensors");
+    let replayed = dir.join(format!("out-{backend}.safetensors"));
+    let out = bin()
+        .args(["replay", "--backend", backend, "--checkpoint"])
+        .arg(&ckpt)
+        .arg("--episode")
+        .arg(&episode)
+        .arg("--out")
+        .arg(&replayed)
+        .output()
+        .unwrap();
+    let (replay_stdout, _) = ok(&out);
+    let r: &'static Recording = Box::leak(Box::new(Recording {
+        demo_stdout,
+        demo_stderr,
+        episode,
+        replay_stdout,
+        replayed,
+    }));
+    made.insert(backend.to_string(), r);
+    r
+}
+
 /// The demo writes the tiny checkpoint into `$XDG_CACHE_HOME/d2vla` once and
 /// reuses it; prints a line per call with its kind and cameras, the final
 /// latency table, memory and checksum; and the episode it records replays,
 /// in another process, to the same checksum (the demo is deterministic).
 #[test]
 fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
-    let cache = TempDir::new("cache");
-    let work = TempDir::new("work");
-    let mut first = true;
-    for backend in backends() {
-        let ep = work.0.join(format!("ep-{backend}.safetensors"));
-        let out = bin()
-            .env("XDG_CACHE_HOME", &cache.0)
-            .args(["demo", "--calls", "7", "--backend", &backend, "--record"])
-            .arg(&ep)
-            .output()
-            .unwrap();
-        let (stdout, stderr) = ok(&out);
+    for (i, backend) in backends().iter().enumerate() {
+        let rec = recording(backend);
+        let (stdout, stderr) = (&rec.demo_stdout, &rec.demo_stderr);
         // Written by the first run, reused by the next.
         assert_eq!(
             stderr.contains("writing the tiny checkpoint"),
-            first,
+            i == 0,
             "{stderr}"
         );
-        first = false;
         let calls: Vec<&str> = stdout
             .lines()
             .filter(|l| l.trim_start().starts_with(|c: char| c.is_ascii_digit()))
             .collect();
-        assert_eq!(calls.len(), 7, "{stdout}");
+        assert_eq!(calls.len(), RECORDED_CALLS, "{stdout}");
         // E = 8, V = 24: slow, fast, fast, slow, …; camera 2 out at call 5 and 6.
         for (i, l) in calls.iter().enumerate() {
             let kind = if i % 3 == 0 { " slow " } else { " fast " };
@@ -103,28 +182,16 @@ fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
         ] {
             assert!(stdout.contains(needle), "no '{needle}' in\n{stdout}");
         }
-        let sum = checksum(&stdout);
+        let sum = checksum(stdout);
         assert!(sum.starts_with("0x") && sum.len() == 18, "{sum}");
-        let ckpt = cache.0.join("d2vla").join("tiny-seed0.safetensors");
-        assert!(ckpt.is_file());
-
-        let replayed = work.0.join(format!("out-{backend}.safetensors"));
-        let out = bin()
-            .args(["replay", "--backend", &backend, "--checkpoint"])
-            .arg(&ckpt)
-            .arg("--episode")
-            .arg(&ep)
-            .arg("--out")
-            .arg(&replayed)
-            .output()
-            .unwrap();
-        let (stdout, _) = ok(&out);
+        assert!(cached_checkpoint().is_file());
         assert_eq!(
-            checksum(&stdout),
+            checksum(&rec.replay_stdout),
             sum,
             "{backend}: the replay of the demo's recording differs"
         );
     }
+    let cache = cache();
     // Bad flags and options: one clean line, a failing exit.
     for args in [
         &["demo", "--calls", "0"][..],
@@ -133,7 +200,7 @@ fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
         &["demo", "--backend", "nope"],
     ] {
         let out = bin()
-            .env("XDG_CACHE_HOME", &cache.0)
+            .env("XDG_CACHE_HOME", &cache)
             .args(args)
             .output()
             .unwrap();
@@ -302,19 +369,26 @@ fn stats(preset: &str) -> String {
 /// The demo as a robot of each openpi preset: observation maps in the
 /// preset's keys (uint8 frames the GPU resizes, a robot-unit state), the
 /// prompt tokenized every call, actions back in the robot's units and
-/// dims; every backend runs LIBERO, the first also DROID and ALOHA.
+/// dims; every backend runs LIBERO (d2vla: a slow and a fast call), the
+/// first also DROID and ALOHA (single-frame: the robot's inputs and
+/// outputs do not depend on the mode, and one engine compiles less).
 #[test]
 fn demo_runs_a_robot_of_each_preset() {
     let cache = TempDir::new("robot-cache");
     for (i, backend) in backends().iter().enumerate() {
-        let presets: &[(&str, usize)] = match i {
-            0 => &[("libero", 7), ("droid", 8), ("aloha", 14)],
-            _ => &[("libero", 7)],
+        let presets: &[(&str, usize, &str)] = match i {
+            0 => &[
+                ("libero", 7, "d2vla"),
+                ("droid", 8, "single-frame"),
+                ("aloha", 14, "single-frame"),
+            ],
+            _ => &[("libero", 7, "d2vla")],
         };
-        for &(preset, dims) in presets {
+        for &(preset, dims, mode) in presets {
             let out = bin()
                 .env("XDG_CACHE_HOME", &cache.0)
                 .args(["demo", "--calls", "2", "--backend", backend])
+                .args(["--mode", mode])
                 .args([
                     "--tokenizer",
                     TEST_TOKENIZER,
@@ -394,48 +468,25 @@ fn input_flags_that_do_not_go_together_are_errors() {
 #[test]
 fn replay_takes_a_prompt_and_writes_robot_actions() {
     use d2vla::engine::{NormStats, Policy, PolicyInput, PolicyPreset};
-    let cache = TempDir::new("replay-robot-cache");
     let work = TempDir::new("replay-robot");
     let backend = &backends()[0];
-    let ep = work.0.join("ep.safetensors");
-    let run = |args: &[&str]| {
-        let out = bin()
-            .env("XDG_CACHE_HOME", &cache.0)
-            .args(args)
-            .args(["--backend", backend])
-            .output()
-            .unwrap();
-        ok(&out)
-    };
-    run(&["demo", "--calls", "3", "--record", ep.to_str().unwrap()]);
-    let ckpt = cache.0.join("d2vla/tiny-seed0.safetensors");
-    let (plain, with) = (
-        work.0.join("plain.safetensors"),
-        work.0.join("with.safetensors"),
-    );
-    let replay = [
-        "replay",
-        "--checkpoint",
-        ckpt.to_str().unwrap(),
-        "--episode",
-        ep.to_str().unwrap(),
-        "--out",
-    ];
-    run(&[&replay[..], &[plain.to_str().unwrap()]].concat());
-    run(&[
-        &replay[..],
-        &[
-            with.to_str().unwrap(),
-            "--tokenizer",
-            TEST_TOKENIZER,
-            "--prompt",
-            "stack the cups",
-        ],
-        &["--policy", "libero", "--norm-stats", &stats("libero")],
-    ]
-    .concat());
+    // The demo's recording and its plain replay, shared with the demo test.
+    let rec = recording(backend);
+    let (ep, plain) = (&rec.episode, &rec.replayed);
+    let ckpt = cached_checkpoint();
+    let with = work.0.join("with.safetensors");
+    let out = bin()
+        .args(["replay", "--checkpoint", ckpt.to_str().unwrap()])
+        .args(["--episode", ep.to_str().unwrap()])
+        .args(["--out", with.to_str().unwrap()])
+        .args(["--tokenizer", TEST_TOKENIZER, "--prompt", "stack the cups"])
+        .args(["--policy", "libero", "--norm-stats", &stats("libero")])
+        .args(["--backend", backend])
+        .output()
+        .unwrap();
+    ok(&out);
     let (a, b) = (
-        std::fs::read(&plain).unwrap(),
+        std::fs::read(plain).unwrap(),
         std::fs::read(&with).unwrap(),
     );
     let (a, b) = (
@@ -456,14 +507,14 @@ fn replay_takes_a_prompt_and_writes_robot_actions() {
     assert!(a.tensor("actions_robot").is_err());
     let robot = b.tensor("actions_robot").unwrap();
     let cfg = d2vla::engine::ModelConfig::tiny();
-    assert_eq!(robot.shape(), [3, cfg.action_horizon, 7]);
+    assert_eq!(robot.shape(), [RECORDED_CALLS, cfg.action_horizon, 7]);
     // The policy's output transform of each call's actions and state.
-    let file = d2vla::engine::EpisodeFile::read(&ep).unwrap();
+    let file = d2vla::engine::EpisodeFile::read(ep).unwrap();
     let stats = NormStats::load(std::path::Path::new(&stats("libero"))).unwrap();
     let policy = Policy::new(PolicyPreset::Libero, stats).unwrap();
     let per = cfg.action_horizon * cfg.action_dim;
     let mut want = Vec::new();
-    for call in 0..3 {
+    for call in 0..RECORDED_CALLS {
         let input = PolicyInput {
             frames: Vec::new(),
             camera_available: Vec::new(),
