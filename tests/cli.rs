@@ -485,10 +485,7 @@ fn replay_takes_a_prompt_and_writes_robot_actions() {
         .output()
         .unwrap();
     ok(&out);
-    let (a, b) = (
-        std::fs::read(plain).unwrap(),
-        std::fs::read(&with).unwrap(),
-    );
+    let (a, b) = (std::fs::read(plain).unwrap(), std::fs::read(&with).unwrap());
     let (a, b) = (
         safetensors::SafeTensors::deserialize(&a).unwrap(),
         safetensors::SafeTensors::deserialize(&b).unwrap(),

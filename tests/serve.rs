@@ -15,9 +15,9 @@
 //! `D2VLA_SOAK_CALLS`), is `--ignored`: `cargo test --test serve --
 //! --ignored` (CI runs it).
 
+use std::collections::BTreeMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::collections::BTreeMap;
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
@@ -138,7 +138,7 @@ struct Expected {
 fn expected_alone(name: &str, gpu: &GpuOptions) -> &'static Expected {
     static MADE: Mutex<BTreeMap<String, &'static Expected>> = Mutex::new(BTreeMap::new());
     let mut made = MADE.lock().unwrap_or_else(|p| p.into_inner());
-    *made.entry(name.to_string()).or_insert_with(|| {
+    made.entry(name.to_string()).or_insert_with(|| {
         let all = expected(
             &config(gpu, PolicyPreset::Libero),
             &[eight_scripts(), good_scripts()].concat(),
