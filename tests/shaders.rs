@@ -3,7 +3,8 @@
 //! (Metal), HLSL (DX12) and GLSL ES 3.1 (GL) — the last except for modules
 //! that need subgroups, which are only built where the device has them.
 
-use d2vla::kernels::shaders::{Shader, ALL};
+use d2vla::kernels::all_shaders;
+use d2vla::kernels::shader::Shader;
 use naga::back::{glsl, hlsl, msl, spv};
 use naga::valid::{Capabilities, ValidationFlags, Validator};
 
@@ -109,7 +110,7 @@ fn translate(shader: &Shader) -> Vec<String> {
 #[test]
 fn every_shader_validates_and_translates_to_every_backend() {
     let mut entries = 0;
-    for shader in ALL {
+    for shader in all_shaders() {
         let done = translate(shader);
         assert!(!done.is_empty(), "{} has no entry point", shader.name);
         entries += done.len();
@@ -119,17 +120,26 @@ fn every_shader_validates_and_translates_to_every_backend() {
 
 #[test]
 fn every_wgsl_file_is_embedded() {
-    // A shader file that no module embeds would escape this test.
+    // A shader file that no module embeds would escape this test. Each
+    // family's files lie in `shaders/<family>/`, shared ones in `shaders/common/`.
+    let all = all_shaders();
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
-    for entry in std::fs::read_dir(&dir).unwrap() {
-        let path = entry.unwrap().path();
-        if path.extension().is_some_and(|e| e == "wgsl") {
-            let text = std::fs::read_to_string(&path).unwrap();
-            assert!(
-                ALL.iter().any(|s| s.files.contains(&text.as_str())),
-                "{} is not part of any module in kernels::shaders::ALL",
-                path.display()
-            );
+    let mut seen = 0;
+    for folder in std::fs::read_dir(&dir).unwrap() {
+        let folder = folder.unwrap().path();
+        assert!(folder.is_dir(), "{} lies outside a family folder", folder.display());
+        for entry in std::fs::read_dir(&folder).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "wgsl") {
+                let text = std::fs::read_to_string(&path).unwrap();
+                assert!(
+                    all.iter().any(|s| s.files.contains(&text.as_str())),
+                    "{} is not part of any family's module (kernels::all_shaders)",
+                    path.display()
+                );
+                seen += 1;
+            }
         }
     }
+    assert!(seen >= 55, "only {seen} WGSL files found");
 }

@@ -3,12 +3,9 @@
 //! buffers; and [`Dispatch`], one recorded kernel launch. A pass is a fixed
 //! list of dispatches over buffers that never move, recorded once.
 
-use std::collections::HashMap;
-use std::sync::Mutex;
-
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::shaders::Shader;
+pub use crate::gpu::{Binding, PipelineCache};
 
 /// One kernel launch: pipeline, bindings and grid, ready to record.
 #[derive(Debug)]
@@ -168,137 +165,6 @@ pub fn grid_1d(gpu: &Gpu, groups: u32) -> [u32; 3] {
         [groups, 1, 1]
     } else {
         [max, groups.div_ceil(max), 1]
-    }
-}
-
-/// What a binding of an explicit layout holds.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Binding {
-    Uniform,
-    Read,
-    ReadWrite,
-}
-
-/// Compiled pipelines, built once per (module, entry, constants), and the
-/// shader modules they come from, parsed and validated once per shader.
-#[derive(Default)]
-pub struct PipelineCache {
-    map: Mutex<HashMap<String, wgpu::ComputePipeline>>,
-    modules: Mutex<HashMap<&'static str, wgpu::ShaderModule>>,
-}
-
-impl PipelineCache {
-    /// Pipelines built so far.
-    pub fn built(&self) -> usize {
-        self.map.lock().unwrap_or_else(|p| p.into_inner()).len()
-    }
-
-    /// A pipeline whose bind group layout wgpu derives from what the entry
-    /// point uses once overrides are applied.
-    pub fn get(
-        &self,
-        gpu: &Gpu,
-        shader: &Shader,
-        entry: &str,
-        constants: &[(&str, f64)],
-    ) -> Result<wgpu::ComputePipeline> {
-        self.get_with_layout(gpu, shader, entry, constants, None)
-    }
-
-    /// A pipeline with an explicit layout (bindings 0.. in order), for
-    /// entry points where overrides decide which bindings are read.
-    pub fn get_with_layout(
-        &self,
-        gpu: &Gpu,
-        shader: &Shader,
-        entry: &str,
-        constants: &[(&str, f64)],
-        layout: Option<&[Binding]>,
-    ) -> Result<wgpu::ComputePipeline> {
-        if shader.needs_subgroups && !gpu.features().contains(wgpu::Features::SUBGROUP) {
-            return Err(Error::Invalid {
-                op: "building a pipeline",
-                detail: format!(
-                    "{}::{entry} needs subgroups, which this device lacks",
-                    shader.name
-                ),
-            });
-        }
-        let key = format!("{}::{entry}::{constants:?}::{layout:?}", shader.name);
-        let mut map = self.map.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(p) = map.get(&key) {
-            return Ok(p.clone());
-        }
-        let module = {
-            let mut modules = self.modules.lock().unwrap_or_else(|p| p.into_inner());
-            match modules.get(shader.name) {
-                Some(m) => m.clone(),
-                None => {
-                    let m =
-                        gpu.scoped(&format!("building shader module {}", shader.name), || {
-                            gpu.device()
-                                .create_shader_module(wgpu::ShaderModuleDescriptor {
-                                    label: Some(shader.name),
-                                    source: wgpu::ShaderSource::Wgsl(shader.source().into()),
-                                })
-                        })?;
-                    modules.insert(shader.name, m.clone());
-                    m
-                }
-            }
-        };
-        let pipeline = gpu.scoped(&format!("building pipeline {key}"), || {
-            let pipeline_layout = layout.map(|bindings| {
-                let entries: Vec<_> = bindings
-                    .iter()
-                    .enumerate()
-                    .map(|(i, b)| wgpu::BindGroupLayoutEntry {
-                        binding: i as u32,
-                        visibility: wgpu::ShaderStages::COMPUTE,
-                        ty: wgpu::BindingType::Buffer {
-                            ty: match b {
-                                Binding::Uniform => wgpu::BufferBindingType::Uniform,
-                                Binding::Read => {
-                                    wgpu::BufferBindingType::Storage { read_only: true }
-                                }
-                                Binding::ReadWrite => {
-                                    wgpu::BufferBindingType::Storage { read_only: false }
-                                }
-                            },
-                            has_dynamic_offset: false,
-                            min_binding_size: None,
-                        },
-                        count: None,
-                    })
-                    .collect();
-                let bgl = gpu
-                    .device()
-                    .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                        label: Some(entry),
-                        entries: &entries,
-                    });
-                gpu.device()
-                    .create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                        label: Some(entry),
-                        bind_group_layouts: &[Some(&bgl)],
-                        immediate_size: 0,
-                    })
-            });
-            gpu.device()
-                .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                    label: Some(entry),
-                    layout: pipeline_layout.as_ref(),
-                    module: &module,
-                    entry_point: Some(entry),
-                    compilation_options: wgpu::PipelineCompilationOptions {
-                        constants,
-                        zero_initialize_workgroup_memory: false,
-                    },
-                    cache: None,
-                })
-        })?;
-        map.insert(key, pipeline.clone());
-        Ok(pipeline)
     }
 }
 

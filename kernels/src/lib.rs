@@ -8,7 +8,7 @@
 //!   through naga (names, offsets, sizes, types);
 //! - numbers host and shader share (tile sizes, rows per workgroup,
 //!   epilogue codes, sentinels, array bounds) are Rust constants whose WGSL
-//!   `const`s are generated into the module source ([`shaders`]);
+//!   `const`s are generated into the module source ([`shader`]);
 //! - per-adapter choices (versions, lanes) are made once per device, in
 //!   [`Variants`] (environment overrides listed there), and reach the
 //!   shaders as `override` constants set when pipelines are built;
@@ -31,7 +31,7 @@ pub mod patch;
 pub mod resize;
 pub mod score;
 pub mod select;
-pub mod shaders;
+pub mod shader;
 pub mod slot;
 pub mod softmax;
 pub mod tensor;
@@ -43,6 +43,27 @@ pub use gemm::{Epilogue, GemmVariant};
 pub use gpu::{enumerate_adapters, AdapterSummary, Gpu, GpuOptions};
 pub use slot::{Offset, SlotOffset};
 pub use tensor::{DType, Readback, RowPadding, Tensor};
+
+/// Every WGSL module of every family, for the translation and uniform tests.
+/// Each family declares its own (`<family>::SHADERS`, from `shaders/<family>/`
+/// and the snippets of `shaders/common/` it names).
+pub fn all_shaders() -> Vec<&'static shader::Shader> {
+    [
+        gemm::SHADERS,
+        norm::SHADERS,
+        elementwise::SHADERS,
+        softmax::SHADERS,
+        embed::SHADERS,
+        time::SHADERS,
+        patch::SHADERS,
+        resize::SHADERS,
+        select::SHADERS,
+        score::SHADERS,
+        attention::SHADERS,
+        mha::SHADERS,
+    ]
+    .concat()
+}
 
 /// Every variant choice of one adapter, made once in [`Kernels::new`] from
 /// the adapter and the environment; every dispatch reads it from there.
@@ -215,7 +236,7 @@ impl Kernels {
     }
     pub(crate) fn pipeline(
         &self,
-        shader: &shaders::Shader,
+        shader: &shader::Shader,
         entry: &str,
         constants: &[(&str, f64)],
     ) -> Result<wgpu::ComputePipeline> {
@@ -226,7 +247,7 @@ impl Kernels {
 
     pub(crate) fn pipeline_with_layout(
         &self,
-        shader: &shaders::Shader,
+        shader: &shader::Shader,
         entry: &str,
         constants: &[(&str, f64)],
         layout: &[dispatch::Binding],

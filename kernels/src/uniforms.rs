@@ -8,7 +8,7 @@
 //! description cannot drift from the definition. The WGSL side is the
 //! hand-written `struct Params` of each shader (kept, as the shader's own
 //! documentation). The unit test below parses every module the crate builds
-//! ([`crate::shaders::ALL`]: every version's composition of files) with naga,
+//! ([`crate::all_shaders`]: every version's composition of files) with naga,
 //! finds the struct behind its `var<uniform>`, and requires it to match the
 //! Rust layout: the same non-padding fields, in order, with the same names,
 //! byte offsets, sizes and scalar types, nested structs likewise, and the
@@ -77,7 +77,7 @@ macro_rules! uniform {
 #[cfg(test)]
 mod tests {
     use super::{Field, UniformLayout};
-    use crate::shaders::{self, Shader};
+    use crate::shader::Shader;
     use naga::{ScalarKind, TypeInner};
 
     /// A Rust uniform layout, by value.
@@ -101,46 +101,46 @@ mod tests {
         use crate::*;
         let attention = layout::<attention::Params>();
         vec![
-            (&shaders::GEMM, layout::<gemm::Params>()),
-            (&shaders::GEMM_SG, layout::<gemm::Params>()),
-            (&shaders::GEMM_SPLIT, layout::<gemm::Params>()),
-            (&shaders::GEMM_SG_SPLIT, layout::<gemm::Params>()),
-            (&shaders::NORM, layout::<norm::Params>()),
-            (&shaders::NORM_V4, layout::<norm::Params>()),
-            (&shaders::ELEMENTWISE, layout::<elementwise::Params>()),
-            (&shaders::ELEMENTWISE_V4, layout::<elementwise::Params>()),
-            (&shaders::SOFTMAX, layout::<softmax::Params>()),
-            (&shaders::SOFTMAX_V4, layout::<softmax::Params>()),
-            (&shaders::EMBED, layout::<embed::Params>()),
-            (&shaders::TIME, layout::<time::Params>()),
-            (&shaders::PATCH, layout::<patch::Params>()),
-            (&shaders::RESIZE, layout::<resize::Params>()),
+            (&gemm::GEMM, layout::<gemm::Params>()),
+            (&gemm::GEMM_SG, layout::<gemm::Params>()),
+            (&gemm::GEMM_SPLIT, layout::<gemm::Params>()),
+            (&gemm::GEMM_SG_SPLIT, layout::<gemm::Params>()),
+            (&norm::NORM, layout::<norm::Params>()),
+            (&norm::NORM_V4, layout::<norm::Params>()),
+            (&elementwise::ELEMENTWISE, layout::<elementwise::Params>()),
+            (&elementwise::ELEMENTWISE_V4, layout::<elementwise::Params>()),
+            (&softmax::SOFTMAX, layout::<softmax::Params>()),
+            (&softmax::SOFTMAX_V4, layout::<softmax::Params>()),
+            (&embed::EMBED, layout::<embed::Params>()),
+            (&time::TIME, layout::<time::Params>()),
+            (&patch::PATCH, layout::<patch::Params>()),
+            (&resize::RESIZE, layout::<resize::Params>()),
             (
-                &shaders::RESIZE_SEPARABLE,
+                &resize::RESIZE_SEPARABLE,
                 layout::<resize::SeparableParams>(),
             ),
-            (&shaders::SELECT, layout::<select::Params>()),
-            (&shaders::SCORE, layout::<score::Params>()),
-            (&shaders::ATTENTION, attention.clone()),
-            (&shaders::ATTENTION_STATS, attention.clone()),
-            (&shaders::ATTENTION_SG, attention.clone()),
-            (&shaders::ATTENTION_SG_FREE, attention.clone()),
-            (&shaders::ATTENTION_SG_LANE, attention.clone()),
-            (&shaders::ATTENTION_LANE, attention.clone()),
-            (&shaders::ATTENTION_SG_LANE_WIDE, attention.clone()),
-            (&shaders::ATTENTION_STATS_LANE, attention.clone()),
-            (&shaders::ATTENTION_STATS_LANE_FREE, attention.clone()),
-            (&shaders::ATTENTION_STATS_LANE_WIDE, attention.clone()),
-            (&shaders::ATTENTION_STATS_SG, attention),
+            (&select::SELECT, layout::<select::Params>()),
+            (&score::SCORE, layout::<score::Params>()),
+            (&attention::ATTENTION, attention.clone()),
+            (&attention::ATTENTION_STATS, attention.clone()),
+            (&attention::ATTENTION_SG, attention.clone()),
+            (&attention::ATTENTION_SG_FREE, attention.clone()),
+            (&attention::ATTENTION_SG_LANE, attention.clone()),
+            (&attention::ATTENTION_LANE, attention.clone()),
+            (&attention::ATTENTION_SG_LANE_WIDE, attention.clone()),
+            (&attention::ATTENTION_STATS_LANE, attention.clone()),
+            (&attention::ATTENTION_STATS_LANE_FREE, attention.clone()),
+            (&attention::ATTENTION_STATS_LANE_WIDE, attention.clone()),
+            (&attention::ATTENTION_STATS_SG, attention),
             (
-                &shaders::ATTENTION_STATS_STORED,
+                &attention::ATTENTION_STATS_STORED,
                 layout::<attention::StoredParams>(),
             ),
-            (&shaders::MHA, layout::<mha::Params>()),
-            (&shaders::MHA_V4, layout::<mha::Params>()),
-            (&shaders::MHA_LANE, layout::<mha::Params>()),
-            (&shaders::MHA_LANE_FREE, layout::<mha::Params>()),
-            (&shaders::MHA_LANE_WIDE, layout::<mha::Params>()),
+            (&mha::MHA, layout::<mha::Params>()),
+            (&mha::MHA_V4, layout::<mha::Params>()),
+            (&mha::MHA_LANE, layout::<mha::Params>()),
+            (&mha::MHA_LANE_FREE, layout::<mha::Params>()),
+            (&mha::MHA_LANE_WIDE, layout::<mha::Params>()),
         ]
     }
 
@@ -260,12 +260,12 @@ mod tests {
     fn every_uniform_struct_matches_its_rust_definition() {
         let table = modules();
         let mut names: Vec<_> = table.iter().map(|(s, _)| s.name).collect();
-        let mut all: Vec<_> = shaders::ALL.iter().map(|s| s.name).collect();
+        let mut all: Vec<_> = crate::all_shaders().iter().map(|s| s.name).collect();
         names.sort();
         all.sort();
         assert_eq!(
             names, all,
-            "every module in shaders::ALL needs its Rust uniform here"
+            "every module of crate::all_shaders needs its Rust uniform here"
         );
         let mut errors = Vec::new();
         for (shader, rust) in &table {

@@ -15,9 +15,10 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::Shader;
+use crate::wgsl;
 
 /// The ε of every norm in the `pi05` preset.
 pub const DEFAULT_EPS: f32 = 1e-6;
@@ -179,9 +180,9 @@ fn build(
         .iter()
         .all(|v| v % 4 == 0);
     let (shader, per) = if vec4 {
-        (&shaders::NORM_V4, 4)
+        (&NORM_V4, 4)
     } else {
-        (&shaders::NORM, 1)
+        (&NORM, 1)
     };
     params.width_v = params.width / per;
     params.cond_stride /= per;
@@ -361,54 +362,29 @@ pub fn layer_norm(
 
 // ------------------------------------------------------------- CPU reference
 
-fn inv_rms(row: &[f32], eps: f32) -> f64 {
-    let ms = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>() / row.len() as f64;
-    1.0 / (ms + eps as f64).sqrt()
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// [`rms_norm`] in f64.
-pub fn rms_norm_reference(x: &[f32], w: &[f32], width: usize, eps: f32) -> Vec<f64> {
-    x.chunks(width)
-        .flat_map(|row| {
-            let r = inv_rms(row, eps);
-            row.iter()
-                .zip(w)
-                .map(move |(&v, &wi)| v as f64 * r * (1.0 + wi as f64))
-        })
-        .collect()
-}
+// The WGSL modules of this family (`shaders/norm/`), and the host constants
+// generated into them.
 
-/// [`ada_rms_norm`] in f64, with the condition laid out as [`Condition`] says.
-pub fn ada_rms_norm_reference(
-    x: &[f32],
-    m: &[f32],
-    offset: usize,
-    row_stride: usize,
-    rows_per_cond: usize,
-    width: usize,
-    eps: f32,
-) -> Vec<f64> {
-    x.chunks(width)
-        .enumerate()
-        .flat_map(|(i, row)| {
-            let scale = offset + (i / rows_per_cond) * row_stride;
-            let shift = scale + width;
-            let r = inv_rms(row, eps);
-            (0..width)
-                .map(move |j| row[j] as f64 * r * (1.0 + m[scale + j] as f64) + m[shift + j] as f64)
-        })
-        .collect()
-}
+const ROW_CONSTS: &[(&str, u32)] = &[("MAX_WG", MAX_ROW_LANES)];
 
-/// [`layer_norm`] in f64.
-pub fn layer_norm_reference(x: &[f32], w: &[f32], b: &[f32], width: usize, eps: f32) -> Vec<f64> {
-    x.chunks(width)
-        .flat_map(|row| {
-            let n = row.len() as f64;
-            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / n;
-            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-            let r = 1.0 / (var + eps as f64).sqrt();
-            (0..row.len()).map(move |j| (row[j] as f64 - mean) * r * w[j] as f64 + b[j] as f64)
-        })
-        .collect()
-}
+pub const NORM: Shader = Shader {
+    name: "norm",
+    files: &[wgsl!("norm/norm_f32.wgsl"), wgsl!("norm/norm.wgsl")],
+    needs_subgroups: false,
+    consts: ROW_CONSTS,
+};
+
+pub const NORM_V4: Shader = Shader {
+    name: "norm_v4",
+    files: &[wgsl!("norm/norm_vec4.wgsl"), wgsl!("norm/norm.wgsl")],
+    needs_subgroups: false,
+    consts: ROW_CONSTS,
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&NORM, &NORM_V4];

@@ -31,9 +31,10 @@
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::Shader;
+use crate::wgsl;
 
 /// ρ of SPEC §3.
 pub const DEFAULT_RHO: f32 = 0.2;
@@ -205,7 +206,7 @@ fn ema_dispatch(
 ) -> Result<Dispatch> {
     use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
     let layout = [Uniform, ReadWrite, Read, Read, Read, Read, Read];
-    let pipeline = k.pipeline_with_layout(&shaders::SCORE, entry, &[("WG", WG as f64)], &layout)?;
+    let pipeline = k.pipeline_with_layout(&SCORE, entry, &[("WG", WG as f64)], &layout)?;
     dispatch(
         k.gpu(),
         op,
@@ -325,7 +326,7 @@ pub fn zero_block(k: &Kernels, scores: &Tensor, slots: &Tensor, index: usize) ->
     }
     let mut prm = params(r, l, p, l * p)?;
     prm.index = u32_of(OP, index)?;
-    let pipeline = k.pipeline(&shaders::SCORE, "zero_block", &[("WG", WG as f64)])?;
+    let pipeline = k.pipeline(&SCORE, "zero_block", &[("WG", WG as f64)])?;
     let buffers = [scores.buffer("scores")?, slots.buffer("slots")?];
     dispatch(
         k.gpu(),
@@ -342,7 +343,7 @@ pub fn clear(k: &Kernels, scores: &Tensor) -> Result<Dispatch> {
     const OP: &str = "score clear";
     let (r, l, p) = score_dims(OP, scores)?;
     let prm = params(r, l, p, r * l * p)?;
-    let pipeline = k.pipeline(&shaders::SCORE, "clear", &[("WG", WG as f64)])?;
+    let pipeline = k.pipeline(&SCORE, "clear", &[("WG", WG as f64)])?;
     dispatch(
         k.gpu(),
         OP,
@@ -355,49 +356,20 @@ pub fn clear(k: &Kernels, scores: &Tensor) -> Result<Dispatch> {
 
 // ------------------------------------------------------------- CPU reference
 
-/// [`ema`] on the host in f64: `scores` `[R, L, P]`, `a_sum` `[L, a_stride]`,
-/// `view` the entries (ring slot, position) in order.
-#[allow(clippy::too_many_arguments)]
-pub fn ema_reference(
-    scores: &mut [f32],
-    layers: usize,
-    positions: usize,
-    a_sum: &[f32],
-    a_stride: usize,
-    view: &[(u32, u32)],
-    rho: f32,
-    scale: f32,
-) {
-    let (rho, scale) = (rho as f64, scale as f64);
-    for (i, &(slot, pos)) in view.iter().enumerate() {
-        for l in 0..layers {
-            let at = (slot as usize * layers + l) * positions + pos as usize;
-            let a = a_sum[l * a_stride + i] as f64 * scale;
-            scores[at] = (rho * scores[at] as f64 + (1.0 - rho) * a) as f32;
-        }
-    }
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// [`ema_block`] on the host in f64: ring slot `slot`, valid positions only.
-#[allow(clippy::too_many_arguments)]
-pub fn ema_block_reference(
-    scores: &mut [f32],
-    layers: usize,
-    positions: usize,
-    a_sum: &[f32],
-    a_stride: usize,
-    a_offset: usize,
-    validity: &[u32],
-    slot: usize,
-    rho: f32,
-    scale: f32,
-) {
-    let (rho, scale) = (rho as f64, scale as f64);
-    for j in (0..positions).filter(|&j| validity[slot * positions + j] != 0) {
-        for l in 0..layers {
-            let at = (slot * layers + l) * positions + j;
-            let a = a_sum[l * a_stride + a_offset + j] as f64 * scale;
-            scores[at] = (rho * scores[at] as f64 + (1.0 - rho) * a) as f32;
-        }
-    }
-}
+// The WGSL modules of this family (`shaders/score/`), and the host constants
+// generated into them.
+
+pub const SCORE: Shader = Shader {
+    name: "score",
+    files: &[wgsl!("score/score.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&SCORE];

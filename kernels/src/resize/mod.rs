@@ -54,9 +54,10 @@
 use crate::dispatch::{dispatch_ranges, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::Shader;
+use crate::wgsl;
 
 /// The largest frame side (height or width) and output side accepted.
 pub const MAX_SIDE: usize = 8192;
@@ -373,7 +374,8 @@ impl ResizePlan {
         Some(s..(s + used).min(self.height))
     }
 
-    /// The resized uint8 image `[side, side, 3]` on the host.
+    /// The resized uint8 image `[side, side, 3]` on the host (the reference).
+    #[cfg(any(test, feature = "reference"))]
     fn apply(&self, data: &[u8]) -> Vec<u8> {
         let (side, w) = (self.side, self.width);
         let mut out = vec![0u8; side * side * 3];
@@ -420,32 +422,10 @@ fn scaled(v: u8) -> f32 {
     v as f32 / 255.0 * 2.0 - 1.0
 }
 
-/// The uint8 image openpi's `resize_with_pad` makes of the frame, `[side,
-/// side, 3]`, on the host.
-pub fn reference_u8(data: &[u8], height: usize, width: usize, side: usize) -> Result<Vec<u8>> {
-    let plan = ResizePlan::new(height, width, side)?;
-    check_data(data, height, width)?;
-    Ok(plan.apply(data))
-}
-
-/// What the kernel writes: [`reference_u8`] as f32 CHW `[3, side, side]`
-/// in [-1, 1].
-pub fn reference(data: &[u8], height: usize, width: usize, side: usize) -> Result<Vec<f32>> {
-    let u8s = reference_u8(data, height, width, side)?;
-    Ok(to_chw(&u8s, side))
-}
-
-/// A `[side, side, 3]` uint8 image as the model's f32 CHW `[3, side, side]`.
-pub fn to_chw(image: &[u8], side: usize) -> Vec<f32> {
-    let plane = side * side;
-    let mut out = vec![0.0f32; 3 * plane];
-    for (p, px) in image.chunks_exact(3).enumerate() {
-        for ch in 0..3 {
-            out[ch * plane + p] = scaled(px[ch]);
-        }
-    }
-    out
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
 fn u32_of(v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(OP, format!("size {v} does not fit in u32")))
@@ -695,7 +675,7 @@ fn fused(
 ) -> Result<Vec<Dispatch>> {
     let gpu = k.gpu();
     let (r, c, side) = (&plan.rows, &plan.cols, plan.side);
-    let pipeline = k.pipeline(&shaders::RESIZE, "resize", &[("WG", WG as f64)])?;
+    let pipeline = k.pipeline(&RESIZE, "resize", &[("WG", WG as f64)])?;
     let base = Params {
         side: u32_of(side)?,
         height: u32_of(plan.height)?,
@@ -804,7 +784,7 @@ fn separable(
         dispatches.push(dispatch_ranges(
             gpu,
             OP,
-            k.pipeline(&shaders::RESIZE_SEPARABLE, inner, &consts)?,
+            k.pipeline(&RESIZE_SEPARABLE, inner, &consts)?,
             Some(&params),
             &[
                 frame.as_entire_binding(),
@@ -817,7 +797,7 @@ fn separable(
     dispatches.push(dispatch_ranges(
         gpu,
         OP,
-        k.pipeline(&shaders::RESIZE_SEPARABLE, outer, &consts)?,
+        k.pipeline(&RESIZE_SEPARABLE, outer, &consts)?,
         Some(&params),
         &[
             tables_buf.as_entire_binding(),
@@ -910,6 +890,26 @@ fn bands(gpu: &Gpu, plan: &ResizePlan, frame_size: u64) -> Result<Vec<Band>> {
     }
     Ok(out)
 }
+
+// The WGSL modules of this family (`shaders/resize/`), and the host constants
+// generated into them.
+
+pub const RESIZE: Shader = Shader {
+    name: "resize",
+    files: &[wgsl!("resize/resize.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+pub const RESIZE_SEPARABLE: Shader = Shader {
+    name: "resize_separable",
+    files: &[wgsl!("resize/resize_separable.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&RESIZE, &RESIZE_SEPARABLE];
 
 #[cfg(test)]
 mod tests {

@@ -10,9 +10,10 @@
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::Shader;
+use crate::wgsl;
 
 uniform! {
     pub(crate) struct Params {
@@ -83,9 +84,9 @@ pub fn softmax(
     let in_place = xb == yb;
     let vec4 = cols % 4 == 0;
     let (shader, per) = if vec4 {
-        (&shaders::SOFTMAX_V4, 4)
+        (&SOFTMAX_V4, 4)
     } else {
-        (&shaders::SOFTMAX, 1)
+        (&SOFTMAX, 1)
     };
     let wg = k.variants().row_lanes;
     let constants = [
@@ -157,3 +158,25 @@ pub fn softmax_reference(
     }
     out
 }
+
+// The WGSL modules of this family (`shaders/softmax/`), and the host constants
+// generated into them.
+
+const ROW_CONSTS: &[(&str, u32)] = &[("MAX_WG", crate::norm::MAX_ROW_LANES)];
+
+pub const SOFTMAX: Shader = Shader {
+    name: "softmax",
+    files: &[wgsl!("softmax/softmax_f32.wgsl"), wgsl!("softmax/softmax.wgsl")],
+    needs_subgroups: false,
+    consts: ROW_CONSTS,
+};
+
+pub const SOFTMAX_V4: Shader = Shader {
+    name: "softmax_v4",
+    files: &[wgsl!("softmax/softmax_vec4.wgsl"), wgsl!("softmax/softmax.wgsl")],
+    needs_subgroups: false,
+    consts: ROW_CONSTS,
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&SOFTMAX, &SOFTMAX_V4];

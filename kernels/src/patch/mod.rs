@@ -12,9 +12,10 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gemm::{gemm, Epilogue};
-use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::Shader;
+use crate::wgsl;
 
 const WG: u32 = 64;
 
@@ -120,7 +121,7 @@ pub fn im2col(k: &Kernels, images: &Tensor, patch: usize, patches: &Tensor) -> R
         tokens: u32_of(OP, g.tokens())?,
         _pad: 0,
     };
-    let pipeline = k.pipeline(&shaders::PATCH, "im2col", &[("WG", WG as f64)])?;
+    let pipeline = k.pipeline(&PATCH, "im2col", &[("WG", WG as f64)])?;
     let groups = u32_of(OP, n.div_ceil(WG as usize))?;
     dispatch(
         gpu,
@@ -166,59 +167,20 @@ pub fn patch_embed(
 
 // ------------------------------------------------------------- CPU reference
 
-/// [`im2col`] on the host: exact, the values move unchanged.
-pub fn im2col_reference(images: &[f32], g: PatchGeometry) -> Vec<f32> {
-    let (gh, gw, p) = (g.height / g.patch, g.width / g.patch, g.patch);
-    let mut out = Vec::with_capacity(g.rows() * g.patch_len());
-    for c in 0..g.images {
-        for py in 0..gh {
-            for px in 0..gw {
-                for k in 0..g.channels {
-                    for ky in 0..p {
-                        for kx in 0..p {
-                            let (y, x) = (py * p + ky, px * p + kx);
-                            out.push(images[((c * g.channels + k) * g.height + y) * g.width + x]);
-                        }
-                    }
-                }
-            }
-        }
-    }
-    out
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// The convolution itself, computed directly in f64 (not through patches):
-/// `out[c·T + py·gw + px, o] = bias[o] + Σ_{k,ky,kx} weight[o, k, ky, kx]·
-/// images[c, k, py·p + ky, px·p + kx]`, with `weight` `[width, ch, p, p]`.
-pub fn conv_reference(
-    images: &[f32],
-    g: PatchGeometry,
-    weight: &[f32],
-    bias: Option<&[f32]>,
-    width: usize,
-) -> Vec<f64> {
-    let (gh, gw, p, ch) = (g.height / g.patch, g.width / g.patch, g.patch, g.channels);
-    let mut out = Vec::with_capacity(g.rows() * width);
-    for c in 0..g.images {
-        for py in 0..gh {
-            for px in 0..gw {
-                for o in 0..width {
-                    let mut s = bias.map_or(0.0, |b| b[o] as f64);
-                    for k in 0..ch {
-                        for ky in 0..p {
-                            for kx in 0..p {
-                                let wv = weight[((o * ch + k) * p + ky) * p + kx] as f64;
-                                let iv = images[((c * ch + k) * g.height + py * p + ky) * g.width
-                                    + px * p
-                                    + kx] as f64;
-                                s += wv * iv;
-                            }
-                        }
-                    }
-                    out.push(s);
-                }
-            }
-        }
-    }
-    out
-}
+// The WGSL modules of this family (`shaders/patch/`), and the host constants
+// generated into them.
+
+pub const PATCH: Shader = Shader {
+    name: "patch",
+    files: &[wgsl!("patch/patch.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&PATCH];

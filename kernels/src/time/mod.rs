@@ -12,9 +12,10 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::Shader;
+use crate::wgsl;
 
 /// The shortest period of the `pi05` time embedding.
 pub const MIN_PERIOD: f64 = 4e-3;
@@ -107,7 +108,7 @@ pub fn sinusoid(k: &Kernels, tau: &Tensor, freqs: &Tensor, out: &Tensor) -> Resu
         ));
     }
     let gpu = k.gpu();
-    let pipeline = k.pipeline(&shaders::TIME, "sinusoid", &[("WG", WG as f64)])?;
+    let pipeline = k.pipeline(&TIME, "sinusoid", &[("WG", WG as f64)])?;
     let n = b * half;
     let params = Params {
         n: u32_of(OP, n)?,
@@ -131,22 +132,20 @@ pub fn sinusoid(k: &Kernels, tau: &Tensor, freqs: &Tensor, out: &Tensor) -> Resu
 
 // ------------------------------------------------------------- CPU reference
 
-/// The embedding in f64, as openpi computes it (float64 throughout).
-pub fn sinusoid_reference(
-    tau: &[f32],
-    dim: usize,
-    min_period: f64,
-    max_period: f64,
-) -> Result<Vec<f64>> {
-    let periods = periods(dim, min_period, max_period)?;
-    let mut out = Vec::with_capacity(tau.len() * dim);
-    for &t in tau {
-        let angles: Vec<f64> = periods
-            .iter()
-            .map(|p| 2.0 * std::f64::consts::PI / p * t as f64)
-            .collect();
-        out.extend(angles.iter().map(|a| a.sin()));
-        out.extend(angles.iter().map(|a| a.cos()));
-    }
-    Ok(out)
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
+
+// The WGSL modules of this family (`shaders/time/`), and the host constants
+// generated into them.
+
+pub const TIME: Shader = Shader {
+    name: "time",
+    files: &[wgsl!("time/time.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&TIME];

@@ -17,10 +17,11 @@
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::{common, Shader};
+use crate::wgsl;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum GemmVariant {
@@ -801,8 +802,8 @@ fn gemm_impl(
     // Only the split GEMM binds y2 (binding 9): the plain one stays within
     // WebGPU's default 8 storage buffers per stage.
     let (plain, with_split) = match variant {
-        GemmVariant::Subgroup => (&shaders::GEMM_SG, &shaders::GEMM_SG_SPLIT),
-        _ => (&shaders::GEMM, &shaders::GEMM_SPLIT),
+        GemmVariant::Subgroup => (&GEMM_SG, &GEMM_SG_SPLIT),
+        _ => (&GEMM, &GEMM_SPLIT),
     };
     let shader = if split.is_some() { with_split } else { plain };
     use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
@@ -918,168 +919,83 @@ pub fn geglu_interleave(gate: &[f32], up: &[f32], k: usize) -> Vec<f32> {
 
 // ------------------------------------------------------------- CPU reference
 
-pub fn gelu_tanh(v: f64) -> f64 {
-    let c = (2.0 / std::f64::consts::PI).sqrt();
-    0.5 * v * (1.0 + (c * (v + 0.044715 * v * v * v)).tanh())
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-pub fn silu(v: f64) -> f64 {
-    v / (1.0 + (-v).exp())
-}
+// The WGSL modules of this family (`shaders/gemm/`), and the host constants
+// generated into them.
 
-/// The epilogue as the reference applies it; the gate is a plain slice.
-#[derive(Clone, Copy, Debug)]
-pub enum RefEpilogue<'a> {
-    None,
-    GeluTanh,
-    Silu,
-    Residual,
-    GatedResidual {
-        gate: &'a [f32],
-        offset: usize,
-        row_stride: usize,
-    },
-    GeGlu,
-    /// Row 0 is `row[offset + j]`; the others `a`.
-    FirstRowFrom {
-        row: &'a [f32],
-        offset: usize,
-    },
-}
+const GEMM_CONSTS: &[(&str, u32)] = &[
+    ("EPI_NONE", epilogue_code::NONE),
+    ("EPI_GELU_TANH", epilogue_code::GELU_TANH),
+    ("EPI_SILU", epilogue_code::SILU),
+    ("EPI_RESIDUAL", epilogue_code::RESIDUAL),
+    ("EPI_GATED_RESIDUAL", epilogue_code::GATED_RESIDUAL),
+    ("EPI_GEGLU", epilogue_code::GEGLU),
+    ("EPI_KV_RESIDUAL", epilogue_code::KV_RESIDUAL),
+    ("EPI_FIRST_ROW", epilogue_code::FIRST_ROW),
+    ("TM", TILED.m),
+    ("TN", TILED.n),
+    ("TK", TILED_K),
+    ("SG_ROWS", SG_ROWS),
+];
 
-/// `a[m][n] = Σ_k X[m][k]·W[n][k] + bias[n]` in f64.
-fn pre_activation(x: &[f32], w: &[f32], bias: Option<&[f32]>, k: usize, m: usize, n: usize) -> f64 {
-    let xr = &x[m * k..(m + 1) * k];
-    let wr = &w[n * k..(n + 1) * k];
-    let s: f64 = xr.iter().zip(wr).map(|(&a, &b)| a as f64 * b as f64).sum();
-    s + bias.map_or(0.0, |b| b[n] as f64)
-}
+pub const GEMM: Shader = Shader {
+    name: "gemm",
+    files: &[
+        wgsl!("gemm/gemm.wgsl"),
+        wgsl!("gemm/gemm_nosplit.wgsl"),
+        wgsl!("gemm/kv_residual.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: GEMM_CONSTS,
+};
 
-/// CPU reference for the output entry (row `m`, output column `j`), given
-/// the value `y_old` Y held before (for the residual epilogues).
-#[allow(clippy::too_many_arguments)]
-pub fn reference_entry(
-    x: &[f32],
-    w: &[f32],
-    bias: Option<&[f32]>,
-    k: usize,
-    epilogue: RefEpilogue<'_>,
-    m: usize,
-    j: usize,
-    y_old: f32,
-) -> f64 {
-    apply_epilogue(
-        epilogue,
-        |n| pre_activation(x, w, bias, k, m, n),
-        m,
-        j,
-        y_old,
-    )
-}
+pub const GEMM_SG: Shader = Shader {
+    name: "gemm_sg",
+    files: &[
+        wgsl!("gemm/gemm.wgsl"),
+        wgsl!("gemm/gemm_sg.wgsl"),
+        wgsl!("gemm/gemm_nosplit.wgsl"),
+        wgsl!("gemm/kv_residual.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: GEMM_CONSTS,
+};
 
-/// The epilogue applied to the pre-activations `a(n)` of row `m`, for output column `j`.
-fn apply_epilogue(
-    epilogue: RefEpilogue<'_>,
-    a: impl Fn(usize) -> f64,
-    m: usize,
-    j: usize,
-    y_old: f32,
-) -> f64 {
-    match epilogue {
-        RefEpilogue::None => a(j),
-        RefEpilogue::GeluTanh => gelu_tanh(a(j)),
-        RefEpilogue::Silu => silu(a(j)),
-        RefEpilogue::Residual => y_old as f64 + a(j),
-        RefEpilogue::GatedResidual {
-            gate,
-            offset,
-            row_stride,
-        } => y_old as f64 + gate[offset + m * row_stride + j] as f64 * a(j),
-        RefEpilogue::GeGlu => gelu_tanh(a(2 * j)) * a(2 * j + 1),
-        RefEpilogue::FirstRowFrom { row, offset } if m == 0 => row[offset + j] as f64,
-        RefEpilogue::FirstRowFrom { .. } => a(j),
-    }
-}
+/// The GEMM with a split output (a joined Q|K|V projection): one storage
+/// binding more than the plain modules.
+pub const GEMM_SPLIT: Shader = Shader {
+    name: "gemm_split",
+    files: &[
+        wgsl!("gemm/gemm.wgsl"),
+        wgsl!("gemm/gemm_split.wgsl"),
+        wgsl!("gemm/kv_residual.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: GEMM_CONSTS,
+};
 
-/// CPU reference for the whole GEMM: `y` holds the old Y on entry
-/// (`[M, N]`, or `[M, N/2]` for GeGLU) and the result on return.
-#[allow(clippy::too_many_arguments)]
-pub fn reference(
-    x: &[f32],
-    w: &[f32],
-    bias: Option<&[f32]>,
-    m: usize,
-    n: usize,
-    k: usize,
-    epilogue: RefEpilogue<'_>,
-    y: &mut [f32],
-) {
-    reference_with(m, n, epilogue, y, |mi, ni| {
-        pre_activation(x, w, bias, k, mi, ni)
-    });
-}
+pub const GEMM_SG_SPLIT: Shader = Shader {
+    name: "gemm_sg_split",
+    files: &[
+        wgsl!("gemm/gemm.wgsl"),
+        wgsl!("gemm/gemm_sg.wgsl"),
+        wgsl!("gemm/gemm_split.wgsl"),
+        wgsl!("gemm/kv_residual.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: GEMM_CONSTS,
+};
 
-/// Y from the pre-activations `a(m, n)` through the epilogue.
-fn reference_with(
-    m: usize,
-    n: usize,
-    epilogue: RefEpilogue<'_>,
-    y: &mut [f32],
-    a: impl Fn(usize, usize) -> f64,
-) {
-    let n_out = if matches!(epilogue, RefEpilogue::GeGlu) {
-        n / 2
-    } else {
-        n
-    };
-    for mi in 0..m {
-        for j in 0..n_out {
-            let i = mi * n_out + j;
-            y[i] = apply_epilogue(epilogue, |ni| a(mi, ni), mi, j, y[i]) as f32;
-        }
-    }
-}
-
-/// [`RowNorm`] as the reference applies it: the gain from its offset
-/// (`[K]`), the bias from its offset (`[N]`).
-#[derive(Clone, Copy, Debug)]
-pub struct RefNorm<'a> {
-    pub gain: &'a [f32],
-    pub eps: f32,
-    pub bias: Option<&'a [f32]>,
-}
-
-/// CPU reference for [`gemm_normed`]: each row normalized in f64
-/// (`x·r·(1 + gain)`, as `norm::rms_norm_reference`), then the GEMM in f64.
-#[allow(clippy::too_many_arguments)]
-pub fn reference_normed(
-    x: &[f32],
-    norm: RefNorm<'_>,
-    w: &[f32],
-    m: usize,
-    n: usize,
-    k: usize,
-    epilogue: RefEpilogue<'_>,
-    y: &mut [f32],
-) {
-    let xn: Vec<Vec<f64>> = x
-        .chunks(k)
-        .take(m)
-        .map(|row| {
-            let ss: f64 = row.iter().map(|&v| v as f64 * v as f64).sum();
-            let r = 1.0 / (ss / k as f64 + norm.eps as f64).sqrt();
-            row.iter()
-                .zip(norm.gain)
-                .map(|(&v, &g)| v as f64 * r * (1.0 + g as f64))
-                .collect()
-        })
-        .collect();
-    reference_with(m, n, epilogue, y, |mi, ni| {
-        let wr = &w[ni * k..(ni + 1) * k];
-        let s: f64 = xn[mi].iter().zip(wr).map(|(a, &b)| a * b as f64).sum();
-        s + norm.bias.map_or(0.0, |b| b[ni] as f64)
-    });
-}
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&GEMM, &GEMM_SG, &GEMM_SPLIT, &GEMM_SG_SPLIT];
 
 #[cfg(test)]
 mod tests {

@@ -13,9 +13,10 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::shaders;
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::Shader;
+use crate::wgsl;
 
 /// Lanes per token, striding over its row.
 const WG: u32 = 64;
@@ -141,7 +142,7 @@ pub fn embed(
     let words = table.dtype().words(width);
     let bf16 = table.dtype() == DType::BF16;
     let pipeline = k.pipeline(
-        &shaders::EMBED,
+        &EMBED,
         "embed",
         &[("WG", WG as f64), ("TABLE_BF16", bf16 as u32 as f64)],
     )?;
@@ -178,20 +179,20 @@ pub fn embed(
 
 // ------------------------------------------------------------- CPU reference
 
-/// [`embed`] in f64 over a table of `width`-wide rows (the values the GPU
-/// holds: round bf16 tables first); ids ≥ V give zero rows.
-pub fn embed_reference(ids: &[u32], table: &[f32], width: usize, scale: f32) -> Vec<f64> {
-    let vocab = table.len() / width.max(1);
-    ids.iter()
-        .flat_map(|&id| {
-            let id = id as usize;
-            (0..width).map(move |e| {
-                if id < vocab {
-                    scale as f64 * table[id * width + e] as f64
-                } else {
-                    0.0
-                }
-            })
-        })
-        .collect()
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
+
+// The WGSL modules of this family (`shaders/embed/`), and the host constants
+// generated into them.
+
+pub const EMBED: Shader = Shader {
+    name: "embed",
+    files: &[wgsl!("embed/embed.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&EMBED];

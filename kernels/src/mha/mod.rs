@@ -40,10 +40,11 @@
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{rows_and_len, DType, Tensor};
 use crate::Kernels;
+use crate::shader::{common, Shader};
+use crate::wgsl;
 
 /// One attention call. Offsets and strides count elements; each offset may
 /// be a ring slot read per call ([`Offset::Slot`]).
@@ -435,7 +436,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             slots.constant(),
         ];
         (
-            k.pipeline(&shaders::MHA_LANE_WIDE, "mha_lane_wide", &constants)?,
+            k.pipeline(&MHA_LANE_WIDE, "mha_lane_wide", &constants)?,
             lane_grid()?,
         )
     } else if lane {
@@ -445,16 +446,16 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             slots.constant(),
         ];
         let shader = if tiling.subgroups {
-            &shaders::MHA_LANE
+            &MHA_LANE
         } else {
-            &shaders::MHA_LANE_FREE
+            &MHA_LANE_FREE
         };
         (k.pipeline(shader, "mha_lane", &constants)?, lane_grid()?)
     } else {
         let shader = if t.vec4 {
-            &shaders::MHA_V4
+            &MHA_V4
         } else {
-            &shaders::MHA
+            &MHA
         };
         let constants = [
             ("WG", t.lanes as f64),
@@ -491,64 +492,85 @@ pub fn flops(segments: usize, nq: usize, nk: usize, heads: usize, head_dim: usiz
 
 // ------------------------------------------------------------- CPU reference
 
-/// Host copies of a call's inputs, laid out as [`MhaArgs`] says.
-pub struct RefArgs<'a> {
-    pub q: &'a [f32],
-    pub q_offset: usize,
-    pub q_stride: usize,
-    pub k: &'a [f32],
-    pub k_offset: usize,
-    pub k_stride: usize,
-    pub v: &'a [f32],
-    pub v_offset: usize,
-    pub v_stride: usize,
-    pub key_valid: Option<&'a [u32]>,
-    pub segments: usize,
-    pub nq: usize,
-    pub nk: usize,
-    pub heads: usize,
-    pub head_dim: usize,
-    pub scale: f32,
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// [`mha`] in f64, every score explicit: a dense `[segments·nq, heads·head_dim]`
-/// output (zero rows for queries without a valid key).
-pub fn reference<'a>(a: &RefArgs<'a>) -> Vec<f64> {
-    let (dh, width) = (a.head_dim, a.heads * a.head_dim);
-    let mut out = vec![0.0; a.segments * a.nq * width];
-    for s in 0..a.segments {
-        let valid: Vec<usize> = (0..a.nk)
-            .filter(|&j| a.key_valid.is_none_or(|m| m[s * a.nk + j] != 0))
-            .collect();
-        for i in 0..a.nq {
-            let row = s * a.nq + i;
-            for h in 0..a.heads {
-                let q = &a.q[a.q_offset + row * a.q_stride + h * dh..][..dh];
-                let key = |t: &'a [f32], off: usize, stride: usize, j: usize| {
-                    &t[off + (s * a.nk + j) * stride + h * dh..][..dh]
-                };
-                let z: Vec<f64> = valid
-                    .iter()
-                    .map(|&j| {
-                        let kj = key(a.k, a.k_offset, a.k_stride, j);
-                        a.scale as f64
-                            * q.iter()
-                                .zip(kj)
-                                .map(|(&x, &y)| x as f64 * y as f64)
-                                .sum::<f64>()
-                    })
-                    .collect();
-                let max = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let sum: f64 = z.iter().map(|&x| (x - max).exp()).sum();
-                let o = &mut out[row * width + h * dh..][..dh];
-                for (&j, &zj) in valid.iter().zip(&z) {
-                    let p = (zj - max).exp() / sum;
-                    for (od, &vd) in o.iter_mut().zip(key(a.v, a.v_offset, a.v_stride, j)) {
-                        *od += p * vd as f64;
-                    }
-                }
-            }
-        }
-    }
-    out
-}
+// The WGSL modules of this family (`shaders/mha/`), and the host constants
+// generated into them.
+
+const MHA_CONSTS: &[(&str, u32)] = &[
+    ("MAX_BR", MAX_ROWS as u32),
+    ("MAX_BK", MAX_KEYS as u32),
+    ("MAX_TILE", MAX_TILE as u32),
+];
+
+pub const MHA: Shader = Shader {
+    name: "mha",
+    files: &[wgsl!("mha/mha_f32.wgsl"), wgsl!("mha/mha.wgsl"), common::SLOT],
+    needs_subgroups: false,
+    consts: MHA_CONSTS,
+};
+
+pub const MHA_V4: Shader = Shader {
+    name: "mha_v4",
+    files: &[
+        wgsl!("mha/mha_vec4.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: MHA_CONSTS,
+};
+
+pub const MHA_LANE: Shader = Shader {
+    name: "mha_lane",
+    files: &[
+        wgsl!("mha/mha_vec4.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        wgsl!("mha/mha_lane.wgsl"),
+        wgsl!("mha/mha_lane_sg.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: MHA_CONSTS,
+};
+
+/// `MHA_LANE` without subgroups (every lane loads every key of a tile), for
+/// CPU adapters that have none: head dims up to 32.
+pub const MHA_LANE_FREE: Shader = Shader {
+    name: "mha_lane_free",
+    files: &[
+        wgsl!("mha/mha_vec4.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::LANE_SOFTMAX,
+        wgsl!("mha/mha_lane.wgsl"),
+        wgsl!("mha/mha_lane_free.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: MHA_CONSTS,
+};
+
+/// `MHA_LANE` for head dims over 32 (up to 256): the head walked a vec4 at a
+/// time, the outputs kept in `out`.
+pub const MHA_LANE_WIDE: Shader = Shader {
+    name: "mha_lane_wide",
+    files: &[
+        wgsl!("mha/mha_vec4.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        common::LANE_WIDE,
+        wgsl!("mha/mha_lane_wide.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: MHA_CONSTS,
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&MHA, &MHA_V4, &MHA_LANE, &MHA_LANE_FREE, &MHA_LANE_WIDE];

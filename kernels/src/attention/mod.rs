@@ -49,10 +49,11 @@
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::{common, Shader};
+use crate::wgsl;
 
 /// Which shader version runs the attention and its statistics.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -111,21 +112,21 @@ fn runs_lane_wide(variant: AttentionVariant, head_dim: usize) -> bool {
 
 /// The lane module and entry for a head dim (at most
 /// [`LANE_WIDE_MAX_HEAD_DIM`]).
-fn lane_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str) {
+fn lane_shader(head_dim: usize) -> (&'static Shader, &'static str) {
     if head_dim <= LANE_MAX_HEAD_DIM {
-        (&shaders::ATTENTION_SG_LANE, "attention_sg_lane")
+        (&ATTENTION_SG_LANE, "attention_sg_lane")
     } else {
-        (&shaders::ATTENTION_SG_LANE_WIDE, "attention_sg_lane_wide")
+        (&ATTENTION_SG_LANE_WIDE, "attention_sg_lane_wide")
     }
 }
 
 /// The lane statistics module and entry for a head dim (at most
 /// [`LANE_WIDE_MAX_HEAD_DIM`]).
-fn lane_stats_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str) {
+fn lane_stats_shader(head_dim: usize) -> (&'static Shader, &'static str) {
     if head_dim <= LANE_MAX_HEAD_DIM {
-        (&shaders::ATTENTION_STATS_LANE, "attention_stats_lane")
+        (&ATTENTION_STATS_LANE, "attention_stats_lane")
     } else {
-        (&shaders::ATTENTION_STATS_LANE_WIDE, "attention_stats_lane")
+        (&ATTENTION_STATS_LANE_WIDE, "attention_stats_lane")
     }
 }
 
@@ -606,11 +607,11 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let pv = |group: u32| [slots.constant(), ("PV_GROUP", group as f64)];
     let (pipeline, rows_per_wg) = match variant {
         AttentionVariant::Subgroup => (
-            k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &pv(8))?,
+            k.pipeline(&ATTENTION_SG, "attention_sg", &pv(8))?,
             SUBGROUP_ROWS,
         ),
         AttentionVariant::SubgroupFree if a.head_dim <= FREE_MAX_HEAD_DIM => (
-            k.pipeline(&shaders::ATTENTION_SG_FREE, "attention_sg_free", &constants)?,
+            k.pipeline(&ATTENTION_SG_FREE, "attention_sg_free", &constants)?,
             SUBGROUP_ROWS,
         ),
         AttentionVariant::SubgroupLane if a.head_dim <= LANE_WIDE_MAX_HEAD_DIM => {
@@ -628,7 +629,7 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         | AttentionVariant::SubgroupFree
         | AttentionVariant::SubgroupLane => (
             k.pipeline(
-                &shaders::ATTENTION_SG,
+                &ATTENTION_SG,
                 "attention_sg",
                 &pv(pv_group(a.head_dim)),
             )?,
@@ -636,14 +637,14 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         ),
         AttentionVariant::Lane if a.head_dim <= LANE_MAX_HEAD_DIM => (
             k.pipeline(
-                &shaders::ATTENTION_LANE,
+                &ATTENTION_LANE,
                 "attention_lane",
                 &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
             )?,
             LANE_ROWS,
         ),
         AttentionVariant::Lane | AttentionVariant::Portable => (
-            k.pipeline(&shaders::ATTENTION, "attention", &constants)?,
+            k.pipeline(&ATTENTION, "attention", &constants)?,
             PORTABLE_ROWS,
         ),
     };
@@ -720,7 +721,7 @@ pub fn attention_stats(
             params.view_tiles = u32_of(view_tiles)?;
             (
                 k.pipeline(
-                    &shaders::ATTENTION_STATS_SG,
+                    &ATTENTION_STATS_SG,
                     "attention_stats_sg",
                     &constants,
                 )?,
@@ -733,7 +734,7 @@ pub fn attention_stats(
             params.view_tiles = u32_of(view_tiles)?;
             (
                 k.pipeline(
-                    &shaders::ATTENTION_STATS_LANE_FREE,
+                    &ATTENTION_STATS_LANE_FREE,
                     "attention_stats_lane",
                     &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
                 )?,
@@ -741,7 +742,7 @@ pub fn attention_stats(
             )
         }
         AttentionVariant::Lane | AttentionVariant::Portable => (
-            k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &constants)?,
+            k.pipeline(&ATTENTION_STATS, "attention_stats", &constants)?,
             keys.div_ceil(tile),
         ),
     };
@@ -775,7 +776,7 @@ fn stats_stored(
         _pad0: 0,
     };
     let pipeline = k.pipeline(
-        &shaders::ATTENTION_STATS_STORED,
+        &ATTENTION_STATS_STORED,
         "attention_stats_stored",
         &[],
     )?;
@@ -815,133 +816,204 @@ pub fn flops(nq: usize, nh: usize, dh: usize, keys: usize) -> f64 {
 
 // ------------------------------------------------------------- CPU reference
 
-/// Host copies of an attention call's inputs, for the reference.
-pub struct RefInputs<'a> {
-    /// `[nq, nh, dh]`
-    pub q: &'a [f32],
-    /// Ring K and V, `[slots, P, nkv, dh]` each.
-    pub ring_k: &'a [f32],
-    pub ring_v: &'a [f32],
-    pub positions: usize,
-    /// Own K and V, `[nq, nkv, dh]` each.
-    pub own_k: &'a [f32],
-    pub own_v: &'a [f32],
-    pub own_valid: &'a [bool],
-    /// `(slot, token)` entries in view order.
-    pub view: &'a [(usize, usize)],
-    pub heads: usize,
-    pub kv_heads: usize,
-    pub head_dim: usize,
-    pub theta: f64,
-    pub state_first: bool,
-    /// Evaluate only these queries (the others' outputs stay 0 and their
-    /// probabilities are left out of `a_sum`); all queries when `None`.
-    pub only_queries: Option<&'a [usize]>,
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// What the reference computes: output `[nq, nh, dh]`, lse `[nq, nh]` and
-/// the per-key probability sums (view entries, then own tokens).
-pub struct RefOutput {
-    pub out: Vec<f64>,
-    pub lse: Vec<f64>,
-    pub a_sum: Vec<f64>,
-}
+// The WGSL modules of this family (`shaders/attention/`), and the host constants
+// generated into them.
 
-fn rope_f64(x: &[f32], pos: usize, theta: f64) -> Vec<f64> {
-    let dh = x.len();
-    let half = dh / 2;
-    let mut out = vec![0.0; dh];
-    for i in 0..half {
-        let a = pos as f64 * theta.powf(-2.0 * i as f64 / dh as f64);
-        let (s, c) = a.sin_cos();
-        let (x1, x2) = (x[i] as f64, x[i + half] as f64);
-        out[i] = x1 * c - x2 * s;
-        out[i + half] = x2 * c + x1 * s;
-    }
-    out
-}
+const ATTENTION_CONSTS: &[(&str, u32)] = &[
+    ("INVALID", INVALID),
+    ("BR", PORTABLE_ROWS),
+    ("BK", KEY_TILE),
+    ("SR", SUBGROUP_ROWS),
+    ("SK", KEY_TILE),
+];
 
-/// Dense masked attention, built explicitly: every (query, key) score, the
-/// visibility mask of SPEC §2, softmax over the visible keys.
-pub fn reference(r: &RefInputs<'_>) -> RefOutput {
-    let (nh, nkv, dh) = (r.heads, r.kv_heads, r.head_dim);
-    let nq = r.own_valid.len();
-    let g = nh / nkv;
-    let n_view = r.view.len();
-    let ranks = own_ranks(r.own_valid);
-    // Keys: (is_own, index, position), valid only.
-    let mut keys: Vec<(bool, usize, usize)> = r
-        .view
-        .iter()
-        .enumerate()
-        .map(|(i, _)| (false, i, i))
-        .collect();
-    for (j, &rank) in ranks.iter().enumerate().take(nq) {
-        if rank != INVALID {
-            keys.push((true, j, n_view + rank as usize));
-        }
-    }
-    let kvec = |own: bool, idx: usize, kvh: usize, v: bool| -> &[f32] {
-        let (base, src) = if own {
-            ((idx * nkv + kvh) * dh, if v { r.own_v } else { r.own_k })
-        } else {
-            let (slot, tok) = r.view[idx];
-            (
-                ((slot * r.positions + tok) * nkv + kvh) * dh,
-                if v { r.ring_v } else { r.ring_k },
-            )
-        };
-        &src[base..base + dh]
-    };
-    let mut out = vec![0.0; nq * nh * dh];
-    let mut lse = vec![f64::NEG_INFINITY; nq * nh];
-    let mut a_sum = vec![0.0; n_view + nq];
-    let scale = 1.0 / (dh as f64).sqrt();
-    for qi in 0..nq {
-        if ranks[qi] == INVALID || r.only_queries.is_some_and(|o| !o.contains(&qi)) {
-            continue;
-        }
-        let qpos = n_view + ranks[qi] as usize;
-        for h in 0..nh {
-            let kvh = h / g;
-            let qv = rope_f64(
-                &r.q[(qi * nh + h) * dh..(qi * nh + h + 1) * dh],
-                qpos,
-                r.theta,
-            );
-            let mut scores = Vec::with_capacity(keys.len());
-            for &(own, idx, pos) in &keys {
-                // The state token (own 0 in D²-VLA mode) sees only itself among own tokens.
-                let visible = !(own && r.state_first && qi == 0 && idx != 0);
-                if !visible {
-                    scores.push(None);
-                    continue;
-                }
-                let kv = rope_f64(kvec(own, idx, kvh, false), pos, r.theta);
-                let s: f64 = qv.iter().zip(&kv).map(|(a, b)| a * b).sum::<f64>() * scale;
-                scores.push(Some(s));
-            }
-            let m = scores
-                .iter()
-                .flatten()
-                .cloned()
-                .fold(f64::NEG_INFINITY, f64::max);
-            let l: f64 = scores.iter().flatten().map(|s| (s - m).exp()).sum();
-            lse[qi * nh + h] = m + l.ln();
-            for (&(own, idx, _), s) in keys.iter().zip(&scores) {
-                if let Some(s) = s {
-                    let p = (s - m).exp() / l;
-                    a_sum[if own { n_view + idx } else { idx }] += p;
-                    let v = kvec(own, idx, kvh, true);
-                    for d in 0..dh {
-                        out[(qi * nh + h) * dh + d] += p * v[d] as f64;
-                    }
-                }
-            }
-        }
-    }
-    RefOutput { out, lse, a_sum }
-}
+pub const ATTENTION: Shader = Shader {
+    name: "attention",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: ATTENTION_CONSTS,
+};
+
+pub const ATTENTION_STATS: Shader = Shader {
+    name: "attention_stats",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention_stats.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: ATTENTION_CONSTS,
+};
+
+pub const ATTENTION_SG: Shader = Shader {
+    name: "attention_sg",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention_sg.wgsl"),
+        wgsl!("attention/attention_sg_main.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+
+pub const ATTENTION_SG_FREE: Shader = Shader {
+    name: "attention_sg_free",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention_sg.wgsl"),
+        wgsl!("attention/attention_sg_free.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+
+pub const ATTENTION_SG_LANE: Shader = Shader {
+    name: "attention_sg_lane",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention_sg.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        wgsl!("attention/attention_lane_key.wgsl"),
+        wgsl!("attention/attention_lane_core.wgsl"),
+        wgsl!("attention/attention_lane_bcast.wgsl"),
+        wgsl!("attention/attention_lane_rows.wgsl"),
+        wgsl!("attention/attention_sg_lane.wgsl"),
+        wgsl!("attention/attention_lane_core_out.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+
+/// `ATTENTION_SG_LANE` without subgroups (every lane loads every key), for
+/// CPU adapters that have none: head dims up to 32.
+pub const ATTENTION_LANE: Shader = Shader {
+    name: "attention_lane",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        common::LANE_SOFTMAX,
+        wgsl!("attention/attention_lane_key.wgsl"),
+        wgsl!("attention/attention_lane_core.wgsl"),
+        wgsl!("attention/attention_lane_rows.wgsl"),
+        wgsl!("attention/attention_lane.wgsl"),
+        wgsl!("attention/attention_lane_core_out.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: ATTENTION_CONSTS,
+};
+
+/// `ATTENTION_SG_LANE` for head dims over 32 (up to 256): the head walked a
+/// vec4 at a time.
+pub const ATTENTION_SG_LANE_WIDE: Shader = Shader {
+    name: "attention_sg_lane_wide",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention_sg.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        wgsl!("attention/attention_lane_key.wgsl"),
+        wgsl!("attention/attention_lane_wide_core.wgsl"),
+        common::LANE_WIDE,
+        wgsl!("attention/attention_sg_lane_wide.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+
+pub const ATTENTION_STATS_LANE: Shader = Shader {
+    name: "attention_stats_lane",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention_sg.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        wgsl!("attention/attention_lane_key.wgsl"),
+        wgsl!("attention/attention_lane_core.wgsl"),
+        wgsl!("attention/attention_lane_bcast.wgsl"),
+        wgsl!("attention/attention_lane_stats_keys.wgsl"),
+        wgsl!("attention/attention_sg_lane_stats.wgsl"),
+        wgsl!("attention/attention_lane_stats_body.wgsl"),
+        wgsl!("attention/attention_sg_lane_stats_entry.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+
+/// `ATTENTION_STATS_LANE` without subgroups (every lane loads every row),
+/// for CPU adapters that have none: head dims up to 32.
+pub const ATTENTION_STATS_LANE_FREE: Shader = Shader {
+    name: "attention_stats_lane_free",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        common::LANE_SOFTMAX,
+        wgsl!("attention/attention_lane_key.wgsl"),
+        wgsl!("attention/attention_lane_core.wgsl"),
+        wgsl!("attention/attention_lane_stats_keys.wgsl"),
+        wgsl!("attention/attention_lane_stats.wgsl"),
+        wgsl!("attention/attention_lane_stats_body.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: ATTENTION_CONSTS,
+};
+
+/// The statistics from the scores `ATTENTION_SG_LANE_WIDE` stored (no
+/// scores computed again); its own small uniform, no subgroups.
+pub const ATTENTION_STATS_STORED: Shader = Shader {
+    name: "attention_stats_stored",
+    files: &[wgsl!("attention/attention_stats_stored.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+/// `ATTENTION_STATS_LANE` for head dims over 32 (up to 256).
+pub const ATTENTION_STATS_LANE_WIDE: Shader = Shader {
+    name: "attention_stats_lane_wide",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention_sg.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        wgsl!("attention/attention_lane_key.wgsl"),
+        wgsl!("attention/attention_lane_wide_core.wgsl"),
+        wgsl!("attention/attention_sg_lane_wide_stats.wgsl"),
+        wgsl!("attention/attention_lane_stats_body.wgsl"),
+        wgsl!("attention/attention_sg_lane_stats_entry.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+
+pub const ATTENTION_STATS_SG: Shader = Shader {
+    name: "attention_stats_sg",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        wgsl!("attention/attention_sg.wgsl"),
+        wgsl!("attention/attention_sg_stats.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: ATTENTION_CONSTS,
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&ATTENTION, &ATTENTION_STATS, &ATTENTION_SG, &ATTENTION_SG_FREE, &ATTENTION_SG_LANE, &ATTENTION_LANE, &ATTENTION_SG_LANE_WIDE, &ATTENTION_STATS_LANE, &ATTENTION_STATS_LANE_FREE, &ATTENTION_STATS_STORED, &ATTENTION_STATS_LANE_WIDE, &ATTENTION_STATS_SG];
 
 #[cfg(test)]
 mod tests {

@@ -11,10 +11,11 @@
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
+use crate::shader::{common, Shader};
+use crate::wgsl;
 
 uniform! {
     pub(crate) struct Params {
@@ -91,9 +92,9 @@ fn build(
     let gpu = k.gpu();
     let vec4 = n % 4 == 0 && src_off.is_multiple_of(4) && dst_off.is_multiple_of(4);
     let (shader, per) = if vec4 {
-        (&shaders::ELEMENTWISE_V4, 4)
+        (&ELEMENTWISE_V4, 4)
     } else {
-        (&shaders::ELEMENTWISE, 1)
+        (&ELEMENTWISE, 1)
     };
     let mut slots = SlotTable::default();
     let params = Params {
@@ -263,26 +264,35 @@ fn copy_impl(
 
 // ------------------------------------------------------------- CPU reference
 
-/// [`add`] in f64.
-pub fn add_reference(a: &[f32], b: &[f32]) -> Vec<f64> {
-    a.iter()
-        .zip(b)
-        .map(|(&x, &y)| x as f64 + y as f64)
-        .collect()
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// [`scaled_copy`] in f64: `dst` as it is after the copy.
-pub fn copy_reference(
-    src: &[f32],
-    src_offset: usize,
-    dst: &[f32],
-    dst_offset: usize,
-    n: usize,
-    scale: f32,
-) -> Vec<f64> {
-    let mut out: Vec<f64> = dst.iter().map(|&v| v as f64).collect();
-    for i in 0..n {
-        out[dst_offset + i] = scale as f64 * src[src_offset + i] as f64;
-    }
-    out
-}
+// The WGSL modules of this family (`shaders/elementwise/`), and the host constants
+// generated into them.
+
+pub const ELEMENTWISE: Shader = Shader {
+    name: "elementwise",
+    files: &[
+        wgsl!("elementwise/elementwise_f32.wgsl"),
+        wgsl!("elementwise/elementwise.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+pub const ELEMENTWISE_V4: Shader = Shader {
+    name: "elementwise_v4",
+    files: &[
+        wgsl!("elementwise/elementwise_vec4.wgsl"),
+        wgsl!("elementwise/elementwise.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&ELEMENTWISE, &ELEMENTWISE_V4];
