@@ -882,14 +882,15 @@ fn gemm_at_pi05_shapes() {
 /// for f32 weights, 16 × 16 outputs a lane in the register-blocked one
 /// (`gemm_rb16`, else 8 × 8: `gemm_rb`). Here only the `pi05` shapes reach
 /// them. Run every other test of this file again with the wide blocks for
-/// every part (`D2VLA_GEMM_COLS=8`, `D2VLA_GEMM_BLOCK=16`): odd sizes, every
+/// every part (`D2VLA_KERNELS=gemm=rb16,gemm=sg8`): odd sizes, every
 /// epilogue, the norms, the split, bf16. In a child process, because the
 /// choice is read from the environment; on the backends that run the
 /// subgroup GEMM (lavapipe, where the register-blocked one runs too), all
 /// of them where none does.
 #[test]
 fn wide_lane_blocks() {
-    let names: Vec<String> = {
+    // The last `gemm=` entry is the version the tests' default kernels run.
+    let (names, spec): (Vec<String>, _) = {
         let all = backends();
         let sg: Vec<String> = all
             .iter()
@@ -897,16 +898,18 @@ fn wide_lane_blocks() {
             .map(|b| b.key.clone())
             .collect();
         match sg.is_empty() {
-            true => all.iter().map(|b| b.key.clone()).collect(),
-            false => sg,
+            true => (
+                all.iter().map(|b| b.key.clone()).collect(),
+                "gemm=sg8,gemm=rb16",
+            ),
+            false => (sg, "gemm=rb16,gemm=sg8"),
         }
     };
     let names = names.join(",");
     common::rerun_with(
         "the wide lane blocks",
         &[
-            ("D2VLA_GEMM_COLS", "8"),
-            ("D2VLA_GEMM_BLOCK", "16"),
+            ("D2VLA_KERNELS", spec),
             ("D2VLA_TEST_BACKENDS", &names),
         ],
         &[

@@ -582,19 +582,17 @@ fn mha_rejects_bad_arguments() {
 /// process, because the choice is read from the environment): 32 queries ×
 /// 16 keys with at most 8 lanes (so every head wider than 16 units is split into
 /// d-slices), 16 × 32, and 32 × 32 with at most 24 lanes; all of them with
-/// the tiled version (`D2VLA_MHA=tiled`), which lavapipe would otherwise
+/// the tiled version (`D2VLA_KERNELS=mha=tiled,…`), which lavapipe would otherwise
 /// leave for the lane version at head dims ≤ 32.
 #[test]
 fn other_tile_sizes() {
     for (rows, keys, lanes) in [("32", "16", "8"), ("16", "32", "256"), ("32", "32", "24")] {
         common::rerun_with(
             &format!("{rows} queries × {keys} keys per tile, ≤ {lanes} lanes"),
-            &[
-                ("D2VLA_MHA", "tiled"),
-                ("D2VLA_MHA_ROWS", rows),
-                ("D2VLA_MHA_KEYS", keys),
-                ("D2VLA_MHA_LANES", lanes),
-            ],
+            &[(
+                "D2VLA_KERNELS",
+                &format!("mha=tiled,mha_rows={rows},mha_keys={keys},mha_lanes={lanes}"),
+            )],
             &["other_tile_sizes"],
             6,
         );

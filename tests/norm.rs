@@ -307,10 +307,10 @@ fn norms_reject_bad_arguments() {
     assert!(shape(norm::ada_rms_norm(k, &x, off, 1e-6, &y)));
 }
 
-/// The norms run one lane per row on CPU adapters (`D2VLA_NORM=rows`, what
+/// The norms run one lane per row on CPU adapters (`norm=rows`, what
 /// the other tests here run there) and a workgroup of 256 lanes per row on
 /// hardware: run every other test of this file again with a workgroup per
-/// row (`D2VLA_NORM=lanes`) of 32, 256 and a single lane (no reduction tree
+/// row (`D2VLA_KERNELS=norm=lanes,row_lanes=…`) of 32, 256 and a single lane (no reduction tree
 /// at all) — with 256 and 1 all but the test of 65535+ rows, which is about
 /// the grid and slow with 256 mostly idle lanes. In a child process, because
 /// the choice is read from the environment.
@@ -323,7 +323,7 @@ fn other_lane_counts() {
         }
         common::rerun_with(
             &format!("{lanes} lanes per row"),
-            &[("D2VLA_NORM", "lanes"), ("D2VLA_ROW_LANES", lanes)],
+            &[("D2VLA_KERNELS", &format!("norm=lanes,row_lanes={lanes}"))],
             &skip,
             3,
         );

@@ -682,13 +682,13 @@ fn select_rejects_mismatched_buffers() {
 /// The view is built by 64 lanes on CPU adapters and 256 on hardware: run
 /// every other test of this file again with 256 and with 32 lanes (32: each
 /// lane holds the most slots of a chunk). In a child process, because the
-/// choice is read from the environment (`D2VLA_SELECT_LANES`).
+/// choice is read from the environment (`D2VLA_KERNELS=select_lanes=…`).
 #[test]
 fn other_lane_counts() {
     for lanes in ["256", "32"] {
         common::rerun_with(
             &format!("{lanes} lanes"),
-            &[("D2VLA_SELECT_LANES", lanes)],
+            &[("D2VLA_KERNELS", &format!("select_lanes={lanes}"))],
             &["other_lane_counts"],
             10,
         );

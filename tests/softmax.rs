@@ -263,13 +263,13 @@ fn softmax_rejects_bad_arguments() {
 /// with a single lane (no reduction tree at all) — all but the test of
 /// 65535+ rows, which is about the grid and slow with 256 mostly idle lanes.
 /// In a child process, because the choice is read from the environment
-/// (`D2VLA_ROW_LANES`).
+/// (`D2VLA_KERNELS=row_lanes=…`).
 #[test]
 fn other_lane_counts() {
     for lanes in ["256", "1"] {
         common::rerun_with(
             &format!("{lanes} lanes per row"),
-            &[("D2VLA_ROW_LANES", lanes)],
+            &[("D2VLA_KERNELS", &format!("row_lanes={lanes}"))],
             &["other_lane_counts", "softmax_in_place_and_many_rows"],
             3,
         );

@@ -46,6 +46,16 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
+    /// A version [`crate::KernelChoice`] was told to run (through
+    /// `D2VLA_KERNELS` or [`crate::Kernels::with_choice`]) that `family`
+    /// does not have.
+    pub(crate) fn version(family: &str, detail: impl std::fmt::Display) -> Self {
+        Error::Invalid {
+            op: "D2VLA_KERNELS",
+            detail: format!("{family}: {detail}"),
+        }
+    }
+
     pub(crate) fn shape(op: &'static str, detail: impl Into<String>) -> Self {
         Error::Shape {
             op,

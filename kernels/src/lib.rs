@@ -10,14 +10,16 @@
 //!   epilogue codes, sentinels, array bounds) are Rust constants whose WGSL
 //!   `const`s are generated into the module source ([`shader`]);
 //! - per-adapter choices (versions, lanes) are made once per device, in
-//!   [`Variants`] (environment overrides listed there), and reach the
-//!   shaders as `override` constants set when pipelines are built;
+//!   [`KernelChoice`] (one variable, `D2VLA_KERNELS`, overrides them; see
+//!   [`choice`]), and reach the shaders as `override` constants set when
+//!   pipelines are built;
 //! - ring slots can be data instead of constants ([`slot`]).
 
 #[macro_use]
 pub mod uniforms;
 
 pub mod attention;
+pub mod choice;
 pub mod dispatch;
 pub mod elementwise;
 pub mod embed;
@@ -37,6 +39,7 @@ pub mod softmax;
 pub mod tensor;
 pub mod time;
 
+pub use choice::{FamilyChoice, KernelChoice, Overrides};
 pub use dispatch::{run, Dispatch, StageTimer};
 pub use error::{Error, Result};
 pub use gemm::{Epilogue, GemmVariant};
@@ -65,100 +68,12 @@ pub fn all_shaders() -> Vec<&'static shader::Shader> {
     .concat()
 }
 
-/// Every variant choice of one adapter, made once in [`Kernels::new`] from
-/// the adapter and the environment; every dispatch reads it from there.
-///
-/// Environment overrides (read once, when [`Kernels::new`] runs; for tests
-/// and tuning — a bad value is an [`Error::Invalid`] naming the variable):
-/// - `D2VLA_GEMM` = `sg` | `rb` | `tiled`: the GEMM version ([`GemmVariant`]);
-/// - `D2VLA_GEMM_COLS` = `8` | `4`: W rows a lane of the subgroup GEMM for
-///   every weight (`gemm_sg8` or `gemm_sg4`); by default 8 for weight parts
-///   of 512 rows or more, 4 below;
-/// - `D2VLA_GEMM_BLOCK` = `16` | `8`: rows and columns a lane of the
-///   register-blocked GEMM for every weight (`gemm_rb16` or `gemm_rb`); by
-///   default 16 for f32 weight parts of 512 rows or more, else 8;
-/// - `D2VLA_ATTENTION` = `sg` | `sg-split` | `sg-free` | `sg-lane` | `portable`: the attention version
-///   ([`attention::AttentionVariant`]);
-/// - `D2VLA_ROW_LANES` = a power of two up to 1024: lanes per row of the
-///   norms (where they run a workgroup per row) and softmax;
-/// - `D2VLA_NORM` = `rows` | `lanes`: the norms one lane per row (the
-///   default on CPU adapters) or a workgroup of `D2VLA_ROW_LANES` per row;
-/// - `D2VLA_SELECT_LANES` = 32, 64, 128 or 256: lanes of the select kernel;
-/// - `D2VLA_MHA_ROWS` (16 or 32), `D2VLA_MHA_KEYS` (a multiple of 16 up to
-///   64), `D2VLA_MHA_LANES` (a multiple of 8 up to 1024): the mha tiles
-///   ([`mha::MhaTiling`]); `D2VLA_MHA` = `lane` | `tiled`: the version;
-/// - `D2VLA_RESIZE` = `fused` | `separable`: the camera-frame resize kernel
-///   ([`resize::ResizeVariant`]).
-///
-/// The adapter itself is chosen by wgpu's variables (`WGPU_BACKEND`,
-/// `WGPU_ADAPTER_NAME`, `WGPU_POWER_PREF`, see [`gpu`]).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct Variants {
-    pub gemm: GemmVariant,
-    /// W rows a lane of the subgroup GEMM for every weight: 8 (`gemm_sg8`)
-    /// or 4 (`gemm_sg4`); `None`: 8 for weight parts of 512 rows or more, 4
-    /// below.
-    pub gemm_cols: Option<u32>,
-    /// Rows and columns a lane of the register-blocked GEMM for every
-    /// weight: 16 (`gemm_rb16`) or 8 (`gemm_rb`); `None`: 16 for f32
-    /// weight parts of 512 rows or more, else 8.
-    pub gemm_block: Option<u32>,
-    pub attention: attention::AttentionVariant,
-    /// The attention stores its scores for the statistics pass where its
-    /// version and size can ([`attention::score_layout`]) instead of the
-    /// statistics computing them again (`D2VLA_ATTENTION_STATS=stored|recompute`;
-    /// stored by default).
-    pub stored_scores: bool,
-    /// Lanes per row of the row kernels (norms, softmax).
-    pub row_lanes: u32,
-    /// Norms one lane per row (CPU adapters) instead of `row_lanes` per row.
-    pub norm_rows: bool,
-    /// RMSNorms whose output only one GEMM reads are fused into it
-    /// ([`gemm::RowNorm`]) instead of run as a kernel of their own (by
-    /// default wherever the GEMM is not the register-blocked one).
-    pub fuse_norms: bool,
-    /// Lanes of the select kernel's one workgroup.
-    pub select_lanes: u32,
-    pub mha: mha::MhaTiling,
-    pub resize: resize::ResizeVariant,
-}
-
-fn env(name: &str) -> Option<String> {
-    std::env::var(name).ok()
-}
-
-impl Variants {
-    /// What suits the adapter, with the environment's overrides.
-    pub fn for_gpu(gpu: &Gpu) -> Result<Self> {
-        let gemm = match env("D2VLA_GEMM") {
-            Some(name) => GemmVariant::from_name(&name).ok_or_else(|| Error::Invalid {
-                op: "D2VLA_GEMM",
-                detail: format!("unknown GEMM variant '{name}' (sg, rb or tiled)"),
-            })?,
-            None => GemmVariant::for_gpu(gpu),
-        };
-        Ok(Variants {
-            gemm,
-            gemm_cols: gemm::sg_cols(env("D2VLA_GEMM_COLS").as_deref())?,
-            gemm_block: gemm::rb_block(env("D2VLA_GEMM_BLOCK").as_deref())?,
-            attention: attention::AttentionVariant::choose(gpu, env("D2VLA_ATTENTION").as_deref())?,
-            stored_scores: attention::stored_scores(env("D2VLA_ATTENTION_STATS").as_deref())?,
-            row_lanes: norm::row_lanes(gpu, env("D2VLA_ROW_LANES").as_deref())?,
-            norm_rows: norm::norm_rows(gpu, env("D2VLA_NORM").as_deref())?,
-            fuse_norms: gemm::fuse_norms(env("D2VLA_FUSE_NORMS").as_deref(), gemm)?,
-            select_lanes: select::workgroup_size(gpu, env("D2VLA_SELECT_LANES").as_deref())?,
-            mha: mha::MhaTiling::from_env(gpu)?,
-            resize: resize::ResizeVariant::choose(env("D2VLA_RESIZE").as_deref())?,
-        })
-    }
-}
-
-/// The kernels of one device: the variants chosen for its adapter. Pipelines
+/// The kernels of one device: the versions chosen for its adapter. Pipelines
 /// are compiled on first use and kept by the [`Gpu`], so every `Kernels` on
 /// one device (every engine an application loads on it) shares them.
 pub struct Kernels {
     gpu: Gpu,
-    variants: Variants,
+    variants: KernelChoice,
     /// Bound where a kernel's optional input is absent.
     dummy: Tensor,
     /// Bound where a kernel's optional output is absent (a buffer may not
@@ -166,32 +81,36 @@ pub struct Kernels {
     dummy_out: Tensor,
 }
 
+/// Who forced a version through a `with_*` builder (for the report).
+const CALLER: &str = "the caller";
+
 impl Kernels {
-    /// Chooses every family's variant from the adapter and the environment
-    /// ([`Variants`]).
+    /// Chooses every family's version from the adapter, with what
+    /// `D2VLA_KERNELS` forces ([`KernelChoice`]).
     pub fn new(gpu: &Gpu) -> Result<Self> {
-        let variants = Variants::for_gpu(gpu)?;
-        Kernels {
+        Ok(Kernels {
             gpu: gpu.clone(),
-            variants: Variants {
-                gemm: GemmVariant::RegisterBlocked,
-                ..variants
-            },
+            variants: KernelChoice::for_gpu(gpu, &Overrides::from_env()?)?,
             dummy: Tensor::zeros(gpu, &[4], DType::F32)?,
             dummy_out: Tensor::zeros(gpu, &[4], DType::F32)?,
-        }
-        .with_gemm_variant(variants.gemm)
+        })
+    }
+
+    /// Forces versions over the current choice, in the grammar of
+    /// `D2VLA_KERNELS` (`"gemm=sg8,attention=lane"`): how tests and benches
+    /// pick the version they check or time.
+    pub fn with_choice(mut self, spec: &str) -> Result<Self> {
+        let overrides = Overrides::parse(spec)?;
+        self.variants
+            .apply(&self.gpu, &overrides, "Kernels::with_choice")?;
+        Ok(self)
     }
 
     /// Forces a GEMM variant (benches and tests compare them).
     pub fn with_gemm_variant(mut self, variant: GemmVariant) -> Result<Self> {
-        if variant == GemmVariant::Subgroup && self.gpu.subgroup_size() != Some(8) {
-            return Err(Error::Invalid {
-                op: "GEMM variant",
-                detail: "the subgroup GEMM needs subgroups of exactly 8 lanes".into(),
-            });
-        }
         self.variants.gemm = variant;
+        self.variants.check_gemm()?;
+        self.variants.force("gemm", CALLER);
         Ok(self)
     }
 
@@ -199,6 +118,7 @@ impl Kernels {
     /// tests compare them).
     pub fn with_fused_norms(mut self, on: bool) -> Self {
         self.variants.fuse_norms = on;
+        self.variants.force("norm_fusion", CALLER);
         self
     }
 
@@ -206,6 +126,7 @@ impl Kernels {
     /// can (tests compare both ways).
     pub fn with_stored_scores(mut self, on: bool) -> Self {
         self.variants.stored_scores = on;
+        self.variants.force("attention_stats", CALLER);
         self
     }
 
@@ -213,6 +134,7 @@ impl Kernels {
     pub fn with_attention_variant(mut self, variant: attention::AttentionVariant) -> Result<Self> {
         variant.check(&self.gpu)?;
         self.variants.attention = variant;
+        self.variants.force("attention", CALLER);
         Ok(self)
     }
 
@@ -222,13 +144,25 @@ impl Kernels {
     /// version.
     pub fn with_mha_lane(mut self, on: bool) -> Self {
         self.variants.mha.lane = on;
+        self.variants.force("mha", CALLER);
         self
+    }
+
+    /// Per family, the version chosen here and why (`d2vla info`).
+    pub fn report(&self) -> Vec<FamilyChoice> {
+        self.variants.report()
+    }
+
+    /// Every family's version.
+    pub fn choice(&self) -> &KernelChoice {
+        &self.variants
     }
 
     pub fn gpu(&self) -> &Gpu {
         &self.gpu
     }
-    pub fn variants(&self) -> &Variants {
+    /// [`Kernels::choice`] (the name the engine knows).
+    pub fn variants(&self) -> &KernelChoice {
         &self.variants
     }
     pub fn gemm_variant(&self) -> GemmVariant {

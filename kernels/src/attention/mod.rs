@@ -12,8 +12,8 @@
 //! D²-VLA mode (`state_first`) own token 0, the state token, sees only itself.
 //!
 //! Five versions, chosen per adapter by [`AttentionVariant::for_gpu`] (and
-//! `D2VLA_ATTENTION=sg|sg-split|sg-free|sg-lane|portable` to force one, read once by
-//! [`crate::Variants`]):
+//! `attention=sg|sg-split|sg-free|sg-lane|lane|portable` in `D2VLA_KERNELS` forces one,
+//! [`crate::KernelChoice`]):
 //! - `Subgroup` (`attention_sg.wgsl` + `attention_sg_main.wgsl` /
 //!   `attention_sg_stats.wgsl`): adapters with 8-lane subgroups (lavapipe).
 //!   16 query rows per workgroup, lane = key for the scores and invocation =
@@ -154,16 +154,18 @@ impl AttentionVariant {
         }
     }
 
-    /// [`AttentionVariant::for_gpu`], unless `D2VLA_ATTENTION` (`sg`,
-    /// `portable`) names one.
-    pub(crate) fn choose(gpu: &crate::Gpu, env: Option<&str>) -> Result<Self> {
-        match env {
+    /// [`AttentionVariant::for_gpu`], unless `attention=` in `D2VLA_KERNELS`
+    /// (`sg`, …, `portable`) names one.
+    pub(crate) fn choose(gpu: &crate::Gpu, forced: Option<&str>) -> Result<Self> {
+        match forced {
             Some(name) => {
-                let v = Self::from_name(name).ok_or_else(|| Error::Invalid {
-                    op: "D2VLA_ATTENTION",
-                    detail: format!(
-                        "unknown attention variant '{name}' (sg, sg-split, sg-free, sg-lane, lane or portable)"
-                    ),
+                let v = Self::from_name(name).ok_or_else(|| {
+                    Error::version(
+                        "attention",
+                        format!(
+                            "unknown version '{name}' (sg, sg-split, sg-free, sg-lane, lane or portable)"
+                        ),
+                    )
                 })?;
                 v.check(gpu)?;
                 Ok(v)
@@ -172,7 +174,7 @@ impl AttentionVariant {
         }
     }
 
-    /// The name `D2VLA_ATTENTION` takes.
+    /// The name `attention=` takes in `D2VLA_KERNELS`.
     pub fn name(self) -> &'static str {
         match self {
             AttentionVariant::Subgroup => "sg",
@@ -193,7 +195,7 @@ impl AttentionVariant {
         let portable = matches!(self, AttentionVariant::Portable | AttentionVariant::Lane);
         if !portable && gpu.subgroup_size() != Some(8) {
             return Err(Error::Invalid {
-                op: "D2VLA_ATTENTION",
+                op: "attention version",
                 detail: format!(
                     "the subgroup attention ({}) needs subgroups of exactly 8 lanes",
                     self.name()
@@ -359,15 +361,15 @@ pub fn score_layout(
     fits.then_some(layout)
 }
 
-/// `D2VLA_ATTENTION_STATS`: `stored` (the default) or `recompute`.
+/// `attention_stats=` in `D2VLA_KERNELS`: `stored` (the default) or `recompute`.
 pub(crate) fn stored_scores(name: Option<&str>) -> Result<bool> {
     match name {
         None | Some("stored") => Ok(true),
         Some("recompute") => Ok(false),
-        Some(other) => Err(Error::Invalid {
-            op: "D2VLA_ATTENTION_STATS",
-            detail: format!("unknown statistics source '{other}' (stored or recompute)"),
-        }),
+        Some(other) => Err(Error::version(
+            "attention_stats",
+            format!("unknown version '{other}' (stored or recompute)"),
+        )),
     }
 }
 
@@ -1025,7 +1027,7 @@ mod tests {
         assert!(stored_scores(Some("stored")).unwrap());
         assert!(!stored_scores(Some("recompute")).unwrap());
         let e = stored_scores(Some("cached")).unwrap_err();
-        assert!(e.to_string().contains("D2VLA_ATTENTION_STATS"), "{e}");
+        assert!(e.to_string().contains("attention_stats"), "{e}");
         assert!(e.to_string().contains("cached"), "{e}");
     }
 }

@@ -98,31 +98,39 @@ impl GemmVariant {
     }
 }
 
-/// W rows a lane of the subgroup version, from `D2VLA_GEMM_COLS`: `8`
-/// (`gemm_sg8`: each X value a lane receives feeds eight dot products) or
-/// `4` (`gemm_sg4`) for every GEMM, or by default (`None`) as
-/// [`sg_cols_for`] picks per weight part. (`2`, the first version, lost to
-/// four and is gone.)
-pub(crate) fn sg_cols(name: Option<&str>) -> Result<Option<u32>> {
-    forced_lane_block("D2VLA_GEMM_COLS", "W rows a lane", [8, 4], name)
-}
+/// The versions `gemm=` takes in `D2VLA_KERNELS`, each with the lane block
+/// it forces for every weight part (`None`: the per-part rule,
+/// [`sg_cols_for`] / [`rb_block_for`]):
+/// - `sg`: subgroup GEMM, 8-lane subgroups share X (CPU adapters with 8-lane
+///   subgroups, lavapipe); `sg8`: eight W rows a lane for every part (each X
+///   value a lane receives feeds eight dot products), `sg4`: four. (Two, the
+///   first version, lost to four and is gone.)
+/// - `rb`: register-blocked, no workgroup memory (CPU adapters without
+///   subgroups, llvmpipe through GL); `rb16`: 16 × 16 outputs a lane for
+///   every part (16 X and 16 W loads a step for four times the FMAs of
+///   `rb8`'s 16), `rb8`: 8 × 8.
+/// - `tiled`: workgroup-memory tiles (hardware GPUs).
+pub(crate) const VERSIONS: &[(&str, GemmVariant, Option<u32>)] = &[
+    ("sg", GemmVariant::Subgroup, None),
+    ("sg8", GemmVariant::Subgroup, Some(8)),
+    ("sg4", GemmVariant::Subgroup, Some(4)),
+    ("rb", GemmVariant::RegisterBlocked, None),
+    ("rb16", GemmVariant::RegisterBlocked, Some(16)),
+    ("rb8", GemmVariant::RegisterBlocked, Some(8)),
+    ("tiled", GemmVariant::Tiled, None),
+];
 
-/// A lane block forced by the variable `op`: `None` when unset, one of the
-/// two `allowed` counts, or an error naming `op`, `what` and the value.
-fn forced_lane_block(
-    op: &'static str,
-    what: &str,
-    allowed: [u32; 2],
-    name: Option<&str>,
-) -> Result<Option<u32>> {
-    let Some(name) = name else { return Ok(None) };
-    allowed
-        .into_iter()
-        .find(|n| n.to_string() == name)
-        .map(Some)
-        .ok_or_else(|| Error::Invalid {
-            op,
-            detail: format!("unknown {what} '{name}' ({} or {})", allowed[0], allowed[1]),
+/// The GEMM version and lane block `name` (one of [`VERSIONS`]) stands for.
+pub(crate) fn version(name: &str) -> Result<(GemmVariant, Option<u32>)> {
+    VERSIONS
+        .iter()
+        .find(|v| v.0 == name)
+        .map(|&(_, variant, block)| (variant, block))
+        .ok_or_else(|| {
+            Error::version(
+                "gemm",
+                format!("unknown version '{name}' (sg, sg8, sg4, rb, rb16, rb8 or tiled)"),
+            )
         })
 }
 
@@ -142,14 +150,6 @@ pub(crate) fn sg_cols_for(forced: Option<u32>, n_part: usize) -> u32 {
     forced.unwrap_or(if n_part >= WIDE_MIN_ROWS { 8 } else { 4 })
 }
 
-/// Rows and columns a lane of the register-blocked version, from
-/// `D2VLA_GEMM_BLOCK`: `16` (`gemm_rb16`: 16 X and 16 W loads a step for
-/// four times the FMAs of `gemm_rb`'s 16) or `8` (`gemm_rb`) for every GEMM,
-/// or by default (`None`) as [`rb_block_for`] picks.
-pub(crate) fn rb_block(name: Option<&str>) -> Result<Option<u32>> {
-    forced_lane_block("D2VLA_GEMM_BLOCK", "outputs a lane", [16, 8], name)
-}
-
 /// The register-blocked version's block for a weight part of `n_part` rows:
 /// the forced one, else 16 for f32 weights from [`WIDE_MIN_ROWS`] rows, 8
 /// otherwise. On llvmpipe through GL at 256×1152×4304, f32: 8.2–8.4 → 13.2
@@ -164,7 +164,7 @@ pub(crate) fn rb_block_for(forced: Option<u32>, n_part: usize, bf16: bool) -> u3
 }
 
 /// Whether RMSNorms are fused into the GEMM after them, from
-/// `D2VLA_FUSE_NORMS`: `gemm` (one dispatch fewer a norm) or `apart` (a norm
+/// `norm_fusion=` in `D2VLA_KERNELS`: `gemm` (one dispatch fewer a norm) or `apart` (a norm
 /// kernel of their own, the first version). By default they are fused
 /// except under the register-blocked GEMM (llvmpipe through GL), where the
 /// fused norm slowed the GEMM by about a third (10.4 → 6.6 GFLOP/s at
@@ -175,10 +175,10 @@ pub(crate) fn fuse_norms(name: Option<&str>, gemm: GemmVariant) -> Result<bool> 
         None => Ok(gemm != GemmVariant::RegisterBlocked),
         Some("gemm") => Ok(true),
         Some("apart") => Ok(false),
-        Some(other) => Err(Error::Invalid {
-            op: "D2VLA_FUSE_NORMS",
-            detail: format!("unknown norm placement '{other}' (gemm or apart)"),
-        }),
+        Some(other) => Err(Error::version(
+            "norm_fusion",
+            format!("unknown version '{other}' (gemm or apart)"),
+        )),
     }
 }
 
@@ -1009,29 +1009,28 @@ mod tests {
         assert!(fuse_norms(Some("gemm"), GemmVariant::RegisterBlocked).unwrap());
         assert!(!fuse_norms(Some("apart"), GemmVariant::Subgroup).unwrap());
         let e = fuse_norms(Some("fused"), GemmVariant::Subgroup).unwrap_err();
-        assert!(e.to_string().contains("D2VLA_FUSE_NORMS"), "{e}");
+        assert!(e.to_string().contains("norm_fusion"), "{e}");
         assert!(e.to_string().contains("fused"), "{e}");
     }
 
     #[test]
     fn w_rows_a_lane_follow_the_part_width_unless_forced() {
-        assert_eq!(sg_cols(None).unwrap(), None);
+        let forced = |name| version(name).unwrap().1;
+        assert_eq!(version("sg").unwrap(), (GemmVariant::Subgroup, None));
         assert_eq!(sg_cols_for(None, WIDE_MIN_ROWS - 1), 4);
         assert_eq!(sg_cols_for(None, WIDE_MIN_ROWS), 8);
-        assert_eq!(sg_cols_for(sg_cols(Some("4")).unwrap(), 4096), 4);
-        assert_eq!(sg_cols_for(sg_cols(Some("8")).unwrap(), 10), 8);
-        for bad in ["2", "16"] {
-            let e = sg_cols(Some(bad)).unwrap_err();
-            assert!(e.to_string().contains("D2VLA_GEMM_COLS"), "{e}");
+        assert_eq!(sg_cols_for(forced("sg4"), 4096), 4);
+        assert_eq!(sg_cols_for(forced("sg8"), 10), 8);
+        for bad in ["sg2", "sg16", "rb4"] {
+            let e = version(bad).unwrap_err();
+            assert!(e.to_string().contains("D2VLA_KERNELS: gemm"), "{e}");
             assert!(e.to_string().contains(&format!("'{bad}'")), "{e}");
         }
-        assert_eq!(rb_block(None).unwrap(), None);
+        assert_eq!(version("rb").unwrap(), (GemmVariant::RegisterBlocked, None));
         assert_eq!(rb_block_for(None, WIDE_MIN_ROWS - 1, false), 8);
         assert_eq!(rb_block_for(None, WIDE_MIN_ROWS, false), 16);
         assert_eq!(rb_block_for(None, WIDE_MIN_ROWS, true), 8);
-        assert_eq!(rb_block_for(rb_block(Some("8")).unwrap(), 4096, false), 8);
-        assert_eq!(rb_block_for(rb_block(Some("16")).unwrap(), 10, true), 16);
-        let e = rb_block(Some("4")).unwrap_err();
-        assert!(e.to_string().contains("D2VLA_GEMM_BLOCK"), "{e}");
+        assert_eq!(rb_block_for(forced("rb8"), 4096, false), 8);
+        assert_eq!(rb_block_for(forced("rb16"), 10, true), 16);
     }
 }

@@ -22,11 +22,11 @@
 //! head-dim units of output per lane (see the shader). A head dim wider than 4 units × 256 lanes is split
 //! over several workgroups (d-slices), each recomputing the scores. Where the
 //! head dim, offsets and strides are all multiples of 4 the vec4 version
-//! runs (a quarter of the loads). `D2VLA_MHA_ROWS` (16 or 32 queries per
-//! workgroup), `D2VLA_MHA_KEYS` (keys per tile, a multiple of 16 up to 64)
-//! and `D2VLA_MHA_LANES` (lanes per workgroup at most) override the tile
+//! runs (a quarter of the loads). `mha_rows=` (16 or 32 queries per
+//! workgroup), `mha_keys=` (keys per tile, a multiple of 16 up to 64)
+//! and `mha_lanes=` (lanes per workgroup at most) override the tile
 //! sizes, for tests and tuning ([`MhaTiling`], read once by
-//! [`crate::Variants`]). The large blocks make big shaders: on
+//! [`crate::KernelChoice`]). The large blocks make big shaders: on
 //! llvmpipe each pipeline (version × mask × lanes × tiles) takes a few
 //! seconds to compile the first time it is built (Mesa keeps it in its disk
 //! cache), so build them when the model loads.
@@ -115,7 +115,7 @@ const LANE_WIDE_MAX_VEC4: usize = 64;
 const DEFAULT_LANES: usize = 256;
 
 /// The tile sizes every call starts from: the defaults, or what the
-/// environment overrides say (read once, by [`crate::Variants`]).
+/// sizes `D2VLA_KERNELS` forces ([`crate::KernelChoice`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MhaTiling {
     /// Queries per workgroup (16 or 32); `None`: 32 where keys are few, else 16.
@@ -126,7 +126,7 @@ pub struct MhaTiling {
     pub max_lanes: usize,
     /// Whether calls the one-softmax-per-lane versions run (vec4 layouts;
     /// head dims ≤ 256 with 8-lane subgroups, ≤ 32 without) take them: the
-    /// default on CPU adapters; `D2VLA_MHA=lane|tiled` chooses. Head dims
+    /// default on CPU adapters; `mha=lane|tiled` in `D2VLA_KERNELS` chooses. Head dims
     /// ≤ 32 hold the head in registers (`mha_lane.wgsl`, the keys by
     /// broadcast in `mha_lane_sg.wgsl` or loaded by every lane in
     /// `mha_lane_free.wgsl`), wider ones walk it a vec4 at a time
@@ -137,35 +137,42 @@ pub struct MhaTiling {
 }
 
 impl MhaTiling {
-    pub(crate) fn from_env(gpu: &crate::Gpu) -> Result<Self> {
+    /// The rule (the lane versions on CPU adapters, the default tiles) with
+    /// what `D2VLA_KERNELS` forces: `mha=lane|tiled`, `mha_rows=16|32`,
+    /// `mha_keys=` (a multiple of 16 up to 64), `mha_lanes=` (a multiple of 8
+    /// up to 1024).
+    pub(crate) fn choose(gpu: &crate::Gpu, forced: impl Fn(&str) -> Option<String>) -> Result<Self> {
         let subgroups = gpu.subgroup_size() == Some(8);
-        let lane = match std::env::var("D2VLA_MHA").ok().as_deref() {
+        let lane = match forced("mha").as_deref() {
             None => gpu.is_software(),
             Some("tiled") => false,
             Some("lane") => true,
             Some(other) => {
-                return Err(Error::Invalid {
-                    op: "D2VLA_MHA",
-                    detail: format!("unknown MHA version '{other}' (lane or tiled)"),
-                })
+                return Err(Error::version(
+                    "mha",
+                    format!("unknown version '{other}' (lane or tiled)"),
+                ))
             }
         };
         Ok(MhaTiling {
             lane,
             subgroups,
-            rows: env_size(
-                "D2VLA_MHA_ROWS",
+            rows: forced_size(
+                "mha_rows",
+                forced("mha_rows"),
                 |n| n == BLOCK || n == MAX_ROWS,
                 "16 or 32",
             )?,
-            keys: env_size(
-                "D2VLA_MHA_KEYS",
+            keys: forced_size(
+                "mha_keys",
+                forced("mha_keys"),
                 |n| n.is_multiple_of(BLOCK) && (BLOCK..=MAX_KEYS).contains(&n),
                 "a multiple of 16 up to 64",
             )?
             .unwrap_or(DEFAULT_KEYS),
-            max_lanes: env_size(
-                "D2VLA_MHA_LANES",
+            max_lanes: forced_size(
+                "mha_lanes",
+                forced("mha_lanes"),
                 |n| n.is_multiple_of(8) && (8..=1024).contains(&n),
                 "a multiple of 8 up to 1024",
             )?
@@ -189,16 +196,18 @@ fn u32_of(v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(OP, format!("size {v} does not fit in u32")))
 }
 
-/// A tile-size override from the environment (tests and tuning), checked.
-fn env_size(name: &'static str, ok: impl Fn(usize) -> bool, what: &str) -> Result<Option<usize>> {
-    match std::env::var(name) {
-        Err(_) => Ok(None),
-        Ok(s) => match s.parse::<usize>() {
+/// A tile size `D2VLA_KERNELS` forces (tests and tuning), checked.
+fn forced_size(
+    family: &str,
+    value: Option<String>,
+    ok: impl Fn(usize) -> bool,
+    what: &str,
+) -> Result<Option<usize>> {
+    match value {
+        None => Ok(None),
+        Some(s) => match s.parse::<usize>() {
             Ok(n) if ok(n) => Ok(Some(n)),
-            _ => Err(Error::Invalid {
-                op: name,
-                detail: format!("'{s}' is not {what}"),
-            }),
+            _ => Err(Error::version(family, format!("'{s}' is not {what}"))),
         },
     }
 }

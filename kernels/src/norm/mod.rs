@@ -41,21 +41,21 @@ uniform! {
 /// workgroup as a loop over 8-lane batches, so fewer lanes mean fewer
 /// reduction steps and barriers there (lavapipe, RMSNorm [968, 2048]:
 /// 4.6 ms at 32 lanes, 6.0 at 64, 10.6 at 256); hardware wants enough lanes
-/// to keep a row's loads in flight. `D2VLA_ROW_LANES` (a power of two up to
-/// [`MAX_ROW_LANES`]) overrides the choice, so the hardware configuration
-/// can be tested on a CPU adapter (read once, by [`crate::Variants`]).
-pub(crate) fn row_lanes(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
-    if let Some(v) = env {
+/// to keep a row's loads in flight. `row_lanes=` in `D2VLA_KERNELS` (a power
+/// of two up to [`MAX_ROW_LANES`]) overrides the choice, so the hardware
+/// configuration can be tested on a CPU adapter ([`crate::KernelChoice`]).
+pub(crate) fn row_lanes(gpu: &Gpu, forced: Option<&str>) -> Result<u32> {
+    if let Some(v) = forced {
         let max = gpu
             .limits()
             .max_compute_invocations_per_workgroup
             .min(MAX_ROW_LANES);
         return match v.parse::<u32>() {
             Ok(n) if n.is_power_of_two() && n <= max => Ok(n),
-            _ => Err(Error::Invalid {
-                op: "D2VLA_ROW_LANES",
-                detail: format!("'{v}' is not a power of two up to {max}"),
-            }),
+            _ => Err(Error::version(
+                "row_lanes",
+                format!("'{v}' is not a power of two up to {max}"),
+            )),
         };
     }
     Ok(if gpu.is_software() { 32 } else { 256 })
@@ -66,16 +66,16 @@ const ROWS_PER_WORKGROUP: u32 = 8;
 
 /// Whether the norms run one lane per row (the `*_rows` entries: CPU
 /// adapters, where a reduction tree's barriers cost more than a narrow row)
-/// or a workgroup per row; `D2VLA_NORM=rows|lanes` chooses.
-pub(crate) fn norm_rows(gpu: &Gpu, env: Option<&str>) -> Result<bool> {
-    match env {
+/// or a workgroup per row; `norm=rows|lanes` in `D2VLA_KERNELS` chooses.
+pub(crate) fn norm_rows(gpu: &Gpu, forced: Option<&str>) -> Result<bool> {
+    match forced {
         None => Ok(gpu.is_software()),
         Some("rows") => Ok(true),
         Some("lanes") => Ok(false),
-        Some(other) => Err(Error::Invalid {
-            op: "D2VLA_NORM",
-            detail: format!("unknown norm version '{other}' (rows or lanes)"),
-        }),
+        Some(other) => Err(Error::version(
+            "norm",
+            format!("unknown version '{other}' (rows or lanes)"),
+        )),
     }
 }
 

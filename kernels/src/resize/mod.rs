@@ -35,7 +35,7 @@
 //! percent equal (tests/resize.rs prints the figures per size).
 //!
 //! Two kernels ([`ResizeVariant`], chosen per adapter in
-//! [`crate::Variants`]), equal bit for bit: the fused one sums both axes per
+//! [`crate::KernelChoice`]), equal bit for bit: the fused one sums both axes per
 //! output pixel; the separable one (the default, several times faster on
 //! lavapipe and llvmpipe) stores each inner sum once per input line as an
 //! f32 intermediate and adds the outer sums over it in the same order. The
@@ -142,14 +142,14 @@ impl ResizeVariant {
         }
     }
 
-    /// `D2VLA_RESIZE` (`fused` | `separable`) if set, else the separable
-    /// kernel: faster on every adapter measured (benches/resize.rs).
-    pub(crate) fn choose(env: Option<&str>) -> Result<Self> {
-        match env {
+    /// `resize=` in `D2VLA_KERNELS` (`fused` | `separable`) if given, else
+    /// the separable kernel: faster on every adapter measured
+    /// (benches/resize.rs).
+    pub(crate) fn choose(forced: Option<&str>) -> Result<Self> {
+        match forced {
             None => Ok(Self::Separable),
-            Some(v) => Self::from_name(v).ok_or_else(|| Error::Invalid {
-                op: "D2VLA_RESIZE",
-                detail: format!("unknown resize variant '{v}' (fused or separable)"),
+            Some(v) => Self::from_name(v).ok_or_else(|| {
+                Error::version("resize", format!("unknown version '{v}' (fused or separable)"))
             }),
         }
     }

@@ -396,13 +396,13 @@ uniform! {
 }
 
 /// Lanes of the one workgroup: few on CPU adapters (fewer scan steps and
-/// barriers), more on hardware. `D2VLA_SELECT_LANES` (32, 64, 128 or 256)
+/// barriers), more on hardware. `select_lanes=` in `D2VLA_KERNELS` (32, 64, 128 or 256)
 /// overrides the choice, so the hardware configuration can be tested on a
-/// CPU adapter (read once, by [`crate::Variants`]). (At least 32: a lane
+/// CPU adapter (read once, by [`crate::KernelChoice`]). (At least 32: a lane
 /// holds at most [`LANE_POSITIONS`] of a camera's [`MAX_TOKENS`] slots; at
 /// most [`MAX_LANES`]: the scan array.)
-pub(crate) fn workgroup_size(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
-    if let Some(v) = env {
+pub(crate) fn workgroup_size(gpu: &Gpu, forced: Option<&str>) -> Result<u32> {
+    if let Some(v) = forced {
         let max = gpu
             .limits()
             .max_compute_invocations_per_workgroup
@@ -414,10 +414,10 @@ pub(crate) fn workgroup_size(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
             {
                 Ok(n)
             }
-            _ => Err(Error::Invalid {
-                op: "D2VLA_SELECT_LANES",
-                detail: format!("'{v}' is not a power of two in 32..={max}"),
-            }),
+            _ => Err(Error::version(
+                "select_lanes",
+                format!("'{v}' is not a power of two in 32..={max}"),
+            )),
         };
     }
     Ok(if gpu.is_software() { 64 } else { 256 })
