@@ -29,7 +29,10 @@ pub const ENV: &str = "D2VLA_KERNELS";
 pub const FAMILIES: &[(&str, &str)] = &[
     ("gemm", "sg, sg8, sg4, rb, rb16, rb8, tiled"),
     ("norm_fusion", "gemm, apart"),
-    ("attention", "sg, sg-split, sg-free, sg-lane, lane, portable"),
+    (
+        "attention",
+        "sg, sg-split, sg-free, sg-lane, lane, portable",
+    ),
     ("attention_stats", "stored, recompute"),
     ("norm", "rows, lanes"),
     ("row_lanes", "a power of two up to 1024"),
@@ -162,7 +165,8 @@ impl KernelChoice {
         let o = |f: &str| overrides.get(f);
         // Every `gemm=` entry sets its own lane block, the last one the
         // version: `gemm=rb16,gemm=sg8` runs sg8, and rb16 where rb is forced.
-        let (mut gemm, mut gemm_cols, mut gemm_block) = (gemm::GemmVariant::for_gpu(gpu), None, None);
+        let (mut gemm, mut gemm_cols, mut gemm_block) =
+            (gemm::GemmVariant::for_gpu(gpu), None, None);
         for name in overrides.all("gemm") {
             let (variant, block) = gemm::version(name)?;
             gemm = variant;
@@ -283,7 +287,10 @@ impl KernelChoice {
         };
         let per_part = |forced: Option<u32>, name: &str, rule: &str| match forced {
             Some(b) => (format!("{name}{b}"), String::new()),
-            None => (name.to_string(), format!("; lane block per weight part: {rule}")),
+            None => (
+                name.to_string(),
+                format!("; lane block per weight part: {rule}"),
+            ),
         };
         match family {
             "gemm" => {
@@ -291,9 +298,11 @@ impl KernelChoice {
                     gemm::GemmVariant::Subgroup => {
                         per_part(self.gemm_cols, "sg", "sg8 from 512 rows, sg4 below")
                     }
-                    gemm::GemmVariant::RegisterBlocked => {
-                        per_part(self.gemm_block, "rb", "rb16 for f32 from 512 rows, else rb8")
-                    }
+                    gemm::GemmVariant::RegisterBlocked => per_part(
+                        self.gemm_block,
+                        "rb",
+                        "rb16 for f32 from 512 rows, else rb8",
+                    ),
                     gemm::GemmVariant::Tiled => ("tiled".into(), String::new()),
                 };
                 (version, format!("{adapter}{blocks}"))
@@ -304,7 +313,12 @@ impl KernelChoice {
             ),
             "attention" => (self.attention.name().into(), adapter.into()),
             "attention_stats" => (
-                if self.stored_scores { "stored" } else { "recompute" }.into(),
+                if self.stored_scores {
+                    "stored"
+                } else {
+                    "recompute"
+                }
+                .into(),
                 "scores stored for the statistics where version and size allow".into(),
             ),
             "norm" => (

@@ -15,8 +15,8 @@
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
 
-use crate::shader::Shader;
 use crate::error::{Error, Result};
+use crate::shader::Shader;
 
 /// How to pick an adapter. `Default` means: any backend, any adapter,
 /// hardware first. [`GpuOptions::from_env`] reads wgpu's variables.

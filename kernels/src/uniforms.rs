@@ -108,7 +108,10 @@ mod tests {
             (&norm::NORM, layout::<norm::Params>()),
             (&norm::NORM_V4, layout::<norm::Params>()),
             (&elementwise::ELEMENTWISE, layout::<elementwise::Params>()),
-            (&elementwise::ELEMENTWISE_V4, layout::<elementwise::Params>()),
+            (
+                &elementwise::ELEMENTWISE_V4,
+                layout::<elementwise::Params>(),
+            ),
             (&softmax::SOFTMAX, layout::<softmax::Params>()),
             (&softmax::SOFTMAX_V4, layout::<softmax::Params>()),
             (&embed::EMBED, layout::<embed::Params>()),

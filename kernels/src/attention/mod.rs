@@ -49,11 +49,10 @@
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
+use crate::shader::Shader;
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
-use crate::shader::{common, Shader};
-use crate::wgsl;
 
 /// Which shader version runs the attention and its statistics.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -430,169 +429,7 @@ fn check_f32(what: &str, t: &Tensor, min_len: usize) -> Result<()> {
     Ok(())
 }
 
-impl<'a> AttentionArgs<'a> {
-    fn nq(&self) -> usize {
-        self.q.shape().first().copied().unwrap_or(0)
-    }
-
-    /// The uniform, and the slot table the own offsets read (if any).
-    fn validate(&self) -> Result<(Params, SlotTable<'a>)> {
-        const OP: &str = "attention";
-        let (nh, nkv, dh) = (self.heads, self.kv_heads, self.head_dim);
-        if nkv == 0 || nh % nkv != 0 {
-            return Err(Error::shape(
-                OP,
-                format!("{nh} query heads cannot be grouped over {nkv} KV heads"),
-            ));
-        }
-        if dh == 0 || dh % 8 != 0 || dh > 256 {
-            return Err(Error::shape(
-                OP,
-                format!("head dim {dh} must be a multiple of 8, at most 256"),
-            ));
-        }
-        let nq = self.nq();
-        if self.q.shape() != [nq, nh, dh] {
-            return Err(Error::shape(
-                OP,
-                format!("q must be [nq, {nh}, {dh}], got {:?}", self.q.shape()),
-            ));
-        }
-        check_f32("q", self.q, nq * nh * dh)?;
-        check_f32("out", self.out, nq * nh * dh)?;
-        check_f32("lse", self.lse, nq * nh)?;
-        let r = self.ring_layout;
-        let block = r.slots * r.positions * nkv * dh;
-        check_f32("ring", self.ring, r.k_offset.max(r.v_offset) + block)?;
-        check_f32("own K/V", self.own, 0)?;
-        self.own_k_offset
-            .check_fits(OP, "own K", nq * nkv * dh, self.own.len())?;
-        self.own_v_offset
-            .check_fits(OP, "own V", nq * nkv * dh, self.own.len())?;
-        check_whole(
-            OP,
-            "own K/V",
-            self.own,
-            &[self.own_k_offset, self.own_v_offset],
-        )?;
-        let mut slots = SlotTable::default();
-        let own_k_off = slots.encode(OP, "own K offset", self.own_k_offset, 4)?;
-        let own_v_off = slots.encode(OP, "own V offset", self.own_v_offset, 4)?;
-        for (what, off) in [("ring K offset", r.k_offset), ("ring V offset", r.v_offset)] {
-            if off % 4 != 0 {
-                return Err(Error::shape(
-                    OP,
-                    format!("{what} {off} is not a multiple of 4"),
-                ));
-            }
-        }
-        for (what, t, n) in [
-            ("view", self.view, 2 * self.view_capacity),
-            ("view_len", self.view_len, 1),
-            ("own_rank", self.own_rank, nq),
-        ] {
-            if t.dtype() != DType::U32 || t.len() < n {
-                return Err(Error::shape(
-                    OP,
-                    format!(
-                        "{what} must be u32 with at least {n} values, got {} {:?}",
-                        t.dtype(),
-                        t.shape()
-                    ),
-                ));
-            }
-        }
-        let rows = self.rope.shape().first().copied().unwrap_or(0);
-        if self.rope.shape() != [rows, dh] || self.rope.dtype() != DType::F32 {
-            return Err(Error::shape(
-                OP,
-                format!(
-                    "rope table must be f32 [rows, {dh}], got {:?}",
-                    self.rope.shape()
-                ),
-            ));
-        }
-        if rows < self.view_capacity + nq {
-            return Err(Error::shape(
-                OP,
-                format!(
-                    "rope table has {rows} positions; the view and own tokens need {}",
-                    self.view_capacity + nq
-                ),
-            ));
-        }
-        let params = Params {
-            nq: u32_of(nq)?,
-            nh: u32_of(nh)?,
-            nkv: u32_of(nkv)?,
-            dh: u32_of(dh)?,
-            ring_p: u32_of(r.positions)?,
-            k_off: u32_of(r.k_offset / 4)?,
-            v_off: u32_of(r.v_offset / 4)?,
-            rope_rows: u32_of(rows)?,
-            state_first: self.state_first as u32,
-            a_off: 0,
-            own_a_off: 0,
-            view_tiles: 0,
-            own_k_off,
-            own_v_off,
-            s_rows: 0,
-            s_own: 0,
-            s_lse: 0,
-            _s_pad: 0,
-        };
-        Ok((params, slots))
-    }
-
-    /// The layout the scores are stored in, when [`AttentionArgs::scores`]
-    /// is given (an error where this version and size store none, or the
-    /// tensor is too short).
-    fn stored(&self, k: &Kernels) -> Result<Option<(ScoreLayout, &'a Tensor)>> {
-        let Some(t) = self.scores else {
-            return Ok(None);
-        };
-        let layout = score_layout(
-            k,
-            self.nq(),
-            self.heads,
-            self.kv_heads,
-            self.head_dim,
-            self.view_capacity,
-        )
-        .ok_or_else(|| Error::Invalid {
-            op: "attention",
-            detail: format!(
-                "the {} attention at head dim {} does not store its scores (see score_layout)",
-                k.variants().attention.name(),
-                self.head_dim
-            ),
-        })?;
-        check_f32("scores", t, layout.len())?;
-        Ok(Some((layout, t)))
-    }
-
-    /// Bindings 1–10 of both passes (attention_common.wgsl): the inputs,
-    /// then `out` (the attention's output, or the statistics' `a_sum`), lse
-    /// and the slot table.
-    fn bindings<'b>(
-        &'b self,
-        out: &'b wgpu::Buffer,
-        slot_table: &'b wgpu::Buffer,
-    ) -> Result<Vec<&'b wgpu::Buffer>> {
-        Ok(vec![
-            self.q.buffer("attention q")?,
-            self.ring.buffer("attention ring")?,
-            self.own.buffer("attention own K/V")?,
-            self.view.buffer("attention view")?,
-            self.view_len.buffer("attention view length")?,
-            self.own_rank.buffer("attention own ranks")?,
-            self.rope.buffer("attention rope table")?,
-            out,
-            self.lse.buffer("attention lse")?,
-            slot_table,
-        ])
-    }
-}
+mod plan;
 
 /// The attention dispatch: `out` and `lse` from the view and own tokens.
 pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
@@ -630,11 +467,7 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         AttentionVariant::SubgroupSplit
         | AttentionVariant::SubgroupFree
         | AttentionVariant::SubgroupLane => (
-            k.pipeline(
-                &ATTENTION_SG,
-                "attention_sg",
-                &pv(pv_group(a.head_dim)),
-            )?,
+            k.pipeline(&ATTENTION_SG, "attention_sg", &pv(pv_group(a.head_dim)))?,
             SUBGROUP_ROWS,
         ),
         AttentionVariant::Lane if a.head_dim <= LANE_MAX_HEAD_DIM => (
@@ -722,11 +555,7 @@ pub fn attention_stats(
             let view_tiles = a.view_capacity.div_ceil(tile);
             params.view_tiles = u32_of(view_tiles)?;
             (
-                k.pipeline(
-                    &ATTENTION_STATS_SG,
-                    "attention_stats_sg",
-                    &constants,
-                )?,
+                k.pipeline(&ATTENTION_STATS_SG, "attention_stats_sg", &constants)?,
                 view_tiles + a.nq().div_ceil(tile),
             )
         }
@@ -777,11 +606,7 @@ fn stats_stored(
         own_a_off: u32_of(a_offset + a.view_capacity)?,
         _pad0: 0,
     };
-    let pipeline = k.pipeline(
-        &ATTENTION_STATS_STORED,
-        "attention_stats_stored",
-        &[],
-    )?;
+    let pipeline = k.pipeline(&ATTENTION_STATS_STORED, "attention_stats_stored", &[])?;
     dispatch(
         k.gpu(),
         "attention_stats",
@@ -823,199 +648,8 @@ mod reference;
 #[cfg(any(test, feature = "reference"))]
 pub use reference::*;
 
-// The WGSL modules of this family (`shaders/attention/`), and the host constants
-// generated into them.
-
-const ATTENTION_CONSTS: &[(&str, u32)] = &[
-    ("INVALID", INVALID),
-    ("BR", PORTABLE_ROWS),
-    ("BK", KEY_TILE),
-    ("SR", SUBGROUP_ROWS),
-    ("SK", KEY_TILE),
-];
-
-pub const ATTENTION: Shader = Shader {
-    name: "attention",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: false,
-    consts: ATTENTION_CONSTS,
-};
-
-pub const ATTENTION_STATS: Shader = Shader {
-    name: "attention_stats",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention_stats.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: false,
-    consts: ATTENTION_CONSTS,
-};
-
-pub const ATTENTION_SG: Shader = Shader {
-    name: "attention_sg",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention_sg.wgsl"),
-        wgsl!("attention/attention_sg_main.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: true,
-    consts: ATTENTION_CONSTS,
-};
-
-pub const ATTENTION_SG_FREE: Shader = Shader {
-    name: "attention_sg_free",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention_sg.wgsl"),
-        wgsl!("attention/attention_sg_free.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: true,
-    consts: ATTENTION_CONSTS,
-};
-
-pub const ATTENTION_SG_LANE: Shader = Shader {
-    name: "attention_sg_lane",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention_sg.wgsl"),
-        common::LANE,
-        common::LANE_SOFTMAX,
-        wgsl!("attention/attention_lane_key.wgsl"),
-        wgsl!("attention/attention_lane_core.wgsl"),
-        wgsl!("attention/attention_lane_bcast.wgsl"),
-        wgsl!("attention/attention_lane_rows.wgsl"),
-        wgsl!("attention/attention_sg_lane.wgsl"),
-        wgsl!("attention/attention_lane_core_out.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: true,
-    consts: ATTENTION_CONSTS,
-};
-
-/// `ATTENTION_SG_LANE` without subgroups (every lane loads every key), for
-/// CPU adapters that have none: head dims up to 32.
-pub const ATTENTION_LANE: Shader = Shader {
-    name: "attention_lane",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        common::LANE_SOFTMAX,
-        wgsl!("attention/attention_lane_key.wgsl"),
-        wgsl!("attention/attention_lane_core.wgsl"),
-        wgsl!("attention/attention_lane_rows.wgsl"),
-        wgsl!("attention/attention_lane.wgsl"),
-        wgsl!("attention/attention_lane_core_out.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: false,
-    consts: ATTENTION_CONSTS,
-};
-
-/// `ATTENTION_SG_LANE` for head dims over 32 (up to 256): the head walked a
-/// vec4 at a time.
-pub const ATTENTION_SG_LANE_WIDE: Shader = Shader {
-    name: "attention_sg_lane_wide",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention_sg.wgsl"),
-        common::LANE,
-        common::LANE_SOFTMAX,
-        wgsl!("attention/attention_lane_key.wgsl"),
-        wgsl!("attention/attention_lane_wide_core.wgsl"),
-        common::LANE_WIDE,
-        wgsl!("attention/attention_sg_lane_wide.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: true,
-    consts: ATTENTION_CONSTS,
-};
-
-pub const ATTENTION_STATS_LANE: Shader = Shader {
-    name: "attention_stats_lane",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention_sg.wgsl"),
-        common::LANE,
-        common::LANE_SOFTMAX,
-        wgsl!("attention/attention_lane_key.wgsl"),
-        wgsl!("attention/attention_lane_core.wgsl"),
-        wgsl!("attention/attention_lane_bcast.wgsl"),
-        wgsl!("attention/attention_lane_stats_keys.wgsl"),
-        wgsl!("attention/attention_sg_lane_stats.wgsl"),
-        wgsl!("attention/attention_lane_stats_body.wgsl"),
-        wgsl!("attention/attention_sg_lane_stats_entry.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: true,
-    consts: ATTENTION_CONSTS,
-};
-
-/// `ATTENTION_STATS_LANE` without subgroups (every lane loads every row),
-/// for CPU adapters that have none: head dims up to 32.
-pub const ATTENTION_STATS_LANE_FREE: Shader = Shader {
-    name: "attention_stats_lane_free",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        common::LANE_SOFTMAX,
-        wgsl!("attention/attention_lane_key.wgsl"),
-        wgsl!("attention/attention_lane_core.wgsl"),
-        wgsl!("attention/attention_lane_stats_keys.wgsl"),
-        wgsl!("attention/attention_lane_stats.wgsl"),
-        wgsl!("attention/attention_lane_stats_body.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: false,
-    consts: ATTENTION_CONSTS,
-};
-
-/// The statistics from the scores `ATTENTION_SG_LANE_WIDE` stored (no
-/// scores computed again); its own small uniform, no subgroups.
-pub const ATTENTION_STATS_STORED: Shader = Shader {
-    name: "attention_stats_stored",
-    files: &[wgsl!("attention/attention_stats_stored.wgsl")],
-    needs_subgroups: false,
-    consts: &[],
-};
-
-/// `ATTENTION_STATS_LANE` for head dims over 32 (up to 256).
-pub const ATTENTION_STATS_LANE_WIDE: Shader = Shader {
-    name: "attention_stats_lane_wide",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention_sg.wgsl"),
-        common::LANE,
-        common::LANE_SOFTMAX,
-        wgsl!("attention/attention_lane_key.wgsl"),
-        wgsl!("attention/attention_lane_wide_core.wgsl"),
-        wgsl!("attention/attention_sg_lane_wide_stats.wgsl"),
-        wgsl!("attention/attention_lane_stats_body.wgsl"),
-        wgsl!("attention/attention_sg_lane_stats_entry.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: true,
-    consts: ATTENTION_CONSTS,
-};
-
-pub const ATTENTION_STATS_SG: Shader = Shader {
-    name: "attention_stats_sg",
-    files: &[
-        wgsl!("attention/attention_common.wgsl"),
-        wgsl!("attention/attention_sg.wgsl"),
-        wgsl!("attention/attention_sg_stats.wgsl"),
-        common::SLOT,
-    ],
-    needs_subgroups: true,
-    consts: ATTENTION_CONSTS,
-};
-
-/// Every module of this family (for the translation and uniform tests).
-pub const SHADERS: &[&Shader] = &[&ATTENTION, &ATTENTION_STATS, &ATTENTION_SG, &ATTENTION_SG_FREE, &ATTENTION_SG_LANE, &ATTENTION_LANE, &ATTENTION_SG_LANE_WIDE, &ATTENTION_STATS_LANE, &ATTENTION_STATS_LANE_FREE, &ATTENTION_STATS_STORED, &ATTENTION_STATS_LANE_WIDE, &ATTENTION_STATS_SG];
+mod shaders;
+pub use shaders::*;
 
 #[cfg(test)]
 mod tests {

@@ -11,11 +11,11 @@
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
+use crate::shader::{common, Shader};
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
-use crate::Kernels;
-use crate::shader::{common, Shader};
 use crate::wgsl;
+use crate::Kernels;
 
 uniform! {
     pub(crate) struct Params {

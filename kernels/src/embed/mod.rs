@@ -13,10 +13,10 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::tensor::{DType, Tensor};
-use crate::Kernels;
 use crate::shader::Shader;
+use crate::tensor::{DType, Tensor};
 use crate::wgsl;
+use crate::Kernels;
 
 /// Lanes per token, striding over its row.
 const WG: u32 = 64;
@@ -67,18 +67,16 @@ pub fn write_ids(gpu: &Gpu, tensor: &Tensor, ids: &[u32], vocab: usize) -> Resul
     tensor.write_u32(gpu, ids)
 }
 
-/// `out[out_row + t, :] = scale·table[ids[t], :]` for every id; `ids` u32
-/// `[n]`, `table` f32 or bf16 `[V, W]` (any row padding, any number of
-/// parts), `out` f32 `[rows, W]` with `out_row + n ≤ rows`. One dispatch
-/// per part of the table.
-pub fn embed(
-    k: &Kernels,
+/// The ids are u32 `[n]`, the table f32 or bf16 `[V, W]`, out dense f32
+/// `[rows, W]` with room for `n` rows from `out_row`, the scale finite:
+/// `(n, V, W)`.
+fn check(
     ids: &Tensor,
     table: &Tensor,
     scale: f32,
     out: &Tensor,
     out_row: usize,
-) -> Result<Vec<Dispatch>> {
+) -> Result<(usize, usize, usize)> {
     const OP: &str = "embed";
     if ids.dtype() != DType::U32 {
         return Err(Error::DType {
@@ -137,6 +135,23 @@ pub fn embed(
             detail: format!("scale must be finite, got {scale}"),
         });
     }
+    Ok((n, vocab, width))
+}
+
+/// `out[out_row + t, :] = scale·table[ids[t], :]` for every id; `ids` u32
+/// `[n]`, `table` f32 or bf16 `[V, W]` (any row padding, any number of
+/// parts), `out` f32 `[rows, W]` with `out_row + n ≤ rows`. One dispatch
+/// per part of the table.
+pub fn embed(
+    k: &Kernels,
+    ids: &Tensor,
+    table: &Tensor,
+    scale: f32,
+    out: &Tensor,
+    out_row: usize,
+) -> Result<Vec<Dispatch>> {
+    const OP: &str = "embed";
+    let (n, vocab, width) = check(ids, table, scale, out, out_row)?;
     let gpu = k.gpu();
     let (ids_buf, out_buf) = (ids.buffer("embedding ids")?, out.buffer("embedding out")?);
     let words = table.dtype().words(width);

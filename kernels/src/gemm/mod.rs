@@ -17,11 +17,11 @@
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
-use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
-use crate::tensor::{DType, Tensor};
-use crate::Kernels;
 use crate::shader::{common, Shader};
+use crate::slot::{Offset, SlotRef};
+use crate::tensor::{DType, Tensor};
 use crate::wgsl;
+use crate::Kernels;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum GemmVariant {
@@ -528,377 +528,80 @@ fn gemm_impl(
     split: Option<SplitOut<'_>>,
     norm: Option<RowNorm<'_>>,
 ) -> Result<Vec<Dispatch>> {
+    let call = plan::Call {
+        k,
+        x,
+        w,
+        bias,
+        epilogue,
+        y,
+        slice,
+        split,
+        norm,
+    };
+    match plan::plan(&call)? {
+        Some(plan) => launch(k, w, plan),
+        None => Ok(Vec::new()),
+    }
+}
+
+/// Encodes one dispatch per weight part: the version's entry for the
+/// part's width (its lane block), its lanes and grid.
+fn launch(k: &Kernels, w: &Tensor, plan: plan::Plan<'_>) -> Result<Vec<Dispatch>> {
     const OP: &str = "gemm";
-    let (m, kd) = dims2(OP, "X", x)?;
-    let (n, wk) = dims2(OP, "W", w)?;
-    if x.dtype() != DType::F32 || y.dtype() != DType::F32 {
-        return Err(Error::DType {
-            op: OP,
-            expected: "f32 X and Y".into(),
-            found: format!("X {}, Y {}", x.dtype(), y.dtype()),
-        });
-    }
-    if w.dtype() == DType::U32 {
-        return Err(Error::DType {
-            op: OP,
-            expected: "f32 or bf16 W".into(),
-            found: "u32".into(),
-        });
-    }
-    if wk != kd {
-        return Err(Error::shape(
-            OP,
-            format!("X is [{m}, {kd}] but W is [{n}, {wk}]"),
-        ));
-    }
-    if !w.row_words().is_multiple_of(4) {
-        return Err(Error::Invalid {
-            op: OP,
-            detail: "W rows must be padded to 16 bytes (build it with Tensor::weight)".into(),
-        });
-    }
-    let geglu = matches!(epilogue, Epilogue::GeGlu);
-    let n_out = if geglu {
-        if n % 2 != 0 {
-            return Err(Error::shape(
-                OP,
-                format!("GeGLU needs an even number of W rows, got {n}"),
-            ));
-        }
-        n / 2
-    } else {
-        n
-    };
-    // Columns stored through Y's offset and stride (a split sends the rest elsewhere).
-    let y_cols = split.map_or(n_out, |s| s.q_cols);
-    let mut slots = SlotTable::default();
-    let mut kv_params = (0u32, [SlotRef::default(); 4]);
-    let mut y2_buf = y.buffer("gemm Y")?;
-    if let Some(sp) = &split {
-        let t = sp.kv_tensor;
-        if t.dtype() != DType::F32 {
-            return Err(Error::DType {
-                op: OP,
-                expected: "f32 K/V destination".into(),
-                found: t.dtype().to_string(),
-            });
-        }
-        let block = m * sp.kv;
-        sp.k_offset.check_fits(OP, "K block", block, t.len())?;
-        sp.v_offset.check_fits(OP, "V block", block, t.len())?;
-        check_whole(OP, "the K/V destination", t, &[sp.k_offset, sp.v_offset])?;
-        kv_params = (
-            u32_of(OP, sp.kv)?,
-            [
-                SlotRef::default(),
-                SlotRef::default(),
-                slots.encode(OP, "K offset", sp.k_offset, 1)?,
-                slots.encode(OP, "V offset", sp.v_offset, 1)?,
-            ],
-        );
-        y2_buf = t.buffer("gemm K/V")?;
-    }
-    let (mut gk, mut gv) = (0.0, 0.0);
-    let mut valid_buf = k.dummy.buffer("dummy")?;
-    let (mut gain_off, mut eps) = (0, 0.0);
-    if let Some(r) = &norm {
-        if matches!(epilogue, Epilogue::KvResidual(_)) {
-            return Err(Error::Invalid {
-                op: OP,
-                detail: "a fused norm does not go with the KV residual".into(),
-            });
-        }
-        crate::norm::check_eps(OP, r.eps)?;
-        if r.gain.dtype() != DType::F32 || r.gain_offset + kd > r.gain.len() {
-            return Err(Error::shape(
-                OP,
-                format!(
-                    "the norm's gain needs f32 values [{}, {}), got {} of {}",
-                    r.gain_offset,
-                    r.gain_offset + kd,
-                    r.gain.len(),
-                    r.gain.dtype()
-                ),
-            ));
-        }
-        (gain_off, eps) = (u32_of(OP, r.gain_offset)?, r.eps);
-        valid_buf = r.gain.buffer("gemm norm gain")?;
-    }
-    if let Epilogue::KvResidual(r) = &epilogue {
-        if n % 2 != 0 {
-            return Err(Error::shape(
-                OP,
-                format!("the KV residual needs N = 2·kv, got N = {n}"),
-            ));
-        }
-        let kv = n / 2;
-        let block = m * kv;
-        if r.anchor.dtype() != DType::F32 {
-            return Err(Error::DType {
-                op: OP,
-                expected: "f32 anchor".into(),
-                found: r.anchor.dtype().to_string(),
-            });
-        }
-        r.anchor_k_offset
-            .check_fits(OP, "anchor K", block, r.anchor.len())?;
-        r.anchor_v_offset
-            .check_fits(OP, "anchor V", block, r.anchor.len())?;
-        r.out_k_offset
-            .check_fits(OP, "refined K in Y", block, y.len())?;
-        r.out_v_offset
-            .check_fits(OP, "refined V in Y", block, y.len())?;
-        check_whole(
-            OP,
-            "the anchor",
-            r.anchor,
-            &[r.anchor_k_offset, r.anchor_v_offset],
-        )?;
-        check_whole(OP, "Y", y, &[r.out_k_offset, r.out_v_offset])?;
-        if r.valid.dtype() != DType::U32 || r.valid.len() < m {
-            return Err(Error::shape(
-                OP,
-                format!(
-                    "validity must be u32 with {m} values, got {} {:?}",
-                    r.valid.dtype(),
-                    r.valid.shape()
-                ),
-            ));
-        }
-        kv_params = (
-            u32_of(OP, kv)?,
-            [
-                slots.encode(OP, "anchor K offset", r.anchor_k_offset, 1)?,
-                slots.encode(OP, "anchor V offset", r.anchor_v_offset, 1)?,
-                slots.encode(OP, "refined K offset", r.out_k_offset, 1)?,
-                slots.encode(OP, "refined V offset", r.out_v_offset, 1)?,
-            ],
-        );
-        (gk, gv) = (r.gate_k, r.gate_v);
-        valid_buf = r.valid.buffer("KV residual validity")?;
-    } else if let Some((offset, stride)) = slice {
-        if y.dtype() != DType::F32 {
-            return Err(Error::DType {
-                op: OP,
-                expected: "f32 Y".into(),
-                found: y.dtype().to_string(),
-            });
-        }
-        if stride < y_cols {
-            return Err(Error::shape(
-                OP,
-                format!("Y row stride {stride} is below the row length {y_cols}"),
-            ));
-        }
-        if m > 0 && y_cols > 0 {
-            let extent = (m - 1) * stride + y_cols;
-            offset.check_fits(
-                OP,
-                &format!("Y rows [{m}, {y_cols}] at stride {stride}"),
-                extent,
-                y.len(),
-            )?;
-        }
-        check_whole(OP, "Y", y, &[offset])?;
-    } else {
-        let (ym, yn) = dims2(OP, "Y", y)?;
-        if (ym, yn) != (m, n_out) {
-            return Err(Error::shape(
-                OP,
-                format!("Y must be [{m}, {n_out}], got [{ym}, {yn}]"),
-            ));
-        }
-    }
-    if slice.is_some() && matches!(epilogue, Epilogue::KvResidual(_)) {
-        return Err(Error::Invalid {
-            op: OP,
-            detail: "the KV residual places its output by its own offsets".into(),
-        });
-    }
-    let (y_off, y_stride) = slice.unwrap_or((Offset::Fixed(0), y.row_words()));
-    let y_off = slots.encode(OP, "Y offset", y_off, 1)?;
-    if let Some(b) = bias {
-        if b.dtype() != DType::F32 || b.shape() != [n] {
-            return Err(Error::shape(
-                OP,
-                format!("bias must be f32 [{n}], got {} {:?}", b.dtype(), b.shape()),
-            ));
-        }
-    }
-    // The bias may be a row of a table (a fused norm's); b_off is its start.
-    let (bias, b_off) = match norm.and_then(|r| r.bias) {
-        Some((table, offset)) => {
-            if bias.is_some() {
-                return Err(Error::Invalid {
-                    op: OP,
-                    detail: "a fused norm brings its own bias (fold W's bias into it)".into(),
-                });
-            }
-            if table.dtype() != DType::F32 || offset + n > table.len() {
-                return Err(Error::shape(
-                    OP,
-                    format!(
-                        "the norm's bias needs f32 values [{offset}, {}), got {} of {}",
-                        offset + n,
-                        table.len(),
-                        table.dtype()
-                    ),
-                ));
-            }
-            (Some(table), offset)
-        }
-        None => (bias, 0),
-    };
-    let (gate_buf, g_offset, g_stride) = match epilogue {
-        Epilogue::KvResidual(r) => (r.anchor.buffer("KV residual anchor")?, 0, 0),
-        Epilogue::GatedResidual {
-            gate,
-            offset,
-            row_stride,
-        } => {
-            let last = offset + m.saturating_sub(1) * row_stride + n;
-            if gate.dtype() != DType::F32 || last > gate.len() {
-                return Err(Error::shape(
-                    OP,
-                    format!("gate of {} values cannot serve offset {offset}, stride {row_stride} over [{m}, {n}]", gate.len()),
-                ));
-            }
-            (gate.buffer("gemm gate")?, offset, row_stride)
-        }
-        Epilogue::FirstRowFrom { row, offset } => {
-            if row.dtype() != DType::F32 || offset + n > row.len() {
-                return Err(Error::shape(
-                    OP,
-                    format!(
-                        "first row of {} {} values cannot serve offset {offset} over {n} columns (needs f32)",
-                        row.len(),
-                        row.dtype()
-                    ),
-                ));
-            }
-            (row.buffer("gemm first row")?, offset, 0)
-        }
-        _ => (k.dummy.buffer("dummy")?, 0, 0),
-    };
-    let x_buf = x.buffer("gemm X")?;
-    let y_buf = y.buffer("gemm Y")?;
-    let bias_buf = match bias {
-        Some(b) => b.buffer("gemm bias")?,
-        None => k.dummy.buffer("dummy")?,
-    };
-    if m == 0 || n == 0 {
-        return Ok(Vec::new());
-    }
-    let variant = k.gemm_variant();
-    let constants = vec![
-        ("W_BF16", (w.dtype() == DType::BF16) as u32 as f64),
-        ("HAS_BIAS", bias.is_some() as u32 as f64),
-        ("EPILOGUE", epilogue.code() as f64),
-        ("X_VEC4", x.row_words().is_multiple_of(4) as u32 as f64),
-        ("SPLIT", split.is_some() as u32 as f64),
-        ("NORM", norm.is_some() as u32 as f64),
-        slots.constant(),
-    ];
-    // Only the split GEMM binds y2 (binding 9): the plain one stays within
-    // WebGPU's default 8 storage buffers per stage.
-    let (plain, with_split) = match variant {
-        GemmVariant::Subgroup => (&GEMM_SG, &GEMM_SG_SPLIT),
-        _ => (&GEMM, &GEMM_SPLIT),
-    };
-    let shader = if split.is_some() { with_split } else { plain };
-    use crate::dispatch::Binding::{Read, ReadWrite, Uniform};
-    let full_layout = [
-        Uniform, Read, Read, Read, Read, ReadWrite, Read, Read, Read, ReadWrite,
-    ];
-    let layout = &full_layout[..if split.is_some() { 10 } else { 9 }];
-    let needed = layout.len() as u32 - 1;
-    let storage = k.gpu().limits().max_storage_buffers_per_shader_stage;
-    if storage < needed {
-        return Err(Error::Invalid {
-            op: OP,
-            detail: format!(
-                "needs {needed} storage buffers per shader stage, the device allows {storage}"
-            ),
-        });
-    }
-    let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
+    let (m, variant) = (plan.m, plan.variant);
     let mut out = Vec::with_capacity(w.parts().len());
     for part in w.parts() {
         let n_part = part.rows.len();
-        let (cols, entry) = match variant {
-            GemmVariant::Subgroup => match sg_cols_for(k.variants().gemm_cols, n_part) {
-                8 => (8, "gemm_sg8"),
-                c => (c, "gemm_sg4"),
-            },
-            GemmVariant::RegisterBlocked => {
-                match rb_block_for(k.variants().gemm_block, n_part, w.dtype() == DType::BF16) {
-                    16 => (16, "gemm_rb16"),
-                    b => (b, "gemm_rb"),
-                }
-            }
-            GemmVariant::Tiled => (0, "gemm_tiled"),
-        };
-        let mut constants = constants.clone();
+        let (cols, entry) = entry(k, variant, n_part, w.dtype() == DType::BF16);
+        let mut constants = plan.constants.clone();
         constants.extend(variant.lanes(m, n_part, cols));
-        let pipeline = k.pipeline_with_layout(shader, entry, &constants, layout)?;
+        let pipeline = k.pipeline_with_layout(plan.shader, entry, &constants, plan.layout)?;
         let (tile_m, tile_n) = variant.tile(m, n_part, cols);
-        if geglu && part.rows.start % 2 != 0 {
+        if plan.geglu && part.rows.start % 2 != 0 {
             return Err(Error::Invalid {
                 op: OP,
                 detail: "GeGLU weight part starts on an odd row".into(),
             });
         }
         let params = Params {
-            m: u32_of(OP, m)?,
-            n: u32_of(OP, n)?,
-            k: u32_of(OP, kd)?,
-            x_stride: u32_of(OP, x.row_words())?,
-            w_stride4: u32_of(OP, w.row_words() / 4)?,
             n0: u32_of(OP, part.rows.start)?,
             n_part: u32_of(OP, part.rows.len())?,
-            y_stride: u32_of(OP, y_stride)?,
-            g_stride: u32_of(OP, g_stride)?,
-            g_offset: u32_of(OP, g_offset)?,
-            kv: kv_params.0,
-            gk,
-            gv,
-            split_q: u32_of(OP, split.map_or(0, |s| s.q_cols))?,
-            _pad: [0; 2],
-            y_off,
-            ak_off: kv_params.1[0],
-            av_off: kv_params.1[1],
-            kd_off: kv_params.1[2],
-            vd_off: kv_params.1[3],
-            b_off: u32_of(OP, b_off)?,
-            gain_off,
-            eps,
-            _pad3: 0,
+            ..plan.params
         };
         let groups = [
             u32_of(OP, n_part.div_ceil(tile_n))?,
             u32_of(OP, m.div_ceil(tile_m))?,
             1,
         ];
+        let mut buffers = plan.buffers.clone();
+        buffers[1] = &part.buffer;
         out.push(dispatch(
             k.gpu(),
             "gemm",
-            pipeline.clone(),
+            pipeline,
             Some(&params),
-            &[
-                x_buf,
-                &part.buffer,
-                bias_buf,
-                gate_buf,
-                y_buf,
-                x_buf,
-                valid_buf,
-                slot_buf,
-                y2_buf,
-            ][..needed as usize],
+            &buffers,
             groups,
         )?);
     }
     Ok(out)
+}
+
+/// The lane block and entry point of `variant` for a weight part of
+/// `n_part` rows: what the choice forces, else the per-part rule.
+fn entry(k: &Kernels, variant: GemmVariant, n_part: usize, bf16: bool) -> (u32, &'static str) {
+    match variant {
+        GemmVariant::Subgroup => match sg_cols_for(k.variants().gemm_cols, n_part) {
+            8 => (8, "gemm_sg8"),
+            c => (c, "gemm_sg4"),
+        },
+        GemmVariant::RegisterBlocked => match rb_block_for(k.variants().gemm_block, n_part, bf16) {
+            16 => (16, "gemm_rb16"),
+            b => (b, "gemm_rb"),
+        },
+        GemmVariant::Tiled => (0, "gemm_tiled"),
+    }
 }
 
 /// FLOPs of one GEMM (multiply and add counted apart).
@@ -919,6 +622,7 @@ pub fn geglu_interleave(gate: &[f32], up: &[f32], k: usize) -> Vec<f32> {
 
 // ------------------------------------------------------------- CPU reference
 
+mod plan;
 #[cfg(any(test, feature = "reference"))]
 mod reference;
 #[cfg(any(test, feature = "reference"))]

@@ -40,11 +40,11 @@
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
+use crate::shader::{common, Shader};
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{rows_and_len, DType, Tensor};
-use crate::Kernels;
-use crate::shader::{common, Shader};
 use crate::wgsl;
+use crate::Kernels;
 
 /// One attention call. Offsets and strides count elements; each offset may
 /// be a ring slot read per call ([`Offset::Slot`]).
@@ -141,7 +141,10 @@ impl MhaTiling {
     /// what `D2VLA_KERNELS` forces: `mha=lane|tiled`, `mha_rows=16|32`,
     /// `mha_keys=` (a multiple of 16 up to 64), `mha_lanes=` (a multiple of 8
     /// up to 1024).
-    pub(crate) fn choose(gpu: &crate::Gpu, forced: impl Fn(&str) -> Option<String>) -> Result<Self> {
+    pub(crate) fn choose(
+        gpu: &crate::Gpu,
+        forced: impl Fn(&str) -> Option<String>,
+    ) -> Result<Self> {
         let subgroups = gpu.subgroup_size() == Some(8);
         let lane = match forced("mha").as_deref() {
             None => gpu.is_software(),
@@ -432,6 +435,27 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         o_off,
     };
     let dummy = k.dummy.buffer("dummy")?;
+    let (pipeline, grid) = version(k, a, &t, (lane, wide), &slots)?;
+    dispatch(
+        gpu,
+        OP,
+        pipeline,
+        Some(&params),
+        &[qb, kb, vb, mb.unwrap_or(dummy), ob, slots.buffer(dummy)?],
+        grid,
+    )
+}
+
+/// The version's pipeline and grid: the wide lane version, the lane
+/// version (with or without subgroups), or the tiled one.
+fn version(
+    k: &Kernels,
+    a: &MhaArgs<'_>,
+    t: &Tiles,
+    (lane, wide): (bool, bool),
+    slots: &SlotTable<'_>,
+) -> Result<(wgpu::ComputePipeline, [u32; 3])> {
+    let tiling = &k.variants().mha;
     let lane_grid = || -> Result<[u32; 3]> {
         Ok([
             u32_of(a.nq.div_ceil(LANE_ROWS))?,
@@ -439,7 +463,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             u32_of(a.segments)?,
         ])
     };
-    let (pipeline, grid) = if wide {
+    Ok(if wide {
         let constants = [
             ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
             slots.constant(),
@@ -461,11 +485,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         };
         (k.pipeline(shader, "mha_lane", &constants)?, lane_grid()?)
     } else {
-        let shader = if t.vec4 {
-            &MHA_V4
-        } else {
-            &MHA
-        };
+        let shader = if t.vec4 { &MHA_V4 } else { &MHA };
         let constants = [
             ("WG", t.lanes as f64),
             ("BR", t.rows as f64),
@@ -483,15 +503,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             u32_of(a.segments)?,
         ];
         (k.pipeline(shader, "mha", &constants)?, grid)
-    };
-    dispatch(
-        gpu,
-        OP,
-        pipeline,
-        Some(&params),
-        &[qb, kb, vb, mb.unwrap_or(dummy), ob, slots.buffer(dummy)?],
-        grid,
-    )
+    })
 }
 
 /// FLOPs of one call: QKᵀ and PV, multiply and add counted apart.
@@ -517,7 +529,11 @@ const MHA_CONSTS: &[(&str, u32)] = &[
 
 pub const MHA: Shader = Shader {
     name: "mha",
-    files: &[wgsl!("mha/mha_f32.wgsl"), wgsl!("mha/mha.wgsl"), common::SLOT],
+    files: &[
+        wgsl!("mha/mha_f32.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::SLOT,
+    ],
     needs_subgroups: false,
     consts: MHA_CONSTS,
 };

@@ -15,10 +15,10 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::tensor::{DType, Tensor};
-use crate::Kernels;
 use crate::shader::Shader;
+use crate::tensor::{DType, Tensor};
 use crate::wgsl;
+use crate::Kernels;
 
 /// The ε of every norm in the `pi05` preset.
 pub const DEFAULT_EPS: f32 = 1e-6;
@@ -179,11 +179,7 @@ fn build(
     let vec4 = [params.width, params.cond_stride, params.cond_offset]
         .iter()
         .all(|v| v % 4 == 0);
-    let (shader, per) = if vec4 {
-        (&NORM_V4, 4)
-    } else {
-        (&NORM, 1)
-    };
+    let (shader, per) = if vec4 { (&NORM_V4, 4) } else { (&NORM, 1) };
     params.width_v = params.width / per;
     params.cond_stride /= per;
     params.cond_offset /= per;

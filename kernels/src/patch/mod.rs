@@ -12,10 +12,10 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gemm::{gemm, Epilogue};
-use crate::tensor::{DType, Tensor};
-use crate::Kernels;
 use crate::shader::Shader;
+use crate::tensor::{DType, Tensor};
 use crate::wgsl;
+use crate::Kernels;
 
 const WG: u32 = 64;
 

@@ -31,10 +31,10 @@
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
-use crate::tensor::{DType, Tensor};
-use crate::Kernels;
 use crate::shader::Shader;
+use crate::tensor::{DType, Tensor};
 use crate::wgsl;
+use crate::Kernels;
 
 /// ρ of SPEC §3.
 pub const DEFAULT_RHO: f32 = 0.2;

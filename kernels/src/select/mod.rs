@@ -42,10 +42,10 @@
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::tensor::{DType, Tensor};
-use crate::Kernels;
 use crate::shader::Shader;
+use crate::tensor::{DType, Tensor};
 use crate::wgsl;
+use crate::Kernels;
 
 /// The word for "no slot" in `blocks` (no current block) and in `entries`
 /// past the count (`-1` as i32, the trace format's padding).

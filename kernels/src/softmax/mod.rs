@@ -10,10 +10,10 @@
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
-use crate::tensor::{DType, Tensor};
-use crate::Kernels;
 use crate::shader::Shader;
+use crate::tensor::{DType, Tensor};
 use crate::wgsl;
+use crate::Kernels;
 
 uniform! {
     pub(crate) struct Params {
@@ -166,14 +166,20 @@ const ROW_CONSTS: &[(&str, u32)] = &[("MAX_WG", crate::norm::MAX_ROW_LANES)];
 
 pub const SOFTMAX: Shader = Shader {
     name: "softmax",
-    files: &[wgsl!("softmax/softmax_f32.wgsl"), wgsl!("softmax/softmax.wgsl")],
+    files: &[
+        wgsl!("softmax/softmax_f32.wgsl"),
+        wgsl!("softmax/softmax.wgsl"),
+    ],
     needs_subgroups: false,
     consts: ROW_CONSTS,
 };
 
 pub const SOFTMAX_V4: Shader = Shader {
     name: "softmax_v4",
-    files: &[wgsl!("softmax/softmax_vec4.wgsl"), wgsl!("softmax/softmax.wgsl")],
+    files: &[
+        wgsl!("softmax/softmax_vec4.wgsl"),
+        wgsl!("softmax/softmax.wgsl"),
+    ],
     needs_subgroups: false,
     consts: ROW_CONSTS,
 };
