@@ -1,11 +1,24 @@
-//! GEMM `Y = epilogue(X·Wᵀ + bias)` (shaders `gemm.wgsl`, `gemm_sg.wgsl`).
+//! GEMM `Y = epilogue(X·Wᵀ + bias)` (shaders in `shaders/gemm/`: `gemm.wgsl`
+//! the bindings and epilogues, `gemm_sg.wgsl` the subgroup version,
+//! `gemm_nosplit.wgsl` / `gemm_split.wgsl` the stores, `kv_residual.wgsl`
+//! the KV residual's; `common/slot.wgsl`).
 //!
 //! X is f32 `[M, K]`; W is `[N, K]`, f32 or bf16 packed two per word, rows
-//! padded to 16 bytes ([`Tensor::weight`]); accumulation is f32. Three
-//! versions, chosen per adapter by [`GemmVariant::for_gpu`]:
-//! - `Subgroup`: CPU adapters with 8-lane subgroups (lavapipe);
-//! - `RegisterBlocked`: CPU adapters without subgroups (llvmpipe on GL);
-//! - `Tiled`: hardware GPUs (workgroup-memory tiles).
+//! padded to 16 bytes ([`Tensor::weight`]); accumulation is f32.
+//!
+//! Versions (`gemm=` in `D2VLA_KERNELS`; the rule is [`GemmVariant::for_gpu`],
+//! the lane block per weight part [`sg_cols_for`] / [`rb_block_for`]):
+//! - `sg` (`gemm_sg4`, `gemm_sg8`): lanes of an 8-lane subgroup share X
+//!   rows by broadcast, four or eight W rows a lane; wins on CPU adapters
+//!   with 8-lane subgroups (lavapipe), sg8 from 512-row weight parts;
+//! - `rb` (`gemm_rb`, `gemm_rb16`): register blocks of 8 × 8 or 16 × 16
+//!   outputs a lane, no workgroup memory; wins on CPU adapters without
+//!   subgroups (llvmpipe through GL), rb16 for f32 from 512-row parts;
+//! - `tiled` (`gemm_tiled`): 64 × 64 output tiles staged in workgroup
+//!   memory; hardware GPUs.
+//!
+//! The call: `plan.rs` checks the arguments once into a plan, `launch`
+//! encodes one dispatch per weight part.
 //!
 //! A weight split into parts (larger than one storage binding) is handled by
 //! one dispatch per part, each writing its own columns of Y.

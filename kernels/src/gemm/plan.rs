@@ -235,7 +235,7 @@ fn output_cols(geglu: bool, n: usize) -> Result<usize> {
     if !geglu {
         return Ok(n);
     }
-    if n % 2 != 0 {
+    if !n.is_multiple_of(2) {
         return Err(Error::shape(
             OP,
             format!("GeGLU needs an even number of W rows, got {n}"),
@@ -304,7 +304,7 @@ fn check_kv_residual<'a>(
     y: &Tensor,
     slots: &mut SlotTable<'a>,
 ) -> Result<KvParams> {
-    if n % 2 != 0 {
+    if !n.is_multiple_of(2) {
         return Err(Error::shape(
             OP,
             format!("the KV residual needs N = 2·kv, got N = {n}"),

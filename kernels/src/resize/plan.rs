@@ -15,7 +15,7 @@ pub struct AxisWeights {
 
 impl AxisWeights {
     /// An axis jax skips (its size does not change): each output is its input.
-    fn identity(n: usize) -> Self {
+    pub(super) fn identity(n: usize) -> Self {
         AxisWeights {
             start: (0..n as u32).collect(),
             taps: 1,
@@ -25,7 +25,7 @@ impl AxisWeights {
 
     /// jax's `compute_weight_mat(input, output, scale = output/input,
     /// translation 0, triangle kernel, antialias)`, as XLA:CPU computes it.
-    fn linear(input: usize, output: usize) -> Self {
+    pub(super) fn linear(input: usize, output: usize) -> Self {
         if input == output {
             return Self::identity(output);
         }
