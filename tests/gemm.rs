@@ -17,7 +17,7 @@ fn variants(k: &Kernels) -> Vec<Kernels> {
         GemmVariant::Tiled,
     ]
     .into_iter()
-    .filter_map(|v| Kernels::new(gpu).ok()?.with_gemm_variant(v).ok())
+    .filter_map(|v| k.on_gpu(gpu).ok()?.with_gemm_variant(v).ok())
     .collect()
 }
 
@@ -28,11 +28,9 @@ fn both_bindings(b: &Backend) -> Vec<(Gpu, Kernels)> {
     [b.gpu().clone(), small]
         .into_iter()
         .flat_map(|gpu| {
-            variants(&b.kernels).into_iter().map(move |k| {
-                let v = k.gemm_variant();
-                let k = Kernels::new(&gpu).unwrap().with_gemm_variant(v).unwrap();
-                (gpu.clone(), k)
-            })
+            variants(&b.kernels)
+                .into_iter()
+                .map(move |k| (gpu.clone(), k.on_gpu(&gpu).unwrap()))
         })
         .collect()
 }
@@ -714,11 +712,8 @@ fn a_fused_norm_refuses_the_kv_residual() {
 fn gemm_with_weight_split_across_binding_limit() {
     for b in backends() {
         let gpu = b.gpu().clone().with_max_binding_size(4096);
-        for variant in variants(&b.kernels).iter().map(|k| k.gemm_variant()) {
-            let k = Kernels::new(&gpu)
-                .unwrap()
-                .with_gemm_variant(variant)
-                .unwrap();
+        for k in variants(&b.kernels) {
+            let k = k.on_gpu(&gpu).unwrap();
             for (i, c) in [
                 Case {
                     m: 3,
@@ -882,41 +877,52 @@ fn gemm_at_pi05_shapes() {
 /// for f32 weights, 16 × 16 outputs a lane in the register-blocked one
 /// (`gemm_rb16`, else 8 × 8: `gemm_rb`). Here only the `pi05` shapes reach
 /// them. Run every other test of this file again with the wide blocks for
-/// every part (`D2VLA_KERNELS=gemm=rb16,gemm=sg8`): odd sizes, every
-/// epilogue, the norms, the split, bf16. In a child process, because the
-/// choice is read from the environment; on the backends that run the
-/// subgroup GEMM (lavapipe, where the register-blocked one runs too), all
-/// of them where none does.
+/// every part (`gemm=rb16,gemm=sg8` through `Kernels::with_choice`): odd
+/// sizes, every epilogue, the norms, the split, bf16; on the backends that
+/// run the subgroup GEMM (lavapipe, where the register-blocked one runs
+/// too), all of them where none does.
 #[test]
 fn wide_lane_blocks() {
+    let any_sg = backends()
+        .iter()
+        .any(|b| b.kernels.gemm_variant() == GemmVariant::Subgroup);
     // The last `gemm=` entry is the version the tests' default kernels run.
-    let (names, spec): (Vec<String>, _) = {
-        let all = backends();
-        let sg: Vec<String> = all
-            .iter()
-            .filter(|b| b.kernels.gemm_variant() == GemmVariant::Subgroup)
-            .map(|b| b.key.clone())
-            .collect();
-        match sg.is_empty() {
-            true => (
-                all.iter().map(|b| b.key.clone()).collect(),
-                "gemm=sg8,gemm=rb16",
-            ),
-            false => (sg, "gemm=rb16,gemm=sg8"),
-        }
+    let spec = match any_sg {
+        true => "gemm=rb16,gemm=sg8",
+        false => "gemm=sg8,gemm=rb16",
     };
-    let names = names.join(",");
-    common::rerun_with(
-        "the wide lane blocks",
+    common::with_choice(
+        spec,
+        |b| !any_sg || b.kernels.gemm_variant() == GemmVariant::Subgroup,
         &[
-            ("D2VLA_KERNELS", spec),
-            ("D2VLA_TEST_BACKENDS", &names),
+            (
+                "gemm_matches_reference_on_odd_sizes_and_every_epilogue",
+                gemm_matches_reference_on_odd_sizes_and_every_epilogue,
+            ),
+            (
+                "gemm_into_a_slice_leaves_the_rest_untouched",
+                gemm_into_a_slice_leaves_the_rest_untouched,
+            ),
+            (
+                "a_first_row_too_short_is_an_error",
+                a_first_row_too_short_is_an_error,
+            ),
+            (
+                "gemm_split_sends_q_k_v_to_their_places",
+                gemm_split_sends_q_k_v_to_their_places,
+            ),
+            (
+                "a_fused_norm_matches_norm_then_gemm",
+                a_fused_norm_matches_norm_then_gemm,
+            ),
+            (
+                "a_fused_norm_refuses_the_kv_residual",
+                a_fused_norm_refuses_the_kv_residual,
+            ),
+            (
+                "gemm_with_weight_split_across_binding_limit",
+                gemm_with_weight_split_across_binding_limit,
+            ),
         ],
-        &[
-            "wide_lane_blocks",
-            "gemm_at_pi05_shapes",
-            "tensors_round_trip_through_split_storage",
-        ],
-        4,
     );
 }

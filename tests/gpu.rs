@@ -113,3 +113,49 @@ fn wgpu_adapter_name_that_matches_nothing_is_a_clear_error() {
         "{msg}"
     );
 }
+
+/// Versions forced in process through `D2VLA_KERNELS`'s grammar: the choice
+/// follows, the report says who forced what, and an unknown family or
+/// version is an error naming it and listing the known ones.
+#[test]
+fn versions_are_forced_through_with_choice_and_reported() {
+    use d2vla::kernels::attention::AttentionVariant;
+    use d2vla::kernels::GemmVariant;
+    for b in backends() {
+        let k = Kernels::new(b.gpu())
+            .unwrap()
+            .with_choice("gemm=rb16, attention=portable,norm_fusion=apart,mha_keys=32")
+            .unwrap();
+        let c = k.choice();
+        assert_eq!(c.gemm, GemmVariant::RegisterBlocked, "{}", b.name);
+        assert_eq!(c.gemm_block, Some(16));
+        assert_eq!(c.attention, AttentionVariant::Portable);
+        assert!(!c.fuse_norms);
+        assert_eq!(c.mha.keys, 32);
+        assert_eq!(tiny_gemm(&k), vec![-2., 3., -2., 7.5], "{}", b.name);
+        let report = k.report();
+        let line = |f: &str| report.iter().find(|c| c.family == f).unwrap().clone();
+        assert_eq!(line("gemm").version, "rb16");
+        assert!(line("gemm").why.contains("with_choice"), "{}", line("gemm"));
+        assert_eq!(line("resize").version, "separable");
+        assert!(!line("resize").why.contains("forced"), "{}", line("resize"));
+        assert_eq!(report.len(), d2vla::kernels::choice::FAMILIES.len());
+        for (spec, words) in [
+            ("gemm=sg2", ["gemm", "'sg2'", "rb16"]),
+            ("attention=fast", ["attention", "'fast'", "portable"]),
+            ("row_lanes=3", ["row_lanes", "'3'", "power of two"]),
+            ("mha_rows=8", ["mha_rows", "'8'", "16 or 32"]),
+            ("gpu=fast", ["'gpu'", "known", "attention_stats"]),
+        ] {
+            let e = Kernels::new(b.gpu())
+                .unwrap()
+                .with_choice(spec)
+                .err()
+                .unwrap_or_else(|| panic!("{spec} was accepted"))
+                .to_string();
+            for w in words {
+                assert!(e.contains("D2VLA_KERNELS") && e.contains(w), "{spec}: {e}");
+            }
+        }
+    }
+}

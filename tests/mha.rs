@@ -4,7 +4,7 @@
 //! fully masked segment and garbage (NaN) in masked keys, column slices of
 //! wider rows (a fused [q|k|v] tensor, a pooler-like cross-attention over a
 //! fused [k|v]), more keys than a tile, scales from 0 to large, other tile
-//! sizes (in a child process), and the argument errors.
+//! sizes (forced in process), and the argument errors.
 
 mod common;
 
@@ -578,8 +578,8 @@ fn mha_rejects_bad_arguments() {
 }
 
 /// The tile sizes adapt to the shape; run every other test of this file
-/// again with other query blocks, key tiles and lane counts (in a child
-/// process, because the choice is read from the environment): 32 queries ×
+/// again with other query blocks, key tiles and lane counts (forced
+/// through `Kernels::with_choice`): 32 queries ×
 /// 16 keys with at most 8 lanes (so every head wider than 16 units is split into
 /// d-slices), 16 × 32, and 32 × 32 with at most 24 lanes; all of them with
 /// the tiled version (`D2VLA_KERNELS=mha=tiled,…`), which lavapipe would otherwise
@@ -587,14 +587,26 @@ fn mha_rejects_bad_arguments() {
 #[test]
 fn other_tile_sizes() {
     for (rows, keys, lanes) in [("32", "16", "8"), ("16", "32", "256"), ("32", "32", "24")] {
-        common::rerun_with(
-            &format!("{rows} queries × {keys} keys per tile, ≤ {lanes} lanes"),
-            &[(
-                "D2VLA_KERNELS",
-                &format!("mha=tiled,mha_rows={rows},mha_keys={keys},mha_lanes={lanes}"),
-            )],
-            &["other_tile_sizes"],
-            6,
+        common::with_choice(
+            &format!("mha=tiled,mha_rows={rows},mha_keys={keys},mha_lanes={lanes}"),
+            |_| true,
+            &[
+                (
+                    "mha_matches_reference_at_odd_sizes",
+                    mha_matches_reference_at_odd_sizes,
+                ),
+                (
+                    "segments_never_see_each_other",
+                    segments_never_see_each_other,
+                ),
+                ("masked_keys_get_nothing", masked_keys_get_nothing),
+                ("column_slices_of_wider_rows", column_slices_of_wider_rows),
+                (
+                    "more_keys_than_a_tile_and_any_scale",
+                    more_keys_than_a_tile_and_any_scale,
+                ),
+                ("mha_rejects_bad_arguments", mha_rejects_bad_arguments),
+            ],
         );
     }
 }

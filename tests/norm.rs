@@ -312,20 +312,40 @@ fn norms_reject_bad_arguments() {
 /// hardware: run every other test of this file again with a workgroup per
 /// row (`D2VLA_KERNELS=norm=lanes,row_lanes=…`) of 32, 256 and a single lane (no reduction tree
 /// at all) — with 256 and 1 all but the test of 65535+ rows, which is about
-/// the grid and slow with 256 mostly idle lanes. In a child process, because
-/// the choice is read from the environment.
+/// the grid and slow with 256 mostly idle lanes (forced through
+/// `Kernels::with_choice`).
 #[test]
 fn other_lane_counts() {
+    let all: &[(&str, fn())] = &[
+        ("rms_norm_matches_reference", rms_norm_matches_reference),
+        (
+            "rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension",
+            rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension,
+        ),
+        (
+            "ada_rms_norm_matches_reference",
+            ada_rms_norm_matches_reference,
+        ),
+        (
+            "ada_rms_norm_reads_one_layer_of_a_stacked_condition_and_broadcasts",
+            ada_rms_norm_reads_one_layer_of_a_stacked_condition_and_broadcasts,
+        ),
+        ("layer_norm_matches_reference", layer_norm_matches_reference),
+        (
+            "layer_norm_of_rows_far_from_zero",
+            layer_norm_of_rows_far_from_zero,
+        ),
+        ("norms_reject_bad_arguments", norms_reject_bad_arguments),
+    ];
     for lanes in ["32", "256", "1"] {
-        let mut skip = vec!["other_lane_counts"];
-        if lanes != "32" {
-            skip.push("rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension");
-        }
-        common::rerun_with(
-            &format!("{lanes} lanes per row"),
-            &[("D2VLA_KERNELS", &format!("norm=lanes,row_lanes={lanes}"))],
-            &skip,
-            3,
-        );
+        let tests: Vec<_> = all
+            .iter()
+            .copied()
+            .filter(|t| {
+                lanes == "32"
+                    || t.0 != "rms_norm_eps_matters_and_rows_fold_onto_a_second_grid_dimension"
+            })
+            .collect();
+        common::with_choice(&format!("norm=lanes,row_lanes={lanes}"), |_| true, &tests);
     }
 }

@@ -681,16 +681,48 @@ fn select_rejects_mismatched_buffers() {
 
 /// The view is built by 64 lanes on CPU adapters and 256 on hardware: run
 /// every other test of this file again with 256 and with 32 lanes (32: each
-/// lane holds the most slots of a chunk). In a child process, because the
-/// choice is read from the environment (`D2VLA_KERNELS=select_lanes=…`).
+/// lane holds the most slots of a chunk), forced through `Kernels::with_choice`
+/// (`select_lanes=…`).
 #[test]
 fn other_lane_counts() {
     for lanes in ["256", "32"] {
-        common::rerun_with(
-            &format!("{lanes} lanes"),
-            &[("D2VLA_KERNELS", &format!("select_lanes={lanes}"))],
-            &["other_lane_counts"],
-            10,
+        common::with_choice(
+            &format!("select_lanes={lanes}"),
+            |_| true,
+            &[
+                (
+                    "quotas_match_hand_computed_cases",
+                    quotas_match_hand_computed_cases,
+                ),
+                ("quotas_reject_bad_settings", quotas_reject_bad_settings),
+                (
+                    "max_len_counts_quotas_instructions_and_current_block",
+                    max_len_counts_quotas_instructions_and_current_block,
+                ),
+                (
+                    "tiny_views_match_reference_over_budgets_and_histories",
+                    tiny_views_match_reference_over_budgets_and_histories,
+                ),
+                (
+                    "ratio_one_gives_the_uncompressed_view",
+                    ratio_one_gives_the_uncompressed_view,
+                ),
+                ("ties_prefer_earlier_slots", ties_prefer_earlier_slots),
+                ("nan_scores_rank_lowest", nan_scores_rank_lowest),
+                (
+                    "masked_and_partly_valid_cameras_keep_their_quota",
+                    masked_and_partly_valid_cameras_keep_their_quota,
+                ),
+                ("pi05_views_match_reference", pi05_views_match_reference),
+                (
+                    "blocks_out_of_range_are_clamped_on_the_gpu",
+                    blocks_out_of_range_are_clamped_on_the_gpu,
+                ),
+                (
+                    "select_rejects_mismatched_buffers",
+                    select_rejects_mismatched_buffers,
+                ),
+            ],
         );
     }
 }

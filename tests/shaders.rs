@@ -127,7 +127,11 @@ fn every_wgsl_file_is_embedded() {
     let mut seen = 0;
     for folder in std::fs::read_dir(&dir).unwrap() {
         let folder = folder.unwrap().path();
-        assert!(folder.is_dir(), "{} lies outside a family folder", folder.display());
+        assert!(
+            folder.is_dir(),
+            "{} lies outside a family folder",
+            folder.display()
+        );
         for entry in std::fs::read_dir(&folder).unwrap() {
             let path = entry.unwrap().path();
             if path.extension().is_some_and(|e| e == "wgsl") {

@@ -261,17 +261,25 @@ fn softmax_rejects_bad_arguments() {
 /// The row kernels take 32 lanes per row on CPU adapters and 256 on
 /// hardware: run every other test of this file again with 256 lanes, and
 /// with a single lane (no reduction tree at all) — all but the test of
-/// 65535+ rows, which is about the grid and slow with 256 mostly idle lanes.
-/// In a child process, because the choice is read from the environment
-/// (`D2VLA_KERNELS=row_lanes=…`).
+/// 65535+ rows, which is about the grid and slow with 256 mostly idle lanes
+/// (`row_lanes=…` forced through `Kernels::with_choice`).
 #[test]
 fn other_lane_counts() {
     for lanes in ["256", "1"] {
-        common::rerun_with(
-            &format!("{lanes} lanes per row"),
-            &[("D2VLA_KERNELS", &format!("row_lanes={lanes}"))],
-            &["other_lane_counts", "softmax_in_place_and_many_rows"],
-            3,
+        common::with_choice(
+            &format!("row_lanes={lanes}"),
+            |_| true,
+            &[
+                (
+                    "softmax_matches_reference_with_and_without_masks",
+                    softmax_matches_reference_with_and_without_masks,
+                ),
+                ("softmax_edge_cases", softmax_edge_cases),
+                (
+                    "softmax_rejects_bad_arguments",
+                    softmax_rejects_bad_arguments,
+                ),
+            ],
         );
     }
 }

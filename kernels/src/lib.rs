@@ -106,6 +106,17 @@ impl Kernels {
         Ok(self)
     }
 
+    /// These kernels' choice on another device (tests build one on a
+    /// device with smaller limits); nothing is chosen again.
+    pub fn on_gpu(&self, gpu: &Gpu) -> Result<Self> {
+        Ok(Kernels {
+            gpu: gpu.clone(),
+            variants: self.variants.clone(),
+            dummy: Tensor::zeros(gpu, &[4], DType::F32)?,
+            dummy_out: Tensor::zeros(gpu, &[4], DType::F32)?,
+        })
+    }
+
     /// Forces a GEMM variant (benches and tests compare them).
     pub fn with_gemm_variant(mut self, variant: GemmVariant) -> Result<Self> {
         self.variants.gemm = variant;

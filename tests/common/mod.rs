@@ -12,7 +12,7 @@ use d2vla::kernels::{Gpu, GpuOptions, Kernels};
 
 pub struct Backend {
     pub name: String,
-    /// Its name in `D2VLA_TEST_BACKENDS` (for a child process's list).
+    /// Its name in `D2VLA_TEST_BACKENDS`.
     pub key: String,
     pub kernels: Kernels,
 }
@@ -58,7 +58,47 @@ pub fn backends() -> Locked {
     let guard = TURN.lock().unwrap_or_else(|p| p.into_inner());
     Locked {
         guard,
-        all: opened(),
+        all: FORCED.with(|f| f.get()).unwrap_or_else(opened),
+    }
+}
+
+thread_local! {
+    /// The backends [`backends`] returns on this thread while
+    /// [`with_choice`] runs tests.
+    static FORCED: std::cell::Cell<Option<&'static [Backend]>> = const { std::cell::Cell::new(None) };
+}
+
+/// Runs `tests` (the functions of other tests of this file, on this thread)
+/// with `spec` forced over every backend's kernels through
+/// `Kernels::with_choice` (`D2VLA_KERNELS`'s grammar), on the backends
+/// `keep` accepts: for versions and tile sizes the rule does not pick here.
+/// The pipelines they build stay in each device's cache.
+pub fn with_choice(spec: &str, keep: impl Fn(&Backend) -> bool, tests: &[(&str, fn())]) {
+    let forced: Vec<Backend> = opened()
+        .iter()
+        .filter(|b| keep(b))
+        .map(|b| Backend {
+            name: format!("{} [{spec}]", b.name),
+            key: b.key.clone(),
+            kernels: Kernels::new(b.gpu())
+                .and_then(|k| k.with_choice(spec))
+                .unwrap_or_else(|e| panic!("{spec} on {}: {e}", b.name)),
+        })
+        .collect();
+    assert!(!forced.is_empty(), "{spec}: no backend kept");
+    // Leaked: a few kernels a test binary keeps until it exits.
+    let forced: &'static [Backend] = Vec::leak(forced);
+    struct Reset;
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            FORCED.with(|f| f.set(None));
+        }
+    }
+    let _reset = Reset;
+    FORCED.with(|f| f.set(Some(forced)));
+    for (name, test) in tests {
+        eprintln!("{name} with {spec}");
+        test();
     }
 }
 
@@ -160,36 +200,4 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f64], atol: f64, rtol: f64)
             (got[i] as f64 - want[i]).abs()
         );
     }
-}
-
-/// Runs this test binary again in a child process with `env` set, skipping
-/// the tests named in `skip` (the caller among them): for choices a kernel
-/// reads once from the environment (lane counts, tile sizes, versions).
-/// Fails, naming `what`, when a test of the child fails or fewer than
-/// `at_least` ran, so a rerun that matched nothing cannot pass.
-#[track_caller]
-pub fn rerun_with(what: &str, env: &[(&str, &str)], skip: &[&str], at_least: usize) {
-    let mut cmd = std::process::Command::new(std::env::current_exe().unwrap());
-    for name in skip {
-        cmd.args(["--skip", name]);
-    }
-    cmd.envs(env.iter().copied());
-    let out = cmd.output().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "with {what}:\n{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let passed = stdout.lines().find_map(|l| {
-        l.strip_prefix("test result: ok. ")?
-            .split(' ')
-            .next()?
-            .parse::<usize>()
-            .ok()
-    });
-    assert!(
-        passed.is_some_and(|n| n >= at_least),
-        "with {what}: too few tests ran (want {at_least}):\n{stdout}"
-    );
 }
