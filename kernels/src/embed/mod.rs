@@ -13,8 +13,9 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::shaders;
+use crate::shader::Shader;
 use crate::tensor::{DType, Tensor};
+use crate::wgsl;
 use crate::Kernels;
 
 /// Lanes per token, striding over its row.
@@ -66,18 +67,16 @@ pub fn write_ids(gpu: &Gpu, tensor: &Tensor, ids: &[u32], vocab: usize) -> Resul
     tensor.write_u32(gpu, ids)
 }
 
-/// `out[out_row + t, :] = scale·table[ids[t], :]` for every id; `ids` u32
-/// `[n]`, `table` f32 or bf16 `[V, W]` (any row padding, any number of
-/// parts), `out` f32 `[rows, W]` with `out_row + n ≤ rows`. One dispatch
-/// per part of the table.
-pub fn embed(
-    k: &Kernels,
+/// The ids are u32 `[n]`, the table f32 or bf16 `[V, W]`, out dense f32
+/// `[rows, W]` with room for `n` rows from `out_row`, the scale finite:
+/// `(n, V, W)`.
+fn check(
     ids: &Tensor,
     table: &Tensor,
     scale: f32,
     out: &Tensor,
     out_row: usize,
-) -> Result<Vec<Dispatch>> {
+) -> Result<(usize, usize, usize)> {
     const OP: &str = "embed";
     if ids.dtype() != DType::U32 {
         return Err(Error::DType {
@@ -136,12 +135,29 @@ pub fn embed(
             detail: format!("scale must be finite, got {scale}"),
         });
     }
+    Ok((n, vocab, width))
+}
+
+/// `out[out_row + t, :] = scale·table[ids[t], :]` for every id; `ids` u32
+/// `[n]`, `table` f32 or bf16 `[V, W]` (any row padding, any number of
+/// parts), `out` f32 `[rows, W]` with `out_row + n ≤ rows`. One dispatch
+/// per part of the table.
+pub fn embed(
+    k: &Kernels,
+    ids: &Tensor,
+    table: &Tensor,
+    scale: f32,
+    out: &Tensor,
+    out_row: usize,
+) -> Result<Vec<Dispatch>> {
+    const OP: &str = "embed";
+    let (n, vocab, width) = check(ids, table, scale, out, out_row)?;
     let gpu = k.gpu();
     let (ids_buf, out_buf) = (ids.buffer("embedding ids")?, out.buffer("embedding out")?);
     let words = table.dtype().words(width);
     let bf16 = table.dtype() == DType::BF16;
     let pipeline = k.pipeline(
-        &shaders::EMBED,
+        &EMBED,
         "embed",
         &[("WG", WG as f64), ("TABLE_BF16", bf16 as u32 as f64)],
     )?;
@@ -178,20 +194,20 @@ pub fn embed(
 
 // ------------------------------------------------------------- CPU reference
 
-/// [`embed`] in f64 over a table of `width`-wide rows (the values the GPU
-/// holds: round bf16 tables first); ids ≥ V give zero rows.
-pub fn embed_reference(ids: &[u32], table: &[f32], width: usize, scale: f32) -> Vec<f64> {
-    let vocab = table.len() / width.max(1);
-    ids.iter()
-        .flat_map(|&id| {
-            let id = id as usize;
-            (0..width).map(move |e| {
-                if id < vocab {
-                    scale as f64 * table[id * width + e] as f64
-                } else {
-                    0.0
-                }
-            })
-        })
-        .collect()
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
+
+// The WGSL modules of this family (`shaders/embed/`), and the host constants
+// generated into them.
+
+pub const EMBED: Shader = Shader {
+    name: "embed",
+    files: &[wgsl!("embed/embed.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&EMBED];

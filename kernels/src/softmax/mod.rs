@@ -10,8 +10,9 @@
 
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
+use crate::shader::Shader;
 use crate::tensor::{DType, Tensor};
+use crate::wgsl;
 use crate::Kernels;
 
 uniform! {
@@ -83,9 +84,9 @@ pub fn softmax(
     let in_place = xb == yb;
     let vec4 = cols % 4 == 0;
     let (shader, per) = if vec4 {
-        (&shaders::SOFTMAX_V4, 4)
+        (&SOFTMAX_V4, 4)
     } else {
-        (&shaders::SOFTMAX, 1)
+        (&SOFTMAX, 1)
     };
     let wg = k.variants().row_lanes;
     let constants = [
@@ -125,35 +126,35 @@ pub fn softmax(
 
 // ------------------------------------------------------------- CPU reference
 
-/// [`softmax`] in f64 over `x` `[rows, cols]`.
-pub fn softmax_reference(
-    x: &[f32],
-    cols: usize,
-    scale: f32,
-    column_mask: Option<&[u32]>,
-    row_lens: Option<&[u32]>,
-) -> Vec<f64> {
-    let mut out = Vec::with_capacity(x.len());
-    for (r, row) in x.chunks(cols).enumerate() {
-        let valid = |j: usize| {
-            column_mask.is_none_or(|m| m[j] != 0) && row_lens.is_none_or(|l| j < l[r] as usize)
-        };
-        let v: Vec<f64> = row.iter().map(|&e| scale as f64 * e as f64).collect();
-        let max = (0..cols)
-            .filter(|&j| valid(j))
-            .map(|j| v[j])
-            .fold(f64::NEG_INFINITY, f64::max);
-        let sum: f64 = (0..cols)
-            .filter(|&j| valid(j))
-            .map(|j| (v[j] - max).exp())
-            .sum();
-        out.extend((0..cols).map(|j| {
-            if valid(j) {
-                (v[j] - max).exp() / sum
-            } else {
-                0.0
-            }
-        }));
-    }
-    out
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
+
+// The WGSL modules of this family (`shaders/softmax/`), and the host constants
+// generated into them.
+
+const ROW_CONSTS: &[(&str, u32)] = &[("MAX_WG", crate::norm::MAX_ROW_LANES)];
+
+pub const SOFTMAX: Shader = Shader {
+    name: "softmax",
+    files: &[
+        wgsl!("softmax/softmax_f32.wgsl"),
+        wgsl!("softmax/softmax.wgsl"),
+    ],
+    needs_subgroups: false,
+    consts: ROW_CONSTS,
+};
+
+pub const SOFTMAX_V4: Shader = Shader {
+    name: "softmax_v4",
+    files: &[
+        wgsl!("softmax/softmax_vec4.wgsl"),
+        wgsl!("softmax/softmax.wgsl"),
+    ],
+    needs_subgroups: false,
+    consts: ROW_CONSTS,
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&SOFTMAX, &SOFTMAX_V4];

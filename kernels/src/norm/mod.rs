@@ -15,8 +15,9 @@
 use crate::dispatch::{dispatch, grid_1d, Dispatch};
 use crate::error::{Error, Result};
 use crate::gpu::Gpu;
-use crate::shaders;
+use crate::shader::Shader;
 use crate::tensor::{DType, Tensor};
+use crate::wgsl;
 use crate::Kernels;
 
 /// The ε of every norm in the `pi05` preset.
@@ -40,21 +41,21 @@ uniform! {
 /// workgroup as a loop over 8-lane batches, so fewer lanes mean fewer
 /// reduction steps and barriers there (lavapipe, RMSNorm [968, 2048]:
 /// 4.6 ms at 32 lanes, 6.0 at 64, 10.6 at 256); hardware wants enough lanes
-/// to keep a row's loads in flight. `D2VLA_ROW_LANES` (a power of two up to
-/// [`MAX_ROW_LANES`]) overrides the choice, so the hardware configuration
-/// can be tested on a CPU adapter (read once, by [`crate::Variants`]).
-pub(crate) fn row_lanes(gpu: &Gpu, env: Option<&str>) -> Result<u32> {
-    if let Some(v) = env {
+/// to keep a row's loads in flight. `row_lanes=` in `D2VLA_KERNELS` (a power
+/// of two up to [`MAX_ROW_LANES`]) overrides the choice, so the hardware
+/// configuration can be tested on a CPU adapter ([`crate::KernelChoice`]).
+pub(crate) fn row_lanes(gpu: &Gpu, forced: Option<&str>) -> Result<u32> {
+    if let Some(v) = forced {
         let max = gpu
             .limits()
             .max_compute_invocations_per_workgroup
             .min(MAX_ROW_LANES);
         return match v.parse::<u32>() {
             Ok(n) if n.is_power_of_two() && n <= max => Ok(n),
-            _ => Err(Error::Invalid {
-                op: "D2VLA_ROW_LANES",
-                detail: format!("'{v}' is not a power of two up to {max}"),
-            }),
+            _ => Err(Error::version(
+                "row_lanes",
+                format!("'{v}' is not a power of two up to {max}"),
+            )),
         };
     }
     Ok(if gpu.is_software() { 32 } else { 256 })
@@ -65,16 +66,16 @@ const ROWS_PER_WORKGROUP: u32 = 8;
 
 /// Whether the norms run one lane per row (the `*_rows` entries: CPU
 /// adapters, where a reduction tree's barriers cost more than a narrow row)
-/// or a workgroup per row; `D2VLA_NORM=rows|lanes` chooses.
-pub(crate) fn norm_rows(gpu: &Gpu, env: Option<&str>) -> Result<bool> {
-    match env {
+/// or a workgroup per row; `norm=rows|lanes` in `D2VLA_KERNELS` chooses.
+pub(crate) fn norm_rows(gpu: &Gpu, forced: Option<&str>) -> Result<bool> {
+    match forced {
         None => Ok(gpu.is_software()),
         Some("rows") => Ok(true),
         Some("lanes") => Ok(false),
-        Some(other) => Err(Error::Invalid {
-            op: "D2VLA_NORM",
-            detail: format!("unknown norm version '{other}' (rows or lanes)"),
-        }),
+        Some(other) => Err(Error::version(
+            "norm",
+            format!("unknown version '{other}' (rows or lanes)"),
+        )),
     }
 }
 
@@ -178,11 +179,7 @@ fn build(
     let vec4 = [params.width, params.cond_stride, params.cond_offset]
         .iter()
         .all(|v| v % 4 == 0);
-    let (shader, per) = if vec4 {
-        (&shaders::NORM_V4, 4)
-    } else {
-        (&shaders::NORM, 1)
-    };
+    let (shader, per) = if vec4 { (&NORM_V4, 4) } else { (&NORM, 1) };
     params.width_v = params.width / per;
     params.cond_stride /= per;
     params.cond_offset /= per;
@@ -361,54 +358,29 @@ pub fn layer_norm(
 
 // ------------------------------------------------------------- CPU reference
 
-fn inv_rms(row: &[f32], eps: f32) -> f64 {
-    let ms = row.iter().map(|&v| v as f64 * v as f64).sum::<f64>() / row.len() as f64;
-    1.0 / (ms + eps as f64).sqrt()
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// [`rms_norm`] in f64.
-pub fn rms_norm_reference(x: &[f32], w: &[f32], width: usize, eps: f32) -> Vec<f64> {
-    x.chunks(width)
-        .flat_map(|row| {
-            let r = inv_rms(row, eps);
-            row.iter()
-                .zip(w)
-                .map(move |(&v, &wi)| v as f64 * r * (1.0 + wi as f64))
-        })
-        .collect()
-}
+// The WGSL modules of this family (`shaders/norm/`), and the host constants
+// generated into them.
 
-/// [`ada_rms_norm`] in f64, with the condition laid out as [`Condition`] says.
-pub fn ada_rms_norm_reference(
-    x: &[f32],
-    m: &[f32],
-    offset: usize,
-    row_stride: usize,
-    rows_per_cond: usize,
-    width: usize,
-    eps: f32,
-) -> Vec<f64> {
-    x.chunks(width)
-        .enumerate()
-        .flat_map(|(i, row)| {
-            let scale = offset + (i / rows_per_cond) * row_stride;
-            let shift = scale + width;
-            let r = inv_rms(row, eps);
-            (0..width)
-                .map(move |j| row[j] as f64 * r * (1.0 + m[scale + j] as f64) + m[shift + j] as f64)
-        })
-        .collect()
-}
+const ROW_CONSTS: &[(&str, u32)] = &[("MAX_WG", MAX_ROW_LANES)];
 
-/// [`layer_norm`] in f64.
-pub fn layer_norm_reference(x: &[f32], w: &[f32], b: &[f32], width: usize, eps: f32) -> Vec<f64> {
-    x.chunks(width)
-        .flat_map(|row| {
-            let n = row.len() as f64;
-            let mean = row.iter().map(|&v| v as f64).sum::<f64>() / n;
-            let var = row.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / n;
-            let r = 1.0 / (var + eps as f64).sqrt();
-            (0..row.len()).map(move |j| (row[j] as f64 - mean) * r * w[j] as f64 + b[j] as f64)
-        })
-        .collect()
-}
+pub const NORM: Shader = Shader {
+    name: "norm",
+    files: &[wgsl!("norm/norm_f32.wgsl"), wgsl!("norm/norm.wgsl")],
+    needs_subgroups: false,
+    consts: ROW_CONSTS,
+};
+
+pub const NORM_V4: Shader = Shader {
+    name: "norm_v4",
+    files: &[wgsl!("norm/norm_vec4.wgsl"), wgsl!("norm/norm.wgsl")],
+    needs_subgroups: false,
+    consts: ROW_CONSTS,
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&NORM, &NORM_V4];

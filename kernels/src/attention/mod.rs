@@ -12,8 +12,8 @@
 //! D²-VLA mode (`state_first`) own token 0, the state token, sees only itself.
 //!
 //! Five versions, chosen per adapter by [`AttentionVariant::for_gpu`] (and
-//! `D2VLA_ATTENTION=sg|sg-split|sg-free|sg-lane|portable` to force one, read once by
-//! [`crate::Variants`]):
+//! `attention=sg|sg-split|sg-free|sg-lane|lane|portable` in `D2VLA_KERNELS` forces one,
+//! [`crate::KernelChoice`]):
 //! - `Subgroup` (`attention_sg.wgsl` + `attention_sg_main.wgsl` /
 //!   `attention_sg_stats.wgsl`): adapters with 8-lane subgroups (lavapipe).
 //!   16 query rows per workgroup, lane = key for the scores and invocation =
@@ -49,7 +49,7 @@
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
+use crate::shader::Shader;
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{DType, Tensor};
 use crate::Kernels;
@@ -111,21 +111,21 @@ fn runs_lane_wide(variant: AttentionVariant, head_dim: usize) -> bool {
 
 /// The lane module and entry for a head dim (at most
 /// [`LANE_WIDE_MAX_HEAD_DIM`]).
-fn lane_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str) {
+fn lane_shader(head_dim: usize) -> (&'static Shader, &'static str) {
     if head_dim <= LANE_MAX_HEAD_DIM {
-        (&shaders::ATTENTION_SG_LANE, "attention_sg_lane")
+        (&ATTENTION_SG_LANE, "attention_sg_lane")
     } else {
-        (&shaders::ATTENTION_SG_LANE_WIDE, "attention_sg_lane_wide")
+        (&ATTENTION_SG_LANE_WIDE, "attention_sg_lane_wide")
     }
 }
 
 /// The lane statistics module and entry for a head dim (at most
 /// [`LANE_WIDE_MAX_HEAD_DIM`]).
-fn lane_stats_shader(head_dim: usize) -> (&'static shaders::Shader, &'static str) {
+fn lane_stats_shader(head_dim: usize) -> (&'static Shader, &'static str) {
     if head_dim <= LANE_MAX_HEAD_DIM {
-        (&shaders::ATTENTION_STATS_LANE, "attention_stats_lane")
+        (&ATTENTION_STATS_LANE, "attention_stats_lane")
     } else {
-        (&shaders::ATTENTION_STATS_LANE_WIDE, "attention_stats_lane")
+        (&ATTENTION_STATS_LANE_WIDE, "attention_stats_lane")
     }
 }
 
@@ -153,16 +153,18 @@ impl AttentionVariant {
         }
     }
 
-    /// [`AttentionVariant::for_gpu`], unless `D2VLA_ATTENTION` (`sg`,
-    /// `portable`) names one.
-    pub(crate) fn choose(gpu: &crate::Gpu, env: Option<&str>) -> Result<Self> {
-        match env {
+    /// [`AttentionVariant::for_gpu`], unless `attention=` in `D2VLA_KERNELS`
+    /// (`sg`, …, `portable`) names one.
+    pub(crate) fn choose(gpu: &crate::Gpu, forced: Option<&str>) -> Result<Self> {
+        match forced {
             Some(name) => {
-                let v = Self::from_name(name).ok_or_else(|| Error::Invalid {
-                    op: "D2VLA_ATTENTION",
-                    detail: format!(
-                        "unknown attention variant '{name}' (sg, sg-split, sg-free, sg-lane, lane or portable)"
-                    ),
+                let v = Self::from_name(name).ok_or_else(|| {
+                    Error::version(
+                        "attention",
+                        format!(
+                            "unknown version '{name}' (sg, sg-split, sg-free, sg-lane, lane or portable)"
+                        ),
+                    )
                 })?;
                 v.check(gpu)?;
                 Ok(v)
@@ -171,7 +173,7 @@ impl AttentionVariant {
         }
     }
 
-    /// The name `D2VLA_ATTENTION` takes.
+    /// The name `attention=` takes in `D2VLA_KERNELS`.
     pub fn name(self) -> &'static str {
         match self {
             AttentionVariant::Subgroup => "sg",
@@ -192,7 +194,7 @@ impl AttentionVariant {
         let portable = matches!(self, AttentionVariant::Portable | AttentionVariant::Lane);
         if !portable && gpu.subgroup_size() != Some(8) {
             return Err(Error::Invalid {
-                op: "D2VLA_ATTENTION",
+                op: "attention version",
                 detail: format!(
                     "the subgroup attention ({}) needs subgroups of exactly 8 lanes",
                     self.name()
@@ -358,15 +360,15 @@ pub fn score_layout(
     fits.then_some(layout)
 }
 
-/// `D2VLA_ATTENTION_STATS`: `stored` (the default) or `recompute`.
+/// `attention_stats=` in `D2VLA_KERNELS`: `stored` (the default) or `recompute`.
 pub(crate) fn stored_scores(name: Option<&str>) -> Result<bool> {
     match name {
         None | Some("stored") => Ok(true),
         Some("recompute") => Ok(false),
-        Some(other) => Err(Error::Invalid {
-            op: "D2VLA_ATTENTION_STATS",
-            detail: format!("unknown statistics source '{other}' (stored or recompute)"),
-        }),
+        Some(other) => Err(Error::version(
+            "attention_stats",
+            format!("unknown version '{other}' (stored or recompute)"),
+        )),
     }
 }
 
@@ -427,169 +429,7 @@ fn check_f32(what: &str, t: &Tensor, min_len: usize) -> Result<()> {
     Ok(())
 }
 
-impl<'a> AttentionArgs<'a> {
-    fn nq(&self) -> usize {
-        self.q.shape().first().copied().unwrap_or(0)
-    }
-
-    /// The uniform, and the slot table the own offsets read (if any).
-    fn validate(&self) -> Result<(Params, SlotTable<'a>)> {
-        const OP: &str = "attention";
-        let (nh, nkv, dh) = (self.heads, self.kv_heads, self.head_dim);
-        if nkv == 0 || nh % nkv != 0 {
-            return Err(Error::shape(
-                OP,
-                format!("{nh} query heads cannot be grouped over {nkv} KV heads"),
-            ));
-        }
-        if dh == 0 || dh % 8 != 0 || dh > 256 {
-            return Err(Error::shape(
-                OP,
-                format!("head dim {dh} must be a multiple of 8, at most 256"),
-            ));
-        }
-        let nq = self.nq();
-        if self.q.shape() != [nq, nh, dh] {
-            return Err(Error::shape(
-                OP,
-                format!("q must be [nq, {nh}, {dh}], got {:?}", self.q.shape()),
-            ));
-        }
-        check_f32("q", self.q, nq * nh * dh)?;
-        check_f32("out", self.out, nq * nh * dh)?;
-        check_f32("lse", self.lse, nq * nh)?;
-        let r = self.ring_layout;
-        let block = r.slots * r.positions * nkv * dh;
-        check_f32("ring", self.ring, r.k_offset.max(r.v_offset) + block)?;
-        check_f32("own K/V", self.own, 0)?;
-        self.own_k_offset
-            .check_fits(OP, "own K", nq * nkv * dh, self.own.len())?;
-        self.own_v_offset
-            .check_fits(OP, "own V", nq * nkv * dh, self.own.len())?;
-        check_whole(
-            OP,
-            "own K/V",
-            self.own,
-            &[self.own_k_offset, self.own_v_offset],
-        )?;
-        let mut slots = SlotTable::default();
-        let own_k_off = slots.encode(OP, "own K offset", self.own_k_offset, 4)?;
-        let own_v_off = slots.encode(OP, "own V offset", self.own_v_offset, 4)?;
-        for (what, off) in [("ring K offset", r.k_offset), ("ring V offset", r.v_offset)] {
-            if off % 4 != 0 {
-                return Err(Error::shape(
-                    OP,
-                    format!("{what} {off} is not a multiple of 4"),
-                ));
-            }
-        }
-        for (what, t, n) in [
-            ("view", self.view, 2 * self.view_capacity),
-            ("view_len", self.view_len, 1),
-            ("own_rank", self.own_rank, nq),
-        ] {
-            if t.dtype() != DType::U32 || t.len() < n {
-                return Err(Error::shape(
-                    OP,
-                    format!(
-                        "{what} must be u32 with at least {n} values, got {} {:?}",
-                        t.dtype(),
-                        t.shape()
-                    ),
-                ));
-            }
-        }
-        let rows = self.rope.shape().first().copied().unwrap_or(0);
-        if self.rope.shape() != [rows, dh] || self.rope.dtype() != DType::F32 {
-            return Err(Error::shape(
-                OP,
-                format!(
-                    "rope table must be f32 [rows, {dh}], got {:?}",
-                    self.rope.shape()
-                ),
-            ));
-        }
-        if rows < self.view_capacity + nq {
-            return Err(Error::shape(
-                OP,
-                format!(
-                    "rope table has {rows} positions; the view and own tokens need {}",
-                    self.view_capacity + nq
-                ),
-            ));
-        }
-        let params = Params {
-            nq: u32_of(nq)?,
-            nh: u32_of(nh)?,
-            nkv: u32_of(nkv)?,
-            dh: u32_of(dh)?,
-            ring_p: u32_of(r.positions)?,
-            k_off: u32_of(r.k_offset / 4)?,
-            v_off: u32_of(r.v_offset / 4)?,
-            rope_rows: u32_of(rows)?,
-            state_first: self.state_first as u32,
-            a_off: 0,
-            own_a_off: 0,
-            view_tiles: 0,
-            own_k_off,
-            own_v_off,
-            s_rows: 0,
-            s_own: 0,
-            s_lse: 0,
-            _s_pad: 0,
-        };
-        Ok((params, slots))
-    }
-
-    /// The layout the scores are stored in, when [`AttentionArgs::scores`]
-    /// is given (an error where this version and size store none, or the
-    /// tensor is too short).
-    fn stored(&self, k: &Kernels) -> Result<Option<(ScoreLayout, &'a Tensor)>> {
-        let Some(t) = self.scores else {
-            return Ok(None);
-        };
-        let layout = score_layout(
-            k,
-            self.nq(),
-            self.heads,
-            self.kv_heads,
-            self.head_dim,
-            self.view_capacity,
-        )
-        .ok_or_else(|| Error::Invalid {
-            op: "attention",
-            detail: format!(
-                "the {} attention at head dim {} does not store its scores (see score_layout)",
-                k.variants().attention.name(),
-                self.head_dim
-            ),
-        })?;
-        check_f32("scores", t, layout.len())?;
-        Ok(Some((layout, t)))
-    }
-
-    /// Bindings 1–10 of both passes (attention_common.wgsl): the inputs,
-    /// then `out` (the attention's output, or the statistics' `a_sum`), lse
-    /// and the slot table.
-    fn bindings<'b>(
-        &'b self,
-        out: &'b wgpu::Buffer,
-        slot_table: &'b wgpu::Buffer,
-    ) -> Result<Vec<&'b wgpu::Buffer>> {
-        Ok(vec![
-            self.q.buffer("attention q")?,
-            self.ring.buffer("attention ring")?,
-            self.own.buffer("attention own K/V")?,
-            self.view.buffer("attention view")?,
-            self.view_len.buffer("attention view length")?,
-            self.own_rank.buffer("attention own ranks")?,
-            self.rope.buffer("attention rope table")?,
-            out,
-            self.lse.buffer("attention lse")?,
-            slot_table,
-        ])
-    }
-}
+mod plan;
 
 /// The attention dispatch: `out` and `lse` from the view and own tokens.
 pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
@@ -606,11 +446,11 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
     let pv = |group: u32| [slots.constant(), ("PV_GROUP", group as f64)];
     let (pipeline, rows_per_wg) = match variant {
         AttentionVariant::Subgroup => (
-            k.pipeline(&shaders::ATTENTION_SG, "attention_sg", &pv(8))?,
+            k.pipeline(&ATTENTION_SG, "attention_sg", &pv(8))?,
             SUBGROUP_ROWS,
         ),
         AttentionVariant::SubgroupFree if a.head_dim <= FREE_MAX_HEAD_DIM => (
-            k.pipeline(&shaders::ATTENTION_SG_FREE, "attention_sg_free", &constants)?,
+            k.pipeline(&ATTENTION_SG_FREE, "attention_sg_free", &constants)?,
             SUBGROUP_ROWS,
         ),
         AttentionVariant::SubgroupLane if a.head_dim <= LANE_WIDE_MAX_HEAD_DIM => {
@@ -627,23 +467,19 @@ pub fn attention(k: &Kernels, a: &AttentionArgs<'_>) -> Result<Dispatch> {
         AttentionVariant::SubgroupSplit
         | AttentionVariant::SubgroupFree
         | AttentionVariant::SubgroupLane => (
-            k.pipeline(
-                &shaders::ATTENTION_SG,
-                "attention_sg",
-                &pv(pv_group(a.head_dim)),
-            )?,
+            k.pipeline(&ATTENTION_SG, "attention_sg", &pv(pv_group(a.head_dim)))?,
             SUBGROUP_ROWS,
         ),
         AttentionVariant::Lane if a.head_dim <= LANE_MAX_HEAD_DIM => (
             k.pipeline(
-                &shaders::ATTENTION_LANE,
+                &ATTENTION_LANE,
                 "attention_lane",
                 &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
             )?,
             LANE_ROWS,
         ),
         AttentionVariant::Lane | AttentionVariant::Portable => (
-            k.pipeline(&shaders::ATTENTION, "attention", &constants)?,
+            k.pipeline(&ATTENTION, "attention", &constants)?,
             PORTABLE_ROWS,
         ),
     };
@@ -719,11 +555,7 @@ pub fn attention_stats(
             let view_tiles = a.view_capacity.div_ceil(tile);
             params.view_tiles = u32_of(view_tiles)?;
             (
-                k.pipeline(
-                    &shaders::ATTENTION_STATS_SG,
-                    "attention_stats_sg",
-                    &constants,
-                )?,
+                k.pipeline(&ATTENTION_STATS_SG, "attention_stats_sg", &constants)?,
                 view_tiles + a.nq().div_ceil(tile),
             )
         }
@@ -733,7 +565,7 @@ pub fn attention_stats(
             params.view_tiles = u32_of(view_tiles)?;
             (
                 k.pipeline(
-                    &shaders::ATTENTION_STATS_LANE_FREE,
+                    &ATTENTION_STATS_LANE_FREE,
                     "attention_stats_lane",
                     &[slots.constant(), ("HC", (a.head_dim / 8) as f64)],
                 )?,
@@ -741,7 +573,7 @@ pub fn attention_stats(
             )
         }
         AttentionVariant::Lane | AttentionVariant::Portable => (
-            k.pipeline(&shaders::ATTENTION_STATS, "attention_stats", &constants)?,
+            k.pipeline(&ATTENTION_STATS, "attention_stats", &constants)?,
             keys.div_ceil(tile),
         ),
     };
@@ -774,11 +606,7 @@ fn stats_stored(
         own_a_off: u32_of(a_offset + a.view_capacity)?,
         _pad0: 0,
     };
-    let pipeline = k.pipeline(
-        &shaders::ATTENTION_STATS_STORED,
-        "attention_stats_stored",
-        &[],
-    )?;
+    let pipeline = k.pipeline(&ATTENTION_STATS_STORED, "attention_stats_stored", &[])?;
     dispatch(
         k.gpu(),
         "attention_stats",
@@ -815,133 +643,13 @@ pub fn flops(nq: usize, nh: usize, dh: usize, keys: usize) -> f64 {
 
 // ------------------------------------------------------------- CPU reference
 
-/// Host copies of an attention call's inputs, for the reference.
-pub struct RefInputs<'a> {
-    /// `[nq, nh, dh]`
-    pub q: &'a [f32],
-    /// Ring K and V, `[slots, P, nkv, dh]` each.
-    pub ring_k: &'a [f32],
-    pub ring_v: &'a [f32],
-    pub positions: usize,
-    /// Own K and V, `[nq, nkv, dh]` each.
-    pub own_k: &'a [f32],
-    pub own_v: &'a [f32],
-    pub own_valid: &'a [bool],
-    /// `(slot, token)` entries in view order.
-    pub view: &'a [(usize, usize)],
-    pub heads: usize,
-    pub kv_heads: usize,
-    pub head_dim: usize,
-    pub theta: f64,
-    pub state_first: bool,
-    /// Evaluate only these queries (the others' outputs stay 0 and their
-    /// probabilities are left out of `a_sum`); all queries when `None`.
-    pub only_queries: Option<&'a [usize]>,
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// What the reference computes: output `[nq, nh, dh]`, lse `[nq, nh]` and
-/// the per-key probability sums (view entries, then own tokens).
-pub struct RefOutput {
-    pub out: Vec<f64>,
-    pub lse: Vec<f64>,
-    pub a_sum: Vec<f64>,
-}
-
-fn rope_f64(x: &[f32], pos: usize, theta: f64) -> Vec<f64> {
-    let dh = x.len();
-    let half = dh / 2;
-    let mut out = vec![0.0; dh];
-    for i in 0..half {
-        let a = pos as f64 * theta.powf(-2.0 * i as f64 / dh as f64);
-        let (s, c) = a.sin_cos();
-        let (x1, x2) = (x[i] as f64, x[i + half] as f64);
-        out[i] = x1 * c - x2 * s;
-        out[i + half] = x2 * c + x1 * s;
-    }
-    out
-}
-
-/// Dense masked attention, built explicitly: every (query, key) score, the
-/// visibility mask of SPEC §2, softmax over the visible keys.
-pub fn reference(r: &RefInputs<'_>) -> RefOutput {
-    let (nh, nkv, dh) = (r.heads, r.kv_heads, r.head_dim);
-    let nq = r.own_valid.len();
-    let g = nh / nkv;
-    let n_view = r.view.len();
-    let ranks = own_ranks(r.own_valid);
-    // Keys: (is_own, index, position), valid only.
-    let mut keys: Vec<(bool, usize, usize)> = r
-        .view
-        .iter()
-        .enumerate()
-        .map(|(i, _)| (false, i, i))
-        .collect();
-    for (j, &rank) in ranks.iter().enumerate().take(nq) {
-        if rank != INVALID {
-            keys.push((true, j, n_view + rank as usize));
-        }
-    }
-    let kvec = |own: bool, idx: usize, kvh: usize, v: bool| -> &[f32] {
-        let (base, src) = if own {
-            ((idx * nkv + kvh) * dh, if v { r.own_v } else { r.own_k })
-        } else {
-            let (slot, tok) = r.view[idx];
-            (
-                ((slot * r.positions + tok) * nkv + kvh) * dh,
-                if v { r.ring_v } else { r.ring_k },
-            )
-        };
-        &src[base..base + dh]
-    };
-    let mut out = vec![0.0; nq * nh * dh];
-    let mut lse = vec![f64::NEG_INFINITY; nq * nh];
-    let mut a_sum = vec![0.0; n_view + nq];
-    let scale = 1.0 / (dh as f64).sqrt();
-    for qi in 0..nq {
-        if ranks[qi] == INVALID || r.only_queries.is_some_and(|o| !o.contains(&qi)) {
-            continue;
-        }
-        let qpos = n_view + ranks[qi] as usize;
-        for h in 0..nh {
-            let kvh = h / g;
-            let qv = rope_f64(
-                &r.q[(qi * nh + h) * dh..(qi * nh + h + 1) * dh],
-                qpos,
-                r.theta,
-            );
-            let mut scores = Vec::with_capacity(keys.len());
-            for &(own, idx, pos) in &keys {
-                // The state token (own 0 in D²-VLA mode) sees only itself among own tokens.
-                let visible = !(own && r.state_first && qi == 0 && idx != 0);
-                if !visible {
-                    scores.push(None);
-                    continue;
-                }
-                let kv = rope_f64(kvec(own, idx, kvh, false), pos, r.theta);
-                let s: f64 = qv.iter().zip(&kv).map(|(a, b)| a * b).sum::<f64>() * scale;
-                scores.push(Some(s));
-            }
-            let m = scores
-                .iter()
-                .flatten()
-                .cloned()
-                .fold(f64::NEG_INFINITY, f64::max);
-            let l: f64 = scores.iter().flatten().map(|s| (s - m).exp()).sum();
-            lse[qi * nh + h] = m + l.ln();
-            for (&(own, idx, _), s) in keys.iter().zip(&scores) {
-                if let Some(s) = s {
-                    let p = (s - m).exp() / l;
-                    a_sum[if own { n_view + idx } else { idx }] += p;
-                    let v = kvec(own, idx, kvh, true);
-                    for d in 0..dh {
-                        out[(qi * nh + h) * dh + d] += p * v[d] as f64;
-                    }
-                }
-            }
-        }
-    }
-    RefOutput { out, lse, a_sum }
-}
+mod shaders;
+pub use shaders::*;
 
 #[cfg(test)]
 mod tests {
@@ -953,7 +661,7 @@ mod tests {
         assert!(stored_scores(Some("stored")).unwrap());
         assert!(!stored_scores(Some("recompute")).unwrap());
         let e = stored_scores(Some("cached")).unwrap_err();
-        assert!(e.to_string().contains("D2VLA_ATTENTION_STATS"), "{e}");
+        assert!(e.to_string().contains("attention_stats"), "{e}");
         assert!(e.to_string().contains("cached"), "{e}");
     }
 }

@@ -22,11 +22,11 @@
 //! head-dim units of output per lane (see the shader). A head dim wider than 4 units × 256 lanes is split
 //! over several workgroups (d-slices), each recomputing the scores. Where the
 //! head dim, offsets and strides are all multiples of 4 the vec4 version
-//! runs (a quarter of the loads). `D2VLA_MHA_ROWS` (16 or 32 queries per
-//! workgroup), `D2VLA_MHA_KEYS` (keys per tile, a multiple of 16 up to 64)
-//! and `D2VLA_MHA_LANES` (lanes per workgroup at most) override the tile
+//! runs (a quarter of the loads). `mha_rows=` (16 or 32 queries per
+//! workgroup), `mha_keys=` (keys per tile, a multiple of 16 up to 64)
+//! and `mha_lanes=` (lanes per workgroup at most) override the tile
 //! sizes, for tests and tuning ([`MhaTiling`], read once by
-//! [`crate::Variants`]). The large blocks make big shaders: on
+//! [`crate::KernelChoice`]). The large blocks make big shaders: on
 //! llvmpipe each pipeline (version × mask × lanes × tiles) takes a few
 //! seconds to compile the first time it is built (Mesa keeps it in its disk
 //! cache), so build them when the model loads.
@@ -40,9 +40,10 @@
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
-use crate::shaders;
+use crate::shader::{common, Shader};
 use crate::slot::{check_whole, Offset, SlotRef, SlotTable};
 use crate::tensor::{rows_and_len, DType, Tensor};
+use crate::wgsl;
 use crate::Kernels;
 
 /// One attention call. Offsets and strides count elements; each offset may
@@ -114,7 +115,7 @@ const LANE_WIDE_MAX_VEC4: usize = 64;
 const DEFAULT_LANES: usize = 256;
 
 /// The tile sizes every call starts from: the defaults, or what the
-/// environment overrides say (read once, by [`crate::Variants`]).
+/// sizes `D2VLA_KERNELS` forces ([`crate::KernelChoice`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct MhaTiling {
     /// Queries per workgroup (16 or 32); `None`: 32 where keys are few, else 16.
@@ -125,7 +126,7 @@ pub struct MhaTiling {
     pub max_lanes: usize,
     /// Whether calls the one-softmax-per-lane versions run (vec4 layouts;
     /// head dims ≤ 256 with 8-lane subgroups, ≤ 32 without) take them: the
-    /// default on CPU adapters; `D2VLA_MHA=lane|tiled` chooses. Head dims
+    /// default on CPU adapters; `mha=lane|tiled` in `D2VLA_KERNELS` chooses. Head dims
     /// ≤ 32 hold the head in registers (`mha_lane.wgsl`, the keys by
     /// broadcast in `mha_lane_sg.wgsl` or loaded by every lane in
     /// `mha_lane_free.wgsl`), wider ones walk it a vec4 at a time
@@ -136,35 +137,45 @@ pub struct MhaTiling {
 }
 
 impl MhaTiling {
-    pub(crate) fn from_env(gpu: &crate::Gpu) -> Result<Self> {
+    /// The rule (the lane versions on CPU adapters, the default tiles) with
+    /// what `D2VLA_KERNELS` forces: `mha=lane|tiled`, `mha_rows=16|32`,
+    /// `mha_keys=` (a multiple of 16 up to 64), `mha_lanes=` (a multiple of 8
+    /// up to 1024).
+    pub(crate) fn choose(
+        gpu: &crate::Gpu,
+        forced: impl Fn(&str) -> Option<String>,
+    ) -> Result<Self> {
         let subgroups = gpu.subgroup_size() == Some(8);
-        let lane = match std::env::var("D2VLA_MHA").ok().as_deref() {
+        let lane = match forced("mha").as_deref() {
             None => gpu.is_software(),
             Some("tiled") => false,
             Some("lane") => true,
             Some(other) => {
-                return Err(Error::Invalid {
-                    op: "D2VLA_MHA",
-                    detail: format!("unknown MHA version '{other}' (lane or tiled)"),
-                })
+                return Err(Error::version(
+                    "mha",
+                    format!("unknown version '{other}' (lane or tiled)"),
+                ))
             }
         };
         Ok(MhaTiling {
             lane,
             subgroups,
-            rows: env_size(
-                "D2VLA_MHA_ROWS",
+            rows: forced_size(
+                "mha_rows",
+                forced("mha_rows"),
                 |n| n == BLOCK || n == MAX_ROWS,
                 "16 or 32",
             )?,
-            keys: env_size(
-                "D2VLA_MHA_KEYS",
+            keys: forced_size(
+                "mha_keys",
+                forced("mha_keys"),
                 |n| n.is_multiple_of(BLOCK) && (BLOCK..=MAX_KEYS).contains(&n),
                 "a multiple of 16 up to 64",
             )?
             .unwrap_or(DEFAULT_KEYS),
-            max_lanes: env_size(
-                "D2VLA_MHA_LANES",
+            max_lanes: forced_size(
+                "mha_lanes",
+                forced("mha_lanes"),
                 |n| n.is_multiple_of(8) && (8..=1024).contains(&n),
                 "a multiple of 8 up to 1024",
             )?
@@ -188,16 +199,18 @@ fn u32_of(v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(OP, format!("size {v} does not fit in u32")))
 }
 
-/// A tile-size override from the environment (tests and tuning), checked.
-fn env_size(name: &'static str, ok: impl Fn(usize) -> bool, what: &str) -> Result<Option<usize>> {
-    match std::env::var(name) {
-        Err(_) => Ok(None),
-        Ok(s) => match s.parse::<usize>() {
+/// A tile size `D2VLA_KERNELS` forces (tests and tuning), checked.
+fn forced_size(
+    family: &str,
+    value: Option<String>,
+    ok: impl Fn(usize) -> bool,
+    what: &str,
+) -> Result<Option<usize>> {
+    match value {
+        None => Ok(None),
+        Some(s) => match s.parse::<usize>() {
             Ok(n) if ok(n) => Ok(Some(n)),
-            _ => Err(Error::Invalid {
-                op: name,
-                detail: format!("'{s}' is not {what}"),
-            }),
+            _ => Err(Error::version(family, format!("'{s}' is not {what}"))),
         },
     }
 }
@@ -422,6 +435,27 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
         o_off,
     };
     let dummy = k.dummy.buffer("dummy")?;
+    let (pipeline, grid) = version(k, a, &t, (lane, wide), &slots)?;
+    dispatch(
+        gpu,
+        OP,
+        pipeline,
+        Some(&params),
+        &[qb, kb, vb, mb.unwrap_or(dummy), ob, slots.buffer(dummy)?],
+        grid,
+    )
+}
+
+/// The version's pipeline and grid: the wide lane version, the lane
+/// version (with or without subgroups), or the tiled one.
+fn version(
+    k: &Kernels,
+    a: &MhaArgs<'_>,
+    t: &Tiles,
+    (lane, wide): (bool, bool),
+    slots: &SlotTable<'_>,
+) -> Result<(wgpu::ComputePipeline, [u32; 3])> {
+    let tiling = &k.variants().mha;
     let lane_grid = || -> Result<[u32; 3]> {
         Ok([
             u32_of(a.nq.div_ceil(LANE_ROWS))?,
@@ -429,13 +463,13 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             u32_of(a.segments)?,
         ])
     };
-    let (pipeline, grid) = if wide {
+    Ok(if wide {
         let constants = [
             ("HAS_MASK", a.key_valid.is_some() as u32 as f64),
             slots.constant(),
         ];
         (
-            k.pipeline(&shaders::MHA_LANE_WIDE, "mha_lane_wide", &constants)?,
+            k.pipeline(&MHA_LANE_WIDE, "mha_lane_wide", &constants)?,
             lane_grid()?,
         )
     } else if lane {
@@ -445,17 +479,13 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             slots.constant(),
         ];
         let shader = if tiling.subgroups {
-            &shaders::MHA_LANE
+            &MHA_LANE
         } else {
-            &shaders::MHA_LANE_FREE
+            &MHA_LANE_FREE
         };
         (k.pipeline(shader, "mha_lane", &constants)?, lane_grid()?)
     } else {
-        let shader = if t.vec4 {
-            &shaders::MHA_V4
-        } else {
-            &shaders::MHA
-        };
+        let shader = if t.vec4 { &MHA_V4 } else { &MHA };
         let constants = [
             ("WG", t.lanes as f64),
             ("BR", t.rows as f64),
@@ -473,15 +503,7 @@ pub fn mha(k: &Kernels, a: &MhaArgs<'_>) -> Result<Dispatch> {
             u32_of(a.segments)?,
         ];
         (k.pipeline(shader, "mha", &constants)?, grid)
-    };
-    dispatch(
-        gpu,
-        OP,
-        pipeline,
-        Some(&params),
-        &[qb, kb, vb, mb.unwrap_or(dummy), ob, slots.buffer(dummy)?],
-        grid,
-    )
+    })
 }
 
 /// FLOPs of one call: QKᵀ and PV, multiply and add counted apart.
@@ -491,64 +513,89 @@ pub fn flops(segments: usize, nq: usize, nk: usize, heads: usize, head_dim: usiz
 
 // ------------------------------------------------------------- CPU reference
 
-/// Host copies of a call's inputs, laid out as [`MhaArgs`] says.
-pub struct RefArgs<'a> {
-    pub q: &'a [f32],
-    pub q_offset: usize,
-    pub q_stride: usize,
-    pub k: &'a [f32],
-    pub k_offset: usize,
-    pub k_stride: usize,
-    pub v: &'a [f32],
-    pub v_offset: usize,
-    pub v_stride: usize,
-    pub key_valid: Option<&'a [u32]>,
-    pub segments: usize,
-    pub nq: usize,
-    pub nk: usize,
-    pub heads: usize,
-    pub head_dim: usize,
-    pub scale: f32,
-}
+#[cfg(any(test, feature = "reference"))]
+mod reference;
+#[cfg(any(test, feature = "reference"))]
+pub use reference::*;
 
-/// [`mha`] in f64, every score explicit: a dense `[segments·nq, heads·head_dim]`
-/// output (zero rows for queries without a valid key).
-pub fn reference<'a>(a: &RefArgs<'a>) -> Vec<f64> {
-    let (dh, width) = (a.head_dim, a.heads * a.head_dim);
-    let mut out = vec![0.0; a.segments * a.nq * width];
-    for s in 0..a.segments {
-        let valid: Vec<usize> = (0..a.nk)
-            .filter(|&j| a.key_valid.is_none_or(|m| m[s * a.nk + j] != 0))
-            .collect();
-        for i in 0..a.nq {
-            let row = s * a.nq + i;
-            for h in 0..a.heads {
-                let q = &a.q[a.q_offset + row * a.q_stride + h * dh..][..dh];
-                let key = |t: &'a [f32], off: usize, stride: usize, j: usize| {
-                    &t[off + (s * a.nk + j) * stride + h * dh..][..dh]
-                };
-                let z: Vec<f64> = valid
-                    .iter()
-                    .map(|&j| {
-                        let kj = key(a.k, a.k_offset, a.k_stride, j);
-                        a.scale as f64
-                            * q.iter()
-                                .zip(kj)
-                                .map(|(&x, &y)| x as f64 * y as f64)
-                                .sum::<f64>()
-                    })
-                    .collect();
-                let max = z.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                let sum: f64 = z.iter().map(|&x| (x - max).exp()).sum();
-                let o = &mut out[row * width + h * dh..][..dh];
-                for (&j, &zj) in valid.iter().zip(&z) {
-                    let p = (zj - max).exp() / sum;
-                    for (od, &vd) in o.iter_mut().zip(key(a.v, a.v_offset, a.v_stride, j)) {
-                        *od += p * vd as f64;
-                    }
-                }
-            }
-        }
-    }
-    out
-}
+// The WGSL modules of this family (`shaders/mha/`), and the host constants
+// generated into them.
+
+const MHA_CONSTS: &[(&str, u32)] = &[
+    ("MAX_BR", MAX_ROWS as u32),
+    ("MAX_BK", MAX_KEYS as u32),
+    ("MAX_TILE", MAX_TILE as u32),
+];
+
+pub const MHA: Shader = Shader {
+    name: "mha",
+    files: &[
+        wgsl!("mha/mha_f32.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: MHA_CONSTS,
+};
+
+pub const MHA_V4: Shader = Shader {
+    name: "mha_v4",
+    files: &[
+        wgsl!("mha/mha_vec4.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: MHA_CONSTS,
+};
+
+pub const MHA_LANE: Shader = Shader {
+    name: "mha_lane",
+    files: &[
+        wgsl!("mha/mha_vec4.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        wgsl!("mha/mha_lane.wgsl"),
+        wgsl!("mha/mha_lane_sg.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: MHA_CONSTS,
+};
+
+/// `MHA_LANE` without subgroups (every lane loads every key of a tile), for
+/// CPU adapters that have none: head dims up to 32.
+pub const MHA_LANE_FREE: Shader = Shader {
+    name: "mha_lane_free",
+    files: &[
+        wgsl!("mha/mha_vec4.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::LANE_SOFTMAX,
+        wgsl!("mha/mha_lane.wgsl"),
+        wgsl!("mha/mha_lane_free.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: MHA_CONSTS,
+};
+
+/// `MHA_LANE` for head dims over 32 (up to 256): the head walked a vec4 at a
+/// time, the outputs kept in `out`.
+pub const MHA_LANE_WIDE: Shader = Shader {
+    name: "mha_lane_wide",
+    files: &[
+        wgsl!("mha/mha_vec4.wgsl"),
+        wgsl!("mha/mha.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        common::LANE_WIDE,
+        wgsl!("mha/mha_lane_wide.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
+    consts: MHA_CONSTS,
+};
+
+/// Every module of this family (for the translation and uniform tests).
+pub const SHADERS: &[&Shader] = &[&MHA, &MHA_V4, &MHA_LANE, &MHA_LANE_FREE, &MHA_LANE_WIDE];
