@@ -164,11 +164,15 @@ impl FastPass {
         ]
     }
 
-    /// After the submission: the refined block joins the FIFO, the actions
-    /// come back.
-    pub fn commit(&self, model: &Model, fast: &mut FastMemory, call: FastCall) -> Result<Vec<f32>> {
+    /// After the submission: the refined block joins the FIFO. The actions
+    /// come back through the episode's readout.
+    pub fn commit(&self, fast: &mut FastMemory, call: FastCall) {
         fast.blocks.store(call.slot, call.valid);
-        self.solve.actions(model)
+    }
+
+    /// The solve, whose Euler state holds the call's actions.
+    pub fn solve(&self) -> &ExpertSolve {
+        &self.solve
     }
 
     /// Dispatches recorded for the pass (SigLIP not included), the score

@@ -2,8 +2,10 @@
 //! memories, read views, slow and fast passes and the episode API, built on
 //! [`d2vla_kernels`].
 
+mod call;
 pub mod checkpoint;
 pub mod config;
+mod engine;
 pub mod episode;
 pub mod error;
 mod fast_pass;
@@ -15,6 +17,8 @@ pub mod options;
 pub mod policy;
 pub mod progress;
 pub mod prompt;
+mod readout;
+#[cfg(any(test, feature = "reference"))]
 pub mod reference;
 pub mod replay;
 pub mod robot;
@@ -22,15 +26,14 @@ mod slow_pass;
 pub mod tokenizer;
 pub mod value;
 
+pub use call::{ActionChunk, CallKind, Frame, Images, Observation, RobotChunk, MAX_FRAME_SIDE};
 pub use checkpoint::{
     checkpoint_header, init_checkpoint, write_checkpoint, Checkpoint, StoreDType,
 };
 pub use config::ModelConfig;
 pub use d2vla_kernels as kernels;
-pub use episode::{
-    ActionChunk, CallKind, DispatchTime, Engine, Episode, Frame, Images, LoadTimes, MemoryReport,
-    Observation, Profile, RobotChunk, MAX_FRAME_SIDE, WARM_UP_ENV,
-};
+pub use engine::{DispatchTime, Engine, LoadTimes, Profile, WARM_UP_ENV};
+pub use episode::{Episode, MemoryReport};
 pub use error::{EngineError, Result};
 pub use norm_stats::{NormStats, StatsKey};
 pub use options::{EngineOptions, Mode, PerConsumer};

@@ -5,8 +5,8 @@
 //!
 //! A memory holds its blocks' K/V ([`KvRing`]), their slot validity, which
 //! slots hold blocks (oldest first), and its consumers: each with its scores
-//! `[slots, L, P]`, its read-view spec and buffers, and kept staging buffers
-//! to read views and scores back (traces) without creating any per call.
+//! `[slots, L, P]`, its read-view spec and buffers, and a kept staging
+//! buffer to read its scores back (traces) without creating any per call.
 //! Eviction, insertion and clearing move slot indices only; stored blocks
 //! are never copied or recomputed.
 
@@ -90,6 +90,22 @@ impl Blocks {
         &self.order
     }
 
+    /// A view as (block age, slot) entries from its count and entries words
+    /// (as the readout brought them back), ages from the blocks stored now.
+    pub fn view(&self, count: &[u32], entries: &[u32]) -> Result<Vec<(usize, usize)>> {
+        let n = count.first().copied().unwrap_or(0) as usize;
+        if 2 * n > entries.len() {
+            return Err(EngineError::Gpu(d2vla_kernels::Error::Readback(format!(
+                "view count {n} exceeds the {} entries held",
+                entries.len() / 2
+            ))));
+        }
+        Ok(entries[..2 * n]
+            .chunks(2)
+            .map(|e| (self.age(e[0]), e[1] as usize))
+            .collect())
+    }
+
     /// Age of the block in `slot` (newest 0), or `usize::MAX` if none.
     fn age(&self, slot: u32) -> usize {
         self.order
@@ -105,15 +121,14 @@ impl Blocks {
 }
 
 /// A consumer of a memory (`p`, `s` or `f`): its scores over the memory's
-/// slots, its read view, and kept staging buffers for both.
+/// slots, its read view, and a kept staging buffer for its scores (the
+/// view comes back with the call's actions: [`crate::readout`]).
 pub(crate) struct Consumer {
     /// `[slots, L, P]` f32.
     pub scores: Tensor,
     pub spec: ViewSpec,
     pub view: ViewBuffers,
     scores_rb: Readback,
-    entries_rb: Readback,
-    count_rb: Readback,
 }
 
 impl Consumer {
@@ -135,8 +150,6 @@ impl Consumer {
         let scores = Tensor::zeros(gpu, &[slots, cfg.vlm.depth, cfg.block_len()], DType::F32)?;
         Ok(Consumer {
             scores_rb: Readback::new(gpu, &scores)?,
-            entries_rb: Readback::new(gpu, &view.entries)?,
-            count_rb: Readback::new(gpu, &view.count)?,
             scores,
             spec,
             view,
@@ -152,28 +165,6 @@ impl Consumer {
     /// (slots, oldest first) and the current block's slot.
     pub fn set_blocks(&self, gpu: &Gpu, history: &[usize], current: Option<usize>) -> Result<()> {
         Ok(self.view.set_blocks(gpu, &self.spec, history, current)?)
-    }
-
-    /// The last view as (block age, slot) entries, ages from `blocks`.
-    fn read_view(&self, gpu: &Gpu, blocks: &Blocks) -> Result<Vec<(usize, usize)>> {
-        let n = self
-            .view
-            .count
-            .read_words_with(gpu, &self.count_rb)?
-            .first()
-            .copied()
-            .unwrap_or(0) as usize;
-        let words = self.view.entries.read_words_with(gpu, &self.entries_rb)?;
-        if 2 * n > words.len() {
-            return Err(EngineError::Gpu(d2vla_kernels::Error::Readback(format!(
-                "view count {n} exceeds the {} entries held",
-                words.len() / 2
-            ))));
-        }
-        Ok(words[..2 * n]
-            .chunks(2)
-            .map(|e| (blocks.age(e[0]), e[1] as usize))
-            .collect())
     }
 
     /// Scores by block age (newest first), each `[L][P]`.
@@ -225,14 +216,6 @@ impl SlowMemory {
         })
     }
 
-    /// The views `p` and `s` read in the last slow call.
-    pub fn read_views(&self, gpu: &Gpu) -> Result<[Vec<(usize, usize)>; 2]> {
-        Ok([
-            self.p.read_view(gpu, &self.blocks)?,
-            self.s.read_view(gpu, &self.blocks)?,
-        ])
-    }
-
     /// `p` and `s` scores by age.
     pub fn read_scores(&self, gpu: &Gpu) -> Result<[Vec<Vec<Vec<f32>>>; 2]> {
         Ok([
@@ -264,10 +247,6 @@ impl FastMemory {
             blocks: Blocks::new(gpu, cfg, slots)?,
             f: Consumer::new(gpu, cfg, slots, true, f)?,
         })
-    }
-
-    pub fn read_view(&self, gpu: &Gpu) -> Result<Vec<(usize, usize)>> {
-        self.f.read_view(gpu, &self.blocks)
     }
 
     pub fn read_scores(&self, gpu: &Gpu) -> Result<Vec<Vec<Vec<f32>>>> {

@@ -30,8 +30,9 @@ use safetensors::tensor::{Dtype, TensorView};
 use safetensors::SafeTensors;
 
 use crate::checkpoint::{shape_str, write_atomically};
+use crate::call::{CallKind, Frame, Images, Observation, MAX_FRAME_SIDE};
 use crate::config::ModelConfig;
-use crate::episode::{CallKind, Engine, Frame, Images, Observation, MAX_FRAME_SIDE};
+use crate::engine::Engine;
 use crate::error::{EngineError, Result};
 use crate::options::EngineOptions;
 

@@ -10,8 +10,8 @@
 //! [`crate::Episode::step`] or a batch), so a server can step many robots
 //! in one submission.
 
+use crate::call::{ActionChunk, Frame, Observation};
 use crate::config::ModelConfig;
-use crate::episode::{ActionChunk, Frame, Observation};
 use crate::error::{EngineError, Result};
 use crate::policy::{Policy, PolicyInput};
 use crate::prompt::{encode_prompt, PromptFormat};

@@ -248,17 +248,16 @@ impl SlowPass {
     }
 
     /// After the submission: the block joins the slow memory, the fast FIFO
-    /// (refinements of the previous anchor) is cleared, the actions come back.
-    pub fn commit(
-        &self,
-        model: &Model,
-        slow: &mut SlowMemory,
-        fast: &mut FastMemory,
-        call: SlowCall,
-    ) -> Result<Vec<f32>> {
+    /// (refinements of the previous anchor) is cleared. The actions come
+    /// back through the episode's readout.
+    pub fn commit(&self, slow: &mut SlowMemory, fast: &mut FastMemory, call: SlowCall) {
         slow.blocks.store(call.slot, call.valid);
         fast.blocks.clear();
-        self.solve.actions(model)
+    }
+
+    /// The solve, whose Euler state holds the call's actions.
+    pub fn solve(&self) -> &ExpertSolve {
+        &self.solve
     }
 
     /// Dispatches recorded for the pass (SigLIP not included), the score

@@ -1,8 +1,11 @@
 //! The engine's thread: it owns the [`Engine`] and every connection's
 //! [`Episode`] (which borrow it), takes calls from a channel, and steps the
 //! calls waiting at the same moment in one submission
-//! ([`Engine::step_batch_with_noise`]). Nothing here awaits: the async
-//! runtime's threads only decode, encode and move bytes.
+//! ([`Engine::step_batch_with_noise`]). Each call comes back from the GPU
+//! in one mapped buffer (its episode's readout: the actions and the read
+//! views the reply's history tokens count; kind and `t` are the host's), so
+//! building a reply reads nothing more from the device. Nothing here
+//! awaits: the async runtime's threads only decode, encode and move bytes.
 
 use std::collections::HashMap;
 use std::sync::mpsc::{Receiver, TryRecvError};

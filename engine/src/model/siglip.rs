@@ -13,7 +13,7 @@ use d2vla_kernels::{elementwise, patch, Dispatch, Tensor};
 
 use super::parts::{EncoderLayer, EncoderScratch, LayerNorm, Linear, Segments, SIGLIP_NAMES};
 use super::{Model, Pass};
-use crate::episode::Frame;
+use crate::call::Frame;
 use crate::error::{EngineError, Result};
 use crate::layout::{PROJECTOR, VISION};
 

@@ -59,7 +59,7 @@ use crate::layout::HostWeights;
 use crate::options::{EngineOptions, Resolved};
 
 /// Which branch a call ran (SPEC §5): the engine's own type.
-pub use crate::episode::CallKind;
+pub use crate::call::CallKind;
 
 /// One call's inputs.
 #[derive(Clone, Copy, Debug)]
