@@ -263,6 +263,16 @@ impl ModelConfig {
 
     /// Checks every constraint the model and the kernels put on the sizes.
     pub fn validate(&self) -> Result<()> {
+        self.validate_sizes()?;
+        self.validate_numbers()?;
+        if let Some(a) = &self.adapter {
+            validate_adapter(a)?;
+        }
+        Ok(())
+    }
+
+    /// Sizes: positive, and the multiples the blocks and kernels need.
+    fn validate_sizes(&self) -> Result<()> {
         let bad = |m: String| Err(EngineError::Config(m));
         let v = &self.vision;
         let positive = [
@@ -331,6 +341,13 @@ impl ModelConfig {
                 "head_dim {dh} must be a multiple of 8 and at most 256 (the attention kernel)"
             ));
         }
+        Ok(())
+    }
+
+    /// The RoPE base, the norms' epsilon, the time embedding's width.
+    fn validate_numbers(&self) -> Result<()> {
+        let bad = |m: String| Err(EngineError::Config(m));
+        let e = &self.expert;
         if !(self.vlm.rope_theta.is_finite() && self.vlm.rope_theta > 1.0) {
             return bad(format!(
                 "vlm.rope_theta {} must be finite and above 1",
@@ -349,26 +366,30 @@ impl ModelConfig {
                 e.width
             ));
         }
-        if let Some(a) = &self.adapter {
-            for (name, x) in [
-                ("adapter.width", a.width),
-                ("adapter.heads", a.heads),
-                ("adapter.mlp", a.mlp),
-                ("adapter.queries", a.queries),
-            ] {
-                if x == 0 {
-                    return bad(format!("{name} must be positive"));
-                }
-            }
-            if a.width % a.heads != 0 {
-                return bad(format!(
-                    "adapter.width {} is not a multiple of heads {}",
-                    a.width, a.heads
-                ));
-            }
-        }
         Ok(())
     }
+}
+
+/// The adapter's sizes: positive, its width a multiple of its heads.
+fn validate_adapter(a: &AdapterConfig) -> Result<()> {
+    let bad = |m: String| Err(EngineError::Config(m));
+    for (name, x) in [
+        ("adapter.width", a.width),
+        ("adapter.heads", a.heads),
+        ("adapter.mlp", a.mlp),
+        ("adapter.queries", a.queries),
+    ] {
+        if x == 0 {
+            return bad(format!("{name} must be positive"));
+        }
+    }
+    if a.width % a.heads != 0 {
+        return bad(format!(
+            "adapter.width {} is not a multiple of heads {}",
+            a.width, a.heads
+        ));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -148,6 +148,17 @@ impl Specs {
 /// [`LM_HEAD`] instead (see [`token_table_names`]).
 pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     let mut s = Specs(Vec::new());
+    siglip_specs(&mut s, cfg);
+    vlm_specs(&mut s, cfg);
+    expert_specs(&mut s, cfg);
+    if let Some(a) = &cfg.adapter {
+        adapter_specs(&mut s, cfg, a);
+    }
+    s.0
+}
+
+/// SigLIP and the projector.
+fn siglip_specs(s: &mut Specs, cfg: &ModelConfig) {
     let v = &cfg.vision;
     let t = cfg.tokens_per_camera();
     s.push(
@@ -180,7 +191,10 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     }
     s.layer_norm(&format!("{VISION}.post_layernorm"), v.width);
     s.linear(PROJECTOR, v.width, cfg.vlm.width);
+}
 
+/// The VLM (Gemma): the token table and the layers.
+fn vlm_specs(s: &mut Specs, cfg: &ModelConfig) {
     let g = &cfg.vlm;
     let kv = g.kv_heads * g.head_dim;
     s.push(
@@ -209,8 +223,12 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
         s.linear_no_bias(&format!("{p}.mlp.up_proj"), g.width, g.mlp);
         s.linear_no_bias(&format!("{p}.mlp.down_proj"), g.mlp, g.width);
     }
+}
 
-    let e = &cfg.expert;
+/// The action expert, its projections and the optional state token.
+fn expert_specs(s: &mut Specs, cfg: &ModelConfig) {
+    let (g, e) = (&cfg.vlm, &cfg.expert);
+    let kv = g.kv_heads * g.head_dim;
     for l in 0..e.depth {
         let p = format!("{EXPERT}.layers.{l}");
         s.linear(&format!("{p}.input_layernorm.dense"), e.width, 3 * e.width);
@@ -243,62 +261,64 @@ pub fn tensor_specs(cfg: &ModelConfig) -> Vec<TensorSpec> {
     if cfg.state_token {
         s.linear("state_proj", cfg.action_dim, e.width);
     }
+}
 
-    if let Some(a) = &cfg.adapter {
-        s.linear("adapter.obs_proj", g.width, a.width);
-        s.push(
-            "adapter.camera_embed".into(),
-            &[cfg.cameras, a.width],
-            Role::Vector,
-            Init::Normal(0.1),
-        );
-        s.linear("adapter.delta_mlp.fc1", 1, a.width);
-        s.linear("adapter.delta_mlp.fc2", a.width, a.width);
-        s.push(
-            "adapter.delta_embed".into(),
-            &[a.width],
-            Role::Vector,
-            Init::Normal(0.1),
-        );
-        for i in 0..a.context_layers {
-            let p = format!("adapter.context.layers.{i}");
-            s.layer_norm(&format!("{p}.ln1"), a.width);
-            s.layer_norm(&format!("{p}.ln2"), a.width);
-            for proj in ["q_proj", "k_proj", "v_proj", "o_proj"] {
-                s.linear(&format!("{p}.attn.{proj}"), a.width, a.width);
-            }
-            s.linear(&format!("{p}.mlp.fc1"), a.width, a.mlp);
-            s.linear(&format!("{p}.mlp.fc2"), a.mlp, a.width);
-        }
-        s.push(
-            "adapter.pool.queries".into(),
-            &[a.queries, a.width],
-            Role::Vector,
-            Init::Normal(0.1),
-        );
+/// The adapter: observation projection, context layers, pooling, editor.
+fn adapter_specs(s: &mut Specs, cfg: &ModelConfig, a: &crate::config::AdapterConfig) {
+    let g = &cfg.vlm;
+    let kv = g.kv_heads * g.head_dim;
+    s.linear("adapter.obs_proj", g.width, a.width);
+    s.push(
+        "adapter.camera_embed".into(),
+        &[cfg.cameras, a.width],
+        Role::Vector,
+        Init::Normal(0.1),
+    );
+    s.linear("adapter.delta_mlp.fc1", 1, a.width);
+    s.linear("adapter.delta_mlp.fc2", a.width, a.width);
+    s.push(
+        "adapter.delta_embed".into(),
+        &[a.width],
+        Role::Vector,
+        Init::Normal(0.1),
+    );
+    for i in 0..a.context_layers {
+        let p = format!("adapter.context.layers.{i}");
+        s.layer_norm(&format!("{p}.ln1"), a.width);
+        s.layer_norm(&format!("{p}.ln2"), a.width);
         for proj in ["q_proj", "k_proj", "v_proj", "o_proj"] {
-            s.linear(&format!("adapter.pool.attn.{proj}"), a.width, a.width);
+            s.linear(&format!("{p}.attn.{proj}"), a.width, a.width);
         }
-        s.layer_norm("adapter.pool.norm", a.width);
-        s.linear("adapter.pool.mlp.fc1", a.width, a.mlp);
-        s.linear("adapter.pool.mlp.fc2", a.mlp, a.width);
-        for l in 0..g.depth {
-            let p = format!("adapter.editor.layers.{l}");
-            s.layer_norm(&format!("{p}.q_norm"), a.width);
-            s.layer_norm(&format!("{p}.k_norm"), kv);
-            s.layer_norm(&format!("{p}.v_norm"), kv);
-            s.linear(&format!("{p}.q_proj"), a.width, a.width);
-            s.linear(&format!("{p}.k_proj"), kv, a.width);
-            s.linear(&format!("{p}.v_proj"), kv, a.width);
-            s.layer_norm(&format!("{p}.head.norm"), a.width);
-            s.linear(&format!("{p}.head.fc1"), a.width, a.mlp);
-            s.linear_zero(&format!("{p}.head.fc2"), a.mlp, 2 * kv);
-            let g0 = 0.1f64.atanh() as f32;
-            s.push(format!("{p}.gate_k"), &[1], Role::Vector, Init::Const(g0));
-            s.push(format!("{p}.gate_v"), &[1], Role::Vector, Init::Const(g0));
-        }
+        s.linear(&format!("{p}.mlp.fc1"), a.width, a.mlp);
+        s.linear(&format!("{p}.mlp.fc2"), a.mlp, a.width);
     }
-    s.0
+    s.push(
+        "adapter.pool.queries".into(),
+        &[a.queries, a.width],
+        Role::Vector,
+        Init::Normal(0.1),
+    );
+    for proj in ["q_proj", "k_proj", "v_proj", "o_proj"] {
+        s.linear(&format!("adapter.pool.attn.{proj}"), a.width, a.width);
+    }
+    s.layer_norm("adapter.pool.norm", a.width);
+    s.linear("adapter.pool.mlp.fc1", a.width, a.mlp);
+    s.linear("adapter.pool.mlp.fc2", a.mlp, a.width);
+    for l in 0..g.depth {
+        let p = format!("adapter.editor.layers.{l}");
+        s.layer_norm(&format!("{p}.q_norm"), a.width);
+        s.layer_norm(&format!("{p}.k_norm"), kv);
+        s.layer_norm(&format!("{p}.v_norm"), kv);
+        s.linear(&format!("{p}.q_proj"), a.width, a.width);
+        s.linear(&format!("{p}.k_proj"), kv, a.width);
+        s.linear(&format!("{p}.v_proj"), kv, a.width);
+        s.layer_norm(&format!("{p}.head.norm"), a.width);
+        s.linear(&format!("{p}.head.fc1"), a.width, a.mlp);
+        s.linear_zero(&format!("{p}.head.fc2"), a.mlp, 2 * kv);
+        let g0 = 0.1f64.atanh() as f32;
+        s.push(format!("{p}.gate_k"), &[1], Role::Vector, Init::Const(g0));
+        s.push(format!("{p}.gate_v"), &[1], Role::Vector, Init::Const(g0));
+    }
 }
 
 /// The names under which a checkpoint may hold the token table, in order of preference.

@@ -22,10 +22,10 @@ use d2vla_kernels::attention::rope_table;
 use d2vla_kernels::gemm::{self, Epilogue, OutSlice};
 use d2vla_kernels::{elementwise, run, time, Readback, Tensor};
 
-use super::parts::{
-    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, Linear, OwnKv, Recorded,
-    ViewKeys,
+use super::gemma::{
+    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, OwnKv, ViewKeys,
 };
+use super::parts::{Linear, Recorded};
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 use crate::layout::EXPERT;

@@ -14,9 +14,10 @@
 use d2vla_kernels::attention::{own_ranks, rope_table};
 use d2vla_kernels::{elementwise, embed, Tensor};
 
-use super::parts::{
-    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, OwnKv, Recorded, ViewKeys,
+use super::gemma::{
+    GemmaAttention, GemmaLayer, GemmaMlp, GemmaNorm, GemmaScratch, OwnKv, ViewKeys,
 };
+use super::parts::Recorded;
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
 use crate::layout::VLM;
