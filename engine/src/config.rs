@@ -383,7 +383,7 @@ fn validate_adapter(a: &AdapterConfig) -> Result<()> {
             return bad(format!("{name} must be positive"));
         }
     }
-    if a.width % a.heads != 0 {
+    if !a.width.is_multiple_of(a.heads) {
         return bad(format!(
             "adapter.width {} is not a multiple of heads {}",
             a.width, a.heads

@@ -527,6 +527,7 @@ impl EpisodeFile {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use safetensors::SafeTensors;
 
     fn small() -> EpisodeFile {
         let cfg = ModelConfig::tiny();

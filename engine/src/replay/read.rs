@@ -160,7 +160,7 @@ fn read_images(path: &str, images_t: &TensorView<'_>, u8_images: bool) -> Result
         }
         EpisodeImages::Model {
             side,
-            data: finite_f32(path, "images", &images_t, "call, camera, channel, y, x")?,
+            data: finite_f32(path, "images", images_t, "call, camera, channel, y, x")?,
         }
     })
 }
