@@ -1,13 +1,13 @@
 //! An episode: the schedule and the memories, the last of the three files a
 //! call goes through (`call.rs` inputs → `engine.rs` the step over the batch
 //! → `episode.rs`), read beside `reference/episode.rs`. An [`Episode`] owns
-//! its memories ([`crate::memory`]: the slow memory and the fast FIFO, each
+//! its memories (`memory.rs`: the slow memory and the fast FIFO, each
 //! with its consumers' scores and read views), SigLIP, the two passes
-//! recorded over them when it starts ([`crate::slow_pass`],
-//! [`crate::fast_pass`]) and the readout its calls come back through
-//! ([`crate::readout`]).
+//! recorded over them when it starts (`slow_pass.rs`,
+//! `fast_pass.rs`) and the readout its calls come back through
+//! (`readout.rs`).
 //!
-//! For the engine's step ([`crate::engine`]) an episode prepares a call
+//! For the engine's step (`engine.rs`) an episode prepares a call
 //! (the schedule picks the kind: slow where `t` is a multiple of `V`; the
 //! images and the pass's inputs are written), gives its stages and readout
 //! copies, and commits it (the new block joins its memory, the views and
