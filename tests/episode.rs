@@ -948,7 +948,11 @@ fn device_loss_is_an_error_and_the_engine_can_be_rebuilt() {
             ..GpuOptions::from_env()
         };
         let gpu = Gpu::with_options(&opts).unwrap();
-        let engine = Engine::load(&gpu, &w, &EngineOptions::default(), F32).unwrap();
+        // Both devices of this test are its own, so a warm-up would compile
+        // every pipeline twice more; without it (same results: warm_up.rs)
+        // a device compiles only what its calls dispatch.
+        let engine =
+            Engine::load_with_warm_up(&gpu, &w, &EngineOptions::default(), F32, false).unwrap();
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
         ep.step_with_noise(&obs[0].get(), &obs[0].noise).unwrap();
         gpu.destroy_device();
@@ -964,7 +968,8 @@ fn device_loss_is_an_error_and_the_engine_can_be_rebuilt() {
         drop(ep);
         drop(engine);
         let fresh = Gpu::with_options(&opts).unwrap();
-        let engine = Engine::load(&fresh, &w, &EngineOptions::default(), F32).unwrap();
+        let engine =
+            Engine::load_with_warm_up(&fresh, &w, &EngineOptions::default(), F32, false).unwrap();
         let want = run_episode(&engine, &obs);
         assert!(want.iter().flatten().all(|a| a.is_finite()), "{}", b.name);
     }

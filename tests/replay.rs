@@ -861,7 +861,9 @@ fn replay_keeps_the_error_kind() {
             ..GpuOptions::from_env()
         };
         let gpu = Gpu::with_options(&opts).unwrap();
-        let engine = Engine::load(&gpu, &w, &file.options, F32).unwrap();
+        // The device is lost before any call: a warm-up would compile every
+        // pipeline on it for nothing.
+        let engine = Engine::load_with_warm_up(&gpu, &w, &file.options, F32, false).unwrap();
         gpu.destroy_device();
         let err = replay(&engine, &file, false).unwrap_err();
         assert!(matches!(err, EngineError::Gpu(_)), "{}: {err:?}", b.name);
