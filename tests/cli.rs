@@ -532,3 +532,77 @@ fn replay_takes_a_prompt_and_writes_robot_actions() {
     }
     assert_eq!(f32s(robot.data()), want);
 }
+
+/// `d2vla info` names, per backend, every kernel family with the version
+/// chosen for that adapter and why; `D2VLA_KERNELS` forces one, and an
+/// unknown family or version is an error naming it.
+#[test]
+fn info_lists_every_family_with_its_version() {
+    for backend in backends() {
+        let (out, _) = ok(&bin()
+            .args(["info", "--backend", &backend])
+            .output()
+            .unwrap());
+        let families: Vec<&str> = out
+            .lines()
+            .skip_while(|l| !l.starts_with("kernels ("))
+            .skip(1)
+            .filter_map(|l| l.split_whitespace().next())
+            .collect();
+        for family in [
+            "gemm",
+            "attention",
+            "mha",
+            "norm",
+            "resize",
+            "softmax",
+            "select",
+        ] {
+            assert!(
+                families.contains(&family),
+                "{backend}: no {family} in\n{out}"
+            );
+        }
+        let want = if backend == "gl" { "rb" } else { "sg" };
+        let gemm = out
+            .lines()
+            .find(|l| l.trim_start().starts_with("gemm "))
+            .unwrap();
+        assert_eq!(
+            gemm.split_whitespace().nth(1),
+            Some(want),
+            "{backend}: {gemm}"
+        );
+
+        let forced = bin()
+            .args(["info", "--backend", &backend])
+            .env("D2VLA_KERNELS", "gemm=tiled,resize=fused")
+            .output()
+            .unwrap();
+        let (out, _) = ok(&forced);
+        let gemm = out
+            .lines()
+            .find(|l| l.trim_start().starts_with("gemm "))
+            .unwrap();
+        assert!(
+            gemm.contains("tiled") && gemm.contains("forced by D2VLA_KERNELS"),
+            "{gemm}"
+        );
+
+        for (spec, named) in [
+            ("gem=sg", "unknown kernel family 'gem'"),
+            ("gemm=sg2", "unknown version 'sg2'"),
+        ] {
+            let bad = bin()
+                .args(["info", "--backend", &backend])
+                .env("D2VLA_KERNELS", spec)
+                .output()
+                .unwrap();
+            let err = String::from_utf8_lossy(&bad.stderr);
+            assert!(
+                !bad.status.success() && err.contains(named),
+                "{spec}: {err}"
+            );
+        }
+    }
+}

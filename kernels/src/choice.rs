@@ -44,6 +44,39 @@ pub const FAMILIES: &[(&str, &str)] = &[
     ("resize", "fused, separable"),
 ];
 
+/// The families with no choice to make for an adapter (`d2vla info` lists
+/// them after the ones above): the version, and what decides per call.
+const SINGLE: &[(&str, &str, &str)] = &[
+    (
+        "softmax",
+        "rows",
+        "one version; a vec4 module where rows and offsets allow, per call",
+    ),
+    (
+        "elementwise",
+        "rows",
+        "one version; a vec4 module where sizes and offsets allow, per call",
+    ),
+    ("embed", "gather", "one version"),
+    ("time", "sinusoid", "one version"),
+    (
+        "patch",
+        "im2col",
+        "one version (im2col, then the GEMM above)",
+    ),
+    (
+        "select",
+        "top-k",
+        "one version (its lanes: select_lanes above)",
+    ),
+    ("score", "ema", "one version"),
+    (
+        "kv_residual",
+        "gemm",
+        "the GEMM's epilogue (the GEMM's version above)",
+    ),
+];
+
 /// Versions forced over the rules: `family=version` pairs, in order.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct Overrides {
@@ -261,7 +294,7 @@ impl KernelChoice {
     /// Per family, the version chosen and why: the rule's reason, or what
     /// forced it.
     pub fn report(&self) -> Vec<FamilyChoice> {
-        FAMILIES
+        let mut all: Vec<FamilyChoice> = FAMILIES
             .iter()
             .map(|&(family, _)| {
                 let (version, rule) = self.version_and_rule(family);
@@ -275,7 +308,13 @@ impl KernelChoice {
                     why,
                 }
             })
-            .collect()
+            .collect();
+        all.extend(SINGLE.iter().map(|&(family, version, why)| FamilyChoice {
+            family,
+            version: version.into(),
+            why: why.into(),
+        }));
+        all
     }
 
     /// A family's version, and the reason its rule gives for it here.

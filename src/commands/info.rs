@@ -1,5 +1,6 @@
-//! `d2vla info`: the adapters found, the one chosen, and the limits and
-//! features the kernels use.
+//! `d2vla info`: the adapters found, the one chosen, the limits and
+//! features the kernels use, and per kernel family the version chosen for
+//! it and why (`KernelChoice`; `D2VLA_KERNELS` overrides).
 
 use d2vla::kernels::{enumerate_adapters, Gpu, Kernels};
 
@@ -27,6 +28,9 @@ pub fn run(args: &Args) -> Res<()> {
     for line in gpu.describe().lines() {
         println!("  {line}");
     }
-    println!("  GEMM version: {}", kernels.gemm_variant().name());
+    println!("\nkernels (family, version, why; D2VLA_KERNELS=family=version,... overrides):");
+    for family in kernels.report() {
+        println!("  {family}");
+    }
     Ok(())
 }
