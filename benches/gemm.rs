@@ -4,10 +4,16 @@
 //! (the `pi05` ones, or any other: `10x128x64` is openpi tiny's solve);
 //! `D2VLA_GEMM_VARIANTS=sg,rb,tiled` benches other variants too;
 //! `…/normed/…` is the bf16 GEMM with an RMSNorm of X fused in.
+//!
+//! Before timing, each backend's chosen kernels are checked against the
+//! reference at the `pi05` shapes (moved here from `tests/gemm.rs`, whose
+//! odd sizes reach the same tile edges and lane blocks in a fraction of
+//! the time); a mismatch stops the bench.
 
 mod common;
 
 use common::{bench, Cost};
+use d2vla::kernels::gemm::RefEpilogue;
 use d2vla::kernels::{gemm, run, DType, Epilogue, GemmVariant, Kernels, Tensor};
 
 const SHAPES: [(usize, usize, usize); 3] =
@@ -32,6 +38,96 @@ fn parse_shapes(list: &str) -> Vec<(usize, usize, usize)> {
             }
         })
         .collect()
+}
+
+/// xorshift64*, uniform in [-scale, scale): the tests' generator.
+struct Rng(u64);
+
+impl Rng {
+    fn new(seed: u64) -> Self {
+        Rng(seed.wrapping_mul(0x9E3779B97F4A7C15) | 1)
+    }
+    fn next_u64(&mut self) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545F4914F6CDD1D)
+    }
+    fn vec(&mut self, n: usize, scale: f32) -> Vec<f32> {
+        (0..n)
+            .map(|_| (((self.next_u64() >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0) * scale)
+            .collect()
+    }
+    fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+}
+
+/// The `pi05` shapes against the reference: the expert's small-M projection
+/// (26×1024 → 4096, f32 weights, bias, every entry) and the VLM's large-M
+/// MLP (968×2048 → 16384, bf16 weights, GELU, on its tiling's corners and
+/// 3000 sampled entries: the f64 reference of the whole product would take
+/// minutes). |err| ≤ 1e-5·√K (+1e-6 where every entry is checked) +
+/// 1e-5·|ref|, as `tests/gemm.rs` had it.
+fn check_at_pi05(name: &str, k: &Kernels) {
+    let gpu = k.gpu();
+    let shapes = [
+        (26, 4096, 1024, DType::F32, true, 300),
+        (968, 16384, 2048, DType::BF16, false, 301),
+    ];
+    for (m, n, kd, dtype, bias, seed) in shapes {
+        let mut rng = Rng::new(seed);
+        let x = rng.vec(m * kd, 1.0);
+        let mut w = rng.vec(n * kd, 1.0 / (kd as f32).sqrt());
+        if dtype == DType::BF16 {
+            w.iter_mut()
+                .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+        }
+        let bias = bias.then(|| rng.vec(n, 0.5));
+        let (epi, repi) = match dtype {
+            DType::BF16 => (Epilogue::GeluTanh, RefEpilogue::GeluTanh),
+            _ => (Epilogue::None, RefEpilogue::None),
+        };
+        let xt = Tensor::from_f32(gpu, &[m, kd], &x).unwrap();
+        let wt = Tensor::weight(gpu, [n, kd], dtype, &w).unwrap();
+        let bt = bias
+            .as_ref()
+            .map(|b| Tensor::from_f32(gpu, &[n], b).unwrap());
+        let yt = Tensor::zeros(gpu, &[m, n], DType::F32).unwrap();
+        let d = gemm::gemm(k, &xt, &wt, bt.as_ref(), epi, &yt).unwrap();
+        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        let got = yt.to_vec(gpu).unwrap();
+        let sampled = m * n > 1 << 17;
+        let picks: Vec<(usize, usize)> = if !sampled {
+            (0..m).flat_map(|i| (0..n).map(move |j| (i, j))).collect()
+        } else {
+            // Every corner and edge of the tiling, then random entries.
+            let mut p = vec![
+                (0, 0),
+                (m - 1, n - 1),
+                (0, n - 1),
+                (m - 1, 0),
+                (m / 2, 127),
+                (31, 128),
+            ];
+            p.extend((0..3000).map(|_| (rng.below(m), rng.below(n))));
+            p
+        };
+        let atol = 1e-5 * (kd as f64).sqrt() + if sampled { 0.0 } else { 1e-6 };
+        for (i, j) in picks {
+            let want = gemm::reference_entry(&x, &w, bias.as_deref(), kd, repi, i, j, 0.0);
+            let got = got[i * n + j] as f64;
+            assert!(
+                (got - want).abs() <= atol + 1e-5 * want.abs(),
+                "{name} {:?} pi05 {m}x{kd}x{n} {dtype}: entry ({i}, {j}) is {got} but the reference is {want}",
+                k.gemm_variant()
+            );
+        }
+        eprintln!(
+            "{name} {:?} pi05 {m}x{kd}x{n} {dtype}: matches the reference",
+            k.gemm_variant()
+        );
+    }
 }
 
 fn main() {
@@ -81,6 +177,7 @@ fn main() {
         .map(|s| s.split(',').filter_map(GemmVariant::from_name).collect())
         .unwrap_or_default();
     for (name, chosen) in common::backends() {
+        check_at_pi05(&name, &chosen);
         let mut variants = vec![chosen.gemm_variant()];
         variants.extend(
             extra

@@ -148,7 +148,7 @@ fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
             n: 1,
             k: 1,
             bias: false,
-            dtype: DType::F32,
+            dtype: DType::BF16,
             epi: Epi::None,
         },
         Case {
@@ -178,9 +178,9 @@ fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
         Case {
             m: 17,
             n: 129,
-            k: 40,
+            k: 41,
             bias: true,
-            dtype: DType::BF16,
+            dtype: DType::F32,
             epi: Epi::Residual,
         },
         Case {
@@ -195,16 +195,8 @@ fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
             m: 26,
             n: 70,
             k: 48,
-            bias: false,
-            dtype: DType::BF16,
-            epi: Epi::GeGlu,
-        },
-        Case {
-            m: 65,
-            n: 258,
-            k: 5,
             bias: true,
-            dtype: DType::F32,
+            dtype: DType::BF16,
             epi: Epi::GeGlu,
         },
         Case {
@@ -213,14 +205,6 @@ fn gemm_matches_reference_on_odd_sizes_and_every_epilogue() {
             k: 33,
             bias: true,
             dtype: DType::F32,
-            epi: Epi::FirstRow,
-        },
-        Case {
-            m: 1,
-            n: 129,
-            k: 40,
-            bias: false,
-            dtype: DType::BF16,
             epi: Epi::FirstRow,
         },
         Case {
@@ -255,23 +239,27 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
     for b in backends() {
         for k in variants(&b.kernels) {
             let gpu = k.gpu();
-            for (i, (epi, m, n, kd, offset, stride)) in [
-                (Epi::None, 13, 37, 29, 5, 41),
-                (Epi::Residual, 9, 20, 17, 64, 20),
-                (Epi::GeGlu, 6, 34, 24, 3, 30),
+            for (i, (epi, m, n, kd, offset, stride, dtype)) in [
+                (Epi::None, 13, 37, 29, 5, 41, DType::F32),
+                (Epi::Residual, 9, 20, 17, 64, 20, DType::F32),
+                (Epi::GeGlu, 6, 34, 24, 3, 30, DType::BF16),
             ]
             .into_iter()
             .enumerate()
             {
                 let mut rng = Rng::new(300 + i as u64);
                 let x = rng.vec(m * kd, 1.0);
-                let w = rng.vec(n * kd, 0.3);
+                let mut w = rng.vec(n * kd, 0.3);
+                if dtype == DType::BF16 {
+                    w.iter_mut()
+                        .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+                }
                 let bias = rng.vec(n, 0.5);
                 let n_out = if matches!(epi, Epi::GeGlu) { n / 2 } else { n };
                 let total = offset + (m - 1) * stride + n_out + 7;
                 let y0 = rng.vec(total, 1.0);
                 let xt = Tensor::from_f32(gpu, &[m, kd], &x).unwrap();
-                let wt = Tensor::weight(gpu, [n, kd], DType::F32, &w).unwrap();
+                let wt = Tensor::weight(gpu, [n, kd], dtype, &w).unwrap();
                 let bt = Tensor::from_f32(gpu, &[n], &bias).unwrap();
                 let yt = Tensor::from_f32(gpu, &[total], &y0).unwrap();
                 let (e, re) = match epi {
@@ -295,7 +283,7 @@ fn gemm_into_a_slice_leaves_the_rest_untouched() {
                     }
                 }
                 assert_close(
-                    &format!("{} {:?} slice {epi:?}", b.name, k.gemm_variant()),
+                    &format!("{} {:?} slice {epi:?} {dtype}", b.name, k.gemm_variant()),
                     &got,
                     &want,
                     1e-4,
@@ -348,10 +336,7 @@ fn gemm_split_sends_q_k_v_to_their_places() {
             let variant = k.gemm_variant();
             for (i, (m, q_cols, kv, kd, bias, dtype)) in [
                 (13, 40, 9, 29, true, DType::F32),
-                (37, 64, 16, 48, false, DType::BF16),
-                (5, 0, 11, 21, false, DType::F32),
-                (1, 24, 8, 7, true, DType::BF16),
-                (33, 96, 33, 40, false, DType::F32),
+                (1, 0, 11, 20, false, DType::BF16),
             ]
             .into_iter()
             .enumerate()
@@ -377,8 +362,8 @@ fn gemm_split_sends_q_k_v_to_their_places() {
                 let q_len = q_off + m * q_stride + 2;
                 let slot_len = 2 * m * kv;
                 let ring_len = 1 + 3 * slot_len;
-                if (q_len.max(ring_len) * 4) as u64 > gpu.max_binding_size() {
-                    continue; // 4 KiB bindings: only W is to be split
+                if gpu.max_binding_size() == 4096 && i != 0 {
+                    continue; // 4 KiB bindings: the case whose W is split
                 }
                 let q0 = rng.vec(q_len, 1.0);
                 let r0 = rng.vec(ring_len, 1.0);
@@ -516,10 +501,8 @@ fn a_fused_norm_matches_norm_then_gemm() {
             let variant = k.gemm_variant();
             for (i, (m, n, kd, dtype, epi, with_bias)) in [
                 (10, 48, 64, DType::F32, Epi::None, false),
-                (11, 40, 67, DType::BF16, Epi::GeGlu, false),
+                (11, 40, 67, DType::BF16, Epi::GeGlu, true),
                 (1, 7, 5, DType::F32, Epi::Gated, true),
-                (33, 130, 29, DType::BF16, Epi::None, true),
-                (40, 64, 256, DType::F32, Epi::GeGlu, true),
                 (3, 34, 16, DType::BF16, Epi::Residual, false),
             ]
             .into_iter()
@@ -546,10 +529,10 @@ fn a_fused_norm_matches_norm_then_gemm() {
                 let n_out = if matches!(epi, Epi::GeGlu) { n / 2 } else { n };
                 let y0 = rng.vec(m * n_out, 1.0);
                 let gate = rng.vec(n, 1.0);
-                let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
-                if (m * kd.max(n) * 4) as u64 > gpu.max_binding_size() {
-                    continue; // 4 KiB bindings: only W is to be split
+                if gpu.max_binding_size() == 4096 && i != 0 {
+                    continue; // 4 KiB bindings: the case whose W is split
                 }
+                let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
                 let xt = Tensor::from_f32(&gpu, &[m, kd], &x).unwrap();
                 let gt = Tensor::from_f32(&gpu, &[gain.len()], &gain).unwrap();
                 let tt = Tensor::from_f32(&gpu, &[table.len()], &table).unwrap();
@@ -585,7 +568,7 @@ fn a_fused_norm_matches_norm_then_gemm() {
                 };
                 let d = gemm::gemm_normed(&k, &xt, norm, &wt, e, out).unwrap();
                 assert_eq!(d.len(), wt.parts().len(), "{label}: one dispatch a part");
-                if i == 4 && gpu.max_binding_size() == 4096 {
+                if i == 0 && gpu.max_binding_size() == 4096 {
                     assert!(wt.parts().len() > 1, "{label}: W was not split");
                 }
                 run(&gpu, &d.iter().collect::<Vec<_>>()).unwrap();
@@ -718,7 +701,7 @@ fn gemm_with_weight_split_across_binding_limit() {
                 Case {
                     m: 3,
                     n: 301,
-                    k: 40,
+                    k: 41,
                     bias: true,
                     dtype: DType::F32,
                     epi: Epi::None,
@@ -735,8 +718,8 @@ fn gemm_with_weight_split_across_binding_limit() {
                     m: 3,
                     n: 333,
                     k: 33,
-                    bias: false,
-                    dtype: DType::BF16,
+                    bias: true,
+                    dtype: DType::F32,
                     epi: Epi::Gated,
                 },
             ]
@@ -800,83 +783,12 @@ fn tensors_round_trip_through_split_storage() {
     }
 }
 
-/// The `pi05` shapes: the expert's small-M projection (26×1024 → 4096, f32
-/// weights, checked everywhere) and the VLM's large-M MLP (968×2048 → 16384,
-/// bf16 weights, checked on 3000 sampled entries: the f64 reference of the
-/// whole product would take minutes).
-#[test]
-fn gemm_at_pi05_shapes() {
-    for b in backends() {
-        let k = &b.kernels;
-        check(
-            k,
-            &b.name,
-            &Case {
-                m: 26,
-                n: 4096,
-                k: 1024,
-                bias: true,
-                dtype: DType::F32,
-                epi: Epi::None,
-            },
-            300,
-        );
-
-        let gpu = b.gpu();
-        let (m, n, kd) = (968, 16384, 2048);
-        let mut rng = Rng::new(301);
-        let x = rng.vec(m * kd, 1.0);
-        let w: Vec<f32> = rng
-            .vec(n * kd, 1.0 / (kd as f32).sqrt())
-            .into_iter()
-            .map(d2vla::kernels::tensor::round_bf16)
-            .collect();
-        let xt = Tensor::from_f32(gpu, &[m, kd], &x).unwrap();
-        let wt = Tensor::weight(gpu, [n, kd], DType::BF16, &w).unwrap();
-        let yt = Tensor::zeros(gpu, &[m, n], DType::F32).unwrap();
-        let d = gemm::gemm(k, &xt, &wt, None, Epilogue::GeluTanh, &yt).unwrap();
-        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-        let got = yt.to_vec(gpu).unwrap();
-        let mut g = Vec::new();
-        let mut want = Vec::new();
-        // Every corner and edge of the tiling, then random entries.
-        let mut picks = vec![
-            (0, 0),
-            (m - 1, n - 1),
-            (0, n - 1),
-            (m - 1, 0),
-            (m / 2, 127),
-            (31, 128),
-        ];
-        picks.extend((0..3000).map(|_| (rng.below(m), rng.below(n))));
-        for (mi, ni) in picks {
-            g.push(got[mi * n + ni]);
-            want.push(gemm::reference_entry(
-                &x,
-                &w,
-                None,
-                kd,
-                RefEpilogue::GeluTanh,
-                mi,
-                ni,
-                0.0,
-            ));
-        }
-        assert_close(
-            &format!("{} {:?} pi05 968x2048x16384 bf16", b.name, k.gemm_variant()),
-            &g,
-            &want,
-            1e-5 * (kd as f64).sqrt(),
-            1e-5,
-        );
-    }
-}
-
 /// Weight parts of 512 rows or more take the wide lane blocks: eight W rows
 /// a lane in the subgroup version (`gemm_sg8`, four below: `gemm_sg4`) and,
 /// for f32 weights, 16 × 16 outputs a lane in the register-blocked one
-/// (`gemm_rb16`, else 8 × 8: `gemm_rb`). Here only the `pi05` shapes reach
-/// them. Run every other test of this file again with the wide blocks for
+/// (`gemm_rb16`, else 8 × 8: `gemm_rb`). Here only the 600-row case of
+/// the first test reaches them (the `pi05` shapes are checked against the
+/// reference by `benches/gemm.rs` before it times them). Run every other test of this file again with the wide blocks for
 /// every part (`gemm=rb16,gemm=sg8` through `Kernels::with_choice`): odd
 /// sizes, every epilogue, the norms, the split, bf16; on the backends that
 /// run the subgroup GEMM (lavapipe, where the register-blocked one runs

@@ -56,9 +56,47 @@ fn open(name: &str) -> Backend {
 pub fn backends() -> Locked {
     static TURN: Mutex<()> = Mutex::new(());
     let guard = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let all = FORCED.with(|f| f.get()).unwrap_or_else(opened);
     Locked {
         guard,
-        all: FORCED.with(|f| f.get()).unwrap_or_else(opened),
+        all,
+        turn: Turn::start(all),
+    }
+}
+
+/// One test's turn on the backends: on its end, `--nocapture` shows how
+/// long it held them and how many pipelines it built on each (the compile
+/// of a new pipeline, with Mesa's shader cache off, is most of a test's time).
+struct Turn {
+    start: std::time::Instant,
+    built: Vec<usize>,
+    all: &'static [Backend],
+}
+
+impl Turn {
+    fn start(all: &'static [Backend]) -> Self {
+        Turn {
+            start: std::time::Instant::now(),
+            built: all.iter().map(|b| b.gpu().pipelines_built()).collect(),
+            all,
+        }
+    }
+}
+
+impl Drop for Turn {
+    fn drop(&mut self) {
+        let built: Vec<String> = self
+            .all
+            .iter()
+            .zip(&self.built)
+            .map(|(b, &n)| format!("{} +{}", b.key, b.gpu().pipelines_built() - n))
+            .collect();
+        eprintln!(
+            "[turn] {}: {:.1} s, pipelines {}",
+            std::thread::current().name().unwrap_or("?"),
+            self.start.elapsed().as_secs_f64(),
+            built.join(", ")
+        );
     }
 }
 
@@ -106,6 +144,7 @@ pub fn with_choice(spec: &str, keep: impl Fn(&Backend) -> bool, tests: &[(&str, 
 pub struct Locked {
     guard: MutexGuard<'static, ()>,
     all: &'static [Backend],
+    turn: Turn,
 }
 
 impl std::ops::Deref for Locked {
@@ -116,6 +155,8 @@ impl std::ops::Deref for Locked {
 }
 
 pub struct LockedIter {
+    // Dropped in this order: the turn's report, then the lock.
+    _turn: Turn,
     _guard: MutexGuard<'static, ()>,
     iter: std::slice::Iter<'static, Backend>,
 }
@@ -132,6 +173,7 @@ impl IntoIterator for Locked {
     type IntoIter = LockedIter;
     fn into_iter(self) -> LockedIter {
         LockedIter {
+            _turn: self.turn,
             _guard: self.guard,
             iter: self.all.iter(),
         }
