@@ -269,15 +269,18 @@ fn empty_history_prefill() {
 #[test]
 fn every_head_dim_and_version() {
     // Head dims whose vec4s fill one, part of one, two, three and all eight
-    // subgroups of the split P·V (dh 8 … 256), GQA groups of 8, 1 and 2
-    // heads, row counts that are not a multiple of 16, a view with holes.
+    // subgroups of the split P·V (dh 8 … 256), the largest the lane
+    // versions run with their head vectors in registers (32), GQA groups
+    // of 8, 1 and 2 heads, row counts that are not a multiple of 16, a view
+    // with holes. (Each head dim is a pipeline of every lane version; the
+    // other tests use these head dims.)
     let mut stored = Vec::new();
     for b in backends() {
         for (name, k) in versions(b) {
             for (i, &(dh, nh, nkv, nq)) in [
                 (8, 8, 1, 5),
                 (16, 8, 1, 37),
-                (24, 2, 2, 19),
+                (32, 2, 2, 19),
                 (40, 4, 1, 9),
                 (64, 4, 2, 21),
                 (72, 3, 1, 11),
@@ -335,7 +338,7 @@ fn expert_state_token_and_pi05_mode() {
         for (name, k) in versions(b) {
             for (state_first, nkv) in [(true, 1), (false, 1), (true, 2)] {
                 // State token + 25 action tokens over a view of a full and a partial block.
-                let mut s = Scene::random(3 + nkv as u64, 8, nkv, 24, 2, 40, 26);
+                let mut s = Scene::random(3 + nkv as u64, 8, nkv, 32, 2, 40, 26);
                 s.view = view_of(&[(1, (0..40).collect()), (0, (0..40).step_by(3).collect())]);
                 s.state_first = state_first;
                 s.check(
@@ -347,71 +350,55 @@ fn expert_state_token_and_pi05_mode() {
     }
 }
 
+/// The expert's call at the `pi05` head shape (nh 8, nkv 1, dh 256, the
+/// state token first) over three historical blocks at ratio 0.7 and the
+/// current block, with blocks of 120 positions instead of 968 (96 visual,
+/// 67 of them kept, and 24 instruction slots): 393 keys, seven key tiles.
+/// (`benches/attention.rs` times the model-sized call.)
 #[test]
-fn expert_size_at_pi05() {
+fn expert_size_at_pi05_head_shape() {
     for b in backends() {
-        // pi05 expert: nh 8, nkv 1, dh 256; view = three blocks at ratio 0.7
-        // (538 of 768 visual + 200 instruction slots each) and the current block.
-        let mut s = Scene::random(4, 8, 1, 256, 4, 968, 26);
+        let mut s = Scene::random(4, 8, 1, 256, 4, 120, 26);
         let mut rng = Rng::new(44);
         let mut blocks = Vec::new();
         for slot in [1, 2, 3] {
-            let mut visual: Vec<usize> = (0..768).collect();
+            let mut visual: Vec<usize> = (0..96).collect();
             for i in (1..visual.len()).rev() {
                 visual.swap(i, rng.below(i + 1));
             }
-            let mut toks: Vec<usize> = visual[..538].to_vec();
-            toks.extend(768..968);
+            let mut toks: Vec<usize> = visual[..67].to_vec();
+            toks.extend(96..120);
             toks.sort();
             blocks.push((slot, toks));
         }
-        blocks.push((0, (0..968).collect()));
+        blocks.push((0, (0..120).collect()));
         s.view = view_of(&blocks);
         s.state_first = true;
-        s.check(&b.kernels, &format!("{} pi05 expert", b.name));
+        s.check(&b.kernels, &format!("{} pi05 expert head shape", b.name));
     }
 }
 
+/// The prefill at the `pi05` head shape: 120 current tokens (camera 2
+/// masked, 14 padded instruction slots) over three historical blocks at
+/// ratio 0.7, every query against the reference (the model-sized prefill,
+/// 968 tokens, is timed by `benches/attention.rs`).
 #[test]
-fn prefill_size_at_pi05() {
+fn prefill_size_at_pi05_head_shape() {
     for b in backends() {
-        // pi05 prefill: 968 current tokens (camera 2 masked, 150 padded
-        // instruction slots) over three historical blocks at ratio 0.7. The
-        // reference runs on 12 sampled queries; the rest only have to be finite.
-        let mut s = Scene::random(5, 8, 1, 256, 4, 968, 968);
-        for t in (512..768).chain(818..968) {
+        let mut s = Scene::random(5, 8, 1, 256, 4, 120, 120);
+        for t in (64..96).chain(106..120) {
             s.own_valid[t] = false;
         }
         let mut blocks = Vec::new();
         for slot in [3, 0, 1] {
-            let toks: Vec<usize> = (0..768)
+            let toks: Vec<usize> = (0..96)
                 .filter(|t| (t * 7 + slot) % 10 < 7)
-                .chain(768..968)
+                .chain(96..120)
                 .collect();
             blocks.push((slot, toks));
         }
         s.view = view_of(&blocks);
-        let g = s.gpu(&b.kernels, false);
-        assert!(
-            g.out.iter().all(|v| v.is_finite()),
-            "{}: non-finite output",
-            b.name
-        );
-        let picks = [0usize, 1, 255, 256, 511, 512, 700, 767, 768, 800, 817, 967];
-        let r = attention::reference(&RefInputs {
-            only_queries: Some(&picks),
-            ..s.ref_inputs()
-        });
-        let w = s.nh * s.dh;
-        for &qi in &picks {
-            assert_close(
-                &format!("{} prefill query {qi}", b.name),
-                &g.out[qi * w..(qi + 1) * w],
-                &r.out[qi * w..(qi + 1) * w],
-                2e-5,
-                1e-4,
-            );
-        }
+        s.check(&b.kernels, &format!("{} prefill head shape", b.name));
     }
 }
 
