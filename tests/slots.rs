@@ -113,7 +113,9 @@ fn gemm_variants(k: &Kernels) -> Vec<Kernels> {
 }
 
 /// `gemm_into` writing `[M, N]` into ring slot `s` (rows at a stride wider
-/// than N), fresh and as a residual add, for every GEMM variant.
+/// than N) as a residual add (which reads the slot, then writes it), for
+/// every GEMM variant. (The other epilogues address Y the same way; each
+/// would be one more pipeline a variant, and `tests/gemm.rs` checks them.)
 #[test]
 fn gemm_into_a_ring_slot_from_the_table() {
     let (m, n, kd, slots) = (5, 19, 12, 3);
@@ -130,7 +132,7 @@ fn gemm_into_a_ring_slot_from_the_table() {
             let y0 = rng.vec(total, 1.0);
             let yt = Tensor::from_f32(gpu, &[total], &y0).unwrap();
             let table = Tensor::zeros(gpu, &[2], DType::U32).unwrap();
-            for epi in [Epilogue::None, Epilogue::Residual, Epilogue::GeluTanh] {
+            for epi in [Epilogue::Residual] {
                 let rec = |offset: Offset<'_>| {
                     let out = OutSlice {
                         tensor: &yt,
