@@ -233,11 +233,34 @@ fn mha_matches_reference_at_odd_sizes() {
         (1, 70, 16, 1, 256, false),
         (3, 64, 17, 3, 72, false),
     ];
+    check_shapes(&shapes, 10);
+}
+
+/// Each `(segments, nq, nk, heads, head dim, masked)` against the
+/// reference, seeds from `seed`.
+fn check_shapes(shapes: &[(usize, usize, usize, usize, usize, bool)], seed: u64) {
     for b in backends() {
         for (i, &(s, nq, nk, h, dh, m)) in shapes.iter().enumerate() {
-            Case::dense(10 + i as u64, s, nq, nk, h, dh, m).check(b, ATOL, RTOL);
+            Case::dense(seed + i as u64, s, nq, nk, h, dh, m).check(b, ATOL, RTOL);
         }
     }
+}
+
+/// For [`other_tile_sizes`]: the tiled version's edges at every forced
+/// tile (each shape × tile is a pipeline of its own): query and key counts
+/// off the tile, several d-slices a head (dh 72 at 8 or 24 lanes), the
+/// scalar module (dh 13), the vec4 one with 3 units a lane (dh 2052), masks.
+fn odd_sizes_at_tile_edges() {
+    check_shapes(
+        &[
+            (2, 7, 13, 2, 8, true),
+            (3, 19, 23, 2, 72, true),
+            (2, 5, 9, 3, 13, true),
+            (1, 3, 5, 1, 2052, false),
+            (3, 130, 77, 2, 32, true),
+        ],
+        40,
+    );
 }
 
 #[test]
@@ -578,7 +601,8 @@ fn mha_rejects_bad_arguments() {
 }
 
 /// The tile sizes adapt to the shape; run every other test of this file
-/// again with other query blocks, key tiles and lane counts (forced
+/// (the odd sizes on the tiled version's edges) again with other query
+/// blocks, key tiles and lane counts (forced
 /// through `Kernels::with_choice`): 32 queries ×
 /// 16 keys with at most 8 lanes (so every head wider than 16 units is split into
 /// d-slices), 16 × 32, and 32 × 32 with at most 24 lanes; all of them with
@@ -591,10 +615,7 @@ fn other_tile_sizes() {
             &format!("mha=tiled,mha_rows={rows},mha_keys={keys},mha_lanes={lanes}"),
             |_| true,
             &[
-                (
-                    "mha_matches_reference_at_odd_sizes",
-                    mha_matches_reference_at_odd_sizes,
-                ),
+                ("odd_sizes_at_tile_edges", odd_sizes_at_tile_edges),
                 (
                     "segments_never_see_each_other",
                     segments_never_see_each_other,
