@@ -132,30 +132,29 @@ fn gemm_into_a_ring_slot_from_the_table() {
             let y0 = rng.vec(total, 1.0);
             let yt = Tensor::from_f32(gpu, &[total], &y0).unwrap();
             let table = Tensor::zeros(gpu, &[2], DType::U32).unwrap();
-            for epi in [Epilogue::Residual] {
-                let rec = |offset: Offset<'_>| {
-                    let out = OutSlice {
-                        tensor: &yt,
-                        offset,
-                        stride: row_stride,
-                    };
-                    gemm::gemm_into(&k, &xt, &wt, Some(&bt), epi, out).unwrap()
+            let epi = Epilogue::Residual;
+            let rec = |offset: Offset<'_>| {
+                let out = OutSlice {
+                    tensor: &yt,
+                    offset,
+                    stride: row_stride,
                 };
-                let slotted = rec(slot(&table, 1, base, stride, slots));
-                let what = format!("{} {:?} gemm_into {epi:?}", b.name, k.gemm_variant());
-                let fixed = |s: usize| rec(Offset::Fixed(base + s * stride));
-                check_slots(
-                    &what,
-                    gpu,
-                    &[&yt],
-                    std::slice::from_ref(&y0),
-                    &table,
-                    (1, GARBAGE),
-                    slots,
-                    &fixed,
-                    &slotted,
-                );
-            }
+                gemm::gemm_into(&k, &xt, &wt, Some(&bt), epi, out).unwrap()
+            };
+            let slotted = rec(slot(&table, 1, base, stride, slots));
+            let what = format!("{} {:?} gemm_into {epi:?}", b.name, k.gemm_variant());
+            let fixed = |s: usize| rec(Offset::Fixed(base + s * stride));
+            check_slots(
+                &what,
+                gpu,
+                &[&yt],
+                std::slice::from_ref(&y0),
+                &table,
+                (1, GARBAGE),
+                slots,
+                &fixed,
+                &slotted,
+            );
         }
     }
 }
