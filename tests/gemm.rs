@@ -336,7 +336,7 @@ fn gemm_split_sends_q_k_v_to_their_places() {
             let variant = k.gemm_variant();
             for (i, (m, q_cols, kv, kd, bias, dtype)) in [
                 (13, 40, 9, 29, true, DType::F32),
-                (1, 0, 11, 20, false, DType::BF16),
+                (1, 0, 11, 21, false, DType::BF16),
             ]
             .into_iter()
             .enumerate()
