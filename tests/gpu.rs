@@ -139,7 +139,9 @@ fn versions_are_forced_through_with_choice_and_reported() {
         assert!(line("gemm").why.contains("with_choice"), "{}", line("gemm"));
         assert_eq!(line("resize").version, "separable");
         assert!(!line("resize").why.contains("forced"), "{}", line("resize"));
-        assert_eq!(report.len(), d2vla::kernels::choice::FAMILIES.len());
+        use d2vla::kernels::choice::{FAMILIES, SINGLE};
+        assert_eq!(report.len(), FAMILIES.len() + SINGLE.len());
+        assert_eq!(line("softmax").why, SINGLE[0].2);
         for (spec, words) in [
             ("gemm=sg2", ["gemm", "'sg2'", "rb16"]),
             ("attention=fast", ["attention", "'fast'", "portable"]),

@@ -46,7 +46,7 @@ pub const FAMILIES: &[(&str, &str)] = &[
 
 /// The families with no choice to make for an adapter (`d2vla info` lists
 /// them after the ones above): the version, and what decides per call.
-const SINGLE: &[(&str, &str, &str)] = &[
+pub const SINGLE: &[(&str, &str, &str)] = &[
     (
         "softmax",
         "rows",
