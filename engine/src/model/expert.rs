@@ -9,7 +9,7 @@
 //! once on the GPU when the solve is built. The Euler update is fused into
 //! `action_out_proj` as a gated residual with gate `−1/N`. Each adaptive
 //! norm runs inside the GEMM after it (Q/K/V, gate_up, `action_out_proj`;
-//! `D2VLA_FUSE_NORMS`): that GEMM scales X by `1 + scale` and each row by
+//! `D2VLA_KERNELS=norm_fusion=…`): that GEMM scales X by `1 + scale` and each row by
 //! its `1/rms`, and takes `shift·Wᵀ (+ b)`, computed per step at build, as
 //! its bias.
 //!

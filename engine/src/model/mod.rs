@@ -41,7 +41,7 @@ pub struct ModelOptions {
     pub matmul_dtype: DType,
     /// RMSNorms fused into the GEMM after them (`Some(true)`), or run as
     /// kernels of their own (`Some(false)`); `None`: the kernels' choice
-    /// (`D2VLA_FUSE_NORMS`; fused by default except on llvmpipe through GL).
+    /// (`D2VLA_KERNELS=norm_fusion=gemm|apart`; fused by default except on llvmpipe through GL).
     pub fuse_norms: Option<bool>,
 }
 
