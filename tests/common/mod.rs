@@ -48,54 +48,66 @@ fn open(name: &str) -> Backend {
     }
 }
 
-/// The backends every GPU test runs on, opened once per test binary, held
-/// by one test at a time: wgpu's GL backend shares one context between
-/// threads and panics when a thread waits for it more than 6 s, which a
-/// long GEMM on llvmpipe can take. (A software adapter uses every core
-/// anyway, so tests lose nothing by taking turns.)
+/// The backends every GPU test runs on, opened once per test binary. Each
+/// backend is held by one test at a time: wgpu's GL backend shares one
+/// context between threads and panics when a thread waits for it more than
+/// 6 s, which a long GEMM on llvmpipe can take. Each backend has its own
+/// lock, taken as a test reaches it (`for b in backends()`: the first
+/// backend's lock, then the next one's), so while one test compiles its
+/// pipelines on lavapipe another can on llvmpipe: the two cores of a small
+/// machine both work. Indexing or iterating the slice (`backends()[0]`,
+/// `.iter()`) holds every backend until the value is dropped.
 pub fn backends() -> Locked {
-    static TURN: Mutex<()> = Mutex::new(());
-    let guard = TURN.lock().unwrap_or_else(|p| p.into_inner());
     let all = FORCED.with(|f| f.get()).unwrap_or_else(opened);
     Locked {
-        guard,
         all,
-        turn: Turn::start(all),
+        held: std::cell::OnceCell::new(),
     }
 }
 
-/// One test's turn on the backends: on its end, `--nocapture` shows how
-/// long it held them and how many pipelines it built on each (the compile
+/// The lock of the opened device `b` runs on (a forced backend shares its
+/// device, and so its lock, with the opened one of the same key).
+fn lock(b: &Backend) -> MutexGuard<'static, ()> {
+    static LOCKS: OnceLock<Vec<Mutex<()>>> = OnceLock::new();
+    let all = opened();
+    let locks = LOCKS.get_or_init(|| all.iter().map(|_| Mutex::new(())).collect());
+    let i = all
+        .iter()
+        .position(|o| o.key == b.key)
+        .expect("a backend that was opened");
+    locks[i].lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// One test's turn on one backend: on its end, `--nocapture` shows how long
+/// it held the backend and how many pipelines it built there (the compile
 /// of a new pipeline, with Mesa's shader cache off, is most of a test's time).
 struct Turn {
     start: std::time::Instant,
-    built: Vec<usize>,
-    all: &'static [Backend],
+    built: usize,
+    backend: &'static Backend,
+    _guard: MutexGuard<'static, ()>,
 }
 
 impl Turn {
-    fn start(all: &'static [Backend]) -> Self {
+    fn start(backend: &'static Backend) -> Self {
+        let guard = lock(backend);
         Turn {
             start: std::time::Instant::now(),
-            built: all.iter().map(|b| b.gpu().pipelines_built()).collect(),
-            all,
+            built: backend.gpu().pipelines_built(),
+            backend,
+            _guard: guard,
         }
     }
 }
 
 impl Drop for Turn {
     fn drop(&mut self) {
-        let built: Vec<String> = self
-            .all
-            .iter()
-            .zip(&self.built)
-            .map(|(b, &n)| format!("{} +{}", b.key, b.gpu().pipelines_built() - n))
-            .collect();
         eprintln!(
-            "[turn] {}: {:.1} s, pipelines {}",
+            "[turn] {}: {} {:.1} s, pipelines +{}",
             std::thread::current().name().unwrap_or("?"),
+            self.backend.key,
             self.start.elapsed().as_secs_f64(),
-            built.join(", ")
+            self.backend.gpu().pipelines_built() - self.built
         );
     }
 }
@@ -115,12 +127,15 @@ pub fn with_choice(spec: &str, keep: impl Fn(&Backend) -> bool, tests: &[(&str, 
     let forced: Vec<Backend> = opened()
         .iter()
         .filter(|b| keep(b))
-        .map(|b| Backend {
-            name: format!("{} [{spec}]", b.name),
-            key: b.key.clone(),
-            kernels: Kernels::new(b.gpu())
-                .and_then(|k| k.with_choice(spec))
-                .unwrap_or_else(|e| panic!("{spec} on {}: {e}", b.name)),
+        .map(|b| {
+            let _turn = Turn::start(b);
+            Backend {
+                name: format!("{} [{spec}]", b.name),
+                key: b.key.clone(),
+                kernels: Kernels::new(b.gpu())
+                    .and_then(|k| k.with_choice(spec))
+                    .unwrap_or_else(|e| panic!("{spec} on {}: {e}", b.name)),
+            }
         })
         .collect();
     assert!(!forced.is_empty(), "{spec}: no backend kept");
@@ -140,31 +155,46 @@ pub fn with_choice(spec: &str, keep: impl Fn(&Backend) -> bool, tests: &[(&str, 
     }
 }
 
-/// The backends, with this test's turn on them; iterate or index it.
+/// The backends, to iterate (each held in its turn) or to index (all held).
 pub struct Locked {
-    guard: MutexGuard<'static, ()>,
     all: &'static [Backend],
-    turn: Turn,
+    held: std::cell::OnceCell<Vec<Turn>>,
 }
 
 impl std::ops::Deref for Locked {
     type Target = [Backend];
     fn deref(&self) -> &[Backend] {
+        // In the order of `opened()`, as every test takes them: no deadlock.
+        self.held
+            .get_or_init(|| self.all.iter().map(Turn::start).collect());
         self.all
     }
 }
 
+/// The backends one after another, each held while the loop's body runs on
+/// it. Loops start on different backends in turn (the first loop of a test
+/// binary on the first backend, the next on the second, …): two tests that
+/// start together compile their pipelines on two backends at once, rather
+/// than the second waiting for the first's turn on the same backend.
 pub struct LockedIter {
-    // Dropped in this order: the turn's report, then the lock.
-    _turn: Turn,
-    _guard: MutexGuard<'static, ()>,
-    iter: std::slice::Iter<'static, Backend>,
+    all: &'static [Backend],
+    first: usize,
+    taken: usize,
+    turn: Option<Turn>,
 }
 
 impl Iterator for LockedIter {
     type Item = &'static Backend;
     fn next(&mut self) -> Option<&'static Backend> {
-        self.iter.next()
+        // The last backend's turn ends before the next one's starts.
+        self.turn = None;
+        if self.taken == self.all.len() {
+            return None;
+        }
+        let b = &self.all[(self.first + self.taken) % self.all.len()];
+        self.taken += 1;
+        self.turn = Some(Turn::start(b));
+        Some(b)
     }
 }
 
@@ -172,10 +202,13 @@ impl IntoIterator for Locked {
     type Item = &'static Backend;
     type IntoIter = LockedIter;
     fn into_iter(self) -> LockedIter {
+        static LOOPS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let first = LOOPS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         LockedIter {
-            _turn: self.turn,
-            _guard: self.guard,
-            iter: self.all.iter(),
+            all: self.all,
+            first: first % self.all.len().max(1),
+            taken: 0,
+            turn: None,
         }
     }
 }

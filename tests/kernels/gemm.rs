@@ -1,7 +1,7 @@
 //! GEMM against its CPU reference on every backend and every variant the
 //! adapter can run.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Backend, Rng};
 use d2vla::kernels::gemm::{self, RefEpilogue};

@@ -5,7 +5,7 @@
 //! slot, a_sum at an offset); zeroing one block (slot read from a buffer);
 //! clearing; and the argument errors.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::score::{

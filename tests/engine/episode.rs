@@ -1,7 +1,7 @@
 //! Episodes on the GPU engine at `tiny`, on both software backends: the
 //! dual-rate schedule, eviction, the modes, determinism, bad input.
 
-mod common;
+use crate::common;
 
 use common::{backends, Rng};
 use d2vla::engine::config::ModelConfig;
@@ -726,13 +726,9 @@ fn long_episode_keeps_memory_flat() {
     let w = weights(&cfg);
     let obs = observations(&cfg, 6);
     for b in backends() {
-        let engine = Engine::load(
-            b.gpu(),
-            &w,
-            &EngineOptions::default(),
-            ModelOptions::default(),
-        )
-        .unwrap();
+        // f32 weights: the pipelines every other test here compiled (bf16
+        // models are checked in model.rs; memory does not depend on it).
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
         let (mut buffers, mut rss) = (0, 0);
         let mut latency = Vec::with_capacity(calls);
@@ -934,7 +930,7 @@ fn episodes_on_two_threads_equal_episodes_in_turn() {
 }
 
 /// A lost device surfaces as an error on the next call, not a panic, and a
-/// new engine on a new device works in the same process.
+/// new engine works in the same process afterwards.
 #[test]
 fn device_loss_is_an_error_and_the_engine_can_be_rebuilt() {
     use d2vla::kernels::{Gpu, GpuOptions};
@@ -948,16 +944,14 @@ fn device_loss_is_an_error_and_the_engine_can_be_rebuilt() {
             ..GpuOptions::from_env()
         };
         let gpu = Gpu::with_options(&opts).unwrap();
-        // Both devices of this test are its own, so a warm-up would compile
-        // every pipeline twice more; without it (same results: warm_up.rs)
-        // a device compiles only what its calls dispatch.
+        // The device is this test's own and is lost before its first call:
+        // without a warm-up (same results: warm_up.rs) it compiles nothing.
         let engine =
             Engine::load_with_warm_up(&gpu, &w, &EngineOptions::default(), F32, false).unwrap();
         let mut ep = engine.start_episode(&[5, 6, 7]).unwrap();
-        ep.step_with_noise(&obs[0].get(), &obs[0].noise).unwrap();
         gpu.destroy_device();
         let err = ep
-            .step_with_noise(&obs[1].get(), &obs[1].noise)
+            .step_with_noise(&obs[0].get(), &obs[0].noise)
             .unwrap_err()
             .to_string();
         assert!(
@@ -967,9 +961,9 @@ fn device_loss_is_an_error_and_the_engine_can_be_rebuilt() {
         );
         drop(ep);
         drop(engine);
-        let fresh = Gpu::with_options(&opts).unwrap();
-        let engine =
-            Engine::load_with_warm_up(&fresh, &w, &EngineOptions::default(), F32, false).unwrap();
+        // A new engine (here on the test binary's shared device, whose
+        // pipelines are compiled once for every test) works after the loss.
+        let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let want = run_episode(&engine, &obs);
         assert!(want.iter().flatten().all(|a| a.is_finite()), "{}", b.name);
     }

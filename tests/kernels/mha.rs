@@ -6,7 +6,7 @@
 //! fused [k|v]), more keys than a tile, scales from 0 to large, other tile
 //! sizes (forced in process), and the argument errors.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::mha::{self, MhaArgs, RefArgs};

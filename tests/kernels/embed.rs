@@ -4,7 +4,7 @@
 //! outside the vocabulary (rejected on the host; zero rows and no stray
 //! reads on the GPU), and the argument errors.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::embed::{self, check_ids, embed_reference, upload_ids};

@@ -6,7 +6,7 @@
 //! offset, frames cut into bands of rows (a lowered binding limit, and a real
 //! 8192×8192 frame), and the refusals.
 
-mod common;
+use crate::common;
 
 use std::collections::HashMap;
 

@@ -6,7 +6,7 @@
 //! value past the last slot is clamped to it; bad slot offsets are refused
 //! when the dispatch is built.
 
-mod common;
+use crate::common;
 
 use common::{backends, Rng};
 use d2vla::kernels::attention::{self, AttentionArgs, RingLayout};

@@ -2,7 +2,7 @@
 //! backend and GEMM version: invalid slots, offsets into a larger fast
 //! memory, gates of 0 giving the anchor back exactly, and the pi05 size.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::gemm::KvResidual;

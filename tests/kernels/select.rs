@@ -7,7 +7,7 @@
 //! instruction padding, 0 to N−1 historical blocks with and without a
 //! current block, tiny sizes and the `pi05` size.
 
-mod common;
+use crate::common;
 
 use common::{backends, Rng};
 use d2vla::kernels::select::{

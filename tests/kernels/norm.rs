@@ -3,7 +3,7 @@
 //! rows far from zero, constant rows, more rows than one grid dimension
 //! holds, and the argument errors.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::norm::{self, Condition};

@@ -3,7 +3,7 @@
 //! did not warm up — actions, kinds, read views and scores, for model-space
 //! images and camera frames — in every mode, and after `set_options`.
 
-mod common;
+use crate::common;
 
 use common::{backends, Rng};
 use d2vla::engine::config::ModelConfig;
@@ -77,7 +77,7 @@ fn episode(engine: &Engine, calls: usize) -> Trace {
 fn a_warmed_engine_runs_the_same_episodes() {
     let cfg = ModelConfig::tiny();
     let w = weights(&cfg);
-    for b in backends().iter() {
+    for b in backends() {
         for mode in [Mode::D2vla, Mode::SingleFrame, Mode::FullKv] {
             let options = EngineOptions {
                 mode,
@@ -117,7 +117,7 @@ fn a_warmed_engine_runs_the_same_episodes() {
 fn set_options_warms_up_for_the_new_mode() {
     let cfg = ModelConfig::tiny();
     let w = weights(&cfg);
-    for b in backends().iter() {
+    for b in backends() {
         let single = EngineOptions {
             mode: Mode::SingleFrame,
             ..Default::default()
@@ -139,7 +139,7 @@ fn set_options_warms_up_for_the_new_mode() {
 fn a_second_engine_builds_no_pipelines() {
     let cfg = ModelConfig::tiny();
     let w = weights(&cfg);
-    for b in backends().iter() {
+    for b in backends() {
         for mode in [Mode::D2vla, Mode::SingleFrame] {
             let options = EngineOptions {
                 mode,

@@ -3,7 +3,7 @@
 //! version), multiples of 4 (vec4 version), more workgroups than one grid
 //! dimension holds, and the argument errors.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::elementwise as ew;

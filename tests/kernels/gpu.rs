@@ -1,7 +1,7 @@
 //! The GPU context: adapters from the environment or an application's own
 //! device, and wgpu failures turned into errors that leave things usable.
 
-mod common;
+use crate::common;
 
 use common::backends;
 use d2vla::kernels::{gemm, run, DType, Epilogue, Error, Gpu, GpuOptions, Kernels, Tensor};

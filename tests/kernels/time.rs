@@ -3,7 +3,7 @@
 //! τ, several widths including the `pi05` 1024, a grid folded onto two
 //! dimensions, the endpoints of the period range, and the argument errors.
 
-mod common;
+use crate::common;
 
 use common::{backends, Rng};
 use d2vla::kernels::time::{

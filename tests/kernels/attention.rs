@@ -3,7 +3,7 @@
 //! instruction slots, the expert's state-token mask, nkv 1 and 2, the
 //! prefill and expert sizes, and compact positions.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Backend, Rng};
 use d2vla::kernels::attention::{self, AttentionArgs, RefInputs, RingLayout};

@@ -4,7 +4,7 @@
 //! garbage in masked entries, in place, more rows than one grid dimension
 //! holds, and the argument errors.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::softmax::{softmax, softmax_reference};

@@ -4,7 +4,7 @@
 //! padding; the CLI writes the same file; every bad file is an error naming
 //! the tensor.
 
-mod common;
+use crate::common;
 
 use std::collections::HashMap;
 use std::path::PathBuf;

@@ -10,7 +10,7 @@
 //! the reference reads the same bf16-rounded weights, so the bound is the
 //! same.
 
-mod common;
+use crate::common;
 
 use common::{backends, Rng};
 use d2vla::engine::config::ModelConfig;

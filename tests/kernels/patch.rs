@@ -4,7 +4,7 @@
 //! bf16 weights, a non-square image whose size is not a multiple of the
 //! patch (Conv2d floors), and the argument errors.
 
-mod common;
+use crate::common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::patch::{conv_reference, im2col, im2col_reference, patch_embed, PatchGeometry};
