@@ -29,8 +29,10 @@ use crate::progress::Progress;
 use crate::readout::Words;
 
 /// The model on the device and the resolved options; episodes start from it.
+/// (Type-checked, not run: the README's "The API" runs the same steps as a
+/// doctest, and each run compiles every pipeline of the engine.)
 ///
-/// ```
+/// ```no_run
 /// use d2vla_engine::{init_checkpoint, Checkpoint, Engine, EngineOptions, ModelConfig, Observation, StoreDType};
 /// use d2vla_engine::kernels::Gpu;
 /// use d2vla_engine::model::ModelOptions;
