@@ -6,7 +6,7 @@
 //! `…/normed/…` is the bf16 GEMM with an RMSNorm of X fused in.
 //!
 //! Before timing, each backend's chosen kernels are checked against the
-//! reference at the `pi05` shapes (moved here from `tests/gemm.rs`, whose
+//! reference at the `pi05` shapes (moved here from `tests/kernels/gemm.rs`, whose
 //! odd sizes reach the same tile edges and lane blocks in a fraction of
 //! the time); a mismatch stops the bench.
 
@@ -68,7 +68,7 @@ impl Rng {
 /// MLP (968×2048 → 16384, bf16 weights, GELU, on its tiling's corners and
 /// 3000 sampled entries: the f64 reference of the whole product would take
 /// minutes). |err| ≤ 1e-5·√K (+1e-6 where every entry is checked) +
-/// 1e-5·|ref|, as `tests/gemm.rs` had it.
+/// 1e-5·|ref|, as `tests/kernels/gemm.rs` had it.
 fn check_at_pi05(name: &str, k: &Kernels) {
     let gpu = k.gpu();
     let shapes = [

@@ -215,7 +215,7 @@ impl Engine {
     /// buffers, which wgpu zero-initializes; the model's weights and the
     /// kernels' dummy binding are only read; host state (options, the noise
     /// seed) is not touched. A later episode's calls are bit-identical to
-    /// those of an engine that did not warm up (tests/warm_up.rs checks it).
+    /// those of an engine that did not warm up (tests/engine/warm_up.rs checks it).
     pub fn warm_up(&self) -> Result<std::time::Duration> {
         let start = std::time::Instant::now();
         let o = &self.options;

@@ -25,7 +25,7 @@
 //!
 //! Arithmetic is f64 where numpy's is (the norm stats are f64 arrays), and
 //! the padded state is f32 as the model (and openpi's jax arrays) hold it.
-//! Tests: `tests/policy.rs` against the outputs of openpi's transform code
+//! Tests: `tests/engine/policy.rs` against the outputs of openpi's transform code
 //! (`tests/fixtures/policy/make_fixtures.py`).
 
 use std::str::FromStr;

@@ -6,7 +6,7 @@
 //! The ids must be those of Python's `sentencepiece`, which openpi uses, to the
 //! last tie between equal scores; so this wraps SentencePiece's own C++ library
 //! (the `sentencepiece` crate) rather than a reimplementation: the pure-Rust
-//! crates tried differed on the fixtures (tests/tokenizer.rs, the report of
+//! crates tried differed on the fixtures (tests/engine/tokenizer.rs, the report of
 //! issue 11).
 
 use std::path::Path;

@@ -15,7 +15,7 @@
 //! the files, so no shader file repeats them. Values chosen per adapter
 //! (lanes per workgroup) are WGSL `override`s the host sets whenever it
 //! builds a pipeline; their WGSL defaults only serve the translation test
-//! (`tests/shaders.rs`). Uniform structs are checked against their Rust
+//! (`tests/kernels/shaders.rs`). Uniform structs are checked against their Rust
 //! definitions in [`crate::uniforms`].
 
 /// The text of `shaders/<path>` (relative to the repository's `shaders/`

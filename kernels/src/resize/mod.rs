@@ -32,14 +32,14 @@
 //! side and in tap order here: the f32 totals can differ by a few ulp, so a
 //! total within an ulp or so of `k + 0.5` may round the other way. The
 //! result: every pixel within 1 level of openpi's, all but a fraction of a
-//! percent equal (tests/resize.rs prints the figures per size).
+//! percent equal (tests/kernels/resize.rs prints the figures per size).
 //!
 //! Two kernels ([`ResizeVariant`], chosen per adapter in
 //! [`crate::KernelChoice`]), equal bit for bit: the fused one sums both axes per
 //! output pixel; the separable one (the default, several times faster on
 //! lavapipe and llvmpipe) stores each inner sum once per input line as an
 //! f32 intermediate and adds the outer sums over it in the same order. The
-//! GPU's totals are the reference's exactly (tests/resize.rs requires
+//! GPU's totals are the reference's exactly (tests/kernels/resize.rs requires
 //! equality on both backends for both kernels).
 //!
 //! Large frames: one storage binding holds at most
