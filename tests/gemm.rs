@@ -4,6 +4,7 @@
 mod common;
 
 use common::{assert_close, backends, Backend, Rng};
+use d2vla::kernels::gemm::quant::{quant_weight, QuantRows, Scheme};
 use d2vla::kernels::gemm::{self, RefEpilogue};
 use d2vla::kernels::{run, DType, Epilogue, GemmVariant, Gpu, Kernels, Tensor};
 
@@ -47,6 +48,7 @@ enum Epi {
     FirstRow,
 }
 
+#[derive(Clone, Copy)]
 struct Case {
     m: usize,
     n: usize,
@@ -62,12 +64,18 @@ fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) -> (usize, usize
     let gpu = kernels.gpu();
     let mut rng = Rng::new(seed);
     let x = rng.vec(c.m * c.k, 1.0);
-    let mut w = rng.vec(c.n * c.k, 1.0 / (c.k as f32).sqrt());
-    if c.dtype == DType::BF16 {
-        // The reference computes with the values the GPU holds.
-        w.iter_mut()
-            .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
-    }
+    let (wt, w) = match Scheme::of(c.dtype) {
+        Some((scheme, group)) => quantized(gpu, c.n, c.k, scheme, group, &mut rng),
+        None => {
+            let mut w = rng.vec(c.n * c.k, 1.0 / (c.k as f32).sqrt());
+            if c.dtype == DType::BF16 {
+                // The reference computes with the values the GPU holds.
+                w.iter_mut()
+                    .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+            }
+            (Tensor::weight(gpu, [c.n, c.k], c.dtype, &w).unwrap(), w)
+        }
+    };
     let bias = c.bias.then(|| rng.vec(c.n, 0.5));
     let n_out = if matches!(c.epi, Epi::GeGlu) {
         c.n / 2
@@ -78,7 +86,6 @@ fn check(kernels: &Kernels, backend: &str, c: &Case, seed: u64) -> (usize, usize
     let gate = rng.vec(3 + c.n, 1.0); // one broadcast row at offset 3
 
     let xt = Tensor::from_f32(gpu, &[c.m, c.k], &x).unwrap();
-    let wt = Tensor::weight(gpu, [c.n, c.k], c.dtype, &w).unwrap();
     let bt = bias
         .as_ref()
         .map(|b| Tensor::from_f32(gpu, &[c.n], b).unwrap());
@@ -488,7 +495,7 @@ fn gemm_split_sends_q_k_v_to_their_places() {
 }
 
 /// An RMSNorm fused into the GEMM (`gemm_normed`, `gemm_split_normed`)
-/// against the reference norm-then-GEMM: every version, f32 and bf16 W,
+/// against the reference norm-then-GEMM: every version, f32, bf16, int8 and int4 W,
 /// odd sizes (a masked last K step, a partial tile, one row), rows whose
 /// magnitudes differ by 10⁴ (each row has its own scale), the gain and the
 /// bias table read at offsets, the epilogues the engine uses; the split
@@ -504,6 +511,9 @@ fn a_fused_norm_matches_norm_then_gemm() {
                 (11, 40, 67, DType::BF16, Epi::GeGlu, true),
                 (1, 7, 5, DType::F32, Epi::Gated, true),
                 (3, 34, 16, DType::BF16, Epi::Residual, false),
+                // Quantized W (SPEC §11): the norm's gain and Σ X² per chunk of a load.
+                (26, 48, 45, DType::Int8 { group: 16 }, Epi::None, false),
+                (1, 40, 67, DType::Int4 { group: 32 }, Epi::GeGlu, true),
             ]
             .into_iter()
             .enumerate()
@@ -519,11 +529,20 @@ fn a_fused_norm_matches_norm_then_gemm() {
                     let s = 10f32.powi(r as i32 % 5 - 2);
                     row.iter_mut().for_each(|v| *v *= s);
                 }
-                let mut w = rng.vec(n * kd, 1.0 / (kd as f32).sqrt());
-                if dtype == DType::BF16 {
-                    w.iter_mut()
-                        .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
-                }
+                let (w, quant) = match Scheme::of(dtype) {
+                    Some((scheme, group)) => {
+                        let q = quant_rows(n, kd, scheme, group, &mut rng);
+                        (q.dequantize(), Some(q))
+                    }
+                    None => {
+                        let mut w = rng.vec(n * kd, 1.0 / (kd as f32).sqrt());
+                        if dtype == DType::BF16 {
+                            w.iter_mut()
+                                .for_each(|v| *v = d2vla::kernels::tensor::round_bf16(*v));
+                        }
+                        (w, None)
+                    }
+                };
                 let gain = rng.vec(3 + kd + 2, 0.5); // read from offset 3
                 let table = rng.vec(5 + 2 * n, 0.5); // the bias row at offset 5 + n
                 let n_out = if matches!(epi, Epi::GeGlu) { n / 2 } else { n };
@@ -532,7 +551,10 @@ fn a_fused_norm_matches_norm_then_gemm() {
                 if gpu.max_binding_size() == 4096 && i != 0 {
                     continue; // 4 KiB bindings: the case whose W is split
                 }
-                let wt = Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap();
+                let wt = match &quant {
+                    Some(q) => quant_weight(&gpu, q).unwrap(),
+                    None => Tensor::weight(&gpu, [n, kd], dtype, &w).unwrap(),
+                };
                 let xt = Tensor::from_f32(&gpu, &[m, kd], &x).unwrap();
                 let gt = Tensor::from_f32(&gpu, &[gain.len()], &gain).unwrap();
                 let tt = Tensor::from_f32(&gpu, &[table.len()], &table).unwrap();
@@ -837,4 +859,157 @@ fn wide_lane_blocks() {
             ),
         ],
     );
+}
+
+/// A quantized weight `[n, k]` of random values with the edges in it: each
+/// row holds the scheme's extremes (−127 and 127, or −8 and 7), row 0's
+/// second group has scale 0 (its values must not count); the values it
+/// stands for, `q · scale`, for the reference.
+fn quantized(
+    gpu: &Gpu,
+    n: usize,
+    k: usize,
+    scheme: Scheme,
+    group: u32,
+    rng: &mut Rng,
+) -> (Tensor, Vec<f32>) {
+    let w = quant_rows(n, k, scheme, group, rng);
+    (quant_weight(gpu, &w).unwrap(), w.dequantize())
+}
+
+/// The values of [`quantized`]'s weight.
+fn quant_rows(n: usize, k: usize, scheme: Scheme, group: u32, rng: &mut Rng) -> QuantRows {
+    let (lo, hi) = scheme.q_range();
+    let span = (hi as i32 - lo as i32 + 1) as usize;
+    let mut q: Vec<i8> = (0..n * k)
+        .map(|_| (lo as i32 + rng.below(span) as i32) as i8)
+        .collect();
+    for r in 0..n {
+        q[r * k] = lo;
+        q[r * k + k - 1] = hi;
+    }
+    let groups = k.div_ceil(group as usize);
+    let base = 1.0 / (scheme.qmax() * (k as f32).sqrt());
+    let mut scales: Vec<f32> = (0..n * groups)
+        .map(|_| base * (1.0 + 0.5 * rng.uniform()))
+        .collect();
+    if groups > 1 {
+        scales[1] = 0.0;
+    }
+    QuantRows {
+        rows: n,
+        k,
+        scheme,
+        group,
+        q,
+        scales,
+    }
+}
+
+/// Every GEMM version with int8 and int4 weights (SPEC §11) against the
+/// reference over the dequantized values: odd K (a last group shorter than
+/// G, an odd K for int4's two a byte), a K of whole loads, odd N, M of 1 and
+/// of the expert's 26–51 rows, the extremes, a group of scale 0, every
+/// epilogue once across the versions; and each version's first case again
+/// with 4 KiB bindings, W split into parts (each row carries its scales).
+#[test]
+fn quantized_gemm_matches_reference_in_every_version() {
+    let i8g = |group| DType::Int8 { group };
+    let i4g = |group| DType::Int4 { group };
+    let case = |m, n, k, bias, dtype, epi| Case {
+        m,
+        n,
+        k,
+        bias,
+        dtype,
+        epi,
+    };
+    let versions = [
+        (
+            "sg4",
+            [
+                case(26, 101, 45, true, i8g(16), Epi::None),
+                case(1, 37, 45, false, i4g(32), Epi::Gelu),
+            ],
+        ),
+        (
+            "sg8",
+            [
+                case(51, 70, 45, true, i8g(16), Epi::GeGlu),
+                case(33, 37, 64, true, i4g(32), Epi::Silu),
+            ],
+        ),
+        (
+            "rb8",
+            [
+                case(26, 101, 45, true, i8g(16), Epi::Residual),
+                case(9, 37, 45, false, i4g(32), Epi::FirstRow),
+            ],
+        ),
+        (
+            "rb16",
+            [
+                case(33, 101, 45, true, i4g(32), Epi::Gated),
+                case(1, 37, 64, false, i8g(32), Epi::None),
+            ],
+        ),
+        (
+            "tiled",
+            [
+                case(51, 70, 45, true, i8g(16), Epi::GeGlu),
+                case(26, 37, 45, true, i4g(32), Epi::Residual),
+            ],
+        ),
+    ];
+    for b in backends() {
+        let small = b.gpu().clone().with_max_binding_size(4096);
+        for (name, cases) in &versions {
+            let Ok(k) = b
+                .kernels
+                .on_gpu(b.gpu())
+                .unwrap()
+                .with_choice(&format!("gemm={name}"))
+            else {
+                eprintln!("{}: no {name}", b.name);
+                continue;
+            };
+            for (i, c) in cases.iter().enumerate() {
+                check(&k, &format!("{} {name}", b.name), c, 1100 + i as u64);
+                // The first case of each version has a W over 4 KiB (on 3 rows,
+                // so that X and Y stay whole).
+                if i == 0 {
+                    let few = Case { m: 3, ..*c };
+                    let (parts, dispatches) = check(
+                        &k.on_gpu(&small).unwrap(),
+                        &format!("{} {name} 4 KiB bindings", b.name),
+                        &few,
+                        1100,
+                    );
+                    assert!(
+                        parts > 1 && dispatches == parts,
+                        "{name}: W in {parts} parts"
+                    );
+                }
+            }
+        }
+    }
+}
+
+/// A quantized weight whose group the GEMM cannot load (not a multiple of
+/// the values one load holds) or whose rows are not the quantized layout is
+/// an error, not a wrong result.
+#[test]
+fn a_quantized_weight_the_gemm_cannot_read_is_an_error() {
+    for b in backends() {
+        let gpu = b.gpu();
+        let xt = Tensor::zeros(gpu, &[2, 40], DType::F32).unwrap();
+        let yt = Tensor::zeros(gpu, &[2, 3], DType::F32).unwrap();
+        let bad = DType::Int4 { group: 16 };
+        let words = vec![0u32; 3 * bad.words(40).next_multiple_of(4)];
+        let wt = Tensor::weight_from_words(gpu, [3, 40], bad, &words).unwrap();
+        let e = gemm::gemm(&b.kernels, &xt, &wt, None, Epilogue::None, &yt).unwrap_err();
+        assert!(e.to_string().contains("group 16"), "{e}");
+        let dense = Tensor::weight(gpu, [3, 40], DType::U32, &[0.0; 120]);
+        assert!(dense.is_err(), "u32 is not a weight");
+    }
 }

@@ -25,15 +25,44 @@ pub enum DType {
     /// bfloat16, stored two per `u32`.
     BF16,
     U32,
+    /// A GEMM weight quantized to int8 with an f32 scale per `group` values
+    /// of a row (SPEC §11); built by `gemm::quant`, which documents the
+    /// row layout (the row's values, then its scales).
+    Int8 {
+        group: u32,
+    },
+    /// As [`DType::Int8`], 4-bit values (two a byte).
+    Int4 {
+        group: u32,
+    },
 }
 
 impl DType {
-    /// Storage words for `n` elements of one row.
+    /// Storage words for `n` elements of one row (a quantized weight's row:
+    /// its values in whole 16-byte loads, then its scales in whole 16 bytes).
     pub fn words(self, n: usize) -> usize {
         match self {
             DType::F32 | DType::U32 => n,
             DType::BF16 => n.div_ceil(2),
+            DType::Int8 { group } | DType::Int4 { group } => {
+                let scales = n.div_ceil(group.max(1) as usize).next_multiple_of(4);
+                4 * self.quant_loads(n) + scales
+            }
         }
+    }
+
+    /// The 16-byte loads a quantized row of `n` values takes (0 otherwise).
+    pub fn quant_loads(self, n: usize) -> usize {
+        match self {
+            DType::Int8 { .. } => n.div_ceil(16),
+            DType::Int4 { .. } => n.div_ceil(32),
+            _ => 0,
+        }
+    }
+
+    /// Whether this is a quantized weight format.
+    pub fn is_quantized(self) -> bool {
+        matches!(self, DType::Int8 { .. } | DType::Int4 { .. })
     }
 }
 
@@ -43,6 +72,8 @@ impl std::fmt::Display for DType {
             DType::F32 => "f32",
             DType::BF16 => "bf16",
             DType::U32 => "u32",
+            DType::Int8 { .. } => "int8",
+            DType::Int4 { .. } => "int4",
         })
     }
 }
@@ -176,11 +207,11 @@ impl Tensor {
                 }
             }
             DType::BF16 => pack_bf16_rows(data, row_len, row_words),
-            DType::U32 => {
+            other => {
                 return Err(Error::DType {
                     op: "Tensor::upload",
-                    expected: "f32 or bf16".into(),
-                    found: "u32".into(),
+                    expected: "f32 or bf16 (quantized weights: gemm::quant)".into(),
+                    found: other.to_string(),
                 })
             }
         };
@@ -190,6 +221,28 @@ impl Tensor {
     /// A GEMM weight `[N, K]`: rows padded to 16 bytes.
     pub fn weight(gpu: &Gpu, shape: [usize; 2], dtype: DType, data: &[f32]) -> Result<Self> {
         Self::upload(gpu, &shape, dtype, RowPadding::Vec4, data)
+    }
+
+    /// A weight `[N, K]` from its storage words as they are, rows of
+    /// `dtype.words(K)` padded to 16 bytes (a quantized weight's rows).
+    pub fn weight_from_words(
+        gpu: &Gpu,
+        shape: [usize; 2],
+        dtype: DType,
+        words: &[u32],
+    ) -> Result<Self> {
+        let row_words = row_words(dtype, shape[1], RowPadding::Vec4);
+        if words.len() != shape[0] * row_words {
+            return Err(Error::shape(
+                "Tensor::weight_from_words",
+                format!(
+                    "{shape:?} {dtype} takes {} words, got {}",
+                    shape[0] * row_words,
+                    words.len()
+                ),
+            ));
+        }
+        Self::alloc(gpu, &shape, dtype, RowPadding::Vec4, Some(words))
     }
 
     fn alloc(
@@ -449,6 +502,18 @@ impl Tensor {
                         .map(|j| bf16::from_bits((row[j / 2] >> (16 * (j % 2))) as u16).to_f32()),
                 ),
                 DType::U32 => out.extend(row[..row_len].iter().map(|&w| w as f32)),
+                DType::Int8 { group } | DType::Int4 { group } => {
+                    let scales = &row[4 * self.dtype.quant_loads(row_len)..];
+                    let int4 = matches!(self.dtype, DType::Int4 { .. });
+                    out.extend((0..row_len).map(|j| {
+                        let q = if int4 {
+                            ((row[j / 8] >> (4 * (j % 8))) & 15) as i32 - 8
+                        } else {
+                            (row[j / 4] >> (8 * (j % 4))) as u8 as i8 as i32
+                        };
+                        q as f32 * f32::from_bits(scales[j / group as usize])
+                    }))
+                }
             }
         }
         Ok(out)

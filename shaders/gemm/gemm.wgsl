@@ -2,7 +2,8 @@
 //
 //   X  [M, K]  f32, rows of `x_stride` words                (binding 1,
 //              and binding 6 as vec4s when X_VEC4)
-//   W  [N, K]  f32 or bf16 (two per u32), one part of the
+//   W  [N, K]  f32, bf16 (two per u32), int8 or int4 with f32
+//              group scales (W_QUANT, below), one part of the
 //              weight's rows [n0, n0 + n_part), rows padded
 //              to 16 bytes and read as vec4<u32>             (binding 2)
 //   bias [N]   f32 (read when HAS_BIAS)                      (binding 3)
@@ -81,8 +82,8 @@ struct Params {
     gk: f32,
     gv: f32,
     split_q: u32,    // SPLIT: the Q columns (stored through Y); the rest are K then V
-    _pad1: u32,
-    _pad2: u32,
+    qs: u32,         // W_QUANT: the vec4<u32> loads of a row's values (its scales follow)
+    gl: u32,         // W_QUANT: loads per group of a scale
     y_off: SlotRef,  // first Y word of row 0 (write into a slice of a larger tensor)
     // EPILOGUE 6: the anchor's K and V in `gate`, the refined K and V in Y.
     ak_off: SlotRef,
@@ -97,6 +98,8 @@ struct Params {
 }
 
 override W_BF16: bool = false;
+// Quantized W (W_Q_INT8 / W_Q_INT4; 0: f32 or bf16), see the QUANT section.
+override W_QUANT: u32 = 0u;
 override HAS_BIAS: bool = false;
 override EPILOGUE: u32 = 0u;
 override NORM: bool = false;
@@ -152,7 +155,42 @@ fn silu(v: f32) -> f32 {
 
 // K values one vec4<u32> of W holds.
 fn k_per_load() -> u32 {
+    if (W_QUANT == W_Q_INT8) { return 16u; }
+    if (W_QUANT == W_Q_INT4) { return 32u; }
     return select(4u, 8u, W_BF16);
+}
+
+// ---------------------------------------------------------------- QUANT
+// Quantized W (SPEC §11): w[n][k] = q[n][k] · scale[n][k / G]. A row is
+// p.qs vec4<u32> loads of values — 16 int8 (two's complement, k in order
+// from each word's low byte) or 32 int4 (nibble − 8, from the low nibble)
+// — then its ⌈K/G⌉ scales as f32 words; G is a multiple of the values a
+// load holds (p.gl loads a group), so a load takes one scale. Every
+// version dequantizes as it loads its W operand: one load, one scale,
+// k_per_load()/4 vec4<f32> chunks of q · scale, each fed to the same
+// products as an f32 vec4 of W (so the sums are those of an f32 W holding
+// q · scale, term for term).
+
+// vec4<f32> chunks one quantized load gives.
+fn q_chunks() -> u32 {
+    return k_per_load() / 4u;
+}
+
+// The scale of load s of the row whose first vec4 is row4.
+fn q_scale(row4: u32, s: u32) -> f32 {
+    let i = p.qs * 4u + s / p.gl;
+    return bitcast<f32>(w[row4 + i / 4u][i % 4u]);
+}
+
+// Chunk c (four values) of the quantized load v, times its scale.
+fn q_chunk(v: vec4<u32>, c: u32, scale: f32) -> vec4<f32> {
+    if (W_QUANT == W_Q_INT8) {
+        let b = bitcast<vec4<i32>>(vec4<u32>(v[c]) << vec4<u32>(24u, 16u, 8u, 0u)) >> vec4<u32>(24u);
+        return vec4<f32>(b) * scale;
+    }
+    let u = v[c / 2u] >> (16u * (c % 2u));
+    let n = (vec4<u32>(u) >> vec4<u32>(0u, 4u, 8u, 12u)) & vec4<u32>(15u);
+    return (vec4<f32>(n) - vec4<f32>(8.0)) * scale;
 }
 
 fn bf16_lo(u: u32) -> f32 { return bitcast<f32>(u << 16u); }
@@ -347,8 +385,34 @@ fn scaled8(r: Row8, ss: f32) -> Row8 {
     return Row8(r.lo * s, r.hi * s);
 }
 
+// W_QUANT: the scales of rows wrow0…wrow0+7 (clamped as w8_at) for load s.
+fn w8_scales(wrow0: u32, s: u32) -> array<f32, 8> {
+    let last = p.n_part - 1u;
+    let st = p.w_stride4;
+    return array<f32, 8>(
+        q_scale(min(wrow0, last) * st, s), q_scale(min(wrow0 + 1u, last) * st, s),
+        q_scale(min(wrow0 + 2u, last) * st, s), q_scale(min(wrow0 + 3u, last) * st, s),
+        q_scale(min(wrow0 + 4u, last) * st, s), q_scale(min(wrow0 + 5u, last) * st, s),
+        q_scale(min(wrow0 + 6u, last) * st, s), q_scale(min(wrow0 + 7u, last) * st, s));
+}
+
+// W_QUANT: chunk c of eight rows' loads, dequantized.
+fn w8_q(v: array<vec4<u32>, 8>, c: u32, sc: array<f32, 8>) -> W8 {
+    return W8(q_chunk(v[0], c, sc[0]), q_chunk(v[1], c, sc[1]), q_chunk(v[2], c, sc[2]),
+              q_chunk(v[3], c, sc[3]), q_chunk(v[4], c, sc[4]), q_chunk(v[5], c, sc[5]),
+              q_chunk(v[6], c, sc[6]), q_chunk(v[7], c, sc[7]));
+}
+
 fn step_rb(a: Acc88, m0: u32, wrow0: u32, s: u32, k: u32, masked: bool) -> Acc88 {
     let v = w8_at(wrow0, s);
+    if (W_QUANT != 0u) {
+        let sc = w8_scales(wrow0, s);
+        var r = a;
+        for (var c = 0u; c < q_chunks(); c++) {
+            r = fma_rows(r, m0, k + 4u * c, masked, w8_q(v, c, sc));
+        }
+        return r;
+    }
     if (W_BF16) {
         return fma_rows(fma_rows(a, m0, k, masked, w8_lo(v)), m0, k + 4u, masked, w8_hi(v));
     }
@@ -422,6 +486,15 @@ fn half16(a: Acc16, m0: u32, k: u32, masked: bool, w0: W8, w1: W8) -> Acc16 {
 fn step_rb16(a: Acc16, m0: u32, col0: u32, s: u32, k: u32, masked: bool) -> Acc16 {
     let v0 = w8_at(col0, s);
     let v1 = w8_at(col0 + 8u, s);
+    if (W_QUANT != 0u) {
+        let s0 = w8_scales(col0, s);
+        let s1 = w8_scales(col0 + 8u, s);
+        var r = a;
+        for (var c = 0u; c < q_chunks(); c++) {
+            r = half16(r, m0, k + 4u * c, masked, w8_q(v0, c, s0), w8_q(v1, c, s1));
+        }
+        return r;
+    }
     if (W_BF16) {
         let lo = half16(a, m0, k, masked, w8_lo(v0), w8_lo(v1));
         return half16(lo, m0, k + 4u, masked, w8_hi(v0), w8_hi(v1));
@@ -468,6 +541,9 @@ fn w_value(row: u32, kk: u32) -> f32 {
     let kl = k_per_load();
     let v = w[row * p.w_stride4 + kk / kl];
     let e = kk % kl;
+    if (W_QUANT != 0u) {
+        return q_chunk(v, e / 4u, q_scale(row * p.w_stride4, kk / kl))[e % 4u];
+    }
     if (W_BF16) {
         let word = v[e / 2u];
         return select(bf16_lo(word), bf16_hi(word), (e % 2u) == 1u);
@@ -484,7 +560,8 @@ fn gemm_tiled(
     resolve_offsets();
     let m_base = wg.y * TM;
     let n_base = wg.x * TN;
-    let k_padded = p.w_stride4 * k_per_load();
+    // A quantized row's scales follow its values: read values below K only.
+    let k_padded = select(p.w_stride4 * k_per_load(), p.k, W_QUANT != 0u);
     var acc: array<array<f32, 4>, 4>;
     var ss = vec4<f32>(0.0); // NORM: this lane's four rows' Σ X²
     for (var k0 = 0u; k0 < p.k; k0 += TK) {

@@ -110,7 +110,43 @@ fn step_group4(acc: Acc4, xrow: u32, k: u32, masked: bool, w: array<vec4<u32>, 4
     return r;
 }
 
+// W_QUANT: one chunk (four K values) of a group of eight rows against four
+// W rows' dequantized values.
+fn chunk_group4(acc: Acc4, xrow: u32, k: u32, masked: bool, w: W4, g: vec4<f32>) -> Acc4 {
+    let xa = x_vec(xrow, k, masked);
+    var r = fma8x4(acc, share8(xa * g), w);
+    if (NORM) { r.ss = acc.ss + sq(xa); }
+    return r;
+}
+
+// W_QUANT: chunk c of four rows' loads (at row starts wr), dequantized.
+fn w4_q(wv: array<vec4<u32>, 4>, c: u32, sc: vec4<f32>) -> W4 {
+    return W4(q_chunk(wv[0], c, sc.x), q_chunk(wv[1], c, sc.y),
+              q_chunk(wv[2], c, sc.z), q_chunk(wv[3], c, sc.w));
+}
+
+fn w4_scales(wr: vec4<u32>, s: u32) -> vec4<f32> {
+    return vec4<f32>(q_scale(wr.x, s), q_scale(wr.y, s), q_scale(wr.z, s), q_scale(wr.w, s));
+}
+
+fn step_sg4_q(acc: Acc4R, xr: vec4<u32>, wr: vec4<u32>, s: u32, k: u32, masked: bool) -> Acc4R {
+    let wv = array<vec4<u32>, 4>(w[wr.x + s], w[wr.y + s], w[wr.z + s], w[wr.w + s]);
+    let sc = w4_scales(wr, s);
+    var r = acc;
+    for (var c = 0u; c < q_chunks(); c++) {
+        let kc = k + 4u * c;
+        let wc = w4_q(wv, c, sc);
+        let g = gain4(kc, masked);
+        r.g0 = chunk_group4(r.g0, xr.x, kc, masked, wc, g);
+        if (SG_GROUPS > 1u) { r.g1 = chunk_group4(r.g1, xr.y, kc, masked, wc, g); }
+        if (SG_GROUPS > 2u) { r.g2 = chunk_group4(r.g2, xr.z, kc, masked, wc, g); }
+        if (SG_GROUPS > 3u) { r.g3 = chunk_group4(r.g3, xr.w, kc, masked, wc, g); }
+    }
+    return r;
+}
+
 fn step_sg4(acc: Acc4R, xr: vec4<u32>, wr: vec4<u32>, s: u32, k: u32, masked: bool) -> Acc4R {
+    if (W_QUANT != 0u) { return step_sg4_q(acc, xr, wr, s, k, masked); }
     let wv = array<vec4<u32>, 4>(w[wr.x + s], w[wr.y + s], w[wr.z + s], w[wr.w + s]);
     let g = step_gain(k, masked);
     var r = acc;
@@ -196,7 +232,52 @@ fn step_group8(lo: Acc4, hi: Acc4, xrow: u32, k: u32, masked: bool,
     return array<Acc4, 2>(l, h);
 }
 
+// W_QUANT: one chunk of a group of eight rows against eight W rows.
+fn chunk_group8(lo: Acc4, hi: Acc4, xrow: u32, k: u32, masked: bool,
+                wl: W4, wh: W4, g: vec4<f32>) -> array<Acc4, 2> {
+    let xa = x_vec(xrow, k, masked);
+    let sa = share8(xa * g);
+    var l = fma8x4(lo, sa, wl);
+    let h = fma8x4(hi, sa, wh);
+    if (NORM) { l.ss = lo.ss + sq(xa); }
+    return array<Acc4, 2>(l, h);
+}
+
+fn step_sg8_q(acc: Acc8R, xr: vec4<u32>, wl: vec4<u32>, wh: vec4<u32>, s: u32, k: u32, masked: bool) -> Acc8R {
+    let vl = array<vec4<u32>, 4>(w[wl.x + s], w[wl.y + s], w[wl.z + s], w[wl.w + s]);
+    let vh = array<vec4<u32>, 4>(w[wh.x + s], w[wh.y + s], w[wh.z + s], w[wh.w + s]);
+    let sl = w4_scales(wl, s);
+    let sh = w4_scales(wh, s);
+    var r = acc;
+    for (var c = 0u; c < q_chunks(); c++) {
+        let kc = k + 4u * c;
+        let ql = w4_q(vl, c, sl);
+        let qh = w4_q(vh, c, sh);
+        let g = gain4(kc, masked);
+        let a0 = chunk_group8(r.lo.g0, r.hi.g0, xr.x, kc, masked, ql, qh, g);
+        r.lo.g0 = a0[0];
+        r.hi.g0 = a0[1];
+        if (SG_GROUPS > 1u) {
+            let a = chunk_group8(r.lo.g1, r.hi.g1, xr.y, kc, masked, ql, qh, g);
+            r.lo.g1 = a[0];
+            r.hi.g1 = a[1];
+        }
+        if (SG_GROUPS > 2u) {
+            let a = chunk_group8(r.lo.g2, r.hi.g2, xr.z, kc, masked, ql, qh, g);
+            r.lo.g2 = a[0];
+            r.hi.g2 = a[1];
+        }
+        if (SG_GROUPS > 3u) {
+            let a = chunk_group8(r.lo.g3, r.hi.g3, xr.w, kc, masked, ql, qh, g);
+            r.lo.g3 = a[0];
+            r.hi.g3 = a[1];
+        }
+    }
+    return r;
+}
+
 fn step_sg8(acc: Acc8R, xr: vec4<u32>, wl: vec4<u32>, wh: vec4<u32>, s: u32, k: u32, masked: bool) -> Acc8R {
+    if (W_QUANT != 0u) { return step_sg8_q(acc, xr, wl, wh, s, k, masked); }
     let vl = array<vec4<u32>, 4>(w[wl.x + s], w[wl.y + s], w[wl.z + s], w[wl.w + s]);
     let vh = array<vec4<u32>, 4>(w[wh.x + s], w[wh.y + s], w[wh.z + s], w[wh.w + s]);
     let g = step_gain(k, masked);

@@ -4,7 +4,9 @@
 //! the KV residual's; `common/slot.wgsl`).
 //!
 //! X is f32 `[M, K]`; W is `[N, K]`, f32 or bf16 packed two per word, rows
-//! padded to 16 bytes ([`Tensor::weight`]); accumulation is f32.
+//! padded to 16 bytes ([`Tensor::weight`]), or int8 / int4 with f32 group
+//! scales ([`quant`], SPEC §11), which every version dequantizes in its
+//! load of W; accumulation is f32.
 //!
 //! Versions (`gemm=` in `D2VLA_KERNELS`; the rule is [`GemmVariant::for_gpu`],
 //! the lane block per weight part [`sg_cols_for`] / [`rb_block_for`]):
@@ -327,7 +329,8 @@ uniform! {
         gk: f32,
         gv: f32,
         split_q: u32,
-        _pad: [u32; 2],
+        qs: u32,
+        gl: u32,
         y_off: SlotRef,
         ak_off: SlotRef,
         av_off: SlotRef,
@@ -566,7 +569,8 @@ fn launch(k: &Kernels, w: &Tensor, plan: plan::Plan<'_>) -> Result<Vec<Dispatch>
     let mut out = Vec::with_capacity(w.parts().len());
     for part in w.parts() {
         let n_part = part.rows.len();
-        let (cols, entry) = entry(k, variant, n_part, w.dtype() == DType::BF16);
+        // Quantized weights take the narrow register block, as bf16 does.
+        let (cols, entry) = entry(k, variant, n_part, w.dtype() != DType::F32);
         let mut constants = plan.constants.clone();
         constants.extend(variant.lanes(m, n_part, cols));
         let pipeline = k.pipeline_with_layout(plan.shader, entry, &constants, plan.layout)?;
@@ -636,6 +640,7 @@ pub fn geglu_interleave(gate: &[f32], up: &[f32], k: usize) -> Vec<f32> {
 // ------------------------------------------------------------- CPU reference
 
 mod plan;
+pub mod quant;
 #[cfg(any(test, feature = "reference"))]
 mod reference;
 #[cfg(any(test, feature = "reference"))]
@@ -657,7 +662,16 @@ const GEMM_CONSTS: &[(&str, u32)] = &[
     ("TN", TILED.n),
     ("TK", TILED_K),
     ("SG_ROWS", SG_ROWS),
+    ("W_Q_INT8", quant_code::INT8),
+    ("W_Q_INT4", quant_code::INT4),
 ];
+
+/// The shader's `W_QUANT` codes (generated into it as `W_Q_*` constants).
+pub(crate) mod quant_code {
+    pub const NONE: u32 = 0;
+    pub const INT8: u32 = 1;
+    pub const INT4: u32 = 2;
+}
 
 pub const GEMM: Shader = Shader {
     name: "gemm",

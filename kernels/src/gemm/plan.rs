@@ -126,7 +126,8 @@ pub(super) fn plan<'a>(c: &Call<'a>) -> Result<Option<Plan<'a>>> {
         gk,
         gv,
         split_q: u32_of(OP, c.split.map_or(0, |s| s.q_cols))?,
-        _pad: [0; 2],
+        qs: u32_of(OP, w.dtype().quant_loads(kd))?,
+        gl: quant_loads_per_group(w.dtype()),
         y_off,
         ak_off: kv.offsets[0],
         av_off: kv.offsets[1],
@@ -152,10 +153,29 @@ pub(super) fn plan<'a>(c: &Call<'a>) -> Result<Option<Plan<'a>>> {
     }))
 }
 
+/// The shader's `W_QUANT` code of a weight dtype.
+fn quant_code(dtype: DType) -> u32 {
+    use super::quant_code as q;
+    match dtype {
+        DType::Int8 { .. } => q::INT8,
+        DType::Int4 { .. } => q::INT4,
+        _ => q::NONE,
+    }
+}
+
+/// Loads of W a quantized weight's group spans (0 for f32 and bf16).
+fn quant_loads_per_group(dtype: DType) -> u32 {
+    match super::quant::Scheme::of(dtype) {
+        Some((scheme, group)) => group / scheme.load_values(),
+        None => 0,
+    }
+}
+
 /// The override constants every part shares.
 fn constants(c: &Call<'_>, bias: bool, slots: &SlotTable<'_>) -> Vec<(&'static str, f64)> {
     vec![
         ("W_BF16", (c.w.dtype() == DType::BF16) as u32 as f64),
+        ("W_QUANT", quant_code(c.w.dtype()) as f64),
         ("HAS_BIAS", bias as u32 as f64),
         ("EPILOGUE", c.epilogue.code() as f64),
         ("X_VEC4", c.x.row_words().is_multiple_of(4) as u32 as f64),
@@ -196,8 +216,8 @@ fn check_output<'a>(
     Ok(kv)
 }
 
-/// X `[M, K]` and Y f32, W `[N, K]` f32 or bf16 with rows padded to 16
-/// bytes: `(M, K, N)`.
+/// X `[M, K]` and Y f32, W `[N, K]` f32, bf16, int8 or int4 with rows
+/// padded to 16 bytes: `(M, K, N)`.
 fn check_operands(x: &Tensor, w: &Tensor, y: &Tensor) -> Result<(usize, usize, usize)> {
     let (m, kd) = dims2(OP, "X", x)?;
     let (n, wk) = dims2(OP, "W", w)?;
@@ -211,9 +231,23 @@ fn check_operands(x: &Tensor, w: &Tensor, y: &Tensor) -> Result<(usize, usize, u
     if w.dtype() == DType::U32 {
         return Err(Error::DType {
             op: OP,
-            expected: "f32 or bf16 W".into(),
+            expected: "f32, bf16, int8 or int4 W".into(),
             found: "u32".into(),
         });
+    }
+    if let Some((scheme, group)) = super::quant::Scheme::of(w.dtype()) {
+        scheme.check_group(group)?;
+        if w.row_words() != w.dtype().words(wk) {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: format!(
+                    "W rows of {} words, a [{n}, {wk}] {} weight has {} (build it with gemm::quant)",
+                    w.row_words(),
+                    w.dtype(),
+                    w.dtype().words(wk)
+                ),
+            });
+        }
     }
     if wk != kd {
         return Err(Error::shape(
