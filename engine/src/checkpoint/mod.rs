@@ -21,6 +21,8 @@
 //! [begin, end]}, …}` with offsets relative to the data that follows.
 
 mod header;
+mod quant;
+mod quantize;
 mod write;
 
 use std::collections::{BTreeMap, BTreeSet, HashSet};
@@ -28,6 +30,7 @@ use std::fmt;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
+use d2vla_kernels::gemm::quant::QuantRows;
 use memmap2::Mmap;
 
 use crate::config::{ModelConfig, CONFIG_KEY};
@@ -36,6 +39,8 @@ use crate::layout::{self, group_of, tensor_specs, Group, HostTensor, HostWeights
 use header::Entry;
 
 pub(crate) use header::shape_str;
+pub use quant::{out_in, quantizable, Quant, QUANT_KEY};
+pub use quantize::quantize_checkpoint;
 pub(crate) use write::write_atomically;
 pub use write::{checkpoint_header, init_checkpoint, write_checkpoint, StoreDType};
 
@@ -85,8 +90,11 @@ struct Found {
     /// The name in the file (the token table may be stored as [`layout::LM_HEAD`]).
     stored_as: String,
     dtype: StoreDType,
+    /// The spec's shape (a U8 int4 weight's file shape is `[out, ⌈in/2⌉]`).
     shape: Vec<usize>,
     range: Range<usize>,
+    /// A quantized weight's record and scales (SPEC §11).
+    quant: Option<quant::QuantFound>,
 }
 
 /// An open, checked checkpoint: the config and every tensor the model reads,
@@ -102,6 +110,11 @@ pub struct Checkpoint {
     /// Spec names in spec order.
     order: Vec<String>,
     unused: Vec<String>,
+    /// The `d2vla.quant` record (SPEC §11), when the file has one.
+    quant: Option<Quant>,
+    /// The header's metadata and every entry (for `d2vla quantize`).
+    metadata: BTreeMap<String, String>,
+    entries: BTreeMap<String, Entry>,
 }
 
 impl fmt::Debug for Checkpoint {
@@ -131,7 +144,8 @@ impl Checkpoint {
         let map = header::map_file(&path, &shown)?;
         let (metadata, entries) = header::read_header(&map, &shown)?;
         let config = config_of(&shown, &metadata, preset, &entries)?;
-        let (tensors, order, unused) = find_tensors(&shown, &config, &entries)?;
+        let quant = quant::record(&shown, &metadata)?;
+        let (tensors, order, unused) = find_tensors(&shown, &config, &entries, quant)?;
         Ok(Checkpoint {
             path,
             map,
@@ -139,7 +153,33 @@ impl Checkpoint {
             tensors,
             order,
             unused,
+            quant,
+            metadata,
+            entries,
         })
+    }
+
+    /// The file's quantization (its `d2vla.quant` record), if any.
+    pub fn quant(&self) -> Option<Quant> {
+        self.quant
+    }
+
+    /// A weight the file holds quantized, its values and scales checked
+    /// (the scales finite, the values in range); `None` for a float tensor.
+    pub fn read_quant(&self, name: &str) -> Result<Option<QuantRows>> {
+        let t = self.found(name)?;
+        let Some(q) = &t.quant else {
+            return Ok(None);
+        };
+        quant::read(
+            &self.path.display().to_string(),
+            &t.shape,
+            &t.stored_as,
+            &self.map[t.range.clone()],
+            &self.map[q.scale.clone()],
+            q,
+        )
+        .map(Some)
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -196,13 +236,21 @@ impl Checkpoint {
 
     /// Bytes of all the tensors the model reads: the total for a progress bar.
     pub fn total_bytes(&self) -> u64 {
-        self.tensors.values().map(|t| t.range.len() as u64).sum()
+        let scales = |t: &Found| t.quant.as_ref().map_or(0, |q| q.scale.len() as u64);
+        self.tensors
+            .values()
+            .map(|t| t.range.len() as u64 + scales(t))
+            .sum()
     }
 
-    /// The tensor in f32 (bf16 and f16 widen exactly).
+    /// The tensor in f32 (bf16 and f16 widen exactly; a quantized weight
+    /// as `q · scale`).
     pub fn read_f32(&self, name: &str) -> Result<Vec<f32>> {
         let t = self.found(name)?;
         let bytes = &self.map[t.range.clone()];
+        if let Some(q) = self.read_quant(name)? {
+            return Ok(q.dequantize());
+        }
         Ok(match t.dtype {
             StoreDType::F32 => bytes
                 .chunks_exact(4)
@@ -214,6 +262,8 @@ impl Checkpoint {
             StoreDType::F16 => u16s(bytes)
                 .map(|b| half::f16::from_bits(b).to_f32())
                 .collect(),
+            // Quantized tensors were read above.
+            StoreDType::I8 | StoreDType::U8 => Vec::new(),
         })
     }
 
@@ -222,6 +272,13 @@ impl Checkpoint {
     pub fn read_bf16(&self, name: &str) -> Result<Vec<u16>> {
         let t = self.found(name)?;
         let bytes = &self.map[t.range.clone()];
+        if t.quant.is_some() {
+            let f = self.read_f32(name)?;
+            return Ok(f
+                .iter()
+                .map(|&v| half::bf16::from_f32(v).to_bits())
+                .collect());
+        }
         Ok(match t.dtype {
             StoreDType::BF16 => u16s(bytes).collect(),
             StoreDType::F32 => bytes
@@ -233,6 +290,7 @@ impl Checkpoint {
             StoreDType::F16 => u16s(bytes)
                 .map(|b| half::bf16::from_f32(half::f16::from_bits(b).to_f32()).to_bits())
                 .collect(),
+            StoreDType::I8 | StoreDType::U8 => Vec::new(),
         })
     }
 
@@ -325,6 +383,7 @@ fn find_tensors(
     shown: &str,
     config: &ModelConfig,
     entries: &BTreeMap<String, Entry>,
+    quant: Option<Quant>,
 ) -> Result<(BTreeMap<String, Found>, Vec<String>, Vec<String>)> {
     let mut tensors = BTreeMap::new();
     let mut order = Vec::new();
@@ -356,10 +415,25 @@ fn find_tensors(
         let entry = &entries[&stored_as];
         let Some(dtype) = StoreDType::from_safetensors(&entry.dtype) else {
             return Err(tensor_err(format!(
-                "unsupported dtype {} (the engine reads F32, BF16 and F16)",
+                "unsupported dtype {} (the engine reads F32, BF16 and F16, and I8 or U8 quantized weights)",
                 entry.dtype
             )));
         };
+        if dtype.is_quantized() {
+            let q = quant::check(shown, &spec, &stored_as, entries, quant)?;
+            used.insert(stored_as.clone());
+            used.insert(q.scale_name.clone());
+            order.push(spec.name.clone());
+            let found = Found {
+                stored_as,
+                dtype,
+                shape: spec.shape.clone(),
+                range: entry.range.clone(),
+                quant: Some(q),
+            };
+            tensors.insert(spec.name, found);
+            continue;
+        }
         if entry.shape != spec.shape {
             return Err(tensor_err(format!(
                 "expected shape {}, found {}",
@@ -376,6 +450,7 @@ fn find_tensors(
                 dtype,
                 shape: entry.shape.clone(),
                 range: entry.range.clone(),
+                quant: None,
             },
         );
     }

@@ -24,6 +24,10 @@ pub enum StoreDType {
     F32,
     BF16,
     F16,
+    /// A quantized weight's values (SPEC §11: int8 `[out, in]`, int4 two
+    /// a byte `[out, ⌈in/2⌉]`); read through [`super::Checkpoint::read_quant`].
+    I8,
+    U8,
 }
 
 impl StoreDType {
@@ -33,7 +37,14 @@ impl StoreDType {
             StoreDType::F32 => "F32",
             StoreDType::BF16 => "BF16",
             StoreDType::F16 => "F16",
+            StoreDType::I8 => "I8",
+            StoreDType::U8 => "U8",
         }
+    }
+
+    /// Whether this holds quantized values (I8, U8), not floats.
+    pub fn is_quantized(self) -> bool {
+        matches!(self, StoreDType::I8 | StoreDType::U8)
     }
 
     /// Bytes per element.
@@ -41,6 +52,7 @@ impl StoreDType {
         match self {
             StoreDType::F32 => 4,
             StoreDType::BF16 | StoreDType::F16 => 2,
+            StoreDType::I8 | StoreDType::U8 => 1,
         }
     }
 
@@ -50,6 +62,8 @@ impl StoreDType {
             "F32" => Some(StoreDType::F32),
             "BF16" => Some(StoreDType::BF16),
             "F16" => Some(StoreDType::F16),
+            "I8" => Some(StoreDType::I8),
+            "U8" => Some(StoreDType::U8),
             _ => None,
         }
     }
@@ -70,6 +84,23 @@ fn encode_header(
     tensors: &[(&str, &[usize])],
     dtype: StoreDType,
 ) -> (Vec<u8>, u64) {
+    let typed: Vec<(&str, &[usize], &str, u64)> = tensors
+        .iter()
+        .map(|&(n, s)| {
+            let bytes = s.iter().map(|&d| d as u64).product::<u64>() * dtype.size() as u64;
+            (n, s, dtype.as_str(), bytes)
+        })
+        .collect();
+    encode_header_typed(metadata, &typed)
+}
+
+/// [`encode_header`] with a dtype per tensor (a quantized file's I8 or U8
+/// weights beside f32 scales and tensors copied as they were): each
+/// `(name, shape, dtype, bytes)`.
+pub(crate) fn encode_header_typed(
+    metadata: &[(&str, &str)],
+    tensors: &[(&str, &[usize], &str, u64)],
+) -> (Vec<u8>, u64) {
     // Written by hand to keep the spec order (serde_json's map would sort).
     let quote = |s: &str| serde_json::Value::from(s).to_string();
     let mut json = String::from("{");
@@ -84,16 +115,15 @@ fn encode_header(
         json.push('}');
     }
     let mut offset = 0u64;
-    for (i, (name, shape)) in tensors.iter().enumerate() {
+    for (i, &(name, shape, dtype, bytes)) in tensors.iter().enumerate() {
         if i > 0 || !metadata.is_empty() {
             json.push(',');
         }
-        let bytes = shape.iter().map(|&d| d as u64).product::<u64>() * dtype.size() as u64;
         let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
         json.push_str(&format!(
             "{}:{{\"dtype\":\"{}\",\"shape\":[{}],\"data_offsets\":[{offset},{}]}}",
             quote(name),
-            dtype.as_str(),
+            dtype,
             dims.join(","),
             offset + bytes
         ));
@@ -137,7 +167,23 @@ fn encode_values(values: &[f32], dtype: StoreDType, buf: &mut Vec<u8>) {
         StoreDType::F16 => values
             .iter()
             .for_each(|&x| buf.extend_from_slice(&half::f16::from_f32(x).to_bits().to_le_bytes())),
+        // Refused before anything is written (`check_float`).
+        StoreDType::I8 | StoreDType::U8 => {}
     }
+}
+
+/// Float checkpoints are written in F32, BF16 or F16; a quantized one by
+/// `d2vla quantize`.
+fn check_float(shown: &str, dtype: StoreDType) -> Result<()> {
+    if dtype.is_quantized() {
+        return Err(EngineError::Checkpoint {
+            path: shown.to_string(),
+            detail: format!(
+                "cannot write every tensor as {dtype}: write F32, BF16 or F16, then `d2vla quantize`"
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// Runs `write` on a temporary file beside `path`, syncs it, then renames it
@@ -188,6 +234,7 @@ pub fn write_checkpoint(
 ) -> Result<()> {
     let path = path.as_ref();
     let shown = path.display().to_string();
+    check_float(&shown, dtype)?;
     weights.config.validate()?;
     let [table, alias] = layout::token_table_names();
     let tensor_err = |name: &str, detail: String| EngineError::Tensor {
@@ -287,6 +334,7 @@ pub fn init_checkpoint(
 ) -> Result<()> {
     let path = path.as_ref();
     let shown = path.display().to_string();
+    check_float(&shown, dtype)?;
     cfg.validate()?;
     let specs: Vec<TensorSpec> = tensor_specs(cfg);
     let (header, data_len) = checkpoint_header(cfg, dtype);

@@ -16,21 +16,32 @@
 use std::collections::HashMap;
 
 use d2vla_kernels::gemm::geglu_interleave;
+use d2vla_kernels::gemm::quant::{quant_weight, QuantRows, Scheme};
 use d2vla_kernels::{DType, Gpu, RowPadding, Tensor};
 
+use crate::checkpoint::{out_in, quantizable, Quant};
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
-use crate::layout::{self, tensor_specs, HostWeights, Role};
+use crate::layout::{self, tensor_specs, HostWeights, Role, TensorSpec};
 
 /// Where weights come from: a checkpoint on disk, or weights on the host.
 pub trait WeightSource {
     fn config(&self) -> &ModelConfig;
-    /// The tensor's values as f32 (converted from its stored dtype).
+    /// The tensor's values as f32 (converted from its stored dtype; a
+    /// quantized weight as `q · scale`).
     fn read_f32(&self, name: &str) -> Result<Vec<f32>>;
     /// Whether the source holds the tensor.
     fn contains(&self, name: &str) -> bool;
     /// Shown in errors.
     fn describe(&self) -> String;
+    /// The source's quantization (SPEC §11), when it holds its weights quantized.
+    fn quant(&self) -> Option<Quant> {
+        None
+    }
+    /// A weight the source holds quantized, as it holds it; `None` for a float one.
+    fn read_quant(&self, _name: &str) -> Result<Option<QuantRows>> {
+        Ok(None)
+    }
 }
 
 impl WeightSource for HostWeights {
@@ -48,6 +59,127 @@ impl WeightSource for HostWeights {
     }
 }
 
+/// How the matmul weights go to the device: the requested dtype
+/// (`ModelOptions::matmul_dtype`) against the source's own quantization.
+///
+/// - An unquantized source: f32 or bf16 as asked, or quantized at load to
+///   int8 / int4 (a group of 0 takes the scheme's default), exactly as
+///   `d2vla quantize` would write it.
+/// - A quantized source loads as it is under the default (bf16) or the same
+///   scheme (group 0 or its own); f32 or another scheme or group is an error
+///   naming both.
+///
+/// Quantized, the token table is held in bf16 and the few weights left
+/// unquantized ([`quantizable`]) and those the blocks derive at load in f32.
+pub fn weight_format(src: &dyn WeightSource, asked: DType) -> Result<(DType, Option<Quant>)> {
+    let file = src.quant();
+    let asked_quant = Scheme::of(asked).map(|(scheme, group)| Quant { scheme, group });
+    let quant = match (file, asked_quant) {
+        (None, None) => return Ok((asked, None)),
+        (None, Some(q)) => {
+            let group = if q.group == 0 {
+                q.scheme.default_group()
+            } else {
+                q.group
+            };
+            q.scheme.check_group(group)?;
+            Quant { group, ..q }
+        }
+        (Some(f), Some(q)) if q.scheme == f.scheme && (q.group == 0 || q.group == f.group) => f,
+        (Some(f), None) if asked == DType::BF16 => f,
+        (Some(f), _) => {
+            let asked = asked_quant.map_or(asked.to_string(), |q| {
+                if q.group == 0 {
+                    q.scheme.name().to_string()
+                } else {
+                    q.describe()
+                }
+            });
+            return Err(EngineError::Checkpoint {
+                path: src.describe(),
+                detail: format!(
+                    "asked for {asked} weights, but the file holds {} weights (load it as it is, or quantize the unquantized checkpoint)",
+                    f.describe()
+                ),
+            });
+        }
+    };
+    Ok((quant.scheme.dtype(quant.group), Some(quant)))
+}
+
+/// A matmul weight's rows on their way to the device: f32, or quantized.
+enum Rows {
+    F32(Vec<f32>),
+    Quant(QuantRows),
+}
+
+impl Rows {
+    fn values(&self) -> usize {
+        match self {
+            Rows::F32(v) => v.len(),
+            Rows::Quant(q) => q.q.len(),
+        }
+    }
+
+    /// Rows of several weights (a joined projection), in order.
+    fn concat(parts: Vec<Rows>) -> Result<Rows> {
+        if parts.iter().all(|p| matches!(p, Rows::F32(_))) {
+            return Ok(Rows::F32(
+                parts
+                    .into_iter()
+                    .flat_map(|p| match p {
+                        Rows::F32(v) => v,
+                        Rows::Quant(_) => Vec::new(),
+                    })
+                    .collect(),
+            ));
+        }
+        let q: Vec<QuantRows> = parts
+            .into_iter()
+            .filter_map(|p| match p {
+                Rows::Quant(q) => Some(q),
+                Rows::F32(_) => None,
+            })
+            .collect();
+        Ok(Rows::Quant(QuantRows::concat(&q)?))
+    }
+
+    fn upload(&self, gpu: &Gpu, shape: [usize; 2], dtype: DType) -> Result<Tensor> {
+        Ok(match self {
+            Rows::F32(v) => Tensor::weight(gpu, shape, dtype, v)?,
+            Rows::Quant(q) => quant_weight(gpu, q)?,
+        })
+    }
+}
+
+/// A matmul weight as the format wants it: quantized (as the source holds
+/// it, or quantized now) or f32.
+fn read_matmul(
+    src: &dyn WeightSource,
+    spec: &TensorSpec,
+    read_name: &str,
+    quant: Option<Quant>,
+) -> Result<Rows> {
+    let (out, inp) = out_in(spec);
+    match quant {
+        Some(q) if quantizable(spec) => {
+            if let Some(rows) = src.read_quant(read_name)? {
+                return Ok(Rows::Quant(rows));
+            }
+            let data = src.read_f32(read_name)?;
+            let rows = QuantRows::quantize(&data, out, inp, q.scheme, q.group).map_err(|e| {
+                EngineError::Tensor {
+                    path: src.describe(),
+                    tensor: read_name.into(),
+                    detail: e.to_string(),
+                }
+            })?;
+            Ok(Rows::Quant(rows))
+        }
+        _ => Ok(Rows::F32(src.read_f32(read_name)?)),
+    }
+}
+
 /// The token table's name in [`GpuWeights`], whichever name the source used.
 pub const TOKEN_TABLE: &str = "token_table";
 
@@ -56,107 +188,87 @@ pub struct GpuWeights {
     tensors: HashMap<String, Tensor>,
     /// Scalar weights the kernels take as uniforms (the adapter's raw gates).
     scalars: HashMap<String, f32>,
+    /// The dtype of matmul weights the blocks build at load (f32 when the
+    /// checkpoint's are quantized).
     pub matmul_dtype: DType,
+    /// The matmul weights' quantization (SPEC §11), if quantized.
+    pub quant: Option<Quant>,
+}
+
+/// The upload's state: what is on the device, and the members of joined
+/// weights waiting for the rest.
+struct Upload<'a> {
+    gpu: &'a Gpu,
+    cfg: &'a ModelConfig,
+    src: &'a dyn WeightSource,
+    /// Matmul weights left unquantized.
+    dtype: DType,
+    tensors: HashMap<String, Tensor>,
+    scalars: HashMap<String, f32>,
+    /// GeGLU pairs: gate_proj is held until its up_proj arrives.
+    pending_gate: HashMap<String, Rows>,
+    /// Joined projections: each member is held until all have arrived.
+    pending_join: HashMap<String, Vec<Option<Rows>>>,
 }
 
 impl GpuWeights {
-    /// Uploads every tensor of the source's config. `progress` is told the
-    /// bytes read after each tensor.
+    /// Uploads every tensor of the source's config, matmul weights as
+    /// [`weight_format`] says. `progress` is told the bytes read (as f32)
+    /// after each tensor.
     pub fn upload(
         gpu: &Gpu,
         src: &dyn WeightSource,
         matmul_dtype: DType,
         mut progress: impl FnMut(u64),
     ) -> Result<Self> {
+        let (format, quant) = weight_format(src, matmul_dtype)?;
         let cfg = src.config();
-        let mut tensors = HashMap::new();
-        let mut scalars = HashMap::new();
-        let specs = tensor_specs(cfg);
+        let mut up = Upload {
+            gpu,
+            cfg,
+            src,
+            dtype: if quant.is_some() { DType::F32 } else { format },
+            tensors: HashMap::new(),
+            scalars: HashMap::new(),
+            pending_gate: HashMap::new(),
+            pending_join: HashMap::new(),
+        };
         let [table_a, table_b] = layout::token_table_names();
-        // GeGLU pairs: gate_proj is held until its up_proj arrives.
-        let mut pending_gate: HashMap<String, Vec<f32>> = HashMap::new();
-        // Joined projections: each member is held until all have arrived.
-        let mut pending_join: HashMap<String, Vec<Option<Vec<f32>>>> = HashMap::new();
-        for spec in &specs {
+        for spec in &tensor_specs(cfg) {
             let name = spec.name.as_str();
             let read_name = if name == table_a && !src.contains(&table_a) {
                 table_b.as_str()
             } else {
                 name
             };
-            let data = src.read_f32(read_name)?;
-            if data.len() != spec.numel() {
+            let rows = match spec.role {
+                Role::Matmul => read_matmul(src, spec, read_name, quant)?,
+                Role::Vector => Rows::F32(src.read_f32(read_name)?),
+            };
+            if rows.values() != spec.numel() {
                 return Err(EngineError::Tensor {
                     path: src.describe(),
                     tensor: read_name.into(),
-                    detail: format!("holds {} values, expected {:?}", data.len(), spec.shape),
+                    detail: format!("holds {} values, expected {:?}", rows.values(), spec.shape),
                 });
             }
-            progress(data.len() as u64 * 4);
+            progress(rows.values() as u64 * 4);
             if name == table_a {
-                let t = Tensor::upload(gpu, &spec.shape, matmul_dtype, RowPadding::Dense, &data)?;
-                tensors.insert(TOKEN_TABLE.to_string(), t);
+                // Quantized or not, the token table is an embedding: bf16 beside
+                // quantized weights, else the matmul dtype.
+                let dtype = if quant.is_some() { DType::BF16 } else { format };
+                let Rows::F32(data) = rows else { continue };
+                let t = Tensor::upload(gpu, &spec.shape, dtype, RowPadding::Dense, &data)?;
+                up.tensors.insert(TOKEN_TABLE.to_string(), t);
                 continue;
             }
-            if name.ends_with(".gate_k") || name.ends_with(".gate_v") {
-                scalars.insert(name.to_string(), data[0]);
-                continue;
-            }
-            if let Some((joined, index, members)) = joined_name(cfg, name) {
-                let parts = pending_join
-                    .entry(joined.clone())
-                    .or_insert_with(|| vec![None; members]);
-                parts[index] = Some(data);
-                if parts.iter().all(Option::is_some) {
-                    let parts = pending_join.remove(&joined).expect("just filled");
-                    let all: Vec<f32> = parts.into_iter().flatten().flatten().collect();
-                    let t = match spec.role {
-                        Role::Matmul => {
-                            let inp = spec.numel() / spec.shape[0].max(1);
-                            Tensor::weight(gpu, [all.len() / inp.max(1), inp], matmul_dtype, &all)?
-                        }
-                        Role::Vector => Tensor::from_f32(gpu, &[all.len()], &all)?,
-                    };
-                    tensors.insert(joined, t);
-                }
-                continue;
-            }
-            match spec.role {
-                Role::Matmul => {
-                    let out = spec.shape[0];
-                    let inp = spec.numel() / out.max(1);
-                    if let Some(prefix) = name.strip_suffix(".mlp.gate_proj.weight") {
-                        pending_gate.insert(prefix.to_string(), data);
-                        continue;
-                    }
-                    if let Some(prefix) = name.strip_suffix(".mlp.up_proj.weight") {
-                        let gate =
-                            pending_gate
-                                .remove(prefix)
-                                .ok_or_else(|| EngineError::Tensor {
-                                    path: src.describe(),
-                                    tensor: format!("{prefix}.mlp.gate_proj.weight"),
-                                    detail: "must come before its up_proj".into(),
-                                })?;
-                        let joined = geglu_interleave(&gate, &data, inp);
-                        let t = Tensor::weight(gpu, [2 * out, inp], matmul_dtype, &joined)?;
-                        tensors.insert(format!("{prefix}.mlp.gate_up"), t);
-                        continue;
-                    }
-                    tensors.insert(
-                        name.to_string(),
-                        Tensor::weight(gpu, [out, inp], matmul_dtype, &data)?,
-                    );
-                }
-                Role::Vector => {
-                    tensors.insert(name.to_string(), Tensor::from_f32(gpu, &spec.shape, &data)?);
-                }
-            }
+            up.add(spec, rows)?;
         }
         Ok(GpuWeights {
-            tensors,
-            scalars,
-            matmul_dtype,
+            tensors: up.tensors,
+            scalars: up.scalars,
+            matmul_dtype: up.dtype,
+            quant,
         })
     }
 
@@ -188,6 +300,81 @@ impl GpuWeights {
     }
 }
 
+impl Upload<'_> {
+    /// One spec tensor (other than the token table) to the device: a
+    /// scalar, a member of a joined weight, half of a GeGLU pair, or a
+    /// tensor of its own.
+    fn add(&mut self, spec: &TensorSpec, rows: Rows) -> Result<()> {
+        let name = spec.name.as_str();
+        let (out, inp) = out_in(spec);
+        if name.ends_with(".gate_k") || name.ends_with(".gate_v") {
+            if let Rows::F32(v) = &rows {
+                self.scalars.insert(name.to_string(), v[0]);
+            }
+            return Ok(());
+        }
+        if let Some((joined, index, members)) = joined_name(self.cfg, name) {
+            let parts = self
+                .pending_join
+                .entry(joined.clone())
+                .or_insert_with(|| (0..members).map(|_| None).collect());
+            parts[index] = Some(rows);
+            if parts.iter().all(Option::is_some) {
+                let parts = self.pending_join.remove(&joined).expect("just filled");
+                let all = Rows::concat(parts.into_iter().flatten().collect())?;
+                let t = match (spec.role, all) {
+                    (Role::Matmul, all) => {
+                        all.upload(self.gpu, [all.values() / inp.max(1), inp], self.dtype)?
+                    }
+                    (Role::Vector, Rows::F32(v)) => Tensor::from_f32(self.gpu, &[v.len()], &v)?,
+                    (Role::Vector, Rows::Quant(_)) => return Ok(()),
+                };
+                self.tensors.insert(joined, t);
+            }
+            return Ok(());
+        }
+        let data = match (spec.role, rows) {
+            (Role::Vector, Rows::F32(v)) => {
+                let t = Tensor::from_f32(self.gpu, &spec.shape, &v)?;
+                self.tensors.insert(name.to_string(), t);
+                return Ok(());
+            }
+            (_, rows) => rows,
+        };
+        if let Some(prefix) = name.strip_suffix(".mlp.gate_proj.weight") {
+            self.pending_gate.insert(prefix.to_string(), data);
+            return Ok(());
+        }
+        if let Some(prefix) = name.strip_suffix(".mlp.up_proj.weight") {
+            let gate = self
+                .pending_gate
+                .remove(prefix)
+                .ok_or_else(|| EngineError::Tensor {
+                    path: self.src.describe(),
+                    tensor: format!("{prefix}.mlp.gate_proj.weight"),
+                    detail: "must come before its up_proj".into(),
+                })?;
+            let joined = match (gate, data) {
+                (Rows::F32(g), Rows::F32(u)) => Rows::F32(geglu_interleave(&g, &u, inp)),
+                (Rows::Quant(g), Rows::Quant(u)) => Rows::Quant(QuantRows::interleave(&g, &u)?),
+                _ => {
+                    return Err(EngineError::Tensor {
+                        path: self.src.describe(),
+                        tensor: name.into(),
+                        detail: "quantized, but its gate_proj is not (or the other way)".into(),
+                    })
+                }
+            };
+            let t = joined.upload(self.gpu, [2 * out, inp], self.dtype)?;
+            self.tensors.insert(format!("{prefix}.mlp.gate_up"), t);
+            return Ok(());
+        }
+        let t = data.upload(self.gpu, [out, inp], self.dtype)?;
+        self.tensors.insert(name.to_string(), t);
+        Ok(())
+    }
+}
+
 /// The joined tensor a checkpoint tensor goes into, its place among the
 /// members and their number: `{pre}attn.{q,k,v}_proj.{weight,bias}` →
 /// `{pre}attn.qkv.{…}` (members q, k, v, in that order), or `{pre}attn.kv.{…}`
@@ -214,16 +401,22 @@ pub fn joined_name(cfg: &ModelConfig, name: &str) -> Option<(String, usize, usiz
 }
 
 /// Bytes [`GpuWeights::upload`] will allocate for `cfg`, without a device:
-/// for planning `pi05` (rows padded as [`Tensor::weight`] pads them).
+/// for planning `pi05` (rows padded as [`Tensor::weight`] pads them; a
+/// quantized `matmul_dtype` as [`weight_format`] holds the rest).
 pub fn planned_bytes(cfg: &ModelConfig, matmul_dtype: DType) -> u64 {
     let [table, _] = layout::token_table_names();
+    let quantized = matmul_dtype.is_quantized();
     tensor_specs(cfg)
         .iter()
         .map(|s| {
             let rows = s.shape.first().copied().unwrap_or(1);
             let row_len = s.numel() / rows.max(1);
             let words = match (s.role, s.name == table) {
+                (Role::Matmul, _) if quantized && !quantizable(s) => {
+                    DType::F32.words(row_len).next_multiple_of(4)
+                }
                 (Role::Matmul, _) => matmul_dtype.words(row_len).next_multiple_of(4),
+                (_, true) if quantized => DType::BF16.words(row_len),
                 (_, true) => matmul_dtype.words(row_len),
                 _ => row_len,
             };
@@ -244,5 +437,11 @@ impl WeightSource for crate::checkpoint::Checkpoint {
     }
     fn describe(&self) -> String {
         self.path().display().to_string()
+    }
+    fn quant(&self) -> Option<Quant> {
+        crate::checkpoint::Checkpoint::quant(self)
+    }
+    fn read_quant(&self, name: &str) -> Result<Option<QuantRows>> {
+        crate::checkpoint::Checkpoint::read_quant(self, name)
     }
 }
