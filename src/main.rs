@@ -17,7 +17,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 use cli::failure::Failure;
-use commands::{bench, demo, info, init, replay, serve, serve_bench, tokenize};
+use commands::{bench, demo, info, init, plan, quantize, replay, serve, serve_bench, tokenize};
 
 #[derive(Parser)]
 #[command(name = "d2vla", version, about = "D²-VLA inference engine on wgpu")]
@@ -74,6 +74,19 @@ enum Command {
     /// metadata, fresh adapters that refine nothing. One tensor is generated at
     /// a time, so `pi05` needs about 7 GB of disk but little memory.
     Init(init::Args),
+    /// Writes a checkpoint with its matmul weights quantized to int8 or int4 (SPEC §11).
+    ///
+    /// The same tensor names, the checkpoint's records kept and `d2vla.quant`
+    /// added; embeddings, norms, biases and position tables as they were.
+    /// Read tensor by tensor, so memory stays around the largest tensor.
+    Quantize(quantize::Args),
+    /// The GPU memory a model takes, by component, without loading it: whether it fits.
+    ///
+    /// Weights per block at a weight format (f32, bf16, int8, int4), each
+    /// robot's slow ring, fast FIFO, scores and activations, the total for
+    /// --robots, the host memory of a load, and every buffer against the
+    /// adapter's binding and buffer limits. A checkpoint's header only is read.
+    Plan(plan::Args),
     /// A prompt through a SentencePiece tokenizer, as openpi builds it: the ids as a JSON array.
     ///
     /// The text is cleaned as openpi does (stripped, `_` and newlines to
@@ -109,6 +122,8 @@ fn main() -> ExitCode {
         Command::ServeBench(args) => serve_bench::run(args),
         Command::Info(args) => info::run(args),
         Command::Init(args) => init::run(args),
+        Command::Quantize(args) => quantize::run(args),
+        Command::Plan(args) => plan::run(args),
         Command::Tokenize(args) => tokenize::run(args),
     };
     match result {

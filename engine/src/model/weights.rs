@@ -404,25 +404,49 @@ pub fn joined_name(cfg: &ModelConfig, name: &str) -> Option<(String, usize, usiz
 /// for planning `pi05` (rows padded as [`Tensor::weight`] pads them; a
 /// quantized `matmul_dtype` as [`weight_format`] holds the rest).
 pub fn planned_bytes(cfg: &ModelConfig, matmul_dtype: DType) -> u64 {
+    planned_bytes_by_block(cfg, matmul_dtype)
+        .iter()
+        .map(|b| b.1)
+        .sum()
+}
+
+/// [`planned_bytes`] by block, in this order: `siglip` (with the
+/// projector), `token table`, `vlm`, `expert` (with the action, time and
+/// state projections), `adapter`.
+pub fn planned_bytes_by_block(cfg: &ModelConfig, matmul_dtype: DType) -> Vec<(&'static str, u64)> {
     let [table, _] = layout::token_table_names();
     let quantized = matmul_dtype.is_quantized();
-    tensor_specs(cfg)
-        .iter()
-        .map(|s| {
-            let rows = s.shape.first().copied().unwrap_or(1);
-            let row_len = s.numel() / rows.max(1);
-            let words = match (s.role, s.name == table) {
-                (Role::Matmul, _) if quantized && !quantizable(s) => {
-                    DType::F32.words(row_len).next_multiple_of(4)
-                }
-                (Role::Matmul, _) => matmul_dtype.words(row_len).next_multiple_of(4),
-                (_, true) if quantized => DType::BF16.words(row_len),
-                (_, true) => matmul_dtype.words(row_len),
-                _ => row_len,
-            };
-            (rows * words * 4) as u64
-        })
-        .sum()
+    let mut out: Vec<(&'static str, u64)> = ["siglip", "token table", "vlm", "expert", "adapter"]
+        .into_iter()
+        .map(|b| (b, 0))
+        .collect();
+    for s in tensor_specs(cfg) {
+        let rows = s.shape.first().copied().unwrap_or(1);
+        let row_len = s.numel() / rows.max(1);
+        let words = match (s.role, s.name == table) {
+            (Role::Matmul, _) if quantized && !quantizable(&s) => {
+                DType::F32.words(row_len).next_multiple_of(4)
+            }
+            (Role::Matmul, _) => matmul_dtype.words(row_len).next_multiple_of(4),
+            (_, true) if quantized => DType::BF16.words(row_len),
+            (_, true) => matmul_dtype.words(row_len),
+            _ => row_len,
+        };
+        let block = if s.name == table {
+            1
+        } else if s.name.starts_with(layout::VISION) || s.name.starts_with(layout::PROJECTOR) {
+            0
+        } else if s.name.starts_with(layout::VLM) {
+            2
+        } else if s.name.starts_with("adapter.") {
+            4
+        } else {
+            3
+        };
+        // Tensors round their buffers up to 16 bytes.
+        out[block].1 += ((rows * words * 4) as u64).max(16).next_multiple_of(16);
+    }
+    out
 }
 
 impl WeightSource for crate::checkpoint::Checkpoint {
