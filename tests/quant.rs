@@ -231,6 +231,26 @@ fn episode_actions(engine: &mut Engine, cfg: &ModelConfig) -> Vec<Vec<f32>> {
     out
 }
 
+/// `d2vla plan --checkpoint FILE --json`: the weights and the total in bytes.
+fn plan(file: &Path, weights: Option<&str>) -> (u64, u64) {
+    let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_d2vla"));
+    cmd.args(["plan", "--json", "--checkpoint"]).arg(file);
+    if let Some(w) = weights {
+        cmd.args(["--weights", w]);
+    }
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    (
+        v["weights_bytes"].as_u64().unwrap(),
+        v["total_bytes"].as_u64().unwrap(),
+    )
+}
+
 fn load(b: &common::Backend, src: &dyn WeightSource, dtype: DType) -> Engine {
     let opts = ModelOptions {
         matmul_dtype: dtype,
@@ -302,6 +322,26 @@ fn a_quantized_engine_is_the_f32_engine_on_its_dequantized_values() {
                 got,
                 "{label}: after a refused load"
             );
+            // `d2vla plan` on the file and on the f32 checkpoint at f32: the
+            // GPU memory the engine reports, within 5 %.
+            for (engine, file, weights) in [
+                (&mut from_file, path, None),
+                (&mut reference, &f, Some("f32")),
+            ] {
+                engine.set_options(&EngineOptions::default()).unwrap();
+                let mem = engine.start_episode(&[1]).unwrap().memory();
+                let (planned_weights, planned) = plan(file, weights);
+                let ratio = planned as f64 / mem.total() as f64;
+                eprintln!(
+                    "{label} {weights:?}: plan {planned} B (weights {planned_weights}), engine {} B (weights {}): {ratio:.4}",
+                    mem.total(),
+                    mem.weights
+                );
+                assert!(
+                    (0.95..=1.05).contains(&ratio),
+                    "{label} {weights:?}: {ratio}"
+                );
+            }
         }
     }
 }

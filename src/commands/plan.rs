@@ -163,7 +163,8 @@ fn format_name(dtype: DType) -> String {
 
 /// One robot's buffers by component: its memories, their consumers' scores
 /// (`p` and `s` over the slow slots, `f` over the fast ones), and the
-/// blocks' activations and scratch.
+/// blocks' activations and scratch (SigLIP, the prefill, the adapter, and
+/// an expert for each pass that solves).
 fn per_robot(cfg: &ModelConfig, opts: &PlanOptions, plan: &Plan) -> Vec<(&'static str, u64)> {
     let of = |block: &str| {
         plan.buffers
@@ -174,10 +175,9 @@ fn per_robot(cfg: &ModelConfig, opts: &PlanOptions, plan: &Plan) -> Vec<(&'stati
     };
     let scores_per_slot = (cfg.vlm.depth * cfg.block_len() * 4) as u64;
     let scores = (2 * opts.slow_slots + opts.fast_slots) as u64 * scores_per_slot;
-    let scratch = ["siglip", "prefill", "expert", "adapter"]
-        .iter()
-        .map(|b| of(b))
-        .sum();
+    // The slow pass and the fast pass each solve with an expert of their own.
+    let solves = if cfg.adapter.is_some() { 2 } else { 1 };
+    let scratch = of("siglip") + of("prefill") + solves * of("expert") + of("adapter");
     vec![
         ("slow memory", of("slow memory")),
         ("fast memory", of("fast memory")),
