@@ -1,12 +1,15 @@
 //! `d2vla plan`: the GPU memory a model takes, by component, before
 //! anything loads — weights per block at a weight format, each robot's
 //! slow ring, fast FIFO, scores and activations — checked against an
-//! adapter's limits, with the host memory of a load.
+//! adapter's limits, with the host memory (the token table, held on the
+//! host, and the peak of a load).
 
 use std::path::PathBuf;
 
 use d2vla::engine::model::plan::{Plan, PlanOptions};
-use d2vla::engine::model::weights::{planned_bytes_by_block, weight_format};
+use d2vla::engine::model::weights::{
+    planned_bytes_by_block, planned_token_table_bytes, weight_format,
+};
 use d2vla::engine::{Checkpoint, EngineOptions, ModelConfig};
 use d2vla::kernels::gemm::quant::Scheme;
 use d2vla::kernels::{DType, Gpu};
@@ -54,6 +57,7 @@ struct Sized {
     robot: Vec<(&'static str, u64)>,
     robots: usize,
     host_mapped: u64,
+    host_table: u64,
     host_peak: u64,
     adapter: Option<String>,
     problems: Vec<String>,
@@ -95,6 +99,7 @@ pub fn run(args: &Args) -> Res<()> {
         robot: per_robot(&cfg, &opts, &plan),
         robots: args.robots,
         host_mapped: mapped,
+        host_table: planned_token_table_bytes(&cfg, matmul),
         host_peak: load_peak(&cfg),
         adapter: None,
         problems: Vec::new(),
@@ -269,6 +274,7 @@ fn print_table(s: &Sized, memory_gb: Option<f64>) {
     );
     println!("host memory");
     println!("  {:<28}{:>14}", "checkpoint mapped", mb(s.host_mapped));
+    println!("  {:<28}{:>14}", "token table", mb(s.host_table));
     println!("  {:<28}{:>14}", "load peak (3 × largest)", mb(s.host_peak));
     println!("adapter: {}", s.adapter.as_deref().unwrap_or("none"));
     if s.problems.is_empty() {
@@ -298,7 +304,11 @@ fn to_json(s: &Sized, memory_gb: Option<f64>) -> serde_json::Value {
         "per_robot_bytes": s.robot_bytes(),
         "per_robot": map(&s.robot),
         "total_bytes": s.total(),
-        "host": {"checkpoint_mapped_bytes": s.host_mapped, "load_peak_bytes": s.host_peak},
+        "host": {
+            "checkpoint_mapped_bytes": s.host_mapped,
+            "token_table_bytes": s.host_table,
+            "load_peak_bytes": s.host_peak,
+        },
         "adapter": s.adapter,
         "memory_gb": memory_gb,
         "fits": s.problems.is_empty(),

@@ -91,6 +91,7 @@ fn prefill_buffers(cfg: &ModelConfig, opts: &PlanOptions) -> Buffers {
         ("lse", vec![p, g.heads]),
         ("mlp", vec![p, g.mlp]),
         ("ids", vec![cfg.instruction_slots]),
+        ("prompt rows", vec![cfg.instruction_slots, g.width]),
         ("own_rank", vec![p]),
         ("a_sum", vec![g.depth, keys]),
         ("rope", vec![keys, g.head_dim]),

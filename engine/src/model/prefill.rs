@@ -27,8 +27,11 @@ pub struct Prefill {
     /// The block's input embeddings `[P, W]`: written by the embedding
     /// dispatches (when built with image tokens) or directly.
     pub x: Tensor,
-    /// Instruction ids `[S]` (padding slots hold 0; they are invalid).
+    /// Row indices `[S]` into `rows`: `0..S`, written once.
     pub ids: Tensor,
+    /// The prompt's token-table rows `[S, W]` f32 (padding slots: id 0's),
+    /// gathered on the host per block ([`super::weights::TokenTable`]).
+    pub rows: Tensor,
     /// `Σ p` per key, per layer: `[L, view_capacity + P]`, view entries then the block's slots.
     pub a_sum: Tensor,
     pub view_capacity: usize,
@@ -90,7 +93,10 @@ impl Prefill {
         }
         let keys = view_capacity + p;
         let x = model.f32(&[p, w])?;
-        let ids = model.u32(&[cfg.instruction_slots])?;
+        let s_len = cfg.instruction_slots;
+        let ids = model.u32(&[s_len])?;
+        ids.write_u32(model.gpu(), &(0..s_len as u32).collect::<Vec<_>>())?;
+        let rows = model.f32(&[s_len, w])?;
         let a_sum = model.f32(&[g.depth, keys])?;
         let scratch = GemmaScratch {
             h: model.f32(&[p, w])?,
@@ -113,7 +119,7 @@ impl Prefill {
             )?,
         };
         let embed = match image_tokens {
-            Some(tokens) => Self::record_embed(model, tokens, &ids, &x)?,
+            Some(tokens) => Self::record_embed(model, tokens, &ids, &rows, &x)?,
             None => Pass::default(),
         };
 
@@ -151,6 +157,7 @@ impl Prefill {
         Ok(Prefill {
             x,
             ids,
+            rows,
             zeros: vec![0.0; a_sum.len()],
             a_sum,
             view_capacity,
@@ -163,8 +170,14 @@ impl Prefill {
     }
 
     /// The block's embeddings: the image tokens, then the instruction ids'
-    /// rows of the token table scaled by `√W`.
-    fn record_embed(model: &Model, tokens: &Tensor, ids: &Tensor, x: &Tensor) -> Result<Pass> {
+    /// rows of the token table (gathered into `rows`) scaled by `√W`.
+    fn record_embed(
+        model: &Model,
+        tokens: &Tensor,
+        ids: &Tensor,
+        rows: &Tensor,
+        x: &Tensor,
+    ) -> Result<Pass> {
         let (cfg, k) = (&model.config, &model.kernels);
         let w = cfg.vlm.width;
         let n_img = cfg.cameras * cfg.tokens_per_camera();
@@ -177,14 +190,7 @@ impl Prefill {
         let mut pass = Pass::default();
         pass.push(elementwise::copy(k, tokens, 0, x, 0, n_img * w)?);
         let scale = (w as f32).sqrt();
-        pass.extend(embed::embed(
-            k,
-            ids,
-            model.w(super::weights::TOKEN_TABLE)?,
-            scale,
-            x,
-            n_img,
-        )?);
+        pass.extend(embed::embed(k, ids, rows, scale, x, n_img)?);
         Ok(pass)
     }
 
@@ -192,6 +198,7 @@ impl Prefill {
     pub fn bytes(&self) -> u64 {
         self.x.bytes()
             + self.ids.bytes()
+            + self.rows.bytes()
             + self.a_sum.bytes()
             + self.slot_table.bytes()
             + self.scratch.bytes()
@@ -228,7 +235,8 @@ impl Prefill {
         }
         let mut ids = prompt.to_vec();
         ids.resize(cfg.instruction_slots, 0);
-        embed::write_ids(model.gpu(), &self.ids, &ids, cfg.vlm.vocab)?;
+        let rows = model.weights.token_table.rows(&ids)?;
+        self.rows.write_f32(model.gpu(), &rows)?;
         self.scratch
             .own_rank
             .write_u32(model.gpu(), &own_ranks(valid))?;

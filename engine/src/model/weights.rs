@@ -17,7 +17,7 @@ use std::collections::HashMap;
 
 use d2vla_kernels::gemm::geglu_interleave;
 use d2vla_kernels::gemm::quant::{quant_weight, QuantRows, Scheme};
-use d2vla_kernels::{DType, Gpu, RowPadding, Tensor};
+use d2vla_kernels::{DType, Gpu, Tensor};
 
 use crate::checkpoint::{out_in, quantizable, Quant};
 use crate::config::ModelConfig;
@@ -183,6 +183,59 @@ fn read_matmul(
 /// The token table's name in [`GpuWeights`], whichever name the source used.
 pub const TOKEN_TABLE: &str = "token_table";
 
+/// The token table on the host: a slow call reads at most `S` of its rows
+/// (257k at `pi05`, 1 GB in bf16), so the prefill gathers those here and
+/// uploads them (`S × W` f32, 1.6 MB at `pi05`) instead of holding the
+/// table on the device. Rows are held as the device would hold them (bf16
+/// packed two a word, or f32), so the gathered values are the same.
+pub struct TokenTable {
+    vocab: usize,
+    width: usize,
+    dtype: DType,
+    words: Vec<u32>,
+}
+
+impl TokenTable {
+    fn new(shape: &[usize], dtype: DType, data: &[f32]) -> Self {
+        let (vocab, width) = (shape[0], shape.get(1).copied().unwrap_or(1));
+        let words = match dtype {
+            DType::BF16 => {
+                d2vla_kernels::tensor::pack_bf16_rows(data, width, DType::BF16.words(width))
+            }
+            _ => data.iter().map(|v| v.to_bits()).collect(),
+        };
+        TokenTable {
+            vocab,
+            width,
+            dtype,
+            words,
+        }
+    }
+
+    /// The rows of `ids` in f32, `[ids.len(), W]`; an id outside the
+    /// vocabulary is an error.
+    pub fn rows(&self, ids: &[u32]) -> Result<Vec<f32>> {
+        d2vla_kernels::embed::check_ids(ids, self.vocab)?;
+        let row_words = self.dtype.words(self.width);
+        let mut out = Vec::with_capacity(ids.len() * self.width);
+        for &id in ids {
+            let row = &self.words[id as usize * row_words..(id as usize + 1) * row_words];
+            match self.dtype {
+                DType::BF16 => out.extend((0..self.width).map(|j| {
+                    half::bf16::from_bits((row[j / 2] >> (16 * (j % 2))) as u16).to_f32()
+                })),
+                _ => out.extend(row.iter().map(|&w| f32::from_bits(w))),
+            }
+        }
+        Ok(out)
+    }
+
+    /// Bytes on the host.
+    pub fn bytes(&self) -> u64 {
+        self.words.len() as u64 * 4
+    }
+}
+
 /// Every weight the model reads, on the device, by checkpoint name.
 pub struct GpuWeights {
     tensors: HashMap<String, Tensor>,
@@ -193,6 +246,8 @@ pub struct GpuWeights {
     pub matmul_dtype: DType,
     /// The matmul weights' quantization (SPEC §11), if quantized.
     pub quant: Option<Quant>,
+    /// The token table, on the host.
+    pub token_table: TokenTable,
 }
 
 /// The upload's state: what is on the device, and the members of joined
@@ -234,6 +289,7 @@ impl GpuWeights {
             pending_join: HashMap::new(),
         };
         let [table_a, table_b] = layout::token_table_names();
+        let mut token_table = None;
         for spec in &tensor_specs(cfg) {
             let name = spec.name.as_str();
             let read_name = if name == table_a && !src.contains(&table_a) {
@@ -257,18 +313,24 @@ impl GpuWeights {
                 // Quantized or not, the token table is an embedding: bf16 beside
                 // quantized weights, else the matmul dtype.
                 let dtype = if quant.is_some() { DType::BF16 } else { format };
-                let Rows::F32(data) = rows else { continue };
-                let t = Tensor::upload(gpu, &spec.shape, dtype, RowPadding::Dense, &data)?;
-                up.tensors.insert(TOKEN_TABLE.to_string(), t);
+                if let Rows::F32(data) = rows {
+                    token_table = Some(TokenTable::new(&spec.shape, dtype, &data));
+                }
                 continue;
             }
             up.add(spec, rows)?;
         }
+        let token_table = token_table.ok_or_else(|| EngineError::Tensor {
+            path: src.describe(),
+            tensor: table_a.clone(),
+            detail: "missing".into(),
+        })?;
         Ok(GpuWeights {
             tensors: up.tensors,
             scalars: up.scalars,
             matmul_dtype: up.dtype,
             quant,
+            token_table,
         })
     }
 
@@ -411,42 +473,51 @@ pub fn planned_bytes(cfg: &ModelConfig, matmul_dtype: DType) -> u64 {
 }
 
 /// [`planned_bytes`] by block, in this order: `siglip` (with the
-/// projector), `token table`, `vlm`, `expert` (with the action, time and
-/// state projections), `adapter`.
+/// projector), `vlm`, `expert` (with the action, time and state
+/// projections), `adapter`. The token table is on the host
+/// ([`planned_token_table_bytes`]).
 pub fn planned_bytes_by_block(cfg: &ModelConfig, matmul_dtype: DType) -> Vec<(&'static str, u64)> {
     let [table, _] = layout::token_table_names();
     let quantized = matmul_dtype.is_quantized();
-    let mut out: Vec<(&'static str, u64)> = ["siglip", "token table", "vlm", "expert", "adapter"]
+    let mut out: Vec<(&'static str, u64)> = ["siglip", "vlm", "expert", "adapter"]
         .into_iter()
         .map(|b| (b, 0))
         .collect();
     for s in tensor_specs(cfg) {
         let rows = s.shape.first().copied().unwrap_or(1);
         let row_len = s.numel() / rows.max(1);
-        let words = match (s.role, s.name == table) {
-            (Role::Matmul, _) if quantized && !quantizable(&s) => {
+        if s.name == table {
+            continue;
+        }
+        let words = match s.role {
+            Role::Matmul if quantized && !quantizable(&s) => {
                 DType::F32.words(row_len).next_multiple_of(4)
             }
-            (Role::Matmul, _) => matmul_dtype.words(row_len).next_multiple_of(4),
-            (_, true) if quantized => DType::BF16.words(row_len),
-            (_, true) => matmul_dtype.words(row_len),
-            _ => row_len,
+            Role::Matmul => matmul_dtype.words(row_len).next_multiple_of(4),
+            Role::Vector => row_len,
         };
-        let block = if s.name == table {
-            1
-        } else if s.name.starts_with(layout::VISION) || s.name.starts_with(layout::PROJECTOR) {
+        let block = if s.name.starts_with(layout::VISION) || s.name.starts_with(layout::PROJECTOR) {
             0
         } else if s.name.starts_with(layout::VLM) {
-            2
+            1
         } else if s.name.starts_with("adapter.") {
-            4
-        } else {
             3
+        } else {
+            2
         };
         // Tensors round their buffers up to 16 bytes.
         out[block].1 += ((rows * words * 4) as u64).max(16).next_multiple_of(16);
     }
     out
+}
+
+/// Host bytes of the token table ([`TokenTable`]) at `matmul_dtype`.
+pub fn planned_token_table_bytes(cfg: &ModelConfig, matmul_dtype: DType) -> u64 {
+    let dtype = match matmul_dtype {
+        DType::F32 => DType::F32,
+        _ => DType::BF16,
+    };
+    (cfg.vlm.vocab * dtype.words(cfg.vlm.width) * 4) as u64
 }
 
 impl WeightSource for crate::checkpoint::Checkpoint {
