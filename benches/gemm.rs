@@ -1,4 +1,5 @@
-//! GEMM at the `pi05` shapes on each backend, f32 and bf16 weights, beside
+//! GEMM at the `pi05` shapes on each backend, f32, bf16, int8 and int4
+//! weights (SPEC §11: groups of 128 and 32; GB/s counts the scales), beside
 //! the same shapes through `matrixmultiply` on the CPU cores (the native
 //! yardstick). `D2VLA_GEMM_SHAPES=MxKxN,…` benches those shapes instead
 //! (the `pi05` ones, or any other: `10x128x64` is openpi tiny's solve);
@@ -13,6 +14,7 @@
 mod common;
 
 use common::{bench, Cost};
+use d2vla::kernels::gemm::quant::{quant_weight, QuantRows, Scheme};
 use d2vla::kernels::gemm::RefEpilogue;
 use d2vla::kernels::{gemm, run, DType, Epilogue, GemmVariant, Kernels, Tensor};
 
@@ -130,6 +132,17 @@ fn check_at_pi05(name: &str, k: &Kernels) {
     }
 }
 
+/// A weight `[n, k]` of `w` in `dtype`: f32, bf16, or quantized (SPEC §11).
+fn weight(gpu: &d2vla::kernels::Gpu, shape: [usize; 2], dtype: DType, w: &[f32]) -> Tensor {
+    match Scheme::of(dtype) {
+        Some((scheme, group)) => {
+            let q = QuantRows::quantize(w, shape[0], shape[1], scheme, group).unwrap();
+            quant_weight(gpu, &q).unwrap()
+        }
+        None => Tensor::weight(gpu, shape, dtype, w).unwrap(),
+    }
+}
+
 fn main() {
     let mut c = common::criterion();
     let shapes = match std::env::var("D2VLA_GEMM_SHAPES") {
@@ -200,11 +213,18 @@ fn main() {
                     .collect();
                 let xt = Tensor::from_f32(gpu, &[m, kd], &x).unwrap();
                 let yt = Tensor::zeros(gpu, &[m, n], DType::F32).unwrap();
-                for dtype in [DType::F32, DType::BF16] {
-                    let wt = Tensor::weight(gpu, [n, kd], dtype, &w).unwrap();
+                let quantized = [DType::Int8 { group: 128 }, DType::Int4 { group: 32 }];
+                for dtype in [DType::F32, DType::BF16].into_iter().chain(quantized) {
+                    let wt = weight(gpu, [n, kd], dtype, &w);
                     let d = gemm::gemm(&k, &xt, &wt, None, Epilogue::None, &yt).unwrap();
                     let refs: Vec<_> = d.iter().collect();
-                    let wbytes = if dtype == DType::BF16 { 2.0 } else { 4.0 };
+                    // Bytes a weight takes with its scales (SPEC §11).
+                    let wbytes = match dtype {
+                        DType::BF16 => 2.0,
+                        DType::Int8 { group } => 1.0 + 4.0 / group as f64,
+                        DType::Int4 { group } => 0.5 + 4.0 / group as f64,
+                        _ => 4.0,
+                    };
                     let cost = Cost {
                         flops: gemm::flops(m, n, kd),
                         bytes: 4.0 * (m * kd + m * n) as f64 + wbytes * (n * kd) as f64,

@@ -345,3 +345,70 @@ fn a_quantized_engine_is_the_f32_engine_on_its_dequantized_values() {
         }
     }
 }
+
+/// The actions' distance of int8 and int4 engines to the f32 engine on
+/// openpi's tiny config (`../shared/bench/openpi-tiny.config.json`, random
+/// weights: a figure, not a pass/fail; it depends on the weights), and the
+/// proof there: the int8 and int4 engines equal the f32 engine on `q · scale`
+/// to 1e-4. Slow (three engines at 224×224 cameras): `--ignored`.
+#[test]
+#[ignore]
+fn int8_and_int4_distance_to_f32_on_openpi_tiny() {
+    use d2vla::engine::checkpoint::{out_in, quantizable};
+    use d2vla::engine::layout::tensor_specs;
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/bench/openpi-tiny.config.json");
+    let cfg = ModelConfig::from_json(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let host = HostWeights::random(&cfg, 11).unwrap();
+    let obs = observations(&cfg, 2);
+    let run = |engine: &Engine| -> Vec<f32> {
+        let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
+        obs.iter()
+            .flat_map(|(images, cams, state, noise)| {
+                ep.step_with_noise(&Observation::new(images, cams, state), noise)
+                    .unwrap()
+                    .actions
+            })
+            .collect()
+    };
+    let bs = backends();
+    let b = &bs[0];
+    let f32_actions = run(&load(b, &host, DType::F32));
+    let rms = |v: &[f32]| (v.iter().map(|x| x * x).sum::<f32>() / v.len() as f32).sqrt();
+    for scheme in [Scheme::Int8, Scheme::Int4] {
+        let got = run(&load(b, &host, scheme.dtype(0)));
+        let diff: Vec<f32> = got.iter().zip(&f32_actions).map(|(a, b)| a - b).collect();
+        let max = diff.iter().fold(0f32, |m, d| m.max(d.abs()));
+        eprintln!(
+            "{} {}: actions vs f32: max |Δ| {max:.4}, RMS Δ {:.4} (RMS of the f32 actions {:.4}, relative {:.4})",
+            b.name,
+            scheme.name(),
+            rms(&diff),
+            rms(&f32_actions),
+            rms(&diff) / rms(&f32_actions)
+        );
+        // The proof: the f32 engine on q · scale (the table in bf16).
+        let mut deq = host.clone();
+        for spec in tensor_specs(&cfg).iter().filter(|s| quantizable(s)) {
+            let t = deq.tensors.get_mut(&spec.name).unwrap();
+            let (rows, k) = out_in(spec);
+            let g = scheme.default_group();
+            t.data = QuantRows::quantize(&t.data, rows, k, scheme, g)
+                .unwrap()
+                .dequantize();
+        }
+        let table = deq.tensors.get_mut(&token_table_names()[0]).unwrap();
+        table.data.iter_mut().for_each(|v| *v = round_bf16(*v));
+        let want = run(&load(b, &deq, DType::F32));
+        let worst = got
+            .iter()
+            .zip(&want)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        eprintln!(
+            "{} {}: max |quantized − f32 on q·scale| = {worst:e}",
+            b.name,
+            scheme.name()
+        );
+        assert!(worst <= 1e-4, "{worst}");
+    }
+}

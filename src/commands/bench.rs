@@ -20,7 +20,7 @@ use std::path::PathBuf;
 
 use d2vla::engine::model::plan::{Plan, PlanOptions};
 use d2vla::engine::{Checkpoint, EngineOptions, ModelConfig, PerConsumer};
-use d2vla::kernels::Gpu;
+use d2vla::kernels::{DType, Gpu};
 
 use crate::cli::adapter::{adapter_line, open_gpu};
 use crate::cli::checkpoints::checkpoint_or_cached;
@@ -60,6 +60,10 @@ pub struct Args {
     /// Skip the retention ratio sweep.
     #[arg(long)]
     pub no_sweep: bool,
+    /// How the GPU holds matmul weights: bf16 (default; a quantized checkpoint as it is), f32,
+    /// or int8 / int4 (SPEC §11: quantized at load, or the checkpoint's own).
+    #[arg(long, value_enum)]
+    pub weights: Option<crate::cli::flags::Weights>,
     #[command(flatten)]
     pub inputs: InputArgs,
 }
@@ -134,6 +138,10 @@ fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<Results> {
         warmup,
         calls: args.calls,
         bar: progress(per_run * (chosen.len() + ratios.len()) as u64),
+        model_options: d2vla::engine::model::ModelOptions {
+            matmul_dtype: args.weights.map_or(DType::BF16, |w| w.matmul_dtype()),
+            fuse_norms: None,
+        },
     };
     let mut modes = Vec::new();
     for mode in chosen {

@@ -65,40 +65,7 @@ pub fn quantize_checkpoint(
     scheme.check_group(group)?;
     let quant = Quant { scheme, group };
     let plan = plan(src);
-    let (mut list, mut names, mut shapes) = (Vec::new(), Vec::new(), Vec::new());
-    for o in &plan {
-        match o {
-            Out::Quantized(_, stored, rows, k) => {
-                let (dtype, shape) = match scheme {
-                    Scheme::Int8 => ("I8", src.entries[stored].shape.clone()),
-                    Scheme::Int4 => ("U8", vec![*rows, k.div_ceil(2)]),
-                };
-                let bytes = (rows * scheme.file_row_bytes(*k)) as u64;
-                let groups = k.div_ceil(group as usize);
-                names.push((stored.clone(), dtype, bytes));
-                shapes.push(shape);
-                names.push((format!("{stored}.scale"), "F32", (rows * groups * 4) as u64));
-                shapes.push(vec![*rows, groups]);
-            }
-            Out::Copied(stored) => {
-                let e = &src.entries[stored];
-                names.push((stored.clone(), e.dtype.as_str(), e.range.len() as u64));
-                shapes.push(e.shape.clone());
-            }
-        }
-    }
-    for ((name, dtype, bytes), shape) in names.iter().zip(&shapes) {
-        list.push((name.as_str(), shape.as_slice(), *dtype, *bytes));
-    }
-    let record = quant.to_json();
-    let mut metadata: Vec<(&str, &str)> = src
-        .metadata
-        .iter()
-        .filter(|(k, _)| k.as_str() != QUANT_KEY)
-        .map(|(k, v)| (k.as_str(), v.as_str()))
-        .collect();
-    metadata.push((QUANT_KEY, record.as_str()));
-    let (header, data_len) = encode_header_typed(&metadata, &list);
+    let (header, data_len) = header(src, &plan, quant);
     let progress = Progress::new(&format!("quantizing into {shown}"), src.total_bytes());
     let io = |source| EngineError::Io {
         path: shown.clone(),
@@ -143,6 +110,46 @@ pub fn quantize_checkpoint(
         bytes_in: src.map.len() as u64,
         bytes_out: header.len() as u64 + data_len,
     })
+}
+
+/// The output's header: every tensor's dtype, shape and size, the input's
+/// records and `d2vla.quant`.
+fn header(src: &Checkpoint, plan: &[Out], quant: Quant) -> (Vec<u8>, u64) {
+    let (scheme, group) = (quant.scheme, quant.group);
+    let (mut list, mut names, mut shapes) = (Vec::new(), Vec::new(), Vec::new());
+    for o in plan {
+        match o {
+            Out::Quantized(_, stored, rows, k) => {
+                let (dtype, shape) = match scheme {
+                    Scheme::Int8 => ("I8", src.entries[stored].shape.clone()),
+                    Scheme::Int4 => ("U8", vec![*rows, k.div_ceil(2)]),
+                };
+                let bytes = (rows * scheme.file_row_bytes(*k)) as u64;
+                let groups = k.div_ceil(group as usize);
+                names.push((stored.clone(), dtype, bytes));
+                shapes.push(shape);
+                names.push((format!("{stored}.scale"), "F32", (rows * groups * 4) as u64));
+                shapes.push(vec![*rows, groups]);
+            }
+            Out::Copied(stored) => {
+                let e = &src.entries[stored];
+                names.push((stored.clone(), e.dtype.as_str(), e.range.len() as u64));
+                shapes.push(e.shape.clone());
+            }
+        }
+    }
+    for ((name, dtype, bytes), shape) in names.iter().zip(&shapes) {
+        list.push((name.as_str(), shape.as_slice(), *dtype, *bytes));
+    }
+    let record = quant.to_json();
+    let mut metadata: Vec<(&str, &str)> = src
+        .metadata
+        .iter()
+        .filter(|(k, _)| k.as_str() != QUANT_KEY)
+        .map(|(k, v)| (k.as_str(), v.as_str()))
+        .collect();
+    metadata.push((QUANT_KEY, record.as_str()));
+    encode_header_typed(&metadata, &list)
 }
 
 /// The output's tensors: the model's in spec order (the quantizable ones

@@ -99,6 +99,8 @@ pub struct Runner<'a> {
     pub warmup: usize,
     pub calls: usize,
     pub bar: Option<ProgressBar>,
+    /// How the GPU holds matmul weights (`--weights`).
+    pub model_options: ModelOptions,
 }
 
 impl Runner<'_> {
@@ -110,7 +112,7 @@ impl Runner<'_> {
         if let Some(b) = &self.bar {
             b.set_message(label);
         }
-        let engine = Engine::load(self.gpu, self.ckpt, options, ModelOptions::default())?;
+        let engine = Engine::load(self.gpu, self.ckpt, options, self.model_options)?;
         let cfg = engine.config();
         let mut ep = engine.start_episode(&self.source.first_ids(cfg)?)?;
         let mut m = Measured {
