@@ -93,7 +93,7 @@ fn edited(
     data(&mut body, &header);
     edit(&mut header);
     let mut json = header.to_string();
-    while (8 + json.len()) % 8 != 0 {
+    while !(8 + json.len()).is_multiple_of(8) {
         json.push(' ');
     }
     let mut out = (json.len() as u64).to_le_bytes().to_vec();
@@ -194,7 +194,10 @@ fn a_file_that_breaks_spec_11_is_an_error_naming_the_tensor() {
     );
 }
 
-fn observations(cfg: &ModelConfig, n: usize) -> Vec<(Vec<f32>, Vec<bool>, Vec<f32>, Vec<f32>)> {
+/// A call's images, camera flags, state and noise.
+type Obs = (Vec<f32>, Vec<bool>, Vec<f32>, Vec<f32>);
+
+fn observations(cfg: &ModelConfig, n: usize) -> Vec<Obs> {
     let side = cfg.vision.image_size;
     (0..n)
         .map(|i| {
