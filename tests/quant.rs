@@ -79,6 +79,68 @@ fn quantize_writes_spec_11_with_the_records_kept() {
     }
 }
 
+/// lerobot's layout (every name under `model.`, the time MLP as
+/// `action_time_mlp_*`) and openpi's (the token table only as `lm_head`,
+/// no config record: named by a preset) quantize under their own names,
+/// and the quantized file opens the same way.
+#[test]
+fn quantize_keeps_lerobot_and_openpi_names() {
+    let (f, _, _) = files();
+    let src = Checkpoint::open(&f, None).unwrap();
+    let lerobot = edited(
+        &f,
+        "lerobot.safetensors",
+        |h| {
+            let m = h.as_object_mut().unwrap();
+            let names: Vec<String> = m.keys().filter(|k| *k != "__metadata__").cloned().collect();
+            for n in names {
+                let v = m.remove(&n).unwrap();
+                let n = n.replace("time_mlp_", "action_time_mlp_");
+                m.insert(format!("model.{n}"), v);
+            }
+        },
+        |_, _| {},
+    );
+    let table = token_table_names();
+    let openpi = edited(
+        &f,
+        "openpi.safetensors",
+        |h| {
+            let m = h.as_object_mut().unwrap();
+            m.remove("__metadata__");
+            let v = m.remove(&table[0]).unwrap();
+            m.insert(table[1].clone(), v);
+        },
+        |_, _| {},
+    );
+    for (path, preset, stored) in [
+        (&lerobot, None, format!("model.{DOWN}")),
+        (&openpi, Some("tiny"), DOWN.to_string()),
+    ] {
+        let c = Checkpoint::open(path, preset).unwrap();
+        let out = dir().join(format!("q-{}", path.file_name().unwrap().to_string_lossy()));
+        quantize_checkpoint(&c, Scheme::Int4, 0, &out).unwrap();
+        let q = Checkpoint::open(&out, preset).unwrap();
+        assert_eq!(q.stored_name_of(DOWN).unwrap(), stored);
+        assert_eq!(
+            q.read_quant(DOWN).unwrap(),
+            Checkpoint::open(&i4(), None)
+                .unwrap()
+                .read_quant(DOWN)
+                .unwrap()
+        );
+        assert_eq!(
+            q.read_f32(&table[0]).unwrap(),
+            src.read_f32(&table[0]).unwrap()
+        );
+        assert!(q.unused_tensors().is_empty(), "{:?}", q.unused_tensors());
+    }
+}
+
+fn i4() -> PathBuf {
+    files().2
+}
+
 /// The file with its header JSON changed by `edit` and its data by `data`.
 fn edited(
     from: &Path,
