@@ -124,7 +124,7 @@ fn quantize_keeps_lerobot_and_openpi_names() {
         assert_eq!(q.stored_name_of(DOWN).unwrap(), stored);
         assert_eq!(
             q.read_quant(DOWN).unwrap(),
-            Checkpoint::open(&i4(), None)
+            Checkpoint::open(i4(), None)
                 .unwrap()
                 .read_quant(DOWN)
                 .unwrap()
