@@ -477,3 +477,49 @@ fn int8_and_int4_distance_to_f32_on_openpi_tiny() {
         assert!(worst <= 1e-4, "{worst}");
     }
 }
+
+/// `d2vla quantize` writes the file `quantize_checkpoint` writes, in the
+/// group asked for; a group the GEMM cannot load is an error naming it.
+#[test]
+fn the_quantize_command_writes_spec_11() {
+    let (f, _, _) = files();
+    let out = dir().join("cli-int8-g64.safetensors");
+    let run = |group: &str| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_d2vla"))
+            .args([
+                "quantize",
+                "--weights",
+                "int8",
+                "--group",
+                group,
+                "--checkpoint",
+            ])
+            .arg(&f)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let ok = run("64");
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("int8 (group 64)"));
+    let q = Checkpoint::open(&out, None).unwrap();
+    assert_eq!(q.quant().unwrap().group, 64);
+    let want = dir().join("lib-int8-g64.safetensors");
+    quantize_checkpoint(
+        &Checkpoint::open(&f, None).unwrap(),
+        Scheme::Int8,
+        64,
+        &want,
+    )
+    .unwrap();
+    assert_eq!(std::fs::read(&out).unwrap(), std::fs::read(&want).unwrap());
+    let bad = run("40");
+    assert!(!bad.status.success());
+    let e = String::from_utf8_lossy(&bad.stderr);
+    assert!(e.starts_with("d2vla: ") && e.contains("group 40"), "{e}");
+}
