@@ -3,7 +3,7 @@
 //! quantized file is the f32 engine on the dequantized values, and the
 //! engine quantizing at load is the file's, bit for bit, in every mode.
 
-mod common;
+use crate::common;
 
 use std::path::{Path, PathBuf};
 
