@@ -8,8 +8,12 @@
 //! `vulkan,gl`), one test at a time (each server has its own device). A
 //! server's engine compiles its pipelines when it starts (tens of seconds
 //! on a software adapter with Mesa's shader cache off), so per backend the
-//! tests share one LIBERO server (API key, 1 MiB messages) and one engine
-//! stepping their scripts alone; only the bounds get a server of their own.
+//! tests share one LIBERO server (API key, 1 MiB messages, a seed, a
+//! default prompt, a record folder) and one engine stepping their scripts
+//! alone and replaying the recorded episodes; only the bounds get a server
+//! of their own (which also shows readiness: the port bound before the
+//! load, `/healthz` 503 then 200, an early client served, the metadata map,
+//! and the stop writing the open episode's record).
 //!
 //! The soak makes 100 calls a client; its long form, 500 (or
 //! `D2VLA_SOAK_CALLS`), is `--ignored`: `cargo test --test serve --
@@ -27,8 +31,11 @@ use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 use tokio_tungstenite::tungstenite::{Error as WsError, Message};
 
-use d2vla::engine::{init_checkpoint, Array, Mode, ModelConfig, PolicyPreset, StoreDType, Value};
-use d2vla::kernels::GpuOptions;
+use d2vla::engine::{
+    init_checkpoint, Array, Engine, EpisodeFile, Mode, ModelConfig, PolicyInput, PolicyPreset,
+    Robot, StoreDType, Value,
+};
+use d2vla::kernels::{Gpu, GpuOptions};
 use d2vla::serve::{offline, protocol, Limits, ServeConfig, Server};
 
 type Ws =
@@ -96,7 +103,29 @@ fn config(gpu: &GpuOptions, policy: PolicyPreset) -> ServeConfig {
         addr: ([127, 0, 0, 1], 0).into(),
         api_key: None,
         limits: Limits::default(),
+        default_prompt: None,
+        seed: Some(SEED),
+        record: None,
     }
+}
+
+/// The servers' seed.
+const SEED: u64 = 11;
+
+/// The shared LIBERO server's default prompt.
+const DEFAULT_PROMPT: &str = "pick up the bowl";
+
+/// A folder of this process under the temp dir, emptied.
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("d2vla-serve-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Backend `name`'s shared LIBERO server's record folder.
+fn record_dir(name: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("d2vla-serve-records-{name}-{}", std::process::id()))
 }
 
 /// The shared LIBERO server's API key.
@@ -113,6 +142,9 @@ fn libero_server(name: &str, gpu: &GpuOptions) -> SocketAddr {
             let mut cfg = config(gpu, PolicyPreset::Libero);
             cfg.limits.max_message_bytes = 1 << 20;
             cfg.api_key = Some(KEY.into());
+            cfg.default_prompt = Some(DEFAULT_PROMPT.into());
+            let _ = std::fs::remove_dir_all(record_dir(name));
+            cfg.record = Some(record_dir(name));
             Server::start(cfg).expect("server starts")
         })
         .addr()
@@ -128,27 +160,85 @@ fn good_scripts() -> Vec<Vec<Vec<u8>>> {
     (0..2).map(|c| script(10 + c, 10)).collect()
 }
 
-/// What stepping each script alone answers, per test.
-struct Expected {
-    eight: Vec<Vec<Got>>,
-    good: Vec<Vec<Got>>,
+/// One engine per backend stepping scripts alone and replaying records.
+struct Alone {
+    _gpu: Gpu,
+    engine: Engine,
+    robot: Robot,
 }
 
-/// Backend `name`'s [`Expected`], stepped on one engine on first use.
-fn expected_alone(name: &str, gpu: &GpuOptions) -> &'static Expected {
-    static MADE: Mutex<BTreeMap<String, &'static Expected>> = Mutex::new(BTreeMap::new());
+/// Backend `name`'s [`Alone`], loaded on first use.
+fn alone(name: &str, gpu: &GpuOptions) -> &'static Alone {
+    static MADE: Mutex<BTreeMap<String, &'static Alone>> = Mutex::new(BTreeMap::new());
     let mut made = MADE.lock().unwrap_or_else(|p| p.into_inner());
     made.entry(name.to_string()).or_insert_with(|| {
-        let all = expected(
-            &config(gpu, PolicyPreset::Libero),
-            &[eight_scripts(), good_scripts()].concat(),
-        );
-        let (eight, good) = all.split_at(8);
-        Box::leak(Box::new(Expected {
-            eight: eight.to_vec(),
-            good: good.to_vec(),
+        let cfg = config(gpu, PolicyPreset::Libero);
+        let robot = cfg.robot().expect("robot");
+        let (gpu, engine) = cfg.load_engine().expect("engine");
+        Box::leak(Box::new(Alone {
+            _gpu: gpu,
+            engine,
+            robot,
         }))
     })
+}
+
+/// Every recorded episode of the eight clients replays (`d2vla::engine::
+/// replay`, alone, with the file's noise) to the robot actions the server
+/// sent, bit for bit.
+fn replays_match(name: &str, a: &Alone, results: &[Ran]) {
+    let dir = record_dir(name);
+    let mut replayed = 0;
+    for ran in results {
+        for n in 0..3u64 {
+            let suffix = format!("-conn{}-ep{n}.safetensors", ran.connection);
+            let deadline = std::time::Instant::now() + Duration::from_secs(20);
+            let path = loop {
+                let found = std::fs::read_dir(&dir).ok().and_then(|d| {
+                    d.flatten()
+                        .map(|e| e.path())
+                        .find(|p| p.to_string_lossy().ends_with(&suffix))
+                });
+                match found {
+                    Some(p) => break p,
+                    None if std::time::Instant::now() < deadline => {
+                        std::thread::sleep(Duration::from_millis(50))
+                    }
+                    None => panic!("{name}: no record *{suffix} in {}", dir.display()),
+                }
+            };
+            let file = EpisodeFile::read(&path).expect("the record reads");
+            let out = d2vla::engine::replay(&a.engine, &file, false).expect("replay");
+            let served: Vec<&Got> = ran.got.iter().filter(|g| g.episode == n).collect();
+            assert_eq!(out.calls, served.len(), "{name}: {} calls", path.display());
+            let per = out.horizon * out.dim;
+            for (i, g) in served.iter().enumerate() {
+                let input = PolicyInput {
+                    frames: Vec::new(),
+                    camera_available: Vec::new(),
+                    state: file.state[i * file.dim..(i + 1) * file.dim].to_vec(),
+                    state_unpadded_normalized: Vec::new(),
+                    raw_state: Vec::new(),
+                    prompt: String::new(),
+                };
+                let robot = a
+                    .robot
+                    .policy()
+                    .output(&input, &out.actions[i * per..(i + 1) * per], out.horizon)
+                    .expect("robot actions");
+                let bits: Vec<u32> = robot.iter().map(|v| v.to_bits()).collect();
+                assert_eq!(bits, g.actions, "{name}: {} call {i}", path.display());
+                assert_eq!(
+                    out.t[i] as u64,
+                    g.t,
+                    "{name}: {} call {i} t",
+                    path.display()
+                );
+            }
+            replayed += 1;
+        }
+    }
+    eprintln!("{name}: {replayed} recorded episodes replay to the served actions bit for bit");
 }
 
 /// A small deterministic generator for the observations.
@@ -178,7 +268,8 @@ fn libero(g: &mut Gen, prompt: &str, extra: Vec<(&str, Value)>) -> Value {
     let state: Vec<f32> = (0..8).map(|_| g.unit() * 2.0 - 1.0).collect();
     let mut m = vec![
         ("observation/image", frame(g, 64, 48)),
-        ("observation/wrist_image", frame(g, 40, 40)),
+        // One size for both cameras: an episode file holds frames of one size.
+        ("observation/wrist_image", frame(g, 64, 48)),
         (
             "observation/state",
             Value::Array(Array::from_f32(vec![8], &state)),
@@ -234,6 +325,7 @@ struct Got {
     kind: String,
     t: u64,
     new_episode: bool,
+    episode: u64,
 }
 
 fn field<'a>(m: &'a Mp, k: &str) -> &'a Mp {
@@ -246,7 +338,8 @@ fn field<'a>(m: &'a Mp, k: &str) -> &'a Mp {
         .unwrap_or_else(|| panic!("reply has no `{k}`: {m}"))
 }
 
-fn parse_reply(bytes: &[u8]) -> (Got, u64) {
+/// A reply's [`Got`], its batch and its connection index.
+fn parse_reply(bytes: &[u8]) -> (Got, u64, u64) {
     let mp = rmpv::decode::read_value(&mut &bytes[..]).expect("reply is msgpack");
     let a = field(&mp, "actions");
     assert!(field(a, "__ndarray__").as_bool() == Some(true));
@@ -260,6 +353,10 @@ fn parse_reply(bytes: &[u8]) -> (Got, u64) {
     field(field(&mp, "server_timing"), "infer_ms")
         .as_f64()
         .expect("server_timing.infer_ms");
+    field(field(&mp, "server_timing"), "queue_ms")
+        .as_f64()
+        .expect("server_timing.queue_ms");
+    let connection = field(info, "connection").as_u64().unwrap();
     (
         Got {
             actions: data
@@ -275,29 +372,26 @@ fn parse_reply(bytes: &[u8]) -> (Got, u64) {
             kind: field(info, "kind").as_str().unwrap().to_string(),
             t: field(info, "t").as_u64().unwrap(),
             new_episode: field(info, "new_episode").as_bool().unwrap(),
+            episode: field(info, "episode").as_u64().unwrap(),
         },
         batch,
+        connection,
     )
 }
 
-/// The library's answers to a script, stepped alone.
-fn expected(cfg: &ServeConfig, scripts: &[Vec<Vec<u8>>]) -> Vec<Vec<Got>> {
-    let robot = cfg.robot().expect("robot");
-    let (_gpu, engine) = cfg.load_engine().expect("engine");
-    scripts
-        .iter()
-        .map(|s| {
-            offline(&engine, &robot, s)
-                .expect("offline")
-                .into_iter()
-                .map(|r| Got {
-                    actions: r.actions.iter().map(|a| a.to_bits()).collect(),
-                    shape: vec![r.horizon as u64, r.dims as u64],
-                    kind: r.info.kind.to_string(),
-                    t: r.info.t as u64,
-                    new_episode: r.info.new_episode,
-                })
-                .collect()
+/// The library's answers to a script stepped alone as connection
+/// `connection` of a server with [`SEED`].
+fn expected(a: &Alone, connection: u64, script: &[Vec<u8>]) -> Vec<Got> {
+    offline(&a.engine, &a.robot, SEED, connection, script)
+        .expect("offline")
+        .into_iter()
+        .map(|r| Got {
+            actions: r.actions.iter().map(|a| a.to_bits()).collect(),
+            shape: vec![r.horizon as u64, r.dims as u64],
+            kind: r.info.kind.to_string(),
+            t: r.info.t as u64,
+            new_episode: r.info.new_episode,
+            episode: r.info.episode,
         })
         .collect()
 }
@@ -311,6 +405,11 @@ fn runtime() -> tokio::runtime::Runtime {
 }
 
 async fn connect(addr: SocketAddr, key: Option<&str>) -> Result<Ws, WsError> {
+    connect_with_meta(addr, key).await.map(|(ws, _)| ws)
+}
+
+/// A connection and the metadata it was sent.
+async fn connect_with_meta(addr: SocketAddr, key: Option<&str>) -> Result<(Ws, Mp), WsError> {
     let mut req = format!("ws://{addr}").into_client_request()?;
     if let Some(k) = key {
         req.headers_mut()
@@ -321,10 +420,43 @@ async fn connect(addr: SocketAddr, key: Option<&str>) -> Result<Ws, WsError> {
         Some(Ok(Message::Binary(b))) => {
             let meta = rmpv::decode::read_value(&mut &b[..]).expect("metadata is msgpack");
             assert!(meta.is_map(), "metadata: {meta}");
+            Ok((ws, meta))
         }
         other => panic!("expected the metadata frame, got {other:?}"),
     }
-    Ok(ws)
+}
+
+/// `GET /healthz`: the status and the body.
+async fn healthz(addr: SocketAddr) -> (u16, String) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+        .await
+        .unwrap();
+    let mut resp = String::new();
+    s.read_to_string(&mut resp).await.unwrap();
+    let status = resp[9..12].parse().unwrap();
+    let body = resp.split_once("\r\n\r\n").map(|(_, b)| b.to_string());
+    (status, body.unwrap_or_default())
+}
+
+/// A DROID observation (two 48×64 frames, 7 joints and the gripper).
+fn droid(g: &mut Gen) -> Vec<u8> {
+    let frame = |g: &mut Gen| Value::Array(Array::from_u8(vec![48, 64, 3], &g.bytes(48 * 64 * 3)));
+    let joints: Vec<f32> = (0..7).map(|_| g.unit()).collect();
+    pack(&Value::map([
+        ("observation/exterior_image_1_left", frame(g)),
+        ("observation/wrist_image_left", frame(g)),
+        (
+            "observation/joint_position",
+            Value::Array(Array::from_f32(vec![7], &joints)),
+        ),
+        (
+            "observation/gripper_position",
+            Value::Array(Array::from_f32(vec![1], &[0.5])),
+        ),
+        ("prompt", Value::str("open the drawer")),
+    ]))
 }
 
 /// One call: the reply's bytes, or the text the server sent instead.
@@ -343,24 +475,34 @@ async fn infer(ws: &mut Ws, msg: Vec<u8>) -> Result<Vec<u8>, String> {
 }
 
 /// A script's calls over one connection.
-async fn run_script(
-    addr: SocketAddr,
-    key: Option<&str>,
-    msgs: Vec<Vec<u8>>,
-) -> (Vec<Got>, Vec<u64>) {
+/// A script's replies, their batches and the connection's index.
+struct Ran {
+    got: Vec<Got>,
+    batches: Vec<u64>,
+    connection: u64,
+}
+
+async fn run_script(addr: SocketAddr, key: Option<&str>, msgs: Vec<Vec<u8>>) -> Ran {
     let mut ws = connect(addr, key).await.expect("connect");
-    let mut got = Vec::new();
-    let mut batches = Vec::new();
+    let mut ran = Ran {
+        got: Vec::new(),
+        batches: Vec::new(),
+        connection: 0,
+    };
     for m in msgs {
         let reply = infer(&mut ws, m)
             .await
             .unwrap_or_else(|e| panic!("a good call failed: {e}"));
-        let (g, b) = parse_reply(&reply);
-        got.push(g);
-        batches.push(b);
+        let (g, b, c) = parse_reply(&reply);
+        ran.got.push(g);
+        ran.batches.push(b);
+        ran.connection = c;
     }
     let _ = ws.close(None).await;
-    (got, batches)
+    // Read to the end, so the server has seen the close (and the episode's
+    // record is on its way) when this returns.
+    while let Some(Ok(_)) = ws.next().await {}
+    ran
 }
 
 /// After a text frame: the close frame, code 1011.
@@ -385,7 +527,6 @@ fn eight_clients_each_get_their_own_episode() {
     let _turn = turn();
     for (name, gpu) in backends() {
         let scripts = eight_scripts();
-        let want = &expected_alone(&name, &gpu).eight;
         let addr = libero_server(&name, &gpu);
         let rt = runtime();
         let results = rt.block_on(async {
@@ -400,25 +541,33 @@ fn eight_clients_each_get_their_own_episode() {
             }
             out
         });
+        let a = alone(&name, &gpu);
         let mut max_batch = 0;
-        for (c, ((got, batches), want)) in results.into_iter().zip(want).enumerate() {
+        for (c, (ran, script)) in results.iter().zip(&scripts).enumerate() {
+            let want = expected(a, ran.connection, script);
             assert_eq!(
-                &got, want,
+                ran.got, want,
                 "{name}: client {c}'s replies differ from stepping it alone"
             );
             assert_eq!(
-                got[0].shape,
+                ran.got[0].shape,
                 vec![8, 7],
                 "{name}: LIBERO actions are [H, 7]"
             );
-            max_batch = max_batch.max(*batches.iter().max().unwrap());
+            max_batch = max_batch.max(*ran.batches.iter().max().unwrap());
+            // The kinds and resets show the episode rules were exercised.
+            assert!(
+                want.iter().any(|g| g.kind == "fast") && want[6].new_episode && want[4].new_episode
+            );
         }
-        // The kinds and resets show the episode rules were exercised.
-        assert!(
-            want[0].iter().any(|g| g.kind == "fast")
-                && want[0][6].new_episode
-                && want[0][4].new_episode
+        // Two episodes of one connection draw different noise: the calls
+        // at the same t of its episodes 1 and 2 (same prompt text) differ.
+        let ep = |g: &Vec<Got>, n: u64| g.iter().find(|x| x.episode == n).cloned().unwrap();
+        assert_ne!(
+            ep(&results[0].got, 1).actions,
+            ep(&results[0].got, 2).actions
         );
+        replays_match(&name, a, &results);
         assert!(
             max_batch > 1,
             "{name}: 8 concurrent clients never shared a submission"
@@ -461,8 +610,8 @@ fn bad_input_ends_only_its_connection() {
     for (name, gpu) in backends() {
         let key = Some(KEY);
         let scripts = good_scripts();
-        let want = &expected_alone(&name, &gpu).good;
         let addr = libero_server(&name, &gpu);
+        let a = alone(&name, &gpu);
         let rt = runtime();
         rt.block_on(async {
             let good: Vec<_> = scripts
@@ -602,30 +751,91 @@ fn bad_input_ends_only_its_connection() {
                 ws.send(Message::binary(pack(&ok))).await.unwrap();
                 drop(ws);
             }
-            // The server still serves: a fresh client's first call.
+            // The server still serves: a fresh client's first call, and one
+            // without a prompt (the server's --default-prompt).
             let mut ws = connect(addr, key).await.expect("connect after the faults");
             infer(&mut ws, pack(&ok))
                 .await
                 .expect("a call after the faults");
-            for (c, (t, want)) in good.into_iter().zip(want).enumerate() {
-                let (got, _) = t.await.expect("good client");
-                assert_eq!(&got, want, "{name}: good client {c}'s results changed");
+            let no_prompt = {
+                let mut o = ok.clone();
+                if let Value::Map(m) = &mut o {
+                    m.remove("prompt");
+                }
+                pack(&o)
+            };
+            let reply = infer(&mut ws, no_prompt)
+                .await
+                .expect("a call without a prompt, with the default prompt");
+            let (got, _, _) = parse_reply(&reply);
+            assert!(got.new_episode, "the default prompt is another task text");
+            for (c, (t, script)) in good.into_iter().zip(&scripts).enumerate() {
+                let ran = t.await.expect("good client");
+                let want = expected(a, ran.connection, script);
+                assert_eq!(ran.got, want, "{name}: good client {c}'s results changed");
             }
         });
     }
 }
 
+/// A server's readiness, bounds and stop: the port is bound before the
+/// engine loads (a second server on it fails at once), `/healthz` says
+/// `loading` (503) and a client that connects meanwhile is served the
+/// metadata (the `d2vla` map) when ready; the connection and idle bounds
+/// refuse with their reasons; the stop closes a connection with 1001 and
+/// writes its open episode's record.
 #[test]
-fn bounds_refuse_with_a_reason() {
+fn readiness_bounds_and_stop() {
     let _turn = turn();
     for (name, gpu) in backends() {
         let mut cfg = config(&gpu, PolicyPreset::Droid);
         cfg.limits.max_connections = 1;
-        cfg.limits.idle_timeout = Duration::from_millis(1500);
-        let server = Server::start(cfg).expect("server starts");
+        cfg.limits.idle_timeout = Some(Duration::from_millis(1500));
+        let records = temp_dir(&format!("stop-{name}"));
+        cfg.record = Some(records.clone());
+        let bound = std::time::Instant::now();
+        let server = Server::bind(cfg.clone(), false).expect("binds");
         let addr = server.addr();
-        runtime().block_on(async {
-            let mut first = connect(addr, None).await.expect("first connection");
+        let mut twin = cfg.clone();
+        twin.addr = addr;
+        let e = Server::bind(twin, false)
+            .err()
+            .expect("a used port is an error");
+        assert!(e.to_string().contains("cannot listen"), "{e}");
+        let refused_s = bound.elapsed().as_secs_f64();
+        assert!(refused_s < 5.0, "the used port took {refused_s} s to fail");
+        let rt = runtime();
+        let (health, early) = rt.block_on(async {
+            let asked = bound.elapsed().as_secs_f64();
+            let health = healthz(addr).await;
+            let early = tokio::spawn(async move {
+                let at = bound.elapsed().as_secs_f64();
+                (at, connect_with_meta(addr, None).await)
+            });
+            ((asked, health), early)
+        });
+        let loaded = server.ready().expect("loads");
+        let ((asked, (status, body)), load_s) = (health, loaded.load_s);
+        eprintln!("{name}: used port refused in {refused_s:.2} s; /healthz at {asked:.2} s: {status} {}; loaded in {load_s:.2} s", body.trim());
+        if asked + 0.2 < load_s {
+            assert_eq!(status, 503, "{body}");
+            assert!(body.contains(r#""status":"loading""#), "{body}");
+        }
+        rt.block_on(async {
+            let (at, conn) = early.await.unwrap();
+            let (mut first, meta) = conn.expect("the early client is served");
+            eprintln!("{name}: a client that connected at {at:.2} s got the metadata");
+            let d = field(&meta, "d2vla");
+            for (k, want) in [
+                ("action_horizon", 8),
+                ("robot_action_dim", 8),
+                ("execute", 8),
+                ("seed", SEED),
+            ] {
+                assert_eq!(field(d, k).as_u64(), Some(want), "metadata {k}: {meta}");
+            }
+            assert_eq!(field(d, "policy").as_str(), Some("droid"));
+            assert_eq!(healthz(addr).await, (200, "OK\n".to_string()));
             match connect(addr, None).await {
                 Err(WsError::Http(r)) => {
                     assert_eq!(r.status(), 503);
@@ -653,23 +863,34 @@ fn bounds_refuse_with_a_reason() {
             expect_close_1011(&mut first, "idle").await;
             // Its slot is free again.
             tokio::time::sleep(Duration::from_millis(200)).await;
-            connect(addr, None)
+            let mut ws = connect(addr, None)
                 .await
                 .expect("a connection after the idle one closed");
-            // /healthz, as openpi's server answers it.
-            use tokio::io::{AsyncReadExt, AsyncWriteExt};
-            let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
-            s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n")
+            let mut g = Gen(3);
+            infer(&mut ws, droid(&mut g)).await.expect("a DROID call");
+            // The stop: the open connection is closed as going away.
+            let stopper = std::thread::spawn(move || server.stop());
+            match ws.next().await {
+                Some(Ok(Message::Close(Some(f)))) => assert_eq!(f.code, CloseCode::Away),
+                other => panic!("expected close 1001 at the stop, got {other:?}"),
+            }
+            while let Some(Ok(_)) = ws.next().await {}
+            tokio::task::spawn_blocking(move || stopper.join().unwrap())
                 .await
                 .unwrap();
-            let mut resp = String::new();
-            s.read_to_string(&mut resp).await.unwrap();
-            assert!(
-                resp.starts_with("HTTP/1.1 200") && resp.ends_with("\r\n\r\nOK\n"),
-                "{resp}"
-            );
         });
-        server.stop();
+        // The stop returned after writing the open episode's record.
+        let files: Vec<_> = std::fs::read_dir(&records)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .collect();
+        assert!(
+            files.len() == 1 && files[0].ends_with("-conn1-ep0.safetensors"),
+            "{name}: records after the stop: {files:?}"
+        );
+        let file = EpisodeFile::read(records.join(&files[0])).unwrap();
+        assert_eq!(file.calls, 1);
     }
 }
 
@@ -732,7 +953,7 @@ fn soak(calls: usize) {
                         let reply = infer(&mut ws, msg)
                             .await
                             .unwrap_or_else(|e| panic!("soak call {i}: {e}"));
-                        parse_reply(&reply);
+                        let _ = parse_reply(&reply);
                     }
                 })
             })

@@ -71,6 +71,9 @@ impl ServeArgs {
             addr: ([127, 0, 0, 1], 0).into(),
             api_key: None,
             limits: Limits::default(),
+            default_prompt: None,
+            seed: None,
+            record: None,
         })
     }
 }
@@ -95,15 +98,34 @@ pub struct Args {
     /// Open connections at most; one more is refused (HTTP 503).
     #[arg(long, default_value_t = 64)]
     pub max_connections: usize,
-    /// Close a connection after this many seconds without a call.
-    #[arg(long, default_value_t = 300)]
-    pub idle_timeout: u64,
+    /// Close a connection after this many seconds without a call [default: never; robots pause between episodes].
+    #[arg(long, value_name = "SECS")]
+    pub idle_timeout: Option<f64>,
     /// Calls queued for the GPU at most, all connections together.
     #[arg(long, default_value_t = 64)]
     pub max_queued_calls: usize,
     /// Calls stepped in one submission at most.
     #[arg(long, default_value_t = 16)]
     pub max_batch: usize,
+    /// The prompt of an observation without `prompt` (openpi's --default_prompt).
+    #[arg(long, value_name = "TEXT")]
+    pub default_prompt: Option<String>,
+    /// Seed of the run: episode n of connection k draws its noise from (SEED, k, n), so a restarted
+    /// server with the same seed and clients answers the same [default: one picked and logged].
+    /// An observation's `noise` still wins.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Write each robot episode to this folder as an episode file (SPEC §9 in the README's
+    /// "Replaying an episode"), when it ends; `d2vla replay` gives the served actions bit for bit.
+    #[arg(long, value_name = "DIR")]
+    pub record: Option<PathBuf>,
+    /// Log lines on stderr as text or JSON (one object a line); RUST_LOG filters them
+    /// (info: load, connections, refusals; debug: every call).
+    #[arg(long, default_value = "text", value_parser = clap::builder::PossibleValuesParser::new(["text", "json"]))]
+    pub log_format: String,
+    /// With --offline: the messages are connection K's of a server with --seed (its noise).
+    #[arg(long, value_name = "K", default_value_t = 0, requires = "offline")]
+    pub offline_connection: u64,
     /// No server: step these msgpack observation files (one message each,
     /// as a client sends them) alone in one episode and print the replies'
     /// actions, kind and t as JSON (what the server answers them).
@@ -117,7 +139,7 @@ impl Args {
         Limits {
             max_message_bytes: self.max_message_mib << 20,
             max_connections: self.max_connections,
-            idle_timeout: std::time::Duration::from_secs(self.idle_timeout),
+            idle_timeout: self.idle_timeout.map(std::time::Duration::from_secs_f64),
             max_queued_calls: self.max_queued_calls,
             max_batch: self.max_batch,
         }
@@ -135,23 +157,49 @@ pub fn run(args: &Args) -> Res<()> {
     let Some(tokenizer) = serve.tokenizer.clone() else {
         return fail("serve needs --tokenizer (the checkpoint's SentencePiece model)");
     };
-    let config = serve.config(checkpoint, tokenizer, norm_stats)?;
-    if !args.offline.is_empty() {
-        return offline(&config, &args.offline);
+    let mut config = serve.config(checkpoint, tokenizer, norm_stats)?;
+    config.default_prompt = args.default_prompt.clone();
+    config.seed = args.seed;
+    if let Some(s) = args.idle_timeout {
+        if !(s.is_finite() && s > 0.0) {
+            return fail(format!("--idle-timeout {s}: a positive number of seconds"));
+        }
     }
+    if !args.offline.is_empty() {
+        return offline(&config, &args.offline, args.offline_connection);
+    }
+    config.record = args.record.clone();
+    logs(&args.log_format);
     listen(config, args)
+}
+
+/// The server's log lines on stderr: RUST_LOG's filter (default `info`),
+/// as text or one JSON object a line.
+fn logs(format: &str) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        "json" => builder.json().try_init(),
+        _ => builder
+            .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+            .try_init(),
+    };
 }
 
 /// `--offline`: each file's message stepped alone in one episode, the
 /// replies printed as one JSON array.
-fn offline(config: &ServeConfig, files: &[PathBuf]) -> Res<()> {
+fn offline(config: &ServeConfig, files: &[PathBuf], connection: u64) -> Res<()> {
     let robot = config.robot()?;
     let (_gpu, engine) = config.load_engine()?;
     let mut messages = Vec::new();
     for p in files {
         messages.push(std::fs::read(p).map_err(|e| Failure(format!("{}: {e}", p.display())))?);
     }
-    let replies = d2vla::serve::offline(&engine, &robot, &messages)?;
+    let seed = config.seed.unwrap_or(0);
+    let replies = d2vla::serve::offline(&engine, &robot, seed, connection, &messages)?;
     let json: Vec<serde_json::Value> = replies
         .iter()
         .map(|r| {
@@ -160,6 +208,7 @@ fn offline(config: &ServeConfig, files: &[PathBuf]) -> Res<()> {
                 "kind": r.info.kind,
                 "t": r.info.t,
                 "new_episode": r.info.new_episode,
+                "episode": r.info.episode,
             })
         })
         .collect();
@@ -178,13 +227,24 @@ fn listen(mut config: ServeConfig, args: &Args) -> Res<()> {
     config.addr = (ip, args.port).into();
     config.api_key = args.api_key.clone();
     config.limits = args.limits();
-    let server = Server::start(config)?;
+    // Bound before loading: a port in use fails now, and /healthz says
+    // "loading" (503) until the engine is ready.
+    let server = Server::bind(config, true)?;
     println!(
-        "d2vla serve: ws://{} on {}: {}",
-        server.addr(),
-        server.adapter,
-        server.summary
+        "d2vla serve: ws://{} (loading; GET /healthz answers 200 when ready)",
+        server.addr()
     );
+    let loaded = server.ready()?;
+    println!(
+        "d2vla serve: ws://{} ready on {}: {} (seed {}, loaded in {:.1} s)",
+        server.addr(),
+        loaded.adapter,
+        loaded.summary,
+        loaded.seed,
+        loaded.load_s
+    );
+    // Until SIGTERM or Ctrl-C: the calls in flight finish, the records are
+    // written, and the process exits 0.
     server.wait();
     Ok(())
 }

@@ -1,48 +1,60 @@
-//! `d2vla serve`: openpi's websocket policy server (OPENPI.md §4), with an
-//! episode per connection and the calls of many robots batched on one GPU.
+//! `d2vla serve`: openpi's websocket policy server (`websocket_policy_server.py`
+//! in openpi; the protocol in `protocol.rs`), with an episode per connection
+//! and the calls of many robots batched on one GPU.
 //!
-//! Shape: an axum server on a tokio runtime takes connections; each
-//! connection's task decodes its messages and prepares its calls (policy
-//! transforms, prompt ids) on tokio's blocking pool, then hands them to the
-//! engine's worker thread ([`worker`]) through a channel and awaits the
-//! reply. The worker owns the engine and every episode and steps the calls
-//! waiting at the same moment in one submission, so the GPU never blocks the
-//! runtime and a slow client only ever waits for itself.
+//! Shape: the address is bound first and an axum server on a tokio runtime
+//! answers at once (`GET /healthz` 503 while loading, 200 when ready); the
+//! engine loads on its worker thread ([`worker`]). Each connection's task
+//! ([`connection`]) waits for the engine, sends the metadata, decodes its
+//! messages and prepares its calls (policy transforms, prompt ids) on
+//! tokio's blocking pool, then hands them to the worker through a channel
+//! and awaits the reply. The worker owns the engine and every episode,
+//! draws each episode's noise from the run's seed, records episodes
+//! ([`record`]), and steps the calls waiting at the same moment in one
+//! submission, so the GPU never blocks the runtime and a slow client only
+//! ever waits for itself.
 //!
-//! Everything is bounded ([`Limits`]): message size, connections, calls
-//! queued for the GPU, calls per submission, idle time. A client over a
-//! bound gets one text frame naming it and close code 1011 (a refused
-//! connection: an HTTP status with the reason as its body), and the server
-//! keeps serving the others.
+//! Everything is bounded ([`Limits`]): message size, msgpack values per
+//! message, connections, calls queued for the GPU, calls per submission,
+//! idle time (off by default). A client over a bound gets one text frame
+//! naming it and close code 1011 (a refused connection: an HTTP status with
+//! the reason as its body), and the server keeps serving the others. A stop
+//! (SIGTERM, Ctrl-C, [`Server::stop`]) refuses new connections, lets the
+//! calls in flight finish, writes the records and returns.
+//!
+//! Logs go through `tracing` (the CLI sets the subscriber): the load, each
+//! connection and refusal at info, each call at debug. The API key is never
+//! logged.
 
 pub mod bench;
+mod connection;
+mod meta;
 pub mod protocol;
+mod record;
 mod worker;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::AtomicU64;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
-use axum::extract::State;
-use axum::http::{HeaderMap, StatusCode};
-use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
-use tokio::sync::{oneshot, OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{oneshot, watch, Semaphore};
+use tracing::{info, warn};
 
 use crate::engine::config::ModelConfig;
 use crate::engine::model::ModelOptions;
 use crate::engine::{
-    CallKind, Checkpoint, Engine, EngineError, EngineOptions, Mode, NormStats, Policy,
-    PolicyPreset, PromptFormat, Tokenizer, Value,
+    Checkpoint, Engine, EngineError, EngineOptions, Mode, NormStats, Policy, PolicyPreset,
+    PromptFormat, Tokenizer, Value,
 };
 use crate::kernels::{Gpu, GpuOptions};
 
 pub use crate::engine::{Robot, RobotCall};
 pub use protocol::{CallInfo, Reply};
+pub use worker::episode_noise;
 
 /// What goes wrong serving: the text a client is sent names it.
 #[derive(Debug, thiserror::Error)]
@@ -81,8 +93,9 @@ pub struct Limits {
     pub max_message_bytes: usize,
     /// Open connections; one more is refused with HTTP 503.
     pub max_connections: usize,
-    /// A connection without a call for this long is closed.
-    pub idle_timeout: Duration,
+    /// A connection without a call for this long is closed (`None`: never;
+    /// robots pause between episodes).
+    pub idle_timeout: Option<Duration>,
     /// Calls queued for or running on the GPU, all connections together.
     pub max_queued_calls: usize,
     /// Calls stepped in one submission.
@@ -94,7 +107,7 @@ impl Default for Limits {
         Limits {
             max_message_bytes: 32 << 20,
             max_connections: 64,
-            idle_timeout: Duration::from_secs(300),
+            idle_timeout: None,
             max_queued_calls: 64,
             max_batch: 16,
         }
@@ -122,6 +135,14 @@ pub struct ServeConfig {
     pub addr: SocketAddr,
     pub api_key: Option<String>,
     pub limits: Limits,
+    /// The prompt of an observation without `prompt` (openpi's
+    /// `--default_prompt`).
+    pub default_prompt: Option<String>,
+    /// The run's seed: episode `n` of connection `k` draws its noise from
+    /// `(seed, k, n)` ([`episode_noise`]). `None`: one is picked and logged.
+    pub seed: Option<u64>,
+    /// Write each robot episode here as an episode file (SPEC §9).
+    pub record: Option<PathBuf>,
 }
 
 impl ServeConfig {
@@ -134,13 +155,15 @@ impl ServeConfig {
         }
     }
 
-    /// The policy with its norm stats and the tokenizer, for the
-    /// checkpoint's sizes.
+    /// The policy with its norm stats and default prompt, and the
+    /// tokenizer, for the checkpoint's sizes.
     pub fn robot(&self) -> Result<Robot, ServeError> {
         let start = |what: &str, e: EngineError| ServeError::Start(format!("{what}: {e}"));
         let stats = NormStats::load(&self.norm_stats)
             .map_err(|e| start(&format!("--norm-stats {}", self.norm_stats.display()), e))?;
-        let policy = Policy::new(self.policy, stats).map_err(|e| start("--norm-stats", e))?;
+        let policy = Policy::new(self.policy, stats)
+            .map_err(|e| start("--norm-stats", e))?
+            .with_default_prompt(self.default_prompt.clone());
         let tokenizer = Tokenizer::load(&self.tokenizer)
             .map_err(|e| start(&format!("--tokenizer {}", self.tokenizer.display()), e))?;
         let ckpt = Checkpoint::open(&self.checkpoint, self.checkpoint_preset.as_deref())
@@ -168,11 +191,36 @@ impl ServeConfig {
     }
 }
 
+/// Where the server is: loading, serving, or failed to load.
+#[derive(Clone)]
+enum Phase {
+    Loading { since: Instant },
+    Ready(Arc<Loaded>),
+    Failed(String),
+}
+
+/// What a loaded server says about itself.
+#[derive(Clone, Debug)]
+pub struct Loaded {
+    /// The adapter the engine runs on.
+    pub adapter: String,
+    /// The engine's `E`, `V`, `H` and `D_robot`, for the start line.
+    pub summary: String,
+    /// The run's seed (given or picked).
+    pub seed: u64,
+    /// Seconds from the start to ready.
+    pub load_s: f64,
+    /// The metadata frame sent on connect.
+    metadata: Vec<u8>,
+}
+
 /// What the connections share.
 struct App {
     robot: Arc<Robot>,
     cfg: Arc<ModelConfig>,
-    metadata: Vec<u8>,
+    phase: watch::Receiver<Phase>,
+    /// Set when the server stops: idle connections close, calls finish.
+    stopping: watch::Receiver<bool>,
     worker: std::sync::mpsc::Sender<worker::Msg>,
     api_key: Option<String>,
     limits: Limits,
@@ -184,65 +232,55 @@ struct App {
 /// A running server: its address, and a handle to stop it.
 pub struct Server {
     addr: SocketAddr,
+    phase: watch::Receiver<Phase>,
+    handle: tokio::runtime::Handle,
     stop: Option<oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
     worker: Option<std::thread::JoinHandle<()>>,
-    /// The adapter the engine runs on.
-    pub adapter: String,
-    /// The engine's `E`, `V`, `H` and `D_robot`, for the start line.
-    pub summary: String,
 }
 
+/// How long a stop waits for the calls in flight and the connections to
+/// end before it drops them.
+const STOP_GRACE: Duration = Duration::from_secs(30);
+
 impl Server {
-    /// Loads the engine on its worker thread, binds the address and serves
-    /// on a runtime of its own until [`Server::stop`] (or forever:
-    /// [`Server::wait`]).
+    /// Binds and loads, and returns once the engine is ready
+    /// ([`Server::bind`] then [`Server::ready`]).
     pub fn start(config: ServeConfig) -> Result<Server, ServeError> {
-        let robot = Arc::new(config.robot()?);
-        let (tx, rx) = std::sync::mpsc::channel::<worker::Msg>();
-        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
-        let worker_config = config.clone();
-        let max_batch = config.limits.max_batch.max(1);
-        let worker = std::thread::Builder::new()
-            .name("d2vla-engine".into())
-            .spawn(move || match worker_config.load_engine() {
-                Ok((gpu, engine)) => {
-                    let info = (
-                        engine.config().clone(),
-                        crate_adapter_line(&gpu),
-                        engine.options().e,
-                        engine.options().v,
-                    );
-                    let _ = ready_tx.send(Ok(info));
-                    worker::work(&engine, rx, max_batch);
-                }
-                Err(e) => {
-                    let _ = ready_tx.send(Err(e));
-                }
-            })
-            .map_err(|e| ServeError::Start(format!("cannot start the engine thread: {e}")))?;
-        let (cfg, adapter, e, v) = ready_rx
-            .recv()
-            .map_err(|_| ServeError::Start("the engine thread stopped while loading".into()))??;
-        let summary = format!(
-            "policy {}, mode {}, H = {}, E = {e}, V = {v}, {} robot action dims",
-            config.policy,
-            config.mode.name(),
-            cfg.action_horizon,
-            config.policy.action_dims()
-        );
+        let server = Server::bind(config, false)?;
+        server.ready()?;
+        Ok(server)
+    }
+
+    /// Binds the address (a port in use is an error now, before anything
+    /// loads) and serves on a runtime of its own: `/healthz` answers 503
+    /// and websocket clients wait while the engine loads on its thread.
+    /// `signals`: SIGTERM and Ctrl-C stop the server (the CLI's).
+    pub fn bind(config: ServeConfig, signals: bool) -> Result<Server, ServeError> {
+        let started = Instant::now();
         let listener = std::net::TcpListener::bind(config.addr)
             .and_then(|l| l.set_nonblocking(true).map(|()| l))
             .map_err(|e| ServeError::Start(format!("cannot listen on {}: {e}", config.addr)))?;
         let addr = listener
             .local_addr()
             .map_err(|e| ServeError::Start(format!("the listening address: {e}")))?;
-        let metadata = protocol::encode(&protocol::to_mp(&robot.policy().metadata()));
+        info!(%addr, "listening; loading the model");
+        let robot = Arc::new(config.robot()?);
+        let ckpt = Checkpoint::open(&config.checkpoint, config.checkpoint_preset.as_deref())
+            .map_err(|e| ServeError::Start(e.to_string()))?;
+        let cfg = Arc::new(ckpt.config().clone());
+        drop(ckpt);
+        let seed = config.seed.unwrap_or_else(pick_seed);
+        let (phase_tx, phase) = watch::channel(Phase::Loading { since: started });
+        let (tx, rx) = std::sync::mpsc::channel::<worker::Msg>();
+        let worker = spawn_worker(config.clone(), robot.clone(), seed, started, phase_tx, rx)?;
+        let (stopping_tx, stopping) = watch::channel(false);
         let limits = config.limits.clone();
         let app = Arc::new(App {
             robot,
-            cfg: Arc::new(cfg),
-            metadata,
+            cfg,
+            phase: phase.clone(),
+            stopping,
             worker: tx,
             api_key: config.api_key.clone(),
             connections: Arc::new(Semaphore::new(limits.max_connections)),
@@ -255,40 +293,43 @@ impl Server {
             .thread_name("d2vla-serve")
             .build()
             .map_err(|e| ServeError::Start(format!("cannot start the async runtime: {e}")))?;
+        let handle = runtime.handle().clone();
         let (stop_tx, stop_rx) = oneshot::channel::<()>();
-        let router = Router::new()
-            .route("/healthz", get(|| async { "OK\n" }))
-            .fallback(upgrade)
-            .with_state(app);
         let thread = std::thread::Builder::new()
             .name("d2vla-serve".into())
             .spawn(move || {
-                runtime.block_on(async move {
-                    let listener = match tokio::net::TcpListener::from_std(listener) {
-                        Ok(l) => l,
-                        Err(e) => return eprintln!("d2vla serve: {e}"),
-                    };
-                    let served = axum::serve(listener, router)
-                        .with_graceful_shutdown(async {
-                            let _ = stop_rx.await;
-                        })
-                        .await;
-                    if let Err(e) = served {
-                        eprintln!("d2vla serve: {e}");
-                    }
-                });
-                // Dropping the runtime ends the connections' tasks, their
-                // senders go, and the engine's thread returns.
+                runtime.block_on(serve(listener, app, stop_rx, stopping_tx, signals));
+                // Dropping the runtime ends what is left of the connections'
+                // tasks, their senders go, and the engine's thread returns.
                 runtime.shutdown_timeout(Duration::from_secs(1));
             })
             .map_err(|e| ServeError::Start(format!("cannot start the server thread: {e}")))?;
         Ok(Server {
             addr,
+            phase,
+            handle,
             stop: Some(stop_tx),
             thread: Some(thread),
             worker: Some(worker),
-            adapter,
-            summary,
+        })
+    }
+
+    /// Waits until the engine is loaded (or failed to load).
+    pub fn ready(&self) -> Result<Loaded, ServeError> {
+        let mut phase = self.phase.clone();
+        self.handle.block_on(async {
+            loop {
+                match &*phase.borrow_and_update() {
+                    Phase::Ready(l) => return Ok((**l).clone()),
+                    Phase::Failed(e) => return Err(ServeError::Start(e.clone())),
+                    Phase::Loading { .. } => {}
+                }
+                if phase.changed().await.is_err() {
+                    return Err(ServeError::Start(
+                        "the engine thread stopped while loading".into(),
+                    ));
+                }
+            }
         })
     }
 
@@ -297,14 +338,13 @@ impl Server {
         self.addr
     }
 
-    /// Serves until the process ends.
+    /// Serves until the process ends or a signal stops it (with `signals`).
     pub fn wait(mut self) {
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
+        self.join();
     }
 
-    /// Stops accepting, ends every connection, and waits for the engine.
+    /// Stops accepting, lets the calls in flight finish, ends every
+    /// connection, writes the records, and waits for the engine.
     pub fn stop(mut self) {
         self.shutdown();
     }
@@ -313,6 +353,10 @@ impl Server {
         if let Some(s) = self.stop.take() {
             let _ = s.send(());
         }
+        self.join();
+    }
+
+    fn join(&mut self) {
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -328,246 +372,176 @@ impl Drop for Server {
     }
 }
 
-fn crate_adapter_line(gpu: &Gpu) -> String {
+/// A seed for a run without `--seed`: the clock and the process id.
+fn pick_seed() -> u64 {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0);
+    let mut g = crate::engine::layout::SplitMix64::new(nanos ^ (std::process::id() as u64) << 32);
+    g.next_u64() >> 11 // fits a JSON number exactly
+}
+
+/// The engine's thread: loads, publishes the phase, then serves calls.
+fn spawn_worker(
+    config: ServeConfig,
+    robot: Arc<Robot>,
+    seed: u64,
+    started: Instant,
+    phase: watch::Sender<Phase>,
+    rx: std::sync::mpsc::Receiver<worker::Msg>,
+) -> Result<std::thread::JoinHandle<()>, ServeError> {
+    std::thread::Builder::new()
+        .name("d2vla-engine".into())
+        .spawn(move || {
+            info!(
+                checkpoint = %config.checkpoint.display(),
+                "loading: opening the GPU, uploading the weights, compiling the pipelines"
+            );
+            let (gpu, engine) = match config.load_engine() {
+                Ok(loaded) => loaded,
+                Err(e) => {
+                    warn!(error = %e, "loading failed");
+                    let _ = phase.send(Phase::Failed(e.to_string()));
+                    return;
+                }
+            };
+            let times = engine.load_times();
+            let adapter = adapter_line(&gpu);
+            let o = engine.options();
+            let summary = format!(
+                "policy {}, mode {}, H = {}, E = {}, V = {}, {} robot action dims",
+                config.policy,
+                config.mode.name(),
+                engine.config().action_horizon,
+                o.e,
+                o.v,
+                config.policy.action_dims()
+            );
+            let metadata = meta::metadata(&config, &robot, &engine, &gpu, seed);
+            let load_s = started.elapsed().as_secs_f64();
+            info!(
+                load_s,
+                upload_s = times.upload.as_secs_f64(),
+                warm_up_s = times.warm_up.map(|d| d.as_secs_f64()),
+                %adapter,
+                "loaded: {summary}"
+            );
+            match config.seed {
+                Some(_) => info!(seed, "seed (--seed)"),
+                None => info!(seed, "seed picked for this run (--seed {seed} repeats it)"),
+            }
+            let _ = phase.send(Phase::Ready(Arc::new(Loaded {
+                adapter,
+                summary,
+                seed,
+                load_s,
+                metadata: protocol::encode(&protocol::to_mp(&metadata)),
+            })));
+            let run = worker::Run {
+                max_batch: config.limits.max_batch.max(1),
+                seed,
+                record: config.record.clone().map(|dir| {
+                    record::Recorder::new(
+                        dir,
+                        config.engine_options(),
+                        config.policy.to_string(),
+                        &config.norm_stats,
+                        seed,
+                    )
+                }),
+            };
+            worker::work(&engine, rx, &run);
+        })
+        .map_err(|e| ServeError::Start(format!("cannot start the engine thread: {e}")))
+}
+
+/// The runtime's life: serve until a stop (or a signal), then drain.
+async fn serve(
+    listener: std::net::TcpListener,
+    app: Arc<App>,
+    stop: oneshot::Receiver<()>,
+    stopping: watch::Sender<bool>,
+    signals: bool,
+) {
+    let listener = match tokio::net::TcpListener::from_std(listener) {
+        Ok(l) => l,
+        Err(e) => return warn!(error = %e, "cannot serve"),
+    };
+    let router = Router::new()
+        .route("/healthz", get(connection::healthz))
+        .fallback(connection::upgrade)
+        .with_state(app.clone());
+    let shutdown = async move {
+        tokio::select! {
+            _ = stop => info!("stopping"),
+            name = signal(signals) => info!(signal = name, "stopping: refusing new connections, finishing the calls in flight"),
+        }
+        let _ = stopping.send(true);
+    };
+    let served = axum::serve(
+        listener,
+        router.into_make_service_with_connect_info::<SocketAddr>(),
+    )
+    .with_graceful_shutdown(shutdown)
+    .await;
+    if let Err(e) = served {
+        warn!(error = %e, "serving failed");
+    }
+    // Every connection holds a permit until it has ended (its call
+    // answered, its episode closed): all of them back means all ended.
+    let all = app.limits.max_connections as u32;
+    let drained = tokio::time::timeout(STOP_GRACE, app.connections.acquire_many(all)).await;
+    if drained.is_err() {
+        warn!(
+            grace_s = STOP_GRACE.as_secs(),
+            "connections still open at the stop; dropping them"
+        );
+    }
+}
+
+/// SIGTERM or Ctrl-C (never, without `enabled`).
+async fn signal(enabled: bool) -> &'static str {
+    if !enabled {
+        return std::future::pending().await;
+    }
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        if let Ok(mut term) = signal(SignalKind::terminate()) {
+            return tokio::select! {
+                _ = term.recv() => "SIGTERM",
+                _ = tokio::signal::ctrl_c() => "SIGINT",
+            };
+        }
+    }
+    let _ = tokio::signal::ctrl_c().await;
+    "SIGINT"
+}
+
+fn adapter_line(gpu: &Gpu) -> String {
     let info = gpu.info();
     let kind = if gpu.is_software() { ", software" } else { "" };
     format!("{} ({:?}{kind})", info.name, info.backend)
 }
 
-/// The handshake: the API key, the connection bound, the size limits.
-async fn upgrade(
-    State(app): State<Arc<App>>,
-    headers: HeaderMap,
-    ws: WebSocketUpgrade,
-) -> Response {
-    if let Some(key) = &app.api_key {
-        if !api_key_matches(&headers, key) {
-            return (
-                StatusCode::UNAUTHORIZED,
-                "d2vla serve: missing or wrong API key: send the header `Authorization: Api-Key <key>`\n",
-            )
-                .into_response();
-        }
-    }
-    let Ok(permit) = app.connections.clone().try_acquire_owned() else {
-        return (
-            StatusCode::SERVICE_UNAVAILABLE,
-            format!(
-                "d2vla serve: the server has its {} connections (--max-connections); try again later\n",
-                app.limits.max_connections
-            ),
-        )
-            .into_response();
-    };
-    let size = app.limits.max_message_bytes;
-    ws.max_message_size(size)
-        .max_frame_size(size)
-        .on_upgrade(move |socket| connection(app, socket, permit))
-}
-
-/// `Authorization: Api-Key <key>`, compared in constant time.
-fn api_key_matches(headers: &HeaderMap, key: &str) -> bool {
-    use subtle::ConstantTimeEq;
-    let want = format!("Api-Key {key}");
-    headers
-        .get_all(axum::http::header::AUTHORIZATION)
-        .iter()
-        .any(|v| bool::from(v.as_bytes().ct_eq(want.as_bytes())))
-}
-
-/// One connection: the metadata, then lockstep calls until the client
-/// leaves or a call fails.
-async fn connection(app: Arc<App>, mut socket: WebSocket, _permit: OwnedSemaphorePermit) {
-    let id = app.next_id.fetch_add(1, Ordering::Relaxed);
-    let result = session(&app, &mut socket, id).await;
-    let _ = app.worker.send(worker::Msg::Close(id));
-    if let Err(e) = result {
-        refuse(&mut socket, &e.to_string()).await;
-    }
-}
-
-/// How a connection ends on an error: one text frame naming the problem,
-/// then close code 1011 (its reason the same text, cut to fit), then the
-/// client's close is awaited briefly (reading what it still sends, so it
-/// sees both frames rather than a reset).
-async fn refuse(socket: &mut WebSocket, problem: &str) {
-    let text = format!("d2vla serve: {problem}");
-    let reason: String = {
-        let mut r = String::new();
-        for c in text.chars() {
-            if r.len() + c.len_utf8() > 123 {
-                break;
-            }
-            r.push(c);
-        }
-        r
-    };
-    let t = Duration::from_secs(2);
-    let _ = tokio::time::timeout(t, socket.send(Message::text(text))).await;
-    let close = Message::Close(Some(CloseFrame {
-        code: axum::extract::ws::close_code::ERROR,
-        reason: reason.into(),
-    }));
-    let _ = tokio::time::timeout(t, socket.send(close)).await;
-    let answered = tokio::time::timeout(t, async {
-        while let Some(Ok(m)) = socket.recv().await {
-            if matches!(m, Message::Close(_)) {
-                return true;
-            }
-        }
-        false
-    })
-    .await;
-    if !matches!(answered, Ok(true)) {
-        // The stream broke (a message over the size bound is left unread
-        // mid-frame): closing now would reset the connection, and a reset
-        // makes the client's kernel drop the two frames before its reader
-        // sees them. Give it a moment to read them first.
-        tokio::time::sleep(Duration::from_millis(500)).await;
-    }
-}
-
-/// The connection's calls; `Ok` when the client left.
-async fn session(app: &App, socket: &mut WebSocket, id: u64) -> Result<(), ServeError> {
-    if socket
-        .send(Message::Binary(app.metadata.clone().into()))
-        .await
-        .is_err()
-    {
-        return Ok(());
-    }
-    let idle = app.limits.idle_timeout;
-    let mut prev_total: Option<Duration> = None;
-    loop {
-        // As openpi's server: the total runs from before the wait for the
-        // message to after the reply is sent.
-        let start = Instant::now();
-        let deadline = tokio::time::Instant::now() + idle;
-        let bytes =
-            loop {
-                let msg = match tokio::time::timeout_at(deadline, socket.recv()).await {
-                    Err(_) => {
-                        return Err(ServeError::Limit(format!(
-                            "closed after {} s without a call (--idle-timeout)",
-                            idle.as_secs_f64()
-                        )))
-                    }
-                    Ok(None) => return Ok(()),
-                    Ok(Some(Err(e))) => return read_error(e, app.limits.max_message_bytes),
-                    Ok(Some(Ok(m))) => m,
-                };
-                match msg {
-                    Message::Binary(b) => break b,
-                    Message::Text(_) => return Err(ServeError::Protocol(
-                        "expected a binary frame holding a msgpack observation, got a text frame"
-                            .into(),
-                    )),
-                    Message::Close(_) => return Ok(()),
-                    // Keepalive pings do not count as calls (tungstenite answers them).
-                    Message::Ping(_) | Message::Pong(_) => continue,
-                }
-            };
-        let infer_start = Instant::now();
-        let reply = call(app, id, bytes.to_vec()).await?;
-        let server_ms = infer_start.elapsed().as_secs_f64() * 1e3;
-        let out =
-            protocol::encode_reply(&reply, server_ms, prev_total.map(|d| d.as_secs_f64() * 1e3));
-        let sent = tokio::time::timeout(idle, socket.send(Message::Binary(out.into()))).await;
-        if !matches!(sent, Ok(Ok(()))) {
-            // The client is gone (or stopped reading): nobody to tell.
-            return Ok(());
-        }
-        prev_total = Some(start.elapsed());
-    }
-}
-
-/// A read that failed: over the size bound (tell the client), or a broken
-/// connection or protocol violation (tell it what we can).
-fn read_error(e: axum::Error, limit: usize) -> Result<(), ServeError> {
-    use tokio_tungstenite::tungstenite::error::{CapacityError, Error as WsError, ProtocolError};
-    let inner = e.into_inner();
-    match inner.downcast_ref::<WsError>() {
-        Some(WsError::Capacity(CapacityError::MessageTooLong { size, .. })) => {
-            Err(ServeError::Limit(format!(
-                "a message of {size} bytes is over the {limit}-byte limit (--max-message-mib)"
-            )))
-        }
-        Some(WsError::ConnectionClosed | WsError::AlreadyClosed | WsError::Io(_)) => Ok(()),
-        Some(WsError::Protocol(ProtocolError::ResetWithoutClosingHandshake)) => Ok(()),
-        _ => Err(ServeError::Protocol(format!("a websocket error: {inner}"))),
-    }
-}
-
-/// One call through the shared pieces: decode and prepare on the blocking
-/// pool, step on the engine's thread, the robot's actions here.
-async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<Reply, ServeError> {
-    let (robot, cfg) = (app.robot.clone(), app.cfg.clone());
-    let (reset, noise, call) = tokio::task::spawn_blocking(move || {
-        let req = protocol::decode_request(&bytes, cfg.action_horizon, cfg.action_dim)?;
-        let call = robot.prepare(&req.obs)?;
-        Ok::<_, ServeError>((req.reset, req.noise, call))
-    })
-    .await
-    .map_err(|e| ServeError::Engine(format!("preparing the call failed: {e}")))??;
-    let permit = app.queue.clone().try_acquire_owned().map_err(|_| {
-        ServeError::Limit(format!(
-            "the server has {} calls queued for the GPU (--max-queued-calls); try again later",
-            app.limits.max_queued_calls
-        ))
-    })?;
-    let (tx, rx) = oneshot::channel();
-    let job = worker::Job {
-        conn: id,
-        call,
-        reset,
-        noise,
-        reply: tx,
-        _permit: permit,
-    };
-    let gone = || ServeError::Engine("the engine's thread stopped".into());
-    app.worker
-        .send(worker::Msg::Call(Box::new(job)))
-        .map_err(|_| gone())?;
-    let done = rx.await.map_err(|_| gone())??;
-    finish(&app.robot, done)
-}
-
-/// The engine's chunk → the reply (robot units).
-fn finish(robot: &Robot, done: worker::Done) -> Result<Reply, ServeError> {
-    let actions = robot.finish(&done.call, &done.chunk)?;
-    let dims = robot.policy().preset().action_dims();
-    Ok(Reply {
-        horizon: actions.len() / dims,
-        dims,
-        actions,
-        policy_ms: done.chunk.latency.as_secs_f64() * 1e3,
-        info: CallInfo {
-            kind: match done.chunk.kind {
-                CallKind::Slow => "slow",
-                CallKind::Fast => "fast",
-            },
-            t: done.chunk.t,
-            history_tokens: done.history,
-            new_episode: done.new_episode,
-            batch: done.batch,
-            warning: done.call.warning,
-        },
-    })
-}
-
 /// What the library returns for a client's messages stepped alone in one
 /// episode, without a socket or the worker: the same decoding, `reset`,
-/// `noise` and new-prompt rules as a connection, each call through
-/// `Robot::prepare`, `Episode::step`/`step_with_noise`, `Robot::finish`.
+/// `noise`, `executed` and new-prompt rules as connection `connection` of
+/// a server with `seed` (its episodes' noise, [`episode_noise`]), each call
+/// through `Robot::prepare`, `Episode::step_with_noise`, `Robot::finish`.
 /// The reference the client tests compare the server with
 /// (`d2vla serve --offline`).
 pub fn offline(
     engine: &Engine,
     robot: &Robot,
+    seed: u64,
+    connection: u64,
     messages: &[Vec<u8>],
 ) -> Result<Vec<Reply>, ServeError> {
     let cfg = engine.config();
     let mut episode: Option<(crate::engine::Episode<'_>, String)> = None;
+    let mut noise = worker::NoiseSource::new(seed, connection);
     let mut out = Vec::with_capacity(messages.len());
     for (i, bytes) in messages.iter().enumerate() {
         let at = |e: ServeError| ServeError::Input(format!("message {i}: {e}"));
@@ -587,13 +561,16 @@ pub fn offline(
                 true
             }
         };
+        if new {
+            noise.next_episode();
+        }
         let (ep, _) = episode.as_mut().expect("started above");
         let obs = call.observation();
-        let chunk = match &req.noise {
-            Some(x) => ep.step_with_noise(&obs, x),
-            None => ep.step(&obs),
-        }
-        .map_err(|e| at(e.into()))?;
+        let x = match req.noise {
+            Some(x) => x,
+            None => noise.draw(cfg.action_horizon * cfg.action_dim),
+        };
+        let chunk = ep.step_with_noise(&obs, &x).map_err(|e| at(e.into()))?;
         let views = ep.last_views().map_err(|e| at(e.into()))?;
         let done = worker::Done {
             history: worker::history(chunk.kind, &views),
@@ -601,13 +578,16 @@ pub fn offline(
             call,
             new_episode: new,
             batch: 1,
+            episode: noise.episode(),
+            queue_ms: 0.0,
         };
-        out.push(finish(robot, done)?);
+        out.push(connection::finish(robot, done, connection)?);
     }
     Ok(out)
 }
 
-/// The metadata a client receives on connect, decoded.
+/// The metadata a client receives on connect from the policy alone
+/// (openpi's keys; a server adds its `d2vla` map).
 pub fn metadata(robot: &Robot) -> Value {
     robot.policy().metadata()
 }

@@ -21,6 +21,32 @@ use super::ServeError;
 /// Nesting deeper than this is not an observation (and would cost stack).
 const MAX_DEPTH: usize = 32;
 
+/// Reads of the decoder's input at most (every msgpack value takes one or
+/// a few): an observation has tens of values (its arrays' bytes are one
+/// `bin` each), while a message of a million one-byte values would decode
+/// into tens of bytes of tree per byte. Bounding the values bounds the
+/// memory a message can take to its bytes and a few MiB.
+pub const MAX_VALUE_READS: usize = 1 << 16;
+
+/// The message as a reader that refuses to be read more than
+/// [`MAX_VALUE_READS`] times.
+struct Bounded<'a> {
+    rest: &'a [u8],
+    reads: usize,
+}
+
+impl std::io::Read for Bounded<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        self.reads += 1;
+        if self.reads > MAX_VALUE_READS {
+            return Err(std::io::Error::other(TOO_MANY));
+        }
+        self.rest.read(buf)
+    }
+}
+
+const TOO_MANY: &str = "too many msgpack values";
+
 fn bad(m: impl Into<String>) -> ServeError {
     ServeError::Protocol(m.into())
 }
@@ -89,13 +115,23 @@ fn noise(v: &Value, horizon: usize, dim: usize) -> Result<Vec<f32>, ServeError> 
 
 /// msgpack-numpy bytes → [`Value`].
 pub fn decode(bytes: &[u8]) -> Result<Value, ServeError> {
-    let mut rd = bytes;
-    let mp = rmpv::decode::read_value_with_max_depth(&mut rd, MAX_DEPTH)
-        .map_err(|e| bad(format!("the message is not valid msgpack ({e})")))?;
-    if !rd.is_empty() {
+    let mut rd = Bounded {
+        rest: bytes,
+        reads: 0,
+    };
+    let mp = rmpv::decode::read_value_with_max_depth(&mut rd, MAX_DEPTH).map_err(|e| {
+        if rd.reads > MAX_VALUE_READS {
+            bad(format!(
+                "the message holds {TOO_MANY} (a limit of about {MAX_VALUE_READS}): send numbers as numpy arrays, not lists"
+            ))
+        } else {
+            bad(format!("the message is not valid msgpack ({e})"))
+        }
+    })?;
+    if !rd.rest.is_empty() {
         return Err(bad(format!(
             "the message is not valid msgpack ({} bytes after its first value)",
-            rd.len()
+            rd.rest.len()
         )));
     }
     from_mp(mp, "")
@@ -324,6 +360,8 @@ pub struct Reply {
     /// The engine's time for the call (its batch's submission, readback
     /// included): openpi's `policy_timing.infer_ms` (the model's time).
     pub policy_ms: f64,
+    /// Time the call waited for the GPU (`server_timing.queue_ms`).
+    pub queue_ms: f64,
     /// The d2vla map.
     pub info: CallInfo,
 }
@@ -344,13 +382,22 @@ pub struct CallInfo {
     pub batch: usize,
     /// The prompt was cut to the checkpoint's instruction slots.
     pub warning: Option<String>,
+    /// The connection's index in the server's run (0 for the first), as
+    /// the logs name it.
+    pub connection: u64,
+    /// The episode's index on its connection (0 for the first).
+    pub episode: u64,
 }
 
 /// The reply map: `actions`, `policy_timing`, `server_timing` (with
-/// `prev_total_ms` from the second reply on, as openpi's server) and `d2vla`.
+/// `prev_total_ms` from the second reply on, as openpi's server, and
+/// `queue_ms`) and `d2vla`.
 pub fn encode_reply(r: &Reply, server_ms: f64, prev_total_ms: Option<f64>) -> Vec<u8> {
     let data: Vec<u8> = r.actions.iter().flat_map(|a| a.to_le_bytes()).collect();
-    let mut server = vec![(Mp::from("infer_ms"), Mp::F64(server_ms))];
+    let mut server = vec![
+        (Mp::from("infer_ms"), Mp::F64(server_ms)),
+        (Mp::from("queue_ms"), Mp::F64(r.queue_ms)),
+    ];
     if let Some(p) = prev_total_ms {
         server.push((Mp::from("prev_total_ms"), Mp::F64(p)));
     }
@@ -369,6 +416,8 @@ pub fn encode_reply(r: &Reply, server_ms: f64, prev_total_ms: Option<f64>) -> Ve
         ),
         (Mp::from("new_episode"), Mp::Boolean(r.info.new_episode)),
         (Mp::from("batch"), Mp::from(r.info.batch as u64)),
+        (Mp::from("connection"), Mp::from(r.info.connection)),
+        (Mp::from("episode"), Mp::from(r.info.episode)),
     ];
     if let Some(w) = &r.info.warning {
         info.push((Mp::from("warning"), Mp::from(w.as_str())));
@@ -456,6 +505,48 @@ mod tests {
             .contains("after its first value"));
     }
 
+    /// The process's peak resident memory in KiB after resetting it to the
+    /// current (Linux; `None` elsewhere).
+    fn reset_peak() -> Option<()> {
+        std::fs::write("/proc/self/clear_refs", "5").ok()
+    }
+
+    fn kib(field: &str) -> u64 {
+        let s = std::fs::read_to_string("/proc/self/status").unwrap();
+        s.lines()
+            .find_map(|l| l.strip_prefix(field))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+            .unwrap()
+    }
+
+    #[test]
+    fn a_message_of_tiny_values_is_refused_in_bounded_memory() {
+        // 32 MiB less the header: one array of one-byte msgpack values.
+        let n = (32 << 20) - 5;
+        let mut bytes = Vec::with_capacity(n + 5);
+        bytes.push(0xdd);
+        bytes.extend_from_slice(&(n as u32).to_be_bytes());
+        bytes.resize(n + 5, 0x01);
+        let measured = reset_peak().is_some();
+        let before = kib("VmRSS:");
+        let e = decode(&bytes).unwrap_err().to_string();
+        assert!(e.contains("too many msgpack values"), "{e}");
+        if measured {
+            let grew_mib = (kib("VmHWM:").saturating_sub(before)) / 1024;
+            // Unbounded, rmpv's tree of 32 M values takes over 1 GiB.
+            assert!(
+                grew_mib < 64,
+                "decoding took {grew_mib} MiB more at its peak"
+            );
+        }
+        // A real observation's few values still decode.
+        let ok = msg(vec![(
+            "observation/state",
+            arr(true, "<f4", &[2], vec![0; 8]),
+        )]);
+        decode(&ok).unwrap();
+    }
+
     #[test]
     fn reply_arrays_are_written_as_openpi_packs_them() {
         let r = Reply {
@@ -463,6 +554,7 @@ mod tests {
             horizon: 1,
             dims: 2,
             policy_ms: 1.0,
+            queue_ms: 0.5,
             info: CallInfo {
                 kind: "slow",
                 t: 0,
@@ -470,6 +562,8 @@ mod tests {
                 new_episode: true,
                 batch: 1,
                 warning: None,
+                connection: 0,
+                episode: 0,
             },
         };
         let bytes = encode_reply(&r, 2.0, None);
@@ -478,9 +572,15 @@ mod tests {
         let keys: Vec<&Mp> = actions.as_map().unwrap().iter().map(|(k, _)| k).collect();
         assert!(keys.iter().all(|k| k.is_bin()), "{keys:?}");
         let server = &mp.as_map().unwrap()[2].1;
+        let keys: Vec<&str> = server
+            .as_map()
+            .unwrap()
+            .iter()
+            .filter_map(|(k, _)| k.as_str())
+            .collect();
         assert_eq!(
-            server.as_map().unwrap().len(),
-            1,
+            keys,
+            ["infer_ms", "queue_ms"],
             "no prev_total_ms on the first reply"
         );
     }

@@ -6,15 +6,79 @@
 //! views the reply's history tokens count; kind and `t` are the host's), so
 //! building a reply reads nothing more from the device. Nothing here
 //! awaits: the async runtime's threads only decode, encode and move bytes.
+//!
+//! Every call is stepped with explicit noise: the client's `noise`, or the
+//! next draw of its episode's generator, seeded from the run's seed, the
+//! connection and the episode ([`episode_noise`]), so a run repeats under
+//! `--seed` and every call's noise is known to the episode's record.
 
 use std::collections::HashMap;
 use std::sync::mpsc::{Receiver, TryRecvError};
+use std::time::Instant;
 
 use tokio::sync::{oneshot, OwnedSemaphorePermit};
 
+use crate::engine::layout::SplitMix64;
 use crate::engine::{ActionChunk, CallKind, Engine, EngineError, Episode, Observation, RobotCall};
 
+use super::record::{EpisodeRecord, Recorder};
 use super::ServeError;
+
+/// The seed of episode `episode` (0, 1, …) of connection `connection` (0,
+/// 1, … in the order they connected) of a run with `seed`: its generator
+/// (SplitMix64, Box–Muller normals, `H·D` per call) starts there.
+pub fn episode_noise(seed: u64, connection: u64, episode: u64) -> u64 {
+    let mix =
+        |a: u64, b: u64| SplitMix64::new(a ^ b.wrapping_mul(0x9E37_79B9_7F4A_7C15)).next_u64();
+    mix(
+        mix(mix(seed, 0), connection.wrapping_add(1)),
+        episode.wrapping_add(1),
+    )
+}
+
+/// A connection's noise: one generator per episode, drawn only for calls
+/// without a client's `noise`.
+pub(crate) struct NoiseSource {
+    seed: u64,
+    connection: u64,
+    /// Episodes started so far (the current one is `started − 1`).
+    started: u64,
+    rng: SplitMix64,
+}
+
+impl NoiseSource {
+    pub fn new(seed: u64, connection: u64) -> Self {
+        NoiseSource {
+            seed,
+            connection,
+            started: 0,
+            rng: SplitMix64::new(0),
+        }
+    }
+
+    /// The next episode's generator.
+    pub fn next_episode(&mut self) {
+        self.rng = SplitMix64::new(episode_noise(self.seed, self.connection, self.started));
+        self.started += 1;
+    }
+
+    /// The current episode's index.
+    pub fn episode(&self) -> u64 {
+        self.started.saturating_sub(1)
+    }
+
+    /// `n` standard normals.
+    pub fn draw(&mut self, n: usize) -> Vec<f32> {
+        (0..n).map(|_| self.rng.normal()).collect()
+    }
+}
+
+/// What the worker runs with.
+pub(crate) struct Run {
+    pub max_batch: usize,
+    pub seed: u64,
+    pub record: Option<Recorder>,
+}
 
 /// What the connections send the worker.
 pub(crate) enum Msg {
@@ -32,6 +96,8 @@ pub(crate) struct Job {
     pub reply: oneshot::Sender<Result<Done, ServeError>>,
     /// Held while the call is queued or running (the queued-calls bound).
     pub _permit: OwnedSemaphorePermit,
+    /// When it was handed to the worker (its queue time ends at the step).
+    pub queued: Instant,
 }
 
 /// A stepped call, handed back with its inputs for the robot's actions.
@@ -42,16 +108,33 @@ pub(crate) struct Done {
     pub history: Vec<(&'static str, usize)>,
     pub new_episode: bool,
     pub batch: usize,
+    /// The connection's episode index (0 for its first).
+    pub episode: u64,
+    /// Milliseconds it waited for the GPU (handed over → stepped).
+    pub queue_ms: f64,
 }
 
-/// A connection's episode and the prompt text it runs.
+/// A connection's episode, the prompt text it runs, its noise and record.
 struct Slot<'e> {
     episode: Episode<'e>,
     prompt: String,
+    noise: NoiseSource,
+    record: Option<EpisodeRecord>,
 }
 
-/// Serves calls until every sender is gone.
-pub(crate) fn work(engine: &Engine, rx: Receiver<Msg>, max_batch: usize) {
+impl Slot<'_> {
+    /// Ends the episode's record (written now).
+    fn close_record(&mut self, run: &Run) {
+        if let (Some(r), Some(rec)) = (&run.record, self.record.take()) {
+            r.write(rec);
+        }
+    }
+}
+
+/// Serves calls until every sender is gone, then writes the records of the
+/// episodes still open.
+pub(crate) fn work(engine: &Engine, rx: Receiver<Msg>, run: &Run) {
+    let max_batch = run.max_batch;
     let mut slots: HashMap<u64, Slot<'_>> = HashMap::new();
     while let Ok(first) = rx.recv() {
         let mut jobs = Vec::new();
@@ -69,27 +152,46 @@ pub(crate) fn work(engine: &Engine, rx: Receiver<Msg>, max_batch: usize) {
             }
         }
         if !jobs.is_empty() {
-            step(engine, &mut slots, jobs);
+            step(engine, run, &mut slots, jobs);
         }
         // After the batch: a connection that left mid-call had its call run
-        // (its reply is dropped); its episode goes now.
+        // (its reply is dropped); its episode goes now, its record written.
         for c in closed {
-            slots.remove(&c);
+            if let Some(mut slot) = slots.remove(&c) {
+                slot.close_record(run);
+            }
         }
+    }
+    for slot in slots.values_mut() {
+        slot.close_record(run);
     }
 }
 
+/// The calls that have an episode, their slots taken out of `slots`, and
+/// whether each starts a new episode.
+type Taken<'e> = (Vec<Job>, Vec<Slot<'e>>, Vec<bool>);
+
 /// The calls' episodes: a connection's own, started over on `reset` or a new
-/// prompt text, or a new one for its first call.
-fn step<'e>(engine: &'e Engine, slots: &mut HashMap<u64, Slot<'e>>, all: Vec<Job>) {
+/// prompt text, or a new one for its first call; each call's noise (the
+/// client's or its episode's next draw). A call whose episode cannot start
+/// is answered with the error here.
+fn take<'e>(
+    engine: &'e Engine,
+    run: &Run,
+    slots: &mut HashMap<u64, Slot<'e>>,
+    all: Vec<Job>,
+) -> Taken<'e> {
     let mut jobs = Vec::with_capacity(all.len());
     let mut taken = Vec::with_capacity(all.len());
     let mut news = Vec::with_capacity(all.len());
-    for job in all {
+    let cfg = engine.config();
+    let per_call = cfg.action_horizon * cfg.action_dim;
+    for mut job in all {
         let prompt = &job.call.input.prompt;
-        let (slot, new) = match slots.remove(&job.conn) {
+        let (mut slot, new) = match slots.remove(&job.conn) {
             Some(s) if !job.reset && s.prompt == *prompt => (s, false),
             Some(mut s) => {
+                s.close_record(run);
                 s.episode.reset();
                 s.prompt.clone_from(prompt);
                 (s, true)
@@ -99,6 +201,8 @@ fn step<'e>(engine: &'e Engine, slots: &mut HashMap<u64, Slot<'e>>, all: Vec<Job
                     Slot {
                         episode,
                         prompt: prompt.clone(),
+                        noise: NoiseSource::new(run.seed, job.conn),
+                        record: None,
                     },
                     true,
                 ),
@@ -108,14 +212,31 @@ fn step<'e>(engine: &'e Engine, slots: &mut HashMap<u64, Slot<'e>>, all: Vec<Job
                 }
             },
         };
+        if new {
+            slot.noise.next_episode();
+            slot.record = run
+                .record
+                .as_ref()
+                .map(|r| r.start(engine, job.conn, slot.noise.episode(), &job.call));
+        }
+        if job.noise.is_none() {
+            job.noise = Some(slot.noise.draw(per_call));
+        }
         jobs.push(job);
         taken.push(slot);
         news.push(new);
     }
+    (jobs, taken, news)
+}
+
+/// One submission of the calls waiting now.
+fn step<'e>(engine: &'e Engine, run: &Run, slots: &mut HashMap<u64, Slot<'e>>, all: Vec<Job>) {
+    let (jobs, mut taken, news) = take(engine, run, slots, all);
     if jobs.is_empty() {
         return;
     }
     let batch = jobs.len();
+    let stepped = Instant::now();
     let result = {
         let obs: Vec<Observation<'_>> = jobs.iter().map(|j| j.call.observation()).collect();
         let noise: Vec<Option<&[f32]>> = jobs.iter().map(|j| j.noise.as_deref()).collect();
@@ -151,8 +272,14 @@ fn step<'e>(engine: &'e Engine, slots: &mut HashMap<u64, Slot<'e>>, all: Vec<Job
                 .collect()
         }
     };
-    for (((job, slot), new), (result, keep)) in jobs.into_iter().zip(taken).zip(news).zip(results) {
+    for (((job, mut slot), new), (result, keep)) in
+        jobs.into_iter().zip(taken).zip(news).zip(results)
+    {
         let conn = job.conn;
+        if let (Ok(_), Some(rec), Some(x)) = (&result, &mut slot.record, &job.noise) {
+            rec.push(&job.call, x);
+        }
+        let queue_ms = stepped.duration_since(job.queued).as_secs_f64() * 1e3;
         let reply = result.and_then(|chunk| {
             let views = slot.episode.last_views()?;
             Ok(Done {
@@ -161,11 +288,15 @@ fn step<'e>(engine: &'e Engine, slots: &mut HashMap<u64, Slot<'e>>, all: Vec<Job
                 call: job.call,
                 new_episode: new,
                 batch,
+                episode: slot.noise.episode(),
+                queue_ms,
             })
         });
         let _ = job.reply.send(reply);
         if keep {
             slots.insert(conn, slot);
+        } else {
+            slot.close_record(run);
         }
     }
 }
