@@ -205,6 +205,7 @@ fn offline(config: &ServeConfig, files: &[PathBuf], connection: u64) -> Res<()> 
         .map(|r| {
             serde_json::json!({
                 "actions": r.actions.chunks(r.dims).collect::<Vec<_>>(),
+                "model_actions": r.model_actions.chunks(r.model_actions.len() / r.horizon.max(1)).collect::<Vec<_>>(),
                 "kind": r.info.kind,
                 "t": r.info.t,
                 "new_episode": r.info.new_episode,

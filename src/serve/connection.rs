@@ -453,6 +453,7 @@ pub(crate) fn finish(
         horizon: actions.len() / dims,
         dims,
         actions,
+        model_actions: done.chunk.actions.clone(),
         policy_ms: done.chunk.latency.as_secs_f64() * 1e3,
         queue_ms: done.queue_ms,
         info: CallInfo {

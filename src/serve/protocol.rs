@@ -355,6 +355,9 @@ pub fn encode(v: &Mp) -> Vec<u8> {
 pub struct Reply {
     /// `[horizon, dims]`, robot units.
     pub actions: Vec<f32>,
+    /// `[H, D]`, model space (normalized, padded): what an episode file's
+    /// replay gives (not sent).
+    pub model_actions: Vec<f32>,
     pub horizon: usize,
     pub dims: usize,
     /// The engine's time for the call (its batch's submission, readback
@@ -551,6 +554,7 @@ mod tests {
     fn reply_arrays_are_written_as_openpi_packs_them() {
         let r = Reply {
             actions: vec![1.0, 2.0],
+            model_actions: vec![0.0, 1.0],
             horizon: 1,
             dims: 2,
             policy_ms: 1.0,

@@ -5,9 +5,25 @@ started on a free loopback port, `WebsocketClientPolicy` connects unchanged,
 the metadata arrives, LIBERO- and DROID-shaped observations (as openpi's
 example clients build them) come back as `actions` of the preset's shape, and
 the actions equal what the library returns for the same messages stepped
-alone (`d2vla serve --offline`, the same inputs and noise). Then a bad
+alone (`d2vla serve --offline`, the same inputs and seed). Then a bad
 observation: the client raises with the server's message, and a new client
 is served.
+
+What an operator runs it by, shown through the same client:
+- readiness: the port is bound before the model loads (a second server on
+  it fails within seconds), `/healthz` answers 503 `{"status": "loading"}`
+  then 200, and a client that connected while loading is served;
+- the metadata's `d2vla` map; the log lines (text and JSON, RUST_LOG debug
+  for every call), the API key never in them;
+- seeds: two episodes with the same inputs differ, and a restarted server
+  with the same `--seed` answers the same client bit for bit;
+- `--default-prompt`: an observation without `prompt` is served;
+- an oversized message: the client raises `RuntimeError` with the server's
+  words, and the server serves on;
+- `--record`: SIGTERM stops the server with exit 0 after writing the open
+  episodes, and `d2vla replay` of a record gives the served model and robot
+  actions bit for bit; an unwritable record folder is a warning and the
+  server serves on.
 
 Run by tests/serve/run_client_test.sh (D2VLA_BIN: the d2vla binary).
 """
@@ -16,10 +32,14 @@ import json
 import os
 import pathlib
 import re
+import signal
+import struct
 import subprocess
 import sys
 import tempfile
 import time
+import urllib.error
+import urllib.request
 
 import numpy as np
 from openpi_client import msgpack_numpy
@@ -30,6 +50,8 @@ BIN = os.environ.get("D2VLA_BIN", str(ROOT / "target" / "debug" / "d2vla"))
 BACKEND = os.environ.get("D2VLA_TEST_BACKENDS", "vulkan").split(",")[0].strip()
 TOKENIZER = ROOT / "tests" / "fixtures" / "tokenizer" / "test.model"
 H, D = 8, 32  # the tiny preset's horizon and model action dim
+SEED = 5
+KEY = "s3cret-key"
 
 passed = 0
 failed = 0
@@ -44,33 +66,75 @@ def check(cond, what):
         print(f"FAIL: {what}", flush=True)
 
 
+def norm_stats(policy):
+    return ROOT / "tests" / "fixtures" / "policy" / f"{policy}_norm_stats.json"
+
+
 def serve_args(ckpt, policy):
-    args = [
+    return [
         "--checkpoint", str(ckpt),
-        "--norm-stats", str(ROOT / "tests" / "fixtures" / "policy" / f"{policy}_norm_stats.json"),
+        "--norm-stats", str(norm_stats(policy)),
         "--policy", policy,
         "--backend", BACKEND,
         "--tokenizer", str(TOKENIZER),
     ]
-    return args
 
 
-def start(ckpt, policy):
-    proc = subprocess.Popen(
-        [BIN, "serve", *serve_args(ckpt, policy), "--port", "0"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            raise RuntimeError(f"d2vla serve exited ({proc.wait()})")
+def healthz(port):
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=5) as r:
+            return r.status, r.read().decode()
+    except urllib.error.HTTPError as e:
+        return e.code, e.read().decode()
+
+
+class Server:
+    """`d2vla serve` on a free port: its first stdout line gives the port
+    (printed when bound, before loading); stderr (the logs) goes to a file."""
+
+    def __init__(self, tmp, name, ckpt, policy, extra=(), env=None):
+        self.log_path = tmp / f"{name}.log"
+        self.log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(
+            [BIN, "serve", *serve_args(ckpt, policy), "--port", "0", *extra],
+            stdout=subprocess.PIPE, stderr=self.log, text=True,
+            env={**os.environ, **(env or {})},
+        )
+        line = self.proc.stdout.readline()
+        self.bound_at = time.time()
         m = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
-        if m:
-            print(line.strip(), flush=True)
-            return proc, int(m.group(1))
-    proc.kill()
-    raise RuntimeError("d2vla serve did not start in 120 s")
+        if not m:
+            self.proc.kill()
+            raise RuntimeError(f"d2vla serve did not start: {line!r} ({self.logs()})")
+        print(line.strip(), flush=True)
+        self.port = int(m.group(1))
+
+    def wait_ready(self):
+        line = self.proc.stdout.readline()
+        print(line.strip(), flush=True)
+        return line
+
+    def logs(self):
+        if not self.log.closed:
+            self.log.flush()
+        return self.log_path.read_text()
+
+    def stop(self):
+        """SIGTERM: the exit code and the seconds it took."""
+        t = time.time()
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            rc = self.proc.wait(timeout=40)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = "killed after 40 s"
+        self.log.close()
+        return rc, time.time() - t
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
 
 
 def libero_obs(rng, prompt):
@@ -97,7 +161,7 @@ def droid_obs(rng, prompt):
     }
 
 
-def run_preset(tmp, ckpt, policy, make, dims):
+def script(make):
     rng = np.random.default_rng(7)
     observations = []
     for i in range(7):
@@ -109,53 +173,37 @@ def run_preset(tmp, ckpt, policy, make, dims):
             # d2vla extension: start a new episode on this connection.
             obs["reset"] = True
         observations.append(obs)
+    return observations
 
-    proc, port = start(ckpt, policy)
-    try:
-        client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", port)
-        check(client.get_server_metadata() == {}, f"{policy}: metadata is {{}}")
-        replies = [client.infer(o) for o in observations]
-        for i, r in enumerate(replies):
-            a = r["actions"]
-            check(isinstance(a, np.ndarray) and a.dtype == np.float32 and a.shape == (H, dims),
-                  f"{policy}: call {i} actions {getattr(a, 'dtype', None)} {getattr(a, 'shape', None)}, want float32 ({H}, {dims})")
-            check("infer_ms" in r["policy_timing"] and "infer_ms" in r["server_timing"],
-                  f"{policy}: call {i} timings")
-            check(("prev_total_ms" in r["server_timing"]) == (i > 0),
-                  f"{policy}: call {i} prev_total_ms from the second reply on")
-        kinds = [r["d2vla"]["kind"] for r in replies]
-        news = [r["d2vla"]["new_episode"] for r in replies]
-        check(news == [True, False, False, True, True, False, False],
-              f"{policy}: new episodes on connect, reset and a new prompt: {news}")
-        print(f"{policy}: kinds {kinds}, t {[r['d2vla']['t'] for r in replies]}", flush=True)
 
-        # A bad observation: openpi's client raises with the server's text.
-        bad = dict(observations[0])
-        del bad["prompt"]
-        bad_state = "observation/state" if policy == "libero" else "observation/joint_position"
-        bad[bad_state] = np.zeros(3)
-        try:
-            client.infer(bad)
-            check(False, f"{policy}: a bad observation was answered")
-        except RuntimeError as e:
-            print(f"{policy}: the client raised: {str(e)!r}", flush=True)
-            check(bad_state in str(e) and "Traceback" not in str(e), f"{policy}: the error names {bad_state}")
-        # The server keeps serving.
-        again = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", port)
-        check(again.infer(observations[0])["actions"].shape == (H, dims), f"{policy}: served after the error")
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
-
-    # What the library returns for the same messages stepped alone.
+def offline(tmp, ckpt, policy, observations, extra=()):
+    """What the library returns for the messages stepped alone (connection 0)."""
     files = []
     for i, o in enumerate(observations):
         f = tmp / f"{policy}-{i}.msgpack"
         f.write_bytes(msgpack_numpy.packb(o))
         files.append(str(f))
-    out = subprocess.run([BIN, "serve", *serve_args(ckpt, policy), "--offline", *files],
-                         check=True, capture_output=True, text=True).stdout
-    want = json.loads(out)
+    out = subprocess.run([BIN, "serve", *serve_args(ckpt, policy), "--seed", str(SEED), *extra,
+                          "--offline", *files], check=True, capture_output=True, text=True).stdout
+    return json.loads(out)
+
+
+def read_safetensors(path):
+    """The tensors of a safetensors file as numpy arrays (its header, then data)."""
+    raw = pathlib.Path(path).read_bytes()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8:8 + n])
+    out = {}
+    dtypes = {"F32": np.float32, "I32": np.int32, "U8": np.uint8}
+    for name, t in header.items():
+        if name == "__metadata__":
+            continue
+        a, b = t["data_offsets"]
+        out[name] = np.frombuffer(raw[8 + n + a:8 + n + b], dtype=dtypes[t["dtype"]]).reshape(t["shape"])
+    return out, header.get("__metadata__", {})
+
+
+def compare_offline(policy, replies, want):
     for i, (r, w) in enumerate(zip(replies, want)):
         expect = np.array(w["actions"], dtype=np.float32)
         check(np.array_equal(r["actions"], expect),
@@ -164,13 +212,190 @@ def run_preset(tmp, ckpt, policy, make, dims):
         check(r["d2vla"]["kind"] == w["kind"] and r["d2vla"]["t"] == w["t"], f"{policy}: call {i} kind and t")
 
 
+def early_client(server, policy, api_key=None):
+    """/healthz and a client while the engine loads; the client is served when ready."""
+    status, body = healthz(server.port)
+    asked = time.time() - server.bound_at
+    print(f"{policy}: /healthz {asked:.2f} s after the bind: {status} {body.strip()}", flush=True)
+    if asked < 1.0:  # the tiny engine takes seconds to compile its pipelines
+        check(status == 503 and json.loads(body).get("status") == "loading",
+              f"{policy}: /healthz while loading is 503 loading: {status} {body}")
+    client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port, api_key=api_key)
+    server.wait_ready()
+    check(healthz(server.port) == (200, "OK\n"), f"{policy}: /healthz 200 when ready")
+    return client
+
+
+def run_libero(tmp, ckpt):
+    policy, dims = "libero", 7
+    observations = script(libero_obs)
+    records = tmp / "records"
+    server = Server(tmp, "libero", ckpt, policy, [
+        "--seed", str(SEED), "--default-prompt", "put the bowl away", "--record", str(records),
+        "--max-message-mib", "1", "--api-key", KEY])
+    try:
+        # A second server on the same port fails at once, before loading.
+        t = time.time()
+        twin = subprocess.run([BIN, "serve", *serve_args(ckpt, policy), "--port", str(server.port)],
+                              capture_output=True, text=True, timeout=60)
+        took = time.time() - t
+        print(f"{policy}: a second server on the port: exit {twin.returncode} in {took:.2f} s: "
+              f"{twin.stderr.strip().splitlines()[-1] if twin.stderr.strip() else ''}", flush=True)
+        check(twin.returncode != 0 and "cannot listen" in twin.stderr and took < 10,
+              f"{policy}: a used port is an error within seconds")
+
+        client = early_client(server, policy, api_key=KEY)
+        meta = client.get_server_metadata()
+        d = meta.get("d2vla", {})
+        print(f"{policy}: metadata {meta}", flush=True)
+        check(d.get("action_horizon") == H and d.get("execute") == 5 and d.get("robot_action_dim") == dims
+              and d.get("policy") == "libero" and d.get("seed") == SEED and d.get("mode") == "d2vla"
+              and d.get("V") == 15 and d.get("image_size") == 56, f"{policy}: the metadata's d2vla map")
+
+        replies = [client.infer(o) for o in observations]
+        for i, r in enumerate(replies):
+            a = r["actions"]
+            check(isinstance(a, np.ndarray) and a.dtype == np.float32 and a.shape == (H, dims),
+                  f"{policy}: call {i} actions {getattr(a, 'dtype', None)} {getattr(a, 'shape', None)}")
+            check({"infer_ms", "queue_ms"} <= set(r["server_timing"]) and "infer_ms" in r["policy_timing"],
+                  f"{policy}: call {i} timings {r['server_timing']}")
+            check(("prev_total_ms" in r["server_timing"]) == (i > 0),
+                  f"{policy}: call {i} prev_total_ms from the second reply on")
+        news = [r["d2vla"]["new_episode"] for r in replies]
+        check(news == [True, False, False, True, True, False, False],
+              f"{policy}: new episodes on connect, reset and a new prompt: {news}")
+        print(f"{policy}: kinds {[r['d2vla']['kind'] for r in replies]}, t {[r['d2vla']['t'] for r in replies]}",
+              flush=True)
+
+        # Seeds: the same inputs as the first call of two new episodes draw
+        # different noise.
+        again = [client.infer({**observations[0], "reset": True}) for _ in range(2)]
+        check(not np.array_equal(again[0]["actions"], again[1]["actions"]),
+              f"{policy}: two episodes with the same inputs differ")
+        # --default-prompt: an observation without `prompt`.
+        no_prompt = {k: v for k, v in observations[0].items() if k != "prompt"}
+        check(client.infer(no_prompt)["actions"].shape == (H, dims), f"{policy}: served without a prompt")
+
+        # An oversized message: openpi's client raises the server's words.
+        big = dict(observations[0])
+        big["observation/image"] = np.zeros((1024, 1024, 3), dtype=np.uint8)
+        try:
+            websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port, api_key=KEY).infer(big)
+            check(False, f"{policy}: an oversized message was answered")
+        except RuntimeError as e:
+            print(f"{policy}: oversized: the client raised RuntimeError: {str(e)!r}", flush=True)
+            check("over the 1048576-byte limit" in str(e), f"{policy}: the RuntimeError names the limit")
+        except Exception as e:  # noqa: BLE001 — what openpi's client saw instead
+            check(False, f"{policy}: oversized: {type(e).__name__}: {e}")
+
+        # A bad observation: openpi's client raises with the server's text.
+        bad = dict(observations[0])
+        bad["observation/state"] = np.zeros(3)
+        try:
+            websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port, api_key=KEY).infer(bad)
+            check(False, f"{policy}: a bad observation was answered")
+        except RuntimeError as e:
+            print(f"{policy}: the client raised: {str(e)!r}", flush=True)
+            check("observation/state" in str(e) and "Traceback" not in str(e), f"{policy}: the error names the key")
+        # The server keeps serving.
+        other = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port, api_key=KEY)
+        check(other.infer(observations[0])["actions"].shape == (H, dims), f"{policy}: served after the errors")
+
+        # The graceful stop: exit 0, with `client` still connected mid-episode.
+        rc, took = server.stop()
+        print(f"{policy}: SIGTERM: exit {rc} in {took:.2f} s", flush=True)
+        check(rc == 0, f"{policy}: SIGTERM exits 0 (got {rc})")
+    finally:
+        server.kill()
+    logs = server.logs()
+    check(re.search(r"connection opened.*peer=127\.0\.0\.1:\d+", logs) is not None, f"{policy}: log: connection opened")
+    check(re.search(r"connection closed.*calls=\d+.*episodes=\d+", logs) is not None, f"{policy}: log: connection closed")
+    check("connection closed: refused" in logs and "over the 1048576-byte limit" in logs,
+          f"{policy}: log: the refusal's reason")
+    check(f"seed={SEED}" in logs and "loaded" in logs, f"{policy}: log: the load and the seed")
+    check(KEY not in logs, f"{policy}: the API key is never logged")
+
+    # The library's answers, and the records replayed.
+    want = offline(tmp, ckpt, policy, observations)
+    compare_offline(policy, replies, want)
+    files = sorted(p.name for p in records.iterdir())
+    print(f"{policy}: records {files}", flush=True)
+    check(not any(f.endswith(".partial") for f in files), f"{policy}: no half-written record")
+    first = [f for f in files if f.endswith("-conn0-ep0.safetensors")]
+    check(len(first) == 1 and any(f.endswith("-conn0-ep5.safetensors") for f in files),
+          f"{policy}: connection 0's episodes 0 … 5 recorded (the last at the stop)")
+    if first:
+        out = tmp / "replayed.safetensors"
+        subprocess.run([BIN, "replay", "--checkpoint", str(ckpt), "--episode", str(records / first[0]),
+                        "--out", str(out), "--backend", BACKEND, "--policy", policy,
+                        "--norm-stats", str(norm_stats(policy))], check=True, capture_output=True)
+        got, _ = read_safetensors(out)
+        model = np.array([w["model_actions"] for w in want[:3]], dtype=np.float32)
+        robot = np.array([r["actions"] for r in replies[:3]])
+        check(np.array_equal(got["actions"], model), f"{policy}: the replayed record's model actions, bit for bit")
+        check(np.array_equal(got["actions_robot"], robot), f"{policy}: the replayed record's robot actions, bit for bit")
+        _, meta = read_safetensors(records / first[0])
+        check(meta.get("d2vla.policy") == "libero" and "d2vla.norm_stats" in meta,
+              f"{policy}: the record names its policy and norm stats")
+
+    # A restarted server with the same seed answers the same client bit for
+    # bit; an unwritable record folder is a warning and serving goes on.
+    server = Server(tmp, "libero-again", ckpt, policy, [
+        "--seed", str(SEED), "--record", "/dev/null/records"])
+    try:
+        client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port)
+        server.wait_ready()
+        repeat = [client.infer(o) for o in observations]
+        check(all(np.array_equal(a["actions"], b["actions"]) for a, b in zip(replies, repeat)),
+              f"{policy}: a restarted server with --seed {SEED} repeats every action")
+        del client
+        rc, _ = server.stop()
+        check(rc == 0, f"{policy}: SIGTERM exits 0 (got {rc})")
+    finally:
+        server.kill()
+    logs = server.logs()
+    check("record folder cannot be written" in logs and "cannot write the episode record" in logs,
+          f"{policy}: an unwritable record folder is a warning")
+
+
+def run_droid(tmp, ckpt):
+    policy, dims = "droid", 8
+    observations = script(droid_obs)
+    server = Server(tmp, "droid", ckpt, policy, ["--seed", str(SEED), "--log-format", "json"],
+                    env={"RUST_LOG": "d2vla=debug"})
+    try:
+        client = early_client(server, policy)
+        check(client.get_server_metadata().get("d2vla", {}).get("robot_action_dim") == dims,
+              f"{policy}: the metadata's action dims")
+        replies = [client.infer(o) for o in observations]
+        for i, r in enumerate(replies):
+            check(r["actions"].shape == (H, dims), f"{policy}: call {i} actions {r['actions'].shape}")
+        rc, _ = server.stop()
+        check(rc == 0, f"{policy}: SIGTERM exits 0 (got {rc})")
+    finally:
+        server.kill()
+    lines = [json.loads(line) for line in server.logs().splitlines() if line.startswith("{")]
+    messages = [line.get("fields", {}).get("message", "") for line in lines]
+    d2vla_lines = [line for line in server.logs().splitlines() if "d2vla::" in line]
+    check(len(lines) > 0 and all(line.startswith("{") for line in d2vla_lines), f"{policy}: the log lines are JSON")
+    check("connection opened" in messages, f"{policy}: JSON log: connection opened")
+    calls = [line["fields"] for line in lines if line.get("fields", {}).get("message") == "call"]
+    check(len(calls) == len(observations) and all({"kind", "t", "queue_ms", "infer_ms"} <= set(c) for c in calls),
+          f"{policy}: RUST_LOG=debug logs every call with its kind, t and times ({len(calls)} lines)")
+    compare_offline(policy, replies, offline(tmp, ckpt, policy, observations))
+
+
 def main():
     with tempfile.TemporaryDirectory() as d:
         tmp = pathlib.Path(d)
         ckpt = tmp / "tiny.safetensors"
         subprocess.run([BIN, "init", "--preset", "tiny", "--out", str(ckpt)], check=True, capture_output=True)
-        run_preset(tmp, ckpt, "libero", libero_obs, 7)
-        run_preset(tmp, ckpt, "droid", droid_obs, 8)
+        t = time.time()
+        run_libero(tmp, ckpt)
+        print(f"libero: {time.time() - t:.1f} s", flush=True)
+        t = time.time()
+        run_droid(tmp, ckpt)
+        print(f"droid: {time.time() - t:.1f} s", flush=True)
     print(f"openpi-client: {passed} passed, {failed} failed", flush=True)
     sys.exit(1 if failed else 0)
 
