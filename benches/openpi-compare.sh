@@ -2,8 +2,8 @@
 # Issue 13, goal 1's yardstick: openpi's own JAX π0.5 and d2vla on openpi's tiny config, back to
 # back in one run, and the ratios d2vla / openpi per call and per part. Not part of CI.
 #
-#   benches/openpi-compare.sh [--calls M] [--warmup N] [--openpi-calls K] [--no-repeat]
-#                             [--backend vulkan|gl] [--out DIR]
+#   benches/openpi-compare.sh [--openpi-mirror DIR] [--calls M] [--warmup N] [--openpi-calls K]
+#                             [--no-repeat] [--backend vulkan|gl] [--out DIR]
 #
 # Order: build everything first (no compiler competes with the timings), then openpi, d2vla, and
 # openpi again (unless --no-repeat) so the machine's drift shows beside the ratios.
@@ -19,23 +19,26 @@
 #   D2VLA_SHARED   the shared folder with bench/          default: ../shared beside the repository
 #   VENV           openpi's venv                           default /tmp/openpi-venv
 #   OPENPI_EXPORT  openpi's exported tree                  default /tmp/openpi-src
-#   OPENPI_MIRROR  bare git mirror of openpi, for setup.sh default /work/.mirror/Physical-Intelligence+openpi/repo
+#   OPENPI_MIRROR  a git checkout or mirror of openpi holding OPENPI_REV, for setup.sh (or --openpi-mirror);
+#                  needed only while the venv or the exported tree is missing: no default
 #   OPENPI_REV     revision setup.sh exports               default 15a9616a00943ada6c20a0f158e3adb39df2ccac
 #   D2VLA_BENCH_BACKENDS  d2vla's backend (--backend wins) default vulkan (lavapipe on a machine without a GPU)
 #   WGPU_ADAPTER_NAME     which adapter of that backend
 #   OUT            results folder when --out is not given  default a new folder under /tmp
 #
-# openpi is public (https://github.com/Physical-Intelligence/openpi); a mirror for OPENPI_MIRROR is
-#   git clone --mirror https://github.com/Physical-Intelligence/openpi.git /path/openpi.git
-# (or the search tool's `fetch github:Physical-Intelligence/openpi`). When the venv or the exported
-# tree is missing this script runs setup.sh with OPENPI_MIRROR / OPENPI_REV.
+# Setup, once: openpi is public (https://github.com/Physical-Intelligence/openpi):
+#   git clone --mirror https://github.com/Physical-Intelligence/openpi.git DIR
+#   benches/openpi-compare.sh --openpi-mirror DIR
+# When the venv or the exported tree is missing this script runs setup.sh with the mirror and
+# OPENPI_REV (it exports that revision to OPENPI_EXPORT and builds the venv at VENV); later runs
+# reuse them and need no mirror.
 set -euo pipefail
 
 REPO="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 SHARED="${D2VLA_SHARED:-$(dirname "$REPO")/shared}"
 VENV="${VENV:-/tmp/openpi-venv}"
 OPENPI_EXPORT="${OPENPI_EXPORT:-/tmp/openpi-src}"
-OPENPI_MIRROR="${OPENPI_MIRROR:-/work/.mirror/Physical-Intelligence+openpi/repo}"
+OPENPI_MIRROR="${OPENPI_MIRROR:-}"
 OPENPI_REV="${OPENPI_REV:-15a9616a00943ada6c20a0f158e3adb39df2ccac}"
 CALLS=8
 WARMUP=3
@@ -45,7 +48,7 @@ BACKEND="${D2VLA_BENCH_BACKENDS:-vulkan}"
 RES="${OUT:-}"
 
 usage() {
-  sed -n '2,6p' "${BASH_SOURCE[0]}" | sed 's/^# \{0,1\}//'
+  sed -n '2,/^set -euo/p' "${BASH_SOURCE[0]}" | sed '$d' | sed 's/^# \{0,1\}//'
   exit "${1:-0}"
 }
 while [[ $# -gt 0 ]]; do
@@ -56,6 +59,7 @@ while [[ $# -gt 0 ]]; do
     --no-repeat) REPEAT=0; shift ;;
     --backend) BACKEND="${2:?--backend needs a name}"; shift 2 ;;
     --out) RES="${2:?--out needs a folder}"; shift 2 ;;
+    --openpi-mirror) OPENPI_MIRROR="${2:?--openpi-mirror needs a folder}"; shift 2 ;;
     -h|--help) usage 0 ;;
     *) echo "openpi-compare: unknown argument '$1'" >&2; usage 2 ;;
   esac
@@ -81,9 +85,9 @@ say "results in $RES"
 if [[ ! -x "$VENV/bin/python" || ! -d "$OPENPI_EXPORT/src/openpi" ]]; then
   if ! git -C "$OPENPI_MIRROR" rev-parse --verify -q "$OPENPI_REV^{commit}" >/dev/null 2>&1 \
      && [[ ! -d "$OPENPI_EXPORT/src/openpi" ]]; then
-    echo "openpi-compare: no openpi venv at $VENV and no mirror with $OPENPI_REV at $OPENPI_MIRROR." >&2
+    echo "openpi-compare: no openpi venv at $VENV, and no openpi checkout holding $OPENPI_REV${OPENPI_MIRROR:+ at $OPENPI_MIRROR}." >&2
     echo "  Get one:  git clone --mirror https://github.com/Physical-Intelligence/openpi.git DIR" >&2
-    echo "  then:     OPENPI_MIRROR=DIR $0" >&2
+    echo "  then:     $0 --openpi-mirror DIR" >&2
     exit 1
   fi
   say "building openpi's venv: setup.sh (log $RES/openpi-setup.log)"

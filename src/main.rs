@@ -43,14 +43,14 @@ enum Command {
     /// memory, load time and first calls), the dual rate's two ratios, then a sweep of the retention
     /// ratio 1.0 … 0.3 (d2vla, every consumer) with latency and the history tokens read.
     Bench(bench::Args),
-    /// Replays a recorded episode file (SPEC §9).
+    /// Replays a recorded episode file (the README's "Replaying an episode").
     ///
     /// The engine options come from its
     /// `d2vla.options` metadata, every call with the file's noise; writes
     /// `actions`, `kind`, `t` and, with --trace, each call's read views and
     /// the scores after it.
     Replay(replay::Args),
-    /// An openpi-compatible websocket policy server (OPENPI.md §4): an episode per connection.
+    /// An openpi-compatible websocket policy server (openpi's protocol): an episode per connection.
     ///
     /// openpi's clients (`openpi_client.WebsocketClientPolicy`) connect
     /// unchanged; the calls of robots waiting at the same moment are stepped
@@ -70,7 +70,7 @@ enum Command {
     /// Writes a checkpoint of deterministic random weights for a preset or any config record.
     ///
     /// Every
-    /// tensor the model reads (openpi names, SPEC §1), the config in the header
+    /// tensor the model reads (by openpi's names), the config in the header
     /// metadata, fresh adapters that refine nothing. One tensor is generated at
     /// a time, so `pi05` needs about 7 GB of disk but little memory.
     Init(init::Args),

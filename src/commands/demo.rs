@@ -47,7 +47,7 @@ pub struct Args {
     /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
     #[arg(long)]
     pub backend: Option<String>,
-    /// Also write the episode's inputs as an episode file (SPEC §9) for `d2vla replay`.
+    /// Also write the episode's inputs as an episode file (the README's "Replaying an episode") for `d2vla replay`.
     #[arg(long)]
     pub record: Option<PathBuf>,
     #[command(flatten)]

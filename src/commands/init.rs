@@ -16,7 +16,7 @@ pub struct Args {
     /// Model preset.
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
     pub preset: Option<String>,
-    /// A config record (SPEC §1b, JSON) instead of a preset: any size.
+    /// A config record (JSON, as examples/pi05-small.config.json) instead of a preset: any size.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Seed of the SplitMix64 stream: one seed, one checkpoint.

@@ -115,8 +115,8 @@ pub struct Args {
     /// An observation's `noise` still wins.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Write each robot episode to this folder as an episode file (SPEC §9 in the README's
-    /// "Replaying an episode"), when it ends; `d2vla replay` gives the served actions bit for bit.
+    /// Write each robot episode to this folder as an episode file (the README's "Replaying an
+    /// episode") when it ends; `d2vla replay` gives the served actions bit for bit.
     #[arg(long, value_name = "DIR")]
     pub record: Option<PathBuf>,
     /// Log lines on stderr as text or JSON (one object a line); RUST_LOG filters them
