@@ -353,8 +353,17 @@ fn engine_matches_the_reference_episode() {
                     .map(|k| ((i * 37 + k * 11) % cfg.vlm.vocab) as u32)
                     .collect();
                 let ids = (i % 3 != 2).then_some(ids.as_slice());
+                // Uneven calls (SPEC §5 `executed`): some come 3 or 13
+                // steps after the last instead of E = 8, so t_s and δ leave
+                // the multiples of V.
+                let executed = match i % 5 {
+                    2 => Some(3),
+                    4 => Some(13),
+                    _ => None,
+                };
                 let mut this = o.get();
                 this.prompt = ids;
+                this.executed = executed;
                 let got = ep.step_with_noise(&this, &o.noise).unwrap();
                 let want = reference
                     .step(&RefObservation {
@@ -363,6 +372,7 @@ fn engine_matches_the_reference_episode() {
                         state: &o.state,
                         noise: &o.noise,
                         prompt: ids,
+                        executed,
                     })
                     .unwrap();
                 let want_kind = match want.kind {

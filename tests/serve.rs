@@ -312,6 +312,13 @@ fn script(c: usize, calls: usize) -> Vec<Vec<u8>> {
             if i == 6 {
                 extra.push(("reset", Value::Bool(true)));
             }
+            // Uneven calls (`executed`, E = 5, V = 15): t 0, 5, 8, 17 — a
+            // fast call at δ = 8/15, then a slow one 17 − 0 ≥ 15 after.
+            match i {
+                2 => extra.push(("executed", Value::Int(3))),
+                3 => extra.push(("executed", Value::Int(9))),
+                _ => {}
+            }
             pack(&libero(&mut g, &prompt, extra))
         })
         .collect()
@@ -559,6 +566,8 @@ fn eight_clients_each_get_their_own_episode() {
             assert!(
                 want.iter().any(|g| g.kind == "fast") && want[6].new_episode && want[4].new_episode
             );
+            let ts: Vec<(u64, &str)> = want[..4].iter().map(|g| (g.t, g.kind.as_str())).collect();
+            assert_eq!(ts, [(0, "slow"), (5, "fast"), (8, "fast"), (17, "slow")]);
         }
         // Two episodes of one connection draw different noise: the calls
         // at the same t of its episodes 1 and 2 (same prompt text) differ.
@@ -726,6 +735,16 @@ fn bad_input_ends_only_its_connection() {
                     "over the 1048576-byte limit",
                 ),
                 ("text frame", Message::text("hello"), "got a text frame"),
+                (
+                    "executed 0",
+                    with("executed", Value::Int(0)),
+                    "`executed` must be an integer of at least 1",
+                ),
+                (
+                    "executed not an integer",
+                    with("executed", Value::Float(2.5)),
+                    "`executed` must be an integer of at least 1 (the actions of the previous chunk the robot executed), got 2.5",
+                ),
             ];
             for (what, msg, want) in cases {
                 eprintln!("{name}: {what}");

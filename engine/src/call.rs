@@ -75,6 +75,11 @@ pub struct Observation<'a> {
     /// take effect at the next slow call. π0.5 checkpoints trained with
     /// the discrete state input need new ids every call (SPEC §7).
     pub prompt: Option<&'a [u32]>,
+    /// Environment steps since the previous call (the actions of the
+    /// previous chunk the robot executed, at least 1); `None`: the engine's
+    /// `E`. The episode's `t` advances by it (SPEC §5: a call is slow when
+    /// `t − t_s ≥ V`); ignored on an episode's first call.
+    pub executed: Option<usize>,
 }
 
 impl<'a> Observation<'a> {
@@ -85,6 +90,7 @@ impl<'a> Observation<'a> {
             camera_available,
             state,
             prompt: None,
+            executed: None,
         }
     }
 
@@ -95,12 +101,19 @@ impl<'a> Observation<'a> {
             camera_available,
             state,
             prompt: None,
+            executed: None,
         }
     }
 
     /// This call's instruction ids.
     pub fn with_prompt(mut self, ids: &'a [u32]) -> Self {
         self.prompt = Some(ids);
+        self
+    }
+
+    /// Environment steps since the previous call (`None`: `E`).
+    pub fn with_executed(mut self, executed: Option<usize>) -> Self {
+        self.executed = executed;
         self
     }
 }
@@ -181,6 +194,11 @@ pub(crate) fn check_observation(cfg: &ModelConfig, obs: &Observation<'_>) -> Res
     }
     if !obs.camera_available.iter().any(|&c| c) {
         return Err(EngineError::Input("all cameras are unavailable".into()));
+    }
+    if obs.executed == Some(0) {
+        return Err(EngineError::Input(
+            "executed must be at least 1 (environment steps since the previous call)".into(),
+        ));
     }
     Ok(())
 }

@@ -36,6 +36,9 @@ pub struct Episode<'e> {
     /// The instruction's token ids, in every slow block.
     prompt: Vec<u32>,
     calls: usize,
+    /// The last call's `t` and the last slow call's (`t_s`), SPEC §5.
+    t: usize,
+    t_s: usize,
     rng: SplitMix64,
     siglip: Siglip,
     slow: SlowMemory,
@@ -111,6 +114,8 @@ impl<'e> Episode<'e> {
             options: o,
             prompt: prompt.to_vec(),
             calls: 0,
+            t: 0,
+            t_s: 0,
             rng: SplitMix64::new(o.seed),
             siglip,
             slow,
@@ -123,12 +128,18 @@ impl<'e> Episode<'e> {
         })
     }
 
-    /// The kind of the next call: slow where `t` is a multiple of `V` (or
-    /// the fast path is off), fast otherwise.
-    fn next_kind(&self) -> CallKind {
-        match self.options.is_slow(self.t()) {
-            true => CallKind::Slow,
-            false => CallKind::Fast,
+    /// The next call's `t` (0 for the first, else the last call's plus
+    /// `executed`, default `E`) and kind: slow for the episode's first call,
+    /// where `t − t_s ≥ V` or the fast path is off; fast otherwise (SPEC §5;
+    /// with every `executed = E`, slow where `t` is a multiple of `V`).
+    fn next_call(&self, executed: Option<usize>) -> (usize, CallKind) {
+        if self.calls == 0 {
+            return (0, CallKind::Slow);
+        }
+        let t = self.t + executed.unwrap_or(self.options.e);
+        match !self.options.fast_path || t - self.t_s >= self.options.v {
+            true => (t, CallKind::Slow),
+            false => (t, CallKind::Fast),
         }
     }
 
@@ -138,13 +149,15 @@ impl<'e> Episode<'e> {
         self.slow.blocks.clear();
         self.fast.blocks.clear();
         self.calls = 0;
+        (self.t, self.t_s) = (0, 0);
         self.views = Default::default();
         self.rng = SplitMix64::new(self.options.seed);
     }
 
-    /// Environment step of the next call.
+    /// Environment step of the next call, if it comes `E` steps after the
+    /// last (a call's `executed` moves it).
     pub fn t(&self) -> usize {
-        self.calls * self.options.e
+        self.next_call(None).0
     }
 
     /// The last call's read views as (block age, slot), ages counted after
@@ -268,9 +281,9 @@ impl<'e> Episode<'e> {
             Images::Model(images) => self.siglip.set_images(model, images)?,
             Images::Frames(frames) => self.siglip.set_frames(model, frames)?,
         }
-        let (t, o) = (self.t(), &self.options);
+        let ((t, kind), o) = (self.next_call(obs.executed), &self.options);
         let cams = obs.camera_available;
-        Ok(match self.next_kind() {
+        Ok(match kind {
             CallKind::Slow => {
                 let prompt = obs.prompt.unwrap_or(&self.prompt);
                 Prepared::Slow(
@@ -281,6 +294,7 @@ impl<'e> Episode<'e> {
             CallKind::Fast => {
                 let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
                 let (slow, fast) = (&self.slow, &self.fast);
+                let t = (t, self.t_s);
                 Prepared::Fast(pass.prepare(model, o, slow, fast, t, cams, noise, obs.state)?)
             }
         })
@@ -358,6 +372,10 @@ impl<'e> Episode<'e> {
             ids.clone_into(&mut self.prompt);
         }
         self.calls += 1;
+        self.t = t;
+        if kind == CallKind::Slow {
+            self.t_s = t;
+        }
         if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
             return Err(EngineError::Numerics(format!(
                 "the {kind:?} call at t = {t} produced a non-finite action ({} at index {i})",

@@ -128,7 +128,7 @@ impl FastPass {
         o: &Resolved,
         slow: &SlowMemory,
         fast: &FastMemory,
-        t: usize,
+        (t, t_s): (usize, usize),
         camera_available: &[bool],
         noise: &[f32],
         state: &[f32],
@@ -137,7 +137,8 @@ impl FastPass {
         // The anchor K_c(t_s): the newest slow block, stored complete at t_s.
         let anchor = slow.blocks.newest().ok_or_else(no_anchor)?;
         let (history, slot) = fast.blocks.next_slot();
-        let (_, delta) = o.anchor(t);
+        // δ = (t − t_s)/V, t_s the anchor's step (SPEC §5).
+        let delta = ((t - t_s) as f64 / o.v as f64) as f32;
         let valid = slow.blocks.valid(anchor).to_vec();
         self.adapter
             .set_inputs(model, (anchor, slot), delta, camera_available, &valid)?;

@@ -407,10 +407,11 @@ fn read_error(e: tokio_tungstenite::tungstenite::Error, limit: usize) -> End {
 /// pool, step on the engine's thread, the robot's actions here.
 async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<Reply, ServeError> {
     let (robot, cfg) = (app.robot.clone(), app.cfg.clone());
-    let (reset, noise, call) = tokio::task::spawn_blocking(move || {
-        let req = protocol::decode_request(&bytes, cfg.action_horizon, cfg.action_dim)?;
+    let (req, call) = tokio::task::spawn_blocking(move || {
+        let mut req = protocol::decode_request(&bytes, cfg.action_horizon, cfg.action_dim)?;
         let call = robot.prepare(&req.obs)?;
-        Ok::<_, ServeError>((req.reset, req.noise, call))
+        req.obs = crate::engine::Value::Nil;
+        Ok::<_, ServeError>((req, call))
     })
     .await
     .map_err(|e| ServeError::Engine(format!("preparing the call failed: {e}")))??;
@@ -424,8 +425,9 @@ async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<Reply, ServeError> {
     let job = worker::Job {
         conn: id,
         call,
-        reset,
-        noise,
+        reset: req.reset,
+        noise: req.noise,
+        executed: req.executed,
         reply: tx,
         _permit: permit,
         queued: Instant::now(),

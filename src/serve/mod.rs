@@ -565,7 +565,7 @@ pub fn offline(
             noise.next_episode();
         }
         let (ep, _) = episode.as_mut().expect("started above");
-        let obs = call.observation();
+        let obs = call.observation().with_executed(req.executed);
         let x = match req.noise {
             Some(x) => x,
             None => noise.draw(cfg.action_horizon * cfg.action_dim),

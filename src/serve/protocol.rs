@@ -51,17 +51,20 @@ fn bad(m: impl Into<String>) -> ServeError {
     ServeError::Protocol(m.into())
 }
 
-/// One client message: the observation for the policy and d2vla's two
+/// One client message: the observation for the policy and d2vla's
 /// extensions, taken out of it.
 #[derive(Clone, Debug)]
 pub struct Request {
-    /// The observation map without `reset` and `noise`.
+    /// The observation map without `reset`, `noise` and `executed`.
     pub obs: Value,
     /// `"reset": true`: this call starts a new episode.
     pub reset: bool,
     /// `"noise"` `[H, D]`: the flow's `X₀` for this call instead of the
     /// episode's generator.
     pub noise: Option<Vec<f32>>,
+    /// `"executed"`: environment steps since the previous call (the
+    /// previous chunk's actions the robot executed; default `E`).
+    pub executed: Option<usize>,
 }
 
 /// A message → [`Request`]; `horizon` × `dim` is the noise's shape.
@@ -87,7 +90,26 @@ pub fn decode_request(bytes: &[u8], horizon: usize, dim: usize) -> Result<Reques
         None => None,
         Some(v) => Some(noise(&v, horizon, dim)?),
     };
-    Ok(Request { obs, reset, noise })
+    let executed = match map.remove("executed") {
+        None => None,
+        Some(Value::Int(k)) if k >= 1 => Some(k as usize),
+        Some(other) => {
+            let got = match other {
+                Value::Int(k) => k.to_string(),
+                Value::Float(f) => f.to_string(),
+                v => v.kind().to_string(),
+            };
+            return Err(ServeError::Input(format!(
+                "observation key `executed` must be an integer of at least 1 (the actions of the previous chunk the robot executed), got {got}"
+            )));
+        }
+    };
+    Ok(Request {
+        obs,
+        reset,
+        noise,
+        executed,
+    })
 }
 
 /// `"noise"`: a float array `[H, D]` of finite values, as f32.

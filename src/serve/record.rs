@@ -5,7 +5,7 @@
 //!
 //! A file holds every call's inputs as the engine stepped them: the
 //! prompt ids, the normalized state, the camera frames as received, the
-//! camera flags and the noise, with the engine options under
+//! camera flags, the noise and `executed`, with the engine options under
 //! `d2vla.options`, and beside them in the header metadata the policy
 //! preset (`d2vla.policy`), the norm stats used (`d2vla.norm_stats`, the
 //! JSON file's text), the prompt text and where the episode came from
@@ -34,11 +34,12 @@ pub(crate) struct EpisodeRecord {
 
 impl EpisodeRecord {
     /// Appends a stepped call (its inputs and the noise it ran with).
-    pub fn push(&mut self, call: &RobotCall, noise: &[f32]) {
+    pub fn push(&mut self, call: &RobotCall, executed: Option<usize>, noise: &[f32]) {
         if self.broken.is_some() {
             return;
         }
-        if let Err(e) = self.file.push(&call.observation(), noise) {
+        let obs = call.observation().with_executed(executed);
+        if let Err(e) = self.file.push(&obs, noise) {
             warn!(file = %self.name, error = %e, "not recording the rest of this episode");
             self.broken = Some(e.to_string());
         }

@@ -93,6 +93,8 @@ pub(crate) struct Job {
     pub call: RobotCall,
     pub reset: bool,
     pub noise: Option<Vec<f32>>,
+    /// Environment steps since the previous call (`None`: `E`).
+    pub executed: Option<usize>,
     pub reply: oneshot::Sender<Result<Done, ServeError>>,
     /// Held while the call is queued or running (the queued-calls bound).
     pub _permit: OwnedSemaphorePermit,
@@ -238,7 +240,10 @@ fn step<'e>(engine: &'e Engine, run: &Run, slots: &mut HashMap<u64, Slot<'e>>, a
     let batch = jobs.len();
     let stepped = Instant::now();
     let result = {
-        let obs: Vec<Observation<'_>> = jobs.iter().map(|j| j.call.observation()).collect();
+        let obs: Vec<Observation<'_>> = jobs
+            .iter()
+            .map(|j| j.call.observation().with_executed(j.executed))
+            .collect();
         let noise: Vec<Option<&[f32]>> = jobs.iter().map(|j| j.noise.as_deref()).collect();
         let mut eps: Vec<&mut Episode<'e>> = taken.iter_mut().map(|s| &mut s.episode).collect();
         engine.step_batch_with_noise(&mut eps, &obs, &noise)
@@ -252,7 +257,7 @@ fn step<'e>(engine: &'e Engine, run: &Run, slots: &mut HashMap<u64, Slot<'e>>, a
             .iter()
             .zip(taken.iter_mut())
             .map(|(j, s)| {
-                let obs = j.call.observation();
+                let obs = j.call.observation().with_executed(j.executed);
                 let r = match &j.noise {
                     Some(x) => s.episode.step_with_noise(&obs, x),
                     None => s.episode.step(&obs),
@@ -277,7 +282,7 @@ fn step<'e>(engine: &'e Engine, run: &Run, slots: &mut HashMap<u64, Slot<'e>>, a
     {
         let conn = job.conn;
         if let (Ok(_), Some(rec), Some(x)) = (&result, &mut slot.record, &job.noise) {
-            rec.push(&job.call, x);
+            rec.push(&job.call, job.executed, x);
         }
         let queue_ms = stepped.duration_since(job.queued).as_secs_f64() * 1e3;
         let reply = result.and_then(|chunk| {

@@ -267,6 +267,17 @@ def run_libero(tmp, ckpt):
         print(f"{policy}: kinds {[r['d2vla']['kind'] for r in replies]}, t {[r['d2vla']['t'] for r in replies]}",
               flush=True)
 
+        # `executed`: the robot ran 2 actions of the last chunk, not E = 5.
+        uneven = client.infer({**observations[6], "executed": 2})
+        check(uneven["d2vla"]["t"] == replies[6]["d2vla"]["t"] + 2,
+              f"{policy}: executed 2 moves t by 2: {uneven['d2vla']['t']}")
+        try:
+            websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port, api_key=KEY).infer(
+                {**observations[0], "executed": 0})
+            check(False, f"{policy}: executed 0 was answered")
+        except RuntimeError as e:
+            check("`executed`" in str(e), f"{policy}: executed 0 is an error naming the key: {e}")
+
         # Seeds: the same inputs as the first call of two new episodes draw
         # different noise.
         again = [client.infer({**observations[0], "reset": True}) for _ in range(2)]

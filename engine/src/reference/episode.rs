@@ -75,6 +75,8 @@ pub struct RefObservation<'a> {
     /// This call's instruction ids; `None` keeps the current ones. A fast
     /// call encodes no instruction: its ids take effect at the next slow call.
     pub prompt: Option<&'a [u32]>,
+    /// Environment steps since the previous call (`None`: `E`; SPEC §5).
+    pub executed: Option<usize>,
 }
 
 /// What one call did.
@@ -166,6 +168,9 @@ pub struct RefEpisode<'a> {
     slow: Memory,
     fast: Memory,
     calls: usize,
+    /// The last call's `t` and the last slow call's.
+    t: usize,
+    t_s: usize,
 }
 
 impl<'a> RefEpisode<'a> {
@@ -207,12 +212,22 @@ impl<'a> RefEpisode<'a> {
             view_s,
             view_f,
             calls: 0,
+            t: 0,
+            t_s: 0,
         })
     }
 
-    /// The environment step of the next call: `E · (calls so far)`.
+    /// The environment step of the next call if it comes `E` steps after
+    /// the last (0 for the first).
     pub fn t(&self) -> usize {
-        self.opts.e * self.calls
+        self.next_t(None)
+    }
+
+    fn next_t(&self, executed: Option<usize>) -> usize {
+        match self.calls {
+            0 => 0,
+            _ => self.t + executed.unwrap_or(self.opts.e),
+        }
     }
 
     /// The options as this episode runs them.
@@ -220,18 +235,27 @@ impl<'a> RefEpisode<'a> {
         &self.opts
     }
 
-    /// The call at `t = E · (number of calls so far)`: slow where `t` is a
-    /// multiple of `V` (or the fast path is off), fast otherwise. A call that
-    /// fails changes nothing.
+    /// The call at `t` = the last call's plus `executed` (default `E`; 0 for
+    /// the first): slow for the first, where `t − t_s ≥ V` or the fast path
+    /// is off, fast otherwise (with every `executed = E`: slow where `t` is a
+    /// multiple of `V`). A call that fails changes nothing.
     pub fn step(&mut self, obs: &RefObservation<'_>) -> Result<RefStep> {
         self.check(obs)?;
-        let t = self.t();
-        let step = if self.opts.is_slow(t) {
+        if obs.executed == Some(0) {
+            return Err(EngineError::Input("executed must be at least 1".into()));
+        }
+        let t = self.next_t(obs.executed);
+        let slow = self.calls == 0 || !self.opts.fast_path || t - self.t_s >= self.opts.v;
+        let step = if slow {
             self.slow_call(t, obs)?
         } else {
             self.fast_call(t, obs)?
         };
         self.calls += 1;
+        self.t = t;
+        if slow {
+            self.t_s = t;
+        }
         if let Some(ids) = obs.prompt {
             self.prompt = ids.to_vec();
         }
@@ -361,7 +385,7 @@ impl<'a> RefEpisode<'a> {
         let cfg = m.config();
         let (layers, positions) = (cfg.vlm.depth, cfg.block_len());
         let rho = self.opts.rho;
-        let (_, delta) = self.opts.anchor(t);
+        let delta = ((t - self.t_s) as f64 / self.opts.v as f64) as f32;
         // The anchor K_c(t_s): the newest slow block, stored complete at t_s.
         let anchor = self
             .slow
@@ -538,6 +562,7 @@ mod tests {
                 state: &self.state,
                 noise: &self.noise,
                 prompt: None,
+                executed: None,
             }
         }
     }

@@ -8,7 +8,9 @@
 //! ids at every call) or `[calls, S]` (each call's, −1 after the last),
 //! `state` f32 `[calls, D]`, `images` f32 `[calls, C, 3, side, side]` — or
 //! `images_u8` u8 `[calls, C, h, w, 3]`, camera frames the engine resizes —,
-//! `camera_available` u8 `[calls, C]`, `noise` f32 `[calls, H, D]`.
+//! `camera_available` u8 `[calls, C]`, `noise` f32 `[calls, H, D]`, and
+//! optionally `executed` i32 `[calls]` (environment steps since the previous
+//! call, at least 1; default `E`; ignored on the first call).
 //!
 //! Output ([`ReplayOutput`]): `actions` f32 `[calls, H, D]` (model space),
 //! `kind` u8 `[calls]` (0 slow, 1 fast), `t` i32 `[calls]`; with a trace, each
@@ -53,6 +55,9 @@ pub struct EpisodeFile {
     pub images: EpisodeImages,
     pub camera_available: Vec<bool>,
     pub noise: Vec<f32>,
+    /// `executed` `[calls]` (SPEC §5): each call's steps since the
+    /// previous; `None` (no tensor): `E` at every call.
+    pub executed: Option<Vec<usize>>,
     pub calls: usize,
     pub cameras: usize,
     pub horizon: usize,
@@ -188,6 +193,7 @@ impl EpisodeFile {
             },
             camera_available: Vec::new(),
             noise: Vec::new(),
+            executed: None,
             calls: 0,
             cameras: cfg.cameras,
             horizon: cfg.action_horizon,
@@ -293,12 +299,25 @@ impl EpisodeFile {
             let last = ids.last().cloned().unwrap_or_default();
             ids.push(last);
         }
+        self.push_executed(obs.executed);
         self.camera_available
             .extend_from_slice(obs.camera_available);
         self.state.extend_from_slice(obs.state);
         self.noise.extend_from_slice(noise);
         self.calls += 1;
         Ok(())
+    }
+
+    /// The call's `executed`: the file keeps one per call once a call
+    /// brings one (the calls before ran at `E`).
+    fn push_executed(&mut self, executed: Option<usize>) {
+        let e = self.options.e.unwrap_or(self.horizon);
+        if let (None, Some(_)) = (&self.executed, executed) {
+            self.executed = Some(vec![e; self.calls]);
+        }
+        if let Some(all) = &mut self.executed {
+            all.push(executed.unwrap_or(e));
+        }
     }
 
     /// Call `i`'s observation.
@@ -325,6 +344,7 @@ impl EpisodeFile {
             camera_available: &self.camera_available[i * self.cameras..(i + 1) * self.cameras],
             state: &self.state[i * self.dim..(i + 1) * self.dim],
             prompt: self.prompts.of_call(i),
+            executed: self.executed.as_ref().map(|e| e[i]),
         }
     }
 
@@ -490,7 +510,7 @@ impl EpisodeFile {
                 data.clone(),
             ),
         };
-        let tensors = vec![
+        let mut tensors = vec![
             (
                 "prompt_tokens",
                 Dtype::I32,
@@ -512,6 +532,16 @@ impl EpisodeFile {
                 f32_bytes(&self.noise),
             ),
         ];
+        if let Some(executed) = &self.executed {
+            if executed.len() != c || executed.iter().any(|&k| k == 0 || k > i32::MAX as usize) {
+                return Err(EngineError::Input(format!(
+                    "executed holds {} values for {c} calls; each must be at least 1",
+                    executed.len()
+                )));
+            }
+            let values: Vec<i32> = executed.iter().map(|&k| k as i32).collect();
+            tensors.push(("executed", Dtype::I32, vec![c], i32_bytes(&values)));
+        }
         serialize(
             &tensors,
             HashMap::from([(OPTIONS_KEY.to_string(), self.options.to_json())]),
@@ -570,6 +600,45 @@ mod tests {
             .to_string();
         assert!(e.contains("images") && e.contains("224"), "{e}");
         assert_eq!(back.observation(1).camera_available, &[true, false, true]);
+    }
+
+    #[test]
+    fn executed_round_trips_and_is_at_least_one() {
+        let cfg = ModelConfig::tiny();
+        let mut f = small();
+        assert!(!f.to_bytes().unwrap().windows(8).any(|w| w == b"executed"));
+        let img = vec![0.25f32; cfg.cameras * 3 * 56 * 56];
+        let state = vec![0.0; cfg.action_dim];
+        let noise = vec![0.5f32; cfg.action_horizon * cfg.action_dim];
+        let obs = Observation::new(&img, &[true, true, true], &state).with_executed(Some(3));
+        f.push(&obs, &noise).unwrap();
+        // The calls before ran at E (the tiny model's H = 8 by default).
+        assert_eq!(f.executed, Some(vec![8, 8, 8, 3]));
+        let back = EpisodeFile::from_bytes(&f.to_bytes().unwrap(), "x").unwrap();
+        assert_eq!(back.executed, f.executed);
+        assert_eq!(back.observation(3).executed, Some(3));
+        f.executed = Some(vec![8, 0, 8, 3]);
+        assert!(f.to_bytes().is_err());
+        let mut bytes = EpisodeFile {
+            executed: Some(vec![8, 8, 8, 3]),
+            ..f
+        }
+        .to_bytes()
+        .unwrap();
+        // The last value, 3, as 0 in the file: refused, naming the tensor.
+        let data: Vec<u8> = [8i32, 8, 8, 3]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        let at = bytes.windows(16).position(|w| w == data).unwrap() + 12;
+        bytes[at..at + 4].copy_from_slice(&0i32.to_le_bytes());
+        let e = EpisodeFile::from_bytes(&bytes, "x")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("tensor executed") && e.contains("at least 1"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -82,6 +82,14 @@ impl EpisodeFile {
 
         let (prompts, slots) = read_prompts(path, &prompt_t, calls)?;
         let camera_available = read_cameras(path, &cams_t, calls, cameras)?;
+        let executed = match st.tensor("executed") {
+            Ok(_) => Some(read_executed(
+                path,
+                &r.get("executed", &[Dtype::I32], "calls")?,
+                calls,
+            )?),
+            Err(_) => None,
+        };
         Ok(EpisodeFile {
             options,
             prompts,
@@ -89,6 +97,7 @@ impl EpisodeFile {
             images,
             camera_available,
             noise: finite_f32(path, "noise", &noise_t, "call, h, d")?,
+            executed,
             calls,
             cameras,
             horizon,
@@ -163,6 +172,34 @@ fn read_images(path: &str, images_t: &TensorView<'_>, u8_images: bool) -> Result
             data: finite_f32(path, "images", images_t, "call, camera, channel, y, x")?,
         }
     })
+}
+
+/// `executed` i32 `[calls]`: at least 1 each (SPEC §5).
+fn read_executed(path: &str, t: &TensorView<'_>, calls: usize) -> Result<Vec<usize>> {
+    if t.shape() != [calls] {
+        return Err(tensor_err(
+            path,
+            "executed",
+            format!(
+                "shape {}, expected [{calls}] (calls as in state)",
+                shape_str(t.shape())
+            ),
+        ));
+    }
+    t.data()
+        .chunks_exact(4)
+        .enumerate()
+        .map(|(i, b)| {
+            let k = i32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            usize::try_from(k).ok().filter(|&k| k >= 1).ok_or_else(|| {
+                tensor_err(
+                    path,
+                    "executed",
+                    format!("call {i}: {k} environment steps; each call's must be at least 1"),
+                )
+            })
+        })
+        .collect()
 }
 
 /// `camera_available`: 0 or 1 each, at least one camera in every call.
