@@ -235,7 +235,12 @@ fn listen(mut config: ServeConfig, args: &Args) -> Res<()> {
         "d2vla serve: ws://{} (loading; GET /healthz answers 200 when ready)",
         server.addr()
     );
-    let loaded = server.ready()?;
+    let loaded = match server.ready() {
+        Ok(l) => l,
+        // A signal while loading: no call was served, nothing to write.
+        Err(d2vla::serve::ServeError::Stopped) => std::process::exit(0),
+        Err(e) => return Err(e.into()),
+    };
     println!(
         "d2vla serve: ws://{} ready on {}: {} (seed {}, loaded in {:.1} s)",
         server.addr(),

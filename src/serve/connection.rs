@@ -324,7 +324,7 @@ async fn session(app: &App, ws: &mut Ws, id: u64, tally: &mut Tally) -> End {
             _ = stopping.wait_for(|s| *s) => return End::Stopped,
         };
         let infer_start = Instant::now();
-        let reply = match call(app, id, bytes).await {
+        let (reply, prepare_ms) = match call(app, id, bytes).await {
             Ok(r) => r,
             Err(e) => return End::Refused(e),
         };
@@ -337,6 +337,7 @@ async fn session(app: &App, ws: &mut Ws, id: u64, tally: &mut Tally) -> End {
             kind = reply.info.kind,
             t = reply.info.t,
             batch = reply.info.batch,
+            prepare_ms,
             queue_ms = reply.queue_ms,
             infer_ms = reply.policy_ms,
             server_ms,
@@ -404,9 +405,11 @@ fn read_error(e: tokio_tungstenite::tungstenite::Error, limit: usize) -> End {
 }
 
 /// One call through the shared pieces: decode and prepare on the blocking
-/// pool, step on the engine's thread, the robot's actions here.
-async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<Reply, ServeError> {
+/// pool, step on the engine's thread, the robot's actions here. With the
+/// reply, the milliseconds decoding and preparing took.
+async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<(Reply, f64), ServeError> {
     let (robot, cfg) = (app.robot.clone(), app.cfg.clone());
+    let started = Instant::now();
     let (req, call) = tokio::task::spawn_blocking(move || {
         let mut req = protocol::decode_request(&bytes, cfg.action_horizon, cfg.action_dim)?;
         let call = robot.prepare(&req.obs)?;
@@ -415,6 +418,7 @@ async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<Reply, ServeError> {
     })
     .await
     .map_err(|e| ServeError::Engine(format!("preparing the call failed: {e}")))??;
+    let prepare_ms = started.elapsed().as_secs_f64() * 1e3;
     let permit = app.queue.clone().try_acquire_owned().map_err(|_| {
         ServeError::Limit(format!(
             "the server has {} calls queued for the GPU (--max-queued-calls); try again later",
@@ -437,7 +441,7 @@ async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<Reply, ServeError> {
         .send(worker::Msg::Call(Box::new(job)))
         .map_err(|_| gone())?;
     let done = rx.await.map_err(|_| gone())??;
-    finish(&app.robot, done, id)
+    Ok((finish(&app.robot, done, id)?, prepare_ms))
 }
 
 /// The engine's chunk → the reply (robot units).

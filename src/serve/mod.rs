@@ -75,6 +75,9 @@ pub enum ServeError {
     /// The server could not start (files, options, the address).
     #[error("{0}")]
     Start(String),
+    /// The server was stopped (a signal) before the engine was ready.
+    #[error("stopped while loading")]
+    Stopped,
 }
 
 impl From<EngineError> for ServeError {
@@ -233,6 +236,7 @@ struct App {
 pub struct Server {
     addr: SocketAddr,
     phase: watch::Receiver<Phase>,
+    stopping: watch::Receiver<bool>,
     handle: tokio::runtime::Handle,
     stop: Option<oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -280,7 +284,7 @@ impl Server {
             robot,
             cfg,
             phase: phase.clone(),
-            stopping,
+            stopping: stopping.clone(),
             worker: tx,
             api_key: config.api_key.clone(),
             connections: Arc::new(Semaphore::new(limits.max_connections)),
@@ -307,6 +311,7 @@ impl Server {
         Ok(Server {
             addr,
             phase,
+            stopping,
             handle,
             stop: Some(stop_tx),
             thread: Some(thread),
@@ -314,9 +319,10 @@ impl Server {
         })
     }
 
-    /// Waits until the engine is loaded (or failed to load).
+    /// Waits until the engine is loaded (or failed to load, or the server
+    /// was stopped first: [`ServeError::Stopped`]).
     pub fn ready(&self) -> Result<Loaded, ServeError> {
-        let mut phase = self.phase.clone();
+        let (mut phase, mut stopping) = (self.phase.clone(), self.stopping.clone());
         self.handle.block_on(async {
             loop {
                 match &*phase.borrow_and_update() {
@@ -324,10 +330,13 @@ impl Server {
                     Phase::Failed(e) => return Err(ServeError::Start(e.clone())),
                     Phase::Loading { .. } => {}
                 }
-                if phase.changed().await.is_err() {
-                    return Err(ServeError::Start(
-                        "the engine thread stopped while loading".into(),
-                    ));
+                tokio::select! {
+                    changed = phase.changed() => if changed.is_err() {
+                        return Err(ServeError::Start(
+                            "the engine thread stopped while loading".into(),
+                        ));
+                    },
+                    _ = stopping.wait_for(|s| *s) => return Err(ServeError::Stopped),
                 }
             }
         })

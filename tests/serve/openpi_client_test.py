@@ -391,9 +391,21 @@ def run_droid(tmp, ckpt):
     check(len(lines) > 0 and all(line.startswith("{") for line in d2vla_lines), f"{policy}: the log lines are JSON")
     check("connection opened" in messages, f"{policy}: JSON log: connection opened")
     calls = [line["fields"] for line in lines if line.get("fields", {}).get("message") == "call"]
-    check(len(calls) == len(observations) and all({"kind", "t", "queue_ms", "infer_ms"} <= set(c) for c in calls),
+    check(len(calls) == len(observations) and all({"kind", "t", "prepare_ms", "queue_ms", "infer_ms"} <= set(c) for c in calls),
           f"{policy}: RUST_LOG=debug logs every call with its kind, t and times ({len(calls)} lines)")
     compare_offline(policy, replies, offline(tmp, ckpt, policy, observations))
+
+
+def stop_while_loading(tmp, ckpt):
+    """SIGTERM before the engine is ready: exit 0 at once, not after the load."""
+    server = Server(tmp, "early-stop", ckpt, "libero")
+    try:
+        time.sleep(0.7)  # the signal handlers are set up just after the bind
+        rc, took = server.stop()
+        print(f"stop while loading: exit {rc} in {took:.2f} s", flush=True)
+        check(rc == 0 and took < 5, f"SIGTERM while loading exits 0 at once (exit {rc}, {took:.1f} s)")
+    finally:
+        server.kill()
 
 
 def main():
@@ -401,6 +413,7 @@ def main():
         tmp = pathlib.Path(d)
         ckpt = tmp / "tiny.safetensors"
         subprocess.run([BIN, "init", "--preset", "tiny", "--out", str(ckpt)], check=True, capture_output=True)
+        stop_while_loading(tmp, ckpt)
         t = time.time()
         run_libero(tmp, ckpt)
         print(f"libero: {time.time() - t:.1f} s", flush=True)
