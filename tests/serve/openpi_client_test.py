@@ -22,8 +22,9 @@ What an operator runs it by, shown through the same client:
   words, and the server serves on;
 - `--record`: SIGTERM stops the server with exit 0 after writing the open
   episodes, and `d2vla replay` of a record gives the served model and robot
-  actions bit for bit; an unwritable record folder is a warning and the
-  server serves on.
+  actions bit for bit; a full disk (a 64 KiB tmpfs, where one can be
+  mounted) and an unwritable record folder are warnings and the server
+  serves on; SIGTERM while loading exits 0 at once.
 
 Run by tests/serve/run_client_test.sh (D2VLA_BIN: the d2vla binary).
 """
@@ -350,9 +351,16 @@ def run_libero(tmp, ckpt):
               f"{policy}: the record names its policy and norm stats")
 
     # A restarted server with the same seed answers the same client bit for
-    # bit; an unwritable record folder is a warning and serving goes on.
+    # bit; a full disk (a 64 KiB tmpfs, where this may mount one) is a
+    # warning and serving goes on.
+    full = tmp / "full"
+    full.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(full)],
+                             capture_output=True).returncode == 0
+    if not mounted:
+        print(f"{policy}: full disk: cannot mount a tmpfs here; the folder is unwritable instead", flush=True)
     server = Server(tmp, "libero-again", ckpt, policy, [
-        "--seed", str(SEED), "--record", "/dev/null/records"])
+        "--seed", str(SEED), "--record", str(full) if mounted else "/dev/null/records"])
     try:
         client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port)
         server.wait_ready()
@@ -364,15 +372,19 @@ def run_libero(tmp, ckpt):
         check(rc == 0, f"{policy}: SIGTERM exits 0 (got {rc})")
     finally:
         server.kill()
+        if mounted:
+            subprocess.run(["umount", str(full)], capture_output=True)
     logs = server.logs()
-    check("record folder cannot be written" in logs and "cannot write the episode record" in logs,
-          f"{policy}: an unwritable record folder is a warning")
+    full_disk = "No space left" in logs if mounted else "record folder cannot be written" in logs
+    check(full_disk and "cannot write the episode record" in logs,
+          f"{policy}: a full disk is a warning, and serving went on")
 
 
 def run_droid(tmp, ckpt):
     policy, dims = "droid", 8
     observations = script(droid_obs)
-    server = Server(tmp, "droid", ckpt, policy, ["--seed", str(SEED), "--log-format", "json"],
+    server = Server(tmp, "droid", ckpt, policy, ["--seed", str(SEED), "--log-format", "json",
+                                                 "--record", "/dev/null/records"],
                     env={"RUST_LOG": "d2vla=debug"})
     try:
         client = early_client(server, policy)
@@ -390,6 +402,8 @@ def run_droid(tmp, ckpt):
     d2vla_lines = [line for line in server.logs().splitlines() if "d2vla::" in line]
     check(len(lines) > 0 and all(line.startswith("{") for line in d2vla_lines), f"{policy}: the log lines are JSON")
     check("connection opened" in messages, f"{policy}: JSON log: connection opened")
+    check(any(m.startswith("the record folder cannot be written") for m in messages),
+          f"{policy}: an unwritable record folder is a warning, and serving goes on")
     calls = [line["fields"] for line in lines if line.get("fields", {}).get("message") == "call"]
     check(len(calls) == len(observations) and all({"kind", "t", "prepare_ms", "queue_ms", "infer_ms"} <= set(c) for c in calls),
           f"{policy}: RUST_LOG=debug logs every call with its kind, t and times ({len(calls)} lines)")
