@@ -298,6 +298,18 @@ impl Server {
             .build()
             .map_err(|e| ServeError::Start(format!("cannot start the async runtime: {e}")))?;
         let handle = runtime.handle().clone();
+        // Registered now, so a signal right after the bind is not lost.
+        let signals = signals.then(|| {
+            let _in = runtime.enter();
+            Signals::register()
+        });
+        let signals = match signals {
+            Some(None) => {
+                warn!("cannot listen for SIGTERM and Ctrl-C; stop the server some other way");
+                None
+            }
+            s => s.flatten(),
+        };
         let (stop_tx, stop_rx) = oneshot::channel::<()>();
         let thread = std::thread::Builder::new()
             .name("d2vla-serve".into())
@@ -471,7 +483,7 @@ async fn serve(
     app: Arc<App>,
     stop: oneshot::Receiver<()>,
     stopping: watch::Sender<bool>,
-    signals: bool,
+    signals: Option<Signals>,
 ) {
     let listener = match tokio::net::TcpListener::from_std(listener) {
         Ok(l) => l,
@@ -509,23 +521,53 @@ async fn serve(
     }
 }
 
-/// SIGTERM or Ctrl-C (never, without `enabled`).
-async fn signal(enabled: bool) -> &'static str {
-    if !enabled {
-        return std::future::pending().await;
+/// SIGTERM or Ctrl-C (never, without signals).
+async fn signal(signals: Option<Signals>) -> &'static str {
+    match signals {
+        Some(mut s) => s.recv().await,
+        None => std::future::pending().await,
     }
-    #[cfg(unix)]
-    {
+}
+
+/// SIGTERM and SIGINT (Ctrl-C), registered in the runtime's context.
+#[cfg(unix)]
+struct Signals {
+    term: tokio::signal::unix::Signal,
+    int: tokio::signal::unix::Signal,
+}
+
+#[cfg(unix)]
+impl Signals {
+    fn register() -> Option<Self> {
         use tokio::signal::unix::{signal, SignalKind};
-        if let Ok(mut term) = signal(SignalKind::terminate()) {
-            return tokio::select! {
-                _ = term.recv() => "SIGTERM",
-                _ = tokio::signal::ctrl_c() => "SIGINT",
-            };
+        Some(Signals {
+            term: signal(SignalKind::terminate()).ok()?,
+            int: signal(SignalKind::interrupt()).ok()?,
+        })
+    }
+
+    async fn recv(&mut self) -> &'static str {
+        tokio::select! {
+            _ = self.term.recv() => "SIGTERM",
+            _ = self.int.recv() => "SIGINT",
         }
     }
-    let _ = tokio::signal::ctrl_c().await;
-    "SIGINT"
+}
+
+/// Ctrl-C.
+#[cfg(not(unix))]
+struct Signals;
+
+#[cfg(not(unix))]
+impl Signals {
+    fn register() -> Option<Self> {
+        Some(Signals)
+    }
+
+    async fn recv(&mut self) -> &'static str {
+        let _ = tokio::signal::ctrl_c().await;
+        "Ctrl-C"
+    }
 }
 
 fn adapter_line(gpu: &Gpu) -> String {

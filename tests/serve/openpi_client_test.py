@@ -414,7 +414,7 @@ def stop_while_loading(tmp, ckpt):
     """SIGTERM before the engine is ready: exit 0 at once, not after the load."""
     server = Server(tmp, "early-stop", ckpt, "libero")
     try:
-        time.sleep(0.7)  # the signal handlers are set up just after the bind
+        # The signal handlers are set up before the port's line is printed.
         rc, took = server.stop()
         print(f"stop while loading: exit {rc} in {took:.2f} s", flush=True)
         check(rc == 0 and took < 5, f"SIGTERM while loading exits 0 at once (exit {rc}, {took:.1f} s)")
