@@ -115,9 +115,10 @@ const SEED: u64 = 11;
 /// The shared LIBERO server's default prompt.
 const DEFAULT_PROMPT: &str = "pick up the bowl";
 
-/// A folder of this process under the temp dir, emptied.
+/// A folder under cargo's target/tmp (one per name, emptied here: what a
+/// run leaves is replaced by the next run's).
 fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("d2vla-serve-{name}-{}", std::process::id()));
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("serve-{name}"));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -125,7 +126,7 @@ fn temp_dir(name: &str) -> PathBuf {
 
 /// Backend `name`'s shared LIBERO server's record folder.
 fn record_dir(name: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("d2vla-serve-records-{name}-{}", std::process::id()))
+    PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("serve-records-{name}"))
 }
 
 /// The shared LIBERO server's API key.
