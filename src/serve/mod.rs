@@ -4,13 +4,13 @@
 //!
 //! Shape: the address is bound first and an axum server on a tokio runtime
 //! answers at once (`GET /healthz` 503 while loading, 200 when ready); the
-//! engine loads on its worker thread ([`worker`]). Each connection's task
-//! ([`connection`]) waits for the engine, sends the metadata, decodes its
+//! engine loads on its worker thread (`worker.rs`). Each connection's task
+//! (`connection.rs`) waits for the engine, sends the metadata, decodes its
 //! messages and prepares its calls (policy transforms, prompt ids) on
 //! tokio's blocking pool, then hands them to the worker through a channel
 //! and awaits the reply. The worker owns the engine and every episode,
 //! draws each episode's noise from the run's seed, records episodes
-//! ([`record`]), and steps the calls waiting at the same moment in one
+//! (`record.rs`), and steps the calls waiting at the same moment in one
 //! submission, so the GPU never blocks the runtime and a slow client only
 //! ever waits for itself.
 //!
