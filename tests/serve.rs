@@ -5,10 +5,10 @@
 //! server's memory flat.
 //!
 //! Every test runs on each backend of `D2VLA_TEST_BACKENDS` (default
-//! `vulkan,gl`), one test at a time (each server has its own device). A
-//! server's engine compiles its pipelines when it starts (tens of seconds
-//! on a software adapter with Mesa's shader cache off), so per backend the
-//! tests share one LIBERO server (API key, 1 MiB messages, a seed, a
+//! `vulkan,gl`), one test at a time. Every server and engine of a backend
+//! loads on one device (`ServeConfig::device`), so each pipeline compiles
+//! once (tens of seconds for the first engine on a software adapter with
+//! Mesa's shader cache off); per backend the tests share one LIBERO server (API key, 1 MiB messages, a seed, a
 //! default prompt, a record folder) and one engine stepping their scripts
 //! alone and replaying the recorded episodes; only the bounds get a server
 //! of their own (which also shows readiness: the port bound before the
@@ -41,7 +41,9 @@ use d2vla::serve::{offline, protocol, Limits, ServeConfig, Server};
 type Ws =
     tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
-/// One test at a time: each starts servers with devices of their own.
+/// One test at a time: the servers and engines of a backend share one
+/// device, and wgpu's GL backend panics when a thread waits more than 6 s
+/// for its context (a pipeline's compile on llvmpipe can take that).
 fn turn() -> std::sync::MutexGuard<'static, ()> {
     static TURN: Mutex<()> = Mutex::new(());
     TURN.lock().unwrap_or_else(|p| p.into_inner())
@@ -86,6 +88,20 @@ fn checkpoint() -> PathBuf {
     .clone()
 }
 
+/// Backend `gpu`'s one device, shared by every server and engine of this
+/// test binary (`ServeConfig::device`): each pipeline compiles once.
+fn device(gpu: &GpuOptions) -> Gpu {
+    static MADE: Mutex<Vec<(String, Gpu)>> = Mutex::new(Vec::new());
+    let key = format!("{:?}", gpu.backends);
+    let mut made = MADE.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some((_, g)) = made.iter().find(|(k, _)| *k == key) {
+        return g.clone();
+    }
+    let g = Gpu::with_options(gpu).expect("an adapter on the backend");
+    made.push((key, g.clone()));
+    g
+}
+
 fn config(gpu: &GpuOptions, policy: PolicyPreset) -> ServeConfig {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let tokenizer = root.join("tests/fixtures/tokenizer/test.model");
@@ -100,6 +116,7 @@ fn config(gpu: &GpuOptions, policy: PolicyPreset) -> ServeConfig {
         execute: None,
         model_options: Default::default(),
         gpu: gpu.clone(),
+        device: Some(device(gpu)),
         addr: ([127, 0, 0, 1], 0).into(),
         api_key: None,
         limits: Limits::default(),

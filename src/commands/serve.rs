@@ -68,6 +68,7 @@ impl ServeArgs {
                 fuse_norms: None,
             },
             gpu: gpu_options(self.backend.as_deref())?,
+            device: None,
             addr: ([127, 0, 0, 1], 0).into(),
             api_key: None,
             limits: Limits::default(),

@@ -134,7 +134,12 @@ pub struct ServeConfig {
     /// the preset's default.
     pub execute: Option<usize>,
     pub model_options: ModelOptions,
+    /// The adapter to open, when `device` is `None`.
     pub gpu: GpuOptions,
+    /// A device the application already holds (`Gpu::from_device`): the
+    /// server's engine loads on it, and builds no pipeline that another
+    /// engine on it built. `None`: the server opens one from `gpu`.
+    pub device: Option<Gpu>,
     pub addr: SocketAddr,
     pub api_key: Option<String>,
     pub limits: Limits,
@@ -175,10 +180,14 @@ impl ServeConfig {
             .map_err(|e| start("--tokenizer", e))
     }
 
-    /// Opens the GPU and loads the engine (on the calling thread).
+    /// Opens the GPU (or takes `device`) and loads the engine (on the
+    /// calling thread).
     pub fn load_engine(&self) -> Result<(Gpu, Engine), ServeError> {
         let start = |e: String| ServeError::Start(e);
-        let gpu = Gpu::with_options(&self.gpu).map_err(|e| start(e.to_string()))?;
+        let gpu = match &self.device {
+            Some(gpu) => gpu.clone(),
+            None => Gpu::with_options(&self.gpu).map_err(|e| start(e.to_string()))?,
+        };
         let ckpt = Checkpoint::open(&self.checkpoint, self.checkpoint_preset.as_deref())
             .map_err(|e| start(e.to_string()))?;
         let options = self.engine_options();
