@@ -22,6 +22,7 @@ mod readout;
 pub mod reference;
 pub mod replay;
 pub mod robot;
+pub mod rtc;
 mod slow_pass;
 pub mod tokenizer;
 pub mod value;

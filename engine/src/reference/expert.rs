@@ -25,7 +25,7 @@ use crate::layout::EXPERT;
 
 impl RefModel<'_> {
     /// The adaRMS condition `c` `[W_e]` of flow time τ.
-    fn time_condition(&self, tau: f32) -> Result<Vec<f32>> {
+    pub(super) fn time_condition(&self, tau: f32) -> Result<Vec<f32>> {
         let we = self.cfg.expert.width;
         let emb = time::sinusoid_reference(&[tau], we, time::MIN_PERIOD, time::MAX_PERIOD)
             .map_err(|e| input_err(format!("time embedding: {e}")))?;

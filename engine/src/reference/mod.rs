@@ -46,13 +46,18 @@
 //!   its valid slots. Duplicate entries are not rejected (each is a key).
 
 mod adapter;
+pub mod backward;
 pub mod episode;
 mod expert;
+mod rtc;
 mod siglip;
+mod vjp;
 mod vlm;
 
 #[cfg(test)]
 mod tests;
+
+pub use vjp::ExpertTape;
 
 use d2vla_kernels::gemm::{self, RefEpilogue};
 use d2vla_kernels::norm;
