@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
+use crate::rtc::{RtcOptions, Schedule, DEFAULT_MAX_GUIDANCE};
 
 /// What the engine runs (SPEC §5).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -93,6 +94,42 @@ pub struct EngineOptions {
     pub steps: usize,
     #[serde(default)]
     pub seed: u64,
+    /// Real-time chunking's prefix-weight schedule (SPEC §10): `exp`,
+    /// `linear`, `ones` or `zeros`.
+    #[serde(
+        default,
+        skip_serializing_if = "is_default_schedule",
+        serialize_with = "ser_schedule",
+        deserialize_with = "de_schedule"
+    )]
+    pub rtc_schedule: Schedule,
+    /// Real-time chunking's β, the largest guidance weight (SPEC §10).
+    #[serde(
+        default = "default_max_guidance",
+        skip_serializing_if = "is_default_guidance"
+    )]
+    pub rtc_max_guidance: f64,
+}
+
+fn default_max_guidance() -> f64 {
+    DEFAULT_MAX_GUIDANCE
+}
+fn is_default_guidance(b: &f64) -> bool {
+    *b == DEFAULT_MAX_GUIDANCE
+}
+fn is_default_schedule(s: &Schedule) -> bool {
+    *s == Schedule::default()
+}
+fn ser_schedule<S: serde::Serializer>(
+    s: &Schedule,
+    ser: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    ser.serialize_str(s.name())
+}
+fn de_schedule<'de, D: serde::Deserializer<'de>>(de: D) -> std::result::Result<Schedule, D::Error> {
+    let name = String::deserialize(de)?;
+    Schedule::from_name(&name)
+        .map_err(|e| serde::de::Error::custom(e.to_string().trim_start_matches("input: ")))
 }
 
 fn default_n_slow() -> usize {
@@ -121,6 +158,8 @@ impl Default for EngineOptions {
             rho: default_rho(),
             steps: default_steps(),
             seed: 0,
+            rtc_schedule: Schedule::default(),
+            rtc_max_guidance: DEFAULT_MAX_GUIDANCE,
         }
     }
 }
@@ -139,6 +178,8 @@ pub struct Resolved {
     pub rho: f32,
     pub steps: usize,
     pub seed: u64,
+    /// Real-time chunking's schedule and β.
+    pub rtc: RtcOptions,
     /// Fast calls happen (the mode keeps the fast path and the model has an adapter).
     pub fast_path: bool,
     /// Selection runs (not single-frame).
@@ -183,6 +224,8 @@ impl EngineOptions {
         if !(self.rho.is_finite() && (0.0..=1.0).contains(&self.rho)) {
             return bad(format!("rho = {} must be in [0, 1]", self.rho));
         }
+        let rtc = RtcOptions::new(Some(self.rtc_schedule.name()), Some(self.rtc_max_guidance))
+            .map_err(|e| EngineError::Config(e.to_string().trim_start_matches("input: ").into()))?;
         let visual = cfg.cameras * cfg.tokens_per_camera();
         for (name, r, b) in [
             ("p", self.ratio.p, self.budget.p),
@@ -224,6 +267,7 @@ impl EngineOptions {
             rho: self.rho as f32,
             steps: self.steps,
             seed: self.seed,
+            rtc,
             fast_path,
             select,
         })

@@ -57,6 +57,7 @@ use super::{check_prompt, input_err, Condition, RefBlock, RefModel};
 use crate::error::{EngineError, Result};
 use crate::layout::HostWeights;
 use crate::options::{EngineOptions, Resolved};
+use crate::rtc::RtcPrefix;
 
 /// Which branch a call ran (SPEC §5): the engine's own type.
 pub use crate::call::CallKind;
@@ -224,12 +225,27 @@ impl<'a> RefEpisode<'a> {
     /// multiple of `V` (or the fast path is off), fast otherwise. A call that
     /// fails changes nothing.
     pub fn step(&mut self, obs: &RefObservation<'_>) -> Result<RefStep> {
+        self.step_guided(obs, None)
+    }
+
+    /// [`RefEpisode::step`] with a real-time chunking prefix (SPEC §10): the
+    /// call's solve is the guided one, with the episode's `rtc_schedule` and
+    /// `rtc_max_guidance`; `None` is the plain call.
+    pub fn step_guided(
+        &mut self,
+        obs: &RefObservation<'_>,
+        prefix: Option<RtcPrefix<'_>>,
+    ) -> Result<RefStep> {
         self.check(obs)?;
+        if let Some(p) = &prefix {
+            let cfg = self.model.config();
+            p.check(cfg.action_horizon, cfg.action_dim)?;
+        }
         let t = self.t();
         let step = if self.opts.is_slow(t) {
-            self.slow_call(t, obs)?
+            self.slow_call(t, obs, prefix.as_ref())?
         } else {
-            self.fast_call(t, obs)?
+            self.fast_call(t, obs, prefix.as_ref())?
         };
         self.calls += 1;
         if let Some(ids) = obs.prompt {
@@ -273,7 +289,12 @@ impl<'a> RefEpisode<'a> {
         Ok(())
     }
 
-    fn slow_call(&mut self, t: usize, obs: &RefObservation<'_>) -> Result<RefStep> {
+    fn slow_call(
+        &mut self,
+        t: usize,
+        obs: &RefObservation<'_>,
+        prefix: Option<&RtcPrefix<'_>>,
+    ) -> Result<RefStep> {
         let m = &self.model;
         let cfg = m.config();
         let (layers, positions) = (cfg.vlm.depth, cfg.block_len());
@@ -322,10 +343,7 @@ impl<'a> RefEpisode<'a> {
             blocks: &self.slow.blocks[evict..],
             view: &view_s,
         };
-        let solved = match self
-            .model
-            .solve(obs.noise, obs.state, &cond, self.opts.steps)
-        {
+        let solved = match solve(&self.model, &self.opts, obs, &cond, prefix) {
             Ok(s) => s,
             Err(e) => {
                 self.slow.blocks.pop();
@@ -356,7 +374,12 @@ impl<'a> RefEpisode<'a> {
         })
     }
 
-    fn fast_call(&mut self, t: usize, obs: &RefObservation<'_>) -> Result<RefStep> {
+    fn fast_call(
+        &mut self,
+        t: usize,
+        obs: &RefObservation<'_>,
+        prefix: Option<&RtcPrefix<'_>>,
+    ) -> Result<RefStep> {
         let m = &self.model;
         let cfg = m.config();
         let (layers, positions) = (cfg.vlm.depth, cfg.block_len());
@@ -391,10 +414,7 @@ impl<'a> RefEpisode<'a> {
             blocks: &self.fast.blocks[evict..],
             view: &view_f,
         };
-        let solved = match self
-            .model
-            .solve(obs.noise, obs.state, &cond, self.opts.steps)
-        {
+        let solved = match solve(&self.model, &self.opts, obs, &cond, prefix) {
             Ok(s) => s,
             Err(e) => {
                 self.fast.blocks.pop();
@@ -423,6 +443,20 @@ impl<'a> RefEpisode<'a> {
 /// as ring slots `0, 1, …` (oldest first): the first `n_hist` are history,
 /// the next (when the spec has a current block) the current one. Returns
 /// `(block index, slot)` entries in view order.
+/// The plain solve, or the guided one when the call has a prefix.
+fn solve(
+    model: &RefModel<'_>,
+    opts: &Resolved,
+    obs: &RefObservation<'_>,
+    cond: &Condition<'_>,
+    prefix: Option<&RtcPrefix<'_>>,
+) -> Result<super::SolveOut> {
+    match prefix {
+        None => model.solve(obs.noise, obs.state, cond, opts.steps),
+        Some(p) => model.guided_solve(obs.noise, obs.state, cond, opts.steps, p, &opts.rtc),
+    }
+}
+
 fn read(
     spec: &ViewSpec,
     validity: &[&[bool]],

@@ -23,6 +23,7 @@
 //! the file and the tensor, never a panic.
 
 mod read;
+mod rtc;
 mod run;
 
 use std::collections::HashMap;
@@ -37,6 +38,7 @@ use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
 use crate::options::EngineOptions;
 
+pub use rtc::{EpisodeRtc, RTC_KEYS};
 pub use run::{fnv1a, replay, ReplayOutput, Trace, CONSUMERS};
 
 /// The header metadata key of the engine options.
@@ -61,6 +63,8 @@ pub struct EpisodeFile {
     /// from [`EpisodeFile::new`]; as read, the file's width (a file with one
     /// prompt for every call: that prompt's length).
     pub slots: usize,
+    /// Real-time chunking's per-call keys (SPEC §9), when the file has them.
+    pub rtc: Option<EpisodeRtc>,
 }
 
 /// The instruction ids of an episode's calls.
@@ -193,6 +197,7 @@ impl EpisodeFile {
             horizon: cfg.action_horizon,
             dim: cfg.action_dim,
             slots: cfg.instruction_slots,
+            rtc: None,
         }
     }
 
@@ -490,7 +495,7 @@ impl EpisodeFile {
                 data.clone(),
             ),
         };
-        let tensors = vec![
+        let mut tensors = vec![
             (
                 "prompt_tokens",
                 Dtype::I32,
@@ -512,6 +517,7 @@ impl EpisodeFile {
                 f32_bytes(&self.noise),
             ),
         ];
+        tensors.extend(self.rtc_tensors());
         serialize(
             &tensors,
             HashMap::from([(OPTIONS_KEY.to_string(), self.options.to_json())]),

@@ -94,6 +94,7 @@ impl EpisodeFile {
             horizon,
             dim,
             slots,
+            rtc: super::rtc::read_rtc(path, &st, calls, horizon, dim)?,
         })
     }
 }
