@@ -53,8 +53,11 @@ pub use tensor::{DType, Readback, RowPadding, Tensor};
 pub fn all_shaders() -> Vec<&'static shader::Shader> {
     [
         gemm::SHADERS,
+        gemm::backward::BACKWARD_SHADERS,
         norm::SHADERS,
+        norm::backward::BACKWARD_SHADERS,
         elementwise::SHADERS,
+        elementwise::backward::BACKWARD_SHADERS,
         softmax::SHADERS,
         embed::SHADERS,
         time::SHADERS,

@@ -105,8 +105,24 @@ mod tests {
             (&gemm::GEMM_SG, layout::<gemm::Params>()),
             (&gemm::GEMM_SPLIT, layout::<gemm::Params>()),
             (&gemm::GEMM_SG_SPLIT, layout::<gemm::Params>()),
+            (
+                &gemm::backward::GEMM_BACKWARD_F32,
+                layout::<gemm::backward::Params>(),
+            ),
+            (
+                &gemm::backward::GEMM_BACKWARD_BF16,
+                layout::<gemm::backward::Params>(),
+            ),
             (&norm::NORM, layout::<norm::Params>()),
             (&norm::NORM_V4, layout::<norm::Params>()),
+            (
+                &norm::backward::ADA_RMS_NORM_BACKWARD,
+                layout::<norm::backward::Params>(),
+            ),
+            (
+                &elementwise::backward::ELEMENTWISE_BACKWARD,
+                layout::<elementwise::backward::Params>(),
+            ),
             (&elementwise::ELEMENTWISE, layout::<elementwise::Params>()),
             (
                 &elementwise::ELEMENTWISE_V4,

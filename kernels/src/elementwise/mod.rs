@@ -264,6 +264,7 @@ fn copy_impl(
 
 // ------------------------------------------------------------- CPU reference
 
+pub mod backward;
 #[cfg(any(test, feature = "reference"))]
 mod reference;
 #[cfg(any(test, feature = "reference"))]

@@ -635,6 +635,7 @@ pub fn geglu_interleave(gate: &[f32], up: &[f32], k: usize) -> Vec<f32> {
 
 // ------------------------------------------------------------- CPU reference
 
+pub mod backward;
 mod plan;
 #[cfg(any(test, feature = "reference"))]
 mod reference;

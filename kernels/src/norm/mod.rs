@@ -358,6 +358,7 @@ pub fn layer_norm(
 
 // ------------------------------------------------------------- CPU reference
 
+pub mod backward;
 #[cfg(any(test, feature = "reference"))]
 mod reference;
 #[cfg(any(test, feature = "reference"))]

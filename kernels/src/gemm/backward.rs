@@ -1,0 +1,190 @@
+//! The GEMM's input gradient (shader `gemm_backward.wgsl`): for the forward
+//! `y = x·Wᵀ (+ b)` with `W` `[N, K]` fixed, [`gemm_input_grad`] computes
+//! `dX = dY·W` `[M, K]` from `dY` `[M, N]` — real-time chunking's
+//! vector–Jacobian product through every Linear layer of the action expert
+//! (SPEC §10). The bias and every epilogue but the activation are constants
+//! or identities here; an activation's derivative is a separate kernel.
+//!
+//! Versions: one, portable (no subgroups, no f16; every adapter, GL too),
+//! in two modules by weight dtype, f32 and bf16. Each invocation computes
+//! one column of `dX` for [`BACKWARD_ROWS`] rows, reading each weight value
+//! once for them. A weight stored in several parts is one dispatch per part,
+//! the later ones accumulating; `accumulate` makes the first one add too
+//! (`dX += dY·W`, the sum of several branches' gradients).
+
+use crate::dispatch::{dispatch, Dispatch};
+use crate::error::{Error, Result};
+use crate::shader::Shader;
+use crate::tensor::{DType, Tensor};
+use crate::wgsl;
+use crate::Kernels;
+
+uniform! {
+    pub(crate) struct Params {
+        m: u32,
+        n: u32,
+        k: u32,
+        w_row_words: u32,
+        n_first: u32,
+        n_rows: u32,
+        accumulate: u32,
+        _pad: u32,
+    }
+}
+
+/// Rows of `dX` per invocation (`ROWS` in the shader).
+pub const BACKWARD_ROWS: u32 = 4;
+
+/// Columns per workgroup.
+const BACKWARD_WG: u32 = 64;
+
+fn u32_of(op: &'static str, v: usize) -> Result<u32> {
+    u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
+}
+
+/// Rows and columns of a dense 2-D f32 tensor.
+fn dense_2d(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
+    if t.dtype() != DType::F32 {
+        return Err(Error::DType {
+            op,
+            expected: format!("f32 {what}"),
+            found: t.dtype().to_string(),
+        });
+    }
+    let &[rows, cols] = t.shape() else {
+        return Err(Error::shape(
+            op,
+            format!("{what} must be 2-D, got {:?}", t.shape()),
+        ));
+    };
+    if t.row_words() != cols || t.parts().len() != 1 {
+        return Err(Error::Invalid {
+            op,
+            detail: format!("{what} must be dense, in one buffer"),
+        });
+    }
+    Ok((rows, cols))
+}
+
+/// `dX = dY·W` (or `dX += dY·W` with `accumulate`): `dy` f32 `[M, N]`, `w`
+/// a GEMM weight `[N, K]` (f32 or bf16, as [`Tensor::weight`] stores it, in
+/// any number of parts), `dx` f32 `[M, K]`, all dense but the weight.
+pub fn gemm_input_grad(
+    k: &Kernels,
+    dy: &Tensor,
+    w: &Tensor,
+    dx: &Tensor,
+    accumulate: bool,
+) -> Result<Vec<Dispatch>> {
+    const OP: &str = "gemm_input_grad";
+    let (m, n) = dense_2d(OP, "dY", dy)?;
+    let (m2, kk) = dense_2d(OP, "dX", dx)?;
+    let shader = match w.dtype() {
+        DType::F32 => &GEMM_BACKWARD_F32,
+        DType::BF16 => &GEMM_BACKWARD_BF16,
+        other => {
+            return Err(Error::DType {
+                op: OP,
+                expected: "f32 or bf16 weight".into(),
+                found: other.to_string(),
+            })
+        }
+    };
+    if w.shape() != [n, kk] || m2 != m {
+        return Err(Error::shape(
+            OP,
+            format!(
+                "dY {:?} · W {:?} does not give dX {:?} (W must be [N, K] for dY [M, N], dX [M, K])",
+                dy.shape(),
+                w.shape(),
+                dx.shape()
+            ),
+        ));
+    }
+    if dy.buffer("dY")? == dx.buffer("dX")? {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: "dY and dX must be different tensors".into(),
+        });
+    }
+    if m == 0 || kk == 0 {
+        return Ok(Vec::new());
+    }
+    let gpu = k.gpu();
+    let pipeline = k.pipeline(shader, "gemm_input_grad", &[("WG", BACKWARD_WG as f64)])?;
+    let grid = [
+        u32_of(OP, kk.div_ceil(BACKWARD_WG as usize))?,
+        u32_of(OP, m.div_ceil(BACKWARD_ROWS as usize))?,
+        1,
+    ];
+    let mut out = Vec::new();
+    for (i, part) in w.parts().iter().enumerate() {
+        let params = Params {
+            m: u32_of(OP, m)?,
+            n: u32_of(OP, n)?,
+            k: u32_of(OP, kk)?,
+            w_row_words: u32_of(OP, w.row_words())?,
+            n_first: u32_of(OP, part.rows.start)?,
+            n_rows: u32_of(OP, part.rows.len())?,
+            accumulate: u32::from(accumulate || i > 0),
+            _pad: 0,
+        };
+        let buffers = [dy.buffer("dY")?, &part.buffer, dx.buffer("dX")?];
+        out.push(dispatch(
+            gpu,
+            OP,
+            pipeline.clone(),
+            Some(&params),
+            &buffers,
+            grid,
+        )?);
+    }
+    Ok(out)
+}
+
+/// The CPU reference: `dX = dY·W` (`+ dX` with `accumulate`) in f64, `w`
+/// `[N, K]` as f32 values (bf16 weights: their rounded values).
+#[cfg(any(test, feature = "reference"))]
+pub fn gemm_input_grad_reference(
+    dy: &[f32],
+    w: &[f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    dx: Option<&[f32]>,
+) -> Vec<f64> {
+    (0..m * k)
+        .map(|i| {
+            let (r, c) = (i / k, i % k);
+            let s: f64 = (0..n)
+                .map(|o| dy[r * n + o] as f64 * w[o * k + c] as f64)
+                .sum();
+            s + dx.map_or(0.0, |d| d[i] as f64)
+        })
+        .collect()
+}
+
+const ROWS_CONSTS: &[(&str, u32)] = &[("ROWS", BACKWARD_ROWS)];
+
+pub const GEMM_BACKWARD_F32: Shader = Shader {
+    name: "gemm_backward_f32",
+    files: &[
+        wgsl!("gemm/gemm_backward_f32.wgsl"),
+        wgsl!("gemm/gemm_backward.wgsl"),
+    ],
+    needs_subgroups: false,
+    consts: ROWS_CONSTS,
+};
+
+pub const GEMM_BACKWARD_BF16: Shader = Shader {
+    name: "gemm_backward_bf16",
+    files: &[
+        wgsl!("gemm/gemm_backward_bf16.wgsl"),
+        wgsl!("gemm/gemm_backward.wgsl"),
+    ],
+    needs_subgroups: false,
+    consts: ROWS_CONSTS,
+};
+
+/// The backward modules of this family (for the translation and uniform tests).
+pub const BACKWARD_SHADERS: &[&Shader] = &[&GEMM_BACKWARD_F32, &GEMM_BACKWARD_BF16];
