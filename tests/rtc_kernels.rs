@@ -216,3 +216,213 @@ fn geglu_and_gate_backward_match_reference() {
         assert!(e.contains("cannot give a gate"), "{e}");
     }
 }
+
+mod attention_backward {
+    use super::*;
+    use d2vla::kernels::attention::backward::{
+        attention_backward, attention_backward_reference, AttentionGrads,
+    };
+    use d2vla::kernels::attention::{self, AttentionArgs, RefInputs, RingLayout};
+
+    const THETA: f64 = 10000.0;
+
+    /// A view over two ring blocks with holes, own tokens (one invalid in
+    /// the prefill-like case), GQA.
+    struct Scene {
+        nh: usize,
+        nkv: usize,
+        dh: usize,
+        positions: usize,
+        ring_k: Vec<f32>,
+        ring_v: Vec<f32>,
+        q: Vec<f32>,
+        own_k: Vec<f32>,
+        own_v: Vec<f32>,
+        own_valid: Vec<bool>,
+        view: Vec<(usize, usize)>,
+        state_first: bool,
+        dout: Vec<f32>,
+    }
+
+    fn scene(seed: u64, nh: usize, nkv: usize, dh: usize, nq: usize, state_first: bool) -> Scene {
+        let mut rng = Rng::new(seed);
+        let (slots, positions) = (2, 7);
+        let ring = slots * positions * nkv * dh;
+        let view = [(0, 1), (0, 2), (0, 5), (1, 0), (1, 3), (1, 6)].to_vec();
+        let mut own_valid = vec![true; nq];
+        if !state_first && nq > 2 {
+            own_valid[1] = false;
+        }
+        Scene {
+            nh,
+            nkv,
+            dh,
+            positions,
+            ring_k: rng.vec(ring, 1.0),
+            ring_v: rng.vec(ring, 1.0),
+            q: rng.vec(nq * nh * dh, 1.0),
+            own_k: rng.vec(nq * nkv * dh, 1.0),
+            own_v: rng.vec(nq * nkv * dh, 1.0),
+            own_valid,
+            view,
+            state_first,
+            dout: rng.vec(nq * nh * dh, 1.0),
+        }
+    }
+
+    impl Scene {
+        fn inputs(&self) -> RefInputs<'_> {
+            RefInputs {
+                q: &self.q,
+                ring_k: &self.ring_k,
+                ring_v: &self.ring_v,
+                positions: self.positions,
+                own_k: &self.own_k,
+                own_v: &self.own_v,
+                own_valid: &self.own_valid,
+                view: &self.view,
+                heads: self.nh,
+                kv_heads: self.nkv,
+                head_dim: self.dh,
+                theta: THETA,
+                state_first: self.state_first,
+                only_queries: None,
+            }
+        }
+
+        /// The forward on the GPU, then the backward: (dQ, dK, dV).
+        fn gpu(&self, k: &d2vla::kernels::Kernels) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+            let gpu = k.gpu();
+            let nq = self.own_valid.len();
+            let (nh, nkv, dh) = (self.nh, self.nkv, self.dh);
+            let ring: Vec<f32> = self.ring_k.iter().chain(&self.ring_v).copied().collect();
+            let own: Vec<f32> = self.own_k.iter().chain(&self.own_v).copied().collect();
+            let ring_t = Tensor::from_f32(gpu, &[ring.len()], &ring).unwrap();
+            let own_t = Tensor::from_f32(gpu, &[own.len()], &own).unwrap();
+            let q_t = Tensor::from_f32(gpu, &[nq, nh, dh], &self.q).unwrap();
+            let cap = self.view.len() + 2;
+            let mut pairs: Vec<u32> = self
+                .view
+                .iter()
+                .flat_map(|&(s, t)| [s as u32, t as u32])
+                .collect();
+            pairs.resize(2 * cap, 0);
+            let view_t = Tensor::from_u32(gpu, &[cap, 2], &pairs).unwrap();
+            let len_t = Tensor::from_u32(gpu, &[1], &[self.view.len() as u32]).unwrap();
+            let ranks = attention::own_ranks(&self.own_valid);
+            let rank_t = Tensor::from_u32(gpu, &[nq], &ranks).unwrap();
+            let rows = cap + nq;
+            let rope = attention::rope_table(THETA, dh, rows);
+            let rope_t = Tensor::from_f32(gpu, &[rows, dh], &rope).unwrap();
+            let out_t = Tensor::zeros(gpu, &[nq, nh, dh], DType::F32).unwrap();
+            let lse_t = Tensor::zeros(gpu, &[nq, nh], DType::F32).unwrap();
+            let args = AttentionArgs {
+                q: &q_t,
+                ring: &ring_t,
+                ring_layout: RingLayout {
+                    slots: 2,
+                    positions: self.positions,
+                    k_offset: 0,
+                    v_offset: self.ring_k.len(),
+                },
+                own: &own_t,
+                own_k_offset: 0.into(),
+                own_v_offset: self.own_k.len().into(),
+                view: &view_t,
+                view_len: &len_t,
+                view_capacity: cap,
+                own_rank: &rank_t,
+                rope: &rope_t,
+                heads: nh,
+                kv_heads: nkv,
+                head_dim: dh,
+                state_first: self.state_first,
+                out: &out_t,
+                lse: &lse_t,
+                scores: None,
+            };
+            let dout_t = Tensor::from_f32(gpu, &[nq, nh, dh], &self.dout).unwrap();
+            let dq_t = Tensor::from_f32(gpu, &[nq, nh, dh], &vec![f32::NAN; nq * nh * dh]).unwrap();
+            let dkv_t =
+                Tensor::from_f32(gpu, &[2, nq, nkv, dh], &vec![f32::NAN; 2 * nq * nkv * dh])
+                    .unwrap();
+            let grads = AttentionGrads {
+                dout: &dout_t,
+                dq: &dq_t,
+                dkv: &dkv_t,
+            };
+            let mut d = vec![attention::attention(k, &args).unwrap()];
+            d.extend(attention_backward(k, &args, &grads).unwrap());
+            run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+            let dkv = dkv_t.to_vec(gpu).unwrap();
+            let half = nq * nkv * dh;
+            (
+                dq_t.to_vec(gpu).unwrap(),
+                dkv[..half].to_vec(),
+                dkv[half..].to_vec(),
+            )
+        }
+    }
+
+    /// The reference against central differences of the forward reference
+    /// (f64 sums of f32 inputs perturbed by ±1e-2: O(1e-4) relative error).
+    #[test]
+    fn attention_backward_reference_matches_differences() {
+        let s = scene(90, 4, 2, 8, 4, true);
+        let (dq, dk, dv) = attention_backward_reference(&s.inputs(), &s.dout);
+        let f = |s: &Scene| -> f64 {
+            let out = attention::reference(&s.inputs()).out;
+            out.iter().zip(&s.dout).map(|(a, &b)| a * b as f64).sum()
+        };
+        let eps = 1e-2f32;
+        for (which, grad) in [(0, &dq), (1, &dk), (2, &dv)] {
+            for i in [0, 5, grad.len() - 1] {
+                let bump = |d: f32| {
+                    let mut t = Scene {
+                        ..scene(90, 4, 2, 8, 4, true)
+                    };
+                    let v = match which {
+                        0 => &mut t.q,
+                        1 => &mut t.own_k,
+                        _ => &mut t.own_v,
+                    };
+                    v[i] += d;
+                    f(&t)
+                };
+                let numeric = (bump(eps) - bump(-eps)) / (2.0 * eps as f64);
+                let err = (numeric - grad[i]).abs();
+                assert!(
+                    err <= 2e-3 * numeric.abs().max(1.0),
+                    "{which} [{i}]: {numeric} vs {}",
+                    grad[i]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn attention_backward_matches_reference() {
+        // (nh, nkv, dh, nq, state_first): the expert in D²-VLA mode (GQA),
+        // π0.5 mode at openpi's fixture head shape, one query past a
+        // workgroup of 64 rows (nq·nh = 68).
+        let cases = [
+            (4, 2, 16, 5, true),
+            (2, 1, 8, 11, false),
+            (4, 1, 8, 17, false),
+        ];
+        for b in backends() {
+            for (i, &(nh, nkv, dh, nq, sf)) in cases.iter().enumerate() {
+                let s = scene(100 + i as u64, nh, nkv, dh, nq, sf);
+                let (dq, dk, dv) = s.gpu(&b.kernels);
+                let (rq, rk, rv) = attention_backward_reference(&s.inputs(), &s.dout);
+                let what = format!(
+                    "{} attention backward nh {nh} nkv {nkv} dh {dh} nq {nq}",
+                    b.name
+                );
+                assert_close(&format!("{what} dQ"), &dq, &rq, 1e-4, 1e-4);
+                assert_close(&format!("{what} dK"), &dk, &rk, 1e-4, 1e-4);
+                assert_close(&format!("{what} dV"), &dv, &rv, 1e-4, 1e-4);
+            }
+        }
+    }
+}

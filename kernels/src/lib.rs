@@ -66,6 +66,7 @@ pub fn all_shaders() -> Vec<&'static shader::Shader> {
         select::SHADERS,
         score::SHADERS,
         attention::SHADERS,
+        attention::backward::BACKWARD_SHADERS,
         mha::SHADERS,
     ]
     .concat()

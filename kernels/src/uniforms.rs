@@ -141,6 +141,7 @@ mod tests {
             (&select::SELECT, layout::<select::Params>()),
             (&score::SCORE, layout::<score::Params>()),
             (&attention::ATTENTION, attention.clone()),
+            (&attention::backward::ATTENTION_BACKWARD, attention.clone()),
             (&attention::ATTENTION_STATS, attention.clone()),
             (&attention::ATTENTION_SG, attention.clone()),
             (&attention::ATTENTION_SG_FREE, attention.clone()),

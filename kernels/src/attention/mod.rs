@@ -429,6 +429,7 @@ fn check_f32(what: &str, t: &Tensor, min_len: usize) -> Result<()> {
     Ok(())
 }
 
+pub mod backward;
 mod plan;
 
 /// The attention dispatch: `out` and `lse` from the view and own tokens.

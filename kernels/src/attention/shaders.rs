@@ -5,7 +5,7 @@ use super::*;
 use crate::shader::common;
 use crate::wgsl;
 
-const ATTENTION_CONSTS: &[(&str, u32)] = &[
+pub(super) const ATTENTION_CONSTS: &[(&str, u32)] = &[
     ("INVALID", INVALID),
     ("BR", PORTABLE_ROWS),
     ("BK", KEY_TILE),

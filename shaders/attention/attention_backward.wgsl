@@ -1,0 +1,190 @@
+// The input gradient of the attention (attention_common.wgsl, which this file
+// is appended to) with the view's keys and values fixed: real-time chunking's
+// vector–Jacobian product through the action expert (SPEC §10). Only the own
+// tokens' queries, keys and values depend on the actions; the view entries
+// are the prefix's, constant.
+//
+// With the forward's s(q,k) = rope(q)·rope(k)/sqrt(dh), p = exp(s − lse)
+// (lse, out: the forward's, saved), dO the output's gradient and
+// D(q,h) = dO·out:
+//   ds(q,k) = p · (dO·v_k − D) / sqrt(dh)
+//   dq      = rope⁻¹( Σ_k ds · rope(k) )               over the keys q sees
+//   dk_j    = rope⁻¹( Σ_{q,h} ds · rope(q) ),  dv_j = Σ_{q,h} p · dO
+//             over the queries that see own token j and the heads of its group
+// rope⁻¹ is the rotation by the negated angle (the forward rotation's
+// transpose). Invalid queries and invalid own tokens get zeros.
+//
+// Bindings 1–7 and 10 as attention_common.wgsl; 8 out [nq, nh, dh] and
+// 9 lse [nq, nh] (the forward's, read); 11 dout [nq, nh, dh];
+// 12 dq [nq, nh, dh] (written, pre-RoPE); 13 dkv (written): dK [nq, nkv, dh]
+// then dV [nq, nkv, dh], pre-RoPE.
+//
+// Entries: attention_backward_dq (one invocation per query row (q, h)),
+// attention_backward_dkv (one per own token and KV head). Each walks the keys
+// (or queries) one at a time, roping as it reads, and accumulates into its own
+// output row: no workgroup memory, no barriers, no subgroups, no f16. The
+// portable first version, every adapter.
+
+@group(0) @binding(8) var<storage, read> fwd_out: array<vec4<f32>>;
+@group(0) @binding(9) var<storage, read> fwd_lse: array<f32>;
+@group(0) @binding(11) var<storage, read> dout: array<vec4<f32>>;
+@group(0) @binding(12) var<storage, read_write> dq: array<vec4<f32>>;
+@group(0) @binding(13) var<storage, read_write> dkv: array<vec4<f32>>;
+
+override WG: u32 = 64u;
+
+fn load_v(base: u32, own: bool, c: u32) -> vec4<f32> {
+    if (own) { return kv_own[own_v_off() + base + c]; }
+    return kv_ring[p.v_off + base + c];
+}
+
+fn q_index(qi: u32, h: u32) -> u32 { return (qi * p.nh + h) * chunks(); }
+
+// D(q, h) = dO · out.
+fn row_delta(qi: u32, h: u32) -> f32 {
+    let b = q_index(qi, h);
+    var d = 0.0;
+    for (var c = 0u; c < chunks(); c++) { d += dot(dout[b + c], fwd_out[b + c]); }
+    return d;
+}
+
+// Whether query qi sees key j (resolved: flags bit 1 own).
+fn sees(qi: u32, j: u32, n_view: u32, own: bool) -> bool {
+    return !(own && p.state_first != 0u && qi == 0u && (j - n_view) != 0u);
+}
+
+// The roped chunk c (and hc + c) of a query row or key: (lo, hi).
+fn roped_q(qb: u32, pos: u32, c: u32) -> array<vec4<f32>, 2> {
+    let hc = half_chunks();
+    let a = q[qb + c];
+    let b = q[qb + hc + c];
+    let cs = rope_cos(pos, c);
+    let sn = rope_sin(pos, c);
+    return array<vec4<f32>, 2>(a * cs - b * sn, b * cs + a * sn);
+}
+
+fn roped_k(base: u32, own: bool, pos: u32, c: u32) -> array<vec4<f32>, 2> {
+    let hc = half_chunks();
+    let a = load_k(base, own, c);
+    let b = load_k(base, own, hc + c);
+    let cs = rope_cos(pos, c);
+    let sn = rope_sin(pos, c);
+    return array<vec4<f32>, 2>(a * cs - b * sn, b * cs + a * sn);
+}
+
+// The head vectors are not kept in registers: each invocation accumulates
+// its own row of the output in place (roped), then rotates it back. On CPU
+// adapters a register array of dh floats costs more to compile than the
+// memory traffic costs to run.
+
+@compute @workgroup_size(WG)
+fn attention_backward_dq(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    resolve_offsets();
+    let row = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (row >= p.nq * p.nh) { return; }
+    let qi = row / p.nh;
+    let h = row % p.nh;
+    let kvh = h / group_size();
+    let hc = half_chunks();
+    let qb = q_index(qi, h);
+    for (var c = 0u; c < chunks(); c++) { dq[qb + c] = vec4<f32>(0.0); }
+    let rank = own_rank[qi];
+    if (rank == INVALID) { return; }
+    let n_view = view_len[0];
+    let qpos = n_view + rank;
+    let scale = inverseSqrt(f32(p.dh));
+    let lse = fwd_lse[qi * p.nh + h];
+    let delta = row_delta(qi, h);
+    for (var j = 0u; j < n_view + p.nq; j++) {
+        let key = resolve_key(j, kvh, n_view);
+        let own = (key.z & 2u) != 0u;
+        if ((key.z & 1u) == 0u || !sees(qi, j, n_view, own)) { continue; }
+        var s = 0.0;
+        var dp = 0.0;
+        for (var c = 0u; c < hc; c++) {
+            let rq = roped_q(qb, qpos, c);
+            let rk = roped_k(key.x, own, key.y, c);
+            s += dot(rq[0], rk[0]) + dot(rq[1], rk[1]);
+            dp += dot(dout[qb + c], load_v(key.x, own, c))
+                + dot(dout[qb + hc + c], load_v(key.x, own, hc + c));
+        }
+        let ds = exp(s * scale - lse) * (dp - delta) * scale;
+        for (var c = 0u; c < hc; c++) {
+            let rk = roped_k(key.x, own, key.y, c);
+            dq[qb + c] += ds * rk[0];
+            dq[qb + hc + c] += ds * rk[1];
+        }
+    }
+    for (var c = 0u; c < hc; c++) {
+        let cs = rope_cos(qpos, c);
+        let sn = rope_sin(qpos, c);
+        let lo = dq[qb + c];
+        let hi = dq[qb + hc + c];
+        dq[qb + c] = lo * cs + hi * sn;
+        dq[qb + hc + c] = hi * cs - lo * sn;
+    }
+}
+
+@compute @workgroup_size(WG)
+fn attention_backward_dkv(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    resolve_offsets();
+    let idx = (wid.y * nwg.x + wid.x) * WG + lid;
+    if (idx >= p.nq * p.nkv) { return; }
+    let jo = idx / p.nkv;
+    let kvh = idx % p.nkv;
+    let hc = half_chunks();
+    let kb = (jo * p.nkv + kvh) * chunks();
+    let vb = p.nq * p.nkv * chunks() + kb;
+    for (var c = 0u; c < chunks(); c++) {
+        dkv[kb + c] = vec4<f32>(0.0);
+        dkv[vb + c] = vec4<f32>(0.0);
+    }
+    let rank = own_rank[jo];
+    if (rank == INVALID) { return; }
+    let n_view = view_len[0];
+    let kpos = n_view + rank;
+    let scale = inverseSqrt(f32(p.dh));
+    let gs = group_size();
+    for (var qi = 0u; qi < p.nq; qi++) {
+        let qrank = own_rank[qi];
+        if (qrank == INVALID || !sees(qi, n_view + jo, n_view, true)) { continue; }
+        let qpos = n_view + qrank;
+        for (var h = kvh * gs; h < (kvh + 1u) * gs; h++) {
+            let qb = q_index(qi, h);
+            var s = 0.0;
+            var dp = 0.0;
+            for (var c = 0u; c < hc; c++) {
+                let rq = roped_q(qb, qpos, c);
+                let rk = roped_k(kb, true, kpos, c);
+                s += dot(rq[0], rk[0]) + dot(rq[1], rk[1]);
+                dp += dot(dout[qb + c], load_v(kb, true, c))
+                    + dot(dout[qb + hc + c], load_v(kb, true, hc + c));
+            }
+            let pr = exp(s * scale - fwd_lse[qi * p.nh + h]);
+            let ds = pr * (dp - row_delta(qi, h)) * scale;
+            for (var c = 0u; c < hc; c++) {
+                let rq = roped_q(qb, qpos, c);
+                dkv[kb + c] += ds * rq[0];
+                dkv[kb + hc + c] += ds * rq[1];
+                dkv[vb + c] += pr * dout[qb + c];
+                dkv[vb + hc + c] += pr * dout[qb + hc + c];
+            }
+        }
+    }
+    for (var c = 0u; c < hc; c++) {
+        let cs = rope_cos(kpos, c);
+        let sn = rope_sin(kpos, c);
+        let lo = dkv[kb + c];
+        let hi = dkv[kb + hc + c];
+        dkv[kb + c] = lo * cs + hi * sn;
+        dkv[kb + hc + c] = hi * cs - lo * sn;
+    }
+}
