@@ -402,13 +402,14 @@ mod attention_backward {
 
     #[test]
     fn attention_backward_matches_reference() {
-        // (nh, nkv, dh, nq, state_first): the expert in D²-VLA mode (GQA),
-        // π0.5 mode at openpi's fixture head shape, one query past a
-        // workgroup of 64 rows (nq·nh = 68).
+        // (nh, nkv, dh, nq, state_first), one head dim (one forward
+        // pipeline), 16: two vec4 chunks a half head, so a mixed-up chunk
+        // index shows. The expert in D²-VLA mode (GQA), π0.5 mode (MQA),
+        // one query past a workgroup of 64 rows (nq·nh = 68).
         let cases = [
             (4, 2, 16, 5, true),
-            (2, 1, 8, 11, false),
-            (4, 1, 8, 17, false),
+            (2, 1, 16, 11, false),
+            (4, 1, 16, 17, false),
         ];
         for b in backends() {
             for (i, &(nh, nkv, dh, nq, sf)) in cases.iter().enumerate() {

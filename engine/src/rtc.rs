@@ -11,6 +11,7 @@
 
 use std::fmt;
 
+use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
 
 /// The default β (`rtc_max_guidance`).
@@ -181,6 +182,41 @@ impl RtcPrefix<'_> {
     }
 }
 
+/// What one guided step keeps for its backward, per robot, in f32 values —
+/// the layout the GPU's guided step is planned with (the backward of step
+/// `k` runs before step `k + 1`'s forward, so one step's activations are
+/// kept, whatever the number of steps). With `s` suffix tokens, per layer:
+/// the residual stream before the layer and after its attention (`2·s·W`),
+/// the queries and the attention output (`2·s·nh·dh`), the own keys and
+/// values (`2·s·nkv·dh`), the log-sum-exp (`s·nh`) and the MLP's
+/// pre-activation (`s·2·mlp`); then the final norm's input (`s·W`) and the
+/// velocity (`H·D`).
+pub fn saved_activation_floats(cfg: &ModelConfig) -> usize {
+    let e = &cfg.expert;
+    let s = cfg.suffix_len();
+    let qw = e.heads * e.head_dim;
+    let per_layer = 2 * s * e.width
+        + 2 * s * qw
+        + 2 * s * e.kv_heads * e.head_dim
+        + s * e.heads
+        + 2 * s * e.mlp;
+    e.depth * per_layer + s * e.width + cfg.action_horizon * cfg.action_dim
+}
+
+/// The backward's own scratch, per robot, in f32 values (reused by every
+/// layer): the stream's gradient and a branch's (`2·s·W`), the MLP's
+/// (`s·3·mlp`: `da` and `dpre`), the attention's (`2·s·nh·dh` and the own
+/// keys' and values' `2·s·nkv·dh`), and the weighted error `r` (`H·D`).
+pub fn backward_scratch_floats(cfg: &ModelConfig) -> usize {
+    let e = &cfg.expert;
+    let s = cfg.suffix_len();
+    2 * s * e.width
+        + 3 * s * e.mlp
+        + 2 * s * e.heads * e.head_dim
+        + 2 * s * e.kv_heads * e.head_dim
+        + cfg.action_horizon * cfg.action_dim
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -243,6 +279,24 @@ mod tests {
         // τ = 0.9: c = 1/9, (0.81 + 0.01)/0.01 = 82.
         assert!((guidance_weight(0.1, 100.0) - 82.0 / 9.0).abs() < 1e-9);
         assert_eq!(guidance_weight(0.1, 5.0), 5.0);
+    }
+
+    #[test]
+    fn saved_activations_per_robot() {
+        // pi05: s = 26 tokens, W 1024, 8×256 heads, 1 KV head, MLP 4096, 18 layers.
+        let pi05 = ModelConfig::pi05();
+        let per_layer = 2 * 26 * 1024 + 2 * 26 * 2048 + 2 * 26 * 256 + 26 * 8 + 2 * 26 * 4096;
+        assert_eq!(
+            saved_activation_floats(&pi05),
+            18 * per_layer + 26 * 1024 + 25 * 32
+        );
+        for (name, cfg) in [("pi05", pi05), ("tiny", ModelConfig::tiny())] {
+            println!(
+                "{name}: saved activations {:.2} MiB, backward scratch {:.2} MiB per robot",
+                saved_activation_floats(&cfg) as f64 * 4.0 / (1 << 20) as f64,
+                backward_scratch_floats(&cfg) as f64 * 4.0 / (1 << 20) as f64
+            );
+        }
     }
 
     #[test]
