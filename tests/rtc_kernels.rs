@@ -9,7 +9,9 @@ mod common;
 
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::elementwise::backward as ew;
-use d2vla::kernels::gemm::backward::{gemm_input_grad, gemm_input_grad_reference};
+use d2vla::kernels::gemm::backward::{
+    gemm_input_grad, gemm_input_grad_reference, gemm_input_grad_rows,
+};
 use d2vla::kernels::norm::backward::{ada_rms_norm_backward, ada_rms_norm_backward_reference};
 use d2vla::kernels::norm::Condition;
 use d2vla::kernels::tensor::round_bf16;
@@ -64,6 +66,26 @@ fn gemm_input_grad_matches_reference() {
                 }
             }
         }
+        // A row range of a joined weight (rows 2..5 of 7), accumulating, and
+        // dY of rank 3 (an attention's [nq, heads, dh] gradient).
+        let mut rng = Rng::new(49);
+        let (m, kk) = (6, 9);
+        let w = rng.vec(7 * kk, 0.5);
+        let dy = rng.vec(m * 3, 1.0);
+        let prior = rng.vec(m * kk, 1.0);
+        let wt = Tensor::weight(gpu, [7, kk], DType::F32, &w).unwrap();
+        let dyt = Tensor::from_f32(gpu, &[m, 1, 3], &dy).unwrap();
+        let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
+        let d = gemm_input_grad_rows(k, &dyt, &wt, 2..5, &dxt, true).unwrap();
+        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        let want = gemm_input_grad_reference(&dy, &w[2 * kk..5 * kk], m, 3, kk, Some(&prior));
+        assert_close(
+            &format!("{} dX through rows 2..5", b.name),
+            &dxt.to_vec(gpu).unwrap(),
+            &want,
+            ATOL,
+            RTOL,
+        );
         // Bad shapes are errors naming them.
         let dy = Tensor::from_f32(gpu, &[2, 3], &[0.0; 6]).unwrap();
         let w = Tensor::weight(gpu, [4, 5], DType::F32, &[0.0; 20]).unwrap();
@@ -343,23 +365,22 @@ mod attention_backward {
             };
             let dout_t = Tensor::from_f32(gpu, &[nq, nh, dh], &self.dout).unwrap();
             let dq_t = Tensor::from_f32(gpu, &[nq, nh, dh], &vec![f32::NAN; nq * nh * dh]).unwrap();
-            let dkv_t =
-                Tensor::from_f32(gpu, &[2, nq, nkv, dh], &vec![f32::NAN; 2 * nq * nkv * dh])
-                    .unwrap();
+            let nan = vec![f32::NAN; nq * nkv * dh];
+            let dk_t = Tensor::from_f32(gpu, &[nq, nkv, dh], &nan).unwrap();
+            let dv_t = Tensor::from_f32(gpu, &[nq, nkv, dh], &nan).unwrap();
             let grads = AttentionGrads {
                 dout: &dout_t,
                 dq: &dq_t,
-                dkv: &dkv_t,
+                dk: &dk_t,
+                dv: &dv_t,
             };
             let mut d = vec![attention::attention(k, &args).unwrap()];
             d.extend(attention_backward(k, &args, &grads).unwrap());
             run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-            let dkv = dkv_t.to_vec(gpu).unwrap();
-            let half = nq * nkv * dh;
             (
                 dq_t.to_vec(gpu).unwrap(),
-                dkv[..half].to_vec(),
-                dkv[half..].to_vec(),
+                dk_t.to_vec(gpu).unwrap(),
+                dv_t.to_vec(gpu).unwrap(),
             )
         }
     }

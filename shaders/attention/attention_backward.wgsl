@@ -16,8 +16,8 @@
 //
 // Bindings 1–7 and 10 as attention_common.wgsl; 8 out [nq, nh, dh] and
 // 9 lse [nq, nh] (the forward's, read); 11 dout [nq, nh, dh];
-// 12 dq [nq, nh, dh] (written, pre-RoPE); 13 dkv (written): dK [nq, nkv, dh]
-// then dV [nq, nkv, dh], pre-RoPE.
+// 12 dq [nq, nh, dh] (written, pre-RoPE); 13 dk [nq, nkv, dh] (written,
+// pre-RoPE); 14 dv [nq, nkv, dh] (written).
 //
 // Entries: attention_backward_dq (one invocation per query row (q, h)),
 // attention_backward_dkv (one per own token and KV head). Each walks the keys
@@ -29,7 +29,8 @@
 @group(0) @binding(9) var<storage, read> fwd_lse: array<f32>;
 @group(0) @binding(11) var<storage, read> dout: array<vec4<f32>>;
 @group(0) @binding(12) var<storage, read_write> dq: array<vec4<f32>>;
-@group(0) @binding(13) var<storage, read_write> dkv: array<vec4<f32>>;
+@group(0) @binding(13) var<storage, read_write> dk: array<vec4<f32>>;
+@group(0) @binding(14) var<storage, read_write> dv: array<vec4<f32>>;
 
 override WG: u32 = 64u;
 
@@ -142,10 +143,9 @@ fn attention_backward_dkv(
     let kvh = idx % p.nkv;
     let hc = half_chunks();
     let kb = (jo * p.nkv + kvh) * chunks();
-    let vb = p.nq * p.nkv * chunks() + kb;
     for (var c = 0u; c < chunks(); c++) {
-        dkv[kb + c] = vec4<f32>(0.0);
-        dkv[vb + c] = vec4<f32>(0.0);
+        dk[kb + c] = vec4<f32>(0.0);
+        dv[kb + c] = vec4<f32>(0.0);
     }
     let rank = own_rank[jo];
     if (rank == INVALID) { return; }
@@ -172,19 +172,19 @@ fn attention_backward_dkv(
             let ds = pr * (dp - row_delta(qi, h)) * scale;
             for (var c = 0u; c < hc; c++) {
                 let rq = roped_q(qb, qpos, c);
-                dkv[kb + c] += ds * rq[0];
-                dkv[kb + hc + c] += ds * rq[1];
-                dkv[vb + c] += pr * dout[qb + c];
-                dkv[vb + hc + c] += pr * dout[qb + hc + c];
+                dk[kb + c] += ds * rq[0];
+                dk[kb + hc + c] += ds * rq[1];
+                dv[kb + c] += pr * dout[qb + c];
+                dv[kb + hc + c] += pr * dout[qb + hc + c];
             }
         }
     }
     for (var c = 0u; c < hc; c++) {
         let cs = rope_cos(kpos, c);
         let sn = rope_sin(kpos, c);
-        let lo = dkv[kb + c];
-        let hi = dkv[kb + hc + c];
-        dkv[kb + c] = lo * cs + hi * sn;
-        dkv[kb + hc + c] = hi * cs - lo * sn;
+        let lo = dk[kb + c];
+        let hi = dk[kb + hc + c];
+        dk[kb + c] = lo * cs + hi * sn;
+        dk[kb + hc + c] = hi * cs - lo * sn;
     }
 }

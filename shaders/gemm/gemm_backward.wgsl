@@ -3,11 +3,11 @@
 //
 //   dy [M, N] f32 (dense)   w [N, K] f32 or bf16 (rows of w_row_words words)
 //   dx [M, K] f32 (dense, written):
-//   dx[m, k] = (accumulate ? dx[m, k] : 0) + Σ_{o < n_rows} dy[m, n_first + o] · w[o, k]
+//   dx[m, k] = (accumulate ? dx[m, k] : 0) + Σ_{o < n_rows} dy[m, n_first + o] · w[w_first + o, k]
 //
 // A weight stored in several parts (rows past one binding) is one dispatch
-// per part: part rows n_first .. n_first + n_rows, the later parts
-// accumulating.
+// per part, the later parts accumulating; a row range of the weight (one
+// member of a joined projection) starts at w_first of the part.
 //
 // Bindings: 0 params   1 dy   2 w (this part)   3 dx (read_write)
 //
@@ -28,8 +28,8 @@ struct Params {
     w_row_words: u32,
     n_first: u32,
     n_rows: u32,
+    w_first: u32,
     accumulate: u32,
-    _pad0: u32,
 }
 
 override WG: u32 = 64u;
@@ -51,7 +51,7 @@ fn gemm_input_grad(@builtin(global_invocation_id) gid: vec3<u32>) {
         acc[r] = 0.0;
     }
     for (var o = 0u; o < p.n_rows; o++) {
-        let wv = weight(o, col);
+        let wv = weight(p.w_first + o, col);
         for (var r = 0u; r < ROWS; r++) {
             // Rows past M read the last row (in bounds) and are not written.
             let m = min(m0 + r, p.m - 1u);

@@ -28,8 +28,10 @@ pub struct AttentionGrads<'a> {
     pub dout: &'a Tensor,
     /// `dQ` `[nq, nh, dh]` (written), pre-RoPE.
     pub dq: &'a Tensor,
-    /// `dK` then `dV` of the own tokens, `[2, nq, nkv, dh]` (written), pre-RoPE.
-    pub dkv: &'a Tensor,
+    /// `dK` of the own tokens, `[nq, nkv, dh]` (written), pre-RoPE.
+    pub dk: &'a Tensor,
+    /// `dV` of the own tokens, `[nq, nkv, dh]` (written).
+    pub dv: &'a Tensor,
 }
 
 const BACKWARD_WG: u32 = 64;
@@ -58,36 +60,42 @@ pub fn attention_backward(
     const OP: &str = "attention_backward";
     let (params, slots) = a.validate()?;
     let n = k.gpu().limits().max_storage_buffers_per_shader_stage;
-    if n < 12 {
+    if n < 13 {
         return Err(Error::Invalid {
             op: OP,
-            detail: format!("needs 12 storage buffers per shader stage, the device allows {n}"),
+            detail: format!("needs 13 storage buffers per shader stage, the device allows {n}"),
         });
     }
     let (nq, nh, nkv, dh) = (a.nq(), a.heads, a.kv_heads, a.head_dim);
     check("dout", g.dout, &[nq, nh, dh])?;
     check("dq", g.dq, &[nq, nh, dh])?;
-    check("dkv", g.dkv, &[2, nq, nkv, dh])?;
-    let (dq, dkv) = (g.dq.buffer("dq")?, g.dkv.buffer("dkv")?);
+    check("dk", g.dk, &[nq, nkv, dh])?;
+    check("dv", g.dv, &[nq, nkv, dh])?;
+    let outs = [g.dq.buffer("dq")?, g.dk.buffer("dk")?, g.dv.buffer("dv")?];
     let inputs = [
         a.q.buffer("q")?,
         a.own.buffer("own K/V")?,
         g.dout.buffer("dout")?,
         a.out.buffer("out")?,
     ];
-    if dq == dkv || inputs.iter().any(|&b| b == dq || b == dkv) {
+    let aliased = outs
+        .iter()
+        .enumerate()
+        .any(|(i, &o)| outs[..i].contains(&o) || inputs.contains(&o));
+    if aliased {
         return Err(Error::Invalid {
             op: OP,
-            detail: "dq and dkv must be tensors of their own".into(),
+            detail: "dq, dk and dv must be tensors of their own".into(),
         });
     }
     let slot_buf = slots.buffer(k.dummy.buffer("dummy")?)?;
     let mut buffers = a.bindings(a.out.buffer("attention out")?, slot_buf)?;
-    buffers.extend([g.dout.buffer("dout")?, dq, dkv]);
+    buffers.push(g.dout.buffer("dout")?);
+    buffers.extend(outs);
     use Binding::{Read, ReadWrite, Uniform};
     let layout = [
         Uniform, Read, Read, Read, Read, Read, Read, Read, Read, Read, Read, Read, ReadWrite,
-        ReadWrite,
+        ReadWrite, ReadWrite,
     ];
     let constants = [slots.constant(), ("WG", BACKWARD_WG as f64)];
     let mut out = Vec::new();

@@ -27,8 +27,8 @@ uniform! {
         w_row_words: u32,
         n_first: u32,
         n_rows: u32,
+        w_first: u32,
         accumulate: u32,
-        _pad: u32,
     }
 }
 
@@ -42,7 +42,8 @@ fn u32_of(op: &'static str, v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
 }
 
-/// Rows and columns of a dense 2-D f32 tensor.
+/// Rows (the leading dimension) and columns (the rest, flattened) of a
+/// dense f32 tensor of rank ≥ 2.
 fn dense_2d(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> {
     if t.dtype() != DType::F32 {
         return Err(Error::DType {
@@ -51,11 +52,17 @@ fn dense_2d(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> 
             found: t.dtype().to_string(),
         });
     }
-    let &[rows, cols] = t.shape() else {
-        return Err(Error::shape(
-            op,
-            format!("{what} must be 2-D, got {:?}", t.shape()),
-        ));
+    let (rows, cols) = match t.shape() {
+        [rows, rest @ ..] if !rest.is_empty() => (*rows, rest.iter().product::<usize>()),
+        _ => {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "{what} must have at least 2 dimensions, got {:?}",
+                    t.shape()
+                ),
+            ))
+        }
     };
     if t.row_words() != cols || t.parts().len() != 1 {
         return Err(Error::Invalid {
@@ -68,11 +75,27 @@ fn dense_2d(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> 
 
 /// `dX = dY·W` (or `dX += dY·W` with `accumulate`): `dy` f32 `[M, N]`, `w`
 /// a GEMM weight `[N, K]` (f32 or bf16, as [`Tensor::weight`] stores it, in
-/// any number of parts), `dx` f32 `[M, K]`, all dense but the weight.
+/// any number of parts), `dx` f32 `[M, K]`, all dense but the weight (`dy`
+/// and `dx` may have more dimensions: `[M, …]`, the rest flattened).
 pub fn gemm_input_grad(
     k: &Kernels,
     dy: &Tensor,
     w: &Tensor,
+    dx: &Tensor,
+    accumulate: bool,
+) -> Result<Vec<Dispatch>> {
+    let n = w.shape().first().copied().unwrap_or(0);
+    gemm_input_grad_rows(k, dy, w, 0..n, dx, accumulate)
+}
+
+/// [`gemm_input_grad`] through rows `rows` of `w` only (`dy` `[M, rows.len()]`):
+/// one member of a joined weight (the Q, K or V rows of `q_proj | k_proj |
+/// v_proj`).
+pub fn gemm_input_grad_rows(
+    k: &Kernels,
+    dy: &Tensor,
+    w: &Tensor,
+    rows: std::ops::Range<usize>,
     dx: &Tensor,
     accumulate: bool,
 ) -> Result<Vec<Dispatch>> {
@@ -90,11 +113,18 @@ pub fn gemm_input_grad(
             })
         }
     };
-    if w.shape() != [n, kk] || m2 != m {
+    let w_rows = w.shape().first().copied().unwrap_or(0);
+    if w.shape().len() != 2
+        || w.shape()[1] != kk
+        || rows.end > w_rows
+        || rows.start > rows.end
+        || rows.len() != n
+        || m2 != m
+    {
         return Err(Error::shape(
             OP,
             format!(
-                "dY {:?} · W {:?} does not give dX {:?} (W must be [N, K] for dY [M, N], dX [M, K])",
+                "dY {:?} · W {:?} (rows {rows:?}) does not give dX {:?} (W's rows must be N for dY [M, N], dX [M, K])",
                 dy.shape(),
                 w.shape(),
                 dx.shape()
@@ -117,17 +147,30 @@ pub fn gemm_input_grad(
         u32_of(OP, m.div_ceil(BACKWARD_ROWS as usize))?,
         1,
     ];
+    // The parts that hold rows of the range, and which of its rows; an empty
+    // range still writes dX (zeros, or leaves it when accumulating).
+    let mut spans: Vec<(&crate::tensor::Part, usize, usize)> = w
+        .parts()
+        .iter()
+        .filter_map(|p| {
+            let (lo, hi) = (rows.start.max(p.rows.start), rows.end.min(p.rows.end));
+            (lo < hi).then_some((p, lo, hi))
+        })
+        .collect();
+    if spans.is_empty() {
+        spans.push((&w.parts()[0], rows.start, rows.start));
+    }
     let mut out = Vec::new();
-    for (i, part) in w.parts().iter().enumerate() {
+    for (i, &(part, lo, hi)) in spans.iter().enumerate() {
         let params = Params {
             m: u32_of(OP, m)?,
             n: u32_of(OP, n)?,
             k: u32_of(OP, kk)?,
             w_row_words: u32_of(OP, w.row_words())?,
-            n_first: u32_of(OP, part.rows.start)?,
-            n_rows: u32_of(OP, part.rows.len())?,
+            n_first: u32_of(OP, lo - rows.start)?,
+            n_rows: u32_of(OP, hi - lo)?,
+            w_first: u32_of(OP, lo.saturating_sub(part.rows.start))?,
             accumulate: u32::from(accumulate || i > 0),
-            _pad: 0,
         };
         let buffers = [dy.buffer("dY")?, &part.buffer, dx.buffer("dX")?];
         out.push(dispatch(
