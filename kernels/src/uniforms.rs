@@ -123,6 +123,14 @@ mod tests {
                 &elementwise::backward::ELEMENTWISE_BACKWARD,
                 layout::<elementwise::backward::Params>(),
             ),
+            (
+                &elementwise::backward::RTC_ERROR,
+                layout::<elementwise::backward::RtcParams>(),
+            ),
+            (
+                &elementwise::backward::RTC_UPDATE,
+                layout::<elementwise::backward::RtcParams>(),
+            ),
             (&elementwise::ELEMENTWISE, layout::<elementwise::Params>()),
             (
                 &elementwise::ELEMENTWISE_V4,

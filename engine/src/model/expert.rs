@@ -61,9 +61,9 @@ pub fn taus(steps: usize) -> Vec<f32> {
 /// The adaptive norms' `[steps, 3W]` (scale | shift | gate) tables, computed
 /// once on the GPU from `c = silu(time_mlp_out(silu(time_mlp_in(sin(τ)))))`:
 /// per layer the input and post-attention norms, then the final norm.
-struct TimeConditioning {
+pub(super) struct TimeConditioning {
     /// `[2·L + 1]` tables, in the order above.
-    tables: Vec<Tensor>,
+    pub(super) tables: Vec<Tensor>,
     /// Where the kernels fuse the norms into the GEMMs after them: per
     /// table, `shift·Wᵀ (+ b)` of that GEMM (Q/K/V, gate_up,
     /// `action_out_proj`) for every step, `[steps, N]`, the fused GEMM's bias.
@@ -74,7 +74,7 @@ struct TimeConditioning {
 }
 
 impl TimeConditioning {
-    fn new(model: &Model, steps: usize) -> Result<Self> {
+    pub(super) fn new(model: &Model, steps: usize) -> Result<Self> {
         let (k, gpu, we) = (&model.kernels, model.gpu(), model.config.expert.width);
         let tau = Tensor::from_f32(gpu, &[steps], &taus(steps))?;
         let freqs = time::frequency_table(gpu, we, time::MIN_PERIOD, time::MAX_PERIOD)?;
@@ -161,7 +161,7 @@ impl TimeConditioning {
         }
     }
 
-    fn bytes(&self) -> u64 {
+    pub(super) fn bytes(&self) -> u64 {
         self.tables
             .iter()
             .chain(self.through.iter().flatten())

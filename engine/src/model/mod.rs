@@ -18,6 +18,7 @@
 
 pub mod adapter;
 pub mod expert;
+pub mod expert_rtc;
 pub mod gemma;
 pub mod kv;
 pub mod parts;

@@ -184,6 +184,145 @@ pub fn gate_rows(
     )
 }
 
+uniform! {
+    pub(crate) struct RtcParams {
+        n: u32,
+        width: u32,
+        t: f32,
+        dt: f32,
+        wg: f32,
+        _pad: [u32; 3],
+    }
+}
+
+/// Checks that every tensor is f32, dense and of `shape`.
+fn same_f32(op: &'static str, shape: &[usize], ts: &[(&str, &Tensor)]) -> Result<()> {
+    for (what, t) in ts {
+        let leading = if shape.len() <= 1 { 1 } else { shape[0] };
+        if t.dtype() != DType::F32 || t.shape() != shape || t.row_words() * leading != t.len() {
+            return Err(Error::shape(
+                op,
+                format!(
+                    "{what} must be dense f32 {shape:?}, got {} {:?}",
+                    t.dtype(),
+                    t.shape()
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn rtc_dispatch(
+    k: &Kernels,
+    op: &'static str,
+    shader: &Shader,
+    params: RtcParams,
+    buffers: &[&wgpu::Buffer],
+) -> Result<Dispatch> {
+    let gpu = k.gpu();
+    let pipeline = k.pipeline(shader, op, &[("WG", BACKWARD_WG as f64)])?;
+    let groups = u32_of(op, (params.n as usize).div_ceil(BACKWARD_WG as usize))?;
+    dispatch(
+        gpu,
+        op,
+        pipeline,
+        Some(&params),
+        buffers,
+        grid_1d(gpu, groups),
+    )
+}
+
+/// Real-time chunking's weighted error at flow time `t` (SPEC §10):
+/// `r = w[row]·(y − (x − t·v))` for `x`, `v`, `y`, `r` `[rows, D]` and the
+/// prefix weights `w` `[rows]`.
+pub fn rtc_error(
+    k: &Kernels,
+    x: &Tensor,
+    v: &Tensor,
+    y: &Tensor,
+    w: &Tensor,
+    t: f32,
+    r: &Tensor,
+) -> Result<Dispatch> {
+    const OP: &str = "rtc_error";
+    let (rows, width) = dense_2d(OP, "x", x)?;
+    same_f32(OP, x.shape(), &[("v", v), ("y", y), ("r", r)])?;
+    same_f32(OP, &[rows], &[("w", w)])?;
+    let out = r.buffer("r")?;
+    for (what, t) in [("x", x), ("v", v), ("y", y), ("w", w)] {
+        if t.buffer(what)? == out {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: format!("r must be a tensor other than {what}"),
+            });
+        }
+    }
+    let params = RtcParams {
+        n: u32_of(OP, rows * width)?,
+        width: u32_of(OP, width.max(1))?,
+        t,
+        dt: 0.0,
+        wg: 0.0,
+        _pad: [0; 3],
+    };
+    rtc_dispatch(
+        k,
+        OP,
+        &RTC_ERROR,
+        params,
+        &[
+            x.buffer("x")?,
+            v.buffer("v")?,
+            y.buffer("y")?,
+            w.buffer("w")?,
+            out,
+        ],
+    )
+}
+
+/// Real-time chunking's guided Euler update (SPEC §10):
+/// `x ← x − dt·v + dt·wg·(r − t·dx)`, all `[rows, D]`.
+#[allow(clippy::too_many_arguments)]
+pub fn rtc_update(
+    k: &Kernels,
+    v: &Tensor,
+    r: &Tensor,
+    dx: &Tensor,
+    t: f32,
+    dt: f32,
+    wg: f32,
+    x: &Tensor,
+) -> Result<Dispatch> {
+    const OP: &str = "rtc_update";
+    let (rows, width) = dense_2d(OP, "x", x)?;
+    same_f32(OP, x.shape(), &[("v", v), ("r", r), ("dx", dx)])?;
+    let out = x.buffer("x")?;
+    for (what, t) in [("v", v), ("r", r), ("dx", dx)] {
+        if t.buffer(what)? == out {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: format!("x must be a tensor other than {what}"),
+            });
+        }
+    }
+    let params = RtcParams {
+        n: u32_of(OP, rows * width)?,
+        width: u32_of(OP, width.max(1))?,
+        t,
+        dt,
+        wg,
+        _pad: [0; 3],
+    };
+    rtc_dispatch(
+        k,
+        OP,
+        &RTC_UPDATE,
+        params,
+        &[v.buffer("v")?, r.buffer("r")?, dx.buffer("dx")?, out],
+    )
+}
+
 /// [`geglu_backward`]'s CPU reference in f64.
 #[cfg(any(test, feature = "reference"))]
 pub fn geglu_backward_reference(pre: &[f32], da: &[f32]) -> Vec<f64> {
@@ -227,5 +366,19 @@ pub const ELEMENTWISE_BACKWARD: Shader = Shader {
     consts: &[],
 };
 
+pub const RTC_ERROR: Shader = Shader {
+    name: "rtc_error",
+    files: &[wgsl!("elementwise/rtc_error.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
+pub const RTC_UPDATE: Shader = Shader {
+    name: "rtc_update",
+    files: &[wgsl!("elementwise/rtc_update.wgsl")],
+    needs_subgroups: false,
+    consts: &[],
+};
+
 /// The backward modules of this family (for the translation and uniform tests).
-pub const BACKWARD_SHADERS: &[&Shader] = &[&ELEMENTWISE_BACKWARD];
+pub const BACKWARD_SHADERS: &[&Shader] = &[&ELEMENTWISE_BACKWARD, &RTC_ERROR, &RTC_UPDATE];

@@ -1,0 +1,116 @@
+//! The GPU's guided solve (`model::expert_rtc::GuidedSolve`, SPEC §10)
+//! against the CPU reference's (`RefModel::guided_solve`, itself equal to
+//! openpi's JAX `vjp` on the fixtures of `tests/rtc.rs`) at `tiny`, with and
+//! without the state token, on both software backends.
+
+mod common;
+
+use common::{backends, Rng};
+use d2vla::engine::config::ModelConfig;
+use d2vla::engine::layout::HostWeights;
+use d2vla::engine::model::expert_rtc::GuidedSolve;
+use d2vla::engine::model::{KvRing, Model, ModelOptions};
+use d2vla::engine::reference::{Condition, RefBlock, RefModel};
+use d2vla::engine::rtc::{RtcOptions, RtcPrefix, Schedule};
+use d2vla::kernels::{DType, Tensor};
+
+/// A stored block of random K/V with a masked camera and prompt padding.
+fn block(cfg: &ModelConfig, rng: &mut Rng, masked: usize) -> RefBlock {
+    let n = cfg.block_len() * cfg.kv_width();
+    let t = cfg.tokens_per_camera();
+    let valid = (0..cfg.block_len())
+        .map(|p| match p / t {
+            c if c < cfg.cameras => c != masked,
+            _ => p - cfg.cameras * t < 5,
+        })
+        .collect();
+    RefBlock {
+        k: (0..cfg.vlm.depth).map(|_| rng.vec(n, 1.0)).collect(),
+        v: (0..cfg.vlm.depth).map(|_| rng.vec(n, 1.0)).collect(),
+        valid,
+    }
+}
+
+#[test]
+fn guided_solve_matches_the_reference() {
+    for state_token in [false, true] {
+        let mut cfg = ModelConfig::tiny();
+        cfg.state_token = state_token;
+        let (h, d) = (cfg.action_horizon, cfg.action_dim);
+        let w = HostWeights::random(&cfg, 26).unwrap();
+        let rm = RefModel::new(&w);
+        let mut rng = Rng::new(5);
+        let blocks = vec![block(&cfg, &mut rng, 1), block(&cfg, &mut rng, 3)];
+        let mut view = blocks[0].complete_view(0);
+        view.retain(|&(_, s)| s % 3 != 0);
+        view.extend(blocks[1].complete_view(1));
+        let cond = Condition {
+            blocks: &blocks,
+            view: &view,
+        };
+        let noise = rng.vec(h * d, 1.0);
+        let state = rng.vec(d, 1.0);
+        let y = rng.vec(h * d, 1.0);
+        let prefix = RtcPrefix {
+            actions: &y,
+            delay: 2,
+            end: 6,
+        };
+        let options = RtcOptions {
+            schedule: Schedule::Exp,
+            max_guidance: 5.0,
+        };
+        let steps = 3;
+        let want = rm
+            .guided_solve(&noise, &state, &cond, steps, &prefix, &options)
+            .unwrap();
+        let plain = rm.solve(&noise, &state, &cond, steps).unwrap();
+        for b in backends() {
+            let model = Model::load(
+                b.gpu(),
+                &w,
+                ModelOptions {
+                    matmul_dtype: DType::F32,
+                    fuse_norms: None,
+                },
+            )
+            .unwrap();
+            let ring = KvRing::new(model.gpu(), &cfg, 2).unwrap();
+            for (i, blk) in blocks.iter().enumerate() {
+                ring.write_slot(model.gpu(), i, &blk.k, &blk.v).unwrap();
+            }
+            let cap = view.len() + 2;
+            let mut pairs: Vec<u32> = view
+                .iter()
+                .flat_map(|&(b, s)| [b as u32, s as u32])
+                .collect();
+            pairs.resize(2 * cap, u32::MAX);
+            let vt = Tensor::from_u32(model.gpu(), &[cap, 2], &pairs).unwrap();
+            let vl = Tensor::from_u32(model.gpu(), &[1], &[view.len() as u32]).unwrap();
+            let solve = GuidedSolve::new(&model, &ring, &vt, &vl, cap, steps, options).unwrap();
+            solve.set_inputs(&model, &noise, &state, &prefix).unwrap();
+            solve.run(&model).unwrap();
+            let got = solve.actions(&model).unwrap();
+            let scale = want.actions.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let err = got
+                .iter()
+                .zip(&want.actions)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            let moved = plain
+                .actions
+                .iter()
+                .zip(&want.actions)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            let (acts, grads) = solve.saved_bytes();
+            println!(
+                "{} state_token {state_token}: max |GPU − reference| {err:.2e} (scale {scale:.2}, guidance moved the actions by {moved:.2}); {} dispatches; saved activations {acts} B, gradients {grads} B",
+                b.name,
+                solve.dispatches()
+            );
+            assert!(moved > 1e-2, "the guidance does nothing");
+            assert!(err <= 2e-4 * scale.max(1.0), "{}: max |Δ| {err}", b.name);
+        }
+    }
+}
