@@ -209,3 +209,67 @@ fn guided_solve_on_the_gpu_equals_openpi_jax_vjp() {
         assert!(worst <= 2e-4, "{}: max |GPU − JAX| {worst}", b.name);
     }
 }
+
+/// `d2vla replay` of the RTC episode files on the GPU engine equals
+/// openpi's JAX (`sample_actions` on call 0, the authors' guided solve with
+/// `jax.vjp` on call 1) ≤ 2e-4; without the RTC keys call 0 is bit for bit
+/// the same, and a prefix whose weights are all 0 (`rtc_prefix_end` 0) is
+/// the plain solve bit for bit.
+#[test]
+fn replay_of_rtc_episodes_equals_openpi_jax_vjp() {
+    use d2vla::engine::{replay, Checkpoint, Engine, EpisodeFile};
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/rtc");
+    let w = Checkpoint::open(dir.join("model.safetensors"), None)
+        .unwrap()
+        .to_host()
+        .unwrap();
+    let n = w.config.action_horizon * w.config.action_dim;
+    let mut cases: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().contains("case_"))
+        .collect();
+    cases.sort();
+    let f32s = ModelOptions {
+        matmul_dtype: DType::F32,
+        fuse_norms: None,
+    };
+    for b in backends() {
+        for (c, path) in cases.iter().enumerate() {
+            let name = path.file_name().unwrap().to_string_lossy().to_string();
+            let file = EpisodeFile::read(path).unwrap();
+            let bytes = std::fs::read(path).unwrap();
+            let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+            let want: Vec<f32> = st
+                .tensor("expected_actions")
+                .unwrap()
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            let engine = Engine::load(b.gpu(), &w, &file.options, f32s).unwrap();
+            let out = replay(&engine, &file, false).unwrap();
+            for i in 0..file.calls {
+                let err = out.actions[i * n..(i + 1) * n]
+                    .iter()
+                    .zip(&want[i * n..(i + 1) * n])
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                println!("{} {name} call {i}: max |replay − JAX| {err:.2e}", b.name);
+                assert!(err <= 2e-4, "{} {name} call {i}: {err}", b.name);
+            }
+            if c == 0 {
+                let plain = EpisodeFile {
+                    rtc: None,
+                    ..file.clone()
+                };
+                let p = replay(&engine, &plain, false).unwrap();
+                assert_eq!(p.actions[..n], out.actions[..n], "a call without prefix");
+                let mut zero = file.clone();
+                zero.rtc.as_mut().unwrap().prefix_end[1] = 0;
+                let z = replay(&engine, &zero, false).unwrap();
+                assert_eq!(z.actions, p.actions, "a prefix of zero weights");
+            }
+        }
+    }
+}

@@ -11,6 +11,7 @@
 
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
+use crate::rtc::RtcPrefix;
 
 /// Which branch served a call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -75,6 +76,9 @@ pub struct Observation<'a> {
     /// take effect at the next slow call. π0.5 checkpoints trained with
     /// the discrete state input need new ids every call (SPEC §7).
     pub prompt: Option<&'a [u32]>,
+    /// Real-time chunking's prefix (SPEC §10): the call's solve is guided
+    /// toward it. `None`: the plain solve.
+    pub rtc: Option<RtcPrefix<'a>>,
 }
 
 impl<'a> Observation<'a> {
@@ -85,6 +89,7 @@ impl<'a> Observation<'a> {
             camera_available,
             state,
             prompt: None,
+            rtc: None,
         }
     }
 
@@ -95,6 +100,7 @@ impl<'a> Observation<'a> {
             camera_available,
             state,
             prompt: None,
+            rtc: None,
         }
     }
 

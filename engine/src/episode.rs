@@ -220,7 +220,7 @@ impl<'e> Episode<'e> {
                 .collect()
         };
         (
-            labels(self.slow_pass.stages(&self.siglip)),
+            labels(self.slow_pass.stages(&self.siglip, false)),
             self.fast_pass
                 .as_ref()
                 .map(|f| labels(f.stages(&self.siglip))),
@@ -232,7 +232,7 @@ impl<'e> Episode<'e> {
         let count = |stages: Vec<(&str, Vec<&Dispatch>)>| {
             stages.iter().map(|(_, d)| d.len()).sum::<usize>()
         };
-        let slow = count(self.slow_pass.stages(&self.siglip));
+        let slow = count(self.slow_pass.stages(&self.siglip, false));
         let fast = self
             .fast_pass
             .as_ref()
@@ -273,12 +273,23 @@ impl<'e> Episode<'e> {
         Ok(match self.next_kind() {
             CallKind::Slow => {
                 let prompt = obs.prompt.unwrap_or(&self.prompt);
-                Prepared::Slow(
-                    self.slow_pass
-                        .prepare(model, &self.slow, t, cams, prompt, noise, obs.state)?,
-                )
+                Prepared::Slow(self.slow_pass.prepare(
+                    model,
+                    &self.slow,
+                    t,
+                    cams,
+                    prompt,
+                    noise,
+                    obs.state,
+                    obs.rtc.as_ref(),
+                )?)
             }
             CallKind::Fast => {
+                if obs.rtc.is_some() {
+                    return Err(EngineError::Input(
+                        "real-time chunking on fast calls is not implemented yet: a prefix runs on slow calls only (single-frame or full-kv mode, or a d2vla call at t = t_s)".into(),
+                    ));
+                }
                 let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
                 let (slow, fast) = (&self.slow, &self.fast);
                 Prepared::Fast(pass.prepare(model, o, slow, fast, t, cams, noise, obs.state)?)
@@ -289,7 +300,7 @@ impl<'e> Episode<'e> {
     /// A prepared call's dispatches by stage, in order.
     pub(crate) fn stages(&self, call: &Prepared) -> Result<Vec<(&'static str, Vec<&Dispatch>)>> {
         Ok(match call {
-            Prepared::Slow(_) => self.slow_pass.stages(&self.siglip),
+            Prepared::Slow(c) => self.slow_pass.stages(&self.siglip, c.guided),
             Prepared::Fast(_) => self
                 .fast_pass
                 .as_ref()
@@ -378,7 +389,7 @@ impl<'e> Episode<'e> {
 
     /// Stages of a slow and of a fast call (0 without a fast path).
     pub(crate) fn stage_counts(&self) -> (u64, u64) {
-        let slow = self.slow_pass.stages(&self.siglip).len() as u64;
+        let slow = self.slow_pass.stages(&self.siglip, false).len() as u64;
         let fast = self
             .fast_pass
             .as_ref()

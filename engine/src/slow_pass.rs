@@ -17,20 +17,23 @@
 //! neither the consumer's statistics `ā` nor its score EMA and zeroing,
 //! unless the episode asks for them ([`SlowPass::keep_scores`]: traces).
 
-use std::cell::Cell;
+use std::cell::{Cell, OnceCell};
 
 use d2vla_kernels::score::{self, Scale};
 use d2vla_kernels::select::{self, BlockShape, Budget};
 use d2vla_kernels::{Dispatch, Tensor};
 
 use crate::config::ModelConfig;
-use crate::error::Result;
+use crate::error::{EngineError, Result};
 use crate::memory::{budget, FastMemory, SlowMemory};
 use crate::model::expert::ExpertSolve;
+use crate::model::expert_rtc::{GuidedSolve, Shared};
 use crate::model::prefill::Prefill;
 use crate::model::siglip::Siglip;
+use crate::model::KvRing;
 use crate::model::Model;
 use crate::options::Resolved;
+use crate::rtc::{RtcOptions, RtcPrefix};
 
 /// The slow pass's stages, each a recorded block or kernel.
 pub(crate) struct SlowPass {
@@ -46,6 +49,11 @@ pub(crate) struct SlowPass {
     /// Read(s): the solve's view of the history ⊕ the new block.
     read_s: Dispatch,
     solve: ExpertSolve,
+    /// The guided solve of real-time chunking (SPEC §10), recorded at the
+    /// first call that brings a prefix, over the plain solve's buffers.
+    guided: OnceCell<GuidedSolve>,
+    /// What the guided solve is built from.
+    guided_from: GuidedFrom,
     update_s: Dispatch,
     /// Whether a later read uses the `p` and the `s` scores.
     read: [bool; 2],
@@ -71,6 +79,31 @@ pub(crate) struct SlowCall {
     pub t: usize,
     slot: usize,
     valid: Vec<bool>,
+    /// The call runs the guided solve.
+    pub guided: bool,
+}
+
+/// The guided solve's view and options.
+struct GuidedFrom {
+    ring: KvRing,
+    entries: Tensor,
+    count: Tensor,
+    capacity: usize,
+    steps: usize,
+    options: RtcOptions,
+}
+
+impl GuidedFrom {
+    fn new(o: &Resolved, slow: &SlowMemory) -> Self {
+        GuidedFrom {
+            ring: slow.blocks.ring.clone(),
+            entries: slow.s.view.entries.clone(),
+            count: slow.s.view.count.clone(),
+            capacity: slow.s.capacity(),
+            steps: o.steps,
+            options: o.rtc,
+        }
+    }
 }
 
 impl SlowPass {
@@ -161,6 +194,8 @@ impl SlowPass {
             )?,
             prefill,
             prefill_scale,
+            guided: OnceCell::new(),
+            guided_from: GuidedFrom::new(o, slow),
             solve,
             read,
             forced: Cell::new(false),
@@ -193,6 +228,7 @@ impl SlowPass {
         prompt: &[u32],
         noise: &[f32],
         state: &[f32],
+        rtc: Option<&RtcPrefix<'_>>,
     ) -> Result<SlowCall> {
         let (cfg, gpu) = (&model.config, model.gpu());
         let (history, slot) = slow.blocks.next_slot();
@@ -208,6 +244,10 @@ impl SlowPass {
         slow.p.set_blocks(gpu, &history, Some(slot))?;
         slow.s.set_blocks(gpu, &history, Some(slot))?;
         self.solve.set_inputs(model, noise, state)?;
+        let guided = match rtc {
+            Some(prefix) => self.set_prefix(model, prefix)?,
+            None => false,
+        };
         let [p, s] = self.kept();
         if p {
             self.prefill_scale
@@ -217,11 +257,51 @@ impl SlowPass {
         if s {
             self.solve.clear_stats(model)?;
         }
-        Ok(SlowCall { t, slot, valid })
+        Ok(SlowCall {
+            t,
+            slot,
+            valid,
+            guided,
+        })
+    }
+
+    /// Writes a prefix into the guided solve (recording it first, once);
+    /// a prefix whose weights are all 0 runs the plain solve (`false`).
+    fn set_prefix(&self, model: &Model, prefix: &RtcPrefix<'_>) -> Result<bool> {
+        let cfg = &model.config;
+        prefix.check(cfg.action_horizon, cfg.action_dim)?;
+        let f = &self.guided_from;
+        if prefix
+            .weights(cfg.action_horizon, f.options.schedule)
+            .iter()
+            .all(|&w| w == 0.0)
+        {
+            return Ok(false);
+        }
+        if self.guided.get().is_none() {
+            let shared = Shared {
+                x: &self.solve.x,
+                state: &self.solve.state,
+                a_sum: Some(&self.solve.a_sum),
+            };
+            let view = (&f.entries, &f.count, f.capacity);
+            let g = GuidedSolve::sharing(model, &f.ring, view, f.steps, f.options, shared)?;
+            let _ = self.guided.set(g);
+        }
+        let g = self
+            .guided
+            .get()
+            .ok_or_else(|| EngineError::Internal("the guided solve was not recorded".into()))?;
+        g.set_prefix(model, prefix)?;
+        Ok(true)
     }
 
     /// The call's dispatches by stage, in order.
-    pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
+    pub fn stages<'a>(
+        &'a self,
+        siglip: &'a Siglip,
+        guided: bool,
+    ) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
         let [p, s] = self.kept();
         let zero = [p, s].into_iter().zip(&self.zero_scores);
         let kept = |on: bool, ds: &'a [Dispatch]| ds.iter().filter(move |_| on);
@@ -239,7 +319,13 @@ impl SlowPass {
                 "scores p, read view s",
                 kept(p, &self.update_p).chain([&self.read_s]).collect(),
             ),
-            ("expert solve", self.solve.dispatch_list(s).collect()),
+            (
+                "expert solve",
+                match (guided, self.guided.get()) {
+                    (true, Some(g)) => g.dispatch_list().collect(),
+                    _ => self.solve.dispatch_list(s).collect(),
+                },
+            ),
             (
                 "scores s",
                 kept(s, std::slice::from_ref(&self.update_s)).collect(),
@@ -268,6 +354,9 @@ impl SlowPass {
 
     /// Device bytes of the pass's own buffers.
     pub fn bytes(&self) -> u64 {
-        self.prefill.bytes() + self.solve.bytes() + self.prefill_scale.bytes()
+        self.prefill.bytes()
+            + self.solve.bytes()
+            + self.prefill_scale.bytes()
+            + self.guided.get().map_or(0, GuidedSolve::bytes)
     }
 }

@@ -35,6 +35,13 @@ use crate::error::{EngineError, Result};
 use crate::layout::EXPERT;
 use crate::rtc::{guidance_weight, RtcOptions, RtcPrefix};
 
+/// What a guided solve shares with the plain one.
+pub struct Shared<'a> {
+    pub x: &'a Tensor,
+    pub state: &'a Tensor,
+    pub a_sum: Option<&'a Tensor>,
+}
+
 /// One layer's saved activations.
 struct LayerActs {
     /// The residual stream after the attention, `[s, W]`.
@@ -87,6 +94,8 @@ pub struct GuidedSolve {
     pub steps: usize,
     pub junk: usize,
     pub options: RtcOptions,
+    /// The statistics `ā` accumulate here, when shared.
+    a_sum: Option<Tensor>,
     pass: Pass,
     time: TimeConditioning,
     /// The stream before each layer and the final norm's input, `L + 1` of `[s, W]`.
@@ -140,7 +149,8 @@ impl Weights {
 
 impl GuidedSolve {
     /// Records the guided solve attending to `view` (as
-    /// [`super::expert::ExpertSolve::new`]) with the schedule and β of `options`.
+    /// [`super::expert::ExpertSolve::new`]) with the schedule and β of
+    /// `options`, with buffers of its own.
     pub fn new(
         model: &Model,
         ring: &KvRing,
@@ -149,6 +159,36 @@ impl GuidedSolve {
         view_capacity: usize,
         steps: usize,
         options: RtcOptions,
+    ) -> Result<Self> {
+        let cfg = &model.config;
+        let x = model.f32(&[cfg.suffix_len(), cfg.action_dim])?;
+        let state = model.f32(&[1, cfg.action_dim])?;
+        let shared = Shared {
+            x: &x,
+            state: &state,
+            a_sum: None,
+        };
+        Self::sharing(
+            model,
+            ring,
+            (view, view_len, view_capacity),
+            steps,
+            options,
+            shared,
+        )
+    }
+
+    /// [`GuidedSolve::new`] over the plain solve's Euler state, robot state
+    /// and statistics (`a_sum` `[L, view_capacity + suffix]`, accumulated
+    /// over the steps where given): a guided call leaves its actions where
+    /// the plain one does.
+    pub fn sharing(
+        model: &Model,
+        ring: &KvRing,
+        (view, view_len, view_capacity): (&Tensor, &Tensor, usize),
+        steps: usize,
+        options: RtcOptions,
+        shared: Shared<'_>,
     ) -> Result<Self> {
         let cfg = &model.config;
         let e = &cfg.expert;
@@ -192,11 +232,18 @@ impl GuidedSolve {
             dv: f(&[s, nkv, dh])?,
             dx: f(&[s, d])?,
         };
-        let x = f(&[s, d])?;
-        let readback = Readback::new(gpu, &x)?;
+        if shared.x.shape() != [s, d] || shared.state.shape() != [1, d] {
+            return Err(EngineError::Internal(format!(
+                "the guided solve shares an Euler state [{s}, {d}] and a state [1, {d}], got {:?} and {:?}",
+                shared.x.shape(),
+                shared.state.shape()
+            )));
+        }
+        let readback = Readback::new(gpu, shared.x)?;
         let mut solve = GuidedSolve {
-            x,
-            state: f(&[1, d])?,
+            x: shared.x.clone(),
+            state: shared.state.clone(),
+            a_sum: shared.a_sum.cloned(),
             prefix: f(&[s, d])?,
             weights: f(&[s])?,
             steps,
@@ -334,28 +381,12 @@ impl GuidedSolve {
         Ok(())
     }
 
-    /// One layer of the forward, its activations kept.
-    fn record_forward_layer(
-        &self,
-        model: &Model,
-        w: &Weights,
-        l: usize,
-        view: ViewKeys<'_>,
-        step: usize,
-        pass: &mut Pass,
-    ) -> Result<()> {
-        let (k, cfg, eps) = (&model.kernels, &model.config, model.eps());
+    /// The norm's output through `q_proj | k_proj | v_proj`: Q and the own K/V of layer `l`.
+    fn record_qkv(&self, model: &Model, w: &Weights, l: usize, pass: &mut Pass) -> Result<()> {
+        let (k, cfg) = (&model.kernels, &model.config);
         let (s, kv) = (cfg.suffix_len(), cfg.kv_width());
         let qw = cfg.expert.heads * cfg.expert.head_dim;
         let acts = &self.layers[l];
-        let n = self.h[l].len();
-        pass.push(norm::ada_rms_norm(
-            k,
-            &self.h[l],
-            self.cond(2 * l, step),
-            eps,
-            &self.y,
-        )?);
         let q_out = OutSlice {
             tensor: &acts.q,
             offset: 0.into(),
@@ -381,10 +412,39 @@ impl GuidedSolve {
                 pass.extend(gemm::gemm_into(k, &self.y, q, None, Epilogue::None, q_out)?);
             }
         }
+        Ok(())
+    }
+
+    /// One layer of the forward, its activations kept.
+    fn record_forward_layer(
+        &self,
+        model: &Model,
+        w: &Weights,
+        l: usize,
+        view: ViewKeys<'_>,
+        step: usize,
+        pass: &mut Pass,
+    ) -> Result<()> {
+        let (k, cfg, eps) = (&model.kernels, &model.config, model.eps());
+        let acts = &self.layers[l];
+        let n = self.h[l].len();
+        pass.push(norm::ada_rms_norm(
+            k,
+            &self.h[l],
+            self.cond(2 * l, step),
+            eps,
+            &self.y,
+        )?);
+        self.record_qkv(model, w, l, pass)?;
         pass.push(attention::attention(
             k,
             &self.attention_args(l, view, model),
         )?);
+        if let Some(a_sum) = &self.a_sum {
+            let keys = view.capacity + cfg.suffix_len();
+            let args = self.attention_args(l, view, model);
+            pass.push(attention::attention_stats(k, &args, a_sum, l * keys)?);
+        }
         pass.push(elementwise::copy(k, &self.h[l], 0, &acts.h_mid, 0, n)?);
         let o = gemm::gemm(
             k,
@@ -617,6 +677,31 @@ impl GuidedSolve {
         );
         self.weights.write_f32(gpu, &wts)?;
         Ok(())
+    }
+
+    /// Writes the prefix alone (its actions and weights `W`), for a solve
+    /// sharing the plain one's inputs (written by its `set_inputs`).
+    pub fn set_prefix(&self, model: &Model, prefix: &RtcPrefix<'_>) -> Result<()> {
+        let cfg = &model.config;
+        let (h, d) = (cfg.action_horizon, cfg.action_dim);
+        prefix.check(h, d)?;
+        let gpu = model.gpu();
+        self.prefix
+            .write_f32_at(gpu, self.junk * d, prefix.actions)?;
+        let mut wts = vec![0.0f32; self.junk];
+        wts.extend(
+            prefix
+                .weights(h, self.options.schedule)
+                .iter()
+                .map(|&v| v as f32),
+        );
+        self.weights.write_f32(gpu, &wts)?;
+        Ok(())
+    }
+
+    /// The recorded dispatches.
+    pub fn dispatch_list(&self) -> impl Iterator<Item = &d2vla_kernels::Dispatch> {
+        self.pass.dispatches.iter()
     }
 
     /// Runs the whole guided solve.

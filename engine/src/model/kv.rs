@@ -17,6 +17,7 @@ use crate::error::{EngineError, Result};
 /// One `Vec` per layer (a block's K or V).
 pub type LayerRows = Vec<Vec<f32>>;
 
+#[derive(Clone)]
 pub struct KvRing {
     pub layers: Vec<Tensor>,
     pub slots: usize,

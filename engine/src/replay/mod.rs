@@ -330,6 +330,7 @@ impl EpisodeFile {
             camera_available: &self.camera_available[i * self.cameras..(i + 1) * self.cameras],
             state: &self.state[i * self.dim..(i + 1) * self.dim],
             prompt: self.prompts.of_call(i),
+            rtc: self.rtc_prefix(i),
         }
     }
 

@@ -55,12 +55,6 @@ pub const CONSUMERS: [&str; 3] = ["p", "s", "f"];
 pub fn replay(engine: &Engine, file: &EpisodeFile, trace: bool) -> Result<ReplayOutput> {
     let cfg = engine.config();
     file.check_model(cfg, "(in memory)")?;
-    if file.has_rtc() {
-        return Err(EngineError::Input(
-            "the episode's calls carry real-time chunking prefixes (rtc_delay ≥ 0), which the GPU engine does not run yet: only the CPU reference does"
-                .into(),
-        ));
-    }
     let resolved = file.options.resolve(cfg)?;
     if &resolved != engine.options() {
         return Err(EngineError::Input(format!(
