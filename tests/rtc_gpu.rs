@@ -1,7 +1,8 @@
 //! The GPU's guided solve (`model::expert_rtc::GuidedSolve`, SPEC §10)
 //! against the CPU reference's (`RefModel::guided_solve`, itself equal to
 //! openpi's JAX `vjp` on the fixtures of `tests/rtc.rs`) at `tiny`, with and
-//! without the state token, on both software backends.
+//! without the state token, and `replay` of the JAX fixtures on the GPU
+//! engine, on both software backends.
 
 mod common;
 
@@ -112,101 +113,6 @@ fn guided_solve_matches_the_reference() {
             assert!(moved > 1e-2, "the guidance does nothing");
             assert!(err <= 2e-4 * scale.max(1.0), "{}: max |Δ| {err}", b.name);
         }
-    }
-}
-
-/// The GPU's guided solve on the JAX fixtures (`tests/fixtures/rtc/`): the
-/// condition (SigLIP + VLM prefill of each call's block) from the CPU
-/// reference, written into the GPU's ring; the guided solve on the GPU; its
-/// actions against openpi's JAX `vjp`, ≤ 2e-4 with f32 weights.
-#[test]
-fn guided_solve_on_the_gpu_equals_openpi_jax_vjp() {
-    use d2vla::engine::{Checkpoint, EpisodeFile, Images};
-    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/rtc");
-    let w = Checkpoint::open(dir.join("model.safetensors"), None)
-        .unwrap()
-        .to_host()
-        .unwrap();
-    let cfg = w.config.clone();
-    let rm = RefModel::new(&w);
-    let n = cfg.action_horizon * cfg.action_dim;
-    let mut cases: Vec<_> = std::fs::read_dir(&dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.to_string_lossy().contains("case_"))
-        .collect();
-    cases.sort();
-    for b in backends() {
-        let model = Model::load(
-            b.gpu(),
-            &w,
-            ModelOptions {
-                matmul_dtype: DType::F32,
-                fuse_norms: None,
-            },
-        )
-        .unwrap();
-        let ring = KvRing::new(model.gpu(), &cfg, 1).unwrap();
-        let cap = cfg.block_len();
-        let vt = Tensor::from_u32(model.gpu(), &[cap, 2], &vec![0; 2 * cap]).unwrap();
-        let vl = Tensor::from_u32(model.gpu(), &[1], &[0]).unwrap();
-        let mut worst = 0.0f32;
-        for path in &cases {
-            let file = EpisodeFile::read(path).unwrap();
-            let bytes = std::fs::read(path).unwrap();
-            let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-            let want: Vec<f32> = st
-                .tensor("expected_actions")
-                .unwrap()
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            let options = file.options.resolve(&cfg).unwrap().rtc;
-            let solve = GuidedSolve::new(&model, &ring, &vt, &vl, cap, file.options.steps, options)
-                .unwrap();
-            // Call 1 is the guided one (call 0: rtc_delay −1).
-            let i = 1;
-            let prefix = file.rtc_prefix(i).unwrap();
-            let obs = file.observation(i);
-            let Images::Model(images) = obs.images else {
-                panic!("model-space images expected")
-            };
-            let tokens = rm.siglip(images).unwrap();
-            let x = rm.block_embeddings(&tokens, file.prompt()).unwrap();
-            let valid = rm.block_validity(obs.camera_available, file.prompt().len());
-            let pre = rm.prefill(&x, &valid, &[], &[]).unwrap();
-            ring.write_slot(model.gpu(), 0, &pre.block.k, &pre.block.v)
-                .unwrap();
-            let view: Vec<u32> = pre
-                .block
-                .complete_view(0)
-                .iter()
-                .flat_map(|&(_, s)| [0, s as u32])
-                .collect();
-            let mut padded = view.clone();
-            padded.resize(2 * cap, 0);
-            vt.write_u32(model.gpu(), &padded).unwrap();
-            vl.write_u32(model.gpu(), &[(view.len() / 2) as u32])
-                .unwrap();
-            solve
-                .set_inputs(&model, file.noise(i), obs.state, &prefix)
-                .unwrap();
-            solve.run(&model).unwrap();
-            let got = solve.actions(&model).unwrap();
-            let err = got
-                .iter()
-                .zip(&want[i * n..(i + 1) * n])
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0f32, f32::max);
-            println!(
-                "{} {}: max |GPU − JAX| {err:.2e}",
-                b.name,
-                path.file_name().unwrap().to_string_lossy()
-            );
-            worst = worst.max(err);
-        }
-        assert!(worst <= 2e-4, "{}: max |GPU − JAX| {worst}", b.name);
     }
 }
 
