@@ -179,3 +179,79 @@ fn replay_of_rtc_episodes_equals_openpi_jax_vjp() {
         }
     }
 }
+
+/// Guided against plain solve time on this adapter (not a CI check: run
+/// with `--ignored --nocapture`): 10 steps over one complete block, at
+/// `tiny` and at openpi's tiny config (`../shared/bench/openpi-tiny.config.json`).
+#[test]
+#[ignore]
+fn guided_vs_plain_solve_time() {
+    use d2vla::engine::model::expert::ExpertSolve;
+    let mut configs = vec![("tiny", ModelConfig::tiny())];
+    let openpi = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../shared/bench/openpi-tiny.config.json");
+    if let Ok(json) = std::fs::read_to_string(&openpi) {
+        configs.push(("openpi-tiny", ModelConfig::from_json(&json).unwrap()));
+    }
+    for b in backends() {
+        for (name, cfg) in &configs {
+            let w = HostWeights::random(cfg, 3).unwrap();
+            let model = Model::load(
+                b.gpu(),
+                &w,
+                ModelOptions {
+                    matmul_dtype: DType::F32,
+                    fuse_norms: None,
+                },
+            )
+            .unwrap();
+            let mut rng = Rng::new(1);
+            let blk = block(cfg, &mut rng, 9);
+            let ring = KvRing::new(model.gpu(), cfg, 1).unwrap();
+            ring.write_slot(model.gpu(), 0, &blk.k, &blk.v).unwrap();
+            let view = blk.complete_view(0);
+            let cap = cfg.block_len();
+            let mut pairs: Vec<u32> = view.iter().flat_map(|&(_, s)| [0, s as u32]).collect();
+            pairs.resize(2 * cap, 0);
+            let vt = Tensor::from_u32(model.gpu(), &[cap, 2], &pairs).unwrap();
+            let vl = Tensor::from_u32(model.gpu(), &[1], &[view.len() as u32]).unwrap();
+            let (h, d) = (cfg.action_horizon, cfg.action_dim);
+            let noise = rng.vec(h * d, 1.0);
+            let state = rng.vec(d, 1.0);
+            let y = rng.vec(h * d, 1.0);
+            let prefix = RtcPrefix {
+                actions: &y,
+                delay: 2,
+                end: h - 2,
+            };
+            let plain = ExpertSolve::new(&model, &ring, &vt, &vl, cap, 10, false).unwrap();
+            let guided =
+                GuidedSolve::new(&model, &ring, &vt, &vl, cap, 10, RtcOptions::default()).unwrap();
+            plain.set_inputs(&model, &noise, &state).unwrap();
+            guided.set_inputs(&model, &noise, &state, &prefix).unwrap();
+            let time = |f: &dyn Fn()| {
+                f();
+                let mut t: Vec<f64> = (0..5)
+                    .map(|_| {
+                        let s = std::time::Instant::now();
+                        f();
+                        s.elapsed().as_secs_f64() * 1e3
+                    })
+                    .collect();
+                t.sort_by(f64::total_cmp);
+                t[2]
+            };
+            let (tp, tg) = (
+                time(&|| plain.run(&model).unwrap()),
+                time(&|| guided.run(&model).unwrap()),
+            );
+            println!(
+                "{} {name}: plain {tp:.2} ms ({} dispatches), guided {tg:.2} ms ({} dispatches): guided/plain {:.2}×",
+                b.name,
+                plain.dispatches(false),
+                guided.dispatches(),
+                tg / tp
+            );
+        }
+    }
+}
