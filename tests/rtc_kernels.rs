@@ -10,7 +10,7 @@ mod common;
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::elementwise::backward as ew;
 use d2vla::kernels::gemm::backward::{
-    gemm_input_grad, gemm_input_grad_reference, gemm_input_grad_rows,
+    gemm_input_grad, gemm_input_grad_reference, gemm_input_grad_rows, gemm_input_grad_scaled,
 };
 use d2vla::kernels::norm::backward::{ada_rms_norm_backward, ada_rms_norm_backward_reference};
 use d2vla::kernels::norm::Condition;
@@ -81,6 +81,26 @@ fn gemm_input_grad_matches_reference() {
         let want = gemm_input_grad_reference(&dy, &w[2 * kk..5 * kk], m, 3, kk, Some(&prior));
         assert_close(
             &format!("{} dX through rows 2..5", b.name),
+            &dxt.to_vec(gpu).unwrap(),
+            &want,
+            ATOL,
+            RTOL,
+        );
+        // The gate folded in: dX = (dY ⊙ c)·W with c from offset 2 of a row.
+        let c = rng.vec(2 + 7, 1.0);
+        let ct = Tensor::from_f32(gpu, &[9], &c).unwrap();
+        let dy = rng.vec(m * 7, 1.0);
+        let dyt = Tensor::from_f32(gpu, &[m, 7], &dy).unwrap();
+        let d = gemm_input_grad_scaled(k, &dyt, (&ct, 2), &wt, &dxt, false).unwrap();
+        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        let gated: Vec<f32> = dy
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v * c[2 + i % 7])
+            .collect();
+        let want = gemm_input_grad_reference(&gated, &w, m, 7, kk, None);
+        assert_close(
+            &format!("{} dX with a gate", b.name),
             &dxt.to_vec(gpu).unwrap(),
             &want,
             ATOL,

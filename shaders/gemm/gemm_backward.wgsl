@@ -3,13 +3,15 @@
 //
 //   dy [M, N] f32 (dense)   w [N, K] f32 or bf16 (rows of w_row_words words)
 //   dx [M, K] f32 (dense, written):
-//   dx[m, k] = (accumulate ? dx[m, k] : 0) + Σ_{o < n_rows} dy[m, n_first + o] · w[w_first + o, k]
+//   dx[m, k] = (accumulate ? dx[m, k] : 0) + Σ_{o < n_rows} dy[m, n_first + o] · c[n_first + o] · w[w_first + o, k]
+//   with c = scale[scale_off + column] where `scaled` (a gated residual's gate:
+//   the branch's gradient dh ⊙ gate folded in), else 1
 //
 // A weight stored in several parts (rows past one binding) is one dispatch
 // per part, the later parts accumulating; a row range of the weight (one
 // member of a joined projection) starts at w_first of the part.
 //
-// Bindings: 0 params   1 dy   2 w (this part)   3 dx (read_write)
+// Bindings: 0 params   1 dy   2 w (this part)   3 dx (read_write)   4 scale
 //
 // One invocation per column k and ROWS rows m: the weight row o is read once
 // for ROWS rows of dY (the solve's M is the horizon, tens of rows); lanes of
@@ -30,6 +32,10 @@ struct Params {
     n_rows: u32,
     w_first: u32,
     accumulate: u32,
+    scaled: u32,
+    scale_off: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 override WG: u32 = 64u;
@@ -38,6 +44,7 @@ override WG: u32 = 64u;
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> dy: array<f32>;
 @group(0) @binding(3) var<storage, read_write> dx: array<f32>;
+@group(0) @binding(4) var<storage, read> scale: array<f32>;
 
 @compute @workgroup_size(WG)
 fn gemm_input_grad(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -51,7 +58,10 @@ fn gemm_input_grad(@builtin(global_invocation_id) gid: vec3<u32>) {
         acc[r] = 0.0;
     }
     for (var o = 0u; o < p.n_rows; o++) {
-        let wv = weight(p.w_first + o, col);
+        var wv = weight(p.w_first + o, col);
+        if (p.scaled != 0u) {
+            wv *= scale[p.scale_off + p.n_first + o];
+        }
         for (var r = 0u; r < ROWS; r++) {
             // Rows past M read the last row (in bounds) and are not written.
             let m = min(m0 + r, p.m - 1u);

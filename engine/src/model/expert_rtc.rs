@@ -21,7 +21,9 @@
 use d2vla_kernels::attention::backward::{attention_backward, AttentionGrads};
 use d2vla_kernels::attention::{self, rope_table, AttentionArgs};
 use d2vla_kernels::elementwise::{self, backward as ew};
-use d2vla_kernels::gemm::backward::{gemm_input_grad, gemm_input_grad_rows};
+use d2vla_kernels::gemm::backward::{
+    gemm_input_grad, gemm_input_grad_rows, gemm_input_grad_scaled,
+};
 use d2vla_kernels::gemm::{self, Epilogue, OutSlice, SplitOut};
 use d2vla_kernels::norm::backward::ada_rms_norm_backward;
 use d2vla_kernels::norm::{self, Condition};
@@ -60,7 +62,6 @@ struct Grads {
     r: Tensor,
     dy: Tensor,
     dh: Tensor,
-    dd: Tensor,
     da: Tensor,
     dpre: Tensor,
     datt: Tensor,
@@ -223,7 +224,6 @@ impl GuidedSolve {
             r: f(&[s, d])?,
             dy: f(&[s, we])?,
             dh: f(&[s, we])?,
-            dd: f(&[s, we])?,
             da: f(&[s, e.mlp])?,
             dpre: f(&[s, 2 * e.mlp])?,
             datt: f(&[s, nh, dh])?,
@@ -571,17 +571,12 @@ impl GuidedSolve {
         let g = &self.grads;
         let acts = &self.layers[l];
         let gate = |i: usize| (step * 3 * we + 2 * we, i);
+        // The gated residuals' gates fold into their GEMMs' input gradients.
         let (off, i) = gate(2 * l + 1);
-        pass.push(ew::gate_rows(
-            k,
-            &g.dh,
-            &self.time.tables[i],
-            off,
-            0,
-            1,
-            &g.dd,
+        let down_gate = (&self.time.tables[i], off);
+        pass.extend(gemm_input_grad_scaled(
+            k, &g.dh, down_gate, &w.down[l], &g.da, false,
         )?);
-        pass.extend(gemm_input_grad(k, &g.dd, &w.down[l], &g.da, false)?);
         pass.push(ew::geglu_backward(k, &acts.pre, &g.da, &g.dpre)?);
         pass.extend(gemm_input_grad(k, &g.dpre, &w.gate_up[l], &g.dy, false)?);
         let c2 = self.cond(2 * l + 1, step);
@@ -595,16 +590,15 @@ impl GuidedSolve {
             true,
         )?);
         let (off, i) = gate(2 * l);
-        pass.push(ew::gate_rows(
+        let o_gate = (&self.time.tables[i], off);
+        pass.extend(gemm_input_grad_scaled(
             k,
             &g.dh,
-            &self.time.tables[i],
-            off,
-            0,
-            1,
-            &g.dd,
+            o_gate,
+            &w.o_proj[l],
+            &g.datt,
+            false,
         )?);
-        pass.extend(gemm_input_grad(k, &g.dd, &w.o_proj[l], &g.datt, false)?);
         let grads = AttentionGrads {
             dout: &g.datt,
             dq: &g.dq,
@@ -739,7 +733,7 @@ impl GuidedSolve {
                 .sum::<u64>();
         let g = &self.grads;
         let grads = [
-            &g.r, &g.dy, &g.dh, &g.dd, &g.da, &g.dpre, &g.datt, &g.dq, &g.dk, &g.dv, &g.dx,
+            &g.r, &g.dy, &g.dh, &g.da, &g.dpre, &g.datt, &g.dq, &g.dk, &g.dv, &g.dx,
         ]
         .iter()
         .map(|t| t.bytes())

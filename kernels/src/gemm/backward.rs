@@ -29,6 +29,9 @@ uniform! {
         n_rows: u32,
         w_first: u32,
         accumulate: u32,
+        scaled: u32,
+        scale_off: u32,
+        _pad: [u32; 2],
     }
 }
 
@@ -88,6 +91,37 @@ pub fn gemm_input_grad(
     gemm_input_grad_rows(k, dy, w, 0..n, dx, accumulate)
 }
 
+/// `dX = (dY ⊙ c)·W` (`+=` with `accumulate`), `c[o] = scale[offset + o]`
+/// per column of `dY`: the gradient of a gated residual `h + c ⊙ (x·Wᵀ)`
+/// through its GEMM, the gate folded in.
+pub fn gemm_input_grad_scaled(
+    k: &Kernels,
+    dy: &Tensor,
+    (scale, offset): (&Tensor, usize),
+    w: &Tensor,
+    dx: &Tensor,
+    accumulate: bool,
+) -> Result<Vec<Dispatch>> {
+    const OP: &str = "gemm_input_grad";
+    let n = w.shape().first().copied().unwrap_or(0);
+    if scale.dtype() != DType::F32 || offset + n > scale.len() {
+        return Err(Error::shape(
+            OP,
+            format!(
+                "a scale of {} values cannot give {n} columns from offset {offset}",
+                scale.len()
+            ),
+        ));
+    }
+    if scale.buffer("scale")? == dx.buffer("dX")? {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: "the scale and dX must be different tensors".into(),
+        });
+    }
+    input_grad(k, dy, w, 0..n, dx, accumulate, Some((scale, offset)))
+}
+
 /// [`gemm_input_grad`] through rows `rows` of `w` only (`dy` `[M, rows.len()]`):
 /// one member of a joined weight (the Q, K or V rows of `q_proj | k_proj |
 /// v_proj`).
@@ -99,20 +133,19 @@ pub fn gemm_input_grad_rows(
     dx: &Tensor,
     accumulate: bool,
 ) -> Result<Vec<Dispatch>> {
+    input_grad(k, dy, w, rows, dx, accumulate, None)
+}
+
+/// The shapes of [`gemm_input_grad_rows`]'s tensors: `(M, N, K)`.
+fn check(
+    dy: &Tensor,
+    w: &Tensor,
+    rows: &std::ops::Range<usize>,
+    dx: &Tensor,
+) -> Result<(usize, usize, usize)> {
     const OP: &str = "gemm_input_grad";
     let (m, n) = dense_2d(OP, "dY", dy)?;
     let (m2, kk) = dense_2d(OP, "dX", dx)?;
-    let shader = match w.dtype() {
-        DType::F32 => &GEMM_BACKWARD_F32,
-        DType::BF16 => &GEMM_BACKWARD_BF16,
-        other => {
-            return Err(Error::DType {
-                op: OP,
-                expected: "f32 or bf16 weight".into(),
-                found: other.to_string(),
-            })
-        }
-    };
     let w_rows = w.shape().first().copied().unwrap_or(0);
     if w.shape().len() != 2
         || w.shape()[1] != kk
@@ -137,6 +170,31 @@ pub fn gemm_input_grad_rows(
             detail: "dY and dX must be different tensors".into(),
         });
     }
+    Ok((m, n, kk))
+}
+
+fn input_grad(
+    k: &Kernels,
+    dy: &Tensor,
+    w: &Tensor,
+    rows: std::ops::Range<usize>,
+    dx: &Tensor,
+    accumulate: bool,
+    scale: Option<(&Tensor, usize)>,
+) -> Result<Vec<Dispatch>> {
+    const OP: &str = "gemm_input_grad";
+    let (m, n, kk) = check(dy, w, &rows, dx)?;
+    let shader = match w.dtype() {
+        DType::F32 => &GEMM_BACKWARD_F32,
+        DType::BF16 => &GEMM_BACKWARD_BF16,
+        other => {
+            return Err(Error::DType {
+                op: OP,
+                expected: "f32 or bf16 weight".into(),
+                found: other.to_string(),
+            })
+        }
+    };
     if m == 0 || kk == 0 {
         return Ok(Vec::new());
     }
@@ -171,8 +229,15 @@ pub fn gemm_input_grad_rows(
             n_rows: u32_of(OP, hi - lo)?,
             w_first: u32_of(OP, lo.saturating_sub(part.rows.start))?,
             accumulate: u32::from(accumulate || i > 0),
+            scaled: u32::from(scale.is_some()),
+            scale_off: u32_of(OP, scale.map_or(0, |s| s.1))?,
+            _pad: [0; 2],
         };
-        let buffers = [dy.buffer("dY")?, &part.buffer, dx.buffer("dX")?];
+        let scale_buf = match scale {
+            Some((t, _)) => t.buffer("scale")?,
+            None => k.dummy.buffer("dummy")?,
+        };
+        let buffers = [dy.buffer("dY")?, &part.buffer, dx.buffer("dX")?, scale_buf];
         out.push(dispatch(
             gpu,
             OP,
