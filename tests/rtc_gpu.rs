@@ -255,3 +255,106 @@ fn guided_vs_plain_solve_time() {
         }
     }
 }
+
+/// Guided slow and fast calls of a D²-VLA episode (`tiny`: adapter, state
+/// token) on the GPU engine against the reference episode: actions and the
+/// scores the guided solve's `ā` feeds, plain calls between them.
+#[test]
+fn guided_slow_and_fast_calls_match_the_reference_episode() {
+    use d2vla::engine::reference::episode::{RefEpisode, RefObservation};
+    use d2vla::engine::{CallKind, Engine, EngineOptions, Observation};
+    let cfg = ModelConfig::tiny();
+    let mut w = HostWeights::random(&cfg, 77).unwrap();
+    w.perturb_adapter_heads(78, 1.0);
+    let opts = EngineOptions {
+        rtc_schedule: Schedule::Linear,
+        rtc_max_guidance: 3.0,
+        ..Default::default()
+    };
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    let side = cfg.vision.image_size;
+    let prompt = [3u32, 1, 4, 1, 5];
+    let f32s = ModelOptions {
+        matmul_dtype: DType::F32,
+        fuse_norms: None,
+    };
+    for b in backends() {
+        let engine = Engine::load(b.gpu(), &w, &opts, f32s).unwrap();
+        let mut ep = engine.start_episode(&prompt).unwrap();
+        ep.keep_scores(true);
+        let mut reference = RefEpisode::new(&w, &opts, &prompt).unwrap();
+        let mut kinds = Vec::new();
+        let mut prev = vec![0.0f32; h * d];
+        for i in 0..5 {
+            let mut rng = Rng::new(300 + i as u64);
+            let images = rng.vec(cfg.cameras * 3 * side * side, 1.0);
+            let cams = [true, i != 2, true];
+            let state = rng.vec(d, 1.0);
+            let noise = rng.vec(h * d, 1.0);
+            // Calls at t = 0, 8, 16, 24, 32: slow, fast, fast, slow, fast.
+            // Call 1 is plain; the others guided toward the previous chunk
+            // (zeros before the first).
+            let prefix = (i != 1).then(|| RtcPrefix {
+                actions: &prev,
+                delay: i % 3,
+                end: h - i,
+            });
+            let obs = Observation {
+                rtc: prefix,
+                ..Observation::new(&images, &cams, &state)
+            };
+            let got = ep.step_with_noise(&obs, &noise).unwrap();
+            let want = reference
+                .step_guided(
+                    &RefObservation {
+                        images: &images,
+                        camera_available: &cams,
+                        state: &state,
+                        noise: &noise,
+                        prompt: None,
+                    },
+                    prefix,
+                )
+                .unwrap();
+            kinds.push(got.kind);
+            let scale = want.actions.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let err = got
+                .actions
+                .iter()
+                .zip(&want.actions)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            println!(
+                "{} call {i} ({:?}, guided {}): max |GPU − reference| {err:.2e}",
+                b.name,
+                got.kind,
+                prefix.is_some()
+            );
+            assert!(
+                err <= 1e-3 * scale,
+                "{} call {i}: {err} (scale {scale})",
+                b.name
+            );
+            let [_, ss, sf] = ep.scores_by_age().unwrap();
+            for (name, g, r) in [("s", &ss, &want.scores_s), ("f", &sf, &want.scores_f)] {
+                let r: Vec<&Vec<Vec<f32>>> = r.iter().flatten().collect();
+                assert_eq!(g.len(), r.len(), "call {i}: {name} blocks");
+                for (gb, rb) in g.iter().zip(r) {
+                    for (gl, rl) in gb.iter().zip(rb) {
+                        for (x, y) in gl.iter().zip(rl) {
+                            assert!(
+                                (x - y).abs() <= 1e-5 + 1e-3 * y.abs(),
+                                "call {i}: {name} score {x} vs {y}"
+                            );
+                        }
+                    }
+                }
+            }
+            prev = got.actions.clone();
+        }
+        assert!(
+            kinds.contains(&CallKind::Fast) && kinds.contains(&CallKind::Slow),
+            "{kinds:?}"
+        );
+    }
+}

@@ -223,7 +223,7 @@ impl<'e> Episode<'e> {
             labels(self.slow_pass.stages(&self.siglip, false)),
             self.fast_pass
                 .as_ref()
-                .map(|f| labels(f.stages(&self.siglip))),
+                .map(|f| labels(f.stages(&self.siglip, false))),
         )
     }
 
@@ -236,7 +236,7 @@ impl<'e> Episode<'e> {
         let fast = self
             .fast_pass
             .as_ref()
-            .map_or(0, |f| count(f.stages(&self.siglip)));
+            .map_or(0, |f| count(f.stages(&self.siglip, false)));
         (slow, fast)
     }
 }
@@ -285,14 +285,10 @@ impl<'e> Episode<'e> {
                 )?)
             }
             CallKind::Fast => {
-                if obs.rtc.is_some() {
-                    return Err(EngineError::Input(
-                        "real-time chunking on fast calls is not implemented yet: a prefix runs on slow calls only (single-frame or full-kv mode, or a d2vla call at t = t_s)".into(),
-                    ));
-                }
                 let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
                 let (slow, fast) = (&self.slow, &self.fast);
-                Prepared::Fast(pass.prepare(model, o, slow, fast, t, cams, noise, obs.state)?)
+                let rtc = obs.rtc.as_ref();
+                Prepared::Fast(pass.prepare(model, o, slow, fast, t, cams, noise, obs.state, rtc)?)
             }
         })
     }
@@ -301,11 +297,11 @@ impl<'e> Episode<'e> {
     pub(crate) fn stages(&self, call: &Prepared) -> Result<Vec<(&'static str, Vec<&Dispatch>)>> {
         Ok(match call {
             Prepared::Slow(c) => self.slow_pass.stages(&self.siglip, c.guided),
-            Prepared::Fast(_) => self
+            Prepared::Fast(c) => self
                 .fast_pass
                 .as_ref()
                 .ok_or_else(fast_path_off)?
-                .stages(&self.siglip),
+                .stages(&self.siglip, c.guided),
         })
     }
 
@@ -393,7 +389,7 @@ impl<'e> Episode<'e> {
         let fast = self
             .fast_pass
             .as_ref()
-            .map_or(0, |f| f.stages(&self.siglip).len() as u64);
+            .map_or(0, |f| f.stages(&self.siglip, false).len() as u64);
         (slow, fast)
     }
 

@@ -25,6 +25,8 @@ use crate::model::expert::ExpertSolve;
 use crate::model::siglip::Siglip;
 use crate::model::Model;
 use crate::options::Resolved;
+use crate::rtc::RtcPrefix;
+use crate::rtc_pass::LazyGuided;
 
 /// The fast pass's stages, each a recorded block or kernel.
 pub(crate) struct FastPass {
@@ -34,6 +36,9 @@ pub(crate) struct FastPass {
     /// Read(f): the solve's view of the FIFO's history ⊕ the refined block.
     read_f: Dispatch,
     solve: ExpertSolve,
+    /// The guided solve of real-time chunking (SPEC §10): over the refined
+    /// block's view, as the plain solve.
+    guided: LazyGuided,
     update_f: Dispatch,
     /// Whether a later read uses the `f` scores.
     read: bool,
@@ -47,6 +52,8 @@ pub(crate) struct FastCall {
     pub t: usize,
     slot: usize,
     valid: Vec<bool>,
+    /// The call runs the guided solve.
+    pub guided: bool,
 }
 
 impl FastPass {
@@ -79,7 +86,13 @@ impl FastPass {
             cfg.suffix_len(),
             o.steps,
         )?);
+        let guided = LazyGuided::new(
+            o,
+            &blocks.ring,
+            (&f.view.entries, &f.view.count, f.capacity()),
+        );
         Ok(FastPass {
+            guided,
             zero_scores: score::zero_block(k, &f.scores, &f.view.blocks, 1)?,
             read_f: select::select(
                 k,
@@ -132,6 +145,7 @@ impl FastPass {
         camera_available: &[bool],
         noise: &[f32],
         state: &[f32],
+        rtc: Option<&RtcPrefix<'_>>,
     ) -> Result<FastCall> {
         let gpu = model.gpu();
         // The anchor K_c(t_s): the newest slow block, stored complete at t_s.
@@ -144,14 +158,27 @@ impl FastPass {
         fast.blocks.write_validity(gpu, slot, &valid)?;
         fast.f.set_blocks(gpu, &history, Some(slot))?;
         self.solve.set_inputs(model, noise, state)?;
+        let guided = match rtc {
+            Some(prefix) => self.guided.prepare(model, &self.solve, prefix)?,
+            None => false,
+        };
         if self.kept() {
             self.solve.clear_stats(model)?;
         }
-        Ok(FastCall { t, slot, valid })
+        Ok(FastCall {
+            t,
+            slot,
+            valid,
+            guided,
+        })
     }
 
     /// The call's dispatches by stage, in order.
-    pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
+    pub fn stages<'a>(
+        &'a self,
+        siglip: &'a Siglip,
+        guided: bool,
+    ) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
         let f = self.kept();
         let kept = |d: &'a Dispatch| if f { vec![d] } else { Vec::new() };
         vec![
@@ -159,7 +186,13 @@ impl FastPass {
             ("siglip", siglip.dispatches().collect()),
             ("adapter", self.adapter.dispatch_list().collect()),
             ("read view f", vec![&self.read_f]),
-            ("expert solve", self.solve.dispatch_list(f).collect()),
+            (
+                "expert solve",
+                match (guided, self.guided.dispatches()) {
+                    (true, Some(g)) => g,
+                    _ => self.solve.dispatch_list(f).collect(),
+                },
+            ),
             ("scores f", kept(&self.update_f)),
         ]
     }
@@ -183,7 +216,7 @@ impl FastPass {
 
     /// Device bytes of the pass's own buffers.
     pub fn bytes(&self) -> u64 {
-        self.adapter.bytes() + self.solve.bytes()
+        self.adapter.bytes() + self.solve.bytes() + self.guided.bytes()
     }
 }
 

@@ -23,6 +23,7 @@ pub mod reference;
 pub mod replay;
 pub mod robot;
 pub mod rtc;
+mod rtc_pass;
 mod slow_pass;
 pub mod tokenizer;
 pub mod value;

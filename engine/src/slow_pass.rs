@@ -17,23 +17,22 @@
 //! neither the consumer's statistics `ā` nor its score EMA and zeroing,
 //! unless the episode asks for them ([`SlowPass::keep_scores`]: traces).
 
-use std::cell::{Cell, OnceCell};
+use std::cell::Cell;
 
 use d2vla_kernels::score::{self, Scale};
 use d2vla_kernels::select::{self, BlockShape, Budget};
 use d2vla_kernels::{Dispatch, Tensor};
 
 use crate::config::ModelConfig;
-use crate::error::{EngineError, Result};
+use crate::error::Result;
 use crate::memory::{budget, FastMemory, SlowMemory};
 use crate::model::expert::ExpertSolve;
-use crate::model::expert_rtc::{GuidedSolve, Shared};
 use crate::model::prefill::Prefill;
 use crate::model::siglip::Siglip;
-use crate::model::KvRing;
 use crate::model::Model;
 use crate::options::Resolved;
-use crate::rtc::{RtcOptions, RtcPrefix};
+use crate::rtc::RtcPrefix;
+use crate::rtc_pass::LazyGuided;
 
 /// The slow pass's stages, each a recorded block or kernel.
 pub(crate) struct SlowPass {
@@ -49,11 +48,8 @@ pub(crate) struct SlowPass {
     /// Read(s): the solve's view of the history ⊕ the new block.
     read_s: Dispatch,
     solve: ExpertSolve,
-    /// The guided solve of real-time chunking (SPEC §10), recorded at the
-    /// first call that brings a prefix, over the plain solve's buffers.
-    guided: OnceCell<GuidedSolve>,
-    /// What the guided solve is built from.
-    guided_from: GuidedFrom,
+    /// The guided solve of real-time chunking (SPEC §10).
+    guided: LazyGuided,
     update_s: Dispatch,
     /// Whether a later read uses the `p` and the `s` scores.
     read: [bool; 2],
@@ -81,29 +77,6 @@ pub(crate) struct SlowCall {
     valid: Vec<bool>,
     /// The call runs the guided solve.
     pub guided: bool,
-}
-
-/// The guided solve's view and options.
-struct GuidedFrom {
-    ring: KvRing,
-    entries: Tensor,
-    count: Tensor,
-    capacity: usize,
-    steps: usize,
-    options: RtcOptions,
-}
-
-impl GuidedFrom {
-    fn new(o: &Resolved, slow: &SlowMemory) -> Self {
-        GuidedFrom {
-            ring: slow.blocks.ring.clone(),
-            entries: slow.s.view.entries.clone(),
-            count: slow.s.view.count.clone(),
-            capacity: slow.s.capacity(),
-            steps: o.steps,
-            options: o.rtc,
-        }
-    }
 }
 
 impl SlowPass {
@@ -194,8 +167,11 @@ impl SlowPass {
             )?,
             prefill,
             prefill_scale,
-            guided: OnceCell::new(),
-            guided_from: GuidedFrom::new(o, slow),
+            guided: LazyGuided::new(
+                o,
+                &blocks.ring,
+                (&s.view.entries, &s.view.count, s.capacity()),
+            ),
             solve,
             read,
             forced: Cell::new(false),
@@ -245,7 +221,7 @@ impl SlowPass {
         slow.s.set_blocks(gpu, &history, Some(slot))?;
         self.solve.set_inputs(model, noise, state)?;
         let guided = match rtc {
-            Some(prefix) => self.set_prefix(model, prefix)?,
+            Some(prefix) => self.guided.prepare(model, &self.solve, prefix)?,
             None => false,
         };
         let [p, s] = self.kept();
@@ -263,37 +239,6 @@ impl SlowPass {
             valid,
             guided,
         })
-    }
-
-    /// Writes a prefix into the guided solve (recording it first, once);
-    /// a prefix whose weights are all 0 runs the plain solve (`false`).
-    fn set_prefix(&self, model: &Model, prefix: &RtcPrefix<'_>) -> Result<bool> {
-        let cfg = &model.config;
-        prefix.check(cfg.action_horizon, cfg.action_dim)?;
-        let f = &self.guided_from;
-        if prefix
-            .weights(cfg.action_horizon, f.options.schedule)
-            .iter()
-            .all(|&w| w == 0.0)
-        {
-            return Ok(false);
-        }
-        if self.guided.get().is_none() {
-            let shared = Shared {
-                x: &self.solve.x,
-                state: &self.solve.state,
-                a_sum: Some(&self.solve.a_sum),
-            };
-            let view = (&f.entries, &f.count, f.capacity);
-            let g = GuidedSolve::sharing(model, &f.ring, view, f.steps, f.options, shared)?;
-            let _ = self.guided.set(g);
-        }
-        let g = self
-            .guided
-            .get()
-            .ok_or_else(|| EngineError::Internal("the guided solve was not recorded".into()))?;
-        g.set_prefix(model, prefix)?;
-        Ok(true)
     }
 
     /// The call's dispatches by stage, in order.
@@ -321,8 +266,8 @@ impl SlowPass {
             ),
             (
                 "expert solve",
-                match (guided, self.guided.get()) {
-                    (true, Some(g)) => g.dispatch_list().collect(),
+                match (guided, self.guided.dispatches()) {
+                    (true, Some(g)) => g,
                     _ => self.solve.dispatch_list(s).collect(),
                 },
             ),
@@ -354,9 +299,6 @@ impl SlowPass {
 
     /// Device bytes of the pass's own buffers.
     pub fn bytes(&self) -> u64 {
-        self.prefill.bytes()
-            + self.solve.bytes()
-            + self.prefill_scale.bytes()
-            + self.guided.get().map_or(0, GuidedSolve::bytes)
+        self.prefill.bytes() + self.solve.bytes() + self.prefill_scale.bytes() + self.guided.bytes()
     }
 }
