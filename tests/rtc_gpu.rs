@@ -358,3 +358,59 @@ fn guided_slow_and_fast_calls_match_the_reference_episode() {
         );
     }
 }
+
+/// Two robots in one batch, one guided and one plain, each equal to its
+/// episode stepped alone: the prefix is per robot.
+#[test]
+fn a_batch_guides_each_robot_by_its_own_prefix() {
+    use d2vla::engine::{Engine, EngineOptions, Mode, Observation};
+    let cfg = ModelConfig::tiny();
+    let w = HostWeights::random(&cfg, 5).unwrap();
+    let opts = EngineOptions {
+        mode: Mode::SingleFrame,
+        ..Default::default()
+    };
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    let side = cfg.vision.image_size;
+    let f32s = ModelOptions {
+        matmul_dtype: DType::F32,
+        fuse_norms: None,
+    };
+    let b = &backends()[0];
+    let engine = Engine::load(b.gpu(), &w, &opts, f32s).unwrap();
+    let mut rng = Rng::new(8);
+    let images: Vec<Vec<f32>> = (0..2)
+        .map(|_| rng.vec(cfg.cameras * 3 * side * side, 1.0))
+        .collect();
+    let noise: Vec<Vec<f32>> = (0..2).map(|_| rng.vec(h * d, 1.0)).collect();
+    let state = rng.vec(d, 1.0);
+    let y = rng.vec(h * d, 1.0);
+    let cams = [true; 3];
+    let prefix = RtcPrefix {
+        actions: &y,
+        delay: 1,
+        end: 5,
+    };
+    let obs = |r: usize| Observation {
+        rtc: (r == 0).then_some(prefix),
+        ..Observation::new(&images[r], &cams, &state)
+    };
+    let alone: Vec<Vec<f32>> = (0..2)
+        .map(|r| {
+            let mut ep = engine.start_episode(&[1, 2]).unwrap();
+            ep.step_with_noise(&obs(r), &noise[r]).unwrap().actions
+        })
+        .collect();
+    let mut e0 = engine.start_episode(&[1, 2]).unwrap();
+    let mut e1 = engine.start_episode(&[1, 2]).unwrap();
+    let both = engine
+        .step_batch_with_noise(
+            &mut [&mut e0, &mut e1],
+            &[obs(0), obs(1)],
+            &[Some(&noise[0]), Some(&noise[1])],
+        )
+        .unwrap();
+    assert_eq!(both[0].actions, alone[0], "the guided robot");
+    assert_eq!(both[1].actions, alone[1], "the plain robot");
+    assert_ne!(alone[0], alone[1]);
+}
