@@ -360,12 +360,17 @@ fn guided_slow_and_fast_calls_match_the_reference_episode() {
 }
 
 /// Two robots in one batch, one guided and one plain, each equal to its
-/// episode stepped alone: the prefix is per robot.
+/// episode stepped alone: the prefix is per robot. (The fixtures' model:
+/// the replay test's pipelines.)
 #[test]
 fn a_batch_guides_each_robot_by_its_own_prefix() {
-    use d2vla::engine::{Engine, EngineOptions, Mode, Observation};
-    let cfg = ModelConfig::tiny();
-    let w = HostWeights::random(&cfg, 5).unwrap();
+    use d2vla::engine::{Checkpoint, Engine, EngineOptions, Mode, Observation};
+    let dir = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/rtc");
+    let w = Checkpoint::open(dir.join("model.safetensors"), None)
+        .unwrap()
+        .to_host()
+        .unwrap();
+    let cfg = w.config.clone();
     let opts = EngineOptions {
         mode: Mode::SingleFrame,
         ..Default::default()
@@ -397,12 +402,12 @@ fn a_batch_guides_each_robot_by_its_own_prefix() {
     };
     let alone: Vec<Vec<f32>> = (0..2)
         .map(|r| {
-            let mut ep = engine.start_episode(&[1, 2]).unwrap();
+            let mut ep = engine.start_episode(&[2, 17]).unwrap();
             ep.step_with_noise(&obs(r), &noise[r]).unwrap().actions
         })
         .collect();
-    let mut e0 = engine.start_episode(&[1, 2]).unwrap();
-    let mut e1 = engine.start_episode(&[1, 2]).unwrap();
+    let mut e0 = engine.start_episode(&[2, 17]).unwrap();
+    let mut e1 = engine.start_episode(&[2, 17]).unwrap();
     let both = engine
         .step_batch_with_noise(
             &mut [&mut e0, &mut e1],
