@@ -11,6 +11,7 @@
 
 use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
+use crate::rtc::RtcPrefix;
 
 /// Which branch served a call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -80,6 +81,9 @@ pub struct Observation<'a> {
     /// `E`. The episode's `t` advances by it (SPEC §5: a call is slow when
     /// `t − t_s ≥ V`); ignored on an episode's first call.
     pub executed: Option<usize>,
+    /// Real-time chunking's prefix (SPEC §10): the call's solve is guided
+    /// toward it. `None`: the plain solve.
+    pub rtc: Option<RtcPrefix<'a>>,
 }
 
 impl<'a> Observation<'a> {
@@ -91,6 +95,7 @@ impl<'a> Observation<'a> {
             state,
             prompt: None,
             executed: None,
+            rtc: None,
         }
     }
 
@@ -102,6 +107,7 @@ impl<'a> Observation<'a> {
             state,
             prompt: None,
             executed: None,
+            rtc: None,
         }
     }
 

@@ -233,10 +233,10 @@ impl<'e> Episode<'e> {
                 .collect()
         };
         (
-            labels(self.slow_pass.stages(&self.siglip)),
+            labels(self.slow_pass.stages(&self.siglip, false)),
             self.fast_pass
                 .as_ref()
-                .map(|f| labels(f.stages(&self.siglip))),
+                .map(|f| labels(f.stages(&self.siglip, false))),
         )
     }
 
@@ -245,11 +245,11 @@ impl<'e> Episode<'e> {
         let count = |stages: Vec<(&str, Vec<&Dispatch>)>| {
             stages.iter().map(|(_, d)| d.len()).sum::<usize>()
         };
-        let slow = count(self.slow_pass.stages(&self.siglip));
+        let slow = count(self.slow_pass.stages(&self.siglip, false));
         let fast = self
             .fast_pass
             .as_ref()
-            .map_or(0, |f| count(f.stages(&self.siglip)));
+            .map_or(0, |f| count(f.stages(&self.siglip, false)));
         (slow, fast)
     }
 }
@@ -286,16 +286,23 @@ impl<'e> Episode<'e> {
         Ok(match kind {
             CallKind::Slow => {
                 let prompt = obs.prompt.unwrap_or(&self.prompt);
-                Prepared::Slow(
-                    self.slow_pass
-                        .prepare(model, &self.slow, t, cams, prompt, noise, obs.state)?,
-                )
+                Prepared::Slow(self.slow_pass.prepare(
+                    model,
+                    &self.slow,
+                    t,
+                    cams,
+                    prompt,
+                    noise,
+                    obs.state,
+                    obs.rtc.as_ref(),
+                )?)
             }
             CallKind::Fast => {
                 let pass = self.fast_pass.as_ref().ok_or_else(fast_path_off)?;
                 let (slow, fast) = (&self.slow, &self.fast);
                 let t = (t, self.t_s);
-                Prepared::Fast(pass.prepare(model, o, slow, fast, t, cams, noise, obs.state)?)
+                let rtc = obs.rtc.as_ref();
+                Prepared::Fast(pass.prepare(model, o, slow, fast, t, cams, noise, obs.state, rtc)?)
             }
         })
     }
@@ -303,12 +310,12 @@ impl<'e> Episode<'e> {
     /// A prepared call's dispatches by stage, in order.
     pub(crate) fn stages(&self, call: &Prepared) -> Result<Vec<(&'static str, Vec<&Dispatch>)>> {
         Ok(match call {
-            Prepared::Slow(_) => self.slow_pass.stages(&self.siglip),
-            Prepared::Fast(_) => self
+            Prepared::Slow(c) => self.slow_pass.stages(&self.siglip, c.guided),
+            Prepared::Fast(c) => self
                 .fast_pass
                 .as_ref()
                 .ok_or_else(fast_path_off)?
-                .stages(&self.siglip),
+                .stages(&self.siglip, c.guided),
         })
     }
 
@@ -396,11 +403,11 @@ impl<'e> Episode<'e> {
 
     /// Stages of a slow and of a fast call (0 without a fast path).
     pub(crate) fn stage_counts(&self) -> (u64, u64) {
-        let slow = self.slow_pass.stages(&self.siglip).len() as u64;
+        let slow = self.slow_pass.stages(&self.siglip, false).len() as u64;
         let fast = self
             .fast_pass
             .as_ref()
-            .map_or(0, |f| f.stages(&self.siglip).len() as u64);
+            .map_or(0, |f| f.stages(&self.siglip, false).len() as u64);
         (slow, fast)
     }
 

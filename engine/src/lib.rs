@@ -22,6 +22,8 @@ mod readout;
 pub mod reference;
 pub mod replay;
 pub mod robot;
+pub mod rtc;
+mod rtc_pass;
 mod slow_pass;
 pub mod tokenizer;
 pub mod value;

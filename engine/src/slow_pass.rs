@@ -31,6 +31,8 @@ use crate::model::prefill::Prefill;
 use crate::model::siglip::Siglip;
 use crate::model::Model;
 use crate::options::Resolved;
+use crate::rtc::RtcPrefix;
+use crate::rtc_pass::LazyGuided;
 
 /// The slow pass's stages, each a recorded block or kernel.
 pub(crate) struct SlowPass {
@@ -46,6 +48,8 @@ pub(crate) struct SlowPass {
     /// Read(s): the solve's view of the history ⊕ the new block.
     read_s: Dispatch,
     solve: ExpertSolve,
+    /// The guided solve of real-time chunking (SPEC §10).
+    guided: LazyGuided,
     update_s: Dispatch,
     /// Whether a later read uses the `p` and the `s` scores.
     read: [bool; 2],
@@ -71,6 +75,8 @@ pub(crate) struct SlowCall {
     pub t: usize,
     slot: usize,
     valid: Vec<bool>,
+    /// The call runs the guided solve.
+    pub guided: bool,
 }
 
 impl SlowPass {
@@ -161,6 +167,11 @@ impl SlowPass {
             )?,
             prefill,
             prefill_scale,
+            guided: LazyGuided::new(
+                o,
+                &blocks.ring,
+                (&s.view.entries, &s.view.count, s.capacity()),
+            ),
             solve,
             read,
             forced: Cell::new(false),
@@ -193,6 +204,7 @@ impl SlowPass {
         prompt: &[u32],
         noise: &[f32],
         state: &[f32],
+        rtc: Option<&RtcPrefix<'_>>,
     ) -> Result<SlowCall> {
         let (cfg, gpu) = (&model.config, model.gpu());
         let (history, slot) = slow.blocks.next_slot();
@@ -208,6 +220,10 @@ impl SlowPass {
         slow.p.set_blocks(gpu, &history, Some(slot))?;
         slow.s.set_blocks(gpu, &history, Some(slot))?;
         self.solve.set_inputs(model, noise, state)?;
+        let guided = match rtc {
+            Some(prefix) => self.guided.prepare(model, &self.solve, prefix)?,
+            None => false,
+        };
         let [p, s] = self.kept();
         if p {
             self.prefill_scale
@@ -217,11 +233,20 @@ impl SlowPass {
         if s {
             self.solve.clear_stats(model)?;
         }
-        Ok(SlowCall { t, slot, valid })
+        Ok(SlowCall {
+            t,
+            slot,
+            valid,
+            guided,
+        })
     }
 
     /// The call's dispatches by stage, in order.
-    pub fn stages<'a>(&'a self, siglip: &'a Siglip) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
+    pub fn stages<'a>(
+        &'a self,
+        siglip: &'a Siglip,
+        guided: bool,
+    ) -> Vec<(&'static str, Vec<&'a Dispatch>)> {
         let [p, s] = self.kept();
         let zero = [p, s].into_iter().zip(&self.zero_scores);
         let kept = |on: bool, ds: &'a [Dispatch]| ds.iter().filter(move |_| on);
@@ -239,7 +264,13 @@ impl SlowPass {
                 "scores p, read view s",
                 kept(p, &self.update_p).chain([&self.read_s]).collect(),
             ),
-            ("expert solve", self.solve.dispatch_list(s).collect()),
+            (
+                "expert solve",
+                match (guided, self.guided.dispatches()) {
+                    (true, Some(g)) => g,
+                    _ => self.solve.dispatch_list(s).collect(),
+                },
+            ),
             (
                 "scores s",
                 kept(s, std::slice::from_ref(&self.update_s)).collect(),
@@ -268,6 +299,6 @@ impl SlowPass {
 
     /// Device bytes of the pass's own buffers.
     pub fn bytes(&self) -> u64 {
-        self.prefill.bytes() + self.solve.bytes() + self.prefill_scale.bytes()
+        self.prefill.bytes() + self.solve.bytes() + self.prefill_scale.bytes() + self.guided.bytes()
     }
 }

@@ -53,8 +53,11 @@ pub use tensor::{DType, Readback, RowPadding, Tensor};
 pub fn all_shaders() -> Vec<&'static shader::Shader> {
     [
         gemm::SHADERS,
+        gemm::backward::BACKWARD_SHADERS,
         norm::SHADERS,
+        norm::backward::BACKWARD_SHADERS,
         elementwise::SHADERS,
+        elementwise::backward::BACKWARD_SHADERS,
         softmax::SHADERS,
         embed::SHADERS,
         time::SHADERS,
@@ -63,6 +66,7 @@ pub fn all_shaders() -> Vec<&'static shader::Shader> {
         select::SHADERS,
         score::SHADERS,
         attention::SHADERS,
+        attention::backward::BACKWARD_SHADERS,
         mha::SHADERS,
     ]
     .concat()

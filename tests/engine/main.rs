@@ -14,5 +14,7 @@ mod plan;
 mod policy;
 mod quant;
 mod replay;
+mod rtc;
+mod rtc_gpu;
 mod tokenizer;
 mod warm_up;

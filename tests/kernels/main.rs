@@ -8,6 +8,7 @@
 mod common;
 
 mod attention;
+mod backward;
 mod elementwise;
 mod embed;
 mod gemm;

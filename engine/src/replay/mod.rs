@@ -25,6 +25,7 @@
 //! the file and the tensor, never a panic.
 
 mod read;
+mod rtc;
 mod run;
 
 use std::collections::HashMap;
@@ -39,6 +40,10 @@ use crate::config::ModelConfig;
 use crate::error::{EngineError, Result};
 use crate::options::EngineOptions;
 
+/// A tensor to write: its name, dtype, shape and little-endian bytes.
+pub(super) type FileTensor = (&'static str, Dtype, Vec<usize>, Vec<u8>);
+
+pub use rtc::{EpisodeRtc, RTC_KEYS};
 pub use run::{fnv1a, replay, ReplayOutput, Trace, CONSUMERS};
 
 /// The header metadata key of the engine options.
@@ -66,6 +71,8 @@ pub struct EpisodeFile {
     /// from [`EpisodeFile::new`]; as read, the file's width (a file with one
     /// prompt for every call: that prompt's length).
     pub slots: usize,
+    /// Real-time chunking's per-call keys (SPEC §9), when the file has them.
+    pub rtc: Option<EpisodeRtc>,
 }
 
 /// The instruction ids of an episode's calls.
@@ -199,6 +206,7 @@ impl EpisodeFile {
             horizon: cfg.action_horizon,
             dim: cfg.action_dim,
             slots: cfg.instruction_slots,
+            rtc: None,
         }
     }
 
@@ -345,6 +353,7 @@ impl EpisodeFile {
             state: &self.state[i * self.dim..(i + 1) * self.dim],
             prompt: self.prompts.of_call(i),
             executed: self.executed.as_ref().map(|e| e[i]),
+            rtc: self.rtc_prefix(i),
         }
     }
 
@@ -532,20 +541,28 @@ impl EpisodeFile {
                 f32_bytes(&self.noise),
             ),
         ];
-        if let Some(executed) = &self.executed {
-            if executed.len() != c || executed.iter().any(|&k| k == 0 || k > i32::MAX as usize) {
-                return Err(EngineError::Input(format!(
-                    "executed holds {} values for {c} calls; each must be at least 1",
-                    executed.len()
-                )));
-            }
-            let values: Vec<i32> = executed.iter().map(|&k| k as i32).collect();
-            tensors.push(("executed", Dtype::I32, vec![c], i32_bytes(&values)));
-        }
+        tensors.extend(self.executed_tensor()?);
+        tensors.extend(self.rtc_tensors());
         serialize(
             &tensors,
             HashMap::from([(OPTIONS_KEY.to_string(), self.options.to_json())]),
         )
+    }
+
+    /// The optional `executed` key (SPEC §9): i32 `[calls]`, each ≥ 1.
+    fn executed_tensor(&self) -> Result<Option<FileTensor>> {
+        let Some(executed) = &self.executed else {
+            return Ok(None);
+        };
+        let c = self.calls;
+        if executed.len() != c || executed.iter().any(|&k| k == 0 || k > i32::MAX as usize) {
+            return Err(EngineError::Input(format!(
+                "executed holds {} values for {c} calls; each must be at least 1",
+                executed.len()
+            )));
+        }
+        let values: Vec<i32> = executed.iter().map(|&k| k as i32).collect();
+        Ok(Some(("executed", Dtype::I32, vec![c], i32_bytes(&values))))
     }
 
     /// Writes the file (through a temporary file renamed into place).

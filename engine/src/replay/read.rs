@@ -103,6 +103,7 @@ impl EpisodeFile {
             horizon,
             dim,
             slots,
+            rtc: super::rtc::read_rtc(path, &st, calls, horizon, dim)?,
         })
     }
 }
