@@ -113,6 +113,14 @@ mod tests {
                 &gemm::backward::GEMM_BACKWARD_BF16,
                 layout::<gemm::backward::Params>(),
             ),
+            (
+                &gemm::backward::GEMM_BACKWARD_INT8,
+                layout::<gemm::backward::Params>(),
+            ),
+            (
+                &gemm::backward::GEMM_BACKWARD_INT4,
+                layout::<gemm::backward::Params>(),
+            ),
             (&norm::NORM, layout::<norm::Params>()),
             (&norm::NORM_V4, layout::<norm::Params>()),
             (

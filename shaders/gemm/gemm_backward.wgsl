@@ -22,6 +22,8 @@
 // that binds w and defines weight(o, k):
 //   gemm_backward_f32.wgsl    w array<f32>
 //   gemm_backward_bf16.wgsl   w array<u32>, two bf16 a word, the even k low
+//   gemm_backward_int8.wgsl   w array<u32>, int8 values and f32 group scales
+//   gemm_backward_int4.wgsl   w array<u32>, int4 values and f32 group scales
 
 struct Params {
     m: u32,
@@ -34,8 +36,9 @@ struct Params {
     accumulate: u32,
     scaled: u32,
     scale_off: u32,
-    _pad0: u32,
-    _pad1: u32,
+    // Quantized W: the word of a row where its scales start, values a scale.
+    q_scales: u32,
+    q_group: u32,
 }
 
 override WG: u32 = 64u;

@@ -12,6 +12,7 @@ use d2vla::engine::checkpoint::{quantize_checkpoint, Checkpoint, QUANT_KEY};
 use d2vla::engine::layout::{token_table_names, HostWeights};
 use d2vla::engine::model::ModelOptions;
 use d2vla::engine::model::WeightSource;
+use d2vla::engine::rtc::RtcPrefix;
 use d2vla::engine::ModelConfig;
 use d2vla::engine::{write_checkpoint, Engine, EngineOptions, Mode, Observation, StoreDType};
 use d2vla::kernels::gemm::quant::{QuantRows, Scheme};
@@ -274,7 +275,10 @@ fn observations(cfg: &ModelConfig, n: usize) -> Vec<Obs> {
         .collect()
 }
 
-/// Every call's actions of a 4-call episode in each mode.
+/// Every call's actions of a 4-call episode in each mode; calls 1 and 3
+/// are guided by real-time chunking (SPEC §10: the previous chunk shifted by
+/// `E` as the prefix, `d` 2, `e` H − 2), so the backward GEMMs run on the
+/// quantized weights too.
 fn episode_actions(engine: &mut Engine, cfg: &ModelConfig) -> Vec<Vec<f32>> {
     let obs = observations(cfg, 4);
     let mut out = Vec::new();
@@ -285,11 +289,23 @@ fn episode_actions(engine: &mut Engine, cfg: &ModelConfig) -> Vec<Vec<f32>> {
                 ..Default::default()
             })
             .unwrap();
+        let (h, d) = (cfg.action_horizon, cfg.action_dim);
+        let e = engine.options().e.min(h);
         let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
-        for (images, cams, state, noise) in &obs {
-            let chunk = ep
-                .step_with_noise(&Observation::new(images, cams, state), noise)
-                .unwrap();
+        let mut prefix = vec![0.0f32; h * d];
+        for (i, (images, cams, state, noise)) in obs.iter().enumerate() {
+            let obs = Observation {
+                rtc: (i % 2 == 1).then_some(RtcPrefix {
+                    actions: &prefix,
+                    delay: 2,
+                    end: h - 2,
+                }),
+                ..Observation::new(images, cams, state)
+            };
+            let chunk = ep.step_with_noise(&obs, noise).unwrap();
+            // The next call's prefix: this chunk from its executed E on.
+            prefix = chunk.actions[e * d..].to_vec();
+            prefix.resize(h * d, 0.0);
             out.push(chunk.actions);
         }
     }

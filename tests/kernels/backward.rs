@@ -1,6 +1,6 @@
 //! The backward kernels of real-time chunking's vector–Jacobian product
 //! (SPEC §10) against their f64 CPU references on every backend: the GEMM's
-//! input gradient (f32 and bf16 weights, accumulating or not), the adaptive
+//! input gradient (f32, bf16, int8 and int4 weights, accumulating or not), the adaptive
 //! RMSNorm's, GeGLU's and the gated residual's. Shapes are small and odd so
 //! they hit every tile edge (columns past a workgroup of 64, rows past a
 //! block of 4) at a handful of pipelines a backend.
@@ -120,6 +120,52 @@ fn gemm_input_grad_matches_reference() {
             .unwrap_err()
             .to_string();
         assert!(e.contains("different"), "{e}");
+    }
+}
+
+/// The GEMM's input gradient through int8 and int4 weights (SPEC §11)
+/// against the reference on their values `q · scale`: odd K (a last group
+/// shorter than G; an odd K for int4's two values a byte), odd N, M of 1 and
+/// of the expert's 26 rows, an all-zero group (scale 0) and each group's
+/// extreme (±127, −8/7: quantizing puts one there), accumulating or not.
+#[test]
+fn gemm_input_grad_quantized_matches_reference() {
+    use d2vla::kernels::gemm::quant::{quant_weight, QuantRows, Scheme};
+    let shapes = [(1, 5, 45), (26, 9, 37), (11, 70, 65)];
+    for b in backends() {
+        let (k, gpu) = (&b.kernels, b.gpu());
+        for (scheme, group) in [(Scheme::Int8, 16), (Scheme::Int4, 32)] {
+            for (i, &(m, n, kk)) in shapes.iter().enumerate() {
+                let mut rng = Rng::new(60 + i as u64);
+                let mut w = rng.vec(n * kk, 0.5);
+                // Row 1's first group is all zero: its scale is 0.
+                w[kk..kk + group.min(kk)].iter_mut().for_each(|v| *v = 0.0);
+                let q = QuantRows::quantize(&w, n, kk, scheme, group as u32).unwrap();
+                let wt = quant_weight(gpu, &q).unwrap();
+                let wr = q.dequantize();
+                let dy = rng.vec(m * n, 1.0);
+                let prior = rng.vec(m * kk, 1.0);
+                for accumulate in [false, true] {
+                    let dyt = Tensor::from_f32(gpu, &[m, n], &dy).unwrap();
+                    let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
+                    let d = gemm_input_grad(k, &dyt, &wt, &dxt, accumulate).unwrap();
+                    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                    let want =
+                        gemm_input_grad_reference(&dy, &wr, m, n, kk, accumulate.then_some(&prior));
+                    assert_close(
+                        &format!(
+                            "{} dX [{m}, {n}]·[{n}, {kk}] {} accumulate {accumulate}",
+                            b.name,
+                            wt.dtype()
+                        ),
+                        &dxt.to_vec(gpu).unwrap(),
+                        &want,
+                        ATOL,
+                        RTOL,
+                    );
+                }
+            }
+        }
     }
 }
 

@@ -6,7 +6,9 @@
 //! or identities here; an activation's derivative is a separate kernel.
 //!
 //! Versions: one, portable (no subgroups, no f16; every adapter, GL too),
-//! in two modules by weight dtype, f32 and bf16. Each invocation computes
+//! in four modules by weight dtype, f32, bf16, int8 and int4 (SPEC §11:
+//! each weight value dequantized to `q · scale` as the forward's load of W
+//! does). Each invocation computes
 //! one column of `dX` for [`BACKWARD_ROWS`] rows, reading each weight value
 //! once for them. A weight stored in several parts is one dispatch per part,
 //! the later ones accumulating; `accumulate` makes the first one add too
@@ -31,7 +33,8 @@ uniform! {
         accumulate: u32,
         scaled: u32,
         scale_off: u32,
-        _pad: [u32; 2],
+        q_scales: u32,
+        q_group: u32,
     }
 }
 
@@ -77,7 +80,8 @@ fn dense_2d(op: &'static str, what: &str, t: &Tensor) -> Result<(usize, usize)> 
 }
 
 /// `dX = dY·W` (or `dX += dY·W` with `accumulate`): `dy` f32 `[M, N]`, `w`
-/// a GEMM weight `[N, K]` (f32 or bf16, as [`Tensor::weight`] stores it, in
+/// a GEMM weight `[N, K]` (f32, bf16, int8 or int4, as [`Tensor::weight`]
+/// or `gemm::quant` stores it, in
 /// any number of parts), `dx` f32 `[M, K]`, all dense but the weight (`dy`
 /// and `dx` may have more dimensions: `[M, …]`, the rest flattened).
 pub fn gemm_input_grad(
@@ -187,13 +191,22 @@ fn input_grad(
     let shader = match w.dtype() {
         DType::F32 => &GEMM_BACKWARD_F32,
         DType::BF16 => &GEMM_BACKWARD_BF16,
+        DType::Int8 { .. } => &GEMM_BACKWARD_INT8,
+        DType::Int4 { .. } => &GEMM_BACKWARD_INT4,
         other => {
             return Err(Error::DType {
                 op: OP,
-                expected: "f32 or bf16 weight".into(),
+                expected: "f32, bf16, int8 or int4 weight".into(),
                 found: other.to_string(),
             })
         }
+    };
+    // A quantized row's scales follow its values (gemm::quant's layout).
+    let (q_scales, q_group) = match w.dtype() {
+        DType::Int8 { group } | DType::Int4 { group } => {
+            (u32_of(OP, 4 * w.dtype().quant_loads(kk))?, group.max(1))
+        }
+        _ => (0, 1),
     };
     if m == 0 || kk == 0 {
         return Ok(Vec::new());
@@ -231,7 +244,8 @@ fn input_grad(
             accumulate: u32::from(accumulate || i > 0),
             scaled: u32::from(scale.is_some()),
             scale_off: u32_of(OP, scale.map_or(0, |s| s.1))?,
-            _pad: [0; 2],
+            q_scales,
+            q_group,
         };
         let scale_buf = match scale {
             Some((t, _)) => t.buffer("scale")?,
@@ -295,4 +309,29 @@ pub const GEMM_BACKWARD_BF16: Shader = Shader {
 };
 
 /// The backward modules of this family (for the translation and uniform tests).
-pub const BACKWARD_SHADERS: &[&Shader] = &[&GEMM_BACKWARD_F32, &GEMM_BACKWARD_BF16];
+pub const GEMM_BACKWARD_INT8: Shader = Shader {
+    name: "gemm_backward_int8",
+    files: &[
+        wgsl!("gemm/gemm_backward_int8.wgsl"),
+        wgsl!("gemm/gemm_backward.wgsl"),
+    ],
+    needs_subgroups: false,
+    consts: ROWS_CONSTS,
+};
+
+pub const GEMM_BACKWARD_INT4: Shader = Shader {
+    name: "gemm_backward_int4",
+    files: &[
+        wgsl!("gemm/gemm_backward_int4.wgsl"),
+        wgsl!("gemm/gemm_backward.wgsl"),
+    ],
+    needs_subgroups: false,
+    consts: ROWS_CONSTS,
+};
+
+pub const BACKWARD_SHADERS: &[&Shader] = &[
+    &GEMM_BACKWARD_F32,
+    &GEMM_BACKWARD_BF16,
+    &GEMM_BACKWARD_INT8,
+    &GEMM_BACKWARD_INT4,
+];
