@@ -190,7 +190,7 @@ impl RtcPrefix<'_> {
 /// the queries and the attention output (`2·s·nh·dh`), the own keys and
 /// values (`2·s·nkv·dh`), the log-sum-exp (`s·nh`) and the MLP's
 /// pre-activation (`s·2·mlp`); then the final norm's input (`s·W`) and the
-/// velocity (`H·D`).
+/// velocity (`s·D`: a row for the state token too).
 pub fn saved_activation_floats(cfg: &ModelConfig) -> usize {
     let e = &cfg.expert;
     let s = cfg.suffix_len();
@@ -200,13 +200,14 @@ pub fn saved_activation_floats(cfg: &ModelConfig) -> usize {
         + 2 * s * e.kv_heads * e.head_dim
         + s * e.heads
         + 2 * s * e.mlp;
-    e.depth * per_layer + s * e.width + cfg.action_horizon * cfg.action_dim
+    e.depth * per_layer + s * e.width + s * cfg.action_dim
 }
 
 /// The backward's own scratch, per robot, in f32 values (reused by every
 /// layer): the stream's gradient and a branch's (`2·s·W`), the MLP's
 /// (`s·3·mlp`: `da` and `dpre`), the attention's (`2·s·nh·dh` and the own
-/// keys' and values' `2·s·nkv·dh`), and the weighted error `r` (`H·D`).
+/// keys' and values' `2·s·nkv·dh`), the weighted error `r` and the
+/// gradient `dx` of the Euler state (`s·D` each).
 pub fn backward_scratch_floats(cfg: &ModelConfig) -> usize {
     let e = &cfg.expert;
     let s = cfg.suffix_len();
@@ -214,7 +215,7 @@ pub fn backward_scratch_floats(cfg: &ModelConfig) -> usize {
         + 3 * s * e.mlp
         + 2 * s * e.heads * e.head_dim
         + 2 * s * e.kv_heads * e.head_dim
-        + cfg.action_horizon * cfg.action_dim
+        + 2 * s * cfg.action_dim
 }
 
 #[cfg(test)]
@@ -288,7 +289,7 @@ mod tests {
         let per_layer = 2 * 26 * 1024 + 2 * 26 * 2048 + 2 * 26 * 256 + 26 * 8 + 2 * 26 * 4096;
         assert_eq!(
             saved_activation_floats(&pi05),
-            18 * per_layer + 26 * 1024 + 25 * 32
+            18 * per_layer + 26 * 1024 + 26 * 32
         );
         for (name, cfg) in [("pi05", pi05), ("tiny", ModelConfig::tiny())] {
             println!(

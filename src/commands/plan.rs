@@ -38,6 +38,10 @@ pub struct Args {
     /// Robots (episodes) served at once: each has its own memories and scratch.
     #[arg(long, default_value_t = 1)]
     pub robots: usize,
+    /// The robots use real-time chunking (`serve --rtc`, SPEC §10): each keeps
+    /// the expert's activations for the guided solve's backward, and its scratch.
+    #[arg(long)]
+    pub rtc: bool,
     /// The adapter whose limits to check (a part of its name, as WGPU_ADAPTER_NAME) [default: the one the engine picks].
     #[arg(long)]
     pub adapter: Option<String>,
@@ -96,7 +100,7 @@ pub fn run(args: &Args) -> Res<()> {
         model,
         format: format_name(matmul),
         weights: planned_bytes_by_block(&cfg, matmul),
-        robot: per_robot(&cfg, &opts, &plan),
+        robot: per_robot(&cfg, &opts, &plan, args.rtc),
         robots: args.robots,
         host_mapped: mapped,
         host_table: planned_token_table_bytes(&cfg, matmul),
@@ -169,8 +173,15 @@ fn format_name(dtype: DType) -> String {
 /// One robot's buffers by component: its memories, their consumers' scores
 /// (`p` and `s` over the slow slots, `f` over the fast ones), and the
 /// blocks' activations and scratch (SigLIP, the prefill, the adapter, and
-/// an expert for each pass that solves).
-fn per_robot(cfg: &ModelConfig, opts: &PlanOptions, plan: &Plan) -> Vec<(&'static str, u64)> {
+/// an expert for each pass that solves); with `rtc`, the guided solve's
+/// saved activations and backward scratch (made at a robot's first guided
+/// call).
+fn per_robot(
+    cfg: &ModelConfig,
+    opts: &PlanOptions,
+    plan: &Plan,
+    rtc: bool,
+) -> Vec<(&'static str, u64)> {
     let of = |block: &str| {
         plan.buffers
             .iter()
@@ -183,12 +194,18 @@ fn per_robot(cfg: &ModelConfig, opts: &PlanOptions, plan: &Plan) -> Vec<(&'stati
     // The slow pass and the fast pass each solve with an expert of their own.
     let solves = if cfg.adapter.is_some() { 2 } else { 1 };
     let scratch = of("siglip") + of("prefill") + solves * of("expert") + of("adapter");
-    vec![
+    let mut out = vec![
         ("slow memory", of("slow memory")),
         ("fast memory", of("fast memory")),
         ("scores", scores),
         ("activations and scratch", scratch),
-    ]
+    ];
+    if rtc {
+        let floats = d2vla::engine::rtc::saved_activation_floats(cfg)
+            + d2vla::engine::rtc::backward_scratch_floats(cfg);
+        out.push(("rtc saved activations", 4 * floats as u64));
+    }
+    out
 }
 
 /// Host memory at the peak of a load: the largest tensor in f32 three times

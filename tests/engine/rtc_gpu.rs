@@ -110,6 +110,15 @@ fn guided_solve_matches_the_reference() {
                 b.name,
                 solve.dispatches()
             );
+            // What `d2vla plan --rtc` counts per robot is what the device holds.
+            let planned = d2vla::engine::rtc::saved_activation_floats(&cfg)
+                + d2vla::engine::rtc::backward_scratch_floats(&cfg);
+            assert_eq!(
+                acts + grads,
+                4 * planned as u64,
+                "{}: planned bytes",
+                b.name
+            );
             assert!(moved > 1e-2, "the guidance does nothing");
             assert!(err <= 2e-4 * scale.max(1.0), "{}: max |Δ| {err}", b.name);
         }
