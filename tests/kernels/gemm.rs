@@ -810,56 +810,62 @@ fn tensors_round_trip_through_split_storage() {
 /// for f32 weights, 16 × 16 outputs a lane in the register-blocked one
 /// (`gemm_rb16`, else 8 × 8: `gemm_rb`). Here only the 600-row case of
 /// the first test reaches them (the `pi05` shapes are checked against the
-/// reference by `benches/gemm.rs` before it times them). Run every other test of this file again with the wide blocks for
-/// every part (`gemm=rb16,gemm=sg8` through `Kernels::with_choice`): odd
-/// sizes, every epilogue, the norms, the split, bf16; on the backends that
-/// run the subgroup GEMM (lavapipe, where the register-blocked one runs
-/// too), all of them where none does.
+/// reference by `benches/gemm.rs` before it times them). Run every other
+/// test of this file again with the wide blocks for every part (through
+/// `Kernels::with_choice`): odd sizes, every epilogue, the norms, the split,
+/// bf16. `gemm=sg8` on the backends whose rule runs the subgroup GEMM
+/// (lavapipe) and `gemm=rb16` on the others (llvmpipe through GL, where the
+/// register-blocked one is the rule), so each backend compiles one wide
+/// version; a backend alone runs both (`gemm=rb16,gemm=sg8` where it has
+/// subgroups, else `gemm=sg8,gemm=rb16`: the last entry is the version).
 #[test]
 fn wide_lane_blocks() {
-    let any_sg = backends()
-        .iter()
-        .any(|b| b.kernels.gemm_variant() == GemmVariant::Subgroup);
-    // The last `gemm=` entry is the version the tests' default kernels run.
-    let spec = match any_sg {
-        true => "gemm=rb16,gemm=sg8",
-        false => "gemm=sg8,gemm=rb16",
+    let sg = |b: &Backend| b.kernels.gemm_variant() == GemmVariant::Subgroup;
+    let (any_sg, any_other) = {
+        let all = backends();
+        (all.iter().any(sg), all.iter().any(|b| !sg(b)))
     };
-    common::with_choice(
-        spec,
-        |b| !any_sg || b.kernels.gemm_variant() == GemmVariant::Subgroup,
-        &[
-            (
-                "gemm_matches_reference_on_odd_sizes_and_every_epilogue",
-                gemm_matches_reference_on_odd_sizes_and_every_epilogue,
-            ),
-            (
-                "gemm_into_a_slice_leaves_the_rest_untouched",
-                gemm_into_a_slice_leaves_the_rest_untouched,
-            ),
-            (
-                "a_first_row_too_short_is_an_error",
-                a_first_row_too_short_is_an_error,
-            ),
-            (
-                "gemm_split_sends_q_k_v_to_their_places",
-                gemm_split_sends_q_k_v_to_their_places,
-            ),
-            (
-                "a_fused_norm_matches_norm_then_gemm",
-                a_fused_norm_matches_norm_then_gemm,
-            ),
-            (
-                "a_fused_norm_refuses_the_kv_residual",
-                a_fused_norm_refuses_the_kv_residual,
-            ),
-            (
-                "gemm_with_weight_split_across_binding_limit",
-                gemm_with_weight_split_across_binding_limit,
-            ),
-        ],
-    );
+    match (any_sg, any_other) {
+        (true, true) => {
+            common::with_choice("gemm=sg8", sg, WIDE_TESTS);
+            common::with_choice("gemm=rb16", |b| !sg(b), WIDE_TESTS);
+        }
+        (true, false) => common::with_choice("gemm=rb16,gemm=sg8", sg, WIDE_TESTS),
+        _ => common::with_choice("gemm=sg8,gemm=rb16", |_| true, WIDE_TESTS),
+    }
 }
+
+/// The tests [`wide_lane_blocks`] runs again.
+const WIDE_TESTS: &[(&str, fn())] = &[
+    (
+        "gemm_matches_reference_on_odd_sizes_and_every_epilogue",
+        gemm_matches_reference_on_odd_sizes_and_every_epilogue,
+    ),
+    (
+        "gemm_into_a_slice_leaves_the_rest_untouched",
+        gemm_into_a_slice_leaves_the_rest_untouched,
+    ),
+    (
+        "a_first_row_too_short_is_an_error",
+        a_first_row_too_short_is_an_error,
+    ),
+    (
+        "gemm_split_sends_q_k_v_to_their_places",
+        gemm_split_sends_q_k_v_to_their_places,
+    ),
+    (
+        "a_fused_norm_matches_norm_then_gemm",
+        a_fused_norm_matches_norm_then_gemm,
+    ),
+    (
+        "a_fused_norm_refuses_the_kv_residual",
+        a_fused_norm_refuses_the_kv_residual,
+    ),
+    (
+        "gemm_with_weight_split_across_binding_limit",
+        gemm_with_weight_split_across_binding_limit,
+    ),
+];
 
 /// A quantized weight `[n, k]` of random values with the edges in it: each
 /// row holds the scheme's extremes (−127 and 127, or −8 and 7), row 0's
