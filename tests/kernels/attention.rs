@@ -522,8 +522,8 @@ fn a_version_the_adapter_cannot_run_is_a_clear_error() {
 }
 
 /// A score scratch where the version and size store no scores, or one too
-/// short for them, is an error that says so (and the statistics still run
-/// without one).
+/// short for them, is an error that says so (and a version that would store
+/// them still runs the statistics without one).
 #[test]
 fn a_score_scratch_it_cannot_use_is_a_clear_error() {
     for b in backends() {
@@ -553,12 +553,14 @@ fn a_score_scratch_it_cannot_use_is_a_clear_error() {
                             e.to_string().contains("scores holds"),
                             "{name} dh {dh}: {e}"
                         );
+                        // A version that would store them runs without
+                        // (every other test runs the rest without scores).
+                        assert!(
+                            s.try_gpu(&k, true, None).is_ok(),
+                            "{name} dh {dh}: without scores"
+                        );
                     }
                 }
-                assert!(
-                    s.try_gpu(&k, true, None).is_ok(),
-                    "{name} dh {dh}: without scores"
-                );
             }
         }
         // sg-lane at dh 64 stores, where the adapter has 8-lane subgroups.
