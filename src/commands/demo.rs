@@ -21,7 +21,7 @@ use d2vla::kernels::Gpu;
 use crate::cli::adapter::{adapter_line, open_gpu};
 use crate::cli::checkpoints::checkpoint_or_cached;
 use crate::cli::failure::{fail, parse_mode, Res};
-use crate::cli::flags::MODES;
+use crate::cli::flags::{Weights, MODES};
 use crate::cli::inputs::{InputArgs, Source};
 use crate::cli::report::{fmt_bytes, fmt_ms, history_read, median};
 use crate::cli::scene::{Scene, DROPOUT};
@@ -47,6 +47,10 @@ pub struct Args {
     /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
     #[arg(long)]
     pub backend: Option<String>,
+    /// How the GPU holds matmul weights: bf16 (the default; a quantized file: as it is), f32,
+    /// or int8 / int4 (an unquantized checkpoint quantized at load, SPEC §11).
+    #[arg(long, value_enum, default_value = "bf16")]
+    pub weights: Weights,
     /// Also write the episode's inputs as an episode file (the README's "Replaying an episode") for `d2vla replay`.
     #[arg(long)]
     pub record: Option<PathBuf>,
@@ -182,7 +186,11 @@ pub fn run(args: &Args) -> Res<()> {
         ));
     }
     let source = args.inputs.source(&cfg)?;
-    let engine = Engine::load(&gpu, &ckpt, &options, ModelOptions::default())?;
+    let model = ModelOptions {
+        matmul_dtype: args.weights.matmul_dtype(),
+        fuse_norms: None,
+    };
+    let engine = Engine::load(&gpu, &ckpt, &options, model)?;
     let resolved = options.resolve(&cfg)?;
     print_header(&gpu, &ckpt, &resolved, &engine.load_times(), args.calls);
     let scene = Scene::new(&cfg);
@@ -206,7 +214,8 @@ pub fn run(args: &Args) -> Res<()> {
     )?;
     // One copy of the weights on the device at a time.
     drop(engine);
-    let single = single_frame_baseline(&gpu, &ckpt, &options, &scene, &source, args.calls)?;
+    let single =
+        single_frame_baseline((&gpu, &ckpt, model), &options, &scene, &source, args.calls)?;
 
     print_latency(&main, single.as_ref(), mode.name());
     print_memory(&main, single.as_ref(), mode.name());
@@ -299,8 +308,7 @@ fn print_header(gpu: &Gpu, ckpt: &Checkpoint, o: &Resolved, load: &LoadTimes, ca
 /// an engine of its own (loaded and checked like the first, which is gone
 /// by then); none when the demo itself runs single-frame.
 fn single_frame_baseline(
-    gpu: &Gpu,
-    ckpt: &Checkpoint,
+    (gpu, ckpt, model): (&Gpu, &Checkpoint, ModelOptions),
     options: &EngineOptions,
     scene: &Scene,
     source: &Source,
@@ -313,7 +321,7 @@ fn single_frame_baseline(
         mode: Mode::SingleFrame,
         ..options.clone()
     };
-    let sf = Engine::load(gpu, ckpt, &sf_options, ModelOptions::default())?;
+    let sf = Engine::load(gpu, ckpt, &sf_options, model)?;
     Ok(Some(episode(
         &sf,
         &sf_options,

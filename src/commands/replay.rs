@@ -29,7 +29,8 @@ pub struct Args {
     /// Also write the read views (view_p, view_s, view_f) and scores (scores_p, scores_s, scores_f).
     #[arg(long)]
     pub trace: bool,
-    /// How the GPU holds matmul weights: bf16 (the engine's default) or f32.
+    /// How the GPU holds matmul weights: bf16 (the default; a quantized file: as it is), f32,
+    /// or int8 / int4 (an unquantized checkpoint quantized at load, SPEC §11).
     #[arg(long, value_enum, default_value = "bf16")]
     pub weights: Weights,
     /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
