@@ -13,7 +13,9 @@
 //! alone and replaying the recorded episodes; only the bounds get a server
 //! of their own (which also shows readiness: the port bound before the
 //! load, `/healthz` 503 then 200, an early client served, the metadata map,
-//! and the stop writing the open episode's record).
+//! and the stop writing the open episode's record), and real-time chunking
+//! another (`--rtc`: the d and e each reply says, guided calls replayed
+//! from their record bit for bit).
 //!
 //! The soak makes 100 calls a client; its long form, 500 (or
 //! `D2VLA_SOAK_CALLS`), is `--ignored`: `cargo test --test serve --
@@ -123,6 +125,7 @@ fn config(gpu: &GpuOptions, policy: PolicyPreset) -> ServeConfig {
         default_prompt: None,
         seed: Some(SEED),
         record: None,
+        rtc: None,
     }
 }
 
@@ -209,54 +212,66 @@ fn replays_match(name: &str, a: &Alone, results: &[Ran]) {
     let mut replayed = 0;
     for ran in results {
         for n in 0..3u64 {
-            let suffix = format!("-conn{}-ep{n}.safetensors", ran.connection);
-            let deadline = std::time::Instant::now() + Duration::from_secs(20);
-            let path = loop {
-                let found = std::fs::read_dir(&dir).ok().and_then(|d| {
-                    d.flatten()
-                        .map(|e| e.path())
-                        .find(|p| p.to_string_lossy().ends_with(&suffix))
-                });
-                match found {
-                    Some(p) => break p,
-                    None if std::time::Instant::now() < deadline => {
-                        std::thread::sleep(Duration::from_millis(50))
-                    }
-                    None => panic!("{name}: no record *{suffix} in {}", dir.display()),
-                }
-            };
-            let file = EpisodeFile::read(&path).expect("the record reads");
-            let out = d2vla::engine::replay(&a.engine, &file, false).expect("replay");
+            let path = record_of(name, &dir, ran.connection, n);
             let served: Vec<&Got> = ran.got.iter().filter(|g| g.episode == n).collect();
-            assert_eq!(out.calls, served.len(), "{name}: {} calls", path.display());
-            let per = out.horizon * out.dim;
-            for (i, g) in served.iter().enumerate() {
-                let input = PolicyInput {
-                    frames: Vec::new(),
-                    camera_available: Vec::new(),
-                    state: file.state[i * file.dim..(i + 1) * file.dim].to_vec(),
-                    state_unpadded_normalized: Vec::new(),
-                    raw_state: Vec::new(),
-                    prompt: String::new(),
-                };
-                let robot = a
-                    .robot
-                    .policy()
-                    .output(&input, &out.actions[i * per..(i + 1) * per], out.horizon)
-                    .expect("robot actions");
-                let bits: Vec<u32> = robot.iter().map(|v| v.to_bits()).collect();
-                assert_eq!(bits, g.actions, "{name}: {} call {i}", path.display());
-                assert_eq!(
-                    out.t[i] as u64,
-                    g.t,
-                    "{name}: {} call {i} t",
-                    path.display()
-                );
-            }
+            replay_matches(name, a, &path, &served);
             replayed += 1;
         }
     }
     eprintln!("{name}: {replayed} recorded episodes replay to the served actions bit for bit");
+}
+
+/// Episode `n` of connection `connection`'s record in `dir`, waited for
+/// (the writer thread writes it after the episode ends).
+fn record_of(name: &str, dir: &std::path::Path, connection: u64, n: u64) -> PathBuf {
+    let suffix = format!("-conn{connection}-ep{n}.safetensors");
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    loop {
+        let found = std::fs::read_dir(dir).ok().and_then(|d| {
+            d.flatten()
+                .map(|e| e.path())
+                .find(|p| p.to_string_lossy().ends_with(&suffix))
+        });
+        match found {
+            Some(p) => return p,
+            None if std::time::Instant::now() < deadline => {
+                std::thread::sleep(Duration::from_millis(50))
+            }
+            None => panic!("{name}: no record *{suffix} in {}", dir.display()),
+        }
+    }
+}
+
+/// The record at `path` replays (alone, with the file's noise and RTC
+/// keys) to the robot actions and steps of `served`, bit for bit.
+fn replay_matches(name: &str, a: &Alone, path: &std::path::Path, served: &[&Got]) {
+    let file = EpisodeFile::read(path).expect("the record reads");
+    let out = d2vla::engine::replay(&a.engine, &file, false).expect("replay");
+    assert_eq!(out.calls, served.len(), "{name}: {} calls", path.display());
+    let per = out.horizon * out.dim;
+    for (i, g) in served.iter().enumerate() {
+        let input = PolicyInput {
+            frames: Vec::new(),
+            camera_available: Vec::new(),
+            state: file.state[i * file.dim..(i + 1) * file.dim].to_vec(),
+            state_unpadded_normalized: Vec::new(),
+            raw_state: Vec::new(),
+            prompt: String::new(),
+        };
+        let robot = a
+            .robot
+            .policy()
+            .output(&input, &out.actions[i * per..(i + 1) * per], out.horizon)
+            .expect("robot actions");
+        let bits: Vec<u32> = robot.iter().map(|v| v.to_bits()).collect();
+        assert_eq!(bits, g.actions, "{name}: {} call {i}", path.display());
+        assert_eq!(
+            out.t[i] as u64,
+            g.t,
+            "{name}: {} call {i} t",
+            path.display()
+        );
+    }
 }
 
 /// A small deterministic generator for the observations.
@@ -605,6 +620,123 @@ fn eight_clients_each_get_their_own_episode() {
     }
 }
 
+/// A reply's `d2vla.rtc`: (d, e, where d came from), `None` when the call
+/// ran the plain solve.
+fn rtc_of(bytes: &[u8]) -> Option<(u64, u64, String)> {
+    let mp = rmpv::decode::read_value(&mut &bytes[..]).expect("reply is msgpack");
+    let info = field(&mp, "d2vla");
+    let rtc = info
+        .as_map()?
+        .iter()
+        .find(|(k, _)| k.as_str() == Some("rtc"))
+        .map(|(_, v)| v)?;
+    Some((
+        field(rtc, "d").as_u64().unwrap(),
+        field(rtc, "e").as_u64().unwrap(),
+        field(rtc, "delay_from").as_str().unwrap().to_string(),
+    ))
+}
+
+/// An observation's d2vla extras.
+type Extras = Vec<(&'static str, Value)>;
+/// The `d2vla.rtc` a reply must have: (d, e, where d came from).
+type RtcWant = Option<(u64, u64, &'static str)>;
+/// A record's episode, its calls in the script, its `rtc_delay` and `rtc_prefix_end`.
+type RecordKeys = (u64, std::ops::Range<usize>, &'static [i32], &'static [i32]);
+
+/// `--rtc`: a server guides each robot's chunk toward its last one, aligned
+/// by `executed`, `e = H − executed`, `d` from `rtc_delay`, else the
+/// measured latency × `--control-hz` (capped at e); the first call of an
+/// episode has no prefix; the reply says d and e; the recorded episodes
+/// carry the RTC keys and replay to the served actions bit for bit. Its
+/// own server (the schedule and β at their defaults, so the shared engine
+/// replays its records), on the backend's one device.
+#[test]
+fn rtc_guides_each_chunk_toward_the_last_and_replays() {
+    let _turn = turn();
+    for (name, gpu) in backends() {
+        let mut cfg = config(&gpu, PolicyPreset::Libero);
+        let records = temp_dir(&format!("rtc-{name}"));
+        cfg.record = Some(records.clone());
+        // 10 kHz: any measured latency is more actions than the prefix holds.
+        cfg.rtc = Some(d2vla::serve::RtcServe {
+            control_hz: Some(1e4),
+            ..Default::default()
+        });
+        let server = Server::start(cfg).expect("the RTC server starts");
+        let mut g = Gen(77);
+        let mut msg = |extra: Vec<(&str, Value)>| pack(&libero(&mut g, "rtc task", extra));
+        // (extras, the d, e and source the reply must say); H = 8, E = 5.
+        let calls: Vec<(Extras, RtcWant)> = vec![
+            (vec![], None),
+            (
+                vec![("executed", Value::Int(3)), ("rtc_delay", Value::Int(2))],
+                Some((2, 5, "rtc_delay")),
+            ),
+            (vec![], Some((3, 3, "latency"))),
+            (vec![("executed", Value::Int(9))], Some((0, 0, "latency"))),
+            (vec![("reset", Value::Bool(true))], None),
+            (
+                vec![("executed", Value::Int(1)), ("rtc_delay", Value::Int(8))],
+                Some((8, 7, "rtc_delay")),
+            ),
+        ];
+        let script: Vec<Vec<u8>> = calls.iter().map(|(x, _)| msg(x.clone())).collect();
+        let rt = runtime();
+        let (got, meta) = rt.block_on(async {
+            let (mut ws, meta) = connect_with_meta(server.addr(), None)
+                .await
+                .expect("connect");
+            let mut got = Vec::new();
+            for (m, (_, want)) in script.iter().zip(&calls) {
+                let reply = infer(&mut ws, m.clone()).await.expect("an RTC call");
+                let rtc = rtc_of(&reply);
+                let want = want.map(|(d, e, f)| (d, e, f.to_string()));
+                assert_eq!(rtc, want, "{name}: call {} d, e", got.len());
+                got.push(parse_reply(&reply).0);
+            }
+            let _ = ws.close(None).await;
+            while let Some(Ok(_)) = ws.next().await {}
+            (got, meta)
+        });
+        let d = field(&meta, "d2vla");
+        assert_eq!(field(d, "rtc").as_bool(), Some(true), "{meta}");
+        assert_eq!(field(d, "rtc_schedule").as_str(), Some("exp"), "{meta}");
+        assert_eq!(field(d, "control_hz").as_f64(), Some(1e4), "{meta}");
+        let a = alone(&name, &gpu);
+        // The plain solve of the same calls: equal where nothing guided the
+        // call (an episode's first), different where the prefix did.
+        let plain = expected(a, 0, &script);
+        assert_eq!(
+            got[0], plain[0],
+            "{name}: the first call is the plain solve"
+        );
+        assert_eq!(got[4], plain[4], "{name}: a reset episode has no prefix");
+        assert_ne!(
+            got[1].actions, plain[1].actions,
+            "{name}: call 1 was guided"
+        );
+        let episodes: [RecordKeys; 2] = [
+            (0, 0..4, &[-1, 2, 3, 0], &[0, 5, 3, 0]),
+            (1, 4..6, &[-1, 8], &[0, 7]),
+        ];
+        for (n, range, delays, ends) in episodes {
+            let path = record_of(&name, &records, 0, n);
+            let file = EpisodeFile::read(&path).expect("the record reads");
+            let rtc = file.rtc.as_ref().expect("the record has the RTC keys");
+            assert_eq!(
+                (&rtc.delay[..], &rtc.prefix_end[..]),
+                (delays, ends),
+                "{name}: episode {n}"
+            );
+            let served: Vec<&Got> = got[range].iter().collect();
+            replay_matches(&name, a, &path, &served);
+        }
+        server.stop();
+        eprintln!("{name}: --rtc: d and e as asked, guided calls differ from the plain solve, both records replay bit for bit");
+    }
+}
+
 /// A connection that sends `msg` and must get a text frame containing
 /// `want`, then close 1011.
 async fn bad_call(addr: SocketAddr, key: Option<&str>, msg: Message, want: &str) {
@@ -762,6 +894,21 @@ fn bad_input_ends_only_its_connection() {
                     "executed not an integer",
                     with("executed", Value::Float(2.5)),
                     "`executed` must be an integer of at least 1 (the actions of the previous chunk the robot executed), got 2.5",
+                ),
+                (
+                    "rtc_delay past the horizon",
+                    with("rtc_delay", Value::Int(9)),
+                    "`rtc_delay` must be an integer in 0..=8 (the actions the robot executes while this call runs; H = 8), got 9",
+                ),
+                (
+                    "rtc_delay negative",
+                    with("rtc_delay", Value::Int(-1)),
+                    "`rtc_delay` must be an integer in 0..=8",
+                ),
+                (
+                    "rtc_delay not an integer",
+                    with("rtc_delay", Value::Float(1.5)),
+                    "`rtc_delay` must be an integer in 0..=8 (the actions the robot executes while this call runs; H = 8), got 1.5",
                 ),
             ];
             for (what, msg, want) in cases {

@@ -5,8 +5,9 @@
 use std::path::PathBuf;
 
 use d2vla::engine::model::ModelOptions;
+use d2vla::engine::rtc::{RtcOptions, Schedule, DEFAULT_MAX_GUIDANCE};
 use d2vla::engine::ModelConfig;
-use d2vla::serve::{Limits, ServeConfig, Server};
+use d2vla::serve::{Limits, RtcServe, ServeConfig, Server};
 
 use crate::cli::adapter::gpu_options;
 use crate::cli::failure::{fail, parse_mode, Failure, Res};
@@ -75,6 +76,7 @@ impl ServeArgs {
             default_prompt: None,
             seed: None,
             record: None,
+            rtc: None,
         })
     }
 }
@@ -124,6 +126,21 @@ pub struct Args {
     /// (info: load, connections, refusals; debug: every call).
     #[arg(long, default_value = "text", value_parser = clap::builder::PossibleValuesParser::new(["text", "json"]))]
     pub log_format: String,
+    /// Real-time chunking (SPEC §10): keep each robot's last chunk and guide its next one toward
+    /// it, aligned by the observation's `executed` (default E), with the delay from its `rtc_delay`
+    /// (else the measured latency × --control-hz, else 0); the reply's `d2vla.rtc` says the d and e.
+    #[arg(long, conflicts_with = "offline")]
+    pub rtc: bool,
+    /// With --rtc: the prefix weights' schedule.
+    #[arg(long, requires = "rtc", default_value = "exp", value_parser = clap::builder::PossibleValuesParser::new(Schedule::NAMES))]
+    pub rtc_schedule: String,
+    /// With --rtc: β, the largest guidance weight.
+    #[arg(long, requires = "rtc", default_value_t = DEFAULT_MAX_GUIDANCE)]
+    pub rtc_max_guidance: f64,
+    /// With --rtc: the robot's control rate; a call without `rtc_delay` then takes d =
+    /// ⌈latency of the connection's previous call × HZ⌉, capped at e [default: d = 0].
+    #[arg(long, value_name = "HZ", requires = "rtc")]
+    pub control_hz: Option<f64>,
     /// With --offline: the messages are connection K's of a server with --seed (its noise).
     #[arg(long, value_name = "K", default_value_t = 0, requires = "offline")]
     pub offline_connection: u64,
@@ -170,8 +187,36 @@ pub fn run(args: &Args) -> Res<()> {
         return offline(&config, &args.offline, args.offline_connection);
     }
     config.record = args.record.clone();
+    config.rtc = rtc(args)?;
     logs(&args.log_format);
     listen(config, args)
+}
+
+/// `--rtc` and its settings, checked.
+fn rtc(args: &Args) -> Res<Option<RtcServe>> {
+    if !args.rtc {
+        return Ok(None);
+    }
+    let options = RtcOptions::new(
+        Some(args.rtc_schedule.as_str()),
+        Some(args.rtc_max_guidance),
+    )
+    .map_err(|e| {
+        let e = e.to_string();
+        Failure(format!(
+            "--rtc-max-guidance: {}",
+            e.trim_start_matches("input: ")
+        ))
+    })?;
+    if let Some(hz) = args.control_hz {
+        if !(hz.is_finite() && hz > 0.0) {
+            return fail(format!("--control-hz {hz}: a positive rate in Hz"));
+        }
+    }
+    Ok(Some(RtcServe {
+        options,
+        control_hz: args.control_hz,
+    }))
 }
 
 /// The server's log lines on stderr: RUST_LOG's filter (default `info`),

@@ -309,6 +309,8 @@ async fn session(app: &App, ws: &mut Ws, id: u64, tally: &mut Tally) -> End {
         return End::Left;
     }
     let mut prev_total: Option<Duration> = None;
+    // The previous call, message in to reply out (`--rtc --control-hz`).
+    let mut prev_call: Option<Duration> = None;
     loop {
         if *stopping.borrow() {
             return End::Stopped;
@@ -324,7 +326,7 @@ async fn session(app: &App, ws: &mut Ws, id: u64, tally: &mut Tally) -> End {
             _ = stopping.wait_for(|s| *s) => return End::Stopped,
         };
         let infer_start = Instant::now();
-        let (reply, prepare_ms) = match call(app, id, bytes).await {
+        let (reply, prepare_ms) = match call(app, id, bytes, prev_call).await {
             Ok(r) => r,
             Err(e) => return End::Refused(e),
         };
@@ -352,6 +354,7 @@ async fn session(app: &App, ws: &mut Ws, id: u64, tally: &mut Tally) -> End {
             return End::Left;
         }
         prev_total = Some(start.elapsed());
+        prev_call = Some(infer_start.elapsed());
     }
 }
 
@@ -406,8 +409,14 @@ fn read_error(e: tokio_tungstenite::tungstenite::Error, limit: usize) -> End {
 
 /// One call through the shared pieces: decode and prepare on the blocking
 /// pool, step on the engine's thread, the robot's actions here. With the
-/// reply, the milliseconds decoding and preparing took.
-async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<(Reply, f64), ServeError> {
+/// reply, the milliseconds decoding and preparing took. `prev_latency`:
+/// the connection's previous call, for `--rtc`'s delay.
+async fn call(
+    app: &App,
+    id: u64,
+    bytes: Vec<u8>,
+    prev_latency: Option<Duration>,
+) -> Result<(Reply, f64), ServeError> {
     let (robot, cfg) = (app.robot.clone(), app.cfg.clone());
     let started = Instant::now();
     let (req, call) = tokio::task::spawn_blocking(move || {
@@ -432,6 +441,9 @@ async fn call(app: &App, id: u64, bytes: Vec<u8>) -> Result<(Reply, f64), ServeE
         reset: req.reset,
         noise: req.noise,
         executed: req.executed,
+        rtc_delay: req.rtc_delay,
+        prev_latency,
+        prefix: None,
         reply: tx,
         _permit: permit,
         queued: Instant::now(),
@@ -474,6 +486,7 @@ pub(crate) fn finish(
             warning: done.call.warning,
             connection,
             episode: done.episode,
+            rtc: done.rtc,
         },
     })
 }

@@ -1,6 +1,7 @@
 //! The metadata frame sent on connect: openpi's keys (the policy's
 //! `policy_metadata`: `{}` for DROID and LIBERO, ALOHA's `reset_pose`) plus
-//! a `d2vla` map, so a client can learn what it talks to without reading
+//! a `d2vla` map (with the real-time chunking settings: `rtc`, and under
+//! `--rtc` `rtc_schedule`, `rtc_max_guidance`, `control_hz`), so a client can learn what it talks to without reading
 //! the server's flags.
 
 use crate::engine::policy::MODEL_CAMERAS;
@@ -54,6 +55,14 @@ pub(crate) fn metadata(
         ("backend", Value::str(format!("{:?}", info.backend))),
         ("seed", Value::Int(seed as i64)),
     ];
+    d2vla.push(("rtc", Value::Bool(config.rtc.is_some())));
+    if let Some(rtc) = &config.rtc {
+        d2vla.push(("rtc_schedule", Value::str(rtc.options.schedule.name())));
+        d2vla.push(("rtc_max_guidance", Value::Float(rtc.options.max_guidance)));
+        if let Some(hz) = rtc.control_hz {
+            d2vla.push(("control_hz", Value::Float(hz)));
+        }
+    }
     if let Some(p) = &config.default_prompt {
         d2vla.push(("default_prompt", Value::str(p.as_str())));
     }

@@ -10,7 +10,8 @@
 //! tokio's blocking pool, then hands them to the worker through a channel
 //! and awaits the reply. The worker owns the engine and every episode,
 //! draws each episode's noise from the run's seed, records episodes
-//! (`record.rs`), and steps the calls waiting at the same moment in one
+//! (`record.rs`), guides each robot's chunk toward its last one with
+//! `--rtc` (`rtc.rs`), and steps the calls waiting at the same moment in one
 //! submission, so the GPU never blocks the runtime and a slow client only
 //! ever waits for itself.
 //!
@@ -31,6 +32,7 @@ mod connection;
 mod meta;
 pub mod protocol;
 mod record;
+mod rtc;
 mod worker;
 
 use std::net::SocketAddr;
@@ -53,7 +55,8 @@ use crate::engine::{
 use crate::kernels::{Gpu, GpuOptions};
 
 pub use crate::engine::{Robot, RobotCall};
-pub use protocol::{CallInfo, Reply};
+pub use protocol::{CallInfo, Reply, RtcUsed};
+pub use rtc::{DelayFrom, RtcServe};
 pub use worker::episode_noise;
 
 /// What goes wrong serving: the text a client is sent names it.
@@ -151,14 +154,21 @@ pub struct ServeConfig {
     pub seed: Option<u64>,
     /// Write each robot episode here as an episode file (SPEC §9).
     pub record: Option<PathBuf>,
+    /// Real-time chunking (`--rtc`, SPEC §10): each robot's next chunk is
+    /// guided toward its last one. `None`: the plain solve.
+    pub rtc: Option<RtcServe>,
 }
 
 impl ServeConfig {
-    /// The engine options the server runs: the mode, `E` from `--execute`.
+    /// The engine options the server runs: the mode, `E` from `--execute`,
+    /// the RTC schedule and β from `--rtc-schedule`, `--rtc-max-guidance`.
     pub fn engine_options(&self) -> EngineOptions {
+        let rtc = self.rtc.unwrap_or_default().options;
         EngineOptions {
             mode: self.mode,
             e: Some(self.execute.unwrap_or(self.policy.default_execute())),
+            rtc_schedule: rtc.schedule,
+            rtc_max_guidance: rtc.max_guidance,
             ..EngineOptions::default()
         }
     }
@@ -471,6 +481,7 @@ fn spawn_worker(
             let run = worker::Run {
                 max_batch: config.limits.max_batch.max(1),
                 seed,
+                rtc: config.rtc,
                 record: config.record.clone().map(|dir| {
                     record::Recorder::new(
                         dir,
@@ -591,7 +602,8 @@ fn adapter_line(gpu: &Gpu) -> String {
 /// a server with `seed` (its episodes' noise, [`episode_noise`]), each call
 /// through `Robot::prepare`, `Episode::step_with_noise`, `Robot::finish`.
 /// The reference the client tests compare the server with
-/// (`d2vla serve --offline`).
+/// (`d2vla serve --offline`). Real-time chunking is not stepped here: each
+/// call runs the plain solve, as a server without `--rtc`.
 pub fn offline(
     engine: &Engine,
     robot: &Robot,
@@ -640,6 +652,7 @@ pub fn offline(
             batch: 1,
             episode: noise.episode(),
             queue_ms: 0.0,
+            rtc: None,
         };
         out.push(connection::finish(robot, done, connection)?);
     }

@@ -55,7 +55,8 @@ fn bad(m: impl Into<String>) -> ServeError {
 /// extensions, taken out of it.
 #[derive(Clone, Debug)]
 pub struct Request {
-    /// The observation map without `reset`, `noise` and `executed`.
+    /// The observation map without `reset`, `noise`, `executed` and
+    /// `rtc_delay`.
     pub obs: Value,
     /// `"reset": true`: this call starts a new episode.
     pub reset: bool,
@@ -65,6 +66,9 @@ pub struct Request {
     /// `"executed"`: environment steps since the previous call (the
     /// previous chunk's actions the robot executed; default `E`).
     pub executed: Option<usize>,
+    /// `"rtc_delay"` (`0..=H`): the actions the robot executes while this
+    /// call runs, for real-time chunking (`--rtc`; ignored without it).
+    pub rtc_delay: Option<usize>,
 }
 
 /// A message → [`Request`]; `horizon` × `dim` is the noise's shape.
@@ -94,13 +98,19 @@ pub fn decode_request(bytes: &[u8], horizon: usize, dim: usize) -> Result<Reques
         None => None,
         Some(Value::Int(k)) if k >= 1 => Some(k as usize),
         Some(other) => {
-            let got = match other {
-                Value::Int(k) => k.to_string(),
-                Value::Float(f) => f.to_string(),
-                v => v.kind().to_string(),
-            };
             return Err(ServeError::Input(format!(
-                "observation key `executed` must be an integer of at least 1 (the actions of the previous chunk the robot executed), got {got}"
+                "observation key `executed` must be an integer of at least 1 (the actions of the previous chunk the robot executed), got {}",
+                shown(&other)
+            )));
+        }
+    };
+    let rtc_delay = match map.remove("rtc_delay") {
+        None => None,
+        Some(Value::Int(d)) if (0..=horizon as i64).contains(&d) => Some(d as usize),
+        Some(other) => {
+            return Err(ServeError::Input(format!(
+                "observation key `rtc_delay` must be an integer in 0..={horizon} (the actions the robot executes while this call runs; H = {horizon}), got {}",
+                shown(&other)
             )));
         }
     };
@@ -109,7 +119,17 @@ pub fn decode_request(bytes: &[u8], horizon: usize, dim: usize) -> Result<Reques
         reset,
         noise,
         executed,
+        rtc_delay,
     })
+}
+
+/// A value for an error message: a number as it is, else its kind.
+fn shown(v: &Value) -> String {
+    match v {
+        Value::Int(k) => k.to_string(),
+        Value::Float(f) => f.to_string(),
+        v => v.kind().to_string(),
+    }
 }
 
 /// `"noise"`: a float array `[H, D]` of finite values, as f32.
@@ -412,6 +432,17 @@ pub struct CallInfo {
     pub connection: u64,
     /// The episode's index on its connection (0 for the first).
     pub episode: u64,
+    /// The prefix a guided call ran with (`--rtc`; `None`: the plain solve).
+    pub rtc: Option<RtcUsed>,
+}
+
+/// What a guided call's reply says (`d2vla.rtc`): its delay `d`, prefix
+/// end `e`, and where `d` came from (`rtc_delay`, `latency`, `default`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RtcUsed {
+    pub delay: usize,
+    pub end: usize,
+    pub delay_from: &'static str,
 }
 
 /// The reply map: `actions`, `policy_timing`, `server_timing` (with
@@ -446,6 +477,14 @@ pub fn encode_reply(r: &Reply, server_ms: f64, prev_total_ms: Option<f64>) -> Ve
     ];
     if let Some(w) = &r.info.warning {
         info.push((Mp::from("warning"), Mp::from(w.as_str())));
+    }
+    if let Some(u) = &r.info.rtc {
+        let rtc = vec![
+            (Mp::from("d"), Mp::from(u.delay as u64)),
+            (Mp::from("e"), Mp::from(u.end as u64)),
+            (Mp::from("delay_from"), Mp::from(u.delay_from)),
+        ];
+        info.push((Mp::from("rtc"), Mp::Map(rtc)));
     }
     encode(&Mp::Map(vec![
         (
@@ -590,6 +629,7 @@ mod tests {
                 warning: None,
                 connection: 0,
                 episode: 0,
+                rtc: None,
             },
         };
         let bytes = encode_reply(&r, 2.0, None);

@@ -5,7 +5,9 @@
 //!
 //! A file holds every call's inputs as the engine stepped them: the
 //! prompt ids, the normalized state, the camera frames as received, the
-//! camera flags, the noise and `executed`, with the engine options under
+//! camera flags, the noise and `executed` (and under `--rtc` each call's
+//! prefix: `rtc_prev_actions`, `rtc_delay` −1 where a call had none,
+//! `rtc_prefix_end`), with the engine options under
 //! `d2vla.options`, and beside them in the header metadata the policy
 //! preset (`d2vla.policy`), the norm stats used (`d2vla.norm_stats`, the
 //! JSON file's text), the prompt text and where the episode came from
@@ -21,7 +23,10 @@ use std::sync::mpsc;
 
 use tracing::{info, warn};
 
+use crate::engine::replay::EpisodeRtc;
 use crate::engine::{Engine, EngineOptions, EpisodeFile, RobotCall};
+
+use super::rtc::ServedPrefix;
 
 /// One episode being recorded.
 pub(crate) struct EpisodeRecord {
@@ -33,15 +38,53 @@ pub(crate) struct EpisodeRecord {
 }
 
 impl EpisodeRecord {
-    /// Appends a stepped call (its inputs and the noise it ran with).
-    pub fn push(&mut self, call: &RobotCall, executed: Option<usize>, noise: &[f32]) {
+    /// Appends a stepped call (its inputs, the noise and the prefix it ran
+    /// with).
+    pub fn push(
+        &mut self,
+        call: &RobotCall,
+        executed: Option<usize>,
+        noise: &[f32],
+        prefix: Option<&ServedPrefix>,
+    ) {
         if self.broken.is_some() {
             return;
         }
         let obs = call.observation().with_executed(executed);
-        if let Err(e) = self.file.push(&obs, noise) {
-            warn!(file = %self.name, error = %e, "not recording the rest of this episode");
-            self.broken = Some(e.to_string());
+        match self.file.push(&obs, noise) {
+            Ok(()) => push_rtc(&mut self.file, prefix),
+            Err(e) => {
+                warn!(file = %self.name, error = %e, "not recording the rest of this episode");
+                self.broken = Some(e.to_string());
+            }
+        }
+    }
+}
+
+/// The RTC keys of the call just pushed (SPEC §9): once a call brings a
+/// prefix the file keeps them for every call, `rtc_delay` −1 (and zeros)
+/// on the calls without one.
+fn push_rtc(file: &mut EpisodeFile, prefix: Option<&ServedPrefix>) {
+    let n = file.horizon * file.dim;
+    let before = file.calls - 1;
+    if let (None, Some(_)) = (&file.rtc, prefix) {
+        file.rtc = Some(EpisodeRtc {
+            prev_actions: vec![0.0; before * n],
+            delay: vec![-1; before],
+            prefix_end: vec![0; before],
+        });
+    }
+    let Some(rtc) = &mut file.rtc else { return };
+    match prefix {
+        Some(p) => {
+            rtc.prev_actions.extend_from_slice(&p.actions);
+            rtc.delay.push(p.delay as i32);
+            rtc.prefix_end.push(p.end as i32);
+        }
+        None => {
+            rtc.prev_actions.resize(rtc.prev_actions.len() + n, 0.0);
+            rtc.delay.push(-1);
+            rtc.prefix_end.push(0);
         }
     }
 }

@@ -14,14 +14,16 @@
 
 use std::collections::HashMap;
 use std::sync::mpsc::{Receiver, TryRecvError};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use tokio::sync::{oneshot, OwnedSemaphorePermit};
 
 use crate::engine::layout::SplitMix64;
 use crate::engine::{ActionChunk, CallKind, Engine, EngineError, Episode, Observation, RobotCall};
 
+use super::protocol::RtcUsed;
 use super::record::{EpisodeRecord, Recorder};
+use super::rtc::{RtcServe, ServedPrefix};
 use super::ServeError;
 
 /// The seed of episode `episode` (0, 1, …) of connection `connection` (0,
@@ -78,6 +80,8 @@ pub(crate) struct Run {
     pub max_batch: usize,
     pub seed: u64,
     pub record: Option<Recorder>,
+    /// `--rtc`: guide each call of an episode toward its last chunk.
+    pub rtc: Option<RtcServe>,
 }
 
 /// What the connections send the worker.
@@ -95,11 +99,27 @@ pub(crate) struct Job {
     pub noise: Option<Vec<f32>>,
     /// Environment steps since the previous call (`None`: `E`).
     pub executed: Option<usize>,
+    /// The observation's `rtc_delay` (`--rtc`).
+    pub rtc_delay: Option<usize>,
+    /// The connection's previous call, message in to reply out (`--rtc`
+    /// with `--control-hz`: the delay when the call brings none).
+    pub prev_latency: Option<Duration>,
+    /// The call's prefix, set when its episode is taken (`--rtc`).
+    pub prefix: Option<ServedPrefix>,
     pub reply: oneshot::Sender<Result<Done, ServeError>>,
     /// Held while the call is queued or running (the queued-calls bound).
     pub _permit: OwnedSemaphorePermit,
     /// When it was handed to the worker (its queue time ends at the step).
     pub queued: Instant,
+}
+
+impl Job {
+    /// The call's observation: its `executed`, its prefix.
+    fn observation(&self) -> Observation<'_> {
+        let mut obs = self.call.observation().with_executed(self.executed);
+        obs.rtc = self.prefix.as_ref().map(ServedPrefix::prefix);
+        obs
+    }
 }
 
 /// A stepped call, handed back with its inputs for the robot's actions.
@@ -114,6 +134,8 @@ pub(crate) struct Done {
     pub episode: u64,
     /// Milliseconds it waited for the GPU (handed over → stepped).
     pub queue_ms: f64,
+    /// The prefix it was guided toward (`--rtc`).
+    pub rtc: Option<RtcUsed>,
 }
 
 /// A connection's episode, the prompt text it runs, its noise and record.
@@ -122,6 +144,8 @@ struct Slot<'e> {
     prompt: String,
     noise: NoiseSource,
     record: Option<EpisodeRecord>,
+    /// The episode's last chunk, model space `[H, D]` (`--rtc`).
+    last: Option<Vec<f32>>,
 }
 
 impl Slot<'_> {
@@ -205,6 +229,7 @@ fn take<'e>(
                         prompt: prompt.clone(),
                         noise: NoiseSource::new(run.seed, job.conn),
                         record: None,
+                        last: None,
                     },
                     true,
                 ),
@@ -224,6 +249,20 @@ fn take<'e>(
         if job.noise.is_none() {
             job.noise = Some(slot.noise.draw(per_call));
         }
+        if new {
+            slot.last = None;
+        }
+        job.prefix = match (&run.rtc, &slot.last) {
+            (Some(rtc), Some(prev)) => Some(ServedPrefix::new(
+                prev,
+                cfg.action_dim,
+                job.executed.unwrap_or(engine.options().e),
+                job.rtc_delay,
+                job.prev_latency,
+                rtc.control_hz,
+            )),
+            _ => None,
+        };
         jobs.push(job);
         taken.push(slot);
         news.push(new);
@@ -240,10 +279,7 @@ fn step<'e>(engine: &'e Engine, run: &Run, slots: &mut HashMap<u64, Slot<'e>>, a
     let batch = jobs.len();
     let stepped = Instant::now();
     let result = {
-        let obs: Vec<Observation<'_>> = jobs
-            .iter()
-            .map(|j| j.call.observation().with_executed(j.executed))
-            .collect();
+        let obs: Vec<Observation<'_>> = jobs.iter().map(Job::observation).collect();
         let noise: Vec<Option<&[f32]>> = jobs.iter().map(|j| j.noise.as_deref()).collect();
         let mut eps: Vec<&mut Episode<'e>> = taken.iter_mut().map(|s| &mut s.episode).collect();
         engine.step_batch_with_noise(&mut eps, &obs, &noise)
@@ -257,7 +293,7 @@ fn step<'e>(engine: &'e Engine, run: &Run, slots: &mut HashMap<u64, Slot<'e>>, a
             .iter()
             .zip(taken.iter_mut())
             .map(|(j, s)| {
-                let obs = j.call.observation().with_executed(j.executed);
+                let obs = j.observation();
                 let r = match &j.noise {
                     Some(x) => s.episode.step_with_noise(&obs, x),
                     None => s.episode.step(&obs),
@@ -282,8 +318,16 @@ fn step<'e>(engine: &'e Engine, run: &Run, slots: &mut HashMap<u64, Slot<'e>>, a
     {
         let conn = job.conn;
         if let (Ok(_), Some(rec), Some(x)) = (&result, &mut slot.record, &job.noise) {
-            rec.push(&job.call, job.executed, x);
+            rec.push(&job.call, job.executed, x, job.prefix.as_ref());
         }
+        if let (Ok(chunk), Some(_)) = (&result, &run.rtc) {
+            slot.last = Some(chunk.actions.clone());
+        }
+        let rtc = job.prefix.as_ref().map(|p| RtcUsed {
+            delay: p.delay,
+            end: p.end,
+            delay_from: p.from.name(),
+        });
         let queue_ms = stepped.duration_since(job.queued).as_secs_f64() * 1e3;
         let reply = result.and_then(|chunk| {
             let views = slot.episode.last_views()?;
@@ -295,6 +339,7 @@ fn step<'e>(engine: &'e Engine, run: &Run, slots: &mut HashMap<u64, Slot<'e>>, a
                 batch,
                 episode: slot.noise.episode(),
                 queue_ms,
+                rtc,
             })
         });
         let _ = job.reply.send(reply);
