@@ -24,7 +24,10 @@ What an operator runs it by, shown through the same client:
   episodes, and `d2vla replay` of a record gives the served model and robot
   actions bit for bit; a full disk (a 64 KiB tmpfs, where one can be
   mounted) and an unwritable record folder are warnings and the server
-  serves on; SIGTERM while loading exits 0 at once.
+  serves on; SIGTERM while loading exits 0 at once;
+- `--rtc`: the client sends `executed` and `rtc_delay`, the replies say the
+  d and e used, and `d2vla replay` of the record gives the served actions
+  bit for bit.
 
 Run by tests/serve/run_client_test.sh (D2VLA_BIN: the d2vla binary).
 """
@@ -410,6 +413,73 @@ def run_droid(tmp, ckpt):
     compare_offline(policy, replies, offline(tmp, ckpt, policy, observations))
 
 
+def run_rtc(tmp, ckpt):
+    """`--rtc`: openpi's client sends `executed` and `rtc_delay`; the replies
+    say the d and e the server used (d from `rtc_delay`, else the measured
+    latency × --control-hz capped at e), and `d2vla replay` of the recorded
+    episode gives the served actions bit for bit."""
+    policy, dims = "libero", 7
+    rng = np.random.default_rng(11)
+    observations = [libero_obs(rng, "stack the blocks") for _ in range(4)]
+    records = tmp / "rtc-records"
+    server = Server(tmp, "rtc", ckpt, policy, [
+        "--seed", str(SEED), "--record", str(records), "--rtc", "--rtc-schedule", "linear",
+        "--rtc-max-guidance", "3", "--control-hz", "1000"])
+    try:
+        client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port)
+        server.wait_ready()
+        d = client.get_server_metadata().get("d2vla", {})
+        check(d.get("rtc") is True and d.get("rtc_schedule") == "linear" and d.get("rtc_max_guidance") == 3.0
+              and d.get("control_hz") == 1000.0, f"rtc: the metadata's RTC settings: {d}")
+        # (extras, the d, e and source the reply must say); H = 8, E = 5.
+        calls = [
+            ({}, None),
+            ({"executed": 3, "rtc_delay": 2}, (2, 5, "rtc_delay")),
+            ({"executed": 4}, (4, 4, "latency")),  # any latency is ≥ 4 ms: capped at e
+            ({"rtc_delay": np.int64(1)}, (1, 3, "rtc_delay")),
+        ]
+        sent = [{**o, **extra} for o, (extra, _) in zip(observations, calls)]
+        replies = []
+        for o, (_, want) in zip(sent, calls):
+            r = client.infer(o)
+            got = r["d2vla"].get("rtc")
+            got = None if got is None else (got["d"], got["e"], got["delay_from"])
+            check(got == want, f"rtc: call {len(replies)} d, e: {got}, expected {want}")
+            check(r["actions"].shape == (H, dims), f"rtc: call {len(replies)} actions {r['actions'].shape}")
+            replies.append(r)
+        try:
+            websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port).infer(
+                {**observations[0], "rtc_delay": 99})
+            check(False, "rtc: rtc_delay 99 was answered")
+        except RuntimeError as e:
+            check("`rtc_delay`" in str(e) and "0..=8" in str(e), f"rtc: a bad rtc_delay is an error naming the key: {e}")
+        rc, _ = server.stop()
+        check(rc == 0, f"rtc: SIGTERM exits 0 (got {rc})")
+    finally:
+        server.kill()
+    first = sorted(p for p in records.iterdir() if p.name.endswith("-conn0-ep0.safetensors"))
+    check(len(first) == 1, f"rtc: the episode was recorded: {sorted(p.name for p in records.iterdir())}")
+    if first:
+        rec, meta = read_safetensors(first[0])
+        check(rec["rtc_delay"].tolist() == [-1, 2, 4, 1] and rec["rtc_prefix_end"].tolist() == [0, 5, 4, 3],
+              f"rtc: the record's rtc_delay {rec['rtc_delay'].tolist()}, rtc_prefix_end {rec['rtc_prefix_end'].tolist()}")
+        options = json.loads(meta.get("d2vla.options", "{}"))
+        check(options.get("rtc_schedule") == "linear" and options.get("rtc_max_guidance") == 3.0,
+              f"rtc: the record's options {options}")
+        out = tmp / "rtc-replayed.safetensors"
+        subprocess.run([BIN, "replay", "--checkpoint", str(ckpt), "--episode", str(first[0]),
+                        "--out", str(out), "--backend", BACKEND, "--policy", policy,
+                        "--norm-stats", str(norm_stats(policy))], check=True, capture_output=True)
+        got, _ = read_safetensors(out)
+        robot = np.array([r["actions"] for r in replies])
+        check(np.array_equal(got["actions_robot"], robot),
+              "rtc: the replayed record gives the served robot actions bit for bit")
+        plain = offline(tmp, ckpt, policy, sent)
+        check(np.array_equal(replies[0]["actions"], np.array(plain[0]["actions"], dtype=np.float32))
+              and not np.array_equal(replies[1]["actions"], np.array(plain[1]["actions"], dtype=np.float32)),
+              "rtc: the first call is the plain solve, a guided one is not")
+
+
 def stop_while_loading(tmp, ckpt):
     """SIGTERM before the engine is ready: exit 0 at once, not after the load."""
     server = Server(tmp, "early-stop", ckpt, "libero")
@@ -434,6 +504,9 @@ def main():
         t = time.time()
         run_droid(tmp, ckpt)
         print(f"droid: {time.time() - t:.1f} s", flush=True)
+        t = time.time()
+        run_rtc(tmp, ckpt)
+        print(f"rtc: {time.time() - t:.1f} s", flush=True)
     print(f"openpi-client: {passed} passed, {failed} failed", flush=True)
     sys.exit(1 if failed else 0)
 
