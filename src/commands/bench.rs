@@ -10,25 +10,32 @@
 //! the medians; and from the same run the dual rate's two ratios: the mean
 //! d2vla call over the schedule's mix (one slow and V/E − 1 fast calls) per
 //! single-frame call (with the same ratio in analytical GFLOP beside it), and
-//! a fast call's time per its FLOP share of a slow call's.
+//! a fast call's time per its FLOP share of a slow call's. Then the guided
+//! solve of real-time chunking (SPEC §10) timed next to the plain one in one
+//! run (`rtc.rs`; `--no-rtc` skips it): the guided/plain ratio per kind,
+//! with GFLOP/s. `--config` times any sizes (a random checkpoint of them).
 
 mod measure;
 mod plot;
 mod report;
+mod rtc;
 
 use std::path::PathBuf;
 
 use d2vla::engine::model::plan::{Plan, PlanOptions};
-use d2vla::engine::{Checkpoint, EngineOptions, ModelConfig, PerConsumer};
+use d2vla::engine::{
+    init_checkpoint, Checkpoint, EngineOptions, ModelConfig, PerConsumer, StoreDType,
+};
 use d2vla::kernels::{DType, Gpu};
 
 use crate::cli::adapter::{adapter_line, open_gpu};
-use crate::cli::checkpoints::checkpoint_or_cached;
+use crate::cli::checkpoints::{checkpoint_or_cached, CACHED_SEED};
 use crate::cli::failure::{fail, Failure, Res};
 use crate::cli::flags::MODES;
 use crate::cli::inputs::InputArgs;
 use crate::cli::scene::Scene;
 use measure::{chosen_modes, progress, DualRate, Results, Runner, RATIOS};
+use rtc::RtcMeasured;
 
 // No doc comment: the subcommand's help is the `Bench` variant's, in main.rs.
 #[derive(clap::Args)]
@@ -37,8 +44,12 @@ pub struct Args {
     #[arg(long, default_value = "tiny", value_parser = clap::builder::PossibleValuesParser::new(ModelConfig::PRESETS.iter().copied()))]
     pub preset: String,
     /// Checkpoint to run instead of the preset's cached random one (its config decides the sizes).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "config")]
     pub checkpoint: Option<PathBuf>,
+    /// A config record (JSON, as `d2vla init --config` takes) instead of a preset: a random
+    /// checkpoint of those sizes (seed 0) is written to the temp dir and timed.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Measured calls per run, after the memories have filled.
     #[arg(long, default_value_t = 12)]
     pub calls: usize,
@@ -60,6 +71,9 @@ pub struct Args {
     /// Skip the retention ratio sweep.
     #[arg(long)]
     pub no_sweep: bool,
+    /// Skip the real-time chunking run (the guided solve timed next to the plain one).
+    #[arg(long)]
+    pub no_rtc: bool,
     /// How the GPU holds matmul weights: bf16 (default; a quantized checkpoint as it is), f32,
     /// or int8 / int4 (SPEC §11: quantized at load, or the checkpoint's own).
     #[arg(long, value_enum)]
@@ -74,14 +88,23 @@ pub fn run(args: &Args) -> Res<()> {
     }
     let gpu = open_gpu(args.backend.as_deref())?;
     check_model_fits(args, &gpu)?;
-    let ckpt = checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?;
-    let results = measure_all(args, &gpu, &ckpt)?;
+    let ckpt = match &args.config {
+        Some(path) => config_checkpoint(path)?,
+        None => checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?,
+    };
+    let (results, rtc) = measure_all(args, &gpu, &ckpt)?;
     let adapter = adapter_line(&gpu);
     let preset = preset_name(&results.cfg);
     if args.json {
-        report::print_json(&gpu, &preset, &ckpt.path().display().to_string(), &results)?;
+        report::print_json(
+            &gpu,
+            &preset,
+            &ckpt.path().display().to_string(),
+            &results,
+            rtc.as_ref(),
+        )?;
     } else {
-        report::print_tables(&adapter, &preset, &results);
+        report::print_tables(&adapter, &preset, &results, rtc.as_ref());
     }
     if let Some(path) = &args.plot {
         let svg = plot::plot(&adapter, &preset, &results.modes, &results.sweep);
@@ -97,9 +120,10 @@ pub fn run(args: &Args) -> Res<()> {
 /// Refuses pi05 on a software adapter before writing 7 GB, and a model
 /// whose plan does not fit the adapter's limits.
 fn check_model_fits(args: &Args, gpu: &Gpu) -> Res<()> {
-    let wanted = match &args.checkpoint {
-        Some(p) => Checkpoint::open(p, None)?.config().clone(),
-        None => ModelConfig::preset(&args.preset)?,
+    let wanted = match (&args.config, &args.checkpoint) {
+        (Some(path), _) => read_config(path)?,
+        (None, Some(p)) => Checkpoint::open(p, None)?.config().clone(),
+        (None, None) => ModelConfig::preset(&args.preset)?,
     };
     if wanted == ModelConfig::pi05() && gpu.is_software() {
         return fail(format!(
@@ -115,8 +139,9 @@ fn check_model_fits(args: &Args, gpu: &Gpu) -> Res<()> {
 }
 
 /// Every run: the modes `--mode` picks, then the ratio sweep (unless
-/// `--no-sweep`), each filling the memories before it measures.
-fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<Results> {
+/// `--no-sweep`), then the real-time chunking run (unless `--no-rtc`), each
+/// filling the memories before it measures.
+fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<(Results, Option<RtcMeasured>)> {
     let cfg = ckpt.config().clone();
     let schedule = EngineOptions::default().resolve(&cfg)?;
     let warmup = args
@@ -130,6 +155,10 @@ fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<Results> {
     let chosen = chosen_modes(&args.modes)?;
     let ratios: &[f64] = if args.no_sweep { &[] } else { &RATIOS };
     let per_run = (warmup + args.calls) as u64;
+    let rtc_calls = match args.no_rtc {
+        true => 0,
+        false => 2 * (rtc::rtc_warmup(warmup, schedule.e) + args.calls) as u64,
+    };
     let runner = Runner {
         gpu,
         ckpt,
@@ -137,7 +166,7 @@ fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<Results> {
         source: &source,
         warmup,
         calls: args.calls,
-        bar: progress(per_run * (chosen.len() + ratios.len()) as u64),
+        bar: progress(per_run * (chosen.len() + ratios.len()) as u64 + rtc_calls),
         model_options: d2vla::engine::model::ModelOptions {
             matmul_dtype: args.weights.map_or(DType::BF16, |w| w.matmul_dtype()),
             fuse_norms: None,
@@ -161,11 +190,15 @@ fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<Results> {
         let label = format!("d2vla at ratio {r:.1}");
         sweep.push((r, runner.measure(label, &options)?));
     }
+    let rtc = match args.no_rtc {
+        true => None,
+        false => Some(runner.measure_rtc(&EngineOptions::default())?),
+    };
     if let Some(b) = runner.bar {
         b.finish_and_clear();
     }
     let dual = DualRate::new(&modes, &cfg, schedule.e, schedule.v, schedule.steps);
-    Ok(Results {
+    let results = Results {
         cfg,
         schedule,
         warmup,
@@ -173,7 +206,33 @@ fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<Results> {
         modes,
         sweep,
         dual,
-    })
+    };
+    Ok((results, rtc))
+}
+
+/// A config record's sizes.
+fn read_config(path: &std::path::Path) -> Res<ModelConfig> {
+    let json = std::fs::read_to_string(path)
+        .map_err(|e| Failure(format!("--config {}: {e}", path.display())))?;
+    ModelConfig::from_json(&json).map_err(|e| Failure(format!("--config {}: {e}", path.display())))
+}
+
+/// `--config`: a random checkpoint of its sizes (seed 0, f32) in the temp
+/// dir, reused while it holds the same config.
+fn config_checkpoint(path: &std::path::Path) -> Res<Checkpoint> {
+    let cfg = read_config(path)?;
+    let stem = path
+        .file_stem()
+        .map_or("config".into(), |s| s.to_string_lossy().to_string());
+    let out =
+        std::env::temp_dir().join(format!("d2vla-bench-{stem}-seed{CACHED_SEED}.safetensors"));
+    if let Ok(ckpt) = Checkpoint::open(&out, None) {
+        if ckpt.config() == &cfg {
+            return Ok(ckpt);
+        }
+    }
+    init_checkpoint(&cfg, CACHED_SEED, &out, StoreDType::F32)?;
+    Ok(Checkpoint::open(&out, None)?)
 }
 
 /// The preset whose config the checkpoint's is, else "custom".

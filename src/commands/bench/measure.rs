@@ -8,7 +8,8 @@ use d2vla::engine::model::plan::flops;
 use d2vla::engine::model::ModelOptions;
 use d2vla::engine::options::Resolved;
 use d2vla::engine::{
-    CallKind, Checkpoint, Engine, EngineOptions, LoadTimes, MemoryReport, Mode, ModelConfig,
+    ActionChunk, CallKind, Checkpoint, Engine, EngineOptions, Episode, LoadTimes, MemoryReport,
+    Mode, ModelConfig,
 };
 use d2vla::kernels::Gpu;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
@@ -115,45 +116,64 @@ impl Runner<'_> {
         let engine = Engine::load(self.gpu, self.ckpt, options, self.model_options)?;
         let cfg = engine.config();
         let mut ep = engine.start_episode(&self.source.first_ids(cfg)?)?;
-        let mut m = Measured {
+        let mut m = Measured::new(ep.memory(), engine.load_times());
+        for i in 0..self.warmup + self.calls {
+            let inputs = self.source.call(cfg, self.scene, i)?;
+            let chunk = ep.step(&inputs.observation())?;
+            self.tick();
+            m.note(&chunk, &ep, i >= self.warmup)?;
+        }
+        m.memory = ep.memory();
+        Ok(m)
+    }
+
+    /// One call more on the bar.
+    pub fn tick(&self) {
+        if let Some(b) = &self.bar {
+            b.inc(1);
+        }
+    }
+}
+
+impl Measured {
+    /// Nothing measured yet.
+    pub fn new(memory: MemoryReport, load: LoadTimes) -> Self {
+        Measured {
             slow: Vec::new(),
             fast: Vec::new(),
             read: Default::default(),
             view: Default::default(),
-            memory: ep.memory(),
-            load: engine.load_times(),
+            memory,
+            load,
             first_slow: None,
             first_fast: None,
+        }
+    }
+
+    /// A call of `ep`: the first of its kind always, its latency, history
+    /// and views when `measured` (after the warm-up).
+    pub fn note(&mut self, chunk: &ActionChunk, ep: &Episode<'_>, measured: bool) -> Res<()> {
+        let first = match chunk.kind {
+            CallKind::Slow => &mut self.first_slow,
+            CallKind::Fast => &mut self.first_fast,
         };
-        for i in 0..self.warmup + self.calls {
-            let inputs = self.source.call(cfg, self.scene, i)?;
-            let chunk = ep.step(&inputs.observation())?;
-            if let Some(b) = &self.bar {
-                b.inc(1);
-            }
-            let first = match chunk.kind {
-                CallKind::Slow => &mut m.first_slow,
-                CallKind::Fast => &mut m.first_fast,
-            };
-            first.get_or_insert(chunk.latency.as_secs_f64());
-            if i < self.warmup {
-                continue;
-            }
-            let views = ep.last_views()?;
-            let read = history_read(chunk.kind, &views);
-            for g in 0..3 {
-                if let Some(n) = read[g] {
-                    m.read[g].push(n as f64);
-                    m.view[g].push(views[g].len() as f64);
-                }
-            }
-            match chunk.kind {
-                CallKind::Slow => m.slow.push(chunk.latency.as_secs_f64()),
-                CallKind::Fast => m.fast.push(chunk.latency.as_secs_f64()),
+        first.get_or_insert(chunk.latency.as_secs_f64());
+        if !measured {
+            return Ok(());
+        }
+        let views = ep.last_views()?;
+        let read = history_read(chunk.kind, &views);
+        for g in 0..3 {
+            if let Some(n) = read[g] {
+                self.read[g].push(n as f64);
+                self.view[g].push(views[g].len() as f64);
             }
         }
-        m.memory = ep.memory();
-        Ok(m)
+        match chunk.kind {
+            CallKind::Slow => self.slow.push(chunk.latency.as_secs_f64()),
+            CallKind::Fast => self.fast.push(chunk.latency.as_secs_f64()),
+        }
+        Ok(())
     }
 }
 

@@ -5,6 +5,7 @@ use d2vla::kernels::Gpu;
 use serde_json::json;
 
 use super::measure::{DualRate, Measured, Results};
+use super::rtc::{KindRow, RtcMeasured};
 use crate::cli::failure::Res;
 use crate::cli::report::{fmt_bytes, fmt_ms, median};
 
@@ -44,7 +45,13 @@ fn fmt_history(m: &Measured) -> String {
 }
 
 /// The whole bench as one JSON document on stdout.
-pub fn print_json(gpu: &Gpu, preset: &str, checkpoint: &str, r: &Results) -> Res<()> {
+pub fn print_json(
+    gpu: &Gpu,
+    preset: &str,
+    checkpoint: &str,
+    r: &Results,
+    rtc: Option<&RtcMeasured>,
+) -> Res<()> {
     let (cfg, d, steps, dual) = (&r.cfg, &r.schedule, r.schedule.steps, &r.dual);
     let doc = json!({
         "adapter": {"name": gpu.info().name, "backend": format!("{:?}", gpu.info().backend), "software": gpu.is_software()},
@@ -85,6 +92,7 @@ pub fn print_json(gpu: &Gpu, preset: &str, checkpoint: &str, r: &Results) -> Res
             "fast_median_s": opt_json(median(&m.fast)),
             "history_read_mean": {"p": opt_json(m.read_mean(0)), "s": opt_json(m.read_mean(1)), "f": opt_json(m.read_mean(2))},
         })).collect::<Vec<_>>(),
+        "rtc": rtc.map(|m| rtc_json(m, cfg, steps)),
     });
     println!("{}", serde_json::to_string_pretty(&doc)?);
     Ok(())
@@ -92,7 +100,7 @@ pub fn print_json(gpu: &Gpu, preset: &str, checkpoint: &str, r: &Results) -> Res
 
 /// The bench as tables on stdout: the modes, their memory, their load and
 /// first calls, the dual rate, and the ratio sweep.
-pub fn print_tables(adapter: &str, preset: &str, r: &Results) {
+pub fn print_tables(adapter: &str, preset: &str, r: &Results, rtc: Option<&RtcMeasured>) {
     let d = &r.schedule;
     println!("d2vla bench on {adapter}: preset {preset}, E = {}, V = {}, N_slow = {}, N_fast = {}, {} Euler steps", d.e, d.v, d.n_slow, d.n_fast, d.steps);
     println!("each run: {} calls to fill the memories, then {} measured calls; latency: median per kind; history p/s/f: tokens read from earlier blocks, mean per call\n", r.warmup, r.calls);
@@ -101,6 +109,9 @@ pub fn print_tables(adapter: &str, preset: &str, r: &Results) {
     print_load(r);
     print_dual(&r.dual);
     print_sweep(&r.sweep);
+    if let Some(m) = rtc {
+        print_rtc(m, r);
+    }
 }
 
 fn print_modes(r: &Results) {
@@ -210,4 +221,69 @@ fn print_sweep(sweep: &[(f64, Measured)]) {
             rel
         );
     }
+}
+
+/// The real-time chunking run as JSON: the prefix, and per kind the plain
+/// and guided medians, their ratio, GFLOP and GFLOP/s.
+fn rtc_json(m: &RtcMeasured, cfg: &d2vla::engine::ModelConfig, steps: usize) -> serde_json::Value {
+    let kind = |k: &KindRow| {
+        json!({
+            "plain_median_s": opt_json(k.plain_s), "guided_median_s": opt_json(k.guided_s),
+            "guided_vs_plain": opt_json(k.ratio),
+            "plain_gflop": opt_json(k.plain_gflop), "guided_gflop": opt_json(k.guided_gflop),
+            "plain_gflop_per_s": opt_json(k.plain_rate()), "guided_gflop_per_s": opt_json(k.guided_rate()),
+        })
+    };
+    let [slow, fast] = m.rows(cfg, steps);
+    json!({
+        "executed": m.executed, "delay": m.delay, "prefix_end": m.end,
+        "calls": {"slow": m.guided.slow.len(), "fast": m.guided.fast.len()},
+        "slow": kind(&slow), "fast": kind(&fast),
+        "guided_vs_plain_target": RTC_TARGET,
+    })
+}
+
+/// Issue 26: the guided solve at most 3× the plain one on lavapipe.
+const RTC_TARGET: f64 = 3.0;
+
+fn fmt_rate(v: Option<f64>) -> String {
+    v.map_or("-".to_string(), |x| format!("{x:.2}"))
+}
+
+fn print_rtc(m: &RtcMeasured, r: &Results) {
+    println!(
+        "\nreal-time chunking (SPEC §10): the guided solve next to the plain one, one engine, two episodes in lockstep on the same inputs, {} actions between calls, d = {}, e = {} ({} guided calls measured)",
+        m.executed,
+        m.delay,
+        m.end,
+        m.guided.slow.len() + m.guided.fast.len()
+    );
+    println!(
+        "{:<5} {:>10} {:>10} {:>13} {:>11} {:>12} {:>14} {:>15}",
+        "kind",
+        "plain",
+        "guided",
+        "guided/plain",
+        "GFLOP plain",
+        "GFLOP guided",
+        "GFLOP/s plain",
+        "GFLOP/s guided"
+    );
+    let [slow, fast] = m.rows(&r.cfg, r.schedule.steps);
+    for (name, k) in [("slow", slow), ("fast", fast)] {
+        if k.plain_s.is_none() {
+            continue;
+        }
+        println!(
+            "{name:<5} {:>10} {:>10} {:>13} {:>11} {:>12} {:>14} {:>15}",
+            fmt_ms(k.plain_s),
+            fmt_ms(k.guided_s),
+            fmt_ratio(k.ratio),
+            fmt_gflop(k.plain_gflop),
+            fmt_gflop(k.guided_gflop),
+            fmt_rate(k.plain_rate()),
+            fmt_rate(k.guided_rate()),
+        );
+    }
+    println!("  target: guided/plain ≤ {RTC_TARGET} (issue 26, on lavapipe); a guided call's GFLOP: the plain call's plus one expert VJP per Euler step");
 }
