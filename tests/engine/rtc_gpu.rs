@@ -252,7 +252,39 @@ fn guided_vs_plain_solve_time() {
                 guided.dispatches(),
                 tg / tp
             );
+            if std::env::var_os("RTC_PROFILE").is_some() {
+                profile(model.gpu(), "plain", plain.dispatch_list(false).collect());
+                profile(model.gpu(), "guided", guided.dispatch_list().collect());
+            }
         }
+    }
+}
+
+/// Each dispatch's GPU time (its own timed pass), summed by kernel and grid,
+/// largest first (`RTC_PROFILE=1` with [`guided_vs_plain_solve_time`]).
+fn profile(gpu: &d2vla::kernels::Gpu, what: &str, list: Vec<&d2vla::kernels::Dispatch>) {
+    use d2vla::kernels::StageTimer;
+    let Some(timer) = StageTimer::new(gpu, list.len() as u32).unwrap() else {
+        println!("  {what}: no timestamp queries");
+        return;
+    };
+    let stages: Vec<Vec<&d2vla::kernels::Dispatch>> = list.iter().map(|&d| vec![d]).collect();
+    timer.run(gpu, &stages).unwrap();
+    let times = timer.run(gpu, &stages).unwrap();
+    let mut by: Vec<((&str, [u32; 3]), (f64, usize))> = Vec::new();
+    for (d, t) in list.iter().zip(&times) {
+        let key = (d.label, d.workgroups());
+        let ms = t.as_secs_f64() * 1e3;
+        match by.iter_mut().find(|(k, _)| *k == key) {
+            Some((_, v)) => *v = (v.0 + ms, v.1 + 1),
+            None => by.push((key, (ms, 1))),
+        }
+    }
+    by.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0));
+    let total: f64 = by.iter().map(|(_, v)| v.0).sum();
+    println!("  {what}: {total:.2} ms summed over {} dispatches", list.len());
+    for ((label, grid), (ms, n)) in by.iter().take(14) {
+        println!("    {ms:8.2} ms {n:4}× {label} {grid:?}");
     }
 }
 
