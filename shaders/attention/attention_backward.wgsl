@@ -19,11 +19,16 @@
 // 12 dq [nq, nh, dh] (written, pre-RoPE); 13 dk [nq, nkv, dh] (written,
 // pre-RoPE); 14 dv [nq, nkv, dh] (written).
 //
-// Entries: attention_backward_dq (one invocation per query row (q, h)),
-// attention_backward_dkv (one per own token and KV head). Each walks the keys
-// (or queries) one at a time, roping as it reads, and accumulates into its own
-// output row: no workgroup memory, no barriers, no subgroups, no f16. The
-// portable first version, every adapter.
+// One entry, attention_backward, one dispatch of DQ_WG-invocation
+// workgroups: the first ones compute dQ, one invocation per query row, a
+// workgroup's rows all of one KV head's group (so the keys each lane reads
+// are the same); each walks the keys it sees once, its roped query, dO and
+// roped dQ sum in private arrays, and rotates dQ back at the end. The
+// workgroups after them compute dK and dV, one invocation per own token and
+// KV head, walking the queries. No workgroup memory, no barriers, no
+// subgroups, no f16: every adapter. (A tiled version as attention.wgsl's
+// portable one, with workgroup memory and barriers, ran 10–30× slower on
+// lavapipe.)
 
 @group(0) @binding(8) var<storage, read> fwd_out: array<vec4<f32>>;
 @group(0) @binding(9) var<storage, read> fwd_lse: array<f32>;
@@ -32,7 +37,6 @@
 @group(0) @binding(13) var<storage, read_write> dk: array<vec4<f32>>;
 @group(0) @binding(14) var<storage, read_write> dv: array<vec4<f32>>;
 
-override WG: u32 = 64u;
 
 fn load_v(base: u32, own: bool, c: u32) -> vec4<f32> {
     if (own) { return kv_own[own_v_off() + base + c]; }
@@ -73,30 +77,46 @@ fn roped_k(base: u32, own: bool, pos: u32, c: u32) -> array<vec4<f32>, 2> {
     return array<vec4<f32>, 2>(a * cs - b * sn, b * cs + a * sn);
 }
 
-// The head vectors are not kept in registers: each invocation accumulates
-// its own row of the output in place (roped), then rotates it back. On CPU
-// adapters a register array of dh floats costs more to compile than the
-// memory traffic costs to run.
+// Invocations per workgroup: a workgroup's dQ rows share one KV head, so
+// every key load of the dQ loop is the same address for all its lanes.
+const DQ_WG: u32 = 8u;
+// The head dim, a pipeline constant in dQ's loops (= p.dh): unrolled, their
+// private arrays are registers.
+override DQ_DH: u32 = 16u;
 
-@compute @workgroup_size(WG)
-fn attention_backward_dq(
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(num_workgroups) nwg: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
-) {
-    resolve_offsets();
-    let row = (wid.y * nwg.x + wid.x) * WG + lid;
-    if (row >= p.nq * p.nh) { return; }
-    let qi = row / p.nh;
-    let h = row % p.nh;
-    let kvh = h / group_size();
-    let hc = half_chunks();
+// dQ of row `local` of KV head kvh's group rows (query local / g, head
+// kvh·g + local % g). The roped query, dO, the key and the roped dQ sum live
+// in private arrays indexed by loops over the pipeline constant DQ_DH: they
+// unroll and the arrays are registers (dynamically indexed, lavapipe spills
+// them at a gather each). Each key's K, V and RoPE rows are loaded once.
+fn dq_row(local: u32, kvh: u32) {
+    let g = group_size();
+    if (local >= p.nq * g) { return; }
+    let qi = local / g;
+    let h = kvh * g + local % g;
+    let ch = DQ_DH / 4u;
+    let hc = DQ_DH / 8u;
     let qb = q_index(qi, h);
-    for (var c = 0u; c < chunks(); c++) { dq[qb + c] = vec4<f32>(0.0); }
     let rank = own_rank[qi];
-    if (rank == INVALID) { return; }
+    if (rank == INVALID) {
+        for (var c = 0u; c < ch; c++) { dq[qb + c] = vec4<f32>(0.0); }
+        return;
+    }
     let n_view = view_len[0];
     let qpos = n_view + rank;
+    var qr: array<vec4<f32>, 64>;
+    var d_o: array<vec4<f32>, 64>;
+    var acc: array<vec4<f32>, 64>;
+    var kr: array<vec4<f32>, 64>;
+    for (var c = 0u; c < hc; c++) {
+        let rq = roped_q(qb, qpos, c);
+        qr[c] = rq[0];
+        qr[hc + c] = rq[1];
+    }
+    for (var c = 0u; c < ch; c++) {
+        d_o[c] = dout[qb + c];
+        acc[c] = vec4<f32>(0.0);
+    }
     let scale = inverseSqrt(f32(p.dh));
     let lse = fwd_lse[qi * p.nh + h];
     let delta = row_delta(qi, h);
@@ -105,39 +125,49 @@ fn attention_backward_dq(
         let own = (key.z & 2u) != 0u;
         if ((key.z & 1u) == 0u || !sees(qi, j, n_view, own)) { continue; }
         var s = 0.0;
-        var dp = 0.0;
         for (var c = 0u; c < hc; c++) {
-            let rq = roped_q(qb, qpos, c);
             let rk = roped_k(key.x, own, key.y, c);
-            s += dot(rq[0], rk[0]) + dot(rq[1], rk[1]);
-            dp += dot(dout[qb + c], load_v(key.x, own, c))
-                + dot(dout[qb + hc + c], load_v(key.x, own, hc + c));
+            s += dot(qr[c], rk[0]) + dot(qr[hc + c], rk[1]);
+            kr[c] = rk[0];
+            kr[hc + c] = rk[1];
         }
+        var dp = 0.0;
+        for (var c = 0u; c < ch; c++) { dp += dot(d_o[c], load_v(key.x, own, c)); }
         let ds = exp(s * scale - lse) * (dp - delta) * scale;
         for (var c = 0u; c < hc; c++) {
-            let rk = roped_k(key.x, own, key.y, c);
-            dq[qb + c] += ds * rk[0];
-            dq[qb + hc + c] += ds * rk[1];
+            acc[c] += ds * kr[c];
+            acc[hc + c] += ds * kr[hc + c];
         }
     }
     for (var c = 0u; c < hc; c++) {
         let cs = rope_cos(qpos, c);
         let sn = rope_sin(qpos, c);
-        let lo = dq[qb + c];
-        let hi = dq[qb + hc + c];
+        let lo = acc[c];
+        let hi = acc[hc + c];
         dq[qb + c] = lo * cs + hi * sn;
         dq[qb + hc + c] = hi * cs - lo * sn;
     }
 }
 
-@compute @workgroup_size(WG)
-fn attention_backward_dkv(
+@compute @workgroup_size(DQ_WG)
+fn attention_backward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
     resolve_offsets();
-    let idx = (wid.y * nwg.x + wid.x) * WG + lid;
+    let wg = wid.y * nwg.x + wid.x;
+    let per_head = (p.nq * group_size() + DQ_WG - 1u) / DQ_WG;
+    let dq_groups = per_head * p.nkv;
+    if (wg < dq_groups) {
+        dq_row((wg % per_head) * DQ_WG + lid, wg / per_head);
+    } else {
+        dkv_item((wg - dq_groups) * DQ_WG + lid);
+    }
+}
+
+// dK and dV of own token idx / nkv, KV head idx % nkv.
+fn dkv_item(idx: u32) {
     if (idx >= p.nq * p.nkv) { return; }
     let jo = idx / p.nkv;
     let kvh = idx % p.nkv;

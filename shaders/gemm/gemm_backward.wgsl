@@ -5,13 +5,27 @@
 //   dx [M, K] f32 (dense, written):
 //   dx[m, k] = (accumulate ? dx[m, k] : 0) + Σ_{o < n_rows} dy[m, n_first + o] · c[n_first + o] · w[w_first + o, k]
 //   with c = scale[scale_off + column] where `scaled` (a gated residual's gate:
-//   the branch's gradient dh ⊙ gate folded in), else 1
+//   the branch's gradient dh ⊙ gate folded in), else 1; then the members that
+//   follow in w's rows (a joined projection's K and V after its Q):
+//   + Σ_{o < n2} dy2[m, o] · w[w_first + n_rows + o, k]
+//   + Σ_{o < n3} dy3[m, o] · w[w_first + n_rows + n2 + o, k]
+//   (dy2 [M, n2], dy3 [M, n3] dense; n2 = n3 = 0 but for those).
+// out_mode 0 writes dx. Modes 1 and 2 do not write the sum d = dx[m, k]:
+// 1 (GeGLU) takes d as the gradient of a
+// GeGLU unit whose pre-activation pre [M, 2K] holds (gate, up) at (2k, 2k + 1),
+// and dx [M, 2K] gets that pre-activation's gradient, as
+// elementwise_backward.wgsl's geglu_backward:
+//   dx[m, 2k] = d · up · gelu_tanh′(gate),  dx[m, 2k + 1] = d · gelu_tanh(gate)
+// 2 (the guided solve's Euler step after action_in_proj's gradient, as
+// rtc_update.wgsl) updates x in dx's place from v (binding 5) and r (6):
+//   x[m, k] = (x[m, k] − dt·v[m, k]) + dt·wg·(r[m, k] − t·d)
 //
 // A weight stored in several parts (rows past one binding) is one dispatch
 // per part, the later parts accumulating; a row range of the weight (one
 // member of a joined projection) starts at w_first of the part.
 //
 // Bindings: 0 params   1 dy   2 w (this part)   3 dx (read_write)   4 scale
+//           5 dy2   6 dy3   7 pre
 //
 // One invocation per column k and ROWS rows m: the weight row o is read once
 // for ROWS rows of dY (the solve's M is the horizon, tens of rows); lanes of
@@ -34,8 +48,12 @@ struct Params {
     accumulate: u32,
     scaled: u32,
     scale_off: u32,
-    _pad0: u32,
-    _pad1: u32,
+    n2: u32,
+    n3: u32,
+    out_mode: u32,
+    t: f32,
+    dt: f32,
+    wg: f32,
 }
 
 override WG: u32 = 64u;
@@ -45,6 +63,29 @@ override WG: u32 = 64u;
 @group(0) @binding(1) var<storage, read> dy: array<f32>;
 @group(0) @binding(3) var<storage, read_write> dx: array<f32>;
 @group(0) @binding(4) var<storage, read> scale: array<f32>;
+@group(0) @binding(5) var<storage, read> dy2: array<f32>;
+@group(0) @binding(6) var<storage, read> dy3: array<f32>;
+@group(0) @binding(7) var<storage, read> pre: array<f32>;
+
+// tanh through exp, clamped so large |u| cannot overflow (as gemm.wgsl's gelu_tanh).
+fn tanh_clamped(u: f32) -> f32 {
+    let e = exp(-2.0 * abs(clamp(u, -15.0, 15.0)));
+    return sign(u) * (1.0 - e) / (1.0 + e);
+}
+
+// The GeGLU unit (m, col)'s pre-activation gradient from its output's d.
+fn geglu_out(m: u32, col: u32, d: f32) {
+    let c = 0.7978845608028654; // sqrt(2/pi)
+    let i = m * 2u * p.k + 2u * col;
+    let g = pre[i];
+    let up = pre[i + 1u];
+    let u = c * (g + 0.044715 * g * g * g);
+    let t = tanh_clamped(u);
+    let gelu = 0.5 * g * (1.0 + t);
+    let dgelu = 0.5 * (1.0 + t) + 0.5 * g * (1.0 - t * t) * c * (1.0 + 3.0 * 0.044715 * g * g);
+    dx[i] = d * up * dgelu;
+    dx[i + 1u] = d * gelu;
+}
 
 @compute @workgroup_size(WG)
 fn gemm_input_grad(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -68,9 +109,29 @@ fn gemm_input_grad(@builtin(global_invocation_id) gid: vec3<u32>) {
             acc[r] += dy[m * p.n + p.n_first + o] * wv;
         }
     }
+    for (var o = 0u; o < p.n2; o++) {
+        let wv = weight(p.w_first + p.n_rows + o, col);
+        for (var r = 0u; r < ROWS; r++) {
+            let m = min(m0 + r, p.m - 1u);
+            acc[r] += dy2[m * p.n2 + o] * wv;
+        }
+    }
+    for (var o = 0u; o < p.n3; o++) {
+        let wv = weight(p.w_first + p.n_rows + p.n2 + o, col);
+        for (var r = 0u; r < ROWS; r++) {
+            let m = min(m0 + r, p.m - 1u);
+            acc[r] += dy3[m * p.n3 + o] * wv;
+        }
+    }
     for (var r = 0u; r < ROWS; r++) {
         let m = m0 + r;
-        if (m < p.m) {
+        if (m < p.m && p.out_mode == 1u) {
+            geglu_out(m, col, acc[r]);
+        } else if (m < p.m && p.out_mode == 2u) {
+            let i = m * p.k + col;
+            let plain = dx[i] - p.dt * dy2[i];
+            dx[i] = plain + p.dt * p.wg * (dy3[i] - p.t * acc[r]);
+        } else if (m < p.m) {
             let i = m * p.k + col;
             var v = acc[r];
             if (p.accumulate != 0u) {

@@ -271,7 +271,8 @@ fn profile(gpu: &d2vla::kernels::Gpu, what: &str, list: Vec<&d2vla::kernels::Dis
     let stages: Vec<Vec<&d2vla::kernels::Dispatch>> = list.iter().map(|&d| vec![d]).collect();
     timer.run(gpu, &stages).unwrap();
     let times = timer.run(gpu, &stages).unwrap();
-    let mut by: Vec<((&str, [u32; 3]), (f64, usize))> = Vec::new();
+    type Row<'a> = ((&'a str, [u32; 3]), (f64, usize));
+    let mut by: Vec<Row> = Vec::new();
     for (d, t) in list.iter().zip(&times) {
         let key = (d.label, d.workgroups());
         let ms = t.as_secs_f64() * 1e3;
@@ -282,7 +283,10 @@ fn profile(gpu: &d2vla::kernels::Gpu, what: &str, list: Vec<&d2vla::kernels::Dis
     }
     by.sort_by(|a, b| b.1 .0.total_cmp(&a.1 .0));
     let total: f64 = by.iter().map(|(_, v)| v.0).sum();
-    println!("  {what}: {total:.2} ms summed over {} dispatches", list.len());
+    println!(
+        "  {what}: {total:.2} ms summed over {} dispatches",
+        list.len()
+    );
     for ((label, grid), (ms, n)) in by.iter().take(14) {
         println!("    {ms:8.2} ms {n:4}× {label} {grid:?}");
     }

@@ -10,7 +10,8 @@ use crate::common;
 use common::{assert_close, backends, Rng};
 use d2vla::kernels::elementwise::backward as ew;
 use d2vla::kernels::gemm::backward::{
-    gemm_input_grad, gemm_input_grad_reference, gemm_input_grad_rows, gemm_input_grad_scaled,
+    gemm_input_grad, gemm_input_grad_geglu, gemm_input_grad_members, gemm_input_grad_reference,
+    gemm_input_grad_rows, gemm_input_grad_rtc_update, gemm_input_grad_scaled,
 };
 use d2vla::kernels::norm::backward::{ada_rms_norm_backward, ada_rms_norm_backward_reference};
 use d2vla::kernels::norm::Condition;
@@ -106,6 +107,99 @@ fn gemm_input_grad_matches_reference() {
             ATOL,
             RTOL,
         );
+        // Three members of a joined weight (rows 1..3, 3..4, 4..7) in one
+        // dispatch, accumulating onto dX: Σᵢ dYᵢ·W[rowsᵢ] + dX.
+        let ranges = [1..3, 3..4, 4..7];
+        let dys: Vec<Vec<f32>> = ranges.iter().map(|r| rng.vec(m * r.len(), 1.0)).collect();
+        let dyts: Vec<Tensor> = ranges
+            .iter()
+            .zip(&dys)
+            .map(|(r, v)| Tensor::from_f32(gpu, &[m, r.len()], v).unwrap())
+            .collect();
+        let members: Vec<(&Tensor, std::ops::Range<usize>)> =
+            dyts.iter().zip(ranges.iter().cloned()).collect();
+        let prior = rng.vec(m * kk, 1.0);
+        let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
+        let d = gemm_input_grad_members(k, &members, &wt, &dxt, true).unwrap();
+        assert_eq!(d.len(), 1, "one dispatch for the members of one part");
+        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        let mut want: Vec<f64> = prior.iter().map(|&v| v as f64).collect();
+        for (r, dy) in ranges.iter().zip(&dys) {
+            let w_r = &w[r.start * kk..r.end * kk];
+            let part = gemm_input_grad_reference(dy, w_r, m, r.len(), kk, None);
+            want.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+        }
+        assert_close(
+            &format!("{} dX of three members", b.name),
+            &dxt.to_vec(gpu).unwrap(),
+            &want,
+            ATOL,
+            RTOL,
+        );
+        let e = gemm_input_grad_members(k, &[(&dyts[0], 1..3), (&dyts[2], 4..7)], &wt, &dxt, false)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("consecutive"), "{e}");
+        // The down projection with its gate and GeGLU's backward in one
+        // dispatch: dpre from da = (dY ⊙ c)·W and pre [M, 2K] (gelu saturating
+        // at pre 12), as geglu_backward after gemm_input_grad_scaled.
+        let mut pre = rng.vec(m * 2 * kk, 4.0);
+        pre[0] = 12.0;
+        let pt = Tensor::from_f32(gpu, &[m, 2 * kk], &pre).unwrap();
+        let dpre = Tensor::from_f32(gpu, &[m, 2 * kk], &vec![f32::NAN; m * 2 * kk]).unwrap();
+        let d = gemm_input_grad_geglu(k, &dyt, (&ct, 2), &wt, &pt, &dpre)
+            .unwrap()
+            .expect("a weight in one part");
+        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        let da: Vec<f32> = gemm_input_grad_reference(&gated, &w, m, 7, kk, None)
+            .iter()
+            .map(|&v| v as f32)
+            .collect();
+        assert_close(
+            &format!("{} dpre through the gated down projection", b.name),
+            &dpre.to_vec(gpu).unwrap(),
+            &ew::geglu_backward_reference(&pre, &da),
+            ATOL,
+            RTOL,
+        );
+        let e = gemm_input_grad_geglu(k, &dyt, (&ct, 2), &wt, &pt, &pt)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("dpre must be"), "{e}");
+        // The guided solve's Euler step after the gradient through W, in one
+        // dispatch: x ← (x − dt·v) + dt·wg·(r − t·dY·W).
+        let (t, dt, wg) = (0.7f32, 0.1f32, 3.5f32);
+        let (xs, vs, rs) = (
+            rng.vec(m * kk, 1.0),
+            rng.vec(m * kk, 1.0),
+            rng.vec(m * kk, 1.0),
+        );
+        let xt = Tensor::from_f32(gpu, &[m, kk], &xs).unwrap();
+        let vt = Tensor::from_f32(gpu, &[m, kk], &vs).unwrap();
+        let rt = Tensor::from_f32(gpu, &[m, kk], &rs).unwrap();
+        let d = gemm_input_grad_rtc_update(k, &dyt, &wt, (&vt, &rt), (t, dt, wg), &xt)
+            .unwrap()
+            .expect("a weight in one part");
+        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+        let grad = gemm_input_grad_reference(&dy, &w, m, 7, kk, None);
+        let (t, dt, wg) = (t as f64, dt as f64, wg as f64);
+        let want: Vec<f64> = (0..m * kk)
+            .map(|i| {
+                let (x, v, r) = (xs[i] as f64, vs[i] as f64, rs[i] as f64);
+                x - dt * v + dt * wg * (r - t * grad[i])
+            })
+            .collect();
+        assert_close(
+            &format!("{} the Euler step through W", b.name),
+            &xt.to_vec(gpu).unwrap(),
+            &want,
+            ATOL,
+            RTOL,
+        );
+        let e = gemm_input_grad_rtc_update(k, &dyt, &wt, (&xt, &rt), (t as f32, 0.1, 1.0), &xt)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("other than v"), "{e}");
         // Bad shapes are errors naming them.
         let dy = Tensor::from_f32(gpu, &[2, 3], &[0.0; 6]).unwrap();
         let w = Tensor::weight(gpu, [4, 5], DType::F32, &[0.0; 20]).unwrap();
@@ -287,10 +381,25 @@ mod attention_backward {
     }
 
     fn scene(seed: u64, nh: usize, nkv: usize, dh: usize, nq: usize, state_first: bool) -> Scene {
+        scene_view(seed, (nh, nkv, dh, nq, state_first), false)
+    }
+
+    /// A scene whose view is `long`: 68 entries with holes over two blocks
+    /// of 40 (with the own tokens, more than a tile of 64 keys).
+    fn scene_view(
+        seed: u64,
+        (nh, nkv, dh, nq, state_first): (usize, usize, usize, usize, bool),
+        long: bool,
+    ) -> Scene {
         let mut rng = Rng::new(seed);
-        let (slots, positions) = (2, 7);
+        let (slots, positions) = (2, if long { 40 } else { 7 });
         let ring = slots * positions * nkv * dh;
-        let view = [(0, 1), (0, 2), (0, 5), (1, 0), (1, 3), (1, 6)].to_vec();
+        let view = match long {
+            false => [(0, 1), (0, 2), (0, 5), (1, 0), (1, 3), (1, 6)].to_vec(),
+            true => (0..slots)
+                .flat_map(|s| (0..positions).filter(|t| t % 7 != 3).map(move |t| (s, t)))
+                .collect(),
+        };
         let mut own_valid = vec![true; nq];
         if !state_first && nq > 2 {
             own_valid[1] = false;
@@ -446,19 +555,22 @@ mod attention_backward {
         // (nh, nkv, dh, nq, state_first), one head dim (one forward
         // pipeline), 16: two vec4 chunks a half head, so a mixed-up chunk
         // index shows. The expert in D²-VLA mode (GQA), π0.5 mode (MQA),
-        // one query past a workgroup of 64 rows (nq·nh = 68).
+        // one query past a workgroup of 64 rows (nq·nh = 68); then a view
+        // of 68 keys (two key tiles) at both, rows past a tile of 8.
         let cases = [
-            (4, 2, 16, 5, true),
-            (2, 1, 16, 11, false),
-            (4, 1, 16, 17, false),
+            (4, 2, 16, 5, true, false),
+            (2, 1, 16, 11, false, false),
+            (4, 1, 16, 17, false, false),
+            (4, 2, 16, 9, true, true),
+            (8, 1, 16, 7, false, true),
         ];
         for b in backends() {
-            for (i, &(nh, nkv, dh, nq, sf)) in cases.iter().enumerate() {
-                let s = scene(100 + i as u64, nh, nkv, dh, nq, sf);
+            for (i, &(nh, nkv, dh, nq, sf, long)) in cases.iter().enumerate() {
+                let s = scene_view(100 + i as u64, (nh, nkv, dh, nq, sf), long);
                 let (dq, dk, dv) = s.gpu(&b.kernels);
                 let (rq, rk, rv) = attention_backward_reference(&s.inputs(), &s.dout);
                 let what = format!(
-                    "{} attention backward nh {nh} nkv {nkv} dh {dh} nq {nq}",
+                    "{} attention backward nh {nh} nkv {nkv} dh {dh} nq {nq} long {long}",
                     b.name
                 );
                 assert_close(&format!("{what} dQ"), &dq, &rq, 1e-4, 1e-4);

@@ -67,7 +67,7 @@ pub(super) struct TimeConditioning {
     /// Where the kernels fuse the norms into the GEMMs after them: per
     /// table, `shift·Wᵀ (+ b)` of that GEMM (Q/K/V, gate_up,
     /// `action_out_proj`) for every step, `[steps, N]`, the fused GEMM's bias.
-    through: Option<Vec<Tensor>>,
+    pub(super) through: Option<Vec<Tensor>>,
     /// τ, the frequency table and the MLP's activations (kept: the tables
     /// were computed from them, and the memory report counts them).
     inputs: Vec<Tensor>,

@@ -1,7 +1,8 @@
 //! The guided solve of real-time chunking on the GPU (SPEC §10), recorded
 //! once like [`super::expert::ExpertSolve`]: per Euler step at flow time
 //! `t = 1 − k/N`,
-//! 1. the expert's forward, unfused, keeping what the backward needs (per
+//! 1. the expert's forward (the norms fused into the GEMMs after them where
+//!    the kernels fuse norms, as the plain solve), keeping what the backward needs (per
 //!    layer the residual stream before the layer and after its attention,
 //!    Q, the own K/V, the attention output and its log-sum-exp, the MLP's
 //!    pre-activation), and the velocity `v`;
@@ -22,15 +23,16 @@ use d2vla_kernels::attention::backward::{attention_backward, AttentionGrads};
 use d2vla_kernels::attention::{self, rope_table, AttentionArgs};
 use d2vla_kernels::elementwise::{self, backward as ew};
 use d2vla_kernels::gemm::backward::{
-    gemm_input_grad, gemm_input_grad_rows, gemm_input_grad_scaled,
+    gemm_input_grad, gemm_input_grad_geglu, gemm_input_grad_members, gemm_input_grad_rows,
+    gemm_input_grad_rtc_update, gemm_input_grad_scaled,
 };
-use d2vla_kernels::gemm::{self, Epilogue, OutSlice, SplitOut};
+use d2vla_kernels::gemm::{self, Epilogue, OutSlice, RowNorm, SplitOut};
 use d2vla_kernels::norm::backward::ada_rms_norm_backward;
 use d2vla_kernels::norm::{self, Condition};
 use d2vla_kernels::{run, Readback, Tensor};
 
 use super::expert::{taus, TimeConditioning};
-use super::gemma::{QkvWeights, ViewKeys};
+use super::gemma::{NormedInput, QkvWeights, ViewKeys};
 use super::parts::Linear;
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
@@ -280,13 +282,10 @@ impl GuidedSolve {
         if let Some(sp) = &w.state_proj {
             pass.extend(sp.record(k, &self.state, Epilogue::None, &self.state_tok)?);
         }
-        let dt = 1.0 / self.steps as f32;
         for (step, &t) in taus(self.steps).iter().enumerate() {
             self.record_forward(model, &w, ring, view, step, &mut pass)?;
             self.record_backward(model, &w, ring, view, step, t, &mut pass)?;
-            let wg = guidance_weight(f64::from(t), self.options.max_guidance) as f32;
-            let g = &self.grads;
-            pass.push(ew::rtc_update(k, &self.v, &g.r, &g.dx, t, dt, wg, &self.x)?);
+            self.record_update(model, &w, t, &mut pass)?;
         }
         Ok(pass)
     }
@@ -352,7 +351,7 @@ impl GuidedSolve {
         step: usize,
         pass: &mut Pass,
     ) -> Result<()> {
-        let (k, eps) = (&model.kernels, model.eps());
+        let k = &model.kernels;
         let action_in = match w.state_proj {
             Some(_) => Epilogue::FirstRowFrom {
                 row: &self.state_tok,
@@ -369,20 +368,68 @@ impl GuidedSolve {
             self.record_forward_layer(model, w, l, view, step, pass)?;
         }
         let depth = self.layers.len();
-        let last = &self.h[depth];
-        pass.push(norm::ada_rms_norm(
-            k,
-            last,
-            self.cond(2 * depth, step),
-            eps,
-            &self.y,
-        )?);
-        pass.extend(w.action_out.record(k, &self.y, Epilogue::None, &self.v)?);
+        let v = OutSlice {
+            tensor: &self.v,
+            offset: 0.into(),
+            stride: self.v.row_words(),
+        };
+        match self.input(model, w, &self.h[depth], 2 * depth, step, pass)? {
+            // The fused norm's bias holds action_out_proj's.
+            h @ NormedInput::Fused { .. } => {
+                pass.extend(h.gemm_into(k, &w.action_out.weight, Epilogue::None, v)?)
+            }
+            NormedInput::Normed(y) => {
+                pass.extend(w.action_out.record(k, y, Epilogue::None, &self.v)?)
+            }
+        }
         Ok(())
     }
 
+    /// Adaptive norm `i` of `x` at `step` as the GEMM after it reads it:
+    /// fused into that GEMM where the kernels fuse norms (the backward reads
+    /// the norms' inputs, never their outputs) and the expert's Q/K/V are
+    /// one weight (the shift's `through` tables are computed for it), else
+    /// a norm kernel into `y`.
+    fn input<'a>(
+        &'a self,
+        model: &Model,
+        w: &Weights,
+        x: &'a Tensor,
+        i: usize,
+        step: usize,
+        pass: &mut Pass,
+    ) -> Result<NormedInput<'a>> {
+        let joined = w.qkv.iter().all(|q| matches!(q, QkvWeights::Joined(_)));
+        if let (Some(through), true) = (self.time.through.as_ref(), joined) {
+            let n = through[i].shape().last().copied().unwrap_or(0);
+            let norm = RowNorm {
+                gain: &self.time.tables[i],
+                gain_offset: step * 3 * self.h[0].shape()[1],
+                eps: model.eps(),
+                bias: Some((&through[i], step * n)),
+            };
+            return Ok(NormedInput::Fused { x, norm });
+        }
+        let cond = self.cond(i, step);
+        pass.push(norm::ada_rms_norm(
+            &model.kernels,
+            x,
+            cond,
+            model.eps(),
+            &self.y,
+        )?);
+        Ok(NormedInput::Normed(&self.y))
+    }
+
     /// The norm's output through `q_proj | k_proj | v_proj`: Q and the own K/V of layer `l`.
-    fn record_qkv(&self, model: &Model, w: &Weights, l: usize, pass: &mut Pass) -> Result<()> {
+    fn record_qkv(
+        &self,
+        model: &Model,
+        w: &Weights,
+        l: usize,
+        h: NormedInput<'_>,
+        pass: &mut Pass,
+    ) -> Result<()> {
         let (k, cfg) = (&model.kernels, &model.config);
         let (s, kv) = (cfg.suffix_len(), cfg.kv_width());
         let qw = cfg.expert.heads * cfg.expert.head_dim;
@@ -401,15 +448,15 @@ impl GuidedSolve {
             v_offset: (s * kv).into(),
         };
         match &w.qkv[l] {
-            QkvWeights::Joined(wq) => pass.extend(gemm::gemm_split(k, &self.y, wq, None, split)?),
+            QkvWeights::Joined(wq) => pass.extend(h.gemm_split(k, wq, split)?),
             QkvWeights::Apart { q, kv: wkv } => {
                 let kv_only = SplitOut {
                     q_cols: 0,
                     q: None,
                     ..split
                 };
-                pass.extend(gemm::gemm_split(k, &self.y, wkv, None, kv_only)?);
-                pass.extend(gemm::gemm_into(k, &self.y, q, None, Epilogue::None, q_out)?);
+                pass.extend(h.gemm_split(k, wkv, kv_only)?);
+                pass.extend(h.gemm_into(k, q, Epilogue::None, q_out)?);
             }
         }
         Ok(())
@@ -425,17 +472,11 @@ impl GuidedSolve {
         step: usize,
         pass: &mut Pass,
     ) -> Result<()> {
-        let (k, cfg, eps) = (&model.kernels, &model.config, model.eps());
+        let (k, cfg) = (&model.kernels, &model.config);
         let acts = &self.layers[l];
         let n = self.h[l].len();
-        pass.push(norm::ada_rms_norm(
-            k,
-            &self.h[l],
-            self.cond(2 * l, step),
-            eps,
-            &self.y,
-        )?);
-        self.record_qkv(model, w, l, pass)?;
+        let h1 = self.input(model, w, &self.h[l], 2 * l, step, pass)?;
+        self.record_qkv(model, w, l, h1, pass)?;
         pass.push(attention::attention(
             k,
             &self.attention_args(l, view, model),
@@ -455,34 +496,19 @@ impl GuidedSolve {
             &acts.h_mid,
         )?;
         pass.extend(o);
-        pass.push(norm::ada_rms_norm(
-            k,
-            &acts.h_mid,
-            self.cond(2 * l + 1, step),
-            eps,
-            &self.y,
-        )?);
-        pass.extend(gemm::gemm(
-            k,
-            &self.y,
-            &w.gate_up[l],
-            None,
-            Epilogue::None,
-            &acts.pre,
-        )?);
+        let h2 = self.input(model, w, &acts.h_mid, 2 * l + 1, step, pass)?;
+        let pre = OutSlice {
+            tensor: &acts.pre,
+            offset: 0.into(),
+            stride: acts.pre.row_words(),
+        };
+        pass.extend(h2.gemm_into(k, &w.gate_up[l], Epilogue::None, pre)?);
         let hidden = OutSlice {
             tensor: &self.a,
             offset: 0.into(),
             stride: self.a.row_words(),
         };
-        pass.extend(gemm::gemm_into(
-            k,
-            &self.y,
-            &w.gate_up[l],
-            None,
-            Epilogue::GeGlu,
-            hidden,
-        )?);
+        pass.extend(h2.gemm_into(k, &w.gate_up[l], Epilogue::GeGlu, hidden)?);
         pass.push(elementwise::copy(k, &acts.h_mid, 0, &self.h[l + 1], 0, n)?);
         let down = gemm::gemm(
             k,
@@ -544,13 +570,25 @@ impl GuidedSolve {
             };
             self.record_backward_layer(model, w, l, view, step, pass)?;
         }
-        pass.extend(gemm_input_grad(
-            k,
-            &g.dh,
-            &w.action_in.weight,
-            &g.dx,
-            false,
-        )?);
+        Ok(())
+    }
+
+    /// `dx` through `action_in_proj`, then the update `x ← x − dt·v +
+    /// dt·w(t)·(r − t·dx)`: one dispatch where the weight is in one part.
+    fn record_update(&self, model: &Model, w: &Weights, t: f32, pass: &mut Pass) -> Result<()> {
+        let k = &model.kernels;
+        let g = &self.grads;
+        let dt = 1.0 / self.steps as f32;
+        let wg = guidance_weight(f64::from(t), self.options.max_guidance) as f32;
+        let w_in = &w.action_in.weight;
+        let vr = (&self.v, &g.r);
+        match gemm_input_grad_rtc_update(k, &g.dh, w_in, vr, (t, dt, wg), &self.x)? {
+            Some(fused) => pass.extend(fused),
+            None => {
+                pass.extend(gemm_input_grad(k, &g.dh, w_in, &g.dx, false)?);
+                pass.push(ew::rtc_update(k, &self.v, &g.r, &g.dx, t, dt, wg, &self.x)?);
+            }
+        }
         Ok(())
     }
 
@@ -574,10 +612,15 @@ impl GuidedSolve {
         // The gated residuals' gates fold into their GEMMs' input gradients.
         let (off, i) = gate(2 * l + 1);
         let down_gate = (&self.time.tables[i], off);
-        pass.extend(gemm_input_grad_scaled(
-            k, &g.dh, down_gate, &w.down[l], &g.da, false,
-        )?);
-        pass.push(ew::geglu_backward(k, &acts.pre, &g.da, &g.dpre)?);
+        match gemm_input_grad_geglu(k, &g.dh, down_gate, &w.down[l], &acts.pre, &g.dpre)? {
+            Some(fused) => pass.extend(fused),
+            None => {
+                pass.extend(gemm_input_grad_scaled(
+                    k, &g.dh, down_gate, &w.down[l], &g.da, false,
+                )?);
+                pass.push(ew::geglu_backward(k, &acts.pre, &g.da, &g.dpre)?);
+            }
+        }
         pass.extend(gemm_input_grad(k, &g.dpre, &w.gate_up[l], &g.dy, false)?);
         let c2 = self.cond(2 * l + 1, step);
         pass.push(ada_rms_norm_backward(
@@ -610,27 +653,18 @@ impl GuidedSolve {
             &self.attention_args(l, view, model),
             &grads,
         )?);
-        let (wq, wk, wv, k0) = match &w.qkv[l] {
-            QkvWeights::Joined(j) => (j, j, j, qw),
-            QkvWeights::Apart { q, kv: j } => (q, j, j, 0),
-        };
-        pass.extend(gemm_input_grad_rows(k, &g.dq, wq, 0..qw, &g.dy, false)?);
-        pass.extend(gemm_input_grad_rows(
-            k,
-            &g.dk,
-            wk,
-            k0..k0 + kv,
-            &g.dy,
-            true,
-        )?);
-        pass.extend(gemm_input_grad_rows(
-            k,
-            &g.dv,
-            wv,
-            k0 + kv..k0 + 2 * kv,
-            &g.dy,
-            true,
-        )?);
+        let (dq, dk, dv) = (&g.dq, &g.dk, &g.dv);
+        match &w.qkv[l] {
+            QkvWeights::Joined(j) => {
+                let members = [(dq, 0..qw), (dk, qw..qw + kv), (dv, qw + kv..qw + 2 * kv)];
+                pass.extend(gemm_input_grad_members(k, &members, j, &g.dy, false)?);
+            }
+            QkvWeights::Apart { q, kv: j } => {
+                pass.extend(gemm_input_grad_rows(k, dq, q, 0..qw, &g.dy, false)?);
+                let members = [(dk, 0..kv), (dv, kv..2 * kv)];
+                pass.extend(gemm_input_grad_members(k, &members, j, &g.dy, true)?);
+            }
+        }
         let c1 = self.cond(2 * l, step);
         pass.push(ada_rms_norm_backward(
             k, &self.h[l], &g.dy, c1, eps, &g.dh, true,

@@ -8,9 +8,10 @@
 //! It reads the forward's own inputs ([`AttentionArgs`], with `out` and
 //! `lse` as the forward wrote them).
 //!
-//! Versions: one, portable (register-resident head vectors, one invocation
-//! per query row for `dq` and per own token and KV head for `dK`, `dV`; no
-//! workgroup memory, no subgroups, no f16). Two dispatches.
+//! Versions: one, portable (no workgroup memory, no subgroups, no f16), one
+//! dispatch of workgroups of `DQ_WG`: one invocation per query row for `dQ`
+//! (a workgroup's rows of one KV head, so their key loads coincide), then
+//! one per own token and KV head for `dK`, `dV`.
 
 use super::shaders::ATTENTION_CONSTS;
 use super::AttentionArgs;
@@ -21,6 +22,9 @@ use crate::shader::{common, Shader};
 use crate::tensor::{DType, Tensor};
 use crate::wgsl;
 use crate::Kernels;
+
+/// Invocations per workgroup (`DQ_WG` in the shader).
+const DQ_WG: u32 = 8;
 
 /// The gradients [`attention_backward`] reads and writes.
 pub struct AttentionGrads<'a> {
@@ -33,8 +37,6 @@ pub struct AttentionGrads<'a> {
     /// `dV` of the own tokens, `[nq, nkv, dh]` (written).
     pub dv: &'a Tensor,
 }
-
-const BACKWARD_WG: u32 = 64;
 
 fn check(what: &str, t: &Tensor, shape: &[usize]) -> Result<()> {
     if t.dtype() != DType::F32 || t.shape() != shape {
@@ -50,8 +52,8 @@ fn check(what: &str, t: &Tensor, shape: &[usize]) -> Result<()> {
     Ok(())
 }
 
-/// `dQ`, `dK`, `dV` of the own tokens from `dO` (two dispatches: `dQ`,
-/// then `dK` and `dV`).
+/// `dQ`, `dK`, `dV` of the own tokens from `dO`, in one dispatch (`dQ`'s
+/// workgroups, then `dK`'s and `dV`'s).
 pub fn attention_backward(
     k: &Kernels,
     a: &AttentionArgs<'_>,
@@ -97,25 +99,25 @@ pub fn attention_backward(
         Uniform, Read, Read, Read, Read, Read, Read, Read, Read, Read, Read, Read, ReadWrite,
         ReadWrite, ReadWrite,
     ];
-    let constants = [slots.constant(), ("WG", BACKWARD_WG as f64)];
-    let mut out = Vec::new();
-    for (entry, items) in [
-        ("attention_backward_dq", nq * nh),
-        ("attention_backward_dkv", nq * nkv),
-    ] {
-        let pipeline = k.pipeline_with_layout(&ATTENTION_BACKWARD, entry, &constants, &layout)?;
-        let groups = u32::try_from(items.div_ceil(BACKWARD_WG as usize))
-            .map_err(|_| Error::shape(OP, format!("{items} rows do not fit in u32")))?;
-        out.push(dispatch(
-            k.gpu(),
-            OP,
-            pipeline,
-            Some(&params),
-            &buffers,
-            grid_1d(k.gpu(), groups),
-        )?);
-    }
-    Ok(out)
+    let constants = [slots.constant(), ("DQ_DH", dh as f64)];
+    let pipeline = k.pipeline_with_layout(
+        &ATTENTION_BACKWARD,
+        "attention_backward",
+        &constants,
+        &layout,
+    )?;
+    let tile = |n: usize, per: u32| n.div_ceil(per as usize);
+    let groups = tile(nq * (nh / nkv), DQ_WG) * nkv + tile(nq * nkv, DQ_WG);
+    let groups = u32::try_from(groups)
+        .map_err(|_| Error::shape(OP, format!("{groups} workgroups do not fit in u32")))?;
+    Ok(vec![dispatch(
+        k.gpu(),
+        OP,
+        pipeline,
+        Some(&params),
+        &buffers,
+        grid_1d(k.gpu(), groups),
+    )?])
 }
 
 pub const ATTENTION_BACKWARD: Shader = Shader {

@@ -11,6 +11,12 @@
 //! once for them. A weight stored in several parts is one dispatch per part,
 //! the later ones accumulating; `accumulate` makes the first one add too
 //! (`dX += dY·W`, the sum of several branches' gradients).
+//!
+//! Fusions, each one dispatch where it would be two or three (same
+//! pipeline, chosen by the uniform): [`gemm_input_grad_members`] sums the
+//! members of a joined projection (Q, K, V), [`gemm_input_grad_geglu`]
+//! writes GeGLU's pre-activation gradient instead of `dX`, and
+//! [`gemm_input_grad_rtc_update`] the guided solve's Euler step.
 
 use crate::dispatch::{dispatch, Dispatch};
 use crate::error::{Error, Result};
@@ -31,7 +37,12 @@ uniform! {
         accumulate: u32,
         scaled: u32,
         scale_off: u32,
-        _pad: [u32; 2],
+        n2: u32,
+        n3: u32,
+        out_mode: u32,
+        t: f32,
+        dt: f32,
+        wg: f32,
     }
 }
 
@@ -119,7 +130,112 @@ pub fn gemm_input_grad_scaled(
             detail: "the scale and dX must be different tensors".into(),
         });
     }
-    input_grad(k, dy, w, 0..n, dx, accumulate, Some((scale, offset)))
+    let o = Opts {
+        accumulate,
+        scale: Some((scale, offset)),
+        ..Opts::default()
+    };
+    input_grad(k, dy, w, 0..n, dx, o)
+}
+
+/// The gated MLP's backward through its down projection and activation in
+/// one dispatch: `da = (dY ⊙ c)·W` as [`gemm_input_grad_scaled`], then
+/// [`crate::elementwise::backward::geglu_backward`]'s `dpre` from `pre`
+/// (`[M, 2K]`, the interleaved gate and up pre-activation) and `da`,
+/// written to `dpre` (`[M, 2K]`). `w` must be in one part (an activation
+/// cannot follow partial sums); `Ok(None)` where it is not.
+pub fn gemm_input_grad_geglu(
+    k: &Kernels,
+    dy: &Tensor,
+    (scale, offset): (&Tensor, usize),
+    w: &Tensor,
+    pre: &Tensor,
+    dpre: &Tensor,
+) -> Result<Option<Vec<Dispatch>>> {
+    const OP: &str = "gemm_input_grad";
+    if w.parts().len() != 1 {
+        return Ok(None);
+    }
+    let n = w.shape().first().copied().unwrap_or(0);
+    let kk = w.shape().get(1).copied().unwrap_or(0);
+    let (m, _) = dense_2d(OP, "dY", dy)?;
+    let (pm, pc) = dense_2d(OP, "pre", pre)?;
+    let (dm, dc) = dense_2d(OP, "dpre", dpre)?;
+    if (pm, pc) != (m, 2 * kk) || (dm, dc) != (m, 2 * kk) {
+        return Err(Error::shape(
+            OP,
+            format!(
+                "pre {:?} and dpre {:?} must be [M, 2K] for dY {:?} and W {:?}",
+                pre.shape(),
+                dpre.shape(),
+                dy.shape(),
+                w.shape()
+            ),
+        ));
+    }
+    let out = dpre.buffer("dpre")?;
+    if [pre.buffer("pre")?, scale.buffer("scale")?, dy.buffer("dY")?].contains(&out) {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: "dpre must be a tensor other than dY, pre and the scale".into(),
+        });
+    }
+    if scale.dtype() != DType::F32 || offset + n > scale.len() {
+        return Err(Error::shape(
+            OP,
+            format!(
+                "a scale of {} values cannot give {n} columns from offset {offset}",
+                scale.len()
+            ),
+        ));
+    }
+    let o = Opts {
+        scale: Some((scale, offset)),
+        out: Out::Geglu(pre),
+        ..Opts::default()
+    };
+    input_grad(k, dy, w, 0..n, dpre, o).map(Some)
+}
+
+/// The guided solve's Euler step (SPEC §10) fused into the gradient through
+/// `action_in_proj`: with `d = dY·W` (`[M, K]`, not written),
+/// `x ← (x − dt·v) + dt·wg·(r − t·d)` — [`gemm_input_grad`] then
+/// [`crate::elementwise::backward::rtc_update`] in one dispatch. `v`, `r`
+/// and `x` are f32 `[M, K]`, dense. `w` must be in one part (the update
+/// cannot follow partial sums); `Ok(None)` where it is not.
+pub fn gemm_input_grad_rtc_update(
+    k: &Kernels,
+    dy: &Tensor,
+    w: &Tensor,
+    (v, r): (&Tensor, &Tensor),
+    (t, dt, wg): (f32, f32, f32),
+    x: &Tensor,
+) -> Result<Option<Vec<Dispatch>>> {
+    const OP: &str = "gemm_input_grad";
+    if w.parts().len() != 1 {
+        return Ok(None);
+    }
+    let shape = dense_2d(OP, "x", x)?;
+    for (what, t) in [("v", v), ("r", r)] {
+        if dense_2d(OP, what, t)? != shape {
+            return Err(Error::shape(
+                OP,
+                format!("{what} {:?} must have x's shape {:?}", t.shape(), x.shape()),
+            ));
+        }
+        if t.buffer(what)? == x.buffer("x")? {
+            return Err(Error::Invalid {
+                op: OP,
+                detail: format!("x must be a tensor other than {what}"),
+            });
+        }
+    }
+    let n = w.shape().first().copied().unwrap_or(0);
+    let o = Opts {
+        out: Out::Update { v, r, t, dt, wg },
+        ..Opts::default()
+    };
+    input_grad(k, dy, w, 0..n, x, o).map(Some)
 }
 
 /// [`gemm_input_grad`] through rows `rows` of `w` only (`dy` `[M, rows.len()]`):
@@ -133,22 +249,148 @@ pub fn gemm_input_grad_rows(
     dx: &Tensor,
     accumulate: bool,
 ) -> Result<Vec<Dispatch>> {
-    input_grad(k, dy, w, rows, dx, accumulate, None)
+    let o = Opts {
+        accumulate,
+        ..Opts::default()
+    };
+    input_grad(k, dy, w, rows, dx, o)
 }
 
-/// The shapes of [`gemm_input_grad_rows`]'s tensors: `(M, N, K)`.
+/// `dX = Σᵢ dYᵢ·W[rowsᵢ]` (`+=` with `accumulate`) over one to three
+/// consecutive row ranges of `w` (each `dYᵢ` `[M, rowsᵢ.len()]`): the
+/// gradient through a joined projection from its members' gradients (the Q,
+/// K and V of `q_proj | k_proj | v_proj`). One dispatch where the ranges lie
+/// in one part of `w`, else one per member, the later ones accumulating.
+pub fn gemm_input_grad_members(
+    k: &Kernels,
+    members: &[(&Tensor, std::ops::Range<usize>)],
+    w: &Tensor,
+    dx: &Tensor,
+    accumulate: bool,
+) -> Result<Vec<Dispatch>> {
+    const OP: &str = "gemm_input_grad";
+    let consecutive = members.windows(2).all(|p| p[0].1.end == p[1].1.start);
+    if members.is_empty() || members.len() > 3 || !consecutive {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: format!(
+                "one to three consecutive row ranges, got {:?}",
+                members.iter().map(|m| m.1.clone()).collect::<Vec<_>>()
+            ),
+        });
+    }
+    let (first, last) = (members[0].1.start, members[members.len() - 1].1.end);
+    let one_part = w
+        .parts()
+        .iter()
+        .any(|p| p.rows.start <= first && last <= p.rows.end);
+    if !one_part {
+        let mut out = Vec::new();
+        for (i, (dy, rows)) in members.iter().enumerate() {
+            out.extend(gemm_input_grad_rows(
+                k,
+                dy,
+                w,
+                rows.clone(),
+                dx,
+                accumulate || i > 0,
+            )?);
+        }
+        return Ok(out);
+    }
+    let more: Vec<&Tensor> = members[1..].iter().map(|m| m.0).collect();
+    for (dy, rows) in &members[1..] {
+        check(dy, w, rows, (dx, 1))?;
+    }
+    let (dy, rows) = &members[0];
+    let o = Opts {
+        accumulate,
+        more: &more,
+        ..Opts::default()
+    };
+    input_grad(k, dy, w, rows.clone(), dx, o)
+}
+
+/// What an input gradient adds to `dX = dY·W[rows]`.
+#[derive(Default)]
+struct Opts<'a> {
+    accumulate: bool,
+    /// A gate per column of `dY`.
+    scale: Option<(&'a Tensor, usize)>,
+    /// Members whose rows follow (in one part).
+    more: &'a [&'a Tensor],
+    /// What is written.
+    out: Out<'a>,
+}
+
+/// What an input gradient writes (`out_mode` in the shader).
+#[derive(Clone, Copy, Default)]
+enum Out<'a> {
+    /// `dX` itself.
+    #[default]
+    Dx,
+    /// The GeGLU pre-activation's gradient `[M, 2K]` from `pre`.
+    Geglu(&'a Tensor),
+    /// The guided solve's Euler update of `x` (in `dX`'s place) from `v`,
+    /// `r` and `(t, dt, wg)`.
+    Update {
+        v: &'a Tensor,
+        r: &'a Tensor,
+        t: f32,
+        dt: f32,
+        wg: f32,
+    },
+}
+
+impl<'a> Out<'a> {
+    fn code(&self) -> u32 {
+        match self {
+            Out::Dx => 0,
+            Out::Geglu(_) => 1,
+            Out::Update { .. } => 2,
+        }
+    }
+
+    /// `(t, dt, wg)` of the update (zeros otherwise).
+    fn update(&self) -> (f32, f32, f32) {
+        match *self {
+            Out::Update { t, dt, wg, .. } => (t, dt, wg),
+            _ => (0.0, 0.0, 0.0),
+        }
+    }
+
+    /// Bindings 5, 6 and 7: the members' `dY` (the update's `v` and `r`
+    /// in their place) and GeGLU's `pre`, `dummy` where unused.
+    fn buffers(
+        &self,
+        more: &[&'a Tensor],
+        dummy: &'a wgpu::Buffer,
+    ) -> Result<[&'a wgpu::Buffer; 3]> {
+        let member = |i: usize| more.get(i).map_or(Ok(dummy), |t| t.buffer("dY"));
+        Ok(match *self {
+            Out::Dx => [member(0)?, member(1)?, dummy],
+            Out::Geglu(pre) => [member(0)?, member(1)?, pre.buffer("pre")?],
+            Out::Update { v, r, .. } => [v.buffer("v")?, r.buffer("r")?, dummy],
+        })
+    }
+}
+
+/// The shapes of [`gemm_input_grad_rows`]'s tensors: `(M, N, K)` (`dX`
+/// `[M, per·K]`).
 fn check(
     dy: &Tensor,
     w: &Tensor,
     rows: &std::ops::Range<usize>,
-    dx: &Tensor,
+    (dx, per): (&Tensor, usize),
 ) -> Result<(usize, usize, usize)> {
     const OP: &str = "gemm_input_grad";
     let (m, n) = dense_2d(OP, "dY", dy)?;
-    let (m2, kk) = dense_2d(OP, "dX", dx)?;
+    let (m2, cols) = dense_2d(OP, "dX", dx)?;
+    let kk = cols / per;
     let w_rows = w.shape().first().copied().unwrap_or(0);
     if w.shape().len() != 2
         || w.shape()[1] != kk
+        || cols != per * kk
         || rows.end > w_rows
         || rows.start > rows.end
         || rows.len() != n
@@ -173,17 +415,53 @@ fn check(
     Ok((m, n, kk))
 }
 
+/// The parts of `w` that hold rows of the range, and which of its rows; an
+/// empty range still writes dX (zeros, or leaves it when accumulating).
+fn spans<'w>(
+    w: &'w Tensor,
+    rows: &std::ops::Range<usize>,
+) -> Vec<(&'w crate::tensor::Part, usize, usize)> {
+    let mut spans: Vec<_> = w
+        .parts()
+        .iter()
+        .filter_map(|p| {
+            let (lo, hi) = (rows.start.max(p.rows.start), rows.end.min(p.rows.end));
+            (lo < hi).then_some((p, lo, hi))
+        })
+        .collect();
+    if spans.is_empty() {
+        let parts = w.parts();
+        let part = parts
+            .iter()
+            .find(|p| p.rows.contains(&rows.start))
+            .unwrap_or(&parts[0]);
+        spans.push((part, rows.start, rows.start));
+    }
+    spans
+}
+
 fn input_grad(
     k: &Kernels,
     dy: &Tensor,
     w: &Tensor,
     rows: std::ops::Range<usize>,
     dx: &Tensor,
-    accumulate: bool,
-    scale: Option<(&Tensor, usize)>,
+    o: Opts<'_>,
 ) -> Result<Vec<Dispatch>> {
     const OP: &str = "gemm_input_grad";
-    let (m, n, kk) = check(dy, w, &rows, dx)?;
+    let Opts {
+        accumulate,
+        scale,
+        more,
+        out: mode,
+    } = o;
+    let per = 1 + usize::from(matches!(mode, Out::Geglu(_)));
+    let (m, n, kk) = check(dy, w, &rows, (dx, per))?;
+    // The members after the first (their rows follow `rows` in one part).
+    let widths = more
+        .iter()
+        .map(|t| Ok(dense_2d(OP, "dY", t)?.1))
+        .collect::<Result<Vec<usize>>>()?;
     let shader = match w.dtype() {
         DType::F32 => &GEMM_BACKWARD_F32,
         DType::BF16 => &GEMM_BACKWARD_BF16,
@@ -205,21 +483,8 @@ fn input_grad(
         u32_of(OP, m.div_ceil(BACKWARD_ROWS as usize))?,
         1,
     ];
-    // The parts that hold rows of the range, and which of its rows; an empty
-    // range still writes dX (zeros, or leaves it when accumulating).
-    let mut spans: Vec<(&crate::tensor::Part, usize, usize)> = w
-        .parts()
-        .iter()
-        .filter_map(|p| {
-            let (lo, hi) = (rows.start.max(p.rows.start), rows.end.min(p.rows.end));
-            (lo < hi).then_some((p, lo, hi))
-        })
-        .collect();
-    if spans.is_empty() {
-        spans.push((&w.parts()[0], rows.start, rows.start));
-    }
     let mut out = Vec::new();
-    for (i, &(part, lo, hi)) in spans.iter().enumerate() {
+    for (i, &(part, lo, hi)) in spans(w, &rows).iter().enumerate() {
         let params = Params {
             m: u32_of(OP, m)?,
             n: u32_of(OP, n)?,
@@ -231,13 +496,25 @@ fn input_grad(
             accumulate: u32::from(accumulate || i > 0),
             scaled: u32::from(scale.is_some()),
             scale_off: u32_of(OP, scale.map_or(0, |s| s.1))?,
-            _pad: [0; 2],
+            n2: u32_of(OP, widths.first().copied().unwrap_or(0))?,
+            n3: u32_of(OP, widths.get(1).copied().unwrap_or(0))?,
+            out_mode: mode.code(),
+            t: mode.update().0,
+            dt: mode.update().1,
+            wg: mode.update().2,
         };
-        let scale_buf = match scale {
-            Some((t, _)) => t.buffer("scale")?,
-            None => k.dummy.buffer("dummy")?,
-        };
-        let buffers = [dy.buffer("dY")?, &part.buffer, dx.buffer("dX")?, scale_buf];
+        let dummy = k.dummy.buffer("dummy")?;
+        let scale_buf = scale.map_or(Ok(dummy), |(t, _)| t.buffer("scale"))?;
+        let [dy2, dy3, pre] = mode.buffers(more, dummy)?;
+        let buffers = [
+            dy.buffer("dY")?,
+            &part.buffer,
+            dx.buffer("dX")?,
+            scale_buf,
+            dy2,
+            dy3,
+            pre,
+        ];
         out.push(dispatch(
             gpu,
             OP,
