@@ -40,7 +40,8 @@ pub struct ServeArgs {
     /// Actions the client executes per call (the engine's E) [default: the preset's: libero 5, droid 8, aloha 25].
     #[arg(long)]
     pub execute: Option<usize>,
-    /// How the GPU holds matmul weights: bf16 (the engine's default) or f32.
+    /// How the GPU holds matmul weights: bf16 (the default; a quantized file: as it is), f32,
+    /// or int8 / int4 (an unquantized checkpoint quantized at load, SPEC §11).
     #[arg(long, value_enum, default_value = "bf16")]
     pub weights: Weights,
     /// Backends to consider, as wgpu's WGPU_BACKEND takes them (vulkan, gl, metal, dx12).
