@@ -300,9 +300,20 @@ async fn session(app: &App, ws: &mut Ws, id: u64, tally: &mut Tally) -> End {
             }
             Phase::Loading { .. } => {}
         }
+        // The socket is read meanwhile, so the client's keepalive pings are
+        // answered (openpi's client gives up after 20 s without a pong).
         tokio::select! {
             r = phase.changed() => if r.is_err() { return End::Stopped },
             _ = stopping.wait_for(|s| *s) => return End::Stopped,
+            m = ws.next() => match m {
+                Some(Ok(Message::Ping(_) | Message::Pong(_) | Message::Frame(_))) => {}
+                Some(Ok(Message::Binary(_) | Message::Text(_))) => {
+                    return End::Refused(ServeError::Protocol(
+                        "a message before the server's metadata frame: wait for it (the model is loading)".into(),
+                    ))
+                }
+                _ => return End::Left,
+            },
         }
     };
     if ws.send(Message::Binary(metadata.into())).await.is_err() {

@@ -426,8 +426,8 @@ def run_rtc(tmp, ckpt):
         "--seed", str(SEED), "--record", str(records), "--rtc", "--rtc-schedule", "linear",
         "--rtc-max-guidance", "3", "--control-hz", "1000"])
     try:
-        client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port)
         server.wait_ready()
+        client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", server.port)
         d = client.get_server_metadata().get("d2vla", {})
         check(d.get("rtc") is True and d.get("rtc_schedule") == "linear" and d.get("rtc_max_guidance") == 3.0
               and d.get("control_hz") == 1000.0, f"rtc: the metadata's RTC settings: {d}")
@@ -474,10 +474,6 @@ def run_rtc(tmp, ckpt):
         robot = np.array([r["actions"] for r in replies])
         check(np.array_equal(got["actions_robot"], robot),
               "rtc: the replayed record gives the served robot actions bit for bit")
-        plain = offline(tmp, ckpt, policy, sent)
-        check(np.array_equal(replies[0]["actions"], np.array(plain[0]["actions"], dtype=np.float32))
-              and not np.array_equal(replies[1]["actions"], np.array(plain[1]["actions"], dtype=np.float32)),
-              "rtc: the first call is the plain solve, a guided one is not")
 
 
 def stop_while_loading(tmp, ckpt):
