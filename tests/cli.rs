@@ -212,8 +212,8 @@ fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
     }
 }
 
-/// `bench --json` is one JSON document with the three modes and the eight
-/// ratios; selection shrinks the history read; `--plot` writes an SVG;
+/// `bench --json` is one JSON document with the three modes, the eight
+/// ratios and the guided solve beside the plain one; selection shrinks the history read; `--plot` writes an SVG;
 /// `--preset pi05` is refused on a software adapter.
 #[test]
 fn bench_json_plot_and_the_pi05_refusal() {
@@ -268,6 +268,17 @@ fn bench_json_plot_and_the_pi05_refusal() {
         );
     }
     // The mean-call ratio in GFLOP, from the modes' own analytical GFLOP.
+    // The guided solve (real-time chunking) timed beside the plain one, per
+    // kind, with its GFLOP above the plain call's.
+    let rtc = &doc["rtc"];
+    for kind in ["slow", "fast"] {
+        let k = &rtc[kind];
+        assert!(
+            k["guided_vs_plain"].as_f64().is_some_and(|r| r > 0.0)
+                && k["guided_gflop"].as_f64() > k["plain_gflop"].as_f64(),
+            "rtc {kind}: {rtc}"
+        );
+    }
     let dual = &doc["dual_rate"];
     let k = dual["calls_per_period"].as_f64().unwrap();
     let gflop = |mode: usize, kind: &str| doc["modes"][mode][kind]["gflop"].as_f64().unwrap();

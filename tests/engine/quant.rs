@@ -428,7 +428,7 @@ fn a_quantized_engine_is_the_f32_engine_on_its_dequantized_values() {
 }
 
 /// The actions' distance of int8 and int4 engines to the f32 engine on
-/// openpi's tiny config (`../shared/bench/openpi-tiny.config.json`, random
+/// openpi's tiny config (`tests/fixtures/openpi-tiny.config.json`, random
 /// weights: a figure, not a pass/fail; it depends on the weights), and the
 /// proof there: the int8 and int4 engines equal the f32 engine on `q · scale`
 /// to 1e-4. Slow (three engines at 224×224 cameras): `--ignored`.
@@ -437,8 +437,7 @@ fn a_quantized_engine_is_the_f32_engine_on_its_dequantized_values() {
 fn int8_and_int4_distance_to_f32_on_openpi_tiny() {
     use d2vla::engine::checkpoint::{out_in, quantizable};
     use d2vla::engine::layout::tensor_specs;
-    let path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/bench/openpi-tiny.config.json");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/openpi-tiny.config.json");
     let cfg = ModelConfig::from_json(&std::fs::read_to_string(path).unwrap()).unwrap();
     let host = HostWeights::random(&cfg, 11).unwrap();
     let obs = observations(&cfg, 2);

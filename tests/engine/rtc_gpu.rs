@@ -191,14 +191,14 @@ fn replay_of_rtc_episodes_equals_openpi_jax_vjp() {
 
 /// Guided against plain solve time on this adapter (not a CI check: run
 /// with `--ignored --nocapture`): 10 steps over one complete block, at
-/// `tiny` and at openpi's tiny config (`../shared/bench/openpi-tiny.config.json`).
+/// `tiny` and at openpi's tiny config (`tests/fixtures/openpi-tiny.config.json`).
 #[test]
 #[ignore]
 fn guided_vs_plain_solve_time() {
     use d2vla::engine::model::expert::ExpertSolve;
     let mut configs = vec![("tiny", ModelConfig::tiny())];
     let openpi = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../shared/bench/openpi-tiny.config.json");
+        .join("tests/fixtures/openpi-tiny.config.json");
     if let Ok(json) = std::fs::read_to_string(&openpi) {
         configs.push(("openpi-tiny", ModelConfig::from_json(&json).unwrap()));
     }
