@@ -6,7 +6,7 @@
 //! so: a suite where nothing ran must not pass.
 #![allow(dead_code)]
 
-use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::sync::{Condvar, Mutex, OnceLock};
 
 use d2vla::kernels::{Gpu, GpuOptions, Kernels};
 
@@ -51,11 +51,12 @@ fn open(name: &str) -> Backend {
 /// The backends every GPU test runs on, opened once per test binary. Each
 /// backend is held by one test at a time: wgpu's GL backend shares one
 /// context between threads and panics when a thread waits for it more than
-/// 6 s, which a long GEMM on llvmpipe can take. Each backend has its own
-/// lock, taken as a test reaches it (`for b in backends()`: the first
-/// backend's lock, then the next one's), so while one test compiles its
-/// pipelines on lavapipe another can on llvmpipe: the two cores of a small
-/// machine both work. Indexing or iterating the slice (`backends()[0]`,
+/// 6 s, which a long GEMM on llvmpipe can take. A loop (`for b in
+/// backends()`) holds one backend at a time, whichever comes free first
+/// ([`LockedIter`]), so while one test compiles its pipelines on lavapipe
+/// another can on llvmpipe: the two cores of a small machine both work
+/// (`.cargo/config.toml` runs 8 tests at once, so that a free backend finds
+/// a test that wants it). Indexing or iterating the slice (`backends()[0]`,
 /// `.iter()`) holds every backend until the value is dropped.
 pub fn backends() -> Locked {
     let all = FORCED.with(|f| f.get()).unwrap_or_else(opened);
@@ -65,17 +66,82 @@ pub fn backends() -> Locked {
     }
 }
 
-/// The lock of the opened device `b` runs on (a forced backend shares its
-/// device, and so its lock, with the opened one of the same key).
-fn lock(b: &Backend) -> MutexGuard<'static, ()> {
-    static LOCKS: OnceLock<Vec<Mutex<()>>> = OnceLock::new();
-    let all = opened();
-    let locks = LOCKS.get_or_init(|| all.iter().map(|_| Mutex::new(())).collect());
-    let i = all
+/// The backends, not held: to read what they are (their names, the
+/// versions their kernels chose), never to run on them.
+pub fn peek() -> &'static [Backend] {
+    FORCED.with(|f| f.get()).unwrap_or_else(opened)
+}
+
+/// The first backend alone, held until the value is dropped: for a test
+/// that checks what one backend says (argument errors), leaving the others
+/// free.
+pub fn first_backend() -> One {
+    let b = &peek()[0];
+    One {
+        backend: b,
+        _turn: Turn::start(b),
+    }
+}
+
+pub struct One {
+    backend: &'static Backend,
+    _turn: Turn,
+}
+
+impl std::ops::Deref for One {
+    type Target = Backend;
+    fn deref(&self) -> &Backend {
+        self.backend
+    }
+}
+
+/// Which opened backends a test holds now, and a signal when one is let go.
+struct Holds {
+    busy: Mutex<Vec<bool>>,
+    freed: Condvar,
+}
+
+fn holds() -> &'static Holds {
+    static HOLDS: OnceLock<Holds> = OnceLock::new();
+    HOLDS.get_or_init(|| Holds {
+        busy: Mutex::new(vec![false; opened().len()]),
+        freed: Condvar::new(),
+    })
+}
+
+/// The index in `opened()` of the device `b` runs on (a forced backend
+/// shares its device, and so its hold, with the opened one of the same key).
+fn device_of(b: &Backend) -> usize {
+    opened()
         .iter()
         .position(|o| o.key == b.key)
-        .expect("a backend that was opened");
-    locks[i].lock().unwrap_or_else(|p| p.into_inner())
+        .expect("a backend that was opened")
+}
+
+/// One opened backend, held by this test until dropped (also when the test
+/// panics: the others go on).
+struct Hold(usize);
+
+impl Drop for Hold {
+    fn drop(&mut self) {
+        let h = holds();
+        h.busy.lock().unwrap_or_else(|p| p.into_inner())[self.0] = false;
+        h.freed.notify_all();
+    }
+}
+
+/// Waits until one of the devices `wanted` names is free and holds it: the
+/// first free one in `wanted`'s order.
+fn hold_any(wanted: &[usize]) -> Hold {
+    let h = holds();
+    let mut busy = h.busy.lock().unwrap_or_else(|p| p.into_inner());
+    loop {
+        if let Some(&i) = wanted.iter().find(|&&i| !busy[i]) {
+            busy[i] = true;
+            return Hold(i);
+        }
+        busy = h.freed.wait(busy).unwrap_or_else(|p| p.into_inner());
+    }
 }
 
 /// One test's turn on one backend: on its end, `--nocapture` shows how long
@@ -85,17 +151,20 @@ struct Turn {
     start: std::time::Instant,
     built: usize,
     backend: &'static Backend,
-    _guard: MutexGuard<'static, ()>,
+    _hold: Hold,
 }
 
 impl Turn {
     fn start(backend: &'static Backend) -> Self {
-        let guard = lock(backend);
+        Self::held(backend, hold_any(&[device_of(backend)]))
+    }
+
+    fn held(backend: &'static Backend, hold: Hold) -> Self {
         Turn {
             start: std::time::Instant::now(),
             built: backend.gpu().pipelines_built(),
             backend,
-            _guard: guard,
+            _hold: hold,
         }
     }
 }
@@ -172,14 +241,16 @@ impl std::ops::Deref for Locked {
 }
 
 /// The backends one after another, each held while the loop's body runs on
-/// it. Loops start on different backends in turn (the first loop of a test
-/// binary on the first backend, the next on the second, …): two tests that
-/// start together compile their pipelines on two backends at once, rather
-/// than the second waiting for the first's turn on the same backend.
+/// it, in the order they come free: a loop takes whichever of the backends
+/// it has not run on is free first (waiting only when all of them are held),
+/// so while one test compiles its pipelines on lavapipe others go on with
+/// llvmpipe, and neither core waits for a long turn on the other backend.
+/// Where both are free, loops start on different backends in turn. (So no
+/// test may depend on the order.)
 pub struct LockedIter {
     all: &'static [Backend],
-    first: usize,
-    taken: usize,
+    /// Positions in `all` not yet run on, in the order to prefer them.
+    left: Vec<usize>,
     turn: Option<Turn>,
 }
 
@@ -188,12 +259,17 @@ impl Iterator for LockedIter {
     fn next(&mut self) -> Option<&'static Backend> {
         // The last backend's turn ends before the next one's starts.
         self.turn = None;
-        if self.taken == self.all.len() {
+        if self.left.is_empty() {
             return None;
         }
-        let b = &self.all[(self.first + self.taken) % self.all.len()];
-        self.taken += 1;
-        self.turn = Some(Turn::start(b));
+        let devices: Vec<usize> = self.left.iter().map(|&i| device_of(&self.all[i])).collect();
+        let hold = hold_any(&devices);
+        let at = devices
+            .iter()
+            .position(|&d| d == hold.0)
+            .expect("a device asked for");
+        let b = &self.all[self.left.remove(at)];
+        self.turn = Some(Turn::held(b, hold));
         Some(b)
     }
 }
@@ -203,11 +279,11 @@ impl IntoIterator for Locked {
     type IntoIter = LockedIter;
     fn into_iter(self) -> LockedIter {
         static LOOPS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
-        let first = LOOPS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let n = self.all.len().max(1);
+        let first = LOOPS.fetch_add(1, std::sync::atomic::Ordering::Relaxed) % n;
         LockedIter {
             all: self.all,
-            first: first % self.all.len().max(1),
-            taken: 0,
+            left: (0..self.all.len()).map(|i| (first + i) % n).collect(),
             turn: None,
         }
     }

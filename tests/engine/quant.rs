@@ -451,8 +451,8 @@ fn int8_and_int4_distance_to_f32_on_openpi_tiny() {
             })
             .collect()
     };
-    let bs = backends();
-    let b = &bs[0];
+    let one = common::first_backend();
+    let b = &*one;
     let f32_actions = run(&load(b, &host, DType::F32));
     let rms = |v: &[f32]| (v.iter().map(|x| x * x).sum::<f32>() / v.len() as f32).sqrt();
     for scheme in [Scheme::Int8, Scheme::Int4] {

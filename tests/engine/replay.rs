@@ -868,8 +868,7 @@ fn replay_keeps_the_error_kind() {
         let err = replay(&engine, &file, false).unwrap_err();
         assert!(matches!(err, EngineError::Gpu(_)), "{}: {err:?}", b.name);
     }
-    let locked = backends();
-    let b = &locked[0];
+    let b = common::first_backend();
     let mut nan = w.clone();
     nan.tensors.get_mut("action_out_proj.bias").unwrap().data[3] = f32::NAN;
     let engine = Engine::load(b.gpu(), &nan, &file.options, F32).unwrap();

@@ -427,7 +427,7 @@ fn a_batch_guides_each_robot_by_its_own_prefix() {
         matmul_dtype: DType::F32,
         fuse_norms: None,
     };
-    let b = &backends()[0];
+    let b = common::first_backend();
     let engine = Engine::load(b.gpu(), &w, &opts, f32s).unwrap();
     let mut rng = Rng::new(8);
     let images: Vec<Vec<f32>> = (0..2)

@@ -266,30 +266,30 @@ fn empty_history_prefill() {
     }
 }
 
-#[test]
-fn every_head_dim_and_version() {
-    // Head dims whose vec4s fill one, part of one, two, three and all eight
-    // subgroups of the split P·V (dh 8 … 256), the largest the lane
-    // versions run with their head vectors in registers (32), GQA groups
-    // of 8, 1 and 2 heads, row counts that are not a multiple of 16, a view
-    // with holes. (Each head dim is a pipeline of every lane version; the
-    // other tests use these head dims.)
+/// Head dims whose vec4s fill one, part of one, two, three and all eight
+/// subgroups of the split P·V (dh 8 … 256), the largest the lane versions
+/// run with their head vectors in registers (32), GQA groups of 8, 1 and 2
+/// heads, row counts that are not a multiple of 16, a view with holes.
+/// (Each head dim is a pipeline of every lane version; the other tests use
+/// these head dims.) Two `#[test]`s, the narrow head dims and the wide ones,
+/// so that they spread over both backends.
+const HEAD_DIMS: [(usize, usize, usize, usize); 8] = [
+    (8, 8, 1, 5),
+    (16, 8, 1, 37),
+    (32, 2, 2, 19),
+    (40, 4, 1, 9),
+    (64, 4, 2, 21),
+    (72, 3, 1, 11),
+    (136, 2, 1, 7),
+    (256, 8, 1, 3),
+];
+
+fn every_head_dim_and_version(dims: std::ops::Range<usize>) {
     let mut stored = Vec::new();
     for b in backends() {
         for (name, k) in versions(b) {
-            for (i, &(dh, nh, nkv, nq)) in [
-                (8, 8, 1, 5),
-                (16, 8, 1, 37),
-                (32, 2, 2, 19),
-                (40, 4, 1, 9),
-                (64, 4, 2, 21),
-                (72, 3, 1, 11),
-                (136, 2, 1, 7),
-                (256, 8, 1, 3),
-            ]
-            .iter()
-            .enumerate()
-            {
+            for i in dims.clone() {
+                let (dh, nh, nkv, nq) = HEAD_DIMS[i];
                 // 150 view entries: two full tiles of 64 keys and part of a
                 // third, so every subgroup of a tile has keys.
                 let mut s = Scene::random(100 + i as u64, nh, nkv, dh, 2, 100, nq);
@@ -301,15 +301,28 @@ fn every_head_dim_and_version() {
             }
             // The lane version over dh 32 stores its scores for the
             // statistics (and was checked both ways); no other does.
-            let want: &[usize] = if name.ends_with("/sg-lane") {
-                &[40, 64, 72, 136, 256]
+            let want: Vec<usize> = if name.ends_with("/sg-lane") {
+                dims.clone()
+                    .map(|i| HEAD_DIMS[i].0)
+                    .filter(|&dh| dh > 32)
+                    .collect()
             } else {
-                &[]
+                Vec::new()
             };
             assert_eq!(stored, want, "{name}: head dims whose scores were stored");
             stored.clear();
         }
     }
+}
+
+#[test]
+fn every_narrow_head_dim_and_version() {
+    every_head_dim_and_version(0..4);
+}
+
+#[test]
+fn every_wide_head_dim_and_version() {
+    every_head_dim_and_version(4..HEAD_DIMS.len());
 }
 
 #[test]

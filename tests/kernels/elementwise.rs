@@ -148,9 +148,8 @@ fn add_folds_onto_a_second_grid_dimension() {
 
 #[test]
 fn elementwise_rejects_bad_arguments() {
-    // Hold this test's turn on the GPU (see common::backends) throughout.
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let (k, gpu) = (&b.kernels, b.gpu());
     let a = Tensor::zeros(gpu, &[4, 8], DType::F32).unwrap();
     let c = Tensor::zeros(gpu, &[4, 8], DType::F32).unwrap();

@@ -212,9 +212,8 @@ fn ids_outside_the_vocabulary() {
 
 #[test]
 fn embed_rejects_bad_arguments() {
-    // Hold this test's turn on the GPU (see common::backends) throughout.
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let (k, gpu) = (&b.kernels, b.gpu());
     let table = Tensor::from_f32(gpu, &[10, 8], &[0.0; 80]).unwrap();
     let table_u32 = Tensor::from_u32(gpu, &[10, 8], &[0; 80]).unwrap();

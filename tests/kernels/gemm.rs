@@ -818,54 +818,57 @@ fn tensors_round_trip_through_split_storage() {
 /// register-blocked one is the rule), so each backend compiles one wide
 /// version; a backend alone runs both (`gemm=rb16,gemm=sg8` where it has
 /// subgroups, else `gemm=sg8,gemm=rb16`: the last entry is the version).
-#[test]
-fn wide_lane_blocks() {
+/// `test` again with the wide lane blocks forced for every weight part:
+/// `sg8` on the backends with 8-lane subgroups, `rb16` on the others (on
+/// every backend when none lacks subgroups, so that rb16 always runs; sg8
+/// where none has them runs rb16 too). One `#[test]` per pair, below, so
+/// that they spread over both backends.
+fn wide(version: &str, name: &str, test: fn()) {
     let sg = |b: &Backend| b.kernels.gemm_variant() == GemmVariant::Subgroup;
-    let (any_sg, any_other) = {
-        let all = backends();
-        (all.iter().any(sg), all.iter().any(|b| !sg(b)))
-    };
-    match (any_sg, any_other) {
-        (true, true) => {
-            common::with_choice("gemm=sg8", sg, WIDE_TESTS);
-            common::with_choice("gemm=rb16", |b| !sg(b), WIDE_TESTS);
-        }
-        (true, false) => common::with_choice("gemm=rb16,gemm=sg8", sg, WIDE_TESTS),
-        _ => common::with_choice("gemm=sg8,gemm=rb16", |_| true, WIDE_TESTS),
+    let all = common::peek();
+    let (any_sg, any_other) = (all.iter().any(sg), all.iter().any(|b| !sg(b)));
+    let tests = [(name, test)];
+    match (version, any_sg, any_other) {
+        ("sg8", true, _) => common::with_choice("gemm=sg8", sg, &tests),
+        (_, _, true) => common::with_choice("gemm=rb16", |b| !sg(b), &tests),
+        _ => common::with_choice("gemm=rb16", |_| true, &tests),
     }
 }
 
-/// The tests [`wide_lane_blocks`] runs again.
-const WIDE_TESTS: &[(&str, fn())] = &[
-    (
-        "gemm_matches_reference_on_odd_sizes_and_every_epilogue",
-        gemm_matches_reference_on_odd_sizes_and_every_epilogue,
-    ),
-    (
-        "gemm_into_a_slice_leaves_the_rest_untouched",
-        gemm_into_a_slice_leaves_the_rest_untouched,
-    ),
-    (
-        "a_first_row_too_short_is_an_error",
-        a_first_row_too_short_is_an_error,
-    ),
-    (
-        "gemm_split_sends_q_k_v_to_their_places",
-        gemm_split_sends_q_k_v_to_their_places,
-    ),
-    (
-        "a_fused_norm_matches_norm_then_gemm",
-        a_fused_norm_matches_norm_then_gemm,
-    ),
-    (
-        "a_fused_norm_refuses_the_kv_residual",
-        a_fused_norm_refuses_the_kv_residual,
-    ),
-    (
-        "gemm_with_weight_split_across_binding_limit",
-        gemm_with_weight_split_across_binding_limit,
-    ),
-];
+/// The tests [`wide`] runs again, each a `#[test]` per version
+/// (`gemm::wide_sg8::…`, `gemm::wide_rb16::…`).
+macro_rules! wide_tests {
+    ($version:ident: $($name:ident),* $(,)?) => {
+        mod $version {
+            $(
+                #[test]
+                fn $name() {
+                    let version = stringify!($version).trim_start_matches("wide_");
+                    super::wide(version, stringify!($name), super::$name);
+                }
+            )*
+        }
+    };
+}
+
+wide_tests!(wide_sg8:
+    gemm_matches_reference_on_odd_sizes_and_every_epilogue,
+    gemm_into_a_slice_leaves_the_rest_untouched,
+    a_first_row_too_short_is_an_error,
+    gemm_split_sends_q_k_v_to_their_places,
+    a_fused_norm_matches_norm_then_gemm,
+    a_fused_norm_refuses_the_kv_residual,
+    gemm_with_weight_split_across_binding_limit,
+);
+wide_tests!(wide_rb16:
+    gemm_matches_reference_on_odd_sizes_and_every_epilogue,
+    gemm_into_a_slice_leaves_the_rest_untouched,
+    a_first_row_too_short_is_an_error,
+    gemm_split_sends_q_k_v_to_their_places,
+    a_fused_norm_matches_norm_then_gemm,
+    a_fused_norm_refuses_the_kv_residual,
+    gemm_with_weight_split_across_binding_limit,
+);
 
 /// A quantized weight `[n, k]` of random values with the edges in it: each
 /// row holds the scheme's extremes (−127 and 127, or −8 and 7), row 0's

@@ -454,9 +454,8 @@ fn more_keys_than_a_tile_and_any_scale() {
 
 #[test]
 fn mha_rejects_bad_arguments() {
-    // Hold this test's turn on the GPU (see common::backends) throughout.
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let (k, gpu) = (&b.kernels, b.gpu());
     let (s, nq, nk, h, dh) = (2, 3, 5, 2, 8);
     let q = Tensor::zeros(gpu, &[s * nq, h * dh], DType::F32).unwrap();
@@ -608,26 +607,39 @@ fn mha_rejects_bad_arguments() {
 /// d-slices), 16 × 32, and 32 × 32 with at most 24 lanes; all of them with
 /// the tiled version (`D2VLA_KERNELS=mha=tiled,…`), which lavapipe would otherwise
 /// leave for the lane version at head dims ≤ 32.
+fn other_tile_sizes(rows: &str, keys: &str, lanes: &str) {
+    common::with_choice(
+        &format!("mha=tiled,mha_rows={rows},mha_keys={keys},mha_lanes={lanes}"),
+        |_| true,
+        &[
+            ("odd_sizes_at_tile_edges", odd_sizes_at_tile_edges),
+            (
+                "segments_never_see_each_other",
+                segments_never_see_each_other,
+            ),
+            ("masked_keys_get_nothing", masked_keys_get_nothing),
+            ("column_slices_of_wider_rows", column_slices_of_wider_rows),
+            (
+                "more_keys_than_a_tile_and_any_scale",
+                more_keys_than_a_tile_and_any_scale,
+            ),
+            ("mha_rejects_bad_arguments", mha_rejects_bad_arguments),
+        ],
+    );
+}
+
+// One `#[test]` per tile, so that they spread over both backends.
 #[test]
-fn other_tile_sizes() {
-    for (rows, keys, lanes) in [("32", "16", "8"), ("16", "32", "256"), ("32", "32", "24")] {
-        common::with_choice(
-            &format!("mha=tiled,mha_rows={rows},mha_keys={keys},mha_lanes={lanes}"),
-            |_| true,
-            &[
-                ("odd_sizes_at_tile_edges", odd_sizes_at_tile_edges),
-                (
-                    "segments_never_see_each_other",
-                    segments_never_see_each_other,
-                ),
-                ("masked_keys_get_nothing", masked_keys_get_nothing),
-                ("column_slices_of_wider_rows", column_slices_of_wider_rows),
-                (
-                    "more_keys_than_a_tile_and_any_scale",
-                    more_keys_than_a_tile_and_any_scale,
-                ),
-                ("mha_rejects_bad_arguments", mha_rejects_bad_arguments),
-            ],
-        );
-    }
+fn other_tile_sizes_32_rows_16_keys() {
+    other_tile_sizes("32", "16", "8");
+}
+
+#[test]
+fn other_tile_sizes_16_rows_32_keys() {
+    other_tile_sizes("16", "32", "256");
+}
+
+#[test]
+fn other_tile_sizes_32_rows_32_keys() {
+    other_tile_sizes("32", "32", "24");
 }

@@ -254,9 +254,8 @@ fn layer_norm_of_rows_far_from_zero() {
 
 #[test]
 fn norms_reject_bad_arguments() {
-    // Hold this test's turn on the GPU (see common::backends) throughout.
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let (k, gpu) = (&b.kernels, b.gpu());
     let x = Tensor::zeros(gpu, &[4, 8], DType::F32).unwrap();
     let y = Tensor::zeros(gpu, &[4, 8], DType::F32).unwrap();

@@ -114,9 +114,8 @@ fn patch_embedding_matches_direct_convolution() {
 
 #[test]
 fn patch_rejects_bad_arguments() {
-    // Hold this test's turn on the GPU (see common::backends) throughout.
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let (k, gpu) = (&b.kernels, b.gpu());
     let images = Tensor::zeros(gpu, &[1, 3, 28, 28], DType::F32).unwrap();
     let flat = Tensor::zeros(gpu, &[3, 28, 28], DType::F32).unwrap();

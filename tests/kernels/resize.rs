@@ -437,8 +437,8 @@ fn largest_frame_works() {
 
 #[test]
 fn bad_inputs_are_refused() {
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let (k, gpu) = (&b.kernels, b.gpu());
     let out = Tensor::zeros(gpu, &[2, 3, 56, 56], DType::F32).unwrap();
     let n = 3 * 56 * 56;

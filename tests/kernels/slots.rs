@@ -495,8 +495,8 @@ fn copy_between_slots_from_the_table() {
 /// split tensors are refused when the dispatch is built.
 #[test]
 fn bad_slot_offsets_are_refused() {
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let k = &b.kernels;
     let gpu = k.gpu();
     let (m, n, kd) = (2, 8, 4);

@@ -220,9 +220,8 @@ fn softmax_in_place_and_many_rows() {
 
 #[test]
 fn softmax_rejects_bad_arguments() {
-    // Hold this test's turn on the GPU (see common::backends) throughout.
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let (k, gpu) = (&b.kernels, b.gpu());
     let x = Tensor::zeros(gpu, &[4, 8], DType::F32).unwrap();
     let y_bad = Tensor::zeros(gpu, &[4, 7], DType::F32).unwrap();

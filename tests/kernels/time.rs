@@ -91,9 +91,8 @@ fn periods_span_the_range() {
 
 #[test]
 fn time_embedding_rejects_bad_arguments() {
-    // Hold this test's turn on the GPU (see common::backends) throughout.
-    let all = backends();
-    let b = &all[0];
+    // Holds the first backend (see common::backends) throughout.
+    let b = common::first_backend();
     let (k, gpu) = (&b.kernels, b.gpu());
     assert!(matches!(
         periods(7, MIN_PERIOD, MAX_PERIOD),
