@@ -723,9 +723,13 @@ fn resident_bytes() -> Option<u64> {
 }
 
 /// A long episode keeps GPU memory flat (no buffer is created after the
-/// first calls) and host memory flat (resident size grows by less than
-/// 8 MiB after warm-up). `D2VLA_SOAK_CALLS` sets the length (default 120 in
-/// the suite; the 1,000-call run is `D2VLA_SOAK_CALLS=1000`).
+/// first calls) and host memory flat: after warm-up the episode's two
+/// halves each add to the resident size, and the smaller of the two must be
+/// under 4 MiB (a leak grows both; another test of this binary allocating
+/// at the same time, as 8 run at once, grows one). Every backend is held
+/// meanwhile, so no other GPU work runs in the process. `D2VLA_SOAK_CALLS`
+/// sets the length (default 120 in the suite; the 1,000-call run
+/// is `D2VLA_SOAK_CALLS=1000`).
 #[test]
 fn long_episode_keeps_memory_flat() {
     let calls: usize = std::env::var("D2VLA_SOAK_CALLS")
@@ -735,12 +739,14 @@ fn long_episode_keeps_memory_flat() {
     let cfg = ModelConfig::tiny();
     let w = weights(&cfg);
     let obs = observations(&cfg, 6);
-    for b in backends() {
+    let all = backends();
+    let half = 12 + calls.saturating_sub(12) / 2;
+    for b in all.iter() {
         // f32 weights: the pipelines every other test here compiled (bf16
         // models are checked in model.rs; memory does not depend on it).
         let engine = Engine::load(b.gpu(), &w, &EngineOptions::default(), F32).unwrap();
         let mut ep = engine.start_episode(&[1, 2, 3]).unwrap();
-        let (mut buffers, mut rss) = (0, 0);
+        let (mut buffers, mut rss, mut rss_half) = (0, 0, 0);
         let mut latency = Vec::with_capacity(calls);
         for i in 0..calls {
             let o = &obs[i % obs.len()];
@@ -755,6 +761,9 @@ fn long_episode_keeps_memory_flat() {
                 buffers = b.gpu().buffers_created();
                 rss = resident_bytes().unwrap_or(0);
             }
+            if i == half {
+                rss_half = resident_bytes().unwrap_or(0);
+            }
             if i % 20 == 0 {
                 eprintln!("{} call {i}: resident {:?}", b.name, resident_bytes());
             }
@@ -766,14 +775,15 @@ fn long_episode_keeps_memory_flat() {
             b.name
         );
         if let Some(end) = resident_bytes() {
-            let grown = end.saturating_sub(rss);
+            let halves = [rss_half.saturating_sub(rss), end.saturating_sub(rss_half)];
+            let grown = halves[0].min(halves[1]);
             assert!(
-                grown < 8 << 20,
-                "{}: host memory grew by {grown} bytes over {calls} calls",
+                grown < 4 << 20,
+                "{}: host memory grew by {halves:?} bytes in the two halves of {calls} calls",
                 b.name
             );
             eprintln!(
-                "{}: {calls} calls, host resident growth after warm-up {grown} bytes",
+                "{}: {calls} calls, host resident growth after warm-up {halves:?} bytes",
                 b.name
             );
         }
