@@ -6,18 +6,26 @@
 //              group scales (W_QUANT, below), one part of the
 //              weight's rows [n0, n0 + n_part), rows padded
 //              to 16 bytes and read as vec4<u32>             (binding 2)
-//   bias [N]   f32 (read when HAS_BIAS)                      (binding 3)
-//   gate       f32, gate[g_offset + m·g_stride + n] (EPILOGUE 4) (binding 4)
+//   bias [N]   f32 (read when has_bias())                    (binding 3)
+//   gate       f32, gate[g_offset + m·g_stride + n] (epilogue 4) (binding 4)
 //   Y  [M, N]  f32, row m at y_off + m·y_stride, read-write  (binding 5)
-//   valid [M]  u32 slot validity (EPILOGUE 6)                (binding 7)
+//   valid [M]  u32 slot validity (epilogue 6)                (binding 7)
 //   slot_table u32 (read when SLOTTED, see slot.wgsl)       (binding 8)
 //   y2         f32, the K/V destination of a split output   (binding 9;
 //              Y itself when not SPLIT)
 // y_off and the KV residual's offsets are SlotRefs (slot.wgsl): fixed, or a
 // ring slot read from slot_table per call. Accumulation is f32 in every version.
 //
-// Epilogues (override EPILOGUE; the codes are the host's, generated as
-// EPI_* constants ahead of this file), with a = X·Wᵀ + bias:
+// Epilogues (the override EPILOGUE: the code, or EPI_UNIFORM to read it
+// from the uniform p.epilogue, | EPI_BIAS with a bias; the codes are the
+// host's, generated as EPI_* constants ahead of this file), with
+// a = X·Wᵀ + bias. The subgroup versions read the uniform: one pipeline
+// serves every epilogue but the two that change what a lane stores, GeGLU
+// and the KV residual (overrides GEGLU and KV_RESIDUAL), and lavapipe,
+// which compiles each pipeline at its first dispatch, builds fewer (the
+// branch is taken once per output, outside the K loop). The others take
+// the code as a constant: their many inlined stores (64 a lane in gemm_rb)
+// made llvmpipe's compile slower with the branch than the pipelines saved.
 //   0  y = a
 //   1  y = gelu_tanh(a)
 //   2  y = silu(a)
@@ -37,7 +45,7 @@
 // n < split_q are stored through Y as above; the others go to y2:
 //   y2[kd_off + m·kv + j]      = a[m][split_q + j]        (j < kv, K)
 //   y2[vd_off + m·kv + j]      = a[m][split_q + kv + j]   (V)
-// (EPILOGUE 0 only; the host checks). Only the address changes, not the value.
+// (epilogue 0 only; the host checks). Only the address changes, not the value.
 //
 // NORM (any version): an RMSNorm of X's rows fused on the way in (the norm
 // whose output only this GEMM reads), with its gain from `aux` (binding 7):
@@ -46,7 +54,7 @@
 // Σ X² is summed in the same loop that feeds the products, from the X values
 // each lane loads anyway. The adaptive norm's shift reaches the output
 // through W, so the host passes `shift·Wᵀ (+ bias)` as the bias, one row per
-// Euler step at b_off. (Not with EPILOGUE 6, which binds `aux` as validity.)
+// Euler step at b_off. (Not with epilogue 6, which binds `aux` as validity.)
 //
 // kv_residual.wgsl (joined after this file in every GEMM module) holds the
 // epilogue 6 store; slot.wgsl (joined last) resolves SlotRef offsets.
@@ -77,7 +85,7 @@ struct Params {
     y_stride: u32,   // words per Y row
     g_stride: u32,
     g_offset: u32,
-    // EPILOGUE 6 (gated KV residual): the split of N, raw gates.
+    // epilogue 6 (gated KV residual): the split of N, raw gates.
     kv: u32,
     gk: f32,
     gv: f32,
@@ -85,7 +93,7 @@ struct Params {
     qs: u32,         // W_QUANT: the vec4<u32> loads of a row's values (its scales follow)
     gl: u32,         // W_QUANT: loads per group of a scale
     y_off: SlotRef,  // first Y word of row 0 (write into a slice of a larger tensor)
-    // EPILOGUE 6: the anchor's K and V in `gate`, the refined K and V in Y.
+    // epilogue 6: the anchor's K and V in `gate`, the refined K and V in Y.
     ak_off: SlotRef,
     av_off: SlotRef,
     kd_off: SlotRef,
@@ -94,14 +102,28 @@ struct Params {
     // NORM: the gain's first word in `aux`, and the norm's eps.
     gain_off: u32,
     eps: f32,
-    _pad3: u32,
+    epilogue: u32,   // the EPI_* code, | EPI_BIAS when a bias is added
 }
 
 override W_BF16: bool = false;
 // Quantized W (W_Q_INT8 / W_Q_INT4; 0: f32 or bf16), see the QUANT section.
 override W_QUANT: u32 = 0u;
-override HAS_BIAS: bool = false;
 override EPILOGUE: u32 = 0u;
+override HAS_BIAS: bool = false;
+// Epilogue 5 (GeGLU: a lane's outputs come in gate/up pairs) and 6 (the
+// gated KV residual), set with either kind of EPILOGUE.
+override GEGLU: bool = false;
+override KV_RESIDUAL: bool = false;
+
+fn epilogue() -> u32 {
+    if (EPILOGUE == EPI_UNIFORM) { return p.epilogue & EPI_CODE; }
+    return EPILOGUE;
+}
+
+fn has_bias() -> bool {
+    if (EPILOGUE == EPI_UNIFORM) { return (p.epilogue & EPI_BIAS) != 0u; }
+    return HAS_BIAS;
+}
 override NORM: bool = false;
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -114,7 +136,7 @@ override NORM: bool = false;
 // of 4 words): one vector load instead of four scalar ones.
 @group(0) @binding(6) var<storage, read> x4: array<vec4<f32>>;
 override X_VEC4: bool = false;
-// Slot validity (EPILOGUE 6), or the norm's gain as f32 bits (NORM).
+// Slot validity (epilogue 6), or the norm's gain as f32 bits (NORM).
 @group(0) @binding(7) var<storage, read> valid: array<u32>;
 @group(0) @binding(8) var<storage, read> slot_table: array<u32>;
 // Binding 9 (y2, the K/V destination) and `store_split` are in
@@ -252,31 +274,36 @@ fn dot_w(wv: vec4<u32>, xa: vec4<f32>, xb: vec4<f32>) -> f32 {
 // Writes one output (or, for GeGLU, one pair) of row m, global W row n (even for GeGLU).
 fn store(m: u32, n: u32, a0: f32, a1: f32) {
     if (m >= p.m) { return; }
-    if (EPILOGUE == EPI_FIRST_ROW && m == 0u) {
+    let op = epilogue();
+    if (op == EPI_FIRST_ROW && m == 0u) {
         y[y0() + n] = gate[p.g_offset + n];
         return;
     }
     var v0 = a0;
     var v1 = a1;
-    if (HAS_BIAS) {
+    if (has_bias()) {
         v0 += bias[p.b_off + n];
-        if (EPILOGUE == EPI_GEGLU) { v1 += bias[p.b_off + n + 1u]; }
+        if (GEGLU) { v1 += bias[p.b_off + n + 1u]; }
     }
     if (SPLIT && n >= p.split_q) {
         store_split(m, n, v0);   // gemm_split.wgsl
         return;
     }
-    switch EPILOGUE {
-        case EPI_GELU_TANH: { y[y0() + m * p.y_stride + n] = gelu_tanh(v0); }
-        case EPI_SILU: { y[y0() + m * p.y_stride + n] = silu(v0); }
-        case EPI_RESIDUAL: { let i = y0() + m * p.y_stride + n; y[i] = y[i] + v0; }
-        case EPI_GATED_RESIDUAL: {
-            let i = y0() + m * p.y_stride + n;
-            y[i] = y[i] + gate[p.g_offset + m * p.g_stride + n] * v0;
-        }
-        case EPI_GEGLU: { y[y0() + m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1; }
-        case EPI_KV_RESIDUAL: { store_kv_residual(m, n, v0); }   // kv_residual.wgsl
-        default: { y[y0() + m * p.y_stride + n] = v0; }
+    if (GEGLU) {
+        y[y0() + m * p.y_stride + n / 2u] = gelu_tanh(v0) * v1;
+        return;
+    }
+    if (KV_RESIDUAL) {
+        store_kv_residual(m, n, v0);   // kv_residual.wgsl
+        return;
+    }
+    let i = y0() + m * p.y_stride + n;
+    switch op {
+        case EPI_GELU_TANH: { y[i] = gelu_tanh(v0); }
+        case EPI_SILU: { y[i] = silu(v0); }
+        case EPI_RESIDUAL: { y[i] = y[i] + v0; }
+        case EPI_GATED_RESIDUAL: { y[i] = y[i] + gate[p.g_offset + m * p.g_stride + n] * v0; }
+        default: { y[i] = v0; }
     }
 }
 
@@ -420,7 +447,7 @@ fn step_rb(a: Acc88, m0: u32, wrow0: u32, s: u32, k: u32, masked: bool) -> Acc88
 }
 
 fn store_row8(m: u32, col0: u32, r: Row8) {
-    if (EPILOGUE == EPI_GEGLU) {
+    if (GEGLU) {
         if (col0 < p.n_part) { store(m, p.n0 + col0, r.lo.x, r.lo.y); }
         if (col0 + 2u < p.n_part) { store(m, p.n0 + col0 + 2u, r.lo.z, r.lo.w); }
         if (col0 + 4u < p.n_part) { store(m, p.n0 + col0 + 4u, r.hi.x, r.hi.y); }
@@ -602,7 +629,7 @@ fn gemm_tiled(
     for (var i = 0u; i < 4u; i++) {
         let m = m_base + li.y * 4u + i;
         let s = row_scale(ss[i]);
-        if (EPILOGUE == EPI_GEGLU) {
+        if (GEGLU) {
             for (var j = 0u; j < 4u; j += 2u) {
                 let n = n_base + li.x * 4u + j;
                 if (n < p.n_part) { store(m, p.n0 + n, acc[i][j] * s, acc[i][j + 1u] * s); }

@@ -35,7 +35,7 @@ fn step_gain(k: u32, masked: bool) -> Gain {
 
 // Two adjacent outputs of row m (a GeGLU pair: gate and up, one output).
 fn store_pair(m: u32, col: u32, a: vec2<f32>) {
-    if (EPILOGUE == EPI_GEGLU) {
+    if (GEGLU) {
         if (col < p.n_part) { store(m, p.n0 + col, a.x, a.y); }
     } else {
         if (col < p.n_part) { store(m, p.n0 + col, a.x, 0.0); }

@@ -236,7 +236,9 @@ const RB_LANES: Tile = Tile { m: 8, n: 8 };
 pub(crate) const TILED: Tile = Tile { m: 64, n: 64 };
 pub(crate) const TILED_K: u32 = 16;
 
-/// The shader's `EPILOGUE` codes (generated into it as `EPI_*` constants).
+/// The shader's epilogue codes (generated into it as `EPI_*` constants): the
+/// override `EPILOGUE`, or `UNIFORM` and the code in the uniform `epilogue`,
+/// `| BIAS` with a bias (the subgroup versions).
 pub(crate) mod epilogue_code {
     pub const NONE: u32 = 0;
     pub const GELU_TANH: u32 = 1;
@@ -246,6 +248,11 @@ pub(crate) mod epilogue_code {
     pub const GEGLU: u32 = 5;
     pub const KV_RESIDUAL: u32 = 6;
     pub const FIRST_ROW: u32 = 7;
+    /// The bits of the code; the bit above them says a bias is added.
+    pub const CODE: u32 = 0xff;
+    pub const BIAS: u32 = 0x100;
+    /// The override's value that says: read the code from the uniform.
+    pub const UNIFORM: u32 = 0xff;
 }
 
 /// What happens to `a = X·Wᵀ + bias` before it is stored.
@@ -339,7 +346,8 @@ uniform! {
         b_off: u32,
         gain_off: u32,
         eps: f32,
-        _pad3: u32,
+        /// The epilogue's code, `| EPI_BIAS` when a bias is added.
+        epilogue: u32,
     }
 }
 
@@ -659,6 +667,9 @@ const GEMM_CONSTS: &[(&str, u32)] = &[
     ("EPI_GEGLU", epilogue_code::GEGLU),
     ("EPI_KV_RESIDUAL", epilogue_code::KV_RESIDUAL),
     ("EPI_FIRST_ROW", epilogue_code::FIRST_ROW),
+    ("EPI_CODE", epilogue_code::CODE),
+    ("EPI_BIAS", epilogue_code::BIAS),
+    ("EPI_UNIFORM", epilogue_code::UNIFORM),
     ("TM", TILED.m),
     ("TN", TILED.n),
     ("TK", TILED_K),

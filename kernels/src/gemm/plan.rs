@@ -136,7 +136,12 @@ pub(super) fn plan<'a>(c: &Call<'a>) -> Result<Option<Plan<'a>>> {
         b_off: u32_of(OP, b_off)?,
         gain_off,
         eps,
-        _pad3: 0,
+        epilogue: c.epilogue.code()
+            | if bias.is_some() {
+                super::epilogue_code::BIAS
+            } else {
+                0
+            },
     };
     let buffers = vec![
         x_buf, x_buf, bias_buf, gate_buf, y_buf, x_buf, valid_buf, slot_buf, y2_buf,
@@ -173,11 +178,27 @@ fn quant_loads_per_group(dtype: DType) -> u32 {
 
 /// The override constants every part shares.
 fn constants(c: &Call<'_>, bias: bool, slots: &SlotTable<'_>) -> Vec<(&'static str, f64)> {
+    use super::epilogue_code as EPI;
+    let uniform = c.k.gemm_variant() == GemmVariant::Subgroup;
     vec![
         ("W_BF16", (c.w.dtype() == DType::BF16) as u32 as f64),
         ("W_QUANT", quant_code(c.w.dtype()) as f64),
-        ("HAS_BIAS", bias as u32 as f64),
-        ("EPILOGUE", c.epilogue.code() as f64),
+        // The subgroup versions read the epilogue from the uniform (one
+        // pipeline for every epilogue but these two; see gemm.wgsl).
+        (
+            "EPILOGUE",
+            if uniform {
+                EPI::UNIFORM
+            } else {
+                c.epilogue.code()
+            } as f64,
+        ),
+        ("HAS_BIAS", (!uniform && bias) as u32 as f64),
+        ("GEGLU", matches!(c.epilogue, Epilogue::GeGlu) as u32 as f64),
+        (
+            "KV_RESIDUAL",
+            matches!(c.epilogue, Epilogue::KvResidual(_)) as u32 as f64,
+        ),
         ("X_VEC4", c.x.row_words().is_multiple_of(4) as u32 as f64),
         ("SPLIT", c.split.is_some() as u32 as f64),
         ("NORM", c.norm.is_some() as u32 as f64),
