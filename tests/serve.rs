@@ -156,6 +156,23 @@ const KEY: &str = "s3cret";
 /// 1 MiB), started on first use and serving until the process ends.
 fn libero_server(name: &str, gpu: &GpuOptions) -> SocketAddr {
     static SERVERS: Mutex<BTreeMap<String, Server>> = Mutex::new(BTreeMap::new());
+    // Stopped when the test binary exits, before the C++ libraries' static
+    // destructors (LLVM's, SentencePiece's) run: a handler registered after
+    // theirs runs before them. (Once, a run aborted at exit with a corrupt
+    // heap; a server still at work then is the guess this rules out.)
+    extern "C" fn stop_servers() {
+        let taken = std::mem::take(&mut *SERVERS.lock().unwrap_or_else(|p| p.into_inner()));
+        taken.into_values().for_each(Server::stop);
+    }
+    extern "C" {
+        fn atexit(f: extern "C" fn()) -> std::os::raw::c_int;
+    }
+    static REGISTER: std::sync::Once = std::sync::Once::new();
+    // SAFETY: atexit is libc's; the handler takes no arguments and does not
+    // unwind (Server::stop sends a signal and joins the server's thread).
+    REGISTER.call_once(|| unsafe {
+        atexit(stop_servers);
+    });
     let mut servers = SERVERS.lock().unwrap_or_else(|p| p.into_inner());
     servers
         .entry(name.to_string())
