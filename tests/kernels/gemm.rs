@@ -838,7 +838,10 @@ fn wide(version: &str, name: &str, test: fn()) {
 /// The tests [`wide`] runs again, each a `#[test]` per version
 /// (`gemm::wide_sg8::…`, `gemm::wide_rb16::…`).
 macro_rules! wide_tests {
-    ($version:ident: $($name:ident),* $(,)?) => {
+    ($($version:ident),+: $names:tt) => {
+        $(wide_tests!(@one $version $names);)+
+    };
+    (@one $version:ident [$($name:ident),* $(,)?]) => {
         mod $version {
             $(
                 #[test]
@@ -851,7 +854,7 @@ macro_rules! wide_tests {
     };
 }
 
-wide_tests!(wide_sg8:
+wide_tests!(wide_sg8, wide_rb16: [
     gemm_matches_reference_on_odd_sizes_and_every_epilogue,
     gemm_into_a_slice_leaves_the_rest_untouched,
     a_first_row_too_short_is_an_error,
@@ -859,16 +862,7 @@ wide_tests!(wide_sg8:
     a_fused_norm_matches_norm_then_gemm,
     a_fused_norm_refuses_the_kv_residual,
     gemm_with_weight_split_across_binding_limit,
-);
-wide_tests!(wide_rb16:
-    gemm_matches_reference_on_odd_sizes_and_every_epilogue,
-    gemm_into_a_slice_leaves_the_rest_untouched,
-    a_first_row_too_short_is_an_error,
-    gemm_split_sends_q_k_v_to_their_places,
-    a_fused_norm_matches_norm_then_gemm,
-    a_fused_norm_refuses_the_kv_residual,
-    gemm_with_weight_split_across_binding_limit,
-);
+]);
 
 /// A quantized weight `[n, k]` of random values with the edges in it: each
 /// row holds the scheme's extremes (−127 and 127, or −8 and 7), row 0's
