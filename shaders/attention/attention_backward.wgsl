@@ -19,14 +19,14 @@
 // 12 dq [nq, nh, dh] (written, pre-RoPE); 13 dk [nq, nkv, dh] (written,
 // pre-RoPE); 14 dv [nq, nkv, dh] (written).
 //
-// One entry, attention_backward, one dispatch of DQ_WG-invocation
-// workgroups: the first ones compute dQ, one invocation per query row, a
-// workgroup's rows all of one KV head's group (so the keys each lane reads
-// are the same); each walks the keys it sees once, its roped query, dO and
-// roped dQ sum in private arrays, and rotates dQ back at the end. The
-// workgroups after them compute dK and dV, one invocation per own token and
-// KV head, walking the queries. No workgroup memory, no barriers, no
-// subgroups, no f16: every adapter. (A tiled version as attention.wgsl's
+// One entry, attention_backward, one dispatch of 8-invocation workgroups:
+// the first ones compute dQ, in blocks of one KV head's group rows (so the
+// keys a workgroup's lanes read are the same), a version's file after this
+// one defining the blocks: attention_backward_lane.wgsl (8 rows a lane, head
+// dims up to 32) or attention_backward_row.wgsl (a row a lane, any head
+// dim). The workgroups after them compute dK and dV, one invocation per own
+// token and KV head, walking the queries. No workgroup memory, no barriers,
+// no subgroups, no f16: every adapter. (A tiled version as attention.wgsl's
 // portable one, with workgroup memory and barriers, ran 10–30× slower on
 // lavapipe.)
 
@@ -77,79 +77,10 @@ fn roped_k(base: u32, own: bool, pos: u32, c: u32) -> array<vec4<f32>, 2> {
     return array<vec4<f32>, 2>(a * cs - b * sn, b * cs + a * sn);
 }
 
-// Invocations per workgroup: a workgroup's dQ rows share one KV head, so
-// every key load of the dQ loop is the same address for all its lanes.
-const DQ_WG: u32 = 8u;
-// The head dim, a pipeline constant in dQ's loops (= p.dh): unrolled, their
-// private arrays are registers.
-override DQ_DH: u32 = 16u;
-
-// dQ of row `local` of KV head kvh's group rows (query local / g, head
-// kvh·g + local % g). The roped query, dO, the key and the roped dQ sum live
-// in private arrays indexed by loops over the pipeline constant DQ_DH: they
-// unroll and the arrays are registers (dynamically indexed, lavapipe spills
-// them at a gather each). Each key's K, V and RoPE rows are loaded once.
-fn dq_row(local: u32, kvh: u32) {
-    let g = group_size();
-    if (local >= p.nq * g) { return; }
-    let qi = local / g;
-    let h = kvh * g + local % g;
-    let ch = DQ_DH / 4u;
-    let hc = DQ_DH / 8u;
-    let qb = q_index(qi, h);
-    let rank = own_rank[qi];
-    if (rank == INVALID) {
-        for (var c = 0u; c < ch; c++) { dq[qb + c] = vec4<f32>(0.0); }
-        return;
-    }
-    let n_view = view_len[0];
-    let qpos = n_view + rank;
-    var qr: array<vec4<f32>, 64>;
-    var d_o: array<vec4<f32>, 64>;
-    var acc: array<vec4<f32>, 64>;
-    var kr: array<vec4<f32>, 64>;
-    for (var c = 0u; c < hc; c++) {
-        let rq = roped_q(qb, qpos, c);
-        qr[c] = rq[0];
-        qr[hc + c] = rq[1];
-    }
-    for (var c = 0u; c < ch; c++) {
-        d_o[c] = dout[qb + c];
-        acc[c] = vec4<f32>(0.0);
-    }
-    let scale = inverseSqrt(f32(p.dh));
-    let lse = fwd_lse[qi * p.nh + h];
-    let delta = row_delta(qi, h);
-    for (var j = 0u; j < n_view + p.nq; j++) {
-        let key = resolve_key(j, kvh, n_view);
-        let own = (key.z & 2u) != 0u;
-        if ((key.z & 1u) == 0u || !sees(qi, j, n_view, own)) { continue; }
-        var s = 0.0;
-        for (var c = 0u; c < hc; c++) {
-            let rk = roped_k(key.x, own, key.y, c);
-            s += dot(qr[c], rk[0]) + dot(qr[hc + c], rk[1]);
-            kr[c] = rk[0];
-            kr[hc + c] = rk[1];
-        }
-        var dp = 0.0;
-        for (var c = 0u; c < ch; c++) { dp += dot(d_o[c], load_v(key.x, own, c)); }
-        let ds = exp(s * scale - lse) * (dp - delta) * scale;
-        for (var c = 0u; c < hc; c++) {
-            acc[c] += ds * kr[c];
-            acc[hc + c] += ds * kr[hc + c];
-        }
-    }
-    for (var c = 0u; c < hc; c++) {
-        let cs = rope_cos(qpos, c);
-        let sn = rope_sin(qpos, c);
-        let lo = acc[c];
-        let hi = acc[hc + c];
-        dq[qb + c] = lo * cs + hi * sn;
-        dq[qb + hc + c] = hi * cs - lo * sn;
-    }
-}
-
-@compute @workgroup_size(DQ_WG)
+// The dQ blocks first — DQ_ROWS of one KV head's group rows each, per KV
+// head — then the dK/dV items, 8 a workgroup. The version's file defines
+// DQ_ROWS and dq_block.
+@compute @workgroup_size(8)
 fn attention_backward(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
@@ -157,12 +88,12 @@ fn attention_backward(
 ) {
     resolve_offsets();
     let wg = wid.y * nwg.x + wid.x;
-    let per_head = (p.nq * group_size() + DQ_WG - 1u) / DQ_WG;
+    let per_head = (p.nq * group_size() + DQ_ROWS - 1u) / DQ_ROWS;
     let dq_groups = per_head * p.nkv;
     if (wg < dq_groups) {
-        dq_row((wg % per_head) * DQ_WG + lid, wg / per_head);
+        dq_block(wg % per_head, wg / per_head, lid);
     } else {
-        dkv_item((wg - dq_groups) * DQ_WG + lid);
+        dkv_item((wg - dq_groups) * 8u + lid);
     }
 }
 

@@ -3,7 +3,7 @@
 // through GL). Appended to attention_common.wgsl (what it computes, the
 // bindings), lane_softmax.wgsl, attention_lane_key.wgsl,
 // attention_lane_core.wgsl and attention_lane_rows.wgsl, and followed by
-// attention_lane_core_out.wgsl (head_store); head dims up to 32.
+// attention_lane_core_out.wgsl (the pass, head_store); head dims up to 32.
 //
 // The layout of attention_sg_lane.wgsl — a workgroup of 8 invocations per
 // (64 query rows, KV head), lane i owning rows 8i…8i+7 in registers, tiles

@@ -1,12 +1,11 @@
 // The rows of the one-softmax-per-lane attention (attention_lane_core.wgsl's
 // layout, head dims up to 32): a lane's 8 query rows, their running softmax,
-// their scores and P·V against one key, and their outputs. Shared by the
-// subgroup entry (attention_sg_lane.wgsl, keys broadcast from the lane that
-// loaded them) and the one without subgroups (attention_lane.wgsl, every lane
-// loads every key).
-
-@group(0) @binding(8) var<storage, read_write> out: array<vec4<f32>>;
-@group(0) @binding(9) var<storage, read_write> lse: array<f32>;
+// their scores and P·V against one key. No bindings of its own: shared by
+// the subgroup entry (attention_sg_lane.wgsl, keys broadcast from the lane
+// that loaded them), the one without subgroups (attention_lane.wgsl, every
+// lane loads every key), both followed by attention_lane_core_out.wgsl (the
+// pass and its outputs), and the input gradient's dQ
+// (attention_backward_lane.wgsl).
 
 // A lane's four rows.
 struct Rows4 { r0: Head, r1: Head, r2: Head, r3: Head }
@@ -58,27 +57,9 @@ fn pv_at(o: Lane8, a: Val8, p: Val8, v: Head) -> Lane8 {
     return Lane8(pv4(o.a, a.a, p.a, v), pv4(o.b, a.b, p.b, v));
 }
 
-fn put_row(r: u32, kvh: u32, ok: bool, m: f32, l: f32, o: Head) {
-    let g = group_size();
-    if (r >= p.nq * g) { return; }
-    let qi = r / g;
-    let h = kvh * g + r % g;
-    let base = (qi * p.nh + h) * chunks();
-    let good = ok && l > 0.0;
-    head_store(base, o, select(0.0, 1.0 / l, good));
-    lse[qi * p.nh + h] = select(NEG_INF, m + log(l), ok);
-}
-
 fn lane_rows(r0: u32, kvh: u32, n_view: u32) -> array<QRow, 4> {
     return array<QRow, 4>(lane_row(r0, kvh, n_view), lane_row(r0 + 1u, kvh, n_view),
                           lane_row(r0 + 2u, kvh, n_view), lane_row(r0 + 3u, kvh, n_view));
-}
-
-fn put_rows(r0: u32, kvh: u32, ok: vec4<bool>, m: vec4<f32>, l: vec4<f32>, o: Rows4) {
-    put_row(r0, kvh, ok.x, m.x, l.x, o.r0);
-    put_row(r0 + 1u, kvh, ok.y, m.y, l.y, o.r1);
-    put_row(r0 + 2u, kvh, ok.z, m.z, l.z, o.r2);
-    put_row(r0 + 3u, kvh, ok.w, m.w, l.w, o.r3);
 }
 
 // A lane's 8 rows: their roped queries and flags.
@@ -100,31 +81,4 @@ fn lane_empty() -> Lane {
     let z4 = Rows4(z, z, z, z);
     let n = Val8(vec4<f32>(NEG_INF), vec4<f32>(NEG_INF));
     return Lane(n, Val8(vec4<f32>(0.0), vec4<f32>(0.0)), Lane8(z4, z4));
-}
-
-// The lane's rows' outputs and lse, rows r0…r0+7.
-fn lane_finish(r0: u32, kvh: u32, rf: RowFlags, st: Lane) {
-    put_rows(r0, kvh, rf.ok_a, st.m.a, st.l.a, st.o.a);
-    put_rows(r0 + 4u, kvh, rf.ok_b, st.m.b, st.l.b, st.o.b);
-}
-
-// The whole pass of lane `lane` of workgroup `wg`: its 8 rows against the
-// view's keys, then the own tokens', 8 a tile through key_tile (the entry's
-// file defines it: by broadcast, or every lane loading every key).
-fn lane_attention(lane: u32, wg: vec3<u32>) {
-    resolve_offsets();
-    let kvh = wg.y;
-    let n_view = view_len[0];
-    let r0 = wg.x * LANE_ROWS + 8u * lane;
-    let rows = lane_start(r0, kvh, n_view);
-    let q = rows.q;
-    let rf = rows.rf;
-    var st = lane_empty();
-    for (var j0 = 0u; j0 < n_view; j0 += 8u) {
-        st = key_tile(false, j0, st, q, rf, lane, kvh, n_view);
-    }
-    for (var j0 = 0u; j0 < p.nq; j0 += 8u) {
-        st = key_tile(true, j0, st, q, rf, lane, kvh, n_view);
-    }
-    lane_finish(r0, kvh, rf, st);
 }

@@ -4,9 +4,8 @@
 // lane.wgsl, lane_softmax.wgsl, attention_lane_key.wgsl,
 // attention_lane_core.wgsl (head dims up to 64; the host sends it those up to
 // 32), attention_lane_bcast.wgsl and attention_lane_rows.wgsl (the rows a
-// lane owns, the outputs), and followed by attention_lane_core_out.wgsl
-// (head_store). attention_sg_lane_wide.wgsl
-// runs larger head dims.
+// lane owns), and followed by attention_lane_core_out.wgsl (the pass, the
+// outputs, head_store). attention_sg_lane_wide.wgsl runs larger head dims.
 //
 // One workgroup of 8 invocations — one subgroup — per (64 query rows, KV
 // head): lane i owns rows 8i…8i+7, their roped queries, their running max,

@@ -27,13 +27,19 @@
 // Bindings: 0 params   1 dy   2 w (this part)   3 dx (read_write)   4 scale
 //           5 dy2   6 dy3   7 pre
 //
-// One invocation per column k and ROWS rows m: the weight row o is read once
-// for ROWS rows of dY (the solve's M is the horizon, tens of rows); lanes of
-// a workgroup take consecutive columns, so their loads of one weight row are
-// contiguous. No subgroups, no f16: every adapter (GL too) runs it.
+// One invocation per 4 columns k0…k0+3 and ROWS rows m (the host splits M
+// evenly into blocks of at most MAX_ROWS): per weight row o it loads the 4
+// weights once and the ROWS values of dY, and does 4·ROWS multiply-adds.
+// Lanes of a workgroup take consecutive columns, so their loads of one
+// weight row are contiguous. The row block comes from the workgroup id, so
+// every dY address is uniform in the workgroup. (CPU adapters load per lane
+// all the same, so loads, not arithmetic, set the speed there: one column
+// a lane did 16 multiply-adds per 17 loads, this does 64 per 20.) No
+// subgroups, no f16: every adapter (GL too) runs it.
 //
 // Versions (the host picks one per weight dtype), a file prepended to this one
-// that binds w and defines weight(o, k):
+// that binds w and defines weight4(o, k0), w[o, k0…k0+3] (k0 a multiple of 4;
+// columns past K read an in-bounds value, never stored):
 //   gemm_backward_f32.wgsl    w array<f32>
 //   gemm_backward_bf16.wgsl   w array<u32>, two bf16 a word, the even k low
 //   gemm_backward_int8.wgsl   w array<u32>, int8 values and f32 group scales
@@ -64,7 +70,8 @@ struct Params {
 }
 
 override WG: u32 = 64u;
-// ROWS (rows of dX per invocation) is generated from the host's constant.
+// Rows of dX per invocation, at most MAX_ROWS (generated from the host's constant).
+override ROWS: u32 = 16u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> dy: array<f32>;
@@ -94,57 +101,71 @@ fn geglu_out(m: u32, col: u32, d: f32) {
     dx[i + 1u] = d * gelu;
 }
 
+// Row r of the block from m0's start in a dense [M, stride] gradient, clamped
+// to the last row (rows past M read it, in bounds, and are not written).
+fn row_at(m0: u32, r: u32, stride: u32) -> u32 { return min(m0 + r, p.m - 1u) * stride; }
+
+// The value for dX[m, col] from its sum d, by out_mode.
+fn put(m: u32, col: u32, d: f32) {
+    if (p.out_mode == 1u) {
+        geglu_out(m, col, d);
+    } else if (p.out_mode == 2u) {
+        let i = m * p.k + col;
+        let plain = dx[i] - p.dt * dy2[i];
+        dx[i] = plain + p.dt * p.wg * (dy3[i] - p.t * d);
+    } else {
+        let i = m * p.k + col;
+        var v = d;
+        if (p.accumulate != 0u) {
+            v += dx[i];
+        }
+        dx[i] = v;
+    }
+}
+
 @compute @workgroup_size(WG)
-fn gemm_input_grad(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let col = gid.x;
-    let m0 = gid.y * ROWS;
-    if (col >= p.k || m0 >= p.m) {
+fn gemm_input_grad(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let c0 = 4u * (wid.x * WG + lid);
+    let m0 = wid.y * ROWS;
+    if (c0 >= p.k || m0 >= p.m) {
         return;
     }
-    var acc: array<f32, ROWS>;
+    // The loops over ROWS (a pipeline constant) unroll: acc and at are registers.
+    var acc: array<vec4<f32>, MAX_ROWS>;
+    var at: array<u32, MAX_ROWS>;
     for (var r = 0u; r < ROWS; r++) {
-        acc[r] = 0.0;
+        acc[r] = vec4<f32>(0.0);
+        at[r] = row_at(m0, r, p.n) + p.n_first;
     }
     for (var o = 0u; o < p.n_rows; o++) {
-        var wv = weight(p.w_first + o, col);
+        var wv = weight4(p.w_first + o, c0);
         if (p.scaled != 0u) {
             wv *= scale[p.scale_off + p.n_first + o];
         }
-        for (var r = 0u; r < ROWS; r++) {
-            // Rows past M read the last row (in bounds) and are not written.
-            let m = min(m0 + r, p.m - 1u);
-            acc[r] += dy[m * p.n + p.n_first + o] * wv;
+        for (var r = 0u; r < ROWS; r++) { acc[r] += dy[at[r] + o] * wv; }
+    }
+    if (p.n2 > 0u) {
+        for (var r = 0u; r < ROWS; r++) { at[r] = row_at(m0, r, p.n2); }
+        for (var o = 0u; o < p.n2; o++) {
+            let wv = weight4(p.w_first + p.n_rows + o, c0);
+            for (var r = 0u; r < ROWS; r++) { acc[r] += dy2[at[r] + o] * wv; }
         }
     }
-    for (var o = 0u; o < p.n2; o++) {
-        let wv = weight(p.w_first + p.n_rows + o, col);
-        for (var r = 0u; r < ROWS; r++) {
-            let m = min(m0 + r, p.m - 1u);
-            acc[r] += dy2[m * p.n2 + o] * wv;
-        }
-    }
-    for (var o = 0u; o < p.n3; o++) {
-        let wv = weight(p.w_first + p.n_rows + p.n2 + o, col);
-        for (var r = 0u; r < ROWS; r++) {
-            let m = min(m0 + r, p.m - 1u);
-            acc[r] += dy3[m * p.n3 + o] * wv;
+    if (p.n3 > 0u) {
+        for (var r = 0u; r < ROWS; r++) { at[r] = row_at(m0, r, p.n3); }
+        for (var o = 0u; o < p.n3; o++) {
+            let wv = weight4(p.w_first + p.n_rows + p.n2 + o, c0);
+            for (var r = 0u; r < ROWS; r++) { acc[r] += dy3[at[r] + o] * wv; }
         }
     }
     for (var r = 0u; r < ROWS; r++) {
         let m = m0 + r;
-        if (m < p.m && p.out_mode == 1u) {
-            geglu_out(m, col, acc[r]);
-        } else if (m < p.m && p.out_mode == 2u) {
-            let i = m * p.k + col;
-            let plain = dx[i] - p.dt * dy2[i];
-            dx[i] = plain + p.dt * p.wg * (dy3[i] - p.t * acc[r]);
-        } else if (m < p.m) {
-            let i = m * p.k + col;
-            var v = acc[r];
-            if (p.accumulate != 0u) {
-                v += dx[i];
-            }
-            dx[i] = v;
+        if (m >= p.m) { break; }
+        for (var c = 0u; c < 4u; c++) {
+            if (c0 + c < p.k) { put(m, c0 + c, acc[r][c]); }
         }
     }
 }

@@ -2,10 +2,11 @@
 // row's values, eight a word from the low nibble, each nibble − 8, then its
 // f32 scales from word p.q_scales, one per p.q_group values): prepended to
 // gemm_backward.wgsl. w[o, k] = q · scale, the value the forward's load of
-// W gives.
+// W gives. k0…k0+3 are half a word, and one group (a multiple of 32 values).
 @group(0) @binding(2) var<storage, read> w: array<u32>;
-fn weight(o: u32, k: u32) -> f32 {
+fn weight4(o: u32, k0: u32) -> vec4<f32> {
     let row = o * p.w_row_words;
-    let q = i32((w[row + k / 8u] >> (4u * (k % 8u))) & 15u) - 8;
-    return f32(q) * bitcast<f32>(w[row + p.q_scales + k / p.q_group]);
+    let word = w[row + k0 / 8u] >> (4u * (k0 % 8u));
+    let q = vec4<i32>(vec4(word, word >> 4u, word >> 8u, word >> 12u) & vec4(15u)) - vec4(8);
+    return vec4<f32>(q) * bitcast<f32>(w[row + p.q_scales + k0 / p.q_group]);
 }

@@ -25,14 +25,18 @@ const RTOL: f64 = 2e-5;
 
 #[test]
 fn gemm_input_grad_matches_reference() {
-    // (M, N, K): one value; odd sizes; the expert's solve (H = 10, W = 32 →
-    // D = 32); columns past one workgroup and rows past a block of 4.
+    // (M, N, K): one value; odd sizes (K not a multiple of an invocation's
+    // 4 columns); the expert's solve (H = 10, W = 32 → D = 32); columns past
+    // one workgroup (32 on a CPU adapter) and M in two and three row blocks
+    // (17 → 9 + 8, 33 → 3 × 11).
     let shapes = [
         (1, 1, 1),
         (3, 5, 7),
         (10, 32, 64),
         (11, 130, 65),
         (5, 9, 129),
+        (17, 6, 70),
+        (33, 3, 31),
     ];
     for b in backends() {
         let (k, gpu) = (&b.kernels, b.gpu());
@@ -402,7 +406,7 @@ fn geglu_and_gate_backward_match_reference() {
 mod attention_backward {
     use super::*;
     use d2vla::kernels::attention::backward::{
-        attention_backward, attention_backward_reference, AttentionGrads,
+        attention_backward_reference, attention_backward_with, AttentionGrads, DqVersion,
     };
     use d2vla::kernels::attention::{self, AttentionArgs, RefInputs, RingLayout};
 
@@ -489,6 +493,15 @@ mod attention_backward {
 
         /// The forward on the GPU, then the backward: (dQ, dK, dV).
         fn gpu(&self, k: &d2vla::kernels::Kernels) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+            self.gpu_with(k, DqVersion::for_head_dim(self.dh)).unwrap()
+        }
+
+        /// [`Scene::gpu`] with dQ by `version`.
+        fn gpu_with(
+            &self,
+            k: &d2vla::kernels::Kernels,
+            version: DqVersion,
+        ) -> d2vla::kernels::error::Result<(Vec<f32>, Vec<f32>, Vec<f32>)> {
             let gpu = k.gpu();
             let nq = self.own_valid.len();
             let (nh, nkv, dh) = (self.nh, self.nkv, self.dh);
@@ -550,13 +563,13 @@ mod attention_backward {
                 dv: &dv_t,
             };
             let mut d = vec![attention::attention(k, &args).unwrap()];
-            d.extend(attention_backward(k, &args, &grads).unwrap());
+            d.extend(attention_backward_with(k, &args, &grads, version)?);
             run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-            (
+            Ok((
                 dq_t.to_vec(gpu).unwrap(),
                 dk_t.to_vec(gpu).unwrap(),
                 dv_t.to_vec(gpu).unwrap(),
-            )
+            ))
         }
     }
 
@@ -624,5 +637,39 @@ mod attention_backward {
                 assert_close(&format!("{what} dV"), &dv, &rv, 1e-4, 1e-4);
             }
         }
+    }
+
+    /// Both dQ versions at every head dim they take: the lane version's 1, 2
+    /// and 4 vec4s a half head (dh 8, 16, 32), the row version's up to
+    /// pi05's 256, with a long view, GQA and an invalid query.
+    #[test]
+    fn attention_backward_every_version_and_head_dim() {
+        let cases = [
+            (DqVersion::Lane, 8),
+            (DqVersion::Lane, 32),
+            (DqVersion::Row, 16),
+            (DqVersion::Row, 64),
+            (DqVersion::Row, 256),
+        ];
+        for b in backends() {
+            for (i, &(version, dh)) in cases.iter().enumerate() {
+                let s = scene_view(120 + i as u64, (4, 2, dh, 9, false), true);
+                let (dq, dk, dv) = s.gpu_with(&b.kernels, version).unwrap();
+                let (rq, rk, rv) = attention_backward_reference(&s.inputs(), &s.dout);
+                let what = format!("{} attention backward {version:?} dh {dh}", b.name);
+                assert_close(&format!("{what} dQ"), &dq, &rq, 1e-4, 1e-4);
+                assert_close(&format!("{what} dK"), &dk, &rk, 1e-4, 1e-4);
+                assert_close(&format!("{what} dV"), &dv, &rv, 1e-4, 1e-4);
+            }
+        }
+    }
+
+    /// The lane version refuses a head dim it does not take.
+    #[test]
+    fn attention_backward_lane_refuses_wide_heads() {
+        let b = common::first_backend();
+        let s = scene(130, 2, 1, 64, 3, false);
+        let err = s.gpu_with(&b.kernels, DqVersion::Lane).unwrap_err().to_string();
+        assert!(err.contains("head dims up to 32, got 64"), "{err}");
     }
 }

@@ -8,10 +8,12 @@
 //! It reads the forward's own inputs ([`AttentionArgs`], with `out` and
 //! `lse` as the forward wrote them).
 //!
-//! Versions: one, portable (no workgroup memory, no subgroups, no f16), one
-//! dispatch of workgroups of `DQ_WG`: one invocation per query row for `dQ`
-//! (a workgroup's rows of one KV head, so their key loads coincide), then
-//! one per own token and KV head for `dK`, `dV`.
+//! One dispatch of 8-invocation workgroups, portable (no workgroup memory,
+//! no subgroups, no f16): `dQ` in blocks of one KV head's group rows (so a
+//! workgroup's key loads coincide), then one invocation per own token and KV
+//! head for `dK`, `dV`. `dQ` has two versions ([`DqVersion`]): `Lane`, 8
+//! rows a lane in the forward's one-softmax-per-lane layout, for head dims
+//! up to [`super::LANE_MAX_HEAD_DIM`], and `Row`, a row a lane, for any.
 
 use super::shaders::ATTENTION_CONSTS;
 use super::AttentionArgs;
@@ -23,8 +25,30 @@ use crate::tensor::{DType, Tensor};
 use crate::wgsl;
 use crate::Kernels;
 
-/// Invocations per workgroup (`DQ_WG` in the shader).
-const DQ_WG: u32 = 8;
+/// Invocations per workgroup (the shader's `@workgroup_size`).
+const WG: usize = 8;
+
+/// How [`attention_backward`] computes `dQ`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DqVersion {
+    /// 8 rows a lane, 64 a workgroup, every key's loads feeding them all
+    /// (`attention_backward_lane.wgsl`); head dims up to
+    /// [`super::LANE_MAX_HEAD_DIM`].
+    Lane,
+    /// One row a lane (`attention_backward_row.wgsl`); any head dim.
+    Row,
+}
+
+impl DqVersion {
+    /// The version [`attention_backward`] runs at head dim `dh`.
+    pub fn for_head_dim(dh: usize) -> DqVersion {
+        if dh <= super::LANE_MAX_HEAD_DIM {
+            DqVersion::Lane
+        } else {
+            DqVersion::Row
+        }
+    }
+}
 
 /// The gradients [`attention_backward`] reads and writes.
 pub struct AttentionGrads<'a> {
@@ -53,13 +77,35 @@ fn check(what: &str, t: &Tensor, shape: &[usize]) -> Result<()> {
 }
 
 /// `dQ`, `dK`, `dV` of the own tokens from `dO`, in one dispatch (`dQ`'s
-/// workgroups, then `dK`'s and `dV`'s).
+/// workgroups, then `dK`'s and `dV`'s), `dQ` by the version for the head
+/// dim ([`DqVersion::for_head_dim`]).
 pub fn attention_backward(
     k: &Kernels,
     a: &AttentionArgs<'_>,
     g: &AttentionGrads<'_>,
 ) -> Result<Vec<Dispatch>> {
+    attention_backward_with(k, a, g, DqVersion::for_head_dim(a.head_dim))
+}
+
+/// [`attention_backward`] with `dQ` by `version` (an error where it does not
+/// take the head dim).
+pub fn attention_backward_with(
+    k: &Kernels,
+    a: &AttentionArgs<'_>,
+    g: &AttentionGrads<'_>,
+    version: DqVersion,
+) -> Result<Vec<Dispatch>> {
     const OP: &str = "attention_backward";
+    if version == DqVersion::Lane && a.head_dim > super::LANE_MAX_HEAD_DIM {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: format!(
+                "the lane version of dQ takes head dims up to {}, got {}",
+                super::LANE_MAX_HEAD_DIM,
+                a.head_dim
+            ),
+        });
+    }
     let (params, slots) = a.validate()?;
     let n = k.gpu().limits().max_storage_buffers_per_shader_stage;
     if n < 13 {
@@ -99,15 +145,13 @@ pub fn attention_backward(
         Uniform, Read, Read, Read, Read, Read, Read, Read, Read, Read, Read, Read, ReadWrite,
         ReadWrite, ReadWrite,
     ];
-    let constants = [slots.constant(), ("DQ_DH", dh as f64)];
-    let pipeline = k.pipeline_with_layout(
-        &ATTENTION_BACKWARD,
-        "attention_backward",
-        &constants,
-        &layout,
-    )?;
-    let tile = |n: usize, per: u32| n.div_ceil(per as usize);
-    let groups = tile(nq * (nh / nkv), DQ_WG) * nkv + tile(nq * nkv, DQ_WG);
+    let (shader, constant, rows) = match version {
+        DqVersion::Lane => (&ATTENTION_BACKWARD_LANE, ("HC", (dh / 8) as f64), 8 * WG),
+        DqVersion::Row => (&ATTENTION_BACKWARD_ROW, ("DQ_DH", dh as f64), WG),
+    };
+    let constants = [slots.constant(), constant];
+    let pipeline = k.pipeline_with_layout(shader, "attention_backward", &constants, &layout)?;
+    let groups = (nq * (nh / nkv)).div_ceil(rows) * nkv + (nq * nkv).div_ceil(WG);
     let groups = u32::try_from(groups)
         .map_err(|_| Error::shape(OP, format!("{groups} workgroups do not fit in u32")))?;
     Ok(vec![dispatch(
@@ -120,11 +164,30 @@ pub fn attention_backward(
     )?])
 }
 
-pub const ATTENTION_BACKWARD: Shader = Shader {
-    name: "attention_backward",
+/// [`DqVersion::Lane`]'s module.
+pub const ATTENTION_BACKWARD_LANE: Shader = Shader {
+    name: "attention_backward_lane",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        common::LANE_SOFTMAX,
+        wgsl!("attention/attention_lane_key.wgsl"),
+        wgsl!("attention/attention_lane_core.wgsl"),
+        wgsl!("attention/attention_lane_rows.wgsl"),
+        wgsl!("attention/attention_backward.wgsl"),
+        wgsl!("attention/attention_backward_lane.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: false,
+    consts: ATTENTION_CONSTS,
+};
+
+/// [`DqVersion::Row`]'s module.
+pub const ATTENTION_BACKWARD_ROW: Shader = Shader {
+    name: "attention_backward_row",
     files: &[
         wgsl!("attention/attention_common.wgsl"),
         wgsl!("attention/attention_backward.wgsl"),
+        wgsl!("attention/attention_backward_row.wgsl"),
         common::SLOT,
     ],
     needs_subgroups: false,
@@ -132,7 +195,7 @@ pub const ATTENTION_BACKWARD: Shader = Shader {
 };
 
 /// The backward modules of this family (for the translation and uniform tests).
-pub const BACKWARD_SHADERS: &[&Shader] = &[&ATTENTION_BACKWARD];
+pub const BACKWARD_SHADERS: &[&Shader] = &[&ATTENTION_BACKWARD_LANE, &ATTENTION_BACKWARD_ROW];
 
 /// The CPU reference in f64 of [`attention_backward`]: `(dQ, dK, dV)`
 /// (pre-RoPE) of [`super::reference`]'s attention for its inputs and `dO`

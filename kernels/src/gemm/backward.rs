@@ -9,8 +9,8 @@
 //! in four modules by weight dtype, f32, bf16, int8 and int4 (SPEC §11:
 //! each weight value dequantized to `q · scale` as the forward's load of W
 //! does). Each invocation computes
-//! one column of `dX` for [`BACKWARD_ROWS`] rows, reading each weight value
-//! once for them. A weight stored in several parts is one dispatch per part,
+//! four columns of `dX` for up to [`BACKWARD_ROWS`] rows (`M` split into
+//! even blocks), reading each weight value once for them. A weight stored in several parts is one dispatch per part,
 //! the later ones accumulating; `accumulate` makes the first one add too
 //! (`dX += dY·W`, the sum of several branches' gradients).
 //!
@@ -51,11 +51,23 @@ uniform! {
     }
 }
 
-/// Rows of `dX` per invocation (`ROWS` in the shader).
-pub const BACKWARD_ROWS: u32 = 4;
+/// The most rows of `dX` an invocation computes (`MAX_ROWS` in the shader;
+/// its `ROWS` is `M` split into even blocks of at most this many).
+pub const BACKWARD_ROWS: u32 = 16;
 
-/// Columns per workgroup.
-const BACKWARD_WG: u32 = 64;
+/// Columns of `dX` an invocation computes (a vec4).
+const BACKWARD_COLS: usize = 4;
+
+/// Invocations per workgroup: 8 on a CPU adapter, one SIMD program, so that
+/// a narrow `dX` (64 columns) still spreads over two workgroups (cores); 64
+/// elsewhere.
+fn backward_wg(k: &Kernels) -> usize {
+    if k.gpu().is_software() {
+        8
+    } else {
+        64
+    }
+}
 
 fn u32_of(op: &'static str, v: usize) -> Result<u32> {
     u32::try_from(v).map_err(|_| Error::shape(op, format!("size {v} does not fit in u32")))
@@ -492,10 +504,16 @@ fn input_grad(
         return Ok(Vec::new());
     }
     let gpu = k.gpu();
-    let pipeline = k.pipeline(shader, "gemm_input_grad", &[("WG", BACKWARD_WG as f64)])?;
+    let wg = backward_wg(k);
+    let rows_per = m.div_ceil(m.div_ceil(BACKWARD_ROWS as usize));
+    let pipeline = k.pipeline(
+        shader,
+        "gemm_input_grad",
+        &[("WG", wg as f64), ("ROWS", rows_per as f64)],
+    )?;
     let grid = [
-        u32_of(OP, kk.div_ceil(BACKWARD_WG as usize))?,
-        u32_of(OP, m.div_ceil(BACKWARD_ROWS as usize))?,
+        u32_of(OP, kk.div_ceil(wg * BACKWARD_COLS))?,
+        u32_of(OP, m.div_ceil(rows_per))?,
         1,
     ];
     let mut out = Vec::new();
@@ -567,7 +585,7 @@ pub fn gemm_input_grad_reference(
         .collect()
 }
 
-const ROWS_CONSTS: &[(&str, u32)] = &[("ROWS", BACKWARD_ROWS)];
+const ROWS_CONSTS: &[(&str, u32)] = &[("MAX_ROWS", BACKWARD_ROWS)];
 
 pub const GEMM_BACKWARD_F32: Shader = Shader {
     name: "gemm_backward_f32",
