@@ -191,10 +191,15 @@ fn replay_of_rtc_episodes_equals_openpi_jax_vjp() {
 
 /// Guided against plain solve time on this adapter (not a CI check: run
 /// with `--ignored --nocapture`): 10 steps over one complete block, at
-/// `tiny` and at openpi's tiny config (`tests/fixtures/openpi-tiny.config.json`).
+/// `tiny` and at openpi's tiny config (`tests/fixtures/openpi-tiny.config.json`),
+/// f32 weights (`RTC_WEIGHTS=bf16`: bf16, as `d2vla bench` holds them).
 #[test]
 #[ignore]
 fn guided_vs_plain_solve_time() {
+    let matmul_dtype = match std::env::var("RTC_WEIGHTS").as_deref() {
+        Ok("bf16") => DType::BF16,
+        _ => DType::F32,
+    };
     use d2vla::engine::model::expert::ExpertSolve;
     let mut configs = vec![("tiny", ModelConfig::tiny())];
     let openpi = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -209,7 +214,7 @@ fn guided_vs_plain_solve_time() {
                 b.gpu(),
                 &w,
                 ModelOptions {
-                    matmul_dtype: DType::F32,
+                    matmul_dtype,
                     fuse_norms: None,
                 },
             )
