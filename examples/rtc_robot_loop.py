@@ -15,9 +15,15 @@ while it thinks, and the jump is smaller. It prints the largest jump between
 consecutive executed actions at a chunk switch (beside it, the largest
 step inside a chunk, and how far the new chunk's action at the switch is
 from the one the old chunk would have played), in robot units (max over the
-action dims). A random tiny model's chunks are rough inside themselves, so
-a switch cannot be smoother than that roughness; RTC removes the
-disagreement between the chunks.
+action dims).
+
+Each call sends its own flow noise (d2vla's `noise` key): one random vector
+for all H actions. A trained policy's chunks are smooth, and a random tiny
+model's are too with such noise, while every call still draws another plan
+— the case RTC is for: without it every switch jumps to the new plan. With
+`--server-noise` the server draws the noise per action, as openpi does;
+then a random model's chunks are as rough inside as between chunks, and a
+switch cannot be smoother than that roughness.
 
 Run it with the virtual environment tests/serve/run_client_test.sh makes
 (`D2VLA_SERVE_VENV`, default /tmp/d2vla-serve-venv):
@@ -121,18 +127,27 @@ def observation(state, image, prompt):
     }
 
 
-def run_loop(port, hz, calls, execute, seed=0, rtc_delay=True):
+def run_loop(port, hz, calls, execute, seed=0, rtc_delay=True, plan_noise=True):
     """The loop against the server on `port`: the switches' jumps, the steps
     inside chunks, the delays, and how often the robot starved."""
     client = websocket_client_policy.WebsocketClientPolicy("127.0.0.1", port)
+    meta = client.get_server_metadata()["d2vla"]
+    shape = (meta["action_horizon"], 32)
     rng = np.random.default_rng(seed)
+    noise_rng = np.random.default_rng(seed + 1)
+
+    def noise():
+        if not plan_noise:
+            return {}
+        return {"noise": np.tile(noise_rng.standard_normal(shape[1]), (shape[0], 1)).astype(np.float32)}
+
     image = rng.integers(0, 256, (224, 224, 3), dtype=np.uint8)
     prompt = "pick up the black bowl"
     ex = Executor(hz)
     ex.start()
     state = np.zeros(8)
     t0 = time.perf_counter()
-    first = client.infer({**observation(state, image, prompt), "reset": True})
+    first = client.infer({**observation(state, image, prompt), "reset": True, **noise()})
     latency = time.perf_counter() - t0
     ex.switch(first["actions"], 0)
     captured, delays, guided = 0, [], []
@@ -142,7 +157,7 @@ def run_loop(port, hz, calls, execute, seed=0, rtc_delay=True):
         with ex.cond:
             last = ex.played[-1][0]
         state = np.concatenate([last, np.zeros(8 - len(last))])[:8]
-        obs = {**observation(state, image, prompt), "executed": now - captured}
+        obs = {**observation(state, image, prompt), "executed": now - captured, **noise()}
         if rtc_delay:
             obs["rtc_delay"] = int(min(expect, len(first["actions"])))
         reply = client.infer(obs)
@@ -189,10 +204,14 @@ def main():
                    help="control rate [default: picked from the servers' latency so d is about H − execute − 1]")
     p.add_argument("--calls", type=int, default=20)
     p.add_argument("--execute", type=int, default=4, help="actions played before the next observation")
+    p.add_argument("--check", action="store_true",
+                   help="with --spawn: exit 1 unless the --rtc server's largest switch jump is the smaller")
+    p.add_argument("--server-noise", action="store_true",
+                   help="let the server draw each call's noise (per action) instead of one vector for all H actions")
     a = p.parse_args()
     if not a.spawn:
         hz = a.hz or 10.0
-        r = run_loop(a.port, hz, a.calls, a.execute)
+        r = run_loop(a.port, hz, a.calls, a.execute, plan_noise=not a.server_noise)
         print(f"{hz:.1f} Hz: largest jump at a chunk switch {r['jump_max']:.4f} (mean {r['jump_mean']:.4f}); "
               f"largest step inside a chunk {r['step_max']:.4f}; delays {r['delays']}; starved {r['starved']}")
         return
@@ -223,7 +242,7 @@ def main():
                 print(f"median latency: plain {lat[0] * 1e3:.0f} ms, rtc {lat[1] * 1e3:.0f} ms: {hz:.1f} Hz", flush=True)
             results = {}
             for name, (_, port) in servers.items():
-                results[name] = r = run_loop(port, hz, a.calls, a.execute)
+                results[name] = r = run_loop(port, hz, a.calls, a.execute, plan_noise=not a.server_noise)
                 print(f"{name:>5} at {hz:.1f} Hz, execute {a.execute}, {a.calls} switches: largest jump at a chunk "
                       f"switch {r['jump_max']:.4f} (mean {r['jump_mean']:.4f}); largest step inside a chunk "
                       f"{r['step_max']:.4f} (mean {r['step_mean']:.4f}); new vs old chunk at the switch {r['disagree_max']:.4f} "
@@ -234,6 +253,8 @@ def main():
                   f"(rtc/plain {ratio:.2f}); mean: plain {results['plain']['jump_mean']:.4f}, "
                   f"rtc {results['rtc']['jump_mean']:.4f}; the new chunk against the old one at the switch (mean): "
                   f"plain {results['plain']['disagree_mean']:.4f}, rtc {results['rtc']['disagree_mean']:.4f}")
+            if a.check and not ratio < 1.0:
+                raise SystemExit(f"the --rtc server's largest switch jump is not the smaller (rtc/plain {ratio:.2f})")
         finally:
             for proc, _ in servers.values():
                 proc.terminate()
