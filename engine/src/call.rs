@@ -122,6 +122,12 @@ impl<'a> Observation<'a> {
         self.executed = executed;
         self
     }
+
+    /// This call's real-time chunking prefix (`None`: the plain solve).
+    pub fn with_rtc(mut self, rtc: Option<RtcPrefix<'a>>) -> Self {
+        self.rtc = rtc;
+        self
+    }
 }
 
 /// One call's output.

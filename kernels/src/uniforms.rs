@@ -157,8 +157,14 @@ mod tests {
             (&select::SELECT, layout::<select::Params>()),
             (&score::SCORE, layout::<score::Params>()),
             (&attention::ATTENTION, attention.clone()),
-            (&attention::backward::ATTENTION_BACKWARD_LANE, attention.clone()),
-            (&attention::backward::ATTENTION_BACKWARD_ROW, attention.clone()),
+            (
+                &attention::backward::ATTENTION_BACKWARD_LANE,
+                attention.clone(),
+            ),
+            (
+                &attention::backward::ATTENTION_BACKWARD_ROW,
+                attention.clone(),
+            ),
             (&attention::ATTENTION_STATS, attention.clone()),
             (&attention::ATTENTION_SG, attention.clone()),
             (&attention::ATTENTION_SG_FREE, attention.clone()),

@@ -23,7 +23,7 @@ use std::sync::mpsc;
 
 use tracing::{info, warn};
 
-use crate::engine::replay::EpisodeRtc;
+use crate::engine::rtc::RtcPrefix;
 use crate::engine::{Engine, EngineOptions, EpisodeFile, RobotCall};
 
 use super::rtc::ServedPrefix;
@@ -50,41 +50,15 @@ impl EpisodeRecord {
         if self.broken.is_some() {
             return;
         }
-        let obs = call.observation().with_executed(executed);
-        match self.file.push(&obs, noise) {
-            Ok(()) => push_rtc(&mut self.file, prefix),
-            Err(e) => {
-                warn!(file = %self.name, error = %e, "not recording the rest of this episode");
-                self.broken = Some(e.to_string());
-            }
-        }
-    }
-}
-
-/// The RTC keys of the call just pushed (SPEC §9): once a call brings a
-/// prefix the file keeps them for every call, `rtc_delay` −1 (and zeros)
-/// on the calls without one.
-fn push_rtc(file: &mut EpisodeFile, prefix: Option<&ServedPrefix>) {
-    let n = file.horizon * file.dim;
-    let before = file.calls - 1;
-    if let (None, Some(_)) = (&file.rtc, prefix) {
-        file.rtc = Some(EpisodeRtc {
-            prev_actions: vec![0.0; before * n],
-            delay: vec![-1; before],
-            prefix_end: vec![0; before],
+        let rtc = prefix.map(|p| RtcPrefix {
+            actions: &p.actions,
+            delay: p.delay,
+            end: p.end,
         });
-    }
-    let Some(rtc) = &mut file.rtc else { return };
-    match prefix {
-        Some(p) => {
-            rtc.prev_actions.extend_from_slice(&p.actions);
-            rtc.delay.push(p.delay as i32);
-            rtc.prefix_end.push(p.end as i32);
-        }
-        None => {
-            rtc.prev_actions.resize(rtc.prev_actions.len() + n, 0.0);
-            rtc.delay.push(-1);
-            rtc.prefix_end.push(0);
+        let obs = call.observation().with_executed(executed).with_rtc(rtc);
+        if let Err(e) = self.file.push(&obs, noise) {
+            warn!(file = %self.name, error = %e, "not recording the rest of this episode");
+            self.broken = Some(e.to_string());
         }
     }
 }

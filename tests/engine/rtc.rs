@@ -6,8 +6,9 @@
 //! above the delay, β 1 and 5, a masked camera; each file's call 0 is a plain
 //! call (`rtc_delay` −1: openpi's `sample_actions`).
 //!
-//! The CPU reference runs them here; the GPU engine does not run guided
-//! calls yet, and its replay says so.
+//! The CPU reference runs them here (the GPU engine's replay of them:
+//! `rtc_gpu.rs`), with the files' own checks and how a file records a
+//! call's prefix.
 
 use std::path::PathBuf;
 
@@ -228,4 +229,54 @@ fn bad_rtc_keys_and_options_are_errors_naming_them() {
         let e = o.resolve(&w.config).unwrap_err().to_string();
         assert!(e.contains("rtc_max_guidance"), "{e}");
     }
+}
+
+/// `EpisodeFile::push` records a call's prefix (`Observation::with_rtc`):
+/// the calls before the first prefix, and those after without one, get
+/// `rtc_delay` −1; the keys survive a write and a read; a bad prefix is an
+/// error naming it, and leaves the file as it was.
+#[test]
+fn push_records_each_calls_prefix() {
+    use d2vla::engine::rtc::RtcPrefix;
+    use d2vla::engine::{EngineOptions, ModelConfig, Observation};
+    let cfg = ModelConfig::tiny();
+    let (h, d) = (cfg.action_horizon, cfg.action_dim);
+    let n = cfg.cameras * 3 * cfg.vision.image_size * cfg.vision.image_size;
+    let images = vec![0.25f32; n];
+    let avail = vec![true; cfg.cameras];
+    let state = vec![0.5f32; d];
+    let noise = vec![0.1f32; h * d];
+    let prev: Vec<f32> = (0..h * d).map(|i| i as f32 / 100.0).collect();
+    let mut file = EpisodeFile::new(EngineOptions::default(), &[3, 1, 4], &cfg);
+    let obs = || Observation::new(&images, &avail, &state);
+    let prefix = |delay, end| RtcPrefix {
+        actions: &prev,
+        delay,
+        end,
+    };
+    file.push(&obs(), &noise).unwrap();
+    assert!(file.rtc.is_none(), "a plain call gave the file RTC keys");
+    file.push(&obs().with_rtc(Some(prefix(2, h - 3))), &noise)
+        .unwrap();
+    file.push(&obs(), &noise).unwrap();
+    let err = file
+        .push(&obs().with_rtc(Some(prefix(h + 1, h))), &noise)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("call 3") && err.contains("delay"), "{err}");
+    assert_eq!(file.calls, 3, "a refused call was counted");
+    let path =
+        std::env::temp_dir().join(format!("d2vla-rtc-push-{}.safetensors", std::process::id()));
+    file.write(&path).unwrap();
+    let back = EpisodeFile::read(&path);
+    let _ = std::fs::remove_file(&path);
+    let back = back.unwrap();
+    assert_eq!(back.rtc, file.rtc);
+    let rtc = back.rtc.as_ref().expect("the RTC keys were not written");
+    assert_eq!(rtc.delay, [-1, 2, -1]);
+    assert_eq!(rtc.prefix_end, [0, h as i32 - 3, 0]);
+    assert!(back.rtc_prefix(0).is_none() && back.rtc_prefix(2).is_none());
+    let p = back.rtc_prefix(1).unwrap();
+    assert_eq!((p.actions, p.delay, p.end), (&prev[..], 2, h - 3));
+    assert_eq!(&rtc.prev_actions[..h * d], &vec![0.0; h * d][..]);
 }

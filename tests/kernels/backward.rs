@@ -669,7 +669,10 @@ mod attention_backward {
     fn attention_backward_lane_refuses_wide_heads() {
         let b = common::first_backend();
         let s = scene(130, 2, 1, 64, 3, false);
-        let err = s.gpu_with(&b.kernels, DqVersion::Lane).unwrap_err().to_string();
+        let err = s
+            .gpu_with(&b.kernels, DqVersion::Lane)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("head dims up to 32, got 64"), "{err}");
     }
 }

@@ -219,10 +219,16 @@ impl EpisodeFile {
     /// decides the images' form: model-space images, or frames — then every
     /// frame of the file has one size (an absent frame is stored as zeros,
     /// what openpi gives a missing camera). A call that brings its own
-    /// prompt makes the prompts per call.
+    /// prompt makes the prompts per call; one that brings an RTC prefix
+    /// (`obs.rtc`) gives the file the RTC keys.
     pub fn push(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<()> {
         let call = self.calls;
         let bad = |m: String| Err(EngineError::Input(format!("call {call}: {m}")));
+        if let Some(prefix) = &obs.rtc {
+            if let Err(e) = prefix.check(self.horizon, self.dim) {
+                return bad(e.to_string());
+            }
+        }
         let want = [
             ("camera_available", obs.camera_available.len(), self.cameras),
             ("state", obs.state.len(), self.dim),
@@ -312,6 +318,7 @@ impl EpisodeFile {
             .extend_from_slice(obs.camera_available);
         self.state.extend_from_slice(obs.state);
         self.noise.extend_from_slice(noise);
+        self.push_rtc(obs.rtc.as_ref());
         self.calls += 1;
         Ok(())
     }

@@ -40,6 +40,33 @@ impl EpisodeFile {
         })
     }
 
+    /// The RTC keys of the call being pushed (`calls` not yet counted): once
+    /// a call brings a prefix the file keeps them for every call, `rtc_delay`
+    /// −1 (and zeros) on the calls without one. The prefix was checked.
+    pub(super) fn push_rtc(&mut self, prefix: Option<&RtcPrefix<'_>>) {
+        let (n, before) = (self.horizon * self.dim, self.calls);
+        if let (None, Some(_)) = (&self.rtc, prefix) {
+            self.rtc = Some(EpisodeRtc {
+                prev_actions: vec![0.0; before * n],
+                delay: vec![-1; before],
+                prefix_end: vec![0; before],
+            });
+        }
+        let Some(rtc) = &mut self.rtc else { return };
+        match prefix {
+            Some(p) => {
+                rtc.prev_actions.extend_from_slice(p.actions);
+                rtc.delay.push(p.delay as i32);
+                rtc.prefix_end.push(p.end as i32);
+            }
+            None => {
+                rtc.prev_actions.resize(rtc.prev_actions.len() + n, 0.0);
+                rtc.delay.push(-1);
+                rtc.prefix_end.push(0);
+            }
+        }
+    }
+
     /// Whether any call carries a prefix.
     pub fn has_rtc(&self) -> bool {
         self.rtc
