@@ -439,7 +439,7 @@ fn parse_reply(bytes: &[u8]) -> (Got, u64, u64) {
 /// The library's answers to a script stepped alone as connection
 /// `connection` of a server with [`SEED`].
 fn expected(a: &Alone, connection: u64, script: &[Vec<u8>]) -> Vec<Got> {
-    offline(&a.engine, &a.robot, SEED, connection, script)
+    offline(&a.engine, &a.robot, (SEED, connection), None, script)
         .expect("offline")
         .into_iter()
         .map(|r| Got {
@@ -749,8 +749,34 @@ fn rtc_guides_each_chunk_toward_the_last_and_replays() {
             let served: Vec<&Got> = got[range].iter().collect();
             replay_matches(&name, a, &path, &served);
         }
+        // `serve --offline --rtc` answers the same calls the same, given
+        // the delays the server measured (offline has no latency).
+        let mut g = Gen(77);
+        let delays = [None, None, Some(3), Some(0), None, None];
+        let script: Vec<Vec<u8>> = calls
+            .iter()
+            .zip(delays)
+            .map(|((x, _), d)| {
+                let mut x = x.clone();
+                x.extend(d.map(|d| ("rtc_delay", Value::Int(d))));
+                pack(&libero(&mut g, "rtc task", x))
+            })
+            .collect();
+        let rtc = d2vla::serve::RtcServe::default();
+        let replies =
+            offline(&a.engine, &a.robot, (SEED, 0), Some(&rtc), &script).expect("offline");
+        for (i, (r, (_, want))) in replies.iter().zip(&calls).enumerate() {
+            let bits: Vec<u32> = r.actions.iter().map(|a| a.to_bits()).collect();
+            assert_eq!(bits, got[i].actions, "{name}: offline --rtc call {i}");
+            let de = r.info.rtc.map(|u| (u.delay as u64, u.end as u64));
+            assert_eq!(
+                de,
+                want.map(|(d, e, _)| (d, e)),
+                "{name}: offline --rtc call {i} d, e"
+            );
+        }
         server.stop();
-        eprintln!("{name}: --rtc: d and e as asked, guided calls differ from the plain solve, both records replay bit for bit");
+        eprintln!("{name}: --rtc: d and e as asked, guided calls differ from the plain solve, both records replay bit for bit, offline gives the same");
     }
 }
 

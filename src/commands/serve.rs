@@ -130,7 +130,8 @@ pub struct Args {
     /// Real-time chunking (SPEC §10): keep each robot's last chunk and guide its next one toward
     /// it, aligned by the observation's `executed` (default E), with the delay from its `rtc_delay`
     /// (else the measured latency × --control-hz, else 0); the reply's `d2vla.rtc` says the d and e.
-    #[arg(long, conflicts_with = "offline")]
+    /// With --offline: the same guidance, d from `rtc_delay`, else 0 (no latency offline).
+    #[arg(long)]
     pub rtc: bool,
     /// With --rtc: the prefix weights' schedule.
     #[arg(long, requires = "rtc", default_value = "exp", value_parser = clap::builder::PossibleValuesParser::new(Schedule::NAMES))]
@@ -184,11 +185,11 @@ pub fn run(args: &Args) -> Res<()> {
             return fail(format!("--idle-timeout {s}: a positive number of seconds"));
         }
     }
+    config.rtc = rtc(args)?;
     if !args.offline.is_empty() {
         return offline(&config, &args.offline, args.offline_connection);
     }
     config.record = args.record.clone();
-    config.rtc = rtc(args)?;
     logs(&args.log_format);
     listen(config, args)
 }
@@ -246,7 +247,13 @@ fn offline(config: &ServeConfig, files: &[PathBuf], connection: u64) -> Res<()> 
         messages.push(std::fs::read(p).map_err(|e| Failure(format!("{}: {e}", p.display())))?);
     }
     let seed = config.seed.unwrap_or(0);
-    let replies = d2vla::serve::offline(&engine, &robot, seed, connection, &messages)?;
+    let replies = d2vla::serve::offline(
+        &engine,
+        &robot,
+        (seed, connection),
+        config.rtc.as_ref(),
+        &messages,
+    )?;
     let json: Vec<serde_json::Value> = replies
         .iter()
         .map(|r| {
@@ -257,6 +264,7 @@ fn offline(config: &ServeConfig, files: &[PathBuf], connection: u64) -> Res<()> 
                 "t": r.info.t,
                 "new_episode": r.info.new_episode,
                 "episode": r.info.episode,
+                "rtc": r.info.rtc.map(|u| serde_json::json!({"d": u.delay, "e": u.end, "delay_from": u.delay_from})),
             })
         })
         .collect();

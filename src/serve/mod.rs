@@ -602,17 +602,21 @@ fn adapter_line(gpu: &Gpu) -> String {
 /// a server with `seed` (its episodes' noise, [`episode_noise`]), each call
 /// through `Robot::prepare`, `Episode::step_with_noise`, `Robot::finish`.
 /// The reference the client tests compare the server with
-/// (`d2vla serve --offline`). Real-time chunking is not stepped here: each
-/// call runs the plain solve, as a server without `--rtc`.
+/// (`d2vla serve --offline`). With `rtc` each call of an episode but its
+/// first is guided toward the episode's last chunk as `serve --rtc` guides
+/// it; there is no latency here, so `d` is the observation's `rtc_delay`,
+/// else 0.
 pub fn offline(
     engine: &Engine,
     robot: &Robot,
-    seed: u64,
-    connection: u64,
+    (seed, connection): (u64, u64),
+    rtc: Option<&RtcServe>,
     messages: &[Vec<u8>],
 ) -> Result<Vec<Reply>, ServeError> {
     let cfg = engine.config();
     let mut episode: Option<(crate::engine::Episode<'_>, String)> = None;
+    // The episode's last chunk, model space (with `rtc`).
+    let mut last: Option<Vec<f32>> = None;
     let mut noise = worker::NoiseSource::new(seed, connection);
     let mut out = Vec::with_capacity(messages.len());
     for (i, bytes) in messages.iter().enumerate() {
@@ -635,14 +639,32 @@ pub fn offline(
         };
         if new {
             noise.next_episode();
+            last = None;
         }
         let (ep, _) = episode.as_mut().expect("started above");
-        let obs = call.observation().with_executed(req.executed);
+        let prefix = match (rtc, &last) {
+            (Some(_), Some(prev)) => Some(rtc::ServedPrefix::new(
+                prev,
+                cfg.action_dim,
+                req.executed.unwrap_or(engine.options().e),
+                req.rtc_delay,
+                None,
+                None,
+            )),
+            _ => None,
+        };
+        let obs = call
+            .observation()
+            .with_executed(req.executed)
+            .with_rtc(prefix.as_ref().map(rtc::ServedPrefix::prefix));
         let x = match req.noise {
             Some(x) => x,
             None => noise.draw(cfg.action_horizon * cfg.action_dim),
         };
         let chunk = ep.step_with_noise(&obs, &x).map_err(|e| at(e.into()))?;
+        if rtc.is_some() {
+            last = Some(chunk.actions.clone());
+        }
         let views = ep.last_views().map_err(|e| at(e.into()))?;
         let done = worker::Done {
             history: worker::history(chunk.kind, &views),
@@ -652,7 +674,11 @@ pub fn offline(
             batch: 1,
             episode: noise.episode(),
             queue_ms: 0.0,
-            rtc: None,
+            rtc: prefix.map(|p| RtcUsed {
+                delay: p.delay,
+                end: p.end,
+                delay_from: p.from.name(),
+            }),
         };
         out.push(connection::finish(robot, done, connection)?);
     }
