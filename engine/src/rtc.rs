@@ -205,14 +205,17 @@ pub fn saved_activation_floats(cfg: &ModelConfig) -> usize {
 
 /// The backward's own scratch, per robot, in f32 values (reused by every
 /// layer): the stream's gradient and a branch's (`2·s·W`), the MLP's
-/// (`s·3·mlp`: `da` and `dpre`), the attention's (`2·s·nh·dh` and the own
-/// keys' and values' `2·s·nkv·dh`), the weighted error `r` and the
-/// gradient `dx` of the Euler state (`s·D` each).
+/// pre-activation gradient (`s·2·mlp`: the down projection's input gradient
+/// and GeGLU's backward are one dispatch), the attention's (`2·s·nh·dh` and
+/// the own keys' and values' `2·s·nkv·dh`), the weighted error `r` and the
+/// gradient `dx` of the Euler state (`s·D` each). A down projection stored
+/// in parts (over the device's largest binding; pi05's is 16 MiB in f32)
+/// cannot fuse the activation and takes `s·mlp` more.
 pub fn backward_scratch_floats(cfg: &ModelConfig) -> usize {
     let e = &cfg.expert;
     let s = cfg.suffix_len();
     2 * s * e.width
-        + 3 * s * e.mlp
+        + 2 * s * e.mlp
         + 2 * s * e.heads * e.head_dim
         + 2 * s * e.kv_heads * e.head_dim
         + 2 * s * cfg.action_dim

@@ -33,11 +33,12 @@ use d2vla_kernels::{run, Readback, Tensor};
 
 use super::expert::{taus, TimeConditioning};
 use super::gemma::{NormedInput, QkvWeights, ViewKeys};
-use super::parts::Linear;
 use super::{KvRing, Model, Pass};
 use crate::error::{EngineError, Result};
-use crate::layout::EXPERT;
 use crate::rtc::{guidance_weight, RtcOptions, RtcPrefix};
+
+mod weights;
+use weights::Weights;
 
 /// What a guided solve shares with the plain one.
 pub struct Shared<'a> {
@@ -64,24 +65,15 @@ struct Grads {
     r: Tensor,
     dy: Tensor,
     dh: Tensor,
-    da: Tensor,
+    /// The down projection's input gradient, where it is in parts (the
+    /// activation's backward then a dispatch of its own).
+    da: Option<Tensor>,
     dpre: Tensor,
     datt: Tensor,
     dq: Tensor,
     dk: Tensor,
     dv: Tensor,
     dx: Tensor,
-}
-
-/// The expert's weights, as the GPU holds them.
-struct Weights {
-    qkv: Vec<QkvWeights>,
-    o_proj: Vec<Tensor>,
-    gate_up: Vec<Tensor>,
-    down: Vec<Tensor>,
-    action_in: Linear,
-    action_out: Linear,
-    state_proj: Option<Linear>,
 }
 
 /// A recorded guided solve against one condition view.
@@ -114,40 +106,6 @@ pub struct GuidedSolve {
     rope: Tensor,
     own_rank: Tensor,
     readback: Readback,
-}
-
-impl Weights {
-    fn load(model: &Model) -> Result<Self> {
-        let depth = model.config.expert.depth;
-        let name = |l: usize, p: &str| format!("{EXPERT}.layers.{l}.{p}");
-        let mut w = Weights {
-            qkv: Vec::new(),
-            o_proj: Vec::new(),
-            gate_up: Vec::new(),
-            down: Vec::new(),
-            action_in: Linear::load(model, "action_in_proj")?,
-            action_out: Linear::load(model, "action_out_proj")?,
-            state_proj: match model.config.state_token {
-                true => Some(Linear::load(model, "state_proj")?),
-                false => None,
-            },
-        };
-        for l in 0..depth {
-            w.qkv.push(match model.w(&name(l, "self_attn.qkv.weight")) {
-                Ok(t) => QkvWeights::Joined(t.clone()),
-                Err(_) => QkvWeights::Apart {
-                    q: model.w(&name(l, "self_attn.q_proj.weight"))?.clone(),
-                    kv: model.w(&name(l, "self_attn.kv.weight"))?.clone(),
-                },
-            });
-            w.o_proj
-                .push(model.w(&name(l, "self_attn.o_proj.weight"))?.clone());
-            w.gate_up.push(model.w(&name(l, "mlp.gate_up"))?.clone());
-            w.down
-                .push(model.w(&name(l, "mlp.down_proj.weight"))?.clone());
-        }
-        Ok(w)
-    }
 }
 
 impl GuidedSolve {
@@ -222,11 +180,15 @@ impl GuidedSolve {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
+        let down_in_parts = Weights::down_in_parts(model);
         let grads = Grads {
             r: f(&[s, d])?,
             dy: f(&[s, we])?,
             dh: f(&[s, we])?,
-            da: f(&[s, e.mlp])?,
+            da: match down_in_parts {
+                true => Some(f(&[s, e.mlp])?),
+                false => None,
+            },
             dpre: f(&[s, 2 * e.mlp])?,
             datt: f(&[s, nh, dh])?,
             dq: f(&[s, nh, dh])?,
@@ -615,10 +577,13 @@ impl GuidedSolve {
         match gemm_input_grad_geglu(k, &g.dh, down_gate, &w.down[l], &acts.pre, &g.dpre)? {
             Some(fused) => pass.extend(fused),
             None => {
+                let da = g.da.as_ref().ok_or_else(|| {
+                    EngineError::Internal("no scratch for a down projection in parts".into())
+                })?;
                 pass.extend(gemm_input_grad_scaled(
-                    k, &g.dh, down_gate, &w.down[l], &g.da, false,
+                    k, &g.dh, down_gate, &w.down[l], da, false,
                 )?);
-                pass.push(ew::geglu_backward(k, &acts.pre, &g.da, &g.dpre)?);
+                pass.push(ew::geglu_backward(k, &acts.pre, da, &g.dpre)?);
             }
         }
         pass.extend(gemm_input_grad(k, &g.dpre, &w.gate_up[l], &g.dy, false)?);
@@ -767,9 +732,10 @@ impl GuidedSolve {
                 .sum::<u64>();
         let g = &self.grads;
         let grads = [
-            &g.r, &g.dy, &g.dh, &g.da, &g.dpre, &g.datt, &g.dq, &g.dk, &g.dv, &g.dx,
+            &g.r, &g.dy, &g.dh, &g.dpre, &g.datt, &g.dq, &g.dk, &g.dv, &g.dx,
         ]
         .iter()
+        .chain(&g.da.as_ref())
         .map(|t| t.bytes())
         .sum();
         (acts, grads)
