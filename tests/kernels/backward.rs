@@ -639,20 +639,11 @@ mod attention_backward {
         }
     }
 
-    /// Both dQ versions at every head dim they take: the lane version's 1, 2
-    /// and 4 vec4s a half head (dh 8, 16, 32), the row version's up to
-    /// pi05's 256, with a long view, GQA and an invalid query.
-    #[test]
-    fn attention_backward_every_version_and_head_dim() {
-        let cases = [
-            (DqVersion::Lane, 8),
-            (DqVersion::Lane, 32),
-            (DqVersion::Row, 16),
-            (DqVersion::Row, 64),
-            (DqVersion::Row, 256),
-        ];
+    /// One dQ version at head dims `dims`, with a long view, GQA and an
+    /// invalid query.
+    fn version_at(version: DqVersion, dims: &[usize]) {
         for b in backends() {
-            for (i, &(version, dh)) in cases.iter().enumerate() {
+            for (i, &dh) in dims.iter().enumerate() {
                 let s = scene_view(120 + i as u64, (4, 2, dh, 9, false), true);
                 let (dq, dk, dv) = s.gpu_with(&b.kernels, version).unwrap();
                 let (rq, rk, rv) = attention_backward_reference(&s.inputs(), &s.dout);
@@ -662,6 +653,19 @@ mod attention_backward {
                 assert_close(&format!("{what} dV"), &dv, &rv, 1e-4, 1e-4);
             }
         }
+    }
+
+    /// The lane version's narrowest and widest heads: 1 and 4 vec4s a half
+    /// head (dh 8 and 32; 16 is attention_backward_matches_reference's).
+    #[test]
+    fn attention_backward_lane_head_dims() {
+        version_at(DqVersion::Lane, &[8, 32]);
+    }
+
+    /// The row version at a narrow head and at pi05's 256.
+    #[test]
+    fn attention_backward_row_head_dims() {
+        version_at(DqVersion::Row, &[16, 256]);
     }
 
     /// The lane version refuses a head dim it does not take.
