@@ -28,6 +28,7 @@ pub const ENV: &str = "D2VLA_KERNELS";
 /// Every family `D2VLA_KERNELS` knows, with the versions it takes.
 pub const FAMILIES: &[(&str, &str)] = &[
     ("gemm", "sg, sg8, sg4, rb, rb16, rb8, tiled"),
+    ("gemm_backward", "sg, portable"),
     ("norm_fusion", "gemm, apart"),
     (
         "attention",
@@ -56,6 +57,11 @@ pub const SINGLE: &[(&str, &str, &str)] = &[
         "elementwise",
         "rows",
         "one version; a vec4 module where sizes and offsets allow, per call",
+    ),
+    (
+        "attention_backward",
+        "lane / row",
+        "dQ 8 rows a lane up to head dim 32, a row a lane above, per call",
     ),
     ("embed", "gather", "one version"),
     ("time", "sinusoid", "one version"),
@@ -154,6 +160,9 @@ pub struct KernelChoice {
     /// weight: 16 (`gemm_rb16`) or 8 (`gemm_rb`); `None`: 16 for f32
     /// weight parts of 512 rows or more, else 8.
     pub gemm_block: Option<u32>,
+    /// The GEMM input gradient (real-time chunking's backward) by subgroup
+    /// broadcast (`sg`, 8-lane subgroups) instead of the portable version.
+    pub gemm_backward_sg: bool,
     pub attention: attention::AttentionVariant,
     /// The attention stores its scores for the statistics pass where its
     /// version and size can ([`attention::score_layout`]) instead of the
@@ -188,7 +197,7 @@ pub struct FamilyChoice {
 
 impl std::fmt::Display for FamilyChoice {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{:<16} {:<10} {}", self.family, self.version, self.why)
+        write!(f, "{:<18} {:<10} {}", self.family, self.version, self.why)
     }
 }
 
@@ -213,6 +222,7 @@ impl KernelChoice {
             gemm,
             gemm_cols,
             gemm_block,
+            gemm_backward_sg: gemm::backward::subgroup_version(gpu, o("gemm_backward"))?,
             attention: attention::AttentionVariant::choose(gpu, o("attention"))?,
             stored_scores: attention::stored_scores(o("attention_stats"))?,
             row_lanes: norm::row_lanes(gpu, o("row_lanes"))?,
@@ -250,6 +260,9 @@ impl KernelChoice {
                         gemm::GemmVariant::Tiled => {}
                     }
                     self.check_gemm()?;
+                }
+                "gemm_backward" => {
+                    self.gemm_backward_sg = gemm::backward::subgroup_version(gpu, v)?
                 }
                 "norm_fusion" => self.fuse_norms = gemm::fuse_norms(v, self.gemm)?,
                 "attention" => self.attention = attention::AttentionVariant::choose(gpu, v)?,
@@ -346,6 +359,15 @@ impl KernelChoice {
                 };
                 (version, format!("{adapter}{blocks}"))
             }
+            "gemm_backward" => (
+                if self.gemm_backward_sg {
+                    "sg"
+                } else {
+                    "portable"
+                }
+                .into(),
+                "sg with 8-lane subgroups (dY by broadcast), else portable".into(),
+            ),
             "norm_fusion" => (
                 if self.fuse_norms { "gemm" } else { "apart" }.into(),
                 "fused into the GEMM except under the register-blocked one".into(),

@@ -100,27 +100,14 @@ mod tests {
     fn modules() -> Vec<(&'static Shader, Layout)> {
         use crate::*;
         let attention = layout::<attention::Params>();
-        vec![
+        let backward = gemm::backward::BACKWARD_SHADERS
+            .iter()
+            .map(|&m| (m, layout::<gemm::backward::Params>()));
+        let mut all = vec![
             (&gemm::GEMM, layout::<gemm::Params>()),
             (&gemm::GEMM_SG, layout::<gemm::Params>()),
             (&gemm::GEMM_SPLIT, layout::<gemm::Params>()),
             (&gemm::GEMM_SG_SPLIT, layout::<gemm::Params>()),
-            (
-                &gemm::backward::GEMM_BACKWARD_F32,
-                layout::<gemm::backward::Params>(),
-            ),
-            (
-                &gemm::backward::GEMM_BACKWARD_BF16,
-                layout::<gemm::backward::Params>(),
-            ),
-            (
-                &gemm::backward::GEMM_BACKWARD_INT8,
-                layout::<gemm::backward::Params>(),
-            ),
-            (
-                &gemm::backward::GEMM_BACKWARD_INT4,
-                layout::<gemm::backward::Params>(),
-            ),
             (&norm::NORM, layout::<norm::Params>()),
             (&norm::NORM_V4, layout::<norm::Params>()),
             (
@@ -184,7 +171,9 @@ mod tests {
             (&mha::MHA_LANE, layout::<mha::Params>()),
             (&mha::MHA_LANE_FREE, layout::<mha::Params>()),
             (&mha::MHA_LANE_WIDE, layout::<mha::Params>()),
-        ]
+        ];
+        all.extend(backward);
+        all
     }
 
     /// Nested structs a uniform may hold, by name.

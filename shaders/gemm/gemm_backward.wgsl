@@ -1,7 +1,7 @@
 // The input gradient of the GEMM y = x · Wᵀ with the weights fixed (real-time
 // chunking's vector–Jacobian product, SPEC §10): dX = dY · W.
 //
-//   dy [M, N] f32 (dense)   w [N, K] f32 or bf16 (rows of w_row_words words)
+//   dy [M, N] f32 (dense)   w [N, K] f32, bf16, int8 or int4 (rows of w_row_words words)
 //   dx [M, K] f32 (dense, written):
 //   dx[m, k] = (accumulate ? dx[m, k] : 0) + Σ_{o < n_rows} dy[m, n_first + o] · c[n_first + o] · w[w_first + o, k]
 //   with c = scale[scale_off + column] where `scaled` (a gated residual's gate:
@@ -28,22 +28,27 @@
 //           5 dy2   6 dy3   7 pre
 //
 // One invocation per 4 columns k0…k0+3 and ROWS rows m (the host splits M
-// evenly into blocks of at most MAX_ROWS): per weight row o it loads the 4
+// evenly into blocks of at most MAX_ROWS): per weight row o it takes the 4
 // weights once and the ROWS values of dY, and does 4·ROWS multiply-adds.
 // Lanes of a workgroup take consecutive columns, so their loads of one
 // weight row are contiguous. The row block comes from the workgroup id, so
-// every dY address is uniform in the workgroup. (CPU adapters load per lane
-// all the same, so loads, not arithmetic, set the speed there: one column
-// a lane did 16 multiply-adds per 17 loads, this does 64 per 20.) No
-// subgroups, no f16: every adapter (GL too) runs it.
+// every dY address is uniform in the workgroup. CPU adapters load per lane
+// all the same, so loads, not arithmetic, set the speed there: one column a
+// lane did 16 multiply-adds per 17 loads, this does 64 per 20.
 //
-// Versions (the host picks one per weight dtype), a file prepended to this one
-// that binds w and defines weight4(o, k0), w[o, k0…k0+3] (k0 a multiple of 4;
-// columns past K read an in-bounds value, never stored):
+// This file is the part every version shares (the parameters, bindings and
+// the store); a dtype file before it binds w and defines weight4(o, k0),
+// w[o, k0…k0+3] (k0 a multiple of 4; columns past K read an in-bounds value,
+// never stored):
 //   gemm_backward_f32.wgsl    w array<f32>
 //   gemm_backward_bf16.wgsl   w array<u32>, two bf16 a word, the even k low
 //   gemm_backward_int8.wgsl   w array<u32>, int8 values and f32 group scales
 //   gemm_backward_int4.wgsl   w array<u32>, int4 values and f32 group scales
+// and an entry file after it:
+//   gemm_backward_main.wgsl   portable: every lane loads every dY value
+//                             (no subgroups, no f16: every adapter, GL too)
+//   gemm_backward_sg.wgsl     8-lane subgroups (lavapipe): lane i loads dY of
+//                             weight row o0 + i, the others get it by broadcast
 
 struct Params {
     m: u32,
@@ -120,52 +125,5 @@ fn put(m: u32, col: u32, d: f32) {
             v += dx[i];
         }
         dx[i] = v;
-    }
-}
-
-@compute @workgroup_size(WG)
-fn gemm_input_grad(
-    @builtin(workgroup_id) wid: vec3<u32>,
-    @builtin(local_invocation_index) lid: u32,
-) {
-    let c0 = 4u * (wid.x * WG + lid);
-    let m0 = wid.y * ROWS;
-    if (c0 >= p.k || m0 >= p.m) {
-        return;
-    }
-    // The loops over ROWS (a pipeline constant) unroll: acc and at are registers.
-    var acc: array<vec4<f32>, MAX_ROWS>;
-    var at: array<u32, MAX_ROWS>;
-    for (var r = 0u; r < ROWS; r++) {
-        acc[r] = vec4<f32>(0.0);
-        at[r] = row_at(m0, r, p.n) + p.n_first;
-    }
-    for (var o = 0u; o < p.n_rows; o++) {
-        var wv = weight4(p.w_first + o, c0);
-        if (p.scaled != 0u) {
-            wv *= scale[p.scale_off + p.n_first + o];
-        }
-        for (var r = 0u; r < ROWS; r++) { acc[r] += dy[at[r] + o] * wv; }
-    }
-    if (p.n2 > 0u) {
-        for (var r = 0u; r < ROWS; r++) { at[r] = row_at(m0, r, p.n2); }
-        for (var o = 0u; o < p.n2; o++) {
-            let wv = weight4(p.w_first + p.n_rows + o, c0);
-            for (var r = 0u; r < ROWS; r++) { acc[r] += dy2[at[r] + o] * wv; }
-        }
-    }
-    if (p.n3 > 0u) {
-        for (var r = 0u; r < ROWS; r++) { at[r] = row_at(m0, r, p.n3); }
-        for (var o = 0u; o < p.n3; o++) {
-            let wv = weight4(p.w_first + p.n_rows + p.n2 + o, c0);
-            for (var r = 0u; r < ROWS; r++) { acc[r] += dy3[at[r] + o] * wv; }
-        }
-    }
-    for (var r = 0u; r < ROWS; r++) {
-        let m = m0 + r;
-        if (m >= p.m) { break; }
-        for (var c = 0u; c < 4u; c++) {
-            if (c0 + c < p.k) { put(m, c0 + c, acc[r][c]); }
-        }
     }
 }

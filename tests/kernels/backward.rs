@@ -23,8 +23,29 @@ use d2vla::kernels::{run, DType, Tensor};
 const ATOL: f64 = 2e-5;
 const RTOL: f64 = 2e-5;
 
+/// The GEMM input gradient's versions to check on a backend: the one it
+/// runs, and the portable one where that is the subgroup version.
+fn backward_versions(b: &common::Backend) -> Vec<(String, d2vla::kernels::Kernels)> {
+    let own = b.kernels.on_gpu(b.gpu()).unwrap();
+    let mut all = vec![(b.name.clone(), own)];
+    if b.kernels.choice().gemm_backward_sg {
+        let k = b.kernels.on_gpu(b.gpu()).unwrap();
+        let k = k.with_choice("gemm_backward=portable").unwrap();
+        all.push((format!("{} [gemm_backward=portable]", b.name), k));
+    }
+    all
+}
+
 #[test]
 fn gemm_input_grad_matches_reference() {
+    for b in backends() {
+        for (name, k) in backward_versions(&b) {
+            input_grad_cases(&name, &k, b.gpu());
+        }
+    }
+}
+
+fn input_grad_cases(name: &str, k: &d2vla::kernels::Kernels, gpu: &d2vla::kernels::Gpu) {
     // (M, N, K): one value; odd sizes (K not a multiple of an invocation's
     // 4 columns); the expert's solve (H = 10, W = 32 → D = 32); columns past
     // one workgroup (32 on a CPU adapter) and M in two and three row blocks
@@ -38,187 +59,184 @@ fn gemm_input_grad_matches_reference() {
         (17, 6, 70),
         (33, 3, 31),
     ];
-    for b in backends() {
-        let (k, gpu) = (&b.kernels, b.gpu());
-        for (i, &(m, n, kk)) in shapes.iter().enumerate() {
-            let mut rng = Rng::new(40 + i as u64);
-            let dy = rng.vec(m * n, 1.0);
-            let w = rng.vec(n * kk, 0.5);
-            let prior = rng.vec(m * kk, 1.0);
-            for dtype in [DType::F32, DType::BF16] {
-                for accumulate in [false, true] {
-                    let wt = Tensor::weight(gpu, [n, kk], dtype, &w).unwrap();
-                    let dyt = Tensor::from_f32(gpu, &[m, n], &dy).unwrap();
-                    let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
-                    let d = gemm_input_grad(k, &dyt, &wt, &dxt, accumulate).unwrap();
-                    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-                    let wr: Vec<f32> = match dtype {
-                        DType::BF16 => w.iter().map(|&v| round_bf16(v)).collect(),
-                        _ => w.clone(),
-                    };
-                    let want =
-                        gemm_input_grad_reference(&dy, &wr, m, n, kk, accumulate.then_some(&prior));
-                    assert_close(
-                        &format!(
-                            "{} dX [{m}, {n}]·[{n}, {kk}] {dtype} accumulate {accumulate}",
-                            b.name
-                        ),
-                        &dxt.to_vec(gpu).unwrap(),
-                        &want,
-                        ATOL,
-                        RTOL,
-                    );
-                }
+    for (i, &(m, n, kk)) in shapes.iter().enumerate() {
+        let mut rng = Rng::new(40 + i as u64);
+        let dy = rng.vec(m * n, 1.0);
+        let w = rng.vec(n * kk, 0.5);
+        let prior = rng.vec(m * kk, 1.0);
+        for dtype in [DType::F32, DType::BF16] {
+            for accumulate in [false, true] {
+                let wt = Tensor::weight(gpu, [n, kk], dtype, &w).unwrap();
+                let dyt = Tensor::from_f32(gpu, &[m, n], &dy).unwrap();
+                let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
+                let d = gemm_input_grad(k, &dyt, &wt, &dxt, accumulate).unwrap();
+                run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                let wr: Vec<f32> = match dtype {
+                    DType::BF16 => w.iter().map(|&v| round_bf16(v)).collect(),
+                    _ => w.clone(),
+                };
+                let want =
+                    gemm_input_grad_reference(&dy, &wr, m, n, kk, accumulate.then_some(&prior));
+                assert_close(
+                    &format!(
+                        "{} dX [{m}, {n}]·[{n}, {kk}] {dtype} accumulate {accumulate}",
+                        name
+                    ),
+                    &dxt.to_vec(gpu).unwrap(),
+                    &want,
+                    ATOL,
+                    RTOL,
+                );
             }
         }
-        // A row range of a joined weight (rows 2..5 of 7), accumulating, and
-        // dY of rank 3 (an attention's [nq, heads, dh] gradient).
-        let mut rng = Rng::new(49);
-        let (m, kk) = (6, 9);
-        let w = rng.vec(7 * kk, 0.5);
-        let dy = rng.vec(m * 3, 1.0);
-        let prior = rng.vec(m * kk, 1.0);
-        let wt = Tensor::weight(gpu, [7, kk], DType::F32, &w).unwrap();
-        let dyt = Tensor::from_f32(gpu, &[m, 1, 3], &dy).unwrap();
-        let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
-        let d = gemm_input_grad_rows(k, &dyt, &wt, 2..5, &dxt, true).unwrap();
-        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-        let want = gemm_input_grad_reference(&dy, &w[2 * kk..5 * kk], m, 3, kk, Some(&prior));
-        assert_close(
-            &format!("{} dX through rows 2..5", b.name),
-            &dxt.to_vec(gpu).unwrap(),
-            &want,
-            ATOL,
-            RTOL,
-        );
-        // The gate folded in: dX = (dY ⊙ c)·W with c from offset 2 of a row.
-        let c = rng.vec(2 + 7, 1.0);
-        let ct = Tensor::from_f32(gpu, &[9], &c).unwrap();
-        let dy = rng.vec(m * 7, 1.0);
-        let dyt = Tensor::from_f32(gpu, &[m, 7], &dy).unwrap();
-        let d = gemm_input_grad_scaled(k, &dyt, (&ct, 2), &wt, &dxt, false).unwrap();
-        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-        let gated: Vec<f32> = dy
-            .iter()
-            .enumerate()
-            .map(|(i, v)| v * c[2 + i % 7])
-            .collect();
-        let want = gemm_input_grad_reference(&gated, &w, m, 7, kk, None);
-        assert_close(
-            &format!("{} dX with a gate", b.name),
-            &dxt.to_vec(gpu).unwrap(),
-            &want,
-            ATOL,
-            RTOL,
-        );
-        // Three members of a joined weight (rows 1..3, 3..4, 4..7) in one
-        // dispatch, accumulating onto dX: Σᵢ dYᵢ·W[rowsᵢ] + dX.
-        let ranges = [1..3, 3..4, 4..7];
-        let dys: Vec<Vec<f32>> = ranges.iter().map(|r| rng.vec(m * r.len(), 1.0)).collect();
-        let dyts: Vec<Tensor> = ranges
-            .iter()
-            .zip(&dys)
-            .map(|(r, v)| Tensor::from_f32(gpu, &[m, r.len()], v).unwrap())
-            .collect();
-        let members: Vec<(&Tensor, std::ops::Range<usize>)> =
-            dyts.iter().zip(ranges.iter().cloned()).collect();
-        let prior = rng.vec(m * kk, 1.0);
-        let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
-        let d = gemm_input_grad_members(k, &members, &wt, &dxt, true).unwrap();
-        assert_eq!(d.len(), 1, "one dispatch for the members of one part");
-        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-        let mut want: Vec<f64> = prior.iter().map(|&v| v as f64).collect();
-        for (r, dy) in ranges.iter().zip(&dys) {
-            let w_r = &w[r.start * kk..r.end * kk];
-            let part = gemm_input_grad_reference(dy, w_r, m, r.len(), kk, None);
-            want.iter_mut().zip(part).for_each(|(a, b)| *a += b);
-        }
-        assert_close(
-            &format!("{} dX of three members", b.name),
-            &dxt.to_vec(gpu).unwrap(),
-            &want,
-            ATOL,
-            RTOL,
-        );
-        let e = gemm_input_grad_members(k, &[(&dyts[0], 1..3), (&dyts[2], 4..7)], &wt, &dxt, false)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("consecutive"), "{e}");
-        // The down projection with its gate and GeGLU's backward in one
-        // dispatch: dpre from da = (dY ⊙ c)·W and pre [M, 2K] (gelu saturating
-        // at pre 12), as geglu_backward after gemm_input_grad_scaled.
-        let mut pre = rng.vec(m * 2 * kk, 4.0);
-        pre[0] = 12.0;
-        let pt = Tensor::from_f32(gpu, &[m, 2 * kk], &pre).unwrap();
-        let dpre = Tensor::from_f32(gpu, &[m, 2 * kk], &vec![f32::NAN; m * 2 * kk]).unwrap();
-        let d = gemm_input_grad_geglu(k, &dyt, (&ct, 2), &wt, &pt, &dpre)
-            .unwrap()
-            .expect("a weight in one part");
-        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-        let da: Vec<f32> = gemm_input_grad_reference(&gated, &w, m, 7, kk, None)
-            .iter()
-            .map(|&v| v as f32)
-            .collect();
-        assert_close(
-            &format!("{} dpre through the gated down projection", b.name),
-            &dpre.to_vec(gpu).unwrap(),
-            &ew::geglu_backward_reference(&pre, &da),
-            ATOL,
-            RTOL,
-        );
-        let e = gemm_input_grad_geglu(k, &dyt, (&ct, 2), &wt, &pt, &pt)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("dpre must be"), "{e}");
-        // The guided solve's Euler step after the gradient through W, in one
-        // dispatch: x ← (x − dt·v) + dt·wg·(r − t·dY·W).
-        let (t, dt, wg) = (0.7f32, 0.1f32, 3.5f32);
-        let (xs, vs, rs) = (
-            rng.vec(m * kk, 1.0),
-            rng.vec(m * kk, 1.0),
-            rng.vec(m * kk, 1.0),
-        );
-        let xt = Tensor::from_f32(gpu, &[m, kk], &xs).unwrap();
-        let vt = Tensor::from_f32(gpu, &[m, kk], &vs).unwrap();
-        let rt = Tensor::from_f32(gpu, &[m, kk], &rs).unwrap();
-        let d = gemm_input_grad_rtc_update(k, &dyt, &wt, (&vt, &rt), (t, dt, wg), &xt)
-            .unwrap()
-            .expect("a weight in one part");
-        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-        let grad = gemm_input_grad_reference(&dy, &w, m, 7, kk, None);
-        let (t, dt, wg) = (t as f64, dt as f64, wg as f64);
-        let want: Vec<f64> = (0..m * kk)
-            .map(|i| {
-                let (x, v, r) = (xs[i] as f64, vs[i] as f64, rs[i] as f64);
-                x - dt * v + dt * wg * (r - t * grad[i])
-            })
-            .collect();
-        assert_close(
-            &format!("{} the Euler step through W", b.name),
-            &xt.to_vec(gpu).unwrap(),
-            &want,
-            ATOL,
-            RTOL,
-        );
-        let e = gemm_input_grad_rtc_update(k, &dyt, &wt, (&xt, &rt), (t as f32, 0.1, 1.0), &xt)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("other than v"), "{e}");
-        // Bad shapes are errors naming them.
-        let dy = Tensor::from_f32(gpu, &[2, 3], &[0.0; 6]).unwrap();
-        let w = Tensor::weight(gpu, [4, 5], DType::F32, &[0.0; 20]).unwrap();
-        let dx = Tensor::from_f32(gpu, &[2, 5], &[0.0; 10]).unwrap();
-        let e = gemm_input_grad(k, &dy, &w, &dx, false)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("[4, 5]") && e.contains("gemm_input_grad"), "{e}");
-        let sq = Tensor::from_f32(gpu, &[2, 4], &[0.0; 8]).unwrap();
-        let w4 = Tensor::weight(gpu, [4, 4], DType::F32, &[0.0; 16]).unwrap();
-        let e = gemm_input_grad(k, &sq, &w4, &sq, false)
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("different"), "{e}");
     }
+    // A row range of a joined weight (rows 2..5 of 7), accumulating, and
+    // dY of rank 3 (an attention's [nq, heads, dh] gradient).
+    let mut rng = Rng::new(49);
+    let (m, kk) = (6, 9);
+    let w = rng.vec(7 * kk, 0.5);
+    let dy = rng.vec(m * 3, 1.0);
+    let prior = rng.vec(m * kk, 1.0);
+    let wt = Tensor::weight(gpu, [7, kk], DType::F32, &w).unwrap();
+    let dyt = Tensor::from_f32(gpu, &[m, 1, 3], &dy).unwrap();
+    let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
+    let d = gemm_input_grad_rows(k, &dyt, &wt, 2..5, &dxt, true).unwrap();
+    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+    let want = gemm_input_grad_reference(&dy, &w[2 * kk..5 * kk], m, 3, kk, Some(&prior));
+    assert_close(
+        &format!("{} dX through rows 2..5", name),
+        &dxt.to_vec(gpu).unwrap(),
+        &want,
+        ATOL,
+        RTOL,
+    );
+    // The gate folded in: dX = (dY ⊙ c)·W with c from offset 2 of a row.
+    let c = rng.vec(2 + 7, 1.0);
+    let ct = Tensor::from_f32(gpu, &[9], &c).unwrap();
+    let dy = rng.vec(m * 7, 1.0);
+    let dyt = Tensor::from_f32(gpu, &[m, 7], &dy).unwrap();
+    let d = gemm_input_grad_scaled(k, &dyt, (&ct, 2), &wt, &dxt, false).unwrap();
+    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+    let gated: Vec<f32> = dy
+        .iter()
+        .enumerate()
+        .map(|(i, v)| v * c[2 + i % 7])
+        .collect();
+    let want = gemm_input_grad_reference(&gated, &w, m, 7, kk, None);
+    assert_close(
+        &format!("{} dX with a gate", name),
+        &dxt.to_vec(gpu).unwrap(),
+        &want,
+        ATOL,
+        RTOL,
+    );
+    // Three members of a joined weight (rows 1..3, 3..4, 4..7) in one
+    // dispatch, accumulating onto dX: Σᵢ dYᵢ·W[rowsᵢ] + dX.
+    let ranges = [1..3, 3..4, 4..7];
+    let dys: Vec<Vec<f32>> = ranges.iter().map(|r| rng.vec(m * r.len(), 1.0)).collect();
+    let dyts: Vec<Tensor> = ranges
+        .iter()
+        .zip(&dys)
+        .map(|(r, v)| Tensor::from_f32(gpu, &[m, r.len()], v).unwrap())
+        .collect();
+    let members: Vec<(&Tensor, std::ops::Range<usize>)> =
+        dyts.iter().zip(ranges.iter().cloned()).collect();
+    let prior = rng.vec(m * kk, 1.0);
+    let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
+    let d = gemm_input_grad_members(k, &members, &wt, &dxt, true).unwrap();
+    assert_eq!(d.len(), 1, "one dispatch for the members of one part");
+    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+    let mut want: Vec<f64> = prior.iter().map(|&v| v as f64).collect();
+    for (r, dy) in ranges.iter().zip(&dys) {
+        let w_r = &w[r.start * kk..r.end * kk];
+        let part = gemm_input_grad_reference(dy, w_r, m, r.len(), kk, None);
+        want.iter_mut().zip(part).for_each(|(a, b)| *a += b);
+    }
+    assert_close(
+        &format!("{} dX of three members", name),
+        &dxt.to_vec(gpu).unwrap(),
+        &want,
+        ATOL,
+        RTOL,
+    );
+    let e = gemm_input_grad_members(k, &[(&dyts[0], 1..3), (&dyts[2], 4..7)], &wt, &dxt, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("consecutive"), "{e}");
+    // The down projection with its gate and GeGLU's backward in one
+    // dispatch: dpre from da = (dY ⊙ c)·W and pre [M, 2K] (gelu saturating
+    // at pre 12), as geglu_backward after gemm_input_grad_scaled.
+    let mut pre = rng.vec(m * 2 * kk, 4.0);
+    pre[0] = 12.0;
+    let pt = Tensor::from_f32(gpu, &[m, 2 * kk], &pre).unwrap();
+    let dpre = Tensor::from_f32(gpu, &[m, 2 * kk], &vec![f32::NAN; m * 2 * kk]).unwrap();
+    let d = gemm_input_grad_geglu(k, &dyt, (&ct, 2), &wt, &pt, &dpre)
+        .unwrap()
+        .expect("a weight in one part");
+    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+    let da: Vec<f32> = gemm_input_grad_reference(&gated, &w, m, 7, kk, None)
+        .iter()
+        .map(|&v| v as f32)
+        .collect();
+    assert_close(
+        &format!("{} dpre through the gated down projection", name),
+        &dpre.to_vec(gpu).unwrap(),
+        &ew::geglu_backward_reference(&pre, &da),
+        ATOL,
+        RTOL,
+    );
+    let e = gemm_input_grad_geglu(k, &dyt, (&ct, 2), &wt, &pt, &pt)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("dpre must be"), "{e}");
+    // The guided solve's Euler step after the gradient through W, in one
+    // dispatch: x ← (x − dt·v) + dt·wg·(r − t·dY·W).
+    let (t, dt, wg) = (0.7f32, 0.1f32, 3.5f32);
+    let (xs, vs, rs) = (
+        rng.vec(m * kk, 1.0),
+        rng.vec(m * kk, 1.0),
+        rng.vec(m * kk, 1.0),
+    );
+    let xt = Tensor::from_f32(gpu, &[m, kk], &xs).unwrap();
+    let vt = Tensor::from_f32(gpu, &[m, kk], &vs).unwrap();
+    let rt = Tensor::from_f32(gpu, &[m, kk], &rs).unwrap();
+    let d = gemm_input_grad_rtc_update(k, &dyt, &wt, (&vt, &rt), (t, dt, wg), &xt)
+        .unwrap()
+        .expect("a weight in one part");
+    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+    let grad = gemm_input_grad_reference(&dy, &w, m, 7, kk, None);
+    let (t, dt, wg) = (t as f64, dt as f64, wg as f64);
+    let want: Vec<f64> = (0..m * kk)
+        .map(|i| {
+            let (x, v, r) = (xs[i] as f64, vs[i] as f64, rs[i] as f64);
+            x - dt * v + dt * wg * (r - t * grad[i])
+        })
+        .collect();
+    assert_close(
+        &format!("{} the Euler step through W", name),
+        &xt.to_vec(gpu).unwrap(),
+        &want,
+        ATOL,
+        RTOL,
+    );
+    let e = gemm_input_grad_rtc_update(k, &dyt, &wt, (&xt, &rt), (t as f32, 0.1, 1.0), &xt)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("other than v"), "{e}");
+    // Bad shapes are errors naming them.
+    let dy = Tensor::from_f32(gpu, &[2, 3], &[0.0; 6]).unwrap();
+    let w = Tensor::weight(gpu, [4, 5], DType::F32, &[0.0; 20]).unwrap();
+    let dx = Tensor::from_f32(gpu, &[2, 5], &[0.0; 10]).unwrap();
+    let e = gemm_input_grad(k, &dy, &w, &dx, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("[4, 5]") && e.contains("gemm_input_grad"), "{e}");
+    let sq = Tensor::from_f32(gpu, &[2, 4], &[0.0; 8]).unwrap();
+    let w4 = Tensor::weight(gpu, [4, 4], DType::F32, &[0.0; 16]).unwrap();
+    let e = gemm_input_grad(k, &sq, &w4, &sq, false)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("different"), "{e}");
 }
 
 /// The GEMM's input gradient through int8 and int4 weights (SPEC §11)
@@ -231,36 +249,44 @@ fn gemm_input_grad_quantized_matches_reference() {
     use d2vla::kernels::gemm::quant::{quant_weight, QuantRows, Scheme};
     let shapes = [(1, 5, 45), (26, 9, 37), (11, 70, 65)];
     for b in backends() {
-        let (k, gpu) = (&b.kernels, b.gpu());
-        for (scheme, group) in [(Scheme::Int8, 16), (Scheme::Int4, 32)] {
-            for (i, &(m, n, kk)) in shapes.iter().enumerate() {
-                let mut rng = Rng::new(60 + i as u64);
-                let mut w = rng.vec(n * kk, 0.5);
-                // Row 1's first group is all zero: its scale is 0.
-                w[kk..kk + group.min(kk)].iter_mut().for_each(|v| *v = 0.0);
-                let q = QuantRows::quantize(&w, n, kk, scheme, group as u32).unwrap();
-                let wt = quant_weight(gpu, &q).unwrap();
-                let wr = q.dequantize();
-                let dy = rng.vec(m * n, 1.0);
-                let prior = rng.vec(m * kk, 1.0);
-                for accumulate in [false, true] {
-                    let dyt = Tensor::from_f32(gpu, &[m, n], &dy).unwrap();
-                    let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
-                    let d = gemm_input_grad(k, &dyt, &wt, &dxt, accumulate).unwrap();
-                    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-                    let want =
-                        gemm_input_grad_reference(&dy, &wr, m, n, kk, accumulate.then_some(&prior));
-                    assert_close(
-                        &format!(
-                            "{} dX [{m}, {n}]·[{n}, {kk}] {} accumulate {accumulate}",
-                            b.name,
-                            wt.dtype()
-                        ),
-                        &dxt.to_vec(gpu).unwrap(),
-                        &want,
-                        ATOL,
-                        RTOL,
-                    );
+        for (name, k) in backward_versions(&b) {
+            let (k, gpu) = (&k, b.gpu());
+            for (scheme, group) in [(Scheme::Int8, 16), (Scheme::Int4, 32)] {
+                for (i, &(m, n, kk)) in shapes.iter().enumerate() {
+                    let mut rng = Rng::new(60 + i as u64);
+                    let mut w = rng.vec(n * kk, 0.5);
+                    // Row 1's first group is all zero: its scale is 0.
+                    w[kk..kk + group.min(kk)].iter_mut().for_each(|v| *v = 0.0);
+                    let q = QuantRows::quantize(&w, n, kk, scheme, group as u32).unwrap();
+                    let wt = quant_weight(gpu, &q).unwrap();
+                    let wr = q.dequantize();
+                    let dy = rng.vec(m * n, 1.0);
+                    let prior = rng.vec(m * kk, 1.0);
+                    for accumulate in [false, true] {
+                        let dyt = Tensor::from_f32(gpu, &[m, n], &dy).unwrap();
+                        let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
+                        let d = gemm_input_grad(k, &dyt, &wt, &dxt, accumulate).unwrap();
+                        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                        let want = gemm_input_grad_reference(
+                            &dy,
+                            &wr,
+                            m,
+                            n,
+                            kk,
+                            accumulate.then_some(&prior),
+                        );
+                        assert_close(
+                            &format!(
+                                "{} dX [{m}, {n}]·[{n}, {kk}] {} accumulate {accumulate}",
+                                name,
+                                wt.dtype()
+                            ),
+                            &dxt.to_vec(gpu).unwrap(),
+                            &want,
+                            ATOL,
+                            RTOL,
+                        );
+                    }
                 }
             }
         }

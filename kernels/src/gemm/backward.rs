@@ -5,12 +5,15 @@
 //! (SPEC §10). The bias and every epilogue but the activation are constants
 //! or identities here; an activation's derivative is a separate kernel.
 //!
-//! Versions: one, portable (no subgroups, no f16; every adapter, GL too),
-//! in four modules by weight dtype, f32, bf16, int8 and int4 (SPEC §11:
-//! each weight value dequantized to `q · scale` as the forward's load of W
-//! does). Each invocation computes
-//! four columns of `dX` for up to [`BACKWARD_ROWS`] rows (`M` split into
-//! even blocks), reading each weight value once for them. A weight stored in several parts is one dispatch per part,
+//! Versions ([`subgroup_version`], the `gemm_backward` family of
+//! [`crate::choice`]): `portable` (no subgroups, no f16; every adapter, GL
+//! too) and `sg` (8-lane subgroups: a lane loads the `dY` values of one
+//! weight row in 8 and the others receive them by broadcast), each in four
+//! modules by weight dtype, f32, bf16, int8 and int4 (SPEC §11: each weight
+//! value dequantized to `q · scale` as the forward's load of W does). They
+//! read the weights as every forward version stores them. Each invocation
+//! computes four columns of `dX` for up to [`BACKWARD_ROWS`] rows (`M` split
+//! into even blocks), reading each weight value once for them. A weight stored in several parts is one dispatch per part,
 //! the later ones accumulating; `accumulate` makes the first one add too
 //! (`dX += dY·W`, the sum of several branches' gradients).
 //!
@@ -59,13 +62,33 @@ pub const BACKWARD_ROWS: u32 = 16;
 const BACKWARD_COLS: usize = 4;
 
 /// Invocations per workgroup: 8 on a CPU adapter, one SIMD program, so that
-/// a narrow `dX` (64 columns) still spreads over two workgroups (cores); 64
-/// elsewhere.
+/// a narrow `dX` (64 columns) still spreads over two workgroups (cores), and
+/// in the subgroup version (a workgroup is one subgroup); 64 elsewhere.
 fn backward_wg(k: &Kernels) -> usize {
-    if k.gpu().is_software() {
+    if k.gpu().is_software() || k.choice().gemm_backward_sg {
         8
     } else {
         64
+    }
+}
+
+/// Whether the input gradient runs the subgroup version on `gpu`: by
+/// default where subgroups have exactly 8 lanes; `forced` (`sg` or
+/// `portable`, as `D2VLA_KERNELS="gemm_backward=…"` gives it) over that.
+pub fn subgroup_version(gpu: &crate::gpu::Gpu, forced: Option<&str>) -> Result<bool> {
+    let sg8 = gpu.subgroup_size() == Some(8);
+    match forced {
+        None => Ok(sg8),
+        Some("portable") => Ok(false),
+        Some("sg") if sg8 => Ok(true),
+        Some("sg") => Err(Error::Invalid {
+            op: "gemm_backward",
+            detail: "the subgroup version needs subgroups of exactly 8 lanes".into(),
+        }),
+        Some(other) => Err(Error::Invalid {
+            op: "gemm_backward",
+            detail: format!("unknown version '{other}' (sg or portable)"),
+        }),
     }
 }
 
@@ -480,12 +503,17 @@ fn input_grad(
         .iter()
         .map(|t| Ok(dense_2d(OP, "dY", t)?.1))
         .collect::<Result<Vec<usize>>>()?;
-    let shader = match w.dtype() {
-        DType::F32 => &GEMM_BACKWARD_F32,
-        DType::BF16 => &GEMM_BACKWARD_BF16,
-        DType::Int8 { .. } => &GEMM_BACKWARD_INT8,
-        DType::Int4 { .. } => &GEMM_BACKWARD_INT4,
-        other => {
+    let sg = k.choice().gemm_backward_sg;
+    let shader = match (w.dtype(), sg) {
+        (DType::F32, false) => &GEMM_BACKWARD_F32,
+        (DType::BF16, false) => &GEMM_BACKWARD_BF16,
+        (DType::Int8 { .. }, false) => &GEMM_BACKWARD_INT8,
+        (DType::Int4 { .. }, false) => &GEMM_BACKWARD_INT4,
+        (DType::F32, true) => &GEMM_BACKWARD_SG_F32,
+        (DType::BF16, true) => &GEMM_BACKWARD_SG_BF16,
+        (DType::Int8 { .. }, true) => &GEMM_BACKWARD_SG_INT8,
+        (DType::Int4 { .. }, true) => &GEMM_BACKWARD_SG_INT4,
+        (other, _) => {
             return Err(Error::DType {
                 op: OP,
                 expected: "f32, bf16, int8 or int4 weight".into(),
@@ -506,11 +534,19 @@ fn input_grad(
     let gpu = k.gpu();
     let wg = backward_wg(k);
     let rows_per = m.div_ceil(m.div_ceil(BACKWARD_ROWS as usize));
-    let pipeline = k.pipeline(
-        shader,
-        "gemm_input_grad",
-        &[("WG", wg as f64), ("ROWS", rows_per as f64)],
-    )?;
+    let pipeline = match sg {
+        // The subgroup version takes rows 4 a vec4.
+        true => {
+            let rows_per = rows_per.next_multiple_of(4);
+            let consts = [("ROWS", rows_per as f64), ("QR", (rows_per / 4) as f64)];
+            (k.pipeline(shader, "gemm_input_grad", &consts)?, rows_per)
+        }
+        false => {
+            let consts = [("WG", wg as f64), ("ROWS", rows_per as f64)];
+            (k.pipeline(shader, "gemm_input_grad", &consts)?, rows_per)
+        }
+    };
+    let (pipeline, rows_per) = pipeline;
     let grid = [
         u32_of(OP, kk.div_ceil(wg * BACKWARD_COLS))?,
         u32_of(OP, m.div_ceil(rows_per))?,
@@ -587,50 +623,70 @@ pub fn gemm_input_grad_reference(
 
 const ROWS_CONSTS: &[(&str, u32)] = &[("MAX_ROWS", BACKWARD_ROWS)];
 
-pub const GEMM_BACKWARD_F32: Shader = Shader {
-    name: "gemm_backward_f32",
-    files: &[
-        wgsl!("gemm/gemm_backward_f32.wgsl"),
-        wgsl!("gemm/gemm_backward.wgsl"),
-    ],
-    needs_subgroups: false,
-    consts: ROWS_CONSTS,
-};
+/// A module of the input gradient: the dtype's file, the shared part, the
+/// version's entry (the subgroup one after lane.wgsl's broadcasts).
+macro_rules! backward_shader {
+    ($name:literal, $dtype:literal, portable) => {
+        Shader {
+            name: $name,
+            files: &[
+                wgsl!($dtype),
+                wgsl!("gemm/gemm_backward.wgsl"),
+                wgsl!("gemm/gemm_backward_main.wgsl"),
+            ],
+            needs_subgroups: false,
+            consts: ROWS_CONSTS,
+        }
+    };
+    ($name:literal, $dtype:literal, sg) => {
+        Shader {
+            name: $name,
+            files: &[
+                wgsl!($dtype),
+                wgsl!("gemm/gemm_backward.wgsl"),
+                crate::shader::common::LANE,
+                wgsl!("gemm/gemm_backward_sg.wgsl"),
+            ],
+            needs_subgroups: true,
+            consts: ROWS_CONSTS,
+        }
+    };
+}
 
-pub const GEMM_BACKWARD_BF16: Shader = Shader {
-    name: "gemm_backward_bf16",
-    files: &[
-        wgsl!("gemm/gemm_backward_bf16.wgsl"),
-        wgsl!("gemm/gemm_backward.wgsl"),
-    ],
-    needs_subgroups: false,
-    consts: ROWS_CONSTS,
-};
+pub const GEMM_BACKWARD_F32: Shader =
+    backward_shader!("gemm_backward_f32", "gemm/gemm_backward_f32.wgsl", portable);
+pub const GEMM_BACKWARD_BF16: Shader = backward_shader!(
+    "gemm_backward_bf16",
+    "gemm/gemm_backward_bf16.wgsl",
+    portable
+);
+pub const GEMM_BACKWARD_INT8: Shader = backward_shader!(
+    "gemm_backward_int8",
+    "gemm/gemm_backward_int8.wgsl",
+    portable
+);
+pub const GEMM_BACKWARD_INT4: Shader = backward_shader!(
+    "gemm_backward_int4",
+    "gemm/gemm_backward_int4.wgsl",
+    portable
+);
+pub const GEMM_BACKWARD_SG_F32: Shader =
+    backward_shader!("gemm_backward_sg_f32", "gemm/gemm_backward_f32.wgsl", sg);
+pub const GEMM_BACKWARD_SG_BF16: Shader =
+    backward_shader!("gemm_backward_sg_bf16", "gemm/gemm_backward_bf16.wgsl", sg);
+pub const GEMM_BACKWARD_SG_INT8: Shader =
+    backward_shader!("gemm_backward_sg_int8", "gemm/gemm_backward_int8.wgsl", sg);
+pub const GEMM_BACKWARD_SG_INT4: Shader =
+    backward_shader!("gemm_backward_sg_int4", "gemm/gemm_backward_int4.wgsl", sg);
 
 /// The backward modules of this family (for the translation and uniform tests).
-pub const GEMM_BACKWARD_INT8: Shader = Shader {
-    name: "gemm_backward_int8",
-    files: &[
-        wgsl!("gemm/gemm_backward_int8.wgsl"),
-        wgsl!("gemm/gemm_backward.wgsl"),
-    ],
-    needs_subgroups: false,
-    consts: ROWS_CONSTS,
-};
-
-pub const GEMM_BACKWARD_INT4: Shader = Shader {
-    name: "gemm_backward_int4",
-    files: &[
-        wgsl!("gemm/gemm_backward_int4.wgsl"),
-        wgsl!("gemm/gemm_backward.wgsl"),
-    ],
-    needs_subgroups: false,
-    consts: ROWS_CONSTS,
-};
-
 pub const BACKWARD_SHADERS: &[&Shader] = &[
     &GEMM_BACKWARD_F32,
     &GEMM_BACKWARD_BF16,
     &GEMM_BACKWARD_INT8,
     &GEMM_BACKWARD_INT4,
+    &GEMM_BACKWARD_SG_F32,
+    &GEMM_BACKWARD_SG_BF16,
+    &GEMM_BACKWARD_SG_INT8,
+    &GEMM_BACKWARD_SG_INT4,
 ];
