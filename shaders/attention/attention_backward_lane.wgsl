@@ -1,15 +1,19 @@
-// dQ of the attention's input gradient in the one-softmax-per-lane layout:
-// the `lane` version, head dims up to 32. Appended to attention_common.wgsl,
-// lane_softmax.wgsl, attention_lane_key.wgsl, attention_lane_core.wgsl,
-// attention_lane_rows.wgsl (the rows a lane owns, its keys) and
-// attention_backward.wgsl (what it computes, the bindings, the entry).
+// dQ of the attention's input gradient in the one-softmax-per-lane layout,
+// head dims up to 32: the part the `lane` and `sg-lane` versions share.
+// Appended to attention_common.wgsl, lane_softmax.wgsl,
+// attention_lane_key.wgsl, attention_lane_core.wgsl, attention_lane_rows.wgsl
+// (the rows a lane owns, its keys) and attention_backward.wgsl (what it
+// computes, the bindings, the entry), and followed by the version's file,
+// which defines dq_keys (how a lane gets the keys):
+//   attention_backward_lane_keys.wgsl  every lane loads every key
+//   attention_backward_sg_lane.wgsl    8-lane subgroups: lane i loads key i
+//                                      of a tile of 8, the rest by broadcast
 //
-// As attention_lane.wgsl's forward: a block of 64 query rows of one KV head's
-// group per workgroup, lane i owning rows 8i…8i+7 — their roped queries, dO,
-// lse, D and roped dQ sums in registers — and every lane loading every key
-// (uniform addresses: a CPU adapter runs the 8 lanes as one SIMD program),
-// so each key's K, V and RoPE rows feed 64 rows. With the saved lse there is
-// no running softmax: a key's ds is final when its scores are.
+// As the forward attention_lane.wgsl and attention_sg_lane.wgsl: a block of
+// 64 query rows of one KV head's group per workgroup, lane i owning rows
+// 8i…8i+7 — their roped queries, dO, lse, D and roped dQ sums in registers
+// — so each key's K, V and RoPE rows feed 64 rows. With the saved lse there
+// is no running softmax: a key's ds is final when its scores are.
 
 // Rows per workgroup: 8 lanes × 8 rows.
 const DQ_ROWS: u32 = 64u;
@@ -68,14 +72,12 @@ fn ds4(s: vec4<f32>, g: Grad4, v: Head, scale: f32) -> vec4<f32> {
     return pr * (dp4(g.d, v) - g.delta) * scale;
 }
 
-// Key j (a view entry, or an own token) folded into the lane's dQ sums.
-fn dq_key(own: bool, j: u32, kvh: u32, n_view: u32, q: Lane8, rf: RowFlags,
-          ga: Grad4, gb: Grad4, acc: Lane8, scale: f32) -> Lane8 {
-    let key = key_row(own, j, kvh, n_view);
-    let s = scores_at(q, key.k, key.f, rf);
+// A key (K roped, V, flags as lane_key's) folded into the lane's dQ sums.
+fn dq_fold(k: Head, v: Head, f: u32, q: Lane8, rf: RowFlags, ga: Grad4, gb: Grad4, acc: Lane8,
+           scale: f32) -> Lane8 {
+    let s = scores_at(q, k, f, rf);
     let one = vec4<f32>(1.0);
-    return Lane8(pv4(acc.a, one, ds4(s.a, ga, key.v, scale), key.k),
-                 pv4(acc.b, one, ds4(s.b, gb, key.v, scale), key.k));
+    return Lane8(pv4(acc.a, one, ds4(s.a, ga, v, scale), k), pv4(acc.b, one, ds4(s.b, gb, v, scale), k));
 }
 
 // Row r's dQ: its roped sum rotated back (RoPE's transpose). A row that is
@@ -119,12 +121,8 @@ fn dq_block(b: u32, kvh: u32, lane: u32) {
     let scale = inverseSqrt(f32(p.dh));
     let z = Head(Half(), Half());
     var acc = Lane8(Rows4(z, z, z, z), Rows4(z, z, z, z));
-    for (var j = 0u; j < n_view; j++) {
-        acc = dq_key(false, j, kvh, n_view, rows.q, rows.rf, ga, gb, acc, scale);
-    }
-    for (var j = 0u; j < p.nq; j++) {
-        acc = dq_key(true, j, kvh, n_view, rows.q, rows.rf, ga, gb, acc, scale);
-    }
+    acc = dq_keys(false, n_view, lane, kvh, n_view, rows, ga, gb, acc, scale);
+    acc = dq_keys(true, p.nq, lane, kvh, n_view, rows, ga, gb, acc, scale);
     dq_store4(r0, kvh, n_view, acc.a);
     dq_store4(r0 + 4u, kvh, n_view, acc.b);
 }

@@ -519,7 +519,8 @@ mod attention_backward {
 
         /// The forward on the GPU, then the backward: (dQ, dK, dV).
         fn gpu(&self, k: &d2vla::kernels::Kernels) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-            self.gpu_with(k, DqVersion::for_head_dim(self.dh)).unwrap()
+            self.gpu_with(k, DqVersion::choose(k.gpu(), self.dh))
+                .unwrap()
         }
 
         /// [`Scene::gpu`] with dQ by `version`.
@@ -666,9 +667,16 @@ mod attention_backward {
     }
 
     /// One dQ version at head dims `dims`, with a long view, GQA and an
-    /// invalid query.
+    /// invalid query (the subgroup version on the backends that have 8-lane
+    /// subgroups, at least one).
     fn version_at(version: DqVersion, dims: &[usize]) {
+        let mut ran = 0;
         for b in backends() {
+            if version == DqVersion::SgLane && b.gpu().subgroup_size() != Some(8) {
+                eprintln!("{}: no 8-lane subgroups, no {version:?}", b.name);
+                continue;
+            }
+            ran += 1;
             for (i, &dh) in dims.iter().enumerate() {
                 let s = scene_view(120 + i as u64, (4, 2, dh, 9, false), true);
                 let (dq, dk, dv) = s.gpu_with(&b.kernels, version).unwrap();
@@ -679,13 +687,20 @@ mod attention_backward {
                 assert_close(&format!("{what} dV"), &dv, &rv, 1e-4, 1e-4);
             }
         }
+        assert!(ran > 0, "{version:?} ran on no backend");
     }
 
-    /// The lane version's narrowest and widest heads: 1 and 4 vec4s a half
-    /// head (dh 8 and 32; 16 is attention_backward_matches_reference's).
+    /// The lane version (the default without 8-lane subgroups) at 1, 2 and
+    /// 4 vec4s a half head.
     #[test]
     fn attention_backward_lane_head_dims() {
-        version_at(DqVersion::Lane, &[8, 32]);
+        version_at(DqVersion::Lane, &[8, 16, 32]);
+    }
+
+    /// The subgroup lane version at 1, 2 and 4 vec4s a half head.
+    #[test]
+    fn attention_backward_sg_lane_head_dims() {
+        version_at(DqVersion::SgLane, &[8, 16, 32]);
     }
 
     /// The row version at a narrow head and at pi05's 256.
@@ -701,6 +716,11 @@ mod attention_backward {
         let s = scene(130, 2, 1, 64, 3, false);
         let err = s
             .gpu_with(&b.kernels, DqVersion::Lane)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("head dims up to 32, got 64"), "{err}");
+        let err = s
+            .gpu_with(&b.kernels, DqVersion::SgLane)
             .unwrap_err()
             .to_string();
         assert!(err.contains("head dims up to 32, got 64"), "{err}");

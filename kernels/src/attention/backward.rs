@@ -11,9 +11,11 @@
 //! One dispatch of 8-invocation workgroups, portable (no workgroup memory,
 //! no subgroups, no f16): `dQ` in blocks of one KV head's group rows (so a
 //! workgroup's key loads coincide), then one invocation per own token and KV
-//! head for `dK`, `dV`. `dQ` has two versions ([`DqVersion`]): `Lane`, 8
+//! head for `dK`, `dV`. `dQ` has three versions ([`DqVersion`]): `Lane`, 8
 //! rows a lane in the forward's one-softmax-per-lane layout, for head dims
-//! up to [`super::LANE_MAX_HEAD_DIM`], and `Row`, a row a lane, for any.
+//! up to [`super::LANE_MAX_HEAD_DIM`]; `SgLane`, the same with each key
+//! loaded once and broadcast (8-lane subgroups); and `Row`, a row a lane,
+//! for any.
 
 use super::shaders::ATTENTION_CONSTS;
 use super::AttentionArgs;
@@ -31,21 +33,29 @@ const WG: usize = 8;
 /// How [`attention_backward`] computes `dQ`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DqVersion {
-    /// 8 rows a lane, 64 a workgroup, every key's loads feeding them all
-    /// (`attention_backward_lane.wgsl`); head dims up to
-    /// [`super::LANE_MAX_HEAD_DIM`].
+    /// 8 rows a lane, 64 a workgroup, every lane loading every key
+    /// (`attention_backward_lane.wgsl`, `attention_backward_lane_keys.wgsl`);
+    /// head dims up to [`super::LANE_MAX_HEAD_DIM`].
     Lane,
+    /// `Lane` with each key loaded by one lane of a tile of 8 and broadcast
+    /// (`attention_backward_sg_lane.wgsl`): 8-lane subgroups.
+    SgLane,
     /// One row a lane (`attention_backward_row.wgsl`); any head dim.
     Row,
 }
 
 impl DqVersion {
-    /// The version [`attention_backward`] runs at head dim `dh`.
-    pub fn for_head_dim(dh: usize) -> DqVersion {
-        if dh <= super::LANE_MAX_HEAD_DIM {
-            DqVersion::Lane
-        } else {
-            DqVersion::Row
+    /// The version [`attention_backward`] runs at head dim `dh` on `gpu`:
+    /// `SgLane` where subgroups have 8 lanes, else `Lane`, up to
+    /// [`super::LANE_MAX_HEAD_DIM`]; `Row` above.
+    pub fn choose(gpu: &crate::gpu::Gpu, dh: usize) -> DqVersion {
+        match (
+            dh <= super::LANE_MAX_HEAD_DIM,
+            gpu.subgroup_size() == Some(8),
+        ) {
+            (true, true) => DqVersion::SgLane,
+            (true, false) => DqVersion::Lane,
+            (false, _) => DqVersion::Row,
         }
     }
 }
@@ -78,13 +88,13 @@ fn check(what: &str, t: &Tensor, shape: &[usize]) -> Result<()> {
 
 /// `dQ`, `dK`, `dV` of the own tokens from `dO`, in one dispatch (`dQ`'s
 /// workgroups, then `dK`'s and `dV`'s), `dQ` by the version for the head
-/// dim ([`DqVersion::for_head_dim`]).
+/// dim and adapter ([`DqVersion::choose`]).
 pub fn attention_backward(
     k: &Kernels,
     a: &AttentionArgs<'_>,
     g: &AttentionGrads<'_>,
 ) -> Result<Vec<Dispatch>> {
-    attention_backward_with(k, a, g, DqVersion::for_head_dim(a.head_dim))
+    attention_backward_with(k, a, g, DqVersion::choose(k.gpu(), a.head_dim))
 }
 
 /// [`attention_backward`] with `dQ` by `version` (an error where it does not
@@ -96,14 +106,20 @@ pub fn attention_backward_with(
     version: DqVersion,
 ) -> Result<Vec<Dispatch>> {
     const OP: &str = "attention_backward";
-    if version == DqVersion::Lane && a.head_dim > super::LANE_MAX_HEAD_DIM {
+    if version != DqVersion::Row && a.head_dim > super::LANE_MAX_HEAD_DIM {
         return Err(Error::Invalid {
             op: OP,
             detail: format!(
-                "the lane version of dQ takes head dims up to {}, got {}",
+                "the {version:?} version of dQ takes head dims up to {}, got {}",
                 super::LANE_MAX_HEAD_DIM,
                 a.head_dim
             ),
+        });
+    }
+    if version == DqVersion::SgLane && k.gpu().subgroup_size() != Some(8) {
+        return Err(Error::Invalid {
+            op: OP,
+            detail: "the SgLane version of dQ needs subgroups of exactly 8 lanes".into(),
         });
     }
     let (params, slots) = a.validate()?;
@@ -147,6 +163,7 @@ pub fn attention_backward_with(
     ];
     let (shader, constant, rows) = match version {
         DqVersion::Lane => (&ATTENTION_BACKWARD_LANE, ("HC", (dh / 8) as f64), 8 * WG),
+        DqVersion::SgLane => (&ATTENTION_BACKWARD_SG_LANE, ("HC", (dh / 8) as f64), 8 * WG),
         DqVersion::Row => (&ATTENTION_BACKWARD_ROW, ("DQ_DH", dh as f64), WG),
     };
     let constants = [slots.constant(), constant];
@@ -175,9 +192,30 @@ pub const ATTENTION_BACKWARD_LANE: Shader = Shader {
         wgsl!("attention/attention_lane_rows.wgsl"),
         wgsl!("attention/attention_backward.wgsl"),
         wgsl!("attention/attention_backward_lane.wgsl"),
+        wgsl!("attention/attention_backward_lane_keys.wgsl"),
         common::SLOT,
     ],
     needs_subgroups: false,
+    consts: ATTENTION_CONSTS,
+};
+
+/// [`DqVersion::SgLane`]'s module.
+pub const ATTENTION_BACKWARD_SG_LANE: Shader = Shader {
+    name: "attention_backward_sg_lane",
+    files: &[
+        wgsl!("attention/attention_common.wgsl"),
+        common::LANE,
+        common::LANE_SOFTMAX,
+        wgsl!("attention/attention_lane_key.wgsl"),
+        wgsl!("attention/attention_lane_core.wgsl"),
+        wgsl!("attention/attention_lane_bcast.wgsl"),
+        wgsl!("attention/attention_lane_rows.wgsl"),
+        wgsl!("attention/attention_backward.wgsl"),
+        wgsl!("attention/attention_backward_lane.wgsl"),
+        wgsl!("attention/attention_backward_sg_lane.wgsl"),
+        common::SLOT,
+    ],
+    needs_subgroups: true,
     consts: ATTENTION_CONSTS,
 };
 
@@ -195,7 +233,11 @@ pub const ATTENTION_BACKWARD_ROW: Shader = Shader {
 };
 
 /// The backward modules of this family (for the translation and uniform tests).
-pub const BACKWARD_SHADERS: &[&Shader] = &[&ATTENTION_BACKWARD_LANE, &ATTENTION_BACKWARD_ROW];
+pub const BACKWARD_SHADERS: &[&Shader] = &[
+    &ATTENTION_BACKWARD_LANE,
+    &ATTENTION_BACKWARD_SG_LANE,
+    &ATTENTION_BACKWARD_ROW,
+];
 
 /// The CPU reference in f64 of [`attention_backward`]: `(dQ, dK, dV)`
 /// (pre-RoPE) of [`super::reference`]'s attention for its inputs and `dO`
