@@ -102,7 +102,12 @@ mod tests {
         let attention = layout::<attention::Params>();
         let backward = gemm::backward::BACKWARD_SHADERS
             .iter()
-            .map(|&m| (m, layout::<gemm::backward::Params>()));
+            .map(|&m| (m, layout::<gemm::backward::Params>()))
+            .chain(
+                attention::backward::BACKWARD_SHADERS
+                    .iter()
+                    .map(|&m| (m, layout::<attention::Params>())),
+            );
         let mut all = vec![
             (&gemm::GEMM, layout::<gemm::Params>()),
             (&gemm::GEMM_SG, layout::<gemm::Params>()),
@@ -144,14 +149,6 @@ mod tests {
             (&select::SELECT, layout::<select::Params>()),
             (&score::SCORE, layout::<score::Params>()),
             (&attention::ATTENTION, attention.clone()),
-            (
-                &attention::backward::ATTENTION_BACKWARD_LANE,
-                attention.clone(),
-            ),
-            (
-                &attention::backward::ATTENTION_BACKWARD_ROW,
-                attention.clone(),
-            ),
             (&attention::ATTENTION_STATS, attention.clone()),
             (&attention::ATTENTION_SG, attention.clone()),
             (&attention::ATTENTION_SG_FREE, attention.clone()),
