@@ -49,14 +49,15 @@ fn input_grad_cases(name: &str, k: &d2vla::kernels::Kernels, gpu: &d2vla::kernel
     // (M, N, K): one value; odd sizes (K not a multiple of an invocation's
     // 4 columns); the expert's solve (H = 10, W = 32 → D = 32); columns past
     // one workgroup (32 on a CPU adapter) and M in two and three row blocks
-    // (17 → 9 + 8, 33 → 3 × 11).
+    // (20 → 2 × 10, 33 → 3 × 11: the block sizes of M = 10 and 11, so no
+    // pipelines of their own).
     let shapes = [
         (1, 1, 1),
         (3, 5, 7),
         (10, 32, 64),
         (11, 130, 65),
         (5, 9, 129),
-        (17, 6, 70),
+        (20, 6, 70),
         (33, 3, 31),
     ];
     for (i, &(m, n, kk)) in shapes.iter().enumerate() {
@@ -243,50 +244,44 @@ fn input_grad_cases(name: &str, k: &d2vla::kernels::Kernels, gpu: &d2vla::kernel
 /// against the reference on their values `q · scale`: odd K (a last group
 /// shorter than G; an odd K for int4's two values a byte), odd N, M of 1 and
 /// of the expert's 26 rows, an all-zero group (scale 0) and each group's
-/// extreme (±127, −8/7: quantizing puts one there), accumulating or not.
+/// extreme (±127, −8/7: quantizing puts one there), accumulating or not;
+/// each backend's own version (sg on lavapipe, portable on GL: between them
+/// both; gemm_input_grad_matches_reference runs both on lavapipe).
 #[test]
 fn gemm_input_grad_quantized_matches_reference() {
     use d2vla::kernels::gemm::quant::{quant_weight, QuantRows, Scheme};
     let shapes = [(1, 5, 45), (26, 9, 37), (11, 70, 65)];
     for b in backends() {
-        for (name, k) in backward_versions(&b) {
-            let (k, gpu) = (&k, b.gpu());
-            for (scheme, group) in [(Scheme::Int8, 16), (Scheme::Int4, 32)] {
-                for (i, &(m, n, kk)) in shapes.iter().enumerate() {
-                    let mut rng = Rng::new(60 + i as u64);
-                    let mut w = rng.vec(n * kk, 0.5);
-                    // Row 1's first group is all zero: its scale is 0.
-                    w[kk..kk + group.min(kk)].iter_mut().for_each(|v| *v = 0.0);
-                    let q = QuantRows::quantize(&w, n, kk, scheme, group as u32).unwrap();
-                    let wt = quant_weight(gpu, &q).unwrap();
-                    let wr = q.dequantize();
-                    let dy = rng.vec(m * n, 1.0);
-                    let prior = rng.vec(m * kk, 1.0);
-                    for accumulate in [false, true] {
-                        let dyt = Tensor::from_f32(gpu, &[m, n], &dy).unwrap();
-                        let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
-                        let d = gemm_input_grad(k, &dyt, &wt, &dxt, accumulate).unwrap();
-                        run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
-                        let want = gemm_input_grad_reference(
-                            &dy,
-                            &wr,
-                            m,
-                            n,
-                            kk,
-                            accumulate.then_some(&prior),
-                        );
-                        assert_close(
-                            &format!(
-                                "{} dX [{m}, {n}]·[{n}, {kk}] {} accumulate {accumulate}",
-                                name,
-                                wt.dtype()
-                            ),
-                            &dxt.to_vec(gpu).unwrap(),
-                            &want,
-                            ATOL,
-                            RTOL,
-                        );
-                    }
+        let (name, k, gpu) = (&b.name, &b.kernels, b.gpu());
+        for (scheme, group) in [(Scheme::Int8, 16), (Scheme::Int4, 32)] {
+            for (i, &(m, n, kk)) in shapes.iter().enumerate() {
+                let mut rng = Rng::new(60 + i as u64);
+                let mut w = rng.vec(n * kk, 0.5);
+                // Row 1's first group is all zero: its scale is 0.
+                w[kk..kk + group.min(kk)].iter_mut().for_each(|v| *v = 0.0);
+                let q = QuantRows::quantize(&w, n, kk, scheme, group as u32).unwrap();
+                let wt = quant_weight(gpu, &q).unwrap();
+                let wr = q.dequantize();
+                let dy = rng.vec(m * n, 1.0);
+                let prior = rng.vec(m * kk, 1.0);
+                for accumulate in [false, true] {
+                    let dyt = Tensor::from_f32(gpu, &[m, n], &dy).unwrap();
+                    let dxt = Tensor::from_f32(gpu, &[m, kk], &prior).unwrap();
+                    let d = gemm_input_grad(k, &dyt, &wt, &dxt, accumulate).unwrap();
+                    run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
+                    let want =
+                        gemm_input_grad_reference(&dy, &wr, m, n, kk, accumulate.then_some(&prior));
+                    assert_close(
+                        &format!(
+                            "{} dX [{m}, {n}]·[{n}, {kk}] {} accumulate {accumulate}",
+                            name,
+                            wt.dtype()
+                        ),
+                        &dxt.to_vec(gpu).unwrap(),
+                        &want,
+                        ATOL,
+                        RTOL,
+                    );
                 }
             }
         }
@@ -690,17 +685,18 @@ mod attention_backward {
         assert!(ran > 0, "{version:?} ran on no backend");
     }
 
-    /// The lane version (the default without 8-lane subgroups) at 1, 2 and
-    /// 4 vec4s a half head.
+    /// The lane version (the default without 8-lane subgroups) at 1 and 4
+    /// vec4s a half head (2, dh 16: attention_backward_matches_reference,
+    /// where it is the default).
     #[test]
     fn attention_backward_lane_head_dims() {
-        version_at(DqVersion::Lane, &[8, 16, 32]);
+        version_at(DqVersion::Lane, &[8, 32]);
     }
 
-    /// The subgroup lane version at 1, 2 and 4 vec4s a half head.
+    /// The subgroup lane version at 1 and 4 vec4s a half head (as above).
     #[test]
     fn attention_backward_sg_lane_head_dims() {
-        version_at(DqVersion::SgLane, &[8, 16, 32]);
+        version_at(DqVersion::SgLane, &[8, 32]);
     }
 
     /// The row version at a narrow head and at pi05's 256.
