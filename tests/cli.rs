@@ -213,7 +213,8 @@ fn demo_caches_its_checkpoint_and_its_recording_replays_to_its_checksum() {
 }
 
 /// `bench --json` is one JSON document with the three modes, the eight
-/// ratios and the guided solve beside the plain one; selection shrinks the history read; `--plot` writes an SVG;
+/// ratios and the guided solve beside the plain one (also at openpi's tiny
+/// config, `--rtc-config`); selection shrinks the history read; `--plot` writes an SVG;
 /// `--preset pi05` is refused on a software adapter.
 #[test]
 fn bench_json_plot_and_the_pi05_refusal() {
@@ -223,6 +224,10 @@ fn bench_json_plot_and_the_pi05_refusal() {
         .next()
         .expect("D2VLA_TEST_BACKENDS names no backend");
     let svg = cache.0.join("bench.svg");
+    let openpi = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/openpi-tiny.config.json"
+    );
     let out = bin()
         .env("XDG_CACHE_HOME", &cache.0)
         .args([
@@ -234,6 +239,8 @@ fn bench_json_plot_and_the_pi05_refusal() {
             "3",
             "--backend",
             &backend,
+            "--rtc-config",
+            openpi,
             "--plot",
         ])
         .arg(&svg)
@@ -279,6 +286,16 @@ fn bench_json_plot_and_the_pi05_refusal() {
             "rtc {kind}: {rtc}"
         );
     }
+    // `--rtc-config`: the same run at openpi's tiny config, in one run.
+    let at = &doc["rtc_configs"][0];
+    assert_eq!(at["config"], openpi, "{at}");
+    assert!(
+        at["slow"]["guided_vs_plain"]
+            .as_f64()
+            .is_some_and(|r| r > 0.0)
+            && at["slow"]["guided_gflop"].as_f64() > at["slow"]["plain_gflop"].as_f64(),
+        "rtc at openpi-tiny: {at}"
+    );
     let dual = &doc["dual_rate"];
     let k = dual["calls_per_period"].as_f64().unwrap();
     let gflop = |mode: usize, kind: &str| doc["modes"][mode][kind]["gflop"].as_f64().unwrap();

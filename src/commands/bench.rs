@@ -74,6 +74,11 @@ pub struct Args {
     /// Skip the real-time chunking run (the guided solve timed next to the plain one).
     #[arg(long)]
     pub no_rtc: bool,
+    /// Also run real-time chunking at these sizes (config records, as --config; a random
+    /// checkpoint of each), in the same run: `--rtc-config ../shared/bench/openpi-tiny.config.json`
+    /// prints the guided/plain ratio at the preset and at openpi's tiny config together.
+    #[arg(long, value_name = "CONFIG", conflicts_with = "no_rtc")]
+    pub rtc_config: Vec<PathBuf>,
     /// How the GPU holds matmul weights: bf16 (default; a quantized checkpoint as it is), f32,
     /// or int8 / int4 (SPEC §11: quantized at load, or the checkpoint's own).
     #[arg(long, value_enum)]
@@ -93,6 +98,7 @@ pub fn run(args: &Args) -> Res<()> {
         None => checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?,
     };
     let (results, rtc) = measure_all(args, &gpu, &ckpt)?;
+    let more = rtc_configs(args, &gpu)?;
     let adapter = adapter_line(&gpu);
     let preset = preset_name(&results.cfg);
     if args.json {
@@ -102,9 +108,13 @@ pub fn run(args: &Args) -> Res<()> {
             &ckpt.path().display().to_string(),
             &results,
             rtc.as_ref(),
+            &more,
         )?;
     } else {
         report::print_tables(&adapter, &preset, &results, rtc.as_ref());
+        for r in &more {
+            report::print_rtc_at(r);
+        }
     }
     if let Some(path) = &args.plot {
         let svg = plot::plot(&adapter, &preset, &results.modes, &results.sweep);
@@ -208,6 +218,49 @@ fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<(Results, Optio
         dual,
     };
     Ok((results, rtc))
+}
+
+/// `--rtc-config`: the real-time chunking run at each config, after the
+/// main runs (one model on the device at a time).
+fn rtc_configs(args: &Args, gpu: &Gpu) -> Res<Vec<rtc::RtcAt>> {
+    let mut out = Vec::new();
+    for path in &args.rtc_config {
+        let ckpt = config_checkpoint(path)?;
+        let cfg = ckpt.config().clone();
+        Plan::new(&cfg, &PlanOptions::default())?.check(
+            &cfg,
+            &PlanOptions::default(),
+            gpu.limits(),
+        )?;
+        let schedule = EngineOptions::default().resolve(&cfg)?;
+        let warmup = args
+            .warmup
+            .unwrap_or((schedule.n_slow - 1) * schedule.v / schedule.e);
+        let scene = Scene::new(&cfg);
+        let source = args.inputs.source(&cfg)?;
+        let runner = Runner {
+            gpu,
+            ckpt: &ckpt,
+            scene: &scene,
+            source: &source,
+            warmup,
+            calls: args.calls,
+            bar: None,
+            model_options: d2vla::engine::model::ModelOptions {
+                matmul_dtype: args.weights.map_or(DType::BF16, |w| w.matmul_dtype()),
+                fuse_norms: None,
+            },
+        };
+        let measured = runner.measure_rtc(&EngineOptions::default())?;
+        out.push(rtc::RtcAt {
+            config: path.display().to_string(),
+            preset: preset_name(&cfg),
+            steps: schedule.steps,
+            cfg,
+            measured,
+        });
+    }
+    Ok(out)
 }
 
 /// A config record's sizes.

@@ -5,7 +5,7 @@ use d2vla::kernels::Gpu;
 use serde_json::json;
 
 use super::measure::{DualRate, Measured, Results};
-use super::rtc::{KindRow, RtcMeasured};
+use super::rtc::{KindRow, RtcAt, RtcMeasured};
 use crate::cli::failure::Res;
 use crate::cli::report::{fmt_bytes, fmt_ms, median};
 
@@ -51,6 +51,7 @@ pub fn print_json(
     checkpoint: &str,
     r: &Results,
     rtc: Option<&RtcMeasured>,
+    more: &[RtcAt],
 ) -> Res<()> {
     let (cfg, d, steps, dual) = (&r.cfg, &r.schedule, r.schedule.steps, &r.dual);
     let doc = json!({
@@ -93,6 +94,12 @@ pub fn print_json(
             "history_read_mean": {"p": opt_json(m.read_mean(0)), "s": opt_json(m.read_mean(1)), "f": opt_json(m.read_mean(2))},
         })).collect::<Vec<_>>(),
         "rtc": rtc.map(|m| rtc_json(m, cfg, steps)),
+        "rtc_configs": more.iter().map(|a| {
+            let mut v = rtc_json(&a.measured, &a.cfg, a.steps);
+            v["config"] = json!(a.config);
+            v["preset"] = json!(a.preset);
+            v
+        }).collect::<Vec<_>>(),
     });
     println!("{}", serde_json::to_string_pretty(&doc)?);
     Ok(())
@@ -110,8 +117,14 @@ pub fn print_tables(adapter: &str, preset: &str, r: &Results, rtc: Option<&RtcMe
     print_dual(&r.dual);
     print_sweep(&r.sweep);
     if let Some(m) = rtc {
-        print_rtc(m, r);
+        print_rtc(m, &r.cfg, r.schedule.steps, "");
     }
+}
+
+/// `--rtc-config`'s run, as the preset's.
+pub fn print_rtc_at(a: &RtcAt) {
+    let at = format!(" at {} ({})", a.config, a.preset);
+    print_rtc(&a.measured, &a.cfg, a.steps, &at);
 }
 
 fn print_modes(r: &Results) {
@@ -250,9 +263,9 @@ fn fmt_rate(v: Option<f64>) -> String {
     v.map_or("-".to_string(), |x| format!("{x:.2}"))
 }
 
-fn print_rtc(m: &RtcMeasured, r: &Results) {
+fn print_rtc(m: &RtcMeasured, cfg: &d2vla::engine::ModelConfig, steps: usize, at: &str) {
     println!(
-        "\nreal-time chunking (SPEC §10): the guided solve next to the plain one, one engine, two episodes in lockstep on the same inputs, {} actions between calls, d = {}, e = {} ({} guided calls measured)",
+        "\nreal-time chunking (SPEC §10){at}: the guided solve next to the plain one, one engine, two episodes in lockstep on the same inputs, {} actions between calls, d = {}, e = {} ({} guided calls measured)",
         m.executed,
         m.delay,
         m.end,
@@ -269,7 +282,7 @@ fn print_rtc(m: &RtcMeasured, r: &Results) {
         "GFLOP/s plain",
         "GFLOP/s guided"
     );
-    let [slow, fast] = m.rows(&r.cfg, r.schedule.steps);
+    let [slow, fast] = m.rows(cfg, steps);
     for (name, k) in [("slow", slow), ("fast", fast)] {
         if k.plain_s.is_none() {
             continue;

@@ -25,6 +25,17 @@ pub struct RtcMeasured {
     pub end: usize,
 }
 
+/// `--rtc-config`: the run at another config.
+pub struct RtcAt {
+    /// The record's path, as given.
+    pub config: String,
+    /// The preset it is, else "custom".
+    pub preset: String,
+    pub cfg: ModelConfig,
+    pub steps: usize,
+    pub measured: RtcMeasured,
+}
+
 impl Runner<'_> {
     /// The lockstep run; its warm-up fills the slow memory as the other
     /// runs' does (`warmup · E / executed` calls).
