@@ -87,6 +87,22 @@ pub struct Args {
     pub inputs: InputArgs,
 }
 
+impl Args {
+    /// `--warmup`, else enough calls to fill the slow memory.
+    fn warmup_for(&self, schedule: &d2vla::engine::options::Resolved) -> usize {
+        self.warmup
+            .unwrap_or((schedule.n_slow - 1) * schedule.v / schedule.e)
+    }
+
+    /// How the GPU holds matmul weights (`--weights`, bf16 by default).
+    fn model_options(&self) -> d2vla::engine::model::ModelOptions {
+        d2vla::engine::model::ModelOptions {
+            matmul_dtype: self.weights.map_or(DType::BF16, |w| w.matmul_dtype()),
+            fuse_norms: None,
+        }
+    }
+}
+
 pub fn run(args: &Args) -> Res<()> {
     if args.calls == 0 {
         return fail("--calls must be at least 1");
@@ -154,9 +170,7 @@ fn check_model_fits(args: &Args, gpu: &Gpu) -> Res<()> {
 fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<(Results, Option<RtcMeasured>)> {
     let cfg = ckpt.config().clone();
     let schedule = EngineOptions::default().resolve(&cfg)?;
-    let warmup = args
-        .warmup
-        .unwrap_or((schedule.n_slow - 1) * schedule.v / schedule.e);
+    let warmup = args.warmup_for(&schedule);
     let scene = Scene::new(&cfg);
     let source = args.inputs.source(&cfg)?;
     if !args.json {
@@ -177,10 +191,7 @@ fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<(Results, Optio
         warmup,
         calls: args.calls,
         bar: progress(per_run * (chosen.len() + ratios.len()) as u64 + rtc_calls),
-        model_options: d2vla::engine::model::ModelOptions {
-            matmul_dtype: args.weights.map_or(DType::BF16, |w| w.matmul_dtype()),
-            fuse_norms: None,
-        },
+        model_options: args.model_options(),
     };
     let mut modes = Vec::new();
     for mode in chosen {
@@ -233,9 +244,7 @@ fn rtc_configs(args: &Args, gpu: &Gpu) -> Res<Vec<rtc::RtcAt>> {
             gpu.limits(),
         )?;
         let schedule = EngineOptions::default().resolve(&cfg)?;
-        let warmup = args
-            .warmup
-            .unwrap_or((schedule.n_slow - 1) * schedule.v / schedule.e);
+        let warmup = args.warmup_for(&schedule);
         let scene = Scene::new(&cfg);
         let source = args.inputs.source(&cfg)?;
         let runner = Runner {
@@ -246,10 +255,7 @@ fn rtc_configs(args: &Args, gpu: &Gpu) -> Res<Vec<rtc::RtcAt>> {
             warmup,
             calls: args.calls,
             bar: None,
-            model_options: d2vla::engine::model::ModelOptions {
-                matmul_dtype: args.weights.map_or(DType::BF16, |w| w.matmul_dtype()),
-                fuse_norms: None,
-            },
+            model_options: args.model_options(),
         };
         let measured = runner.measure_rtc(&EngineOptions::default())?;
         out.push(rtc::RtcAt {

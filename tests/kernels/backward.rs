@@ -39,7 +39,7 @@ fn backward_versions(b: &common::Backend) -> Vec<(String, d2vla::kernels::Kernel
 #[test]
 fn gemm_input_grad_matches_reference() {
     for b in backends() {
-        for (name, k) in backward_versions(&b) {
+        for (name, k) in backward_versions(b) {
             input_grad_cases(&name, &k, b.gpu());
         }
     }

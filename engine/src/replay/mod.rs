@@ -224,11 +224,7 @@ impl EpisodeFile {
     pub fn push(&mut self, obs: &Observation<'_>, noise: &[f32]) -> Result<()> {
         let call = self.calls;
         let bad = |m: String| Err(EngineError::Input(format!("call {call}: {m}")));
-        if let Some(prefix) = &obs.rtc {
-            if let Err(e) = prefix.check(self.horizon, self.dim) {
-                return bad(e.to_string());
-            }
-        }
+        self.check_prefix(call, obs.rtc.as_ref())?;
         let want = [
             ("camera_available", obs.camera_available.len(), self.cameras),
             ("state", obs.state.len(), self.dim),

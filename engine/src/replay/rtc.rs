@@ -40,6 +40,16 @@ impl EpisodeFile {
         })
     }
 
+    /// A call's prefix fits the file (an error naming the call otherwise).
+    pub(super) fn check_prefix(&self, call: usize, prefix: Option<&RtcPrefix<'_>>) -> Result<()> {
+        match prefix.map(|p| p.check(self.horizon, self.dim)) {
+            Some(Err(e)) => Err(crate::error::EngineError::Input(format!(
+                "call {call}: {e}"
+            ))),
+            _ => Ok(()),
+        }
+    }
+
     /// The RTC keys of the call being pushed (`calls` not yet counted): once
     /// a call brings a prefix the file keeps them for every call, `rtc_delay`
     /// −1 (and zeros) on the calls without one. The prefix was checked.

@@ -481,6 +481,52 @@ fn spans<'w>(
     spans
 }
 
+/// The version's module for the weight dtype, its pipeline for `M` (rows
+/// split evenly into blocks, 4 a vec4 in the subgroup version) and the grid
+/// over `dX` `[M, K]`.
+fn pipeline_and_grid(
+    k: &Kernels,
+    dtype: DType,
+    m: usize,
+    kk: usize,
+) -> Result<(wgpu::ComputePipeline, [u32; 3])> {
+    const OP: &str = "gemm_input_grad";
+    let sg = k.choice().gemm_backward_sg;
+    let shader = match (dtype, sg) {
+        (DType::F32, false) => &GEMM_BACKWARD_F32,
+        (DType::BF16, false) => &GEMM_BACKWARD_BF16,
+        (DType::Int8 { .. }, false) => &GEMM_BACKWARD_INT8,
+        (DType::Int4 { .. }, false) => &GEMM_BACKWARD_INT4,
+        (DType::F32, true) => &GEMM_BACKWARD_SG_F32,
+        (DType::BF16, true) => &GEMM_BACKWARD_SG_BF16,
+        (DType::Int8 { .. }, true) => &GEMM_BACKWARD_SG_INT8,
+        (DType::Int4 { .. }, true) => &GEMM_BACKWARD_SG_INT4,
+        (other, _) => {
+            return Err(Error::DType {
+                op: OP,
+                expected: "f32, bf16, int8 or int4 weight".into(),
+                found: other.to_string(),
+            })
+        }
+    };
+    let wg = backward_wg(k);
+    let rows_per = m.div_ceil(m.div_ceil(BACKWARD_ROWS as usize));
+    let (consts, rows_per) = match sg {
+        true => {
+            let r = rows_per.next_multiple_of(4);
+            ([("ROWS", r as f64), ("QR", (r / 4) as f64)], r)
+        }
+        false => ([("WG", wg as f64), ("ROWS", rows_per as f64)], rows_per),
+    };
+    let pipeline = k.pipeline(shader, "gemm_input_grad", &consts)?;
+    let grid = [
+        u32_of(OP, kk.div_ceil(wg * BACKWARD_COLS))?,
+        u32_of(OP, m.div_ceil(rows_per))?,
+        1,
+    ];
+    Ok((pipeline, grid))
+}
+
 fn input_grad(
     k: &Kernels,
     dy: &Tensor,
@@ -503,24 +549,6 @@ fn input_grad(
         .iter()
         .map(|t| Ok(dense_2d(OP, "dY", t)?.1))
         .collect::<Result<Vec<usize>>>()?;
-    let sg = k.choice().gemm_backward_sg;
-    let shader = match (w.dtype(), sg) {
-        (DType::F32, false) => &GEMM_BACKWARD_F32,
-        (DType::BF16, false) => &GEMM_BACKWARD_BF16,
-        (DType::Int8 { .. }, false) => &GEMM_BACKWARD_INT8,
-        (DType::Int4 { .. }, false) => &GEMM_BACKWARD_INT4,
-        (DType::F32, true) => &GEMM_BACKWARD_SG_F32,
-        (DType::BF16, true) => &GEMM_BACKWARD_SG_BF16,
-        (DType::Int8 { .. }, true) => &GEMM_BACKWARD_SG_INT8,
-        (DType::Int4 { .. }, true) => &GEMM_BACKWARD_SG_INT4,
-        (other, _) => {
-            return Err(Error::DType {
-                op: OP,
-                expected: "f32, bf16, int8 or int4 weight".into(),
-                found: other.to_string(),
-            })
-        }
-    };
     // A quantized row's scales follow its values (gemm::quant's layout).
     let (q_scales, q_group) = match w.dtype() {
         DType::Int8 { group } | DType::Int4 { group } => {
@@ -532,26 +560,7 @@ fn input_grad(
         return Ok(Vec::new());
     }
     let gpu = k.gpu();
-    let wg = backward_wg(k);
-    let rows_per = m.div_ceil(m.div_ceil(BACKWARD_ROWS as usize));
-    let pipeline = match sg {
-        // The subgroup version takes rows 4 a vec4.
-        true => {
-            let rows_per = rows_per.next_multiple_of(4);
-            let consts = [("ROWS", rows_per as f64), ("QR", (rows_per / 4) as f64)];
-            (k.pipeline(shader, "gemm_input_grad", &consts)?, rows_per)
-        }
-        false => {
-            let consts = [("WG", wg as f64), ("ROWS", rows_per as f64)];
-            (k.pipeline(shader, "gemm_input_grad", &consts)?, rows_per)
-        }
-    };
-    let (pipeline, rows_per) = pipeline;
-    let grid = [
-        u32_of(OP, kk.div_ceil(wg * BACKWARD_COLS))?,
-        u32_of(OP, m.div_ceil(rows_per))?,
-        1,
-    ];
+    let (pipeline, grid) = pipeline_and_grid(k, w.dtype(), m, kk)?;
     let mut out = Vec::new();
     for (i, &(part, lo, hi)) in spans(w, &rows).iter().enumerate() {
         let params = Params {
