@@ -229,9 +229,33 @@ impl Engine {
         let (slow_stages, fast_stages) = ep.stage_counts();
         bar.set_total(2 + slow_stages + if fast { fast_stages } else { 0 });
         ep.warm_resize(&bar)?;
-        ep.warm_call(&bar, "slow")?;
+        ep.warm_call(&bar, "slow", false)?;
         if fast {
-            ep.warm_call(&bar, "fast")?;
+            ep.warm_call(&bar, "fast", false)?;
+        }
+        bar.finish();
+        Ok(start.elapsed())
+    }
+
+    /// [`Engine::warm_up`] for real-time chunking (SPEC §10): a guided slow
+    /// call and, where the schedule has fast calls, a guided fast call, on a
+    /// throwaway episode, so that the guided solve's pipelines are compiled
+    /// before a robot's first guided call (`serve --rtc` runs it at load).
+    /// An episode's first guided call still records its guided solve (its
+    /// buffers and bind groups), with no pipeline left to compile.
+    pub fn warm_up_rtc(&self) -> Result<std::time::Duration> {
+        let start = std::time::Instant::now();
+        let o = &self.options;
+        let fast = o.fast_path && !o.is_slow(o.e);
+        let mut ep = Episode::new(&self.model, &self.options, &[0])?;
+        let (slow_stages, fast_stages) = ep.stage_counts();
+        let bar = Progress::steps(
+            "warming up real-time chunking",
+            slow_stages + if fast { fast_stages } else { 0 },
+        );
+        ep.warm_call(&bar, "guided slow", true)?;
+        if fast {
+            ep.warm_call(&bar, "guided fast", true)?;
         }
         bar.finish();
         Ok(start.elapsed())
@@ -505,15 +529,22 @@ impl Episode<'_> {
 
     /// A warm-up call ([`Engine::warm_up`]) of the kind the schedule has
     /// next, on black images and a zero state, each stage submitted on its
-    /// own (one step of `bar` each).
-    fn warm_call(&mut self, bar: &Progress, what: &str) -> Result<()> {
+    /// own (one step of `bar` each); `guided`: toward a prefix of zeros
+    /// (d = 0, e = H: every weight of the schedule's but the last's > 0).
+    fn warm_call(&mut self, bar: &Progress, what: &str, guided: bool) -> Result<()> {
         let cfg = &self.model().config;
         let side = cfg.vision.image_size;
         let images = vec![-1.0; cfg.cameras * 3 * side * side];
         let cams = vec![true; cfg.cameras];
         let state = vec![0.0; cfg.action_dim];
         let noise = self.draw_noise();
-        let obs = Observation::new(&images, &cams, &state);
+        let zeros = vec![0.0; cfg.action_horizon * cfg.action_dim];
+        let prefix = crate::rtc::RtcPrefix {
+            actions: &zeros,
+            delay: 0,
+            end: cfg.action_horizon,
+        };
+        let obs = Observation::new(&images, &cams, &state).with_rtc(guided.then_some(prefix));
         // The warm-up's actions are thrown away: non-finite ones (a
         // checkpoint that makes them) are the first real call's error to
         // report, not the load's.

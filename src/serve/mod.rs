@@ -447,6 +447,19 @@ fn spawn_worker(
                 }
             };
             let times = engine.load_times();
+            // `--rtc`: the guided calls' pipelines too, so that no robot's
+            // first guided call compiles them (where the engine warms up).
+            let rtc_warm_up = match (&config.rtc, times.warm_up) {
+                (Some(_), Some(_)) => match engine.warm_up_rtc() {
+                    Ok(d) => Some(d.as_secs_f64()),
+                    Err(e) => {
+                        warn!(error = %e, "loading failed");
+                        let _ = phase.send(Phase::Failed(e.to_string()));
+                        return;
+                    }
+                },
+                _ => None,
+            };
             let adapter = adapter_line(&gpu);
             let o = engine.options();
             let summary = format!(
@@ -464,6 +477,7 @@ fn spawn_worker(
                 load_s,
                 upload_s = times.upload.as_secs_f64(),
                 warm_up_s = times.warm_up.map(|d| d.as_secs_f64()),
+                rtc_warm_up_s = rtc_warm_up,
                 %adapter,
                 "loaded: {summary}"
             );

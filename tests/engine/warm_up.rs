@@ -160,3 +160,65 @@ fn a_second_engine_builds_no_pipelines() {
         }
     }
 }
+
+/// `Engine::warm_up_rtc` (what `serve --rtc` runs at load) builds every
+/// pipeline of the guided calls: on a device of its own (this binary's
+/// shared ones have built them long ago), a guided slow and a guided fast
+/// call of a new episode after it build none, and give the actions of an
+/// engine that did not warm them up. The slower tier (CI runs it): a new
+/// device compiles every pipeline again (about a minute on lavapipe).
+#[test]
+#[ignore]
+fn warm_up_rtc_leaves_no_pipeline_to_the_first_guided_call() {
+    use d2vla::engine::rtc::RtcPrefix;
+    use d2vla::kernels::{Gpu, GpuOptions};
+    let cfg = ModelConfig::tiny();
+    let w = weights(&cfg);
+    let b = common::first_backend();
+    let guided = |engine: &Engine| {
+        let (h, d, side) = (cfg.action_horizon, cfg.action_dim, cfg.vision.image_size);
+        let mut ep = engine.start_episode(&[2, 7, 11]).unwrap();
+        let mut rng = Rng::new(77);
+        let images = rng.vec(cfg.cameras * 3 * side * side, 1.0);
+        let cams = vec![true; cfg.cameras];
+        let (state, prev) = (rng.vec(d, 1.0), rng.vec(h * d, 1.0));
+        let mut out = Vec::new();
+        for i in 0..2 {
+            let noise = rng.vec(h * d, 1.0);
+            let prefix = RtcPrefix {
+                actions: &prev,
+                delay: 1,
+                end: h - 2,
+            };
+            let obs = Observation::new(&images, &cams, &state).with_rtc(Some(prefix));
+            let chunk = ep.step_with_noise(&obs, &noise).unwrap();
+            assert_eq!(chunk.kind, [CallKind::Slow, CallKind::Fast][i]);
+            out.push(bits(&chunk.actions));
+        }
+        out
+    };
+    let want = guided(
+        &Engine::load_with_warm_up(b.gpu(), &w, &EngineOptions::default(), F32, false).unwrap(),
+    );
+    let gpu = Gpu::with_options(&GpuOptions {
+        backends: Some(wgpu::Backends::from_comma_list(&b.key)),
+        ..GpuOptions::from_env()
+    })
+    .unwrap();
+    let engine = Engine::load_with_warm_up(&gpu, &w, &EngineOptions::default(), F32, true).unwrap();
+    let plain = gpu.pipelines_built();
+    engine.warm_up_rtc().unwrap();
+    let built = gpu.pipelines_built();
+    assert!(built > plain, "{}: warm_up_rtc built nothing", b.name);
+    assert!(
+        guided(&engine) == want,
+        "{}: the guided calls differ",
+        b.name
+    );
+    assert_eq!(
+        gpu.pipelines_built(),
+        built,
+        "{}: the first guided calls built pipelines after warm_up_rtc",
+        b.name
+    );
+}
