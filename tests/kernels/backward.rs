@@ -512,7 +512,8 @@ mod attention_backward {
             }
         }
 
-        /// The forward on the GPU, then the backward: (dQ, dK, dV).
+        /// The backward on the GPU from the reference forward's out and lse:
+        /// (dQ, dK, dV).
         fn gpu(&self, k: &d2vla::kernels::Kernels) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
             self.gpu_with(k, DqVersion::choose(k.gpu(), self.dh))
                 .unwrap()
@@ -546,8 +547,12 @@ mod attention_backward {
             let rows = cap + nq;
             let rope = attention::rope_table(THETA, dh, rows);
             let rope_t = Tensor::from_f32(gpu, &[rows, dh], &rope).unwrap();
-            let out_t = Tensor::zeros(gpu, &[nq, nh, dh], DType::F32).unwrap();
-            let lse_t = Tensor::zeros(gpu, &[nq, nh], DType::F32).unwrap();
+            // The forward's out and lse from the reference (its GPU versions
+            // are attention.rs's to check): no forward pipeline per head dim.
+            let fwd = attention::reference(&self.inputs());
+            let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+            let out_t = Tensor::from_f32(gpu, &[nq, nh, dh], &f32s(&fwd.out)).unwrap();
+            let lse_t = Tensor::from_f32(gpu, &[nq, nh], &f32s(&fwd.lse)).unwrap();
             let args = AttentionArgs {
                 q: &q_t,
                 ring: &ring_t,
@@ -584,8 +589,7 @@ mod attention_backward {
                 dk: &dk_t,
                 dv: &dv_t,
             };
-            let mut d = vec![attention::attention(k, &args).unwrap()];
-            d.extend(attention_backward_with(k, &args, &grads, version)?);
+            let d = attention_backward_with(k, &args, &grads, version)?;
             run(gpu, &d.iter().collect::<Vec<_>>()).unwrap();
             Ok((
                 dq_t.to_vec(gpu).unwrap(),
