@@ -60,8 +60,8 @@ pub const SINGLE: &[(&str, &str, &str)] = &[
     ),
     (
         "attention_backward",
-        "lane / row",
-        "dQ 8 rows a lane up to head dim 32, a row a lane above, per call",
+        "sg-lane / lane / row",
+        "dQ 8 rows a lane up to head dim 32 (keys by broadcast with 8-lane subgroups), a row a lane above",
     ),
     ("embed", "gather", "one version"),
     ("time", "sinusoid", "one version"),

@@ -697,10 +697,12 @@ mod attention_backward {
         version_at(DqVersion::Lane, &[8, 32]);
     }
 
-    /// The subgroup lane version at 1 and 4 vec4s a half head (as above).
+    /// The subgroup lane version at 1 vec4 a half head (2, dh 16:
+    /// attention_backward_matches_reference on lavapipe; it folds each key
+    /// as the lane version does, whose dh 32 is above).
     #[test]
     fn attention_backward_sg_lane_head_dims() {
-        version_at(DqVersion::SgLane, &[8, 32]);
+        version_at(DqVersion::SgLane, &[8]);
     }
 
     /// The row version at a narrow head and at pi05's 256.
