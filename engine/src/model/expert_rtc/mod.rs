@@ -655,21 +655,12 @@ impl GuidedSolve {
                 state.len()
             )));
         }
+        // Checked before anything is written: a bad prefix leaves the inputs.
         prefix.check(h, d)?;
         let gpu = model.gpu();
         self.x.write_f32_at(gpu, self.junk * d, noise)?;
         self.state.write_f32(gpu, state)?;
-        self.prefix
-            .write_f32_at(gpu, self.junk * d, prefix.actions)?;
-        let mut wts = vec![0.0f32; self.junk];
-        wts.extend(
-            prefix
-                .weights(h, self.options.schedule)
-                .iter()
-                .map(|&v| v as f32),
-        );
-        self.weights.write_f32(gpu, &wts)?;
-        Ok(())
+        self.set_prefix(model, prefix)
     }
 
     /// Writes the prefix alone (its actions and weights `W`), for a solve
