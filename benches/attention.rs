@@ -10,6 +10,10 @@
 //!   and one velocity of its 10 action tokens.
 //! - `mid`: dh 64, nh 4, nkv 1, P = 400, two historical blocks.
 //!
+//! After each expert case, the input gradient (real-time chunking's
+//! backward) in every dQ version the adapter and head dim take:
+//! `attention/<backend>/backward-<version>/<size>/expert/keys<n>`.
+//!
 //! Case ids are `attention/<backend>/<version>/<size>/<call>/ratio<r>/keys<n>[+stats]`;
 //! filter with words of the id. `D2VLA_BENCH_QUICK=n` times n calls each.
 
@@ -115,6 +119,53 @@ fn quick(id: &str, cost: Cost, f: &mut dyn FnMut()) {
         cost.flops / best / 1e9,
         list.join(" ")
     );
+}
+
+/// The input gradient of the expert's attention (real-time chunking's
+/// backward, `attention::backward`) in every dQ version this adapter and
+/// head dim take, beside the forward cases of the same run: its FLOPs are
+/// 1.5× the forward's (scores, dO·V and the dQ sum per query and key; the
+/// own tokens' dK and dV are a few keys).
+fn backward(
+    c: &mut criterion::Criterion,
+    (name, k, z): (&str, &Kernels, &Size),
+    args: &AttentionArgs<'_>,
+    keys: usize,
+    forward: Cost,
+    quick_mode: bool,
+) {
+    use attention::backward::{attention_backward_with, AttentionGrads, DqVersion};
+    let gpu = k.gpu();
+    let (nq, nh, dh) = (args.q.shape()[0], z.nh, z.dh);
+    let grad = |shape: &[usize]| Tensor::zeros(gpu, shape, DType::F32).unwrap();
+    let dout = Tensor::from_f32(gpu, &[nq, nh, dh], &vec![0.01; nq * nh * dh]).unwrap();
+    let (dq, dk, dv) = (grad(&[nq, nh, dh]), grad(&[nq, 1, dh]), grad(&[nq, 1, dh]));
+    let grads = AttentionGrads {
+        dout: &dout,
+        dq: &dq,
+        dk: &dk,
+        dv: &dv,
+    };
+    let cost = Cost {
+        flops: forward.flops * 1.5,
+        bytes: forward.bytes,
+    };
+    for version in [DqVersion::SgLane, DqVersion::Lane, DqVersion::Row] {
+        let Ok(d) = attention_backward_with(k, args, &grads, version) else {
+            continue; // not on this adapter, or not at this head dim
+        };
+        let refs: Vec<_> = d.iter().collect();
+        let id = format!(
+            "attention/{name}/backward-{version:?}/{}/expert/keys{keys}",
+            z.name
+        );
+        match quick_mode {
+            true => quick(&id, cost, &mut || run(gpu, &refs).unwrap()),
+            false => {
+                bench(c, &id, cost, || run(gpu, &refs).unwrap());
+            }
+        }
+    }
 }
 
 fn main() {
@@ -240,6 +291,9 @@ fn main() {
                             bench(&mut c, &id4, cost, || run(gpu, &[m]).unwrap());
                             bench(&mut c, &id3, cost2, || run(gpu, &[m, st]).unwrap());
                         }
+                    }
+                    if call == "expert" {
+                        backward(&mut c, (&name, &base, z), &args, keys, cost, quick_mode);
                     }
                 }
             }

@@ -4,7 +4,9 @@
 //! yardstick). `D2VLA_GEMM_SHAPES=MxKxN,…` benches those shapes instead
 //! (the `pi05` ones, or any other: `10x128x64` is openpi tiny's solve);
 //! `D2VLA_GEMM_VARIANTS=sg,rb,tiled` benches other variants too;
-//! `…/normed/…` is the bf16 GEMM with an RMSNorm of X fused in.
+//! `…/normed/…` is the bf16 GEMM with an RMSNorm of X fused in;
+//! `…/input-grad-<version>/…` the input gradient `dY·W` through the same
+//! weight (real-time chunking's backward), in its versions on the adapter.
 //!
 //! Before timing, each backend's chosen kernels are checked against the
 //! reference at the `pi05` shapes (moved here from `tests/kernels/gemm.rs`, whose
@@ -143,6 +145,50 @@ fn weight(gpu: &d2vla::kernels::Gpu, shape: [usize; 2], dtype: DType, w: &[f32])
     }
 }
 
+/// The input gradient through the same weight (real-time chunking's
+/// backward, `gemm::backward`), `dX [M, K] = dY [M, N]·W`, in its versions
+/// on this adapter (its own, and the portable one where that is `sg`),
+/// beside the forward GEMM of the same run: the same FLOPs and bytes.
+fn input_grad(
+    c: &mut criterion::Criterion,
+    (name, k): (&str, &Kernels),
+    (m, kd, n): (usize, usize, usize),
+    wt: &Tensor,
+    cost: Cost,
+) {
+    let gpu = k.gpu();
+    let dy: Vec<f32> = (0..m * n)
+        .map(|i| ((i * 3 % 7) as f32 - 3.0) / 7.0)
+        .collect();
+    let dyt = Tensor::from_f32(gpu, &[m, n], &dy).unwrap();
+    let dxt = Tensor::zeros(gpu, &[m, kd], DType::F32).unwrap();
+    let mut versions = vec![(
+        if k.choice().gemm_backward_sg {
+            "sg"
+        } else {
+            "portable"
+        },
+        k.on_gpu(gpu).unwrap(),
+    )];
+    if k.choice().gemm_backward_sg {
+        let portable = k
+            .on_gpu(gpu)
+            .unwrap()
+            .with_choice("gemm_backward=portable")
+            .unwrap();
+        versions.push(("portable", portable));
+    }
+    for (version, kv) in &versions {
+        let d = gemm::backward::gemm_input_grad(kv, &dyt, wt, &dxt, false).unwrap();
+        let refs: Vec<_> = d.iter().collect();
+        let id = format!(
+            "gemm/{name}/input-grad-{version}/{}/{m}x{kd}x{n}",
+            wt.dtype()
+        );
+        bench(c, &id, cost, || run(gpu, &refs).unwrap());
+    }
+}
+
 fn main() {
     let mut c = common::criterion();
     let shapes = match std::env::var("D2VLA_GEMM_SHAPES") {
@@ -231,6 +277,9 @@ fn main() {
                     };
                     let id = format!("gemm/{name}/{}/{dtype}/{m}x{kd}x{n}", variant.name());
                     bench(&mut c, &id, cost, || run(gpu, &refs).unwrap());
+                    if variant == chosen.gemm_variant() {
+                        input_grad(&mut c, (&name, &k), (m, kd, n), &wt, cost);
+                    }
                     if dtype == DType::BF16 {
                         // The same GEMM with an RMSNorm of X fused in (the engine's
                         // Q/K/V and gate_up): what the norm costs inside it.
