@@ -341,6 +341,32 @@ fn bench_json_plot_and_the_pi05_refusal() {
     }
 }
 
+/// `bench --rtc-config` with a record that cannot be read stops before any
+/// run, naming the flag and the file.
+#[test]
+fn bench_refuses_a_bad_rtc_config_at_once() {
+    let backend = backends()
+        .into_iter()
+        .next()
+        .expect("D2VLA_TEST_BACKENDS names no backend");
+    let dir = TempDir::new("bench-rtc-config");
+    let bad = dir.0.join("broken.json");
+    std::fs::write(&bad, "{\"vision\": 3}").unwrap();
+    for path in [dir.0.join("missing.json"), bad] {
+        let out = bin()
+            .args(["bench", "--backend", &backend, "--rtc-config"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        let named = format!("--rtc-config {}", path.display());
+        assert!(
+            !out.status.success() && err.starts_with("d2vla: ") && err.contains(&named),
+            "{err}"
+        );
+    }
+}
+
 /// `init --config` writes a checkpoint for any config record (here openpi's
 /// own tiny π0.5 sizes: no adapter, no state token) whose metadata is that
 /// record; a bad record, or naming neither a preset nor a config, is a clear
@@ -617,10 +643,19 @@ fn info_lists_every_family_with_its_version() {
             "{gemm}"
         );
 
-        for (spec, named) in [
+        let mut bad_specs = vec![
             ("gem=sg", "unknown kernel family 'gem'"),
             ("gemm=sg2", "unknown version 'sg2'"),
-        ] {
+            (
+                "gemm_backward=sg2",
+                "unknown version 'sg2' (sg or portable)",
+            ),
+        ];
+        if backend == "gl" {
+            // llvmpipe through GL has no subgroups.
+            bad_specs.push(("gemm_backward=sg", "subgroups of exactly 8 lanes"));
+        }
+        for (spec, named) in bad_specs {
             let bad = bin()
                 .args(["info", "--backend", &backend])
                 .env("D2VLA_KERNELS", spec)

@@ -110,11 +110,22 @@ pub fn run(args: &Args) -> Res<()> {
     let gpu = open_gpu(args.backend.as_deref())?;
     check_model_fits(args, &gpu)?;
     let ckpt = match &args.config {
-        Some(path) => config_checkpoint(path)?,
+        Some(path) => config_checkpoint(path, "--config")?,
         None => checkpoint_or_cached(args.checkpoint.as_deref(), &args.preset)?,
     };
+    // `--rtc-config`'s records, read and checked before any run.
+    let rtc_ckpts = args
+        .rtc_config
+        .iter()
+        .map(|path| {
+            let ckpt = config_checkpoint(path, "--rtc-config")?;
+            let (cfg, opts) = (ckpt.config(), PlanOptions::default());
+            Plan::new(cfg, &opts)?.check(cfg, &opts, gpu.limits())?;
+            Ok((path, ckpt))
+        })
+        .collect::<Res<Vec<_>>>()?;
     let (results, rtc) = measure_all(args, &gpu, &ckpt)?;
-    let more = rtc_configs(args, &gpu)?;
+    let more = rtc_configs(args, &gpu, &rtc_ckpts)?;
     let adapter = adapter_line(&gpu);
     let preset = preset_name(&results.cfg);
     if args.json {
@@ -147,7 +158,7 @@ pub fn run(args: &Args) -> Res<()> {
 /// whose plan does not fit the adapter's limits.
 fn check_model_fits(args: &Args, gpu: &Gpu) -> Res<()> {
     let wanted = match (&args.config, &args.checkpoint) {
-        (Some(path), _) => read_config(path)?,
+        (Some(path), _) => read_config(path, "--config")?,
         (None, Some(p)) => Checkpoint::open(p, None)?.config().clone(),
         (None, None) => ModelConfig::preset(&args.preset)?,
     };
@@ -233,23 +244,17 @@ fn measure_all(args: &Args, gpu: &Gpu, ckpt: &Checkpoint) -> Res<(Results, Optio
 
 /// `--rtc-config`: the real-time chunking run at each config, after the
 /// main runs (one model on the device at a time).
-fn rtc_configs(args: &Args, gpu: &Gpu) -> Res<Vec<rtc::RtcAt>> {
+fn rtc_configs(args: &Args, gpu: &Gpu, ckpts: &[(&PathBuf, Checkpoint)]) -> Res<Vec<rtc::RtcAt>> {
     let mut out = Vec::new();
-    for path in &args.rtc_config {
-        let ckpt = config_checkpoint(path)?;
+    for (path, ckpt) in ckpts {
         let cfg = ckpt.config().clone();
-        Plan::new(&cfg, &PlanOptions::default())?.check(
-            &cfg,
-            &PlanOptions::default(),
-            gpu.limits(),
-        )?;
         let schedule = EngineOptions::default().resolve(&cfg)?;
         let warmup = args.warmup_for(&schedule);
         let scene = Scene::new(&cfg);
         let source = args.inputs.source(&cfg)?;
         let runner = Runner {
             gpu,
-            ckpt: &ckpt,
+            ckpt,
             scene: &scene,
             source: &source,
             warmup,
@@ -269,17 +274,17 @@ fn rtc_configs(args: &Args, gpu: &Gpu) -> Res<Vec<rtc::RtcAt>> {
     Ok(out)
 }
 
-/// A config record's sizes.
-fn read_config(path: &std::path::Path) -> Res<ModelConfig> {
+/// A config record's sizes; `flag` names it in an error.
+fn read_config(path: &std::path::Path, flag: &str) -> Res<ModelConfig> {
     let json = std::fs::read_to_string(path)
-        .map_err(|e| Failure(format!("--config {}: {e}", path.display())))?;
-    ModelConfig::from_json(&json).map_err(|e| Failure(format!("--config {}: {e}", path.display())))
+        .map_err(|e| Failure(format!("{flag} {}: {e}", path.display())))?;
+    ModelConfig::from_json(&json).map_err(|e| Failure(format!("{flag} {}: {e}", path.display())))
 }
 
 /// `--config`: a random checkpoint of its sizes (seed 0, f32) in the temp
 /// dir, reused while it holds the same config.
-fn config_checkpoint(path: &std::path::Path) -> Res<Checkpoint> {
-    let cfg = read_config(path)?;
+fn config_checkpoint(path: &std::path::Path, flag: &str) -> Res<Checkpoint> {
+    let cfg = read_config(path, flag)?;
     let stem = path
         .file_stem()
         .map_or("config".into(), |s| s.to_string_lossy().to_string());
